@@ -1,0 +1,46 @@
+# Two commands on a fresh machine:  make run  |  make test
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+OUT ?= demo-out
+
+.PHONY: run test install demo bench resources clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+# Start the GUI on the bundled atlas and sample patient; with no display, run the headless demo.
+run: $(STAMP)
+	@if [ -n "$$DISPLAY$$WAYLAND_DISPLAY" ]; then \
+		$(BIN)/atlasseg-gui --atlas resources/skull_atlas.vtp --patient resources/sample_patient.vtp; \
+	else \
+		echo "No display found: running the headless demo instead (output in $(OUT)/)."; \
+		$(MAKE) --no-print-directory demo; \
+	fi
+
+demo: $(STAMP)
+	mkdir -p $(OUT)
+	$(BIN)/atlasseg segment resources/skull_atlas.vtp resources/sample_patient.vtp \
+		-o $(OUT)/sample_segmented.vtp --report $(OUT)/report.json --stages-dir $(OUT)/stages
+	$(BIN)/atlasseg render $(OUT)/sample_segmented.vtp -o $(OUT)/sample_segmented.png
+	$(BIN)/atlasseg render $(OUT)/stages -o $(OUT)/stages.png
+	@echo "Wrote $(OUT)/sample_segmented.vtp, $(OUT)/sample_segmented.png and $(OUT)/stages.png"
+
+# Whole suite, GUI tests included, under a virtual X server.
+test: $(STAMP)
+	xvfb-run -a -s "-screen 0 1600x1000x24" $(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python -m benchmarks
+
+resources: $(STAMP)
+	$(BIN)/python scripts/build_resources.py
+
+clean:
+	rm -rf $(VENV) $(OUT) .pytest_cache

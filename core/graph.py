@@ -1,0 +1,86 @@
+"""The vertex graph of a triangle mesh: adjacency, edge lengths, connected components."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+
+def edges(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges of a triangle mesh.
+
+    Parameters
+    ----------
+    faces : (m, 3) int
+        Triangles.
+
+    Returns
+    -------
+    (e, 2) int64
+        Each edge once, with ``edges[:, 0] < edges[:, 1]``.
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e.sort(axis=1)
+    # unique rows through a single int64 key: faster than np.unique(axis=0)
+    n = int(faces.max()) + 1
+    key = np.unique(e[:, 0] * n + e[:, 1])
+    return np.stack([key // n, key % n], axis=1)
+
+
+def adjacency(faces: np.ndarray, n_points: int, points: np.ndarray | None = None) -> sp.csr_matrix:
+    """Symmetric vertex adjacency as CSR.
+
+    Parameters
+    ----------
+    faces : (m, 3) int
+    n_points : int
+    points : (n, 3) float, optional
+        If given, the weights are Euclidean edge lengths; otherwise all ones.
+
+    Returns
+    -------
+    (n, n) scipy.sparse.csr_matrix of float64
+    """
+    e = edges(faces)
+    if points is None:
+        w = np.ones(len(e))
+    else:
+        w = np.linalg.norm(points[e[:, 0]] - points[e[:, 1]], axis=1)
+        w = np.maximum(w, 1e-12)  # a zero weight would vanish from the sparse matrix
+    rows = np.concatenate([e[:, 0], e[:, 1]])
+    cols = np.concatenate([e[:, 1], e[:, 0]])
+    mat = sp.csr_matrix((np.concatenate([w, w]), (rows, cols)), shape=(n_points, n_points))
+    mat.sort_indices()
+    return mat
+
+
+def components(faces: np.ndarray, n_points: int) -> tuple[int, np.ndarray]:
+    """Connected components of the vertex graph.
+
+    Returns
+    -------
+    count : int
+        Number of components (isolated vertices count as their own).
+    comp : (n,) int32
+        Component index per vertex.
+    """
+    count, comp = connected_components(adjacency(faces, n_points), directed=False)
+    return int(count), comp.astype(np.int32)
+
+
+def vertex_areas(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(n,) float64 one third of the area of the faces around each vertex."""
+    p = np.asarray(points, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    a = 0.5 * np.linalg.norm(np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]), axis=1)
+    return np.bincount(f.ravel(), weights=np.repeat(a / 3.0, 3), minlength=len(p))
+
+
+def label_areas(points: np.ndarray, faces: np.ndarray, labels: np.ndarray) -> dict[int, float]:
+    """Surface area per label id (vertex-area weighted)."""
+    va = vertex_areas(points, faces)
+    ids = np.unique(labels)
+    sums = np.bincount(np.searchsorted(ids, labels), weights=va, minlength=len(ids))
+    return {int(i): float(s) for i, s in zip(ids, sums)}

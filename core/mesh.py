@@ -1,0 +1,324 @@
+"""The labelled triangle surface: points, triangles, per-vertex labels and a label table.
+
+Label 0 always means *unlabelled*; it is never stored in a :class:`LabelTable`.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import warnings
+from dataclasses import dataclass, field
+from typing import Iterable, Mapping
+
+import numpy as np
+
+from core.errors import MeshValidationError
+
+UNLABELLED = 0
+
+
+def palette_color(label_id: int) -> tuple[int, int, int]:
+    """A distinct, deterministic RGB colour for ``label_id`` (golden-ratio hue walk)."""
+    hue = (label_id * 0.618033988749895) % 1.0
+    sat = 0.55 + 0.25 * ((label_id * 7) % 3) / 2.0
+    val = 0.95 - 0.15 * ((label_id * 5) % 2)
+    r, g, b = colorsys.hsv_to_rgb(hue, sat, val)
+    return int(round(r * 255)), int(round(g * 255)), int(round(b * 255))
+
+
+@dataclass(frozen=True)
+class Label:
+    """One region: a positive integer id, a readable name and an RGB colour (0-255)."""
+
+    id: int
+    name: str
+    color: tuple[int, int, int]
+
+    def __post_init__(self) -> None:
+        if int(self.id) <= 0:
+            raise MeshValidationError(f"label id must be a positive integer, got {self.id}")
+        color = tuple(int(c) for c in self.color)
+        if len(color) != 3 or any(c < 0 or c > 255 for c in color):
+            raise MeshValidationError(f"label {self.id}: colour must be 3 values in 0-255")
+        object.__setattr__(self, "id", int(self.id))
+        object.__setattr__(self, "name", str(self.name))
+        object.__setattr__(self, "color", color)
+
+
+@dataclass(frozen=True)
+class LabelTable:
+    """An ordered, immutable set of :class:`Label` with unique ids."""
+
+    labels: tuple[Label, ...] = ()
+
+    def __post_init__(self) -> None:
+        labels = tuple(self.labels)
+        ids = [lab.id for lab in labels]
+        if len(set(ids)) != len(ids):
+            raise MeshValidationError("label table has duplicate ids")
+        object.__setattr__(self, "labels", labels)
+
+    # -- construction -------------------------------------------------------------------
+    @classmethod
+    def from_arrays(
+        cls, ids: Iterable[int], names: Iterable[str], colors: Iterable[Iterable[int]] | None = None
+    ) -> "LabelTable":
+        """Build from parallel sequences; ``colors`` may be None (a palette is used)."""
+        ids = [int(i) for i in ids]
+        names = [str(n) for n in names]
+        if len(names) != len(ids):
+            raise MeshValidationError("label_ids and label_names have different lengths")
+        if colors is None:
+            cols = [palette_color(i) for i in ids]
+        else:
+            cols = [tuple(int(c) for c in col) for col in colors]
+            if len(cols) != len(ids):
+                raise MeshValidationError("label_ids and label_colors have different lengths")
+        return cls(tuple(Label(i, n, c) for i, n, c in zip(ids, names, cols)))
+
+    @classmethod
+    def default_for(cls, ids: Iterable[int]) -> "LabelTable":
+        """A table naming each id ``label <id>`` with palette colours."""
+        ids = sorted({int(i) for i in ids if int(i) != UNLABELLED})
+        return cls(tuple(Label(i, f"label {i}", palette_color(i)) for i in ids))
+
+    # -- queries ------------------------------------------------------------------------
+    @property
+    def ids(self) -> np.ndarray:
+        """(k,) int32 label ids in table order."""
+        return np.array([lab.id for lab in self.labels], dtype=np.int32)
+
+    @property
+    def names(self) -> list[str]:
+        return [lab.name for lab in self.labels]
+
+    @property
+    def colors(self) -> np.ndarray:
+        """(k, 3) uint8 colours in table order."""
+        return np.array([lab.color for lab in self.labels], dtype=np.uint8).reshape(-1, 3)
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def __iter__(self):
+        return iter(self.labels)
+
+    def __contains__(self, label_id: object) -> bool:
+        return any(lab.id == label_id for lab in self.labels)
+
+    def get(self, label_id: int) -> Label | None:
+        for lab in self.labels:
+            if lab.id == int(label_id):
+                return lab
+        return None
+
+    def name_of(self, label_id: int) -> str:
+        if int(label_id) == UNLABELLED:
+            return "unlabelled"
+        lab = self.get(label_id)
+        return lab.name if lab is not None else f"label {int(label_id)}"
+
+    def next_id(self) -> int:
+        return int(max((lab.id for lab in self.labels), default=0)) + 1
+
+    def color_lut(self, unlabelled: tuple[int, int, int] = (200, 200, 200)) -> np.ndarray:
+        """(max_id + 1, 3) uint8 lookup: ``lut[labels]`` colours a label array."""
+        size = max((lab.id for lab in self.labels), default=0) + 1
+        lut = np.empty((size, 3), dtype=np.uint8)
+        lut[:] = unlabelled
+        for lab in self.labels:
+            lut[lab.id] = lab.color
+        return lut
+
+    # -- edits (each returns a new table) -----------------------------------------------
+    def with_label(self, label: Label) -> "LabelTable":
+        """Add ``label``, or replace the label with the same id in place."""
+        labels = list(self.labels)
+        for i, lab in enumerate(labels):
+            if lab.id == label.id:
+                labels[i] = label
+                return LabelTable(tuple(labels))
+        return LabelTable(tuple(labels) + (label,))
+
+    def without(self, label_id: int) -> "LabelTable":
+        return LabelTable(tuple(lab for lab in self.labels if lab.id != int(label_id)))
+
+    def completed_for(self, label_ids: Iterable[int], *, warn: bool = True) -> "LabelTable":
+        """Add a default entry for each id in ``label_ids`` that the table lacks."""
+        present = {lab.id for lab in self.labels}
+        missing = sorted({int(i) for i in label_ids} - present - {UNLABELLED})
+        if not missing:
+            return self
+        if warn:
+            warnings.warn(
+                f"label ids {missing} are not in the label table; added them with default "
+                "names and colours",
+                UserWarning,
+                stacklevel=3,
+            )
+        extra = tuple(Label(i, f"label {i}", palette_color(i)) for i in missing)
+        return LabelTable(self.labels + extra)
+
+
+def _as_faces(faces: np.ndarray, n_points: int) -> np.ndarray:
+    faces = np.asarray(faces)
+    if faces.size == 0:
+        raise MeshValidationError(
+            "mesh has no faces (a point cloud?); atlasseg needs a triangle surface"
+        )
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise MeshValidationError(f"faces must be (m, 3) triangles, got shape {faces.shape}")
+    if not np.issubdtype(faces.dtype, np.integer):
+        raise MeshValidationError("face indices must be integers")
+    faces = faces.astype(np.int64, copy=False)
+    if faces.min() < 0 or faces.max() >= n_points:
+        raise MeshValidationError(
+            f"face indices out of range 0..{n_points - 1} (min {faces.min()}, max {faces.max()})"
+        )
+    return faces
+
+
+@dataclass(frozen=True, eq=False)
+class LabelledMesh:
+    """A triangle surface with per-vertex labels.
+
+    Attributes
+    ----------
+    points : (n, 3) float64
+        Vertex coordinates, all finite.
+    faces : (m, 3) int64
+        Triangle vertex indices into ``points``; m >= 1. Faces that repeat a vertex are dropped.
+    labels : (n,) int32
+        Per-vertex label id; 0 means unlabelled.
+    table : LabelTable
+        Names and colours of the label ids. Ids used in ``labels`` but absent from the table
+        are added with a warning.
+    point_data : mapping of str to (n, ...) arrays
+        Extra per-vertex arrays carried through I/O (``confidence``, ``distance``, ...).
+    has_labels : bool
+        False when the source file had no ``label`` array (labels are then all 0).
+
+    Treat instances as immutable: derive new meshes with :meth:`with_labels`.
+    """
+
+    points: np.ndarray
+    faces: np.ndarray
+    labels: np.ndarray | None = None
+    table: LabelTable = field(default_factory=LabelTable)
+    point_data: Mapping[str, np.ndarray] = field(default_factory=dict)
+    has_labels: bool = True
+
+    def __post_init__(self) -> None:
+        pts = np.asarray(self.points)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise MeshValidationError(f"points must be (n, 3), got shape {pts.shape}")
+        if pts.shape[0] == 0:
+            raise MeshValidationError("mesh has no points")
+        try:
+            pts = np.ascontiguousarray(pts, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise MeshValidationError(f"points are not numeric: {exc}") from None
+        finite = np.isfinite(pts).all(axis=1)
+        if not finite.all():
+            bad = int((~finite).sum())
+            raise MeshValidationError(
+                f"{bad} vertices have NaN or infinite coordinates (first at index "
+                f"{int(np.flatnonzero(~finite)[0])})"
+            )
+        n = pts.shape[0]
+        faces = _as_faces(self.faces, n)
+        degenerate = (
+            (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
+        )
+        if degenerate.all():
+            raise MeshValidationError("every face is degenerate (repeats a vertex)")
+        if degenerate.any():
+            faces = faces[~degenerate]
+        faces = np.ascontiguousarray(faces)
+
+        if self.labels is None:
+            labels = np.zeros(n, dtype=np.int32)
+        else:
+            labels = np.asarray(self.labels)
+            if labels.shape != (n,):
+                raise MeshValidationError(
+                    f"labels must have one value per vertex ({n}), got shape {labels.shape}"
+                )
+            if labels.size and not np.issubdtype(labels.dtype, np.integer):
+                if not np.all(np.isfinite(labels)) or not np.all(labels == np.round(labels)):
+                    raise MeshValidationError("labels must be integers")
+            labels = np.ascontiguousarray(labels, dtype=np.int32)
+            if labels.size and labels.min() < 0:
+                raise MeshValidationError("labels must be >= 0 (0 means unlabelled)")
+        table = self.table if isinstance(self.table, LabelTable) else LabelTable(tuple(self.table))
+        table = table.completed_for(np.unique(labels))
+
+        pdata = {}
+        for key, arr in dict(self.point_data).items():
+            arr = np.asarray(arr)
+            if arr.shape[:1] != (n,):
+                raise MeshValidationError(f"point array {key!r} must have {n} rows")
+            pdata[str(key)] = arr
+        object.__setattr__(self, "points", pts)
+        object.__setattr__(self, "faces", faces)
+        object.__setattr__(self, "labels", labels)
+        object.__setattr__(self, "table", table)
+        object.__setattr__(self, "point_data", pdata)
+
+    def __repr__(self) -> str:
+        return (
+            f"LabelledMesh(n_points={self.n_points}, n_faces={self.n_faces}, "
+            f"labels={len(self.table)}, labelled={self.labelled_fraction:.1%})"
+        )
+
+    @property
+    def n_points(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def n_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    @property
+    def labelled_fraction(self) -> float:
+        return float(np.count_nonzero(self.labels)) / max(self.n_points, 1)
+
+    def label_counts(self) -> dict[int, int]:
+        """Vertex count per label id present in ``labels`` (0 included if present)."""
+        ids, counts = np.unique(self.labels, return_counts=True)
+        return {int(i): int(c) for i, c in zip(ids, counts)}
+
+    def with_labels(
+        self, labels: np.ndarray, table: LabelTable | None = None, **point_data: np.ndarray
+    ) -> "LabelledMesh":
+        """A copy sharing geometry, with new labels (and optionally table / extra arrays)."""
+        pdata = dict(self.point_data)
+        pdata.update(point_data)
+        return LabelledMesh(
+            self.points, self.faces, labels, table if table is not None else self.table, pdata
+        )
+
+    def with_points(self, points: np.ndarray) -> "LabelledMesh":
+        """A copy with moved vertices (same faces, labels and table)."""
+        return LabelledMesh(points, self.faces, self.labels, self.table, dict(self.point_data))
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """((3,) min, (3,) max) of the points."""
+        return self.points.min(axis=0), self.points.max(axis=0)
+
+    def diagonal(self) -> float:
+        lo, hi = self.bounds()
+        return float(np.linalg.norm(hi - lo))
+
+    def to_pyvista(self):
+        """A ``pyvista.PolyData`` with point arrays ``label`` and the extra point data."""
+        import pyvista as pv
+
+        cells = np.empty((self.n_faces, 4), dtype=np.int64)
+        cells[:, 0] = 3
+        cells[:, 1:] = self.faces
+        poly = pv.PolyData(self.points.copy(), cells.ravel())
+        poly.point_data["label"] = self.labels
+        for key, arr in self.point_data.items():
+            poly.point_data[key] = arr
+        return poly
