@@ -599,10 +599,13 @@ def _labelled_polydata(mesh: LabelledMesh):
     import pyvista as pv
 
     poly = mesh.to_pyvista()
+    if not mesh.has_labels:
+        del poly.point_data["label"]
     table = mesh.table
-    poly.field_data["label_ids"] = table.ids.astype(np.int32)
-    poly.field_data["label_names"] = np.array(table.names if len(table) else [], dtype=str)
-    poly.field_data["label_colors"] = table.colors.astype(np.uint8)
+    if len(table):
+        poly.field_data["label_ids"] = table.ids.astype(np.int32)
+        poly.field_data["label_names"] = np.array(table.names, dtype=str)
+        poly.field_data["label_colors"] = table.colors.astype(np.uint8)
     assert isinstance(poly, pv.PolyData)
     return poly
 
@@ -632,18 +635,22 @@ def ply_bytes(mesh: LabelledMesh) -> bytes:
     lut = mesh.table.color_lut()
     rgb = lut[np.clip(mesh.labels, 0, len(lut) - 1)]
     extra = [k for k in ("confidence", "distance") if k in mesh.point_data]
+    with_labels = mesh.has_labels
     header = ["ply", "format binary_little_endian 1.0", "comment written by atlasseg"]
     for lab in mesh.table:
         r, g, b = lab.color
         header.append(f"comment label {lab.id} {r} {g} {b} {lab.name}")
     header += [f"element vertex {n}", "property double x", "property double y", "property double z",
-               "property int label", "property uchar red", "property uchar green", "property uchar blue"]
+               *(["property int label"] if with_labels else []),
+               "property uchar red", "property uchar green", "property uchar blue"]
     header += [f"property float {k}" for k in extra]
     header += [f"element face {mesh.n_faces}", "property list uchar int vertex_indices", "end_header"]
-    vdt = np.dtype([("p", "<f8", 3), ("label", "<i4"), ("rgb", "u1", 3)] + [(k, "<f4") for k in extra])
+    vdt = np.dtype([("p", "<f8", 3)] + ([("label", "<i4")] if with_labels else [])
+                   + [("rgb", "u1", 3)] + [(k, "<f4") for k in extra])
     vert = np.empty(n, dtype=vdt)
     vert["p"] = mesh.points
-    vert["label"] = mesh.labels
+    if with_labels:
+        vert["label"] = mesh.labels
     vert["rgb"] = rgb
     for k in extra:
         vert[k] = np.asarray(mesh.point_data[k], dtype=np.float32).ravel()

@@ -300,7 +300,9 @@ class LabelledMesh:
 
     def with_points(self, points: np.ndarray) -> "LabelledMesh":
         """A copy with moved vertices (same faces, labels and table)."""
-        return LabelledMesh(points, self.faces, self.labels, self.table, dict(self.point_data))
+        return LabelledMesh(
+            points, self.faces, self.labels, self.table, dict(self.point_data), has_labels=self.has_labels
+        )
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """((3,) min, (3,) max) of the points."""
@@ -317,7 +319,10 @@ class LabelledMesh:
         cells = np.empty((self.n_faces, 4), dtype=np.int64)
         cells[:, 0] = 3
         cells[:, 1:] = self.faces
-        poly = pv.PolyData(self.points.copy(), cells.ravel())
+        pts = self.points.astype(np.float32)
+        if not np.array_equal(pts, self.points):  # keep float32 only where it is lossless
+            pts = self.points.copy()
+        poly = pv.PolyData(pts, cells.ravel())
         poly.point_data["label"] = self.labels
         for key, arr in self.point_data.items():
             poly.point_data[key] = arr

@@ -1,0 +1,697 @@
+"""Rigid and similarity registration: robust ICP with a unit-quaternion closed form.
+
+The stage follows the paper ("Automatic mesh segmentation using atlas projection and thin
+plate spline"): iterate closest-point matching and the closed-form absolute-orientation step
+of Horn (1987) / Besl & McKay (1992), with a unit quaternion for the rotation, until the
+relative change of the RMS distance falls under a tolerance or ``kmax`` iterations are done.
+
+Additions that make it work on real skulls from any start:
+
+* **Global start.** The scale is pre-estimated as the ratio of the RMS radii about the
+  centroids. Up to 24 initial poses are built in the principal-axis frames of the two clouds
+  (the 24 proper rotations of the octahedral group, so every candidate is a rotation with
+  det = +1, never a reflection). Each candidate gets a short ICP on a small subsample; the
+  best few get a longer one, and the best by trimmed RMS is refined fully.
+* **Trimming.** In each direction only ``trim_fraction`` of the closest correspondences
+  (and only those within ``max_distance``, and within a few median distances) are used.
+* **Symmetric matching.** With ``symmetric=True`` both source->target and target->source
+  matches enter the closed form, each trimmed independently. When one cloud is a part of
+  the other (a cranium without mandible, a skull with its top cropped), the direction from
+  the part to the whole is always reliable, and trimming removes the unmatched remainder
+  from the other direction.
+* **Speed.** The KD-trees of both full clouds are built once (``cKDTree``, all cores); the
+  iterations use spatially even subsamples (one random point per occupied voxel, seeded).
+
+The transform maps source to target: ``x' = s R x + t``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import Generator
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from core.errors import ConfigError, RegistrationError
+from core.progress import Progress, run_to_end
+
+__all__ = [
+    "RigidParams",
+    "RigidResult",
+    "iter_register_rigid",
+    "register_rigid",
+    "quaternion_to_matrix",
+    "matrix_to_quaternion",
+    "similarity_from_correspondences",
+]
+
+STAGE = "rigid"
+
+# ``scale="auto"``: a fitted scale within this relative distance of 1 is replaced by exactly 1.
+AUTO_SCALE_TOLERANCE = 0.01
+# Correspondences farther than this many median distances are outliers (each direction).
+MEDIAN_CUTOFF = 4.0
+# A fit is marked failed when its RMS exceeds this fraction of the target's RMS radius ...
+FAIL_RMS_FRACTION = 0.1
+# ... or when fewer than this fraction of the sampled points found a correspondence.
+FAIL_INLIER_FRACTION = 0.25
+# Global search: sample size and iterations of the short ICP run from every candidate, and
+# how many of the best candidates get a longer run before the final refinement.
+COARSE_SAMPLES = 600
+COARSE_ITERATIONS = 12
+MEDIUM_KEEP = 3
+MEDIUM_ITERATIONS = 20
+
+
+# ---------------------------------------------------------------------------------------
+# parameters and result
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RigidParams:
+    """Options of :func:`iter_register_rigid`.
+
+    Attributes
+    ----------
+    scale : bool or "auto"
+        ``True`` fits a similarity (uniform scale), ``False`` a rigid motion (scale 1).
+        ``"auto"`` fits a similarity and falls back to scale 1 when the fitted scale is
+        within 1% (``AUTO_SCALE_TOLERANCE``) of 1.
+    scale_bounds : (float, float)
+        Allowed scale, **relative to the RMS-radius pre-estimate** ``s0 = rms_radius(target)
+        / rms_radius(source)``: the fitted scale is kept within ``[lo * s0, hi * s0]``. A fit
+        that ends on a bound is marked failed. Relative bounds work whatever the units of the
+        two meshes (mm against metres, say).
+    max_iterations : int
+        ``kmax`` of the final refinement.
+    tolerance : float
+        Stop when the relative change of the trimmed RMS between two iterations is smaller.
+    trim_fraction : float in (0, 1]
+        Fraction of the closest correspondences kept in each direction.
+    max_distance : float or None
+        Correspondences farther than this (target units) are dropped.
+    n_samples : int
+        Points subsampled (spatially even, seeded) from each cloud for the iterations.
+    global_init : bool
+        Try principal-axis poses (proper rotations only); otherwise start from the centroid
+        alignment with the identity rotation (and the pre-estimated scale).
+    n_candidates : int
+        Number of principal-axis poses tried, 1..24 (the 4 axis-sign flips come first).
+    symmetric : bool
+        Match in both directions (source->target and target->source).
+    seed : int
+        Seed of the subsampling; results are deterministic for a given seed.
+    """
+
+    scale: bool | str = "auto"
+    scale_bounds: tuple[float, float] = (0.2, 5.0)
+    max_iterations: int = 60
+    tolerance: float = 1e-5
+    trim_fraction: float = 0.9
+    max_distance: float | None = None
+    n_samples: int = 4000
+    global_init: bool = True
+    n_candidates: int = 24
+    symmetric: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.scale not in (True, False, "auto"):
+            raise ConfigError(f"rigid scale must be true, false or 'auto', got {self.scale!r}")
+        lo, hi = (float(v) for v in self.scale_bounds)
+        if not (0.0 < lo <= 1.0 <= hi) or not math.isfinite(hi):
+            raise ConfigError(
+                f"rigid scale_bounds must satisfy 0 < lo <= 1 <= hi, got {self.scale_bounds}"
+            )
+        object.__setattr__(self, "scale_bounds", (lo, hi))
+        if int(self.max_iterations) < 1:
+            raise ConfigError(f"rigid max_iterations must be >= 1, got {self.max_iterations}")
+        if not (float(self.tolerance) >= 0.0):
+            raise ConfigError(f"rigid tolerance must be >= 0, got {self.tolerance}")
+        if not (0.0 < float(self.trim_fraction) <= 1.0):
+            raise ConfigError(f"rigid trim_fraction must be in (0, 1], got {self.trim_fraction}")
+        if self.max_distance is not None and not (float(self.max_distance) > 0.0):
+            raise ConfigError(f"rigid max_distance must be > 0 or None, got {self.max_distance}")
+        if int(self.n_samples) < 10:
+            raise ConfigError(f"rigid n_samples must be >= 10, got {self.n_samples}")
+        if not (1 <= int(self.n_candidates) <= 24):
+            raise ConfigError(f"rigid n_candidates must be in 1..24, got {self.n_candidates}")
+
+
+@dataclass(frozen=True, eq=False)
+class RigidResult:
+    """The fitted transform ``x' = s R x + t`` (source -> target) and how well it fits.
+
+    Attributes
+    ----------
+    matrix : (4, 4) float64
+        Homogeneous matrix ``[[s R, t], [0, 1]]``.
+    rotation : (3, 3) float64
+        Proper rotation, det = +1.
+    quaternion : (4,) float64
+        Unit quaternion ``[q0, q1, q2, q3]`` of ``rotation``, scalar part ``q0 >= 0``.
+    translation : (3,) float64
+        ``t = [q4, q5, q6]``.
+    scale : float
+        ``s`` (1.0 for a rigid fit).
+    rms : float
+        RMS of the trimmed inlier distances at the end (target units).
+    inlier_fraction : float
+        Fraction of the sampled correspondences kept by the trimming at the end.
+    iterations : int
+        Iterations of the final refinement.
+    converged : bool
+        The relative RMS change fell below ``tolerance`` before ``max_iterations``.
+    failed : bool
+        The fit is poor; ``message`` says why.
+    message : str
+    """
+
+    matrix: np.ndarray
+    rotation: np.ndarray
+    quaternion: np.ndarray
+    translation: np.ndarray
+    scale: float
+    rms: float
+    inlier_fraction: float
+    iterations: int
+    converged: bool
+    failed: bool
+    message: str
+    extra: dict = field(default_factory=dict, repr=False)
+
+    def __repr__(self) -> str:
+        q = ", ".join(f"{v:.4f}" for v in self.quaternion)
+        t = ", ".join(f"{v:.4g}" for v in self.translation)
+        return (
+            f"RigidResult(scale={self.scale:.5g}, quaternion=[{q}], translation=[{t}], "
+            f"rms={self.rms:.4g}, inlier_fraction={self.inlier_fraction:.3f}, "
+            f"iterations={self.iterations}, converged={self.converged}, failed={self.failed}, "
+            f"message={self.message!r})"
+        )
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """Map (n, 3) source-space points to target space; returns (n, 3) float64."""
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise RegistrationError(f"points must be (n, 3), got shape {pts.shape}")
+        return pts @ (self.scale * self.rotation).T + self.translation
+
+    def to_dict(self) -> dict:
+        """A JSON-serialisable summary (lists, floats, ints, bools, str)."""
+        out = {
+            "matrix": [[float(v) for v in row] for row in self.matrix],
+            "quaternion": [float(v) for v in self.quaternion],
+            "translation": [float(v) for v in self.translation],
+            "scale": float(self.scale),
+            "rms": float(self.rms),
+            "inlier_fraction": float(self.inlier_fraction),
+            "iterations": int(self.iterations),
+            "converged": bool(self.converged),
+            "failed": bool(self.failed),
+            "message": str(self.message),
+        }
+        for key, val in self.extra.items():
+            out[key] = val
+        return out
+
+
+# ---------------------------------------------------------------------------------------
+# quaternion helpers and the closed form
+# ---------------------------------------------------------------------------------------
+def quaternion_to_matrix(q) -> np.ndarray:
+    """(3, 3) rotation of the quaternion ``q = [q0, q1, q2, q3]`` (scalar first).
+
+    ``q`` is normalised first; a zero quaternion raises :class:`RegistrationError`.
+    """
+    q = np.asarray(q, dtype=np.float64).reshape(-1)
+    if q.shape != (4,):
+        raise RegistrationError(f"a quaternion has 4 components, got shape {q.shape}")
+    norm = float(np.linalg.norm(q))
+    if not math.isfinite(norm) or norm == 0.0:
+        raise RegistrationError("quaternion must be finite and non-zero")
+    w, x, y, z = q / norm
+    return np.array(
+        [
+            [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
+        ]
+    )
+
+
+def matrix_to_quaternion(R) -> np.ndarray:
+    """(4,) unit quaternion ``[q0, q1, q2, q3]`` with ``q0 >= 0`` of a (3, 3) rotation.
+
+    Uses the eigenvector of Bar-Itzhack's symmetric 4x4 matrix, which also gives the nearest
+    rotation's quaternion when ``R`` is slightly non-orthogonal. A matrix with det <= 0 (a
+    reflection) raises :class:`RegistrationError`.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape != (3, 3) or not np.isfinite(R).all():
+        raise RegistrationError(f"rotation must be a finite (3, 3) matrix, got shape {R.shape}")
+    if np.linalg.det(R) <= 0:
+        raise RegistrationError("matrix is not a proper rotation (det <= 0: a reflection)")
+    (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = R
+    K = np.array(
+        [
+            [xx + yy + zz, zy - yz, xz - zx, yx - xy],
+            [zy - yz, xx - yy - zz, xy + yx, xz + zx],
+            [xz - zx, xy + yx, yy - xx - zz, yz + zy],
+            [yx - xy, xz + zx, yz + zy, zz - xx - yy],
+        ]
+    ) / 3.0
+    _, vecs = np.linalg.eigh(K)
+    q = vecs[:, -1]
+    q = q / np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def _horn(src_c: np.ndarray, dst_c: np.ndarray, w: np.ndarray | None) -> tuple[np.ndarray, float]:
+    """Rotation (3, 3) and ``sum w dst.(R src)`` for centred correspondences (Horn 1987)."""
+    S = (src_c * w[:, None]).T @ dst_c if w is not None else src_c.T @ dst_c
+    (sxx, sxy, sxz), (syx, syy, syz), (szx, szy, szz) = S
+    N = np.array(
+        [
+            [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
+            [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
+            [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
+            [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
+        ]
+    )
+    vals, vecs = np.linalg.eigh(N)
+    return quaternion_to_matrix(vecs[:, -1]), float(vals[-1])
+
+
+def similarity_from_correspondences(
+    src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None, *, with_scale: bool
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Closed-form least-squares ``dst ~ s R src + t`` from paired points.
+
+    The rotation is the unit quaternion that is the eigenvector of the largest eigenvalue
+    of Horn's symmetric 4x4 matrix ``N`` (Horn 1987; Besl & McKay 1992), so it is always a
+    proper rotation. With ``with_scale`` the scale is Umeyama's
+    ``s = sum w dst'.(R src') / sum w |src'|^2`` (primes: centred on the weighted
+    centroids), which is the least-squares scale for that rotation.
+
+    Parameters
+    ----------
+    src, dst : (n, 3) float
+        Paired points, n >= 3.
+    weights : (n,) float >= 0, optional
+    with_scale : bool
+
+    Returns
+    -------
+    R : (3, 3) float64, det = +1
+    t : (3,) float64
+    s : float (1.0 when ``with_scale`` is False)
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if src.ndim != 2 or src.shape[1] != 3 or dst.shape != src.shape:
+        raise RegistrationError(
+            f"src and dst must both be (n, 3) with the same n, got {src.shape} and {dst.shape}"
+        )
+    if len(src) < 3:
+        raise RegistrationError(f"need at least 3 correspondences, got {len(src)}")
+    if not (np.isfinite(src).all() and np.isfinite(dst).all()):
+        raise RegistrationError("correspondences contain NaN or infinite coordinates")
+    if weights is None:
+        w = None
+        mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    else:
+        w = np.asarray(weights, dtype=np.float64).reshape(-1)
+        if w.shape != (len(src),) or not np.isfinite(w).all() or (w < 0).any():
+            raise RegistrationError("weights must be (n,) finite and >= 0")
+        total = float(w.sum())
+        if total <= 0:
+            raise RegistrationError("weights sum to zero")
+        w = w / total
+        mu_s, mu_d = w @ src, w @ dst
+    src_c = src - mu_s
+    dst_c = dst - mu_d
+    R, corr = _horn(src_c, dst_c, w)
+    s = 1.0
+    if with_scale:
+        var = float(((src_c**2).sum(axis=1) * w).sum() if w is not None else (src_c**2).sum())
+        if var <= 0:
+            raise RegistrationError("source correspondences are all at one point: no scale")
+        s = corr / var
+        if not s > 0:
+            raise RegistrationError("correspondences give a non-positive scale")
+    t = mu_d - s * (R @ mu_s)
+    return R, t, float(s)
+
+
+# ---------------------------------------------------------------------------------------
+# input checks, sampling, initial poses
+# ---------------------------------------------------------------------------------------
+def _validate_cloud(points, name: str) -> np.ndarray:
+    try:
+        pts = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise RegistrationError(f"{name} points are not numeric: {exc}") from None
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise RegistrationError(f"{name} points must be an (n, 3) array, got shape {pts.shape}")
+    if len(pts) < 4:
+        raise RegistrationError(f"{name} has {len(pts)} points; rigid registration needs >= 4")
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.all():
+        raise RegistrationError(
+            f"{name} has {int((~finite).sum())} points with NaN or infinite coordinates "
+            f"(first at index {int(np.flatnonzero(~finite)[0])})"
+        )
+    centred = pts - pts.mean(axis=0)
+    sv = np.linalg.svd(centred[:: max(1, len(pts) // 20000)], compute_uv=False)
+    if sv[0] <= 1e-12 * max(1.0, float(np.abs(pts).max())):
+        raise RegistrationError(f"{name} points all coincide: nothing to register")
+    if sv[1] <= 1e-6 * sv[0]:
+        raise RegistrationError(f"{name} points are (nearly) collinear: the rotation is undefined")
+    return np.ascontiguousarray(pts)
+
+
+def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of about ``n`` spatially even points: one random point per occupied voxel."""
+    total = len(points)
+    if total <= n:
+        return np.arange(total)
+    pool = rng.permutation(total)[: min(total, 8 * n)]
+    p = points[pool]
+    lo = p.min(axis=0)
+    ext = np.maximum(p.max(axis=0) - lo, 1e-12)
+    # surfaces fill voxels ~ area / h^2: start from the bounding-box area guess
+    area = 2.0 * (ext[0] * ext[1] + ext[1] * ext[2] + ext[0] * ext[2])
+    h = math.sqrt(area / n) * 0.5
+    first = np.arange(len(p))
+    for _ in range(10):
+        cells = np.floor((p - lo) / h).astype(np.int64)
+        dims = cells.max(axis=0) + 1
+        keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+        _, first = np.unique(keys, return_index=True)
+        m = len(first)
+        if n <= m <= 1.25 * n:
+            break
+        h *= math.sqrt(m / (1.1 * n)) if m > 0 else 0.5
+    chosen = pool[first]
+    if len(chosen) > n:
+        chosen = rng.choice(chosen, n, replace=False)
+    elif len(chosen) < n:
+        rest = np.setdiff1d(pool, chosen, assume_unique=True)
+        chosen = np.concatenate([chosen, rng.choice(rest, n - len(chosen), replace=False)])
+    return np.sort(chosen)
+
+
+def _octahedral_rotations() -> list[np.ndarray]:
+    """The 24 proper rotations that map coordinate axes to coordinate axes.
+
+    Ordered: the 4 sign flips of the axes in place first (the poses that match principal
+    axes of equal rank), then the permutations.
+    """
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            G = np.zeros((3, 3))
+            G[np.arange(3), perm] = signs
+            if np.linalg.det(G) > 0:
+                out.append(G)
+    return out
+
+
+def _principal_frame(points: np.ndarray) -> np.ndarray:
+    """(3, 3) columns = principal axes (largest variance first), det = +1."""
+    c = points - points.mean(axis=0)
+    _, vecs = np.linalg.eigh(c.T @ c)
+    E = vecs[:, ::-1].copy()
+    if np.linalg.det(E) < 0:
+        E[:, 2] *= -1
+    return E
+
+
+# ---------------------------------------------------------------------------------------
+# ICP
+# ---------------------------------------------------------------------------------------
+@dataclass
+class _State:
+    R: np.ndarray
+    t: np.ndarray
+    s: float
+    rms: float = math.inf
+    score: float = math.inf
+    inlier_fraction: float = 0.0
+    iterations: int = 0
+    converged: bool = False
+    at_bound: bool = False
+
+
+class _Problem:
+    """The two clouds, their trees and samples, and the trimming rules."""
+
+    def __init__(self, src, tgt, params: RigidParams, rng: np.random.Generator):
+        self.src, self.tgt, self.params = src, tgt, params
+        self.tree_t = cKDTree(tgt)
+        self.tree_s = cKDTree(src) if params.symmetric else None
+        self.s_idx = _subsample(src, int(params.n_samples), rng)
+        self.t_idx = _subsample(tgt, int(params.n_samples), rng)
+        # coarse samples: a spatially even subset of the samples
+        n_c = min(COARSE_SAMPLES, int(params.n_samples))
+        self.s_idx_c = self.s_idx[_subsample(src[self.s_idx], n_c, rng)]
+        self.t_idx_c = self.t_idx[_subsample(tgt[self.t_idx], n_c, rng)]
+
+    def _keep(self, d: np.ndarray, fraction: float, cutoff: bool) -> np.ndarray:
+        n = len(d)
+        k = max(3, int(math.ceil(fraction * n)))
+        keep = np.ones(n, dtype=bool)
+        if k < n:
+            thr = np.partition(d, k - 1)[k - 1]
+            keep &= d <= thr
+        if cutoff:
+            keep &= d <= MEDIAN_CUTOFF * max(float(np.median(d)), 1e-300)
+        if self.params.max_distance is not None:
+            keep &= d <= float(self.params.max_distance)
+        return keep
+
+    def match(self, st: _State, coarse: bool):
+        """Correspondence pairs (src_pts, dst_pts), their distances and the trim masks."""
+        s_pts = self.src[self.s_idx_c if coarse else self.s_idx]
+        x = s_pts @ (st.s * st.R).T + st.t
+        d1, i1 = self.tree_t.query(x, workers=-1)
+        pairs = [(s_pts, self.tgt[i1], d1)]
+        if self.tree_s is not None:
+            t_pts = self.tgt[self.t_idx_c if coarse else self.t_idx]
+            y = ((t_pts - st.t) @ st.R) / st.s
+            d2, i2 = self.tree_s.query(y, workers=-1)
+            pairs.append((self.src[i2], t_pts, d2 * st.s))
+        return pairs
+
+    def evaluate(self, pairs) -> tuple[list[np.ndarray], float, float, float]:
+        """Masks used by the update, the RMS over them, the inlier fraction, and the score.
+
+        The score (used to rank candidate poses) is the RMS at the fixed ``trim_fraction``
+        in each direction, so that poses that keep fewer correspondences are not favoured.
+        """
+        frac = float(self.params.trim_fraction)
+        masks, sq, cnt, total, score_sq = [], 0.0, 0, 0, []
+        for _, _, d in pairs:
+            m = self._keep(d, frac, cutoff=True)
+            masks.append(m)
+            sq += float((d[m] ** 2).sum())
+            cnt += int(m.sum())
+            total += len(d)
+            ms = self._keep(d, frac, cutoff=False)
+            score_sq.append(float((d[ms] ** 2).mean()) if ms.any() else math.inf)
+        rms = math.sqrt(sq / cnt) if cnt else math.inf
+        score = math.sqrt(float(np.mean(score_sq)))
+        return masks, rms, cnt / max(total, 1), score
+
+    def update(self, st: _State, pairs, masks, with_scale: bool, bounds) -> _State:
+        src = np.concatenate([p[0][m] for p, m in zip(pairs, masks)])
+        dst = np.concatenate([p[1][m] for p, m in zip(pairs, masks)])
+        # each direction weighs the same, whatever its number of kept pairs
+        w = np.concatenate([np.full(int(m.sum()), 1.0 / max(int(m.sum()), 1)) for m in masks])
+        if len(src) < 3:
+            return st
+        R, t, s = similarity_from_correspondences(src, dst, w, with_scale=with_scale)
+        at_bound = False
+        if with_scale:
+            lo, hi = bounds
+            if s < lo or s > hi:
+                s = float(min(max(s, lo), hi))
+                at_bound = True
+                wn = w / w.sum()
+                t = wn @ dst - s * (R @ (wn @ src))
+        return _State(R=R, t=t, s=s, iterations=st.iterations, at_bound=at_bound)
+
+    def icp(self, st: _State, n_iter: int, *, coarse: bool, with_scale: bool, bounds, tol: float):
+        """Run up to ``n_iter`` updates from ``st``; a generator yielding after each, returns
+        the final state (whose rms/score describe its own transform)."""
+        prev = math.inf
+        for k in range(n_iter + 1):
+            pairs = self.match(st, coarse)
+            masks, rms, frac, score = self.evaluate(pairs)
+            st.rms, st.score, st.inlier_fraction = rms, score, frac
+            if prev < math.inf and abs(prev - rms) <= tol * max(prev, 1e-300):
+                st.converged = True
+                return st
+            if k == n_iter:
+                return st
+            prev = rms
+            new = self.update(st, pairs, masks, with_scale, bounds)
+            new.iterations = st.iterations + 1
+            st = new
+            yield k
+
+
+def iter_register_rigid(
+    source: np.ndarray, target: np.ndarray, *, params: RigidParams = RigidParams()
+) -> Generator[Progress, None, RigidResult]:
+    """Fit ``target ~ s R source + t`` by robust ICP.
+
+    Parameters
+    ----------
+    source : (n, 3) float
+        Points to move (e.g. the atlas vertices); n >= 4, finite, not collinear.
+    target : (m, 3) float
+        Fixed points (e.g. the patient vertices).
+    params : RigidParams
+
+    Yields
+    ------
+    core.progress.Progress
+        ``stage="rigid"``, fraction in [0, 1].
+
+    Returns
+    -------
+    RigidResult
+
+    Raises
+    ------
+    RegistrationError
+        On degenerate input (wrong shape, NaN, fewer than 4 points, collinear points).
+    """
+    if not isinstance(params, RigidParams):
+        raise ConfigError(f"params must be a RigidParams, got {type(params).__name__}")
+    src = _validate_cloud(source, "source")
+    tgt = _validate_cloud(target, "target")
+    rng = np.random.default_rng(int(params.seed))
+    yield Progress(STAGE, 0.0, "building search trees and samples")
+    prob = _Problem(src, tgt, params, rng)
+
+    c_s, c_t = src[prob.s_idx].mean(axis=0), tgt[prob.t_idx].mean(axis=0)
+    r_s = math.sqrt(float(((src[prob.s_idx] - c_s) ** 2).sum(axis=1).mean()))
+    r_t = math.sqrt(float(((tgt[prob.t_idx] - c_t) ** 2).sum(axis=1).mean()))
+    with_scale = params.scale is not False
+    s0 = r_t / r_s if with_scale else 1.0
+    bounds = (params.scale_bounds[0] * s0, params.scale_bounds[1] * s0)
+
+    def start(R: np.ndarray) -> _State:
+        return _State(R=R, t=c_t - s0 * (R @ c_s), s=s0)
+
+    tol = float(params.tolerance)
+    n_cand = int(params.n_candidates) if params.global_init else 1
+    if params.global_init:
+        E_s, E_t = _principal_frame(src[prob.s_idx]), _principal_frame(tgt[prob.t_idx])
+        rotations = [E_t @ G @ E_s.T for G in _octahedral_rotations()[:n_cand]]
+    else:
+        rotations = [np.eye(3)]
+
+    best = start(rotations[0])
+    if len(rotations) > 1:
+        coarse = []
+        for i, R0 in enumerate(rotations):
+            st = yield from _drain(
+                prob.icp(start(R0), COARSE_ITERATIONS, coarse=True, with_scale=with_scale,
+                         bounds=bounds, tol=tol)
+            )
+            coarse.append(st)
+            yield Progress(STAGE, 0.45 * (i + 1) / len(rotations),
+                           f"initial pose {i + 1}/{len(rotations)}: rms {st.rms:.4g}")
+        order = sorted(range(len(coarse)), key=lambda j: coarse[j].score)
+        medium = []
+        for rank, j in enumerate(order[:MEDIUM_KEEP]):
+            st = coarse[j]
+            st = _State(R=st.R, t=st.t, s=st.s)
+            st = yield from _drain(
+                prob.icp(st, MEDIUM_ITERATIONS, coarse=False, with_scale=with_scale,
+                         bounds=bounds, tol=tol)
+            )
+            medium.append(st)
+            yield Progress(STAGE, 0.45 + 0.15 * (rank + 1) / min(MEDIUM_KEEP, len(order)),
+                           f"best poses {rank + 1}: rms {st.rms:.4g}")
+        best = min(medium, key=lambda st: st.score)
+
+    # full refinement
+    st = _State(R=best.R, t=best.t, s=best.s)
+    gen = prob.icp(st, int(params.max_iterations), coarse=False, with_scale=with_scale,
+                   bounds=bounds, tol=tol)
+    st = yield from _drain(gen, lambda k: Progress(
+        STAGE, 0.6 + 0.35 * min(1.0, (k + 1) / params.max_iterations), f"refining: step {k + 1}"))
+    scale_note = ""
+    if params.scale == "auto" and abs(st.s - 1.0) <= AUTO_SCALE_TOLERANCE:
+        fixed = _State(R=st.R, t=st.t + (st.s - 1.0) * (st.R @ c_s), s=1.0)
+        fixed = yield from _drain(prob.icp(fixed, int(params.max_iterations), coarse=False,
+                                           with_scale=False, bounds=bounds, tol=tol))
+        fixed.iterations += st.iterations
+        scale_note = f"; scale {st.s:.4f} ~ 1, fixed to 1"
+        st = fixed
+
+    failed, why = False, []
+    if st.at_bound:
+        failed = True
+        why.append(f"scale hit its bound ({st.s:.4g}; allowed {bounds[0]:.4g}..{bounds[1]:.4g})")
+    if not math.isfinite(st.rms) or st.rms > FAIL_RMS_FRACTION * r_t:
+        failed = True
+        why.append(f"rms {st.rms:.4g} exceeds {FAIL_RMS_FRACTION:.0%} of the target radius "
+                   f"{r_t:.4g}")
+    if st.inlier_fraction < FAIL_INLIER_FRACTION:
+        failed = True
+        why.append(f"only {st.inlier_fraction:.1%} of the sampled points have a correspondence")
+    status = "converged" if st.converged else f"stopped at kmax={params.max_iterations}"
+    message = (f"failed: {'; '.join(why)}" if failed else
+               f"{status} after {st.iterations} iterations, rms {st.rms:.4g}{scale_note}")
+    yield Progress(STAGE, 1.0, message)
+    return _make_result(st, failed, message, n_candidates=len(rotations), initial_scale=s0)
+
+
+def _drain(gen, make_event=None):
+    """``yield from`` an ICP run, turning its step numbers into Progress events (or none)."""
+    while True:
+        try:
+            k = next(gen)
+        except StopIteration as stop:
+            return stop.value
+        if make_event is not None:
+            yield make_event(k)
+
+
+def _make_result(st: _State, failed: bool, message: str, **extra) -> RigidResult:
+    R = st.R
+    # re-orthonormalise (it already is, to rounding) so that det = +1 exactly to ~1e-15
+    q = matrix_to_quaternion(R)
+    R = quaternion_to_matrix(q)
+    M = np.eye(4)
+    M[:3, :3] = st.s * R
+    M[:3, 3] = st.t
+    return RigidResult(
+        matrix=M,
+        rotation=R,
+        quaternion=q,
+        translation=np.asarray(st.t, dtype=np.float64).copy(),
+        scale=float(st.s),
+        rms=float(st.rms),
+        inlier_fraction=float(st.inlier_fraction),
+        iterations=int(st.iterations),
+        converged=bool(st.converged),
+        failed=bool(failed),
+        message=message,
+        extra={k: (float(v) if isinstance(v, float) else v) for k, v in extra.items()},
+    )
+
+
+def register_rigid(
+    source: np.ndarray, target: np.ndarray, *, params: RigidParams = RigidParams()
+) -> RigidResult:
+    """Blocking :func:`iter_register_rigid`: the same fit without progress events."""
+    return run_to_end(iter_register_rigid(source, target, params=params))
