@@ -60,10 +60,13 @@ FAIL_RMS_FRACTION = 0.1
 FAIL_INLIER_FRACTION = 0.25
 # Global search: sample size and iterations of the short ICP run from every candidate, and
 # how many of the best candidates get a longer run before the final refinement.
-COARSE_SAMPLES = 600
-COARSE_ITERATIONS = 12
+COARSE_SAMPLES = 500
+COARSE_ITERATIONS = 10
+MEDIUM_SAMPLES = 1500
 MEDIUM_KEEP = 3
-MEDIUM_ITERATIONS = 20
+MEDIUM_ITERATIONS = 15
+# Queries smaller than this run on one thread (starting threads costs more than it saves).
+PARALLEL_QUERY_MIN = 2000
 
 
 # ---------------------------------------------------------------------------------------
@@ -446,19 +449,35 @@ class _State:
     at_bound: bool = False
 
 
+def _workers(n_queries: int) -> int:
+    return -1 if n_queries >= PARALLEL_QUERY_MIN else 1
+
+
 class _Problem:
     """The two clouds, their trees and samples, and the trimming rules."""
 
     def __init__(self, src, tgt, params: RigidParams, rng: np.random.Generator):
         self.src, self.tgt, self.params = src, tgt, params
-        self.tree_t = cKDTree(tgt)
-        self.tree_s = cKDTree(src) if params.symmetric else None
         self.s_idx = _subsample(src, int(params.n_samples), rng)
         self.t_idx = _subsample(tgt, int(params.n_samples), rng)
-        # coarse samples: a spatially even subset of the samples
-        n_c = min(COARSE_SAMPLES, int(params.n_samples))
-        self.s_idx_c = self.s_idx[_subsample(src[self.s_idx], n_c, rng)]
-        self.t_idx_c = self.t_idx[_subsample(tgt[self.t_idx], n_c, rng)]
+        # trees of the full clouds for accurate matches, and of the samples for the coarse
+        # level (queries far from a big cloud are slow, and wrong poses put them far)
+        self.trees = {
+            "full": (cKDTree(tgt), cKDTree(src) if params.symmetric else None),
+            "sample": (
+                cKDTree(tgt[self.t_idx]),
+                cKDTree(src[self.s_idx]) if params.symmetric else None,
+            ),
+        }
+        self.tree_index = {"full": (None, None), "sample": (self.t_idx, self.s_idx)}
+        # coarser levels: spatially even subsets of the samples
+        self.levels = {"full": (self.s_idx, self.t_idx)}
+        for name, size in (("medium", MEDIUM_SAMPLES), ("coarse", COARSE_SAMPLES)):
+            n_l = min(size, int(params.n_samples))
+            self.levels[name] = (
+                self.s_idx[_subsample(src[self.s_idx], n_l, rng)],
+                self.t_idx[_subsample(tgt[self.t_idx], n_l, rng)],
+            )
 
     def _keep(self, d: np.ndarray, fraction: float, cutoff: bool) -> np.ndarray:
         n = len(d)
@@ -473,16 +492,24 @@ class _Problem:
             keep &= d <= float(self.params.max_distance)
         return keep
 
-    def match(self, st: _State, coarse: bool):
-        """Correspondence pairs (src_pts, dst_pts), their distances and the trim masks."""
-        s_pts = self.src[self.s_idx_c if coarse else self.s_idx]
+    def match(self, st: _State, level: str):
+        """Correspondence pairs (src_pts, dst_pts, distances), one per direction."""
+        s_idx, t_idx = self.levels[level]
+        which = "sample" if level == "coarse" else "full"
+        tree_t, tree_s = self.trees[which]
+        map_t, map_s = self.tree_index[which]
+        s_pts = self.src[s_idx]
         x = s_pts @ (st.s * st.R).T + st.t
-        d1, i1 = self.tree_t.query(x, workers=-1)
+        d1, i1 = tree_t.query(x, workers=_workers(len(x)))
+        if map_t is not None:
+            i1 = map_t[i1]
         pairs = [(s_pts, self.tgt[i1], d1)]
-        if self.tree_s is not None:
-            t_pts = self.tgt[self.t_idx_c if coarse else self.t_idx]
+        if tree_s is not None:
+            t_pts = self.tgt[t_idx]
             y = ((t_pts - st.t) @ st.R) / st.s
-            d2, i2 = self.tree_s.query(y, workers=-1)
+            d2, i2 = tree_s.query(y, workers=_workers(len(y)))
+            if map_s is not None:
+                i2 = map_s[i2]
             pairs.append((self.src[i2], t_pts, d2 * st.s))
         return pairs
 
@@ -524,12 +551,12 @@ class _Problem:
                 t = wn @ dst - s * (R @ (wn @ src))
         return _State(R=R, t=t, s=s, iterations=st.iterations, at_bound=at_bound)
 
-    def icp(self, st: _State, n_iter: int, *, coarse: bool, with_scale: bool, bounds, tol: float):
+    def icp(self, st: _State, n_iter: int, *, level: str, with_scale: bool, bounds, tol: float):
         """Run up to ``n_iter`` updates from ``st``; a generator yielding after each, returns
         the final state (whose rms/score describe its own transform)."""
         prev = math.inf
         for k in range(n_iter + 1):
-            pairs = self.match(st, coarse)
+            pairs = self.match(st, level)
             masks, rms, frac, score = self.evaluate(pairs)
             st.rms, st.score, st.inlier_fraction = rms, score, frac
             if prev < math.inf and abs(prev - rms) <= tol * max(prev, 1e-300):
@@ -602,7 +629,7 @@ def iter_register_rigid(
         coarse = []
         for i, R0 in enumerate(rotations):
             st = yield from _drain(
-                prob.icp(start(R0), COARSE_ITERATIONS, coarse=True, with_scale=with_scale,
+                prob.icp(start(R0), COARSE_ITERATIONS, level="coarse", with_scale=with_scale,
                          bounds=bounds, tol=tol)
             )
             coarse.append(st)
@@ -614,7 +641,7 @@ def iter_register_rigid(
             st = coarse[j]
             st = _State(R=st.R, t=st.t, s=st.s)
             st = yield from _drain(
-                prob.icp(st, MEDIUM_ITERATIONS, coarse=False, with_scale=with_scale,
+                prob.icp(st, MEDIUM_ITERATIONS, level="medium", with_scale=with_scale,
                          bounds=bounds, tol=tol)
             )
             medium.append(st)
@@ -624,14 +651,14 @@ def iter_register_rigid(
 
     # full refinement
     st = _State(R=best.R, t=best.t, s=best.s)
-    gen = prob.icp(st, int(params.max_iterations), coarse=False, with_scale=with_scale,
+    gen = prob.icp(st, int(params.max_iterations), level="full", with_scale=with_scale,
                    bounds=bounds, tol=tol)
     st = yield from _drain(gen, lambda k: Progress(
         STAGE, 0.6 + 0.35 * min(1.0, (k + 1) / params.max_iterations), f"refining: step {k + 1}"))
     scale_note = ""
     if params.scale == "auto" and abs(st.s - 1.0) <= AUTO_SCALE_TOLERANCE:
         fixed = _State(R=st.R, t=st.t + (st.s - 1.0) * (st.R @ c_s), s=1.0)
-        fixed = yield from _drain(prob.icp(fixed, int(params.max_iterations), coarse=False,
+        fixed = yield from _drain(prob.icp(fixed, int(params.max_iterations), level="full",
                                            with_scale=False, bounds=bounds, tol=tol))
         fixed.iterations += st.iterations
         scale_note = f"; scale {st.s:.4f} ~ 1, fixed to 1"
