@@ -1,0 +1,216 @@
+"""The paper's method as one generator: rigid ICP, thin-plate spline, label transfer.
+
+``iter_segment`` yields :class:`~core.progress.Progress` events and one
+:class:`StageResult` per stage (``input``, ``rigid``, ``elastic``, ``labels``) and returns a
+:class:`SegmentResult`. Closing the generator cancels between steps; nothing is written to
+disk here, so a cancelled run leaves no partial output.
+
+For each stage the result carries the atlas vertex positions at that stage and the labels
+the patient would get from them by plain nearest-neighbour transfer: "no registration",
+"rigid only" and "elastic" (the paper's Figures 6c, 5c and 5d, as data).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Generator
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from core.elastic import ElasticResult, iter_register_elastic
+from core.errors import AtlassegError, MissingLabelsError
+from core.mesh import LabelledMesh
+from core.params import SegmentParams
+from core.progress import Progress, run_to_end
+from core.rigid import RigidResult, iter_register_rigid
+from core.transfer import TransferResult, transfer_labels
+
+STAGES = ("input", "rigid", "elastic", "labels")
+
+
+@dataclass(frozen=True, eq=False)
+class StageResult:
+    """One stage's outcome.
+
+    Attributes
+    ----------
+    stage : "input", "rigid", "elastic" or "labels"
+    atlas_points : (n_atlas, 3) float64
+        Atlas vertices at this stage, in the patient's frame (for ``input``: as loaded).
+    patient_labels : (n_patient,) int32
+        Plain nearest-neighbour labels of the patient from ``atlas_points`` (for
+        ``labels``: the final, cleaned labels).
+    info : dict
+        JSON-able figures of the stage (RMS, scale, iterations, control points, ...).
+    """
+
+    stage: str
+    atlas_points: np.ndarray
+    patient_labels: np.ndarray
+    info: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentResult:
+    """Everything a run produced: the labelled patient and each stage's record."""
+
+    mesh: LabelledMesh
+    rigid: RigidResult
+    elastic: ElasticResult | None
+    transfer: TransferResult
+    stages: dict[str, StageResult]
+    timings: dict[str, float]
+    params: SegmentParams
+    warnings: tuple[str, ...] = ()
+
+    def report(self) -> dict[str, Any]:
+        """The JSON report: parameters, stage times, ICP/TPS figures, label counts."""
+        counts = self.mesh.label_counts()
+        return {
+            "atlasseg_report": 1,
+            "params": self.params.to_dict(),
+            "config_hash": self.params.config_hash(),
+            "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+            "rigid": self.rigid.to_dict(),
+            "elastic": self.elastic.to_dict() if self.elastic is not None else None,
+            "transfer": self.transfer.to_dict(),
+            "patient": {"points": self.mesh.n_points, "faces": self.mesh.n_faces},
+            "labels": [
+                {"id": lid, "name": self.mesh.table.name_of(lid), "vertices": int(n)}
+                for lid, n in sorted(counts.items())
+            ],
+            "unlabelled_vertices": int(counts.get(0, 0)),
+            "warnings": list(self.warnings),
+        }
+
+
+def nearest_labels(source_points: np.ndarray, source_labels: np.ndarray, target_points: np.ndarray,
+                   tree: cKDTree | None = None) -> np.ndarray:
+    """Plain FNN: each target point takes the label of its nearest labelled source point.
+
+    Parameters
+    ----------
+    source_points : (s, 3) float
+    source_labels : (s,) int
+    target_points : (n, 3) float
+
+    Returns
+    -------
+    (n,) int32
+    """
+    keep = source_labels > 0
+    pts = source_points[keep] if not keep.all() else source_points
+    labs = source_labels[keep] if not keep.all() else source_labels
+    if tree is None:
+        tree = cKDTree(pts)
+    _, idx = tree.query(target_points, workers=-1)
+    return np.asarray(labs[idx], dtype=np.int32)
+
+
+def check_inputs(atlas: LabelledMesh, patient: LabelledMesh) -> None:
+    """Refuse an atlas without labels; everything else was checked by LabelledMesh."""
+    if not atlas.has_labels or not np.any(atlas.labels > 0):
+        raise MissingLabelsError(
+            "the atlas has no labelled vertices; paint labels in atlasseg-gui or build an atlas "
+            "with 'atlasseg atlas-from-parts'"
+        )
+    if patient.n_points < 10 or atlas.n_points < 10:
+        raise AtlassegError("atlas and patient need at least 10 vertices each")
+
+
+def iter_segment(
+    atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None = None
+) -> Generator[Progress | StageResult, None, SegmentResult]:
+    """Segment ``patient`` with ``atlas``: ICP, then TPS, then label transfer.
+
+    Parameters
+    ----------
+    atlas : LabelledMesh with labels (n_atlas vertices)
+    patient : LabelledMesh (n_patient vertices); its labels are ignored
+    params : SegmentParams, optional
+
+    Yields
+    ------
+    Progress events and a StageResult per stage, in the order of ``STAGES``.
+
+    Returns
+    -------
+    SegmentResult whose ``mesh`` is the patient (input vertex order) with ``label``,
+    ``confidence`` and ``distance`` and the atlas's label table.
+    """
+    params = (params or SegmentParams()).seeded()
+    check_inputs(atlas, patient)
+    timings: dict[str, float] = {}
+    notes: list[str] = []
+    atlas_labels = atlas.labels
+    stages: dict[str, StageResult] = {}
+    t_all = time.perf_counter()
+
+    def stage(result: StageResult) -> StageResult:
+        stages[result.stage] = result
+        return result
+
+    yield Progress("input", 0.0, f"atlas {atlas.n_points} vertices, patient {patient.n_points} vertices")
+    t0 = time.perf_counter()
+    none_labels = nearest_labels(atlas.points, atlas_labels, patient.points)
+    timings["input"] = time.perf_counter() - t0
+    yield stage(StageResult("input", atlas.points, none_labels, {"atlas_points": atlas.n_points,
+                                                           "patient_points": patient.n_points}))
+    yield Progress("input", 1.0, "inputs checked")
+
+    t0 = time.perf_counter()
+    rigid = yield from iter_register_rigid(atlas.points, patient.points, params=params.rigid)
+    aligned = rigid.apply(atlas.points)
+    timings["rigid"] = time.perf_counter() - t0
+    if rigid.failed:
+        notes.append(f"rigid registration looks poor: {rigid.message}")
+    rigid_labels = nearest_labels(aligned, atlas_labels, patient.points)
+    yield stage(StageResult("rigid", aligned, rigid_labels, rigid.to_dict()))
+
+    elastic = None
+    warped = aligned
+    if params.elastic_enabled:
+        t0 = time.perf_counter()
+        elastic = yield from iter_register_elastic(
+            aligned, patient.points, params=params.elastic,
+            source_faces=atlas.faces, target_faces=patient.faces,
+        )
+        warped = elastic.warped_points
+        timings["elastic"] = time.perf_counter() - t0
+        elastic_labels = nearest_labels(warped, atlas_labels, patient.points)
+        yield stage(StageResult("elastic", warped, elastic_labels, elastic.to_dict()))
+    else:
+        yield stage(StageResult("elastic", aligned, rigid_labels, {"skipped": True}))
+
+    yield Progress("labels", 0.0, "transferring labels")
+    t0 = time.perf_counter()
+    transfer = transfer_labels(warped, atlas_labels, patient.points, patient.faces, params=params.transfer)
+    timings["labels"] = time.perf_counter() - t0
+    n_zero = int(np.count_nonzero(transfer.labels == 0))
+    if n_zero:
+        notes.append(f"{n_zero} patient vertices are unlabelled (label 0)")
+    if transfer.n_uncertain:
+        notes.append(f"{transfer.n_uncertain} vertices were uncertain (far from the warped atlas)")
+    table = atlas.table
+    result_mesh = LabelledMesh(
+        patient.points, patient.faces, transfer.labels, table,
+        {"confidence": transfer.confidence.astype(np.float32),
+         "distance": transfer.distance.astype(np.float32)},
+    )
+    timings["total"] = time.perf_counter() - t_all
+    yield stage(StageResult("labels", warped, transfer.labels, transfer.to_dict()))
+    yield Progress("labels", 1.0, f"done in {timings['total']:.2f} s")
+    return SegmentResult(result_mesh, rigid, elastic, transfer, stages, timings, params, tuple(notes))
+
+
+def segment(
+    atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None = None,
+    on_event: Callable[[Any], None] | None = None,
+) -> SegmentResult:
+    """Blocking :func:`iter_segment`; ``on_event`` sees every Progress and StageResult.
+
+    The returned result's ``stages`` maps stage name to its StageResult.
+    """
+    return run_to_end(iter_segment(atlas, patient, params), on_event)

@@ -1,0 +1,163 @@
+"""Offscreen PNG rendering of labelled meshes and of a stage montage (pyvista, no Qt).
+
+Without a display the render window falls back to EGL/OSMesa, so this works headless.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from core.errors import AtlassegError
+from core.io import atomic_write, read_mesh
+from core.mesh import LabelledMesh
+
+# files written by `atlasseg segment --stages-dir`, in montage order
+STAGE_FILES = (
+    ("atlas_input.vtp", "atlas (input)"),
+    ("atlas_rigid.vtp", "atlas after rigid ICP"),
+    ("atlas_elastic.vtp", "atlas after elastic TPS"),
+    ("patient_none.vtp", "labels: no registration"),
+    ("patient_rigid.vtp", "labels: rigid only"),
+    ("patient_elastic.vtp", "labels: elastic (plain FNN)"),
+    ("patient_final.vtp", "labels: final"),
+)
+
+
+def _headless_setup() -> None:
+    if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+        os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+
+
+def label_colors(mesh: LabelledMesh) -> np.ndarray:
+    """(n, 3) uint8 per-vertex colours from the label table (unlabelled: light grey)."""
+    lut = mesh.table.color_lut()
+    return lut[np.clip(mesh.labels, 0, len(lut) - 1)]
+
+
+def view_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(centre, view direction, up) from principal axes: look along the axis of least
+    spread (a lateral view of a skull), with the axis of most spread up."""
+    c = points.mean(axis=0)
+    _, _, vt = np.linalg.svd(points[:: max(1, len(points) // 20000)] - c, full_matrices=False)
+    return c, vt[2], vt[0]
+
+
+def _set_camera(plotter, points: np.ndarray, anatomical: bool) -> None:
+    if anatomical:
+        plotter.view_vector((1.0, -0.35, 0.15), viewup=(0, 0, 1))  # left-lateral-anterior view
+    else:
+        c, view, up = view_axes(points)
+        plotter.view_vector(view, viewup=up)
+    plotter.reset_camera()
+    plotter.camera.zoom(1.25)
+
+
+def _add(plotter, mesh: LabelledMesh, *, opacity: float = 1.0, color=None):
+    poly = mesh.to_pyvista()
+    if color is None and mesh.has_labels:
+        poly.point_data["rgb"] = label_colors(mesh)
+        plotter.add_mesh(poly, scalars="rgb", rgb=True, smooth_shading=True, opacity=opacity)
+    else:
+        plotter.add_mesh(poly, color=color or (0.85, 0.83, 0.78), smooth_shading=True, opacity=opacity)
+
+
+def render_mesh(mesh: LabelledMesh, path: str | os.PathLike, *, size=(1000, 800),
+                title: str | None = None, anatomical: bool | None = None) -> Path:
+    """Render ``mesh`` coloured by its labels to a PNG, atomically.
+
+    ``anatomical``: use the atlas frame's lateral view (+x left, +z up); default: guessed
+    from the mesh (True when its extent looks like millimetres in the BodyParts3D frame).
+    """
+    _headless_setup()
+    import pyvista as pv
+
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise AtlassegError(f"cannot write {path}: the output must be a .png file")
+    if anatomical is None:
+        anatomical = False
+    plotter = pv.Plotter(off_screen=True, window_size=list(size))
+    try:
+        plotter.set_background("white")
+        _add(plotter, mesh)
+        if title:
+            plotter.add_text(title, font_size=12, color="black")
+        _set_camera(plotter, mesh.points, anatomical)
+        with atomic_write(path) as tmp:
+            plotter.screenshot(str(tmp))
+    finally:
+        plotter.close()
+    return path
+
+
+def render_stages(stages_dir: str | os.PathLike, path: str | os.PathLike, *, panel=(520, 440)) -> Path:
+    """A montage PNG of the stage files in ``stages_dir`` (see ``STAGE_FILES``)."""
+    _headless_setup()
+    import pyvista as pv
+
+    stages_dir = Path(stages_dir)
+    present = [(stages_dir / f, t) for f, t in STAGE_FILES if (stages_dir / f).exists()]
+    if not present:
+        raise AtlassegError(f"{stages_dir}: no stage files (run 'atlasseg segment --stages-dir')")
+    meshes = [(read_mesh(p), t, p.name) for p, t in present]
+    patient = next((m for m, _, n in meshes if n.startswith("patient")), None)
+    cols = 4
+    rows = int(np.ceil(len(meshes) / cols))
+    plotter = pv.Plotter(off_screen=True, shape=(rows, cols), window_size=[panel[0] * cols, panel[1] * rows],
+                         border=False)
+    try:
+        for i, (mesh, title, name) in enumerate(meshes):
+            plotter.subplot(i // cols, i % cols)
+            plotter.set_background("white")
+            if name.startswith("atlas") and name != "atlas_input.vtp" and patient is not None:
+                _add(plotter, patient, color=(0.8, 0.8, 0.8), opacity=0.35)
+            _add(plotter, mesh)
+            plotter.add_text(title, font_size=10, color="black")
+            ref = mesh.points if name == "atlas_input.vtp" or patient is None else patient.points
+            _set_camera(plotter, ref, anatomical=False)
+        path = Path(path)
+        with atomic_write(path) as tmp:
+            plotter.screenshot(str(tmp))
+    finally:
+        plotter.close()
+    return path
+
+
+def render_any(source: str | os.PathLike, path: str | os.PathLike) -> Path:
+    """Render a mesh file, or a montage if ``source`` is a stages directory."""
+    source = Path(source)
+    if source.is_dir():
+        return render_stages(source, path)
+    return render_mesh(read_mesh(source), path)
+
+
+def write_stage_files(stages_dir: str | os.PathLike, atlas: LabelledMesh, patient: LabelledMesh,
+                      stages: dict, final: LabelledMesh) -> list[Path]:
+    """Write the stage meshes of a run into ``stages_dir`` (created if needed)."""
+    stages_dir = Path(stages_dir)
+    from core.io import write_mesh
+
+    try:
+        stages_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise AtlassegError(f"cannot create {stages_dir}: {exc.strerror}") from None
+    out = []
+    atlas_points = {"input": "atlas_input.vtp", "rigid": "atlas_rigid.vtp", "elastic": "atlas_elastic.vtp"}
+    patient_labels = {"input": "patient_none.vtp", "rigid": "patient_rigid.vtp", "elastic": "patient_elastic.vtp"}
+    for stage, fname in atlas_points.items():
+        if stage in stages:
+            out.append(write_mesh(atlas.with_points(stages[stage].atlas_points), stages_dir / fname))
+    for stage, fname in patient_labels.items():
+        if stage in stages:
+            out.append(write_mesh(patient.with_labels(stages[stage].patient_labels, atlas.table),
+                                  stages_dir / fname))
+    out.append(write_mesh(final, stages_dir / "patient_final.vtp"))
+    return out
+
+
+def stage_titles() -> Sequence[str]:
+    return [t for _, t in STAGE_FILES]

@@ -1,0 +1,348 @@
+"""Synthetic validation: patients with known labels made from a labelled atlas.
+
+Each case re-tessellates the atlas (so no vertex coincides with an atlas vertex), applies a
+smooth random non-rigid deformation, optionally removes a part (the mandible, or the top of
+the skull), adds noise and puts the result in a random pose (any rotation) and scale.
+
+The true label of a patient vertex is the label of the atlas vertex nearest to it *before*
+deformation. Three references are reported beside each parameter set:
+
+* **ideal**: labels transferred by plain nearest neighbour through the *true* deformation:
+  the ceiling of any registration followed by FNN.
+* **rigid only**: plain FNN after the rigid stage (the paper's Figure 5c).
+* **no cleanup**: plain FNN after the elastic stage, before fill and island removal
+  (the paper's Figure 5d); the final labels add the cleanup.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from core.errors import AtlassegError, ConfigError
+from core.evaluate import evaluate_labels
+from core.mesh import LabelledMesh
+from core.params import SegmentParams
+from core.progress import Progress
+
+MISSING_MODES = ("none", "mandible", "top")
+
+
+@dataclass(frozen=True)
+class CaseSpec:
+    """How to make one synthetic patient.
+
+    Attributes
+    ----------
+    seed : int
+    deform : float
+        Amplitude of the smooth deformation as a fraction of the atlas's RMS radius.
+    noise : float
+        Gaussian noise sigma as a fraction of the bounding-box diagonal.
+    scale_range : (float, float)
+        The patient's scale relative to the atlas is drawn uniformly from this range.
+    missing : "none", "mandible" or "top"
+        "mandible" removes the regions named mandible/lower teeth; "top" removes the top
+        ``crop_fraction`` of the skull along the atlas's +z (superior) axis.
+    crop_fraction : float
+    patient_points : int or None
+        Vertex count of the re-tessellated patient (None: about 1.3x the atlas).
+    """
+
+    seed: int = 0
+    deform: float = 0.08
+    noise: float = 0.002
+    scale_range: tuple[float, float] = (0.7, 1.4)
+    missing: str = "none"
+    crop_fraction: float = 0.25
+    patient_points: int | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class SyntheticCase:
+    """A patient with its truth.
+
+    Attributes
+    ----------
+    patient : LabelledMesh (unlabelled)
+    truth : (n,) int32 true labels
+    ideal : (n,) int32 labels via the true deformation (the ceiling)
+    spec : CaseSpec
+    scale : float  the applied scale
+    rotation : (3, 3) the applied rotation
+    """
+
+    patient: LabelledMesh
+    truth: np.ndarray
+    ideal: np.ndarray
+    spec: CaseSpec
+    scale: float
+    rotation: np.ndarray
+
+    def describe(self) -> str:
+        angle = np.degrees(Rotation.from_matrix(self.rotation).magnitude())
+        return (f"seed {self.spec.seed}: {self.patient.n_points} vertices, rotation {angle:.0f} deg, "
+                f"scale {self.scale:.2f}, deform {self.spec.deform:.2f}, missing {self.spec.missing}")
+
+
+def smooth_deformation(points: np.ndarray, amplitude: float, seed: int, n_bumps: int = 10):
+    """A random smooth displacement field, a sum of Gaussian bumps.
+
+    Parameters
+    ----------
+    points : (n, 3) reference points that set the centre, radius and bump positions
+    amplitude : peak displacement as a fraction of the RMS radius
+
+    Returns
+    -------
+    callable mapping (k, 3) -> (k, 3)
+    """
+    rng = np.random.default_rng(seed)
+    center = points.mean(axis=0)
+    radius = float(np.sqrt(((points - center) ** 2).sum(axis=1).mean()))
+    centers = points[rng.choice(len(points), size=n_bumps, replace=False)]
+    vectors = rng.normal(size=(n_bumps, 3))
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    vectors *= amplitude * radius
+    sigma = 0.6 * radius
+    # a mild random stretch along one axis adds a global non-rigid component
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    stretch = 1.0 + rng.uniform(-1, 1) * amplitude
+
+    def deform(x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        out = x.copy()
+        rel = x - center
+        out += np.outer(rel @ axis, axis) * (stretch - 1.0)
+        for c, v in zip(centers, vectors):
+            w = np.exp(-((x - c) ** 2).sum(axis=1) / (2 * sigma**2))
+            out += w[:, None] * v
+        return out
+
+    return deform
+
+
+def retessellate(atlas: LabelledMesh, target_points: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A new triangulation of the atlas surface with about ``target_points`` vertices.
+
+    Linear subdivision followed by quadric decimation moves the vertices off the atlas
+    vertices; the few that would still coincide are nudged along an edge.
+
+    Returns
+    -------
+    points : (k, 3) float64, faces : (f, 3) int64
+    """
+    import pyvista as pv
+
+    cells = np.hstack([np.full((atlas.n_faces, 1), 3), atlas.faces]).ravel()
+    poly = pv.PolyData(atlas.points.copy(), cells)
+    levels = 1
+    while atlas.n_points * 4**levels < 1.5 * target_points:
+        levels += 1
+    fine = poly.subdivide(levels, "linear")
+    reduction = 1.0 - target_points / fine.n_points
+    coarse = fine.decimate(reduction) if reduction > 0 else fine
+    coarse = coarse.clean()
+    pts = np.asarray(coarse.points, dtype=np.float64)
+    faces = coarse.faces.reshape(-1, 4)[:, 1:].astype(np.int64)
+    d, _ = cKDTree(atlas.points).query(pts, workers=-1)
+    same = np.flatnonzero(d < 1e-9 * max(atlas.diagonal(), 1.0))
+    if len(same):
+        rng = np.random.default_rng(seed)
+        nb = {}
+        for a, b in np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]):
+            nb.setdefault(a, b)
+            nb.setdefault(b, a)
+        for i in same:
+            j = nb.get(i, i)
+            pts[i] = pts[i] + rng.uniform(0.2, 0.4) * (pts[j] - pts[i])
+    return pts, faces
+
+
+def _remove_vertices(points, faces, keep: np.ndarray):
+    keep_faces = keep[faces].all(axis=1)
+    faces = faces[keep_faces]
+    used = np.zeros(len(points), dtype=bool)
+    used[faces.ravel()] = True
+    new_index = -np.ones(len(points), dtype=np.int64)
+    new_index[used] = np.arange(used.sum())
+    return used, new_index[faces]
+
+
+def make_case(atlas: LabelledMesh, spec: CaseSpec) -> SyntheticCase:
+    """Build one synthetic patient from ``atlas`` following ``spec``."""
+    if spec.missing not in MISSING_MODES:
+        raise ConfigError(f"unknown missing mode {spec.missing!r}; use one of {', '.join(MISSING_MODES)}")
+    rng = np.random.default_rng(spec.seed)
+    target = spec.patient_points or int(1.3 * atlas.n_points)
+    p0, faces = retessellate(atlas, target, spec.seed)
+    _, nearest = cKDTree(atlas.points).query(p0, workers=-1)
+    truth = atlas.labels[nearest].astype(np.int32)
+
+    keep = np.ones(len(p0), dtype=bool)
+    if spec.missing == "mandible":
+        gone = [lab.id for lab in atlas.table if "mandible" in lab.name.lower() or "lower teeth" in lab.name.lower()]
+        if not gone:
+            raise AtlassegError("missing='mandible' needs a label named 'mandible' in the atlas")
+        keep &= ~np.isin(truth, gone)
+    elif spec.missing == "top":
+        z = p0[:, 2]
+        keep &= z <= np.quantile(atlas.points[:, 2], 1.0 - spec.crop_fraction)
+    if not keep.all():
+        used, faces = _remove_vertices(p0, faces, keep)
+        p0, truth = p0[used], truth[used]
+
+    deform = smooth_deformation(atlas.points, spec.deform, spec.seed + 7919)
+    rot = Rotation.random(random_state=int(rng.integers(2**31))).as_matrix()
+    scale = float(rng.uniform(*spec.scale_range))
+    radius = float(np.sqrt(((atlas.points - atlas.points.mean(0)) ** 2).sum(1).mean()))
+    shift = rng.normal(size=3) * radius
+
+    def pose(x):
+        return scale * (x @ rot.T) + shift
+
+    moved = pose(deform(p0))
+    moved += rng.normal(size=moved.shape) * spec.noise * atlas.diagonal() * scale
+    atlas_true = pose(deform(atlas.points))
+    _, idx = cKDTree(atlas_true).query(moved, workers=-1)
+    ideal = atlas.labels[idx].astype(np.int32)
+    patient = LabelledMesh(moved, faces, None, has_labels=False)
+    return SyntheticCase(patient, truth, ideal, spec, scale, rot)
+
+
+@dataclass(frozen=True)
+class CaseScore:
+    """One parameter set on one case."""
+
+    params_name: str
+    case: str
+    accuracy: float
+    mean_dice: float
+    rigid_accuracy: float
+    no_cleanup_accuracy: float
+    ideal_accuracy: float
+    seconds: float
+    rigid_failed: bool
+    scale_error: float
+    extra: dict = field(default_factory=dict)
+
+
+def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, name: str):
+    """Generator: run the pipeline on ``case``; yields Progress; returns CaseScore."""
+    from core.pipeline import iter_segment
+
+    t0 = time.perf_counter()
+    result = yield from iter_segment(atlas, case.patient, params)
+    seconds = time.perf_counter() - t0
+    pts, faces = case.patient.points, case.patient.faces
+
+    def acc(labels):
+        return float(np.mean(labels == case.truth))
+
+    final = evaluate_labels(pts, faces, result.mesh.labels, case.truth, table=atlas.table)
+    no_cleanup = result.stages["elastic"].patient_labels
+    return CaseScore(
+        params_name=name,
+        case=case.describe(),
+        accuracy=final.accuracy,
+        mean_dice=final.mean_dice,
+        rigid_accuracy=acc(result.stages["rigid"].patient_labels),
+        no_cleanup_accuracy=acc(no_cleanup),
+        ideal_accuracy=acc(case.ideal),
+        seconds=seconds,
+        rigid_failed=bool(result.rigid.failed),
+        scale_error=abs(result.rigid.scale / case.scale - 1.0),
+        extra={"boundary_error": final.boundary_error},
+    )
+
+
+def load_param_grid(path: str | os.PathLike | None) -> dict[str, SegmentParams]:
+    """``{name: SegmentParams}`` from a JSON grid: an object of name -> config, or a list of
+    configs (named "set 1", ...). None gives the default parameters."""
+    if path is None:
+        return {"default": SegmentParams()}
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"{path}: no such parameter grid file")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+    if isinstance(data, list):
+        data = {f"set {i + 1}": d for i, d in enumerate(data)}
+    if not isinstance(data, dict) or not data:
+        raise ConfigError(f"{path}: the grid must be a non-empty object or list of configs")
+    grid = {}
+    for name, cfg in data.items():
+        try:
+            grid[str(name)] = SegmentParams.from_dict(cfg)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: set {name!r}: {exc}") from None
+    return grid
+
+
+def iter_validate(
+    atlas: LabelledMesh, specs: Sequence[CaseSpec], grid: dict[str, SegmentParams]
+) -> Iterator[Progress | CaseScore]:
+    """Generator over every (case, parameter set): yields Progress and CaseScore."""
+    total = len(specs) * len(grid)
+    done = 0
+    for spec in specs:
+        yield Progress("validate", done / max(total, 1), f"making case seed {spec.seed}")
+        case = make_case(atlas, spec)
+        for name, params in grid.items():
+            score = yield from score_case(atlas, case, params, name)
+            done += 1
+            yield score
+    yield Progress("validate", 1.0, "done")
+
+
+def default_specs(n_cases: int, *, deform: float = 0.08, noise: float = 0.002,
+                  scale_range=(0.7, 1.4), missing: Sequence[str] = MISSING_MODES,
+                  patient_points: int | None = None, seed: int = 0) -> list[CaseSpec]:
+    """``n_cases`` specs cycling through the ``missing`` modes, with seeds seed, seed+1, ..."""
+    return [
+        CaseSpec(seed=seed + i, deform=deform, noise=noise, scale_range=tuple(scale_range),
+                 missing=missing[i % len(missing)], patient_points=patient_points)
+        for i in range(n_cases)
+    ]
+
+
+def summarise(scores: Sequence[CaseScore]) -> str:
+    """The validation table: per parameter set, mean/min accuracy beside the references."""
+    lines = []
+    header = (f"{'parameters':<16} {'cases':>5} {'accuracy':>9} {'min acc':>8} {'Dice':>7} "
+              f"{'ideal':>7} {'gap':>6} {'rigid':>7} {'no-clean':>8} {'fails':>5} {'time s':>7}")
+    lines.append(header)
+    lines.append("-" * len(header))
+    names = list(dict.fromkeys(s.params_name for s in scores))
+    for name in names:
+        rows = [s for s in scores if s.params_name == name]
+        acc = np.array([s.accuracy for s in rows])
+        ideal = np.array([s.ideal_accuracy for s in rows])
+        lines.append(
+            f"{name:<16} {len(rows):>5} {acc.mean():9.4f} {acc.min():8.4f} "
+            f"{np.mean([s.mean_dice for s in rows]):7.4f} {ideal.mean():7.4f} "
+            f"{100 * (ideal.mean() - acc.mean()):6.2f} {np.mean([s.rigid_accuracy for s in rows]):7.4f} "
+            f"{np.mean([s.no_cleanup_accuracy for s in rows]):8.4f} {sum(s.rigid_failed for s in rows):>5} "
+            f"{np.mean([s.seconds for s in rows]):7.2f}"
+        )
+    lines.append("")
+    lines.append("accuracy: final labels; ideal: FNN through the true deformation (ceiling); gap: ideal - "
+                 "accuracy in points; rigid: FNN after ICP only; no-clean: FNN after TPS, before cleanup")
+    return "\n".join(lines)
+
+
+def scores_to_json(scores: Sequence[CaseScore]) -> list[dict[str, Any]]:
+    from dataclasses import asdict
+
+    return [asdict(s) for s in scores]
