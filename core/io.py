@@ -158,15 +158,21 @@ def read_mesh(path: str | os.PathLike, *, require_labels: bool = False) -> Label
         ".stl": _read_stl,
         ".ply": _read_ply,
         ".off": _read_off,
-        ".obj": _read_vtk_file,
+        ".obj": _read_obj,
         ".vtk": _read_vtk_file,
         ".vtp": _read_vtk_file,
     }[suffix]
     try:
         points, faces, labels, table, pdata = reader(path)
-    except (MeshReadError, MeshValidationError):
+    except MeshReadError:
         raise
-    except (ValueError, IndexError, OverflowError, UnicodeDecodeError, EOFError) as exc:
+    except MeshValidationError as exc:
+        if str(exc).startswith(str(path)):
+            raise
+        raise MeshValidationError(f"{path}: {exc}") from None
+    except OSError as exc:
+        raise MeshReadError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except (ValueError, LookupError, TypeError, OverflowError, UnicodeDecodeError, EOFError) as exc:
         raise MeshReadError(f"{path}: corrupt or unreadable {suffix[1:].upper()} file ({exc})") from None
     if table is None:
         sidecar = color_table_sidecar(path)
@@ -387,7 +393,10 @@ def _triangulate_polys(polys) -> np.ndarray:
         for i in range(1, len(poly) - 1):
             tris.append((poly[0], poly[i], poly[i + 1]))
     if not tris:
-        raise MeshValidationError("mesh has no polygons with three or more corners")
+        raise MeshValidationError(
+            "mesh has no faces with three or more corners (a point cloud?); a triangle "
+            "surface is needed"
+        )
     return np.array(tris, dtype=np.int64)
 
 
@@ -429,6 +438,39 @@ def _read_off(path: Path):
         pos += 1 + k
     if nf == 0:
         raise MeshValidationError(f"{path}: OFF has no faces (a point cloud?); a triangle surface is needed")
+    return points, _triangulate_polys(polys), None, None, {}
+
+
+def _read_obj(path: Path):
+    """Wavefront OBJ: ``v`` and ``f`` records only, keeping the file's vertex order.
+
+    VTK's OBJ reader splits vertices whose faces carry normal or texture indices
+    (``f 1//1 2//1 3//1``), which turns a closed surface into a triangle soup.
+    """
+    text = path.read_text(encoding="utf-8", errors="replace")
+    verts: list[list[str]] = []
+    polys: list[list[int]] = []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        tok = line.split("#", 1)[0].split()
+        if not tok:
+            continue
+        if tok[0] == "v":
+            if len(tok) < 4:
+                raise MeshReadError(f"{path}:{lineno}: a vertex needs three coordinates")
+            verts.append(tok[1:4])
+        elif tok[0] == "f":
+            idx = []
+            for t in tok[1:]:
+                i = int(t.split("/", 1)[0])
+                idx.append(i - 1 if i > 0 else len(verts) + i)
+            polys.append(idx)
+    if not verts:
+        raise MeshReadError(f"{path}: OBJ has no vertices (corrupt or not an OBJ file)")
+    points = np.array(verts, dtype=np.float64)
+    if not polys:
+        raise MeshValidationError(
+            f"{path}: OBJ has no faces (a point cloud?); a triangle surface is needed"
+        )
     return points, _triangulate_polys(polys), None, None, {}
 
 

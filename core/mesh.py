@@ -238,6 +238,7 @@ class LabelledMesh:
 
         if self.labels is None:
             labels = np.zeros(n, dtype=np.int32)
+            object.__setattr__(self, "has_labels", False)  # no labels given: none to write
         else:
             labels = np.asarray(self.labels)
             if labels.shape != (n,):

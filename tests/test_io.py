@@ -1,0 +1,671 @@
+"""core.io: every format's round trip, the public label contract, atomic writes, bad input."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.errors import (
+    AtlassegError,
+    MeshReadError,
+    MeshValidationError,
+    MeshWriteError,
+    MissingLabelsError,
+)
+from core.io import (
+    atomic_write,
+    color_table_text,
+    merge_corners,
+    read_color_table,
+    read_mesh,
+    stl_bytes,
+    write_color_table,
+    write_mesh,
+)
+from core.mesh import Label, LabelledMesh, LabelTable
+
+
+# ---------------------------------------------------------------------------------------
+# fixtures
+# ---------------------------------------------------------------------------------------
+def _sphere_geometry(rng):
+    """A closed triangulated sphere with float64 jitter (so float32 would be lossy)."""
+    import pyvista as pv
+
+    sph = pv.Sphere(theta_resolution=16, phi_resolution=10)
+    pts = np.asarray(sph.points, dtype=np.float64) * 37.0
+    pts = pts + rng.normal(scale=1e-3, size=pts.shape)
+    faces = sph.faces.reshape(-1, 4)[:, 1:].astype(np.int64)
+    return pts, faces
+
+
+@pytest.fixture
+def labelled(rng) -> LabelledMesh:
+    pts, faces = _sphere_geometry(rng)
+    n = len(pts)
+    labels = np.where(pts[:, 2] > 10, 1, np.where(pts[:, 2] < -10, 7, 3)).astype(np.int32)
+    labels[:5] = 0  # a few unlabelled vertices
+    table = LabelTable(
+        (
+            Label(1, "frontal bone", (70, 110, 200)),
+            Label(3, "upper teeth", (250, 250, 235)),
+            Label(7, "mandible", (90, 180, 80)),
+        )
+    )
+    pdata = {
+        "confidence": rng.random(n).astype(np.float32),
+        "distance": rng.random(n).astype(np.float32) * 5,
+    }
+    return LabelledMesh(pts, faces, labels, table, pdata)
+
+
+def _assert_same_table(a: LabelTable, b: LabelTable) -> None:
+    assert list(a.ids) == list(b.ids)
+    assert a.names == b.names
+    np.testing.assert_array_equal(a.colors, b.colors)
+
+
+def _assert_same_mesh(a: LabelledMesh, b: LabelledMesh, *, exact: bool = True, extra=("confidence", "distance")):
+    assert b.n_points == a.n_points
+    if exact:
+        np.testing.assert_array_equal(b.points, a.points)
+    else:
+        np.testing.assert_allclose(b.points, a.points, rtol=0, atol=1e-5 * a.diagonal())
+    np.testing.assert_array_equal(b.faces, a.faces)
+    np.testing.assert_array_equal(b.labels, a.labels)
+    assert b.has_labels
+    _assert_same_table(a.table, b.table)
+    for key in extra:
+        assert key in b.point_data, key
+        np.testing.assert_allclose(b.point_data[key], a.point_data[key], rtol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------
+# round trips through our own writers
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("ext", [".vtp", ".vtk", ".ply"])
+def test_labelled_round_trip(labelled, tmp_path, ext):
+    path = write_mesh(labelled, tmp_path / f"atlas{ext}")
+    assert path == tmp_path / f"atlas{ext}"
+    back = read_mesh(path, require_labels=True)
+    _assert_same_mesh(labelled, back)
+
+
+def test_ply_round_trip_without_sidecar_keeps_the_table(labelled, tmp_path):
+    """The table lives in the PLY header comments too, not only in the .ctbl sidecar."""
+    path = write_mesh(labelled, tmp_path / "atlas.ply")
+    sidecar = tmp_path / "atlas.ctbl"
+    assert sidecar.exists()  # PLY gets a Slicer sidecar by default
+    _assert_same_table(labelled.table, read_color_table(sidecar))
+    sidecar.unlink()
+    _assert_same_mesh(labelled, read_mesh(path))
+
+
+def test_vtp_has_no_sidecar_by_default_but_can_have_one(labelled, tmp_path):
+    write_mesh(labelled, tmp_path / "a.vtp")
+    assert not (tmp_path / "a.ctbl").exists()
+    write_mesh(labelled, tmp_path / "b.vtp", color_table=True)
+    _assert_same_table(labelled.table, read_color_table(tmp_path / "b.ctbl"))
+
+
+@pytest.mark.parametrize("ext", [".stl", ".off"])
+def test_geometry_only_formats_keep_the_surface(labelled, tmp_path, ext):
+    path = write_mesh(labelled, tmp_path / f"shape{ext}")
+    back = read_mesh(path)
+    assert not back.has_labels
+    assert back.n_points == labelled.n_points
+    assert back.n_faces == labelled.n_faces
+    if ext == ".off":  # OFF keeps the vertex order and full precision
+        np.testing.assert_array_equal(back.points, labelled.points)
+        np.testing.assert_array_equal(back.faces, labelled.faces)
+    else:  # STL is float32, corners merged in order of first appearance
+        order = np.unique(labelled.faces.ravel(), return_index=True)
+        first = order[0][np.argsort(order[1])]
+        np.testing.assert_allclose(back.points, labelled.points[first], atol=1e-4)
+
+
+def test_round_trip_of_an_unlabelled_mesh_stays_unlabelled(labelled, tmp_path):
+    plain = LabelledMesh(labelled.points, labelled.faces)
+    for ext in (".vtp", ".vtk", ".ply"):
+        back = read_mesh(write_mesh(plain, tmp_path / f"plain{ext}"))
+        assert not back.has_labels, ext
+        with pytest.raises(MissingLabelsError, match="atlas-from-parts"):
+            read_mesh(tmp_path / f"plain{ext}", require_labels=True)
+
+
+def test_round_trip_keeps_vertex_order_of_a_real_part(parts_dir, tmp_path, rng):
+    part = read_mesh(parts_dir / "FMA53647.stl")
+    perm = rng.permutation(part.n_points)
+    inv = np.argsort(perm)
+    with pytest.warns(UserWarning, match="not in the label table"):
+        shuffled = LabelledMesh(part.points[perm], inv[part.faces], (perm % 4).astype(np.int32) + 1)
+    assert shuffled.table.names == ["label 1", "label 2", "label 3", "label 4"]
+    for ext in (".vtp", ".vtk", ".ply"):
+        back = read_mesh(write_mesh(shuffled, tmp_path / f"p{ext}"))
+        np.testing.assert_array_equal(back.points, shuffled.points)
+        np.testing.assert_array_equal(back.labels, shuffled.labels)
+
+
+# ---------------------------------------------------------------------------------------
+# the public label contract, checked with VTK's own readers
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("ext", [".vtp", ".vtk"])
+def test_vtk_label_contract(labelled, tmp_path, ext):
+    from vtkmodules.vtkCommonCore import VTK_INT, VTK_UNSIGNED_CHAR
+    from vtkmodules.vtkIOLegacy import vtkPolyDataReader
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+
+    path = write_mesh(labelled, tmp_path / f"atlas{ext}")
+    reader = vtkXMLPolyDataReader() if ext == ".vtp" else vtkPolyDataReader()
+    reader.SetFileName(str(path))
+    if ext == ".vtk":
+        reader.ReadAllFieldsOn()
+    reader.Update()
+    poly = reader.GetOutput()
+    label = poly.GetPointData().GetArray("label")
+    assert label.GetDataType() == VTK_INT and label.GetNumberOfComponents() == 1
+    np.testing.assert_array_equal(vtk_to_numpy(label), labelled.labels)
+    for key in ("confidence", "distance"):
+        np.testing.assert_allclose(vtk_to_numpy(poly.GetPointData().GetArray(key)), labelled.point_data[key])
+    fd = poly.GetFieldData()
+    ids = fd.GetAbstractArray("label_ids")
+    assert ids.GetDataType() == VTK_INT
+    np.testing.assert_array_equal(vtk_to_numpy(ids), [1, 3, 7])
+    names = fd.GetAbstractArray("label_names")
+    assert names.GetClassName() == "vtkStringArray"
+    assert [names.GetValue(i) for i in range(names.GetNumberOfValues())] == [
+        "frontal bone", "upper teeth", "mandible"
+    ]
+    colors = fd.GetAbstractArray("label_colors")
+    assert colors.GetDataType() == VTK_UNSIGNED_CHAR and colors.GetNumberOfComponents() == 3
+    np.testing.assert_array_equal(vtk_to_numpy(colors), labelled.table.colors)
+
+
+def test_ply_label_contract(labelled, tmp_path):
+    """Integer vertex property ``label`` plus red/green/blue from the table."""
+    from vtkmodules.vtkIOPLY import vtkPLYReader
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+
+    path = write_mesh(labelled, tmp_path / "atlas.ply")
+    data = path.read_bytes()
+    header = data[: data.index(b"end_header")].decode("ascii").splitlines()
+    assert "property int label" in header
+    for c in ("red", "green", "blue"):
+        assert f"property uchar {c}" in header
+    # an independent PLY reader (VTK) sees the same geometry and the region colours
+    reader = vtkPLYReader()
+    reader.SetFileName(str(path))
+    reader.Update()
+    poly = reader.GetOutput()
+    np.testing.assert_allclose(vtk_to_numpy(poly.GetPoints().GetData()), labelled.points, atol=1e-9)
+    rgb = vtk_to_numpy(poly.GetPointData().GetArray("RGB"))
+    lut = labelled.table.color_lut()
+    np.testing.assert_array_equal(rgb, lut[labelled.labels])
+    assert tuple(rgb[labelled.labels == 7][0]) == (90, 180, 80)
+
+
+# ---------------------------------------------------------------------------------------
+# reading files written by other tools
+# ---------------------------------------------------------------------------------------
+def _ascii_ply(points, faces, labels=None, comments=(), extra=None) -> str:
+    lines = ["ply", "format ascii 1.0", *[f"comment {c}" for c in comments]]
+    lines += [f"element vertex {len(points)}", "property float x", "property float y", "property float z"]
+    if labels is not None:
+        lines.append("property int label")
+    for key in extra or {}:
+        lines.append(f"property float {key}")
+    lines += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    for i, p in enumerate(points):
+        row = [repr(float(c)) for c in p]
+        if labels is not None:
+            row.append(str(int(labels[i])))
+        for arr in (extra or {}).values():
+            row.append(repr(float(arr[i])))
+        lines.append(" ".join(row))
+    for f in faces:
+        lines.append(f"{len(f)} " + " ".join(str(int(i)) for i in f))
+    return "\n".join(lines) + "\n"
+
+
+def test_read_ascii_ply_with_labels_names_and_extra_arrays(labelled, tmp_path):
+    comments = [f"label {lab.id} {lab.color[0]} {lab.color[1]} {lab.color[2]} {lab.name}" for lab in labelled.table]
+    text = _ascii_ply(labelled.points, labelled.faces, labelled.labels, comments, labelled.point_data)
+    path = tmp_path / "ascii.ply"
+    path.write_text(text)
+    back = read_mesh(path, require_labels=True)
+    _assert_same_mesh(labelled, back)
+
+
+def test_read_big_endian_binary_ply(labelled, tmp_path):
+    n, m = labelled.n_points, labelled.n_faces
+    head = (
+        "ply\nformat binary_big_endian 1.0\n"
+        f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n"
+        "property ushort label\n"
+        f"element face {m}\nproperty list uchar uint vertex_indices\nend_header\n"
+    ).encode()
+    vert = np.empty(n, dtype=[("p", ">f8", 3), ("label", ">u2")])
+    vert["p"] = labelled.points
+    vert["label"] = labelled.labels
+    face = np.empty(m, dtype=[("c", "u1"), ("v", ">u4", 3)])
+    face["c"] = 3
+    face["v"] = labelled.faces
+    path = tmp_path / "be.ply"
+    path.write_bytes(head + vert.tobytes() + face.tobytes())
+    with pytest.warns(UserWarning, match="not in the label table"):
+        back = read_mesh(path)
+    np.testing.assert_array_equal(back.points, labelled.points)
+    np.testing.assert_array_equal(back.faces, labelled.faces)
+    np.testing.assert_array_equal(back.labels, labelled.labels)
+    assert back.table.names == ["label 1", "label 3", "label 7"]
+
+
+def test_read_ply_written_by_vtk(labelled, tmp_path):
+    from vtkmodules.vtkIOPLY import vtkPLYWriter
+
+    path = tmp_path / "vtk.ply"
+    writer = vtkPLYWriter()
+    writer.SetFileName(str(path))
+    writer.SetInputData(LabelledMesh(labelled.points, labelled.faces).to_pyvista())
+    writer.SetFileTypeToBinary()
+    assert writer.Write() == 1
+    back = read_mesh(path)
+    np.testing.assert_allclose(back.points, labelled.points, atol=1e-4)
+    np.testing.assert_array_equal(back.faces, labelled.faces)
+
+
+def test_read_ply_polygons_are_triangulated(tmp_path):
+    pts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0]], dtype=float)
+    path = tmp_path / "quad.ply"
+    path.write_text(_ascii_ply(pts, [[0, 1, 2, 3], [1, 4, 2]]))
+    back = read_mesh(path)
+    assert back.n_faces == 3
+    np.testing.assert_array_equal(back.points, pts)
+
+
+def test_stl_binary_merges_corners_like_vtk(parts_dir, tmp_path):
+    """Our STL reader equals VTK's (merged corners, first-appearance order)."""
+    import pyvista as pv
+    from vtkmodules.vtkIOGeometry import vtkSTLReader
+
+    for name in ("FMA53647.stl", "FMA53645.stl"):
+        reader = vtkSTLReader()
+        reader.SetFileName(str(parts_dir / name))
+        reader.Update()
+        ref = pv.wrap(reader.GetOutput())
+        ours = read_mesh(parts_dir / name)
+        np.testing.assert_array_equal(ours.points, np.asarray(ref.points, dtype=np.float64))
+        np.testing.assert_array_equal(ours.faces, ref.faces.reshape(-1, 4)[:, 1:])
+        # and every triangle of the file is there, with its corners
+        data = (parts_dir / name).read_bytes()
+        n = int.from_bytes(data[80:84], "little")
+        tris = np.frombuffer(data, dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")], count=n, offset=84)["v"]
+        np.testing.assert_array_equal(ours.points[ours.faces], tris.astype(np.float64))
+
+
+def test_ascii_stl_equals_binary_stl(parts_dir, tmp_path):
+    from vtkmodules.vtkIOGeometry import vtkSTLWriter
+
+    src = read_mesh(parts_dir / "FMA53647.stl")
+    path = tmp_path / "ascii.stl"
+    writer = vtkSTLWriter()
+    writer.SetFileName(str(path))
+    writer.SetInputData(src.to_pyvista())
+    writer.SetFileTypeToASCII()
+    assert writer.Write() == 1
+    assert path.read_bytes().startswith(b"solid")
+    back = read_mesh(path)
+    np.testing.assert_allclose(back.points, src.points, rtol=1e-6)
+    np.testing.assert_array_equal(back.faces, src.faces)
+
+
+def test_binary_stl_whose_header_starts_with_solid(parts_dir, tmp_path):
+    src = read_mesh(parts_dir / "FMA53647.stl")
+    data = stl_bytes(src)
+    path = tmp_path / "solid.stl"
+    path.write_bytes(b"solid but binary".ljust(80, b" ") + data[80:])
+    back = read_mesh(path)
+    np.testing.assert_array_equal(back.faces, src.faces)
+
+
+def test_merge_corners_order_of_first_appearance():
+    corners = np.array([[2, 0, 0], [0, 0, 0], [1, 0, 0], [0, 0, 0], [3, 0, 0], [2, 0, 0]], dtype=float)
+    points, faces = merge_corners(corners)
+    np.testing.assert_array_equal(points[:, 0], [2, 0, 1, 3])
+    np.testing.assert_array_equal(faces, [[0, 1, 2], [1, 3, 0]])
+
+
+def test_read_obj_keeps_vertex_order_with_normals_and_negative_indices(tmp_path):
+    pts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0.5, 0.5, 1]], dtype=float)
+    text = "# cube-ish\no thing\n" + "".join(f"v {x} {y} {z}\n" for x, y, z in pts)
+    text += "vn 0 0 1\nvt 0 0\n"
+    text += "f 1/1/1 2/1/1 3/1/1 4/1/1\n"  # a quad, with texture and normal indices
+    text += "f 1//1 2//1 5//1\n"
+    text += "f -4 -3 -1\n"  # relative indices: 2 3 5
+    path = tmp_path / "thing.obj"
+    path.write_text(text)
+    back = read_mesh(path)
+    np.testing.assert_array_equal(back.points, pts)  # no vertex was split or reordered
+    np.testing.assert_array_equal(back.faces, [[0, 1, 2], [0, 2, 3], [0, 1, 4], [1, 2, 4]])
+
+
+def test_read_real_obj_with_normals_is_one_connected_surface(yahoo_dir):
+    from core.graph import components
+
+    path = yahoo_dir / "skull_low_resolution.obj"
+    mesh = read_mesh(path)
+    n_v = sum(1 for line in path.read_text().splitlines() if line.startswith("v "))
+    assert mesh.n_points == n_v == 5154
+    assert components(mesh.faces, mesh.n_points)[0] == 1
+
+
+def test_read_off_with_comments_and_quads(tmp_path):
+    text = "OFF\n# a comment\n5 2 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n2 0 0\n4 0 1 2 3\n3 1 4 2\n"
+    path = tmp_path / "q.off"
+    path.write_text(text)
+    back = read_mesh(path)
+    assert back.n_points == 5 and back.n_faces == 3
+    np.testing.assert_array_equal(back.points[4], [2, 0, 0])
+
+
+def test_quads_in_vtp_and_vtk_are_triangulated(tmp_path):
+    import pyvista as pv
+
+    plane = pv.Plane(i_resolution=4, j_resolution=3)  # 12 quads
+    for ext in (".vtp", ".vtk"):
+        path = tmp_path / f"plane{ext}"
+        plane.save(path)
+        back = read_mesh(path)
+        assert back.n_faces == 24
+        np.testing.assert_allclose(back.points, plane.points)
+
+
+# ---------------------------------------------------------------------------------------
+# Slicer colour tables
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("ext", [".ctbl", ".txt"])
+def test_color_table_round_trip(labelled, tmp_path, ext):
+    path = write_color_table(labelled.table, tmp_path / f"table{ext}")
+    lines = [ln for ln in path.read_text().splitlines() if not ln.startswith("#")]
+    assert lines[0] == "0 Background 0 0 0 0"
+    assert "3 upper_teeth 250 250 235 255" in lines
+    _assert_same_table(labelled.table, read_color_table(path))
+
+
+def test_read_slicer_style_color_table(tmp_path):
+    path = tmp_path / "GenericAnatomyColors.txt"
+    path.write_text(
+        "# Color table file GenericAnatomyColors.txt\n# 3 values\n"
+        "0 background 0 0 0 0\n1 tissue 128 174 128 255\n\n2 left_maxilla 241 214 145 255\n"
+    )
+    table = read_color_table(path)
+    assert list(table.ids) == [1, 2]
+    assert table.names == ["tissue", "left maxilla"]
+    assert table.get(2).color == (241, 214, 145)
+
+
+def test_color_table_sidecar_names_stl_labels(labelled, tmp_path):
+    # a VTP without field data plus a .ctbl beside it: the names come from the sidecar
+    import pyvista as pv
+
+    poly = pv.PolyData(labelled.points, np.hstack([np.full((labelled.n_faces, 1), 3), labelled.faces]).ravel())
+    poly.point_data["label"] = labelled.labels
+    poly.save(tmp_path / "bare.vtp")
+    write_color_table(labelled.table, tmp_path / "bare.ctbl")
+    back = read_mesh(tmp_path / "bare.vtp")
+    _assert_same_table(labelled.table, back.table)
+
+
+@pytest.mark.parametrize(
+    "text",
+    ["1 bone 1 2\n", "x bone 1 2 3 255\n", "1 bone 300 0 0 255\n", "1 a 1 2 3 255\n1 b 1 2 3 255\n"],
+)
+def test_bad_color_tables(tmp_path, text):
+    path = tmp_path / "bad.ctbl"
+    path.write_text(text)
+    with pytest.raises(MeshReadError, match="bad.ctbl"):
+        read_color_table(path)
+
+
+def test_color_table_text_escapes_whitespace():
+    table = LabelTable((Label(4, "left  lacrimal\tbone", (1, 2, 3)),))
+    assert "4 left_lacrimal_bone 1 2 3 255" in color_table_text(table)
+
+
+# ---------------------------------------------------------------------------------------
+# atomic writes
+# ---------------------------------------------------------------------------------------
+def _leftovers(directory: Path, keep: set[str]) -> list[str]:
+    return sorted(p.name for p in directory.iterdir() if p.name not in keep)
+
+
+@pytest.mark.parametrize("exc", [RuntimeError("disk on fire"), KeyboardInterrupt()])
+def test_atomic_write_failure_keeps_old_file(tmp_path, exc):
+    target = tmp_path / "out.vtp"
+    target.write_bytes(b"old content")
+    with pytest.raises(type(exc)):
+        with atomic_write(target) as tmp:
+            assert tmp.parent == tmp_path and tmp.suffix == ".vtp" and tmp != target
+            tmp.write_bytes(b"half of the new")
+            raise exc
+    assert target.read_bytes() == b"old content"
+    assert _leftovers(tmp_path, {"out.vtp"}) == []
+
+
+def test_atomic_write_replaces_whole_file(tmp_path):
+    target = tmp_path / "out.txt"
+    target.write_bytes(b"x" * 10000)
+    with atomic_write(target) as tmp:
+        tmp.write_bytes(b"short")
+    assert target.read_bytes() == b"short"
+    assert _leftovers(tmp_path, {"out.txt"}) == []
+
+
+@pytest.mark.parametrize("ext", [".ply", ".stl", ".off"])
+def test_write_mesh_failing_midway_keeps_old_file(labelled, tmp_path, monkeypatch, ext):
+    target = tmp_path / f"out{ext}"
+    target.write_bytes(b"old content")
+
+    def half_then_fail(self, data):
+        with open(self, "wb") as fh:
+            fh.write(data[: len(data) // 2])
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_bytes", half_then_fail)
+    with pytest.raises(MeshWriteError, match="No space left"):
+        write_mesh(labelled, target, color_table=False)
+    monkeypatch.undo()
+    assert target.read_bytes() == b"old content"
+    assert _leftovers(tmp_path, {target.name}) == []
+
+
+@pytest.mark.parametrize("ext", [".vtp", ".vtk"])
+def test_vtk_writer_interrupted_keeps_old_file(labelled, tmp_path, monkeypatch, ext):
+    import vtkmodules.vtkIOLegacy as legacy
+    import vtkmodules.vtkIOXML as xml
+
+    target = tmp_path / f"out{ext}"
+    target.write_bytes(b"old content")
+    real = xml.vtkXMLPolyDataWriter if ext == ".vtp" else legacy.vtkPolyDataWriter
+
+    class Interrupted(real):
+        def Write(self):  # noqa: N802 - VTK naming
+            super().Write()  # the temporary file is complete, then the user hits Ctrl-C
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(xml if ext == ".vtp" else legacy, real.__name__, Interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        write_mesh(labelled, target)
+    assert target.read_bytes() == b"old content"
+    assert _leftovers(tmp_path, {target.name}) == []
+
+
+@pytest.mark.parametrize("ext", [".vtp", ".vtk", ".ply"])
+def test_write_mesh_replaces_existing_file_whole(labelled, tmp_path, ext):
+    target = tmp_path / f"out{ext}"
+    target.write_bytes(b"\0" * 2_000_000)  # much longer than the new file
+    write_mesh(labelled, target, color_table=False)
+    assert target.stat().st_size < 2_000_000
+    _assert_same_mesh(labelled, read_mesh(target))
+    assert _leftovers(tmp_path, {target.name}) == []
+
+
+def test_write_keeps_permissions_of_replaced_file(labelled, tmp_path):
+    target = tmp_path / "out.vtp"
+    target.write_bytes(b"old")
+    os.chmod(target, 0o640)
+    write_mesh(labelled, target)
+    assert target.stat().st_mode & 0o777 == 0o640
+
+
+# ---------------------------------------------------------------------------------------
+# bad input: each is an AtlassegError naming the file
+# ---------------------------------------------------------------------------------------
+def _tetra_grid():
+    import pyvista as pv
+
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], dtype=float)
+    cells = np.array([4, 0, 1, 2, 3, 4, 1, 2, 3, 4])
+    return pv.UnstructuredGrid(cells, np.array([10, 10], dtype=np.uint8), pts)
+
+
+def _make_bad(kind: str, tmp_path: Path, parts_dir: Path) -> Path:
+    """Write one bad input file; return its path."""
+    stl = (parts_dir / "FMA53647.stl").read_bytes()
+    tri = "0 0 0\n1 0 0\n0 1 0\n"
+    makers = {
+        "missing": ("missing.stl", None),
+        "empty": ("empty.ply", b""),
+        "unknown_ext": ("mesh.xyz", b"1 2 3\n"),
+        "truncated_stl": ("trunc.stl", stl[: len(stl) - 77]),
+        "short_stl": ("short.stl", stl[:40]),
+        "garbage_ply": ("garbage.ply", b"ply\nformat ascii 1.0\nelement vertex 3\nproperty flot x\nend_header\n"),
+        "truncated_ply": ("trunc.ply", None),
+        "not_ply": ("fake.ply", b"hello world, not a mesh\n"),
+        "nan_ply": ("nan.ply", _ascii_ply(np.array([[0, 0, 0], [1, np.nan, 0], [0, 1, 0]]), [[0, 1, 2]]).encode()),
+        "inf_off": ("inf.off", f"OFF\n3 1 0\n0 0 0\n1 inf 0\n0 1 0\n3 0 1 2\n".encode()),
+        "nan_obj": ("nan.obj", b"v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n"),
+        "cloud_ply": ("cloud.ply", _ascii_ply(np.eye(3), []).encode()),
+        "cloud_off": ("cloud.off", ("OFF\n3 0 0\n" + tri).encode()),
+        "cloud_obj": ("cloud.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\n"),
+        "cloud_vtp": ("cloud.vtp", None),
+        "volume_vtk": ("tets.vtk", None),
+        "corrupt_vtp": ("corrupt.vtp", None),
+        "not_vtk": ("notvtk.vtk", b"hello\n"),
+        "bad_index_off": ("idx.off", ("OFF\n3 1 0\n" + tri + "3 0 1 7\n").encode()),
+        "truncated_off": ("trunc.off", ("OFF\n3 1 0\n0 0 0\n1 0\n").encode()),
+        "binary_junk_off": ("junk.off", b"\xff\xfe\x00OFF"),
+    }
+    name, content = makers[kind]
+    path = tmp_path / name
+    if kind == "truncated_ply":
+        mesh = read_mesh(parts_dir / "FMA53647.stl")
+        write_mesh(mesh, tmp_path / "full.ply", color_table=False)
+        data = (tmp_path / "full.ply").read_bytes()
+        path.write_bytes(data[: len(data) - 100])
+    elif kind == "cloud_vtp":
+        import pyvista as pv
+
+        pv.PolyData(np.eye(3) * 5).save(path)  # vertex cells only
+    elif kind == "volume_vtk":
+        _tetra_grid().save(path, binary=False)
+    elif kind == "corrupt_vtp":
+        mesh = read_mesh(parts_dir / "FMA53647.stl")
+        write_mesh(mesh, tmp_path / "full.vtp")
+        data = (tmp_path / "full.vtp").read_bytes()
+        path.write_bytes(data[: len(data) // 2])
+    elif content is not None:
+        path.write_bytes(content)
+    return path
+
+
+BAD_INPUTS = {
+    "missing": (MeshReadError, "no such file"),
+    "empty": (MeshReadError, "empty"),
+    "unknown_ext": (MeshReadError, "unknown mesh format"),
+    "truncated_stl": (MeshReadError, "truncated"),
+    "short_stl": (MeshReadError, "truncated"),
+    "garbage_ply": (MeshReadError, "garbage.ply"),
+    "truncated_ply": (MeshReadError, "truncated"),
+    "not_ply": (MeshReadError, "not a PLY"),
+    "nan_ply": (MeshValidationError, "NaN or infinite"),
+    "inf_off": (MeshValidationError, "NaN or infinite"),
+    "nan_obj": (MeshValidationError, "NaN or infinite"),
+    "cloud_ply": (MeshValidationError, "no faces"),
+    "cloud_off": (MeshValidationError, "no faces"),
+    "cloud_obj": (MeshValidationError, "no faces"),
+    "cloud_vtp": (MeshValidationError, "no faces"),
+    "volume_vtk": (MeshValidationError, "not a surface"),
+    "corrupt_vtp": (MeshReadError, "corrupt"),
+    "not_vtk": (MeshReadError, "not a legacy VTK"),
+    "bad_index_off": (MeshValidationError, "out of range"),
+    "truncated_off": (MeshReadError, "truncated"),
+    "binary_junk_off": (MeshReadError, "junk.off"),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_INPUTS))
+def test_bad_input_raises_one_line_error_naming_the_file(kind, tmp_path, parts_dir):
+    path = _make_bad(kind, tmp_path, parts_dir)
+    cls, pattern = BAD_INPUTS[kind]
+    with pytest.raises(cls, match=pattern) as info:
+        read_mesh(path)
+    assert isinstance(info.value, AtlassegError)
+    message = str(info.value)
+    assert "\n" not in message
+    assert str(path) in message
+
+
+def test_atlas_without_labels_says_how_to_make_one(parts_dir):
+    with pytest.raises(MissingLabelsError) as info:
+        read_mesh(parts_dir / "FMA53647.stl", require_labels=True)
+    assert "atlas-from-parts" in str(info.value) and "FMA53647.stl" in str(info.value)
+
+
+def test_label_ids_missing_from_table_are_added_with_a_warning(labelled, tmp_path):
+    relabelled = labelled.labels.copy()
+    relabelled[relabelled == 7] = 9
+    with pytest.warns(UserWarning, match=r"\[9\]"):
+        mesh = labelled.with_labels(relabelled)
+    path = write_mesh(mesh, tmp_path / "m.vtp")
+    back = read_mesh(path)  # the written table now has 9: no warning on reading
+    assert back.table.name_of(9) == "label 9"
+    assert back.table.name_of(7) == "mandible"  # an unused entry is kept
+
+
+def test_unknown_output_format(labelled, tmp_path):
+    with pytest.raises(MeshWriteError, match="unknown output format"):
+        write_mesh(labelled, tmp_path / "x.obj")
+
+
+def test_output_in_missing_directory(labelled, tmp_path):
+    with pytest.raises(MeshWriteError, match="does not exist"):
+        write_mesh(labelled, tmp_path / "nope" / "x.vtp")
+    assert not (tmp_path / "nope").exists()
+
+
+def test_output_whose_parent_is_a_file(labelled, tmp_path):
+    (tmp_path / "file").write_text("x")
+    for ext in (".vtp", ".ply", ".ctbl"):
+        with pytest.raises(MeshWriteError, match="not a directory"):
+            if ext == ".ctbl":
+                write_color_table(labelled.table, tmp_path / "file" / f"x{ext}")
+            else:
+                write_mesh(labelled, tmp_path / "file" / f"x{ext}")
+
+
+@pytest.mark.parametrize("ext", [".vtp", ".vtk", ".ply", ".stl"])
+def test_unwritable_output_even_as_root(labelled, ext):
+    # /proc refuses new files even for root
+    with pytest.raises(MeshWriteError, match="cannot write /proc/"):
+        write_mesh(labelled, Path("/proc") / f"atlasseg-test{ext}")
+
+
+def test_output_is_a_directory(labelled, tmp_path):
+    (tmp_path / "d.vtp").mkdir()
+    with pytest.raises(MeshWriteError, match="is a directory"):
+        write_mesh(labelled, tmp_path / "d.vtp")
