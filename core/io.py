@@ -176,7 +176,14 @@ def read_mesh(path: str | os.PathLike, *, require_labels: bool = False) -> Label
         raise MeshReadError(f"{path}: corrupt or unreadable {suffix[1:].upper()} file ({exc})") from None
     if table is None:
         sidecar = color_table_sidecar(path)
-        table = read_color_table(sidecar) if sidecar is not None else LabelTable()
+        try:
+            table = read_color_table(sidecar) if sidecar is not None else LabelTable()
+        except MeshReadError as exc:
+            if sidecar is None or sidecar.suffix.lower() == ".ctbl":
+                raise
+            # a .txt beside the mesh may be any note (README, licence): not a colour table
+            warnings.warn(f"ignored {sidecar}: not a colour table ({exc})", UserWarning, stacklevel=2)
+            table = LabelTable()
     has_labels = labels is not None
     if require_labels and not has_labels:
         raise MissingLabelsError(
@@ -264,7 +271,7 @@ def _read_ply(path: Path):
         raise MeshReadError(f"{path}: not a PLY file (no 'ply' magic or 'end_header')")
     nl = data.find(b"\n", end)
     body = data[nl + 1 :] if nl >= 0 else b""
-    header = data[:end].decode("ascii", errors="replace").splitlines()
+    header = data[:end].decode("utf-8", errors="replace").splitlines()
     fmt = None
     elements: list[dict] = []
     comments: list[str] = []
@@ -531,7 +538,9 @@ def _read_vtk_file(path: Path):
         if isinstance(poly, pv.UnstructuredGrid):
             import vtk as _vtk
 
-            dims = {_vtk.vtkCellTypes.GetDimension(int(t)) for t in np.unique(poly.celltypes)}
+            # vtkCellTypes.GetDimension is deprecated since VTK 9.6
+            utils = getattr(_vtk, "vtkCellTypeUtilities", _vtk.vtkCellTypes)
+            dims = {utils.GetDimension(int(t)) for t in np.unique(poly.celltypes)}
             if 3 in dims:
                 raise MeshValidationError(
                     f"{path}: holds a volume mesh (3-D cells), not a surface; extract its "
@@ -646,7 +655,15 @@ def _labelled_polydata(mesh: LabelledMesh):
     table = mesh.table
     if len(table):
         poly.field_data["label_ids"] = table.ids.astype(np.int32)
-        poly.field_data["label_names"] = np.array(table.names, dtype=str)
+        # a vtkStringArray built by hand: pyvista refuses non-ASCII strings; VTK stores UTF-8
+        from vtkmodules.vtkCommonCore import vtkStringArray
+
+        names = vtkStringArray()
+        names.SetName("label_names")
+        names.SetNumberOfValues(len(table))
+        for i, name in enumerate(table.names):
+            names.SetValue(i, name)
+        poly.GetFieldData().AddArray(names)
         poly.field_data["label_colors"] = table.colors.astype(np.uint8)
     assert isinstance(poly, pv.PolyData)
     return poly
@@ -681,7 +698,8 @@ def ply_bytes(mesh: LabelledMesh) -> bytes:
     header = ["ply", "format binary_little_endian 1.0", "comment written by atlasseg"]
     for lab in mesh.table:
         r, g, b = lab.color
-        header.append(f"comment label {lab.id} {r} {g} {b} {lab.name}")
+        name = " ".join(lab.name.split()) or f"label {lab.id}"  # one header line per label
+        header.append(f"comment label {lab.id} {r} {g} {b} {name}")
     header += [f"element vertex {n}", "property double x", "property double y", "property double z",
                *(["property int label"] if with_labels else []),
                "property uchar red", "property uchar green", "property uchar blue"]
@@ -700,7 +718,7 @@ def ply_bytes(mesh: LabelledMesh) -> bytes:
     face = np.empty(mesh.n_faces, dtype=fdt)
     face["c"] = 3
     face["v"] = mesh.faces
-    return ("\n".join(header) + "\n").encode("ascii", errors="replace") + vert.tobytes() + face.tobytes()
+    return ("\n".join(header) + "\n").encode("utf-8") + vert.tobytes() + face.tobytes()
 
 
 def stl_bytes(mesh: LabelledMesh) -> bytes:

@@ -669,3 +669,40 @@ def test_output_is_a_directory(labelled, tmp_path):
     (tmp_path / "d.vtp").mkdir()
     with pytest.raises(MeshWriteError, match="is a directory"):
         write_mesh(labelled, tmp_path / "d.vtp")
+
+
+def test_unrelated_txt_beside_a_mesh_does_not_break_reading(parts_dir, tmp_path):
+    (tmp_path / "skull.stl").write_bytes((parts_dir / "FMA53647.stl").read_bytes())
+    (tmp_path / "skull.txt").write_text("Notes about this scan: taken 2019, see the paper.\n")
+    with pytest.warns(UserWarning, match="not a colour table"):
+        mesh = read_mesh(tmp_path / "skull.stl")
+    assert mesh.n_points == 514
+
+
+def test_broken_ctbl_sidecar_is_an_error(parts_dir, tmp_path):
+    (tmp_path / "skull.stl").write_bytes((parts_dir / "FMA53647.stl").read_bytes())
+    (tmp_path / "skull.ctbl").write_text("1 bone red green blue\n")
+    with pytest.raises(MeshReadError, match="skull.ctbl"):
+        read_mesh(tmp_path / "skull.stl")
+
+
+def test_awkward_label_names_survive_every_format(tmp_path, rng):
+    pts, faces = _sphere_geometry(rng)
+    labels = (np.arange(len(pts)) % 3 + 1).astype(np.int32)
+    table = LabelTable(
+        (
+            Label(1, "os zygomaticum (Jochbein)", (1, 2, 3)),
+            Label(2, "Unterkiefer – Kieferköpfchen", (4, 5, 6)),
+            Label(3, "multi\nline  name", (7, 8, 9)),
+        )
+    )
+    mesh = LabelledMesh(pts, faces, labels, table)
+    for ext in (".vtp", ".vtk", ".ply"):
+        path = write_mesh(mesh, tmp_path / f"n{ext}", color_table=False)
+        back = read_mesh(path)
+        assert back.table.names[:2] == table.names[:2], ext
+        np.testing.assert_array_equal(back.labels, labels)
+    # PLY keeps one header line per label: the newline became a space
+    assert read_mesh(tmp_path / "n.ply").table.names[2] == "multi line name"
+    back = read_color_table(write_color_table(table, tmp_path / "n.ctbl"))
+    assert back.names == ["os zygomaticum (Jochbein)", "Unterkiefer – Kieferköpfchen", "multi line name"]
