@@ -20,7 +20,9 @@ def edges(faces: np.ndarray) -> np.ndarray:
     (e, 2) int64
         Each edge once, with ``edges[:, 0] < edges[:, 1]``.
     """
-    faces = np.asarray(faces, dtype=np.int64)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if faces.size == 0:  # e.g. the faces of a label that has none
+        return np.zeros((0, 2), dtype=np.int64)
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     e.sort(axis=1)
     # unique rows through a single int64 key: faster than np.unique(axis=0)
