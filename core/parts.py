@@ -42,7 +42,10 @@ def parse_color(text: str) -> tuple[int, int, int] | None:
     if not text:
         return None
     if text.startswith("#") and len(text) == 7:
-        return tuple(int(text[i : i + 2], 16) for i in (1, 3, 5))  # type: ignore[return-value]
+        try:
+            return tuple(int(text[i : i + 2], 16) for i in (1, 3, 5))  # type: ignore[return-value]
+        except ValueError:
+            raise ValueError(f"cannot read colour {text!r}; use #rrggbb or 'r g b'") from None
     tok = text.replace(";", " ").replace(",", " ").split()
     if len(tok) == 3:
         rgb = tuple(int(t) for t in tok)
@@ -62,7 +65,8 @@ def read_names_csv(path: str | os.PathLike) -> dict[str, tuple[str, tuple[int, i
     if not path.exists():
         raise MeshReadError(f"{path}: no such file")
     try:
-        rows = list(csv.reader(path.read_text(encoding="utf-8").splitlines()))
+        # utf-8-sig: spreadsheet programs often start a CSV with a byte-order mark
+        rows = list(csv.reader(path.read_text(encoding="utf-8-sig").splitlines()))
     except (UnicodeDecodeError, csv.Error) as exc:
         raise MeshReadError(f"{path}: not a readable CSV ({exc})") from None
     rows = [r for r in rows if r and not r[0].lstrip().startswith("#")]
@@ -128,6 +132,10 @@ def iter_atlas_from_parts(
         raise AtlassegError("no parts given")
     if surface not in ("concat", "union"):
         raise AtlassegError(f"unknown surface mode {surface!r}; use 'concat' or 'union'")
+    if voxel_size is not None and not (np.isfinite(voxel_size) and voxel_size > 0):
+        raise AtlassegError(f"voxel size must be a positive number, got {voxel_size}")
+    if target_points is not None and target_points < 1:
+        raise AtlassegError(f"target points must be a positive number, got {target_points}")
     table, part_ids = _label_table(parts)
     if surface == "concat":
         return (yield from _concat(parts, part_ids, table, target_points))
@@ -169,6 +177,9 @@ def _concat(parts, part_ids, table, target_points):
     return LabelledMesh(np.concatenate(pts), np.concatenate(fcs), np.concatenate(labs), table)
 
 
+_MAX_VOXELS = 400e6
+
+
 def _union(parts, part_ids, table, target_points, voxel_size, smoothing_iterations):
     from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D
     from vtkmodules.vtkImagingStencil import vtkPolyDataToImageStencil
@@ -183,6 +194,13 @@ def _union(parts, part_ids, table, target_points, voxel_size, smoothing_iteratio
     pad = 3 * voxel_size
     origin = lo - pad
     dims = np.ceil((extent + 2 * pad) / voxel_size).astype(int) + 1
+    n_voxels = float(np.prod(dims.astype(float)))
+    if n_voxels > _MAX_VOXELS:  # about 10 bytes per voxel: refuse before running out of memory
+        suggest = voxel_size * float(np.cbrt(n_voxels / _MAX_VOXELS)) * 1.01
+        raise AtlassegError(
+            f"voxel size {voxel_size:g} gives a grid of {n_voxels:.3g} voxels, too large; "
+            f"use a voxel size of at least {suggest:.3g}"
+        )
     mask = np.zeros(dims[::-1], dtype=np.uint8)  # (z, y, x) as VTK's x-fastest order
     for i, part in enumerate(parts):
         yield Progress("voxelise", i / len(parts), f"voxelising {part.name}")
