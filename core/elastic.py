@@ -1,0 +1,803 @@
+"""Thin-plate spline (TPS) elastic registration: Bookstein's spline with Rohr's smoothing.
+
+The elastic stage warps the rigidly aligned atlas onto the patient. It fits one
+thin-plate spline on a few thousand well-spread *control points* and evaluates the
+continuous warp on every vertex in chunks, so memory stays bounded however many vertices
+the meshes have (a dense TPS on every vertex needs an N x N system: 800 MB at 10k points).
+
+Model
+-----
+A spline maps a point ``x`` (3,) to::
+
+    f(x) = [x, 1] @ affine + sum_i weights[i] * U(|x - control[i]|)
+
+with ``U(r) = r`` (``kernel="r"``, the biharmonic Green's function in 3-D, the default)
+or ``U(r) = r**2 log r`` (``kernel="r2logr"``, the 2-D kernel the paper uses). The
+weights satisfy ``sum_i weights[i] = 0`` and ``sum_i weights[i] * control[i] = 0``, so the
+spline is affine at infinity.
+
+Smoothing (Rohr's approximating TPS)
+------------------------------------
+With smoothing the spline minimises ::
+
+    (1/k) * sum_i w_i * |f(c_i) - d_i|**2 / s**2   +   smoothing * J(f)
+
+where ``c_i``/``d_i`` are the k source/destination control points, ``w_i`` optional
+per-point weights (default 1), ``s`` the RMS radius of the source control points about
+their centroid and ``J`` the bending energy of the spline in coordinates normalised by
+``s`` (the kernel's native semi-norm). So ``smoothing`` is a **dimensionless stiffness**:
+invariant to the units, the position and the size of the mesh and (approximately) to the
+number of control points. ``0`` interpolates exactly; ``1e-3`` bends freely; ``1e2`` and
+above leave only the affine part (the best affine fit). In the solver (coordinates divided
+by ``s``) the linear system is ``[[Phi + lam * diag(1/w), P], [P.T, 0]]`` with
+``lam = smoothing * k``; :attr:`ThinPlateSpline.smoothing` stores that ``lam``.
+
+Sign convention: the energy-minimising system needs a conditionally *positive* definite
+kernel ``Phi``. ``r**2 log r`` is one, ``r`` is conditionally *negative* definite, so the
+solver uses ``Phi = -r`` (as scipy's ``RBFInterpolator(kernel="linear")`` does) and
+flips the sign of the weights back, so that the stored ``weights`` are for ``U(r) = r``.
+(Adding ``+lam * I`` to a matrix of ``+r`` would *reward* bending.)
+
+Registration
+------------
+:func:`iter_register_elastic` runs ``rounds`` coarse-to-fine rounds with decreasing
+smoothing (each 10x smaller, ending at ``params.smoothing``) and an increasing number of
+control points (a quarter, a half, then all of them: farthest-point samples are nested).
+Every round recomputes correspondences from the current warp and refits one spline from
+the *original* control points to the new targets (TPS-RPM style annealing), so the result
+is a single spline whose bending is controlled by the final smoothing, and evaluating it
+on all vertices costs one pass. Correspondences are symmetric:
+
+* forward: each warped control point -> its closest patient vertex;
+* reverse: patient samples -> closest warped atlas sample, whose displacement is assigned
+  to the control point that owns that atlas sample (nearest control point on the
+  atlas), averaged per control point.
+
+Both are trimmed (the worst ``1 - trim_fraction`` by distance, anything beyond a robust
+cutoff ``median + 4 * 1.4826 * MAD`` and beyond ``max_distance``) and, when faces are
+given, pairs whose surface normals disagree (> 90 deg) are rejected, which stops the inner
+and outer tables of thin bones snapping onto each other. Control points left without any
+correspondence are dropped from the fit: the spline extrapolates smoothly there, so atlas
+parts missing from the patient (a mandible, a cropped vault) follow their neighbours
+instead of being dragged onto the wrong surface.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Generator
+
+import numpy as np
+import scipy.linalg
+from scipy.spatial import cKDTree
+
+from core.errors import RegistrationError
+from core.progress import Progress, run_to_end
+
+KERNELS = ("r", "r2logr")
+_BYTES = 8
+_MIN_CONTROL = 8
+
+
+# ---------------------------------------------------------------------------------------
+# parameters and records
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ElasticParams:
+    """Options of the elastic stage.
+
+    Attributes
+    ----------
+    kernel : {"r", "r2logr"}
+        Radial basis ``U``: ``"r"`` (3-D biharmonic, default) or ``"r2logr"`` (the paper's).
+    n_control : int
+        Control points, by farthest-point sampling on the (rigidly aligned) source.
+    smoothing : float
+        Final dimensionless stiffness of Rohr's approximating spline (see the module
+        docstring): 0 interpolates, ~1e2 and above is affine only. Earlier rounds use
+        ``smoothing * 10**(rounds - 1 - r)``.
+    rounds : int
+        Coarse-to-fine rounds (correspondences are recomputed each round).
+    symmetric : bool
+        Use patient -> atlas correspondences as well as atlas -> patient.
+    trim_fraction : float in (0, 1]
+        Keep at most this fraction of the correspondences (the closest).
+    max_distance : float or None
+        Drop correspondences longer than this (target units); None = robust automatic.
+    chunk_size : int
+        Rows per kernel-evaluation chunk.
+    memory_limit_mb : float
+        Budget for the linear system plus one evaluation chunk; ``n_control`` is reduced
+        (with a message) to fit, or :class:`RegistrationError` is raised.
+    seed : int
+        Seeds the sampling; results are deterministic for a given seed.
+    """
+
+    kernel: str = "r"
+    n_control: int = 2000
+    smoothing: float = 1e-3
+    rounds: int = 3
+    symmetric: bool = True
+    trim_fraction: float = 0.9
+    max_distance: float | None = None
+    chunk_size: int = 20000
+    memory_limit_mb: float = 1500.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kernel not in KERNELS:
+            raise RegistrationError(f"elastic kernel must be one of {KERNELS}, got {self.kernel!r}")
+        if int(self.n_control) < _MIN_CONTROL:
+            raise RegistrationError(f"elastic n_control must be >= {_MIN_CONTROL}, got {self.n_control}")
+        if not (math.isfinite(self.smoothing) and self.smoothing >= 0):
+            raise RegistrationError(f"elastic smoothing must be >= 0, got {self.smoothing}")
+        if int(self.rounds) < 1:
+            raise RegistrationError(f"elastic rounds must be >= 1, got {self.rounds}")
+        if not (0.0 < self.trim_fraction <= 1.0):
+            raise RegistrationError(
+                f"elastic trim_fraction must be in (0, 1], got {self.trim_fraction}"
+            )
+        if self.max_distance is not None and not self.max_distance > 0:
+            raise RegistrationError(f"elastic max_distance must be > 0, got {self.max_distance}")
+        if int(self.chunk_size) < 1:
+            raise RegistrationError(f"elastic chunk_size must be >= 1, got {self.chunk_size}")
+        if not self.memory_limit_mb > 0:
+            raise RegistrationError(
+                f"elastic memory_limit_mb must be > 0, got {self.memory_limit_mb}"
+            )
+
+
+def _check_points(points, name: str) -> np.ndarray:
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise RegistrationError(f"{name} must be an (n, 3) array, got shape {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise RegistrationError(f"{name} contains NaN or infinite coordinates")
+    return pts
+
+
+def _kernel_inplace(r2: np.ndarray, kernel: str) -> np.ndarray:
+    """Turn squared distances into ``U(r)`` in place (``U = r`` or ``r**2 log r``)."""
+    np.maximum(r2, 0.0, out=r2)
+    if kernel == "r":
+        np.sqrt(r2, out=r2)
+    else:
+        # r^2 log r = 0.5 * r2 * log(r2), 0 at r = 0
+        lg = np.log(np.maximum(r2, 1e-300))
+        r2 *= lg
+        r2 *= 0.5
+    return r2
+
+
+def _sq_dists(x: np.ndarray, c_t: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """(len(x), k) squared distances from differences (no GEMM: exact near 0, and skinny
+    GEMMs thread badly in OpenBLAS); ``c_t`` is the (3, k) transposed control set."""
+    n, k = len(x), c_t.shape[1]
+    d = np.subtract(x[:, 0, None], c_t[0][None, :], out=out[:n] if out is not None else None)
+    d *= d
+    t = np.empty((n, k))
+    for a in (1, 2):
+        np.subtract(x[:, a, None], c_t[a][None, :], out=t)
+        t *= t
+        d += t
+    return d
+
+
+_BLOCK_ELEMENTS = 1 << 20  # kernel block of ~8 MB: cache friendly, bounded memory
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)))
+    return _POOL
+
+
+def _evaluate_kernel_sum(
+    x: np.ndarray, c: np.ndarray, weights: np.ndarray, kernel: str, chunk_size: int
+) -> np.ndarray:
+    """``sum_i weights[i] U(|x - c_i|)`` for every row of ``x``, in bounded blocks.
+
+    Rows are processed in blocks of at most ``chunk_size`` (and ~1M kernel entries), on a
+    small thread pool (numpy releases the GIL in the element-wise kernels).
+    """
+    n, k = len(x), len(c)
+    rows = max(1, min(int(chunk_size), _BLOCK_ELEMENTS // max(k, 1)))
+    c_t = np.ascontiguousarray(c.T)
+    w_t = np.ascontiguousarray(weights.T)
+    out = np.empty((n, weights.shape[1]))
+
+    def block(start: int) -> None:
+        xb = x[start : start + rows]
+        ker = _kernel_inplace(_sq_dists(xb, c_t), kernel)
+        out[start : start + rows] = np.einsum("ij,kj->ik", ker, w_t)
+
+    starts = range(0, n, rows)
+    if n <= rows or (os.cpu_count() or 1) == 1:
+        for st in starts:
+            block(st)
+    else:
+        list(_pool().map(block, starts))
+    return out
+
+
+@dataclass(frozen=True)
+class ThinPlateSpline:
+    """One fitted spline ``f(x) = [x, 1] @ affine + sum_i weights[i] U(|x - control[i]|)``.
+
+    Attributes
+    ----------
+    control : (k, 3) float64
+        Source control points.
+    weights : (k, 3) float64
+        Kernel weights for ``U`` (``r`` or ``r**2 log r``), in the input's units.
+    affine : (4, 3) float64
+        Affine part: rows 0-2 the linear map, row 3 the translation.
+    kernel : str
+    smoothing : float
+        The lambda the solver used (``smoothing * k`` in coordinates normalised by the
+        RMS radius; see the module docstring).
+    """
+
+    control: np.ndarray
+    weights: np.ndarray
+    affine: np.ndarray
+    kernel: str = "r"
+    smoothing: float = 0.0
+    _centre: np.ndarray = field(default=None, repr=False, compare=False)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        ctrl = np.ascontiguousarray(self.control, dtype=np.float64).reshape(-1, 3)
+        object.__setattr__(self, "control", ctrl)
+        object.__setattr__(self, "weights", np.ascontiguousarray(self.weights, dtype=np.float64))
+        object.__setattr__(self, "affine", np.ascontiguousarray(self.affine, dtype=np.float64))
+        centre = ctrl.mean(axis=0) if len(ctrl) else np.zeros(3)
+        object.__setattr__(self, "_centre", centre)
+
+    def __repr__(self) -> str:
+        return (
+            f"ThinPlateSpline(n_control={len(self.control)}, kernel={self.kernel!r}, "
+            f"smoothing={self.smoothing:.3g})"
+        )
+
+    @property
+    def n_control(self) -> int:
+        return int(len(self.control))
+
+    def bending_norm(self) -> float:
+        """Size of the non-affine part: ``sqrt(|w^T U w|)`` summed over axes."""
+        if not len(self.control):
+            return 0.0
+        c = self.control - self._centre
+        k = _kernel_inplace(_sq_dists(c, np.ascontiguousarray(c.T)), self.kernel)
+        return float(math.sqrt(abs(np.einsum("ij,ik,kj->", self.weights, k, self.weights))))
+
+    def __call__(self, points, *, chunk_size: int = 20000) -> np.ndarray:
+        """Map ``points`` (n, 3) -> (n, 3); the kernel is evaluated ``chunk_size`` rows at a time."""
+        pts = _check_points(points, "points")
+        out = pts @ self.affine[:3] + self.affine[3]
+        if not len(self.control) or not len(pts):
+            return out
+        c = self.control - self._centre
+        out += _evaluate_kernel_sum(pts - self._centre, c, self.weights, self.kernel, chunk_size)
+        return out
+
+
+@dataclass(frozen=True)
+class Warp:
+    """A composition of splines applied in order (empty = identity)."""
+
+    splines: tuple[ThinPlateSpline, ...] = ()
+
+    def __call__(self, points, *, chunk_size: int = 20000) -> np.ndarray:
+        out = _check_points(points, "points").copy()
+        for spline in self.splines:
+            out = spline(out, chunk_size=chunk_size)
+        return out
+
+    def __repr__(self) -> str:
+        return f"Warp(splines={len(self.splines)})"
+
+
+@dataclass(frozen=True)
+class ElasticResult:
+    """Outcome of :func:`iter_register_elastic`.
+
+    ``lambdas`` are the per-round dimensionless smoothings (``ElasticParams.smoothing``
+    units). ``rms_before``/``rms_after`` are the symmetric vertex-to-nearest-vertex RMS
+    distance ``sqrt((mean d(s->T)^2 + mean d(t->S)^2) / 2)`` in target units.
+    """
+
+    warp: Warp
+    warped_points: np.ndarray
+    n_control: int
+    lambdas: tuple[float, ...]
+    rms_before: float
+    rms_after: float
+    rounds: int
+    message: str = ""
+
+    def __repr__(self) -> str:
+        return (
+            f"ElasticResult(n_control={self.n_control}, rounds={self.rounds}, "
+            f"rms {self.rms_before:.4g} -> {self.rms_after:.4g})"
+        )
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary (no arrays)."""
+        return {
+            "n_control": int(self.n_control),
+            "lambdas": [float(x) for x in self.lambdas],
+            "rms_before": float(self.rms_before),
+            "rms_after": float(self.rms_after),
+            "rounds": int(self.rounds),
+            "message": str(self.message),
+            "kernel": self.warp.splines[-1].kernel if self.warp.splines else None,
+        }
+
+
+# ---------------------------------------------------------------------------------------
+# memory guard
+# ---------------------------------------------------------------------------------------
+def system_bytes(k: int) -> int:
+    """Estimated peak bytes of fitting a k-point spline (matrix, factor copy, workspace)."""
+    return 3 * _BYTES * (int(k) + 4) ** 2
+
+
+def chunk_bytes(k: int, chunk_size: int) -> int:
+    """Estimated peak bytes of evaluating one chunk (distance matrix plus a temporary)."""
+    return 2 * _BYTES * int(k) * int(chunk_size)
+
+
+def max_control_for(memory_limit_mb: float, chunk_size: int) -> int:
+    """Largest k whose fit and one evaluation chunk fit in ``memory_limit_mb``."""
+    budget = memory_limit_mb * 2**20
+    # 24 (k+4)^2 + 16 k chunk <= budget  ->  quadratic in k
+    a, b, c = 3.0 * _BYTES, 2.0 * _BYTES * chunk_size + 24.0 * _BYTES, 48.0 * _BYTES - budget
+    disc = b * b - 4 * a * c
+    if disc <= 0:
+        return 0
+    return max(0, int((-b + math.sqrt(disc)) / (2 * a)))
+
+
+def _guard(k: int, chunk_size: int, memory_limit_mb: float) -> tuple[int, int, str]:
+    """(k, chunk, message): shrink the chunk first (to >= 1024 rows), then k."""
+    limit = memory_limit_mb * 2**20
+    msg = ""
+    chunk = int(chunk_size)
+    if system_bytes(k) + chunk_bytes(k, chunk) > limit:
+        room = limit - system_bytes(k)
+        new_chunk = int(room // (2 * _BYTES * max(k, 1))) if room > 0 else 0
+        if new_chunk >= min(1024, chunk):
+            chunk = min(chunk, new_chunk)
+        else:
+            chunk = min(chunk, 1024)
+            new_k = max_control_for(memory_limit_mb, chunk)
+            if new_k < _MIN_CONTROL:
+                raise RegistrationError(
+                    f"elastic memory_limit_mb={memory_limit_mb:g} is too small for even "
+                    f"{_MIN_CONTROL} control points; raise it"
+                )
+            msg = (
+                f"reduced control points from {k} to {new_k} to stay within "
+                f"memory_limit_mb={memory_limit_mb:g} (a {k}-point system needs "
+                f"{system_bytes(k) / 2**20:.0f} MB)"
+            )
+            k = new_k
+    return k, chunk, msg
+
+
+# ---------------------------------------------------------------------------------------
+# fitting
+# ---------------------------------------------------------------------------------------
+def _dedupe(src: np.ndarray, dst: np.ndarray, wts: np.ndarray, tol: float):
+    """Merge control points closer than ``tol``: average their targets (least squares)."""
+    key = np.round(src / tol).astype(np.int64) if tol > 0 else src
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    if len(first) == len(src):
+        return src, dst, wts, 0
+    inverse = inverse.ravel()
+    m = len(first)
+    wsum = np.bincount(inverse, weights=wts, minlength=m)
+    dst_m = np.stack([np.bincount(inverse, weights=wts * dst[:, j], minlength=m) for j in range(3)], 1)
+    dst_m /= np.maximum(wsum, 1e-300)[:, None]
+    return src[first], dst_m, wsum, len(src) - m
+
+
+def fit_tps(
+    src_ctrl,
+    dst_ctrl,
+    *,
+    kernel: str = "r",
+    smoothing: float = 0.0,
+    memory_limit_mb: float = 1500.0,
+    weights=None,
+) -> ThinPlateSpline:
+    """Fit a thin-plate spline mapping ``src_ctrl`` onto ``dst_ctrl``.
+
+    Parameters
+    ----------
+    src_ctrl, dst_ctrl : (k, 3) float
+        Corresponding source and destination control points.
+    kernel : {"r", "r2logr"}
+    smoothing : float >= 0
+        Dimensionless stiffness (module docstring): 0 interpolates, large -> affine only.
+    memory_limit_mb : float
+        Raise :class:`RegistrationError` instead of allocating a larger system.
+    weights : (k,) float > 0, optional
+        Per-point confidence: the smoothing of point i is divided by ``weights[i]``.
+
+    Returns
+    -------
+    ThinPlateSpline
+
+    Degenerate input never surfaces a ``LinAlgError``: duplicate control points are
+    merged (their targets averaged), coplanar/collinear/coincident sets get an affine part
+    restricted to the directions they span (identity across them), and a system that is
+    still singular is solved with a tiny extra smoothing, then by least squares.
+    """
+    if kernel not in KERNELS:
+        raise RegistrationError(f"TPS kernel must be one of {KERNELS}, got {kernel!r}")
+    if not (math.isfinite(smoothing) and smoothing >= 0):
+        raise RegistrationError(f"TPS smoothing must be >= 0, got {smoothing}")
+    src = _check_points(src_ctrl, "source control points")
+    dst = _check_points(dst_ctrl, "destination control points")
+    if src.shape != dst.shape:
+        raise RegistrationError(
+            f"source and destination control points differ in shape: {src.shape} vs {dst.shape}"
+        )
+    if len(src) == 0:
+        raise RegistrationError("TPS needs at least one control point")
+    wts = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64).ravel()
+    if wts.shape != (len(src),) or not np.all(np.isfinite(wts)) or np.any(wts <= 0):
+        raise RegistrationError("TPS weights must be one positive finite value per control point")
+    if system_bytes(len(src)) > memory_limit_mb * 2**20:
+        raise RegistrationError(
+            f"a TPS on {len(src)} control points needs about "
+            f"{system_bytes(len(src)) / 2**20:.0f} MB, over memory_limit_mb={memory_limit_mb:g}; "
+            "use fewer control points"
+        )
+
+    centre = src.mean(axis=0)
+    xs = src - centre
+    scale = float(np.sqrt(np.mean(np.einsum("ij,ij->i", xs, xs))))
+    if not scale > 0:
+        # every control point coincides: a translation is all we can know
+        affine = np.vstack([np.eye(3), np.average(dst - src, axis=0, weights=wts)])
+        return ThinPlateSpline(src[:1], np.zeros((1, 3)), affine, kernel, 0.0)
+    xn = xs / scale
+    dn = (dst - src) / scale  # fit displacements: undetermined directions stay identity
+    xn, dn, wts, _ = _dedupe(xn, dn, wts, 1e-9)
+    k = len(xn)
+
+    # affine basis restricted to the directions the control points span
+    _, sv, vt = np.linalg.svd(xn - xn.mean(0), full_matrices=False)
+    axes = vt[sv > 1e-8 * max(sv[0], 1e-300) * math.sqrt(k)]
+    basis = np.hstack([np.ones((k, 1)), xn @ axes.T])  # (k, 1 + rank)
+    q = basis.shape[1]
+
+    lam = float(smoothing) * k
+    phi = _kernel_inplace(_sq_dists(xn, np.ascontiguousarray(xn.T)), kernel)
+    if kernel == "r":
+        phi *= -1.0  # conditionally positive definite sign (module docstring)
+
+    coef = _solve_saddle(phi, basis, dn, lam / wts)
+    w_n, a_n = coef[:k], coef[k:]
+
+    # back to input units: U scales as s (r) or s^2 (r^2 log r, the log s term cancels)
+    sign = -1.0 if kernel == "r" else 1.0
+    w = sign * w_n if kernel == "r" else w_n / scale
+    lin = axes.T @ a_n[1:]  # (3, 3) in normalised coordinates
+    affine = np.empty((4, 3))
+    affine[:3] = np.eye(3) + lin
+    # translation: x + s * (a0 + ((x - c)/s) @ lin) = x @ (I + lin) + s*a0 - c @ lin
+    affine[3] = scale * a_n[0] - centre @ lin
+    if kernel == "r2logr":
+        # s * sum w_n (r/s)^2 log(r/s) = sum (w_n/s) r^2 log r - log(s)/s * sum w_n r^2, and
+        # sum_i w_i r_i^2 = sum_i w_i |c_i|^2 (a constant) because P^T w = 0
+        c_orig = xn * scale
+        affine[3] -= math.log(scale) / scale * (w_n.T @ np.einsum("ij,ij->i", c_orig, c_orig))
+    ctrl = xn * scale + centre
+    return ThinPlateSpline(ctrl, w, affine, kernel, lam)
+
+
+def _solve_saddle(phi: np.ndarray, basis: np.ndarray, rhs: np.ndarray, diag: np.ndarray) -> np.ndarray:
+    """Solve ``[[phi + diag(diag), B], [B.T, 0]] x = [rhs; 0]`` without LinAlgError."""
+    k, q = basis.shape
+    a = np.zeros((k + q, k + q))
+    a[:k, :k] = phi
+    a[np.arange(k), np.arange(k)] += diag
+    a[:k, k:] = basis
+    a[k:, :k] = basis.T
+    b = np.zeros((k + q, rhs.shape[1]))
+    b[:k] = rhs
+    del phi
+    attempts = (0.0, 1e-10, 1e-7, 1e-4)
+    for extra in attempts:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", scipy.linalg.LinAlgWarning)
+                if extra:
+                    a[np.arange(k), np.arange(k)] += extra
+                x = scipy.linalg.solve(
+                    a, b, assume_a="sym", overwrite_a=False, check_finite=False
+                )
+            if np.all(np.isfinite(x)):
+                return x
+        except (np.linalg.LinAlgError, scipy.linalg.LinAlgWarning, ValueError):
+            continue
+    try:
+        x = scipy.linalg.lstsq(a, b, check_finite=False)[0]
+    except (np.linalg.LinAlgError, ValueError) as exc:  # pragma: no cover - last resort
+        raise RegistrationError(f"thin-plate spline system could not be solved: {exc}") from None
+    if not np.all(np.isfinite(x)):  # pragma: no cover
+        raise RegistrationError("thin-plate spline system is singular (degenerate control points)")
+    return x
+
+
+# ---------------------------------------------------------------------------------------
+# sampling
+# ---------------------------------------------------------------------------------------
+def farthest_point_sampling(points, k: int, *, seed: int = 0) -> np.ndarray:
+    """Indices of ``k`` well-spread points, greedy farthest-point order.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    k : int
+    seed : int
+        Picks the first point and, for large inputs, the candidate subset.
+
+    Returns
+    -------
+    (min(k, n_distinct),) int64
+        Indices into ``points``, in sampling order: every prefix is itself well spread.
+        Fewer than ``k`` only when there are fewer distinct points.
+
+    For speed the greedy search runs over at most ``max(5 k, 10000)`` random candidates
+    (all points when there are fewer); the spacing is then within a few percent of exact.
+    """
+    pts = _check_points(points, "points")
+    n = len(pts)
+    k = int(k)
+    if k <= 0 or n == 0:
+        return np.zeros(0, dtype=np.int64)
+    rng = np.random.default_rng(seed)
+    cap = max(5 * k, 10000)
+    cand = np.sort(rng.choice(n, cap, replace=False)) if n > cap else np.arange(n)
+    cp = pts[cand] - pts[cand].mean(axis=0)
+    m = len(cand)
+    k = min(k, m)
+    out = np.empty(k, dtype=np.int64)
+    first = int(rng.integers(m))
+    out[0] = first
+    mind = np.einsum("ij,ij->i", cp - cp[first], cp - cp[first])
+    diff = np.empty_like(cp)
+    d = np.empty(m)
+    count = 1
+    for i in range(1, k):
+        j = int(np.argmax(mind))
+        if mind[j] <= 0.0:
+            break
+        out[i] = j
+        count += 1
+        np.subtract(cp, cp[j], out=diff)
+        np.einsum("ij,ij->i", diff, diff, out=d)
+        np.minimum(mind, d, out=mind)
+    return cand[out[:count]]
+
+
+# ---------------------------------------------------------------------------------------
+# registration
+# ---------------------------------------------------------------------------------------
+def _vertex_normals(points: np.ndarray, faces) -> np.ndarray | None:
+    if faces is None:
+        return None
+    f = np.asarray(faces, dtype=np.int64)
+    if f.ndim != 2 or f.shape[1] != 3 or f.size == 0 or f.min() < 0 or f.max() >= len(points):
+        raise RegistrationError("faces must be (m, 3) indices into the points")
+    fn = np.cross(points[f[:, 1]] - points[f[:, 0]], points[f[:, 2]] - points[f[:, 0]])
+    vn = np.stack(
+        [np.bincount(f.ravel(), weights=np.repeat(fn[:, a], 3), minlength=len(points)) for a in range(3)],
+        axis=1,
+    )
+    norm = np.linalg.norm(vn, axis=1)
+    vn /= np.maximum(norm, 1e-300)[:, None]
+    return vn
+
+
+def _sym_rms(a: np.ndarray, b: np.ndarray, tree_b: cKDTree | None = None) -> float:
+    tree_b = tree_b if tree_b is not None else cKDTree(b)
+    d_ab = tree_b.query(a, workers=-1)[0]
+    d_ba = cKDTree(a).query(b, workers=-1)[0]
+    return float(np.sqrt(0.5 * (np.mean(d_ab**2) + np.mean(d_ba**2))))
+
+
+def _cutoff(dists: np.ndarray, trim_fraction: float, max_distance: float | None) -> float:
+    if not len(dists):
+        return 0.0
+    med = float(np.median(dists))
+    mad = float(np.median(np.abs(dists - med)))
+    cut = med + 4.0 * 1.4826 * mad
+    if trim_fraction < 1.0:
+        cut = min(cut, float(np.quantile(dists, trim_fraction)))
+    if max_distance is not None:
+        cut = min(cut, float(max_distance))
+    return max(cut, 1e-12)
+
+
+def _subsample(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
+    return np.arange(n) if n <= m else np.sort(rng.choice(n, m, replace=False))
+
+
+_SAMPLE = 20000  # atlas / patient samples used for correspondences in each round
+
+
+def iter_register_elastic(
+    source_points,
+    target_points,
+    *,
+    params: ElasticParams = ElasticParams(),
+    source_faces=None,
+    target_faces=None,
+) -> Generator[Progress, None, ElasticResult]:
+    """Warp ``source_points`` (the rigidly aligned atlas) onto ``target_points``.
+
+    Parameters
+    ----------
+    source_points : (n, 3) float
+        Atlas vertices after rigid alignment.
+    target_points : (p, 3) float
+        Patient vertices.
+    params : ElasticParams
+    source_faces, target_faces : (m, 3) int, optional
+        Enable the normal-compatibility test on correspondences.
+
+    Yields
+    ------
+    Progress
+        ``stage="elastic"``.
+
+    Returns
+    -------
+    ElasticResult
+    """
+    src = _check_points(source_points, "source points")
+    tgt = _check_points(target_points, "target points")
+    if len(src) < 4 or len(tgt) < 4:
+        raise RegistrationError("elastic registration needs at least 4 source and 4 target points")
+    p = params
+    rng = np.random.default_rng(p.seed)
+    messages: list[str] = []
+
+    yield Progress("elastic", 0.0, "sampling control points")
+    k_req = min(int(p.n_control), len(src))
+    k, chunk, msg = _guard(k_req, p.chunk_size, p.memory_limit_mb)
+    if msg:
+        messages.append(msg)
+    ctrl_idx = farthest_point_sampling(src, k, seed=p.seed)
+    k = len(ctrl_idx)
+    ctrl = src[ctrl_idx]
+
+    src_n = _vertex_normals(src, source_faces)
+    tgt_n = _vertex_normals(tgt, target_faces)
+    use_normals = src_n is not None and tgt_n is not None
+
+    t_tree = cKDTree(tgt)
+    s_idx = _subsample(len(src), _SAMPLE, rng)
+    s_idx = np.union1d(s_idx, ctrl_idx)
+    t_idx = _subsample(len(tgt), _SAMPLE, rng)
+    s_pts, t_pts = src[s_idx], tgt[t_idx]
+
+    rms_before = _sym_rms(src, tgt, t_tree)
+    yield Progress("elastic", 0.05, f"{k} control points; RMS before {rms_before:.4g}")
+
+    rounds = int(p.rounds)
+    lambdas = tuple(float(p.smoothing) * 10.0 ** (rounds - 1 - r) for r in range(rounds))
+    # coarse to fine: a quarter, a half, ... then all control points (FPS prefixes)
+    sizes = [max(_MIN_CONTROL, min(k, int(math.ceil(k / 2 ** (rounds - 1 - r))))) for r in range(rounds)]
+    flip = 1.0
+    spline: ThinPlateSpline | None = None
+    n_used = 0
+    for r in range(rounds):
+        kr = sizes[r]
+        c_r = ctrl[:kr]
+        owner = cKDTree(c_r).query(s_pts, workers=-1)[1]  # atlas sample -> its control point
+        cur_c = spline(c_r, chunk_size=chunk) if spline is not None else c_r.copy()
+        cur_s = spline(s_pts, chunk_size=chunk) if spline is not None else s_pts.copy()
+
+        # forward: control point -> closest patient vertex
+        d_f, j_f = t_tree.query(cur_c, workers=-1)
+        disp_f = tgt[j_f] - cur_c
+        ok_f = np.ones(kr, dtype=bool)
+        if use_normals:
+            dots = np.einsum("ij,ij->i", src_n[ctrl_idx[:kr]], tgt_n[j_f])
+            if r == 0 and np.mean(dots > 0) < 0.35:
+                flip = -1.0  # the patient is oriented inward: compare flipped normals
+                messages.append("patient normals point the other way; flipped for matching")
+            ok_f = flip * dots > 0.0
+
+        # reverse: patient sample -> closest warped atlas sample -> its owner control point
+        if p.symmetric:
+            d_r, j_r = cKDTree(cur_s).query(t_pts, workers=-1)
+            disp_r = t_pts - cur_s[j_r]
+            ok_r = np.ones(len(t_pts), dtype=bool)
+            if use_normals:
+                ok_r = flip * np.einsum("ij,ij->i", src_n[s_idx[j_r]], tgt_n[t_idx]) > 0.0
+        else:
+            d_r = np.zeros(0)
+            ok_r = np.zeros(0, dtype=bool)
+
+        cut = _cutoff(np.concatenate([d_f[ok_f], d_r[ok_r]]), p.trim_fraction, p.max_distance)
+        ok_f &= d_f <= cut
+        w = np.zeros(kr)
+        acc = np.zeros((kr, 3))
+        acc[ok_f] += disp_f[ok_f]
+        w[ok_f] += 1.0
+        if p.symmetric:
+            ok_r &= d_r <= cut
+            own = owner[j_r[ok_r]]
+            cnt = np.bincount(own, minlength=kr).astype(float)
+            mean_r = np.stack([np.bincount(own, weights=disp_r[ok_r, a], minlength=kr) for a in range(3)], 1)
+            has = cnt > 0
+            mean_r[has] /= cnt[has, None]
+            acc[has] += mean_r[has]
+            w[has] += 1.0
+        keep = w > 0
+        n_used = int(keep.sum())
+        if n_used < _MIN_CONTROL:
+            raise RegistrationError(
+                f"elastic round {r + 1}: only {n_used} control points found a correspondence "
+                "(do the meshes overlap after rigid alignment?)"
+            )
+        goal = cur_c[keep] + acc[keep] / w[keep, None]
+        spline = fit_tps(
+            c_r[keep], goal, kernel=p.kernel, smoothing=lambdas[r],
+            memory_limit_mb=p.memory_limit_mb, weights=w[keep] / 2.0 if p.symmetric else None,
+        )
+        yield Progress(
+            "elastic", 0.1 + 0.75 * (r + 1) / rounds,
+            f"round {r + 1}/{rounds}: {n_used}/{kr} control points, smoothing {lambdas[r]:.3g}, "
+            f"cutoff {cut:.3g}",
+        )
+
+    assert spline is not None
+    warp = Warp((spline,))
+    warped = spline(src, chunk_size=chunk)
+    rms_after = _sym_rms(warped, tgt, t_tree)
+    messages.append(
+        f"{rounds} rounds, {n_used}/{k} control points used, RMS {rms_before:.4g} -> {rms_after:.4g}"
+    )
+    yield Progress("elastic", 1.0, messages[-1])
+    return ElasticResult(
+        warp=warp,
+        warped_points=warped,
+        n_control=k,
+        lambdas=lambdas,
+        rms_before=rms_before,
+        rms_after=rms_after,
+        rounds=rounds,
+        message="; ".join(messages),
+    )
+
+
+def register_elastic(
+    source_points,
+    target_points,
+    *,
+    params: ElasticParams = ElasticParams(),
+    source_faces=None,
+    target_faces=None,
+) -> ElasticResult:
+    """Blocking :func:`iter_register_elastic`."""
+    return run_to_end(
+        iter_register_elastic(
+            source_points, target_points, params=params,
+            source_faces=source_faces, target_faces=target_faces,
+        )
+    )
