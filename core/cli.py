@@ -381,8 +381,14 @@ def _cmd_validate(args) -> int:
 # ---------------------------------------------------------------------------------------
 # entry point
 # ---------------------------------------------------------------------------------------
+def _add_batch(sub) -> None:
+    from core.batch import add_batch_parser  # the cohort command lives with its engine
+
+    add_batch_parser(sub)
+
+
 COMMANDS: list[Callable] = [_add_info, _add_atlas_from_parts, _add_segment, _add_evaluate, _add_render,
-                            _add_validate]
+                            _add_validate, _add_batch]
 
 
 def build_parser() -> argparse.ArgumentParser:

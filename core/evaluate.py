@@ -25,8 +25,8 @@ class Evaluation:
     mean_dice : float
         Mean of ``dice`` over the labels present in the truth.
     boundary_error : float
-        Mean symmetric distance between the predicted and true label boundaries (mesh
-        units); 0 when both have no boundary.
+        Mean symmetric distance between the predicted and true label boundaries (the
+        midpoints of label-changing edges), in mesh units; 0 when neither has a boundary.
     n_wrong : int
     wrong : (n,) bool
     """
@@ -58,6 +58,13 @@ def boundary_vertices(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
     out[e[diff, 0]] = True
     out[e[diff, 1]] = True
     return out
+
+
+def boundary_points(points: np.ndarray, faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(b, 3) midpoints of the edges whose two vertices carry different labels."""
+    e = edges(faces)
+    e = e[labels[e[:, 0]] != labels[e[:, 1]]]
+    return 0.5 * (points[e[:, 0]] + points[e[:, 1]])
 
 
 def evaluate_labels(
@@ -92,13 +99,13 @@ def evaluate_labels(
         dice[int(lid)] = float(2.0 * np.count_nonzero(p & t) / denom) if denom else 1.0
     truth_ids = [int(i) for i in np.unique(truth) if i != 0]
     mean_dice = float(np.mean([dice[i] for i in truth_ids])) if truth_ids else float("nan")
-    bp = boundary_vertices(faces, predicted)
-    bt = boundary_vertices(faces, truth)
-    if bp.any() and bt.any():
-        d1, _ = cKDTree(points[bt]).query(points[bp], workers=-1)
-        d2, _ = cKDTree(points[bp]).query(points[bt], workers=-1)
+    bp = boundary_points(points, faces, predicted)
+    bt = boundary_points(points, faces, truth)
+    if len(bp) and len(bt):
+        d1, _ = cKDTree(bt).query(bp, workers=-1)
+        d2, _ = cKDTree(bp).query(bt, workers=-1)
         boundary_error = float(0.5 * (d1.mean() + d2.mean()))
-    elif bp.any() or bt.any():
+    elif len(bp) or len(bt):
         boundary_error = float("inf")
     else:
         boundary_error = 0.0

@@ -131,6 +131,34 @@ def smooth_deformation(points: np.ndarray, amplitude: float, seed: int, n_bumps:
     return deform
 
 
+def subdivide_midpoint(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split every triangle into four at its edge midpoints (works on any triangle soup).
+
+    Returns
+    -------
+    points : (n + e, 3), faces : (4m, 3)
+    """
+    from core.graph import edges
+
+    e = edges(faces)
+    n = len(points)
+    key = e[:, 0] * n + e[:, 1]
+    order = np.argsort(key)
+    key_sorted = key[order]
+
+    def mid(a, b):
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        return n + order[np.searchsorted(key_sorted, lo * n + hi)]
+
+    a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
+    ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+    new_points = np.concatenate([points, 0.5 * (points[e[:, 0]] + points[e[:, 1]])])
+    new_faces = np.concatenate([
+        np.stack([a, ab, ca], 1), np.stack([ab, b, bc], 1), np.stack([ca, bc, c], 1), np.stack([ab, bc, ca], 1)
+    ])
+    return new_points, new_faces
+
+
 def retessellate(atlas: LabelledMesh, target_points: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """A new triangulation of the atlas surface with about ``target_points`` vertices.
 
@@ -143,12 +171,12 @@ def retessellate(atlas: LabelledMesh, target_points: int, seed: int) -> tuple[np
     """
     import pyvista as pv
 
-    cells = np.hstack([np.full((atlas.n_faces, 1), 3), atlas.faces]).ravel()
-    poly = pv.PolyData(atlas.points.copy(), cells)
-    levels = 1
-    while atlas.n_points * 4**levels < 1.5 * target_points:
-        levels += 1
-    fine = poly.subdivide(levels, "linear")
+    pts, faces = atlas.points, atlas.faces
+    while True:
+        pts, faces = subdivide_midpoint(pts, faces)
+        if len(pts) >= 1.5 * target_points:
+            break
+    fine = pv.PolyData(pts, np.hstack([np.full((len(faces), 1), 3), faces]).ravel())
     reduction = 1.0 - target_points / fine.n_points
     coarse = fine.decimate(reduction) if reduction > 0 else fine
     coarse = coarse.clean()
