@@ -301,6 +301,10 @@ class History:
         """True when undo/redo brought the state back to the last save."""
         return self._clean is not None and self._clean == self._counter and self._stroke is None
 
+    def mark_modified(self) -> None:
+        """Forget the saved position (e.g. after recovering unsaved work)."""
+        self._clean = None
+
     def clear(self) -> None:
         self._undo.clear()
         self._redo.clear()

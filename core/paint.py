@@ -15,7 +15,9 @@ Stop rules shared by the growing functions
     Growth does not enter vertices that carry a label other than 0, the seed's own label or
     ``value`` (the label being painted).
 ``crease_mask`` (nnz,) bool over the CSR entries of ``adj``
-    Edges that are never crossed (see :func:`crease_mask`): growth stops at sharp creases.
+    Crease edges (see :func:`crease_mask`): growth stops at sharp creases. Crease edges are
+    never crossed, and vertices on a crease are painted but not grown from (a vertex on the
+    crease line also touches the faces beyond it).
 
 The seed itself must pass ``allowed_mask`` and ``locked``; otherwise the result is empty.
 
@@ -194,6 +196,7 @@ def bfs_order(
     count = 1
     frontier = parts[0]
     level = 0
+    stop_at = _crease_vertices(crease_mask, adj) if crease_mask is not None else None
     use_ball = points is not None and center is not None and ball_radius is not None
     r2 = float(ball_radius) ** 2 if use_ball else 0.0
     while frontier.size and (max_count is None or count < max_count):
@@ -218,12 +221,19 @@ def bfs_order(
         parts.append(nb)
         levels.append(np.full(nb.size, level, dtype=np.int32))
         count += nb.size
-        frontier = nb
+        frontier = nb if stop_at is None else nb[~stop_at[nb]]
     order = np.concatenate(parts)
     lev = np.concatenate(levels)
     if max_count is not None and order.size > max_count:
         order, lev = order[:max_count], lev[:max_count]
     return order, lev
+
+
+def _crease_vertices(crease_mask: np.ndarray, adj) -> np.ndarray:
+    """(n,) bool: endpoints of crease edges."""
+    out = np.zeros(adj.shape[0], dtype=bool)
+    out[adj.indices[np.flatnonzero(crease_mask)]] = True
+    return out
 
 
 def _geodesic_within(
@@ -247,6 +257,9 @@ def _geodesic_within(
     keep = cols >= 0
     if crease_mask is not None:
         keep &= ~crease_mask[ent]
+        stop_at = _crease_vertices(crease_mask, adj)
+        stop_at[seed] = False
+        keep &= ~stop_at[cand][rows]
     sub = sp.csr_matrix(
         (adj.data[ent][keep], (rows[keep], cols[keep])), shape=(cand.size, cand.size)
     )
@@ -417,7 +430,10 @@ def fill_connected(
     rows = np.repeat(np.arange(n), np.diff(indptr))
     keep = same[rows] & same[adj.indices]
     if crease_mask is not None:
-        keep &= ~np.asarray(crease_mask, dtype=bool)
+        crease_mask = np.asarray(crease_mask, dtype=bool)
+        stop_at = _crease_vertices(crease_mask, adj)
+        stop_at[seed] = False
+        keep &= ~crease_mask & ~stop_at[rows]
     new_indptr = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(np.bincount(rows[keep], minlength=n), out=new_indptr[1:])
     sub = sp.csr_matrix(
