@@ -60,6 +60,17 @@ def check_writable(path: str | os.PathLike) -> Path:
         raise MeshWriteError(f"cannot write {path}: it is a directory")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise MeshWriteError(f"cannot write {path}: directory {parent} is not writable")
+    # os.access says yes to root everywhere (read-only mounts, /proc): try for real, so a
+    # long computation does not run only to fail at the end
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=parent)
+    except OSError as exc:
+        raise MeshWriteError(
+            f"cannot write {path}: cannot create files in {parent} ({exc.strerror or exc})"
+        ) from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(probe)
     if path.exists() and not os.access(path, os.W_OK):
         raise MeshWriteError(f"cannot write {path}: the file is read-only")
     return path

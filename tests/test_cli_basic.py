@@ -1,0 +1,248 @@
+"""The ``atlasseg`` CLI (``info``, ``atlas-from-parts``) run as a subprocess, as users run it."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.io import read_color_table, read_mesh, write_mesh
+from core.mesh import LabelledMesh
+from tests.test_io import BAD_INPUTS, _make_bad
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ["FMA53647.stl", "FMA53648.stl", "FMA53645.stl", "FMA53646.stl"]
+
+
+def run(*args, cwd=None) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYVISTA_OFF_SCREEN="true")
+    return subprocess.run(
+        [sys.executable, "-m", "core.cli", *map(str, args)],
+        capture_output=True, text=True, cwd=cwd or ROOT, env=env, timeout=240,
+    )
+
+
+def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> str:
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("atlasseg: error: "), lines[0]
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    return lines[0]
+
+
+def parse_info_labels(stdout: str) -> dict[str, int]:
+    """name -> vertex count from the label table that ``atlasseg info`` prints."""
+    rows = {}
+    lines = stdout.splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.split()[:2] == ["id", "name"])
+    for ln in lines[start + 1 :]:
+        tok = ln.split()
+        # id, name words..., #colour, vertices, area
+        rows[" ".join(tok[1:-3])] = int(tok[-2])
+    return rows
+
+
+# ---------------------------------------------------------------------------------------
+# info
+# ---------------------------------------------------------------------------------------
+def test_info_lists_the_bones_of_the_bundled_atlas(default_atlas_path):
+    proc = run("info", default_atlas_path)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""
+    atlas = read_mesh(default_atlas_path)
+    assert f"points      {atlas.n_points}" in proc.stdout
+    assert "24 in table, 100.0% of vertices labelled" in proc.stdout
+    rows = parse_info_labels(proc.stdout)
+    counts = atlas.label_counts()
+    assert rows == {lab.name: counts.get(lab.id, 0) for lab in atlas.table}
+    assert rows["mandible"] > 1000 and rows["upper teeth"] > 0
+
+
+def test_info_json(default_atlas_path):
+    proc = run("info", default_atlas_path, "--json")
+    assert proc.returncode == 0, proc.stderr
+    info = json.loads(proc.stdout)
+    assert info["has_labels"] is True
+    assert len(info["labels"]) == 24
+    assert sum(lab["vertices"] for lab in info["labels"]) == info["points"]
+    assert {"frontal bone", "mandible", "lower teeth"} <= {lab["name"] for lab in info["labels"]}
+
+
+def test_info_of_an_unlabelled_part(parts_dir):
+    proc = run("info", parts_dir / "FMA53647.stl")
+    assert proc.returncode == 0, proc.stderr
+    assert "points      514" in proc.stdout
+    assert "faces       1024" in proc.stdout
+    assert "components  1" in proc.stdout
+    assert "none (no 'label' array)" in proc.stdout
+
+
+# ---------------------------------------------------------------------------------------
+# bad input: exactly one line on stderr, exit 2, no traceback
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", sorted(BAD_INPUTS))
+def test_info_bad_input(kind, tmp_path, parts_dir):
+    path = _make_bad(kind, tmp_path, parts_dir)
+    assert_one_line_error(run("info", path), path.name, BAD_INPUTS[kind][1])
+
+
+def test_info_quads_are_triangulated(tmp_path):
+    import pyvista as pv
+
+    pv.Plane(i_resolution=3, j_resolution=2).save(tmp_path / "quads.vtk")
+    proc = run("info", tmp_path / "quads.vtk")
+    assert proc.returncode == 0, proc.stderr
+    assert "faces       12" in proc.stdout
+
+
+def test_info_warns_once_about_label_ids_missing_from_the_table(tmp_path, parts_dir):
+    import pyvista as pv
+
+    mesh = read_mesh(parts_dir / "FMA53647.stl")
+    poly = mesh.to_pyvista()
+    poly.point_data["label"] = (np.arange(mesh.n_points) % 2 + 1).astype(np.int32)
+    poly.save(tmp_path / "bare.vtp")  # labels, but no label_ids/names/colours
+    proc = run("info", tmp_path / "bare.vtp")
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("atlasseg: warning: label ids [1, 2]")
+    rows = parse_info_labels(proc.stdout)
+    assert rows == {"label 1": 257, "label 2": 257}
+
+
+def test_unknown_command_and_missing_argument_exit_2():
+    assert run("frobnicate").returncode == 2
+    assert run("info").returncode == 2
+    assert run("--version").stdout.startswith("atlasseg ")
+
+
+# ---------------------------------------------------------------------------------------
+# atlas-from-parts
+# ---------------------------------------------------------------------------------------
+def test_atlas_from_parts_concat(parts_dir, tmp_path):
+    out = tmp_path / "small.vtp"
+    parts = [parts_dir / f for f in SMALL]
+    proc = run("atlas-from-parts", *parts, "--names", parts_dir / "parts.csv", "-o", out)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert f"wrote {out}: 2215 points" in proc.stdout
+    atlas = read_mesh(out, require_labels=True)
+    names = ["right nasal bone", "left nasal bone", "right lacrimal bone", "left lacrimal bone"]
+    assert atlas.table.names == names
+    assert read_color_table(tmp_path / "small.ctbl").names == names  # Slicer sidecar
+    start = 0
+    for lid, path in enumerate(parts, 1):
+        part = read_mesh(path)
+        stop = start + part.n_points
+        np.testing.assert_array_equal(atlas.points[start:stop], part.points)
+        assert (atlas.labels[start:stop] == lid).all()
+        start = stop
+
+
+def test_atlas_from_parts_union_with_glob_and_headerless_csv(parts_dir, tmp_path):
+    names = tmp_path / "names.csv"
+    names.write_text("FMA53647.stl,nasal bones,#ff0000\nFMA53648.stl,nasal bones,#00ff00\n")
+    out = tmp_path / "nose.ply"
+    proc = run(
+        "atlas-from-parts", parts_dir / "FMA5364[78].stl", "--names", names,
+        "--surface", "union", "--voxel-size", "1.0", "-o", out,
+    )
+    assert proc.returncode == 0, proc.stderr
+    atlas = read_mesh(out, require_labels=True)
+    assert atlas.table.names == ["nasal bones"]
+    assert atlas.table.get(1).color == (255, 0, 0)
+    assert atlas.labelled_fraction == 1.0
+    info = run("info", out)
+    assert parse_info_labels(info.stdout) == {"nasal bones": atlas.n_points}
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["missing_dir", "parent_is_file", "proc", "missing_part", "no_glob_match", "bad_part", "missing_csv",
+     "bad_csv", "target_points", "voxel_size"],
+)
+def test_atlas_from_parts_bad_input(case, parts_dir, tmp_path):
+    part = parts_dir / "FMA53647.stl"
+    out = tmp_path / "atlas.vtp"
+    args = ["atlas-from-parts", part]
+    needle = ""
+    if case == "missing_dir":
+        out, needle = tmp_path / "nope" / "atlas.vtp", "does not exist"
+    elif case == "parent_is_file":
+        (tmp_path / "file").write_text("x")
+        out, needle = tmp_path / "file" / "atlas.vtp", "not a directory"
+    elif case == "proc":  # unwritable even for root
+        out, needle = Path("/proc/atlasseg-test.vtp"), "cannot write /proc/atlasseg-test.vtp"
+    elif case == "missing_part":
+        args.append(tmp_path / "gone.stl")
+        needle = "gone.stl: no such file"
+    elif case == "no_glob_match":
+        args.append(tmp_path / "*.stl")
+        needle = "no files match"
+    elif case == "bad_part":
+        (tmp_path / "bad.stl").write_bytes(part.read_bytes()[:1000])
+        args.append(tmp_path / "bad.stl")
+        needle = "bad.stl: truncated"
+    elif case == "missing_csv":
+        args += ["--names", tmp_path / "names.csv"]
+        needle = "names.csv: no such file"
+    elif case == "bad_csv":
+        (tmp_path / "names.csv").write_text("FMA53647.stl,bone,#12345g\n")
+        args += ["--names", tmp_path / "names.csv"]
+        needle = "names.csv:1: cannot read colour"
+    elif case == "target_points":
+        args += ["--target-points", "5"]
+        needle = "--target-points"
+    elif case == "voxel_size":
+        args += ["--surface", "union", "--voxel-size", "-1"]
+        needle = "voxel size must be a positive number"
+    assert_one_line_error(run(*args, "-o", out), needle)
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) in ([], ["file"], ["bad.stl"], ["names.csv"])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="CLI bug: atlas-from-parts checks the output extension only when writing, after the "
+    "build has printed progress lines",
+)
+def test_atlas_from_parts_unknown_output_format_fails_before_building(parts_dir, tmp_path):
+    proc = run("atlas-from-parts", parts_dir / "FMA53647.stl", "-o", tmp_path / "atlas.obj")
+    assert_one_line_error(proc, "unknown output format")
+
+
+@pytest.mark.slow
+def test_atlas_from_all_bodyparts3d_parts(parts_dir, tmp_path):
+    """The documented recipe: the whole BodyParts3D skull, union surface, named by parts.csv."""
+    import csv
+
+    out = tmp_path / "skull.vtp"
+    proc = run(
+        "atlas-from-parts", parts_dir / "*.stl", "--names", parts_dir / "parts.csv",
+        "--surface", "union", "-o", out,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    with open(parts_dir / "parts.csv", newline="") as fh:
+        name_of = {row["file"]: row["name"] for row in csv.DictReader(fh)}
+    names = [name_of[f] for f in sorted(name_of)]  # the glob's (sorted) order
+    assert len(set(names)) == len(names) == 51
+    atlas = read_mesh(out, require_labels=True)
+    assert atlas.table.names == names  # one label per part, in the order of the files
+    assert atlas.labelled_fraction == 1.0
+    info = run("info", out)
+    assert info.returncode == 0 and info.stderr == ""
+    rows = parse_info_labels(info.stdout)
+    assert set(rows) == set(names)
+    counts = atlas.label_counts()
+    assert rows == {lab.name: counts.get(lab.id, 0) for lab in atlas.table}
+    for bone in ("frontal bone", "mandible", "occipital bone", "vomer"):
+        assert rows[bone] > 0
