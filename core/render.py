@@ -46,9 +46,17 @@ def view_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return c, vt[2], vt[0]
 
 
-def _set_camera(plotter, points: np.ndarray, anatomical: bool) -> None:
-    if anatomical:
-        plotter.view_vector((1.0, -0.35, 0.15), viewup=(0, 0, 1))  # left-lateral-anterior view
+ATLAS_VIEW = (np.array([1.0, -0.35, 0.15]), np.array([0.0, 0.0, 1.0]))  # left-lateral-anterior
+
+
+def _set_camera(plotter, points: np.ndarray, anatomical: bool, rotation: np.ndarray | None = None) -> None:
+    """Frame ``points``: the atlas frame's view (rotated by ``rotation`` into the patient
+    frame when given), or a principal-axis view."""
+    if anatomical or rotation is not None:
+        view, up = ATLAS_VIEW
+        if rotation is not None:
+            view, up = rotation @ view, rotation @ up
+        plotter.view_vector(tuple(view), viewup=tuple(up))
     else:
         c, view, up = view_axes(points)
         plotter.view_vector(view, viewup=up)
@@ -105,6 +113,14 @@ def render_stages(stages_dir: str | os.PathLike, path: str | os.PathLike, *, pan
         raise AtlassegError(f"{stages_dir}: no stage files (run 'atlasseg segment --stages-dir')")
     meshes = [(read_mesh(p), t, p.name) for p, t in present]
     patient = next((m for m, _, n in meshes if n.startswith("patient")), None)
+    by_name = {n: m for m, _, n in meshes}
+    rotation = None
+    if "atlas_input.vtp" in by_name and "atlas_rigid.vtp" in by_name:
+        from core.rigid import similarity_from_correspondences
+
+        # the rigid stage's rotation, recovered from the paired atlas vertices
+        rotation, _, _ = similarity_from_correspondences(
+            by_name["atlas_input.vtp"].points, by_name["atlas_rigid.vtp"].points, with_scale=True)
     cols = 4
     rows = int(np.ceil(len(meshes) / cols))
     plotter = pv.Plotter(off_screen=True, shape=(rows, cols), window_size=[panel[0] * cols, panel[1] * rows],
@@ -117,8 +133,10 @@ def render_stages(stages_dir: str | os.PathLike, path: str | os.PathLike, *, pan
                 _add(plotter, patient, color=(0.8, 0.8, 0.8), opacity=0.35)
             _add(plotter, mesh)
             plotter.add_text(title, font_size=10, color="black")
-            ref = mesh.points if name == "atlas_input.vtp" or patient is None else patient.points
-            _set_camera(plotter, ref, anatomical=False)
+            if name == "atlas_input.vtp" or patient is None:
+                _set_camera(plotter, mesh.points, anatomical=True)
+            else:
+                _set_camera(plotter, patient.points, anatomical=False, rotation=rotation)
         path = Path(path)
         with atomic_write(path) as tmp:
             plotter.screenshot(str(tmp))
