@@ -65,6 +65,12 @@ COARSE_ITERATIONS = 10
 MEDIUM_SAMPLES = 1500
 MEDIUM_KEEP = 3
 MEDIUM_ITERATIONS = 15
+# Extrapolation of the ICP steps: successive steps whose directions have a cosine above
+# ACCEL_COS are stretched, by up to ACCEL_MAX times.
+ACCEL_COS = 0.9
+ACCEL_MAX = 16.0
+# Candidate poses are ranked by rms / inlier_fraction ** SCORE_POWER.
+SCORE_POWER = 2.0
 # Queries smaller than this run on one thread (starting threads costs more than it saves).
 PARALLEL_QUERY_MIN = 2000
 
@@ -449,6 +455,16 @@ class _State:
     at_bound: bool = False
 
 
+def _spacing(tree: cKDTree, rng: np.random.Generator, n: int = 500) -> float:
+    """Median distance from a vertex to its nearest other vertex (on a random subset)."""
+    data = tree.data
+    idx = rng.choice(len(data), min(n, len(data)), replace=False)
+    d, _ = tree.query(data[idx], k=2)
+    gaps = d[:, 1]
+    gaps = gaps[gaps > 0]
+    return float(np.median(gaps)) if len(gaps) else 0.0
+
+
 def _workers(n_queries: int) -> int:
     return -1 if n_queries >= PARALLEL_QUERY_MIN else 1
 
@@ -470,6 +486,14 @@ class _Problem:
             ),
         }
         self.tree_index = {"full": (None, None), "sample": (self.t_idx, self.s_idx)}
+        self.c_s = src[self.s_idx].mean(axis=0)
+        c_t = tgt[self.t_idx].mean(axis=0)
+        self.r_t = math.sqrt(float(((tgt[self.t_idx] - c_t) ** 2).sum(axis=1).mean()))
+        # typical vertex spacing of each tree: the floor of the outlier cutoff
+        self.spacing = {
+            key: tuple(_spacing(tree, rng) if tree is not None else 0.0 for tree in pair)
+            for key, pair in self.trees.items()
+        }
         # coarser levels: spatially even subsets of the samples
         self.levels = {"full": (self.s_idx, self.t_idx)}
         for name, size in (("medium", MEDIUM_SAMPLES), ("coarse", COARSE_SAMPLES)):
@@ -479,15 +503,15 @@ class _Problem:
                 self.t_idx[_subsample(tgt[self.t_idx], n_l, rng)],
             )
 
-    def _keep(self, d: np.ndarray, fraction: float, cutoff: bool) -> np.ndarray:
+    def _keep(self, d: np.ndarray, fraction: float, cutoff: float | None) -> np.ndarray:
         n = len(d)
         k = max(3, int(math.ceil(fraction * n)))
         keep = np.ones(n, dtype=bool)
         if k < n:
             thr = np.partition(d, k - 1)[k - 1]
             keep &= d <= thr
-        if cutoff:
-            keep &= d <= MEDIAN_CUTOFF * max(float(np.median(d)), 1e-300)
+        if cutoff is not None:
+            keep &= d <= cutoff
         if self.params.max_distance is not None:
             keep &= d <= float(self.params.max_distance)
         return keep
@@ -498,42 +522,52 @@ class _Problem:
         which = "sample" if level == "coarse" else "full"
         tree_t, tree_s = self.trees[which]
         map_t, map_s = self.tree_index[which]
+        gap_t, gap_s = self.spacing[which]
         s_pts = self.src[s_idx]
         x = s_pts @ (st.s * st.R).T + st.t
         d1, i1 = tree_t.query(x, workers=_workers(len(x)))
         if map_t is not None:
             i1 = map_t[i1]
-        pairs = [(s_pts, self.tgt[i1], d1)]
+        pairs = [(s_pts, self.tgt[i1], d1, gap_t)]
         if tree_s is not None:
             t_pts = self.tgt[t_idx]
             y = ((t_pts - st.t) @ st.R) / st.s
             d2, i2 = tree_s.query(y, workers=_workers(len(y)))
             if map_s is not None:
                 i2 = map_s[i2]
-            pairs.append((self.src[i2], t_pts, d2 * st.s))
+            pairs.append((self.src[i2], t_pts, d2 * st.s, gap_s * st.s))
         return pairs
 
     def evaluate(self, pairs) -> tuple[list[np.ndarray], float, float, float]:
         """Masks used by the update, the RMS over them, the inlier fraction, and the score.
 
-        The score (used to rank candidate poses) is the RMS at the fixed ``trim_fraction``
-        in each direction, so that poses that keep fewer correspondences are not favoured.
+        Each direction keeps its ``trim_fraction`` closest correspondences that are within
+        ``max_distance`` and within ``MEDIAN_CUTOFF`` times the smaller of the two median
+        distances (but never less than that many vertex spacings of the searched cloud).
+        When one cloud is a part of the other, the direction from the part to the whole has
+        the small median, and the cutoff then drops the unmatched remainder from the other.
+
+        The score (used to rank candidate poses) is ``rms / inlier_fraction**SCORE_POWER``,
+        so that a pose does not win by matching only a small part well (as in Chetverikov's
+        trimmed ICP).
         """
         frac = float(self.params.trim_fraction)
-        masks, sq, cnt, total, score_sq = [], 0.0, 0, 0, []
-        for _, _, d in pairs:
-            m = self._keep(d, frac, cutoff=True)
+        ref = min(float(np.median(p[2])) for p in pairs)
+        masks, sq, cnt, total = [], 0.0, 0, 0
+        for _, _, d, gap in pairs:
+            m = self._keep(d, frac, MEDIAN_CUTOFF * max(ref, gap))
             masks.append(m)
             sq += float((d[m] ** 2).sum())
             cnt += int(m.sum())
             total += len(d)
-            ms = self._keep(d, frac, cutoff=False)
-            score_sq.append(float((d[ms] ** 2).mean()) if ms.any() else math.inf)
         rms = math.sqrt(sq / cnt) if cnt else math.inf
-        score = math.sqrt(float(np.mean(score_sq)))
-        return masks, rms, cnt / max(total, 1), score
+        fraction = cnt / max(total, 1)
+        score = rms / max(fraction, 1e-9) ** SCORE_POWER
+        return masks, rms, fraction, score
 
     def update(self, st: _State, pairs, masks, with_scale: bool, bounds) -> _State:
+        if sum(int(m.sum()) for m in masks) < 3:
+            return st
         src = np.concatenate([p[0][m] for p, m in zip(pairs, masks)])
         dst = np.concatenate([p[1][m] for p, m in zip(pairs, masks)])
         # each direction weighs the same, whatever its number of kept pairs
@@ -551,15 +585,44 @@ class _Problem:
                 t = wn @ dst - s * (R @ (wn @ src))
         return _State(R=R, t=t, s=s, iterations=st.iterations, at_bound=at_bound)
 
+    # -- registration state as a vector, for the extrapolation --------------------------
+    def _vec(self, st: _State, ref: np.ndarray | None) -> np.ndarray:
+        """[q (4), log s, image of the source centroid / target radius (3)]."""
+        q = matrix_to_quaternion(st.R)
+        if ref is not None and q @ ref[:4] < 0:
+            q = -q
+        m = st.s * (st.R @ self.c_s) + st.t
+        return np.concatenate([q, [math.log(st.s)], m / self.r_t])
+
+    def _from_vec(self, v: np.ndarray) -> _State:
+        R = quaternion_to_matrix(v[:4])
+        s = math.exp(float(v[4]))
+        t = v[5:] * self.r_t - s * (R @ self.c_s)
+        return _State(R=R, t=t, s=s)
+
     def icp(self, st: _State, n_iter: int, *, level: str, with_scale: bool, bounds, tol: float):
         """Run up to ``n_iter`` updates from ``st``; a generator yielding after each, returns
-        the final state (whose rms/score describe its own transform)."""
+        the final state (whose rms/score describe its own transform).
+
+        Accelerated as Besl & McKay suggest: while successive steps point the same way, the
+        step is stretched (doubling, up to ``ACCEL_MAX`` times); an extrapolated pose that
+        raises the RMS is replaced by the plain ICP step. Point-to-point ICP otherwise creeps
+        along sliding directions (a cropped skull slides in its own bowl).
+        """
         prev = math.inf
+        alpha, prev_delta, fallback = 1.0, None, None
         for k in range(n_iter + 1):
             pairs = self.match(st, level)
             masks, rms, frac, score = self.evaluate(pairs)
+            if fallback is not None:
+                if rms > prev:
+                    st, alpha, prev_delta = fallback, 1.0, None
+                    pairs = self.match(st, level)
+                    masks, rms, frac, score = self.evaluate(pairs)
+                fallback = None
             st.rms, st.score, st.inlier_fraction = rms, score, frac
-            if prev < math.inf and abs(prev - rms) <= tol * max(prev, 1e-300):
+            exact = rms <= 1e-12 * self.r_t  # noise-free data: the RMS only jitters at 0
+            if exact or (prev < math.inf and abs(prev - rms) <= tol * max(prev, 1e-300)):
                 st.converged = True
                 return st
             if k == n_iter:
@@ -567,7 +630,27 @@ class _Problem:
             prev = rms
             new = self.update(st, pairs, masks, with_scale, bounds)
             new.iterations = st.iterations + 1
-            st = new
+            v0 = self._vec(st, None)
+            delta = self._vec(new, v0) - v0
+            norm = float(np.linalg.norm(delta))
+            if (
+                prev_delta is not None
+                and norm > 0
+                and delta @ prev_delta > ACCEL_COS * norm * float(np.linalg.norm(prev_delta))
+            ):
+                alpha = min(2.0 * alpha, ACCEL_MAX)
+            else:
+                alpha = 1.0
+            prev_delta = delta
+            if alpha > 1.0 and not new.at_bound:
+                trial = self._from_vec(v0 + alpha * delta)
+                if with_scale and not (bounds[0] <= trial.s <= bounds[1]):
+                    st = new
+                else:
+                    trial.iterations = new.iterations
+                    fallback, st = new, trial
+            else:
+                st = new
             yield k
 
 
