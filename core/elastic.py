@@ -101,7 +101,10 @@ class ElasticParams:
         docstring): 0 interpolates, ~1e2 and above is affine only. Earlier rounds use
         ``smoothing * 10**(rounds - 1 - r)``.
     rounds : int
-        Coarse-to-fine rounds (correspondences are recomputed each round).
+        Coarse-to-fine rounds.
+    iterations : int
+        Correspondence updates (each a refit) in the last round; earlier, cheaper rounds
+        do 2 more per round (3 rounds, 2 iterations: 6, 4, 2).
     symmetric : bool
         Use patient -> atlas correspondences as well as atlas -> patient.
     trim_fraction : float in (0, 1]
@@ -121,6 +124,7 @@ class ElasticParams:
     n_control: int = 2000
     smoothing: float = 1e-3
     rounds: int = 3
+    iterations: int = 2
     symmetric: bool = True
     trim_fraction: float = 0.9
     max_distance: float | None = None
@@ -135,6 +139,8 @@ class ElasticParams:
             raise RegistrationError(f"elastic n_control must be >= {_MIN_CONTROL}, got {self.n_control}")
         if not (math.isfinite(self.smoothing) and self.smoothing >= 0):
             raise RegistrationError(f"elastic smoothing must be >= 0, got {self.smoothing}")
+        if int(self.iterations) < 1:
+            raise RegistrationError(f"elastic iterations must be >= 1, got {self.iterations}")
         if int(self.rounds) < 1:
             raise RegistrationError(f"elastic rounds must be >= 1, got {self.rounds}")
         if not (0.0 < self.trim_fraction <= 1.0):
@@ -509,9 +515,14 @@ def fit_tps(
 def _solve_saddle(phi: np.ndarray, basis: np.ndarray, rhs: np.ndarray, diag: np.ndarray) -> np.ndarray:
     """Solve ``[[phi + diag(diag), B], [B.T, 0]] x = [rhs; 0]`` without LinAlgError."""
     k, q = basis.shape
+    # equilibrate: with w' = alpha * w the top-left block stays O(1) however large the
+    # smoothing (huge lambda would otherwise swamp the affine block)
+    alpha = max(1.0, float(np.max(diag)) if len(diag) else 1.0)
     a = np.zeros((k + q, k + q))
     a[:k, :k] = phi
     a[np.arange(k), np.arange(k)] += diag
+    if alpha > 1.0:
+        a[:k, :k] /= alpha
     a[:k, k:] = basis
     a[k:, :k] = basis.T
     b = np.zeros((k + q, rhs.shape[1]))
@@ -528,11 +539,13 @@ def _solve_saddle(phi: np.ndarray, basis: np.ndarray, rhs: np.ndarray, diag: np.
                     a, b, assume_a="sym", overwrite_a=False, check_finite=False
                 )
             if np.all(np.isfinite(x)):
+                x[:k] /= alpha
                 return x
         except (np.linalg.LinAlgError, scipy.linalg.LinAlgWarning, ValueError):
             continue
     try:
-        x = scipy.linalg.lstsq(a, b, check_finite=False)[0]
+        x = scipy.linalg.lstsq(a, b, cond=1e-14, check_finite=False)[0]
+        x[:k] /= alpha
     except (np.linalg.LinAlgError, ValueError) as exc:  # pragma: no cover - last resort
         raise RegistrationError(f"thin-plate spline system could not be solved: {exc}") from None
     if not np.all(np.isfinite(x)):  # pragma: no cover
@@ -635,7 +648,7 @@ def _subsample(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
     return np.arange(n) if n <= m else np.sort(rng.choice(n, m, replace=False))
 
 
-_SAMPLE = 20000  # atlas / patient samples used for correspondences in each round
+_SAMPLE = 8000  # atlas / patient samples used for reverse correspondences
 
 
 def iter_register_elastic(
@@ -699,72 +712,82 @@ def iter_register_elastic(
 
     rounds = int(p.rounds)
     lambdas = tuple(float(p.smoothing) * 10.0 ** (rounds - 1 - r) for r in range(rounds))
-    # coarse to fine: a quarter, a half, ... then all control points (FPS prefixes)
+    # coarse to fine: a quarter, a half, ... then all control points (FPS prefixes); more
+    # (cheap) correspondence iterations while coarse
     sizes = [max(_MIN_CONTROL, min(k, int(math.ceil(k / 2 ** (rounds - 1 - r))))) for r in range(rounds)]
+    iters = [max(1, int(p.iterations) + (rounds - 1 - r) * 2) for r in range(rounds)] if rounds > 1 else [max(1, int(p.iterations))]
+    total = float(sum(iters))
+    done = 0
     flip = 1.0
     spline: ThinPlateSpline | None = None
     n_used = 0
+    cut = 0.0
     for r in range(rounds):
         kr = sizes[r]
         c_r = ctrl[:kr]
         owner = cKDTree(c_r).query(s_pts, workers=-1)[1]  # atlas sample -> its control point
-        cur_c = spline(c_r, chunk_size=chunk) if spline is not None else c_r.copy()
-        cur_s = spline(s_pts, chunk_size=chunk) if spline is not None else s_pts.copy()
+        for it in range(iters[r]):
+            cur_c = spline(c_r, chunk_size=chunk) if spline is not None else c_r.copy()
+            cur_s = spline(s_pts, chunk_size=chunk) if spline is not None else s_pts.copy()
 
-        # forward: control point -> closest patient vertex
-        d_f, j_f = t_tree.query(cur_c, workers=-1)
-        disp_f = tgt[j_f] - cur_c
-        ok_f = np.ones(kr, dtype=bool)
-        if use_normals:
-            dots = np.einsum("ij,ij->i", src_n[ctrl_idx[:kr]], tgt_n[j_f])
-            if r == 0 and np.mean(dots > 0) < 0.35:
-                flip = -1.0  # the patient is oriented inward: compare flipped normals
-                messages.append("patient normals point the other way; flipped for matching")
-            ok_f = flip * dots > 0.0
-
-        # reverse: patient sample -> closest warped atlas sample -> its owner control point
-        if p.symmetric:
-            d_r, j_r = cKDTree(cur_s).query(t_pts, workers=-1)
-            disp_r = t_pts - cur_s[j_r]
-            ok_r = np.ones(len(t_pts), dtype=bool)
+            # forward: control point -> closest patient vertex
+            d_f, j_f = t_tree.query(cur_c, workers=-1)
+            disp_f = tgt[j_f] - cur_c
+            ok_f = np.ones(kr, dtype=bool)
             if use_normals:
-                ok_r = flip * np.einsum("ij,ij->i", src_n[s_idx[j_r]], tgt_n[t_idx]) > 0.0
-        else:
-            d_r = np.zeros(0)
-            ok_r = np.zeros(0, dtype=bool)
+                dots = np.einsum("ij,ij->i", src_n[ctrl_idx[:kr]], tgt_n[j_f])
+                if done == 0 and np.mean(dots > 0) < 0.35:
+                    flip = -1.0  # the patient is oriented inward: compare flipped normals
+                    messages.append("patient normals point the other way; flipped for matching")
+                ok_f = flip * dots > 0.0
 
-        cut = _cutoff(np.concatenate([d_f[ok_f], d_r[ok_r]]), p.trim_fraction, p.max_distance)
-        ok_f &= d_f <= cut
-        w = np.zeros(kr)
-        acc = np.zeros((kr, 3))
-        acc[ok_f] += disp_f[ok_f]
-        w[ok_f] += 1.0
-        if p.symmetric:
-            ok_r &= d_r <= cut
-            own = owner[j_r[ok_r]]
-            cnt = np.bincount(own, minlength=kr).astype(float)
-            mean_r = np.stack([np.bincount(own, weights=disp_r[ok_r, a], minlength=kr) for a in range(3)], 1)
-            has = cnt > 0
-            mean_r[has] /= cnt[has, None]
-            acc[has] += mean_r[has]
-            w[has] += 1.0
-        keep = w > 0
-        n_used = int(keep.sum())
-        if n_used < _MIN_CONTROL:
-            raise RegistrationError(
-                f"elastic round {r + 1}: only {n_used} control points found a correspondence "
-                "(do the meshes overlap after rigid alignment?)"
+            # reverse: patient sample -> closest warped atlas sample -> its owner control point
+            if p.symmetric:
+                d_r, j_r = cKDTree(cur_s).query(t_pts, workers=-1)
+                disp_r = t_pts - cur_s[j_r]
+                ok_r = np.ones(len(t_pts), dtype=bool)
+                if use_normals:
+                    ok_r = flip * np.einsum("ij,ij->i", src_n[s_idx[j_r]], tgt_n[t_idx]) > 0.0
+            else:
+                d_r = np.zeros(0)
+                ok_r = np.zeros(0, dtype=bool)
+
+            cut = _cutoff(np.concatenate([d_f[ok_f], d_r[ok_r]]), p.trim_fraction, p.max_distance)
+            ok_f &= d_f <= cut
+            w = np.zeros(kr)
+            acc = np.zeros((kr, 3))
+            acc[ok_f] += disp_f[ok_f]
+            w[ok_f] += 1.0
+            if p.symmetric:
+                ok_r &= d_r <= cut
+                own = owner[j_r[ok_r]]
+                cnt = np.bincount(own, minlength=kr).astype(float)
+                mean_r = np.stack(
+                    [np.bincount(own, weights=disp_r[ok_r, a], minlength=kr) for a in range(3)], 1
+                )
+                has = cnt > 0
+                mean_r[has] /= cnt[has, None]
+                acc[has] += mean_r[has]
+                w[has] += 1.0
+            keep = w > 0
+            n_used = int(keep.sum())
+            if n_used < _MIN_CONTROL:
+                raise RegistrationError(
+                    f"elastic round {r + 1}: only {n_used} control points found a correspondence "
+                    "(do the meshes overlap after rigid alignment?)"
+                )
+            goal = cur_c[keep] + acc[keep] / w[keep, None]
+            spline = fit_tps(
+                c_r[keep], goal, kernel=p.kernel, smoothing=lambdas[r],
+                memory_limit_mb=p.memory_limit_mb,
+                weights=w[keep] / 2.0 if p.symmetric else None,
             )
-        goal = cur_c[keep] + acc[keep] / w[keep, None]
-        spline = fit_tps(
-            c_r[keep], goal, kernel=p.kernel, smoothing=lambdas[r],
-            memory_limit_mb=p.memory_limit_mb, weights=w[keep] / 2.0 if p.symmetric else None,
-        )
-        yield Progress(
-            "elastic", 0.1 + 0.75 * (r + 1) / rounds,
-            f"round {r + 1}/{rounds}: {n_used}/{kr} control points, smoothing {lambdas[r]:.3g}, "
-            f"cutoff {cut:.3g}",
-        )
+            done += 1
+            yield Progress(
+                "elastic", 0.05 + 0.85 * done / total,
+                f"round {r + 1}/{rounds}, iteration {it + 1}/{iters[r]}: {n_used}/{kr} control "
+                f"points, smoothing {lambdas[r]:.3g}, cutoff {cut:.3g}",
+            )
 
     assert spline is not None
     warp = Warp((spline,))

@@ -1,0 +1,245 @@
+"""Thin-plate spline fit/evaluation and elastic registration (core.elastic)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.elastic import (
+    ElasticParams,
+    ElasticResult,
+    ThinPlateSpline,
+    Warp,
+    farthest_point_sampling,
+    fit_tps,
+    iter_register_elastic,
+    max_control_for,
+    register_elastic,
+)
+from core.errors import RegistrationError
+from core.progress import Progress
+
+CENTRE = np.array([0.0, -100.0, 1500.0])  # far from the origin, like the BodyParts3D frame
+
+
+def smooth_warp(x: np.ndarray, amp: float = 5.0) -> np.ndarray:
+    """A known smooth non-affine warp (mm) plus an anisotropic scaling."""
+    y = x - CENTRE
+    d = np.stack(
+        [np.sin(y[:, 1] / 40.0), np.cos(y[:, 2] / 30.0), np.sin(y[:, 0] / 50.0 + 0.3)], axis=1
+    )
+    return CENTRE + y @ np.diag([1.03, 0.98, 1.01]) + amp * d
+
+
+@pytest.fixture
+def cloud(rng):
+    return CENTRE + rng.uniform(-100.0, 100.0, size=(400, 3))
+
+
+@pytest.mark.parametrize("kernel", ["r", "r2logr"])
+def test_interpolates_control_points_and_generalises(cloud, rng, kernel):
+    spline = fit_tps(cloud, smooth_warp(cloud), kernel=kernel, smoothing=0.0)
+    assert isinstance(spline, ThinPlateSpline)
+    assert spline.kernel == kernel and spline.control.shape == (400, 3)
+    np.testing.assert_allclose(spline(cloud), smooth_warp(cloud), atol=1e-6)
+    held_out = CENTRE + rng.uniform(-80.0, 80.0, size=(2000, 3))
+    err = np.linalg.norm(spline(held_out) - smooth_warp(held_out), axis=1)
+    moved = np.linalg.norm(smooth_warp(held_out) - held_out, axis=1)
+    assert np.median(err) < 0.05 * np.median(moved)
+    assert err.max() < 0.2 * moved.max()
+
+
+@pytest.mark.parametrize("kernel", ["r", "r2logr"])
+def test_large_smoothing_is_affine_only(cloud, rng, kernel):
+    a = np.eye(3) + 0.1 * rng.normal(size=(3, 3))
+    b = rng.normal(size=3) * 10.0
+    noisy = smooth_warp(cloud)
+    spline = fit_tps(cloud, noisy, kernel=kernel, smoothing=1e9)
+    # the non-affine part vanishes: the result is the least-squares affine fit
+    design = np.hstack([cloud, np.ones((len(cloud), 1))])
+    best, *_ = np.linalg.lstsq(design, noisy, rcond=None)
+    np.testing.assert_allclose(spline.affine, best, atol=1e-5)
+    assert np.abs(spline.weights).max() < 1e-6
+    # and a pure affine map is recovered exactly (any smoothing)
+    exact = fit_tps(cloud, cloud @ a + b, kernel=kernel, smoothing=1e3)
+    np.testing.assert_allclose(exact.affine[:3], a, atol=1e-9)
+    np.testing.assert_allclose(exact(cloud), cloud @ a + b, atol=1e-8)
+
+
+def test_smoothing_is_scale_invariant(cloud):
+    big = fit_tps(cloud, smooth_warp(cloud), smoothing=1e-2)
+    small_src, small_dst = cloud / 1000.0, smooth_warp(cloud) / 1000.0
+    small = fit_tps(small_src, small_dst, smoothing=1e-2)
+    np.testing.assert_allclose(small(small_src) * 1000.0, big(cloud), atol=1e-6)
+    # smoothing really smooths: residuals grow with it
+    r1 = np.abs(fit_tps(cloud, smooth_warp(cloud), smoothing=1e-4)(cloud) - smooth_warp(cloud)).max()
+    r2 = np.abs(big(cloud) - smooth_warp(cloud)).max()
+    assert 0 < r1 < r2
+
+
+@pytest.mark.parametrize("kernel", ["r", "r2logr"])
+def test_chunked_evaluation_equals_unchunked(cloud, rng, kernel):
+    spline = fit_tps(cloud, smooth_warp(cloud), kernel=kernel, smoothing=1e-3)
+    pts = CENTRE + rng.uniform(-120.0, 120.0, size=(5003, 3))
+    whole = spline(pts, chunk_size=10**7)
+    np.testing.assert_allclose(spline(pts, chunk_size=7), whole, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(spline(pts, chunk_size=1000), whole, rtol=0, atol=1e-9)
+    # a direct, unchunked formula agrees too
+    u = np.linalg.norm(pts[:50, None, :] - spline.control[None], axis=2)
+    if kernel == "r2logr":
+        u = np.where(u > 0, u**2 * np.log(np.where(u > 0, u, 1.0)), 0.0)
+    direct = np.hstack([pts[:50], np.ones((50, 1))]) @ spline.affine + u @ spline.weights
+    np.testing.assert_allclose(whole[:50], direct, atol=1e-8)
+
+
+def test_warp_composes_splines(cloud):
+    first = fit_tps(cloud, smooth_warp(cloud, 2.0))
+    second = fit_tps(first(cloud), smooth_warp(first(cloud), 1.0))
+    warp = Warp((first, second))
+    np.testing.assert_allclose(warp(cloud), second(first(cloud)))
+    np.testing.assert_array_equal(Warp()(cloud), cloud)
+
+
+def test_memory_guard_raises_before_allocating(rng):
+    src = rng.normal(size=(3000, 3))
+    with pytest.raises(RegistrationError, match="memory_limit_mb"):
+        fit_tps(src, src, memory_limit_mb=10.0)
+    assert max_control_for(10.0, 1024) < 3000
+
+
+def test_memory_guard_reduces_control_points(rng):
+    src = CENTRE + rng.normal(size=(3000, 3)) * 30.0
+    params = ElasticParams(n_control=2000, memory_limit_mb=20.0, rounds=1, iterations=1)
+    result = register_elastic(src, smooth_warp(src, 1.0), params=params)
+    assert result.n_control < 2000
+    assert result.n_control <= max_control_for(20.0, 1024)
+    assert "reduced control points" in result.message
+    with pytest.raises(RegistrationError, match="memory_limit_mb"):
+        register_elastic(src, src, params=ElasticParams(memory_limit_mb=0.001))
+
+
+@pytest.mark.parametrize("kernel", ["r", "r2logr"])
+def test_degenerate_control_sets_do_not_crash(rng, kernel):
+    # coplanar: interpolates in the plane, identity across it
+    plane = np.column_stack([rng.uniform(-50, 50, (200, 2)), np.full(200, 7.0)])
+    target = plane + np.column_stack([np.sin(plane[:, 0] / 20), np.zeros(200), np.zeros(200)])
+    spline = fit_tps(plane, target, kernel=kernel)
+    np.testing.assert_allclose(spline(plane), target, atol=1e-6)
+    assert np.all(np.isfinite(spline(plane + [0, 0, 5.0])))
+    # duplicates with conflicting targets: averaged (least squares), finite everywhere
+    dup = np.vstack([plane, plane[:20]])
+    dup_target = np.vstack([target, target[:20] + 1.0])
+    spline = fit_tps(dup, dup_target, kernel=kernel)
+    np.testing.assert_allclose(spline(plane[:20]), target[:20] + 0.5, atol=1e-6)
+    # collinear and fully coincident sets
+    line = np.outer(np.linspace(0, 1, 30), [1.0, 2.0, 3.0])
+    assert np.all(np.isfinite(fit_tps(line, line + 1.0, kernel=kernel)(rng.normal(size=(10, 3)))))
+    same = np.repeat(line[:1], 5, axis=0)
+    np.testing.assert_allclose(fit_tps(same, same + 2.0, kernel=kernel)(line), line + 2.0)
+    with pytest.raises(RegistrationError):
+        fit_tps(np.zeros((0, 3)), np.zeros((0, 3)))
+    with pytest.raises(RegistrationError):
+        fit_tps(plane, target[:10])
+
+
+def test_farthest_point_sampling_spreads_and_is_deterministic(rng):
+    pts = rng.normal(size=(5000, 3))
+    idx = farthest_point_sampling(pts, 100, seed=3)
+    assert idx.shape == (100,) and len(np.unique(idx)) == 100
+    np.testing.assert_array_equal(idx, farthest_point_sampling(pts, 100, seed=3))
+    rand = rng.choice(5000, 100, replace=False)
+
+    def min_spacing(sel):
+        d = np.linalg.norm(pts[sel, None] - pts[None, sel], axis=2)
+        return d[~np.eye(len(sel), dtype=bool)].min()
+
+    assert min_spacing(idx) > 3 * min_spacing(rand)
+    dup = np.repeat(pts[:3], 10, axis=0)
+    assert len(farthest_point_sampling(dup, 10)) == 3
+
+
+def test_params_validation():
+    with pytest.raises(RegistrationError, match="kernel"):
+        ElasticParams(kernel="gauss")
+    with pytest.raises(RegistrationError, match="trim_fraction"):
+        ElasticParams(trim_fraction=0.0)
+    with pytest.raises(RegistrationError, match="smoothing"):
+        ElasticParams(smoothing=-1.0)
+
+
+# ---------------------------------------------------------------------------------------
+# registration on a real skull
+# ---------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def yahoo_pair():
+    from core.io import read_mesh
+    from tests.conftest import YAHOO_DIR
+
+    if not YAHOO_DIR.exists():
+        pytest.skip("shared yahoo skull not found")
+    low = read_mesh(YAHOO_DIR / "skull_low_resolution.obj")
+    high = read_mesh(YAHOO_DIR / "skull.obj")
+    return low, high
+
+
+def skull_warp(points: np.ndarray, ref: np.ndarray, amp: float = 0.04) -> np.ndarray:
+    c = ref.mean(axis=0)
+    s = np.sqrt(((ref - c) ** 2).sum(axis=1).mean())
+    y = (points - c) / s
+    d = np.stack([np.sin(2 * y[:, 1] + 0.3), 0.8 * np.cos(2 * y[:, 2]), np.sin(1.5 * y[:, 0] + y[:, 1])], 1)
+    return c + s * (y @ np.diag([1.03, 0.98, 1.02]) + amp * d)
+
+
+def test_register_skull_recovers_known_warp(yahoo_pair):
+    low, high = yahoo_pair  # two different meshings of the same skull
+    target = skull_warp(high.points, high.points)
+    truth = skull_warp(low.points, high.points)
+    params = ElasticParams(n_control=400, seed=1)
+    gen = iter_register_elastic(
+        low.points, target, params=params, source_faces=low.faces, target_faces=high.faces
+    )
+    events = []
+    while True:
+        try:
+            events.append(next(gen))
+        except StopIteration as stop:
+            result = stop.value
+            break
+    assert all(isinstance(e, Progress) and e.stage == "elastic" for e in events)
+    fractions = [e.fraction for e in events]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    assert isinstance(result, ElasticResult)
+    before = np.linalg.norm(low.points - truth, axis=1)
+    after = np.linalg.norm(result.warped_points - truth, axis=1)
+    assert np.median(after) < 0.4 * np.median(before)
+    assert np.percentile(after, 95) < 0.8 * np.percentile(before, 95)
+    assert result.rms_after < 0.7 * result.rms_before
+    # the returned warp reproduces the warped vertices, and the record serialises
+    np.testing.assert_allclose(result.warp(low.points), result.warped_points, atol=1e-9)
+    info = result.to_dict()
+    assert info["n_control"] == 400 and len(info["lambdas"]) == params.rounds
+    assert info["lambdas"][-1] == pytest.approx(params.smoothing)
+    # deterministic for a seed
+    again = register_elastic(
+        low.points, target, params=params, source_faces=low.faces, target_faces=high.faces
+    )
+    np.testing.assert_array_equal(again.warped_points, result.warped_points)
+
+
+def test_register_partial_overlap_does_not_drag_missing_part(yahoo_pair):
+    low, high = yahoo_pair
+    target_full = skull_warp(high.points, high.points)
+    # crop the patient: drop the lowest 25 % (along the longest-variance axis)
+    axis = np.argmax(np.ptp(high.points, axis=0))
+    cut = np.quantile(high.points[:, axis], 0.25)
+    keep = high.points[:, axis] > cut
+    target = target_full[keep]
+    truth = skull_warp(low.points, high.points)
+    result = register_elastic(low.points, target, params=ElasticParams(n_control=400))
+    present = low.points[:, axis] > cut + 0.05 * np.ptp(high.points[:, axis])
+    missing = low.points[:, axis] < cut - 0.05 * np.ptp(high.points[:, axis])
+    before = np.linalg.norm(low.points - truth, axis=1)
+    after = np.linalg.norm(result.warped_points - truth, axis=1)
+    assert np.median(after[present]) < 0.5 * np.median(before[present])
+    # the missing part is not collapsed onto the crop edge: it stays near its true place
+    assert np.median(after[missing]) < 1.5 * np.median(before[missing])
