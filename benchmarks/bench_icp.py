@@ -1,0 +1,243 @@
+"""Rigid stage: our robust similarity ICP against VTK's and Open3D's ICP.
+
+Every method gets the same trials: a real skull (the bodyparts3d bones, mm) as a 60k-point
+source and a 120k-point target made of other vertices of the same skull under a random
+similarity: any rotation (uniform on SO(3)), scale 0.5-2x (log-uniform), a random shift, and
+Gaussian noise of 0.2% of the target's bounding diagonal. Peers start from the centroid
+alignment (their usual use); ours uses its own global start.
+
+A trial succeeds when the rotation error is < 1 degree, the scale error < 1% and the mapped
+source centroid lands within 1% of the target diagonal ("translation error" below).
+
+Run ``python -m benchmarks.bench_icp`` (full) or call ``run(quick=True)`` (< 60 s).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from core.rigid import RigidParams, quaternion_to_matrix, register_rigid  # noqa: E402
+
+SHARED = Path(os.environ.get("ATLASSEG_SHARED", ROOT.parent / "shared")) / "data"
+PARTS_DIR = SHARED / "bodyparts3d-skull"
+YAHOO = SHARED / "yahoo-skull" / "skull.obj"
+
+N_SOURCE = 60_000
+N_TARGET = 120_000
+NOISE = 0.002  # of the bounding diagonal
+SUCCESS_ROT_DEG = 1.0
+SUCCESS_SCALE = 0.01
+SUCCESS_POS = 0.01  # of the target diagonal
+
+
+# ---------------------------------------------------------------------------------------
+# data and trials
+# ---------------------------------------------------------------------------------------
+def load_skull() -> tuple[np.ndarray, np.ndarray]:
+    """(points, part index) of all bodyparts3d bones and teeth, in mm."""
+    from core.io import read_mesh
+
+    files = sorted(PARTS_DIR.glob("*.stl"))
+    if not files:
+        raise FileNotFoundError(f"no STL files in {PARTS_DIR}")
+    pts, part = [], []
+    for i, f in enumerate(files):
+        p = read_mesh(f).points
+        pts.append(p)
+        part.append(np.full(len(p), i if f.name != "FMA52748.stl" else -1))  # -1: mandible
+    return np.concatenate(pts), np.concatenate(part)
+
+
+@dataclass
+class Trial:
+    source: np.ndarray
+    target: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    s: float
+
+
+def make_trials(points: np.ndarray, n: int, seed: int, *, target_points: np.ndarray | None = None,
+                n_source: int = N_SOURCE, n_target: int = N_TARGET) -> list[Trial]:
+    """Random similarity trials; ``target_points`` (default: ``points``) is what is moved."""
+    rng = np.random.default_rng(seed)
+    tp = points if target_points is None else target_points
+    trials = []
+    for _ in range(n):
+        src = points[rng.choice(len(points), min(n_source, len(points)), replace=False)]
+        tgt0 = tp[rng.choice(len(tp), min(n_target, len(tp)), replace=False)]
+        q = rng.normal(size=4)
+        R = quaternion_to_matrix(q)
+        s = float(np.exp(rng.uniform(np.log(0.5), np.log(2.0))))
+        t = rng.normal(0.0, 1.0, 3) * np.ptp(points, axis=0).max()
+        tgt = s * tgt0 @ R.T + t
+        diag = float(np.linalg.norm(np.ptp(tgt, axis=0)))
+        tgt = tgt + rng.normal(0.0, NOISE * diag, tgt.shape)
+        trials.append(Trial(src, tgt, R, t, s))
+    return trials
+
+
+def errors(trial: Trial, M: np.ndarray) -> tuple[float, float, float]:
+    """(rotation error deg, relative scale error, centroid error / target diagonal)."""
+    A = M[:3, :3]
+    s = float(np.cbrt(np.linalg.det(A)))
+    R = A / s
+    c = (np.trace(R @ trial.R.T) - 1.0) / 2.0
+    rot = float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    centroid = trial.source.mean(axis=0)
+    truth = trial.s * trial.R @ centroid + trial.t
+    est = A @ centroid + M[:3, 3]
+    diag = float(np.linalg.norm(np.ptp(trial.target, axis=0)))
+    return rot, abs(s / trial.s - 1.0), float(np.linalg.norm(est - truth)) / diag
+
+
+# ---------------------------------------------------------------------------------------
+# methods: each returns a (4, 4) source -> target matrix
+# ---------------------------------------------------------------------------------------
+def ours(source, target, **kw) -> np.ndarray:
+    return register_rigid(source, target, params=RigidParams(scale=True, **kw)).matrix
+
+
+def vtk_icp(source, target) -> np.ndarray:
+    """vtkIterativeClosestPointTransform, similarity mode, starting by matching centroids."""
+    import pyvista as pv
+    import vtk
+
+    icp = vtk.vtkIterativeClosestPointTransform()
+    icp.SetSource(pv.PolyData(source))
+    icp.SetTarget(pv.PolyData(target))
+    icp.GetLandmarkTransform().SetModeToSimilarity()
+    icp.SetMaximumNumberOfLandmarks(1000)
+    icp.SetMaximumNumberOfIterations(100)
+    icp.StartByMatchingCentroidsOn()
+    icp.CheckMeanDistanceOn()
+    icp.SetMaximumMeanDistance(1e-6)
+    icp.Update()
+    m = icp.GetMatrix()
+    return np.array([[m.GetElement(i, j) for j in range(4)] for i in range(4)])
+
+
+def open3d_status() -> str | None:
+    """None if Open3D imports, else why not."""
+    try:
+        import open3d  # noqa: F401
+    except Exception as exc:  # ImportError, or a missing shared library
+        return f"not installed ({type(exc).__name__}: {str(exc)[:60]})"
+    return None
+
+
+def open3d_icp(source, target) -> np.ndarray:
+    """open3d registration_icp, point-to-point with scaling, from the centroid alignment."""
+    import open3d as o3d
+
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source))
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target))
+    init = np.eye(4)
+    init[:3, 3] = target.mean(axis=0) - source.mean(axis=0)
+    diag = float(np.linalg.norm(np.ptp(target, axis=0)))
+    res = o3d.pipelines.registration.registration_icp(
+        src, tgt, 0.1 * diag, init,
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=True),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=100),
+    )
+    return np.asarray(res.transformation)
+
+
+# ---------------------------------------------------------------------------------------
+# the table
+# ---------------------------------------------------------------------------------------
+def measure(method, trials: list[Trial]) -> dict:
+    times, rot, scl, pos, ok = [], [], [], [], 0
+    for tr in trials:
+        t0 = time.perf_counter()
+        M = method(tr.source, tr.target)
+        times.append(time.perf_counter() - t0)
+        r, s, p = errors(tr, M)
+        rot.append(r)
+        scl.append(s)
+        pos.append(p)
+        ok += r < SUCCESS_ROT_DEG and s < SUCCESS_SCALE and p < SUCCESS_POS
+    return {
+        "n": len(trials),
+        "time": float(np.median(times)),
+        "time_max": float(np.max(times)),
+        "success": ok / len(trials),
+        "ok": ok,
+        "rot": float(np.median(rot)),
+        "pos": float(np.median(pos)),
+        "scale": float(np.median(scl)),
+    }
+
+
+def _row(name: str, data: str, m: dict | None, note: str = "") -> str:
+    if m is None:
+        return f"| {name} | {data} | - | - | - | - | - | - | {note} |"
+    return (
+        f"| {name} | {data} | {m['time']:.2f} ({m['time_max']:.2f}) | "
+        f"{m['success']:.0%} ({m['ok']}/{m['n']}) | {m['rot']:.3f} | {100 * m['pos']:.3f} | "
+        f"{100 * m['scale']:.3f} | {m['n']} | {note} |"
+    )
+
+
+def run(quick: bool = False) -> str:
+    """Run the comparison and return the table as markdown text."""
+    n_peer = 4 if quick else 20
+    n_ours = 4 if quick else 100
+    points, part = load_skull()
+    lines = [
+        "## Rigid stage (similarity ICP), bodyparts3d skull: 60k-point source vs "
+        "120k-point target",
+        "",
+        "Random pose per trial: any rotation, scale 0.5-2x, 0.2% noise. Success: rotation "
+        "< 1 deg, scale < 1%, centroid < 1% of the diagonal. Times: median (max) seconds "
+        f"on {os.cpu_count()} cores. Errors are medians over all trials.",
+        "",
+        "| method | data | time s | success | rot err deg | transl err % diag | "
+        "scale err % | trials | note |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    peer_trials = make_trials(points, n_peer, seed=1)
+    lines.append(_row("atlasseg (ours)", "full skull", measure(ours, peer_trials),
+                      "same trials as the peers"))
+    lines.append(_row("VTK vtkIterativeClosestPointTransform", "full skull",
+                      measure(vtk_icp, peer_trials), "similarity, centroid start, 1000 landmarks"))
+    status = open3d_status()
+    if status is None:
+        lines.append(_row("Open3D registration_icp", "full skull",
+                          measure(open3d_icp, peer_trials), "point-to-point with scaling"))
+    else:
+        lines.append(_row("Open3D registration_icp", "full skull", None, status))
+    if not quick:
+        lines.append(_row("atlasseg (ours)", "full skull", measure(ours, make_trials(
+            points, n_ours, seed=2)), "robustness run (target >= 99%)"))
+        if YAHOO.exists():
+            from core.io import read_mesh
+
+            y = read_mesh(YAHOO).points
+            lines.append(_row("atlasseg (ours)", "yahoo skull (50k)", measure(
+                ours, make_trials(y, n_ours, seed=3, n_source=len(y), n_target=len(y))),
+                "second skull, all vertices"))
+        cranium = points[part != -1]
+        lines.append(_row("atlasseg (ours)", "target without mandible", measure(
+            ours, make_trials(points, 20, seed=4, target_points=cranium)), "partial overlap"))
+        lines.append(_row("atlasseg (ours)", "source without mandible", measure(
+            ours, make_trials(cranium, 20, seed=5, target_points=points)), "partial overlap"))
+        z = points[:, 2]
+        top_cut = points[z < np.quantile(z, 0.8)]
+        lines.append(_row("atlasseg (ours)", "target top 20% cropped", measure(
+            ours, make_trials(points, 20, seed=6, target_points=top_cut)), "partial overlap"))
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(run(quick="--quick" in sys.argv))
