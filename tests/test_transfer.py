@@ -1,0 +1,177 @@
+"""Label transfer: FNN / k-NN vote, fill, island removal, confidence (core.transfer)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.errors import MeshValidationError
+from core.graph import adjacency
+from core.transfer import TransferParams, TransferResult, transfer_labels
+
+# bones that touch little, so the truth is unambiguous away from a few suture vertices
+PARTS = ("FMA52734", "FMA52748", "FMA52749", "FMA52892", "FMA52893")
+
+
+def _decimate(points, faces, reduction):
+    import pyvista as pv
+
+    poly = pv.PolyData(points, np.hstack([np.full((len(faces), 1), 3), faces]).ravel())
+    small = poly.decimate(reduction)
+    return np.asarray(small.points, dtype=np.float64), small.faces.reshape(-1, 4)[:, 1:]
+
+
+@pytest.fixture(scope="module")
+def atlas_and_patient():
+    """Labelled atlas = each part decimated on its own (exact labels); patient = the
+    full-resolution parts, jittered so that no vertex coincides with an atlas vertex."""
+    from core.io import read_mesh
+    from tests.conftest import PARTS_DIR
+
+    if not PARTS_DIR.exists():
+        pytest.skip("shared BodyParts3D data not found")
+    sp, sl, tp, tf, tl = [], [], [], [], []
+    offset = 0
+    for label, name in enumerate(PARTS, start=1):
+        mesh = read_mesh(PARTS_DIR / f"{name}.stl")
+        pts, _ = _decimate(mesh.points, mesh.faces, 0.5)
+        sp.append(pts)
+        sl.append(np.full(len(pts), label, dtype=np.int32))
+        tp.append(mesh.points)
+        tf.append(mesh.faces + offset)
+        tl.append(np.full(mesh.n_points, label, dtype=np.int32))
+        offset += mesh.n_points
+    rng = np.random.default_rng(7)
+    patient = np.vstack(tp) + rng.normal(scale=0.05, size=(offset, 3))
+    return np.vstack(sp), np.concatenate(sl), patient, np.vstack(tf), np.concatenate(tl)
+
+
+def test_plain_fnn_is_the_paper_method(atlas_and_patient):
+    sp, sl, tp, tf, truth = atlas_and_patient
+    result = transfer_labels(sp, sl, tp, tf, params=TransferParams(cleanup=False))
+    assert isinstance(result, TransferResult)
+    assert result.labels.dtype == np.int32 and result.labels.shape == (len(tp),)
+    # every vertex takes its nearest donor's label: check against a brute-force reference
+    sample = np.arange(0, len(tp), 97)
+    d = np.linalg.norm(tp[sample, None, :] - sp[None, :, :], axis=2)
+    np.testing.assert_array_equal(result.labels[sample], sl[np.argmin(d, axis=1)])
+    np.testing.assert_allclose(result.distance[sample], d.min(axis=1), rtol=1e-5)
+    assert result.n_filled == 0 and result.n_islands_removed == 0
+    assert np.mean(result.labels == truth) >= 0.99
+
+
+def test_cleanup_labels_remeshed_copy(atlas_and_patient):
+    sp, sl, tp, tf, truth = atlas_and_patient
+    result = transfer_labels(sp, sl, tp, tf)
+    assert np.mean(result.labels == truth) >= 0.99
+    assert np.all(result.labels > 0)
+    assert result.confidence.dtype == np.float32 and result.distance.dtype == np.float32
+    assert result.confidence.min() >= 0.0 and result.confidence.max() <= 1.0
+    assert np.mean(result.confidence) > 0.5
+    # wrong vertices are less confident than right ones
+    wrong = result.labels != truth
+    if wrong.any():
+        assert result.confidence[wrong].mean() < result.confidence[~wrong].mean()
+    info = result.to_dict()
+    assert info["n_vertices"] == len(tp) and info["n_unlabelled"] == 0
+
+
+def test_k_nearest_vote(atlas_and_patient):
+    sp, sl, tp, tf, truth = atlas_and_patient
+    result = transfer_labels(sp, sl, tp, tf, params=TransferParams(k=5))
+    assert np.mean(result.labels == truth) >= 0.99
+    # a vote overrules a single wrong nearest donor
+    donors = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1], [0.05, 0.05, 0.0]], float)
+    labels = np.array([2, 1, 1, 1, 1])
+    tri = np.array([[0.0, 0.0, 0.04], [1, 0, 0], [0, 1, 0]])
+    faces = np.array([[0, 1, 2]])
+    one = transfer_labels(donors, labels, tri, faces, params=TransferParams(k=1, cleanup=False))
+    five = transfer_labels(donors, labels, tri, faces, params=TransferParams(k=5, cleanup=False))
+    assert one.labels[0] == 2 and five.labels[0] == 1
+
+
+def test_unlabelled_donors_are_ignored(atlas_and_patient):
+    sp, sl, tp, tf, truth = atlas_and_patient
+    sl = sl.copy()
+    sl[::3] = 0
+    result = transfer_labels(sp, sl, tp, tf)
+    assert np.all(result.labels > 0)
+    assert np.mean(result.labels == truth) >= 0.98
+    empty = transfer_labels(sp, np.zeros_like(sl), tp, tf)
+    assert np.all(empty.labels == 0) and empty.n_unlabelled == len(tp)
+
+
+def test_fill_uncertain_region_over_graph(atlas_and_patient):
+    sp, sl, tp, tf, truth = atlas_and_patient
+    # the atlas lacks the front half of the mandible (label 2): those patient vertices are
+    # far from every donor, so they are uncertain and filled from the rest of the mandible
+    mand = sl == 2
+    y_cut = np.median(sp[mand, 1])
+    drop = mand & (sp[:, 1] < y_cut)
+    result = transfer_labels(sp[~drop], sl[~drop], tp, tf)
+    hole = (truth == 2) & (tp[:, 1] < y_cut - 5.0)
+    assert result.n_uncertain > 0 and result.n_filled >= result.n_uncertain
+    assert np.all(result.labels > 0)
+    assert np.mean(result.labels[hole] == 2) > 0.95
+    assert np.all(result.confidence[result.distance > result.cutoff] == 0)
+    # without fill the uncertain vertices are reported as 0, never silently labelled
+    nofill = transfer_labels(sp[~drop], sl[~drop], tp, tf, params=TransferParams(fill=False))
+    assert np.count_nonzero(nofill.labels == 0) == nofill.n_uncertain == nofill.n_unlabelled
+    # plain FNN labels them anyway but still counts them
+    plain = transfer_labels(sp[~drop], sl[~drop], tp, tf, params=TransferParams(cleanup=False))
+    assert plain.n_uncertain == result.n_uncertain and np.all(plain.labels > 0)
+
+
+def test_islands_removed(atlas_and_patient):
+    sp, sl, tp, tf, truth = atlas_and_patient
+    # plant a few wrong donors inside the frontal bone: FNN copies them as islands
+    rng = np.random.default_rng(3)
+    frontal = np.flatnonzero(sl == 1)
+    bad = rng.choice(frontal, 15, replace=False)
+    noisy = sl.copy()
+    noisy[bad] = 4
+    plain = transfer_labels(sp, noisy, tp, tf, params=TransferParams(cleanup=False))
+    cleaned = transfer_labels(sp, noisy, tp, tf)
+    frontal_t = truth == 1
+    assert np.mean(plain.labels[frontal_t] == 1) < np.mean(cleaned.labels[frontal_t] == 1)
+    assert cleaned.n_islands_removed >= 10
+    assert np.mean(cleaned.labels == truth) >= 0.99
+    # every label keeps at least its largest patch; islands off keeps the noise
+    assert set(np.unique(cleaned.labels)) == set(np.unique(truth))
+    off = transfer_labels(sp, noisy, tp, tf, params=TransferParams(min_island_size=-1))
+    assert off.n_islands_removed == 0
+
+
+def test_component_without_confident_vertex_takes_nearest_donor():
+    # two separate triangles; the second is far from all donors
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [50, 0, 0], [51, 0, 0], [50, 1, 0]], float)
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    donors = np.array([[0.1, 0.1, 0.0], [45.0, 0.0, 0.0]])
+    result = transfer_labels(donors, np.array([3, 5]), pts, faces, params=TransferParams(max_distance=2.0))
+    np.testing.assert_array_equal(result.labels, [3, 3, 3, 5, 5, 5])
+    assert result.n_uncertain == 3 and np.all(result.confidence[3:] == 0)
+
+
+def test_confidence_drops_at_label_boundaries(atlas_and_patient):
+    sp, sl, tp, tf, truth = atlas_and_patient
+    # split the frontal bone into left / right halves: a boundary inside one surface
+    sl = np.where((sl == 1) & (sp[:, 0] > 0), 6, sl)
+    truth = np.where((truth == 1) & (tp[:, 0] > 0), 6, truth)
+    result = transfer_labels(sp, sl, tp, tf)
+    assert np.mean(result.labels == truth) >= 0.99
+    graph = adjacency(tf, len(tp)).tocoo()
+    boundary = np.zeros(len(tp), dtype=bool)
+    diff = result.labels[graph.row] != result.labels[graph.col]
+    boundary[graph.row[diff]] = True
+    assert boundary.sum() > 10
+    assert result.confidence[boundary].mean() < 0.8 * result.confidence[~boundary].mean()
+
+
+def test_input_validation():
+    pts = np.zeros((3, 3))
+    with pytest.raises(MeshValidationError):
+        transfer_labels(pts, np.ones(2), pts, np.array([[0, 1, 2]]))
+    with pytest.raises(MeshValidationError):
+        transfer_labels(pts, np.ones(3), pts, np.array([[0, 1, 5]]))
+    with pytest.raises(MeshValidationError):
+        TransferParams(k=0)
