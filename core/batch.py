@@ -1,6 +1,845 @@
-"""Cohort runs (placeholder until the batch engine lands; see issue #6)."""
+"""Cohort runs: ``atlasseg batch ATLAS PATIENTS... -o OUTDIR`` (issue #6).
+
+Every patient ``P`` gives ``OUTDIR/<P's stem>.vtp`` (plus its ``.ctbl``) and
+``OUTDIR/<stem>.report.json``, exactly as ``atlasseg segment -o ... --report ...`` would, with
+three more report keys: ``status`` ("ok" or "failed"), ``inputs`` (size and mtime of the
+atlas and the patient) and ``worker`` (host, pid, how many times that worker loaded the
+atlas). A cohort summary ``OUTDIR/summary.csv`` has one row per case and
+``OUTDIR/montage.png`` shows every case's labels.
+
+Engines
+-------
+* ``workers == 1``: in this process, one case after the other.
+* ``workers > 1``: a :class:`~concurrent.futures.ProcessPoolExecutor` (``spawn`` context)
+  whose initializer loads the atlas once per worker; BLAS/OpenMP pools of the workers are
+  limited to ``cores // workers`` threads through the environment the workers start with.
+* ``scheduler="tcp://host:port"``: a Dask distributed cluster (``atlasseg[cluster]``). The
+  paths must be readable and OUTDIR writable on the workers (a shared file system); each
+  worker keeps the atlas in a cache keyed by path, size and mtime.
+
+Crash safety and resume
+-----------------------
+Every file is written atomically (temporary file + rename), the mesh before the report, so
+a report with ``status == "ok"`` marks a finished case. ``resume=True`` skips a case when
+its report says ok, its mesh exists, and the report's ``config_hash`` and the atlas and
+patient size/mtime match the current run; everything else is run again. Leftover temporary
+files of a killed run are removed at the start. A lock file keeps two runs out of the same
+OUTDIR.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+import warnings
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+from core.errors import AtlassegError
+
+STATUSES = ("ok", "failed", "skipped")
+SUMMARY_NAME = "summary.csv"
+MONTAGE_NAME = "montage.png"
+LOCK_NAME = ".atlasseg-batch.lock"
+TIMING_STAGES = ("input", "rigid", "elastic", "labels", "total")
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
+              "NUMEXPR_NUM_THREADS", "BLIS_NUM_THREADS")
+EXIT_FAILED = 1
 
 
+# ---------------------------------------------------------------------------------------
+# records
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Case:
+    """One patient of the cohort: its input and where its outputs go."""
+
+    name: str
+    patient: Path
+    output: Path
+    report: Path
+
+
+@dataclass(frozen=True)
+class CaseOutcome:
+    """What happened to one case.
+
+    Attributes
+    ----------
+    name : str
+    status : "ok", "failed" or "skipped"
+    error : str
+        One-line reason ("" when ok); for a skipped case, why it was not run again.
+    report : dict or None
+        The case's report (also for a case skipped because it was already done).
+    seconds : float
+        Wall time of the case in its worker (0 when skipped).
+    """
+
+    name: str
+    status: str
+    error: str = ""
+    report: dict | None = None
+    seconds: float = 0.0
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """The outcomes in input order, and the files written."""
+
+    outcomes: tuple[CaseOutcome, ...]
+    summary: Path
+    montage: Path | None
+    seconds: float
+    workers: int
+    engine: str
+
+    def count(self, status: str) -> int:
+        return sum(1 for o in self.outcomes if o.status == status)
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_FAILED if self.count("failed") else 0
+
+
+# ---------------------------------------------------------------------------------------
+# shared with `atlasseg segment`: the report and the order outputs are written in
+# ---------------------------------------------------------------------------------------
+def build_report(result, *, atlas_path, patient_path, output) -> dict[str, Any]:
+    """The ``segment`` report of ``result`` plus the file names (the CLI's contract)."""
+    report = result.report()
+    report["atlas"] = str(atlas_path)
+    report["patient_file"] = str(patient_path)
+    report["output"] = str(output)
+    return report
+
+
+def write_outputs(result, output, report: dict | None = None, report_path=None,
+                  before_report: Callable[[], Any] | None = None) -> None:
+    """Write the labelled mesh (with its ``.ctbl``), then ``before_report()``, then the
+    report, each atomically: a report on disk means everything before it is complete."""
+    from core.io import write_mesh, write_text_atomic
+
+    write_mesh(result.mesh, output, color_table=True)
+    if before_report is not None:
+        before_report()
+    if report_path is not None and report is not None:
+        write_text_atomic(report_path, json.dumps(report, indent=2) + "\n")
+
+
+# ---------------------------------------------------------------------------------------
+# inputs
+# ---------------------------------------------------------------------------------------
+def fingerprint(path: str | os.PathLike) -> dict[str, Any]:
+    """Resolved path, size and mtime of a file (what resume compares)."""
+    path = Path(path)
+    st = path.stat()
+    return {"path": str(path.resolve()), "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
+
+
+def plan_cases(patients: Sequence[str | os.PathLike], outdir: str | os.PathLike) -> list[Case]:
+    """One :class:`Case` per patient file (duplicates of the same file dropped).
+
+    Raises :class:`AtlassegError` when two different files share a stem (their outputs
+    would collide) or a patient is one of the outputs.
+    """
+    outdir = Path(outdir)
+    seen: dict[Path, Case] = {}
+    by_name: dict[str, Path] = {}
+    for p in patients:
+        path = Path(p)
+        key = path.resolve()
+        if key in seen:
+            continue
+        name = path.stem
+        if name in by_name:
+            raise AtlassegError(
+                f"two patients would write the same outputs {outdir / name}.vtp: {by_name[name]} and {path}; "
+                "rename one of them"
+            )
+        case = Case(name, path, outdir / f"{name}.vtp", outdir / f"{name}.report.json")
+        if key in (case.output.resolve(), case.report.resolve()):
+            raise AtlassegError(f"{path}: is an output of this batch (OUTDIR {outdir}); choose another OUTDIR")
+        by_name[name] = path
+        seen[key] = case
+    if not seen:
+        raise AtlassegError("no patient files given")
+    return list(seen.values())
+
+
+def read_report(path: str | os.PathLike) -> dict | None:
+    """The JSON report at ``path``, or None if it is missing or unreadable."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def done_report(case: Case, config_hash: str, atlas_fp: dict) -> dict | None:
+    """The case's report if the case is finished for this configuration, else None."""
+    report = read_report(case.report)
+    if report is None or report.get("status") != "ok" or report.get("config_hash") != config_hash:
+        return None
+    inputs = report.get("inputs") or {}
+    try:
+        patient_fp = fingerprint(case.patient)
+    except OSError:
+        return None
+    for key, fp in (("atlas", atlas_fp), ("patient", patient_fp)):
+        old = inputs.get(key) or {}
+        if old.get("size") != fp["size"] or old.get("mtime_ns") != fp["mtime_ns"]:
+            return None
+    try:
+        if case.output.stat().st_size == 0:
+            return None
+    except OSError:
+        return None
+    return report
+
+
+# ---------------------------------------------------------------------------------------
+# running one case (in this process, a pool worker or a Dask worker)
+# ---------------------------------------------------------------------------------------
+_ATLAS_LOCK = threading.Lock()
+_ATLAS_CACHE: dict[tuple, Any] = {}
+_ATLAS_LOADS = 0
+
+
+def load_atlas_cached(path: str | os.PathLike):
+    """The atlas at ``path``, read once per process (cache keyed by path, size, mtime)."""
+    global _ATLAS_LOADS
+    from core.io import read_mesh
+
+    fp = fingerprint(path)
+    key = (fp["path"], fp["size"], fp["mtime_ns"])
+    with _ATLAS_LOCK:
+        atlas = _ATLAS_CACHE.get(key)
+        if atlas is None:
+            atlas = read_mesh(path, require_labels=True)
+            _ATLAS_CACHE.clear()
+            _ATLAS_CACHE[key] = atlas
+            _ATLAS_LOADS += 1
+        return atlas
+
+
+def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, AtlassegError):
+        text = str(exc)
+    elif isinstance(exc, MemoryError):
+        text = "out of memory; use fewer control points or smaller meshes"
+    elif isinstance(exc, OSError):
+        text = f"{exc.filename or ''}: {exc.strerror or exc}".lstrip(": ")
+    else:
+        text = f"internal error: {type(exc).__name__}: {exc}"
+    return " ".join(text.split()) or type(exc).__name__
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutcome:
+    """Segment one patient and write its outputs; every failure becomes a failed outcome.
+
+    The mesh is written before the report. A failed case gets a report with
+    ``status: "failed"`` and its one-line ``error`` (its stale mesh, if any, is removed).
+    """
+    from core.io import read_mesh
+    from core.pipeline import segment
+
+    t0 = time.perf_counter()
+    worker = {"host": socket.gethostname(), "pid": os.getpid(), "atlas_loads": _ATLAS_LOADS}
+    try:
+        patient_fp = fingerprint(case.patient)
+    except OSError:
+        patient_fp = None
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            if atlas is None:
+                atlas = load_atlas_cached(atlas_path)
+                worker["atlas_loads"] = _ATLAS_LOADS
+            patient = read_mesh(case.patient)
+            result = segment(atlas, patient, params)
+        report = build_report(result, atlas_path=atlas_path, patient_path=case.patient, output=case.output)
+        report["warnings"] = list(report.get("warnings", [])) + [
+            " ".join(str(w.message).split()) for w in caught
+        ]
+        report["status"] = "ok"
+        report["inputs"] = {"atlas": atlas_fp, "patient": patient_fp}
+        report["worker"] = worker
+        report["finished_utc"] = _now()
+        write_outputs(result, case.output, report, case.report)
+        return CaseOutcome(case.name, "ok", "", report, time.perf_counter() - t0)
+    except Exception as exc:  # one bad case must not stop the cohort
+        reason = _one_line(exc)
+        report = {
+            "atlasseg_report": 1,
+            "status": "failed",
+            "error": reason,
+            "params": params.to_dict(),
+            "config_hash": params.config_hash(),
+            "atlas": str(atlas_path),
+            "patient_file": str(case.patient),
+            "output": None,
+            "inputs": {"atlas": atlas_fp, "patient": patient_fp},
+            "worker": worker,
+            "finished_utc": _now(),
+        }
+        with contextlib.suppress(Exception):
+            from core.io import write_text_atomic
+
+            with contextlib.suppress(FileNotFoundError):
+                case.output.unlink()
+            write_text_atomic(case.report, json.dumps(report, indent=2) + "\n")
+        return CaseOutcome(case.name, "failed", reason, report, time.perf_counter() - t0)
+
+
+# local pool workers ---------------------------------------------------------------------
+_WORKER: dict[str, Any] = {}
+
+
+def _set_parent_death_signal() -> None:
+    """Linux: die with the parent, so a SIGKILLed batch leaves no worker writing files."""
+    if not sys.platform.startswith("linux"):
+        return
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        if os.getppid() == 1:  # the parent died before prctl
+            os._exit(1)
+
+
+def _init_worker(atlas_path: str) -> None:
+    """Pool initializer: load the atlas once; Ctrl+C is the parent's to handle."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _set_parent_death_signal()
+    warnings.simplefilter("default")
+    _WORKER["atlas"] = load_atlas_cached(atlas_path)
+
+
+def _pool_task(atlas_path: str, case: Case, params, atlas_fp: dict) -> CaseOutcome:
+    atlas = _WORKER.get("atlas") or load_atlas_cached(atlas_path)
+    return run_case(atlas, atlas_path, case, params, atlas_fp)
+
+
+def dask_task(atlas_path: str, case: Case, params, atlas_fp: dict) -> CaseOutcome:
+    """The Dask task: atlas from the worker's cache, then :func:`run_case`."""
+    return run_case(None, atlas_path, case, params, atlas_fp)
+
+
+def default_workers() -> int:
+    """Cores this process may use."""
+    with contextlib.suppress(AttributeError, OSError):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
+
+
+@contextlib.contextmanager
+def limited_thread_env(threads: int) -> Iterator[None]:
+    """Set the BLAS/OpenMP thread variables (unless the user set them) while workers start.
+
+    Spawned workers import numpy before any initializer runs, so the limit has to be in
+    the environment they are started with.
+    """
+    saved = {k: os.environ.get(k) for k in THREAD_ENV}
+    for k in THREAD_ENV:
+        os.environ.setdefault(k, str(threads))
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+# ---------------------------------------------------------------------------------------
+# engines: each yields CaseOutcome as cases finish; closing it stops the rest
+# ---------------------------------------------------------------------------------------
+def _serial(atlas, atlas_path, cases, params, atlas_fp) -> Iterator[CaseOutcome]:
+    for case in cases:
+        yield run_case(atlas, atlas_path, case, params, atlas_fp)
+
+
+def _local_pool(atlas_path, cases, params, atlas_fp, workers) -> Iterator[CaseOutcome]:
+    import multiprocessing as mp
+
+    threads = max(1, default_workers() // workers)
+    ctx = mp.get_context("spawn")
+    with limited_thread_env(threads):
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                                   initargs=(str(atlas_path),))
+        try:
+            pending = {pool.submit(_pool_task, str(atlas_path), c, params, atlas_fp): c for c in cases}
+        except BaseException:
+            _stop_pool(pool)
+            raise
+    clean = False
+    try:
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                case = pending.pop(fut)
+                try:
+                    yield fut.result()
+                except Exception as exc:  # a worker died (BrokenProcessPool) or similar
+                    yield CaseOutcome(case.name, "failed", f"worker failed: {_one_line(exc)}")
+        clean = True
+    finally:
+        if clean:
+            pool.shutdown(wait=True)
+        else:
+            _stop_pool(pool)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel what has not started and end the workers now (Ctrl+C, --fail-fast)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.terminate()
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.join(5)
+
+
+def _dask(address, atlas_path, cases, params, atlas_fp) -> Iterator[CaseOutcome]:
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise AtlassegError(
+            "--scheduler needs Dask distributed, which is not installed: pip install 'atlasseg[cluster]'"
+        ) from None
+    try:
+        client = Client(address, timeout="10s", set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise AtlassegError(f"cannot connect to the Dask scheduler at {address}: {_one_line(exc)}") from None
+    futures = {}
+    try:
+        stamp = f"{os.getpid()}-{time.time_ns()}"
+        for case in cases:
+            fut = client.submit(dask_task, str(atlas_path), case, params, atlas_fp,
+                                key=f"atlasseg-{case.name}-{stamp}", pure=False)
+            futures[fut] = case
+        for fut in as_completed(list(futures)):
+            case = futures[fut]
+            try:
+                yield fut.result()
+            except Exception as exc:  # KilledWorker, lost connection
+                yield CaseOutcome(case.name, "failed", f"dask task failed: {_one_line(exc)}")
+    finally:
+        with contextlib.suppress(Exception):
+            client.cancel(list(futures))
+        with contextlib.suppress(Exception):
+            client.close()
+
+
+# ---------------------------------------------------------------------------------------
+# summary and montage
+# ---------------------------------------------------------------------------------------
+def summary_rows(outcomes: Iterable[CaseOutcome], cases: Sequence[Case], label_names: Sequence[tuple[int, str]]):
+    """(header, rows) of the cohort summary."""
+    header = (["name", "status", "error", "patient", "seconds"]
+              + [f"time_{s}_s" for s in TIMING_STAGES]
+              + ["icp_rms", "icp_scale", "icp_failed", "unlabelled"]
+              + [f"n_{name}" for _, name in label_names] + ["warnings"])
+    by_name = {o.name: o for o in outcomes}
+    rows = []
+    for case in cases:
+        o = by_name.get(case.name) or CaseOutcome(case.name, "skipped", "not run")
+        rep = o.report if (o.report or {}).get("status") == "ok" else {}
+        rep = rep or {}
+        timings = rep.get("timings_s") or {}
+        rigid = rep.get("rigid") or {}
+        counts = {int(d["id"]): int(d["vertices"]) for d in rep.get("labels") or [] if "id" in d}
+        row = [o.name, o.status, o.error, str(case.patient), f"{o.seconds:.3f}" if o.seconds else ""]
+        row += [_fmt(timings.get(s)) for s in TIMING_STAGES]
+        row += [_fmt(rigid.get("rms")), _fmt(rigid.get("scale")),
+                "" if "failed" not in rigid else str(bool(rigid["failed"])).lower(),
+                "" if not rep else str(rep.get("unlabelled_vertices", ""))]
+        row += ["" if not rep else str(counts.get(lid, 0)) for lid, _ in label_names]
+        row += ["; ".join(rep.get("warnings") or [])]
+        rows.append(row)
+    return header, rows
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def write_summary(path, outcomes, cases, label_names) -> Path:
+    from core.io import write_text_atomic
+
+    header, rows = summary_rows(outcomes, cases, label_names)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    w.writerows(rows)
+    write_text_atomic(path, buf.getvalue())
+    return Path(path)
+
+
+def render_montage(panels: Sequence[tuple[str, Path | None, str]], path, *, panel=(260, 220),
+                   max_cols: int = 6, max_panels: int = 120) -> Path:
+    """A grid of small label renders, one per case.
+
+    Parameters
+    ----------
+    panels : (title, mesh path or None, status) per case; a case without a mesh gets an
+        empty panel saying why.
+    """
+    from core.render import _headless_setup, label_colors, view_axes
+
+    _headless_setup()
+    import numpy as np
+    import pyvista as pv
+
+    from core.io import atomic_write, read_mesh
+
+    if not panels:
+        raise AtlassegError("no cases to show in the montage")
+    shown = list(panels[:max_panels])
+    extra = len(panels) - len(shown)
+    n = len(shown) + (1 if extra else 0)
+    cols = min(max_cols, max(1, math.ceil(math.sqrt(n))))
+    rows = math.ceil(n / cols)
+    plotter = pv.Plotter(off_screen=True, shape=(rows, cols), border=False,
+                         window_size=[panel[0] * cols, panel[1] * rows])
+    try:
+        for i in range(rows * cols):
+            plotter.subplot(i // cols, i % cols)
+            plotter.set_background("white")
+            if i >= len(shown):
+                if i == len(shown) and extra:
+                    plotter.add_text(f"+{extra} more cases\n(see summary.csv)", font_size=9, color="black",
+                                     position="upper_left")
+                continue
+            title, mesh_path, status = shown[i]
+            mesh = None
+            if mesh_path is not None:
+                with contextlib.suppress(AtlassegError, OSError):
+                    mesh = read_mesh(mesh_path)
+            if mesh is None:
+                plotter.add_text(f"{title}\n{status}", font_size=9, color="red", position="upper_left")
+                continue
+            poly = mesh.to_pyvista()
+            poly.point_data["rgb"] = label_colors(mesh)
+            plotter.add_mesh(poly, scalars="rgb", rgb=True, smooth_shading=True)
+            plotter.add_text(title, font_size=8, color="black", position="upper_left")
+            c, view, up = view_axes(np.asarray(mesh.points))
+            plotter.view_vector(view, viewup=up)
+            plotter.reset_camera()
+            plotter.camera.zoom(1.2)
+        path = Path(path)
+        with atomic_write(path) as tmp:
+            plotter.screenshot(str(tmp))
+    finally:
+        plotter.close()
+    return path
+
+
+# ---------------------------------------------------------------------------------------
+# progress on stderr
+# ---------------------------------------------------------------------------------------
+class BatchProgress:
+    """``done/failed/remaining`` and an ETA: one line per case, or a live line on a tty."""
+
+    def __init__(self, total: int, skipped: int = 0, stream=None, enabled: bool = True) -> None:
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.total = total
+        self.to_run = total - skipped
+        self.ok = self.failed = 0
+        self.skipped = skipped
+        self.t0 = time.perf_counter()
+
+    @property
+    def remaining(self) -> int:
+        return self.to_run - self.ok - self.failed
+
+    def eta(self) -> float | None:
+        finished = self.ok + self.failed
+        if not finished:
+            return None
+        return (time.perf_counter() - self.t0) / finished * self.remaining
+
+    def line(self, last: CaseOutcome | None = None) -> str:
+        eta = self.eta()
+        eta_s = "--" if eta is None else _hms(eta)
+        text = (f"batch: {self.ok + self.skipped}/{self.total} done, {self.failed} failed, "
+                f"{self.remaining} remaining, ETA {eta_s}")
+        if last is not None:
+            text += f" | {last.name}: {last.status}" + (f" ({last.error})" if last.error else
+                                                        f" in {last.seconds:.1f} s")
+        return text
+
+    def start(self) -> None:
+        if self.enabled:
+            extra = f", {self.skipped} already done" if self.skipped else ""
+            self._write(f"batch: {self.to_run} cases to run{extra}")
+
+    def __call__(self, outcome: CaseOutcome) -> None:
+        if outcome.status == "ok":
+            self.ok += 1
+        elif outcome.status == "failed":
+            self.failed += 1
+        if self.enabled:
+            self._write(self.line(outcome))
+
+    def _write(self, text: str) -> None:
+        if self.tty:
+            width = 118
+            self.stream.write("\r" + text[:width].ljust(width))
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled and self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _hms(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+# ---------------------------------------------------------------------------------------
+# the cohort
+# ---------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def outdir_lock(outdir: Path) -> Iterator[None]:
+    """Refuse a second batch writing into the same OUTDIR (released even on SIGKILL)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock
+        yield
+        return
+    fh = open(outdir / LOCK_NAME, "a+")
+    try:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise AtlassegError(f"{outdir}: another 'atlasseg batch' is writing to this directory") from None
+        yield
+    finally:
+        fh.close()
+
+
+def remove_stale_temporaries(outdir: Path, cases: Sequence[Case]) -> list[Path]:
+    """Delete the temporary files a killed run left for our outputs (``.<name>.*.tmp*``)."""
+    names = [c.output.name for c in cases] + [c.report.name for c in cases]
+    names += [c.output.with_suffix(".ctbl").name for c in cases] + [SUMMARY_NAME, MONTAGE_NAME]
+    prefixes = tuple(f".{n}." for n in names)
+    gone = []
+    for p in outdir.iterdir():
+        if p.name.startswith(prefixes) and (".tmp" in p.name or p.name.endswith(".probe")):
+            with contextlib.suppress(OSError):
+                p.unlink()
+                gone.append(p)
+    return gone
+
+
+def run_batch(
+    atlas_path: str | os.PathLike,
+    patients: Sequence[str | os.PathLike],
+    outdir: str | os.PathLike,
+    params=None,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    resume: bool = False,
+    fail_fast: bool = False,
+    montage: bool = True,
+    on_outcome: Callable[[CaseOutcome], None] | None = None,
+    on_start: Callable[[int, int], None] | None = None,
+) -> BatchResult:
+    """Segment every patient with the atlas; write per-case outputs, summary and montage.
+
+    Parameters
+    ----------
+    atlas_path : labelled atlas mesh
+    patients : patient mesh files (their stems name the outputs)
+    outdir : created if needed
+    params : SegmentParams (default: the defaults)
+    workers : local processes (default: cores); 1 runs in this process
+    scheduler : Dask scheduler address; overrides ``workers``
+    resume : skip cases already finished with the same configuration and inputs
+    fail_fast : stop at the first failed case (the cases not run are "skipped")
+    montage : write ``montage.png``
+    on_outcome : called with each CaseOutcome as it arrives (progress)
+    on_start : called with (cases, already done) before the first case runs
+
+    Returns
+    -------
+    BatchResult. KeyboardInterrupt is re-raised after the summary of what finished has
+    been written.
+    """
+    from core.params import SegmentParams
+
+    t_start = time.perf_counter()
+    params = params or SegmentParams()
+    atlas_path = Path(atlas_path)
+    outdir = Path(outdir)
+    if workers is not None and workers < 1:
+        raise AtlassegError("--workers must be at least 1")
+    atlas = load_atlas_cached(atlas_path)  # fail early, before any worker starts
+    atlas_fp = fingerprint(atlas_path)
+    label_names = [(lab.id, lab.name) for lab in atlas.table]
+    if outdir.exists() and not outdir.is_dir():
+        raise AtlassegError(f"cannot write to {outdir}: it is not a directory")
+    try:
+        outdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise AtlassegError(f"cannot create {outdir}: {exc.strerror or exc}") from None
+    cases = plan_cases(patients, outdir)
+    from core.io import check_writable
+
+    check_writable(outdir / SUMMARY_NAME)
+    config_hash = params.config_hash()
+
+    with outdir_lock(outdir):
+        remove_stale_temporaries(outdir, cases)
+        outcomes: dict[str, CaseOutcome] = {}
+        todo = []
+        for case in cases:
+            rep = done_report(case, config_hash, atlas_fp) if resume else None
+            if rep is not None:
+                outcomes[case.name] = CaseOutcome(case.name, "skipped", "", rep)
+            else:
+                todo.append(case)
+        n_workers = workers or default_workers()
+        n_workers = max(1, min(n_workers, len(todo) or 1))
+        if scheduler:
+            engine = "dask"
+            stream = _dask(scheduler, atlas_path, todo, params, atlas_fp) if todo else iter(())
+        elif n_workers == 1:
+            engine = "serial"
+            stream = _serial(atlas, atlas_path, todo, params, atlas_fp)
+        else:
+            engine = "processes"
+            stream = _local_pool(atlas_path, todo, params, atlas_fp, n_workers)
+        if on_start is not None:
+            on_start(len(cases), len(cases) - len(todo))
+        stopped = ""
+        try:
+            for outcome in stream:
+                outcomes[outcome.name] = outcome
+                if on_outcome is not None:
+                    on_outcome(outcome)
+                if fail_fast and outcome.status == "failed":
+                    stopped = f"not run: --fail-fast stopped the batch after {outcome.name} failed"
+                    break
+        except KeyboardInterrupt:
+            stream.close()
+            _finish(outdir, cases, outcomes, label_names, "not run: interrupted")
+            remove_stale_temporaries(outdir, cases)
+            raise
+        finally:
+            stream.close()
+        ordered = _finish(outdir, cases, outcomes, label_names, stopped or "not run")
+        remove_stale_temporaries(outdir, cases)
+        montage_path = None
+        if montage:
+            panels = [(o.name, c.output if (o.status == "ok" or o.report) and o.status != "failed" else None,
+                       o.status if not o.error else f"{o.status}: {o.error[:60]}")
+                      for o, c in zip(ordered, cases)]
+            try:
+                montage_path = render_montage(panels, outdir / MONTAGE_NAME)
+            except Exception as exc:  # a missing OpenGL must not fail a finished cohort
+                warnings.warn(f"montage not written: {_one_line(exc)}", RuntimeWarning, stacklevel=2)
+    return BatchResult(tuple(ordered), outdir / SUMMARY_NAME, montage_path, time.perf_counter() - t_start,
+                       1 if engine == "serial" else n_workers, engine)
+
+
+def _finish(outdir, cases, outcomes, label_names, not_run_reason) -> list[CaseOutcome]:
+    ordered = [outcomes.get(c.name) or CaseOutcome(c.name, "skipped", not_run_reason) for c in cases]
+    write_summary(outdir / SUMMARY_NAME, ordered, cases, label_names)
+    return ordered
+
+
+# ---------------------------------------------------------------------------------------
+# the command
+# ---------------------------------------------------------------------------------------
 def add_batch_parser(sub) -> None:
-    """Register ``atlasseg batch``; the real engine replaces this module."""
-    return None
+    """Register ``atlasseg batch``."""
+    p = sub.add_parser(
+        "batch",
+        help="segment a cohort: many patients, local processes or a Dask cluster, resumable",
+        description="Segment every PATIENT with ATLAS. Each gives OUTDIR/<name>.vtp and "
+        "OUTDIR/<name>.report.json (as 'atlasseg segment'); OUTDIR/summary.csv has a row per case and "
+        "OUTDIR/montage.png shows them all. Exit status 1 if any case failed.",
+    )
+    p.add_argument("atlas", metavar="ATLAS", help="labelled atlas mesh (label array required)")
+    p.add_argument("patients", nargs="+", metavar="PATIENT", help="patient meshes or glob patterns")
+    p.add_argument("-o", "--outdir", required=True, metavar="OUTDIR", help="output directory (created if needed)")
+    p.add_argument("--config", metavar="P.json", help="parameters as JSON (unknown keys are errors)")
+    p.add_argument("--preset", choices=("default", "paper", "fast"), help="start from a preset")
+    p.add_argument("--no-elastic", action="store_true", help="skip the thin-plate spline")
+    p.add_argument("--seed", type=int, help="random seed (default 0)")
+    p.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: number of cores)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on a Dask distributed cluster, e.g. tcp://host:8786 (needs atlasseg[cluster])")
+    p.add_argument("--resume", action="store_true",
+                   help="skip cases whose outputs exist with the same config and unchanged inputs")
+    p.add_argument("--fail-fast", action="store_true", help="stop at the first failed case")
+    p.add_argument("--no-montage", action="store_true", help="do not render montage.png")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=cmd_batch)
+
+
+def cmd_batch(args) -> int:
+    from core.cli import _expand, params_from_args
+
+    params = params_from_args(args)
+    patients = _expand(args.patients)
+    progress: BatchProgress | None = None
+
+    def on_start(total: int, skipped: int) -> None:
+        nonlocal progress
+        progress = BatchProgress(total, skipped, enabled=not args.quiet)
+        progress.start()
+
+    def on_outcome(outcome: CaseOutcome) -> None:
+        if progress is not None:
+            progress(outcome)
+
+    try:
+        result = run_batch(args.atlas, patients, args.outdir, params, workers=args.workers,
+                           scheduler=args.scheduler, resume=args.resume, fail_fast=args.fail_fast,
+                           montage=not args.no_montage, on_outcome=on_outcome, on_start=on_start)
+    finally:
+        if progress is not None:
+            progress.close()
+    parts = [f"{result.count('ok')} ok", f"{result.count('failed')} failed", f"{result.count('skipped')} skipped"]
+    wrote = [str(result.summary)] + ([str(result.montage)] if result.montage else [])
+    print(f"batch: {', '.join(parts)} in {result.seconds:.1f} s ({result.engine}, {result.workers} "
+          f"worker{'s' if result.workers != 1 else ''}); wrote {', '.join(wrote)}")
+    for o in result.outcomes:
+        if o.status == "failed":
+            print(f"atlasseg: error: {o.name}: {o.error}", file=sys.stderr)
+    return result.exit_code
