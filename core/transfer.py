@@ -37,7 +37,6 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from core.errors import MeshValidationError
-from core.graph import adjacency
 
 
 @dataclass(frozen=True)
@@ -124,7 +123,18 @@ class TransferResult:
 
 
 def _edge_graph(faces: np.ndarray, n: int) -> sp.csr_matrix:
-    return adjacency(faces, n)
+    """Symmetric unit-weight vertex adjacency (same graph as ``core.graph.adjacency``).
+
+    Built straight from the six directed half-edges of every triangle (duplicates merged
+    by the sparse conversion), which avoids a slow ``np.unique`` on 650k-vertex meshes.
+    """
+    f = faces
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    g = sp.csr_matrix((np.ones(len(rows), dtype=np.float64), (rows, cols)), shape=(n, n))
+    g.sum_duplicates()
+    g.data[:] = 1.0
+    return g
 
 
 def _median_edge(points: np.ndarray, faces: np.ndarray, rng_size: int = 200000) -> float:
@@ -188,7 +198,10 @@ def _islands(
     first[1:] = comp_label[order[1:]] != comp_label[order[:-1]]
     largest = np.zeros(ncomp, dtype=bool)
     largest[order[first]] = True
-    small = (sizes < min_size) & ~largest & (comp_label > 0)
+    # isolated vertices have no neighbour to take a label from: never islands
+    has_edge = np.zeros(ncomp, dtype=bool)
+    has_edge[comp[np.diff(graph.indptr) > 0]] = True
+    small = (sizes < min_size) & ~largest & (comp_label > 0) & has_edge
     return small[comp], int(small.sum())
 
 
