@@ -232,6 +232,10 @@ def _read_stl(path: Path):
         if "endsolid" not in text[-512:].lower():
             raise MeshReadError(f"{path}: truncated ASCII STL (no 'endsolid')")
         tris = np.array(nums, dtype=np.float64).reshape(-1, 3, 3)
+    elif n_bin > 0 and len(data) > 84 + 50 * n_bin:
+        # some exporters pad binary STLs; VTK reads them too: ignore the trailing bytes
+        tris = np.frombuffer(data, dtype=np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")]),
+                             count=n_bin, offset=84)["v"]
     else:
         if len(data) < 84:
             raise MeshReadError(f"{path}: truncated STL ({len(data)} bytes)")
@@ -376,8 +380,30 @@ def _read_ply(path: Path):
                         faces_list.append(np.frombuffer(body, item_dt, cnt, offset).astype(np.int64))
                         offset += cnt * item_dt.itemsize
                     values["face"] = {name: faces_list}
-            else:
-                raise MeshReadError(f"{path}: unsupported PLY element layout for {el['name']!r}")
+            else:  # any other layout (e.g. faces with colours): one record at a time
+                cols: dict[str, list] = {p[0]: [] for p in props}
+                for _ in range(el["count"]):
+                    for name, kind, cnt_t, item_t in props:
+                        if kind == "list":
+                            cnt_dt, item_dt = np.dtype(endian + cnt_t), np.dtype(endian + item_t)
+                            if offset + cnt_dt.itemsize > len(body):
+                                raise MeshReadError(f"{path}: truncated PLY ({el['name']} data ends early)")
+                            cnt = int(np.frombuffer(body, cnt_dt, 1, offset)[0])
+                            offset += cnt_dt.itemsize
+                            if offset + cnt * item_dt.itemsize > len(body):
+                                raise MeshReadError(f"{path}: truncated PLY ({el['name']} data ends early)")
+                            cols[name].append(np.frombuffer(body, item_dt, cnt, offset).astype(np.int64))
+                            offset += cnt * item_dt.itemsize
+                        else:
+                            dt = np.dtype(endian + kind)
+                            if offset + dt.itemsize > len(body):
+                                raise MeshReadError(f"{path}: truncated PLY ({el['name']} data ends early)")
+                            cols[name].append(np.frombuffer(body, dt, 1, offset)[0])
+                            offset += dt.itemsize
+                values[el["name"]] = {
+                    k: (v if any(p[0] == k and p[1] == "list" for p in props) else np.array(v))
+                    for k, v in cols.items()
+                }
     vert = values.get("vertex")
     if vert is None or not all(k in vert for k in "xyz"):
         raise MeshReadError(f"{path}: PLY has no vertex x/y/z")
@@ -432,28 +458,29 @@ def _table_from_comments(comments: list[str]) -> LabelTable | None:
 
 def _read_off(path: Path):
     text = path.read_text(encoding="ascii", errors="strict")
-    lines = [ln.split("#", 1)[0].strip() for ln in text.splitlines()]
-    tokens = " ".join(ln for ln in lines if ln).split()
-    if not tokens or not tokens[0].upper().endswith("OFF"):
+    # line by line: vertex lines may carry colours or normals (COFF, NOFF) and face lines a
+    # colour after the indices; only the first 3 / k + 1 numbers of a line are geometry
+    lines = [ln.split("#", 1)[0].split() for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln]
+    if not lines or not lines[0][0].upper().endswith("OFF"):
         raise MeshReadError(f"{path}: not an OFF file (no 'OFF' header)")
-    pos = 1
-    if tokens[0].upper() == "OFF" or len(tokens[0]) > 3:
-        pass
-    nv, nf = int(tokens[pos]), int(tokens[pos + 1])
-    pos += 3
-    if pos + 3 * nv > len(tokens):
+    counts = lines[0][1:] or (lines[1] if len(lines) > 1 else [])
+    body = lines[1:] if lines[0][1:] else lines[2:]
+    if len(counts) < 2:
+        raise MeshReadError(f"{path}: truncated OFF file (no vertex and face counts)")
+    nv, nf = int(counts[0]), int(counts[1])
+    if nv < 0 or nf < 0 or len(body) < nv + nf:
         raise MeshReadError(f"{path}: truncated OFF file")
-    points = np.array(tokens[pos : pos + 3 * nv], dtype=np.float64).reshape(nv, 3)
-    pos += 3 * nv
+    vlines = body[:nv]
+    if any(len(ln) < 3 for ln in vlines):
+        raise MeshReadError(f"{path}: truncated OFF file (a vertex has fewer than 3 coordinates)")
+    points = np.array([ln[:3] for ln in vlines], dtype=np.float64).reshape(nv, 3)
     polys = []
-    for _ in range(nf):
-        if pos >= len(tokens):
+    for ln in body[nv : nv + nf]:
+        k = int(ln[0])
+        if len(ln) < k + 1:
             raise MeshReadError(f"{path}: truncated OFF file")
-        k = int(tokens[pos])
-        polys.append([int(t) for t in tokens[pos + 1 : pos + 1 + k]])
-        if len(polys[-1]) != k:
-            raise MeshReadError(f"{path}: truncated OFF file")
-        pos += 1 + k
+        polys.append([int(t) for t in ln[1 : k + 1]])
     if nf == 0:
         raise MeshValidationError(f"{path}: OFF has no faces (a point cloud?); a triangle surface is needed")
     return points, _triangulate_polys(polys), None, None, {}

@@ -706,3 +706,49 @@ def test_awkward_label_names_survive_every_format(tmp_path, rng):
     assert read_mesh(tmp_path / "n.ply").table.names[2] == "multi line name"
     back = read_color_table(write_color_table(table, tmp_path / "n.ctbl"))
     assert back.names == ["os zygomaticum (Jochbein)", "Unterkiefer – Kieferköpfchen", "multi line name"]
+
+
+def test_read_off_with_vertex_and_face_colours(tmp_path):
+    """COFF: RGBA after each vertex; a colour after a face's indices; counts on line 1."""
+    text = (
+        "COFF 4 2 0\n"
+        "0 0 0 255 0 0 255\n1 0 0 0 255 0 255\n1 1 0 0 0 255 255\n0 1 0 9 9 9 255\n"
+        "3 0 1 2 200 10 10\n3 0 2 3 10 200 10\n"
+    )
+    path = tmp_path / "c.off"
+    path.write_text(text)
+    back = read_mesh(path)
+    np.testing.assert_array_equal(back.points, [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    np.testing.assert_array_equal(back.faces, [[0, 1, 2], [0, 2, 3]])
+
+
+def test_read_binary_ply_with_face_colours(labelled, tmp_path):
+    n, m = labelled.n_points, labelled.n_faces
+    head = (
+        "ply\r\nformat binary_little_endian 1.0\r\ncomment from some scanner\r\n"
+        f"element vertex {n}\r\nproperty float x\r\nproperty float y\r\nproperty float z\r\n"
+        f"element face {m}\r\nproperty list uchar int vertex_indices\r\n"
+        "property uchar red\r\nproperty uchar green\r\nproperty uchar blue\r\nend_header\r\n"
+    ).encode()
+    vert = labelled.points.astype("<f4")
+    face = np.empty(m, dtype=[("c", "u1"), ("v", "<i4", 3), ("rgb", "u1", 3)])
+    face["c"] = 3
+    face["v"] = labelled.faces
+    face["rgb"] = 7
+    path = tmp_path / "fc.ply"
+    path.write_bytes(head + vert.tobytes() + face.tobytes())
+    back = read_mesh(path)
+    np.testing.assert_array_equal(back.points, vert.astype(np.float64))
+    np.testing.assert_array_equal(back.faces, labelled.faces)
+    # and truncated in the middle of the faces: an error, not garbage
+    path.write_bytes(head + vert.tobytes() + face.tobytes()[:-9])
+    with pytest.raises(MeshReadError, match="truncated"):
+        read_mesh(path)
+
+
+def test_binary_stl_with_trailing_padding(parts_dir, tmp_path):
+    data = (parts_dir / "FMA53647.stl").read_bytes()
+    path = tmp_path / "padded.stl"
+    path.write_bytes(data + b"\0" * 16)
+    back = read_mesh(path)
+    assert back.n_points == 514 and back.n_faces == 1024
