@@ -382,22 +382,24 @@ def _read_ply(path: Path):
                     values["face"] = {name: faces_list}
             else:  # any other layout (e.g. faces with colours): one record at a time
                 cols: dict[str, list] = {p[0]: [] for p in props}
+                short = f"{path}: truncated PLY ({el['name']} data ends early)"
                 for _ in range(el["count"]):
                     for name, kind, cnt_t, item_t in props:
                         if kind == "list":
                             cnt_dt, item_dt = np.dtype(endian + cnt_t), np.dtype(endian + item_t)
                             if offset + cnt_dt.itemsize > len(body):
-                                raise MeshReadError(f"{path}: truncated PLY ({el['name']} data ends early)")
+                                raise MeshReadError(short)
                             cnt = int(np.frombuffer(body, cnt_dt, 1, offset)[0])
                             offset += cnt_dt.itemsize
                             if offset + cnt * item_dt.itemsize > len(body):
-                                raise MeshReadError(f"{path}: truncated PLY ({el['name']} data ends early)")
-                            cols[name].append(np.frombuffer(body, item_dt, cnt, offset).astype(np.int64))
+                                raise MeshReadError(short)
+                            item = np.frombuffer(body, item_dt, cnt, offset)
+                            cols[name].append(item.astype(np.int64))
                             offset += cnt * item_dt.itemsize
                         else:
                             dt = np.dtype(endian + kind)
                             if offset + dt.itemsize > len(body):
-                                raise MeshReadError(f"{path}: truncated PLY ({el['name']} data ends early)")
+                                raise MeshReadError(short)
                             cols[name].append(np.frombuffer(body, dt, 1, offset)[0])
                             offset += dt.itemsize
                 values[el["name"]] = {
@@ -584,7 +586,25 @@ def _read_vtk_file(path: Path):
                     f"{path}: holds a volume mesh (3-D cells), not a surface; extract its "
                     "boundary surface first"
                 )
-            poly = poly.extract_surface()
+            # extract_surface renumbers the points: map its triangles back onto the file's
+            # points so the vertex order (and every point array) stays as in the file
+            from vtkmodules.vtkFiltersGeometry import vtkDataSetSurfaceFilter
+
+            extract = vtkDataSetSurfaceFilter()  # not pyvista's: it warns about a changing default
+            extract.SetInputData(poly)
+            extract.PassThroughPointIdsOn()
+            extract.Update()
+            surf = pv.wrap(extract.GetOutput()).triangulate()
+            orig = np.asarray(surf.point_data[extract.GetOriginalPointIdsName()], dtype=np.int64)
+            if surf.GetNumberOfPolys():
+                tri = orig[surf.faces.reshape(-1, 4)[:, 1:]]
+                cells = np.hstack([np.full((len(tri), 1), 3, dtype=np.int64), tri]).ravel()
+                out = pv.PolyData(np.asarray(poly.points), cells)
+            else:  # no 2-D cells: a point cloud (or lines), reported below
+                out = pv.PolyData(np.asarray(poly.points))
+            out.GetPointData().ShallowCopy(poly.GetPointData())
+            out.GetFieldData().ShallowCopy(poly.GetFieldData())
+            poly = out
         else:
             raise MeshValidationError(
                 f"{path}: holds a {type(poly).__name__}, not a triangle surface (PolyData)"

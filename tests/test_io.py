@@ -752,3 +752,35 @@ def test_binary_stl_with_trailing_padding(parts_dir, tmp_path):
     path.write_bytes(data + b"\0" * 16)
     back = read_mesh(path)
     assert back.n_points == 514 and back.n_faces == 1024
+
+
+def test_unstructured_grid_of_triangles_keeps_vertex_order(labelled, tmp_path, rng):
+    import pyvista as pv
+
+    perm = rng.permutation(labelled.n_points)
+    inv = np.argsort(perm)
+    pts, faces, labels = labelled.points[perm], inv[labelled.faces], labelled.labels[perm]
+    grid = pv.UnstructuredGrid(
+        np.hstack([np.full((len(faces), 1), 3), faces]).ravel(), np.full(len(faces), 5, np.uint8), pts
+    )
+    grid.point_data["label"] = labels
+    grid.point_data["confidence"] = labelled.point_data["confidence"][perm]
+    grid.field_data["label_ids"] = labelled.table.ids
+    grid.field_data["label_names"] = np.array(labelled.table.names)
+    grid.field_data["label_colors"] = labelled.table.colors
+    grid.save(tmp_path / "tris.vtk")
+    back = read_mesh(tmp_path / "tris.vtk", require_labels=True)
+    np.testing.assert_array_equal(back.points, pts)
+    np.testing.assert_array_equal(back.labels, labels)
+    np.testing.assert_array_equal(back.point_data["confidence"], grid.point_data["confidence"])
+    _assert_same_table(labelled.table, back.table)
+    assert {tuple(sorted(f)) for f in back.faces} == {tuple(sorted(f)) for f in faces}
+
+
+def test_unstructured_grid_of_vertices_is_a_point_cloud(tmp_path):
+    import pyvista as pv
+
+    grid = pv.UnstructuredGrid(np.array([1, 0, 1, 1, 1, 2]), np.full(3, 1, np.uint8), np.eye(3))
+    grid.save(tmp_path / "cloud.vtk")
+    with pytest.raises(MeshValidationError, match="no faces"):
+        read_mesh(tmp_path / "cloud.vtk")
