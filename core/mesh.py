@@ -248,6 +248,8 @@ class LabelledMesh:
             if labels.size and not np.issubdtype(labels.dtype, np.integer):
                 if not np.all(np.isfinite(labels)) or not np.all(labels == np.round(labels)):
                     raise MeshValidationError("labels must be integers")
+            if labels.size and labels.max() > np.iinfo(np.int32).max:
+                raise MeshValidationError(f"label ids must fit in int32, got {labels.max()}")
             labels = np.ascontiguousarray(labels, dtype=np.int32)
             if labels.size and labels.min() < 0:
                 raise MeshValidationError("labels must be >= 0 (0 means unlabelled)")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Sequence
@@ -88,7 +89,7 @@ def read_names_csv(path: str | os.PathLike) -> dict[str, tuple[str, tuple[int, i
             color = parse_color(row[ci]) if ci is not None and ci < len(row) else None
         except ValueError as exc:
             raise MeshReadError(f"{path}:{lineno}: {exc}") from None
-        out[Path(row[fi].strip()).name] = (row[ni].strip(), color)
+        out[Path(row[fi].strip().replace("\\", "/")).name] = (row[ni].strip(), color)
     return out
 
 
@@ -278,6 +279,12 @@ def load_parts(
     parts = []
     for path in paths:
         path = Path(path)
+        if names and path.name not in names:
+            warnings.warn(
+                f"{path.name} is not in the names CSV; its region is named {path.stem!r}",
+                UserWarning,
+                stacklevel=2,
+            )
         name, color = (names or {}).get(path.name, (path.stem, None))
         parts.append(Part(read_mesh(path), name, color))
     return parts

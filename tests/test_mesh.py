@@ -144,6 +144,7 @@ def test_mesh_drops_degenerate_faces():
         (PTS, FACES, np.zeros(6), "one value per vertex"),
         (PTS, FACES, np.full(7, 1.5), "integers"),
         (PTS, FACES, np.full(7, -1), ">= 0"),
+        (PTS, FACES, np.full(7, 2**31), "int32"),
     ],
 )
 def test_mesh_validation(points, faces, labels, match):

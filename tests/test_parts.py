@@ -110,8 +110,17 @@ def test_parse_color_rejects(text):
 
 
 def test_load_parts_names_default_to_the_file_stem(parts_dir):
-    parts = load_parts([parts_dir / "FMA53647.stl"], {"other.stl": ("x", None)})
+    assert load_parts([parts_dir / "FMA53647.stl"])[0].name == "FMA53647"
+    # a part the CSV does not name (a typo?) is named by its stem, with a warning
+    with pytest.warns(UserWarning, match="FMA53647.stl is not in the names CSV"):
+        parts = load_parts([parts_dir / "FMA53647.stl"], {"other.stl": ("x", None)})
     assert parts[0].name == "FMA53647" and parts[0].color is None
+
+
+def test_names_csv_with_windows_paths(tmp_path):
+    path = tmp_path / "names.csv"
+    path.write_text("file,name\r\nC:\\scans\\FMA1.stl,vomer\r\n", newline="")
+    assert read_names_csv(path) == {"FMA1.stl": ("vomer", None)}
 
 
 # ---------------------------------------------------------------------------------------
