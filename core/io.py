@@ -418,7 +418,8 @@ def _read_ply(path: Path):
     if polys is None:
         raise MeshValidationError(f"{path}: PLY has no faces (a point cloud?); a triangle surface is needed")
     faces = _triangulate_polys(polys)
-    labels = np.asarray(vert["label"]).astype(np.int64) if "label" in vert else None
+    # no cast here: LabelledMesh rejects non-integral values (an ASCII "1.5")
+    labels = np.asarray(vert["label"]) if "label" in vert else None
     pdata = {k: np.asarray(vert[k], dtype=np.float32) for k in ("confidence", "distance") if k in vert}
     table = _table_from_comments(comments)
     return points, faces, labels, table, pdata
@@ -742,8 +743,18 @@ def _write_vtk(mesh: LabelledMesh, path: Path) -> None:
             writer.SetFileTypeToBinary()
         writer.SetFileName(str(tmp))
         writer.SetInputData(poly)
-        if writer.Write() != 1:
-            raise MeshWriteError(f"cannot write {path}: VTK writer failed")
+        errors = _VTKErrors()
+        errors.attach(writer)
+        from vtkmodules.vtkCommonCore import vtkObject
+
+        prev = vtkObject.GetGlobalWarningDisplay()
+        vtkObject.GlobalWarningDisplayOff()  # the error becomes our one-line message instead
+        try:
+            ok = writer.Write() == 1
+        finally:
+            vtkObject.SetGlobalWarningDisplay(prev)
+        if not ok or errors.messages:
+            raise MeshWriteError(f"cannot write {path}: VTK writer failed (disk full?)")
 
 
 def ply_bytes(mesh: LabelledMesh) -> bytes:

@@ -784,3 +784,36 @@ def test_unstructured_grid_of_vertices_is_a_point_cloud(tmp_path):
     grid.save(tmp_path / "cloud.vtk")
     with pytest.raises(MeshValidationError, match="no faces"):
         read_mesh(tmp_path / "cloud.vtk")
+
+
+def test_ascii_ply_with_fractional_labels_is_rejected(tmp_path):
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], dtype=float)
+    text = _ascii_ply(pts, [[0, 1, 2]], labels=[1, 1, 1]).replace("\n0.0 1.0 0.0 1\n", "\n0.0 1.0 0.0 1.5\n")
+    assert "1.5" in text
+    path = tmp_path / "frac.ply"
+    path.write_text(text)
+    with pytest.raises(MeshValidationError, match="frac.ply: labels must be integers"):
+        read_mesh(path)
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_vtk_writer_error_is_one_quiet_line(labelled, tmp_path, monkeypatch, capfd):
+    """A VTK writer that fails (here: its file is /dev/full) gives a MeshWriteError, no VTK noise."""
+    import core.io as io
+
+    real = io.atomic_write
+
+    @io.contextlib.contextmanager
+    def to_dev_full(path):
+        with real(path) as tmp:
+            tmp.unlink()
+            tmp.symlink_to("/dev/full")
+            yield tmp
+
+    monkeypatch.setattr(io, "atomic_write", to_dev_full)
+    (tmp_path / "out.vtp").write_bytes(b"old")
+    with pytest.raises(MeshWriteError, match="out.vtp: VTK writer failed"):
+        write_mesh(labelled, tmp_path / "out.vtp")
+    assert (tmp_path / "out.vtp").read_bytes() == b"old"
+    out, err = capfd.readouterr()
+    assert "ERROR" not in err and "vtk" not in err.lower()
