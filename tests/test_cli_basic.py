@@ -246,3 +246,14 @@ def test_atlas_from_all_bodyparts3d_parts(parts_dir, tmp_path):
     assert rows == {lab.name: counts.get(lab.id, 0) for lab in atlas.table}
     for bone in ("frontal bone", "mandible", "occipital bone", "vomer"):
         assert rows[bone] > 0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="CLI bug: atlas-from-parts -o atlas.stl/.off writes a geometry-only file, so the "
+    "atlas silently loses its labels; it should refuse formats without labels",
+)
+@pytest.mark.parametrize("ext", [".stl", ".off"])
+def test_atlas_from_parts_refuses_formats_without_labels(parts_dir, tmp_path, ext):
+    proc = run("atlas-from-parts", parts_dir / "FMA53647.stl", "-o", tmp_path / f"atlas{ext}")
+    assert_one_line_error(proc, ext)
