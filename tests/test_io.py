@@ -551,6 +551,17 @@ def _make_bad(kind: str, tmp_path: Path, parts_dir: Path) -> Path:
         "nan_obj": ("nan.obj", b"v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n"),
         "cloud_ply": ("cloud.ply", _ascii_ply(np.eye(3), []).encode()),
         "cloud_off": ("cloud.off", ("OFF\n3 0 0\n" + tri).encode()),
+        "cloud_ply_binary": (
+            "cloudb.ply",
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
+            b"property float y\nproperty float z\nelement face 0\n"
+            b"property list uchar int vertex_indices\nend_header\n" + np.eye(3, dtype="<f4").tobytes(),
+        ),
+        "nan_stl_ascii": (
+            "nan.stl",
+            b"solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 nan 0\n"
+            b"vertex 0 1 0\nendloop\nendfacet\nendsolid x\n",
+        ),
         "cloud_obj": ("cloud.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\n"),
         "cloud_vtp": ("cloud.vtp", None),
         "volume_vtk": ("tets.vtk", None),
@@ -597,6 +608,8 @@ BAD_INPUTS = {
     "nan_obj": (MeshValidationError, "NaN or infinite"),
     "cloud_ply": (MeshValidationError, "no faces"),
     "cloud_off": (MeshValidationError, "no faces"),
+    "cloud_ply_binary": (MeshValidationError, "no faces"),
+    "nan_stl_ascii": (MeshValidationError, "NaN or infinite"),
     "cloud_obj": (MeshValidationError, "no faces"),
     "cloud_vtp": (MeshValidationError, "no faces"),
     "volume_vtk": (MeshValidationError, "not a surface"),
