@@ -421,7 +421,7 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
             p.join(5)
 
 
-def _dask(address, atlas_path, cases, params, atlas_fp) -> Iterator[CaseOutcome]:
+def _dask(address, atlas_path, cases, params, atlas_fp, info: dict) -> Iterator[CaseOutcome]:
     try:
         from distributed import Client, as_completed
     except ImportError:
@@ -434,20 +434,24 @@ def _dask(address, atlas_path, cases, params, atlas_fp) -> Iterator[CaseOutcome]
         raise AtlassegError(f"cannot connect to the Dask scheduler at {address}: {_one_line(exc)}") from None
     futures = {}
     try:
+        with contextlib.suppress(Exception):
+            info["workers"] = len(client.scheduler_info().get("workers", {}))
         stamp = f"{os.getpid()}-{time.time_ns()}"
         for case in cases:
             fut = client.submit(dask_task, str(atlas_path), case, params, atlas_fp,
                                 key=f"atlasseg-{case.name}-{stamp}", pure=False)
             futures[fut] = case
-        for fut in as_completed(list(futures)):
-            case = futures[fut]
+        for fut in as_completed(list(futures), loop=client.loop):
+            case = futures.pop(fut)
             try:
-                yield fut.result()
+                outcome = fut.result()
             except Exception as exc:  # KilledWorker, lost connection
-                yield CaseOutcome(case.name, "failed", f"dask task failed: {_one_line(exc)}")
+                outcome = CaseOutcome(case.name, "failed", f"dask task failed: {_one_line(exc)}")
+            yield outcome
     finally:
-        with contextlib.suppress(Exception):
-            client.cancel(list(futures))
+        if futures:  # stopped early: drop what has not run
+            with contextlib.suppress(Exception):
+                client.cancel(list(futures))
         with contextlib.suppress(Exception):
             client.close()
 
@@ -599,7 +603,7 @@ class BatchProgress:
     def start(self) -> None:
         if self.enabled:
             extra = f", {self.skipped} already done" if self.skipped else ""
-            self._write(f"batch: {self.to_run} cases to run{extra}")
+            self._write(f"batch: {self.to_run} case{'s' if self.to_run != 1 else ''} to run{extra}")
 
     def __call__(self, outcome: CaseOutcome) -> None:
         if outcome.status == "ok":
@@ -734,9 +738,11 @@ def run_batch(
                 todo.append(case)
         n_workers = workers or default_workers()
         n_workers = max(1, min(n_workers, len(todo) or 1))
+        info: dict[str, Any] = {}
         if scheduler:
-            engine = "dask"
-            stream = _dask(scheduler, atlas_path, todo, params, atlas_fp) if todo else iter(())
+            engine = f"dask {scheduler}"
+            stream = _dask(scheduler, atlas_path, todo, params, atlas_fp, info) if todo else _serial(
+                atlas, atlas_path, [], params, atlas_fp)
         elif n_workers == 1:
             engine = "serial"
             stream = _serial(atlas, atlas_path, todo, params, atlas_fp)
@@ -772,8 +778,9 @@ def run_batch(
                 montage_path = render_montage(panels, outdir / MONTAGE_NAME)
             except Exception as exc:  # a missing OpenGL must not fail a finished cohort
                 warnings.warn(f"montage not written: {_one_line(exc)}", RuntimeWarning, stacklevel=2)
+    n_used = info.get("workers", 0) if scheduler else (1 if engine == "serial" else n_workers)
     return BatchResult(tuple(ordered), outdir / SUMMARY_NAME, montage_path, time.perf_counter() - t_start,
-                       1 if engine == "serial" else n_workers, engine)
+                       n_used, engine)
 
 
 def _finish(outdir, cases, outcomes, label_names, not_run_reason) -> list[CaseOutcome]:
