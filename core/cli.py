@@ -61,6 +61,22 @@ class ProgressPrinter:
             self.stream.flush()
 
 
+LABEL_FORMATS = (".vtp", ".vtk", ".ply")
+
+
+def check_labelled_output(path: str) -> None:
+    """Refuse, before any work, an output path whose format cannot hold labels."""
+    from core.io import check_writable
+
+    suffix = Path(path).suffix.lower()
+    if suffix not in LABEL_FORMATS:
+        raise AtlassegError(
+            f"cannot write {path}: {suffix or '(no extension)'} cannot store labels (unknown output "
+            f"format for a labelled mesh); use {', '.join(LABEL_FORMATS)}"
+        )
+    check_writable(path)
+
+
 def _expand(patterns: list[str]) -> list[str]:
     out = []
     for pat in patterns:
@@ -164,11 +180,11 @@ def _add_atlas_from_parts(sub) -> None:
 
 
 def _cmd_atlas_from_parts(args) -> int:
-    from core.io import check_writable, write_mesh
+    from core.io import write_mesh
     from core.parts import iter_atlas_from_parts, load_parts, read_names_csv
     from core.progress import run_to_end
 
-    check_writable(args.output)
+    check_labelled_output(args.output)
     if args.target_points is not None and args.target_points < 100:
         raise AtlassegError("--target-points must be at least 100")
     names = read_names_csv(args.names) if args.names else None
@@ -232,7 +248,7 @@ def _cmd_segment(args) -> int:
     from core.render import write_stage_files
 
     params = params_from_args(args)
-    check_writable(args.output)
+    check_labelled_output(args.output)
     if args.report:
         check_writable(args.report)
     atlas = read_mesh(args.atlas, require_labels=True)
