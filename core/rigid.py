@@ -65,6 +65,13 @@ COARSE_ITERATIONS = 10
 MEDIUM_SAMPLES = 1500
 MEDIUM_KEEP = 3
 MEDIUM_ITERATIONS = 15
+# Fallback search when the best principal-axis pose looks wrong (see _Problem.loose):
+# this many rotations evenly spread over SO(3) ...
+EXPLORE_TRIGGER = 6.0
+EXPLORE_RATIO = 1.5
+EXPLORE_CANDIDATES = 48
+# ... each at these multiples of the pre-estimated scale (which a partial cloud biases).
+EXPLORE_SCALES = (0.7, 1.0, 1.4)
 # Extrapolation of the ICP steps: successive steps whose directions have a cosine above
 # ACCEL_COS are stretched, by up to ACCEL_MAX times.
 ACCEL_COS = 0.9
@@ -429,6 +436,19 @@ def _octahedral_rotations() -> list[np.ndarray]:
     return out
 
 
+def _spread_quaternions(n: int) -> np.ndarray:
+    """(n, 4) unit quaternions evenly spread over SO(3) (super-Fibonacci, Alexa 2022)."""
+    phi = math.sqrt(2.0)
+    psi = 1.533751168755204288118041
+    i = np.arange(n) + 0.5
+    r = np.sqrt(i / n)
+    big = np.sqrt(1.0 - i / n)
+    alpha = 2.0 * np.pi * i / phi
+    beta = 2.0 * np.pi * i / psi
+    q = np.stack([big * np.cos(beta), r * np.sin(alpha), r * np.cos(alpha), big * np.sin(beta)], 1)
+    return q
+
+
 def _principal_frame(points: np.ndarray) -> np.ndarray:
     """(3, 3) columns = principal axes (largest variance first), det = +1."""
     c = points - points.mean(axis=0)
@@ -585,6 +605,16 @@ class _Problem:
                 t = wn @ dst - s * (R @ (wn @ src))
         return _State(R=R, t=t, s=s, iterations=st.iterations, at_bound=at_bound)
 
+    def loose(self, st: _State) -> bool:
+        """True when the pose looks wrong: the two directions disagree (one median distance
+        over ``EXPLORE_RATIO`` times the other plus two vertex spacings), or even the better direction has a median
+        distance of more than ``EXPLORE_TRIGGER`` vertex spacings."""
+        pairs = self.match(st, "medium")
+        meds = sorted((float(np.median(p[2])), p[3]) for p in pairs)
+        if len(meds) == 2 and meds[1][0] > EXPLORE_RATIO * meds[0][0] + 2.0 * meds[1][1]:
+            return True
+        return meds[0][0] > EXPLORE_TRIGGER * max(p[3] for p in pairs)
+
     # -- registration state as a vector, for the extrapolation --------------------------
     def _vec(self, st: _State, ref: np.ndarray | None) -> np.ndarray:
         """[q (4), log s, image of the source centroid / target radius (3)]."""
@@ -696,8 +726,10 @@ def iter_register_rigid(
     s0 = r_t / r_s if with_scale else 1.0
     bounds = (params.scale_bounds[0] * s0, params.scale_bounds[1] * s0)
 
-    def start(R: np.ndarray) -> _State:
-        return _State(R=R, t=c_t - s0 * (R @ c_s), s=s0)
+    def start(pose) -> _State:
+        R, f = pose if isinstance(pose, tuple) else (pose, 1.0)
+        s = min(max(f * s0, bounds[0]), bounds[1]) if with_scale else 1.0
+        return _State(R=R, t=c_t - s * (R @ c_s), s=s)
 
     tol = float(params.tolerance)
     n_cand = int(params.n_candidates) if params.global_init else 1
@@ -707,37 +739,54 @@ def iter_register_rigid(
     else:
         rotations = [np.eye(3)]
 
-    best = start(rotations[0])
-    if len(rotations) > 1:
+    def search(rotations, f0: float, f1: float, label: str):
+        """Short ICP from every rotation, longer from the best few; the best state."""
         coarse = []
+        f_mid = f0 + 0.75 * (f1 - f0)
         for i, R0 in enumerate(rotations):
             st = yield from _drain(
                 prob.icp(start(R0), COARSE_ITERATIONS, level="coarse", with_scale=with_scale,
                          bounds=bounds, tol=tol)
             )
             coarse.append(st)
-            yield Progress(STAGE, 0.45 * (i + 1) / len(rotations),
-                           f"initial pose {i + 1}/{len(rotations)}: rms {st.rms:.4g}")
-        order = sorted(range(len(coarse)), key=lambda j: coarse[j].score)
+            yield Progress(STAGE, f0 + (f_mid - f0) * (i + 1) / len(rotations),
+                           f"{label} {i + 1}/{len(rotations)}: rms {st.rms:.4g}")
+        order = sorted(range(len(coarse)), key=lambda j: coarse[j].score)[:MEDIUM_KEEP]
         medium = []
-        for rank, j in enumerate(order[:MEDIUM_KEEP]):
-            st = coarse[j]
-            st = _State(R=st.R, t=st.t, s=st.s)
+        for rank, j in enumerate(order):
+            st = _State(R=coarse[j].R, t=coarse[j].t, s=coarse[j].s)
             st = yield from _drain(
                 prob.icp(st, MEDIUM_ITERATIONS, level="medium", with_scale=with_scale,
                          bounds=bounds, tol=tol)
             )
             medium.append(st)
-            yield Progress(STAGE, 0.45 + 0.15 * (rank + 1) / min(MEDIUM_KEEP, len(order)),
-                           f"best poses {rank + 1}: rms {st.rms:.4g}")
-        best = min(medium, key=lambda st: st.score)
+            yield Progress(STAGE, f_mid + (f1 - f_mid) * (rank + 1) / len(order),
+                           f"{label}: refining the best {rank + 1}/{len(order)}")
+        return min(medium, key=lambda st: st.score)
+
+    best = start(rotations[0])
+    explored = False
+    if len(rotations) > 1:
+        best = yield from search(rotations, 0.0, 0.45, "principal-axis pose")
+        # The principal axes of a partial cloud (a cropped skull) can be far from those of
+        # the whole, so that no principal-axis pose is within ICP's reach (~30 degrees).
+        # When the best pose still leaves the clouds apart, try evenly spread rotations.
+        if prob.loose(best):
+            explored = True
+            rots = [quaternion_to_matrix(q) for q in _spread_quaternions(EXPLORE_CANDIDATES)]
+            factors = EXPLORE_SCALES if with_scale else (1.0,)
+            poses = [(R0, f) for f in factors for R0 in rots]
+            other = yield from search(poses, 0.45, 0.7, "spread pose")
+            if other.score < best.score:
+                best = other
+    yield Progress(STAGE, 0.7, f"best initial pose: rms {best.rms:.4g}")
 
     # full refinement
     st = _State(R=best.R, t=best.t, s=best.s)
     gen = prob.icp(st, int(params.max_iterations), level="full", with_scale=with_scale,
                    bounds=bounds, tol=tol)
     st = yield from _drain(gen, lambda k: Progress(
-        STAGE, 0.6 + 0.35 * min(1.0, (k + 1) / params.max_iterations), f"refining: step {k + 1}"))
+        STAGE, 0.7 + 0.28 * min(1.0, (k + 1) / params.max_iterations), f"refining: step {k + 1}"))
     scale_note = ""
     if params.scale == "auto" and abs(st.s - 1.0) <= AUTO_SCALE_TOLERANCE:
         fixed = _State(R=st.R, t=st.t + (st.s - 1.0) * (st.R @ c_s), s=1.0)
@@ -762,7 +811,8 @@ def iter_register_rigid(
     message = (f"failed: {'; '.join(why)}" if failed else
                f"{status} after {st.iterations} iterations, rms {st.rms:.4g}{scale_note}")
     yield Progress(STAGE, 1.0, message)
-    return _make_result(st, failed, message, n_candidates=len(rotations), initial_scale=s0)
+    return _make_result(st, failed, message, n_candidates=len(rotations), initial_scale=s0,
+                        explored=explored)
 
 
 def _drain(gen, make_event=None):
