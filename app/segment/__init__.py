@@ -1,0 +1,16 @@
+"""The segmentation and review workflow of atlasseg-gui (issue #5).
+
+``install(window)`` hooks it into the editor's main window; :mod:`app.segment.cli` adds the
+``--run`` / ``--stage`` options of ``atlasseg-gui``. Qt-free logic lives in
+:mod:`app.segment.review` and :mod:`app.segment.export`; the run itself is
+``core.pipeline.iter_segment`` on a worker thread (:mod:`app.segment.worker`).
+"""
+
+from __future__ import annotations
+
+
+def install(window):
+    """Add the Segment menu and docks to ``window``; returns the :class:`SegmentWorkflow`."""
+    from app.segment.workflow import install as _install
+
+    return _install(window)

@@ -1,0 +1,290 @@
+"""The segmentation workflow's logic: inputs, parameters, the run, the result, the truth.
+
+:class:`SegmentController` has no widgets. It reads the inputs and runs
+``core.pipeline.iter_segment`` on a worker thread (:mod:`app.segment.worker`), keeps the
+last *successful* result (a failed or cancelled run leaves it untouched), turns it into an
+editable :class:`app.document.Document` and compares it with a ground truth. The panels
+and the window wiring only call it and listen to its signals.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from PySide6 import QtCore
+
+from core.errors import AtlassegError
+from core.evaluate import Evaluation
+from core.io import read_mesh
+from core.mesh import LabelledMesh
+from core.params import SegmentParams
+from core.pipeline import STAGES, SegmentResult, StageResult, iter_segment
+from core.progress import Progress
+
+from app.document import Document
+from app.segment import export, review
+from app.segment.worker import GeneratorWorker, ThreadRunner
+
+RESOURCES = Path(__file__).resolve().parents[2] / "resources"
+DEFAULT_ATLAS = RESOURCES / "skull_atlas.vtp"
+DEFAULT_PATIENT = RESOURCES / "sample_patient.vtp"
+
+#: share of the progress bar per stage
+STAGE_WEIGHTS = {"input": 0.05, "rigid": 0.30, "elastic": 0.55, "labels": 0.10}
+
+
+def overall_fraction(stage: str, fraction: float) -> float:
+    """Progress of the whole run in [0, 1] from one stage's fraction."""
+    done = 0.0
+    for s in STAGES:
+        if s == stage:
+            return min(1.0, done + STAGE_WEIGHTS[s] * min(max(float(fraction), 0.0), 1.0))
+        done += STAGE_WEIGHTS[s]
+    return done
+
+
+@dataclass
+class Run:
+    """One finished run: the inputs as used and the pipeline's result."""
+
+    atlas: LabelledMesh
+    patient: LabelledMesh
+    result: SegmentResult
+    atlas_name: str
+    patient_name: str
+    stages_seen: list[str] = field(default_factory=list)
+    finished_at: float = field(default_factory=time.time)
+
+    @property
+    def stages(self) -> dict[str, StageResult]:
+        return self.result.stages
+
+
+def _run_generator(atlas_source, patient_source, params: SegmentParams):
+    """Read the inputs (on the worker thread) and segment; returns (atlas, patient, result)."""
+    yield Progress("input", 0.0, "reading the inputs")
+    atlas = atlas_source if isinstance(atlas_source, LabelledMesh) else read_mesh(atlas_source, require_labels=True)
+    yield Progress("input", 0.0, "reading the patient")
+    patient = patient_source if isinstance(patient_source, LabelledMesh) else read_mesh(patient_source)
+    result = yield from iter_segment(atlas, patient, params)
+    return atlas, patient, result
+
+
+class SegmentController(QtCore.QObject):
+    """Inputs → worker run → result document → review.
+
+    Signals
+    -------
+    running_changed(bool)
+    progress(float overall, str stage, str message)
+    stage_reached(str)          a stage of the current run has finished
+    run_finished()              a run succeeded: ``run`` and ``document`` are new
+    run_failed(str)             one-line reason; the previous result is kept
+    run_cancelled()             the previous result is kept
+    evaluation_changed()        a ground truth was loaded / cleared or re-compared
+    """
+
+    running_changed = QtCore.Signal(bool)
+    progress = QtCore.Signal(float, str, str)
+    stage_reached = QtCore.Signal(str)
+    run_finished = QtCore.Signal()
+    run_failed = QtCore.Signal(str)
+    run_cancelled = QtCore.Signal()
+    evaluation_changed = QtCore.Signal()
+
+    def __init__(self, parent: QtCore.QObject | None = None) -> None:
+        super().__init__(parent)
+        self.atlas_path: Path = DEFAULT_ATLAS
+        self.patient_path: Path = DEFAULT_PATIENT
+        #: when set, a callable returning the atlas to use instead of ``atlas_path``
+        #: (the atlas open in the editor, with its unsaved edits)
+        self.atlas_provider: Callable[[], LabelledMesh | None] | None = None
+        self.use_editor_atlas = False
+        self.params = SegmentParams()
+        self.run: Run | None = None
+        self.document: Document | None = None
+        self.truth: LabelledMesh | None = None
+        self.truth_path: Path | None = None
+        self.evaluation: Evaluation | None = None
+        self.uncertain_threshold = 0.3
+        self.last_error: str | None = None
+        self.runner = ThreadRunner(self)
+        self._pending_stages: list[str] = []
+        self._worker: GeneratorWorker | None = None
+
+    # -- inputs -----------------------------------------------------------------------------
+    def set_atlas_path(self, path: str | Path) -> None:
+        self.atlas_path = Path(path)
+        self.use_editor_atlas = False
+
+    def set_patient_path(self, path: str | Path) -> None:
+        self.patient_path = Path(path)
+
+    def set_params(self, params: SegmentParams) -> None:
+        self.params = params
+
+    def atlas_source(self):
+        if self.use_editor_atlas and self.atlas_provider is not None:
+            mesh = self.atlas_provider()
+            if mesh is not None:
+                return mesh, "editor atlas"
+        return self.atlas_path, Path(self.atlas_path).name
+
+    # -- running ----------------------------------------------------------------------------
+    @property
+    def running(self) -> bool:
+        return self.runner.running
+
+    def start(self) -> bool:
+        """Start a run on the worker thread; False (and ``run_failed``) if it cannot start."""
+        if self.running:
+            return False
+        try:
+            atlas_src, atlas_name = self.atlas_source()
+            patient_src = Path(self.patient_path)
+            if not isinstance(atlas_src, LabelledMesh) and not Path(atlas_src).exists():
+                raise AtlassegError(f"{atlas_src}: no such atlas file")
+            if not patient_src.exists():
+                raise AtlassegError(f"{patient_src}: no such patient file")
+        except AtlassegError as exc:
+            self._fail(str(exc))
+            return False
+        params = self.params
+        self._pending_stages = []
+        self._names = (atlas_name, patient_src.name)
+
+        def connect(worker: GeneratorWorker) -> None:
+            worker.progress.connect(self._on_progress)
+            worker.stage.connect(self._on_stage)
+            worker.finished.connect(self._on_finished)
+            worker.failed.connect(self._on_failed)
+            worker.cancelled.connect(self._on_cancelled)
+            worker.done.connect(self._on_done)
+
+        self._worker = self.runner.start(lambda: _run_generator(atlas_src, patient_src, params), connect)
+        self.running_changed.emit(True)
+        self.progress.emit(0.0, "input", "starting")
+        return True
+
+    def cancel(self) -> None:
+        """Ask the run to stop at its next step; the previous result stays."""
+        self.runner.cancel()
+
+    def wait(self, ms: int = 60000) -> bool:
+        return self.runner.wait(ms)
+
+    @QtCore.Slot(object)
+    def _on_progress(self, p: Progress) -> None:
+        self.progress.emit(overall_fraction(p.stage, p.fraction), p.stage, p.message)
+
+    @QtCore.Slot(object)
+    def _on_stage(self, s: StageResult) -> None:
+        self._pending_stages.append(s.stage)
+        self.progress.emit(overall_fraction(s.stage, 1.0), s.stage, f"{s.stage} done")
+        self.stage_reached.emit(s.stage)
+
+    @QtCore.Slot(object)
+    def _on_finished(self, value: Any) -> None:
+        atlas, patient, result = value
+        self.run = Run(atlas, patient, result, *self._names, stages_seen=list(self._pending_stages))
+        self.document = Document(result.mesh, name=f"{Path(self._names[1]).stem} (segmented)")
+        self.last_error = None
+        self._reevaluate()
+        self.run_finished.emit()
+
+    def _fail(self, message: str) -> None:
+        self.last_error = message
+        self.run_failed.emit(message)
+
+    @QtCore.Slot(str)
+    def _on_failed(self, message: str) -> None:
+        self._fail(message)
+
+    @QtCore.Slot()
+    def _on_cancelled(self) -> None:
+        self.run_cancelled.emit()
+
+    @QtCore.Slot()
+    def _on_done(self) -> None:
+        self._worker = None
+        self.running_changed.emit(False)
+
+    # -- the result -------------------------------------------------------------------------
+    def result_mesh(self) -> LabelledMesh | None:
+        """The (possibly corrected) labelled patient."""
+        return self.document.to_mesh() if self.document is not None else None
+
+    def stage_labels(self, stage: str) -> np.ndarray | None:
+        if self.run is None or stage not in self.run.stages:
+            return None
+        if stage == "labels" and self.document is not None:
+            return self.document.labels
+        return self.run.stages[stage].patient_labels
+
+    # -- ground truth -----------------------------------------------------------------------
+    def load_truth(self, path: str | Path) -> Evaluation | None:
+        """Read a labelled mesh of the patient; raises AtlassegError (truth unchanged)."""
+        mesh = read_mesh(path, require_labels=True)
+        self.truth, self.truth_path = mesh, Path(path)
+        self._reevaluate()
+        self.evaluation_changed.emit()
+        return self.evaluation
+
+    def set_truth(self, mesh: LabelledMesh | None) -> None:
+        self.truth = mesh
+        self.truth_path = None
+        self._reevaluate()
+        self.evaluation_changed.emit()
+
+    def reevaluate(self) -> None:
+        """Compare again (after corrections)."""
+        self._reevaluate()
+        self.evaluation_changed.emit()
+
+    def _reevaluate(self) -> None:
+        mesh = self.result_mesh()
+        if self.truth is None or mesh is None:
+            self.evaluation = None
+            return
+        try:
+            self.evaluation = review.compare(mesh, self.truth)
+        except AtlassegError as exc:
+            self.evaluation = None
+            self._fail(f"cannot compare with the ground truth: {exc}")
+
+    # -- export -----------------------------------------------------------------------------
+    def _need_result(self) -> LabelledMesh:
+        mesh = self.result_mesh()
+        if mesh is None:
+            raise AtlassegError("no segmentation result yet: run the segmentation first")
+        return mesh
+
+    def save_result(self, path: str | Path) -> list[Path]:
+        paths = export.save_result(self._need_result(), path)
+        if self.document is not None:
+            self.document.path = Path(path)
+            self.document.name = Path(path).name
+            self.document.history.mark_clean()
+        return paths
+
+    def export_stls(self, directory: str | Path, prefix: str = "") -> dict[int, Path]:
+        return export.export_label_stls(self._need_result(), directory, prefix=prefix)
+
+    def write_report(self, path: str | Path) -> Path:
+        mesh = self._need_result()
+        base = self.run.result.report() if self.run is not None else None
+        extra = {}
+        if self.run is not None:
+            extra = {"atlas": self.run.atlas_name, "patient_file": self.run.patient_name,
+                     "corrected_vertices": int(np.count_nonzero(mesh.labels != self.run.result.mesh.labels))}
+        return export.write_report(path, mesh, base, self.evaluation, **extra)
+
+    def atlas_from_result(self) -> Document:
+        """A new editor document of the corrected result, to use as an atlas."""
+        mesh = self._need_result()
+        mesh = LabelledMesh(mesh.points, mesh.faces, mesh.labels, mesh.table)  # labels and table only
+        return Document(mesh, name=f"atlas from {self.document.name if self.document else 'result'}")

@@ -1,0 +1,137 @@
+"""Writing a (corrected) segmentation result: mesh + colour table, one STL per label, reports.
+
+Qt-free. Every file goes through ``core.io``'s atomic writers, so a failed export leaves no
+half-written file behind; failures raise :class:`core.errors.MeshWriteError`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from core.errors import MeshWriteError
+from core.evaluate import Evaluation
+from core.io import check_writable, write_mesh, write_text_atomic
+from core.mesh import LabelledMesh, LabelTable
+
+from app.segment.review import label_rows
+
+
+def save_result(mesh: LabelledMesh, path: str | Path) -> list[Path]:
+    """Write the labelled patient (VTP/PLY/VTK) and its Slicer colour table beside it."""
+    path = Path(path)
+    if path.suffix.lower() not in (".vtp", ".ply", ".vtk"):
+        raise MeshWriteError(f"cannot write {path}: save a result as .vtp, .ply or .vtk")
+    write_mesh(mesh, path, color_table=True)
+    out = [path]
+    if len(mesh.table):
+        out.append(path.with_suffix(".ctbl"))
+    return out
+
+
+def face_labels(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(m,) label of each face: the majority of its corners (the first corner on a 3-way tie).
+
+    Every face belongs to exactly one label, so the per-label parts tile the surface.
+    """
+    lab = np.asarray(labels)[np.asarray(faces)]
+    out = lab[:, 0].copy()
+    take1 = (lab[:, 1] == lab[:, 2]) & (lab[:, 0] != lab[:, 1])
+    out[take1] = lab[take1, 1]
+    return out
+
+
+def label_part(mesh: LabelledMesh, label_id: int, flabels: np.ndarray | None = None) -> LabelledMesh | None:
+    """The faces of ``label_id`` as a compact mesh (None if the label owns no face)."""
+    if flabels is None:
+        flabels = face_labels(mesh.faces, mesh.labels)
+    faces = mesh.faces[flabels == label_id]
+    if not len(faces):
+        return None
+    used, inverse = np.unique(faces.ravel(), return_inverse=True)
+    lab = mesh.table.get(label_id)
+    table = LabelTable((lab,)) if lab is not None else LabelTable()
+    return LabelledMesh(mesh.points[used], inverse.reshape(-1, 3),
+                        np.full(len(used), label_id, dtype=np.int32), table)
+
+
+def safe_name(text: str) -> str:
+    """A file-name-safe version of a label name (keeps letters of any script)."""
+    s = re.sub(r"[^\w\-]+", "_", text.strip(), flags=re.UNICODE).strip("_")
+    return s[:60] or "label"
+
+
+def export_label_stls(mesh: LabelledMesh, directory: str | Path, *, prefix: str = "") -> dict[int, Path]:
+    """One binary STL per label owning faces, named ``<prefix><id>_<name>.stl``.
+
+    Returns {label id: path}. Unlabelled faces (label 0) are not exported.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise MeshWriteError(f"cannot export to {directory}: not a directory")
+    flabels = face_labels(mesh.faces, mesh.labels)
+    out: dict[int, Path] = {}
+    ids = [int(i) for i in np.unique(flabels) if i != 0]
+    paths = {lid: directory / f"{prefix}{lid:02d}_{safe_name(mesh.table.name_of(lid))}.stl" for lid in ids}
+    for p in paths.values():  # fail before writing anything
+        check_writable(p)
+    for lid in ids:
+        part = label_part(mesh, lid, flabels)
+        if part is not None:
+            out[lid] = write_mesh(part, paths[lid])
+    return out
+
+
+def report_dict(mesh: LabelledMesh, base_report: dict[str, Any] | None = None,
+                evaluation: Evaluation | None = None, **extra: Any) -> dict[str, Any]:
+    """The run's JSON report (``SegmentResult.report()``) updated for the current labels.
+
+    ``labels`` lists vertex counts and areas of the (possibly corrected) labels;
+    ``evaluation`` is added when a ground truth was compared.
+    """
+    rep = dict(base_report or {"atlasseg_report": 1})
+    rows = label_rows(mesh, mesh.labels, evaluation)
+    rep["labels"] = [{"id": r.id, "name": r.name, "vertices": r.vertices, "area": round(r.area, 6),
+                      **({"dice": round(r.dice, 6)} if r.dice is not None else {})}
+                     for r in rows if r.id != 0]
+    rep["unlabelled_vertices"] = int(np.count_nonzero(mesh.labels == 0))
+    rep["patient"] = {"points": mesh.n_points, "faces": mesh.n_faces}
+    if evaluation is not None:
+        rep["evaluation"] = evaluation.to_dict()
+    rep.update(extra)
+    return rep
+
+
+def report_csv(mesh: LabelledMesh, evaluation: Evaluation | None = None) -> str:
+    """Per-label CSV: id, name, vertices, area (and dice with a ground truth)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    head = ["id", "name", "vertices", "area"] + (["dice"] if evaluation is not None else [])
+    w.writerow(head)
+    for r in label_rows(mesh, mesh.labels, evaluation):
+        row = [r.id, r.name, r.vertices, f"{r.area:.6g}"]
+        if evaluation is not None:
+            row.append("" if r.dice is None else f"{r.dice:.6f}")
+        w.writerow(row)
+    return buf.getvalue()
+
+
+def write_report(path: str | Path, mesh: LabelledMesh, base_report: dict[str, Any] | None = None,
+                 evaluation: Evaluation | None = None, **extra: Any) -> Path:
+    """Write the report as JSON (``.json``) or the per-label table as CSV (``.csv``)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".json":
+        text = json.dumps(report_dict(mesh, base_report, evaluation, **extra), indent=2, ensure_ascii=False) + "\n"
+    elif suffix == ".csv":
+        text = report_csv(mesh, evaluation)
+    else:
+        raise MeshWriteError(f"cannot write {path}: a report is .json or .csv")
+    write_text_atomic(path, text)
+    return path

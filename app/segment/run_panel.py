@@ -1,0 +1,157 @@
+"""The Segment panel: atlas and patient, the parameters, Run / Cancel and the progress bar."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from PySide6 import QtCore, QtWidgets
+
+from core.io import READ_FORMATS
+
+from app.segment.params_panel import ParamsPanel
+
+MESH_FILTER = "Meshes ({})".format(" ".join(f"*{s}" for s in READ_FORMATS))
+
+
+class PathRow(QtWidgets.QWidget):
+    """A file path with a Browse button; ``path_chosen(str)`` on a change."""
+
+    path_chosen = QtCore.Signal(str)
+
+    def __init__(self, path: str, title: str, parent=None) -> None:
+        super().__init__(parent)
+        self.title = title
+        self.edit = QtWidgets.QLineEdit(str(path))
+        self.edit.editingFinished.connect(lambda: self.path_chosen.emit(self.edit.text()))
+        browse = QtWidgets.QPushButton("…")
+        browse.setToolTip(f"Choose the {title}")
+        browse.setFixedWidth(28)
+        browse.clicked.connect(self.browse)
+        lay = QtWidgets.QHBoxLayout(self)
+        lay.setContentsMargins(0, 0, 0, 0)
+        lay.addWidget(self.edit, 1)
+        lay.addWidget(browse)
+
+    def set_path(self, path) -> None:
+        with QtCore.QSignalBlocker(self.edit):
+            self.edit.setText(str(path))
+
+    def browse(self) -> None:
+        start = str(Path(self.edit.text()).parent)
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(self, f"Choose the {self.title}", start,
+                                                        f"{MESH_FILTER};;All files (*)")
+        if path:
+            self.set_path(path)
+            self.path_chosen.emit(path)
+
+
+class RunPanel(QtWidgets.QWidget):
+    """Inputs, parameters and the run controls of a :class:`SegmentController`."""
+
+    def __init__(self, controller, parent=None) -> None:
+        super().__init__(parent)
+        self.controller = controller
+        self.atlas_row = PathRow(controller.atlas_path, "atlas")
+        self.atlas_row.setToolTip("A labelled atlas mesh (default: the bundled skull atlas)")
+        self.atlas_row.path_chosen.connect(self._atlas_chosen)
+        self.editor_atlas = QtWidgets.QCheckBox("use the atlas open in the editor")
+        self.editor_atlas.setToolTip("Segment with the editor's atlas, including unsaved edits")
+        self.editor_atlas.toggled.connect(self._editor_atlas_toggled)
+        self.patient_row = PathRow(controller.patient_path, "patient")
+        self.patient_row.setToolTip("The patient surface mesh (default: the bundled sample patient)")
+        self.patient_row.path_chosen.connect(controller.set_patient_path)
+
+        self.params_panel = ParamsPanel(controller.params)
+        self.params_panel.params_changed.connect(controller.set_params)
+
+        self.run_button = QtWidgets.QPushButton("Run")
+        self.run_button.setToolTip("Segment the patient with the atlas (F5)")
+        self.run_button.clicked.connect(self.run)
+        self.cancel_button = QtWidgets.QPushButton("Cancel")
+        self.cancel_button.setEnabled(False)
+        self.cancel_button.clicked.connect(controller.cancel)
+        self.progress = QtWidgets.QProgressBar()
+        self.progress.setRange(0, 1000)
+        self.progress.setValue(0)
+        self.progress.setTextVisible(True)
+        self.progress.setFormat("idle")
+        self.status = QtWidgets.QLabel("")
+        self.status.setWordWrap(True)
+
+        form = QtWidgets.QFormLayout()
+        form.addRow("atlas", self.atlas_row)
+        form.addRow("", self.editor_atlas)
+        form.addRow("patient", self.patient_row)
+        buttons = QtWidgets.QHBoxLayout()
+        buttons.addWidget(self.run_button, 1)
+        buttons.addWidget(self.cancel_button)
+        lay = QtWidgets.QVBoxLayout(self)
+        lay.addLayout(form)
+        lay.addWidget(self.params_panel, 1)
+        lay.addLayout(buttons)
+        lay.addWidget(self.progress)
+        lay.addWidget(self.status)
+
+        controller.running_changed.connect(self._running)
+        controller.progress.connect(self._progress)
+        controller.run_finished.connect(self._finished)
+        controller.run_failed.connect(self._failed)
+        controller.run_cancelled.connect(self._cancelled)
+
+    def set_editor_atlas_available(self, available: bool) -> None:
+        self.editor_atlas.setEnabled(available)
+        if not available and self.editor_atlas.isChecked():
+            self.editor_atlas.setChecked(False)
+
+    def _atlas_chosen(self, path: str) -> None:
+        self.controller.set_atlas_path(path)
+        with QtCore.QSignalBlocker(self.editor_atlas):
+            self.editor_atlas.setChecked(False)
+
+    def _editor_atlas_toggled(self, on: bool) -> None:
+        self.controller.use_editor_atlas = on
+        self.atlas_row.setEnabled(not on)
+
+    def sync_from_controller(self) -> None:
+        self.atlas_row.set_path(self.controller.atlas_path)
+        self.patient_row.set_path(self.controller.patient_path)
+
+    def run(self) -> None:
+        try:
+            self.controller.set_params(self.params_panel.params())
+        except Exception as exc:  # ConfigError from a bad editor value
+            self.controller.run_failed.emit(str(exc))
+            return
+        self.controller.start()
+
+    # -- controller -> view ---------------------------------------------------------------
+    def _running(self, running: bool) -> None:
+        self.run_button.setEnabled(not running)
+        self.cancel_button.setEnabled(running)
+        self.params_panel.setEnabled(not running)
+        if running:
+            self.status.setText("running…")
+
+    def _progress(self, fraction: float, stage: str, message: str) -> None:
+        self.progress.setValue(int(round(1000 * fraction)))
+        self.progress.setFormat(f"{stage}: %p%")
+        if message:
+            self.status.setText(f"{stage}: {message}")
+
+    def _finished(self) -> None:
+        run = self.controller.run
+        self.progress.setValue(1000)
+        self.progress.setFormat("done")
+        t = run.result.timings.get("total", 0.0) if run else 0.0
+        self.status.setText(f"segmented {run.patient_name} with {run.atlas_name} in {t:.1f} s" if run else "")
+
+    def _failed(self, message: str) -> None:
+        self.progress.setValue(0)
+        self.progress.setFormat("failed")
+        self.status.setText(f"<span style='color:#d04040'>failed: {message}</span>"
+                            + (" — the previous result is kept" if self.controller.run else ""))
+
+    def _cancelled(self) -> None:
+        self.progress.setValue(0)
+        self.progress.setFormat("cancelled")
+        self.status.setText("cancelled" + (" — the previous result is kept" if self.controller.run else ""))

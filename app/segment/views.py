@@ -1,0 +1,171 @@
+"""Viewports of the segmentation workflow: the editor's :class:`~app.viewport.Viewport` plus a
+scalar bar, a title, camera focus and camera linking. Like ``app.viewport`` this is the only
+segmentation code that creates or changes VTK actors; it runs on the GUI thread only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from PySide6 import QtWidgets
+from vtkmodules.vtkCommonCore import vtkCommand, vtkLookupTable
+from vtkmodules.vtkRenderingAnnotation import vtkScalarBarActor
+
+from app.viewport import Viewport
+
+
+class SegmentViewport(Viewport):
+    """A :class:`Viewport` with a scalar bar, a corner title and focus-on-points."""
+
+    def __init__(self, parent: QtWidgets.QWidget | None = None, *, title: str = "") -> None:
+        super().__init__(parent)
+        self._bar: vtkScalarBarActor | None = None
+        self._title = None
+        self.plotter.setMinimumSize(120, 100)
+        if title:
+            self.set_title(title)
+
+    def show_mesh(self, key, points, faces, colors=None, opacity: float = 1.0, **kw) -> None:
+        """:meth:`Viewport.show_mesh` that also works while the view is hidden.
+
+        pyvista's mapper input is only filled once its pipeline has run, which a hidden
+        render window has not done yet; updating the mapper right after ``add_mesh`` fills it.
+        """
+        plotter = self.plotter
+        original = plotter.add_mesh
+
+        def add_mesh(*args, **kwargs):
+            actor = original(*args, **kwargs)
+            actor.GetMapper().Update()
+            return actor
+
+        plotter.add_mesh = add_mesh
+        try:
+            super().show_mesh(key, points, faces, colors, opacity, **kw)
+        finally:
+            del plotter.add_mesh
+
+    def set_title(self, text: str, *, render: bool = False) -> None:
+        if self._title is not None:
+            self.plotter.remove_actor(self._title, render=False)
+            self._title = None
+        if text:
+            self._title = self.plotter.add_text(text, position="upper_left", font_size=9,
+                                                color="white", name="__title")
+        if render:
+            self.render()
+
+    # -- scalar bar -----------------------------------------------------------------------
+    def show_scalar_bar(self, title: str, colors: np.ndarray, vmin: float, vmax: float,
+                        *, render: bool = True) -> None:
+        """A vertical scalar bar of ``colors`` ((k, 3) uint8) from ``vmin`` to ``vmax``."""
+        lut = vtkLookupTable()
+        lut.SetNumberOfTableValues(len(colors))
+        for i, c in enumerate(np.asarray(colors, dtype=float) / 255.0):
+            lut.SetTableValue(i, float(c[0]), float(c[1]), float(c[2]), 1.0)
+        lut.SetRange(float(vmin), float(vmax) if vmax > vmin else float(vmin) + 1e-9)
+        lut.Build()
+        if self._bar is None:
+            bar = vtkScalarBarActor()
+            bar.SetOrientationToVertical()
+            bar.SetPosition(0.88, 0.1)
+            bar.SetPosition2(0.1, 0.8)
+            bar.SetNumberOfLabels(5)
+            bar.SetLabelFormat("%.3g")
+            bar.SetUnconstrainedFontSize(True)
+            for prop in (bar.GetTitleTextProperty(), bar.GetLabelTextProperty()):
+                prop.SetFontSize(12)
+                prop.SetColor(1, 1, 1)
+                prop.ShadowOff()
+                prop.ItalicOff()
+                prop.BoldOff()
+            self.plotter.renderer.AddActor2D(bar)
+            self._bar = bar
+        self._bar.SetLookupTable(lut)
+        self._bar.SetTitle(title)
+        self._bar.SetVisibility(True)
+        if render:
+            self.render()
+
+    def hide_scalar_bar(self, *, render: bool = True) -> None:
+        if self._bar is not None and self._bar.GetVisibility():
+            self._bar.SetVisibility(False)
+            if render:
+                self.render()
+
+    @property
+    def scalar_bar_visible(self) -> bool:
+        return bool(self._bar is not None and self._bar.GetVisibility())
+
+    # -- camera -----------------------------------------------------------------------------
+    def focus_bounds(self, bounds, *, render: bool = True) -> None:
+        """Point the camera at the box ``bounds`` (keeping the view direction)."""
+        self.plotter.renderer.ResetCamera(*[float(b) for b in bounds])
+        self.plotter.renderer.ResetCameraClippingRange()
+        if render:
+            self.render()
+
+    def close(self) -> None:
+        self._bar = None
+        self._title = None
+        super().close()
+
+
+class CameraLink:
+    """Keep two viewports' cameras in step although their meshes differ in place and size.
+
+    Each view has a reference centre and size (its mesh's bounding-box centre and diagonal),
+    and ``rotation`` turns view 0's frame into view 1's (the ICP rotation: atlas to patient).
+    When one camera moves, the other gets the same view direction and up vector and the same
+    focal point and distance *relative* to its own centre and size (turned by ``rotation``),
+    so both views show the same anatomical side of their mesh at the same zoom.
+    """
+
+    def __init__(self, a: Viewport, b: Viewport) -> None:
+        self.views = (a, b)
+        self.frames = [(np.zeros(3), 1.0), (np.zeros(3), 1.0)]
+        self.rotation = np.eye(3)
+        self._busy = False
+        self.enabled = True
+        self._tags = []
+        for i, v in enumerate(self.views):
+            cam = v.plotter.renderer.GetActiveCamera()
+            self._tags.append((cam, cam.AddObserver(vtkCommand.ModifiedEvent,
+                                                    lambda *_a, i=i: self._moved(i))))
+
+    def set_frame(self, index: int, points: np.ndarray) -> None:
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        self.frames[index] = ((lo + hi) / 2, float(np.linalg.norm(hi - lo)) or 1.0)
+
+    def sync(self, source: int = 0) -> None:
+        self._moved(source)
+
+    def _moved(self, i: int) -> None:
+        if self._busy or not self.enabled:
+            return
+        src, dst = self.views[i], self.views[1 - i]
+        if src._closed or dst._closed:
+            return
+        (c_s, s_s), (c_d, s_d) = self.frames[i], self.frames[1 - i]
+        k = s_d / s_s
+        rot = self.rotation if i == 0 else self.rotation.T
+        cs = src.plotter.renderer.GetActiveCamera()
+        cd = dst.plotter.renderer.GetActiveCamera()
+        self._busy = True
+        try:
+            f = rot @ (np.array(cs.GetFocalPoint()) - c_s)
+            p = rot @ (np.array(cs.GetPosition()) - c_s)
+            cd.SetFocalPoint(*(c_d + f * k))
+            cd.SetPosition(*(c_d + p * k))
+            cd.SetViewUp(*(rot @ np.array(cs.GetViewUp())))
+            cd.SetViewAngle(cs.GetViewAngle())
+            cd.SetParallelProjection(cs.GetParallelProjection())
+            cd.SetParallelScale(cs.GetParallelScale() * k)
+            dst.plotter.renderer.ResetCameraClippingRange()
+            dst.render()
+        finally:
+            self._busy = False
+
+    def close(self) -> None:
+        for cam, tag in self._tags:
+            cam.RemoveObserver(tag)
+        self._tags = []

@@ -1,0 +1,309 @@
+"""Wiring of the segmentation workflow into the editor's :class:`~app.main_window.MainWindow`.
+
+``install(window)`` adds a *Segment* menu and three docks (Segment: inputs, parameters, run;
+Stages: the stage viewer; Review: colour modes, label table, ground truth) through the
+window's extension points (``add_dock``, ``menu``, ``add_action``, ``set_document``,
+``set_active``, ``document_changed``). A finished run becomes the editable document
+``"result"``: the editor's paint tools, undo and history work on it, and the stage viewer and
+the review table follow its edits.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from PySide6 import QtCore, QtWidgets
+
+from core.errors import AtlassegError
+
+from app.segment.controller import SegmentController
+from app.segment.review_panel import ReviewPanel
+from app.segment.run_panel import MESH_FILTER, RunPanel
+from app.segment.stage_viewer import StageViewer
+
+RESULT_KEY = "result"
+
+
+class SegmentWorkflow(QtCore.QObject):
+    """The Segment menu, docks and their wiring for one main window."""
+
+    def __init__(self, window) -> None:
+        super().__init__(window)
+        self.window = window
+        self.controller = SegmentController(self)
+        self.controller.atlas_provider = self._editor_atlas
+        self.run_panel = RunPanel(self.controller)
+        self.stage_viewer = StageViewer(self.controller)
+        self.review_panel = ReviewPanel(self.controller)
+        right = QtCore.Qt.DockWidgetArea.RightDockWidgetArea
+        self.segment_dock = window.add_dock("segment", "Segment", self.run_panel, right)
+        self.review_dock = window.add_dock("review", "Review", self.review_panel, right)
+        # the right column keeps the full height; the stages sit under the 3-D view only
+        window.setCorner(QtCore.Qt.Corner.BottomRightCorner, right)
+        self.stages_dock = window.add_dock("stages", "Stages", self.stage_viewer,
+                                           QtCore.Qt.DockWidgetArea.BottomDockWidgetArea)
+        try:
+            window.tabifyDockWidget(window.dock("labels"), self.segment_dock)
+            window.tabifyDockWidget(self.segment_dock, self.review_dock)
+        except (KeyError, RuntimeError):
+            pass
+        self.segment_dock.raise_()
+        self._build_menu()
+        self._refresh_timer = QtCore.QTimer(self)
+        self._refresh_timer.setSingleShot(True)
+        self._refresh_timer.setInterval(120)
+        self._refresh_timer.timeout.connect(self._refresh_after_edit)
+        self._reeval_pending = False
+
+        c = self.controller
+        c.run_finished.connect(self._on_finished)
+        c.run_failed.connect(self._on_failed)
+        c.run_cancelled.connect(lambda: window.statusBar().showMessage("segmentation cancelled; nothing changed", 5000))
+        c.running_changed.connect(self._on_running)
+        c.evaluation_changed.connect(self._on_evaluation)
+        self.review_panel.mode_changed.connect(self._on_mode)
+        self.review_panel.focus_requested.connect(self.focus_label)
+        self.review_panel.threshold_changed.connect(lambda _v: self.stage_viewer.update_label_colors())
+        self.review_panel.load_truth_requested.connect(self.choose_truth)
+        self.review_panel.clear_truth_requested.connect(lambda: c.set_truth(None))
+        window.document_changed.connect(self._on_document_changed)
+        self.run_panel.set_editor_atlas_available("atlas" in window.documents)
+
+    # -- menu -------------------------------------------------------------------------------
+    def _build_menu(self) -> None:
+        w = self.window
+        m = w.menu("&Segment")
+        self.run_action = w.add_action(m, "&Run segmentation", self.run_panel.run, shortcut="F5",
+                                       tip="Segment the patient with the atlas (ICP, TPS, label transfer)")
+        self.cancel_action = w.add_action(m, "&Cancel", self.controller.cancel, shortcut="Shift+F5")
+        self.cancel_action.setEnabled(False)
+        m.addSeparator()
+        stages = m.addMenu("Show &stage")
+        for i, s in enumerate(("input", "rigid", "elastic", "labels")):
+            w.add_action(stages, s.capitalize(), lambda _=False, s=s: self.show_stage(s), shortcut=f"Alt+{i + 1}")
+        m.addSeparator()
+        w.add_action(m, "Load &ground truth…", self.choose_truth)
+        self.result_actions = [
+            w.add_action(m, "Save &result…", self.choose_save_result),
+            w.add_action(m, "Export &STL per label…", self.choose_export_stls),
+            w.add_action(m, "Write re&port…", self.choose_report),
+            w.add_action(m, "&Use result as atlas", self.use_as_atlas,
+                         tip="Open the corrected result as the atlas in the editor"),
+        ]
+        for a in self.result_actions:
+            a.setEnabled(False)
+
+    # -- actions ----------------------------------------------------------------------------
+    def run(self) -> bool:
+        self.run_panel.run()
+        return self.controller.running
+
+    def show_stage(self, stage: str) -> None:
+        self.stages_dock.show()
+        self.stages_dock.raise_()
+        self.stage_viewer.set_stage(stage)
+
+    def show_input_preview(self) -> bool:
+        """Read the chosen atlas and patient and show them in the input stage."""
+        from core.io import read_mesh
+
+        c = self.controller
+        try:
+            atlas, _name = c.atlas_source()
+            if not hasattr(atlas, "points"):
+                atlas = read_mesh(atlas, require_labels=True)
+            patient = read_mesh(c.patient_path)
+        except AtlassegError as exc:
+            self._error(str(exc), "Cannot open the inputs")
+            return False
+        self.stage_viewer.set_inputs(atlas, patient)
+        return True
+
+    def layout_for_screenshot(self) -> None:
+        """Give the Stages dock most of the window (for --stage --screenshot)."""
+        w = self.window
+        self.stages_dock.show()
+        self.stages_dock.raise_()
+        QtWidgets.QApplication.processEvents()
+        w.resizeDocks([self.stages_dock], [int(w.height() * 0.7)], QtCore.Qt.Orientation.Vertical)
+        QtWidgets.QApplication.processEvents()
+        for v in self.stage_viewer.viewports():
+            v.render()
+
+    def focus_label(self, label_id: int) -> None:
+        lid = None if label_id < 0 else int(label_id)
+        self.stages_dock.show()
+        self.stage_viewer.focus(lid)
+
+    def _error(self, message: str, title: str = "Segmentation") -> None:
+        self.window.show_error(message, title=title)
+
+    def _ask_path(self, title: str, start: str, flt: str, save: bool = True) -> str:
+        dlg = QtWidgets.QFileDialog.getSaveFileName if save else QtWidgets.QFileDialog.getOpenFileName
+        path, _ = dlg(self.window, title, start, flt)
+        return path
+
+    def _start_dir(self) -> str:
+        return str(self.window.settings.value("last_dir", "", type=str) or Path.cwd())
+
+    def choose_truth(self) -> None:
+        path = self._ask_path("Load ground truth", self._start_dir(), f"{MESH_FILTER};;All files (*)", save=False)
+        if path:
+            try:
+                self.controller.load_truth(path)
+            except AtlassegError as exc:
+                self._error(str(exc), "Cannot load the ground truth")
+
+    def choose_save_result(self) -> None:
+        name = self.controller.run.patient_name if self.controller.run else "result"
+        path = self._ask_path("Save segmentation result", str(Path(self._start_dir()) / f"{Path(name).stem}_labels.vtp"),
+                              "VTK PolyData (*.vtp);;PLY (*.ply);;Legacy VTK (*.vtk)")
+        if path:
+            self.save_result(path)
+
+    def save_result(self, path) -> bool:
+        try:
+            paths = self.controller.save_result(path)
+        except AtlassegError as exc:
+            self._error(str(exc), "Cannot save the result")
+            return False
+        self.window.statusBar().showMessage("saved " + ", ".join(str(p) for p in paths), 5000)
+        self.window.document_changed.emit(RESULT_KEY, "saved")
+        return True
+
+    def choose_export_stls(self) -> None:
+        d = QtWidgets.QFileDialog.getExistingDirectory(self.window, "Export one STL per label", self._start_dir())
+        if d:
+            try:
+                out = self.controller.export_stls(d)
+            except AtlassegError as exc:
+                self._error(str(exc), "Cannot export")
+                return
+            self.window.statusBar().showMessage(f"wrote {len(out)} STL files to {d}", 5000)
+
+    def choose_report(self) -> None:
+        path = self._ask_path("Write report", str(Path(self._start_dir()) / "report.json"),
+                              "JSON report (*.json);;CSV per label (*.csv)")
+        if path:
+            try:
+                self.controller.write_report(path)
+            except AtlassegError as exc:
+                self._error(str(exc), "Cannot write the report")
+                return
+            self.window.statusBar().showMessage(f"wrote {path}", 5000)
+
+    def use_as_atlas(self) -> None:
+        """Open the corrected result as the editor's atlas (the segmentation atlas follows)."""
+        try:
+            doc = self.controller.atlas_from_result()
+        except AtlassegError as exc:
+            self._error(str(exc))
+            return
+        old = self.window.documents.get("atlas")
+        if old is not None and old.dirty and self.window.interactive:
+            answer = QtWidgets.QMessageBox.question(
+                self.window, "Use result as atlas",
+                f"The open atlas {old.name} has unsaved changes. Replace it anyway?")
+            if answer != QtWidgets.QMessageBox.StandardButton.Yes:
+                return
+        self.window.set_document("atlas", doc)
+        self.window.set_active("atlas")
+        self.run_panel.set_editor_atlas_available(True)
+        self.run_panel.editor_atlas.setChecked(True)
+        self.window.statusBar().showMessage("the corrected result is now the atlas (unsaved)", 5000)
+
+    def _editor_atlas(self):
+        doc = self.window.documents.get("atlas")
+        return doc.to_mesh() if doc is not None else None
+
+    # -- controller -> window -------------------------------------------------------------
+    def _on_running(self, running: bool) -> None:
+        self.run_action.setEnabled(not running)
+        self.cancel_action.setEnabled(running)
+
+    def _on_finished(self) -> None:
+        doc = self.controller.document
+        w = self.window
+        vp = w.viewport
+        offset = vp.offset("patient") if vp.has("patient") else None
+        w.set_document(RESULT_KEY, doc, offset=offset)
+        if vp.has("patient"):
+            vp.set_mesh_visible("patient", False)  # the result is the patient, labelled
+        w.set_active(RESULT_KEY)
+        for a in self.result_actions:
+            a.setEnabled(True)
+        self.stage_viewer.refresh()
+        self.review_panel.refresh()
+        self.stages_dock.show()
+        run = self.controller.run
+        w.statusBar().showMessage(
+            f"segmented {run.patient_name}: ICP rms {run.result.rigid.rms:.4g}, scale {run.result.rigid.scale:.4g}, "
+            f"{run.result.timings.get('total', 0):.1f} s", 8000)
+
+    def _on_failed(self, message: str) -> None:
+        self._error(message, "Segmentation failed")
+
+    def _on_evaluation(self) -> None:
+        self.review_panel.refresh()
+        if self.controller.evaluation is not None:
+            self.review_panel.set_mode("wrong")
+        self.stage_viewer.update_label_colors()
+
+    def _on_mode(self, mode: str) -> None:
+        self.stages_dock.show()
+        if self.stage_viewer.stage != "labels":
+            self.stage_viewer.set_stage("labels")
+        self.stage_viewer.set_color_mode(mode, self.stage_viewer.focus_label)
+
+    def _on_document_changed(self, key: str, what: str) -> None:
+        if key == "atlas":
+            self.run_panel.set_editor_atlas_available(True)
+        if key != RESULT_KEY or self.window.documents.get(key) is not self.controller.document:
+            return
+        if what in ("labels", "table", "committed"):
+            self._reeval_pending = self._reeval_pending or what != "labels"
+            self._refresh_timer.start()  # coalesce a brush stroke's many updates
+
+    def _refresh_after_edit(self) -> None:
+        if self.controller.truth is not None:
+            self.controller.reevaluate()  # emits evaluation_changed -> panels refresh
+        else:
+            self.review_panel.refresh()
+            self.stage_viewer.update_label_colors()
+        self._reeval_pending = False
+
+    def refresh_now(self) -> None:
+        """Apply pending edit refreshes immediately (tests, screenshots)."""
+        if self._refresh_timer.isActive():
+            self._refresh_timer.stop()
+            self._refresh_after_edit()
+
+    def eventFilter(self, obj, ev) -> bool:  # noqa: N802 - Qt API
+        """On the window's close: let it decide, then stop the run and close our viewports."""
+        if obj is self.window and ev.type() == QtCore.QEvent.Type.Close and not self._closed:
+            self.window.closeEvent(ev)
+            if ev.isAccepted():
+                self.close()
+            return True
+        return False
+
+    _closed = False
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self.controller.cancel()
+        self.controller.wait(30000)
+        self.stage_viewer.close_views()
+
+
+def install(window) -> SegmentWorkflow:
+    """Add the segmentation workflow to ``window`` (once); returns it as ``window.segment``."""
+    existing = getattr(window, "segment", None)
+    if isinstance(existing, SegmentWorkflow):
+        return existing
+    wf = SegmentWorkflow(window)
+    window.segment = wf
+    window.installEventFilter(wf)
+    return wf
