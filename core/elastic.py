@@ -66,6 +66,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -103,8 +104,8 @@ class ElasticParams:
     rounds : int
         Coarse-to-fine rounds.
     iterations : int
-        Correspondence updates (each a refit) in the last round; earlier, cheaper rounds
-        do 2 more per round (3 rounds, 2 iterations: 6, 4, 2).
+        Correspondence updates (each a re-solve) in the last round; earlier, cheaper
+        rounds do 4 more per round (3 rounds, 2 iterations: 10, 6, 2).
     symmetric : bool
         Use patient -> atlas correspondences as well as atlas -> patient.
     trim_fraction : float in (0, 1]
@@ -122,7 +123,7 @@ class ElasticParams:
 
     kernel: str = "r"
     n_control: int = 2000
-    smoothing: float = 1e-3
+    smoothing: float = 1e-4
     rounds: int = 3
     iterations: int = 2
     symmetric: bool = True
@@ -168,8 +169,7 @@ def _check_points(points, name: str) -> np.ndarray:
 
 def _kernel_inplace(r2: np.ndarray, kernel: str) -> np.ndarray:
     """Turn squared distances into ``U(r)`` in place (``U = r`` or ``r**2 log r``)."""
-    np.maximum(r2, 0.0, out=r2)
-    if kernel == "r":
+    if kernel == "r":  # r2 >= 0: computed from differences
         np.sqrt(r2, out=r2)
     else:
         # r^2 log r = 0.5 * r2 * log(r2), 0 at r = 0
@@ -179,29 +179,42 @@ def _kernel_inplace(r2: np.ndarray, kernel: str) -> np.ndarray:
     return r2
 
 
-def _sq_dists(x: np.ndarray, c_t: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+def _sq_dists(x: np.ndarray, c_t: np.ndarray, out: np.ndarray | None = None,
+              tmp: np.ndarray | None = None) -> np.ndarray:
     """(len(x), k) squared distances from differences (no GEMM: exact near 0, and skinny
-    GEMMs thread badly in OpenBLAS); ``c_t`` is the (3, k) transposed control set."""
+    GEMMs thread badly in OpenBLAS); ``c_t`` is the (3, k) transposed control set.
+    ``out``/``tmp`` are optional (n, k) buffers, reused to avoid page-faulting new memory."""
     n, k = len(x), c_t.shape[1]
-    d = np.subtract(x[:, 0, None], c_t[0][None, :], out=out[:n] if out is not None else None)
-    d *= d
-    t = np.empty((n, k))
+    d = np.empty((n, k)) if out is None else out
+    t = np.empty((n, k)) if tmp is None else tmp
+    np.subtract(x[:, 0, None], c_t[0][None, :], out=d)
+    np.multiply(d, d, out=d)
     for a in (1, 2):
         np.subtract(x[:, a, None], c_t[a][None, :], out=t)
-        t *= t
-        d += t
+        np.multiply(t, t, out=t)
+        np.add(d, t, out=d)
     return d
 
 
-_BLOCK_ELEMENTS = 1 << 20  # kernel block of ~8 MB: cache friendly, bounded memory
+_BLOCK_ELEMENTS = 1 << 17  # kernel block of ~1 MB: stays in cache, bounded memory
+_WORKERS = max(1, min(4, os.cpu_count() or 1))
 _POOL: ThreadPoolExecutor | None = None
+_LOCAL = threading.local()
 
 
 def _pool() -> ThreadPoolExecutor:
     global _POOL
     if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)))
+        _POOL = ThreadPoolExecutor(max_workers=_WORKERS)
     return _POOL
+
+
+def _buffers(size: int) -> tuple[np.ndarray, np.ndarray]:
+    buf = getattr(_LOCAL, "buf", None)
+    if buf is None or buf[0].size < size:
+        buf = (np.empty(size), np.empty(size))
+        _LOCAL.buf = buf
+    return buf
 
 
 def _evaluate_kernel_sum(
@@ -209,8 +222,9 @@ def _evaluate_kernel_sum(
 ) -> np.ndarray:
     """``sum_i weights[i] U(|x - c_i|)`` for every row of ``x``, in bounded blocks.
 
-    Rows are processed in blocks of at most ``chunk_size`` (and ~1M kernel entries), on a
-    small thread pool (numpy releases the GIL in the element-wise kernels).
+    Rows are processed in blocks of at most ``chunk_size`` rows and ~128k kernel entries
+    (1 MB, cache resident), on a small thread pool (numpy releases the GIL in the
+    element-wise kernels); each thread reuses its own two block buffers.
     """
     n, k = len(x), len(c)
     rows = max(1, min(int(chunk_size), _BLOCK_ELEMENTS // max(k, 1)))
@@ -220,15 +234,21 @@ def _evaluate_kernel_sum(
 
     def block(start: int) -> None:
         xb = x[start : start + rows]
-        ker = _kernel_inplace(_sq_dists(xb, c_t), kernel)
-        out[start : start + rows] = np.einsum("ij,kj->ik", ker, w_t)
+        m = len(xb)
+        b1, b2 = _buffers(rows * k)
+        d = _sq_dists(xb, c_t, b1[: m * k].reshape(m, k), b2[: m * k].reshape(m, k))
+        ker = _kernel_inplace(d, kernel)
+        out[start : start + m] = np.einsum("ij,kj->ik", ker, w_t)
 
     starts = range(0, n, rows)
-    if n <= rows or (os.cpu_count() or 1) == 1:
+    if n <= 4 * rows or _WORKERS == 1:
         for st in starts:
             block(st)
     else:
-        list(_pool().map(block, starts))
+        # a few large tasks per thread, not one per block: less queue overhead
+        per = max(1, len(starts) // (4 * _WORKERS))
+        groups = [starts[i : i + per] for i in range(0, len(starts), per)]
+        list(_pool().map(lambda g: [block(st) for st in g], groups))
     return out
 
 
@@ -286,7 +306,9 @@ class ThinPlateSpline:
     def __call__(self, points, *, chunk_size: int = 20000) -> np.ndarray:
         """Map ``points`` (n, 3) -> (n, 3); the kernel is evaluated ``chunk_size`` rows at a time."""
         pts = _check_points(points, "points")
-        out = pts @ self.affine[:3] + self.affine[3]
+        # einsum, not BLAS: a threaded GEMM here wakes a second OpenBLAS pool that then
+        # competes with scipy's LAPACK threads (severe slow-downs on 2 cores)
+        out = np.einsum("ij,jk->ik", pts, self.affine[:3]) + self.affine[3]
         if not len(self.control) or not len(pts):
             return out
         c = self.control - self._centre
@@ -316,7 +338,9 @@ class ElasticResult:
 
     ``lambdas`` are the per-round dimensionless smoothings (``ElasticParams.smoothing``
     units). ``rms_before``/``rms_after`` are the symmetric vertex-to-nearest-vertex RMS
-    distance ``sqrt((mean d(s->T)^2 + mean d(t->S)^2) / 2)`` in target units.
+    distance ``sqrt((mean d(s->T)^2 + mean d(t->S)^2) / 2)`` in target units (each mean
+    over at most 30k evenly strided vertices), untrimmed: parts missing from one mesh
+    count in full.
     """
 
     warp: Warp
@@ -401,20 +425,6 @@ def _guard(k: int, chunk_size: int, memory_limit_mb: float) -> tuple[int, int, s
 # ---------------------------------------------------------------------------------------
 # fitting
 # ---------------------------------------------------------------------------------------
-def _dedupe(src: np.ndarray, dst: np.ndarray, wts: np.ndarray, tol: float):
-    """Merge control points closer than ``tol``: average their targets (least squares)."""
-    key = np.round(src / tol).astype(np.int64) if tol > 0 else src
-    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    if len(first) == len(src):
-        return src, dst, wts, 0
-    inverse = inverse.ravel()
-    m = len(first)
-    wsum = np.bincount(inverse, weights=wts, minlength=m)
-    dst_m = np.stack([np.bincount(inverse, weights=wts * dst[:, j], minlength=m) for j in range(3)], 1)
-    dst_m /= np.maximum(wsum, 1e-300)[:, None]
-    return src[first], dst_m, wsum, len(src) - m
-
-
 def fit_tps(
     src_ctrl,
     dst_ctrl,
@@ -447,110 +457,147 @@ def fit_tps(
     restricted to the directions they span (identity across them), and a system that is
     still singular is solved with a tiny extra smoothing, then by least squares.
     """
-    if kernel not in KERNELS:
-        raise RegistrationError(f"TPS kernel must be one of {KERNELS}, got {kernel!r}")
-    if not (math.isfinite(smoothing) and smoothing >= 0):
-        raise RegistrationError(f"TPS smoothing must be >= 0, got {smoothing}")
-    src = _check_points(src_ctrl, "source control points")
-    dst = _check_points(dst_ctrl, "destination control points")
-    if src.shape != dst.shape:
-        raise RegistrationError(
-            f"source and destination control points differ in shape: {src.shape} vs {dst.shape}"
-        )
-    if len(src) == 0:
-        raise RegistrationError("TPS needs at least one control point")
-    wts = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64).ravel()
-    if wts.shape != (len(src),) or not np.all(np.isfinite(wts)) or np.any(wts <= 0):
-        raise RegistrationError("TPS weights must be one positive finite value per control point")
-    if system_bytes(len(src)) > memory_limit_mb * 2**20:
-        raise RegistrationError(
-            f"a TPS on {len(src)} control points needs about "
-            f"{system_bytes(len(src)) / 2**20:.0f} MB, over memory_limit_mb={memory_limit_mb:g}; "
-            "use fewer control points"
-        )
-
-    centre = src.mean(axis=0)
-    xs = src - centre
-    scale = float(np.sqrt(np.mean(np.einsum("ij,ij->i", xs, xs))))
-    if not scale > 0:
-        # every control point coincides: a translation is all we can know
-        affine = np.vstack([np.eye(3), np.average(dst - src, axis=0, weights=wts)])
-        return ThinPlateSpline(src[:1], np.zeros((1, 3)), affine, kernel, 0.0)
-    xn = xs / scale
-    dn = (dst - src) / scale  # fit displacements: undetermined directions stay identity
-    xn, dn, wts, _ = _dedupe(xn, dn, wts, 1e-9)
-    k = len(xn)
-
-    # affine basis restricted to the directions the control points span
-    _, sv, vt = np.linalg.svd(xn - xn.mean(0), full_matrices=False)
-    axes = vt[sv > 1e-8 * max(sv[0], 1e-300) * math.sqrt(k)]
-    basis = np.hstack([np.ones((k, 1)), xn @ axes.T])  # (k, 1 + rank)
-    q = basis.shape[1]
-
-    lam = float(smoothing) * k
-    phi = _kernel_inplace(_sq_dists(xn, np.ascontiguousarray(xn.T)), kernel)
-    if kernel == "r":
-        phi *= -1.0  # conditionally positive definite sign (module docstring)
-
-    coef = _solve_saddle(phi, basis, dn, lam / wts)
-    w_n, a_n = coef[:k], coef[k:]
-
-    # back to input units: U scales as s (r) or s^2 (r^2 log r, the log s term cancels)
-    sign = -1.0 if kernel == "r" else 1.0
-    w = sign * w_n if kernel == "r" else w_n / scale
-    lin = axes.T @ a_n[1:]  # (3, 3) in normalised coordinates
-    affine = np.empty((4, 3))
-    affine[:3] = np.eye(3) + lin
-    # translation: x + s * (a0 + ((x - c)/s) @ lin) = x @ (I + lin) + s*a0 - c @ lin
-    affine[3] = scale * a_n[0] - centre @ lin
-    if kernel == "r2logr":
-        # s * sum w_n (r/s)^2 log(r/s) = sum (w_n/s) r^2 log r - log(s)/s * sum w_n r^2, and
-        # sum_i w_i r_i^2 = sum_i w_i |c_i|^2 (a constant) because P^T w = 0
-        c_orig = xn * scale
-        affine[3] -= math.log(scale) / scale * (w_n.T @ np.einsum("ij,ij->i", c_orig, c_orig))
-    ctrl = xn * scale + centre
-    return ThinPlateSpline(ctrl, w, affine, kernel, lam)
+    system = TPSSystem(
+        src_ctrl, kernel=kernel, smoothing=smoothing, memory_limit_mb=memory_limit_mb,
+        weights=weights,
+    )
+    return system.fit(dst_ctrl)
 
 
-def _solve_saddle(phi: np.ndarray, basis: np.ndarray, rhs: np.ndarray, diag: np.ndarray) -> np.ndarray:
-    """Solve ``[[phi + diag(diag), B], [B.T, 0]] x = [rhs; 0]`` without LinAlgError."""
-    k, q = basis.shape
-    # equilibrate: with w' = alpha * w the top-left block stays O(1) however large the
-    # smoothing (huge lambda would otherwise swamp the affine block)
-    alpha = max(1.0, float(np.max(diag)) if len(diag) else 1.0)
-    a = np.zeros((k + q, k + q))
-    a[:k, :k] = phi
-    a[np.arange(k), np.arange(k)] += diag
-    if alpha > 1.0:
-        a[:k, :k] /= alpha
-    a[:k, k:] = basis
-    a[k:, :k] = basis.T
-    b = np.zeros((k + q, rhs.shape[1]))
-    b[:k] = rhs
-    del phi
-    attempts = (0.0, 1e-10, 1e-7, 1e-4)
-    for extra in attempts:
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("error", scipy.linalg.LinAlgWarning)
-                if extra:
-                    a[np.arange(k), np.arange(k)] += extra
-                x = scipy.linalg.solve(
-                    a, b, assume_a="sym", overwrite_a=False, check_finite=False
-                )
-            if np.all(np.isfinite(x)):
-                x[:k] /= alpha
-                return x
-        except (np.linalg.LinAlgError, scipy.linalg.LinAlgWarning, ValueError):
-            continue
-    try:
-        x = scipy.linalg.lstsq(a, b, cond=1e-14, check_finite=False)[0]
-        x[:k] /= alpha
-    except (np.linalg.LinAlgError, ValueError) as exc:  # pragma: no cover - last resort
-        raise RegistrationError(f"thin-plate spline system could not be solved: {exc}") from None
-    if not np.all(np.isfinite(x)):  # pragma: no cover
-        raise RegistrationError("thin-plate spline system is singular (degenerate control points)")
-    return x
+class TPSSystem:
+    """The factorised linear system of one control set: fit many targets cheaply.
+
+    ``TPSSystem(src, ...).fit(dst)`` equals ``fit_tps(src, dst, ...)``; the k x k system
+    is built and factorised once, so each further :meth:`fit` costs O(k^2). Registration
+    uses this to iterate correspondences within a round.
+    """
+
+    def __init__(
+        self,
+        src_ctrl,
+        *,
+        kernel: str = "r",
+        smoothing: float = 0.0,
+        memory_limit_mb: float = 1500.0,
+        weights=None,
+    ) -> None:
+        if kernel not in KERNELS:
+            raise RegistrationError(f"TPS kernel must be one of {KERNELS}, got {kernel!r}")
+        if not (math.isfinite(smoothing) and smoothing >= 0):
+            raise RegistrationError(f"TPS smoothing must be >= 0, got {smoothing}")
+        src = _check_points(src_ctrl, "source control points")
+        if len(src) == 0:
+            raise RegistrationError("TPS needs at least one control point")
+        wts = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64).ravel()
+        if wts.shape != (len(src),) or not np.all(np.isfinite(wts)) or np.any(wts <= 0):
+            raise RegistrationError("TPS weights must be one positive finite value per control point")
+        if system_bytes(len(src)) > memory_limit_mb * 2**20:
+            raise RegistrationError(
+                f"a TPS on {len(src)} control points needs about "
+                f"{system_bytes(len(src)) / 2**20:.0f} MB, over "
+                f"memory_limit_mb={memory_limit_mb:g}; use fewer control points"
+            )
+        self.kernel = kernel
+        self.src = src
+        self.weights = wts
+        self.centre = src.mean(axis=0)
+        xs = src - self.centre
+        self.scale = float(np.sqrt(np.mean(np.einsum("ij,ij->i", xs, xs))))
+        self.lam = 0.0
+        if not self.scale > 0:
+            return  # every control point coincides: only a translation can be known
+        xn = xs / self.scale
+        key = np.round(xn / 1e-9).astype(np.int64)
+        _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        self.inverse = inverse.ravel()
+        self.n_unique = len(first)
+        self.wsum = np.bincount(self.inverse, weights=wts, minlength=self.n_unique)
+        xn = xn[first]
+        self.xn = xn
+        k = len(xn)
+        # affine basis restricted to the directions the control points span
+        xc = xn - xn.mean(0)
+        ev, vec = np.linalg.eigh(np.einsum("ij,ik->jk", xc, xc))  # 3x3: no threaded LAPACK
+        sv = np.sqrt(np.maximum(ev[::-1], 0.0))
+        self.axes = vec[:, ::-1].T[sv > 1e-8 * max(sv[0], 1e-300) * math.sqrt(k)]
+        basis = np.hstack([np.ones((k, 1)), np.einsum("ij,kj->ik", xn, self.axes)])
+        self.lam = float(smoothing) * k
+        phi = _kernel_inplace(_sq_dists(xn, np.ascontiguousarray(xn.T)), kernel)
+        if kernel == "r":
+            phi *= -1.0  # conditionally positive definite sign (module docstring)
+        self._factorise(phi, basis, self.lam / self.wsum)
+
+    def _factorise(self, phi: np.ndarray, basis: np.ndarray, diag: np.ndarray) -> None:
+        """LU of ``[[phi + diag(diag), B], [B.T, 0]]``, equilibrated, never a LinAlgError."""
+        k, q = basis.shape
+        # with w' = alpha * w the top-left block stays O(1) however large the smoothing
+        self.alpha = alpha = max(1.0, float(np.max(diag)))
+        a = np.zeros((k + q, k + q))
+        a[:k, :k] = phi
+        del phi
+        a[np.arange(k), np.arange(k)] += diag
+        if alpha > 1.0:
+            a[:k, :k] /= alpha
+        a[:k, k:] = basis
+        a[k:, :k] = basis.T
+        self.k, self.q = k, q
+        for extra in (0.0, 1e-10, 1e-7, 1e-4):
+            if extra:
+                a[np.arange(k), np.arange(k)] += extra
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("error", scipy.linalg.LinAlgWarning)
+                    lu = scipy.linalg.lu_factor(a, check_finite=False, overwrite_a=False)
+                diag_u = np.abs(np.diag(lu[0]))
+                if np.all(np.isfinite(lu[0])) and diag_u.min() > 1e-13 * diag_u.max():
+                    self._lu, self._dense = lu, None
+                    return
+            except (np.linalg.LinAlgError, scipy.linalg.LinAlgWarning, ValueError):
+                continue
+        self._lu, self._dense = None, a  # last resort: least squares on every fit
+
+    def fit(self, dst_ctrl) -> ThinPlateSpline:
+        """The spline mapping the system's control points onto ``dst_ctrl`` (k, 3)."""
+        dst = _check_points(dst_ctrl, "destination control points")
+        if dst.shape != self.src.shape:
+            raise RegistrationError(
+                "source and destination control points differ in shape: "
+                f"{self.src.shape} vs {dst.shape}"
+            )
+        kernel, scale, centre = self.kernel, self.scale, self.centre
+        if not scale > 0:
+            affine = np.vstack([np.eye(3), np.average(dst - self.src, axis=0, weights=self.weights)])
+            return ThinPlateSpline(self.src[:1], np.zeros((1, 3)), affine, kernel, 0.0)
+        dn = (dst - self.src) / scale  # displacements: undetermined directions stay identity
+        wd = self.weights[:, None] * dn
+        dn = np.stack(
+            [np.bincount(self.inverse, weights=wd[:, j], minlength=self.n_unique) for j in range(3)],
+            axis=1,
+        ) / self.wsum[:, None]  # duplicates: weighted mean target (least squares)
+        k, q = self.k, self.q
+        rhs = np.zeros((k + q, 3))
+        rhs[:k] = dn
+        if self._lu is not None:
+            coef = scipy.linalg.lu_solve(self._lu, rhs, check_finite=False)
+        else:
+            coef = scipy.linalg.lstsq(self._dense, rhs, cond=1e-14, check_finite=False)[0]
+        if not np.all(np.isfinite(coef)):  # pragma: no cover - guarded by _factorise
+            raise RegistrationError("thin-plate spline system is singular (degenerate control points)")
+        w_n, a_n = coef[:k] / self.alpha, coef[k:]
+        xn = self.xn
+        # back to input units: U scales as s (r) or s^2 (r^2 log r; the log s part is affine)
+        w = -w_n if kernel == "r" else w_n / scale
+        lin = self.axes.T @ a_n[1:]  # (3, 3) in normalised coordinates
+        affine = np.empty((4, 3))
+        affine[:3] = np.eye(3) + lin
+        # translation: x + s * (a0 + ((x - c)/s) @ lin) = x @ (I + lin) + s*a0 - c @ lin
+        affine[3] = scale * a_n[0] - centre @ lin
+        if kernel == "r2logr":
+            # s * sum w_n (r/s)^2 log(r/s) = sum (w_n/s) r^2 log r - log(s)/s * sum w_n r^2,
+            # and sum_i w_i r_i^2 = sum_i w_i |c_i|^2 (a constant) because P^T w = 0
+            c_orig = xn * scale
+            affine[3] -= math.log(scale) / scale * (w_n.T @ np.einsum("ij,ij->i", c_orig, c_orig))
+        return ThinPlateSpline(xn * scale + centre, w, affine, kernel, self.lam)
 
 
 # ---------------------------------------------------------------------------------------
@@ -624,10 +671,14 @@ def _vertex_normals(points: np.ndarray, faces) -> np.ndarray | None:
     return vn
 
 
-def _sym_rms(a: np.ndarray, b: np.ndarray, tree_b: cKDTree | None = None) -> float:
+def _sym_rms(a: np.ndarray, b: np.ndarray, tree_b: cKDTree | None = None, m: int = 30000) -> float:
+    """Symmetric RMS nearest-vertex distance, each direction on at most ``m`` vertices
+    (a fixed, evenly strided subset, so the value is deterministic)."""
     tree_b = tree_b if tree_b is not None else cKDTree(b)
-    d_ab = tree_b.query(a, workers=-1)[0]
-    d_ba = cKDTree(a).query(b, workers=-1)[0]
+    sa = a[:: max(1, len(a) // m)]
+    sb = b[:: max(1, len(b) // m)]
+    d_ab = tree_b.query(sa, workers=-1)[0]
+    d_ba = cKDTree(a).query(sb, workers=-1)[0]
     return float(np.sqrt(0.5 * (np.mean(d_ab**2) + np.mean(d_ba**2))))
 
 
@@ -648,6 +699,7 @@ def _subsample(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
     return np.arange(n) if n <= m else np.sort(rng.choice(n, m, replace=False))
 
 
+_EXTRA_COARSE = 4  # extra (cheap) iterations per coarser round: 10, 6, 2 by default
 _SAMPLE = 8000  # atlas / patient samples used for reverse correspondences
 
 
@@ -715,7 +767,7 @@ def iter_register_elastic(
     # coarse to fine: a quarter, a half, ... then all control points (FPS prefixes); more
     # (cheap) correspondence iterations while coarse
     sizes = [max(_MIN_CONTROL, min(k, int(math.ceil(k / 2 ** (rounds - 1 - r))))) for r in range(rounds)]
-    iters = [max(1, int(p.iterations) + (rounds - 1 - r) * 2) for r in range(rounds)] if rounds > 1 else [max(1, int(p.iterations))]
+    iters = [max(1, int(p.iterations)) + (rounds - 1 - r) * _EXTRA_COARSE for r in range(rounds)]
     total = float(sum(iters))
     done = 0
     flip = 1.0
@@ -769,19 +821,24 @@ def iter_register_elastic(
                 mean_r[has] /= cnt[has, None]
                 acc[has] += mean_r[has]
                 w[has] += 1.0
-            keep = w > 0
-            n_used = int(keep.sum())
-            if n_used < _MIN_CONTROL:
-                raise RegistrationError(
-                    f"elastic round {r + 1}: only {n_used} control points found a correspondence "
-                    "(do the meshes overlap after rigid alignment?)"
+            if it == 0:
+                # the control set and its weights are fixed for the round, so the system
+                # is factorised once and later iterations only re-solve (O(k^2))
+                keep = w > 0
+                n_used = int(keep.sum())
+                if n_used < _MIN_CONTROL:
+                    raise RegistrationError(
+                        f"elastic round {r + 1}: only {n_used} control points found a "
+                        "correspondence (do the meshes overlap after rigid alignment?)"
+                    )
+                system = TPSSystem(
+                    c_r[keep], kernel=p.kernel, smoothing=lambdas[r],
+                    memory_limit_mb=p.memory_limit_mb,
+                    weights=w[keep] / 2.0 if p.symmetric else None,
                 )
-            goal = cur_c[keep] + acc[keep] / w[keep, None]
-            spline = fit_tps(
-                c_r[keep], goal, kernel=p.kernel, smoothing=lambdas[r],
-                memory_limit_mb=p.memory_limit_mb,
-                weights=w[keep] / 2.0 if p.symmetric else None,
-            )
+            # a kept control point without a correspondence this time stays where it is
+            step = np.where(w[:, None] > 0, acc / np.maximum(w, 1.0)[:, None], 0.0)
+            spline = system.fit(cur_c[keep] + step[keep])
             done += 1
             yield Progress(
                 "elastic", 0.05 + 0.85 * done / total,
