@@ -13,12 +13,23 @@ Additions that make it work on real skulls from any start:
   det = +1, never a reflection). Each candidate gets a short ICP on a small subsample; the
   best few get a longer one, and the best by trimmed RMS is refined fully.
 * **Trimming.** In each direction only ``trim_fraction`` of the closest correspondences
-  (and only those within ``max_distance``, and within a few median distances) are used.
+  are used, and only those within ``max_distance`` and within ``MEDIAN_CUTOFF`` times the
+  smaller of the two directions' median distances.
 * **Symmetric matching.** With ``symmetric=True`` both source->target and target->source
   matches enter the closed form, each trimmed independently. When one cloud is a part of
   the other (a cranium without mandible, a skull with its top cropped), the direction from
   the part to the whole is always reliable, and trimming removes the unmatched remainder
   from the other direction.
+* **Ranking.** Poses are compared by ``rms / inlier_fraction**2`` (as in Chetverikov's
+  trimmed ICP) so that matching a small part well does not win.
+* **Fallback search.** The principal axes of a partial cloud can be far from those of the
+  whole. When the best principal-axis pose still looks wrong (the two directions' median
+  distances disagree, or both are many vertex spacings), 48 rotations spread evenly over
+  SO(3), each at 0.7, 1 and 1.4 times the pre-estimated scale, are tried the same way. A
+  final pose that still looks wrong is reported as ``failed``.
+* **Acceleration.** Point-to-point ICP creeps along sliding directions; while successive
+  steps point the same way they are stretched (Besl & McKay's idea), falling back to the
+  plain step when that raises the RMS.
 * **Speed.** The KD-trees of both full clouds are built once (``cKDTree``, all cores); the
   iterations use spatially even subsamples (one random point per occupied voxel, seeded).
 
@@ -52,7 +63,8 @@ STAGE = "rigid"
 
 # ``scale="auto"``: a fitted scale within this relative distance of 1 is replaced by exactly 1.
 AUTO_SCALE_TOLERANCE = 0.01
-# Correspondences farther than this many median distances are outliers (each direction).
+# Correspondences farther than this many times the smaller of the two directional median
+# distances (but at least this many vertex spacings) are outliers.
 MEDIAN_CUTOFF = 4.0
 # A fit is marked failed when its RMS exceeds this fraction of the target's RMS radius ...
 FAIL_RMS_FRACTION = 0.1
@@ -605,15 +617,21 @@ class _Problem:
                 t = wn @ dst - s * (R @ (wn @ src))
         return _State(R=R, t=t, s=s, iterations=st.iterations, at_bound=at_bound)
 
-    def loose(self, st: _State) -> bool:
-        """True when the pose looks wrong: the two directions disagree (one median distance
-        over ``EXPLORE_RATIO`` times the other plus two vertex spacings), or even the better direction has a median
-        distance of more than ``EXPLORE_TRIGGER`` vertex spacings."""
-        pairs = self.match(st, "medium")
+    def loose(self, st: _State, level: str = "medium") -> str:
+        """Why the pose looks wrong, or "" if it does not: the two directions disagree (one
+        median distance over ``EXPLORE_RATIO`` times the other plus two vertex spacings),
+        or even the better direction has a median distance of more than
+        ``EXPLORE_TRIGGER`` vertex spacings."""
+        pairs = self.match(st, level)
         meds = sorted((float(np.median(p[2])), p[3]) for p in pairs)
         if len(meds) == 2 and meds[1][0] > EXPLORE_RATIO * meds[0][0] + 2.0 * meds[1][1]:
-            return True
-        return meds[0][0] > EXPLORE_TRIGGER * max(p[3] for p in pairs)
+            return (f"the two matching directions disagree (median distances "
+                    f"{meds[0][0]:.3g} and {meds[1][0]:.3g})")
+        gap = max(p[3] for p in pairs)
+        if meds[0][0] > EXPLORE_TRIGGER * gap:
+            return (f"median distance {meds[0][0]:.3g} is over {EXPLORE_TRIGGER:g} vertex "
+                    f"spacings ({gap:.3g})")
+        return ""
 
     # -- registration state as a vector, for the extrapolation --------------------------
     def _vec(self, st: _State, ref: np.ndarray | None) -> np.ndarray:
@@ -797,6 +815,10 @@ def iter_register_rigid(
         st = fixed
 
     failed, why = False, []
+    suspicious = prob.loose(st, "full") if params.symmetric else ""
+    if suspicious:
+        failed = True
+        why.append(suspicious)
     if st.at_bound:
         failed = True
         why.append(f"scale hit its bound ({st.s:.4g}; allowed {bounds[0]:.4g}..{bounds[1]:.4g})")
