@@ -261,7 +261,8 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
     from core.pipeline import segment
 
     t0 = time.perf_counter()
-    worker = {"host": socket.gethostname(), "pid": os.getpid(), "atlas_loads": _ATLAS_LOADS}
+    worker = {"host": socket.gethostname(), "pid": os.getpid(), "atlas_loads": _ATLAS_LOADS,
+              "omp_threads": os.environ.get("OMP_NUM_THREADS")}
     try:
         patient_fp = fingerprint(case.patient)
     except OSError:
@@ -312,23 +313,31 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
 _WORKER: dict[str, Any] = {}
 
 
-def _set_parent_death_signal() -> None:
-    """Linux: die with the parent, so a SIGKILLed batch leaves no worker writing files."""
-    if not sys.platform.startswith("linux"):
-        return
-    with contextlib.suppress(Exception):
-        import ctypes
+def _die_with_parent() -> None:
+    """End this worker when the batch process ends, even by SIGKILL, so that no orphan
+    goes on writing files: PR_SET_PDEATHSIG on Linux, else a thread watching the parent."""
+    parent = os.getppid()
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            import ctypes
 
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        if os.getppid() == 1:  # the parent died before prctl
-            os._exit(1)
+            if ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL) == 0:  # PR_SET_PDEATHSIG
+                if os.getppid() != parent:  # the parent died before prctl
+                    os._exit(1)
+                return
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="atlasseg-parent-watch", daemon=True).start()
 
 
 def _init_worker(atlas_path: str) -> None:
     """Pool initializer: load the atlas once; Ctrl+C is the parent's to handle."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _set_parent_death_signal()
+    _die_with_parent()
     warnings.simplefilter("default")
     _WORKER["atlas"] = load_atlas_cached(atlas_path)
 
@@ -382,6 +391,8 @@ def _local_pool(atlas_path, cases, params, atlas_fp, workers) -> Iterator[CaseOu
     import multiprocessing as mp
 
     threads = max(1, default_workers() // workers)
+    # spawn, not fork: this process's BLAS has its thread pool already (and it may have
+    # other threads); not forkserver: its workers would outlive a SIGKILLed batch
     ctx = mp.get_context("spawn")
     with limited_thread_env(threads):
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
