@@ -3,9 +3,9 @@
 Data: the vertices of the real BodyParts3D skull (51 bones and teeth, mm) under a known
 smooth warp (an anisotropic scaling plus sinusoids of 6 mm amplitude). For each size N:
 
-* **dense** = ``scipy.interpolate.RBFInterpolator(x, T(x), kernel="linear")``: every one of
-  the N points is a centre (scipy's "linear" kernel is ``-r``; with ``degree=1`` it is the same spline as our
-  ``U(r) = r``), then evaluated on the same N points;
+* **dense** = ``scipy.interpolate.RBFInterpolator(x, T(x), kernel="linear", degree=1)``:
+  every one of the N points is a centre (scipy's "linear" kernel is ``-r``; with an affine
+  part it is the same spline as our ``U(r) = r``), then evaluated on the same N points;
 * **ours** = :func:`core.elastic.fit_tps` on ``min(N, 2000)`` farthest-point control
   points (interpolating, smoothing 0) and chunked evaluation on the N points.
 
@@ -46,7 +46,11 @@ HELD_OUT = 5000
 def true_warp(x: np.ndarray, centre: np.ndarray) -> np.ndarray:
     y = x - centre
     d = np.stack(
-        [np.sin(y[:, 1] / 35.0 + 0.3), 0.8 * np.cos(y[:, 2] / 40.0), np.sin(y[:, 0] / 45.0 + y[:, 1] / 60.0)],
+        [
+            np.sin(y[:, 1] / 35.0 + 0.3),
+            0.8 * np.cos(y[:, 2] / 40.0),
+            np.sin(y[:, 0] / 45.0 + y[:, 1] / 60.0),
+        ],
         axis=1,
     )
     return centre + y @ np.diag([1.04, 0.97, 1.02]) + 6.0 * d
@@ -109,7 +113,8 @@ def _case(method: str, n_fit: int, n_eval: int, data_path: str) -> dict:
 
 
 def _run_case(method: str, n_fit: int, n_eval: int, data_path: str) -> dict:
-    cmd = [sys.executable, "-m", "benchmarks.bench_tps", "--case", method, str(n_fit), str(n_eval), data_path]
+    cmd = [sys.executable, "-m", "benchmarks.bench_tps", "--case", method]
+    cmd += [str(n_fit), str(n_eval), data_path]
     out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1800)
     if out.returncode != 0:
         return {"error": (out.stderr.strip().splitlines() or ["failed"])[-1]}
@@ -128,7 +133,8 @@ def run(quick: bool = False) -> str:
     # more evaluation points than the skull has: jittered copies of its vertices
     if len(pts) < 650_000:
         reps = int(math.ceil(650_000 / len(pts)))
-        pts = np.vstack([pts] + [pts + rng.normal(scale=0.3, size=pts.shape) for _ in range(reps - 1)])
+        copies = [pts + rng.normal(scale=0.3, size=pts.shape) for _ in range(reps - 1)]
+        pts = np.vstack([pts] + copies)
     centre = skull.mean(axis=0)
     sizes = [1000, 2000, 4000] if quick else [1000, 2000, 5000, 10000, 20000]
     big = [60_000, 120_000, 650_000]
@@ -140,7 +146,8 @@ def run(quick: bool = False) -> str:
         for n in sizes:
             for method in ("dense", "ours"):
                 if method == "dense" and _dense_bytes(n) > DENSE_GUARD_BYTES:
-                    rows.append([method, n, n, "-", f"OOM-guarded at N={n} (needs ~{_dense_bytes(n) / 2**30:.1f} GB)", "-"])
+                    need = f"OOM-guarded at N={n} (needs ~{_dense_bytes(n) / 2**30:.1f} GB)"
+                    rows.append([method, n, n, "-", need, "-"])
                     continue
                 res = _run_case(method, n, n, path)
                 rows.append(_row(method, n, n, res))
@@ -160,12 +167,13 @@ def run(quick: bool = False) -> str:
 def _row(method: str, n_fit: int, n_eval: int, res: dict) -> list:
     if "error" in res:
         return [method, n_fit, n_eval, "-", res["error"][:60], "-"]
-    return [method, n_fit, n_eval, f"{res['time']:.2f}", f"{res['peak_mb']:.0f}", f"{res['err']:.3f}"]
+    t, mb, err = f"{res['time']:.2f}", f"{res['peak_mb']:.0f}", f"{res['err']:.3f}"
+    return [method, n_fit, n_eval, t, mb, err]
 
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--case":
-        method, n_fit, n_eval, data_path = sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
-        print(json.dumps(_case(method, n_fit, n_eval, data_path)))
+        method, data_path = sys.argv[2], sys.argv[5]
+        print(json.dumps(_case(method, int(sys.argv[3]), int(sys.argv[4]), data_path)))
     else:
         print(run(quick="--quick" in sys.argv))

@@ -27,9 +27,10 @@ per-point weights (default 1), ``s`` the RMS radius of the source control points
 their centroid and ``J`` the bending energy of the spline in coordinates normalised by
 ``s`` (the kernel's native semi-norm). So ``smoothing`` is a **dimensionless stiffness**:
 invariant to the units, the position and the size of the mesh and (approximately) to the
-number of control points. ``0`` interpolates exactly; ``1e-3`` bends freely; ``1e2`` and
-above leave only the affine part (the best affine fit). In the solver (coordinates divided
-by ``s``) the linear system is ``[[Phi + lam * diag(1/w), P], [P.T, 0]]`` with
+number of control points. ``0`` interpolates exactly; ``1e-4`` (the registration default)
+follows skull-scale shape differences without folding; ``1e-2`` keeps only broad bends;
+``1e2`` and above leave only the affine part (the best affine fit). In the solver
+(coordinates divided by ``s``) the linear system is ``[[Phi + lam * diag(1/w), P], [P.T, 0]]`` with
 ``lam = smoothing * k``; :attr:`ThinPlateSpline.smoothing` stores that ``lam``.
 
 Sign convention: the energy-minimising system needs a conditionally *positive* definite
@@ -41,25 +42,35 @@ flips the sign of the weights back, so that the stored ``weights`` are for ``U(r
 Registration
 ------------
 :func:`iter_register_elastic` runs ``rounds`` coarse-to-fine rounds with decreasing
-smoothing (each 10x smaller, ending at ``params.smoothing``) and an increasing number of
-control points (a quarter, a half, then all of them: farthest-point samples are nested).
-Every round recomputes correspondences from the current warp and refits one spline from
-the *original* control points to the new targets (TPS-RPM style annealing), so the result
-is a single spline whose bending is controlled by the final smoothing, and evaluating it
-on all vertices costs one pass. Correspondences are symmetric:
+smoothing (each 10x smaller, ending at ``params.smoothing``: 1e-2, 1e-3, 1e-4 by default)
+and an increasing number of control points (a quarter, a half, then all of them: the
+farthest-point samples are nested). Each round makes several correspondence iterations
+(``iterations`` in the last round, 4 more per coarser round: 10, 6, 2). Every iteration
+fits one spline from the *original* control points to ``current position + residual``
+(TPS-RPM style annealing), so the result is a single spline whose bending is controlled by
+the final smoothing, and warping all vertices costs one pass. The control set of a round
+is fixed at its first iteration, so its system is factorised once (:class:`TPSSystem`)
+and later iterations only re-solve. Correspondences are symmetric:
 
 * forward: each warped control point -> its closest patient vertex;
 * reverse: patient samples -> closest warped atlas sample, whose displacement is assigned
-  to the control point that owns that atlas sample (nearest control point on the
-  atlas), averaged per control point.
+  to the control point that owns that atlas sample (nearest control point on the atlas),
+  averaged per control point. A control point with both gets their mean and double weight.
 
-Both are trimmed (the worst ``1 - trim_fraction`` by distance, anything beyond a robust
-cutoff ``median + 4 * 1.4826 * MAD`` and beyond ``max_distance``) and, when faces are
-given, pairs whose surface normals disagree (> 90 deg) are rejected, which stops the inner
-and outer tables of thin bones snapping onto each other. Control points left without any
-correspondence are dropped from the fit: the spline extrapolates smoothly there, so atlas
-parts missing from the patient (a mandible, a cropped vault) follow their neighbours
-instead of being dragged onto the wrong surface.
+Both are trimmed (beyond the ``trim_fraction`` quantile of all pair distances, beyond a
+robust cutoff ``median + 4 * 1.4826 * MAD``, beyond ``max_distance``) and, when faces are
+given, pairs whose vertex normals disagree (> 90 deg) are rejected, which stops the inner
+and outer tables of thin bones snapping onto each other (a patient whose normals all point
+inward is detected and handled). Control points without any correspondence at the start
+of a round are left out of its fit: the spline extrapolates smoothly there, so atlas parts
+missing from the patient (a mandible, a cropped vault) follow their neighbours instead of
+being dragged onto the wrong surface; ones that lose their correspondence later in the
+round hold their current position.
+
+Performance notes: kernels are evaluated in ~1 MB blocks from coordinate differences (no
+GEMM) on a small thread pool with reused buffers; numpy BLAS is avoided in hot paths
+because a second OpenBLAS thread pool competing with scipy's LAPACK threads slows the
+solves by an order of magnitude on 2 cores.
 """
 
 from __future__ import annotations
@@ -137,7 +148,9 @@ class ElasticParams:
         if self.kernel not in KERNELS:
             raise RegistrationError(f"elastic kernel must be one of {KERNELS}, got {self.kernel!r}")
         if int(self.n_control) < _MIN_CONTROL:
-            raise RegistrationError(f"elastic n_control must be >= {_MIN_CONTROL}, got {self.n_control}")
+            raise RegistrationError(
+                f"elastic n_control must be >= {_MIN_CONTROL}, got {self.n_control}"
+            )
         if not (math.isfinite(self.smoothing) and self.smoothing >= 0):
             raise RegistrationError(f"elastic smoothing must be >= 0, got {self.smoothing}")
         if int(self.iterations) < 1:
@@ -304,7 +317,7 @@ class ThinPlateSpline:
         return float(math.sqrt(abs(np.einsum("ij,ik,kj->", self.weights, k, self.weights))))
 
     def __call__(self, points, *, chunk_size: int = 20000) -> np.ndarray:
-        """Map ``points`` (n, 3) -> (n, 3); the kernel is evaluated ``chunk_size`` rows at a time."""
+        """Map ``points`` (n, 3) -> (n, 3), evaluating at most ``chunk_size`` rows at a time."""
         pts = _check_points(points, "points")
         # einsum, not BLAS: a threaded GEMM here wakes a second OpenBLAS pool that then
         # competes with scipy's LAPACK threads (severe slow-downs on 2 cores)
@@ -488,9 +501,14 @@ class TPSSystem:
         src = _check_points(src_ctrl, "source control points")
         if len(src) == 0:
             raise RegistrationError("TPS needs at least one control point")
-        wts = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64).ravel()
+        if weights is None:
+            wts = np.ones(len(src))
+        else:
+            wts = np.asarray(weights, dtype=np.float64).ravel()
         if wts.shape != (len(src),) or not np.all(np.isfinite(wts)) or np.any(wts <= 0):
-            raise RegistrationError("TPS weights must be one positive finite value per control point")
+            raise RegistrationError(
+                "TPS weights must be one positive finite value per control point"
+            )
         if system_bytes(len(src)) > memory_limit_mb * 2**20:
             raise RegistrationError(
                 f"a TPS on {len(src)} control points needs about "
@@ -566,14 +584,14 @@ class TPSSystem:
             )
         kernel, scale, centre = self.kernel, self.scale, self.centre
         if not scale > 0:
-            affine = np.vstack([np.eye(3), np.average(dst - self.src, axis=0, weights=self.weights)])
+            shift = np.average(dst - self.src, axis=0, weights=self.weights)
+            affine = np.vstack([np.eye(3), shift])
             return ThinPlateSpline(self.src[:1], np.zeros((1, 3)), affine, kernel, 0.0)
         dn = (dst - self.src) / scale  # displacements: undetermined directions stay identity
         wd = self.weights[:, None] * dn
-        dn = np.stack(
-            [np.bincount(self.inverse, weights=wd[:, j], minlength=self.n_unique) for j in range(3)],
-            axis=1,
-        ) / self.wsum[:, None]  # duplicates: weighted mean target (least squares)
+        inv, m = self.inverse, self.n_unique
+        dn = np.stack([np.bincount(inv, weights=wd[:, j], minlength=m) for j in range(3)], axis=1)
+        dn /= self.wsum[:, None]  # duplicates: weighted mean target (least squares)
         k, q = self.k, self.q
         rhs = np.zeros((k + q, 3))
         rhs[:k] = dn
@@ -582,7 +600,9 @@ class TPSSystem:
         else:
             coef = scipy.linalg.lstsq(self._dense, rhs, cond=1e-14, check_finite=False)[0]
         if not np.all(np.isfinite(coef)):  # pragma: no cover - guarded by _factorise
-            raise RegistrationError("thin-plate spline system is singular (degenerate control points)")
+            raise RegistrationError(
+                "thin-plate spline system is singular (degenerate control points)"
+            )
         w_n, a_n = coef[:k] / self.alpha, coef[k:]
         xn = self.xn
         # back to input units: U scales as s (r) or s^2 (r^2 log r; the log s part is affine)
@@ -663,7 +683,10 @@ def _vertex_normals(points: np.ndarray, faces) -> np.ndarray | None:
         raise RegistrationError("faces must be (m, 3) indices into the points")
     fn = np.cross(points[f[:, 1]] - points[f[:, 0]], points[f[:, 2]] - points[f[:, 0]])
     vn = np.stack(
-        [np.bincount(f.ravel(), weights=np.repeat(fn[:, a], 3), minlength=len(points)) for a in range(3)],
+        [
+            np.bincount(f.ravel(), weights=np.repeat(fn[:, a], 3), minlength=len(points))
+            for a in range(3)
+        ],
         axis=1,
     )
     norm = np.linalg.norm(vn, axis=1)
@@ -766,7 +789,9 @@ def iter_register_elastic(
     lambdas = tuple(float(p.smoothing) * 10.0 ** (rounds - 1 - r) for r in range(rounds))
     # coarse to fine: a quarter, a half, ... then all control points (FPS prefixes); more
     # (cheap) correspondence iterations while coarse
-    sizes = [max(_MIN_CONTROL, min(k, int(math.ceil(k / 2 ** (rounds - 1 - r))))) for r in range(rounds)]
+    sizes = [
+        max(_MIN_CONTROL, min(k, int(math.ceil(k / 2 ** (rounds - 1 - r))))) for r in range(rounds)
+    ]
     iters = [max(1, int(p.iterations)) + (rounds - 1 - r) * _EXTRA_COARSE for r in range(rounds)]
     total = float(sum(iters))
     done = 0
@@ -851,7 +876,8 @@ def iter_register_elastic(
     warped = spline(src, chunk_size=chunk)
     rms_after = _sym_rms(warped, tgt, t_tree)
     messages.append(
-        f"{rounds} rounds, {n_used}/{k} control points used, RMS {rms_before:.4g} -> {rms_after:.4g}"
+        f"{rounds} rounds, {n_used}/{k} control points used, "
+        f"RMS {rms_before:.4g} -> {rms_after:.4g}"
     )
     yield Progress("elastic", 1.0, messages[-1])
     return ElasticResult(

@@ -274,7 +274,8 @@ def transfer_labels(
         scale = max(float(np.median(dist[:, 0])), 1e-12)
         w = 1.0 / (dist + 1e-3 * scale)
         # score of each candidate label = total weight of the donors carrying it
-        score = np.einsum("nij,nj->ni", (cand[:, :, None] == cand[:, None, :]).astype(np.float64), w)
+        same = (cand[:, :, None] == cand[:, None, :]).astype(np.float64)
+        score = np.einsum("nij,nj->ni", same, w)
         best = np.argmax(score, axis=1)
         labels = cand[np.arange(n), best]
         share = score[np.arange(n), best] / w.sum(axis=1)

@@ -72,7 +72,8 @@ def test_smoothing_is_scale_invariant(cloud):
     small = fit_tps(small_src, small_dst, smoothing=1e-2)
     np.testing.assert_allclose(small(small_src) * 1000.0, big(cloud), atol=1e-6)
     # smoothing really smooths: residuals grow with it
-    r1 = np.abs(fit_tps(cloud, smooth_warp(cloud), smoothing=1e-4)(cloud) - smooth_warp(cloud)).max()
+    soft = fit_tps(cloud, smooth_warp(cloud), smoothing=1e-4)
+    r1 = np.abs(soft(cloud) - smooth_warp(cloud)).max()
     r2 = np.abs(big(cloud) - smooth_warp(cloud)).max()
     assert 0 < r1 < r2
 
@@ -186,7 +187,9 @@ def skull_warp(points: np.ndarray, ref: np.ndarray, amp: float = 0.04) -> np.nda
     c = ref.mean(axis=0)
     s = np.sqrt(((ref - c) ** 2).sum(axis=1).mean())
     y = (points - c) / s
-    d = np.stack([np.sin(2 * y[:, 1] + 0.3), 0.8 * np.cos(2 * y[:, 2]), np.sin(1.5 * y[:, 0] + y[:, 1])], 1)
+    d = np.stack(
+        [np.sin(2 * y[:, 1] + 0.3), 0.8 * np.cos(2 * y[:, 2]), np.sin(1.5 * y[:, 0] + y[:, 1])], 1
+    )
     return c + s * (y @ np.diag([1.03, 0.98, 1.02]) + amp * d)
 
 

@@ -147,7 +147,8 @@ def test_component_without_confident_vertex_takes_nearest_donor():
     pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [50, 0, 0], [51, 0, 0], [50, 1, 0]], float)
     faces = np.array([[0, 1, 2], [3, 4, 5]])
     donors = np.array([[0.1, 0.1, 0.0], [45.0, 0.0, 0.0]])
-    result = transfer_labels(donors, np.array([3, 5]), pts, faces, params=TransferParams(max_distance=2.0))
+    params = TransferParams(max_distance=2.0)
+    result = transfer_labels(donors, np.array([3, 5]), pts, faces, params=params)
     np.testing.assert_array_equal(result.labels, [3, 3, 3, 5, 5, 5])
     assert result.n_uncertain == 3 and np.all(result.confidence[3:] == 0)
 
