@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from core.rigid import RigidParams, quaternion_to_matrix, register_rigid  # noqa: E402
+from core.rigid import RigidParams, quaternion_to_matrix, register_rigid
 
 SHARED = Path(os.environ.get("ATLASSEG_SHARED", ROOT.parent / "shared")) / "data"
 PARTS_DIR = SHARED / "bodyparts3d-skull"
@@ -131,7 +131,7 @@ def open3d_status() -> str | None:
     """None if Open3D imports, else why not."""
     try:
         import open3d  # noqa: F401
-    except Exception as exc:  # ImportError, or a missing shared library
+    except (ImportError, OSError) as exc:  # not installed, or a missing shared library
         return f"not installed ({type(exc).__name__}: {str(exc)[:60]})"
     return None
 
@@ -195,15 +195,21 @@ def run(quick: bool = False) -> str:
     n_ours = 4 if quick else 100
     points, part = load_skull()
     lines = [
-        "## Rigid stage (similarity ICP), bodyparts3d skull: 60k-point source vs "
-        "120k-point target",
+        (
+            "## Rigid stage (similarity ICP), bodyparts3d skull: 60k-point source vs "
+            "120k-point target"
+        ),
         "",
-        "Random pose per trial: any rotation, scale 0.5-2x, 0.2% noise. Success: rotation "
-        "< 1 deg, scale < 1%, centroid < 1% of the diagonal. Times: median (max) seconds "
-        f"on {os.cpu_count()} cores. Errors are medians over all trials.",
+        (
+            "Random pose per trial: any rotation, scale 0.5-2x, 0.2% noise. Success: rotation "
+            "< 1 deg, scale < 1%, centroid < 1% of the diagonal. Times: median (max) seconds "
+            f"on {os.cpu_count()} cores. Errors are medians over all trials."
+        ),
         "",
-        "| method | data | time s | success | rot err deg | transl err % diag | "
-        "scale err % | trials | note |",
+        (
+            "| method | data | time s | success | rot err deg | transl err % diag | "
+            "scale err % | trials | note |"
+        ),
         "|---|---|---|---|---|---|---|---|---|",
     ]
     peer_trials = make_trials(points, n_peer, seed=1)

@@ -40,8 +40,8 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Generator
 from dataclasses import dataclass, field
-from typing import Generator
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -53,9 +53,9 @@ __all__ = [
     "RigidParams",
     "RigidResult",
     "iter_register_rigid",
-    "register_rigid",
-    "quaternion_to_matrix",
     "matrix_to_quaternion",
+    "quaternion_to_matrix",
+    "register_rigid",
     "similarity_from_correspondences",
 ]
 
@@ -537,7 +537,7 @@ class _Problem:
 
     def _keep(self, d: np.ndarray, fraction: float, cutoff: float | None) -> np.ndarray:
         n = len(d)
-        k = max(3, int(math.ceil(fraction * n)))
+        k = max(3, math.ceil(fraction * n))
         keep = np.ones(n, dtype=bool)
         if k < n:
             thr = np.partition(d, k - 1)[k - 1]

@@ -144,7 +144,7 @@ def test_similarity_exact(seed, with_scale):
     dst_bad[:5] += 100.0
     w = np.ones(len(src))
     w[:5] = 0.0
-    R3, t3, s3 = similarity_from_correspondences(src, dst_bad, w, with_scale=with_scale)
+    R3, _, s3 = similarity_from_correspondences(src, dst_bad, w, with_scale=with_scale)
     assert np.allclose(R3, R, atol=1e-9) and s3 == pytest.approx(s, rel=1e-9)
 
 
