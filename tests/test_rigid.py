@@ -389,3 +389,19 @@ def test_tiny_max_distance_fails(skull):
     res = register_rigid(points, target, params=params)
     assert res.failed
     assert "correspondence" in res.message
+
+
+def test_cross_subject_fit_is_pose_independent(skull, yahoo_skull):
+    """Atlas (bodyparts3d, mm) onto another person's skull (other units, other pose): there
+    is no ground truth, but moving the target must move the fitted pose with it."""
+    points, _ = skull
+    base = register_rigid(points, yahoo_skull)
+    assert not base.failed, base.message
+    rng = np.random.default_rng(77)
+    R, t, s = random_similarity(rng, yahoo_skull)
+    moved = register_rigid(points, s * yahoo_skull @ R.T + t)
+    assert not moved.failed, moved.message
+    # different people: the optimum is flatter and the samples differ with the pose, so
+    # allow a few degrees; a wrong basin (a flipped skull) would be tens of degrees off
+    assert rotation_error_deg(moved.rotation, R @ base.rotation) < 3.0
+    assert moved.scale == pytest.approx(s * base.scale, rel=0.02)
