@@ -67,10 +67,10 @@ missing from the patient (a mandible, a cropped vault) follow their neighbours i
 being dragged onto the wrong surface; ones that lose their correspondence later in the
 round hold their current position.
 
-Performance notes: kernels are evaluated in ~1 MB blocks from coordinate differences (no
-GEMM) on a small thread pool with reused buffers; numpy BLAS is avoided in hot paths
-because a second OpenBLAS thread pool competing with scipy's LAPACK threads slows the
-solves by an order of magnitude on 2 cores.
+Performance notes: the warp is evaluated in small blocks (two single-threaded GEMMs each)
+on a small thread pool with reused buffers. numpy's threaded BLAS is kept out of the hot
+paths: a second OpenBLAS thread pool competing with scipy's LAPACK threads slows the solves
+and evaluations by an order of magnitude on 2 cores.
 """
 
 from __future__ import annotations
@@ -182,7 +182,7 @@ def _check_points(points, name: str) -> np.ndarray:
 
 def _kernel_inplace(r2: np.ndarray, kernel: str) -> np.ndarray:
     """Turn squared distances into ``U(r)`` in place (``U = r`` or ``r**2 log r``)."""
-    if kernel == "r":  # r2 >= 0: computed from differences
+    if kernel == "r":  # r2 >= 0 (clamped by the callers that need it)
         np.sqrt(r2, out=r2)
     else:
         # r^2 log r = 0.5 * r2 * log(r2), 0 at r = 0
@@ -209,7 +209,10 @@ def _sq_dists(x: np.ndarray, c_t: np.ndarray, out: np.ndarray | None = None,
     return d
 
 
-_BLOCK_ELEMENTS = 1 << 17  # kernel block of ~1 MB: stays in cache, bounded memory
+# OpenBLAS runs a GEMM on one thread when m*n*k <= 65536 * 4; keep every block below that so
+# numpy never wakes its BLAS thread pool (which fights scipy's LAPACK threads on 2 cores)
+# and parallelise over blocks ourselves instead
+_GEMM_SINGLE_THREAD = 200_000
 _WORKERS = max(1, min(4, os.cpu_count() or 1))
 _POOL: ThreadPoolExecutor | None = None
 _LOCAL = threading.local()
@@ -222,10 +225,10 @@ def _pool() -> ThreadPoolExecutor:
     return _POOL
 
 
-def _buffers(size: int) -> tuple[np.ndarray, np.ndarray]:
+def _buffer(size: int) -> np.ndarray:
     buf = getattr(_LOCAL, "buf", None)
-    if buf is None or buf[0].size < size:
-        buf = (np.empty(size), np.empty(size))
+    if buf is None or buf.size < size:
+        buf = np.empty(size)
         _LOCAL.buf = buf
     return buf
 
@@ -233,39 +236,49 @@ def _buffers(size: int) -> tuple[np.ndarray, np.ndarray]:
 def _evaluate_kernel_sum(
     x: np.ndarray, c: np.ndarray, weights: np.ndarray, kernel: str, chunk_size: int
 ) -> np.ndarray:
-    """``sum_i weights[i] U(|x - c_i|)`` for every row of ``x``, in bounded blocks.
+    """``sum_i weights[i] U(|x - c_i|)`` for every row of ``x`` (both centred), in blocks.
 
-    Rows are processed in blocks of at most ``chunk_size`` rows and ~128k kernel entries
-    (1 MB, cache resident), on a small thread pool (numpy releases the GIL in the
-    element-wise kernels); each thread reuses its own two block buffers.
+    Squared distances come from one small GEMM per block,
+    ``[x, |x|^2, 1] @ [-2 c, 1, |c|^2]^T`` (clamped at 0; absolute error ~1e-16 |x|^2, so
+    ~1e-6 of the mesh size in ``r`` at a control point itself), then ``U`` in place and a
+    second GEMM with the weights. Blocks have at most ``chunk_size`` rows and are small
+    enough for single-threaded BLAS; a small thread pool runs them in parallel, each
+    thread reusing one buffer.
     """
     n, k = len(x), len(c)
-    rows = max(1, min(int(chunk_size), _BLOCK_ELEMENTS // max(k, 1)))
-    c_t = np.ascontiguousarray(c.T)
-    w_t = np.ascontiguousarray(weights.T)
-    out = np.empty((n, weights.shape[1]))
+    rows = max(1, min(int(chunk_size), _GEMM_SINGLE_THREAD // (5 * max(k, 1))))
+    c_aug = np.empty((5, k))
+    c_aug[:3] = -2.0 * c.T
+    c_aug[3] = 1.0
+    c_aug[4] = np.einsum("ij,ij->i", c, c)
+    x_aug = np.empty((n, 5))
+    x_aug[:, :3] = x
+    x_aug[:, 3] = np.einsum("ij,ij->i", x, x)
+    x_aug[:, 4] = 1.0
+    w = np.ascontiguousarray(weights)
+    out = np.empty((n, w.shape[1]))
 
     def block(start: int) -> None:
-        xb = x[start : start + rows]
+        xb = x_aug[start : start + rows]
         m = len(xb)
-        b1, b2 = _buffers(rows * k)
-        d = _sq_dists(xb, c_t, b1[: m * k].reshape(m, k), b2[: m * k].reshape(m, k))
-        ker = _kernel_inplace(d, kernel)
-        out[start : start + m] = np.einsum("ij,kj->ik", ker, w_t)
+        d = _buffer(rows * k)[: m * k].reshape(m, k)
+        np.matmul(xb, c_aug, out=d)
+        np.maximum(d, 0.0, out=d)
+        _kernel_inplace(d, kernel)
+        np.matmul(d, w, out=out[start : start + m])
 
     starts = range(0, n, rows)
-    if n <= 4 * rows or _WORKERS == 1:
+    if n <= 8 * rows or _WORKERS == 1:
         for st in starts:
             block(st)
     else:
-        # a few large tasks per thread, not one per block: less queue overhead
-        per = max(1, len(starts) // (4 * _WORKERS))
+        per = max(1, len(starts) // (8 * _WORKERS))
         groups = [starts[i : i + per] for i in range(0, len(starts), per)]
         list(_pool().map(lambda g: [block(st) for st in g], groups))
     return out
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ThinPlateSpline:
     """One fitted spline ``f(x) = [x, 1] @ affine + sum_i weights[i] U(|x - control[i]|)``.
 
@@ -329,7 +342,7 @@ class ThinPlateSpline:
         return out
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Warp:
     """A composition of splines applied in order (empty = identity)."""
 
@@ -345,7 +358,7 @@ class Warp:
         return f"Warp(splines={len(self.splines)})"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ElasticResult:
     """Outcome of :func:`iter_register_elastic`.
 

@@ -70,7 +70,7 @@ class TransferParams:
             raise MeshValidationError(f"transfer max_distance must be > 0, got {self.max_distance}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class TransferResult:
     """Labels on the patient plus per-vertex confidence and donor distance.
 
@@ -274,8 +274,9 @@ def transfer_labels(
         scale = max(float(np.median(dist[:, 0])), 1e-12)
         w = 1.0 / (dist + 1e-3 * scale)
         # score of each candidate label = total weight of the donors carrying it
-        same = (cand[:, :, None] == cand[:, None, :]).astype(np.float64)
-        score = np.einsum("nij,nj->ni", same, w)
+        score = np.empty_like(w)
+        for j in range(k):
+            score[:, j] = np.where(cand == cand[:, j : j + 1], w, 0.0).sum(axis=1)
         best = np.argmax(score, axis=1)
         labels = cand[np.arange(n), best]
         share = score[np.arange(n), best] / w.sum(axis=1)
