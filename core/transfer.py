@@ -123,14 +123,16 @@ class TransferResult:
 
 
 def _edge_graph(faces: np.ndarray, n: int) -> sp.csr_matrix:
-    """Symmetric unit-weight vertex adjacency (same graph as ``core.graph.adjacency``).
+    """Vertex graph from the three half-edges of every triangle (unit weights).
 
-    Built straight from the six directed half-edges of every triangle (duplicates merged
-    by the sparse conversion), which avoids a slow ``np.unique`` on 650k-vertex meshes.
+    On a consistently oriented closed surface every edge appears once in each direction,
+    so this is the symmetric adjacency; elsewhere a boundary edge may appear in one
+    direction only, which is harmless because every graph search here runs with
+    ``directed=False``. Built without ``np.unique`` (slow at 650k vertices).
     """
     f = faces
-    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
-    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]]).astype(np.int32)
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]]).astype(np.int32)
     g = sp.csr_matrix((np.ones(len(rows), dtype=np.float64), (rows, cols)), shape=(n, n))
     g.sum_duplicates()
     g.data[:] = 1.0
