@@ -7,7 +7,10 @@ smooth warp (an anisotropic scaling plus sinusoids of 6 mm amplitude). For each 
   every one of the N points is a centre (scipy's "linear" kernel is ``-r``; with an affine
   part it is the same spline as our ``U(r) = r``), then evaluated on the same N points;
 * **ours** = :func:`core.elastic.fit_tps` on ``min(N, 2000)`` farthest-point control
-  points (interpolating, smoothing 0) and chunked evaluation on the N points.
+  points (interpolating, smoothing 0) and chunked evaluation on the N points. "fit s"
+  includes the farthest-point sampling. The last rows fit once on 20,000 skull vertices
+  and evaluate 60k, 120k and 650k points (beyond the skull's 219k vertices: jittered
+  copies).
 
 Each case runs in its own subprocess; "peak MB" is the growth of that process's maximum
 resident set (``ru_maxrss``) over the fit and evaluation. "held-out err" is the RMS
@@ -97,6 +100,7 @@ def _case(method: str, n_fit: int, n_eval: int, data_path: str) -> dict:
         from scipy.interpolate import RBFInterpolator
 
         rbf = RBFInterpolator(fit_pts, true_warp(fit_pts, centre), kernel="linear", degree=1)
+        t_fit = time.perf_counter() - t0
         rbf(eval_pts)
         elapsed = time.perf_counter() - t0
         pred = rbf(held)
@@ -104,12 +108,13 @@ def _case(method: str, n_fit: int, n_eval: int, data_path: str) -> dict:
         idx = farthest_point_sampling(fit_pts, min(N_CONTROL, n_fit), seed=0)
         ctrl = fit_pts[idx]
         spline = fit_tps(ctrl, true_warp(ctrl, centre), smoothing=0.0)
+        t_fit = time.perf_counter() - t0
         spline(eval_pts)
         elapsed = time.perf_counter() - t0
         pred = spline(held)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     err = float(np.sqrt(np.mean(np.sum((pred - true_warp(held, centre)) ** 2, axis=1))))
-    return {"time": elapsed, "peak_mb": max(0, peak - base) / 1024.0, "err": err}
+    return {"time": elapsed, "fit": t_fit, "peak_mb": max(0, peak - base) / 1024.0, "err": err}
 
 
 def _run_case(method: str, n_fit: int, n_eval: int, data_path: str) -> dict:
@@ -147,7 +152,7 @@ def run(quick: bool = False) -> str:
             for method in ("dense", "ours"):
                 if method == "dense" and _dense_bytes(n) > DENSE_GUARD_BYTES:
                     need = f"OOM-guarded at N={n} (needs ~{_dense_bytes(n) / 2**30:.1f} GB)"
-                    rows.append([method, n, n, "-", need, "-"])
+                    rows.append([method, n, n, "-", "-", need, "-"])
                     continue
                 res = _run_case(method, n, n, path)
                 rows.append(_row(method, n, n, res))
@@ -155,20 +160,20 @@ def run(quick: bool = False) -> str:
             rows.append(_row("ours", N_CONTROL * 10, n, _run_case("ours", N_CONTROL * 10, n, path)))
     avail = _available_bytes()
     n_max = int(math.sqrt(avail / 16.0))
-    headers = ["method", "N fit", "N eval", "fit+eval s", "peak MB", "held-out err mm"]
+    headers = ["method", "N fit", "N eval", "fit s", "fit+eval s", "peak MB", "held-out err mm"]
     note = (
         f"\nDense RBF needs ~16 N^2 bytes: with {avail / 2**30:.1f} GB available it raises "
         f"MemoryError above N ~ {n_max:,}; ours fits {N_CONTROL} control points "
-        f"(~{24 * (N_CONTROL + 4) ** 2 / 2**20:.0f} MB) whatever N and evaluates in ~8 MB blocks."
+        f"(~{24 * (N_CONTROL + 4) ** 2 / 2**20:.0f} MB) whatever N and evaluates in small cache-sized blocks."
     )
     return table(headers, rows) + "\n" + note
 
 
 def _row(method: str, n_fit: int, n_eval: int, res: dict) -> list:
     if "error" in res:
-        return [method, n_fit, n_eval, "-", res["error"][:60], "-"]
+        return [method, n_fit, n_eval, "-", "-", res["error"][:60], "-"]
     t, mb, err = f"{res['time']:.2f}", f"{res['peak_mb']:.0f}", f"{res['err']:.3f}"
-    return [method, n_fit, n_eval, t, mb, err]
+    return [method, n_fit, n_eval, f"{res['fit']:.2f}", t, mb, err]
 
 
 if __name__ == "__main__":
