@@ -87,7 +87,7 @@ class SegmentResult:
 
 
 def nearest_labels(source_points: np.ndarray, source_labels: np.ndarray, target_points: np.ndarray,
-                   tree: cKDTree | None = None) -> np.ndarray:
+                   tree: cKDTree | None = None, *, eps: float = 0.0) -> np.ndarray:
     """Plain FNN: each target point takes the label of its nearest labelled source point.
 
     Parameters
@@ -95,6 +95,10 @@ def nearest_labels(source_points: np.ndarray, source_labels: np.ndarray, target_
     source_points : (s, 3) float
     source_labels : (s,) int
     target_points : (n, 3) float
+    eps : float
+        Approximate search: the neighbour found is within (1 + eps) times the nearest
+        distance. Used for the unregistered stage, whose far-apart clouds make exact
+        KD-tree queries slow.
 
     Returns
     -------
@@ -105,7 +109,7 @@ def nearest_labels(source_points: np.ndarray, source_labels: np.ndarray, target_
     labs = source_labels[keep] if not keep.all() else source_labels
     if tree is None:
         tree = cKDTree(pts)
-    _, idx = tree.query(target_points, workers=-1)
+    _, idx = tree.query(target_points, eps=eps, workers=-1)
     return np.asarray(labs[idx], dtype=np.int32)
 
 
@@ -154,7 +158,7 @@ def iter_segment(
 
     yield Progress("input", 0.0, f"atlas {atlas.n_points} vertices, patient {patient.n_points} vertices")
     t0 = time.perf_counter()
-    none_labels = nearest_labels(atlas.points, atlas_labels, patient.points)
+    none_labels = nearest_labels(atlas.points, atlas_labels, patient.points, eps=0.5)
     timings["input"] = time.perf_counter() - t0
     yield stage(StageResult("input", atlas.points, none_labels, {"atlas_points": atlas.n_points,
                                                            "patient_points": patient.n_points}))
