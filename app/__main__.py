@@ -1,0 +1,110 @@
+"""``atlasseg-gui [--atlas A] [--patient P] [--screenshot PNG]`` (also ``python -m app``).
+
+With ``--screenshot`` the window opens the files, renders, writes a PNG of the whole window
+and exits 0 (2 if a file cannot be opened or the PNG cannot be written, with the one-line
+reason on stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Callable
+
+#: Callables ``hook(window, args)`` run after the window is built and the files are open
+#: (the segmentation workflow registers its ``--run`` / ``--stage`` handling here).
+STARTUP_HOOKS: list[Callable] = []
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="atlasseg-gui", description="atlasseg atlas editor")
+    p.add_argument("--atlas", metavar="A", help="atlas or mesh to open for editing")
+    p.add_argument("--patient", metavar="P", help="patient mesh to show beside the atlas")
+    p.add_argument("--screenshot", metavar="PNG",
+                   help="open the files, render, save a PNG of the whole window and exit")
+    p.add_argument("--size", default="1400x900", help="window size WxH (default 1400x900)")
+    p.add_argument("--no-recovery", action="store_true", help="do not offer to recover unsaved work")
+    from app.segment.cli import add_arguments as add_segment_arguments  # --run, --stage (issue #5)
+
+    add_segment_arguments(p)
+    return p
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+        return max(w, 200), max(h, 200)
+    except ValueError:
+        raise SystemExit(f"atlasseg-gui: error: --size must look like 1400x900, got {text!r}") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    size = _size(args.size)
+    for opt in ("atlas", "patient"):
+        val = getattr(args, opt)
+        if val and not Path(val).exists():
+            print(f"atlasseg-gui: error: {val}: no such file", file=sys.stderr)
+            return 2
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) and sys.platform.startswith("linux"):
+        if args.screenshot is None:
+            print("atlasseg-gui: error: no display (set DISPLAY, or run under xvfb-run)", file=sys.stderr)
+            return 2
+        os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+
+    from PySide6 import QtCore, QtWidgets
+
+    from app.main_window import MainWindow
+
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(sys.argv[:1])
+    app.setApplicationName("atlasseg-gui")
+    app.setOrganizationName("atlasseg")
+    shot = args.screenshot is not None
+    settings = None
+    if shot:  # a screenshot run must not depend on (or change) the user's saved layout
+        import tempfile
+
+        tmp = tempfile.mkdtemp(prefix="atlasseg-shot-")
+        settings = QtCore.QSettings(str(Path(tmp) / "settings.ini"), QtCore.QSettings.Format.IniFormat)
+        win = MainWindow(settings, recovery_dir=Path(tmp) / "recovery", interactive=False)
+    else:
+        win = MainWindow(settings)
+    from app.segment import install as install_segment  # Segment menu and docks (issue #5)
+    from app.segment.cli import startup_hook as segment_startup
+
+    install_segment(win)
+    if segment_startup not in STARTUP_HOOKS:
+        STARTUP_HOOKS.append(segment_startup)
+    win.resize(*size)
+    win.show()
+    app.processEvents()
+    if not shot and not args.no_recovery:
+        win.offer_recovery()
+    status = 0
+    if args.atlas and not win.open_file(args.atlas, "atlas"):
+        status = 2
+    if args.patient and not win.open_file(args.patient, "patient"):
+        status = 2
+    for hook in STARTUP_HOOKS:
+        hook(win, args)
+    if shot:
+        for msg in win.errors:
+            print(f"atlasseg-gui: error: {msg}", file=sys.stderr)
+        if status == 0:
+            for _ in range(5):
+                app.processEvents()
+            try:
+                win.save_screenshot(args.screenshot)
+            except OSError as exc:
+                print(f"atlasseg-gui: error: {exc}", file=sys.stderr)
+                status = 2
+        win.close()
+        app.processEvents()
+        return status
+    return int(app.exec())
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,152 @@
+"""Crash recovery: an autosave of every modified document, offered back at the next start.
+
+A recovery file is a small uncompressed ``.npz`` (points, faces, labels, label table,
+original path) written atomically with :func:`core.io.atomic_write`, so a crash while
+writing never leaves a broken file. A clean exit (or saving the document) removes it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PySide6 import QtCore
+
+from core.errors import AtlassegError, MeshReadError
+from core.io import atomic_write
+from core.mesh import LabelledMesh, LabelTable
+
+from app.document import Document
+
+AUTOSAVE_INTERVAL_MS = 60_000
+
+
+@dataclass(frozen=True)
+class RecoveryInfo:
+    """What a recovery file holds, for the "recover?" question."""
+
+    path: Path
+    key: str
+    name: str
+    source: str | None
+    saved_at: float
+    n_steps: int
+
+    def describe(self) -> str:
+        when = time.strftime("%Y-%m-%d %H:%M", time.localtime(self.saved_at))
+        src = self.source or "an unsaved mesh"
+        return f"{self.name} ({self.key}, from {src}), autosaved {when}, {self.n_steps} edits"
+
+
+class Recovery:
+    """Reads and writes recovery files in ``directory`` (one per document key)."""
+
+    def __init__(self, directory: str | os.PathLike) -> None:
+        self.directory = Path(directory)
+
+    def path_for(self, key: str) -> Path:
+        return self.directory / f"recovery-{key}.npz"
+
+    def save(self, key: str, doc: Document) -> Path:
+        self.directory.mkdir(parents=True, exist_ok=True)
+        target = self.path_for(key)
+        table = doc.table
+        meta = {
+            "key": key, "name": doc.name, "source": str(doc.path) if doc.path else None,
+            "saved_at": time.time(), "n_steps": len(doc.history), "pid": os.getpid(),
+            "hidden": sorted(doc.view.hidden), "locked": sorted(doc.view.locked),
+        }
+        with atomic_write(target) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(
+                    fh, points=doc.points, faces=doc.faces, labels=doc.labels,
+                    ids=table.ids, names=np.array(table.names, dtype=str),
+                    colors=table.colors, meta=np.array(json.dumps(meta)),
+                )
+        return target
+
+    def pending(self) -> list[RecoveryInfo]:
+        if not self.directory.is_dir():
+            return []
+        out = []
+        for p in sorted(self.directory.glob("recovery-*.npz")):
+            try:
+                with np.load(p, allow_pickle=False) as z:
+                    meta = json.loads(str(z["meta"]))
+                out.append(RecoveryInfo(p, meta["key"], meta["name"], meta.get("source"),
+                                        float(meta["saved_at"]), int(meta.get("n_steps", 0))))
+            except (OSError, ValueError, KeyError):
+                continue  # unreadable leftovers are ignored (and cleaned by discard)
+        return out
+
+    def load(self, info: RecoveryInfo) -> Document:
+        try:
+            with np.load(info.path, allow_pickle=False) as z:
+                meta = json.loads(str(z["meta"]))
+                table = LabelTable.from_arrays(z["ids"], [str(s) for s in z["names"]], z["colors"])
+                mesh = LabelledMesh(z["points"], z["faces"], z["labels"], table)
+        except (OSError, ValueError, KeyError) as exc:
+            raise MeshReadError(f"{info.path}: unreadable recovery file ({exc})") from None
+        except AtlassegError as exc:
+            raise MeshReadError(f"{info.path}: {exc}") from None
+        doc = Document(mesh, meta.get("source"), name=meta.get("name", ""))
+        doc.view.hidden.update(meta.get("hidden", []))
+        doc.view.locked.update(meta.get("locked", []))
+        doc.history.mark_modified()  # recovered work is unsaved work
+        return doc
+
+    def discard(self, key: str | None = None) -> None:
+        paths = [self.path_for(key)] if key else list(self.directory.glob("recovery-*.npz"))
+        for p in paths:
+            try:
+                p.unlink()
+            except FileNotFoundError:
+                pass
+
+
+class Autosaver(QtCore.QObject):
+    """Saves every document modified since its last autosave, on a timer and on demand."""
+
+    saved = QtCore.Signal(str)
+    failed = QtCore.Signal(str)
+
+    def __init__(self, recovery: Recovery, documents, parent=None,
+                 interval_ms: int = AUTOSAVE_INTERVAL_MS) -> None:
+        super().__init__(parent)
+        self.recovery = recovery
+        self.documents = documents  # callable -> dict[key, Document]
+        self._stamps: dict[str, float] = {}
+        self.timer = QtCore.QTimer(self)
+        self.timer.setInterval(int(interval_ms))
+        self.timer.timeout.connect(self.save_now)
+        self.timer.start()
+
+    def save_now(self, *, force: bool = False) -> list[Path]:
+        """Write recovery files for dirty documents; remove them for clean ones."""
+        written = []
+        for key, doc in dict(self.documents()).items():
+            if not doc.dirty:
+                if self._stamps.pop(key, None) is not None or self.recovery.path_for(key).exists():
+                    self.recovery.discard(key)
+                continue
+            if not force and self._stamps.get(key) == doc.modified_at:
+                continue
+            try:
+                written.append(self.recovery.save(key, doc))
+                self._stamps[key] = doc.modified_at
+            except (AtlassegError, OSError) as exc:
+                self.failed.emit(f"autosave failed: {exc}")
+        if written:
+            self.saved.emit(f"autosaved {len(written)} document(s)")
+        return written
+
+    def forget(self, key: str) -> None:
+        self._stamps.pop(key, None)
+        self.recovery.discard(key)
+
+    def stop(self) -> None:
+        self.timer.stop()

@@ -1,0 +1,409 @@
+"""The open documents: a mesh with its editable labels, table, history and file path.
+
+Qt-free on purpose (tests drive it directly). Every computation is delegated to ``core``:
+the document only holds state and turns tool results into undoable steps.
+
+A :class:`Workspace` holds several documents under string keys (``"atlas"``, ``"patient"``,
+later segmentation results); one of them is *active* and receives the edits.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from core import graph, paint
+from core.history import History, LabelEdit, Step, make_edit
+from core.io import read_color_table, read_mesh, write_color_table, write_mesh
+from core.mesh import UNLABELLED, Label, LabelledMesh, LabelTable, palette_color
+
+#: A starting point for a skull atlas: the nine bones of the paper's first segmentation.
+DEFAULT_SKULL_LABELS: tuple[tuple[str, tuple[int, int, int]], ...] = (
+    ("frontal bone", (230, 159, 0)),
+    ("left parietal bone", (86, 180, 233)),
+    ("right parietal bone", (0, 114, 178)),
+    ("occipital bone", (0, 158, 115)),
+    ("left temporal bone", (240, 228, 66)),
+    ("right temporal bone", (213, 94, 0)),
+    ("sphenoid bone", (204, 121, 167)),
+    ("facial bones", (170, 110, 60)),
+    ("mandible", (120, 120, 220)),
+)
+
+
+def default_skull_table(start_id: int = 1) -> LabelTable:
+    """A :class:`LabelTable` of :data:`DEFAULT_SKULL_LABELS` with ids from ``start_id``."""
+    return LabelTable(
+        tuple(Label(start_id + i, name, col) for i, (name, col) in enumerate(DEFAULT_SKULL_LABELS))
+    )
+
+
+@dataclass(frozen=True)
+class Merge:
+    """A merge that can be split again: the original labels of the merged vertices."""
+
+    group_id: int
+    members: tuple[Label, ...]
+    indices: np.ndarray  # (k,) vertices that carried a member label
+    labels: np.ndarray  # (k,) their original labels
+
+
+@dataclass(frozen=True)
+class TableState:
+    """The small, immutable part of a document that undo snapshots."""
+
+    table: LabelTable
+    merges: tuple[Merge, ...] = ()
+
+
+@dataclass
+class LabelView:
+    """Per-label display state (not part of the saved atlas)."""
+
+    hidden: set[int] = field(default_factory=set)
+    locked: set[int] = field(default_factory=set)
+    opacity: dict[int, float] = field(default_factory=dict)
+
+
+class Document:
+    """One open mesh.
+
+    Attributes
+    ----------
+    mesh : LabelledMesh
+        Geometry as loaded (its ``labels`` are the labels at load time).
+    labels : (n,) int32
+        The live, edited label array (mutated in place by edits, undo and redo).
+    state : TableState
+        Label table and merge records.
+    history : core.history.History
+    path : Path or None
+    """
+
+    def __init__(self, mesh: LabelledMesh, path: str | Path | None = None, *, name: str = "") -> None:
+        self.mesh = mesh
+        self.labels = np.array(mesh.labels, dtype=np.int32, copy=True)
+        self.state = TableState(mesh.table)
+        self.history = History()
+        self.path = Path(path) if path is not None else None
+        self.name = name or (self.path.name if self.path else "untitled")
+        self.view = LabelView()
+        self.listeners: list[Callable[[str, np.ndarray | None], None]] = []
+        self._adj = None
+        self._normals = None
+        self._vertex_areas = None
+        self._creases: dict[float, np.ndarray] = {}
+        self.modified_at = time.time()
+
+    # -- loading / saving ---------------------------------------------------------------
+    @classmethod
+    def open(cls, path: str | Path) -> "Document":
+        """Read any supported mesh format (raises core.errors.AtlassegError)."""
+        return cls(read_mesh(path), path)
+
+    def to_mesh(self) -> LabelledMesh:
+        """The current state as a LabelledMesh (table completed for used ids)."""
+        return self.mesh.with_labels(self.labels.copy(), self.table)
+
+    def save(self, path: str | Path | None = None) -> Path:
+        """Write the mesh (VTP/PLY/VTK) and a Slicer colour table beside it.
+
+        Raises core.errors.MeshWriteError; on failure the document is unchanged.
+        """
+        target = Path(path) if path is not None else self.path
+        if target is None:
+            raise ValueError("no file name given")
+        mesh = self.to_mesh()
+        write_mesh(mesh, target, color_table=True)
+        self.path = target
+        self.name = target.name
+        self.history.mark_clean()
+        self._notify("saved", None)
+        return target
+
+    # -- derived data (cached per mesh) -------------------------------------------------
+    @property
+    def n_points(self) -> int:
+        return self.mesh.n_points
+
+    @property
+    def points(self) -> np.ndarray:
+        return self.mesh.points
+
+    @property
+    def faces(self) -> np.ndarray:
+        return self.mesh.faces
+
+    @property
+    def adjacency(self):
+        """CSR adjacency with edge-length weights, computed once."""
+        if self._adj is None:
+            self._adj = graph.adjacency(self.mesh.faces, self.n_points, self.mesh.points)
+        return self._adj
+
+    @property
+    def normals(self) -> np.ndarray:
+        if self._normals is None:
+            self._normals = paint.vertex_normals(self.mesh.points, self.mesh.faces)
+        return self._normals
+
+    @property
+    def vertex_areas(self) -> np.ndarray:
+        if self._vertex_areas is None:
+            self._vertex_areas = graph.vertex_areas(self.mesh.points, self.mesh.faces)
+        return self._vertex_areas
+
+    def crease_mask(self, angle_deg: float) -> np.ndarray:
+        key = round(float(angle_deg), 3)
+        if key not in self._creases:
+            self._creases = {key: paint.crease_mask(self.adjacency, self.points, self.faces, key)}
+        return self._creases[key]
+
+    # -- table ----------------------------------------------------------------------------
+    @property
+    def table(self) -> LabelTable:
+        return self.state.table
+
+    @property
+    def dirty(self) -> bool:
+        return not self.history.is_clean
+
+    def label_stats(self) -> dict[int, tuple[int, float]]:
+        """{label id: (vertex count, surface area)} for every label in the table and 0."""
+        counts = np.bincount(self.labels, minlength=int(self.table.next_id()))
+        areas = np.bincount(self.labels, weights=self.vertex_areas, minlength=len(counts))
+        ids = [UNLABELLED] + [int(i) for i in self.table.ids]
+        return {i: (int(counts[i]) if i < len(counts) else 0,
+                    float(areas[i]) if i < len(areas) else 0.0) for i in ids}
+
+    def colors(self, unlabelled=(200, 200, 200)) -> np.ndarray:
+        """(n, 4) uint8 RGBA per vertex from the table and per-label opacity."""
+        return self.rgba_lut(unlabelled)[self.labels]
+
+    def rgba_lut(self, unlabelled=(200, 200, 200)) -> np.ndarray:
+        size = max(int(self.labels.max(initial=0)), int(self.table.next_id()) - 1) + 1
+        lut = np.empty((size, 4), dtype=np.uint8)
+        lut[:, :3] = unlabelled
+        lut[:, 3] = 255
+        for lab in self.table:
+            lut[lab.id, :3] = lab.color
+        for lid, op in self.view.opacity.items():
+            if 0 <= lid < size:
+                lut[lid, 3] = int(round(255 * min(max(op, 0.0), 1.0)))
+        return lut
+
+    # -- applying steps -----------------------------------------------------------------
+    def _notify(self, what: str, indices: np.ndarray | None) -> None:
+        self.modified_at = time.time()
+        for fn in list(self.listeners):
+            fn(what, indices)
+
+    def _push(self, step: Step) -> Step | None:
+        """Apply a new step and record it."""
+        table_after = step.apply(self.labels)
+        if step.changes_table:
+            self.state = table_after
+        pushed = self.history.push(step)
+        self._notify("table" if step.changes_table else "labels",
+                     None if step.changes_table else step.indices)
+        return pushed
+
+    def undo(self) -> Step | None:
+        step = self.history.undo()
+        if step is not None:
+            before = step.revert(self.labels)
+            if step.changes_table:
+                self.state = before
+            self._notify("table" if step.changes_table else "labels",
+                         None if step.changes_table else step.indices)
+        return step
+
+    def redo(self) -> Step | None:
+        step = self.history.redo()
+        if step is not None:
+            after = step.apply(self.labels)
+            if step.changes_table:
+                self.state = after
+            self._notify("table" if step.changes_table else "labels",
+                         None if step.changes_table else step.indices)
+        return step
+
+    # -- painting -------------------------------------------------------------------------
+    def paint(self, name: str, indices: np.ndarray, value: int) -> Step | None:
+        """Set ``labels[indices] = value`` (skipping locked labels) as one step."""
+        edit = self._edit(name, indices, value)
+        if len(edit) == 0:
+            return None
+        if self.history.in_stroke:
+            edit.apply(self.labels)
+            self.history.add(edit)
+            self._notify("labels", edit.indices)
+            return None
+        return self._push(Step(name, (edit,)))
+
+    def _edit(self, name: str, indices: np.ndarray, value: int) -> LabelEdit:
+        idx = np.asarray(indices, dtype=np.int64)
+        if self.view.locked and idx.size:
+            idx = idx[~np.isin(self.labels[idx], list(self.view.locked))]
+        return make_edit(name, self.labels, idx, int(value))
+
+    def begin_stroke(self, name: str) -> None:
+        if self.history.in_stroke:
+            self.history.commit()
+        self.history.begin_stroke(name)
+
+    def end_stroke(self, name: str | None = None) -> Step | None:
+        if not self.history.in_stroke:
+            return None
+        step = self.history.commit(name)
+        self._notify("committed", None)
+        return step
+
+    def abort_stroke(self) -> None:
+        step = self.history.abort()
+        if step is not None:
+            step.revert(self.labels)
+            self._notify("labels", step.indices)
+
+    # -- label-table edits (all undoable) -------------------------------------------------
+    def _table_step(self, name: str, new_state: TableState, edits: Iterable[LabelEdit] = ()):
+        return self._push(Step(name, tuple(e for e in edits if len(e)), self.state, new_state))
+
+    def add_label(self, name: str | None = None, color=None, label_id: int | None = None) -> Label:
+        lid = int(label_id) if label_id is not None else self.table.next_id()
+        label = Label(lid, name or f"label {lid}", tuple(color) if color is not None else palette_color(lid))
+        self._table_step(f"Add label '{label.name}'", replace(self.state, table=self.table.with_label(label)))
+        return label
+
+    def add_labels(self, labels: Iterable[Label], name: str = "Add labels") -> None:
+        table = self.table
+        for lab in labels:
+            table = table.with_label(lab)
+        self._table_step(name, replace(self.state, table=table))
+
+    def add_default_skull_labels(self) -> None:
+        start = self.table.next_id()
+        self.add_labels(default_skull_table(start), "Add default skull labels")
+
+    def rename_label(self, label_id: int, name: str) -> None:
+        lab = self.table.get(label_id)
+        if lab is None or lab.name == name or not name.strip():
+            return
+        self._table_step(f"Rename '{lab.name}' to '{name}'",
+                         replace(self.state, table=self.table.with_label(replace(lab, name=name.strip()))))
+
+    def recolor_label(self, label_id: int, color) -> None:
+        lab = self.table.get(label_id)
+        color = tuple(int(c) for c in color)
+        if lab is None or lab.color == color:
+            return
+        self._table_step(f"Recolour '{lab.name}'",
+                         replace(self.state, table=self.table.with_label(replace(lab, color=color))))
+
+    def delete_label(self, label_id: int) -> None:
+        """Remove a label from the table; its vertices become unlabelled."""
+        lab = self.table.get(label_id)
+        if lab is None:
+            return
+        idx = np.flatnonzero(self.labels == lab.id)
+        edit = make_edit(f"Delete '{lab.name}'", self.labels, idx, UNLABELLED)
+        self._table_step(f"Delete label '{lab.name}'",
+                         replace(self.state, table=self.table.without(lab.id)), [edit])
+        self.view.hidden.discard(lab.id)
+        self.view.locked.discard(lab.id)
+
+    def import_table(self, path: str | Path) -> None:
+        """Replace names and colours from a Slicer colour table (ids in use are kept)."""
+        new = read_color_table(path)
+        table = self.table
+        for lab in new:
+            table = table.with_label(lab)
+        self._table_step(f"Import colour table {Path(path).name}", replace(self.state, table=table))
+
+    def export_table(self, path: str | Path) -> Path:
+        return write_color_table(self.table, path)
+
+    def merge_labels(self, ids: Iterable[int], name: str | None = None) -> Label | None:
+        """Merge several labels into a new group label; :meth:`split_label` undoes it later."""
+        ids = [int(i) for i in ids if int(i) in self.table]
+        if len(ids) < 2:
+            return None
+        members = tuple(self.table.get(i) for i in ids)
+        gid = self.table.next_id()
+        group = Label(gid, name or " + ".join(m.name for m in members), members[0].color)
+        idx = np.flatnonzero(np.isin(self.labels, ids))
+        record = Merge(gid, members, idx, self.labels[idx].copy())
+        table = self.table
+        for i in ids:
+            table = table.without(i)
+        table = table.with_label(group)
+        edit = make_edit("merge", self.labels, idx, gid)
+        self._table_step(f"Merge {len(ids)} labels into '{group.name}'",
+                         TableState(table, self.state.merges + (record,)), [edit])
+        return group
+
+    def can_split(self, label_id: int) -> bool:
+        return any(m.group_id == int(label_id) for m in self.state.merges)
+
+    def split_label(self, label_id: int) -> bool:
+        """Split a merged group back into its member labels.
+
+        Vertices that still carry the group label get their original member label back;
+        vertices painted with the group label after the merge take the member label of
+        their nearest originally merged vertex along the surface graph.
+        """
+        rec = next((m for m in self.state.merges if m.group_id == int(label_id)), None)
+        if rec is None:
+            return False
+        current = np.flatnonzero(self.labels == rec.group_id)
+        new_vals = np.full(current.size, rec.members[0].id, dtype=np.int32)
+        lookup = dict(zip(rec.indices.tolist(), rec.labels.tolist()))
+        known = np.array([v in lookup for v in current.tolist()], dtype=bool)
+        new_vals[known] = [lookup[v] for v in current[known].tolist()]
+        if (~known).any() and known.any():
+            from scipy.spatial import cKDTree
+
+            tree = cKDTree(self.points[current[known]])
+            _, nn = tree.query(self.points[current[~known]])
+            new_vals[~known] = new_vals[known][nn]
+        table = self.table.without(rec.group_id)
+        for m in rec.members:
+            table = table.with_label(m)
+        edit = LabelEdit("split", current, self.labels[current], new_vals)
+        merges = tuple(m for m in self.state.merges if m is not rec)
+        group = self.table.get(rec.group_id)
+        self._table_step(f"Split '{group.name if group else rec.group_id}'",
+                         TableState(table, merges), [edit])
+        return True
+
+
+class Workspace:
+    """Documents by key (``"atlas"``, ``"patient"``, ...), one of them active for editing."""
+
+    def __init__(self) -> None:
+        self.docs: dict[str, Document] = {}
+        self.active_key: str | None = None
+
+    def set(self, key: str, doc: Document | None) -> None:
+        if doc is None:
+            self.docs.pop(key, None)
+            if self.active_key == key:
+                self.active_key = next(iter(self.docs), None)
+            return
+        self.docs[key] = doc
+        if self.active_key is None or key == "atlas":
+            self.active_key = key
+
+    @property
+    def active(self) -> Document | None:
+        return self.docs.get(self.active_key) if self.active_key else None
+
+    def get(self, key: str) -> Document | None:
+        return self.docs.get(key)
+
+    def dirty_docs(self) -> list[Document]:
+        return [d for d in self.docs.values() if d.dirty]

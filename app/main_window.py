@@ -1,0 +1,760 @@
+"""The main window of atlasseg-gui: actions, menus, docks; wiring only.
+
+Architecture (app/)
+-------------------
+``document.py``
+    :class:`~app.document.Document`: one open mesh (geometry, the live ``labels`` array,
+    label table, undo history, path, dirty flag); :class:`~app.document.Workspace` holds
+    several documents by key (``"atlas"``, ``"patient"``, later ``"result"`` ...) and says
+    which one is *active* (receives edits). Qt-free.
+``viewport.py``
+    :class:`~app.viewport.Viewport`, the only code that touches VTK actors.
+    ``show_mesh(key, points, faces, colors, opacity, offset=...)`` shows any number of
+    meshes side by side; ``update_colors(key, rgba, indices)`` recolours in place;
+    ``pick(x, y)`` returns a :class:`~app.viewport.Pick` (key, vertex, cell, position).
+``tools.py``
+    :class:`~app.tools.PaintTools`: mouse events on the viewport → ``core.paint`` →
+    ``Document.paint``.
+``panels/``
+    label table, history, reference images, tool options (each ``set_document(doc)`` +
+    ``on_document_changed(what, indices)``).
+``autosave.py``
+    recovery files and the autosave timer.
+
+Extension points (for the segmentation workflow, issue #5)
+----------------------------------------------------------
+* ``MainWindow.add_dock(name, title, widget, area)`` adds a dock (its toggle goes into the
+  View menu and its geometry into the remembered window layout).
+* ``MainWindow.menu(title)`` returns (creating if needed) a top-level menu, inserted
+  before Help; ``MainWindow.add_action(menu, text, slot, shortcut=..., toolbar=...)``.
+* ``MainWindow.set_document(key, doc, offset=None)`` shows any Document (e.g. a
+  segmentation result) under a key; ``MainWindow.documents`` / ``workspace`` give access;
+  ``MainWindow.set_active(key)`` picks which one the tools edit.
+* ``MainWindow.document_changed`` (signal: key, what) fires after every edit, undo, redo,
+  table change or load, so a stage viewer can follow.
+* ``app.__main__.build_parser()`` returns the argparse parser; new options (``--run``,
+  ``--stage``) can be added there and handled after the window is built in ``main``
+  through ``STARTUP_HOOKS`` (callables ``hook(window, args)``).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from PySide6 import QtCore, QtGui, QtWidgets
+
+from core.errors import AtlassegError
+from core.io import COLOR_TABLE_FORMATS, READ_FORMATS
+
+from app.autosave import Autosaver, Recovery
+from app.document import Document, Workspace
+from app.panels.history import HistoryPanel
+from app.panels.label_table import LabelTablePanel
+from app.panels.reference_images import ReferenceImagesPanel
+from app.panels.tool_options import ToolOptionsPanel
+from app.tools import TOOL_TITLES, TOOLS, PaintTools, tool_shortcuts
+from app.viewport import Viewport
+
+ICONS = Path(__file__).resolve().parents[1] / "resources" / "icons"
+MAX_RECENT = 10
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
+MESH_FILTER = "Meshes ({})".format(" ".join(f"*{s}" for s in READ_FORMATS))
+SAVE_FILTER = "VTK PolyData (*.vtp);;PLY (*.ply);;Legacy VTK (*.vtk)"
+
+HELP_HTML = """
+<h2>atlasseg atlas editor</h2>
+<p>Paint labelled regions (bones) on a reference skull mesh. Every edit can be undone.</p>
+<h3>Tools</h3>
+<table cellpadding=3>
+<tr><td><b>N</b></td><td>Navigate: drag to rotate, right-drag / wheel to zoom, middle-drag to pan.</td></tr>
+<tr><td><b>F</b></td><td>Flood (the paper's paint tool): click a vertex; it and its N nearest
+neighbours in breadth-first order over the mesh take the current label. Or grow by rings, or by a
+geodesic radius in mm.</td></tr>
+<tr><td><b>B</b></td><td>Brush: drag over the mesh; every vertex within the brush radius (along the
+surface) takes the current label. A drag that starts on the background rotates the camera.</td></tr>
+<tr><td><b>E</b></td><td>Eraser: like the brush, but makes vertices unlabelled.</td></tr>
+<tr><td><b>G</b></td><td>Fill: click an unlabelled patch to label all of it, up to the labelled border.</td></tr>
+<tr><td><b>I</b></td><td>Eyedropper: click a vertex to make its label the current one.</td></tr>
+</table>
+<p>With the click tools (flood, fill, eyedropper) a drag always rotates the camera: only a click
+(press and release without moving) paints. Painting only reaches vertices that face you and are
+not hidden behind other parts (see the tool options), so thin bones do not bleed through.</p>
+<h3>Stop rules</h3>
+<p><i>Stop at other labels</i> keeps a flood inside unlabelled vertices and its own label;
+<i>stop at creases</i> never crosses an edge whose faces bend by more than the angle; locked
+labels are never painted over; hidden labels can't be painted.</p>
+<h3>Keys</h3>
+<table cellpadding=3>
+<tr><td><b>1</b>–<b>9</b></td><td>make the 1st–9th label current</td></tr>
+<tr><td><b>[</b> / <b>]</b></td><td>smaller / larger brush (and N for the flood)</td></tr>
+<tr><td><b>Ctrl+Z</b> / <b>Ctrl+Shift+Z</b></td><td>undo / redo (one brush stroke is one step)</td></tr>
+<tr><td><b>Ctrl+O</b>, <b>Ctrl+S</b>, <b>Ctrl+Shift+S</b></td><td>open, save, save as</td></tr>
+<tr><td><b>R</b></td><td>reset the camera</td></tr>
+<tr><td><b>F1</b></td><td>this page</td></tr>
+</table>
+<h3>Files</h3>
+<p>Open STL, PLY, OBJ, VTK, VTP or OFF (also by dropping files on the window; dropped PNG/JPG
+pictures become reference images). Save writes VTP or PLY with a per-vertex <tt>label</tt> array
+and a Slicer colour table (<tt>.ctbl</tt>) beside it. Work is autosaved every minute; after a crash
+you are offered the recovered work at the next start.</p>
+"""
+
+
+def icon(name: str) -> QtGui.QIcon:
+    path = ICONS / f"{name}.svg"
+    return QtGui.QIcon(str(path)) if path.exists() else QtGui.QIcon()
+
+
+class MainWindow(QtWidgets.QMainWindow):
+    """The atlas editor window.
+
+    Parameters
+    ----------
+    settings : QSettings, optional
+        Where the window layout and recent files live (tests pass an INI file).
+    recovery_dir : path, optional
+        Where autosave recovery files go.
+    interactive : bool
+        False suppresses modal questions (screenshot mode): errors go to ``self.errors``.
+    """
+
+    document_changed = QtCore.Signal(str, str)  # key, what
+
+    def __init__(self, settings: QtCore.QSettings | None = None, recovery_dir=None,
+                 *, interactive: bool = True, autosave_ms: int | None = None) -> None:
+        super().__init__()
+        self.settings = settings or QtCore.QSettings("atlasseg", "atlasseg-gui")
+        self.interactive = interactive
+        self.errors: list[str] = []
+        self.setWindowTitle("atlasseg")
+        self.setWindowIcon(icon("app"))
+        self.setAcceptDrops(True)
+        self.resize(1400, 900)
+        self.workspace = Workspace()
+        self._menus: dict[str, QtWidgets.QMenu] = {}
+        self._docks: dict[str, QtWidgets.QDockWidget] = {}
+        self._listeners: dict[str, Callable] = {}
+
+        self.viewport = Viewport(self)
+        self.setCentralWidget(self.viewport.widget)
+        self.tools = PaintTools(self.viewport, self._active_pair, self._current_label)
+
+        # panels
+        self.labels_panel = LabelTablePanel()
+        self.history_panel = HistoryPanel()
+        self.options_panel = ToolOptionsPanel(self.tools.settings)
+        self.images_panel = ReferenceImagesPanel()
+        self.add_dock("labels", "Labels", self.labels_panel, QtCore.Qt.DockWidgetArea.RightDockWidgetArea)
+        self.add_dock("tool_options", "Tool options", self.options_panel, QtCore.Qt.DockWidgetArea.RightDockWidgetArea)
+        self.add_dock("history", "History", self.history_panel, QtCore.Qt.DockWidgetArea.RightDockWidgetArea)
+        self.add_dock("reference_images", "Reference images", self.images_panel,
+                      QtCore.Qt.DockWidgetArea.LeftDockWidgetArea)
+        self.tabifyDockWidget(self._docks["tool_options"], self._docks["history"])
+        self._docks["tool_options"].raise_()
+
+        # status bar
+        self.hover_label = QtWidgets.QLabel("")
+        self.counts_label = QtWidgets.QLabel("")
+        self.statusBar().addWidget(self.hover_label, 1)
+        self.statusBar().addPermanentWidget(self.counts_label)
+
+        self._build_actions()
+        self._connect()
+
+        self.recovery = Recovery(Path(recovery_dir) if recovery_dir else _default_recovery_dir())
+        self.autosaver = Autosaver(self.recovery, lambda: self.workspace.docs, self,
+                                   **({"interval_ms": autosave_ms} if autosave_ms else {}))
+        self.autosaver.failed.connect(lambda m: self.statusBar().showMessage(m, 5000))
+        self.resizeDocks([self._docks["labels"]], [520], QtCore.Qt.Orientation.Horizontal)
+        self._docks["reference_images"].hide()
+        self._restore_layout()
+        self._update_title()
+
+    # ------------------------------------------------------------------ extension points
+    def add_dock(self, name: str, title: str, widget: QtWidgets.QWidget,
+                 area=QtCore.Qt.DockWidgetArea.RightDockWidgetArea) -> QtWidgets.QDockWidget:
+        """Add a dock panel; its toggle appears in View ▸ Panels."""
+        dock = QtWidgets.QDockWidget(title, self)
+        dock.setObjectName(f"dock_{name}")
+        dock.setWidget(widget)
+        self.addDockWidget(area, dock)
+        self._docks[name] = dock
+        if "panels" in self._menus:
+            self._menus["panels"].addAction(dock.toggleViewAction())
+        return dock
+
+    def dock(self, name: str) -> QtWidgets.QDockWidget:
+        return self._docks[name]
+
+    def menu(self, title: str) -> QtWidgets.QMenu:
+        """The top-level menu ``title`` (created before Help if missing)."""
+        key = title.replace("&", "").lower()
+        if key in self._menus:
+            return self._menus[key]
+        bar = self.menuBar()
+        help_menu = self._menus.get("help")
+        m = QtWidgets.QMenu(title, self)
+        if help_menu is not None:
+            bar.insertMenu(help_menu.menuAction(), m)
+        else:
+            bar.addMenu(m)
+        self._menus[key] = m
+        return m
+
+    def add_action(self, menu: QtWidgets.QMenu | None, text: str, slot, *, shortcut=None,
+                   icon_name: str | None = None, toolbar: bool = False, checkable: bool = False,
+                   tip: str = "") -> QtGui.QAction:
+        act = QtGui.QAction(text, self)
+        if icon_name:
+            act.setIcon(icon(icon_name))
+        if shortcut is not None:
+            seqs = shortcut if isinstance(shortcut, (list, tuple)) else [shortcut]
+            act.setShortcuts([QtGui.QKeySequence(s) for s in seqs])
+        act.setCheckable(checkable)
+        act.setStatusTip(tip or text.replace("&", "").replace("…", ""))
+        act.triggered.connect(slot)
+        if menu is not None:
+            menu.addAction(act)
+        if toolbar:
+            self.toolbar.addAction(act)
+        self.addAction(act)  # shortcuts work whatever has focus
+        return act
+
+    @property
+    def documents(self) -> dict[str, Document]:
+        return self.workspace.docs
+
+    @property
+    def doc(self) -> Document | None:
+        """The active document."""
+        return self.workspace.active
+
+    def set_document(self, key: str, doc: Document, *, offset=None, opacity: float = 1.0) -> None:
+        """Show ``doc`` under ``key`` (replacing any previous one) and wire it up."""
+        old = self.workspace.get(key)
+        if old is not None and key in self._listeners:
+            old.listeners.remove(self._listeners.pop(key))
+        self.workspace.set(key, doc)
+        if offset is None:
+            offset = self._default_offset(key, doc)
+        first = not self.viewport.keys()
+        self.viewport.show_mesh(key, doc.points, doc.faces, doc.colors(), opacity, offset=offset,
+                                reset_camera=True, render=False)
+        if first:
+            self.viewport.view_preset("iso", render=False)
+        self._apply_hidden(key, doc, render=False)
+        listener = lambda what, idx, key=key: self._on_doc_changed(key, what, idx)  # noqa: E731
+        doc.listeners.append(listener)
+        self._listeners[key] = listener
+        if key == self.workspace.active_key:
+            self._bind_panels()
+        self.tools.invalidate()
+        self.viewport.render()
+        self._update_title()
+        self._update_counts()
+        self.document_changed.emit(key, "loaded")
+
+    def set_active(self, key: str) -> None:
+        if key in self.workspace.docs:
+            self.workspace.active_key = key
+            self._bind_panels()
+            self._update_title()
+
+    def _default_offset(self, key: str, doc: Document):
+        if key == "atlas" or "atlas" not in self.workspace.docs or key == self.workspace.active_key and len(self.workspace.docs) == 1:
+            return (0.0, 0.0, 0.0)
+        atlas = self.workspace.docs["atlas"]
+        lo, hi = atlas.mesh.bounds()
+        plo, phi = doc.mesh.bounds()
+        gap = 0.15 * float(hi[0] - lo[0])
+        others = [k for k in self.workspace.docs if k != "atlas"]
+        slot = others.index(key) + 1 if key in others else len(others) + 1
+        dx = (hi[0] - plo[0] + gap) * slot
+        # line the centres up in y and z
+        c = (lo + hi) / 2
+        pc = (plo + phi) / 2
+        return (float(dx), float(c[1] - pc[1]), float(c[2] - pc[2]))
+
+    # ------------------------------------------------------------------ actions and menus
+    def _build_actions(self) -> None:
+        self.toolbar = QtWidgets.QToolBar("Main", self)
+        self.toolbar.setObjectName("toolbar_main")
+        self.toolbar.setIconSize(QtCore.QSize(24, 24))
+        self.addToolBar(self.toolbar)
+        for name in ("file", "edit", "tools", "view"):
+            self.menu("&" + name.capitalize())
+        m_help = QtWidgets.QMenu("&Help", self)
+        self.menuBar().addMenu(m_help)
+        self._menus["help"] = m_help
+
+        f = self._menus["file"]
+        self.open_action = self.add_action(f, "&Open…", self.choose_open, shortcut=QtGui.QKeySequence.StandardKey.Open,
+                                           icon_name="open", toolbar=True, tip="Open a mesh or an atlas")
+        self.add_action(f, "Open &patient…", lambda: self.choose_open("patient"),
+                        tip="Open a patient mesh beside the atlas")
+        self.recent_menu = f.addMenu("Open &recent")
+        self.save_action = self.add_action(f, "&Save", self.save, shortcut=QtGui.QKeySequence.StandardKey.Save,
+                                           icon_name="save", toolbar=True)
+        self.add_action(f, "Save &as…", self.save_as, shortcut="Ctrl+Shift+S")
+        f.addSeparator()
+        self.add_action(f, "&Import colour table…", lambda: self.labels_panel.import_table())
+        self.add_action(f, "&Export colour table…", lambda: self.labels_panel.export_table())
+        self.add_action(f, "Save &screenshot…", self.choose_screenshot)
+        f.addSeparator()
+        self.add_action(f, "&Quit", self.close, shortcut=QtGui.QKeySequence.StandardKey.Quit)
+
+        e = self._menus["edit"]
+        self.toolbar.addSeparator()
+        self.undo_action = self.add_action(e, "&Undo", self.undo, shortcut="Ctrl+Z", icon_name="undo", toolbar=True)
+        self.redo_action = self.add_action(e, "&Redo", self.redo, shortcut=["Ctrl+Shift+Z", "Ctrl+Y"],
+                                           icon_name="redo", toolbar=True)
+        e.addSeparator()
+        self.add_action(e, "Add &label", lambda: self.labels_panel.add_label(), shortcut="Ctrl+L")
+        self.add_action(e, "Add default &skull labels", lambda: self.labels_panel.add_defaults())
+
+        t = self._menus["tools"]
+        self.toolbar.addSeparator()
+        self.tool_group = QtGui.QActionGroup(self)
+        self.tool_actions: dict[str, QtGui.QAction] = {}
+        keys = tool_shortcuts()
+        for name in TOOLS:
+            act = self.add_action(t, TOOL_TITLES[name], lambda _=False, n=name: self.tools.set_tool(n),
+                                  shortcut=keys[name], icon_name=name, toolbar=True, checkable=True,
+                                  tip=f"{TOOL_TITLES[name]} ({keys[name].toString()})")
+            self.tool_group.addAction(act)
+            self.tool_actions[name] = act
+        self.tool_actions[self.tools.tool].setChecked(True)
+        t.addSeparator()
+        self.add_action(t, "Smaller brush", lambda: self._resize_brush(1 / 1.25), shortcut="[")
+        self.add_action(t, "Larger brush", lambda: self._resize_brush(1.25), shortcut="]")
+        t.addSeparator()
+        for i in range(9):
+            self.add_action(None, f"Label {i + 1}", lambda _=False, i=i: self.labels_panel.select_index(i),
+                            shortcut=str(i + 1))
+
+        v = self._menus["view"]
+        self.add_action(v, "&Reset camera", self.viewport.reset_camera, shortcut="R")
+        presets = v.addMenu("Camera &preset")
+        for name in ("front", "back", "left", "right", "top", "bottom", "iso"):
+            self.add_action(presets, name.capitalize(), lambda _=False, n=name: self._view_preset(n))
+        self.active_menu = v.addMenu("&Edit mesh")
+        v.addSeparator()
+        self._menus["panels"] = v.addMenu("&Panels")
+        for dock in self._docks.values():
+            self._menus["panels"].addAction(dock.toggleViewAction())
+        self.add_action(v, "Add reference &image…", self.images_panel.choose)
+
+        self.add_action(m_help, "atlasseg &help", self.show_help, shortcut="F1")
+        self.add_action(m_help, "&About", self.show_about)
+        self._refresh_recent()
+
+    def _connect(self) -> None:
+        self.labels_panel.current_label_changed.connect(self._on_current_label)
+        self.labels_panel.view_changed.connect(self._on_view_changed)
+        self.labels_panel.error.connect(self.show_error)
+        self.images_panel.error.connect(self.show_error)
+        self.images_panel.images_changed.connect(lambda p: self.settings.setValue("reference_images", p))
+        self.tools.status.connect(lambda m: self.statusBar().showMessage(m, 3000))
+        self.tools.hovered.connect(self._on_hover)
+        self.tools.label_picked.connect(self._on_label_picked)
+        self.tools.tool_changed.connect(self._on_tool_changed)
+        self.options_panel.changed.connect(self.tools.invalidate)
+
+    # ------------------------------------------------------------------ files
+    def choose_open(self, key: str = "atlas") -> None:
+        key = key if isinstance(key, str) else "atlas"
+        start = self.settings.value("last_dir", "", type=str)
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(
+            self, "Open patient" if key == "patient" else "Open mesh or atlas", start,
+            f"{MESH_FILTER};;All files (*)")
+        if path:
+            self.open_file(path, key)
+
+    def open_file(self, path: str | os.PathLike, key: str = "atlas") -> bool:
+        """Open a mesh; on failure show the one-line reason and keep the current work."""
+        path = Path(path)
+        old = self.workspace.get(key)
+        if old is not None and old.dirty:
+            self.autosaver.save_now(force=True)  # before a risky operation
+            if not self._confirm_discard([old], f"Open {path.name}"):
+                return False
+        try:
+            doc = Document.open(path)
+        except AtlassegError as exc:
+            self.show_error(str(exc), title="Cannot open file")
+            return False
+        except MemoryError:
+            self.show_error(f"{path}: not enough memory to open this mesh", title="Cannot open file")
+            return False
+        self.autosaver.forget(key)
+        self.set_document(key, doc)
+        self._add_recent(path)
+        self.settings.setValue("last_dir", str(path.parent))
+        self.statusBar().showMessage(f"opened {path} ({doc.n_points} vertices, {len(doc.table)} labels)", 5000)
+        return True
+
+    def save(self) -> bool:
+        doc = self.doc
+        if doc is None:
+            return False
+        if doc.path is None or doc.path.suffix.lower() not in (".vtp", ".ply", ".vtk"):
+            return self.save_as()
+        return self._save_to(doc, doc.path)
+
+    def save_as(self) -> bool:
+        doc = self.doc
+        if doc is None:
+            return False
+        start = str(doc.path.with_suffix(".vtp")) if doc.path else "atlas.vtp"
+        path, flt = QtWidgets.QFileDialog.getSaveFileName(self, "Save atlas as", start, SAVE_FILTER)
+        if not path:
+            return False
+        p = Path(path)
+        if p.suffix.lower() not in (".vtp", ".ply", ".vtk"):
+            p = p.with_suffix(".ply" if "PLY" in flt else ".vtk" if "Legacy" in flt else ".vtp")
+        return self._save_to(doc, p)
+
+    def _save_to(self, doc: Document, path: Path) -> bool:
+        try:
+            doc.save(path)
+        except AtlassegError as exc:
+            self.show_error(f"{exc}\nNothing was lost: your work is still open; "
+                            "choose File ▸ Save as… to save it elsewhere.", title="Cannot save")
+            return False
+        key = next((k for k, d in self.workspace.docs.items() if d is doc), None)
+        if key:
+            self.autosaver.forget(key)
+        self._add_recent(path)
+        self.statusBar().showMessage(f"saved {path} (+ {path.with_suffix('.ctbl').name})", 5000)
+        self._update_title()
+        return True
+
+    def _add_recent(self, path: Path) -> None:
+        recent = [p for p in self._recent() if p != str(path)]
+        recent.insert(0, str(Path(path).resolve()))
+        self.settings.setValue("recent_files", recent[:MAX_RECENT])
+        self._refresh_recent()
+
+    def _recent(self) -> list[str]:
+        val = self.settings.value("recent_files", [])
+        if isinstance(val, str):
+            val = [val]
+        return [str(v) for v in (val or [])]
+
+    def _refresh_recent(self) -> None:
+        self.recent_menu.clear()
+        for p in self._recent():
+            act = self.recent_menu.addAction(p)
+            act.triggered.connect(lambda _=False, p=p: self.open_file(p))
+        self.recent_menu.setEnabled(bool(self._recent()))
+
+    # drag and drop
+    def dragEnterEvent(self, ev: QtGui.QDragEnterEvent) -> None:  # noqa: N802
+        if any(self._droppable(u) for u in ev.mimeData().urls()):
+            ev.acceptProposedAction()
+
+    def dropEvent(self, ev: QtGui.QDropEvent) -> None:  # noqa: N802
+        self.open_dropped([u.toLocalFile() for u in ev.mimeData().urls()])
+        ev.acceptProposedAction()
+
+    @staticmethod
+    def _droppable(url: QtCore.QUrl) -> bool:
+        suf = Path(url.toLocalFile()).suffix.lower()
+        return url.isLocalFile() and suf in READ_FORMATS + IMAGE_SUFFIXES + COLOR_TABLE_FORMATS
+
+    def open_dropped(self, paths) -> None:
+        """Meshes open (the first as the atlas), pictures become reference images."""
+        meshes = [p for p in paths if Path(p).suffix.lower() in READ_FORMATS]
+        for p in paths:
+            suf = Path(p).suffix.lower()
+            if suf in IMAGE_SUFFIXES:
+                self.images_panel.add_image(p)
+                self._docks["reference_images"].show()
+            elif suf in COLOR_TABLE_FORMATS and self.doc is not None:
+                try:
+                    self.doc.import_table(p)
+                except AtlassegError as exc:
+                    self.show_error(str(exc))
+        if meshes:
+            self.open_file(meshes[0])
+
+    # ------------------------------------------------------------------ edits
+    def undo(self) -> None:
+        if self.doc is not None and self.doc.undo() is None:
+            self.statusBar().showMessage("nothing to undo", 2000)
+
+    def redo(self) -> None:
+        if self.doc is not None and self.doc.redo() is None:
+            self.statusBar().showMessage("nothing to redo", 2000)
+
+    def _resize_brush(self, factor: float) -> None:
+        s = self.tools.settings
+        s.brush_radius_mm = float(np.clip(s.brush_radius_mm * factor, 0.1, 100.0))
+        s.n_neighbours = int(np.clip(round(s.n_neighbours * factor), 1, 1_000_000))
+        self.options_panel.refresh()
+        self.statusBar().showMessage(f"brush {s.brush_radius_mm:.1f} mm, flood N = {s.n_neighbours}", 2000)
+
+    def _view_preset(self, name: str) -> None:
+        self.viewport.view_preset(name)
+        self.tools.invalidate()
+
+    # ------------------------------------------------------------------ document → view
+    def _active_pair(self):
+        return self.workspace.active_key, self.workspace.active
+
+    def _current_label(self) -> int:
+        return self.labels_panel.current_label
+
+    def _bind_panels(self) -> None:
+        doc = self.doc
+        self.labels_panel.set_document(doc)
+        self.history_panel.set_document(doc)
+        self.active_menu.clear()
+        group = QtGui.QActionGroup(self.active_menu)
+        for key in self.workspace.docs:
+            act = self.active_menu.addAction(key.capitalize())
+            act.setCheckable(True)
+            act.setChecked(key == self.workspace.active_key)
+            act.triggered.connect(lambda _=False, k=key: self.set_active(k))
+            group.addAction(act)
+
+    def _on_doc_changed(self, key: str, what: str, indices) -> None:
+        doc = self.workspace.get(key)
+        if doc is None or not self.viewport.has(key):
+            return
+        if what == "labels" and indices is not None:
+            if len(indices):
+                lut = doc.rgba_lut()
+                self.viewport.update_colors(key, lut[doc.labels[indices]], indices)
+                if doc.view.hidden:
+                    self._apply_hidden(key, doc)
+        elif what == "table":
+            self.viewport.update_colors(key, doc.colors(), None, render=False)
+            self._apply_hidden(key, doc, render=False)
+            self.viewport.render()
+            self.tools.invalidate()
+        if doc is self.doc:
+            self.labels_panel.on_document_changed(what, indices)
+            self.history_panel.on_document_changed(what, indices)
+            if what != "labels":
+                self._update_counts()
+        self._update_title()
+        self.document_changed.emit(key, what)
+
+    def _apply_hidden(self, key: str, doc: Document, *, render: bool = True) -> None:
+        if doc.view.hidden:
+            hidden_v = np.isin(doc.labels, list(doc.view.hidden))
+            mask = ~hidden_v[doc.faces].any(axis=1)
+        else:
+            mask = None
+        self.viewport.set_visible_faces(key, mask, render=render)
+
+    def _on_view_changed(self) -> None:
+        key, doc = self._active_pair()
+        if doc is None:
+            return
+        self.viewport.update_colors(key, doc.colors(), None, render=False)
+        self._apply_hidden(key, doc, render=False)
+        self.viewport.render()
+        self.tools.invalidate()
+
+    def _on_current_label(self, label_id: int) -> None:
+        doc = self.doc
+        if doc is not None and label_id:
+            self.statusBar().showMessage(f"painting with {doc.table.name_of(label_id)}", 2000)
+
+    def _on_label_picked(self, label_id: int) -> None:
+        if label_id:
+            self.labels_panel.set_current_label(label_id)
+
+    def _on_tool_changed(self, tool: str) -> None:
+        act = self.tool_actions.get(tool)
+        if act is not None and not act.isChecked():
+            act.setChecked(True)
+        self.options_panel.refresh()
+
+    def _on_hover(self, pick) -> None:
+        if pick is None:
+            self.hover_label.setText("")
+            return
+        doc = self.workspace.get(pick.key)
+        if doc is None:
+            return
+        lid = int(doc.labels[pick.vertex])
+        x, y, z = doc.points[pick.vertex]
+        self.hover_label.setText(f"{pick.key}: vertex {pick.vertex} ({x:.1f}, {y:.1f}, {z:.1f}) · "
+                                 f"label {lid} {doc.table.name_of(lid)}")
+
+    def _update_counts(self) -> None:
+        doc = self.doc
+        if doc is None:
+            self.counts_label.setText("no mesh")
+            return
+        n = doc.n_points
+        lab = int(np.count_nonzero(doc.labels))
+        self.counts_label.setText(f"{n} vertices · {doc.mesh.n_faces} faces · {len(doc.table)} labels · "
+                                  f"{lab / max(n, 1):.1%} labelled")
+
+    def _update_title(self) -> None:
+        doc = self.doc
+        name = doc.name if doc is not None else "no mesh"
+        dirty = doc is not None and doc.dirty
+        self.setWindowModified(dirty)
+        self.setWindowTitle(f"{name}[*] — atlasseg")
+        if hasattr(self, "undo_action"):
+            h = doc.history if doc is not None else None
+            self.undo_action.setEnabled(bool(h and h.can_undo))
+            self.redo_action.setEnabled(bool(h and h.can_redo))
+            self.undo_action.setText(f"&Undo {h.undo_name}" if h and h.undo_name else "&Undo")
+            self.redo_action.setText(f"&Redo {h.redo_name}" if h and h.redo_name else "&Redo")
+            self.save_action.setEnabled(doc is not None)
+
+    # ------------------------------------------------------------------ dialogs
+    def show_error(self, message: str, title: str = "atlasseg") -> None:
+        self.errors.append(message)
+        self.statusBar().showMessage(message.splitlines()[0], 8000)
+        if self.interactive:
+            QtWidgets.QMessageBox.warning(self, title, message)
+
+    def show_help(self) -> None:
+        dlg = QtWidgets.QDialog(self)
+        dlg.setWindowTitle("atlasseg help")
+        text = QtWidgets.QTextBrowser(dlg)
+        text.setHtml(HELP_HTML)
+        buttons = QtWidgets.QDialogButtonBox(QtWidgets.QDialogButtonBox.StandardButton.Close)
+        buttons.rejected.connect(dlg.reject)
+        lay = QtWidgets.QVBoxLayout(dlg)
+        lay.addWidget(text)
+        lay.addWidget(buttons)
+        dlg.resize(640, 600)
+        self.help_dialog = dlg
+        dlg.show()
+
+    def show_about(self) -> None:
+        import core
+
+        QtWidgets.QMessageBox.about(
+            self, "About atlasseg",
+            f"atlasseg {core.__version__}: atlas editor and atlas-based segmenter for triangle "
+            "meshes. Sample skull data: BodyParts3D, (c) The Database Center for Life Science, "
+            "CC BY-SA 2.1 JP.")
+
+    def choose_screenshot(self) -> None:
+        path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Save screenshot", "atlasseg.png", "PNG (*.png)")
+        if path:
+            self.save_screenshot(path)
+
+    def save_screenshot(self, path: str | os.PathLike) -> Path:
+        """A PNG of the whole window, with the 3-D view composited in."""
+        path = Path(path)
+        QtWidgets.QApplication.processEvents()
+        self.viewport.render()
+        pix = self.grab()
+        img = self.viewport.screenshot()
+        h, w = img.shape[:2]
+        qimg = QtGui.QImage(np.ascontiguousarray(img).data, w, h, 3 * w, QtGui.QImage.Format.Format_RGB888).copy()
+        widget = self.viewport.widget
+        top_left = widget.mapTo(self, QtCore.QPoint(0, 0))
+        painter = QtGui.QPainter(pix)
+        ratio = pix.devicePixelRatio() or 1.0
+        target = QtCore.QRectF(top_left.x(), top_left.y(), widget.width(), widget.height())
+        painter.drawImage(target, qimg, QtCore.QRectF(0, 0, w, h))
+        painter.end()
+        del ratio
+        if not pix.save(str(path), "PNG"):
+            raise OSError(f"cannot write {path}")
+        return path
+
+    def _confirm_discard(self, docs, action: str) -> bool:
+        """Ask Save / Discard / Cancel for unsaved docs; True to go on."""
+        if not docs:
+            return True
+        if not self.interactive:
+            return True
+        names = ", ".join(d.name for d in docs)
+        box = QtWidgets.QMessageBox(self)
+        box.setIcon(QtWidgets.QMessageBox.Icon.Warning)
+        box.setWindowTitle(action)
+        box.setText(f"{names} has unsaved changes.")
+        box.setInformativeText("Save them first?")
+        box.setStandardButtons(QtWidgets.QMessageBox.StandardButton.Save
+                               | QtWidgets.QMessageBox.StandardButton.Discard
+                               | QtWidgets.QMessageBox.StandardButton.Cancel)
+        box.setDefaultButton(QtWidgets.QMessageBox.StandardButton.Save)
+        answer = box.exec()
+        if answer == QtWidgets.QMessageBox.StandardButton.Cancel:
+            return False
+        if answer == QtWidgets.QMessageBox.StandardButton.Save:
+            for d in docs:
+                key = next(k for k, v in self.workspace.docs.items() if v is d)
+                self.set_active(key)
+                if not self.save():
+                    return False
+        return True
+
+    # ------------------------------------------------------------------ recovery
+    def offer_recovery(self) -> list[str]:
+        """Ask about leftover recovery files; returns the keys recovered."""
+        pending = self.recovery.pending()
+        if not pending:
+            return []
+        text = "\n".join(f"• {p.describe()}" for p in pending)
+        answer = QtWidgets.QMessageBox.question(
+            self, "Recover unsaved work?",
+            f"atlasseg did not shut down cleanly. Recover this unsaved work?\n\n{text}",
+            QtWidgets.QMessageBox.StandardButton.Yes | QtWidgets.QMessageBox.StandardButton.No,
+            QtWidgets.QMessageBox.StandardButton.Yes)
+        if answer != QtWidgets.QMessageBox.StandardButton.Yes:
+            self.recovery.discard()
+            return []
+        keys = []
+        for info in pending:
+            try:
+                doc = self.recovery.load(info)
+            except AtlassegError as exc:
+                self.show_error(str(exc), title="Cannot recover")
+                continue
+            self.set_document(info.key, doc)
+            keys.append(info.key)
+        self._update_title()
+        return keys
+
+    # ------------------------------------------------------------------ layout and closing
+    def _restore_layout(self) -> None:
+        geom = self.settings.value("geometry")
+        state = self.settings.value("window_state")
+        if geom is not None:
+            self.restoreGeometry(geom)
+        if state is not None:
+            self.restoreState(state)
+        self.images_panel.set_images(self.settings.value("reference_images", []) or [])
+        if self.images_panel.paths and state is None:
+            self._docks["reference_images"].show()
+
+    def save_layout(self) -> None:
+        self.settings.setValue("geometry", self.saveGeometry())
+        self.settings.setValue("window_state", self.saveState())
+        self.settings.sync()
+
+    def closeEvent(self, ev: QtGui.QCloseEvent) -> None:  # noqa: N802
+        if self.tools._dragging:
+            self.tools.end_drag()
+        dirty = self.workspace.dirty_docs()
+        if dirty:
+            self.autosaver.save_now(force=True)
+            if not self._confirm_discard(dirty, "Close atlasseg"):
+                ev.ignore()
+                return
+        self.save_layout()
+        self.autosaver.stop()
+        self.recovery.discard()  # a clean exit: nothing to recover
+        self.viewport.close()
+        ev.accept()
+
+
+def _default_recovery_dir() -> Path:
+    base = QtCore.QStandardPaths.writableLocation(QtCore.QStandardPaths.StandardLocation.AppDataLocation)
+    return Path(base or Path.home() / ".atlasseg") / "recovery"

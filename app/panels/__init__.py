@@ -1,0 +1,1 @@
+"""Dock panels: label table, history, reference images, tool options."""

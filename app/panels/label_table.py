@@ -1,0 +1,339 @@
+"""The label table panel: add, rename, recolour, delete, show/hide, lock, opacity, stats.
+
+Thin: every edit is a :class:`app.document.Document` method (undoable); the widget only
+mirrors the document, with signals blocked while it refreshes (no feedback loops).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from PySide6 import QtCore, QtGui, QtWidgets
+
+from core.errors import AtlassegError
+
+COL_COLOR, COL_NAME, COL_ID, COL_SHOW, COL_LOCK, COL_OPACITY, COL_COUNT, COL_AREA = range(8)
+HEADERS = ["", "Name", "Id", "Show", "Lock", "Opacity", "Vertices", "Area mm²"]
+
+
+def swatch(color, size: int = 14) -> QtGui.QIcon:
+    pix = QtGui.QPixmap(size, size)
+    pix.fill(QtGui.QColor(*color))
+    return QtGui.QIcon(pix)
+
+
+class LabelTablePanel(QtWidgets.QWidget):
+    """Shows the active document's label table; the selected row is the paint label."""
+
+    current_label_changed = QtCore.Signal(int)
+    view_changed = QtCore.Signal()  # hidden / locked / opacity changed
+    error = QtCore.Signal(str)
+
+    def __init__(self, parent=None) -> None:
+        super().__init__(parent)
+        self.doc = None
+        self._current = 0
+        self.table = QtWidgets.QTableWidget(0, len(HEADERS))
+        self.table.setHorizontalHeaderLabels(HEADERS)
+        self.table.verticalHeader().setVisible(False)
+        self.table.setSelectionBehavior(QtWidgets.QAbstractItemView.SelectionBehavior.SelectRows)
+        self.table.setSelectionMode(QtWidgets.QAbstractItemView.SelectionMode.ExtendedSelection)
+        self.table.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.DoubleClicked
+                                   | QtWidgets.QAbstractItemView.EditTrigger.EditKeyPressed)
+        hdr = self.table.horizontalHeader()
+        hdr.setSectionResizeMode(COL_NAME, QtWidgets.QHeaderView.ResizeMode.Stretch)
+        for c in (COL_COLOR, COL_ID, COL_SHOW, COL_LOCK, COL_OPACITY, COL_COUNT, COL_AREA):
+            hdr.setSectionResizeMode(c, QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
+        self.table.setColumnWidth(COL_NAME, 180)
+        self.table.itemChanged.connect(self._item_changed)
+        self.table.itemSelectionChanged.connect(self._selection_changed)
+        self.table.cellDoubleClicked.connect(self._double_clicked)
+
+        def button(text, slot, tip=""):
+            b = QtWidgets.QPushButton(text)
+            b.setToolTip(tip)
+            b.clicked.connect(slot)
+            return b
+
+        self.add_button = button("Add", self.add_label, "Add a new label")
+        self.delete_button = button("Delete", self.delete_selected, "Delete the selected labels")
+        self.color_button = button("Colour…", self.choose_color, "Recolour the current label")
+        self.merge_button = button("Merge", self.merge_selected, "Merge the selected labels into a group")
+        self.split_button = button("Split", self.split_current, "Split a merged group again")
+        self.defaults_button = button("Skull bones", self.add_defaults, "Add the default skull-bone labels")
+        self.import_button = button("Import…", self.import_table, "Import a Slicer colour table")
+        self.export_button = button("Export…", self.export_table, "Export a Slicer colour table")
+        grid = QtWidgets.QGridLayout()
+        for i, b in enumerate([self.add_button, self.delete_button, self.color_button,
+                               self.merge_button, self.split_button, self.defaults_button,
+                               self.import_button, self.export_button]):
+            grid.addWidget(b, i // 4, i % 4)
+        self.summary = QtWidgets.QLabel("")
+        lay = QtWidgets.QVBoxLayout(self)
+        lay.setContentsMargins(2, 2, 2, 2)
+        lay.addWidget(self.table)
+        lay.addLayout(grid)
+        lay.addWidget(self.summary)
+        self._stats_timer = QtCore.QTimer(self)
+        self._stats_timer.setSingleShot(True)
+        self._stats_timer.setInterval(150)
+        self._stats_timer.timeout.connect(self.refresh_stats)
+        self._refresh_buttons()
+
+    # -- model binding --------------------------------------------------------------------
+    def set_document(self, doc) -> None:
+        self.doc = doc
+        self._current = 0
+        self.refresh()
+        if doc is not None and len(doc.table):
+            self.set_current_label(int(doc.table.ids[0]))
+
+    def on_document_changed(self, what: str, _indices) -> None:
+        if what in ("table", "saved"):
+            self.refresh()
+        elif what in ("labels", "committed"):
+            if not self._stats_timer.isActive():
+                self._stats_timer.start()
+
+    @property
+    def current_label(self) -> int:
+        return self._current
+
+    def set_current_label(self, label_id: int) -> None:
+        if self.doc is None:
+            return
+        row = self._row_of(label_id)
+        if row is None:
+            return
+        self.table.selectRow(row)
+        self._set_current(label_id)
+
+    def select_index(self, i: int) -> None:
+        """Make the i-th label (0-based, table order) current (the 1-9 shortcuts)."""
+        if self.doc is not None and 0 <= i < len(self.doc.table):
+            self.set_current_label(int(self.doc.table.ids[i]))
+
+    def _set_current(self, label_id: int) -> None:
+        if label_id != self._current:
+            self._current = label_id
+            self.current_label_changed.emit(label_id)
+        self._refresh_buttons()
+
+    def _row_of(self, label_id: int):
+        for r in range(self.table.rowCount()):
+            it = self.table.item(r, COL_ID)
+            if it is not None and int(it.text()) == int(label_id):
+                return r
+        return None
+
+    def selected_ids(self) -> list[int]:
+        rows = sorted({i.row() for i in self.table.selectedIndexes()})
+        return [int(self.table.item(r, COL_ID).text()) for r in rows if self.table.item(r, COL_ID)]
+
+    # -- refresh ----------------------------------------------------------------------------
+    def refresh(self) -> None:
+        doc = self.doc
+        self.table.blockSignals(True)
+        selected = set(self.selected_ids())
+        self.table.setRowCount(0)
+        if doc is None:
+            self.table.blockSignals(False)
+            self._refresh_buttons()
+            return
+        stats = doc.label_stats()
+        self.table.setRowCount(len(doc.table))
+        for r, lab in enumerate(doc.table):
+            it = QtWidgets.QTableWidgetItem()
+            it.setIcon(swatch(lab.color))
+            it.setFlags(QtCore.Qt.ItemFlag.ItemIsEnabled | QtCore.Qt.ItemFlag.ItemIsSelectable)
+            it.setToolTip("double-click to change the colour")
+            self.table.setItem(r, COL_COLOR, it)
+            it = QtWidgets.QTableWidgetItem(lab.name)
+            self.table.setItem(r, COL_NAME, it)
+            it = QtWidgets.QTableWidgetItem(str(lab.id))
+            it.setFlags(QtCore.Qt.ItemFlag.ItemIsEnabled | QtCore.Qt.ItemFlag.ItemIsSelectable)
+            self.table.setItem(r, COL_ID, it)
+            for col, on in ((COL_SHOW, lab.id not in doc.view.hidden), (COL_LOCK, lab.id in doc.view.locked)):
+                it = QtWidgets.QTableWidgetItem()
+                it.setFlags(QtCore.Qt.ItemFlag.ItemIsEnabled | QtCore.Qt.ItemFlag.ItemIsUserCheckable
+                            | QtCore.Qt.ItemFlag.ItemIsSelectable)
+                it.setCheckState(QtCore.Qt.CheckState.Checked if on else QtCore.Qt.CheckState.Unchecked)
+                self.table.setItem(r, col, it)
+            spin = QtWidgets.QDoubleSpinBox()
+            spin.setRange(0.0, 1.0)
+            spin.setSingleStep(0.1)
+            spin.setDecimals(2)
+            spin.setValue(doc.view.opacity.get(lab.id, 1.0))
+            spin.valueChanged.connect(lambda v, lid=lab.id: self.set_opacity(lid, v))
+            self.table.setCellWidget(r, COL_OPACITY, spin)
+            count, area = stats.get(lab.id, (0, 0.0))
+            for col, text in ((COL_COUNT, f"{count}"), (COL_AREA, f"{area:.1f}")):
+                it = QtWidgets.QTableWidgetItem(text)
+                it.setFlags(QtCore.Qt.ItemFlag.ItemIsEnabled | QtCore.Qt.ItemFlag.ItemIsSelectable)
+                it.setTextAlignment(QtCore.Qt.AlignmentFlag.AlignRight | QtCore.Qt.AlignmentFlag.AlignVCenter)
+                self.table.setItem(r, col, it)
+        for lid in selected:
+            row = self._row_of(lid)
+            if row is not None:
+                self.table.selectRow(row)
+        self.table.blockSignals(False)
+        if self._current not in doc.table:
+            self._current = 0
+            if len(doc.table):
+                self.set_current_label(int(doc.table.ids[0]))
+            else:
+                self.current_label_changed.emit(0)
+        else:
+            row = self._row_of(self._current)
+            if row is not None and not self.selected_ids():
+                with QtCore.QSignalBlocker(self.table):
+                    self.table.selectRow(row)
+        self._refresh_summary(stats)
+        self._refresh_buttons()
+
+    def refresh_stats(self) -> None:
+        doc = self.doc
+        if doc is None:
+            return
+        stats = doc.label_stats()
+        with QtCore.QSignalBlocker(self.table):
+            for r in range(self.table.rowCount()):
+                lid = int(self.table.item(r, COL_ID).text())
+                count, area = stats.get(lid, (0, 0.0))
+                self.table.item(r, COL_COUNT).setText(f"{count}")
+                self.table.item(r, COL_AREA).setText(f"{area:.1f}")
+        self._refresh_summary(stats)
+
+    def _refresh_summary(self, stats) -> None:
+        if self.doc is None:
+            self.summary.setText("")
+            return
+        n = self.doc.n_points
+        un = stats.get(0, (0, 0.0))[0]
+        self.summary.setText(f"{len(self.doc.table)} labels · {n - un}/{n} vertices labelled "
+                             f"({(n - un) / max(n, 1):.1%})")
+
+    def _refresh_buttons(self) -> None:
+        has = self.doc is not None
+        cur = has and self._current in self.doc.table
+        for b in (self.add_button, self.defaults_button, self.import_button, self.export_button):
+            b.setEnabled(has)
+        self.delete_button.setEnabled(cur)
+        self.color_button.setEnabled(cur)
+        self.merge_button.setEnabled(has and len(self.selected_ids()) >= 2)
+        self.split_button.setEnabled(cur and self.doc.can_split(self._current))
+
+    # -- reactions --------------------------------------------------------------------------
+    def _selection_changed(self) -> None:
+        ids = self.selected_ids()
+        if ids:
+            cur = self.table.currentRow()
+            item = self.table.item(cur, COL_ID) if cur >= 0 else None
+            lid = int(item.text()) if item is not None and int(item.text()) in ids else ids[0]
+            self._set_current(lid)
+        self._refresh_buttons()
+
+    def _item_changed(self, item: QtWidgets.QTableWidgetItem) -> None:
+        if self.doc is None:
+            return
+        lid = int(self.table.item(item.row(), COL_ID).text())
+        col = item.column()
+        if col == COL_NAME:
+            self.doc.rename_label(lid, item.text())
+        elif col == COL_SHOW:
+            on = item.checkState() == QtCore.Qt.CheckState.Checked
+            (self.doc.view.hidden.discard if on else self.doc.view.hidden.add)(lid)
+            self.view_changed.emit()
+        elif col == COL_LOCK:
+            on = item.checkState() == QtCore.Qt.CheckState.Checked
+            (self.doc.view.locked.add if on else self.doc.view.locked.discard)(lid)
+            self.view_changed.emit()
+
+    def _double_clicked(self, row: int, col: int) -> None:
+        if col == COL_COLOR:
+            self.choose_color()
+
+    def set_hidden(self, label_id: int, hidden: bool) -> None:
+        row = self._row_of(label_id)
+        if row is not None:
+            self.table.item(row, COL_SHOW).setCheckState(
+                QtCore.Qt.CheckState.Unchecked if hidden else QtCore.Qt.CheckState.Checked)
+
+    def set_locked(self, label_id: int, locked: bool) -> None:
+        row = self._row_of(label_id)
+        if row is not None:
+            self.table.item(row, COL_LOCK).setCheckState(
+                QtCore.Qt.CheckState.Checked if locked else QtCore.Qt.CheckState.Unchecked)
+
+    def set_opacity(self, label_id: int, value: float) -> None:
+        if self.doc is None:
+            return
+        if value >= 0.999:
+            self.doc.view.opacity.pop(label_id, None)
+        else:
+            self.doc.view.opacity[label_id] = float(value)
+        self.view_changed.emit()
+
+    # -- buttons ------------------------------------------------------------------------------
+    def add_label(self, name: str | None = None) -> int:
+        if self.doc is None:
+            return 0
+        lab = self.doc.add_label(name if isinstance(name, str) else None)
+        self.set_current_label(lab.id)
+        return lab.id
+
+    def add_defaults(self) -> None:
+        if self.doc is not None:
+            self.doc.add_default_skull_labels()
+
+    def delete_selected(self) -> None:
+        if self.doc is None:
+            return
+        for lid in self.selected_ids() or [self._current]:
+            self.doc.delete_label(lid)
+        self.view_changed.emit()
+
+    def choose_color(self) -> None:
+        if self.doc is None or self._current not in self.doc.table:
+            return
+        lab = self.doc.table.get(self._current)
+        col = QtWidgets.QColorDialog.getColor(QtGui.QColor(*lab.color), self, f"Colour of {lab.name}")
+        if col.isValid():
+            self.doc.recolor_label(lab.id, (col.red(), col.green(), col.blue()))
+
+    def merge_selected(self) -> None:
+        if self.doc is None:
+            return
+        ids = self.selected_ids()
+        group = self.doc.merge_labels(ids)
+        if group is not None:
+            self.set_current_label(group.id)
+
+    def split_current(self) -> None:
+        if self.doc is not None:
+            self.doc.split_label(self._current)
+
+    def import_table(self) -> None:
+        if self.doc is None:
+            return
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(
+            self, "Import colour table", "", "Slicer colour table (*.ctbl *.txt)")
+        if path:
+            try:
+                self.doc.import_table(path)
+            except AtlassegError as exc:
+                self.error.emit(str(exc))
+
+    def export_table(self) -> None:
+        if self.doc is None:
+            return
+        start = str(self.doc.path.with_suffix(".ctbl")) if self.doc.path else "labels.ctbl"
+        path, _ = QtWidgets.QFileDialog.getSaveFileName(
+            self, "Export colour table", start, "Slicer colour table (*.ctbl *.txt)")
+        if path:
+            if not Path(path).suffix:
+                path += ".ctbl"
+            try:
+                self.doc.export_table(path)
+            except AtlassegError as exc:
+                self.error.emit(str(exc))

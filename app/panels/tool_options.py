@@ -1,0 +1,103 @@
+"""Tool options: region-growing extent, brush radius, stop rules, visibility rules."""
+
+from __future__ import annotations
+
+from PySide6 import QtCore, QtWidgets
+
+from app.tools import TOOL_TITLES, ToolSettings
+
+
+class ToolOptionsPanel(QtWidgets.QWidget):
+    """Edits a :class:`ToolSettings` in place; emits ``changed`` after every edit."""
+
+    changed = QtCore.Signal()
+
+    def __init__(self, settings: ToolSettings, parent=None) -> None:
+        super().__init__(parent)
+        self.settings = settings
+        self.tool_label = QtWidgets.QLabel()
+        self.mode = QtWidgets.QComboBox()
+        self.mode.addItems(["N neighbours", "Rings", "Geodesic radius"])
+        self.n = QtWidgets.QSpinBox()
+        self.n.setRange(0, 1_000_000)
+        self.n.setSuffix(" vertices")
+        self.rings = QtWidgets.QSpinBox()
+        self.rings.setRange(0, 1000)
+        self.radius = QtWidgets.QDoubleSpinBox()
+        self.radius.setRange(0.0, 500.0)
+        self.radius.setSuffix(" mm")
+        self.brush = QtWidgets.QDoubleSpinBox()
+        self.brush.setRange(0.1, 100.0)
+        self.brush.setSingleStep(0.5)
+        self.brush.setSuffix(" mm")
+        self.stop_labels = QtWidgets.QCheckBox("Stop at other labels")
+        self.stop_creases = QtWidgets.QCheckBox("Stop at creases over")
+        self.crease = QtWidgets.QDoubleSpinBox()
+        self.crease.setRange(1.0, 179.0)
+        self.crease.setSuffix("°")
+        self.front = QtWidgets.QCheckBox("Front-facing vertices only")
+        self.visible = QtWidgets.QCheckBox("Visible vertices only (depth test)")
+        form = QtWidgets.QFormLayout(self)
+        form.addRow(self.tool_label)
+        form.addRow("Flood extent", self.mode)
+        form.addRow("Neighbours N", self.n)
+        form.addRow("Rings", self.rings)
+        form.addRow("Radius", self.radius)
+        form.addRow("Brush radius", self.brush)
+        crease_row = QtWidgets.QHBoxLayout()
+        crease_row.addWidget(self.stop_creases)
+        crease_row.addWidget(self.crease)
+        form.addRow(self.stop_labels)
+        form.addRow(crease_row)
+        form.addRow(self.front)
+        form.addRow(self.visible)
+        self.refresh()
+        self.mode.currentIndexChanged.connect(self._edited)
+        for w in (self.n, self.rings, self.radius, self.brush, self.crease):
+            w.valueChanged.connect(self._edited)
+        for w in (self.stop_labels, self.stop_creases, self.front, self.visible):
+            w.toggled.connect(self._edited)
+
+    def refresh(self) -> None:
+        """Mirror the settings into the widgets without feeding back."""
+        s = self.settings
+        widgets = (self.mode, self.n, self.rings, self.radius, self.brush, self.crease,
+                   self.stop_labels, self.stop_creases, self.front, self.visible)
+        for w in widgets:
+            w.blockSignals(True)
+        self.tool_label.setText(f"<b>{TOOL_TITLES.get(s.tool, s.tool)}</b>")
+        self.mode.setCurrentIndex(("neighbours", "rings", "radius").index(s.grow_mode))
+        self.n.setValue(s.n_neighbours)
+        self.rings.setValue(s.rings)
+        self.radius.setValue(s.radius_mm)
+        self.brush.setValue(s.brush_radius_mm)
+        self.crease.setValue(s.crease_angle_deg)
+        self.stop_labels.setChecked(s.stop_at_labels)
+        self.stop_creases.setChecked(s.stop_at_creases)
+        self.front.setChecked(s.front_only)
+        self.visible.setChecked(s.visible_only)
+        for w in widgets:
+            w.blockSignals(False)
+        self._enable()
+
+    def _enable(self) -> None:
+        m = self.settings.grow_mode
+        self.n.setEnabled(m == "neighbours")
+        self.rings.setEnabled(m == "rings")
+        self.radius.setEnabled(m == "radius")
+        self.crease.setEnabled(self.settings.stop_at_creases)
+
+    def _edited(self, *_):
+        s = self.settings
+        s.grow_mode = ("neighbours", "rings", "radius")[self.mode.currentIndex()]
+        s.n_neighbours = self.n.value()
+        s.rings = self.rings.value()
+        s.radius_mm = self.radius.value()
+        s.brush_radius_mm = self.brush.value()
+        s.crease_angle_deg = self.crease.value()
+        s.stop_at_labels = self.stop_labels.isChecked()
+        s.stop_at_creases = self.stop_creases.isChecked()
+        s.front_only = self.front.isChecked()
+        s.visible_only = self.visible.isChecked()
+        self._enable()
+        self.changed.emit()

@@ -1,0 +1,369 @@
+"""The 3-D viewport: the only code in atlasseg that creates or updates VTK actors.
+
+Each shown mesh has a string key (``"atlas"``, ``"patient"``, ...). Its actor carries a
+per-vertex RGBA uint8 array that painting updates **in place** (a numpy view on the VTK
+array, then ``Modified()``), followed by a single render: no actor rebuild on the hot path.
+Picking uses a :class:`vtkCellPicker` with a static cell locator per mesh (built once), and
+takes the nearest corner of the picked triangle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyvista as pv
+from PySide6 import QtCore, QtWidgets
+from pyvistaqt import QtInteractor
+from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
+from vtkmodules.vtkCommonDataModel import vtkCellArray
+from vtkmodules.vtkCommonCore import vtkIdTypeArray
+from vtkmodules.vtkCommonDataModel import vtkStaticCellLocator
+from vtkmodules.vtkRenderingCore import vtkActor, vtkCellPicker, vtkPolyDataMapper
+
+BACKGROUND = (0.16, 0.17, 0.20)
+
+
+@dataclass
+class Pick:
+    """What is under a screen position: the mesh key, vertex, cell and world point."""
+
+    key: str
+    vertex: int
+    cell: int
+    position: np.ndarray  # (3,) world coordinates (mesh frame)
+
+
+@dataclass
+class _Shown:
+    poly: pv.PolyData
+    actor: object
+    rgba: np.ndarray  # (n, 4) uint8 view onto the VTK scalars
+    faces: np.ndarray  # (m, 3) all faces
+    visible_faces: np.ndarray  # (k,) indices of the faces currently drawn
+    locator: vtkStaticCellLocator | None
+    offset: np.ndarray  # (3,) display translation of the actor
+
+
+def _cells(faces: np.ndarray) -> vtkCellArray:
+    faces = np.ascontiguousarray(faces, dtype=np.int64)
+    offsets = np.arange(0, 3 * len(faces) + 1, 3, dtype=np.int64)
+    ca = vtkCellArray()
+    off = numpy_to_vtk(offsets, deep=True, array_type=vtkIdTypeArray().GetDataType())
+    conn = numpy_to_vtk(faces.ravel(), deep=True, array_type=vtkIdTypeArray().GetDataType())
+    ca.SetData(off, conn)
+    return ca
+
+
+class Viewport(QtCore.QObject):
+    """Wraps a pyvistaqt :class:`QtInteractor` and owns every actor in it."""
+
+    def __init__(self, parent: QtWidgets.QWidget | None = None) -> None:
+        super().__init__(parent)
+        # no multisampling: on software GL (llvmpipe) it multiplies the cost of every render
+        self.plotter = QtInteractor(parent, auto_update=False, multi_samples=0)
+        self.plotter.set_background(BACKGROUND)
+        self.plotter.setAcceptDrops(False)  # drops go to the main window
+        self.widget: QtWidgets.QWidget = self.plotter
+        self._meshes: dict[str, _Shown] = {}
+        self._picker = vtkCellPicker()
+        self._picker.SetTolerance(0.0)
+        self._picker.PickFromListOn()
+        self._ring = None
+        self._closed = False
+
+    # -- meshes ---------------------------------------------------------------------------
+    def show_mesh(
+        self,
+        key: str,
+        points: np.ndarray,
+        faces: np.ndarray,
+        colors: np.ndarray | None = None,
+        opacity: float = 1.0,
+        *,
+        offset=(0.0, 0.0, 0.0),
+        reset_camera: bool = True,
+        render: bool = True,
+    ) -> None:
+        """Show (or replace) mesh ``key`` with per-vertex ``colors`` (n, 3|4) uint8."""
+        self.remove(key, render=False)
+        n = len(points)
+        faces = np.asarray(faces, dtype=np.int64)
+        poly = pv.PolyData(np.asarray(points, dtype=np.float64))
+        poly.SetPolys(_cells(faces))
+        rgba = np.full((n, 4), 255, dtype=np.uint8)
+        if colors is not None:
+            c = np.asarray(colors, dtype=np.uint8)
+            rgba[:, : c.shape[1]] = c
+        else:
+            rgba[:, :3] = 200
+        arr = numpy_to_vtk(rgba, deep=True)
+        arr.SetName("rgba")
+        poly.GetPointData().SetScalars(arr)
+        poly.compute_normals(inplace=True, cell_normals=False, split_vertices=False,
+                             auto_orient_normals=False, consistent_normals=False)
+        poly.GetPointData().SetActiveScalars("rgba")
+        # a plain vtkPolyDataMapper: no per-update geometry filter copy (vtkDataSetMapper has one)
+        mapper = vtkPolyDataMapper()
+        mapper.SetInputData(poly)
+        mapper.SetColorModeToDirectScalars()
+        mapper.SetScalarModeToUsePointData()
+        mapper.ScalarVisibilityOn()
+        mapper.SetStatic(False)
+        actor = vtkActor()
+        actor.SetMapper(mapper)
+        prop = actor.GetProperty()
+        prop.SetInterpolationToPhong()
+        prop.SetSpecular(0.15)
+        prop.SetSpecularPower(20)
+        prop.SetOpacity(float(opacity))
+        self.plotter.renderer.AddActor(actor)
+        view = vtk_to_numpy(poly.GetPointData().GetArray("rgba"))  # shares memory with VTK
+        actor.SetPosition(*[float(v) for v in offset])
+        locator = vtkStaticCellLocator()
+        locator.SetDataSet(poly)
+        locator.BuildLocator()
+        self._meshes[key] = _Shown(poly, actor, view, faces, np.arange(len(faces)), locator,
+                                   np.asarray(offset, dtype=float))
+        self._update_pick_list()
+        if reset_camera:
+            self._reset_camera()
+        if render:
+            self.render()
+
+    def keys(self) -> list[str]:
+        return list(self._meshes)
+
+    def has(self, key: str) -> bool:
+        return key in self._meshes
+
+    def remove(self, key: str, *, render: bool = True) -> None:
+        shown = self._meshes.pop(key, None)
+        if shown is not None:
+            self.plotter.renderer.RemoveActor(shown.actor)
+            self._update_pick_list()
+            if render:
+                self.render()
+
+    def colors_view(self, key: str) -> np.ndarray:
+        """(n, 4) uint8 RGBA array shared with VTK (write, then :meth:`mark_modified`)."""
+        return self._meshes[key].rgba
+
+    def update_colors(self, key: str, colors: np.ndarray, indices: np.ndarray | None = None,
+                      *, render: bool = True) -> None:
+        """Write RGBA ``colors`` (k, 4) at ``indices`` (or all) in place, then render once."""
+        shown = self._meshes[key]
+        if indices is None:
+            shown.rgba[:] = colors
+        else:
+            shown.rgba[indices] = colors
+        self.mark_modified(key, render=render)
+
+    def mark_modified(self, key: str, *, render: bool = True) -> None:
+        shown = self._meshes[key]
+        shown.poly.GetPointData().GetScalars().Modified()
+        if render:
+            self.render()
+
+    def set_visible_faces(self, key: str, face_mask: np.ndarray | None, *, render: bool = True) -> None:
+        """Draw only the faces where ``face_mask`` is True (None: all); vertex ids keep."""
+        shown = self._meshes[key]
+        idx = np.arange(len(shown.faces)) if face_mask is None else np.flatnonzero(face_mask)
+        if idx.size == shown.visible_faces.size and np.array_equal(idx, shown.visible_faces):
+            return
+        shown.visible_faces = idx
+        shown.poly.SetPolys(_cells(shown.faces[idx]))
+        shown.poly.Modified()
+        shown.locator = vtkStaticCellLocator()
+        shown.locator.SetDataSet(shown.poly)
+        shown.locator.BuildLocator()
+        self._update_pick_list()
+        if render:
+            self.render()
+
+    def set_opacity(self, key: str, opacity: float, *, render: bool = True) -> None:
+        self._meshes[key].actor.GetProperty().SetOpacity(float(opacity))
+        if render:
+            self.render()
+
+    def set_mesh_visible(self, key: str, visible: bool, *, render: bool = True) -> None:
+        self._meshes[key].actor.SetVisibility(bool(visible))
+        self._update_pick_list()
+        if render:
+            self.render()
+
+    def offset(self, key: str) -> np.ndarray:
+        return self._meshes[key].offset
+
+    def _update_pick_list(self) -> None:
+        self._picker.InitializePickList()
+        for shown in self._meshes.values():
+            if shown.actor.GetVisibility():
+                self._picker.AddPickList(shown.actor)
+
+    # -- rendering and camera -----------------------------------------------------------
+    def render(self) -> None:
+        if self._closed:
+            return
+        self.plotter._render_now()
+
+    def _reset_camera(self) -> None:
+        ren = self.plotter.renderer
+        ren.ResetCamera()
+        ren.ResetCameraClippingRange()
+        self.plotter.renderer.camera.is_set = True  # pyvista must not reset it again
+
+    def reset_camera(self) -> None:
+        self._reset_camera()
+        self.render()
+
+    def view_preset(self, name: str, *, render: bool = True) -> None:
+        """'front', 'back', 'left', 'right', 'top', 'bottom' or 'iso' (skull frame: -y anterior)."""
+        p = self.plotter
+        vector, up = {"front": ((0, -1, 0), (0, 0, 1)), "back": ((0, 1, 0), (0, 0, 1)),
+                      "left": ((1, 0, 0), (0, 0, 1)), "right": ((-1, 0, 0), (0, 0, 1)),
+                      "top": ((0, 0, 1), (0, 1, 0)), "bottom": ((0, 0, -1), (0, -1, 0)),
+                      "iso": ((1, -1, 0.6), (0, 0, 1))}[name]
+        cam = p.renderer.GetActiveCamera()
+        focal = np.array(cam.GetFocalPoint(), dtype=float)
+        dist = float(np.linalg.norm(np.array(cam.GetPosition()) - focal)) or 1.0
+        v = np.asarray(vector, dtype=float)
+        cam.SetPosition(*(focal + v / np.linalg.norm(v) * dist))
+        cam.SetViewUp(*up)
+        self._reset_camera()
+        if render:
+            self.render()
+
+    def camera_position(self, key: str | None = None) -> np.ndarray:
+        """(3,) camera position, in the frame of mesh ``key`` if given."""
+        pos = np.array(self.camera.GetPosition(), dtype=float)
+        if key is not None and key in self._meshes:
+            pos = pos - self._meshes[key].offset
+        return pos
+
+    def view_direction(self) -> np.ndarray:
+        cam = self.camera
+        d = np.array(cam.GetFocalPoint(), dtype=float) - np.array(cam.GetPosition(), dtype=float)
+        return d / (np.linalg.norm(d) or 1.0)
+
+    def is_parallel(self) -> bool:
+        return bool(self.camera.GetParallelProjection())
+
+    @property
+    def camera(self):
+        """The vtkCamera (without pyvista's reset-on-first-access)."""
+        return self.plotter.renderer.GetActiveCamera()
+
+    # -- picking --------------------------------------------------------------------------
+    def display_coords(self, x: float, y: float) -> tuple[float, float]:
+        """Qt widget coordinates (logical px, y down) to VTK display coordinates."""
+        ratio = self.plotter.devicePixelRatioF()
+        h = self.plotter.height()
+        return x * ratio, (h - y - 1) * ratio
+
+    def pick(self, x: float, y: float) -> Pick | None:
+        """The mesh vertex under widget position (x, y), or None over the background."""
+        if not self._meshes or self._closed:
+            return None
+        dx, dy = self.display_coords(x, y)
+        renderer = self.plotter.renderer
+        # use the locators built once per mesh
+        self._picker.RemoveAllLocators()
+        for shown in self._meshes.values():
+            if shown.locator is not None:
+                self._picker.AddLocator(shown.locator)
+        if not self._picker.Pick(dx, dy, 0, renderer):
+            return None
+        actor = self._picker.GetActor()
+        cell = int(self._picker.GetCellId())
+        for key, shown in self._meshes.items():
+            if shown.actor is actor and 0 <= cell < len(shown.visible_faces):
+                face_id = int(shown.visible_faces[cell])
+                pos = np.array(self._picker.GetPickPosition()) - shown.offset
+                corners = shown.faces[face_id]
+                pts = shown.poly.points[corners]
+                vertex = int(corners[np.argmin(np.linalg.norm(pts - pos, axis=1))])
+                return Pick(key, vertex, face_id, pos)
+        return None
+
+    def world_to_display(self, key: str, points: np.ndarray) -> np.ndarray:
+        """(k, 3) mesh-frame points to (k, 3) VTK display x, y and z-buffer depth."""
+        renderer = self.plotter.renderer
+        pts = np.asarray(points, dtype=float) + self._meshes[key].offset
+        m = renderer.GetActiveCamera().GetCompositeProjectionTransformMatrix(
+            renderer.GetTiledAspectRatio(), -1, 1)
+        mat = np.array([[m.GetElement(i, j) for j in range(4)] for i in range(4)])
+        h = np.c_[pts, np.ones(len(pts))] @ mat.T
+        ndc = h[:, :3] / h[:, 3:4]
+        w, hh = self.plotter.render_window.GetSize()
+        vx0, vy0, vx1, vy1 = renderer.GetViewport()
+        x = (ndc[:, 0] + 1) / 2 * (vx1 - vx0) * w + vx0 * w
+        y = (ndc[:, 1] + 1) / 2 * (vy1 - vy0) * hh + vy0 * hh
+        z = (ndc[:, 2] + 1) / 2
+        return np.c_[x, y, z]
+
+    def depth_visible(self, key: str, indices: np.ndarray, points: np.ndarray,
+                      tolerance: float = 2e-3) -> np.ndarray:
+        """(k,) bool: which of the vertices pass the z-buffer test (nothing in front)."""
+        if len(indices) == 0:
+            return np.zeros(0, dtype=bool)
+        rw = self.plotter.render_window
+        w, h = rw.GetSize()
+        disp = self.world_to_display(key, points[indices])
+        xi = np.clip(np.round(disp[:, 0]).astype(int), 0, w - 1)
+        yi = np.clip(np.round(disp[:, 1]).astype(int), 0, h - 1)
+        x0, x1, y0, y1 = xi.min(), xi.max(), yi.min(), yi.max()
+        from vtkmodules.vtkCommonCore import vtkFloatArray
+
+        buf = vtkFloatArray()
+        rw.GetZbufferData(int(x0), int(y0), int(x1), int(y1), buf)
+        z = vtk_to_numpy(buf).reshape(y1 - y0 + 1, x1 - x0 + 1)
+        # the vertex is visible if nothing is clearly in front of it in a 3x3 neighbourhood
+        zz = z[(yi - y0), (xi - x0)]
+        for dy in (-1, 1):
+            for dx in (-1, 1):
+                zz = np.maximum(zz, z[np.clip(yi - y0 + dy, 0, y1 - y0), np.clip(xi - x0 + dx, 0, x1 - x0)])
+        inside = (disp[:, 0] >= 0) & (disp[:, 0] < w) & (disp[:, 1] >= 0) & (disp[:, 1] < h)
+        return inside & (disp[:, 2] <= zz + tolerance)
+
+    # -- brush preview ring ---------------------------------------------------------------
+    def show_ring(self, key: str, center: np.ndarray, normal: np.ndarray, radius: float,
+                  color=(1.0, 1.0, 1.0), *, render: bool = True) -> None:
+        """A circle of ``radius`` mm on the surface tangent plane at ``center``."""
+        off = self._meshes[key].offset if key in self._meshes else 0.0
+        n = np.asarray(normal, dtype=float)
+        if not np.isfinite(n).all() or np.linalg.norm(n) < 1e-9:
+            n = -self.view_direction()
+        c = np.asarray(center, dtype=float) + off + n * 0.05 * max(radius, 0.1)
+        disc = pv.Polygon(center=c, radius=max(float(radius), 1e-3), normal=n, n_sides=48)
+        if self._ring is None:
+            self._ring_poly = disc.extract_all_edges()
+            self._ring = self.plotter.add_mesh(self._ring_poly, color=color, line_width=2,
+                                               name="__brush_ring", pickable=False,
+                                               reset_camera=False, lighting=False, render=False)
+            self._ring.SetPickable(False)
+        else:
+            self._ring_poly.copy_from(disc.extract_all_edges())
+            self._ring.SetVisibility(True)
+        if render:
+            self.render()
+
+    def hide_ring(self, *, render: bool = True) -> None:
+        if self._ring is not None and self._ring.GetVisibility():
+            self._ring.SetVisibility(False)
+            if render:
+                self.render()
+
+    # -- images and teardown ------------------------------------------------------------
+    def screenshot(self) -> np.ndarray:
+        """(h, w, 3) uint8 image of the current view."""
+        self.render()
+        return np.asarray(self.plotter.screenshot(return_img=True))
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._meshes.clear()
+        self._ring = None
+        self.plotter.close()
