@@ -45,7 +45,7 @@ Registration
 smoothing (each 10x smaller, ending at ``params.smoothing``: 1e-2, 1e-3, 1e-4 by default)
 and an increasing number of control points (a quarter, a half, then all of them: the
 farthest-point samples are nested). Each round makes several correspondence iterations
-(``iterations`` in the last round, 4 more per coarser round: 10, 6, 2). Every iteration
+(``iterations`` in the last round, 4 more per coarser round: 12, 8, 4). Every iteration
 fits one spline from the *original* control points to ``current position + residual``
 (TPS-RPM style annealing), so the result is a single spline whose bending is controlled by
 the final smoothing, and warping all vertices costs one pass. The control set of a round
@@ -116,7 +116,7 @@ class ElasticParams:
         Coarse-to-fine rounds.
     iterations : int
         Correspondence updates (each a re-solve) in the last round; earlier, cheaper
-        rounds do 4 more per round (3 rounds, 2 iterations: 10, 6, 2).
+        rounds do 4 more per round (3 rounds, 4 iterations: 12, 8, 4).
     symmetric : bool
         Use patient -> atlas correspondences as well as atlas -> patient.
     trim_fraction : float in (0, 1]
@@ -136,7 +136,7 @@ class ElasticParams:
     n_control: int = 2000
     smoothing: float = 1e-4
     rounds: int = 3
-    iterations: int = 2
+    iterations: int = 4
     symmetric: bool = True
     trim_fraction: float = 0.9
     max_distance: float | None = None
@@ -735,7 +735,7 @@ def _subsample(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
     return np.arange(n) if n <= m else np.sort(rng.choice(n, m, replace=False))
 
 
-_EXTRA_COARSE = 4  # extra (cheap) iterations per coarser round: 10, 6, 2 by default
+_EXTRA_COARSE = 4  # extra (cheap) iterations per coarser round: 12, 8, 4 by default
 _SAMPLE = 8000  # atlas / patient samples used for reverse correspondences
 
 
