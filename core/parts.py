@@ -243,11 +243,94 @@ def _union(parts, part_ids, table, target_points, voxel_size, smoothing_iteratio
     pts = np.asarray(surf.points, dtype=np.float64)
     faces = _faces_of(surf)
     yield Progress("surface", 0.8, "labelling vertices by nearest part")
-    part_of_point = np.repeat(np.arange(len(parts)), [p.mesh.n_points for p in parts])
-    _, idx = cKDTree(all_pts).query(pts, workers=-1)
-    labels = part_ids[part_of_point[idx]]
+    labels = part_ids[nearest_part(pts, [p.mesh for p in parts])]
     yield Progress("surface", 1.0, "done")
     return LabelledMesh(pts, faces, labels, table)
+
+
+def nearest_part(points: np.ndarray, meshes: Sequence[LabelledMesh]) -> np.ndarray:
+    """Index of the mesh whose *surface* is nearest to each point.
+
+    The nearest vertex is not enough: a bone meshed with large triangles loses its
+    boundary to a finely meshed neighbour. Every point of a triangle lies within
+    ``reach(v)`` (the longest edge at v) of each of its corners v, so mesh j can beat the
+    nearest vertex overall (distance d0) only if ``|x - v| - reach(v) <= d0`` for some
+    vertex v of j (tested with one bound for the short-edged 95 % of its vertices and one
+    for the rest). Exact point-surface distances are computed only where two or more
+    meshes pass this test; the result is exact.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    meshes : sequence of LabelledMesh
+
+    Returns
+    -------
+    (n,) int64
+    """
+    from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
+    from vtkmodules.vtkCommonCore import vtkDoubleArray
+    from vtkmodules.vtkFiltersCore import vtkImplicitPolyDataDistance
+
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    n = len(points)
+    all_pts = np.concatenate([m.points for m in meshes])
+    owner = np.repeat(np.arange(len(meshes)), [m.n_points for m in meshes])
+    d0, idx = cKDTree(all_pts).query(points, workers=-1)
+    best = owner[idx].astype(np.int64)
+    # candidates per mesh: the rows that mesh j might win
+    cands: list[np.ndarray] = []
+    n_cand = np.zeros(n, dtype=np.int32)
+    for mesh in meshes:
+        reach = _vertex_reach(mesh)
+        # two vertex groups, each with its own bound: most vertices have short edges, and
+        # the few at long slivers must not widen the search for all of them
+        short = float(np.percentile(reach, 95))
+        hit = np.zeros(n, dtype=bool)
+        for group, r in ((reach <= short, short), (reach > short, float(reach.max()))):
+            verts = mesh.points[group]
+            if len(verts) == 0:
+                continue
+            lo, hi = verts.min(axis=0), verts.max(axis=0)
+            pad = d0 + r
+            near = np.flatnonzero(
+                ((points >= lo - pad[:, None]) & (points <= hi + pad[:, None])).all(axis=1)
+            )
+            if near.size == 0:
+                continue
+            dj, _ = cKDTree(verts).query(
+                points[near], distance_upper_bound=float(pad[near].max()) + 1e-9, workers=-1
+            )
+            hit[near[dj <= pad[near] + 1e-9]] = True
+        rows = np.flatnonzero(hit)
+        cands.append(rows)
+        n_cand[rows] += 1
+    contested = n_cand >= 2
+    best_d = np.full(n, np.inf)
+    for j, mesh in enumerate(meshes):
+        rows = cands[j][contested[cands[j]]]
+        if rows.size == 0:
+            continue
+        implicit = vtkImplicitPolyDataDistance()
+        implicit.SetInput(mesh.to_pyvista())
+        out = vtkDoubleArray()
+        implicit.FunctionValue(numpy_to_vtk(points[rows], deep=1), out)
+        ds = np.abs(vtk_to_numpy(out))
+        better = ds < best_d[rows]
+        best[rows[better]] = j
+        best_d[rows[better]] = ds[better]
+    return best
+
+
+def _vertex_reach(mesh: LabelledMesh) -> np.ndarray:
+    """(n,) longest edge at each vertex (0 for unused vertices)."""
+    f = mesh.faces
+    edge = np.linalg.norm(mesh.points[f] - mesh.points[f[:, [1, 2, 0]]], axis=2)  # (m, 3)
+    reach = np.zeros(mesh.n_points)
+    for c in range(3):  # edge c joins corners c and c + 1
+        np.maximum.at(reach, f[:, c], edge[:, c])
+        np.maximum.at(reach, f[:, (c + 1) % 3], edge[:, c])
+    return reach
 
 
 def _stencil_into(stencil, mask: np.ndarray, dims: np.ndarray) -> None:

@@ -197,10 +197,35 @@ def test_union_is_a_closed_labelled_surface(union_atlas, small_parts):
     assert np.median(dist) < 0.5 and dist.max() < 1.5
 
 
+def _surface_distances(points, meshes) -> np.ndarray:
+    """(n, k) distance from each point to each mesh's surface (VTK cell locator)."""
+    cols = []
+    for mesh in meshes:
+        _, closest = mesh.to_pyvista().find_closest_cell(points, return_closest_point=True)
+        cols.append(np.linalg.norm(closest - points, axis=1))
+    return np.stack(cols, axis=1)
+
+
 def test_union_labels_are_the_nearest_part(union_atlas, small_parts):
-    trees = [cKDTree(p.mesh.points) for p in small_parts]
-    dist = np.stack([t.query(union_atlas.points)[0] for t in trees], axis=1)
-    np.testing.assert_array_equal(union_atlas.labels, np.argmin(dist, axis=1) + 1)
+    dist = _surface_distances(union_atlas.points, [p.mesh for p in small_parts])
+    mine = dist[np.arange(union_atlas.n_points), union_atlas.labels - 1]
+    np.testing.assert_allclose(mine, dist.min(axis=1), rtol=0, atol=1e-6)
+
+
+def test_nearest_part_uses_the_surface_not_the_vertices():
+    """A coarse big triangle next to a finely meshed small one: the surface decides."""
+    from core.mesh import LabelledMesh
+    from core.parts import nearest_part
+
+    coarse = LabelledMesh(np.array([[-50.0, -50, 0], [50, -50, 0], [0, 60, 0]]), [[0, 1, 2]])
+    g = np.linspace(0, 1, 6)
+    xx, yy = np.meshgrid(g, g)
+    fine_pts = np.c_[xx.ravel() + 0.2, yy.ravel(), np.full(36, 3.0)]
+    quads = [(i * 6 + j, i * 6 + j + 1, (i + 1) * 6 + j) for i in range(5) for j in range(5)]
+    fine = LabelledMesh(fine_pts, quads)
+    probe = np.array([[0.5, 0.5, 1.0], [0.5, 0.5, 2.5], [30.0, -30.0, 0.5]])
+    # nearest *vertex* would say "fine" for the first point (3 mm up vs 50+ mm to a corner)
+    np.testing.assert_array_equal(nearest_part(probe, [coarse, fine]), [0, 1, 0])
 
 
 def test_union_merges_touching_bones(union_atlas):
