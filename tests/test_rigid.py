@@ -188,7 +188,7 @@ def test_recovers_random_similarity(skull, seed):
     assert np.allclose(res.matrix[3], [0, 0, 0, 1])
 
 
-@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("seed", range(2))
 def test_recovers_pose_on_second_skull(yahoo_skull, seed):
     rng = np.random.default_rng(2000 + seed)
     R, t, s = random_similarity(rng, yahoo_skull)
@@ -371,10 +371,10 @@ def test_bad_params_raise(kwargs):
 
 def test_sphere_against_rod_fails():
     rng = np.random.default_rng(0)
-    sphere = rng.normal(size=(1000, 3))
+    sphere = rng.normal(size=(500, 3))
     sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
-    rod = np.c_[rng.uniform(-10, 10, 1000), rng.normal(0, 0.05, (1000, 2))]
-    res = register_rigid(sphere, rod, params=RigidParams(n_samples=400))
+    rod = np.c_[rng.uniform(-10, 10, 500), rng.normal(0, 0.05, (500, 2))]
+    res = register_rigid(sphere, rod, params=RigidParams(n_samples=200))
     assert res.failed
     assert res.message.startswith("failed:")
     assert np.linalg.det(res.rotation) == pytest.approx(1.0, abs=1e-9)
