@@ -146,7 +146,7 @@ def _median_edge(points: np.ndarray, faces: np.ndarray, rng_size: int = 200000) 
 
 
 def _geodesic_fill(
-    graph: sp.csr_matrix, points: np.ndarray, labels: np.ndarray, todo: np.ndarray
+    edges: tuple[np.ndarray, np.ndarray], points: np.ndarray, labels: np.ndarray, todo: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Give each ``todo`` vertex the label of the geodesically closest non-``todo`` vertex.
 
@@ -156,16 +156,16 @@ def _geodesic_fill(
     labels = labels.copy()
     if not todo.any():
         return labels, np.zeros(len(labels), dtype=bool)
-    coo = graph.tocoo()
-    keep = todo[coo.row] | todo[coo.col]
-    r, c = coo.row[keep], coo.col[keep]
+    row, col = edges
+    keep = todo[row] | todo[col]
+    r, c = row[keep], col[keep]
     w = np.linalg.norm(points[r] - points[c], axis=1)
     w = np.maximum(w, 1e-12)
     sub_nodes = np.unique(np.concatenate([r, c]))
     local = np.full(len(labels), -1, dtype=np.int64)
     local[sub_nodes] = np.arange(len(sub_nodes))
     sub = sp.csr_matrix((w, (local[r], local[c])), shape=(len(sub_nodes),) * 2)
-    seeds = sub_nodes[~todo[sub_nodes]]
+    seeds = sub_nodes[~todo[sub_nodes] & (labels[sub_nodes] > 0)]
     if len(seeds) == 0:
         return labels, todo.copy()
     _, _, src = dijkstra(
@@ -181,15 +181,12 @@ def _geodesic_fill(
 
 
 def _islands(
-    graph: sp.csr_matrix, labels: np.ndarray, min_size: int
+    graph: sp.csr_matrix, rows: np.ndarray, labels: np.ndarray, min_size: int
 ) -> tuple[np.ndarray, int]:
     """Mask of vertices in small same-label islands (not the largest of their label)."""
-    coo = graph.tocoo()
-    same = labels[coo.row] == labels[coo.col]
-    n = len(labels)
-    g = sp.csr_matrix(
-        (np.ones(int(same.sum()), dtype=np.int8), (coo.row[same], coo.col[same])), shape=(n, n)
-    )
+    g = graph.copy()
+    g.data = (labels[rows] == labels[graph.indices]).astype(np.float64)
+    g.eliminate_zeros()
     ncomp, comp = connected_components(g, directed=False)
     sizes = np.bincount(comp, minlength=ncomp)
     comp_label = np.zeros(ncomp, dtype=np.int64)
@@ -298,9 +295,11 @@ def transfer_labels(
     n_filled = 0
     n_islands = 0
     graph = _edge_graph(faces, n) if faces.size else sp.csr_matrix((n, n))
+    rows = np.repeat(np.arange(n, dtype=np.int32), np.diff(graph.indptr))
+    edges = (rows, graph.indices)
     if p.cleanup:
         if p.fill and n_uncertain:
-            filled, unreached = _geodesic_fill(graph, tgt, labels, uncertain)
+            filled, unreached = _geodesic_fill(edges, tgt, labels, uncertain)
             # a component with no confident vertex keeps its nearest-donor label
             labels = filled
             n_filled += int((uncertain & ~unreached).sum())
@@ -311,21 +310,18 @@ def transfer_labels(
         if min_size == 0:
             min_size = max(10, n // 2000)
         if min_size > 0 and faces.size:
-            small, n_islands = _islands(graph, labels, min_size)
+            small, n_islands = _islands(graph, rows, labels, min_size)
             if n_islands:
-                labels, unreached = _geodesic_fill(graph, tgt, labels, small)
+                labels, unreached = _geodesic_fill(edges, tgt, labels, small)
                 n_filled += int((small & ~unreached).sum())
                 dist_score[small & ~unreached] = 0.0
         dist_score[uncertain] = 0.0
 
     # neighbourhood agreement on the mesh: fraction of neighbours with the same label
     if graph.nnz:
-        nb_same = graph.copy()
-        nb_same.data = (labels[graph.indices] == np.repeat(labels, np.diff(graph.indptr))).astype(
-            np.float64
-        )
+        same = (labels[rows] == labels[graph.indices]).astype(np.float64)
         deg = np.diff(graph.indptr).astype(np.float64)
-        agree = np.asarray(nb_same.sum(axis=1)).ravel() / np.maximum(deg, 1.0)
+        agree = np.bincount(rows, weights=same, minlength=n) / np.maximum(deg, 1.0)
         agree[deg == 0] = 1.0
     else:
         agree = np.ones(n)
