@@ -124,7 +124,8 @@ class ElasticParams:
     max_distance : float or None
         Drop correspondences longer than this (target units); None = robust automatic.
     chunk_size : int
-        Rows per kernel-evaluation chunk.
+        Upper bound on the rows per kernel-evaluation block (blocks are kept smaller still,
+        ~40k kernel entries, so BLAS stays single-threaded; see the performance notes).
     memory_limit_mb : float
         Budget for the linear system plus one evaluation chunk; ``n_control`` is reduced
         (with a message) to fit, or :class:`RegistrationError` is raised.
