@@ -127,10 +127,27 @@ def vtk_icp(source, target) -> np.ndarray:
     return np.array([[m.GetElement(i, j) for j in range(4)] for i in range(4)])
 
 
+def _import_open3d():
+    """Import open3d; its pip wheel links libusb, which a bare machine may lack: if so, try
+    the copy that the ``libusb-package`` wheel ships (benchmark-only dependency)."""
+    try:
+        import open3d
+    except ImportError as exc:
+        if "libusb" not in str(exc):
+            raise
+        import ctypes
+
+        import libusb_package  # raises ImportError if absent
+
+        ctypes.CDLL(str(libusb_package.get_library_path()), mode=ctypes.RTLD_GLOBAL)
+        import open3d
+    return open3d
+
+
 def open3d_status() -> str | None:
     """None if Open3D imports, else why not."""
     try:
-        import open3d  # noqa: F401
+        _import_open3d()
     except (ImportError, OSError) as exc:  # not installed, or a missing shared library
         return f"not installed ({type(exc).__name__}: {str(exc)[:60]})"
     return None
@@ -138,7 +155,7 @@ def open3d_status() -> str | None:
 
 def open3d_icp(source, target) -> np.ndarray:
     """open3d registration_icp, point-to-point with scaling, from the centroid alignment."""
-    import open3d as o3d
+    o3d = _import_open3d()
 
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source))
     tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target))
@@ -146,9 +163,9 @@ def open3d_icp(source, target) -> np.ndarray:
     init[:3, 3] = target.mean(axis=0) - source.mean(axis=0)
     diag = float(np.linalg.norm(np.ptp(target, axis=0)))
     res = o3d.pipelines.registration.registration_icp(
-        src, tgt, 0.1 * diag, init,
+        src, tgt, 0.05 * diag, init,
         o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=True),
-        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=100),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=50),
     )
     return np.asarray(res.transformation)
 
@@ -189,9 +206,12 @@ def _row(name: str, data: str, m: dict | None, note: str = "") -> str:
     )
 
 
-def run(quick: bool = False) -> str:
-    """Run the comparison and return the table as markdown text."""
-    n_peer = 4 if quick else 20
+def run(quick: bool = False, *, progress=None) -> str:
+    """Run the comparison and return the table as markdown text.
+
+    ``progress``, if given, is called with each table row as soon as it is measured.
+    """
+    n_peer = 3 if quick else 20
     n_ours = 4 if quick else 100
     points, part = load_skull()
     lines = [
@@ -212,38 +232,45 @@ def run(quick: bool = False) -> str:
         ),
         "|---|---|---|---|---|---|---|---|---|",
     ]
+
+    def add(row: str) -> None:
+        lines.append(row)
+        if progress is not None:
+            progress(row)
+
     peer_trials = make_trials(points, n_peer, seed=1)
-    lines.append(_row("atlasseg (ours)", "full skull", measure(ours, peer_trials),
+    add(_row("atlasseg (ours)", "full skull", measure(ours, peer_trials),
                       "same trials as the peers"))
-    lines.append(_row("VTK vtkIterativeClosestPointTransform", "full skull",
+    add(_row("VTK vtkIterativeClosestPointTransform", "full skull",
                       measure(vtk_icp, peer_trials), "similarity, centroid start, 1000 landmarks"))
     status = open3d_status()
     if status is None:
-        lines.append(_row("Open3D registration_icp", "full skull",
+        add(_row("Open3D registration_icp", "full skull",
                           measure(open3d_icp, peer_trials), "point-to-point with scaling"))
     else:
-        lines.append(_row("Open3D registration_icp", "full skull", None, status))
+        add(_row("Open3D registration_icp", "full skull", None, status))
     if not quick:
-        lines.append(_row("atlasseg (ours)", "full skull", measure(ours, make_trials(
+        add(_row("atlasseg (ours)", "full skull", measure(ours, make_trials(
             points, n_ours, seed=2)), "robustness run (target >= 99%)"))
         if YAHOO.exists():
             from core.io import read_mesh
 
             y = read_mesh(YAHOO).points
-            lines.append(_row("atlasseg (ours)", "yahoo skull (50k)", measure(
+            add(_row("atlasseg (ours)", "yahoo skull (50k)", measure(
                 ours, make_trials(y, n_ours, seed=3, n_source=len(y), n_target=len(y))),
                 "second skull, all vertices"))
         cranium = points[part != -1]
-        lines.append(_row("atlasseg (ours)", "target without mandible", measure(
+        add(_row("atlasseg (ours)", "target without mandible", measure(
             ours, make_trials(points, 20, seed=4, target_points=cranium)), "partial overlap"))
-        lines.append(_row("atlasseg (ours)", "source without mandible", measure(
+        add(_row("atlasseg (ours)", "source without mandible", measure(
             ours, make_trials(cranium, 20, seed=5, target_points=points)), "partial overlap"))
         z = points[:, 2]
         top_cut = points[z < np.quantile(z, 0.8)]
-        lines.append(_row("atlasseg (ours)", "target top 20% cropped", measure(
+        add(_row("atlasseg (ours)", "target top 20% cropped", measure(
             ours, make_trials(points, 20, seed=6, target_points=top_cut)), "partial overlap"))
     return "\n".join(lines)
 
 
 if __name__ == "__main__":
-    print(run(quick="--quick" in sys.argv))
+    print(run(quick="--quick" in sys.argv, progress=lambda row: print(row, file=sys.stderr,
+                                                                       flush=True)))
