@@ -209,11 +209,6 @@ def test_atlas_from_parts_bad_input(case, parts_dir, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) in ([], ["file"], ["bad.stl"], ["names.csv"])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="CLI bug: atlas-from-parts checks the output extension only when writing, after the "
-    "build has printed progress lines",
-)
 def test_atlas_from_parts_unknown_output_format_fails_before_building(parts_dir, tmp_path):
     proc = run("atlas-from-parts", parts_dir / "FMA53647.stl", "-o", tmp_path / "atlas.obj")
     assert_one_line_error(proc, "unknown output format")
@@ -248,12 +243,9 @@ def test_atlas_from_all_bodyparts3d_parts(parts_dir, tmp_path):
         assert rows[bone] > 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="CLI bug: atlas-from-parts -o atlas.stl/.off writes a geometry-only file, so the "
-    "atlas silently loses its labels; it should refuse formats without labels",
-)
 @pytest.mark.parametrize("ext", [".stl", ".off"])
 def test_atlas_from_parts_refuses_formats_without_labels(parts_dir, tmp_path, ext):
+    """STL and OFF would keep the geometry only: the atlas would silently lose its labels."""
     proc = run("atlas-from-parts", parts_dir / "FMA53647.stl", "-o", tmp_path / f"atlas{ext}")
     assert_one_line_error(proc, ext)
+    assert list(tmp_path.iterdir()) == []
