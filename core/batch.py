@@ -42,7 +42,7 @@ import threading
 import time
 import warnings
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
@@ -57,6 +57,7 @@ TIMING_STAGES = ("input", "rigid", "elastic", "labels", "total")
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
               "NUMEXPR_NUM_THREADS", "BLIS_NUM_THREADS")
 EXIT_FAILED = 1
+EXIT_INTERRUPTED = 130
 
 
 # ---------------------------------------------------------------------------------------
@@ -313,10 +314,12 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
 _WORKER: dict[str, Any] = {}
 
 
-def _die_with_parent() -> None:
-    """End this worker when the batch process ends, even by SIGKILL, so that no orphan
-    goes on writing files: PR_SET_PDEATHSIG on Linux, else a thread watching the parent."""
-    parent = os.getppid()
+def _die_with_parent(parent: int) -> None:
+    """End this worker when the batch process ``parent`` ends, even by SIGKILL, so that no
+    orphan goes on taking queued cases and writing files: PR_SET_PDEATHSIG on Linux, else a
+    thread watching the parent. A worker whose parent died while it was starting exits."""
+    if os.getppid() != parent:
+        os._exit(1)
     if sys.platform.startswith("linux"):
         with contextlib.suppress(Exception):
             import ctypes
@@ -334,16 +337,17 @@ def _die_with_parent() -> None:
     threading.Thread(target=watch, name="atlasseg-parent-watch", daemon=True).start()
 
 
-def _init_worker(atlas_path: str) -> None:
+def _init_worker(atlas_path: str, parent: int) -> None:
     """Pool initializer: load the atlas once; Ctrl+C is the parent's to handle."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _die_with_parent()
-    warnings.simplefilter("default")
+    _die_with_parent(parent)
     _WORKER["atlas"] = load_atlas_cached(atlas_path)
 
 
 def _pool_task(atlas_path: str, case: Case, params, atlas_fp: dict) -> CaseOutcome:
-    atlas = _WORKER.get("atlas") or load_atlas_cached(atlas_path)
+    atlas = _WORKER.get("atlas")
+    if atlas is None:
+        atlas = load_atlas_cached(atlas_path)
     return run_case(atlas, atlas_path, case, params, atlas_fp)
 
 
@@ -396,7 +400,7 @@ def _local_pool(atlas_path, cases, params, atlas_fp, workers) -> Iterator[CaseOu
     ctx = mp.get_context("spawn")
     with limited_thread_env(threads):
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                                   initargs=(str(atlas_path),))
+                                   initargs=(str(atlas_path), os.getpid()))
         try:
             pending = {pool.submit(_pool_task, str(atlas_path), c, params, atlas_fp): c for c in cases}
         except BaseException:
@@ -563,7 +567,7 @@ def render_montage(panels: Sequence[tuple[str, Path | None, str]], path, *, pane
             poly.point_data["rgb"] = label_colors(mesh)
             plotter.add_mesh(poly, scalars="rgb", rgb=True, smooth_shading=True)
             plotter.add_text(title, font_size=8, color="black", position="upper_left")
-            c, view, up = view_axes(np.asarray(mesh.points))
+            _, view, up = view_axes(np.asarray(mesh.points))
             plotter.view_vector(view, viewup=up)
             plotter.reset_camera()
             plotter.camera.zoom(1.2)
@@ -639,7 +643,7 @@ class BatchProgress:
 
 
 def _hms(seconds: float) -> str:
-    s = int(round(seconds))
+    s = round(seconds)
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
@@ -717,6 +721,7 @@ def run_batch(
     from core.params import SegmentParams
 
     t_start = time.perf_counter()
+    started = _now()
     params = params or SegmentParams()
     atlas_path = Path(atlas_path)
     outdir = Path(outdir)
@@ -752,8 +757,10 @@ def run_batch(
         info: dict[str, Any] = {}
         if scheduler:
             engine = f"dask {scheduler}"
-            stream = _dask(scheduler, atlas_path, todo, params, atlas_fp, info) if todo else _serial(
-                atlas, atlas_path, [], params, atlas_fp)
+            # the workers may run elsewhere (shared file system): give them absolute paths
+            remote = [Case(c.name, c.patient.resolve(), c.output.resolve(), c.report.resolve()) for c in todo]
+            stream = (_dask(scheduler, atlas_path.resolve(), remote, params, atlas_fp, info) if todo
+                      else _serial(atlas, atlas_path, [], params, atlas_fp))
         elif n_workers == 1:
             engine = "serial"
             stream = _serial(atlas, atlas_path, todo, params, atlas_fp)
@@ -773,12 +780,13 @@ def run_batch(
                     break
         except KeyboardInterrupt:
             stream.close()
-            _finish(outdir, cases, outcomes, label_names, "not run: interrupted")
+            _finish(outdir, cases, outcomes, label_names, "not run: interrupted", config_hash, atlas_fp, started)
             remove_stale_temporaries(outdir, cases)
             raise
         finally:
             stream.close()
-        ordered = _finish(outdir, cases, outcomes, label_names, stopped or "not run")
+        ordered = _finish(outdir, cases, outcomes, label_names, stopped or "not run", config_hash, atlas_fp,
+                          started)
         remove_stale_temporaries(outdir, cases)
         montage_path = None
         if montage:
@@ -794,8 +802,22 @@ def run_batch(
                        n_used, engine)
 
 
-def _finish(outdir, cases, outcomes, label_names, not_run_reason) -> list[CaseOutcome]:
-    ordered = [outcomes.get(c.name) or CaseOutcome(c.name, "skipped", not_run_reason) for c in cases]
+def _finish(outdir, cases, outcomes, label_names, not_run_reason, config_hash, atlas_fp,
+            started_utc: str) -> list[CaseOutcome]:
+    """Write the summary. A case without an outcome (interrupted, --fail-fast) whose
+    outputs are complete anyway is "ok" if a worker of this run finished it, else
+    "skipped" (done before)."""
+    ordered = []
+    for c in cases:
+        outcome = outcomes.get(c.name)
+        if outcome is None:
+            rep = done_report(c, config_hash, atlas_fp)
+            if rep is None:
+                outcome = CaseOutcome(c.name, "skipped", not_run_reason)
+            else:
+                status = "ok" if str(rep.get("finished_utc", "")) >= started_utc else "skipped"
+                outcome = CaseOutcome(c.name, status, "", rep)
+        ordered.append(outcome)
     write_summary(outdir / SUMMARY_NAME, ordered, cases, label_names)
     return ordered
 
@@ -850,9 +872,15 @@ def cmd_batch(args) -> int:
         result = run_batch(args.atlas, patients, args.outdir, params, workers=args.workers,
                            scheduler=args.scheduler, resume=args.resume, fail_fast=args.fail_fast,
                            montage=not args.no_montage, on_outcome=on_outcome, on_start=on_start)
-    finally:
+    except KeyboardInterrupt:
         if progress is not None:
             progress.close()
+        summary = Path(args.outdir) / SUMMARY_NAME
+        print(f"atlasseg: interrupted; finished cases are kept ({summary if summary.exists() else args.outdir}); "
+              "run the same command with --resume to finish", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    if progress is not None:
+        progress.close()
     parts = [f"{result.count('ok')} ok", f"{result.count('failed')} failed", f"{result.count('skipped')} skipped"]
     wrote = [str(result.summary)] + ([str(result.montage)] if result.montage else [])
     print(f"batch: {', '.join(parts)} in {result.seconds:.1f} s ({result.engine}, {result.workers} "

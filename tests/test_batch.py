@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.batch import (BatchProgress, CaseOutcome, done_report, fingerprint, plan_cases, run_batch)
+from core.batch import BatchProgress, CaseOutcome, done_report, fingerprint, plan_cases, run_batch
 from core.cli import main
 from core.errors import AtlassegError
 from core.io import read_mesh, write_mesh
@@ -93,7 +93,7 @@ def test_parallel_identical_to_serial(cohort, serial_run, tmp_path):
 
 
 def test_same_contract_as_segment(cohort, serial_run, tmp_path):
-    out, res = serial_run
+    out, _ = serial_run
     patient = cohort["patients"][0]
     rc = main(["segment", str(cohort["atlas"]), str(patient), "-o", str(tmp_path / "seg.vtp"),
                "--report", str(tmp_path / "seg.json"), "--config", str(cohort["config"]), "-q"])
@@ -179,25 +179,43 @@ def _cli(*args) -> list[str]:
     return [sys.executable, "-m", "core.cli", *map(str, args)]
 
 
+def _start_and_wait_for_first_report(args, out: Path) -> subprocess.Popen:
+    env = dict(os.environ, PYVISTA_OFF_SCREEN="true")
+    proc = subprocess.Popen(_cli(*args), cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while not list(out.glob("*.report.json")):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail(f"no case finished: {proc.communicate()[1].decode()}")
+        time.sleep(0.02)
+    return proc
+
+
+def test_ctrl_c_keeps_finished_cases(cohort, tmp_path):
+    out = tmp_path / "out"
+    args = ["batch", cohort["atlas"], *cohort["patients"], "-o", out, "--config", cohort["config"],
+            "--workers", "2", "--no-montage"]
+    proc = _start_and_wait_for_first_report(args, out)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    err = err.decode()
+    if proc.returncode == 0:  # the cohort finished before the signal arrived
+        return
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "--resume" in err and "Traceback" not in err
+    rows = read_summary(out)
+    done = [n for n, r in rows.items() if r["status"] == "ok"]
+    assert done and all(r["error"] == "not run: interrupted" for r in rows.values() if r["status"] == "skipped")
+    assert_valid_outputs(out, done, len(read_mesh(cohort["atlas"]).table))
+
+
 def test_resume_after_sigkill(cohort, tmp_path):
     out = tmp_path / "out"
     args = ["batch", cohort["atlas"], *cohort["patients"], "-o", out, "--config", cohort["config"],
             "--workers", "2", "--no-montage"]
-    env = dict(os.environ, PYVISTA_OFF_SCREEN="true")
-    proc = subprocess.Popen(_cli(*args), cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 120
-        while not list(out.glob("*.report.json")):
-            assert proc.poll() is None, proc.stderr.read().decode()
-            assert time.monotonic() < deadline, "no case finished"
-            time.sleep(0.02)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        proc.stderr.close()
+    proc = _start_and_wait_for_first_report(args, out)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     time.sleep(1.0)  # the workers die with their parent: nothing more gets written
     finished = {p.name: p.stat().st_mtime_ns for p in out.glob("*.report.json")}
@@ -205,12 +223,14 @@ def test_resume_after_sigkill(cohort, tmp_path):
     assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.report.json")} == finished
     assert not (out / "summary.csv").exists()
 
-    res = subprocess.run(_cli(*args, "--resume"), cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    env = dict(os.environ, PYVISTA_OFF_SCREEN="true")
+    res = subprocess.run(_cli(*args, "--resume", "--workers", "1"), check=False, cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=240)
     assert res.returncode == 0, res.stderr
     rows = read_summary(out)
     for name, mtime in finished.items():
         stem = name[: -len(".report.json")]
-        assert (out / name).stat().st_mtime_ns == mtime  # not run again
+        assert (out / name).stat().st_mtime_ns == mtime, (name, rows, res.stderr)  # not run again
         assert rows[stem]["status"] == "skipped" and rows[stem]["error"] == ""
     ran = [n for n, r in rows.items() if r["status"] == "ok"]
     assert len(ran) == N_CASES - len(finished)
