@@ -140,9 +140,9 @@ class Document:
 
     @property
     def adjacency(self):
-        """CSR adjacency with edge-length weights, computed once."""
+        """CSR adjacency with edge-length weights (== core.graph.adjacency), computed once."""
         if self._adj is None:
-            self._adj = graph.adjacency(self.mesh.faces, self.n_points, self.mesh.points)
+            self._adj = paint.csr_adjacency(self.mesh.faces, self.n_points, self.mesh.points)
         return self._adj
 
     @property

@@ -148,7 +148,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.options_panel = ToolOptionsPanel(self.tools.settings)
         self.images_panel = ReferenceImagesPanel()
         self.add_dock("labels", "Labels", self.labels_panel, QtCore.Qt.DockWidgetArea.RightDockWidgetArea)
-        self.add_dock("tool_options", "Tool options", self.options_panel, QtCore.Qt.DockWidgetArea.RightDockWidgetArea)
+        self.add_dock("tool_options", "Tool options", self.options_panel,
+                      QtCore.Qt.DockWidgetArea.RightDockWidgetArea, scroll=True)
         self.add_dock("history", "History", self.history_panel, QtCore.Qt.DockWidgetArea.RightDockWidgetArea)
         self.add_dock("reference_images", "Reference images", self.images_panel,
                       QtCore.Qt.DockWidgetArea.LeftDockWidgetArea)
@@ -175,11 +176,22 @@ class MainWindow(QtWidgets.QMainWindow):
 
     # ------------------------------------------------------------------ extension points
     def add_dock(self, name: str, title: str, widget: QtWidgets.QWidget,
-                 area=QtCore.Qt.DockWidgetArea.RightDockWidgetArea) -> QtWidgets.QDockWidget:
-        """Add a dock panel; its toggle appears in View ▸ Panels."""
+                 area=QtCore.Qt.DockWidgetArea.RightDockWidgetArea, *,
+                 scroll: bool = False) -> QtWidgets.QDockWidget:
+        """Add a dock panel; its toggle appears in View ▸ Panels.
+
+        ``scroll=True`` wraps a tall widget in a scroll area so the dock may shrink.
+        """
         dock = QtWidgets.QDockWidget(title, self)
         dock.setObjectName(f"dock_{name}")
-        dock.setWidget(widget)
+        if scroll:
+            area_widget = QtWidgets.QScrollArea()
+            area_widget.setWidgetResizable(True)
+            area_widget.setFrameShape(QtWidgets.QFrame.Shape.NoFrame)
+            area_widget.setWidget(widget)
+            dock.setWidget(area_widget)
+        else:
+            dock.setWidget(widget)
         self.addDockWidget(area, dock)
         self._docks[name] = dock
         if "panels" in self._menus:
@@ -605,11 +617,11 @@ class MainWindow(QtWidgets.QMainWindow):
         self.setWindowModified(dirty)
         self.setWindowTitle(f"{name}[*] — atlasseg")
         if hasattr(self, "undo_action"):
-            h = doc.history if doc is not None else None
-            self.undo_action.setEnabled(bool(h and h.can_undo))
-            self.redo_action.setEnabled(bool(h and h.can_redo))
-            self.undo_action.setText(f"&Undo {h.undo_name}" if h and h.undo_name else "&Undo")
-            self.redo_action.setText(f"&Redo {h.redo_name}" if h and h.redo_name else "&Redo")
+            h = doc.history if doc is not None else None  # (a History with no steps is falsy)
+            self.undo_action.setEnabled(h is not None and h.can_undo)
+            self.redo_action.setEnabled(h is not None and h.can_redo)
+            self.undo_action.setText(f"&Undo {h.undo_name}" if h is not None and h.undo_name else "&Undo")
+            self.redo_action.setText(f"&Redo {h.redo_name}" if h is not None and h.redo_name else "&Redo")
             self.save_action.setEnabled(doc is not None)
 
     # ------------------------------------------------------------------ dialogs

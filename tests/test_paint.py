@@ -194,3 +194,13 @@ def test_bad_arguments_raise_value_error(bone):
         paint.grow_region(adj, 0, n_neighbours=3, allowed_mask=np.ones(3, bool))
     with pytest.raises(ValueError):
         paint.grow_region(adj, 0, n_neighbours=-2)
+
+
+def test_csr_adjacency_equals_graph_adjacency(bone):
+    pts, faces, adj = bone
+    fast = paint.csr_adjacency(faces, len(pts), pts)
+    np.testing.assert_array_equal(fast.indptr, adj.indptr)
+    np.testing.assert_array_equal(fast.indices, adj.indices)
+    np.testing.assert_allclose(fast.data, adj.data, rtol=1e-12)
+    ones = paint.csr_adjacency(faces, len(pts))
+    assert (ones.data == 1).all() and ones.nnz == adj.nnz

@@ -1,0 +1,219 @@
+"""Atlas-editor timings on a ~300k-vertex mesh (targets: step and undo <= 30 ms, open <= 3 s).
+
+The mesh is real: BodyParts3D skull bones (one label each) concatenated until ~75k vertices,
+then split once (each triangle into four) to ~300k vertices. The GUI rows drive a real
+:class:`app.main_window.MainWindow` (needs a display: run under ``xvfb-run``); without one,
+only the core rows are measured.
+
+Run: ``xvfb-run -a python -m benchmarks bench_editor`` or ``python benchmarks/bench_editor.py``.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import SHARED, table  # noqa: E402
+
+TARGET_VERTICES = 300_000
+
+
+def build_mesh(target: int = TARGET_VERTICES):
+    """A ~``target``-vertex labelled skull mesh (cached in the temp dir)."""
+    import pyvista as pv
+
+    from core.io import read_mesh, write_mesh
+    from core.mesh import LabelledMesh, LabelTable
+
+    cache = Path(tempfile.gettempdir()) / "atlasseg-bench" / f"editor_{target // 1000}k.vtp"
+    if cache.exists():
+        return cache
+    parts_dir = SHARED / "bodyparts3d-skull"
+    rows = [ln.split(",") for ln in (parts_dir / "parts.csv").read_text().splitlines()[1:]]
+    pts, faces, labels, names, off = [], [], [], [], 0
+    for i, (fname, _fma, name, group) in enumerate((r for r in rows if r[3] == "bone"), 1):
+        m = read_mesh(parts_dir / fname)
+        pts.append(m.points)
+        faces.append(m.faces + off)
+        labels.append(np.full(m.n_points, i, np.int32))
+        names.append(name)
+        off += m.n_points
+        if off * 4 >= target:
+            break
+    base = LabelledMesh(np.vstack(pts), np.vstack(faces), np.concatenate(labels),
+                        LabelTable.from_arrays(range(1, len(names) + 1), names))
+    poly = pv.PolyData(base.points, np.hstack([np.full((base.n_faces, 1), 3), base.faces]).ravel())
+    fine = poly.subdivide(1, "linear")
+    fpts = np.asarray(fine.points, dtype=np.float64)
+    ffaces = fine.faces.reshape(-1, 4)[:, 1:]
+    from scipy.spatial import cKDTree
+
+    _, nn = cKDTree(base.points).query(fpts)
+    mesh = LabelledMesh(fpts, ffaces, base.labels[nn], base.table)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    write_mesh(mesh, cache)
+    return cache
+
+
+def _median_ms(fn, trials: int) -> tuple[float, float]:
+    times = []
+    for _ in range(trials):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1000)
+    return statistics.median(times), max(times)
+
+
+def _core_rows(doc, trials: int, rng) -> list:
+    from core import paint
+
+    adj, pts = doc.adjacency, doc.points
+    seeds = rng.integers(doc.n_points, size=trials)
+    it = iter(np.r_[seeds, seeds])
+    rows = []
+    for name, fn in (
+        ("core: flood N=1000 (BFS)", lambda: paint.grow_region(adj, int(next(it)), n_neighbours=1000)),
+        ("core: flood 5 mm geodesic", lambda: paint.grow_region(adj, int(next(it)), radius=5.0, points=pts)),
+        ("core: brush dab 3 mm", lambda: paint.brush(pts, adj, int(next(it)), 3.0)),
+    ):
+        it = iter(np.r_[seeds, seeds])
+        med, worst = _median_ms(fn, trials)
+        rows.append((name, f"{med:.1f}", f"{worst:.1f}", "-"))
+    lab = doc.labels
+    it = iter(np.r_[seeds, seeds])
+    med, worst = _median_ms(lambda: paint.fill_connected(adj, lab, int(next(it))), max(3, trials // 3))
+    rows.append(("core: fill a whole bone", f"{med:.1f}", f"{worst:.1f}", "-"))
+    t0 = time.perf_counter()
+    paint.crease_mask(adj, pts, doc.faces, 60.0)
+    rows.append(("core: crease mask (once per angle)", f"{(time.perf_counter() - t0) * 1000:.0f}", "-", "-"))
+    return rows
+
+
+def run(quick: bool = False) -> str:
+    """Measure and return a markdown table of the editor timings."""
+    from app.document import Document
+
+    trials = 5 if quick else 15
+    rng = np.random.default_rng(0)
+    path = build_mesh()
+    has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    rows = []
+    header = ("step", "median ms", "max ms", "target")
+    if not has_display:
+        t0 = time.perf_counter()
+        doc = Document.open(path)
+        _ = doc.adjacency
+        rows.append(("open (read + adjacency, no GUI)", f"{(time.perf_counter() - t0) * 1000:.0f}", "-", "3000"))
+        rows += _core_rows(doc, trials, rng)
+        return (f"mesh: {doc.n_points} vertices, {doc.mesh.n_faces} faces (no display: GUI rows skipped)\n\n"
+                + table(header, rows))
+
+    from PySide6 import QtCore, QtWidgets
+
+    import core.io  # noqa: F401 - the one-time VTK import is not part of "open"
+    import vtk  # noqa: F401
+    from app.main_window import MainWindow
+    from app.viewport import Pick
+
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
+    tmp = Path(tempfile.mkdtemp(prefix="atlasseg-bench-"))
+    settings = QtCore.QSettings(str(tmp / "s.ini"), QtCore.QSettings.Format.IniFormat)
+    win = MainWindow(settings, recovery_dir=tmp / "rec", interactive=False)
+    win.resize(1400, 900)
+    win.show()
+    for _ in range(10):
+        app.processEvents()
+    try:
+        t0 = time.perf_counter()
+        ok = win.open_file(path)
+        doc = win.doc
+        _ = doc.adjacency  # precomputed once per mesh
+        win.viewport.render()
+        t_open = (time.perf_counter() - t0) * 1000
+        assert ok
+        rows.append(("open mesh (read, show, adjacency, render)", f"{t_open:.0f}", "-", "3000"))
+        w, h = win.viewport.widget.width(), win.viewport.widget.height()
+        med, worst = _median_ms(win.viewport.render, trials)
+        rows.append((f"render only ({w}x{h} px)", f"{med:.1f}", f"{worst:.1f}", "-"))
+
+        lid = win.labels_panel.add_label("bench")
+        tools = win.tools
+        # visible seeds: picked through the real picker over the middle of the view
+        picks = []
+        for dx in range(-200, 201, 20):
+            for dy in range(-150, 151, 30):
+                p = win.viewport.pick(w // 2 + dx, h // 2 + dy)
+                if p is not None:
+                    picks.append(p)
+        assert picks, "nothing under the viewport"
+        t0 = time.perf_counter()
+        tools.invalidate()
+        tools.allowed_mask("atlas", doc)
+        rows.append(("visibility mask (front-facing + depth; once per camera move)",
+                     f"{(time.perf_counter() - t0) * 1000:.1f}", "-", "-"))
+        it = iter(picks * (2 * trials))
+
+        tools.set_tool("flood")
+        tools.settings.n_neighbours = 1000
+
+        def flood():
+            tools.click(next(it))
+
+        med, worst = _median_ms(flood, trials)
+        rows.append(("flood N=1000: grow + record + recolour + render", f"{med:.1f}", f"{worst:.1f}", "30"))
+
+        def undo():
+            doc.undo()
+
+        med, worst = _median_ms(undo, trials)
+        rows.append(("undo (revert diff + recolour + render)", f"{med:.1f}", f"{worst:.1f}", "30"))
+        med, worst = _median_ms(lambda: doc.redo(), trials)
+        rows.append(("redo", f"{med:.1f}", f"{worst:.1f}", "30"))
+
+        tools.set_tool("brush")
+        tools.settings.brush_radius_mm = 3.0
+        tools.begin_drag(picks[0])
+
+        def dab():
+            tools.dab(next(it))
+
+        med, worst = _median_ms(dab, trials)
+        tools.end_drag()
+        rows.append(("brush dab 3 mm: dab + record + recolour + render", f"{med:.1f}", f"{worst:.1f}", "30"))
+
+        # where the time goes: recolour in place without the render
+        idx = np.flatnonzero(doc.labels == lid)[:2000]
+        lut = doc.rgba_lut()
+        med, worst = _median_ms(lambda: win.viewport.update_colors("atlas", lut[doc.labels[idx]], idx,
+                                                                    render=False), trials)
+        rows.append(("  of which: in-place scalar update (2000 vertices)", f"{med:.2f}", f"{worst:.2f}", "-"))
+        rows += _core_rows(doc, trials, rng)
+        info = (f"mesh: {doc.n_points} vertices, {doc.mesh.n_faces} faces; GL: "
+                f"{_gl_renderer(win)}; window 1400x900\n\n")
+    finally:
+        win.interactive = False
+        win.close()
+        app.processEvents()
+    return info + table(header, rows)
+
+
+def _gl_renderer(win) -> str:
+    try:
+        caps = win.viewport.plotter.render_window.ReportCapabilities()
+        line = next(ln for ln in caps.splitlines() if "renderer string" in ln)
+        return line.split(":", 1)[1].strip()
+    except (StopIteration, AttributeError):
+        return "unknown"
+
+
+if __name__ == "__main__":
+    print(run(quick="--quick" in sys.argv))
