@@ -284,24 +284,23 @@ class PaintTools(QtCore.QObject):
             return
         x, y, left = self._pending_move
         self._pending_move = None
-        if self._dragging and left:
-            # fill gaps between fast moves: dab every half radius on screen
-            points = [(x, y)]
-            if self._last_dab is not None:
-                lx, ly = self._last_dab
-                dist = np.hypot(x - lx, y - ly)
-                steps = int(min(dist // 6, 20))
-                points = [(lx + (x - lx) * t, ly + (y - ly) * t)
-                          for t in np.linspace(0, 1, steps + 2)[1:]]
-            pick = None
-            for px, py in points:
-                pick = self.viewport.pick(px, py)
-                self.dab(pick)
-            self._last_dab = (x, y)
+        with self.viewport.hold():  # dabs, recolouring and the ring: one render
+            if self._dragging and left:
+                # fill gaps between fast moves: a dab every few pixels along the path
+                points = [(x, y)]
+                if self._last_dab is not None:
+                    lx, ly = self._last_dab
+                    steps = int(min(np.hypot(x - lx, y - ly) // 6, 20))
+                    points = [(lx + (x - lx) * t, ly + (y - ly) * t)
+                              for t in np.linspace(0, 1, steps + 2)[1:]]
+                pick = None
+                for px, py in points:
+                    pick = self.viewport.pick(px, py)
+                    self.dab(pick)
+                self._last_dab = (x, y)
+            else:
+                pick = self.viewport.pick(x, y)
             self._show_hover(pick, render=True)
-            return
-        pick = self.viewport.pick(x, y)
-        self._show_hover(pick, render=True)
 
     def _show_hover(self, pick: Pick | None, *, render: bool) -> None:
         self.hovered.emit(pick)

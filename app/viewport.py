@@ -9,6 +9,7 @@ takes the nearest corner of the picked triangle.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,6 +72,8 @@ class Viewport(QtCore.QObject):
         self._picker.PickFromListOn()
         self._ring = None
         self._closed = False
+        self._hold = 0
+        self._pending = False
 
     # -- meshes ---------------------------------------------------------------------------
     def show_mesh(
@@ -203,9 +206,25 @@ class Viewport(QtCore.QObject):
 
     # -- rendering and camera -----------------------------------------------------------
     def render(self) -> None:
+        """Render now, or once at the end of an enclosing :meth:`hold`."""
         if self._closed:
             return
+        if self._hold:
+            self._pending = True
+            return
         self.plotter._render_now()
+
+    @contextlib.contextmanager
+    def hold(self):
+        """Coalesce every render requested inside the block into one at its end."""
+        self._hold += 1
+        try:
+            yield
+        finally:
+            self._hold -= 1
+            if not self._hold and self._pending:
+                self._pending = False
+                self.render()
 
     def _reset_camera(self) -> None:
         ren = self.plotter.renderer

@@ -394,6 +394,12 @@ def grow_region(
     return np.sort(_geodesic_within(adj, seed, float(radius), points, enterable, crease_mask))
 
 
+#: A brush vertex may be at most this many times the radius away along mesh edges. Edge paths
+#: overestimate surface distance by a few percent (more on irregular meshes), so this keeps the
+#: dab round while still refusing vertices reached only round a rim or fold.
+BRUSH_PATH_SLACK = 1.5
+
+
 def brush(
     points: np.ndarray,
     adj,
@@ -405,11 +411,13 @@ def brush(
     locked: Iterable[int] = (),
     crease_mask: np.ndarray | None = None,
 ) -> np.ndarray:
-    """One brush dab: vertices within geodesic ``radius_mm`` of ``center_vertex``.
+    """One brush dab: a round, surface-connected patch around ``center_vertex``.
 
-    The distance runs along mesh edges, so a dab never jumps through a thin wall to the
-    far surface the way a Euclidean sphere would; pass a front-facing / visible
-    ``allowed_mask`` to also keep it off back faces reachable round a rim.
+    A vertex is in the dab when it lies within Euclidean ``radius_mm`` of the centre **and**
+    is reachable from it along mesh edges of total length <= ``BRUSH_PATH_SLACK * radius_mm``
+    (through allowed vertices only). So the dab is round on the surface but never jumps
+    through a thin wall to the far surface the way a Euclidean sphere would; pass a
+    front-facing / visible ``allowed_mask`` to also keep it off back faces round a rim.
 
     Parameters
     ----------
@@ -418,15 +426,19 @@ def brush(
     center_vertex : int
     radius_mm : float >= 0
     allowed_mask : (n,) bool, optional
+    labels, locked, crease_mask : optional stop rules (see the module docstring)
 
     Returns
     -------
     (k,) int64 sorted vertex indices (the centre included when allowed).
     """
-    return grow_region(
-        adj, center_vertex, radius=radius_mm, points=points, labels=labels, locked=locked,
-        crease_mask=crease_mask, allowed_mask=allowed_mask,
+    pts = np.asarray(points, dtype=np.float64)
+    idx = grow_region(
+        adj, center_vertex, radius=BRUSH_PATH_SLACK * float(radius_mm), points=pts,
+        labels=labels, locked=locked, crease_mask=crease_mask, allowed_mask=allowed_mask,
     )
+    d = pts[idx] - pts[int(center_vertex)]
+    return idx[np.einsum("ij,ij->i", d, d) <= float(radius_mm) ** 2]
 
 
 def fill_connected(

@@ -204,3 +204,23 @@ def test_csr_adjacency_equals_graph_adjacency(bone):
     np.testing.assert_allclose(fast.data, adj.data, rtol=1e-12)
     ones = paint.csr_adjacency(faces, len(pts))
     assert (ones.data == 1).all() and ones.nnz == adj.nnz
+
+
+def test_brush_is_round_and_does_not_wrap_round_a_rim():
+    # a thin folded plate: two sheets 1 mm apart joined along x = 20 (a rim)
+    a_pts, a_faces = grid(41, 21, 0.5, z=0.0)
+    b_pts, b_faces = grid(41, 21, 0.5, z=1.0)
+    pts = np.r_[a_pts, b_pts]
+    faces = [a_faces, b_faces + len(a_pts)]
+    ia = np.arange(len(a_pts)).reshape(41, 21)[-1]
+    ib = ia + len(a_pts)
+    faces.append(np.c_[ia[:-1], ia[1:], ib[1:]])
+    faces.append(np.c_[ia[:-1], ib[1:], ib[:-1]])
+    faces = np.concatenate(faces)
+    adj = adjacency(faces, len(pts), pts)
+    centre = int(np.argmin(np.linalg.norm(pts - [15, 5, 0], axis=1)))
+    idx = paint.brush(pts, adj, centre, 4.0)
+    assert np.all(pts[idx, 2] == 0.0)  # the far sheet is 1 mm away but 11 mm round the rim
+    # round: every vertex of the sheet within the radius is in the dab
+    d = np.linalg.norm(a_pts - pts[centre], axis=1)
+    assert set(np.flatnonzero(d <= 4.0)) == set(idx.tolist())
