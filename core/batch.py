@@ -790,7 +790,7 @@ def run_batch(
         remove_stale_temporaries(outdir, cases)
         montage_path = None
         if montage:
-            panels = [(o.name, c.output if (o.status == "ok" or o.report) and o.status != "failed" else None,
+            panels = [(o.name, c.output if o.status != "failed" and o.report is not None else None,
                        o.status if not o.error else f"{o.status}: {o.error[:60]}")
                       for o, c in zip(ordered, cases)]
             try:

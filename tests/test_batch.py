@@ -197,7 +197,12 @@ def test_ctrl_c_keeps_finished_cases(cohort, tmp_path):
             "--workers", "2", "--no-montage"]
     proc = _start_and_wait_for_first_report(args, out)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    try:
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:  # hung: do not leave it behind
+            proc.kill()
+            proc.communicate()
     err = err.decode()
     if proc.returncode == 0:  # the cohort finished before the signal arrived
         return
@@ -215,7 +220,7 @@ def test_resume_after_sigkill(cohort, tmp_path):
             "--workers", "2", "--no-montage"]
     proc = _start_and_wait_for_first_report(args, out)
     proc.send_signal(signal.SIGKILL)
-    proc.communicate(timeout=30)
+    proc.communicate()
     assert proc.returncode == -signal.SIGKILL
     time.sleep(1.0)  # the workers die with their parent: nothing more gets written
     finished = {p.name: p.stat().st_mtime_ns for p in out.glob("*.report.json")}
