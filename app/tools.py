@@ -109,7 +109,10 @@ class PaintTools(QtCore.QObject):
         cam = self.viewport.camera
         hidden = tuple(sorted(doc.view.hidden))
         size = tuple(self.viewport.plotter.render_window.GetSize())
-        cache_key = (key, id(doc), cam.GetMTime(), size, hidden, s.front_only, s.visible_only,
+        # the camera pose, not its MTime: every render resets the clipping range (a Modified())
+        pose = (cam.GetPosition(), cam.GetFocalPoint(), cam.GetViewUp(), cam.GetViewAngle(),
+                cam.GetParallelProjection(), cam.GetParallelScale())
+        cache_key = (key, id(doc), pose, size, hidden, s.front_only, s.visible_only,
                      tuple(self.viewport.offset(key)) if self.viewport.has(key) else None)
         if self._mask_cache is not None and self._mask_cache[0] == cache_key:
             return self._mask_cache[1]

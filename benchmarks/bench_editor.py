@@ -190,7 +190,23 @@ def run(quick: bool = False) -> str:
         tools.end_drag()
         rows.append(("brush dab 3 mm: dab + record + recolour + render", f"{med:.1f}", f"{worst:.1f}", "30"))
 
-        # where the time goes: recolour in place without the render
+        # where the time goes: the same steps with the (GL-bound) render switched off
+        vp = win.viewport
+        vp.render = lambda: None  # instance override, benchmark only
+        try:
+            tools.set_tool("flood")
+            med, worst = _median_ms(flood, trials)
+            rows.append(("  flood step without the render", f"{med:.1f}", f"{worst:.1f}", "-"))
+            med, worst = _median_ms(undo, trials)
+            rows.append(("  undo without the render", f"{med:.1f}", f"{worst:.1f}", "-"))
+            tools.set_tool("brush")
+            tools.begin_drag(picks[0])
+            med, worst = _median_ms(dab, trials)
+            tools.end_drag()
+            rows.append(("  brush dab without the render", f"{med:.1f}", f"{worst:.1f}", "-"))
+        finally:
+            del vp.render
+        # recolour in place without the render
         idx = np.flatnonzero(doc.labels == lid)[:2000]
         lut = doc.rgba_lut()
         med, worst = _median_ms(lambda: win.viewport.update_colors("atlas", lut[doc.labels[idx]], idx,
