@@ -40,6 +40,27 @@ def _size(text: str) -> tuple[int, int]:
         raise SystemExit(f"atlasseg-gui: error: --size must look like 1400x900, got {text!r}") from None
 
 
+def _install_excepthook(win) -> None:
+    """An unexpected error in a slot: autosave, a one-line dialog, the traceback on stderr."""
+    import traceback
+
+    previous = sys.excepthook
+
+    def hook(etype, value, tb):
+        traceback.print_exception(etype, value, tb, file=sys.stderr)
+        try:
+            win.autosave_now()
+            from PySide6 import QtWidgets
+
+            QtWidgets.QMessageBox.critical(
+                win, "atlasseg: unexpected error",
+                f"{etype.__name__}: {value}\n\nYour work was autosaved; please report this.")
+        except Exception:  # noqa: BLE001 - never raise from the hook itself
+            previous(etype, value, tb)
+
+    sys.excepthook = hook
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     size = _size(args.size)
@@ -77,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     install_segment(win)
     if segment_startup not in STARTUP_HOOKS:
         STARTUP_HOOKS.append(segment_startup)
+    if not shot:
+        _install_excepthook(win)
     win.resize(*size)
     win.show()
     app.processEvents()

@@ -367,6 +367,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.labels_panel.current_label_changed.connect(self._on_current_label)
         self.labels_panel.view_changed.connect(self._on_view_changed)
         self.labels_panel.error.connect(self.show_error)
+        self.labels_panel.about_to_change_many.connect(lambda _what: self.autosave_now())
         self.images_panel.error.connect(self.show_error)
         self.images_panel.images_changed.connect(lambda p: self.settings.setValue("reference_images", p))
         self.tools.status.connect(lambda m: self.statusBar().showMessage(m, 3000))
@@ -390,7 +391,7 @@ class MainWindow(QtWidgets.QMainWindow):
         path = Path(path)
         old = self.workspace.get(key)
         if old is not None and old.dirty:
-            self.autosaver.save_now(force=True)  # before a risky operation
+            self.autosave_now()  # before a risky operation
             if not self._confirm_discard([old], f"Open {path.name}"):
                 return False
         try:
@@ -708,6 +709,10 @@ class MainWindow(QtWidgets.QMainWindow):
         return True
 
     # ------------------------------------------------------------------ recovery
+    def autosave_now(self) -> None:
+        """Write recovery files now (before risky operations)."""
+        self.autosaver.save_now(force=True)
+
     def offer_recovery(self) -> list[str]:
         """Ask about leftover recovery files; returns the keys recovered."""
         pending = self.recovery.pending()

@@ -27,6 +27,7 @@ class LabelTablePanel(QtWidgets.QWidget):
 
     current_label_changed = QtCore.Signal(int)
     view_changed = QtCore.Signal()  # hidden / locked / opacity changed
+    about_to_change_many = QtCore.Signal(str)  # before a merge, split or delete (autosave)
     error = QtCore.Signal(str)
 
     def __init__(self, parent=None) -> None:
@@ -289,6 +290,7 @@ class LabelTablePanel(QtWidgets.QWidget):
     def delete_selected(self) -> None:
         if self.doc is None:
             return
+        self.about_to_change_many.emit("delete labels")
         for lid in self.selected_ids() or [self._current]:
             self.doc.delete_label(lid)
         self.view_changed.emit()
@@ -305,12 +307,14 @@ class LabelTablePanel(QtWidgets.QWidget):
         if self.doc is None:
             return
         ids = self.selected_ids()
+        self.about_to_change_many.emit("merge labels")
         group = self.doc.merge_labels(ids)
         if group is not None:
             self.set_current_label(group.id)
 
     def split_current(self) -> None:
         if self.doc is not None:
+            self.about_to_change_many.emit("split a group")
             self.doc.split_label(self._current)
 
     def import_table(self) -> None:

@@ -484,3 +484,62 @@ def test_cli_screenshot_subprocess(atlas_path, tmp_path):
                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "Traceback" not in res.stderr and "bad.ply" in res.stderr
 
+
+
+CRASHER = r"""
+import os, sys
+import numpy as np
+from PySide6 import QtCore, QtWidgets
+app = QtWidgets.QApplication([])
+from app.main_window import MainWindow
+settings = QtCore.QSettings(sys.argv[1], QtCore.QSettings.Format.IniFormat)
+win = MainWindow(settings, recovery_dir=sys.argv[2], interactive=False, autosave_ms=200)
+win.show()
+win.open_file(sys.argv[3])
+doc = win.doc
+lid = win.labels_panel.add_label("before the crash")
+doc.paint("paint", np.arange(100, 400), lid)
+timer = QtCore.QTimer()
+timer.setSingleShot(True)
+def crash():
+    np.save(sys.argv[4], doc.labels)
+    os._exit(3)  # no closeEvent, no cleanup: a hard crash
+# the autosave timer (200 ms) writes the recovery file; the crash comes after it
+timer.timeout.connect(crash)
+timer.start(1500)
+app.exec()
+"""
+
+
+def test_recover_after_a_real_process_crash(make_window, small_mesh_path, tmp_path, dialogs):
+    rec = tmp_path / "recovery"  # the make_window fixture uses this directory too
+    labels_file = tmp_path / "labels_at_crash.npy"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    res = subprocess.run([sys.executable, "-c", CRASHER, str(tmp_path / "settings.ini"), str(rec),
+                          str(small_mesh_path), str(labels_file)], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 3, res.stderr
+    win = make_window()
+    assert win.offer_recovery() == ["atlas"]
+    np.testing.assert_array_equal(win.doc.labels, np.load(labels_file))
+    assert "before the crash" in win.doc.table.names
+    assert win.doc.dirty
+
+
+def test_close_with_unsaved_changes_asks_first(window, small_mesh_path, monkeypatch):
+    win = window
+    doc = open_small(win, small_mesh_path)
+    win.labels_panel.add_label()
+    assert doc.dirty
+    answers = []
+
+    def ask(box):
+        answers.append(box.text())
+        return QtWidgets.QMessageBox.StandardButton.Cancel
+
+    monkeypatch.setattr(QtWidgets.QMessageBox, "exec", ask)
+    win.interactive = True
+    win.close()
+    assert answers and "unsaved changes" in answers[0]
+    assert win.isVisible() and not win.viewport._closed  # cancelled: still open
+    assert win.recovery.pending()  # autosaved before asking
