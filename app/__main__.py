@@ -69,11 +69,12 @@ def main(argv: list[str] | None = None) -> int:
         if val and not Path(val).exists():
             print(f"atlasseg-gui: error: {val}: no such file", file=sys.stderr)
             return 2
-    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) and sys.platform.startswith("linux"):
-        if args.screenshot is None:
-            print("atlasseg-gui: error: no display (set DISPLAY, or run under xvfb-run)", file=sys.stderr)
-            return 2
-        os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+    if (not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+            and sys.platform.startswith("linux") and os.environ.get("QT_QPA_PLATFORM") != "offscreen"):
+        # the 3-D view needs an X/Wayland display even for --screenshot
+        print("atlasseg-gui: error: no display (set DISPLAY, or run under "
+              "xvfb-run -a -s '-screen 0 1600x1000x24')", file=sys.stderr)
+        return 2
 
     from PySide6 import QtCore, QtWidgets
 
@@ -120,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
                 app.processEvents()
             try:
                 win.save_screenshot(args.screenshot)
-            except OSError as exc:
+            except Exception as exc:  # noqa: BLE001 - OSError, or no GL context for the view
                 print(f"atlasseg-gui: error: {exc}", file=sys.stderr)
                 status = 2
         win.close()

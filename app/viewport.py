@@ -62,7 +62,9 @@ class Viewport(QtCore.QObject):
     def __init__(self, parent: QtWidgets.QWidget | None = None) -> None:
         super().__init__(parent)
         # no multisampling: on software GL (llvmpipe) it multiplies the cost of every render
-        self.plotter = QtInteractor(parent, auto_update=False, multi_samples=0)
+        # with Qt's "offscreen" platform (no display) VTK must render off screen as well
+        offscreen = QtWidgets.QApplication.platformName() == "offscreen"
+        self.plotter = QtInteractor(parent, auto_update=False, multi_samples=0, off_screen=offscreen)
         self.plotter.set_background(BACKGROUND)
         self.plotter.setAcceptDrops(False)  # drops go to the main window
         self.widget: QtWidgets.QWidget = self.plotter
