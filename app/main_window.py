@@ -404,6 +404,7 @@ class MainWindow(QtWidgets.QMainWindow):
             return False
         self.autosaver.forget(key)
         self.set_document(key, doc)
+        _ = doc.adjacency, doc.normals  # once per mesh, so the first click is as fast as the rest
         self._add_recent(path)
         self.settings.setValue("last_dir", str(path.parent))
         self.statusBar().showMessage(f"opened {path} ({doc.n_points} vertices, {len(doc.table)} labels)", 5000)
