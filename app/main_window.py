@@ -553,8 +553,7 @@ class MainWindow(QtWidgets.QMainWindow):
         if doc is self.doc:
             self.labels_panel.on_document_changed(what, indices)
             self.history_panel.on_document_changed(what, indices)
-            if what != "labels":
-                self._update_counts()
+            self._update_counts()  # O(n) count_nonzero: well under a millisecond
         self._update_title()
         self.document_changed.emit(key, what)
 

@@ -543,3 +543,29 @@ def test_close_with_unsaved_changes_asks_first(window, small_mesh_path, monkeypa
     assert answers and "unsaved changes" in answers[0]
     assert win.isVisible() and not win.viewport._closed  # cancelled: still open
     assert win.recovery.pending()  # autosaved before asking
+
+
+def test_label_panel_mirrors_the_document_both_ways(window, small_mesh_path):
+    win = window
+    doc = open_small(win, small_mesh_path)
+    panel = win.labels_panel
+    # model -> widget
+    doc.rename_label(1, "parietal (L)")
+    doc.recolor_label(1, (1, 2, 3))
+    row = panel._row_of(1)
+    assert panel.table.item(row, 1).text() == "parietal (L)"
+    assert panel.table.item(row, 0).icon().pixmap(8, 8).toImage().pixelColor(4, 4).getRgb()[:3] == (1, 2, 3)
+    lid = doc.add_label("added in the model").id
+    assert panel._row_of(lid) is not None
+    win.undo()
+    assert panel._row_of(lid) is None
+    # widget -> model, and no feedback loop: one step per edit
+    n = len(doc.history)
+    panel.table.item(row, 1).setText("left parietal")
+    assert doc.table.get(1).name == "left parietal" and len(doc.history) == n + 1
+    panel.table.item(row, 3).setCheckState(QtCore.Qt.CheckState.Unchecked)
+    assert 1 in doc.view.hidden and len(doc.history) == n + 1  # view state is not an edit
+    # the status bar counts follow the edits
+    before = win.counts_label.text()
+    doc.paint("x", np.flatnonzero(doc.labels == 0)[:5000], 1)
+    assert win.counts_label.text() != before
