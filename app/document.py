@@ -354,7 +354,7 @@ class Document:
 
         Vertices that still carry the group label get their original member label back;
         vertices painted with the group label after the merge take the member label of
-        their nearest originally merged vertex along the surface graph.
+        the nearest (Euclidean) vertex that still carries the group label from the merge.
         """
         rec = next((m for m in self.state.merges if m.group_id == int(label_id)), None)
         if rec is None:
