@@ -85,6 +85,18 @@ def _timed(cmd: list[str], env: dict) -> tuple[float, float, str]:
     return wall, cpu, proc.stdout
 
 
+def _cases_in_flight(outdir: Path) -> float:
+    """Mean number of cases running at once between the first start and the last finish."""
+    from datetime import datetime
+
+    spans = []
+    for rep in outdir.glob("*.report.json"):
+        r = json.loads(rep.read_text())
+        spans.append((datetime.fromisoformat(r["started_utc"]), datetime.fromisoformat(r["finished_utc"])))
+    busy = sum((b - a).total_seconds() for a, b in spans)
+    return busy / (max(b for _, b in spans) - min(a for a, _ in spans)).total_seconds()
+
+
 def run(quick: bool = False) -> str:
     from core.batch import default_workers
 
@@ -124,6 +136,7 @@ def run(quick: bool = False) -> str:
         loop("segment loop (BLAS 1 thread)", blas1, "seg_blas1")
         batch("batch --workers 1 (BLAS 1 thread)", 1, blas1, "b1_blas1")
         out2 = batch("batch --workers 2", 2, base_env, "b2")
+        in_flight = _cases_in_flight(out2)
         # montage (and the resume scan) on the finished cohort
         t0 = time.perf_counter()
         _timed(cli + ["batch", str(atlas_path), *map(str, patients), "-o", str(out2), "--config", str(cfg),
@@ -154,6 +167,7 @@ def run(quick: bool = False) -> str:
          "<= 10%"],
         ["CPU of 2 workers / best 1 worker (1.00 = no parallel overhead)",
          f"{cpus['b2'] / min(cpus['b1'], cpus['b1_blas1']):.2f}", "-"],
+        ["cases in flight with 2 workers (from the reports' start/finish times)", f"{in_flight:.2f}", "2.00"],
         ["montage + resume scan of the cohort", f"{montage_s:.1f} s", "-"],
         ["`atlasseg segment` process per case (reference)", f"{seg_cli_per_case:.2f} s/case", "-"],
     ]

@@ -2,9 +2,10 @@
 
 Every patient ``P`` gives ``OUTDIR/<P's stem>.vtp`` (plus its ``.ctbl``) and
 ``OUTDIR/<stem>.report.json``, exactly as ``atlasseg segment -o ... --report ...`` would, with
-three more report keys: ``status`` ("ok" or "failed"), ``inputs`` (size and mtime of the
-atlas and the patient) and ``worker`` (host, pid, how many times that worker loaded the
-atlas). A cohort summary ``OUTDIR/summary.csv`` has one row per case and
+more report keys: ``status`` ("ok" or "failed"; a failed case's report also has its
+one-line ``error``), ``inputs`` (size and mtime of the atlas and the patient), ``worker``
+(host, pid, how many times that worker loaded the atlas, its OMP_NUM_THREADS) and
+``started_utc``/``finished_utc``. A cohort summary ``OUTDIR/summary.csv`` has one row per case and
 ``OUTDIR/montage.png`` shows every case's labels.
 
 Engines
@@ -262,6 +263,7 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
     from core.pipeline import segment
 
     t0 = time.perf_counter()
+    started = _now()
     worker = {"host": socket.gethostname(), "pid": os.getpid(), "atlas_loads": _ATLAS_LOADS,
               "omp_threads": os.environ.get("OMP_NUM_THREADS")}
     try:
@@ -283,6 +285,7 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
         report["status"] = "ok"
         report["inputs"] = {"atlas": atlas_fp, "patient": patient_fp}
         report["worker"] = worker
+        report["started_utc"] = started
         report["finished_utc"] = _now()
         write_outputs(result, case.output, report, case.report)
         return CaseOutcome(case.name, "ok", "", report, time.perf_counter() - t0)
@@ -299,6 +302,7 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
             "output": None,
             "inputs": {"atlas": atlas_fp, "patient": patient_fp},
             "worker": worker,
+            "started_utc": started,
             "finished_utc": _now(),
         }
         with contextlib.suppress(Exception):

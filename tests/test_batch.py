@@ -85,6 +85,7 @@ def test_parallel_identical_to_serial(cohort, serial_run, tmp_path):
         np.testing.assert_array_equal(a.point_data["confidence"], b.point_data["confidence"])
         np.testing.assert_array_equal(a.point_data["distance"], b.point_data["distance"])
         assert o1.report["rigid"] == o2.report["rigid"] and o1.report["labels"] == o2.report["labels"]
+        assert o2.report["started_utc"] < o2.report["finished_utc"]
         worker = o2.report["worker"]
         assert worker["pid"] != os.getpid() and worker["atlas_loads"] == 1  # once per worker
         pids.add(worker["pid"])
