@@ -211,7 +211,7 @@ def run(quick: bool = False, *, progress=None) -> str:
 
     ``progress``, if given, is called with each table row as soon as it is measured.
     """
-    n_peer = 3 if quick else 20
+    n_peer = 2 if quick else 20
     n_ours = 4 if quick else 100
     points, part = load_skull()
     lines = [
