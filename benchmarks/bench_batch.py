@@ -34,7 +34,7 @@ FAST = {"preset": "fast", "elastic": {"n_control": 300, "rounds": 1},
 SEGMENT_LOOP = r"""
 import json, sys, time
 from pathlib import Path
-from core.batch import build_report, write_outputs
+from core.outputs import build_report, write_outputs
 from core.io import read_mesh
 from core.params import SegmentParams
 from core.pipeline import segment

@@ -243,7 +243,8 @@ def params_from_args(args):
 
 
 def _cmd_segment(args) -> int:
-    from core.io import check_writable, read_mesh, write_mesh, write_text_atomic
+    from core.io import check_writable, read_mesh
+    from core.outputs import build_report, write_outputs
     from core.pipeline import segment
     from core.render import write_stage_files
 
@@ -255,15 +256,13 @@ def _cmd_segment(args) -> int:
     patient = read_mesh(args.patient)
     printer = ProgressPrinter(enabled=not args.quiet)
     result = segment(atlas, patient, params, on_event=printer)
-    write_mesh(result.mesh, args.output, color_table=True)
-    report = result.report()
-    report["atlas"] = str(args.atlas)
-    report["patient_file"] = str(args.patient)
-    report["output"] = str(args.output)
-    if args.stages_dir:
-        write_stage_files(args.stages_dir, atlas, patient, result.stages, result.mesh)
-    if args.report:
-        write_text_atomic(args.report, json.dumps(report, indent=2) + "\n")
+
+    def stage_files():
+        if args.stages_dir:
+            write_stage_files(args.stages_dir, atlas, patient, result.stages, result.mesh)
+
+    report = build_report(result, atlas_path=args.atlas, patient_path=args.patient, output=args.output)
+    write_outputs(result, args.output, report, args.report, before_report=stage_files)
     if args.save_config:
         params.to_json(args.save_config)
     for note in result.warnings:

@@ -537,7 +537,6 @@ class _VTKErrors:
 
 
 def _read_vtk_file(path: Path):
-    import vtk  # noqa: F401 - makes the reader classes available
     from vtkmodules.vtkIOGeometry import vtkOBJReader
     from vtkmodules.vtkIOLegacy import vtkGenericDataObjectReader
     from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
@@ -577,10 +576,10 @@ def _read_vtk_file(path: Path):
         raise MeshReadError(f"{path}: file holds no points (corrupt or empty {suffix[1:].upper()})")
     if not isinstance(poly, pv.PolyData):
         if isinstance(poly, pv.UnstructuredGrid):
-            import vtk as _vtk
+            from vtkmodules import vtkCommonDataModel as _dm
 
             # vtkCellTypes.GetDimension is deprecated since VTK 9.6
-            utils = getattr(_vtk, "vtkCellTypeUtilities", _vtk.vtkCellTypes)
+            utils = getattr(_dm, "vtkCellTypeUtilities", _dm.vtkCellTypes)
             dims = {utils.GetDimension(int(t)) for t in np.unique(poly.celltypes)}
             if 3 in dims:
                 raise MeshValidationError(

@@ -1,0 +1,32 @@
+"""Writing a run's outputs in one order: labelled mesh, stage files, then the report.
+
+A report on disk therefore means everything before it is complete (batch resume relies on
+this). Every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any, Callable
+
+
+def build_report(result, *, atlas_path, patient_path, output) -> dict[str, Any]:
+    """The ``segment`` report of ``result`` plus the file names (the CLI's contract)."""
+    report = result.report()
+    report["atlas"] = str(atlas_path)
+    report["patient_file"] = str(patient_path)
+    report["output"] = str(output)
+    return report
+
+
+def write_outputs(result, output, report: dict | None = None, report_path=None,
+                  before_report: Callable[[], Any] | None = None) -> None:
+    """Write the labelled mesh (with its ``.ctbl``), then ``before_report()``, then the
+    report, each atomically: a report on disk means everything before it is complete."""
+    from core.io import write_mesh, write_text_atomic
+
+    write_mesh(result.mesh, output, color_table=True)
+    if before_report is not None:
+        before_report()
+    if report_path is not None and report is not None:
+        write_text_atomic(report_path, json.dumps(report, indent=2) + "\n")
