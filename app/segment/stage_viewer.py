@@ -356,8 +356,6 @@ class StageViewer(QtWidgets.QWidget):
                         offset=tuple(i * dx * side), reset_camera=False)
         v.plotter.view_vector(d, up)
         v.reset_camera()
-        v.plotter.renderer.GetActiveCamera().Zoom(1.3)
-        v.render()
 
     def _draw_pair(self) -> None:
         atlas, patient = self._meshes()

@@ -24,26 +24,6 @@ class SegmentViewport(Viewport):
         if title:
             self.set_title(title)
 
-    def show_mesh(self, key, points, faces, colors=None, opacity: float = 1.0, **kw) -> None:
-        """:meth:`Viewport.show_mesh` that also works while the view is hidden.
-
-        pyvista's mapper input is only filled once its pipeline has run, which a hidden
-        render window has not done yet; updating the mapper right after ``add_mesh`` fills it.
-        """
-        plotter = self.plotter
-        original = plotter.add_mesh
-
-        def add_mesh(*args, **kwargs):
-            actor = original(*args, **kwargs)
-            actor.GetMapper().Update()
-            return actor
-
-        plotter.add_mesh = add_mesh
-        try:
-            super().show_mesh(key, points, faces, colors, opacity, **kw)
-        finally:
-            del plotter.add_mesh
-
     def set_title(self, text: str, *, render: bool = False) -> None:
         if self._title is not None:
             self.plotter.remove_actor(self._title, render=False)
@@ -78,7 +58,7 @@ class SegmentViewport(Viewport):
                 prop.ShadowOff()
                 prop.ItalicOff()
                 prop.BoldOff()
-            self.plotter.renderer.AddActor2D(bar)
+            self.plotter.renderer.AddViewProp(bar)
             self._bar = bar
         self._bar.SetLookupTable(lut)
         self._bar.SetTitle(title)
