@@ -49,6 +49,49 @@ def view_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 ATLAS_VIEW = (np.array([1.0, -0.35, 0.15]), np.array([0.0, 0.0, 1.0]))  # left-lateral-anterior
 
 
+LABEL_FRAME_TILT_DEG = 38.2
+
+
+def anatomical_rotation(mesh: LabelledMesh) -> np.ndarray | None:
+    """The rotation from the atlas frame (+x left, +y posterior, +z superior) to the mesh's
+    frame, read off its labels: left-minus-right centroids of the paired bones give +x and
+    the skull-cap bones (parietal, frontal, occipital) against the rest give +z. None if
+    the label names do not allow it."""
+    if not mesh.has_labels or not len(mesh.table):
+        return None
+    pts, labels = mesh.points, mesh.labels
+    left, right, cap = [], [], []
+    for lab in mesh.table:
+        name = lab.name.lower()
+        sel = labels == lab.id
+        if not sel.any():
+            continue
+        c = pts[sel].mean(axis=0)
+        if name.startswith("left "):
+            left.append(c)
+        elif name.startswith("right "):
+            right.append(c)
+        if any(k in name for k in ("parietal", "frontal", "occipital")):
+            cap.append(pts[sel])
+    if not left or not right or not cap:
+        return None
+    x = np.mean(left, axis=0) - np.mean(right, axis=0)
+    if np.linalg.norm(x) == 0:
+        return None
+    x /= np.linalg.norm(x)
+    z = np.concatenate(cap).mean(axis=0) - pts[labels > 0].mean(axis=0)
+    z -= x * (z @ x)
+    if np.linalg.norm(z) == 0:
+        return None
+    z /= np.linalg.norm(z)
+    y = np.cross(z, x)
+    # the cap-minus-mean direction leans back by LABEL_FRAME_TILT_DEG in the atlas frame
+    # (measured on the bundled BodyParts3D atlas); undo that lean
+    t = np.radians(LABEL_FRAME_TILT_DEG)
+    tilt = np.array([[1, 0, 0], [0, np.cos(t), np.sin(t)], [0, -np.sin(t), np.cos(t)]])
+    return np.stack([x, y, z], axis=1) @ tilt.T
+
+
 def _set_camera(plotter, points: np.ndarray, anatomical: bool, rotation: np.ndarray | None = None) -> None:
     """Frame ``points``: the atlas frame's view (rotated by ``rotation`` into the patient
     frame when given), or a principal-axis view."""
@@ -77,8 +120,9 @@ def render_mesh(mesh: LabelledMesh, path: str | os.PathLike, *, size=(1000, 800)
                 title: str | None = None, anatomical: bool | None = None) -> Path:
     """Render ``mesh`` coloured by its labels to a PNG, atomically.
 
-    ``anatomical``: use the atlas frame's lateral view (+x left, +z up); default: guessed
-    from the mesh (True when its extent looks like millimetres in the BodyParts3D frame).
+    ``anatomical``: True uses the atlas frame's left-lateral view (+x left, +z up) as is;
+    False a principal-axis view; None (default) orients that view by the mesh's own bone
+    labels (:func:`anatomical_rotation`), falling back to principal axes.
     """
     _headless_setup()
     import pyvista as pv
@@ -86,7 +130,9 @@ def render_mesh(mesh: LabelledMesh, path: str | os.PathLike, *, size=(1000, 800)
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise AtlassegError(f"cannot write {path}: the output must be a .png file")
+    rotation = None
     if anatomical is None:
+        rotation = anatomical_rotation(mesh)
         anatomical = False
     plotter = pv.Plotter(off_screen=True, window_size=list(size))
     try:
@@ -94,7 +140,7 @@ def render_mesh(mesh: LabelledMesh, path: str | os.PathLike, *, size=(1000, 800)
         _add(plotter, mesh)
         if title:
             plotter.add_text(title, font_size=12, color="black")
-        _set_camera(plotter, mesh.points, anatomical)
+        _set_camera(plotter, mesh.points, anatomical, rotation)
         with atomic_write(path) as tmp:
             plotter.screenshot(str(tmp))
     finally:
