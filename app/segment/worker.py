@@ -139,4 +139,7 @@ class ThreadRunner(QtCore.QObject):
 
     @QtCore.Slot()
     def _on_thread_finished(self) -> None:
-        self._alive.pop(self.sender(), None)
+        thread = self.sender()
+        if thread in self._alive:
+            thread.wait()  # ``finished`` comes from the ending thread: let it really end first
+            self._alive.pop(thread, None)
