@@ -243,10 +243,14 @@ class SegmentWorkflow(QtCore.QObject):
     def _on_failed(self, message: str) -> None:
         self._error(message, "Segmentation failed")
 
+    _truth_seen = None
+
     def _on_evaluation(self) -> None:
         self.review_panel.refresh()
-        if self.controller.evaluation is not None:
-            self.review_panel.set_mode("wrong")
+        truth = self.controller.truth
+        if self.controller.evaluation is not None and truth is not self._truth_seen:
+            self.review_panel.set_mode("wrong")  # a new truth: show where it disagrees
+        self._truth_seen = truth
         self.stage_viewer.update_label_colors()
 
     def _on_mode(self, mode: str) -> None:

@@ -154,7 +154,8 @@ def test_bundled_run_matches_cli(seg, qtbot, tmp_path):
     events = []
     ctl.progress.connect(lambda f, s, m: events.append(f))
     run = run_and_wait(qtbot, wf)
-    assert events and max(events) == pytest.approx(1.0) and events == sorted(events) or max(events) <= 1.0
+    assert events and min(events) >= 0.0 and max(events) == pytest.approx(1.0)
+    assert wf.run_panel.progress.value() == wf.run_panel.progress.maximum()
     doc = win.documents["result"]
     assert doc is ctl.document and win.workspace.active_key == "result"
     assert doc.n_points == run.patient.n_points and np.all(doc.labels > 0)
@@ -284,9 +285,12 @@ def test_correct_and_undo(done, qtbot, case_files):
     assert len(changed) and np.all(doc.labels[changed] == other)
     wf.refresh_now()
     assert wf.review_panel.rows[wf.review_panel.row_of(other)].vertices == counts[other] + len(changed)
+    wf.show_stage("labels")
+    wf.review_panel.set_mode("labels")
     rgba = wf.stage_viewer.view.colors_view("patient")
-    assert tuple(rgba[v, :3]) == tuple(doc.table.get(other).color) or wf.stage_viewer.color_mode != "labels"
-    assert ctl.evaluation is not None and ctl.evaluation.accuracy != acc0 or True
+    assert np.all(rgba[changed, :3] == doc.table.get(other).color)  # the stage view followed
+    truth = read_mesh(case_files["truth"]).labels
+    assert ctl.evaluation.accuracy == pytest.approx(np.mean(doc.labels == truth))  # re-compared
     # the corrected mesh is what gets saved
     assert np.array_equal(ctl.result_mesh().labels, doc.labels)
     win.undo()
@@ -294,6 +298,8 @@ def test_correct_and_undo(done, qtbot, case_files):
     wf.refresh_now()
     assert {r.id: r.vertices for r in wf.review_panel.rows} == counts
     assert ctl.evaluation.accuracy == pytest.approx(acc0)
+    rgba = wf.stage_viewer.view.colors_view("patient")
+    assert np.all(rgba[changed, :3] == np.array([doc.table.get(int(i)).color for i in before[changed]]))
     win.redo()
     assert np.all(doc.labels[changed] == other)
 
