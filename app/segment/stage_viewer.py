@@ -36,7 +36,7 @@ ATLAS_UP = (0.0, 0.0, 1.0)
 ATLAS_TINT = (200, 200, 200)
 STAGE_TITLES = {"input": "Input", "rigid": "Rigid", "elastic": "Elastic", "labels": "Labels"}
 STAGE_CAPTIONS = {
-    "input": "input: atlas (labels) and patient (grey) as loaded",
+    "input": "input: atlas (labels) and patient (grey) as loaded, each in its own frame",
     "rigid": "rigid: atlas aligned onto the patient (ICP)",
     "elastic": "elastic: warped atlas on the patient (TPS)",
     "labels": "labels: the patient coloured by the transferred labels",
@@ -313,6 +313,11 @@ class StageViewer(QtWidgets.QWidget):
         if self.stage != "labels" or self.controller.run is None or not self.view.has("patient"):
             return
         rgba, bar = self.label_colors()
+        title = STAGE_CAPTIONS["labels"] if self.color_mode == "labels" else \
+            f"labels stage: {review.MODE_TITLES[self.color_mode].lower()}"
+        if self.focus_label is not None and self.controller.document is not None:
+            title += f" · focus: {self.controller.document.table.name_of(self.focus_label)}"
+        self.view.set_title(title)
         self.view.update_colors("patient", rgba, None, render=False)
         if bar is None:
             self.view.hide_scalar_bar(render=False)

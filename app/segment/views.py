@@ -47,8 +47,9 @@ class SegmentViewport(Viewport):
         if self._bar is None:
             bar = vtkScalarBarActor()
             bar.SetOrientationToVertical()
-            bar.SetPosition(0.88, 0.1)
-            bar.SetPosition2(0.1, 0.8)
+            bar.SetPosition(0.9, 0.12)
+            bar.SetPosition2(0.08, 0.76)
+            bar.SetBarRatio(0.35)
             bar.SetNumberOfLabels(5)
             bar.SetLabelFormat("%.3g")
             bar.SetUnconstrainedFontSize(True)
