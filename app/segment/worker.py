@@ -114,7 +114,8 @@ class ThreadRunner(QtCore.QObject):
             connect(worker)
         worker.done.connect(self._on_done)  # queued: after the caller's own slots
         thread.started.connect(worker.run)
-        worker.done.connect(thread.quit)
+        # direct: the thread ends even while the GUI thread is blocked in wait()
+        worker.done.connect(thread.quit, QtCore.Qt.ConnectionType.DirectConnection)
         thread.finished.connect(self._on_thread_finished)
         self._alive[thread] = worker
         self.worker = worker

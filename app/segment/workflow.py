@@ -262,6 +262,19 @@ class SegmentWorkflow(QtCore.QObject):
     def _on_document_changed(self, key: str, what: str) -> None:
         if key == "atlas":
             self.run_panel.set_editor_atlas_available(True)
+        if key in ("atlas", "patient") and what == "loaded":
+            doc = self.window.documents.get(key)
+            path = getattr(doc, "path", None)
+            if path is not None and Path(path).exists():  # File ▸ Open also picks the input
+                if key == "atlas":
+                    if doc.mesh.has_labels:
+                        self.controller.set_atlas_path(path)
+                        with QtCore.QSignalBlocker(self.run_panel.editor_atlas):
+                            self.run_panel.editor_atlas.setChecked(False)
+                        self.run_panel.atlas_row.setEnabled(True)
+                else:
+                    self.controller.set_patient_path(path)
+                self.run_panel.sync_from_controller()
         if key != RESULT_KEY or self.window.documents.get(key) is not self.controller.document:
             return
         if what in ("labels", "table", "committed"):

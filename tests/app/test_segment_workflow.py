@@ -423,3 +423,43 @@ def test_failed_run_shows_reason_keeps_result(done, qtbot, tmp_path):
     # a missing file fails before starting
     ctl.set_patient_path(tmp_path / "nope.vtp")
     assert not ctl.start() and "no such" in win.errors[-1]
+
+
+def test_editor_files_become_the_inputs(seg, case_files, qtbot):
+    """File ▸ Open in the editor picks the segmentation inputs; Stage ▸ Input previews them."""
+    win, wf = seg
+    assert win.open_file(case_files["atlas"], "atlas")
+    assert win.open_file(case_files["patient"], "patient")
+    ctl = wf.controller
+    assert ctl.atlas_path == case_files["atlas"] and ctl.patient_path == case_files["patient"]
+    assert wf.run_panel.patient_row.edit.text() == str(case_files["patient"])
+    assert wf.show_input_preview()
+    wf.show_stage("input")
+    atlas = read_mesh(case_files["atlas"])
+    probe_labels(wf.stage_viewer.view, atlas.table, atlas.labels, need=2, min_px=8)
+    # before a run the other stages say so and show the patient
+    wf.show_stage("rigid")
+    assert wf.stage_viewer.view.keys() == ["patient"]
+
+
+def test_closing_the_window_mid_run_stops_the_worker(seg, qtbot, case_files, monkeypatch):
+    import app.segment.controller as controller_mod
+
+    win, wf = seg
+    ctl = wf.controller
+    ctl.set_atlas_path(case_files["atlas"])
+    ctl.set_patient_path(case_files["patient"])
+
+    def endless(atlas, patient, params):
+        yield Progress("input", 0.0, "start")
+        while True:
+            yield Progress("rigid", 0.1, "busy")
+            time.sleep(0.005)
+
+    monkeypatch.setattr(controller_mod, "iter_segment", endless)
+    with qtbot.waitSignal(ctl.progress, timeout=10_000):
+        assert ctl.start()
+    threads = list(ctl.runner._alive)
+    win.interactive = False
+    win.close()
+    assert wf._closed and all(t.isFinished() for t in threads)
