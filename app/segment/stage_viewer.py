@@ -33,6 +33,7 @@ PATIENT_GREY = (205, 200, 190)
 #: the atlas frame's view: left-lateral-anterior, +z up (as core.render's anatomical view)
 ATLAS_VIEW = (1.0, -0.8, 0.35)
 ATLAS_UP = (0.0, 0.0, 1.0)
+FOCUS_ALPHA = 60  # alpha of the vertices outside a focused label
 ATLAS_TINT = (200, 200, 200)
 STAGE_TITLES = {"input": "Input", "rigid": "Rigid", "elastic": "Elastic", "labels": "Labels"}
 STAGE_CAPTIONS = {
@@ -303,9 +304,12 @@ class StageViewer(QtWidgets.QWidget):
         else:
             rgba = base
         if self.focus_label is not None:
+            # the focused label as it is; the rest dimmed and see-through, so a bone inside
+            # the skull (sphenoid, ethmoid) shows
             mask = labels == self.focus_label
             rgba = rgba.copy()
             rgba[~mask, :3] = (0.3 * rgba[~mask, :3] + 0.7 * np.array(review.DIM)).astype(np.uint8)
+            rgba[~mask, 3] = FOCUS_ALPHA
         return rgba, bar
 
     def update_label_colors(self, *, render: bool = True) -> None:
