@@ -48,6 +48,7 @@ class SegmentWorkflow(QtCore.QObject):
         except (KeyError, RuntimeError):
             pass
         self.segment_dock.raise_()
+        QtCore.QTimer.singleShot(0, self._initial_sizes)
         self._build_menu()
         self._refresh_timer = QtCore.QTimer(self)
         self._refresh_timer.setSingleShot(True)
@@ -68,6 +69,14 @@ class SegmentWorkflow(QtCore.QObject):
         self.review_panel.clear_truth_requested.connect(lambda: c.set_truth(None))
         window.document_changed.connect(self._on_document_changed)
         self.run_panel.set_editor_atlas_available("atlas" in window.documents)
+
+    def _initial_sizes(self) -> None:
+        """The Segment / Review tab group gets most of the right column's height."""
+        w = self.window
+        try:
+            w.resizeDocks([self.segment_dock], [int(w.height() * 0.6)], QtCore.Qt.Orientation.Vertical)
+        except RuntimeError:  # the window is already gone
+            pass
 
     # -- menu -------------------------------------------------------------------------------
     def _build_menu(self) -> None:
