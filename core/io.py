@@ -263,12 +263,36 @@ def merge_corners(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     points : (n, 3) float64 in order of first appearance
     faces : (m, 3) int64
     """
-    uniq, first, inverse = np.unique(corners, axis=0, return_index=True, return_inverse=True)
-    order = np.argsort(first, kind="stable")
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    faces = rank[inverse.ravel()].reshape(-1, 3).astype(np.int64)
-    return uniq[order], faces
+    # Sort-based row unique: np.unique(axis=0) took 12 s on 3.9M corners. Rows are sorted
+    # by a 64-bit hash of their bits (a stable integer sort is fast); equal rows then sit
+    # together. A hash collision between different rows is detected and falls back to an
+    # exact lexicographic sort.
+    corners = np.ascontiguousarray(corners, dtype=np.float64) + 0.0  # -0.0 == 0.0
+    bits = corners.view(np.uint64)
+    with np.errstate(over="ignore"):
+        h = (bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F))
+        h ^= bits[:, 2] * np.uint64(0x165667B19E3779F9)
+        h ^= h >> np.uint64(29)
+    order = np.argsort(h, kind="stable")  # stable: equal rows keep their file order
+    hs = h[order]
+    srt = corners[order]
+    same_row = np.all(srt[1:] == srt[:-1], axis=1)
+    if np.any((hs[1:] == hs[:-1]) & ~same_row):
+        order = np.lexsort(corners.T[::-1])
+        srt = corners[order]
+        same_row = np.all(srt[1:] == srt[:-1], axis=1)
+    new = np.empty(len(srt), dtype=bool)
+    new[0] = True
+    np.logical_not(same_row, out=new[1:])
+    group = np.cumsum(new) - 1  # group id of each sorted corner
+    first = order[new]  # first appearance of each distinct point
+    rank = np.empty(len(first), dtype=np.int64)  # distinct points numbered by first appearance
+    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+    inverse = np.empty(len(corners), dtype=np.int64)
+    inverse[order] = rank[group]
+    points = np.empty((len(first), 3))
+    points[rank] = corners[first]
+    return points, inverse.reshape(-1, 3)
 
 
 _PLY_TYPES = {
