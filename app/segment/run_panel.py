@@ -116,7 +116,12 @@ class RunPanel(QtWidgets.QWidget):
         self.atlas_row.set_path(self.controller.atlas_path)
         self.patient_row.set_path(self.controller.patient_path)
 
+    #: called before a run starts; False stops it (the workflow asks about unsaved corrections)
+    confirm_start = staticmethod(lambda: True)
+
     def run(self) -> None:
+        if self.controller.running or not self.confirm_start():
+            return
         try:
             self.controller.set_params(self.params_panel.params())
         except Exception as exc:  # ConfigError from a bad editor value

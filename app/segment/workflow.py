@@ -69,6 +69,7 @@ class SegmentWorkflow(QtCore.QObject):
         self.review_panel.clear_truth_requested.connect(lambda: c.set_truth(None))
         window.document_changed.connect(self._on_document_changed)
         self.run_panel.set_editor_atlas_available("atlas" in window.documents)
+        self.run_panel.confirm_start = self._confirm_new_run
 
     def _initial_sizes(self) -> None:
         """The Segment / Review tab group gets most of the right column's height."""
@@ -111,6 +112,16 @@ class SegmentWorkflow(QtCore.QObject):
         self.stages_dock.show()
         self.stages_dock.raise_()
         self.stage_viewer.set_stage(stage)
+
+    def _confirm_new_run(self) -> bool:
+        """A new result replaces the current one: ask first if it has unsaved corrections."""
+        doc = self.controller.document
+        if doc is None or not doc.dirty or not self.window.interactive:
+            return True
+        answer = QtWidgets.QMessageBox.question(
+            self.window, "Run the segmentation again?",
+            f"{doc.name} has corrections that are not saved. A new run replaces the result. Go on?")
+        return answer == QtWidgets.QMessageBox.StandardButton.Yes
 
     def show_input_preview(self) -> bool:
         """Read the chosen atlas and patient and show them in the input stage."""

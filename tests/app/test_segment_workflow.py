@@ -14,7 +14,7 @@ import pytest
 
 pytestmark = pytest.mark.gui
 
-from PySide6 import QtCore  # noqa: E402
+from PySide6 import QtCore, QtWidgets  # noqa: E402
 
 from core.io import read_color_table, read_mesh, write_mesh  # noqa: E402
 from core.mesh import LabelledMesh  # noqa: E402
@@ -463,3 +463,18 @@ def test_closing_the_window_mid_run_stops_the_worker(seg, qtbot, case_files, mon
     win.interactive = False
     win.close()
     assert wf._closed and all(t.isFinished() for t in threads)
+
+
+def test_rerun_asks_before_dropping_corrections(done, dialogs, qtbot):
+    win, wf = done
+    ctl = wf.controller
+    doc = ctl.document
+    doc.paint("fix", np.arange(20), int(doc.table.ids[2]))
+    dialogs["answer"] = QtWidgets.QMessageBox.StandardButton.No
+    wf.run_panel.run_button.click()
+    assert dialogs["question"] and not ctl.running and ctl.document is doc
+    dialogs["answer"] = QtWidgets.QMessageBox.StandardButton.Yes
+    with qtbot.waitSignal(ctl.run_finished, timeout=RUN_TIMEOUT):
+        wf.run_panel.run_button.click()
+    qtbot.waitUntil(lambda: not ctl.running, timeout=10_000)
+    assert ctl.document is not doc and win.documents["result"] is ctl.document and not ctl.document.dirty
