@@ -69,10 +69,9 @@ def startup_hook(window, args) -> None:
     if run:
         loop = QtCore.QEventLoop()
         ctl.running_changed.connect(lambda running: None if running else loop.quit())
-        if ctl.start():
-            if getattr(args, "screenshot", None) is not None:
-                loop.exec()  # block: the screenshot must show the result
-                QtWidgets.QApplication.processEvents()
+        if ctl.start() and getattr(args, "screenshot", None) is not None:
+            loop.exec()  # block: the screenshot must show the result
+            QtWidgets.QApplication.processEvents()
     if stage:
         wf.show_stage(stage)
         if getattr(args, "screenshot", None) is not None:

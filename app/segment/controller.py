@@ -10,13 +10,17 @@ and the window wiring only call it and listen to its signals.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from PySide6 import QtCore
 
+from app.document import Document
+from app.segment import export, review
+from app.segment.worker import GeneratorWorker, ThreadRunner
 from core.errors import AtlassegError
 from core.evaluate import Evaluation
 from core.io import read_mesh
@@ -24,10 +28,6 @@ from core.mesh import LabelledMesh
 from core.params import SegmentParams
 from core.pipeline import STAGES, SegmentResult, StageResult, iter_segment
 from core.progress import Progress
-
-from app.document import Document
-from app.segment import export, review
-from app.segment.worker import GeneratorWorker, ThreadRunner
 
 RESOURCES = Path(__file__).resolve().parents[2] / "resources"
 DEFAULT_ATLAS = RESOURCES / "skull_atlas.vtp"

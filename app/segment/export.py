@@ -15,12 +15,11 @@ from typing import Any
 
 import numpy as np
 
+from app.segment.review import label_rows
 from core.errors import MeshWriteError
 from core.evaluate import Evaluation
 from core.io import check_writable, write_mesh, write_text_atomic
 from core.mesh import LabelledMesh, LabelTable
-
-from app.segment.review import label_rows
 
 
 def save_result(mesh: LabelledMesh, path: str | Path) -> list[Path]:

@@ -99,7 +99,7 @@ class FloatEdit(QtWidgets.QLineEdit):
         except ValueError:
             raise ConfigError(f"{self.objectName() or 'value'}: {self.text()!r} is not a number") from None
 
-    def setValue(self, v: float) -> None:  # noqa: N802 - Qt naming
+    def setValue(self, v: float) -> None:
         self.setText(repr(float(v)) if abs(float(v)) < 1e16 else f"{float(v):g}")
 
 

@@ -6,9 +6,9 @@ from pathlib import Path
 
 from PySide6 import QtCore, QtWidgets
 
-from core.io import READ_FORMATS
-
 from app.segment.params_panel import ParamsPanel
+from core.errors import AtlassegError
+from core.io import READ_FORMATS
 
 MESH_FILTER = "Meshes ({})".format(" ".join(f"*{s}" for s in READ_FORMATS))
 
@@ -124,7 +124,7 @@ class RunPanel(QtWidgets.QWidget):
             return
         try:
             self.controller.set_params(self.params_panel.params())
-        except Exception as exc:  # ConfigError from a bad editor value
+        except AtlassegError as exc:  # ConfigError from a bad editor value
             self.controller.run_failed.emit(str(exc))
             return
         self.controller.start()
@@ -138,7 +138,7 @@ class RunPanel(QtWidgets.QWidget):
             self.status.setText("running…")
 
     def _progress(self, fraction: float, stage: str, message: str) -> None:
-        self.progress.setValue(int(round(1000 * fraction)))
+        self.progress.setValue(round(1000 * fraction))
         self.progress.setFormat(f"{stage}: %p%")
         if message:
             self.status.setText(f"{stage}: {message}")

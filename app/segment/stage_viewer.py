@@ -24,10 +24,9 @@ from __future__ import annotations
 import numpy as np
 from PySide6 import QtCore, QtWidgets
 
-from core.pipeline import STAGES
-
 from app.segment import review
 from app.segment.views import CameraLink, SegmentViewport
+from core.pipeline import STAGES
 
 PATIENT_GREY = (205, 200, 190)
 #: the atlas frame's view: left-lateral-anterior, +z up (as core.render's anatomical view)
@@ -180,7 +179,7 @@ class StageViewer(QtWidgets.QWidget):
     def set_opacity(self, opacity: float) -> None:
         self.opacity = float(min(max(opacity, 0.0), 1.0))
         with QtCore.QSignalBlocker(self.opacity_slider):
-            self.opacity_slider.setValue(int(round(self.opacity * 100)))
+            self.opacity_slider.setValue(round(self.opacity * 100))
         if self.view.has("atlas") and self.stage in ("rigid", "elastic"):
             self.view.set_opacity("atlas", self.opacity)
 

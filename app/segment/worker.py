@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import threading
 import traceback
-from typing import Any, Callable, Generator
+from collections.abc import Callable, Generator
+from typing import Any
 
 from PySide6 import QtCore
 

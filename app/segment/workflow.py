@@ -14,12 +14,11 @@ from pathlib import Path
 
 from PySide6 import QtCore, QtWidgets
 
-from core.errors import AtlassegError
-
 from app.segment.controller import SegmentController
 from app.segment.review_panel import ReviewPanel
 from app.segment.run_panel import MESH_FILTER, RunPanel
 from app.segment.stage_viewer import StageViewer
+from core.errors import AtlassegError
 
 RESULT_KEY = "result"
 
@@ -315,7 +314,7 @@ class SegmentWorkflow(QtCore.QObject):
             self._refresh_timer.stop()
             self._refresh_after_edit()
 
-    def eventFilter(self, obj, ev) -> bool:  # noqa: N802 - Qt API
+    def eventFilter(self, obj, ev) -> bool:
         """On the window's close: let it decide, then stop the run and close our viewports."""
         if obj is self.window and ev.type() == QtCore.QEvent.Type.Close and not self._closed:
             self.window.closeEvent(ev)

@@ -12,11 +12,11 @@ import pytest
 
 pytestmark = pytest.mark.gui
 
-from PySide6 import QtCore  # noqa: E402
+from PySide6 import QtCore
 
-from core.errors import AtlassegError, ConfigError  # noqa: E402
-from core.params import SECTIONS, SegmentParams, preset_params  # noqa: E402
-from core.progress import Progress  # noqa: E402
+from core.errors import AtlassegError, ConfigError
+from core.params import SECTIONS, SegmentParams, preset_params
+from core.progress import Progress
 
 
 # ----------------------------------------------------------------------------- params panel
@@ -60,7 +60,7 @@ def test_model_and_view_stay_in_step(panel, qtbot):
     assert panel.params().transfer.max_distance == 2.5
     panel.editors["rigid.scale"].w.setCurrentIndex(0)  # True
     assert panel.params().rigid.scale is True
-    lo, hi = panel.editors["rigid.scale_bounds"].parts
+    lo, _hi = panel.editors["rigid.scale_bounds"].parts
     lo.setText("0.5")
     lo.editingFinished.emit()
     assert panel.params().rigid.scale_bounds == (0.5, 5.0)
@@ -227,12 +227,11 @@ def test_overall_progress_is_monotonic():
 # ----------------------------------------------------------------------------- the command line
 def test_cli_run_stage_screenshot(qtbot, tmp_path):
     """``atlasseg-gui --atlas A --patient P --run --stage labels --screenshot out.png``."""
+    from app.__main__ import STARTUP_HOOKS, main
     from core.io import read_mesh, write_mesh
     from core.validate import CaseSpec, make_case
     from tests.conftest import RESOURCES
     from tests.helpers import decimated_atlas
-
-    from app.__main__ import STARTUP_HOOKS, main
 
     atlas = decimated_atlas(read_mesh(RESOURCES / "skull_atlas.vtp", require_labels=True), 2000)
     case = make_case(atlas, CaseSpec(seed=2, patient_points=2400, deform=0.04))

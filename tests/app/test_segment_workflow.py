@@ -14,13 +14,13 @@ import pytest
 
 pytestmark = pytest.mark.gui
 
-from PySide6 import QtCore, QtWidgets  # noqa: E402
+from PySide6 import QtWidgets
 
-from core.io import read_color_table, read_mesh, write_mesh  # noqa: E402
-from core.mesh import LabelledMesh  # noqa: E402
-from core.params import SegmentParams, preset_params  # noqa: E402
-from core.progress import Progress  # noqa: E402
-from tests.conftest import RESOURCES, ROOT  # noqa: E402
+from core.io import read_color_table, read_mesh, write_mesh
+from core.mesh import LabelledMesh
+from core.params import SegmentParams, preset_params
+from core.progress import Progress
+from tests.conftest import RESOURCES, ROOT
 
 RUN_TIMEOUT = 120_000
 
@@ -165,7 +165,7 @@ def test_bundled_run_matches_cli(seg, qtbot, tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "core.cli", "segment", str(RESOURCES / "skull_atlas.vtp"),
          str(RESOURCES / "sample_patient.vtp"), "-o", str(out), "--config", str(cfg), "--seed", str(seed), "-q"],
-        cwd=ROOT, capture_output=True, text=True, timeout=300)
+        cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 0, proc.stderr
     cli = read_mesh(out)
     np.testing.assert_array_equal(cli.labels, doc.labels)
@@ -173,7 +173,7 @@ def test_bundled_run_matches_cli(seg, qtbot, tmp_path):
 
 def test_small_run_views_and_stages(done, qtbot):
     """Every stage view renders with the label colours; the info shows the ICP/TPS figures."""
-    win, wf = done
+    _win, wf = done
     sv = wf.stage_viewer
     run = wf.controller.run
     atlas = run.atlas
@@ -213,7 +213,7 @@ def test_small_run_views_and_stages(done, qtbot):
 
 
 def test_review_modes_focus_and_truth(done, qtbot, case_files):
-    win, wf = done
+    _win, wf = done
     ctl, sv, rp = wf.controller, wf.stage_viewer, wf.review_panel
     doc = ctl.document
     # the per-label table: counts and areas of the result
@@ -257,7 +257,7 @@ def test_review_modes_focus_and_truth(done, qtbot, case_files):
     rgba = sv.view.colors_view("patient")
     assert np.count_nonzero(np.all(rgba[:, :3] == review.HIGHLIGHT, axis=1)) == ev.n_wrong
     assert not rp.table.isColumnHidden(5) and "accuracy" in rp.truth_label.text()
-    assert {r.id for r in rp.rows if r.dice is not None} >= set(int(i) for i in np.unique(truth.labels) if i)
+    assert {r.id for r in rp.rows if r.dice is not None} >= {int(i) for i in np.unique(truth.labels) if i}
 
 
 def test_correct_and_undo(done, qtbot, case_files):
@@ -305,7 +305,7 @@ def test_correct_and_undo(done, qtbot, case_files):
 
 
 def test_export_and_read_back(done, tmp_path):
-    win, wf = done
+    _win, wf = done
     ctl = wf.controller
     doc = ctl.document
     doc.paint("fix", np.arange(30), int(doc.table.ids[0]))  # a correction is exported too
@@ -325,7 +325,7 @@ def test_export_and_read_back(done, tmp_path):
     from app.segment.export import face_labels
 
     fl = face_labels(mesh.faces, mesh.labels)
-    assert set(out) == set(int(i) for i in np.unique(fl) if i)
+    assert set(out) == {int(i) for i in np.unique(fl) if i}
     total = 0
     for lid, path in out.items():
         part = read_mesh(path)
