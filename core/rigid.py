@@ -84,6 +84,20 @@ EXPLORE_RATIO = 1.5
 EXPLORE_CANDIDATES = 48
 # ... each at these multiples of the pre-estimated scale (which a partial cloud biases).
 EXPLORE_SCALES = (0.7, 1.0, 1.4)
+# The spread search first assumes that the target is a part of the source: the part's RMS
+# radius is the smaller, so the scale is at least the pre-estimate. It refines more of its
+# best candidates, since the one-way ranking of the short runs is less sharp.
+PART_SCALES = (1.0, 1.2, 1.45)
+EXPLORE_KEEP = 6
+# A final pose whose target is a part of the source must still match this fraction of the
+# source points (see _Problem.loose).
+MIN_OVERLAP = 0.3
+# A pose also looks wrong when the TAIL_QUANTILE of the better direction's distances is over
+# TAIL_RATIO times their median and TAIL_TRIGGER vertex spacings of the searched cloud (right
+# poses, also across subjects, give about 2 times the median).
+TAIL_QUANTILE = 0.9
+TAIL_RATIO = 2.8
+TAIL_TRIGGER = 4.5
 # Extrapolation of the ICP steps: successive steps whose directions have a cosine above
 # ACCEL_COS are stretched, by up to ACCEL_MAX times.
 ACCEL_COS = 0.9
@@ -548,20 +562,26 @@ class _Problem:
             keep &= d <= float(self.params.max_distance)
         return keep
 
-    def match(self, st: _State, level: str):
-        """Correspondence pairs (src_pts, dst_pts, distances), one per direction."""
+    def match(self, st: _State, level: str, only: str | None = None):
+        """Correspondence pairs (src_pts, dst_pts, distances, spacing), one per direction.
+
+        ``only="target"`` matches target->source only (the target is taken to be a part of
+        the source), ``only="source"`` source->target only; ``None`` both (if symmetric).
+        """
         s_idx, t_idx = self.levels[level]
         which = "sample" if level == "coarse" else "full"
         tree_t, tree_s = self.trees[which]
         map_t, map_s = self.tree_index[which]
         gap_t, gap_s = self.spacing[which]
         s_pts = self.src[s_idx]
-        x = s_pts @ (st.s * st.R).T + st.t
-        d1, i1 = tree_t.query(x, workers=_workers(len(x)))
-        if map_t is not None:
-            i1 = map_t[i1]
-        pairs = [(s_pts, self.tgt[i1], d1, gap_t)]
-        if tree_s is not None:
+        pairs = []
+        if only != "target":
+            x = s_pts @ (st.s * st.R).T + st.t
+            d1, i1 = tree_t.query(x, workers=_workers(len(x)))
+            if map_t is not None:
+                i1 = map_t[i1]
+            pairs.append((s_pts, self.tgt[i1], d1, gap_t))
+        if only != "source" and tree_s is not None:
             t_pts = self.tgt[t_idx]
             y = ((t_pts - st.t) @ st.R) / st.s
             d2, i2 = tree_s.query(y, workers=_workers(len(y)))
@@ -617,20 +637,42 @@ class _Problem:
                 t = wn @ dst - s * (R @ (wn @ src))
         return _State(R=R, t=t, s=s, iterations=st.iterations, at_bound=at_bound)
 
-    def loose(self, st: _State, level: str = "medium") -> str:
-        """Why the pose looks wrong, or "" if it does not: the two directions disagree (one
-        median distance over ``EXPLORE_RATIO`` times the other plus two vertex spacings),
-        or even the better direction has a median distance of more than
-        ``EXPLORE_TRIGGER`` vertex spacings."""
+    def loose(self, st: _State, level: str = "medium", *, final: bool = False) -> str:
+        """Why the pose looks wrong, or "" if it does not.
+
+        * The two directions disagree: one median distance is over ``EXPLORE_RATIO`` times
+          the other plus two vertex spacings. With ``final`` this is accepted when the
+          target->source direction is the better one and at least ``MIN_OVERLAP`` of the
+          source points still have a match: the target is then a (possibly deep) part of
+          the source, such as a patient with the top of the skull cropped away.
+        * Even the better direction has a median distance of more than ``EXPLORE_TRIGGER``
+          vertex spacings, or a long tail (``TAIL_QUANTILE``, ``TAIL_RATIO``).
+        """
         pairs = self.match(st, level)
         meds = sorted((float(np.median(p[2])), p[3]) for p in pairs)
         if len(meds) == 2 and meds[1][0] > EXPLORE_RATIO * meds[0][0] + 2.0 * meds[1][1]:
-            return (f"the two matching directions disagree (median distances "
-                    f"{meds[0][0]:.3g} and {meds[1][0]:.3g})")
+            d_src, d_tgt = pairs[0][2], pairs[1][2]
+            cutoff = MEDIAN_CUTOFF * max(meds[0][0], pairs[0][3])
+            overlap = float((d_src <= cutoff).mean())
+            part_of_source = float(np.median(d_tgt)) < float(np.median(d_src))
+            if not (final and part_of_source and overlap >= MIN_OVERLAP):
+                return (f"the two matching directions disagree (median distances "
+                        f"{meds[0][0]:.3g} and {meds[1][0]:.3g}; {overlap:.0%} of the source "
+                        f"matched)")
         gap = max(p[3] for p in pairs)
         if meds[0][0] > EXPLORE_TRIGGER * gap:
             return (f"median distance {meds[0][0]:.3g} is over {EXPLORE_TRIGGER:g} vertex "
                     f"spacings ({gap:.3g})")
+        # the direction that matches well (from the part to the whole, if one cloud is a
+        # part of the other) must match nearly everywhere: a wrong pose that overlaps the
+        # clouds in one region leaves a tail of far points
+        part = min(pairs, key=lambda p: float(np.median(p[2])))
+        med = float(np.median(part[2]))
+        tail = float(np.quantile(part[2], TAIL_QUANTILE))
+        if tail > max(TAIL_TRIGGER * part[3], TAIL_RATIO * med):
+            return (f"{TAIL_QUANTILE:.0%} of the better direction's distances reach {tail:.3g}, "
+                    f"over {TAIL_RATIO:g} times their median ({med:.3g}) and "
+                    f"{TAIL_TRIGGER:g} vertex spacings ({part[3]:.3g})")
         return ""
 
     # -- registration state as a vector, for the extrapolation --------------------------
@@ -648,7 +690,8 @@ class _Problem:
         t = v[5:] * self.r_t - s * (R @ self.c_s)
         return _State(R=R, t=t, s=s)
 
-    def icp(self, st: _State, n_iter: int, *, level: str, with_scale: bool, bounds, tol: float):
+    def icp(self, st: _State, n_iter: int, *, level: str, with_scale: bool, bounds, tol: float,
+            only: str | None = None):
         """Run up to ``n_iter`` updates from ``st``; a generator yielding after each, returns
         the final state (whose rms/score describe its own transform).
 
@@ -660,12 +703,12 @@ class _Problem:
         prev = math.inf
         alpha, prev_delta, fallback = 1.0, None, None
         for k in range(n_iter + 1):
-            pairs = self.match(st, level)
+            pairs = self.match(st, level, only)
             masks, rms, frac, score = self.evaluate(pairs)
             if fallback is not None:
                 if rms > prev:
                     st, alpha, prev_delta = fallback, 1.0, None
-                    pairs = self.match(st, level)
+                    pairs = self.match(st, level, only)
                     masks, rms, frac, score = self.evaluate(pairs)
                 fallback = None
             st.rms, st.score, st.inlier_fraction = rms, score, frac
@@ -757,26 +800,32 @@ def iter_register_rigid(
     else:
         rotations = [np.eye(3)]
 
-    def search(rotations, f0: float, f1: float, label: str):
-        """Short ICP from every rotation, longer from the best few; the best state."""
+    def search(rotations, f0: float, f1: float, label: str, only: str | None = None,
+               keep: int = MEDIUM_KEEP):
+        """Short ICP from every rotation, longer from the best few; the best state.
+
+        With ``only``, the ICP runs match in that one direction (see ``_Problem.match``),
+        and the results are ranked by the score of both directions."""
         coarse = []
         f_mid = f0 + 0.75 * (f1 - f0)
         for i, R0 in enumerate(rotations):
             st = yield from _drain(
                 prob.icp(start(R0), COARSE_ITERATIONS, level="coarse", with_scale=with_scale,
-                         bounds=bounds, tol=tol)
+                         bounds=bounds, tol=tol, only=only)
             )
             coarse.append(st)
             yield Progress(STAGE, f0 + (f_mid - f0) * (i + 1) / len(rotations),
                            f"{label} {i + 1}/{len(rotations)}: rms {st.rms:.4g}")
-        order = sorted(range(len(coarse)), key=lambda j: coarse[j].score)[:MEDIUM_KEEP]
+        order = sorted(range(len(coarse)), key=lambda j: coarse[j].score)[:keep]
         medium = []
         for rank, j in enumerate(order):
             st = _State(R=coarse[j].R, t=coarse[j].t, s=coarse[j].s)
             st = yield from _drain(
                 prob.icp(st, MEDIUM_ITERATIONS, level="medium", with_scale=with_scale,
-                         bounds=bounds, tol=tol)
+                         bounds=bounds, tol=tol, only=only)
             )
+            if only is not None:
+                _, st.rms, st.inlier_fraction, st.score = prob.evaluate(prob.match(st, "medium"))
             medium.append(st)
             yield Progress(STAGE, f_mid + (f1 - f_mid) * (rank + 1) / len(order),
                            f"{label}: refining the best {rank + 1}/{len(order)}")
@@ -794,9 +843,19 @@ def iter_register_rigid(
             rots = [quaternion_to_matrix(q) for q in _spread_quaternions(EXPLORE_CANDIDATES)]
             factors = EXPLORE_SCALES if with_scale else (1.0,)
             poses = [(R0, f) for f in factors for R0 in rots]
-            other = yield from search(poses, 0.45, 0.7, "spread pose")
-            if other.score < best.score:
-                best = other
+            if params.symmetric:
+                # first as if the target were a part of the source (a cropped patient
+                # against a whole atlas): matching only from the target, the unmatched rest
+                # of the source cannot pull the scale down while the pose is still far off
+                part_poses = [(R0, f) for f in PART_SCALES for R0 in rots]
+                other = yield from search(part_poses, 0.45, 0.6, "spread pose (part)",
+                                          only="target", keep=EXPLORE_KEEP)
+                if other.score < best.score:
+                    best = other
+            if not params.symmetric or prob.loose(best, final=True):
+                other = yield from search(poses, 0.6, 0.7, "spread pose")
+                if other.score < best.score:
+                    best = other
     yield Progress(STAGE, 0.7, f"best initial pose: rms {best.rms:.4g}")
 
     # full refinement
@@ -815,7 +874,7 @@ def iter_register_rigid(
         st = fixed
 
     failed, why = False, []
-    suspicious = prob.loose(st, "full") if params.symmetric else ""
+    suspicious = prob.loose(st, "full", final=True) if params.symmetric else ""
     if suspicious:
         failed = True
         why.append(suspicious)
