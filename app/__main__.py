@@ -114,8 +114,10 @@ def main(argv: list[str] | None = None) -> int:
     for hook in STARTUP_HOOKS:
         hook(win, args)
     if shot:
-        for msg in win.errors:
+        for msg in dict.fromkeys(win.errors):  # each reason once
             print(f"atlasseg-gui: error: {msg}", file=sys.stderr)
+        if win.errors:  # a failed file, parameter or run: no screenshot, non-zero exit
+            status = 2
         if status == 0:
             for _ in range(5):
                 app.processEvents()
