@@ -92,6 +92,9 @@ EXPLORE_KEEP = 6
 # A final pose whose target is a part of the source must still match this fraction of the
 # source points (see _Problem.loose).
 MIN_OVERLAP = 0.3
+# ... and such a pose is polished matching from the target only when the source->target
+# median distance is over PART_RATIO times the target->source one.
+PART_RATIO = 1.5
 # A pose also looks wrong when the TAIL_QUANTILE of the better direction's distances is over
 # TAIL_RATIO times their median and TAIL_TRIGGER vertex spacings of the searched cloud (right
 # poses, also across subjects, give about 2 times the median).
@@ -637,6 +640,17 @@ class _Problem:
                 t = wn @ dst - s * (R @ (wn @ src))
         return _State(R=R, t=t, s=s, iterations=st.iterations, at_bound=at_bound)
 
+    def target_is_part(self, st: _State, level: str = "full") -> bool:
+        """The target->source median distance is under 1 / ``PART_RATIO`` of the other's
+        and at least ``MIN_OVERLAP`` of the source points have a match."""
+        pairs = self.match(st, level)
+        if len(pairs) != 2:
+            return False
+        m_src, m_tgt = (float(np.median(p[2])) for p in pairs)
+        cutoff = MEDIAN_CUTOFF * max(m_tgt, pairs[0][3])
+        overlap = float((pairs[0][2] <= cutoff).mean())
+        return m_src > PART_RATIO * m_tgt and overlap >= MIN_OVERLAP
+
     def loose(self, st: _State, level: str = "medium", *, final: bool = False) -> str:
         """Why the pose looks wrong, or "" if it does not.
 
@@ -864,6 +878,17 @@ def iter_register_rigid(
                    bounds=bounds, tol=tol)
     st = yield from _drain(gen, lambda k: Progress(
         STAGE, 0.7 + 0.28 * min(1.0, (k + 1) / params.max_iterations), f"refining: step {k + 1}"))
+    part_note = ""
+    if params.symmetric and prob.target_is_part(st):
+        # The target is a part of the source (a cropped patient): the source->target pairs
+        # near the rim of the part pull the source into it (the scale shrinks). Matching
+        # only from the part to the whole has no such bias; polish the pose that way.
+        polished = _State(R=st.R, t=st.t, s=st.s, iterations=st.iterations)
+        polished = yield from _drain(prob.icp(polished, int(params.max_iterations), level="full",
+                                              with_scale=with_scale, bounds=bounds, tol=tol,
+                                              only="target"))
+        if not prob.loose(polished, "full", final=True):
+            st, part_note = polished, "; target is a part of the source, polished one-way"
     scale_note = ""
     if params.scale == "auto" and abs(st.s - 1.0) <= AUTO_SCALE_TOLERANCE:
         fixed = _State(R=st.R, t=st.t + (st.s - 1.0) * (st.R @ c_s), s=1.0)
@@ -890,7 +915,7 @@ def iter_register_rigid(
         why.append(f"only {st.inlier_fraction:.1%} of the sampled points have a correspondence")
     status = "converged" if st.converged else f"stopped at kmax={params.max_iterations}"
     message = (f"failed: {'; '.join(why)}" if failed else
-               f"{status} after {st.iterations} iterations, rms {st.rms:.4g}{scale_note}")
+               f"{status} after {st.iterations} iterations, rms {st.rms:.4g}{part_note}{scale_note}")
     yield Progress(STAGE, 1.0, message)
     return _make_result(st, failed, message, n_candidates=len(rotations), initial_scale=s0,
                         explored=explored)
