@@ -57,6 +57,23 @@ and later iterations only re-solve. Correspondences are symmetric:
   to the control point that owns that atlas sample (nearest control point on the atlas),
   averaged per control point. A control point with both gets their mean and double weight.
 
+Point-to-plane fit (when faces are given). Closest-point pairs carry little information
+along the surface: on the smooth vault the closest patient vertex lies just below the
+control point, so fitting the spline to the matched *points* pins every control point to its
+current along-surface position, and that error (the 95th-percentile vertex error of ~6 mm
+on the synthetic validation) only relaxes by a small step per iteration. So each matched
+pair is instead a 3x3 data metric ``A = eps I + (1 - eps) n n^T`` (``n`` the patient normal
+at the forward match, the atlas normal of the control point for the reverse one, ``eps =
+tangential_weight``): the distance to the tangent plane counts in full and the along-surface
+offset only with weight ``eps``. The spline minimising ``sum_i (f(c_i) - y_i)^T A_i
+(f(c_i) - y_i) + bending`` couples the three coordinates (a 3k x 3k system), so it is found
+by a few preconditioned conjugate-gradient steps (``solver_iterations``) whose
+preconditioner is the round's factorised isotropic system (each step one O(k^2)
+re-solve, :meth:`TPSSystem.fitted_displacement`), warm-started from the previous iteration.
+The along-surface displacement is then set by the bending energy: it follows the parts with
+shape features (face, orbits, skull base) instead of sticking where the rigid stage left
+it. ``solver_iterations=0`` gives the plain point-to-point update.
+
 Both are trimmed (beyond the ``trim_fraction`` quantile of all pair distances, beyond a
 robust cutoff ``median + 4 * 1.4826 * MAD``, beyond ``max_distance``) and, when faces are
 given, pairs whose vertex normals disagree (> 90 deg) are rejected, which stops the inner
@@ -131,6 +148,14 @@ class ElasticParams:
         (with a message) to fit, or :class:`RegistrationError` is raised.
     seed : int
         Seeds the sampling; results are deterministic for a given seed.
+    tangential_weight : float in [0, 1]
+        Weight of the along-surface part of each correspondence relative to the part
+        along the surface normal (point-to-plane matching; module docstring). ``1`` is
+        plain point-to-point matching. Needs the faces of both meshes (normals).
+    solver_iterations : int >= 0
+        Conjugate-gradient steps per correspondence update for the point-to-plane fit
+        (each one O(k^2) re-solve of the factorised system). ``0`` turns point-to-plane
+        off: each update is one isotropic fit to the matched points (the original scheme).
     """
 
     kernel: str = "r"
@@ -144,6 +169,8 @@ class ElasticParams:
     chunk_size: int = 20000
     memory_limit_mb: float = 1500.0
     seed: int = 0
+    tangential_weight: float = 0.01
+    solver_iterations: int = 10
 
     def __post_init__(self) -> None:
         if self.kernel not in KERNELS:
@@ -166,6 +193,14 @@ class ElasticParams:
             raise RegistrationError(f"elastic max_distance must be > 0, got {self.max_distance}")
         if int(self.chunk_size) < 1:
             raise RegistrationError(f"elastic chunk_size must be >= 1, got {self.chunk_size}")
+        if not (math.isfinite(self.tangential_weight) and 0.0 <= self.tangential_weight <= 1.0):
+            raise RegistrationError(
+                f"elastic tangential_weight must be in [0, 1], got {self.tangential_weight}"
+            )
+        if int(self.solver_iterations) < 0:
+            raise RegistrationError(
+                f"elastic solver_iterations must be >= 0, got {self.solver_iterations}"
+            )
         if not self.memory_limit_mb > 0:
             raise RegistrationError(
                 f"elastic memory_limit_mb must be > 0, got {self.memory_limit_mb}"
@@ -573,9 +608,13 @@ class TPSSystem:
         a[:k, k:] = basis
         a[k:, :k] = basis.T
         self.k, self.q = k, q
+        added = 0.0
         for extra in (0.0, 1e-10, 1e-7, 1e-4):
             if extra:
                 a[np.arange(k), np.arange(k)] += extra
+                added += extra
+            # the effective smoothing diagonal (fitted_displacement needs it)
+            self._diag = np.asarray(diag, dtype=np.float64) + added * alpha
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("error", scipy.linalg.LinAlgWarning)
@@ -587,6 +626,31 @@ class TPSSystem:
             except (np.linalg.LinAlgError, scipy.linalg.LinAlgWarning, ValueError):
                 continue
         self._lu, self._dense = None, a  # last resort: least squares on every fit
+
+    def fitted_displacement(self, disp: np.ndarray) -> np.ndarray:
+        """Values ``f(c_i) - c_i`` of the spline fitted to targets ``c_i + disp[i]`` (k, 3).
+
+        O(k^2) (one solve, no kernel evaluation): with smoothing the fitted values are the
+        targets minus ``lam / w_i`` times the kernel weights (the system's first block row).
+        This is the linear smoother ``M^-1 W`` of the registration's point-to-plane solver.
+        """
+        disp = np.asarray(disp, dtype=np.float64)
+        if not self.scale > 0:
+            shift = np.average(disp, axis=0, weights=self.weights)
+            return np.broadcast_to(shift, disp.shape).copy()
+        wd = self.weights[:, None] * (disp / self.scale)
+        inv, m = self.inverse, self.n_unique
+        dn = np.stack([np.bincount(inv, weights=wd[:, j], minlength=m) for j in range(3)], axis=1)
+        dn /= self.wsum[:, None]
+        k, q = self.k, self.q
+        rhs = np.zeros((k + q, 3))
+        rhs[:k] = dn
+        if self._lu is not None:
+            coef = scipy.linalg.lu_solve(self._lu, rhs, check_finite=False)
+        else:
+            coef = scipy.linalg.lstsq(self._dense, rhs, cond=1e-14, check_finite=False)[0]
+        vals = dn - self._diag[:, None] * (coef[:k] / self.alpha)
+        return self.scale * vals[inv]
 
     def fit(self, dst_ctrl) -> ThinPlateSpline:
         """The spline mapping the system's control points onto ``dst_ctrl`` (k, 3)."""
@@ -737,6 +801,63 @@ def _subsample(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
 
 
 _EXTRA_COARSE = 4  # extra (cheap) iterations per coarser round: 12, 8, 4 by default
+
+
+def _plane_terms(k: int, eps: float, hold_at: np.ndarray, terms) -> tuple[np.ndarray, np.ndarray]:
+    """Per-control-point data metrics ``A_i`` (k, 3, 3) and ``A_i y_i`` (k, 3).
+
+    ``terms`` is a list of ``(mask, normals, targets)``: each matched target contributes
+    ``eps I + (1 - eps) n n^T`` (its distance to the tangent plane, plus ``eps`` times
+    the along-surface part); a point's terms are averaged so that its metric has trace
+    at most 3 (eigenvalues in [eps, 1]). Points without a term get ``I`` towards
+    ``hold_at`` (they hold their current position)."""
+    am = np.zeros((k, 3, 3))
+    ay = np.zeros((k, 3))
+    cnt = np.zeros(k)
+    eye = np.eye(3)
+    for mask, nrm, targets in terms:
+        pm = eps * eye + (1.0 - eps) * nrm[:, :, None] * nrm[:, None, :]
+        am[mask] += pm
+        ay[mask] += np.einsum("kij,kj->ki", pm, targets)
+        cnt[mask] += 1.0
+    hold = cnt == 0
+    am[hold] = eye
+    ay[hold] = hold_at[hold]
+    cnt[hold] = 1.0
+    return am / cnt[:, None, None], ay / cnt[:, None]
+
+
+def _pcg_point_to_plane(system, am, b, x, xq, wcol, maxit, tol=3e-3):
+    """Preconditioned CG on ``(lam K + A) x = b`` (K the spline's bending matrix on the
+    nodes, A the per-node 3x3 data metrics), preconditioned by the isotropic system
+    ``M = W + lam K`` whose inverse is :meth:`TPSSystem.fitted_displacement`. ``xq`` tracks
+    ``M x`` so that the spline through the solution is ``system.fit(c + xq / W)``."""
+    def amul(v):
+        return np.einsum("kij,kj->ki", am, v)
+
+    r = b - (xq - wcol * x + amul(x))
+    bn = float(np.sqrt(np.sum(b * b))) or 1.0
+    z = system.fitted_displacement(r / wcol)
+    pv, pq = z.copy(), r.copy()
+    rz = float(np.sum(r * z))
+    for _ in range(maxit):
+        hp = pq - wcol * pv + amul(pv)
+        php = float(np.sum(pv * hp))
+        if not php > 0:
+            break
+        alpha = rz / php
+        x = x + alpha * pv
+        xq = xq + alpha * pq
+        r = r - alpha * hp
+        if float(np.sqrt(np.sum(r * r))) < tol * bn:
+            break
+        z = system.fitted_displacement(r / wcol)
+        rz_new = float(np.sum(r * z))
+        beta = rz_new / rz if rz > 0 else 0.0
+        rz = rz_new
+        pv = z + beta * pv
+        pq = r + beta * pq
+    return x, xq  # extra (cheap) iterations per coarser round: 12, 8, 4 by default
 _SAMPLE = 8000  # atlas / patient samples used for reverse correspondences
 
 
@@ -789,6 +910,8 @@ def iter_register_elastic(
     src_n = _vertex_normals(src, source_faces)
     tgt_n = _vertex_normals(tgt, target_faces)
     use_normals = src_n is not None and tgt_n is not None
+    eps = float(p.tangential_weight)
+    point_to_plane = use_normals and int(p.solver_iterations) > 0 and eps < 1.0
 
     t_tree = cKDTree(tgt)
     s_idx = _subsample(len(src), _SAMPLE, rng)
@@ -875,9 +998,31 @@ def iter_register_elastic(
                     memory_limit_mb=p.memory_limit_mb,
                     weights=w[keep] / 2.0 if p.symmetric else None,
                 )
-            # a kept control point without a correspondence this time stays where it is
-            step = np.where(w[:, None] > 0, acc / np.maximum(w, 1.0)[:, None], 0.0)
-            spline = system.fit(cur_c[keep] + step[keep])
+            if not point_to_plane:
+                # a kept control point without a correspondence this time stays where it is
+                step = np.where(w[:, None] > 0, acc / np.maximum(w, 1.0)[:, None], 0.0)
+                spline = system.fit(cur_c[keep] + step[keep])
+            else:
+                # point-to-plane: each kept control point gets a 3x3 data metric (mostly
+                # along the matched surface normal) and the exact minimiser of metric data
+                # term + bending is found by preconditioned CG (see _pcg_point_to_plane)
+                am, b = _plane_terms(
+                    kr, eps, cur_c,
+                    [(ok_f, tgt_n[j_f[ok_f]], tgt[j_f[ok_f]])]
+                    + ([(has, src_n[ctrl_idx[:kr]][has], cur_c[has] + mean_r[has])]
+                       if p.symmetric else []),
+                )
+                c0 = c_r[keep]
+                wcol = system.weights[:, None]
+                am = am[keep] * wcol[:, :, None]
+                b = wcol * b[keep] - np.einsum("kij,kj->ki", am, c0)
+                if it == 0:
+                    xq = wcol * (cur_c[keep] - c0)
+                    x = system.fitted_displacement(xq / wcol)
+                x, xq = _pcg_point_to_plane(
+                    system, am, b, x, xq, wcol, int(p.solver_iterations)
+                )
+                spline = system.fit(c0 + xq / wcol)
             done += 1
             yield Progress(
                 "elastic", 0.05 + 0.85 * done / total,

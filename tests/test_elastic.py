@@ -9,6 +9,7 @@ from core.elastic import (
     ElasticParams,
     ElasticResult,
     ThinPlateSpline,
+    TPSSystem,
     Warp,
     farthest_point_sampling,
     fit_tps,
@@ -166,6 +167,52 @@ def test_params_validation():
         ElasticParams(trim_fraction=0.0)
     with pytest.raises(RegistrationError, match="smoothing"):
         ElasticParams(smoothing=-1.0)
+    with pytest.raises(RegistrationError, match="tangential_weight"):
+        ElasticParams(tangential_weight=1.5)
+    with pytest.raises(RegistrationError, match="solver_iterations"):
+        ElasticParams(solver_iterations=-1)
+
+
+@pytest.mark.parametrize("kernel", ["r", "r2logr"])
+@pytest.mark.parametrize("smoothing", [0.0, 1e-4, 1e-1, 1e3])
+def test_fitted_displacement_equals_evaluating_the_fit(cloud, rng, kernel, smoothing):
+    disp = rng.normal(scale=3.0, size=cloud.shape)
+    weights = rng.uniform(0.5, 1.5, len(cloud))
+    system = TPSSystem(cloud, kernel=kernel, smoothing=smoothing, weights=weights)
+    spline = system.fit(cloud + disp)
+    np.testing.assert_allclose(
+        system.fitted_displacement(disp), spline(cloud) - cloud, atol=1e-5
+    )
+
+
+def test_point_to_plane_solver_reaches_the_fixed_point(cloud, rng):
+    from core.elastic import _pcg_point_to_plane, _plane_terms
+
+    k = len(cloud)
+    system = TPSSystem(cloud, smoothing=1e-3)
+    normals = rng.normal(size=(k, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    targets = cloud + rng.normal(scale=2.0, size=(k, 3))
+    mask = np.ones(k, dtype=bool)
+    mask[:20] = False  # a few hold their position
+    am, ay = _plane_terms(k, 0.01, cloud, [(mask, normals[mask], targets[mask])])
+    wcol = system.weights[:, None]
+    b = ay - np.einsum("kij,kj->ki", am, cloud)
+    x0 = np.zeros((k, 3))
+    x, xq = _pcg_point_to_plane(system, am, b, x0, np.zeros((k, 3)), wcol, 400, tol=1e-10)
+    # optimality of (data metric + bending): one more smoother step changes nothing
+    step = system.fitted_displacement(x + (b - np.einsum("kij,kj->ki", am, x)) / wcol)
+    np.testing.assert_allclose(step, x, atol=1e-6 * np.abs(x).max())
+    # and the spline through the tracked right-hand side has exactly those values
+    spline = system.fit(cloud + xq / wcol)
+    np.testing.assert_allclose(spline(cloud) - cloud, x, atol=1e-5)
+    # it fits the normal offsets better than the isotropic fit to the same points
+    iso = system.fitted_displacement(np.where(mask[:, None], targets - cloud, 0.0))
+
+    def normal_rms(d):
+        return np.sqrt(np.mean(np.einsum("ij,ij->i", cloud + d - targets, normals)[mask] ** 2))
+
+    assert normal_rms(x) < 0.9 * normal_rms(iso)
 
 
 # ---------------------------------------------------------------------------------------
@@ -222,6 +269,13 @@ def test_register_skull_recovers_known_warp(yahoo_pair):
     info = result.to_dict()
     assert info["n_control"] == 400 and len(info["lambdas"]) == params.rounds
     assert info["lambdas"][-1] == pytest.approx(params.smoothing)
+    # point-to-plane matching (the default) beats plain closest-point matching
+    plain = register_elastic(
+        low.points, target, params=ElasticParams(n_control=400, seed=1, solver_iterations=0),
+        source_faces=low.faces, target_faces=high.faces,
+    )
+    plain_err = np.linalg.norm(plain.warped_points - truth, axis=1)
+    assert np.mean(after) < np.mean(plain_err)
     # deterministic for a seed
     again = register_elastic(
         low.points, target, params=params, source_faces=low.faces, target_faces=high.faces
