@@ -94,7 +94,7 @@ EXPLORE_KEEP = 6
 MIN_OVERLAP = 0.3
 # ... and such a pose is polished matching from the target only when the source->target
 # median distance is over PART_RATIO times the target->source one.
-PART_RATIO = 1.5
+PART_RATIO = 1.2
 # A pose also looks wrong when the TAIL_QUANTILE of the better direction's distances is over
 # TAIL_RATIO times their median and TAIL_TRIGGER vertex spacings of the searched cloud (right
 # poses, also across subjects, give about 2 times the median).
