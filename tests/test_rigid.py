@@ -258,6 +258,43 @@ def test_partial_overlap_cropped_top(skull, direction):
     check_pose(res, R, t, s, source)
 
 
+@pytest.fixture(scope="module")
+def atlas_points(default_atlas_path):
+    """The bundled atlas's vertices (bones only, mm, +z superior)."""
+    from core.io import read_mesh
+
+    return read_mesh(default_atlas_path).points
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_deep_crop_of_the_top(atlas_points, seed):
+    """The target is 40% of the atlas's height short (the top cropped away), at any rotation
+    and a scale of 0.7-1.4x. The cropped part's RMS radius biases the scale pre-estimate,
+    and matching the whole atlas into the part once shrank it into a flipped pose."""
+    from core.validate import smooth_deformation
+
+    rng = np.random.default_rng(6000 + seed)
+    source = atlas_points[rng.choice(len(atlas_points), 20000, replace=False)]
+    part = atlas_points[rng.choice(len(atlas_points), 20000, replace=False)]
+    part = part[part[:, 2] <= np.quantile(atlas_points[:, 2], 0.6)]
+    R, t, _ = random_similarity(rng, atlas_points)
+    s = float(rng.uniform(0.7, 1.4))
+    target = s * part @ R.T + t
+    target = target + rng.normal(0.0, 0.002 * diagonal(target), target.shape)
+    res = register_rigid(source, target, params=RigidParams(scale=True))
+    assert not res.failed, res.message
+    check_pose(res, R, t, s, source, rot_deg=0.5, scale_rel=0.005)
+    # a smooth deformation (as in core.validate): within reach of the best similarity
+    bend = smooth_deformation(atlas_points, 0.06, seed)
+    R_d, t_d, s_d = similarity_from_correspondences(part, bend(part), with_scale=True)
+    target = s * bend(part) @ R.T + t
+    target = target + rng.normal(0.0, 0.002 * diagonal(target), target.shape)
+    res = register_rigid(source, target, params=RigidParams(scale=True))
+    assert not res.failed, res.message
+    assert rotation_error_deg(res.rotation, R @ R_d) < 2.0
+    assert abs(res.scale / (s * s_d) - 1.0) < 0.02
+
+
 # ---------------------------------------------------------------------------------------
 # generator, record, determinism
 # ---------------------------------------------------------------------------------------
