@@ -72,7 +72,8 @@ preconditioner is the round's factorised isotropic system (each step one O(k^2)
 re-solve, :meth:`TPSSystem.fitted_displacement`), warm-started from the previous iteration.
 The along-surface displacement is then set by the bending energy: it follows the parts with
 shape features (face, orbits, skull base) instead of sticking where the rigid stage left
-it. ``solver_iterations=0`` gives the plain point-to-point update.
+it. ``solver_iterations=0`` gives the plain point-to-point update. The patient's vertex
+normals are first averaged twice over their one-ring neighbourhood (noise tilts them).
 
 Both are trimmed (beyond the ``trim_fraction`` quantile of all pair distances, beyond a
 robust cutoff ``median + 4 * 1.4826 * MAD``, beyond ``max_distance``) and, when faces are
@@ -772,6 +773,21 @@ def _vertex_normals(points: np.ndarray, faces) -> np.ndarray | None:
     return vn
 
 
+def _smooth_normals(normals: np.ndarray, faces: np.ndarray, passes: int) -> np.ndarray:
+    """Unit vertex normals averaged ``passes`` times over the faces around each vertex."""
+    n = len(normals)
+    flat = faces.ravel()
+    for _ in range(passes):
+        fn = normals[faces].sum(axis=1)
+        vn = np.stack(
+            [np.bincount(flat, weights=np.repeat(fn[:, a], 3), minlength=n) for a in range(3)],
+            axis=1,
+        )
+        norm = np.linalg.norm(vn, axis=1)
+        normals = vn / np.maximum(norm, 1e-300)[:, None]
+    return normals
+
+
 def _sym_rms(a: np.ndarray, b: np.ndarray, tree_b: cKDTree | None = None, m: int = 30000) -> float:
     """Symmetric RMS nearest-vertex distance, each direction on at most ``m`` vertices
     (a fixed, evenly strided subset, so the value is deterministic)."""
@@ -858,6 +874,7 @@ def _pcg_point_to_plane(system, am, b, x, xq, wcol, maxit, tol=3e-3):
         pv = z + beta * pv
         pq = r + beta * pq
     return x, xq  # extra (cheap) iterations per coarser round: 12, 8, 4 by default
+_NORMAL_PASSES = 2  # smoothing passes over the patient's vertex normals (point-to-plane)
 _SAMPLE = 8000  # atlas / patient samples used for reverse correspondences
 
 
@@ -909,6 +926,10 @@ def iter_register_elastic(
 
     src_n = _vertex_normals(src, source_faces)
     tgt_n = _vertex_normals(tgt, target_faces)
+    if tgt_n is not None and int(p.solver_iterations) > 0:
+        # the patient is noisy: one-ring vertex normals tilt by its noise, and the
+        # point-to-plane metric trusts them, so average them over their neighbourhood
+        tgt_n = _smooth_normals(tgt_n, np.asarray(target_faces, dtype=np.int64), _NORMAL_PASSES)
     use_normals = src_n is not None and tgt_n is not None
     eps = float(p.tangential_weight)
     point_to_plane = use_normals and int(p.solver_iterations) > 0 and eps < 1.0
