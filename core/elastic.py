@@ -937,6 +937,7 @@ def iter_register_elastic(
     t_tree = cKDTree(tgt)
     s_idx = _subsample(len(src), _SAMPLE, rng)
     s_idx = np.union1d(s_idx, ctrl_idx)
+    ctrl_in_s = np.searchsorted(s_idx, ctrl_idx)  # the samples include the control points
     t_idx = _subsample(len(tgt), _SAMPLE, rng)
     s_pts, t_pts = src[s_idx], tgt[t_idx]
 
@@ -962,8 +963,8 @@ def iter_register_elastic(
         c_r = ctrl[:kr]
         owner = cKDTree(c_r).query(s_pts, workers=-1)[1]  # atlas sample -> its control point
         for it in range(iters[r]):
-            cur_c = spline(c_r, chunk_size=chunk) if spline is not None else c_r.copy()
             cur_s = spline(s_pts, chunk_size=chunk) if spline is not None else s_pts.copy()
+            cur_c = cur_s[ctrl_in_s[:kr]]
 
             # forward: control point -> closest patient vertex
             d_f, j_f = t_tree.query(cur_c, workers=-1)
