@@ -268,6 +268,10 @@ def run(quick: bool = False, *, progress=None) -> str:
         top_cut = points[z < np.quantile(z, 0.8)]
         add(_row("atlasseg (ours)", "target top 20% cropped", measure(
             ours, make_trials(points, 20, seed=6, target_points=top_cut)), "partial overlap"))
+        deep_cut = points[z < np.quantile(z, 0.6)]
+        add(_row("atlasseg (ours)", "target top 40% cropped", measure(
+            ours, make_trials(points, 10, seed=7, target_points=deep_cut)),
+            "deep crop: the part-to-whole fallback search"))
     return "\n".join(lines)
 
 

@@ -24,9 +24,19 @@ Additions that make it work on real skulls from any start:
   trimmed ICP) so that matching a small part well does not win.
 * **Fallback search.** The principal axes of a partial cloud can be far from those of the
   whole. When the best principal-axis pose still looks wrong (the two directions' median
-  distances disagree, or both are many vertex spacings), 48 rotations spread evenly over
-  SO(3), each at 0.7, 1 and 1.4 times the pre-estimated scale, are tried the same way. A
-  final pose that still looks wrong is reported as ``failed``.
+  distances disagree, both are many vertex spacings, or the better one has a long tail),
+  48 rotations spread evenly over SO(3) are tried the same way, first as if the target
+  were a part of the source: matching from the target only (so that the unmatched rest of
+  the source cannot shrink the source into the part while the pose is far off), at 1, 1.2
+  and 1.45 times the pre-estimated scale (a part's RMS radius is the smaller), ranked by
+  the score of both directions. Only if that pose still looks wrong are the same rotations
+  tried with both directions at 0.7, 1 and 1.4 times the scale.
+* **Part polish.** When the final pose says that the target is a part of the source (the
+  source->target median distance is over 1.2 times the other, and at least 30% of the
+  source is matched), the source points next to the part's rim still pull the source into
+  it; a last one-way refinement from the target removes that bias of the scale.
+* **Failure.** A final pose that still looks wrong is reported as ``failed``; directions
+  that disagree are accepted only as a target that is a part of the source (as above).
 * **Acceleration.** Point-to-point ICP creeps along sliding directions; while successive
   steps point the same way they are stretched (Besl & McKay's idea), falling back to the
   plain step when that raises the RMS.
@@ -95,11 +105,12 @@ MIN_OVERLAP = 0.3
 # ... and such a pose is polished matching from the target only when the source->target
 # median distance is over PART_RATIO times the target->source one.
 PART_RATIO = 1.2
-# A pose also looks wrong when the TAIL_QUANTILE of the better direction's distances is over
-# TAIL_RATIO times their median and TAIL_TRIGGER vertex spacings of the searched cloud (right
-# poses, also across subjects, give about 2 times the median).
+# A pose also looks wrong when, in each direction, the TAIL_QUANTILE of the distances is over
+# TAIL_RATIO times their median and TAIL_TRIGGER vertex spacings of the searched cloud (the
+# direction from a part to the whole of a right pose gives about 2-2.7 times the median,
+# also across subjects; surface noise alone 2.4).
 TAIL_QUANTILE = 0.9
-TAIL_RATIO = 2.8
+TAIL_RATIO = 3.0
 TAIL_TRIGGER = 4.5
 # Extrapolation of the ICP steps: successive steps whose directions have a cosine above
 # ACCEL_COS are stretched, by up to ACCEL_MAX times.
@@ -660,7 +671,7 @@ class _Problem:
           source points still have a match: the target is then a (possibly deep) part of
           the source, such as a patient with the top of the skull cropped away.
         * Even the better direction has a median distance of more than ``EXPLORE_TRIGGER``
-          vertex spacings, or a long tail (``TAIL_QUANTILE``, ``TAIL_RATIO``).
+          vertex spacings, or both have a long tail (``TAIL_QUANTILE``, ``TAIL_RATIO``).
         """
         pairs = self.match(st, level)
         meds = sorted((float(np.median(p[2])), p[3]) for p in pairs)
@@ -677,17 +688,19 @@ class _Problem:
         if meds[0][0] > EXPLORE_TRIGGER * gap:
             return (f"median distance {meds[0][0]:.3g} is over {EXPLORE_TRIGGER:g} vertex "
                     f"spacings ({gap:.3g})")
-        # the direction that matches well (from the part to the whole, if one cloud is a
-        # part of the other) must match nearly everywhere: a wrong pose that overlaps the
-        # clouds in one region leaves a tail of far points
-        part = min(pairs, key=lambda p: float(np.median(p[2])))
-        med = float(np.median(part[2]))
-        tail = float(np.quantile(part[2], TAIL_QUANTILE))
-        if tail > max(TAIL_TRIGGER * part[3], TAIL_RATIO * med):
-            return (f"{TAIL_QUANTILE:.0%} of the better direction's distances reach {tail:.3g}, "
-                    f"over {TAIL_RATIO:g} times their median ({med:.3g}) and "
-                    f"{TAIL_TRIGGER:g} vertex spacings ({part[3]:.3g})")
-        return ""
+        # at least one direction (from the part to the whole, if one cloud is a part of the
+        # other) must match nearly everywhere: a wrong pose that overlaps the clouds in one
+        # region leaves a tail of far points in both
+        tails = []
+        for _, _, d, gap in pairs:
+            med = float(np.median(d))
+            tail = float(np.quantile(d, TAIL_QUANTILE))
+            if tail <= max(TAIL_TRIGGER * gap, TAIL_RATIO * med):
+                return ""
+            tails.append(f"{tail:.3g} (median {med:.3g})")
+        return (f"{TAIL_QUANTILE:.0%} of the distances reach {' and '.join(tails)} in both "
+                f"directions: over {TAIL_RATIO:g} times the median and {TAIL_TRIGGER:g} "
+                f"vertex spacings")
 
     # -- registration state as a vector, for the extrapolation --------------------------
     def _vec(self, st: _State, ref: np.ndarray | None) -> np.ndarray:
