@@ -78,12 +78,7 @@ class SegmentParams:
     @classmethod
     def from_json(cls, path: str | os.PathLike, *, base: "SegmentParams | None" = None) -> "SegmentParams":
         path = Path(path)
-        if not path.exists():
-            raise ConfigError(f"{path}: no such config file")
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+        data = read_json_file(path, "config file")
         try:
             return cls.from_dict(data, base=base)
         except ConfigError as exc:
@@ -95,6 +90,17 @@ class SegmentParams:
 
         text = json.dumps(self.to_dict(), sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def read_json_file(path: str | os.PathLike, what: str) -> Any:
+    """Parse a JSON file (data only, never code); ConfigError if missing or malformed."""
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"{path}: no such {what}")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid JSON ({exc})") from None
 
 
 def _to_jsonable(obj):

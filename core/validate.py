@@ -16,7 +16,6 @@ deformation. Three references are reported beside each parameter set:
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -30,7 +29,7 @@ from scipy.spatial.transform import Rotation
 from core.errors import AtlassegError, ConfigError
 from core.evaluate import evaluate_labels
 from core.mesh import LabelledMesh
-from core.params import SegmentParams
+from core.params import SegmentParams, read_json_file
 from core.progress import Progress
 
 MISSING_MODES = ("none", "mandible", "top")
@@ -299,12 +298,7 @@ def load_param_grid(path: str | os.PathLike | None) -> dict[str, SegmentParams]:
     if path is None:
         return {"default": SegmentParams()}
     path = Path(path)
-    if not path.exists():
-        raise ConfigError(f"{path}: no such parameter grid file")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+    data = read_json_file(path, "parameter grid file")
     if isinstance(data, list):
         data = {f"set {i + 1}": d for i, d in enumerate(data)}
     if not isinstance(data, dict) or not data:
