@@ -1,7 +1,9 @@
 """Whole pipeline: atlasseg (default and paper presets) against a CPD recipe (pycpd).
 
 The peer follows SlicerMorph ALPACA's recipe as far as pycpd allows: rigid CPD with scale,
-then deformable CPD, then nearest-point label transfer. CPD is O(N*M) in memory, so it runs
+then deformable CPD, then nearest-point label transfer. pycpd has no global start (ALPACA
+adds FPFH + RANSAC before CPD), so from an arbitrary rotation it usually lands in a wrong
+local optimum: its rows measure the recipe without that step. CPD is O(N*M) in memory, so it runs
 on down-sampled clouds (as ALPACA does); its labels come from the down-sampled atlas points.
 All methods see the same synthetic cases (validation tool: new tessellation, smooth
 deformation, noise, random pose and scale), scored against the known truth.
@@ -59,7 +61,9 @@ def run(quick: bool = False) -> str:
             res = segment(atl, case.patient, params)
             t.append(time.perf_counter() - t0)
             acc.append(np.mean(res.mesh.labels == case.truth))
-        rows.append([name, f"{np.mean(t):.2f}", f"{np.mean(acc):.4f}", f"{np.min(acc):.4f}", "1.00x"])
+        ours_t = float(rows[0][1]) if rows else float(np.mean(t))
+        rows.append([name, f"{np.mean(t):.2f}", f"{np.mean(acc):.4f}", f"{np.min(acc):.4f}",
+                     f"{np.mean(t) / ours_t:.2f}x"])
     ours_t = float(rows[0][1])
     try:
         import pycpd  # noqa: F401

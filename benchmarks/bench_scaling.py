@@ -1,7 +1,7 @@
 """Scaling: `segment` with the bundled 60k atlas on patients from 25k to 650k vertices.
 
-Each run is a separate process, so the peak memory (ru_maxrss) is that of one segment run
-(reading the meshes included).
+Each run is a separate process, so the peak memory (VmHWM of that process) is that of one
+segment run, reading the meshes included.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 from benchmarks.common import ROOT, atlas, table
 
 CHILD = r"""
-import json, resource, sys, time
+import json, sys, time
 from core.io import read_mesh
 from core.pipeline import segment
 atlas = read_mesh(sys.argv[1], require_labels=True)
@@ -23,7 +23,9 @@ patient = read_mesh(sys.argv[2])
 t0 = time.perf_counter()
 res = segment(atlas, patient)
 wall = time.perf_counter() - t0
-print(json.dumps({"wall": wall, "timings": res.timings, "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+# VmHWM, not ru_maxrss: Linux keeps ru_maxrss across exec, so it would report the parent's peak
+hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")) / 1024
+print(json.dumps({"wall": wall, "timings": res.timings, "rss_mb": hwm,
                   "unlabelled": int((res.mesh.labels == 0).sum())}))
 """
 
