@@ -122,7 +122,6 @@ def run(quick: bool = False) -> str:
     import core.io  # noqa: F401 - the one-time VTK import is not part of "open"
     import vtk  # noqa: F401
     from app.main_window import MainWindow
-    from app.viewport import Pick
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
     tmp = Path(tempfile.mkdtemp(prefix="atlasseg-bench-"))

@@ -11,8 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.io import read_color_table, read_mesh, write_mesh
-from core.mesh import LabelledMesh
+from core.io import read_color_table, read_mesh
 from tests.test_io import BAD_INPUTS, _make_bad
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -104,7 +103,6 @@ def test_info_quads_are_triangulated(tmp_path):
 
 
 def test_info_warns_once_about_label_ids_missing_from_the_table(tmp_path, parts_dir):
-    import pyvista as pv
 
     mesh = read_mesh(parts_dir / "FMA53647.stl")
     poly = mesh.to_pyvista()

@@ -547,7 +547,7 @@ def _make_bad(kind: str, tmp_path: Path, parts_dir: Path) -> Path:
         "truncated_ply": ("trunc.ply", None),
         "not_ply": ("fake.ply", b"hello world, not a mesh\n"),
         "nan_ply": ("nan.ply", _ascii_ply(np.array([[0, 0, 0], [1, np.nan, 0], [0, 1, 0]]), [[0, 1, 2]]).encode()),
-        "inf_off": ("inf.off", f"OFF\n3 1 0\n0 0 0\n1 inf 0\n0 1 0\n3 0 1 2\n".encode()),
+        "inf_off": ("inf.off", "OFF\n3 1 0\n0 0 0\n1 inf 0\n0 1 0\n3 0 1 2\n".encode()),
         "nan_obj": ("nan.obj", b"v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n"),
         "cloud_ply": ("cloud.ply", _ascii_ply(np.eye(3), []).encode()),
         "cloud_off": ("cloud.off", ("OFF\n3 0 0\n" + tri).encode()),
