@@ -142,7 +142,7 @@ class Document:
     def adjacency(self):
         """CSR adjacency with edge-length weights (== core.graph.adjacency), computed once."""
         if self._adj is None:
-            self._adj = paint.csr_adjacency(self.mesh.faces, self.n_points, self.mesh.points)
+            self._adj = graph.adjacency(self.mesh.faces, self.n_points, self.mesh.points)
         return self._adj
 
     @property

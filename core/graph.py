@@ -47,30 +47,40 @@ def edges(faces: np.ndarray) -> np.ndarray:
 
 
 def adjacency(faces: np.ndarray, n_points: int, points: np.ndarray | None = None) -> sp.csr_matrix:
-    """Symmetric vertex adjacency as CSR.
+    """Symmetric vertex adjacency as CSR, with sorted indices.
+
+    The directed edge keys ``i * n + j`` are sorted once (row-major CSR order) and
+    deduplicated by a neighbour comparison, and the CSR arrays are built directly: several
+    times faster than a COO build with ``np.unique`` on a 300k-vertex mesh (the editor's
+    "open in <= 3 s").
 
     Parameters
     ----------
     faces : (m, 3) int
     n_points : int
     points : (n, 3) float, optional
-        If given, the weights are Euclidean edge lengths; otherwise all ones.
+        If given, the weights are Euclidean edge lengths (floored at 1e-12 so no edge
+        vanishes); otherwise all ones.
 
     Returns
     -------
     (n, n) scipy.sparse.csr_matrix of float64
     """
-    e = edges(faces)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    n = int(n_points)
+    a, b, c = f[:, 0], f[:, 1], f[:, 2]
+    key = unique_ints(np.concatenate([a * n + b, b * n + c, c * n + a, b * n + a, c * n + b, a * n + c]))
+    rows, cols = np.divmod(key, n)
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
     if points is None:
-        w = np.ones(len(e))
+        data = np.ones(key.size, dtype=np.float64)
     else:
-        w = np.linalg.norm(points[e[:, 0]] - points[e[:, 1]], axis=1)
-        w = np.maximum(w, 1e-12)  # a zero weight would vanish from the sparse matrix
-    rows = np.concatenate([e[:, 0], e[:, 1]])
-    cols = np.concatenate([e[:, 1], e[:, 0]])
-    mat = sp.csr_matrix((np.concatenate([w, w]), (rows, cols)), shape=(n_points, n_points))
-    mat.sort_indices()
-    return mat
+        p = np.asarray(points, dtype=np.float64)
+        d = p[rows] - p[cols]
+        data = np.maximum(np.sqrt(np.einsum("ij,ij->i", d, d)), 1e-12)
+    idx_dtype = np.int32 if n < 2**31 - 1 else np.int64
+    return sp.csr_matrix((data, cols.astype(idx_dtype), indptr.astype(idx_dtype)), shape=(n, n))
 
 
 def components(faces: np.ndarray, n_points: int) -> tuple[int, np.ndarray]:

@@ -35,7 +35,6 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, dijkstra
 
 __all__ = [
-    "csr_adjacency",
     "grow_region",
     "brush",
     "fill_connected",
@@ -127,43 +126,6 @@ def enterable_mask(
         ok = np.isin(labels, keep)
         mask = ok if mask is None else (mask & ok)
     return mask
-
-
-def csr_adjacency(faces: np.ndarray, n_points: int, points: np.ndarray | None = None) -> sp.csr_matrix:
-    """The same matrix as :func:`core.graph.adjacency`, built without a hash-based unique.
-
-    The directed edge keys ``i * n + j`` are sorted once (row-major CSR order) and deduplicated
-    with a neighbour comparison, which is several times faster than ``np.unique`` (hash based
-    in numpy 2) on a 300k-vertex mesh; this matters for the editor's "open in <= 3 s".
-
-    Parameters
-    ----------
-    faces : (m, 3) int
-    n_points : int
-    points : (n, 3) float, optional
-        If given, the weights are Euclidean edge lengths (floored at 1e-12); otherwise ones.
-
-    Returns
-    -------
-    (n, n) scipy.sparse.csr_matrix of float64, sorted indices.
-    """
-    f = np.asarray(faces, dtype=np.int64)
-    n = int(n_points)
-    a, b, c = f[:, 0], f[:, 1], f[:, 2]
-    key = np.concatenate([a * n + b, b * n + c, c * n + a, b * n + a, c * n + b, a * n + c])
-    key.sort()  # row-major order of the CSR entries
-    key = key[np.r_[True, key[1:] != key[:-1]]]
-    rows, cols = np.divmod(key, n)
-    indptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
-    if points is None:
-        data = np.ones(key.size, dtype=np.float64)
-    else:
-        p = np.asarray(points, dtype=np.float64)
-        d = p[rows] - p[cols]
-        data = np.maximum(np.sqrt(np.einsum("ij,ij->i", d, d)), 1e-12)
-    idx_dtype = np.int32 if n < 2**31 - 1 else np.int64
-    return sp.csr_matrix((data, cols.astype(idx_dtype), indptr.astype(idx_dtype)), shape=(n, n))
 
 
 # ---------------------------------------------------------------------------------------

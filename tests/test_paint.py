@@ -196,13 +196,21 @@ def test_bad_arguments_raise_value_error(bone):
         paint.grow_region(adj, 0, n_neighbours=-2)
 
 
-def test_csr_adjacency_equals_graph_adjacency(bone):
+def test_adjacency_equals_a_coo_build_from_the_edges(bone):
+    import scipy.sparse as sp
+
+    from core.graph import edges
+
     pts, faces, adj = bone
-    fast = paint.csr_adjacency(faces, len(pts), pts)
-    np.testing.assert_array_equal(fast.indptr, adj.indptr)
-    np.testing.assert_array_equal(fast.indices, adj.indices)
-    np.testing.assert_allclose(fast.data, adj.data, rtol=1e-12)
-    ones = paint.csr_adjacency(faces, len(pts))
+    e = edges(faces)
+    w = np.maximum(np.linalg.norm(pts[e[:, 0]] - pts[e[:, 1]], axis=1), 1e-12)
+    ref = sp.csr_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                        shape=(len(pts), len(pts)))
+    ref.sort_indices()
+    np.testing.assert_array_equal(adj.indptr, ref.indptr)
+    np.testing.assert_array_equal(adj.indices, ref.indices)
+    np.testing.assert_allclose(adj.data, ref.data, rtol=1e-12)
+    ones = adjacency(faces, len(pts))
     assert (ones.data == 1).all() and ones.nnz == adj.nnz
 
 
