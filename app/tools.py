@@ -225,6 +225,7 @@ class PaintTools(QtCore.QObject):
             doc.points, doc.adjacency, pick.vertex, self.settings.brush_radius_mm,
             self._allowed_with_seed(key, doc, pick.vertex), labels=doc.labels,
             locked=doc.view.locked, crease_mask=self._crease(doc),
+            center_point=pick.position if pick.cell >= 0 else None,
         )
         doc.paint("dab", idx, value)
 
@@ -311,7 +312,8 @@ class PaintTools(QtCore.QObject):
         if pick is None or doc is None or self.settings.tool not in DRAG_TOOLS:
             self.viewport.hide_ring(render=render)
             return
-        self.viewport.show_ring(pick.key, doc.points[pick.vertex], doc.normals[pick.vertex],
+        centre = pick.position if pick.cell >= 0 else doc.points[pick.vertex]
+        self.viewport.show_ring(pick.key, centre, doc.normals[pick.vertex],
                                 self.settings.brush_radius_mm,
                                 color=(1.0, 0.4, 0.4) if self.settings.tool == "erase" else (1, 1, 1),
                                 render=render)

@@ -70,7 +70,7 @@ class Viewport(QtCore.QObject):
         self.widget: QtWidgets.QWidget = self.plotter
         self._meshes: dict[str, _Shown] = {}
         self._picker = vtkCellPicker()
-        self._picker.SetTolerance(0.0)
+        self._picker.SetTolerance(1e-5)
         self._picker.PickFromListOn()
         self._ring = None
         self._closed = False
@@ -94,7 +94,10 @@ class Viewport(QtCore.QObject):
         self.remove(key, render=False)
         n = len(points)
         faces = np.asarray(faces, dtype=np.int64)
-        poly = pv.PolyData(np.asarray(points, dtype=np.float64))
+        # no vertex cells: ``pv.PolyData(points)`` adds one per point, and the picker's cell
+        # ids would then count them before the triangles (every pick off by n_points)
+        poly = pv.PolyData()
+        poly.points = np.asarray(points, dtype=np.float64)
         poly.SetPolys(_cells(faces))
         rgba = np.full((n, 4), 255, dtype=np.uint8)
         if colors is not None:
@@ -279,8 +282,8 @@ class Viewport(QtCore.QObject):
     def display_coords(self, x: float, y: float) -> tuple[float, float]:
         """Qt widget coordinates (logical px, y down) to VTK display coordinates."""
         ratio = self.plotter.devicePixelRatioF()
-        h = self.plotter.height()
-        return x * ratio, (h - y - 1) * ratio
+        h_device = self.plotter.render_window.GetSize()[1]
+        return x * ratio, h_device - 1 - y * ratio
 
     def pick(self, x: float, y: float) -> Pick | None:
         """The mesh vertex under widget position (x, y), or None over the background."""

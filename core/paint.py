@@ -372,6 +372,7 @@ def brush(
     labels: np.ndarray | None = None,
     locked: Iterable[int] = (),
     crease_mask: np.ndarray | None = None,
+    center_point: np.ndarray | None = None,
 ) -> np.ndarray:
     """One brush dab: a round, surface-connected patch around ``center_vertex``.
 
@@ -389,6 +390,9 @@ def brush(
     radius_mm : float >= 0
     allowed_mask : (n,) bool, optional
     labels, locked, crease_mask : optional stop rules (see the module docstring)
+    center_point : (3,) float, optional
+        The exact surface point under the cursor; the Euclidean radius is measured from it
+        (default: from the centre vertex, whose patch is grown along the surface).
 
     Returns
     -------
@@ -399,7 +403,10 @@ def brush(
         adj, center_vertex, radius=BRUSH_PATH_SLACK * float(radius_mm), points=pts,
         labels=labels, locked=locked, crease_mask=crease_mask, allowed_mask=allowed_mask,
     )
-    d = pts[idx] - pts[int(center_vertex)]
+    centre = pts[int(center_vertex)] if center_point is None else np.asarray(center_point, float)
+    if centre.shape != (3,) or not np.isfinite(centre).all():
+        raise ValueError(f"center_point must be a finite (3,) point, got {center_point!r}")
+    d = pts[idx] - centre
     return idx[np.einsum("ij,ij->i", d, d) <= float(radius_mm) ** 2]
 
 
