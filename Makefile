@@ -18,7 +18,7 @@ install: $(STAMP)
 # Start the GUI on the bundled atlas and sample patient; with no display, run the headless demo.
 run: $(STAMP)
 	@if [ -n "$$DISPLAY$$WAYLAND_DISPLAY" ]; then \
-		$(BIN)/atlasseg-gui --atlas resources/skull_atlas.vtp --patient resources/sample_patient.vtp; \
+		$(BIN)/atlasseg-gui --atlas default --patient sample; \
 	else \
 		echo "No display found: running the headless demo instead (output in $(OUT)/)."; \
 		$(MAKE) --no-print-directory demo; \
@@ -26,7 +26,7 @@ run: $(STAMP)
 
 demo: $(STAMP)
 	mkdir -p $(OUT)
-	$(BIN)/atlasseg segment resources/skull_atlas.vtp resources/sample_patient.vtp \
+	$(BIN)/atlasseg segment default resources/sample_patient.vtp \
 		-o $(OUT)/sample_segmented.vtp --report $(OUT)/report.json --stages-dir $(OUT)/stages
 	$(BIN)/atlasseg render $(OUT)/sample_segmented.vtp -o $(OUT)/sample_segmented.png
 	$(BIN)/atlasseg render $(OUT)/stages -o $(OUT)/stages.png

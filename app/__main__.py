@@ -20,13 +20,13 @@ STARTUP_HOOKS: list[Callable] = []
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="atlasseg-gui", description="atlasseg atlas editor")
-    p.add_argument("--atlas", metavar="A", help="atlas or mesh to open for editing")
-    p.add_argument("--patient", metavar="P", help="patient mesh to show beside the atlas")
+    p.add_argument("--atlas", metavar="A", help="atlas or mesh to open for editing (default: the bundled atlas)")
+    p.add_argument("--patient", metavar="P", help="patient mesh to segment (sample: the bundled sample patient)")
     p.add_argument("--screenshot", metavar="PNG",
                    help="open the files, render, save a PNG of the whole window and exit")
     p.add_argument("--size", default="1400x900", help="window size WxH (default 1400x900)")
     p.add_argument("--no-recovery", action="store_true", help="do not offer to recover unsaved work")
-    from app.segment.cli import add_arguments as add_segment_arguments  # --run, --stage (issue #5)
+    from atlasseg.app.segment.cli import add_arguments as add_segment_arguments  # --run, --stage (issue #5)
 
     add_segment_arguments(p)
     return p
@@ -64,6 +64,12 @@ def _install_excepthook(win) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     size = _size(args.size)
+    from atlasseg.core.bundled import resolve_atlas, sample_patient
+
+    if args.atlas:
+        args.atlas = str(resolve_atlas(args.atlas))  # "default": the bundled atlas
+    if args.patient == "sample":
+        args.patient = str(sample_patient())
     for opt in ("atlas", "patient"):
         val = getattr(args, opt)
         if val and not Path(val).exists():
@@ -78,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from PySide6 import QtCore, QtWidgets
 
-    from app.main_window import MainWindow
+    from atlasseg.app.main_window import MainWindow
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(sys.argv[:1])
     app.setApplicationName("atlasseg-gui")
@@ -93,8 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         win = MainWindow(settings, recovery_dir=Path(tmp) / "recovery", interactive=False)
     else:
         win = MainWindow(settings)
-    from app.segment import install as install_segment  # Segment menu and docks (issue #5)
-    from app.segment.cli import startup_hook as segment_startup
+    from atlasseg.app.segment import install as install_segment  # Segment menu and docks (issue #5)
+    from atlasseg.app.segment.cli import startup_hook as segment_startup
 
     install_segment(win)
     if segment_startup not in STARTUP_HOOKS:

@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 from PySide6 import QtCore
 
-from core.errors import AtlassegError, MeshReadError
-from core.io import atomic_write
-from core.mesh import LabelledMesh, LabelTable
+from atlasseg.core.errors import AtlassegError, MeshReadError
+from atlasseg.core.io import atomic_write
+from atlasseg.core.mesh import LabelledMesh, LabelTable
 
-from app.document import Document
+from atlasseg.app.document import Document
 
 AUTOSAVE_INTERVAL_MS = 60_000
 

@@ -16,10 +16,10 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from core import graph, paint
-from core.history import History, LabelEdit, Step, make_edit
-from core.io import read_color_table, read_mesh, write_color_table, write_mesh
-from core.mesh import UNLABELLED, Label, LabelledMesh, LabelTable, palette_color
+from atlasseg.core import graph, paint
+from atlasseg.core.history import History, LabelEdit, Step, make_edit
+from atlasseg.core.io import read_color_table, read_mesh, write_color_table, write_mesh
+from atlasseg.core.mesh import UNLABELLED, Label, LabelledMesh, LabelTable, palette_color
 
 #: A starting point for a skull atlas: the nine bones of the paper's first segmentation.
 DEFAULT_SKULL_LABELS: tuple[tuple[str, tuple[int, int, int]], ...] = (

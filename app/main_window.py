@@ -46,19 +46,20 @@ from typing import Callable
 import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from core.errors import AtlassegError
-from core.io import COLOR_TABLE_FORMATS, READ_FORMATS
+from atlasseg.core.bundled import resource_path
+from atlasseg.core.errors import AtlassegError
+from atlasseg.core.io import COLOR_TABLE_FORMATS, READ_FORMATS
 
-from app.autosave import Autosaver, Recovery
-from app.document import Document, Workspace
-from app.panels.history import HistoryPanel
-from app.panels.label_table import LabelTablePanel
-from app.panels.reference_images import ReferenceImagesPanel
-from app.panels.tool_options import ToolOptionsPanel
-from app.tools import TOOL_TITLES, TOOLS, PaintTools, tool_shortcuts
-from app.viewport import Viewport
+from atlasseg.app.autosave import Autosaver, Recovery
+from atlasseg.app.document import Document, Workspace
+from atlasseg.app.panels.history import HistoryPanel
+from atlasseg.app.panels.label_table import LabelTablePanel
+from atlasseg.app.panels.reference_images import ReferenceImagesPanel
+from atlasseg.app.panels.tool_options import ToolOptionsPanel
+from atlasseg.app.tools import TOOL_TITLES, TOOLS, PaintTools, tool_shortcuts
+from atlasseg.app.viewport import Viewport
 
-ICONS = Path(__file__).resolve().parents[1] / "resources" / "icons"
+ICONS = resource_path("icons")
 MAX_RECENT = 10
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 MESH_FILTER = "Meshes ({})".format(" ".join(f"*{s}" for s in READ_FORMATS))
@@ -647,11 +648,11 @@ class MainWindow(QtWidgets.QMainWindow):
         dlg.show()
 
     def show_about(self) -> None:
-        import core
+        import atlasseg.core
 
         QtWidgets.QMessageBox.about(
             self, "About atlasseg",
-            f"atlasseg {core.__version__}: atlas editor and atlas-based segmenter for triangle "
+            f"atlasseg {atlasseg.core.__version__}: atlas editor and atlas-based segmenter for triangle "
             "meshes. Sample skull data: BodyParts3D, (c) The Database Center for Life Science, "
             "CC BY-SA 2.1 JP.")
 

@@ -19,8 +19,8 @@ from typing import Callable
 import numpy as np
 from PySide6 import QtCore, QtGui
 
-from core import paint
-from app.viewport import Pick, Viewport
+from atlasseg.core import paint
+from atlasseg.app.viewport import Pick, Viewport
 
 CLICK_SLOP = 4  # pixels: press and release closer than this are a click
 MOVE_INTERVAL_MS = 15

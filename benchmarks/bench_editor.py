@@ -31,8 +31,8 @@ def build_mesh(target: int = TARGET_VERTICES):
     """A ~``target``-vertex labelled skull mesh (cached in the temp dir)."""
     import pyvista as pv
 
-    from core.io import read_mesh, write_mesh
-    from core.mesh import LabelledMesh, LabelTable
+    from atlasseg.core.io import read_mesh, write_mesh
+    from atlasseg.core.mesh import LabelledMesh, LabelTable
 
     cache = Path(tempfile.gettempdir()) / "atlasseg-bench" / f"editor_{target // 1000}k.vtp"
     if cache.exists():
@@ -74,7 +74,7 @@ def _median_ms(fn, trials: int) -> tuple[float, float]:
 
 
 def _core_rows(doc, trials: int, rng) -> list:
-    from core import paint
+    from atlasseg.core import paint
 
     adj, pts = doc.adjacency, doc.points
     seeds = rng.integers(doc.n_points, size=trials)
@@ -100,7 +100,7 @@ def _core_rows(doc, trials: int, rng) -> list:
 
 def run(quick: bool = False) -> str:
     """Measure and return a markdown table of the editor timings."""
-    from app.document import Document
+    from atlasseg.app.document import Document
 
     trials = 5 if quick else 15
     rng = np.random.default_rng(0)
@@ -119,9 +119,9 @@ def run(quick: bool = False) -> str:
 
     from PySide6 import QtCore, QtWidgets
 
-    import core.io  # noqa: F401 - the one-time VTK import is not part of "open"
+    import atlasseg.core.io  # noqa: F401 - the one-time VTK import is not part of "open"
     import vtk  # noqa: F401
-    from app.main_window import MainWindow
+    from atlasseg.app.main_window import MainWindow
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
     tmp = Path(tempfile.mkdtemp(prefix="atlasseg-bench-"))

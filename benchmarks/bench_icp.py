@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from core.rigid import RigidParams, quaternion_to_matrix, register_rigid
+from atlasseg.core.rigid import RigidParams, quaternion_to_matrix, register_rigid
 
 SHARED = Path(os.environ.get("ATLASSEG_SHARED", ROOT.parent / "shared")) / "data"
 PARTS_DIR = SHARED / "bodyparts3d-skull"
@@ -45,7 +45,7 @@ SUCCESS_POS = 0.01  # of the target diagonal
 # ---------------------------------------------------------------------------------------
 def load_skull() -> tuple[np.ndarray, np.ndarray]:
     """(points, part index) of all bodyparts3d bones and teeth, in mm."""
-    from core.io import read_mesh
+    from atlasseg.core.io import read_mesh
 
     files = sorted(PARTS_DIR.glob("*.stl"))
     if not files:
@@ -253,7 +253,7 @@ def run(quick: bool = False, *, progress=None) -> str:
         add(_row("atlasseg (ours)", "full skull", measure(ours, make_trials(
             points, n_ours, seed=2)), "robustness run (target >= 99%)"))
         if YAHOO.exists():
-            from core.io import read_mesh
+            from atlasseg.core.io import read_mesh
 
             y = read_mesh(YAHOO).points
             add(_row("atlasseg (ours)", "yahoo skull (50k)", measure(

@@ -44,9 +44,9 @@ def _cpd_recipe(atl, patient_points, n_samples=1500, seed=0):
 
 
 def run(quick: bool = False) -> str:
-    from core.params import SegmentParams, paper_params
-    from core.pipeline import segment
-    from core.validate import CaseSpec, make_case
+    from atlasseg.core.params import SegmentParams, paper_params
+    from atlasseg.core.pipeline import segment
+    from atlasseg.core.validate import CaseSpec, make_case
 
     atl = atlas()
     n_cases = 2 if quick else 5

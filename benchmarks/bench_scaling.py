@@ -16,8 +16,8 @@ from benchmarks.common import ROOT, atlas, table
 
 CHILD = r"""
 import json, sys, time
-from core.io import read_mesh
-from core.pipeline import segment
+from atlasseg.core.io import read_mesh
+from atlasseg.core.pipeline import segment
 atlas = read_mesh(sys.argv[1], require_labels=True)
 patient = read_mesh(sys.argv[2])
 t0 = time.perf_counter()
@@ -31,8 +31,8 @@ print(json.dumps({"wall": wall, "timings": res.timings, "rss_mb": hwm,
 
 
 def run(quick: bool = False) -> str:
-    from core.io import write_mesh
-    from core.validate import CaseSpec, make_case
+    from atlasseg.core.io import write_mesh
+    from atlasseg.core.validate import CaseSpec, make_case
 
     atl = atlas()
     sizes = [25_000, 120_000] if quick else [25_000, 60_000, 120_000, 250_000, 650_000]

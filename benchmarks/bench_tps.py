@@ -60,7 +60,7 @@ def true_warp(x: np.ndarray, centre: np.ndarray) -> np.ndarray:
 
 
 def _skull_points() -> np.ndarray:
-    from core.io import read_mesh
+    from atlasseg.core.io import read_mesh
 
     files = sorted(PARTS_DIR.glob("*.stl"))
     if not files:
@@ -88,7 +88,7 @@ def _available_bytes() -> int:
 def _case(method: str, n_fit: int, n_eval: int, data_path: str) -> dict:
     import resource
 
-    from core.elastic import farthest_point_sampling, fit_tps
+    from atlasseg.core.elastic import farthest_point_sampling, fit_tps
 
     data = np.load(data_path)
     pts, held, centre = data["points"], data["held"], data["centre"]

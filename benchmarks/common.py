@@ -13,7 +13,7 @@ SHARED = Path(os.environ.get("ATLASSEG_SHARED", ROOT.parent / "shared")) / "data
 
 @functools.lru_cache(maxsize=1)
 def atlas():
-    from core.io import read_mesh
+    from atlasseg.core.io import read_mesh
 
     return read_mesh(ROOT / "resources" / "skull_atlas.vtp", require_labels=True)
 

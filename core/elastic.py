@@ -105,8 +105,8 @@ import numpy as np
 import scipy.linalg
 from scipy.spatial import cKDTree
 
-from core.errors import RegistrationError
-from core.progress import Progress, run_to_end
+from atlasseg.core.errors import RegistrationError
+from atlasseg.core.progress import Progress, run_to_end
 
 KERNELS = ("r", "r2logr")
 _BYTES = 8

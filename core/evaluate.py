@@ -7,9 +7,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core.errors import AtlassegError
-from core.graph import edges, vertex_areas
-from core.mesh import LabelledMesh, LabelTable
+from atlasseg.core.errors import AtlassegError
+from atlasseg.core.graph import edges, vertex_areas
+from atlasseg.core.mesh import LabelledMesh, LabelTable
 
 
 @dataclass(frozen=True)

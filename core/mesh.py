@@ -12,7 +12,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from core.errors import MeshValidationError
+from atlasseg.core.errors import MeshValidationError
 
 UNLABELLED = 0
 

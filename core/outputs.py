@@ -23,7 +23,7 @@ def write_outputs(result, output, report: dict | None = None, report_path=None,
                   before_report: Callable[[], Any] | None = None) -> None:
     """Write the labelled mesh (with its ``.ctbl``), then ``before_report()``, then the
     report, each atomically: a report on disk means everything before it is complete."""
-    from core.io import write_mesh, write_text_atomic
+    from atlasseg.core.io import write_mesh, write_text_atomic
 
     write_mesh(result.mesh, output, color_table=True)
     if before_report is not None:

@@ -16,10 +16,10 @@ from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from core.elastic import ElasticParams
-from core.errors import ConfigError
-from core.rigid import RigidParams
-from core.transfer import TransferParams
+from atlasseg.core.elastic import ElasticParams
+from atlasseg.core.errors import ConfigError
+from atlasseg.core.rigid import RigidParams
+from atlasseg.core.transfer import TransferParams
 
 SECTIONS = {"rigid": RigidParams, "elastic": ElasticParams, "transfer": TransferParams}
 
@@ -60,7 +60,7 @@ class SegmentParams:
     def to_json(self, path: str | os.PathLike | None = None) -> str:
         text = json.dumps(self.to_dict(), indent=2, sort_keys=False) + "\n"
         if path is not None:
-            from core.io import write_text_atomic
+            from atlasseg.core.io import write_text_atomic
 
             write_text_atomic(path, text)
         return text

@@ -23,9 +23,9 @@ from typing import Iterator, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core.errors import AtlassegError, MeshReadError
-from core.mesh import Label, LabelledMesh, LabelTable, palette_color
-from core.progress import Progress, run_to_end
+from atlasseg.core.errors import AtlassegError, MeshReadError
+from atlasseg.core.mesh import Label, LabelledMesh, LabelTable, palette_color
+from atlasseg.core.progress import Progress, run_to_end
 
 
 @dataclass(frozen=True)
@@ -357,7 +357,7 @@ def load_parts(
     names: dict[str, tuple[str, tuple[int, int, int] | None]] | None = None,
 ) -> list[Part]:
     """Read each part file; its region name comes from ``names`` or the file stem."""
-    from core.io import read_mesh
+    from atlasseg.core.io import read_mesh
 
     parts = []
     for path in paths:

@@ -19,13 +19,13 @@ from typing import Any, Callable, Generator
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core.elastic import ElasticResult, iter_register_elastic
-from core.errors import AtlassegError, MissingLabelsError
-from core.mesh import LabelledMesh
-from core.params import SegmentParams
-from core.progress import Progress, run_to_end
-from core.rigid import RigidResult, iter_register_rigid
-from core.transfer import TransferResult, transfer_labels
+from atlasseg.core.elastic import ElasticResult, iter_register_elastic
+from atlasseg.core.errors import AtlassegError, MissingLabelsError
+from atlasseg.core.mesh import LabelledMesh
+from atlasseg.core.params import SegmentParams
+from atlasseg.core.progress import Progress, run_to_end
+from atlasseg.core.rigid import RigidResult, iter_register_rigid
+from atlasseg.core.transfer import TransferResult, transfer_labels
 
 STAGES = ("input", "rigid", "elastic", "labels")
 

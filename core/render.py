@@ -11,9 +11,9 @@ from typing import Sequence
 
 import numpy as np
 
-from core.errors import AtlassegError
-from core.io import atomic_write, read_mesh
-from core.mesh import LabelledMesh
+from atlasseg.core.errors import AtlassegError
+from atlasseg.core.io import atomic_write, read_mesh
+from atlasseg.core.mesh import LabelledMesh
 
 # files written by `atlasseg segment --stages-dir`, in montage order
 STAGE_FILES = (
@@ -162,7 +162,7 @@ def render_stages(stages_dir: str | os.PathLike, path: str | os.PathLike, *, pan
     by_name = {n: m for m, _, n in meshes}
     rotation = None
     if "atlas_input.vtp" in by_name and "atlas_rigid.vtp" in by_name:
-        from core.rigid import similarity_from_correspondences
+        from atlasseg.core.rigid import similarity_from_correspondences
 
         # the rigid stage's rotation, recovered from the paired atlas vertices
         rotation, _, _ = similarity_from_correspondences(
@@ -203,7 +203,7 @@ def write_stage_files(stages_dir: str | os.PathLike, atlas: LabelledMesh, patien
                       stages: dict, final: LabelledMesh) -> list[Path]:
     """Write the stage meshes of a run into ``stages_dir`` (created if needed)."""
     stages_dir = Path(stages_dir)
-    from core.io import write_mesh
+    from atlasseg.core.io import write_mesh
 
     try:
         stages_dir.mkdir(parents=True, exist_ok=True)

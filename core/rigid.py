@@ -56,8 +56,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core.errors import ConfigError, RegistrationError
-from core.progress import Progress, run_to_end
+from atlasseg.core.errors import ConfigError, RegistrationError
+from atlasseg.core.progress import Progress, run_to_end
 
 __all__ = [
     "RigidParams",

@@ -36,7 +36,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from core.errors import MeshValidationError
+from atlasseg.core.errors import MeshValidationError
 
 
 @dataclass(frozen=True)

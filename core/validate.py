@@ -26,11 +26,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from core.errors import AtlassegError, ConfigError
-from core.evaluate import evaluate_labels
-from core.mesh import LabelledMesh
-from core.params import SegmentParams, read_json_file
-from core.progress import Progress
+from atlasseg.core.errors import AtlassegError, ConfigError
+from atlasseg.core.evaluate import evaluate_labels
+from atlasseg.core.mesh import LabelledMesh
+from atlasseg.core.params import SegmentParams, read_json_file
+from atlasseg.core.progress import Progress
 
 MISSING_MODES = ("none", "mandible", "top")
 
@@ -137,7 +137,7 @@ def subdivide_midpoint(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarra
     -------
     points : (n + e, 3), faces : (4m, 3)
     """
-    from core.graph import edges
+    from atlasseg.core.graph import edges
 
     e = edges(faces)
     n = len(points)
@@ -265,7 +265,7 @@ class CaseScore:
 
 def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, name: str):
     """Generator: run the pipeline on ``case``; yields Progress; returns CaseScore."""
-    from core.pipeline import iter_segment
+    from atlasseg.core.pipeline import iter_segment
 
     t0 = time.perf_counter()
     result = yield from iter_segment(atlas, case.patient, params)

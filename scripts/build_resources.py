@@ -21,8 +21,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core.io import read_mesh, write_color_table, write_mesh  # noqa: E402
-from core.parts import Part, atlas_from_parts  # noqa: E402
+from atlasseg.core.io import read_mesh, write_color_table, write_mesh  # noqa: E402
+from atlasseg.core.parts import Part, atlas_from_parts  # noqa: E402
 
 # Bone colours (RGB), loosely after anatomy atlases: one hue per bone, paired bones close.
 BONE_COLORS = {

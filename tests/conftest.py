@@ -57,7 +57,7 @@ def sample_patient_path():
 @pytest.fixture(scope="session")
 def small_atlas():
     """A ~6k-vertex labelled skull atlas derived from the bundled default (session cache)."""
-    from core.io import read_mesh
+    from atlasseg.core.io import read_mesh
     from tests.helpers import decimated_atlas
 
     return decimated_atlas(read_mesh(RESOURCES / "skull_atlas.vtp", require_labels=True), 6000)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.mesh import LabelledMesh
+from atlasseg.core.mesh import LabelledMesh
 
 
 def decimated_atlas(atlas: LabelledMesh, target_points: int) -> LabelledMesh:

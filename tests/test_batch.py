@@ -19,12 +19,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.batch import BatchProgress, CaseOutcome, done_report, fingerprint, plan_cases, run_batch
-from core.cli import main
-from core.errors import AtlassegError
-from core.io import read_mesh, write_mesh
-from core.params import SegmentParams
-from core.validate import CaseSpec, make_case
+from atlasseg.core.batch import CaseOutcome, done_report, fingerprint, plan_cases, run_batch
+from atlasseg.core.cli.batch import BatchProgress
+from atlasseg.core.cli import main
+from atlasseg.core.errors import AtlassegError
+from atlasseg.core.io import read_mesh, write_mesh
+from atlasseg.core.params import SegmentParams
+from atlasseg.core.validate import CaseSpec, make_case
 from tests.conftest import ROOT
 
 FAST = {"preset": "fast", "elastic": {"n_control": 300, "rounds": 1},
@@ -177,7 +178,7 @@ def test_fail_fast_stops_early(cohort, tmp_path):
 
 
 def _cli(*args) -> list[str]:
-    return [sys.executable, "-m", "core.cli", *map(str, args)]
+    return [sys.executable, "-m", "atlasseg", *map(str, args)]
 
 
 def _start_and_wait_for_first_report(args, out: Path) -> subprocess.Popen:

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.io import read_color_table, read_mesh
+from atlasseg.core.io import read_color_table, read_mesh
 from tests.test_io import BAD_INPUTS, _make_bad
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,7 +21,7 @@ SMALL = ["FMA53647.stl", "FMA53648.stl", "FMA53645.stl", "FMA53646.stl"]
 def run(*args, cwd=None) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYVISTA_OFF_SCREEN="true")
     return subprocess.run(
-        [sys.executable, "-m", "core.cli", *map(str, args)],
+        [sys.executable, "-m", "atlasseg", *map(str, args)],
         capture_output=True, text=True, cwd=cwd or ROOT, env=env, timeout=240,
     )
 

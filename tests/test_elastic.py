@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.elastic import (
+from atlasseg.core.elastic import (
     ElasticParams,
     ElasticResult,
     ThinPlateSpline,
@@ -17,8 +17,8 @@ from core.elastic import (
     max_control_for,
     register_elastic,
 )
-from core.errors import RegistrationError
-from core.progress import Progress
+from atlasseg.core.errors import RegistrationError
+from atlasseg.core.progress import Progress
 
 CENTRE = np.array([0.0, -100.0, 1500.0])  # far from the origin, like the BodyParts3D frame
 
@@ -186,7 +186,7 @@ def test_fitted_displacement_equals_evaluating_the_fit(cloud, rng, kernel, smoot
 
 
 def test_point_to_plane_solver_reaches_the_fixed_point(cloud, rng):
-    from core.elastic import _pcg_point_to_plane, _plane_terms
+    from atlasseg.core.elastic import _pcg_point_to_plane, _plane_terms
 
     k = len(cloud)
     system = TPSSystem(cloud, smoothing=1e-3)
@@ -220,7 +220,7 @@ def test_point_to_plane_solver_reaches_the_fixed_point(cloud, rng):
 # ---------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def yahoo_pair():
-    from core.io import read_mesh
+    from atlasseg.core.io import read_mesh
     from tests.conftest import YAHOO_DIR
 
     if not YAHOO_DIR.exists():

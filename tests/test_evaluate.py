@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from core.errors import AtlassegError
-from core.evaluate import boundary_vertices, evaluate_labels
+from atlasseg.core.errors import AtlassegError
+from atlasseg.core.evaluate import boundary_vertices, evaluate_labels
 
 
 def _grid(n=20):

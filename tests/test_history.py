@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.history import History, LabelEdit, Step, make_edit
-from core.mesh import Label, LabelTable
+from atlasseg.core.history import History, LabelEdit, Step, make_edit
+from atlasseg.core.mesh import Label, LabelTable
 
 
 def apply_new(hist, labels, name, idx, value):

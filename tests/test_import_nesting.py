@@ -1,21 +1,44 @@
-"""`import core` must stay headless: no Qt, no pyvistaqt (MNE-style subprocess check)."""
+"""`import atlasseg.core` stays headless: every core module imports without Qt or the GUI."""
 
 from __future__ import annotations
 
+import pkgutil
 import subprocess
 import sys
 
+import atlasseg.core
 from tests.conftest import ROOT
 
+
+def core_modules() -> list[str]:
+    found = pkgutil.walk_packages(atlasseg.core.__path__, "atlasseg.core.")
+    return sorted(m.name for m in found if not m.name.endswith(".__main__"))
+
+
 CODE = """
-import sys
-import core, core.mesh, core.io, core.graph, core.paint, core.history, core.progress, core.errors
-bad = sorted(m for m in sys.modules if m.split('.')[0] in ('PySide6', 'pyvistaqt', 'PyQt5', 'PyQt6', 'shiboken6', 'app'))
-print(' '.join(bad))
+import importlib, sys
+names = sys.argv[1:]
+for name in names:
+    importlib.import_module(name)
+bad = sorted(m for m in sys.modules
+             if m.split('.')[0] in ('PySide6', 'pyvistaqt', 'PyQt5', 'PyQt6', 'shiboken6')
+             or m.startswith('atlasseg.app'))
+print(len(names), ' '.join(bad))
 """
 
 
-def test_import_core_leaves_qt_out():
-    out = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, cwd=ROOT,
-                         timeout=120, check=True)
-    assert out.stdout.strip() == "", f"core imported GUI modules: {out.stdout}"
+def test_every_core_module_imports_without_qt():
+    names = core_modules()
+    assert "atlasseg.core.rigid" in names and "atlasseg.core.cli" in names
+    out = subprocess.run([sys.executable, "-c", CODE, *names], capture_output=True, text=True,
+                         cwd=ROOT, timeout=120, check=True)
+    count, _, bad = out.stdout.strip().partition(" ")
+    assert int(count) == len(names)
+    assert bad == "", f"atlasseg.core imported GUI modules: {bad}"
+
+
+def test_top_level_core_and_app_are_not_importable():
+    code = "import importlib.util as u; print(u.find_spec('core') is None, u.find_spec('app') is None)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd="/", timeout=60, check=True)
+    assert out.stdout.split() == ["True", "True"]

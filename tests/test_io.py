@@ -8,14 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.errors import (
+from atlasseg.core.errors import (
     AtlassegError,
     MeshReadError,
     MeshValidationError,
     MeshWriteError,
     MissingLabelsError,
 )
-from core.io import (
+from atlasseg.core.io import (
     atomic_write,
     color_table_text,
     merge_corners,
@@ -25,7 +25,7 @@ from core.io import (
     write_color_table,
     write_mesh,
 )
-from core.mesh import Label, LabelledMesh, LabelTable
+from atlasseg.core.mesh import Label, LabelledMesh, LabelTable
 
 
 # ---------------------------------------------------------------------------------------
@@ -354,7 +354,7 @@ def test_read_obj_keeps_vertex_order_with_normals_and_negative_indices(tmp_path)
 
 
 def test_read_real_obj_with_normals_is_one_connected_surface(yahoo_dir):
-    from core.graph import components
+    from atlasseg.core.graph import components
 
     path = yahoo_dir / "skull_low_resolution.obj"
     mesh = read_mesh(path)
@@ -812,7 +812,7 @@ def test_ascii_ply_with_fractional_labels_is_rejected(tmp_path):
 @pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
 def test_vtk_writer_error_is_one_quiet_line(labelled, tmp_path, monkeypatch, capfd):
     """A VTK writer that fails (here: its file is /dev/full) gives a MeshWriteError, no VTK noise."""
-    import core.io as io
+    import atlasseg.core.io as io
 
     real = io.atomic_write
 

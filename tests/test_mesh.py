@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.errors import MeshValidationError
-from core.graph import adjacency, components, edges, label_areas, vertex_areas
-from core.mesh import UNLABELLED, Label, LabelledMesh, LabelTable, palette_color
+from atlasseg.core.errors import MeshValidationError
+from atlasseg.core.graph import adjacency, components, edges, label_areas, vertex_areas
+from atlasseg.core.mesh import UNLABELLED, Label, LabelledMesh, LabelTable, palette_color
 
 # two triangles sharing an edge (a unit square in z=0) plus a separate triangle
 PTS = np.array(
@@ -253,7 +253,7 @@ def test_vertex_and_label_areas():
 
 
 def test_graph_on_a_real_closed_part(parts_dir):
-    from core.io import read_mesh
+    from atlasseg.core.io import read_mesh
 
     mesh = read_mesh(parts_dir / "FMA53647.stl")
     e = edges(mesh.faces)

@@ -9,9 +9,9 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra, shortest_path
 
-from core import paint
-from core.graph import adjacency
-from core.io import read_mesh
+from atlasseg.core import paint
+from atlasseg.core.graph import adjacency
+from atlasseg.core.io import read_mesh
 
 
 def grid(nx=30, ny=20, spacing=1.0, z=0.0):
@@ -199,7 +199,7 @@ def test_bad_arguments_raise_value_error(bone):
 def test_adjacency_equals_a_coo_build_from_the_edges(bone):
     import scipy.sparse as sp
 
-    from core.graph import edges
+    from atlasseg.core.graph import edges
 
     pts, faces, adj = bone
     e = edges(faces)

@@ -2,8 +2,8 @@ import json
 
 import pytest
 
-from core.errors import ConfigError
-from core.params import SegmentParams, paper_params, preset_params
+from atlasseg.core.errors import ConfigError
+from atlasseg.core.params import SegmentParams, paper_params, preset_params
 
 
 def test_json_round_trip(tmp_path):

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from core.errors import AtlassegError, MeshReadError
-from core.parts import (
+from atlasseg.core.errors import AtlassegError, MeshReadError
+from atlasseg.core.parts import (
     Part,
     atlas_from_parts,
     iter_atlas_from_parts,
@@ -15,7 +15,7 @@ from core.parts import (
     parse_color,
     read_names_csv,
 )
-from core.progress import Progress
+from atlasseg.core.progress import Progress
 
 # four small neighbouring bones of the face (about 500 vertices each)
 SMALL = ["FMA53647.stl", "FMA53648.stl", "FMA53645.stl", "FMA53646.stl"]
@@ -214,8 +214,8 @@ def test_union_labels_are_the_nearest_part(union_atlas, small_parts):
 
 def test_nearest_part_uses_the_surface_not_the_vertices():
     """A coarse big triangle next to a finely meshed small one: the surface decides."""
-    from core.mesh import LabelledMesh
-    from core.parts import nearest_part
+    from atlasseg.core.mesh import LabelledMesh
+    from atlasseg.core.parts import nearest_part
 
     coarse = LabelledMesh(np.array([[-50.0, -50, 0], [50, -50, 0], [0, 60, 0]]), [[0, 1, 2]])
     g = np.linspace(0, 1, 6)
@@ -229,7 +229,7 @@ def test_nearest_part_uses_the_surface_not_the_vertices():
 
 
 def test_union_merges_touching_bones(union_atlas):
-    from core.graph import components
+    from atlasseg.core.graph import components
 
     # the two nasal bones touch and become one shell; the lacrimal bones stay apart
     count, comp = components(union_atlas.faces, union_atlas.n_points)
@@ -278,7 +278,7 @@ def test_no_parts():
 
 
 def test_union_of_an_open_sliver_encloses_nothing():
-    from core.mesh import LabelledMesh
+    from atlasseg.core.mesh import LabelledMesh
 
     pts = np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0]], dtype=float)
     flat = Part(LabelledMesh(pts, [[0, 1, 2]]), "sliver")

@@ -9,12 +9,12 @@ import sys
 import numpy as np
 import pytest
 
-from core.errors import MissingLabelsError
-from core.io import read_mesh, write_mesh
-from core.params import SegmentParams
-from core.pipeline import STAGES, StageResult, iter_segment, segment
-from core.progress import Progress
-from core.validate import CaseSpec, make_case
+from atlasseg.core.errors import MissingLabelsError
+from atlasseg.core.io import read_mesh, write_mesh
+from atlasseg.core.params import SegmentParams
+from atlasseg.core.pipeline import STAGES, StageResult, iter_segment, segment
+from atlasseg.core.progress import Progress
+from atlasseg.core.validate import CaseSpec, make_case
 from tests.conftest import ROOT
 
 
@@ -68,7 +68,7 @@ def test_atlas_without_labels(small_atlas, case):
 
 
 def _cli(*args, check=True):
-    out = subprocess.run([sys.executable, "-m", "core.cli", *map(str, args)], capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "atlasseg", *map(str, args)], capture_output=True,
                          text=True, cwd=ROOT)
     if check and out.returncode != 0:
         raise AssertionError(out.stderr)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.render import anatomical_rotation, render_mesh, render_stages
+from atlasseg.core.render import anatomical_rotation, render_mesh, render_stages
 
 
 def test_anatomical_rotation_follows_the_pose(small_atlas):
@@ -35,7 +35,7 @@ def test_render_shows_label_colours(tmp_path, small_atlas):
 
 
 def test_render_stages_needs_stage_files(tmp_path):
-    from core.errors import AtlassegError
+    from atlasseg.core.errors import AtlassegError
 
     with pytest.raises(AtlassegError, match="no stage files"):
         render_stages(tmp_path, tmp_path / "m.png")

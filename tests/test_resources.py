@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.graph import components
-from core.io import read_color_table, read_mesh
+from atlasseg.core.graph import components
+from atlasseg.core.io import read_color_table, read_mesh
 from tests.conftest import RESOURCES
 
 

@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from core.errors import AtlassegError, ConfigError, RegistrationError
-from core.progress import Progress
-from core.rigid import (
+from atlasseg.core.errors import AtlassegError, ConfigError, RegistrationError
+from atlasseg.core.progress import Progress
+from atlasseg.core.rigid import (
     RigidParams,
     RigidResult,
     iter_register_rigid,
@@ -42,7 +42,7 @@ MANDIBLE = "FMA52748.stl"
 @pytest.fixture(scope="module")
 def skull(parts_dir):
     """(points, is_mandible): ~10k vertices of a real skull (cranium bones + mandible), mm."""
-    from core.io import read_mesh
+    from atlasseg.core.io import read_mesh
 
     rng = np.random.default_rng(7)
     pts, mand = [], []
@@ -57,7 +57,7 @@ def skull(parts_dir):
 @pytest.fixture(scope="module")
 def yahoo_skull(yahoo_dir):
     """~8k vertices of the second skull (arbitrary units and pose)."""
-    from core.io import read_mesh
+    from atlasseg.core.io import read_mesh
 
     p = read_mesh(yahoo_dir / "skull.obj").points
     return p[np.random.default_rng(3).choice(len(p), 8000, replace=False)]
@@ -261,7 +261,7 @@ def test_partial_overlap_cropped_top(skull, direction):
 @pytest.fixture(scope="module")
 def atlas_points(default_atlas_path):
     """The bundled atlas's vertices (bones only, mm, +z superior)."""
-    from core.io import read_mesh
+    from atlasseg.core.io import read_mesh
 
     return read_mesh(default_atlas_path).points
 
@@ -271,7 +271,7 @@ def test_deep_crop_of_the_top(atlas_points, seed):
     """The target is 40% of the atlas's height short (the top cropped away), at any rotation
     and a scale of 0.7-1.4x. The cropped part's RMS radius biases the scale pre-estimate,
     and matching the whole atlas into the part once shrank it into a flipped pose."""
-    from core.validate import smooth_deformation
+    from atlasseg.core.validate import smooth_deformation
 
     rng = np.random.default_rng(6000 + seed)
     source = atlas_points[rng.choice(len(atlas_points), 20000, replace=False)]

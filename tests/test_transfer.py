@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.errors import MeshValidationError
-from core.graph import adjacency
-from core.transfer import TransferParams, TransferResult, transfer_labels
+from atlasseg.core.errors import MeshValidationError
+from atlasseg.core.graph import adjacency
+from atlasseg.core.transfer import TransferParams, TransferResult, transfer_labels
 
 # bones that touch little, so the truth is unambiguous away from a few suture vertices
 PARTS = ("FMA52734", "FMA52748", "FMA52749", "FMA52892", "FMA52893")
@@ -25,7 +25,7 @@ def _decimate(points, faces, reduction):
 def atlas_and_patient():
     """Labelled atlas = each part decimated on its own (exact labels); patient = the
     full-resolution parts, jittered so that no vertex coincides with an atlas vertex."""
-    from core.io import read_mesh
+    from atlasseg.core.io import read_mesh
     from tests.conftest import PARTS_DIR
 
     if not PARTS_DIR.exists():

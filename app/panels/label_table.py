@@ -10,7 +10,7 @@ from pathlib import Path
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from core.errors import AtlassegError
+from atlasseg.core.errors import AtlassegError
 
 COL_COLOR, COL_NAME, COL_ID, COL_SHOW, COL_LOCK, COL_OPACITY, COL_COUNT, COL_AREA = range(8)
 HEADERS = ["", "Name", "Id", "Show", "Lock", "Opacity", "Vertices", "Area mm²"]

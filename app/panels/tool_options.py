@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from PySide6 import QtCore, QtWidgets
 
-from app.tools import TOOL_TITLES, ToolSettings
+from atlasseg.app.tools import TOOL_TITLES, ToolSettings
 
 
 class ToolOptionsPanel(QtWidgets.QWidget):

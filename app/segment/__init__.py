@@ -11,6 +11,6 @@ from __future__ import annotations
 
 def install(window):
     """Add the Segment menu and docks to ``window``; returns the :class:`SegmentWorkflow`."""
-    from app.segment.workflow import install as _install
+    from atlasseg.app.segment.workflow import install as _install
 
     return _install(window)

@@ -27,7 +27,7 @@ def params_from(args):
     """SegmentParams from --preset / --config / --seed (as ``atlasseg segment`` builds them)."""
     from dataclasses import replace
 
-    from core.params import SegmentParams, preset_params
+    from atlasseg.core.params import SegmentParams, preset_params
 
     base = preset_params(args.seg_preset) if getattr(args, "seg_preset", None) else None
     if getattr(args, "seg_config", None):
@@ -42,11 +42,11 @@ def params_from(args):
 def startup_hook(window, args) -> None:
     from PySide6 import QtCore, QtWidgets
 
-    from core.errors import AtlassegError
+    from atlasseg.core.errors import AtlassegError
 
     wf = getattr(window, "segment", None)
     if wf is None:
-        from app.segment import install
+        from atlasseg.app.segment import install
 
         wf = install(window)
     ctl = wf.controller

@@ -18,20 +18,20 @@ from typing import Any
 import numpy as np
 from PySide6 import QtCore
 
-from app.document import Document
-from app.segment import export, review
-from app.segment.worker import GeneratorWorker, ThreadRunner
-from core.errors import AtlassegError
-from core.evaluate import Evaluation
-from core.io import read_mesh
-from core.mesh import LabelledMesh
-from core.params import SegmentParams
-from core.pipeline import STAGES, SegmentResult, StageResult, iter_segment
-from core.progress import Progress
+from atlasseg.app.document import Document
+from atlasseg.app.segment import export, review
+from atlasseg.app.segment.worker import GeneratorWorker, ThreadRunner
+from atlasseg.core.bundled import default_atlas, sample_patient
+from atlasseg.core.errors import AtlassegError
+from atlasseg.core.evaluate import Evaluation
+from atlasseg.core.io import read_mesh
+from atlasseg.core.mesh import LabelledMesh
+from atlasseg.core.params import SegmentParams
+from atlasseg.core.pipeline import STAGES, SegmentResult, StageResult, iter_segment
+from atlasseg.core.progress import Progress
 
-RESOURCES = Path(__file__).resolve().parents[2] / "resources"
-DEFAULT_ATLAS = RESOURCES / "skull_atlas.vtp"
-DEFAULT_PATIENT = RESOURCES / "sample_patient.vtp"
+DEFAULT_ATLAS = default_atlas()
+DEFAULT_PATIENT = sample_patient()
 
 #: share of the progress bar per stage
 STAGE_WEIGHTS = {"input": 0.05, "rigid": 0.30, "elastic": 0.55, "labels": 0.10}

@@ -15,11 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from app.segment.review import label_rows
-from core.errors import MeshWriteError
-from core.evaluate import Evaluation
-from core.io import check_writable, write_mesh, write_text_atomic
-from core.mesh import LabelledMesh, LabelTable
+from atlasseg.app.segment.review import label_rows
+from atlasseg.core.errors import MeshWriteError
+from atlasseg.core.evaluate import Evaluation
+from atlasseg.core.io import check_writable, write_mesh, write_text_atomic
+from atlasseg.core.mesh import LabelledMesh, LabelTable
 
 
 def save_result(mesh: LabelledMesh, path: str | Path) -> list[Path]:

@@ -20,8 +20,8 @@ from typing import Any
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from core.errors import AtlassegError, ConfigError
-from core.params import PRESETS, SECTIONS, SegmentParams, preset_params
+from atlasseg.core.errors import AtlassegError, ConfigError
+from atlasseg.core.params import PRESETS, SECTIONS, SegmentParams, preset_params
 
 SECTION_TITLES = {"": "General", "rigid": "Rigid registration (ICP)",
                   "elastic": "Elastic registration (thin-plate spline)", "transfer": "Label transfer"}

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from app.segment import review
+from atlasseg.app.segment import review
 
 COLUMNS = ["", "Id", "Name", "Vertices", "Area", "Dice"]
 

@@ -6,9 +6,9 @@ from pathlib import Path
 
 from PySide6 import QtCore, QtWidgets
 
-from app.segment.params_panel import ParamsPanel
-from core.errors import AtlassegError
-from core.io import READ_FORMATS
+from atlasseg.app.segment.params_panel import ParamsPanel
+from atlasseg.core.errors import AtlassegError
+from atlasseg.core.io import READ_FORMATS
 
 MESH_FILTER = "Meshes ({})".format(" ".join(f"*{s}" for s in READ_FORMATS))
 

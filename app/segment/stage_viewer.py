@@ -24,9 +24,9 @@ from __future__ import annotations
 import numpy as np
 from PySide6 import QtCore, QtWidgets
 
-from app.segment import review
-from app.segment.views import CameraLink, SegmentViewport
-from core.pipeline import STAGES
+from atlasseg.app.segment import review
+from atlasseg.app.segment.views import CameraLink, SegmentViewport
+from atlasseg.core.pipeline import STAGES
 
 PATIENT_GREY = (205, 200, 190)
 #: the atlas frame's view: left-lateral-anterior, +z up (as core.render's anatomical view)

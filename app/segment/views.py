@@ -10,7 +10,7 @@ from PySide6 import QtWidgets
 from vtkmodules.vtkCommonCore import vtkCommand, vtkLookupTable
 from vtkmodules.vtkRenderingAnnotation import vtkScalarBarActor
 
-from app.viewport import Viewport
+from atlasseg.app.viewport import Viewport
 
 
 class SegmentViewport(Viewport):

@@ -20,8 +20,8 @@ from typing import Any
 
 from PySide6 import QtCore
 
-from core.errors import AtlassegError
-from core.progress import Progress
+from atlasseg.core.errors import AtlassegError
+from atlasseg.core.progress import Progress
 
 
 class GeneratorWorker(QtCore.QObject):

@@ -14,11 +14,11 @@ from pathlib import Path
 
 from PySide6 import QtCore, QtWidgets
 
-from app.segment.controller import SegmentController
-from app.segment.review_panel import ReviewPanel
-from app.segment.run_panel import MESH_FILTER, RunPanel
-from app.segment.stage_viewer import StageViewer
-from core.errors import AtlassegError
+from atlasseg.app.segment.controller import SegmentController
+from atlasseg.app.segment.review_panel import ReviewPanel
+from atlasseg.app.segment.run_panel import MESH_FILTER, RunPanel
+from atlasseg.app.segment.stage_viewer import StageViewer
+from atlasseg.core.errors import AtlassegError
 
 RESULT_KEY = "result"
 
@@ -124,7 +124,7 @@ class SegmentWorkflow(QtCore.QObject):
 
     def show_input_preview(self) -> bool:
         """Read the chosen atlas and patient and show them in the input stage."""
-        from core.io import read_mesh
+        from atlasseg.core.io import read_mesh
 
         c = self.controller
         try:

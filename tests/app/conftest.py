@@ -15,8 +15,8 @@ pytest.importorskip("pyvistaqt")
 
 def _parts_atlas():
     """A ~30k-vertex two-bone atlas (left parietal labelled, frontal unlabelled)."""
-    from core.io import read_mesh
-    from core.mesh import LabelledMesh, LabelTable
+    from atlasseg.core.io import read_mesh
+    from atlasseg.core.mesh import LabelledMesh, LabelTable
 
     a = read_mesh(PARTS_DIR / "FMA52789.stl")
     b = read_mesh(PARTS_DIR / "FMA52734.stl")
@@ -35,7 +35,7 @@ def atlas_path(tmp_path_factory):
         return bundled
     if not PARTS_DIR.exists():
         pytest.skip("neither resources/skull_atlas.vtp nor the shared data are available")
-    from core.io import write_mesh
+    from atlasseg.core.io import write_mesh
 
     path = tmp_path_factory.mktemp("atlas") / "parts_atlas.vtp"
     write_mesh(_parts_atlas(), path)
@@ -47,7 +47,7 @@ def small_mesh_path(tmp_path_factory):
     """A fast two-bone mesh for the editing tests (always built from the shared data)."""
     if not PARTS_DIR.exists():
         pytest.skip("shared data not available")
-    from core.io import write_mesh
+    from atlasseg.core.io import write_mesh
 
     path = tmp_path_factory.mktemp("small") / "two_bones.vtp"
     write_mesh(_parts_atlas(), path)
@@ -84,7 +84,7 @@ def make_window(qtbot, tmp_path, dialogs):
     at teardown and their QtInteractors must be finalised (no leaks)."""
     from PySide6 import QtCore
 
-    from app.main_window import MainWindow
+    from atlasseg.app.main_window import MainWindow
 
     made = []
     settings_path = tmp_path / "settings.ini"

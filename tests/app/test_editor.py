@@ -15,7 +15,7 @@ pytestmark = pytest.mark.gui
 from PySide6 import QtCore, QtGui, QtWidgets  # noqa: E402
 from PySide6.QtTest import QTest  # noqa: E402
 
-from app.viewport import Pick  # noqa: E402
+from atlasseg.app.viewport import Pick  # noqa: E402
 from tests.conftest import ROOT  # noqa: E402
 
 
@@ -471,7 +471,7 @@ def test_window_screenshot_shows_label_colours(window, small_mesh_path, tmp_path
 def test_cli_screenshot_subprocess(atlas_path, tmp_path):
     out = tmp_path / "cli.png"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    res = subprocess.run([sys.executable, "-m", "app", "--atlas", str(atlas_path), "--screenshot", str(out),
+    res = subprocess.run([sys.executable, "-m", "atlasseg.app", "--atlas", str(atlas_path), "--screenshot", str(out),
                           "--size", "1000x700"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     img = QtGui.QImage(str(out))
@@ -480,7 +480,7 @@ def test_cli_screenshot_subprocess(atlas_path, tmp_path):
     # a broken input: exit 2 with one line, no traceback
     bad = tmp_path / "bad.ply"
     bad.write_text("not a ply")
-    res = subprocess.run([sys.executable, "-m", "app", "--atlas", str(bad), "--screenshot", str(out)],
+    res = subprocess.run([sys.executable, "-m", "atlasseg.app", "--atlas", str(bad), "--screenshot", str(out)],
                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "Traceback" not in res.stderr and "bad.ply" in res.stderr
 
@@ -491,7 +491,7 @@ import os, sys
 import numpy as np
 from PySide6 import QtCore, QtWidgets
 app = QtWidgets.QApplication([])
-from app.main_window import MainWindow
+from atlasseg.app.main_window import MainWindow
 settings = QtCore.QSettings(sys.argv[1], QtCore.QSettings.Format.IniFormat)
 win = MainWindow(settings, recovery_dir=sys.argv[2], interactive=False, autosave_ms=200)
 win.show()

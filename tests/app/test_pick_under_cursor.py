@@ -22,7 +22,7 @@ pytestmark = pytest.mark.gui
 
 from PySide6 import QtCore, QtGui, QtWidgets  # noqa: E402
 
-from tests.conftest import RESOURCES, ROOT  # noqa: E402
+from tests.conftest import ROOT  # noqa: E402
 
 PIXEL_TOL = 2.0  # logical px
 LEFT = QtCore.Qt.MouseButton.LeftButton
@@ -111,9 +111,9 @@ def open_at_default_size(win, path, key="atlas"):
 @pytest.fixture
 def segmented_result(tmp_path, default_atlas_path, sample_patient_path):
     """The sample patient in its own units, labelled by the bundled atlas (a real run)."""
-    from core.io import read_mesh, write_mesh
-    from core.params import SegmentParams
-    from core.pipeline import segment
+    from atlasseg.core.io import read_mesh, write_mesh
+    from atlasseg.core.params import SegmentParams
+    from atlasseg.core.pipeline import segment
 
     atlas = read_mesh(default_atlas_path, require_labels=True)
     patient = read_mesh(sample_patient_path)

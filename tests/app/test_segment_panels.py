@@ -14,15 +14,15 @@ pytestmark = pytest.mark.gui
 
 from PySide6 import QtCore
 
-from core.errors import AtlassegError, ConfigError
-from core.params import SECTIONS, SegmentParams, preset_params
-from core.progress import Progress
+from atlasseg.core.errors import AtlassegError, ConfigError
+from atlasseg.core.params import SECTIONS, SegmentParams, preset_params
+from atlasseg.core.progress import Progress
 
 
 # ----------------------------------------------------------------------------- params panel
 @pytest.fixture
 def panel(qtbot):
-    from app.segment.params_panel import ParamsPanel
+    from atlasseg.app.segment.params_panel import ParamsPanel
 
     p = ParamsPanel()
     qtbot.addWidget(p)
@@ -165,7 +165,7 @@ class Relay(QtCore.QObject):
 
 
 def test_worker_signals_in_order(qtbot):
-    from app.segment.worker import ThreadRunner
+    from atlasseg.app.segment.worker import ThreadRunner
 
     runner, relay = ThreadRunner(), Relay()
     values = []
@@ -179,7 +179,7 @@ def test_worker_signals_in_order(qtbot):
 
 
 def test_worker_failure_and_cancel(qtbot):
-    from app.segment.worker import ThreadRunner
+    from atlasseg.app.segment.worker import ThreadRunner
 
     def bad():
         yield Progress("input", 0.0)
@@ -218,7 +218,7 @@ def test_worker_failure_and_cancel(qtbot):
 
 
 def test_overall_progress_is_monotonic():
-    from app.segment.controller import overall_fraction
+    from atlasseg.app.segment.controller import overall_fraction
 
     seq = [overall_fraction(s, f) for s in ("input", "rigid", "elastic", "labels") for f in (0, 0.5, 1)]
     assert seq == sorted(seq) and seq[0] == 0.0 and seq[-1] == pytest.approx(1.0)
@@ -227,9 +227,9 @@ def test_overall_progress_is_monotonic():
 # ----------------------------------------------------------------------------- the command line
 def test_cli_run_stage_screenshot(qtbot, tmp_path):
     """``atlasseg-gui --atlas A --patient P --run --stage labels --screenshot out.png``."""
-    from app.__main__ import STARTUP_HOOKS, main
-    from core.io import read_mesh, write_mesh
-    from core.validate import CaseSpec, make_case
+    from atlasseg.app.__main__ import STARTUP_HOOKS, main
+    from atlasseg.core.io import read_mesh, write_mesh
+    from atlasseg.core.validate import CaseSpec, make_case
     from tests.conftest import RESOURCES
     from tests.helpers import decimated_atlas
 

@@ -16,10 +16,10 @@ pytestmark = pytest.mark.gui
 
 from PySide6 import QtWidgets
 
-from core.io import read_color_table, read_mesh, write_mesh
-from core.mesh import LabelledMesh
-from core.params import SegmentParams, preset_params
-from core.progress import Progress
+from atlasseg.core.io import read_color_table, read_mesh, write_mesh
+from atlasseg.core.mesh import LabelledMesh
+from atlasseg.core.params import SegmentParams, preset_params
+from atlasseg.core.progress import Progress
 from tests.conftest import RESOURCES, ROOT
 
 RUN_TIMEOUT = 120_000
@@ -29,7 +29,7 @@ RUN_TIMEOUT = 120_000
 @pytest.fixture(scope="module")
 def case_files(tmp_path_factory):
     """A ~2.5k-vertex atlas, a synthetic ~3k-vertex patient and its truth, as files."""
-    from core.validate import CaseSpec, make_case
+    from atlasseg.core.validate import CaseSpec, make_case
     from tests.helpers import decimated_atlas
 
     atlas = decimated_atlas(read_mesh(RESOURCES / "skull_atlas.vtp", require_labels=True), 2500)
@@ -54,7 +54,7 @@ def small_params(seed: int = 1) -> SegmentParams:
 @pytest.fixture
 def seg(make_window):
     """(window, workflow) with the Segment workflow installed."""
-    from app.segment import install
+    from atlasseg.app.segment import install
 
     win = make_window()
     wf = install(win)
@@ -163,7 +163,7 @@ def test_bundled_run_matches_cli(seg, qtbot, tmp_path):
 
     out = tmp_path / "cli.vtp"
     proc = subprocess.run(
-        [sys.executable, "-m", "core.cli", "segment", str(RESOURCES / "skull_atlas.vtp"),
+        [sys.executable, "-m", "atlasseg", "segment", str(RESOURCES / "skull_atlas.vtp"),
          str(RESOURCES / "sample_patient.vtp"), "-o", str(out), "--config", str(cfg), "--seed", str(seed), "-q"],
         cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 0, proc.stderr
@@ -231,7 +231,7 @@ def test_review_modes_focus_and_truth(done, qtbot, case_files):
     # uncertain vertices highlighted in magenta
     rp.threshold.setValue(0.6)
     rp.set_mode("uncertain")
-    from app.segment import review
+    from atlasseg.app.segment import review
 
     conf = ctl.run.result.mesh.point_data["confidence"]
     n_unc = int((conf < 0.6).sum())
@@ -262,7 +262,7 @@ def test_review_modes_focus_and_truth(done, qtbot, case_files):
 
 def test_correct_and_undo(done, qtbot, case_files):
     """The editor's tools paint the result; undo restores it; the views follow."""
-    from app.viewport import Pick
+    from atlasseg.app.viewport import Pick
 
     win, wf = done
     ctl = wf.controller
@@ -322,7 +322,7 @@ def test_export_and_read_back(done, tmp_path):
     assert not doc.dirty  # saved
     # one STL per label; together they tile the surface
     out = ctl.export_stls(tmp_path)
-    from app.segment.export import face_labels
+    from atlasseg.app.segment.export import face_labels
 
     fl = face_labels(mesh.faces, mesh.labels)
     assert set(out) == {int(i) for i in np.unique(fl) if i}
@@ -361,7 +361,7 @@ def test_use_as_atlas(done):
 
 def test_cancel_keeps_previous_state(done, qtbot, monkeypatch):
     """Cancel mid-run (between the rigid and the elastic stage): nothing changes."""
-    import app.segment.controller as controller_mod
+    import atlasseg.app.segment.controller as controller_mod
 
     win, wf = done
     ctl = wf.controller
@@ -443,7 +443,7 @@ def test_editor_files_become_the_inputs(seg, case_files, qtbot):
 
 
 def test_closing_the_window_mid_run_stops_the_worker(seg, qtbot, case_files, monkeypatch):
-    import app.segment.controller as controller_mod
+    import atlasseg.app.segment.controller as controller_mod
 
     win, wf = seg
     ctl = wf.controller

@@ -37,8 +37,8 @@ from typing import Iterator
 
 import numpy as np
 
-from core.errors import MeshReadError, MeshValidationError, MeshWriteError, MissingLabelsError
-from core.mesh import Label, LabelledMesh, LabelTable
+from atlasseg.core.errors import MeshReadError, MeshValidationError, MeshWriteError, MissingLabelsError
+from atlasseg.core.mesh import Label, LabelledMesh, LabelTable
 
 READ_FORMATS = (".stl", ".ply", ".obj", ".vtk", ".vtp", ".off")
 WRITE_FORMATS = (".vtp", ".vtk", ".ply", ".stl", ".off")

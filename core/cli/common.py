@@ -1,0 +1,116 @@
+"""What every command shares: exit codes, one-line errors, terminal progress, options.
+
+This is the only module that maps an exception to the one line a user reads and to an exit
+status; the commands raise :class:`~atlasseg.core.errors.AtlassegError` and never print
+tracebacks."""
+
+from __future__ import annotations
+
+import glob
+import sys
+import time
+from pathlib import Path
+
+from atlasseg.core.errors import AtlassegError
+
+EXIT_OK = 0
+EXIT_FAILED_CASES = 1
+EXIT_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+
+def error_line(exc: BaseException) -> tuple[str, int]:
+    """The one line printed for ``exc`` (without the ``atlasseg: error:`` prefix) and the
+    exit status. Unknown exceptions are not handled here: they are bugs."""
+    if isinstance(exc, AtlassegError):
+        return str(exc), EXIT_ERROR
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted; no partial output was written", EXIT_INTERRUPTED
+    if isinstance(exc, MemoryError):
+        return "out of memory; use fewer control points or smaller meshes", EXIT_ERROR
+    if isinstance(exc, OSError):
+        return f"{exc.filename or ''}: {exc.strerror or exc}".replace(": : ", ": ").lstrip(": "), EXIT_ERROR
+    raise TypeError(f"no user message for {type(exc).__name__}")
+
+
+# ---------------------------------------------------------------------------------------
+# progress on stderr
+# ---------------------------------------------------------------------------------------
+class ProgressPrinter:
+    """Draws a one-line progress bar on a terminal, or one line per stage otherwise."""
+
+    def __init__(self, stream=None, enabled: bool = True) -> None:
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._stage = None
+        self._t0 = time.perf_counter()
+
+    def __call__(self, event) -> None:
+        from atlasseg.core.progress import Progress
+
+        if not self.enabled or not isinstance(event, Progress):
+            return
+        if self.tty:
+            width = 28
+            done = int(round(width * min(max(event.fraction, 0.0), 1.0)))
+            bar = "#" * done + "-" * (width - done)
+            msg = event.message[:50]
+            self.stream.write(f"\r{event.stage:>9} [{bar}] {event.fraction:4.0%} {msg:<50}")
+            if event.fraction >= 1.0:
+                self.stream.write("\n")
+            self.stream.flush()
+        elif event.stage != self._stage:
+            self.stream.write(f"[{time.perf_counter() - self._t0:6.1f}s] {event.stage}: {event.message}\n")
+            self.stream.flush()
+        self._stage = event.stage
+
+    def close(self) -> None:
+        if self.enabled and self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+LABEL_FORMATS = (".vtp", ".vtk", ".ply")
+
+
+def check_labelled_output(path: str) -> None:
+    """Refuse, before any work, an output path whose format cannot hold labels."""
+    from atlasseg.core.io import check_writable
+
+    suffix = Path(path).suffix.lower()
+    if suffix not in LABEL_FORMATS:
+        raise AtlassegError(
+            f"cannot write {path}: {suffix or '(no extension)'} cannot store labels (unknown output "
+            f"format for a labelled mesh); use {', '.join(LABEL_FORMATS)}"
+        )
+    check_writable(path)
+
+
+def expand_patterns(patterns: list[str]) -> list[str]:
+    out = []
+    for pat in patterns:
+        hits = sorted(glob.glob(pat)) if any(c in pat for c in "*?[") else [pat]
+        if not hits:
+            raise AtlassegError(f"no files match {pat!r}")
+        out.extend(hits)
+    return out
+
+
+
+def params_from_args(args):
+    """SegmentParams from --preset, --config, --no-elastic and --seed."""
+    from dataclasses import replace
+
+    from atlasseg.core.params import SegmentParams, preset_params
+
+    base = preset_params(args.preset) if getattr(args, "preset", None) else None
+    if getattr(args, "config", None):
+        params = SegmentParams.from_json(args.config, base=base)
+    else:
+        params = base or SegmentParams()
+    if getattr(args, "no_elastic", False):
+        params = replace(params, elastic_enabled=False)
+    if getattr(args, "seed", None) is not None:
+        params = replace(params, seed=int(args.seed))
+    return params

@@ -1,0 +1,75 @@
+"""``atlasseg validate``: accuracy on synthetic patients with known truth."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from atlasseg.core.cli.common import ProgressPrinter
+from atlasseg.core.errors import AtlassegError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "validate",
+        help="accuracy on synthetic patients made from the atlas, with known truth",
+        description="Make synthetic patients from ATLAS (new tessellation, smooth deformation, "
+        "noise, missing parts, random pose and scale) and report the accuracy of each parameter "
+        "set beside the ideal-registration ceiling, rigid-only and no-cleanup.",
+    )
+    p.add_argument("atlas", metavar="ATLAS")
+    p.add_argument("--cases", type=int, default=6, help="number of synthetic patients (default 6)")
+    p.add_argument("--deform", type=float, default=0.08,
+                   help="deformation amplitude, fraction of the RMS radius (default 0.08)")
+    p.add_argument("--noise", type=float, default=0.002, help="noise sigma, fraction of the diagonal")
+    p.add_argument("--scale-range", type=float, nargs=2, default=(0.7, 1.4), metavar=("LO", "HI"))
+    p.add_argument("--missing", default="none,mandible,top",
+                   help="comma list of missing-part modes to cycle through: none, mandible, top")
+    p.add_argument("--patient-points", type=int, help="vertices per synthetic patient (default 1.3x atlas)")
+    p.add_argument("--params", metavar="grid.json", help="parameter sets: {name: config} or [config, ...]")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", metavar="OUT", help="write every case score as JSON")
+    p.add_argument("--save-cases", metavar="DIR", help="write each synthetic patient and its truth")
+    p.set_defaults(func=_cmd_validate)
+
+
+def _cmd_validate(args) -> int:
+    from atlasseg.core.io import read_mesh, write_mesh, write_text_atomic
+    from atlasseg.core.validate import (MISSING_MODES, CaseScore, default_specs, iter_validate, load_param_grid,
+                               make_case, scores_to_json, summarise)
+
+    if args.cases < 1:
+        raise AtlassegError("--cases must be at least 1")
+    missing = [m.strip() for m in args.missing.split(",") if m.strip()]
+    bad = [m for m in missing if m not in MISSING_MODES]
+    if bad or not missing:
+        raise AtlassegError(f"--missing: unknown mode(s) {bad}; use {', '.join(MISSING_MODES)}")
+    lo, hi = args.scale_range
+    if not 0 < lo <= hi:
+        raise AtlassegError("--scale-range needs 0 < LO <= HI")
+    grid = load_param_grid(args.params)
+    atlas = read_mesh(args.atlas, require_labels=True)
+    specs = default_specs(args.cases, deform=args.deform, noise=args.noise, scale_range=(lo, hi),
+                          missing=missing, patient_points=args.patient_points, seed=args.seed)
+    if args.save_cases:
+        Path(args.save_cases).mkdir(parents=True, exist_ok=True)
+        for spec in specs:
+            case = make_case(atlas, spec)
+            write_mesh(case.patient, Path(args.save_cases) / f"case{spec.seed}.vtp")
+            write_mesh(case.patient.with_labels(case.truth, atlas.table),
+                       Path(args.save_cases) / f"case{spec.seed}_truth.vtp")
+    scores = []
+    printer = ProgressPrinter()
+    for item in iter_validate(atlas, specs, grid):
+        if isinstance(item, CaseScore):
+            scores.append(item)
+            print(f"  {item.params_name}: {item.case}: accuracy {item.accuracy:.4f} "
+                  f"(ideal {item.ideal_accuracy:.4f}, rigid {item.rigid_accuracy:.4f}) {item.seconds:.1f} s",
+                  file=sys.stderr)
+        else:
+            printer(item)
+    print(summarise(scores))
+    if args.json:
+        write_text_atomic(args.json, json.dumps(scores_to_json(scores), indent=2) + "\n")
+    return 0
