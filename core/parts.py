@@ -182,9 +182,9 @@ _MAX_VOXELS = 400e6
 
 
 def _union(parts, part_ids, table, target_points, voxel_size, smoothing_iterations):
+    import pyvista as pv
     from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D
     from vtkmodules.vtkImagingStencil import vtkPolyDataToImageStencil
-    import pyvista as pv
 
     all_pts = np.concatenate([p.mesh.points for p in parts])
     lo, hi = all_pts.min(axis=0), all_pts.max(axis=0)

@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 from atlasseg.core.batch import CaseOutcome, done_report, fingerprint, plan_cases, run_batch
-from atlasseg.core.cli.batch import BatchProgress
 from atlasseg.core.cli import main
+from atlasseg.core.cli.batch import BatchProgress
 from atlasseg.core.errors import AtlassegError
 from atlasseg.core.io import read_mesh, write_mesh
 from atlasseg.core.params import SegmentParams

@@ -154,10 +154,10 @@ def test_round_trip_keeps_vertex_order_of_a_real_part(parts_dir, tmp_path, rng):
 # ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("ext", [".vtp", ".vtk"])
 def test_vtk_label_contract(labelled, tmp_path, ext):
+    from vtkmodules.util.numpy_support import vtk_to_numpy
     from vtkmodules.vtkCommonCore import VTK_INT, VTK_UNSIGNED_CHAR
     from vtkmodules.vtkIOLegacy import vtkPolyDataReader
     from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
-    from vtkmodules.util.numpy_support import vtk_to_numpy
 
     path = write_mesh(labelled, tmp_path / f"atlas{ext}")
     reader = vtkXMLPolyDataReader() if ext == ".vtp" else vtkPolyDataReader()
@@ -187,8 +187,8 @@ def test_vtk_label_contract(labelled, tmp_path, ext):
 
 def test_ply_label_contract(labelled, tmp_path):
     """Integer vertex property ``label`` plus red/green/blue from the table."""
-    from vtkmodules.vtkIOPLY import vtkPLYReader
     from vtkmodules.util.numpy_support import vtk_to_numpy
+    from vtkmodules.vtkIOPLY import vtkPLYReader
 
     path = write_mesh(labelled, tmp_path / "atlas.ply")
     data = path.read_bytes()
@@ -812,18 +812,20 @@ def test_ascii_ply_with_fractional_labels_is_rejected(tmp_path):
 @pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
 def test_vtk_writer_error_is_one_quiet_line(labelled, tmp_path, monkeypatch, capfd):
     """A VTK writer that fails (here: its file is /dev/full) gives a MeshWriteError, no VTK noise."""
-    import atlasseg.core.io as io
+    import contextlib
 
-    real = io.atomic_write
+    import atlasseg.core.io.vtk_formats as vtk_formats
 
-    @io.contextlib.contextmanager
+    real = vtk_formats.atomic_write
+
+    @contextlib.contextmanager
     def to_dev_full(path):
         with real(path) as tmp:
             tmp.unlink()
             tmp.symlink_to("/dev/full")
             yield tmp
 
-    monkeypatch.setattr(io, "atomic_write", to_dev_full)
+    monkeypatch.setattr(vtk_formats, "atomic_write", to_dev_full)
     (tmp_path / "out.vtp").write_bytes(b"old")
     with pytest.raises(MeshWriteError, match="out.vtp: VTK writer failed"):
         write_mesh(labelled, tmp_path / "out.vtp")

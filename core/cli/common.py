@@ -71,12 +71,9 @@ class ProgressPrinter:
             self.stream.flush()
 
 
-LABEL_FORMATS = (".vtp", ".vtk", ".ply")
-
-
 def check_labelled_output(path: str) -> None:
     """Refuse, before any work, an output path whose format cannot hold labels."""
-    from atlasseg.core.io import check_writable
+    from atlasseg.core.io import LABEL_FORMATS, check_writable
 
     suffix = Path(path).suffix.lower()
     if suffix not in LABEL_FORMATS:
