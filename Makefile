@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= demo-out
 
-.PHONY: run test install demo bench resources clean
+.PHONY: run test test-fast lint install demo bench resources clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -32,9 +32,20 @@ demo: $(STAMP)
 	$(BIN)/atlasseg render $(OUT)/stages -o $(OUT)/stages.png
 	@echo "Wrote $(OUT)/sample_segmented.vtp, $(OUT)/sample_segmented.png and $(OUT)/stages.png"
 
-# Whole suite, GUI tests included, under a virtual X server.
+# Whole suite, GUI tests included, under a virtual X server. The summary ends with the
+# skipped tests counted by reason (tests that need ../shared/data are marked shared_data).
+XVFB := xvfb-run -a -s "-screen 0 1600x1000x24"
 test: $(STAMP)
-	xvfb-run -a -s "-screen 0 1600x1000x24" $(BIN)/python -m pytest -q
+	$(XVFB) $(BIN)/python -m pytest -q
+
+# The same without the tests marked slow.
+test-fast: $(STAMP)
+	$(XVFB) $(BIN)/python -m pytest -q -m "not slow"
+
+# ruff (config in pyproject.toml) and the import contracts ([tool.importlinter]).
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/lint-imports --no-cache
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks
@@ -43,4 +54,4 @@ resources: $(STAMP)
 	$(BIN)/python scripts/build_resources.py
 
 clean:
-	rm -rf $(VENV) $(OUT) .pytest_cache
+	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache .grimp_cache build dist

@@ -1,10 +1,28 @@
-"""Test helpers: small derived meshes (kept out of conftest so tests can import them)."""
+"""Test helpers: paths and small derived meshes (kept out of conftest so tests can import them).
+
+Tests import shared code from here, never from another test module or from conftest.
+"""
 
 from __future__ import annotations
+
+import os
+from pathlib import Path
 
 import numpy as np
 
 from atlasseg.core.mesh import LabelledMesh
+
+#: the repository (the checkout holding core/, app/, resources/, tests/)
+ROOT = Path(__file__).resolve().parents[1]
+RESOURCES = ROOT / "resources"
+#: tests/data: small fixtures stored in the repository
+DATA = ROOT / "tests" / "data"
+#: ../shared/data (or $ATLASSEG_SHARED/data): large public data sets; tests that need them are
+#: marked ``shared_data`` and skip, with that reason, when it is missing
+SHARED = Path(os.environ.get("ATLASSEG_SHARED", ROOT.parent / "shared")) / "data"
+PARTS_DIR = SHARED / "bodyparts3d-skull"
+YAHOO_DIR = SHARED / "yahoo-skull"
+MOUSE_DIR = SHARED / "mouse-ct"
 
 
 def decimated_atlas(atlas: LabelledMesh, target_points: int) -> LabelledMesh:

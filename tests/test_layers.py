@@ -1,0 +1,168 @@
+"""The import contracts of pyproject.toml hold, and they can fail; the package has no cycle.
+
+``lint-imports`` (import-linter) checks the contracts on the real package, then on copies of
+``core/`` and ``app/`` with one planted violation each: every copy must break the contract
+that names it. The cycle check runs Tarjan's algorithm on grimp's module graph.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.helpers import ROOT
+
+pytest.importorskip("importlinter", reason="import-linter not installed (pip install -e '.[test]')")
+
+LINT = Path(sys.executable).with_name("lint-imports")
+PYPROJECT = ROOT / "pyproject.toml"
+
+CYCLES = r"""
+import json, sys
+import grimp
+
+sys.setrecursionlimit(10000)
+graph = grimp.build_graph("atlasseg", cache_dir=None)
+mods = sorted(m for m in graph.modules
+              if m.startswith(("atlasseg.core", "atlasseg.app")) or m == "atlasseg.__main__")
+edges = {m: sorted(i for i in graph.find_modules_directly_imported_by(m) if i in mods) for m in mods}
+index, low, stack, on, cycles = {}, {}, [], set(), []
+
+def visit(v):
+    index[v] = low[v] = len(index)
+    stack.append(v)
+    on.add(v)
+    for w in edges[v]:
+        if w not in index:
+            visit(w)
+            low[v] = min(low[v], low[w])
+        elif w in on:
+            low[v] = min(low[v], index[w])
+    if low[v] == index[v]:
+        comp = []
+        while True:
+            w = stack.pop()
+            on.discard(w)
+            comp.append(w)
+            if w == v:
+                break
+        if len(comp) > 1 or v in edges[v]:
+            cycles.append(sorted(comp))
+
+for m in mods:
+    if m not in index:
+        visit(m)
+print(json.dumps({"modules": len(mods), "cycles": cycles}))
+"""
+
+
+def _env(pythonpath: Path | None) -> dict[str, str]:
+    env = dict(os.environ)
+    env.pop("PYTHONPATH", None)
+    if pythonpath is not None:
+        env["PYTHONPATH"] = str(pythonpath)
+    return env
+
+
+def lint_imports(pythonpath: Path | None = None) -> subprocess.CompletedProcess:
+    """Run lint-imports with the repo's contracts; ``pythonpath`` holds a copy of atlasseg."""
+    return subprocess.run([str(LINT), "--no-cache", str(PYPROJECT)], capture_output=True,
+                          text=True, cwd=pythonpath or ROOT, env=_env(pythonpath), timeout=120)
+
+
+def import_cycles(pythonpath: Path | None = None) -> dict:
+    out = subprocess.run([sys.executable, "-c", CYCLES], capture_output=True, text=True,
+                         cwd=pythonpath or ROOT, env=_env(pythonpath), timeout=120, check=True)
+    return json.loads(out.stdout)
+
+
+@pytest.fixture
+def package_copy(tmp_path):
+    """A regular package ``atlasseg`` (core/ and app/ copied) found first on PYTHONPATH."""
+    pkg = tmp_path / "atlasseg"
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    for sub in ("core", "app"):
+        shutil.copytree(ROOT / sub, pkg / sub, ignore=ignore)
+    (pkg / "__init__.py").write_text('"""copy of atlasseg for a planted import violation"""\n')
+    return tmp_path
+
+
+def plant(root: Path, module: str, line: str) -> None:
+    path = root / Path(*module.split(".")).with_suffix(".py")
+    path.write_text(path.read_text() + f"\n{line}\n")
+
+
+def contract_lines(result: subprocess.CompletedProcess) -> dict[str, str]:
+    """``{contract name: "KEPT" | "BROKEN"}`` from lint-imports' summary."""
+    status = {}
+    for line in result.stdout.splitlines():
+        for word in ("KEPT", "BROKEN"):
+            if line.endswith(" " + word):
+                status[line[: -len(word) - 1]] = word
+    return status
+
+
+def test_contracts_hold_on_the_package():
+    result = lint_imports()
+    assert result.returncode == 0, result.stdout + result.stderr
+    status = contract_lines(result)
+    assert len(status) >= 5 and set(status.values()) == {"KEPT"}, result.stdout
+
+
+def test_unchanged_copy_keeps_every_contract(package_copy):
+    """The copy itself is clean, so the failures below come from the planted lines only."""
+    result = lint_imports(package_copy)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "BROKEN" not in result.stdout
+
+
+@pytest.mark.parametrize(
+    ("plants", "contract"),
+    [
+        ([("core.mesh", "import PySide6.QtCore")], "atlasseg.core never imports Qt"),
+        ([("core.evaluate", "import atlasseg.app.viewport")], "atlasseg.core never imports Qt"),
+        ([("core.graph", "import atlasseg.core.io")], "core layers"),
+        ([("core.io.ply", "from atlasseg.core import pipeline")], "core layers"),
+        ([("core.rigid", "from atlasseg.core.cli import main")], "the algorithms import no front end"),
+        ([("core.paint", "import atlasseg.core.render")], "the algorithms import no front end"),
+        ([("app.segment.review", "from PySide6 import QtCore")], "the GUI's model"),
+        ([("app.document", "import pyvistaqt")], "the GUI's model"),
+        ([("core.paint", "import atlasseg.core.history"),
+          ("core.history", "import atlasseg.core.paint")], "no import cycle"),
+    ],
+    ids=["core-qt", "core-app", "foundation-io", "io-orchestration", "algorithm-cli",
+         "algorithm-render", "review-qt", "document-pyvistaqt", "sibling-cycle"],
+)
+def test_planted_violation_is_caught(package_copy, plants, contract):
+    for module, line in plants:
+        plant(package_copy / "atlasseg", module, line)
+    result = lint_imports(package_copy)
+    assert result.returncode != 0, result.stdout
+    broken = [name for name, word in contract_lines(result).items() if word == "BROKEN"]
+    assert any(name.startswith(contract) for name in broken), result.stdout
+
+
+def test_new_core_module_must_be_placed_in_a_layer(package_copy):
+    (package_copy / "atlasseg" / "core" / "unplaced.py").write_text('"""not in any layer"""\n')
+    result = lint_imports(package_copy)
+    assert result.returncode != 0
+    assert "unplaced" in result.stdout
+
+
+def test_no_import_cycle_in_the_package():
+    found = import_cycles()
+    assert found["modules"] > 40
+    assert found["cycles"] == [], found["cycles"]
+
+
+def test_cycle_check_finds_a_planted_cycle(package_copy):
+    plant(package_copy / "atlasseg", "core.paint", "import atlasseg.core.history")
+    plant(package_copy / "atlasseg", "core.history", "import atlasseg.core.paint")
+    found = import_cycles(package_copy)
+    assert ["atlasseg.core.history", "atlasseg.core.paint"] in found["cycles"]
