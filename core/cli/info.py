@@ -8,9 +8,10 @@ from atlasseg.core.cli.common import AtlassegError  # noqa: F401
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("info", help="describe a mesh: points, faces, bounds, components, labels")
+    p = sub.add_parser("info", help="describe a mesh (points, faces, labels) or a scan (grid, values, bone threshold)")
     p.add_argument("file")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.add_argument("--series", metavar="UID", help="DICOM folder: describe this series")
     p.set_defaults(func=_cmd_info)
 
 
@@ -51,6 +52,12 @@ def mesh_summary(mesh) -> dict:
 
 def _cmd_info(args) -> int:
     from atlasseg.core.io import read_mesh
+    from atlasseg.core.io.volumes import is_volume_path
+
+    if is_volume_path(args.file):  # a scan or a DICOM folder
+        from atlasseg.core.cli.volume import cmd_volume_info
+
+        return cmd_volume_info(args)
 
     mesh = read_mesh(args.file)
     info = mesh_summary(mesh)

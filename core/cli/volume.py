@@ -1,0 +1,214 @@
+"""Scans on the command line: ``atlasseg info VOLUME|DICOMDIR``, the scan options of
+``segment`` and ``batch``, and ``atlasseg atlas-from-labelmap``."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from atlasseg.core.cli.common import ProgressPrinter
+
+
+# ---------------------------------------------------------------------------------------
+# shared scan options
+# ---------------------------------------------------------------------------------------
+def add_scan_options(p) -> None:
+    """--threshold, --series, --downsample, --smooth, --surface-points (a scan as patient)."""
+    g = p.add_argument_group("scans (PATIENT is a DICOM folder or a .nii/.nii.gz/.nrrd/.nhdr/.mha/.mhd file)")
+    g.add_argument("--threshold", type=float, metavar="T",
+                   help="bone threshold in the scan's units (default: 300 for CT in HU, Otsu otherwise)")
+    g.add_argument("--series", metavar="UID", help="DICOM series to read when a folder holds several")
+    g.add_argument("--downsample", type=int, default=1, metavar="F",
+                   help="average F x F x F voxel blocks after reading (large scans)")
+    g.add_argument("--smooth", type=int, default=0, metavar="N",
+                   help="windowed-sinc smoothing iterations of the bone surface (default 0)")
+    g.add_argument("--surface-points", type=int, metavar="N",
+                   help="decimate the bone surface to about N vertices (default 150000; 0 = never)")
+
+
+def surface_params_from_args(args):
+    from atlasseg.core.volume_surface import TARGET_POINTS, SurfaceParams
+
+    points = getattr(args, "surface_points", None)
+    return SurfaceParams(threshold=getattr(args, "threshold", None),
+                         smooth_iterations=int(getattr(args, "smooth", 0) or 0),
+                         target_points=TARGET_POINTS if points is None else int(points))
+
+
+def scan_report(volume, surface, labelmap_path=None) -> dict:
+    """The ``scan`` entry of a segment report."""
+    out = {
+        "size": list(volume.size),
+        "spacing": [float(v) for v in volume.spacing],
+        "origin": [float(v) for v in volume.origin],
+        "direction": [float(v) for v in volume.direction.ravel()],
+        "units": volume.units,
+        "threshold": float(surface.threshold),
+        "threshold_method": surface.method,
+        "bone_voxels": int(np.count_nonzero(surface.mask)),
+        "components_kept": list(surface.components),
+        "frame": "LPS mm",
+    }
+    if volume.series_uid:
+        out["series_uid"] = volume.series_uid
+    if labelmap_path is not None:
+        out["labelmap"] = str(labelmap_path)
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# info
+# ---------------------------------------------------------------------------------------
+def volume_summary(volume) -> dict:
+    from atlasseg.core.volume_surface import suggest_threshold
+
+    lo, hi = volume.value_range()
+    thr, how = suggest_threshold(volume)
+    return {
+        "source": volume.source,
+        "size": list(volume.size),
+        "spacing": [float(v) for v in volume.spacing],
+        "origin": [float(v) for v in volume.origin],
+        "direction": [[float(v) for v in row] for row in volume.direction],
+        "dtype": str(volume.array.dtype),
+        "value_range": [lo, hi],
+        "units": volume.units,
+        "modality": volume.modality,
+        "series_uid": volume.series_uid,
+        "suggested_threshold": thr,
+        "threshold_method": how,
+        "frame": "LPS mm",
+    }
+
+
+def cmd_volume_info(args) -> int:
+    """``atlasseg info`` of a scan or a DICOM folder (the series, then the chosen one)."""
+    from pathlib import Path
+
+    from atlasseg.core.io.volumes import choose_series, list_dicom_series, read_volume
+
+    path = Path(args.file)
+    series = getattr(args, "series", None)
+    listing = []
+    if path.is_dir():
+        found = list_dicom_series(path)
+        listing = [{"uid": s.uid, "size": list(s.size), "modality": s.modality,
+                    "description": s.description} for s in found]
+        if len(found) > 1 and series is None:
+            try:
+                choose_series(found, path)
+            except Exception:  # several of the same size: list them and stop
+                return _print_series(args, listing, "several series of the same size: choose one with --series UID")
+    vol = read_volume(path, series=series)
+    info = volume_summary(vol)
+    if listing:
+        info["series"] = listing
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    if listing:
+        _print_series(args, listing, None)
+    unit = " HU" if vol.units == "HU" else ""
+    print(f"{args.file}" + (f" (series {vol.series_uid})" if vol.series_uid else ""))
+    print("  size        " + " x ".join(str(v) for v in info["size"]) + f" voxels ({info['dtype']})")
+    print("  spacing     " + " x ".join(f"{v:.6g}" for v in info["spacing"]) + " mm")
+    print("  origin      (" + ", ".join(f"{v:.6g}" for v in info["origin"]) + ") mm, LPS")
+    print("  direction   " + "  ".join("(" + ", ".join(f"{v:.6g}" for v in col) + ")"
+                                       for col in vol.direction.T) + "  (i, j, k axes)")
+    print(f"  values      {info['value_range'][0]:g} to {info['value_range'][1]:g}")
+    print(f"  units       {'HU (Hounsfield)' if vol.units == 'HU' else 'raw (not HU)'}"
+          + (f", modality {vol.modality}" if vol.modality else ""))
+    print(f"  threshold   {info['suggested_threshold']:g}{unit} suggested for bone ({info['threshold_method']})")
+    return 0
+
+
+def _print_series(args, listing, note) -> int:
+    if getattr(args, "json", False):
+        print(json.dumps({"source": str(args.file), "series": listing, "note": note}, indent=2))
+        return 0
+    print(f"{args.file}: {len(listing)} DICOM series")
+    for s in listing:
+        print(f"  {s['uid']}  {' x '.join(map(str, s['size']))}  {s['modality'] or '-'}  {s['description']}")
+    if note:
+        print(f"  {note}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------
+# atlas-from-labelmap
+# ---------------------------------------------------------------------------------------
+def add_parser(sub) -> None:
+    """Register ``atlasseg atlas-from-labelmap``."""
+    p = sub.add_parser(
+        "atlas-from-labelmap",
+        help="build a labelled atlas mesh from a segmented CT (Slicer .seg.nrrd or a label volume)",
+        description="Surface the labelled voxels of MAP and label each vertex by the nearest "
+        "labelled voxel. Names and colours come from the .seg.nrrd segments, --names, or a "
+        ".ctbl beside MAP.",
+    )
+    p.add_argument("labelmap", metavar="MAP", help=".seg.nrrd, or a label volume (.nii.gz, .nrrd, ...)")
+    p.add_argument("--names", metavar="CTBL", help="Slicer colour table naming the label ids")
+    p.add_argument("-o", "--output", required=True, metavar="ATLAS", help="atlas mesh (.vtp/.vtk/.ply)")
+    p.add_argument("--target-points", type=int, default=60_000, metavar="N",
+                   help="decimate to about N vertices (default 60000)")
+    p.add_argument("--smooth", type=int, default=20, metavar="N", help="smoothing iterations (default 20)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=_cmd_atlas_from_labelmap)
+
+
+def _cmd_atlas_from_labelmap(args) -> int:
+    from atlasseg.core.cli.common import check_labelled_output
+    from atlasseg.core.io import write_mesh
+    from atlasseg.core.io.volumes import read_labelmap
+    from atlasseg.core.labelmap import atlas_from_labelmap
+
+    check_labelled_output(args.output)
+    vol, table = read_labelmap(args.labelmap, names=args.names)
+    printer = ProgressPrinter(enabled=not args.quiet)
+    mesh = atlas_from_labelmap(vol, table, on_event=printer, target_points=args.target_points,
+                               smooth_iterations=args.smooth)
+    printer.close()
+    write_mesh(mesh, args.output, color_table=True)
+    print(f"wrote {args.output}: {mesh.n_points} vertices, {len(mesh.table)} labels (LPS mm)")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------
+# a scan as patient (segment, batch)
+# ---------------------------------------------------------------------------------------
+def check_scan_args(args) -> None:
+    """Refuse, before any work, --labelmap without a scan or to an unwritable/unknown path."""
+    from atlasseg.core.errors import AtlassegError
+    from atlasseg.core.io.volumes import check_labelmap_output, is_volume_path
+
+    labelmap = getattr(args, "labelmap", None)
+    if labelmap is not None:
+        if not is_volume_path(args.patient):
+            raise AtlassegError(f"--labelmap needs a scan as PATIENT (a DICOM folder or a volume file), "
+                                f"not {args.patient}")
+        check_labelmap_output(labelmap)
+
+
+def read_patient(args, on_event=None):
+    """(patient mesh, scan) where scan is None for a mesh, else (Volume, BoneSurface)."""
+    from atlasseg.core.io import read_mesh
+    from atlasseg.core.io.volumes import is_volume_path, read_volume
+    from atlasseg.core.volume_surface import bone_surface
+
+    if not is_volume_path(args.patient):
+        return read_mesh(args.patient), None
+    volume = read_volume(args.patient, series=getattr(args, "series", None),
+                         downsample=getattr(args, "downsample", 1) or 1)
+    surface = bone_surface(volume, surface_params_from_args(args), on_event=on_event)
+    return surface.mesh, (volume, surface)
+
+
+def write_scan_labelmap(scan, mesh, path) -> None:
+    """Label the scan's bone voxels by the segmented surface ``mesh``; write it to ``path``."""
+    from atlasseg.core.io.volumes import write_labelmap
+    from atlasseg.core.labelmap import labelmap_from_surface
+
+    volume, surface = scan
+    labelmap = labelmap_from_surface(volume, surface.mask, mesh)
+    write_labelmap(labelmap, mesh.table, path)

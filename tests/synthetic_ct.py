@@ -1,0 +1,168 @@
+"""A synthetic head CT with voxel-level bone labels, built from the bundled atlas.
+
+The atlas skull (a closed surface in mm, 24 labelled bones) is rotated by a known rotation
+and voxelised on a grid whose direction cosines are oblique: bone 1200 HU, soft tissue 40 HU
+(the inside of the skull and a few mm around it), air -1000 HU, then a Gaussian
+partial-volume blur and Gaussian noise (seeded). Every bone voxel's true label is the label
+of the nearest atlas vertex, so a label map can be scored voxel by voxel.
+
+:func:`write_dicom_series` writes a volume as a DICOM CT series (one file per slice, in
+shuffled file order, with the oblique orientation in Image Orientation/Position (Patient)).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from atlasseg.core.io.volumes import Volume
+from atlasseg.core.mesh import LabelledMesh, LabelTable
+
+BONE_HU, TISSUE_HU, AIR_HU = 1200, 40, -1000
+
+
+def rotation(angles_deg) -> np.ndarray:
+    """(3, 3) proper rotation Rz(c) @ Ry(b) @ Rx(a) from degrees (a, b, c)."""
+    a, b, c = np.radians(angles_deg)
+    rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
+    rz = np.array([[np.cos(c), -np.sin(c), 0], [np.sin(c), np.cos(c), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+@dataclass(frozen=True, eq=False)
+class SyntheticCT:
+    """volume : int16 HU scan; truth : uint8 label map on the same grid; table : bone names;
+    skull : the rotated atlas surface in the scan's LPS mm (labelled); rotation : (3, 3) applied
+    to the atlas; centre : (3,) the point it was rotated about."""
+
+    volume: Volume
+    truth: Volume
+    table: LabelTable
+    skull: LabelledMesh
+    rotation: np.ndarray
+    centre: np.ndarray
+
+
+def voxelise(mesh: LabelledMesh, volume_like: Volume) -> np.ndarray:
+    """(nk, nj, ni) bool: voxel centres inside the closed surface ``mesh`` (LPS mm)."""
+    import vtk
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    ijk = volume_like.index(mesh.points)
+    poly = mesh.with_points(ijk).to_pyvista()
+    ni, nj, nk = volume_like.size
+    stencil = vtk.vtkPolyDataToImageStencil()
+    stencil.SetInputData(poly)
+    stencil.SetOutputOrigin(0.0, 0.0, 0.0)
+    stencil.SetOutputSpacing(1.0, 1.0, 1.0)
+    stencil.SetOutputWholeExtent(0, ni - 1, 0, nj - 1, 0, nk - 1)
+    stencil.SetTolerance(0.0)
+    to_img = vtk.vtkImageStencilToImage()
+    to_img.SetInputConnection(stencil.GetOutputPort())
+    to_img.SetInsideValue(1)
+    to_img.SetOutsideValue(0)
+    to_img.SetOutputScalarTypeToUnsignedChar()
+    to_img.Update()
+    arr = vtk_to_numpy(to_img.GetOutput().GetPointData().GetScalars())
+    return arr.reshape(nk, nj, ni).astype(bool)
+
+
+def make_synthetic_ct(*, spacing: float = 2.0, size: tuple[int, int, int] | None = None,
+                      angles=(12.0, -8.0, 20.0), direction_angles=(-10.0, 15.0, 5.0),
+                      blur: float = 0.6, noise: float = 20.0, seed: int = 0) -> SyntheticCT:
+    """Build the synthetic CT.
+
+    Parameters
+    ----------
+    spacing : isotropic voxel size in mm.
+    size : (ni, nj, nk) voxels; default: the field of view 300 x 300 x 250 mm.
+    angles : rotation (degrees, see :func:`rotation`) of the atlas skull in the world.
+    direction_angles : rotation giving the grid's oblique direction cosines.
+    blur : partial-volume Gaussian sigma in voxels; noise : HU standard deviation.
+    """
+    from scipy import ndimage
+    from scipy.spatial import cKDTree
+
+    from atlasseg.core.bundled import default_atlas
+    from atlasseg.core.io import read_mesh
+
+    atlas = read_mesh(default_atlas(), require_labels=True)
+    if size is None:
+        size = tuple(int(round(v / spacing)) for v in (300.0, 300.0, 250.0))
+    ni, nj, nk = size
+    rot = rotation(angles)
+    centre = atlas.points.mean(axis=0)
+    skull = atlas.with_points((atlas.points - centre) @ rot.T + centre)
+    direction = rotation(direction_angles)
+    half = (np.array(size, dtype=np.float64) - 1) / 2 * spacing
+    origin = centre - direction @ half  # the grid's centre is the skull's centre
+    grid = Volume(np.zeros((nk, nj, ni), dtype=np.int16), np.full(3, spacing), origin, direction,
+                  units="HU", source="synthetic CT", modality="CT")
+    bone = voxelise(skull, grid)
+    # soft tissue: everything the skull encloses (filled slice by slice) plus a few mm around
+    tissue = ndimage.binary_dilation(bone, iterations=max(1, int(round(5.0 / spacing))))
+    tissue = ndimage.binary_fill_holes(tissue)
+    hu = np.full(bone.shape, AIR_HU, dtype=np.float32)
+    hu[tissue] = TISSUE_HU
+    hu[bone] = BONE_HU
+    del tissue
+    if blur > 0:
+        hu = ndimage.gaussian_filter(hu, blur)
+    rng = np.random.default_rng(seed)
+    hu += rng.normal(0.0, noise, hu.shape).astype(np.float32)
+    volume = grid.with_array(np.clip(np.round(hu), -1024, 3071).astype(np.int16))
+    del hu
+    # ground truth: each bone voxel takes the label of the nearest atlas vertex
+    flat = np.flatnonzero(bone.ravel())
+    k, rem = np.divmod(flat, ni * nj)
+    j, i = np.divmod(rem, ni)
+    _, nn = cKDTree(skull.points).query(grid.world(np.stack([i, j, k], axis=1)), workers=-1)
+    truth = np.zeros(bone.shape, dtype=np.uint8)
+    truth.reshape(-1)[flat] = skull.labels[nn]
+    return SyntheticCT(volume, grid.with_array(truth, units="label"), atlas.table, skull, rot, centre)
+
+
+def write_dicom_series(volume: Volume, folder: str | os.PathLike, *, series_uid: str | None = None,
+                       description: str = "synthetic CT", seed: int = 0) -> list[Path]:
+    """Write ``volume`` (int16 HU) as a DICOM CT series, one file per slice with shuffled
+    file names (so the reader must sort by position). Returns the files."""
+    import time
+
+    import SimpleITK as sitk
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    d = volume.direction  # columns: i, j, k directions
+    uid = series_uid or "1.2.826.0.1.3680043.2.1125." + str(abs(hash((description, seed))) % 10**12)
+    now_d, now_t = time.strftime("%Y%m%d"), time.strftime("%H%M%S")
+    iop = "\\".join(f"{v:.10f}" for v in (*d[:, 0], *d[:, 1]))
+    common = [("0008|0031", now_t), ("0008|0021", now_d), ("0008|0060", "CT"),
+              ("0020|000e", uid), ("0020|000d", uid + ".1"), ("0020|0052", uid + ".2"),
+              ("0008|103e", description), ("0020|0037", iop),
+              ("0018|0050", f"{volume.spacing[2]:.6f}"), ("0028|1052", "0"), ("0028|1053", "1")]
+    writer = sitk.ImageFileWriter()
+    writer.KeepOriginalImageUIDOn()
+    order = np.random.default_rng(seed).permutation(volume.size[2])
+    files = []
+    for name_no, k in enumerate(order):
+        sl = volume.array[k]  # (nj, ni)
+        s2 = sitk.GetImageFromArray(sl[np.newaxis])  # a one-slice 3-D image keeps the geometry
+        s2.SetSpacing([float(v) for v in volume.spacing])
+        s2.SetDirection([float(v) for v in d.ravel()])
+        s2.SetOrigin([float(v) for v in volume.world(np.array([[0.0, 0.0, float(k)]]))[0]])
+        s2 = sitk.Cast(s2, sitk.sitkInt16)
+        for tag, value in common:
+            s2.SetMetaData(tag, value)
+        pos = volume.world(np.array([[0.0, 0.0, float(k)]]))[0]
+        s2.SetMetaData("0020|0032", "\\".join(f"{v:.6f}" for v in pos))
+        s2.SetMetaData("0020|0013", str(int(k) + 1))
+        s2.SetMetaData("0008|0018", f"{uid}.{int(k) + 100}")
+        path = folder / f"IM{name_no:05d}.dcm"
+        writer.SetFileName(str(path))
+        writer.Execute(s2)
+        files.append(path)
+    return files
