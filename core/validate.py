@@ -20,7 +20,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -85,6 +85,8 @@ class SyntheticCase:
     spec: CaseSpec
     scale: float
     rotation: np.ndarray
+    #: the true map from atlas space to the patient (deformation, then pose), (k, 3) -> (k, 3)
+    true_map: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
 
     def describe(self) -> str:
         angle = np.degrees(Rotation.from_matrix(self.rotation).magnitude())
@@ -243,7 +245,7 @@ def make_case(atlas: LabelledMesh, spec: CaseSpec) -> SyntheticCase:
     _, idx = cKDTree(atlas_true).query(moved, workers=-1)
     ideal = atlas.labels[idx].astype(np.int32)
     patient = LabelledMesh(moved, faces, None, has_labels=False)
-    return SyntheticCase(patient, truth, ideal, spec, scale, rot)
+    return SyntheticCase(patient, truth, ideal, spec, scale, rot, lambda x: pose(deform(x)))
 
 
 @dataclass(frozen=True)

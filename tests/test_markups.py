@@ -3,15 +3,20 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from atlasseg.core.io.markups import (LandmarkError, LandmarkSet, landmark_sidecar, read_landmarks,
-                                      write_landmarks)
+from atlasseg.core.io.markups import (
+    LandmarkError,
+    LandmarkSet,
+    landmark_sidecar,
+    read_landmarks,
+    write_landmarks,
+)
+from tests.helpers import MOUSE_DIR
 
-MOUSE = Path("/work/shared/data/mouse-ct")
+MOUSE = MOUSE_DIR
 
 
 def _set(system="LPS", n=6, seed=0):
@@ -144,7 +149,7 @@ def test_overwrite_is_atomic(tmp_path, monkeypatch):
     assert [q.name for q in tmp_path.iterdir()] == ["keep.mrk.json"]
 
 
-@pytest.mark.skipif(not MOUSE.is_dir(), reason="needs /work/shared/data/mouse-ct (shared data, not in the repo)")
+@pytest.mark.shared_data("mouse-ct")
 def test_reads_the_mouse_landmarks(tmp_path):
     s = read_landmarks(MOUSE / "A_J.mrk.json")
     assert len(s) == 45 and s.coordinate_system == "LPS" and s.labels[0] == "1"

@@ -17,6 +17,8 @@ from atlasseg.core.cli.volume import (
 
 
 def add_parser(sub) -> None:
+    from atlasseg.core.params import PRESETS
+
     p = sub.add_parser(
         "segment",
         help="segment a patient mesh with a labelled atlas (ICP, thin-plate spline, label transfer)",
@@ -28,7 +30,7 @@ def add_parser(sub) -> None:
                    "a volume file (its bone surface, in the scan's LPS mm)")
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="labelled patient (.vtp/.vtk/.ply)")
     p.add_argument("--config", metavar="P.json", help="parameters as JSON (unknown keys are errors)")
-    p.add_argument("--preset", choices=("default", "paper", "fast"), help="start from a preset")
+    p.add_argument("--preset", choices=tuple(PRESETS), help="start from a preset")
     p.add_argument("--report", metavar="R.json", help="write a JSON report")
     p.add_argument("--stages-dir", metavar="DIR", help="write the aligned/warped atlas and per-stage labels")
     p.add_argument("--no-elastic", action="store_true", help="skip the thin-plate spline")

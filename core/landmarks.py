@@ -1,0 +1,316 @@
+"""Landmarks on surfaces: attach to the atlas, carry through the warp, evaluate.
+
+* :func:`attach_landmarks` anchors each atlas landmark to the atlas surface: the triangle of
+  its closest surface point and that point's barycentric coordinates. The distance to the
+  surface is kept; beyond ``warn_spacings`` median edge lengths a warning is given, beyond
+  ``max_spacings`` it is a :class:`~atlasseg.core.io.markups.LandmarkError` (the landmark is
+  not on this surface at all: wrong file or wrong frame).
+* :func:`transfer_landmarks` moves the anchors with the warped atlas vertices (the same
+  triangle and the same barycentric weights, so the rigid + elastic warp carries them
+  exactly as it carries the surface), then onto the patient surface by closest point.
+* :func:`evaluate_landmarks` compares predicted with true landmarks: mean, median, 90th
+  percentile and max error, per-landmark rows; matched by label, or by order when the
+  files have no usable labels.
+
+Shapes: points (n, 3) float64, faces (m, 3) int64.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from atlasseg.core.geometry import check_points, median_edge_length
+from atlasseg.core.io.markups import LandmarkError, LandmarkSet
+
+#: Attachment distance (in median edge lengths of the atlas) that gives a warning.
+WARN_SPACINGS = 3.0
+#: Attachment distance (in median edge lengths) that is an error: not on this surface.
+MAX_SPACINGS = 25.0
+
+
+def closest_on_surface(points: np.ndarray, faces: np.ndarray, queries: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest surface point of each query (exact, VTK's static cell locator).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    faces : (m, 3) int
+    queries : (k, 3) float
+
+    Returns
+    -------
+    triangle : (k,) int64 index into ``faces``
+    closest : (k, 3) float64
+    distance : (k,) float64
+    """
+    import pyvista as pv
+    from vtkmodules.vtkCommonCore import reference
+    from vtkmodules.vtkCommonDataModel import vtkGenericCell, vtkStaticCellLocator
+
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    q = np.asarray(queries, dtype=np.float64).reshape(-1, 3)
+    if not len(f):
+        raise LandmarkError("the surface has no triangles to attach landmarks to")
+    poly = pv.PolyData(pts, np.hstack([np.full((len(f), 1), 3), f]).ravel())
+    loc = vtkStaticCellLocator()
+    loc.SetDataSet(poly)
+    loc.BuildLocator()
+    tri = np.empty(len(q), dtype=np.int64)
+    closest = np.empty((len(q), 3))
+    dist = np.empty(len(q))
+    cell = vtkGenericCell()
+    cid, sub, d2 = reference(0), reference(0), reference(0.0)
+    out = [0.0, 0.0, 0.0]
+    for i, x in enumerate(q):
+        loc.FindClosestPoint(x.tolist(), out, cell, cid, sub, d2)
+        tri[i] = int(cid)
+        closest[i] = out
+        dist[i] = np.sqrt(float(d2))
+    return tri, closest, dist
+
+
+def barycentric(points: np.ndarray, faces: np.ndarray, triangle: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(k, 3) barycentric coordinates of points ``x`` (k, 3) in triangles ``faces[triangle]``.
+
+    The points are projected onto each triangle's plane; coordinates are clipped to the
+    triangle and renormalised (a closest point is on the triangle up to rounding).
+    """
+    f = np.asarray(faces, dtype=np.int64)[triangle]
+    a, b, c = points[f[:, 0]], points[f[:, 1]], points[f[:, 2]]
+    v0, v1, v2 = b - a, c - a, x - a
+    d00 = (v0 * v0).sum(1)
+    d01 = (v0 * v1).sum(1)
+    d11 = (v1 * v1).sum(1)
+    d20 = (v2 * v0).sum(1)
+    d21 = (v2 * v1).sum(1)
+    den = d00 * d11 - d01 * d01
+    safe = np.where(np.abs(den) > 0, den, 1.0)
+    v = np.where(np.abs(den) > 0, (d11 * d20 - d01 * d21) / safe, 1 / 3)
+    w = np.where(np.abs(den) > 0, (d00 * d21 - d01 * d20) / safe, 1 / 3)
+    bary = np.clip(np.stack([1.0 - v - w, v, w], axis=1), 0.0, None)
+    return bary / bary.sum(axis=1, keepdims=True)
+
+
+@dataclass(frozen=True, eq=False)
+class SurfaceAnchors:
+    """Landmarks anchored to a triangle mesh.
+
+    Attributes
+    ----------
+    landmarks : LandmarkSet
+        The original landmarks (names, ids, coordinate system, positions).
+    triangle : (k,) int64
+        Index of the triangle of each landmark's closest surface point.
+    bary : (k, 3) float64
+        Barycentric coordinates of that point in its triangle (rows sum to 1).
+    distance : (k,) float64
+        Distance from each landmark to the surface (mesh units).
+    spacing : float
+        Median edge length of the surface.
+    warnings : tuple of str
+    """
+
+    landmarks: LandmarkSet
+    triangle: np.ndarray
+    bary: np.ndarray
+    distance: np.ndarray
+    spacing: float
+    warnings: tuple[str, ...] = ()
+
+    def __len__(self) -> int:
+        return len(self.triangle)
+
+    def positions(self, points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        """(k, 3) anchor positions on a mesh with the same faces and moved ``points``."""
+        f = np.asarray(faces, dtype=np.int64)[self.triangle]
+        p = np.asarray(points, dtype=np.float64)
+        return np.einsum("kj,kjd->kd", self.bary, p[f])
+
+    def to_dict(self) -> dict:
+        return {"landmarks": len(self), "spacing": float(self.spacing),
+                "max_attach_distance": float(self.distance.max()) if len(self) else 0.0,
+                "warnings": list(self.warnings)}
+
+
+def attach_landmarks(points: np.ndarray, faces: np.ndarray, landmarks: LandmarkSet, *,
+                     warn_spacings: float = WARN_SPACINGS, max_spacings: float = MAX_SPACINGS,
+                     name: str = "atlas") -> SurfaceAnchors:
+    """Anchor ``landmarks`` to the surface (``points`` (n, 3), ``faces`` (m, 3)).
+
+    Raises
+    ------
+    LandmarkError
+        No landmarks, or a landmark more than ``max_spacings`` edge lengths from the surface.
+    """
+    pts = check_points(points, f"{name} points", error=LandmarkError)
+    if len(landmarks) == 0:
+        raise LandmarkError(f"no landmarks to attach to the {name}")
+    spacing = median_edge_length(pts, faces) or 1.0
+    tri, closest, dist = closest_on_surface(pts, faces, landmarks.points)
+    far = np.flatnonzero(dist > max_spacings * spacing)
+    if len(far):
+        i = int(far[np.argmax(dist[far])])
+        raise LandmarkError(
+            f"landmark {landmarks.labels[i]!r} is {dist[i]:.4g} from the {name} surface "
+            f"({dist[i] / spacing:.0f} vertex spacings): not a landmark of this mesh (wrong file or "
+            f"coordinate system?)")
+    notes = []
+    warn = np.flatnonzero(dist > warn_spacings * spacing)
+    if len(warn):
+        names = ", ".join(f"{landmarks.labels[i]!r} ({dist[i]:.3g})" for i in warn[:5])
+        notes.append(f"{len(warn)} landmark(s) more than {warn_spacings:g} vertex spacings from the {name} "
+                     f"surface: {names}")
+    bary = barycentric(pts, faces, tri, closest)
+    return SurfaceAnchors(landmarks, tri, bary, dist, float(spacing), tuple(notes))
+
+
+@dataclass(frozen=True, eq=False)
+class LandmarkTransfer:
+    """Landmarks carried onto a patient.
+
+    Attributes
+    ----------
+    landmarks : LandmarkSet
+        Names of the atlas landmarks at their positions on the patient surface.
+    warped : (k, 3) float64
+        Positions on the warped atlas, before projection.
+    projection_distance : (k,) float64
+        Distance from ``warped`` to the patient surface.
+    spread : (k,) float64 or None
+        With several atlases: RMS distance of the per-atlas predictions from the fused one.
+    extra : dict
+        Figures for the report (per-atlas predictions, ...).
+    """
+
+    landmarks: LandmarkSet
+    warped: np.ndarray
+    projection_distance: np.ndarray
+    spread: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)
+
+    def rows(self) -> list[dict]:
+        out = []
+        for i, label in enumerate(self.landmarks.labels):
+            row = {"label": label, "position": [float(v) for v in self.landmarks.points[i]],
+                   "projection_distance": float(self.projection_distance[i])}
+            if self.spread is not None:
+                row["spread"] = float(self.spread[i])
+            out.append(row)
+        return out
+
+    def to_dict(self) -> dict:
+        d = {"landmarks": len(self.landmarks), "coordinate_system": self.landmarks.coordinate_system,
+             "mean_projection_distance": float(self.projection_distance.mean()),
+             "max_projection_distance": float(self.projection_distance.max()), "per_landmark": self.rows()}
+        if self.spread is not None:
+            d["mean_spread"] = float(self.spread.mean())
+        d.update(self.extra)
+        return d
+
+
+def project_landmarks(landmarks: LandmarkSet, positions: np.ndarray, patient_points: np.ndarray,
+                      patient_faces: np.ndarray, *, spread: np.ndarray | None = None,
+                      extra: dict | None = None) -> LandmarkTransfer:
+    """Put ``positions`` (k, 3) onto the patient surface by closest point."""
+    positions = check_points(positions, "transferred landmarks", error=LandmarkError)
+    _, closest, dist = closest_on_surface(patient_points, patient_faces, positions)
+    return LandmarkTransfer(landmarks.with_points(closest), positions, dist, spread, dict(extra or {}))
+
+
+def transfer_landmarks(anchors: SurfaceAnchors, warped_atlas_points: np.ndarray, atlas_faces: np.ndarray,
+                       patient_points: np.ndarray, patient_faces: np.ndarray) -> LandmarkTransfer:
+    """Carry anchored atlas landmarks through the warp onto the patient.
+
+    Parameters
+    ----------
+    anchors : SurfaceAnchors on the atlas
+    warped_atlas_points : (n_atlas, 3)
+        The atlas vertices after the rigid + elastic warp (``SegmentResult.stages["labels"]
+        .atlas_points``), in the patient frame.
+    atlas_faces : (m_atlas, 3)
+    patient_points : (n_patient, 3), patient_faces : (m_patient, 3)
+    """
+    warped = anchors.positions(warped_atlas_points, atlas_faces)
+    return project_landmarks(anchors.landmarks, warped, patient_points, patient_faces)
+
+
+# ---------------------------------------------------------------------------------------
+# evaluation
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class LandmarkErrors:
+    """Errors of predicted landmarks against truth.
+
+    Attributes
+    ----------
+    labels : tuple of str   matched landmark names (truth's)
+    errors : (k,) float64   Euclidean distance per matched landmark
+    matched_by : "label" or "order"
+    unmatched_pred, unmatched_truth : tuple of str
+    """
+
+    labels: tuple[str, ...]
+    errors: np.ndarray
+    matched_by: str
+    unmatched_pred: tuple[str, ...] = ()
+    unmatched_truth: tuple[str, ...] = ()
+    vectors: np.ndarray | None = None
+
+    @property
+    def mean(self) -> float:
+        return float(self.errors.mean())
+
+    @property
+    def median(self) -> float:
+        return float(np.median(self.errors))
+
+    @property
+    def p90(self) -> float:
+        return float(np.percentile(self.errors, 90))
+
+    @property
+    def max(self) -> float:
+        return float(self.errors.max())
+
+    def summary(self) -> dict:
+        return {"n": len(self.errors), "matched_by": self.matched_by, "mean": self.mean, "median": self.median,
+                "p90": self.p90, "max": self.max, "unmatched_pred": list(self.unmatched_pred),
+                "unmatched_truth": list(self.unmatched_truth)}
+
+
+def _usable_labels(s: LandmarkSet) -> bool:
+    return all(s.labels) and len(set(s.labels)) == len(s.labels)
+
+
+def evaluate_landmarks(pred: LandmarkSet, truth: LandmarkSet) -> LandmarkErrors:
+    """Match ``pred`` to ``truth`` by label (or by order) and measure the distances.
+
+    Labels are used when both sets have non-empty, unique labels that share at least one
+    name; otherwise the sets are matched by order and must have the same length.
+
+    Raises
+    ------
+    LandmarkError
+        Nothing to match (no shared label and different counts).
+    """
+    if len(pred) == 0 or len(truth) == 0:
+        raise LandmarkError("no landmarks to evaluate")
+    if _usable_labels(pred) and _usable_labels(truth) and set(pred.labels) & set(truth.labels):
+        p_idx = {lab: i for i, lab in enumerate(pred.labels)}
+        names = tuple(lab for lab in truth.labels if lab in p_idx)
+        ti = np.array([truth.labels.index(n) for n in names])
+        pi = np.array([p_idx[n] for n in names])
+        vec = pred.points[pi] - truth.points[ti]
+        return LandmarkErrors(names, np.linalg.norm(vec, axis=1), "label",
+                              tuple(lab for lab in pred.labels if lab not in set(names)),
+                              tuple(lab for lab in truth.labels if lab not in p_idx), vec)
+    if len(pred) != len(truth):
+        raise LandmarkError(f"cannot match landmarks: no shared labels and {len(pred)} predicted vs "
+                            f"{len(truth)} true points")
+    vec = pred.points - truth.points
+    names = tuple(lab or str(i + 1) for i, lab in enumerate(truth.labels))
+    return LandmarkErrors(names, np.linalg.norm(vec, axis=1), "order", vectors=vec)

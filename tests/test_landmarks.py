@@ -1,0 +1,124 @@
+"""Landmarks on surfaces: attachment, transfer through a known warp, evaluation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from atlasseg.core.io.markups import LandmarkError, LandmarkSet, read_landmarks
+from atlasseg.core.landmarks import (
+    attach_landmarks,
+    barycentric,
+    closest_on_surface,
+    evaluate_landmarks,
+    transfer_landmarks,
+)
+from atlasseg.core.validate import smooth_deformation
+from tests.helpers import RESOURCES
+
+
+@pytest.fixture(scope="module")
+def atlas_landmarks():
+    return read_landmarks(RESOURCES / "skull_atlas.mrk.json")
+
+
+def _random_surface_points(mesh, n, seed):
+    rng = np.random.default_rng(seed)
+    tri = rng.integers(0, mesh.n_faces, n)
+    b = rng.dirichlet(np.ones(3), n)
+    return np.einsum("kj,kjd->kd", b, mesh.points[mesh.faces[tri]])
+
+
+def test_closest_point_and_barycentric_on_a_plane():
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.0]])
+    faces = np.array([[0, 1, 2], [1, 3, 2]])
+    q = np.array([[0.2, 0.3, 0.5], [0.9, 0.8, -2.0], [-1.0, -1.0, 0.0]])
+    tri, closest, dist = closest_on_surface(pts, faces, q)
+    np.testing.assert_allclose(closest, [[0.2, 0.3, 0], [0.9, 0.8, 0], [0, 0, 0]], atol=1e-12)
+    np.testing.assert_allclose(dist, [0.5, 2.0, np.sqrt(2)], atol=1e-12)
+    b = barycentric(pts, faces, tri, closest)
+    np.testing.assert_allclose(np.einsum("kj,kjd->kd", b, pts[faces[tri]]), closest, atol=1e-12)
+    assert tri[0] == 0 and tri[1] == 1
+
+
+def test_default_atlas_landmarks_sit_on_the_atlas(small_atlas, atlas_landmarks):
+    assert len(atlas_landmarks) >= 12 and {"bregma", "lambda", "nasion", "pterion_L", "asterion_R"} <= set(
+        atlas_landmarks.labels)
+    anchors = attach_landmarks(small_atlas.points, small_atlas.faces, atlas_landmarks)
+    assert anchors.distance.max() < 1.0 * anchors.spacing  # decimated atlas: within an edge
+    np.testing.assert_allclose(anchors.bary.sum(1), 1.0)
+
+
+@pytest.mark.parametrize("kind", ["similarity", "smooth"])
+def test_known_warp_moves_each_landmark_where_expected(small_atlas, kind):
+    """Patient = the atlas under a known warp W: each landmark must land on W(landmark)."""
+    pts = _random_surface_points(small_atlas, 40, seed=1)
+    lms = LandmarkSet(pts, tuple(f"p{i}" for i in range(len(pts))))
+    anchors = attach_landmarks(small_atlas.points, small_atlas.faces, lms)
+    assert anchors.distance.max() < 1e-9 * anchors.spacing
+    if kind == "similarity":
+        rot = Rotation.from_euler("xyz", [30, -50, 110], degrees=True).as_matrix()
+        def warp(x):
+            return 1.7 * x @ rot.T + np.array([5.0, -300.0, 20.0])
+        scale = 1.7
+    else:
+        warp = smooth_deformation(small_atlas.points, 0.08, seed=11)
+        scale = 1.0
+    warped = warp(small_atlas.points)
+    out = transfer_landmarks(anchors, warped, small_atlas.faces, warped, small_atlas.faces)
+    err = np.linalg.norm(out.landmarks.points - warp(pts), axis=1)
+    assert err.max() < 0.01 * anchors.spacing * scale
+    assert out.projection_distance.max() < 1e-6 * anchors.spacing * scale
+    assert out.landmarks.labels == lms.labels
+
+
+def test_transfer_through_the_pipeline(small_atlas, atlas_landmarks):
+    """Synthetic patient with landmark truth through the true deformation."""
+    from atlasseg.core.pipeline import segment
+    from atlasseg.core.validate import CaseSpec, make_case
+
+    case = make_case(small_atlas, CaseSpec(seed=4, deform=0.06, noise=0.0, patient_points=7000))
+    anchors = attach_landmarks(small_atlas.points, small_atlas.faces, atlas_landmarks)
+    truth = case.true_map(anchors.positions(small_atlas.points, small_atlas.faces))
+    result = segment(small_atlas, case.patient)
+    out = transfer_landmarks(anchors, result.stages["labels"].atlas_points, small_atlas.faces,
+                             case.patient.points, case.patient.faces)
+    ev = evaluate_landmarks(out.landmarks, atlas_landmarks.with_points(truth))
+    spacing = anchors.spacing * case.scale
+    rigid_only = transfer_landmarks(anchors, result.stages["rigid"].atlas_points, small_atlas.faces,
+                                    case.patient.points, case.patient.faces)
+    ev_rigid = evaluate_landmarks(rigid_only.landmarks, atlas_landmarks.with_points(truth))
+    assert ev.mean < 0.5 * spacing, (ev.mean, spacing)
+    assert ev.mean < 0.6 * ev_rigid.mean  # the elastic stage carries the landmarks too
+
+
+def test_far_landmark_is_an_error_and_near_one_a_warning(small_atlas):
+    c = small_atlas.points.mean(0)
+    top = small_atlas.points[np.argmax(small_atlas.points[:, 2])]
+    h = attach_landmarks(small_atlas.points, small_atlas.faces,
+                         LandmarkSet(top[None], ("x",))).spacing
+    near = attach_landmarks(small_atlas.points, small_atlas.faces,
+                            LandmarkSet((top + [0, 0, 5 * h])[None], ("up",)))
+    assert near.warnings and "vertex spacings" in near.warnings[0]
+    with pytest.raises(LandmarkError, match="'far' is .* from the atlas surface") as info:
+        attach_landmarks(small_atlas.points, small_atlas.faces,
+                         LandmarkSet(np.array([top, c + [0, 0, 1e4]]), ("ok", "far")))
+    assert "\n" not in str(info.value)
+
+
+def test_evaluate_by_label_and_by_order():
+    truth = LandmarkSet(np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0], [5, 5, 5.0]]), ("a", "b", "c", "d"))
+    pred = LandmarkSet(np.array([[0, 3, 0], [1, 0, 1], [0, 0, 0.5], [9, 9, 9.0]]), ("c", "b", "a", "zz"))
+    ev = evaluate_landmarks(pred, truth)
+    assert ev.matched_by == "label" and ev.labels == ("a", "b", "c")
+    np.testing.assert_allclose(ev.errors, [0.5, 1.0, 1.0])
+    assert ev.unmatched_pred == ("zz",) and ev.unmatched_truth == ("d",)
+    assert ev.mean == pytest.approx(2.5 / 3) and ev.median == 1.0 and ev.max == 1.0
+    assert ev.p90 == pytest.approx(1.0)
+    unnamed = LandmarkSet(truth.points + [[3, 4, 0]], ("",) * 4)
+    by_order = evaluate_landmarks(unnamed, truth)
+    assert by_order.matched_by == "order"
+    np.testing.assert_allclose(by_order.errors, 5.0)
+    with pytest.raises(LandmarkError, match="cannot match"):
+        evaluate_landmarks(LandmarkSet(np.zeros((2, 3)), ("", "")), truth)
