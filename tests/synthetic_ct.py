@@ -166,3 +166,32 @@ def write_dicom_series(volume: Volume, folder: str | os.PathLike, *, series_uid:
         writer.Execute(s2)
         files.append(path)
     return files
+
+
+# ---------------------------------------------------------------------------------------
+# small phantoms: smooth balls on an oblique, anisotropic grid
+# ---------------------------------------------------------------------------------------
+BALL_SPACING = np.array([0.8, 1.1, 1.4])
+BALL_DIRECTION = rotation((25.0, 10.0, -40.0))
+BALL_ORIGIN = np.array([-30.0, 12.0, 100.0])
+
+
+def balls(centres_mm, radii_mm, *, shape=(40, 50, 60), inside=1000.0, outside=-1000.0, noise=0.0,
+          dtype=np.int16, seed=0) -> Volume:
+    """Smooth balls (a 1-mm linear ramp at the rim) on an oblique, anisotropic grid; centres
+    and radii in LPS mm."""
+    grid = Volume(np.zeros(shape, dtype=dtype), BALL_SPACING, BALL_ORIGIN, BALL_DIRECTION)
+    nk, nj, ni = shape
+    k, j, i = np.meshgrid(np.arange(nk), np.arange(nj), np.arange(ni), indexing="ij")
+    world = grid.world(np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1))
+    frac = np.zeros(len(world))
+    for c, r in zip(centres_mm, radii_mm):
+        d = np.linalg.norm(world - np.asarray(c), axis=1)
+        frac = np.maximum(frac, np.clip(r + 0.5 - d, 0.0, 1.0))  # 0.5 at the radius
+    vals = outside + (inside - outside) * frac
+    vals += np.random.default_rng(seed).normal(0.0, noise, vals.shape) if noise else 0.0
+    return grid.with_array(vals.reshape(shape).astype(dtype), units="HU" if outside < -500 else "raw")
+
+
+def centre_of_grid(vol: Volume) -> np.ndarray:
+    return vol.world(np.array([[(s - 1) / 2 for s in vol.size]]))[0]
