@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="open the files, render, save a PNG of the whole window and exit")
     p.add_argument("--size", default="1400x900", help="window size WxH (default 1400x900)")
     p.add_argument("--no-recovery", action="store_true", help="do not offer to recover unsaved work")
-    from atlasseg.app.segment.cli import add_arguments as add_segment_arguments  # --run, --stage (issue #5)
+    from atlasseg.app.segment.cli import add_arguments as add_segment_arguments  # --run, --stage
 
     add_segment_arguments(p)
     return p
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         win = MainWindow(settings, recovery_dir=Path(tmp) / "recovery", interactive=False)
     else:
         win = MainWindow(settings)
-    from atlasseg.app.segment import install as install_segment  # Segment menu and docks (issue #5)
+    from atlasseg.app.segment import install as install_segment  # Segment menu and docks
     from atlasseg.app.segment.cli import startup_hook as segment_startup
 
     install_segment(win)

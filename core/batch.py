@@ -1,4 +1,4 @@
-"""Cohort runs: ``atlasseg batch ATLAS PATIENTS... -o OUTDIR`` (issue #6).
+"""Cohort runs: the engine behind ``atlasseg batch ATLAS PATIENTS... -o OUTDIR``.
 
 Every patient ``P`` gives ``OUTDIR/<P's stem>.vtp`` (plus its ``.ctbl``) and
 ``OUTDIR/<stem>.report.json``, exactly as ``atlasseg segment -o ... --report ...`` would, with
@@ -48,7 +48,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
-from atlasseg.core.errors import AtlassegError
+from atlasseg.core.errors import AtlassegError, user_message
 from atlasseg.core.outputs import build_report, write_outputs
 
 STATUSES = ("ok", "failed", "skipped")
@@ -58,8 +58,6 @@ LOCK_NAME = ".atlasseg-batch.lock"
 TIMING_STAGES = ("input", "rigid", "elastic", "labels", "total")
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
               "NUMEXPR_NUM_THREADS", "BLIS_NUM_THREADS")
-EXIT_FAILED = 1
-EXIT_INTERRUPTED = 130
 
 
 # ---------------------------------------------------------------------------------------
@@ -113,13 +111,11 @@ class BatchResult:
         return sum(1 for o in self.outcomes if o.status == status)
 
     @property
-    def exit_code(self) -> int:
-        return EXIT_FAILED if self.count("failed") else 0
+    def all_ok(self) -> bool:
+        """No case failed (skipped cases were finished before)."""
+        return self.count("failed") == 0
 
 
-# ---------------------------------------------------------------------------------------
-# shared with `atlasseg segment`: the report and the order outputs are written in
-# ---------------------------------------------------------------------------------------
 # ---------------------------------------------------------------------------------------
 # inputs
 # ---------------------------------------------------------------------------------------
@@ -217,15 +213,11 @@ def load_atlas_cached(path: str | os.PathLike):
 
 
 def _one_line(exc: BaseException) -> str:
-    if isinstance(exc, AtlassegError):
-        text = str(exc)
-    elif isinstance(exc, MemoryError):
-        text = "out of memory; use fewer control points or smaller meshes"
-    elif isinstance(exc, OSError):
-        text = f"{exc.filename or ''}: {exc.strerror or exc}".lstrip(": ")
-    else:
-        text = f"internal error: {type(exc).__name__}: {exc}"
-    return " ".join(text.split()) or type(exc).__name__
+    """A failed case's ``error``: the user's line, or the bug's type and message."""
+    text = user_message(exc)
+    if text is None:
+        text = " ".join(f"internal error: {type(exc).__name__}: {exc}".split())
+    return text
 
 
 def _now() -> str:
@@ -633,10 +625,51 @@ def run_batch(
     BatchResult. KeyboardInterrupt is re-raised after the summary of what finished has
     been written.
     """
-    from atlasseg.core.params import SegmentParams
-
     t_start = time.perf_counter()
     started = _now()
+    run = _prepare(atlas_path, patients, outdir, params, workers)
+    with outdir_lock(run.outdir):
+        remove_stale_temporaries(run.outdir, run.cases)
+        outcomes, todo = _already_done(run, resume)
+        engine, n_workers, stream, info = _engine(run, todo, workers, scheduler)
+        if on_start is not None:
+            on_start(len(run.cases), len(run.cases) - len(todo))
+        try:
+            stopped = _collect(stream, outcomes, on_outcome, fail_fast)
+        except KeyboardInterrupt:
+            stream.close()
+            _finish(run, outcomes, "not run: interrupted", started)
+            remove_stale_temporaries(run.outdir, run.cases)
+            raise
+        finally:
+            stream.close()
+        ordered = _finish(run, outcomes, stopped or "not run", started)
+        remove_stale_temporaries(run.outdir, run.cases)
+        montage_path = _write_montage(run, ordered) if montage else None
+    n_used = info.get("workers", 0) if scheduler else (1 if engine == "serial" else n_workers)
+    return BatchResult(tuple(ordered), run.outdir / SUMMARY_NAME, montage_path,
+                       time.perf_counter() - t_start, n_used, engine)
+
+
+@dataclass(frozen=True)
+class _Run:
+    """What every step of a batch run needs: inputs checked, cases planned."""
+
+    atlas: Any
+    atlas_path: Path
+    atlas_fp: dict
+    label_names: list
+    outdir: Path
+    cases: list
+    params: Any
+    config_hash: str
+
+
+def _prepare(atlas_path, patients, outdir, params, workers) -> _Run:
+    """Check everything that can fail before a case runs: atlas, OUTDIR, the summary path."""
+    from atlasseg.core.io import check_writable
+    from atlasseg.core.params import SegmentParams
+
     params = params or SegmentParams()
     atlas_path = Path(atlas_path)
     outdir = Path(outdir)
@@ -652,86 +685,77 @@ def run_batch(
     except OSError as exc:
         raise AtlassegError(f"cannot create {outdir}: {exc.strerror or exc}") from None
     cases = plan_cases(patients, outdir)
-    from atlasseg.core.io import check_writable
-
     check_writable(outdir / SUMMARY_NAME)
-    config_hash = params.config_hash()
+    return _Run(atlas, atlas_path, atlas_fp, label_names, outdir, cases, params,
+                params.config_hash())
 
-    with outdir_lock(outdir):
-        remove_stale_temporaries(outdir, cases)
-        outcomes: dict[str, CaseOutcome] = {}
-        todo = []
-        for case in cases:
-            rep = done_report(case, config_hash, atlas_fp) if resume else None
-            if rep is not None:
-                outcomes[case.name] = CaseOutcome(case.name, "skipped", "", rep)
-            else:
-                todo.append(case)
-        n_workers = workers or default_workers()
-        n_workers = max(1, min(n_workers, len(todo) or 1))
-        info: dict[str, Any] = {}
-        if scheduler:
-            engine = f"dask {scheduler}"
-            # the workers may run elsewhere (shared file system): give them absolute paths
-            remote = [Case(c.name, c.patient.resolve(), c.output.resolve(), c.report.resolve()) for c in todo]
-            stream = (_dask(scheduler, atlas_path.resolve(), remote, params, atlas_fp, info) if todo
-                      else _serial(atlas, atlas_path, [], params, atlas_fp))
-        elif n_workers == 1:
-            engine = "serial"
-            stream = _serial(atlas, atlas_path, todo, params, atlas_fp)
+
+def _already_done(run: _Run, resume: bool) -> tuple[dict[str, CaseOutcome], list[Case]]:
+    """The outcomes of cases finished before (with ``resume``), and the cases to run."""
+    outcomes: dict[str, CaseOutcome] = {}
+    todo = []
+    for case in run.cases:
+        rep = done_report(case, run.config_hash, run.atlas_fp) if resume else None
+        if rep is not None:
+            outcomes[case.name] = CaseOutcome(case.name, "skipped", "", rep)
         else:
-            engine = "processes"
-            stream = _local_pool(atlas_path, todo, params, atlas_fp, n_workers)
-        if on_start is not None:
-            on_start(len(cases), len(cases) - len(todo))
-        stopped = ""
-        try:
-            for outcome in stream:
-                outcomes[outcome.name] = outcome
-                if on_outcome is not None:
-                    on_outcome(outcome)
-                if fail_fast and outcome.status == "failed":
-                    stopped = f"not run: --fail-fast stopped the batch after {outcome.name} failed"
-                    break
-        except KeyboardInterrupt:
-            stream.close()
-            _finish(outdir, cases, outcomes, label_names, "not run: interrupted", config_hash, atlas_fp, started)
-            remove_stale_temporaries(outdir, cases)
-            raise
-        finally:
-            stream.close()
-        ordered = _finish(outdir, cases, outcomes, label_names, stopped or "not run", config_hash, atlas_fp,
-                          started)
-        remove_stale_temporaries(outdir, cases)
-        montage_path = None
-        if montage:
-            panels = [(o.name, c.output if o.status != "failed" and o.report is not None else None,
-                       o.status if not o.error else f"{o.status}: {o.error[:60]}")
-                      for o, c in zip(ordered, cases)]
-            try:
-                montage_path = render_montage(panels, outdir / MONTAGE_NAME)
-            except Exception as exc:  # a missing OpenGL must not fail a finished cohort
-                warnings.warn(f"montage not written: {_one_line(exc)}", RuntimeWarning, stacklevel=2)
-    n_used = info.get("workers", 0) if scheduler else (1 if engine == "serial" else n_workers)
-    return BatchResult(tuple(ordered), outdir / SUMMARY_NAME, montage_path, time.perf_counter() - t_start,
-                       n_used, engine)
+            todo.append(case)
+    return outcomes, todo
 
 
-def _finish(outdir, cases, outcomes, label_names, not_run_reason, config_hash, atlas_fp,
+def _engine(run: _Run, todo: list[Case], workers, scheduler):
+    """``(engine name, workers, outcome stream, info)`` for the cases to run."""
+    n_workers = max(1, min(workers or default_workers(), len(todo) or 1))
+    info: dict[str, Any] = {}
+    if scheduler:
+        # the workers may run elsewhere (shared file system): give them absolute paths
+        remote = [Case(c.name, c.patient.resolve(), c.output.resolve(), c.report.resolve()) for c in todo]
+        stream = (_dask(scheduler, run.atlas_path.resolve(), remote, run.params, run.atlas_fp, info)
+                  if todo else _serial(run.atlas, run.atlas_path, [], run.params, run.atlas_fp))
+        return f"dask {scheduler}", n_workers, stream, info
+    if n_workers == 1:
+        return "serial", 1, _serial(run.atlas, run.atlas_path, todo, run.params, run.atlas_fp), info
+    return "processes", n_workers, _local_pool(run.atlas_path, todo, run.params, run.atlas_fp,
+                                               n_workers), info
+
+
+def _collect(stream, outcomes: dict[str, CaseOutcome], on_outcome, fail_fast: bool) -> str:
+    """Take outcomes as they arrive; return why the rest was not run ("" if all were)."""
+    for outcome in stream:
+        outcomes[outcome.name] = outcome
+        if on_outcome is not None:
+            on_outcome(outcome)
+        if fail_fast and outcome.status == "failed":
+            return f"not run: --fail-fast stopped the batch after {outcome.name} failed"
+    return ""
+
+
+def _write_montage(run: _Run, ordered: list[CaseOutcome]) -> Path | None:
+    panels = [(o.name, c.output if o.status != "failed" and o.report is not None else None,
+               o.status if not o.error else f"{o.status}: {o.error[:60]}")
+              for o, c in zip(ordered, run.cases)]
+    try:
+        return render_montage(panels, run.outdir / MONTAGE_NAME)
+    except Exception as exc:  # a missing OpenGL must not fail a finished cohort
+        warnings.warn(f"montage not written: {_one_line(exc)}", RuntimeWarning, stacklevel=3)
+        return None
+
+
+def _finish(run: _Run, outcomes: dict[str, CaseOutcome], not_run_reason: str,
             started_utc: str) -> list[CaseOutcome]:
     """Write the summary. A case without an outcome (interrupted, --fail-fast) whose
     outputs are complete anyway is "ok" if a worker of this run finished it, else
     "skipped" (done before)."""
     ordered = []
-    for c in cases:
+    for c in run.cases:
         outcome = outcomes.get(c.name)
         if outcome is None:
-            rep = done_report(c, config_hash, atlas_fp)
+            rep = done_report(c, run.config_hash, run.atlas_fp)
             if rep is None:
                 outcome = CaseOutcome(c.name, "skipped", not_run_reason)
             else:
                 status = "ok" if str(rep.get("finished_utc", "")) >= started_utc else "skipped"
                 outcome = CaseOutcome(c.name, status, "", rep)
         ordered.append(outcome)
-    write_summary(outdir / SUMMARY_NAME, ordered, cases, label_names)
+    write_summary(run.outdir / SUMMARY_NAME, ordered, run.cases, run.label_names)
     return ordered

@@ -1,6 +1,8 @@
 """Exception types. Every error a user can cause is an :class:`AtlassegError`.
 
 The CLI prints ``str(error)`` as one line and exits non-zero; the GUI shows it in a dialog.
+:func:`user_message` is the one place that turns an exception into that line (the CLI's exit
+codes sit beside it in :mod:`atlasseg.core.cli.common`; a batch case's ``error`` uses it too).
 """
 
 
@@ -34,3 +36,23 @@ class RegistrationError(AtlassegError):
 
 class Cancelled(AtlassegError):
     """A long computation was cancelled by the user."""
+
+
+
+def user_message(exc: BaseException) -> str | None:
+    """The one readable line for an exception a user can cause, or None for a bug.
+
+    AtlassegError: its message. KeyboardInterrupt, MemoryError and OSError: a fixed or
+    file-naming line. Anything else is not the user's doing: None.
+    """
+    if isinstance(exc, AtlassegError):
+        text = str(exc)
+    elif isinstance(exc, KeyboardInterrupt):
+        text = "interrupted; no partial output was written"
+    elif isinstance(exc, MemoryError):
+        text = "out of memory; use fewer control points or smaller meshes"
+    elif isinstance(exc, OSError):
+        text = f"{exc.filename or ''}: {exc.strerror or exc}".replace(": : ", ": ").lstrip(": ")
+    else:
+        return None
+    return " ".join(text.split()) or type(exc).__name__

@@ -130,6 +130,17 @@ class LabelTable:
             lut[lab.id] = lab.color
         return lut
 
+    def colors_of(self, labels: np.ndarray, unlabelled: tuple[int, int, int] = (200, 200, 200)) -> np.ndarray:
+        """(n, 3) uint8 colours of a label array ((n,) int); 0 and ids not in the table get
+        ``unlabelled``. The one per-vertex colouring (renders, PLY colours)."""
+        lut = self.color_lut(unlabelled)
+        labels = np.asarray(labels)
+        out = np.empty((len(labels), 3), dtype=np.uint8)
+        out[:] = unlabelled
+        known = (labels >= 0) & (labels < len(lut))
+        out[known] = lut[labels[known]]
+        return out
+
     # -- edits (each returns a new table) -----------------------------------------------
     def with_label(self, label: Label) -> "LabelTable":
         """Add ``label``, or replace the label with the same id in place."""
@@ -306,6 +317,10 @@ class LabelledMesh:
         return LabelledMesh(
             points, self.faces, self.labels, self.table, dict(self.point_data), has_labels=self.has_labels
         )
+
+    def vertex_colors(self, unlabelled: tuple[int, int, int] = (200, 200, 200)) -> np.ndarray:
+        """(n, 3) uint8 per-vertex colours from the label table (see :meth:`LabelTable.colors_of`)."""
+        return self.table.colors_of(self.labels, unlabelled)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """((3,) min, (3,) max) of the points."""

@@ -34,6 +34,9 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, dijkstra
 
+# vertex_normals is re-exported: the editor computes its normals through paint
+from atlasseg.core.geometry import face_normals, vertex_normals
+
 __all__ = [
     "grow_region",
     "brush",
@@ -463,34 +466,8 @@ def fill_connected(
 
 
 # ---------------------------------------------------------------------------------------
-# geometry helpers: normals, visibility, creases
+# visibility and creases (normals: atlasseg.core.geometry)
 # ---------------------------------------------------------------------------------------
-def _face_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    p = np.asarray(points, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    return np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]])
-
-
-def vertex_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) float64 unit vertex normals (area-weighted face normals).
-
-    Parameters
-    ----------
-    points : (n, 3) float
-    faces : (m, 3) int
-    """
-    fn = _face_normals(points, faces)
-    n = len(points)
-    vn = np.zeros((n, 3))
-    f = np.asarray(faces, dtype=np.int64)
-    for k in range(3):
-        vn[:, 0] += np.bincount(f[:, k], weights=fn[:, 0], minlength=n)
-        vn[:, 1] += np.bincount(f[:, k], weights=fn[:, 1], minlength=n)
-        vn[:, 2] += np.bincount(f[:, k], weights=fn[:, 2], minlength=n)
-    norm = np.linalg.norm(vn, axis=1, keepdims=True)
-    return np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
-
-
 def front_facing_mask(
     normals: np.ndarray,
     view_direction: np.ndarray | None = None,
@@ -548,7 +525,7 @@ def dihedral_angles(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
         more than two faces the largest angle between its first and any other face is used.
     """
     f = np.asarray(faces, dtype=np.int64)
-    fn = _face_normals(points, f)
+    fn = face_normals(points, f)
     norm = np.linalg.norm(fn, axis=1, keepdims=True)
     fn = np.divide(fn, norm, out=np.zeros_like(fn), where=norm > 0)
     e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])

@@ -34,8 +34,7 @@ def _headless_setup() -> None:
 
 def label_colors(mesh: LabelledMesh) -> np.ndarray:
     """(n, 3) uint8 per-vertex colours from the label table (unlabelled: light grey)."""
-    lut = mesh.table.color_lut()
-    return lut[np.clip(mesh.labels, 0, len(lut) - 1)]
+    return mesh.vertex_colors()
 
 
 def view_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from atlasseg.core.errors import MeshReadError, MeshValidationError
+from atlasseg.core.io import read_mesh, write_mesh
 from atlasseg.core.mesh import LabelledMesh
 
 #: the repository (the checkout holding core/, app/, resources/, tests/)
@@ -37,3 +39,199 @@ def decimated_atlas(atlas: LabelledMesh, target_points: int) -> LabelledMesh:
     faces = small.faces.reshape(-1, 4)[:, 1:]
     _, idx = cKDTree(atlas.points).query(pts)
     return LabelledMesh(pts, faces, atlas.labels[idx], atlas.table)
+
+
+def submesh(mesh: LabelledMesh, keep: np.ndarray) -> LabelledMesh:
+    """The faces of ``mesh`` whose three corners are all in ``keep`` ((n,) bool), compacted.
+
+    Vertex order is kept; labels, table and point arrays follow the kept vertices.
+    """
+    keep = np.asarray(keep, dtype=bool)
+    faces = mesh.faces[keep[mesh.faces].all(axis=1)]
+    used = np.zeros(mesh.n_points, dtype=bool)
+    used[faces.ravel()] = True
+    new_id = np.cumsum(used) - 1
+    pdata = {k: np.asarray(v)[used] for k, v in mesh.point_data.items()}
+    return LabelledMesh(mesh.points[used], new_id[faces], mesh.labels[used], mesh.table, pdata,
+                        has_labels=mesh.has_labels)
+
+
+def bundled_atlas() -> LabelledMesh:
+    return read_mesh(RESOURCES / "skull_atlas.vtp", require_labels=True)
+
+
+def atlas_bones(atlas: LabelledMesh, names: list[str]) -> LabelledMesh:
+    """The bones ``names`` (label names of the bundled atlas) as one mesh, labels kept."""
+    ids = [lab.id for n in names for lab in atlas.table if lab.name == n]
+    if len(ids) != len(names):
+        raise KeyError(f"not all of {names} are labels of the atlas")
+    return submesh(atlas, np.isin(atlas.labels, ids))
+
+
+def largest_component(mesh: LabelledMesh) -> LabelledMesh:
+    from atlasseg.core.graph import components
+
+    n, comp = components(mesh.faces, mesh.n_points)
+    if n <= 1:
+        return mesh
+    biggest = np.bincount(comp).argmax()
+    return submesh(mesh, comp == biggest)
+
+
+def two_bone_atlas(atlas: LabelledMesh | None = None) -> LabelledMesh:
+    """Left parietal bone (label 1) and frontal bone (unlabelled), cut from the bundled atlas.
+
+    Each bone is the largest connected piece of its label, the two kept apart (as two
+    separate STL parts would be): the GUI tests' small editable mesh (~14k vertices).
+    """
+    from atlasseg.core.mesh import LabelTable
+
+    atlas = atlas if atlas is not None else bundled_atlas()
+    a = largest_component(atlas_bones(atlas, ["left parietal bone"]))
+    b = largest_component(atlas_bones(atlas, ["frontal bone"]))
+    pts = np.r_[a.points, b.points]
+    faces = np.r_[a.faces, b.faces + a.n_points]
+    labels = np.r_[np.full(a.n_points, 1, np.int32), np.zeros(b.n_points, np.int32)]
+    table = LabelTable.from_arrays([1], ["left parietal bone"], [(40, 90, 230)])
+    return LabelledMesh(pts, faces, labels, table)
+
+
+#: cranium bones of the bundled atlas; the mandible is kept apart
+CRANIUM_BONES = [
+    "frontal bone", "occipital bone", "sphenoid bone", "right temporal bone",
+    "left temporal bone", "right parietal bone", "left parietal bone", "right zygomatic bone",
+    "left zygomatic bone", "right maxilla", "left maxilla",
+]
+
+
+def skull_points(atlas: LabelledMesh | None = None, fraction: float = 0.25,
+                 seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
+    """``(points (n,3), is_mandible (n,) bool)``: a random ``fraction`` of the vertices of the
+    bundled atlas's cranium bones and mandible (mm), the repo's stand-in for test_rigid's
+    BodyParts3D skull."""
+    atlas = atlas if atlas is not None else bundled_atlas()
+    by_name = {lab.name: lab.id for lab in atlas.table}
+    cranium = np.isin(atlas.labels, [by_name[n] for n in CRANIUM_BONES])
+    mandible = atlas.labels == by_name["mandible"]
+    idx = np.flatnonzero(cranium | mandible)
+    idx = np.sort(np.random.default_rng(seed).choice(idx, int(len(idx) * fraction), replace=False))
+    return atlas.points[idx], mandible[idx]
+
+
+# ---------------------------------------------------------------------------------------
+# bad input files (test_io, test_cli_basic): each must give an AtlassegError naming the file
+# ---------------------------------------------------------------------------------------
+def ascii_ply(points, faces, labels=None, comments=(), extra=None) -> str:
+    lines = ["ply", "format ascii 1.0", *[f"comment {c}" for c in comments]]
+    lines += [f"element vertex {len(points)}", "property float x", "property float y", "property float z"]
+    if labels is not None:
+        lines.append("property int label")
+    for key in extra or {}:
+        lines.append(f"property float {key}")
+    lines += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    for i, p in enumerate(points):
+        row = [repr(float(c)) for c in p]
+        if labels is not None:
+            row.append(str(int(labels[i])))
+        for arr in (extra or {}).values():
+            row.append(repr(float(arr[i])))
+        lines.append(" ".join(row))
+    for f in faces:
+        lines.append(f"{len(f)} " + " ".join(str(int(i)) for i in f))
+    return "\n".join(lines) + "\n"
+
+
+def tetra_grid():
+    import pyvista as pv
+
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], dtype=float)
+    cells = np.array([4, 0, 1, 2, 3, 4, 1, 2, 3, 4])
+    return pv.UnstructuredGrid(cells, np.array([10, 10], dtype=np.uint8), pts)
+
+
+def make_bad_input(kind: str, tmp_path: Path, parts_dir: Path) -> Path:
+    """Write one bad input file; return its path."""
+    stl = (parts_dir / "FMA53647.stl").read_bytes()
+    tri = "0 0 0\n1 0 0\n0 1 0\n"
+    makers = {
+        "missing": ("missing.stl", None),
+        "empty": ("empty.ply", b""),
+        "unknown_ext": ("mesh.xyz", b"1 2 3\n"),
+        "truncated_stl": ("trunc.stl", stl[: len(stl) - 77]),
+        "short_stl": ("short.stl", stl[:40]),
+        "garbage_ply": ("garbage.ply", b"ply\nformat ascii 1.0\nelement vertex 3\nproperty flot x\nend_header\n"),
+        "truncated_ply": ("trunc.ply", None),
+        "not_ply": ("fake.ply", b"hello world, not a mesh\n"),
+        "nan_ply": ("nan.ply", ascii_ply(np.array([[0, 0, 0], [1, np.nan, 0], [0, 1, 0]]), [[0, 1, 2]]).encode()),
+        "inf_off": ("inf.off", "OFF\n3 1 0\n0 0 0\n1 inf 0\n0 1 0\n3 0 1 2\n".encode()),
+        "nan_obj": ("nan.obj", b"v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n"),
+        "cloud_ply": ("cloud.ply", ascii_ply(np.eye(3), []).encode()),
+        "cloud_off": ("cloud.off", ("OFF\n3 0 0\n" + tri).encode()),
+        "cloud_ply_binary": (
+            "cloudb.ply",
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
+            b"property float y\nproperty float z\nelement face 0\n"
+            b"property list uchar int vertex_indices\nend_header\n" + np.eye(3, dtype="<f4").tobytes(),
+        ),
+        "nan_stl_ascii": (
+            "nan.stl",
+            b"solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 nan 0\n"
+            b"vertex 0 1 0\nendloop\nendfacet\nendsolid x\n",
+        ),
+        "cloud_obj": ("cloud.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\n"),
+        "cloud_vtp": ("cloud.vtp", None),
+        "volume_vtk": ("tets.vtk", None),
+        "corrupt_vtp": ("corrupt.vtp", None),
+        "not_vtk": ("notvtk.vtk", b"hello\n"),
+        "bad_index_off": ("idx.off", ("OFF\n3 1 0\n" + tri + "3 0 1 7\n").encode()),
+        "truncated_off": ("trunc.off", ("OFF\n3 1 0\n0 0 0\n1 0\n").encode()),
+        "binary_junk_off": ("junk.off", b"\xff\xfe\x00OFF"),
+    }
+    name, content = makers[kind]
+    path = tmp_path / name
+    if kind == "truncated_ply":
+        mesh = read_mesh(parts_dir / "FMA53647.stl")
+        write_mesh(mesh, tmp_path / "full.ply", color_table=False)
+        data = (tmp_path / "full.ply").read_bytes()
+        path.write_bytes(data[: len(data) - 100])
+    elif kind == "cloud_vtp":
+        import pyvista as pv
+
+        pv.PolyData(np.eye(3) * 5).save(path)  # vertex cells only
+    elif kind == "volume_vtk":
+        tetra_grid().save(path, binary=False)
+    elif kind == "corrupt_vtp":
+        mesh = read_mesh(parts_dir / "FMA53647.stl")
+        write_mesh(mesh, tmp_path / "full.vtp")
+        data = (tmp_path / "full.vtp").read_bytes()
+        path.write_bytes(data[: len(data) // 2])
+    elif content is not None:
+        path.write_bytes(content)
+    return path
+
+
+BAD_INPUTS = {
+    "missing": (MeshReadError, "no such file"),
+    "empty": (MeshReadError, "empty"),
+    "unknown_ext": (MeshReadError, "unknown mesh format"),
+    "truncated_stl": (MeshReadError, "truncated"),
+    "short_stl": (MeshReadError, "truncated"),
+    "garbage_ply": (MeshReadError, "garbage.ply"),
+    "truncated_ply": (MeshReadError, "truncated"),
+    "not_ply": (MeshReadError, "not a PLY"),
+    "nan_ply": (MeshValidationError, "NaN or infinite"),
+    "inf_off": (MeshValidationError, "NaN or infinite"),
+    "nan_obj": (MeshValidationError, "NaN or infinite"),
+    "cloud_ply": (MeshValidationError, "no faces"),
+    "cloud_off": (MeshValidationError, "no faces"),
+    "cloud_ply_binary": (MeshValidationError, "no faces"),
+    "nan_stl_ascii": (MeshValidationError, "NaN or infinite"),
+    "cloud_obj": (MeshValidationError, "no faces"),
+    "cloud_vtp": (MeshValidationError, "no faces"),
+    "volume_vtk": (MeshValidationError, "not a surface"),
+    "corrupt_vtp": (MeshReadError, "corrupt"),
+    "not_vtk": (MeshReadError, "not a legacy VTK"),
+    "bad_index_off": (MeshValidationError, "out of range"),
+    "truncated_off": (MeshReadError, "truncated"),
+    "binary_junk_off": (MeshReadError, "junk.off"),
+}

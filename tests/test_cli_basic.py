@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from atlasseg.core.io import read_color_table, read_mesh
-from tests.test_io import BAD_INPUTS, _make_bad
+from tests.helpers import BAD_INPUTS, make_bad_input
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["FMA53647.stl", "FMA53648.stl", "FMA53645.stl", "FMA53646.stl"]
@@ -89,7 +89,7 @@ def test_info_of_an_unlabelled_part(parts_dir):
 # ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("kind", sorted(BAD_INPUTS))
 def test_info_bad_input(kind, tmp_path, parts_dir):
-    path = _make_bad(kind, tmp_path, parts_dir)
+    path = make_bad_input(kind, tmp_path, parts_dir)
     assert_one_line_error(run("info", path), path.name, BAD_INPUTS[kind][1])
 
 
@@ -213,18 +213,18 @@ def test_atlas_from_parts_unknown_output_format_fails_before_building(parts_dir,
 
 
 @pytest.mark.slow
-def test_atlas_from_all_bodyparts3d_parts(parts_dir, tmp_path):
+def test_atlas_from_all_bodyparts3d_parts(shared_parts_dir, tmp_path):
     """The documented recipe: the whole BodyParts3D skull, union surface, named by parts.csv."""
     import csv
 
     out = tmp_path / "skull.vtp"
     proc = run(
-        "atlas-from-parts", parts_dir / "*.stl", "--names", parts_dir / "parts.csv",
+        "atlas-from-parts", shared_parts_dir / "*.stl", "--names", shared_parts_dir / "parts.csv",
         "--surface", "union", "-o", out,
     )
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
-    with open(parts_dir / "parts.csv", newline="") as fh:
+    with open(shared_parts_dir / "parts.csv", newline="") as fh:
         name_of = {row["file"]: row["name"] for row in csv.DictReader(fh)}
     names = [name_of[f] for f in sorted(name_of)]  # the glob's (sorted) order
     assert len(set(names)) == len(names) == 51

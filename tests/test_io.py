@@ -26,6 +26,7 @@ from atlasseg.core.io import (
     write_mesh,
 )
 from atlasseg.core.mesh import Label, LabelledMesh, LabelTable
+from tests.helpers import BAD_INPUTS, ascii_ply, make_bad_input
 
 
 # ---------------------------------------------------------------------------------------
@@ -211,29 +212,9 @@ def test_ply_label_contract(labelled, tmp_path):
 # ---------------------------------------------------------------------------------------
 # reading files written by other tools
 # ---------------------------------------------------------------------------------------
-def _ascii_ply(points, faces, labels=None, comments=(), extra=None) -> str:
-    lines = ["ply", "format ascii 1.0", *[f"comment {c}" for c in comments]]
-    lines += [f"element vertex {len(points)}", "property float x", "property float y", "property float z"]
-    if labels is not None:
-        lines.append("property int label")
-    for key in extra or {}:
-        lines.append(f"property float {key}")
-    lines += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
-    for i, p in enumerate(points):
-        row = [repr(float(c)) for c in p]
-        if labels is not None:
-            row.append(str(int(labels[i])))
-        for arr in (extra or {}).values():
-            row.append(repr(float(arr[i])))
-        lines.append(" ".join(row))
-    for f in faces:
-        lines.append(f"{len(f)} " + " ".join(str(int(i)) for i in f))
-    return "\n".join(lines) + "\n"
-
-
 def test_read_ascii_ply_with_labels_names_and_extra_arrays(labelled, tmp_path):
     comments = [f"label {lab.id} {lab.color[0]} {lab.color[1]} {lab.color[2]} {lab.name}" for lab in labelled.table]
-    text = _ascii_ply(labelled.points, labelled.faces, labelled.labels, comments, labelled.point_data)
+    text = ascii_ply(labelled.points, labelled.faces, labelled.labels, comments, labelled.point_data)
     path = tmp_path / "ascii.ply"
     path.write_text(text)
     back = read_mesh(path, require_labels=True)
@@ -281,7 +262,7 @@ def test_read_ply_written_by_vtk(labelled, tmp_path):
 def test_read_ply_polygons_are_triangulated(tmp_path):
     pts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0]], dtype=float)
     path = tmp_path / "quad.ply"
-    path.write_text(_ascii_ply(pts, [[0, 1, 2, 3], [1, 4, 2]]))
+    path.write_text(ascii_ply(pts, [[0, 1, 2, 3], [1, 4, 2]]))
     back = read_mesh(path)
     assert back.n_faces == 3
     np.testing.assert_array_equal(back.points, pts)
@@ -351,6 +332,26 @@ def test_read_obj_keeps_vertex_order_with_normals_and_negative_indices(tmp_path)
     back = read_mesh(path)
     np.testing.assert_array_equal(back.points, pts)  # no vertex was split or reordered
     np.testing.assert_array_equal(back.faces, [[0, 1, 2], [0, 2, 3], [0, 1, 4], [1, 2, 4]])
+
+
+def test_obj_with_normal_and_texture_indices_keeps_shared_vertices(sample_patient_path, tmp_path):
+    """The sample patient written as OBJ with ``f v/t/n`` records reads back as one surface
+    with the file's vertices (VTK's OBJ reader would split them into a triangle soup)."""
+    from atlasseg.core.geometry import vertex_normals
+    from atlasseg.core.graph import components
+
+    mesh = read_mesh(sample_patient_path)
+    normals = vertex_normals(mesh.points, mesh.faces)
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in mesh.points.tolist()]
+    lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in normals.tolist()]
+    lines += ["vt 0 0", "vt 1 0", "vt 0 1"]
+    lines += [f"f {a + 1}/1/{a + 1} {b + 1}/2/{b + 1} {c + 1}/3/{c + 1}" for a, b, c in mesh.faces.tolist()]
+    path = tmp_path / "skull.obj"
+    path.write_text("# sample patient\n" + "\n".join(lines) + "\n")
+    back = read_mesh(path)
+    np.testing.assert_array_equal(back.points, mesh.points)
+    np.testing.assert_array_equal(back.faces, mesh.faces)
+    assert components(back.faces, back.n_points)[0] == components(mesh.faces, mesh.n_points)[0] == 1
 
 
 def test_read_real_obj_with_normals_is_one_connected_surface(yahoo_dir):
@@ -525,105 +526,9 @@ def test_write_keeps_permissions_of_replaced_file(labelled, tmp_path):
 # ---------------------------------------------------------------------------------------
 # bad input: each is an AtlassegError naming the file
 # ---------------------------------------------------------------------------------------
-def _tetra_grid():
-    import pyvista as pv
-
-    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], dtype=float)
-    cells = np.array([4, 0, 1, 2, 3, 4, 1, 2, 3, 4])
-    return pv.UnstructuredGrid(cells, np.array([10, 10], dtype=np.uint8), pts)
-
-
-def _make_bad(kind: str, tmp_path: Path, parts_dir: Path) -> Path:
-    """Write one bad input file; return its path."""
-    stl = (parts_dir / "FMA53647.stl").read_bytes()
-    tri = "0 0 0\n1 0 0\n0 1 0\n"
-    makers = {
-        "missing": ("missing.stl", None),
-        "empty": ("empty.ply", b""),
-        "unknown_ext": ("mesh.xyz", b"1 2 3\n"),
-        "truncated_stl": ("trunc.stl", stl[: len(stl) - 77]),
-        "short_stl": ("short.stl", stl[:40]),
-        "garbage_ply": ("garbage.ply", b"ply\nformat ascii 1.0\nelement vertex 3\nproperty flot x\nend_header\n"),
-        "truncated_ply": ("trunc.ply", None),
-        "not_ply": ("fake.ply", b"hello world, not a mesh\n"),
-        "nan_ply": ("nan.ply", _ascii_ply(np.array([[0, 0, 0], [1, np.nan, 0], [0, 1, 0]]), [[0, 1, 2]]).encode()),
-        "inf_off": ("inf.off", "OFF\n3 1 0\n0 0 0\n1 inf 0\n0 1 0\n3 0 1 2\n".encode()),
-        "nan_obj": ("nan.obj", b"v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n"),
-        "cloud_ply": ("cloud.ply", _ascii_ply(np.eye(3), []).encode()),
-        "cloud_off": ("cloud.off", ("OFF\n3 0 0\n" + tri).encode()),
-        "cloud_ply_binary": (
-            "cloudb.ply",
-            b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
-            b"property float y\nproperty float z\nelement face 0\n"
-            b"property list uchar int vertex_indices\nend_header\n" + np.eye(3, dtype="<f4").tobytes(),
-        ),
-        "nan_stl_ascii": (
-            "nan.stl",
-            b"solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 nan 0\n"
-            b"vertex 0 1 0\nendloop\nendfacet\nendsolid x\n",
-        ),
-        "cloud_obj": ("cloud.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\n"),
-        "cloud_vtp": ("cloud.vtp", None),
-        "volume_vtk": ("tets.vtk", None),
-        "corrupt_vtp": ("corrupt.vtp", None),
-        "not_vtk": ("notvtk.vtk", b"hello\n"),
-        "bad_index_off": ("idx.off", ("OFF\n3 1 0\n" + tri + "3 0 1 7\n").encode()),
-        "truncated_off": ("trunc.off", ("OFF\n3 1 0\n0 0 0\n1 0\n").encode()),
-        "binary_junk_off": ("junk.off", b"\xff\xfe\x00OFF"),
-    }
-    name, content = makers[kind]
-    path = tmp_path / name
-    if kind == "truncated_ply":
-        mesh = read_mesh(parts_dir / "FMA53647.stl")
-        write_mesh(mesh, tmp_path / "full.ply", color_table=False)
-        data = (tmp_path / "full.ply").read_bytes()
-        path.write_bytes(data[: len(data) - 100])
-    elif kind == "cloud_vtp":
-        import pyvista as pv
-
-        pv.PolyData(np.eye(3) * 5).save(path)  # vertex cells only
-    elif kind == "volume_vtk":
-        _tetra_grid().save(path, binary=False)
-    elif kind == "corrupt_vtp":
-        mesh = read_mesh(parts_dir / "FMA53647.stl")
-        write_mesh(mesh, tmp_path / "full.vtp")
-        data = (tmp_path / "full.vtp").read_bytes()
-        path.write_bytes(data[: len(data) // 2])
-    elif content is not None:
-        path.write_bytes(content)
-    return path
-
-
-BAD_INPUTS = {
-    "missing": (MeshReadError, "no such file"),
-    "empty": (MeshReadError, "empty"),
-    "unknown_ext": (MeshReadError, "unknown mesh format"),
-    "truncated_stl": (MeshReadError, "truncated"),
-    "short_stl": (MeshReadError, "truncated"),
-    "garbage_ply": (MeshReadError, "garbage.ply"),
-    "truncated_ply": (MeshReadError, "truncated"),
-    "not_ply": (MeshReadError, "not a PLY"),
-    "nan_ply": (MeshValidationError, "NaN or infinite"),
-    "inf_off": (MeshValidationError, "NaN or infinite"),
-    "nan_obj": (MeshValidationError, "NaN or infinite"),
-    "cloud_ply": (MeshValidationError, "no faces"),
-    "cloud_off": (MeshValidationError, "no faces"),
-    "cloud_ply_binary": (MeshValidationError, "no faces"),
-    "nan_stl_ascii": (MeshValidationError, "NaN or infinite"),
-    "cloud_obj": (MeshValidationError, "no faces"),
-    "cloud_vtp": (MeshValidationError, "no faces"),
-    "volume_vtk": (MeshValidationError, "not a surface"),
-    "corrupt_vtp": (MeshReadError, "corrupt"),
-    "not_vtk": (MeshReadError, "not a legacy VTK"),
-    "bad_index_off": (MeshValidationError, "out of range"),
-    "truncated_off": (MeshReadError, "truncated"),
-    "binary_junk_off": (MeshReadError, "junk.off"),
-}
-
-
 @pytest.mark.parametrize("kind", sorted(BAD_INPUTS))
 def test_bad_input_raises_one_line_error_naming_the_file(kind, tmp_path, parts_dir):
-    path = _make_bad(kind, tmp_path, parts_dir)
+    path = make_bad_input(kind, tmp_path, parts_dir)
     cls, pattern = BAD_INPUTS[kind]
     with pytest.raises(cls, match=pattern) as info:
         read_mesh(path)
@@ -801,7 +706,7 @@ def test_unstructured_grid_of_vertices_is_a_point_cloud(tmp_path):
 
 def test_ascii_ply_with_fractional_labels_is_rejected(tmp_path):
     pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], dtype=float)
-    text = _ascii_ply(pts, [[0, 1, 2]], labels=[1, 1, 1]).replace("\n0.0 1.0 0.0 1\n", "\n0.0 1.0 0.0 1.5\n")
+    text = ascii_ply(pts, [[0, 1, 2]], labels=[1, 1, 1]).replace("\n0.0 1.0 0.0 1\n", "\n0.0 1.0 0.0 1.5\n")
     assert "1.5" in text
     path = tmp_path / "frac.ply"
     path.write_text(text)

@@ -11,7 +11,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra, shortest_path
 
 from atlasseg.core import paint
 from atlasseg.core.graph import adjacency
-from atlasseg.core.io import read_mesh
+from tests.helpers import atlas_bones
 
 
 def grid(nx=30, ny=20, spacing=1.0, z=0.0):
@@ -46,8 +46,9 @@ def is_connected(adj, idx):
 
 
 @pytest.fixture(scope="module")
-def bone(parts_dir):
-    m = read_mesh(parts_dir / "FMA52789.stl")  # left parietal bone, a real thin bone
+def bone(bundled_atlas):
+    """The left parietal bone of the bundled atlas: a real thin bone (~6.8k vertices, mm)."""
+    m = atlas_bones(bundled_atlas, ["left parietal bone"])
     return m.points, m.faces, adjacency(m.faces, m.n_points, m.points)
 
 

@@ -1,4 +1,4 @@
-"""The segmentation and review workflow of atlasseg-gui (issue #5).
+"""The segmentation and review workflow of atlasseg-gui.
 
 ``install(window)`` hooks it into the editor's main window; :mod:`app.segment.cli` adds the
 ``--run`` / ``--stage`` options of ``atlasseg-gui``. Qt-free logic lives in

@@ -7,7 +7,13 @@ import time
 from pathlib import Path
 
 from atlasseg.core.batch import SUMMARY_NAME, CaseOutcome, run_batch
-from atlasseg.core.cli.common import EXIT_INTERRUPTED, expand_patterns, params_from_args
+from atlasseg.core.cli.common import (
+    EXIT_FAILED_CASES,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    expand_patterns,
+    params_from_args,
+)
 
 
 class BatchProgress:
@@ -77,6 +83,8 @@ def _hms(seconds: float) -> str:
 
 def add_parser(sub) -> None:
     """Register ``atlasseg batch``."""
+    from atlasseg.core.params import PRESETS
+
     p = sub.add_parser(
         "batch",
         help="segment a cohort: many patients, local processes or a Dask cluster, resumable",
@@ -88,7 +96,7 @@ def add_parser(sub) -> None:
     p.add_argument("patients", nargs="+", metavar="PATIENT", help="patient meshes or glob patterns")
     p.add_argument("-o", "--outdir", required=True, metavar="OUTDIR", help="output directory (created if needed)")
     p.add_argument("--config", metavar="P.json", help="parameters as JSON (unknown keys are errors)")
-    p.add_argument("--preset", choices=("default", "paper", "fast"), help="start from a preset")
+    p.add_argument("--preset", choices=tuple(PRESETS), help="start from a preset")
     p.add_argument("--no-elastic", action="store_true", help="skip the thin-plate spline")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: number of cores)")
@@ -136,4 +144,4 @@ def cmd_batch(args) -> int:
     for o in result.outcomes:
         if o.status == "failed":
             print(f"atlasseg: error: {o.name}: {o.error}", file=sys.stderr)
-    return result.exit_code
+    return EXIT_OK if result.all_ok else EXIT_FAILED_CASES

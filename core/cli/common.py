@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from atlasseg.core.errors import AtlassegError
+from atlasseg.core.errors import AtlassegError, user_message
 
 EXIT_OK = 0
 EXIT_FAILED_CASES = 1
@@ -21,16 +21,12 @@ EXIT_INTERRUPTED = 130
 
 def error_line(exc: BaseException) -> tuple[str, int]:
     """The one line printed for ``exc`` (without the ``atlasseg: error:`` prefix) and the
-    exit status. Unknown exceptions are not handled here: they are bugs."""
-    if isinstance(exc, AtlassegError):
-        return str(exc), EXIT_ERROR
-    if isinstance(exc, KeyboardInterrupt):
-        return "interrupted; no partial output was written", EXIT_INTERRUPTED
-    if isinstance(exc, MemoryError):
-        return "out of memory; use fewer control points or smaller meshes", EXIT_ERROR
-    if isinstance(exc, OSError):
-        return f"{exc.filename or ''}: {exc.strerror or exc}".replace(": : ", ": ").lstrip(": "), EXIT_ERROR
-    raise TypeError(f"no user message for {type(exc).__name__}")
+    exit status. The line is :func:`~atlasseg.core.errors.user_message`'s; unknown
+    exceptions are not handled here: they are bugs."""
+    text = user_message(exc)
+    if text is None:
+        raise TypeError(f"no user message for {type(exc).__name__}")
+    return text, EXIT_INTERRUPTED if isinstance(exc, KeyboardInterrupt) else EXIT_ERROR
 
 
 # ---------------------------------------------------------------------------------------

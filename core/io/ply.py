@@ -228,8 +228,7 @@ def _table_from_comments(comments: list[str]) -> LabelTable | None:
 def ply_bytes(mesh: LabelledMesh) -> bytes:
     """Binary little-endian PLY with ``label`` and RGB vertex properties."""
     n = mesh.n_points
-    lut = mesh.table.color_lut()
-    rgb = lut[np.clip(mesh.labels, 0, len(lut) - 1)]
+    rgb = mesh.vertex_colors()
     extra = [k for k in ("confidence", "distance") if k in mesh.point_data]
     with_labels = mesh.has_labels
     header = ["ply", "format binary_little_endian 1.0", "comment written by atlasseg"]

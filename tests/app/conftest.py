@@ -4,53 +4,30 @@ from __future__ import annotations
 
 import gc
 
-import numpy as np
 import pytest
 
-from tests.conftest import PARTS_DIR, RESOURCES
+from tests.helpers import RESOURCES, two_bone_atlas
 
 pytest.importorskip("PySide6")
 pytest.importorskip("pyvistaqt")
 
 
-def _parts_atlas():
-    """A ~30k-vertex two-bone atlas (left parietal labelled, frontal unlabelled)."""
-    from atlasseg.core.io import read_mesh
-    from atlasseg.core.mesh import LabelledMesh, LabelTable
-
-    a = read_mesh(PARTS_DIR / "FMA52789.stl")
-    b = read_mesh(PARTS_DIR / "FMA52734.stl")
-    pts = np.r_[a.points, b.points]
-    faces = np.r_[a.faces, b.faces + a.n_points]
-    labels = np.r_[np.full(a.n_points, 1, np.int32), np.zeros(b.n_points, np.int32)]
-    table = LabelTable.from_arrays([1], ["left parietal bone"], [(40, 90, 230)])
-    return LabelledMesh(pts, faces, labels, table)
-
-
 @pytest.fixture(scope="session")
-def atlas_path(tmp_path_factory):
-    """The bundled atlas if it is there, else one built from two BodyParts3D bones."""
-    bundled = RESOURCES / "skull_atlas.vtp"
-    if bundled.exists():
-        return bundled
-    if not PARTS_DIR.exists():
-        pytest.skip("neither resources/skull_atlas.vtp nor the shared data are available")
-    from atlasseg.core.io import write_mesh
-
-    path = tmp_path_factory.mktemp("atlas") / "parts_atlas.vtp"
-    write_mesh(_parts_atlas(), path)
+def atlas_path():
+    """The bundled atlas."""
+    path = RESOURCES / "skull_atlas.vtp"
+    assert path.exists(), "resources/skull_atlas.vtp missing: run make resources"
     return path
 
 
 @pytest.fixture(scope="session")
 def small_mesh_path(tmp_path_factory):
-    """A fast two-bone mesh for the editing tests (always built from the shared data)."""
-    if not PARTS_DIR.exists():
-        pytest.skip("shared data not available")
+    """A fast two-bone mesh for the editing tests: the bundled atlas's left parietal bone
+    (labelled 1) and frontal bone (unlabelled), ~15k vertices (tests.helpers.two_bone_atlas)."""
     from atlasseg.core.io import write_mesh
 
     path = tmp_path_factory.mktemp("small") / "two_bones.vtp"
-    write_mesh(_parts_atlas(), path)
+    write_mesh(two_bone_atlas(), path)
     return path
 
 
