@@ -43,7 +43,7 @@ import threading
 import time
 import warnings
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
@@ -71,6 +71,8 @@ class Case:
     patient: Path
     output: Path
     report: Path
+    labelmap: Path | None = None  # a scan's label map (batch --labelmap-format)
+    scan: tuple = ()  # a scan's options as (key, value) pairs: threshold, downsample, ...
 
 
 @dataclass(frozen=True)
@@ -123,10 +125,15 @@ def fingerprint(path: str | os.PathLike) -> dict[str, Any]:
     """Resolved path, size and mtime of a file (what resume compares)."""
     path = Path(path)
     st = path.stat()
+    if path.is_dir():  # a DICOM folder: its files' total size and latest change
+        files = [f.stat() for f in path.iterdir() if f.is_file()]
+        return {"path": str(path.resolve()), "size": sum(int(f.st_size) for f in files),
+                "mtime_ns": max([int(f.st_mtime_ns) for f in files] + [int(st.st_mtime_ns)])}
     return {"path": str(path.resolve()), "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
 
 
-def plan_cases(patients: Sequence[str | os.PathLike], outdir: str | os.PathLike) -> list[Case]:
+def plan_cases(patients: Sequence[str | os.PathLike], outdir: str | os.PathLike, *,
+               labelmap_ext: str | None = None, scan_options: dict | None = None) -> list[Case]:
     """One :class:`Case` per patient file (duplicates of the same file dropped).
 
     Raises :class:`AtlassegError` when two different files share a stem (their outputs
@@ -140,13 +147,18 @@ def plan_cases(patients: Sequence[str | os.PathLike], outdir: str | os.PathLike)
         key = path.resolve()
         if key in seen:
             continue
-        name = path.stem
+        from atlasseg.core.io.volumes import is_volume_path, volume_stem
+
+        scan = is_volume_path(path)  # a DICOM folder or a volume file
+        name = volume_stem(path) if scan else path.stem
         if name in by_name:
             raise AtlassegError(
                 f"two patients would write the same outputs {outdir / name}.vtp: {by_name[name]} and {path}; "
                 "rename one of them"
             )
-        case = Case(name, path, outdir / f"{name}.vtp", outdir / f"{name}.report.json")
+        case = Case(name, path, outdir / f"{name}.vtp", outdir / f"{name}.report.json",
+                    outdir / f"{name}{labelmap_ext}" if scan and labelmap_ext else None,
+                    tuple(sorted((scan_options or {}).items())) if scan else ())
         if key in (case.output.resolve(), case.report.resolve()):
             raise AtlassegError(f"{path}: is an output of this batch (OUTDIR {outdir}); choose another OUTDIR")
         by_name[name] = path
@@ -182,7 +194,11 @@ def done_report(case: Case, config_hash: str, atlas_fp: dict) -> dict | None:
     try:
         if case.output.stat().st_size == 0:
             return None
+        if case.labelmap is not None and case.labelmap.stat().st_size == 0:
+            return None
     except OSError:
+        return None
+    if case.scan and report.get("scan_options") != dict(case.scan):
         return None
     return report
 
@@ -247,18 +263,34 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
             if atlas is None:
                 atlas = load_atlas_cached(atlas_path)
                 worker["atlas_loads"] = _ATLAS_LOADS
-            patient = read_mesh(case.patient)
+            scan = None
+            if case.scan:  # a scan: its bone surface is the patient
+                from atlasseg.core.volume_surface import SurfaceParams, read_scan_surface
+
+                opts = dict(case.scan)
+                scan = read_scan_surface(case.patient, series=opts.pop("series", None),
+                                         downsample=opts.pop("downsample", 1), params=SurfaceParams(**opts))
+                patient = scan[1].mesh
+            else:
+                patient = read_mesh(case.patient)
             result = segment(atlas, patient, params)
         report = build_report(result, atlas_path=atlas_path, patient_path=case.patient, output=case.output)
         report["warnings"] = list(report.get("warnings", [])) + [
             " ".join(str(w.message).split()) for w in caught
         ]
         report["status"] = "ok"
+        if scan is not None:
+            from atlasseg.core.outputs import scan_report, write_scan_labelmap
+
+            report["scan"] = scan_report(*scan, labelmap_path=case.labelmap)
+            report["scan_options"] = dict(case.scan)
         report["inputs"] = {"atlas": atlas_fp, "patient": patient_fp}
         report["worker"] = worker
         report["started_utc"] = started
         report["finished_utc"] = _now()
-        write_outputs(result, case.output, report, case.report)
+        labelmap = ((lambda: write_scan_labelmap(scan, result.mesh, case.labelmap))
+                    if scan is not None and case.labelmap is not None else None)
+        write_outputs(result, case.output, report, case.report, before_report=labelmap)
         return CaseOutcome(case.name, "ok", "", report, time.perf_counter() - t0)
     except Exception as exc:  # one bad case must not stop the cohort
         reason = _one_line(exc)
@@ -281,6 +313,9 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
 
             with contextlib.suppress(FileNotFoundError):
                 case.output.unlink()
+            if case.labelmap is not None:
+                with contextlib.suppress(FileNotFoundError):
+                    case.labelmap.unlink()
             write_text_atomic(case.report, json.dumps(report, indent=2) + "\n")
         return CaseOutcome(case.name, "failed", reason, report, time.perf_counter() - t0)
 
@@ -603,6 +638,8 @@ def run_batch(
     montage: bool = True,
     on_outcome: Callable[[CaseOutcome], None] | None = None,
     on_start: Callable[[int, int], None] | None = None,
+    labelmap_ext: str | None = None,
+    scan_options: dict | None = None,
 ) -> BatchResult:
     """Segment every patient with the atlas; write per-case outputs, summary and montage.
 
@@ -619,6 +656,9 @@ def run_batch(
     montage : write ``montage.png``
     on_outcome : called with each CaseOutcome as it arrives (progress)
     on_start : called with (cases, already done) before the first case runs
+    labelmap_ext : for scans (DICOM folders, volume files), also write ``<name><ext>``, a label
+        map on the scan's grid (``.seg.nrrd``, ``.nii.gz`` or ``.nrrd``)
+    scan_options : SurfaceParams fields, ``series`` and ``downsample`` for the scans
 
     Returns
     -------
@@ -627,7 +667,8 @@ def run_batch(
     """
     t_start = time.perf_counter()
     started = _now()
-    run = _prepare(atlas_path, patients, outdir, params, workers)
+    run = _prepare(atlas_path, patients, outdir, params, workers,
+                   dict(labelmap_ext=labelmap_ext, scan_options=scan_options))
     with outdir_lock(run.outdir):
         remove_stale_temporaries(run.outdir, run.cases)
         outcomes, todo = _already_done(run, resume)
@@ -665,7 +706,7 @@ class _Run:
     config_hash: str
 
 
-def _prepare(atlas_path, patients, outdir, params, workers) -> _Run:
+def _prepare(atlas_path, patients, outdir, params, workers, plan: dict | None = None) -> _Run:
     """Check everything that can fail before a case runs: atlas, OUTDIR, the summary path."""
     from atlasseg.core.io import check_writable
     from atlasseg.core.params import SegmentParams
@@ -684,7 +725,7 @@ def _prepare(atlas_path, patients, outdir, params, workers) -> _Run:
         outdir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise AtlassegError(f"cannot create {outdir}: {exc.strerror or exc}") from None
-    cases = plan_cases(patients, outdir)
+    cases = plan_cases(patients, outdir, **(plan or {}))
     check_writable(outdir / SUMMARY_NAME)
     return _Run(atlas, atlas_path, atlas_fp, label_names, outdir, cases, params,
                 params.config_hash())
@@ -709,7 +750,8 @@ def _engine(run: _Run, todo: list[Case], workers, scheduler):
     info: dict[str, Any] = {}
     if scheduler:
         # the workers may run elsewhere (shared file system): give them absolute paths
-        remote = [Case(c.name, c.patient.resolve(), c.output.resolve(), c.report.resolve()) for c in todo]
+        remote = [replace(c, patient=c.patient.resolve(), output=c.output.resolve(), report=c.report.resolve(),
+                          labelmap=c.labelmap.resolve() if c.labelmap else None) for c in todo]
         stream = (_dask(scheduler, run.atlas_path.resolve(), remote, run.params, run.atlas_fp, info)
                   if todo else _serial(run.atlas, run.atlas_path, [], run.params, run.atlas_fp))
         return f"dask {scheduler}", n_workers, stream, info

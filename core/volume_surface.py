@@ -247,3 +247,14 @@ def _to_mesh(poly, volume: Volume) -> LabelledMesh:
         remap = np.cumsum(used) - 1
         ijk, faces = ijk[used], remap[faces]
     return LabelledMesh(volume.world(ijk), faces)
+
+
+def read_scan_surface(path, *, series: str | None = None, downsample: int = 1,
+                      params: SurfaceParams | None = None, on_event=None):
+    """Read a scan (DICOM folder or volume file) and extract its bone surface.
+
+    Returns ``(volume, BoneSurface)``; ``surface.mesh`` is the patient for the pipeline."""
+    from atlasseg.core.io.volumes import read_volume
+
+    volume = read_volume(path, series=series, downsample=downsample)
+    return volume, bone_surface(volume, params, on_event=on_event)

@@ -145,3 +145,34 @@ def test_scan_bad_input_one_line_and_nothing_written(ct_files, tmp_path):
     proc = run("segment", "default", "default", "-o", out, "--labelmap", lm)
     assert_one_line_error(proc, "--labelmap needs a scan")
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_batch_of_a_volume_file_and_a_dicom_folder_writes_labelmaps_and_resumes(tmp_path):
+    slicerio = pytest.importorskip("slicerio")
+    from tests.synthetic_ct import write_dicom_series
+
+    ct = make_synthetic_ct(spacing=4.0, seed=5)
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    sitk.WriteImage(ct.volume.to_sitk(), str(scans / "nifti_case.nii.gz"))
+    write_dicom_series(ct.volume, scans / "dicom_case")
+    out = tmp_path / "out"
+    args = ("batch", "default", scans / "*", "-o", out, "--workers", "1", "--no-montage", "--no-elastic",
+            "--labelmap-format", ".seg.nrrd", "-q")
+    proc = run(*args)
+    assert proc.returncode == 0, proc.stderr
+    maps = {}
+    for name in ("nifti_case", "dicom_case"):
+        assert (out / f"{name}.vtp").exists()
+        report = json.loads((out / f"{name}.report.json").read_text())
+        assert report["status"] == "ok" and report["scan"]["labelmap"].endswith(f"{name}.seg.nrrd")
+        seg = slicerio.read_segmentation(str(out / f"{name}.seg.nrrd"))
+        assert np.allclose(seg["ijkToLPS"], ct.volume.ijk_to_lps, atol=1e-5)
+        maps[name] = seg["voxels"]
+    same = (maps["nifti_case"] == maps["dicom_case"]).mean()
+    assert same > 0.999  # the DICOM path gives the NIfTI path's result
+    proc = run(*args, "--resume")
+    assert proc.returncode == 0 and "2 skipped" in proc.stdout, proc.stdout + proc.stderr
+    proc = run(*args[:-1], "--resume", "--threshold", "400", "-q")  # other scan options: run again
+    assert proc.returncode == 0 and "2 ok" in proc.stdout, proc.stdout + proc.stderr

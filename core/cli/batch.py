@@ -93,7 +93,8 @@ def add_parser(sub) -> None:
         "OUTDIR/montage.png shows them all. Exit status 1 if any case failed.",
     )
     p.add_argument("atlas", metavar="ATLAS", help="labelled atlas mesh (label array required)")
-    p.add_argument("patients", nargs="+", metavar="PATIENT", help="patient meshes or glob patterns")
+    p.add_argument("patients", nargs="+", metavar="PATIENT",
+                   help="patient meshes, scans (DICOM folders, volume files) or glob patterns")
     p.add_argument("-o", "--outdir", required=True, metavar="OUTDIR", help="output directory (created if needed)")
     p.add_argument("--config", metavar="P.json", help="parameters as JSON (unknown keys are errors)")
     p.add_argument("--preset", choices=tuple(PRESETS), help="start from a preset")
@@ -107,7 +108,23 @@ def add_parser(sub) -> None:
     p.add_argument("--fail-fast", action="store_true", help="stop at the first failed case")
     p.add_argument("--no-montage", action="store_true", help="do not render montage.png")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.add_argument("--labelmap-format", choices=(".seg.nrrd", ".nii.gz", ".nrrd"),
+                   help="for each scan, also write OUTDIR/<name><ext>: its label map on the scan's grid")
+    from atlasseg.core.cli.volume import add_scan_options
+
+    add_scan_options(p)
     p.set_defaults(func=cmd_batch)
+
+
+def scan_options_from_args(args) -> dict:
+    """The scan options of ``batch`` as plain values (they travel to the workers)."""
+    from dataclasses import asdict
+
+    from atlasseg.core.cli.volume import surface_params_from_args
+
+    opts = asdict(surface_params_from_args(args))
+    opts.update(series=args.series, downsample=int(args.downsample or 1))
+    return opts
 
 
 def cmd_batch(args) -> int:
@@ -127,7 +144,8 @@ def cmd_batch(args) -> int:
     try:
         result = run_batch(args.atlas, patients, args.outdir, params, workers=args.workers,
                            scheduler=args.scheduler, resume=args.resume, fail_fast=args.fail_fast,
-                           montage=not args.no_montage, on_outcome=on_outcome, on_start=on_start)
+                           montage=not args.no_montage, on_outcome=on_outcome, on_start=on_start,
+                           labelmap_ext=args.labelmap_format, scan_options=scan_options_from_args(args))
     except KeyboardInterrupt:
         if progress is not None:
             progress.close()

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
-
 from atlasseg.core.cli.common import ProgressPrinter
 
 
@@ -34,27 +32,6 @@ def surface_params_from_args(args):
     return SurfaceParams(threshold=getattr(args, "threshold", None),
                          smooth_iterations=int(getattr(args, "smooth", 0) or 0),
                          target_points=TARGET_POINTS if points is None else int(points))
-
-
-def scan_report(volume, surface, labelmap_path=None) -> dict:
-    """The ``scan`` entry of a segment report."""
-    out = {
-        "size": list(volume.size),
-        "spacing": [float(v) for v in volume.spacing],
-        "origin": [float(v) for v in volume.origin],
-        "direction": [float(v) for v in volume.direction.ravel()],
-        "units": volume.units,
-        "threshold": float(surface.threshold),
-        "threshold_method": surface.method,
-        "bone_voxels": int(np.count_nonzero(surface.mask)),
-        "components_kept": list(surface.components),
-        "frame": "LPS mm",
-    }
-    if volume.series_uid:
-        out["series_uid"] = volume.series_uid
-    if labelmap_path is not None:
-        out["labelmap"] = str(labelmap_path)
-    return out
 
 
 # ---------------------------------------------------------------------------------------
@@ -193,22 +170,12 @@ def check_scan_args(args) -> None:
 def read_patient(args, on_event=None):
     """(patient mesh, scan) where scan is None for a mesh, else (Volume, BoneSurface)."""
     from atlasseg.core.io import read_mesh
-    from atlasseg.core.io.volumes import is_volume_path, read_volume
-    from atlasseg.core.volume_surface import bone_surface
+    from atlasseg.core.io.volumes import is_volume_path
+    from atlasseg.core.volume_surface import read_scan_surface
 
     if not is_volume_path(args.patient):
         return read_mesh(args.patient), None
-    volume = read_volume(args.patient, series=getattr(args, "series", None),
-                         downsample=getattr(args, "downsample", 1) or 1)
-    surface = bone_surface(volume, surface_params_from_args(args), on_event=on_event)
+    volume, surface = read_scan_surface(args.patient, series=getattr(args, "series", None),
+                                        downsample=getattr(args, "downsample", 1) or 1,
+                                        params=surface_params_from_args(args), on_event=on_event)
     return surface.mesh, (volume, surface)
-
-
-def write_scan_labelmap(scan, mesh, path) -> None:
-    """Label the scan's bone voxels by the segmented surface ``mesh``; write it to ``path``."""
-    from atlasseg.core.io.volumes import write_labelmap
-    from atlasseg.core.labelmap import labelmap_from_surface
-
-    volume, surface = scan
-    labelmap = labelmap_from_surface(volume, surface.mask, mesh)
-    write_labelmap(labelmap, mesh.table, path)
