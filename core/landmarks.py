@@ -314,3 +314,32 @@ def evaluate_landmarks(pred: LandmarkSet, truth: LandmarkSet) -> LandmarkErrors:
     vec = pred.points - truth.points
     names = tuple(lab or str(i + 1) for i, lab in enumerate(truth.labels))
     return LandmarkErrors(names, np.linalg.norm(vec, axis=1), "order", vectors=vec)
+
+
+def atlas_anchors(atlas, atlas_path=None, landmarks_path=None, *, name: str | None = None
+                  ) -> SurfaceAnchors | None:
+    """The landmarks of an atlas, anchored to it: ``landmarks_path`` if given, else the
+    ``<atlas stem>.mrk.json`` beside ``atlas_path`` if there is one, else None.
+
+    Parameters
+    ----------
+    atlas : LabelledMesh
+    atlas_path, landmarks_path : path-like or None
+    """
+    from atlasseg.core.io.markups import landmark_sidecar, read_landmarks
+
+    path = landmarks_path
+    if path is None and atlas_path is not None:
+        path = landmark_sidecar(atlas_path)
+    if path is None:
+        return None
+    return attach_landmarks(atlas.points, atlas.faces, read_landmarks(path),
+                            name=name or (f"atlas {atlas_path}" if atlas_path else "atlas"))
+
+
+def landmarks_output_path(output):
+    """``<OUT stem>.mrk.json`` beside a mesh output ``OUT``."""
+    from pathlib import Path
+
+    p = Path(output)
+    return p.with_name((p.name[: -len(p.suffix)] if p.suffix else p.name) + ".mrk.json")

@@ -147,3 +147,49 @@ def test_three_perturbed_atlases_and_a_wrong_one(small_atlas):
     rep = result.report()
     assert [a["name"] for a in rep["atlases"]] == ["perturbed0", "perturbed1", "perturbed2", "wrong"]
     assert rep["dropped"]["wrong"] and rep["landmarks"]["landmarks"] == len(lm)
+
+
+@pytest.mark.slow
+def test_segment_cli_with_a_folder_and_a_list_of_atlases(tmp_path, small_atlas, capsys):
+    import json
+
+    from atlasseg.core.cli.main import main
+    from atlasseg.core.io import read_mesh, write_mesh
+    from atlasseg.core.io.markups import write_landmarks
+    from tests.helpers import decimated_atlas
+
+    base = decimated_atlas(small_atlas, 2500)
+    lm = read_landmarks(RESOURCES / "skull_atlas.mrk.json")
+    anchors = attach_landmarks(base.points, base.faces, lm)
+    folder = tmp_path / "atlases"
+    folder.mkdir()
+    for s in range(2):
+        warp = smooth_deformation(base.points, 0.03, 400 + s)
+        write_mesh(LabelledMesh(warp(base.points), base.faces, base.labels, base.table), folder / f"a{s}.vtp")
+        write_landmarks(lm.with_points(warp(anchors.positions(base.points, base.faces))), folder / f"a{s}.mrk.json")
+    case = make_case(base, CaseSpec(seed=8, deform=0.05, patient_points=3000))
+    write_mesh(case.patient, tmp_path / "p.vtp")
+    out = tmp_path / "out.vtp"
+    assert main(["segment", str(folder), str(tmp_path / "p.vtp"), "-o", str(out), "-q", "--workers", "1",
+                 "--report", str(tmp_path / "r.json")]) == 0
+    assert "2 of 2 atlases voted" in capsys.readouterr().out
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["multi_atlas"] and [a["name"] for a in rep["atlases"]] == ["a0", "a1"]
+    assert all(a["rigid_rms"] > 0 and 0 < a["weight"] < 1 for a in rep["atlases"])
+    assert len(rep["landmarks"]["per_landmark"]) == len(lm)
+    assert all("spread" in r for r in rep["landmarks"]["per_landmark"])
+    assert read_mesh(out).n_points == case.patient.n_points
+    assert len(read_landmarks(tmp_path / "out.mrk.json")) == len(lm)
+    listing = tmp_path / "atlases.lst"
+    listing.write_text("# two atlases\natlases/a0.vtp\natlases/a1.vtp\n")
+    assert main(["segment", str(listing), str(tmp_path / "p.vtp"), "-o", str(tmp_path / "o2.vtp"), "-q",
+                 "--workers", "1", "--landmarks-out", str(tmp_path / "o2.fcsv")]) == 0
+    assert len(read_landmarks(tmp_path / "o2.fcsv")) == len(lm)
+    capsys.readouterr()
+    assert main(["segment", str(folder), str(tmp_path / "p.vtp"), "-o", str(tmp_path / "o3.vtp"), "-q",
+                 "--landmarks", str(folder / "a0.mrk.json")]) == 2
+    assert "single atlas" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["segment", str(empty), str(tmp_path / "p.vtp"), "-o", str(tmp_path / "o4.vtp")]) == 2
+    assert "no mesh file" in capsys.readouterr().err

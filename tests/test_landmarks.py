@@ -122,3 +122,73 @@ def test_evaluate_by_label_and_by_order():
     np.testing.assert_allclose(by_order.errors, 5.0)
     with pytest.raises(LandmarkError, match="cannot match"):
         evaluate_landmarks(LandmarkSet(np.zeros((2, 3)), ("", "")), truth)
+
+
+# ---------------------------------------------------------------------------------------
+# command line: segment --landmarks / sidecar, evaluate-landmarks
+# ---------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def cli_case(tmp_path_factory, small_atlas, atlas_landmarks):
+    from atlasseg.core.io import write_mesh
+    from atlasseg.core.io.markups import write_landmarks
+    from atlasseg.core.validate import CaseSpec, make_case
+    from tests.helpers import decimated_atlas
+
+    d = tmp_path_factory.mktemp("lmcli")
+    atlas = decimated_atlas(small_atlas, 3000)
+    write_mesh(atlas, d / "atlas.vtp")
+    write_landmarks(atlas_landmarks, d / "atlas.mrk.json", system="RAS")
+    case = make_case(atlas, CaseSpec(seed=2, deform=0.05, patient_points=4000))
+    write_mesh(case.patient, d / "patient.vtp")
+    anchors = attach_landmarks(atlas.points, atlas.faces, atlas_landmarks)
+    write_landmarks(atlas_landmarks.with_points(case.true_map(anchors.positions(atlas.points, atlas.faces))),
+                    d / "truth.fcsv")
+    return d, atlas, case, anchors
+
+
+def test_segment_writes_landmarks_beside_out(cli_case, capsys):
+    import json
+
+    from atlasseg.core.cli.main import main
+
+    d, atlas, case, anchors = cli_case
+    assert main(["segment", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(d / "out.vtp"), "-q",
+                 "--report", str(d / "r.json")]) == 0
+    out = read_landmarks(d / "out.mrk.json")
+    assert out.coordinate_system == "RAS" and len(out) == len(anchors)  # the atlas landmarks' system
+    assert json.loads((d / "out.mrk.json").read_text())["markups"][0]["coordinateSystem"] == "RAS"
+    rep = json.loads((d / "r.json").read_text())
+    assert rep["landmarks"]["file"] == str(d / "out.mrk.json")
+    assert len(rep["landmarks"]["per_landmark"]) == len(anchors)
+    assert all(r["projection_distance"] >= 0 for r in rep["landmarks"]["per_landmark"])
+    capsys.readouterr()
+    assert main(["evaluate-landmarks", str(d / "out.mrk.json"), str(d / "truth.fcsv"), "--csv",
+                 str(d / "e.csv")]) == 0
+    text = capsys.readouterr().out
+    assert "matched by label" in text and "p90" in text
+    rows = (d / "e.csv").read_text().splitlines()
+    assert rows[0] == "label,error,dx,dy,dz" and len(rows) == len(anchors) + 1
+    ev = evaluate_landmarks(out, read_landmarks(d / "truth.fcsv"))
+    assert ev.mean < 0.5 * anchors.spacing * case.scale
+
+
+def test_landmark_cli_errors_are_one_line(cli_case, capsys, tmp_path):
+    from atlasseg.core.cli.main import main
+
+    d, atlas, case, anchors = cli_case
+    far = tmp_path / "far.csv"
+    far.write_text("label,x,y,z\nbregma,0,0,1e6\n")
+    out = tmp_path / "o.vtp"
+    assert main(["segment", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(out), "-q",
+                 "--landmarks", str(far)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("atlasseg: error:") and "from the atlas" in err and "\n" not in err
+    assert not out.exists() and list(tmp_path.iterdir()) == [far]  # nothing written
+    assert main(["segment", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(out), "-q",
+                 "--landmarks-out", str(tmp_path / "x.txt")]) == 2
+    assert "unknown landmark format" in capsys.readouterr().err
+    bad = tmp_path / "bad.mrk.json"
+    bad.write_text('{"@schema": "x", "markups": []}')
+    assert main(["evaluate-landmarks", str(bad), str(d / "truth.fcsv")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "unknown schema" in err and err.count("\n") == 0

@@ -11,11 +11,21 @@ import warnings
 
 import numpy as np
 
-from atlasseg.core.cli import batch, evaluate, info, parts, render, segment, validate, volume
+from atlasseg.core.cli import (
+    batch,
+    evaluate,
+    info,
+    landmarks,
+    parts,
+    render,
+    segment,
+    validate,
+    volume,
+)
 from atlasseg.core.cli.common import error_line
 from atlasseg.core.errors import AtlassegError
 
-COMMANDS = [info.add_parser, parts.add_parser, segment.add_parser, evaluate.add_parser,
+COMMANDS = [info.add_parser, parts.add_parser, segment.add_parser, evaluate.add_parser, landmarks.add_parser,
             render.add_parser, validate.add_parser, batch.add_parser, volume.add_parser]
 
 

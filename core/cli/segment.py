@@ -7,7 +7,14 @@ import sys
 import numpy as np
 
 from atlasseg.core.cli.common import ProgressPrinter, check_labelled_output, params_from_args
-from atlasseg.core.cli.volume import add_scan_options, check_scan_args, read_patient
+from atlasseg.core.cli.landmarks import atlas_names, expand_atlases
+from atlasseg.core.cli.volume import (
+    add_scan_options,
+    check_scan_args,
+    read_patient,
+    scan_report,
+    write_scan_labelmap,
+)
 
 
 def add_parser(sub) -> None:
@@ -19,7 +26,9 @@ def add_parser(sub) -> None:
         description="Register ATLAS onto PATIENT (rigid ICP with scale, then a thin-plate spline) and "
         "give every patient vertex the label of its nearest warped-atlas vertex.",
     )
-    p.add_argument("atlas", metavar="ATLAS", help="labelled atlas mesh (label array required)")
+    p.add_argument("atlas", metavar="ATLAS", nargs="+",
+                   help="labelled atlas mesh (label array required); several atlases, a folder of them or "
+                   "a list file (one path per line) are fused by a locally weighted vote")
     p.add_argument("patient", metavar="PATIENT", help="patient surface mesh, or a scan: a DICOM folder or "
                    "a volume file (its bone surface, in the scan's LPS mm)")
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="labelled patient (.vtp/.vtk/.ply)")
@@ -34,12 +43,20 @@ def add_parser(sub) -> None:
     p.add_argument("--labelmap", metavar="MAP", help="scan as PATIENT: write its bone voxels' labels on the "
                    "scan's grid (.seg.nrrd for Slicer, .nii.gz or .nrrd with a .ctbl)")
     add_scan_options(p)
+    p.add_argument("--landmarks", metavar="FILE", help="atlas landmarks (.mrk.json/.fcsv/.csv; one atlas only); "
+                   "default: <atlas stem>.mrk.json beside each atlas")
+    p.add_argument("--landmarks-out", metavar="PATH", help="transferred landmarks (default <OUT stem>.mrk.json, "
+                   "written whenever the atlas, or every atlas, has landmarks)")
+    p.add_argument("--workers", type=int, help="processes for several atlases (default: one per atlas, at "
+                   "most the cores)")
     p.set_defaults(func=_cmd_segment)
 
 
 def _cmd_segment(args) -> int:
     from atlasseg.core.io import check_writable, read_mesh
-    from atlasseg.core.outputs import build_report, scan_report, write_outputs, write_scan_labelmap
+    from atlasseg.core.io.markups import write_landmarks
+    from atlasseg.core.landmarks import atlas_anchors, landmarks_output_path, transfer_landmarks
+    from atlasseg.core.outputs import build_report, write_outputs
     from atlasseg.core.pipeline import segment
     from atlasseg.core.render import write_stage_files
 
@@ -48,29 +65,123 @@ def _cmd_segment(args) -> int:
     if args.report:
         check_writable(args.report)
     check_scan_args(args)
+    atlas_paths = expand_atlases(args.atlas)
+    if len(atlas_paths) > 1:
+        return _segment_multi(args, params, atlas_paths)
+    args.atlas = str(atlas_paths[0])
     atlas = read_mesh(args.atlas, require_labels=True)
+    anchors = atlas_anchors(atlas, args.atlas, args.landmarks)
+    landmarks_out = args.landmarks_out or (landmarks_output_path(args.output) if anchors else None)
+    if landmarks_out:
+        check_landmarks_out(landmarks_out, anchors)
     printer = ProgressPrinter(enabled=not args.quiet)
     patient, scan = read_patient(args, on_event=printer)
     result = segment(atlas, patient, params, on_event=printer)
+    lm = None
+    if anchors is not None:
+        lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces,
+                                patient.points, patient.faces)
 
     def stage_files():
         if args.stages_dir:
             write_stage_files(args.stages_dir, atlas, patient, result.stages, result.mesh)
         if scan is not None and args.labelmap:
             write_scan_labelmap(scan, result.mesh, args.labelmap)
+        if lm is not None:
+            write_landmarks(lm.landmarks, landmarks_out)
 
     report = build_report(result, atlas_path=args.atlas, patient_path=args.patient, output=args.output)
+    if lm is not None:
+        report["landmarks"] = {"file": str(landmarks_out), **anchors.to_dict(), **lm.to_dict()}
+        report["warnings"] = list(report.get("warnings", [])) + list(anchors.warnings)
     if scan is not None:
         report["scan"] = scan_report(*scan, labelmap_path=args.labelmap)
     write_outputs(result, args.output, report, args.report, before_report=stage_files)
     if args.save_config:
         params.to_json(args.save_config)
-    for note in result.warnings:
+    for note in result.warnings + (anchors.warnings if anchors else ()):
         print(f"atlasseg: warning: {note}", file=sys.stderr)
+    if lm is not None:
+        print(f"wrote {landmarks_out}: {len(lm.landmarks)} landmarks, mean projection distance "
+              f"{lm.projection_distance.mean():.4g}")
     t = result.timings
     print(
         f"wrote {args.output}: {result.mesh.n_points} vertices, "
         f"{len(set(np.unique(result.mesh.labels)) - {0})} labels; ICP rms {result.rigid.rms:.4g} "
         f"scale {result.rigid.scale:.4f}; total {t.get('total', 0):.2f} s"
     )
+    return 0
+
+
+def check_landmarks_out(path, anchors) -> None:
+    """Refuse, before any work, a landmark output that is not a landmark file or not writable."""
+    from atlasseg.core.errors import AtlassegError
+    from atlasseg.core.io import check_writable
+    from atlasseg.core.io.markups import landmark_format
+
+    if anchors is None:
+        raise AtlassegError("--landmarks-out: the atlas has no landmarks (give --landmarks FILE or put "
+                            "<atlas stem>.mrk.json beside it)")
+    landmark_format(path)
+    check_writable(path)
+
+
+def _segment_multi(args, params, atlas_paths) -> int:
+    """Several atlases: each registered on its own, labels voted, landmarks fused."""
+    from atlasseg.core import outputs
+    from atlasseg.core.errors import AtlassegError
+    from atlasseg.core.fusion import FusionParams, segment_multi
+    from atlasseg.core.io import read_mesh
+    from atlasseg.core.io.markups import write_landmarks
+    from atlasseg.core.landmarks import atlas_anchors, landmarks_output_path
+
+    if args.landmarks:
+        raise AtlassegError("--landmarks overrides the landmarks of a single atlas; with several atlases put "
+                            "<atlas stem>.mrk.json beside each")
+    if args.stages_dir:
+        raise AtlassegError("--stages-dir works with one atlas only")
+    if args.workers is not None and args.workers < 1:
+        raise AtlassegError("--workers must be at least 1")
+    names = atlas_names(atlas_paths)
+    atlases, notes = [], []
+    for name, path in zip(names, atlas_paths):
+        mesh = read_mesh(path, require_labels=True)
+        atlases.append((name, mesh, atlas_anchors(mesh, path, name=f"atlas {path}")))
+    have = [a[2] is not None for a in atlases]
+    if any(have) and not all(have):
+        notes.append(f"only {sum(have)} of {len(have)} atlases have landmarks; no landmarks are transferred")
+        atlases = [(n, m, None) for n, m, _ in atlases]
+    landmarks_out = args.landmarks_out or (landmarks_output_path(args.output) if all(have) else None)
+    if landmarks_out:
+        check_landmarks_out(landmarks_out, atlases[0][2])
+    printer = ProgressPrinter(enabled=not args.quiet)
+    patient, scan = read_patient(args, on_event=printer)
+    result = segment_multi(atlases, patient, params, FusionParams(workers=args.workers), on_event=printer)
+
+    def extra_files():
+        if scan is not None and args.labelmap:
+            outputs.write_scan_labelmap(scan, result.mesh, args.labelmap)
+        if result.landmarks is not None:
+            write_landmarks(result.landmarks.landmarks, landmarks_out)
+
+    report = result.report()
+    report.update(atlas=[str(p) for p in atlas_paths], patient_file=str(args.patient), output=str(args.output))
+    if result.landmarks is not None:
+        report["landmarks"]["file"] = str(landmarks_out)
+    report["warnings"] = report["warnings"] + notes + [w for a in atlases if a[2] for w in a[2].warnings]
+    if scan is not None:
+        report["scan"] = outputs.scan_report(*scan, labelmap_path=args.labelmap)
+    outputs.write_outputs(result, args.output, report, args.report, before_report=extra_files)
+    if args.save_config:
+        params.to_json(args.save_config)
+    for note in report["warnings"]:
+        print(f"atlasseg: warning: {note}", file=sys.stderr)
+    if result.landmarks is not None:
+        print(f"wrote {landmarks_out}: {len(result.landmarks.landmarks)} landmarks fused, mean spread "
+              f"{float(result.landmarks.spread.mean()):.4g}")
+    dropped = f" (dropped: {', '.join(result.dropped)})" if result.dropped else ""
+    print(f"wrote {args.output}: {result.mesh.n_points} vertices, "
+          f"{len(set(np.unique(result.mesh.labels)) - {0})} labels; {len(result.used)} of {len(atlases)} "
+          f"atlases voted{dropped}, mean agreement {float(result.mesh.point_data['confidence'].mean()):.3f}; "
+          f"total {result.timings['total']:.2f} s")
     return 0
