@@ -26,7 +26,7 @@ from tests.helpers import (  # noqa: F401 - re-exported for tests not yet moved 
 os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
 
 #: fixtures that need the shared data; a test using one is marked shared_data
-SHARED_FIXTURES = {"shared_parts_dir": PARTS_DIR, "yahoo_dir": YAHOO_DIR}
+SHARED_FIXTURES = {"parts_dir": PARTS_DIR, "shared_parts_dir": PARTS_DIR, "yahoo_dir": YAHOO_DIR}
 
 
 def pytest_configure(config):
@@ -69,17 +69,23 @@ def rng():
 
 
 @pytest.fixture(scope="session")
-def parts_dir():
+def bones_dir():
     """tests/data/bodyparts3d: four small real BodyParts3D bones (nasal, lacrimal) and the
-    full parts.csv. Tests needing the other 47 parts use ``shared_parts_dir``."""
+    full parts.csv, in the repo. Tests needing the other 47 parts use ``parts_dir``."""
     path = DATA / "bodyparts3d"
     assert (path / "FMA53647.stl").exists(), f"{path} is incomplete"
     return path
 
 
 @pytest.fixture(scope="session")
+def parts_dir():
+    """All 51 BodyParts3D parts in ../shared/data (a test using it is marked shared_data)."""
+    return PARTS_DIR
+
+
+@pytest.fixture(scope="session")
 def shared_parts_dir():
-    """All 51 BodyParts3D parts in ../shared/data (the test is marked shared_data)."""
+    """Same as ``parts_dir``."""
     return PARTS_DIR
 
 
@@ -136,3 +142,18 @@ def sample_skull(sample_patient_path):
 
     p = read_mesh(sample_patient_path).points
     return p[np.random.default_rng(3).choice(len(p), min(8000, len(p)), replace=False)]
+
+
+@pytest.fixture(scope="session")
+def sample_pair(sample_patient_path):
+    """``(low, high)``: two meshings of the same skull, the in-repo stand-in for the Yahoo
+    skull's low- and full-resolution OBJs. ``high`` is the sample patient (bit-identical to
+    ``yahoo-skull/skull.obj``), ``low`` its quadric decimation to ~5k vertices (the low-
+    resolution OBJ has 5154), whose vertices do not coincide with ``high``'s."""
+    from atlasseg.core.io import read_mesh
+    from atlasseg.core.mesh import LabelledMesh
+    from tests.helpers import decimated_atlas
+
+    high = read_mesh(sample_patient_path)
+    low = decimated_atlas(high, 5154)
+    return LabelledMesh(low.points, low.faces, has_labels=False), high

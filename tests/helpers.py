@@ -149,9 +149,9 @@ def tetra_grid():
     return pv.UnstructuredGrid(cells, np.array([10, 10], dtype=np.uint8), pts)
 
 
-def make_bad_input(kind: str, tmp_path: Path, parts_dir: Path) -> Path:
+def make_bad_input(kind: str, tmp_path: Path, bones_dir: Path) -> Path:
     """Write one bad input file; return its path."""
-    stl = (parts_dir / "FMA53647.stl").read_bytes()
+    stl = (bones_dir / "FMA53647.stl").read_bytes()
     tri = "0 0 0\n1 0 0\n0 1 0\n"
     makers = {
         "missing": ("missing.stl", None),
@@ -190,7 +190,7 @@ def make_bad_input(kind: str, tmp_path: Path, parts_dir: Path) -> Path:
     name, content = makers[kind]
     path = tmp_path / name
     if kind == "truncated_ply":
-        mesh = read_mesh(parts_dir / "FMA53647.stl")
+        mesh = read_mesh(bones_dir / "FMA53647.stl")
         write_mesh(mesh, tmp_path / "full.ply", color_table=False)
         data = (tmp_path / "full.ply").read_bytes()
         path.write_bytes(data[: len(data) - 100])
@@ -201,7 +201,7 @@ def make_bad_input(kind: str, tmp_path: Path, parts_dir: Path) -> Path:
     elif kind == "volume_vtk":
         tetra_grid().save(path, binary=False)
     elif kind == "corrupt_vtp":
-        mesh = read_mesh(parts_dir / "FMA53647.stl")
+        mesh = read_mesh(bones_dir / "FMA53647.stl")
         write_mesh(mesh, tmp_path / "full.vtp")
         data = (tmp_path / "full.vtp").read_bytes()
         path.write_bytes(data[: len(data) // 2])

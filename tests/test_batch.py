@@ -26,7 +26,7 @@ from atlasseg.core.errors import AtlassegError
 from atlasseg.core.io import read_mesh, write_mesh
 from atlasseg.core.params import SegmentParams
 from atlasseg.core.validate import CaseSpec, make_case
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 FAST = {"preset": "fast", "elastic": {"n_control": 300, "rounds": 1},
         "rigid": {"n_samples": 1000, "n_candidates": 4}}
@@ -73,6 +73,7 @@ def serial_run(cohort, tmp_path_factory):
     return out, run_batch(cohort["atlas"], cohort["patients"], out, cohort["params"], workers=1)
 
 
+@pytest.mark.slow
 def test_parallel_identical_to_serial(cohort, serial_run, tmp_path):
     out1, res1 = serial_run
     res2 = run_batch(cohort["atlas"], cohort["patients"], tmp_path, cohort["params"], workers=2, montage=False)
@@ -193,6 +194,7 @@ def _start_and_wait_for_first_report(args, out: Path) -> subprocess.Popen:
     return proc
 
 
+@pytest.mark.slow
 def test_ctrl_c_keeps_finished_cases(cohort, tmp_path):
     out = tmp_path / "out"
     args = ["batch", cohort["atlas"], *cohort["patients"], "-o", out, "--config", cohort["config"],
@@ -216,6 +218,7 @@ def test_ctrl_c_keeps_finished_cases(cohort, tmp_path):
     assert_valid_outputs(out, done, len(read_mesh(cohort["atlas"]).table))
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill(cohort, tmp_path):
     out = tmp_path / "out"
     args = ["batch", cohort["atlas"], *cohort["patients"], "-o", out, "--config", cohort["config"],
@@ -272,6 +275,7 @@ def test_resume_reruns_changed_inputs_or_config(cohort, serial_run, tmp_path):
     assert [o.status for o in res.outcomes] == ["skipped", "ok", "skipped", "skipped"]
 
 
+@pytest.mark.slow
 def test_dask_scheduler(cohort, serial_run, tmp_path):
     pytest.importorskip("distributed")
     from distributed import LocalCluster

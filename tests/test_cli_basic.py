@@ -75,8 +75,8 @@ def test_info_json(default_atlas_path):
     assert {"frontal bone", "mandible", "lower teeth"} <= {lab["name"] for lab in info["labels"]}
 
 
-def test_info_of_an_unlabelled_part(parts_dir):
-    proc = run("info", parts_dir / "FMA53647.stl")
+def test_info_of_an_unlabelled_part(bones_dir):
+    proc = run("info", bones_dir / "FMA53647.stl")
     assert proc.returncode == 0, proc.stderr
     assert "points      514" in proc.stdout
     assert "faces       1024" in proc.stdout
@@ -88,8 +88,8 @@ def test_info_of_an_unlabelled_part(parts_dir):
 # bad input: exactly one line on stderr, exit 2, no traceback
 # ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("kind", sorted(BAD_INPUTS))
-def test_info_bad_input(kind, tmp_path, parts_dir):
-    path = make_bad_input(kind, tmp_path, parts_dir)
+def test_info_bad_input(kind, tmp_path, bones_dir):
+    path = make_bad_input(kind, tmp_path, bones_dir)
     assert_one_line_error(run("info", path), path.name, BAD_INPUTS[kind][1])
 
 
@@ -102,9 +102,9 @@ def test_info_quads_are_triangulated(tmp_path):
     assert "faces       12" in proc.stdout
 
 
-def test_info_warns_once_about_label_ids_missing_from_the_table(tmp_path, parts_dir):
+def test_info_warns_once_about_label_ids_missing_from_the_table(tmp_path, bones_dir):
 
-    mesh = read_mesh(parts_dir / "FMA53647.stl")
+    mesh = read_mesh(bones_dir / "FMA53647.stl")
     poly = mesh.to_pyvista()
     poly.point_data["label"] = (np.arange(mesh.n_points) % 2 + 1).astype(np.int32)
     poly.save(tmp_path / "bare.vtp")  # labels, but no label_ids/names/colours
@@ -125,10 +125,10 @@ def test_unknown_command_and_missing_argument_exit_2():
 # ---------------------------------------------------------------------------------------
 # atlas-from-parts
 # ---------------------------------------------------------------------------------------
-def test_atlas_from_parts_concat(parts_dir, tmp_path):
+def test_atlas_from_parts_concat(bones_dir, tmp_path):
     out = tmp_path / "small.vtp"
-    parts = [parts_dir / f for f in SMALL]
-    proc = run("atlas-from-parts", *parts, "--names", parts_dir / "parts.csv", "-o", out)
+    parts = [bones_dir / f for f in SMALL]
+    proc = run("atlas-from-parts", *parts, "--names", bones_dir / "parts.csv", "-o", out)
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
     assert f"wrote {out}: 2215 points" in proc.stdout
@@ -145,12 +145,12 @@ def test_atlas_from_parts_concat(parts_dir, tmp_path):
         start = stop
 
 
-def test_atlas_from_parts_union_with_glob_and_headerless_csv(parts_dir, tmp_path):
+def test_atlas_from_parts_union_with_glob_and_headerless_csv(bones_dir, tmp_path):
     names = tmp_path / "names.csv"
     names.write_text("FMA53647.stl,nasal bones,#ff0000\nFMA53648.stl,nasal bones,#00ff00\n")
     out = tmp_path / "nose.ply"
     proc = run(
-        "atlas-from-parts", parts_dir / "FMA5364[78].stl", "--names", names,
+        "atlas-from-parts", bones_dir / "FMA5364[78].stl", "--names", names,
         "--surface", "union", "--voxel-size", "1.0", "-o", out,
     )
     assert proc.returncode == 0, proc.stderr
@@ -167,8 +167,8 @@ def test_atlas_from_parts_union_with_glob_and_headerless_csv(parts_dir, tmp_path
     ["missing_dir", "parent_is_file", "proc", "missing_part", "no_glob_match", "bad_part", "missing_csv",
      "bad_csv", "target_points", "voxel_size"],
 )
-def test_atlas_from_parts_bad_input(case, parts_dir, tmp_path):
-    part = parts_dir / "FMA53647.stl"
+def test_atlas_from_parts_bad_input(case, bones_dir, tmp_path):
+    part = bones_dir / "FMA53647.stl"
     out = tmp_path / "atlas.vtp"
     args = ["atlas-from-parts", part]
     needle = ""
@@ -207,24 +207,24 @@ def test_atlas_from_parts_bad_input(case, parts_dir, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) in ([], ["file"], ["bad.stl"], ["names.csv"])
 
 
-def test_atlas_from_parts_unknown_output_format_fails_before_building(parts_dir, tmp_path):
-    proc = run("atlas-from-parts", parts_dir / "FMA53647.stl", "-o", tmp_path / "atlas.obj")
+def test_atlas_from_parts_unknown_output_format_fails_before_building(bones_dir, tmp_path):
+    proc = run("atlas-from-parts", bones_dir / "FMA53647.stl", "-o", tmp_path / "atlas.obj")
     assert_one_line_error(proc, "unknown output format")
 
 
 @pytest.mark.slow
-def test_atlas_from_all_bodyparts3d_parts(shared_parts_dir, tmp_path):
+def test_atlas_from_all_bodyparts3d_parts(parts_dir, tmp_path):
     """The documented recipe: the whole BodyParts3D skull, union surface, named by parts.csv."""
     import csv
 
     out = tmp_path / "skull.vtp"
     proc = run(
-        "atlas-from-parts", shared_parts_dir / "*.stl", "--names", shared_parts_dir / "parts.csv",
+        "atlas-from-parts", parts_dir / "*.stl", "--names", parts_dir / "parts.csv",
         "--surface", "union", "-o", out,
     )
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
-    with open(shared_parts_dir / "parts.csv", newline="") as fh:
+    with open(parts_dir / "parts.csv", newline="") as fh:
         name_of = {row["file"]: row["name"] for row in csv.DictReader(fh)}
     names = [name_of[f] for f in sorted(name_of)]  # the glob's (sorted) order
     assert len(set(names)) == len(names) == 51
@@ -242,8 +242,8 @@ def test_atlas_from_all_bodyparts3d_parts(shared_parts_dir, tmp_path):
 
 
 @pytest.mark.parametrize("ext", [".stl", ".off"])
-def test_atlas_from_parts_refuses_formats_without_labels(parts_dir, tmp_path, ext):
+def test_atlas_from_parts_refuses_formats_without_labels(bones_dir, tmp_path, ext):
     """STL and OFF would keep the geometry only: the atlas would silently lose its labels."""
-    proc = run("atlas-from-parts", parts_dir / "FMA53647.stl", "-o", tmp_path / f"atlas{ext}")
+    proc = run("atlas-from-parts", bones_dir / "FMA53647.stl", "-o", tmp_path / f"atlas{ext}")
     assert_one_line_error(proc, ext)
     assert list(tmp_path.iterdir()) == []

@@ -7,7 +7,7 @@ import subprocess
 import sys
 
 import atlasseg.core
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 
 def core_modules() -> list[str]:

@@ -137,8 +137,8 @@ def test_round_trip_of_an_unlabelled_mesh_stays_unlabelled(labelled, tmp_path):
             read_mesh(tmp_path / f"plain{ext}", require_labels=True)
 
 
-def test_round_trip_keeps_vertex_order_of_a_real_part(parts_dir, tmp_path, rng):
-    part = read_mesh(parts_dir / "FMA53647.stl")
+def test_round_trip_keeps_vertex_order_of_a_real_part(bones_dir, tmp_path, rng):
+    part = read_mesh(bones_dir / "FMA53647.stl")
     perm = rng.permutation(part.n_points)
     inv = np.argsort(perm)
     with pytest.warns(UserWarning, match="not in the label table"):
@@ -268,30 +268,30 @@ def test_read_ply_polygons_are_triangulated(tmp_path):
     np.testing.assert_array_equal(back.points, pts)
 
 
-def test_stl_binary_merges_corners_like_vtk(parts_dir, tmp_path):
+def test_stl_binary_merges_corners_like_vtk(bones_dir, tmp_path):
     """Our STL reader equals VTK's (merged corners, first-appearance order)."""
     import pyvista as pv
     from vtkmodules.vtkIOGeometry import vtkSTLReader
 
     for name in ("FMA53647.stl", "FMA53645.stl"):
         reader = vtkSTLReader()
-        reader.SetFileName(str(parts_dir / name))
+        reader.SetFileName(str(bones_dir / name))
         reader.Update()
         ref = pv.wrap(reader.GetOutput())
-        ours = read_mesh(parts_dir / name)
+        ours = read_mesh(bones_dir / name)
         np.testing.assert_array_equal(ours.points, np.asarray(ref.points, dtype=np.float64))
         np.testing.assert_array_equal(ours.faces, ref.faces.reshape(-1, 4)[:, 1:])
         # and every triangle of the file is there, with its corners
-        data = (parts_dir / name).read_bytes()
+        data = (bones_dir / name).read_bytes()
         n = int.from_bytes(data[80:84], "little")
         tris = np.frombuffer(data, dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")], count=n, offset=84)["v"]
         np.testing.assert_array_equal(ours.points[ours.faces], tris.astype(np.float64))
 
 
-def test_ascii_stl_equals_binary_stl(parts_dir, tmp_path):
+def test_ascii_stl_equals_binary_stl(bones_dir, tmp_path):
     from vtkmodules.vtkIOGeometry import vtkSTLWriter
 
-    src = read_mesh(parts_dir / "FMA53647.stl")
+    src = read_mesh(bones_dir / "FMA53647.stl")
     path = tmp_path / "ascii.stl"
     writer = vtkSTLWriter()
     writer.SetFileName(str(path))
@@ -304,8 +304,8 @@ def test_ascii_stl_equals_binary_stl(parts_dir, tmp_path):
     np.testing.assert_array_equal(back.faces, src.faces)
 
 
-def test_binary_stl_whose_header_starts_with_solid(parts_dir, tmp_path):
-    src = read_mesh(parts_dir / "FMA53647.stl")
+def test_binary_stl_whose_header_starts_with_solid(bones_dir, tmp_path):
+    src = read_mesh(bones_dir / "FMA53647.stl")
     data = stl_bytes(src)
     path = tmp_path / "solid.stl"
     path.write_bytes(b"solid but binary".ljust(80, b" ") + data[80:])
@@ -527,8 +527,8 @@ def test_write_keeps_permissions_of_replaced_file(labelled, tmp_path):
 # bad input: each is an AtlassegError naming the file
 # ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("kind", sorted(BAD_INPUTS))
-def test_bad_input_raises_one_line_error_naming_the_file(kind, tmp_path, parts_dir):
-    path = make_bad_input(kind, tmp_path, parts_dir)
+def test_bad_input_raises_one_line_error_naming_the_file(kind, tmp_path, bones_dir):
+    path = make_bad_input(kind, tmp_path, bones_dir)
     cls, pattern = BAD_INPUTS[kind]
     with pytest.raises(cls, match=pattern) as info:
         read_mesh(path)
@@ -538,9 +538,9 @@ def test_bad_input_raises_one_line_error_naming_the_file(kind, tmp_path, parts_d
     assert str(path) in message
 
 
-def test_atlas_without_labels_says_how_to_make_one(parts_dir):
+def test_atlas_without_labels_says_how_to_make_one(bones_dir):
     with pytest.raises(MissingLabelsError) as info:
-        read_mesh(parts_dir / "FMA53647.stl", require_labels=True)
+        read_mesh(bones_dir / "FMA53647.stl", require_labels=True)
     assert "atlas-from-parts" in str(info.value) and "FMA53647.stl" in str(info.value)
 
 
@@ -589,16 +589,16 @@ def test_output_is_a_directory(labelled, tmp_path):
         write_mesh(labelled, tmp_path / "d.vtp")
 
 
-def test_unrelated_txt_beside_a_mesh_does_not_break_reading(parts_dir, tmp_path):
-    (tmp_path / "skull.stl").write_bytes((parts_dir / "FMA53647.stl").read_bytes())
+def test_unrelated_txt_beside_a_mesh_does_not_break_reading(bones_dir, tmp_path):
+    (tmp_path / "skull.stl").write_bytes((bones_dir / "FMA53647.stl").read_bytes())
     (tmp_path / "skull.txt").write_text("Notes about this scan: taken 2019, see the paper.\n")
     with pytest.warns(UserWarning, match="not a colour table"):
         mesh = read_mesh(tmp_path / "skull.stl")
     assert mesh.n_points == 514
 
 
-def test_broken_ctbl_sidecar_is_an_error(parts_dir, tmp_path):
-    (tmp_path / "skull.stl").write_bytes((parts_dir / "FMA53647.stl").read_bytes())
+def test_broken_ctbl_sidecar_is_an_error(bones_dir, tmp_path):
+    (tmp_path / "skull.stl").write_bytes((bones_dir / "FMA53647.stl").read_bytes())
     (tmp_path / "skull.ctbl").write_text("1 bone red green blue\n")
     with pytest.raises(MeshReadError, match="skull.ctbl"):
         read_mesh(tmp_path / "skull.stl")
@@ -664,8 +664,8 @@ def test_read_binary_ply_with_face_colours(labelled, tmp_path):
         read_mesh(path)
 
 
-def test_binary_stl_with_trailing_padding(parts_dir, tmp_path):
-    data = (parts_dir / "FMA53647.stl").read_bytes()
+def test_binary_stl_with_trailing_padding(bones_dir, tmp_path):
+    data = (bones_dir / "FMA53647.stl").read_bytes()
     path = tmp_path / "padded.stl"
     path.write_bytes(data + b"\0" * 16)
     back = read_mesh(path)

@@ -252,10 +252,10 @@ def test_vertex_and_label_areas():
     assert sum(areas.values()) == pytest.approx(total)
 
 
-def test_graph_on_a_real_closed_part(parts_dir):
+def test_graph_on_a_real_closed_part(bones_dir):
     from atlasseg.core.io import read_mesh
 
-    mesh = read_mesh(parts_dir / "FMA53647.stl")
+    mesh = read_mesh(bones_dir / "FMA53647.stl")
     e = edges(mesh.faces)
     # a closed triangle surface: every edge is shared by exactly two faces, and E = 3F/2
     assert len(e) * 2 == mesh.n_faces * 3

@@ -23,9 +23,9 @@ SMALL_NAMES = ["right nasal bone", "left nasal bone", "right lacrimal bone", "le
 
 
 @pytest.fixture(scope="module")
-def small_parts(parts_dir):
-    names = read_names_csv(parts_dir / "parts.csv")
-    return load_parts([parts_dir / f for f in SMALL], names)
+def small_parts(bones_dir):
+    names = read_names_csv(bones_dir / "parts.csv")
+    return load_parts([bones_dir / f for f in SMALL], names)
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +42,8 @@ def _edge_face_counts(faces: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 # names CSV and colours
 # ---------------------------------------------------------------------------------------
-def test_read_parts_csv_with_header(parts_dir):
-    names = read_names_csv(parts_dir / "parts.csv")
+def test_read_parts_csv_with_header(bones_dir):
+    names = read_names_csv(bones_dir / "parts.csv")
     assert len(names) == 51
     assert names["FMA52734.stl"] == ("frontal bone", None)
     assert names["FMA53647.stl"] == ("right nasal bone", None)
@@ -109,11 +109,11 @@ def test_parse_color_rejects(text):
         parse_color(text)
 
 
-def test_load_parts_names_default_to_the_file_stem(parts_dir):
-    assert load_parts([parts_dir / "FMA53647.stl"])[0].name == "FMA53647"
+def test_load_parts_names_default_to_the_file_stem(bones_dir):
+    assert load_parts([bones_dir / "FMA53647.stl"])[0].name == "FMA53647"
     # a part the CSV does not name (a typo?) is named by its stem, with a warning
     with pytest.warns(UserWarning, match="FMA53647.stl is not in the names CSV"):
-        parts = load_parts([parts_dir / "FMA53647.stl"], {"other.stl": ("x", None)})
+        parts = load_parts([bones_dir / "FMA53647.stl"], {"other.stl": ("x", None)})
     assert parts[0].name == "FMA53647" and parts[0].color is None
 
 
@@ -155,10 +155,10 @@ def test_concat_each_point_labelled_by_the_part_it_lies_on(small_parts):
         assert (atlas.labels == lid).sum() == part.mesh.n_points
 
 
-def test_same_name_same_label(parts_dir, tmp_path):
+def test_same_name_same_label(bones_dir, tmp_path):
     csv_path = tmp_path / "names.csv"
     csv_path.write_text("FMA53647.stl,nasal bones,#102030\nFMA53648.stl,nasal bones,#405060\nFMA53645.stl,lacrimal\n")
-    parts = load_parts([parts_dir / f for f in SMALL[:3]], read_names_csv(csv_path))
+    parts = load_parts([bones_dir / f for f in SMALL[:3]], read_names_csv(csv_path))
     atlas = atlas_from_parts(parts, surface="concat")
     assert atlas.table.names == ["nasal bones", "lacrimal"]
     assert atlas.table.get(1).color == (16, 32, 48)  # the first part's colour wins

@@ -7,7 +7,7 @@ import pytest
 
 from atlasseg.core.graph import components
 from atlasseg.core.io import read_color_table, read_mesh
-from tests.conftest import RESOURCES
+from tests.helpers import RESOURCES
 
 
 @pytest.fixture(scope="module")
