@@ -117,10 +117,10 @@ def run(quick: bool = False) -> str:
         return (f"mesh: {doc.n_points} vertices, {doc.mesh.n_faces} faces (no display: GUI rows skipped)\n\n"
                 + table(header, rows))
 
+    import vtk  # noqa: F401
     from PySide6 import QtCore, QtWidgets
 
     import atlasseg.core.io  # noqa: F401 - the one-time VTK import is not part of "open"
-    import vtk  # noqa: F401
     from atlasseg.app.main_window import MainWindow
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])

@@ -202,23 +202,13 @@ def bfs_order(
     stop_at = _crease_vertices(crease_mask, adj) if crease_mask is not None else None
     use_ball = points is not None and center is not None and ball_radius is not None
     r2 = float(ball_radius) ** 2 if use_ball else 0.0
+    ball = (points, center, r2) if use_ball else None
     while frontier.size and (max_count is None or count < max_count):
         if max_levels is not None and level >= max_levels:
             break
-        ent = _entries_of(indptr, frontier)
-        if crease_mask is not None and ent.size:
-            ent = ent[~crease_mask[ent]]
-        nb = indices[ent].astype(np.int64, copy=False)
-        nb = nb[~visited[nb]]
-        if enterable is not None:
-            nb = nb[enterable[nb]]
-        if use_ball and nb.size:
-            d = points[nb] - center
-            nb = nb[np.einsum("ij,ij->i", d, d) <= r2]
+        nb = _next_ring(indptr, indices, frontier, visited, enterable, crease_mask, ball)
         if nb.size == 0:
             break
-        _, first = np.unique(nb, return_index=True)
-        nb = nb[np.sort(first)]
         visited[nb] = True
         level += 1
         parts.append(nb)
@@ -230,6 +220,26 @@ def bfs_order(
     if max_count is not None and order.size > max_count:
         order, lev = order[:max_count], lev[:max_count]
     return order, lev
+
+
+def _next_ring(indptr, indices, frontier, visited, enterable, crease_mask, ball) -> np.ndarray:
+    """The unvisited, enterable neighbours of ``frontier`` in first-seen (queue) order,
+    across no crease, inside the Euclidean ball ``(points, center, radius^2)`` if given."""
+    ent = _entries_of(indptr, frontier)
+    if crease_mask is not None and ent.size:
+        ent = ent[~crease_mask[ent]]
+    nb = indices[ent].astype(np.int64, copy=False)
+    nb = nb[~visited[nb]]
+    if enterable is not None:
+        nb = nb[enterable[nb]]
+    if ball is not None and nb.size:
+        points, center, r2 = ball
+        d = points[nb] - center
+        nb = nb[np.einsum("ij,ij->i", d, d) <= r2]
+    if nb.size == 0:
+        return nb
+    _, first = np.unique(nb, return_index=True)
+    return nb[np.sort(first)]
 
 
 def _crease_vertices(crease_mask: np.ndarray, adj) -> np.ndarray:
@@ -349,6 +359,10 @@ def grow_region(
             adj, seed, max_levels=int(rings), enterable=enterable, crease_mask=crease_mask
         )
         return order
+    return _grow_by_radius(adj, seed, radius, points, enterable, crease_mask)
+
+
+def _grow_by_radius(adj, seed, radius, points, enterable, crease_mask) -> np.ndarray:
     if points is None:
         raise ValueError("radius growth needs the (n, 3) points")
     if not np.isfinite(radius) or radius < 0:

@@ -97,7 +97,8 @@ def test_missing_names_csv(tmp_path):
 
 @pytest.mark.parametrize(
     "text, rgb",
-    [("#0a0B0c", (10, 11, 12)), ("1 2 3", (1, 2, 3)), ("1;2;3", (1, 2, 3)), ("1,2,3", (1, 2, 3)), ("  ", None), ("", None)],
+    [("#0a0B0c", (10, 11, 12)), ("1 2 3", (1, 2, 3)), ("1;2;3", (1, 2, 3)), ("1,2,3", (1, 2, 3)),
+     ("  ", None), ("", None)],
 )
 def test_parse_color(text, rgb):
     assert parse_color(text) == rgb

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
-from atlasseg.core.cli.common import AtlassegError, ProgressPrinter, check_labelled_output, expand_patterns
+from atlasseg.core.cli.common import (
+    AtlassegError,
+    ProgressPrinter,
+    check_labelled_output,
+    expand_patterns,
+)
 
 
 def add_parser(sub) -> None:

@@ -36,8 +36,16 @@ def add_parser(sub) -> None:
 
 def _cmd_validate(args) -> int:
     from atlasseg.core.io import read_mesh, write_mesh, write_text_atomic
-    from atlasseg.core.validate import (MISSING_MODES, CaseScore, default_specs, iter_validate, load_param_grid,
-                               make_case, scores_to_json, summarise)
+    from atlasseg.core.validate import (
+        MISSING_MODES,
+        CaseScore,
+        default_specs,
+        iter_validate,
+        load_param_grid,
+        make_case,
+        scores_to_json,
+        summarise,
+    )
 
     if args.cases < 1:
         raise AtlassegError("--cases must be at least 1")

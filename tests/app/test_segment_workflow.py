@@ -183,7 +183,8 @@ def test_small_run_views_and_stages(done, qtbot):
     sv.set_opacity(1.0)
     for stage in ("input", "rigid", "elastic", "labels"):
         wf.show_stage(stage)
-        assert sv.stage == stage and sv.stage_tabs.currentIndex() == ("input", "rigid", "elastic", "labels").index(stage)
+        assert sv.stage == stage
+        assert sv.stage_tabs.currentIndex() == ("input", "rigid", "elastic", "labels").index(stage)
         qtbot.wait(10)
         if stage == "labels":
             probe_labels(sv.view, atlas.table, wf.controller.document.labels)
