@@ -1,4 +1,4 @@
-"""``atlasseg-gui [--atlas A] [--patient P] [--screenshot PNG]`` (also ``python -m app``).
+"""``atlasseg-gui [--atlas A] [--patient P] [--screenshot PNG]`` (also ``python -m atlasseg.app``).
 
 With ``--screenshot`` the window opens the files, renders, writes a PNG of the whole window
 and exits 0 (2 if a file cannot be opened or the PNG cannot be written, with the one-line

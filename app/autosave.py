@@ -16,11 +16,10 @@ from pathlib import Path
 import numpy as np
 from PySide6 import QtCore
 
+from atlasseg.app.document import Document
 from atlasseg.core.errors import AtlassegError, MeshReadError
 from atlasseg.core.io import atomic_write
 from atlasseg.core.mesh import LabelledMesh, LabelTable
-
-from atlasseg.app.document import Document
 
 AUTOSAVE_INTERVAL_MS = 60_000
 

@@ -16,10 +16,41 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from atlasseg.app.units import ARBITRARY, file_units
 from atlasseg.core import graph, paint
 from atlasseg.core.history import History, LabelEdit, Step, make_edit
 from atlasseg.core.io import read_color_table, read_mesh, write_color_table, write_mesh
 from atlasseg.core.mesh import UNLABELLED, Label, LabelledMesh, LabelTable, palette_color
+
+#: point array holding, for each vertex of a merged group, the member label it had before
+#: the merge (0 elsewhere); the members' names and colours stay in the saved label table
+MERGE_ARRAY = "merged_from"
+
+#: The paper's coarser grouping: its 9 bones (:data:`DEFAULT_SKULL_LABELS`) as 6 groups, left
+#: and right joined. Each group lists name fragments matched against the label names (the
+#: bundled atlas's 24 BodyParts3D bones as well as the 9 default labels).
+PAPER_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("frontal bone", ("frontal",)),
+    ("parietal bones", ("parietal",)),
+    ("occipital bone", ("occipital",)),
+    ("temporal bones", ("temporal",)),
+    ("sphenoid and facial bones", ("sphenoid", "ethmoid", "facial", "zygomatic", "lacrimal", "nasal",
+                                   "maxilla", "palatine", "concha", "vomer", "upper teeth")),
+    ("mandible", ("mandible", "lower teeth")),
+)
+
+
+def paper_groups(table: LabelTable) -> list[tuple[str, list[int]]]:
+    """[(group name, [label ids])] of :data:`PAPER_GROUPS` present in ``table`` (first match wins)."""
+    taken: set[int] = set()
+    out = []
+    for name, keys in PAPER_GROUPS:
+        ids = [int(lab.id) for lab in table if int(lab.id) not in taken
+               and any(k in lab.name.lower() for k in keys)]
+        taken.update(ids)
+        if ids:
+            out.append((name, ids))
+    return out
 
 #: A starting point for a skull atlas: the nine bones of the paper's first segmentation.
 DEFAULT_SKULL_LABELS: tuple[tuple[str, tuple[int, int, int]], ...] = (
@@ -92,6 +123,8 @@ class Document:
         self.path = Path(path) if path is not None else None
         self.name = name or (self.path.name if self.path else "untitled")
         self.view = LabelView()
+        #: length unit of the coordinates ("mm" only when the file is known to be in mm)
+        self.units = ARBITRARY
         self.listeners: list[Callable[[str, np.ndarray | None], None]] = []
         self._adj = None
         self._normals = None
@@ -102,12 +135,42 @@ class Document:
     # -- loading / saving ---------------------------------------------------------------
     @classmethod
     def open(cls, path: str | Path) -> "Document":
-        """Read any supported mesh format (raises core.errors.AtlassegError)."""
-        return cls(read_mesh(path), path)
+        """Read any supported mesh format (raises core.errors.AtlassegError).
+
+        Merge groups saved with :meth:`save` (a ``merged_from`` point array) are restored, so
+        a group can still be split after reopening.
+        """
+        mesh = read_mesh(path)
+        merges: tuple[Merge, ...] = ()
+        if MERGE_ARRAY in mesh.point_data:
+            mesh, merges = _restore_merges(mesh)
+        doc = cls(mesh, path)
+        if merges:
+            doc.state = TableState(doc.state.table, merges)
+        doc.units = file_units(path)
+        return doc
 
     def to_mesh(self) -> LabelledMesh:
         """The current state as a LabelledMesh (table completed for used ids)."""
         return self.mesh.with_labels(self.labels.copy(), self.table)
+
+    def to_saved_mesh(self) -> LabelledMesh:
+        """:meth:`to_mesh` plus the merge records: a ``merged_from`` point array and the
+        members' labels kept in the table (unused by any vertex) so reopening can split."""
+        mesh = self.to_mesh()
+        pdata = {k: v for k, v in mesh.point_data.items() if k != MERGE_ARRAY}
+        if not self.state.merges:
+            return replace(mesh, point_data=pdata) if MERGE_ARRAY in mesh.point_data else mesh
+        merged_from = np.zeros(self.n_points, dtype=np.int32)
+        table = mesh.table
+        for rec in self.state.merges:
+            still = self.labels[rec.indices] == rec.group_id
+            merged_from[rec.indices[still]] = rec.labels[still]
+            for m in rec.members:
+                if m.id not in table:
+                    table = table.with_label(m)
+        pdata[MERGE_ARRAY] = merged_from
+        return LabelledMesh(mesh.points, mesh.faces, mesh.labels, table, pdata, mesh.has_labels)
 
     def save(self, path: str | Path | None = None) -> Path:
         """Write the mesh (VTP/PLY/VTK) and a Slicer colour table beside it.
@@ -117,7 +180,7 @@ class Document:
         target = Path(path) if path is not None else self.path
         if target is None:
             raise ValueError("no file name given")
-        mesh = self.to_mesh()
+        mesh = self.to_saved_mesh()
         write_mesh(mesh, target, color_table=True)
         self.path = target
         self.name = target.name
@@ -346,6 +409,17 @@ class Document:
                          TableState(table, self.state.merges + (record,)), [edit])
         return group
 
+    def apply_paper_groups(self) -> int:
+        """Merge the labels into the paper's 6 groups (:data:`PAPER_GROUPS`), each one an
+        undoable, splittable merge; returns the number of groups made."""
+        made = 0
+        for name, ids in paper_groups(self.table):
+            if len(ids) >= 2:
+                made += self.merge_labels(ids, name) is not None
+            elif len(ids) == 1 and self.table.get(ids[0]).name != name:
+                self.rename_label(ids[0], name)
+        return made
+
     def can_split(self, label_id: int) -> bool:
         return any(m.group_id == int(label_id) for m in self.state.merges)
 
@@ -379,6 +453,30 @@ class Document:
         self._table_step(f"Split '{group.name if group else rec.group_id}'",
                          TableState(table, merges), [edit])
         return True
+
+
+def _restore_merges(mesh: LabelledMesh) -> tuple[LabelledMesh, tuple[Merge, ...]]:
+    """Split a saved mesh into (mesh without the members in its table, merge records)."""
+    merged_from = np.asarray(mesh.point_data[MERGE_ARRAY]).astype(np.int32).ravel()
+    pdata = {k: v for k, v in mesh.point_data.items() if k != MERGE_ARRAY}
+    if merged_from.shape != (mesh.n_points,):
+        return replace(mesh, point_data=pdata), ()
+    idx = np.flatnonzero(merged_from)
+    records = []
+    table = mesh.table
+    groups = np.unique(mesh.labels[idx]) if idx.size else []
+    for gid in groups:
+        sel = idx[mesh.labels[idx] == gid]
+        member_ids = list(dict.fromkeys(merged_from[sel].tolist()))
+        members = tuple(mesh.table.get(i) or Label(i, f"label {i}", palette_color(i)) for i in member_ids)
+        if len(members) < 1 or int(gid) in member_ids:
+            continue
+        records.append(Merge(int(gid), members, sel.astype(np.int64), merged_from[sel].copy()))
+        for i in member_ids:
+            if i in table and not np.any(mesh.labels == i):
+                table = table.without(i)
+    return (LabelledMesh(mesh.points, mesh.faces, mesh.labels, table, pdata, mesh.has_labels),
+            tuple(records))
 
 
 class Workspace:

@@ -46,18 +46,20 @@ from typing import Callable
 import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from atlasseg.core.bundled import resource_path
-from atlasseg.core.errors import AtlassegError
-from atlasseg.core.io import COLOR_TABLE_FORMATS, READ_FORMATS
-
 from atlasseg.app.autosave import Autosaver, Recovery
 from atlasseg.app.document import Document, Workspace
 from atlasseg.app.panels.history import HistoryPanel
 from atlasseg.app.panels.label_table import LabelTablePanel
 from atlasseg.app.panels.reference_images import ReferenceImagesPanel
 from atlasseg.app.panels.tool_options import ToolOptionsPanel
-from atlasseg.app.tools import TOOL_TITLES, TOOLS, PaintTools, tool_shortcuts
+from atlasseg.app.start_panel import StartPanel
+from atlasseg.app.tools import TOOL_HELP, TOOL_TITLES, TOOLS, PaintTools, tool_shortcuts
+from atlasseg.app.units import default_size, diagonal
 from atlasseg.app.viewport import Viewport
+from atlasseg.app.workspaces import ORDER, WORKSPACES, WorkspaceManager
+from atlasseg.core.bundled import resource_path
+from atlasseg.core.errors import AtlassegError
+from atlasseg.core.io import COLOR_TABLE_FORMATS, READ_FORMATS
 
 ICONS = resource_path("icons")
 MAX_RECENT = 10
@@ -65,43 +67,6 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 MESH_FILTER = "Meshes ({})".format(" ".join(f"*{s}" for s in READ_FORMATS))
 SAVE_FILTER = "VTK PolyData (*.vtp);;PLY (*.ply);;Legacy VTK (*.vtk)"
 
-HELP_HTML = """
-<h2>atlasseg atlas editor</h2>
-<p>Paint labelled regions (bones) on a reference skull mesh. Every edit can be undone.</p>
-<h3>Tools</h3>
-<table cellpadding=3>
-<tr><td><b>N</b></td><td>Navigate: drag to rotate, right-drag / wheel to zoom, middle-drag to pan.</td></tr>
-<tr><td><b>F</b></td><td>Flood (the paper's paint tool): click a vertex; it and its N nearest
-neighbours in breadth-first order over the mesh take the current label. Or grow by rings, or by a
-geodesic radius in mm.</td></tr>
-<tr><td><b>B</b></td><td>Brush: drag over the mesh; every vertex within the brush radius (along the
-surface) takes the current label. A drag that starts on the background rotates the camera.</td></tr>
-<tr><td><b>E</b></td><td>Eraser: like the brush, but makes vertices unlabelled.</td></tr>
-<tr><td><b>G</b></td><td>Fill: click an unlabelled patch to label all of it, up to the labelled border.</td></tr>
-<tr><td><b>I</b></td><td>Eyedropper: click a vertex to make its label the current one.</td></tr>
-</table>
-<p>With the click tools (flood, fill, eyedropper) a drag always rotates the camera: only a click
-(press and release without moving) paints. Painting only reaches vertices that face you and are
-not hidden behind other parts (see the tool options), so thin bones do not bleed through.</p>
-<h3>Stop rules</h3>
-<p><i>Stop at other labels</i> keeps a flood inside unlabelled vertices and its own label;
-<i>stop at creases</i> never crosses an edge whose faces bend by more than the angle; locked
-labels are never painted over; hidden labels can't be painted.</p>
-<h3>Keys</h3>
-<table cellpadding=3>
-<tr><td><b>1</b>–<b>9</b></td><td>make the 1st–9th label current</td></tr>
-<tr><td><b>[</b> / <b>]</b></td><td>smaller / larger brush (and N for the flood)</td></tr>
-<tr><td><b>Ctrl+Z</b> / <b>Ctrl+Shift+Z</b></td><td>undo / redo (one brush stroke is one step)</td></tr>
-<tr><td><b>Ctrl+O</b>, <b>Ctrl+S</b>, <b>Ctrl+Shift+S</b></td><td>open, save, save as</td></tr>
-<tr><td><b>R</b></td><td>reset the camera</td></tr>
-<tr><td><b>F1</b></td><td>this page</td></tr>
-</table>
-<h3>Files</h3>
-<p>Open STL, PLY, OBJ, VTK, VTP or OFF (also by dropping files on the window; dropped PNG/JPG
-pictures become reference images). Save writes VTP or PLY with a per-vertex <tt>label</tt> array
-and a Slicer colour table (<tt>.ctbl</tt>) beside it. Work is autosaved every minute; after a crash
-you are offered the recovered work at the next start.</p>
-"""
 
 
 def icon(name: str) -> QtGui.QIcon:
@@ -140,8 +105,23 @@ class MainWindow(QtWidgets.QMainWindow):
         self._listeners: dict[str, Callable] = {}
 
         self.viewport = Viewport(self)
-        self.setCentralWidget(self.viewport.widget)
+        self.start_panel = StartPanel()
+        self.pages = QtWidgets.QStackedWidget()
+        self.pages.setObjectName("central_pages")
+        self._pages: dict[str, QtWidgets.QWidget] = {}
+        self.add_central_page("start", self.start_panel)
+        self.add_central_page("view", self.viewport.widget)
+        self.setCentralWidget(self.pages)
         self.tools = PaintTools(self.viewport, self._active_pair, self._current_label)
+        self._ref_timer = QtCore.QTimer(self)
+        self._ref_timer.setSingleShot(True)
+        self._ref_timer.setInterval(400)
+        self._ref_timer.timeout.connect(self._update_reference)
+        from vtkmodules.vtkCommonCore import vtkCommand
+
+        self.viewport.camera.AddObserver(vtkCommand.ModifiedEvent, lambda *_a: self._ref_timer.start())
+        self._sizes: dict[int, tuple[float, float]] = {}  # id(doc) -> (brush, flood radius)
+        self._sized_doc: Document | None = None
 
         # panels
         self.labels_panel = LabelTablePanel()
@@ -153,9 +133,11 @@ class MainWindow(QtWidgets.QMainWindow):
                       QtCore.Qt.DockWidgetArea.RightDockWidgetArea, scroll=True)
         self.add_dock("history", "History", self.history_panel, QtCore.Qt.DockWidgetArea.RightDockWidgetArea)
         self.add_dock("reference_images", "Reference images", self.images_panel,
-                      QtCore.Qt.DockWidgetArea.LeftDockWidgetArea)
+                      QtCore.Qt.DockWidgetArea.RightDockWidgetArea)
         self.tabifyDockWidget(self._docks["tool_options"], self._docks["history"])
+        self.tabifyDockWidget(self._docks["tool_options"], self._docks["reference_images"])
         self._docks["tool_options"].raise_()
+        self.workspaces = WorkspaceManager(self)
 
         # status bar
         self.hover_label = QtWidgets.QLabel("")
@@ -170,10 +152,10 @@ class MainWindow(QtWidgets.QMainWindow):
         self.autosaver = Autosaver(self.recovery, lambda: self.workspace.docs, self,
                                    **({"interval_ms": autosave_ms} if autosave_ms else {}))
         self.autosaver.failed.connect(lambda m: self.statusBar().showMessage(m, 5000))
-        self.resizeDocks([self._docks["labels"]], [520], QtCore.Qt.Orientation.Horizontal)
-        self._docks["reference_images"].hide()
         self._restore_layout()
         self._update_title()
+        self._update_counts()
+        self._update_swatch()
 
     # ------------------------------------------------------------------ extension points
     def add_dock(self, name: str, title: str, widget: QtWidgets.QWidget,
@@ -201,6 +183,52 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def dock(self, name: str) -> QtWidgets.QDockWidget:
         return self._docks[name]
+
+    def add_central_page(self, name: str, widget: QtWidgets.QWidget) -> None:
+        """A page of the central area (``"start"``, ``"view"``, the workflow's ``"stages"``)."""
+        self._pages[name] = widget
+        self.pages.addWidget(widget)
+
+    def has_page(self, name: str) -> bool:
+        return name in self._pages
+
+    def show_page(self, name: str) -> None:
+        """Show central page ``name``; the 3-D view yields to the start panel while empty."""
+        if name == "view" and self.doc is None:
+            name = "start"
+        self.pages.setCurrentWidget(self._pages[name])
+        self.start_panel.set_recent(self._recent())
+
+    @property
+    def page(self) -> str:
+        w = self.pages.currentWidget()
+        return next((k for k, v in self._pages.items() if v is w), "")
+
+    def switch_workspace(self, name: str) -> None:
+        """Edit atlas (``"edit"``), Segment (``"segment"``) or Review (``"review"``)."""
+        self.workspaces.switch(name)
+        if name == "review" and "result" in self.workspace.docs:
+            self.set_active("result")
+        elif name == "edit" and "atlas" in self.workspace.docs and self.workspace.active_key != "atlas":
+            self.set_active("atlas")
+
+    def extra_viewports(self):
+        """Other 3-D views in the window (the stage viewer's), for screenshots."""
+        seg = getattr(self, "segment", None)
+        return seg.stage_viewer.viewports() if seg is not None else []
+
+    def has_result(self) -> bool:
+        return "result" in self.workspace.docs
+
+    def dock_has_content(self, name: str) -> bool:
+        """False for a dock with nothing to show (it is then hidden)."""
+        if name in ("labels", "tool_options", "history"):
+            return self.doc is not None
+        if name == "reference_images":
+            return bool(self.images_panel.paths) or self.images_panel.has_reference_atlas()
+        if name == "review":
+            return self.has_result()
+        return True
 
     def menu(self, title: str) -> QtWidgets.QMenu:
         """The top-level menu ``title`` (created before Help if missing)."""
@@ -252,12 +280,14 @@ class MainWindow(QtWidgets.QMainWindow):
             old.listeners.remove(self._listeners.pop(key))
         self.workspace.set(key, doc)
         if offset is None:
-            offset = self._default_offset(key, doc)
-        first = not self.viewport.keys()
+            offset = (0.0, 0.0, 0.0)
+        shown = key == self.workspace.active_key
         self.viewport.show_mesh(key, doc.points, doc.faces, doc.colors(), opacity, offset=offset,
-                                reset_camera=True, render=False)
-        if first:
-            self.viewport.view_preset("iso", render=False)
+                                reset_camera=False, render=False)
+        # one mesh per view, framed in its own units: never another mesh at a foreign scale
+        self.viewport.set_mesh_visible(key, shown, render=False)
+        if shown:
+            self._frame(key)
         self._apply_hidden(key, doc, render=False)
         listener = lambda what, idx, key=key: self._on_doc_changed(key, what, idx)  # noqa: E731
         doc.listeners.append(listener)
@@ -271,25 +301,36 @@ class MainWindow(QtWidgets.QMainWindow):
         self.document_changed.emit(key, "loaded")
 
     def set_active(self, key: str) -> None:
-        if key in self.workspace.docs:
-            self.workspace.active_key = key
-            self._bind_panels()
-            self._update_title()
+        """Edit (and show, framed in the 3-D view) document ``key``; the others are hidden."""
+        if key not in self.workspace.docs:
+            return
+        changed = key != self.workspace.active_key or not self.viewport.has(key) \
+            or not self.viewport._meshes[key].actor.GetVisibility()
+        self.workspace.active_key = key
+        if changed and self.viewport.has(key):
+            for k in self.viewport.keys():
+                self.viewport.set_mesh_visible(k, k == key, render=False)
+            self._frame(key)
+            self.tools.invalidate()
+            self.viewport.render()
+        self._bind_panels()
+        self._update_title()
+        self._update_counts()
+        if self.page == "start":
+            self.show_page("view")
+        self.workspaces.update_visibility()
 
-    def _default_offset(self, key: str, doc: Document):
-        if key == "atlas" or "atlas" not in self.workspace.docs or key == self.workspace.active_key and len(self.workspace.docs) == 1:
-            return (0.0, 0.0, 0.0)
-        atlas = self.workspace.docs["atlas"]
-        lo, hi = atlas.mesh.bounds()
-        plo, phi = doc.mesh.bounds()
-        gap = 0.15 * float(hi[0] - lo[0])
-        others = [k for k in self.workspace.docs if k != "atlas"]
-        slot = others.index(key) + 1 if key in others else len(others) + 1
-        dx = (hi[0] - plo[0] + gap) * slot
-        # line the centres up in y and z
-        c = (lo + hi) / 2
-        pc = (plo + phi) / 2
-        return (float(dx), float(c[1] - pc[1]), float(c[2] - pc[2]))
+    def _frame(self, key: str) -> None:
+        """Reset the camera onto mesh ``key`` alone (iso view), without rendering."""
+        vp = self.viewport
+        if not vp.has(key):
+            return
+        actor = vp._meshes[key].actor
+        ren = vp.plotter.renderer
+        vp.view_preset("iso", render=False)
+        ren.ResetCamera(actor.GetBounds())
+        ren.ResetCameraClippingRange()
+        ren.camera.is_set = True
 
     # ------------------------------------------------------------------ actions and menus
     def _build_actions(self) -> None:
@@ -297,6 +338,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.toolbar.setObjectName("toolbar_main")
         self.toolbar.setIconSize(QtCore.QSize(24, 24))
         self.addToolBar(self.toolbar)
+        self.toolbar.addWidget(self.workspaces.bar)
+        self.toolbar.addSeparator()
         for name in ("file", "edit", "tools", "view"):
             self.menu("&" + name.capitalize())
         m_help = QtWidgets.QMenu("&Help", self)
@@ -327,6 +370,8 @@ class MainWindow(QtWidgets.QMainWindow):
         e.addSeparator()
         self.add_action(e, "Add &label", lambda: self.labels_panel.add_label(), shortcut="Ctrl+L")
         self.add_action(e, "Add default &skull labels", lambda: self.labels_panel.add_defaults())
+        self.add_action(e, "Group into the paper's &6 groups", self.apply_paper_groups,
+                        tip="Merge the bones into the paper's 6 groups (each group can be split again)")
 
         t = self._menus["tools"]
         self.toolbar.addSeparator()
@@ -337,9 +382,18 @@ class MainWindow(QtWidgets.QMainWindow):
             act = self.add_action(t, TOOL_TITLES[name], lambda _=False, n=name: self.tools.set_tool(n),
                                   shortcut=keys[name], icon_name=name, toolbar=True, checkable=True,
                                   tip=f"{TOOL_TITLES[name]} ({keys[name].toString()})")
+            act.setToolTip(f"<b>{TOOL_TITLES[name]}</b> ({keys[name].toString()})<br>{TOOL_HELP[name]}")
             self.tool_group.addAction(act)
             self.tool_actions[name] = act
         self.tool_actions[self.tools.tool].setChecked(True)
+        # the label being painted, always in sight
+        self.toolbar.addSeparator()
+        self.swatch = QtWidgets.QToolButton()
+        self.swatch.setObjectName("active_label_swatch")
+        self.swatch.setToolButtonStyle(QtCore.Qt.ToolButtonStyle.ToolButtonTextBesideIcon)
+        self.swatch.setToolTip("The label being painted (1-9 pick the first nine; I picks one from the mesh)")
+        self.swatch.clicked.connect(lambda: self.switch_workspace("edit"))
+        self.toolbar.addWidget(self.swatch)
         t.addSeparator()
         self.add_action(t, "Smaller brush", lambda: self._resize_brush(1 / 1.25), shortcut="[")
         self.add_action(t, "Larger brush", lambda: self._resize_brush(1.25), shortcut="]")
@@ -355,6 +409,13 @@ class MainWindow(QtWidgets.QMainWindow):
             self.add_action(presets, name.capitalize(), lambda _=False, n=name: self._view_preset(n))
         self.active_menu = v.addMenu("&Edit mesh")
         v.addSeparator()
+        ws = v.addMenu("&Workspace")
+        for name in ORDER:
+            self.add_action(ws, WORKSPACES[name].title, lambda _=False, n=name: self.switch_workspace(n),
+                            shortcut=WORKSPACES[name].shortcut, tip=WORKSPACES[name].tip)
+        ws.addSeparator()
+        self.add_action(ws, "Reset this layout", lambda: self.workspaces.reset(),
+                        tip="Forget this workspace's saved dock sizes")
         self._menus["panels"] = v.addMenu("&Panels")
         for dock in self._docks.values():
             self._menus["panels"].addAction(dock.toggleViewAction())
@@ -371,7 +432,11 @@ class MainWindow(QtWidgets.QMainWindow):
         self.labels_panel.about_to_change_many.connect(lambda _what: self.autosave_now())
         self.images_panel.error.connect(self.show_error)
         self.images_panel.images_changed.connect(lambda p: self.settings.setValue("reference_images", p))
-        self.tools.status.connect(lambda m: self.statusBar().showMessage(m, 3000))
+        self.tools.status.connect(lambda m: self.statusBar().showMessage(m, 4000))
+        self.start_panel.open_atlas.connect(self.choose_open)
+        self.start_panel.paint_new.connect(self.choose_paint_new)
+        self.start_panel.segment_sample.connect(self.segment_sample)
+        self.start_panel.open_recent.connect(lambda p: self.open_file(p))
         self.tools.hovered.connect(self._on_hover)
         self.tools.label_picked.connect(self._on_label_picked)
         self.tools.tool_changed.connect(self._on_tool_changed)
@@ -405,11 +470,54 @@ class MainWindow(QtWidgets.QMainWindow):
             return False
         self.autosaver.forget(key)
         self.set_document(key, doc)
+        if key == "atlas" or self.workspace.active_key == key:
+            self.set_active(key)
         _ = doc.adjacency, doc.normals  # once per mesh, so the first click is as fast as the rest
         self._add_recent(path)
         self.settings.setValue("last_dir", str(path.parent))
         self.statusBar().showMessage(f"opened {path} ({doc.n_points} vertices, {len(doc.table)} labels)", 5000)
         return True
+
+    def choose_paint_new(self) -> None:
+        """Open a bare mesh to paint a new atlas (the default skull labels are added)."""
+        start = self.settings.value("last_dir", "", type=str)
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(self, "Paint a new atlas on a mesh", start,
+                                                        f"{MESH_FILTER};;All files (*)")
+        if path:
+            self.paint_new(path)
+
+    def paint_new(self, path) -> bool:
+        if not self.open_file(path, "atlas"):
+            return False
+        if not len(self.doc.table):
+            self.doc.add_default_skull_labels()
+            self.labels_panel.select_index(0)
+        self.switch_workspace("edit")
+        return True
+
+    def segment_sample(self) -> None:
+        """The bundled atlas and sample patient as the inputs, in the Segment workspace."""
+        from atlasseg.core.bundled import default_atlas, sample_patient
+
+        if "atlas" not in self.workspace.docs:
+            self.open_file(default_atlas(), "atlas")
+        self.open_file(sample_patient(), "patient")
+        seg = getattr(self, "segment", None)
+        if seg is not None:
+            seg.controller.set_atlas_path(default_atlas())
+            seg.controller.set_patient_path(sample_patient())
+            seg.run_panel.sync_from_controller()
+            seg.show_input_preview()
+            self.switch_workspace("segment")
+            self.statusBar().showMessage("press Run (F5) to segment the sample patient", 8000)
+
+    def apply_paper_groups(self) -> None:
+        doc = self.doc
+        if doc is None:
+            return
+        self.autosave_now()
+        n = doc.apply_paper_groups()
+        self.statusBar().showMessage(f"{n} merged groups, {len(doc.table)} labels (split one: select it, Split)", 5000)
 
     def save(self) -> bool:
         doc = self.doc
@@ -488,6 +596,7 @@ class MainWindow(QtWidgets.QMainWindow):
             if suf in IMAGE_SUFFIXES:
                 self.images_panel.add_image(p)
                 self._docks["reference_images"].show()
+                self._docks["reference_images"].raise_()
             elif suf in COLOR_TABLE_FORMATS and self.doc is not None:
                 try:
                     self.doc.import_table(p)
@@ -507,10 +616,13 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def _resize_brush(self, factor: float) -> None:
         s = self.tools.settings
-        s.brush_radius_mm = float(np.clip(s.brush_radius_mm * factor, 0.1, 100.0))
+        doc = self.doc
+        diag = diagonal(doc.points) if doc is not None else 300.0
+        s.brush_radius_mm = float(np.clip(s.brush_radius_mm * factor, diag * 1e-4, diag * 0.5))
         s.n_neighbours = int(np.clip(round(s.n_neighbours * factor), 1, 1_000_000))
         self.options_panel.refresh()
-        self.statusBar().showMessage(f"brush {s.brush_radius_mm:.1f} mm, flood N = {s.n_neighbours}", 2000)
+        unit = doc.units if doc is not None else ""
+        self.statusBar().showMessage(f"brush {s.brush_radius_mm:.3g} {unit}, flood N = {s.n_neighbours}", 2000)
 
     def _view_preset(self, name: str) -> None:
         self.viewport.view_preset(name)
@@ -525,6 +637,7 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def _bind_panels(self) -> None:
         doc = self.doc
+        self._bind_sizes(doc)
         self.labels_panel.set_document(doc)
         self.history_panel.set_document(doc)
         self.active_menu.clear()
@@ -535,6 +648,22 @@ class MainWindow(QtWidgets.QMainWindow):
             act.setChecked(key == self.workspace.active_key)
             act.triggered.connect(lambda _=False, k=key: self.set_active(k))
             group.addAction(act)
+        self._update_swatch()
+
+    def _bind_sizes(self, doc: Document | None) -> None:
+        """Brush and flood radius per document, in its units (default ~2 % of its diagonal)."""
+        s = self.tools.settings
+        prev = self._sized_doc
+        if prev is doc:
+            return
+        if prev is not None:
+            self._sizes[id(prev)] = (s.brush_radius_mm, s.radius_mm)
+        self._sized_doc = doc
+        if doc is None:
+            return
+        size = default_size(doc.points)
+        s.brush_radius_mm, s.radius_mm = self._sizes.get(id(doc), (size, size))
+        self.options_panel.set_units(doc.units, diagonal(doc.points))
 
     def _on_doc_changed(self, key: str, what: str, indices) -> None:
         doc = self.workspace.get(key)
@@ -547,6 +676,7 @@ class MainWindow(QtWidgets.QMainWindow):
                 if doc.view.hidden:
                     self._apply_hidden(key, doc)
         elif what == "table":
+            self._update_swatch()
             self.viewport.update_colors(key, doc.colors(), None, render=False)
             self._apply_hidden(key, doc, render=False)
             self.viewport.render()
@@ -577,8 +707,27 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def _on_current_label(self, label_id: int) -> None:
         doc = self.doc
+        self._update_swatch()
         if doc is not None and label_id:
             self.statusBar().showMessage(f"painting with {doc.table.name_of(label_id)}", 2000)
+        self._update_reference()
+
+    def _update_reference(self) -> None:
+        """The reference panel: the bundled atlas, the current label lit, from this camera."""
+        if self.viewport._closed:
+            return
+        doc, lid = self.doc, self.labels_panel.current_label
+        name = doc.table.name_of(lid) if doc is not None and lid else ""
+        self.images_panel.show_label(lid, name, self.viewport.view_direction(), self.viewport.camera.GetViewUp())
+
+    def _update_swatch(self) -> None:
+        doc = self.doc
+        lid = self.labels_panel.current_label
+        lab = doc.table.get(lid) if doc is not None and lid else None
+        pix = QtGui.QPixmap(18, 18)
+        pix.fill(QtGui.QColor(*lab.color) if lab is not None else QtGui.QColor(0, 0, 0, 0))
+        self.swatch.setIcon(QtGui.QIcon(pix))
+        self.swatch.setText(f"{lab.id}: {lab.name}" if lab is not None else "no label")
 
     def _on_label_picked(self, label_id: int) -> None:
         if label_id:
@@ -599,7 +748,7 @@ class MainWindow(QtWidgets.QMainWindow):
             return
         lid = int(doc.labels[pick.vertex])
         x, y, z = doc.points[pick.vertex]
-        self.hover_label.setText(f"{pick.key}: vertex {pick.vertex} ({x:.1f}, {y:.1f}, {z:.1f}) · "
+        self.hover_label.setText(f"{pick.key}: vertex {pick.vertex} ({x:.4g}, {y:.4g}, {z:.4g} {doc.units}) · "
                                  f"label {lid} {doc.table.name_of(lid)}")
 
     def _update_counts(self) -> None:
@@ -609,8 +758,9 @@ class MainWindow(QtWidgets.QMainWindow):
             return
         n = doc.n_points
         lab = int(np.count_nonzero(doc.labels))
-        self.counts_label.setText(f"{n} vertices · {doc.mesh.n_faces} faces · {len(doc.table)} labels · "
-                                  f"{lab / max(n, 1):.1%} labelled")
+        key = self.workspace.active_key
+        self.counts_label.setText(f"{key}: {n} vertices · {doc.mesh.n_faces} faces · {len(doc.table)} labels · "
+                                  f"{lab / max(n, 1):.1%} labelled · {doc.units}")
 
     def _update_title(self) -> None:
         doc = self.doc
@@ -637,13 +787,16 @@ class MainWindow(QtWidgets.QMainWindow):
         dlg = QtWidgets.QDialog(self)
         dlg.setWindowTitle("atlasseg help")
         text = QtWidgets.QTextBrowser(dlg)
-        text.setHtml(HELP_HTML)
+        from atlasseg.app.help import help_dir, help_html
+
+        text.setSearchPaths([str(help_dir())])
+        text.setHtml(help_html())
         buttons = QtWidgets.QDialogButtonBox(QtWidgets.QDialogButtonBox.StandardButton.Close)
         buttons.rejected.connect(dlg.reject)
         lay = QtWidgets.QVBoxLayout(dlg)
         lay.addWidget(text)
         lay.addWidget(buttons)
-        dlg.resize(640, 600)
+        dlg.resize(820, 720)
         self.help_dialog = dlg
         dlg.show()
 
@@ -664,20 +817,26 @@ class MainWindow(QtWidgets.QMainWindow):
     def save_screenshot(self, path: str | os.PathLike) -> Path:
         """A PNG of the whole window, with the 3-D view composited in."""
         path = Path(path)
+        if self._ref_timer.isActive():
+            self._ref_timer.stop()
+            self._update_reference()
+        self.images_panel.render_pending()
         QtWidgets.QApplication.processEvents()
         self.viewport.render()
         pix = self.grab()
-        img = self.viewport.screenshot()
-        h, w = img.shape[:2]
-        qimg = QtGui.QImage(np.ascontiguousarray(img).data, w, h, 3 * w, QtGui.QImage.Format.Format_RGB888).copy()
-        widget = self.viewport.widget
-        top_left = widget.mapTo(self, QtCore.QPoint(0, 0))
         painter = QtGui.QPainter(pix)
-        ratio = pix.devicePixelRatio() or 1.0
-        target = QtCore.QRectF(top_left.x(), top_left.y(), widget.width(), widget.height())
-        painter.drawImage(target, qimg, QtCore.QRectF(0, 0, w, h))
+        for vp in [self.viewport] + list(self.extra_viewports()):
+            widget = vp.widget
+            if vp._closed or not widget.isVisible() or widget.width() < 2:
+                continue
+            img = vp.screenshot()
+            h, w = img.shape[:2]
+            qimg = QtGui.QImage(np.ascontiguousarray(img).data, w, h, 3 * w,
+                                QtGui.QImage.Format.Format_RGB888).copy()
+            top_left = widget.mapTo(self, QtCore.QPoint(0, 0))
+            target = QtCore.QRectF(top_left.x(), top_left.y(), widget.width(), widget.height())
+            painter.drawImage(target, qimg, QtCore.QRectF(0, 0, w, h))
         painter.end()
-        del ratio
         if not pix.save(str(path), "PNG"):
             raise OSError(f"cannot write {path}")
         return path
@@ -742,19 +901,24 @@ class MainWindow(QtWidgets.QMainWindow):
 
     # ------------------------------------------------------------------ layout and closing
     def _restore_layout(self) -> None:
+        """Window geometry, then the last workspace with its own remembered dock sizes."""
         geom = self.settings.value("geometry")
-        state = self.settings.value("window_state")
         if geom is not None:
             self.restoreGeometry(geom)
-        if state is not None:
-            self.restoreState(state)
         self.images_panel.set_images(self.settings.value("reference_images", []) or [])
-        if self.images_panel.paths and state is None:
-            self._docks["reference_images"].show()
+        self.workspaces.switch("edit", save=False)
+
+    def restore_workspace(self) -> None:
+        """Re-apply the remembered workspace (after the workflow added its docks and page)."""
+        name = str(self.settings.value("workspace", "edit") or "edit")
+        if name == "review" and not self.has_result():
+            name = "edit"
+        self.workspaces.switch(name if name in WORKSPACES else "edit", save=False)
 
     def save_layout(self) -> None:
         self.settings.setValue("geometry", self.saveGeometry())
-        self.settings.setValue("window_state", self.saveState())
+        self.workspaces.save()
+        self.settings.setValue("workspace", self.workspaces.current or "edit")
         self.settings.sync()
 
     def closeEvent(self, ev: QtGui.QCloseEvent) -> None:  # noqa: N802
@@ -769,6 +933,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.save_layout()
         self.autosaver.stop()
         self.recovery.discard()  # a clean exit: nothing to recover
+        self._ref_timer.stop()
+        self.images_panel.close_reference()
         self.viewport.close()
         ev.accept()
 

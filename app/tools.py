@@ -19,8 +19,8 @@ from typing import Callable
 import numpy as np
 from PySide6 import QtCore, QtGui
 
-from atlasseg.core import paint
 from atlasseg.app.viewport import Pick, Viewport
+from atlasseg.core import paint
 
 CLICK_SLOP = 4  # pixels: press and release closer than this are a click
 MOVE_INTERVAL_MS = 15
@@ -31,6 +31,18 @@ TOOL_TITLES = {
     "erase": "Eraser", "fill": "Fill unlabelled region", "eyedropper": "Eyedropper",
 }
 DRAG_TOOLS = ("brush", "erase")
+TOOL_HELP = {
+    "navigate": "Drag to rotate, right-drag or wheel to zoom, middle-drag to pan.",
+    "flood": "Click a vertex: it and its N nearest neighbours over the surface take the current label "
+             "(the paper's tool). [ / ] change N.",
+    "brush": "Drag over the mesh: every vertex within the brush radius takes the current label. "
+             "[ / ] change the radius; a drag from the background rotates.",
+    "erase": "Drag over the mesh to make vertices unlabelled.",
+    "fill": "Click an unlabelled patch to label all of it, up to the labelled border.",
+    "eyedropper": "Click a vertex to make its label the current one.",
+}
+#: shown when a click or a stroke starts on the background
+MISSED = "nothing under the cursor: click on the mesh (a drag on the background rotates the camera)"
 
 
 @dataclass
@@ -150,6 +162,9 @@ class PaintTools(QtCore.QObject):
     def click(self, pick: Pick | None):
         """Apply the current click tool at ``pick``; returns the recorded step or None."""
         key, doc = self.active()
+        if doc is not None and pick is None:
+            self.status.emit(MISSED)
+            return None
         if pick is None or doc is None or pick.key != key:
             return None
         tool = self.settings.tool
@@ -212,7 +227,8 @@ class PaintTools(QtCore.QObject):
         doc.begin_stroke(name)
         self._stroke_key = key
         self._dragging = True
-        self.dab(pick)
+        self.dab(pick)  # (its visibility mask comes from the full mesh's depth buffer)
+        self.viewport.begin_interaction()  # the stroke draws the light proxy (big meshes)
         return True
 
     def dab(self, pick: Pick | None) -> None:
@@ -235,6 +251,7 @@ class PaintTools(QtCore.QObject):
             return None
         self._dragging = False
         self._last_dab = None
+        self.viewport.end_interaction()
         key, doc = self.active()
         if doc is None:
             return None
@@ -249,6 +266,18 @@ class PaintTools(QtCore.QObject):
     def eventFilter(self, obj, ev) -> bool:  # noqa: N802 - Qt API
         et = ev.type()
         E = QtCore.QEvent.Type
+        consumed = self._filter(ev, et, E)
+        if et == E.MouseButtonPress and not consumed and self._camera_button is None:
+            self._camera_button = ev.button()  # the camera moves: draw the light proxy meanwhile
+            self.viewport.begin_interaction()
+        elif et == E.MouseButtonRelease and ev.button() == self._camera_button:
+            self._camera_button = None
+            self.viewport.end_interaction()
+        return consumed
+
+    _camera_button = None
+
+    def _filter(self, ev, et, E) -> bool:
         if et == E.MouseButtonPress and ev.button() == QtCore.Qt.MouseButton.LeftButton:
             pos = ev.position()
             self._press_pos = pos
@@ -272,10 +301,12 @@ class PaintTools(QtCore.QObject):
                 self._flush_move()
                 self.end_drag()
                 return True
-            if press is not None and self.settings.tool not in ("navigate",) + DRAG_TOOLS:
+            if press is not None and self.settings.tool != "navigate":
                 moved = abs(pos.x() - press.x()) + abs(pos.y() - press.y())
-                if moved <= CLICK_SLOP:
+                if moved <= CLICK_SLOP and self.settings.tool not in DRAG_TOOLS:
                     self.click(self.viewport.pick(pos.x(), pos.y()))
+                elif moved <= CLICK_SLOP and self.active()[1] is not None:
+                    self.status.emit(MISSED)  # a brush press that missed the mesh
             self.invalidate()  # the camera may have moved
             return False
         if et == E.Leave:

@@ -5,6 +5,13 @@ per-vertex RGBA uint8 array that painting updates **in place** (a numpy view on 
 array, then ``Modified()``), followed by a single render: no actor rebuild on the hot path.
 Picking uses a :class:`vtkCellPicker` with a static cell locator per mesh (built once), and
 takes the nearest corner of the picked triangle.
+
+**Fluid without a GPU.** A mesh of more than :data:`LOD_MIN_FACES` triangles gets a decimated
+proxy (about :data:`LOD_FACES` triangles, built on first use, each proxy vertex coloured like
+its nearest mesh vertex). While the camera moves or a stroke is in progress
+(:meth:`Viewport.interaction`), the proxy is drawn instead of the mesh; the full mesh comes
+back when the interaction ends. Picks during that time cast the ray against the full mesh's
+locator, so they stay exact.
 """
 
 from __future__ import annotations
@@ -17,12 +24,52 @@ import pyvista as pv
 from PySide6 import QtCore, QtWidgets
 from pyvistaqt import QtInteractor
 from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
-from vtkmodules.vtkCommonDataModel import vtkCellArray
-from vtkmodules.vtkCommonCore import vtkIdTypeArray
-from vtkmodules.vtkCommonDataModel import vtkStaticCellLocator
+from vtkmodules.vtkCommonCore import mutable, vtkIdTypeArray
+from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkStaticCellLocator
 from vtkmodules.vtkRenderingCore import vtkActor, vtkCellPicker, vtkPolyDataMapper
 
 BACKGROUND = (0.16, 0.17, 0.20)
+LOD_MIN_FACES = 200_000  # meshes above this get a proxy for interaction
+LOD_FACES = 50_000  # target size of the proxy
+
+
+@dataclass
+class _Proxy:
+    poly: pv.PolyData
+    actor: object
+    rgba: np.ndarray  # (k, 4) uint8 view onto the proxy's VTK scalars
+    source: np.ndarray  # (k,) the mesh vertex each proxy vertex copies its colour from
+
+
+def decimate(points: np.ndarray, faces: np.ndarray, target: int = LOD_FACES):
+    """(points (k, 3), faces (f, 3), source (k,)): a ~``target``-triangle proxy of the surface
+    (vtkQuadricClustering) and, per proxy vertex, its nearest original vertex."""
+    from scipy.spatial import cKDTree
+    from vtkmodules.vtkFiltersCore import vtkQuadricClustering
+
+    poly = pv.PolyData()
+    poly.points = np.asarray(points, dtype=np.float64)
+    poly.SetPolys(_cells(np.asarray(faces, dtype=np.int64)))
+    ext = np.ptp(points, axis=0)
+    ext = np.maximum(ext, ext.max() * 1e-3)
+    div = 100.0
+    out = None
+    for _ in range(3):
+        dims = np.maximum(2, np.round(div * ext / ext.max())).astype(int)
+        qc = vtkQuadricClustering()
+        qc.SetInputData(poly)
+        qc.SetNumberOfDivisions(*[int(d) for d in dims])
+        qc.AutoAdjustNumberOfDivisionsOff()
+        qc.Update()
+        out = pv.wrap(qc.GetOutput())
+        n = out.n_cells
+        if n == 0 or abs(n - target) < 0.2 * target:
+            break
+        div *= float(np.sqrt(target / max(n, 1)))
+    pts = np.asarray(out.points, dtype=np.float64)
+    tri = out.faces.reshape(-1, 4)[:, 1:] if out.n_cells else np.zeros((0, 3), dtype=np.int64)
+    _d, src = cKDTree(points).query(pts)
+    return pts, np.asarray(tri, dtype=np.int64), np.asarray(src, dtype=np.int64)
 
 
 @dataclass
@@ -44,6 +91,8 @@ class _Shown:
     visible_faces: np.ndarray  # (k,) indices of the faces currently drawn
     locator: vtkStaticCellLocator | None
     offset: np.ndarray  # (3,) display translation of the actor
+    visible: bool = True  # shown (and pickable), whether the mesh or its proxy is drawn
+    proxy: _Proxy | None = None
 
 
 def _cells(faces: np.ndarray) -> vtkCellArray:
@@ -76,6 +125,9 @@ class Viewport(QtCore.QObject):
         self._closed = False
         self._hold = 0
         self._pending = False
+        self._lod = 0  # interaction depth: > 0 draws the proxies
+        self.lod_enabled = True
+        self._lod_drawn = False  # a proxy was rendered during this interaction
 
     # -- meshes ---------------------------------------------------------------------------
     def show_mesh(
@@ -149,6 +201,7 @@ class Viewport(QtCore.QObject):
         shown = self._meshes.pop(key, None)
         if shown is not None:
             self.plotter.renderer.RemoveActor(shown.actor)
+            self._drop_proxy(shown)
             self._update_pick_list()
             if render:
                 self.render()
@@ -170,6 +223,9 @@ class Viewport(QtCore.QObject):
     def mark_modified(self, key: str, *, render: bool = True) -> None:
         shown = self._meshes[key]
         shown.poly.GetPointData().GetScalars().Modified()
+        if shown.proxy is not None and self._lod:
+            shown.proxy.rgba[:] = shown.rgba[shown.proxy.source]
+            shown.proxy.poly.GetPointData().GetScalars().Modified()
         if render:
             self.render()
 
@@ -180,6 +236,7 @@ class Viewport(QtCore.QObject):
         if idx.size == shown.visible_faces.size and np.array_equal(idx, shown.visible_faces):
             return
         shown.visible_faces = idx
+        self._drop_proxy(shown)  # rebuilt from the faces now drawn on next use
         shown.poly.SetPolys(_cells(shown.faces[idx]))
         shown.poly.Modified()
         shown.locator = vtkStaticCellLocator()
@@ -195,7 +252,12 @@ class Viewport(QtCore.QObject):
             self.render()
 
     def set_mesh_visible(self, key: str, visible: bool, *, render: bool = True) -> None:
-        self._meshes[key].actor.SetVisibility(bool(visible))
+        shown = self._meshes[key]
+        shown.visible = bool(visible)
+        lod = bool(self._lod) and shown.proxy is not None
+        shown.actor.SetVisibility(shown.visible and not lod)
+        if shown.proxy is not None:
+            shown.proxy.actor.SetVisibility(shown.visible and lod)
         self._update_pick_list()
         if render:
             self.render()
@@ -209,6 +271,80 @@ class Viewport(QtCore.QObject):
             if shown.actor.GetVisibility():
                 self._picker.AddPickList(shown.actor)
 
+    # -- level of detail while interacting ------------------------------------------------
+    def _proxy(self, shown: _Shown) -> _Proxy | None:
+        if shown.proxy is None and len(shown.faces) > LOD_MIN_FACES:
+            pts, tri, src = decimate(np.asarray(shown.poly.points), shown.faces[shown.visible_faces])
+            poly = pv.PolyData()
+            poly.points = pts
+            poly.SetPolys(_cells(tri))
+            arr = numpy_to_vtk(np.ascontiguousarray(shown.rgba[src]), deep=True)
+            arr.SetName("rgba")
+            poly.GetPointData().SetScalars(arr)
+            poly.compute_normals(inplace=True, cell_normals=False, split_vertices=False,
+                                 auto_orient_normals=False, consistent_normals=False)
+            poly.GetPointData().SetActiveScalars("rgba")
+            mapper = vtkPolyDataMapper()
+            mapper.SetInputData(poly)
+            mapper.SetColorModeToDirectScalars()
+            mapper.SetScalarModeToUsePointData()
+            actor = vtkActor()
+            actor.SetMapper(mapper)
+            actor.SetProperty(shown.actor.GetProperty())
+            actor.SetPosition(*shown.actor.GetPosition())
+            actor.SetPickable(False)
+            actor.SetVisibility(False)
+            self.plotter.renderer.AddActor(actor)
+            shown.proxy = _Proxy(poly, actor, vtk_to_numpy(poly.GetPointData().GetArray("rgba")), src)
+        return shown.proxy
+
+    def _drop_proxy(self, shown: _Shown) -> None:
+        if shown.proxy is not None:
+            self.plotter.renderer.RemoveActor(shown.proxy.actor)
+            shown.proxy = None
+
+    @property
+    def interacting(self) -> bool:
+        return self._lod > 0
+
+    def begin_interaction(self) -> None:
+        """Draw the proxies from now on (camera moving, stroke in progress); nests."""
+        self._lod += 1
+        if self._lod == 1 and self.lod_enabled:
+            for shown in self._meshes.values():
+                proxy = self._proxy(shown)
+                if proxy is not None:
+                    proxy.rgba[:] = shown.rgba[proxy.source]
+                    proxy.poly.GetPointData().GetScalars().Modified()
+                    proxy.actor.SetPosition(*shown.actor.GetPosition())
+                    proxy.actor.SetVisibility(shown.visible)
+                    shown.actor.SetVisibility(False)
+
+    def end_interaction(self, *, render: bool = True) -> None:
+        """Back to the full meshes (rendered once) when the last interaction ends."""
+        if self._lod == 0:
+            return
+        self._lod -= 1
+        if self._lod == 0:
+            changed = False
+            for shown in self._meshes.values():
+                if shown.proxy is not None:
+                    shown.proxy.actor.SetVisibility(False)
+                    shown.actor.SetVisibility(shown.visible)
+                    changed = True
+            if changed and render and self._lod_drawn:
+                self.render()
+            self._lod_drawn = False
+
+    @contextlib.contextmanager
+    def interaction(self):
+        """``with viewport.interaction():`` draws the proxies inside the block."""
+        self.begin_interaction()
+        try:
+            yield
+        finally:
+            self.end_interaction()
+
     # -- rendering and camera -----------------------------------------------------------
     def render(self) -> None:
         """Render now, or once at the end of an enclosing :meth:`hold`."""
@@ -217,6 +353,8 @@ class Viewport(QtCore.QObject):
         if self._hold:
             self._pending = True
             return
+        if self._lod:
+            self._lod_drawn = True
         self.plotter._render_now()
 
     @contextlib.contextmanager
@@ -290,6 +428,8 @@ class Viewport(QtCore.QObject):
         if not self._meshes or self._closed:
             return None
         dx, dy = self.display_coords(x, y)
+        if any(s.proxy is not None and s.proxy.actor.GetVisibility() for s in self._meshes.values()):
+            return self._ray_pick(dx, dy)
         renderer = self.plotter.renderer
         # use the locators built once per mesh
         self._picker.RemoveAllLocators()
@@ -309,6 +449,36 @@ class Viewport(QtCore.QObject):
                 vertex = int(corners[np.argmin(np.linalg.norm(pts - pos, axis=1))])
                 return Pick(key, vertex, face_id, pos)
         return None
+
+    def _ray_pick(self, dx: float, dy: float) -> Pick | None:
+        """The first surface along the view ray through display (dx, dy), from the meshes'
+        full-resolution locators (used while proxies are drawn)."""
+        ren = self.plotter.renderer
+        ends = []
+        for z in (0.0, 1.0):
+            ren.SetDisplayPoint(dx, dy, z)
+            ren.DisplayToWorld()
+            w = np.array(ren.GetWorldPoint(), dtype=float)
+            ends.append(w[:3] / (w[3] or 1.0))
+        best = None
+        for key, shown in self._meshes.items():
+            if not shown.visible or shown.locator is None:
+                continue
+            a, b = ends[0] - shown.offset, ends[1] - shown.offset
+            t, sub, cell = mutable(0.0), mutable(0), mutable(0)
+            x, pc = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+            hit = shown.locator.IntersectWithLine(a, b, 0.0, t, x, pc, sub, cell)
+            if hit and 0 <= int(cell) < len(shown.visible_faces):
+                if best is None or float(t) < best[0]:
+                    best = (float(t), key, int(cell), np.array(x, dtype=float))
+        if best is None:
+            return None
+        _t, key, cell, pos = best
+        shown = self._meshes[key]
+        face_id = int(shown.visible_faces[cell])
+        corners = shown.faces[face_id]
+        vertex = int(corners[np.argmin(np.linalg.norm(shown.poly.points[corners] - pos, axis=1))])
+        return Pick(key, vertex, face_id, pos)
 
     def world_to_display(self, key: str, points: np.ndarray) -> np.ndarray:
         """(k, 3) mesh-frame points to (k, 3) VTK display x, y and z-buffer depth."""
@@ -388,6 +558,7 @@ class Viewport(QtCore.QObject):
         if self._closed:
             return
         self._closed = True
+        self._lod = 0
         self._meshes.clear()
         self._ring = None
         self.plotter.close()

@@ -15,6 +15,8 @@ class HistoryPanel(QtWidgets.QWidget):
         self.list.itemClicked.connect(self._clicked)
         self.undo_button = QtWidgets.QPushButton("Undo")
         self.redo_button = QtWidgets.QPushButton("Redo")
+        self.undo_button.setToolTip("Undo the last step (Ctrl+Z)")
+        self.redo_button.setToolTip("Redo the step undone last (Ctrl+Shift+Z)")
         self.undo_button.clicked.connect(lambda: self.doc and self.doc.undo())
         self.redo_button.clicked.connect(lambda: self.doc and self.doc.redo())
         row = QtWidgets.QHBoxLayout()
@@ -60,8 +62,8 @@ class HistoryPanel(QtWidgets.QWidget):
             self.list.setCurrentRow(len(done))
             self.undo_button.setEnabled(hist.can_undo)
             self.redo_button.setEnabled(hist.can_redo)
-            self.undo_button.setToolTip(f"Undo {hist.undo_name}" if hist.undo_name else "")
-            self.redo_button.setToolTip(f"Redo {hist.redo_name}" if hist.redo_name else "")
+            self.undo_button.setToolTip(f"Undo {hist.undo_name or 'the last step'} (Ctrl+Z)")
+            self.redo_button.setToolTip(f"Redo {hist.redo_name or 'the step undone last'} (Ctrl+Shift+Z)")
 
     def _clicked(self, item: QtWidgets.QListWidgetItem) -> None:
         """Undo or redo until the clicked step is the last applied one."""

@@ -46,6 +46,13 @@ class LabelTablePanel(QtWidgets.QWidget):
         for c in (COL_COLOR, COL_ID, COL_SHOW, COL_LOCK, COL_OPACITY, COL_COUNT, COL_AREA):
             hdr.setSectionResizeMode(c, QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
         self.table.setColumnWidth(COL_NAME, 180)
+        for col, tip in ((COL_COLOR, "Label colour (double-click to change)"), (COL_NAME, "Double-click to rename"),
+                         (COL_ID, "Label id, as saved in the mesh's label array"),
+                         (COL_SHOW, "Show or hide the label's vertices"),
+                         (COL_LOCK, "Locked labels are never painted over"),
+                         (COL_OPACITY, "Opacity of the label's vertices"), (COL_COUNT, "Vertices with this label")):
+            self.table.horizontalHeaderItem(col).setToolTip(tip)
+        self.table.setToolTip("The selected row is the label you paint with (1-9 pick the first nine)")
         self.table.itemChanged.connect(self._item_changed)
         self.table.itemSelectionChanged.connect(self._selection_changed)
         self.table.cellDoubleClicked.connect(self._double_clicked)
@@ -85,6 +92,9 @@ class LabelTablePanel(QtWidgets.QWidget):
     def set_document(self, doc) -> None:
         self.doc = doc
         self._current = 0
+        units = getattr(doc, "units", "mm") if doc is not None else "mm"
+        self.table.horizontalHeaderItem(COL_AREA).setText(f"Area {units}²")
+        self.table.horizontalHeaderItem(COL_AREA).setToolTip(f"Surface area of each label, in {units}²")
         self.refresh()
         if doc is not None and len(doc.table):
             self.set_current_label(int(doc.table.ids[0]))

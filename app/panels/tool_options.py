@@ -1,7 +1,12 @@
-"""Tool options: region-growing extent, brush radius, stop rules, visibility rules."""
+"""Tool options: region-growing extent, brush radius, stop rules, visibility rules.
+
+Lengths are in the open mesh's own units (``mm`` only when the file says so); the ranges and
+steps follow the mesh's size (:meth:`ToolOptionsPanel.set_units`).
+"""
 
 from __future__ import annotations
 
+import numpy as np
 from PySide6 import QtCore, QtWidgets
 
 from atlasseg.app.tools import TOOL_TITLES, ToolSettings
@@ -37,6 +42,22 @@ class ToolOptionsPanel(QtWidgets.QWidget):
         self.crease.setSuffix("°")
         self.front = QtWidgets.QCheckBox("Front-facing vertices only")
         self.visible = QtWidgets.QCheckBox("Visible vertices only (depth test)")
+        self.units = "mm"
+        tips = {
+            self.mode: "How far a flood grows from the clicked vertex (F: flood tool)",
+            self.n: "Flood: the clicked vertex and this many nearest neighbours over the surface "
+                    "([ / ] smaller / larger)",
+            self.rings: "Flood: this many rings of mesh neighbours around the clicked vertex",
+            self.radius: "Flood: every vertex within this distance along the surface (geodesic)",
+            self.brush: "Brush and eraser radius along the surface (B, E; [ / ] smaller / larger)",
+            self.stop_labels: "A flood stays inside unlabelled vertices and its own label",
+            self.stop_creases: "Never cross an edge whose faces bend by more than the angle",
+            self.crease: "Crease angle between neighbouring faces",
+            self.front: "Paint only vertices whose normal faces the camera",
+            self.visible: "Paint only vertices not hidden behind other parts (z-buffer test)",
+        }
+        for w, tip in tips.items():
+            w.setToolTip(tip)
         form = QtWidgets.QFormLayout(self)
         form.addRow(self.tool_label)
         form.addRow("Flood extent", self.mode)
@@ -57,6 +78,19 @@ class ToolOptionsPanel(QtWidgets.QWidget):
             w.valueChanged.connect(self._edited)
         for w in (self.stop_labels, self.stop_creases, self.front, self.visible):
             w.toggled.connect(self._edited)
+
+    def set_units(self, units: str, diagonal: float) -> None:
+        """Show lengths in ``units``; ranges and steps scaled to a mesh of that ``diagonal``."""
+        self.units = units
+        decimals = max(0, min(6, 3 - int(np.floor(np.log10(max(diagonal, 1e-9) * 0.02)))))
+        for w in (self.radius, self.brush):
+            w.blockSignals(True)
+            w.setSuffix(f" {units}")
+            w.setDecimals(decimals)
+            w.setSingleStep(float(f"{diagonal * 0.005:.1g}"))
+            w.setRange(diagonal * 1e-4 if w is self.brush else 0.0, diagonal * 0.5)
+            w.blockSignals(False)
+        self.refresh()
 
     def refresh(self) -> None:
         """Mirror the settings into the widgets without feeding back."""

@@ -64,8 +64,10 @@ def startup_hook(window, args) -> None:
     ctl.set_params(params)
     run = bool(getattr(args, "run", False))
     stage = getattr(args, "stage", None)
-    if stage or run:
+    if stage or run or getattr(args, "patient", None):
         wf.show_input_preview()
+    if getattr(args, "patient", None) and not stage:
+        window.switch_workspace("segment")  # atlas and patient side by side, each framed
     if run:
         loop = QtCore.QEventLoop()
         ctl.running_changed.connect(lambda running: None if running else loop.quit())

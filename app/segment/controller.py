@@ -82,6 +82,7 @@ class SegmentController(QtCore.QObject):
     running_changed(bool)
     progress(float overall, str stage, str message)
     stage_reached(str)          a stage of the current run has finished
+    stage_result(StageResult)   the same, with the stage's record (drawn at once)
     run_finished()              a run succeeded: ``run`` and ``document`` are new
     run_failed(str)             one-line reason; the previous result is kept
     run_cancelled()             the previous result is kept
@@ -91,6 +92,7 @@ class SegmentController(QtCore.QObject):
     running_changed = QtCore.Signal(bool)
     progress = QtCore.Signal(float, str, str)
     stage_reached = QtCore.Signal(str)
+    stage_result = QtCore.Signal(object)  # the StageResult itself (progressive stage views)
     run_finished = QtCore.Signal()
     run_failed = QtCore.Signal(str)
     run_cancelled = QtCore.Signal()
@@ -184,6 +186,7 @@ class SegmentController(QtCore.QObject):
     @QtCore.Slot(object)
     def _on_stage(self, s: StageResult) -> None:
         self._pending_stages.append(s.stage)
+        self.stage_result.emit(s)
         self.progress.emit(overall_fraction(s.stage, 1.0), s.stage, f"{s.stage} done")
         self.stage_reached.emit(s.stage)
 

@@ -77,6 +77,13 @@ def _plain(text: str) -> str:
     return text.replace("``", "").replace(":class:", "").replace(":func:", "").replace("`", "")
 
 
+def _get(obj, key: str):
+    """The value at dotted ``key`` of a (nested) params dataclass ("" is ``obj`` itself)."""
+    for part in [p for p in key.split(".") if p]:
+        obj = getattr(obj, part)
+    return obj
+
+
 # ---------------------------------------------------------------------------------------
 # editors
 # ---------------------------------------------------------------------------------------
@@ -152,6 +159,12 @@ class FieldEditor(QtWidgets.QWidget):
             w = FloatEdit()
             w.setObjectName(name)
             w.changed.connect(self.changed)
+        elif origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+            self.kind = "number_list"  # tuple[float, ...]: comma-separated
+            self._item = args[0]
+            w = QtWidgets.QLineEdit()
+            w.setObjectName(name)
+            w.editingFinished.connect(self.changed)
         elif origin is tuple and all(a is float for a in args):
             self.kind = "float_tuple"
             self.parts = [FloatEdit() for _ in args]
@@ -198,6 +211,8 @@ class FieldEditor(QtWidgets.QWidget):
         elif k == "float_tuple":
             for p, x in zip(self.parts, v):
                 p.setValue(x)
+        elif k == "number_list":
+            self.w.setText(", ".join(repr(x) for x in v))
         elif k == "choice":
             i = self.w.findText(str(v))
             if i < 0:
@@ -222,6 +237,11 @@ class FieldEditor(QtWidgets.QWidget):
             return self.w.value()
         if k == "float_tuple":
             return [p.value() for p in self.parts]
+        if k == "number_list":
+            try:
+                return [self._item(x) for x in self.w.text().replace(";", ",").split(",") if x.strip()]
+            except ValueError:
+                raise ConfigError(f"{self.name}: {self.w.text()!r} is not a list of numbers") from None
         if k == "choice":
             return self.w.currentText()
         return self.w.text()
@@ -246,23 +266,32 @@ class ParamsPanel(QtWidgets.QWidget):
         inner = QtWidgets.QWidget()
         form_lay = QtWidgets.QVBoxLayout(inner)
         form_lay.setContentsMargins(2, 2, 2, 2)
-        for prefix, cls in [("", SegmentParams), *SECTIONS.items()]:
+        sections = [("", SegmentParams), *SECTIONS.items()]
+        while sections:  # nested sections (a dataclass-valued field) get their own box
+            prefix, cls = sections.pop(0)
             box = QtWidgets.QGroupBox(SECTION_TITLES.get(prefix, prefix))
             box.setObjectName(f"section_{prefix or 'general'}")
             form = QtWidgets.QFormLayout(box)
             form.setFieldGrowthPolicy(QtWidgets.QFormLayout.FieldGrowthPolicy.AllNonFixedFieldsGrow)
             docs = field_docs(cls)
             hints = typing.get_type_hints(cls)
-            obj = self._params if not prefix else getattr(self._params, prefix)
+            obj = _get(self._params, prefix)
+            nested = []
             for f in dataclasses.fields(cls):
-                if f.name in SECTIONS:
+                if not prefix and f.name in SECTIONS:
+                    continue
+                key = f"{prefix}.{f.name}" if prefix else f.name
+                if dataclasses.is_dataclass(hints[f.name]):
+                    nested.append((key, hints[f.name]))
                     continue
                 typ_text, desc = docs.get(f.name, ("", ""))
+                meta = f.metadata or {}
+                if meta.get("help"):  # the dataclass field's own help text, where it has one
+                    desc = str(meta["help"]) + (f" ({meta['unit']})" if meta.get("unit") else "")
                 if f.name == "preset":
                     choices = list(PRESETS)
                 else:
                     choices = choices_from(typ_text)
-                key = f"{prefix}.{f.name}" if prefix else f.name
                 ed = FieldEditor(f.name, hints[f.name], getattr(obj, f.name), choices)
                 ed.setObjectName(f"param_{key}")
                 tip = f"<b>{key}</b> ({_plain(typ_text) or hints[f.name]})<br>{_plain(desc)}"
@@ -281,6 +310,7 @@ class ParamsPanel(QtWidgets.QWidget):
                 else:
                     ed.changed.connect(self._edited)
             form_lay.addWidget(box)
+            sections[:0] = nested
         form_lay.addStretch(1)
         scroll = QtWidgets.QScrollArea()
         scroll.setWidgetResizable(True)
@@ -318,16 +348,18 @@ class ParamsPanel(QtWidgets.QWidget):
         """Show ``params`` (editors mirror it with their signals blocked)."""
         self._params = params
         for key, ed in self.editors.items():
-            sec, _, name = key.rpartition(".")
-            ed.set_value(getattr(getattr(params, sec) if sec else params, name))
+            ed.set_value(_get(params, key))
         self._set_error(None)
         self.params_changed.emit(params)
 
     def _form_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {s: {} for s in SECTIONS}
         for key, ed in self.editors.items():
-            sec, _, name = key.rpartition(".")
-            (out[sec] if sec else out)[name] = ed.value()
+            *path, name = key.split(".")
+            d = out
+            for part in path:
+                d = d.setdefault(part, {})
+            d[name] = ed.value()
         return out
 
     def _edited(self) -> None:

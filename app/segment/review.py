@@ -76,6 +76,17 @@ def uncertain_mask(confidence: np.ndarray, threshold: float) -> np.ndarray:
     return np.asarray(confidence, dtype=float) < float(threshold)
 
 
+#: the one definition of "uncertain" shown in the run info and in Review
+UNCERTAIN_DEFINITION = "label confidence below the threshold (Review ▸ uncertain below)"
+
+
+def uncertain_text(confidence: np.ndarray, threshold: float) -> str:
+    """``"N vertices (p %) with confidence < t"``: the same words wherever uncertainty is shown."""
+    conf = np.asarray(confidence, dtype=float)
+    n = int(uncertain_mask(conf, threshold).sum())
+    return f"{n} vertices ({n / max(len(conf), 1):.1%}) with confidence < {float(threshold):.2f}"
+
+
 @dataclass(frozen=True)
 class LabelRow:
     id: int

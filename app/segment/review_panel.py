@@ -11,6 +11,8 @@ from PySide6 import QtCore, QtGui, QtWidgets
 from atlasseg.app.segment import review
 
 COLUMNS = ["", "Id", "Name", "Vertices", "Area", "Dice"]
+COLUMN_TIPS = ["Colour", "Label id", "Label name (click: focus on it)", "Vertices with this label",
+               "Surface area, in the mesh's units squared", "Dice overlap with the ground truth"]
 
 
 def swatch(color, size: int = 12) -> QtGui.QIcon:
@@ -27,6 +29,7 @@ class ReviewPanel(QtWidgets.QWidget):
     threshold_changed = QtCore.Signal(float)
     load_truth_requested = QtCore.Signal()
     clear_truth_requested = QtCore.Signal()
+    stages_requested = QtCore.Signal()
 
     def __init__(self, controller, parent=None) -> None:
         super().__init__(parent)
@@ -60,6 +63,9 @@ class ReviewPanel(QtWidgets.QWidget):
         self.table.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.NoEditTriggers)
         self.table.setSelectionBehavior(QtWidgets.QAbstractItemView.SelectionBehavior.SelectRows)
         self.table.setSelectionMode(QtWidgets.QAbstractItemView.SelectionMode.SingleSelection)
+        for c, tip in enumerate(COLUMN_TIPS):
+            self.table.horizontalHeaderItem(c).setToolTip(tip)
+        self.table.setToolTip("Click a label to focus on it")
         hdr = self.table.horizontalHeader()
         hdr.setSectionResizeMode(2, QtWidgets.QHeaderView.ResizeMode.Stretch)
         for c in (0, 1, 3, 4, 5):
@@ -75,18 +81,42 @@ class ReviewPanel(QtWidgets.QWidget):
         self.load_truth.setToolTip("A labelled mesh of the same patient: accuracy, per-label Dice, wrong vertices")
         self.load_truth.clicked.connect(self.load_truth_requested)
         self.clear_truth = QtWidgets.QPushButton("Clear")
+        self.clear_truth.setToolTip("Forget the ground truth")
         self.clear_truth.clicked.connect(self.clear_truth_requested)
         truth_row = QtWidgets.QHBoxLayout()
         truth_row.addWidget(self.load_truth)
         truth_row.addWidget(self.clear_truth)
 
+        self.stages_button = QtWidgets.QPushButton("Stages…")
+        self.stages_button.setToolTip("The run's stages: input, rigid, elastic, labels (Alt+1 … Alt+4)")
+        self.stages_button.clicked.connect(self.stages_requested)
+        focus_row = QtWidgets.QHBoxLayout()
+        focus_row.addWidget(self.clear_focus)
+        focus_row.addWidget(self.stages_button)
+        self.hint = QtWidgets.QLabel("Correct the result in the 3-D view with the paint tools (B, F, E); "
+                                     "every edit can be undone (Ctrl+Z).")
+        self.hint.setWordWrap(True)
+        self.export_row = QtWidgets.QGridLayout()
+
         lay = QtWidgets.QVBoxLayout(self)
         lay.addLayout(form)
         lay.addWidget(self.table, 1)
-        lay.addWidget(self.clear_focus)
+        lay.addLayout(focus_row)
         lay.addWidget(self.truth_label)
         lay.addLayout(truth_row)
+        lay.addWidget(self.hint)
+        lay.addLayout(self.export_row)
         self.refresh()
+
+    def add_result_buttons(self, actions) -> None:
+        """Buttons for the result actions (save, export, report, use as atlas)."""
+        for i, act in enumerate(actions):
+            b = QtWidgets.QToolButton()
+            b.setDefaultAction(act)
+            b.setToolButtonStyle(QtCore.Qt.ToolButtonStyle.ToolButtonTextOnly)
+            b.setSizePolicy(QtWidgets.QSizePolicy.Policy.Expanding, QtWidgets.QSizePolicy.Policy.Fixed)
+            b.setToolTip(act.statusTip())
+            self.export_row.addWidget(b, i // 2, i % 2)
 
     # -- controller -> view ---------------------------------------------------------------
     def refresh(self) -> None:
@@ -102,10 +132,13 @@ class ReviewPanel(QtWidgets.QWidget):
             self.uncertain_label.setText("")
             self.truth_label.setText("no result yet")
             return
+        units = getattr(doc, "units", "units")
+        self.table.horizontalHeaderItem(4).setText(f"Area {units}²")
         mesh = run.result.mesh.with_labels(doc.labels, doc.table)
         self.rows = review.label_rows(mesh, doc.labels, ev, areas=doc.vertex_areas)
-        n_unc = int(review.uncertain_mask(run.result.mesh.point_data["confidence"], ctl.uncertain_threshold).sum())
-        self.uncertain_label.setText(f"{n_unc} vertices ({n_unc / max(doc.n_points, 1):.1%})")
+        self.uncertain_label.setText(review.uncertain_text(run.result.mesh.point_data["confidence"],
+                                                           ctl.uncertain_threshold))
+        self.uncertain_label.setToolTip("Uncertain: " + review.UNCERTAIN_DEFINITION + "; the run info counts the same")
         with QtCore.QSignalBlocker(self.table):
             self.table.setRowCount(len(self.rows))
             for i, r in enumerate(self.rows):

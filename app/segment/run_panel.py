@@ -63,11 +63,13 @@ class RunPanel(QtWidgets.QWidget):
 
         self.params_panel = ParamsPanel(controller.params)
         self.params_panel.params_changed.connect(controller.set_params)
+        self.params_panel.params_changed.connect(self._mirror_preset)
 
         self.run_button = QtWidgets.QPushButton("Run")
         self.run_button.setToolTip("Segment the patient with the atlas (F5)")
         self.run_button.clicked.connect(self.run)
         self.cancel_button = QtWidgets.QPushButton("Cancel")
+        self.cancel_button.setToolTip("Stop the run at its next step; the previous result stays (Shift+F5)")
         self.cancel_button.setEnabled(False)
         self.cancel_button.clicked.connect(controller.cancel)
         self.progress = QtWidgets.QProgressBar()
@@ -75,6 +77,21 @@ class RunPanel(QtWidgets.QWidget):
         self.progress.setValue(0)
         self.progress.setTextVisible(True)
         self.progress.setFormat("idle")
+        self.progress.setToolTip("Progress of the run (input, rigid, elastic, labels)")
+        self.advanced = QtWidgets.QToolButton()
+        self.advanced.setObjectName("advanced_toggle")
+        self.advanced.setText("Advanced parameters")
+        self.advanced.setCheckable(True)
+        self.advanced.setToolButtonStyle(QtCore.Qt.ToolButtonStyle.ToolButtonTextBesideIcon)
+        self.advanced.setArrowType(QtCore.Qt.ArrowType.RightArrow)
+        self.advanced.setToolTip("Show every parameter of the run (the defaults suit most skulls)")
+        self.advanced.toggled.connect(self.set_advanced)
+        self.preset = QtWidgets.QComboBox()
+        from atlasseg.core.params import PRESETS
+
+        self.preset.addItems(list(PRESETS))
+        self.preset.setToolTip("default: atlasseg's choice; paper: the paper's settings; fast: a quick look")
+        self.preset.currentTextChanged.connect(self._preset)
         self.status = QtWidgets.QLabel("")
         self.status.setWordWrap(True)
 
@@ -82,21 +99,53 @@ class RunPanel(QtWidgets.QWidget):
         form.addRow("atlas", self.atlas_row)
         form.addRow("", self.editor_atlas)
         form.addRow("patient", self.patient_row)
+        form.addRow("preset", self.preset)
         buttons = QtWidgets.QHBoxLayout()
         buttons.addWidget(self.run_button, 1)
         buttons.addWidget(self.cancel_button)
         lay = QtWidgets.QVBoxLayout(self)
         lay.addLayout(form)
-        lay.addWidget(self.params_panel, 1)
         lay.addLayout(buttons)
         lay.addWidget(self.progress)
         lay.addWidget(self.status)
+        lay.addWidget(self.advanced)
+        lay.addWidget(self.params_panel, 1)
+        self.stretch = QtWidgets.QWidget()
+        lay.addWidget(self.stretch, 1)
+        self.set_advanced(False)
 
         controller.running_changed.connect(self._running)
         controller.progress.connect(self._progress)
         controller.run_finished.connect(self._finished)
         controller.run_failed.connect(self._failed)
         controller.run_cancelled.connect(self._cancelled)
+
+    def add_info(self, widget: QtWidgets.QWidget) -> None:
+        """The run's figures (ICP, TPS, uncertain vertices, times), under the progress bar."""
+        widget.setToolTip("The last run's figures; uncertain = label confidence below Review's threshold")
+        widget.setMinimumHeight(120)
+        self.layout().insertWidget(self.layout().indexOf(self.advanced), widget, 2)
+        self.info_widget = widget
+
+    def set_advanced(self, on: bool) -> None:
+        """Fold the full parameter form away (off) or show it (on)."""
+        with QtCore.QSignalBlocker(self.advanced):
+            self.advanced.setChecked(on)
+        self.advanced.setArrowType(QtCore.Qt.ArrowType.DownArrow if on else QtCore.Qt.ArrowType.RightArrow)
+        self.params_panel.setVisible(on)
+        self.stretch.setVisible(not on and getattr(self, "info_widget", None) is None)
+
+    def _mirror_preset(self, params) -> None:
+        name = getattr(params, "preset", None)
+        if isinstance(name, str) and self.preset.findText(name) >= 0:
+            with QtCore.QSignalBlocker(self.preset):
+                self.preset.setCurrentText(name)
+
+    def _preset(self, name: str) -> None:
+        ed = self.params_panel.editors.get("preset")
+        if ed is not None and ed.value() != name:
+            ed.set_value(name)
+            self.params_panel._preset_chosen()
 
     def set_editor_atlas_available(self, available: bool) -> None:
         self.editor_atlas.setEnabled(available)

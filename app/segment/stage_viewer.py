@@ -4,7 +4,7 @@ ICP and TPS figures, and linked side-by-side atlas and patient views.
 Tabs ``Input`` / ``Rigid`` / ``Elastic`` / ``Labels`` choose what the stage view shows:
 
 input
-    the atlas (label colours) and the patient (grey) as loaded, in their own frames;
+    the atlas (label colours) and, beside it, the patient (grey), each framed in its own view;
 rigid
     the patient with the rigidly aligned atlas laid over it (opacity slider);
 elastic
@@ -17,6 +17,10 @@ Beside it, the patient labelled by plain nearest-neighbour transfer with no regi
 and with rigid registration only (the paper's Figures 6c and 5c). The second tab shows the
 atlas and the patient side by side with linked cameras. The widget only displays: it reads
 the controller's run and document and the review state it is given.
+
+**Progressive:** while a run is going, each stage is drawn as soon as it finishes
+(:meth:`StageViewer.on_stage`, fed by ``SegmentController.stage_result``) from the inputs
+read at the start (:meth:`StageViewer.set_inputs`) and the stage's own record.
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ FOCUS_ALPHA = 60  # alpha of the vertices outside a focused label
 ATLAS_TINT = (200, 200, 200)
 STAGE_TITLES = {"input": "Input", "rigid": "Rigid", "elastic": "Elastic", "labels": "Labels"}
 STAGE_CAPTIONS = {
-    "input": "input: atlas (labels) and patient (grey) as loaded, each in its own frame",
+    "input": "input: the atlas (labels), each mesh framed in its own view",
     "rigid": "rigid: atlas aligned onto the patient (ICP)",
     "elastic": "elastic: warped atlas on the patient (TPS)",
     "labels": "labels: the patient coloured by the transferred labels",
@@ -49,8 +53,9 @@ def grey(n: int, color=PATIENT_GREY) -> np.ndarray:
     return out
 
 
-def format_info(run) -> str:
-    """HTML of the ICP / TPS / transfer figures and stage times of ``run``."""
+def format_info(run, threshold: float = 0.3) -> str:
+    """HTML of the ICP / TPS / transfer figures and stage times of ``run`` (uncertain: label
+    confidence below ``threshold``, as in Review)."""
     if run is None:
         return "<i>No run yet. Choose the atlas and the patient and press Run.</i>"
     res = run.result
@@ -71,7 +76,10 @@ def format_info(run) -> str:
     else:
         rows.append(("TPS", "skipped"))
     tr = res.transfer.to_dict()
-    rows += [("uncertain / filled", f"{tr.get('n_uncertain', 0)} / {tr.get('n_filled', 0)} vertices"),
+    conf = res.mesh.point_data.get("confidence")
+    if conf is not None:
+        rows.append(("uncertain", review.uncertain_text(conf, threshold)))
+    rows += [("far from the atlas / refilled", f"{tr.get('n_uncertain', 0)} / {tr.get('n_filled', 0)} vertices"),
              ("mean confidence", f"{tr.get('mean_confidence', float('nan')):.3f}")]
     times = " · ".join(f"{s} {t[s]:.2f} s" for s in STAGES if s in t)
     rows.append(("stage times", times + (f" · total {t['total']:.2f} s" if "total" in t else "")))
@@ -120,13 +128,11 @@ class StageViewer(QtWidgets.QWidget):
         info_scroll = QtWidgets.QScrollArea()
         info_scroll.setWidgetResizable(True)
         info_scroll.setWidget(self.info)
-        right = QtWidgets.QSplitter(QtCore.Qt.Orientation.Vertical)
-        right.addWidget(self.compare_view.widget)
-        right.addWidget(info_scroll)
-        right.setSizes([300, 200])
+        #: the run's figures: the workflow shows them in the Segment panel, beside Run
+        self.info_box = info_scroll
         split = QtWidgets.QSplitter(QtCore.Qt.Orientation.Horizontal)
         split.addWidget(self.view.widget)
-        split.addWidget(right)
+        split.addWidget(self.compare_view.widget)
         split.setStretchFactor(0, 3)
         split.setStretchFactor(1, 2)
         stages_page = QtWidgets.QWidget()
@@ -151,6 +157,7 @@ class StageViewer(QtWidgets.QWidget):
         pl.addWidget(pair, 1)
 
         self.pages = QtWidgets.QTabWidget()
+        self.pages.setDocumentMode(True)
         self.pages.addTab(stages_page, "Stages")
         self.pages.addTab(pair_page, "Atlas ↔ patient")
         self.pages.currentChanged.connect(lambda _i: self.refresh())
@@ -158,6 +165,16 @@ class StageViewer(QtWidgets.QWidget):
         lay.setContentsMargins(0, 0, 0, 0)
         lay.addWidget(self.pages)
         self._inputs = None  # (atlas, patient) shown before any run
+        self.partial: dict = {}  # stage -> StageResult of the run in progress
+
+    def showEvent(self, ev) -> None:  # noqa: N802
+        """Shown (the Segment workspace): frame the stage again at the views' real size."""
+        super().showEvent(ev)
+        QtCore.QTimer.singleShot(0, self._reframe)
+
+    def _reframe(self) -> None:
+        if self.isVisible() and not self.view._closed:
+            self.refresh_stage(force=True)
 
     # -- state ---------------------------------------------------------------------------
     def viewports(self) -> list[SegmentViewport]:
@@ -184,10 +201,38 @@ class StageViewer(QtWidgets.QWidget):
             self.view.set_opacity("atlas", self.opacity)
 
     def set_inputs(self, atlas, patient) -> None:
-        """Meshes to show in the input stage before any run."""
+        """Meshes to show in the input stage before any run (and while one is going)."""
         self._inputs = (atlas, patient)
-        if self.controller.run is None:
+        if self.controller.run is None or self.partial:
             self.refresh(force=True)
+
+    def begin_run(self) -> None:
+        """A run starts: forget the partial stages of any earlier one."""
+        self.partial = {}
+
+    def on_stage(self, stage_result) -> None:
+        """A stage of the running pipeline finished: show it now."""
+        if self._inputs is None:
+            return
+        self.partial[stage_result.stage] = stage_result
+        self._shown_stage = None
+        self.stage = stage_result.stage
+        with QtCore.QSignalBlocker(self.stage_tabs):
+            self.stage_tabs.setCurrentIndex(STAGES.index(self.stage))
+        self.pages.setCurrentIndex(0)
+        self.refresh_stage(force=True)
+        self.stage_changed.emit(self.stage)
+
+    def end_run(self) -> None:
+        """The run ended (finished, failed or cancelled): back to the last finished run."""
+        self.partial = {}
+        self.refresh(force=True)
+
+    def _stages(self) -> dict:
+        if self.partial:
+            return self.partial
+        run = self.controller.run
+        return run.stages if run is not None else {}
 
     def set_color_mode(self, mode: str, focus_label: int | None = None) -> None:
         if mode not in review.COLOR_MODES:
@@ -210,14 +255,13 @@ class StageViewer(QtWidgets.QWidget):
         if new_run or force:
             self._shown_run = run
             self._shown_stage = None
-            self.info.setText(format_info(run))
-            self._draw_compare()
+            self.info.setText(format_info(run, self.controller.uncertain_threshold))
             self._draw_pair()
         self.refresh_stage(force=new_run or force)
 
     def _meshes(self):
         run = self.controller.run
-        if run is not None:
+        if run is not None and not self.partial:
             return run.atlas, run.patient
         return self._inputs or (None, None)
 
@@ -230,42 +274,55 @@ class StageViewer(QtWidgets.QWidget):
             v.remove(key, render=False)
         v.hide_scalar_bar(render=False)
         self._shown_stage = self.stage
-        run = self.controller.run
+        stages = self._stages()
         if atlas is None or patient is None:
             v.set_title("no atlas / patient", render=True)
             return
         stage = self.stage
-        if run is None and stage != "input":
-            v.set_title(f"{STAGE_CAPTIONS[stage]} — run the segmentation first")
-            v.show_mesh("patient", patient.points, patient.faces, grey(patient.n_points))
+        if stage != "input":
+            self._draw_compare()
+        if stage not in stages and stage != "input":
+            what = "running…" if self.controller.running else "run the segmentation first"
+            v.set_title(f"{STAGE_CAPTIONS[stage]} — {what}")
+            v.show_mesh("patient", patient.points, patient.faces, grey(patient.n_points), reset_camera=False)
+            self._patient_camera(v, patient)
             return
         v.set_title(STAGE_CAPTIONS[stage])
         if stage == "input":
-            pts = run.stages["input"].atlas_points if run is not None else atlas.points
-            v.show_mesh("atlas", pts, atlas.faces, review.label_rgba(atlas), 1.0, reset_camera=False)
-            v.show_mesh("patient", patient.points, patient.faces, grey(patient.n_points), 1.0, reset_camera=False)
+            # side by side, each framed in its own view (never one at the other's scale)
+            v.show_mesh("atlas", atlas.points, atlas.faces, review.label_rgba(atlas), 1.0, reset_camera=False)
             v.plotter.view_vector(ATLAS_VIEW, ATLAS_UP)
             v.reset_camera()
+            self._draw_input_patient(patient)
         elif stage in ("rigid", "elastic"):
-            pts = run.stages[stage].atlas_points
+            pts = stages[stage].atlas_points
             v.show_mesh("patient", patient.points, patient.faces, grey(patient.n_points), 1.0, reset_camera=False)
             v.show_mesh("atlas", pts, atlas.faces, review.label_rgba(atlas), self.opacity, reset_camera=False)
             self._patient_camera(v, patient)
         else:
             v.show_mesh("patient", patient.points, patient.faces, None, 1.0, reset_camera=False)
             self._patient_camera(v, patient)
+            if self.partial:
+                v.update_colors("patient", review.label_rgba(atlas, stages["labels"].patient_labels), None,
+                                render=False)
             self.update_label_colors(render=False)
             v.render()
+
+    def _draw_input_patient(self, patient) -> None:
+        """The input stage's second view: the patient alone, framed, in grey."""
+        v = self.compare_view
+        for key in list(v.keys()):
+            v.remove(key, render=False)
+        v.set_title("patient, as loaded (its own units)")
+        v.show_mesh("patient", patient.points, patient.faces, grey(patient.n_points), reset_camera=False)
+        v.plotter.view_vector(ATLAS_VIEW, ATLAS_UP)
+        v.reset_camera()
 
     def patient_view_vectors(self) -> tuple[np.ndarray, np.ndarray]:
         """(view direction, up) in the patient frame: the atlas view turned by the ICP rotation,
         so every stage shows the skull from the same anatomical side."""
-        run = self.controller.run
         d, up = np.asarray(ATLAS_VIEW, float), np.asarray(ATLAS_UP, float)
-        if run is None:
-            return d, up
-        m = np.asarray(run.result.rigid.to_dict()["matrix"], dtype=float)[:3, :3]
-        r = m / (np.cbrt(abs(np.linalg.det(m))) or 1.0)
+        r = self._rotation()
         return r @ d, r @ up
 
     def _patient_camera(self, v: SegmentViewport, patient) -> None:
@@ -313,7 +370,7 @@ class StageViewer(QtWidgets.QWidget):
 
     def update_label_colors(self, *, render: bool = True) -> None:
         """Recolour the labels stage in place (after an edit or a review-mode change)."""
-        if self.stage != "labels" or self.controller.run is None or not self.view.has("patient"):
+        if self.stage != "labels" or self.controller.run is None or not self.view.has("patient") or self.partial:
             return
         rgba, bar = self.label_colors()
         title = STAGE_CAPTIONS["labels"] if self.color_mode == "labels" else \
@@ -347,19 +404,20 @@ class StageViewer(QtWidgets.QWidget):
         v = self.compare_view
         for key in list(v.keys()):
             v.remove(key, render=False)
-        run = self.controller.run
-        if run is None:
+        v.set_title("left: no registration · right: rigid only")
+        stages = self._stages()
+        atlas, p = self._meshes()
+        if p is None or "rigid" not in stages or "input" not in stages:
             v.render()
             return
-        p = run.patient
-        mesh = run.result.mesh
+        mesh = atlas
         d, up = self.patient_view_vectors()
         side = np.cross(up, d)  # screen-right (pyvista view vectors point at the camera)
         side /= np.linalg.norm(side) or 1.0
         ext = np.abs((p.points - p.points.mean(axis=0)) @ side)
         dx = 2.3 * float(ext.max())
         for i, stage in enumerate(("input", "rigid")):
-            labels = run.stages[stage].patient_labels
+            labels = stages[stage].patient_labels
             v.show_mesh(f"patient_{stage}", p.points, p.faces, review.label_rgba(mesh, labels), 1.0,
                         offset=tuple(i * dx * side), reset_camera=False)
         v.plotter.view_vector(d, up)
@@ -385,10 +443,10 @@ class StageViewer(QtWidgets.QWidget):
         self.link.sync(0)
 
     def _rotation(self) -> np.ndarray:
-        run = self.controller.run
-        if run is None:
+        rigid = self._stages().get("rigid")
+        if rigid is None or "matrix" not in rigid.info:
             return np.eye(3)
-        m = np.asarray(run.result.rigid.to_dict()["matrix"], dtype=float)[:3, :3]
+        m = np.asarray(rigid.info["matrix"], dtype=float)[:3, :3]
         return m / (np.cbrt(abs(np.linalg.det(m))) or 1.0)
 
     def close_views(self) -> None:

@@ -1,11 +1,13 @@
 """Wiring of the segmentation workflow into the editor's :class:`~app.main_window.MainWindow`.
 
-``install(window)`` adds a *Segment* menu and three docks (Segment: inputs, parameters, run;
-Stages: the stage viewer; Review: colour modes, label table, ground truth) through the
-window's extension points (``add_dock``, ``menu``, ``add_action``, ``set_document``,
-``set_active``, ``document_changed``). A finished run becomes the editable document
-``"result"``: the editor's paint tools, undo and history work on it, and the stage viewer and
-the review table follow its edits.
+``install(window)`` adds a *Segment* menu, two docks (Segment: inputs, parameters, run;
+Review: colour modes, label table, ground truth, export) and the stage viewer as the central
+page of the Segment workspace, through the window's extension points (``add_dock``,
+``add_central_page``, ``menu``, ``add_action``, ``set_document``, ``set_active``,
+``document_changed``). The stage viewer fills in each stage as the run finishes it. A
+finished run becomes the editable document ``"result"``, shown alone and framed in the main
+3-D view of the Review workspace: the editor's paint tools, undo and history correct it
+there, and the stage viewer and the review table follow its edits.
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from PySide6 import QtCore, QtWidgets
 from atlasseg.app.segment.controller import SegmentController
 from atlasseg.app.segment.review_panel import ReviewPanel
 from atlasseg.app.segment.run_panel import MESH_FILTER, RunPanel
-from atlasseg.app.segment.stage_viewer import StageViewer
+from atlasseg.app.segment.stage_viewer import StageViewer, format_info
+from atlasseg.app.units import file_units as units_of
 from atlasseg.core.errors import AtlassegError
 
 RESULT_KEY = "result"
@@ -37,18 +40,10 @@ class SegmentWorkflow(QtCore.QObject):
         right = QtCore.Qt.DockWidgetArea.RightDockWidgetArea
         self.segment_dock = window.add_dock("segment", "Segment", self.run_panel, right)
         self.review_dock = window.add_dock("review", "Review", self.review_panel, right)
-        # the right column keeps the full height; the stages sit under the 3-D view only
-        window.setCorner(QtCore.Qt.Corner.BottomRightCorner, right)
-        self.stages_dock = window.add_dock("stages", "Stages", self.stage_viewer,
-                                           QtCore.Qt.DockWidgetArea.BottomDockWidgetArea)
-        try:
-            window.tabifyDockWidget(window.dock("labels"), self.segment_dock)
-            window.tabifyDockWidget(self.segment_dock, self.review_dock)
-        except (KeyError, RuntimeError):
-            pass
-        self.segment_dock.raise_()
-        QtCore.QTimer.singleShot(0, self._initial_sizes)
+        window.add_central_page("stages", self.stage_viewer)
+        self.run_panel.add_info(self.stage_viewer.info_box)
         self._build_menu()
+        self.review_panel.add_result_buttons(self.result_actions)
         self._refresh_timer = QtCore.QTimer(self)
         self._refresh_timer.setSingleShot(True)
         self._refresh_timer.setInterval(120)
@@ -60,23 +55,19 @@ class SegmentWorkflow(QtCore.QObject):
         c.run_failed.connect(self._on_failed)
         c.run_cancelled.connect(lambda: window.statusBar().showMessage("segmentation cancelled; nothing changed", 5000))
         c.running_changed.connect(self._on_running)
+        c.stage_result.connect(self.stage_viewer.on_stage)
         c.evaluation_changed.connect(self._on_evaluation)
         self.review_panel.mode_changed.connect(self._on_mode)
         self.review_panel.focus_requested.connect(self.focus_label)
-        self.review_panel.threshold_changed.connect(lambda _v: self.stage_viewer.update_label_colors())
+        self.review_panel.threshold_changed.connect(self._on_threshold)
         self.review_panel.load_truth_requested.connect(self.choose_truth)
         self.review_panel.clear_truth_requested.connect(lambda: c.set_truth(None))
         window.document_changed.connect(self._on_document_changed)
         self.run_panel.set_editor_atlas_available("atlas" in window.documents)
         self.run_panel.confirm_start = self._confirm_new_run
+        self.review_panel.stages_requested.connect(lambda: self.show_stage(self.stage_viewer.stage))
+        window.restore_workspace()  # the workspaces now have all their docks and pages
 
-    def _initial_sizes(self) -> None:
-        """The Segment / Review tab group gets most of the right column's height."""
-        w = self.window
-        try:
-            w.resizeDocks([self.segment_dock], [int(w.height() * 0.6)], QtCore.Qt.Orientation.Vertical)
-        except RuntimeError:  # the window is already gone
-            pass
 
     # -- menu -------------------------------------------------------------------------------
     def _build_menu(self) -> None:
@@ -84,7 +75,8 @@ class SegmentWorkflow(QtCore.QObject):
         m = w.menu("&Segment")
         self.run_action = w.add_action(m, "&Run segmentation", self.run_panel.run, shortcut="F5",
                                        tip="Segment the patient with the atlas (ICP, TPS, label transfer)")
-        self.cancel_action = w.add_action(m, "&Cancel", self.controller.cancel, shortcut="Shift+F5")
+        self.cancel_action = w.add_action(m, "&Cancel", self.controller.cancel, shortcut="Shift+F5",
+                                          tip="Stop the run; the previous result stays (Shift+F5)")
         self.cancel_action.setEnabled(False)
         m.addSeparator()
         stages = m.addMenu("Show &stage")
@@ -108,8 +100,8 @@ class SegmentWorkflow(QtCore.QObject):
         return self.controller.running
 
     def show_stage(self, stage: str) -> None:
-        self.stages_dock.show()
-        self.stages_dock.raise_()
+        """The Segment workspace with ``stage`` in the stage viewer."""
+        self.window.switch_workspace("segment")
         self.stage_viewer.set_stage(stage)
 
     def _confirm_new_run(self) -> bool:
@@ -138,21 +130,46 @@ class SegmentWorkflow(QtCore.QObject):
         self.stage_viewer.set_inputs(atlas, patient)
         return True
 
+    def _preview_inputs(self) -> None:
+        """Read the inputs for the progressive stage views; a failure is the run's to report."""
+        from atlasseg.core.io import read_mesh
+
+        c = self.controller
+        try:
+            atlas, _name = c.atlas_source()
+            if not hasattr(atlas, "points"):
+                atlas = read_mesh(atlas, require_labels=True)
+            patient = read_mesh(c.patient_path)
+        except (AtlassegError, OSError):
+            self.stage_viewer._inputs = None
+            return
+        self.stage_viewer._inputs = (atlas, patient)
+
     def layout_for_screenshot(self) -> None:
-        """Give the Stages dock most of the window (for --stage --screenshot)."""
-        w = self.window
-        self.stages_dock.show()
-        self.stages_dock.raise_()
-        QtWidgets.QApplication.processEvents()
-        w.resizeDocks([self.stages_dock], [int(w.height() * 0.7)], QtCore.Qt.Orientation.Vertical)
+        """Show the stage viewer (the Segment workspace's central page), rendered."""
+        self.window.switch_workspace("segment")
         QtWidgets.QApplication.processEvents()
         for v in self.stage_viewer.viewports():
             v.render()
 
     def focus_label(self, label_id: int) -> None:
+        """Highlight a label in the stage viewer and frame it in the Review 3-D view."""
         lid = None if label_id < 0 else int(label_id)
-        self.stages_dock.show()
         self.stage_viewer.focus(lid)
+        w = self.window
+        doc = self.controller.document
+        if doc is not None and w.documents.get(RESULT_KEY) is doc and w.viewport.has(RESULT_KEY):
+            from atlasseg.app.segment import review
+
+            bounds = review.focus_bounds(doc.points, doc.labels == lid) if lid is not None else None
+            ren = w.viewport.plotter.renderer
+            if bounds is not None:
+                ren.ResetCamera(*[float(b) for b in bounds])
+            else:
+                ren.ResetCamera(w.viewport._meshes[RESULT_KEY].actor.GetBounds())
+            ren.ResetCameraClippingRange()
+            w.tools.invalidate()
+            w.viewport.render()
 
     def _error(self, message: str, title: str = "Segmentation") -> None:
         self.window.show_error(message, title=title)
@@ -239,21 +256,32 @@ class SegmentWorkflow(QtCore.QObject):
     def _on_running(self, running: bool) -> None:
         self.run_action.setEnabled(not running)
         self.cancel_action.setEnabled(running)
+        if running:
+            self.stage_viewer.begin_run()
+            self._preview_inputs()  # the inputs the stages are drawn on, as they finish
+        elif self.stage_viewer.partial:
+            self.stage_viewer.end_run()
+
+    def _on_threshold(self, _value: float) -> None:
+        self.stage_viewer.info.setText(format_info(self.controller.run, self.controller.uncertain_threshold))
+        self.stage_viewer.update_label_colors()
+        self._color_result_view()
 
     def _on_finished(self) -> None:
         doc = self.controller.document
         w = self.window
         vp = w.viewport
         offset = vp.offset("patient") if vp.has("patient") else None
-        w.set_document(RESULT_KEY, doc, offset=offset)
-        if vp.has("patient"):
-            vp.set_mesh_visible("patient", False)  # the result is the patient, labelled
-        w.set_active(RESULT_KEY)
+        del offset
+        doc.units = units_of(self.controller.patient_path)
+        w.set_document(RESULT_KEY, doc)
         for a in self.result_actions:
             a.setEnabled(True)
+        self.stage_viewer.partial = {}
         self.stage_viewer.refresh()
         self.review_panel.refresh()
-        self.stages_dock.show()
+        w.switch_workspace("review")  # the result, framed alone in the 3-D view, takes paint
+        w.set_active(RESULT_KEY)
         run = self.controller.run
         w.statusBar().showMessage(
             f"segmented {run.patient_name}: ICP rms {run.result.rigid.rms:.4g}, scale {run.result.rigid.scale:.4g}, "
@@ -271,12 +299,30 @@ class SegmentWorkflow(QtCore.QObject):
             self.review_panel.set_mode("wrong")  # a new truth: show where it disagrees
         self._truth_seen = truth
         self.stage_viewer.update_label_colors()
+        self._color_result_view()
 
     def _on_mode(self, mode: str) -> None:
-        self.stages_dock.show()
         if self.stage_viewer.stage != "labels":
             self.stage_viewer.set_stage("labels")
         self.stage_viewer.set_color_mode(mode, self.stage_viewer.focus_label)
+        self._color_result_view()
+
+    def _color_result_view(self) -> None:
+        """The Review 3-D view shows the colour mode too (labels: the document's colours)."""
+        w = self.window
+        doc = self.controller.document
+        if doc is None or w.documents.get(RESULT_KEY) is not doc or not w.viewport.has(RESULT_KEY):
+            return
+        sv = self.stage_viewer
+        if sv.color_mode == "labels" or self.controller.run is None:
+            rgba = doc.colors()
+        else:
+            focus, sv.focus_label = sv.focus_label, None
+            try:
+                rgba, _bar = sv.label_colors()
+            finally:
+                sv.focus_label = focus
+        w.viewport.update_colors(RESULT_KEY, rgba, None)
 
     def _on_document_changed(self, key: str, what: str) -> None:
         if key == "atlas":
@@ -306,6 +352,8 @@ class SegmentWorkflow(QtCore.QObject):
         else:
             self.review_panel.refresh()
             self.stage_viewer.update_label_colors()
+        if self.stage_viewer.color_mode != "labels":
+            self._color_result_view()
         self._reeval_pending = False
 
     def refresh_now(self) -> None:

@@ -430,15 +430,20 @@ def test_layout_recent_files_and_reference_images_are_remembered(make_window, sm
     assert win2.doc is not None and win2.doc.path == small_mesh_path
 
 
-def test_help_page_and_patient_beside_atlas(window, atlas_path):
+def test_help_page_and_patient_in_its_own_frame(window, atlas_path):
     win = window
     assert win.open_file(atlas_path)
     patient = atlas_path.parent / "sample_patient.vtp"
     if patient.exists():
         assert win.open_file(patient, "patient")
         assert win.viewport.keys() == ["atlas", "patient"]
-        assert win.viewport.offset("patient")[0] > 0
+        # one mesh per view: the patient is never drawn at the atlas's scale beside it
+        assert not win.viewport._meshes["patient"].actor.GetVisibility()
         assert win.doc is win.documents["atlas"]  # edits still go to the atlas
+        win.set_active("patient")
+        assert not win.viewport._meshes["atlas"].actor.GetVisibility()
+        assert win.viewport._meshes["patient"].actor.GetVisibility()
+        win.set_active("atlas")
     win.show_help()
     assert win.help_dialog.isVisible()
     assert "Flood" in win.help_dialog.findChild(QtWidgets.QTextBrowser).toPlainText()

@@ -30,9 +30,21 @@ def panel(qtbot):
 
 
 def all_keys():
+    """Every leaf parameter, nested sections (``rigid.search``, ...) flattened."""
+    import typing
+
+    def leaves(cls, prefix):
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            key = f"{prefix}.{f.name}" if prefix else f.name
+            if dataclasses.is_dataclass(hints[f.name]):
+                yield from leaves(hints[f.name], key)
+            else:
+                yield key
+
     keys = [f.name for f in dataclasses.fields(SegmentParams) if f.name not in SECTIONS]
     for sec, cls in SECTIONS.items():
-        keys += [f"{sec}.{f.name}" for f in dataclasses.fields(cls)]
+        keys += list(leaves(cls, sec))
     return keys
 
 

@@ -20,7 +20,7 @@ from atlasseg.core.io import read_color_table, read_mesh, write_mesh
 from atlasseg.core.mesh import LabelledMesh
 from atlasseg.core.params import SegmentParams, preset_params
 from atlasseg.core.progress import Progress
-from tests.conftest import RESOURCES, ROOT
+from tests.helpers import RESOURCES, ROOT, distinctive, label_pixels  # noqa: F401 - re-used by test_segment_panels
 
 RUN_TIMEOUT = 120_000
 
@@ -94,34 +94,6 @@ def done(seg, qtbot, case_files):
 
 
 # ----------------------------------------------------------------------------- pixel probes
-def label_pixels(img: np.ndarray, colors, *, cos_min: float = 0.9985, min_value: int = 40) -> dict:
-    """{colour index: pixel count} of pixels whose RGB direction matches that colour best."""
-    px = img[..., :3].reshape(-1, 3).astype(float)
-    bright = px.max(axis=1) >= min_value
-    px = px[bright]
-    cols = np.asarray(colors, dtype=float)
-    pn = px / np.linalg.norm(px, axis=1, keepdims=True)
-    cn = cols / np.linalg.norm(cols, axis=1, keepdims=True)
-    cos = pn @ cn.T
-    best = cos.argmax(axis=1)
-    ok = cos[np.arange(len(px)), best] >= cos_min
-    ids, counts = np.unique(best[ok], return_counts=True)
-    return dict(zip(ids.tolist(), counts.tolist()))
-
-
-def distinctive(table, labels, n=6):
-    """The ``n`` most frequent labels whose colours are not grey-ish (for the probes)."""
-    ids, counts = np.unique(labels[labels > 0], return_counts=True)
-    out = []
-    for lid in ids[np.argsort(-counts)]:
-        c = np.array(table.get(int(lid)).color, dtype=float)
-        if c.max() - c.min() > 60:
-            out.append(int(lid))
-        if len(out) == n:
-            break
-    return out
-
-
 def probe_labels(view, table, labels, need: int = 3, min_px: int = 80):
     ids = distinctive(table, labels)
     img = view.screenshot()

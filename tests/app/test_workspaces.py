@@ -1,0 +1,315 @@
+"""The GUI a clinician opens (issue 13): workspaces, the first screen, sizes in the mesh's own
+units, feedback, help, merge groups in the atlas file, progressive stages, correction in
+Review, the reference atlas. Driven as a user would (buttons, real mouse events) at the
+default 1400x900 window, checked where the user sees it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.gui
+
+from PySide6 import QtCore, QtGui, QtWidgets  # noqa: E402
+
+from tests.app.test_pick_under_cursor import screen_xy, send, settle, visible_vertices  # noqa: E402
+from tests.app.test_segment_workflow import case_files, run_and_wait, small_params  # noqa: E402,F401
+from tests.conftest import RESOURCES  # noqa: E402
+
+ATLAS = RESOURCES / "skull_atlas.vtp"
+PATIENT = RESOURCES / "sample_patient.vtp"
+needs_bundled = pytest.mark.skipif(not (ATLAS.exists() and PATIENT.exists()), reason="bundled data missing")
+
+
+@pytest.fixture
+def gui(make_window, qtbot):
+    """A 1400x900 window with the segmentation workflow, as ``atlasseg-gui`` builds it."""
+    from atlasseg.app.segment import install
+
+    def make():
+        win = make_window()
+        wf = install(win)
+        win.resize(1400, 900)
+        QtWidgets.QApplication.processEvents()
+        return win, wf
+
+    return make
+
+
+def view_share(win) -> float:
+    """Share of the window's area taken by the visible 3-D views of the central page."""
+    QtWidgets.QApplication.processEvents()
+    views = [win.viewport] + list(win.extra_viewports())
+    area = sum(v.widget.width() * v.widget.height() for v in views
+               if v.widget.isVisible() and win.pages.isAncestorOf(v.widget))
+    return area / (win.width() * win.height())
+
+
+def visible_docks(win) -> set[str]:
+    return {k for k, d in win._docks.items() if d.isVisible()}
+
+
+# ----------------------------------------------------------------------------- workspaces
+@needs_bundled
+def test_start_panel_then_each_workspace_gives_the_view_60_percent(gui, qtbot, tmp_path):
+    win, wf = gui()
+    # the first screen: what to do, no dead dark view, empty docks hidden
+    assert win.page == "start" and win.start_panel.isVisible()
+    for b in (win.start_panel.open_button, win.start_panel.paint_button, win.start_panel.sample_button):
+        assert b.isVisible() and b.toolTip()
+    assert not ({"labels", "tool_options", "history", "review"} & visible_docks(win))
+    assert not win.workspaces.bar.isTabEnabled(2)  # Review: nothing to review yet
+    # segment the sample: the bundled inputs, side by side, each framed in its own view
+    win.start_panel.sample_button.click()
+    qtbot.waitUntil(lambda: win.workspaces.current == "segment", timeout=5000)
+    sv = wf.stage_viewer
+    qtbot.wait(100)  # the stage views are framed again at their shown size
+    assert win.page == "stages" and sv.stage == "input"
+    assert sv.view.keys() == ["atlas"] and sv.compare_view.keys() == ["patient"]
+    for view, key, mesh in ((sv.view, "atlas", win.documents["atlas"]), (sv.compare_view, "patient",
+                                                                          win.documents["patient"])):
+        view.render()
+        d = view.world_to_display(key, mesh.points[::50])
+        w, h = view.plotter.render_window.GetSize()
+        # framed: the mesh spans at least half the view one way, and fits inside it
+        span = max(np.ptp(d[:, 0]) / w, np.ptp(d[:, 1]) / h)
+        assert 0.5 < span <= 1.0, (key, span)
+    shares = {"segment": view_share(win)}
+    assert win.workspaces.current == "segment" and "segment" in visible_docks(win)
+    # the main view never draws the patient at the atlas's scale: one mesh, framed
+    win.switch_workspace("edit")
+    assert win.page == "view" and win.doc is win.documents["atlas"]
+    vp = win.viewport
+    assert [k for k in vp.keys() if vp._meshes[k].actor.GetVisibility()] == ["atlas"]
+    assert {"labels", "tool_options"} <= visible_docks(win)
+    assert not win.dock("labels").visibleRegion().isEmpty()  # the label table is raised
+    shares["edit"] = view_share(win)
+    assert shares["edit"] >= 0.60 and shares["segment"] >= 0.60, shares  # (Review: next test)
+
+
+def test_review_workspace_result_fills_its_view_and_takes_paint(gui, qtbot, case_files):  # noqa: F811
+    """After a run the result is alone and framed in the 3-D view of Review; a brush stroke
+    (real mouse events) corrects it there, in its own units, and undo takes it back."""
+    win, wf = gui()
+    assert win.open_file(case_files["atlas"])
+    wf.controller.set_atlas_path(case_files["atlas"])
+    wf.controller.set_patient_path(case_files["patient"])
+    run_and_wait(qtbot, wf, small_params())
+    assert win.workspaces.current == "review" and win.page == "view"
+    assert view_share(win) >= 0.60
+    assert "review" in visible_docks(win) and "segment" not in visible_docks(win)
+    doc = win.doc
+    assert doc is wf.controller.document and win.workspace.active_key == "result"
+    vp = win.viewport
+    assert [k for k in vp.keys() if vp._meshes[k].actor.GetVisibility()] == ["result"]
+    # sizes in the result's own units: ~2 % of its diagonal, shown as "units" (not mm)
+    diag = float(np.linalg.norm(np.ptp(doc.points, axis=0)))
+    assert doc.units == "units"
+    assert win.tools.settings.brush_radius_mm == pytest.approx(0.02 * diag, rel=0.06)
+    assert win.options_panel.brush.suffix() == " units"
+    assert wf.review_panel.table.horizontalHeaderItem(4).text() == "Area units²"
+    assert "result:" in win.counts_label.text()  # the counts follow the active document
+    # framed: the result spans most of the view
+    xy = screen_xy(win, "result", doc.points)
+    w, h = vp.widget.width(), vp.widget.height()
+    assert max(np.ptp(xy[:, 0]) / w, np.ptp(xy[:, 1]) / h) > 0.5
+    # correct: a brush stroke across the result with another label
+    rng = np.random.default_rng(3)
+    tv = visible_vertices(win, "result", rng, 40)
+    start = tv[0]
+    lid = next(int(i) for i in doc.table.ids if i != doc.labels[start])
+    win.labels_panel.set_current_label(lid)
+    win.tools.set_tool("brush")
+    p0 = screen_xy(win, "result", doc.points[[start]])[0]
+    before = doc.labels.copy()
+    path = [QtCore.QPointF(p0[0] + dx, p0[1]) for dx in range(0, 30, 5)]
+    send(vp.widget, "press", path[0])
+    for p in path[1:]:
+        send(vp.widget, "move", p)
+        settle(qtbot, 25)
+    send(vp.widget, "release", path[-1])
+    settle(qtbot)
+    changed = np.flatnonzero(doc.labels != before)
+    assert len(changed) > 0 and np.all(doc.labels[changed] == lid) and start in changed
+    assert len(changed) < 0.2 * doc.n_points  # a stroke, not a flood of the patient
+    assert doc.undo() is not None
+    np.testing.assert_array_equal(doc.labels, before)
+
+
+def test_progressive_stage_views(gui, qtbot, case_files):  # noqa: F811
+    """Each stage is drawn in the stage viewer as soon as it finishes, before the run ends."""
+    win, wf = gui()
+    ctl, sv = wf.controller, wf.stage_viewer
+    ctl.set_atlas_path(case_files["atlas"])
+    ctl.set_patient_path(case_files["patient"])
+    wf.show_stage("input")
+    seen = []
+
+    def record(s):  # connected after the viewer: what the user sees at that moment
+        seen.append((s.stage, sv.stage, sorted(sv.view.keys()), ctl.run is None,
+                     sv.view.plotter.renderer.GetActors().GetNumberOfItems() > 0))
+
+    ctl.stage_result.connect(record)
+    run_and_wait(qtbot, wf, small_params())
+    assert [s[0] for s in seen] == ["input", "rigid", "elastic", "labels"]
+    for stage, shown, keys, no_run_yet, drawn in seen:
+        assert shown == stage and no_run_yet and drawn
+        assert keys == (["atlas"] if stage == "input" else ["atlas", "patient"] if stage != "labels"
+                        else ["patient"])
+    assert not sv.partial  # the finished run replaced the partial views
+
+
+def test_layouts_remembered_per_workspace(gui, qtbot, small_mesh_path):
+    win, wf = gui()
+    assert win.open_file(small_mesh_path)
+    labels = win.dock("labels")
+    win.resizeDocks([labels], [520], QtCore.Qt.Orientation.Horizontal)
+    QtWidgets.QApplication.processEvents()
+    edit_width = labels.width()
+    win.switch_workspace("segment")
+    seg = win.dock("segment")
+    win.resizeDocks([seg], [330], QtCore.Qt.Orientation.Horizontal)
+    QtWidgets.QApplication.processEvents()
+    seg_width = seg.width()
+    assert abs(seg_width - edit_width) > 60
+    win.switch_workspace("edit")
+    QtWidgets.QApplication.processEvents()
+    assert abs(labels.width() - edit_width) <= 8
+    win.switch_workspace("segment")
+    QtWidgets.QApplication.processEvents()
+    assert abs(seg.width() - seg_width) <= 8
+    win.close()
+    # a new window: the same workspace, the same sizes
+    win2, _wf2 = gui()
+    QtWidgets.QApplication.processEvents()
+    assert win2.workspaces.current == "segment"
+    assert abs(win2.dock("segment").width() - seg_width) <= 8
+
+
+# ----------------------------------------------------------------------------- feedback
+def test_click_on_nothing_says_so_and_swatch_shows_the_label(window, qtbot, small_mesh_path):
+    win = window
+    assert win.open_file(small_mesh_path)
+    win.resize(1400, 900)
+    QtWidgets.QApplication.processEvents()
+    lid = int(win.doc.table.ids[0])
+    win.labels_panel.set_current_label(lid)
+    assert win.doc.table.name_of(lid) in win.swatch.text()
+    for tool in ("flood", "brush"):
+        win.tools.set_tool(tool)
+        win.statusBar().clearMessage()
+        corner = QtCore.QPointF(5, 5)  # the background
+        assert win.viewport.pick(5, 5) is None
+        before = win.doc.labels.copy()
+        send(win.viewport.widget, "press", corner)
+        send(win.viewport.widget, "release", corner)
+        settle(qtbot)
+        assert "nothing under the cursor" in win.statusBar().currentMessage(), tool
+        np.testing.assert_array_equal(win.doc.labels, before)
+
+
+def _all_fields(root: QtWidgets.QWidget):
+    kinds = (QtWidgets.QAbstractButton, QtWidgets.QAbstractSpinBox, QtWidgets.QComboBox,
+             QtWidgets.QLineEdit, QtWidgets.QSlider)
+    for w in root.findChildren(QtWidgets.QWidget):
+        if isinstance(w, kinds) and w.isVisibleTo(root) and not isinstance(w.parent(), (QtWidgets.QAbstractSpinBox,
+                                                                                         QtWidgets.QComboBox)):
+            if type(w).__name__ in ("QDockWidgetTitleButton", "QToolBarExtension"):
+                continue
+            yield w
+
+
+def _tip(w: QtWidgets.QWidget) -> str:
+    p = w
+    while p is not None:  # a field's tooltip may sit on its editor row
+        if p.toolTip():
+            return p.toolTip()
+        if isinstance(p, QtWidgets.QDockWidget):
+            break
+        p = p.parentWidget()
+    return ""
+
+
+def test_tooltips_on_every_tool_and_field(gui, small_mesh_path):
+    win, wf = gui()
+    assert win.open_file(small_mesh_path)
+    wf.run_panel.set_advanced(True)
+    missing = []
+    for name, dock in win._docks.items():
+        for w in _all_fields(dock.widget()):
+            if not _tip(w):
+                missing.append(f"{name}: {type(w).__name__} {getattr(w, 'text', lambda: '')()!r}")
+    assert not missing, missing
+    for name, act in win.tool_actions.items():  # tools: what they do and their shortcut
+        assert act.shortcut().toString() in act.toolTip() and len(act.toolTip()) > 40, name
+    assert "Shift+F5" in wf.run_panel.cancel_button.toolTip()
+
+
+@needs_bundled
+def test_units_help_and_reference_atlas(window, qtbot):
+    win = window
+    assert win.open_file(ATLAS)
+    doc = win.doc
+    assert doc.units == "mm" and win.options_panel.brush.suffix() == " mm"
+    assert win.labels_panel.table.horizontalHeaderItem(7).text() == "Area mm²"
+    diag = float(np.linalg.norm(np.ptp(doc.points, axis=0)))
+    assert win.tools.settings.brush_radius_mm == pytest.approx(0.02 * diag, rel=0.06)
+    # F1: the workflow in five steps, a picture each
+    win.show_help()
+    browser = win.help_dialog.findChild(QtWidgets.QTextBrowser)
+    text = browser.toPlainText()
+    for step in ("1. Paint", "2. Check the coverage", "3. Segment", "4. Review", "5. Correct and export"):
+        assert step in text
+    from atlasseg.app.help import STEPS, help_dir
+
+    for name, *_ in STEPS:
+        img = QtGui.QImage(str(help_dir() / name))
+        assert not img.isNull() and img.width() >= 300
+    win.help_dialog.close()
+    # the reference panel: the bundled atlas with the painted bone lit, from the camera's side
+    from atlasseg.app.panels.reference_atlas import ReferenceAtlas
+
+    ref = ReferenceAtlas(size=(200, 160))
+    try:
+        lit = {}
+        for side, d in (("front", (0, 1, 0)), ("back", (0, -1, 0))):  # -y is anterior
+            img = ref.image("frontal bone", d, (0, 0, 1)).astype(int)
+            r, g, b = img[..., 0], img[..., 1], img[..., 2]  # shaded magenta
+            lit[side] = int(((r > 120) & (r - g > 80) & (b - g > 50)).sum())
+        assert lit["front"] > 1500 and lit["front"] > 5 * lit["back"], lit
+    finally:
+        ref.close()
+    dock = win.dock("reference_images")
+    dock.show()
+    dock.raise_()
+    win.labels_panel.set_current_label(int(doc.table.ids[0]))
+    qtbot.waitUntil(lambda: win.images_panel.atlas_picture.pixmap() is not None
+                    and not win.images_panel.atlas_picture.pixmap().isNull(), timeout=5000)
+    assert doc.table.name_of(int(doc.table.ids[0])) in win.images_panel.atlas_caption.text()
+
+
+# ----------------------------------------------------------------------------- merge groups
+@needs_bundled
+def test_paper_groups_survive_save_and_reopen(make_window, tmp_path):
+    win = make_window()
+    assert win.open_file(ATLAS)
+    doc = win.doc
+    original = doc.labels.copy()
+    names = {lab.id: lab.name for lab in doc.table}
+    win.apply_paper_groups()
+    assert len(doc.table) == 6
+    assert win.labels_panel.table.rowCount() == 6
+    path = tmp_path / "grouped.vtp"
+    assert win._save_to(doc, path)
+    win.close()
+    win2 = make_window()
+    assert win2.open_file(path)
+    doc2 = win2.doc
+    assert [lab.name for lab in doc2.table] == [lab.name for lab in doc.table]
+    panel = win2.labels_panel
+    for gid in [int(i) for i in doc2.table.ids]:
+        if doc2.can_split(gid):
+            panel.set_current_label(gid)
+            panel.split_current()
+    np.testing.assert_array_equal(doc2.labels, original)
+    assert {lab.id: lab.name for lab in doc2.table} == names
