@@ -15,14 +15,12 @@ from __future__ import annotations
 
 import argparse
 import csv
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from atlasseg.core.io import read_mesh, write_color_table, write_mesh
+from atlasseg.core.parts import Part, atlas_from_parts
 
-from atlasseg.core.io import read_mesh, write_color_table, write_mesh  # noqa: E402
-from atlasseg.core.parts import Part, atlas_from_parts  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]  # the checkout: resources/ and ../shared/data
 
 # Bone colours (RGB), loosely after anatomy atlases: one hue per bone, paired bones close.
 BONE_COLORS = {

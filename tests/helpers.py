@@ -235,3 +235,34 @@ BAD_INPUTS = {
     "truncated_off": (MeshReadError, "truncated"),
     "binary_junk_off": (MeshReadError, "junk.off"),
 }
+
+
+# ---------------------------------------------------------------------------------------
+# screenshots: which label colours are visible (GUI and render tests)
+# ---------------------------------------------------------------------------------------
+def label_pixels(img: np.ndarray, colors, *, cos_min: float = 0.9985, min_value: int = 40) -> dict:
+    """{colour index: pixel count} of pixels whose RGB direction matches that colour best."""
+    px = img[..., :3].reshape(-1, 3).astype(float)
+    bright = px.max(axis=1) >= min_value
+    px = px[bright]
+    cols = np.asarray(colors, dtype=float)
+    pn = px / np.linalg.norm(px, axis=1, keepdims=True)
+    cn = cols / np.linalg.norm(cols, axis=1, keepdims=True)
+    cos = pn @ cn.T
+    best = cos.argmax(axis=1)
+    ok = cos[np.arange(len(px)), best] >= cos_min
+    ids, counts = np.unique(best[ok], return_counts=True)
+    return dict(zip(ids.tolist(), counts.tolist()))
+
+
+def distinctive(table, labels, n=6):
+    """The ``n`` most frequent labels whose colours are not grey-ish (for the probes)."""
+    ids, counts = np.unique(labels[labels > 0], return_counts=True)
+    out = []
+    for lid in ids[np.argsort(-counts)]:
+        c = np.array(table.get(int(lid)).color, dtype=float)
+        if c.max() - c.min() > 60:
+            out.append(int(lid))
+        if len(out) == n:
+            break
+    return out

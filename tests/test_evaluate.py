@@ -1,3 +1,5 @@
+"""core.evaluate: vertex accuracy, per-label Dice and boundary error on known label maps."""
+
 import numpy as np
 import pytest
 

@@ -166,3 +166,12 @@ def test_cycle_check_finds_a_planted_cycle(package_copy):
     plant(package_copy / "atlasseg", "core.history", "import atlasseg.core.paint")
     found = import_cycles(package_copy)
     assert ["atlasseg.core.history", "atlasseg.core.paint"] in found["cycles"]
+
+
+def test_gui_model_imports_without_qt_at_run_time():
+    """The static contract, checked by importing: the package ``__init__`` files run too."""
+    code = ("import sys, atlasseg.app.document, atlasseg.app.segment.review, atlasseg.app.segment.export; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('PySide6', 'pyvistaqt', 'shiboken6')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                         env=_env(None), timeout=120, check=True)
+    assert out.stdout.strip() == "[]"

@@ -1,3 +1,5 @@
+"""core.render: offscreen PNGs of labelled meshes (label colours, anatomical pose, stage montage)."""
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
