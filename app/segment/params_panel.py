@@ -150,7 +150,8 @@ class FieldEditor(QtWidgets.QWidget):
             self.kind = "int"
             w = QtWidgets.QSpinBox()
             w.setRange(-(2**31 - 1), 2**31 - 1)
-            if name in ("seed", "n_control") or name.startswith(("n_", "max_", "min_")) or name in ("k", "rounds", "iterations", "chunk_size"):
+            if (name in ("seed", "n_control", "k", "rounds", "iterations", "chunk_size")
+                    or name.startswith(("n_", "max_", "min_"))):
                 w.setRange(-1 if name == "min_island_size" else 0, 2**31 - 1)
             w.setKeyboardTracking(False)
             w.valueChanged.connect(self.changed)

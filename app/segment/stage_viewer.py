@@ -61,10 +61,12 @@ def format_info(run, threshold: float = 0.3) -> str:
     res = run.result
     r = res.rigid.to_dict()
     t = res.timings
-    rows = [("atlas / patient", f"{run.atlas_name} ({run.atlas.n_points} v) / {run.patient_name} ({run.patient.n_points} v)"),
+    rows = [("atlas / patient",
+             f"{run.atlas_name} ({run.atlas.n_points} v) / {run.patient_name} ({run.patient.n_points} v)"),
             ("ICP RMS", f"{r.get('rms', float('nan')):.4g}"),
             ("ICP scale", f"{r.get('scale', float('nan')):.5g}"),
-            ("ICP iterations", f"{r.get('iterations', '?')}" + ("" if r.get("converged", True) else " (not converged)")),
+            ("ICP iterations",
+             f"{r.get('iterations', '?')}" + ("" if r.get("converged", True) else " (not converged)")),
             ("ICP inliers", f"{r.get('inlier_fraction', float('nan')):.1%}")]
     if r.get("failed"):
         rows.append(("ICP", f"<span style='color:#e06060'>{r.get('message', 'failed')}</span>"))

@@ -192,7 +192,8 @@ class SegmentWorkflow(QtCore.QObject):
 
     def choose_save_result(self) -> None:
         name = self.controller.run.patient_name if self.controller.run else "result"
-        path = self._ask_path("Save segmentation result", str(Path(self._start_dir()) / f"{Path(name).stem}_labels.vtp"),
+        path = self._ask_path("Save segmentation result",
+                              str(Path(self._start_dir()) / f"{Path(name).stem}_labels.vtp"),
                               "VTK PolyData (*.vtp);;PLY (*.ply);;Legacy VTK (*.vtk)")
         if path:
             self.save_result(path)
