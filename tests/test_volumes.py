@@ -130,6 +130,7 @@ def test_several_series_largest_or_by_uid_or_ambiguous(small_volume, tmp_path):
     with pytest.raises(VolumeReadError, match="--series"):
         read_volume(mixed)
     assert np.array_equal(read_volume(mixed, series="1.2.3.2").array, ct.array + 1)
+    assert read_volume(sorted(mixed.glob("b_*"))[0]).series_uid == "1.2.3.2"  # the file's own series
     with pytest.raises(VolumeReadError, match="no DICOM series 9.9"):
         read_volume(mixed, series="9.9")
     proc = run("info", mixed)  # lists both and says how to choose

@@ -332,11 +332,15 @@ def read_volume(path: str | os.PathLike, *, series: str | None = None, downsampl
         raise VolumeReadError(f"--downsample must be an integer >= 1, got {downsample}")
     if not path.exists():
         raise VolumeReadError(f"{path}: no such file or folder")
+    one_file = None
     if path.is_file() and path.name.lower().endswith(".dcm"):
-        path = path.parent
+        path, one_file = path.parent, path.resolve()
     modality, uid = "", ""
     if path.is_dir():
-        info = choose_series(list_dicom_series(path), path, series)
+        found = list_dicom_series(path)
+        if one_file is not None and series is None:  # the series this file belongs to
+            series = next((s.uid for s in found if one_file in {Path(f).resolve() for f in s.files}), None)
+        info = choose_series(found, path, series)
         uid, modality = info.uid, info.modality
         if len(info.files) < 2:
             raise VolumeReadError(f"{path}: DICOM series {uid} has a single slice: a 2-D image, not a volume")
