@@ -4,7 +4,7 @@ Qt-free on purpose (tests drive it directly). Every computation is delegated to 
 the document only holds state and turns tool results into undoable steps.
 
 A :class:`Workspace` holds several documents under string keys (``"atlas"``, ``"patient"``,
-later segmentation results); one of them is *active* and receives the edits.
+``"result"`` for a segmentation result); one of them is *active* and receives the edits.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ Architecture (app/)
 ``document.py``
     :class:`~app.document.Document`: one open mesh (geometry, the live ``labels`` array,
     label table, undo history, path, dirty flag); :class:`~app.document.Workspace` holds
-    several documents by key (``"atlas"``, ``"patient"``, later ``"result"`` ...) and says
+    several documents by key (``"atlas"``, ``"patient"``, ``"result"``) and says
     which one is *active* (receives edits). Qt-free.
 ``viewport.py``
     :class:`~app.viewport.Viewport`, the only code that touches VTK actors.
@@ -21,8 +21,8 @@ Architecture (app/)
 ``autosave.py``
     recovery files and the autosave timer.
 
-Extension points (for the segmentation workflow, issue #5)
-----------------------------------------------------------
+Extension points (used by the segmentation workflow)
+----------------------------------------------------
 * ``MainWindow.add_dock(name, title, widget, area)`` adds a dock (its toggle goes into the
   View menu and its geometry into the remembered window layout).
 * ``MainWindow.menu(title)`` returns (creating if needed) a top-level menu, inserted
