@@ -165,7 +165,8 @@ def iter_segment(
     yield Progress("input", 1.0, "inputs checked")
 
     t0 = time.perf_counter()
-    rigid = yield from iter_register_rigid(atlas.points, patient.points, params=params.rigid)
+    rigid = yield from iter_register_rigid(atlas.points, patient.points, params=params.rigid,
+                                           source_faces=atlas.faces, target_faces=patient.faces)
     aligned = rigid.apply(atlas.points)
     timings["rigid"] = time.perf_counter() - t0
     if rigid.failed:

@@ -5,42 +5,59 @@ plate spline"): iterate closest-point matching and the closed-form absolute-orie
 of Horn (1987) / Besl & McKay (1992), with a unit quaternion for the rotation, until the
 relative change of the RMS distance falls under a tolerance or ``kmax`` iterations are done.
 
-Additions that make it work on real skulls from any start:
+Additions that make it work on real skulls and CT surfaces from any start (the tuning of
+each is a documented field of :class:`RigidSearch`, :class:`RigidTrim` or
+:class:`RigidCheck`, reachable from a JSON config as ``rigid.search.*`` and so on):
 
+* **Specks.** Given the faces, connected components with fewer than
+  ``trim.speck_fraction`` of a mesh's vertices (CT specks, loose fragments) are left out of
+  the matching. The transform still applies to every vertex.
 * **Global start.** The scale is pre-estimated as the ratio of the RMS radii about the
   centroids. Up to 24 initial poses are built in the principal-axis frames of the two clouds
   (the 24 proper rotations of the octahedral group, so every candidate is a rotation with
-  det = +1, never a reflection). Each candidate gets a short ICP on a small subsample; the
-  best few get a longer one, and the best by trimmed RMS is refined fully.
+  det = +1, never a reflection). All candidates get a short ICP together (one KD-tree query
+  per iteration for all of them, the closed form solved as a batch); the best few get a
+  longer one, and the best by score is refined fully. When the best of those already passes
+  the pose check the others are skipped.
 * **Trimming.** In each direction only ``trim_fraction`` of the closest correspondences
-  are used, and only those within ``max_distance`` and within ``MEDIAN_CUTOFF`` times the
-  smaller of the two directions' median distances.
+  are used, and only those within ``max_distance`` and within ``trim.median_cutoff`` times
+  the smaller of the two directions' median distances.
 * **Symmetric matching.** With ``symmetric=True`` both source->target and target->source
   matches enter the closed form, each trimmed independently. When one cloud is a part of
   the other (a cranium without mandible, a skull with its top cropped), the direction from
   the part to the whole is always reliable, and trimming removes the unmatched remainder
   from the other direction.
-* **Ranking.** Poses are compared by ``rms / inlier_fraction**2`` (as in Chetverikov's
-  trimmed ICP) so that matching a small part well does not win.
+* **Ranking.** Poses are compared by ``rms / inlier_fraction**trim.score_power`` (as in
+  Chetverikov's trimmed ICP) so that matching a small part well does not win.
+* **Pose check.** A pose is taken to be right when, in at least one direction, at least
+  ``check.min_inlier_fraction`` of the sampled points lie within ``check.inlier_radius``
+  of the target's RMS radius of the other surface *and* their normals agree there
+  (``check.normal_cos``, orientation-free). Structures found in one mesh only (an inner
+  cortex, ossicles, a vertebra, a CT table, streaks) lower the fraction of one direction
+  only, while a wrong pose (flipped, mirrored front to back, 90 degrees off) matches a
+  small part of the surfaces in both (measured: right poses 0.45-0.74 in the better
+  direction, on the mouse CT pairs and the validation cases; wrong ones at most 0.30).
 * **Fallback search.** The principal axes of a partial cloud can be far from those of the
-  whole. When the best principal-axis pose still looks wrong (the two directions' median
-  distances disagree, both are many vertex spacings, or the better one has a long tail),
-  48 rotations spread evenly over SO(3) are tried the same way, first as if the target
-  were a part of the source: matching from the target only (so that the unmatched rest of
-  the source cannot shrink the source into the part while the pose is far off), at 1, 1.2
-  and 1.45 times the pre-estimated scale (a part's RMS radius is the smaller), ranked by
-  the score of both directions. Only if that pose still looks wrong are the same rotations
-  tried with both directions at 0.7, 1 and 1.4 times the scale.
+  whole. When the best principal-axis pose fails the pose check, ``search.spread_rotations``
+  rotations spread evenly over SO(3) are tried the same way, first as if the target were a
+  part of the source: matching from the target only (so that the unmatched rest of the
+  source cannot shrink the source into the part while the pose is far off), at
+  ``search.part_scales`` times the pre-estimated scale (a part's RMS radius is the
+  smaller), ranked by the score of both directions. Only if that pose still fails the
+  check are the same rotations tried with both directions at ``search.spread_scales``.
 * **Part polish.** When the final pose says that the target is a part of the source (the
-  source->target median distance is over 1.2 times the other, and at least 30% of the
-  source is matched), the source points next to the part's rim still pull the source into
-  it; a last one-way refinement from the target removes that bias of the scale.
-* **Failure.** A final pose that still looks wrong is reported as ``failed``; directions
-  that disagree are accepted only as a target that is a part of the source (as above).
+  source->target median distance is over ``trim.part_ratio`` times the other, and at least
+  ``trim.min_overlap`` of the source is matched), the source points next to the part's rim
+  still pull the source into it; a last one-way refinement from the target removes that
+  bias of the scale.
+* **Failure.** A final pose that fails the pose check, a scale on its bound, an RMS over
+  ``check.fail_rms_fraction`` of the target radius or too few correspondences is reported
+  as ``failed``.
 * **Acceleration.** Point-to-point ICP creeps along sliding directions; while successive
   steps point the same way they are stretched (Besl & McKay's idea), falling back to the
   plain step when that raises the RMS.
-* **Speed.** The KD-trees of both full clouds are built once (``cKDTree``, all cores); the
+* **Speed.** The KD-trees of both clouds and of their samples are built once and shared by
+  every start; queries use the thread setting (:mod:`atlasseg.core.threads`); the
   iterations use spatially even subsamples (one random point per occupied voxel, seeded).
 
 The transform maps source to target: ``x' = s R x + t``.
@@ -57,12 +74,24 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from atlasseg.core.errors import ConfigError, RegistrationError
+from atlasseg.core.geometry import smooth_normals, vertex_normals
 from atlasseg.core.progress import Progress, run_to_end
 
+try:  # the one thread setting (ATLASSEG_THREADS, --threads)
+    from atlasseg.core.threads import n_threads
+except ImportError:  # pragma: no cover - older trees without core/threads.py
+    def n_threads() -> int:
+        return -1
+
 __all__ = [
+    "RigidCheck",
     "RigidParams",
     "RigidResult",
+    "RigidSearch",
+    "RigidTrim",
+    "assess_pose",
     "iter_register_rigid",
+    "matching_vertices",
     "matrix_to_quaternion",
     "quaternion_to_matrix",
     "register_rigid",
@@ -70,54 +99,6 @@ __all__ = [
 ]
 
 STAGE = "rigid"
-
-# ``scale="auto"``: a fitted scale within this relative distance of 1 is replaced by exactly 1.
-AUTO_SCALE_TOLERANCE = 0.01
-# Correspondences farther than this many times the smaller of the two directional median
-# distances (but at least this many vertex spacings) are outliers.
-MEDIAN_CUTOFF = 4.0
-# A fit is marked failed when its RMS exceeds this fraction of the target's RMS radius ...
-FAIL_RMS_FRACTION = 0.1
-# ... or when fewer than this fraction of the sampled points found a correspondence.
-FAIL_INLIER_FRACTION = 0.25
-# Global search: sample size and iterations of the short ICP run from every candidate, and
-# how many of the best candidates get a longer run before the final refinement.
-COARSE_SAMPLES = 500
-COARSE_ITERATIONS = 10
-MEDIUM_SAMPLES = 1500
-MEDIUM_KEEP = 3
-MEDIUM_ITERATIONS = 15
-# Fallback search when the best principal-axis pose looks wrong (see _Problem.loose):
-# this many rotations evenly spread over SO(3) ...
-EXPLORE_TRIGGER = 6.0
-EXPLORE_RATIO = 1.5
-EXPLORE_CANDIDATES = 48
-# ... each at these multiples of the pre-estimated scale (which a partial cloud biases).
-EXPLORE_SCALES = (0.7, 1.0, 1.4)
-# The spread search first assumes that the target is a part of the source: the part's RMS
-# radius is the smaller, so the scale is at least the pre-estimate. It refines more of its
-# best candidates, since the one-way ranking of the short runs is less sharp.
-PART_SCALES = (1.0, 1.2, 1.45)
-EXPLORE_KEEP = 6
-# A final pose whose target is a part of the source must still match this fraction of the
-# source points (see _Problem.loose).
-MIN_OVERLAP = 0.3
-# ... and such a pose is polished matching from the target only when the source->target
-# median distance is over PART_RATIO times the target->source one.
-PART_RATIO = 1.2
-# A pose also looks wrong when, in each direction, the TAIL_QUANTILE of the distances is over
-# TAIL_RATIO times their median and TAIL_TRIGGER vertex spacings of the searched cloud (the
-# direction from a part to the whole of a right pose gives about 2-2.7 times the median,
-# also across subjects; surface noise alone 2.4).
-TAIL_QUANTILE = 0.9
-TAIL_RATIO = 3.0
-TAIL_TRIGGER = 4.5
-# Extrapolation of the ICP steps: successive steps whose directions have a cosine above
-# ACCEL_COS are stretched, by up to ACCEL_MAX times.
-ACCEL_COS = 0.9
-ACCEL_MAX = 16.0
-# Candidate poses are ranked by rms / inlier_fraction ** SCORE_POWER.
-SCORE_POWER = 2.0
 # Queries smaller than this run on one thread (starting threads costs more than it saves).
 PARALLEL_QUERY_MIN = 2000
 
@@ -125,16 +106,153 @@ PARALLEL_QUERY_MIN = 2000
 # ---------------------------------------------------------------------------------------
 # parameters and result
 # ---------------------------------------------------------------------------------------
+def _p(default, help: str, unit: str = "", **kw):
+    """A dataclass field with its help text and unit as metadata (tooltips, --help)."""
+    return field(default=default, metadata={"help": help, "unit": unit, **kw})
+
+
+def _bad(key: str, rule: str, value) -> ConfigError:
+    return ConfigError(f"rigid {key} must be {rule}, got {value!r}")
+
+
+def _check_ranges(obj, prefix: str, rules: dict) -> None:
+    """``rules``: field name -> (low, high, integer); None bounds are open."""
+    for key, (lo, hi, integer) in rules.items():
+        value = getattr(obj, key)
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        ok = ok and math.isfinite(value) and (not integer or float(value).is_integer())
+        ok = ok and (lo is None or value >= lo) and (hi is None or value <= hi)
+        if not ok:
+            rule = " and ".join(([f">= {lo}"] if lo is not None else [])
+                                + ([f"<= {hi}"] if hi is not None else []))
+            raise _bad(f"{prefix}{key}", ("a whole number " if integer else "") + rule, value)
+
+
+@dataclass(frozen=True)
+class RigidSearch:
+    """The global search (the ``rigid.search`` section): sample sizes, runs, fallbacks.
+
+    Each field's ``help`` and ``unit`` are in its metadata (:func:`dataclasses.fields`).
+    """
+
+    coarse_samples: int = _p(500, "points per cloud in the short ICP run from every initial "
+                             "pose", "points")
+    coarse_iterations: int = _p(10, "iterations of the short run from every initial pose",
+                                "iterations")
+    coarse_eps: float = _p(1.0, "the short runs take a match within (1 + this) times the "
+                           "nearest distance (approximate search: far queries of wrong poses "
+                           "are much cheaper); 0 = exact", "relative")
+    medium_samples: int = _p(1500, "points per cloud in the longer run of the best initial "
+                             "poses", "points")
+    medium_keep: int = _p(3, "best initial poses that get the longer run (the first that "
+                          "is clearly right ends it)", "poses")
+    accept_fraction: float = _p(0.45, "a longer run that passes the pose check with at least "
+                                "this inlier fraction ends the search early", "fraction")
+    medium_iterations: int = _p(15, "iterations of the longer run", "iterations")
+    spread_rotations: int = _p(48, "rotations spread evenly over SO(3) tried when no "
+                               "principal-axis pose passes the pose check", "rotations")
+    part_scales: tuple[float, ...] = _p((1.0, 1.2, 1.45), "multiples of the scale "
+                                        "pre-estimate tried first, matching from the target "
+                                        "only (the target taken as a part of the source)",
+                                        "x pre-estimate")
+    spread_scales: tuple[float, ...] = _p((0.7, 1.0, 1.4), "multiples of the scale "
+                                          "pre-estimate tried with both directions when the "
+                                          "part search fails too", "x pre-estimate")
+    spread_keep: int = _p(6, "best spread poses (part search) that get the longer run",
+                          "poses")
+    accel_cos: float = _p(0.9, "successive ICP steps whose directions have a cosine above "
+                          "this are stretched (extrapolated)", "cosine")
+    accel_max: float = _p(16.0, "largest stretch of an ICP step", "x step")
+
+    def __post_init__(self) -> None:
+        _check_ranges(self, "search.", {
+            "coarse_samples": (10, None, True), "coarse_iterations": (1, None, True),
+            "coarse_eps": (0.0, None, False),
+            "medium_samples": (10, None, True), "medium_keep": (1, None, True),
+            "medium_iterations": (1, None, True), "spread_rotations": (1, None, True),
+            "spread_keep": (1, None, True), "accel_cos": (-1.0, 1.0, False),
+            "accept_fraction": (0.0, 1.0, False),
+            "accel_max": (1.0, None, False)})
+        for key in ("part_scales", "spread_scales"):
+            vals = tuple(getattr(self, key))
+            if not vals or not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0
+                                   for v in vals):
+                raise _bad(f"search.{key}", "a non-empty list of numbers > 0", vals)
+            object.__setattr__(self, key, tuple(float(v) for v in vals))
+
+
+@dataclass(frozen=True)
+class RigidTrim:
+    """Which correspondences the fit uses (the ``rigid.trim`` section)."""
+
+    median_cutoff: float = _p(4.0, "matches farther than this times the smaller of the two "
+                              "directions' median distances (at least this many vertex "
+                              "spacings) are dropped", "x median")
+    score_power: float = _p(2.0, "poses are ranked by rms / inlier_fraction ** this", "power")
+    speck_fraction: float = _p(0.002, "connected components with fewer than this fraction of "
+                               "a mesh's vertices are left out of the matching (they still "
+                               "move with the transform); 0 keeps all", "fraction")
+    part_ratio: float = _p(1.2, "the target is taken as a part of the source when the "
+                           "source->target median distance is over this times the other", "ratio")
+    min_overlap: float = _p(0.3, "... and at least this fraction of the source points still "
+                            "have a match", "fraction")
+
+    def __post_init__(self) -> None:
+        _check_ranges(self, "trim.", {
+            "median_cutoff": (1e-9, None, False), "score_power": (0.0, None, False),
+            "speck_fraction": (0.0, 0.5, False), "part_ratio": (1.0, None, False),
+            "min_overlap": (0.0, 1.0, False)})
+
+
+@dataclass(frozen=True)
+class RigidCheck:
+    """When a pose counts as right or failed (the ``rigid.check`` section)."""
+
+    inlier_radius: float = _p(0.03, "a sampled point is an inlier within this fraction of the "
+                              "target's RMS radius of the other surface ...", "x RMS radius")
+    inlier_spacings: float = _p(2.0, "... but never less than this many vertex spacings",
+                                "spacings")
+    normal_cos: float = _p(0.7, "... and with normals agreeing to this cosine (either "
+                           "orientation)", "cosine")
+    min_inlier_fraction: float = _p(0.38, "a pose is right when at least this fraction of one "
+                                    "direction's points are inliers ...", "fraction")
+    min_octant_rate: float = _p(0.22, "... and in all but its poorest octant (its own principal "
+                                "frame) at least this fraction", "fraction")
+    normal_passes: int = _p(2, "one-ring smoothing passes over the vertex normals of a mesh "
+                            "(CT isosurfaces and decimated meshes have noisy normals)", "passes")
+    normal_neighbours: int = _p(10, "neighbours of the principal-component normals of a "
+                                "cloud given without faces", "points")
+    fail_rms_fraction: float = _p(0.1, "a fit whose trimmed RMS exceeds this fraction of the "
+                                  "target's RMS radius is failed", "fraction")
+    fail_inlier_fraction: float = _p(0.25, "a fit that keeps fewer than this fraction of the "
+                                     "sampled correspondences is failed", "fraction")
+    auto_scale_tolerance: float = _p(0.01, "scale 'auto': a fitted scale within this relative "
+                                     "distance of 1 is replaced by exactly 1", "relative")
+
+    def __post_init__(self) -> None:
+        _check_ranges(self, "check.", {
+            "inlier_radius": (1e-9, None, False), "inlier_spacings": (0.0, None, False),
+            "normal_cos": (0.0, 1.0, False), "min_inlier_fraction": (0.0, 1.0, False),
+            "min_octant_rate": (0.0, 1.0, False),
+            "normal_neighbours": (3, None, True),
+            "normal_passes": (0, None, True), "fail_rms_fraction": (1e-9, None, False),
+            "fail_inlier_fraction": (0.0, 1.0, False),
+            "auto_scale_tolerance": (0.0, 1.0, False)})
+
+
 @dataclass(frozen=True)
 class RigidParams:
-    """Options of :func:`iter_register_rigid`.
+    """Options of :func:`iter_register_rigid` (the ``rigid`` section of a config).
+
+    Every field's ``help`` and ``unit`` are in its metadata; the nested sections hold the
+    tuning of the global search, the trimming and the pose check.
 
     Attributes
     ----------
     scale : bool or "auto"
         ``True`` fits a similarity (uniform scale), ``False`` a rigid motion (scale 1).
         ``"auto"`` fits a similarity and falls back to scale 1 when the fitted scale is
-        within 1% (``AUTO_SCALE_TOLERANCE``) of 1.
+        within ``check.auto_scale_tolerance`` of 1.
     scale_bounds : (float, float)
         Allowed scale, **relative to the RMS-radius pre-estimate** ``s0 = rms_radius(target)
         / rms_radius(source)``: the fitted scale is kept within ``[lo * s0, hi * s0]``. A fit
@@ -159,19 +277,36 @@ class RigidParams:
         Match in both directions (source->target and target->source).
     seed : int
         Seed of the subsampling; results are deterministic for a given seed.
+    search, trim, check : RigidSearch, RigidTrim, RigidCheck
+        Tuning of the global search, the trimming and the pose check.
     """
 
-    scale: bool | str = "auto"
-    scale_bounds: tuple[float, float] = (0.2, 5.0)
-    max_iterations: int = 60
-    tolerance: float = 1e-5
-    trim_fraction: float = 0.9
-    max_distance: float | None = None
-    n_samples: int = 4000
-    global_init: bool = True
-    n_candidates: int = 24
-    symmetric: bool = True
-    seed: int = 0
+    scale: bool | str = _p("auto", "true: similarity (uniform scale); false: rigid; auto: "
+                           "similarity, scale 1 when within the tolerance of 1",
+                           choices=(True, False, "auto"))
+    scale_bounds: tuple[float, float] = _p((0.2, 5.0), "allowed scale relative to the "
+                                           "RMS-radius pre-estimate (lo <= 1 <= hi)",
+                                           "x pre-estimate")
+    max_iterations: int = _p(60, "iterations (kmax) of the final refinement", "iterations")
+    tolerance: float = _p(1e-5, "stop when the relative change of the trimmed RMS is smaller",
+                          "relative")
+    trim_fraction: float = _p(0.9, "fraction of the closest correspondences kept in each "
+                              "direction", "fraction")
+    max_distance: float | None = _p(None, "correspondences farther than this are dropped; "
+                                    "empty = no limit", "target units")
+    n_samples: int = _p(4000, "points subsampled (spatially even) from each cloud for the "
+                        "iterations", "points")
+    global_init: bool = _p(True, "try the principal-axis poses (else start from the centroid "
+                           "alignment)")
+    n_candidates: int = _p(24, "principal-axis poses tried (1..24)", "poses")
+    symmetric: bool = _p(True, "match in both directions (source->target and target->source)")
+    seed: int = _p(0, "seeds the subsampling (overridden by the general seed)")
+    search: RigidSearch = field(default_factory=RigidSearch,
+                                metadata={"help": "global search tuning", "unit": ""})
+    trim: RigidTrim = field(default_factory=RigidTrim,
+                            metadata={"help": "correspondence trimming", "unit": ""})
+    check: RigidCheck = field(default_factory=RigidCheck,
+                              metadata={"help": "pose check and failure rules", "unit": ""})
 
     def __post_init__(self) -> None:
         if self.scale not in (True, False, "auto"):
@@ -194,6 +329,9 @@ class RigidParams:
             raise ConfigError(f"rigid n_samples must be >= 10, got {self.n_samples}")
         if not (1 <= int(self.n_candidates) <= 24):
             raise ConfigError(f"rigid n_candidates must be in 1..24, got {self.n_candidates}")
+        for key, cls in (("search", RigidSearch), ("trim", RigidTrim), ("check", RigidCheck)):
+            if not isinstance(getattr(self, key), cls):
+                raise ConfigError(f"rigid {key} must be a {cls.__name__}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -500,6 +638,84 @@ def _principal_frame(points: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------
+# matching subsets and normals
+# ---------------------------------------------------------------------------------------
+def _validate_faces(faces, n_points: int, name: str) -> np.ndarray | None:
+    """``faces`` as (m, 3) int64 indices into ``n_points`` vertices, or None."""
+    if faces is None:
+        return None
+    try:
+        f = np.asarray(faces, dtype=np.int64)
+    except (TypeError, ValueError) as exc:
+        raise RegistrationError(f"{name} faces are not integer indices: {exc}") from None
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise RegistrationError(f"{name} faces must be an (m, 3) array, got shape {f.shape}")
+    if len(f) and (int(f.min()) < 0 or int(f.max()) >= n_points):
+        raise RegistrationError(f"{name} faces index vertices outside 0..{n_points - 1}")
+    return f
+
+
+def matching_vertices(points: np.ndarray, faces: np.ndarray | None, fraction: float) -> np.ndarray:
+    """(n,) bool: the vertices used for matching, those of connected components with at
+    least ``fraction`` of the ``n`` vertices (specks and loose fragments are left out).
+
+    Without faces, or with ``fraction`` 0, every vertex is used. A mesh that falls apart
+    into small pieces only (under half of its vertices would be kept) keeps all of them.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    faces : (m, 3) int or None
+    fraction : float in [0, 0.5]
+    """
+    n = len(points)
+    if faces is None or fraction <= 0 or not len(faces):
+        return np.ones(n, dtype=bool)
+    keep = _component_sizes(faces, n) >= fraction * n
+    return keep if keep.sum() >= 0.5 * n else np.ones(n, dtype=bool)
+
+
+def _component_sizes(faces: np.ndarray, n: int) -> np.ndarray:
+    """(n,) vertex count of each vertex's connected component. Two edges per face connect
+    its three vertices, so the graph is built from those alone (a third of the work of
+    :func:`atlasseg.core.graph.components`, which builds the full adjacency)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    rows = np.concatenate([faces[:, 0], faces[:, 1]])
+    cols = np.concatenate([faces[:, 1], faces[:, 2]])
+    graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n)).tocsr()
+    _, comp = connected_components(graph, directed=False)
+    return np.bincount(comp)[comp]
+
+
+def _pca_normals(points: np.ndarray, tree: cKDTree, idx: np.ndarray, k: int) -> np.ndarray:
+    """(len(idx), 3) unit normals: the least-variance axis of each point's k neighbours."""
+    _, nb = tree.query(points[idx], k=min(k, len(points)), workers=_workers(len(idx)))
+    c = points[nb] - points[nb].mean(axis=1, keepdims=True)
+    _, vecs = np.linalg.eigh(np.einsum("mki,mkj->mij", c, c))
+    return vecs[:, :, 0]
+
+
+class _Normals:
+    """Unit normals of a cloud: its vertex normals (given faces), or principal-component
+    normals of the nearest neighbours, computed when first needed. Orientation is ignored."""
+
+    def __init__(self, points: np.ndarray, tree: cKDTree, normals: np.ndarray | None, k: int):
+        self.points, self.tree, self.k = points, tree, k
+        self.values = normals if normals is not None else np.full(points.shape, np.nan)
+
+    def at(self, idx: np.ndarray) -> np.ndarray:
+        out = self.values[idx]
+        missing = np.isnan(out[:, 0])
+        if missing.any():
+            todo = np.unique(idx[missing])
+            self.values[todo] = _pca_normals(self.points, self.tree, todo, self.k)
+            out = self.values[idx]
+        return out
+
+
+# ---------------------------------------------------------------------------------------
 # ICP
 # ---------------------------------------------------------------------------------------
 @dataclass
@@ -514,6 +730,23 @@ class _State:
     converged: bool = False
     at_bound: bool = False
 
+    def copy(self, iterations: int = 0) -> "_State":
+        """The same pose, with fresh statistics."""
+        return _State(R=self.R, t=self.t, s=self.s, iterations=iterations)
+
+
+@dataclass
+class _Pairs:
+    """One matching direction: paired points, distances (target units), the searched
+    cloud's vertex spacing, and the vertex indices of both ends (for their normals)."""
+
+    src: np.ndarray
+    dst: np.ndarray
+    d: np.ndarray
+    gap: float
+    i_src: np.ndarray
+    i_dst: np.ndarray
+
 
 def _spacing(tree: cKDTree, rng: np.random.Generator, n: int = 500) -> float:
     """Median distance from a vertex to its nearest other vertex (on a random subset)."""
@@ -525,21 +758,87 @@ def _spacing(tree: cKDTree, rng: np.random.Generator, n: int = 500) -> float:
     return float(np.median(gaps)) if len(gaps) else 0.0
 
 
+def _tree(points: np.ndarray) -> cKDTree:
+    """A KD-tree for nearest-neighbour queries. Sliding-midpoint splits without node
+    compaction build about 3x and query about 1.5x faster than the defaults on surface
+    meshes (measured on the mouse CT surfaces, 120k vertices)."""
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
 def _workers(n_queries: int) -> int:
-    return -1 if n_queries >= PARALLEL_QUERY_MIN else 1
+    """KD-tree ``workers``: the thread setting, or 1 for small queries."""
+    return n_threads() if n_queries >= PARALLEL_QUERY_MIN else 1
+
+
+def _keep_batch(d: np.ndarray, fraction: float, cutoff: np.ndarray,
+                max_distance: float | None) -> np.ndarray:
+    """(K, n) bool: per row, the ``fraction`` closest distances that are within ``cutoff``
+    (K,) and ``max_distance``."""
+    n = d.shape[1]
+    k = max(3, math.ceil(fraction * n))
+    keep = d <= cutoff[:, None]
+    if k < n:
+        keep &= d <= np.partition(d, k - 1, axis=1)[:, k - 1 : k]
+    if max_distance is not None:
+        keep &= d <= float(max_distance)
+    return keep
+
+
+def _quaternions_to_matrices(q: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) rotations of (K, 4) quaternions (scalar first, normalised here)."""
+    w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
+    return np.stack([
+        np.stack([w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z], -1),
+    ], axis=1)
+
+
+def _similarity_batch(src: np.ndarray, dst: np.ndarray, w: np.ndarray, with_scale: bool):
+    """Weighted closed form (Horn's quaternion, Umeyama's scale) for K problems at once.
+
+    src, dst : (K, n, 3); w : (K, n) >= 0 with positive row sums.
+    Returns R (K, 3, 3), centroids mu_s, mu_d (K, 3) and s (K,).
+    """
+    w = w / w.sum(axis=1, keepdims=True)
+    mu_s = np.einsum("kn,kni->ki", w, src)
+    mu_d = np.einsum("kn,kni->ki", w, dst)
+    src_c = src - mu_s[:, None]
+    S = np.einsum("kn,kni,knj->kij", w, src_c, dst - mu_d[:, None])
+    sxx, sxy, sxz = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
+    syx, syy, syz = S[:, 1, 0], S[:, 1, 1], S[:, 1, 2]
+    szx, szy, szz = S[:, 2, 0], S[:, 2, 1], S[:, 2, 2]
+    N = np.stack([
+        np.stack([sxx + syy + szz, syz - szy, szx - sxz, sxy - syx], -1),
+        np.stack([syz - szy, sxx - syy - szz, sxy + syx, szx + sxz], -1),
+        np.stack([szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy], -1),
+        np.stack([sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz], -1),
+    ], axis=1)
+    vals, vecs = np.linalg.eigh(N)
+    R = _quaternions_to_matrices(vecs[:, :, -1])
+    s = np.ones(len(w))
+    if with_scale:
+        var = np.einsum("kn,kn->k", w, (src_c**2).sum(axis=2))
+        s = np.where(var > 0, vals[:, -1] / np.maximum(var, 1e-300), 1.0)
+        s = np.where(s > 0, s, 1.0)
+    return R, mu_s, mu_d, s
 
 
 class _Problem:
-    """The two clouds, their trees and samples, and the trimming rules."""
+    """The two clouds (specks left out), their trees, samples and normals, the scale
+    pre-estimate, the trimming rules and the pose check."""
 
-    def __init__(self, src, tgt, params: RigidParams, rng: np.random.Generator):
-        self.src, self.tgt, self.params = src, tgt, params
+    def __init__(self, src, tgt, params: RigidParams, rng: np.random.Generator,
+                 normals: tuple[np.ndarray | None, np.ndarray | None] = (None, None)):
+        self.src, self.tgt, self.params, self.rng = src, tgt, params, rng
         self.s_idx = _subsample(src, int(params.n_samples), rng)
         self.t_idx = _subsample(tgt, int(params.n_samples), rng)
         # trees of the full clouds for accurate matches, and of the samples for the coarse
-        # level (queries far from a big cloud are slow, and wrong poses put them far)
+        # level (queries far from a big cloud are slow, and wrong poses put them far; the
+        # balanced default tree answers such far queries faster)
+        full_s = _tree(src) if params.symmetric else None
         self.trees = {
-            "full": (cKDTree(tgt), cKDTree(src) if params.symmetric else None),
+            "full": (_tree(tgt), full_s),
             "sample": (
                 cKDTree(tgt[self.t_idx]),
                 cKDTree(src[self.s_idx]) if params.symmetric else None,
@@ -547,37 +846,42 @@ class _Problem:
         }
         self.tree_index = {"full": (None, None), "sample": (self.t_idx, self.s_idx)}
         self.c_s = src[self.s_idx].mean(axis=0)
-        c_t = tgt[self.t_idx].mean(axis=0)
-        self.r_t = math.sqrt(float(((tgt[self.t_idx] - c_t) ** 2).sum(axis=1).mean()))
+        self.c_t = tgt[self.t_idx].mean(axis=0)
+        self.r_s = math.sqrt(float(((src[self.s_idx] - self.c_s) ** 2).sum(axis=1).mean()))
+        self.r_t = math.sqrt(float(((tgt[self.t_idx] - self.c_t) ** 2).sum(axis=1).mean()))
+        self.with_scale = params.scale is not False
+        self.s0 = self.r_t / self.r_s if self.with_scale else 1.0
+        self.bounds = (params.scale_bounds[0] * self.s0, params.scale_bounds[1] * self.s0)
         # typical vertex spacing of each tree: the floor of the outlier cutoff
         self.spacing = {
             key: tuple(_spacing(tree, rng) if tree is not None else 0.0 for tree in pair)
             for key, pair in self.trees.items()
         }
+        self._octant_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        k = int(params.check.normal_neighbours)
+        self.normals = (_Normals(src, full_s if full_s is not None else _tree(src),
+                                 normals[0], k),
+                        _Normals(tgt, self.trees["full"][0], normals[1], k))
         # coarser levels: spatially even subsets of the samples
         self.levels = {"full": (self.s_idx, self.t_idx)}
-        for name, size in (("medium", MEDIUM_SAMPLES), ("coarse", COARSE_SAMPLES)):
-            n_l = min(size, int(params.n_samples))
+        search = params.search
+        for name, size in (("medium", search.medium_samples), ("coarse", search.coarse_samples)):
+            n_l = min(int(size), int(params.n_samples))
             self.levels[name] = (
                 self.s_idx[_subsample(src[self.s_idx], n_l, rng)],
                 self.t_idx[_subsample(tgt[self.t_idx], n_l, rng)],
             )
 
-    def _keep(self, d: np.ndarray, fraction: float, cutoff: float | None) -> np.ndarray:
-        n = len(d)
-        k = max(3, math.ceil(fraction * n))
-        keep = np.ones(n, dtype=bool)
-        if k < n:
-            thr = np.partition(d, k - 1)[k - 1]
-            keep &= d <= thr
-        if cutoff is not None:
-            keep &= d <= cutoff
-        if self.params.max_distance is not None:
-            keep &= d <= float(self.params.max_distance)
-        return keep
+    def start(self, R: np.ndarray, factor: float = 1.0) -> _State:
+        """The pose with rotation ``R`` and ``factor`` times the pre-estimated scale that
+        maps the source centroid onto the target's."""
+        lo, hi = self.bounds
+        s = min(max(factor * self.s0, lo), hi) if self.with_scale else 1.0
+        return _State(R=R, t=self.c_t - s * (R @ self.c_s), s=s)
 
-    def match(self, st: _State, level: str, only: str | None = None):
-        """Correspondence pairs (src_pts, dst_pts, distances, spacing), one per direction.
+    # -- correspondences ----------------------------------------------------------------
+    def match(self, st: _State, level: str, only: str | None = None) -> list[_Pairs]:
+        """Correspondences in each direction (source->target first).
 
         ``only="target"`` matches target->source only (the target is taken to be a part of
         the source), ``only="source"`` source->target only; ``None`` both (if symmetric).
@@ -587,63 +891,60 @@ class _Problem:
         tree_t, tree_s = self.trees[which]
         map_t, map_s = self.tree_index[which]
         gap_t, gap_s = self.spacing[which]
-        s_pts = self.src[s_idx]
         pairs = []
         if only != "target":
-            x = s_pts @ (st.s * st.R).T + st.t
-            d1, i1 = tree_t.query(x, workers=_workers(len(x)))
-            if map_t is not None:
-                i1 = map_t[i1]
-            pairs.append((s_pts, self.tgt[i1], d1, gap_t))
+            s_pts = self.src[s_idx]
+            d1, i1 = tree_t.query(s_pts @ (st.s * st.R).T + st.t, workers=_workers(len(s_idx)))
+            i1 = map_t[i1] if map_t is not None else i1
+            pairs.append(_Pairs(s_pts, self.tgt[i1], d1, gap_t, s_idx, i1))
         if only != "source" and tree_s is not None:
             t_pts = self.tgt[t_idx]
-            y = ((t_pts - st.t) @ st.R) / st.s
-            d2, i2 = tree_s.query(y, workers=_workers(len(y)))
-            if map_s is not None:
-                i2 = map_s[i2]
-            pairs.append((self.src[i2], t_pts, d2 * st.s, gap_s * st.s))
+            d2, i2 = tree_s.query(((t_pts - st.t) @ st.R) / st.s, workers=_workers(len(t_idx)))
+            i2 = map_s[i2] if map_s is not None else i2
+            pairs.append(_Pairs(self.src[i2], t_pts, d2 * st.s, gap_s * st.s, i2, t_idx))
         return pairs
 
-    def evaluate(self, pairs) -> tuple[list[np.ndarray], float, float, float]:
+    def evaluate(self, pairs: list[_Pairs]) -> tuple[list[np.ndarray], float, float, float]:
         """Masks used by the update, the RMS over them, the inlier fraction, and the score.
 
         Each direction keeps its ``trim_fraction`` closest correspondences that are within
-        ``max_distance`` and within ``MEDIAN_CUTOFF`` times the smaller of the two median
-        distances (but never less than that many vertex spacings of the searched cloud).
-        When one cloud is a part of the other, the direction from the part to the whole has
-        the small median, and the cutoff then drops the unmatched remainder from the other.
+        ``max_distance`` and within ``trim.median_cutoff`` times the smaller of the two
+        median distances (but never less than that many vertex spacings of the searched
+        cloud). When one cloud is a part of the other, the direction from the part to the
+        whole has the small median, and the cutoff then drops the unmatched remainder from
+        the other.
 
-        The score (used to rank candidate poses) is ``rms / inlier_fraction**SCORE_POWER``,
+        The score (used to rank candidate poses) is ``rms / inlier_fraction**score_power``,
         so that a pose does not win by matching only a small part well (as in Chetverikov's
         trimmed ICP).
         """
-        frac = float(self.params.trim_fraction)
-        ref = min(float(np.median(p[2])) for p in pairs)
+        trim = self.params.trim
+        ref = min(float(np.median(p.d)) for p in pairs)
         masks, sq, cnt, total = [], 0.0, 0, 0
-        for _, _, d, gap in pairs:
-            m = self._keep(d, frac, MEDIAN_CUTOFF * max(ref, gap))
+        for p in pairs:
+            cutoff = np.array([trim.median_cutoff * max(ref, p.gap)])
+            m = _keep_batch(p.d[None], float(self.params.trim_fraction), cutoff,
+                            self.params.max_distance)[0]
             masks.append(m)
-            sq += float((d[m] ** 2).sum())
+            sq += float((p.d[m] ** 2).sum())
             cnt += int(m.sum())
-            total += len(d)
+            total += len(p.d)
         rms = math.sqrt(sq / cnt) if cnt else math.inf
         fraction = cnt / max(total, 1)
-        score = rms / max(fraction, 1e-9) ** SCORE_POWER
+        score = rms / max(fraction, 1e-9) ** trim.score_power
         return masks, rms, fraction, score
 
-    def update(self, st: _State, pairs, masks, with_scale: bool, bounds) -> _State:
+    def update(self, st: _State, pairs: list[_Pairs], masks, with_scale: bool) -> _State:
+        """The closed-form pose of the kept pairs (each direction weighs the same)."""
         if sum(int(m.sum()) for m in masks) < 3:
             return st
-        src = np.concatenate([p[0][m] for p, m in zip(pairs, masks)])
-        dst = np.concatenate([p[1][m] for p, m in zip(pairs, masks)])
-        # each direction weighs the same, whatever its number of kept pairs
+        src = np.concatenate([p.src[m] for p, m in zip(pairs, masks)])
+        dst = np.concatenate([p.dst[m] for p, m in zip(pairs, masks)])
         w = np.concatenate([np.full(int(m.sum()), 1.0 / max(int(m.sum()), 1)) for m in masks])
-        if len(src) < 3:
-            return st
         R, t, s = similarity_from_correspondences(src, dst, w, with_scale=with_scale)
         at_bound = False
         if with_scale:
-            lo, hi = bounds
+            lo, hi = self.bounds
             if s < lo or s > hi:
                 s = float(min(max(s, lo), hi))
                 at_bound = True
@@ -651,56 +952,154 @@ class _Problem:
                 t = wn @ dst - s * (R @ (wn @ src))
         return _State(R=R, t=t, s=s, iterations=st.iterations, at_bound=at_bound)
 
+    # -- the pose check -----------------------------------------------------------------
+    def _octants(self, level: str) -> tuple[np.ndarray, np.ndarray]:
+        """Per cloud, the octant (0..7, about its centroid in its principal frame) of each
+        sampled point of ``level``: regions fixed to each cloud, whatever the pose."""
+        if level not in self._octant_cache:
+            keys = []
+            for pts in (self.src[self.levels[level][0]], self.tgt[self.levels[level][1]]):
+                y = (pts - pts.mean(axis=0)) @ _principal_frame(pts)
+                keys.append((y[:, 0] > 0) * 4 + (y[:, 1] > 0) * 2 + (y[:, 2] > 0))
+            self._octant_cache[level] = (keys[0], keys[1])
+        return self._octant_cache[level]
+
+    def inlier_fractions(self, st: _State, level: str = "full") -> list[tuple[float, float]]:
+        """Per direction, (inlier fraction, second-lowest octant rate).
+
+        An inlier is a sampled point within ``check.inlier_radius`` of the target's RMS
+        radius (at least ``check.inlier_spacings`` vertex spacings) of the other cloud whose
+        normals agree to ``check.normal_cos`` (either orientation). The octant rate is the
+        inlier fraction within one octant of the cloud's own principal frame (octants with
+        under 3% of the points are left out): a right pose has inliers all over one of the
+        clouds, a wrong pose that overlaps them in places leaves octants nearly empty."""
+        chk = self.params.check
+        out = []
+        octants = self._octants(level)
+        for p in self.match(st, level):
+            tau = max(chk.inlier_radius * self.r_t, chk.inlier_spacings * p.gap)
+            near = np.flatnonzero(p.d <= tau)
+            n_src = self.normals[0].at(p.i_src[near]) @ st.R.T
+            cos = np.abs(np.einsum("ij,ij->i", n_src, self.normals[1].at(p.i_dst[near])))
+            inlier = np.zeros(len(p.d), dtype=bool)
+            inlier[near[cos >= chk.normal_cos]] = True
+            key = octants[0] if p.i_src is self.levels[level][0] else octants[1]
+            count = np.bincount(key, minlength=8)
+            rate = np.bincount(key, weights=inlier, minlength=8) / np.maximum(count, 1)
+            rates = np.sort(rate[count >= 0.03 * len(key)])
+            out.append((float(inlier.mean()), float(rates[min(1, len(rates) - 1)])))
+        return out
+
+    def loose(self, st: _State, level: str = "medium") -> str:
+        """Why the pose looks wrong, or "" if it does not: no direction has both
+        ``check.min_inlier_fraction`` of its points as inliers and an inlier rate of
+        ``check.min_octant_rate`` in all but its poorest octant (:meth:`inlier_fractions`)."""
+        chk = self.params.check
+        stats = self.inlier_fractions(st, level)
+        if any(f >= chk.min_inlier_fraction and r >= chk.min_octant_rate for f, r in stats):
+            return ""
+        names = " and ".join(f"{f:.0%}, octants down to {r:.0%} ({name})"
+                             for (f, r), name in zip(stats, ("source", "target")))
+        return (f"too few sampled points lie near the other surface with agreeing normals: "
+                f"{names}; a right pose has {chk.min_inlier_fraction:.0%}, octants down to "
+                f"{chk.min_octant_rate:.0%}, in one direction")
+
     def target_is_part(self, st: _State, level: str = "full") -> bool:
-        """The target->source median distance is under 1 / ``PART_RATIO`` of the other's
-        and at least ``MIN_OVERLAP`` of the source points have a match."""
+        """The target->source median distance is under 1 / ``trim.part_ratio`` of the
+        other's and at least ``trim.min_overlap`` of the source points have a match."""
         pairs = self.match(st, level)
         if len(pairs) != 2:
             return False
-        m_src, m_tgt = (float(np.median(p[2])) for p in pairs)
-        cutoff = MEDIAN_CUTOFF * max(m_tgt, pairs[0][3])
-        overlap = float((pairs[0][2] <= cutoff).mean())
-        return m_src > PART_RATIO * m_tgt and overlap >= MIN_OVERLAP
+        trim = self.params.trim
+        m_src, m_tgt = (float(np.median(p.d)) for p in pairs)
+        cutoff = trim.median_cutoff * max(m_tgt, pairs[0].gap)
+        overlap = float((pairs[0].d <= cutoff).mean())
+        return m_src > trim.part_ratio * m_tgt and overlap >= trim.min_overlap
 
-    def loose(self, st: _State, level: str = "medium", *, final: bool = False) -> str:
-        """Why the pose looks wrong, or "" if it does not.
+    # -- every start at once ------------------------------------------------------------
+    def coarse_batch(self, starts: list[_State], n_iter: int, only: str | None = None):
+        """Plain ICP from every start together on the coarse samples: one KD-tree query per
+        direction and iteration for all starts, the closed form as a batch. Returns the
+        states, each with the rms/score of its own final transform."""
+        s_idx, t_idx = self.levels["coarse"]
+        tree_t, tree_s = self.trees["sample"]
+        map_t, map_s = self.tree_index["sample"]
+        gap_t, gap_s = self.spacing["sample"]
+        S, T = self.src[s_idx], self.tgt[t_idx]
+        R = np.stack([st.R for st in starts])
+        t = np.stack([st.t for st in starts])
+        s = np.array([st.s for st in starts], dtype=np.float64)
+        K, tol = len(starts), float(self.params.tolerance)
+        eps = float(self.params.search.coarse_eps)
+        active, converged, bound = np.ones(K, bool), np.zeros(K, bool), np.zeros(K, bool)
+        prev, iters = np.full(K, np.inf), np.zeros(K, dtype=np.int64)
+        rms = frac = score = np.full(K, np.inf)
+        for k in range(n_iter + 1):
+            src, dst, dist, gaps = [], [], [], []
+            if only != "target":
+                X = np.einsum("kij,nj->kni", s[:, None, None] * R, S) + t[:, None]
+                d1, i1 = tree_t.query(X.reshape(-1, 3), eps=eps, workers=_workers(X.size // 3))
+                src.append(np.broadcast_to(S, X.shape))
+                dst.append(self.tgt[map_t[i1]].reshape(X.shape))
+                dist.append(d1.reshape(K, -1))
+                gaps.append(np.full(K, gap_t))
+            if only != "source" and tree_s is not None:
+                Y = np.einsum("kmj,kji->kmi", T[None] - t[:, None], R) / s[:, None, None]
+                d2, i2 = tree_s.query(Y.reshape(-1, 3), eps=eps, workers=_workers(Y.size // 3))
+                src.append(self.src[map_s[i2]].reshape(Y.shape))
+                dst.append(np.broadcast_to(T, Y.shape))
+                dist.append(d2.reshape(K, -1) * s[:, None])
+                gaps.append(gap_s * s)
+            masks, r_k, f_k, sc_k = self._evaluate_batch(dist, gaps)
+            rms, frac, score = (np.where(active, new, old) for new, old in
+                                ((r_k, rms), (f_k, frac), (sc_k, score)))
+            done = active & ((r_k <= 1e-12 * self.r_t)
+                             | (np.isfinite(prev) & (np.abs(prev - r_k) <= tol * np.maximum(prev, 1e-300))))
+            converged |= done
+            active &= ~done
+            if k == n_iter or not active.any():
+                break
+            prev = np.where(active, r_k, prev)
+            R, t, s, bound, iters = self._update_batch(src, dst, masks, (R, t, s, bound, iters), active)
+        return [_State(R=R[j], t=t[j], s=float(s[j]), rms=float(rms[j]), score=float(score[j]),
+                       inlier_fraction=float(frac[j]), iterations=int(iters[j]),
+                       converged=bool(converged[j]), at_bound=bool(bound[j])) for j in range(K)]
 
-        * The two directions disagree: one median distance is over ``EXPLORE_RATIO`` times
-          the other plus two vertex spacings. With ``final`` this is accepted when the
-          target->source direction is the better one and at least ``MIN_OVERLAP`` of the
-          source points still have a match: the target is then a (possibly deep) part of
-          the source, such as a patient with the top of the skull cropped away.
-        * Even the better direction has a median distance of more than ``EXPLORE_TRIGGER``
-          vertex spacings, or both have a long tail (``TAIL_QUANTILE``, ``TAIL_RATIO``).
-        """
-        pairs = self.match(st, level)
-        meds = sorted((float(np.median(p[2])), p[3]) for p in pairs)
-        if len(meds) == 2 and meds[1][0] > EXPLORE_RATIO * meds[0][0] + 2.0 * meds[1][1]:
-            d_src, d_tgt = pairs[0][2], pairs[1][2]
-            cutoff = MEDIAN_CUTOFF * max(meds[0][0], pairs[0][3])
-            overlap = float((d_src <= cutoff).mean())
-            part_of_source = float(np.median(d_tgt)) < float(np.median(d_src))
-            if not (final and part_of_source and overlap >= MIN_OVERLAP):
-                return (f"the two matching directions disagree (median distances "
-                        f"{meds[0][0]:.3g} and {meds[1][0]:.3g}; {overlap:.0%} of the source "
-                        f"matched)")
-        gap = max(p[3] for p in pairs)
-        if meds[0][0] > EXPLORE_TRIGGER * gap:
-            return (f"median distance {meds[0][0]:.3g} is over {EXPLORE_TRIGGER:g} vertex "
-                    f"spacings ({gap:.3g})")
-        # at least one direction (from the part to the whole, if one cloud is a part of the
-        # other) must match nearly everywhere: a wrong pose that overlaps the clouds in one
-        # region leaves a tail of far points in both
-        tails = []
-        for _, _, d, gap in pairs:
-            med = float(np.median(d))
-            tail = float(np.quantile(d, TAIL_QUANTILE))
-            if tail <= max(TAIL_TRIGGER * gap, TAIL_RATIO * med):
-                return ""
-            tails.append(f"{tail:.3g} (median {med:.3g})")
-        return (f"{TAIL_QUANTILE:.0%} of the distances reach {' and '.join(tails)} in both "
-                f"directions: over {TAIL_RATIO:g} times the median and {TAIL_TRIGGER:g} "
-                f"vertex spacings")
+    def _evaluate_batch(self, dist, gaps):
+        """:meth:`evaluate` for K poses at once: masks, rms, fraction and score, each (K,)."""
+        trim = self.params.trim
+        ref = np.min(np.stack([np.median(d, axis=1) for d in dist]), axis=0)
+        masks, sq, cnt, total = [], 0.0, 0, 0
+        for d, gap in zip(dist, gaps):
+            m = _keep_batch(d, float(self.params.trim_fraction),
+                            trim.median_cutoff * np.maximum(ref, gap), self.params.max_distance)
+            masks.append(m)
+            sq = sq + (d**2 * m).sum(axis=1)
+            cnt = cnt + m.sum(axis=1)
+            total += d.shape[1]
+        rms = np.where(cnt > 0, np.sqrt(sq / np.maximum(cnt, 1)), np.inf)
+        fraction = cnt / max(total, 1)
+        return masks, rms, fraction, rms / np.maximum(fraction, 1e-9) ** trim.score_power
+
+    def _update_batch(self, src, dst, masks, state, active):
+        """One closed-form step for the ``active`` poses of ``state = (R, t, s, bound, it)``."""
+        R, t, s, bound, iters = (np.array(v, copy=True) for v in state)
+        counts = [m.sum(axis=1) for m in masks]
+        w = np.concatenate([m / np.maximum(c, 1)[:, None] for m, c in zip(masks, counts)], axis=1)
+        ok = active & (sum(counts) >= 3)
+        if not ok.any():
+            return R, t, s, bound, iters
+        R_n, mu_s, mu_d, s_n = _similarity_batch(np.concatenate(src, axis=1)[ok],
+                                                 np.concatenate(dst, axis=1)[ok], w[ok],
+                                                 self.with_scale)
+        if self.with_scale:
+            lo, hi = self.bounds
+            bound[ok] = (s_n < lo) | (s_n > hi)
+            s_n = np.clip(s_n, lo, hi)
+        R[ok], s[ok] = R_n, s_n
+        t[ok] = mu_d - s_n[:, None] * np.einsum("kij,kj->ki", R_n, mu_s)
+        iters[ok] += 1
+        return R, t, s, bound, iters
 
     # -- registration state as a vector, for the extrapolation --------------------------
     def _vec(self, st: _State, ref: np.ndarray | None) -> np.ndarray:
@@ -717,18 +1116,38 @@ class _Problem:
         t = v[5:] * self.r_t - s * (R @ self.c_s)
         return _State(R=R, t=t, s=s)
 
-    def icp(self, st: _State, n_iter: int, *, level: str, with_scale: bool, bounds, tol: float,
+    def _stretch(self, st: _State, new: _State, prev_delta, alpha: float):
+        """Besl & McKay's extrapolation: (next state, fallback or None, delta, alpha)."""
+        search = self.params.search
+        v0 = self._vec(st, None)
+        delta = self._vec(new, v0) - v0
+        norm = float(np.linalg.norm(delta))
+        if (prev_delta is not None and norm > 0
+                and delta @ prev_delta > search.accel_cos * norm * float(np.linalg.norm(prev_delta))):
+            alpha = min(2.0 * alpha, search.accel_max)
+        else:
+            alpha = 1.0
+        if alpha > 1.0 and not new.at_bound:
+            trial = self._from_vec(v0 + alpha * delta)
+            lo, hi = self.bounds
+            if not (self.with_scale and not (lo <= trial.s <= hi)):
+                trial.iterations = new.iterations
+                return trial, new, delta, alpha
+        return new, None, delta, alpha
+
+    def icp(self, st: _State, n_iter: int, *, level: str, with_scale: bool | None = None,
             only: str | None = None):
         """Run up to ``n_iter`` updates from ``st``; a generator yielding after each, returns
         the final state (whose rms/score describe its own transform).
 
         Accelerated as Besl & McKay suggest: while successive steps point the same way, the
-        step is stretched (doubling, up to ``ACCEL_MAX`` times); an extrapolated pose that
-        raises the RMS is replaced by the plain ICP step. Point-to-point ICP otherwise creeps
-        along sliding directions (a cropped skull slides in its own bowl).
+        step is stretched (doubling, up to ``search.accel_max`` times); an extrapolated pose
+        that raises the RMS is replaced by the plain ICP step. Point-to-point ICP otherwise
+        creeps along sliding directions (a cropped skull slides in its own bowl).
         """
-        prev = math.inf
-        alpha, prev_delta, fallback = 1.0, None, None
+        with_scale = self.with_scale if with_scale is None else with_scale
+        tol = float(self.params.tolerance)
+        prev, alpha, prev_delta, fallback = math.inf, 1.0, None, None
         for k in range(n_iter + 1):
             pairs = self.match(st, level, only)
             masks, rms, frac, score = self.evaluate(pairs)
@@ -746,34 +1165,183 @@ class _Problem:
             if k == n_iter:
                 return st
             prev = rms
-            new = self.update(st, pairs, masks, with_scale, bounds)
+            new = self.update(st, pairs, masks, with_scale)
             new.iterations = st.iterations + 1
-            v0 = self._vec(st, None)
-            delta = self._vec(new, v0) - v0
-            norm = float(np.linalg.norm(delta))
-            if (
-                prev_delta is not None
-                and norm > 0
-                and delta @ prev_delta > ACCEL_COS * norm * float(np.linalg.norm(prev_delta))
-            ):
-                alpha = min(2.0 * alpha, ACCEL_MAX)
-            else:
-                alpha = 1.0
-            prev_delta = delta
-            if alpha > 1.0 and not new.at_bound:
-                trial = self._from_vec(v0 + alpha * delta)
-                if with_scale and not (bounds[0] <= trial.s <= bounds[1]):
-                    st = new
-                else:
-                    trial.iterations = new.iterations
-                    fallback, st = new, trial
-            else:
-                st = new
+            st, fallback, prev_delta, alpha = self._stretch(st, new, prev_delta, alpha)
             yield k
 
 
+# ---------------------------------------------------------------------------------------
+# the stage, step by step
+# ---------------------------------------------------------------------------------------
+def _prepare(source, target, params: RigidParams, source_faces, target_faces):
+    """Checked clouds without their specks, as a :class:`_Problem`; also the kept counts."""
+    src = _validate_cloud(source, "source")
+    tgt = _validate_cloud(target, "target")
+    faces = (_validate_faces(source_faces, len(src), "source"),
+             _validate_faces(target_faces, len(tgt), "target"))
+    kept, clouds, normals = [], [], []
+    for pts, f in zip((src, tgt), faces):
+        keep = matching_vertices(pts, f, float(params.trim.speck_fraction))
+        kept.append(int(keep.sum()))
+        clouds.append(pts if keep.all() else np.ascontiguousarray(pts[keep]))
+        if f is not None:
+            n = smooth_normals(vertex_normals(pts, f), f, int(params.check.normal_passes))
+            normals.append(n[keep])
+        else:
+            normals.append(None)
+    rng = np.random.default_rng(int(params.seed))
+    return _Problem(clouds[0], clouds[1], params, rng, (normals[0], normals[1])), kept
+
+
+def _principal_rotations(prob: _Problem) -> list[np.ndarray]:
+    """The initial rotations: principal-axis frames matched by the octahedral group (the 4
+    axis-sign flips first), or the identity without ``global_init``."""
+    params = prob.params
+    if not params.global_init:
+        return [np.eye(3)]
+    E_s = _principal_frame(prob.src[prob.s_idx])
+    E_t = _principal_frame(prob.tgt[prob.t_idx])
+    return [E_t @ G @ E_s.T for G in _octahedral_rotations()[: int(params.n_candidates)]]
+
+
+def _rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    c = (float(np.trace(Ra @ Rb.T)) - 1.0) / 2.0
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
+
+
+def _search(prob: _Problem, poses, f0: float, f1: float, label: str, *,
+            only: str | None = None, keep: int | None = None):
+    """Short ICP from every (rotation, scale factor) together, then longer runs from the
+    best few until one passes the pose check; returns (best state, number of starts whose
+    short run ended within 10 degrees of it).
+
+    With ``only``, the ICP runs match in that one direction (see ``_Problem.match``),
+    and the results are ranked by the score of both directions."""
+    search = prob.params.search
+    keep = int(search.medium_keep) if keep is None else keep
+    f_mid = f0 + 0.75 * (f1 - f0)
+    coarse = prob.coarse_batch([prob.start(R, f) for R, f in poses],
+                               int(search.coarse_iterations), only)
+    order = sorted(range(len(coarse)), key=lambda j: coarse[j].score)[:keep]
+    yield Progress(STAGE, f_mid, f"{label}: {len(coarse)} short runs, best rms "
+                                 f"{coarse[order[0]].rms:.4g}")
+    medium = []
+    for rank, j in enumerate(order):
+        st = yield from _drain(prob.icp(coarse[j].copy(), int(search.medium_iterations),
+                                        level="medium", only=only))
+        if only is not None:
+            _, st.rms, st.inlier_fraction, st.score = prob.evaluate(prob.match(st, "medium"))
+        medium.append(st)
+        yield Progress(STAGE, f_mid + (f1 - f_mid) * (rank + 1) / len(order),
+                       f"{label}: refining the best {rank + 1}/{len(order)}")
+        if _clearly_right(prob, st):  # early exit: this start is clearly the one
+            break
+    best = min(medium, key=lambda st: st.score)
+    agree = sum(_rotation_deg(c.R, best.R) < 10.0 for c in coarse)
+    return best, agree
+
+
+def _clearly_right(prob: _Problem, st: _State) -> bool:
+    """The pose passes the check with at least ``search.accept_fraction`` inliers."""
+    if prob.loose(st):
+        return False
+    return max(f for f, _ in prob.inlier_fractions(st, "medium")) >= prob.params.search.accept_fraction
+
+
+def _better(prob: _Problem, a: _State, b: _State) -> _State:
+    """The pose that passes the check if only one does, else the lower score."""
+    la, lb = bool(prob.loose(a)), bool(prob.loose(b))
+    if la != lb:
+        return b if la else a
+    return b if b.score < a.score else a
+
+
+def _global_search(prob: _Problem):
+    """The best initial pose: principal-axis starts, then spread rotations if none passes
+    the pose check. Returns (state, starts tried, starts agreeing with it, explored)."""
+    params, search = prob.params, prob.params.search
+    rotations = _principal_rotations(prob)
+    if len(rotations) == 1:
+        return prob.start(rotations[0]), 1, 1, False
+    best, agree = yield from _search(prob, [(R, 1.0) for R in rotations], 0.0, 0.45,
+                                     "principal-axis pose")
+    # The principal axes of a partial cloud (a cropped skull) can be far from those of
+    # the whole, so that no principal-axis pose is within ICP's reach (~30 degrees).
+    # When the best pose still fails the check, try evenly spread rotations.
+    if not prob.loose(best):
+        return best, len(rotations), agree, False
+    rots = [quaternion_to_matrix(q) for q in _spread_quaternions(int(search.spread_rotations))]
+    if params.symmetric:
+        # first as if the target were a part of the source (a cropped patient against a
+        # whole atlas): matching only from the target, the unmatched rest of the source
+        # cannot pull the scale down while the pose is still far off
+        poses = [(R0, f) for f in search.part_scales for R0 in rots]
+        other, _ = yield from _search(prob, poses, 0.45, 0.6, "spread pose (part)",
+                                      only="target", keep=int(search.spread_keep))
+        best = _better(prob, best, other)
+    if not params.symmetric or prob.loose(best):
+        factors = search.spread_scales if prob.with_scale else (1.0,)
+        other, _ = yield from _search(prob, [(R0, f) for f in factors for R0 in rots],
+                                      0.6, 0.7, "spread pose")
+        best = _better(prob, best, other)
+    return best, len(rotations), agree, True
+
+
+def _refine(prob: _Problem, best: _State):
+    """Full refinement, the one-way polish of a target that is a part of the source, and
+    the scale set to 1 under ``scale="auto"``; returns (state, notes for the message)."""
+    params, notes = prob.params, []
+    kmax = int(params.max_iterations)
+    st = yield from _drain(prob.icp(best.copy(), kmax, level="full"), lambda k: Progress(
+        STAGE, 0.7 + 0.28 * min(1.0, (k + 1) / kmax), f"refining: step {k + 1}"))
+    if params.symmetric and prob.target_is_part(st):
+        # The target is a part of the source (a cropped patient): the source->target pairs
+        # near the rim of the part pull the source into it (the scale shrinks). Matching
+        # only from the part to the whole has no such bias; polish the pose that way.
+        polished = yield from _drain(prob.icp(st.copy(st.iterations), kmax, level="full",
+                                              only="target"))
+        if not prob.loose(polished, "full"):
+            st = polished
+            notes.append("target is a part of the source, polished one-way")
+    if params.scale == "auto" and abs(st.s - 1.0) <= params.check.auto_scale_tolerance:
+        fixed = _State(R=st.R, t=st.t + (st.s - 1.0) * (st.R @ prob.c_s), s=1.0)
+        fixed = yield from _drain(prob.icp(fixed, kmax, level="full", with_scale=False))
+        fixed.iterations += st.iterations
+        notes.append(f"scale {st.s:.4f} ~ 1, fixed to 1")
+        st = fixed
+    return st, notes
+
+
+def _verdict(prob: _Problem, st: _State, notes: list[str]):
+    """(failed, message, (inlier fractions, octant rates) of the pose check per direction)."""
+    params, chk = prob.params, prob.params.check
+    stats = prob.inlier_fractions(st, "full")
+    fractions = [f for f, _ in stats]
+    why = []
+    suspicious = prob.loose(st, "full") if params.symmetric else ""
+    if suspicious:
+        why.append(suspicious)
+    if st.at_bound:
+        lo, hi = prob.bounds
+        why.append(f"scale hit its bound ({st.s:.4g}; allowed {lo:.4g}..{hi:.4g})")
+    if not math.isfinite(st.rms) or st.rms > chk.fail_rms_fraction * prob.r_t:
+        why.append(f"rms {st.rms:.4g} exceeds {chk.fail_rms_fraction:.0%} of the target "
+                   f"radius {prob.r_t:.4g}")
+    if st.inlier_fraction < chk.fail_inlier_fraction:
+        why.append(f"only {st.inlier_fraction:.1%} of the sampled points have a correspondence")
+    rates = [r for _, r in stats]
+    if why:
+        return True, f"failed: {'; '.join(why)}", (fractions, rates)
+    status = "converged" if st.converged else f"stopped at kmax={params.max_iterations}"
+    tail = "".join(f"; {n}" for n in notes)
+    return False, (f"{status} after {st.iterations} iterations, rms {st.rms:.4g}, "
+                   f"{max(fractions):.0%} inliers{tail}"), (fractions, rates)
+
+
 def iter_register_rigid(
-    source: np.ndarray, target: np.ndarray, *, params: RigidParams = RigidParams()
+    source: np.ndarray, target: np.ndarray, *, params: RigidParams = RigidParams(),
+    source_faces: np.ndarray | None = None, target_faces: np.ndarray | None = None,
 ) -> Generator[Progress, None, RigidResult]:
     """Fit ``target ~ s R source + t`` by robust ICP.
 
@@ -784,6 +1352,10 @@ def iter_register_rigid(
     target : (m, 3) float
         Fixed points (e.g. the patient vertices).
     params : RigidParams
+    source_faces, target_faces : (f, 3) int, optional
+        Triangles of the two meshes. With them, components smaller than
+        ``trim.speck_fraction`` are left out of the matching and the pose check uses the
+        vertex normals (else principal-component normals of the nearest points).
 
     Yields
     ------
@@ -797,141 +1369,42 @@ def iter_register_rigid(
     Raises
     ------
     RegistrationError
-        On degenerate input (wrong shape, NaN, fewer than 4 points, collinear points).
+        On degenerate input (wrong shape, NaN, fewer than 4 points, collinear points, faces
+        out of range).
     """
     if not isinstance(params, RigidParams):
         raise ConfigError(f"params must be a RigidParams, got {type(params).__name__}")
-    src = _validate_cloud(source, "source")
-    tgt = _validate_cloud(target, "target")
-    rng = np.random.default_rng(int(params.seed))
-    yield Progress(STAGE, 0.0, "building search trees and samples")
-    prob = _Problem(src, tgt, params, rng)
-
-    c_s, c_t = src[prob.s_idx].mean(axis=0), tgt[prob.t_idx].mean(axis=0)
-    r_s = math.sqrt(float(((src[prob.s_idx] - c_s) ** 2).sum(axis=1).mean()))
-    r_t = math.sqrt(float(((tgt[prob.t_idx] - c_t) ** 2).sum(axis=1).mean()))
-    with_scale = params.scale is not False
-    s0 = r_t / r_s if with_scale else 1.0
-    bounds = (params.scale_bounds[0] * s0, params.scale_bounds[1] * s0)
-
-    def start(pose) -> _State:
-        R, f = pose if isinstance(pose, tuple) else (pose, 1.0)
-        s = min(max(f * s0, bounds[0]), bounds[1]) if with_scale else 1.0
-        return _State(R=R, t=c_t - s * (R @ c_s), s=s)
-
-    tol = float(params.tolerance)
-    n_cand = int(params.n_candidates) if params.global_init else 1
-    if params.global_init:
-        E_s, E_t = _principal_frame(src[prob.s_idx]), _principal_frame(tgt[prob.t_idx])
-        rotations = [E_t @ G @ E_s.T for G in _octahedral_rotations()[:n_cand]]
-    else:
-        rotations = [np.eye(3)]
-
-    def search(rotations, f0: float, f1: float, label: str, only: str | None = None,
-               keep: int = MEDIUM_KEEP):
-        """Short ICP from every rotation, longer from the best few; the best state.
-
-        With ``only``, the ICP runs match in that one direction (see ``_Problem.match``),
-        and the results are ranked by the score of both directions."""
-        coarse = []
-        f_mid = f0 + 0.75 * (f1 - f0)
-        for i, R0 in enumerate(rotations):
-            st = yield from _drain(
-                prob.icp(start(R0), COARSE_ITERATIONS, level="coarse", with_scale=with_scale,
-                         bounds=bounds, tol=tol, only=only)
-            )
-            coarse.append(st)
-            yield Progress(STAGE, f0 + (f_mid - f0) * (i + 1) / len(rotations),
-                           f"{label} {i + 1}/{len(rotations)}: rms {st.rms:.4g}")
-        order = sorted(range(len(coarse)), key=lambda j: coarse[j].score)[:keep]
-        medium = []
-        for rank, j in enumerate(order):
-            st = _State(R=coarse[j].R, t=coarse[j].t, s=coarse[j].s)
-            st = yield from _drain(
-                prob.icp(st, MEDIUM_ITERATIONS, level="medium", with_scale=with_scale,
-                         bounds=bounds, tol=tol, only=only)
-            )
-            if only is not None:
-                _, st.rms, st.inlier_fraction, st.score = prob.evaluate(prob.match(st, "medium"))
-            medium.append(st)
-            yield Progress(STAGE, f_mid + (f1 - f_mid) * (rank + 1) / len(order),
-                           f"{label}: refining the best {rank + 1}/{len(order)}")
-        return min(medium, key=lambda st: st.score)
-
-    best = start(rotations[0])
-    explored = False
-    if len(rotations) > 1:
-        best = yield from search(rotations, 0.0, 0.45, "principal-axis pose")
-        # The principal axes of a partial cloud (a cropped skull) can be far from those of
-        # the whole, so that no principal-axis pose is within ICP's reach (~30 degrees).
-        # When the best pose still leaves the clouds apart, try evenly spread rotations.
-        if prob.loose(best):
-            explored = True
-            rots = [quaternion_to_matrix(q) for q in _spread_quaternions(EXPLORE_CANDIDATES)]
-            factors = EXPLORE_SCALES if with_scale else (1.0,)
-            poses = [(R0, f) for f in factors for R0 in rots]
-            if params.symmetric:
-                # first as if the target were a part of the source (a cropped patient
-                # against a whole atlas): matching only from the target, the unmatched rest
-                # of the source cannot pull the scale down while the pose is still far off
-                part_poses = [(R0, f) for f in PART_SCALES for R0 in rots]
-                other = yield from search(part_poses, 0.45, 0.6, "spread pose (part)",
-                                          only="target", keep=EXPLORE_KEEP)
-                if other.score < best.score:
-                    best = other
-            if not params.symmetric or prob.loose(best, final=True):
-                other = yield from search(poses, 0.6, 0.7, "spread pose")
-                if other.score < best.score:
-                    best = other
+    prob, kept = _prepare(source, target, params, source_faces, target_faces)
+    yield Progress(STAGE, 0.0, "search trees and samples built")
+    best, n_starts, agree, explored = yield from _global_search(prob)
     yield Progress(STAGE, 0.7, f"best initial pose: rms {best.rms:.4g}")
-
-    # full refinement
-    st = _State(R=best.R, t=best.t, s=best.s)
-    gen = prob.icp(st, int(params.max_iterations), level="full", with_scale=with_scale,
-                   bounds=bounds, tol=tol)
-    st = yield from _drain(gen, lambda k: Progress(
-        STAGE, 0.7 + 0.28 * min(1.0, (k + 1) / params.max_iterations), f"refining: step {k + 1}"))
-    part_note = ""
-    if params.symmetric and prob.target_is_part(st):
-        # The target is a part of the source (a cropped patient): the source->target pairs
-        # near the rim of the part pull the source into it (the scale shrinks). Matching
-        # only from the part to the whole has no such bias; polish the pose that way.
-        polished = _State(R=st.R, t=st.t, s=st.s, iterations=st.iterations)
-        polished = yield from _drain(prob.icp(polished, int(params.max_iterations), level="full",
-                                              with_scale=with_scale, bounds=bounds, tol=tol,
-                                              only="target"))
-        if not prob.loose(polished, "full", final=True):
-            st, part_note = polished, "; target is a part of the source, polished one-way"
-    scale_note = ""
-    if params.scale == "auto" and abs(st.s - 1.0) <= AUTO_SCALE_TOLERANCE:
-        fixed = _State(R=st.R, t=st.t + (st.s - 1.0) * (st.R @ c_s), s=1.0)
-        fixed = yield from _drain(prob.icp(fixed, int(params.max_iterations), level="full",
-                                           with_scale=False, bounds=bounds, tol=tol))
-        fixed.iterations += st.iterations
-        scale_note = f"; scale {st.s:.4f} ~ 1, fixed to 1"
-        st = fixed
-
-    failed, why = False, []
-    suspicious = prob.loose(st, "full", final=True) if params.symmetric else ""
-    if suspicious:
-        failed = True
-        why.append(suspicious)
-    if st.at_bound:
-        failed = True
-        why.append(f"scale hit its bound ({st.s:.4g}; allowed {bounds[0]:.4g}..{bounds[1]:.4g})")
-    if not math.isfinite(st.rms) or st.rms > FAIL_RMS_FRACTION * r_t:
-        failed = True
-        why.append(f"rms {st.rms:.4g} exceeds {FAIL_RMS_FRACTION:.0%} of the target radius "
-                   f"{r_t:.4g}")
-    if st.inlier_fraction < FAIL_INLIER_FRACTION:
-        failed = True
-        why.append(f"only {st.inlier_fraction:.1%} of the sampled points have a correspondence")
-    status = "converged" if st.converged else f"stopped at kmax={params.max_iterations}"
-    message = (f"failed: {'; '.join(why)}" if failed else
-               f"{status} after {st.iterations} iterations, rms {st.rms:.4g}{part_note}{scale_note}")
+    st, notes = yield from _refine(prob, best)
+    failed, message, fractions = _verdict(prob, st, notes)
     yield Progress(STAGE, 1.0, message)
-    return _make_result(st, failed, message, n_candidates=len(rotations), initial_scale=s0,
-                        explored=explored)
+    return _make_result(st, failed, message, n_candidates=n_starts, initial_scale=prob.s0,
+                        explored=explored, start_agreement=int(agree),
+                        pose_inliers=[round(f, 4) for f in fractions[0]],
+                        octant_rates=[round(f, 4) for f in fractions[1]],
+                        matched_points=kept)
+
+
+def assess_pose(source, target, matrix, *, params: RigidParams = RigidParams(),
+                source_faces=None, target_faces=None) -> str:
+    """Why the pose ``matrix`` (4, 4), source -> target, looks wrong, or "" if it passes
+    the pose check of :func:`iter_register_rigid` (see :class:`RigidCheck`).
+
+    The linear part may be any similarity, reflections included (a mirrored pose)."""
+    prob, _ = _prepare(source, target, params, source_faces, target_faces)
+    M = np.asarray(matrix, dtype=np.float64)
+    if M.shape != (4, 4) or not np.isfinite(M).all():
+        raise RegistrationError(f"pose must be a finite (4, 4) matrix, got shape {M.shape}")
+    A = M[:3, :3]
+    det = float(np.linalg.det(A))
+    if abs(det) <= 1e-300:
+        raise RegistrationError("pose matrix is singular")
+    s = abs(det) ** (1.0 / 3.0)
+    st = _State(R=A / s, t=M[:3, 3].copy(), s=s)
+    return prob.loose(st, "full")
 
 
 def _drain(gen, make_event=None):
@@ -970,7 +1443,9 @@ def _make_result(st: _State, failed: bool, message: str, **extra) -> RigidResult
 
 
 def register_rigid(
-    source: np.ndarray, target: np.ndarray, *, params: RigidParams = RigidParams()
+    source: np.ndarray, target: np.ndarray, *, params: RigidParams = RigidParams(),
+    source_faces: np.ndarray | None = None, target_faces: np.ndarray | None = None,
 ) -> RigidResult:
     """Blocking :func:`iter_register_rigid`: the same fit without progress events."""
-    return run_to_end(iter_register_rigid(source, target, params=params))
+    return run_to_end(iter_register_rigid(source, target, params=params,
+                                          source_faces=source_faces, target_faces=target_faces))

@@ -19,39 +19,17 @@ from atlasseg.core.rigid import (
     similarity_from_correspondences,
 )
 
-# bones of the fixture skull (bodyparts3d file names); the mandible is kept apart
-CRANIUM_PARTS = [
-    "FMA52734.stl",  # frontal
-    "FMA52735.stl",  # occipital
-    "FMA52736.stl",  # sphenoid
-    "FMA52738.stl",  # right temporal
-    "FMA52739.stl",  # left temporal
-    "FMA52788.stl",  # right parietal
-    "FMA52789.stl",  # left parietal
-    "FMA52892.stl",  # right zygomatic
-    "FMA52893.stl",  # left zygomatic
-    "FMA53649.stl",  # right maxilla
-    "FMA53650.stl",  # left maxilla
-]
-MANDIBLE = "FMA52748.stl"
-
 
 # ---------------------------------------------------------------------------------------
 # fixtures and helpers
 # ---------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def skull(parts_dir):
-    """(points, is_mandible): ~10k vertices of a real skull (cranium bones + mandible), mm."""
-    from atlasseg.core.io import read_mesh
+def skull():
+    """(points, is_mandible): ~11k vertices of the bundled atlas's cranium bones and mandible
+    (a real skull, mm)."""
+    from tests.helpers import skull_points
 
-    rng = np.random.default_rng(7)
-    pts, mand = [], []
-    for name in CRANIUM_PARTS + [MANDIBLE]:
-        p = read_mesh(parts_dir / name).points
-        p = p[rng.choice(len(p), max(len(p) // 10, 50), replace=False)]
-        pts.append(p)
-        mand.append(np.full(len(p), name == MANDIBLE))
-    return np.concatenate(pts), np.concatenate(mand)
+    return skull_points(fraction=0.2)
 
 
 @pytest.fixture(scope="module")
