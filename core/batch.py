@@ -56,8 +56,9 @@ SUMMARY_NAME = "summary.csv"
 MONTAGE_NAME = "montage.png"
 LOCK_NAME = ".atlasseg-batch.lock"
 TIMING_STAGES = ("input", "rigid", "elastic", "labels", "total")
+# ATLASSEG_THREADS (atlasseg.core.threads) caps KD-tree workers and the TPS pool as well
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
-              "NUMEXPR_NUM_THREADS", "BLIS_NUM_THREADS")
+              "NUMEXPR_NUM_THREADS", "BLIS_NUM_THREADS", "ATLASSEG_THREADS")
 
 
 # ---------------------------------------------------------------------------------------
@@ -236,6 +237,12 @@ def _one_line(exc: BaseException) -> str:
     return text
 
 
+def _threads() -> int:
+    from atlasseg.core.threads import n_threads
+
+    return n_threads()
+
+
 def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
 
@@ -252,7 +259,7 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
     t0 = time.perf_counter()
     started = _now()
     worker = {"host": socket.gethostname(), "pid": os.getpid(), "atlas_loads": _ATLAS_LOADS,
-              "omp_threads": os.environ.get("OMP_NUM_THREADS")}
+              "omp_threads": os.environ.get("OMP_NUM_THREADS"), "threads": _threads()}
     try:
         patient_fp = fingerprint(case.patient)
     except OSError:

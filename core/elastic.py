@@ -76,37 +76,44 @@ it. ``solver_iterations=0`` gives the plain point-to-point update. The patient's
 normals are first averaged twice over their one-ring neighbourhood (noise tilts them).
 
 Both are trimmed (beyond the ``trim_fraction`` quantile of all pair distances, beyond a
-robust cutoff ``median + 4 * 1.4826 * MAD``, beyond ``max_distance``) and, when faces are
-given, pairs whose vertex normals disagree (> 90 deg) are rejected, which stops the inner
-and outer tables of thin bones snapping onto each other (a patient whose normals all point
-inward is detected and handled). Control points without any correspondence at the start
-of a round are left out of its fit: the spline extrapolates smoothly there, so atlas parts
-missing from the patient (a mandible, a cropped vault) follow their neighbours instead of
-being dragged onto the wrong surface; ones that lose their correspondence later in the
+robust cutoff ``median + matching.mad_factor * 1.4826 * MAD`` (4 by default), beyond
+``max_distance``) and, when faces are given, pairs whose vertex normals disagree (> 90 deg)
+are rejected, which stops the inner and outer tables of thin bones snapping onto each
+other (a patient whose normals all point inward is detected and handled). Control points
+without any correspondence at the start of a round are left out of its fit: the spline
+extrapolates smoothly there, so atlas parts missing from the patient (a mandible, a
+cropped vault) follow their neighbours instead of being dragged onto the wrong surface;
+ones that lose their correspondence later in the
 round hold their current position.
 
+The reported RMS (:class:`ElasticResult`) is that of the trimmed correspondences, before
+and after the warp. The tuning constants of the matching (sample count, extra coarse
+iterations, normal smoothing passes, MAD factor, flip vote, CG tolerance) are the fields
+of :class:`ElasticMatching` (``elastic.matching`` in a config).
+
 Performance notes: the warp is evaluated in small blocks (two single-threaded GEMMs each)
-on a small thread pool with reused buffers. numpy's threaded BLAS is kept out of the hot
-paths: a second OpenBLAS thread pool competing with scipy's LAPACK threads slows the solves
-and evaluations by an order of magnitude on 2 cores.
+on the shared thread pool of :mod:`atlasseg.core.threads` with reused buffers; KD-tree
+queries take their ``workers`` from the same setting. numpy's threaded BLAS is kept out of
+the hot paths: a second OpenBLAS thread pool competing with scipy's LAPACK threads slows
+the solves and evaluations by an order of magnitude on 2 cores.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import threading
 import warnings
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Generator
 
 import numpy as np
 import scipy.linalg
 from scipy.spatial import cKDTree
 
-from atlasseg.core.errors import RegistrationError
+from atlasseg.core.errors import ConfigError, RegistrationError
+from atlasseg.core.geometry import check_points, robust_cutoff, smooth_normals, vertex_normals
 from atlasseg.core.progress import Progress, run_to_end
+from atlasseg.core.threads import kdtree_workers, n_threads, pool
 
 KERNELS = ("r", "r2logr")
 _BYTES = 8
@@ -116,9 +123,56 @@ _MIN_CONTROL = 8
 # ---------------------------------------------------------------------------------------
 # parameters and records
 # ---------------------------------------------------------------------------------------
+def _p(default, help: str, unit: str = "", **kw):
+    """A dataclass field with its help text and unit as metadata (tooltips, --help)."""
+    return field(default=default, metadata={"help": help, "unit": unit, **kw})
+
+
+def _bad(key: str, rule: str, value) -> ConfigError:
+    return ConfigError(f"elastic {key} must be {rule}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ElasticMatching:
+    """Tuning of the elastic stage's correspondences (the ``elastic.matching`` section).
+
+    Each field's ``help`` and ``unit`` are in its metadata (:func:`dataclasses.fields`).
+    """
+
+    samples: int = _p(8000, "atlas and patient vertices sampled for the reverse "
+                      "(patient -> atlas) correspondences", "vertices")
+    extra_coarse_iterations: int = _p(4, "extra correspondence iterations per coarser round "
+                                      "(12, 8, 4 with 3 rounds of 4)", "iterations")
+    normal_passes: int = _p(2, "one-ring smoothing passes over the patient's vertex normals "
+                            "before point-to-plane matching", "passes")
+    mad_factor: float = _p(4.0, "a correspondence longer than median + this x 1.4826 x MAD of "
+                           "all distances is trimmed", "robust sigmas")
+    flip_vote: float = _p(0.35, "if fewer than this fraction of the first matches have agreeing "
+                          "normals, the patient's normals are taken to point inward", "fraction")
+    cg_tolerance: float = _p(3e-3, "relative residual at which the point-to-plane "
+                             "conjugate-gradient solve stops", "relative")
+
+    def __post_init__(self) -> None:
+        if int(self.samples) < _MIN_CONTROL:
+            raise _bad("matching.samples", f">= {_MIN_CONTROL}", self.samples)
+        if int(self.extra_coarse_iterations) < 0:
+            raise _bad("matching.extra_coarse_iterations", ">= 0", self.extra_coarse_iterations)
+        if int(self.normal_passes) < 0:
+            raise _bad("matching.normal_passes", ">= 0", self.normal_passes)
+        if not (math.isfinite(self.mad_factor) and self.mad_factor > 0):
+            raise _bad("matching.mad_factor", "> 0", self.mad_factor)
+        if not 0.0 <= self.flip_vote <= 1.0:
+            raise _bad("matching.flip_vote", "in [0, 1]", self.flip_vote)
+        if not (math.isfinite(self.cg_tolerance) and self.cg_tolerance > 0):
+            raise _bad("matching.cg_tolerance", "> 0", self.cg_tolerance)
+
+
 @dataclass(frozen=True)
 class ElasticParams:
-    """Options of the elastic stage.
+    """Options of the elastic stage (the ``elastic`` section of a config).
+
+    Every field's ``help`` and ``unit`` are in its metadata; :class:`ElasticMatching`
+    holds the correspondence tuning. Bad values raise :class:`ConfigError` naming the key.
 
     Attributes
     ----------
@@ -127,14 +181,9 @@ class ElasticParams:
     n_control : int
         Control points, by farthest-point sampling on the (rigidly aligned) source.
     smoothing : float
-        Final dimensionless stiffness of Rohr's approximating spline (see the module
-        docstring): 0 interpolates, ~1e2 and above is affine only. Earlier rounds use
-        ``smoothing * 10**(rounds - 1 - r)``.
-    rounds : int
-        Coarse-to-fine rounds.
-    iterations : int
-        Correspondence updates (each a re-solve) in the last round; earlier, cheaper
-        rounds do 4 more per round (3 rounds, 4 iterations: 12, 8, 4).
+        Final dimensionless stiffness of Rohr's approximating spline (module docstring).
+    rounds, iterations : int
+        Coarse-to-fine rounds; correspondence updates in the last round.
     symmetric : bool
         Use patient -> atlas correspondences as well as atlas -> patient.
     trim_fraction : float in (0, 1]
@@ -142,79 +191,71 @@ class ElasticParams:
     max_distance : float or None
         Drop correspondences longer than this (target units); None = robust automatic.
     chunk_size : int
-        Upper bound on the rows per kernel-evaluation block (blocks are kept smaller still,
-        ~40k kernel entries, so BLAS stays single-threaded; see the performance notes).
+        Upper bound on the rows per kernel-evaluation block.
     memory_limit_mb : float
         Budget for the linear system plus one evaluation chunk; ``n_control`` is reduced
         (with a message) to fit, or :class:`RegistrationError` is raised.
     seed : int
         Seeds the sampling; results are deterministic for a given seed.
     tangential_weight : float in [0, 1]
-        Weight of the along-surface part of each correspondence relative to the part
-        along the surface normal (point-to-plane matching; module docstring). ``1`` is
-        plain point-to-point matching. Needs the faces of both meshes (normals).
+        Weight of the along-surface part of each correspondence (point-to-plane matching).
     solver_iterations : int >= 0
-        Conjugate-gradient steps per correspondence update for the point-to-plane fit
-        (each one O(k^2) re-solve of the factorised system). ``0`` turns point-to-plane
-        off: each update is one isotropic fit to the matched points (the original scheme).
+        Conjugate-gradient steps per update of the point-to-plane fit; 0 = point-to-point.
+    matching : ElasticMatching
+        Correspondence tuning (samples, trimming, normals).
     """
 
-    kernel: str = "r"
-    n_control: int = 2000
-    smoothing: float = 1e-4
-    rounds: int = 3
-    iterations: int = 4
-    symmetric: bool = True
-    trim_fraction: float = 0.9
-    max_distance: float | None = None
-    chunk_size: int = 20000
-    memory_limit_mb: float = 1500.0
-    seed: int = 0
-    tangential_weight: float = 0.01
-    solver_iterations: int = 10
+    kernel: str = _p("r", "radial basis U: r (3-D biharmonic) or r2logr (the paper's 2-D "
+                     "kernel)", choices=KERNELS)
+    n_control: int = _p(2000, "control points, by farthest-point sampling on the aligned atlas",
+                        "points")
+    smoothing: float = _p(1e-4, "final dimensionless stiffness of Rohr's spline: 0 interpolates, "
+                          "1e2 and above is affine only; earlier rounds 10x stiffer each")
+    rounds: int = _p(3, "coarse-to-fine rounds (a quarter, a half, then all control points)",
+                     "rounds")
+    iterations: int = _p(4, "correspondence updates in the last round", "iterations")
+    symmetric: bool = _p(True, "use patient -> atlas correspondences as well as atlas -> patient")
+    trim_fraction: float = _p(0.9, "keep at most this fraction of the correspondences (the "
+                              "closest)", "fraction")
+    max_distance: float | None = _p(None, "drop correspondences longer than this; empty = robust "
+                                    "automatic", "patient units")
+    chunk_size: int = _p(20000, "upper bound on the rows of one kernel-evaluation block", "rows")
+    memory_limit_mb: float = _p(1500.0, "budget for the spline system plus one evaluation "
+                                "block; control points are reduced to fit", "MB")
+    seed: int = _p(0, "seeds the sampling (overridden by the general seed)")
+    tangential_weight: float = _p(0.01, "weight of the along-surface offset of a match against "
+                                  "its offset along the normal (1 = point-to-point)", "fraction")
+    solver_iterations: int = _p(10, "conjugate-gradient steps per point-to-plane update; 0 = "
+                                "plain point-to-point fit", "steps")
+    matching: ElasticMatching = field(default_factory=ElasticMatching,
+                                      metadata={"help": "correspondence tuning", "unit": ""})
 
     def __post_init__(self) -> None:
         if self.kernel not in KERNELS:
-            raise RegistrationError(f"elastic kernel must be one of {KERNELS}, got {self.kernel!r}")
+            raise _bad("kernel", f"one of {KERNELS}", self.kernel)
         if int(self.n_control) < _MIN_CONTROL:
-            raise RegistrationError(
-                f"elastic n_control must be >= {_MIN_CONTROL}, got {self.n_control}"
-            )
+            raise _bad("n_control", f">= {_MIN_CONTROL}", self.n_control)
         if not (math.isfinite(self.smoothing) and self.smoothing >= 0):
-            raise RegistrationError(f"elastic smoothing must be >= 0, got {self.smoothing}")
-        if int(self.iterations) < 1:
-            raise RegistrationError(f"elastic iterations must be >= 1, got {self.iterations}")
-        if int(self.rounds) < 1:
-            raise RegistrationError(f"elastic rounds must be >= 1, got {self.rounds}")
+            raise _bad("smoothing", ">= 0", self.smoothing)
+        for key in ("iterations", "rounds", "chunk_size"):
+            if int(getattr(self, key)) < 1:
+                raise _bad(key, ">= 1", getattr(self, key))
         if not (0.0 < self.trim_fraction <= 1.0):
-            raise RegistrationError(
-                f"elastic trim_fraction must be in (0, 1], got {self.trim_fraction}"
-            )
+            raise _bad("trim_fraction", "in (0, 1]", self.trim_fraction)
         if self.max_distance is not None and not self.max_distance > 0:
-            raise RegistrationError(f"elastic max_distance must be > 0, got {self.max_distance}")
-        if int(self.chunk_size) < 1:
-            raise RegistrationError(f"elastic chunk_size must be >= 1, got {self.chunk_size}")
+            raise _bad("max_distance", "> 0", self.max_distance)
         if not (math.isfinite(self.tangential_weight) and 0.0 <= self.tangential_weight <= 1.0):
-            raise RegistrationError(
-                f"elastic tangential_weight must be in [0, 1], got {self.tangential_weight}"
-            )
+            raise _bad("tangential_weight", "in [0, 1]", self.tangential_weight)
         if int(self.solver_iterations) < 0:
-            raise RegistrationError(
-                f"elastic solver_iterations must be >= 0, got {self.solver_iterations}"
-            )
+            raise _bad("solver_iterations", ">= 0", self.solver_iterations)
         if not self.memory_limit_mb > 0:
-            raise RegistrationError(
-                f"elastic memory_limit_mb must be > 0, got {self.memory_limit_mb}"
-            )
+            raise _bad("memory_limit_mb", "> 0", self.memory_limit_mb)
+        if not isinstance(self.matching, ElasticMatching):
+            raise _bad("matching", "an ElasticMatching", self.matching)
 
 
 def _check_points(points, name: str) -> np.ndarray:
-    pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise RegistrationError(f"{name} must be an (n, 3) array, got shape {pts.shape}")
-    if not np.isfinite(pts).all():
-        raise RegistrationError(f"{name} contains NaN or infinite coordinates")
-    return pts
+    return check_points(points, name, error=RegistrationError)
 
 
 def _kernel_inplace(r2: np.ndarray, kernel: str) -> np.ndarray:
@@ -250,16 +291,7 @@ def _sq_dists(x: np.ndarray, c_t: np.ndarray, out: np.ndarray | None = None,
 # numpy never wakes its BLAS thread pool (which fights scipy's LAPACK threads on 2 cores)
 # and parallelise over blocks ourselves instead
 _GEMM_SINGLE_THREAD = 200_000
-_WORKERS = max(1, min(4, os.cpu_count() or 1))
-_POOL: ThreadPoolExecutor | None = None
 _LOCAL = threading.local()
-
-
-def _pool() -> ThreadPoolExecutor:
-    global _POOL
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=_WORKERS)
-    return _POOL
 
 
 def _buffer(size: int) -> np.ndarray:
@@ -305,13 +337,14 @@ def _evaluate_kernel_sum(
         np.matmul(d, w, out=out[start : start + m])
 
     starts = range(0, n, rows)
-    if n <= 8 * rows or _WORKERS == 1:
+    workers = n_threads()
+    if n <= 8 * rows or workers == 1:
         for st in starts:
             block(st)
     else:
-        per = max(1, len(starts) // (8 * _WORKERS))
+        per = max(1, len(starts) // (8 * workers))
         groups = [starts[i : i + per] for i in range(0, len(starts), per)]
-        list(_pool().map(lambda g: [block(st) for st in g], groups))
+        list(pool().map(lambda g: [block(st) for st in g], groups))
     return out
 
 
@@ -400,10 +433,14 @@ class ElasticResult:
     """Outcome of :func:`iter_register_elastic`.
 
     ``lambdas`` are the per-round dimensionless smoothings (``ElasticParams.smoothing``
-    units). ``rms_before``/``rms_after`` are the symmetric vertex-to-nearest-vertex RMS
-    distance ``sqrt((mean d(s->T)^2 + mean d(t->S)^2) / 2)`` in target units (each mean
-    over at most 30k evenly strided vertices), untrimmed: parts missing from one mesh
-    count in full.
+    units). ``rms_before``/``rms_after`` are the RMS length of the trimmed correspondences
+    (the kind the fit uses: symmetric closest points, normal-compatible, within the robust
+    cutoff; atlas samples -> patient and patient samples -> atlas), before and after the
+    warp, in target units. Structures
+    present in one mesh only (a missing mandible, a CT surface's inner cortex and specks)
+    fall beyond the cutoff, so the pair says whether the warp helped.
+    ``matched_fraction_before``/``_after`` are the fractions of those matches kept;
+    ``cutoff`` is the trim distance after the warp.
     """
 
     warp: Warp
@@ -414,6 +451,9 @@ class ElasticResult:
     rms_after: float
     rounds: int
     message: str = ""
+    cutoff: float = 0.0
+    matched_fraction_before: float = 0.0
+    matched_fraction_after: float = 0.0
 
     def __repr__(self) -> str:
         return (
@@ -428,6 +468,9 @@ class ElasticResult:
             "lambdas": [float(x) for x in self.lambdas],
             "rms_before": float(self.rms_before),
             "rms_after": float(self.rms_after),
+            "matched_fraction_before": float(self.matched_fraction_before),
+            "matched_fraction_after": float(self.matched_fraction_after),
+            "cutoff": float(self.cutoff),
             "rounds": int(self.rounds),
             "message": str(self.message),
             "kernel": self.warp.splines[-1].kernel if self.warp.splines else None,
@@ -754,61 +797,15 @@ def farthest_point_sampling(points, k: int, *, seed: int = 0) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 # registration
 # ---------------------------------------------------------------------------------------
-def _vertex_normals(points: np.ndarray, faces) -> np.ndarray | None:
-    if faces is None:
-        return None
-    f = np.asarray(faces, dtype=np.int64)
-    if f.ndim != 2 or f.shape[1] != 3 or f.size == 0 or f.min() < 0 or f.max() >= len(points):
-        raise RegistrationError("faces must be (m, 3) indices into the points")
-    fn = np.cross(points[f[:, 1]] - points[f[:, 0]], points[f[:, 2]] - points[f[:, 0]])
-    vn = np.stack(
-        [
-            np.bincount(f.ravel(), weights=np.repeat(fn[:, a], 3), minlength=len(points))
-            for a in range(3)
-        ],
-        axis=1,
-    )
-    norm = np.linalg.norm(vn, axis=1)
-    vn /= np.maximum(norm, 1e-300)[:, None]
-    return vn
-
-
-def _smooth_normals(normals: np.ndarray, faces: np.ndarray, passes: int) -> np.ndarray:
-    """Unit vertex normals averaged ``passes`` times over the faces around each vertex."""
-    n = len(normals)
-    flat = faces.ravel()
-    for _ in range(passes):
-        fn = normals[faces].sum(axis=1)
-        vn = np.stack(
-            [np.bincount(flat, weights=np.repeat(fn[:, a], 3), minlength=n) for a in range(3)],
-            axis=1,
-        )
-        norm = np.linalg.norm(vn, axis=1)
-        normals = vn / np.maximum(norm, 1e-300)[:, None]
-    return normals
-
-
-def _sym_rms(a: np.ndarray, b: np.ndarray, tree_b: cKDTree | None = None, m: int = 30000) -> float:
-    """Symmetric RMS nearest-vertex distance, each direction on at most ``m`` vertices
-    (a fixed, evenly strided subset, so the value is deterministic)."""
-    tree_b = tree_b if tree_b is not None else cKDTree(b)
-    sa = a[:: max(1, len(a) // m)]
-    sb = b[:: max(1, len(b) // m)]
-    d_ab = tree_b.query(sa, workers=-1)[0]
-    d_ba = cKDTree(a).query(sb, workers=-1)[0]
-    return float(np.sqrt(0.5 * (np.mean(d_ab**2) + np.mean(d_ba**2))))
-
-
-def _cutoff(dists: np.ndarray, trim_fraction: float, max_distance: float | None) -> float:
+def _cutoff(dists: np.ndarray, p: ElasticParams) -> float:
+    """Trim distance: the robust cutoff, capped by the trim quantile and ``max_distance``."""
     if not len(dists):
         return 0.0
-    med = float(np.median(dists))
-    mad = float(np.median(np.abs(dists - med)))
-    cut = med + 4.0 * 1.4826 * mad
-    if trim_fraction < 1.0:
-        cut = min(cut, float(np.quantile(dists, trim_fraction)))
-    if max_distance is not None:
-        cut = min(cut, float(max_distance))
+    cut = robust_cutoff(dists, p.matching.mad_factor)
+    if p.trim_fraction < 1.0:
+        cut = min(cut, float(np.quantile(dists, p.trim_fraction)))
+    if p.max_distance is not None:
+        cut = min(cut, float(p.max_distance))
     return max(cut, 1e-12)
 
 
@@ -816,7 +813,158 @@ def _subsample(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
     return np.arange(n) if n <= m else np.sort(rng.choice(n, m, replace=False))
 
 
-_EXTRA_COARSE = 4  # extra (cheap) iterations per coarser round: 12, 8, 4 by default
+def _query(tree: cKDTree, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return tree.query(pts, workers=kdtree_workers(len(pts)))
+
+
+def _check_faces(faces, n: int) -> np.ndarray | None:
+    if faces is None:
+        return None
+    f = np.asarray(faces, dtype=np.int64)
+    if f.ndim != 2 or f.shape[1] != 3 or f.size == 0 or f.min() < 0 or f.max() >= n:
+        raise RegistrationError("faces must be (m, 3) indices into the points")
+    return f
+
+
+@dataclass(frozen=True, eq=False)
+class _Problem:
+    """What every iteration of one registration shares (arrays are read-only inputs).
+
+    ``ctrl`` (k, 3) are the control points (``src[ctrl_idx]``, an FPS order, so every
+    prefix is well spread); ``s_pts`` (s, 3) the atlas samples, which include the control
+    points at ``ctrl_in_s``; ``t_pts`` (t, 3) the patient samples; ``src_n``/``tgt_n``
+    unit vertex normals or None; ``flip`` is -1 when the patient's normals point inward.
+    """
+
+    src: np.ndarray
+    tgt: np.ndarray
+    ctrl_idx: np.ndarray
+    chunk: int
+    src_n: np.ndarray | None
+    tgt_n: np.ndarray | None
+    t_tree: cKDTree
+    s_idx: np.ndarray
+    ctrl_in_s: np.ndarray
+    t_idx: np.ndarray
+    flip: float = 1.0
+
+    @property
+    def ctrl(self) -> np.ndarray:
+        return self.src[self.ctrl_idx]
+
+    @property
+    def s_pts(self) -> np.ndarray:
+        return self.src[self.s_idx]
+
+    @property
+    def t_pts(self) -> np.ndarray:
+        return self.tgt[self.t_idx]
+
+    @property
+    def use_normals(self) -> bool:
+        return self.src_n is not None and self.tgt_n is not None
+
+
+def _prepare(src, tgt, p: ElasticParams, source_faces, target_faces, messages: list[str]) -> _Problem:
+    """Control points (memory-guarded), samples, normals and the patient's KD-tree."""
+    rng = np.random.default_rng(p.seed)
+    k, chunk, msg = _guard(min(int(p.n_control), len(src)), p.chunk_size, p.memory_limit_mb)
+    if msg:
+        messages.append(msg)
+    ctrl_idx = farthest_point_sampling(src, k, seed=p.seed)
+    sf, tf = _check_faces(source_faces, len(src)), _check_faces(target_faces, len(tgt))
+    src_n = vertex_normals(src, sf) if sf is not None else None
+    tgt_n = vertex_normals(tgt, tf) if tf is not None else None
+    if tgt_n is not None and int(p.solver_iterations) > 0:
+        # the patient is noisy: one-ring vertex normals tilt by its noise, and the
+        # point-to-plane metric trusts them, so average them over their neighbourhood
+        tgt_n = smooth_normals(tgt_n, tf, p.matching.normal_passes)
+    s_idx = np.union1d(_subsample(len(src), p.matching.samples, rng), ctrl_idx)
+    t_idx = _subsample(len(tgt), p.matching.samples, rng)
+    return _Problem(src, tgt, ctrl_idx, chunk, src_n, tgt_n, cKDTree(tgt), s_idx,
+                    np.searchsorted(s_idx, ctrl_idx), t_idx)
+
+
+def _with_flip(prob: _Problem, kr: int, p: ElasticParams, messages: list[str]) -> _Problem:
+    """Detect a patient whose normals all point inward (first matches mostly disagree)."""
+    if not prob.use_normals:
+        return prob
+    j_f = _query(prob.t_tree, prob.ctrl[:kr])[1]
+    dots = np.einsum("ij,ij->i", prob.src_n[prob.ctrl_idx[:kr]], prob.tgt_n[j_f])
+    if np.mean(dots > 0) < p.matching.flip_vote:
+        messages.append("patient normals point the other way; flipped for matching")
+        return replace(prob, flip=-1.0)
+    return prob
+
+
+def _schedule(p: ElasticParams, k: int) -> tuple[tuple[float, ...], list[int], list[int]]:
+    """Per round: smoothing (10x stiffer per coarser round), control points (a quarter,
+    a half, ... then all: FPS prefixes) and correspondence iterations (more while coarse)."""
+    rounds = int(p.rounds)
+    lambdas = tuple(float(p.smoothing) * 10.0 ** (rounds - 1 - r) for r in range(rounds))
+    sizes = [max(_MIN_CONTROL, min(k, int(math.ceil(k / 2 ** (rounds - 1 - r)))))
+             for r in range(rounds)]
+    extra = int(p.matching.extra_coarse_iterations)
+    iters = [max(1, int(p.iterations)) + (rounds - 1 - r) * extra for r in range(rounds)]
+    return lambdas, sizes, iters
+
+
+@dataclass(frozen=True, eq=False)
+class _Matches:
+    """One iteration's trimmed correspondences of the first ``kr`` control points.
+
+    ``ok_f``/``j_f`` the kept forward matches (control point -> patient vertex); ``acc``
+    (kr, 3) the summed displacements and ``w`` (kr,) their count (forward + reverse mean);
+    ``has``/``mean_r`` which control points got reverse matches and their mean
+    displacement; ``cut`` the trim distance; ``rms`` the RMS of the kept distances."""
+
+    ok_f: np.ndarray
+    j_f: np.ndarray
+    acc: np.ndarray
+    w: np.ndarray
+    has: np.ndarray
+    mean_r: np.ndarray
+    cut: float
+    rms: float
+
+
+def _match(prob: _Problem, cur_s: np.ndarray, kr: int, owner: np.ndarray,
+           p: ElasticParams) -> _Matches:
+    """Symmetric, trimmed, normal-checked correspondences at the warped samples ``cur_s``.
+
+    Forward: each warped control point -> its closest patient vertex. Reverse: each
+    patient sample -> the closest warped atlas sample -> that sample's ``owner`` control
+    point, averaged per control point."""
+    cur_c = cur_s[prob.ctrl_in_s[:kr]]
+    d_f, j_f = _query(prob.t_tree, cur_c)
+    ok_f = np.ones(kr, dtype=bool)
+    if prob.use_normals:
+        ok_f = prob.flip * np.einsum("ij,ij->i", prob.src_n[prob.ctrl_idx[:kr]], prob.tgt_n[j_f]) > 0
+    d_r, j_r = np.zeros(0), np.zeros(0, dtype=np.int64)
+    ok_r = np.zeros(0, dtype=bool)
+    if p.symmetric:
+        t_pts = prob.t_pts
+        d_r, j_r = _query(cKDTree(cur_s), t_pts)
+        ok_r = np.ones(len(t_pts), dtype=bool)
+        if prob.use_normals:
+            ok_r = prob.flip * np.einsum("ij,ij->i", prob.src_n[prob.s_idx[j_r]],
+                                         prob.tgt_n[prob.t_idx]) > 0.0
+    cut = _cutoff(np.concatenate([d_f[ok_f], d_r[ok_r]]), p)
+    ok_f &= d_f <= cut
+    ok_r &= d_r <= cut
+    w = ok_f.astype(np.float64)
+    acc = np.where(ok_f[:, None], prob.tgt[j_f] - cur_c, 0.0)
+    own = owner[j_r[ok_r]]
+    cnt = np.bincount(own, minlength=kr).astype(float)
+    disp_r = prob.t_pts[ok_r] - cur_s[j_r[ok_r]] if p.symmetric else np.zeros((0, 3))
+    mean_r = np.stack([np.bincount(own, weights=disp_r[:, a], minlength=kr) for a in range(3)], 1)
+    has = cnt > 0
+    mean_r[has] /= cnt[has, None]
+    acc[has] += mean_r[has]
+    w[has] += 1.0
+    kept = np.concatenate([d_f[ok_f], d_r[ok_r]])
+    rms = float(np.sqrt(np.mean(kept**2))) if len(kept) else float("nan")
+    return _Matches(ok_f, j_f, acc, w, has, mean_r, cut, rms)
 
 
 def _plane_terms(k: int, eps: float, hold_at: np.ndarray, terms) -> tuple[np.ndarray, np.ndarray]:
@@ -873,9 +1021,64 @@ def _pcg_point_to_plane(system, am, b, x, xq, wcol, maxit, tol=3e-3):
         rz = rz_new
         pv = z + beta * pv
         pq = r + beta * pq
-    return x, xq  # extra (cheap) iterations per coarser round: 12, 8, 4 by default
-_NORMAL_PASSES = 2  # smoothing passes over the patient's vertex normals (point-to-plane)
-_SAMPLE = 8000  # atlas / patient samples used for reverse correspondences
+    return x, xq
+
+
+class _RoundFit:
+    """The spline updates of one coarse-to-fine round on a fixed control set.
+
+    The control points with a correspondence at the round's first iteration (``keep``)
+    and their weights are fixed for the round, so the system is factorised once and later
+    iterations only re-solve (O(k^2)); a kept point that loses its match holds its place.
+    """
+
+    def __init__(self, prob: _Problem, kr: int, m: _Matches, lam: float, p: ElasticParams,
+                 round_no: int) -> None:
+        self.keep = m.w > 0
+        self.n_used = int(self.keep.sum())
+        if self.n_used < _MIN_CONTROL:
+            raise RegistrationError(
+                f"elastic round {round_no}: only {self.n_used} control points found a "
+                "correspondence (do the meshes overlap after rigid alignment?)"
+            )
+        self.prob, self.kr, self.p = prob, kr, p
+        self.c0 = prob.ctrl[:kr][self.keep]
+        self.system = TPSSystem(self.c0, kernel=p.kernel, smoothing=lam,
+                                memory_limit_mb=p.memory_limit_mb,
+                                weights=m.w[self.keep] / 2.0 if p.symmetric else None)
+        self.x = self.xq = None
+        eps = float(p.tangential_weight)
+        self.point_to_plane = prob.use_normals and int(p.solver_iterations) > 0 and eps < 1.0
+
+    def step(self, cur_c: np.ndarray, m: _Matches) -> ThinPlateSpline:
+        """The spline after one correspondence update (``cur_c`` the warped controls)."""
+        keep, system = self.keep, self.system
+        if not self.point_to_plane:
+            step = np.where(m.w[:, None] > 0, m.acc / np.maximum(m.w, 1.0)[:, None], 0.0)
+            return system.fit(cur_c[keep] + step[keep])
+        # point-to-plane: a 3x3 data metric per kept control point (mostly along the
+        # matched surface normal); the minimiser of data term + bending by PCG
+        prob, p = self.prob, self.p
+        terms = [(m.ok_f, prob.tgt_n[m.j_f[m.ok_f]], prob.tgt[m.j_f[m.ok_f]])]
+        if p.symmetric:
+            src_n = prob.src_n[prob.ctrl_idx[: self.kr]]
+            terms.append((m.has, src_n[m.has], cur_c[m.has] + m.mean_r[m.has]))
+        am, b = _plane_terms(self.kr, float(p.tangential_weight), cur_c, terms)
+        wcol = system.weights[:, None]
+        am = am[keep] * wcol[:, :, None]
+        b = wcol * b[keep] - np.einsum("kij,kj->ki", am, self.c0)
+        if self.x is None:
+            self.xq = wcol * (cur_c[keep] - self.c0)
+            self.x = system.fitted_displacement(self.xq / wcol)
+        self.x, self.xq = _pcg_point_to_plane(system, am, b, self.x, self.xq, wcol,
+                                              int(p.solver_iterations), p.matching.cg_tolerance)
+        return system.fit(self.c0 + self.xq / wcol)
+
+
+def _owner(prob: _Problem, kr: int) -> np.ndarray:
+    """For each atlas sample, its nearest of the first ``kr`` control points."""
+    s_pts = prob.s_pts
+    return _query(cKDTree(prob.ctrl[:kr]), s_pts)[1]
 
 
 def iter_register_elastic(
@@ -896,7 +1099,7 @@ def iter_register_elastic(
         Patient vertices.
     params : ElasticParams
     source_faces, target_faces : (m, 3) int, optional
-        Enable the normal-compatibility test on correspondences.
+        Enable the normal-compatibility test and the point-to-plane fit.
 
     Yields
     ------
@@ -912,165 +1115,64 @@ def iter_register_elastic(
     if len(src) < 4 or len(tgt) < 4:
         raise RegistrationError("elastic registration needs at least 4 source and 4 target points")
     p = params
-    rng = np.random.default_rng(p.seed)
     messages: list[str] = []
-
     yield Progress("elastic", 0.0, "sampling control points")
-    k_req = min(int(p.n_control), len(src))
-    k, chunk, msg = _guard(k_req, p.chunk_size, p.memory_limit_mb)
-    if msg:
-        messages.append(msg)
-    ctrl_idx = farthest_point_sampling(src, k, seed=p.seed)
-    k = len(ctrl_idx)
-    ctrl = src[ctrl_idx]
+    prob = _prepare(src, tgt, p, source_faces, target_faces, messages)
+    k = len(prob.ctrl_idx)
+    lambdas, sizes, iters = _schedule(p, k)
+    prob = _with_flip(prob, sizes[0], p, messages)
+    owner_all = _owner(prob, k)
+    rms_before, kept_before, _ = _fit_rms(prob, src, p)
+    yield Progress("elastic", 0.05, f"{k} control points; matched RMS before {rms_before:.4g}")
 
-    src_n = _vertex_normals(src, source_faces)
-    tgt_n = _vertex_normals(tgt, target_faces)
-    if tgt_n is not None and int(p.solver_iterations) > 0:
-        # the patient is noisy: one-ring vertex normals tilt by its noise, and the
-        # point-to-plane metric trusts them, so average them over their neighbourhood
-        tgt_n = _smooth_normals(tgt_n, np.asarray(target_faces, dtype=np.int64), _NORMAL_PASSES)
-    use_normals = src_n is not None and tgt_n is not None
-    eps = float(p.tangential_weight)
-    point_to_plane = use_normals and int(p.solver_iterations) > 0 and eps < 1.0
-
-    t_tree = cKDTree(tgt)
-    s_idx = _subsample(len(src), _SAMPLE, rng)
-    s_idx = np.union1d(s_idx, ctrl_idx)
-    ctrl_in_s = np.searchsorted(s_idx, ctrl_idx)  # the samples include the control points
-    t_idx = _subsample(len(tgt), _SAMPLE, rng)
-    s_pts, t_pts = src[s_idx], tgt[t_idx]
-
-    rms_before = _sym_rms(src, tgt, t_tree)
-    yield Progress("elastic", 0.05, f"{k} control points; RMS before {rms_before:.4g}")
-
-    rounds = int(p.rounds)
-    lambdas = tuple(float(p.smoothing) * 10.0 ** (rounds - 1 - r) for r in range(rounds))
-    # coarse to fine: a quarter, a half, ... then all control points (FPS prefixes); more
-    # (cheap) correspondence iterations while coarse
-    sizes = [
-        max(_MIN_CONTROL, min(k, int(math.ceil(k / 2 ** (rounds - 1 - r))))) for r in range(rounds)
-    ]
-    iters = [max(1, int(p.iterations)) + (rounds - 1 - r) * _EXTRA_COARSE for r in range(rounds)]
-    total = float(sum(iters))
-    done = 0
-    flip = 1.0
+    total, done = float(sum(iters)), 0
     spline: ThinPlateSpline | None = None
-    n_used = 0
-    cut = 0.0
-    for r in range(rounds):
-        kr = sizes[r]
-        c_r = ctrl[:kr]
-        owner = cKDTree(c_r).query(s_pts, workers=-1)[1]  # atlas sample -> its control point
+    fit: _RoundFit | None = None
+    for r, (kr, lam) in enumerate(zip(sizes, lambdas)):
+        owner = owner_all if kr == k else _owner(prob, kr)
         for it in range(iters[r]):
-            cur_s = spline(s_pts, chunk_size=chunk) if spline is not None else s_pts.copy()
-            cur_c = cur_s[ctrl_in_s[:kr]]
-
-            # forward: control point -> closest patient vertex
-            d_f, j_f = t_tree.query(cur_c, workers=-1)
-            disp_f = tgt[j_f] - cur_c
-            ok_f = np.ones(kr, dtype=bool)
-            if use_normals:
-                dots = np.einsum("ij,ij->i", src_n[ctrl_idx[:kr]], tgt_n[j_f])
-                if done == 0 and np.mean(dots > 0) < 0.35:
-                    flip = -1.0  # the patient is oriented inward: compare flipped normals
-                    messages.append("patient normals point the other way; flipped for matching")
-                ok_f = flip * dots > 0.0
-
-            # reverse: patient sample -> closest warped atlas sample -> its owner control point
-            if p.symmetric:
-                d_r, j_r = cKDTree(cur_s).query(t_pts, workers=-1)
-                disp_r = t_pts - cur_s[j_r]
-                ok_r = np.ones(len(t_pts), dtype=bool)
-                if use_normals:
-                    ok_r = flip * np.einsum("ij,ij->i", src_n[s_idx[j_r]], tgt_n[t_idx]) > 0.0
-            else:
-                d_r = np.zeros(0)
-                ok_r = np.zeros(0, dtype=bool)
-
-            cut = _cutoff(np.concatenate([d_f[ok_f], d_r[ok_r]]), p.trim_fraction, p.max_distance)
-            ok_f &= d_f <= cut
-            w = np.zeros(kr)
-            acc = np.zeros((kr, 3))
-            acc[ok_f] += disp_f[ok_f]
-            w[ok_f] += 1.0
-            if p.symmetric:
-                ok_r &= d_r <= cut
-                own = owner[j_r[ok_r]]
-                cnt = np.bincount(own, minlength=kr).astype(float)
-                mean_r = np.stack(
-                    [np.bincount(own, weights=disp_r[ok_r, a], minlength=kr) for a in range(3)], 1
-                )
-                has = cnt > 0
-                mean_r[has] /= cnt[has, None]
-                acc[has] += mean_r[has]
-                w[has] += 1.0
+            cur_s = spline(prob.s_pts, chunk_size=prob.chunk) if spline is not None else prob.s_pts
+            m = _match(prob, cur_s, kr, owner, p)
             if it == 0:
-                # the control set and its weights are fixed for the round, so the system
-                # is factorised once and later iterations only re-solve (O(k^2))
-                keep = w > 0
-                n_used = int(keep.sum())
-                if n_used < _MIN_CONTROL:
-                    raise RegistrationError(
-                        f"elastic round {r + 1}: only {n_used} control points found a "
-                        "correspondence (do the meshes overlap after rigid alignment?)"
-                    )
-                system = TPSSystem(
-                    c_r[keep], kernel=p.kernel, smoothing=lambdas[r],
-                    memory_limit_mb=p.memory_limit_mb,
-                    weights=w[keep] / 2.0 if p.symmetric else None,
-                )
-            if not point_to_plane:
-                # a kept control point without a correspondence this time stays where it is
-                step = np.where(w[:, None] > 0, acc / np.maximum(w, 1.0)[:, None], 0.0)
-                spline = system.fit(cur_c[keep] + step[keep])
-            else:
-                # point-to-plane: each kept control point gets a 3x3 data metric (mostly
-                # along the matched surface normal) and the exact minimiser of metric data
-                # term + bending is found by preconditioned CG (see _pcg_point_to_plane)
-                am, b = _plane_terms(
-                    kr, eps, cur_c,
-                    [(ok_f, tgt_n[j_f[ok_f]], tgt[j_f[ok_f]])]
-                    + ([(has, src_n[ctrl_idx[:kr]][has], cur_c[has] + mean_r[has])]
-                       if p.symmetric else []),
-                )
-                c0 = c_r[keep]
-                wcol = system.weights[:, None]
-                am = am[keep] * wcol[:, :, None]
-                b = wcol * b[keep] - np.einsum("kij,kj->ki", am, c0)
-                if it == 0:
-                    xq = wcol * (cur_c[keep] - c0)
-                    x = system.fitted_displacement(xq / wcol)
-                x, xq = _pcg_point_to_plane(
-                    system, am, b, x, xq, wcol, int(p.solver_iterations)
-                )
-                spline = system.fit(c0 + xq / wcol)
+                fit = _RoundFit(prob, kr, m, lam, p, r + 1)
+            spline = fit.step(cur_s[prob.ctrl_in_s[:kr]], m)
             done += 1
             yield Progress(
                 "elastic", 0.05 + 0.85 * done / total,
-                f"round {r + 1}/{rounds}, iteration {it + 1}/{iters[r]}: {n_used}/{kr} control "
-                f"points, smoothing {lambdas[r]:.3g}, cutoff {cut:.3g}",
+                f"round {r + 1}/{len(sizes)}, iteration {it + 1}/{iters[r]}: {fit.n_used}/{kr} "
+                f"control points, smoothing {lam:.3g}, cutoff {m.cut:.3g}",
             )
-
-    assert spline is not None
-    warp = Warp((spline,))
-    warped = spline(src, chunk_size=chunk)
-    rms_after = _sym_rms(warped, tgt, t_tree)
-    messages.append(
-        f"{rounds} rounds, {n_used}/{k} control points used, "
-        f"RMS {rms_before:.4g} -> {rms_after:.4g}"
-    )
+    warped = spline(src, chunk_size=prob.chunk)
+    rms_after, kept_after, cut_after = _fit_rms(prob, warped, p)
+    messages.append(f"{len(sizes)} rounds, {fit.n_used}/{k} control points used, "
+                    f"matched RMS {rms_before:.4g} -> {rms_after:.4g}")
     yield Progress("elastic", 1.0, messages[-1])
     return ElasticResult(
-        warp=warp,
-        warped_points=warped,
-        n_control=k,
-        lambdas=lambdas,
-        rms_before=rms_before,
-        rms_after=rms_after,
-        rounds=rounds,
-        message="; ".join(messages),
+        warp=Warp((spline,)), warped_points=warped, n_control=k, lambdas=lambdas,
+        rms_before=rms_before, rms_after=rms_after, rounds=len(sizes),
+        message="; ".join(messages), cutoff=cut_after,
+        matched_fraction_before=kept_before, matched_fraction_after=kept_after,
     )
+
+
+def _fit_rms(prob: _Problem, cur_src: np.ndarray, p: ElasticParams) -> tuple[float, float, float]:
+    """(RMS, kept fraction, cutoff) of the trimmed symmetric matches at ``cur_src``.
+
+    The same kind of matches the fit uses (closest points both ways, normal-compatible,
+    trimmed by the robust cutoff), from the atlas samples to every patient vertex and from
+    the patient samples to every atlas vertex, so the sampling does not inflate it."""
+    d_f, j_f = _query(prob.t_tree, cur_src[prob.s_idx])
+    d_r, j_r = _query(cKDTree(cur_src), prob.t_pts)
+    if prob.use_normals:
+        ok_f = prob.flip * np.einsum("ij,ij->i", prob.src_n[prob.s_idx], prob.tgt_n[j_f]) > 0
+        ok_r = prob.flip * np.einsum("ij,ij->i", prob.src_n[j_r], prob.tgt_n[prob.t_idx]) > 0
+        d = np.concatenate([d_f[ok_f], d_r[ok_r]])
+    else:
+        d = np.concatenate([d_f, d_r])
+    cut = _cutoff(d, p)
+    kept = d[d <= cut]
+    rms = float(np.sqrt(np.mean(kept**2))) if len(kept) else float("nan")
+    return rms, len(kept) / max(1, len(d_f) + len(d_r)), cut
 
 
 def register_elastic(

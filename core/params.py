@@ -1,9 +1,15 @@
 """Every pipeline parameter in one frozen dataclass, with strict JSON round trip and presets.
 
 A config file is JSON with the sections ``rigid``, ``elastic`` and ``transfer`` plus the
-top-level keys of :class:`SegmentParams`. Every key is checked against the dataclasses: an
-unknown key or a wrong type is a :class:`~core.errors.ConfigError` that names the key.
-Keys left out keep their defaults (or the preset's, when ``"preset"`` is given).
+top-level keys of :class:`SegmentParams`; a section may hold nested sections (such as
+``elastic.matching``), each a frozen dataclass. Every key is checked against the
+dataclasses at any depth: an unknown key, a wrong type or a value out of range is a
+:class:`~atlasseg.core.errors.ConfigError` that names the key (and the file, from
+:meth:`SegmentParams.from_json`). Keys left out keep their defaults (or the preset's, when
+``"preset"`` is given).
+
+Each field carries ``help`` and ``unit`` in its metadata; :func:`field_help` lists them
+for every leaf under its dotted key (GUI tooltips, documentation).
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from atlasseg.core.elastic import ElasticParams
-from atlasseg.core.errors import ConfigError
+from atlasseg.core.errors import AtlassegError, ConfigError
 from atlasseg.core.rigid import RigidParams
 from atlasseg.core.transfer import TransferParams
 
@@ -40,12 +46,20 @@ class SegmentParams:
         The preset these parameters started from ("default", "paper", "fast"); informative.
     """
 
-    rigid: RigidParams = field(default_factory=RigidParams)
-    elastic: ElasticParams = field(default_factory=ElasticParams)
-    transfer: TransferParams = field(default_factory=TransferParams)
-    elastic_enabled: bool = True
-    seed: int = 0
-    preset: str = "default"
+    rigid: RigidParams = field(default_factory=RigidParams,
+                               metadata={"help": "rigid registration (ICP)", "unit": ""})
+    elastic: ElasticParams = field(default_factory=ElasticParams,
+                                   metadata={"help": "elastic registration (thin-plate spline)",
+                                             "unit": ""})
+    transfer: TransferParams = field(default_factory=TransferParams,
+                                     metadata={"help": "label transfer", "unit": ""})
+    elastic_enabled: bool = field(default=True, metadata={
+        "help": "false skips the thin-plate spline (rigid + transfer only)", "unit": ""})
+    seed: int = field(default=0, metadata={
+        "help": "seeds every random choice (overrides the stage seeds)", "unit": ""})
+    preset: str = field(default="default", metadata={
+        "help": "the preset these parameters started from", "unit": "",
+        "choices": ("default", "paper", "fast")})
 
     def seeded(self) -> "SegmentParams":
         """Copy whose stage seeds equal ``seed``."""
@@ -157,6 +171,13 @@ def _type_ok(value: Any, tp: Any) -> tuple[bool, Any]:
 
 
 def _merge(obj, data: dict[str, Any], prefix: str):
+    """``obj`` (a frozen dataclass) with the values of ``data``, strictly, at any depth.
+
+    A dataclass-valued field takes a JSON object and is merged the same way; every other
+    value is type-checked against the annotation. Errors name the dotted key."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"parameter {prefix.rstrip('.')!r} must be an object of "
+                          f"{type(obj).__name__} fields")
     hints = typing.get_type_hints(type(obj))
     names = {f.name for f in fields(obj)}
     changes = {}
@@ -166,8 +187,6 @@ def _merge(obj, data: dict[str, Any], prefix: str):
             raise ConfigError(f"unknown parameter {full!r}; known: {', '.join(sorted(names))}")
         current = getattr(obj, key)
         if is_dataclass(current):
-            if not isinstance(value, dict):
-                raise ConfigError(f"parameter {full!r} must be an object of {type(current).__name__} fields")
             changes[key] = _merge(current, value, f"{full}.")
             continue
         ok, coerced = _type_ok(value, hints[key])
@@ -176,8 +195,39 @@ def _merge(obj, data: dict[str, Any], prefix: str):
         changes[key] = coerced
     try:
         return replace(obj, **changes)
-    except (ValueError, TypeError) as exc:
-        raise ConfigError(f"invalid value in {prefix.rstrip('.') or 'config'}: {exc}") from None
+    except (ValueError, TypeError, AtlassegError) as exc:
+        where = prefix.rstrip(".") or "config"
+        raise ConfigError(f"invalid value in {where}: {exc}") from None
+
+
+def field_help(cls: type, prefix: str = "") -> dict[str, dict[str, Any]]:
+    """Every leaf parameter of the dataclass ``cls``, nested sections flattened.
+
+    Returns
+    -------
+    {dotted key: {"help": str, "unit": str, "type": annotation, "choices": tuple,
+    "default": value}}, in field order (``"elastic.matching.samples"``, ...).
+    """
+    hints = typing.get_type_hints(cls)
+    defaults = cls()
+    out: dict[str, dict[str, Any]] = {}
+    for f in fields(cls):
+        key = f"{prefix}{f.name}"
+        tp = hints[f.name]
+        if is_dataclass(tp):
+            out.update(field_help(tp, f"{key}."))
+            continue
+        meta = dict(f.metadata)
+        out[key] = {"help": meta.get("help", ""), "unit": meta.get("unit", ""), "type": tp,
+                    "choices": tuple(meta.get("choices", ())), "default": getattr(defaults, f.name)}
+    return out
+
+
+def get_param(obj, key: str) -> Any:
+    """The value of the dotted ``key`` ("elastic.matching.samples") in ``obj``."""
+    for part in key.split("."):
+        obj = getattr(obj, part)
+    return obj
 
 
 def paper_params() -> SegmentParams:

@@ -20,12 +20,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from atlasseg.core.elastic import ElasticResult, iter_register_elastic
-from atlasseg.core.errors import AtlassegError, MissingLabelsError
-from atlasseg.core.mesh import LabelledMesh
+from atlasseg.core.errors import AtlassegError, ConfigError, MissingLabelsError
+from atlasseg.core.geometry import vertex_normals
+from atlasseg.core.mesh import LabelledMesh, LabelTable
 from atlasseg.core.params import SegmentParams
 from atlasseg.core.progress import Progress, run_to_end
 from atlasseg.core.rigid import RigidResult, iter_register_rigid
-from atlasseg.core.transfer import TransferResult, transfer_labels
+from atlasseg.core.threads import kdtree_workers
+from atlasseg.core.transfer import TransferResult, absent_labels, label_coverage, transfer_labels
 
 STAGES = ("input", "rigid", "elastic", "labels")
 
@@ -64,6 +66,9 @@ class SegmentResult:
     timings: dict[str, float]
     params: SegmentParams
     warnings: tuple[str, ...] = ()
+    absent_labels: tuple[int, ...] = ()
+    excluded_labels: tuple[int, ...] = ()
+    coverage: dict[int, float] = field(default_factory=dict)
 
     def report(self) -> dict[str, Any]:
         """The JSON report: parameters, stage times, ICP/TPS figures, label counts."""
@@ -82,6 +87,11 @@ class SegmentResult:
                 for lid, n in sorted(counts.items())
             ],
             "unlabelled_vertices": int(counts.get(0, 0)),
+            "absent_labels": [{"id": lid, "name": self.mesh.table.name_of(lid),
+                               "coverage": round(float(self.coverage.get(lid, 0.0)), 4)}
+                              for lid in self.absent_labels],
+            "excluded_labels": [{"id": lid, "name": self.mesh.table.name_of(lid)}
+                                for lid in self.excluded_labels],
             "warnings": list(self.warnings),
         }
 
@@ -109,7 +119,7 @@ def nearest_labels(source_points: np.ndarray, source_labels: np.ndarray, target_
     labs = source_labels[keep] if not keep.all() else source_labels
     if tree is None:
         tree = cKDTree(pts)
-    _, idx = tree.query(target_points, eps=eps, workers=-1)
+    _, idx = tree.query(target_points, eps=eps, workers=kdtree_workers(len(target_points)))
     return np.asarray(labs[idx], dtype=np.int32)
 
 
@@ -122,6 +132,64 @@ def check_inputs(atlas: LabelledMesh, patient: LabelledMesh) -> None:
         )
     if patient.n_points < 10 or atlas.n_points < 10:
         raise AtlassegError("atlas and patient need at least 10 vertices each")
+
+
+def resolve_labels(table: LabelTable, items, what: str = "transfer.exclude_labels") -> tuple[int, ...]:
+    """Label ids for ``items`` (ids, or names matched case-insensitively), sorted.
+
+    A name or id that is not in ``table`` is a ConfigError naming ``what``."""
+    by_name = {lab.name.lower(): lab.id for lab in table}
+    ids = {lab.id for lab in table}
+    out = set()
+    for item in items:
+        text = str(item).strip()
+        if text.lstrip("-").isdigit() and int(text) in ids:
+            out.add(int(text))
+        elif text.lower() in by_name:
+            out.add(by_name[text.lower()])
+        else:
+            raise ConfigError(f"{what}: the atlas has no label {item!r}")
+    return tuple(sorted(out))
+
+
+def outward_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(n, 3) unit vertex normals, flipped if the mesh's signed volume is negative."""
+    n = vertex_normals(points, faces)
+    f = np.asarray(faces, dtype=np.int64)
+    p0, p1, p2 = points[f[:, 0]], points[f[:, 1]], points[f[:, 2]]
+    volume = float(np.einsum("ij,ij->", p0 - p0.mean(axis=0), np.cross(p1 - p0, p2 - p0)))
+    return -n if volume < 0 else n
+
+
+def _rigid_stage(atlas, patient, params, notes):
+    """Rigid ICP: yields its progress, returns (result, aligned points, StageResult)."""
+    rigid = yield from iter_register_rigid(atlas.points, patient.points, params=params.rigid,
+                                           source_faces=atlas.faces, target_faces=patient.faces)
+    aligned = rigid.apply(atlas.points)
+    if rigid.failed:
+        notes.append(f"rigid registration looks poor: {rigid.message}")
+    labels = nearest_labels(aligned, atlas.labels, patient.points)
+    return rigid, aligned, StageResult("rigid", aligned, labels, rigid.to_dict())
+
+
+def _labels_stage(atlas, patient, warped, params, notes):
+    """Absent labels, then the transfer: (TransferResult, absent, excluded, coverage)."""
+    p = params.transfer
+    excluded = resolve_labels(atlas.table, p.exclude_labels)
+    atlas_normals = outward_normals(warped, atlas.faces)
+    coverage: dict[int, float] = {}
+    absent: tuple[int, ...] = ()
+    if p.absent.enabled:
+        coverage = label_coverage(warped, atlas.labels, atlas_normals, patient.points,
+                                  patient.faces, outward_normals(patient.points, patient.faces),
+                                  params=p.absent, atlas_faces=atlas.faces)
+        absent = tuple(i for i in absent_labels(coverage, p.absent) if i not in excluded)
+    if absent:
+        names = ", ".join(atlas.table.name_of(i) for i in absent)
+        notes.append(f"atlas labels without a patient counterpart left out: {names}")
+    transfer = transfer_labels(warped, atlas.labels, patient.points, patient.faces, params=p,
+                               source_normals=atlas_normals, exclude=excluded + absent)
+    return transfer, absent, excluded, coverage
 
 
 def iter_segment(
@@ -142,13 +210,14 @@ def iter_segment(
     Returns
     -------
     SegmentResult whose ``mesh`` is the patient (input vertex order) with ``label``,
-    ``confidence`` and ``distance`` and the atlas's label table.
+    ``confidence`` and ``distance`` and the atlas's label table. Atlas labels the patient
+    does not cover (``transfer.absent``) or excluded (``transfer.exclude_labels``) are
+    given to no vertex and listed in the result.
     """
     params = (params or SegmentParams()).seeded()
     check_inputs(atlas, patient)
     timings: dict[str, float] = {}
     notes: list[str] = []
-    atlas_labels = atlas.labels
     stages: dict[str, StageResult] = {}
     t_all = time.perf_counter()
 
@@ -158,21 +227,16 @@ def iter_segment(
 
     yield Progress("input", 0.0, f"atlas {atlas.n_points} vertices, patient {patient.n_points} vertices")
     t0 = time.perf_counter()
-    none_labels = nearest_labels(atlas.points, atlas_labels, patient.points, eps=0.5)
+    none_labels = nearest_labels(atlas.points, atlas.labels, patient.points, eps=0.5)
     timings["input"] = time.perf_counter() - t0
     yield stage(StageResult("input", atlas.points, none_labels, {"atlas_points": atlas.n_points,
-                                                           "patient_points": patient.n_points}))
+                                                                 "patient_points": patient.n_points}))
     yield Progress("input", 1.0, "inputs checked")
 
     t0 = time.perf_counter()
-    rigid = yield from iter_register_rigid(atlas.points, patient.points, params=params.rigid,
-                                           source_faces=atlas.faces, target_faces=patient.faces)
-    aligned = rigid.apply(atlas.points)
+    rigid, aligned, rigid_stage = yield from _rigid_stage(atlas, patient, params, notes)
     timings["rigid"] = time.perf_counter() - t0
-    if rigid.failed:
-        notes.append(f"rigid registration looks poor: {rigid.message}")
-    rigid_labels = nearest_labels(aligned, atlas_labels, patient.points)
-    yield stage(StageResult("rigid", aligned, rigid_labels, rigid.to_dict()))
+    yield stage(rigid_stage)
 
     elastic = None
     warped = aligned
@@ -184,30 +248,31 @@ def iter_segment(
         )
         warped = elastic.warped_points
         timings["elastic"] = time.perf_counter() - t0
-        elastic_labels = nearest_labels(warped, atlas_labels, patient.points)
-        yield stage(StageResult("elastic", warped, elastic_labels, elastic.to_dict()))
-    else:
-        yield stage(StageResult("elastic", aligned, rigid_labels, {"skipped": True}))
 
     yield Progress("labels", 0.0, "transferring labels")
     t0 = time.perf_counter()
-    transfer = transfer_labels(warped, atlas_labels, patient.points, patient.faces, params=params.transfer)
+    transfer, absent, excluded, coverage = _labels_stage(atlas, patient, warped, params, notes)
     timings["labels"] = time.perf_counter() - t0
+    if elastic is not None:
+        # the transfer's first step is the plain nearest-neighbour vote from the warped atlas
+        yield stage(StageResult("elastic", warped, transfer.nearest, elastic.to_dict()))
+    else:
+        yield stage(StageResult("elastic", aligned, rigid_stage.patient_labels, {"skipped": True}))
     n_zero = int(np.count_nonzero(transfer.labels == 0))
     if n_zero:
         notes.append(f"{n_zero} patient vertices are unlabelled (label 0)")
     if transfer.n_uncertain:
         notes.append(f"{transfer.n_uncertain} vertices were uncertain (far from the warped atlas)")
-    table = atlas.table
     result_mesh = LabelledMesh(
-        patient.points, patient.faces, transfer.labels, table,
+        patient.points, patient.faces, transfer.labels, atlas.table,
         {"confidence": transfer.confidence.astype(np.float32),
          "distance": transfer.distance.astype(np.float32)},
     )
     timings["total"] = time.perf_counter() - t_all
     yield stage(StageResult("labels", warped, transfer.labels, transfer.to_dict()))
     yield Progress("labels", 1.0, f"done in {timings['total']:.2f} s")
-    return SegmentResult(result_mesh, rigid, elastic, transfer, stages, timings, params, tuple(notes))
+    return SegmentResult(result_mesh, rigid, elastic, transfer, stages, timings, params,
+                         tuple(notes), absent, excluded, coverage)
 
 
 def segment(

@@ -7,10 +7,14 @@ Steps of :func:`transfer_labels`
    (``k>1``). Atlas vertices with label 0 are never donors.
 2. **Uncertain.** A vertex farther than the cutoff from every donor is *uncertain* (the
    atlas has nothing there: a part the atlas lacks, or a poor warp). ``max_distance=None``
-   picks the cutoff automatically as
-   ``max(4 * median edge length of the patient, median(d) + 5 * 1.4826 * MAD(d))`` over
+   picks the cutoff automatically as ``max(cutoff.edge_factor * median edge length of the
+   patient, median(d) + cutoff.mad_factor * 1.4826 * MAD(d))`` (4 and 5 by default) over
    the donor distances ``d``, i.e. well beyond both the mesh resolution and the typical
-   registration residual.
+   registration residual. **Inner surfaces** (``inner.enabled``, when the donors' normals
+   are given): a vertex *behind* its donor's surface (inside the warped atlas's bone, as a
+   CT surface's inner cortex is, or an ossicle) at most ``inner.max_depth`` deep is not
+   uncertain: it takes its donor's label, and its distance score uses only its offset
+   along that surface.
 3. **Fill** (``fill=True``). Uncertain vertices take the label of the geodesically closest
    confident vertex: a multi-source Dijkstra over the patient's edge graph. A connected
    component with no confident vertex keeps its nearest-donor label, so no vertex is left 0.
@@ -23,25 +27,97 @@ Steps of :func:`transfer_labels`
    among the ``k`` donors (1 when ``k=1``) times the fraction of the vertex's mesh
    neighbours that carry the same final label.
 
+Atlas labels listed in ``exclude`` (ids) are no donors: :func:`absent_labels` finds the
+labels without a patient counterpart (a mandible missing from a cranium) from the
+coverage of the warped atlas by the patient (:func:`label_coverage`).
+
 ``cleanup=False`` is the paper's plain FNN: step 1 only; nothing is changed, but uncertain
 vertices are still counted in ``n_uncertain``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from atlasseg.core.errors import MeshValidationError
+from atlasseg.core.errors import ConfigError, MeshValidationError
+from atlasseg.core.geometry import median_edge_length, robust_cutoff
+from atlasseg.core.graph import adjacency, vertex_areas
+from atlasseg.core.threads import kdtree_workers
+
+
+def _p(default, help: str, unit: str = "", **kw):
+    """A dataclass field with its help text and unit as metadata (tooltips, --help)."""
+    return field(default=default, metadata={"help": help, "unit": unit, **kw})
+
+
+def _bad(key: str, rule: str, value) -> ConfigError:
+    return ConfigError(f"transfer {key} must be {rule}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class CutoffParams:
+    """The automatic uncertainty cutoff (``transfer.cutoff``; module docstring, step 2)."""
+
+    edge_factor: float = _p(4.0, "the cutoff is at least this many median patient edge "
+                            "lengths", "edges")
+    mad_factor: float = _p(5.0, "... and at least median + this x 1.4826 x MAD of the donor "
+                           "distances", "robust sigmas")
+
+    def __post_init__(self) -> None:
+        for key in ("edge_factor", "mad_factor"):
+            v = getattr(self, key)
+            if not (np.isfinite(v) and v >= 0):
+                raise _bad(f"cutoff.{key}", ">= 0", v)
+
+
+@dataclass(frozen=True)
+class InnerParams:
+    """Inner surfaces behind a labelled outer surface (``transfer.inner``)."""
+
+    enabled: bool = _p(True, "a patient vertex behind its donor's surface (inside the warped "
+                       "atlas's bone: a CT surface's inner cortex) takes the donor's label "
+                       "with confidence instead of being uncertain")
+    max_depth: float = _p(0.1, "deepest such vertex, as a fraction of the patient's RMS "
+                          "radius", "fraction")
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.max_depth) and self.max_depth >= 0):
+            raise _bad("inner.max_depth", ">= 0", self.max_depth)
+
+
+@dataclass(frozen=True)
+class AbsentParams:
+    """Atlas labels with no patient counterpart (``transfer.absent``; :func:`absent_labels`)."""
+
+    enabled: bool = _p(True, "leave out atlas labels that the patient does not cover (a "
+                       "mandible missing from a cranium)")
+    min_coverage: float = _p(0.1, "a label is absent when the patient area claiming it is "
+                             "below this fraction of its area on the warped atlas", "fraction")
+    mad_factor: float = _p(4.0, "a claim must be within median + this x 1.4826 x MAD of the "
+                           "patient -> atlas distances", "robust sigmas")
+    normal_agreement: float = _p(0.5, "a claim needs the two normals' cosine above this",
+                                 "cosine")
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.min_coverage <= 1.0:
+            raise _bad("absent.min_coverage", "in [0, 1]", self.min_coverage)
+        if not (np.isfinite(self.mad_factor) and self.mad_factor > 0):
+            raise _bad("absent.mad_factor", "> 0", self.mad_factor)
+        if not -1.0 <= self.normal_agreement <= 1.0:
+            raise _bad("absent.normal_agreement", "in [-1, 1]", self.normal_agreement)
 
 
 @dataclass(frozen=True)
 class TransferParams:
-    """Options of the label transfer (see the module docstring for each step).
+    """Options of the label transfer (the ``transfer`` section; module docstring).
+
+    Every field's ``help`` and ``unit`` are in its metadata. Bad values raise
+    :class:`ConfigError` naming the key.
 
     Attributes
     ----------
@@ -55,19 +131,38 @@ class TransferParams:
         Same-label islands smaller than this are relabelled; 0 = auto, < 0 = off.
     cleanup : bool
         False = plain FNN (no fill, no island removal); counts are still reported.
+    exclude_labels : tuple of int or str
+        Atlas labels (ids or names) never given to the patient.
+    cutoff, inner, absent : the automatic cutoff, inner surfaces, absent labels.
     """
 
-    k: int = 1
-    max_distance: float | None = None
-    fill: bool = True
-    min_island_size: int = 0
-    cleanup: bool = True
+    k: int = _p(1, "1 = the paper's nearest neighbour (FNN); more = a distance-weighted vote "
+                "of the k nearest atlas vertices", "vertices")
+    max_distance: float | None = _p(None, "donor distance beyond which a vertex is uncertain; "
+                                    "empty = automatic", "patient units")
+    fill: bool = _p(True, "uncertain vertices take the label of the geodesically closest "
+                    "confident vertex")
+    min_island_size: int = _p(0, "same-label islands smaller than this are relabelled; 0 = "
+                              "automatic (0.05 % of the patient), < 0 = off", "vertices")
+    cleanup: bool = _p(True, "false = the paper's plain FNN (no fill, no island removal)")
+    exclude_labels: tuple[int | str, ...] = _p((), "atlas labels (ids or names) the patient "
+                                               "never gets (also --exclude-labels)")
+    cutoff: CutoffParams = field(default_factory=CutoffParams,
+                                 metadata={"help": "the automatic uncertainty cutoff", "unit": ""})
+    inner: InnerParams = field(default_factory=InnerParams,
+                               metadata={"help": "inner surfaces under a labelled surface",
+                                         "unit": ""})
+    absent: AbsentParams = field(default_factory=AbsentParams,
+                                 metadata={"help": "atlas labels without a patient counterpart",
+                                           "unit": ""})
 
     def __post_init__(self) -> None:
         if int(self.k) < 1:
-            raise MeshValidationError(f"transfer k must be >= 1, got {self.k}")
+            raise _bad("k", ">= 1", self.k)
         if self.max_distance is not None and not self.max_distance > 0:
-            raise MeshValidationError(f"transfer max_distance must be > 0, got {self.max_distance}")
+            raise _bad("max_distance", "> 0", self.max_distance)
+        if isinstance(self.exclude_labels, (str, int)):
+            raise _bad("exclude_labels", "a list of label ids or names", self.exclude_labels)
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,13 +177,19 @@ class TransferResult:
     distance : (n,) float32
         Distance to the nearest labelled warped-atlas vertex (target units).
     n_uncertain : int
-        Vertices beyond the cutoff (before filling).
+        Vertices beyond the cutoff (before filling), inner surfaces excepted.
     n_filled : int
         Vertices labelled by propagation (uncertain ones, plus island vertices).
     n_islands_removed : int
         Same-label islands relabelled.
     cutoff : float
         The distance cutoff used.
+    n_unlabelled : int
+        Vertices left with label 0.
+    n_inner : int
+        Vertices beyond the cutoff but behind their donor's surface (inner surfaces).
+    nearest : (n,) int32
+        The plain nearest-donor labels (step 1, before any cleanup).
     """
 
     labels: np.ndarray
@@ -99,12 +200,14 @@ class TransferResult:
     n_islands_removed: int
     cutoff: float = 0.0
     n_unlabelled: int = 0
+    n_inner: int = 0
+    nearest: np.ndarray | None = None
 
     def __repr__(self) -> str:
         return (
             f"TransferResult(n={len(self.labels)}, uncertain={self.n_uncertain}, "
-            f"filled={self.n_filled}, islands_removed={self.n_islands_removed}, "
-            f"unlabelled={self.n_unlabelled})"
+            f"inner={self.n_inner}, filled={self.n_filled}, "
+            f"islands_removed={self.n_islands_removed}, unlabelled={self.n_unlabelled})"
         )
 
     def to_dict(self) -> dict:
@@ -113,6 +216,7 @@ class TransferResult:
         return {
             "n_vertices": int(len(self.labels)),
             "n_uncertain": int(self.n_uncertain),
+            "n_inner": int(self.n_inner),
             "n_filled": int(self.n_filled),
             "n_islands_removed": int(self.n_islands_removed),
             "n_unlabelled": int(self.n_unlabelled),
@@ -120,29 +224,6 @@ class TransferResult:
             "mean_confidence": float(self.confidence.mean()) if len(self.confidence) else 0.0,
             "label_counts": {int(i): int(c) for i, c in zip(ids, counts)},
         }
-
-
-def _edge_graph(faces: np.ndarray, n: int) -> sp.csr_matrix:
-    """Vertex graph from the three half-edges of every triangle (unit weights).
-
-    On a consistently oriented closed surface every edge appears once in each direction,
-    so this is the symmetric adjacency; elsewhere a boundary edge may appear in one
-    direction only, which is harmless because every graph search here runs with
-    ``directed=False``. Built without ``np.unique`` (slow at 650k vertices).
-    """
-    f = faces
-    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]]).astype(np.int32)
-    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]]).astype(np.int32)
-    g = sp.csr_matrix((np.ones(len(rows), dtype=np.float64), (rows, cols)), shape=(n, n))
-    g.sum_duplicates()
-    g.data[:] = 1.0
-    return g
-
-
-def _median_edge(points: np.ndarray, faces: np.ndarray, rng_size: int = 200000) -> float:
-    f = faces[:: max(1, len(faces) // rng_size)]
-    e = np.linalg.norm(points[f[:, 0]] - points[f[:, 1]], axis=1)
-    return float(np.median(e)) if len(e) else 0.0
 
 
 def _geodesic_fill(
@@ -204,6 +285,182 @@ def _islands(
     return small[comp], int(small.sum())
 
 
+def label_coverage(
+    atlas_points, atlas_labels, atlas_normals, patient_points, patient_faces, patient_normals,
+    *, params: AbsentParams = AbsentParams(), atlas_faces=None,
+) -> dict[int, float]:
+    """Per atlas label, how much of it the patient has: claimed patient area / label area.
+
+    Each patient vertex claims the label of its nearest labelled warped-atlas vertex when
+    that vertex is within the robust cutoff (``median + params.mad_factor * 1.4826 * MAD``
+    of those distances) and their normals agree (cosine > ``params.normal_agreement``).
+    A label's coverage is the patient area (one third of the faces around each claiming
+    vertex) over the label's area on the warped atlas, so it does not depend on the two
+    meshes' vertex densities. A structure missing from the patient claims almost nothing
+    (the lower teeth of a cranium face the upper teeth, their normals opposed).
+
+    Parameters
+    ----------
+    atlas_points : (s, 3) float
+        Warped atlas vertices.
+    atlas_labels : (s,) int
+    atlas_normals, patient_normals : (s, 3), (n, 3) float
+        Outward unit vertex normals.
+    patient_points : (n, 3) float
+    patient_faces : (m, 3) int
+    atlas_faces : (f, 3) int, optional
+        For the atlas areas (else every atlas vertex weighs the patient's mean area).
+
+    Returns
+    -------
+    {label id: coverage >= 0} for every label > 0 of the atlas (about 1 when all there).
+    """
+    pts = np.asarray(atlas_points, dtype=np.float64)
+    lab = np.asarray(atlas_labels)
+    tgt = np.asarray(patient_points, dtype=np.float64)
+    donors = np.flatnonzero(lab > 0)
+    if not len(donors) or not len(tgt):
+        return {}
+    d, j = cKDTree(pts[donors]).query(tgt, workers=kdtree_workers(len(tgt)))
+    dots = np.einsum("ij,ij->i", np.asarray(patient_normals), np.asarray(atlas_normals)[donors[j]])
+    if np.median(dots) < 0:
+        dots = -dots  # one of the two meshes is oriented inward
+    ok = dots > params.normal_agreement
+    cut = robust_cutoff(d[ok], params.mad_factor) if ok.any() else 0.0
+    claim = ok & (d <= cut)
+    p_area = vertex_areas(tgt, patient_faces)
+    a_area = (vertex_areas(pts, atlas_faces) if atlas_faces is not None
+              else np.full(len(pts), p_area.mean()))
+    size = int(lab.max()) + 1
+    claimed = np.bincount(lab[donors[j[claim]]], weights=p_area[claim], minlength=size)
+    total = np.bincount(lab[donors], weights=a_area[donors], minlength=size)
+    return {int(i): float(claimed[i] / total[i]) if total[i] > 0 else 0.0
+            for i in np.unique(lab[donors])}
+
+
+def absent_labels(coverage: dict[int, float], params: AbsentParams = AbsentParams()) -> tuple[int, ...]:
+    """The labels whose coverage (:func:`label_coverage`) is below ``params.min_coverage``,
+    in id order; none when ``params.enabled`` is false. A label never goes absent when
+    all would."""
+    if not params.enabled:
+        return ()
+    gone = tuple(sorted(i for i, c in coverage.items() if c < params.min_coverage))
+    return gone if len(gone) < len(coverage) else ()
+
+
+def _check_transfer_inputs(source_points, source_labels, target_points, target_faces):
+    src = np.asarray(source_points, dtype=np.float64)
+    lab = np.asarray(source_labels)
+    tgt = np.asarray(target_points, dtype=np.float64)
+    faces = np.asarray(target_faces)
+    if src.ndim != 2 or src.shape[1] != 3:
+        raise MeshValidationError(f"source points must be (s, 3), got {src.shape}")
+    if lab.shape != (len(src),):
+        raise MeshValidationError(
+            f"source labels must have one value per source point ({len(src)}), got {lab.shape}"
+        )
+    if tgt.ndim != 2 or tgt.shape[1] != 3:
+        raise MeshValidationError(f"target points must be (n, 3), got {tgt.shape}")
+    if faces.size and (faces.ndim != 2 or faces.shape[1] != 3):
+        raise MeshValidationError(f"target faces must be (m, 3), got {faces.shape}")
+    faces = faces.reshape(-1, 3).astype(np.int64, copy=False)
+    if faces.size and (faces.min() < 0 or faces.max() >= len(tgt)):
+        raise MeshValidationError("target faces index outside the target points")
+    return src, lab, tgt, faces
+
+
+def _vote(tree: cKDTree, donor_labels: np.ndarray, tgt: np.ndarray, k: int):
+    """Step 1: (labels (n,), vote share (n,), donor distances (n, k), donor indices (n, k))."""
+    n = len(tgt)
+    dist, idx = tree.query(tgt, k=k, workers=kdtree_workers(n))
+    if k == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    cand = donor_labels[idx]  # (n, k)
+    if k == 1:
+        return cand[:, 0].copy(), np.ones(n), dist, idx
+    scale = max(float(np.median(dist[:, 0])), 1e-12)
+    w = 1.0 / (dist + 1e-3 * scale)
+    # score of each candidate label = total weight of the donors carrying it
+    score = np.empty_like(w)
+    for j in range(k):
+        score[:, j] = np.where(cand == cand[:, j : j + 1], w, 0.0).sum(axis=1)
+    best = np.argmax(score, axis=1)
+    rows = np.arange(n)
+    return cand[rows, best], score[rows, best] / w.sum(axis=1), dist, idx
+
+
+def _auto_cutoff(d0: np.ndarray, tgt: np.ndarray, faces: np.ndarray, p: TransferParams) -> float:
+    """Step 2's distance cutoff (module docstring)."""
+    if p.max_distance is not None:
+        return float(p.max_distance)
+    edge = p.cutoff.edge_factor * median_edge_length(tgt, faces) if faces.size else 0.0
+    return max(edge, robust_cutoff(d0, p.cutoff.mad_factor), 1e-12)
+
+
+def _inner(offset: np.ndarray, donor_normals: np.ndarray, beyond: np.ndarray, tgt: np.ndarray,
+           p: InnerParams) -> tuple[np.ndarray, np.ndarray]:
+    """(mask of inner-surface vertices among ``beyond``, their along-surface offsets).
+
+    ``offset`` (n, 3) is patient vertex minus its donor; a vertex is inner when it lies
+    behind the donor's surface (negative offset along the donor's outward normal), at
+    most ``p.max_depth`` times the patient's RMS radius deep."""
+    along = np.einsum("ij,ij->i", offset, donor_normals)
+    centred = tgt - tgt.mean(axis=0)
+    depth = p.max_depth * float(np.sqrt(np.mean(np.einsum("ij,ij->i", centred, centred))))
+    inner = beyond & (along < 0) & (-along <= depth)
+    tangential = np.linalg.norm(offset - along[:, None] * donor_normals, axis=1)
+    return inner, tangential
+
+
+def _cleanup(graph, tgt, faces, labels, uncertain, dist_score, p: TransferParams):
+    """Steps 3-4: fill uncertain vertices and relabel small islands (geodesically).
+
+    Returns (labels, dist_score, n_filled, n_islands)."""
+    n = len(labels)
+    rows = np.repeat(np.arange(n, dtype=np.int32), np.diff(graph.indptr))
+    edges = (rows, graph.indices)
+    n_filled = n_islands = 0
+    if p.fill and uncertain.any():
+        # a component with no confident vertex keeps its nearest-donor label
+        labels, unreached = _geodesic_fill(edges, tgt, labels, uncertain)
+        n_filled += int((uncertain & ~unreached).sum())
+    elif not p.fill:
+        labels = labels.copy()
+        labels[uncertain] = 0
+    min_size = int(p.min_island_size)
+    if min_size == 0:
+        min_size = max(10, n // 2000)
+    if min_size > 0 and faces.size:
+        small, n_islands = _islands(graph, rows, labels, min_size)
+        if n_islands:
+            labels, unreached = _geodesic_fill(edges, tgt, labels, small)
+            n_filled += int((small & ~unreached).sum())
+            dist_score[small & ~unreached] = 0.0
+    dist_score[uncertain] = 0.0
+    return labels, dist_score, n_filled, n_islands
+
+
+def _agreement(graph, labels: np.ndarray) -> np.ndarray:
+    """(n,) fraction of each vertex's mesh neighbours with its label (1 if it has none)."""
+    n = len(labels)
+    if not graph.nnz:
+        return np.ones(n)
+    rows = np.repeat(np.arange(n, dtype=np.int32), np.diff(graph.indptr))
+    same = (labels[rows] == labels[graph.indices]).astype(np.float64)
+    deg = np.diff(graph.indptr).astype(np.float64)
+    agree = np.bincount(rows, weights=same, minlength=n) / np.maximum(deg, 1.0)
+    agree[deg == 0] = 1.0
+    return agree
+
+
+def _empty_result(n: int) -> TransferResult:
+    return TransferResult(
+        labels=np.zeros(n, dtype=np.int32), confidence=np.zeros(n, dtype=np.float32),
+        distance=np.full(n, np.inf, dtype=np.float32), n_uncertain=n, n_filled=0,
+        n_islands_removed=0, cutoff=0.0, n_unlabelled=n, nearest=np.zeros(n, dtype=np.int32),
+    )
+
+
 def transfer_labels(
     source_points,
     source_labels,
@@ -211,6 +468,8 @@ def transfer_labels(
     target_faces,
     *,
     params: TransferParams = TransferParams(),
+    source_normals=None,
+    exclude=(),
 ) -> TransferResult:
     """Transfer per-vertex labels from the warped atlas onto the patient mesh.
 
@@ -225,115 +484,47 @@ def transfer_labels(
     target_faces : (m, 3) int
         Patient triangles (the graph for fill and islands).
     params : TransferParams
+    source_normals : (s, 3) float, optional
+        Outward unit normals of the warped atlas; enable the inner-surface rule.
+    exclude : iterable of int
+        Atlas label ids that are no donors (absent or excluded labels).
 
     Returns
     -------
     TransferResult
     """
-    src = np.asarray(source_points, dtype=np.float64)
-    lab = np.asarray(source_labels)
-    tgt = np.asarray(target_points, dtype=np.float64)
-    faces = np.asarray(target_faces)
-    if src.ndim != 2 or src.shape[1] != 3:
-        raise MeshValidationError(f"source points must be (s, 3), got {src.shape}")
-    if lab.shape != (len(src),):
-        raise MeshValidationError(
-            f"source labels must have one value per source point ({len(src)}), got {lab.shape}"
-        )
-    if tgt.ndim != 2 or tgt.shape[1] != 3:
-        raise MeshValidationError(f"target points must be (n, 3), got {tgt.shape}")
-    n = len(tgt)
-    if faces.size and (faces.ndim != 2 or faces.shape[1] != 3):
-        raise MeshValidationError(f"target faces must be (m, 3), got {faces.shape}")
-    faces = faces.reshape(-1, 3).astype(np.int64, copy=False)
-    if faces.size and (faces.min() < 0 or faces.max() >= n):
-        raise MeshValidationError("target faces index outside the target points")
+    src, lab, tgt, faces = _check_transfer_inputs(
+        source_points, source_labels, target_points, target_faces)
     p = params
-
-    donors = np.flatnonzero(lab > 0)
+    n = len(tgt)
+    donors = np.flatnonzero((lab > 0) & ~np.isin(lab, np.asarray(list(exclude), dtype=np.int64)))
     if len(donors) == 0 or n == 0:
-        return TransferResult(
-            labels=np.zeros(n, dtype=np.int32),
-            confidence=np.zeros(n, dtype=np.float32),
-            distance=np.full(n, np.inf, dtype=np.float32),
-            n_uncertain=n, n_filled=0, n_islands_removed=0, cutoff=0.0, n_unlabelled=n,
-        )
-    d_lab = lab[donors].astype(np.int32)
-    tree = cKDTree(src[donors])
-    k = min(int(p.k), len(donors))
-    dist, idx = tree.query(tgt, k=k, workers=-1)
-    if k == 1:
-        dist = dist[:, None]
-        idx = idx[:, None]
-    cand = d_lab[idx]  # (n, k)
-    if k == 1:
-        labels = cand[:, 0].copy()
-        share = np.ones(n)
-    else:
-        scale = max(float(np.median(dist[:, 0])), 1e-12)
-        w = 1.0 / (dist + 1e-3 * scale)
-        # score of each candidate label = total weight of the donors carrying it
-        score = np.empty_like(w)
-        for j in range(k):
-            score[:, j] = np.where(cand == cand[:, j : j + 1], w, 0.0).sum(axis=1)
-        best = np.argmax(score, axis=1)
-        labels = cand[np.arange(n), best]
-        share = score[np.arange(n), best] / w.sum(axis=1)
+        return _empty_result(n)
+    labels, share, dist, idx = _vote(cKDTree(src[donors]), lab[donors].astype(np.int32), tgt,
+                                     min(int(p.k), len(donors)))
+    nearest = labels.astype(np.int32)
     d0 = dist[:, 0]
-
-    if p.max_distance is not None:
-        cutoff = float(p.max_distance)
-    else:
-        med = float(np.median(d0))
-        mad = float(np.median(np.abs(d0 - med)))
-        cutoff = max(4.0 * _median_edge(tgt, faces) if faces.size else 0.0, med + 5 * 1.4826 * mad)
-        cutoff = max(cutoff, 1e-12)
+    cutoff = _auto_cutoff(d0, tgt, faces, p)
     uncertain = d0 > cutoff
-    n_uncertain = int(uncertain.sum())
     dist_score = np.clip(1.0 - d0 / cutoff, 0.0, 1.0)
-
-    n_filled = 0
-    n_islands = 0
-    graph = _edge_graph(faces, n) if faces.size else sp.csr_matrix((n, n))
-    rows = np.repeat(np.arange(n, dtype=np.int32), np.diff(graph.indptr))
-    edges = (rows, graph.indices)
+    n_inner = 0
+    if source_normals is not None and p.inner.enabled and uncertain.any():
+        nrm = np.asarray(source_normals, dtype=np.float64)[donors[idx[:, 0]]]
+        inner, tangential = _inner(tgt - src[donors[idx[:, 0]]], nrm, uncertain, tgt, p.inner)
+        n_inner = int(inner.sum())
+        uncertain &= ~inner
+        dist_score[inner] = np.clip(1.0 - tangential[inner] / cutoff, 0.0, 1.0)
+    n_uncertain = int(uncertain.sum())
+    graph = adjacency(faces, n) if faces.size else sp.csr_matrix((n, n))
+    n_filled = n_islands = 0
     if p.cleanup:
-        if p.fill and n_uncertain:
-            filled, unreached = _geodesic_fill(edges, tgt, labels, uncertain)
-            # a component with no confident vertex keeps its nearest-donor label
-            labels = filled
-            n_filled += int((uncertain & ~unreached).sum())
-        elif not p.fill:
-            labels = labels.copy()
-            labels[uncertain] = 0
-        min_size = int(p.min_island_size)
-        if min_size == 0:
-            min_size = max(10, n // 2000)
-        if min_size > 0 and faces.size:
-            small, n_islands = _islands(graph, rows, labels, min_size)
-            if n_islands:
-                labels, unreached = _geodesic_fill(edges, tgt, labels, small)
-                n_filled += int((small & ~unreached).sum())
-                dist_score[small & ~unreached] = 0.0
-        dist_score[uncertain] = 0.0
-
-    # neighbourhood agreement on the mesh: fraction of neighbours with the same label
-    if graph.nnz:
-        same = (labels[rows] == labels[graph.indices]).astype(np.float64)
-        deg = np.diff(graph.indptr).astype(np.float64)
-        agree = np.bincount(rows, weights=same, minlength=n) / np.maximum(deg, 1.0)
-        agree[deg == 0] = 1.0
-    else:
-        agree = np.ones(n)
-    confidence = np.clip(dist_score * share * agree, 0.0, 1.0).astype(np.float32)
+        labels, dist_score, n_filled, n_islands = _cleanup(
+            graph, tgt, faces, labels, uncertain, dist_score, p)
+    confidence = np.clip(dist_score * share * _agreement(graph, labels), 0.0, 1.0)
     labels = labels.astype(np.int32)
     return TransferResult(
-        labels=labels,
-        confidence=confidence,
-        distance=d0.astype(np.float32),
-        n_uncertain=n_uncertain,
-        n_filled=n_filled,
-        n_islands_removed=n_islands,
-        cutoff=float(cutoff),
-        n_unlabelled=int(np.count_nonzero(labels == 0)),
+        labels=labels, confidence=confidence.astype(np.float32), distance=d0.astype(np.float32),
+        n_uncertain=n_uncertain, n_filled=n_filled, n_islands_removed=n_islands,
+        cutoff=float(cutoff), n_unlabelled=int(np.count_nonzero(labels == 0)), n_inner=n_inner,
+        nearest=nearest,
     )

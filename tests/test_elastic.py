@@ -17,7 +17,7 @@ from atlasseg.core.elastic import (
     max_control_for,
     register_elastic,
 )
-from atlasseg.core.errors import RegistrationError
+from atlasseg.core.errors import ConfigError, RegistrationError
 from atlasseg.core.progress import Progress
 
 CENTRE = np.array([0.0, -100.0, 1500.0])  # far from the origin, like the BodyParts3D frame
@@ -161,15 +161,15 @@ def test_farthest_point_sampling_spreads_and_is_deterministic(rng):
 
 
 def test_params_validation():
-    with pytest.raises(RegistrationError, match="kernel"):
+    with pytest.raises(ConfigError, match="kernel"):
         ElasticParams(kernel="gauss")
-    with pytest.raises(RegistrationError, match="trim_fraction"):
+    with pytest.raises(ConfigError, match="trim_fraction"):
         ElasticParams(trim_fraction=0.0)
-    with pytest.raises(RegistrationError, match="smoothing"):
+    with pytest.raises(ConfigError, match="smoothing"):
         ElasticParams(smoothing=-1.0)
-    with pytest.raises(RegistrationError, match="tangential_weight"):
+    with pytest.raises(ConfigError, match="tangential_weight"):
         ElasticParams(tangential_weight=1.5)
-    with pytest.raises(RegistrationError, match="solver_iterations"):
+    with pytest.raises(ConfigError, match="solver_iterations"):
         ElasticParams(solver_iterations=-1)
 
 
@@ -263,7 +263,9 @@ def test_register_skull_recovers_known_warp(yahoo_pair):
     after = np.linalg.norm(result.warped_points - truth, axis=1)
     assert np.median(after) < 0.4 * np.median(before)
     assert np.percentile(after, 95) < 0.8 * np.percentile(before, 95)
-    assert result.rms_after < 0.7 * result.rms_before
+    # the RMS of the trimmed matches drops, and more control points find a match
+    assert result.rms_after < 0.8 * result.rms_before
+    assert result.matched_fraction_after >= result.matched_fraction_before
     # the returned warp reproduces the warped vertices, and the record serialises
     np.testing.assert_allclose(result.warp(low.points), result.warped_points, atol=1e-9)
     info = result.to_dict()

@@ -67,3 +67,58 @@ def test_preset_key_in_config(tmp_path):
 def test_seed_propagates():
     params = SegmentParams(seed=11).seeded()
     assert params.rigid.seed == 11 and params.elastic.seed == 11
+
+
+@pytest.mark.parametrize(
+    "config, key",
+    [
+        ({"elastic": {"rounds": 0}}, "rounds"),
+        ({"elastic": {"kernel": "gauss"}}, "kernel"),
+        ({"elastic": {"matching": {"samples": 2}}}, "matching.samples"),
+        ({"elastic": {"matching": {"bogus": 1}}}, "elastic.matching.bogus"),
+        ({"elastic": {"matching": 3}}, "elastic.matching"),
+        ({"transfer": {"k": 0}}, "k must be"),
+        ({"transfer": {"absent": {"min_coverage": 2.0}}}, "absent.min_coverage"),
+        ({"transfer": {"cutoff": {"mad_factor": "x"}}}, "transfer.cutoff.mad_factor"),
+        ({"transfer": {"exclude_labels": "mandible"}}, "transfer.exclude_labels"),
+    ],
+)
+def test_every_bad_value_is_a_config_error_naming_key_and_file(tmp_path, config, key):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(config))
+    with pytest.raises(ConfigError) as info:
+        SegmentParams.from_json(path)
+    assert key in str(info.value) and str(path) in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+def test_nested_sections_round_trip(tmp_path):
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps({"elastic": {"matching": {"samples": 5000, "mad_factor": 3}},
+                                "transfer": {"exclude_labels": ["mandible", 24],
+                                             "inner": {"enabled": False}}}))
+    params = SegmentParams.from_json(path)
+    assert params.elastic.matching.samples == 5000
+    assert params.elastic.matching.mad_factor == 3.0  # an int is a valid float
+    assert params.elastic.matching.normal_passes == 2  # the rest keeps its default
+    assert params.transfer.exclude_labels == ("mandible", 24)
+    assert params.transfer.inner.enabled is False
+    out = tmp_path / "back.json"
+    params.to_json(out)
+    assert SegmentParams.from_json(out) == params
+    assert params.config_hash() != SegmentParams().config_hash()
+
+
+def test_field_help_comes_from_metadata():
+    from atlasseg.core.params import field_help, get_param
+
+    help_ = field_help(SegmentParams)
+    params = SegmentParams()
+    for key, info in help_.items():
+        assert get_param(params, key) == info["default"]
+        if key.startswith(("elastic.", "transfer.")) or "." not in key:
+            assert info["help"], key  # every elastic/transfer/general field is documented
+    assert "elastic.matching.samples" in help_ and help_["elastic.matching.samples"]["unit"]
+    assert help_["elastic.kernel"]["choices"] == ("r", "r2logr")
+    assert help_["preset"]["choices"] == ("default", "paper", "fast")
+    assert "transfer.absent.min_coverage" in help_

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from atlasseg.core.errors import MeshValidationError
+from atlasseg.core.errors import ConfigError, MeshValidationError
 from atlasseg.core.graph import adjacency
 from atlasseg.core.transfer import TransferParams, TransferResult, transfer_labels
 
@@ -174,5 +174,5 @@ def test_input_validation():
         transfer_labels(pts, np.ones(2), pts, np.array([[0, 1, 2]]))
     with pytest.raises(MeshValidationError):
         transfer_labels(pts, np.ones(3), pts, np.array([[0, 1, 5]]))
-    with pytest.raises(MeshValidationError):
+    with pytest.raises(ConfigError, match="k must be"):
         TransferParams(k=0)

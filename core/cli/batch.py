@@ -11,8 +11,10 @@ from atlasseg.core.cli.common import (
     EXIT_FAILED_CASES,
     EXIT_INTERRUPTED,
     EXIT_OK,
+    add_threads_option,
     expand_patterns,
     params_from_args,
+    with_threads,
 )
 
 
@@ -113,7 +115,8 @@ def add_parser(sub) -> None:
     from atlasseg.core.cli.volume import add_scan_options
 
     add_scan_options(p)
-    p.set_defaults(func=cmd_batch)
+    add_threads_option(p)
+    p.set_defaults(func=with_threads(cmd_batch))
 
 
 def scan_options_from_args(args) -> dict:

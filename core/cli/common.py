@@ -7,6 +7,7 @@ tracebacks."""
 from __future__ import annotations
 
 import glob
+import os
 import sys
 import time
 from pathlib import Path
@@ -91,6 +92,37 @@ def expand_patterns(patterns: list[str]) -> list[str]:
 
 
 
+def add_threads_option(p) -> None:
+    """``--threads N``: the one thread setting (atlasseg.core.threads) for this command."""
+    p.add_argument("--threads", type=int, metavar="N",
+                   help="threads for BLAS, KD-tree searches and the spline pool (default: "
+                   "$ATLASSEG_THREADS or the cores; batch: per worker, default cores // workers)")
+
+
+def with_threads(func):
+    """Wrap a command so it runs under ``--threads`` (or ATLASSEG_THREADS / the cores).
+
+    A given ``--threads`` also goes into the environment (ATLASSEG_THREADS and the BLAS
+    variables), so worker processes started by the command inherit it."""
+    import functools
+
+    @functools.wraps(func)
+    def run(args):
+        from atlasseg.core.threads import ENV, limit_threads, parse_threads
+
+        n = getattr(args, "threads", None)
+        if n is not None:
+            n = parse_threads(n, "--threads")
+            from atlasseg.core.batch import THREAD_ENV
+
+            for key in set(THREAD_ENV) | {ENV}:
+                os.environ[key] = str(n)
+        with limit_threads(n):
+            return func(args)
+
+    return run
+
+
 def params_from_args(args):
     """SegmentParams from --preset, --config, --no-elastic and --seed."""
     from dataclasses import replace
@@ -106,4 +138,8 @@ def params_from_args(args):
         params = replace(params, elastic_enabled=False)
     if getattr(args, "seed", None) is not None:
         params = replace(params, seed=int(args.seed))
+    if getattr(args, "exclude_labels", None):
+        extra = tuple(x.strip() for x in args.exclude_labels.split(",") if x.strip())
+        params = replace(params, transfer=replace(
+            params.transfer, exclude_labels=tuple(params.transfer.exclude_labels) + extra))
     return params

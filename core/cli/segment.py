@@ -6,7 +6,13 @@ import sys
 
 import numpy as np
 
-from atlasseg.core.cli.common import ProgressPrinter, check_labelled_output, params_from_args
+from atlasseg.core.cli.common import (
+    ProgressPrinter,
+    add_threads_option,
+    check_labelled_output,
+    params_from_args,
+    with_threads,
+)
 from atlasseg.core.cli.landmarks import atlas_names, expand_atlases
 from atlasseg.core.cli.volume import (
     add_scan_options,
@@ -49,7 +55,11 @@ def add_parser(sub) -> None:
                    "written whenever the atlas, or every atlas, has landmarks)")
     p.add_argument("--workers", type=int, help="processes for several atlases (default: one per atlas, at "
                    "most the cores)")
-    p.set_defaults(func=_cmd_segment)
+    p.add_argument("--exclude-labels", metavar="LABELS",
+                   help="comma list of atlas label ids or names the patient never gets, e.g. "
+                   "'mandible,lower teeth' (absent labels are also found automatically)")
+    add_threads_option(p)
+    p.set_defaults(func=with_threads(_cmd_segment))
 
 
 def _cmd_segment(args) -> int:

@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from atlasseg.core.cli.common import ProgressPrinter
+from atlasseg.core.cli.common import ProgressPrinter, add_threads_option, with_threads
 from atlasseg.core.errors import AtlassegError
 
 
@@ -31,7 +31,8 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", metavar="OUT", help="write every case score as JSON")
     p.add_argument("--save-cases", metavar="DIR", help="write each synthetic patient and its truth")
-    p.set_defaults(func=_cmd_validate)
+    add_threads_option(p)
+    p.set_defaults(func=with_threads(_cmd_validate))
 
 
 def _cmd_validate(args) -> int:

@@ -1,0 +1,98 @@
+"""One thread setting for every parallel part of a run: BLAS, KD-tree queries, the TPS pool.
+
+The number comes from, in order: the innermost :func:`limit_threads` block (the CLI's
+``--threads N`` opens one around the command), the environment variable
+``ATLASSEG_THREADS``, and the cores this process may use. It caps together:
+
+* the BLAS/LAPACK/OpenMP pools of numpy and scipy (through threadpoolctl, inside
+  :func:`limit_threads`; batch workers also get it in their environment at start-up);
+* the ``workers`` argument of every ``cKDTree.query`` (:func:`kdtree_workers`);
+* the thread pool that evaluates thin-plate splines in blocks (:func:`pool`).
+
+Batch workers run with ``cores // workers`` threads each.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Iterator
+
+from atlasseg.core.errors import ConfigError
+
+ENV = "ATLASSEG_THREADS"
+#: KD-tree queries with fewer points than this run on the calling thread: starting worker
+#: threads costs more than the search.
+MIN_PARALLEL_QUERIES = 20_000
+
+_LOCK = threading.Lock()
+_STACK: list[int] = []
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity), at least 1."""
+    with contextlib.suppress(AttributeError, OSError):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
+
+
+def parse_threads(value, what: str = ENV) -> int:
+    """``value`` as a thread count >= 1, or a ConfigError naming ``what``."""
+    try:
+        n = int(str(value).strip())
+    except ValueError:
+        raise ConfigError(f"{what} must be a whole number of threads >= 1, got {value!r}") from None
+    if n < 1:
+        raise ConfigError(f"{what} must be a whole number of threads >= 1, got {value!r}")
+    return n
+
+
+def n_threads() -> int:
+    """The thread count in force (innermost :func:`limit_threads`, ``ATLASSEG_THREADS``,
+    else the available cores)."""
+    if _STACK:
+        return _STACK[-1]
+    env = os.environ.get(ENV)
+    if env not in (None, ""):
+        return parse_threads(env)
+    return available_cores()
+
+
+def kdtree_workers(n_queries: int | None = None) -> int:
+    """``workers`` for ``cKDTree.query`` of ``n_queries`` points: the thread count, or 1
+    for small queries (below :data:`MIN_PARALLEL_QUERIES`)."""
+    if n_queries is not None and n_queries < MIN_PARALLEL_QUERIES:
+        return 1
+    return n_threads()
+
+
+def pool() -> ThreadPoolExecutor:
+    """The shared thread pool with :func:`n_threads` workers (created on first use)."""
+    n = n_threads()
+    with _LOCK:
+        ex = _POOLS.get(n)
+        if ex is None:
+            ex = _POOLS[n] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="atlasseg")
+        return ex
+
+
+@contextlib.contextmanager
+def limit_threads(n: int | None) -> Iterator[int]:
+    """Run the block with ``n`` threads everywhere (BLAS too); ``None`` = the current setting.
+
+    Yields the thread count in force. Blocks nest; the outer setting comes back on exit.
+    """
+    count = n_threads() if n is None else parse_threads(n, "threads")
+    from threadpoolctl import threadpool_limits
+
+    with _LOCK:
+        _STACK.append(count)
+    try:
+        with threadpool_limits(limits=count):
+            yield count
+    finally:
+        with _LOCK:
+            _STACK.pop()
