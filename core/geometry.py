@@ -24,12 +24,16 @@ def check_points(points, name: str = "points", *, error: type[Exception] = Atlas
         Used in the message ("atlas points must be ...").
     error : exception class raised on bad input (default AtlassegError)
     """
-    pts = np.asarray(points, dtype=np.float64)
+    try:
+        pts = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise error(f"{name} are not numeric: {exc}") from None
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise error(f"{name} must be an (n, 3) array, got shape {pts.shape}")
-    if not np.isfinite(pts).all():
-        bad = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
-        raise error(f"{name} contains NaN or infinite coordinates (first at index {bad})")
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.all():
+        raise error(f"{name}: {int((~finite).sum())} vertices have NaN or infinite coordinates "
+                    f"(first at index {int(np.flatnonzero(~finite)[0])})")
     return pts
 
 

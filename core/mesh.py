@@ -13,6 +13,7 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from atlasseg.core.errors import MeshValidationError
+from atlasseg.core.geometry import check_points
 
 UNLABELLED = 0
 
@@ -220,22 +221,9 @@ class LabelledMesh:
     has_labels: bool = True
 
     def __post_init__(self) -> None:
-        pts = np.asarray(self.points)
-        if pts.ndim != 2 or pts.shape[1] != 3:
-            raise MeshValidationError(f"points must be (n, 3), got shape {pts.shape}")
+        pts = np.ascontiguousarray(check_points(self.points, error=MeshValidationError))
         if pts.shape[0] == 0:
             raise MeshValidationError("mesh has no points")
-        try:
-            pts = np.ascontiguousarray(pts, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise MeshValidationError(f"points are not numeric: {exc}") from None
-        finite = np.isfinite(pts).all(axis=1)
-        if not finite.all():
-            bad = int((~finite).sum())
-            raise MeshValidationError(
-                f"{bad} vertices have NaN or infinite coordinates (first at index "
-                f"{int(np.flatnonzero(~finite)[0])})"
-            )
         n = pts.shape[0]
         faces = _as_faces(self.faces, n)
         degenerate = (

@@ -132,7 +132,7 @@ def test_mesh_drops_degenerate_faces():
 @pytest.mark.parametrize(
     "points, faces, labels, match",
     [
-        (PTS[:, :2], FACES, None, r"points must be \(n, 3\)"),
+        (PTS[:, :2], FACES, None, r"points must be an \(n, 3\) array"),
         (np.zeros((0, 3)), FACES, None, "no points"),
         (np.where(np.arange(21).reshape(7, 3) == 4, np.nan, PTS), FACES, None, "NaN or infinite.*index 1"),
         (np.where(np.arange(21).reshape(7, 3) == 20, np.inf, PTS), FACES, None, "NaN or infinite"),
