@@ -6,6 +6,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from atlasseg.core.geometry import face_normals
+
 
 def unique_ints(values: np.ndarray) -> np.ndarray:
     """Sorted unique values of an integer array, by sort and neighbour comparison.
@@ -86,6 +88,9 @@ def adjacency(faces: np.ndarray, n_points: int, points: np.ndarray | None = None
 def components(faces: np.ndarray, n_points: int) -> tuple[int, np.ndarray]:
     """Connected components of the vertex graph.
 
+    Two edges per face connect its three corners, so the graph is built from those alone
+    (a third of the full adjacency's work; components are numbered by their lowest vertex).
+
     Returns
     -------
     count : int
@@ -93,16 +98,26 @@ def components(faces: np.ndarray, n_points: int) -> tuple[int, np.ndarray]:
     comp : (n,) int32
         Component index per vertex.
     """
-    count, comp = connected_components(adjacency(faces, n_points), directed=False)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    n = int(n_points)
+    rows = np.concatenate([f[:, 0], f[:, 1]])
+    cols = np.concatenate([f[:, 1], f[:, 2]])
+    graph = sp.coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n)).tocsr()
+    count, comp = connected_components(graph, directed=False)
     return int(count), comp.astype(np.int32)
+
+
+def component_sizes(faces: np.ndarray, n_points: int) -> np.ndarray:
+    """(n,) int64 vertex count of the connected component each vertex is in."""
+    _, comp = components(faces, n_points)
+    return np.bincount(comp)[comp]
 
 
 def vertex_areas(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n,) float64 one third of the area of the faces around each vertex."""
-    p = np.asarray(points, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    a = 0.5 * np.linalg.norm(np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]), axis=1)
-    return np.bincount(f.ravel(), weights=np.repeat(a / 3.0, 3), minlength=len(p))
+    a = 0.5 * np.linalg.norm(face_normals(points, f), axis=1)
+    return np.bincount(f.ravel(), weights=np.repeat(a / 3.0, 3), minlength=len(points))
 
 
 def label_areas(points: np.ndarray, faces: np.ndarray, labels: np.ndarray) -> dict[int, float]:

@@ -269,3 +269,19 @@ def test_graph_of_no_faces_is_all_isolated():
     assert adjacency(none, 4).nnz == 0
     count, comp = components(none, 4)
     assert count == 4 and sorted(comp.tolist()) == [0, 1, 2, 3]
+
+
+def test_components_equal_those_of_the_full_adjacency(bundled_atlas, rng):
+    """components() builds two edges per face; the numbering equals the full graph's."""
+    from scipy.sparse.csgraph import connected_components
+
+    from atlasseg.core.graph import component_sizes
+
+    faces = bundled_atlas.faces[rng.permutation(bundled_atlas.n_faces)[: bundled_atlas.n_faces // 3]]
+    n = bundled_atlas.n_points
+    count, comp = components(faces, n)
+    ref_count, ref = connected_components(adjacency(faces, n), directed=False)
+    assert count == ref_count > 100  # a third of the faces: many pieces and isolated vertices
+    np.testing.assert_array_equal(comp, ref)
+    sizes = component_sizes(faces, n)
+    assert sizes.sum() == np.bincount(ref).astype(np.int64) @ np.bincount(ref)
