@@ -192,6 +192,20 @@ def _labels_stage(atlas, patient, warped, params, notes):
     return transfer, absent, excluded, coverage
 
 
+def _labelled_patient(atlas, patient, transfer: TransferResult, notes: list[str]) -> LabelledMesh:
+    """The patient with the transferred labels, confidence and distance (and the notes)."""
+    n_zero = int(np.count_nonzero(transfer.labels == 0))
+    if n_zero:
+        notes.append(f"{n_zero} patient vertices are unlabelled (label 0)")
+    if transfer.n_uncertain:
+        notes.append(f"{transfer.n_uncertain} vertices were uncertain (far from the warped atlas)")
+    return LabelledMesh(
+        patient.points, patient.faces, transfer.labels, atlas.table,
+        {"confidence": transfer.confidence.astype(np.float32),
+         "distance": transfer.distance.astype(np.float32)},
+    )
+
+
 def iter_segment(
     atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None = None
 ) -> Generator[Progress | StageResult, None, SegmentResult]:
@@ -258,16 +272,7 @@ def iter_segment(
         yield stage(StageResult("elastic", warped, transfer.nearest, elastic.to_dict()))
     else:
         yield stage(StageResult("elastic", aligned, rigid_stage.patient_labels, {"skipped": True}))
-    n_zero = int(np.count_nonzero(transfer.labels == 0))
-    if n_zero:
-        notes.append(f"{n_zero} patient vertices are unlabelled (label 0)")
-    if transfer.n_uncertain:
-        notes.append(f"{transfer.n_uncertain} vertices were uncertain (far from the warped atlas)")
-    result_mesh = LabelledMesh(
-        patient.points, patient.faces, transfer.labels, atlas.table,
-        {"confidence": transfer.confidence.astype(np.float32),
-         "distance": transfer.distance.astype(np.float32)},
-    )
+    result_mesh = _labelled_patient(atlas, patient, transfer, notes)
     timings["total"] = time.perf_counter() - t_all
     yield stage(StageResult("labels", warped, transfer.labels, transfer.to_dict()))
     yield Progress("labels", 1.0, f"done in {timings['total']:.2f} s")

@@ -135,3 +135,79 @@ def test_evaluate_and_render_cli(tmp_path, small_atlas, case):
     png = tmp_path / "t.png"
     _cli("render", truth, "-o", png)
     assert png.stat().st_size > 1000
+
+
+def _ct_like(case, small_atlas, depth: float = 0.03, n_specks: int = 30):
+    """The synthetic patient as a CT isosurface has it: plus an inner shell (the inner
+    cortex) ``depth`` RMS radii under the parietal bones, reversed, and specks in the
+    cranial cavity. Returns (mesh, truth of the outer surface, inner-shell slice, specks slice)."""
+    from atlasseg.core.mesh import LabelledMesh
+    from atlasseg.core.pipeline import outward_normals
+
+    pat = case.patient
+    normals = outward_normals(pat.points, pat.faces)
+    centred = pat.points - pat.points.mean(axis=0)
+    radius = float(np.sqrt(np.mean(np.sum(centred**2, axis=1))))
+    ids = [lab.id for lab in small_atlas.table if "parietal" in lab.name.lower()]
+    shell = np.isin(case.truth, ids)
+    new_id = np.full(pat.n_points, -1)
+    new_id[shell] = pat.n_points + np.arange(shell.sum())
+    inner_faces = new_id[pat.faces[shell[pat.faces].all(axis=1)]][:, ::-1]
+    rng = np.random.default_rng(5)
+    tet = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], float) * 0.01 * radius
+    tet_faces = np.array([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]])
+    base = pat.n_points + int(shell.sum())
+    specks = [pat.points.mean(axis=0) + rng.normal(size=3) * 0.3 * radius + tet for _ in range(n_specks)]
+    points = np.vstack([pat.points, pat.points[shell] - depth * radius * normals[shell], *specks])
+    faces = np.vstack([pat.faces, inner_faces] + [tet_faces + base + 4 * i for i in range(n_specks)])
+    return (LabelledMesh(points, faces), case.truth, slice(pat.n_points, base),
+            slice(base, len(points)), case.truth[shell])
+
+
+@pytest.mark.slow
+def test_ct_like_surface_rms_and_labels(small_atlas, case):
+    mesh, truth, inner, specks, inner_truth = _ct_like(case, small_atlas)
+    result = segment(small_atlas, mesh)
+    labels = result.mesh.labels
+    n_out = case.patient.n_points
+    # the warp helped, measured on the trimmed matches the fit used (the inner shell and
+    # the specks are trimmed away, so they do not hide it)
+    assert result.elastic.rms_after < 0.6 * result.elastic.rms_before
+    assert np.mean(labels[:n_out] == truth) > 0.95
+    assert np.mean(labels[inner] == inner_truth) > 0.95
+    assert result.transfer.n_uncertain <= (specks.stop - specks.start) + 0.01 * n_out
+    assert result.absent_labels == ()
+
+
+def test_inner_shell_is_labelled_with_confidence_specks_stay_uncertain(small_atlas):
+    """Transfer alone, the atlas as its own warp: the patient is the atlas surface plus an
+    inner shell 2 % of the radius under it (inside the bone) and specks in the cavity."""
+    from dataclasses import replace
+
+    from atlasseg.core.mesh import LabelledMesh
+    from atlasseg.core.pipeline import outward_normals
+    from atlasseg.core.transfer import TransferParams, transfer_labels
+
+    atlas_case = type("C", (), {"patient": LabelledMesh(small_atlas.points, small_atlas.faces),
+                                "truth": small_atlas.labels})
+    mesh, truth, inner, specks, inner_truth = _ct_like(atlas_case, small_atlas, depth=0.02)
+    rng = np.random.default_rng(1)
+    pts = mesh.points + rng.normal(scale=0.02, size=mesh.points.shape)
+    # a CT surface is much finer than its cortex is thick; the 6k test atlas is not, so the
+    # cutoff here rests on the residuals only
+    params = TransferParams(cutoff=replace(TransferParams().cutoff, edge_factor=0.0))
+    normals = outward_normals(small_atlas.points, small_atlas.faces)
+    on = transfer_labels(small_atlas.points, small_atlas.labels, pts, mesh.faces, params=params,
+                         source_normals=normals)
+    off = transfer_labels(small_atlas.points, small_atlas.labels, pts, mesh.faces,
+                          params=replace(params, inner=replace(params.inner, enabled=False)),
+                          source_normals=normals)
+    n_inner = inner.stop - inner.start
+    n_specks = specks.stop - specks.start
+    assert off.n_uncertain > 0.9 * n_inner  # the shell is beyond the cutoff ...
+    assert on.n_inner > 0.9 * n_inner  # ... but behind the labelled surface
+    assert on.n_uncertain <= n_specks + 0.1 * n_inner  # what stays uncertain: the specks
+    assert np.all(on.distance[specks] > on.cutoff)
+    assert np.mean(on.labels[inner] == inner_truth) > 0.9
+    assert np.median(on.confidence[inner]) > 0.5
+    assert np.median(off.confidence[inner]) == 0.0
