@@ -9,8 +9,9 @@ Bone voxels are those ``>= threshold``; their 26-connected components smaller th
 that separate pieces of real size (two hemimandibles) stay. The iso-surface at the threshold
 is extracted by VTK's flying edges on the scan's own index grid and mapped to the scan's LPS
 millimetres with its exact affine (oblique directions included), as Slicer writes models.
-Optional windowed-sinc smoothing (volume preserving) and quadric decimation to a target
-vertex count follow. The result is the same :class:`LabelledMesh` the mesh path uses.
+Optional windowed-sinc smoothing (volume preserving) and decimation to a target vertex
+count follow (quadric clustering first for meshes far above the target, then quadric
+decimation). The result is the same :class:`LabelledMesh` the mesh path uses.
 """
 
 from __future__ import annotations
@@ -225,15 +226,39 @@ def _smooth(poly, iterations: int, passband: float):
 
 
 def _decimate(poly, target_points: int):
+    """Quadric decimation to about ``target_points``; larger meshes are first brought near
+    the target by quadric clustering (linear time; quadric decimation alone
+    takes 4 s CPU from 320k to 150k vertices, and minutes from millions)."""
     import vtk
 
+    if poly.GetNumberOfPoints() > 1.5 * target_points:
+        poly = _cluster(poly, int(1.5 * target_points))  # gives about 1.1-1.3 x the target
     n = poly.GetNumberOfPoints()
+    if n <= target_points:
+        return poly
     dec = vtk.vtkQuadricDecimation()
     dec.SetInputData(poly)
     dec.SetTargetReduction(max(0.0, min(0.99, 1.0 - target_points / n)))
     dec.VolumePreservationOn()
     dec.Update()
     return dec.GetOutput()
+
+
+def _cluster(poly, target_points: int):
+    """Quadric clustering on a grid whose bins hold about n / target vertices of the surface."""
+    import vtk
+
+    b = np.array(poly.GetBounds())
+    extent = b[1::2] - b[0::2]
+    bin_size = np.sqrt(poly.GetNumberOfPoints() / target_points)  # vertices per area ~ 1/bin^2
+    divisions = np.maximum(1, np.ceil(extent / bin_size)).astype(int)
+    q = vtk.vtkQuadricClustering()
+    q.SetInputData(poly)
+    q.AutoAdjustNumberOfDivisionsOff()
+    q.SetNumberOfDivisions(*[int(d) for d in divisions])
+    q.UseInputPointsOff()
+    q.Update()
+    return q.GetOutput()
 
 
 def _to_mesh(poly, volume: Volume) -> LabelledMesh:
