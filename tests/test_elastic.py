@@ -221,7 +221,7 @@ def test_point_to_plane_solver_reaches_the_fixed_point(cloud, rng):
 @pytest.fixture(scope="module")
 def yahoo_pair():
     from atlasseg.core.io import read_mesh
-    from tests.conftest import YAHOO_DIR
+    from tests.helpers import YAHOO_DIR
 
     if not YAHOO_DIR.exists():
         pytest.skip("shared yahoo skull not found")

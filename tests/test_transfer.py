@@ -26,7 +26,7 @@ def atlas_and_patient():
     """Labelled atlas = each part decimated on its own (exact labels); patient = the
     full-resolution parts, jittered so that no vertex coincides with an atlas vertex."""
     from atlasseg.core.io import read_mesh
-    from tests.conftest import PARTS_DIR
+    from tests.helpers import PARTS_DIR
 
     if not PARTS_DIR.exists():
         pytest.skip("shared BodyParts3D data not found")

@@ -22,7 +22,7 @@ pytestmark = pytest.mark.gui
 
 from PySide6 import QtCore, QtGui, QtWidgets  # noqa: E402
 
-from tests.conftest import ROOT  # noqa: E402
+from tests.helpers import ROOT  # noqa: E402
 
 PIXEL_TOL = 2.0  # logical px
 LEFT = QtCore.Qt.MouseButton.LeftButton

@@ -242,8 +242,7 @@ def test_cli_run_stage_screenshot(qtbot, tmp_path):
     from atlasseg.app.__main__ import STARTUP_HOOKS, main
     from atlasseg.core.io import read_mesh, write_mesh
     from atlasseg.core.validate import CaseSpec, make_case
-    from tests.conftest import RESOURCES
-    from tests.helpers import decimated_atlas
+    from tests.helpers import RESOURCES, decimated_atlas
 
     atlas = decimated_atlas(read_mesh(RESOURCES / "skull_atlas.vtp", require_labels=True), 2000)
     case = make_case(atlas, CaseSpec(seed=2, patient_points=2400, deform=0.04))
@@ -260,7 +259,7 @@ def test_cli_run_stage_screenshot(qtbot, tmp_path):
     arr = np.frombuffer(img.constBits(), np.uint8).reshape(img.height(), img.bytesPerLine())[:, : 3 * img.width()]
     arr = arr.reshape(img.height(), img.width(), 3)
     # the label colours of the biggest bones are on the picture
-    from tests.app.test_segment_workflow import distinctive, label_pixels
+    from tests.helpers import distinctive, label_pixels
 
     ids = distinctive(atlas.table, atlas.labels)
     found = label_pixels(arr, [atlas.table.get(i).color for i in ids])
