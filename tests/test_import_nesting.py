@@ -42,3 +42,16 @@ def test_top_level_core_and_app_are_not_importable():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd="/", timeout=60, check=True)
     assert out.stdout.split() == ["True", "True"]
+
+
+def test_every_subpackage_is_listed_for_the_wheel():
+    """A folder with an __init__.py that pyproject's packages list misses is left out of the
+    wheel (an editable install would still find it)."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {"atlasseg"} | {
+        "atlasseg." + ".".join(p.parent.relative_to(ROOT).parts)
+        for top in ("core", "app", "resources") for p in (ROOT / top).rglob("__init__.py")
+    }
+    assert found == listed, f"missing from pyproject: {sorted(found - listed)}; stale: {sorted(listed - found)}"
