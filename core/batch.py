@@ -281,7 +281,10 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
             else:
                 patient = read_mesh(case.patient)
             result = segment(atlas, patient, params)
+            lm, lm_path = _case_landmarks(atlas, atlas_path, patient, result, case)
         report = build_report(result, atlas_path=atlas_path, patient_path=case.patient, output=case.output)
+        if lm is not None:
+            report["landmarks"] = {"file": str(lm_path), **lm[0].to_dict(), **lm[1].to_dict()}
         report["warnings"] = list(report.get("warnings", [])) + [
             " ".join(str(w.message).split()) for w in caught
         ]
@@ -297,7 +300,16 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
         report["finished_utc"] = _now()
         labelmap = ((lambda: write_scan_labelmap(scan, result.mesh, case.labelmap))
                     if scan is not None and case.labelmap is not None else None)
-        write_outputs(result, case.output, report, case.report, before_report=labelmap)
+
+        def extra_files():
+            if labelmap is not None:
+                labelmap()
+            if lm is not None:
+                from atlasseg.core.io.markups import write_landmarks
+
+                write_landmarks(lm[1].landmarks, lm_path)
+
+        write_outputs(result, case.output, report, case.report, before_report=extra_files)
         return CaseOutcome(case.name, "ok", "", report, time.perf_counter() - t0)
     except Exception as exc:  # one bad case must not stop the cohort
         reason = _one_line(exc)
@@ -323,8 +335,26 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
             if case.labelmap is not None:
                 with contextlib.suppress(FileNotFoundError):
                     case.labelmap.unlink()
+            from atlasseg.core.landmarks import landmarks_output_path
+
+            with contextlib.suppress(FileNotFoundError):
+                landmarks_output_path(case.output).unlink()
             write_text_atomic(case.report, json.dumps(report, indent=2) + "\n")
         return CaseOutcome(case.name, "failed", reason, report, time.perf_counter() - t0)
+
+
+def _case_landmarks(atlas, atlas_path, patient, result, case: Case):
+    """((anchors, transfer), path) of the atlas landmarks (``<atlas stem>.mrk.json`` beside
+    the atlas) carried onto this case, written to ``<output stem>.mrk.json``; (None, None)
+    when the atlas has none."""
+    from atlasseg.core.landmarks import atlas_anchors, landmarks_output_path, transfer_landmarks
+
+    anchors = atlas_anchors(atlas, atlas_path)
+    if anchors is None:
+        return None, None
+    lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces,
+                            patient.points, patient.faces)
+    return (anchors, lm), landmarks_output_path(case.output)
 
 
 # local pool workers ---------------------------------------------------------------------

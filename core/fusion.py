@@ -8,7 +8,8 @@ threads are capped at ``cores // workers``), and then:
    distance from the patient vertices to its warped surface) is more than
    ``drop_factor`` times the median residual of all atlases, is left out with a warning
    (the best atlas is always kept).
-2. **Votes the labels per patient vertex.** Atlas ``a`` gives vertex ``v`` its label with the
+2. **Votes the labels per patient vertex.** Atlas ``a`` gives vertex ``v`` its label (its
+   plain nearest-neighbour label after the elastic stage, ``vote_on="raw"``) with the
    weight ``w_a(v) = exp(-d^2 / 2 sigma^2) * max(0, n_v . n_a)^2 * (0.25 + 0.75 c_a(v))``:
    ``d`` is the distance from ``v`` to the nearest warped atlas vertex, ``n_v . n_a`` the
    agreement of the patient's and the warped atlas's vertex normals there, ``c_a(v)`` the
@@ -35,7 +36,7 @@ import multiprocessing as mp
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Generator, Sequence
 
 import numpy as np
@@ -64,16 +65,23 @@ class FusionParams:
         Weighted mean after outlier rejection, or the median of the kept predictions.
     workers : int or None
         Worker processes (None: one per atlas, at most the cores; 1: in this process).
+    vote_on : "raw" or "final"
+        The labels each atlas votes with: plain nearest-neighbour labels after its elastic
+        stage ("raw", default: the vote itself is the cleanup, and it was the more accurate
+        on the validate cases), or its cleaned final labels.
     """
 
     drop_factor: float = 2.5
     smooth_passes: int = 2
     landmark_method: str = "mean"
     workers: int | None = None
+    vote_on: str = "raw"
 
     def __post_init__(self) -> None:
         if self.landmark_method not in ("mean", "median"):
             raise AtlassegError(f"landmark fusion method must be 'mean' or 'median', got {self.landmark_method!r}")
+        if self.vote_on not in ("raw", "final"):
+            raise AtlassegError(f"vote_on must be 'raw' or 'final', got {self.vote_on!r}")
         if not self.drop_factor > 1:
             raise AtlassegError(f"drop_factor must be > 1, got {self.drop_factor}")
 
@@ -110,6 +118,7 @@ class AtlasRun:
     timings: dict
     warnings: tuple[str, ...]
     warped_points: np.ndarray | None = None
+    raw_labels: np.ndarray | None = None
 
 
 def iter_run_atlas(name: str, atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None,
@@ -134,6 +143,7 @@ def iter_run_atlas(name: str, atlas: LabelledMesh, patient: LabelledMesh, params
         landmarks_warped=lm, landmark_labels=anchors.landmarks.labels if anchors is not None else (),
         timings=dict(result.timings), warnings=tuple(result.warnings),
         warped_points=warped if keep_warped else None,
+        raw_labels=result.stages["elastic"].patient_labels.astype(np.int32),
     )
 
 
@@ -397,7 +407,10 @@ def iter_segment_multi(
     used, dropped = choose_atlases(ordered, fusion.drop_factor)
     notes = [f"atlas {n} dropped: {why}" for n, why in dropped.items()]
     weights = vote_weights(used, patient, fusion.smooth_passes)
-    labels, agreement = vote_labels(used, weights)
+    voters = used
+    if fusion.vote_on == "raw" and all(r.raw_labels is not None for r in used):
+        voters = [replace(r, labels=r.raw_labels) for r in used]
+    labels, agreement = vote_labels(voters, weights)
     share = weights.sum(axis=1) / weights.sum()
     dist = np.min(np.stack([r.distance for r in used]), axis=0)
     table = merged_table([r.table for r in ordered])

@@ -265,8 +265,26 @@ class CaseScore:
     extra: dict = field(default_factory=dict)
 
 
-def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, name: str):
-    """Generator: run the pipeline on ``case``; yields Progress; returns CaseScore."""
+def landmark_truth(case: SyntheticCase, anchors, atlas: LabelledMesh) -> np.ndarray:
+    """(k, 3) true patient positions of the atlas landmarks: their anchor points on the atlas
+    through the case's true deformation and pose."""
+    return case.true_map(anchors.positions(atlas.points, atlas.faces))
+
+
+def _landmark_error(positions: np.ndarray, case: SyntheticCase, truth: np.ndarray) -> float:
+    """Mean distance of ``positions`` (k, 3), put on the patient surface, from ``truth``."""
+    from atlasseg.core.landmarks import closest_on_surface
+
+    _, on_surface, _ = closest_on_surface(case.patient.points, case.patient.faces, positions)
+    return float(np.linalg.norm(on_surface - truth, axis=1).mean())
+
+
+def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, name: str, anchors=None):
+    """Generator: run the pipeline on ``case``; yields Progress; returns CaseScore.
+
+    With ``anchors`` (the atlas landmarks attached to ``atlas``), ``extra`` gets the mean
+    landmark error through the true deformation (``landmark_error``, patient units, and
+    ``landmark_error_rigid`` after the rigid stage only)."""
     from atlasseg.core.pipeline import iter_segment
 
     t0 = time.perf_counter()
@@ -279,6 +297,12 @@ def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, 
 
     final = evaluate_labels(pts, faces, result.mesh.labels, case.truth, table=atlas.table)
     no_cleanup = result.stages["elastic"].patient_labels
+    extra = {"boundary_error": final.boundary_error}
+    if anchors is not None and case.true_map is not None:
+        truth = landmark_truth(case, anchors, atlas)
+        for key, stage in (("landmark_error", "labels"), ("landmark_error_rigid", "rigid")):
+            extra[key] = _landmark_error(anchors.positions(result.stages[stage].atlas_points, atlas.faces),
+                                         case, truth)
     return CaseScore(
         params_name=name,
         case=case.describe(),
@@ -290,8 +314,54 @@ def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, 
         seconds=seconds,
         rigid_failed=bool(result.rigid.failed),
         scale_error=abs(result.rigid.scale / case.scale - 1.0),
-        extra={"boundary_error": final.boundary_error},
+        extra=extra,
     )
+
+
+def perturbed_atlases(atlas: LabelledMesh, n: int, amplitude: float = 0.04, seed: int = 1000
+                      ) -> list[LabelledMesh]:
+    """``n`` other "individuals": the atlas under smooth random deformations of ``amplitude``
+    (fraction of the RMS radius), same faces and labels (so the same landmark anchors)."""
+    out = []
+    for i in range(int(n)):
+        warp = smooth_deformation(atlas.points, amplitude, seed + 7 * i)
+        out.append(LabelledMesh(warp(atlas.points), atlas.faces, atlas.labels, atlas.table))
+    return out
+
+
+def score_case_multi(atlas: LabelledMesh, atlases: Sequence[LabelledMesh], case: SyntheticCase,
+                     params: SegmentParams, name: str, anchors=None, fusion=None):
+    """Generator: the perturbed ``atlases`` fused on ``case``; returns two CaseScores: the
+    fused result (``"<name>: N fused"``) and the mean of the same atlases used one by one
+    (``"<name>: single perturbed"``). Landmark errors as in :func:`score_case`."""
+    from atlasseg.core.fusion import FusionParams, iter_segment_multi
+
+    fusion = fusion or FusionParams(workers=1)
+    members = [(f"perturbed{i}", m, anchors) for i, m in enumerate(atlases)]
+    t0 = time.perf_counter()
+    result = yield from iter_segment_multi(members, case.patient, params, fusion)
+    seconds = time.perf_counter() - t0
+    pts, faces = case.patient.points, case.patient.faces
+    truth = landmark_truth(case, anchors, atlas) if anchors is not None and case.true_map else None
+    final = evaluate_labels(pts, faces, result.mesh.labels, case.truth, table=atlas.table)
+    ideal = float(np.mean(case.ideal == case.truth))
+    fused_extra = {"boundary_error": final.boundary_error, "dropped": sorted(result.dropped)}
+    if truth is not None and result.landmarks is not None:
+        fused_extra["landmark_error"] = float(np.linalg.norm(result.landmarks.landmarks.points - truth, axis=1).mean())
+    singles = [evaluate_labels(pts, faces, r.labels, case.truth, table=atlas.table) for r in result.runs]
+    single_extra = {"boundary_error": float(np.mean([e.boundary_error for e in singles]))}
+    if truth is not None:
+        single_extra["landmark_error"] = float(np.mean([_landmark_error(r.landmarks_warped, case, truth)
+                                                        for r in result.runs]))
+    common = dict(case=case.describe(), rigid_accuracy=float("nan"), no_cleanup_accuracy=float("nan"),
+                  ideal_accuracy=ideal, scale_error=float("nan"))
+    return [
+        CaseScore(params_name=f"{name}: {len(atlases)} fused", accuracy=final.accuracy, mean_dice=final.mean_dice,
+                  seconds=seconds, rigid_failed=bool(result.dropped), extra=fused_extra, **common),
+        CaseScore(params_name=f"{name}: single perturbed", accuracy=float(np.mean([e.accuracy for e in singles])),
+                  mean_dice=float(np.mean([e.mean_dice for e in singles])), seconds=seconds / len(atlases),
+                  rigid_failed=any(r.rigid_failed for r in result.runs), extra=single_extra, **common),
+    ]
 
 
 def load_param_grid(path: str | os.PathLike | None) -> dict[str, SegmentParams]:
@@ -315,18 +385,27 @@ def load_param_grid(path: str | os.PathLike | None) -> dict[str, SegmentParams]:
 
 
 def iter_validate(
-    atlas: LabelledMesh, specs: Sequence[CaseSpec], grid: dict[str, SegmentParams]
+    atlas: LabelledMesh, specs: Sequence[CaseSpec], grid: dict[str, SegmentParams], *,
+    anchors=None, atlases: Sequence[LabelledMesh] = (), fusion=None,
 ) -> Iterator[Progress | CaseScore]:
-    """Generator over every (case, parameter set): yields Progress and CaseScore."""
-    total = len(specs) * len(grid)
+    """Generator over every (case, parameter set): yields Progress and CaseScore.
+
+    ``anchors``: the atlas landmarks attached to ``atlas`` (landmark errors are reported);
+    ``atlases``: perturbed atlases (:func:`perturbed_atlases`) fused on every case as well,
+    beside the same atlases one by one (:func:`score_case_multi`)."""
+    total = len(specs) * len(grid) * (2 if len(atlases) else 1)
     done = 0
     for spec in specs:
         yield Progress("validate", done / max(total, 1), f"making case seed {spec.seed}")
         case = make_case(atlas, spec)
         for name, params in grid.items():
-            score = yield from score_case(atlas, case, params, name)
+            score = yield from score_case(atlas, case, params, name, anchors)
             done += 1
             yield score
+            if len(atlases):
+                scores = yield from score_case_multi(atlas, atlases, case, params, name, anchors, fusion)
+                done += 1
+                yield from scores
     yield Progress("validate", 1.0, "done")
 
 
@@ -349,6 +428,10 @@ def summarise(scores: Sequence[CaseScore]) -> str:
     lines.append(header)
     lines.append("-" * len(header))
     names = list(dict.fromkeys(s.params_name for s in scores))
+    with_lm = any("landmark_error" in s.extra for s in scores)
+    if with_lm:
+        lines[0] += f" {'lm err':>8}"
+        lines[1] = "-" * len(lines[0])
     for name in names:
         rows = [s for s in scores if s.params_name == name]
         acc = np.array([s.accuracy for s in rows])
@@ -360,9 +443,15 @@ def summarise(scores: Sequence[CaseScore]) -> str:
             f"{np.mean([s.no_cleanup_accuracy for s in rows]):8.4f} {sum(s.rigid_failed for s in rows):>5} "
             f"{np.mean([s.seconds for s in rows]):7.2f}"
         )
+        if with_lm:
+            lm = [s.extra["landmark_error"] for s in rows if "landmark_error" in s.extra]
+            lines[-1] += f" {np.mean(lm):8.4g}" if lm else f" {'':>8}"
     lines.append("")
     lines.append("accuracy: final labels; ideal: FNN through the true deformation (ceiling); gap: ideal - "
                  "accuracy in points; rigid: FNN after ICP only; no-clean: FNN after TPS, before cleanup")
+    if with_lm:
+        lines.append("lm err: mean landmark error through the true deformation (patient units); 'N fused': "
+                     "N perturbed atlases fused; 'single perturbed': the same atlases one by one (mean)")
     return "\n".join(lines)
 
 

@@ -193,3 +193,36 @@ def test_segment_cli_with_a_folder_and_a_list_of_atlases(tmp_path, small_atlas, 
     empty.mkdir()
     assert main(["segment", str(empty), str(tmp_path / "p.vtp"), "-o", str(tmp_path / "o4.vtp")]) == 2
     assert "no mesh file" in capsys.readouterr().err
+
+
+def test_validate_atlases_option_errors(tmp_path, capsys):
+    from atlasseg.core.cli.main import main
+
+    assert main(["validate", "default", "--atlases", "1"]) == 2
+    assert "--atlases must be 0 (off) or at least 2" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_validate_rows_for_perturbed_atlases_and_landmarks(small_atlas):
+    """validate --atlases: the fused row is at least as accurate as the same perturbed atlases
+    one by one, and every row has a landmark error through the true deformation."""
+    from atlasseg.core.validate import CaseScore, iter_validate, perturbed_atlases, summarise
+
+    lm = read_landmarks(RESOURCES / "skull_atlas.mrk.json")
+    anchors = attach_landmarks(small_atlas.points, small_atlas.faces, lm)
+    others = perturbed_atlases(small_atlas, 3, 0.04, seed=1000)
+    np.testing.assert_array_equal(others[0].faces, small_atlas.faces)
+    assert not np.allclose(others[0].points, others[1].points)
+    from atlasseg.core.params import SegmentParams
+
+    scores = [s for s in iter_validate(small_atlas, [CaseSpec(seed=3, deform=0.08, patient_points=8000)],
+                                       {"default": SegmentParams()}, anchors=anchors, atlases=others)
+              if isinstance(s, CaseScore)]
+    by = {s.params_name: s for s in scores}
+    assert set(by) == {"default", "default: 3 fused", "default: single perturbed"}
+    assert by["default: 3 fused"].accuracy >= by["default: single perturbed"].accuracy
+    assert by["default: 3 fused"].accuracy >= by["default"].accuracy - 0.002
+    spacing = anchors.spacing
+    for s in scores:
+        assert 0 < s.extra["landmark_error"] < 0.5 * spacing * 1.5
+    assert "lm err" in summarise(scores)

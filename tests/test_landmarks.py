@@ -192,3 +192,19 @@ def test_landmark_cli_errors_are_one_line(cli_case, capsys, tmp_path):
     assert main(["evaluate-landmarks", str(bad), str(d / "truth.fcsv")]) == 2
     err = capsys.readouterr().err.strip()
     assert "unknown schema" in err and err.count("\n") == 0
+
+
+def test_batch_writes_landmarks_per_case(cli_case, tmp_path, capsys):
+    import json
+
+    from atlasseg.core.cli.main import main
+
+    d, atlas, case, anchors = cli_case
+    out = tmp_path / "out"
+    assert main(["batch", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(out), "--workers", "1"]) == 0
+    lm = read_landmarks(out / "patient.mrk.json")
+    assert len(lm) == len(anchors) and lm.coordinate_system == "RAS"
+    rep = json.loads((out / "patient.report.json").read_text())
+    assert rep["landmarks"]["file"] == str(out / "patient.mrk.json")
+    ev = evaluate_landmarks(lm, read_landmarks(d / "truth.fcsv"))
+    assert ev.mean < 0.5 * anchors.spacing * case.scale

@@ -31,6 +31,13 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", metavar="OUT", help="write every case score as JSON")
     p.add_argument("--save-cases", metavar="DIR", help="write each synthetic patient and its truth")
+    p.add_argument("--atlases", type=int, default=0, metavar="N",
+                   help="also fuse N perturbed copies of ATLAS (other 'individuals') on every case, beside "
+                   "the same copies one by one")
+    p.add_argument("--atlas-deform", type=float, default=0.04, metavar="A",
+                   help="deformation of the perturbed atlases, fraction of the RMS radius (default 0.04)")
+    p.add_argument("--landmarks", metavar="FILE", help="atlas landmarks for the landmark error (default: "
+                   "<atlas stem>.mrk.json beside ATLAS, if any)")
     add_threads_option(p)
     p.set_defaults(func=with_threads(_cmd_validate))
 
@@ -58,7 +65,16 @@ def _cmd_validate(args) -> int:
     if not 0 < lo <= hi:
         raise AtlassegError("--scale-range needs 0 < LO <= HI")
     grid = load_param_grid(args.params)
+    if args.atlases < 0 or args.atlases == 1:
+        raise AtlassegError("--atlases must be 0 (off) or at least 2")
+    if not args.atlas_deform >= 0:
+        raise AtlassegError("--atlas-deform must be >= 0")
     atlas = read_mesh(args.atlas, require_labels=True)
+    from atlasseg.core.landmarks import atlas_anchors
+    from atlasseg.core.validate import perturbed_atlases
+
+    anchors = atlas_anchors(atlas, args.atlas, args.landmarks)
+    others = perturbed_atlases(atlas, args.atlases, args.atlas_deform, seed=args.seed + 1000)
     specs = default_specs(args.cases, deform=args.deform, noise=args.noise, scale_range=(lo, hi),
                           missing=missing, patient_points=args.patient_points, seed=args.seed)
     if args.save_cases:
@@ -70,11 +86,13 @@ def _cmd_validate(args) -> int:
                        Path(args.save_cases) / f"case{spec.seed}_truth.vtp")
     scores = []
     printer = ProgressPrinter()
-    for item in iter_validate(atlas, specs, grid):
+    for item in iter_validate(atlas, specs, grid, anchors=anchors, atlases=others):
         if isinstance(item, CaseScore):
             scores.append(item)
+            lm = item.extra.get("landmark_error")
             print(f"  {item.params_name}: {item.case}: accuracy {item.accuracy:.4f} "
-                  f"(ideal {item.ideal_accuracy:.4f}, rigid {item.rigid_accuracy:.4f}) {item.seconds:.1f} s",
+                  f"(ideal {item.ideal_accuracy:.4f}, rigid {item.rigid_accuracy:.4f}) {item.seconds:.1f} s"
+                  + (f", landmark error {lm:.4g}" if lm is not None else ""),
                   file=sys.stderr)
         else:
             printer(item)
