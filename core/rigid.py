@@ -218,7 +218,7 @@ class RigidCheck:
                                     "direction's points are inliers ...", "fraction")
     min_octant_rate: float = _p(0.22, "... and in all but its poorest octant (its own principal "
                                 "frame) at least this fraction", "fraction")
-    normal_passes: int = _p(2, "one-ring smoothing passes over the vertex normals of a mesh "
+    normal_passes: int = _p(0, "one-ring smoothing passes over the vertex normals of a mesh "
                             "(CT isosurfaces and decimated meshes have noisy normals)", "passes")
     normal_neighbours: int = _p(10, "neighbours of the principal-component normals of a "
                                 "cloud given without faces", "points")
@@ -729,6 +729,7 @@ class _State:
     iterations: int = 0
     converged: bool = False
     at_bound: bool = False
+    checked: dict = field(default_factory=dict, repr=False)  # level -> pose-check stats
 
     def copy(self, iterations: int = 0) -> "_State":
         """The same pose, with fresh statistics."""
@@ -973,6 +974,8 @@ class _Problem:
         inlier fraction within one octant of the cloud's own principal frame (octants with
         under 3% of the points are left out): a right pose has inliers all over one of the
         clouds, a wrong pose that overlaps them in places leaves octants nearly empty."""
+        if level in st.checked:
+            return st.checked[level]
         chk = self.params.check
         out = []
         octants = self._octants(level)
@@ -988,6 +991,7 @@ class _Problem:
             rate = np.bincount(key, weights=inlier, minlength=8) / np.maximum(count, 1)
             rates = np.sort(rate[count >= 0.03 * len(key)])
             out.append((float(inlier.mean()), float(rates[min(1, len(rates) - 1)])))
+        st.checked[level] = out
         return out
 
     def loose(self, st: _State, level: str = "medium") -> str:
