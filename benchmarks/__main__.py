@@ -7,7 +7,8 @@ import importlib
 import sys
 import time
 
-BENCHES = ("bench_icp", "bench_tps", "bench_pipeline", "bench_scaling", "bench_editor", "bench_batch")
+BENCHES = ("bench_icp", "bench_tps", "bench_pipeline", "bench_scaling", "bench_editor", "bench_batch",
+           "bench_landmarks")
 
 
 def main(argv=None) -> int:
