@@ -576,7 +576,7 @@ def render_montage(panels: Sequence[tuple[str, Path | None, str]], path, *, pane
     panels : (title, mesh path or None, status) per case; a case without a mesh gets an
         empty panel saying why.
     """
-    from atlasseg.core.render import _headless_setup, label_colors, view_axes
+    from atlasseg.core.render import _headless_setup, view_axes
 
     _headless_setup()
     import numpy as np
@@ -611,7 +611,7 @@ def render_montage(panels: Sequence[tuple[str, Path | None, str]], path, *, pane
                 plotter.add_text(f"{title}\n{status}", font_size=9, color="red", position="upper_left")
                 continue
             poly = mesh.to_pyvista()
-            poly.point_data["rgb"] = label_colors(mesh)
+            poly.point_data["rgb"] = mesh.vertex_colors()
             plotter.add_mesh(poly, scalars="rgb", rgb=True, smooth_shading=True)
             plotter.add_text(title, font_size=8, color="black", position="upper_left")
             _, view, up = view_axes(np.asarray(mesh.points))

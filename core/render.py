@@ -32,11 +32,6 @@ def _headless_setup() -> None:
         os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
 
 
-def label_colors(mesh: LabelledMesh) -> np.ndarray:
-    """(n, 3) uint8 per-vertex colours from the label table (unlabelled: light grey)."""
-    return mesh.vertex_colors()
-
-
 def view_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(centre, view direction, up) from principal axes: look along the axis of least
     spread (a lateral view of a skull), with the axis of most spread up."""
@@ -109,7 +104,7 @@ def _set_camera(plotter, points: np.ndarray, anatomical: bool, rotation: np.ndar
 def _add(plotter, mesh: LabelledMesh, *, opacity: float = 1.0, color=None):
     poly = mesh.to_pyvista()
     if color is None and mesh.has_labels:
-        poly.point_data["rgb"] = label_colors(mesh)
+        poly.point_data["rgb"] = mesh.vertex_colors()
         plotter.add_mesh(poly, scalars="rgb", rgb=True, smooth_shading=True, opacity=opacity)
     else:
         plotter.add_mesh(poly, color=color or (0.85, 0.83, 0.78), smooth_shading=True, opacity=opacity)
