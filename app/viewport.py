@@ -10,13 +10,16 @@ takes the nearest corner of the picked triangle.
 proxy (about :data:`LOD_FACES` triangles, built on first use, each proxy vertex coloured like
 its nearest mesh vertex). While the camera moves or a stroke is in progress
 (:meth:`Viewport.interaction`), the proxy is drawn instead of the mesh; the full mesh comes
-back when the interaction ends. Picks during that time cast the ray against the full mesh's
+back when the interaction ends. Software GL spends most of a frame on per-fragment lighting,
+so meanwhile only the first light of the light kit is on. When proxy frames overran :data:`FRAME_BUDGET_MS` (a slow,
+shared CPU), the next proxy is built smaller, down to :data:`LOD_MIN_PROXY` triangles. Picks during that time cast the ray against the full mesh's
 locator, so they stay exact.
 """
 
 from __future__ import annotations
 
 import contextlib
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +34,8 @@ from vtkmodules.vtkRenderingCore import vtkActor, vtkCellPicker, vtkPolyDataMapp
 BACKGROUND = (0.16, 0.17, 0.20)
 LOD_MIN_FACES = 200_000  # meshes above this get a proxy for interaction
 LOD_FACES = 50_000  # target size of the proxy
+LOD_MIN_PROXY = 20_000  # the adaptive proxy never gets smaller than this
+FRAME_BUDGET_MS = 100.0  # 10 frames/s while interacting
 
 
 @dataclass
@@ -128,6 +133,10 @@ class Viewport(QtCore.QObject):
         self._lod = 0  # interaction depth: > 0 draws the proxies
         self.lod_enabled = True
         self._lod_drawn = False  # a proxy was rendered during this interaction
+        #: proxy size; halved (down to LOD_MIN_PROXY) when a proxy frame overran the budget
+        self.lod_faces = LOD_FACES
+        self._lights_off: list = []  # lights switched off while interacting
+        self._lod_frame_ms: list[float] = []
 
     # -- meshes ---------------------------------------------------------------------------
     def show_mesh(
@@ -274,7 +283,8 @@ class Viewport(QtCore.QObject):
     # -- level of detail while interacting ------------------------------------------------
     def _proxy(self, shown: _Shown) -> _Proxy | None:
         if shown.proxy is None and len(shown.faces) > LOD_MIN_FACES:
-            pts, tri, src = decimate(np.asarray(shown.poly.points), shown.faces[shown.visible_faces])
+            pts, tri, src = decimate(np.asarray(shown.poly.points), shown.faces[shown.visible_faces],
+                                     self.lod_faces)
             poly = pv.PolyData()
             poly.points = pts
             poly.SetPolys(_cells(tri))
@@ -310,7 +320,14 @@ class Viewport(QtCore.QObject):
     def begin_interaction(self) -> None:
         """Draw the proxies from now on (camera moving, stroke in progress); nests."""
         self._lod += 1
-        if self._lod == 1 and self.lod_enabled:
+        if self._lod == 1 and self.lod_enabled and any(len(m.faces) > LOD_MIN_FACES for m in self._meshes.values()):
+            # software GL is bound by per-fragment lighting: one light instead of the light kit's five
+            lights = self.plotter.renderer.GetLights()
+            lights.InitTraversal()
+            items = [lights.GetNextItem() for _ in range(lights.GetNumberOfItems())]
+            self._lights_off = [lt for lt in items[1:] if lt.GetSwitch()]
+            for lt in self._lights_off:
+                lt.SwitchOff()
             for shown in self._meshes.values():
                 proxy = self._proxy(shown)
                 if proxy is not None:
@@ -326,7 +343,10 @@ class Viewport(QtCore.QObject):
             return
         self._lod -= 1
         if self._lod == 0:
-            changed = False
+            changed = bool(self._lights_off)
+            for lt in self._lights_off:
+                lt.SwitchOn()
+            self._lights_off = []
             for shown in self._meshes.values():
                 if shown.proxy is not None:
                     shown.proxy.actor.SetVisibility(False)
@@ -335,6 +355,19 @@ class Viewport(QtCore.QObject):
             if changed and render and self._lod_drawn:
                 self.render()
             self._lod_drawn = False
+            self._adapt_proxy()
+
+    def _adapt_proxy(self) -> None:
+        """Slow machine (software GL, shared CPU): a smaller proxy for the next interaction,
+        sized from the median proxy frame time of this one."""
+        times, self._lod_frame_ms = self._lod_frame_ms, []
+        if len(times) < 3:
+            return
+        med = float(np.median(times))
+        if med > FRAME_BUDGET_MS and self.lod_faces > LOD_MIN_PROXY:
+            self.lod_faces = int(max(LOD_MIN_PROXY, self.lod_faces * FRAME_BUDGET_MS / med))
+            for shown in self._meshes.values():
+                self._drop_proxy(shown)
 
     @contextlib.contextmanager
     def interaction(self):
@@ -353,8 +386,12 @@ class Viewport(QtCore.QObject):
         if self._hold:
             self._pending = True
             return
-        if self._lod:
+        if self._lod and any(m.proxy is not None and m.proxy.actor.GetVisibility() for m in self._meshes.values()):
             self._lod_drawn = True
+            t0 = time.perf_counter()
+            self.plotter._render_now()
+            self._lod_frame_ms.append((time.perf_counter() - t0) * 1000)
+            return
         self.plotter._render_now()
 
     @contextlib.contextmanager

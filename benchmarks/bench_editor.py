@@ -1,4 +1,8 @@
-"""Atlas-editor timings on a ~300k-vertex mesh (targets: step and undo <= 30 ms, open <= 3 s).
+"""Atlas-editor timings on a ~300k-vertex mesh (targets: step and undo <= 30 ms, open <= 3 s;
+with software GL, issue 13: one brush dab with its render <= 150 ms, rotation >= 10 frames/s).
+
+While a stroke is in progress or the camera moves, the viewport draws a ~50k-triangle proxy
+(``app.viewport``, level of detail); the rows say which render they include.
 
 The mesh is real: BodyParts3D skull bones (one label each) concatenated until ~75k vertices,
 then split once (each triangle into four) to ~300k vertices. The GUI rows drive a real
@@ -180,17 +184,67 @@ def run(quick: bool = False) -> str:
 
         tools.set_tool("brush")
         tools.settings.brush_radius_mm = 3.0
+        lid2 = win.labels_panel.add_label("bench 2")
         tools.begin_drag(picks[0])
+        flip = iter(range(10**6))
 
-        def dab():
+        def dab():  # alternate the label: every dab really repaints (and renders)
+            win.labels_panel.set_current_label(lid if next(flip) % 2 else lid2)
             tools.dab(next(it))
 
         med, worst = _median_ms(dab, trials)
+        vp = win.viewport
+        proxy = next((m.proxy for m in vp._meshes.values() if m.proxy is not None), None)
+        n_proxy = proxy.poly.n_cells if proxy is not None else 0
+        t0 = time.perf_counter()
+        tools.end_drag()  # back to the full mesh: one full render with the new colours
+        t_end = (time.perf_counter() - t0) * 1000
+        rows.append((f"brush dab 3 mm: dab + record + recolour + render (stroke draws the "
+                     f"{n_proxy // 1000}k-triangle proxy)", f"{med:.1f}", f"{worst:.1f}", "150"))
+        rows.append(("  end of the stroke: full-mesh render", f"{t_end:.0f}", "-", "-"))
+        vp.lod_enabled = False
+        tools.begin_drag(picks[0])
+        med_full, worst_full = _median_ms(dab, max(3, trials // 3))
         tools.end_drag()
-        rows.append(("brush dab 3 mm: dab + record + recolour + render", f"{med:.1f}", f"{worst:.1f}", "30"))
+        vp.lod_enabled = True
+        rows.append(("  same dab, full-mesh render (no proxy)", f"{med_full:.1f}", f"{worst_full:.1f}", "-"))
+
+        # rotation: the camera turns 5 degrees per frame, as a drag does
+        cam = vp.camera
+
+        def turn():
+            cam.Azimuth(5.0)
+            vp.render()
+
+        frames = 2 * trials
+        vp.begin_interaction()  # a first drag: sizes the proxy to the machine (software GL)
+        _median_ms(turn, 5)
+        vp.end_interaction()
+        vp.begin_interaction()
+        c0 = time.process_time()
+        med_rot, worst_rot = _median_ms(turn, frames)
+        cpu_rot = (time.process_time() - c0) * 1000 / frames  # all threads (llvmpipe's too)
+        n_rot_proxy = next((m.proxy.poly.n_cells for m in vp._meshes.values() if m.proxy is not None), 0)
+        vp.end_interaction()
+        rows.append((f"rotation frame ({n_rot_proxy // 1000}k-triangle proxy drawn while the camera moves)",
+                     f"{med_rot:.1f}", f"{worst_rot:.1f}", f"{1000 / 10:.0f} (= 10 frames/s)"))
+        vp.lod_enabled = False
+        med_rf, worst_rf = _median_ms(turn, max(3, trials // 3))
+        vp.lod_enabled = True
+        rows.append(("  CPU time per proxy frame, all threads (load-independent)", f"{cpu_rot:.1f}", "-", "-"))
+        rows.append(("  same, full mesh", f"{med_rf:.1f}", f"{worst_rf:.1f}", "-"))
+        rows.append(("  rotation frames/s: proxy / full mesh",
+                     f"{1000 / med_rot:.1f} / {1000 / med_rf:.1f}", "-", ">= 10"))
+        tools.begin_drag(picks[0])  # a stroke now draws the proxy sized by the rotation
+        c0 = time.process_time()
+        med, worst = _median_ms(dab, trials)
+        cpu_dab = (time.process_time() - c0) * 1000 / trials
+        tools.end_drag()
+        rows.append((f"brush dab after that ({n_rot_proxy // 1000}k-triangle proxy)", f"{med:.1f}",
+                     f"{worst:.1f}", "150"))
+        rows.append(("  CPU time per dab, all threads (load-independent)", f"{cpu_dab:.1f}", "-", "-"))
 
         # where the time goes: the same steps with the (GL-bound) render switched off
-        vp = win.viewport
         vp.render = lambda: None  # instance override, benchmark only
         try:
             tools.set_tool("flood")
@@ -212,8 +266,10 @@ def run(quick: bool = False) -> str:
                                                                     render=False), trials)
         rows.append(("  of which: in-place scalar update (2000 vertices)", f"{med:.2f}", f"{worst:.2f}", "-"))
         rows += _core_rows(doc, trials, rng)
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
         info = (f"mesh: {doc.n_points} vertices, {doc.mesh.n_faces} faces; GL: "
-                f"{_gl_renderer(win)}; window 1400x900\n\n")
+                f"{_gl_renderer(win)}; window 1400x900; {os.cpu_count()} CPUs, load average "
+                f"{load:.1f} at the end (wall times grow with the load; CPU times much less)\n\n")
     finally:
         win.interactive = False
         win.close()

@@ -283,10 +283,26 @@ class SegmentWorkflow(QtCore.QObject):
         self.review_panel.refresh()
         w.switch_workspace("review")  # the result, framed alone in the 3-D view, takes paint
         w.set_active(RESULT_KEY)
+        self._frame_result()
         run = self.controller.run
         w.statusBar().showMessage(
             f"segmented {run.patient_name}: ICP rms {run.result.rigid.rms:.4g}, scale {run.result.rigid.scale:.4g}, "
             f"{run.result.timings.get('total', 0):.1f} s", 8000)
+
+    def _frame_result(self) -> None:
+        """The result seen from the atlas's side (the ICP rotation), filling the 3-D view."""
+        vp = self.window.viewport
+        if not vp.has(RESULT_KEY):
+            return
+        d, up = self.stage_viewer.patient_view_vectors()
+        vp.plotter.view_vector(tuple(float(x) for x in d), tuple(float(x) for x in up))
+        ren = vp.plotter.renderer
+        ren.ResetCamera(vp._meshes[RESULT_KEY].actor.GetBounds())
+        ren.GetActiveCamera().Zoom(1.2)
+        ren.ResetCameraClippingRange()
+        ren.camera.is_set = True
+        self.window.tools.invalidate()
+        vp.render()
 
     def _on_failed(self, message: str) -> None:
         self._error(message, "Segmentation failed")

@@ -11,6 +11,8 @@ from tests.helpers import RESOURCES, two_bone_atlas
 pytest.importorskip("PySide6")
 pytest.importorskip("pyvistaqt")
 
+from tests.app.gui_helpers import case_files  # noqa: E402,F401 - a fixture for every GUI test
+
 
 @pytest.fixture(scope="session")
 def atlas_path():

@@ -20,70 +20,12 @@ import pytest
 
 pytestmark = pytest.mark.gui
 
-from PySide6 import QtCore, QtGui, QtWidgets  # noqa: E402
+from PySide6 import QtCore, QtWidgets  # noqa: E402
 
+from tests.app.gui_helpers import NOBUTTON, screen_xy, send, settle, visible_vertices  # noqa: E402
 from tests.helpers import ROOT  # noqa: E402
 
 PIXEL_TOL = 2.0  # logical px
-LEFT = QtCore.Qt.MouseButton.LeftButton
-NOBUTTON = QtCore.Qt.MouseButton.NoButton
-
-
-def send(widget, kind: str, pos: QtCore.QPointF, held=LEFT) -> None:
-    """One real QMouseEvent through the widget's event filters, then let timers run."""
-    types = {"press": QtCore.QEvent.Type.MouseButtonPress, "move": QtCore.QEvent.Type.MouseMove,
-             "release": QtCore.QEvent.Type.MouseButtonRelease}
-    button = NOBUTTON if kind == "move" else LEFT
-    buttons = NOBUTTON if kind == "release" else held
-    ev = QtGui.QMouseEvent(types[kind], pos, widget.mapToGlobal(pos), button, buttons,
-                           QtCore.Qt.KeyboardModifier.NoModifier)
-    QtWidgets.QApplication.sendEvent(widget, ev)
-
-
-def settle(qtbot, ms: int = 40) -> None:
-    qtbot.wait(ms)  # the tools coalesce moves on a 15 ms timer
-
-
-def screen_xy(win, key: str, points: np.ndarray) -> np.ndarray:
-    """(k, 2) logical widget coordinates (y down) of mesh-frame ``points``."""
-    vp = win.viewport
-    disp = vp.world_to_display(key, points)
-    ratio = vp.plotter.devicePixelRatioF()
-    h_dev = vp.plotter.render_window.GetSize()[1]
-    return np.c_[disp[:, 0] / ratio, (h_dev - 1 - disp[:, 1]) / ratio]
-
-
-def visible_vertices(win, key: str, rng, count: int, margin: int = 40) -> np.ndarray:
-    """``count`` random vertices that face the camera, pass the depth test and lie inside."""
-    vp = win.viewport
-    doc = win.workspace.get(key)
-    vp.render()
-    xy = screen_xy(win, key, doc.points)
-    w, h = vp.widget.width(), vp.widget.height()
-    inside = (xy[:, 0] > margin) & (xy[:, 0] < w - margin) & (xy[:, 1] > margin) & (xy[:, 1] < h - margin)
-    to_cam = vp.camera_position(key) - doc.points
-    facing = np.einsum("ij,ij->i", doc.normals, to_cam) > 0.3 * np.linalg.norm(to_cam, axis=1)
-    cand = np.flatnonzero(inside & facing)
-    # clearly visible: the z-buffer in a 7x7 device-pixel window around the projection is
-    # the vertex's own depth (no silhouette or other surface within a few pixels)
-    from vtkmodules.util.numpy_support import vtk_to_numpy
-    from vtkmodules.vtkCommonCore import vtkFloatArray
-
-    rw = vp.plotter.render_window
-    wd, hd = rw.GetSize()
-    buf = vtkFloatArray()
-    rw.GetZbufferData(0, 0, wd - 1, hd - 1, buf)
-    z = vtk_to_numpy(buf).reshape(hd, wd)
-    disp = vp.world_to_display(key, doc.points[cand])
-    xi, yi = np.round(disp[:, 0]).astype(int), np.round(disp[:, 1]).astype(int)
-    ok = np.abs(z[yi, xi] - disp[:, 2]) < 5e-4
-    for dy in range(-3, 4):
-        for dx in range(-3, 4):
-            zz = z[np.clip(yi + dy, 0, hd - 1), np.clip(xi + dx, 0, wd - 1)]
-            ok &= np.abs(zz - disp[:, 2]) < 2e-3
-    cand = cand[ok]
-    assert len(cand) >= count, f"only {len(cand)} visible vertices"
-    return rng.choice(cand, size=count, replace=False)
 
 
 def hover_pick(win, qtbot, pos: QtCore.QPointF):

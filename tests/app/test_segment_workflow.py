@@ -16,39 +16,17 @@ pytestmark = pytest.mark.gui
 
 from PySide6 import QtWidgets
 
-from atlasseg.core.io import read_color_table, read_mesh, write_mesh
-from atlasseg.core.mesh import LabelledMesh
-from atlasseg.core.params import SegmentParams, preset_params
+import tests.app.gui_helpers as gui_helpers
+from atlasseg.core.io import read_color_table, read_mesh
+from atlasseg.core.params import preset_params
 from atlasseg.core.progress import Progress
-from tests.helpers import RESOURCES, ROOT, distinctive, label_pixels  # noqa: F401 - re-used by test_segment_panels
-
-RUN_TIMEOUT = 120_000
-
+from tests.app.gui_helpers import RUN_TIMEOUT, run_and_wait, small_params
+from tests.helpers import RESOURCES, ROOT, distinctive, label_pixels
 
 # ----------------------------------------------------------------------------- fixtures
-@pytest.fixture(scope="module")
-def case_files(tmp_path_factory):
-    """A ~2.5k-vertex atlas, a synthetic ~3k-vertex patient and its truth, as files."""
-    from atlasseg.core.validate import CaseSpec, make_case
-    from tests.helpers import decimated_atlas
-
-    atlas = decimated_atlas(read_mesh(RESOURCES / "skull_atlas.vtp", require_labels=True), 2500)
-    case = make_case(atlas, CaseSpec(seed=4, patient_points=3000, deform=0.04))
-    d = tmp_path_factory.mktemp("segcase")
-    paths = {"atlas": d / "atlas.vtp", "patient": d / "patient.vtp", "truth": d / "truth.vtp"}
-    write_mesh(atlas, paths["atlas"])
-    write_mesh(case.patient, paths["patient"])
-    write_mesh(LabelledMesh(case.patient.points, case.patient.faces, case.truth, atlas.table), paths["truth"])
-    return paths
-
-
-def small_params(seed: int = 1) -> SegmentParams:
-    p = preset_params("fast")
-    data = p.to_dict()
-    data["rigid"]["n_samples"] = 800
-    data["elastic"]["n_control"] = 300
-    data["seed"] = seed
-    return SegmentParams.from_dict(data, base=SegmentParams())
+# the small case (tests/app/conftest.py provides it); re-exported for test_workspaces, which
+# still imports it from here
+case_files = gui_helpers.case_files
 
 
 @pytest.fixture
@@ -64,22 +42,6 @@ def seg(make_window):
     win.interactive = False
     win.close()
     assert wf._closed and all(v._closed for v in wf.stage_viewer.viewports()), "stage viewports left open"
-
-
-def run_and_wait(qtbot, wf, params=None):
-    ctl = wf.controller
-    if params is not None:
-        wf.run_panel.params_panel.set_params(params)
-    stages = []
-    ctl.stage_reached.connect(stages.append)
-    # each listed signal fires once per run, in this order (stage_reached fires per stage)
-    with qtbot.waitSignals([ctl.running_changed, ctl.run_finished], order="strict", timeout=RUN_TIMEOUT,
-                           check_params_cbs=[lambda running: running, None]):
-        wf.run_panel.run_button.click()
-    assert stages == ["input", "rigid", "elastic", "labels"]
-    qtbot.waitUntil(lambda: not ctl.running, timeout=10_000)
-    assert ctl.last_error is None
-    return ctl.run
 
 
 @pytest.fixture

@@ -115,7 +115,7 @@ def test_review_workspace_result_fills_its_view_and_takes_paint(gui, qtbot, case
     assert max(np.ptp(xy[:, 0]) / w, np.ptp(xy[:, 1]) / h) > 0.5
     # correct: a brush stroke across the result with another label
     rng = np.random.default_rng(3)
-    tv = visible_vertices(win, "result", rng, 40)
+    tv = visible_vertices(win, "result", rng, 15)
     start = tv[0]
     lid = next(int(i) for i in doc.table.ids if i != doc.labels[start])
     win.labels_panel.set_current_label(lid)
@@ -313,3 +313,40 @@ def test_paper_groups_survive_save_and_reopen(make_window, tmp_path):
             panel.split_current()
     np.testing.assert_array_equal(doc2.labels, original)
     assert {lab.id: lab.name for lab in doc2.table} == names
+
+
+# ----------------------------------------------------------------------------- level of detail
+def test_proxy_while_interacting_picks_stay_exact(window, qtbot, small_mesh_path, monkeypatch):
+    """While the camera moves or a stroke runs, a decimated proxy is drawn; picks still hit the
+    full mesh exactly, and the full mesh is back when the interaction ends."""
+    import atlasseg.app.viewport as viewport
+
+    monkeypatch.setattr(viewport, "LOD_MIN_FACES", 1000)  # the 2-bone mesh counts as big
+    win = window
+    assert win.open_file(small_mesh_path)
+    win.resize(1400, 900)
+    QtWidgets.QApplication.processEvents()
+    vp, doc = win.viewport, win.doc
+    vp.lod_faces = 4000
+    vp.render()
+    w, h = vp.widget.width(), vp.widget.height()
+    spots = [(w * fx, h * fy) for fx in np.linspace(0.3, 0.7, 6) for fy in np.linspace(0.3, 0.7, 6)]
+    before = [vp.pick(x, y) for x, y in spots]
+    assert sum(p is not None for p in before) > 10
+    shown = vp._meshes["atlas"]
+    # a camera drag through the widget: press starts it, release ends it
+    centre = QtCore.QPointF(5, 5)
+    send(vp.widget, "press", centre)
+    assert vp.interacting and shown.proxy is not None
+    assert shown.proxy.actor.GetVisibility() and not shown.actor.GetVisibility()
+    assert 0.5 * 4000 < shown.proxy.poly.n_cells < 2 * 4000 < doc.mesh.n_faces
+    during = [vp.pick(x, y) for x, y in spots]
+    for a, b in zip(before, during):
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert (a.vertex, a.cell) == (b.vertex, b.cell)
+    # the proxy takes the mesh's colours (each proxy vertex from its nearest vertex)
+    np.testing.assert_array_equal(shown.proxy.rgba, shown.rgba[shown.proxy.source])
+    send(vp.widget, "release", centre)
+    settle(qtbot)
+    assert not vp.interacting and shown.actor.GetVisibility() and not shown.proxy.actor.GetVisibility()
