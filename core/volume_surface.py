@@ -169,18 +169,17 @@ def bone_surface(volume: Volume, params: SurfaceParams | None = None, on_event=N
 def _flying_edges(volume: Volume, mask: np.ndarray, threshold: float):
     """Flying edges at ``threshold`` on the index grid, only around the kept components."""
     import vtk
-    from scipy import ndimage
     from vtk.util.numpy_support import numpy_to_vtk
 
     arr = volume.array
-    near = ndimage.binary_dilation(mask, structure=np.ones((3, 3, 3), dtype=bool))
-    # outside the kept components' one-voxel shell, put a value below the threshold: dropped
-    # components vanish, and the kept ones keep their sub-voxel interpolation
     below = arr.min()  # some voxel is below the threshold (bone_mask checked)
-    scal = np.where(near, arr, below)
-    del near
-    if scal.dtype.kind == "f" and scal.dtype != np.float32:
-        scal = scal.astype(np.float32)
+    # the voxels of dropped components go below the threshold: they vanish, and the kept
+    # components keep their sub-voxel interpolation (their neighbours are untouched)
+    scal = arr.astype(np.float32) if arr.dtype.kind == "f" and arr.dtype != np.float32 else arr.copy()
+    drop = arr >= threshold
+    drop &= ~mask
+    scal[drop] = below
+    del drop
     # close the volume's border, so a skull cut by the field of view stays a closed surface
     for axis in range(3):
         face = [slice(None)] * 3
