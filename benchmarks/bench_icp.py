@@ -9,7 +9,10 @@ alignment (their usual use); ours uses its own global start.
 A trial succeeds when the rotation error is < 1 degree, the scale error < 1% and the mapped
 source centroid lands within 1% of the target diagonal ("translation error" below).
 
-Run ``python -m benchmarks.bench_icp`` (full) or call ``run(quick=True)`` (< 60 s).
+A second table runs the mouse micro-CT pairs (real CT surfaces with inner cortex, ossicles
+and specks; ``../shared/data/mouse-ct``, skipped without it), scored by manual landmarks.
+
+Run ``python -m benchmarks.bench_icp`` (full) or call ``run(quick=True)`` (one mouse pair).
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ from atlasseg.core.rigid import RigidParams, quaternion_to_matrix, register_rigi
 SHARED = Path(os.environ.get("ATLASSEG_SHARED", ROOT.parent / "shared")) / "data"
 PARTS_DIR = SHARED / "bodyparts3d-skull"
 YAHOO = SHARED / "yahoo-skull" / "skull.obj"
+MOUSE = SHARED / "mouse-ct"
+MOUSE_PAIRS = (("A_J", "DBA_2J"), ("A_J", "C57BL6_J"))
 
 N_SOURCE = 60_000
 N_TARGET = 120_000
@@ -206,6 +211,66 @@ def _row(name: str, data: str, m: dict | None, note: str = "") -> str:
     )
 
 
+# ---------------------------------------------------------------------------------------
+# the mouse micro-CT pairs: real CT surfaces, scored by the manual landmarks
+# ---------------------------------------------------------------------------------------
+def mouse_surface(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(points, faces) of a mouse scan's bone surface at threshold 40 (all components:
+    outer and inner cortex, ossicles, specks; ~120k vertices), in the landmarks' frame."""
+    import pyvista as pv
+
+    surf = pv.read(MOUSE / f"{name}.nii.gz").contour([40.0]).triangulate().clean()
+    return np.asarray(surf.points, dtype=np.float64), surf.faces.reshape(-1, 4)[:, 1:]
+
+
+def mouse_landmarks(name: str) -> np.ndarray:
+    import json
+
+    data = json.loads((MOUSE / f"{name}.mrk.json").read_text())
+    return np.array([p["position"] for p in data["markups"][0]["controlPoints"]], dtype=np.float64)
+
+
+def mouse_table(progress=None, *, quick: bool = False) -> list[str]:
+    """Ours against the peers on each mouse pair, in the scanner's pose (the peers' centroid
+    start is then close) and at a random pose (seeded): time, failure flag and the mean
+    landmark error after the rigid stage alone."""
+    lines = [
+        "",
+        "## Rigid stage on mouse micro-CT surfaces (threshold 40, ~120k vertices each)",
+        "",
+        "Scored by the 45 manual landmarks (mean error, mm, rigid stage only). 'moved': the "
+        "target under a random rotation and shift (seed 0). Times: one run each, seconds.",
+        "",
+        "| pair | pose | method | time s | flagged failed | landmark err mm |",
+        "|---|---|---|---|---|---|",
+    ]
+    if not (MOUSE / "A_J.nii.gz").exists():
+        return lines + [f"| - | - | - | - | - | skipped: {MOUSE} not found |"]
+    rng = np.random.default_rng(0)
+    for a, b in MOUSE_PAIRS[:1] if quick else MOUSE_PAIRS:
+        (ps, fs), (pt, ft) = mouse_surface(a), mouse_surface(b)
+        la, lb = mouse_landmarks(a), mouse_landmarks(b)
+        R, t = quaternion_to_matrix(rng.normal(size=4)), rng.normal(0.0, 20.0, 3)
+        for pose, tgt, truth in (("scanner", pt, lb), ("moved", pt @ R.T + t, lb @ R.T + t)):
+            methods = [("atlasseg (ours)", lambda: register_rigid(ps, tgt, source_faces=fs,
+                                                                    target_faces=ft)),
+                       ("VTK ICP", lambda: vtk_icp(ps, tgt))]
+            if open3d_status() is None:
+                methods.append(("Open3D ICP", lambda: open3d_icp(ps, tgt)))
+            for name, call in methods:
+                t0 = time.perf_counter()
+                out = call()
+                dt = time.perf_counter() - t0
+                M = out.matrix if hasattr(out, "matrix") else out
+                flagged = str(out.failed) if hasattr(out, "failed") else "-"
+                err = float(np.linalg.norm(la @ M[:3, :3].T + M[:3, 3] - truth, axis=1).mean())
+                row = f"| {a} -> {b} | {pose} | {name} | {dt:.2f} | {flagged} | {err:.3f} |"
+                lines.append(row)
+                if progress is not None:
+                    progress(row)
+    return lines
+
+
 def run(quick: bool = False, *, progress=None) -> str:
     """Run the comparison and return the table as markdown text.
 
@@ -272,6 +337,7 @@ def run(quick: bool = False, *, progress=None) -> str:
         add(_row("atlasseg (ours)", "target top 40% cropped", measure(
             ours, make_trials(points, 10, seed=7, target_points=deep_cut)),
             "deep crop: the part-to-whole fallback search"))
+    lines += mouse_table(progress, quick=quick)
     return "\n".join(lines)
 
 
