@@ -11,8 +11,9 @@ proxy (about :data:`LOD_FACES` triangles, built on first use, each proxy vertex 
 its nearest mesh vertex). While the camera moves or a stroke is in progress
 (:meth:`Viewport.interaction`), the proxy is drawn instead of the mesh; the full mesh comes
 back when the interaction ends. Software GL spends most of a frame on per-fragment lighting,
-so meanwhile only the first light of the light kit is on. When proxy frames overran :data:`FRAME_BUDGET_MS` (a slow,
-shared CPU), the next proxy is built smaller, down to :data:`LOD_MIN_PROXY` triangles. Picks during that time cast the ray against the full mesh's
+so meanwhile only the first light of the light kit is on. When proxy frames overran
+:data:`FRAME_BUDGET_MS` (a slow, shared CPU), the next proxy is built smaller, down to
+:data:`LOD_MIN_PROXY` triangles. Picks during that time cast the ray against the full mesh's
 locator, so they stay exact.
 """
 
