@@ -202,12 +202,7 @@ def run(quick: bool = False) -> str:
         rows.append((f"brush dab 3 mm: dab + record + recolour + render (stroke draws the "
                      f"{n_proxy // 1000}k-triangle proxy)", f"{med:.1f}", f"{worst:.1f}", "150"))
         rows.append(("  end of the stroke: full-mesh render", f"{t_end:.0f}", "-", "-"))
-        vp.lod_enabled = False
-        tools.begin_drag(picks[0])
-        med_full, worst_full = _median_ms(dab, max(3, trials // 3))
-        tools.end_drag()
-        vp.lod_enabled = True
-        rows.append(("  same dab, full-mesh render (no proxy)", f"{med_full:.1f}", f"{worst_full:.1f}", "-"))
+        # (without the proxy a dab costs the same plus a full-mesh render: "render only" above)
 
         # rotation: the camera turns 5 degrees per frame, as a drag does
         cam = vp.camera

@@ -133,7 +133,10 @@ class RunPanel(QtWidgets.QWidget):
             self.advanced.setChecked(on)
         self.advanced.setArrowType(QtCore.Qt.ArrowType.DownArrow if on else QtCore.Qt.ArrowType.RightArrow)
         self.params_panel.setVisible(on)
-        self.stretch.setVisible(not on and getattr(self, "info_widget", None) is None)
+        info = getattr(self, "info_widget", None)
+        self.stretch.setVisible(not on and info is None)
+        if info is not None:  # the parameters get the room when they are open
+            info.setMaximumHeight(150 if on else 16777215)
 
     def _mirror_preset(self, params) -> None:
         name = getattr(params, "preset", None)
