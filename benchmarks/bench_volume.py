@@ -1,0 +1,121 @@
+"""Scans: the whole CT-in, label-map-out run (read, bone surface, segment, label map) on the
+synthetic head CT, and the bone surfaces of the mouse micro-CT scans.
+
+Each CT run is a separate process reading a ``.nii.gz`` with default parameters; its peak
+memory is that process's VmHWM, ``total s`` its wall time from start (imports included) and
+``CPU s`` its user + system time (on a shared machine, wall time depends on the load). The
+label map's bone-voxel accuracy is scored against the synthetic CT's voxel ground truth
+(voxels bone in both; ``overlap`` is the Dice of the two bone masks). Targets (issue "CT in,
+label map out"): 300x300x250 at 1 mm, accuracy >= 0.95, <= 15 s, <= 2 GB; 512x512x400,
+<= 40 s, <= 3 GB, on 2 cores.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from benchmarks.common import ROOT, SHARED, table
+
+CHILD = r"""
+import json, sys, time
+t0 = time.perf_counter()
+from atlasseg.core.bundled import default_atlas
+from atlasseg.core.io import read_mesh, write_mesh
+from atlasseg.core.io.volumes import read_volume, write_labelmap
+from atlasseg.core.labelmap import labelmap_from_surface
+from atlasseg.core.pipeline import segment
+from atlasseg.core.volume_surface import bone_surface
+t = {}
+atlas = read_mesh(default_atlas(), require_labels=True)
+s = time.perf_counter(); vol = read_volume(sys.argv[1]); t["read"] = time.perf_counter() - s
+s = time.perf_counter(); surf = bone_surface(vol); t["surface"] = time.perf_counter() - s
+s = time.perf_counter(); res = segment(atlas, surf.mesh); t["segment"] = time.perf_counter() - s
+s = time.perf_counter(); lm = labelmap_from_surface(vol, surf.mask, res.mesh); t["labelmap"] = time.perf_counter() - s
+s = time.perf_counter()
+write_mesh(res.mesh, sys.argv[2] + ".vtp", color_table=True)
+write_labelmap(lm, res.mesh.table, sys.argv[2] + ".seg.nrrd")
+t["write"] = time.perf_counter() - s
+t["total"] = time.perf_counter() - t0
+hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")) / 1024
+import resource
+ru = resource.getrusage(resource.RUSAGE_SELF)
+t["cpu"] = ru.ru_utime + ru.ru_stime
+print(json.dumps({"t": t, "rss_mb": hwm, "points": surf.mesh.n_points, "bone": int(surf.mask.sum())}))
+"""
+
+
+def _ct_row(label, ct, tmp: Path) -> list:
+    import numpy as np
+    import SimpleITK as sitk
+    import slicerio
+
+    from atlasseg.core.labelmap import labelmap_accuracy
+
+    path = tmp / f"{label}.nii.gz"
+    sitk.WriteImage(ct.volume.to_sitk(), str(path))
+    out = subprocess.run([sys.executable, "-c", CHILD, str(path), str(tmp / f"{label}_out")],
+                         capture_output=True, text=True, cwd=ROOT, check=True)
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    seg = slicerio.read_segmentation(str(tmp / f"{label}_out.seg.nrrd"))
+    score = labelmap_accuracy(np.asarray(seg["voxels"]).transpose(2, 1, 0), ct.truth.array)
+    t = r["t"]
+    ni, nj, nk = ct.volume.size
+    return [f"{ni}x{nj}x{nk} @ {ct.volume.spacing[0]:g} mm", f"{r['bone']:,}", f"{r['points']:,}",
+            f"{score['accuracy']:.4f}", f"{score['overlap']:.3f}", f"{t['read']:.1f}", f"{t['surface']:.1f}",
+            f"{t['segment']:.1f}", f"{t['labelmap']:.1f}", f"{t['write']:.1f}", f"{t['total']:.1f}", f"{t['cpu']:.1f}",
+            f"{r['rss_mb']:.0f}"]
+
+
+def _mouse_rows() -> list:
+    from atlasseg.core.graph import components
+    from atlasseg.core.io.volumes import read_volume
+    from atlasseg.core.volume_surface import bone_surface, suggest_threshold
+
+    rows = []
+    for path in sorted((SHARED / "mouse-ct").glob("*.nii.gz")):
+        vol = read_volume(path)
+        auto, _ = suggest_threshold(vol)
+        cells = [path.name.split(".")[0], " x ".join(map(str, vol.size))]
+        for thr in (auto, 40.0):
+            s = time.perf_counter()
+            raw = bone_surface(vol, threshold=thr, target_points=0)
+            sec = time.perf_counter() - s
+            n_comp, comp = components(raw.mesh.faces, raw.mesh.n_points)
+            big = sorted(__import__("numpy").bincount(comp).tolist(), reverse=True)[:3]
+            cells += [f"{thr:g}", f"{raw.mesh.n_points:,}", f"{raw.components[0]}/{raw.components[1]}",
+                      "/".join(f"{b // 1000}k" for b in big), f"{sec:.1f}"]
+        rows.append(cells)
+    return rows
+
+
+def run(quick: bool = False) -> str:
+    from tests.synthetic_ct import make_synthetic_ct
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        cases = [("ct2mm", dict(spacing=2.0))] if quick else [
+            ("ct1mm", dict(spacing=1.0)),  # 300 x 300 x 250
+            ("ct512", dict(spacing=0.6, size=(512, 512, 400))),
+        ]
+        for label, kw in cases:
+            ct = make_synthetic_ct(seed=7, **kw)
+            rows.append(_ct_row(label, ct, tmp))
+            del ct
+    out = table(["synthetic CT", "bone voxels", "surface vertices", "accuracy", "overlap", "read s",
+                 "surface s", "segment s", "label map s", "write s", "total s", "CPU s", "peak MB"], rows)
+    if (SHARED / "mouse-ct").exists() and not quick:
+        out += "\n\nMouse micro-CT (uint8), flying edges before decimation: auto (Otsu) and 40\n\n"
+        out += table(["strain", "size", "auto thr", "vertices", "voxel comps kept", "largest surface comps",
+                      "s", "thr", "vertices", "voxel comps kept", "largest surface comps", "s"],
+                     _mouse_rows())
+    return out
+
+
+if __name__ == "__main__":
+    print(run(quick="--quick" in sys.argv))
