@@ -1393,22 +1393,25 @@ def iter_register_rigid(
 
 
 def assess_pose(source, target, matrix, *, params: RigidParams = RigidParams(),
-                source_faces=None, target_faces=None) -> str:
+                source_faces=None, target_faces=None) -> str | list[str]:
     """Why the pose ``matrix`` (4, 4), source -> target, looks wrong, or "" if it passes
     the pose check of :func:`iter_register_rigid` (see :class:`RigidCheck`).
 
-    The linear part may be any similarity, reflections included (a mirrored pose)."""
+    The linear part may be any similarity, reflections included (a mirrored pose). Given
+    a stack of poses (k, 4, 4), returns one reason per pose (the clouds are prepared once)."""
     prob, _ = _prepare(source, target, params, source_faces, target_faces)
     M = np.asarray(matrix, dtype=np.float64)
-    if M.shape != (4, 4) or not np.isfinite(M).all():
+    if M.shape[-2:] != (4, 4) or M.ndim not in (2, 3) or not np.isfinite(M).all():
         raise RegistrationError(f"pose must be a finite (4, 4) matrix, got shape {M.shape}")
-    A = M[:3, :3]
-    det = float(np.linalg.det(A))
-    if abs(det) <= 1e-300:
-        raise RegistrationError("pose matrix is singular")
-    s = abs(det) ** (1.0 / 3.0)
-    st = _State(R=A / s, t=M[:3, 3].copy(), s=s)
-    return prob.loose(st, "full")
+    reasons = []
+    for one in M.reshape(-1, 4, 4):
+        A = one[:3, :3]
+        det = float(np.linalg.det(A))
+        if abs(det) <= 1e-300:
+            raise RegistrationError("pose matrix is singular")
+        s = abs(det) ** (1.0 / 3.0)
+        reasons.append(prob.loose(_State(R=A / s, t=one[:3, 3].copy(), s=s), "full"))
+    return reasons[0] if M.ndim == 2 else reasons
 
 
 def _drain(gen, make_event=None):

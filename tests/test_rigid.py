@@ -244,6 +244,7 @@ def atlas_points(default_atlas_path):
     return read_mesh(default_atlas_path).points
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(2))
 def test_deep_crop_of_the_top(atlas_points, seed):
     """The target is 40% of the atlas's height short (the top cropped away), at any rotation

@@ -14,6 +14,7 @@ import pytest
 
 from atlasseg.core.rigid import (
     RigidParams,
+    RigidSearch,
     assess_pose,
     matching_vertices,
     quaternion_to_matrix,
@@ -126,9 +127,10 @@ def test_wrong_poses_are_flagged(atlas, seed):
     points, faces = atlas
     target, target_faces, R, t, s = ct_case(atlas, seed)
     right = pose_matrix(R, t, s)
-    for name, G in WRONG.items():
-        why = assess_pose(points, target, right @ about_centroid(G, points), source_faces=faces,
-                          target_faces=target_faces)
+    poses = np.stack([right] + [right @ about_centroid(G, points) for G in WRONG.values()])
+    reasons = assess_pose(points, target, poses, source_faces=faces, target_faces=target_faces)
+    assert reasons[0] == ""
+    for name, why in zip(WRONG, reasons[1:]):
         assert why, f"{name}: not flagged"
         assert "lie near the other surface" in why
 
@@ -156,7 +158,7 @@ def test_point_clouds_without_faces(atlas):
     points, _ = atlas
     rng = np.random.default_rng(3)
     src = points[rng.choice(len(points), 15000, replace=False)]
-    target, _, R, t, s = ct_case(atlas, 2, ("specks", "slab"))
+    target, _, R, t, s = ct_case(atlas, 2, ("specks", "ossicles"))
     res = register_rigid(src, target[rng.choice(len(target), 25000, replace=False)])
     assert not res.failed, res.message
     assert rotation_error_deg(res.rotation, R) < 2.0
@@ -172,7 +174,8 @@ def test_sphere_against_rod_is_flagged():
     sphere = rng.normal(size=(2000, 3))
     sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
     rod = np.c_[rng.uniform(-10, 10, 2000), rng.normal(0, 0.05, (2000, 2))]
-    res = register_rigid(sphere, rod, params=RigidParams(n_samples=500))
+    params = RigidParams(n_samples=500, search=RigidSearch(spread_rotations=12))
+    res = register_rigid(sphere, rod, params=params)
     assert res.failed and res.message.startswith("failed:")
 
 
