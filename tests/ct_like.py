@@ -195,7 +195,7 @@ def moved(points: np.ndarray, R: np.ndarray, t: np.ndarray, s: float) -> np.ndar
 # the mouse micro-CT scans (../shared/data/mouse-ct)
 # ---------------------------------------------------------------------------------------
 def mouse_dir() -> Path:
-    from tests.conftest import SHARED
+    from tests.helpers import SHARED
 
     return SHARED / "mouse-ct"
 

@@ -15,7 +15,7 @@ from atlasseg.core.params import SegmentParams
 from atlasseg.core.pipeline import STAGES, StageResult, iter_segment, segment
 from atlasseg.core.progress import Progress
 from atlasseg.core.validate import CaseSpec, make_case
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 
 @pytest.fixture(scope="module")

@@ -12,9 +12,15 @@ pytestmark = pytest.mark.gui
 
 from PySide6 import QtCore, QtGui, QtWidgets  # noqa: E402
 
-from tests.app.test_pick_under_cursor import screen_xy, send, settle, visible_vertices  # noqa: E402
-from tests.app.test_segment_workflow import case_files, run_and_wait, small_params  # noqa: E402,F401
-from tests.conftest import RESOURCES  # noqa: E402
+from tests.app.gui_helpers import (  # noqa: E402 - case_files comes from tests/app/conftest.py
+    run_and_wait,
+    screen_xy,
+    send,
+    settle,
+    small_params,
+    visible_vertices,
+)
+from tests.helpers import RESOURCES  # noqa: E402
 
 ATLAS = RESOURCES / "skull_atlas.vtp"
 PATIENT = RESOURCES / "sample_patient.vtp"
