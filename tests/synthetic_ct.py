@@ -2,7 +2,8 @@
 
 The atlas skull (a closed surface in mm, 24 labelled bones) is rotated by a known rotation
 and voxelised on a grid whose direction cosines are oblique: bone 1200 HU, soft tissue 40 HU
-(the inside of the skull and a few mm around it), air -1000 HU, then a Gaussian
+(the ellipsoid of the skull's bounding box in the atlas frame, and 5 mm around the bone),
+air -1000 HU, then a Gaussian
 partial-volume blur and Gaussian noise (seeded). Every bone voxel's true label is the label
 of the nearest atlas vertex, so a label map can be scored voxel by voxel.
 
@@ -103,9 +104,17 @@ def make_synthetic_ct(*, spacing: float = 2.0, size: tuple[int, int, int] | None
     grid = Volume(np.zeros((nk, nj, ni), dtype=np.int16), np.full(3, spacing), origin, direction,
                   units="HU", source="synthetic CT", modality="CT")
     bone = voxelise(skull, grid)
-    # soft tissue: everything the skull encloses (filled slice by slice) plus a few mm around
+    # soft tissue: the head, an ellipsoid around the skull (in the atlas frame), plus a few mm
+    # around the bone
     tissue = ndimage.binary_dilation(bone, iterations=max(1, int(round(5.0 / spacing))))
-    tissue = ndimage.binary_fill_holes(tissue)
+    lo, hi = atlas.points.min(axis=0), atlas.points.max(axis=0)
+    mid, semi = (lo + hi) / 2, (hi - lo) / 2
+    plane = np.stack(np.meshgrid(np.arange(ni), np.arange(nj), indexing="xy"), axis=-1).reshape(-1, 2)
+    for kk in range(nk):  # slab by slab: no (n, 3) array of every voxel centre
+        w = grid.world(np.column_stack([plane, np.full(len(plane), kk)]))
+        a = (w - centre) @ rot + centre  # back to the atlas frame
+        inside = (((a - mid) / semi) ** 2).sum(axis=1) <= 1.0
+        tissue[kk] |= inside.reshape(nj, ni)
     hu = np.full(bone.shape, AIR_HU, dtype=np.float32)
     hu[tissue] = TISSUE_HU
     hu[bone] = BONE_HU
