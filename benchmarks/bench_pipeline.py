@@ -1,12 +1,20 @@
-"""Whole pipeline: atlasseg (default and paper presets) against a CPD recipe (pycpd).
+"""Whole pipeline: atlasseg against the ALPACA recipe (Open3D FPFH + RANSAC, ICP with scale, CPD).
 
-The peer follows SlicerMorph ALPACA's recipe as far as pycpd allows: rigid CPD with scale,
-then deformable CPD, then nearest-point label transfer. pycpd has no global start (ALPACA
-adds FPFH + RANSAC before CPD), so from an arbitrary rotation it usually lands in a wrong
-local optimum: its rows measure the recipe without that step. CPD is O(N*M) in memory, so it runs
-on down-sampled clouds (as ALPACA does); its labels come from the down-sampled atlas points.
-All methods see the same synthetic cases (validation tool: new tessellation, smooth
-deformation, noise, random pose and scale), scored against the known truth.
+The peer is SlicerMorph ALPACA's recipe, step by step, as far as its libraries give it:
+
+1. both meshes as point clouds, down-sampled on a voxel grid (ALPACA's point density), the
+   atlas scaled to the patient's size (ratio of RMS radii, as ALPACA's "scale" option);
+2. **global start**: FPFH features (Open3D) and RANSAC on feature matches
+   (``registration_ransac_based_on_feature_matching``, edge-length and distance checkers);
+3. **ICP with scale** (Open3D point-to-point, ``with_scaling=True``) from that start;
+4. **CPD, deformable** (pycpd ``DeformableRegistration``, alpha = beta = 2 as ALPACA's
+   defaults) on at most 1,000 points per cloud (CPD is O(N M) in memory and time);
+5. every atlas vertex goes through the same rigid + CPD warp (pycpd evaluates its Gaussian
+   field at any point) and each patient vertex takes its nearest warped atlas vertex's label.
+
+Both methods see the same synthetic cases (validation tool: new tessellation, smooth
+deformation, noise, any rotation, scale 0.7-1.4x), scored against the known truth, in the
+same run. Times are wall seconds in this process (the meshes are in memory for both).
 """
 
 from __future__ import annotations
@@ -18,29 +26,75 @@ from scipy.spatial import cKDTree
 
 from benchmarks.common import atlas, table
 
+CPD_POINTS = 1000
 
-def _cpd_recipe(atl, patient_points, n_samples=1500, seed=0):
-    from pycpd import DeformableRegistration, RigidRegistration
 
+def _o3d():
+    from benchmarks.bench_icp import _import_open3d
+
+    return _import_open3d()
+
+
+def _cloud(o3d, points, voxel):
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pc = pc.voxel_down_sample(voxel)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+    fpfh = o3d.pipelines.registration.compute_fpfh_feature(
+        pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+    return pc, fpfh
+
+
+def _cpd_warp(cpd, y: np.ndarray, chunk: int = 4000) -> np.ndarray:
+    """CPD's displacement field ``G(y, Y) W`` at any points ``y`` (older pycpd only warps
+    its own points)."""
+    out = np.empty_like(y)
+    two_b2 = 2.0 * cpd.beta**2
+    for i in range(0, len(y), chunk):
+        d2 = ((y[i:i + chunk, None, :] - cpd.Y[None, :, :]) ** 2).sum(-1)
+        out[i:i + chunk] = y[i:i + chunk] + np.exp(-d2 / two_b2) @ cpd.W
+    return out
+
+
+def alpaca_recipe(atl, patient_points, *, seed=0):
+    """(rigid-only labels, labels after CPD) of the patient by the ALPACA recipe."""
+    o3d = _o3d()
+    from pycpd import DeformableRegistration
+
+    reg = o3d.pipelines.registration
+    o3d.utility.random.seed(seed)
+    src, tgt = atl.points, patient_points
+    sc, tc = src.mean(0), tgt.mean(0)
+    s_rad = np.sqrt(((src - sc) ** 2).sum(1).mean())
+    t_rad = np.sqrt(((tgt - tc) ** 2).sum(1).mean())
+    src_s = (src - sc) * (t_rad / s_rad) + tc  # scaled to the patient's size
+    voxel = 0.04 * t_rad
+    s_pc, s_f = _cloud(o3d, src_s, voxel)
+    t_pc, t_f = _cloud(o3d, tgt, voxel)
+    dist = 1.5 * voxel
+    ransac = reg.registration_ransac_based_on_feature_matching(
+        s_pc, t_pc, s_f, t_f, True, dist,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
+        reg.RANSACConvergenceCriteria(100000, 0.999))
+    icp = reg.registration_icp(s_pc, t_pc, 2.0 * voxel, ransac.transformation,
+                               reg.TransformationEstimationPointToPoint(with_scaling=True),
+                               reg.ICPConvergenceCriteria(max_iteration=100))
+    m = np.asarray(icp.transformation)
+    rigid_all = src_s @ m[:3, :3].T + m[:3, 3]
     rng = np.random.default_rng(seed)
-    src_idx = rng.choice(atl.n_points, size=min(n_samples, atl.n_points), replace=False)
-    tgt_idx = rng.choice(len(patient_points), size=min(n_samples, len(patient_points)), replace=False)
-    src = atl.points[src_idx]
-    tgt = patient_points[tgt_idx]
-    # normalise both clouds (ALPACA scales to unit size before CPD)
-    sc, ss = src.mean(0), np.sqrt(((src - src.mean(0)) ** 2).sum(1).mean())
-    tc, ts = tgt.mean(0), np.sqrt(((tgt - tgt.mean(0)) ** 2).sum(1).mean())
-    src_n, tgt_n = (src - sc) / ss, (tgt - tc) / ts
-    rigid = RigidRegistration(X=tgt_n, Y=src_n, max_iterations=100, tolerance=1e-5)
-    moved, _ = rigid.register()
-    rigid_pts = moved * ts + tc
-    deform = DeformableRegistration(X=tgt_n, Y=moved, alpha=2.0, beta=2.0, max_iterations=100, tolerance=1e-5)
-    warped, _ = deform.register()
-    warped = warped * ts + tc
-    labels = atl.labels[src_idx]
-    _, i_r = cKDTree(rigid_pts).query(patient_points)
-    _, i_w = cKDTree(warped).query(patient_points)
-    return labels[i_r], labels[i_w]
+    s_pts = np.asarray(s_pc.points) @ m[:3, :3].T + m[:3, 3]
+    t_pts = np.asarray(t_pc.points)
+    s_pts = s_pts[rng.choice(len(s_pts), min(CPD_POINTS, len(s_pts)), replace=False)]
+    t_pts = t_pts[rng.choice(len(t_pts), min(CPD_POINTS, len(t_pts)), replace=False)]
+    # CPD on unit-size clouds (as ALPACA normalises), then back
+    c, r = t_pts.mean(0), t_rad
+    cpd = DeformableRegistration(X=(t_pts - c) / r, Y=(s_pts - c) / r, alpha=2.0, beta=2.0,
+                                 max_iterations=100, tolerance=1e-5)
+    cpd.register()
+    warped = _cpd_warp(cpd, (rigid_all - c) / r) * r + c
+    i_r = cKDTree(rigid_all).query(tgt, workers=-1)[1]
+    i_w = cKDTree(warped).query(tgt, workers=-1)[1]
+    return atl.labels[i_r], atl.labels[i_w]
 
 
 def run(quick: bool = False) -> str:
@@ -54,6 +108,7 @@ def run(quick: bool = False) -> str:
     cases = [make_case(atl, s) for s in specs]
     rows = []
     methods = {"atlasseg default": SegmentParams(), "atlasseg paper preset": paper_params()}
+    ours_t = None
     for name, params in methods.items():
         acc, t = [], []
         for case in cases:
@@ -61,31 +116,32 @@ def run(quick: bool = False) -> str:
             res = segment(atl, case.patient, params)
             t.append(time.perf_counter() - t0)
             acc.append(np.mean(res.mesh.labels == case.truth))
-        ours_t = float(rows[0][1]) if rows else float(np.mean(t))
+        ours_t = ours_t or float(np.mean(t))
         rows.append([name, f"{np.mean(t):.2f}", f"{np.mean(acc):.4f}", f"{np.min(acc):.4f}",
                      f"{np.mean(t) / ours_t:.2f}x"])
-    ours_t = float(rows[0][1])
     try:
+        _o3d()
         import pycpd  # noqa: F401
-
+    except (ImportError, OSError) as exc:
+        rows.append(["ALPACA recipe", f"not installed ({type(exc).__name__}); pip install "
+                     "'atlasseg[bench]'", "", "", ""])
+    else:
         acc_r, acc_w, t = [], [], []
-        for case in cases:
+        for i, case in enumerate(cases):
             t0 = time.perf_counter()
-            lab_r, lab_w = _cpd_recipe(atl, case.patient.points, n_samples=1000 if quick else 1500)
+            lab_r, lab_w = alpaca_recipe(atl, case.patient.points, seed=i)
             t.append(time.perf_counter() - t0)
             acc_r.append(np.mean(lab_r == case.truth))
             acc_w.append(np.mean(lab_w == case.truth))
-        rows.append(["pycpd rigid (ALPACA-like)", f"{np.mean(t):.2f}", f"{np.mean(acc_r):.4f}",
+        rows.append(["ALPACA recipe: FPFH+RANSAC, ICP with scale", "-", f"{np.mean(acc_r):.4f}",
                      f"{np.min(acc_r):.4f}", "-"])
-        rows.append(["pycpd rigid+deformable", f"{np.mean(t):.2f}", f"{np.mean(acc_w):.4f}",
-                     f"{np.min(acc_w):.4f}", f"{np.mean(t) / ours_t:.1f}x"])
-    except ImportError:
-        rows.append(["pycpd", "not installed (pip install pycpd)", "", "", ""])
+        rows.append(["ALPACA recipe: ... + CPD deformable", f"{np.mean(t):.2f}", f"{np.mean(acc_w):.4f}",
+                     f"{np.min(acc_w):.4f}", f"{np.mean(t) / ours_t:.2f}x"])
     ideal = np.mean([np.mean(c.ideal == c.truth) for c in cases])
     rows.append(["ideal registration (ceiling)", "-", f"{ideal:.4f}", "-", "-"])
     head = (f"{n_cases} synthetic cases from the bundled atlas ({atl.n_points} vertices), patients "
             f"~{cases[0].patient.n_points} vertices, deformation 0.10 of RMS radius, any rotation, "
-            f"scale 0.7-1.4x\n\n")
+            f"scale 0.7-1.4x; both methods in the same run\n\n")
     return head + table(["method", "time s", "accuracy", "min accuracy", "time vs ours"], rows)
 
 

@@ -1,7 +1,18 @@
-"""Scaling: `segment` with the bundled 60k atlas on patients from 25k to 650k vertices.
+"""Scaling: `segment` with the bundled 60k atlas on patients from 25k to 2M vertices, and a
+mouse micro-CT pair.
 
-Each run is a separate process, so the peak memory (VmHWM of that process) is that of one
-segment run, reading the meshes included.
+Each run is the whole CLI call (``atlasseg segment ATLAS PATIENT -o OUT``) in its own
+process: start-up, reading, the stages and writing. "peak MB" is that process's VmHWM
+(the child's own peak; ``/usr/bin/time``-style accounting would include the parent's).
+
+* Human rows: synthetic patients of the validation tool (new tessellation of the atlas,
+  smooth deformation, any pose); the 2M row is the 120k patient split twice into four
+  triangles per triangle (midpoints) plus 0.01 mm noise, like a fine CT isosurface.
+* Mouse row (needs ``../shared/data/mouse-ct``, skipped without it): bone surfaces at
+  threshold 40 of the A_J and DBA_2J micro-CT volumes (~137k vertices each, with the inner
+  cortex, ossicles and specks), A_J labelled by octant of its principal frame as a stand-in
+  atlas; the row reports whether the rigid stage flagged a failure and how many vertices
+  were uncertain.
 """
 
 from __future__ import annotations
@@ -10,47 +21,95 @@ import json
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
-from benchmarks.common import ROOT, atlas, table
+import numpy as np
+
+from benchmarks.common import ROOT, SHARED, atlas, subdivide, table
 
 CHILD = r"""
 import json, sys, time
-from atlasseg.core.io import read_mesh
-from atlasseg.core.pipeline import segment
-atlas = read_mesh(sys.argv[1], require_labels=True)
-patient = read_mesh(sys.argv[2])
 t0 = time.perf_counter()
-res = segment(atlas, patient)
+from atlasseg.core.cli import main
+code = main(["segment", sys.argv[1], sys.argv[2], "-o", sys.argv[3], "--report", sys.argv[4], "-q"])
 wall = time.perf_counter() - t0
-# VmHWM, not ru_maxrss: Linux keeps ru_maxrss across exec, so it would report the parent's peak
 hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")) / 1024
-print(json.dumps({"wall": wall, "timings": res.timings, "rss_mb": hwm,
-                  "unlabelled": int((res.mesh.labels == 0).sum())}))
+print(json.dumps({"code": code, "wall": wall, "rss_mb": hwm}))
 """
+MOUSE = SHARED / "mouse-ct"
+
+
+def _run(atlas_path: Path, patient_path: Path, tmp: Path) -> dict:
+    out, rep = tmp / "out.vtp", tmp / "out.report.json"
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", CHILD, str(atlas_path), str(patient_path), str(out), str(rep)],
+                          capture_output=True, text=True, cwd=ROOT, check=True)
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    r["process"] = time.perf_counter() - t0  # including the interpreter's start
+    r["report"] = json.loads(rep.read_text())
+    return r
+
+
+def _row(name: str, r: dict) -> list:
+    t, rep = r["report"]["timings_s"], r["report"]
+    return [name, f"{r['process']:.2f}", f"{t.get('rigid', 0):.2f}", f"{t.get('elastic', 0):.2f}",
+            f"{t.get('labels', 0):.2f}", f"{r['process'] - t.get('total', 0):.2f}", f"{r['rss_mb']:.0f}",
+            "yes" if rep["rigid"].get("failed") else "no", rep["transfer"]["n_uncertain"]]
+
+
+def _mouse_surfaces(tmp: Path):
+    """(atlas path, patient path): A_J labelled by octant, DBA_2J, at threshold 40."""
+    import pyvista as pv
+
+    from atlasseg.core.io import write_mesh
+    from atlasseg.core.mesh import LabelledMesh, LabelTable
+
+    meshes = []
+    for strain in ("A_J", "DBA_2J"):
+        surf = pv.read(MOUSE / f"{strain}.nii.gz").contour([40]).triangulate()
+        meshes.append((np.asarray(surf.points, dtype=np.float64), surf.faces.reshape(-1, 4)[:, 1:]))
+    (pa, fa), (pb, fb) = meshes
+    c = pa - pa.mean(0)
+    axes = np.linalg.eigh(c.T @ c)[1]
+    octant = ((c @ axes > 0) * [1, 2, 4]).sum(1) + 1
+    table_ = LabelTable.from_arrays(range(1, 9), [f"octant {i}" for i in range(1, 9)])
+    write_mesh(LabelledMesh(pa, fa, octant.astype(np.int32), table_), tmp / "A_J.vtp")
+    write_mesh(LabelledMesh(pb, fb), tmp / "DBA_2J.vtp")
+    return tmp / "A_J.vtp", tmp / "DBA_2J.vtp", len(pa), len(pb)
 
 
 def run(quick: bool = False) -> str:
     from atlasseg.core.io import write_mesh
+    from atlasseg.core.mesh import LabelledMesh
     from atlasseg.core.validate import CaseSpec, make_case
 
     atl = atlas()
+    atlas_path = ROOT / "resources" / "skull_atlas.vtp"
     sizes = [25_000, 120_000] if quick else [25_000, 60_000, 120_000, 250_000, 650_000]
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmpdir:
+        tmp = Path(tmpdir)
+        p120 = None
         for n in sizes:
             case = make_case(atl, CaseSpec(seed=n, deform=0.06, patient_points=n))
-            path = Path(tmp) / f"p{n}.vtp"
+            path = tmp / f"p{n}.vtp"
             write_mesh(case.patient, path)
-            out = subprocess.run([sys.executable, "-c", CHILD, str(ROOT / "resources" / "skull_atlas.vtp"), str(path)],
-                                 capture_output=True, text=True, cwd=ROOT, check=True)
-            r = json.loads(out.stdout.strip().splitlines()[-1])
-            t = r["timings"]
-            rows.append([f"{case.patient.n_points:,}", f"{r['wall']:.2f}", f"{t.get('rigid', 0):.2f}",
-                         f"{t.get('elastic', 0):.2f}", f"{t.get('labels', 0):.2f}", f"{r['rss_mb']:.0f}",
-                         r["unlabelled"]])
-    return table(["patient vertices", "segment s", "rigid s", "elastic s", "transfer s", "peak MB",
-                  "unlabelled"], rows)
+            p120 = case.patient if n == 120_000 else p120
+            rows.append(_row(f"human {case.patient.n_points:,}", _run(atlas_path, path, tmp)))
+        if not quick and p120 is not None:
+            pts, faces = subdivide(*subdivide(p120.points, p120.faces))
+            pts = pts + np.random.default_rng(0).normal(scale=0.01, size=pts.shape)
+            path = tmp / "p2m.vtp"
+            write_mesh(LabelledMesh(pts, faces), path)
+            rows.append(_row(f"human {len(pts):,} (120k split twice)", _run(atlas_path, path, tmp)))
+        if MOUSE.exists():
+            a_path, b_path, na, nb = _mouse_surfaces(tmp)
+            rows.append(_row(f"mouse A_J {na:,} -> DBA_2J {nb:,}", _run(a_path, b_path, tmp)))
+        else:
+            rows.append([f"mouse pair: skipped ({MOUSE} not found)"] + [""] * 8)
+    return table(["case", "CLI s", "rigid s", "elastic s", "transfer s", "start+I/O s", "peak MB",
+                  "flagged failed", "uncertain"], rows)
 
 
 if __name__ == "__main__":

@@ -151,6 +151,9 @@ class ElasticMatching:
                           "normals, the patient's normals are taken to point inward", "fraction")
     cg_tolerance: float = _p(3e-3, "relative residual at which the point-to-plane "
                              "conjugate-gradient solve stops", "relative")
+    max_target_points: int = _p(600_000, "a larger patient is matched on this many of its "
+                                "vertices (a seeded random subset; its normals from the whole "
+                                "mesh); the labels still go to every vertex", "vertices")
 
     def __post_init__(self) -> None:
         if int(self.samples) < _MIN_CONTROL:
@@ -165,6 +168,9 @@ class ElasticMatching:
             raise _bad("matching.flip_vote", "in [0, 1]", self.flip_vote)
         if not (math.isfinite(self.cg_tolerance) and self.cg_tolerance > 0):
             raise _bad("matching.cg_tolerance", "> 0", self.cg_tolerance)
+        if int(self.max_target_points) < int(self.samples):
+            raise _bad("matching.max_target_points", f">= matching.samples ({self.samples})",
+                       self.max_target_points)
 
 
 @dataclass(frozen=True)
@@ -865,8 +871,10 @@ class _Problem:
         return self.src_n is not None and self.tgt_n is not None
 
 
-def _prepare(src, tgt, p: ElasticParams, source_faces, target_faces, messages: list[str]) -> _Problem:
-    """Control points (memory-guarded), samples, normals and the patient's KD-tree."""
+def _prepare(src, tgt, p: ElasticParams, source_faces, target_faces, messages: list[str],
+             target_normals=None) -> _Problem:
+    """Control points (memory-guarded), samples, normals and the patient's KD-tree (on at
+    most ``matching.max_target_points`` of its vertices)."""
     rng = np.random.default_rng(p.seed)
     k, chunk, msg = _guard(min(int(p.n_control), len(src)), p.chunk_size, p.memory_limit_mb)
     if msg:
@@ -874,11 +882,22 @@ def _prepare(src, tgt, p: ElasticParams, source_faces, target_faces, messages: l
     ctrl_idx = farthest_point_sampling(src, k, seed=p.seed)
     sf, tf = _check_faces(source_faces, len(src)), _check_faces(target_faces, len(tgt))
     src_n = vertex_normals(src, sf) if sf is not None else None
-    tgt_n = vertex_normals(tgt, tf) if tf is not None else None
+    tgt_n = None
+    if tf is not None:
+        tgt_n = (vertex_normals(tgt, tf) if target_normals is None
+                 else _check_points(target_normals, "target normals"))
+        if tgt_n.shape != tgt.shape:
+            raise RegistrationError("target normals must be one (3,) vector per target point")
     if tgt_n is not None and int(p.solver_iterations) > 0:
         # the patient is noisy: one-ring vertex normals tilt by its noise, and the
         # point-to-plane metric trusts them, so average them over their neighbourhood
         tgt_n = smooth_normals(tgt_n, tf, p.matching.normal_passes)
+    if len(tgt) > int(p.matching.max_target_points):
+        keep = _subsample(len(tgt), int(p.matching.max_target_points),
+                          np.random.default_rng(p.seed + 1))
+        messages.append(f"matched on {len(keep)} of the patient's {len(tgt)} vertices")
+        tgt = tgt[keep]
+        tgt_n = tgt_n[keep] if tgt_n is not None else None
     s_idx = np.union1d(_subsample(len(src), p.matching.samples, rng), ctrl_idx)
     t_idx = _subsample(len(tgt), p.matching.samples, rng)
     return _Problem(src, tgt, ctrl_idx, chunk, src_n, tgt_n, cKDTree(tgt), s_idx,
@@ -1088,6 +1107,7 @@ def iter_register_elastic(
     params: ElasticParams = ElasticParams(),
     source_faces=None,
     target_faces=None,
+    target_normals=None,
 ) -> Generator[Progress, None, ElasticResult]:
     """Warp ``source_points`` (the rigidly aligned atlas) onto ``target_points``.
 
@@ -1100,6 +1120,8 @@ def iter_register_elastic(
     params : ElasticParams
     source_faces, target_faces : (m, 3) int, optional
         Enable the normal-compatibility test and the point-to-plane fit.
+    target_normals : (p, 3) float, optional
+        The patient's unit vertex normals when already known (else from its faces).
 
     Yields
     ------
@@ -1117,7 +1139,7 @@ def iter_register_elastic(
     p = params
     messages: list[str] = []
     yield Progress("elastic", 0.0, "sampling control points")
-    prob = _prepare(src, tgt, p, source_faces, target_faces, messages)
+    prob = _prepare(src, tgt, p, source_faces, target_faces, messages, target_normals)
     k = len(prob.ctrl_idx)
     lambdas, sizes, iters = _schedule(p, k)
     prob = _with_flip(prob, sizes[0], p, messages)

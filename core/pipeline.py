@@ -152,12 +152,14 @@ def resolve_labels(table: LabelTable, items, what: str = "transfer.exclude_label
     return tuple(sorted(out))
 
 
-def outward_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) unit vertex normals, flipped if the mesh's signed volume is negative."""
-    n = vertex_normals(points, faces)
+def outward_normals(points: np.ndarray, faces: np.ndarray, normals=None) -> np.ndarray:
+    """(n, 3) unit vertex normals (``normals`` if given), flipped if the mesh's signed
+    volume is negative."""
+    n = vertex_normals(points, faces) if normals is None else normals
     f = np.asarray(faces, dtype=np.int64)
-    p0, p1, p2 = points[f[:, 0]], points[f[:, 1]], points[f[:, 2]]
-    volume = float(np.einsum("ij,ij->", p0 - p0.mean(axis=0), np.cross(p1 - p0, p2 - p0)))
+    p0 = points[f[:, 0]]
+    volume = float(np.einsum("ij,ij->", p0 - p0.mean(axis=0),
+                             np.cross(points[f[:, 1]] - p0, points[f[:, 2]] - p0)))
     return -n if volume < 0 else n
 
 
@@ -172,7 +174,7 @@ def _rigid_stage(atlas, patient, params, notes):
     return rigid, aligned, StageResult("rigid", aligned, labels, rigid.to_dict())
 
 
-def _labels_stage(atlas, patient, warped, params, notes):
+def _labels_stage(atlas, patient, warped, params, notes, patient_normals=None):
     """Absent labels, then the transfer: (TransferResult, absent, excluded, coverage)."""
     p = params.transfer
     excluded = resolve_labels(atlas.table, p.exclude_labels)
@@ -181,7 +183,8 @@ def _labels_stage(atlas, patient, warped, params, notes):
     absent: tuple[int, ...] = ()
     if p.absent.enabled:
         coverage = label_coverage(warped, atlas.labels, atlas_normals, patient.points,
-                                  patient.faces, outward_normals(patient.points, patient.faces),
+                                  patient.faces,
+                                  outward_normals(patient.points, patient.faces, patient_normals),
                                   params=p.absent, atlas_faces=atlas.faces)
         absent = tuple(i for i in absent_labels(coverage, p.absent) if i not in excluded)
     if absent:
@@ -254,18 +257,20 @@ def iter_segment(
 
     elastic = None
     warped = aligned
+    patient_normals = vertex_normals(patient.points, patient.faces)  # shared by both stages
     if params.elastic_enabled:
         t0 = time.perf_counter()
         elastic = yield from iter_register_elastic(
             aligned, patient.points, params=params.elastic,
-            source_faces=atlas.faces, target_faces=patient.faces,
+            source_faces=atlas.faces, target_faces=patient.faces, target_normals=patient_normals,
         )
         warped = elastic.warped_points
         timings["elastic"] = time.perf_counter() - t0
 
     yield Progress("labels", 0.0, "transferring labels")
     t0 = time.perf_counter()
-    transfer, absent, excluded, coverage = _labels_stage(atlas, patient, warped, params, notes)
+    transfer, absent, excluded, coverage = _labels_stage(atlas, patient, warped, params, notes,
+                                                         patient_normals)
     timings["labels"] = time.perf_counter() - t0
     if elastic is not None:
         # the transfer's first step is the plain nearest-neighbour vote from the warped atlas

@@ -302,3 +302,28 @@ def test_register_partial_overlap_does_not_drag_missing_part(yahoo_pair):
     assert np.median(after[present]) < 0.5 * np.median(before[present])
     # the missing part is not collapsed onto the crop edge: it stays near its true place
     assert np.median(after[missing]) < 1.5 * np.median(before[missing])
+
+
+def test_large_patient_is_matched_on_a_subset():
+    import pyvista as pv
+
+    from atlasseg.core.elastic import ElasticMatching
+
+    src_mesh = pv.Sphere(radius=50.0, theta_resolution=40, phi_resolution=40)
+    tgt_mesh = pv.Sphere(radius=50.0, theta_resolution=120, phi_resolution=120)
+    src = np.asarray(src_mesh.points, dtype=np.float64)
+    sf = src_mesh.faces.reshape(-1, 4)[:, 1:]
+    tp = np.asarray(tgt_mesh.points, dtype=np.float64)
+    tf = tgt_mesh.faces.reshape(-1, 4)[:, 1:]
+    stretch = np.diag([1.1, 0.95, 1.0])
+    target = tp @ stretch
+    params = ElasticParams(n_control=200, matching=ElasticMatching(samples=500, max_target_points=2000))
+    result = register_elastic(src, target, params=params, source_faces=sf, target_faces=tf)
+    assert f"matched on 2000 of the patient's {len(tp)} vertices" in result.message
+    # the warped sphere lies on the stretched one: |stretch^-1 x| = 50
+    radius = np.linalg.norm(result.warped_points @ np.linalg.inv(stretch), axis=1)
+    assert np.percentile(np.abs(radius - 50.0), 95) < 0.5
+    before = np.linalg.norm(src @ np.linalg.inv(stretch), axis=1)
+    assert np.percentile(np.abs(before - 50.0), 95) > 3.0  # the warp had work to do
+    with pytest.raises(ConfigError, match="max_target_points"):
+        ElasticMatching(samples=500, max_target_points=100)
