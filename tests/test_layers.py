@@ -175,3 +175,20 @@ def test_gui_model_imports_without_qt_at_run_time():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
                          env=_env(None), timeout=120, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_tests_import_no_other_test_module():
+    """Shared test code lives in tests/helpers.py (and tests/app/gui_helpers.py), not in a
+    test module or a conftest: importing those runs their collection-time code twice."""
+    import ast
+
+    bad = []
+    for path in sorted((ROOT / "tests").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([node.module or ""] if isinstance(node, ast.ImportFrom)
+                     else [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            for name in names:
+                last = name.rsplit(".", 1)[-1]
+                if name.startswith("tests.") and (last.startswith("test_") or last == "conftest"):
+                    bad.append(f"{path.relative_to(ROOT)}:{node.lineno} imports {name}")
+    assert bad == [], "\n".join(bad)

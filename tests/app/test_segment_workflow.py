@@ -16,19 +16,14 @@ pytestmark = pytest.mark.gui
 
 from PySide6 import QtWidgets
 
-import tests.app.gui_helpers as gui_helpers
 from atlasseg.core.io import read_color_table, read_mesh
 from atlasseg.core.params import preset_params
 from atlasseg.core.progress import Progress
 from tests.app.gui_helpers import RUN_TIMEOUT, run_and_wait, small_params
 from tests.helpers import RESOURCES, ROOT, distinctive, label_pixels
 
+
 # ----------------------------------------------------------------------------- fixtures
-# the small case (tests/app/conftest.py provides it); re-exported for test_workspaces, which
-# still imports it from here
-case_files = gui_helpers.case_files
-
-
 @pytest.fixture
 def seg(make_window):
     """(window, workflow) with the Segment workflow installed."""
