@@ -244,6 +244,7 @@ class SegmentWorkflow(QtCore.QObject):
             if answer != QtWidgets.QMessageBox.StandardButton.Yes:
                 return
         self.window.set_document("atlas", doc)
+        self.window.switch_workspace("edit")
         self.window.set_active("atlas")
         self.run_panel.set_editor_atlas_available(True)
         self.run_panel.editor_atlas.setChecked(True)
