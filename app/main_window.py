@@ -16,8 +16,14 @@ Architecture (app/)
     :class:`~app.tools.PaintTools`: mouse events on the viewport → ``core.paint`` →
     ``Document.paint``.
 ``panels/``
-    label table, history, reference images, tool options (each ``set_document(doc)`` +
+    label table, history, reference images (+ the bundled atlas with the painted bone lit,
+    ``reference_atlas.py``), tool options (each ``set_document(doc)`` +
     ``on_document_changed(what, indices)``).
+``workspaces.py``
+    Edit atlas / Segment / Review: a central page and a dock column each, the dock layout
+    saved per workspace; docks with nothing to show hidden. ``start_panel.py``: the first
+    screen. ``units.py``: mm only when the file says so; sizes at 2 % of the diagonal.
+    ``help.py``: the F1 page and its pictures.
 ``autosave.py``
     recovery files and the autosave timer.
 
@@ -25,6 +31,9 @@ Extension points (used by the segmentation workflow)
 ----------------------------------------------------
 * ``MainWindow.add_dock(name, title, widget, area)`` adds a dock (its toggle goes into the
   View menu and its geometry into the remembered window layout).
+* ``MainWindow.add_central_page(name, widget)`` adds a central page (the workflow's
+  ``"stages"``); ``switch_workspace("edit" | "segment" | "review")`` changes the task layout.
+* The 3-D view shows only the active document, framed in its own units (``set_active``).
 * ``MainWindow.menu(title)`` returns (creating if needed) a top-level menu, inserted
   before Help; ``MainWindow.add_action(menu, text, slot, shortcut=..., toolbar=...)``.
 * ``MainWindow.set_document(key, doc, offset=None)`` shows any Document (e.g. a
