@@ -253,7 +253,6 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
     The mesh is written before the report. A failed case gets a report with
     ``status: "failed"`` and its one-line ``error`` (its stale mesh, if any, is removed).
     """
-    from atlasseg.core.io import read_mesh
     from atlasseg.core.pipeline import segment
 
     t0 = time.perf_counter()
@@ -270,16 +269,7 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
             if atlas is None:
                 atlas = load_atlas_cached(atlas_path)
                 worker["atlas_loads"] = _ATLAS_LOADS
-            scan = None
-            if case.scan:  # a scan: its bone surface is the patient
-                from atlasseg.core.volume_surface import SurfaceParams, read_scan_surface
-
-                opts = dict(case.scan)
-                scan = read_scan_surface(case.patient, series=opts.pop("series", None),
-                                         downsample=opts.pop("downsample", 1), params=SurfaceParams(**opts))
-                patient = scan[1].mesh
-            else:
-                patient = read_mesh(case.patient)
+            patient, scan = _read_patient(case)
             result = segment(atlas, patient, params)
             lm, lm_path = _case_landmarks(atlas, atlas_path, patient, result, case)
         report = build_report(result, atlas_path=atlas_path, patient_path=case.patient, output=case.output)
@@ -290,7 +280,7 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
         ]
         report["status"] = "ok"
         if scan is not None:
-            from atlasseg.core.outputs import scan_report, write_scan_labelmap
+            from atlasseg.core.outputs import scan_report
 
             report["scan"] = scan_report(*scan, labelmap_path=case.labelmap)
             report["scan_options"] = dict(case.scan)
@@ -298,18 +288,8 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
         report["worker"] = worker
         report["started_utc"] = started
         report["finished_utc"] = _now()
-        labelmap = ((lambda: write_scan_labelmap(scan, result.mesh, case.labelmap))
-                    if scan is not None and case.labelmap is not None else None)
-
-        def extra_files():
-            if labelmap is not None:
-                labelmap()
-            if lm is not None:
-                from atlasseg.core.io.markups import write_landmarks
-
-                write_landmarks(lm[1].landmarks, lm_path)
-
-        write_outputs(result, case.output, report, case.report, before_report=extra_files)
+        write_outputs(result, case.output, report, case.report,
+                      before_report=_extra_files(case, scan, result, lm, lm_path))
         return CaseOutcome(case.name, "ok", "", report, time.perf_counter() - t0)
     except Exception as exc:  # one bad case must not stop the cohort
         reason = _one_line(exc)
@@ -327,20 +307,53 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
             "started_utc": started,
             "finished_utc": _now(),
         }
-        with contextlib.suppress(Exception):
-            from atlasseg.core.io import write_text_atomic
-
-            with contextlib.suppress(FileNotFoundError):
-                case.output.unlink()
-            if case.labelmap is not None:
-                with contextlib.suppress(FileNotFoundError):
-                    case.labelmap.unlink()
-            from atlasseg.core.landmarks import landmarks_output_path
-
-            with contextlib.suppress(FileNotFoundError):
-                landmarks_output_path(case.output).unlink()
-            write_text_atomic(case.report, json.dumps(report, indent=2) + "\n")
+        _write_failed(case, report)
         return CaseOutcome(case.name, "failed", reason, report, time.perf_counter() - t0)
+
+
+def _read_patient(case: Case):
+    """``(patient mesh, scan)``: a mesh file as is (scan None), or a scan's bone surface
+    (scan = what read_scan_surface returned, for the report and the label map)."""
+    if not case.scan:
+        from atlasseg.core.io import read_mesh
+
+        return read_mesh(case.patient), None
+    from atlasseg.core.volume_surface import SurfaceParams, read_scan_surface
+
+    opts = dict(case.scan)
+    scan = read_scan_surface(case.patient, series=opts.pop("series", None),
+                             downsample=opts.pop("downsample", 1), params=SurfaceParams(**opts))
+    return scan[1].mesh, scan
+
+
+def _extra_files(case: Case, scan, result, lm, lm_path):
+    """The writer of a case's files besides the mesh (label map, landmarks), run before its
+    report so that an "ok" report still marks a complete case."""
+
+    def write() -> None:
+        if scan is not None and case.labelmap is not None:
+            from atlasseg.core.outputs import write_scan_labelmap
+
+            write_scan_labelmap(scan, result.mesh, case.labelmap)
+        if lm is not None:
+            from atlasseg.core.io.markups import write_landmarks
+
+            write_landmarks(lm[1].landmarks, lm_path)
+
+    return write
+
+
+def _write_failed(case: Case, report: dict) -> None:
+    """A failed case's report; its stale mesh, label map and landmarks are removed."""
+    with contextlib.suppress(Exception):
+        from atlasseg.core.io import write_text_atomic
+        from atlasseg.core.landmarks import landmarks_output_path
+
+        for stale in (case.output, case.labelmap, landmarks_output_path(case.output)):
+            if stale is not None:
+                with contextlib.suppress(FileNotFoundError):
+                    stale.unlink()
+        write_text_atomic(case.report, json.dumps(report, indent=2) + "\n")
 
 
 def _case_landmarks(atlas, atlas_path, patient, result, case: Case):
