@@ -8,8 +8,7 @@ threads are capped at ``cores // workers``), and then:
    distance from the patient vertices to its warped surface) is more than
    ``drop_factor`` times the median residual of all atlases, is left out with a warning
    (the best atlas is always kept).
-2. **Votes the labels per patient vertex.** Atlas ``a`` gives vertex ``v`` its label (its
-   plain nearest-neighbour label after the elastic stage, ``vote_on="raw"``) with the
+2. **Votes the labels per patient vertex.** Atlas ``a`` gives vertex ``v`` its final label with the
    weight ``w_a(v) = exp(-d^2 / 2 sigma^2) * max(0, n_v . n_a)^2 * (0.25 + 0.75 c_a(v))``:
    ``d`` is the distance from ``v`` to the nearest warped atlas vertex, ``n_v . n_a`` the
    agreement of the patient's and the warped atlas's vertex normals there, ``c_a(v)`` the
@@ -65,17 +64,17 @@ class FusionParams:
         Weighted mean after outlier rejection, or the median of the kept predictions.
     workers : int or None
         Worker processes (None: one per atlas, at most the cores; 1: in this process).
-    vote_on : "raw" or "final"
-        The labels each atlas votes with: plain nearest-neighbour labels after its elastic
-        stage ("raw", default: the vote itself is the cleanup, and it was the more accurate
-        on the validate cases), or its cleaned final labels.
+    vote_on : "final" or "raw"
+        The labels each atlas votes with: its cleaned final labels (default), or its plain
+        nearest-neighbour labels after the elastic stage ("raw"; better on small atlases of
+        a few thousand vertices, where the cleanup costs accuracy, worse on the 60k atlas).
     """
 
     drop_factor: float = 2.5
     smooth_passes: int = 2
     landmark_method: str = "mean"
     workers: int | None = None
-    vote_on: str = "raw"
+    vote_on: str = "final"
 
     def __post_init__(self) -> None:
         if self.landmark_method not in ("mean", "median"):

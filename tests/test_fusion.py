@@ -226,3 +226,19 @@ def test_validate_rows_for_perturbed_atlases_and_landmarks(small_atlas):
     for s in scores:
         assert 0 < s.extra["landmark_error"] < 0.5 * spacing * 1.5
     assert "lm err" in summarise(scores)
+
+
+@pytest.mark.slow
+def test_worker_processes_give_the_same_result(small_atlas):
+    from tests.helpers import decimated_atlas
+
+    base = decimated_atlas(small_atlas, 1500)
+    case = make_case(base, CaseSpec(seed=9, deform=0.05, patient_points=2000))
+    atlases = []
+    for s in range(2):
+        warp = smooth_deformation(base.points, 0.03, 500 + s)
+        atlases.append((f"a{s}", LabelledMesh(warp(base.points), base.faces, base.labels, base.table), None))
+    one = segment_multi(atlases, case.patient, fusion=FusionParams(workers=1))
+    two = segment_multi(atlases, case.patient, fusion=FusionParams(workers=2))
+    np.testing.assert_array_equal(one.mesh.labels, two.mesh.labels)
+    assert one.weights == pytest.approx(two.weights)

@@ -208,3 +208,49 @@ def test_batch_writes_landmarks_per_case(cli_case, tmp_path, capsys):
     assert rep["landmarks"]["file"] == str(out / "patient.mrk.json")
     ev = evaluate_landmarks(lm, read_landmarks(d / "truth.fcsv"))
     assert ev.mean < 0.5 * anchors.spacing * case.scale
+
+
+# ---------------------------------------------------------------------------------------
+# real skulls: the mouse micro-CT strains (../shared/data/mouse-ct)
+# ---------------------------------------------------------------------------------------
+def _mouse(name, n_points=20000):
+    from atlasseg.core.mesh import Label, LabelledMesh, LabelTable
+    from atlasseg.core.volume_surface import SurfaceParams, read_scan_surface
+    from tests.helpers import MOUSE_DIR
+
+    _, surf = read_scan_surface(MOUSE_DIR / f"{name}.nii.gz", params=SurfaceParams(
+        threshold=40, min_component_fraction=0.3, target_points=n_points))
+    m = surf.mesh
+    table = LabelTable((Label(1, "cranium", (220, 210, 190)),))
+    return (LabelledMesh(m.points, m.faces, np.ones(m.n_points, np.int32), table),
+            read_landmarks(MOUSE_DIR / f"{name}.mrk.json"))
+
+
+@pytest.mark.shared_data("mouse-ct")
+def test_mouse_landmarks_sit_on_the_lps_bone_surface():
+    """The Slicer files are LPS mm; the bone surface is in the scan's LPS mm: no transform is
+    needed (flipping x and y, i.e. reading them as RAS, puts them ~20 mm away)."""
+    surface, lm = _mouse("CAST_EIJ")
+    _, _, d = closest_on_surface(surface.points, surface.faces, lm.points)
+    assert d.mean() < 0.15 and d.max() < 0.4  # voxels are 0.14 mm
+    _, _, d_ras = closest_on_surface(surface.points, surface.faces, lm.points * [-1, -1, 1])
+    assert d_ras.mean() > 10
+
+
+@pytest.mark.slow
+@pytest.mark.shared_data("mouse-ct")
+def test_mouse_template_to_another_strain():
+    from atlasseg.core.pipeline import segment
+
+    atlas, lm = _mouse("A_J")
+    patient, truth = _mouse("FVB_NJ")
+    anchors = attach_landmarks(atlas.points, atlas.faces, lm)
+    result = segment(atlas, patient)
+    out = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces, patient.points,
+                             patient.faces)
+    ev = evaluate_landmarks(out.landmarks, truth)
+    rigid = transfer_landmarks(anchors, result.stages["rigid"].atlas_points, atlas.faces, patient.points,
+                               patient.faces)
+    assert ev.matched_by == "label" and len(ev.errors) == 45
+    assert ev.mean < 0.32  # ALPACA: 0.32 mm on this strain; we measured 0.25 at 30k vertices
+    assert ev.mean < evaluate_landmarks(rigid.landmarks, truth).mean
