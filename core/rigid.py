@@ -17,8 +17,10 @@ each is a documented field of :class:`RigidSearch`, :class:`RigidTrim` or
   (the 24 proper rotations of the octahedral group, so every candidate is a rotation with
   det = +1, never a reflection). All candidates get a short ICP together (one KD-tree query
   per iteration for all of them, the closed form solved as a batch); the best few get a
-  longer one, and the best by score is refined fully. When the best of those already passes
-  the pose check the others are skipped.
+  longer one, and the best by score is refined fully. When the best of those is already
+  clearly right (it passes the pose check with ``search.accept_fraction`` inliers) the
+  others are skipped. The result's ``ranking_margin`` says how clear the ranking of the
+  short runs was (the best score in another basin over the best score).
 * **Trimming.** In each direction only ``trim_fraction`` of the closest correspondences
   are used, and only those within ``max_distance`` and within ``trim.median_cutoff`` times
   the smaller of the two directions' median distances.
@@ -1217,8 +1219,8 @@ def _rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
 def _search(prob: _Problem, poses, f0: float, f1: float, label: str, *,
             only: str | None = None, keep: int | None = None):
     """Short ICP from every (rotation, scale factor) together, then longer runs from the
-    best few until one passes the pose check; returns (best state, number of starts whose
-    short run ended within 10 degrees of it).
+    best few until one is clearly right; returns (best state, ranking margin: the best
+    short-run score in another basin, over 20 degrees away, over the best short-run score).
 
     With ``only``, the ICP runs match in that one direction (see ``_Problem.match``),
     and the results are ranked by the score of both directions."""
@@ -1242,8 +1244,11 @@ def _search(prob: _Problem, poses, f0: float, f1: float, label: str, *,
         if _clearly_right(prob, st):  # early exit: this start is clearly the one
             break
     best = min(medium, key=lambda st: st.score)
-    agree = sum(_rotation_deg(c.R, best.R) < 10.0 for c in coarse)
-    return best, agree
+    # how clear the ranking of the short runs was: the best score of a run that ended in
+    # another basin (over 20 degrees away) over the best score of all
+    others = [c.score for c in coarse if _rotation_deg(c.R, best.R) > 20.0]
+    margin = min(others) / max(min(c.score for c in coarse), 1e-300) if others else math.inf
+    return best, margin
 
 
 def _clearly_right(prob: _Problem, st: _State) -> bool:
@@ -1263,18 +1268,19 @@ def _better(prob: _Problem, a: _State, b: _State) -> _State:
 
 def _global_search(prob: _Problem):
     """The best initial pose: principal-axis starts, then spread rotations if none passes
-    the pose check. Returns (state, starts tried, starts agreeing with it, explored)."""
+    the pose check. Returns (state, starts tried, ranking margin of the principal-axis
+    starts (see :func:`_search`), explored)."""
     params, search = prob.params, prob.params.search
     rotations = _principal_rotations(prob)
     if len(rotations) == 1:
-        return prob.start(rotations[0]), 1, 1, False
-    best, agree = yield from _search(prob, [(R, 1.0) for R in rotations], 0.0, 0.45,
+        return prob.start(rotations[0]), 1, math.inf, False
+    best, margin = yield from _search(prob, [(R, 1.0) for R in rotations], 0.0, 0.45,
                                      "principal-axis pose")
     # The principal axes of a partial cloud (a cropped skull) can be far from those of
     # the whole, so that no principal-axis pose is within ICP's reach (~30 degrees).
     # When the best pose still fails the check, try evenly spread rotations.
     if not prob.loose(best):
-        return best, len(rotations), agree, False
+        return best, len(rotations), margin, False
     rots = [quaternion_to_matrix(q) for q in _spread_quaternions(int(search.spread_rotations))]
     if params.symmetric:
         # first as if the target were a part of the source (a cropped patient against a
@@ -1289,7 +1295,7 @@ def _global_search(prob: _Problem):
         other, _ = yield from _search(prob, [(R0, f) for f in factors for R0 in rots],
                                       0.6, 0.7, "spread pose")
         best = _better(prob, best, other)
-    return best, len(rotations), agree, True
+    return best, len(rotations), margin, True
 
 
 def _refine(prob: _Problem, best: _State):
@@ -1380,13 +1386,14 @@ def iter_register_rigid(
         raise ConfigError(f"params must be a RigidParams, got {type(params).__name__}")
     prob, kept = _prepare(source, target, params, source_faces, target_faces)
     yield Progress(STAGE, 0.0, "search trees and samples built")
-    best, n_starts, agree, explored = yield from _global_search(prob)
+    best, n_starts, margin, explored = yield from _global_search(prob)
     yield Progress(STAGE, 0.7, f"best initial pose: rms {best.rms:.4g}")
     st, notes = yield from _refine(prob, best)
     failed, message, fractions = _verdict(prob, st, notes)
     yield Progress(STAGE, 1.0, message)
     return _make_result(st, failed, message, n_candidates=n_starts, initial_scale=prob.s0,
-                        explored=explored, start_agreement=int(agree),
+                        explored=explored,
+                        ranking_margin=round(margin, 3) if math.isfinite(margin) else None,
                         pose_inliers=[round(f, 4) for f in fractions[0]],
                         octant_rates=[round(f, 4) for f in fractions[1]],
                         matched_points=kept)

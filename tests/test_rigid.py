@@ -313,9 +313,11 @@ def test_generator_progress_and_result(skull):
 def test_generator_can_be_closed(skull):
     points, _ = skull
     gen = iter_register_rigid(points, points + 1.0)
-    next(gen)
-    next(gen)
-    gen.close()  # cancelling between steps must not raise
+    first, second = next(gen), next(gen)
+    assert 0.0 <= first.fraction <= second.fraction < 1.0
+    gen.close()  # cancelling between steps must not raise ...
+    with pytest.raises(StopIteration):  # ... and leaves the generator finished
+        next(gen)
 
 
 def test_without_global_init_small_motion(skull):
