@@ -8,7 +8,8 @@ The peer is SlicerMorph ALPACA's recipe, step by step, as far as its libraries g
    (``registration_ransac_based_on_feature_matching``, edge-length and distance checkers);
 3. **ICP with scale** (Open3D point-to-point, ``with_scaling=True``) from that start;
 4. **CPD, deformable** (pycpd ``DeformableRegistration``, alpha = beta = 2 as ALPACA's
-   defaults) on at most 1,000 points per cloud (CPD is O(N M) in memory and time);
+   defaults) on at most 1,500 points per cloud (1,000 in the quick run; CPD's solve is
+   O(M^3) per iteration);
 5. every atlas vertex goes through the same rigid + CPD warp (pycpd evaluates its Gaussian
    field at any point) and each patient vertex takes its nearest warped atlas vertex's label.
 
@@ -26,7 +27,7 @@ from scipy.spatial import cKDTree
 
 from benchmarks.common import atlas, table
 
-CPD_POINTS = 1000
+CPD_POINTS = 1500  # run(quick=True): 1000
 
 
 def _o3d():
@@ -55,7 +56,7 @@ def _cpd_warp(cpd, y: np.ndarray, chunk: int = 4000) -> np.ndarray:
     return out
 
 
-def alpaca_recipe(atl, patient_points, *, seed=0):
+def alpaca_recipe(atl, patient_points, *, seed=0, cpd_points=CPD_POINTS):
     """(rigid-only labels, labels after CPD) of the patient by the ALPACA recipe."""
     o3d = _o3d()
     from pycpd import DeformableRegistration
@@ -84,8 +85,8 @@ def alpaca_recipe(atl, patient_points, *, seed=0):
     rng = np.random.default_rng(seed)
     s_pts = np.asarray(s_pc.points) @ m[:3, :3].T + m[:3, 3]
     t_pts = np.asarray(t_pc.points)
-    s_pts = s_pts[rng.choice(len(s_pts), min(CPD_POINTS, len(s_pts)), replace=False)]
-    t_pts = t_pts[rng.choice(len(t_pts), min(CPD_POINTS, len(t_pts)), replace=False)]
+    s_pts = s_pts[rng.choice(len(s_pts), min(cpd_points, len(s_pts)), replace=False)]
+    t_pts = t_pts[rng.choice(len(t_pts), min(cpd_points, len(t_pts)), replace=False)]
     # CPD on unit-size clouds (as ALPACA normalises), then back
     c, r = t_pts.mean(0), t_rad
     cpd = DeformableRegistration(X=(t_pts - c) / r, Y=(s_pts - c) / r, alpha=2.0, beta=2.0,
@@ -129,7 +130,8 @@ def run(quick: bool = False) -> str:
         acc_r, acc_w, t = [], [], []
         for i, case in enumerate(cases):
             t0 = time.perf_counter()
-            lab_r, lab_w = alpaca_recipe(atl, case.patient.points, seed=i)
+            lab_r, lab_w = alpaca_recipe(atl, case.patient.points, seed=i,
+                                         cpd_points=1000 if quick else CPD_POINTS)
             t.append(time.perf_counter() - t0)
             acc_r.append(np.mean(lab_r == case.truth))
             acc_w.append(np.mean(lab_w == case.truth))
