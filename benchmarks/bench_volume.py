@@ -117,5 +117,56 @@ def run(quick: bool = False) -> str:
     return out
 
 
+def picture(path: str) -> dict:
+    """docs/ct_labelmap.png: three slices of the 1 mm synthetic CT with the label map of
+    ``atlasseg segment default ct.nii.gz --labelmap ct.seg.nrrd`` over them."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    import SimpleITK as sitk
+    import slicerio
+
+    from atlasseg.core.labelmap import labelmap_accuracy
+    from tests.synthetic_ct import make_synthetic_ct
+
+    ct = make_synthetic_ct(spacing=1.0, seed=7)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        sitk.WriteImage(ct.volume.to_sitk(), str(tmp / "ct.nii.gz"))
+        subprocess.run([sys.executable, "-m", "atlasseg", "segment", "default", str(tmp / "ct.nii.gz"),
+                        "-o", str(tmp / "ct.vtp"), "--labelmap", str(tmp / "ct.seg.nrrd"), "-q"],
+                       check=True, cwd=ROOT)
+        seg = slicerio.read_segmentation(str(tmp / "ct.seg.nrrd"))
+    lab = np.asarray(seg["voxels"]).transpose(2, 1, 0)
+    score = labelmap_accuracy(lab, ct.truth.array)
+    lut = np.zeros((256, 3))
+    for s in seg["segments"]:
+        lut[s["labelValue"]] = s["color"]
+    ni, nj, nk = ct.volume.size
+    views = [("axial slice k=%d", lambda a, n: a[n], nk // 2 + 10),
+             ("coronal slice j=%d", lambda a, n: a[:, n, :], nj // 2),
+             ("sagittal slice i=%d", lambda a, n: a[:, :, n], ni // 2 + 25)]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5.6))
+    for ax, (title, take, n) in zip(axes, views):
+        grey = np.clip((take(ct.volume.array, n).astype(float) + 200) / 1600, 0, 1)
+        rgb = np.repeat(grey[..., None], 3, axis=2)
+        lab2 = take(lab, n)
+        m = lab2 > 0
+        rgb[m] = 0.45 * rgb[m] + 0.55 * lut[lab2[m]]
+        ax.imshow(rgb, origin="lower", interpolation="nearest")
+        ax.set_title(title % n + " (scan grid, oblique)")
+        ax.axis("off")
+    fig.suptitle(f"synthetic CT {ni}x{nj}x{nk} @ 1 mm, label map from `atlasseg segment default ct.nii.gz "
+                 f"--labelmap ct.seg.nrrd`: bone-voxel accuracy {score['accuracy']:.3f}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    return score
+
+
 if __name__ == "__main__":
-    print(run(quick="--quick" in sys.argv))
+    if "--picture" in sys.argv:
+        print(picture(sys.argv[sys.argv.index("--picture") + 1]))
+    else:
+        print(run(quick="--quick" in sys.argv))

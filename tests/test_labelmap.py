@@ -144,6 +144,8 @@ def test_scan_bad_input_one_line_and_nothing_written(ct_files, tmp_path):
     assert_one_line_error(proc, "unknown label-map format")
     proc = run("segment", "default", "default", "-o", out, "--labelmap", lm)
     assert_one_line_error(proc, "--labelmap needs a scan")
+    proc = run("segment", "default", "default", "-o", out, "--threshold", "300", "--downsample", "2")
+    assert_one_line_error(proc, "--threshold, --downsample: for a scan as PATIENT")
     assert list(tmp_path.iterdir()) == []
 
 

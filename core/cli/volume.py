@@ -159,6 +159,16 @@ def check_scan_args(args) -> None:
     from atlasseg.core.errors import AtlassegError
     from atlasseg.core.io.volumes import check_labelmap_output, is_volume_path
 
+    if not is_volume_path(args.patient):
+        given = [opt for opt, value in (("--threshold", getattr(args, "threshold", None)),
+                                        ("--series", getattr(args, "series", None)),
+                                        ("--surface-points", getattr(args, "surface_points", None)))
+                 if value is not None]
+        given += ["--downsample"] if (getattr(args, "downsample", 1) or 1) != 1 else []
+        given += ["--smooth"] if getattr(args, "smooth", 0) else []
+        if given:
+            raise AtlassegError(f"{', '.join(given)}: for a scan as PATIENT (a DICOM folder or a volume "
+                                f"file), not the mesh {args.patient}")
     labelmap = getattr(args, "labelmap", None)
     if labelmap is not None:
         if not is_volume_path(args.patient):
