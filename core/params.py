@@ -24,6 +24,7 @@ from typing import Any
 
 from atlasseg.core.elastic import ElasticParams
 from atlasseg.core.errors import AtlassegError, ConfigError
+from atlasseg.core.presets import DEFAULT_PRESET, PRESET_NAMES
 from atlasseg.core.rigid import RigidParams
 from atlasseg.core.transfer import TransferParams
 
@@ -43,7 +44,8 @@ class SegmentParams:
         Seeds every random choice (sampling), so a run is reproducible. It overrides the
         stage seeds.
     preset : str
-        The preset these parameters started from ("default", "paper", "fast"); informative.
+        The preset these parameters started from (one of
+        :data:`~atlasseg.core.presets.PRESET_NAMES`); informative.
     """
 
     rigid: RigidParams = field(default_factory=RigidParams,
@@ -57,9 +59,9 @@ class SegmentParams:
         "help": "false skips the thin-plate spline (rigid + transfer only)", "unit": ""})
     seed: int = field(default=0, metadata={
         "help": "seeds every random choice (overrides the stage seeds)", "unit": ""})
-    preset: str = field(default="default", metadata={
+    preset: str = field(default=DEFAULT_PRESET, metadata={
         "help": "the preset these parameters started from", "unit": "",
-        "choices": ("default", "paper", "fast")})
+        "choices": PRESET_NAMES})
 
     def seeded(self) -> "SegmentParams":
         """Copy whose stage seeds equal ``seed``."""
@@ -85,7 +87,7 @@ class SegmentParams:
         if not isinstance(data, dict):
             raise ConfigError("config must be a JSON object")
         if base is None:
-            preset = data.get("preset", "default")
+            preset = data.get("preset", DEFAULT_PRESET)
             base = preset_params(preset)
         return _merge(base, data, "")
 
@@ -249,7 +251,10 @@ def fast_params() -> SegmentParams:
     )
 
 
-PRESETS = {"default": SegmentParams, "paper": paper_params, "fast": fast_params}
+_BUILDERS = {"default": SegmentParams, "paper": paper_params, "fast": fast_params}
+#: preset name -> function building its parameters, in the order of ``presets.PRESET_NAMES``
+#: (a name there without a builder here fails at import).
+PRESETS = {name: _BUILDERS[name] for name in PRESET_NAMES}
 
 
 def preset_params(name: str) -> SegmentParams:

@@ -85,7 +85,7 @@ def _hms(seconds: float) -> str:
 
 def add_parser(sub) -> None:
     """Register ``atlasseg batch``."""
-    from atlasseg.core.params import PRESETS
+    from atlasseg.core.presets import PRESET_NAMES
 
     p = sub.add_parser(
         "batch",
@@ -99,7 +99,7 @@ def add_parser(sub) -> None:
                    help="patient meshes, scans (DICOM folders, volume files) or glob patterns")
     p.add_argument("-o", "--outdir", required=True, metavar="OUTDIR", help="output directory (created if needed)")
     p.add_argument("--config", metavar="P.json", help="parameters as JSON (unknown keys are errors)")
-    p.add_argument("--preset", choices=tuple(PRESETS), help="start from a preset")
+    p.add_argument("--preset", choices=PRESET_NAMES, help="start from a preset")
     p.add_argument("--no-elastic", action="store_true", help="skip the thin-plate spline")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: number of cores)")

@@ -9,8 +9,6 @@ import argparse
 import sys
 import warnings
 
-import numpy as np
-
 from atlasseg.core.cli import (
     batch,
     evaluate,
@@ -56,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
 
         args.atlas = str(resolve_atlas(args.atlas))  # "default": the bundled atlas
     warnings.showwarning = _one_line_warnings
+    import numpy as np  # here, not at the top: building the parser (--help) needs no numerics
+
     np.seterr(all="ignore")
     try:
         return int(args.func(args) or 0)

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import sys
 
-import numpy as np
-
 from atlasseg.core.cli.common import (
     ProgressPrinter,
     add_threads_option,
@@ -24,7 +22,7 @@ from atlasseg.core.cli.volume import (
 
 
 def add_parser(sub) -> None:
-    from atlasseg.core.params import PRESETS
+    from atlasseg.core.presets import PRESET_NAMES
 
     p = sub.add_parser(
         "segment",
@@ -39,7 +37,7 @@ def add_parser(sub) -> None:
                    "a volume file (its bone surface, in the scan's LPS mm)")
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="labelled patient (.vtp/.vtk/.ply)")
     p.add_argument("--config", metavar="P.json", help="parameters as JSON (unknown keys are errors)")
-    p.add_argument("--preset", choices=tuple(PRESETS), help="start from a preset")
+    p.add_argument("--preset", choices=PRESET_NAMES, help="start from a preset")
     p.add_argument("--report", metavar="R.json", help="write a JSON report")
     p.add_argument("--stages-dir", metavar="DIR", help="write the aligned/warped atlas and per-stage labels")
     p.add_argument("--no-elastic", action="store_true", help="skip the thin-plate spline")
@@ -117,7 +115,7 @@ def _cmd_segment(args) -> int:
     t = result.timings
     print(
         f"wrote {args.output}: {result.mesh.n_points} vertices, "
-        f"{len(set(np.unique(result.mesh.labels)) - {0})} labels; ICP rms {result.rigid.rms:.4g} "
+        f"{len(set(result.mesh.label_counts()) - {0})} labels; ICP rms {result.rigid.rms:.4g} "
         f"scale {result.rigid.scale:.4f}; total {t.get('total', 0):.2f} s"
     )
     return 0
@@ -191,7 +189,7 @@ def _segment_multi(args, params, atlas_paths) -> int:
               f"{float(result.landmarks.spread.mean()):.4g}")
     dropped = f" (dropped: {', '.join(result.dropped)})" if result.dropped else ""
     print(f"wrote {args.output}: {result.mesh.n_points} vertices, "
-          f"{len(set(np.unique(result.mesh.labels)) - {0})} labels; {len(result.used)} of {len(atlases)} "
+          f"{len(set(result.mesh.label_counts()) - {0})} labels; {len(result.used)} of {len(atlases)} "
           f"atlases voted{dropped}, mean agreement {float(result.mesh.point_data['confidence'].mean()):.3f}; "
           f"total {result.timings['total']:.2f} s")
     return 0

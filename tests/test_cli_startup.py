@@ -1,0 +1,44 @@
+"""``atlasseg --help`` builds every command's parser without the numerics: no scipy, pyvista
+or VTK gets imported (checked in a fresh interpreter's ``sys.modules``, not by timing)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from tests.helpers import ROOT
+
+HEAVY = ("scipy", "pyvista", "vtk", "vtkmodules", "SimpleITK", "PySide6", "threadpoolctl")
+
+CODE = """
+import contextlib, io, runpy, sys
+sys.argv = ["atlasseg", *sys.argv[1:]]
+out = io.StringIO()
+with contextlib.redirect_stdout(out):
+    try:
+        runpy.run_module("atlasseg", run_name="__main__")
+    except SystemExit as exc:
+        code = exc.code
+heavy = sorted({m.split(".")[0] for m in sys.modules} & set(%r))
+print(code, "usage:" in out.getvalue(), " ".join(heavy))
+""" % (HEAVY,)
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["segment", "--help"], ["batch", "--help"]])
+def test_help_imports_nothing_heavy(argv):
+    proc = subprocess.run([sys.executable, "-c", CODE, *argv], capture_output=True, text=True,
+                          cwd=ROOT, timeout=120, check=True)
+    code, usage, heavy = (proc.stdout.strip().split(" ", 2) + [""])[:3]
+    assert (code, usage) == ("0", "True"), proc.stdout + proc.stderr
+    assert heavy == "", f"'atlasseg {' '.join(argv)}' imported {heavy}"
+
+
+def test_the_check_can_fail():
+    """The same check sees scipy when a command does import it."""
+    code = CODE.replace('runpy.run_module("atlasseg", run_name="__main__")',
+                        'import scipy.spatial; runpy.run_module("atlasseg", run_name="__main__")')
+    proc = subprocess.run([sys.executable, "-c", code, "--help"], capture_output=True, text=True,
+                          cwd=ROOT, timeout=120, check=True)
+    assert proc.stdout.split()[2:] == ["scipy"]
