@@ -76,7 +76,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from atlasseg.core.errors import ConfigError, RegistrationError
-from atlasseg.core.geometry import smooth_normals, vertex_normals
+from atlasseg.core.geometry import check_points, smooth_normals, vertex_normals
+from atlasseg.core.graph import component_sizes
 from atlasseg.core.progress import Progress, run_to_end
 
 try:  # the one thread setting (ATLASSEG_THREADS, --threads)
@@ -390,9 +391,7 @@ class RigidResult:
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         """Map (n, 3) source-space points to target space; returns (n, 3) float64."""
-        pts = np.asarray(points, dtype=np.float64)
-        if pts.ndim != 2 or pts.shape[1] != 3:
-            raise RegistrationError(f"points must be (n, 3), got shape {pts.shape}")
+        pts = check_points(points, "points", error=RegistrationError)
         return pts @ (self.scale * self.rotation).T + self.translation
 
     def to_dict(self) -> dict:
@@ -505,16 +504,14 @@ def similarity_from_correspondences(
     t : (3,) float64
     s : float (1.0 when ``with_scale`` is False)
     """
-    src = np.asarray(src, dtype=np.float64)
-    dst = np.asarray(dst, dtype=np.float64)
-    if src.ndim != 2 or src.shape[1] != 3 or dst.shape != src.shape:
+    src = check_points(src, "src", error=RegistrationError)
+    dst = check_points(dst, "dst", error=RegistrationError)
+    if dst.shape != src.shape:
         raise RegistrationError(
             f"src and dst must both be (n, 3) with the same n, got {src.shape} and {dst.shape}"
         )
     if len(src) < 3:
         raise RegistrationError(f"need at least 3 correspondences, got {len(src)}")
-    if not (np.isfinite(src).all() and np.isfinite(dst).all()):
-        raise RegistrationError("correspondences contain NaN or infinite coordinates")
     if weights is None:
         w = None
         mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
@@ -546,20 +543,9 @@ def similarity_from_correspondences(
 # input checks, sampling, initial poses
 # ---------------------------------------------------------------------------------------
 def _validate_cloud(points, name: str) -> np.ndarray:
-    try:
-        pts = np.asarray(points, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise RegistrationError(f"{name} points are not numeric: {exc}") from None
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise RegistrationError(f"{name} points must be an (n, 3) array, got shape {pts.shape}")
+    pts = check_points(points, f"{name} points", error=RegistrationError)
     if len(pts) < 4:
         raise RegistrationError(f"{name} has {len(pts)} points; rigid registration needs >= 4")
-    finite = np.isfinite(pts).all(axis=1)
-    if not finite.all():
-        raise RegistrationError(
-            f"{name} has {int((~finite).sum())} points with NaN or infinite coordinates "
-            f"(first at index {int(np.flatnonzero(~finite)[0])})"
-        )
     centred = pts - pts.mean(axis=0)
     sv = np.linalg.svd(centred[:: max(1, len(pts) // 20000)], compute_uv=False)
     if sv[0] <= 1e-12 * max(1.0, float(np.abs(pts).max())):
@@ -673,22 +659,8 @@ def matching_vertices(points: np.ndarray, faces: np.ndarray | None, fraction: fl
     n = len(points)
     if faces is None or fraction <= 0 or not len(faces):
         return np.ones(n, dtype=bool)
-    keep = _component_sizes(faces, n) >= fraction * n
+    keep = component_sizes(faces, n) >= fraction * n
     return keep if keep.sum() >= 0.5 * n else np.ones(n, dtype=bool)
-
-
-def _component_sizes(faces: np.ndarray, n: int) -> np.ndarray:
-    """(n,) vertex count of each vertex's connected component. Two edges per face connect
-    its three vertices, so the graph is built from those alone (a third of the work of
-    :func:`atlasseg.core.graph.components`, which builds the full adjacency)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    rows = np.concatenate([faces[:, 0], faces[:, 1]])
-    cols = np.concatenate([faces[:, 1], faces[:, 2]])
-    graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n)).tocsr()
-    _, comp = connected_components(graph, directed=False)
-    return np.bincount(comp)[comp]
 
 
 def _pca_normals(points: np.ndarray, tree: cKDTree, idx: np.ndarray, k: int) -> np.ndarray:
