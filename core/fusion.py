@@ -19,7 +19,8 @@ threads are capped at ``cores // workers``), and then:
    the atlases agree.
 3. **Fuses landmarks** (atlases with landmarks; matched by label). Per landmark, the
    per-atlas predictions on the warped atlases are reduced to their geometric median;
-   predictions farther from it than ``max(3 * 1.4826 * MAD, 2 * patient edge)`` are
+   predictions farther from it than ``max(median + 3 * 1.4826 * MAD, 2 * patient edge)``
+   of their distances (``geometry.robust_cutoff``) are
    rejected; the rest are averaged with the atlases' global weights (``method="mean"``)
    or their median is kept (``method="median"``); the result is put on the patient surface
    by closest point. The RMS distance of the kept predictions from the fused one is the
@@ -42,7 +43,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from atlasseg.core.errors import AtlassegError
-from atlasseg.core.geometry import MAD_TO_SIGMA, median_edge_length, smooth_normals, vertex_normals
+from atlasseg.core.geometry import median_edge_length, robust_cutoff, smooth_normals, vertex_normals
 from atlasseg.core.io.markups import LandmarkSet
 from atlasseg.core.landmarks import LandmarkTransfer, SurfaceAnchors, project_landmarks
 from atlasseg.core.mesh import Label, LabelledMesh, LabelTable
@@ -309,7 +310,7 @@ def fuse_points(preds: np.ndarray, weights: np.ndarray, floor: float, method: st
         return preds[0].copy(), np.ones(1, dtype=bool), 0.0
     m = geometric_median(preds)
     r = np.linalg.norm(preds - m, axis=1)
-    cut = max(3.0 * MAD_TO_SIGMA * float(np.median(np.abs(r - np.median(r)))) + float(np.median(r)), floor)
+    cut = max(robust_cutoff(r, 3.0), floor)  # median + 3 robust sigmas of the distances
     keep = r <= cut
     if method == "median":
         fused = geometric_median(preds[keep])
