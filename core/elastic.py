@@ -109,11 +109,12 @@ from typing import Generator
 import numpy as np
 import scipy.linalg
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 
 from atlasseg.core.errors import ConfigError, RegistrationError
 from atlasseg.core.geometry import check_points, robust_cutoff, smooth_normals, vertex_normals
 from atlasseg.core.progress import Progress, run_to_end
-from atlasseg.core.threads import kdtree_workers, n_threads, pool
+from atlasseg.core.threads import kdtree_workers, n_threads, pool, serial_blas
 
 KERNELS = ("r", "r2logr")
 _BYTES = 8
@@ -308,17 +309,15 @@ def _buffer(size: int) -> np.ndarray:
     return buf
 
 
-def _evaluate_kernel_sum(
-    x: np.ndarray, c: np.ndarray, weights: np.ndarray, kernel: str, chunk_size: int
-) -> np.ndarray:
-    """``sum_i weights[i] U(|x - c_i|)`` for every row of ``x`` (both centred), in blocks.
+def _kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, consume) -> None:
+    """Call ``consume(start, U)`` for row blocks of the (n, k) matrix ``U(|x - c_j|)``.
 
     Squared distances come from one small GEMM per block,
     ``[x, |x|^2, 1] @ [-2 c, 1, |c|^2]^T`` (clamped at 0; absolute error ~1e-16 |x|^2, so
-    ~1e-6 of the mesh size in ``r`` at a control point itself), then ``U`` in place and a
-    second GEMM with the weights. Blocks have at most ``chunk_size`` rows and are small
-    enough for single-threaded BLAS; a small thread pool runs them in parallel, each
-    thread reusing one buffer.
+    ~1e-6 of the mesh size in ``r`` at a control point itself), then ``U`` in place.
+    Blocks have at most ``chunk_size`` rows and are small enough for single-threaded BLAS;
+    a small thread pool runs them in parallel, each thread reusing one buffer (so
+    ``consume`` must not keep ``U``).
     """
     n, k = len(x), len(c)
     rows = max(1, min(int(chunk_size), _GEMM_SINGLE_THREAD // (5 * max(k, 1))))
@@ -330,8 +329,6 @@ def _evaluate_kernel_sum(
     x_aug[:, :3] = x
     x_aug[:, 3] = np.einsum("ij,ij->i", x, x)
     x_aug[:, 4] = 1.0
-    w = np.ascontiguousarray(weights)
-    out = np.empty((n, w.shape[1]))
 
     def block(start: int) -> None:
         xb = x_aug[start : start + rows]
@@ -339,8 +336,7 @@ def _evaluate_kernel_sum(
         d = _buffer(rows * k)[: m * k].reshape(m, k)
         np.matmul(xb, c_aug, out=d)
         np.maximum(d, 0.0, out=d)
-        _kernel_inplace(d, kernel)
-        np.matmul(d, w, out=out[start : start + m])
+        consume(start, _kernel_inplace(d, kernel))
 
     starts = range(0, n, rows)
     workers = n_threads()
@@ -351,7 +347,51 @@ def _evaluate_kernel_sum(
         per = max(1, len(starts) // (8 * workers))
         groups = [starts[i : i + per] for i in range(0, len(starts), per)]
         list(pool().map(lambda g: [block(st) for st in g], groups))
+
+
+def _evaluate_kernel_sum(
+    x: np.ndarray, c: np.ndarray, weights: np.ndarray, kernel: str, chunk_size: int
+) -> np.ndarray:
+    """``sum_i weights[i] U(|x - c_i|)`` for every row of ``x`` (both centred), in blocks
+    (:func:`_kernel_blocks`, then a second small GEMM with the weights per block)."""
+    w = np.ascontiguousarray(weights)
+    out = np.empty((len(x), w.shape[1]))
+
+    def consume(start: int, u: np.ndarray) -> None:
+        np.matmul(u, w, out=out[start : start + len(u)])
+
+    _kernel_blocks(x, c, kernel, chunk_size, consume)
     return out
+
+
+class _FixedPointWarp:
+    """Splines on one control set evaluated at fixed points through a stored kernel matrix.
+
+    The registration warps the same atlas samples with a new spline on the same control
+    points at every iteration of a round, so ``U(|x_i - c_j|)`` (n, k) is computed once
+    (float32: 4 n k bytes) and each evaluation is one GEMM. Float32 kernel values and
+    sums are ~1e-6 of the mesh size off the exact spline: enough for matching; the final
+    warp uses :meth:`ThinPlateSpline.__call__`.
+    """
+
+    def __init__(self, points: np.ndarray, control: np.ndarray, kernel: str, chunk_size: int):
+        self.points, self.control = points, control
+        self.centre = control.mean(axis=0)
+        self.u = np.empty((len(points), len(control)), dtype=np.float32)
+
+        def consume(start: int, u: np.ndarray) -> None:
+            self.u[start : start + len(u)] = u
+
+        _kernel_blocks(points - self.centre, control - self.centre, kernel, chunk_size, consume)
+
+    def __call__(self, spline: ThinPlateSpline) -> np.ndarray:
+        """(n, 3) ``spline`` at the points; its control points must be this set's."""
+        if spline.control.shape != self.control.shape:
+            raise RegistrationError("spline control points differ from the stored kernel's")
+        out = np.einsum("ij,jk->ik", self.points, spline.affine[:3]) + spline.affine[3]
+        with serial_blas():
+            out += self.u @ spline.weights.astype(np.float32)
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -639,7 +679,7 @@ class TPSSystem:
         self.axes = vec[:, ::-1].T[sv > 1e-8 * max(sv[0], 1e-300) * math.sqrt(k)]
         basis = np.hstack([np.ones((k, 1)), np.einsum("ij,kj->ik", xn, self.axes)])
         self.lam = float(smoothing) * k
-        phi = _kernel_inplace(_sq_dists(xn, np.ascontiguousarray(xn.T)), kernel)
+        phi = _kernel_inplace(cdist(xn, xn, "sqeuclidean"), kernel)  # one exact C pass
         if kernel == "r":
             phi *= -1.0  # conditionally positive definite sign (module docstring)
         self._factorise(phi, basis, self.lam / self.wsum)
@@ -668,7 +708,8 @@ class TPSSystem:
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("error", scipy.linalg.LinAlgWarning)
-                    lu = scipy.linalg.lu_factor(a, check_finite=False, overwrite_a=False)
+                    with serial_blas():
+                        lu = scipy.linalg.lu_factor(a, check_finite=False, overwrite_a=False)
                 diag_u = np.abs(np.diag(lu[0]))
                 if np.all(np.isfinite(lu[0])) and diag_u.min() > 1e-13 * diag_u.max():
                     self._lu, self._dense = lu, None
@@ -676,6 +717,13 @@ class TPSSystem:
             except (np.linalg.LinAlgError, scipy.linalg.LinAlgWarning, ValueError):
                 continue
         self._lu, self._dense = None, a  # last resort: least squares on every fit
+
+    def _solve(self, rhs: np.ndarray) -> np.ndarray:
+        """The system's solution for ``rhs`` (k + q, 3), on one LAPACK thread (memory-bound)."""
+        with serial_blas():
+            if self._lu is not None:
+                return scipy.linalg.lu_solve(self._lu, rhs, check_finite=False)
+            return scipy.linalg.lstsq(self._dense, rhs, cond=1e-14, check_finite=False)[0]
 
     def fitted_displacement(self, disp: np.ndarray) -> np.ndarray:
         """Values ``f(c_i) - c_i`` of the spline fitted to targets ``c_i + disp[i]`` (k, 3).
@@ -695,10 +743,7 @@ class TPSSystem:
         k, q = self.k, self.q
         rhs = np.zeros((k + q, 3))
         rhs[:k] = dn
-        if self._lu is not None:
-            coef = scipy.linalg.lu_solve(self._lu, rhs, check_finite=False)
-        else:
-            coef = scipy.linalg.lstsq(self._dense, rhs, cond=1e-14, check_finite=False)[0]
+        coef = self._solve(rhs)
         vals = dn - self._diag[:, None] * (coef[:k] / self.alpha)
         return self.scale * vals[inv]
 
@@ -723,10 +768,7 @@ class TPSSystem:
         k, q = self.k, self.q
         rhs = np.zeros((k + q, 3))
         rhs[:k] = dn
-        if self._lu is not None:
-            coef = scipy.linalg.lu_solve(self._lu, rhs, check_finite=False)
-        else:
-            coef = scipy.linalg.lstsq(self._dense, rhs, cond=1e-14, check_finite=False)[0]
+        coef = self._solve(rhs)
         if not np.all(np.isfinite(coef)):  # pragma: no cover - guarded by _factorise
             raise RegistrationError(
                 "thin-plate spline system is singular (degenerate control points)"
@@ -784,9 +826,12 @@ def farthest_point_sampling(points, k: int, *, seed: int = 0) -> np.ndarray:
     out = np.empty(k, dtype=np.int64)
     first = int(rng.integers(m))
     out[0] = first
-    mind = np.einsum("ij,ij->i", cp - cp[first], cp - cp[first])
-    diff = np.empty_like(cp)
+    # one contiguous array per axis: three subtract-square-adds per step are ~3x faster
+    # than an (m, 3) difference and einsum (same arithmetic, so the same order)
+    axes = [np.ascontiguousarray(cp[:, a]) for a in range(3)]
+    mind = sum((x - x[first]) ** 2 for x in axes)
     d = np.empty(m)
+    t = np.empty(m)
     count = 1
     for i in range(1, k):
         j = int(np.argmax(mind))
@@ -794,8 +839,13 @@ def farthest_point_sampling(points, k: int, *, seed: int = 0) -> np.ndarray:
             break
         out[i] = j
         count += 1
-        np.subtract(cp, cp[j], out=diff)
-        np.einsum("ij,ij->i", diff, diff, out=d)
+        for a, x in enumerate(axes):
+            np.subtract(x, x[j], out=t if a else d)
+            if a:
+                np.multiply(t, t, out=t)
+                np.add(d, t, out=d)
+            else:
+                np.multiply(d, d, out=d)
         np.minimum(mind, d, out=mind)
     return cand[out[:count]]
 
@@ -1066,6 +1116,7 @@ class _RoundFit:
                                 memory_limit_mb=p.memory_limit_mb,
                                 weights=m.w[self.keep] / 2.0 if p.symmetric else None)
         self.x = self.xq = None
+        self._samples: _FixedPointWarp | None = None
         eps = float(p.tangential_weight)
         self.point_to_plane = prob.use_normals and int(p.solver_iterations) > 0 and eps < 1.0
 
@@ -1092,6 +1143,18 @@ class _RoundFit:
         self.x, self.xq = _pcg_point_to_plane(system, am, b, self.x, self.xq, wcol,
                                               int(p.solver_iterations), p.matching.cg_tolerance)
         return system.fit(self.c0 + self.xq / wcol)
+
+
+    def warp_samples(self, spline: ThinPlateSpline) -> np.ndarray:
+        """(s, 3) the atlas samples warped by ``spline`` (one of this round's fits): one
+        GEMM with the round's stored kernel matrix when it fits in a quarter of
+        ``memory_limit_mb``, else a direct evaluation."""
+        s_pts = self.prob.s_pts
+        if 4 * len(s_pts) * spline.n_control > self.p.memory_limit_mb * 2**20 / 4:
+            return spline(s_pts, chunk_size=self.prob.chunk)
+        if self._samples is None:
+            self._samples = _FixedPointWarp(s_pts, spline.control, self.p.kernel, self.prob.chunk)
+        return self._samples(spline)
 
 
 def _owner(prob: _Problem, kr: int) -> np.ndarray:
@@ -1150,15 +1213,17 @@ def iter_register_elastic(
     total, done = float(sum(iters)), 0
     spline: ThinPlateSpline | None = None
     fit: _RoundFit | None = None
+    cur_s = prob.s_pts  # the atlas samples as the latest spline puts them
     for r, (kr, lam) in enumerate(zip(sizes, lambdas)):
         owner = owner_all if kr == k else _owner(prob, kr)
         for it in range(iters[r]):
-            cur_s = spline(prob.s_pts, chunk_size=prob.chunk) if spline is not None else prob.s_pts
             m = _match(prob, cur_s, kr, owner, p)
             if it == 0:
                 fit = _RoundFit(prob, kr, m, lam, p, r + 1)
             spline = fit.step(cur_s[prob.ctrl_in_s[:kr]], m)
             done += 1
+            if done < total:
+                cur_s = fit.warp_samples(spline)
             yield Progress(
                 "elastic", 0.05 + 0.85 * done / total,
                 f"round {r + 1}/{len(sizes)}, iteration {it + 1}/{iters[r]}: {fit.n_used}/{kr} "

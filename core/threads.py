@@ -79,6 +79,26 @@ def pool() -> ThreadPoolExecutor:
         return ex
 
 
+_CONTROLLER = None
+
+
+@contextlib.contextmanager
+def serial_blas() -> Iterator[None]:
+    """Run the block with one BLAS/LAPACK thread (about 10 us to enter).
+
+    For memory-bound LAPACK calls (triangular solves with a few right-hand sides) and
+    factorisations of a few thousand unknowns: on 2 busy cores a second BLAS thread
+    makes them 2-5x slower, never faster. Callers parallelise over blocks instead.
+    """
+    global _CONTROLLER
+    if _CONTROLLER is None:
+        from threadpoolctl import ThreadpoolController
+
+        _CONTROLLER = ThreadpoolController()  # after numpy/scipy loaded their BLAS
+    with _CONTROLLER.limit(limits=1, user_api="blas"):
+        yield
+
+
 @contextlib.contextmanager
 def limit_threads(n: int | None) -> Iterator[int]:
     """Run the block with ``n`` threads everywhere (BLAS too); ``None`` = the current setting.
