@@ -146,6 +146,17 @@ def sample_skull(sample_patient_path):
 
 
 @pytest.fixture(scope="session")
+def transfer_bones(bundled_atlas):
+    """``(atlas_points, atlas_labels, patient_points, patient_faces, truth)``: five bones of
+    the bundled atlas (``helpers.TRANSFER_BONES``, labels 1..5), each decimated on its own as
+    the atlas, at full resolution and jittered as the patient; the in-repo stand-in for
+    test_transfer's BodyParts3D parts (``atlas_and_patient``)."""
+    from tests.helpers import transfer_bones as build
+
+    return build(bundled_atlas)
+
+
+@pytest.fixture(scope="session")
 def sample_pair(sample_patient_path):
     """``(low, high)``: two meshings of the same skull, the in-repo stand-in for the Yahoo
     skull's low- and full-resolution OBJs. ``high`` is the sample patient (bit-identical to

@@ -118,6 +118,54 @@ def skull_points(atlas: LabelledMesh | None = None, fraction: float = 0.25,
     return atlas.points[idx], mandible[idx]
 
 
+#: the bundled atlas's stand-ins for test_transfer's five BodyParts3D parts (frontal bone,
+#: mandible, hyoid, zygomatic bones), labelled 1..5 in this order: bones that touch none of
+#: the others. The atlas has no hyoid (the vomer takes its place), and at its resolution the
+#: zygomatic arches lie within the transfer cutoff of the mandible's coronoid processes, so
+#: the occipital bone and a nasal concha replace them.
+TRANSFER_BONES = ("frontal bone", "mandible", "vomer", "occipital bone", "right inferior nasal concha")
+
+
+def parts_atlas_and_patient(parts: list[LabelledMesh], *, reduction: float = 0.5,
+                            jitter: float = 0.05, seed: int = 7):
+    """A labelled atlas and a patient with known labels from separate parts (meshes).
+
+    The atlas is each part decimated on its own by ``reduction`` (so its labels are exact);
+    the patient is the parts at full resolution, jittered by N(0, ``jitter``) so that no
+    vertex coincides with an atlas vertex. Part ``i`` gets label ``i + 1``.
+
+    Returns
+    -------
+    atlas_points : (a, 3) float64
+    atlas_labels : (a,) int32
+    patient_points : (n, 3) float64
+    patient_faces : (m, 3) int64
+    truth : (n,) int32
+    """
+    import pyvista as pv
+
+    sp, sl, tp, tf, tl = [], [], [], [], []
+    offset = 0
+    for label, mesh in enumerate(parts, start=1):
+        poly = pv.PolyData(mesh.points, np.hstack([np.full((mesh.n_faces, 1), 3), mesh.faces]).ravel())
+        pts = np.asarray(poly.decimate(reduction).points, dtype=np.float64)
+        sp.append(pts)
+        sl.append(np.full(len(pts), label, dtype=np.int32))
+        tp.append(mesh.points)
+        tf.append(mesh.faces + offset)
+        tl.append(np.full(mesh.n_points, label, dtype=np.int32))
+        offset += mesh.n_points
+    patient = np.vstack(tp) + np.random.default_rng(seed).normal(scale=jitter, size=(offset, 3))
+    return np.vstack(sp), np.concatenate(sl), patient, np.vstack(tf).astype(np.int64), np.concatenate(tl)
+
+
+def transfer_bones(atlas: LabelledMesh | None = None):
+    """:func:`parts_atlas_and_patient` of the bundled atlas's :data:`TRANSFER_BONES` (each
+    bone cut out on its own): the in-repo stand-in for test_transfer's BodyParts3D parts."""
+    atlas = atlas if atlas is not None else bundled_atlas()
+    return parts_atlas_and_patient([atlas_bones(atlas, [name]) for name in TRANSFER_BONES])
+
+
 # ---------------------------------------------------------------------------------------
 # bad input files (test_io, test_cli_basic): each must give an AtlassegError naming the file
 # ---------------------------------------------------------------------------------------
