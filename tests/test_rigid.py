@@ -33,12 +33,10 @@ def skull():
 
 
 @pytest.fixture(scope="module")
-def yahoo_skull(yahoo_dir):
-    """~8k vertices of the second skull (arbitrary units and pose)."""
-    from atlasseg.core.io import read_mesh
-
-    p = read_mesh(yahoo_dir / "skull.obj").points
-    return p[np.random.default_rng(3).choice(len(p), 8000, replace=False)]
+def yahoo_skull(sample_skull):
+    """~8k vertices of the second skull (arbitrary units and pose): the sample patient in
+    resources/, bit-identical to the Yahoo skull's skull.obj, sampled as before (seed 3)."""
+    return sample_skull
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
