@@ -12,13 +12,7 @@ from atlasseg.core.cli.common import (
     with_threads,
 )
 from atlasseg.core.cli.landmarks import atlas_names, expand_atlases
-from atlasseg.core.cli.volume import (
-    add_scan_options,
-    check_scan_args,
-    read_patient,
-    scan_report,
-    write_scan_labelmap,
-)
+from atlasseg.core.cli.volume import add_scan_options, check_scan_args, read_patient
 
 
 def add_parser(sub) -> None:
@@ -64,7 +58,7 @@ def _cmd_segment(args) -> int:
     from atlasseg.core.io import check_writable, read_mesh
     from atlasseg.core.io.markups import write_landmarks
     from atlasseg.core.landmarks import atlas_anchors, landmarks_output_path, transfer_landmarks
-    from atlasseg.core.outputs import build_report, write_outputs
+    from atlasseg.core.outputs import build_report, scan_report, write_outputs, write_scan_labelmap
     from atlasseg.core.pipeline import segment
     from atlasseg.core.render import write_stage_files
 
