@@ -130,6 +130,8 @@ class Document:
         self._normals = None
         self._vertex_areas = None
         self._creases: dict[float, np.ndarray] = {}
+        #: (Volume, BoneSurface) when the mesh is the bone surface of a scan (label maps)
+        self.scan = None
         self.modified_at = time.time()
 
     # -- loading / saving ---------------------------------------------------------------

@@ -69,11 +69,14 @@ from atlasseg.app.workspaces import ORDER, WORKSPACES, WorkspaceManager
 from atlasseg.core.bundled import resource_path
 from atlasseg.core.errors import AtlassegError
 from atlasseg.core.io import COLOR_TABLE_FORMATS, READ_FORMATS
+from atlasseg.core.io.volumes import VOLUME_FORMATS, is_volume_path
 
 ICONS = resource_path("icons")
 MAX_RECENT = 10
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 MESH_FILTER = "Meshes ({})".format(" ".join(f"*{s}" for s in READ_FORMATS))
+SCAN_FILTER = "Scans ({})".format(" ".join(f"*{s}" for s in VOLUME_FORMATS))
+OPEN_FILTER = "Meshes and scans ({})".format(" ".join(f"*{s}" for s in READ_FORMATS + VOLUME_FORMATS))
 SAVE_FILTER = "VTK PolyData (*.vtp);;PLY (*.ply);;Legacy VTK (*.vtk)"
 
 
@@ -156,6 +159,9 @@ class MainWindow(QtWidgets.QMainWindow):
 
         self._build_actions()
         self._connect()
+        from atlasseg.app import landmarks
+
+        landmarks.install(self)  # the Landmarks dock and the Landmark tool's mouse handling
 
         self.recovery = Recovery(Path(recovery_dir) if recovery_dir else _default_recovery_dir())
         self.autosaver = Autosaver(self.recovery, lambda: self.workspace.docs, self,
@@ -231,7 +237,7 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def dock_has_content(self, name: str) -> bool:
         """False for a dock with nothing to show (it is then hidden)."""
-        if name in ("labels", "tool_options", "history"):
+        if name in ("labels", "tool_options", "history", "landmarks"):
             return self.doc is not None
         if name == "reference_images":
             return bool(self.images_panel.paths) or self.images_panel.has_reference_atlas()
@@ -328,6 +334,9 @@ class MainWindow(QtWidgets.QMainWindow):
         if self.page == "start":
             self.show_page("view")
         self.workspaces.update_visibility()
+        lm = getattr(self, "landmarks", None)
+        if lm is not None:
+            lm.refresh()
 
     def _frame(self, key: str) -> None:
         """Reset the camera onto mesh ``key`` alone (iso view), without rendering."""
@@ -359,7 +368,9 @@ class MainWindow(QtWidgets.QMainWindow):
         self.open_action = self.add_action(f, "&Open…", self.choose_open, shortcut=QtGui.QKeySequence.StandardKey.Open,
                                            icon_name="open", toolbar=True, tip="Open a mesh or an atlas")
         self.add_action(f, "Open &patient…", lambda: self.choose_open("patient"),
-                        tip="Open a patient mesh beside the atlas")
+                        tip="Open a patient mesh or scan beside the atlas")
+        self.add_action(f, "Open &DICOM folder…", self.choose_dicom,
+                        tip="Open a CT/CBCT DICOM series as the patient (a threshold dialog builds its bone surface)")
         self.recent_menu = f.addMenu("Open &recent")
         self.save_action = self.add_action(f, "&Save", self.save, shortcut=QtGui.QKeySequence.StandardKey.Save,
                                            icon_name="save", toolbar=True)
@@ -456,10 +467,42 @@ class MainWindow(QtWidgets.QMainWindow):
         key = key if isinstance(key, str) else "atlas"
         start = self.settings.value("last_dir", "", type=str)
         path, _ = QtWidgets.QFileDialog.getOpenFileName(
-            self, "Open patient" if key == "patient" else "Open mesh or atlas", start,
-            f"{MESH_FILTER};;All files (*)")
+            self, "Open patient" if key == "patient" else "Open mesh, atlas or scan", start,
+            f"{OPEN_FILTER};;{MESH_FILTER};;{SCAN_FILTER};;All files (*)")
         if path:
-            self.open_file(path, key)
+            # a scan's bone surface is unlabelled: it is a patient (Paint new atlas can still take one)
+            self.open_file(path, "patient" if is_volume_path(path) else key)
+
+    def choose_dicom(self) -> None:
+        """Open a DICOM series folder as the patient."""
+        start = self.settings.value("last_dir", "", type=str)
+        folder = QtWidgets.QFileDialog.getExistingDirectory(self, "Open a DICOM folder", start)
+        if folder:
+            self.open_file(folder, "patient")
+
+    def scan_surface(self, path: Path):
+        """(Volume, BoneSurface) of the scan at ``path``, or None if cancelled: the threshold
+        dialog; without ``interactive`` (tests, screenshots) the suggested threshold."""
+        from atlasseg.app import volume_open
+
+        if self.interactive:
+            return volume_open.open_volume_dialog(self, path)
+        from atlasseg.core.io.volumes import read_volume
+
+        volume = read_volume(path)
+        model = volume_open.VolumePreview(volume)
+        return volume, model.full(model.suggested)
+
+    def _open_scan(self, path: Path) -> Document | None:
+        """The scan's bone surface as a document (its Volume and BoneSurface in ``doc.scan``)."""
+        got = self.scan_surface(path)
+        if got is None:
+            return None
+        volume, surf = got
+        doc = Document(surf.mesh, path)
+        doc.scan = (volume, surf)
+        doc.units = "mm"
+        return doc
 
     def open_file(self, path: str | os.PathLike, key: str = "atlas") -> bool:
         """Open a mesh; on failure show the one-line reason and keep the current work."""
@@ -470,7 +513,12 @@ class MainWindow(QtWidgets.QMainWindow):
             if not self._confirm_discard([old], f"Open {path.name}"):
                 return False
         try:
-            doc = Document.open(path)
+            if is_volume_path(path):
+                doc = self._open_scan(path)
+                if doc is None:
+                    return False
+            else:
+                doc = Document.open(path)
         except AtlassegError as exc:
             self.show_error(str(exc), title="Cannot open file")
             return False
@@ -479,7 +527,7 @@ class MainWindow(QtWidgets.QMainWindow):
             return False
         self.autosaver.forget(key)
         self.set_document(key, doc)
-        if key == "atlas" or self.workspace.active_key == key:
+        if key == "atlas" or self.workspace.active_key == key or doc.scan is not None:
             self.set_active(key)
         _ = doc.adjacency, doc.normals  # once per mesh, so the first click is as fast as the rest
         self._add_recent(path)
@@ -595,7 +643,8 @@ class MainWindow(QtWidgets.QMainWindow):
     @staticmethod
     def _droppable(url: QtCore.QUrl) -> bool:
         suf = Path(url.toLocalFile()).suffix.lower()
-        return url.isLocalFile() and suf in READ_FORMATS + IMAGE_SUFFIXES + COLOR_TABLE_FORMATS
+        return url.isLocalFile() and (suf in READ_FORMATS + IMAGE_SUFFIXES + COLOR_TABLE_FORMATS
+                                      or is_volume_path(url.toLocalFile()))
 
     def open_dropped(self, paths) -> None:
         """Meshes open (the first as the atlas), pictures become reference images."""
@@ -613,13 +662,31 @@ class MainWindow(QtWidgets.QMainWindow):
                     self.show_error(str(exc))
         if meshes:
             self.open_file(meshes[0])
+        scans = [p for p in paths if Path(p).suffix.lower() not in READ_FORMATS and is_volume_path(p)]
+        if scans:
+            self.open_file(scans[0], "patient")
 
     # ------------------------------------------------------------------ edits
+    def _landmark_history(self):
+        """The landmark layer while the Landmark tool edits the atlas (its own undo steps)."""
+        lm = getattr(self, "landmarks", None)
+        return lm.atlas if lm is not None and lm.handles_undo else None
+
     def undo(self) -> None:
+        layer = self._landmark_history()
+        if layer is not None:
+            if layer.undo() is None:
+                self.statusBar().showMessage("nothing to undo", 2000)
+            return
         if self.doc is not None and self.doc.undo() is None:
             self.statusBar().showMessage("nothing to undo", 2000)
 
     def redo(self) -> None:
+        layer = self._landmark_history()
+        if layer is not None:
+            if layer.redo() is None:
+                self.statusBar().showMessage("nothing to redo", 2000)
+            return
         if self.doc is not None and self.doc.redo() is None:
             self.statusBar().showMessage("nothing to redo", 2000)
 
@@ -747,6 +814,7 @@ class MainWindow(QtWidgets.QMainWindow):
         if act is not None and not act.isChecked():
             act.setChecked(True)
         self.options_panel.refresh()
+        self._update_title()  # undo follows the landmark history with the Landmark tool
 
     def _on_hover(self, pick) -> None:
         if pick is None:
@@ -779,6 +847,9 @@ class MainWindow(QtWidgets.QMainWindow):
         self.setWindowTitle(f"{name}[*] — atlasseg")
         if hasattr(self, "undo_action"):
             h = doc.history if doc is not None else None  # (a History with no steps is falsy)
+            layer = self._landmark_history()
+            if layer is not None:
+                h = layer
             self.undo_action.setEnabled(h is not None and h.can_undo)
             self.redo_action.setEnabled(h is not None and h.can_redo)
             self.undo_action.setText(f"&Undo {h.undo_name}" if h is not None and h.undo_name else "&Undo")

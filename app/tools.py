@@ -25,10 +25,10 @@ from atlasseg.core import paint
 CLICK_SLOP = 4  # pixels: press and release closer than this are a click
 MOVE_INTERVAL_MS = 15
 
-TOOLS = ("navigate", "flood", "brush", "erase", "fill", "eyedropper")
+TOOLS = ("navigate", "flood", "brush", "erase", "fill", "eyedropper", "landmark")
 TOOL_TITLES = {
     "navigate": "Navigate", "flood": "Flood (region grow)", "brush": "Brush",
-    "erase": "Eraser", "fill": "Fill unlabelled region", "eyedropper": "Eyedropper",
+    "erase": "Eraser", "fill": "Fill unlabelled region", "eyedropper": "Eyedropper", "landmark": "Landmark",
 }
 DRAG_TOOLS = ("brush", "erase")
 TOOL_HELP = {
@@ -40,6 +40,8 @@ TOOL_HELP = {
     "erase": "Drag over the mesh to make vertices unlabelled.",
     "fill": "Click an unlabelled patch to label all of it, up to the labelled border.",
     "eyedropper": "Click a vertex to make its label the current one.",
+    "landmark": "Click the atlas surface to place a landmark; drag a landmark to move it along the "
+                "surface; rename or delete it in the Landmarks panel (all undoable).",
 }
 #: shown when a click or a stroke starts on the background
 MISSED = "nothing under the cursor: click on the mesh (a drag on the background rotates the camera)"
@@ -358,4 +360,5 @@ def tool_shortcuts() -> dict[str, QtGui.QKeySequence]:
         "erase": QtGui.QKeySequence("E"),
         "fill": QtGui.QKeySequence("G"),
         "eyedropper": QtGui.QKeySequence("I"),
+        "landmark": QtGui.QKeySequence("K"),
     }

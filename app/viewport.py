@@ -128,6 +128,8 @@ class Viewport(QtCore.QObject):
         self._picker.SetTolerance(1e-5)
         self._picker.PickFromListOn()
         self._ring = None
+        #: point / label / line overlays: name -> (mesh key, [actors])
+        self._overlays: dict[str, tuple[str, list[str]]] = {}
         self._closed = False
         self._hold = 0
         self._pending = False
@@ -269,6 +271,7 @@ class Viewport(QtCore.QObject):
         if shown.proxy is not None:
             shown.proxy.actor.SetVisibility(shown.visible and lod)
         self._update_pick_list()
+        self._sync_overlays(key, shown.visible)
         if render:
             self.render()
 
@@ -557,6 +560,62 @@ class Viewport(QtCore.QObject):
                 zz = np.maximum(zz, z[np.clip(yi - y0 + dy, 0, y1 - y0), np.clip(xi - x0 + dx, 0, x1 - x0)])
         inside = (disp[:, 0] >= 0) & (disp[:, 0] < w) & (disp[:, 1] >= 0) & (disp[:, 1] < h)
         return inside & (disp[:, 2] <= zz + tolerance)
+
+    # -- overlays (landmarks, error vectors) --------------------------------------------
+    def show_markers(self, name: str, key: str, points: np.ndarray, labels=None, *,
+                     color=(1.0, 0.85, 0.1), size: float = 12.0, lines: np.ndarray | None = None,
+                     line_color=(1.0, 0.3, 0.3), render: bool = True) -> None:
+        """Points (k, 3) in mesh ``key``'s frame drawn as spheres, with text ``labels`` (k) and
+        optional ``lines`` (s, 2, 3) segments; not pickable; shown while the mesh is."""
+        self.remove_markers(name, render=False)
+        if self._closed:
+            return
+        off = self._meshes[key].offset if key in self._meshes else np.zeros(3)
+        pts = np.asarray(points, dtype=float).reshape(-1, 3) + off
+        actors: list = []
+        if len(pts):
+            a = self.plotter.add_mesh(pv.PolyData(pts), color=color, point_size=size,
+                                      render_points_as_spheres=True, name=f"{name}:pts", pickable=False,
+                                      reset_camera=False, render=False, lighting=False)
+            a.SetPickable(False)
+            actors.append(a)
+            if labels is not None and len(labels):
+                actors.append(self.plotter.add_point_labels(
+                    pts, [str(t) for t in labels], show_points=False, name=f"{name}:labels", font_size=12,
+                    shape_opacity=0.45, always_visible=True, reset_camera=False, render=False, pickable=False))
+        if lines is not None and len(lines):
+            seg = np.asarray(lines, dtype=float).reshape(-1, 2, 3) + off
+            poly = pv.PolyData(seg.reshape(-1, 3))
+            n = len(seg)
+            poly.lines = np.c_[np.full(n, 2), np.arange(0, 2 * n, 2), np.arange(1, 2 * n, 2)].ravel()
+            a = self.plotter.add_mesh(poly, color=line_color, line_width=3, name=f"{name}:lines",
+                                      pickable=False, reset_camera=False, render=False, lighting=False)
+            a.SetPickable(False)
+            actors.append(a)
+        self._overlays[name] = (key, actors)
+        visible = key not in self._meshes or self._meshes[key].visible
+        for a in actors:
+            a.SetVisibility(visible)
+        if render:
+            self.render()
+
+    def remove_markers(self, name: str, *, render: bool = True) -> None:
+        key_names = self._overlays.pop(name, None)
+        if key_names is None or self._closed:
+            return
+        for a in key_names[1]:
+            self.plotter.remove_actor(a, render=False)
+        if render:
+            self.render()
+
+    def has_markers(self, name: str) -> bool:
+        return name in self._overlays
+
+    def _sync_overlays(self, key: str, visible: bool) -> None:
+        for k, actors in self._overlays.values():
+            if k == key:
+                for a in actors:
+                    a.SetVisibility(visible)
 
     # -- brush preview ring ---------------------------------------------------------------
     def show_ring(self, key: str, center: np.ndarray, normal: np.ndarray, radius: float,

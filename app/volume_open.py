@@ -8,7 +8,7 @@ preview surface while dragging (throttled), and builds the full-resolution
 (its ``mesh`` is the LabelledMesh the rest of the GUI uses, in the scan's LPS mm).
 
 :func:`open_volume_dialog` reads the scan (one-line errors in a message box) and runs the
-dialog; it returns the BoneSurface, or None when cancelled.
+dialog; it returns (Volume, BoneSurface), or None when cancelled.
 """
 
 from __future__ import annotations
@@ -181,9 +181,9 @@ class VolumeOpenDialog(QtWidgets.QDialog):
         super().done(result)
 
 
-def open_volume_dialog(parent, path, *, series: str | None = None) -> BoneSurface | None:
-    """Read the scan at ``path`` and run :class:`VolumeOpenDialog`; None if cancelled or
-    unreadable (the one-line reason is shown)."""
+def open_volume_dialog(parent, path, *, series: str | None = None) -> tuple[Volume, BoneSurface] | None:
+    """Read the scan at ``path`` and run :class:`VolumeOpenDialog`; (Volume, BoneSurface), or
+    None if cancelled or unreadable (the one-line reason is shown)."""
     from atlasseg.core.io.volumes import read_volume
 
     try:
@@ -192,4 +192,6 @@ def open_volume_dialog(parent, path, *, series: str | None = None) -> BoneSurfac
         QtWidgets.QMessageBox.warning(parent, "Cannot open scan", str(exc))
         return None
     dialog = VolumeOpenDialog(volume, parent)
-    return dialog.surface if dialog.exec() == QtWidgets.QDialog.DialogCode.Accepted else None
+    if dialog.exec() != QtWidgets.QDialog.DialogCode.Accepted or dialog.surface is None:
+        return None
+    return volume, dialog.surface

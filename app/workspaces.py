@@ -29,12 +29,12 @@ class Layout:
 
 
 WORKSPACES: dict[str, Layout] = {
-    "edit": Layout("Edit atlas", "view", ("labels", ("tool_options", "history", "reference_images")),
+    "edit": Layout("Edit atlas", "view", ("labels", ("tool_options", "history", "reference_images", "landmarks")),
                    "Paint the atlas: 3-D view, label table, tool options (Ctrl+1)", "Ctrl+1"),
     "segment": Layout("Segment", "stages", ("segment",),
                       "Segment a patient: inputs, parameters, Run / Cancel, the stages as they "
                       "finish (Ctrl+2)", "Ctrl+2"),
-    "review": Layout("Review", "view", ("review", ("tool_options", "history")),
+    "review": Layout("Review", "view", ("review", ("tool_options", "history", "landmarks")),
                      "Review and correct the result: maps, ground truth, paint, export (Ctrl+3)", "Ctrl+3"),
 }
 ORDER = ("edit", "segment", "review")

@@ -58,20 +58,107 @@ class Run:
     patient_name: str
     stages_seen: list[str] = field(default_factory=list)
     finished_at: float = field(default_factory=time.time)
+    #: (Volume, BoneSurface) when the patient was a scan: the label map goes on its grid
+    scan: Any = None
+    #: the atlas landmarks carried onto the patient (core.landmarks.LandmarkTransfer) or None
+    landmarks: Any = None
+    #: the atlases used (names), several for a fused run
+    atlas_names: tuple[str, ...] = ()
 
     @property
     def stages(self) -> dict[str, StageResult]:
         return self.result.stages
 
 
-def _run_generator(atlas_source, patient_source, params: SegmentParams):
-    """Read the inputs (on the worker thread) and segment; returns (atlas, patient, result)."""
+class _Rigid:
+    """The best atlas's rigid record of a fused run, as the views read a RigidResult."""
+
+    def __init__(self, d: dict) -> None:
+        self._d = dict(d)
+        self.rms = float(d.get("rms", float("nan")))
+        self.scale = float(d.get("scale", float("nan")))
+
+    def to_dict(self) -> dict:
+        return dict(self._d)
+
+
+class _NoTransfer:
+    def to_dict(self) -> dict:
+        return {}
+
+
+class FusedResult:
+    """A :class:`core.fusion.MultiAtlasResult` seen through the ``SegmentResult`` attributes
+    the views use (``mesh``, ``rigid``, ``timings``, ``stages``, ``report()``); ``multi`` is
+    the fused result itself."""
+
+    elastic = None
+
+    def __init__(self, multi) -> None:
+        self.multi = multi
+        self.mesh = multi.mesh
+        self.rigid = _Rigid(multi.best.rigid)
+        self.transfer = _NoTransfer()
+        self.timings = dict(multi.timings)
+        self.stages: dict = {}
+        self.warnings = tuple(multi.warnings)
+
+    def report(self) -> dict:
+        return self.multi.report()
+
+
+def _read_atlas(src):
+    return src if isinstance(src, LabelledMesh) else read_mesh(src, require_labels=True)
+
+
+def _anchors(atlas: LabelledMesh, src, landmarks, name: str):
+    """The atlas landmarks anchored to it: ``landmarks`` (a LandmarkSet from the editor) or
+    the ``<atlas stem>.mrk.json`` sidecar of a file atlas, else None."""
+    from atlasseg.core.landmarks import atlas_anchors, attach_landmarks
+
+    if landmarks is not None and len(landmarks):
+        return attach_landmarks(atlas.points, atlas.faces, landmarks, name=name)
+    if isinstance(src, LabelledMesh):
+        return None
+    return atlas_anchors(atlas, src, name=name)
+
+
+def _run_generator(atlas_source, patient_source, params: SegmentParams, landmarks=None):
+    """Read the inputs (on the worker thread) and segment; returns (atlas, patient, result,
+    transferred landmarks or None)."""
+    from atlasseg.core.landmarks import transfer_landmarks
+
     yield Progress("input", 0.0, "reading the inputs")
-    atlas = atlas_source if isinstance(atlas_source, LabelledMesh) else read_mesh(atlas_source, require_labels=True)
+    atlas = _read_atlas(atlas_source)
+    anchors = _anchors(atlas, atlas_source, landmarks, "atlas")
     yield Progress("input", 0.0, "reading the patient")
     patient = patient_source if isinstance(patient_source, LabelledMesh) else read_mesh(patient_source)
     result = yield from iter_segment(atlas, patient, params)
-    return atlas, patient, result
+    lm = None
+    if anchors is not None:
+        lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces,
+                                result.mesh.points, result.mesh.faces)
+    return atlas, patient, result, lm
+
+
+def _run_multi_generator(atlas_sources, patient_source, params: SegmentParams, fusion=None):
+    """Several atlases (paths): each registered on its own, labels voted and landmarks fused
+    (``core.fusion``); returns (first atlas, patient, FusedResult, fused landmarks or None)."""
+    from atlasseg.core.fusion import iter_segment_multi
+
+    yield Progress("input", 0.0, f"reading {len(atlas_sources)} atlases")
+    atlases = []
+    for i, src in enumerate(atlas_sources):
+        mesh = _read_atlas(src)
+        name = Path(src).stem if not isinstance(src, LabelledMesh) else f"atlas{i + 1}"
+        if any(a[0] == name for a in atlases):
+            name = f"{name}_{i + 1}"
+        atlases.append((name, mesh, _anchors(mesh, src, None, f"atlas {src}")))
+    if not all(a[2] is not None for a in atlases):  # fused landmarks need every atlas's
+        atlases = [(n, m, None) for n, m, _ in atlases]
+    patient = patient_source if isinstance(patient_source, LabelledMesh) else read_mesh(patient_source)
+    multi = yield from iter_segment_multi(atlases, patient, params, fusion)
+    return atlases[0][1], patient, FusedResult(multi), multi.landmarks
 
 
 class SegmentController(QtCore.QObject):
@@ -106,6 +193,15 @@ class SegmentController(QtCore.QObject):
         #: (the atlas open in the editor, with its unsaved edits)
         self.atlas_provider: Callable[[], LabelledMesh | None] | None = None
         self.use_editor_atlas = False
+        #: more atlases (paths) for a fused run (core.fusion); empty: one atlas
+        self.extra_atlases: list[Path] = []
+        #: the patient mesh when it is not a file to read (a scan's bone surface) and its scan
+        self.patient_mesh: LabelledMesh | None = None
+        self.patient_scan = None
+        #: a callable returning the editor's atlas landmarks (a LandmarkSet) or None
+        self.landmarks_provider: Callable[[], Any] | None = None
+        self.landmark_truth = None  # LandmarkSet
+        self.landmark_errors = None  # core.landmarks.LandmarkErrors
         self.params = SegmentParams()
         self.run: Run | None = None
         self.document: Document | None = None
@@ -125,6 +221,20 @@ class SegmentController(QtCore.QObject):
 
     def set_patient_path(self, path: str | Path) -> None:
         self.patient_path = Path(path)
+        self.patient_mesh = self.patient_scan = None
+
+    def set_patient_scan(self, path: str | Path, mesh: LabelledMesh, scan) -> None:
+        """A scan as the patient: its bone surface ``mesh`` and ``scan`` = (Volume, BoneSurface)."""
+        self.patient_path = Path(path)
+        self.patient_mesh, self.patient_scan = mesh, scan
+
+    def patient_input(self) -> LabelledMesh:
+        """The patient surface (read from ``patient_path`` unless it is a scan's surface)."""
+        return self.patient_mesh if self.patient_mesh is not None else read_mesh(self.patient_path)
+
+    def atlas_paths(self) -> list:
+        """Every atlas of the run: the main one, then :attr:`extra_atlases`."""
+        return [self.atlas_source()[0]] + [Path(p) for p in self.extra_atlases]
 
     def set_params(self, params: SegmentParams) -> None:
         self.params = params
@@ -148,16 +258,29 @@ class SegmentController(QtCore.QObject):
         try:
             atlas_src, atlas_name = self.atlas_source()
             patient_src = Path(self.patient_path)
-            if not isinstance(atlas_src, LabelledMesh) and not Path(atlas_src).exists():
-                raise AtlassegError(f"{atlas_src}: no such atlas file")
-            if not patient_src.exists():
+            sources = [atlas_src] + [Path(p) for p in self.extra_atlases]
+            for src in sources:
+                if not isinstance(src, LabelledMesh) and not Path(src).exists():
+                    raise AtlassegError(f"{src}: no such atlas file")
+            if self.patient_mesh is None and not patient_src.exists():
                 raise AtlassegError(f"{patient_src}: no such patient file")
+            landmarks = self.landmarks_provider() if self.landmarks_provider is not None else None
         except AtlassegError as exc:
             self._fail(str(exc))
             return False
         params = self.params
         self._pending_stages = []
-        self._names = (atlas_name, patient_src.name)
+        patient_in = self.patient_mesh if self.patient_mesh is not None else patient_src
+        self._scan = self.patient_scan
+        if len(sources) > 1:
+            self._names = (f"{len(sources)} atlases (fused)", patient_src.name)
+            self._atlas_names = tuple(Path(s).name if not isinstance(s, LabelledMesh) else atlas_name
+                                      for s in sources)
+            make = lambda: _run_multi_generator(sources, patient_in, params)  # noqa: E731
+        else:
+            self._names = (atlas_name, patient_src.name)
+            self._atlas_names = (atlas_name,)
+            make = lambda: _run_generator(atlas_src, patient_in, params, landmarks)  # noqa: E731
 
         def connect(worker: GeneratorWorker) -> None:
             worker.progress.connect(self._on_progress)
@@ -167,7 +290,7 @@ class SegmentController(QtCore.QObject):
             worker.cancelled.connect(self._on_cancelled)
             worker.done.connect(self._on_done)
 
-        self._worker = self.runner.start(lambda: _run_generator(atlas_src, patient_src, params), connect)
+        self._worker = self.runner.start(make, connect)
         self.running_changed.emit(True)
         self.progress.emit(0.0, "input", "starting")
         return True
@@ -192,8 +315,10 @@ class SegmentController(QtCore.QObject):
 
     @QtCore.Slot(object)
     def _on_finished(self, value: Any) -> None:
-        atlas, patient, result = value
-        self.run = Run(atlas, patient, result, *self._names, stages_seen=list(self._pending_stages))
+        atlas, patient, result, landmarks = value
+        self.run = Run(atlas, patient, result, *self._names, stages_seen=list(self._pending_stages),
+                       scan=self._scan, landmarks=landmarks, atlas_names=self._atlas_names)
+        self._reevaluate_landmarks()
         self.document = Document(result.mesh, name=f"{Path(self._names[1]).stem} (segmented)")
         self.last_error = None
         self._reevaluate()
@@ -285,6 +410,39 @@ class SegmentController(QtCore.QObject):
             extra = {"atlas": self.run.atlas_name, "patient_file": self.run.patient_name,
                      "corrected_vertices": int(np.count_nonzero(mesh.labels != self.run.result.mesh.labels))}
         return export.write_report(path, mesh, base, self.evaluation, **extra)
+
+    def write_labelmap(self, path: str | Path) -> Path:
+        """The (corrected) labels on the scan's voxel grid (``.seg.nrrd``, ``.nii.gz``, ``.nrrd``;
+        atomic); raises AtlassegError without a scan patient."""
+        from atlasseg.core.io.volumes import check_labelmap_output
+        from atlasseg.core.outputs import write_scan_labelmap
+
+        mesh = self._need_result()
+        if self.run is None or self.run.scan is None:
+            raise AtlassegError("the patient of this result is not a scan: a label map needs a scan "
+                                "(File ▸ Open a .nii/.nrrd/.mha or a DICOM folder as the patient)")
+        check_labelmap_output(path)
+        write_scan_labelmap(self.run.scan, mesh, path)
+        return Path(path)
+
+    # -- landmarks ----------------------------------------------------------------------------
+    def load_landmark_truth(self, path: str | Path):
+        """Read the patient's true landmarks and compare (raises AtlassegError)."""
+        from atlasseg.core.io.markups import read_landmarks
+
+        self.landmark_truth = read_landmarks(path)
+        self._reevaluate_landmarks()
+        self.evaluation_changed.emit()
+        return self.landmark_errors
+
+    def _reevaluate_landmarks(self) -> None:
+        from atlasseg.core.landmarks import evaluate_landmarks
+
+        lm = self.run.landmarks if self.run is not None else None
+        if lm is None or self.landmark_truth is None:
+            self.landmark_errors = None
+            return
+        self.landmark_errors = evaluate_landmarks(lm.landmarks, self.landmark_truth)
 
     def atlas_from_result(self) -> Document:
         """A new editor document of the corrected result, to use as an atlas."""

@@ -57,6 +57,28 @@ class RunPanel(QtWidgets.QWidget):
         self.editor_atlas = QtWidgets.QCheckBox("use the atlas open in the editor")
         self.editor_atlas.setToolTip("Segment with the editor's atlas, including unsaved edits")
         self.editor_atlas.toggled.connect(self._editor_atlas_toggled)
+        self.more_atlases = QtWidgets.QListWidget()
+        self.more_atlases.setObjectName("more_atlases")
+        self.more_atlases.setToolTip("More atlases: with several, each is registered on its own and the "
+                                     "labels are voted per vertex, the landmarks fused (multi-atlas)")
+        self.more_atlases.setMaximumHeight(80)
+        self.add_atlas_button = QtWidgets.QPushButton("Add atlas…")
+        self.add_atlas_button.setToolTip("Add an atlas: several atlases are fused")
+        self.add_atlas_button.clicked.connect(self.choose_more_atlases)
+        self.remove_atlas_button = QtWidgets.QPushButton("Remove")
+        self.remove_atlas_button.setToolTip("Remove the selected extra atlas")
+        self.remove_atlas_button.clicked.connect(self.remove_selected_atlas)
+        more = QtWidgets.QWidget()
+        more_lay = QtWidgets.QVBoxLayout(more)
+        more_lay.setContentsMargins(0, 0, 0, 0)
+        more_lay.addWidget(self.more_atlases)
+        more_buttons = QtWidgets.QHBoxLayout()
+        more_buttons.addWidget(self.add_atlas_button)
+        more_buttons.addWidget(self.remove_atlas_button)
+        more_lay.addLayout(more_buttons)
+        self.fusion_note = QtWidgets.QLabel("")
+        self.fusion_note.setWordWrap(True)
+        more_lay.addWidget(self.fusion_note)
         self.patient_row = PathRow(controller.patient_path, "patient")
         self.patient_row.setToolTip("The patient surface mesh (default: the bundled sample patient)")
         self.patient_row.path_chosen.connect(controller.set_patient_path)
@@ -98,6 +120,7 @@ class RunPanel(QtWidgets.QWidget):
         form = QtWidgets.QFormLayout()
         form.addRow("atlas", self.atlas_row)
         form.addRow("", self.editor_atlas)
+        form.addRow("more atlases", more)
         form.addRow("patient", self.patient_row)
         form.addRow("preset", self.preset)
         buttons = QtWidgets.QHBoxLayout()
@@ -113,6 +136,7 @@ class RunPanel(QtWidgets.QWidget):
         self.stretch = QtWidgets.QWidget()
         lay.addWidget(self.stretch, 1)
         self.set_advanced(False)
+        self.set_more_atlases(controller.extra_atlases)
 
         controller.running_changed.connect(self._running)
         controller.progress.connect(self._progress)
@@ -149,6 +173,34 @@ class RunPanel(QtWidgets.QWidget):
         if ed is not None and ed.value() != name:
             ed.set_value(name)
             self.params_panel._preset_chosen()
+
+    # -- several atlases --------------------------------------------------------------------
+    def set_more_atlases(self, paths) -> None:
+        """The extra atlases (paths) of a fused run; none: a single-atlas run."""
+        self.controller.extra_atlases = [Path(p) for p in paths]
+        self.more_atlases.clear()
+        for p in self.controller.extra_atlases:
+            self.more_atlases.addItem(str(p))
+        self.remove_atlas_button.setEnabled(bool(self.controller.extra_atlases))
+        n = 1 + len(self.controller.extra_atlases)
+        self.fusion_note.setText(f"{n} atlases: labels voted per vertex, landmarks fused" if n > 1 else "")
+
+    def add_atlas(self, path) -> None:
+        self.set_more_atlases(self.controller.extra_atlases + [Path(path)])
+
+    def remove_selected_atlas(self) -> None:
+        row = self.more_atlases.currentRow()
+        paths = list(self.controller.extra_atlases)
+        if 0 <= row < len(paths):
+            del paths[row]
+            self.set_more_atlases(paths)
+
+    def choose_more_atlases(self) -> None:
+        start = str(Path(self.atlas_row.edit.text()).parent)
+        paths, _ = QtWidgets.QFileDialog.getOpenFileNames(self, "Add atlases", start,
+                                                          f"{MESH_FILTER};;All files (*)")
+        if paths:
+            self.set_more_atlases(self.controller.extra_atlases + [Path(p) for p in paths])
 
     def set_editor_atlas_available(self, available: bool) -> None:
         self.editor_atlas.setEnabled(available)

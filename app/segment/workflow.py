@@ -34,6 +34,7 @@ class SegmentWorkflow(QtCore.QObject):
         self.window = window
         self.controller = SegmentController(self)
         self.controller.atlas_provider = self._editor_atlas
+        self.controller.landmarks_provider = self._editor_landmarks
         self.run_panel = RunPanel(self.controller)
         self.stage_viewer = StageViewer(self.controller)
         self.review_panel = ReviewPanel(self.controller)
@@ -93,6 +94,13 @@ class SegmentWorkflow(QtCore.QObject):
         ]
         for a in self.result_actions:
             a.setEnabled(False)
+        x = w.menu("E&xport")
+        self.labelmap_action = w.add_action(
+            x, "&Label map…", self.choose_labelmap,
+            tip="The labels on the scan's voxel grid: .seg.nrrd for 3D Slicer, .nii.gz or .nrrd with a .ctbl")
+        self.labelmap_action.setEnabled(False)
+        x.addAction(self.result_actions[0])
+        x.addAction(self.result_actions[1])
 
     # -- actions ----------------------------------------------------------------------------
     def run(self) -> bool:
@@ -123,7 +131,7 @@ class SegmentWorkflow(QtCore.QObject):
             atlas, _name = c.atlas_source()
             if not hasattr(atlas, "points"):
                 atlas = read_mesh(atlas, require_labels=True)
-            patient = read_mesh(c.patient_path)
+            patient = c.patient_input()
         except AtlassegError as exc:
             self._error(str(exc), "Cannot open the inputs")
             return False
@@ -139,7 +147,7 @@ class SegmentWorkflow(QtCore.QObject):
             atlas, _name = c.atlas_source()
             if not hasattr(atlas, "points"):
                 atlas = read_mesh(atlas, require_labels=True)
-            patient = read_mesh(c.patient_path)
+            patient = c.patient_input()
         except (AtlassegError, OSError):
             self.stage_viewer._inputs = None
             return
@@ -208,6 +216,37 @@ class SegmentWorkflow(QtCore.QObject):
         self.window.document_changed.emit(RESULT_KEY, "saved")
         return True
 
+    LABELMAP_FILTER = "3D Slicer segmentation (*.seg.nrrd);;NIfTI label map (*.nii.gz);;NRRD label map (*.nrrd)"
+
+    def choose_labelmap(self) -> None:
+        run = self.controller.run
+        name = Path(run.patient_name).name if run else "labels"
+        for ext in (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd"):
+            if name.lower().endswith(ext):
+                name = name[: -len(ext)]
+                break
+        path, flt = QtWidgets.QFileDialog.getSaveFileName(
+            self.window, "Export label map", str(Path(self._start_dir()) / f"{name}_labels.seg.nrrd"),
+            self.LABELMAP_FILTER)
+        if path:
+            low = path.lower()
+            if not low.endswith((".seg.nrrd", ".nii.gz", ".nrrd")):
+                path += ".nii.gz" if "NIfTI" in flt else ".nrrd" if "NRRD label" in flt else ".seg.nrrd"
+            self.write_labelmap(path)
+
+    def write_labelmap(self, path) -> bool:
+        """Write the result's label map on the scan's grid; errors in a dialog."""
+        try:
+            out = self.controller.write_labelmap(path)
+        except AtlassegError as exc:
+            self._error(str(exc), "Cannot write the label map")
+            return False
+        except MemoryError:
+            self._error(f"{path}: not enough memory to write the label map", "Cannot write the label map")
+            return False
+        self.window.statusBar().showMessage(f"wrote {out}", 5000)
+        return True
+
     def choose_export_stls(self) -> None:
         d = QtWidgets.QFileDialog.getExistingDirectory(self.window, "Export one STL per label", self._start_dir())
         if d:
@@ -250,6 +289,17 @@ class SegmentWorkflow(QtCore.QObject):
         self.run_panel.editor_atlas.setChecked(True)
         self.window.statusBar().showMessage("the corrected result is now the atlas (unsaved)", 5000)
 
+    def _editor_landmarks(self):
+        """The editor's atlas landmarks (unsaved edits included) when the run's atlas is the
+        editor's (or its file); otherwise None: the atlas file's sidecar is read."""
+        lm = getattr(self.window, "landmarks", None)
+        doc = self.window.documents.get("atlas")
+        if lm is None or doc is None:
+            return None
+        c = self.controller
+        same = c.use_editor_atlas or (doc.path is not None and Path(doc.path).resolve() == Path(c.atlas_path).resolve())
+        return lm.atlas_landmarks() if same else None
+
     def _editor_atlas(self):
         doc = self.window.documents.get("atlas")
         return doc.to_mesh() if doc is not None else None
@@ -275,10 +325,12 @@ class SegmentWorkflow(QtCore.QObject):
         vp = w.viewport
         offset = vp.offset("patient") if vp.has("patient") else None
         del offset
-        doc.units = units_of(self.controller.patient_path)
+        run = self.controller.run
+        doc.units = "mm" if run.scan is not None else units_of(self.controller.patient_path)
         w.set_document(RESULT_KEY, doc)
         for a in self.result_actions:
             a.setEnabled(True)
+        self.labelmap_action.setEnabled(run.scan is not None)
         self.stage_viewer.partial = {}
         self.stage_viewer.refresh()
         self.review_panel.refresh()
@@ -312,6 +364,10 @@ class SegmentWorkflow(QtCore.QObject):
 
     def _on_evaluation(self) -> None:
         self.review_panel.refresh()
+        lm = getattr(self.window, "landmarks", None)
+        if lm is not None:
+            lm.draw_result()
+            lm.refresh()
         truth = self.controller.truth
         if self.controller.evaluation is not None and truth is not self._truth_seen:
             self.review_panel.set_mode("wrong")  # a new truth: show where it disagrees
@@ -355,6 +411,8 @@ class SegmentWorkflow(QtCore.QObject):
                         with QtCore.QSignalBlocker(self.run_panel.editor_atlas):
                             self.run_panel.editor_atlas.setChecked(False)
                         self.run_panel.atlas_row.setEnabled(True)
+                elif doc.scan is not None:
+                    self.controller.set_patient_scan(path, doc.mesh, doc.scan)
                 else:
                     self.controller.set_patient_path(path)
                 self.run_panel.sync_from_controller()

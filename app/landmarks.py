@@ -1,0 +1,568 @@
+"""The landmarks layer: atlas landmarks placed, dragged, renamed and deleted, undoable and
+saved beside the atlas; the transferred landmarks on a result, with their errors.
+
+:class:`LandmarkLayer` is Qt-free: the atlas landmarks as arrays, a small history of named
+steps (undo / redo), the file it came from and a dirty flag. :class:`LandmarkTool` turns
+mouse events on the 3-D view into layer edits while the *Landmark* tool is chosen: a click
+on the surface places a landmark at the picked surface point; a press near a landmark (on
+screen) drags it along the surface, one undo step per drag. :class:`LandmarksPanel` is the
+dock: the table (label, position and, with a truth file, the error), Rename by editing the
+label cell, Delete, Save, Load truth. :func:`install` wires them into the main window.
+
+Files go through ``core.io.markups`` (``.mrk.json``, ``.fcsv``, ``.csv``; atomic writes).
+The atlas landmarks live in ``<atlas stem>.mrk.json`` beside the atlas (read on open).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from PySide6 import QtCore, QtWidgets
+
+from atlasseg.core.errors import AtlassegError
+from atlasseg.core.io.markups import LandmarkSet, landmark_sidecar, read_landmarks, write_landmarks
+
+#: a press within this many logical pixels of a landmark's projection grabs it
+GRAB_PX = 10.0
+CLICK_SLOP = 4
+ATLAS_MARKERS = "landmarks:atlas"
+RESULT_MARKERS = "landmarks:result"
+LANDMARK_FILTER = "3D Slicer markups (*.mrk.json);;Slicer fiducials (*.fcsv);;CSV (*.csv)"
+
+
+def sidecar_path(mesh_path: str | Path) -> Path:
+    """``<mesh stem>.mrk.json`` beside a mesh file (whether it exists or not)."""
+    p = Path(mesh_path)
+    return p.with_name((p.name[: -len(p.suffix)] if p.suffix else p.name) + ".mrk.json")
+
+
+@dataclass(frozen=True)
+class _State:
+    points: np.ndarray  # (k, 3)
+    labels: tuple[str, ...]
+    ids: tuple[str, ...]
+    descriptions: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class LandmarkStep:
+    """One undoable landmark edit: the layer before and after."""
+
+    name: str
+    before: _State
+    after: _State
+
+
+class LandmarkLayer:
+    """Editable landmarks of one mesh (Qt-free).
+
+    Attributes
+    ----------
+    points : (k, 3) float64, labels / ids / descriptions : lists of k str
+    coordinate_system : "LPS" or "RAS" (the file's; saving keeps it)
+    path : Path or None, the file they were read from / saved to
+    listeners : callables ``f(what)`` after every change ("edit", "undo", "redo", "loaded", "saved")
+    """
+
+    def __init__(self, landmarks: LandmarkSet | None = None, path: str | Path | None = None) -> None:
+        self.listeners: list[Callable[[str], None]] = []
+        self.path = Path(path) if path is not None else None
+        self._undo: list[LandmarkStep] = []
+        self._redo: list[LandmarkStep] = []
+        self._clean: _State | None = None
+        self._drag: tuple[int, _State] | None = None
+        self.coordinate_system = "LPS"
+        self._set(_State(np.zeros((0, 3)), (), (), ()))
+        if landmarks is not None:
+            self.coordinate_system = landmarks.coordinate_system
+            self._set(_State(landmarks.points.copy(), landmarks.labels, landmarks.ids, landmarks.descriptions))
+        self._clean = self._state()
+
+    # -- state ----------------------------------------------------------------------------
+    def _state(self) -> _State:
+        return _State(self.points.copy(), tuple(self.labels), tuple(self.ids), tuple(self.descriptions))
+
+    def _set(self, st: _State) -> None:
+        self.points = np.array(st.points, dtype=np.float64).reshape(-1, 3)
+        self.labels, self.ids, self.descriptions = list(st.labels), list(st.ids), list(st.descriptions)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    @property
+    def dirty(self) -> bool:
+        c = self._clean
+        return c is None or not (np.array_equal(c.points, self.points) and list(c.labels) == self.labels
+                                 and list(c.descriptions) == self.descriptions)
+
+    def to_set(self) -> LandmarkSet:
+        return LandmarkSet(self.points.copy(), tuple(self.labels), tuple(self.ids), tuple(self.descriptions),
+                           self.coordinate_system)
+
+    def _notify(self, what: str) -> None:
+        for f in list(self.listeners):
+            f(what)
+
+    def _record(self, name: str, before: _State) -> LandmarkStep:
+        step = LandmarkStep(name, before, self._state())
+        self._undo.append(step)
+        self._redo.clear()
+        self._notify("edit")
+        return step
+
+    # -- edits ----------------------------------------------------------------------------
+    def next_label(self) -> str:
+        taken = set(self.labels)
+        n = len(self) + 1
+        while f"L{n}" in taken:
+            n += 1
+        return f"L{n}"
+
+    def add(self, point, label: str | None = None) -> int:
+        """Append a landmark at ``point`` (3,); returns its index."""
+        before = self._state()
+        label = label or self.next_label()
+        self.points = np.vstack([self.points, np.asarray(point, dtype=np.float64).reshape(1, 3)])
+        self.labels.append(label)
+        self.ids.append("")
+        self.descriptions.append("")
+        self._record(f"Place landmark '{label}'", before)
+        return len(self) - 1
+
+    def rename(self, i: int, label: str) -> bool:
+        label = str(label).strip()
+        if not label or label == self.labels[i]:
+            return False
+        before = self._state()
+        old, self.labels[i] = self.labels[i], label
+        self._record(f"Rename landmark '{old}' to '{label}'", before)
+        return True
+
+    def delete(self, i: int) -> None:
+        before = self._state()
+        label = self.labels[i]
+        self.points = np.delete(self.points, i, axis=0)
+        for lst in (self.labels, self.ids, self.descriptions):
+            del lst[i]
+        self._record(f"Delete landmark '{label}'", before)
+
+    def begin_move(self, i: int) -> None:
+        self._drag = (i, self._state())
+
+    def move_to(self, i: int, point) -> None:
+        """Move landmark ``i`` (during a drag: no step until :meth:`end_move`)."""
+        self.points[i] = np.asarray(point, dtype=np.float64)
+        self._notify("moving")
+
+    def end_move(self) -> LandmarkStep | None:
+        if self._drag is None:
+            return None
+        i, before = self._drag
+        self._drag = None
+        if np.array_equal(before.points[i], self.points[i]):
+            return None
+        return self._record(f"Move landmark '{self.labels[i]}'", before)
+
+    # -- history --------------------------------------------------------------------------
+    @property
+    def can_undo(self) -> bool:
+        return bool(self._undo)
+
+    @property
+    def can_redo(self) -> bool:
+        return bool(self._redo)
+
+    @property
+    def undo_name(self) -> str:
+        return self._undo[-1].name if self._undo else ""
+
+    @property
+    def redo_name(self) -> str:
+        return self._redo[-1].name if self._redo else ""
+
+    def undo(self) -> str | None:
+        if not self._undo:
+            return None
+        step = self._undo.pop()
+        self._set(step.before)
+        self._redo.append(step)
+        self._notify("undo")
+        return step.name
+
+    def redo(self) -> str | None:
+        if not self._redo:
+            return None
+        step = self._redo.pop()
+        self._set(step.after)
+        self._undo.append(step)
+        self._notify("redo")
+        return step.name
+
+    # -- files ----------------------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | Path) -> "LandmarkLayer":
+        """Read a landmark file (raises LandmarkError)."""
+        return cls(read_landmarks(path), path)
+
+    def save(self, path: str | Path | None = None) -> Path:
+        """Write the landmarks atomically (the format from the extension; the layer's
+        coordinate system); raises AtlassegError, the layer unchanged."""
+        target = Path(path) if path is not None else self.path
+        if target is None:
+            raise AtlassegError("no landmark file name given")
+        write_landmarks(self.to_set(), target, system=self.coordinate_system)
+        self.path = target
+        self._clean = self._state()
+        self._notify("saved")
+        return target
+
+
+class LandmarkTool(QtCore.QObject):
+    """Mouse events on the viewport → landmark edits, while the ``landmark`` tool is chosen.
+
+    Installed after :class:`~app.tools.PaintTools` so it sees the events first; it consumes
+    only the presses, moves and releases of a landmark drag (a click that places a landmark
+    goes on to the paint tools, which ignore it, so the camera bookkeeping stays paired).
+    """
+
+    placed = QtCore.Signal(int)
+    status = QtCore.Signal(str)
+
+    def __init__(self, window, layer_for: Callable[[str], LandmarkLayer | None]) -> None:
+        super().__init__(window)
+        self.window = window
+        self.layer_for = layer_for
+        self._press: QtCore.QPointF | None = None
+        self._drag: tuple[str, int] | None = None
+        window.viewport.widget.installEventFilter(self)
+
+    @property
+    def active(self) -> bool:
+        return self.window.tools.tool == "landmark"
+
+    def _layer(self):
+        key = self.window.workspace.active_key
+        layer = self.layer_for(key) if key else None
+        return key, layer
+
+    def grab(self, x: float, y: float) -> int | None:
+        """The landmark of the active layer projecting within :data:`GRAB_PX` of (x, y)."""
+        key, layer = self._layer()
+        vp = self.window.viewport
+        if layer is None or not len(layer) or not vp.has(key):
+            return None
+        d = vp.world_to_display(key, layer.points)
+        ratio = vp.plotter.devicePixelRatioF()
+        h = vp.plotter.render_window.GetSize()[1]
+        xy = np.c_[d[:, 0] / ratio, (h - 1 - d[:, 1]) / ratio]
+        dist = np.hypot(xy[:, 0] - x, xy[:, 1] - y)
+        i = int(np.argmin(dist))
+        return i if dist[i] <= GRAB_PX else None
+
+    def place(self, x: float, y: float) -> int | None:
+        """Place a landmark at the surface point under (x, y) on the active layer's mesh."""
+        key, layer = self._layer()
+        if layer is None:
+            self.status.emit("landmarks go on the atlas: make the atlas the edited mesh")
+            return None
+        pick = self.window.viewport.pick(x, y)
+        if pick is None or pick.key != key:
+            self.status.emit("nothing under the cursor: click on the surface to place a landmark")
+            return None
+        i = layer.add(pick.position)
+        self.placed.emit(i)
+        self.status.emit(f"placed {layer.labels[i]}")
+        return i
+
+    def eventFilter(self, obj, ev) -> bool:  # noqa: N802 - Qt API
+        if not self.active:
+            return False
+        E = QtCore.QEvent.Type
+        et = ev.type()
+        left = QtCore.Qt.MouseButton.LeftButton
+        if et == E.MouseButtonPress and ev.button() == left:
+            pos = ev.position()
+            self._press = pos
+            i = self.grab(pos.x(), pos.y())
+            if i is not None:
+                key, layer = self._layer()
+                layer.begin_move(i)
+                self._drag = (key, i)
+                return True
+            return False
+        if et == E.MouseMove and self._drag is not None:
+            key, i = self._drag
+            pos = ev.position()
+            pick = self.window.viewport.pick(pos.x(), pos.y())
+            layer = self.layer_for(key)
+            if pick is not None and pick.key == key and layer is not None:
+                layer.move_to(i, pick.position)  # along the surface: always a surface point
+            return True
+        if et == E.MouseButtonRelease and ev.button() == left:
+            press, self._press = self._press, None
+            if self._drag is not None:
+                key, _i = self._drag
+                self._drag = None
+                layer = self.layer_for(key)
+                if layer is not None:
+                    layer.end_move()
+                return True
+            pos = ev.position()
+            if press is not None and abs(pos.x() - press.x()) + abs(pos.y() - press.y()) <= CLICK_SLOP:
+                self.place(pos.x(), pos.y())
+            return False
+        return False
+
+
+class LandmarksPanel(QtWidgets.QWidget):
+    """The landmark table: atlas landmarks (editable) or a result's transferred ones."""
+
+    rename_requested = QtCore.Signal(int, str)
+    delete_requested = QtCore.Signal(int)
+    save_requested = QtCore.Signal()
+    load_truth_requested = QtCore.Signal()
+
+    def __init__(self, parent=None) -> None:
+        super().__init__(parent)
+        self.title = QtWidgets.QLabel("")
+        self.title.setWordWrap(True)
+        self.table = QtWidgets.QTableWidget(0, 5)
+        self.table.setHorizontalHeaderLabels(["label", "x", "y", "z", "error"])
+        self.table.horizontalHeader().setStretchLastSection(True)
+        self.table.setSelectionBehavior(QtWidgets.QAbstractItemView.SelectionBehavior.SelectRows)
+        self.table.itemChanged.connect(self._item_changed)
+        self.table.setToolTip("The landmarks: double-click a label to rename it (undoable); with a truth "
+                              "file, the error of each transferred landmark")
+        self.delete_button = QtWidgets.QPushButton("Delete")
+        self.delete_button.setToolTip("Delete the selected landmark (undoable)")
+        self.delete_button.clicked.connect(self._delete)
+        self.save_button = QtWidgets.QPushButton("Save")
+        self.save_button.setToolTip("Save the atlas landmarks beside the atlas (<atlas stem>.mrk.json)")
+        self.save_button.clicked.connect(self.save_requested)
+        self.truth_button = QtWidgets.QPushButton("Load truth…")
+        self.truth_button.setToolTip("The patient's true landmarks: error vectors and the error column")
+        self.truth_button.clicked.connect(self.load_truth_requested)
+        self.summary = QtWidgets.QLabel("")
+        self.summary.setWordWrap(True)
+        row = QtWidgets.QHBoxLayout()
+        for b in (self.delete_button, self.save_button, self.truth_button):
+            row.addWidget(b)
+        lay = QtWidgets.QVBoxLayout(self)
+        lay.addWidget(self.title)
+        lay.addWidget(self.table, 1)
+        lay.addLayout(row)
+        lay.addWidget(self.summary)
+        self.editable = False
+        self._filling = False
+
+    def show_rows(self, title: str, labels, points, errors=None, *, editable: bool) -> None:
+        self.editable = editable
+        self.title.setText(title)
+        self._filling = True
+        try:
+            self.table.setRowCount(len(labels))
+            err = dict(errors or {})
+            for r, (lab, p) in enumerate(zip(labels, points)):
+                cells = [str(lab)] + [f"{v:.2f}" for v in p] + [f"{err[lab]:.3f}" if lab in err else ""]
+                for c, text in enumerate(cells):
+                    item = QtWidgets.QTableWidgetItem(text)
+                    flags = QtCore.Qt.ItemFlag.ItemIsSelectable | QtCore.Qt.ItemFlag.ItemIsEnabled
+                    if c == 0 and editable:
+                        flags |= QtCore.Qt.ItemFlag.ItemIsEditable
+                    item.setFlags(flags)
+                    self.table.setItem(r, c, item)
+        finally:
+            self._filling = False
+        self.table.setColumnHidden(4, not errors)
+        self.delete_button.setEnabled(editable)
+        self.save_button.setEnabled(editable)
+        self.truth_button.setEnabled(not editable)
+        if errors:
+            e = np.array(list(err.values()))
+            self.summary.setText(f"{len(e)} matched: mean {e.mean():.3f}, median {np.median(e):.3f}, "
+                                 f"max {e.max():.3f}")
+        else:
+            self.summary.setText("")
+
+    def error_of(self, row: int) -> str:
+        item = self.table.item(row, 4)
+        return item.text() if item is not None else ""
+
+    def _item_changed(self, item) -> None:
+        if not self._filling and self.editable and item.column() == 0:
+            self.rename_requested.emit(item.row(), item.text())
+
+    def _delete(self) -> None:
+        rows = sorted({i.row() for i in self.table.selectedIndexes()})
+        if rows:
+            self.delete_requested.emit(rows[0])
+
+
+class Landmarks(QtCore.QObject):
+    """The window's landmarks: the atlas layer (editable, saved beside the atlas) and the
+    result's transferred landmarks (shown with labels; errors against a truth file)."""
+
+    def __init__(self, window) -> None:
+        super().__init__(window)
+        self.window = window
+        self.atlas: LandmarkLayer = LandmarkLayer()
+        self._atlas_doc = None
+        self.panel = LandmarksPanel()
+        window.add_dock("landmarks", "Landmarks", self.panel, QtCore.Qt.DockWidgetArea.RightDockWidgetArea)
+        self.tool = LandmarkTool(window, self.layer_for)
+        self.tool.status.connect(lambda m: window.statusBar().showMessage(m, 4000))
+        self.panel.rename_requested.connect(lambda i, t: self.atlas.rename(i, t) or self.refresh())
+        self.panel.delete_requested.connect(lambda i: self.atlas.delete(i))  # the current layer
+        self.panel.save_requested.connect(self.save)
+        self.panel.load_truth_requested.connect(self.choose_truth)
+        window.document_changed.connect(self._on_document_changed)
+
+    # -- the layers -------------------------------------------------------------------------
+    def layer_for(self, key: str) -> LandmarkLayer | None:
+        return self.atlas if key == "atlas" and "atlas" in self.window.documents else None
+
+    def set_atlas_layer(self, layer: LandmarkLayer) -> None:
+        layer.listeners[:] = [self._on_layer]
+        self.atlas = layer
+        self._on_layer("loaded")
+
+    def atlas_landmarks(self) -> LandmarkSet | None:
+        """The editor's atlas landmarks (for a run with the editor's atlas), or None."""
+        return self.atlas.to_set() if len(self.atlas) else None
+
+    @property
+    def handles_undo(self) -> bool:
+        """Undo / redo go to the landmark history while the Landmark tool edits the atlas."""
+        return self.window.tools.tool == "landmark" and self.window.workspace.active_key == "atlas"
+
+    def _on_layer(self, what: str) -> None:
+        self.draw_atlas(render=True)
+        if what != "moving":
+            self.refresh()
+            self.window._update_title()
+
+    def draw_atlas(self, *, render: bool = True) -> None:
+        vp = self.window.viewport
+        if "atlas" not in self.window.documents or not vp.has("atlas"):
+            vp.remove_markers(ATLAS_MARKERS, render=render)
+            return
+        vp.show_markers(ATLAS_MARKERS, "atlas", self.atlas.points, self.atlas.labels, render=render)
+
+    def _on_document_changed(self, key: str, what: str) -> None:
+        if key == "atlas" and what == "loaded":
+            doc = self.window.documents.get("atlas")
+            if doc is not self._atlas_doc:
+                self._atlas_doc = doc
+                self._load_sidecar(doc)
+        if key == "result" and what == "loaded":
+            self.draw_result()
+        if what in ("loaded", "saved"):
+            self.refresh()
+
+    def _load_sidecar(self, doc) -> None:
+        side = landmark_sidecar(doc.path) if doc is not None and doc.path is not None else None
+        layer = LandmarkLayer(path=sidecar_path(doc.path) if doc is not None and doc.path else None)
+        if side is not None:
+            try:
+                layer = LandmarkLayer.load(side)
+            except AtlassegError as exc:
+                self.window.show_error(str(exc), title="Cannot read the atlas landmarks")
+        self.set_atlas_layer(layer)
+
+    # -- the result -------------------------------------------------------------------------
+    def _controller(self):
+        seg = getattr(self.window, "segment", None)
+        return seg.controller if seg is not None else None
+
+    def result_landmarks(self):
+        c = self._controller()
+        return c.run.landmarks if c is not None and c.run is not None else None
+
+    def draw_result(self, *, render: bool = True) -> None:
+        vp = self.window.viewport
+        lm = self.result_landmarks()
+        if lm is None or not vp.has("result"):
+            vp.remove_markers(RESULT_MARKERS, render=render)
+            return
+        errs = self._controller().landmark_errors
+        lines = None
+        if errs is not None and errs.vectors is not None:
+            truth = self._controller().landmark_truth
+            t_idx = {lab: i for i, lab in enumerate(truth.labels)}
+            if errs.matched_by == "label":
+                starts = np.array([truth.points[t_idx[n]] for n in errs.labels]).reshape(-1, 3)
+            else:
+                starts = truth.points
+            lines = np.stack([starts, starts + errs.vectors], axis=1)
+        vp.show_markers(RESULT_MARKERS, "result", lm.landmarks.points, lm.landmarks.labels,
+                        color=(0.2, 1.0, 0.5), lines=lines, render=render)
+
+    def choose_truth(self) -> None:
+        start = str(self.window.settings.value("last_dir", "", type=str) or Path.cwd())
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(self.window, "Load true landmarks", start,
+                                                        f"{LANDMARK_FILTER};;All files (*)")
+        if path:
+            self.load_truth(path)
+
+    def load_truth(self, path) -> bool:
+        c = self._controller()
+        if c is None or self.result_landmarks() is None:
+            self.window.show_error("no transferred landmarks yet: run a segmentation with an atlas that has "
+                                   "landmarks", title="Cannot load the true landmarks")
+            return False
+        try:
+            c.load_landmark_truth(path)
+        except AtlassegError as exc:
+            self.window.show_error(str(exc), title="Cannot load the true landmarks")
+            return False
+        self.draw_result()
+        self.refresh()
+        return True
+
+    # -- the panel --------------------------------------------------------------------------
+    def refresh(self) -> None:
+        key = self.window.workspace.active_key
+        if key == "result" and self.result_landmarks() is not None:
+            lm = self.result_landmarks().landmarks
+            errs = self._controller().landmark_errors
+            errors = dict(zip(errs.labels, errs.errors.tolist())) if errs is not None else None
+            self.panel.show_rows(f"{len(lm)} landmarks transferred onto the patient", lm.labels, lm.points,
+                                 errors, editable=False)
+            return
+        name = self.atlas.path.name if self.atlas.path else "not saved yet"
+        dirty = " (unsaved)" if self.atlas.dirty and len(self.atlas) else ""
+        self.panel.show_rows(f"atlas landmarks: {len(self.atlas)} · {name}{dirty} — Landmark tool (K): "
+                             "click the surface to place, drag one to move", self.atlas.labels,
+                             self.atlas.points, None, editable="atlas" in self.window.documents)
+
+    def save(self) -> bool:
+        """Save the atlas landmarks beside the atlas (atomic); errors in a dialog."""
+        doc = self.window.documents.get("atlas")
+        target = self.atlas.path
+        if target is None and doc is not None and doc.path is not None:
+            target = sidecar_path(doc.path)
+        if target is None:
+            path, _ = QtWidgets.QFileDialog.getSaveFileName(self.window, "Save the atlas landmarks",
+                                                            "atlas.mrk.json", LANDMARK_FILTER)
+            if not path:
+                return False
+            target = Path(path)
+        try:
+            out = self.atlas.save(target)
+        except AtlassegError as exc:
+            self.window.show_error(str(exc), title="Cannot save the landmarks")
+            return False
+        self.window.statusBar().showMessage(f"saved {len(self.atlas)} landmarks to {out}", 5000)
+        return True
+
+
+def install(window) -> Landmarks:
+    existing = getattr(window, "landmarks", None)
+    if isinstance(existing, Landmarks):
+        return existing
+    lm = Landmarks(window)
+    window.landmarks = lm
+    return lm

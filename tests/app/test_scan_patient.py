@@ -1,0 +1,98 @@
+"""A scan as the patient in the GUI: File > Open of a small synthetic volume gives the bone
+surface as the patient document (its Volume kept), a run segments it, and Export > Label map
+writes the labels on exactly the scan's grid (.seg.nrrd and .nii.gz), errors in a dialog."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.gui
+
+from tests.app.gui_helpers import small_params  # noqa: E402
+from tests.synthetic_ct import balls, centre_of_grid  # noqa: E402
+
+
+def same_grid(a, b) -> bool:
+    """The same voxel grid to float precision (the files store 6-9 digits)."""
+    return (a.size == b.size and np.allclose(a.spacing, b.spacing, atol=1e-6)
+            and np.allclose(a.origin, b.origin, atol=1e-5) and np.allclose(a.direction, b.direction, atol=1e-6))
+
+
+@pytest.fixture(scope="module")
+def scan_files(tmp_path_factory):
+    """Two fused balls (0.8 x 1.1 x 1.4 mm voxels, oblique) as a .nii.gz, and an atlas: the
+    same bone surface labelled left / right of a plane."""
+    import SimpleITK as sitk
+
+    from atlasseg.core.io import write_mesh
+    from atlasseg.core.mesh import Label, LabelTable
+    from atlasseg.core.volume_surface import bone_surface
+
+    c = centre_of_grid(balls([[0, 0, 0]], [1]))
+    vol = balls([c + [-4, 0, 0], c + [6, 0, 0]], [8.0, 6.0], noise=20.0)
+    d = tmp_path_factory.mktemp("scan")
+    path = d / "head.nii.gz"
+    sitk.WriteImage(vol.to_sitk(), str(path))
+    m = bone_surface(vol).mesh
+    lab = np.where(m.points[:, 0] > c[0] + 1, 2, 1).astype(np.int32)
+    table = LabelTable((Label(1, "left ball", (230, 60, 60)), Label(2, "right ball", (60, 60, 230))))
+    write_mesh(m.with_labels(lab, table), d / "balls_atlas.vtp", color_table=True)
+    return {"scan": path, "atlas": d / "balls_atlas.vtp", "centre": c}
+
+
+@pytest.fixture
+def seg(make_window):
+    from atlasseg.app.segment import install
+
+    win = make_window(interactive=False)
+    wf = install(win)
+    yield win, wf
+    win.close()
+
+
+def test_open_scan_segment_and_export_labelmap(seg, qtbot, scan_files, tmp_path, dialogs):
+    from atlasseg.core.io.volumes import read_labelmap, read_volume
+
+    win, wf = seg
+    assert win.open_file(scan_files["scan"], "patient")
+    doc = win.documents["patient"]
+    volume, surf = doc.scan
+    assert doc.units == "mm" and doc.n_points == surf.mesh.n_points > 500
+    # the surface is in the scan's LPS mm: the balls' rims (radius 8 around c - 4 x)
+    r = np.linalg.norm(doc.points - (scan_files["centre"] + [-4, 0, 0]), axis=1)
+    assert np.isclose(np.percentile(r, 5), 8.0, atol=1.0)
+    ctl = wf.controller
+    assert ctl.patient_scan is doc.scan and ctl.patient_mesh is doc.mesh  # the Segment dock took it
+    ctl.set_atlas_path(scan_files["atlas"])
+    wf.run_panel.params_panel.set_params(small_params())
+    with qtbot.waitSignal(ctl.run_finished, timeout=120_000):
+        wf.run_panel.run_button.click()
+    qtbot.waitUntil(lambda: not ctl.running, timeout=10_000)
+    assert ctl.run.scan is doc.scan and wf.labelmap_action.isEnabled()
+
+    for name in ("head_labels.seg.nrrd", "head_labels.nii.gz"):
+        out = tmp_path / name
+        assert wf.write_labelmap(out), dialogs["warning"]
+        lm, table = read_labelmap(out)
+        assert same_grid(lm, volume), name  # size, spacing, origin, direction of the input
+        assert {t.name for t in table} >= {"left ball", "right ball"}
+        labels = np.asarray(lm.array)
+        assert set(np.unique(labels[surf.mask])) <= {1, 2} and not labels[~surf.mask].any()
+        # the voxels left of the plane are mostly the left ball
+        world = lm.world(np.argwhere(surf.mask)[:, ::-1].astype(float))
+        left = world[:, 0] < scan_files["centre"][0] - 3
+        assert np.mean(labels[surf.mask][left] == 1) > 0.95
+    assert same_grid(read_volume(scan_files["scan"]), volume)
+
+    # a bad file name: one line in a dialog, nothing written
+    assert not wf.write_labelmap(tmp_path / "labels.txt")
+    assert dialogs["warning"] or win.errors
+    assert not (tmp_path / "labels.txt").exists()
+
+
+def test_labelmap_needs_a_scan_patient(seg, tmp_path):
+    win, wf = seg
+    assert not wf.labelmap_action.isEnabled()
+    assert not wf.write_labelmap(tmp_path / "x.seg.nrrd")
+    assert "run the segmentation first" in win.errors[-1]
