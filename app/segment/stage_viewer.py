@@ -119,6 +119,19 @@ class StageViewer(QtWidgets.QWidget):
         top.addWidget(self.stage_tabs, 1)
         top.addWidget(QtWidgets.QLabel("atlas opacity"))
         top.addWidget(self.opacity_slider)
+        # a scan patient: one CT slice with the label map over it (Labels stage)
+        self.slice_box = QtWidgets.QCheckBox("CT slice")
+        self.slice_box.setToolTip("Labels stage of a scan patient: one slice of the CT with the label map "
+                                  "overlaid, in place in the 3-D view")
+        self.slice_box.toggled.connect(lambda _on: self._slice_changed())
+        self.slice_slider = QtWidgets.QSlider(QtCore.Qt.Orientation.Horizontal)
+        self.slice_slider.setToolTip("Which slice of the scan (along its third axis)")
+        self.slice_slider.valueChanged.connect(lambda _v: self._slice_changed())
+        top.addWidget(self.slice_box)
+        top.addWidget(self.slice_slider)
+        self._labelmap = None  # (run, (nk, nj, ni) labels) of the last slice drawn
+        self.slice_box.setVisible(False)
+        self.slice_slider.setVisible(False)
 
         self.view = SegmentViewport(self)
         self.compare_view = SegmentViewport(self, title="left: no registration · right: rigid only")
@@ -257,6 +270,7 @@ class StageViewer(QtWidgets.QWidget):
         if new_run or force:
             self._shown_run = run
             self._shown_stage = None
+            self._sync_slice_controls(run)
             self.info.setText(format_info(run, self.controller.uncertain_threshold))
             self._draw_pair()
         self.refresh_stage(force=new_run or force)
@@ -308,6 +322,57 @@ class StageViewer(QtWidgets.QWidget):
                 v.update_colors("patient", review.label_rgba(atlas, stages["labels"].patient_labels), None,
                                 render=False)
             self.update_label_colors(render=False)
+            if self.slice_box.isChecked():
+                self.draw_slice(render=False)
+            v.render()
+
+    # -- the CT slice (a scan patient) -------------------------------------------------------
+    def _sync_slice_controls(self, run) -> None:
+        scan = run.scan if run is not None else None
+        self._labelmap = None
+        self.slice_box.setVisible(scan is not None)
+        self.slice_slider.setVisible(scan is not None)
+        if scan is not None:
+            nk = scan[0].array.shape[0]
+            with QtCore.QSignalBlocker(self.slice_slider):
+                self.slice_slider.setRange(0, nk - 1)
+                self.slice_slider.setValue(nk // 2)
+
+    def _slice_changed(self) -> None:
+        if self.stage != "labels" and self.slice_box.isChecked():
+            self.set_stage("labels")
+            return
+        self.draw_slice()
+
+    def slice_labels(self, *, refresh: bool = False):
+        """The label map of the current (corrected) result on the scan grid, cached per run."""
+        run = self.controller.run
+        if run is None or run.scan is None:
+            return None
+        if refresh or self._labelmap is None or self._labelmap[0] is not run:
+            from atlasseg.core.labelmap import labelmap_from_surface
+
+            volume, surf = run.scan
+            mesh = self.controller.result_mesh()
+            self._labelmap = (run, np.asarray(labelmap_from_surface(volume, surf.mask, mesh).array))
+        return self._labelmap[1]
+
+    def draw_slice(self, *, render: bool = True) -> None:
+        """Show (or remove) the CT slice with the label map in the Labels stage view."""
+        from atlasseg.app.segment.ct_slice import slice_mesh
+
+        v = self.view
+        run = self.controller.run
+        if not self.slice_box.isChecked() or run is None or run.scan is None or self.stage != "labels":
+            if v.has("ct_slice"):
+                v.remove("ct_slice", render=render)
+            return
+        labels = self.slice_labels(refresh=not v.has("ct_slice"))
+        doc = self.controller.document
+        table = doc.table if doc is not None else run.result.mesh.table
+        pts, faces, rgba = slice_mesh(run.scan[0], labels, self.slice_slider.value(), table)
+        v.show_mesh("ct_slice", pts, faces, rgba, 1.0, reset_camera=False, render=False)
+        if render:
             v.render()
 
     def _draw_input_patient(self, patient) -> None:

@@ -85,6 +85,32 @@ def test_open_scan_segment_and_export_labelmap(seg, qtbot, scan_files, tmp_path,
         assert np.mean(labels[surf.mask][left] == 1) > 0.95
     assert same_grid(read_volume(scan_files["scan"]), volume)
 
+    # the stage viewer: one CT slice with the label map overlaid, on the scan's plane k
+    sv = wf.stage_viewer
+    assert sv.slice_box.isVisibleTo(sv)
+    sv.set_stage("labels")
+    k = volume.size[2] // 2
+    sv.slice_slider.setValue(k)
+    sv.slice_box.setChecked(True)
+    assert sv.view.has("ct_slice")
+    shown = sv.view._meshes["ct_slice"]
+    pts = np.asarray(shown.poly.points)
+    ijk = volume.index(pts)
+    assert np.allclose(ijk[:, 2], k, atol=1e-6) and len(pts) == volume.size[0] * volume.size[1]
+    labels = sv.slice_labels()[k].ravel()
+    rgba = np.asarray(shown.rgba)
+    left, right = [np.array(ctl.document.table.get(i).color, dtype=float) for i in (1, 2)]
+    for lid, col in ((1, left), (2, right)):
+        sel = labels == lid
+        assert sel.any()
+        # blended towards the label's colour: nearer it than to the other label's
+        other = right if lid == 1 else left
+        assert np.mean(np.linalg.norm(rgba[sel, :3] - col, axis=1)
+                       < np.linalg.norm(rgba[sel, :3] - other, axis=1)) > 0.99
+    assert (rgba[labels == 0, 0] == rgba[labels == 0, 1]).all()  # unlabelled: grey
+    sv.slice_box.setChecked(False)
+    assert not sv.view.has("ct_slice")
+
     # a bad file name: one line in a dialog, nothing written
     assert not wf.write_labelmap(tmp_path / "labels.txt")
     assert dialogs["warning"] or win.errors
