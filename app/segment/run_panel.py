@@ -9,8 +9,10 @@ from PySide6 import QtCore, QtWidgets
 from atlasseg.app.segment.params_panel import ParamsPanel
 from atlasseg.core.errors import AtlassegError
 from atlasseg.core.io import READ_FORMATS
+from atlasseg.core.io.volumes import VOLUME_FORMATS, is_volume_path
 
 MESH_FILTER = "Meshes ({})".format(" ".join(f"*{s}" for s in READ_FORMATS))
+SCAN_FILTER = "Meshes and scans ({})".format(" ".join(f"*{s}" for s in READ_FORMATS + VOLUME_FORMATS))
 
 
 class PathRow(QtWidgets.QWidget):
@@ -18,9 +20,10 @@ class PathRow(QtWidgets.QWidget):
 
     path_chosen = QtCore.Signal(str)
 
-    def __init__(self, path: str, title: str, parent=None) -> None:
+    def __init__(self, path: str, title: str, parent=None, *, file_filter: str = MESH_FILTER) -> None:
         super().__init__(parent)
         self.title = title
+        self.file_filter = file_filter
         self.edit = QtWidgets.QLineEdit(str(path))
         self.edit.editingFinished.connect(lambda: self.path_chosen.emit(self.edit.text()))
         browse = QtWidgets.QPushButton("…")
@@ -39,7 +42,7 @@ class PathRow(QtWidgets.QWidget):
     def browse(self) -> None:
         start = str(Path(self.edit.text()).parent)
         path, _ = QtWidgets.QFileDialog.getOpenFileName(self, f"Choose the {self.title}", start,
-                                                        f"{MESH_FILTER};;All files (*)")
+                                                        f"{self.file_filter};;All files (*)")
         if path:
             self.set_path(path)
             self.path_chosen.emit(path)
@@ -79,9 +82,10 @@ class RunPanel(QtWidgets.QWidget):
         self.fusion_note = QtWidgets.QLabel("")
         self.fusion_note.setWordWrap(True)
         more_lay.addWidget(self.fusion_note)
-        self.patient_row = PathRow(controller.patient_path, "patient")
-        self.patient_row.setToolTip("The patient surface mesh (default: the bundled sample patient)")
-        self.patient_row.path_chosen.connect(controller.set_patient_path)
+        self.patient_row = PathRow(controller.patient_path, "patient", file_filter=SCAN_FILTER)
+        self.patient_row.setToolTip("The patient surface mesh, or a scan (.nii/.nrrd/.mha or a DICOM folder: "
+                                    "its bone surface) (default: the bundled sample patient)")
+        self.patient_row.path_chosen.connect(self._patient_chosen)
 
         self.params_panel = ParamsPanel(controller.params)
         self.params_panel.params_changed.connect(controller.set_params)
@@ -201,6 +205,15 @@ class RunPanel(QtWidgets.QWidget):
                                                           f"{MESH_FILTER};;All files (*)")
         if paths:
             self.set_more_atlases(self.controller.extra_atlases + [Path(p) for p in paths])
+
+    #: a scan was chosen as the patient: the window opens it (threshold dialog) as the patient
+    scan_chosen = QtCore.Signal(str)
+
+    def _patient_chosen(self, path: str) -> None:
+        if path and is_volume_path(path):
+            self.scan_chosen.emit(path)
+        else:
+            self.controller.set_patient_path(path)
 
     def set_editor_atlas_available(self, available: bool) -> None:
         self.editor_atlas.setEnabled(available)

@@ -66,6 +66,7 @@ class SegmentWorkflow(QtCore.QObject):
         window.document_changed.connect(self._on_document_changed)
         self.run_panel.set_editor_atlas_available("atlas" in window.documents)
         self.run_panel.confirm_start = self._confirm_new_run
+        self.run_panel.scan_chosen.connect(self._open_scan_patient)
         self.review_panel.stages_requested.connect(lambda: self.show_stage(self.stage_viewer.stage))
         window.restore_workspace()  # the workspaces now have all their docks and pages
 
@@ -288,6 +289,11 @@ class SegmentWorkflow(QtCore.QObject):
         self.run_panel.set_editor_atlas_available(True)
         self.run_panel.editor_atlas.setChecked(True)
         self.window.statusBar().showMessage("the corrected result is now the atlas (unsaved)", 5000)
+
+    def _open_scan_patient(self, path: str) -> None:
+        """A scan typed or browsed in the Segment dock: open it (threshold dialog) as the patient."""
+        if not self.window.open_file(path, "patient"):
+            self.run_panel.sync_from_controller()  # back to the patient in use
 
     def _editor_landmarks(self):
         """The editor's atlas landmarks (unsaved edits included) when the run's atlas is the

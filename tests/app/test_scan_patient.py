@@ -55,7 +55,8 @@ def test_open_scan_segment_and_export_labelmap(seg, qtbot, scan_files, tmp_path,
     from atlasseg.core.io.volumes import read_labelmap, read_volume
 
     win, wf = seg
-    assert win.open_file(scan_files["scan"], "patient")
+    # a scan chosen in the Segment dock's patient row opens as the patient document
+    wf.run_panel.patient_row.path_chosen.emit(str(scan_files["scan"]))
     doc = win.documents["patient"]
     volume, surf = doc.scan
     assert doc.units == "mm" and doc.n_points == surf.mesh.n_points > 500
@@ -122,3 +123,24 @@ def test_labelmap_needs_a_scan_patient(seg, tmp_path):
     assert not wf.labelmap_action.isEnabled()
     assert not wf.write_labelmap(tmp_path / "x.seg.nrrd")
     assert "run the segmentation first" in win.errors[-1]
+
+
+def test_open_dicom_folder_as_the_patient(make_window, tmp_path):
+    """File > Open DICOM folder… (here open_file on the folder): the same surface in the same
+    LPS mm as the NIfTI path."""
+    from atlasseg.core.volume_surface import bone_surface
+    from tests.synthetic_ct import write_dicom_series
+
+    c = centre_of_grid(balls([[0, 0, 0]], [1], shape=(12, 24, 24)))
+    vol = balls([c], [7.0], shape=(12, 24, 24))
+    folder = tmp_path / "series"
+    write_dicom_series(vol, folder)
+    win = make_window(interactive=False)
+    assert win.open_file(folder, "patient")
+    doc = win.documents["patient"]
+    assert doc.scan is not None and doc.units == "mm" and win.workspace.active_key == "patient"
+    assert same_grid(doc.scan[0], vol)
+    ref = bone_surface(vol).mesh
+    assert abs(doc.n_points - ref.n_points) <= 0.02 * ref.n_points
+    assert np.allclose(doc.points.mean(axis=0), ref.points.mean(axis=0), atol=0.05)
+    win.close()
