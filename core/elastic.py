@@ -271,7 +271,7 @@ def _kernel_inplace(r2: np.ndarray, kernel: str) -> np.ndarray:
         np.sqrt(r2, out=r2)
     else:
         # r^2 log r = 0.5 * r2 * log(r2), 0 at r = 0
-        lg = np.log(np.maximum(r2, 1e-300))
+        lg = np.log(np.maximum(r2, np.finfo(r2.dtype).tiny))
         r2 *= lg
         r2 *= 0.5
     return r2
@@ -301,15 +301,17 @@ _GEMM_SINGLE_THREAD = 200_000
 _LOCAL = threading.local()
 
 
-def _buffer(size: int) -> np.ndarray:
-    buf = getattr(_LOCAL, "buf", None)
+def _buffer(size: int, dtype=np.float64) -> np.ndarray:
+    name = "buf" if dtype == np.float64 else "buf32"
+    buf = getattr(_LOCAL, name, None)
     if buf is None or buf.size < size:
-        buf = np.empty(size)
-        _LOCAL.buf = buf
+        buf = np.empty(size, dtype=dtype)
+        setattr(_LOCAL, name, buf)
     return buf
 
 
-def _kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, consume) -> None:
+def _kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, consume,
+                   single: bool = False) -> None:
     """Call ``consume(start, U)`` for row blocks of the (n, k) matrix ``U(|x - c_j|)``.
 
     Squared distances come from one small GEMM per block,
@@ -317,8 +319,12 @@ def _kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, c
     ~1e-6 of the mesh size in ``r`` at a control point itself), then ``U`` in place.
     Blocks have at most ``chunk_size`` rows and are small enough for single-threaded BLAS;
     a small thread pool runs them in parallel, each thread reusing one buffer (so
-    ``consume`` must not keep ``U``).
+    ``consume`` must not keep ``U``). ``single``: ``U`` in float32 from the float64
+    squared distances (no cancellation), about half the time; ~1e-6 relative. Only for
+    ``kernel="r"``: the large ``r**2 log r`` terms cancel against the affine part, so that
+    kernel is always evaluated in float64.
     """
+    single = single and kernel == "r"
     n, k = len(x), len(c)
     rows = max(1, min(int(chunk_size), _GEMM_SINGLE_THREAD // (5 * max(k, 1))))
     c_aug = np.empty((5, k))
@@ -336,6 +342,10 @@ def _kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, c
         d = _buffer(rows * k)[: m * k].reshape(m, k)
         np.matmul(xb, c_aug, out=d)
         np.maximum(d, 0.0, out=d)
+        if single:
+            d32 = _buffer(rows * k, np.float32)[: m * k].reshape(m, k)
+            d32[...] = d
+            d = d32
         consume(start, _kernel_inplace(d, kernel))
 
     starts = range(0, n, rows)
@@ -350,17 +360,20 @@ def _kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, c
 
 
 def _evaluate_kernel_sum(
-    x: np.ndarray, c: np.ndarray, weights: np.ndarray, kernel: str, chunk_size: int
+    x: np.ndarray, c: np.ndarray, weights: np.ndarray, kernel: str, chunk_size: int,
+    single: bool = False,
 ) -> np.ndarray:
     """``sum_i weights[i] U(|x - c_i|)`` for every row of ``x`` (both centred), in blocks
-    (:func:`_kernel_blocks`, then a second small GEMM with the weights per block)."""
-    w = np.ascontiguousarray(weights)
-    out = np.empty((len(x), w.shape[1]))
+    (:func:`_kernel_blocks`, then a second small GEMM with the weights per block; float32
+    kernel values and weights when ``single``)."""
+    single = single and kernel == "r"
+    w = np.ascontiguousarray(weights, dtype=np.float32 if single else np.float64)
+    out = np.empty((len(x), w.shape[1]), dtype=w.dtype)
 
     def consume(start: int, u: np.ndarray) -> None:
         np.matmul(u, w, out=out[start : start + len(u)])
 
-    _kernel_blocks(x, c, kernel, chunk_size, consume)
+    _kernel_blocks(x, c, kernel, chunk_size, consume, single)
     return out
 
 
@@ -369,20 +382,22 @@ class _FixedPointWarp:
 
     The registration warps the same atlas samples with a new spline on the same control
     points at every iteration of a round, so ``U(|x_i - c_j|)`` (n, k) is computed once
-    (float32: 4 n k bytes) and each evaluation is one GEMM. Float32 kernel values and
-    sums are ~1e-6 of the mesh size off the exact spline: enough for matching; the final
-    warp uses :meth:`ThinPlateSpline.__call__`.
+    (float32 for ``kernel="r"``: 4 n k bytes; float64 for ``r2logr``) and each evaluation
+    is one GEMM. Float32 kernel values and sums are ~1e-6 of the mesh size off the exact
+    spline: enough for matching.
     """
 
     def __init__(self, points: np.ndarray, control: np.ndarray, kernel: str, chunk_size: int):
         self.points, self.control = points, control
         self.centre = control.mean(axis=0)
-        self.u = np.empty((len(points), len(control)), dtype=np.float32)
+        dtype = np.float32 if kernel == "r" else np.float64  # as in _kernel_blocks
+        self.u = np.empty((len(points), len(control)), dtype=dtype)
 
         def consume(start: int, u: np.ndarray) -> None:
             self.u[start : start + len(u)] = u
 
-        _kernel_blocks(points - self.centre, control - self.centre, kernel, chunk_size, consume)
+        _kernel_blocks(points - self.centre, control - self.centre, kernel, chunk_size, consume,
+                       single=True)
 
     def __call__(self, spline: ThinPlateSpline) -> np.ndarray:
         """(n, 3) ``spline`` at the points; its control points must be this set's."""
@@ -390,7 +405,7 @@ class _FixedPointWarp:
             raise RegistrationError("spline control points differ from the stored kernel's")
         out = np.einsum("ij,jk->ik", self.points, spline.affine[:3]) + spline.affine[3]
         with serial_blas():
-            out += self.u @ spline.weights.astype(np.float32)
+            out += self.u @ spline.weights.astype(self.u.dtype)
         return out
 
 
@@ -445,8 +460,13 @@ class ThinPlateSpline:
         k = _kernel_inplace(_sq_dists(c, np.ascontiguousarray(c.T)), self.kernel)
         return float(math.sqrt(abs(np.einsum("ij,ik,kj->", self.weights, k, self.weights))))
 
-    def __call__(self, points, *, chunk_size: int = 20000) -> np.ndarray:
-        """Map ``points`` (n, 3) -> (n, 3), evaluating at most ``chunk_size`` rows at a time."""
+    def __call__(self, points, *, chunk_size: int = 20000, single: bool = False) -> np.ndarray:
+        """Map ``points`` (n, 3) -> (n, 3), evaluating at most ``chunk_size`` rows at a time.
+
+        ``single``: the kernel part in float32 (from float64 distances): about twice as
+        fast, ~1e-6 of the mesh size off (the registration's final warp of every vertex);
+        ``kernel="r"`` only, ``r2logr`` is always evaluated in float64.
+        """
         pts = _check_points(points, "points")
         # einsum, not BLAS: a threaded GEMM here wakes a second OpenBLAS pool that then
         # competes with scipy's LAPACK threads (severe slow-downs on 2 cores)
@@ -454,7 +474,8 @@ class ThinPlateSpline:
         if not len(self.control) or not len(pts):
             return out
         c = self.control - self._centre
-        out += _evaluate_kernel_sum(pts - self._centre, c, self.weights, self.kernel, chunk_size)
+        out += _evaluate_kernel_sum(pts - self._centre, c, self.weights, self.kernel, chunk_size,
+                                    single)
         return out
 
 
@@ -1150,7 +1171,7 @@ class _RoundFit:
         GEMM with the round's stored kernel matrix when it fits in a quarter of
         ``memory_limit_mb``, else a direct evaluation."""
         s_pts = self.prob.s_pts
-        if 4 * len(s_pts) * spline.n_control > self.p.memory_limit_mb * 2**20 / 4:
+        if 8 * len(s_pts) * spline.n_control > self.p.memory_limit_mb * 2**20 / 2:
             return spline(s_pts, chunk_size=self.prob.chunk)
         if self._samples is None:
             self._samples = _FixedPointWarp(s_pts, spline.control, self.p.kernel, self.prob.chunk)
@@ -1229,7 +1250,7 @@ def iter_register_elastic(
                 f"round {r + 1}/{len(sizes)}, iteration {it + 1}/{iters[r]}: {fit.n_used}/{kr} "
                 f"control points, smoothing {lam:.3g}, cutoff {m.cut:.3g}",
             )
-    warped = spline(src, chunk_size=prob.chunk)
+    warped = spline(src, chunk_size=prob.chunk, single=True)
     rms_after, kept_after, cut_after = _fit_rms(prob, warped, p)
     messages.append(f"{len(sizes)} rounds, {fit.n_used}/{k} control points used, "
                     f"matched RMS {rms_before:.4g} -> {rms_after:.4g}")

@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Generator
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from atlasseg.core.elastic import ElasticResult, iter_register_elastic
 from atlasseg.core.errors import AtlassegError, ConfigError, MissingLabelsError
@@ -26,8 +25,14 @@ from atlasseg.core.mesh import LabelledMesh, LabelTable
 from atlasseg.core.params import SegmentParams
 from atlasseg.core.progress import Progress, run_to_end
 from atlasseg.core.rigid import RigidResult, iter_register_rigid
-from atlasseg.core.threads import kdtree_workers
-from atlasseg.core.transfer import TransferResult, absent_labels, label_coverage, transfer_labels
+from atlasseg.core.transfer import (  # noqa: F401  (nearest_labels: re-exported)
+    TransferResult,
+    absent_labels,
+    donor_query,
+    label_coverage,
+    nearest_labels,
+    transfer_labels,
+)
 
 STAGES = ("input", "rigid", "elastic", "labels")
 
@@ -96,33 +101,6 @@ class SegmentResult:
         }
 
 
-def nearest_labels(source_points: np.ndarray, source_labels: np.ndarray, target_points: np.ndarray,
-                   tree: cKDTree | None = None, *, eps: float = 0.0) -> np.ndarray:
-    """Plain FNN: each target point takes the label of its nearest labelled source point.
-
-    Parameters
-    ----------
-    source_points : (s, 3) float
-    source_labels : (s,) int
-    target_points : (n, 3) float
-    eps : float
-        Approximate search: the neighbour found is within (1 + eps) times the nearest
-        distance. Used for the unregistered stage, whose far-apart clouds make exact
-        KD-tree queries slow.
-
-    Returns
-    -------
-    (n,) int32
-    """
-    keep = source_labels > 0
-    pts = source_points[keep] if not keep.all() else source_points
-    labs = source_labels[keep] if not keep.all() else source_labels
-    if tree is None:
-        tree = cKDTree(pts)
-    _, idx = tree.query(target_points, eps=eps, workers=kdtree_workers(len(target_points)))
-    return np.asarray(labs[idx], dtype=np.int32)
-
-
 def check_inputs(atlas: LabelledMesh, patient: LabelledMesh) -> None:
     """Refuse an atlas without labels; everything else was checked by LabelledMesh."""
     if not atlas.has_labels or not np.any(atlas.labels > 0):
@@ -181,17 +159,20 @@ def _labels_stage(atlas, patient, warped, params, notes, patient_normals=None):
     atlas_normals = outward_normals(warped, atlas.faces)
     coverage: dict[int, float] = {}
     absent: tuple[int, ...] = ()
+    # one nearest-donor search from every patient vertex, shared by the coverage and the vote
+    nearest = donor_query(warped, atlas.labels, patient.points)
     if p.absent.enabled:
         coverage = label_coverage(warped, atlas.labels, atlas_normals, patient.points,
                                   patient.faces,
                                   outward_normals(patient.points, patient.faces, patient_normals),
-                                  params=p.absent, atlas_faces=atlas.faces)
+                                  params=p.absent, atlas_faces=atlas.faces, nearest=nearest)
         absent = tuple(i for i in absent_labels(coverage, p.absent) if i not in excluded)
     if absent:
         names = ", ".join(atlas.table.name_of(i) for i in absent)
         notes.append(f"atlas labels without a patient counterpart left out: {names}")
     transfer = transfer_labels(warped, atlas.labels, patient.points, patient.faces, params=p,
-                               source_normals=atlas_normals, exclude=excluded + absent)
+                               source_normals=atlas_normals, exclude=excluded + absent,
+                               nearest=nearest)
     return transfer, absent, excluded, coverage
 
 

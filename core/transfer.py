@@ -285,9 +285,57 @@ def _islands(
     return small[comp], int(small.sum())
 
 
+def nearest_labels(source_points: np.ndarray, source_labels: np.ndarray, target_points: np.ndarray,
+                   tree: cKDTree | None = None, *, eps: float = 0.0) -> np.ndarray:
+    """Plain FNN: each target point takes the label of its nearest labelled source point.
+
+    Parameters
+    ----------
+    source_points : (s, 3) float
+    source_labels : (s,) int
+    target_points : (n, 3) float
+    eps : float
+        Approximate search: the neighbour found is within (1 + eps) times the nearest
+        distance. Used for the unregistered stage, whose far-apart clouds make exact
+        KD-tree queries slow.
+
+    Returns
+    -------
+    (n,) int32
+    """
+    keep = source_labels > 0
+    pts = source_points[keep] if not keep.all() else source_points
+    labs = source_labels[keep] if not keep.all() else source_labels
+    if tree is None:
+        tree = cKDTree(pts)
+    _, idx = tree.query(target_points, eps=eps, workers=kdtree_workers(len(target_points)))
+    return np.asarray(labs[idx], dtype=np.int32)
+
+
+def donor_query(source_points, source_labels, target_points) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest labelled source point of every target point, for sharing one search
+    between :func:`label_coverage` and :func:`transfer_labels` (their ``nearest=``).
+
+    Returns
+    -------
+    dist : (n,) float64
+        Distance to the nearest source point with label > 0.
+    donor : (n,) int64
+        Its index into ``source_points`` (not into the labelled subset).
+    """
+    lab = np.asarray(source_labels)
+    donors = np.flatnonzero(lab > 0)
+    tgt = np.asarray(target_points, dtype=np.float64)
+    if not len(donors) or not len(tgt):
+        return np.full(len(tgt), np.inf), np.zeros(len(tgt), dtype=np.int64)
+    d, j = cKDTree(np.asarray(source_points, dtype=np.float64)[donors]).query(
+        tgt, workers=kdtree_workers(len(tgt)))
+    return d, donors[j]
+
+
 def label_coverage(
     atlas_points, atlas_labels, atlas_normals, patient_points, patient_faces, patient_normals,
-    *, params: AbsentParams = AbsentParams(), atlas_faces=None,
+    *, params: AbsentParams = AbsentParams(), atlas_faces=None, nearest=None,
 ) -> dict[int, float]:
     """Per atlas label, how much of it the patient has: claimed patient area / label area.
 
@@ -310,6 +358,8 @@ def label_coverage(
     patient_faces : (m, 3) int
     atlas_faces : (f, 3) int, optional
         For the atlas areas (else every atlas vertex weighs the patient's mean area).
+    nearest : (dist (n,), donor (n,)), optional
+        :func:`donor_query` of these points, if already done.
 
     Returns
     -------
@@ -321,8 +371,11 @@ def label_coverage(
     donors = np.flatnonzero(lab > 0)
     if not len(donors) or not len(tgt):
         return {}
-    d, j = cKDTree(pts[donors]).query(tgt, workers=kdtree_workers(len(tgt)))
-    dots = np.einsum("ij,ij->i", np.asarray(patient_normals), np.asarray(atlas_normals)[donors[j]])
+    if nearest is None:
+        nearest = donor_query(pts, lab, tgt)
+    d, dj = nearest
+    j = np.searchsorted(donors, dj)  # the donor's rank among the labelled vertices
+    dots = np.einsum("ij,ij->i", np.asarray(patient_normals), np.asarray(atlas_normals)[dj])
     if np.median(dots) < 0:
         dots = -dots  # one of the two meshes is oriented inward
     ok = dots > params.normal_agreement
@@ -470,6 +523,7 @@ def transfer_labels(
     params: TransferParams = TransferParams(),
     source_normals=None,
     exclude=(),
+    nearest=None,
 ) -> TransferResult:
     """Transfer per-vertex labels from the warped atlas onto the patient mesh.
 
@@ -488,6 +542,9 @@ def transfer_labels(
         Outward unit normals of the warped atlas; enable the inner-surface rule.
     exclude : iterable of int
         Atlas label ids that are no donors (absent or excluded labels).
+    nearest : (dist (n,), donor (n,)), optional
+        :func:`donor_query` of these points (every label > 0 a donor), if already done;
+        used when it is the search step 1 needs (``k=1``, nothing excluded).
 
     Returns
     -------
@@ -500,8 +557,13 @@ def transfer_labels(
     donors = np.flatnonzero((lab > 0) & ~np.isin(lab, np.asarray(list(exclude), dtype=np.int64)))
     if len(donors) == 0 or n == 0:
         return _empty_result(n)
-    labels, share, dist, idx = _vote(cKDTree(src[donors]), lab[donors].astype(np.int32), tgt,
-                                     min(int(p.k), len(donors)))
+    k = min(int(p.k), len(donors))
+    if nearest is not None and k == 1 and len(donors) == np.count_nonzero(lab > 0):
+        d_n, j_n = nearest  # the same search: donors are all labelled vertices
+        idx = np.searchsorted(donors, j_n)[:, None]
+        labels, share, dist = lab[j_n].astype(np.int32), np.ones(n), np.asarray(d_n)[:, None]
+    else:
+        labels, share, dist, idx = _vote(cKDTree(src[donors]), lab[donors].astype(np.int32), tgt, k)
     nearest = labels.astype(np.int32)
     d0 = dist[:, 0]
     cutoff = _auto_cutoff(d0, tgt, faces, p)

@@ -266,8 +266,10 @@ def test_register_skull_recovers_known_warp(yahoo_pair):
     # the RMS of the trimmed matches drops, and more control points find a match
     assert result.rms_after < 0.8 * result.rms_before
     assert result.matched_fraction_after >= result.matched_fraction_before
-    # the returned warp reproduces the warped vertices, and the record serialises
-    np.testing.assert_allclose(result.warp(low.points), result.warped_points, atol=1e-9)
+    # the returned warp reproduces the warped vertices (those come from a float32 kernel
+    # evaluation: ~1e-6 of the skull's size off the float64 one), and the record serialises
+    size = float(np.linalg.norm(np.ptp(low.points, axis=0)))
+    np.testing.assert_allclose(result.warp(low.points), result.warped_points, atol=1e-5 * size)
     info = result.to_dict()
     assert info["n_control"] == 400 and len(info["lambdas"]) == params.rounds
     assert info["lambdas"][-1] == pytest.approx(params.smoothing)
@@ -327,3 +329,38 @@ def test_large_patient_is_matched_on_a_subset():
     assert np.percentile(np.abs(before - 50.0), 95) > 3.0  # the warp had work to do
     with pytest.raises(ConfigError, match="max_target_points"):
         ElasticMatching(samples=500, max_target_points=100)
+
+
+@pytest.mark.parametrize("kernel", ["r", "r2logr"])
+def test_single_precision_and_stored_kernel_evaluations_match_the_spline(cloud, rng, kernel):
+    from atlasseg.core.elastic import _FixedPointWarp
+
+    system = TPSSystem(cloud, kernel=kernel, smoothing=1e-4)
+    spline = system.fit(cloud + rng.normal(scale=3.0, size=cloud.shape))
+    pts = np.vstack([cloud, CENTRE + rng.uniform(-120.0, 120.0, size=(3000, 3))])
+    exact = spline(pts)
+    size = 200.0 * np.sqrt(3.0)
+    single = spline(pts, single=True)
+    assert single.dtype == np.float64 and single.shape == exact.shape
+    assert np.abs(single - exact).max() < 1e-6 * size
+    if kernel == "r2logr":  # its large terms cancel the affine part: float64 only
+        np.testing.assert_array_equal(single, exact)
+    stored = _FixedPointWarp(pts, spline.control, kernel, 20000)
+    assert np.abs(stored(spline) - exact).max() < 1e-5 * size
+    # the same stored kernel serves every spline of the control set
+    other = system.fit(cloud + rng.normal(scale=3.0, size=cloud.shape))
+    assert np.abs(stored(other) - other(pts)).max() < 1e-5 * size
+    with pytest.raises(RegistrationError):
+        stored(fit_tps(cloud[:50], cloud[:50] + 1.0))
+
+
+def test_farthest_point_sampling_is_the_greedy_order(rng):
+    pts = rng.normal(size=(3000, 3)) * [3.0, 2.0, 1.0]
+    got = farthest_point_sampling(pts, 150, seed=4)
+    first = int(np.random.default_rng(4).integers(len(pts)))  # all points are candidates
+    ref = [first]
+    mind = np.linalg.norm(pts - pts[first], axis=1)
+    for _ in range(149):
+        ref.append(int(np.argmax(mind)))
+        mind = np.minimum(mind, np.linalg.norm(pts - pts[ref[-1]], axis=1))
+    np.testing.assert_array_equal(got, ref)

@@ -176,3 +176,38 @@ def test_input_validation():
         transfer_labels(pts, np.ones(3), pts, np.array([[0, 1, 5]]))
     with pytest.raises(ConfigError, match="k must be"):
         TransferParams(k=0)
+
+
+def test_one_shared_donor_search_gives_the_same_transfer_and_coverage():
+    from atlasseg.core.bundled import default_atlas
+    from atlasseg.core.geometry import vertex_normals
+    from atlasseg.core.io import read_mesh
+    from atlasseg.core.pipeline import nearest_labels as reexported
+    from atlasseg.core.transfer import donor_query, label_coverage, nearest_labels
+
+    assert reexported is nearest_labels
+    atlas = read_mesh(default_atlas())
+    rng = np.random.default_rng(3)
+    src = atlas.points + rng.normal(scale=0.5, size=atlas.points.shape)
+    lab = atlas.labels.copy()
+    lab[::50] = 0  # unlabelled vertices are never donors
+    tgt, faces = atlas.points, atlas.faces
+    near = donor_query(src, lab, tgt)
+    dist, donor = near
+    assert dist.shape == (len(tgt),) and np.all(lab[donor] > 0)
+    np.testing.assert_array_equal(lab[donor], nearest_labels(src, lab, tgt))
+    np.testing.assert_allclose(dist, np.linalg.norm(tgt - src[donor], axis=1))
+    a = transfer_labels(src, lab, tgt, faces)
+    b = transfer_labels(src, lab, tgt, faces, nearest=near)
+    np.testing.assert_array_equal(a.labels, b.labels)
+    np.testing.assert_array_equal(a.confidence, b.confidence)
+    np.testing.assert_array_equal(a.distance, b.distance)
+    assert (a.n_uncertain, a.n_filled) == (b.n_uncertain, b.n_filled)
+    # with a label excluded the shared search is not step 1's, and is not used
+    gone = int(lab.max())
+    c = transfer_labels(src, lab, tgt, faces, exclude=(gone,), nearest=near)
+    assert not np.any(c.labels == gone) and np.any(a.labels == gone)
+    an, pn = vertex_normals(src, faces), vertex_normals(tgt, faces)
+    cov = label_coverage(src, lab, an, tgt, faces, pn, atlas_faces=faces)
+    assert cov == label_coverage(src, lab, an, tgt, faces, pn, atlas_faces=faces, nearest=near)
+    assert min(cov.values()) > 0.5
