@@ -34,7 +34,8 @@ demo: $(STAMP)
 
 # Whole suite, GUI tests included, under a virtual X server. The summary ends with the
 # skipped tests counted by reason (tests that need ../shared/data are marked shared_data).
-XVFB := xvfb-run -a -s "-screen 0 1600x1000x24"
+# PYTHONUTF8: text I/O is UTF-8 whatever the locale (CI may run with LANG unset).
+XVFB := PYTHONUTF8=1 xvfb-run -a -s "-screen 0 1600x1000x24"
 test: $(STAMP)
 	$(XVFB) $(BIN)/python -m pytest -q
 

@@ -72,12 +72,12 @@ def _env(pythonpath: Path | None) -> dict[str, str]:
 
 def lint_imports(pythonpath: Path | None = None) -> subprocess.CompletedProcess:
     """Run lint-imports with the repo's contracts; ``pythonpath`` holds a copy of atlasseg."""
-    return subprocess.run([str(LINT), "--no-cache", str(PYPROJECT)], capture_output=True,
+    return subprocess.run([str(LINT), "--no-cache", str(PYPROJECT)], capture_output=True, encoding="utf-8", errors="replace",
                           text=True, cwd=pythonpath or ROOT, env=_env(pythonpath), timeout=120)
 
 
 def import_cycles(pythonpath: Path | None = None) -> dict:
-    out = subprocess.run([sys.executable, "-c", CYCLES], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", CYCLES], capture_output=True, text=True, encoding="utf-8", errors="replace",
                          cwd=pythonpath or ROOT, env=_env(pythonpath), timeout=120, check=True)
     return json.loads(out.stdout)
 
@@ -95,7 +95,7 @@ def package_copy(tmp_path):
 
 def plant(root: Path, module: str, line: str) -> None:
     path = root / Path(*module.split(".")).with_suffix(".py")
-    path.write_text(path.read_text() + f"\n{line}\n")
+    path.write_text(path.read_text(encoding="utf-8") + f"\n{line}\n", encoding="utf-8")
 
 
 def contract_lines(result: subprocess.CompletedProcess) -> dict[str, str]:
@@ -172,7 +172,7 @@ def test_gui_model_imports_without_qt_at_run_time():
     """The static contract, checked by importing: the package ``__init__`` files run too."""
     code = ("import sys, atlasseg.app.document, atlasseg.app.segment.review, atlasseg.app.segment.export; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('PySide6', 'pyvistaqt', 'shiboken6')))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, encoding="utf-8", errors="replace", cwd=ROOT,
                          env=_env(None), timeout=120, check=True)
     assert out.stdout.strip() == "[]"
 
@@ -184,7 +184,7 @@ def test_tests_import_no_other_test_module():
 
     bad = []
     for path in sorted((ROOT / "tests").rglob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text())):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             names = ([node.module or ""] if isinstance(node, ast.ImportFrom)
                      else [a.name for a in node.names] if isinstance(node, ast.Import) else [])
             for name in names:
