@@ -54,6 +54,12 @@ surface) takes the current label. A drag that starts on the background rotates t
 <tr><td><b>E</b></td><td>Eraser: like the brush, but makes vertices unlabelled.</td></tr>
 <tr><td><b>G</b></td><td>Fill: click an unlabelled patch to label all of it, up to the labelled border.</td></tr>
 <tr><td><b>I</b></td><td>Eyedropper: click a vertex to make its label the current one.</td></tr>
+<tr><td><b>K</b></td><td>Landmark: click the atlas surface to place a landmark; drag one to move it
+along the surface; rename (double-click its label) or delete it in the <i>Landmarks</i> panel.
+With this tool Ctrl+Z / Ctrl+Shift+Z undo and redo the landmark edits. <i>Save</i> writes
+<tt>&lt;atlas stem&gt;.mrk.json</tt> beside the atlas (3D Slicer markups), read again when the atlas
+is opened and carried onto every patient by a run; the result shows them with their labels, and
+<i>Load truth…</i> adds the error vectors and a per-landmark error table.</td></tr>
 </table>
 <p>With the click tools (flood, fill, eyedropper) a drag always rotates the camera: only a click
 (press and release without moving) paints. Painting only reaches vertices that face you and are
@@ -74,7 +80,13 @@ labels are never painted over; hidden labels can't be painted.</p>
 <h3>Files</h3>
 <p>Open STL, PLY, OBJ, VTK, VTP or OFF (also by dropping files on the window; dropped PNG/JPG
 pictures become reference images). Save writes VTP or PLY with a per-vertex <tt>label</tt> array
-and a Slicer colour table (<tt>.ctbl</tt>) beside it. Work is autosaved every minute; after a crash
+and a Slicer colour table (<tt>.ctbl</tt>) beside it. Scans (NIfTI, NRRD, MetaImage, or a DICOM
+folder with <i>File ▸ Open DICOM folder…</i>) open as the patient: a threshold slider previews the
+bone surface, <i>Build surface</i> makes it the patient; after a run, <i>Export ▸ Label map…</i>
+writes the labels on the scan's own voxel grid (<tt>.seg.nrrd</tt> for 3D Slicer, <tt>.nii.gz</tt> or
+<tt>.nrrd</tt> with a <tt>.ctbl</tt>), and the Labels stage can show one CT slice with the label map.
+Add more atlases in the Segment panel to fuse them (labels voted per vertex, landmarks fused).
+Work is autosaved every minute; after a crash
 you are offered the recovered work at the next start.</p>"""
 
 

@@ -26,6 +26,12 @@ Architecture (app/)
     ``help.py``: the F1 page and its pictures.
 ``autosave.py``
     recovery files and the autosave timer.
+``volume_open.py``
+    a scan (volume file or DICOM folder) → threshold dialog → its bone surface as the patient
+    document (``doc.scan`` keeps the Volume and BoneSurface for the label map).
+``landmarks.py``
+    the landmarks layer: the Landmark tool (place / drag on the surface), the Landmarks dock
+    (rename, delete, save ``<atlas stem>.mrk.json``, truth errors), its own undo history.
 
 Extension points (used by the segmentation workflow)
 ----------------------------------------------------

@@ -442,7 +442,11 @@ class SegmentController(QtCore.QObject):
         if lm is None or self.landmark_truth is None:
             self.landmark_errors = None
             return
-        self.landmark_errors = evaluate_landmarks(lm.landmarks, self.landmark_truth)
+        try:
+            self.landmark_errors = evaluate_landmarks(lm.landmarks, self.landmark_truth)
+        except AtlassegError as exc:  # a truth of other landmarks: no table, say why
+            self.landmark_errors = None
+            self.last_error = f"cannot compare the landmarks with the truth: {exc}"
 
     def atlas_from_result(self) -> Document:
         """A new editor document of the corrected result, to use as an atlas."""

@@ -26,6 +26,7 @@ def scan_files(tmp_path_factory):
     import SimpleITK as sitk
 
     from atlasseg.core.io import write_mesh
+    from atlasseg.core.io.markups import LandmarkSet, write_landmarks
     from atlasseg.core.mesh import Label, LabelTable
     from atlasseg.core.volume_surface import bone_surface
 
@@ -38,7 +39,9 @@ def scan_files(tmp_path_factory):
     lab = np.where(m.points[:, 0] > c[0] + 1, 2, 1).astype(np.int32)
     table = LabelTable((Label(1, "left ball", (230, 60, 60)), Label(2, "right ball", (60, 60, 230))))
     write_mesh(m.with_labels(lab, table), d / "balls_atlas.vtp", color_table=True)
-    return {"scan": path, "atlas": d / "balls_atlas.vtp", "centre": c}
+    lm = LandmarkSet(m.points[[0, m.n_points // 2]], ("p", "q"))
+    write_landmarks(lm, d / "balls_atlas.mrk.json")  # the atlas's sidecar landmarks
+    return {"scan": path, "atlas": d / "balls_atlas.vtp", "centre": c, "landmarks": lm}
 
 
 @pytest.fixture
@@ -71,6 +74,19 @@ def test_open_scan_segment_and_export_labelmap(seg, qtbot, scan_files, tmp_path,
         wf.run_panel.run_button.click()
     qtbot.waitUntil(lambda: not ctl.running, timeout=10_000)
     assert ctl.run.scan is doc.scan and wf.labelmap_action.isEnabled()
+    # the atlas sidecar's landmarks came through the run onto the patient (here the same surface)
+    lm = ctl.run.landmarks
+    assert lm is not None and lm.landmarks.labels == ("p", "q")
+    from atlasseg.core.io import read_mesh
+    from atlasseg.core.landmarks import attach_landmarks, transfer_landmarks
+
+    atlas = read_mesh(scan_files["atlas"], require_labels=True)
+    want = transfer_landmarks(attach_landmarks(atlas.points, atlas.faces, scan_files["landmarks"]),
+                              ctl.run.result.stages["labels"].atlas_points, atlas.faces, doc.points, doc.faces)
+    assert np.allclose(lm.landmarks.points, want.landmarks.points)  # the core transfer, on this run
+    # the balls are nearly round: the fast test registration may slide a little along them
+    assert np.linalg.norm(lm.landmarks.points - scan_files["landmarks"].points, axis=1).max() < 3.0
+    assert win.viewport.has_markers("landmarks:result")
 
     for name in ("head_labels.seg.nrrd", "head_labels.nii.gz"):
         out = tmp_path / name
