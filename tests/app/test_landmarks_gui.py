@@ -115,3 +115,18 @@ def test_click_off_the_surface_places_nothing(window, qtbot, atlas_copy):
     open_atlas(win, atlas_copy)
     click(win, qtbot, (5.0, 5.0))  # the background corner
     assert len(win.landmarks.atlas) == 0
+
+
+def test_bundled_atlas_landmarks_are_shown(window):
+    from atlasseg.core.bundled import default_atlas
+    from atlasseg.core.io.markups import landmark_sidecar, read_landmarks
+
+    side = landmark_sidecar(default_atlas())
+    if side is None:
+        pytest.skip("no skull_atlas.mrk.json beside the bundled atlas")
+    want = read_landmarks(side)
+    assert window.open_file(default_atlas(), "atlas")
+    layer = window.landmarks.atlas
+    assert layer.labels == list(want.labels) and np.allclose(layer.points, want.points)
+    assert window.viewport.has_markers("landmarks:atlas")
+    assert window.landmarks.panel.table.rowCount() == len(want) and not layer.dirty
