@@ -13,6 +13,9 @@ process: start-up, reading, the stages and writing. "peak MB" is that process's 
   cortex, ossicles and specks), A_J labelled by octant of its principal frame as a stand-in
   atlas; the row reports whether the rigid stage flagged a failure and how many vertices
   were uncertain.
+
+"load" is the 1-minute load average when the run started: on the 2 shared cores the
+times grow with it, so compare rows of one run, not figures of different days.
 """
 
 from __future__ import annotations
@@ -40,13 +43,23 @@ print(json.dumps({"code": code, "wall": wall, "rss_mb": hwm}))
 MOUSE = SHARED / "mouse-ct"
 
 
+def _load() -> str:
+    """The 1-minute load average (the 2 cores are shared: figures scale with it)."""
+    try:
+        return Path("/proc/loadavg").read_text().split()[0]
+    except OSError:
+        return "?"
+
+
 def _run(atlas_path: Path, patient_path: Path, tmp: Path) -> dict:
     out, rep = tmp / "out.vtp", tmp / "out.report.json"
+    load = _load()
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", CHILD, str(atlas_path), str(patient_path), str(out), str(rep)],
                           capture_output=True, text=True, cwd=ROOT, check=True)
     r = json.loads(proc.stdout.strip().splitlines()[-1])
     r["process"] = time.perf_counter() - t0  # including the interpreter's start
+    r["load"] = load
     r["report"] = json.loads(rep.read_text())
     return r
 
@@ -55,7 +68,7 @@ def _row(name: str, r: dict) -> list:
     t, rep = r["report"]["timings_s"], r["report"]
     return [name, f"{r['process']:.2f}", f"{t.get('rigid', 0):.2f}", f"{t.get('elastic', 0):.2f}",
             f"{t.get('labels', 0):.2f}", f"{r['process'] - t.get('total', 0):.2f}", f"{r['rss_mb']:.0f}",
-            "yes" if rep["rigid"].get("failed") else "no", rep["transfer"]["n_uncertain"]]
+            "yes" if rep["rigid"].get("failed") else "no", rep["transfer"]["n_uncertain"], r["load"]]
 
 
 def _mouse_surfaces(tmp: Path):
@@ -107,9 +120,9 @@ def run(quick: bool = False) -> str:
             a_path, b_path, na, nb = _mouse_surfaces(tmp)
             rows.append(_row(f"mouse A_J {na:,} -> DBA_2J {nb:,}", _run(a_path, b_path, tmp)))
         else:
-            rows.append([f"mouse pair: skipped ({MOUSE} not found)"] + [""] * 8)
+            rows.append([f"mouse pair: skipped ({MOUSE} not found)"] + [""] * 9)
     return table(["case", "CLI s", "rigid s", "elastic s", "transfer s", "start+I/O s", "peak MB",
-                  "flagged failed", "uncertain"], rows)
+                  "flagged failed", "uncertain", "load"], rows)
 
 
 if __name__ == "__main__":

@@ -746,27 +746,38 @@ class TPSSystem:
                 return scipy.linalg.lu_solve(self._lu, rhs, check_finite=False)
             return scipy.linalg.lstsq(self._dense, rhs, cond=1e-14, check_finite=False)[0]
 
-    def fitted_displacement(self, disp: np.ndarray) -> np.ndarray:
+    def _rhs(self, disp: np.ndarray) -> np.ndarray:
+        """(k + q, 3) right-hand side for target displacements ``disp`` (input units);
+        duplicates: weighted mean target (least squares)."""
+        wd = self.weights[:, None] * (disp / self.scale)
+        inv, m = self.inverse, self.n_unique
+        dn = np.stack([np.bincount(inv, weights=wd[:, j], minlength=m) for j in range(3)], axis=1)
+        dn /= self.wsum[:, None]
+        rhs = np.zeros((self.k + self.q, 3))
+        rhs[: self.k] = dn
+        return rhs
+
+    def fitted_displacement(self, disp: np.ndarray, *, with_coef: bool = False):
         """Values ``f(c_i) - c_i`` of the spline fitted to targets ``c_i + disp[i]`` (k, 3).
 
         O(k^2) (one solve, no kernel evaluation): with smoothing the fitted values are the
         targets minus ``lam / w_i`` times the kernel weights (the system's first block row).
         This is the linear smoother ``M^-1 W`` of the registration's point-to-plane solver.
+        ``with_coef``: also the system's solution (k + q, 3), linear in ``disp``, so that
+        :meth:`spline` of a combination of solutions is the fit to the same combination
+        of displacements (None for coincident control points).
         """
         disp = np.asarray(disp, dtype=np.float64)
         if not self.scale > 0:
             shift = np.average(disp, axis=0, weights=self.weights)
-            return np.broadcast_to(shift, disp.shape).copy()
-        wd = self.weights[:, None] * (disp / self.scale)
-        inv, m = self.inverse, self.n_unique
-        dn = np.stack([np.bincount(inv, weights=wd[:, j], minlength=m) for j in range(3)], axis=1)
-        dn /= self.wsum[:, None]
-        k, q = self.k, self.q
-        rhs = np.zeros((k + q, 3))
-        rhs[:k] = dn
+            out = np.broadcast_to(shift, disp.shape).copy()
+            return (out, None) if with_coef else out
+        rhs = self._rhs(disp)
+        dn = rhs[: self.k]
         coef = self._solve(rhs)
-        vals = dn - self._diag[:, None] * (coef[:k] / self.alpha)
-        return self.scale * vals[inv]
+        vals = dn - self._diag[:, None] * (coef[: self.k] / self.alpha)
+        out = self.scale * vals[self.inverse]
+        return (out, coef) if with_coef else out
 
     def fit(self, dst_ctrl) -> ThinPlateSpline:
         """The spline mapping the system's control points onto ``dst_ctrl`` (k, 3)."""
@@ -776,20 +787,18 @@ class TPSSystem:
                 "source and destination control points differ in shape: "
                 f"{self.src.shape} vs {dst.shape}"
             )
-        kernel, scale, centre = self.kernel, self.scale, self.centre
-        if not scale > 0:
+        if not self.scale > 0:
             shift = np.average(dst - self.src, axis=0, weights=self.weights)
             affine = np.vstack([np.eye(3), shift])
-            return ThinPlateSpline(self.src[:1], np.zeros((1, 3)), affine, kernel, 0.0)
-        dn = (dst - self.src) / scale  # displacements: undetermined directions stay identity
-        wd = self.weights[:, None] * dn
-        inv, m = self.inverse, self.n_unique
-        dn = np.stack([np.bincount(inv, weights=wd[:, j], minlength=m) for j in range(3)], axis=1)
-        dn /= self.wsum[:, None]  # duplicates: weighted mean target (least squares)
-        k, q = self.k, self.q
-        rhs = np.zeros((k + q, 3))
-        rhs[:k] = dn
-        coef = self._solve(rhs)
+            return ThinPlateSpline(self.src[:1], np.zeros((1, 3)), affine, self.kernel, 0.0)
+        # displacements: undetermined directions stay identity
+        return self.spline(self._solve(self._rhs(dst - self.src)))
+
+    def spline(self, coef: np.ndarray) -> ThinPlateSpline:
+        """The spline of a solution ``coef`` (k + q, 3) of this system (:meth:`fit`'s last
+        step; ``fitted_displacement(..., with_coef=True)`` gives such solutions)."""
+        kernel, scale, centre = self.kernel, self.scale, self.centre
+        k = self.k
         if not np.all(np.isfinite(coef)):  # pragma: no cover - guarded by _factorise
             raise RegistrationError(
                 "thin-plate spline system is singular (degenerate control points)"
@@ -1081,18 +1090,26 @@ def _plane_terms(k: int, eps: float, hold_at: np.ndarray, terms) -> tuple[np.nda
     return am / cnt[:, None, None], ay / cnt[:, None]
 
 
-def _pcg_point_to_plane(system, am, b, x, xq, wcol, maxit, tol=3e-3):
+def _pcg_point_to_plane(system, am, b, x, xq, wcol, maxit, tol=3e-3, cx=None):
     """Preconditioned CG on ``(lam K + A) x = b`` (K the spline's bending matrix on the
     nodes, A the per-node 3x3 data metrics), preconditioned by the isotropic system
     ``M = W + lam K`` whose inverse is :meth:`TPSSystem.fitted_displacement`. ``xq`` tracks
-    ``M x`` so that the spline through the solution is ``system.fit(c + xq / W)``."""
+    ``M x`` so that the spline through the solution is ``system.fit(c + xq / W)``.
+
+    ``cx``, if given, is the system's solution for ``xq / W``; it is updated alongside
+    (each preconditioner solve gives the solution for its residual, and all updates are
+    linear), so ``system.spline(cx)`` is that spline without another solve.
+    Returns ``(x, xq, cx)``."""
     def amul(v):
         return np.einsum("kij,kj->ki", am, v)
 
+    track = cx is not None
     r = b - (xq - wcol * x + amul(x))
     bn = float(np.sqrt(np.sum(b * b))) or 1.0
-    z = system.fitted_displacement(r / wcol)
+    z, cr = system.fitted_displacement(r / wcol, with_coef=True)
+    track = track and cr is not None
     pv, pq = z.copy(), r.copy()
+    cp = cr if track else None
     rz = float(np.sum(r * z))
     for _ in range(maxit):
         hp = pq - wcol * pv + amul(pv)
@@ -1102,16 +1119,20 @@ def _pcg_point_to_plane(system, am, b, x, xq, wcol, maxit, tol=3e-3):
         alpha = rz / php
         x = x + alpha * pv
         xq = xq + alpha * pq
+        if track:
+            cx = cx + alpha * cp
         r = r - alpha * hp
         if float(np.sqrt(np.sum(r * r))) < tol * bn:
             break
-        z = system.fitted_displacement(r / wcol)
+        z, cr = system.fitted_displacement(r / wcol, with_coef=True)
         rz_new = float(np.sum(r * z))
         beta = rz_new / rz if rz > 0 else 0.0
         rz = rz_new
         pv = z + beta * pv
         pq = r + beta * pq
-    return x, xq
+        if track:
+            cp = cr + beta * cp
+    return x, xq, (cx if track else None)
 
 
 class _RoundFit:
@@ -1136,7 +1157,7 @@ class _RoundFit:
         self.system = TPSSystem(self.c0, kernel=p.kernel, smoothing=lam,
                                 memory_limit_mb=p.memory_limit_mb,
                                 weights=m.w[self.keep] / 2.0 if p.symmetric else None)
-        self.x = self.xq = None
+        self.x = self.xq = self.cx = None
         self._samples: _FixedPointWarp | None = None
         eps = float(p.tangential_weight)
         self.point_to_plane = prob.use_normals and int(p.solver_iterations) > 0 and eps < 1.0
@@ -1160,9 +1181,12 @@ class _RoundFit:
         b = wcol * b[keep] - np.einsum("kij,kj->ki", am, self.c0)
         if self.x is None:
             self.xq = wcol * (cur_c[keep] - self.c0)
-            self.x = system.fitted_displacement(self.xq / wcol)
-        self.x, self.xq = _pcg_point_to_plane(system, am, b, self.x, self.xq, wcol,
-                                              int(p.solver_iterations), p.matching.cg_tolerance)
+            self.x, self.cx = system.fitted_displacement(self.xq / wcol, with_coef=True)
+        self.x, self.xq, self.cx = _pcg_point_to_plane(
+            system, am, b, self.x, self.xq, wcol, int(p.solver_iterations),
+            p.matching.cg_tolerance, self.cx)
+        if self.cx is not None:  # the solution for xq / W, tracked through the CG steps
+            return system.spline(self.cx)
         return system.fit(self.c0 + self.xq / wcol)
 
 

@@ -199,13 +199,18 @@ def test_point_to_plane_solver_reaches_the_fixed_point(cloud, rng):
     wcol = system.weights[:, None]
     b = ay - np.einsum("kij,kj->ki", am, cloud)
     x0 = np.zeros((k, 3))
-    x, xq = _pcg_point_to_plane(system, am, b, x0, np.zeros((k, 3)), wcol, 400, tol=1e-10)
+    x, xq, cx = _pcg_point_to_plane(system, am, b, x0, np.zeros((k, 3)), wcol, 400, tol=1e-10,
+                                    cx=np.zeros((k + 4, 3)))
     # optimality of (data metric + bending): one more smoother step changes nothing
     step = system.fitted_displacement(x + (b - np.einsum("kij,kj->ki", am, x)) / wcol)
     np.testing.assert_allclose(step, x, atol=1e-6 * np.abs(x).max())
     # and the spline through the tracked right-hand side has exactly those values
     spline = system.fit(cloud + xq / wcol)
     np.testing.assert_allclose(spline(cloud) - cloud, x, atol=1e-5)
+    # the solution tracked through the CG steps is that spline's, without another solve
+    tracked = system.spline(cx)
+    np.testing.assert_allclose(tracked.weights, spline.weights, atol=1e-9 * np.abs(spline.weights).max())
+    np.testing.assert_allclose(tracked(cloud), spline(cloud), atol=1e-8)
     # it fits the normal offsets better than the isotropic fit to the same points
     iso = system.fitted_displacement(np.where(mask[:, None], targets - cloud, 0.0))
 
