@@ -28,7 +28,7 @@ print(code, "usage:" in out.getvalue(), " ".join(heavy))
 
 @pytest.mark.parametrize("argv", [["--help"], ["segment", "--help"], ["batch", "--help"]])
 def test_help_imports_nothing_heavy(argv):
-    proc = subprocess.run([sys.executable, "-c", CODE, *argv], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-c", CODE, *argv], capture_output=True, text=True, encoding="utf-8",
                           cwd=ROOT, timeout=120, check=True)
     code, usage, heavy = (proc.stdout.strip().split(" ", 2) + [""])[:3]
     assert (code, usage) == ("0", "True"), proc.stdout + proc.stderr
@@ -39,6 +39,6 @@ def test_the_check_can_fail():
     """The same check sees scipy when a command does import it."""
     code = CODE.replace('runpy.run_module("atlasseg", run_name="__main__")',
                         'import scipy.spatial; runpy.run_module("atlasseg", run_name="__main__")')
-    proc = subprocess.run([sys.executable, "-c", code, "--help"], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-c", code, "--help"], capture_output=True, text=True, encoding="utf-8",
                           cwd=ROOT, timeout=120, check=True)
     assert proc.stdout.split()[2:] == ["scipy"]
