@@ -95,7 +95,14 @@ Performance notes: the warp is evaluated in small blocks (two single-threaded GE
 on the shared thread pool of :mod:`atlasseg.core.threads` with reused buffers; KD-tree
 queries take their ``workers`` from the same setting. numpy's threaded BLAS is kept out of
 the hot paths: a second OpenBLAS thread pool competing with scipy's LAPACK threads slows
-the solves and evaluations by an order of magnitude on 2 cores.
+the solves and evaluations by an order of magnitude on 2 cores. The factorisations and
+solves run on one LAPACK thread (:func:`~atlasseg.core.threads.serial_blas`: a solve with
+three right-hand sides is memory-bound, and a second thread on busy cores made them 2-5x
+slower). Within a round the atlas samples are warped by one GEMM with the round's stored
+float32 kernel matrix (:class:`_FixedPointWarp`), the CG carries the system's solution
+along so that each iteration's spline needs no extra solve, and the final warp of every
+atlas vertex uses float32 kernel values from float64 distances (``kernel="r"``; ~1e-6 of
+the mesh size off the float64 evaluation).
 """
 
 from __future__ import annotations

@@ -211,3 +211,16 @@ def test_inner_shell_is_labelled_with_confidence_specks_stay_uncertain(small_atl
     assert np.mean(on.labels[inner] == inner_truth) > 0.9
     assert np.median(on.confidence[inner]) > 0.5
     assert np.median(off.confidence[inner]) == 0.0
+
+
+def test_signed_volume_of_a_tetrahedron_in_chunks():
+    from atlasseg.core.pipeline import outward_normals, signed_volume
+
+    pts = np.array([[0.0, 0, 0], [2, 0, 0], [0, 3, 0], [0, 0, 4]]) + [10.0, -5.0, 7.0]
+    faces = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])  # outward
+    assert signed_volume(pts, faces) == pytest.approx(24.0)  # 6 x (2 * 3 * 4 / 6)
+    assert signed_volume(pts, faces, chunk=1) == pytest.approx(24.0)
+    assert signed_volume(pts, faces[:, ::-1], chunk=3) == pytest.approx(-24.0)
+    normals = np.ones((4, 3))
+    np.testing.assert_array_equal(outward_normals(pts, faces[:, ::-1], normals), -normals)
+    np.testing.assert_array_equal(outward_normals(pts, faces, normals), normals)
