@@ -72,13 +72,15 @@ def _env(pythonpath: Path | None) -> dict[str, str]:
 
 def lint_imports(pythonpath: Path | None = None) -> subprocess.CompletedProcess:
     """Run lint-imports with the repo's contracts; ``pythonpath`` holds a copy of atlasseg."""
-    return subprocess.run([str(LINT), "--no-cache", str(PYPROJECT)], capture_output=True, encoding="utf-8", errors="replace",
-                          text=True, cwd=pythonpath or ROOT, env=_env(pythonpath), timeout=120)
+    return subprocess.run([str(LINT), "--no-cache", str(PYPROJECT)], capture_output=True,
+                          encoding="utf-8", errors="replace", cwd=pythonpath or ROOT,
+                          env=_env(pythonpath), timeout=120)
 
 
 def import_cycles(pythonpath: Path | None = None) -> dict:
-    out = subprocess.run([sys.executable, "-c", CYCLES], capture_output=True, text=True, encoding="utf-8", errors="replace",
-                         cwd=pythonpath or ROOT, env=_env(pythonpath), timeout=120, check=True)
+    out = subprocess.run([sys.executable, "-c", CYCLES], capture_output=True, encoding="utf-8",
+                         errors="replace", cwd=pythonpath or ROOT, env=_env(pythonpath),
+                         timeout=120, check=True)
     return json.loads(out.stdout)
 
 
@@ -172,8 +174,8 @@ def test_gui_model_imports_without_qt_at_run_time():
     """The static contract, checked by importing: the package ``__init__`` files run too."""
     code = ("import sys, atlasseg.app.document, atlasseg.app.segment.review, atlasseg.app.segment.export; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('PySide6', 'pyvistaqt', 'shiboken6')))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, encoding="utf-8", errors="replace", cwd=ROOT,
-                         env=_env(None), timeout=120, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, encoding="utf-8",
+                         errors="replace", cwd=ROOT, env=_env(None), timeout=120, check=True)
     assert out.stdout.strip() == "[]"
 
 
