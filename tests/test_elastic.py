@@ -224,15 +224,10 @@ def test_point_to_plane_solver_reaches_the_fixed_point(cloud, rng):
 # registration on a real skull
 # ---------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def yahoo_pair():
-    from atlasseg.core.io import read_mesh
-    from tests.helpers import YAHOO_DIR
-
-    if not YAHOO_DIR.exists():
-        pytest.skip("shared yahoo skull not found")
-    low = read_mesh(YAHOO_DIR / "skull_low_resolution.obj")
-    high = read_mesh(YAHOO_DIR / "skull.obj")
-    return low, high
+def yahoo_pair(sample_pair):
+    """``(low, high)``: two meshings of one skull, the sample patient and its decimation to
+    ~5k vertices (conftest ``sample_pair``, the in-repo stand-in for the Yahoo skull's OBJs)."""
+    return sample_pair
 
 
 def skull_warp(points: np.ndarray, ref: np.ndarray, amp: float = 0.04) -> np.ndarray:

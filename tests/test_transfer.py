@@ -9,41 +9,13 @@ from atlasseg.core.errors import ConfigError, MeshValidationError
 from atlasseg.core.graph import adjacency
 from atlasseg.core.transfer import TransferParams, TransferResult, transfer_labels
 
-# bones that touch little, so the truth is unambiguous away from a few suture vertices
-PARTS = ("FMA52734", "FMA52748", "FMA52749", "FMA52892", "FMA52893")
-
-
-def _decimate(points, faces, reduction):
-    import pyvista as pv
-
-    poly = pv.PolyData(points, np.hstack([np.full((len(faces), 1), 3), faces]).ravel())
-    small = poly.decimate(reduction)
-    return np.asarray(small.points, dtype=np.float64), small.faces.reshape(-1, 4)[:, 1:]
-
 
 @pytest.fixture(scope="module")
-def atlas_and_patient():
-    """Labelled atlas = each part decimated on its own (exact labels); patient = the
-    full-resolution parts, jittered so that no vertex coincides with an atlas vertex."""
-    from atlasseg.core.io import read_mesh
-    from tests.helpers import PARTS_DIR
-
-    if not PARTS_DIR.exists():
-        pytest.skip("shared BodyParts3D data not found")
-    sp, sl, tp, tf, tl = [], [], [], [], []
-    offset = 0
-    for label, name in enumerate(PARTS, start=1):
-        mesh = read_mesh(PARTS_DIR / f"{name}.stl")
-        pts, _ = _decimate(mesh.points, mesh.faces, 0.5)
-        sp.append(pts)
-        sl.append(np.full(len(pts), label, dtype=np.int32))
-        tp.append(mesh.points)
-        tf.append(mesh.faces + offset)
-        tl.append(np.full(mesh.n_points, label, dtype=np.int32))
-        offset += mesh.n_points
-    rng = np.random.default_rng(7)
-    patient = np.vstack(tp) + rng.normal(scale=0.05, size=(offset, 3))
-    return np.vstack(sp), np.concatenate(sl), patient, np.vstack(tf), np.concatenate(tl)
+def atlas_and_patient(transfer_bones):
+    """Labelled atlas = five bones of the bundled atlas, each decimated on its own (exact
+    labels: frontal 1, mandible 2, ...); patient = the bones at full resolution, jittered so
+    that no vertex coincides with an atlas vertex (conftest ``transfer_bones``)."""
+    return transfer_bones
 
 
 def test_plain_fnn_is_the_paper_method(atlas_and_patient):
