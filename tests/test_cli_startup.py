@@ -10,7 +10,7 @@ import pytest
 
 from tests.helpers import ROOT
 
-HEAVY = ("scipy", "pyvista", "vtk", "vtkmodules", "SimpleITK", "PySide6", "threadpoolctl")
+HEAVY = ("numpy", "scipy", "pyvista", "vtk", "vtkmodules", "SimpleITK", "PySide6", "threadpoolctl")
 
 CODE = """
 import contextlib, io, runpy, sys
@@ -41,4 +41,4 @@ def test_the_check_can_fail():
                         'import scipy.spatial; runpy.run_module("atlasseg", run_name="__main__")')
     proc = subprocess.run([sys.executable, "-c", code, "--help"], capture_output=True, text=True, encoding="utf-8",
                           cwd=ROOT, timeout=120, check=True)
-    assert proc.stdout.split()[2:] == ["scipy"]
+    assert proc.stdout.split()[2:] == ["numpy", "scipy"]  # scipy brings numpy
