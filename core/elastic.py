@@ -119,6 +119,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from atlasseg.core.errors import ConfigError, RegistrationError
+from atlasseg.core.fields import param_field as _p
 from atlasseg.core.geometry import check_points, robust_cutoff, smooth_normals, vertex_normals
 from atlasseg.core.progress import Progress, run_to_end
 from atlasseg.core.threads import kdtree_workers, n_threads, pool, serial_blas
@@ -131,9 +132,6 @@ _MIN_CONTROL = 8
 # ---------------------------------------------------------------------------------------
 # parameters and records
 # ---------------------------------------------------------------------------------------
-def _p(default, help: str, unit: str = "", **kw):
-    """A dataclass field with its help text and unit as metadata (tooltips, --help)."""
-    return field(default=default, metadata={"help": help, "unit": unit, **kw})
 
 
 def _bad(key: str, rule: str, value) -> ConfigError:

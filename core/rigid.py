@@ -76,6 +76,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from atlasseg.core.errors import ConfigError, RegistrationError
+from atlasseg.core.fields import param_field as _p
 from atlasseg.core.geometry import check_points, smooth_normals, vertex_normals
 from atlasseg.core.graph import component_sizes
 from atlasseg.core.progress import Progress, run_to_end
@@ -109,9 +110,6 @@ PARALLEL_QUERY_MIN = 2000
 # ---------------------------------------------------------------------------------------
 # parameters and result
 # ---------------------------------------------------------------------------------------
-def _p(default, help: str, unit: str = "", **kw):
-    """A dataclass field with its help text and unit as metadata (tooltips, --help)."""
-    return field(default=default, metadata={"help": help, "unit": unit, **kw})
 
 
 def _bad(key: str, rule: str, value) -> ConfigError:

@@ -45,14 +45,10 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from atlasseg.core.errors import ConfigError, MeshValidationError
+from atlasseg.core.fields import param_field as _p
 from atlasseg.core.geometry import median_edge_length, robust_cutoff
 from atlasseg.core.graph import adjacency, vertex_areas
 from atlasseg.core.threads import kdtree_workers
-
-
-def _p(default, help: str, unit: str = "", **kw):
-    """A dataclass field with its help text and unit as metadata (tooltips, --help)."""
-    return field(default=default, metadata={"help": help, "unit": unit, **kw})
 
 
 def _bad(key: str, rule: str, value) -> ConfigError:
