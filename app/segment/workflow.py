@@ -123,16 +123,19 @@ class SegmentWorkflow(QtCore.QObject):
             f"{doc.name} has corrections that are not saved. A new run replaces the result. Go on?")
         return answer == QtWidgets.QMessageBox.StandardButton.Yes
 
-    def show_input_preview(self) -> bool:
-        """Read the chosen atlas and patient and show them in the input stage."""
+    def _read_inputs(self):
+        """(atlas, patient) meshes of the chosen inputs; raises AtlassegError or OSError."""
         from atlasseg.core.io import read_mesh
 
-        c = self.controller
+        atlas, _name = self.controller.atlas_source()
+        if not hasattr(atlas, "points"):
+            atlas = read_mesh(atlas, require_labels=True)
+        return atlas, self.controller.patient_input()
+
+    def show_input_preview(self) -> bool:
+        """Read the chosen atlas and patient and show them in the input stage."""
         try:
-            atlas, _name = c.atlas_source()
-            if not hasattr(atlas, "points"):
-                atlas = read_mesh(atlas, require_labels=True)
-            patient = c.patient_input()
+            atlas, patient = self._read_inputs()
         except AtlassegError as exc:
             self._error(str(exc), "Cannot open the inputs")
             return False
@@ -141,18 +144,10 @@ class SegmentWorkflow(QtCore.QObject):
 
     def _preview_inputs(self) -> None:
         """Read the inputs for the progressive stage views; a failure is the run's to report."""
-        from atlasseg.core.io import read_mesh
-
-        c = self.controller
         try:
-            atlas, _name = c.atlas_source()
-            if not hasattr(atlas, "points"):
-                atlas = read_mesh(atlas, require_labels=True)
-            patient = c.patient_input()
+            self.stage_viewer._inputs = self._read_inputs()
         except (AtlassegError, OSError):
             self.stage_viewer._inputs = None
-            return
-        self.stage_viewer._inputs = (atlas, patient)
 
     def layout_for_screenshot(self) -> None:
         """Show the stage viewer (the Segment workspace's central page), rendered."""
