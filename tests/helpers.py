@@ -6,6 +6,8 @@ Tests import shared code from here, never from another test module or from conft
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -314,3 +316,23 @@ def distinctive(table, labels, n=6):
         if len(out) == n:
             break
     return out
+
+
+def run_cli(*args, cwd=None, timeout: int = 240) -> subprocess.CompletedProcess:
+    """``python -m atlasseg ARGS`` in a subprocess (off-screen rendering), output captured."""
+    env = dict(os.environ, PYVISTA_OFF_SCREEN="true")
+    return subprocess.run([sys.executable, "-m", "atlasseg", *map(str, args)], capture_output=True,
+                          text=True, cwd=cwd or ROOT, env=env, timeout=timeout)
+
+
+def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> str:
+    """The CLI failed as a user should see it: exit 2, one ``atlasseg: error:`` line naming
+    every needle, no traceback. Returns the line."""
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("atlasseg: error: "), lines[0]
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    return lines[0]

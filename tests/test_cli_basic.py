@@ -3,38 +3,16 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from atlasseg.core.io import read_color_table, read_mesh
-from tests.helpers import BAD_INPUTS, make_bad_input
+from tests.helpers import BAD_INPUTS, assert_one_line_error, make_bad_input
+from tests.helpers import run_cli as run
 
-ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["FMA53647.stl", "FMA53648.stl", "FMA53645.stl", "FMA53646.stl"]
-
-
-def run(*args, cwd=None) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYVISTA_OFF_SCREEN="true")
-    return subprocess.run(
-        [sys.executable, "-m", "atlasseg", *map(str, args)],
-        capture_output=True, text=True, cwd=cwd or ROOT, env=env, timeout=240,
-    )
-
-
-def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> str:
-    assert proc.returncode == 2, proc.stderr
-    assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
-    lines = proc.stderr.splitlines()
-    assert len(lines) == 1, proc.stderr
-    assert lines[0].startswith("atlasseg: error: "), lines[0]
-    for needle in needles:
-        assert needle in lines[0], (needle, lines[0])
-    return lines[0]
 
 
 def parse_info_labels(stdout: str) -> dict[str, int]:

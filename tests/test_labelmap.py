@@ -5,10 +5,7 @@ oblique grid, so every bone voxel has a true label)."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,25 +15,14 @@ from atlasseg.core.io.volumes import VolumeError, read_labelmap, read_volume, wr
 from atlasseg.core.labelmap import atlas_from_labelmap, labelmap_accuracy, labelmap_from_surface
 from atlasseg.core.mesh import LabelTable
 from atlasseg.core.volume_surface import bone_surface
+from tests.helpers import assert_one_line_error, run_cli
 from tests.synthetic_ct import balls, centre_of_grid, make_synthetic_ct
 
 sitk = pytest.importorskip("SimpleITK")
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def run(*args) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYVISTA_OFF_SCREEN="true")
-    return subprocess.run([sys.executable, "-m", "atlasseg", *map(str, args)], capture_output=True,
-                          text=True, cwd=ROOT, env=env, timeout=300)
-
-
-def assert_one_line_error(proc, *needles) -> str:
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("atlasseg: error: "), proc.stderr
-    for needle in needles:
-        assert needle in lines[0], (needle, lines[0])
-    return lines[0]
+    return run_cli(*args, timeout=300)
 
 
 @pytest.fixture(scope="module")

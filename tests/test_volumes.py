@@ -2,11 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -20,29 +15,15 @@ from atlasseg.core.io.volumes import (
     write_labelmap,
 )
 from atlasseg.core.mesh import Label, LabelTable
+from tests.helpers import assert_one_line_error
+from tests.helpers import run_cli as run
 from tests.synthetic_ct import rotation, write_dicom_series
 
 sitk = pytest.importorskip("SimpleITK")
-ROOT = Path(__file__).resolve().parents[1]
 
 SPACING = np.array([0.7, 0.9, 1.3])
 ORIGIN = np.array([10.5, -20.25, 30.0])
 DIRECTION = rotation((20.0, -35.0, 50.0))  # oblique
-
-
-def run(*args) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYVISTA_OFF_SCREEN="true")
-    return subprocess.run([sys.executable, "-m", "atlasseg", *map(str, args)], capture_output=True,
-                          text=True, cwd=ROOT, env=env, timeout=240)
-
-
-def assert_one_line_error(proc, *needles) -> str:
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("atlasseg: error: "), proc.stderr
-    for needle in needles:
-        assert needle in lines[0], (needle, lines[0])
-    return lines[0]
 
 
 @pytest.fixture
