@@ -111,6 +111,35 @@ def _cells(faces: np.ndarray) -> vtkCellArray:
     return ca
 
 
+def _rgba_actor(points: np.ndarray, faces: np.ndarray, rgba: np.ndarray):
+    """(PolyData, actor) of a triangle mesh coloured by per-vertex ``rgba`` (n, 4) uint8.
+
+    The PolyData has triangles only and an "rgba" scalar array that a numpy view may update in
+    place; the actor's mapper draws those colours directly.
+    """
+    # no vertex cells: ``pv.PolyData(points)`` adds one per point, and the picker's cell
+    # ids would then count them before the triangles (every pick off by n_points)
+    poly = pv.PolyData()
+    poly.points = np.asarray(points, dtype=np.float64)
+    poly.SetPolys(_cells(faces))
+    arr = numpy_to_vtk(np.ascontiguousarray(rgba, dtype=np.uint8), deep=True)
+    arr.SetName("rgba")
+    poly.GetPointData().SetScalars(arr)
+    poly.compute_normals(inplace=True, cell_normals=False, split_vertices=False,
+                         auto_orient_normals=False, consistent_normals=False)
+    poly.GetPointData().SetActiveScalars("rgba")
+    # a plain vtkPolyDataMapper: no per-update geometry filter copy (vtkDataSetMapper has one)
+    mapper = vtkPolyDataMapper()
+    mapper.SetInputData(poly)
+    mapper.SetColorModeToDirectScalars()
+    mapper.SetScalarModeToUsePointData()
+    mapper.ScalarVisibilityOn()
+    mapper.SetStatic(False)
+    actor = vtkActor()
+    actor.SetMapper(mapper)
+    return poly, actor
+
+
 class Viewport(QtCore.QObject):
     """Wraps a pyvistaqt :class:`QtInteractor` and owns every actor in it."""
 
@@ -158,32 +187,13 @@ class Viewport(QtCore.QObject):
         self.remove(key, render=False)
         n = len(points)
         faces = np.asarray(faces, dtype=np.int64)
-        # no vertex cells: ``pv.PolyData(points)`` adds one per point, and the picker's cell
-        # ids would then count them before the triangles (every pick off by n_points)
-        poly = pv.PolyData()
-        poly.points = np.asarray(points, dtype=np.float64)
-        poly.SetPolys(_cells(faces))
         rgba = np.full((n, 4), 255, dtype=np.uint8)
         if colors is not None:
             c = np.asarray(colors, dtype=np.uint8)
             rgba[:, : c.shape[1]] = c
         else:
             rgba[:, :3] = 200
-        arr = numpy_to_vtk(rgba, deep=True)
-        arr.SetName("rgba")
-        poly.GetPointData().SetScalars(arr)
-        poly.compute_normals(inplace=True, cell_normals=False, split_vertices=False,
-                             auto_orient_normals=False, consistent_normals=False)
-        poly.GetPointData().SetActiveScalars("rgba")
-        # a plain vtkPolyDataMapper: no per-update geometry filter copy (vtkDataSetMapper has one)
-        mapper = vtkPolyDataMapper()
-        mapper.SetInputData(poly)
-        mapper.SetColorModeToDirectScalars()
-        mapper.SetScalarModeToUsePointData()
-        mapper.ScalarVisibilityOn()
-        mapper.SetStatic(False)
-        actor = vtkActor()
-        actor.SetMapper(mapper)
+        poly, actor = _rgba_actor(points, faces, rgba)
         prop = actor.GetProperty()
         prop.SetInterpolationToPhong()
         prop.SetSpecular(0.15)
@@ -289,21 +299,7 @@ class Viewport(QtCore.QObject):
         if shown.proxy is None and len(shown.faces) > LOD_MIN_FACES:
             pts, tri, src = decimate(np.asarray(shown.poly.points), shown.faces[shown.visible_faces],
                                      self.lod_faces)
-            poly = pv.PolyData()
-            poly.points = pts
-            poly.SetPolys(_cells(tri))
-            arr = numpy_to_vtk(np.ascontiguousarray(shown.rgba[src]), deep=True)
-            arr.SetName("rgba")
-            poly.GetPointData().SetScalars(arr)
-            poly.compute_normals(inplace=True, cell_normals=False, split_vertices=False,
-                                 auto_orient_normals=False, consistent_normals=False)
-            poly.GetPointData().SetActiveScalars("rgba")
-            mapper = vtkPolyDataMapper()
-            mapper.SetInputData(poly)
-            mapper.SetColorModeToDirectScalars()
-            mapper.SetScalarModeToUsePointData()
-            actor = vtkActor()
-            actor.SetMapper(mapper)
+            poly, actor = _rgba_actor(pts, tri, shown.rgba[src])
             actor.SetProperty(shown.actor.GetProperty())
             actor.SetPosition(*shown.actor.GetPosition())
             actor.SetPickable(False)
