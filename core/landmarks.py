@@ -46,16 +46,17 @@ def closest_on_surface(points: np.ndarray, faces: np.ndarray, queries: np.ndarra
     closest : (k, 3) float64
     distance : (k,) float64
     """
-    import pyvista as pv
     from vtkmodules.vtkCommonCore import reference
     from vtkmodules.vtkCommonDataModel import vtkGenericCell, vtkStaticCellLocator
+
+    from atlasseg.core.polydata import triangles_polydata
 
     pts = np.ascontiguousarray(points, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     q = np.asarray(queries, dtype=np.float64).reshape(-1, 3)
     if not len(f):
         raise LandmarkError("the surface has no triangles to attach landmarks to")
-    poly = pv.PolyData(pts, np.hstack([np.full((len(f), 1), 3), f]).ravel())
+    poly = triangles_polydata(pts, f)
     loc = vtkStaticCellLocator()
     loc.SetDataSet(poly)
     loc.BuildLocator()

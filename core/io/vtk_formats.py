@@ -27,7 +27,6 @@ class _VTKErrors:
 
 def read_vtk_file(path: Path):
     """Read a legacy VTK or XML VTP file: ``(points, faces, labels, table, point_data)``."""
-    import pyvista as pv
     from vtkmodules.vtkIOGeometry import vtkOBJReader
     from vtkmodules.vtkIOLegacy import vtkGenericDataObjectReader
     from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
@@ -61,118 +60,99 @@ def read_vtk_file(path: Path):
     output = reader.GetOutputDataObject(0)
     if errors.messages or output is None:
         raise MeshReadError(f"{path}: corrupt or unreadable {suffix[1:].upper()} file")
-    poly = pv.wrap(output)
-    if poly is None or poly.n_points == 0:
-        raise MeshReadError(f"{path}: file holds no points (corrupt or empty {suffix[1:].upper()})")
-    if not isinstance(poly, pv.PolyData):
-        if not isinstance(poly, pv.UnstructuredGrid):
-            raise MeshValidationError(
-                f"{path}: holds a {type(poly).__name__}, not a triangle surface (PolyData)"
-            )
-        poly = _surface_of_grid(poly, path)
-    return _from_polydata(poly, path)
+    from vtkmodules.vtkCommonDataModel import vtkPolyData, vtkUnstructuredGrid
+
+    if not isinstance(output, (vtkPolyData, vtkUnstructuredGrid)) or output.GetNumberOfPoints() == 0:
+        if getattr(output, "GetNumberOfPoints", lambda: 0)() == 0:
+            raise MeshReadError(f"{path}: file holds no points (corrupt or empty {suffix[1:].upper()})")
+        raise MeshValidationError(
+            f"{path}: holds a {output.GetClassName()}, not a triangle surface (PolyData)"
+        )
+    if isinstance(output, vtkUnstructuredGrid):
+        output = _surface_of_grid(output, path)
+    return _from_polydata(output, path)
 
 
 def _surface_of_grid(grid, path: Path):
     """The 2-D cells of an unstructured grid as PolyData on the grid's own points (order kept)."""
-    import pyvista as pv
     from vtkmodules import vtkCommonDataModel as _dm
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+    from vtkmodules.vtkFiltersGeometry import vtkDataSetSurfaceFilter
+
+    from atlasseg.core.polydata import polydata_points, polydata_triangles, triangles_polydata
 
     # vtkCellTypes.GetDimension is deprecated since VTK 9.6
     utils = getattr(_dm, "vtkCellTypeUtilities", _dm.vtkCellTypes)
-    dims = {utils.GetDimension(int(t)) for t in np.unique(grid.celltypes)}
+    types = grid.GetCellTypesArray()
+    dims = {utils.GetDimension(int(t)) for t in np.unique(vtk_to_numpy(types))} if types else set()
     if 3 in dims:
         raise MeshValidationError(
             f"{path}: holds a volume mesh (3-D cells), not a surface; extract its "
             "boundary surface first"
         )
-    # extract_surface renumbers the points: map its triangles back onto the file's
+    # the surface filter renumbers the points: map its triangles back onto the file's
     # points so the vertex order (and every point array) stays as in the file
-    from vtkmodules.vtkFiltersGeometry import vtkDataSetSurfaceFilter
-
-    extract = vtkDataSetSurfaceFilter()  # not pyvista's: it warns about a changing default
+    extract = vtkDataSetSurfaceFilter()
     extract.SetInputData(grid)
     extract.PassThroughPointIdsOn()
     extract.Update()
-    surf = pv.wrap(extract.GetOutput()).triangulate()
-    orig = np.asarray(surf.point_data[extract.GetOriginalPointIdsName()], dtype=np.int64)
-    if surf.GetNumberOfPolys():
-        tri = orig[surf.faces.reshape(-1, 4)[:, 1:]]
-        cells = np.hstack([np.full((len(tri), 1), 3, dtype=np.int64), tri]).ravel()
-        out = pv.PolyData(np.asarray(grid.points), cells)
-    else:  # no 2-D cells: a point cloud (or lines), reported by the caller
-        out = pv.PolyData(np.asarray(grid.points))
+    surf = extract.GetOutput()
+    orig = vtk_to_numpy(surf.GetPointData().GetArray(extract.GetOriginalPointIdsName())).astype(np.int64)
+    out = triangles_polydata(polydata_points(grid), orig[polydata_triangles(surf)])
     out.GetPointData().ShallowCopy(grid.GetPointData())
     out.GetFieldData().ShallowCopy(grid.GetFieldData())
     return out
 
 
 def _from_polydata(poly, path: Path):
-    if poly.n_cells == 0 or poly.GetNumberOfPolys() + poly.GetNumberOfStrips() == 0:
+    """(points, faces, labels, table, point_data) of a ``vtkPolyData``: its polygons and
+    strips as triangles; vertices and lines are ignored (the point set and order unchanged)."""
+    from atlasseg.core.polydata import data_arrays, polydata_points, polydata_triangles
+
+    if poly.GetNumberOfPolys() + poly.GetNumberOfStrips() == 0:
         raise MeshValidationError(
             f"{path}: mesh has no faces (a point cloud or lines?); a triangle surface is needed"
         )
-    if poly.GetNumberOfLines() or poly.GetNumberOfVerts():
-        # keep only the surface cells; the point set (and order) is unchanged
-        from vtkmodules.vtkCommonDataModel import vtkPolyData
-
-        clean = vtkPolyData()
-        clean.SetPoints(poly.GetPoints())
-        clean.SetPolys(poly.GetPolys())
-        clean.SetStrips(poly.GetStrips())
-        clean.GetPointData().ShallowCopy(poly.GetPointData())
-        clean.GetFieldData().ShallowCopy(poly.GetFieldData())
-        import pyvista as pv
-
-        poly = pv.wrap(clean)
-    if not poly.is_all_triangles:
-        poly = poly.triangulate()
-    faces = poly.faces.reshape(-1, 4)[:, 1:].astype(np.int64)
-    points = np.asarray(poly.points, dtype=np.float64)
+    faces = polydata_triangles(poly)
+    points = polydata_points(poly)
+    arrays = data_arrays(poly.GetPointData())
     labels = None
-    if "label" in poly.point_data:
-        labels = np.asarray(poly.point_data["label"])
-        if labels.ndim != 1:
+    if "label" in arrays:
+        labels = arrays["label"]
+        if isinstance(labels, list) or labels.ndim != 1:
             raise MeshValidationError(f"{path}: 'label' array must have one component")
-    pdata = {}
-    for key in poly.point_data.keys():
-        if key in ("label",) or key.startswith("vtk") or key == "Normals":
-            continue
-        arr = np.asarray(poly.point_data[key])
-        if arr.dtype.kind in "fiub":
-            pdata[key] = arr.copy()
+    pdata = {key: arr for key, arr in arrays.items()
+             if key != "label" and not key.startswith("vtk") and key != "Normals"
+             and isinstance(arr, np.ndarray) and arr.dtype.kind in "fiub"}
     table = None
-    fd = poly.field_data
-    if "label_ids" in fd:
-        ids = np.asarray(fd["label_ids"]).astype(np.int64).ravel()
-        names = [str(s) for s in np.asarray(fd["label_names"]).ravel()] if "label_names" in fd else [
+    fd = data_arrays(poly.GetFieldData())
+    if "label_ids" in fd and isinstance(fd["label_ids"], np.ndarray):
+        ids = fd["label_ids"].astype(np.int64).ravel()
+        names = fd.get("label_names")
+        names = [str(s) for s in np.asarray(names).ravel()] if names is not None else [
             f"label {i}" for i in ids
         ]
-        colors = np.asarray(fd["label_colors"]).reshape(-1, 3) if "label_colors" in fd else None
+        colors = fd.get("label_colors")
+        colors = np.asarray(colors).reshape(-1, 3) if colors is not None else None
         table = LabelTable.from_arrays(ids, names, colors)
     return points, faces, labels, table, pdata
 
 
 def _labelled_polydata(mesh: LabelledMesh):
-    import pyvista as pv
+    """The ``vtkPolyData`` of ``mesh``: point arrays ``label`` (when it has labels) and its
+    point data; field arrays ``label_ids``, ``label_names`` (UTF-8) and ``label_colors``."""
+    from atlasseg.core.polydata import add_field_array, add_point_array, triangles_polydata
 
-    poly = mesh.to_pyvista()
-    if not mesh.has_labels:
-        del poly.point_data["label"]
+    poly = triangles_polydata(mesh.points, mesh.faces)
+    if mesh.has_labels:
+        add_point_array(poly, "label", mesh.labels)
+    for key, arr in mesh.point_data.items():
+        add_point_array(poly, key, arr)
     table = mesh.table
     if len(table):
-        poly.field_data["label_ids"] = table.ids.astype(np.int32)
-        # a vtkStringArray built by hand: pyvista refuses non-ASCII strings; VTK stores UTF-8
-        from vtkmodules.vtkCommonCore import vtkStringArray
-
-        names = vtkStringArray()
-        names.SetName("label_names")
-        names.SetNumberOfValues(len(table))
-        for i, name in enumerate(table.names):
-            names.SetValue(i, name)
-        poly.GetFieldData().AddArray(names)
-        poly.field_data["label_colors"] = table.colors.astype(np.uint8)
-    assert isinstance(poly, pv.PolyData)
+        add_field_array(poly, "label_ids", table.ids.astype(np.int32))
+        add_field_array(poly, "label_names", list(table.names))
+        add_field_array(poly, "label_colors", table.colors.astype(np.uint8))
     return poly
 
 
