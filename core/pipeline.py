@@ -48,15 +48,41 @@ class StageResult:
         Atlas vertices at this stage, in the patient's frame (for ``input``: as loaded).
     patient_labels : (n_patient,) int32
         Plain nearest-neighbour labels of the patient from ``atlas_points`` (for
-        ``labels``: the final, cleaned labels).
+        ``labels``: the final, cleaned labels). Built the first time it is read when the
+        stage was given a function for it (``input`` and ``rigid``: a run that never shows
+        those views does not pay a nearest-neighbour search of every patient vertex).
     info : dict
         JSON-able figures of the stage (RMS, scale, iterations, control points, ...).
     """
 
     stage: str
     atlas_points: np.ndarray
-    patient_labels: np.ndarray
+    labels: np.ndarray | Callable[[], np.ndarray]
     info: dict = field(default_factory=dict)
+
+    @property
+    def patient_labels(self) -> np.ndarray:
+        if callable(self.labels):
+            object.__setattr__(self, "labels", np.asarray(self.labels()))
+        return self.labels
+
+
+def with_stage_labels(gen: Generator) -> Generator:
+    """``gen`` (an :func:`iter_segment`) with every StageResult's labels built before it is
+    yielded, so that they are computed where the generator runs (a GUI worker), not where
+    they are first shown; returns what ``gen`` returns."""
+    while True:
+        try:
+            item = next(gen)
+        except StopIteration as stop:
+            return stop.value
+        if isinstance(item, StageResult):
+            item.patient_labels  # noqa: B018 (builds them)
+        try:
+            yield item
+        except GeneratorExit:
+            gen.close()
+            raise
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,8 +191,8 @@ def _rigid_stage(atlas, patient, params, notes):
     aligned = rigid.apply(atlas.points)
     if rigid.failed:
         notes.append(f"rigid registration looks poor: {rigid.message}")
-    labels = nearest_labels(aligned, atlas.labels, patient.points)
-    return rigid, aligned, StageResult("rigid", aligned, labels, rigid.to_dict())
+    return rigid, aligned, StageResult(
+        "rigid", aligned, lambda: nearest_labels(aligned, atlas.labels, patient.points), rigid.to_dict())
 
 
 def _labels_stage(atlas, patient, warped, params, notes, patient_normals=None):
@@ -241,11 +267,9 @@ def iter_segment(
         return result
 
     yield Progress("input", 0.0, f"atlas {atlas.n_points} vertices, patient {patient.n_points} vertices")
-    t0 = time.perf_counter()
-    none_labels = nearest_labels(atlas.points, atlas.labels, patient.points, eps=0.5)
-    timings["input"] = time.perf_counter() - t0
-    yield stage(StageResult("input", atlas.points, none_labels, {"atlas_points": atlas.n_points,
-                                                                 "patient_points": patient.n_points}))
+    yield stage(StageResult("input", atlas.points,
+                            lambda: nearest_labels(atlas.points, atlas.labels, patient.points, eps=0.5),
+                            {"atlas_points": atlas.n_points, "patient_points": patient.n_points}))
     yield Progress("input", 1.0, "inputs checked")
 
     t0 = time.perf_counter()

@@ -27,7 +27,13 @@ from atlasseg.core.evaluate import Evaluation
 from atlasseg.core.io import read_mesh
 from atlasseg.core.mesh import LabelledMesh
 from atlasseg.core.params import SegmentParams
-from atlasseg.core.pipeline import STAGES, SegmentResult, StageResult, iter_segment
+from atlasseg.core.pipeline import (
+    STAGES,
+    SegmentResult,
+    StageResult,
+    iter_segment,
+    with_stage_labels,
+)
 from atlasseg.core.progress import Progress
 
 DEFAULT_ATLAS = default_atlas()
@@ -133,7 +139,8 @@ def _run_generator(atlas_source, patient_source, params: SegmentParams, landmark
     anchors = _anchors(atlas, atlas_source, landmarks, "atlas")
     yield Progress("input", 0.0, "reading the patient")
     patient = patient_source if isinstance(patient_source, LabelledMesh) else read_mesh(patient_source)
-    result = yield from iter_segment(atlas, patient, params)
+    # the stage views' labels are built here, on the worker, not when first drawn
+    result = yield from with_stage_labels(iter_segment(atlas, patient, params))
     lm = None
     if anchors is not None:
         lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces,

@@ -54,8 +54,30 @@ def add_parser(sub) -> None:
     p.set_defaults(func=with_threads(_cmd_segment))
 
 
+def _start_reading(args):
+    """(atlas paths, atlas future, patient future): a single atlas and a mesh patient are
+    read on threads while the registration's modules import (VTK's readers release the
+    GIL). A future is None where the input is read later (several atlases, a scan); a
+    read error is raised where the result is taken, in the order the checks had."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from atlasseg.core.io import read_mesh
+    from atlasseg.core.io.volumes import is_volume_path
+
+    try:
+        atlas_paths = expand_atlases(args.atlas)
+    except Exception:  # reported by the checks below, in their order
+        return None, None, None
+    pool = ThreadPoolExecutor(2, thread_name_prefix="atlasseg-read")
+    atlas = pool.submit(read_mesh, atlas_paths[0], require_labels=True) if len(atlas_paths) == 1 else None
+    patient = pool.submit(read_mesh, args.patient) if not is_volume_path(args.patient) and atlas else None
+    pool.shutdown(wait=False)
+    return atlas_paths, atlas, patient
+
+
 def _cmd_segment(args) -> int:
-    from atlasseg.core.io import check_writable, read_mesh
+    atlas_paths, atlas_read, patient_read = _start_reading(args)
+    from atlasseg.core.io import check_writable
     from atlasseg.core.io.markups import write_landmarks
     from atlasseg.core.landmarks import atlas_anchors, landmarks_output_path, transfer_landmarks
     from atlasseg.core.outputs import build_report, scan_report, write_outputs, write_scan_labelmap
@@ -67,17 +89,17 @@ def _cmd_segment(args) -> int:
     if args.report:
         check_writable(args.report)
     check_scan_args(args)
-    atlas_paths = expand_atlases(args.atlas)
+    atlas_paths = atlas_paths or expand_atlases(args.atlas)
     if len(atlas_paths) > 1:
         return _segment_multi(args, params, atlas_paths)
     args.atlas = str(atlas_paths[0])
-    atlas = read_mesh(args.atlas, require_labels=True)
+    atlas = atlas_read.result()
     anchors = atlas_anchors(atlas, args.atlas, args.landmarks)
     landmarks_out = args.landmarks_out or (landmarks_output_path(args.output) if anchors else None)
     if landmarks_out:
         check_landmarks_out(landmarks_out, anchors)
     printer = ProgressPrinter(enabled=not args.quiet)
-    patient, scan = read_patient(args, on_event=printer)
+    patient, scan = (patient_read.result(), None) if patient_read else read_patient(args, on_event=printer)
     result = segment(atlas, patient, params, on_event=printer)
     lm = None
     if anchors is not None:
