@@ -17,7 +17,9 @@ threads are capped at ``cores // workers``), and then:
    vertex (``smooth_passes`` times), so an atlas that fits a region well wins that region.
    The winner's share of the total weight is the vertex's ``confidence``: how strongly
    the atlases agree.
-3. **Fuses landmarks** (atlases with landmarks; matched by label). Per landmark, the
+3. **Fuses landmarks** (atlases with landmarks; matched by label). Each atlas's landmarks
+   are first refined locally on the patient (``landmark_refine``,
+   :func:`~atlasseg.core.landmarks.refine_landmarks`). Per landmark, the
    per-atlas predictions on the warped atlases are reduced to their geometric median;
    predictions farther from it than ``max(median + 3 * 1.4826 * MAD, 2 * patient edge)``
    of their distances (``geometry.robust_cutoff``) are
@@ -45,7 +47,13 @@ from scipy.spatial import cKDTree
 from atlasseg.core.errors import AtlassegError
 from atlasseg.core.geometry import median_edge_length, robust_cutoff, smooth_normals, vertex_normals
 from atlasseg.core.io.markups import LandmarkSet
-from atlasseg.core.landmarks import LandmarkTransfer, SurfaceAnchors, project_landmarks
+from atlasseg.core.landmarks import (
+    LandmarkRefineParams,
+    LandmarkTransfer,
+    SurfaceAnchors,
+    project_landmarks,
+    refine_landmarks,
+)
 from atlasseg.core.mesh import Label, LabelledMesh, LabelTable
 from atlasseg.core.params import SegmentParams
 from atlasseg.core.progress import Progress, run_to_end
@@ -69,6 +77,9 @@ class FusionParams:
         The labels each atlas votes with: its cleaned final labels (default), or its plain
         nearest-neighbour labels after the elastic stage ("raw"; better on small atlases of
         a few thousand vertices, where the cleanup costs accuracy, worse on the 60k atlas).
+    landmark_refine : LandmarkRefineParams or None
+        Each atlas's landmarks are refined locally on the patient before they are fused
+        (:func:`~atlasseg.core.landmarks.refine_landmarks`); None: not refined.
     """
 
     drop_factor: float = 2.5
@@ -76,6 +87,7 @@ class FusionParams:
     landmark_method: str = "mean"
     workers: int | None = None
     vote_on: str = "final"
+    landmark_refine: LandmarkRefineParams | None = LandmarkRefineParams()
 
     def __post_init__(self) -> None:
         if self.landmark_method not in ("mean", "median"):
@@ -99,7 +111,7 @@ class AtlasRun:
     residual : float  median of ``distance``
     rigid : dict  the rigid record (``RigidResult.to_dict()``)
     rigid_failed : bool
-    landmarks_warped : (k, 3) or None  the atlas landmarks on the warped atlas
+    landmarks_warped : (k, 3) or None  the atlas landmarks on the warped atlas (locally refined)
     landmark_labels : tuple of str
     timings : dict ; warnings : tuple of str
     """
@@ -122,8 +134,10 @@ class AtlasRun:
 
 
 def iter_run_atlas(name: str, atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None,
-                   anchors: SurfaceAnchors | None = None, keep_warped: bool = False):
-    """Generator: the pipeline with one atlas, reduced to an :class:`AtlasRun`."""
+                   anchors: SurfaceAnchors | None = None, keep_warped: bool = False,
+                   refine: LandmarkRefineParams | None = LandmarkRefineParams()):
+    """Generator: the pipeline with one atlas, reduced to an :class:`AtlasRun`; its landmarks
+    are refined locally on the patient (``refine``; None: not refined)."""
     from atlasseg.core.pipeline import iter_segment
 
     result = yield from iter_segment(atlas, patient, params)
@@ -136,6 +150,8 @@ def iter_run_atlas(name: str, atlas: LabelledMesh, patient: LabelledMesh, params
     if np.median(dots) < 0:  # one of the meshes is wound the other way round
         dots = -dots
     lm = anchors.positions(warped, atlas.faces) if anchors is not None else None
+    if lm is not None and refine is not None and refine.enabled:
+        lm = refine_landmarks(lm, warped, atlas.faces, patient.points, patient.faces, refine).positions
     return AtlasRun(
         name=name, labels=result.mesh.labels.astype(np.int32), confidence=result.transfer.confidence.astype(np.float32),
         distance=dist.astype(np.float32), normal_agreement=dots.astype(np.float32), residual=float(np.median(dist)),
@@ -147,8 +163,8 @@ def iter_run_atlas(name: str, atlas: LabelledMesh, patient: LabelledMesh, params
     )
 
 
-def _pool_run(name, atlas, patient, params, anchors):
-    return run_to_end(iter_run_atlas(name, atlas, patient, params, anchors))
+def _pool_run(name, atlas, patient, params, anchors, refine):
+    return run_to_end(iter_run_atlas(name, atlas, patient, params, anchors, refine=refine))
 
 
 def _cores() -> int:
@@ -322,8 +338,10 @@ def fuse_points(preds: np.ndarray, weights: np.ndarray, floor: float, method: st
 
 
 def fuse_landmarks(runs: Sequence[AtlasRun], weights: np.ndarray, patient: LabelledMesh,
-                   template: LandmarkSet, method: str = "mean") -> LandmarkTransfer | None:
-    """Fuse the per-atlas landmark predictions (module docstring, step 3)."""
+                   template: LandmarkSet, method: str = "mean", *, refined: bool = False
+                   ) -> LandmarkTransfer | None:
+    """Fuse the per-atlas landmark predictions (module docstring, step 3); ``refined`` says
+    (in the report) whether they were refined locally per atlas."""
     have = [(i, r) for i, r in enumerate(runs) if r.landmarks_warped is not None]
     if not have:
         return None
@@ -343,7 +361,8 @@ def fuse_landmarks(runs: Sequence[AtlasRun], weights: np.ndarray, patient: Label
         fused, keep, spread[j] = fuse_points(preds_a, np.asarray(ws), 2.0 * spacing, method)
         out[j] = fused
         n_kept[j] = int(keep.sum())
-    extra = {"atlases_with_landmarks": [r.name for _, r in have], "predictions_kept": n_kept.tolist()}
+    extra = {"atlases_with_landmarks": [r.name for _, r in have], "predictions_kept": n_kept.tolist(),
+             "refinement": {"applied": bool(refined), "per_atlas": True}}
     return project_landmarks(template, out, patient.points, patient.faces, spread=spread, extra=extra)
 
 
@@ -377,7 +396,7 @@ def iter_segment_multi(
     runs: dict[str, AtlasRun] = {}
     if workers == 1:
         for i, (name, atlas, anchors) in enumerate(atlases):
-            gen = iter_run_atlas(name, atlas, patient, params, anchors)
+            gen = iter_run_atlas(name, atlas, patient, params, anchors, refine=fusion.landmark_refine)
             try:
                 while True:
                     ev = next(gen)
@@ -392,7 +411,7 @@ def iter_segment_multi(
         with limited_thread_env(max(1, _cores() // workers)):
             pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
         try:
-            futures = {pool.submit(_pool_run, name, atlas, patient, params, anchors): name
+            futures = {pool.submit(_pool_run, name, atlas, patient, params, anchors, fusion.landmark_refine): name
                        for name, atlas, anchors in atlases}
             for k, fut in enumerate(as_completed(futures), start=1):
                 runs[futures[fut]] = fut.result()
@@ -419,7 +438,8 @@ def iter_segment_multi(
     lm = None
     template = next((a[2].landmarks for a in atlases if a[2] is not None), None)
     if template is not None:
-        lm = fuse_landmarks(used, weights, patient, template, fusion.landmark_method)
+        lm = fuse_landmarks(used, weights, patient, template, fusion.landmark_method,
+                            refined=fusion.landmark_refine is not None and fusion.landmark_refine.enabled)
     for r in used:
         notes.extend(f"atlas {r.name}: {w}" for w in r.warnings if "unlabelled" not in w)
     timings = {"registration": t_reg, "fusion": time.perf_counter() - t0, "total": time.perf_counter() - t_all}

@@ -7,7 +7,18 @@
   not on this surface at all: wrong file or wrong frame).
 * :func:`transfer_landmarks` moves the anchors with the warped atlas vertices (the same
   triangle and the same barycentric weights, so the rigid + elastic warp carries them
-  exactly as it carries the surface), then onto the patient surface by closest point.
+  exactly as it carries the surface), refines each one locally
+  (:func:`refine_landmarks`), then puts it onto the patient surface by closest point.
+* :func:`refine_landmarks` is the landmark-aware last step. The global warp is smooth, so
+  it leaves each landmark slid a little along the surface (the warped atlas lies on the
+  patient, the error is tangential). Per landmark, the warped atlas patch around it (radius
+  ``radius`` x the RMS radius of the warped atlas, the side facing as the landmark's
+  triangle) is fitted to the patient by a robust symmetric ICP: point-to-plane residuals
+  atlas patch -> patient and patient patch -> atlas patch (Huber, one patient edge), a small
+  point-to-point term, a rigid motion about the landmark. The landmark moves by that
+  motion's translation. A landmark keeps its unrefined position when the fit does not
+  hold: too few patch points with a counterpart (the region is missing on the patient),
+  or a shift beyond ``max_shift`` of the patch radius.
 * :func:`evaluate_landmarks` compares predicted with true landmarks: mean, median, 90th
   percentile and max error, per-landmark rows; matched by label, or by order when the
   files have no usable labels.
@@ -20,8 +31,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from atlasseg.core.geometry import check_points, median_edge_length
+from atlasseg.core.fields import param_field
+from atlasseg.core.geometry import check_points, median_edge_length, vertex_normals
 from atlasseg.core.io.markups import LandmarkError, LandmarkSet
 
 #: Attachment distance (in median edge lengths of the atlas) that gives a warning.
@@ -169,6 +182,253 @@ def attach_landmarks(points: np.ndarray, faces: np.ndarray, landmarks: LandmarkS
     return SurfaceAnchors(landmarks, tri, bary, dist, float(spacing), tuple(notes))
 
 
+# ---------------------------------------------------------------------------------------
+# local refinement
+# ---------------------------------------------------------------------------------------
+#: (low, high, integer) of each numeric field of LandmarkRefineParams
+_REFINE_RANGES = {"radius": (1e-4, 1.0, False), "iterations": (1, 100, True), "symmetric": (0.0, 100.0, False),
+                  "point_weight": (0.0, 100.0, False), "huber": (1e-3, 1e3, False),
+                  "min_normal_dot": (-1.0, 1.0, False), "max_patch_points": (10, 100_000, True),
+                  "min_overlap": (0.0, 1.0, False), "max_shift": (0.0, 10.0, False)}
+
+
+@dataclass(frozen=True)
+class LandmarkRefineParams:
+    """Options of the local landmark refinement (:func:`refine_landmarks`).
+
+    Sizes are relative to the meshes (the RMS radius of the warped atlas, the patient's
+    median edge length), so the defaults hold at any scale and tessellation.
+    Bad values raise :class:`~atlasseg.core.errors.ConfigError` naming the key.
+    """
+
+    enabled: bool = param_field(True, "refine each transferred landmark by a local fit of the warped "
+                                "atlas patch around it to the patient")
+    radius: float = param_field(0.1, "patch radius around each landmark", "RMS radius of the atlas")
+    iterations: int = param_field(10, "ICP iterations of each local fit")
+    symmetric: float = param_field(1.0, "weight of the patient -> atlas residuals beside the atlas -> "
+                                   "patient ones (0 = one-sided)")
+    point_weight: float = param_field(0.1, "weight of the point-to-point term beside point-to-plane "
+                                      "(holds a flat patch in place)")
+    huber: float = param_field(1.0, "Huber threshold of the residuals", "patient edge lengths")
+    min_normal_dot: float = param_field(0.3, "a pair counts only if its normals agree at least this much",
+                                        "cosine")
+    max_patch_points: int = param_field(400, "patch points per landmark and side at most (evenly "
+                                        "subsampled)", "points")
+    min_overlap: float = param_field(0.5, "keep the unrefined position when a smaller share of the patch "
+                                     "has a counterpart on the patient (region missing)", "fraction")
+    max_shift: float = param_field(1.5, "keep the unrefined position when the fit moves the landmark "
+                                   "farther than this", "patch radii")
+
+    def __post_init__(self) -> None:
+        from atlasseg.core.errors import ConfigError
+
+        if not isinstance(self.enabled, bool):
+            raise ConfigError(f"landmark refine enabled must be true or false, got {self.enabled!r}")
+        for key, (lo, hi, integer) in _REFINE_RANGES.items():
+            v = getattr(self, key)
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+            ok = ok and lo <= v <= hi and (not integer or float(v).is_integer())
+            if not ok:
+                raise ConfigError(f"landmark refine {key} must be {'a whole number ' if integer else ''}"
+                                  f">= {lo:g} and <= {hi:g}, got {v!r}")
+
+
+#: No refinement (``transfer_landmarks(..., refine=NO_REFINE)``).
+NO_REFINE = LandmarkRefineParams(enabled=False)
+
+
+@dataclass(frozen=True, eq=False)
+class LandmarkRefinement:
+    """Result of :func:`refine_landmarks`.
+
+    Attributes
+    ----------
+    positions : (k, 3) float64
+        Refined positions (the input where ``refined`` is False).
+    shift : (k,) float64
+        Distance each landmark moved (0 where not refined).
+    refined : (k,) bool
+        Whether the local fit held (enough overlap, shift within bounds).
+    overlap : (k,) float64
+        Share of the atlas patch with a counterpart on the patient after the fit.
+    radius : float
+        The patch radius used (mesh units).
+    """
+
+    positions: np.ndarray
+    shift: np.ndarray
+    refined: np.ndarray
+    overlap: np.ndarray
+    radius: float
+
+    def to_dict(self) -> dict:
+        k = len(self.shift)
+        return {"applied": True, "refined": int(self.refined.sum()), "of": k, "radius": float(self.radius),
+                "mean_shift": float(self.shift.mean()) if k else 0.0,
+                "max_shift": float(self.shift.max()) if k else 0.0}
+
+
+def _group_sum(values: np.ndarray, owner: np.ndarray, k: int) -> np.ndarray:
+    """Sum of the rows of ``values`` (m, ...) per group ``owner`` (m,) in [0, k)."""
+    import scipy.sparse as sp
+
+    m = len(owner)
+    g = sp.csr_matrix((np.ones(m), (owner, np.arange(m))), shape=(k, m))
+    return np.asarray(g @ values.reshape(m, -1)).reshape((k,) + values.shape[1:])
+
+
+def _ball(tree: cKDTree, centers: np.ndarray, r: float, normals: np.ndarray, facing: np.ndarray,
+          cap: int) -> tuple[np.ndarray, np.ndarray]:
+    """(owner, index) of the tree points within ``r`` of each centre whose normal faces as
+    ``facing`` (k, 3), at most ``cap`` per centre (evenly strided, deterministic)."""
+    owners, idxs = [], []
+    for i, lst in enumerate(tree.query_ball_point(centers, r)):
+        idx = np.sort(np.asarray(lst, dtype=np.int64))
+        idx = idx[normals[idx] @ facing[i] > 0.0]
+        if len(idx) > cap:
+            idx = idx[np.linspace(0, len(idx) - 1, cap).round().astype(np.int64)]
+        owners.append(np.full(len(idx), i, dtype=np.int64))
+        idxs.append(idx)
+    return np.concatenate(owners), np.concatenate(idxs)
+
+
+def _skew(x: np.ndarray) -> np.ndarray:
+    """(m, 3, 3) cross-product matrices: ``_skew(x) @ v == cross(x, v)``."""
+    s = np.zeros((len(x), 3, 3))
+    s[:, 0, 1], s[:, 0, 2], s[:, 1, 2] = -x[:, 2], x[:, 1], -x[:, 0]
+    s[:, 1, 0], s[:, 2, 0], s[:, 2, 1] = x[:, 2], -x[:, 1], x[:, 0]
+    return s
+
+
+def _rotations(omega: np.ndarray) -> np.ndarray:
+    """(k, 3, 3) rotation matrices of the rotation vectors ``omega`` (k, 3) (Rodrigues)."""
+    th = np.linalg.norm(omega, axis=1)
+    K = _skew(omega / np.maximum(th, 1e-300)[:, None])
+    return np.eye(3) + np.sin(th)[:, None, None] * K + (1.0 - np.cos(th))[:, None, None] * (K @ K)
+
+
+def _huber(res: np.ndarray, s: float) -> np.ndarray:
+    a = np.abs(res)
+    return np.where(a <= s, 1.0, s / np.maximum(a, 1e-300))
+
+
+def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atlas_faces: np.ndarray,
+                     patient_points: np.ndarray, patient_faces: np.ndarray,
+                     params: LandmarkRefineParams = LandmarkRefineParams()) -> LandmarkRefinement:
+    """Refine landmarks on the warped atlas by a local fit of the atlas around each one.
+
+    See the module docstring. Per landmark ``L``, the warped atlas vertices within
+    ``r = params.radius * RMS radius`` whose normals face as the landmark's (the near side
+    of a thin bone) are Gaussian-weighted (sigma ``r / 2``) and fitted to the patient by
+    iteratively reweighted Gauss-Newton steps of a rigid motion about ``L``: point-to-plane
+    residuals to the closest patient vertex (its normal), the patient vertices near ``L``
+    to their closest patch point (weight ``params.symmetric``) and a point-to-point term
+    (``params.point_weight``); Huber weights at ``params.huber`` patient edges; pairs whose
+    normals disagree are left out. ``L`` moves by the motion's translation. All landmarks
+    are solved together (vectorised; one KD-tree query per side and iteration).
+
+    Parameters
+    ----------
+    positions : (k, 3) float
+        The landmarks on the warped atlas (``SurfaceAnchors.positions``).
+    warped_atlas_points : (n_atlas, 3) float ; atlas_faces : (m_atlas, 3) int
+    patient_points : (n_patient, 3) float ; patient_faces : (m_patient, 3) int
+    params : LandmarkRefineParams
+
+    Returns
+    -------
+    LandmarkRefinement
+    """
+    pos = check_points(positions, "landmarks to refine", error=LandmarkError)
+    W = check_points(warped_atlas_points, "warped atlas points", error=LandmarkError)
+    P = check_points(patient_points, "patient points", error=LandmarkError)
+    k = len(pos)
+    rms = float(np.sqrt(((W - W.mean(axis=0)) ** 2).sum(axis=1).mean())) if len(W) else 0.0
+    r = params.radius * rms
+    unrefined = LandmarkRefinement(pos.copy(), np.zeros(k), np.zeros(k, dtype=bool), np.zeros(k), r)
+    if not params.enabled or k == 0 or r <= 0 or len(P) < 3:
+        return unrefined
+    na = vertex_normals(W, atlas_faces)
+    npn = vertex_normals(P, patient_faces)
+    spacing = median_edge_length(P, patient_faces) or r / 10.0
+    ptree, atree = cKDTree(P), cKDTree(W)
+    sample = np.arange(0, len(W), max(1, len(W) // 2000))
+    if np.median((na[sample] * npn[ptree.query(W[sample])[1]]).sum(axis=1)) < 0:
+        npn = -npn  # the meshes are wound the other way round
+    # each landmark's normal: the mean normal of its 3 nearest warped vertices
+    _, near = atree.query(pos, k=min(3, len(W)))
+    nl = na[near.reshape(k, -1)].sum(axis=1)
+    nl /= np.maximum(np.linalg.norm(nl, axis=1, keepdims=True), 1e-300)
+    owner, idx = _ball(atree, pos, r, na, nl, params.max_patch_points)
+    if not len(idx):
+        return unrefined
+    X0, N0 = W[idx] - pos[owner], na[idx]
+    wg = np.exp(-0.5 * (np.linalg.norm(X0, axis=1) / (0.5 * r)) ** 2)
+    huber = params.huber * spacing
+    c_min = params.min_normal_dot
+    R = np.tile(np.eye(3), (k, 1, 1))
+    t = np.zeros((k, 3))  # landmark-centred motion: x -> pos + t + R (x - pos)
+    eye = np.eye(3)
+    for _ in range(int(params.iterations)):
+        Xc = np.einsum("mij,mj->mi", R[owner], X0)  # lever arms about the current landmark
+        N = np.einsum("mij,mj->mi", R[owner], N0)
+        _, j = ptree.query(Xc + t[owner] + pos[owner], workers=-1)
+        q, n = P[j] - pos[owner] - t[owner], npn[j]
+        res = ((Xc - q) * n).sum(axis=1)
+        w = _huber(res, huber) * ((N * n).sum(axis=1) > c_min) * wg
+        J = np.concatenate([np.cross(Xc, n), n], axis=1)  # d res / d (omega, dt)
+        H = J[:, :, None] * J[:, None, :] * w[:, None, None]
+        g = -J * (w * res)[:, None]
+        if params.point_weight > 0:
+            Jp = np.concatenate([-_skew(Xc), np.broadcast_to(eye, (len(Xc), 3, 3))], axis=2)  # (m, 3, 6)
+            wp = params.point_weight * w
+            H = H + np.einsum("mri,mrj,m->mij", Jp, Jp, wp)
+            g = g - np.einsum("mri,mr,m->mi", Jp, Xc - q, wp)
+        HH, gg = _group_sum(H, owner, k), _group_sum(g, owner, k)
+        if params.symmetric > 0:
+            nr = np.einsum("kij,kj->ki", R, nl)
+            po, pidx = _ball(ptree, pos + t, r, npn, nr, params.max_patch_points)
+            if len(pidx):
+                Y = P[pidx] - pos[po] - t[po]
+                # closest patch point of the same landmark: one tree, landmarks set apart along x
+                gap = 4.0 * r + 4.0 * float(np.abs(t).max(initial=0.0))
+                shift_a = np.zeros((len(Xc), 3))
+                shift_a[:, 0] = gap * owner
+                shift_p = np.zeros((len(Y), 3))
+                shift_p[:, 0] = gap * po
+                _, jj = cKDTree(Xc + shift_a).query(Y + shift_p, workers=-1)
+                same = owner[jj] == po
+                Xm, nm = Xc[jj], N[jj]
+                res2 = ((Xm - Y) * nm).sum(axis=1)
+                wy = np.exp(-0.5 * (np.linalg.norm(Y, axis=1) / (0.5 * r)) ** 2)
+                w2 = (params.symmetric * _huber(res2, huber) * ((nm * npn[pidx]).sum(axis=1) > c_min)
+                      * wy * same)
+                J2 = np.concatenate([np.cross(Xm, nm), nm], axis=1)
+                HH += _group_sum(J2[:, :, None] * J2[:, None, :] * w2[:, None, None], po, k)
+                gg += _group_sum(-J2 * (w2 * res2)[:, None], po, k)
+        wsum = np.bincount(owner, weights=w, minlength=k)
+        damp = 1e-6 * np.maximum(wsum, 1e-12)  # keeps an unconstrained patch still
+        reg = np.zeros((k, 6, 6))
+        reg[:, :3, :3] = (damp * r * r)[:, None, None] * eye
+        reg[:, 3:, 3:] = damp[:, None, None] * eye
+        step = np.linalg.solve(HH + reg, gg[:, :, None])[:, :, 0]
+        R = _rotations(step[:, :3]) @ R
+        t = t + step[:, 3:]
+    # overlap after the fit: share (Gaussian-weighted) of the patch with a counterpart
+    Xc = np.einsum("mij,mj->mi", R[owner], X0)
+    N = np.einsum("mij,mj->mi", R[owner], N0)
+    d, j = ptree.query(Xc + t[owner] + pos[owner], workers=-1)
+    hit = (d <= 3.0 * huber + 2.0 * spacing) & ((N * npn[j]).sum(axis=1) > c_min)
+    overlap = np.bincount(owner, weights=wg * hit, minlength=k) / np.maximum(
+        np.bincount(owner, weights=wg, minlength=k), 1e-300)
+    count = np.bincount(owner, minlength=k)
+    move = np.linalg.norm(t, axis=1)
+    ok = (count >= 6) & (overlap >= params.min_overlap) & (move <= params.max_shift * r) & np.isfinite(move)
+    out = pos.copy()
+    out[ok] += t[ok]
+    return LandmarkRefinement(out, np.where(ok, move, 0.0), ok, overlap, r)
+
+
 @dataclass(frozen=True, eq=False)
 class LandmarkTransfer:
     """Landmarks carried onto a patient.
@@ -178,13 +438,15 @@ class LandmarkTransfer:
     landmarks : LandmarkSet
         Names of the atlas landmarks at their positions on the patient surface.
     warped : (k, 3) float64
-        Positions on the warped atlas, before projection.
+        Positions on the warped atlas (after the local refinement, if any), before projection.
     projection_distance : (k,) float64
         Distance from ``warped`` to the patient surface.
     spread : (k,) float64 or None
         With several atlases: RMS distance of the per-atlas predictions from the fused one.
     extra : dict
-        Figures for the report (per-atlas predictions, ...).
+        Figures for the report (per-atlas predictions, the refinement, ...).
+    refine_shift : (k,) float64 or None
+        How far the local refinement moved each landmark (0: kept unrefined); None: not run.
     """
 
     landmarks: LandmarkSet
@@ -192,6 +454,7 @@ class LandmarkTransfer:
     projection_distance: np.ndarray
     spread: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
+    refine_shift: np.ndarray | None = None
 
     def rows(self) -> list[dict]:
         out = []
@@ -200,6 +463,8 @@ class LandmarkTransfer:
                    "projection_distance": float(self.projection_distance[i])}
             if self.spread is not None:
                 row["spread"] = float(self.spread[i])
+            if self.refine_shift is not None:
+                row["refine_shift"] = float(self.refine_shift[i])
             out.append(row)
         return out
 
@@ -215,15 +480,17 @@ class LandmarkTransfer:
 
 def project_landmarks(landmarks: LandmarkSet, positions: np.ndarray, patient_points: np.ndarray,
                       patient_faces: np.ndarray, *, spread: np.ndarray | None = None,
-                      extra: dict | None = None) -> LandmarkTransfer:
+                      extra: dict | None = None, refine_shift: np.ndarray | None = None) -> LandmarkTransfer:
     """Put ``positions`` (k, 3) onto the patient surface by closest point."""
     positions = check_points(positions, "transferred landmarks", error=LandmarkError)
     _, closest, dist = closest_on_surface(patient_points, patient_faces, positions)
-    return LandmarkTransfer(landmarks.with_points(closest), positions, dist, spread, dict(extra or {}))
+    return LandmarkTransfer(landmarks.with_points(closest), positions, dist, spread, dict(extra or {}),
+                            refine_shift)
 
 
 def transfer_landmarks(anchors: SurfaceAnchors, warped_atlas_points: np.ndarray, atlas_faces: np.ndarray,
-                       patient_points: np.ndarray, patient_faces: np.ndarray) -> LandmarkTransfer:
+                       patient_points: np.ndarray, patient_faces: np.ndarray, *,
+                       refine: LandmarkRefineParams | None = LandmarkRefineParams()) -> LandmarkTransfer:
     """Carry anchored atlas landmarks through the warp onto the patient.
 
     Parameters
@@ -234,9 +501,18 @@ def transfer_landmarks(anchors: SurfaceAnchors, warped_atlas_points: np.ndarray,
         .atlas_points``), in the patient frame.
     atlas_faces : (m_atlas, 3)
     patient_points : (n_patient, 3), patient_faces : (m_patient, 3)
+    refine : LandmarkRefineParams or None, keyword-only
+        The local refinement (:func:`refine_landmarks`, on by default); None or
+        :data:`NO_REFINE`: the anchors go straight from the warped atlas to the surface.
+        ``extra["refinement"]`` says which (``applied``, how many refined, mean shift).
     """
     warped = anchors.positions(warped_atlas_points, atlas_faces)
-    return project_landmarks(anchors.landmarks, warped, patient_points, patient_faces)
+    if refine is None or not refine.enabled:
+        return project_landmarks(anchors.landmarks, warped, patient_points, patient_faces,
+                                 extra={"refinement": {"applied": False}})
+    ref = refine_landmarks(warped, warped_atlas_points, atlas_faces, patient_points, patient_faces, refine)
+    return project_landmarks(anchors.landmarks, ref.positions, patient_points, patient_faces,
+                             extra={"refinement": ref.to_dict()}, refine_shift=ref.shift)
 
 
 # ---------------------------------------------------------------------------------------
