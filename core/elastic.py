@@ -109,7 +109,6 @@ from __future__ import annotations
 
 import math
 import threading
-import warnings
 from dataclasses import dataclass, field, replace
 from typing import Generator
 
@@ -711,45 +710,110 @@ class TPSSystem:
         self._factorise(phi, basis, self.lam / self.wsum)
 
     def _factorise(self, phi: np.ndarray, basis: np.ndarray, diag: np.ndarray) -> None:
-        """LU of ``[[phi + diag(diag), B], [B.T, 0]]``, equilibrated, never a LinAlgError."""
+        """Factorise ``[[phi + diag(diag), B], [B.T, 0]]`` (equilibrated), never a LinAlgError.
+
+        Null-space method: with ``B = Q [R; 0]`` and ``Q = I - V T V^T`` (``q`` Householder
+        reflectors in compact WY form), the kernel weights are ``w = Q [u; y]`` and ``y``
+        solves ``C y = ...`` where ``C`` is the trailing ``(k - q)`` block of ``Q^T M Q``
+        (``M`` the top-left block). ``C`` is positive definite: the kernel is conditionally
+        positive definite and the smoothing diagonal positive. ``Q^T M Q = M - V W^T - W V^T``
+        is one rank-2q update of ``M`` in place, and a Cholesky of ``C`` costs a fraction of
+        an LU of the whole system (a sixth on one thread at 2000 controls); its solves read
+        half the memory. If ``C`` is numerically singular (coincident controls without
+        smoothing) a tiny diagonal is added, then least squares as the last resort.
+        """
         k, q = basis.shape
         # with w' = alpha * w the top-left block stays O(1) however large the smoothing
         self.alpha = alpha = max(1.0, float(np.max(diag)))
-        a = np.zeros((k + q, k + q))
-        a[:k, :k] = phi
-        del phi
-        a[np.arange(k), np.arange(k)] += diag
+        m = phi  # symmetric, so its transpose view is the Fortran-ordered same matrix
+        m[np.arange(k), np.arange(k)] += diag
         if alpha > 1.0:
-            a[:k, :k] /= alpha
-        a[:k, k:] = basis
-        a[k:, :k] = basis.T
+            m /= alpha
         self.k, self.q = k, q
+        lapack, blas = scipy.linalg.lapack, scipy.linalg.blas
+        with serial_blas():
+            qr, tau, _, info_qr = lapack.dgeqrf(np.asfortranarray(basis))
+        v = np.tril(qr, -1)
+        v[np.arange(q), np.arange(q)] = 1.0
+        t_wy = np.zeros((q, q))  # Q = H_1 ... H_q = I - V T V^T (LAPACK's dlarft, forward)
+        for i in range(q):
+            t_wy[:i, i] = -tau[i] * (t_wy[:i, :i] @ (v[:, :i].T @ v[:, i]))
+            t_wy[i, i] = tau[i]
+        self._v, self._t_wy = v, t_wy
+        with serial_blas():
+            p = m @ v  # (k, q)
+            w = p @ t_wy - 0.5 * v @ (t_wy.T @ (v.T @ p) @ t_wy)
+            f = m.T if m.flags.c_contiguous else np.asfortranarray(m)
+            f = blas.dsyr2k(-1.0, v, w, beta=1.0, c=f, lower=0, overwrite_c=1)
+        del m, phi, p, w
+        self._r = np.triu(qr[:q, :q])
+        upper = np.triu(f[:q, :q])
+        self._t11 = upper + np.triu(upper, 1).T
+        self._t12 = np.array(f[:q, q:])
+        c = np.array(f[q:, q:], order="F")  # its upper triangle: C
+        del f
         added = 0.0
         for extra in (0.0, 1e-10, 1e-7, 1e-4):
+            if info_qr:
+                break
             if extra:
-                a[np.arange(k), np.arange(k)] += extra
+                # Q^T (M + e I) Q = Q^T M Q + e I: the same extra on C's diagonal
+                c[np.arange(k - q), np.arange(k - q)] += extra
                 added += extra
             # the effective smoothing diagonal (fitted_displacement needs it)
             self._diag = np.asarray(diag, dtype=np.float64) + added * alpha
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("error", scipy.linalg.LinAlgWarning)
-                    with serial_blas():
-                        lu = scipy.linalg.lu_factor(a, check_finite=False, overwrite_a=False)
-                diag_u = np.abs(np.diag(lu[0]))
-                if np.all(np.isfinite(lu[0])) and diag_u.min() > 1e-13 * diag_u.max():
-                    self._lu, self._dense = lu, None
-                    return
-            except (np.linalg.LinAlgError, scipy.linalg.LinAlgWarning, ValueError):
-                continue
-        self._lu, self._dense = None, a  # last resort: least squares on every fit
+            with serial_blas():
+                chol, info = lapack.dpotrf(c, lower=0, clean=0, overwrite_a=0)
+            piv = np.abs(np.diag(chol)) ** 2 if not info else None
+            if piv is not None and np.all(np.isfinite(piv)) and piv.min() > 1e-13 * piv.max():
+                self._chol, self._dense = chol, None
+                return
+        # last resort: least squares on every fit, on the whole (re-assembled) system
+        t_full = np.zeros((k, k))
+        t_full[:q, :q], t_full[:q, q:], t_full[q:, :q] = self._t11, self._t12, self._t12.T
+        t_full[q:, q:] = np.triu(c) + np.triu(c, 1).T - added * np.eye(k - q)
+        full = np.zeros((k + q, k + q))
+        full[:k, :k] = self._q_apply(self._q_apply(t_full, False).T, False).T + added * np.eye(k)
+        full[:k, k:] = basis
+        full[k:, :k] = basis.T
+        self._diag = np.asarray(diag, dtype=np.float64) + added * alpha
+        self._chol, self._dense = None, full
+
+    def _q_apply(self, x: np.ndarray, transpose: bool) -> np.ndarray:
+        """``Q x`` or ``Q^T x`` for ``x`` (k, c), with ``Q = I - V T V^T``: O(q k c)."""
+        t = self._t_wy.T if transpose else self._t_wy
+        return x - self._v @ (t @ (self._v.T @ x))
 
     def _solve(self, rhs: np.ndarray) -> np.ndarray:
-        """The system's solution for ``rhs`` (k + q, 3), on one LAPACK thread (memory-bound)."""
+        """The system's solution for ``rhs`` (k + q, c), on one LAPACK thread (memory-bound).
+
+        With ``rhs = [d; e]``: ``B^T w = e`` gives ``u = R^-T e``; then ``C y = g2 - T21 u``
+        and ``R a = g1 - T11 u - T12 y`` with ``g = Q^T d`` and ``w = Q [u; y]``."""
+        if self._chol is None:
+            with serial_blas():
+                return scipy.linalg.lstsq(self._dense, rhs, cond=1e-14, check_finite=False)[0]
+        k, q = self.k, self.q
+        rhs = np.asarray(rhs, dtype=np.float64).reshape(k + q, -1)
+        e = rhs[k:]
         with serial_blas():
-            if self._lu is not None:
-                return scipy.linalg.lu_solve(self._lu, rhs, check_finite=False)
-            return scipy.linalg.lstsq(self._dense, rhs, cond=1e-14, check_finite=False)[0]
+            g = self._q_apply(rhs[:k], True)
+            g1, g2 = g[:q], g[q:]
+            u = None
+            if np.any(e):
+                u = scipy.linalg.solve_triangular(self._r, e, trans="T", check_finite=False)
+                g2 = g2 - self._t12.T @ u
+                g1 = g1 - self._t11 @ u
+            y, _ = scipy.linalg.lapack.dpotrs(self._chol, g2, lower=0)
+            a = scipy.linalg.solve_triangular(self._r, g1 - self._t12 @ y, check_finite=False)
+            wy = np.zeros((k, rhs.shape[1]))
+            wy[q:] = y
+            if u is not None:
+                wy[:q] = u
+            w = self._q_apply(wy, False)
+        out = np.empty((k + q, rhs.shape[1]))
+        out[:k] = w
+        out[k:] = a
+        return out
 
     def _rhs(self, disp: np.ndarray) -> np.ndarray:
         """(k + q, 3) right-hand side for target displacements ``disp`` (input units);

@@ -364,3 +364,56 @@ def test_farthest_point_sampling_is_the_greedy_order(rng):
         ref.append(int(np.argmax(mind)))
         mind = np.minimum(mind, np.linalg.norm(pts - pts[ref[-1]], axis=1))
     np.testing.assert_array_equal(got, ref)
+
+
+def _dense_tps_solution(system, rhs):
+    """The TPS system of ``system`` solved densely (the textbook block matrix)."""
+    from scipy.spatial.distance import cdist
+
+    from atlasseg.core.elastic import _kernel_inplace
+
+    k, q = system.k, system.q
+    phi = _kernel_inplace(cdist(system.xn, system.xn, "sqeuclidean"), system.kernel)
+    if system.kernel == "r":
+        phi *= -1.0
+    phi[np.arange(k), np.arange(k)] += system._diag
+    phi /= system.alpha
+    basis = np.hstack([np.ones((k, 1)), system.xn @ system.axes.T])
+    full = np.block([[phi, basis], [basis.T, np.zeros((q, q))]])
+    return np.linalg.solve(full, rhs)
+
+
+@pytest.mark.parametrize("kernel", ["r", "r2logr"])
+@pytest.mark.parametrize("smoothing", [0.0, 1e-4, 10.0])
+def test_null_space_solve_equals_the_dense_system(rng, kernel, smoothing):
+    # the Cholesky of the null-space block solves the same bordered system as a dense
+    # solve, constraint rows zero (as fits use) or not
+    src = rng.normal(size=(300, 3))
+    system = TPSSystem(src, kernel=kernel, smoothing=smoothing, weights=rng.uniform(0.5, 2.0, 300))
+    assert system._chol is not None
+    for constraint in (False, True):
+        rhs = system._rhs(rng.normal(scale=0.1, size=(300, 3)))
+        if constraint:
+            rhs[system.k:] = rng.normal(size=(system.q, 3))
+        want = _dense_tps_solution(system, rhs)
+        assert np.abs(system._solve(rhs) - want).max() <= 1e-9 * np.abs(want).max()
+
+
+def test_singular_null_space_block_falls_back_to_least_squares(rng, monkeypatch):
+    # a Cholesky that always fails (as on a numerically singular block) leaves the dense
+    # system, re-assembled with the added diagonal, solved by least squares; the spline
+    # stays within that diagonal's effect of the well-posed fit
+    import scipy.linalg
+
+    src = rng.normal(size=(120, 3))
+    dst = src + rng.normal(scale=0.05, size=src.shape)
+    good = TPSSystem(src, smoothing=1e-3).fit(dst)
+    real = scipy.linalg.lapack.dpotrf
+    monkeypatch.setattr(scipy.linalg.lapack, "dpotrf", lambda c, **kw: (real(c, **kw)[0], 1))
+    system = TPSSystem(src, smoothing=1e-3)
+    assert system._chol is None and system._dense is not None
+    rhs = system._rhs(dst - src)
+    want = _dense_tps_solution(system, rhs)
+    assert np.abs(system._solve(rhs) - want).max() <= 1e-9 * np.abs(want).max()
+    probe = rng.normal(size=(50, 3))
+    assert np.allclose(system.fit(dst)(probe), good(probe), atol=1e-4)
