@@ -151,7 +151,8 @@ def iter_run_atlas(name: str, atlas: LabelledMesh, patient: LabelledMesh, params
         dots = -dots
     lm = anchors.positions(warped, atlas.faces) if anchors is not None else None
     if lm is not None and refine is not None and refine.enabled:
-        lm = refine_landmarks(lm, warped, atlas.faces, patient.points, patient.faces, refine).positions
+        lm = refine_landmarks(lm, warped, atlas.faces, patient.points, patient.faces, refine,
+                              normals=anchors.normals(warped, atlas.faces)).positions
     return AtlasRun(
         name=name, labels=result.mesh.labels.astype(np.int32), confidence=result.transfer.confidence.astype(np.float32),
         distance=dist.astype(np.float32), normal_agreement=dots.astype(np.float32), residual=float(np.median(dist)),

@@ -13,12 +13,14 @@
   it leaves each landmark slid a little along the surface (the warped atlas lies on the
   patient, the error is tangential). Per landmark, the warped atlas patch around it (radius
   ``radius`` x the RMS radius of the warped atlas, the side facing as the landmark's
-  triangle) is fitted to the patient by a robust symmetric ICP: point-to-plane residuals
-  atlas patch -> patient and patient patch -> atlas patch (Huber, one patient edge), a small
-  point-to-point term, a rigid motion about the landmark. The landmark moves by that
-  motion's translation. A landmark keeps its unrefined position when the fit does not
-  hold: too few patch points with a counterpart (the region is missing on the patient),
-  or a shift beyond ``max_shift`` of the patch radius.
+  normal) is fitted to the patient by a robust symmetric ICP: point-to-plane residuals
+  atlas patch -> patient and patient patch -> atlas patch (Huber, one patient edge), a
+  rigid motion about the landmark. The landmark moves by that motion's translation: the
+  local shape (ridges, bumps, corners) slides it to where the patient has the same shape.
+  A landmark keeps its unrefined position when the fit does not hold: too small a share of
+  the patch with a counterpart (the region is missing on the patient), or a shift beyond
+  ``max_shift`` patch radii. (Mouse micro-CT, A_J onto 4 strains: 0.301 -> 0.25 mm; see
+  ``benchmarks/bench_landmarks.py``.)
 * :func:`evaluate_landmarks` compares predicted with true landmarks: mean, median, 90th
   percentile and max error, per-landmark rows; matched by label, or by order when the
   files have no usable labels.
@@ -144,6 +146,13 @@ class SurfaceAnchors:
         p = np.asarray(points, dtype=np.float64)
         return np.einsum("kj,kjd->kd", self.bary, p[f])
 
+    def normals(self, points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        """(k, 3) unit surface normals at the anchors on a mesh with the same faces and moved
+        ``points``: the vertex normals of each anchor triangle, barycentrically interpolated."""
+        f = np.asarray(faces, dtype=np.int64)
+        n = np.einsum("kj,kjd->kd", self.bary, vertex_normals(points, f)[f[self.triangle]])
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
     def to_dict(self) -> dict:
         return {"landmarks": len(self), "spacing": float(self.spacing),
                 "max_attach_distance": float(self.distance.max()) if len(self) else 0.0,
@@ -203,12 +212,13 @@ class LandmarkRefineParams:
 
     enabled: bool = param_field(True, "refine each transferred landmark by a local fit of the warped "
                                 "atlas patch around it to the patient")
-    radius: float = param_field(0.1, "patch radius around each landmark", "RMS radius of the atlas")
+    radius: float = param_field(0.15, "patch radius around each landmark", "RMS radius of the atlas")
     iterations: int = param_field(10, "ICP iterations of each local fit")
     symmetric: float = param_field(1.0, "weight of the patient -> atlas residuals beside the atlas -> "
                                    "patient ones (0 = one-sided)")
-    point_weight: float = param_field(0.1, "weight of the point-to-point term beside point-to-plane "
-                                      "(holds a flat patch in place)")
+    point_weight: float = param_field(0.0, "weight of a point-to-point term (closest vertex) beside "
+                                      "point-to-plane; it holds a patch in place, against the slide "
+                                      "the fit is there to find")
     huber: float = param_field(1.0, "Huber threshold of the residuals", "patient edge lengths")
     min_normal_dot: float = param_field(0.3, "a pair counts only if its normals agree at least this much",
                                         "cosine")
@@ -307,6 +317,16 @@ def _rotations(omega: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th)[:, None, None] * K + (1.0 - np.cos(th))[:, None, None] * (K @ K)
 
 
+def _solve(H: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """(k, 6) solutions of the (k, 6, 6) symmetric systems ``H x = g``: least squares (no step
+    along an unconstrained direction); a system with non-finite entries gets no step."""
+    ok = np.isfinite(H).all(axis=(1, 2)) & np.isfinite(g).all(axis=1)
+    x = np.zeros(g.shape)
+    if ok.any():
+        x[ok] = np.einsum("kij,kj->ki", np.linalg.pinv(H[ok], rcond=1e-12, hermitian=True), g[ok])
+    return x
+
+
 def _huber(res: np.ndarray, s: float) -> np.ndarray:
     a = np.abs(res)
     return np.where(a <= s, 1.0, s / np.maximum(a, 1e-300))
@@ -314,7 +334,8 @@ def _huber(res: np.ndarray, s: float) -> np.ndarray:
 
 def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atlas_faces: np.ndarray,
                      patient_points: np.ndarray, patient_faces: np.ndarray,
-                     params: LandmarkRefineParams = LandmarkRefineParams()) -> LandmarkRefinement:
+                     params: LandmarkRefineParams = LandmarkRefineParams(), *,
+                     normals: np.ndarray | None = None) -> LandmarkRefinement:
     """Refine landmarks on the warped atlas by a local fit of the atlas around each one.
 
     See the module docstring. Per landmark ``L``, the warped atlas vertices within
@@ -322,10 +343,11 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     of a thin bone) are Gaussian-weighted (sigma ``r / 2``) and fitted to the patient by
     iteratively reweighted Gauss-Newton steps of a rigid motion about ``L``: point-to-plane
     residuals to the closest patient vertex (its normal), the patient vertices near ``L``
-    to their closest patch point (weight ``params.symmetric``) and a point-to-point term
-    (``params.point_weight``); Huber weights at ``params.huber`` patient edges; pairs whose
-    normals disagree are left out. ``L`` moves by the motion's translation. All landmarks
-    are solved together (vectorised; one KD-tree query per side and iteration).
+    to their closest patch point (weight ``params.symmetric``) and optionally a
+    point-to-point term (``params.point_weight``, off by default); Huber weights at
+    ``params.huber`` patient edges; pairs whose normals disagree are left out. ``L`` moves
+    by the motion's translation. All landmarks are solved together (vectorised; one KD-tree
+    query per side and iteration).
 
     Parameters
     ----------
@@ -334,6 +356,9 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     warped_atlas_points : (n_atlas, 3) float ; atlas_faces : (m_atlas, 3) int
     patient_points : (n_patient, 3) float ; patient_faces : (m_patient, 3) int
     params : LandmarkRefineParams
+    normals : (k, 3) float, optional, keyword-only
+        The landmarks' surface normals on the warped atlas (``SurfaceAnchors.normals``);
+        by default the normal of each landmark's nearest warped atlas vertex.
 
     Returns
     -------
@@ -355,10 +380,11 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     sample = np.arange(0, len(W), max(1, len(W) // 2000))
     if np.median((na[sample] * npn[ptree.query(W[sample])[1]]).sum(axis=1)) < 0:
         npn = -npn  # the meshes are wound the other way round
-    # each landmark's normal: the mean normal of its 3 nearest warped vertices
-    _, near = atree.query(pos, k=min(3, len(W)))
-    nl = na[near.reshape(k, -1)].sum(axis=1)
-    nl /= np.maximum(np.linalg.norm(nl, axis=1, keepdims=True), 1e-300)
+    if normals is None:
+        nl = na[atree.query(pos)[1]]
+    else:
+        nl = np.asarray(normals, dtype=np.float64).reshape(k, 3)
+        nl = nl / np.maximum(np.linalg.norm(nl, axis=1, keepdims=True), 1e-300)
     owner, idx = _ball(atree, pos, r, na, nl, params.max_patch_points)
     if not len(idx):
         return unrefined
@@ -411,7 +437,7 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
         reg = np.zeros((k, 6, 6))
         reg[:, :3, :3] = (damp * r * r)[:, None, None] * eye
         reg[:, 3:, 3:] = damp[:, None, None] * eye
-        step = np.linalg.solve(HH + reg, gg[:, :, None])[:, :, 0]
+        step = _solve(HH + reg, gg)
         R = _rotations(step[:, :3]) @ R
         t = t + step[:, 3:]
     # overlap after the fit: share (Gaussian-weighted) of the patch with a counterpart
@@ -510,7 +536,8 @@ def transfer_landmarks(anchors: SurfaceAnchors, warped_atlas_points: np.ndarray,
     if refine is None or not refine.enabled:
         return project_landmarks(anchors.landmarks, warped, patient_points, patient_faces,
                                  extra={"refinement": {"applied": False}})
-    ref = refine_landmarks(warped, warped_atlas_points, atlas_faces, patient_points, patient_faces, refine)
+    ref = refine_landmarks(warped, warped_atlas_points, atlas_faces, patient_points, patient_faces, refine,
+                           normals=anchors.normals(warped_atlas_points, atlas_faces))
     return project_landmarks(anchors.landmarks, ref.positions, patient_points, patient_faces,
                              extra={"refinement": ref.to_dict()}, refine_shift=ref.shift)
 

@@ -87,7 +87,7 @@ def test_transfer_through_the_pipeline(small_atlas, atlas_landmarks):
     ev = evaluate_landmarks(out.landmarks, atlas_landmarks.with_points(truth))
     spacing = anchors.spacing * case.scale
     rigid_only = transfer_landmarks(anchors, result.stages["rigid"].atlas_points, small_atlas.faces,
-                                    case.patient.points, case.patient.faces)
+                                    case.patient.points, case.patient.faces, refine=None)
     ev_rigid = evaluate_landmarks(rigid_only.landmarks, atlas_landmarks.with_points(truth))
     assert ev.mean < 0.5 * spacing, (ev.mean, spacing)
     assert ev.mean < 0.6 * ev_rigid.mean  # the elastic stage carries the landmarks too
@@ -242,15 +242,20 @@ def test_mouse_landmarks_sit_on_the_lps_bone_surface():
 def test_mouse_template_to_another_strain():
     from atlasseg.core.pipeline import segment
 
-    atlas, lm = _mouse("A_J")
-    patient, truth = _mouse("FVB_NJ")
+    atlas, lm = _mouse("A_J", 30000)  # as in benchmarks/bench_landmarks.py
+    patient, truth = _mouse("FVB_NJ", 30000)
     anchors = attach_landmarks(atlas.points, atlas.faces, lm)
     result = segment(atlas, patient)
     out = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces, patient.points,
                              patient.faces)
     ev = evaluate_landmarks(out.landmarks, truth)
     rigid = transfer_landmarks(anchors, result.stages["rigid"].atlas_points, atlas.faces, patient.points,
-                               patient.faces)
+                               patient.faces, refine=None)
+    plain = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces, patient.points,
+                               patient.faces, refine=None)
     assert ev.matched_by == "label" and len(ev.errors) == 45
-    assert ev.mean < 0.32  # ALPACA: 0.32 mm on this strain; we measured 0.25 at 30k vertices
-    assert ev.mean < evaluate_landmarks(rigid.landmarks, truth).mean
+    # ALPACA: 0.32 mm on this strain; we measured 0.22 at 30k vertices (0.25 unrefined); FVB_NJ
+    # was held out when the refinement's parameters were chosen
+    assert ev.mean < 0.25
+    assert ev.mean < evaluate_landmarks(plain.landmarks, truth).mean - 0.01
+    assert evaluate_landmarks(plain.landmarks, truth).mean < evaluate_landmarks(rigid.landmarks, truth).mean
