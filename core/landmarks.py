@@ -376,7 +376,8 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     na = vertex_normals(W, atlas_faces)
     npn = vertex_normals(P, patient_faces)
     spacing = median_edge_length(P, patient_faces) or r / 10.0
-    ptree, atree = cKDTree(P), cKDTree(W)
+    ptree = cKDTree(P, balanced_tree=False, compact_nodes=False)  # 3x faster to build, as fast to query
+    atree = cKDTree(W, balanced_tree=False, compact_nodes=False)
     sample = np.arange(0, len(W), max(1, len(W) // 2000))
     if np.median((na[sample] * npn[ptree.query(W[sample])[1]]).sum(axis=1)) < 0:
         npn = -npn  # the meshes are wound the other way round
@@ -398,7 +399,7 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     for _ in range(int(params.iterations)):
         Xc = np.einsum("mij,mj->mi", R[owner], X0)  # lever arms about the current landmark
         N = np.einsum("mij,mj->mi", R[owner], N0)
-        _, j = ptree.query(Xc + t[owner] + pos[owner], workers=-1)
+        _, j = ptree.query(Xc + t[owner] + pos[owner])
         q, n = P[j] - pos[owner] - t[owner], npn[j]
         res = ((Xc - q) * n).sum(axis=1)
         w = _huber(res, huber) * ((N * n).sum(axis=1) > c_min) * wg
@@ -422,7 +423,7 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
                 shift_a[:, 0] = gap * owner
                 shift_p = np.zeros((len(Y), 3))
                 shift_p[:, 0] = gap * po
-                _, jj = cKDTree(Xc + shift_a).query(Y + shift_p, workers=-1)
+                _, jj = cKDTree(Xc + shift_a).query(Y + shift_p)
                 same = owner[jj] == po
                 Xm, nm = Xc[jj], N[jj]
                 res2 = ((Xm - Y) * nm).sum(axis=1)
@@ -443,7 +444,7 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     # overlap after the fit: share (Gaussian-weighted) of the patch with a counterpart
     Xc = np.einsum("mij,mj->mi", R[owner], X0)
     N = np.einsum("mij,mj->mi", R[owner], N0)
-    d, j = ptree.query(Xc + t[owner] + pos[owner], workers=-1)
+    d, j = ptree.query(Xc + t[owner] + pos[owner])
     hit = (d <= 3.0 * huber + 2.0 * spacing) & ((N * npn[j]).sum(axis=1) > c_min)
     overlap = np.bincount(owner, weights=wg * hit, minlength=k) / np.maximum(
         np.bincount(owner, weights=wg, minlength=k), 1e-300)
