@@ -20,7 +20,8 @@ import numpy as np
 
 from atlasseg.core.elastic import ElasticResult, iter_register_elastic
 from atlasseg.core.errors import AtlassegError, ConfigError, MissingLabelsError
-from atlasseg.core.geometry import vertex_normals
+from atlasseg.core.geometry import face_normals, vertex_normals
+from atlasseg.core.graph import vertex_areas
 from atlasseg.core.mesh import LabelledMesh, LabelTable
 from atlasseg.core.params import SegmentParams
 from atlasseg.core.progress import Progress, run_to_end
@@ -156,19 +157,24 @@ def resolve_labels(table: LabelTable, items, what: str = "transfer.exclude_label
     return tuple(sorted(out))
 
 
-def outward_normals(points: np.ndarray, faces: np.ndarray, normals=None) -> np.ndarray:
+def outward_normals(points: np.ndarray, faces: np.ndarray, normals=None, volume=None) -> np.ndarray:
     """(n, 3) unit vertex normals (``normals`` if given), flipped if the mesh's signed
-    volume is negative."""
+    volume (``volume`` if given) is negative."""
     n = vertex_normals(points, faces) if normals is None else normals
-    return -n if signed_volume(points, faces) < 0 else n
+    v = signed_volume(points, faces) if volume is None else volume
+    return -n if v < 0 else n
 
 
-def signed_volume(points: np.ndarray, faces: np.ndarray, chunk: int = 500_000) -> float:
+def signed_volume(points: np.ndarray, faces: np.ndarray, chunk: int = 500_000,
+                  face_normals_: np.ndarray | None = None) -> float:
     """Six times the signed volume of the mesh, ``sum (p0 - m) . ((p1 - m) x (p2 - m))``
     over the faces (``m`` the mean first corner; positive for outward-facing triangles).
 
     The triple products are written out per axis, ``chunk`` faces at a time: ~3x faster
-    than ``np.cross`` on a 2M-vertex mesh and without its (m, 3) temporaries.
+    than ``np.cross`` on a 2M-vertex mesh and without its (m, 3) temporaries. With the
+    mesh's :func:`~atlasseg.core.geometry.face_normals` given, the same sum is
+    ``sum (p0 - m) . n`` (``(p1 - p0) x (p2 - p0)`` differs from the product above by
+    terms orthogonal to ``p0 - m``).
     """
     pts = np.asarray(points, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
@@ -177,17 +183,38 @@ def signed_volume(points: np.ndarray, faces: np.ndarray, chunk: int = 500_000) -
     m = pts[f[:, 0]].mean(axis=0)
     total = 0.0
     for start in range(0, len(f), chunk):
-        a, b, c = (pts[f[start : start + chunk, j]] - m for j in range(3))
+        a = pts[f[start : start + chunk, 0]] - m
+        if face_normals_ is not None:
+            total += float(np.einsum("ij,ij->", a, face_normals_[start : start + chunk]))
+            continue
+        b, c = (pts[f[start : start + chunk, j]] - m for j in (1, 2))
         total += float(np.sum(a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1])
                               + a[:, 1] * (b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2])
                               + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0])))
     return total
 
 
-def _rigid_stage(atlas, patient, params, notes):
+@dataclass(frozen=True, eq=False)
+class _PatientGeometry:
+    """The patient's per-vertex geometry, computed once from its face normals and shared
+    by the stages: unit vertex normals (n, 3), vertex areas (n,), signed volume (x6)."""
+
+    normals: np.ndarray
+    areas: np.ndarray
+    volume: float
+
+    @classmethod
+    def of(cls, mesh: LabelledMesh) -> "_PatientGeometry":
+        fn = face_normals(mesh.points, mesh.faces)
+        return cls(vertex_normals(mesh.points, mesh.faces, fn), vertex_areas(mesh.points, mesh.faces, fn),
+                   signed_volume(mesh.points, mesh.faces, face_normals_=fn))
+
+
+def _rigid_stage(atlas, patient, params, notes, patient_normals=None):
     """Rigid ICP: yields its progress, returns (result, aligned points, StageResult)."""
     rigid = yield from iter_register_rigid(atlas.points, patient.points, params=params.rigid,
-                                           source_faces=atlas.faces, target_faces=patient.faces)
+                                           source_faces=atlas.faces, target_faces=patient.faces,
+                                           target_normals=patient_normals)
     aligned = rigid.apply(atlas.points)
     if rigid.failed:
         notes.append(f"rigid registration looks poor: {rigid.message}")
@@ -195,9 +222,10 @@ def _rigid_stage(atlas, patient, params, notes):
         "rigid", aligned, lambda: nearest_labels(aligned, atlas.labels, patient.points), rigid.to_dict())
 
 
-def _labels_stage(atlas, patient, warped, params, notes, patient_normals=None):
+def _labels_stage(atlas, patient, warped, params, notes, geometry: _PatientGeometry | None = None):
     """Absent labels, then the transfer: (TransferResult, absent, excluded, coverage)."""
     p = params.transfer
+    geometry = geometry or _PatientGeometry.of(patient)
     excluded = resolve_labels(atlas.table, p.exclude_labels)
     atlas_normals = outward_normals(warped, atlas.faces)
     coverage: dict[int, float] = {}
@@ -207,8 +235,10 @@ def _labels_stage(atlas, patient, warped, params, notes, patient_normals=None):
     if p.absent.enabled:
         coverage = label_coverage(warped, atlas.labels, atlas_normals, patient.points,
                                   patient.faces,
-                                  outward_normals(patient.points, patient.faces, patient_normals),
-                                  params=p.absent, atlas_faces=atlas.faces, nearest=nearest)
+                                  outward_normals(patient.points, patient.faces, geometry.normals,
+                                                  geometry.volume),
+                                  params=p.absent, atlas_faces=atlas.faces, nearest=nearest,
+                                  patient_areas=geometry.areas)
         absent = tuple(i for i in absent_labels(coverage, p.absent) if i not in excluded)
     if absent:
         names = ", ".join(atlas.table.name_of(i) for i in absent)
@@ -273,13 +303,14 @@ def iter_segment(
     yield Progress("input", 1.0, "inputs checked")
 
     t0 = time.perf_counter()
-    rigid, aligned, rigid_stage = yield from _rigid_stage(atlas, patient, params, notes)
+    geometry = _PatientGeometry.of(patient)  # shared by the three stages
+    rigid, aligned, rigid_stage = yield from _rigid_stage(atlas, patient, params, notes, geometry.normals)
     timings["rigid"] = time.perf_counter() - t0
     yield stage(rigid_stage)
 
     elastic = None
     warped = aligned
-    patient_normals = vertex_normals(patient.points, patient.faces)  # shared by both stages
+    patient_normals = geometry.normals
     if params.elastic_enabled:
         t0 = time.perf_counter()
         elastic = yield from iter_register_elastic(
@@ -291,8 +322,7 @@ def iter_segment(
 
     yield Progress("labels", 0.0, "transferring labels")
     t0 = time.perf_counter()
-    transfer, absent, excluded, coverage = _labels_stage(atlas, patient, warped, params, notes,
-                                                         patient_normals)
+    transfer, absent, excluded, coverage = _labels_stage(atlas, patient, warped, params, notes, geometry)
     timings["labels"] = time.perf_counter() - t0
     if elastic is not None:
         # the transfer's first step is the plain nearest-neighbour vote from the warped atlas

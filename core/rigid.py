@@ -1150,19 +1150,24 @@ class _Problem:
 # ---------------------------------------------------------------------------------------
 # the stage, step by step
 # ---------------------------------------------------------------------------------------
-def _prepare(source, target, params: RigidParams, source_faces, target_faces):
+def _prepare(source, target, params: RigidParams, source_faces, target_faces, target_normals=None):
     """Checked clouds without their specks, as a :class:`_Problem`; also the kept counts."""
     src = _validate_cloud(source, "source")
     tgt = _validate_cloud(target, "target")
     faces = (_validate_faces(source_faces, len(src), "source"),
              _validate_faces(target_faces, len(tgt), "target"))
+    if target_normals is not None:
+        target_normals = check_points(target_normals, "target normals", error=RegistrationError)
+        if target_normals.shape != tgt.shape:
+            raise RegistrationError("target normals must be one (3,) vector per target point")
     kept, clouds, normals = [], [], []
-    for pts, f in zip((src, tgt), faces):
+    for pts, f, given in zip((src, tgt), faces, (None, target_normals)):
         keep = matching_vertices(pts, f, float(params.trim.speck_fraction))
         kept.append(int(keep.sum()))
         clouds.append(pts if keep.all() else np.ascontiguousarray(pts[keep]))
         if f is not None:
-            n = smooth_normals(vertex_normals(pts, f), f, int(params.check.normal_passes))
+            n = vertex_normals(pts, f) if given is None else given
+            n = smooth_normals(n, f, int(params.check.normal_passes))
             normals.append(n[keep])
         else:
             normals.append(None)
@@ -1322,6 +1327,7 @@ def _verdict(prob: _Problem, st: _State, notes: list[str]):
 def iter_register_rigid(
     source: np.ndarray, target: np.ndarray, *, params: RigidParams = RigidParams(),
     source_faces: np.ndarray | None = None, target_faces: np.ndarray | None = None,
+    target_normals: np.ndarray | None = None,
 ) -> Generator[Progress, None, RigidResult]:
     """Fit ``target ~ s R source + t`` by robust ICP.
 
@@ -1336,6 +1342,8 @@ def iter_register_rigid(
         Triangles of the two meshes. With them, components smaller than
         ``trim.speck_fraction`` are left out of the matching and the pose check uses the
         vertex normals (else principal-component normals of the nearest points).
+    target_normals : (m, 3) float, optional
+        The target's unit vertex normals when already known (else from its faces).
 
     Yields
     ------
@@ -1354,7 +1362,7 @@ def iter_register_rigid(
     """
     if not isinstance(params, RigidParams):
         raise ConfigError(f"params must be a RigidParams, got {type(params).__name__}")
-    prob, kept = _prepare(source, target, params, source_faces, target_faces)
+    prob, kept = _prepare(source, target, params, source_faces, target_faces, target_normals)
     yield Progress(STAGE, 0.0, "search trees and samples built")
     best, n_starts, margin, explored = yield from _global_search(prob)
     yield Progress(STAGE, 0.7, f"best initial pose: rms {best.rms:.4g}")

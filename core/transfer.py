@@ -331,7 +331,7 @@ def donor_query(source_points, source_labels, target_points) -> tuple[np.ndarray
 
 def label_coverage(
     atlas_points, atlas_labels, atlas_normals, patient_points, patient_faces, patient_normals,
-    *, params: AbsentParams = AbsentParams(), atlas_faces=None, nearest=None,
+    *, params: AbsentParams = AbsentParams(), atlas_faces=None, nearest=None, patient_areas=None,
 ) -> dict[int, float]:
     """Per atlas label, how much of it the patient has: claimed patient area / label area.
 
@@ -356,6 +356,8 @@ def label_coverage(
         For the atlas areas (else every atlas vertex weighs the patient's mean area).
     nearest : (dist (n,), donor (n,)), optional
         :func:`donor_query` of these points, if already done.
+    patient_areas : (n,) float, optional
+        :func:`~atlasseg.core.graph.vertex_areas` of the patient, if already computed.
 
     Returns
     -------
@@ -377,7 +379,7 @@ def label_coverage(
     ok = dots > params.normal_agreement
     cut = robust_cutoff(d[ok], params.mad_factor) if ok.any() else 0.0
     claim = ok & (d <= cut)
-    p_area = vertex_areas(tgt, patient_faces)
+    p_area = vertex_areas(tgt, patient_faces) if patient_areas is None else np.asarray(patient_areas)
     a_area = (vertex_areas(pts, atlas_faces) if atlas_faces is not None
               else np.full(len(pts), p_area.mean()))
     size = int(lab.max()) + 1

@@ -224,3 +224,22 @@ def test_signed_volume_of_a_tetrahedron_in_chunks():
     normals = np.ones((4, 3))
     np.testing.assert_array_equal(outward_normals(pts, faces[:, ::-1], normals), -normals)
     np.testing.assert_array_equal(outward_normals(pts, faces, normals), normals)
+    # from the face normals (the pipeline's shared patient geometry): the same volumes
+    from atlasseg.core.geometry import face_normals
+
+    for f in (faces, faces[:, ::-1]):
+        for chunk in (1, 3, 500_000):
+            assert signed_volume(pts, f, chunk=chunk, face_normals_=face_normals(pts, f)) == pytest.approx(
+                signed_volume(pts, f), rel=1e-12)
+
+
+def test_patient_geometry_equals_the_separate_computations(small_atlas):
+    from atlasseg.core.geometry import vertex_normals
+    from atlasseg.core.graph import vertex_areas
+    from atlasseg.core.pipeline import _PatientGeometry, signed_volume
+
+    g = _PatientGeometry.of(small_atlas)
+    np.testing.assert_allclose(g.normals, vertex_normals(small_atlas.points, small_atlas.faces), atol=1e-12)
+    np.testing.assert_allclose(g.areas, vertex_areas(small_atlas.points, small_atlas.faces), rtol=1e-12)
+    assert g.volume == pytest.approx(signed_volume(small_atlas.points, small_atlas.faces), rel=1e-9)
+    assert g.volume > 0
