@@ -7,7 +7,8 @@ read once: the strict baseline for the batch's own overhead (planning, resume ch
 fingerprints, summary). The montage is timed on its own. CPU is user+system of the process
 and its workers.
 
-Targets: 2 workers >= 1.7x the throughput of 1; batch overhead <= 10% per case.
+Targets: 2 workers >= 1.7x the throughput of 1; batch overhead <= 10% per case. On the
+mouse set (needs ``../shared/data/mouse-ct``; not in ``--quick``): 2 workers >= 1.8x.
 On a shared machine wall times depend on the load (printed with the table); CPU seconds
 do not, nearly.
 """
@@ -70,6 +71,63 @@ def _make_cohort(d: Path, quick: bool) -> tuple[Path, Path, list[Path], str]:
     desc = (f"{n_cases} synthetic cases, atlas {atl.n_points} vertices, patients ~{n_patient} vertices, "
             f"{'fast test config' if quick else 'default parameters'}")
     return d / "atlas.vtp", cfg, patients, desc
+
+
+def _mouse_cohort(d: Path) -> tuple[Path, list[Path], str] | None:
+    """A_J (labelled by octant of its principal frame, a stand-in atlas) and the other 4
+    strains as patients: bone surfaces at threshold 40 of the micro-CT volumes, as in
+    bench_scaling's mouse row (~120-150k vertices each, inner cortex and specks kept).
+    None without ``../shared/data/mouse-ct``."""
+    from benchmarks.common import SHARED
+
+    mouse = SHARED / "mouse-ct"
+    if not mouse.exists():
+        return None
+    import numpy as np
+    import pyvista as pv
+
+    from atlasseg.core.io import write_mesh
+    from atlasseg.core.mesh import LabelledMesh, LabelTable
+
+    paths, sizes = [], []
+    for strain in ("A_J", "C57BL6_J", "DBA_2J", "CAST_EIJ", "FVB_NJ"):
+        surf = pv.read(mouse / f"{strain}.nii.gz").contour([40]).triangulate()
+        pts, faces = np.asarray(surf.points, dtype=np.float64), surf.faces.reshape(-1, 4)[:, 1:]
+        labels, table_ = None, LabelTable()
+        if strain == "A_J":
+            c = pts - pts.mean(0)
+            axes = np.linalg.eigh(c.T @ c)[1]
+            labels = (((c @ axes > 0) * [1, 2, 4]).sum(1) + 1).astype(np.int32)
+            table_ = LabelTable.from_arrays(range(1, 9), [f"octant {i}" for i in range(1, 9)])
+        path = d / f"{strain}.vtp"
+        write_mesh(LabelledMesh(pts, faces, labels, table_), path)
+        paths.append(path)
+        sizes.append(len(pts))
+    desc = (f"mouse set: A_J ({sizes[0]:,} vertices, octant labels) -> 4 strains "
+            f"({min(sizes[1:]):,}-{max(sizes[1:]):,} vertices), default parameters")
+    return paths[0], paths[1:], desc
+
+
+def _mouse_rows(d: Path, cli: list[str], env: dict) -> list[str]:
+    """Batch of the mouse set with 1 and 2 workers (threads capped per worker by the
+    batch): the issue's ">= 1.8x" row. Empty without the shared data."""
+    cohort = _mouse_cohort(d)
+    if cohort is None:
+        return ["mouse set: skipped (../shared/data/mouse-ct not found)"]
+    atlas_path, patients, desc = cohort
+    rows, walls = [], {}
+    for workers in (1, 2):
+        out = d / f"mouse_w{workers}"
+        wall, cpu, _ = _timed(cli + ["batch", str(atlas_path), *map(str, patients), "-o", str(out),
+                                     "--workers", str(workers), "-q", "--no-montage"], env)
+        walls[workers] = wall
+        rows.append([f"mouse batch --workers {workers}", workers, f"{wall:.1f}", f"{cpu:.1f}",
+                     f"{len(patients) / wall * 60:.1f}", f"{wall / len(patients):.2f}"])
+    load = os.getloadavg()[0]
+    return [f"{desc}; load average {load:.1f} after", "",
+            table(["run", "workers", "wall s", "CPU s", "cases/min", "wall s/case"], rows), "",
+            table(["figure", "measured", "target"],
+                  [["mouse set: 2 vs 1 worker", f"{walls[1] / walls[2]:.2f}x", ">= 1.8x"]])]
 
 
 def _timed(cmd: list[str], env: dict) -> tuple[float, float, str]:
@@ -149,6 +207,7 @@ def run(quick: bool = False) -> str:
                                        str(d / "one.json"), "--config", str(cfg), "-q"], base_env)
             seg_cli += wall
         seg_cli_per_case = seg_cli / 2
+        mouse_lines = [] if quick else _mouse_rows(d, cli, base_env)
     load1 = os.getloadavg()[0]
     headers = ["run", "workers", "wall s", "CPU s", "cases/min", "wall s/case"]
     lines = [f"{desc}; {default_workers()} cores; load average {load0:.1f} -> {load1:.1f}", "",
@@ -172,6 +231,8 @@ def run(quick: bool = False) -> str:
         ["`atlasseg segment` process per case (reference)", f"{seg_cli_per_case:.2f} s/case", "-"],
     ]
     lines.append(table(["figure", "measured", "target"], summary))
+    if mouse_lines:
+        lines += [""] + mouse_lines
     return "\n".join(lines)
 
 

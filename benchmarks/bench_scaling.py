@@ -14,8 +14,10 @@ process: start-up, reading, the stages and writing. "peak MB" is that process's 
   atlas; the row reports whether the rigid stage flagged a failure and how many vertices
   were uncertain.
 
-"load" is the 1-minute load average when the run started: on the 2 shared cores the
-times grow with it, so compare rows of one run, not figures of different days.
+"geometry" is the patient's normals, vertex areas and signed volume, computed once and
+shared by the stages. "load" is the 1-minute load average when the run started: on the 2
+shared cores the times grow with it, so compare rows of one run, not figures of different
+days.
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ def _run(atlas_path: Path, patient_path: Path, tmp: Path) -> dict:
 
 def _row(name: str, r: dict) -> list:
     t, rep = r["report"]["timings_s"], r["report"]
-    return [name, f"{r['process']:.2f}", f"{t.get('rigid', 0):.2f}", f"{t.get('elastic', 0):.2f}",
+    return [name, f"{r['process']:.2f}", f"{t.get('input', 0):.2f}", f"{t.get('rigid', 0):.2f}", f"{t.get('elastic', 0):.2f}",
             f"{t.get('labels', 0):.2f}", f"{r['process'] - t.get('total', 0):.2f}", f"{r['rss_mb']:.0f}",
             "yes" if rep["rigid"].get("failed") else "no", rep["transfer"]["n_uncertain"], r["load"]]
 
@@ -120,8 +122,8 @@ def run(quick: bool = False) -> str:
             a_path, b_path, na, nb = _mouse_surfaces(tmp)
             rows.append(_row(f"mouse A_J {na:,} -> DBA_2J {nb:,}", _run(a_path, b_path, tmp)))
         else:
-            rows.append([f"mouse pair: skipped ({MOUSE} not found)"] + [""] * 9)
-    return table(["case", "CLI s", "rigid s", "elastic s", "transfer s", "start+I/O s", "peak MB",
+            rows.append([f"mouse pair: skipped ({MOUSE} not found)"] + [""] * 10)
+    return table(["case", "CLI s", "geometry s", "rigid s", "elastic s", "transfer s", "start+I/O s", "peak MB",
                   "flagged failed", "uncertain", "load"], rows)
 
 

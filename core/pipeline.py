@@ -304,6 +304,8 @@ def iter_segment(
 
     t0 = time.perf_counter()
     geometry = _PatientGeometry.of(patient)  # shared by the three stages
+    timings["input"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     rigid, aligned, rigid_stage = yield from _rigid_stage(atlas, patient, params, notes, geometry.normals)
     timings["rigid"] = time.perf_counter() - t0
     yield stage(rigid_stage)
