@@ -68,8 +68,9 @@ def _run(atlas_path: Path, patient_path: Path, tmp: Path) -> dict:
 
 def _row(name: str, r: dict) -> list:
     t, rep = r["report"]["timings_s"], r["report"]
-    return [name, f"{r['process']:.2f}", f"{t.get('input', 0):.2f}", f"{t.get('rigid', 0):.2f}", f"{t.get('elastic', 0):.2f}",
-            f"{t.get('labels', 0):.2f}", f"{r['process'] - t.get('total', 0):.2f}", f"{r['rss_mb']:.0f}",
+    return [name, f"{r['process']:.2f}", f"{t.get('input', 0):.2f}", f"{t.get('rigid', 0):.2f}",
+            f"{t.get('elastic', 0):.2f}", f"{t.get('labels', 0):.2f}",
+            f"{r['process'] - t.get('total', 0):.2f}", f"{r['rss_mb']:.0f}",
             "yes" if rep["rigid"].get("failed") else "no", rep["transfer"]["n_uncertain"], r["load"]]
 
 
