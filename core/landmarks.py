@@ -12,15 +12,15 @@
 * :func:`refine_landmarks` is the landmark-aware last step. The global warp is smooth, so
   it leaves each landmark slid a little along the surface (the warped atlas lies on the
   patient, the error is tangential). Per landmark, the warped atlas patch around it (radius
-  ``radius`` x the RMS radius of the warped atlas, the side facing as the landmark's
-  normal) is fitted to the patient by a robust symmetric ICP: point-to-plane residuals
-  atlas patch -> patient and patient patch -> atlas patch (Huber, one patient edge), a
-  rigid motion about the landmark. The landmark moves by that motion's translation: the
-  local shape (ridges, bumps, corners) slides it to where the patient has the same shape.
-  A landmark keeps its unrefined position when the fit does not hold: too small a share of
-  the patch with a counterpart (the region is missing on the patient), or a shift beyond
-  ``max_shift`` patch radii. (Mouse micro-CT, A_J onto 4 strains: 0.301 -> 0.25 mm; see
-  ``benchmarks/bench_landmarks.py``.)
+  ``radius`` x the RMS radius of the warped atlas, at least ``min_radius_edges`` atlas edge
+  lengths, the side facing as the landmark's normal) is fitted to the patient by a robust
+  symmetric ICP: point-to-plane residuals atlas patch -> patient and patient patch -> atlas
+  patch (Huber, one patient edge), a rigid motion about the landmark. The landmark moves by
+  that motion's translation: the local shape (ridges, bumps, corners) slides it to where the
+  patient has the same shape. A landmark keeps its unrefined position when the fit does not
+  hold: too small a share of the patch with a counterpart (the region is missing on the
+  patient), or a shift beyond ``max_shift`` patch radii. (Mouse micro-CT, A_J onto 4
+  strains: 0.301 -> 0.25 mm; see ``benchmarks/bench_landmarks.py``.)
 * :func:`evaluate_landmarks` compares predicted with true landmarks: mean, median, 90th
   percentile and max error, per-landmark rows; matched by label, or by order when the
   files have no usable labels.
@@ -195,7 +195,8 @@ def attach_landmarks(points: np.ndarray, faces: np.ndarray, landmarks: LandmarkS
 # local refinement
 # ---------------------------------------------------------------------------------------
 #: (low, high, integer) of each numeric field of LandmarkRefineParams
-_REFINE_RANGES = {"radius": (1e-4, 1.0, False), "iterations": (1, 100, True), "symmetric": (0.0, 100.0, False),
+_REFINE_RANGES = {"radius": (1e-4, 1.0, False), "min_radius_edges": (0.0, 1000.0, False),
+                  "iterations": (1, 100, True), "symmetric": (0.0, 100.0, False),
                   "point_weight": (0.0, 100.0, False), "huber": (1e-3, 1e3, False),
                   "min_normal_dot": (-1.0, 1.0, False), "max_patch_points": (10, 100_000, True),
                   "min_overlap": (0.0, 1.0, False), "max_shift": (0.0, 10.0, False)}
@@ -213,6 +214,8 @@ class LandmarkRefineParams:
     enabled: bool = param_field(True, "refine each transferred landmark by a local fit of the warped "
                                 "atlas patch around it to the patient")
     radius: float = param_field(0.15, "patch radius around each landmark", "RMS radius of the atlas")
+    min_radius_edges: float = param_field(5.0, "the patch radius is at least this many atlas edge lengths "
+                                          "(enough vertices to carry a shape on a coarse atlas)", "edges")
     iterations: int = param_field(10, "ICP iterations of each local fit")
     symmetric: float = param_field(1.0, "weight of the patient -> atlas residuals beside the atlas -> "
                                    "patient ones (0 = one-sided)")
@@ -339,15 +342,15 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     """Refine landmarks on the warped atlas by a local fit of the atlas around each one.
 
     See the module docstring. Per landmark ``L``, the warped atlas vertices within
-    ``r = params.radius * RMS radius`` whose normals face as the landmark's (the near side
-    of a thin bone) are Gaussian-weighted (sigma ``r / 2``) and fitted to the patient by
-    iteratively reweighted Gauss-Newton steps of a rigid motion about ``L``: point-to-plane
-    residuals to the closest patient vertex (its normal), the patient vertices near ``L``
-    to their closest patch point (weight ``params.symmetric``) and optionally a
-    point-to-point term (``params.point_weight``, off by default); Huber weights at
-    ``params.huber`` patient edges; pairs whose normals disagree are left out. ``L`` moves
-    by the motion's translation. All landmarks are solved together (vectorised; one KD-tree
-    query per side and iteration).
+    ``r = max(params.radius * RMS radius, params.min_radius_edges * atlas edge)`` whose
+    normals face as the landmark's (the near side of a thin bone) are Gaussian-weighted
+    (sigma ``r / 2``) and fitted to the patient by iteratively reweighted Gauss-Newton steps
+    of a rigid motion about ``L``: point-to-plane residuals to the closest patient vertex
+    (its normal), the patient vertices near ``L`` to their closest patch point (weight
+    ``params.symmetric``) and optionally a point-to-point term (``params.point_weight``, off
+    by default); Huber weights at ``params.huber`` patient edges; pairs whose normals
+    disagree are left out. ``L`` moves by the motion's translation. All landmarks are
+    solved together (vectorised; one KD-tree query per side and iteration).
 
     Parameters
     ----------
@@ -369,7 +372,7 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     P = check_points(patient_points, "patient points", error=LandmarkError)
     k = len(pos)
     rms = float(np.sqrt(((W - W.mean(axis=0)) ** 2).sum(axis=1).mean())) if len(W) else 0.0
-    r = params.radius * rms
+    r = max(params.radius * rms, params.min_radius_edges * median_edge_length(W, atlas_faces))
     unrefined = LandmarkRefinement(pos.copy(), np.zeros(k), np.zeros(k, dtype=bool), np.zeros(k), r)
     if not params.enabled or k == 0 or r <= 0 or len(P) < 3:
         return unrefined

@@ -138,3 +138,35 @@ def test_bad_parameters_name_the_key(key, value):
     with pytest.raises(ConfigError, match=key):
         LandmarkRefineParams(**{key: value})
     assert not NO_REFINE.enabled and LandmarkRefineParams().enabled
+
+
+def test_each_atlas_of_a_fusion_is_refined_before_fusing(small_atlas):
+    """iter_run_atlas refines its landmarks on the patient (the fusion's input); on a synthetic
+    patient with truth through the true deformation the refinement does not lose accuracy."""
+    from atlasseg.core.fusion import fuse_landmarks, iter_run_atlas
+    from atlasseg.core.progress import run_to_end
+    from atlasseg.core.validate import CaseSpec, landmark_truth, make_case
+
+    lms = read_landmarks(RESOURCES / "skull_atlas.mrk.json")
+    anchors = attach_landmarks(small_atlas.points, small_atlas.faces, lms)
+    case = make_case(small_atlas, CaseSpec(seed=3, deform=0.08, patient_points=8000))
+    patient = case.patient
+    run = run_to_end(iter_run_atlas("a", small_atlas, patient, None, anchors, keep_warped=True))
+    warped = run.warped_points
+    plain = anchors.positions(warped, small_atlas.faces)
+    expected = refine_landmarks(plain, warped, small_atlas.faces, patient.points, patient.faces,
+                                normals=anchors.normals(warped, small_atlas.faces))
+    assert expected.refined.sum() >= len(lms) - 2
+    np.testing.assert_allclose(run.landmarks_warped, expected.positions)
+    truth = landmark_truth(case, anchors, small_atlas)
+
+    def error(positions):
+        _, on_surface, _ = closest_on_surface(patient.points, patient.faces, positions)
+        return np.linalg.norm(on_surface - truth, axis=1).mean()
+
+    # the warp is already within 0.1 edge lengths here: the refinement stays within its noise
+    # floor (measured +0.06 edges at worst over seeds 3-5, with min_radius_edges 5; without
+    # that floor on this coarse atlas, +0.3)
+    assert error(run.landmarks_warped) < error(plain) + 0.1 * anchors.spacing * case.scale
+    fused = fuse_landmarks([run], np.ones((1, patient.n_points)), patient, lms, refined=True)
+    assert fused.extra["refinement"]["applied"]
