@@ -314,6 +314,16 @@ def _buffer(size: int, dtype=np.float64) -> np.ndarray:
     return buf
 
 
+def _square_scratch(k: int) -> np.ndarray:
+    """A (k, k) float64 scratch matrix of this thread, reused between calls (its content is
+    overwritten; the caller must be done with it before the next call)."""
+    buf = getattr(_LOCAL, "square", None)
+    if buf is None or buf.size < k * k:
+        buf = np.empty(k * k)
+        _LOCAL.square = buf
+    return buf[: k * k].reshape(k, k)
+
+
 def _kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, consume,
                    single: bool = False) -> None:
     """Call ``consume(start, U)`` for row blocks of the (n, k) matrix ``U(|x - c_j|)``.
@@ -704,7 +714,9 @@ class TPSSystem:
         self.axes = vec[:, ::-1].T[sv > 1e-8 * max(sv[0], 1e-300) * math.sqrt(k)]
         basis = np.hstack([np.ones((k, 1)), np.einsum("ij,kj->ik", xn, self.axes)])
         self.lam = float(smoothing) * k
-        phi = _kernel_inplace(cdist(xn, xn, "sqeuclidean"), kernel)  # one exact C pass
+        # one exact C pass, into this thread's reused (k, k) scratch: a fresh 32 MB block
+        # (2000 controls) costs as much to fault in as the factorisation itself
+        phi = _kernel_inplace(cdist(xn, xn, "sqeuclidean", out=_square_scratch(k)), kernel)
         if kernel == "r":
             phi *= -1.0  # conditionally positive definite sign (module docstring)
         self._factorise(phi, basis, self.lam / self.wsum)
@@ -745,33 +757,32 @@ class TPSSystem:
             w = p @ t_wy - 0.5 * v @ (t_wy.T @ (v.T @ p) @ t_wy)
             f = m.T if m.flags.c_contiguous else np.asfortranarray(m)
             f = blas.dsyr2k(-1.0, v, w, beta=1.0, c=f, lower=0, overwrite_c=1)
-        del m, phi, p, w
+        del m, phi, p, w  # f holds Q^T M Q in its upper triangle (m's memory, updated in place)
         self._r = np.triu(qr[:q, :q])
         upper = np.triu(f[:q, :q])
         self._t11 = upper + np.triu(upper, 1).T
         self._t12 = np.array(f[:q, q:])
-        c = np.array(f[q:, q:], order="F")  # its upper triangle: C
-        del f
         added = 0.0
         for extra in (0.0, 1e-10, 1e-7, 1e-4):
             if info_qr:
                 break
-            if extra:
-                # Q^T (M + e I) Q = Q^T M Q + e I: the same extra on C's diagonal
-                c[np.arange(k - q), np.arange(k - q)] += extra
-                added += extra
+            added += extra
             # the effective smoothing diagonal (fitted_displacement needs it)
             self._diag = np.asarray(diag, dtype=np.float64) + added * alpha
+            # C, the trailing block (its upper triangle), plus the extra: Q^T (M + e I) Q =
+            # Q^T M Q + e I. One copy, factorised in place (f2py would copy it again).
+            c = np.array(f[q:, q:], order="F")
+            if added:
+                c[np.arange(k - q), np.arange(k - q)] += added
             with serial_blas():
-                chol, info = lapack.dpotrf(c, lower=0, clean=0, overwrite_a=0)
+                chol, info = lapack.dpotrf(c, lower=0, clean=0, overwrite_a=1)
             piv = np.abs(np.diag(chol)) ** 2 if not info else None
             if piv is not None and np.all(np.isfinite(piv)) and piv.min() > 1e-13 * piv.max():
                 self._chol, self._dense = chol, None
                 return
         # last resort: least squares on every fit, on the whole (re-assembled) system
-        t_full = np.zeros((k, k))
-        t_full[:q, :q], t_full[:q, q:], t_full[q:, :q] = self._t11, self._t12, self._t12.T
-        t_full[q:, q:] = np.triu(c) + np.triu(c, 1).T - added * np.eye(k - q)
+        t_full = np.triu(np.asarray(f)) + np.triu(np.asarray(f), 1).T
+        del f
         full = np.zeros((k + q, k + q))
         full[:k, :k] = self._q_apply(self._q_apply(t_full, False).T, False).T + added * np.eye(k)
         full[:k, k:] = basis
