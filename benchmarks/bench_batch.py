@@ -116,18 +116,21 @@ def _mouse_rows(d: Path, cli: list[str], env: dict) -> list[str]:
         return ["mouse set: skipped (../shared/data/mouse-ct not found)"]
     atlas_path, patients, desc = cohort
     rows, walls = [], {}
-    for workers in (1, 2):
-        out = d / f"mouse_w{workers}"
+    for key, workers, extra in (("w1", 1, []), ("w1t1", 1, ["--threads", "1"]), ("w2", 2, [])):
+        out = d / f"mouse_{key}"
         wall, cpu, _ = _timed(cli + ["batch", str(atlas_path), *map(str, patients), "-o", str(out),
-                                     "--workers", str(workers), "-q", "--no-montage"], env)
-        walls[workers] = wall
-        rows.append([f"mouse batch --workers {workers}", workers, f"{wall:.1f}", f"{cpu:.1f}",
-                     f"{len(patients) / wall * 60:.1f}", f"{wall / len(patients):.2f}"])
+                                     "--workers", str(workers), "-q", "--no-montage", *extra], env)
+        walls[key] = wall
+        rows.append([f"mouse batch --workers {workers} {' '.join(extra)}".strip(), workers, f"{wall:.1f}",
+                     f"{cpu:.1f}", f"{len(patients) / wall * 60:.1f}", f"{wall / len(patients):.2f}"])
     load = os.getloadavg()[0]
     return [f"{desc}; load average {load:.1f} after", "",
             table(["run", "workers", "wall s", "CPU s", "cases/min", "wall s/case"], rows), "",
             table(["figure", "measured", "target"],
-                  [["mouse set: 2 vs 1 worker", f"{walls[1] / walls[2]:.2f}x", ">= 1.8x"]])]
+                  [["mouse set: 2 workers vs 1 (1 worker with the default 2 threads)",
+                    f"{walls['w1'] / walls['w2']:.2f}x", ">= 1.8x"],
+                   ["mouse set: 2 workers vs 1 worker on 1 thread (the per-worker cap)",
+                    f"{walls['w1t1'] / walls['w2']:.2f}x", "-"]])]
 
 
 def _timed(cmd: list[str], env: dict) -> tuple[float, float, str]:

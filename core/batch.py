@@ -451,6 +451,18 @@ def _serial(atlas, atlas_path, cases, params, atlas_fp) -> Iterator[CaseOutcome]
         yield run_case(atlas, atlas_path, case, params, atlas_fp)
 
 
+def largest_first(cases: list[Case]) -> list[Case]:
+    """The cases by input size, largest first (stable): with several workers the longest
+    cases start first, so the last to finish are short ones (no worker idles while one
+    large case runs alone). A case whose input cannot be read keeps its place at the end."""
+    def size(case: Case) -> int:
+        try:
+            return int(fingerprint(case.patient)["size"])
+        except (OSError, ValueError):
+            return -1
+    return sorted(cases, key=size, reverse=True)
+
+
 def _local_pool(atlas_path, cases, params, atlas_fp, workers) -> Iterator[CaseOutcome]:
     import multiprocessing as mp
 
@@ -462,7 +474,8 @@ def _local_pool(atlas_path, cases, params, atlas_fp, workers) -> Iterator[CaseOu
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                                    initargs=(str(atlas_path), os.getpid()))
         try:
-            pending = {pool.submit(_pool_task, str(atlas_path), c, params, atlas_fp): c for c in cases}
+            pending = {pool.submit(_pool_task, str(atlas_path), c, params, atlas_fp): c
+                       for c in largest_first(list(cases))}
         except BaseException:
             _stop_pool(pool)
             raise

@@ -345,3 +345,22 @@ def test_plan_cases_refuses_outputs_as_inputs(tmp_path):
     with pytest.raises(AtlassegError, match="output of this batch"):
         plan_cases([tmp_path / "p.vtp"], tmp_path)
     assert [c.name for c in plan_cases([tmp_path / "p.vtp", tmp_path / "p.vtp"], tmp_path / "o")] == ["p"]
+
+
+def test_largest_cases_are_started_first(tmp_path):
+    # the pool gets the cases longest first (by input size), ties and unreadable inputs
+    # in their given order, the unreadable ones last
+    from atlasseg.core.batch import Case, largest_first
+
+    cases = []
+    for name, size in (("a", 10), ("b", 300), ("c", 10), ("d", 50)):
+        path = tmp_path / f"{name}.ply"
+        path.write_bytes(b"x" * size)
+        cases.append(Case(name, path, tmp_path / f"{name}.vtp", tmp_path / f"{name}.json"))
+    dicom = tmp_path / "e"
+    dicom.mkdir()
+    for i in range(3):
+        (dicom / f"{i}.dcm").write_bytes(b"x" * 40)
+    cases.append(Case("e", dicom, tmp_path / "e.vtp", tmp_path / "e.json"))
+    cases.append(Case("gone", tmp_path / "gone.ply", tmp_path / "g.vtp", tmp_path / "g.json"))
+    assert [c.name for c in largest_first(cases)] == ["b", "e", "d", "a", "c", "gone"]
