@@ -42,3 +42,20 @@ def test_the_check_can_fail():
     proc = subprocess.run([sys.executable, "-c", code, "--help"], capture_output=True, text=True, encoding="utf-8",
                           cwd=ROOT, timeout=120, check=True)
     assert proc.stdout.split()[2:] == ["numpy", "scipy"]  # scipy brings numpy
+
+
+def test_segment_runs_without_pyvista(tmp_path):
+    """A whole headless ``segment`` (mesh in, labelled VTP + landmarks out) reads, writes
+    and locates through VTK's own modules: pyvista (about 0.1 s of start-up) is never
+    imported."""
+    from atlasseg.core.bundled import default_atlas, sample_patient
+
+    code = CODE.replace("print(code", "print(code, 'wrote' in out.getvalue()) or print(code")
+    proc = subprocess.run([sys.executable, "-c", code, "segment", str(default_atlas()), str(sample_patient()),
+                           "-o", str(tmp_path / "out.vtp"), "-q", "--preset", "fast"],
+                          capture_output=True, text=True, encoding="utf-8", cwd=ROOT, timeout=300, check=True)
+    first, second = proc.stdout.strip().splitlines()[-2:]
+    assert first == "0 True", proc.stdout + proc.stderr
+    heavy = (second.split(" ", 2) + [""])[2].split()
+    assert (tmp_path / "out.vtp").stat().st_size > 0 and (tmp_path / "out.mrk.json").exists()
+    assert "pyvista" not in heavy and "vtkmodules" in heavy, heavy
