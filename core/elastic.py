@@ -298,10 +298,12 @@ def _sq_dists(x: np.ndarray, c_t: np.ndarray, out: np.ndarray | None = None,
     return d
 
 
-# OpenBLAS runs a GEMM on one thread when m*n*k <= 65536 * 4; keep every block below that so
-# numpy never wakes its BLAS thread pool (which fights scipy's LAPACK threads on 2 cores)
-# and parallelise over blocks ourselves instead
-_GEMM_SINGLE_THREAD = 200_000
+# Kernel blocks of this many entries (1.6 MB of float64 squared distances per block: in L2).
+# The whole evaluation runs under serial_blas, so numpy never wakes its BLAS thread pool
+# (which fights scipy's LAPACK threads on 2 cores) and we parallelise over blocks instead;
+# smaller blocks (40k) left the numpy call overhead, under the GIL, as the bottleneck
+# (60k points x 2000 controls: 0.15 s on 1 or 2 threads; 100k entries: 0.12 s on 2).
+_BLOCK_ENTRIES = 100_000
 _LOCAL = threading.local()
 
 
@@ -331,8 +333,8 @@ def _kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, c
     Squared distances come from one small GEMM per block,
     ``[x, |x|^2, 1] @ [-2 c, 1, |c|^2]^T`` (clamped at 0; absolute error ~1e-16 |x|^2, so
     ~1e-6 of the mesh size in ``r`` at a control point itself), then ``U`` in place.
-    Blocks have at most ``chunk_size`` rows and are small enough for single-threaded BLAS;
-    a small thread pool runs them in parallel, each thread reusing one buffer (so
+    Blocks have at most ``chunk_size`` rows and about ``_BLOCK_ENTRIES`` entries, with BLAS
+    on one thread; a small thread pool runs them in parallel, each thread reusing one buffer (so
     ``consume`` must not keep ``U``). ``single``: ``U`` in float32 from the float64
     squared distances (no cancellation), about half the time; ~1e-6 relative. Only for
     ``kernel="r"``: the large ``r**2 log r`` terms cancel against the affine part, so that
@@ -340,7 +342,7 @@ def _kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, c
     """
     single = single and kernel == "r"
     n, k = len(x), len(c)
-    rows = max(1, min(int(chunk_size), _GEMM_SINGLE_THREAD // (5 * max(k, 1))))
+    rows = max(1, min(int(chunk_size), _BLOCK_ENTRIES // max(k, 1)))
     c_aug = np.empty((5, k))
     c_aug[:3] = -2.0 * c.T
     c_aug[3] = 1.0
@@ -364,13 +366,14 @@ def _kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, c
 
     starts = range(0, n, rows)
     workers = n_threads()
-    if n <= 8 * rows or workers == 1:
-        for st in starts:
-            block(st)
-    else:
-        per = max(1, len(starts) // (8 * workers))
-        groups = [starts[i : i + per] for i in range(0, len(starts), per)]
-        list(pool().map(lambda g: [block(st) for st in g], groups))
+    with serial_blas():  # process-wide: the pool's threads run their GEMMs single-threaded too
+        if n <= 8 * rows or workers == 1:
+            for st in starts:
+                block(st)
+        else:
+            per = max(1, len(starts) // (8 * workers))
+            groups = [starts[i : i + per] for i in range(0, len(starts), per)]
+            list(pool().map(lambda g: [block(st) for st in g], groups))
 
 
 def _evaluate_kernel_sum(
