@@ -338,7 +338,8 @@ def _huber(res: np.ndarray, s: float) -> np.ndarray:
 def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atlas_faces: np.ndarray,
                      patient_points: np.ndarray, patient_faces: np.ndarray,
                      params: LandmarkRefineParams = LandmarkRefineParams(), *,
-                     normals: np.ndarray | None = None) -> LandmarkRefinement:
+                     normals: np.ndarray | None = None,
+                     patient_normals: np.ndarray | None = None) -> LandmarkRefinement:
     """Refine landmarks on the warped atlas by a local fit of the atlas around each one.
 
     See the module docstring. Per landmark ``L``, the warped atlas vertices within
@@ -362,6 +363,9 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     normals : (k, 3) float, optional, keyword-only
         The landmarks' surface normals on the warped atlas (``SurfaceAnchors.normals``);
         by default the normal of each landmark's nearest warped atlas vertex.
+    patient_normals : (n_patient, 3) float, optional, keyword-only
+        The patient's unit vertex normals if already computed (``SegmentResult
+        .patient_normals``); by default from its faces.
 
     Returns
     -------
@@ -377,7 +381,12 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     if not params.enabled or k == 0 or r <= 0 or len(P) < 3:
         return unrefined
     na = vertex_normals(W, atlas_faces)
-    npn = vertex_normals(P, patient_faces)
+    if patient_normals is None:
+        npn = vertex_normals(P, patient_faces)
+    else:
+        npn = check_points(patient_normals, "patient normals", error=LandmarkError)
+        if npn.shape != P.shape:
+            raise LandmarkError("patient normals must be one (3,) vector per patient point")
     spacing = median_edge_length(P, patient_faces) or r / 10.0
     ptree = cKDTree(P, balanced_tree=False, compact_nodes=False)  # 3x faster to build, as fast to query
     atree = cKDTree(W, balanced_tree=False, compact_nodes=False)
@@ -520,7 +529,8 @@ def project_landmarks(landmarks: LandmarkSet, positions: np.ndarray, patient_poi
 
 def transfer_landmarks(anchors: SurfaceAnchors, warped_atlas_points: np.ndarray, atlas_faces: np.ndarray,
                        patient_points: np.ndarray, patient_faces: np.ndarray, *,
-                       refine: LandmarkRefineParams | None = LandmarkRefineParams()) -> LandmarkTransfer:
+                       refine: LandmarkRefineParams | None = LandmarkRefineParams(),
+                       patient_normals: np.ndarray | None = None) -> LandmarkTransfer:
     """Carry anchored atlas landmarks through the warp onto the patient.
 
     Parameters
@@ -535,13 +545,16 @@ def transfer_landmarks(anchors: SurfaceAnchors, warped_atlas_points: np.ndarray,
         The local refinement (:func:`refine_landmarks`, on by default); None or
         :data:`NO_REFINE`: the anchors go straight from the warped atlas to the surface.
         ``extra["refinement"]`` says which (``applied``, how many refined, mean shift).
+    patient_normals : (n_patient, 3) float, optional, keyword-only
+        The patient's vertex normals if already computed (``SegmentResult.patient_normals``).
     """
     warped = anchors.positions(warped_atlas_points, atlas_faces)
     if refine is None or not refine.enabled:
         return project_landmarks(anchors.landmarks, warped, patient_points, patient_faces,
                                  extra={"refinement": {"applied": False}})
     ref = refine_landmarks(warped, warped_atlas_points, atlas_faces, patient_points, patient_faces, refine,
-                           normals=anchors.normals(warped_atlas_points, atlas_faces))
+                           normals=anchors.normals(warped_atlas_points, atlas_faces),
+                           patient_normals=patient_normals)
     return project_landmarks(anchors.landmarks, ref.positions, patient_points, patient_faces,
                              extra={"refinement": ref.to_dict()}, refine_shift=ref.shift)
 

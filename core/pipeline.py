@@ -101,6 +101,9 @@ class SegmentResult:
     absent_labels: tuple[int, ...] = ()
     excluded_labels: tuple[int, ...] = ()
     coverage: dict[int, float] = field(default_factory=dict)
+    #: (n_patient, 3) the patient's unit vertex normals (as computed once for the stages;
+    #: the landmark refinement reuses them)
+    patient_normals: np.ndarray | None = None
 
     def report(self) -> dict[str, Any]:
         """The JSON report: parameters, stage times, ICP/TPS figures, label counts."""
@@ -336,7 +339,7 @@ def iter_segment(
     yield stage(StageResult("labels", warped, transfer.labels, transfer.to_dict()))
     yield Progress("labels", 1.0, f"done in {timings['total']:.2f} s")
     return SegmentResult(result_mesh, rigid, elastic, transfer, stages, timings, params,
-                         tuple(notes), absent, excluded, coverage)
+                         tuple(notes), absent, excluded, coverage, geometry.normals)
 
 
 def segment(

@@ -291,10 +291,14 @@ def test_dask_scheduler(cohort, serial_run, tmp_path):
     rows = read_summary(tmp_path)
     assert [rows[p.stem]["status"] for p in cohort["patients"][:2]] == ["ok", "ok"]
     assert rows["bad"]["status"] == "failed" and "bad.stl" in rows["bad"]["error"]
+    loads = []
     for p in cohort["patients"][:2]:
         np.testing.assert_array_equal(read_mesh(tmp_path / f"{p.stem}.vtp").labels,
                                       read_mesh(out1 / f"{p.stem}.vtp").labels)
-        assert json.loads((tmp_path / f"{p.stem}.report.json").read_text())["worker"]["atlas_loads"] == 1
+        loads.append(json.loads((tmp_path / f"{p.stem}.report.json").read_text())["worker"]["atlas_loads"])
+    # the in-process worker read the atlas once for both cases (the counter is the
+    # process's: earlier tests in this process may have loaded other atlases)
+    assert loads[0] == loads[1] >= 1
 
 
 def test_dask_missing_is_one_line_error(cohort, tmp_path, monkeypatch, capsys):

@@ -259,3 +259,20 @@ def test_mouse_template_to_another_strain():
     assert ev.mean < 0.25
     assert ev.mean < evaluate_landmarks(plain.landmarks, truth).mean - 0.01
     assert evaluate_landmarks(plain.landmarks, truth).mean < evaluate_landmarks(rigid.landmarks, truth).mean
+
+
+def test_given_patient_normals_give_the_same_refinement(small_atlas, rng):
+    # the pipeline's patient normals (SegmentResult.patient_normals) are the refinement's
+    # own: passing them changes nothing; a wrong shape is one clear error
+    from atlasseg.core.geometry import vertex_normals
+    from atlasseg.core.io.markups import LandmarkError
+    from atlasseg.core.landmarks import refine_landmarks
+
+    pts, faces = small_atlas.points, small_atlas.faces
+    moved = pts + rng.normal(scale=0.2, size=pts.shape)
+    picks = pts[rng.choice(len(pts), 8, replace=False)]
+    own = refine_landmarks(picks, pts, faces, moved, faces)
+    given = refine_landmarks(picks, pts, faces, moved, faces, patient_normals=vertex_normals(moved, faces))
+    np.testing.assert_array_equal(own.positions, given.positions)
+    with pytest.raises(LandmarkError, match="one \\(3,\\) vector per patient point"):
+        refine_landmarks(picks, pts, faces, moved, faces, patient_normals=np.ones((5, 3)))

@@ -104,7 +104,7 @@ def _cmd_segment(args) -> int:
     lm = None
     if anchors is not None:
         lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces,
-                                patient.points, patient.faces)
+                                patient.points, patient.faces, patient_normals=result.patient_normals)
 
     def stage_files():
         if args.stages_dir:
