@@ -283,8 +283,9 @@ def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, 
     """Generator: run the pipeline on ``case``; yields Progress; returns CaseScore.
 
     With ``anchors`` (the atlas landmarks attached to ``atlas``), ``extra`` gets the mean
-    landmark error through the true deformation (``landmark_error``, patient units, and
-    ``landmark_error_rigid`` after the rigid stage only)."""
+    landmark error through the true deformation (``landmark_error``, patient units, of the
+    landmarks as ``segment`` writes them, locally refined; ``landmark_error_rigid`` after the
+    rigid stage only, unrefined)."""
     from atlasseg.core.pipeline import iter_segment
 
     t0 = time.perf_counter()
@@ -299,10 +300,15 @@ def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, 
     no_cleanup = result.stages["elastic"].patient_labels
     extra = {"boundary_error": final.boundary_error}
     if anchors is not None and case.true_map is not None:
+        from atlasseg.core.landmarks import transfer_landmarks
+
         truth = landmark_truth(case, anchors, atlas)
-        for key, stage in (("landmark_error", "labels"), ("landmark_error_rigid", "rigid")):
-            extra[key] = _landmark_error(anchors.positions(result.stages[stage].atlas_points, atlas.faces),
-                                         case, truth)
+        # the final landmarks as `segment` writes them (warp, local refinement, surface)
+        final_lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces, pts, faces,
+                                      patient_normals=result.patient_normals).landmarks.points
+        extra["landmark_error"] = float(np.linalg.norm(final_lm - truth, axis=1).mean())
+        extra["landmark_error_rigid"] = _landmark_error(
+            anchors.positions(result.stages["rigid"].atlas_points, atlas.faces), case, truth)
     return CaseScore(
         params_name=name,
         case=case.describe(),
