@@ -366,7 +366,8 @@ def _case_landmarks(atlas, atlas_path, patient, result, case: Case):
     if anchors is None:
         return None, None
     lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces,
-                            patient.points, patient.faces, patient_normals=result.patient_normals)
+                            patient.points, patient.faces, refine=result.params.landmarks,
+                            patient_normals=result.patient_normals)
     return (anchors, lm), landmarks_output_path(case.output)
 
 

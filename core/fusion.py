@@ -385,7 +385,7 @@ def iter_segment_multi(
     Progress, one stage per atlas and a ``fusion`` stage.
     """
     params = params or SegmentParams()
-    fusion = fusion or FusionParams()
+    fusion = fusion or FusionParams(landmark_refine=params.landmarks)
     if not atlases:
         raise AtlassegError("no atlas given")
     names = [a[0] for a in atlases]

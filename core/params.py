@@ -24,11 +24,13 @@ from typing import Any
 
 from atlasseg.core.elastic import ElasticParams
 from atlasseg.core.errors import AtlassegError, ConfigError
+from atlasseg.core.landmarks import LandmarkRefineParams
 from atlasseg.core.presets import DEFAULT_PRESET, PRESET_NAMES
 from atlasseg.core.rigid import RigidParams
 from atlasseg.core.transfer import TransferParams
 
-SECTIONS = {"rigid": RigidParams, "elastic": ElasticParams, "transfer": TransferParams}
+SECTIONS = {"rigid": RigidParams, "elastic": ElasticParams, "transfer": TransferParams,
+            "landmarks": LandmarkRefineParams}
 
 
 @dataclass(frozen=True)
@@ -38,6 +40,8 @@ class SegmentParams:
     Attributes
     ----------
     rigid, elastic, transfer : the stage parameters (see their classes).
+    landmarks : the landmarks' local refinement (``LandmarkRefineParams``; used wherever atlas
+        landmarks are transferred: ``segment``, ``batch``, the GUI, ``validate``, fusion).
     elastic_enabled : bool
         False skips the thin-plate spline (rigid + transfer only).
     seed : int
@@ -55,6 +59,8 @@ class SegmentParams:
                                              "unit": ""})
     transfer: TransferParams = field(default_factory=TransferParams,
                                      metadata={"help": "label transfer", "unit": ""})
+    landmarks: LandmarkRefineParams = field(default_factory=LandmarkRefineParams, metadata={
+        "help": "landmark transfer: the local refinement of each landmark after the warp", "unit": ""})
     elastic_enabled: bool = field(default=True, metadata={
         "help": "false skips the thin-plate spline (rigid + transfer only)", "unit": ""})
     seed: int = field(default=0, metadata={

@@ -305,6 +305,7 @@ def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, 
         truth = landmark_truth(case, anchors, atlas)
         # the final landmarks as `segment` writes them (warp, local refinement, surface)
         final_lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces, pts, faces,
+                                      refine=result.params.landmarks,
                                       patient_normals=result.patient_normals).landmarks.points
         extra["landmark_error"] = float(np.linalg.norm(final_lm - truth, axis=1).mean())
         extra["landmark_error_rigid"] = _landmark_error(
@@ -342,7 +343,7 @@ def score_case_multi(atlas: LabelledMesh, atlases: Sequence[LabelledMesh], case:
     (``"<name>: single perturbed"``). Landmark errors as in :func:`score_case`."""
     from atlasseg.core.fusion import FusionParams, iter_segment_multi
 
-    fusion = fusion or FusionParams(workers=1)
+    fusion = fusion or FusionParams(workers=1, landmark_refine=params.landmarks)
     members = [(f"perturbed{i}", m, anchors) for i, m in enumerate(atlases)]
     t0 = time.perf_counter()
     result = yield from iter_segment_multi(members, case.patient, params, fusion)

@@ -172,6 +172,23 @@ def test_segment_writes_landmarks_beside_out(cli_case, capsys):
     assert ev.mean < 0.5 * anchors.spacing * case.scale
 
 
+def test_segment_config_switches_the_refinement(cli_case):
+    # the config's `landmarks` section reaches the CLI's transfer: off, the report says so
+    # and the landmarks are the plain warped-atlas ones on the surface
+    import json
+
+    from atlasseg.core.cli.main import main
+
+    d, atlas, case, anchors = cli_case
+    (d / "off.json").write_text(json.dumps({"landmarks": {"enabled": False}}))
+    for name, extra in (("on", []), ("off", ["--config", str(d / "off.json")])):
+        assert main(["segment", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(d / f"{name}.vtp"), "-q",
+                     "--report", str(d / f"{name}.json"), *extra]) == 0
+    on, off = (json.loads((d / f"{n}.json").read_text())["landmarks"]["refinement"] for n in ("on", "off"))
+    assert on["applied"] is True and off == {"applied": False}
+    assert not np.allclose(read_landmarks(d / "on.mrk.json").points, read_landmarks(d / "off.mrk.json").points)
+
+
 def test_landmark_cli_errors_are_one_line(cli_case, capsys, tmp_path):
     from atlasseg.core.cli.main import main
 

@@ -122,3 +122,20 @@ def test_field_help_comes_from_metadata():
     assert help_["elastic.kernel"]["choices"] == ("r", "r2logr")
     assert help_["preset"]["choices"] == ("default", "paper", "fast")
     assert "transfer.absent.min_coverage" in help_
+
+
+def test_landmark_refinement_is_a_strict_config_section(tmp_path):
+    # `landmarks` holds the refinement's parameters: reachable from JSON, unknown keys and
+    # bad values are one-line errors naming the key, and the CLI's transfer uses them
+    import json
+
+    from atlasseg.core.errors import ConfigError
+    from atlasseg.core.params import SegmentParams
+
+    p = SegmentParams.from_dict({"landmarks": {"radius": 0.2, "enabled": False}})
+    assert p.landmarks.radius == 0.2 and not p.landmarks.enabled
+    assert SegmentParams.from_dict(json.loads(p.to_json())).landmarks == p.landmarks
+    with pytest.raises(ConfigError, match="landmarks.nope"):
+        SegmentParams.from_dict({"landmarks": {"nope": 1}})
+    with pytest.raises(ConfigError, match="radius"):
+        SegmentParams.from_dict({"landmarks": {"radius": -1.0}})

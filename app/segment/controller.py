@@ -144,7 +144,8 @@ def _run_generator(atlas_source, patient_source, params: SegmentParams, landmark
     lm = None
     if anchors is not None:
         lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces,
-                                result.mesh.points, result.mesh.faces, patient_normals=result.patient_normals)
+                                result.mesh.points, result.mesh.faces, refine=result.params.landmarks,
+                                patient_normals=result.patient_normals)
     return atlas, patient, result, lm
 
 

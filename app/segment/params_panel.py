@@ -1,6 +1,6 @@
 """The parameters panel: a form generated from the fields of :class:`core.params.SegmentParams`.
 
-Every field of ``SegmentParams`` and of its sections (``rigid``, ``elastic``, ``transfer``)
+Every field of ``SegmentParams`` and of its sections (``rigid``, ``elastic``, ``transfer``, ``landmarks``)
 gets an editor chosen from its type annotation, with the numpy-docstring description of the
 field as its tooltip. The panel holds no parameter logic of its own: it builds a dict from the
 editors and parses it with ``SegmentParams.from_dict`` (strict; a bad value is shown in the
@@ -24,7 +24,8 @@ from atlasseg.core.errors import AtlassegError, ConfigError
 from atlasseg.core.params import PRESETS, SECTIONS, SegmentParams, preset_params
 
 SECTION_TITLES = {"": "General", "rigid": "Rigid registration (ICP)",
-                  "elastic": "Elastic registration (thin-plate spline)", "transfer": "Label transfer"}
+                  "elastic": "Elastic registration (thin-plate spline)", "transfer": "Label transfer",
+                  "landmarks": "Landmarks (local refinement)"}
 
 
 # ---------------------------------------------------------------------------------------

@@ -104,7 +104,8 @@ def _cmd_segment(args) -> int:
     lm = None
     if anchors is not None:
         lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces,
-                                patient.points, patient.faces, patient_normals=result.patient_normals)
+                                patient.points, patient.faces, refine=params.landmarks,
+                                patient_normals=result.patient_normals)
 
     def stage_files():
         if args.stages_dir:
@@ -180,7 +181,9 @@ def _segment_multi(args, params, atlas_paths) -> int:
         check_landmarks_out(landmarks_out, atlases[0][2])
     printer = ProgressPrinter(enabled=not args.quiet)
     patient, scan = read_patient(args, on_event=printer)
-    result = segment_multi(atlases, patient, params, FusionParams(workers=args.workers), on_event=printer)
+    result = segment_multi(atlases, patient, params,
+                           FusionParams(workers=args.workers, landmark_refine=params.landmarks),
+                           on_event=printer)
 
     def extra_files():
         if scan is not None and args.labelmap:
