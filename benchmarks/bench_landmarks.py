@@ -104,8 +104,11 @@ def single_template(data, params=None):
 
 def leave_one_out(data, params=None, workers: int = 1, refine: bool = True):
     """Rows (strain, fused mean, median, max, mean spread, seconds, dropped) for 4 -> 1."""
+    from dataclasses import replace
+
     from atlasseg.core.fusion import FusionParams, segment_multi
-    from atlasseg.core.landmarks import attach_landmarks, evaluate_landmarks
+    from atlasseg.core.landmarks import NO_REFINE, attach_landmarks, evaluate_landmarks
+    from atlasseg.core.params import SegmentParams
 
     rows = []
     for target in STRAINS:
@@ -113,8 +116,10 @@ def leave_one_out(data, params=None, workers: int = 1, refine: bool = True):
         atlases = [(n, data[n][0], attach_landmarks(data[n][0].points, data[n][0].faces, data[n][1]))
                    for n in STRAINS if n != target]
         t0 = time.perf_counter()
-        fusion = FusionParams(workers=workers) if refine else FusionParams(workers=workers, landmark_refine=None)
-        result = segment_multi(atlases, patient, params, fusion)
+        run_params = params or SegmentParams()
+        if not refine:
+            run_params = replace(run_params, landmarks=NO_REFINE)
+        result = segment_multi(atlases, patient, run_params, FusionParams(workers=workers))
         seconds = time.perf_counter() - t0
         ev = evaluate_landmarks(result.landmarks.landmarks, truth)
         rows.append((target, ev.mean, ev.median, ev.max, float(result.landmarks.spread.mean()), seconds,

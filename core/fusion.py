@@ -18,7 +18,7 @@ threads are capped at ``cores // workers``), and then:
    The winner's share of the total weight is the vertex's ``confidence``: how strongly
    the atlases agree.
 3. **Fuses landmarks** (atlases with landmarks; matched by label). Each atlas's landmarks
-   are first refined locally on the patient (``landmark_refine``,
+   are first refined locally on the patient (``SegmentParams.landmarks``,
    :func:`~atlasseg.core.landmarks.refine_landmarks`). Per landmark, the
    per-atlas predictions on the warped atlases are reduced to their geometric median;
    predictions farther from it than ``max(median + 3 * 1.4826 * MAD, 2 * patient edge)``
@@ -48,7 +48,6 @@ from atlasseg.core.errors import AtlassegError
 from atlasseg.core.geometry import median_edge_length, robust_cutoff, smooth_normals, vertex_normals
 from atlasseg.core.io.markups import LandmarkSet
 from atlasseg.core.landmarks import (
-    LandmarkRefineParams,
     LandmarkTransfer,
     SurfaceAnchors,
     project_landmarks,
@@ -77,9 +76,6 @@ class FusionParams:
         The labels each atlas votes with: its cleaned final labels (default), or its plain
         nearest-neighbour labels after the elastic stage ("raw"; better on small atlases of
         a few thousand vertices, where the cleanup costs accuracy, worse on the 60k atlas).
-    landmark_refine : LandmarkRefineParams or None
-        Each atlas's landmarks are refined locally on the patient before they are fused
-        (:func:`~atlasseg.core.landmarks.refine_landmarks`); None: not refined.
     """
 
     drop_factor: float = 2.5
@@ -87,7 +83,6 @@ class FusionParams:
     landmark_method: str = "mean"
     workers: int | None = None
     vote_on: str = "final"
-    landmark_refine: LandmarkRefineParams | None = LandmarkRefineParams()
 
     def __post_init__(self) -> None:
         if self.landmark_method not in ("mean", "median"):
@@ -134,25 +129,26 @@ class AtlasRun:
 
 
 def iter_run_atlas(name: str, atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None,
-                   anchors: SurfaceAnchors | None = None, keep_warped: bool = False,
-                   refine: LandmarkRefineParams | None = LandmarkRefineParams()):
+                   anchors: SurfaceAnchors | None = None, keep_warped: bool = False):
     """Generator: the pipeline with one atlas, reduced to an :class:`AtlasRun`; its landmarks
-    are refined locally on the patient (``refine``; None: not refined)."""
+    are refined locally on the patient as ``params.landmarks`` says."""
     from atlasseg.core.pipeline import iter_segment
 
     result = yield from iter_segment(atlas, patient, params)
     warped = result.stages["labels"].atlas_points
     tree = cKDTree(warped)
     dist, idx = tree.query(patient.points, workers=-1)
-    n_p = smooth_normals(vertex_normals(patient.points, patient.faces), patient.faces, 1)
+    n_p = smooth_normals(result.patient_normals, patient.faces, 1)
     n_a = vertex_normals(warped, atlas.faces)
     dots = (n_p * n_a[idx]).sum(axis=1)
     if np.median(dots) < 0:  # one of the meshes is wound the other way round
         dots = -dots
     lm = anchors.positions(warped, atlas.faces) if anchors is not None else None
-    if lm is not None and refine is not None and refine.enabled:
+    refine = result.params.landmarks
+    if lm is not None and refine.enabled:
         lm = refine_landmarks(lm, warped, atlas.faces, patient.points, patient.faces, refine,
-                              normals=anchors.normals(warped, atlas.faces)).positions
+                              normals=anchors.normals(warped, atlas.faces),
+                              patient_normals=result.patient_normals).positions
     return AtlasRun(
         name=name, labels=result.mesh.labels.astype(np.int32), confidence=result.transfer.confidence.astype(np.float32),
         distance=dist.astype(np.float32), normal_agreement=dots.astype(np.float32), residual=float(np.median(dist)),
@@ -164,8 +160,8 @@ def iter_run_atlas(name: str, atlas: LabelledMesh, patient: LabelledMesh, params
     )
 
 
-def _pool_run(name, atlas, patient, params, anchors, refine):
-    return run_to_end(iter_run_atlas(name, atlas, patient, params, anchors, refine=refine))
+def _pool_run(name, atlas, patient, params, anchors):
+    return run_to_end(iter_run_atlas(name, atlas, patient, params, anchors))
 
 
 def _cores() -> int:
@@ -385,7 +381,7 @@ def iter_segment_multi(
     Progress, one stage per atlas and a ``fusion`` stage.
     """
     params = params or SegmentParams()
-    fusion = fusion or FusionParams(landmark_refine=params.landmarks)
+    fusion = fusion or FusionParams()
     if not atlases:
         raise AtlassegError("no atlas given")
     names = [a[0] for a in atlases]
@@ -397,7 +393,7 @@ def iter_segment_multi(
     runs: dict[str, AtlasRun] = {}
     if workers == 1:
         for i, (name, atlas, anchors) in enumerate(atlases):
-            gen = iter_run_atlas(name, atlas, patient, params, anchors, refine=fusion.landmark_refine)
+            gen = iter_run_atlas(name, atlas, patient, params, anchors)
             try:
                 while True:
                     ev = next(gen)
@@ -412,7 +408,7 @@ def iter_segment_multi(
         with limited_thread_env(max(1, _cores() // workers)):
             pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
         try:
-            futures = {pool.submit(_pool_run, name, atlas, patient, params, anchors, fusion.landmark_refine): name
+            futures = {pool.submit(_pool_run, name, atlas, patient, params, anchors): name
                        for name, atlas, anchors in atlases}
             for k, fut in enumerate(as_completed(futures), start=1):
                 runs[futures[fut]] = fut.result()
@@ -440,7 +436,7 @@ def iter_segment_multi(
     template = next((a[2].landmarks for a in atlases if a[2] is not None), None)
     if template is not None:
         lm = fuse_landmarks(used, weights, patient, template, fusion.landmark_method,
-                            refined=fusion.landmark_refine is not None and fusion.landmark_refine.enabled)
+                            refined=params.landmarks.enabled)
     for r in used:
         notes.extend(f"atlas {r.name}: {w}" for w in r.warnings if "unlabelled" not in w)
     timings = {"registration": t_reg, "fusion": time.perf_counter() - t0, "total": time.perf_counter() - t_all}

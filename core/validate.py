@@ -343,7 +343,7 @@ def score_case_multi(atlas: LabelledMesh, atlases: Sequence[LabelledMesh], case:
     (``"<name>: single perturbed"``). Landmark errors as in :func:`score_case`."""
     from atlasseg.core.fusion import FusionParams, iter_segment_multi
 
-    fusion = fusion or FusionParams(workers=1, landmark_refine=params.landmarks)
+    fusion = fusion or FusionParams(workers=1)
     members = [(f"perturbed{i}", m, anchors) for i, m in enumerate(atlases)]
     t0 = time.perf_counter()
     result = yield from iter_segment_multi(members, case.patient, params, fusion)

@@ -181,9 +181,7 @@ def _segment_multi(args, params, atlas_paths) -> int:
         check_landmarks_out(landmarks_out, atlases[0][2])
     printer = ProgressPrinter(enabled=not args.quiet)
     patient, scan = read_patient(args, on_event=printer)
-    result = segment_multi(atlases, patient, params,
-                           FusionParams(workers=args.workers, landmark_refine=params.landmarks),
-                           on_event=printer)
+    result = segment_multi(atlases, patient, params, FusionParams(workers=args.workers), on_event=printer)
 
     def extra_files():
         if scan is not None and args.labelmap:
