@@ -119,7 +119,13 @@ from scipy.spatial.distance import cdist
 
 from atlasseg.core.errors import ConfigError, RegistrationError
 from atlasseg.core.fields import param_field as _p
-from atlasseg.core.geometry import check_points, robust_cutoff, smooth_normals, vertex_normals
+from atlasseg.core.geometry import (
+    check_normals,
+    check_points,
+    robust_cutoff,
+    smooth_normals,
+    vertex_normals,
+)
 from atlasseg.core.progress import Progress, run_to_end
 from atlasseg.core.threads import kdtree_workers, n_threads, pool, serial_blas
 
@@ -1048,9 +1054,8 @@ def _prepare(src, tgt, p: ElasticParams, source_faces, target_faces, messages: l
     tgt_n = None
     if tf is not None:
         tgt_n = (vertex_normals(tgt, tf) if target_normals is None
-                 else _check_points(target_normals, "target normals"))
-        if tgt_n.shape != tgt.shape:
-            raise RegistrationError("target normals must be one (3,) vector per target point")
+                 else check_normals(target_normals, tgt, "target normals", "target point",
+                                    error=RegistrationError))
     if tgt_n is not None and int(p.solver_iterations) > 0:
         # the patient is noisy: one-ring vertex normals tilt by its noise, and the
         # point-to-plane metric trusts them, so average them over their neighbourhood

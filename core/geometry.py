@@ -37,6 +37,16 @@ def check_points(points, name: str = "points", *, error: type[Exception] = Atlas
     return pts
 
 
+def check_normals(normals, points: np.ndarray, name: str, per: str, *,
+                  error: type[Exception] = AtlassegError) -> np.ndarray:
+    """``normals`` as finite (n, 3) float64, one per row of ``points`` (n, 3), or ``error``
+    ("<name> must be one (3,) vector per <per>")."""
+    out = check_points(normals, name, error=error)
+    if out.shape != np.shape(points):
+        raise error(f"{name} must be one (3,) vector per {per}")
+    return out
+
+
 def face_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(m, 3) face normals scaled by twice the face area (not unit length).
 

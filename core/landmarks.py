@@ -36,7 +36,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from atlasseg.core.fields import param_field
-from atlasseg.core.geometry import check_points, median_edge_length, vertex_normals
+from atlasseg.core.geometry import check_normals, check_points, median_edge_length, vertex_normals
 from atlasseg.core.io.markups import LandmarkError, LandmarkSet
 
 #: Attachment distance (in median edge lengths of the atlas) that gives a warning.
@@ -381,12 +381,8 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     if not params.enabled or k == 0 or r <= 0 or len(P) < 3:
         return unrefined
     na = vertex_normals(W, atlas_faces)
-    if patient_normals is None:
-        npn = vertex_normals(P, patient_faces)
-    else:
-        npn = check_points(patient_normals, "patient normals", error=LandmarkError)
-        if npn.shape != P.shape:
-            raise LandmarkError("patient normals must be one (3,) vector per patient point")
+    npn = (vertex_normals(P, patient_faces) if patient_normals is None
+           else check_normals(patient_normals, P, "patient normals", "patient point", error=LandmarkError))
     spacing = median_edge_length(P, patient_faces) or r / 10.0
     ptree = cKDTree(P, balanced_tree=False, compact_nodes=False)  # 3x faster to build, as fast to query
     atree = cKDTree(W, balanced_tree=False, compact_nodes=False)

@@ -77,7 +77,7 @@ from scipy.spatial import cKDTree
 
 from atlasseg.core.errors import ConfigError, RegistrationError
 from atlasseg.core.fields import param_field as _p
-from atlasseg.core.geometry import check_points, smooth_normals, vertex_normals
+from atlasseg.core.geometry import check_normals, check_points, smooth_normals, vertex_normals
 from atlasseg.core.graph import component_sizes
 from atlasseg.core.progress import Progress, run_to_end
 
@@ -1157,9 +1157,8 @@ def _prepare(source, target, params: RigidParams, source_faces, target_faces, ta
     faces = (_validate_faces(source_faces, len(src), "source"),
              _validate_faces(target_faces, len(tgt), "target"))
     if target_normals is not None:
-        target_normals = check_points(target_normals, "target normals", error=RegistrationError)
-        if target_normals.shape != tgt.shape:
-            raise RegistrationError("target normals must be one (3,) vector per target point")
+        target_normals = check_normals(target_normals, tgt, "target normals", "target point",
+                                       error=RegistrationError)
     kept, clouds, normals = [], [], []
     for pts, f, given in zip((src, tgt), faces, (None, target_normals)):
         keep = matching_vertices(pts, f, float(params.trim.speck_fraction))
