@@ -313,23 +313,16 @@ _BLOCK_ENTRIES = 100_000
 _LOCAL = threading.local()
 
 
-def _buffer(size: int, dtype=np.float64) -> np.ndarray:
-    name = "buf" if dtype == np.float64 else "buf32"
+def _buffer(size: int, dtype=np.float64, key: str | None = None) -> np.ndarray:
+    """A flat scratch array of at least ``size`` elements, this thread's, reused between
+    calls under ``key`` (default: one per dtype); its content is overwritten, so the caller
+    must be done with it before the next call under the same key."""
+    name = key or ("buf" if dtype == np.float64 else "buf32")
     buf = getattr(_LOCAL, name, None)
     if buf is None or buf.size < size:
         buf = np.empty(size, dtype=dtype)
         setattr(_LOCAL, name, buf)
     return buf
-
-
-def _square_scratch(k: int) -> np.ndarray:
-    """A (k, k) float64 scratch matrix of this thread, reused between calls (its content is
-    overwritten; the caller must be done with it before the next call)."""
-    buf = getattr(_LOCAL, "square", None)
-    if buf is None or buf.size < k * k:
-        buf = np.empty(k * k)
-        _LOCAL.square = buf
-    return buf[: k * k].reshape(k, k)
 
 
 def _kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, consume,
@@ -725,7 +718,8 @@ class TPSSystem:
         self.lam = float(smoothing) * k
         # one exact C pass, into this thread's reused (k, k) scratch: a fresh 32 MB block
         # (2000 controls) costs as much to fault in as the factorisation itself
-        phi = _kernel_inplace(cdist(xn, xn, "sqeuclidean", out=_square_scratch(k)), kernel)
+        scratch = _buffer(k * k, key="square")[: k * k].reshape(k, k)
+        phi = _kernel_inplace(cdist(xn, xn, "sqeuclidean", out=scratch), kernel)
         if kernel == "r":
             phi *= -1.0  # conditionally positive definite sign (module docstring)
         self._factorise(phi, basis, self.lam / self.wsum)
