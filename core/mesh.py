@@ -322,13 +322,9 @@ class LabelledMesh:
         """A ``pyvista.PolyData`` with point arrays ``label`` and the extra point data."""
         import pyvista as pv
 
-        cells = np.empty((self.n_faces, 4), dtype=np.int64)
-        cells[:, 0] = 3
-        cells[:, 1:] = self.faces
-        pts = self.points.astype(np.float32)
-        if not np.array_equal(pts, self.points):  # keep float32 only where it is lossless
-            pts = self.points.copy()
-        poly = pv.PolyData(pts, cells.ravel())
+        from atlasseg.core.polydata import triangles_polydata
+
+        poly = pv.wrap(triangles_polydata(self.points, self.faces))  # float32 where lossless
         poly.point_data["label"] = self.labels
         for key, arr in self.point_data.items():
             poly.point_data[key] = arr
