@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from atlasseg.core.fields import param_field
+from atlasseg.core.fields import check_ranges, param_field
 from atlasseg.core.geometry import check_normals, check_points, median_edge_length, vertex_normals
 from atlasseg.core.io.markups import LandmarkError, LandmarkSet
 
@@ -237,13 +237,7 @@ class LandmarkRefineParams:
 
         if not isinstance(self.enabled, bool):
             raise ConfigError(f"landmark refine enabled must be true or false, got {self.enabled!r}")
-        for key, (lo, hi, integer) in _REFINE_RANGES.items():
-            v = getattr(self, key)
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
-            ok = ok and lo <= v <= hi and (not integer or float(v).is_integer())
-            if not ok:
-                raise ConfigError(f"landmark refine {key} must be {'a whole number ' if integer else ''}"
-                                  f">= {lo:g} and <= {hi:g}, got {v!r}")
+        check_ranges(self, "landmark refine ", _REFINE_RANGES)
 
 
 #: No refinement (``transfer_landmarks(..., refine=NO_REFINE)``).

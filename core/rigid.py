@@ -76,6 +76,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from atlasseg.core.errors import ConfigError, RegistrationError
+from atlasseg.core.fields import check_ranges
 from atlasseg.core.fields import param_field as _p
 from atlasseg.core.geometry import check_normals, check_points, smooth_normals, vertex_normals
 from atlasseg.core.graph import component_sizes
@@ -118,15 +119,7 @@ def _bad(key: str, rule: str, value) -> ConfigError:
 
 def _check_ranges(obj, prefix: str, rules: dict) -> None:
     """``rules``: field name -> (low, high, integer); None bounds are open."""
-    for key, (lo, hi, integer) in rules.items():
-        value = getattr(obj, key)
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        ok = ok and math.isfinite(value) and (not integer or float(value).is_integer())
-        ok = ok and (lo is None or value >= lo) and (hi is None or value <= hi)
-        if not ok:
-            rule = " and ".join(([f">= {lo}"] if lo is not None else [])
-                                + ([f"<= {hi}"] if hi is not None else []))
-            raise _bad(f"{prefix}{key}", ("a whole number " if integer else "") + rule, value)
+    check_ranges(obj, f"rigid {prefix}", rules)
 
 
 @dataclass(frozen=True)
