@@ -74,38 +74,18 @@ def _make_cohort(d: Path, quick: bool) -> tuple[Path, Path, list[Path], str]:
 
 
 def _mouse_cohort(d: Path) -> tuple[Path, list[Path], str] | None:
-    """A_J (labelled by octant of its principal frame, a stand-in atlas) and the other 4
-    strains as patients: bone surfaces at threshold 40 of the micro-CT volumes, as in
-    bench_scaling's mouse row (~120-150k vertices each, inner cortex and specks kept).
-    None without ``../shared/data/mouse-ct``."""
-    from benchmarks.common import SHARED
+    """A_J (labelled by octant, a stand-in atlas) and the other 4 strains as patients: the
+    bench_scaling mouse surfaces (``common.mouse_surfaces``). None without
+    ``../shared/data/mouse-ct``."""
+    from benchmarks.common import MOUSE, mouse_surfaces
 
-    mouse = SHARED / "mouse-ct"
-    if not mouse.exists():
+    if not MOUSE.exists():
         return None
-    import numpy as np
-    import pyvista as pv
-
-    from atlasseg.core.io import write_mesh
-    from atlasseg.core.mesh import LabelledMesh, LabelTable
-
-    paths, sizes = [], []
-    for strain in ("A_J", "C57BL6_J", "DBA_2J", "CAST_EIJ", "FVB_NJ"):
-        surf = pv.read(mouse / f"{strain}.nii.gz").contour([40]).triangulate()
-        pts, faces = np.asarray(surf.points, dtype=np.float64), surf.faces.reshape(-1, 4)[:, 1:]
-        labels, table_ = None, LabelTable()
-        if strain == "A_J":
-            c = pts - pts.mean(0)
-            axes = np.linalg.eigh(c.T @ c)[1]
-            labels = (((c @ axes > 0) * [1, 2, 4]).sum(1) + 1).astype(np.int32)
-            table_ = LabelTable.from_arrays(range(1, 9), [f"octant {i}" for i in range(1, 9)])
-        path = d / f"{strain}.vtp"
-        write_mesh(LabelledMesh(pts, faces, labels, table_), path)
-        paths.append(path)
-        sizes.append(len(pts))
+    made = mouse_surfaces(d, ("A_J", "C57BL6_J", "DBA_2J", "CAST_EIJ", "FVB_NJ"))
+    sizes = [n for _, n in made]
     desc = (f"mouse set: A_J ({sizes[0]:,} vertices, octant labels) -> 4 strains "
             f"({min(sizes[1:]):,}-{max(sizes[1:]):,} vertices), default parameters")
-    return paths[0], paths[1:], desc
+    return made[0][0], [path for path, _ in made[1:]], desc
 
 
 def _mouse_rows(d: Path, cli: list[str], env: dict) -> list[str]:

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import ROOT, SHARED, atlas, subdivide, table
+from benchmarks.common import MOUSE, ROOT, atlas, mouse_surfaces, subdivide, table
 
 CHILD = r"""
 import json, sys, time
@@ -42,7 +42,6 @@ wall = time.perf_counter() - t0
 hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")) / 1024
 print(json.dumps({"code": code, "wall": wall, "rss_mb": hwm}))
 """
-MOUSE = SHARED / "mouse-ct"
 
 
 def _load() -> str:
@@ -75,24 +74,9 @@ def _row(name: str, r: dict) -> list:
 
 
 def _mouse_surfaces(tmp: Path):
-    """(atlas path, patient path): A_J labelled by octant, DBA_2J, at threshold 40."""
-    import pyvista as pv
-
-    from atlasseg.core.io import write_mesh
-    from atlasseg.core.mesh import LabelledMesh, LabelTable
-
-    meshes = []
-    for strain in ("A_J", "DBA_2J"):
-        surf = pv.read(MOUSE / f"{strain}.nii.gz").contour([40]).triangulate()
-        meshes.append((np.asarray(surf.points, dtype=np.float64), surf.faces.reshape(-1, 4)[:, 1:]))
-    (pa, fa), (pb, fb) = meshes
-    c = pa - pa.mean(0)
-    axes = np.linalg.eigh(c.T @ c)[1]
-    octant = ((c @ axes > 0) * [1, 2, 4]).sum(1) + 1
-    table_ = LabelTable.from_arrays(range(1, 9), [f"octant {i}" for i in range(1, 9)])
-    write_mesh(LabelledMesh(pa, fa, octant.astype(np.int32), table_), tmp / "A_J.vtp")
-    write_mesh(LabelledMesh(pb, fb), tmp / "DBA_2J.vtp")
-    return tmp / "A_J.vtp", tmp / "DBA_2J.vtp", len(pa), len(pb)
+    """(atlas path, patient path, their vertex counts): A_J labelled by octant, DBA_2J."""
+    (pa, na), (pb, nb) = mouse_surfaces(tmp, ("A_J", "DBA_2J"))
+    return pa, pb, na, nb
 
 
 def run(quick: bool = False) -> str:
