@@ -11,9 +11,11 @@ one-line ``error``), ``inputs`` (size and mtime of the atlas and the patient), `
 Engines
 -------
 * ``workers == 1``: in this process, one case after the other.
-* ``workers > 1``: a :class:`~concurrent.futures.ProcessPoolExecutor` (``spawn`` context)
-  whose initializer loads the atlas once per worker; BLAS/OpenMP pools of the workers are
-  limited to ``cores // workers`` threads through the environment the workers start with.
+* ``workers > 1``: ``workers`` cases at once, one on a thread of this process (which has
+  the atlas and its imports already, so it starts at once) and the others in a
+  :class:`~concurrent.futures.ProcessPoolExecutor` (``spawn`` context) whose initializer
+  loads the atlas once per worker. Every lane runs with ``cores // workers`` threads: the
+  workers through the environment they start with, this process through threadpoolctl.
 * ``scheduler="tcp://host:port"``: a Dask distributed cluster (``atlasseg[cluster]``). The
   paths must be readable and OUTDIR writable on the workers (a shared file system); each
   worker keeps the atlas in a cache keyed by path, size and mtime.
@@ -48,7 +50,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
-from atlasseg.core.errors import AtlassegError, user_message
+from atlasseg.core.errors import AtlassegError, Cancelled, user_message
 from atlasseg.core.outputs import build_report, write_outputs
 
 STATUSES = ("ok", "failed", "skipped")
@@ -247,11 +249,15 @@ def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
 
 
-def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutcome:
+def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict,
+             cancel: threading.Event | None = None) -> CaseOutcome:
     """Segment one patient and write its outputs; every failure becomes a failed outcome.
 
     The mesh is written before the report. A failed case gets a report with
     ``status: "failed"`` and its one-line ``error`` (its stale mesh, if any, is removed).
+    When ``cancel`` is set, the registration stops at its next progress event with
+    :class:`~atlasseg.core.errors.Cancelled`, which is raised, not reported: the case was
+    not run.
     """
     from atlasseg.core.pipeline import segment
 
@@ -270,7 +276,7 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
                 atlas = load_atlas_cached(atlas_path)
                 worker["atlas_loads"] = _ATLAS_LOADS
             patient, scan = _read_patient(case)
-            result = segment(atlas, patient, params)
+            result = segment(atlas, patient, params, on_event=_cancel_check(cancel))
             lm, lm_path = _case_landmarks(atlas, atlas_path, patient, result, case)
         report = build_report(result, atlas_path=atlas_path, patient_path=case.patient, output=case.output)
         if lm is not None:
@@ -291,6 +297,8 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
         write_outputs(result, case.output, report, case.report,
                       before_report=_extra_files(case, scan, result, lm, lm_path))
         return CaseOutcome(case.name, "ok", "", report, time.perf_counter() - t0)
+    except Cancelled:
+        raise
     except Exception as exc:  # one bad case must not stop the cohort
         reason = _one_line(exc)
         report = {
@@ -309,6 +317,19 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict) -> CaseOutco
         }
         _write_failed(case, report)
         return CaseOutcome(case.name, "failed", reason, report, time.perf_counter() - t0)
+
+
+def _cancel_check(cancel: threading.Event | None) -> Callable[[Any], None] | None:
+    """An ``on_event`` for :func:`~atlasseg.core.pipeline.segment` that raises Cancelled once
+    ``cancel`` is set (None: no check)."""
+    if cancel is None:
+        return None
+
+    def check(_event) -> None:
+        if cancel.is_set():
+            raise Cancelled("batch stopped")
+
+    return check
 
 
 def _read_patient(case: Case):
@@ -464,38 +485,73 @@ def largest_first(cases: list[Case]) -> list[Case]:
     return sorted(cases, key=size, reverse=True)
 
 
-def _local_pool(atlas_path, cases, params, atlas_fp, workers) -> Iterator[CaseOutcome]:
+def _local_pool(atlas, atlas_path, cases, params, atlas_fp, workers) -> Iterator[CaseOutcome]:
+    """``workers`` cases at once: one on a thread of this process (atlas loaded, imports
+    done: it starts at once) and ``workers - 1`` in spawned processes.
+
+    Each lane takes the next case (largest first) only when it is free, so no case waits
+    queued behind a busy worker while another lane is idle. Every lane runs with
+    ``cores // workers`` threads. Closing the stream (Ctrl+C, ``--fail-fast``) cancels the
+    case running here at its next progress event and ends the worker processes.
+    """
     import multiprocessing as mp
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    from atlasseg.core.threads import limit_threads
 
     threads = max(1, default_workers() // workers)
+    todo = deque(largest_first(list(cases)))
+    cancel = threading.Event()
+    here = ThreadPoolExecutor(max_workers=1, thread_name_prefix="atlasseg-case")
     # spawn, not fork: this process's BLAS has its thread pool already (and it may have
     # other threads); not forkserver: its workers would outlive a SIGKILLed batch
     ctx = mp.get_context("spawn")
-    with limited_thread_env(threads):
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                                   initargs=(str(atlas_path), os.getpid()))
-        try:
-            pending = {pool.submit(_pool_task, str(atlas_path), c, params, atlas_fp): c
-                       for c in largest_first(list(cases))}
-        except BaseException:
-            _stop_pool(pool)
-            raise
+    pool = ProcessPoolExecutor(max_workers=workers - 1, mp_context=ctx, initializer=_init_worker,
+                               initargs=(str(atlas_path), os.getpid()))
+    lanes = [(here, 1), (pool, workers - 1)]
+    pending: dict = {}
+
+    def fill() -> None:
+        with limited_thread_env(threads):  # the pool starts its workers as cases are submitted
+            _fill()
+
+    def _fill() -> None:
+        for executor, capacity in lanes:
+            while todo and sum(ex is executor for ex, _ in pending.values()) < capacity:
+                case = todo.popleft()
+                fut = (here.submit(_thread_task, atlas, atlas_path, case, params, atlas_fp, cancel)
+                       if executor is here else
+                       pool.submit(_pool_task, str(atlas_path), case, params, atlas_fp))
+                pending[fut] = (executor, case)
+
     clean = False
     try:
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in done:
-                case = pending.pop(fut)
-                try:
-                    yield fut.result()
-                except Exception as exc:  # a worker died (BrokenProcessPool) or similar
-                    yield CaseOutcome(case.name, "failed", f"worker failed: {_one_line(exc)}")
+        with limit_threads(threads):  # this process's lane (BLAS, KD-trees, the TPS pool)
+            fill()
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    _, case = pending.pop(fut)
+                    try:
+                        outcome = fut.result()
+                    except Exception as exc:  # a worker died (BrokenProcessPool) or similar
+                        outcome = CaseOutcome(case.name, "failed", f"worker failed: {_one_line(exc)}")
+                    fill()  # keep the lanes busy while the outcome is handled
+                    yield outcome
         clean = True
     finally:
+        cancel.set()
         if clean:
             pool.shutdown(wait=True)
         else:
             _stop_pool(pool)
+        here.shutdown(wait=True, cancel_futures=True)  # the case running here stops at its next event
+
+
+def _thread_task(atlas, atlas_path, case: Case, params, atlas_fp: dict, cancel: threading.Event) -> CaseOutcome:
+    """A case on this process's lane: :func:`run_case`, cancelled when ``cancel`` is set."""
+    return run_case(atlas, atlas_path, case, params, atlas_fp, cancel=cancel)
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
@@ -821,7 +877,7 @@ def _engine(run: _Run, todo: list[Case], workers, scheduler):
         return f"dask {scheduler}", n_workers, stream, info
     if n_workers == 1:
         return "serial", 1, _serial(run.atlas, run.atlas_path, todo, run.params, run.atlas_fp), info
-    return "processes", n_workers, _local_pool(run.atlas_path, todo, run.params, run.atlas_fp,
+    return "processes", n_workers, _local_pool(run.atlas, run.atlas_path, todo, run.params, run.atlas_fp,
                                                n_workers), info
 
 

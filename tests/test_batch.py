@@ -19,7 +19,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from atlasseg.core.batch import CaseOutcome, done_report, fingerprint, plan_cases, run_batch
+from atlasseg.core.batch import (
+    CaseOutcome,
+    default_workers,
+    done_report,
+    fingerprint,
+    plan_cases,
+    run_batch,
+)
 from atlasseg.core.cli import main
 from atlasseg.core.cli.batch import BatchProgress
 from atlasseg.core.errors import AtlassegError
@@ -90,9 +97,13 @@ def test_parallel_identical_to_serial(cohort, serial_run, tmp_path):
         assert o1.report["rigid"] == o2.report["rigid"] and o1.report["labels"] == o2.report["labels"]
         assert o2.report["started_utc"] < o2.report["finished_utc"]
         worker = o2.report["worker"]
-        assert worker["pid"] != os.getpid() and worker["atlas_loads"] == 1  # once per worker
+        if worker["pid"] != os.getpid():  # a spawned worker: it loaded the atlas once
+            assert worker["atlas_loads"] == 1
+        assert worker["threads"] == max(1, default_workers() // 2)  # cores // workers on every lane
         pids.add(worker["pid"])
-    assert 1 <= len(pids) <= 2
+    # one lane is this process (it starts at once), the other a spawned worker; each takes a
+    # case at the start
+    assert os.getpid() in pids and len(pids) == 2
     assert_valid_outputs(tmp_path, [o.name for o in res2.outcomes], len(read_mesh(cohort["atlas"]).table))
 
 
