@@ -81,12 +81,7 @@ from atlasseg.core.fields import param_field as _p
 from atlasseg.core.geometry import check_normals, check_points, smooth_normals, vertex_normals
 from atlasseg.core.graph import component_sizes
 from atlasseg.core.progress import Progress, run_to_end
-
-try:  # the one thread setting (ATLASSEG_THREADS, --threads)
-    from atlasseg.core.threads import n_threads
-except ImportError:  # pragma: no cover - older trees without core/threads.py
-    def n_threads() -> int:
-        return -1
+from atlasseg.core.threads import kdtree_workers
 
 __all__ = [
     "RigidCheck",
@@ -104,8 +99,6 @@ __all__ = [
 ]
 
 STAGE = "rigid"
-# Queries smaller than this run on one thread (starting threads costs more than it saves).
-PARALLEL_QUERY_MIN = 2000
 
 
 # ---------------------------------------------------------------------------------------
@@ -656,7 +649,7 @@ def matching_vertices(points: np.ndarray, faces: np.ndarray | None, fraction: fl
 
 def _pca_normals(points: np.ndarray, tree: cKDTree, idx: np.ndarray, k: int) -> np.ndarray:
     """(len(idx), 3) unit normals: the least-variance axis of each point's k neighbours."""
-    _, nb = tree.query(points[idx], k=min(k, len(points)), workers=_workers(len(idx)))
+    _, nb = tree.query(points[idx], k=min(k, len(points)), workers=kdtree_workers(len(idx)))
     c = points[nb] - points[nb].mean(axis=1, keepdims=True)
     _, vecs = np.linalg.eigh(np.einsum("mki,mkj->mij", c, c))
     return vecs[:, :, 0]
@@ -729,11 +722,6 @@ def _tree(points: np.ndarray) -> cKDTree:
     compaction build about 3x and query about 1.5x faster than the defaults on surface
     meshes (measured on the mouse CT surfaces, 120k vertices)."""
     return cKDTree(points, balanced_tree=False, compact_nodes=False)
-
-
-def _workers(n_queries: int) -> int:
-    """KD-tree ``workers``: the thread setting, or 1 for small queries."""
-    return n_threads() if n_queries >= PARALLEL_QUERY_MIN else 1
 
 
 def _keep_batch(d: np.ndarray, fraction: float, cutoff: np.ndarray,
@@ -860,12 +848,12 @@ class _Problem:
         pairs = []
         if only != "target":
             s_pts = self.src[s_idx]
-            d1, i1 = tree_t.query(s_pts @ (st.s * st.R).T + st.t, workers=_workers(len(s_idx)))
+            d1, i1 = tree_t.query(s_pts @ (st.s * st.R).T + st.t, workers=kdtree_workers(len(s_idx)))
             i1 = map_t[i1] if map_t is not None else i1
             pairs.append(_Pairs(s_pts, self.tgt[i1], d1, gap_t, s_idx, i1))
         if only != "source" and tree_s is not None:
             t_pts = self.tgt[t_idx]
-            d2, i2 = tree_s.query(((t_pts - st.t) @ st.R) / st.s, workers=_workers(len(t_idx)))
+            d2, i2 = tree_s.query(((t_pts - st.t) @ st.R) / st.s, workers=kdtree_workers(len(t_idx)))
             i2 = map_s[i2] if map_s is not None else i2
             pairs.append(_Pairs(self.src[i2], t_pts, d2 * st.s, gap_s * st.s, i2, t_idx))
         return pairs
@@ -1007,14 +995,14 @@ class _Problem:
             src, dst, dist, gaps = [], [], [], []
             if only != "target":
                 X = np.einsum("kij,nj->kni", s[:, None, None] * R, S) + t[:, None]
-                d1, i1 = tree_t.query(X.reshape(-1, 3), eps=eps, workers=_workers(X.size // 3))
+                d1, i1 = tree_t.query(X.reshape(-1, 3), eps=eps, workers=kdtree_workers(X.size // 3))
                 src.append(np.broadcast_to(S, X.shape))
                 dst.append(self.tgt[map_t[i1]].reshape(X.shape))
                 dist.append(d1.reshape(K, -1))
                 gaps.append(np.full(K, gap_t))
             if only != "source" and tree_s is not None:
                 Y = np.einsum("kmj,kji->kmi", T[None] - t[:, None], R) / s[:, None, None]
-                d2, i2 = tree_s.query(Y.reshape(-1, 3), eps=eps, workers=_workers(Y.size // 3))
+                d2, i2 = tree_s.query(Y.reshape(-1, 3), eps=eps, workers=kdtree_workers(Y.size // 3))
                 src.append(self.src[map_s[i2]].reshape(Y.shape))
                 dst.append(np.broadcast_to(T, Y.shape))
                 dist.append(d2.reshape(K, -1) * s[:, None])

@@ -24,8 +24,9 @@ from atlasseg.core.errors import ConfigError
 
 ENV = "ATLASSEG_THREADS"
 #: KD-tree queries with fewer points than this run on the calling thread: starting worker
-#: threads costs more than the search.
-MIN_PARALLEL_QUERIES = 20_000
+#: threads costs more than the search (near-surface queries on a 137k-vertex tree, 2 cores:
+#: 2,000 points take 2.7 ms on 1 thread and 2.6 on 2; 4,000 take 5.2 and 3.2; 8,000 8.0 and 5.2)
+MIN_PARALLEL_QUERIES = 3_000
 
 _LOCK = threading.Lock()
 _STACK: list[int] = []

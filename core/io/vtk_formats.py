@@ -27,24 +27,26 @@ class _VTKErrors:
 
 def read_vtk_file(path: Path):
     """Read a legacy VTK or XML VTP file: ``(points, faces, labels, table, point_data)``."""
-    from vtkmodules.vtkIOGeometry import vtkOBJReader
-    from vtkmodules.vtkIOLegacy import vtkGenericDataObjectReader
-    from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
-
     suffix = path.suffix.lower()
     if suffix == ".vtp":
         with open(path, "rb") as fh:
             head = fh.read(256)
         if b"<VTKFile" not in head and b"<?xml" not in head:
             raise MeshReadError(f"{path}: not a VTP (XML) file")
+        from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
+
         reader = vtkXMLPolyDataReader()
     elif suffix == ".vtk":
         with open(path, "rb") as fh:
             head = fh.read(64)
         if not head.startswith(b"# vtk DataFile"):
             raise MeshReadError(f"{path}: not a legacy VTK file (no '# vtk DataFile' header)")
+        from vtkmodules.vtkIOLegacy import vtkGenericDataObjectReader
+
         reader = vtkGenericDataObjectReader()
-    else:
+    else:  # the OBJ reader's module alone costs ~20 ms to import: only when needed
+        from vtkmodules.vtkIOGeometry import vtkOBJReader
+
         reader = vtkOBJReader()
     errors = _VTKErrors()
     errors.attach(reader)
