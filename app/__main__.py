@@ -13,6 +13,10 @@ import sys
 from pathlib import Path
 from typing import Callable
 
+from atlasseg.core.startup import configure as _configure
+
+_configure()  # before numpy loads (see atlasseg.core.startup)
+
 #: Callables ``hook(window, args)`` run after the window is built and the files are open
 #: (the segmentation workflow registers its ``--run`` / ``--stage`` handling here).
 STARTUP_HOOKS: list[Callable] = []

@@ -3,6 +3,7 @@ or VTK gets imported (checked in a fresh interpreter's ``sys.modules``, not by t
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -59,3 +60,26 @@ def test_segment_runs_without_pyvista(tmp_path):
     heavy = (second.split(" ", 2) + [""])[2].split()
     assert (tmp_path / "out.vtp").stat().st_size > 0 and (tmp_path / "out.mrk.json").exists()
     assert "pyvista" not in heavy and "vtkmodules" in heavy, heavy
+
+
+HUGEPAGES = """
+import atlasseg.core.cli
+import numpy
+try:
+    from numpy._core.multiarray import _set_madvise_hugepage
+except ImportError:  # numpy 1.x
+    from numpy.core.multiarray import _set_madvise_hugepage
+print(_set_madvise_hugepage(False))
+"""
+
+
+@pytest.mark.parametrize("env, expected", [(None, "False"), ("1", "True"), ("0", "False")])
+def test_cli_turns_off_numpy_hugepage_advice_unless_the_user_chose(env, expected):
+    """The CLI asks numpy not to madvise huge pages (atlasseg.core.startup), before numpy
+    loads; a user's NUMPY_MADVISE_HUGEPAGE wins."""
+    e = {k: v for k, v in os.environ.items() if k != "NUMPY_MADVISE_HUGEPAGE"}
+    if env is not None:
+        e["NUMPY_MADVISE_HUGEPAGE"] = env
+    out = subprocess.run([sys.executable, "-c", HUGEPAGES], cwd=ROOT, env=e, capture_output=True,
+                         text=True, timeout=120, check=True).stdout.split()
+    assert out == [expected]

@@ -8,6 +8,10 @@ Modules: ``main`` (parser, entry point), ``common`` (exit codes, error lines, pr
 shared options) and one module per command.
 """
 
-from atlasseg.core.cli.main import build_parser, main
+from atlasseg.core.startup import configure as _configure
+
+_configure()  # before numpy loads (see atlasseg.core.startup)
+
+from atlasseg.core.cli.main import build_parser, main  # noqa: E402
 
 __all__ = ["build_parser", "main"]
