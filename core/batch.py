@@ -44,7 +44,7 @@ import sys
 import threading
 import time
 import warnings
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
@@ -420,10 +420,33 @@ def _die_with_parent(parent: int) -> None:
 
 
 def _init_worker(atlas_path: str, parent: int) -> None:
-    """Pool initializer: load the atlas once; Ctrl+C is the parent's to handle."""
+    """Pool initializer: load the atlas and import the registration once, while the parent
+    still prepares; Ctrl+C is the parent's to handle. An atlas that cannot be read here is
+    read again by each task, which then fails with the one-line reason."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent(parent)
-    _WORKER["atlas"] = load_atlas_cached(atlas_path)
+    with contextlib.suppress(Exception):
+        _WORKER["atlas"] = load_atlas_cached(atlas_path)
+    import atlasseg.core.landmarks  # noqa: F401  (scipy, the locator: the first case's imports)
+    import atlasseg.core.pipeline  # noqa: F401
+
+
+def _warm_up() -> None:
+    """A no-op task: submitted first, it makes the pool start its worker at once."""
+
+
+def _start_pool(atlas_path, workers: int) -> ProcessPoolExecutor:
+    """The ``workers - 1`` spawned workers of a ``workers``-lane local run, started now (their
+    interpreter, imports and atlas load overlap this process's preparation)."""
+    import multiprocessing as mp
+
+    # spawn, not fork: this process's BLAS has its thread pool already (and it may have
+    # other threads); not forkserver: its workers would outlive a SIGKILLed batch
+    pool = ProcessPoolExecutor(max_workers=workers - 1, mp_context=mp.get_context("spawn"),
+                               initializer=_init_worker, initargs=(str(atlas_path), os.getpid()))
+    with limited_thread_env(max(1, default_workers() // workers)):
+        pool.submit(_warm_up)
+    return pool
 
 
 def _pool_task(atlas_path: str, case: Case, params, atlas_fp: dict) -> CaseOutcome:
@@ -485,7 +508,8 @@ def largest_first(cases: list[Case]) -> list[Case]:
     return sorted(cases, key=size, reverse=True)
 
 
-def _local_pool(atlas, atlas_path, cases, params, atlas_fp, workers) -> Iterator[CaseOutcome]:
+def _local_pool(atlas, atlas_path, cases, params, atlas_fp, workers,
+                pool: ProcessPoolExecutor | None = None) -> Iterator[CaseOutcome]:
     """``workers`` cases at once: one on a thread of this process (atlas loaded, imports
     done: it starts at once) and ``workers - 1`` in spawned processes.
 
@@ -493,8 +517,8 @@ def _local_pool(atlas, atlas_path, cases, params, atlas_fp, workers) -> Iterator
     queued behind a busy worker while another lane is idle. Every lane runs with
     ``cores // workers`` threads. Closing the stream (Ctrl+C, ``--fail-fast``) cancels the
     case running here at its next progress event and ends the worker processes.
+    ``pool``: the workers if already started (:func:`_start_pool` with ``workers``).
     """
-    import multiprocessing as mp
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
 
@@ -504,11 +528,7 @@ def _local_pool(atlas, atlas_path, cases, params, atlas_fp, workers) -> Iterator
     todo = deque(largest_first(list(cases)))
     cancel = threading.Event()
     here = ThreadPoolExecutor(max_workers=1, thread_name_prefix="atlasseg-case")
-    # spawn, not fork: this process's BLAS has its thread pool already (and it may have
-    # other threads); not forkserver: its workers would outlive a SIGKILLed batch
-    ctx = mp.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=workers - 1, mp_context=ctx, initializer=_init_worker,
-                               initargs=(str(atlas_path), os.getpid()))
+    pool = pool or _start_pool(atlas_path, workers)
     lanes = [(here, 1), (pool, workers - 1)]
     pending: dict = {}
 
@@ -520,9 +540,13 @@ def _local_pool(atlas, atlas_path, cases, params, atlas_fp, workers) -> Iterator
         for executor, capacity in lanes:
             while todo and sum(ex is executor for ex, _ in pending.values()) < capacity:
                 case = todo.popleft()
-                fut = (here.submit(_thread_task, atlas, atlas_path, case, params, atlas_fp, cancel)
-                       if executor is here else
-                       pool.submit(_pool_task, str(atlas_path), case, params, atlas_fp))
+                try:
+                    fut = (here.submit(_thread_task, atlas, atlas_path, case, params, atlas_fp, cancel)
+                           if executor is here else
+                           pool.submit(_pool_task, str(atlas_path), case, params, atlas_fp))
+                except Exception as exc:  # the pool broke (a worker died): this case fails
+                    fut = Future()
+                    fut.set_exception(exc)
                 pending[fut] = (executor, case)
 
     clean = False
@@ -769,7 +793,8 @@ def run_batch(
     patients : patient mesh files (their stems name the outputs)
     outdir : created if needed
     params : SegmentParams (default: the defaults)
-    workers : local processes (default: cores); 1 runs in this process
+    workers : cases run at once (default: cores): one in this process, the others in
+        ``workers - 1`` spawned worker processes (started before the inputs are checked)
     scheduler : Dask scheduler address; overrides ``workers``
     resume : skip cases already finished with the same configuration and inputs
     fail_fast : stop at the first failed case (the cases not run are "skipped")
@@ -787,12 +812,21 @@ def run_batch(
     """
     t_start = time.perf_counter()
     started = _now()
-    run = _prepare(atlas_path, patients, outdir, params, workers,
-                   dict(labelmap_ext=labelmap_ext, scan_options=scan_options))
-    with outdir_lock(run.outdir):
+    lanes = workers or default_workers()
+    early = None
+    if scheduler is None and lanes > 1 and len(patients) > 1:
+        early = _start_pool(atlas_path, lanes)  # starts while the inputs are checked
+    try:
+        run = _prepare(atlas_path, patients, outdir, params, workers,
+                       dict(labelmap_ext=labelmap_ext, scan_options=scan_options))
+    except BaseException:
+        if early is not None:
+            _stop_pool(early)
+        raise
+    with outdir_lock(run.outdir), _unused_pool_stopped(early) as take:
         remove_stale_temporaries(run.outdir, run.cases)
         outcomes, todo = _already_done(run, resume)
-        engine, n_workers, stream, info = _engine(run, todo, workers, scheduler)
+        engine, n_workers, stream, info = _engine(run, todo, workers, scheduler, take)
         if on_start is not None:
             on_start(len(run.cases), len(run.cases) - len(todo))
         try:
@@ -864,8 +898,24 @@ def _already_done(run: _Run, resume: bool) -> tuple[dict[str, CaseOutcome], list
     return outcomes, todo
 
 
-def _engine(run: _Run, todo: list[Case], workers, scheduler):
-    """``(engine name, workers, outcome stream, info)`` for the cases to run."""
+@contextlib.contextmanager
+def _unused_pool_stopped(pool: ProcessPoolExecutor | None):
+    """Yields ``take(lanes)``: the early-started pool if it was started for ``lanes`` lanes,
+    else None. On exit the pool is stopped whatever happened (a no-op once the engine has
+    shut it down)."""
+    def take(lanes: int) -> ProcessPoolExecutor | None:
+        return pool if pool is not None and pool._max_workers == lanes - 1 else None
+
+    try:
+        yield take
+    finally:
+        if pool is not None:
+            _stop_pool(pool)
+
+
+def _engine(run: _Run, todo: list[Case], workers, scheduler, take_pool=lambda lanes: None):
+    """``(engine name, workers, outcome stream, info)`` for the cases to run; ``take_pool(n)``
+    gives the already started workers of an ``n``-lane run, if any."""
     n_workers = max(1, min(workers or default_workers(), len(todo) or 1))
     info: dict[str, Any] = {}
     if scheduler:
@@ -878,7 +928,7 @@ def _engine(run: _Run, todo: list[Case], workers, scheduler):
     if n_workers == 1:
         return "serial", 1, _serial(run.atlas, run.atlas_path, todo, run.params, run.atlas_fp), info
     return "processes", n_workers, _local_pool(run.atlas, run.atlas_path, todo, run.params, run.atlas_fp,
-                                               n_workers), info
+                                               n_workers, take_pool(n_workers)), info
 
 
 def _collect(stream, outcomes: dict[str, CaseOutcome], on_outcome, fail_fast: bool) -> str:

@@ -379,3 +379,36 @@ def test_largest_cases_are_started_first(tmp_path):
     cases.append(Case("e", dicom, tmp_path / "e.vtp", tmp_path / "e.json"))
     cases.append(Case("gone", tmp_path / "gone.ply", tmp_path / "g.vtp", tmp_path / "g.json"))
     assert [c.name for c in largest_first(cases)] == ["b", "e", "d", "a", "c", "gone"]
+
+
+class _BrokenPool:
+    """A process pool whose workers died: every submit raises, as ProcessPoolExecutor's."""
+
+    _max_workers = 1
+    _processes = None
+
+    def submit(self, *args, **kwargs):
+        from concurrent.futures.process import BrokenProcessPool
+
+        raise BrokenProcessPool("A child process terminated abruptly")
+
+    def shutdown(self, wait=True, cancel_futures=False):
+        pass
+
+
+def test_a_broken_worker_pool_fails_its_cases_not_the_batch(cohort, tmp_path, monkeypatch):
+    """With 2 lanes, the cases handed to a broken pool are failed with a one-line reason and
+    the lane in this process finishes the others."""
+    import atlasseg.core.batch as batch
+
+    monkeypatch.setattr(batch, "_start_pool", lambda atlas_path, workers: _BrokenPool())
+    res = run_batch(cohort["atlas"], cohort["patients"], tmp_path, cohort["params"], workers=2, montage=False)
+    statuses = {o.name: o.status for o in res.outcomes}
+    failed = [o for o in res.outcomes if o.status == "failed"]
+    assert res.engine == "processes" and set(statuses.values()) == {"ok", "failed"}
+    assert all(o.error.startswith("worker failed: ") and "terminated abruptly" in o.error for o in failed)
+    assert "\n" not in "".join(o.error for o in failed)
+    ok = [n for n, s in statuses.items() if s == "ok"]
+    assert ok and all(o.report["worker"]["pid"] == os.getpid() for o in res.outcomes if o.status == "ok")
+    assert_valid_outputs(tmp_path, ok, len(read_mesh(cohort["atlas"]).table))
+    assert read_summary(tmp_path).keys() == statuses.keys()

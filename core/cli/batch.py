@@ -102,7 +102,8 @@ def add_parser(sub) -> None:
     p.add_argument("--preset", choices=PRESET_NAMES, help="start from a preset")
     p.add_argument("--no-elastic", action="store_true", help="skip the thin-plate spline")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
-    p.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: number of cores)")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="cases at once (default: number of cores): one in this process, N-1 worker processes")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run on a Dask distributed cluster, e.g. tcp://host:8786 (needs atlasseg[cluster])")
     p.add_argument("--resume", action="store_true",
