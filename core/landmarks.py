@@ -65,6 +65,7 @@ def closest_on_surface(points: np.ndarray, faces: np.ndarray, queries: np.ndarra
     from vtkmodules.vtkCommonDataModel import vtkGenericCell, vtkStaticCellLocator
 
     from atlasseg.core.polydata import triangles_polydata
+    from atlasseg.core.threads import vtk_smp
 
     pts = np.ascontiguousarray(points, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
@@ -72,8 +73,11 @@ def closest_on_surface(points: np.ndarray, faces: np.ndarray, queries: np.ndarra
     if not len(f):
         raise LandmarkError("the surface has no triangles to attach landmarks to")
     poly = triangles_polydata(pts, f)
+    vtk_smp()
     loc = vtkStaticCellLocator()
     loc.SetDataSet(poly)
+    # a few queries: coarser buckets build faster (650k vertices, 2 threads: 0.25 -> 0.17 s)
+    loc.SetNumberOfCellsPerNode(100)
     loc.BuildLocator()
     tri = np.empty(len(q), dtype=np.int64)
     closest = np.empty((len(q), 3))

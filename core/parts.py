@@ -26,6 +26,7 @@ from scipy.spatial import cKDTree
 from atlasseg.core.errors import AtlassegError, MeshReadError
 from atlasseg.core.mesh import Label, LabelledMesh, LabelTable, palette_color
 from atlasseg.core.progress import Progress, run_to_end
+from atlasseg.core.threads import vtk_smp
 
 
 @dataclass(frozen=True)
@@ -225,6 +226,7 @@ def _union(parts, part_ids, table, target_points, voxel_size, smoothing_iteratio
     field = gaussian_filter(mask.astype(np.float32), sigma=0.7)
     image = pv.ImageData(dimensions=tuple(int(d) for d in dims), spacing=(voxel_size,) * 3, origin=origin)
     image.point_data["v"] = field.ravel()  # C order of (z, y, x) == VTK x-fastest
+    vtk_smp()
     mc = vtkFlyingEdges3D()
     mc.SetInputData(image)
     mc.SetValue(0, 0.5)

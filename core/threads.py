@@ -7,7 +7,8 @@ The number comes from, in order: the innermost :func:`limit_threads` block (the 
 * the BLAS/LAPACK/OpenMP pools of numpy and scipy (through threadpoolctl, inside
   :func:`limit_threads`; batch workers also get it in their environment at start-up);
 * the ``workers`` argument of every ``cKDTree.query`` (:func:`kdtree_workers`);
-* the thread pool that evaluates thin-plate splines in blocks (:func:`pool`).
+* the thread pool that evaluates thin-plate splines in blocks (:func:`pool`);
+* VTK's SMP algorithms (cell locators, flying edges) through :func:`vtk_smp`.
 
 Batch workers run with ``cores // workers`` threads each.
 """
@@ -78,6 +79,26 @@ def pool() -> ThreadPoolExecutor:
         if ex is None:
             ex = _POOLS[n] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="atlasseg")
         return ex
+
+
+_VTK_SMP: list[int] = []
+
+
+def vtk_smp() -> None:
+    """Run VTK's SMP algorithms (the static cell locator's build, flying edges) on
+    :func:`n_threads` threads: the STDThread backend, where the VTK wheels default to
+    Sequential (one thread). Call it before such an algorithm; cheap when nothing changed.
+    On a 650k-vertex surface the cell locator's build went 0.31 -> 0.25 s on 2 cores."""
+    n = n_threads()
+    if _VTK_SMP == [n]:
+        return
+    from vtkmodules.vtkCommonCore import vtkSMPTools
+
+    with _LOCK:
+        if vtkSMPTools.GetBackend() != "STDThread":
+            vtkSMPTools.SetBackend("STDThread")
+        vtkSMPTools.Initialize(n)
+        _VTK_SMP[:] = [n]
 
 
 _CONTROLLER = None

@@ -24,6 +24,7 @@ import numpy as np
 from atlasseg.core.io.volumes import Volume, VolumeError
 from atlasseg.core.mesh import LabelledMesh
 from atlasseg.core.progress import Progress
+from atlasseg.core.threads import vtk_smp
 
 #: Default bone threshold for CT in Hounsfield units.
 CT_BONE_HU = 300.0
@@ -192,6 +193,7 @@ def _flying_edges(volume: Volume, mask: np.ndarray, threshold: float):
     img.SetOrigin(0.0, 0.0, 0.0)
     vals = numpy_to_vtk(np.ascontiguousarray(scal).ravel(), deep=False)
     img.GetPointData().SetScalars(vals)
+    vtk_smp()
     fe = vtk.vtkFlyingEdges3D()
     fe.SetInputData(img)
     iso = float(np.ceil(threshold)) - 0.5 if arr.dtype.kind in "iu" else float(threshold)

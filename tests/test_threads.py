@@ -107,3 +107,16 @@ def test_batch_workers_get_cores_over_workers(monkeypatch):
         assert os.environ[threads.ENV] == "1"
         assert threads.n_threads() == 1
     assert threads.ENV not in os.environ
+
+
+def test_vtk_smp_follows_the_thread_setting():
+    """VTK's SMP algorithms run on the STDThread backend with the thread setting."""
+    from vtkmodules.vtkCommonCore import vtkSMPTools
+
+    with threads.limit_threads(1):
+        threads.vtk_smp()
+        assert vtkSMPTools.GetBackend() == "STDThread"
+        assert vtkSMPTools.GetEstimatedNumberOfThreads() == 1
+    with threads.limit_threads(2):
+        threads.vtk_smp()
+        assert vtkSMPTools.GetEstimatedNumberOfThreads() == 2
