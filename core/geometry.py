@@ -1,10 +1,13 @@
 """Geometry on vertex arrays shared by every algorithm: normals, edge lengths, robust cutoffs.
 
-One home for each of these ideas (foundation layer: numpy only, no other atlasseg import
-but errors). Shapes: points (n, 3) float64, faces (m, 3) int64.
+One home for each of these ideas (foundation layer: numpy, and scipy.sparse for the
+face-vertex incidence; no other atlasseg import but errors). Shapes: points (n, 3)
+float64, faces (m, 3) int64.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -67,21 +70,30 @@ def face_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out
 
 
-def corner_sum(faces: np.ndarray, per_face: np.ndarray, n: int) -> np.ndarray:
-    """(n,) sum over each vertex's faces of ``per_face`` (m,): one bincount per corner."""
-    w = np.ascontiguousarray(per_face, dtype=np.float64)
-    total = np.bincount(faces[:, 0], weights=w, minlength=n)
-    total += np.bincount(faces[:, 1], weights=w, minlength=n)
-    total += np.bincount(faces[:, 2], weights=w, minlength=n)
-    return total
+def incidence(faces: np.ndarray, n: int):
+    """(m, n) sparse face-vertex incidence (CSR, ones): row ``i`` has a 1 at each corner of
+    face ``i``. ``M @ x`` gathers per face the sum of its corners' values, ``M.T @ y``
+    scatters per-face values onto their corners (a single pass in C; on a 650k-vertex
+    mesh 3-5x faster than per-corner gathers and bincounts)."""
+    import scipy.sparse as sp
+
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    itype = np.int32 if max(int(n), f.size) < 2**31 - 1 else np.int64
+    return sp.csr_matrix((np.ones(f.size), f.ravel().astype(itype), np.arange(0, f.size + 1, 3, dtype=itype)),
+                         shape=(len(f), int(n)))
 
 
-def _accumulate(faces: np.ndarray, per_face: np.ndarray, n: int) -> np.ndarray:
+def corner_sum(faces: np.ndarray, per_face: np.ndarray, n: int, inc=None) -> np.ndarray:
+    """(n,) sum over each vertex's faces of ``per_face`` (m,) (``inc``: this mesh's
+    :func:`incidence`, if already built)."""
+    inc = incidence(faces, n) if inc is None else inc
+    return inc.T @ np.asarray(per_face, dtype=np.float64)
+
+
+def _accumulate(faces: np.ndarray, per_face: np.ndarray, n: int, inc=None) -> np.ndarray:
     """(n, 3) sum over each vertex's faces of the (m, 3) ``per_face`` vectors."""
-    out = np.empty((n, 3))
-    for a in range(3):
-        out[:, a] = corner_sum(faces, per_face[:, a], n)
-    return out
+    inc = incidence(faces, n) if inc is None else inc
+    return np.asarray(inc.T @ np.asarray(per_face, dtype=np.float64))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -109,13 +121,12 @@ def vertex_normals(points: np.ndarray, faces: np.ndarray, face_normals_: np.ndar
 
 def smooth_normals(normals: np.ndarray, faces: np.ndarray, passes: int) -> np.ndarray:
     """(n, 3) unit normals averaged ``passes`` times over the one-ring faces of each vertex."""
-    f = np.asarray(faces, dtype=np.int64)
     out = np.asarray(normals, dtype=np.float64)
+    if int(passes) <= 0:
+        return out
+    inc = incidence(faces, len(out))
     for _ in range(int(passes)):
-        per_face = out[f[:, 0]]  # three (m, 3) gathers: no (m, 3, 3) temporary
-        per_face += out[f[:, 1]]
-        per_face += out[f[:, 2]]
-        out = _unit(_accumulate(f, per_face, len(out)))
+        out = _unit(inc.T @ (inc @ out))  # corners -> faces -> corners
     return out
 
 
@@ -137,3 +148,68 @@ def robust_cutoff(values: np.ndarray, k: float) -> float:
     med = float(np.median(v))
     mad = float(np.median(np.abs(v - med)))
     return med + float(k) * MAD_TO_SIGMA * mad
+
+
+def vertex_areas(points: np.ndarray, faces: np.ndarray, face_normals_: np.ndarray | None = None
+                 ) -> np.ndarray:
+    """(n,) float64 one third of the area of the faces around each vertex
+    (``face_normals_`` (m, 3): the mesh's :func:`face_normals`, if already computed)."""
+    f = np.asarray(faces, dtype=np.int64)
+    fn = face_normals(points, f) if face_normals_ is None else face_normals_
+    a = np.sqrt(np.einsum("ij,ij->i", fn, fn)) / 6.0  # a third of each face's area
+    return corner_sum(f, a, len(points))
+
+
+def signed_volume(points: np.ndarray, faces: np.ndarray, chunk: int = 500_000,
+                  face_normals_: np.ndarray | None = None) -> float:
+    """Six times the signed volume of the mesh, ``sum (p0 - m) . ((p1 - m) x (p2 - m))``
+    over the faces (``m`` the mean first corner; positive for outward-facing triangles).
+
+    The triple products are written out per axis, ``chunk`` faces at a time: ~3x faster
+    than ``np.cross`` on a 2M-vertex mesh and without its (m, 3) temporaries. With the
+    mesh's :func:`~atlasseg.core.geometry.face_normals` given, the same sum is
+    ``sum (p0 - m) . n`` (``(p1 - p0) x (p2 - p0)`` differs from the product above by
+    terms orthogonal to ``p0 - m``).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if not len(f):
+        return 0.0
+    m = pts[f[:, 0]].mean(axis=0)
+    total = 0.0
+    for start in range(0, len(f), chunk):
+        a = pts[f[start : start + chunk, 0]] - m
+        if face_normals_ is not None:
+            total += float(np.einsum("ij,ij->", a, face_normals_[start : start + chunk]))
+            continue
+        b, c = (pts[f[start : start + chunk, j]] - m for j in (1, 2))
+        total += float(np.sum(a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1])
+                              + a[:, 1] * (b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2])
+                              + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0])))
+    return total
+
+
+@dataclass(frozen=True, eq=False)
+class SurfaceGeometry:
+    """A surface's per-vertex geometry, computed once from its face normals and shared by
+    the stages that need it: unit vertex normals ``normals`` (n, 3), vertex areas ``areas``
+    (n,) and six times the signed volume ``volume``."""
+
+    normals: np.ndarray
+    areas: np.ndarray
+    volume: float
+
+    @classmethod
+    def of(cls, points: np.ndarray, faces: np.ndarray) -> "SurfaceGeometry":
+        fn = face_normals(points, faces)
+        inc = incidence(faces, len(points))
+        normals = _unit(_accumulate(faces, fn, len(points), inc))
+        areas = corner_sum(faces, np.sqrt(np.einsum("ij,ij->i", fn, fn)) / 6.0, len(points), inc)
+        return cls(normals, areas, signed_volume(points, faces, face_normals_=fn))
+
+    def check(self, n: int) -> "SurfaceGeometry":
+        """Itself if it describes ``n`` vertices, else an AtlassegError."""
+        if self.normals.shape != (n, 3) or self.areas.shape != (n,):
+            raise AtlassegError(f"the given surface geometry is for {len(self.normals)} vertices, "
+                                f"the mesh has {n}")
+        return self

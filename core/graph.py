@@ -6,7 +6,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from atlasseg.core.geometry import corner_sum, face_normals
+from atlasseg.core.geometry import corner_sum, face_normals, vertex_areas  # noqa: F401 (re-exported)
 
 
 def unique_ints(values: np.ndarray) -> np.ndarray:
@@ -111,17 +111,6 @@ def component_sizes(faces: np.ndarray, n_points: int) -> np.ndarray:
     """(n,) int64 vertex count of the connected component each vertex is in."""
     _, comp = components(faces, n_points)
     return np.bincount(comp)[comp]
-
-
-def vertex_areas(points: np.ndarray, faces: np.ndarray, face_normals_: np.ndarray | None = None
-                 ) -> np.ndarray:
-    """(n,) float64 one third of the area of the faces around each vertex
-    (``face_normals_`` (m, 3): the mesh's :func:`~atlasseg.core.geometry.face_normals`, if
-    already computed)."""
-    f = np.asarray(faces, dtype=np.int64)
-    fn = face_normals(points, f) if face_normals_ is None else face_normals_
-    a = np.sqrt(np.einsum("ij,ij->i", fn, fn)) / 6.0  # a third of each face's area
-    return corner_sum(f, a, len(points))
 
 
 def label_areas(points: np.ndarray, faces: np.ndarray, labels: np.ndarray) -> dict[int, float]:

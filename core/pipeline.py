@@ -20,8 +20,7 @@ import numpy as np
 
 from atlasseg.core.elastic import ElasticResult, iter_register_elastic
 from atlasseg.core.errors import AtlassegError, ConfigError, MissingLabelsError
-from atlasseg.core.geometry import face_normals, vertex_normals
-from atlasseg.core.graph import vertex_areas
+from atlasseg.core.geometry import SurfaceGeometry, signed_volume, vertex_normals  # noqa: F401 (signed_volume: re-exported)
 from atlasseg.core.mesh import LabelledMesh, LabelTable
 from atlasseg.core.params import SegmentParams
 from atlasseg.core.progress import Progress, run_to_end
@@ -168,51 +167,6 @@ def outward_normals(points: np.ndarray, faces: np.ndarray, normals=None, volume=
     return -n if v < 0 else n
 
 
-def signed_volume(points: np.ndarray, faces: np.ndarray, chunk: int = 500_000,
-                  face_normals_: np.ndarray | None = None) -> float:
-    """Six times the signed volume of the mesh, ``sum (p0 - m) . ((p1 - m) x (p2 - m))``
-    over the faces (``m`` the mean first corner; positive for outward-facing triangles).
-
-    The triple products are written out per axis, ``chunk`` faces at a time: ~3x faster
-    than ``np.cross`` on a 2M-vertex mesh and without its (m, 3) temporaries. With the
-    mesh's :func:`~atlasseg.core.geometry.face_normals` given, the same sum is
-    ``sum (p0 - m) . n`` (``(p1 - p0) x (p2 - p0)`` differs from the product above by
-    terms orthogonal to ``p0 - m``).
-    """
-    pts = np.asarray(points, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    if not len(f):
-        return 0.0
-    m = pts[f[:, 0]].mean(axis=0)
-    total = 0.0
-    for start in range(0, len(f), chunk):
-        a = pts[f[start : start + chunk, 0]] - m
-        if face_normals_ is not None:
-            total += float(np.einsum("ij,ij->", a, face_normals_[start : start + chunk]))
-            continue
-        b, c = (pts[f[start : start + chunk, j]] - m for j in (1, 2))
-        total += float(np.sum(a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1])
-                              + a[:, 1] * (b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2])
-                              + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0])))
-    return total
-
-
-@dataclass(frozen=True, eq=False)
-class _PatientGeometry:
-    """The patient's per-vertex geometry, computed once from its face normals and shared
-    by the stages: unit vertex normals (n, 3), vertex areas (n,), signed volume (x6)."""
-
-    normals: np.ndarray
-    areas: np.ndarray
-    volume: float
-
-    @classmethod
-    def of(cls, mesh: LabelledMesh) -> "_PatientGeometry":
-        fn = face_normals(mesh.points, mesh.faces)
-        return cls(vertex_normals(mesh.points, mesh.faces, fn), vertex_areas(mesh.points, mesh.faces, fn),
-                   signed_volume(mesh.points, mesh.faces, face_normals_=fn))
-
-
 def _rigid_stage(atlas, patient, params, notes, patient_normals=None):
     """Rigid ICP: yields its progress, returns (result, aligned points, StageResult)."""
     rigid = yield from iter_register_rigid(atlas.points, patient.points, params=params.rigid,
@@ -225,10 +179,10 @@ def _rigid_stage(atlas, patient, params, notes, patient_normals=None):
         "rigid", aligned, lambda: nearest_labels(aligned, atlas.labels, patient.points), rigid.to_dict())
 
 
-def _labels_stage(atlas, patient, warped, params, notes, geometry: _PatientGeometry | None = None):
+def _labels_stage(atlas, patient, warped, params, notes, geometry: SurfaceGeometry | None = None):
     """Absent labels, then the transfer: (TransferResult, absent, excluded, coverage)."""
     p = params.transfer
-    geometry = geometry or _PatientGeometry.of(patient)
+    geometry = geometry or SurfaceGeometry.of(patient.points, patient.faces)
     excluded = resolve_labels(atlas.table, p.exclude_labels)
     atlas_normals = outward_normals(warped, atlas.faces)
     coverage: dict[int, float] = {}
@@ -267,7 +221,8 @@ def _labelled_patient(atlas, patient, transfer: TransferResult, notes: list[str]
 
 
 def iter_segment(
-    atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None = None
+    atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None = None, *,
+    patient_geometry: SurfaceGeometry | None = None,
 ) -> Generator[Progress | StageResult, None, SegmentResult]:
     """Segment ``patient`` with ``atlas``: ICP, then TPS, then label transfer.
 
@@ -276,6 +231,8 @@ def iter_segment(
     atlas : LabelledMesh with labels (n_atlas vertices)
     patient : LabelledMesh (n_patient vertices); its labels are ignored
     params : SegmentParams, optional
+    patient_geometry : SurfaceGeometry of the patient, optional, keyword-only
+        If already computed (the CLI computes it while the registration imports).
 
     Yields
     ------
@@ -306,7 +263,8 @@ def iter_segment(
     yield Progress("input", 1.0, "inputs checked")
 
     t0 = time.perf_counter()
-    geometry = _PatientGeometry.of(patient)  # shared by the three stages
+    geometry = (patient_geometry.check(patient.n_points) if patient_geometry is not None
+                else SurfaceGeometry.of(patient.points, patient.faces))  # shared by the three stages
     timings["input"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     rigid, aligned, rigid_stage = yield from _rigid_stage(atlas, patient, params, notes, geometry.normals)
@@ -344,10 +302,10 @@ def iter_segment(
 
 def segment(
     atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None = None,
-    on_event: Callable[[Any], None] | None = None,
+    on_event: Callable[[Any], None] | None = None, *, patient_geometry: SurfaceGeometry | None = None,
 ) -> SegmentResult:
     """Blocking :func:`iter_segment`; ``on_event`` sees every Progress and StageResult.
 
     The returned result's ``stages`` maps stage name to its StageResult.
     """
-    return run_to_end(iter_segment(atlas, patient, params), on_event)
+    return run_to_end(iter_segment(atlas, patient, params, patient_geometry=patient_geometry), on_event)

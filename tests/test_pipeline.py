@@ -48,6 +48,22 @@ def test_deterministic(small_atlas, case):
     np.testing.assert_allclose(a.rigid.matrix, b.rigid.matrix)
 
 
+def test_given_patient_geometry_gives_the_same_result(small_atlas, case):
+    """The CLI computes the patient's geometry while it imports; passing it is the same as
+    the pipeline computing it, and one of another mesh is refused."""
+    from atlasseg.core.errors import AtlassegError
+    from atlasseg.core.geometry import SurfaceGeometry
+
+    p = case.patient
+    a = segment(small_atlas, p, SegmentParams(seed=5))
+    b = segment(small_atlas, p, SegmentParams(seed=5), patient_geometry=SurfaceGeometry.of(p.points, p.faces))
+    np.testing.assert_array_equal(a.mesh.labels, b.mesh.labels)
+    np.testing.assert_array_equal(a.patient_normals, b.patient_normals)
+    other = SurfaceGeometry.of(small_atlas.points, small_atlas.faces)
+    with pytest.raises(AtlassegError, match="surface geometry is for"):
+        segment(small_atlas, p, patient_geometry=other)
+
+
 def test_cancel_between_steps(small_atlas, case):
     gen = iter_segment(small_atlas, case.patient)
     seen = []
@@ -236,9 +252,9 @@ def test_signed_volume_of_a_tetrahedron_in_chunks():
 def test_patient_geometry_equals_the_separate_computations(small_atlas):
     from atlasseg.core.geometry import vertex_normals
     from atlasseg.core.graph import vertex_areas
-    from atlasseg.core.pipeline import _PatientGeometry, signed_volume
+    from atlasseg.core.pipeline import SurfaceGeometry, signed_volume
 
-    g = _PatientGeometry.of(small_atlas)
+    g = SurfaceGeometry.of(small_atlas.points, small_atlas.faces)
     np.testing.assert_allclose(g.normals, vertex_normals(small_atlas.points, small_atlas.faces), atol=1e-12)
     np.testing.assert_allclose(g.areas, vertex_areas(small_atlas.points, small_atlas.faces), rtol=1e-12)
     assert g.volume == pytest.approx(signed_volume(small_atlas.points, small_atlas.faces), rel=1e-9)

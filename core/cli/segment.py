@@ -70,9 +70,22 @@ def _start_reading(args):
         return None, None, None
     pool = ThreadPoolExecutor(2, thread_name_prefix="atlasseg-read")
     atlas = pool.submit(read_mesh, atlas_paths[0], require_labels=True) if len(atlas_paths) == 1 else None
-    patient = pool.submit(read_mesh, args.patient) if not is_volume_path(args.patient) and atlas else None
+    patient = pool.submit(_read_with_geometry, args.patient) if not is_volume_path(args.patient) and atlas else None
     pool.shutdown(wait=False)
     return atlas_paths, atlas, patient
+
+
+def _read_with_geometry(path):
+    """(mesh, SurfaceGeometry): the patient and its normals, areas and volume (numpy only,
+    so this overlaps the imports of scipy and the registration too; 0.3 s at 650k vertices)."""
+    from atlasseg.core.geometry import SurfaceGeometry
+    from atlasseg.core.io import read_mesh
+
+    mesh = read_mesh(path)
+    try:
+        return mesh, SurfaceGeometry.of(mesh.points, mesh.faces)
+    except Exception:  # a bad mesh: the pipeline's input checks report it, in their order
+        return mesh, None
 
 
 def _cmd_segment(args) -> int:
@@ -99,8 +112,11 @@ def _cmd_segment(args) -> int:
     if landmarks_out:
         check_landmarks_out(landmarks_out, anchors)
     printer = ProgressPrinter(enabled=not args.quiet)
-    patient, scan = (patient_read.result(), None) if patient_read else read_patient(args, on_event=printer)
-    result = segment(atlas, patient, params, on_event=printer)
+    if patient_read:
+        (patient, geometry), scan = patient_read.result(), None
+    else:
+        (patient, scan), geometry = read_patient(args, on_event=printer), None
+    result = segment(atlas, patient, params, on_event=printer, patient_geometry=geometry)
     lm = None
     if anchors is not None:
         lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces,
