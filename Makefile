@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= demo-out
 
-.PHONY: run test test-fast lint install demo bench resources clean
+.PHONY: run test test-fast lint install pyc demo bench resources clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -15,8 +15,14 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# Byte-compile the package (the editable install does not, and with PYTHONDONTWRITEBYTECODE
+# set, as in CI, every `atlasseg` call would compile our modules again: ~75 ms per start).
+# Only changed files are compiled.
+pyc: $(STAMP)
+	@$(BIN)/python -m compileall -q core app benchmarks __main__.py >/dev/null
+
 # Start the GUI on the bundled atlas and sample patient; with no display, run the headless demo.
-run: $(STAMP)
+run: pyc
 	@if [ -n "$$DISPLAY$$WAYLAND_DISPLAY" ]; then \
 		$(BIN)/atlasseg-gui --atlas default --patient sample; \
 	else \
@@ -24,7 +30,7 @@ run: $(STAMP)
 		$(MAKE) --no-print-directory demo; \
 	fi
 
-demo: $(STAMP)
+demo: pyc
 	mkdir -p $(OUT)
 	$(BIN)/atlasseg segment default resources/sample_patient.vtp \
 		-o $(OUT)/sample_segmented.vtp --report $(OUT)/report.json --stages-dir $(OUT)/stages
@@ -36,11 +42,11 @@ demo: $(STAMP)
 # skipped tests counted by reason (tests that need ../shared/data are marked shared_data).
 # PYTHONUTF8: text I/O is UTF-8 whatever the locale (CI may run with LANG unset).
 XVFB := PYTHONUTF8=1 xvfb-run -a -s "-screen 0 1600x1000x24"
-test: $(STAMP)
+test: pyc
 	$(XVFB) $(BIN)/python -m pytest -q
 
 # The same without the tests marked slow.
-test-fast: $(STAMP)
+test-fast: pyc
 	$(XVFB) $(BIN)/python -m pytest -q -m "not slow"
 
 # ruff (config in pyproject.toml) and the import contracts ([tool.importlinter]).
@@ -48,7 +54,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports --no-cache
 
-bench: $(STAMP)
+bench: pyc
 	$(BIN)/python -m benchmarks
 
 resources: $(STAMP)

@@ -276,8 +276,9 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict,
                 atlas = load_atlas_cached(atlas_path)
                 worker["atlas_loads"] = _ATLAS_LOADS
             patient, scan = _read_patient(case)
-            result = segment(atlas, patient, params, on_event=_cancel_check(cancel))
-            lm, lm_path = _case_landmarks(atlas, atlas_path, patient, result, case)
+            anchors, lm_path = _case_anchors(atlas, atlas_path, case)
+            result = segment(atlas, patient, params, on_event=_cancel_check(cancel), landmarks=anchors)
+            lm = (anchors, result.landmarks) if anchors is not None else None
         report = build_report(result, atlas_path=atlas_path, patient_path=case.patient, output=case.output)
         if lm is not None:
             report["landmarks"] = {"file": str(lm_path), **lm[0].to_dict(), **lm[1].to_dict()}
@@ -377,19 +378,16 @@ def _write_failed(case: Case, report: dict) -> None:
         write_text_atomic(case.report, json.dumps(report, indent=2) + "\n")
 
 
-def _case_landmarks(atlas, atlas_path, patient, result, case: Case):
-    """((anchors, transfer), path) of the atlas landmarks (``<atlas stem>.mrk.json`` beside
-    the atlas) carried onto this case, written to ``<output stem>.mrk.json``; (None, None)
-    when the atlas has none."""
-    from atlasseg.core.landmarks import atlas_anchors, landmarks_output_path, transfer_landmarks
+def _case_anchors(atlas, atlas_path, case: Case):
+    """(anchors, path): the atlas landmarks (``<atlas stem>.mrk.json`` beside the atlas),
+    carried onto this case by the pipeline and written to ``<output stem>.mrk.json``;
+    (None, None) when the atlas has none."""
+    from atlasseg.core.landmarks import atlas_anchors, landmarks_output_path
 
     anchors = atlas_anchors(atlas, atlas_path)
     if anchors is None:
         return None, None
-    lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces,
-                            patient.points, patient.faces, refine=result.params.landmarks,
-                            patient_normals=result.patient_normals)
-    return (anchors, lm), landmarks_output_path(case.output)
+    return anchors, landmarks_output_path(case.output)
 
 
 # local pool workers ---------------------------------------------------------------------

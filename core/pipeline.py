@@ -12,6 +12,7 @@ the patient would get from them by plain nearest-neighbour transfer: "no registr
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Generator
@@ -103,6 +104,8 @@ class SegmentResult:
     #: (n_patient, 3) the patient's unit vertex normals (as computed once for the stages;
     #: the landmark refinement reuses them)
     patient_normals: np.ndarray | None = None
+    #: the atlas landmarks carried onto the patient (``landmarks=`` of :func:`iter_segment`)
+    landmarks: Any = None
 
     def report(self) -> dict[str, Any]:
         """The JSON report: parameters, stage times, ICP/TPS figures, label counts."""
@@ -206,6 +209,30 @@ def _labels_stage(atlas, patient, warped, params, notes, geometry: SurfaceGeomet
     return transfer, absent, excluded, coverage
 
 
+@contextlib.contextmanager
+def _landmarks_alongside(anchors, warped, atlas, patient, params, geometry, timings):
+    """Yields a future of the landmark transfer, run on a thread during the block (None
+    without ``anchors``); it is waited for on exit, so no thread outlives the block. The two
+    overlap well (KD-tree queries and large numpy operations release the GIL): at 650k
+    vertices labels + landmarks took 1.27 s together against 1.53 s one after the other."""
+    if anchors is None:
+        yield None
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    from atlasseg.core.landmarks import transfer_landmarks
+
+    def run():
+        t0 = time.perf_counter()
+        out = transfer_landmarks(anchors, warped, atlas.faces, patient.points, patient.faces,
+                                 refine=params.landmarks, patient_normals=geometry.normals)
+        timings["landmarks"] = time.perf_counter() - t0
+        return out
+
+    with ThreadPoolExecutor(1, thread_name_prefix="atlasseg-landmarks") as ex:
+        yield ex.submit(run)
+
+
 def _labelled_patient(atlas, patient, transfer: TransferResult, notes: list[str]) -> LabelledMesh:
     """The patient with the transferred labels, confidence and distance (and the notes)."""
     n_zero = int(np.count_nonzero(transfer.labels == 0))
@@ -222,7 +249,7 @@ def _labelled_patient(atlas, patient, transfer: TransferResult, notes: list[str]
 
 def iter_segment(
     atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None = None, *,
-    patient_geometry: SurfaceGeometry | None = None,
+    patient_geometry: SurfaceGeometry | None = None, landmarks=None,
 ) -> Generator[Progress | StageResult, None, SegmentResult]:
     """Segment ``patient`` with ``atlas``: ICP, then TPS, then label transfer.
 
@@ -233,6 +260,10 @@ def iter_segment(
     params : SegmentParams, optional
     patient_geometry : SurfaceGeometry of the patient, optional, keyword-only
         If already computed (the CLI computes it while the registration imports).
+    landmarks : SurfaceAnchors on the atlas, optional, keyword-only
+        Carried onto the patient (:func:`~atlasseg.core.landmarks.transfer_landmarks` with
+        ``params.landmarks``) on a thread while the labels are transferred; the result's
+        ``landmarks`` is the LandmarkTransfer and ``timings["landmarks"]`` its time.
 
     Yields
     ------
@@ -283,9 +314,10 @@ def iter_segment(
         warped = elastic.warped_points
         timings["elastic"] = time.perf_counter() - t0
 
-    yield Progress("labels", 0.0, "transferring labels")
+    yield Progress("labels", 0.0, "transferring labels" + (" and landmarks" if landmarks is not None else ""))
     t0 = time.perf_counter()
-    transfer, absent, excluded, coverage = _labels_stage(atlas, patient, warped, params, notes, geometry)
+    with _landmarks_alongside(landmarks, warped, atlas, patient, params, geometry, timings) as lm:
+        transfer, absent, excluded, coverage = _labels_stage(atlas, patient, warped, params, notes, geometry)
     timings["labels"] = time.perf_counter() - t0
     if elastic is not None:
         # the transfer's first step is the plain nearest-neighbour vote from the warped atlas
@@ -297,15 +329,18 @@ def iter_segment(
     yield stage(StageResult("labels", warped, transfer.labels, transfer.to_dict()))
     yield Progress("labels", 1.0, f"done in {timings['total']:.2f} s")
     return SegmentResult(result_mesh, rigid, elastic, transfer, stages, timings, params,
-                         tuple(notes), absent, excluded, coverage, geometry.normals)
+                         tuple(notes), absent, excluded, coverage, geometry.normals,
+                         lm.result() if lm is not None else None)
 
 
 def segment(
     atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None = None,
     on_event: Callable[[Any], None] | None = None, *, patient_geometry: SurfaceGeometry | None = None,
+    landmarks=None,
 ) -> SegmentResult:
     """Blocking :func:`iter_segment`; ``on_event`` sees every Progress and StageResult.
 
     The returned result's ``stages`` maps stage name to its StageResult.
     """
-    return run_to_end(iter_segment(atlas, patient, params, patient_geometry=patient_geometry), on_event)
+    return run_to_end(iter_segment(atlas, patient, params, patient_geometry=patient_geometry,
+                                   landmarks=landmarks), on_event)

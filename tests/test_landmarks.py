@@ -81,9 +81,13 @@ def test_transfer_through_the_pipeline(small_atlas, atlas_landmarks):
     case = make_case(small_atlas, CaseSpec(seed=4, deform=0.06, noise=0.0, patient_points=7000))
     anchors = attach_landmarks(small_atlas.points, small_atlas.faces, atlas_landmarks)
     truth = case.true_map(anchors.positions(small_atlas.points, small_atlas.faces))
-    result = segment(small_atlas, case.patient)
+    result = segment(small_atlas, case.patient, landmarks=anchors)
     out = transfer_landmarks(anchors, result.stages["labels"].atlas_points, small_atlas.faces,
                              case.patient.points, case.patient.faces)
+    # the pipeline's transfer (on a thread, alongside the labels) is the same transfer
+    np.testing.assert_array_equal(result.landmarks.landmarks.points, out.landmarks.points)
+    assert result.landmarks.extra == out.extra and result.timings["landmarks"] > 0
+    assert segment(small_atlas, case.patient).landmarks is None
     ev = evaluate_landmarks(out.landmarks, atlas_landmarks.with_points(truth))
     spacing = anchors.spacing * case.scale
     rigid_only = transfer_landmarks(anchors, result.stages["rigid"].atlas_points, small_atlas.faces,

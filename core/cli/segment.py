@@ -92,7 +92,7 @@ def _cmd_segment(args) -> int:
     atlas_paths, atlas_read, patient_read = _start_reading(args)
     from atlasseg.core.io import check_writable
     from atlasseg.core.io.markups import write_landmarks
-    from atlasseg.core.landmarks import atlas_anchors, landmarks_output_path, transfer_landmarks
+    from atlasseg.core.landmarks import atlas_anchors, landmarks_output_path
     from atlasseg.core.outputs import build_report, scan_report, write_outputs, write_scan_labelmap
     from atlasseg.core.pipeline import segment
     from atlasseg.core.render import write_stage_files
@@ -116,12 +116,8 @@ def _cmd_segment(args) -> int:
         (patient, geometry), scan = patient_read.result(), None
     else:
         (patient, scan), geometry = read_patient(args, on_event=printer), None
-    result = segment(atlas, patient, params, on_event=printer, patient_geometry=geometry)
-    lm = None
-    if anchors is not None:
-        lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces,
-                                patient.points, patient.faces, refine=params.landmarks,
-                                patient_normals=result.patient_normals)
+    result = segment(atlas, patient, params, on_event=printer, patient_geometry=geometry, landmarks=anchors)
+    lm = result.landmarks  # transferred alongside the labels
 
     def stage_files():
         if args.stages_dir:
