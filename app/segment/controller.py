@@ -132,21 +132,15 @@ def _anchors(atlas: LabelledMesh, src, landmarks, name: str):
 def _run_generator(atlas_source, patient_source, params: SegmentParams, landmarks=None):
     """Read the inputs (on the worker thread) and segment; returns (atlas, patient, result,
     transferred landmarks or None)."""
-    from atlasseg.core.landmarks import transfer_landmarks
-
     yield Progress("input", 0.0, "reading the inputs")
     atlas = _read_atlas(atlas_source)
     anchors = _anchors(atlas, atlas_source, landmarks, "atlas")
     yield Progress("input", 0.0, "reading the patient")
     patient = patient_source if isinstance(patient_source, LabelledMesh) else read_mesh(patient_source)
-    # the stage views' labels are built here, on the worker, not when first drawn
-    result = yield from with_stage_labels(iter_segment(atlas, patient, params))
-    lm = None
-    if anchors is not None:
-        lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces,
-                                result.mesh.points, result.mesh.faces, refine=result.params.landmarks,
-                                patient_normals=result.patient_normals)
-    return atlas, patient, result, lm
+    # the stage views' labels are built here, on the worker, not when first drawn; the
+    # landmarks are carried over alongside the labels
+    result = yield from with_stage_labels(iter_segment(atlas, patient, params, landmarks=anchors))
+    return atlas, patient, result, result.landmarks
 
 
 def _run_multi_generator(atlas_sources, patient_source, params: SegmentParams, fusion=None):

@@ -299,8 +299,8 @@ def test_cancel_keeps_previous_state(done, qtbot, monkeypatch):
     closed = []
     real = controller_mod.iter_segment
 
-    def slow(atlas, patient, params):
-        gen = real(atlas, patient, params)
+    def slow(atlas, patient, params, **kwargs):
+        gen = real(atlas, patient, params, **kwargs)
         try:
             for item in gen:
                 yield item
@@ -380,7 +380,7 @@ def test_closing_the_window_mid_run_stops_the_worker(seg, qtbot, case_files, mon
     ctl.set_atlas_path(case_files["atlas"])
     ctl.set_patient_path(case_files["patient"])
 
-    def endless(atlas, patient, params):
+    def endless(atlas, patient, params, **kwargs):
         yield Progress("input", 0.0, "start")
         while True:
             yield Progress("rigid", 0.1, "busy")
