@@ -14,8 +14,10 @@ process: start-up, reading, the stages and writing. "peak MB" is that process's 
   atlas; the row reports whether the rigid stage flagged a failure and how many vertices
   were uncertain.
 
-"geometry" is the patient's normals, vertex areas and signed volume, computed once and
-shared by the stages. "load" is the 1-minute load average when the run started: on the 2
+"geometry" is the patient's normals, vertex areas and signed volume when the pipeline
+computes them; the CLI computes them on its reader thread while scipy and the registration
+import and hands them over, so they are in "start+I/O" (and the column is 0). "labels"
+includes the landmarks, transferred on a thread alongside the labels. "load" is the 1-minute load average when the run started: on the 2
 shared cores the times grow with it, so compare rows of one run, not figures of different
 days.
 """
@@ -108,7 +110,7 @@ def run(quick: bool = False) -> str:
             rows.append(_row(f"mouse A_J {na:,} -> DBA_2J {nb:,}", _run(a_path, b_path, tmp)))
         else:
             rows.append([f"mouse pair: skipped ({MOUSE} not found)"] + [""] * 10)
-    return table(["case", "CLI s", "geometry s", "rigid s", "elastic s", "transfer s", "start+I/O s", "peak MB",
+    return table(["case", "CLI s", "geometry s", "rigid s", "elastic s", "labels s", "start+I/O s", "peak MB",
                   "flagged failed", "uncertain", "load"], rows)
 
 
