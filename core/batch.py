@@ -427,6 +427,9 @@ def _init_worker(atlas_path: str, parent: int) -> None:
         _WORKER["atlas"] = load_atlas_cached(atlas_path)
     import atlasseg.core.landmarks  # noqa: F401  (scipy, the locator: the first case's imports)
     import atlasseg.core.pipeline  # noqa: F401
+    from atlasseg.core.threads import vtk_smp
+
+    vtk_smp()  # on this main thread: the cases' landmark locator runs on a thread
 
 
 def _warm_up() -> None:
@@ -520,7 +523,7 @@ def _local_pool(atlas, atlas_path, cases, params, atlas_fp, workers,
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
 
-    from atlasseg.core.threads import limit_threads
+    from atlasseg.core.threads import limit_threads, vtk_smp
 
     threads = max(1, default_workers() // workers)
     todo = deque(largest_first(list(cases)))
@@ -550,6 +553,7 @@ def _local_pool(atlas, atlas_path, cases, params, atlas_fp, workers,
     clean = False
     try:
         with limit_threads(threads):  # this process's lane (BLAS, KD-trees, the TPS pool)
+            vtk_smp()  # and VTK's parallel filters (set from this, the main thread)
             fill()
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -869,6 +873,9 @@ def _prepare(atlas_path, patients, outdir, params, workers, plan: dict | None = 
     if workers is not None and workers < 1:
         raise AtlassegError("--workers must be at least 1")
     atlas = load_atlas_cached(atlas_path)  # fail early, before any worker starts
+    from atlasseg.core.threads import vtk_smp
+
+    vtk_smp()  # VTK's parallel filters, set here on the main thread (see threads.vtk_smp)
     atlas_fp = fingerprint(atlas_path)
     label_names = [(lab.id, lab.name) for lab in atlas.table]
     if outdir.exists() and not outdir.is_dir():

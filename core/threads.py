@@ -88,9 +88,13 @@ def vtk_smp() -> None:
     """Run VTK's SMP algorithms (the static cell locator's build, flying edges) on
     :func:`n_threads` threads: the STDThread backend, where the VTK wheels default to
     Sequential (one thread). Call it before such an algorithm; cheap when nothing changed.
-    On a 650k-vertex surface the cell locator's build went 0.31 -> 0.25 s on 2 cores."""
+    On a 650k-vertex surface the cell locator's build went 0.31 -> 0.25 s on 2 cores.
+
+    Only the main thread changes VTK's setting (the CLI and batch workers call it there
+    early); called from another thread it does nothing, so a GUI's worker never changes it
+    under the render thread."""
     n = n_threads()
-    if _VTK_SMP == [n]:
+    if _VTK_SMP == [n] or threading.current_thread() is not threading.main_thread():
         return
     from vtkmodules.vtkCommonCore import vtkSMPTools
 

@@ -120,3 +120,11 @@ def test_vtk_smp_follows_the_thread_setting():
     with threads.limit_threads(2):
         threads.vtk_smp()
         assert vtkSMPTools.GetEstimatedNumberOfThreads() == 2
+    # another thread (a GUI worker) leaves VTK's setting alone
+    import threading
+
+    with threads.limit_threads(1):
+        t = threading.Thread(target=threads.vtk_smp)
+        t.start()
+        t.join()
+    assert vtkSMPTools.GetEstimatedNumberOfThreads() == 2
