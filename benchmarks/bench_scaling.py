@@ -17,9 +17,9 @@ process: start-up, reading, the stages and writing. "peak MB" is that process's 
 "geometry" is the patient's normals, vertex areas and signed volume when the pipeline
 computes them; the CLI computes them on its reader thread while scipy and the registration
 import and hands them over, so they are in "start+I/O" (and the column is 0). "labels"
-includes the landmarks, transferred on a thread alongside the labels. "load" is the 1-minute load average when the run started: on the 2
-shared cores the times grow with it, so compare rows of one run, not figures of different
-days.
+includes the landmarks, transferred on a thread alongside the labels. "load" is the
+1-minute load average when the run started: on the 2 shared cores the times grow with it,
+so compare rows of one run, not figures of different days.
 """
 
 from __future__ import annotations
