@@ -84,14 +84,8 @@ def incidence(faces: np.ndarray, n: int):
 
 
 def corner_sum(faces: np.ndarray, per_face: np.ndarray, n: int, inc=None) -> np.ndarray:
-    """(n,) sum over each vertex's faces of ``per_face`` (m,) (``inc``: this mesh's
-    :func:`incidence`, if already built)."""
-    inc = incidence(faces, n) if inc is None else inc
-    return inc.T @ np.asarray(per_face, dtype=np.float64)
-
-
-def _accumulate(faces: np.ndarray, per_face: np.ndarray, n: int, inc=None) -> np.ndarray:
-    """(n, 3) sum over each vertex's faces of the (m, 3) ``per_face`` vectors."""
+    """(n,) or (n, c): the sum over each vertex's faces of ``per_face`` (m,) or (m, c)
+    (``inc``: this mesh's :func:`incidence`, if already built)."""
     inc = incidence(faces, n) if inc is None else inc
     return np.asarray(inc.T @ np.asarray(per_face, dtype=np.float64))
 
@@ -101,8 +95,8 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return np.divide(v, norm, out=np.zeros_like(v), where=norm > 0)
 
 
-def vertex_normals(points: np.ndarray, faces: np.ndarray, face_normals_: np.ndarray | None = None
-                   ) -> np.ndarray:
+def vertex_normals(points: np.ndarray, faces: np.ndarray, face_normals_: np.ndarray | None = None,
+                   inc=None) -> np.ndarray:
     """(n, 3) unit vertex normals: the area-weighted mean of the faces around each vertex.
 
     A vertex on no face gets (0, 0, 0).
@@ -113,10 +107,11 @@ def vertex_normals(points: np.ndarray, faces: np.ndarray, face_normals_: np.ndar
     faces : (m, 3) int
     face_normals_ : (m, 3) float, optional
         :func:`face_normals` of this mesh, if already computed.
+    inc : this mesh's :func:`incidence`, optional
     """
     f = np.asarray(faces, dtype=np.int64)
     fn = face_normals(points, f) if face_normals_ is None else face_normals_
-    return _unit(_accumulate(f, fn, len(points)))
+    return _unit(corner_sum(f, fn, len(points), inc))
 
 
 def smooth_normals(normals: np.ndarray, faces: np.ndarray, passes: int) -> np.ndarray:
@@ -150,14 +145,15 @@ def robust_cutoff(values: np.ndarray, k: float) -> float:
     return med + float(k) * MAD_TO_SIGMA * mad
 
 
-def vertex_areas(points: np.ndarray, faces: np.ndarray, face_normals_: np.ndarray | None = None
-                 ) -> np.ndarray:
+def vertex_areas(points: np.ndarray, faces: np.ndarray, face_normals_: np.ndarray | None = None,
+                 inc=None) -> np.ndarray:
     """(n,) float64 one third of the area of the faces around each vertex
-    (``face_normals_`` (m, 3): the mesh's :func:`face_normals`, if already computed)."""
+    (``face_normals_`` (m, 3): the mesh's :func:`face_normals`, ``inc`` its
+    :func:`incidence`, if already computed)."""
     f = np.asarray(faces, dtype=np.int64)
     fn = face_normals(points, f) if face_normals_ is None else face_normals_
     a = np.sqrt(np.einsum("ij,ij->i", fn, fn)) / 6.0  # a third of each face's area
-    return corner_sum(f, a, len(points))
+    return corner_sum(f, a, len(points), inc)
 
 
 def signed_volume(points: np.ndarray, faces: np.ndarray, chunk: int = 500_000,
@@ -203,9 +199,8 @@ class SurfaceGeometry:
     def of(cls, points: np.ndarray, faces: np.ndarray) -> "SurfaceGeometry":
         fn = face_normals(points, faces)
         inc = incidence(faces, len(points))
-        normals = _unit(_accumulate(faces, fn, len(points), inc))
-        areas = corner_sum(faces, np.sqrt(np.einsum("ij,ij->i", fn, fn)) / 6.0, len(points), inc)
-        return cls(normals, areas, signed_volume(points, faces, face_normals_=fn))
+        return cls(vertex_normals(points, faces, fn, inc), vertex_areas(points, faces, fn, inc),
+                   signed_volume(points, faces, face_normals_=fn))
 
     def check(self, n: int) -> "SurfaceGeometry":
         """Itself if it describes ``n`` vertices, else an AtlassegError."""

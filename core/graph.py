@@ -6,7 +6,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from atlasseg.core.geometry import corner_sum, face_normals, vertex_areas  # noqa: F401 (re-exported)
+from atlasseg.core.geometry import vertex_areas  # also re-exported: graph.vertex_areas is public
 
 
 def unique_ints(values: np.ndarray) -> np.ndarray:
