@@ -124,6 +124,7 @@ from atlasseg.core.geometry import (
     check_points,
     robust_cutoff,
     smooth_normals,
+    surface_tree,
     vertex_normals,
 )
 from atlasseg.core.progress import Progress, run_to_end
@@ -994,13 +995,6 @@ def _subsample(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
     return np.arange(n) if n <= m else np.sort(rng.choice(n, m, replace=False))
 
 
-def _fast_tree(points: np.ndarray) -> cKDTree:
-    """A KD-tree of a whole mesh for a few thousand queries: sliding-midpoint splits without
-    node compaction build 2x faster (650k vertices: 0.20 -> 0.09 s) and answer these
-    near-surface queries as fast."""
-    return cKDTree(points, balanced_tree=False, compact_nodes=False)
-
-
 def _query(tree: cKDTree, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return tree.query(pts, workers=kdtree_workers(len(pts)))
 
@@ -1081,7 +1075,7 @@ def _prepare(src, tgt, p: ElasticParams, source_faces, target_faces, messages: l
         tgt_n = tgt_n[keep] if tgt_n is not None else None
     s_idx = np.union1d(_subsample(len(src), p.matching.samples, rng), ctrl_idx)
     t_idx = _subsample(len(tgt), p.matching.samples, rng)
-    return _Problem(src, tgt, ctrl_idx, chunk, src_n, tgt_n, _fast_tree(tgt), s_idx,
+    return _Problem(src, tgt, ctrl_idx, chunk, src_n, tgt_n, surface_tree(tgt), s_idx,
                     np.searchsorted(s_idx, ctrl_idx), t_idx)
 
 
@@ -1395,7 +1389,7 @@ def _fit_rms(prob: _Problem, cur_src: np.ndarray, p: ElasticParams) -> tuple[flo
     trimmed by the robust cutoff), from the atlas samples to every patient vertex and from
     the patient samples to every atlas vertex, so the sampling does not inflate it."""
     d_f, j_f = _query(prob.t_tree, cur_src[prob.s_idx])
-    d_r, j_r = _query(_fast_tree(cur_src), prob.t_pts)
+    d_r, j_r = _query(surface_tree(cur_src), prob.t_pts)
     if prob.use_normals:
         ok_f = prob.flip * np.einsum("ij,ij->i", prob.src_n[prob.s_idx], prob.tgt_n[j_f]) > 0
         ok_r = prob.flip * np.einsum("ij,ij->i", prob.src_n[j_r], prob.tgt_n[prob.t_idx]) > 0

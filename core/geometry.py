@@ -125,6 +125,17 @@ def smooth_normals(normals: np.ndarray, faces: np.ndarray, passes: int) -> np.nd
     return out
 
 
+def surface_tree(points: np.ndarray):
+    """A ``scipy.spatial.cKDTree`` over a mesh's vertices for near-surface nearest-neighbour
+    queries: sliding-midpoint splits without node compaction build 2-3x faster than the
+    defaults (650k vertices: 0.20 -> 0.09 s) and answer such queries as fast or faster
+    (measured on the mouse CT surfaces). A tree queried by far more points than it holds
+    (a label vote over every patient vertex) is better built with the defaults."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
 def median_edge_length(points: np.ndarray, faces: np.ndarray, max_faces: int = 200_000) -> float:
     """Median length of one edge per face, on at most ``max_faces`` evenly strided faces."""
     f = np.asarray(faces, dtype=np.int64)

@@ -36,7 +36,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from atlasseg.core.fields import check_ranges, param_field
-from atlasseg.core.geometry import check_normals, check_points, median_edge_length, vertex_normals
+from atlasseg.core.geometry import (
+    check_normals,
+    check_points,
+    median_edge_length,
+    surface_tree,
+    vertex_normals,
+)
 from atlasseg.core.io.markups import LandmarkError, LandmarkSet
 
 #: Attachment distance (in median edge lengths of the atlas) that gives a warning.
@@ -382,8 +388,7 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     npn = (vertex_normals(P, patient_faces) if patient_normals is None
            else check_normals(patient_normals, P, "patient normals", "patient point", error=LandmarkError))
     spacing = median_edge_length(P, patient_faces) or r / 10.0
-    ptree = cKDTree(P, balanced_tree=False, compact_nodes=False)  # 3x faster to build, as fast to query
-    atree = cKDTree(W, balanced_tree=False, compact_nodes=False)
+    ptree, atree = surface_tree(P), surface_tree(W)
     sample = np.arange(0, len(W), max(1, len(W) // 2000))
     if np.median((na[sample] * npn[ptree.query(W[sample])[1]]).sum(axis=1)) < 0:
         npn = -npn  # the meshes are wound the other way round

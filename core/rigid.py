@@ -78,7 +78,13 @@ from scipy.spatial import cKDTree
 from atlasseg.core.errors import ConfigError, RegistrationError
 from atlasseg.core.fields import check_ranges
 from atlasseg.core.fields import param_field as _p
-from atlasseg.core.geometry import check_normals, check_points, smooth_normals, vertex_normals
+from atlasseg.core.geometry import (
+    check_normals,
+    check_points,
+    smooth_normals,
+    surface_tree,
+    vertex_normals,
+)
 from atlasseg.core.graph import component_sizes
 from atlasseg.core.progress import Progress, run_to_end
 from atlasseg.core.threads import kdtree_workers
@@ -717,13 +723,6 @@ def _spacing(tree: cKDTree, rng: np.random.Generator, n: int = 500) -> float:
     return float(np.median(gaps)) if len(gaps) else 0.0
 
 
-def _tree(points: np.ndarray) -> cKDTree:
-    """A KD-tree for nearest-neighbour queries. Sliding-midpoint splits without node
-    compaction build about 3x and query about 1.5x faster than the defaults on surface
-    meshes (measured on the mouse CT surfaces, 120k vertices)."""
-    return cKDTree(points, balanced_tree=False, compact_nodes=False)
-
-
 def _keep_batch(d: np.ndarray, fraction: float, cutoff: np.ndarray,
                 max_distance: float | None) -> np.ndarray:
     """(K, n) bool: per row, the ``fraction`` closest distances that are within ``cutoff``
@@ -790,9 +789,9 @@ class _Problem:
         # trees of the full clouds for accurate matches, and of the samples for the coarse
         # level (queries far from a big cloud are slow, and wrong poses put them far; the
         # balanced default tree answers such far queries faster)
-        full_s = _tree(src) if params.symmetric else None
+        full_s = surface_tree(src) if params.symmetric else None
         self.trees = {
-            "full": (_tree(tgt), full_s),
+            "full": (surface_tree(tgt), full_s),
             "sample": (
                 cKDTree(tgt[self.t_idx]),
                 cKDTree(src[self.s_idx]) if params.symmetric else None,
@@ -813,7 +812,7 @@ class _Problem:
         }
         self._octant_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         k = int(params.check.normal_neighbours)
-        self.normals = (_Normals(src, full_s if full_s is not None else _tree(src),
+        self.normals = (_Normals(src, full_s if full_s is not None else surface_tree(src),
                                  normals[0], k),
                         _Normals(tgt, self.trees["full"][0], normals[1], k))
         # coarser levels: spatially even subsets of the samples
