@@ -427,9 +427,6 @@ def _init_worker(atlas_path: str, parent: int) -> None:
         _WORKER["atlas"] = load_atlas_cached(atlas_path)
     import atlasseg.core.landmarks  # noqa: F401  (scipy, the locator: the first case's imports)
     import atlasseg.core.pipeline  # noqa: F401
-    from atlasseg.core.threads import vtk_smp
-
-    vtk_smp()  # on this main thread: the cases' landmark locator runs on a thread
 
 
 def _warm_up() -> None:
@@ -542,7 +539,7 @@ def _local_pool(atlas, atlas_path, cases, params, atlas_fp, workers,
             while todo and sum(ex is executor for ex, _ in pending.values()) < capacity:
                 case = todo.popleft()
                 try:
-                    fut = (here.submit(_thread_task, atlas, atlas_path, case, params, atlas_fp, cancel)
+                    fut = (here.submit(run_case, atlas, atlas_path, case, params, atlas_fp, cancel=cancel)
                            if executor is here else
                            pool.submit(_pool_task, str(atlas_path), case, params, atlas_fp))
                 except Exception as exc:  # the pool broke (a worker died): this case fails
@@ -553,7 +550,7 @@ def _local_pool(atlas, atlas_path, cases, params, atlas_fp, workers,
     clean = False
     try:
         with limit_threads(threads):  # this process's lane (BLAS, KD-trees, the TPS pool)
-            vtk_smp()  # and VTK's parallel filters (set from this, the main thread)
+            vtk_smp()  # and VTK's filters: set here, on the main thread, for the lane's cases
             fill()
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -573,11 +570,6 @@ def _local_pool(atlas, atlas_path, cases, params, atlas_fp, workers,
         else:
             _stop_pool(pool)
         here.shutdown(wait=True, cancel_futures=True)  # the case running here stops at its next event
-
-
-def _thread_task(atlas, atlas_path, case: Case, params, atlas_fp: dict, cancel: threading.Event) -> CaseOutcome:
-    """A case on this process's lane: :func:`run_case`, cancelled when ``cancel`` is set."""
-    return run_case(atlas, atlas_path, case, params, atlas_fp, cancel=cancel)
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
@@ -817,7 +809,7 @@ def run_batch(
     lanes = workers or default_workers()
     early = None
     if scheduler is None and lanes > 1 and len(patients) > 1:
-        early = _start_pool(atlas_path, lanes)  # starts while the inputs are checked
+        early = _start_pool(atlas_path, lanes)  # starts while the inputs are checked, for `lanes`
     try:
         run = _prepare(atlas_path, patients, outdir, params, workers,
                        dict(labelmap_ext=labelmap_ext, scan_options=scan_options))
@@ -825,7 +817,7 @@ def run_batch(
         if early is not None:
             _stop_pool(early)
         raise
-    with outdir_lock(run.outdir), _unused_pool_stopped(early) as take:
+    with outdir_lock(run.outdir), _unused_pool_stopped(early, lanes) as take:
         remove_stale_temporaries(run.outdir, run.cases)
         outcomes, todo = _already_done(run, resume)
         engine, n_workers, stream, info = _engine(run, todo, workers, scheduler, take)
@@ -873,9 +865,6 @@ def _prepare(atlas_path, patients, outdir, params, workers, plan: dict | None = 
     if workers is not None and workers < 1:
         raise AtlassegError("--workers must be at least 1")
     atlas = load_atlas_cached(atlas_path)  # fail early, before any worker starts
-    from atlasseg.core.threads import vtk_smp
-
-    vtk_smp()  # VTK's parallel filters, set here on the main thread (see threads.vtk_smp)
     atlas_fp = fingerprint(atlas_path)
     label_names = [(lab.id, lab.name) for lab in atlas.table]
     if outdir.exists() and not outdir.is_dir():
@@ -904,12 +893,12 @@ def _already_done(run: _Run, resume: bool) -> tuple[dict[str, CaseOutcome], list
 
 
 @contextlib.contextmanager
-def _unused_pool_stopped(pool: ProcessPoolExecutor | None):
-    """Yields ``take(lanes)``: the early-started pool if it was started for ``lanes`` lanes,
-    else None. On exit the pool is stopped whatever happened (a no-op once the engine has
-    shut it down)."""
+def _unused_pool_stopped(pool: ProcessPoolExecutor | None, started_for: int):
+    """Yields ``take(lanes)``: the early-started pool (started for ``started_for`` lanes) if
+    the run has that many lanes, else None. On exit the pool is stopped whatever happened
+    (a no-op once the engine has shut it down)."""
     def take(lanes: int) -> ProcessPoolExecutor | None:
-        return pool if pool is not None and pool._max_workers == lanes - 1 else None
+        return pool if lanes == started_for else None
 
     try:
         yield take

@@ -221,6 +221,9 @@ def _landmarks_alongside(anchors, warped, atlas, patient, params, geometry, timi
     from concurrent.futures import ThreadPoolExecutor
 
     from atlasseg.core.landmarks import transfer_landmarks
+    from atlasseg.core.threads import vtk_smp
+
+    vtk_smp()  # the projection's cell locator runs on the thread, which may not set it
 
     def run():
         t0 = time.perf_counter()

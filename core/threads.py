@@ -90,9 +90,9 @@ def vtk_smp() -> None:
     Sequential (one thread). Call it before such an algorithm; cheap when nothing changed.
     On a 650k-vertex surface the cell locator's build went 0.31 -> 0.25 s on 2 cores.
 
-    Only the main thread changes VTK's setting (the CLI and batch workers call it there
-    early); called from another thread it does nothing, so a GUI's worker never changes it
-    under the render thread."""
+    Only the main thread changes VTK's setting (the pipeline calls it before it starts the
+    landmark thread; the batch process for the cases of its own lane); called from another
+    thread it does nothing, so a GUI's worker never changes it under the render thread."""
     n = n_threads()
     if _VTK_SMP == [n] or threading.current_thread() is not threading.main_thread():
         return

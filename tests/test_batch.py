@@ -384,7 +384,6 @@ def test_largest_cases_are_started_first(tmp_path):
 class _BrokenPool:
     """A process pool whose workers died: every submit raises, as ProcessPoolExecutor's."""
 
-    _max_workers = 1
     _processes = None
 
     def submit(self, *args, **kwargs):

@@ -96,7 +96,6 @@ def _cmd_segment(args) -> int:
     from atlasseg.core.outputs import build_report, scan_report, write_outputs, write_scan_labelmap
     from atlasseg.core.pipeline import segment
     from atlasseg.core.render import write_stage_files
-    from atlasseg.core.threads import vtk_smp
 
     params = params_from_args(args)
     check_labelled_output(args.output)
@@ -108,7 +107,6 @@ def _cmd_segment(args) -> int:
         return _segment_multi(args, params, atlas_paths)
     args.atlas = str(atlas_paths[0])
     atlas = atlas_read.result()
-    vtk_smp()  # VTK's parallel filters (the landmarks' locator) on the thread setting
     anchors = atlas_anchors(atlas, args.atlas, args.landmarks)
     landmarks_out = args.landmarks_out or (landmarks_output_path(args.output) if anchors else None)
     if landmarks_out:
