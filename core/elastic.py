@@ -1047,17 +1047,41 @@ class _Problem:
         return self.src_n is not None and self.tgt_n is not None
 
 
-def _prepare(src, tgt, p: ElasticParams, source_faces, target_faces, messages: list[str],
-             target_normals=None) -> _Problem:
-    """Control points (memory-guarded), samples, normals and the patient's KD-tree (on at
-    most ``matching.max_target_points`` of its vertices)."""
-    rng = np.random.default_rng(p.seed)
-    k, chunk, msg = _guard(min(int(p.n_control), len(src)), p.chunk_size, p.memory_limit_mb)
-    if msg:
-        messages.append(msg)
-    ctrl_idx = farthest_point_sampling(src, k, seed=p.seed)
-    sf, tf = _check_faces(source_faces, len(src)), _check_faces(target_faces, len(tgt))
-    src_n = vertex_normals(src, sf) if sf is not None else None
+@dataclass(frozen=True, eq=False)
+class ElasticTarget:
+    """The patient's side of an elastic registration (:func:`prepare_target`).
+
+    None of it depends on the atlas or its pose, so the pipeline makes it while the rigid
+    stage runs. ``points`` (t, 3) are the vertices matched against (all of the patient's,
+    or a seeded subset of ``matching.max_target_points``), ``normals`` (t, 3) their
+    smoothed unit normals (None without faces), ``tree`` a KD-tree of ``points``;
+    ``n_input`` is the patient's vertex count and ``message`` says when a subset is used.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray | None
+    tree: cKDTree
+    n_input: int
+    message: str = ""
+
+
+def prepare_target(target_points, target_faces=None, target_normals=None, *,
+                   params: ElasticParams = ElasticParams()) -> ElasticTarget:
+    """The patient's normals (smoothed over ``matching.normal_passes`` one-rings for the
+    point-to-plane fit), subset and KD-tree, for :func:`iter_register_elastic`'s ``target``.
+
+    Parameters
+    ----------
+    target_points : (p, 3) float
+    target_faces : (m, 3) int, optional
+    target_normals : (p, 3) float, optional
+        Unit vertex normals when already known (else from the faces).
+    params : ElasticParams
+    """
+    p = params
+    tgt = _check_points(target_points, "target points")
+    n_input = len(tgt)
+    tf = _check_faces(target_faces, n_input)
     tgt_n = None
     if tf is not None:
         tgt_n = (vertex_normals(tgt, tf) if target_normals is None
@@ -1067,15 +1091,55 @@ def _prepare(src, tgt, p: ElasticParams, source_faces, target_faces, messages: l
         # the patient is noisy: one-ring vertex normals tilt by its noise, and the
         # point-to-plane metric trusts them, so average them over their neighbourhood
         tgt_n = smooth_normals(tgt_n, tf, p.matching.normal_passes)
-    if len(tgt) > int(p.matching.max_target_points):
-        keep = _subsample(len(tgt), int(p.matching.max_target_points),
+    message = ""
+    if n_input > int(p.matching.max_target_points):
+        keep = _subsample(n_input, int(p.matching.max_target_points),
                           np.random.default_rng(p.seed + 1))
-        messages.append(f"matched on {len(keep)} of the patient's {len(tgt)} vertices")
+        message = f"matched on {len(keep)} of the patient's {n_input} vertices"
         tgt = tgt[keep]
         tgt_n = tgt_n[keep] if tgt_n is not None else None
+    return ElasticTarget(tgt, tgt_n, surface_tree(tgt), n_input, message)
+
+
+def control_points(source_points, params: ElasticParams = ElasticParams()) -> np.ndarray:
+    """(k,) int64 indices of the control points: a farthest-point order on the atlas.
+
+    The order depends only on distance ratios, so it is the same for the atlas in its own
+    frame and after any rotation, translation and uniform scale (up to rounding ties): the
+    pipeline picks them while the rigid stage runs. ``k`` is ``n_control``, reduced to fit
+    ``memory_limit_mb``."""
+    src = _check_points(source_points, "source points")
+    k, _, _ = _guard(min(int(params.n_control), len(src)), params.chunk_size, params.memory_limit_mb)
+    return farthest_point_sampling(src, k, seed=params.seed)
+
+
+def _checked_control(ctrl_idx, n: int, k: int) -> np.ndarray:
+    idx = np.asarray(ctrl_idx)
+    if (idx.ndim != 1 or idx.dtype.kind not in "iu" or not 0 < len(idx) <= k
+            or int(idx.min()) < 0 or int(idx.max()) >= n or len(np.unique(idx)) != len(idx)):
+        raise RegistrationError(f"control point indices must be up to {k} distinct indices into "
+                                f"the {n} source points")
+    return idx.astype(np.int64)
+
+
+def _prepare(src, p: ElasticParams, source_faces, target: ElasticTarget, messages: list[str],
+             ctrl_idx=None) -> _Problem:
+    """Control points (memory-guarded), samples and normals of the atlas, with the
+    patient's side ``target``."""
+    rng = np.random.default_rng(p.seed)
+    k, chunk, msg = _guard(min(int(p.n_control), len(src)), p.chunk_size, p.memory_limit_mb)
+    if msg:
+        messages.append(msg)
+    ctrl_idx = (farthest_point_sampling(src, k, seed=p.seed) if ctrl_idx is None
+                else _checked_control(ctrl_idx, len(src), k))
+    sf = _check_faces(source_faces, len(src))
+    src_n = vertex_normals(src, sf) if sf is not None else None
+    if target.message:
+        messages.append(target.message)
+    tgt = target.points
     s_idx = np.union1d(_subsample(len(src), p.matching.samples, rng), ctrl_idx)
     t_idx = _subsample(len(tgt), p.matching.samples, rng)
-    return _Problem(src, tgt, ctrl_idx, chunk, src_n, tgt_n, surface_tree(tgt), s_idx,
+    return _Problem(src, tgt, ctrl_idx, chunk, src_n, target.normals, target.tree, s_idx,
                     np.searchsorted(s_idx, ctrl_idx), t_idx)
 
 
@@ -1311,6 +1375,8 @@ def iter_register_elastic(
     source_faces=None,
     target_faces=None,
     target_normals=None,
+    target: ElasticTarget | None = None,
+    control_idx=None,
 ) -> Generator[Progress, None, ElasticResult]:
     """Warp ``source_points`` (the rigidly aligned atlas) onto ``target_points``.
 
@@ -1325,6 +1391,11 @@ def iter_register_elastic(
         Enable the normal-compatibility test and the point-to-plane fit.
     target_normals : (p, 3) float, optional
         The patient's unit vertex normals when already known (else from its faces).
+    target : ElasticTarget, optional
+        :func:`prepare_target` of these target points and faces, if already made (then
+        ``target_faces`` and ``target_normals`` are not used again).
+    control_idx : (k,) int, optional
+        :func:`control_points` of the source, if already picked.
 
     Yields
     ------
@@ -1342,7 +1413,12 @@ def iter_register_elastic(
     p = params
     messages: list[str] = []
     yield Progress("elastic", 0.0, "sampling control points")
-    prob = _prepare(src, tgt, p, source_faces, target_faces, messages, target_normals)
+    if target is None:
+        target = prepare_target(tgt, target_faces, target_normals, params=p)
+    elif target.n_input != len(tgt):
+        raise RegistrationError(f"the prepared target has {target.n_input} points, the target "
+                                f"{len(tgt)}")
+    prob = _prepare(src, p, source_faces, target, messages, control_idx)
     k = len(prob.ctrl_idx)
     lambdas, sizes, iters = _schedule(p, k)
     prob = _with_flip(prob, sizes[0], p, messages)

@@ -13,13 +13,20 @@ the patient would get from them by plain nearest-neighbour transfer: "no registr
 from __future__ import annotations
 
 import contextlib
+import functools
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Generator
 
 import numpy as np
 
-from atlasseg.core.elastic import ElasticResult, iter_register_elastic
+from atlasseg.core.elastic import (
+    ElasticResult,
+    ElasticTarget,
+    control_points,
+    iter_register_elastic,
+    prepare_target,
+)
 from atlasseg.core.errors import AtlassegError, ConfigError, MissingLabelsError
 from atlasseg.core.geometry import SurfaceGeometry, signed_volume, vertex_normals  # noqa: F401 (signed_volume: re-exported)
 from atlasseg.core.mesh import LabelledMesh, LabelTable
@@ -32,6 +39,7 @@ from atlasseg.core.transfer import (  # noqa: F401  (nearest_labels: re-exported
     donor_query,
     label_coverage,
     nearest_labels,
+    patient_graph,
     transfer_labels,
 )
 
@@ -182,7 +190,8 @@ def _rigid_stage(atlas, patient, params, notes, patient_normals=None):
         "rigid", aligned, lambda: nearest_labels(aligned, atlas.labels, patient.points), rigid.to_dict())
 
 
-def _labels_stage(atlas, patient, warped, params, notes, geometry: SurfaceGeometry | None = None):
+def _labels_stage(atlas, patient, warped, params, notes, geometry: SurfaceGeometry | None = None,
+                  graph=None):
     """Absent labels, then the transfer: (TransferResult, absent, excluded, coverage)."""
     p = params.transfer
     geometry = geometry or SurfaceGeometry.of(patient.points, patient.faces)
@@ -205,8 +214,48 @@ def _labels_stage(atlas, patient, warped, params, notes, geometry: SurfaceGeomet
         notes.append(f"atlas labels without a patient counterpart left out: {names}")
     transfer = transfer_labels(warped, atlas.labels, patient.points, patient.faces, params=p,
                                source_normals=atlas_normals, exclude=excluded + absent,
-                               nearest=nearest)
+                               nearest=nearest, graph=graph)
     return transfer, absent, excluded, coverage
+
+
+@dataclass(frozen=True)
+class _PoseFree:
+    """What the elastic stage and the transfer need that does not depend on the rigid
+    pose: the elastic control points (a farthest-point order, similarity-invariant), the
+    patient's elastic side and its vertex graph (None where a stage is off)."""
+
+    control: np.ndarray | None
+    target: ElasticTarget | None
+    graph: Any
+
+
+def _pose_free(atlas, patient, params: SegmentParams, geometry: SurfaceGeometry) -> _PoseFree:
+    control = target = None
+    if params.elastic_enabled:
+        control = control_points(atlas.points, params.elastic)
+        target = prepare_target(patient.points, patient.faces, geometry.normals, params=params.elastic)
+    return _PoseFree(control, target, patient_graph(patient.faces, patient.n_points))
+
+
+@contextlib.contextmanager
+def _during_rigid(atlas, patient, params, geometry):
+    """Yields a callable giving the :class:`_PoseFree` work, done on a thread while the
+    rigid stage runs when more than one thread is allowed (120k vertices: 0.2 s of FPS,
+    normal smoothing, KD-tree and graph off the critical path), else when first asked for.
+    The thread is waited for on exit (a cancelled run included)."""
+    from atlasseg.core.threads import n_threads
+
+    if n_threads() < 2:
+        yield functools.cache(functools.partial(_pose_free, atlas, patient, params, geometry))
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1, thread_name_prefix="atlasseg-prepare") as ex:
+        future = ex.submit(_pose_free, atlas, patient, params, geometry)
+        try:
+            yield future.result
+        finally:
+            future.cancel()
 
 
 @contextlib.contextmanager
@@ -300,28 +349,30 @@ def iter_segment(
     geometry = (patient_geometry.check(patient.n_points) if patient_geometry is not None
                 else SurfaceGeometry.of(patient.points, patient.faces))  # shared by the three stages
     timings["input"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    rigid, aligned, rigid_stage = yield from _rigid_stage(atlas, patient, params, notes, geometry.normals)
-    timings["rigid"] = time.perf_counter() - t0
-    yield stage(rigid_stage)
-
-    elastic = None
-    warped = aligned
-    patient_normals = geometry.normals
-    if params.elastic_enabled:
+    with _during_rigid(atlas, patient, params, geometry) as pose_free:
         t0 = time.perf_counter()
-        elastic = yield from iter_register_elastic(
-            aligned, patient.points, params=params.elastic,
-            source_faces=atlas.faces, target_faces=patient.faces, target_normals=patient_normals,
-        )
-        warped = elastic.warped_points
-        timings["elastic"] = time.perf_counter() - t0
+        rigid, aligned, rigid_stage = yield from _rigid_stage(atlas, patient, params, notes, geometry.normals)
+        timings["rigid"] = time.perf_counter() - t0
+        yield stage(rigid_stage)
 
-    yield Progress("labels", 0.0, "transferring labels" + (" and landmarks" if landmarks is not None else ""))
-    t0 = time.perf_counter()
-    with _landmarks_alongside(landmarks, warped, atlas, patient, params, geometry, timings) as lm:
-        transfer, absent, excluded, coverage = _labels_stage(atlas, patient, warped, params, notes, geometry)
-    timings["labels"] = time.perf_counter() - t0
+        elastic = None
+        warped = aligned
+        if params.elastic_enabled:
+            t0 = time.perf_counter()
+            ahead = pose_free()
+            elastic = yield from iter_register_elastic(
+                aligned, patient.points, params=params.elastic, source_faces=atlas.faces,
+                target=ahead.target, control_idx=ahead.control,
+            )
+            warped = elastic.warped_points
+            timings["elastic"] = time.perf_counter() - t0
+
+        yield Progress("labels", 0.0, "transferring labels" + (" and landmarks" if landmarks is not None else ""))
+        t0 = time.perf_counter()
+        with _landmarks_alongside(landmarks, warped, atlas, patient, params, geometry, timings) as lm:
+            transfer, absent, excluded, coverage = _labels_stage(atlas, patient, warped, params, notes,
+                                                                 geometry, pose_free().graph)
+        timings["labels"] = time.perf_counter() - t0
     if elastic is not None:
         # the transfer's first step is the plain nearest-neighbour vote from the warped atlas
         yield stage(StageResult("elastic", warped, transfer.nearest, elastic.to_dict()))

@@ -512,6 +512,13 @@ def _empty_result(n: int) -> TransferResult:
     )
 
 
+def patient_graph(faces, n: int) -> sp.csr_matrix:
+    """(n, n) CSR vertex adjacency of the patient's ``faces`` (m, 3), the graph of the
+    transfer's fill, islands and agreement (empty without faces)."""
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    return adjacency(faces, n) if faces.size else sp.csr_matrix((n, n))
+
+
 def transfer_labels(
     source_points,
     source_labels,
@@ -522,6 +529,7 @@ def transfer_labels(
     source_normals=None,
     exclude=(),
     nearest=None,
+    graph=None,
 ) -> TransferResult:
     """Transfer per-vertex labels from the warped atlas onto the patient mesh.
 
@@ -543,6 +551,9 @@ def transfer_labels(
     nearest : (dist (n,), donor (n,)), optional
         :func:`donor_query` of these points (every label > 0 a donor), if already done;
         used when it is the search step 1 needs (``k=1``, nothing excluded).
+    graph : (n, n) scipy.sparse.csr_matrix, optional
+        :func:`~atlasseg.core.graph.adjacency` of ``target_faces``, if already made (it
+        depends on the patient only: the pipeline makes it while the registration runs).
 
     Returns
     -------
@@ -575,7 +586,11 @@ def transfer_labels(
         uncertain &= ~inner
         dist_score[inner] = np.clip(1.0 - tangential[inner] / cutoff, 0.0, 1.0)
     n_uncertain = int(uncertain.sum())
-    graph = adjacency(faces, n) if faces.size else sp.csr_matrix((n, n))
+    if graph is None:
+        graph = patient_graph(faces, n)
+    elif graph.shape != (n, n):
+        raise MeshValidationError(f"the given vertex graph is {graph.shape[0]}x{graph.shape[1]}, "
+                          f"the patient has {n} vertices")
     n_filled = n_islands = 0
     if p.cleanup:
         labels, dist_score, n_filled, n_islands = _cleanup(

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from atlasseg.core.elastic import (
+    ElasticMatching,
     ElasticParams,
     ElasticResult,
     ThinPlateSpline,
@@ -18,7 +19,7 @@ from atlasseg.core.elastic import (
     register_elastic,
 )
 from atlasseg.core.errors import ConfigError, RegistrationError
-from atlasseg.core.progress import Progress
+from atlasseg.core.progress import Progress, run_to_end
 
 CENTRE = np.array([0.0, -100.0, 1500.0])  # far from the origin, like the BodyParts3D frame
 
@@ -417,3 +418,46 @@ def test_singular_null_space_block_falls_back_to_least_squares(rng, monkeypatch)
     assert np.abs(system._solve(rhs) - want).max() <= 1e-9 * np.abs(want).max()
     probe = rng.normal(size=(50, 3))
     assert np.allclose(system.fit(dst)(probe), good(probe), atol=1e-4)
+
+
+def _random_rotation(rng) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def test_control_points_do_not_depend_on_the_pose(small_atlas, rng):
+    """The pipeline picks the control points on the atlas in its own frame, while the rigid
+    stage runs: the farthest-point order is the same after a rotation, shift and scale."""
+    from atlasseg.core.elastic import control_points
+
+    params = ElasticParams(n_control=300)
+    own = control_points(small_atlas.points, params)
+    moved = 1.37 * small_atlas.points @ _random_rotation(rng).T + np.array([40.0, -7.0, 900.0])
+    np.testing.assert_array_equal(own, control_points(moved, params))
+    assert len(own) == 300 and len(np.unique(own)) == 300
+
+
+def test_a_prepared_target_and_control_points_give_the_same_registration(small_atlas):
+    """Passing the pipeline's prepared patient side and control points is the same as the
+    stage making them; ones of another mesh are refused with a clear error."""
+    from atlasseg.core.elastic import control_points, prepare_target
+    from atlasseg.core.validate import CaseSpec, make_case
+
+    case = make_case(small_atlas, CaseSpec(seed=4, deform=0.06, patient_points=5000))
+    src, p = small_atlas.points, case.patient
+    params = ElasticParams(n_control=200, matching=ElasticMatching(samples=1500))
+    kw = dict(params=params, source_faces=small_atlas.faces)
+    plain = register_elastic(src, p.points, target_faces=p.faces, **kw)
+    target = prepare_target(p.points, p.faces, params=params)
+    given = run_to_end(iter_register_elastic(src, p.points, target=target,
+                                             control_idx=control_points(src, params), **kw))
+    np.testing.assert_array_equal(plain.warped_points, given.warped_points)
+    assert plain.message == given.message
+    other = prepare_target(src, small_atlas.faces, params=params)
+    with pytest.raises(RegistrationError, match="prepared target has"):
+        run_to_end(iter_register_elastic(src, p.points, target=other, **kw))
+    for bad in (np.array([0, 0, 1]), np.array([-1, 2]), np.array([len(src)]), np.zeros(0, int),
+                np.arange(201), np.array([0.5, 1.0])):
+        with pytest.raises(RegistrationError, match="control point indices"):
+            run_to_end(iter_register_elastic(src, p.points, target=target, control_idx=bad, **kw))

@@ -259,3 +259,32 @@ def test_patient_geometry_equals_the_separate_computations(small_atlas):
     np.testing.assert_allclose(g.areas, vertex_areas(small_atlas.points, small_atlas.faces), rtol=1e-12)
     assert g.volume == pytest.approx(signed_volume(small_atlas.points, small_atlas.faces), rel=1e-9)
     assert g.volume > 0
+
+
+def test_pose_free_work_on_a_thread_gives_the_same_result(small_atlas, case):
+    """With two threads the control points, the patient's elastic side and its graph are
+    made on a thread while the rigid stage runs; with one, in line. Same segmentation."""
+    from atlasseg.core.threads import limit_threads
+
+    with limit_threads(1):
+        serial = segment(small_atlas, case.patient, SegmentParams(seed=5))
+    with limit_threads(2):
+        ahead = segment(small_atlas, case.patient, SegmentParams(seed=5))
+    np.testing.assert_array_equal(serial.mesh.labels, ahead.mesh.labels)
+    np.testing.assert_allclose(serial.elastic.warped_points, ahead.elastic.warped_points, atol=1e-9)
+    assert serial.elastic.message == ahead.elastic.message
+
+
+def test_a_run_closed_during_the_rigid_stage_leaves_no_thread(small_atlas, case):
+    import threading
+
+    from atlasseg.core.threads import limit_threads
+
+    with limit_threads(2):
+        gen = iter_segment(small_atlas, case.patient)
+        for event in gen:
+            if isinstance(event, Progress) and event.stage == "rigid":
+                assert any(t.name.startswith("atlasseg-prepare") for t in threading.enumerate())
+                gen.close()
+                break
+    assert not any(t.name.startswith("atlasseg-prepare") for t in threading.enumerate())

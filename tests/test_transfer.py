@@ -183,3 +183,19 @@ def test_one_shared_donor_search_gives_the_same_transfer_and_coverage():
     cov = label_coverage(src, lab, an, tgt, faces, pn, atlas_faces=faces)
     assert cov == label_coverage(src, lab, an, tgt, faces, pn, atlas_faces=faces, nearest=near)
     assert min(cov.values()) > 0.5
+
+
+def test_a_given_graph_is_used_and_a_wrong_one_refused(small_atlas):
+    import scipy.sparse as sp
+
+    from atlasseg.core.errors import MeshValidationError
+    from atlasseg.core.transfer import patient_graph, transfer_labels
+
+    a = small_atlas
+    plain = transfer_labels(a.points, a.labels, a.points + 0.1, a.faces)
+    given = transfer_labels(a.points, a.labels, a.points + 0.1, a.faces,
+                            graph=patient_graph(a.faces, a.n_points))
+    np.testing.assert_array_equal(plain.labels, given.labels)
+    np.testing.assert_array_equal(plain.confidence, given.confidence)
+    with pytest.raises(MeshValidationError, match="vertex graph is 3x3"):
+        transfer_labels(a.points, a.labels, a.points, a.faces, graph=sp.csr_matrix((3, 3)))
