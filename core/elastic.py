@@ -107,6 +107,7 @@ the mesh size off the float64 evaluation).
 
 from __future__ import annotations
 
+import hashlib
 import math
 import threading
 from dataclasses import dataclass, field, replace
@@ -131,6 +132,9 @@ from atlasseg.core.progress import Progress, run_to_end
 from atlasseg.core.threads import kdtree_workers, n_threads, pool, serial_blas
 
 KERNELS = ("r", "r2logr")
+_CONTROL_CACHE: dict[tuple, np.ndarray] = {}  # control_points of the last few atlases
+_CONTROL_CACHE_SIZE = 4
+_CONTROL_LOCK = threading.Lock()
 _BYTES = 8
 _MIN_CONTROL = 8
 
@@ -1107,10 +1111,24 @@ def control_points(source_points, params: ElasticParams = ElasticParams()) -> np
     The order depends only on distance ratios, so it is the same for the atlas in its own
     frame and after any rotation, translation and uniform scale (up to rounding ties): the
     pipeline picks them while the rigid stage runs. ``k`` is ``n_control``, reduced to fit
-    ``memory_limit_mb``."""
+    ``memory_limit_mb``.
+
+    The last few atlases' orders are kept (by a digest of the points, ``k`` and the seed):
+    a batch, the validation cases and the GUI's re-runs pick them once per atlas (0.12 s
+    for 2000 of 60k vertices). The returned array is read-only."""
     src = _check_points(source_points, "source points")
     k, _, _ = _guard(min(int(params.n_control), len(src)), params.chunk_size, params.memory_limit_mb)
-    return farthest_point_sampling(src, k, seed=params.seed)
+    key = (hashlib.blake2b(src.tobytes(), digest_size=16).digest(), src.shape, k, int(params.seed))
+    with _CONTROL_LOCK:
+        idx = _CONTROL_CACHE.get(key)
+    if idx is None:
+        idx = farthest_point_sampling(src, k, seed=params.seed)
+        idx.setflags(write=False)
+        with _CONTROL_LOCK:
+            _CONTROL_CACHE[key] = idx
+            while len(_CONTROL_CACHE) > _CONTROL_CACHE_SIZE:
+                _CONTROL_CACHE.pop(next(iter(_CONTROL_CACHE)))
+    return idx
 
 
 def _checked_control(ctrl_idx, n: int, k: int) -> np.ndarray:

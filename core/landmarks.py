@@ -343,7 +343,8 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
                      patient_points: np.ndarray, patient_faces: np.ndarray,
                      params: LandmarkRefineParams = LandmarkRefineParams(), *,
                      normals: np.ndarray | None = None,
-                     patient_normals: np.ndarray | None = None) -> LandmarkRefinement:
+                     patient_normals: np.ndarray | None = None,
+                     patient_tree=None) -> LandmarkRefinement:
     """Refine landmarks on the warped atlas by a local fit of the atlas around each one.
 
     See the module docstring. Per landmark ``L``, the warped atlas vertices within
@@ -370,6 +371,9 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     patient_normals : (n_patient, 3) float, optional, keyword-only
         The patient's unit vertex normals if already computed (``SegmentResult
         .patient_normals``); by default from its faces.
+    patient_tree : scipy.spatial.cKDTree, optional, keyword-only
+        A KD-tree of ``patient_points`` if already built (the elastic stage's), checked by
+        its size.
 
     Returns
     -------
@@ -388,7 +392,10 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     npn = (vertex_normals(P, patient_faces) if patient_normals is None
            else check_normals(patient_normals, P, "patient normals", "patient point", error=LandmarkError))
     spacing = median_edge_length(P, patient_faces) or r / 10.0
-    ptree, atree = surface_tree(P), surface_tree(W)
+    if patient_tree is not None and patient_tree.n != len(P):
+        raise LandmarkError(f"the given patient KD-tree holds {patient_tree.n} points, the "
+                            f"patient {len(P)}")
+    ptree, atree = patient_tree or surface_tree(P), surface_tree(W)
     sample = np.arange(0, len(W), max(1, len(W) // 2000))
     if np.median((na[sample] * npn[ptree.query(W[sample])[1]]).sum(axis=1)) < 0:
         npn = -npn  # the meshes are wound the other way round
@@ -529,7 +536,8 @@ def project_landmarks(landmarks: LandmarkSet, positions: np.ndarray, patient_poi
 def transfer_landmarks(anchors: SurfaceAnchors, warped_atlas_points: np.ndarray, atlas_faces: np.ndarray,
                        patient_points: np.ndarray, patient_faces: np.ndarray, *,
                        refine: LandmarkRefineParams | None = LandmarkRefineParams(),
-                       patient_normals: np.ndarray | None = None) -> LandmarkTransfer:
+                       patient_normals: np.ndarray | None = None,
+                       patient_tree=None) -> LandmarkTransfer:
     """Carry anchored atlas landmarks through the warp onto the patient.
 
     Parameters
@@ -546,6 +554,8 @@ def transfer_landmarks(anchors: SurfaceAnchors, warped_atlas_points: np.ndarray,
         ``extra["refinement"]`` says which (``applied``, how many refined, mean shift).
     patient_normals : (n_patient, 3) float, optional, keyword-only
         The patient's vertex normals if already computed (``SegmentResult.patient_normals``).
+    patient_tree : scipy.spatial.cKDTree, optional, keyword-only
+        A KD-tree of ``patient_points`` if already built (for the refinement).
     """
     warped = anchors.positions(warped_atlas_points, atlas_faces)
     if refine is None or not refine.enabled:
@@ -553,7 +563,7 @@ def transfer_landmarks(anchors: SurfaceAnchors, warped_atlas_points: np.ndarray,
                                  extra={"refinement": {"applied": False}})
     ref = refine_landmarks(warped, warped_atlas_points, atlas_faces, patient_points, patient_faces, refine,
                            normals=anchors.normals(warped_atlas_points, atlas_faces),
-                           patient_normals=patient_normals)
+                           patient_normals=patient_normals, patient_tree=patient_tree)
     return project_landmarks(anchors.landmarks, ref.positions, patient_points, patient_faces,
                              extra={"refinement": ref.to_dict()}, refine_shift=ref.shift)
 

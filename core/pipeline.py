@@ -222,7 +222,8 @@ def _labels_stage(atlas, patient, warped, params, notes, geometry: SurfaceGeomet
 class _PoseFree:
     """What the elastic stage and the transfer need that does not depend on the rigid
     pose: the elastic control points (a farthest-point order, similarity-invariant), the
-    patient's elastic side and its vertex graph (None where a stage is off)."""
+    patient's elastic side (whose KD-tree the landmark refinement reuses) and its vertex
+    graph (None where a stage is off)."""
 
     control: np.ndarray | None
     target: ElasticTarget | None
@@ -259,7 +260,7 @@ def _during_rigid(atlas, patient, params, geometry):
 
 
 @contextlib.contextmanager
-def _landmarks_alongside(anchors, warped, atlas, patient, params, geometry, timings):
+def _landmarks_alongside(anchors, warped, atlas, patient, params, geometry, timings, patient_tree=None):
     """Yields a future of the landmark transfer, run on a thread during the block (None
     without ``anchors``); it is waited for on exit, so no thread outlives the block. The two
     overlap well (KD-tree queries and large numpy operations release the GIL): at 650k
@@ -277,7 +278,8 @@ def _landmarks_alongside(anchors, warped, atlas, patient, params, geometry, timi
     def run():
         t0 = time.perf_counter()
         out = transfer_landmarks(anchors, warped, atlas.faces, patient.points, patient.faces,
-                                 refine=params.landmarks, patient_normals=geometry.normals)
+                                 refine=params.landmarks, patient_normals=geometry.normals,
+                                 patient_tree=patient_tree)
         timings["landmarks"] = time.perf_counter() - t0
         return out
 
@@ -369,7 +371,10 @@ def iter_segment(
 
         yield Progress("labels", 0.0, "transferring labels" + (" and landmarks" if landmarks is not None else ""))
         t0 = time.perf_counter()
-        with _landmarks_alongside(landmarks, warped, atlas, patient, params, geometry, timings) as lm:
+        target = pose_free().target
+        # the elastic stage's KD-tree of the patient, unless it was built on a subset
+        tree = target.tree if target is not None and len(target.points) == patient.n_points else None
+        with _landmarks_alongside(landmarks, warped, atlas, patient, params, geometry, timings, tree) as lm:
             transfer, absent, excluded, coverage = _labels_stage(atlas, patient, warped, params, notes,
                                                                  geometry, pose_free().graph)
         timings["labels"] = time.perf_counter() - t0

@@ -461,3 +461,19 @@ def test_a_prepared_target_and_control_points_give_the_same_registration(small_a
                 np.arange(201), np.array([0.5, 1.0])):
         with pytest.raises(RegistrationError, match="control point indices"):
             run_to_end(iter_register_elastic(src, p.points, target=target, control_idx=bad, **kw))
+
+
+def test_control_points_are_picked_once_per_atlas(small_atlas):
+    from atlasseg.core.elastic import control_points
+
+    params = ElasticParams(n_control=150)
+    first = control_points(small_atlas.points, params)
+    assert control_points(small_atlas.points.copy(), params) is first  # same points: kept
+    assert not first.flags.writeable
+    other_seed = control_points(small_atlas.points, ElasticParams(n_control=150, seed=1))
+    assert other_seed is not first and not np.array_equal(other_seed, first)
+    edited = small_atlas.points.copy()
+    edited[int(first[0])] += 50.0  # another atlas
+    again = control_points(edited, params)
+    assert again is not first
+    np.testing.assert_array_equal(again, farthest_point_sampling(edited, 150, seed=0))

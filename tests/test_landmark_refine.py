@@ -170,3 +170,16 @@ def test_each_atlas_of_a_fusion_is_refined_before_fusing(small_atlas):
     assert error(run.landmarks_warped) < error(plain) + 0.1 * anchors.spacing * case.scale
     fused = fuse_landmarks([run], np.ones((1, patient.n_points)), patient, lms, refined=True)
     assert fused.extra["refinement"]["applied"]
+
+
+def test_a_given_patient_tree_gives_the_same_refinement(slid_bumps):
+    """The pipeline hands the elastic stage's KD-tree of the patient to the refinement."""
+    from atlasseg.core.geometry import surface_tree
+    from atlasseg.core.io.markups import LandmarkError
+
+    atlas, a_faces, patient, p_faces, lm, _ = slid_bumps
+    plain = refine_landmarks(lm, atlas, a_faces, patient, p_faces)
+    given = refine_landmarks(lm, atlas, a_faces, patient, p_faces, patient_tree=surface_tree(patient))
+    np.testing.assert_array_equal(plain.positions, given.positions)
+    with pytest.raises(LandmarkError, match="KD-tree holds"):
+        refine_landmarks(lm, atlas, a_faces, patient, p_faces, patient_tree=surface_tree(atlas[:-5]))
