@@ -101,8 +101,8 @@ three right-hand sides is memory-bound, and a second thread on busy cores made t
 slower). Within a round the atlas samples are warped by one GEMM with the round's stored
 float32 kernel matrix (:class:`_FixedPointWarp`), the CG carries the system's solution
 along so that each iteration's spline needs no extra solve, and the final warp of every
-atlas vertex uses float32 kernel values from float32 coordinate differences
-(``kernel="r"``; ~1e-6 of the mesh size off the float64 evaluation).
+atlas vertex uses float32 kernel values from float64 distances (``kernel="r"``; ~1e-6 of
+the mesh size off the float64 evaluation).
 """
 
 from __future__ import annotations
@@ -334,53 +334,39 @@ def _kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, c
                    single: bool = False) -> None:
     """Call ``consume(start, U)`` for row blocks of the (n, k) matrix ``U(|x - c_j|)``.
 
-    In float64, squared distances come from one small GEMM per block,
+    Squared distances come from one small GEMM per block,
     ``[x, |x|^2, 1] @ [-2 c, 1, |c|^2]^T`` (clamped at 0; absolute error ~1e-16 |x|^2, so
-    ~1e-8 |x| in ``r`` at a control point itself), then ``U`` in place. ``single``: ``U``
-    in float32 from float32 coordinate differences, summed per axis (no cancellation: each
-    difference is off by ~1e-7 |x|, so ``r`` is too, near 0 as well), in 55 % of the time
-    (60k points x 2000 controls on 2 threads: 0.57 -> 0.31 s). Only for ``kernel="r"``: the
-    large ``r**2 log r`` terms cancel against the affine part, so that kernel is always
-    evaluated in float64. Blocks have at most ``chunk_size`` rows and about
-    ``_BLOCK_ENTRIES`` entries, with BLAS on one thread; a small thread pool runs them in
-    parallel, each thread reusing its buffers (so ``consume`` must not keep ``U``).
+    ~1e-6 of the mesh size in ``r`` at a control point itself), then ``U`` in place.
+    Blocks have at most ``chunk_size`` rows and about ``_BLOCK_ENTRIES`` entries, with BLAS
+    on one thread; a small thread pool runs them in parallel, each thread reusing one buffer (so
+    ``consume`` must not keep ``U``). ``single``: ``U`` in float32 from the float64
+    squared distances (no cancellation), about half the time; ~1e-6 relative. Only for
+    ``kernel="r"``: the large ``r**2 log r`` terms cancel against the affine part, so that
+    kernel is always evaluated in float64.
     """
     single = single and kernel == "r"
     n, k = len(x), len(c)
     rows = max(1, min(int(chunk_size), _BLOCK_ENTRIES // max(k, 1)))
-    if single:
-        x32 = x.astype(np.float32)
-        c32 = np.ascontiguousarray(c.T, dtype=np.float32)  # (3, k)
+    c_aug = np.empty((5, k))
+    c_aug[:3] = -2.0 * c.T
+    c_aug[3] = 1.0
+    c_aug[4] = np.einsum("ij,ij->i", c, c)
+    x_aug = np.empty((n, 5))
+    x_aug[:, :3] = x
+    x_aug[:, 3] = np.einsum("ij,ij->i", x, x)
+    x_aug[:, 4] = 1.0
 
-        def block(start: int) -> None:
-            xb = x32[start : start + rows]
-            m = len(xb)
-            d = _buffer(rows * k, np.float32)[: m * k].reshape(m, k)
-            t = _buffer(rows * k, np.float32, key="tmp32")[: m * k].reshape(m, k)
-            np.subtract(xb[:, 0, None], c32[0][None, :], out=d)
-            np.multiply(d, d, out=d)
-            for a in (1, 2):
-                np.subtract(xb[:, a, None], c32[a][None, :], out=t)
-                np.multiply(t, t, out=t)
-                np.add(d, t, out=d)
-            consume(start, np.sqrt(d, out=d))
-    else:
-        c_aug = np.empty((5, k))
-        c_aug[:3] = -2.0 * c.T
-        c_aug[3] = 1.0
-        c_aug[4] = np.einsum("ij,ij->i", c, c)
-        x_aug = np.empty((n, 5))
-        x_aug[:, :3] = x
-        x_aug[:, 3] = np.einsum("ij,ij->i", x, x)
-        x_aug[:, 4] = 1.0
-
-        def block(start: int) -> None:
-            xb = x_aug[start : start + rows]
-            m = len(xb)
-            d = _buffer(rows * k)[: m * k].reshape(m, k)
-            np.matmul(xb, c_aug, out=d)
-            np.maximum(d, 0.0, out=d)
-            consume(start, _kernel_inplace(d, kernel))
+    def block(start: int) -> None:
+        xb = x_aug[start : start + rows]
+        m = len(xb)
+        d = _buffer(rows * k)[: m * k].reshape(m, k)
+        np.matmul(xb, c_aug, out=d)
+        np.maximum(d, 0.0, out=d)
+        if single:
+            d32 = _buffer(rows * k, np.float32)[: m * k].reshape(m, k)
+            d32[...] = d
+            d = d32
+        consume(start, _kernel_inplace(d, kernel))
 
     starts = range(0, n, rows)
     workers = n_threads()
