@@ -590,7 +590,7 @@ def transfer_labels(
         graph = patient_graph(faces, n)
     elif graph.shape != (n, n):
         raise MeshValidationError(f"the given vertex graph is {graph.shape[0]}x{graph.shape[1]}, "
-                          f"the patient has {n} vertices")
+                                  f"the patient has {n} vertices")
     n_filled = n_islands = 0
     if p.cleanup:
         labels, dist_score, n_filled, n_islands = _cleanup(
