@@ -17,9 +17,10 @@ from typing import Callable, Iterable
 import numpy as np
 
 from atlasseg.app.units import ARBITRARY, file_units
-from atlasseg.core import graph, paint
-from atlasseg.core.history import History, LabelEdit, Step, make_edit
+from atlasseg.core import graph
 from atlasseg.core.io import read_color_table, read_mesh, write_color_table, write_mesh
+from atlasseg.core.labels import paint
+from atlasseg.core.labels.history import History, LabelEdit, Step, make_edit
 from atlasseg.core.mesh import UNLABELLED, Label, LabelledMesh, LabelTable, palette_color
 
 #: point array holding, for each vertex of a merged group, the member label it had before

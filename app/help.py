@@ -132,10 +132,10 @@ def render_pictures(out: str | Path | None = None, size=(480, 380)) -> list[Path
     """Render the five step pictures from the bundled data into ``out`` (default: resources/help)."""
     from atlasseg.core.bundled import default_atlas, sample_patient
     from atlasseg.core.io import read_mesh
-    from atlasseg.core.params import preset_params
-    from atlasseg.core.pipeline import iter_segment
     from atlasseg.core.progress import run_to_end
-    from atlasseg.core.render import render_mesh
+    from atlasseg.core.runs.params import preset_params
+    from atlasseg.core.runs.pipeline import iter_segment
+    from atlasseg.core.runs.render import render_mesh
 
     out = Path(out) if out is not None else help_dir()
     out.mkdir(parents=True, exist_ok=True)
@@ -146,7 +146,7 @@ def render_pictures(out: str | Path | None = None, size=(480, 380)) -> list[Path
                          size=size, anatomical=True),
              render_mesh(_coverage_mesh(atlas), out / STEPS[1][0], size=size, anatomical=True)]
     from atlasseg.core.mesh import LabelledMesh
-    from atlasseg.core.render import anatomical_rotation
+    from atlasseg.core.runs.render import anatomical_rotation
 
     result = run_to_end(iter_segment(atlas, patient, preset_params("fast")))
     mesh = result.mesh

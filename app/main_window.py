@@ -75,7 +75,7 @@ from atlasseg.app.workspaces import ORDER, WORKSPACES, WorkspaceManager
 from atlasseg.core.bundled import resource_path
 from atlasseg.core.errors import AtlassegError
 from atlasseg.core.io import COLOR_TABLE_FORMATS, READ_FORMATS
-from atlasseg.core.io.volumes import VOLUME_FORMATS, is_volume_path
+from atlasseg.core.volumes.reading import VOLUME_FORMATS, is_volume_path
 
 ICONS = resource_path("icons")
 MAX_RECENT = 10
@@ -493,7 +493,7 @@ class MainWindow(QtWidgets.QMainWindow):
 
         if self.interactive:
             return volume_open.open_volume_dialog(self, path)
-        from atlasseg.core.io.volumes import read_volume
+        from atlasseg.core.volumes.reading import read_volume
 
         volume = read_volume(path)
         model = volume_open.VolumePreview(volume)

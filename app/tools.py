@@ -20,7 +20,7 @@ import numpy as np
 from PySide6 import QtCore, QtGui
 
 from atlasseg.app.viewport import Pick, Viewport
-from atlasseg.core import paint
+from atlasseg.core.labels import paint
 
 CLICK_SLOP = 4  # pixels: press and release closer than this are a click
 MOVE_INTERVAL_MS = 15

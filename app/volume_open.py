@@ -4,7 +4,7 @@
 the surface at a threshold, the full surface at the end). :class:`VolumeOpenDialog` shows
 the scan's grid and value range, a threshold slider (with a spin box) that redraws the
 preview surface while dragging (throttled), and builds the full-resolution
-:class:`~atlasseg.core.volume_surface.BoneSurface` when accepted; ``dialog.surface`` holds it
+:class:`~atlasseg.core.volumes.surface.BoneSurface` when accepted; ``dialog.surface`` holds it
 (its ``mesh`` is the LabelledMesh the rest of the GUI uses, in the scan's LPS mm).
 
 :func:`open_volume_dialog` reads the scan (one-line errors in a message box) and runs the
@@ -20,8 +20,13 @@ import numpy as np
 from PySide6 import QtCore, QtWidgets
 
 from atlasseg.core.errors import AtlassegError
-from atlasseg.core.io.volumes import Volume
-from atlasseg.core.volume_surface import BoneSurface, SurfaceParams, bone_surface, suggest_threshold
+from atlasseg.core.volumes.reading import Volume
+from atlasseg.core.volumes.surface import (
+    BoneSurface,
+    SurfaceParams,
+    bone_surface,
+    suggest_threshold,
+)
 
 #: the preview grid has at most this many voxels along its longest axis
 PREVIEW_MAX_DIM = 96
@@ -184,7 +189,7 @@ class VolumeOpenDialog(QtWidgets.QDialog):
 def open_volume_dialog(parent, path, *, series: str | None = None) -> tuple[Volume, BoneSurface] | None:
     """Read the scan at ``path`` and run :class:`VolumeOpenDialog`; (Volume, BoneSurface), or
     None if cancelled or unreadable (the one-line reason is shown)."""
-    from atlasseg.core.io.volumes import read_volume
+    from atlasseg.core.volumes.reading import read_volume
 
     try:
         volume = read_volume(path, series=series)

@@ -35,10 +35,10 @@ FAST = {"preset": "fast", "elastic": {"n_control": 300, "rounds": 1},
 SEGMENT_LOOP = r"""
 import json, sys, time
 from pathlib import Path
-from atlasseg.core.outputs import build_report, write_outputs
+from atlasseg.core.runs.outputs import build_report, write_outputs
 from atlasseg.core.io import read_mesh
-from atlasseg.core.params import SegmentParams
-from atlasseg.core.pipeline import segment
+from atlasseg.core.runs.params import SegmentParams
+from atlasseg.core.runs.pipeline import segment
 atlas_path, config, out = sys.argv[1], sys.argv[2], Path(sys.argv[3])
 params = SegmentParams.from_json(config)
 atlas = read_mesh(atlas_path, require_labels=True)
@@ -55,7 +55,7 @@ print(json.dumps({"loop_s": time.perf_counter() - t0}))
 
 def _make_cohort(d: Path, quick: bool) -> tuple[Path, Path, list[Path], str]:
     from atlasseg.core.io import write_mesh
-    from atlasseg.core.validate import CaseSpec, make_case
+    from atlasseg.core.runs.validate import CaseSpec, make_case
     from tests.helpers import decimated_atlas
 
     n_atlas, n_patient, n_cases = (6000, 3000, 4) if quick else (12000, 8000, 6)
@@ -139,7 +139,7 @@ def _cases_in_flight(outdir: Path) -> float:
 
 
 def run(quick: bool = False) -> str:
-    from atlasseg.core.batch import default_workers
+    from atlasseg.core.runs.batch import default_workers
 
     py = sys.executable
     cli = [py, "-m", "atlasseg"]

@@ -78,7 +78,7 @@ def _median_ms(fn, trials: int) -> tuple[float, float]:
 
 
 def _core_rows(doc, trials: int, rng) -> list:
-    from atlasseg.core import paint
+    from atlasseg.core.labels import paint
 
     adj, pts = doc.adjacency, doc.points
     seeds = rng.integers(doc.n_points, size=trials)

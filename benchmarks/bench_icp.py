@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from atlasseg.core.rigid import RigidParams, quaternion_to_matrix, register_rigid
+from atlasseg.core.registration.rigid import RigidParams, quaternion_to_matrix, register_rigid
 
 SHARED = Path(os.environ.get("ATLASSEG_SHARED", ROOT.parent / "shared")) / "data"
 PARTS_DIR = SHARED / "bodyparts3d-skull"

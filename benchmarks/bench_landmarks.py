@@ -2,7 +2,7 @@
 
 Data: ``../shared/data/mouse-ct`` (micro-CT of 5 inbred strains with 45 manual cranial
 landmarks each; see its SOURCE.md). Each scan's bone surface is extracted at the bone
-threshold (40, uint8) in the scan's LPS millimetres (:mod:`atlasseg.core.volume_surface`,
+threshold (40, uint8) in the scan's LPS millimetres (:mod:`atlasseg.core.volumes.surface`,
 flying edges with the exact affine), keeping the cranium (components of at least 30 % of the
 bone voxels: the hemimandibles go) and decimated to ``N_POINTS`` vertices. The landmark files
 are LPS mm, so they sit on these surfaces as read (mean distance about 0.05-0.09 mm, half a
@@ -20,7 +20,7 @@ Rows
   beside ours. The refinement's parameters were chosen on A_J -> C57BL6_J and A_J -> DBA_2J;
   CAST_EIJ and FVB_NJ are held out.
 * **leave-one-out multi-atlas**: the other 4 strains (each with its own manual landmarks)
-  fused onto the fifth (:func:`atlasseg.core.fusion.segment_multi`; each atlas's landmarks
+  fused onto the fifth (:func:`atlasseg.core.runs.fusion.segment_multi`; each atlas's landmarks
   refined before the fusion). ``--no-refine`` runs this table without the refinement too.
 
 Times are wall-clock per pair (registration + transfer, not the surface extraction) on the
@@ -59,7 +59,7 @@ def load_strain(name: str, n_points: int = N_POINTS):
     """(surface mesh labelled 1 = cranium, manual LandmarkSet) of one strain."""
     from atlasseg.core.io.markups import read_landmarks
     from atlasseg.core.mesh import Label, LabelledMesh, LabelTable
-    from atlasseg.core.volume_surface import SurfaceParams, read_scan_surface
+    from atlasseg.core.volumes.surface import SurfaceParams, read_scan_surface
 
     _, surf = read_scan_surface(MOUSE / f"{name}.nii.gz", params=SurfaceParams(
         threshold=THRESHOLD, min_component_fraction=0.3, target_points=n_points))
@@ -78,7 +78,7 @@ def single_template(data, params=None):
         evaluate_landmarks,
         transfer_landmarks,
     )
-    from atlasseg.core.pipeline import segment
+    from atlasseg.core.runs.pipeline import segment
 
     atlas, lm = data[TEMPLATE]
     anchors = attach_landmarks(atlas.points, atlas.faces, lm)
@@ -106,9 +106,9 @@ def leave_one_out(data, params=None, workers: int = 1, refine: bool = True):
     """Rows (strain, fused mean, median, max, mean spread, seconds, dropped) for 4 -> 1."""
     from dataclasses import replace
 
-    from atlasseg.core.fusion import FusionParams, segment_multi
     from atlasseg.core.landmarks import NO_REFINE, attach_landmarks, evaluate_landmarks
-    from atlasseg.core.params import SegmentParams
+    from atlasseg.core.runs.fusion import FusionParams, segment_multi
+    from atlasseg.core.runs.params import SegmentParams
 
     rows = []
     for target in STRAINS:

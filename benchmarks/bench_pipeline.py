@@ -99,9 +99,9 @@ def alpaca_recipe(atl, patient_points, *, seed=0, cpd_points=CPD_POINTS):
 
 
 def run(quick: bool = False) -> str:
-    from atlasseg.core.params import SegmentParams, paper_params
-    from atlasseg.core.pipeline import segment
-    from atlasseg.core.validate import CaseSpec, make_case
+    from atlasseg.core.runs.params import SegmentParams, paper_params
+    from atlasseg.core.runs.pipeline import segment
+    from atlasseg.core.runs.validate import CaseSpec, make_case
 
     atl = atlas()
     n_cases = 2 if quick else 5

@@ -84,7 +84,7 @@ def _mouse_surfaces(tmp: Path):
 def run(quick: bool = False) -> str:
     from atlasseg.core.io import write_mesh
     from atlasseg.core.mesh import LabelledMesh
-    from atlasseg.core.validate import CaseSpec, make_case
+    from atlasseg.core.runs.validate import CaseSpec, make_case
 
     atl = atlas()
     atlas_path = ROOT / "resources" / "skull_atlas.vtp"

@@ -88,7 +88,7 @@ def _available_bytes() -> int:
 def _case(method: str, n_fit: int, n_eval: int, data_path: str) -> dict:
     import resource
 
-    from atlasseg.core.elastic import farthest_point_sampling, fit_tps
+    from atlasseg.core.registration.elastic import farthest_point_sampling, fit_tps
 
     data = np.load(data_path)
     pts, held, centre = data["points"], data["held"], data["centre"]

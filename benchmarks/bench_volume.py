@@ -26,10 +26,10 @@ import json, sys, time
 t0 = time.perf_counter()
 from atlasseg.core.bundled import default_atlas
 from atlasseg.core.io import read_mesh, write_mesh
-from atlasseg.core.io.volumes import read_volume, write_labelmap
-from atlasseg.core.labelmap import labelmap_from_surface
-from atlasseg.core.pipeline import segment
-from atlasseg.core.volume_surface import bone_surface
+from atlasseg.core.volumes.reading import read_volume, write_labelmap
+from atlasseg.core.volumes.labelmap import labelmap_from_surface
+from atlasseg.core.runs.pipeline import segment
+from atlasseg.core.volumes.surface import bone_surface
 t = {}
 atlas = read_mesh(default_atlas(), require_labels=True)
 s = time.perf_counter(); vol = read_volume(sys.argv[1]); t["read"] = time.perf_counter() - s
@@ -54,7 +54,7 @@ def _ct_row(label, ct, tmp: Path) -> list:
     import SimpleITK as sitk
     import slicerio
 
-    from atlasseg.core.labelmap import labelmap_accuracy
+    from atlasseg.core.volumes.labelmap import labelmap_accuracy
 
     path = tmp / f"{label}.nii.gz"
     sitk.WriteImage(ct.volume.to_sitk(), str(path))
@@ -73,8 +73,8 @@ def _ct_row(label, ct, tmp: Path) -> list:
 
 def _mouse_rows() -> list:
     from atlasseg.core.graph import components
-    from atlasseg.core.io.volumes import read_volume
-    from atlasseg.core.volume_surface import bone_surface, suggest_threshold
+    from atlasseg.core.volumes.reading import read_volume
+    from atlasseg.core.volumes.surface import bone_surface, suggest_threshold
 
     rows = []
     for path in sorted((SHARED / "mouse-ct").glob("*.nii.gz")):
@@ -128,7 +128,7 @@ def picture(path: str) -> dict:
     import SimpleITK as sitk
     import slicerio
 
-    from atlasseg.core.labelmap import labelmap_accuracy
+    from atlasseg.core.volumes.labelmap import labelmap_accuracy
     from tests.synthetic_ct import make_synthetic_ct
 
     ct = make_synthetic_ct(spacing=1.0, seed=7)

@@ -50,6 +50,43 @@ def check_normals(normals, points: np.ndarray, name: str, per: str, *,
     return out
 
 
+def check_faces(faces, n_points: int, name: str = "faces", *, allow_empty: bool = True,
+                error: type[Exception] = AtlassegError) -> np.ndarray:
+    """``faces`` as an (m, 3) int64 array of indices into ``n_points`` vertices, or ``error``.
+
+    The one face check of every algorithm (rigid, elastic, transfer). An empty array, or one
+    of shape (0,), gives an empty (0, 3) array unless ``allow_empty`` is False.
+
+    Parameters
+    ----------
+    faces : array-like (m, 3) of integers
+    n_points : int
+        Number of vertices the indices refer to.
+    name : str
+        Used in the message ("patient faces must be ...").
+    error : exception class raised on bad input (default AtlassegError)
+    """
+    try:
+        f = np.asarray(faces)
+    except (TypeError, ValueError) as exc:
+        raise error(f"{name} are not integer indices: {exc}") from None
+    if f.size == 0:
+        if not allow_empty:
+            raise error(f"{name}: the mesh has no faces")
+        return np.empty((0, 3), dtype=np.int64)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise error(f"{name} must be an (m, 3) array, got shape {f.shape}")
+    if not (np.issubdtype(f.dtype, np.integer)
+            or (np.issubdtype(f.dtype, np.floating) and np.isfinite(f).all()
+                and np.array_equal(f, np.round(f)))):
+        raise error(f"{name} are not integer indices (dtype {f.dtype})")
+    f = f.astype(np.int64, copy=False)
+    lo, hi = int(f.min()), int(f.max())
+    if lo < 0 or hi >= n_points:
+        raise error(f"{name} index vertices outside 0..{n_points - 1} (found {lo if lo < 0 else hi})")
+    return f
+
+
 def face_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(m, 3) face normals scaled by twice the face area (not unit length).
 

@@ -1,7 +1,7 @@
 """The names of the parameter presets: the one list, importable without the numerics.
 
-:data:`atlasseg.core.params.PRESETS` maps each of these names to the function building its
-:class:`~atlasseg.core.params.SegmentParams`; the command line's ``--preset`` choices and the
+:data:`atlasseg.core.runs.params.PRESETS` maps each of these names to the function building its
+:class:`~atlasseg.core.runs.params.SegmentParams`; the command line's ``--preset`` choices and the
 ``preset`` field's choices come from here, so that building the parser (``atlasseg --help``)
 imports neither scipy nor the registration modules.
 """

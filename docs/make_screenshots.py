@@ -50,7 +50,7 @@ def _send(widget, kind, pos, held=QtCore.Qt.MouseButton.LeftButton):
 
 def main(out: Path) -> None:
     from atlasseg.core.bundled import default_atlas, sample_patient
-    from atlasseg.core.params import preset_params
+    from atlasseg.core.runs.params import preset_params
 
     out.mkdir(parents=True, exist_ok=True)
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])

@@ -18,7 +18,7 @@ import csv
 from pathlib import Path
 
 from atlasseg.core.io import read_mesh, write_color_table, write_mesh
-from atlasseg.core.parts import Part, atlas_from_parts
+from atlasseg.core.labels.parts import Part, atlas_from_parts
 
 ROOT = Path(__file__).resolve().parents[1]  # the checkout: resources/ and ../shared/data
 

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from atlasseg.core.io.volumes import Volume
 from atlasseg.core.mesh import LabelledMesh, LabelTable
+from atlasseg.core.volumes.reading import Volume
 
 BONE_HU, TISSUE_HU, AIR_HU = 1200, 40, -1000
 

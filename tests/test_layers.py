@@ -128,18 +128,25 @@ def test_unchanged_copy_keeps_every_contract(package_copy):
     ("plants", "contract"),
     [
         ([("core.mesh", "import PySide6.QtCore")], "atlasseg.core never imports Qt"),
-        ([("core.evaluate", "import atlasseg.app.viewport")], "atlasseg.core never imports Qt"),
+        ([("core.runs.evaluate", "import atlasseg.app.viewport")], "atlasseg.core never imports Qt"),
         ([("core.graph", "import atlasseg.core.io")], "core layers"),
-        ([("core.io.ply", "from atlasseg.core import pipeline")], "core layers"),
-        ([("core.rigid", "from atlasseg.core.cli import main")], "the algorithms import no front end"),
-        ([("core.paint", "import atlasseg.core.render")], "the algorithms import no front end"),
+        ([("core.io.ply", "from atlasseg.core.runs import pipeline")], "core layers"),
+        ([("core.io.ply", "import atlasseg.core.volumes.reading")], "core layers"),
+        ([("core.registration.rigid.icp", "from atlasseg.core.cli import main")],
+         "the algorithms import no front end"),
+        ([("core.labels.paint", "import atlasseg.core.runs.render")], "the algorithms import no front end"),
+        ([("core.volumes.surface", "import atlasseg.core.runs.render")],
+         "the algorithms import no front end"),
+        ([("core.landmarks.transfer", "import atlasseg.core.registration.elastic")], "core layers"),
+        ([("core.runs.pipeline", "import atlasseg.core.cli.main")], "core layers"),
         ([("app.segment.review", "from PySide6 import QtCore")], "the GUI's model"),
         ([("app.document", "import pyvistaqt")], "the GUI's model"),
-        ([("core.paint", "import atlasseg.core.history"),
-          ("core.history", "import atlasseg.core.paint")], "no import cycle"),
+        ([("core.labels.paint", "import atlasseg.core.labels.history"),
+          ("core.labels.history", "import atlasseg.core.labels.paint")], "no import cycle"),
     ],
-    ids=["core-qt", "core-app", "foundation-io", "io-orchestration", "algorithm-cli",
-         "algorithm-render", "review-qt", "document-pyvistaqt", "sibling-cycle"],
+    ids=["core-qt", "core-app", "foundation-io", "io-runs", "io-volumes", "algorithm-cli",
+         "algorithm-render", "volumes-runs", "landmarks-registration", "runs-cli", "review-qt",
+         "document-pyvistaqt", "sibling-cycle"],
 )
 def test_planted_violation_is_caught(package_copy, plants, contract):
     for module, line in plants:
@@ -164,10 +171,10 @@ def test_no_import_cycle_in_the_package():
 
 
 def test_cycle_check_finds_a_planted_cycle(package_copy):
-    plant(package_copy / "atlasseg", "core.paint", "import atlasseg.core.history")
-    plant(package_copy / "atlasseg", "core.history", "import atlasseg.core.paint")
+    plant(package_copy / "atlasseg", "core.labels.paint", "import atlasseg.core.labels.history")
+    plant(package_copy / "atlasseg", "core.labels.history", "import atlasseg.core.labels.paint")
     found = import_cycles(package_copy)
-    assert ["atlasseg.core.history", "atlasseg.core.paint"] in found["cycles"]
+    assert ["atlasseg.core.labels.history", "atlasseg.core.labels.paint"] in found["cycles"]
 
 
 def test_gui_model_imports_without_qt_at_run_time():

@@ -12,7 +12,7 @@ STAGE_CHOICES = ("input", "rigid", "elastic", "labels")
 
 
 def add_arguments(parser) -> None:
-    from atlasseg.core.params import PRESETS
+    from atlasseg.core.runs.params import PRESETS
 
     g = parser.add_argument_group("segmentation")
     g.add_argument("--run", action="store_true",
@@ -29,7 +29,7 @@ def params_from(args):
     """SegmentParams from --preset / --config / --seed (as ``atlasseg segment`` builds them)."""
     from dataclasses import replace
 
-    from atlasseg.core.params import SegmentParams, preset_params
+    from atlasseg.core.runs.params import SegmentParams, preset_params
 
     base = preset_params(args.seg_preset) if getattr(args, "seg_preset", None) else None
     if getattr(args, "seg_config", None):

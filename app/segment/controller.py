@@ -23,18 +23,18 @@ from atlasseg.app.segment import export, review
 from atlasseg.app.segment.worker import GeneratorWorker, ThreadRunner
 from atlasseg.core.bundled import default_atlas, sample_patient
 from atlasseg.core.errors import AtlassegError
-from atlasseg.core.evaluate import Evaluation
 from atlasseg.core.io import read_mesh
 from atlasseg.core.mesh import LabelledMesh
-from atlasseg.core.params import SegmentParams
-from atlasseg.core.pipeline import (
+from atlasseg.core.progress import Progress
+from atlasseg.core.runs.evaluate import Evaluation
+from atlasseg.core.runs.params import SegmentParams
+from atlasseg.core.runs.pipeline import (
     STAGES,
     SegmentResult,
     StageResult,
     iter_segment,
     with_stage_labels,
 )
-from atlasseg.core.progress import Progress
 
 DEFAULT_ATLAS = default_atlas()
 DEFAULT_PATIENT = sample_patient()
@@ -146,7 +146,7 @@ def _run_generator(atlas_source, patient_source, params: SegmentParams, landmark
 def _run_multi_generator(atlas_sources, patient_source, params: SegmentParams, fusion=None):
     """Several atlases (paths): each registered on its own, labels voted and landmarks fused
     (``core.fusion``); returns (first atlas, patient, FusedResult, fused landmarks or None)."""
-    from atlasseg.core.fusion import iter_segment_multi
+    from atlasseg.core.runs.fusion import iter_segment_multi
 
     yield Progress("input", 0.0, f"reading {len(atlas_sources)} atlases")
     atlases = []
@@ -416,8 +416,8 @@ class SegmentController(QtCore.QObject):
     def write_labelmap(self, path: str | Path) -> Path:
         """The (corrected) labels on the scan's voxel grid (``.seg.nrrd``, ``.nii.gz``, ``.nrrd``;
         atomic); raises AtlassegError without a scan patient."""
-        from atlasseg.core.io.volumes import check_labelmap_output
-        from atlasseg.core.outputs import write_scan_labelmap
+        from atlasseg.core.runs.outputs import write_scan_labelmap
+        from atlasseg.core.volumes.reading import check_labelmap_output
 
         mesh = self._need_result()
         if self.run is None or self.run.scan is None:

@@ -1,6 +1,6 @@
 """One CT slice plane with the label map overlaid, as a triangle mesh for a Viewport.
 
-Qt-free. :func:`slice_mesh` turns slice ``k`` of a scan (a :class:`~atlasseg.core.io.volumes.Volume`)
+Qt-free. :func:`slice_mesh` turns slice ``k`` of a scan (a :class:`~atlasseg.core.volumes.reading.Volume`)
 into a grid of voxel-centre points in the scan's LPS mm (oblique directions included), two
 triangles per voxel square, coloured by the CT value (a bone window) with the label map's
 colours blended over the labelled voxels.

@@ -17,9 +17,9 @@ import numpy as np
 
 from atlasseg.app.segment.review import label_rows
 from atlasseg.core.errors import MeshWriteError
-from atlasseg.core.evaluate import Evaluation
 from atlasseg.core.io import check_writable, write_mesh, write_text_atomic
 from atlasseg.core.mesh import LabelledMesh, LabelTable
+from atlasseg.core.runs.evaluate import Evaluation
 
 
 def save_result(mesh: LabelledMesh, path: str | Path) -> list[Path]:

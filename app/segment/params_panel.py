@@ -21,7 +21,7 @@ from typing import Any
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from atlasseg.core.errors import AtlassegError, ConfigError
-from atlasseg.core.params import PRESETS, SECTIONS, SegmentParams, preset_params
+from atlasseg.core.runs.params import PRESETS, SECTIONS, SegmentParams, preset_params
 
 SECTION_TITLES = {"": "General", "rigid": "Rigid registration (ICP)",
                   "elastic": "Elastic registration (thin-plate spline)", "transfer": "Label transfer",

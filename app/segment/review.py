@@ -10,9 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from atlasseg.core.evaluate import Evaluation, evaluate_meshes
 from atlasseg.core.graph import vertex_areas
 from atlasseg.core.mesh import LabelledMesh
+from atlasseg.core.runs.evaluate import Evaluation, evaluate_meshes
 
 #: viridis at 9 stops (perceptually uniform, colour-blind safe)
 VIRIDIS = np.array([

@@ -9,7 +9,7 @@ from PySide6 import QtCore, QtWidgets
 from atlasseg.app.segment.params_panel import ParamsPanel
 from atlasseg.core.errors import AtlassegError
 from atlasseg.core.io import READ_FORMATS
-from atlasseg.core.io.volumes import VOLUME_FORMATS, is_volume_path
+from atlasseg.core.volumes.reading import VOLUME_FORMATS, is_volume_path
 
 MESH_FILTER = "Meshes ({})".format(" ".join(f"*{s}" for s in READ_FORMATS))
 SCAN_FILTER = "Meshes and scans ({})".format(" ".join(f"*{s}" for s in READ_FORMATS + VOLUME_FORMATS))
@@ -113,7 +113,7 @@ class RunPanel(QtWidgets.QWidget):
         self.advanced.setToolTip("Show every parameter of the run (the defaults suit most skulls)")
         self.advanced.toggled.connect(self.set_advanced)
         self.preset = QtWidgets.QComboBox()
-        from atlasseg.core.params import PRESETS
+        from atlasseg.core.runs.params import PRESETS
 
         self.preset.addItems(list(PRESETS))
         self.preset.setToolTip("default: atlasseg's choice; paper: the paper's settings; fast: a quick look")

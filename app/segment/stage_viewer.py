@@ -30,7 +30,7 @@ from PySide6 import QtCore, QtWidgets
 
 from atlasseg.app.segment import review
 from atlasseg.app.segment.views import CameraLink, SegmentViewport
-from atlasseg.core.pipeline import STAGES
+from atlasseg.core.runs.pipeline import STAGES
 
 PATIENT_GREY = (205, 200, 190)
 #: the atlas frame's view: left-lateral-anterior, +z up (as core.render's anatomical view)
@@ -350,7 +350,7 @@ class StageViewer(QtWidgets.QWidget):
         if run is None or run.scan is None:
             return None
         if refresh or self._labelmap is None or self._labelmap[0] is not run:
-            from atlasseg.core.labelmap import labelmap_from_surface
+            from atlasseg.core.volumes.labelmap import labelmap_from_surface
 
             volume, surf = run.scan
             mesh = self.controller.result_mesh()

@@ -6,7 +6,6 @@ import sys
 import time
 from pathlib import Path
 
-from atlasseg.core.batch import SUMMARY_NAME, CaseOutcome, run_batch
 from atlasseg.core.cli.common import (
     EXIT_FAILED_CASES,
     EXIT_INTERRUPTED,
@@ -16,6 +15,7 @@ from atlasseg.core.cli.common import (
     params_from_args,
     with_threads,
 )
+from atlasseg.core.runs.batch import SUMMARY_NAME, CaseOutcome, run_batch
 
 
 class BatchProgress:

@@ -113,7 +113,7 @@ def with_threads(func):
         n = getattr(args, "threads", None)
         if n is not None:
             n = parse_threads(n, "--threads")
-            from atlasseg.core.batch import THREAD_ENV
+            from atlasseg.core.runs.batch import THREAD_ENV
 
             for key in set(THREAD_ENV) | {ENV}:
                 os.environ[key] = str(n)
@@ -127,7 +127,7 @@ def params_from_args(args):
     """SegmentParams from --preset, --config, --no-elastic and --seed."""
     from dataclasses import replace
 
-    from atlasseg.core.params import SegmentParams, preset_params
+    from atlasseg.core.runs.params import SegmentParams, preset_params
 
     base = preset_params(args.preset) if getattr(args, "preset", None) else None
     if getattr(args, "config", None):

@@ -15,8 +15,8 @@ def add_parser(sub) -> None:
 
 
 def _cmd_evaluate(args) -> int:
-    from atlasseg.core.evaluate import evaluate_meshes, format_evaluation
     from atlasseg.core.io import read_mesh, write_text_atomic
+    from atlasseg.core.runs.evaluate import evaluate_meshes, format_evaluation
 
     pred = read_mesh(args.predicted, require_labels=True)
     truth = read_mesh(args.truth, require_labels=True)

@@ -52,7 +52,7 @@ def mesh_summary(mesh) -> dict:
 
 def _cmd_info(args) -> int:
     from atlasseg.core.io import read_mesh
-    from atlasseg.core.io.volumes import is_volume_path
+    from atlasseg.core.volumes.reading import is_volume_path
 
     if is_volume_path(args.file):  # a scan or a DICOM folder
         from atlasseg.core.cli.volume import cmd_volume_info

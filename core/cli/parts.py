@@ -29,7 +29,7 @@ def add_parser(sub) -> None:
 
 def _cmd_atlas_from_parts(args) -> int:
     from atlasseg.core.io import write_mesh
-    from atlasseg.core.parts import iter_atlas_from_parts, load_parts, read_names_csv
+    from atlasseg.core.labels.parts import iter_atlas_from_parts, load_parts, read_names_csv
     from atlasseg.core.progress import run_to_end
 
     check_labelled_output(args.output)

@@ -16,7 +16,7 @@ def add_parser(sub) -> None:
 
 def _cmd_render(args) -> int:
     from atlasseg.core.io import check_writable
-    from atlasseg.core.render import render_any
+    from atlasseg.core.runs.render import render_any
 
     check_writable(args.output)
     if not Path(args.output).suffix.lower() == ".png":

@@ -62,7 +62,7 @@ def _start_reading(args):
     from concurrent.futures import ThreadPoolExecutor
 
     from atlasseg.core.io import read_mesh
-    from atlasseg.core.io.volumes import is_volume_path
+    from atlasseg.core.volumes.reading import is_volume_path
 
     try:
         atlas_paths = expand_atlases(args.atlas)
@@ -93,9 +93,14 @@ def _cmd_segment(args) -> int:
     from atlasseg.core.io import check_writable
     from atlasseg.core.io.markups import write_landmarks
     from atlasseg.core.landmarks import atlas_anchors, landmarks_output_path
-    from atlasseg.core.outputs import build_report, scan_report, write_outputs, write_scan_labelmap
-    from atlasseg.core.pipeline import segment
-    from atlasseg.core.render import write_stage_files
+    from atlasseg.core.runs.outputs import (
+        build_report,
+        scan_report,
+        write_outputs,
+        write_scan_labelmap,
+    )
+    from atlasseg.core.runs.pipeline import segment
+    from atlasseg.core.runs.render import write_stage_files
 
     params = params_from_args(args)
     check_labelled_output(args.output)
@@ -165,12 +170,12 @@ def check_landmarks_out(path, anchors) -> None:
 
 def _segment_multi(args, params, atlas_paths) -> int:
     """Several atlases: each registered on its own, labels voted, landmarks fused."""
-    from atlasseg.core import outputs
     from atlasseg.core.errors import AtlassegError
-    from atlasseg.core.fusion import FusionParams, segment_multi
     from atlasseg.core.io import read_mesh
     from atlasseg.core.io.markups import write_landmarks
     from atlasseg.core.landmarks import atlas_anchors, landmarks_output_path
+    from atlasseg.core.runs import outputs
+    from atlasseg.core.runs.fusion import FusionParams, segment_multi
 
     if args.landmarks:
         raise AtlassegError("--landmarks overrides the landmarks of a single atlas; with several atlases put "

@@ -44,7 +44,7 @@ def add_parser(sub) -> None:
 
 def _cmd_validate(args) -> int:
     from atlasseg.core.io import read_mesh, write_mesh, write_text_atomic
-    from atlasseg.core.validate import (
+    from atlasseg.core.runs.validate import (
         MISSING_MODES,
         CaseScore,
         default_specs,
@@ -71,7 +71,7 @@ def _cmd_validate(args) -> int:
         raise AtlassegError("--atlas-deform must be >= 0")
     atlas = read_mesh(args.atlas, require_labels=True)
     from atlasseg.core.landmarks import atlas_anchors
-    from atlasseg.core.validate import perturbed_atlases
+    from atlasseg.core.runs.validate import perturbed_atlases
 
     anchors = atlas_anchors(atlas, args.atlas, args.landmarks)
     others = perturbed_atlases(atlas, args.atlases, args.atlas_deform, seed=args.seed + 1000)

@@ -26,7 +26,7 @@ def add_scan_options(p) -> None:
 
 
 def surface_params_from_args(args):
-    from atlasseg.core.volume_surface import TARGET_POINTS, SurfaceParams
+    from atlasseg.core.volumes.surface import TARGET_POINTS, SurfaceParams
 
     points = getattr(args, "surface_points", None)
     return SurfaceParams(threshold=getattr(args, "threshold", None),
@@ -38,7 +38,7 @@ def surface_params_from_args(args):
 # info
 # ---------------------------------------------------------------------------------------
 def volume_summary(volume) -> dict:
-    from atlasseg.core.volume_surface import suggest_threshold
+    from atlasseg.core.volumes.surface import suggest_threshold
 
     lo, hi = volume.value_range()
     thr, how = suggest_threshold(volume)
@@ -63,7 +63,7 @@ def cmd_volume_info(args) -> int:
     """``atlasseg info`` of a scan or a DICOM folder (the series, then the chosen one)."""
     from pathlib import Path
 
-    from atlasseg.core.io.volumes import choose_series, list_dicom_series, read_volume
+    from atlasseg.core.volumes.reading import choose_series, list_dicom_series, read_volume
 
     path = Path(args.file)
     series = getattr(args, "series", None)
@@ -137,8 +137,8 @@ def add_parser(sub) -> None:
 def _cmd_atlas_from_labelmap(args) -> int:
     from atlasseg.core.cli.common import check_labelled_output
     from atlasseg.core.io import write_mesh
-    from atlasseg.core.io.volumes import read_labelmap
-    from atlasseg.core.labelmap import atlas_from_labelmap
+    from atlasseg.core.volumes.labelmap import atlas_from_labelmap
+    from atlasseg.core.volumes.reading import read_labelmap
 
     check_labelled_output(args.output)
     vol, table = read_labelmap(args.labelmap, names=args.names)
@@ -157,7 +157,7 @@ def _cmd_atlas_from_labelmap(args) -> int:
 def check_scan_args(args) -> None:
     """Refuse, before any work, --labelmap without a scan or to an unwritable/unknown path."""
     from atlasseg.core.errors import AtlassegError
-    from atlasseg.core.io.volumes import check_labelmap_output, is_volume_path
+    from atlasseg.core.volumes.reading import check_labelmap_output, is_volume_path
 
     if not is_volume_path(args.patient):
         given = [opt for opt, value in (("--threshold", getattr(args, "threshold", None)),
@@ -180,8 +180,8 @@ def check_scan_args(args) -> None:
 def read_patient(args, on_event=None):
     """(patient mesh, scan) where scan is None for a mesh, else (Volume, BoneSurface)."""
     from atlasseg.core.io import read_mesh
-    from atlasseg.core.io.volumes import is_volume_path
-    from atlasseg.core.volume_surface import read_scan_surface
+    from atlasseg.core.volumes.reading import is_volume_path
+    from atlasseg.core.volumes.surface import read_scan_surface
 
     if not is_volume_path(args.patient):
         return read_mesh(args.patient), None

@@ -12,7 +12,7 @@ from PySide6 import QtCore, QtGui, QtWidgets
 
 from atlasseg.core.io import read_mesh, write_mesh
 from atlasseg.core.mesh import LabelledMesh
-from atlasseg.core.params import SegmentParams, preset_params
+from atlasseg.core.runs.params import SegmentParams, preset_params
 from tests.helpers import RESOURCES
 
 LEFT = QtCore.Qt.MouseButton.LeftButton
@@ -80,7 +80,7 @@ def visible_vertices(win, key: str, rng, count: int, margin: int = 40) -> np.nda
 @pytest.fixture(scope="module")
 def case_files(tmp_path_factory):
     """A ~2.5k-vertex atlas, a synthetic ~3k-vertex patient and its truth, as files."""
-    from atlasseg.core.validate import CaseSpec, make_case
+    from atlasseg.core.runs.validate import CaseSpec, make_case
     from tests.helpers import decimated_atlas
 
     atlas = decimated_atlas(read_mesh(RESOURCES / "skull_atlas.vtp", require_labels=True), 2500)

@@ -24,7 +24,7 @@ def seg(make_window):
 
 
 def test_several_atlases_reach_fusion(seg, qtbot, case_files, tmp_path, monkeypatch):
-    import atlasseg.core.fusion as fusion
+    import atlasseg.core.runs.fusion as fusion
     from atlasseg.core.io import read_mesh, write_mesh
     from atlasseg.core.io.markups import LandmarkSet, write_landmarks
 

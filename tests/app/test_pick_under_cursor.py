@@ -54,8 +54,8 @@ def open_at_default_size(win, path, key="atlas"):
 def segmented_result(tmp_path, default_atlas_path, sample_patient_path):
     """The sample patient in its own units, labelled by the bundled atlas (a real run)."""
     from atlasseg.core.io import read_mesh, write_mesh
-    from atlasseg.core.params import SegmentParams
-    from atlasseg.core.pipeline import segment
+    from atlasseg.core.runs.params import SegmentParams
+    from atlasseg.core.runs.pipeline import segment
 
     atlas = read_mesh(default_atlas_path, require_labels=True)
     patient = read_mesh(sample_patient_path)

@@ -28,7 +28,7 @@ def scan_files(tmp_path_factory):
     from atlasseg.core.io import write_mesh
     from atlasseg.core.io.markups import LandmarkSet, write_landmarks
     from atlasseg.core.mesh import Label, LabelTable
-    from atlasseg.core.volume_surface import bone_surface
+    from atlasseg.core.volumes.surface import bone_surface
 
     c = centre_of_grid(balls([[0, 0, 0]], [1]))
     vol = balls([c + [-4, 0, 0], c + [6, 0, 0]], [8.0, 6.0], noise=20.0)
@@ -55,7 +55,7 @@ def seg(make_window):
 
 
 def test_open_scan_segment_and_export_labelmap(seg, qtbot, scan_files, tmp_path, dialogs):
-    from atlasseg.core.io.volumes import read_labelmap, read_volume
+    from atlasseg.core.volumes.reading import read_labelmap, read_volume
 
     win, wf = seg
     # a scan chosen in the Segment dock's patient row opens as the patient document
@@ -144,7 +144,7 @@ def test_labelmap_needs_a_scan_patient(seg, tmp_path):
 def test_open_dicom_folder_as_the_patient(make_window, tmp_path):
     """File > Open DICOM folder… (here open_file on the folder): the same surface in the same
     LPS mm as the NIfTI path."""
-    from atlasseg.core.volume_surface import bone_surface
+    from atlasseg.core.volumes.surface import bone_surface
     from tests.synthetic_ct import write_dicom_series
 
     c = centre_of_grid(balls([[0, 0, 0]], [1], shape=(12, 24, 24)))

@@ -15,8 +15,8 @@ pytestmark = pytest.mark.gui
 from PySide6 import QtCore
 
 from atlasseg.core.errors import AtlassegError, ConfigError
-from atlasseg.core.params import SECTIONS, SegmentParams, preset_params
 from atlasseg.core.progress import Progress
+from atlasseg.core.runs.params import SECTIONS, SegmentParams, preset_params
 
 
 # ----------------------------------------------------------------------------- params panel
@@ -241,7 +241,7 @@ def test_cli_run_stage_screenshot(qtbot, tmp_path):
     """``atlasseg-gui --atlas A --patient P --run --stage labels --screenshot out.png``."""
     from atlasseg.app.__main__ import STARTUP_HOOKS, main
     from atlasseg.core.io import read_mesh, write_mesh
-    from atlasseg.core.validate import CaseSpec, make_case
+    from atlasseg.core.runs.validate import CaseSpec, make_case
     from tests.helpers import RESOURCES, decimated_atlas
 
     atlas = decimated_atlas(read_mesh(RESOURCES / "skull_atlas.vtp", require_labels=True), 2000)

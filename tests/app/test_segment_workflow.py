@@ -17,8 +17,8 @@ pytestmark = pytest.mark.gui
 from PySide6 import QtWidgets
 
 from atlasseg.core.io import read_color_table, read_mesh
-from atlasseg.core.params import preset_params
 from atlasseg.core.progress import Progress
+from atlasseg.core.runs.params import preset_params
 from tests.app.gui_helpers import RUN_TIMEOUT, run_and_wait, small_params
 from tests.helpers import RESOURCES, ROOT, distinctive, label_pixels
 

@@ -1,0 +1,451 @@
+"""Several atlases on one patient: register each, vote the labels locally, fuse landmarks.
+
+:func:`iter_segment_multi` runs the whole pipeline (:func:`~atlasseg.core.runs.pipeline.iter_segment`)
+once per atlas, in worker processes when there are cores to spare (each worker's BLAS/OpenMP
+threads are capped at ``cores // workers``), and then:
+
+1. **Drops outliers.** An atlas whose rigid fit failed, or whose final residual (median
+   distance from the patient vertices to its warped surface) is more than
+   ``drop_factor`` times the median residual of all atlases, is left out with a warning
+   (the best atlas is always kept).
+2. **Votes the labels per patient vertex.** Atlas ``a`` gives vertex ``v`` its final label with the
+   weight ``w_a(v) = exp(-d^2 / 2 sigma^2) * max(0, n_v . n_a)^2 * (0.25 + 0.75 c_a(v))``:
+   ``d`` is the distance from ``v`` to the nearest warped atlas vertex, ``n_v . n_a`` the
+   agreement of the patient's and the warped atlas's vertex normals there, ``c_a(v)`` the
+   atlas's own transfer confidence, and ``sigma`` the median over the vertices of the best
+   atlas's ``d`` (at least half a patient edge). The weights are averaged over the one-ring of each
+   vertex (``smooth_passes`` times), so an atlas that fits a region well wins that region.
+   The winner's share of the total weight is the vertex's ``confidence``: how strongly
+   the atlases agree.
+3. **Fuses landmarks** (atlases with landmarks; matched by label). Each atlas's landmarks
+   are first refined locally on the patient (``SegmentParams.landmarks``,
+   :func:`~atlasseg.core.landmarks.refine_landmarks`). Per landmark, the
+   per-atlas predictions on the warped atlases are reduced to their geometric median;
+   predictions farther from it than ``max(median + 3 * 1.4826 * MAD, 2 * patient edge)``
+   of their distances (``geometry.robust_cutoff``) are
+   rejected; the rest are averaged with the atlases' global weights (``method="mean"``)
+   or their median is kept (``method="median"``); the result is put on the patient surface
+   by closest point. The RMS distance of the kept predictions from the fused one is the
+   landmark's ``spread``.
+
+Label ids are taken to mean the same structure in every atlas; the first atlas's label
+table is used, extended by any label only another atlas has.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, replace
+from typing import Any, Generator, Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from atlasseg.core.errors import AtlassegError
+from atlasseg.core.geometry import median_edge_length, robust_cutoff, smooth_normals, vertex_normals
+from atlasseg.core.io.markups import LandmarkSet
+from atlasseg.core.landmarks import (
+    LandmarkTransfer,
+    SurfaceAnchors,
+    project_landmarks,
+    refine_landmarks,
+)
+from atlasseg.core.mesh import Label, LabelledMesh, LabelTable
+from atlasseg.core.progress import Progress, run_to_end
+from atlasseg.core.runs.params import SegmentParams
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """Options of the multi-atlas fusion (see the module docstring).
+
+    Attributes
+    ----------
+    drop_factor : float
+        An atlas whose residual exceeds this multiple of the median residual is dropped.
+    smooth_passes : int
+        One-ring averaging passes of the per-vertex weights.
+    landmark_method : "mean" or "median"
+        Weighted mean after outlier rejection, or the median of the kept predictions.
+    workers : int or None
+        Worker processes (None: one per atlas, at most the cores; 1: in this process).
+    vote_on : "final" or "raw"
+        The labels each atlas votes with: its cleaned final labels (default), or its plain
+        nearest-neighbour labels after the elastic stage ("raw"; better on small atlases of
+        a few thousand vertices, where the cleanup costs accuracy, worse on the 60k atlas).
+    """
+
+    drop_factor: float = 2.5
+    smooth_passes: int = 2
+    landmark_method: str = "mean"
+    workers: int | None = None
+    vote_on: str = "final"
+
+    def __post_init__(self) -> None:
+        if self.landmark_method not in ("mean", "median"):
+            raise AtlassegError(f"landmark fusion method must be 'mean' or 'median', got {self.landmark_method!r}")
+        if self.vote_on not in ("raw", "final"):
+            raise AtlassegError(f"vote_on must be 'raw' or 'final', got {self.vote_on!r}")
+        if not self.drop_factor > 1:
+            raise AtlassegError(f"drop_factor must be > 1, got {self.drop_factor}")
+
+
+@dataclass(frozen=True, eq=False)
+class AtlasRun:
+    """One atlas's registration onto the patient, reduced to what the fusion needs.
+
+    Attributes
+    ----------
+    name : str
+    labels, confidence : (n_patient,) final labels and transfer confidence
+    distance : (n_patient,) distance to the nearest warped atlas vertex
+    normal_agreement : (n_patient,) dot product of patient and warped-atlas normals there
+    residual : float  median of ``distance``
+    rigid : dict  the rigid record (``RigidResult.to_dict()``)
+    rigid_failed : bool
+    landmarks_warped : (k, 3) or None  the atlas landmarks on the warped atlas (locally refined)
+    landmark_labels : tuple of str
+    timings : dict ; warnings : tuple of str
+    """
+
+    name: str
+    labels: np.ndarray
+    confidence: np.ndarray
+    distance: np.ndarray
+    normal_agreement: np.ndarray
+    residual: float
+    rigid: dict
+    rigid_failed: bool
+    table: LabelTable
+    landmarks_warped: np.ndarray | None
+    landmark_labels: tuple[str, ...]
+    timings: dict
+    warnings: tuple[str, ...]
+    warped_points: np.ndarray | None = None
+    raw_labels: np.ndarray | None = None
+
+
+def iter_run_atlas(name: str, atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None,
+                   anchors: SurfaceAnchors | None = None, keep_warped: bool = False):
+    """Generator: the pipeline with one atlas, reduced to an :class:`AtlasRun`; its landmarks
+    are refined locally on the patient as ``params.landmarks`` says."""
+    from atlasseg.core.runs.pipeline import iter_segment
+
+    result = yield from iter_segment(atlas, patient, params)
+    warped = result.stages["labels"].atlas_points
+    tree = cKDTree(warped)
+    dist, idx = tree.query(patient.points, workers=-1)
+    n_p = smooth_normals(result.patient_normals, patient.faces, 1)
+    n_a = vertex_normals(warped, atlas.faces)
+    dots = (n_p * n_a[idx]).sum(axis=1)
+    if np.median(dots) < 0:  # one of the meshes is wound the other way round
+        dots = -dots
+    lm = anchors.positions(warped, atlas.faces) if anchors is not None else None
+    refine = result.params.landmarks
+    if lm is not None and refine.enabled:
+        lm = refine_landmarks(lm, warped, atlas.faces, patient.points, patient.faces, refine,
+                              normals=anchors.normals(warped, atlas.faces),
+                              patient_normals=result.patient_normals).positions
+    return AtlasRun(
+        name=name, labels=result.mesh.labels.astype(np.int32), confidence=result.transfer.confidence.astype(np.float32),
+        distance=dist.astype(np.float32), normal_agreement=dots.astype(np.float32), residual=float(np.median(dist)),
+        rigid=result.rigid.to_dict(), rigid_failed=bool(result.rigid.failed), table=atlas.table,
+        landmarks_warped=lm, landmark_labels=anchors.landmarks.labels if anchors is not None else (),
+        timings=dict(result.timings), warnings=tuple(result.warnings),
+        warped_points=warped if keep_warped else None,
+        raw_labels=result.stages["elastic"].patient_labels.astype(np.int32),
+    )
+
+
+def _pool_run(name, atlas, patient, params, anchors):
+    return run_to_end(iter_run_atlas(name, atlas, patient, params, anchors))
+
+
+def _cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+@dataclass(frozen=True, eq=False)
+class MultiAtlasResult:
+    """The fused segmentation of one patient by several atlases.
+
+    Attributes
+    ----------
+    mesh : LabelledMesh  the patient with fused ``label``, ``confidence`` (agreement) and
+        ``distance`` (to the nearest warped vertex of the winning atlases)
+    runs : tuple of AtlasRun  every atlas, in the order given
+    used : tuple of str  names of the atlases that voted
+    dropped : dict  name -> reason
+    weights : dict  name -> share of the total vote weight
+    landmarks : LandmarkTransfer or None
+    """
+
+    mesh: LabelledMesh
+    runs: tuple[AtlasRun, ...]
+    used: tuple[str, ...]
+    dropped: dict
+    weights: dict
+    landmarks: LandmarkTransfer | None
+    timings: dict
+    params: SegmentParams
+    fusion: FusionParams
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def best(self) -> AtlasRun:
+        """The used atlas with the smallest residual."""
+        used = [r for r in self.runs if r.name in self.used]
+        return min(used, key=lambda r: r.residual)
+
+    def report(self) -> dict[str, Any]:
+        counts = self.mesh.label_counts()
+        return {
+            "atlasseg_report": 1,
+            "multi_atlas": True,
+            "params": self.params.to_dict(),
+            "config_hash": self.params.config_hash(),
+            "fusion": {"drop_factor": self.fusion.drop_factor, "smooth_passes": self.fusion.smooth_passes,
+                       "landmark_method": self.fusion.landmark_method},
+            "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+            "atlases": [
+                {"name": r.name, "rigid_rms": r.rigid.get("rms"), "rigid_scale": r.rigid.get("scale"),
+                 "rigid_failed": r.rigid_failed, "residual": r.residual, "weight": self.weights.get(r.name, 0.0),
+                 "used": r.name in self.used, "dropped": self.dropped.get(r.name),
+                 "timings_s": {k: round(v, 4) for k, v in r.timings.items()}}
+                for r in self.runs
+            ],
+            "dropped": dict(self.dropped),
+            "rigid": self.best.rigid,
+            "patient": {"points": self.mesh.n_points, "faces": self.mesh.n_faces},
+            "labels": [{"id": lid, "name": self.mesh.table.name_of(lid), "vertices": int(n)}
+                       for lid, n in sorted(counts.items())],
+            "mean_confidence": float(np.mean(self.mesh.point_data["confidence"])),
+            "unlabelled_vertices": int(counts.get(0, 0)),
+            "landmarks": self.landmarks.to_dict() if self.landmarks is not None else None,
+            "warnings": list(self.warnings),
+        }
+
+
+def merged_table(tables: Sequence[LabelTable]) -> LabelTable:
+    """The first table, extended by labels (by id) only later tables have."""
+    first = tables[0]
+    have = {lab.id for lab in first}
+    extra: list[Label] = []
+    for t in tables[1:]:
+        for lab in t:
+            if lab.id not in have:
+                extra.append(lab)
+                have.add(lab.id)
+    return LabelTable(list(first) + extra) if extra else first
+
+
+def choose_atlases(runs: Sequence[AtlasRun], drop_factor: float) -> tuple[list[AtlasRun], dict[str, str]]:
+    """The atlases that vote, and ``{name: reason}`` of those dropped (never all of them)."""
+    dropped: dict[str, str] = {}
+    for r in runs:
+        if r.rigid_failed:
+            dropped[r.name] = f"rigid fit failed ({r.rigid.get('message', '')})"
+    ok = [r for r in runs if r.name not in dropped]
+    if ok:
+        ref = float(np.median([r.residual for r in ok]))
+        for r in ok:
+            if r.residual > drop_factor * max(ref, 1e-12):
+                dropped[r.name] = f"residual {r.residual:.4g} is {r.residual / ref:.1f}x the median {ref:.4g}"
+    used = [r for r in runs if r.name not in dropped]
+    if not used:
+        best = min(runs, key=lambda r: r.residual)
+        dropped.pop(best.name, None)
+        used = [best]
+    return used, dropped
+
+
+def vote_weights(runs: Sequence[AtlasRun], patient: LabelledMesh, smooth_passes: int = 2) -> np.ndarray:
+    """(a, n) per-atlas, per-vertex vote weights (module docstring, step 2)."""
+    d = np.stack([r.distance for r in runs]).astype(np.float64)
+    spacing = median_edge_length(patient.points, patient.faces) or 1.0
+    sigma = max(float(np.median(d.min(axis=0))), 0.5 * spacing)
+    cos = np.clip(np.stack([r.normal_agreement for r in runs]).astype(np.float64), 0.0, 1.0)
+    conf = np.stack([r.confidence for r in runs]).astype(np.float64)
+    w = np.exp(-0.5 * (d / sigma) ** 2) * cos**2 * (0.25 + 0.75 * conf) + 1e-9
+    if smooth_passes > 0 and patient.n_faces:
+        from atlasseg.core.graph import adjacency
+
+        adj = adjacency(patient.faces, patient.n_points)
+        deg = np.asarray(adj.sum(axis=1)).ravel() + 1.0
+        for _ in range(int(smooth_passes)):
+            w = (w + (adj @ w.T).T) / deg
+    return w
+
+
+def vote_labels(runs: Sequence[AtlasRun], weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted vote: (n,) int32 winning labels and (n,) float32 winner's weight share."""
+    labels = np.stack([r.labels for r in runs])  # (a, n)
+    total = weights.sum(axis=0)
+    best = np.zeros(labels.shape[1], dtype=np.int32)
+    best_w = np.full(labels.shape[1], -1.0)
+    for lab in np.unique(labels):
+        s = np.where(labels == lab, weights, 0.0).sum(axis=0)
+        better = s > best_w
+        best[better] = lab
+        best_w[better] = s[better]
+    return best, (best_w / np.maximum(total, 1e-300)).astype(np.float32)
+
+
+def geometric_median(points: np.ndarray, iterations: int = 50) -> np.ndarray:
+    """(3,) geometric median of (a, 3) points (Weiszfeld)."""
+    m = np.median(points, axis=0)
+    for _ in range(iterations):
+        r = np.linalg.norm(points - m, axis=1)
+        if np.any(r < 1e-12):
+            return points[np.argmin(r)].copy()
+        w = 1.0 / r
+        new = (points * w[:, None]).sum(0) / w.sum()
+        if np.linalg.norm(new - m) < 1e-12:
+            return new
+        m = new
+    return m
+
+
+def fuse_points(preds: np.ndarray, weights: np.ndarray, floor: float, method: str = "mean"
+                ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Robust fusion of one landmark's (a, 3) predictions.
+
+    Returns the fused (3,) point, the (a,) bool mask of the kept predictions, and their RMS
+    distance from the fused point (the spread).
+    """
+    if len(preds) == 1:
+        return preds[0].copy(), np.ones(1, dtype=bool), 0.0
+    m = geometric_median(preds)
+    r = np.linalg.norm(preds - m, axis=1)
+    cut = max(robust_cutoff(r, 3.0), floor)  # median + 3 robust sigmas of the distances
+    keep = r <= cut
+    if method == "median":
+        fused = geometric_median(preds[keep])
+    else:
+        w = weights[keep]
+        fused = (preds[keep] * w[:, None]).sum(0) / w.sum()
+    spread = float(np.sqrt(np.mean(np.sum((preds[keep] - fused) ** 2, axis=1))))
+    return fused, keep, spread
+
+
+def fuse_landmarks(runs: Sequence[AtlasRun], weights: np.ndarray, patient: LabelledMesh,
+                   template: LandmarkSet, method: str = "mean", *, refined: bool = False
+                   ) -> LandmarkTransfer | None:
+    """Fuse the per-atlas landmark predictions (module docstring, step 3); ``refined`` says
+    (in the report) whether they were refined locally per atlas."""
+    have = [(i, r) for i, r in enumerate(runs) if r.landmarks_warped is not None]
+    if not have:
+        return None
+    spacing = median_edge_length(patient.points, patient.faces) or 1.0
+    tree = cKDTree(patient.points)
+    out = np.zeros((len(template), 3))
+    spread = np.zeros(len(template))
+    n_kept = np.zeros(len(template), dtype=int)
+    for j, label in enumerate(template.labels):
+        preds, ws = [], []
+        for i, r in have:
+            if label in r.landmark_labels:
+                p = r.landmarks_warped[r.landmark_labels.index(label)]
+                preds.append(p)
+                ws.append(weights[i, tree.query(p)[1]])
+        preds_a = np.asarray(preds)
+        fused, keep, spread[j] = fuse_points(preds_a, np.asarray(ws), 2.0 * spacing, method)
+        out[j] = fused
+        n_kept[j] = int(keep.sum())
+    extra = {"atlases_with_landmarks": [r.name for _, r in have], "predictions_kept": n_kept.tolist(),
+             "refinement": {"applied": bool(refined), "per_atlas": True}}
+    return project_landmarks(template, out, patient.points, patient.faces, spread=spread, extra=extra)
+
+
+def iter_segment_multi(
+    atlases: Sequence[tuple[str, LabelledMesh, SurfaceAnchors | None]], patient: LabelledMesh,
+    params: SegmentParams | None = None, fusion: FusionParams | None = None,
+) -> Generator[Progress, None, MultiAtlasResult]:
+    """Segment ``patient`` with every atlas and fuse (see the module docstring).
+
+    Parameters
+    ----------
+    atlases : sequence of (name, atlas mesh, anchors or None)
+        ``anchors`` are the atlas landmarks attached to that atlas
+        (:func:`~atlasseg.core.landmarks.attach_landmarks`).
+    patient : LabelledMesh (n vertices)
+
+    Yields
+    ------
+    Progress, one stage per atlas and a ``fusion`` stage.
+    """
+    params = params or SegmentParams()
+    fusion = fusion or FusionParams()
+    if not atlases:
+        raise AtlassegError("no atlas given")
+    names = [a[0] for a in atlases]
+    if len(set(names)) != len(names):
+        raise AtlassegError(f"atlas names must be unique: {names}")
+    t_all = time.perf_counter()
+    workers = fusion.workers or min(len(atlases), _cores())
+    workers = max(1, min(int(workers), len(atlases)))
+    runs: dict[str, AtlasRun] = {}
+    if workers == 1:
+        for i, (name, atlas, anchors) in enumerate(atlases):
+            gen = iter_run_atlas(name, atlas, patient, params, anchors)
+            try:
+                while True:
+                    ev = next(gen)
+                    if isinstance(ev, Progress):
+                        yield Progress(ev.stage, ev.fraction, f"atlas {i + 1}/{len(atlases)} {name}: {ev.message}")
+            except StopIteration as stop:
+                runs[name] = stop.value
+    else:
+        from atlasseg.core.runs.batch import limited_thread_env
+
+        yield Progress("atlases", 0.0, f"registering {len(atlases)} atlases in {workers} processes")
+        with limited_thread_env(max(1, _cores() // workers)):
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        try:
+            futures = {pool.submit(_pool_run, name, atlas, patient, params, anchors): name
+                       for name, atlas, anchors in atlases}
+            for k, fut in enumerate(as_completed(futures), start=1):
+                runs[futures[fut]] = fut.result()
+                yield Progress("atlases", k / len(atlases), f"atlas {futures[fut]} registered")
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+    ordered = tuple(runs[n] for n in names)
+    t_reg = time.perf_counter() - t_all
+
+    yield Progress("fusion", 0.0, "voting labels")
+    t0 = time.perf_counter()
+    used, dropped = choose_atlases(ordered, fusion.drop_factor)
+    notes = [f"atlas {n} dropped: {why}" for n, why in dropped.items()]
+    weights = vote_weights(used, patient, fusion.smooth_passes)
+    voters = used
+    if fusion.vote_on == "raw" and all(r.raw_labels is not None for r in used):
+        voters = [replace(r, labels=r.raw_labels) for r in used]
+    labels, agreement = vote_labels(voters, weights)
+    share = weights.sum(axis=1) / weights.sum()
+    dist = np.min(np.stack([r.distance for r in used]), axis=0)
+    table = merged_table([r.table for r in ordered])
+    mesh = LabelledMesh(patient.points, patient.faces, labels, table,
+                        {"confidence": agreement, "distance": dist.astype(np.float32)})
+    lm = None
+    template = next((a[2].landmarks for a in atlases if a[2] is not None), None)
+    if template is not None:
+        lm = fuse_landmarks(used, weights, patient, template, fusion.landmark_method,
+                            refined=params.landmarks.enabled)
+    for r in used:
+        notes.extend(f"atlas {r.name}: {w}" for w in r.warnings if "unlabelled" not in w)
+    timings = {"registration": t_reg, "fusion": time.perf_counter() - t0, "total": time.perf_counter() - t_all}
+    yield Progress("fusion", 1.0, f"{len(used)} of {len(ordered)} atlases voted in {timings['total']:.2f} s")
+    return MultiAtlasResult(mesh, ordered, tuple(r.name for r in used), dropped,
+                            {r.name: float(s) for r, s in zip(used, share)}, lm, timings, params, fusion,
+                            tuple(notes))
+
+
+def segment_multi(atlases, patient, params=None, fusion=None, on_event=None) -> MultiAtlasResult:
+    """Blocking :func:`iter_segment_multi`."""
+    return run_to_end(iter_segment_multi(atlases, patient, params, fusion), on_event)

@@ -1,0 +1,286 @@
+"""From a scan to a bone surface: threshold, keep the large components, flying edges.
+
+The threshold is in the scan's units. CT in Hounsfield units defaults to
+:data:`CT_BONE_HU` (300 HU: above soft tissue and blood, below cancellous and cortical bone);
+data that is not in HU (e.g. uint8 micro-CT) defaults to Otsu's threshold of the histogram.
+
+Bone voxels are those ``>= threshold``; their 26-connected components smaller than
+``min_component_fraction`` of all bone voxels (noise, table, loose specks) are dropped, so
+that separate pieces of real size (two hemimandibles) stay. The iso-surface at the threshold
+is extracted by VTK's flying edges on the scan's own index grid and mapped to the scan's LPS
+millimetres with its exact affine (oblique directions included), as Slicer writes models.
+Optional windowed-sinc smoothing (volume preserving) and decimation to a target vertex
+count follow (quadric clustering first for meshes far above the target, then quadric
+decimation). The result is the same :class:`LabelledMesh` the mesh path uses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Generator
+
+import numpy as np
+
+from atlasseg.core.mesh import LabelledMesh
+from atlasseg.core.progress import Progress
+from atlasseg.core.threads import vtk_smp
+from atlasseg.core.volumes.reading import Volume, VolumeError
+
+#: Default bone threshold for CT in Hounsfield units.
+CT_BONE_HU = 300.0
+#: Default target vertex count of the bone surface.
+TARGET_POINTS = 150_000
+
+
+@dataclass(frozen=True)
+class SurfaceParams:
+    """Options of :func:`iter_bone_surface`.
+
+    threshold : value (scan units) a bone voxel reaches; None = CT default or Otsu.
+    min_component_fraction : components with fewer voxels than this fraction of all bone
+        voxels are dropped.
+    smooth_iterations : windowed-sinc iterations (0 = no smoothing).
+    target_points : decimate to about this many vertices (0 = no decimation).
+    """
+
+    threshold: float | None = None
+    min_component_fraction: float = 0.01
+    smooth_iterations: int = 0
+    smooth_passband: float = 0.1
+    target_points: int = TARGET_POINTS
+
+
+@dataclass(frozen=True, eq=False)
+class BoneSurface:
+    """The bone surface of a scan and the voxels it encloses.
+
+    mesh : LabelledMesh (unlabelled) in the scan's LPS millimetres.
+    mask : (nk, nj, ni) bool, bone voxels (>= threshold) in the kept components.
+    threshold : the threshold used; method : ``"given"``, ``"CT default"`` or ``"Otsu"``.
+    components : (kept, total) 26-connected bone components.
+    """
+
+    mesh: LabelledMesh
+    mask: np.ndarray
+    threshold: float
+    method: str
+    components: tuple[int, int]
+
+    def __repr__(self) -> str:
+        return (f"BoneSurface(points={self.mesh.n_points}, threshold={self.threshold:g} ({self.method}), "
+                f"bone voxels={int(self.mask.sum())}, components={self.components[0]}/{self.components[1]})")
+
+
+def otsu_threshold(values: np.ndarray, bins: int = 256) -> float:
+    """Otsu's threshold of ``values`` (any shape): maximises the between-class variance."""
+    values = np.asarray(values)
+    if values.size > 4_000_000:  # a regular subsample is enough for a histogram
+        values = values.ravel()[:: values.size // 4_000_000]
+    lo, hi = float(values.min()), float(values.max())
+    if hi <= lo:
+        return lo
+    if values.dtype.kind in "iu" and hi - lo < bins:
+        edges = np.arange(lo, hi + 2) - 0.5
+    else:
+        edges = np.linspace(lo, hi, bins + 1)
+    hist, edges = np.histogram(values, bins=edges)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    w0 = np.cumsum(hist).astype(np.float64)
+    w1 = w0[-1] - w0
+    m0 = np.cumsum(hist * centres)
+    mu0 = m0 / np.maximum(w0, 1)
+    mu1 = (m0[-1] - m0) / np.maximum(w1, 1)
+    between = w0 * w1 * (mu0 - mu1) ** 2
+    k = int(np.argmax(between[:-1]))
+    return float(edges[k + 1])  # voxels >= this value are the upper class
+
+
+def suggest_threshold(volume: Volume) -> tuple[float, str]:
+    """(threshold, method): :data:`CT_BONE_HU` for HU data, else Otsu's threshold."""
+    if volume.units == "HU":
+        return CT_BONE_HU, "CT default"
+    return otsu_threshold(volume.array), "Otsu"
+
+
+def bone_mask(volume: Volume, threshold: float, min_component_fraction: float = 0.01
+              ) -> tuple[np.ndarray, tuple[int, int]]:
+    """(mask, (kept, total)): voxels >= threshold in 26-connected components of at least
+    ``min_component_fraction`` of all such voxels. Raises :class:`VolumeError` when nothing
+    or everything is above the threshold."""
+    from scipy import ndimage
+
+    arr = volume.array
+    above = arr >= threshold
+    n_above = int(np.count_nonzero(above))
+    lo, hi = volume.value_range()
+    sug, how = suggest_threshold(volume)
+    unit = " HU" if volume.units == "HU" else ""
+    name = volume.source or "the scan"
+    if n_above == 0:
+        raise VolumeError(f"{name}: no voxel reaches the threshold {threshold:g}{unit} (values "
+                          f"{lo:g} to {hi:g}); try --threshold {sug:g} ({how})")
+    if n_above >= 0.99 * arr.size:
+        raise VolumeError(f"{name}: the threshold {threshold:g}{unit} takes {n_above / arr.size:.1%} of "
+                          f"the volume (values {lo:g} to {hi:g}), no bone surface; try --threshold "
+                          f"{sug:g} ({how})")
+    comp, n = ndimage.label(above, structure=np.ones((3, 3, 3), dtype=bool))
+    del above
+    sizes = np.bincount(comp.ravel(), minlength=n + 1)
+    sizes[0] = 0
+    keep = sizes >= max(min_component_fraction * n_above, 1)
+    mask = keep[comp]
+    del comp
+    return mask, (int(keep.sum()), int(n))
+
+
+def iter_bone_surface(volume: Volume, params: SurfaceParams | None = None, **overrides
+                      ) -> Generator[Progress, None, BoneSurface]:
+    """Yield :class:`Progress` while extracting the bone surface of ``volume``; return a
+    :class:`BoneSurface`. Keyword overrides replace fields of ``params``."""
+    from dataclasses import replace
+
+    params = replace(params or SurfaceParams(), **overrides)
+    if params.threshold is None:
+        threshold, method = suggest_threshold(volume)
+    else:
+        threshold, method = float(params.threshold), "given"
+    yield Progress("surface", 0.0, f"threshold {threshold:g} ({method})")
+    mask, comps = bone_mask(volume, threshold, params.min_component_fraction)
+    yield Progress("surface", 0.3, f"{int(mask.sum())} bone voxels in {comps[0]} of {comps[1]} components")
+    poly = _flying_edges(volume, mask, threshold)
+    yield Progress("surface", 0.6, f"flying edges: {poly.GetNumberOfPoints()} vertices")
+    if params.smooth_iterations > 0:
+        poly = _smooth(poly, params.smooth_iterations, params.smooth_passband)
+    if params.target_points and poly.GetNumberOfPoints() > params.target_points:
+        poly = _decimate(poly, params.target_points)
+        yield Progress("surface", 0.9, f"decimated to {poly.GetNumberOfPoints()} vertices")
+    mesh = _to_mesh(poly, volume)
+    yield Progress("surface", 1.0, f"bone surface: {mesh.n_points} vertices")
+    return BoneSurface(mesh, mask, threshold, method, comps)
+
+
+def bone_surface(volume: Volume, params: SurfaceParams | None = None, on_event=None, **overrides
+                 ) -> BoneSurface:
+    """Blocking :func:`iter_bone_surface`."""
+    from atlasseg.core.progress import run_to_end
+
+    return run_to_end(iter_bone_surface(volume, params, **overrides), on_event)
+
+
+def _flying_edges(volume: Volume, mask: np.ndarray, threshold: float):
+    """Flying edges at ``threshold`` on the index grid, only around the kept components."""
+    import vtk
+    from vtk.util.numpy_support import numpy_to_vtk
+
+    arr = volume.array
+    below = arr.min()  # some voxel is below the threshold (bone_mask checked)
+    # the voxels of dropped components go below the threshold: they vanish, and the kept
+    # components keep their sub-voxel interpolation (their neighbours are untouched)
+    scal = arr.astype(np.float32) if arr.dtype.kind == "f" and arr.dtype != np.float32 else arr.copy()
+    drop = arr >= threshold
+    drop &= ~mask
+    scal[drop] = below
+    del drop
+    # close the volume's border, so a skull cut by the field of view stays a closed surface
+    for axis in range(3):
+        face = [slice(None)] * 3
+        face[axis] = [0, -1]
+        scal[tuple(face)] = below
+    img = vtk.vtkImageData()
+    ni, nj, nk = volume.size
+    img.SetDimensions(ni, nj, nk)
+    img.SetSpacing(1.0, 1.0, 1.0)
+    img.SetOrigin(0.0, 0.0, 0.0)
+    vals = numpy_to_vtk(np.ascontiguousarray(scal).ravel(), deep=False)
+    img.GetPointData().SetScalars(vals)
+    vtk_smp()
+    fe = vtk.vtkFlyingEdges3D()
+    fe.SetInputData(img)
+    iso = float(np.ceil(threshold)) - 0.5 if arr.dtype.kind in "iu" else float(threshold)
+    fe.SetValue(0, iso)
+    fe.ComputeNormalsOff()
+    fe.ComputeGradientsOff()
+    fe.ComputeScalarsOff()
+    fe.InterpolateAttributesOff()
+    fe.Update()
+    out = vtk.vtkPolyData()
+    out.ShallowCopy(fe.GetOutput())
+    del scal, vals
+    if out.GetNumberOfPoints() == 0:
+        raise VolumeError(f"{volume.source or 'the scan'}: no bone surface at the threshold {threshold:g}")
+    return out
+
+
+def _smooth(poly, iterations: int, passband: float):
+    import vtk
+
+    f = vtk.vtkWindowedSincPolyDataFilter()
+    f.SetInputData(poly)
+    f.SetNumberOfIterations(int(iterations))
+    f.SetPassBand(float(passband))
+    f.NormalizeCoordinatesOn()
+    f.BoundarySmoothingOff()
+    f.FeatureEdgeSmoothingOff()
+    f.NonManifoldSmoothingOn()
+    f.Update()
+    return f.GetOutput()
+
+
+def _decimate(poly, target_points: int):
+    """Quadric decimation to about ``target_points``; larger meshes are first brought near
+    the target by quadric clustering (linear time; quadric decimation alone
+    takes 4 s CPU from 320k to 150k vertices, and minutes from millions)."""
+    import vtk
+
+    if poly.GetNumberOfPoints() > 1.5 * target_points:
+        poly = _cluster(poly, int(1.5 * target_points))  # gives about 1.1-1.3 x the target
+    n = poly.GetNumberOfPoints()
+    if n <= target_points:
+        return poly
+    dec = vtk.vtkQuadricDecimation()
+    dec.SetInputData(poly)
+    dec.SetTargetReduction(max(0.0, min(0.99, 1.0 - target_points / n)))
+    dec.VolumePreservationOn()
+    dec.Update()
+    return dec.GetOutput()
+
+
+def _cluster(poly, target_points: int):
+    """Quadric clustering on a grid whose bins hold about n / target vertices of the surface."""
+    import vtk
+
+    b = np.array(poly.GetBounds())
+    extent = b[1::2] - b[0::2]
+    bin_size = np.sqrt(poly.GetNumberOfPoints() / target_points)  # vertices per area ~ 1/bin^2
+    divisions = np.maximum(1, np.ceil(extent / bin_size)).astype(int)
+    q = vtk.vtkQuadricClustering()
+    q.SetInputData(poly)
+    q.AutoAdjustNumberOfDivisionsOff()
+    q.SetNumberOfDivisions(*[int(d) for d in divisions])
+    q.UseInputPointsOff()
+    q.Update()
+    return q.GetOutput()
+
+
+def _to_mesh(poly, volume: Volume) -> LabelledMesh:
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    ijk = vtk_to_numpy(poly.GetPoints().GetData()).astype(np.float64)
+    faces = vtk_to_numpy(poly.GetPolys().GetConnectivityArray()).astype(np.int64).reshape(-1, 3)
+    used = np.zeros(len(ijk), dtype=bool)
+    used[faces.ravel()] = True
+    if not used.all():  # decimation can leave unused points
+        remap = np.cumsum(used) - 1
+        ijk, faces = ijk[used], remap[faces]
+    return LabelledMesh(volume.world(ijk), faces)
+
+
+def read_scan_surface(path, *, series: str | None = None, downsample: int = 1,
+                      params: SurfaceParams | None = None, on_event=None):
+    """Read a scan (DICOM folder or volume file) and extract its bone surface.
+
+    Returns ``(volume, BoneSurface)``; ``surface.mesh`` is the patient for the pipeline."""
+    from atlasseg.core.volumes.reading import read_volume
+
+    volume = read_volume(path, series=series, downsample=downsample)
+    return volume, bone_surface(volume, params, on_event=on_event)

@@ -1,0 +1,201 @@
+"""Label transfer: FNN / k-NN vote, fill, island removal, confidence (core.transfer)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from atlasseg.core.errors import ConfigError, MeshValidationError
+from atlasseg.core.graph import adjacency
+from atlasseg.core.labels.transfer import TransferParams, TransferResult, transfer_labels
+
+
+@pytest.fixture(scope="module")
+def atlas_and_patient(transfer_bones):
+    """Labelled atlas = five bones of the bundled atlas, each decimated on its own (exact
+    labels: frontal 1, mandible 2, ...); patient = the bones at full resolution, jittered so
+    that no vertex coincides with an atlas vertex (conftest ``transfer_bones``)."""
+    return transfer_bones
+
+
+def test_plain_fnn_is_the_paper_method(atlas_and_patient):
+    sp, sl, tp, tf, truth = atlas_and_patient
+    result = transfer_labels(sp, sl, tp, tf, params=TransferParams(cleanup=False))
+    assert isinstance(result, TransferResult)
+    assert result.labels.dtype == np.int32 and result.labels.shape == (len(tp),)
+    # every vertex takes its nearest donor's label: check against a brute-force reference
+    sample = np.arange(0, len(tp), 97)
+    d = np.linalg.norm(tp[sample, None, :] - sp[None, :, :], axis=2)
+    np.testing.assert_array_equal(result.labels[sample], sl[np.argmin(d, axis=1)])
+    np.testing.assert_allclose(result.distance[sample], d.min(axis=1), rtol=1e-5)
+    assert result.n_filled == 0 and result.n_islands_removed == 0
+    assert np.mean(result.labels == truth) >= 0.99
+
+
+def test_cleanup_labels_remeshed_copy(atlas_and_patient):
+    sp, sl, tp, tf, truth = atlas_and_patient
+    result = transfer_labels(sp, sl, tp, tf)
+    assert np.mean(result.labels == truth) >= 0.99
+    assert np.all(result.labels > 0)
+    assert result.confidence.dtype == np.float32 and result.distance.dtype == np.float32
+    assert result.confidence.min() >= 0.0 and result.confidence.max() <= 1.0
+    assert np.mean(result.confidence) > 0.5
+    # wrong vertices are less confident than right ones
+    wrong = result.labels != truth
+    if wrong.any():
+        assert result.confidence[wrong].mean() < result.confidence[~wrong].mean()
+    info = result.to_dict()
+    assert info["n_vertices"] == len(tp) and info["n_unlabelled"] == 0
+
+
+def test_k_nearest_vote(atlas_and_patient):
+    sp, sl, tp, tf, truth = atlas_and_patient
+    result = transfer_labels(sp, sl, tp, tf, params=TransferParams(k=5))
+    assert np.mean(result.labels == truth) >= 0.99
+    # a vote overrules a single wrong nearest donor
+    donors = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1], [0.05, 0.05, 0.0]], float)
+    labels = np.array([2, 1, 1, 1, 1])
+    tri = np.array([[0.0, 0.0, 0.04], [1, 0, 0], [0, 1, 0]])
+    faces = np.array([[0, 1, 2]])
+    one = transfer_labels(donors, labels, tri, faces, params=TransferParams(k=1, cleanup=False))
+    five = transfer_labels(donors, labels, tri, faces, params=TransferParams(k=5, cleanup=False))
+    assert one.labels[0] == 2 and five.labels[0] == 1
+
+
+def test_unlabelled_donors_are_ignored(atlas_and_patient):
+    sp, sl, tp, tf, truth = atlas_and_patient
+    sl = sl.copy()
+    sl[::3] = 0
+    result = transfer_labels(sp, sl, tp, tf)
+    assert np.all(result.labels > 0)
+    assert np.mean(result.labels == truth) >= 0.98
+    empty = transfer_labels(sp, np.zeros_like(sl), tp, tf)
+    assert np.all(empty.labels == 0) and empty.n_unlabelled == len(tp)
+
+
+def test_fill_uncertain_region_over_graph(atlas_and_patient):
+    sp, sl, tp, tf, truth = atlas_and_patient
+    # the atlas lacks the front half of the mandible (label 2): those patient vertices are
+    # far from every donor, so they are uncertain and filled from the rest of the mandible
+    mand = sl == 2
+    y_cut = np.median(sp[mand, 1])
+    drop = mand & (sp[:, 1] < y_cut)
+    result = transfer_labels(sp[~drop], sl[~drop], tp, tf)
+    hole = (truth == 2) & (tp[:, 1] < y_cut - 5.0)
+    assert result.n_uncertain > 0 and result.n_filled >= result.n_uncertain
+    assert np.all(result.labels > 0)
+    assert np.mean(result.labels[hole] == 2) > 0.95
+    assert np.all(result.confidence[result.distance > result.cutoff] == 0)
+    # without fill the uncertain vertices are reported as 0, never silently labelled
+    nofill = transfer_labels(sp[~drop], sl[~drop], tp, tf, params=TransferParams(fill=False))
+    assert np.count_nonzero(nofill.labels == 0) == nofill.n_uncertain == nofill.n_unlabelled
+    # plain FNN labels them anyway but still counts them
+    plain = transfer_labels(sp[~drop], sl[~drop], tp, tf, params=TransferParams(cleanup=False))
+    assert plain.n_uncertain == result.n_uncertain and np.all(plain.labels > 0)
+
+
+def test_islands_removed(atlas_and_patient):
+    sp, sl, tp, tf, truth = atlas_and_patient
+    # plant a few wrong donors inside the frontal bone: FNN copies them as islands
+    rng = np.random.default_rng(3)
+    frontal = np.flatnonzero(sl == 1)
+    bad = rng.choice(frontal, 15, replace=False)
+    noisy = sl.copy()
+    noisy[bad] = 4
+    plain = transfer_labels(sp, noisy, tp, tf, params=TransferParams(cleanup=False))
+    cleaned = transfer_labels(sp, noisy, tp, tf)
+    frontal_t = truth == 1
+    assert np.mean(plain.labels[frontal_t] == 1) < np.mean(cleaned.labels[frontal_t] == 1)
+    assert cleaned.n_islands_removed >= 10
+    assert np.mean(cleaned.labels == truth) >= 0.99
+    # every label keeps at least its largest patch; islands off keeps the noise
+    assert set(np.unique(cleaned.labels)) == set(np.unique(truth))
+    off = transfer_labels(sp, noisy, tp, tf, params=TransferParams(min_island_size=-1))
+    assert off.n_islands_removed == 0
+
+
+def test_component_without_confident_vertex_takes_nearest_donor():
+    # two separate triangles; the second is far from all donors
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [50, 0, 0], [51, 0, 0], [50, 1, 0]], float)
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    donors = np.array([[0.1, 0.1, 0.0], [45.0, 0.0, 0.0]])
+    params = TransferParams(max_distance=2.0)
+    result = transfer_labels(donors, np.array([3, 5]), pts, faces, params=params)
+    np.testing.assert_array_equal(result.labels, [3, 3, 3, 5, 5, 5])
+    assert result.n_uncertain == 3 and np.all(result.confidence[3:] == 0)
+
+
+def test_confidence_drops_at_label_boundaries(atlas_and_patient):
+    sp, sl, tp, tf, truth = atlas_and_patient
+    # split the frontal bone into left / right halves: a boundary inside one surface
+    sl = np.where((sl == 1) & (sp[:, 0] > 0), 6, sl)
+    truth = np.where((truth == 1) & (tp[:, 0] > 0), 6, truth)
+    result = transfer_labels(sp, sl, tp, tf)
+    assert np.mean(result.labels == truth) >= 0.99
+    graph = adjacency(tf, len(tp)).tocoo()
+    boundary = np.zeros(len(tp), dtype=bool)
+    diff = result.labels[graph.row] != result.labels[graph.col]
+    boundary[graph.row[diff]] = True
+    assert boundary.sum() > 10
+    assert result.confidence[boundary].mean() < 0.8 * result.confidence[~boundary].mean()
+
+
+def test_input_validation():
+    pts = np.zeros((3, 3))
+    with pytest.raises(MeshValidationError):
+        transfer_labels(pts, np.ones(2), pts, np.array([[0, 1, 2]]))
+    with pytest.raises(MeshValidationError):
+        transfer_labels(pts, np.ones(3), pts, np.array([[0, 1, 5]]))
+    with pytest.raises(ConfigError, match="k must be"):
+        TransferParams(k=0)
+
+
+def test_one_shared_donor_search_gives_the_same_transfer_and_coverage():
+    from atlasseg.core.bundled import default_atlas
+    from atlasseg.core.geometry import vertex_normals
+    from atlasseg.core.io import read_mesh
+    from atlasseg.core.labels.transfer import donor_query, label_coverage, nearest_labels
+    from atlasseg.core.runs.pipeline import nearest_labels as reexported
+
+    assert reexported is nearest_labels
+    atlas = read_mesh(default_atlas())
+    rng = np.random.default_rng(3)
+    src = atlas.points + rng.normal(scale=0.5, size=atlas.points.shape)
+    lab = atlas.labels.copy()
+    lab[::50] = 0  # unlabelled vertices are never donors
+    tgt, faces = atlas.points, atlas.faces
+    near = donor_query(src, lab, tgt)
+    dist, donor = near
+    assert dist.shape == (len(tgt),) and np.all(lab[donor] > 0)
+    np.testing.assert_array_equal(lab[donor], nearest_labels(src, lab, tgt))
+    np.testing.assert_allclose(dist, np.linalg.norm(tgt - src[donor], axis=1))
+    a = transfer_labels(src, lab, tgt, faces)
+    b = transfer_labels(src, lab, tgt, faces, nearest=near)
+    np.testing.assert_array_equal(a.labels, b.labels)
+    np.testing.assert_array_equal(a.confidence, b.confidence)
+    np.testing.assert_array_equal(a.distance, b.distance)
+    assert (a.n_uncertain, a.n_filled) == (b.n_uncertain, b.n_filled)
+    # with a label excluded the shared search is not step 1's, and is not used
+    gone = int(lab.max())
+    c = transfer_labels(src, lab, tgt, faces, exclude=(gone,), nearest=near)
+    assert not np.any(c.labels == gone) and np.any(a.labels == gone)
+    an, pn = vertex_normals(src, faces), vertex_normals(tgt, faces)
+    cov = label_coverage(src, lab, an, tgt, faces, pn, atlas_faces=faces)
+    assert cov == label_coverage(src, lab, an, tgt, faces, pn, atlas_faces=faces, nearest=near)
+    assert min(cov.values()) > 0.5
+
+
+def test_a_given_graph_is_used_and_a_wrong_one_refused(small_atlas):
+    import scipy.sparse as sp
+
+    from atlasseg.core.errors import MeshValidationError
+    from atlasseg.core.labels.transfer import patient_graph, transfer_labels
+
+    a = small_atlas
+    plain = transfer_labels(a.points, a.labels, a.points + 0.1, a.faces)
+    given = transfer_labels(a.points, a.labels, a.points + 0.1, a.faces,
+                            graph=patient_graph(a.faces, a.n_points))
+    np.testing.assert_array_equal(plain.labels, given.labels)
+    np.testing.assert_array_equal(plain.confidence, given.confidence)
+    with pytest.raises(MeshValidationError, match="vertex graph is 3x3"):
+        transfer_labels(a.points, a.labels, a.points, a.faces, graph=sp.csr_matrix((3, 3)))
