@@ -182,12 +182,10 @@ def _concat(parts, part_ids, table, target_points):
 _MAX_VOXELS = 400e6
 
 
-def _union(parts, part_ids, table, target_points, voxel_size, smoothing_iterations):
-    import pyvista as pv
-    from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D
-    from vtkmodules.vtkImagingStencil import vtkPolyDataToImageStencil
+def _union_grid(all_pts: np.ndarray, voxel_size: float | None) -> tuple[np.ndarray, np.ndarray, float]:
+    """The voxel grid around ``all_pts`` (p, 3): (origin (3,), dims (3,) int, voxel size).
 
-    all_pts = np.concatenate([p.mesh.points for p in parts])
+    Refuses a grid too large for memory with the smallest voxel size that fits."""
     lo, hi = all_pts.min(axis=0), all_pts.max(axis=0)
     extent = hi - lo
     if voxel_size is None:
@@ -203,6 +201,14 @@ def _union(parts, part_ids, table, target_points, voxel_size, smoothing_iteratio
             f"voxel size {voxel_size:g} gives a grid of {n_voxels:.3g} voxels, too large; "
             f"use a voxel size of at least {suggest:.3g}"
         )
+    return origin, dims, voxel_size
+
+
+def _union(parts, part_ids, table, target_points, voxel_size, smoothing_iterations):
+    from vtkmodules.vtkImagingStencil import vtkPolyDataToImageStencil
+
+    origin, dims, voxel_size = _union_grid(np.concatenate([p.mesh.points for p in parts]),
+                                           voxel_size)
     mask = np.zeros(dims[::-1], dtype=np.uint8)  # (z, y, x) as VTK's x-fastest order
     for i, part in enumerate(parts):
         yield Progress("voxelise", i / len(parts), f"voxelising {part.name}")
@@ -220,9 +226,24 @@ def _union(parts, part_ids, table, target_points, voxel_size, smoothing_iteratio
     if not mask.any():
         raise AtlassegError("the parts enclose no volume at this voxel size (are they closed?)")
     yield Progress("surface", 0.0, "extracting the union surface")
-    # a light blur gives a sub-voxel isosurface instead of staircase steps
-    from scipy.ndimage import gaussian_filter
+    surf = yield from _mask_surface(mask, dims, origin, voxel_size, smoothing_iterations,
+                                    target_points)
+    pts = np.asarray(surf.points, dtype=np.float64)
+    faces = _faces_of(surf)
+    yield Progress("surface", 0.8, "labelling vertices by nearest part")
+    labels = part_ids[nearest_part(pts, [p.mesh for p in parts])]
+    yield Progress("surface", 1.0, "done")
+    return LabelledMesh(pts, faces, labels, table)
 
+
+def _mask_surface(mask, dims, origin, voxel_size, smoothing_iterations, target_points):
+    """Generator: the smoothed, decimated isosurface of the (z, y, x) ``mask`` on the grid;
+    returns a triangulated pyvista PolyData."""
+    import pyvista as pv
+    from scipy.ndimage import gaussian_filter
+    from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D
+
+    # a light blur gives a sub-voxel isosurface instead of staircase steps
     field = gaussian_filter(mask.astype(np.float32), sigma=0.7)
     image = pv.ImageData(dimensions=tuple(int(d) for d in dims), spacing=(voxel_size,) * 3, origin=origin)
     image.point_data["v"] = field.ravel()  # C order of (z, y, x) == VTK x-fastest
@@ -241,13 +262,7 @@ def _union(parts, part_ids, table, target_points, voxel_size, smoothing_iteratio
         yield Progress("surface", 0.6, f"decimating to about {target_points} vertices")
         surf = surf.decimate(1.0 - target_points / surf.n_points)
         surf = surf.clean()
-    surf = surf.triangulate()
-    pts = np.asarray(surf.points, dtype=np.float64)
-    faces = _faces_of(surf)
-    yield Progress("surface", 0.8, "labelling vertices by nearest part")
-    labels = part_ids[nearest_part(pts, [p.mesh for p in parts])]
-    yield Progress("surface", 1.0, "done")
-    return LabelledMesh(pts, faces, labels, table)
+    return surf.triangulate()
 
 
 def nearest_part(points: np.ndarray, meshes: Sequence[LabelledMesh]) -> np.ndarray:
