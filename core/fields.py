@@ -71,13 +71,16 @@ def check_fields(obj, section: str) -> None:
     ``section`` prefixes the key in the message (``"rigid search."`` gives "rigid
     search.coarse_samples must be ..."). Tuple fields (annotation ``tuple[...]``) must be
     non-empty and are normalised to tuples of float or int in place (frozen dataclasses
-    too). Fields without range or choices are left alone.
+    too). Fields without range or choices are left alone, and so is None in a field
+    annotated ``... | None``.
     """
     for f in fields(obj):
         meta = f.metadata
         lo_hi, choices = meta.get("range"), meta.get("choices")
         value = getattr(obj, f.name)
         name = f"{section}{f.name}"
+        if value is None and "None" in _annotation(f):
+            continue  # an optional field left empty (``float | None``)
         if choices is not None:
             if value not in choices:
                 raise ConfigError(f"{name} must be one of {', '.join(map(repr, choices))}, "
