@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from PySide6 import QtCore
 
-from atlasseg.app.document import Document
+from atlasseg.app.model.document import Document
 from atlasseg.core.errors import AtlassegError, MeshReadError
 from atlasseg.core.io import atomic_write
 from atlasseg.core.mesh import LabelledMesh, LabelTable

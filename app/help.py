@@ -119,7 +119,7 @@ def _coverage_mesh(atlas):
 
 
 def _binned(mesh, values, lo, hi, n=8):
-    from atlasseg.app.segment.review import ramp
+    from atlasseg.app.model.review import ramp
     from atlasseg.core.mesh import LabelledMesh, LabelTable
 
     b = np.clip(((np.asarray(values, float) - lo) / max(hi - lo, 1e-12) * n).astype(int), 0, n - 1) + 1

@@ -3,8 +3,8 @@
 Architecture (app/)
 -------------------
 ``document.py``
-    :class:`~app.document.Document`: one open mesh (geometry, the live ``labels`` array,
-    label table, undo history, path, dirty flag); :class:`~app.document.Workspace` holds
+    :class:`~app.model.document.Document`: one open mesh (geometry, the live ``labels`` array,
+    label table, undo history, path, dirty flag); :class:`~app.model.document.Workspace` holds
     several documents by key (``"atlas"``, ``"patient"``, ``"result"``) and says
     which one is *active* (receives edits). Qt-free.
 ``viewport.py``
@@ -62,14 +62,14 @@ import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from atlasseg.app.autosave import Autosaver, Recovery
-from atlasseg.app.document import Document, Workspace
+from atlasseg.app.model.document import Document, Workspace
+from atlasseg.app.model.units import default_size, diagonal
 from atlasseg.app.panels.history import HistoryPanel
 from atlasseg.app.panels.label_table import LabelTablePanel
 from atlasseg.app.panels.reference_images import ReferenceImagesPanel
 from atlasseg.app.panels.tool_options import ToolOptionsPanel
 from atlasseg.app.start_panel import StartPanel
 from atlasseg.app.tools import TOOL_HELP, TOOL_TITLES, TOOLS, PaintTools, tool_shortcuts
-from atlasseg.app.units import default_size, diagonal
 from atlasseg.app.viewport import Viewport
 from atlasseg.app.workspaces import ORDER, WORKSPACES, WorkspaceManager
 from atlasseg.core.bundled import resource_path

@@ -8,7 +8,7 @@ when the press lands on the mesh, and group the whole drag into one undo step. M
 are coalesced (at most one dab or hover update per :data:`MOVE_INTERVAL_MS`).
 
 Every computation is a ``core.paint`` function; the result goes to
-:meth:`app.document.Document.paint`, which records the undoable diff.
+:meth:`app.model.document.Document.paint`, which records the undoable diff.
 """
 
 from __future__ import annotations

@@ -104,7 +104,7 @@ def _core_rows(doc, trials: int, rng) -> list:
 
 def run(quick: bool = False) -> str:
     """Measure and return a markdown table of the editor timings."""
-    from atlasseg.app.document import Document
+    from atlasseg.app.model.document import Document
 
     trials = 5 if quick else 15
     rng = np.random.default_rng(0)

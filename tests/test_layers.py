@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -104,6 +105,7 @@ def contract_lines(result: subprocess.CompletedProcess) -> dict[str, str]:
     """``{contract name: "KEPT" | "BROKEN"}`` from lint-imports' summary."""
     status = {}
     for line in result.stdout.splitlines():
+        line = re.sub(r" \(\d+ ignored imports?(, \d+ warnings?)?\)$", "", line)
         for word in ("KEPT", "BROKEN"):
             if line.endswith(" " + word):
                 status[line[: -len(word) - 1]] = word
@@ -139,14 +141,15 @@ def test_unchanged_copy_keeps_every_contract(package_copy):
          "the algorithms import no front end"),
         ([("core.landmarks.transfer", "import atlasseg.core.registration.elastic")], "core layers"),
         ([("core.runs.pipeline", "import atlasseg.core.cli.main")], "core layers"),
-        ([("app.segment.review", "from PySide6 import QtCore")], "the GUI's model"),
-        ([("app.document", "import pyvistaqt")], "the GUI's model"),
+        ([("app.model.review", "from PySide6 import QtCore")], "the GUI's model"),
+        ([("app.model.document", "import pyvistaqt")], "the GUI's model"),
+        ([("app.model.export", "import atlasseg.app.viewport")], "the GUI's model"),
         ([("core.labels.paint", "import atlasseg.core.labels.history"),
           ("core.labels.history", "import atlasseg.core.labels.paint")], "no import cycle"),
     ],
     ids=["core-qt", "core-app", "foundation-io", "io-runs", "io-volumes", "algorithm-cli",
          "algorithm-render", "volumes-runs", "landmarks-registration", "runs-cli", "review-qt",
-         "document-pyvistaqt", "sibling-cycle"],
+         "document-pyvistaqt", "model-viewport", "sibling-cycle"],
 )
 def test_planted_violation_is_caught(package_copy, plants, contract):
     for module, line in plants:
@@ -179,8 +182,10 @@ def test_cycle_check_finds_a_planted_cycle(package_copy):
 
 def test_gui_model_imports_without_qt_at_run_time():
     """The static contract, checked by importing: the package ``__init__`` files run too."""
-    code = ("import sys, atlasseg.app.document, atlasseg.app.segment.review, atlasseg.app.segment.export; "
-            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('PySide6', 'pyvistaqt', 'shiboken6')))")
+    code = ("import sys, pkgutil, importlib, atlasseg.app.model as m; "
+            "[importlib.import_module(i.name) for i in pkgutil.iter_modules(m.__path__, m.__name__ + '.')]; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('PySide6', 'pyvistaqt', 'shiboken6', 'vtk', 'pyvista')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, encoding="utf-8",
                          errors="replace", cwd=ROOT, env=_env(None), timeout=120, check=True)
     assert out.stdout.strip() == "[]"

@@ -1,6 +1,6 @@
 """The label table panel: add, rename, recolour, delete, show/hide, lock, opacity, stats.
 
-Thin: every edit is a :class:`app.document.Document` method (undoable); the widget only
+Thin: every edit is a :class:`app.model.document.Document` method (undoable); the widget only
 mirrors the document, with signals blocked while it refreshes (no feedback loops).
 """
 

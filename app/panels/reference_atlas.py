@@ -12,7 +12,7 @@ import re
 
 import numpy as np
 
-from atlasseg.app.document import PAPER_GROUPS
+from atlasseg.app.model.document import PAPER_GROUPS
 
 HIGHLIGHT = (255, 60, 200)
 OTHERS = (205, 205, 200)

@@ -3,7 +3,7 @@
 :class:`SegmentController` has no widgets. It reads the inputs and runs
 ``core.pipeline.iter_segment`` on a worker thread (:mod:`app.segment.worker`), keeps the
 last *successful* result (a failed or cancelled run leaves it untouched), turns it into an
-editable :class:`app.document.Document` and compares it with a ground truth. The panels
+editable :class:`app.model.document.Document` and compares it with a ground truth. The panels
 and the window wiring only call it and listen to its signals.
 """
 
@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 from PySide6 import QtCore
 
-from atlasseg.app.document import Document
-from atlasseg.app.segment import export, review
+from atlasseg.app.model import export, review
+from atlasseg.app.model.document import Document
 from atlasseg.app.segment.worker import GeneratorWorker, ThreadRunner
 from atlasseg.core.bundled import default_atlas, sample_patient
 from atlasseg.core.errors import AtlassegError

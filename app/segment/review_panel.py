@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from atlasseg.app.segment import review
+from atlasseg.app.model import review
 
 COLUMNS = ["", "Id", "Name", "Vertices", "Area", "Dice"]
 COLUMN_TIPS = ["Colour", "Label id", "Label name (click: focus on it)", "Vertices with this label",

@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 from PySide6 import QtCore, QtWidgets
 
-from atlasseg.app.segment import review
+from atlasseg.app.model import review
 from atlasseg.app.segment.views import CameraLink, SegmentViewport
 from atlasseg.core.runs.pipeline import STAGES
 

@@ -16,11 +16,11 @@ from pathlib import Path
 
 from PySide6 import QtCore, QtWidgets
 
+from atlasseg.app.model.units import file_units as units_of
 from atlasseg.app.segment.controller import SegmentController
 from atlasseg.app.segment.review_panel import ReviewPanel
 from atlasseg.app.segment.run_panel import MESH_FILTER, RunPanel
 from atlasseg.app.segment.stage_viewer import StageViewer, format_info
-from atlasseg.app.units import file_units as units_of
 from atlasseg.core.errors import AtlassegError
 
 RESULT_KEY = "result"
@@ -163,7 +163,7 @@ class SegmentWorkflow(QtCore.QObject):
         w = self.window
         doc = self.controller.document
         if doc is not None and w.documents.get(RESULT_KEY) is doc and w.viewport.has(RESULT_KEY):
-            from atlasseg.app.segment import review
+            from atlasseg.app.model import review
 
             bounds = review.focus_bounds(doc.points, doc.labels == lid) if lid is not None else None
             ren = w.viewport.plotter.renderer

@@ -161,7 +161,7 @@ def test_review_modes_focus_and_truth(done, qtbot, case_files):
     # uncertain vertices highlighted in magenta
     rp.threshold.setValue(0.6)
     rp.set_mode("uncertain")
-    from atlasseg.app.segment import review
+    from atlasseg.app.model import review
 
     conf = ctl.run.result.mesh.point_data["confidence"]
     n_unc = int((conf < 0.6).sum())
@@ -252,7 +252,7 @@ def test_export_and_read_back(done, tmp_path):
     assert not doc.dirty  # saved
     # one STL per label; together they tile the surface
     out = ctl.export_stls(tmp_path)
-    from atlasseg.app.segment.export import face_labels
+    from atlasseg.app.model.export import face_labels
 
     fl = face_labels(mesh.faces, mesh.labels)
     assert set(out) == {int(i) for i in np.unique(fl) if i}

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from atlasseg.app.segment.review import label_rows
+from atlasseg.app.model.review import label_rows
 from atlasseg.core.errors import MeshWriteError
 from atlasseg.core.io import check_writable, write_mesh, write_text_atomic
 from atlasseg.core.mesh import LabelledMesh, LabelTable

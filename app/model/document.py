@@ -16,7 +16,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from atlasseg.app.units import ARBITRARY, file_units
+from atlasseg.app.model.units import ARBITRARY, file_units
 from atlasseg.core import graph
 from atlasseg.core.io import read_color_table, read_mesh, write_color_table, write_mesh
 from atlasseg.core.labels import paint
