@@ -38,7 +38,8 @@ def rotation(angles_deg) -> np.ndarray:
 class SyntheticCT:
     """volume : int16 HU scan; truth : uint8 label map on the same grid; table : bone names;
     skull : the rotated atlas surface in the scan's LPS mm (labelled); rotation : (3, 3) applied
-    to the atlas; centre : (3,) the point it was rotated about."""
+    to the atlas; centre : (3,) the point it was rotated about; clutter : bool (nk, nj, ni) mask
+    of bone-HU objects that are not skull (:func:`add_clutter`), or None."""
 
     volume: Volume
     truth: Volume
@@ -46,6 +47,7 @@ class SyntheticCT:
     skull: LabelledMesh
     rotation: np.ndarray
     centre: np.ndarray
+    clutter: np.ndarray | None = None
 
 
 def voxelise(mesh: LabelledMesh, volume_like: Volume) -> np.ndarray:
@@ -133,6 +135,74 @@ def make_synthetic_ct(*, spacing: float = 2.0, size: tuple[int, int, int] | None
     truth = np.zeros(bone.shape, dtype=np.uint8)
     truth.reshape(-1)[flat] = skull.labels[nn]
     return SyntheticCT(volume, grid.with_array(truth, units="label"), atlas.table, skull, rot, centre)
+
+
+#: the non-skull objects :func:`add_clutter` can put into a synthetic CT
+CLUTTER_KINDS = ("holder", "table", "cradle", "vertebrae")
+
+
+def _clutter_masks(a: np.ndarray) -> dict[str, np.ndarray]:
+    """Bool (n,) per kind for points ``a`` (n, 3) in the atlas frame (LPS mm: -y anterior,
+    +z superior; the bundled atlas's occiput is at y ~ 2, its vertex at z ~ 1638)."""
+    x, y, z = a[:, 0], a[:, 1], a[:, 2]
+    out = {}
+    # head-holder bars: two rods (radius 4 mm) beside the temples, running front to back
+    bars = np.zeros(len(a), dtype=bool)
+    for side in (-1.0, 1.0):
+        bars |= ((x - side * 86.0) ** 2 + (z - 1545.0) ** 2 <= 4.0**2) & (y > -130) & (y < 15)
+    out["holder"] = bars
+    # a curved table under the back of the head (the patient lies supine), 6 mm thick
+    top = 32.0 + x**2 / 600.0
+    out["table"] = (y >= top) & (y <= top + 6.0) & (np.abs(x) <= 140.0)
+    # a cradle: the posterior half of a cylindrical shell around the head (axis along z)
+    r = np.hypot(x, y + 70.0)
+    out["cradle"] = (r >= 88.0) & (r <= 92.0) & (y > -40.0) & (z > 1470.0) & (z < 1600.0)
+    # C1-C3: a ring and two bodies with arches, stacked below the foramen magnum
+    vert = np.zeros(len(a), dtype=bool)
+    for zc, ring in ((1474.0, True), (1454.0, False), (1434.0, False)):
+        slab = np.abs(z - zc) <= 6.0
+        rr = np.hypot(x, y + 40.0)
+        vert |= slab & (rr >= 13.0) & (rr <= 18.0)  # the arch (ring)
+        if not ring:
+            vert |= slab & (np.hypot(x, y + 62.0) <= 9.0)  # the body, in front of the canal
+    out["vertebrae"] = vert
+    return out
+
+
+def add_clutter(ct: SyntheticCT, kinds=CLUTTER_KINDS, *, gap_mm: float = 3.0,
+                seed: int = 0) -> SyntheticCT:
+    """``ct`` with bone-HU objects that are not skull: a head holder's bars, a curved table,
+    a cradle and the C1-C3 vertebrae (any subset of :data:`CLUTTER_KINDS`).
+
+    The objects are placed in the atlas frame and carried by the scan's known rotation, kept
+    ``gap_mm`` from the bone, blurred and noised like the rest; ``clutter`` is their voxel
+    mask (the truth label map keeps them 0)."""
+    from scipy import ndimage
+
+    unknown = set(kinds) - set(CLUTTER_KINDS)
+    if unknown:
+        raise ValueError(f"unknown clutter kinds {sorted(unknown)}")
+    vol = ct.volume
+    ni, nj, nk = vol.size
+    plane = np.stack(np.meshgrid(np.arange(ni), np.arange(nj), indexing="xy"), axis=-1).reshape(-1, 2)
+    mask = np.zeros((nk, nj, ni), dtype=bool)
+    for kk in range(nk):
+        w = vol.world(np.column_stack([plane, np.full(len(plane), kk)]))
+        a = (w - ct.centre) @ ct.rotation + ct.centre
+        masks = _clutter_masks(a)
+        for kind in kinds:
+            mask[kk] |= masks[kind].reshape(nj, ni)
+    bone = ct.truth.array > 0
+    near = ndimage.binary_dilation(bone, iterations=max(1, int(round(gap_mm / vol.spacing.min()))))
+    mask &= ~near
+    hu = ndimage.gaussian_filter(mask.astype(np.float32), 0.6) * (BONE_HU - AIR_HU)
+    noise = np.random.default_rng(seed + 1).normal(0.0, 20.0, hu.shape).astype(np.float32)
+    add = np.where(hu > 1.0, hu + noise, 0.0)
+    arr = np.clip(vol.array.astype(np.float32) + add, -1024, 3071)
+    arr = np.where(mask, np.maximum(arr, BONE_HU - 100), arr)
+    from dataclasses import replace
+
+    return replace(ct, volume=vol.with_array(np.round(arr).astype(np.int16)), clutter=mask)
 
 
 def write_dicom_series(volume: Volume, folder: str | os.PathLike, *, series_uid: str | None = None,
