@@ -6,6 +6,7 @@ Label 0 always means *unlabelled*; it is never stored in a :class:`LabelTable`.
 from __future__ import annotations
 
 import colorsys
+import unicodedata
 import warnings
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping
@@ -16,6 +17,44 @@ from atlasseg.core.errors import MeshValidationError
 from atlasseg.core.geometry import check_points
 
 UNLABELLED = 0
+#: the longest label or landmark name a file may carry (characters)
+MAX_NAME_LENGTH = 256
+#: the largest coordinate magnitude a mesh file may hold (beyond it, float arithmetic on
+#: distances overflows or loses every digit of a millimetre)
+MAX_COORDINATE = 1e15
+
+
+def name_problem(name: str) -> str | None:
+    """Why ``name`` cannot be a label or landmark name, or None if it can.
+
+    Names are data: they reach file headers, CSV cells, VTK string arrays and C libraries,
+    so NUL and every other control character (Unicode category Cc, tabs and line breaks
+    included) and names over :data:`MAX_NAME_LENGTH` characters are refused.
+    """
+    name = str(name)
+    if len(name) > MAX_NAME_LENGTH:
+        return f"name of {len(name)} characters (at most {MAX_NAME_LENGTH}): {name[:24]!r}..."
+    for i, ch in enumerate(name):
+        if unicodedata.category(ch) in ("Cc", "Cs"):
+            return f"name {name[:40]!r} holds control character U+{ord(ch):04X} at position {i}"
+    return None
+
+
+def check_name(name: str, where: str, *, error: type[Exception] = MeshValidationError) -> str:
+    """``name`` as ``str``, or ``error("<where>: <problem>")`` (see :func:`name_problem`).
+
+    The one name check of every reader and writer of label tables and landmarks.
+    """
+    problem = name_problem(name)
+    if problem is not None:
+        raise error(f"{where}: {problem}")
+    return str(name)
+
+
+def check_table_names(table: "LabelTable", where: str, *, error: type[Exception] = MeshValidationError) -> None:
+    """:func:`check_name` on every label of ``table`` (the entry named as ``label <id>``)."""
+    for lab in table:
+        check_name(lab.name, f"{where}: label {lab.id}", error=error)
 
 
 def palette_color(label_id: int) -> tuple[int, int, int]:
@@ -329,3 +368,74 @@ class LabelledMesh:
         for key, arr in self.point_data.items():
             poly.point_data[key] = arr
         return poly
+
+
+def used_vertices(faces: np.ndarray, n_points: int) -> np.ndarray:
+    """(k,) int64 sorted indices of the vertices that some face references.
+
+    Parameters
+    ----------
+    faces : (m, 3) int
+        Triangle vertex indices into ``n_points`` vertices.
+    n_points : int
+    """
+    used = np.zeros(int(n_points), dtype=bool)
+    used[np.asarray(faces, dtype=np.int64).ravel()] = True
+    return np.flatnonzero(used)
+
+
+def without_unused(mesh: LabelledMesh) -> tuple[LabelledMesh, np.ndarray]:
+    """``mesh`` without the vertices no face references, and the kept vertex indices.
+
+    Unused vertices carry no surface, so matching must not see them (a mesh in which every
+    vertex has an unused duplicate would otherwise match half its points to nothing).
+    :func:`labels_for_all` puts labels back in the input's vertex order.
+
+    Returns
+    -------
+    mesh : LabelledMesh
+        ``mesh`` itself when every vertex is used, else the compacted copy (labels, table
+        and point arrays of the kept vertices, faces renumbered).
+    kept : (k,) int64
+        Indices into ``mesh.points`` of the compacted mesh's vertices.
+    """
+    kept = used_vertices(mesh.faces, mesh.n_points)
+    if len(kept) == mesh.n_points:
+        return mesh, kept
+    new_index = np.full(mesh.n_points, -1, dtype=np.int64)
+    new_index[kept] = np.arange(len(kept))
+    pdata = {key: arr[kept] for key, arr in mesh.point_data.items()}
+    compact = LabelledMesh(mesh.points[kept], new_index[mesh.faces], mesh.labels[kept], mesh.table,
+                           pdata, has_labels=mesh.has_labels)
+    return compact, kept
+
+
+def labels_for_all(labels: np.ndarray, kept: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(n,) int32 labels in the input's vertex order from the labels of the used vertices.
+
+    Parameters
+    ----------
+    labels : (k,) int
+        Labels of the compacted mesh (see :func:`without_unused`).
+    kept : (k,) int64
+        Their indices into ``points``.
+    points : (n, 3) float
+        Every vertex of the input mesh; an unused vertex takes the label of the nearest used
+        vertex (an exact duplicate: the label of its twin).
+    """
+    labels = np.asarray(labels, dtype=np.int32)
+    kept = np.asarray(kept, dtype=np.int64)
+    points = np.asarray(points, dtype=np.float64)
+    if labels.shape != kept.shape:
+        raise MeshValidationError(f"{len(labels)} labels for {len(kept)} kept vertices")
+    if len(kept) == len(points):
+        return labels.copy()
+    from scipy.spatial import cKDTree
+
+    out = np.empty(len(points), dtype=np.int32)
+    out[kept] = labels
+    unused = np.ones(len(points), dtype=bool)
+    unused[kept] = False
+    _, nearest = cKDTree(points[kept]).query(points[unused])
+    out[unused] = labels[nearest]
+    return out

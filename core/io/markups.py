@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from atlasseg.core.errors import AtlassegError
+from atlasseg.core.mesh import check_name
 
 COORDINATE_SYSTEMS = ("LPS", "RAS")
 LANDMARK_FORMATS = (".mrk.json", ".fcsv", ".csv")
@@ -147,9 +148,18 @@ def _finite_xyz(values, path: Path, where: str) -> list[float]:
     return xyz
 
 
+def _check_names(landmarks_labels, ids, where: str) -> None:
+    """:func:`atlasseg.core.mesh.check_name` on every landmark label and id."""
+    for i, label in enumerate(landmarks_labels):
+        check_name(label, f"{where}: landmark {i + 1} label", error=LandmarkError)
+    for i, cp_id in enumerate(ids):
+        check_name(cp_id, f"{where}: landmark {i + 1} id", error=LandmarkError)
+
+
 def _finish(path: Path, pts, labels, ids, descs, system: str) -> LandmarkSet:
     if not pts:
         raise LandmarkError(f"{path}: no landmarks in the file")
+    _check_names(labels, ids, str(path))
     arr = np.asarray(pts, dtype=np.float64)
     if system == "RAS":
         arr = arr * _FLIP
@@ -348,7 +358,20 @@ def write_landmarks(landmarks: LandmarkSet, path: str | os.PathLike, *, system: 
         raise LandmarkError(f"cannot write {path}: no landmarks")
     if system is not None and system.upper() not in COORDINATE_SYSTEMS:
         raise LandmarkError(f"unknown coordinate system {system!r}; use LPS or RAS")
+    _check_names(landmarks.labels, landmarks.ids, f"cannot write {path}")
     text = {".mrk.json": lambda: mrk_json_text(landmarks, system), ".fcsv": lambda: fcsv_text(landmarks, system),
             ".csv": lambda: csv_text(landmarks)}[fmt]()
-    write_text_atomic(path, text)
+    write_text_atomic(path, text, check=lambda tmp: _check_written(tmp, landmarks))
     return path
+
+
+def _check_written(tmp: Path, landmarks: LandmarkSet) -> None:
+    """Read the written file back: an error unless it holds ``landmarks``' labels."""
+    from atlasseg.core.errors import MeshWriteError
+
+    try:
+        back = read_landmarks(tmp)
+    except LandmarkError:
+        raise MeshWriteError("the written landmark file does not read back") from None
+    if back.labels != landmarks.labels:
+        raise MeshWriteError("the written landmark file lost landmarks")

@@ -6,6 +6,8 @@ import os
 import warnings
 from pathlib import Path
 
+import numpy as np
+
 from atlasseg.core.errors import (
     MeshReadError,
     MeshValidationError,
@@ -19,11 +21,11 @@ from atlasseg.core.io.atomic import (
     write_text_atomic,
 )
 from atlasseg.core.io.color_tables import color_table_sidecar, read_color_table, write_color_table
-from atlasseg.core.io.off_obj import off_text, read_obj, read_off
-from atlasseg.core.io.ply import ply_bytes, read_ply
-from atlasseg.core.io.stl import read_stl, stl_bytes
+from atlasseg.core.io.off_obj import check_off_written, off_text, read_obj, read_off
+from atlasseg.core.io.ply import check_ply_written, ply_bytes, read_ply
+from atlasseg.core.io.stl import check_stl_written, read_stl, stl_bytes
 from atlasseg.core.io.vtk_formats import read_vtk_file, write_vtk
-from atlasseg.core.mesh import LabelledMesh, LabelTable
+from atlasseg.core.mesh import MAX_COORDINATE, LabelledMesh, LabelTable, check_table_names
 
 READ_FORMATS = (".stl", ".ply", ".obj", ".vtk", ".vtp", ".off")
 WRITE_FORMATS = (".vtp", ".vtk", ".ply", ".stl", ".off")
@@ -77,6 +79,7 @@ def read_mesh(path: str | os.PathLike, *, require_labels: bool = False) -> Label
         raise MeshReadError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except (ValueError, LookupError, TypeError, OverflowError, UnicodeDecodeError, EOFError) as exc:
         raise MeshReadError(f"{path}: corrupt or unreadable {suffix[1:].upper()} file ({exc})") from None
+    _check_coordinates(points, path)
     if table is None:
         sidecar = color_table_sidecar(path)
         try:
@@ -98,6 +101,25 @@ def read_mesh(path: str | os.PathLike, *, require_labels: bool = False) -> Label
     except MeshValidationError as exc:
         raise MeshValidationError(f"{path}: {exc}") from None
     return mesh
+
+
+def _check_coordinates(points, path: Path) -> None:
+    """Refuse coordinates beyond :data:`atlasseg.core.mesh.MAX_COORDINATE` (NaN and
+    infinities are refused by :class:`atlasseg.core.mesh.LabelledMesh`)."""
+    try:
+        pts = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        return  # not numbers: LabelledMesh says so
+    if pts.ndim != 2 or not pts.size:
+        return
+    with np.errstate(invalid="ignore"):
+        big = np.isfinite(pts) & (np.abs(pts) > MAX_COORDINATE)
+    if big.any():
+        row, col = (int(v[0]) for v in np.nonzero(big))
+        raise MeshReadError(
+            f"{path}: vertex {row} has a coordinate of {pts[row, col]:.3g}, beyond "
+            f"+-{MAX_COORDINATE:.0e} (corrupt file, or wrong units?)"
+        )
 
 
 def write_mesh(mesh: LabelledMesh, path: str | os.PathLike, *, color_table: bool | None = None) -> Path:
@@ -123,17 +145,19 @@ def write_mesh(mesh: LabelledMesh, path: str | os.PathLike, *, color_table: bool
             f"supported: {', '.join(WRITE_FORMATS)}"
         )
     check_writable(path)
+    if suffix in LABEL_FORMATS or color_table:
+        check_table_names(mesh.table, f"cannot write {path}", error=MeshWriteError)
     if color_table is None:
         color_table = suffix == ".ply"
     try:
         if suffix in (".vtp", ".vtk"):
             write_vtk(mesh, path)
         elif suffix == ".ply":
-            write_bytes_atomic(path, ply_bytes(mesh))
+            write_bytes_atomic(path, ply_bytes(mesh), check=lambda tmp: check_ply_written(tmp, mesh))
         elif suffix == ".stl":
-            write_bytes_atomic(path, stl_bytes(mesh))
+            write_bytes_atomic(path, stl_bytes(mesh), check=lambda tmp: check_stl_written(tmp, mesh))
         else:
-            write_text_atomic(path, off_text(mesh))
+            write_text_atomic(path, off_text(mesh), check=lambda tmp: check_off_written(tmp, mesh))
     except OSError as exc:
         raise MeshWriteError(f"cannot write {path}: {exc.strerror or exc}") from None
     if color_table and len(mesh.table):

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from atlasseg.core.errors import MeshReadError, MeshValidationError
+from atlasseg.core.errors import MeshReadError, MeshValidationError, MeshWriteError
 from atlasseg.core.io.polygons import triangulate_polys
 from atlasseg.core.mesh import LabelledMesh
 
@@ -79,3 +79,16 @@ def off_text(mesh: LabelledMesh) -> str:
     lines += [" ".join(repr(float(c)) for c in p) for p in mesh.points]
     lines += [f"3 {a} {b} {c}" for a, b, c in mesh.faces]
     return "\n".join(lines) + "\n"
+
+
+def check_off_written(tmp: Path, mesh: LabelledMesh) -> None:
+    """:class:`MeshWriteError` unless the OFF at ``tmp`` declares ``mesh``'s counts and ends
+    with its last face line."""
+    with open(tmp, "rb") as fh:
+        head = fh.read(256).split(b"\n")[:2]
+        fh.seek(max(0, fh.seek(0, 2) - 256))
+        tail = fh.read()
+    a, b, c = mesh.faces[-1]
+    if head[:2] != [b"OFF", f"{mesh.n_points} {mesh.n_faces} 0".encode()] or not tail.endswith(
+            f"\n3 {a} {b} {c}\n".encode()):
+        raise MeshWriteError("the written OFF file is incomplete")

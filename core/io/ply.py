@@ -6,14 +6,16 @@ table, and the table in header comments ``comment label <id> <r> <g> <b> <name>`
 
 from __future__ import annotations
 
+import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from atlasseg.core.errors import MeshReadError, MeshValidationError
+from atlasseg.core.errors import MeshReadError, MeshValidationError, MeshWriteError
 from atlasseg.core.io.polygons import triangulate_polys
-from atlasseg.core.mesh import Label, LabelledMesh, LabelTable
+from atlasseg.core.mesh import Label, LabelledMesh, LabelTable, check_name, check_table_names
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -66,16 +68,22 @@ def _parse_header(path: Path, data: bytes) -> _Header:
     fmt = None
     elements: list[tuple[str, int, list]] = []
     comments: list[str] = []
-    for line in data[:end].decode("utf-8", errors="replace").splitlines()[1:]:
+    # split on newlines only: str.splitlines would also split a name at \x1c..\x1e
+    for line in data[:end].decode("utf-8", errors="replace").split("\n")[1:]:
+        line = line.rstrip("\r")
         tok = line.split()
         if not tok:
             continue
         if tok[0] == "format":
             fmt = tok[1]
         elif tok[0] == "comment":
-            comments.append(line.strip()[len("comment") :].strip())
+            comments.append(line.strip(" \t")[len("comment") :].strip(" \t"))
         elif tok[0] == "element":
-            elements.append((tok[1], int(tok[2]), []))
+            count = int(tok[2])
+            if count < 0 or count > len(data):  # every vertex and face takes a byte at least
+                raise MeshReadError(f"{path}: PLY header declares {count} {tok[1]} elements "
+                                    f"in a file of {len(data)} bytes")
+            elements.append((tok[1], count, []))
         elif tok[0] == "property":
             if not elements:
                 raise MeshReadError(f"{path}: PLY property before any element")
@@ -210,23 +218,35 @@ def _mesh_arrays(path: Path, values: dict[str, dict], comments: list[str]):
     # no cast here: LabelledMesh rejects non-integral values (an ASCII "1.5")
     labels = np.asarray(vert["label"]) if "label" in vert else None
     pdata = {k: np.asarray(vert[k], dtype=np.float32) for k in ("confidence", "distance") if k in vert}
-    return points, faces, labels, _table_from_comments(comments), pdata
+    return points, faces, labels, _table_from_comments(comments, path), pdata
 
 
-def _table_from_comments(comments: list[str]) -> LabelTable | None:
+_LABEL_COMMENT = re.compile(r"label[ \t]+(-?\d+)[ \t]+(\d+)[ \t]+(\d+)[ \t]+(\d+)[ \t]+(.*)$", re.S)
+
+
+def _table_from_comments(comments: list[str], path: Path) -> LabelTable | None:
+    """The label table of the ``comment label <id> <r> <g> <b> <name>`` header lines;
+    malformed ones are skipped, a name with control characters refuses the file."""
     labels = []
     for c in comments:
-        tok = c.split()
-        if len(tok) >= 6 and tok[0] == "label":
-            try:
-                labels.append(Label(int(tok[1]), " ".join(tok[5:]), (int(tok[2]), int(tok[3]), int(tok[4]))))
-            except (ValueError, MeshValidationError):
-                continue
-    return LabelTable(tuple(labels)) if labels else None
+        m = _LABEL_COMMENT.match(c)
+        if m is None:
+            continue
+        label_id = int(m.group(1))
+        name = check_name(m.group(5), f"{path}: header comment of label {label_id}", error=MeshReadError)
+        try:
+            labels.append(Label(label_id, " ".join(name.split()), tuple(int(m.group(k)) for k in (2, 3, 4))))
+        except MeshValidationError:
+            continue
+    try:
+        return LabelTable(tuple(labels)) if labels else None
+    except MeshValidationError as exc:
+        raise MeshReadError(f"{path}: header comments: {exc}") from None
 
 
 def ply_bytes(mesh: LabelledMesh) -> bytes:
     """Binary little-endian PLY with ``label`` and RGB vertex properties."""
+    check_table_names(mesh.table, "cannot write PLY", error=MeshWriteError)
     n = mesh.n_points
     rgb = mesh.vertex_colors()
     extra = [k for k in ("confidence", "distance") if k in mesh.point_data]
@@ -255,3 +275,24 @@ def ply_bytes(mesh: LabelledMesh) -> bytes:
     face["c"] = 3
     face["v"] = mesh.faces
     return ("\n".join(header) + "\n").encode("utf-8") + vert.tobytes() + face.tobytes()
+
+
+def check_ply_written(tmp: Path, mesh: LabelledMesh) -> None:
+    """Read back the header of the PLY at ``tmp``: :class:`MeshWriteError` unless it declares
+    ``mesh``'s vertex and face counts and the file holds exactly the data they need."""
+    with open(tmp, "rb") as fh:
+        head = fh.read(1 << 20)
+    end = head.find(b"end_header\n")
+    if not head.startswith(b"ply\n") or end < 0:
+        raise MeshWriteError("the written PLY has no complete header")
+    text = head[:end].decode("utf-8", errors="replace")
+    counts = {k: int(v) for k, v in re.findall(r"^element (\w+) (\d+)$", text, re.M)}
+    if counts.get("vertex") != mesh.n_points or counts.get("face") != mesh.n_faces:
+        raise MeshWriteError(f"the written PLY declares {counts} instead of {mesh.n_points} "
+                             f"vertices and {mesh.n_faces} faces")
+    vertex_props = re.findall(r"^property (\w+) \w+$", text.split("element face")[0], re.M)
+    record = sum(np.dtype(_PLY_TYPES[t]).itemsize for t in vertex_props)
+    need = end + len(b"end_header\n") + record * mesh.n_points + 13 * mesh.n_faces
+    size = os.path.getsize(tmp)
+    if size != need:
+        raise MeshWriteError(f"the written PLY holds {size} bytes instead of {need}")

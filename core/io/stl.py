@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
 import numpy as np
 
-from atlasseg.core.errors import MeshReadError, MeshValidationError
+from atlasseg.core.errors import MeshReadError, MeshValidationError, MeshWriteError
 from atlasseg.core.mesh import LabelledMesh
 
 _RECORD = np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])  # one binary triangle
@@ -101,3 +102,15 @@ def stl_bytes(mesh: LabelledMesh) -> bytes:
     rec["v"] = tri
     head = b"binary STL written by atlasseg".ljust(80, b" ")
     return head + np.uint32(mesh.n_faces).tobytes() + rec.tobytes()
+
+
+def check_stl_written(tmp: Path, mesh: LabelledMesh) -> None:
+    """:class:`MeshWriteError` unless the binary STL at ``tmp`` declares ``mesh``'s triangle
+    count and holds exactly ``84 + 50 m`` bytes."""
+    with open(tmp, "rb") as fh:
+        head = fh.read(84)
+    count = int.from_bytes(head[80:84], "little") if len(head) == 84 else -1
+    size = os.path.getsize(tmp)
+    if count != mesh.n_faces or size != 84 + 50 * mesh.n_faces:
+        raise MeshWriteError(f"the written STL declares {count} triangles in {size} bytes instead "
+                             f"of {mesh.n_faces} in {84 + 50 * mesh.n_faces}")

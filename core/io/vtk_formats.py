@@ -1,78 +1,196 @@
-"""VTK legacy (.vtk) and XML PolyData (.vtp): the label contract's arrays, VTK kept quiet."""
+"""VTK legacy (.vtk) and XML PolyData (.vtp): the label contract's arrays; VTK's messages
+captured per call and turned into errors (:func:`vtk_messages`)."""
 
 from __future__ import annotations
 
+import contextlib
+import re
+import threading
+import warnings
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
 from atlasseg.core.errors import MeshReadError, MeshValidationError, MeshWriteError
 from atlasseg.core.io.atomic import atomic_write
-from atlasseg.core.mesh import LabelledMesh, LabelTable
+from atlasseg.core.mesh import LabelledMesh, LabelTable, check_name
+
+_CAPTURE_LOCK = threading.RLock()
 
 
-class _VTKErrors:
-    """Collects ErrorEvents from a VTK algorithm instead of printing them."""
+class VTKMessages:
+    """The errors and warnings VTK raised during one call, collected instead of printed.
+
+    Observers on the algorithm and its executive catch what those objects report; a string
+    output window (in place of the process's own for the duration of the call, under a
+    lock, then restored) catches what inner objects report (the legacy reader's inner
+    readers, the XML parser) and VTK's generic warnings ("Error reading binary data!").
+    Nothing is muted globally: the previous output window and log level come back after.
+    """
 
     def __init__(self) -> None:
-        self.messages: list[str] = []
+        self.errors: list[str] = []
+        self.warnings: list[str] = []
 
-    def __call__(self, obj, event, *args) -> None:  # VTK observer signature
-        self.messages.append(event)
+    def observe(self, algo) -> None:
+        """Collect ``algo``'s and its executive's ErrorEvent and WarningEvent."""
+        for obj in (algo, algo.GetExecutive()):
+            obj.AddObserver("ErrorEvent", self._on_error)
+            obj.AddObserver("WarningEvent", self._on_warning)
 
-    def attach(self, algo) -> None:
-        algo.AddObserver("ErrorEvent", self)
-        algo.AddObserver("WarningEvent", lambda *a: None)
+    def _on_error(self, obj, event, *args) -> None:  # VTK observer signature
+        self.errors.append(f"{obj.GetClassName()}: error")
+
+    def _on_warning(self, obj, event, *args) -> None:
+        self.warnings.append(f"{obj.GetClassName()}: warning")
+
+    def add_text(self, text: str) -> None:
+        """Sort the output window's text into errors and warnings (data loss is an error)."""
+        for block in re.split(r"\n\s*\n", text):
+            lines = [ln.strip() for ln in block.strip().splitlines() if ln.strip()]
+            if not lines:
+                continue
+            head = lines[0]
+            body = " ".join(ln for ln in lines[1:] if not ln.startswith("In ")) or head
+            body = re.sub(r"^(vtk\w+) \(0x[0-9a-f]+\): ", r"\1: ", body)
+            if head.upper().startswith("ERROR") or re.search(r"error|premature|truncat|unexpected", body, re.I):
+                self.errors.append(body)
+            else:
+                self.warnings.append(body)
+
+    def first(self) -> str:
+        return (self.errors or self.warnings or ["failed"])[0]
 
 
-def read_vtk_file(path: Path):
-    """Read a legacy VTK or XML VTP file: ``(points, faces, labels, table, point_data)``."""
+@contextlib.contextmanager
+def vtk_messages() -> Iterator[VTKMessages]:
+    """Capture VTK's messages for one call (see :class:`VTKMessages`)."""
+    from vtkmodules.vtkCommonCore import vtkLogger, vtkOutputWindow, vtkStringOutputWindow
+
+    found = VTKMessages()
+    with _CAPTURE_LOCK:
+        window = vtkStringOutputWindow()
+        window.SetDisplayModeToNever()
+        prev_window = vtkOutputWindow.GetInstance()
+        prev_level = vtkLogger.GetCurrentVerbosityCutoff()
+        vtkOutputWindow.SetInstance(window)
+        vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_OFF)
+        try:
+            yield found
+        finally:
+            vtkOutputWindow.SetInstance(prev_window)
+            vtkLogger.SetStderrVerbosity(prev_level)
+            found.add_text(window.GetOutput() or "")
+
+
+def _legacy_reader(path: Path, head: bytes):
+    """The legacy reader for the dataset the header names (PolyData or UnstructuredGrid),
+    so that its own errors reach our observers (the generic reader's inner reader has none)."""
+    from vtkmodules.vtkIOLegacy import vtkPolyDataReader, vtkUnstructuredGridReader
+
+    m = re.search(rb"^\s*DATASET\s+(\w+)", head, re.M | re.I)
+    kind = m.group(1).upper() if m else b""
+    if kind == b"POLYDATA":
+        return vtkPolyDataReader()
+    if kind == b"UNSTRUCTURED_GRID":
+        return vtkUnstructuredGridReader()
+    what = kind.decode("ascii", "replace").lower() or "no DATASET line"
+    raise MeshValidationError(f"{path}: holds {what}, not a triangle surface (POLYDATA)")
+
+
+def _vtp_counts(head: bytes) -> tuple[int, int] | None:
+    """(points, polys + strips) the first ``<Piece>`` of a VTP header declares, or None."""
+    m = re.search(rb"<Piece\b[^>]*>", head)
+    if m is None:
+        return None
+    attrs = dict(re.findall(rb'(\w+)="([^"]*)"', m.group(0)))
+    try:
+        return (int(attrs.get(b"NumberOfPoints", b"0")),
+                int(attrs.get(b"NumberOfPolys", b"0")) + int(attrs.get(b"NumberOfStrips", b"0")))
+    except ValueError:
+        return None
+
+
+def _read_dataset(path: Path, *, warn: bool = True):
+    """Run the reader of ``path`` under :func:`vtk_messages`: its output data object, or
+    :class:`MeshReadError` on any error VTK reported (its warnings become Python warnings
+    naming the file when ``warn``)."""
     suffix = path.suffix.lower()
+    with open(path, "rb") as fh:
+        head = fh.read(4096)
     if suffix == ".vtp":
-        with open(path, "rb") as fh:
-            head = fh.read(256)
-        if b"<VTKFile" not in head and b"<?xml" not in head:
+        if b"<VTKFile" not in head[:256] and b"<?xml" not in head[:256]:
             raise MeshReadError(f"{path}: not a VTP (XML) file")
         from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
 
         reader = vtkXMLPolyDataReader()
-    elif suffix == ".vtk":
-        with open(path, "rb") as fh:
-            head = fh.read(64)
+    else:
         if not head.startswith(b"# vtk DataFile"):
             raise MeshReadError(f"{path}: not a legacy VTK file (no '# vtk DataFile' header)")
-        from vtkmodules.vtkIOLegacy import vtkGenericDataObjectReader
-
-        reader = vtkGenericDataObjectReader()
-    else:  # the OBJ reader's module alone costs ~20 ms to import: only when needed
-        from vtkmodules.vtkIOGeometry import vtkOBJReader
-
-        reader = vtkOBJReader()
-    errors = _VTKErrors()
-    errors.attach(reader)
-    reader.SetFileName(str(path))
-    from vtkmodules.vtkCommonCore import vtkObject
-
-    prev = vtkObject.GetGlobalWarningDisplay()
-    vtkObject.GlobalWarningDisplayOff()
-    try:
+        reader = _legacy_reader(path, head[:1024])
+    with vtk_messages() as found:
+        found.observe(reader)
+        reader.SetFileName(str(path))
         reader.Update()
-    finally:
-        vtkObject.SetGlobalWarningDisplay(prev)
+    kind = suffix[1:].upper()
+    if found.errors:
+        raise MeshReadError(f"{path}: corrupt or truncated {kind} file ({found.first()})")
+    for text in found.warnings if warn else ():
+        warnings.warn(f"{path}: VTK: {text}", UserWarning, stacklevel=4)
     output = reader.GetOutputDataObject(0)
-    if errors.messages or output is None:
-        raise MeshReadError(f"{path}: corrupt or unreadable {suffix[1:].upper()} file")
+    if output is None:
+        raise MeshReadError(f"{path}: corrupt or unreadable {kind} file")
+    declared = _vtp_counts(head) if suffix == ".vtp" else None
+    if declared is not None and declared != (output.GetNumberOfPoints(),
+                                             output.GetNumberOfPolys() + output.GetNumberOfStrips()):
+        raise MeshReadError(
+            f"{path}: inconsistent VTP file: the header declares {declared[0]} points and "
+            f"{declared[1]} polygons, the data holds {output.GetNumberOfPoints()} and "
+            f"{output.GetNumberOfPolys() + output.GetNumberOfStrips()}"
+        )
+    return output
+
+
+def read_vtk_file(path: Path):
+    """Read a legacy VTK or XML VTP file: ``(points, faces, labels, table, point_data)``.
+
+    Any error VTK reports, on the reader or an inner object, refuses the file; so do a VTP
+    whose data does not hold what its header declares, and cell indices outside the points.
+    """
     from vtkmodules.vtkCommonDataModel import vtkPolyData, vtkUnstructuredGrid
 
+    output = _read_dataset(path)
+    suffix = path.suffix.lower()
     if not isinstance(output, (vtkPolyData, vtkUnstructuredGrid)) or output.GetNumberOfPoints() == 0:
         if getattr(output, "GetNumberOfPoints", lambda: 0)() == 0:
             raise MeshReadError(f"{path}: file holds no points (corrupt or empty {suffix[1:].upper()})")
         raise MeshValidationError(
             f"{path}: holds a {output.GetClassName()}, not a triangle surface (PolyData)"
         )
+    _check_cell_ids(output, path)
     if isinstance(output, vtkUnstructuredGrid):
         output = _surface_of_grid(output, path)
     return _from_polydata(output, path)
+
+
+def _check_cell_ids(data, path: Path) -> None:
+    """Refuse cells whose point ids lie outside the points (a bit flip in an index) before
+    any VTK filter walks them."""
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+
+    n = data.GetNumberOfPoints()
+    cells = [data.GetCells()] if hasattr(data, "GetCells") and not hasattr(data, "GetPolys") else [
+        data.GetVerts(), data.GetLines(), data.GetPolys(), data.GetStrips()]
+    for arr in cells:
+        if arr is None or arr.GetNumberOfCells() == 0:
+            continue
+        ids = vtk_to_numpy(arr.GetConnectivityArray())
+        if ids.size and (int(ids.min()) < 0 or int(ids.max()) >= n):
+            bad = int(ids.max()) if int(ids.max()) >= n else int(ids.min())
+            raise MeshReadError(
+                f"{path}: corrupt file: a cell refers to point {bad}, outside 0..{n - 1}"
+            )
 
 
 def _surface_of_grid(grid, path: Path):
@@ -134,6 +252,8 @@ def _from_polydata(poly, path: Path):
         names = [str(s) for s in np.asarray(names).ravel()] if names is not None else [
             f"label {i}" for i in ids
         ]
+        for i, name in zip(ids, names):
+            check_name(name, f"{path}: label_names entry of label {i}", error=MeshReadError)
         colors = fd.get("label_colors")
         colors = np.asarray(colors).reshape(-1, 3) if colors is not None else None
         table = LabelTable.from_arrays(ids, names, colors)
@@ -159,11 +279,16 @@ def _labelled_polydata(mesh: LabelledMesh):
 
 
 def write_vtk(mesh: LabelledMesh, path: Path) -> None:
+    """Write ``mesh`` as VTP (raw appended, LZ4) or binary legacy VTK, atomically.
+
+    VTK's errors become a :class:`MeshWriteError`, and before the rename the file is read
+    back: it must hold the mesh's points and triangles (a short write never gets the name).
+    """
     from vtkmodules.vtkIOLegacy import vtkPolyDataWriter
     from vtkmodules.vtkIOXML import vtkXMLPolyDataWriter
 
     poly = _labelled_polydata(mesh)
-    with atomic_write(path) as tmp:
+    with atomic_write(path, check=lambda tmp: _check_written(tmp, path, mesh)) as tmp:
         if path.suffix.lower() == ".vtp":
             writer = vtkXMLPolyDataWriter()
             # raw (not base64) appended data, LZ4-compressed: at 120k vertices 0.02 s to write
@@ -177,15 +302,22 @@ def write_vtk(mesh: LabelledMesh, path: Path) -> None:
             writer.SetFileTypeToBinary()
         writer.SetFileName(str(tmp))
         writer.SetInputData(poly)
-        errors = _VTKErrors()
-        errors.attach(writer)
-        from vtkmodules.vtkCommonCore import vtkObject
-
-        prev = vtkObject.GetGlobalWarningDisplay()
-        vtkObject.GlobalWarningDisplayOff()  # the error becomes our one-line message instead
-        try:
+        with vtk_messages() as found:  # the error becomes our one-line message instead
+            found.observe(writer)
             ok = writer.Write() == 1
-        finally:
-            vtkObject.SetGlobalWarningDisplay(prev)
-        if not ok or errors.messages:
+        if not ok or found.errors:
             raise MeshWriteError(f"cannot write {path}: VTK writer failed (disk full?)")
+
+
+def _check_written(tmp: Path, path: Path, mesh: LabelledMesh) -> None:
+    """Read ``tmp`` back: :class:`MeshWriteError` unless it holds ``mesh``'s point and
+    triangle counts without a VTK error (a truncated or short-written file)."""
+    try:
+        out = _read_dataset(tmp, warn=False)
+    except (MeshReadError, MeshValidationError):
+        raise MeshWriteError(f"cannot write {path}: the written file does not read back "
+                             "(short write: disk full?)") from None
+    got = (out.GetNumberOfPoints(), out.GetNumberOfPolys())
+    if got != (mesh.n_points, mesh.n_faces):
+        raise MeshWriteError(f"cannot write {path}: the written file holds {got[0]} points and "
+                             f"{got[1]} triangles instead of {mesh.n_points} and {mesh.n_faces}")

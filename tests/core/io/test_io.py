@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 from pathlib import Path
 
@@ -433,8 +434,15 @@ def test_bad_color_tables(tmp_path, text):
 
 
 def test_color_table_text_escapes_whitespace():
-    table = LabelTable((Label(4, "left  lacrimal\tbone", (1, 2, 3)),))
+    table = LabelTable((Label(4, "left  lacrimal bone", (1, 2, 3)),))
     assert "4 left_lacrimal_bone 1 2 3 255" in color_table_text(table)
+
+
+def test_color_table_text_refuses_control_characters():
+    """A tab or NUL is a control character: names are data, no writer emits them."""
+    for name in ("left\tbone", "nul\x00here"):
+        with pytest.raises(MeshWriteError, match="label 4: name .* control character"):
+            color_table_text(LabelTable((Label(4, name, (1, 2, 3)),)))
 
 
 # ---------------------------------------------------------------------------------------
@@ -471,12 +479,16 @@ def test_write_mesh_failing_midway_keeps_old_file(labelled, tmp_path, monkeypatc
     target = tmp_path / f"out{ext}"
     target.write_bytes(b"old content")
 
-    def half_then_fail(self, data):
-        with open(self, "wb") as fh:
-            fh.write(data[: len(data) // 2])
-        raise OSError(28, "No space left on device")
+    real_write = os.write
+    written = []
 
-    monkeypatch.setattr(Path, "write_bytes", half_then_fail)
+    def half_then_fail(fd, data):  # a disk that fills up half-way through the file
+        if written:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        written.append(real_write(fd, bytes(data[: len(data) // 2])))
+        return written[-1]
+
+    monkeypatch.setattr(os, "write", half_then_fail)
     with pytest.raises(MeshWriteError, match="No space left"):
         write_mesh(labelled, target, color_table=False)
     monkeypatch.undo()
@@ -611,7 +623,7 @@ def test_awkward_label_names_survive_every_format(tmp_path, rng):
         (
             Label(1, "os zygomaticum (Jochbein)", (1, 2, 3)),
             Label(2, "Unterkiefer – Kieferköpfchen", (4, 5, 6)),
-            Label(3, "multi\nline  name", (7, 8, 9)),
+            Label(3, "multi  space  name", (7, 8, 9)),
         )
     )
     mesh = LabelledMesh(pts, faces, labels, table)
@@ -620,10 +632,10 @@ def test_awkward_label_names_survive_every_format(tmp_path, rng):
         back = read_mesh(path)
         assert back.table.names[:2] == table.names[:2], ext
         np.testing.assert_array_equal(back.labels, labels)
-    # PLY keeps one header line per label: the newline became a space
-    assert read_mesh(tmp_path / "n.ply").table.names[2] == "multi line name"
+    # PLY keeps one header line per label and the colour table one token: spaces collapse
+    assert read_mesh(tmp_path / "n.ply").table.names[2] == "multi space name"
     back = read_color_table(write_color_table(table, tmp_path / "n.ctbl"))
-    assert back.names == ["os zygomaticum (Jochbein)", "Unterkiefer – Kieferköpfchen", "multi line name"]
+    assert back.names == ["os zygomaticum (Jochbein)", "Unterkiefer – Kieferköpfchen", "multi space name"]
 
 
 def test_read_off_with_vertex_and_face_colours(tmp_path):
@@ -724,8 +736,8 @@ def test_vtk_writer_error_is_one_quiet_line(labelled, tmp_path, monkeypatch, cap
     real = vtk_formats.atomic_write
 
     @contextlib.contextmanager
-    def to_dev_full(path):
-        with real(path) as tmp:
+    def to_dev_full(path, **kw):
+        with real(path, **kw) as tmp:
             tmp.unlink()
             tmp.symlink_to("/dev/full")
             yield tmp
