@@ -6,7 +6,7 @@ smooth warp (an anisotropic scaling plus sinusoids of 6 mm amplitude). For each 
 * **dense** = ``scipy.interpolate.RBFInterpolator(x, T(x), kernel="linear", degree=1)``:
   every one of the N points is a centre (scipy's "linear" kernel is ``-r``; with an affine
   part it is the same spline as our ``U(r) = r``), then evaluated on the same N points;
-* **ours** = :func:`core.elastic.fit_tps` on ``min(N, 2000)`` farthest-point control
+* **ours** = :func:`atlasseg.core.registration.elastic.fit_tps` on ``min(N, 2000)`` farthest-point control
   points (interpolating, smoothing 0) and chunked evaluation on the N points. "fit s"
   includes the farthest-point sampling. The last rows fit once on 20,000 skull vertices
   and evaluate 60k, 120k and 650k points (beyond the skull's 219k vertices: jittered

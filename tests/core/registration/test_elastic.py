@@ -1,4 +1,4 @@
-"""Thin-plate spline fit/evaluation and elastic registration (core.elastic)."""
+"""Thin-plate spline fit/evaluation and elastic registration (core.registration.elastic)."""
 
 from __future__ import annotations
 
@@ -187,7 +187,7 @@ def test_fitted_displacement_equals_evaluating_the_fit(cloud, rng, kernel, smoot
 
 
 def test_point_to_plane_solver_reaches_the_fixed_point(cloud, rng):
-    from atlasseg.core.registration.elastic.register import _pcg_point_to_plane, _plane_terms
+    from atlasseg.core.registration.elastic.matching import pcg_point_to_plane, plane_terms
 
     k = len(cloud)
     system = TPSSystem(cloud, smoothing=1e-3)
@@ -196,12 +196,12 @@ def test_point_to_plane_solver_reaches_the_fixed_point(cloud, rng):
     targets = cloud + rng.normal(scale=2.0, size=(k, 3))
     mask = np.ones(k, dtype=bool)
     mask[:20] = False  # a few hold their position
-    am, ay = _plane_terms(k, 0.01, cloud, [(mask, normals[mask], targets[mask])])
+    am, ay = plane_terms(k, 0.01, cloud, [(mask, normals[mask], targets[mask])])
     wcol = system.weights[:, None]
     b = ay - np.einsum("kij,kj->ki", am, cloud)
     x0 = np.zeros((k, 3))
-    x, xq, cx = _pcg_point_to_plane(system, am, b, x0, np.zeros((k, 3)), wcol, 400, tol=1e-10,
-                                    cx=np.zeros((k + 4, 3)))
+    x, xq, cx = pcg_point_to_plane(system, am, b, x0, np.zeros((k, 3)), wcol, 400, tol=1e-10,
+                                   cx=np.zeros((k + 4, 3)))
     # optimality of (data metric + bending): one more smoother step changes nothing
     step = system.fitted_displacement(x + (b - np.einsum("kij,kj->ki", am, x)) / wcol)
     np.testing.assert_allclose(step, x, atol=1e-6 * np.abs(x).max())
@@ -334,7 +334,7 @@ def test_large_patient_is_matched_on_a_subset():
 
 @pytest.mark.parametrize("kernel", ["r", "r2logr"])
 def test_single_precision_and_stored_kernel_evaluations_match_the_spline(cloud, rng, kernel):
-    from atlasseg.core.registration.elastic.register import _FixedPointWarp
+    from atlasseg.core.registration.elastic.kernel import FixedPointWarp
 
     system = TPSSystem(cloud, kernel=kernel, smoothing=1e-4)
     spline = system.fit(cloud + rng.normal(scale=3.0, size=cloud.shape))
@@ -346,7 +346,7 @@ def test_single_precision_and_stored_kernel_evaluations_match_the_spline(cloud, 
     assert np.abs(single - exact).max() < 1e-6 * size
     if kernel == "r2logr":  # its large terms cancel the affine part: float64 only
         np.testing.assert_array_equal(single, exact)
-    stored = _FixedPointWarp(pts, spline.control, kernel, 20000)
+    stored = FixedPointWarp(pts, spline.control, kernel, 20000)
     assert np.abs(stored(spline) - exact).max() < 1e-5 * size
     # the same stored kernel serves every spline of the control set
     other = system.fit(cloud + rng.normal(scale=3.0, size=cloud.shape))
@@ -367,57 +367,79 @@ def test_farthest_point_sampling_is_the_greedy_order(rng):
     np.testing.assert_array_equal(got, ref)
 
 
-def _dense_tps_solution(system, rhs):
-    """The TPS system of ``system`` solved densely (the textbook block matrix)."""
-    from scipy.spatial.distance import cdist
+def _textbook_tps(src, dst, kernel, smoothing, weights):
+    """The smoothing TPS as the textbook bordered system, solved densely: in coordinates
+    centred on the control points' centroid and divided by their RMS radius ``s``,
+    ``[[Phi + smoothing * k * diag(1 / w), P], [P^T, 0]] [w; a] = [d; 0]``, with ``Phi``
+    the conditionally positive definite kernel (``-r`` or ``r^2 log r``). Returns the
+    spline as a function of (n, 3) points in input units."""
+    from scipy.linalg import solve
 
-    from atlasseg.core.registration.elastic.register import _kernel_inplace
+    k = len(src)
+    centre = src.mean(axis=0)
+    scale = np.sqrt(np.mean(np.sum((src - centre) ** 2, axis=1)))
 
-    k, q = system.k, system.q
-    phi = _kernel_inplace(cdist(system.xn, system.xn, "sqeuclidean"), system.kernel)
-    if system.kernel == "r":
-        phi *= -1.0
-    phi[np.arange(k), np.arange(k)] += system._diag
-    phi /= system.alpha
-    basis = np.hstack([np.ones((k, 1)), system.xn @ system.axes.T])
-    full = np.block([[phi, basis], [basis.T, np.zeros((q, q))]])
-    return np.linalg.solve(full, rhs)
+    def phi(a, b):
+        r = np.linalg.norm(a[:, None] - b[None], axis=2)
+        if kernel == "r":
+            return -r
+        return np.where(r > 0, r**2 * np.log(np.where(r > 0, r, 1.0)), 0.0)
+
+    xn, dn = (src - centre) / scale, (dst - centre) / scale
+    basis = np.hstack([np.ones((k, 1)), xn])
+    full = np.block([[phi(xn, xn) + np.diag(smoothing * k / weights), basis],
+                     [basis.T, np.zeros((4, 4))]])
+    coef = solve(full, np.vstack([dn, np.zeros((4, 3))]))
+
+    def spline(points):
+        pn = (points - centre) / scale
+        vals = phi(pn, xn) @ coef[:k] + np.hstack([np.ones((len(pn), 1)), pn]) @ coef[k:]
+        return centre + scale * vals
+
+    return spline
 
 
 @pytest.mark.parametrize("kernel", ["r", "r2logr"])
 @pytest.mark.parametrize("smoothing", [0.0, 1e-4, 10.0])
-def test_null_space_solve_equals_the_dense_system(rng, kernel, smoothing):
-    # the Cholesky of the null-space block solves the same bordered system as a dense
-    # solve, constraint rows zero (as fits use) or not
-    src = rng.normal(size=(300, 3))
-    system = TPSSystem(src, kernel=kernel, smoothing=smoothing, weights=rng.uniform(0.5, 2.0, 300))
-    assert system._chol is not None
-    for constraint in (False, True):
-        rhs = system._rhs(rng.normal(scale=0.1, size=(300, 3)))
-        if constraint:
-            rhs[system.k:] = rng.normal(size=(system.q, 3))
-        want = _dense_tps_solution(system, rhs)
-        assert np.abs(system._solve(rhs) - want).max() <= 1e-9 * np.abs(want).max()
+def test_fit_equals_the_textbook_dense_system(rng, kernel, smoothing):
+    # the null-space Cholesky of the fit (Householder basis, equilibration, sign flip of
+    # the r kernel, back to input units) gives the spline of the textbook bordered system
+    src = CENTRE + rng.normal(scale=40.0, size=(300, 3))
+    dst = smooth_warp(src) + rng.normal(scale=0.5, size=src.shape)
+    weights = rng.uniform(0.5, 2.0, 300)
+    spline = fit_tps(src, dst, kernel=kernel, smoothing=smoothing, weights=weights)
+    want = _textbook_tps(src, dst, kernel, smoothing, weights)
+    probe = np.vstack([src[:50], CENTRE + rng.normal(scale=60.0, size=(200, 3))])
+    moved = np.abs(want(probe) - probe).max()
+    assert np.abs(spline(probe) - want(probe)).max() <= 1e-7 * moved
+    assert spline.smoothing == smoothing and spline.lam == pytest.approx(smoothing * 300)
 
 
 def test_singular_null_space_block_falls_back_to_least_squares(rng, monkeypatch):
     # a Cholesky that always fails (as on a numerically singular block) leaves the dense
-    # system, re-assembled with the added diagonal, solved by least squares; the spline
-    # stays within that diagonal's effect of the well-posed fit
+    # system, with a tiny added diagonal, solved by least squares: the fit stays within
+    # that diagonal's effect of the well-posed one and consistent with its own values
     import scipy.linalg
 
     src = rng.normal(size=(120, 3))
     dst = src + rng.normal(scale=0.05, size=src.shape)
     good = TPSSystem(src, smoothing=1e-3).fit(dst)
     real = scipy.linalg.lapack.dpotrf
-    monkeypatch.setattr(scipy.linalg.lapack, "dpotrf", lambda c, **kw: (real(c, **kw)[0], 1))
+    calls = []
+
+    def failing(c, **kw):
+        calls.append(len(c))
+        return real(c, **kw)[0], 1
+
+    monkeypatch.setattr(scipy.linalg.lapack, "dpotrf", failing)
     system = TPSSystem(src, smoothing=1e-3)
-    assert system._chol is None and system._dense is not None
-    rhs = system._rhs(dst - src)
-    want = _dense_tps_solution(system, rhs)
-    assert np.abs(system._solve(rhs) - want).max() <= 1e-9 * np.abs(want).max()
+    assert len(calls) == 4  # no smoothing added, then three growing diagonals, all refused
+    fallback = system.fit(dst)
     probe = rng.normal(size=(50, 3))
-    assert np.allclose(system.fit(dst)(probe), good(probe), atol=1e-4)
+    assert np.all(np.isfinite(fallback(probe)))
+    assert np.allclose(fallback(probe), good(probe), atol=1e-4)
+    np.testing.assert_allclose(system.fitted_displacement(dst - src), fallback(src) - src,
+                               atol=1e-8)
 
 
 def _random_rotation(rng) -> np.ndarray:
