@@ -172,6 +172,38 @@ def test_params_validation():
         ElasticParams(tangential_weight=1.5)
     with pytest.raises(ConfigError, match="solver_iterations"):
         ElasticParams(solver_iterations=-1)
+    with pytest.raises(ConfigError, match=r"^elastic n_control must be a whole number >= 8 "):
+        ElasticParams(n_control=7.5)
+    with pytest.raises(ConfigError, match=r"^elastic matching\.flip_vote must be >= 0.0 and "
+                                          r"<= 1.0, got 1.5$"):
+        ElasticMatching(flip_vote=1.5)
+    with pytest.raises(ConfigError, match="max_distance"):
+        ElasticParams(max_distance=0.0)
+    assert ElasticParams(max_distance=None).max_distance is None
+    assert ElasticParams(max_distance=5).max_distance == 5
+
+
+@pytest.mark.parametrize("cls", [ElasticParams, ElasticMatching])
+def test_every_numeric_knob_is_bounded(cls):
+    """Issue 20: every number of the elastic sections has a finite range in its metadata,
+    the default lies in it, and a value past either end is refused naming the key."""
+    import dataclasses
+    import math
+
+    from atlasseg.core.fields import field_meta
+
+    meta = field_meta(cls)
+    default = cls()
+    numeric = [f for f in dataclasses.fields(cls) if f.type in ("int", "float", "float | None")]
+    assert len(numeric) >= 7
+    for f in numeric:
+        lo, hi = meta[f.name]["range"]
+        assert math.isfinite(lo) and math.isfinite(hi) and lo < hi, f.name
+        value = getattr(default, f.name)
+        assert value is None or lo <= value <= hi, f.name
+        for bad in (lo - 1, hi * 2 + 1, float("nan")):
+            with pytest.raises(ConfigError, match=rf"^elastic (matching\.)?{f.name} must be "):
+                cls(**{f.name: bad})
 
 
 @pytest.mark.parametrize("kernel", ["r", "r2logr"])
