@@ -33,132 +33,30 @@ coverage of the warped atlas by the patient (:func:`label_coverage`).
 
 ``cleanup=False`` is the paper's plain FNN: step 1 only; nothing is changed, but uncertain
 vertices are still counted in ``n_uncertain``.
+
+The options (:class:`~atlasseg.core.labels.transfer_params.TransferParams` and its
+sub-sections) live in :mod:`atlasseg.core.labels.transfer_params` and are re-exported here.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from atlasseg.core.errors import ConfigError, MeshValidationError
-from atlasseg.core.fields import param_field as _p
-from atlasseg.core.geometry import median_edge_length, robust_cutoff
+from atlasseg.core.errors import MeshValidationError
+from atlasseg.core.geometry import check_faces, median_edge_length, robust_cutoff
 from atlasseg.core.graph import adjacency, vertex_areas
+from atlasseg.core.labels.transfer_params import (  # noqa: F401  (re-exported)
+    AbsentParams,
+    CutoffParams,
+    InnerParams,
+    TransferParams,
+)
 from atlasseg.core.threads import kdtree_workers
-
-
-def _bad(key: str, rule: str, value) -> ConfigError:
-    return ConfigError(f"transfer {key} must be {rule}, got {value!r}")
-
-
-@dataclass(frozen=True)
-class CutoffParams:
-    """The automatic uncertainty cutoff (``transfer.cutoff``; module docstring, step 2)."""
-
-    edge_factor: float = _p(4.0, "the cutoff is at least this many median patient edge "
-                            "lengths", "edges")
-    mad_factor: float = _p(5.0, "... and at least median + this x 1.4826 x MAD of the donor "
-                           "distances", "robust sigmas")
-
-    def __post_init__(self) -> None:
-        for key in ("edge_factor", "mad_factor"):
-            v = getattr(self, key)
-            if not (np.isfinite(v) and v >= 0):
-                raise _bad(f"cutoff.{key}", ">= 0", v)
-
-
-@dataclass(frozen=True)
-class InnerParams:
-    """Inner surfaces behind a labelled outer surface (``transfer.inner``)."""
-
-    enabled: bool = _p(True, "a patient vertex behind its donor's surface (inside the warped "
-                       "atlas's bone: a CT surface's inner cortex) takes the donor's label "
-                       "with confidence instead of being uncertain")
-    max_depth: float = _p(0.1, "deepest such vertex, as a fraction of the patient's RMS "
-                          "radius", "fraction")
-
-    def __post_init__(self) -> None:
-        if not (np.isfinite(self.max_depth) and self.max_depth >= 0):
-            raise _bad("inner.max_depth", ">= 0", self.max_depth)
-
-
-@dataclass(frozen=True)
-class AbsentParams:
-    """Atlas labels with no patient counterpart (``transfer.absent``; :func:`absent_labels`)."""
-
-    enabled: bool = _p(True, "leave out atlas labels that the patient does not cover (a "
-                       "mandible missing from a cranium)")
-    min_coverage: float = _p(0.1, "a label is absent when the patient area claiming it is "
-                             "below this fraction of its area on the warped atlas", "fraction")
-    mad_factor: float = _p(4.0, "a claim must be within median + this x 1.4826 x MAD of the "
-                           "patient -> atlas distances", "robust sigmas")
-    normal_agreement: float = _p(0.5, "a claim needs the two normals' cosine above this",
-                                 "cosine")
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.min_coverage <= 1.0:
-            raise _bad("absent.min_coverage", "in [0, 1]", self.min_coverage)
-        if not (np.isfinite(self.mad_factor) and self.mad_factor > 0):
-            raise _bad("absent.mad_factor", "> 0", self.mad_factor)
-        if not -1.0 <= self.normal_agreement <= 1.0:
-            raise _bad("absent.normal_agreement", "in [-1, 1]", self.normal_agreement)
-
-
-@dataclass(frozen=True)
-class TransferParams:
-    """Options of the label transfer (the ``transfer`` section; module docstring).
-
-    Every field's ``help`` and ``unit`` are in its metadata. Bad values raise
-    :class:`ConfigError` naming the key.
-
-    Attributes
-    ----------
-    k : int
-        1 = the paper's FNN; >1 = inverse-distance weighted k-NN vote.
-    max_distance : float or None
-        Donor distance beyond which a vertex is uncertain (target units); None = automatic.
-    fill : bool
-        Fill uncertain vertices by geodesic propagation over the patient mesh.
-    min_island_size : int
-        Same-label islands smaller than this are relabelled; 0 = auto, < 0 = off.
-    cleanup : bool
-        False = plain FNN (no fill, no island removal); counts are still reported.
-    exclude_labels : tuple of int or str
-        Atlas labels (ids or names) never given to the patient.
-    cutoff, inner, absent : the automatic cutoff, inner surfaces, absent labels.
-    """
-
-    k: int = _p(1, "1 = the paper's nearest neighbour (FNN); more = a distance-weighted vote "
-                "of the k nearest atlas vertices", "vertices")
-    max_distance: float | None = _p(None, "donor distance beyond which a vertex is uncertain; "
-                                    "empty = automatic", "patient units")
-    fill: bool = _p(True, "uncertain vertices take the label of the geodesically closest "
-                    "confident vertex")
-    min_island_size: int = _p(0, "same-label islands smaller than this are relabelled; 0 = "
-                              "automatic (0.05 % of the patient), < 0 = off", "vertices")
-    cleanup: bool = _p(True, "false = the paper's plain FNN (no fill, no island removal)")
-    exclude_labels: tuple[int | str, ...] = _p((), "atlas labels (ids or names) the patient "
-                                               "never gets (also --exclude-labels)")
-    cutoff: CutoffParams = field(default_factory=CutoffParams,
-                                 metadata={"help": "the automatic uncertainty cutoff", "unit": ""})
-    inner: InnerParams = field(default_factory=InnerParams,
-                               metadata={"help": "inner surfaces under a labelled surface",
-                                         "unit": ""})
-    absent: AbsentParams = field(default_factory=AbsentParams,
-                                 metadata={"help": "atlas labels without a patient counterpart",
-                                           "unit": ""})
-
-    def __post_init__(self) -> None:
-        if int(self.k) < 1:
-            raise _bad("k", ">= 1", self.k)
-        if self.max_distance is not None and not self.max_distance > 0:
-            raise _bad("max_distance", "> 0", self.max_distance)
-        if isinstance(self.exclude_labels, (str, int)):
-            raise _bad("exclude_labels", "a list of label ids or names", self.exclude_labels)
 
 
 @dataclass(frozen=True, eq=False)
@@ -403,7 +301,6 @@ def _check_transfer_inputs(source_points, source_labels, target_points, target_f
     src = np.asarray(source_points, dtype=np.float64)
     lab = np.asarray(source_labels)
     tgt = np.asarray(target_points, dtype=np.float64)
-    faces = np.asarray(target_faces)
     if src.ndim != 2 or src.shape[1] != 3:
         raise MeshValidationError(f"source points must be (s, 3), got {src.shape}")
     if lab.shape != (len(src),):
@@ -412,11 +309,7 @@ def _check_transfer_inputs(source_points, source_labels, target_points, target_f
         )
     if tgt.ndim != 2 or tgt.shape[1] != 3:
         raise MeshValidationError(f"target points must be (n, 3), got {tgt.shape}")
-    if faces.size and (faces.ndim != 2 or faces.shape[1] != 3):
-        raise MeshValidationError(f"target faces must be (m, 3), got {faces.shape}")
-    faces = faces.reshape(-1, 3).astype(np.int64, copy=False)
-    if faces.size and (faces.min() < 0 or faces.max() >= len(tgt)):
-        raise MeshValidationError("target faces index outside the target points")
+    faces = check_faces(target_faces, len(tgt), "target faces", error=MeshValidationError)
     return src, lab, tgt, faces
 
 
