@@ -127,7 +127,6 @@ class ElasticResult:
         }
 
 
-
 def _prepare(src, p: ElasticParams, source_faces, target: ElasticTarget, messages: list[str],
              ctrl_idx=None) -> Problem:
     """Control points (memory-guarded), samples and normals of the atlas, with the
@@ -146,8 +145,7 @@ def _prepare(src, p: ElasticParams, source_faces, target: ElasticTarget, message
     s_idx = np.union1d(subsample(len(src), p.matching.samples, rng), ctrl_idx)
     t_idx = subsample(len(tgt), p.matching.samples, rng)
     return Problem(src, tgt, ctrl_idx, chunk, src_n, target.normals, target.tree, s_idx,
-                    np.searchsorted(s_idx, ctrl_idx), t_idx)
-
+                   np.searchsorted(s_idx, ctrl_idx), t_idx)
 
 
 def _schedule(p: ElasticParams, k: int) -> tuple[tuple[float, ...], list[int], list[int]]:
@@ -162,7 +160,6 @@ def _schedule(p: ElasticParams, k: int) -> tuple[tuple[float, ...], list[int], l
     return lambdas, sizes, iters
 
 
-
 class _RoundFit:
     """The spline updates of one coarse-to-fine round on a fixed control set.
 
@@ -171,7 +168,7 @@ class _RoundFit:
     iterations only re-solve (O(k^2)); a kept point that loses its match holds its place.
     """
 
-    def __init__(self, prob: Problem, kr: int, m: Matches, lam: float, p: ElasticParams,
+    def __init__(self, prob: Problem, kr: int, m: Matches, smoothing: float, p: ElasticParams,
                  round_no: int) -> None:
         self.keep = m.w > 0
         self.n_used = int(self.keep.sum())
@@ -182,7 +179,7 @@ class _RoundFit:
             )
         self.prob, self.kr, self.p = prob, kr, p
         self.c0 = prob.ctrl[:kr][self.keep]
-        self.system = TPSSystem(self.c0, kernel=p.kernel, smoothing=lam,
+        self.system = TPSSystem(self.c0, kernel=p.kernel, smoothing=smoothing,
                                 memory_limit_mb=p.memory_limit_mb,
                                 weights=m.w[self.keep] / 2.0 if p.symmetric else None)
         self.x = self.xq = self.cx = None
@@ -216,7 +213,6 @@ class _RoundFit:
         if self.cx is not None:  # the solution for xq / W, tracked through the CG steps
             return system.spline(self.cx)
         return system.fit(self.c0 + self.xq / wcol)
-
 
     def warp_samples(self, spline: ThinPlateSpline) -> np.ndarray:
         """(s, 3) the atlas samples warped by ``spline`` (one of this round's fits): one
@@ -323,12 +319,12 @@ def _iterate(prob: Problem, p: ElasticParams, lambdas: tuple[float, ...], sizes:
     spline: ThinPlateSpline | None = None
     fit: _RoundFit | None = None
     cur_s = prob.s_pts  # the atlas samples as the latest spline puts them
-    for r, (kr, lam) in enumerate(zip(sizes, lambdas)):
+    for r, (kr, smoothing) in enumerate(zip(sizes, lambdas)):
         owner = owner_all if kr == k else owners(prob, kr)
         for it in range(iters[r]):
             m = match(prob, cur_s, kr, owner, p)
             if it == 0:
-                fit = _RoundFit(prob, kr, m, lam, p, r + 1)
+                fit = _RoundFit(prob, kr, m, smoothing, p, r + 1)
             spline = fit.step(cur_s[prob.ctrl_in_s[:kr]], m)
             done += 1
             if done < total:
@@ -336,7 +332,7 @@ def _iterate(prob: Problem, p: ElasticParams, lambdas: tuple[float, ...], sizes:
             yield Progress(
                 "elastic", 0.05 + 0.85 * done / total,
                 f"round {r + 1}/{len(sizes)}, iteration {it + 1}/{iters[r]}: {fit.n_used}/{kr} "
-                f"control points, smoothing {lam:.3g}, cutoff {m.cut:.3g}",
+                f"control points, smoothing {smoothing:.3g}, cutoff {m.cut:.3g}",
             )
     return spline, fit
 

@@ -182,7 +182,10 @@ def max_control_for(memory_limit_mb: float, chunk_size: int) -> int:
 
 
 def guard_control(k: int, chunk_size: int, memory_limit_mb: float) -> tuple[int, int, str]:
-    """(k, chunk, message): shrink the chunk first (to >= 1024 rows), then k."""
+    """``(k, chunk, message)`` within ``memory_limit_mb`` for a k-point spline evaluated in
+    blocks of ``chunk_size`` rows: the chunk shrinks first (to >= 1024 rows), then k (the
+    message says so); :class:`atlasseg.core.errors.RegistrationError` if not even
+    ``MIN_CONTROL`` points fit."""
     limit = memory_limit_mb * 2**20
     msg = ""
     chunk = int(chunk_size)
@@ -237,6 +240,7 @@ def fit_tps(
     Returns
     -------
     ThinPlateSpline
+        With ``smoothing`` as given and ``lam`` the solver's ``smoothing * k``.
 
     Degenerate input never surfaces a ``LinAlgError``: duplicate control points are
     merged (their targets averaged), coplanar/collinear/coincident sets get an affine part
@@ -284,7 +288,9 @@ class TPSSystem:
 
     ``TPSSystem(src, ...).fit(dst)`` equals ``fit_tps(src, dst, ...)``; the k x k system
     is built and factorised once, so each further :meth:`fit` costs O(k^2). Registration
-    uses this to iterate correspondences within a round.
+    uses this to iterate correspondences within a round. ``smoothing`` is the
+    dimensionless stiffness asked for, ``lam`` the solver's ``smoothing * k`` (k distinct
+    control points; 0 when they all coincide), ``weights`` (k,) the per-point weights.
     """
 
     def __init__(
