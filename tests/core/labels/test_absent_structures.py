@@ -11,7 +11,7 @@ import pytest
 from atlasseg.core.errors import ConfigError
 from atlasseg.core.labels.transfer import AbsentParams, absent_labels
 from atlasseg.core.runs.params import SegmentParams
-from atlasseg.core.runs.pipeline import _labels_stage, resolve_labels, segment
+from atlasseg.core.runs.pipeline import resolve_labels, segment
 from atlasseg.core.runs.validate import CaseSpec, make_case
 
 pytestmark = pytest.mark.slow
@@ -53,10 +53,13 @@ def test_cranium_gets_no_mandible_or_lower_teeth(small_atlas, cranium):
     # with the detection off (the same warp), some vertices get lower-jaw labels
     off = SegmentParams()
     off = replace(off, transfer=replace(off.transfer, absent=AbsentParams(enabled=False)))
-    plain, absent, _, _ = _labels_stage(small_atlas, cranium.patient,
-                                        result.stages["labels"].atlas_points, off, [])
-    assert absent == ()
-    assert np.isin(plain.labels, list(jaw)).sum() > 0
+    plain = segment(small_atlas, cranium.patient, off)
+    np.testing.assert_array_equal(plain.stages["labels"].atlas_points,
+                                  result.stages["labels"].atlas_points)
+    assert plain.absent_labels == () and plain.coverage == {}
+    assert plain.report()["absent_labels"] == []
+    assert np.isin(plain.mesh.labels, list(jaw)).sum() > 0
+    assert not any("without a patient counterpart" in w for w in plain.warnings)
 
 
 def test_whole_skull_keeps_every_label(small_atlas, whole, whole_result):
@@ -76,11 +79,14 @@ def test_exclude_labels_by_name_or_id(small_atlas, whole, whole_result):
         resolve_labels(small_atlas.table, ["tail"])
     params = SegmentParams()
     params = replace(params, transfer=replace(params.transfer, exclude_labels=("mandible", "lower teeth")))
-    transfer, absent, excluded, _ = _labels_stage(
-        small_atlas, whole.patient, whole_result.stages["labels"].atlas_points, params, [])
-    assert not np.isin(transfer.labels, list(jaw)).any()
-    assert set(excluded) == jaw and absent == ()
-    assert transfer.labels.min() > 0  # their vertices went to the neighbouring labels
+    result = segment(small_atlas, whole.patient, params)
+    np.testing.assert_array_equal(result.stages["labels"].atlas_points,
+                                  whole_result.stages["labels"].atlas_points)  # the same warp
+    assert np.isin(whole_result.mesh.labels, list(jaw)).sum() > 0
+    assert not np.isin(result.mesh.labels, list(jaw)).any()
+    assert set(result.excluded_labels) == jaw and result.absent_labels == ()
+    assert {e["name"].lower() for e in result.report()["excluded_labels"]} == {"mandible", "lower teeth"}
+    assert result.mesh.labels.min() > 0  # their vertices went to the neighbouring labels
 
 
 def test_exclude_labels_flag(small_atlas, whole, tmp_path):
