@@ -14,9 +14,19 @@ import numpy as np
 
 from atlasseg.core.errors import MeshReadError, MeshValidationError, MeshWriteError
 from atlasseg.core.io.atomic import atomic_write
+from atlasseg.core.io.vtp_strings import check_vtp_strings
 from atlasseg.core.mesh import LabelledMesh, LabelTable, check_name
 
 _CAPTURE_LOCK = threading.RLock()
+_VTK_STRING = 13  # vtkmodules.util.vtkConstants.VTK_STRING
+
+
+def _message_text(obj, message) -> str:
+    """``"<class>: <text>"`` of an observed VTK message (its ``In file, line`` part dropped)."""
+    text = " ".join(ln.strip() for ln in str(message or "").splitlines()
+                    if ln.strip() and not ln.strip().startswith(("ERROR: In", "Warning: In")))
+    text = re.sub(r"^(vtk\w+) \(0x[0-9a-f]+\): ", "", text)
+    return f"{obj.GetClassName()}: {text or 'failed'}"
 
 
 class VTKMessages:
@@ -39,11 +49,16 @@ class VTKMessages:
             obj.AddObserver("ErrorEvent", self._on_error)
             obj.AddObserver("WarningEvent", self._on_warning)
 
-    def _on_error(self, obj, event, *args) -> None:  # VTK observer signature
-        self.errors.append(f"{obj.GetClassName()}: error")
+    def _on_error(self, obj, event, message=None) -> None:  # VTK observer signature
+        self.errors.append(_message_text(obj, message))
 
-    def _on_warning(self, obj, event, *args) -> None:
-        self.warnings.append(f"{obj.GetClassName()}: warning")
+    def _on_warning(self, obj, event, message=None) -> None:
+        self.warnings.append(_message_text(obj, message))
+
+    # what vtkmodules.util.misc.calldata_type(VTK_STRING) sets: the observer gets the message
+    # text (set by hand, so that importing this module does not import VTK)
+    _on_error.CallDataType = _VTK_STRING  # type: ignore[attr-defined]
+    _on_warning.CallDataType = _VTK_STRING  # type: ignore[attr-defined]
 
     def add_text(self, text: str) -> None:
         """Sort the output window's text into errors and warnings (data loss is an error)."""
@@ -122,6 +137,7 @@ def _read_dataset(path: Path, *, warn: bool = True):
     if suffix == ".vtp":
         if b"<VTKFile" not in head[:256] and b"<?xml" not in head[:256]:
             raise MeshReadError(f"{path}: not a VTP (XML) file")
+        check_vtp_strings(path, path.read_bytes())  # before VTK trusts their counts
         from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
 
         reader = vtkXMLPolyDataReader()

@@ -285,3 +285,72 @@ def test_components_equal_those_of_the_full_adjacency(bundled_atlas, rng):
     np.testing.assert_array_equal(comp, ref)
     sizes = component_sizes(faces, n)
     assert sizes.sum() == np.bincount(ref).astype(np.int64) @ np.bincount(ref)
+
+
+# ---------------------------------------------------------------------------------------
+# names are data; unused vertices
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["a\x00b", "bell\x07", "tab\tname", "line\nbreak", "\x85next", "x" * 257])
+def test_check_name_refuses_control_characters_and_long_names(name):
+    from atlasseg.core.mesh import check_name, name_problem
+
+    assert name_problem(name) is not None
+    with pytest.raises(MeshValidationError, match="^t.ctbl:3: "):
+        check_name(name, "t.ctbl:3")
+
+
+@pytest.mark.parametrize("name", ["os zygomaticum (Jochbein)", "Unterkiefer – Kieferköpfchen", "x" * 256, ""])
+def test_check_name_accepts_ordinary_names(name):
+    from atlasseg.core.mesh import check_name
+
+    assert check_name(name, "here") == name
+
+
+def _doubled(mesh: LabelledMesh, rng) -> tuple[LabelledMesh, np.ndarray]:
+    """``mesh`` with an unused duplicate of every vertex, shuffled in: the issue's case."""
+    n = mesh.n_points
+    order = rng.permutation(2 * n)  # position of old vertex i (and of its twin n + i)
+    pts = np.empty((2 * n, 3))
+    pts[order] = np.vstack([mesh.points, mesh.points])
+    labels = np.empty(2 * n, dtype=np.int32)
+    labels[order] = np.concatenate([mesh.labels, np.zeros(n, dtype=np.int32)])
+    return LabelledMesh(pts, order[mesh.faces], labels, mesh.table), order
+
+
+def test_used_vertices_and_without_unused_drop_only_unreferenced_vertices(rng):
+    from atlasseg.core.mesh import used_vertices, without_unused
+
+    pts = rng.normal(size=(8, 3))
+    faces = np.array([[0, 2, 3], [3, 2, 6]])
+    np.testing.assert_array_equal(used_vertices(faces, 8), [0, 2, 3, 6])
+    mesh = LabelledMesh(pts, faces, np.arange(8, dtype=np.int32) % 3, LabelTable.default_for([1, 2]),
+                        point_data={"d": np.arange(8.0)})
+    compact, kept = without_unused(mesh)
+    np.testing.assert_array_equal(kept, [0, 2, 3, 6])
+    np.testing.assert_array_equal(compact.points, pts[kept])
+    np.testing.assert_array_equal(compact.points[compact.faces], pts[faces])
+    np.testing.assert_array_equal(compact.labels, mesh.labels[kept])
+    np.testing.assert_array_equal(compact.point_data["d"], kept.astype(float))
+    full = LabelledMesh(pts[:4], [[0, 1, 2], [1, 2, 3]])
+    assert without_unused(full)[0] is full
+
+
+def test_every_vertex_with_an_unused_duplicate_keeps_its_bones(rng):
+    """The duplicates carry no surface: matching sees the clean mesh, and the labels come back
+    in the input's vertex order, each twin with the label of its used vertex."""
+    from atlasseg.core.mesh import labels_for_all, without_unused
+
+    pts = rng.normal(size=(40, 3))
+    faces = np.array([[i, (i + 1) % 40, (i + 7) % 40] for i in range(40)])
+    labels = (np.arange(40) // 7 + 1).astype(np.int32)
+    clean = LabelledMesh(pts, faces, labels, LabelTable.default_for(labels))
+    doubled, order = _doubled(clean, rng)
+    compact, kept = without_unused(doubled)
+    assert compact.n_points == clean.n_points
+    np.testing.assert_array_equal(compact.points[compact.faces], clean.points[clean.faces])
+    back = labels_for_all(compact.labels, kept, doubled.points)
+    assert back.shape == (80,) and back.dtype == np.int32
+    np.testing.assert_array_equal(back[order[:40]], clean.labels)
+    np.testing.assert_array_equal(back[order[40:]], clean.labels)  # the twins
+    with pytest.raises(MeshValidationError, match="labels for"):
+        labels_for_all(compact.labels[:-1], kept, doubled.points)
