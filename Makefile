@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= demo-out
 
-.PHONY: run test test-fast lint install pyc demo bench resources clean
+.PHONY: run test test-model test-fast lint install pyc demo bench resources clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -44,6 +44,12 @@ demo: pyc
 XVFB := PYTHONUTF8=1 xvfb-run -a -s "-screen 0 1600x1000x24"
 test: pyc
 	$(XVFB) $(BIN)/python -m pytest -q
+	$(MAKE) --no-print-directory test-model
+
+# The GUI's model (app/model) in a process without Qt: pytest-qt off, PySide6 and pyvistaqt
+# blocked by tests/app_model/conftest.py (an error if Qt got loaded first).
+test-model: pyc
+	PYTHONUTF8=1 ATLASSEG_REQUIRE_NO_QT=1 $(BIN)/python -m pytest -q tests/app_model -p no:pytest-qt
 
 # The same without the tests marked slow.
 test-fast: pyc

@@ -2,18 +2,19 @@
 
 Architecture (app/)
 -------------------
-``document.py``
+``model/`` (Qt-free, tested without Qt in ``tests/app_model``)
     :class:`~app.model.document.Document`: one open mesh (geometry, the live ``labels`` array,
     label table, undo history, path, dirty flag); :class:`~app.model.document.Workspace` holds
     several documents by key (``"atlas"``, ``"patient"``, ``"result"``) and says
-    which one is *active* (receives edits). Qt-free.
+    which one is *active* (receives edits). ``landmarks.py``: the editable landmark layer;
+    ``review.py`` / ``export.py``: a result's review maps and files; ``units.py``.
 ``viewport.py``
     :class:`~app.viewport.Viewport`, the only code that touches VTK actors.
     ``show_mesh(key, points, faces, colors, opacity, offset=...)`` shows any number of
     meshes side by side; ``update_colors(key, rgba, indices)`` recolours in place;
     ``pick(x, y)`` returns a :class:`~app.viewport.Pick` (key, vertex, cell, position).
 ``tools.py``
-    :class:`~app.tools.PaintTools`: mouse events on the viewport → ``core.paint`` →
+    :class:`~app.tools.PaintTools`: mouse events on the viewport → ``core.labels.paint`` →
     ``Document.paint``.
 ``panels/``
     label table, history, reference images (+ the bundled atlas with the painted bone lit,
@@ -22,7 +23,7 @@ Architecture (app/)
 ``workspaces.py``
     Edit atlas / Segment / Review: a central page and a dock column each, the dock layout
     saved per workspace; docks with nothing to show hidden. ``start_panel.py``: the first
-    screen. ``units.py``: mm only when the file says so; sizes at 2 % of the diagonal.
+    screen. ``model/units.py``: mm only when the file says so; sizes at 2 % of the diagonal.
     ``help.py``: the F1 page and its pictures.
 ``autosave.py``
     recovery files and the autosave timer.
@@ -35,8 +36,13 @@ Architecture (app/)
 
 Extension points (used by the segmentation workflow)
 ----------------------------------------------------
-* ``MainWindow.add_dock(name, title, widget, area)`` adds a dock (its toggle goes into the
-  View menu and its geometry into the remembered window layout).
+* ``MainWindow.add_dock(name, title, widget, area, has_content=...)`` adds a dock (its
+  toggle goes into the View menu and its geometry into the remembered window layout); the
+  dock's ``has_content()`` says when it has something to show (else it is hidden).
+* ``MainWindow.add_viewports(source)``: ``source()`` lists more 3-D views (the stage
+  viewer's) for screenshots and the render settings.
+* ``MainWindow.sample_inputs_chosen`` (signal: atlas path, patient path) fires when the
+  start panel asks to segment the bundled sample; the workflow takes them as its inputs.
 * ``MainWindow.add_central_page(name, widget)`` adds a central page (the workflow's
   ``"stages"``); ``switch_workspace("edit" | "segment" | "review")`` changes the task layout.
 * The 3-D view shows only the active document, framed in its own units (``set_active``).
@@ -106,6 +112,7 @@ class MainWindow(QtWidgets.QMainWindow):
     """
 
     document_changed = QtCore.Signal(str, str)  # key, what
+    sample_inputs_chosen = QtCore.Signal(object, object)  # atlas path, patient path
 
     def __init__(self, settings: QtCore.QSettings | None = None, recovery_dir=None,
                  *, interactive: bool = True, autosave_ms: int | None = None) -> None:
@@ -120,6 +127,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.workspace = Workspace()
         self._menus: dict[str, QtWidgets.QMenu] = {}
         self._docks: dict[str, QtWidgets.QDockWidget] = {}
+        self._dock_content: dict[str, Callable[[], bool]] = {}
+        self._viewport_sources: list[Callable[[], list]] = []
         self._listeners: dict[str, Callable] = {}
 
         self.viewport = Viewport(self)
@@ -146,12 +155,13 @@ class MainWindow(QtWidgets.QMainWindow):
         self.history_panel = HistoryPanel()
         self.options_panel = ToolOptionsPanel(self.tools.settings)
         self.images_panel = ReferenceImagesPanel()
-        self.add_dock("labels", "Labels", self.labels_panel, QtCore.Qt.DockWidgetArea.RightDockWidgetArea)
-        self.add_dock("tool_options", "Tool options", self.options_panel,
-                      QtCore.Qt.DockWidgetArea.RightDockWidgetArea, scroll=True)
-        self.add_dock("history", "History", self.history_panel, QtCore.Qt.DockWidgetArea.RightDockWidgetArea)
-        self.add_dock("reference_images", "Reference images", self.images_panel,
-                      QtCore.Qt.DockWidgetArea.RightDockWidgetArea)
+        right = QtCore.Qt.DockWidgetArea.RightDockWidgetArea
+        self.add_dock("labels", "Labels", self.labels_panel, right, has_content=self.has_document)
+        self.add_dock("tool_options", "Tool options", self.options_panel, right, scroll=True,
+                      has_content=self.has_document)
+        self.add_dock("history", "History", self.history_panel, right, has_content=self.has_document)
+        self.add_dock("reference_images", "Reference images", self.images_panel, right,
+                      has_content=lambda: bool(self.images_panel.paths) or self.images_panel.has_reference_atlas())
         self.tabifyDockWidget(self._docks["tool_options"], self._docks["history"])
         self.tabifyDockWidget(self._docks["tool_options"], self._docks["reference_images"])
         self._docks["tool_options"].raise_()
@@ -181,10 +191,13 @@ class MainWindow(QtWidgets.QMainWindow):
     # ------------------------------------------------------------------ extension points
     def add_dock(self, name: str, title: str, widget: QtWidgets.QWidget,
                  area=QtCore.Qt.DockWidgetArea.RightDockWidgetArea, *,
-                 scroll: bool = False) -> QtWidgets.QDockWidget:
+                 scroll: bool = False, has_content: Callable[[], bool] | None = None,
+                 ) -> QtWidgets.QDockWidget:
         """Add a dock panel; its toggle appears in View ▸ Panels.
 
         ``scroll=True`` wraps a tall widget in a scroll area so the dock may shrink.
+        ``has_content()`` is False while the dock has nothing to show: the workspaces hide
+        it then (default: always something to show).
         """
         dock = QtWidgets.QDockWidget(title, self)
         dock.setObjectName(f"dock_{name}")
@@ -198,6 +211,8 @@ class MainWindow(QtWidgets.QMainWindow):
             dock.setWidget(widget)
         self.addDockWidget(area, dock)
         self._docks[name] = dock
+        if has_content is not None:
+            self._dock_content[name] = has_content
         if "panels" in self._menus:
             self._menus["panels"].addAction(dock.toggleViewAction())
         return dock
@@ -233,23 +248,25 @@ class MainWindow(QtWidgets.QMainWindow):
         elif name == "edit" and "atlas" in self.workspace.docs and self.workspace.active_key != "atlas":
             self.set_active("atlas")
 
-    def extra_viewports(self):
+    def add_viewports(self, source: Callable[[], list]) -> None:
+        """Register ``source()``, a list of more 3-D views (see :meth:`extra_viewports`)."""
+        self._viewport_sources.append(source)
+
+    def extra_viewports(self) -> list:
         """Other 3-D views in the window (the stage viewer's), for screenshots."""
-        seg = getattr(self, "segment", None)
-        return seg.stage_viewer.viewports() if seg is not None else []
+        return [vp for source in self._viewport_sources for vp in source()]
+
+    def has_document(self) -> bool:
+        return self.doc is not None
 
     def has_result(self) -> bool:
         return "result" in self.workspace.docs
 
     def dock_has_content(self, name: str) -> bool:
-        """False for a dock with nothing to show (it is then hidden)."""
-        if name in ("labels", "tool_options", "history", "landmarks"):
-            return self.doc is not None
-        if name == "reference_images":
-            return bool(self.images_panel.paths) or self.images_panel.has_reference_atlas()
-        if name == "review":
-            return self.has_result()
-        return True
+        """False for a dock with nothing to show (it is then hidden): the dock's own
+        ``has_content`` given to :meth:`add_dock`."""
+        test = self._dock_content.get(name)
+        return bool(test()) if test is not None else True
 
     def menu(self, title: str) -> QtWidgets.QMenu:
         """The top-level menu ``title`` (created before Help if missing)."""
@@ -565,14 +582,7 @@ class MainWindow(QtWidgets.QMainWindow):
         if "atlas" not in self.workspace.docs:
             self.open_file(default_atlas(), "atlas")
         self.open_file(sample_patient(), "patient")
-        seg = getattr(self, "segment", None)
-        if seg is not None:
-            seg.controller.set_atlas_path(default_atlas())
-            seg.controller.set_patient_path(sample_patient())
-            seg.run_panel.sync_from_controller()
-            seg.show_input_preview()
-            self.switch_workspace("segment")
-            self.statusBar().showMessage("press Run (F5) to segment the sample patient", 8000)
+        self.sample_inputs_chosen.emit(default_atlas(), sample_patient())
 
     def apply_paper_groups(self) -> None:
         doc = self.doc

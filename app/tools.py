@@ -7,7 +7,7 @@ camera and act only on a click; drag tools (brush, eraser) take over the left bu
 when the press lands on the mesh, and group the whole drag into one undo step. Mouse moves
 are coalesced (at most one dab or hover update per :data:`MOVE_INTERVAL_MS`).
 
-Every computation is a ``core.paint`` function; the result goes to
+Every computation is a ``core.labels.paint`` function; the result goes to
 :meth:`app.model.document.Document.paint`, which records the undoable diff.
 """
 

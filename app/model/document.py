@@ -112,7 +112,7 @@ class Document:
         The live, edited label array (mutated in place by edits, undo and redo).
     state : TableState
         Label table and merge records.
-    history : core.history.History
+    history : core.labels.history.History
     path : Path or None
     """
 

@@ -3,7 +3,7 @@
 ``install(window)`` hooks it into the editor's main window; :mod:`app.segment.cli` adds the
 ``--run`` / ``--stage`` options of ``atlasseg-gui``. Qt-free logic lives in
 :mod:`app.model.review` and :mod:`app.model.export`; the run itself is
-``core.pipeline.iter_segment`` on a worker thread (:mod:`app.segment.worker`).
+``core.runs.pipeline.iter_segment`` on a worker thread (:mod:`app.segment.worker`).
 """
 
 from __future__ import annotations

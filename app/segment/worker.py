@@ -1,7 +1,7 @@
 """Run a core generator on a worker thread: progress, cancel and the result back on the GUI thread.
 
 :class:`GeneratorWorker` is a :class:`QObject` moved to a :class:`QThread`. Its ``run`` drives
-a plain generator (``core.pipeline.iter_segment``, say), emitting every yielded item. Before
+a plain generator (``core.runs.pipeline.iter_segment``, say), emitting every yielded item. Before
 each step it checks a cancel flag; when set it closes the generator (so ``finally`` blocks in
 core run) and emits ``cancelled``. Nothing here touches VTK: the items are numpy records and
 the GUI thread applies them.
@@ -29,7 +29,7 @@ class GeneratorWorker(QtCore.QObject):
 
     started = QtCore.Signal()
     progress = QtCore.Signal(object)  # core.progress.Progress
-    stage = QtCore.Signal(object)  # anything else yielded (core.pipeline.StageResult)
+    stage = QtCore.Signal(object)  # anything else yielded (core.runs.pipeline.StageResult)
     finished = QtCore.Signal(object)  # the generator's return value
     failed = QtCore.Signal(str)
     cancelled = QtCore.Signal()

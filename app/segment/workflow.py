@@ -40,8 +40,12 @@ class SegmentWorkflow(QtCore.QObject):
         self.review_panel = ReviewPanel(self.controller)
         right = QtCore.Qt.DockWidgetArea.RightDockWidgetArea
         self.segment_dock = window.add_dock("segment", "Segment", self.run_panel, right)
-        self.review_dock = window.add_dock("review", "Review", self.review_panel, right)
+        self.review_dock = window.add_dock("review", "Review", self.review_panel, right,
+                                           has_content=window.has_result)
         window.add_central_page("stages", self.stage_viewer)
+        window.add_viewports(self.stage_viewer.viewports)
+        window.landmarks.follow_results(self.controller)
+        window.sample_inputs_chosen.connect(self.use_inputs)
         self.run_panel.add_info(self.stage_viewer.info_box)
         self._build_menu()
         self.review_panel.add_result_buttons(self.result_actions)
@@ -87,9 +91,12 @@ class SegmentWorkflow(QtCore.QObject):
         m.addSeparator()
         w.add_action(m, "Load &ground truth…", self.choose_truth)
         self.result_actions = [
-            w.add_action(m, "Save &result…", self.choose_save_result),
-            w.add_action(m, "Export &STL per label…", self.choose_export_stls),
-            w.add_action(m, "Write re&port…", self.choose_report),
+            w.add_action(m, "Save &result…", self.choose_save_result,
+                         tip="Write the corrected result (.vtp, .ply or .vtk) with its colour table (.ctbl)"),
+            w.add_action(m, "Export &STL per label…", self.choose_export_stls,
+                         tip="One STL file per label into a folder (for printing or other tools)"),
+            w.add_action(m, "Write re&port…", self.choose_report,
+                         tip="The run's report as JSON, or the per-label table (vertices, area, Dice) as CSV"),
             w.add_action(m, "&Use result as atlas", self.use_as_atlas,
                          tip="Open the corrected result as the atlas in the editor"),
         ]
@@ -131,6 +138,16 @@ class SegmentWorkflow(QtCore.QObject):
         if not hasattr(atlas, "points"):
             atlas = read_mesh(atlas, require_labels=True)
         return atlas, self.controller.patient_input()
+
+    def use_inputs(self, atlas_path, patient_path) -> None:
+        """Take ``atlas_path`` and ``patient_path`` as the run's inputs, show them in the
+        input stage and switch to the Segment workspace (the start panel's sample)."""
+        self.controller.set_atlas_path(atlas_path)
+        self.controller.set_patient_path(patient_path)
+        self.run_panel.sync_from_controller()
+        self.show_input_preview()
+        self.window.switch_workspace("segment")
+        self.window.statusBar().showMessage("press Run (F5) to segment the sample patient", 8000)
 
     def show_input_preview(self) -> bool:
         """Read the chosen atlas and patient and show them in the input stage."""

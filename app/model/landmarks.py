@@ -1,0 +1,206 @@
+"""The editable landmarks of one mesh, Qt-free: place, move, rename, delete, undo / redo.
+
+:class:`LandmarkLayer` holds the landmarks as arrays, a history of named steps (a drag is
+one step), the file they came from and a dirty flag; its listeners hear of every change.
+:mod:`app.landmarks` turns mouse events and the dock's buttons into calls on a layer.
+Files go through ``core.io.markups`` (``.mrk.json``, ``.fcsv``, ``.csv``; atomic writes);
+the atlas landmarks live in ``<atlas stem>.mrk.json`` beside the atlas (:func:`sidecar_path`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from atlasseg.core.errors import AtlassegError
+from atlasseg.core.io.markups import LandmarkSet, read_landmarks, write_landmarks
+
+
+def sidecar_path(mesh_path: str | Path) -> Path:
+    """``<mesh stem>.mrk.json`` beside a mesh file (whether it exists or not)."""
+    p = Path(mesh_path)
+    return p.with_name((p.name[: -len(p.suffix)] if p.suffix else p.name) + ".mrk.json")
+
+
+@dataclass(frozen=True)
+class _State:
+    points: np.ndarray  # (k, 3)
+    labels: tuple[str, ...]
+    ids: tuple[str, ...]
+    descriptions: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class LandmarkStep:
+    """One undoable landmark edit: the layer before and after."""
+
+    name: str
+    before: _State
+    after: _State
+
+
+class LandmarkLayer:
+    """Editable landmarks of one mesh (Qt-free).
+
+    Attributes
+    ----------
+    points : (k, 3) float64, labels / ids / descriptions : lists of k str
+    coordinate_system : "LPS" or "RAS" (the file's; saving keeps it)
+    path : Path or None, the file they were read from / saved to
+    listeners : callables ``f(what)`` after every change ("edit", "undo", "redo", "loaded", "saved")
+    """
+
+    def __init__(self, landmarks: LandmarkSet | None = None, path: str | Path | None = None) -> None:
+        self.listeners: list[Callable[[str], None]] = []
+        self.path = Path(path) if path is not None else None
+        self._undo: list[LandmarkStep] = []
+        self._redo: list[LandmarkStep] = []
+        self._clean: _State | None = None
+        self._drag: tuple[int, _State] | None = None
+        self.coordinate_system = "LPS"
+        self._set(_State(np.zeros((0, 3)), (), (), ()))
+        if landmarks is not None:
+            self.coordinate_system = landmarks.coordinate_system
+            self._set(_State(landmarks.points.copy(), landmarks.labels, landmarks.ids, landmarks.descriptions))
+        self._clean = self._state()
+
+    # -- state ----------------------------------------------------------------------------
+    def _state(self) -> _State:
+        return _State(self.points.copy(), tuple(self.labels), tuple(self.ids), tuple(self.descriptions))
+
+    def _set(self, st: _State) -> None:
+        self.points = np.array(st.points, dtype=np.float64).reshape(-1, 3)
+        self.labels, self.ids, self.descriptions = list(st.labels), list(st.ids), list(st.descriptions)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    @property
+    def dirty(self) -> bool:
+        c = self._clean
+        return c is None or not (np.array_equal(c.points, self.points) and list(c.labels) == self.labels
+                                 and list(c.descriptions) == self.descriptions)
+
+    def to_set(self) -> LandmarkSet:
+        return LandmarkSet(self.points.copy(), tuple(self.labels), tuple(self.ids), tuple(self.descriptions),
+                           self.coordinate_system)
+
+    def _notify(self, what: str) -> None:
+        for f in list(self.listeners):
+            f(what)
+
+    def _record(self, name: str, before: _State) -> LandmarkStep:
+        step = LandmarkStep(name, before, self._state())
+        self._undo.append(step)
+        self._redo.clear()
+        self._notify("edit")
+        return step
+
+    # -- edits ----------------------------------------------------------------------------
+    def next_label(self) -> str:
+        taken = set(self.labels)
+        n = len(self) + 1
+        while f"L{n}" in taken:
+            n += 1
+        return f"L{n}"
+
+    def add(self, point, label: str | None = None) -> int:
+        """Append a landmark at ``point`` (3,); returns its index."""
+        before = self._state()
+        label = label or self.next_label()
+        self.points = np.vstack([self.points, np.asarray(point, dtype=np.float64).reshape(1, 3)])
+        self.labels.append(label)
+        self.ids.append("")
+        self.descriptions.append("")
+        self._record(f"Place landmark '{label}'", before)
+        return len(self) - 1
+
+    def rename(self, i: int, label: str) -> bool:
+        label = str(label).strip()
+        if not label or label == self.labels[i]:
+            return False
+        before = self._state()
+        old, self.labels[i] = self.labels[i], label
+        self._record(f"Rename landmark '{old}' to '{label}'", before)
+        return True
+
+    def delete(self, i: int) -> None:
+        before = self._state()
+        label = self.labels[i]
+        self.points = np.delete(self.points, i, axis=0)
+        for lst in (self.labels, self.ids, self.descriptions):
+            del lst[i]
+        self._record(f"Delete landmark '{label}'", before)
+
+    def begin_move(self, i: int) -> None:
+        self._drag = (i, self._state())
+
+    def move_to(self, i: int, point) -> None:
+        """Move landmark ``i`` (during a drag: no step until :meth:`end_move`)."""
+        self.points[i] = np.asarray(point, dtype=np.float64)
+        self._notify("moving")
+
+    def end_move(self) -> LandmarkStep | None:
+        if self._drag is None:
+            return None
+        i, before = self._drag
+        self._drag = None
+        if np.array_equal(before.points[i], self.points[i]):
+            return None
+        return self._record(f"Move landmark '{self.labels[i]}'", before)
+
+    # -- history --------------------------------------------------------------------------
+    @property
+    def can_undo(self) -> bool:
+        return bool(self._undo)
+
+    @property
+    def can_redo(self) -> bool:
+        return bool(self._redo)
+
+    @property
+    def undo_name(self) -> str:
+        return self._undo[-1].name if self._undo else ""
+
+    @property
+    def redo_name(self) -> str:
+        return self._redo[-1].name if self._redo else ""
+
+    def undo(self) -> str | None:
+        if not self._undo:
+            return None
+        step = self._undo.pop()
+        self._set(step.before)
+        self._redo.append(step)
+        self._notify("undo")
+        return step.name
+
+    def redo(self) -> str | None:
+        if not self._redo:
+            return None
+        step = self._redo.pop()
+        self._set(step.after)
+        self._undo.append(step)
+        self._notify("redo")
+        return step.name
+
+    # -- files ----------------------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | Path) -> "LandmarkLayer":
+        """Read a landmark file (raises LandmarkError)."""
+        return cls(read_landmarks(path), path)
+
+    def save(self, path: str | Path | None = None) -> Path:
+        """Write the landmarks atomically (the format from the extension; the layer's
+        coordinate system); raises AtlassegError, the layer unchanged."""
+        target = Path(path) if path is not None else self.path
+        if target is None:
+            raise AtlassegError("no landmark file name given")
+        write_landmarks(self.to_set(), target, system=self.coordinate_system)
+        self.path = target
+        self._clean = self._state()
+        self._notify("saved")
+        return target
