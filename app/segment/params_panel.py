@@ -1,18 +1,19 @@
-"""The parameters panel: a form generated from the fields of :class:`core.params.SegmentParams`.
+"""The parameters panel: a form generated from the fields of :class:`core.runs.params.SegmentParams`.
 
-Every field of ``SegmentParams`` and of its sections (``rigid``, ``elastic``, ``transfer``, ``landmarks``)
-gets an editor chosen from its type annotation, with the numpy-docstring description of the
-field as its tooltip. The panel holds no parameter logic of its own: it builds a dict from the
-editors and parses it with ``SegmentParams.from_dict`` (strict; a bad value is shown in the
-panel, and :meth:`ParamsPanel.params` raises the :class:`~core.errors.ConfigError`).
+Every field of ``SegmentParams`` and of its sections (``rigid``, ``elastic``, ``transfer``,
+``landmarks`` and their nested groups) gets an editor chosen from its type annotation. Its
+label, tooltip (help, unit, allowed range), spin-box bounds and choices come from the field's
+metadata (:func:`core.fields.param_field`, read with :func:`core.fields.field_meta`). The
+panel holds no parameter logic of its own: it builds a dict from the editors and parses it
+with ``SegmentParams.from_dict`` (strict; a bad value is shown in the panel, and
+:meth:`ParamsPanel.params` raises the :class:`~core.errors.ConfigError`).
 Save / load go through ``SegmentParams.to_json`` / ``from_json``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import inspect
-import re
+import html
 import types
 import typing
 from pathlib import Path
@@ -21,61 +22,73 @@ from typing import Any
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from atlasseg.core.errors import AtlassegError, ConfigError
-from atlasseg.core.runs.params import PRESETS, SECTIONS, SegmentParams, preset_params
+from atlasseg.core.fields import field_meta
+from atlasseg.core.runs.params import SECTIONS, SegmentParams, preset_params
 
 SECTION_TITLES = {"": "General", "rigid": "Rigid registration (ICP)",
                   "elastic": "Elastic registration (thin-plate spline)", "transfer": "Label transfer",
                   "landmarks": "Landmarks (local refinement)"}
+#: a QSpinBox holds a C int
+INT_LIMIT = 2**31 - 1
 
 
 # ---------------------------------------------------------------------------------------
-# docstrings -> per-field help (Qt-free)
+# field metadata -> what the form shows (Qt-free)
 # ---------------------------------------------------------------------------------------
-def field_docs(cls: type) -> dict[str, tuple[str, str]]:
-    """{field: (type text, description)} from the numpy ``Attributes`` section of ``cls``."""
-    doc = inspect.getdoc(cls) or ""
-    lines = doc.splitlines()
-    out: dict[str, tuple[str, str]] = {}
-    try:
-        start = next(i for i, ln in enumerate(lines) if ln.strip() == "Attributes")
-    except StopIteration:
-        return out
-    i = start + 2  # skip the dashes
-    names: list[str] = []
-    typ = ""
-    desc: list[str] = []
-
-    def flush() -> None:
-        for n in names:
-            out[n] = (typ, " ".join(desc).strip())
-
-    while i < len(lines):
-        ln = lines[i]
-        if ln and not ln.startswith(" "):
-            if re.match(r"^[A-Z][a-z]+$", ln.strip()) and i + 1 < len(lines) and set(lines[i + 1].strip()) == {"-"}:
-                break  # next section
-            flush()
-            head, _, typ = ln.partition(" : ")
-            names = [n.strip() for n in head.split(",") if n.strip()]
-            typ = typ.strip()
-            desc = []
-        elif ln.strip():
-            desc.append(ln.strip())
-        i += 1
-    flush()
-    return out
+def type_text(tp: Any) -> str:
+    """A short name of a field's annotation: ``int``, ``float | None``, ``tuple[float, ...]``."""
+    if isinstance(tp, type) and not typing.get_args(tp):
+        return tp.__name__
+    return str(tp).replace("typing.", "")
 
 
-def choices_from(type_text: str) -> list[str]:
-    """The quoted names of a ``{"a", "b"}`` type description (empty if none)."""
-    m = re.search(r"\{([^}]*)\}", type_text)
-    if not m:
-        return []
-    return re.findall(r"[\"']([^\"']+)[\"']", m.group(1))
+def _number(v) -> str:
+    if isinstance(v, int) and abs(v) < 10**9:
+        return str(v)
+    return f"{v:g}"
 
 
-def _plain(text: str) -> str:
-    return text.replace("``", "").replace(":class:", "").replace(":func:", "").replace("`", "")
+def range_text(rng: tuple | None) -> str:
+    """``"1 … 24"``, ``"≥ 0"``, ``"≤ 1"``; empty for no range."""
+    lo, hi = rng if rng is not None else (None, None)
+    if lo is not None and hi is not None:
+        return f"{_number(lo)} … {_number(hi)}"
+    if lo is not None:
+        return f"≥ {_number(lo)}"
+    return f"≤ {_number(hi)}" if hi is not None else ""
+
+
+def field_label(name: str, meta: dict[str, Any]) -> str:
+    """The form label: the field name in words, its unit in brackets (``n control (points)``)."""
+    words = name.replace("_", " ")
+    return f"{words} ({meta['unit']})" if meta.get("unit") else words
+
+
+def field_tooltip(key: str, tp: Any, meta: dict[str, Any]) -> str:
+    """Rich-text tooltip: the dotted key, its type, the help sentence, unit and range."""
+    lines = [f"<b>{html.escape(key)}</b> ({html.escape(type_text(tp))})", html.escape(meta.get("help") or "")]
+    facts = []
+    if meta.get("unit"):
+        facts.append(f"unit: {html.escape(meta['unit'])}")
+    if range_text(meta.get("range")):
+        facts.append(f"range: {range_text(meta.get('range'))}")
+    if meta.get("choices"):
+        facts.append("one of: " + ", ".join(html.escape(_choice_text(c)) for c in meta["choices"]))
+    if facts:
+        lines.append("; ".join(facts))
+    return "<br>".join(line for line in lines if line)
+
+
+def spin_range(rng: tuple | None) -> tuple[int, int]:
+    """QSpinBox bounds of an ``int`` field from its metadata range (open ends: the C int limits)."""
+    lo, hi = rng if rng is not None else (None, None)
+    lo = -INT_LIMIT if lo is None else max(int(lo), -INT_LIMIT)
+    hi = INT_LIMIT if hi is None else min(int(hi), INT_LIMIT)
+    return lo, hi
+
+
+def _choice_text(c: Any) -> str:
+    return {True: "true", False: "false"}.get(c, str(c)) if isinstance(c, bool) else str(c)
 
 
 def _get(obj, key: str):
@@ -116,8 +129,11 @@ class FieldEditor(QtWidgets.QWidget):
 
     changed = QtCore.Signal()
 
-    def __init__(self, name: str, tp: Any, default: Any, choices: list[str], parent=None) -> None:
+    def __init__(self, name: str, tp: Any, default: Any, meta: dict[str, Any] | None = None,
+                 parent=None) -> None:
         super().__init__(parent)
+        meta = meta or {}
+        choices = list(meta.get("choices") or ())
         self.name = name
         self.kind = "text"
         lay = QtWidgets.QHBoxLayout(self)
@@ -133,9 +149,11 @@ class FieldEditor(QtWidgets.QWidget):
         elif is_union and set(args) == {bool, str}:
             self.kind = "bool_or_str"
             w = QtWidgets.QComboBox()
-            self._items: list[Any] = [True, False] + ([default] if isinstance(default, str) else [])
+            self._items: list[Any] = choices or [True, False]
+            if isinstance(default, str) and default not in self._items:
+                self._items.append(default)
             for item in self._items:
-                w.addItem({True: "true", False: "false"}.get(item, str(item)) if isinstance(item, bool) else str(item))
+                w.addItem(_choice_text(item))
             w.currentIndexChanged.connect(self.changed)
         elif is_union and type(None) in args and float in args:
             self.kind = "optional_float"
@@ -150,10 +168,7 @@ class FieldEditor(QtWidgets.QWidget):
         elif tp is int:
             self.kind = "int"
             w = QtWidgets.QSpinBox()
-            w.setRange(-(2**31 - 1), 2**31 - 1)
-            if (name in ("seed", "n_control", "k", "rounds", "iterations", "chunk_size")
-                    or name.startswith(("n_", "max_", "min_"))):
-                w.setRange(-1 if name == "min_island_size" else 0, 2**31 - 1)
+            w.setRange(*spin_range(meta.get("range")))
             w.setKeyboardTracking(False)
             w.valueChanged.connect(self.changed)
         elif tp is float:
@@ -207,7 +222,7 @@ class FieldEditor(QtWidgets.QWidget):
             if v is not None:
                 self.w.setValue(v)
         elif k == "int":
-            self.w.setValue(int(min(v, 2**31 - 1)))
+            self.w.setValue(int(min(max(v, -INT_LIMIT), INT_LIMIT)))
         elif k == "float":
             self.w.setValue(v)
         elif k == "float_tuple":
@@ -275,7 +290,7 @@ class ParamsPanel(QtWidgets.QWidget):
             box.setObjectName(f"section_{prefix or 'general'}")
             form = QtWidgets.QFormLayout(box)
             form.setFieldGrowthPolicy(QtWidgets.QFormLayout.FieldGrowthPolicy.AllNonFixedFieldsGrow)
-            docs = field_docs(cls)
+            metas = field_meta(cls)
             hints = typing.get_type_hints(cls)
             obj = _get(self._params, prefix)
             nested = []
@@ -286,22 +301,16 @@ class ParamsPanel(QtWidgets.QWidget):
                 if dataclasses.is_dataclass(hints[f.name]):
                     nested.append((key, hints[f.name]))
                     continue
-                typ_text, desc = docs.get(f.name, ("", ""))
-                meta = f.metadata or {}
-                if meta.get("help"):  # the dataclass field's own help text, where it has one
-                    desc = str(meta["help"]) + (f" ({meta['unit']})" if meta.get("unit") else "")
-                if f.name == "preset":
-                    choices = list(PRESETS)
-                else:
-                    choices = choices_from(typ_text)
-                ed = FieldEditor(f.name, hints[f.name], getattr(obj, f.name), choices)
+                meta = metas[f.name]
+                ed = FieldEditor(f.name, hints[f.name], getattr(obj, f.name), meta)
                 ed.setObjectName(f"param_{key}")
-                tip = f"<b>{key}</b> ({_plain(typ_text) or hints[f.name]})<br>{_plain(desc)}"
+                tip = field_tooltip(key, hints[f.name], meta)
                 ed.setToolTip(tip)
                 for child in ed.findChildren(QtWidgets.QWidget):
                     child.setToolTip(tip)
-                label = QtWidgets.QLabel(f.name.replace("_", " "))
+                label = QtWidgets.QLabel(field_label(f.name, meta))
                 label.setToolTip(tip)
+                ed.label = label
                 form.addRow(label, ed)
                 self.editors[key] = ed
                 if prefix and f.name == "seed":  # SegmentParams.seed overrides the stage seeds

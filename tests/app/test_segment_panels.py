@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import html
 import json
 import threading
 import time
@@ -48,16 +49,47 @@ def all_keys():
     return keys
 
 
-def test_every_field_has_an_editor_with_a_tooltip(panel):
-    assert sorted(panel.editors) == sorted(all_keys())
+def test_every_field_shows_its_metadata(panel):
+    """Label, tooltip, spin-box bounds and choices are the field's param_field metadata."""
+    from atlasseg.core.runs.params import field_help
+
+    meta = field_help(SegmentParams)
+    assert sorted(panel.editors) == sorted(all_keys()) == sorted(meta)
     for key, ed in panel.editors.items():
-        assert key in ed.toolTip() and len(ed.toolTip()) > len(key) + 20, key
-    assert "biharmonic" in panel.editors["elastic.kernel"].toolTip()
-    # choices come from the docstrings and the presets
+        m = meta[key]
+        tip = ed.toolTip()
+        assert tip.startswith(f"<b>{key}</b>"), key
+        assert m["help"] and html.escape(m["help"]) in tip, key
+        if m["unit"]:
+            assert f"unit: {html.escape(m['unit'])}" in tip and ed.label.text().endswith(f"({m['unit']})"), key
+        assert ed.label.text().startswith(key.rsplit(".", 1)[-1].replace("_", " ")), key
+        assert tip.startswith(ed.label.toolTip())  # a stage seed adds "overridden by the general seed"
+    # the spin boxes' bounds are the metadata ranges (clipped to a C int)
+    k = panel.editors["transfer.k"].w
+    assert (k.minimum(), k.maximum()) == (1, 100)
+    assert "range: 1 … 100" in panel.editors["transfer.k"].toolTip()
+    island = panel.editors["transfer.min_island_size"].w
+    assert island.minimum() == -1
+    seed = panel.editors["rigid.seed"].w
+    assert (seed.minimum(), seed.maximum()) == (0, 2**31 - 1)
+    cand = panel.editors["rigid.n_candidates"].w
+    cand.setValue(99)  # the spin box refuses a value outside the range
+    assert cand.value() == 24 and panel.params().rigid.n_candidates == 24
+    # the choices are the metadata's, in its order
     kernel = panel.editors["elastic.kernel"].w
     assert [kernel.itemText(i) for i in range(kernel.count())] == ["r", "r2logr"]
-    assert panel.editors["preset"].w.count() == 3
+    assert "biharmonic" in panel.editors["elastic.kernel"].toolTip()
+    preset = panel.editors["preset"].w
+    assert [preset.itemText(i) for i in range(preset.count())] == list(meta["preset"]["choices"])
+    scale = panel.editors["rigid.scale"].w
+    assert [scale.itemText(i) for i in range(scale.count())] == ["true", "false", "auto"]
+    assert "one of: true, false, auto" in panel.editors["rigid.scale"].toolTip()
+
+
+def test_the_form_starts_at_the_defaults(panel):
     assert panel.params() == SegmentParams()
+    assert panel.editors["elastic.kernel"].w.currentText() == SegmentParams().elastic.kernel
+    assert panel.editors["rigid.n_samples"].w.value() == SegmentParams().rigid.n_samples
 
 
 def test_model_and_view_stay_in_step(panel, qtbot):
