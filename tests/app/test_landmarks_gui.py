@@ -122,11 +122,15 @@ def test_bundled_atlas_landmarks_are_shown(window):
     from atlasseg.core.io.markups import landmark_sidecar, read_landmarks
 
     side = landmark_sidecar(default_atlas())
-    if side is None:
-        pytest.skip("no skull_atlas.mrk.json beside the bundled atlas")
+    assert side is not None, "the bundled atlas ships its landmarks: resources/skull_atlas.mrk.json"
     want = read_landmarks(side)
+    assert len(want) >= 3
     assert window.open_file(default_atlas(), "atlas")
     layer = window.landmarks.atlas
     assert layer.labels == list(want.labels) and np.allclose(layer.points, want.points)
     assert window.viewport.has_markers("landmarks:atlas")
-    assert window.landmarks.panel.table.rowCount() == len(want) and not layer.dirty
+    table = window.landmarks.panel.table
+    assert table.rowCount() == len(want) and not layer.dirty
+    assert [table.item(r, 0).text() for r in range(table.rowCount())] == list(want.labels)
+    assert table.item(0, 1).text() == f"{want.points[0, 0]:.2f}"
+    assert "skull_atlas.mrk.json" in window.landmarks.panel.title.text()

@@ -5,6 +5,8 @@ default 1400x900 window, checked where the user sees it."""
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -236,16 +238,30 @@ def _tip(w: QtWidgets.QWidget) -> str:
     return ""
 
 
+def _plain(tip: str) -> str:
+    return re.sub(r"<[^>]+>", " ", tip).replace("&gt;", ">").replace("&lt;", "<").replace("&amp;", "&")
+
+
 def test_tooltips_on_every_tool_and_field(gui, small_mesh_path):
+    """Every field says what it does: a sentence of its own, not an echo of its caption."""
     win, wf = gui()
     assert win.open_file(small_mesh_path)
     wf.run_panel.set_advanced(True)
-    missing = []
+    bad = []
     for name, dock in win._docks.items():
         for w in _all_fields(dock.widget()):
-            if not _tip(w):
-                missing.append(f"{name}: {type(w).__name__} {getattr(w, 'text', lambda: '')()!r}")
-    assert not missing, missing
+            text = getattr(w, "text", lambda: "")()
+            words = _plain(_tip(w)).split()
+            if len(words) < 3 or " ".join(words).lower() == str(text).replace("&", "").lower():
+                bad.append(f"{name}: {type(w).__name__} {text!r}: {' '.join(words)!r}")
+    assert not bad, bad
+    # a few the user relies on, word for word
+    assert "undoable" in win.landmarks.panel.delete_button.toolTip()
+    assert ".mrk.json" in win.landmarks.panel.save_button.toolTip()
+    from atlasseg.core.runs.params import SegmentParams, field_help
+
+    samples = wf.run_panel.params_panel.editors["rigid.n_samples"]
+    assert field_help(SegmentParams)["rigid.n_samples"]["help"] in _plain(samples.toolTip())
     for name, act in win.tool_actions.items():  # tools: what they do and their shortcut
         assert act.shortcut().toString() in act.toolTip() and len(act.toolTip()) > 40, name
     assert "Shift+F5" in wf.run_panel.cancel_button.toolTip()
