@@ -24,6 +24,9 @@ from typing import Iterator
 from atlasseg.core.errors import ConfigError
 
 ENV = "ATLASSEG_THREADS"
+#: the variables a worker process's thread pools read at start-up (BLAS/OpenMP and ours)
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
+              "NUMEXPR_NUM_THREADS", "BLIS_NUM_THREADS", ENV)
 #: KD-tree queries with fewer points than this run on the calling thread: starting worker
 #: threads costs more than the search (near-surface queries on a 137k-vertex tree, 2 cores:
 #: 2,000 points take 2.7 ms on 1 thread and 2.6 on 2; 4,000 take 5.2 and 3.2; 8,000 8.0 and 5.2)
@@ -142,3 +145,23 @@ def limit_threads(n: int | None) -> Iterator[int]:
     finally:
         with _LOCK:
             _STACK.pop()
+
+
+@contextlib.contextmanager
+def limited_thread_env(threads: int) -> Iterator[None]:
+    """Set the :data:`THREAD_ENV` variables (unless the user set them) while workers start.
+
+    Spawned workers import numpy before any initializer runs, so the limit has to be in
+    the environment they are started with.
+    """
+    saved = {k: os.environ.get(k) for k in THREAD_ENV}
+    for k in THREAD_ENV:
+        os.environ.setdefault(k, str(threads))
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v

@@ -108,14 +108,12 @@ def with_threads(func):
 
     @functools.wraps(func)
     def run(args):
-        from atlasseg.core.threads import ENV, limit_threads, parse_threads
+        from atlasseg.core.threads import THREAD_ENV, limit_threads, parse_threads
 
         n = getattr(args, "threads", None)
         if n is not None:
             n = parse_threads(n, "--threads")
-            from atlasseg.core.runs.batch import THREAD_ENV
-
-            for key in set(THREAD_ENV) | {ENV}:
+            for key in THREAD_ENV:
                 os.environ[key] = str(n)
         with limit_threads(n):
             return func(args)
