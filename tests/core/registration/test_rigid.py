@@ -1,7 +1,8 @@
-"""Tests of core.rigid: closed form, quaternions, robust ICP on real skull data."""
+"""Tests of atlasseg.core.registration.rigid: closed form, quaternions, robust ICP on real skull data."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -10,8 +11,11 @@ import pytest
 from atlasseg.core.errors import AtlassegError, ConfigError, RegistrationError
 from atlasseg.core.progress import Progress
 from atlasseg.core.registration.rigid import (
+    RigidCheck,
     RigidParams,
     RigidResult,
+    RigidSearch,
+    RigidTrim,
     iter_register_rigid,
     matrix_to_quaternion,
     quaternion_to_matrix,
@@ -383,6 +387,47 @@ def test_one_nan_point_is_reported():
 def test_bad_params_raise(kwargs):
     with pytest.raises(ConfigError):
         RigidParams(**kwargs)
+
+
+def _numeric_fields(cls):
+    return [f for f in dataclasses.fields(cls)
+            if any(t in str(f.type) for t in ("int", "float")) and f.name != "scale"]
+
+
+@pytest.mark.parametrize(("cls", "section"), [(RigidParams, "rigid "), (RigidSearch, "rigid search."),
+                                              (RigidTrim, "rigid trim."), (RigidCheck, "rigid check.")])
+def test_every_numeric_field_has_a_finite_range_that_is_checked(cls, section):
+    # issue 20: every knob is bounded, and the bound in its metadata is the one enforced
+    numeric = _numeric_fields(cls)
+    assert numeric
+    for f in numeric:
+        lo, hi = f.metadata["range"]
+        assert np.isfinite([lo, hi]).all() and lo < hi, f.name
+        too_big = hi * 2 + 1
+        bad = (too_big, too_big) if str(f.type).startswith("tuple") else too_big
+        with pytest.raises(ConfigError, match=rf"^{section}{f.name}\b.* must be "):
+            cls(**{f.name: bad})
+
+
+def test_range_is_inclusive_and_whole_numbers_are_required():
+    from atlasseg.core.registration.rigid.params import MAX_ITERATIONS
+
+    assert RigidParams(max_iterations=MAX_ITERATIONS).max_iterations == MAX_ITERATIONS
+    assert RigidParams(max_distance=None).max_distance is None  # optional: no limit
+    with pytest.raises(ConfigError, match="rigid search.coarse_iterations must be a whole number"):
+        RigidSearch(coarse_iterations=2.5)
+    assert RigidSearch(part_scales=[1, 2]).part_scales == (1.0, 2.0)  # normalised to floats
+    with pytest.raises(ConfigError, match="rigid scale_bounds"):
+        RigidParams(scale_bounds=(0.5,))
+
+
+def test_faces_out_of_range_are_a_registration_error(skull):
+    points, _ = skull
+    faces = np.array([[0, 1, len(points)]])
+    with pytest.raises(RegistrationError, match="source faces index vertices outside"):
+        register_rigid(points, points, source_faces=faces)
+    with pytest.raises(RegistrationError, match=r"target faces must be an \(m, 3\) array"):
+        register_rigid(points, points, target_faces=np.zeros((4, 2), dtype=int))
 
 
 def test_sphere_against_rod_fails():
