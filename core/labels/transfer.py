@@ -21,7 +21,7 @@ Steps of :func:`transfer_labels`
 4. **Islands** (``min_island_size``). Connected same-label patches smaller than the
    threshold are relabelled from their surroundings (the same geodesic fill), except the
    largest patch of each label, which is always kept so a label never disappears.
-   ``0`` = automatic: ``max(10, n // 2000)`` vertices (0.05 % of the patient); ``<0`` = off.
+   ``0`` = automatic: ``max(10, n // 2000)`` vertices (0.05 % of the patient); ``-1`` = off.
 5. **Confidence** in [0, 1]: ``(1 - d / cutoff)`` clipped to [0, 1] (0 for uncertain and
    filled vertices) times the neighbourhood agreement: the vote share of the winning label
    among the ``k`` donors (1 when ``k=1``) times the fraction of the vertex's mesh

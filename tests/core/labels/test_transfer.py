@@ -1,4 +1,5 @@
-"""Label transfer: FNN / k-NN vote, fill, island removal, confidence (core.transfer)."""
+"""Label transfer: FNN / k-NN vote, fill, island removal, confidence, and the options
+(atlasseg.core.labels.transfer, atlasseg.core.labels.transfer_params)."""
 
 from __future__ import annotations
 
@@ -144,10 +145,54 @@ def test_input_validation():
     pts = np.zeros((3, 3))
     with pytest.raises(MeshValidationError):
         transfer_labels(pts, np.ones(2), pts, np.array([[0, 1, 2]]))
-    with pytest.raises(MeshValidationError):
+    with pytest.raises(MeshValidationError, match="target faces index vertices outside 0..2"):
         transfer_labels(pts, np.ones(3), pts, np.array([[0, 1, 5]]))
+    with pytest.raises(MeshValidationError, match=r"target faces must be an \(m, 3\) array"):
+        transfer_labels(pts, np.ones(3), pts, np.array([[0, 1, 2, 0]]))
+    with pytest.raises(MeshValidationError, match="target faces are not integer indices"):
+        transfer_labels(pts, np.ones(3), pts, np.array([[0, 1, 2.5]]))
     with pytest.raises(ConfigError, match="k must be"):
         TransferParams(k=0)
+
+
+def _sections():
+    from atlasseg.core.labels.transfer import AbsentParams, CutoffParams, InnerParams
+
+    return [(TransferParams, "transfer "), (CutoffParams, "transfer cutoff."),
+            (InnerParams, "transfer inner."), (AbsentParams, "transfer absent.")]
+
+
+@pytest.mark.parametrize("cls, prefix", _sections(), ids=lambda v: getattr(v, "__name__", v))
+def test_every_numeric_option_has_a_finite_range_that_is_checked(cls, prefix):
+    """The ranges live in the metadata: each bound passes, just past it is a ConfigError of
+    the form "<section><key> must be ..., got ..."; so do NaN and a bool."""
+    from dataclasses import fields
+
+    from atlasseg.core.fields import field_meta
+
+    numeric = [f for f in fields(cls) if f.type in ("int", "float", "float | None")]
+    assert numeric
+    for f in numeric:
+        lo, hi = field_meta(cls)[f.name]["range"]
+        assert np.isfinite(lo) and np.isfinite(hi) and lo < hi, f.name
+        assert getattr(cls(**{f.name: lo}), f.name) == lo and getattr(cls(**{f.name: hi}), f.name) == hi
+        step = 1 if f.type == "int" else max(1e-9, 1e-6 * abs(hi - lo))
+        for bad in (lo - step, hi + step, float("nan"), True):
+            with pytest.raises(ConfigError) as info:
+                cls(**{f.name: bad})
+            assert str(info.value).startswith(f"{prefix}{f.name} must be "), str(info.value)
+            assert str(info.value).endswith(f", got {bad!r}")
+
+
+def test_transfer_options_keep_their_import_path_and_one_home():
+    import atlasseg.core.labels.transfer as transfer
+    import atlasseg.core.labels.transfer_params as home
+
+    for name in ("TransferParams", "CutoffParams", "InnerParams", "AbsentParams"):
+        assert getattr(transfer, name) is getattr(home, name)
+    with pytest.raises(ConfigError, match="transfer exclude_labels must be a list"):
+        TransferParams(exclude_labels="mandible")
+    assert TransferParams(max_distance=None).max_distance is None
 
 
 def test_one_shared_donor_search_gives_the_same_transfer_and_coverage():

@@ -140,6 +140,31 @@ def test_bad_parameters_name_the_key(key, value):
     assert not NO_REFINE.enabled and LandmarkRefineParams().enabled
 
 
+def test_every_numeric_parameter_has_a_finite_range_in_its_metadata():
+    """The ranges live in the fields' metadata (check_fields): each bound passes, just past it
+    is a ConfigError "landmark refine <key> must be ..., got ..."; so are NaN and a bool."""
+    from dataclasses import fields
+
+    from atlasseg.core.fields import field_meta
+
+    meta = field_meta(LandmarkRefineParams)
+    numeric = [f for f in fields(LandmarkRefineParams) if f.type in ("int", "float")]
+    assert len(numeric) == len(fields(LandmarkRefineParams)) - 1  # all but `enabled`
+    for f in numeric:
+        lo, hi = meta[f.name]["range"]
+        assert np.isfinite(lo) and np.isfinite(hi) and lo < hi, f.name
+        assert getattr(LandmarkRefineParams(**{f.name: lo}), f.name) == lo
+        assert getattr(LandmarkRefineParams(**{f.name: hi}), f.name) == hi
+        step = 1 if f.type == "int" else 1e-6 * (hi - lo)
+        for bad in (lo - step, hi + step, float("nan"), True):
+            with pytest.raises(ConfigError) as info:
+                LandmarkRefineParams(**{f.name: bad})
+            assert str(info.value).startswith(f"landmark refine {f.name} must be "), str(info.value)
+            assert str(info.value).endswith(f", got {bad!r}")
+    with pytest.raises(ConfigError, match="landmark refine enabled must be true or false"):
+        LandmarkRefineParams(enabled=1)
+
+
 def test_each_atlas_of_a_fusion_is_refined_before_fusing(small_atlas):
     """iter_run_atlas refines its landmarks on the patient (the fusion's input); on a synthetic
     patient with truth through the true deformation the refinement does not lose accuracy."""
