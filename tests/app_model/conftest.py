@@ -1,7 +1,8 @@
 """tests/app_model runs without Qt: importing PySide6, shiboken6 or pyvistaqt raises.
 
-A :data:`sys.meta_path` finder is installed before any test module here is imported, so a
-model module that reaches for Qt, even lazily, fails its tests. ``make test-model`` runs
+A :data:`sys.meta_path` finder (:mod:`tests.app_model.qt_block`) is installed before any
+test module here is imported, so a model module that reaches for Qt, even lazily, fails
+its tests. ``make test-model`` runs
 this folder in its own process with the pytest-qt plugin disabled (the plugin imports Qt
 itself) and ``ATLASSEG_REQUIRE_NO_QT=1``, which makes a process with Qt already loaded an
 error instead of a run without the block. In the whole suite (one process, Qt loaded by
@@ -17,25 +18,8 @@ import numpy as np
 import pytest
 
 from atlasseg.core.mesh import Label, LabelledMesh, LabelTable
+from tests.app_model.qt_block import BLOCKER, qt_loaded
 
-BLOCKED = ("PySide6", "shiboken6", "pyvistaqt")
-
-
-class QtBlocker:
-    """Meta-path finder refusing the Qt bindings (and pyvistaqt) by top-level name."""
-
-    def find_spec(self, fullname, path=None, target=None):
-        if fullname.split(".")[0] in BLOCKED:
-            raise ModuleNotFoundError(f"{fullname} is blocked: tests/app_model runs without Qt")
-        return None
-
-
-def qt_loaded() -> list[str]:
-    """The blocked modules already imported in this process."""
-    return sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
-
-
-BLOCKER = QtBlocker()
 #: the pytest-qt plugin (loaded before any conftest unless ``-p no:pytest-qt``) imports Qt
 #: when pytest configures: then this process has Qt and its GUI tests need it
 _QT_WANTED = qt_loaded() or "pytestqt.plugin" in sys.modules

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from tests.app_model.conftest import BLOCKED, BLOCKER, qt_loaded
+from tests.app_model.qt_block import BLOCKED, BLOCKER, qt_loaded
 
 
 def _require_block():
