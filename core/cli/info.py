@@ -1,4 +1,5 @@
-"""``atlasseg info``: describe a mesh."""
+"""``atlasseg info``: describe a mesh, a scan or a DICOM folder (its series, with their
+slice geometry: gantry tilt, slice distances, gaps)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ def add_parser(sub) -> None:
     p.add_argument("file")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.add_argument("--series", metavar="UID", help="DICOM folder: describe this series")
+    p.add_argument("--allow-gaps", action="store_true",
+                   help="DICOM folder: interpolate across more than two missing slices in a row")
     p.set_defaults(func=_cmd_info)
 
 

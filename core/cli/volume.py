@@ -17,6 +17,8 @@ def add_scan_options(p) -> None:
     g.add_argument("--threshold", type=float, metavar="T",
                    help="bone threshold in the scan's units (default: 300 for CT in HU, Otsu otherwise)")
     g.add_argument("--series", metavar="UID", help="DICOM series to read when a folder holds several")
+    g.add_argument("--allow-gaps", action="store_true",
+                   help="DICOM: interpolate across more than two missing slices in a row (refused otherwise)")
     g.add_argument("--downsample", type=int, default=1, metavar="F",
                    help="average F x F x F voxel blocks after reading (large scans)")
     g.add_argument("--smooth", type=int, default=0, metavar="N",
@@ -56,6 +58,8 @@ def volume_summary(volume) -> dict:
         "suggested_threshold": thr,
         "threshold_method": how,
         "frame": "LPS mm",
+        "geometry": volume.geometry.as_dict() if volume.geometry is not None else None,
+        "notes": list(volume.notes),
     }
 
 
@@ -70,14 +74,13 @@ def cmd_volume_info(args) -> int:
     listing = []
     if path.is_dir():
         found = list_dicom_series(path)
-        listing = [{"uid": s.uid, "size": list(s.size), "modality": s.modality,
-                    "description": s.description} for s in found]
+        listing = [_series_entry(s) for s in found]
         if len(found) > 1 and series is None:
             try:
                 choose_series(found, path)
             except Exception:  # several of the same size: list them and stop
                 return _print_series(args, listing, "several series of the same size: choose one with --series UID")
-    vol = read_volume(path, series=series)
+    vol = read_volume(path, series=series, allow_gaps=bool(getattr(args, "allow_gaps", False)))
     info = volume_summary(vol)
     if listing:
         info["series"] = listing
@@ -97,7 +100,18 @@ def cmd_volume_info(args) -> int:
     print(f"  units       {'HU (Hounsfield)' if vol.units == 'HU' else 'raw (not HU)'}"
           + (f", modality {vol.modality}" if vol.modality else ""))
     print(f"  threshold   {info['suggested_threshold']:g}{unit} suggested for bone ({info['threshold_method']})")
+    if vol.geometry is not None:
+        print(f"  slices      {vol.geometry.describe()}")
     return 0
+
+
+def _series_entry(s) -> dict:
+    entry = {"uid": s.uid, "size": list(s.size), "modality": s.modality, "description": s.description,
+             "excluded": s.excluded, "problem": s.problem}
+    if s.geometry is not None:
+        entry["geometry"] = s.geometry.as_dict()
+        entry["geometry_text"] = s.geometry.describe()
+    return entry
 
 
 def _print_series(args, listing, note) -> int:
@@ -107,6 +121,10 @@ def _print_series(args, listing, note) -> int:
     print(f"{args.file}: {len(listing)} DICOM series")
     for s in listing:
         print(f"  {s['uid']}  {' x '.join(map(str, s['size']))}  {s['modality'] or '-'}  {s['description']}")
+        why = (f"not the scan: {s['excluded']}" if s.get("excluded") else s.get("problem")
+               or s.get("geometry_text"))
+        if why:
+            print(f"      {why}")
     if note:
         print(f"  {note}")
     return 0
@@ -162,6 +180,7 @@ def check_scan_args(args) -> None:
     if not is_volume_path(args.patient):
         given = [opt for opt, value in (("--threshold", getattr(args, "threshold", None)),
                                         ("--series", getattr(args, "series", None)),
+                                        ("--allow-gaps", getattr(args, "allow_gaps", None) or None),
                                         ("--surface-points", getattr(args, "surface_points", None)))
                  if value is not None]
         given += ["--downsample"] if (getattr(args, "downsample", 1) or 1) != 1 else []
@@ -187,5 +206,6 @@ def read_patient(args, on_event=None):
         return read_mesh(args.patient), None
     volume, surface = read_scan_surface(args.patient, series=getattr(args, "series", None),
                                         downsample=getattr(args, "downsample", 1) or 1,
+                                        allow_gaps=bool(getattr(args, "allow_gaps", False)),
                                         params=surface_params_from_args(args), on_event=on_event)
     return surface.mesh, (volume, surface)

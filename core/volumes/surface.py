@@ -276,11 +276,11 @@ def _to_mesh(poly, volume: Volume) -> LabelledMesh:
 
 
 def read_scan_surface(path, *, series: str | None = None, downsample: int = 1,
-                      params: SurfaceParams | None = None, on_event=None):
+                      params: SurfaceParams | None = None, on_event=None, allow_gaps: bool = False):
     """Read a scan (DICOM folder or volume file) and extract its bone surface.
 
     Returns ``(volume, BoneSurface)``; ``surface.mesh`` is the patient for the pipeline."""
     from atlasseg.core.volumes.reading import read_volume
 
-    volume = read_volume(path, series=series, downsample=downsample)
+    volume = read_volume(path, series=series, downsample=downsample, allow_gaps=allow_gaps)
     return volume, bone_surface(volume, params, on_event=on_event)

@@ -282,3 +282,96 @@ def test_labelmap_write_errors_leave_nothing(labelmap, tmp_path):
     with pytest.raises(MeshWriteError, match="integers"):
         write_labelmap(labelmap.with_array(labelmap.array.astype(float)), TABLE, tmp_path / "b.nrrd")
     assert list(tmp_path.iterdir()) == []
+
+
+# ---------------------------------------------------------------------------------------
+# corrupt volume files (core.volumes.checks)
+# ---------------------------------------------------------------------------------------
+@pytest.fixture
+def ramp_volume() -> Volume:
+    arr = np.random.default_rng(4).integers(-1000, 2000, size=(30, 24, 20)).astype(np.int16)
+    return Volume(arr, SPACING, ORIGIN, DIRECTION)
+
+
+def _one_line(exc: BaseException) -> str:
+    msg = str(exc)
+    assert msg and "\n" not in msg
+    return msg
+
+
+@pytest.mark.parametrize("keep", [0.3, 0.6, 0.95])
+def test_truncated_nii_gz_is_refused(ramp_volume, tmp_path, keep):
+    good = tmp_path / "ct.nii.gz"
+    sitk.WriteImage(ramp_volume.to_sitk(), str(good), True)
+    assert np.array_equal(read_volume(good).array, ramp_volume.array)
+    data = good.read_bytes()
+    cut = tmp_path / "cut.nii.gz"
+    cut.write_bytes(data[: int(len(data) * keep)])
+    with pytest.raises(VolumeReadError) as exc:
+        read_volume(cut)
+    assert _one_line(exc.value).startswith(f"{cut}: truncated: the gzip stream ends")
+    proc = run("info", cut)
+    assert proc.returncode == 2 and "truncated" in proc.stderr and not proc.stdout
+
+
+def test_corrupt_gzip_data_is_refused(ramp_volume, tmp_path):
+    path = tmp_path / "ct.nii.gz"
+    sitk.WriteImage(ramp_volume.to_sitk(), str(path), True)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(VolumeReadError, match="corrupt gzip data|truncated"):
+        read_volume(path)
+
+
+@pytest.mark.parametrize("gz", [False, True])
+def test_nifti_payload_shorter_than_its_header_is_refused(ramp_volume, tmp_path, gz):
+    import gzip
+
+    full = tmp_path / "full.nii"
+    sitk.WriteImage(ramp_volume.to_sitk(), str(full))
+    raw = full.read_bytes()
+    short = raw[: len(raw) - 2 * 20 * 24 * 3]  # the last three slices missing
+    path = tmp_path / ("short.nii.gz" if gz else "short.nii")
+    path.write_bytes(gzip.compress(short) if gz else short)
+    with pytest.raises(VolumeReadError) as exc:
+        read_volume(path)
+    msg = _one_line(exc.value)
+    assert f"promises {20 * 24 * 30} voxels" in msg and f"holds {len(short)} bytes" in msg
+
+
+def test_mhd_data_file_outside_its_folder_is_refused(ramp_volume, tmp_path):
+    (tmp_path / "scans").mkdir()
+    good = tmp_path / "scans" / "ct.mhd"
+    sitk.WriteImage(ramp_volume.to_sitk(), str(good))
+    assert read_volume(good).size == (20, 24, 30)
+    raw = next((tmp_path / "scans").glob("ct.*raw"))
+    outside = tmp_path / "secret.raw"
+    outside.write_bytes(raw.read_bytes())
+    text = good.read_text().replace(f"ElementDataFile = {raw.name}", "ElementDataFile = ../secret.raw")
+    evil = tmp_path / "scans" / "evil.mhd"
+    evil.write_text(text)
+    with pytest.raises(VolumeReadError, match="lies outside the header's folder"):
+        read_volume(evil)
+    # and a raw file shorter than the header's size
+    raw.write_bytes(raw.read_bytes()[:1000])
+    with pytest.raises(VolumeReadError, match=r"truncated: its data file ct\..*raw holds 1000 bytes"):
+        read_volume(good)
+
+
+def test_itk_messages_are_captured_per_call_not_muted(tmp_path):
+    from atlasseg.core.volumes.checks import itk_messages
+    from tests.core.volumes.dicom_writer import tilted_positions, write_series
+
+    pos, iop = tilted_positions([2.0] * 9 + [6.0] + [2.0] * 5, 0.0)
+    files = write_series(tmp_path / "gap", pos, iop, rows=16, cols=16)
+    before = sitk.ProcessObject.GetGlobalWarningDisplay()
+    reader = sitk.ImageSeriesReader()
+    reader.SetFileNames([str(f) for f in files])
+    with itk_messages() as messages:
+        reader.Execute()
+    assert any("non uniform sampling" in m.lower() for m in messages)  # ITK's warning, caught
+    assert sitk.ProcessObject.GetGlobalWarningDisplay() == before  # restored, never muted
+    with itk_messages() as quiet:
+        sitk.Cast(sitk.GetImageFromArray(np.zeros((4, 5, 6), np.float32)), sitk.sitkInt16)
+    assert quiet == []

@@ -1,0 +1,165 @@
+"""The slice geometry of a DICOM series and its resampling onto a regular grid.
+
+:func:`atlasseg.core.volumes.dicom.plan_grid` works out, from the slice headers only, the
+order of the slices, the gantry tilt, the slice distances, the gaps and the grid the series is
+read onto. :func:`read_dicom_series` reads the pixels
+with SimpleITK (which decodes the compressed transfer syntaxes through GDCM) and, when the
+slices are not a regular grid, resamples them (:func:`resample_slices`).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from atlasseg.core.volumes.dicom import (
+    MAX_INTERPOLATED_GAP,
+    NATIVE_SYNTAXES,
+    GridPlan,
+    SeriesInfo,
+    plan_grid,
+    read_header,
+    syntax_name,
+)
+from atlasseg.core.volumes.volume import VolumeReadError
+
+
+class DicomGeometryWarning(UserWarning):
+    """A DICOM series was resampled (tilt, variable slice distance) or had slices missing."""
+
+
+# ---------------------------------------------------------------------------------------
+# resampling
+# ---------------------------------------------------------------------------------------
+def _sample(slice_: np.ndarray, offset: np.ndarray, shape: tuple[int, int], fill: float) -> np.ndarray:
+    """(nj, ni) float32: ``slice_`` (rows, cols) sampled bilinearly at output pixel (j, i) ->
+    input (j + offset[0], i + offset[1]); ``fill`` more than half a pixel outside it."""
+    from scipy import ndimage
+
+    nj, ni = shape
+    rows, cols = slice_.shape
+    src = slice_.astype(np.float32, copy=False)
+    rint = np.rint(offset)
+    if np.all(np.abs(offset - rint) < 1e-6):  # a whole-pixel shift: copy, no interpolation
+        out = np.full(shape, fill, dtype=np.float32)
+        r0, c0 = int(rint[0]), int(rint[1])
+        j0, j1 = max(0, -r0), min(nj, rows - r0)
+        i0, i1 = max(0, -c0), min(ni, cols - c0)
+        if j1 > j0 and i1 > i0:
+            out[j0:j1, i0:i1] = src[j0 + r0:j1 + r0, i0 + c0:i1 + c0]
+        return out
+    out = ndimage.affine_transform(src, np.ones(2), offset=offset, output_shape=shape, order=1,
+                                   mode="nearest")
+    jj = np.arange(nj) + offset[0]
+    ii = np.arange(ni) + offset[1]
+    out[(jj < -0.5) | (jj > rows - 0.5), :] = fill
+    out[:, (ii < -0.5) | (ii > cols - 0.5)] = fill
+    return out
+
+
+def resample_slices(stack: np.ndarray, plan: GridPlan) -> np.ndarray:
+    """Resample sorted slices ``stack`` (n, rows, cols) onto ``plan``'s regular grid.
+
+    Returns (nk, nj, ni) of ``stack``'s dtype (integers rounded): each output voxel's point
+    is projected along the normal onto the two slices around it, sampled bilinearly in each
+    and blended linearly by distance; outside every slice the value is the stack's minimum."""
+    ni, nj, nk = plan.geometry.grid_size
+    step = plan.geometry.median_distance
+    fill = float(stack.min())
+    out = np.empty((nk, nj, ni), dtype=np.float32)
+    cache: dict[int, np.ndarray] = {}
+
+    def sampled(m: int) -> np.ndarray:
+        if m not in cache:
+            if len(cache) > 2:
+                cache.pop(min(cache))
+            offset = np.array([(plan.corner[1] - plan.v[m]) / plan.pixel[1],
+                               (plan.corner[0] - plan.u[m]) / plan.pixel[0]])
+            cache[m] = _sample(stack[m], offset, (nj, ni), fill)
+        return cache[m]
+
+    s, last = plan.s, len(plan.s) - 1
+    for k in range(nk):
+        at = k * step
+        a = int(np.clip(np.searchsorted(s, at, side="right") - 1, 0, last - 1))
+        w = float(np.clip((at - s[a]) / (s[a + 1] - s[a]), 0.0, 1.0))
+        if w < 1e-6:
+            out[k] = sampled(a)
+        elif w > 1 - 1e-6:
+            out[k] = sampled(a + 1)
+        else:
+            out[k] = (1.0 - w) * sampled(a) + w * sampled(a + 1)
+    if stack.dtype.kind in "iu":
+        info = np.iinfo(stack.dtype)
+        return np.clip(np.rint(out), info.min, info.max).astype(stack.dtype)
+    return out.astype(stack.dtype, copy=False)
+
+
+# ---------------------------------------------------------------------------------------
+# reading a series
+# ---------------------------------------------------------------------------------------
+def refuse_large_gaps(folder, info: SeriesInfo) -> None:
+    """Refuse, in one line naming it, a gap of more than :data:`MAX_INTERPOLATED_GAP` slices."""
+    for g in info.geometry.gaps if info.geometry else ():
+        if g.missing > MAX_INTERPOLATED_GAP:
+            raise VolumeReadError(
+                f"{folder}: DICOM series {info.uid}: {g.missing} slices missing between "
+                f"{Path(g.files[0]).name} and {Path(g.files[1]).name} ({g.distance:.3g} mm apart where "
+                f"{g.expected:.3g} mm was expected); --allow-gaps interpolates across it")
+
+
+def _read_pixels(folder, info: SeriesInfo, files: tuple[str, ...]):
+    """The slices as one SimpleITK image, in ``files``' order, ITK's messages checked."""
+    import SimpleITK as sitk
+
+    from atlasseg.core.volumes.checks import first_line, itk_messages, lost_data
+
+    reader = sitk.ImageSeriesReader()
+    reader.SetFileNames(list(files))
+    compressed = info.transfer_syntax and info.transfer_syntax not in NATIVE_SYNTAXES
+    how = f" ({syntax_name(info.transfer_syntax)} pixel data)" if compressed else ""
+    with itk_messages() as messages:
+        try:
+            img = reader.Execute()
+        except RuntimeError as exc:
+            raise VolumeReadError(f"{folder}: cannot read DICOM series {info.uid}{how}: {first_line(exc)}") from None
+    messages = [m for m in messages if "non uniform sampling" not in m.lower()]
+    bad = lost_data(messages)
+    if bad is not None:
+        raise VolumeReadError(f"{folder}: DICOM series {info.uid}{how} lost data on reading: {bad}")
+    if img.GetNumberOfComponentsPerPixel() != 1:
+        raise VolumeReadError(f"{folder}: DICOM series {info.uid}: colour pixels; a scan has one value per voxel")
+    return img, tuple(messages)
+
+
+def read_dicom_series(folder: str | os.PathLike, info: SeriesInfo, *, allow_gaps: bool = False):
+    """Read one checked series (from :func:`atlasseg.core.volumes.dicom.choose_series`).
+
+    Returns ``(image, notes)``: a 3-D SimpleITK image on a regular grid (the slices as
+    stored when they are one; resampled by :func:`resample_slices` otherwise) and the
+    sentences to report (the resampling, ITK's warnings). Resampling and interpolated gaps
+    are also warned (:class:`DicomGeometryWarning`). A gap of more than
+    :data:`MAX_INTERPOLATED_GAP` slices is refused unless ``allow_gaps``."""
+    import SimpleITK as sitk
+
+    if not allow_gaps:
+        refuse_large_gaps(folder, info)
+    heads = [read_header(f) for f in info.files]
+    plan = plan_grid(heads)
+    img, notes = _read_pixels(folder, info, plan.files)
+    if tuple(img.GetSize()) != (heads[0].columns, heads[0].rows, len(heads)):
+        raise VolumeReadError(f"{folder}: DICOM series {info.uid}: read {img.GetSize()} voxels, "
+                              f"its headers say {heads[0].columns} x {heads[0].rows} x {len(heads)}")
+    if not plan.geometry.resampled:
+        return img, notes
+    stack = sitk.GetArrayFromImage(img)
+    out = sitk.GetImageFromArray(resample_slices(stack, plan))
+    out.SetSpacing([float(x) for x in plan.geometry.grid_spacing])
+    out.SetOrigin([float(x) for x in plan.origin])
+    out.SetDirection([float(x) for x in plan.axes.ravel()])
+    line = f"{folder}: DICOM series {info.uid}: {plan.geometry.describe()}"
+    warnings.warn(line, DicomGeometryWarning, stacklevel=3)
+    return out, (line,) + notes

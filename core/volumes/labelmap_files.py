@@ -1,0 +1,197 @@
+"""Label map files: writing label volumes on a scan's grid, and reading Slicer segmentations
+(:func:`atlasseg.core.volumes.reading.read_labelmap` reads every label map format).
+
+``.seg.nrrd``: a 3D Slicer segmentation (one layer, ``Segment<N>_Name/_Color/_LabelValue``
+keys, written with ``slicerio``); ``.nii.gz`` / ``.nii`` plus a ``.ctbl`` colour table beside
+it; ``.nrrd`` (a plain label volume, also with a ``.ctbl``). Every write is atomic: the file is
+written in a temporary folder beside the target and renamed over it when complete.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from atlasseg.core.errors import MeshWriteError
+from atlasseg.core.mesh import LabelTable
+from atlasseg.core.volumes.checks import first_line as _first_line
+from atlasseg.core.volumes.volume import Volume, VolumeReadError
+
+LABELMAP_FORMATS = (".seg.nrrd", ".nii.gz", ".nii", ".nrrd")
+
+
+def labelmap_format(path: str | os.PathLike) -> str:
+    """The label-map format of ``path`` (one of :data:`LABELMAP_FORMATS`) or an error."""
+    name = Path(path).name.lower()
+    for ext in LABELMAP_FORMATS:
+        if name.endswith(ext):
+            return ext
+    raise MeshWriteError(f"cannot write {path}: unknown label-map format; use "
+                         + ", ".join(LABELMAP_FORMATS))
+
+
+def labelmap_sidecar(path: str | os.PathLike) -> Path | None:
+    """The ``.ctbl`` written beside a ``.nii.gz``/``.nii``/``.nrrd`` label map (None for .seg.nrrd)."""
+    ext = labelmap_format(path)
+    if ext == ".seg.nrrd":
+        return None
+    path = Path(path)
+    return path.with_name(path.name[: -len(ext)] + ".ctbl")
+
+
+def check_labelmap_output(path: str | os.PathLike) -> None:
+    """Refuse, before any work, a label-map path of unknown format or not writable."""
+    from atlasseg.core.io import check_writable
+
+    labelmap_format(path)
+    check_writable(path)
+    side = labelmap_sidecar(path)
+    if side is not None:
+        check_writable(side)
+
+
+@contextlib.contextmanager
+def _atomic_named(path: Path) -> Iterator[Path]:
+    """Yield ``tmpdir/<path.name>`` beside ``path`` (writers see the real name and extension);
+    rename it over ``path`` when the block succeeds, remove it otherwise."""
+    from atlasseg.core.io import check_writable
+
+    path = check_writable(path)
+    tmpdir = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmpdir", dir=path.parent))
+    tmp = tmpdir / path.name
+    try:
+        yield tmp
+        if not tmp.exists() or tmp.stat().st_size == 0:
+            raise MeshWriteError(f"cannot write {path}: the writer produced no data")
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        with contextlib.suppress(OSError):
+            mode = path.stat().st_mode & 0o777 if path.exists() else 0o666 & ~_umask()
+            os.chmod(tmp, mode)
+        os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmpdir, ignore_errors=True)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _label_dtype(labels: np.ndarray) -> np.dtype:
+    top = int(labels.max()) if labels.size else 0
+    return np.dtype(np.uint8) if top < 256 else np.dtype(np.uint16) if top < 65536 else np.dtype(np.int32)
+
+
+def write_labelmap(labelmap: Volume, table: LabelTable, path: str | os.PathLike) -> Path:
+    """Write a label map (a :class:`Volume` of integer labels, 0 = background) atomically.
+
+    ``.seg.nrrd`` is a Slicer segmentation: one segment per label of ``table`` present in the
+    map (``Segment<N>_Name``, ``_Color`` (0-1 floats), ``_LabelValue`` = the label id,
+    ``_Layer`` 0, ``_Extent``). ``.nii.gz``/``.nii``/``.nrrd`` hold the label ids with a
+    Slicer ``.ctbl`` beside them. The grid (size, spacing, origin, direction) is kept exactly.
+    """
+    import SimpleITK as sitk
+
+    from atlasseg.core.io import write_color_table
+
+    path = Path(path)
+    ext = labelmap_format(path)
+    labels = np.asarray(labelmap.array)
+    if labels.dtype.kind not in "iu":
+        raise MeshWriteError(f"cannot write {path}: label maps hold integers, got {labels.dtype}")
+    if labels.size and labels.min() < 0:
+        raise MeshWriteError(f"cannot write {path}: label ids must be >= 0")
+    labels = labels.astype(_label_dtype(labels), copy=False)
+    present = set(int(v) for v in np.unique(labels)) - {0}
+    table = table.completed_for(present, warn=False)
+    try:
+        if ext == ".seg.nrrd":
+            _write_seg_nrrd(labelmap.with_array(labels), table, present, path)
+        else:
+            with _atomic_named(path) as tmp:
+                img = labelmap.with_array(labels).to_sitk()
+                sitk.WriteImage(img, str(tmp), True)
+            write_color_table(LabelTable(tuple(lab for lab in table if lab.id in present)),
+                              labelmap_sidecar(path))
+    except RuntimeError as exc:
+        raise MeshWriteError(f"cannot write {path}: {_first_line(exc)}") from None
+    except OSError as exc:
+        raise MeshWriteError(f"cannot write {path}: {exc.strerror or exc}") from None
+    return path
+
+
+def _write_seg_nrrd(labelmap: Volume, table: LabelTable, present: set[int], path: Path) -> None:
+    import slicerio
+    from scipy import ndimage
+
+    labels = labelmap.array
+    boxes = ndimage.find_objects(labels)
+    segments = []
+    for lab in table:
+        if lab.id not in present:
+            continue
+        box = boxes[lab.id - 1]  # slices along (k, j, i)
+        kz, jy, ix = box
+        segments.append({
+            "id": f"Segment_{lab.id}",
+            "name": lab.name,
+            "color": [round(c / 255.0, 6) for c in lab.color],
+            "labelValue": int(lab.id),
+            "layer": 0,
+            "extent": [ix.start, ix.stop - 1, jy.start, jy.stop - 1, kz.start, kz.stop - 1],
+            "nameAutoGenerated": False,
+            "colorAutoGenerated": False,
+        })
+    seg = {
+        "voxels": labels.transpose(2, 1, 0),  # (i, j, k), written in Fortran order
+        "ijkToLPS": labelmap.ijk_to_lps,
+        "segments": segments,
+        "containedRepresentationNames": ["Binary labelmap"],
+        "masterRepresentation": "Binary labelmap",
+    }
+    with _atomic_named(path) as tmp:
+        slicerio.write_segmentation(str(tmp), seg, compression_level=1)
+
+
+def has_segments(path: Path) -> bool:
+    with open(path, "rb") as fh:
+        head = fh.read(65536)
+    return b"Segment0_" in head
+
+
+def read_seg_nrrd(path: Path) -> tuple[Volume, LabelTable]:
+    import slicerio
+
+    from atlasseg.core.mesh import Label
+
+    try:
+        seg = slicerio.read_segmentation(str(path))
+    except Exception as exc:  # slicerio/pynrrd raise many types on corrupt files
+        raise VolumeReadError(f"{path}: cannot read the segmentation: {exc}") from None
+    vox = np.asarray(seg["voxels"])
+    m = np.asarray(seg["ijkToLPS"], dtype=np.float64)
+    cols = m[:3, :3]
+    spacing = np.linalg.norm(cols, axis=0)
+    layers = vox if vox.ndim == 4 else vox[np.newaxis]
+    shape = layers.shape[1:]  # (i, j, k)
+    out = np.zeros(shape, dtype=np.int32)
+    labels = []
+    segments = seg.get("segments", [])
+    multi = layers.shape[0] > 1
+    for n, s in enumerate(segments):
+        value = int(s.get("labelValue", n + 1))
+        layer = int(s.get("layer", 0))
+        lid = n + 1 if multi else value
+        out[layers[layer] == value] = lid
+        color = tuple(int(round(255 * float(c))) for c in s.get("color", (0.5, 0.5, 0.5))[:3])
+        labels.append(Label(lid, s.get("name") or f"segment {lid}", color))
+    vol = Volume(out.transpose(2, 1, 0), spacing, m[:3, 3], cols / spacing[None, :], source=str(path))
+    return vol, LabelTable(tuple(labels))

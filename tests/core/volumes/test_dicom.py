@@ -1,0 +1,280 @@
+"""DICOM series with gantry tilt, variable slice distances, gaps and objects that are not
+the scan (core.volumes.dicom, core.volumes.dicom_grid), against a ball of known geometry."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from atlasseg.core.volumes.reading import (
+    DicomGeometryWarning,
+    VolumeReadError,
+    list_dicom_series,
+    read_volume,
+)
+from tests.core.volumes.dicom_writer import (
+    CENTRE,
+    SECONDARY_CAPTURE,
+    ball_hu,
+    centroid,
+    slice_points,
+    surface_error,
+    tilted_positions,
+    write_series,
+    write_slice,
+)
+from tests.helpers import run_cli as run
+
+pytest.importorskip("pydicom")
+sitk = pytest.importorskip("SimpleITK")
+
+MIXED = [1.0] * 6 + [2.0] * 6 + [4.0] * 5 + [7.0] * 4  # 22 slices over 66 mm; median 2 mm
+
+
+def _one_line(exc: BaseException) -> str:
+    msg = str(exc)
+    assert msg and "\n" not in msg and "Traceback" not in msg
+    return msg
+
+
+def _read(folder, **kw):
+    with pytest.warns(DicomGeometryWarning) as caught:
+        vol = read_volume(folder, **kw)
+    return vol, [str(w.message) for w in caught]
+
+
+def _naive(files):
+    """What SimpleITK's series reader alone makes of the files (one spacing, no shear)."""
+    from atlasseg.core.volumes.reading import from_sitk
+
+    reader = sitk.ImageSeriesReader()
+    reader.SetFileNames(sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(files[0].parent)))
+    sitk.ProcessObject.SetGlobalWarningDisplay(False)
+    try:
+        return from_sitk(reader.Execute())
+    finally:
+        sitk.ProcessObject.SetGlobalWarningDisplay(True)
+
+
+@pytest.mark.parametrize("tilt", [-25.0, 0.0, 18.0, 30.0])
+def test_gantry_tilt_is_corrected_onto_the_true_geometry(tmp_path, tilt):
+    pos, iop = tilted_positions([2.0] * 39, tilt)
+    files = write_series(tmp_path / "s", pos, iop, tilt_deg=tilt, seed=int(tilt) + 40)
+    if tilt == 0.0:
+        vol, lines = read_volume(tmp_path / "s"), []
+    else:
+        vol, lines = _read(tmp_path / "s")
+    geo = vol.geometry
+    assert geo.tilt_deg == pytest.approx(abs(tilt), abs=0.01)
+    assert geo.resampled == (tilt != 0.0) and not geo.gaps
+    step = 2.0 * np.cos(np.radians(tilt))  # the table moves 2 mm; the slices are 2 cos(t) apart
+    assert geo.median_distance == pytest.approx(step, abs=1e-4)
+    assert np.allclose(vol.spacing, [1.0, 1.0, step], atol=1e-4)
+    assert np.allclose(vol.direction[:, 1], iop[3:], atol=1e-6)  # axes of the slices kept
+    err = surface_error(vol)
+    assert err.size > 500 and np.median(err) <= 0.5, np.median(err)
+    assert np.linalg.norm(centroid(vol) - CENTRE) <= 0.5
+    if tilt != 0.0:  # said on the volume and as a warning; the naive reading is centimetres off
+        assert f"gantry tilt {abs(tilt):.2f} deg" in lines[0] and "resampled onto a regular" in lines[0]
+        assert lines[0] in vol.notes
+        naive = _naive(files)
+        assert np.linalg.norm(centroid(naive) - CENTRE) > 5.0 or np.median(surface_error(naive)) > 2.0
+
+
+def test_tilted_series_with_mixed_slice_distances(tmp_path):
+    pos, iop = tilted_positions(MIXED, 18.0, origin=(-29.5, 2.0, 8.0))
+    write_series(tmp_path / "s", pos, iop, tilt_deg=18.0, seed=5)
+    vol, lines = _read(tmp_path / "s")
+    geo = vol.geometry
+    c = np.cos(np.radians(18.0))
+    assert [d for d, _ in geo.distinct_distances] == [round(x * c, 2) for x in (1.0, 2.0, 4.0, 7.0)]
+    assert [n for _, n in geo.distinct_distances] == [6, 6, 5, 4]
+    assert not geo.gaps and geo.variable and geo.tilted
+    assert vol.spacing[2] == pytest.approx(2.0 * c, abs=1e-4)
+    assert vol.size[2] == int(round(66.0 / 2.0)) + 1
+    assert "slice distances 0.95 mm x6, 1.9 mm x6, 3.8 mm x5, 6.66 mm x4" in lines[0]
+    err = surface_error(vol)
+    assert np.median(err) <= 0.5, np.median(err)
+    assert np.linalg.norm(centroid(vol) - CENTRE) <= 0.5
+
+
+def test_variable_distances_without_tilt_keep_the_grid_axes(tmp_path):
+    pos, iop = tilted_positions(MIXED, 0.0, origin=(-29.5, 2.0, 8.0))
+    files = write_series(tmp_path / "s", pos, iop, seed=6)
+    vol, _ = _read(tmp_path / "s")
+    assert vol.geometry.tilt_deg == pytest.approx(0.0, abs=1e-6) and vol.geometry.resampled
+    assert np.allclose(vol.direction, np.eye(3), atol=1e-7) and vol.size[:2] == (64, 64)
+    assert np.allclose(vol.origin, pos[0], atol=1e-6)
+    # where an output plane is an input slice, the voxels are that slice's exactly
+    first = sitk.GetArrayFromImage(sitk.ReadImage(str(files[0])))[0]
+    assert np.array_equal(vol.array[0], first)
+    assert np.median(surface_error(vol)) <= 0.5
+    assert np.median(surface_error(_naive(files))) > 2.0  # one spacing for all: stretched
+
+
+@pytest.mark.parametrize("missing", [1, 2])
+def test_one_or_two_missing_slices_are_interpolated_with_a_warning(tmp_path, missing):
+    pos, iop = tilted_positions([2.0] * 39, 0.0)
+    keep = [k for k in range(40) if not 17 <= k < 17 + missing]
+    write_series(tmp_path / "s", pos[keep], iop, seed=7)
+    vol, lines = _read(tmp_path / "s")
+    (gap,) = vol.geometry.gaps
+    assert gap.after == 16 and gap.missing == missing
+    assert gap.distance == pytest.approx(2.0 * (missing + 1)) and gap.expected == pytest.approx(2.0)
+    assert f"{missing} missing slice" in lines[0] and "after slice 17" in lines[0]
+    assert vol.size[2] == 40 and vol.spacing[2] == pytest.approx(2.0)
+    assert np.median(surface_error(vol)) <= 0.5
+
+
+def test_three_missing_slices_are_refused_unless_allowed(tmp_path):
+    pos, iop = tilted_positions([2.0] * 39, 0.0)
+    keep = [k for k in range(40) if not 17 <= k < 20]
+    files = write_series(tmp_path / "s", pos[keep], iop, seed=8)
+    with pytest.raises(VolumeReadError) as exc:
+        read_volume(tmp_path / "s")
+    msg = _one_line(exc.value)
+    assert "3 slices missing between" in msg and files[16].name in msg and files[17].name in msg
+    assert "--allow-gaps" in msg
+    vol, lines = _read(tmp_path / "s", allow_gaps=True)
+    assert vol.geometry.gaps[0].missing == 3 and vol.size[2] == 40
+    assert np.median(surface_error(vol)) <= 0.5
+    # the CLI: info refuses with status 2 and one line, --allow-gaps reads it
+    proc = run("info", tmp_path / "s")
+    assert proc.returncode == 2 and "3 slices missing" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    proc = run("info", tmp_path / "s", "--allow-gaps")
+    assert proc.returncode == 0, proc.stderr
+    assert "3 missing slices after slice 17" in proc.stdout
+
+
+def _scan_folder(tmp_path):
+    pos, iop = tilted_positions([2.0] * 39, 18.0)
+    write_series(tmp_path / "f", pos, iop, tilt_deg=18.0, series_uid="1.2.3.10", seed=9)
+    return tmp_path / "f", pos, iop
+
+
+def test_localizers_captures_rgb_and_short_series_are_never_chosen(tmp_path):
+    folder, _, _ = _scan_folder(tmp_path)
+    big = np.zeros((256, 256), dtype=np.int16)
+    side = [0.0, 1.0, 0.0, 0.0, 0.0, -1.0]  # a sagittal scout, far larger than the scan
+    for n in range(3):
+        write_slice(folder / f"LOC{n}.dcm", big, position=(n, 0, 0), iop=side, series_uid="1.2.3.20",
+                    number=n + 1, image_type=("ORIGINAL", "PRIMARY", "LOCALIZER"))
+    for n in range(8):
+        write_slice(folder / f"SC{n}.dcm", np.zeros((300, 300, 3), np.uint8), position=(0, 0, n),
+                    iop=(1, 0, 0, 0, 1, 0), series_uid="1.2.3.30", number=n + 1, sop_class=SECONDARY_CAPTURE,
+                    modality="OT", description="Dose Report")
+    for n in range(3):
+        write_slice(folder / f"TH{n}.dcm", big, position=(0, 0, 10 * n), iop=(1, 0, 0, 0, 1, 0),
+                    series_uid="1.2.3.40", number=n + 1)
+    series = {s.uid: s for s in list_dicom_series(folder)}
+    assert series["1.2.3.20"].excluded == "localizer"
+    assert series["1.2.3.30"].excluded == "secondary capture"
+    assert series["1.2.3.40"].excluded == "3 slices only"
+    assert not series["1.2.3.10"].excluded and series["1.2.3.10"].geometry.tilted
+    assert list_dicom_series(folder)[0].uid == "1.2.3.10"  # the candidate first
+    with pytest.warns(DicomGeometryWarning):
+        assert read_volume(folder).series_uid == "1.2.3.10"
+    with pytest.raises(VolumeReadError, match="not a scan volume .localizer"):
+        read_volume(folder, series="1.2.3.20")
+    proc = run("info", folder, "--json")
+    assert proc.returncode == 0, proc.stderr
+    listing = {s["uid"]: s for s in json.loads(proc.stdout)["series"]}
+    assert listing["1.2.3.30"]["excluded"] == "secondary capture"
+    assert listing["1.2.3.10"]["geometry"]["tilt_deg"] == pytest.approx(18.0, abs=0.01)
+    text = run("info", folder).stdout
+    assert "gantry tilt 18.00 deg" in text and "not the scan: localizer" in text
+
+
+def test_rgb_series_is_never_chosen(tmp_path):
+    for n in range(6):
+        write_slice(tmp_path / f"C{n}.dcm", np.zeros((16, 16, 3), np.uint8), position=(0, 0, n),
+                    iop=(1, 0, 0, 0, 1, 0), series_uid="1.2.3.50", number=n + 1)
+    (only,) = list_dicom_series(tmp_path)
+    assert only.excluded.startswith("colour image (3 samples")
+    with pytest.raises(VolumeReadError, match="no DICOM series is a scan volume"):
+        read_volume(tmp_path)
+
+
+def test_duplicate_positions_are_refused_naming_the_slice(tmp_path):
+    folder, pos, iop = _scan_folder(tmp_path)
+    pix = ball_hu(slice_points(pos[12], iop, 64, 64)).reshape(64, 64)
+    write_slice(folder / "DUP.dcm", pix, position=pos[12], iop=iop, series_uid="1.2.3.10", number=99)
+    with pytest.raises(VolumeReadError) as exc:
+        read_volume(folder)
+    msg = _one_line(exc.value)
+    assert "two slices at the same position" in msg and "DUP.dcm" in msg
+
+
+def test_several_orientations_or_sizes_in_one_series_are_refused(tmp_path):
+    folder, pos, iop = _scan_folder(tmp_path)
+    odd = tmp_path / "odd"
+    shutil.copytree(folder, odd)
+    write_slice(odd / "ROT.dcm", np.zeros((64, 64), np.int16), position=pos[5] + 0.5, iop=(0, 1, 0, 0, 0, -1),
+                series_uid="1.2.3.10", number=98)
+    with pytest.raises(VolumeReadError, match=r"ROT\.dcm: several orientations in one series"):
+        read_volume(odd)
+    write_slice(folder / "BIG.dcm", np.zeros((80, 64), np.int16), position=pos[5] + 0.5 * np.cross(iop[:3], iop[3:]),
+                iop=iop, series_uid="1.2.3.10", number=97)
+    with pytest.raises(VolumeReadError, match=r"BIG\.dcm: slices of different sizes in one series \(64 x 80"):
+        read_volume(folder)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "garbage"])
+def test_an_unreadable_slice_is_refused_by_name(tmp_path, damage):
+    pos, iop = tilted_positions([2.0] * 39, 0.0)
+    files = write_series(tmp_path / "s", pos, iop, seed=10)
+    data = files[20].read_bytes()
+    files[20].write_bytes(data[: len(data) - 3000] if damage == "truncated" else b"\x00" * 128 + b"garbage" * 50)
+    with pytest.raises(VolumeReadError) as exc:
+        read_volume(tmp_path / "s")
+    msg = _one_line(exc.value)
+    assert msg.startswith(str(files[20])) and "unreadable DICOM slice" in msg
+    assert run("info", tmp_path / "s").returncode == 2
+
+
+def test_rle_compressed_copy_reads_like_the_original(tmp_path):
+    import pydicom
+    from pydicom.uid import RLELossless
+
+    pos, iop = tilted_positions([2.0] * 19, 30.0)
+    files = write_series(tmp_path / "raw", pos, iop, tilt_deg=30.0, seed=11)
+    (tmp_path / "rle").mkdir()
+    for f in files:
+        ds = pydicom.dcmread(f)
+        ds.compress(RLELossless)
+        ds.save_as(tmp_path / "rle" / f.name)
+    (info,) = list_dicom_series(tmp_path / "rle")
+    assert info.transfer_syntax == RLELossless
+    raw, _ = _read(tmp_path / "raw")
+    rle, _ = _read(tmp_path / "rle")
+    assert np.array_equal(raw.array, rle.array) and np.allclose(raw.ijk_to_lps, rle.ijk_to_lps)
+
+
+def test_shear_correction_agrees_with_dcm2niix(tmp_path):
+    """dcm2niix's tilt-corrected output (``*_Tilt_1.nii.gz``) has the same grid and, voxel for
+    voxel, the same content. (Its header places that grid some 20 mm away along z from where
+    the slices' positions put it; dcm2niix itself asks to validate its tilt correction. Ours
+    is checked against the analytic ball above.)"""
+    dcm2niix = pytest.importorskip("dcm2niix")
+    import subprocess
+
+    pos, iop = tilted_positions([2.0] * 39, 18.0)
+    write_series(tmp_path / "s", pos, iop, tilt_deg=-18.0, seed=12)
+    (tmp_path / "out").mkdir()
+    proc = subprocess.run([str(dcm2niix.bin), "-z", "y", "-f", "ball", "-o", str(tmp_path / "out"),
+                           str(tmp_path / "s")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "gantry tilt of -18 degrees" in proc.stdout
+    ref = read_volume(tmp_path / "out" / "ball_Tilt_1.nii.gz")
+    ours, _ = _read(tmp_path / "s")
+    assert ref.size == ours.size and np.allclose(ref.spacing, ours.spacing, atol=1e-3)
+    flip = [slice(None, None, -1) if ref.direction[a, a] * ours.direction[a, a] < 0 else slice(None)
+            for a in (2, 1, 0)]  # array axes k, j, i
+    theirs = ref.array[tuple(flip)].astype(np.float64)
+    assert np.mean(np.abs(theirs - ours.array)) < 15.0  # HU, on a +-1000 HU ramp of 100 HU/mm
+    ball = ours.array > 0
+    assert np.mean(ball != (theirs > 0)) < 0.01
