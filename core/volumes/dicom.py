@@ -180,7 +180,8 @@ class SeriesInfo:
     ``files`` are sorted along the slice normal when the geometry could be worked out;
     ``size`` is (columns, rows, slices); ``excluded`` says why the series is never chosen
     as the scan (empty for a candidate); ``problem`` why it cannot be read as a volume;
-    ``geometry`` the slice geometry (None when ``problem`` is set or it is excluded).
+    ``geometry`` the slice geometry (None when ``problem`` is set or it is excluded);
+    ``headers`` the slices' headers in ``files``' order.
     """
 
     uid: str
@@ -192,6 +193,7 @@ class SeriesInfo:
     problem: str = ""
     geometry: SliceGeometry | None = field(default=None, compare=False)
     transfer_syntax: str = ""
+    headers: tuple[SliceHeader, ...] = field(default=(), compare=False, repr=False)
 
     @property
     def n_voxels(self) -> int:
@@ -437,16 +439,16 @@ def list_dicom_series(folder: str | os.PathLike) -> list[SeriesInfo]:
     for uid, heads in folder_headers(folder).items():
         first = heads[0]
         excluded = not_the_volume(first, len(heads))
-        files = tuple(h.file for h in heads)
         geometry, problem = None, ""
         if not excluded:
             try:
                 order, geometry = slice_geometry(heads)
-                files = tuple(heads[i].file for i in order)
+                heads = [heads[i] for i in order]
             except VolumeReadError as exc:
                 problem = str(exc)
-        out.append(SeriesInfo(uid, files, (first.columns, first.rows, len(heads)), first.modality,
-                              first.description, excluded, problem, geometry, first.transfer_syntax))
+        out.append(SeriesInfo(uid, tuple(h.file for h in heads), (first.columns, first.rows, len(heads)),
+                              first.modality, first.description, excluded, problem, geometry,
+                              first.transfer_syntax, tuple(heads)))
     out.sort(key=lambda s: (bool(s.excluded), -s.n_voxels, s.uid))
     return out
 

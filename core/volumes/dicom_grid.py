@@ -34,25 +34,27 @@ class DicomGeometryWarning(UserWarning):
 # ---------------------------------------------------------------------------------------
 # resampling
 # ---------------------------------------------------------------------------------------
+def _shift_axis(a: np.ndarray, offset: float, n_out: int, axis: int) -> np.ndarray:
+    """Values of ``a`` at index ``t + offset`` (t = 0 .. n_out - 1) along ``axis``, linear
+    between samples, the edge value beyond the ends."""
+    n = a.shape[axis]
+    base = int(np.floor(offset + 1e-6))
+    frac = offset - base
+    t = np.arange(n_out) + base
+    lo = np.take(a, np.clip(t, 0, n - 1), axis=axis)
+    if frac < 1e-6:
+        return lo
+    hi = np.take(a, np.clip(t + 1, 0, n - 1), axis=axis)
+    return lo + np.float32(frac) * (hi - lo)
+
+
 def _sample(slice_: np.ndarray, offset: np.ndarray, shape: tuple[int, int], fill: float) -> np.ndarray:
     """(nj, ni) float32: ``slice_`` (rows, cols) sampled bilinearly at output pixel (j, i) ->
     input (j + offset[0], i + offset[1]); ``fill`` more than half a pixel outside it."""
-    from scipy import ndimage
-
     nj, ni = shape
     rows, cols = slice_.shape
-    src = slice_.astype(np.float32, copy=False)
-    rint = np.rint(offset)
-    if np.all(np.abs(offset - rint) < 1e-6):  # a whole-pixel shift: copy, no interpolation
-        out = np.full(shape, fill, dtype=np.float32)
-        r0, c0 = int(rint[0]), int(rint[1])
-        j0, j1 = max(0, -r0), min(nj, rows - r0)
-        i0, i1 = max(0, -c0), min(ni, cols - c0)
-        if j1 > j0 and i1 > i0:
-            out[j0:j1, i0:i1] = src[j0 + r0:j1 + r0, i0 + c0:i1 + c0]
-        return out
-    out = ndimage.affine_transform(src, np.ones(2), offset=offset, output_shape=shape, order=1,
-                                   mode="nearest")
+    out = _shift_axis(slice_.astype(np.float32, copy=False), float(offset[0]), nj, 0)
+    out = _shift_axis(out, float(offset[1]), ni, 1)
     jj = np.arange(nj) + offset[0]
     ii = np.arange(ni) + offset[1]
     out[(jj < -0.5) | (jj > rows - 0.5), :] = fill
@@ -60,16 +62,12 @@ def _sample(slice_: np.ndarray, offset: np.ndarray, shape: tuple[int, int], fill
     return out
 
 
-def resample_slices(stack: np.ndarray, plan: GridPlan) -> np.ndarray:
-    """Resample sorted slices ``stack`` (n, rows, cols) onto ``plan``'s regular grid.
-
-    Returns (nk, nj, ni) of ``stack``'s dtype (integers rounded): each output voxel's point
-    is projected along the normal onto the two slices around it, sampled bilinearly in each
-    and blended linearly by distance; outside every slice the value is the stack's minimum."""
-    ni, nj, nk = plan.geometry.grid_size
+def _fill_planes(stack: np.ndarray, plan: GridPlan, out: np.ndarray, planes: range) -> None:
+    """Compute output planes ``planes`` of :func:`resample_slices` into ``out``."""
+    nk, nj, ni = out.shape
     step = plan.geometry.median_distance
     fill = float(stack.min())
-    out = np.empty((nk, nj, ni), dtype=np.float32)
+    limits = np.iinfo(stack.dtype) if stack.dtype.kind in "iu" else None
     cache: dict[int, np.ndarray] = {}
 
     def sampled(m: int) -> np.ndarray:
@@ -82,20 +80,45 @@ def resample_slices(stack: np.ndarray, plan: GridPlan) -> np.ndarray:
         return cache[m]
 
     s, last = plan.s, len(plan.s) - 1
-    for k in range(nk):
+    for k in planes:
         at = k * step
         a = int(np.clip(np.searchsorted(s, at, side="right") - 1, 0, last - 1))
         w = float(np.clip((at - s[a]) / (s[a + 1] - s[a]), 0.0, 1.0))
         if w < 1e-6:
-            out[k] = sampled(a)
+            plane = sampled(a)
         elif w > 1 - 1e-6:
-            out[k] = sampled(a + 1)
+            plane = sampled(a + 1)
         else:
-            out[k] = (1.0 - w) * sampled(a) + w * sampled(a + 1)
-    if stack.dtype.kind in "iu":
-        info = np.iinfo(stack.dtype)
-        return np.clip(np.rint(out), info.min, info.max).astype(stack.dtype)
-    return out.astype(stack.dtype, copy=False)
+            plane = sampled(a) + np.float32(w) * (sampled(a + 1) - sampled(a))
+        if limits is not None:
+            plane = np.clip(np.rint(plane), limits.min, limits.max)
+        out[k] = plane
+
+
+def resample_slices(stack: np.ndarray, plan: GridPlan) -> np.ndarray:
+    """Resample sorted slices ``stack`` (n, rows, cols) onto ``plan``'s regular grid.
+
+    Returns (nk, nj, ni) of ``stack``'s dtype (integers rounded): each output voxel's point
+    is projected along the normal onto the two slices around it, sampled bilinearly in each
+    and blended linearly by distance; outside every slice the value is the stack's minimum.
+    Large grids are filled in blocks of planes on :func:`atlasseg.core.threads.n_threads`
+    threads (a private pool: the caller may itself run on the shared one)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from atlasseg.core.threads import n_threads
+
+    ni, nj, nk = plan.geometry.grid_size
+    out = np.empty((nk, nj, ni), dtype=stack.dtype)
+    workers = min(n_threads(), max(nk // 16, 1)) if out.size > 4_000_000 else 1
+    if workers == 1:
+        _fill_planes(stack, plan, out, range(nk))
+        return out
+    edges = np.linspace(0, nk, workers + 1).astype(int)
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="atlasseg-dicom") as ex:
+        jobs = [ex.submit(_fill_planes, stack, plan, out, range(lo, hi)) for lo, hi in zip(edges[:-1], edges[1:])]
+        for job in jobs:
+            job.result()
+    return out
 
 
 # ---------------------------------------------------------------------------------------
@@ -147,7 +170,7 @@ def read_dicom_series(folder: str | os.PathLike, info: SeriesInfo, *, allow_gaps
 
     if not allow_gaps:
         refuse_large_gaps(folder, info)
-    heads = [read_header(f) for f in info.files]
+    heads = list(info.headers) or [read_header(f) for f in info.files]
     plan = plan_grid(heads)
     img, notes = _read_pixels(folder, info, plan.files)
     if tuple(img.GetSize()) != (heads[0].columns, heads[0].rows, len(heads)):

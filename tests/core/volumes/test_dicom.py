@@ -278,3 +278,28 @@ def test_shear_correction_agrees_with_dcm2niix(tmp_path):
     assert np.mean(np.abs(theirs - ours.array)) < 15.0  # HU, on a +-1000 HU ramp of 100 HU/mm
     ball = ours.array > 0
     assert np.mean(ball != (theirs > 0)) < 0.01
+
+
+def test_resampling_is_the_same_on_one_thread_and_several():
+    from atlasseg.core.threads import limit_threads
+    from atlasseg.core.volumes.dicom import GridPlan, SliceGeometry
+    from atlasseg.core.volumes.dicom_grid import resample_slices
+
+    n, rows, cols = 50, 256, 256
+    stack = np.random.default_rng(13).integers(-1000, 2000, (n, rows, cols)).astype(np.int16)
+    t = np.radians(18.5)
+    s = np.cumsum([0.0] + [2.0 * np.cos(t)] * 25 + [3.0 * np.cos(t)] * 24)
+    v = s * np.tan(t)
+    nj = int(np.ceil(v.max() / 0.7 + rows - 1)) + 1
+    step = float(np.median(np.diff(s)))
+    nk = int(round(s[-1] / step)) + 1
+    geo = SliceGeometry(n, 18.5, tuple(np.diff(s)), step, (), True, (cols, nj, nk), (0.7, 0.7, step))
+    plan = GridPlan(np.arange(n), geo, s, np.zeros(n), v, np.eye(3), np.zeros(3), np.zeros(2),
+                    np.array([0.7, 0.7]), ())
+    assert cols * nj * nk > 4_000_000  # large enough to be split
+    with limit_threads(1):
+        one = resample_slices(stack, plan)
+    with limit_threads(2):
+        two = resample_slices(stack, plan)
+    assert np.array_equal(one, two)
+    assert np.array_equal(one[0, :rows], stack[0])  # the first slice is on the grid as it was
