@@ -236,22 +236,55 @@ def test_an_unreadable_slice_is_refused_by_name(tmp_path, damage):
     assert run("info", tmp_path / "s").returncode == 2
 
 
-def test_rle_compressed_copy_reads_like_the_original(tmp_path):
+def _compressed_copy(files, folder, how: str):
+    """Copy a series with its pixels compressed: RLE by pydicom, JPEG lossless (process 14
+    SV1) and JPEG 2000 lossless by GDCM through SimpleITK."""
     import pydicom
     from pydicom.uid import RLELossless
 
-    pos, iop = tilted_positions([2.0] * 19, 30.0)
-    files = write_series(tmp_path / "raw", pos, iop, tilt_deg=30.0, seed=11)
-    (tmp_path / "rle").mkdir()
+    folder.mkdir()
     for f in files:
-        ds = pydicom.dcmread(f)
-        ds.compress(RLELossless)
-        ds.save_as(tmp_path / "rle" / f.name)
-    (info,) = list_dicom_series(tmp_path / "rle")
-    assert info.transfer_syntax == RLELossless
+        if how == "RLE":
+            ds = pydicom.dcmread(f)
+            ds.compress(RLELossless)
+            ds.save_as(folder / f.name)
+            continue
+        reader = sitk.ImageFileReader()
+        reader.SetFileName(str(f))
+        img = reader.Execute()
+        writer = sitk.ImageFileWriter()
+        writer.KeepOriginalImageUIDOn()
+        writer.SetImageIO("GDCMImageIO")
+        writer.SetFileName(str(folder / f.name))
+        writer.SetUseCompression(True)
+        writer.SetCompressor(how)
+        writer.Execute(img)
+    return sorted(folder.iterdir())
+
+
+@pytest.mark.parametrize("how, syntax", [("RLE", "1.2.840.10008.1.2.5"), ("JPEG", "1.2.840.10008.1.2.4.70"),
+                                         ("JPEG2000", "1.2.840.10008.1.2.4.90")])
+def test_compressed_copies_read_like_the_original(tmp_path, how, syntax):
+    pos, iop = tilted_positions([2.0] * 11, 30.0)
+    files = write_series(tmp_path / "raw", pos, iop, rows=32, cols=32, tilt_deg=30.0, seed=11)
+    _compressed_copy(files, tmp_path / how, how)
+    (info,) = list_dicom_series(tmp_path / how)
+    assert info.transfer_syntax == syntax
     raw, _ = _read(tmp_path / "raw")
-    rle, _ = _read(tmp_path / "rle")
-    assert np.array_equal(raw.array, rle.array) and np.allclose(raw.ijk_to_lps, rle.ijk_to_lps)
+    packed, _ = _read(tmp_path / how)
+    assert np.array_equal(raw.array, packed.array) and np.allclose(raw.ijk_to_lps, packed.ijk_to_lps)
+
+
+def test_pixel_data_the_stack_cannot_decode_is_refused_naming_the_syntax(tmp_path):
+    pos, iop = tilted_positions([2.0] * 7, 0.0)
+    files = write_series(tmp_path / "raw", pos, iop, rows=16, cols=16)
+    for f in _compressed_copy(files, tmp_path / "mislabelled", "JPEG"):  # JPEG data called JPEG-LS
+        data = f.read_bytes()
+        assert data.count(b"1.2.840.10008.1.2.4.70") == 1
+        f.write_bytes(data.replace(b"1.2.840.10008.1.2.4.70", b"1.2.840.10008.1.2.4.81"))
+    with pytest.raises(VolumeReadError) as exc:
+        read_volume(tmp_path / "mislabelled")
+    assert "(JPEG-LS Near-Lossless pixel data)" in _one_line(exc.value)
 
 
 def test_shear_correction_agrees_with_dcm2niix(tmp_path):
