@@ -67,12 +67,17 @@ def cmd_volume_info(args) -> int:
     """``atlasseg info`` of a scan or a DICOM folder (the series, then the chosen one)."""
     from pathlib import Path
 
-    from atlasseg.core.volumes.reading import choose_series, list_dicom_series, read_volume
+    from atlasseg.core.volumes.reading import (
+        choose_series,
+        is_dicomdir,
+        list_dicom_series,
+        read_volume,
+    )
 
     path = Path(args.file)
     series = getattr(args, "series", None)
     listing = []
-    if path.is_dir():
+    if path.is_dir() or is_dicomdir(path):
         found = list_dicom_series(path)
         listing = [_series_entry(s) for s in found]
         if len(found) > 1 and series is None:

@@ -419,24 +419,58 @@ def slice_geometry(heads: list[SliceHeader]) -> tuple[np.ndarray, SliceGeometry]
 # ---------------------------------------------------------------------------------------
 # series of a folder
 # ---------------------------------------------------------------------------------------
+def is_dicomdir(path: str | os.PathLike) -> bool:
+    """True for a DICOMDIR file (a DICOM media index naming the files of its series)."""
+    path = Path(path)
+    return path.is_file() and path.name.upper() == "DICOMDIR"
+
+
+def dicomdir_files(path: str | os.PathLike) -> list[Path]:
+    """The image files a DICOMDIR names (they must lie in its folder or below it)."""
+    import pydicom
+
+    path = Path(path)
+    try:
+        records = list(pydicom.dcmread(path).DirectoryRecordSequence)
+    except Exception as exc:  # pydicom raises many types on damaged indexes
+        raise VolumeReadError(f"{path}: unreadable DICOMDIR ({type(exc).__name__}: {exc})") from None
+    root = path.parent.resolve()
+    out = []
+    for rec in records:
+        parts = rec.get("ReferencedFileID")
+        if not parts or str(rec.get("DirectoryRecordType", "")).upper() != "IMAGE":
+            continue
+        parts = [parts] if isinstance(parts, str) else list(parts)
+        file = root.joinpath(*[str(p) for p in parts]).resolve()
+        if root not in file.parents:
+            raise VolumeReadError(f"{path}: names {'/'.join(parts)} outside its own folder; refused")
+        out.append(file)
+    return out
+
+
 def folder_headers(folder: str | os.PathLike) -> dict[str, list[SliceHeader]]:
-    """The slice headers of every DICOM file in ``folder`` (not its subfolders), by series
-    UID. A file that is DICOM but unreadable raises :class:`VolumeReadError` naming it."""
+    """The slice headers of every DICOM file in ``folder`` (not its subfolders), or of every
+    file a DICOMDIR names, by series UID. A file that is DICOM but unreadable raises
+    :class:`VolumeReadError` naming it."""
     folder = Path(folder)
-    if not folder.is_dir():
+    if is_dicomdir(folder):
+        files = dicomdir_files(folder)
+    elif folder.is_dir():
+        files = [Path(e.path) for e in sorted(os.scandir(folder), key=lambda e: e.name)
+                 if e.is_file() and not e.name.startswith(".") and e.name.upper() != "DICOMDIR"]
+    else:
         raise VolumeReadError(f"{folder}: no such folder")
     out: dict[str, list[SliceHeader]] = {}
-    for entry in sorted(os.scandir(folder), key=lambda e: e.name):
-        if not entry.is_file() or entry.name.startswith(".") or entry.name.upper() == "DICOMDIR":
-            continue
-        head = read_header(entry.path)
+    for file in files:
+        head = read_header(file)
         if head is not None:
             out.setdefault(head.series_uid, []).append(head)
     return out
 
 
 def list_dicom_series(folder: str | os.PathLike) -> list[SeriesInfo]:
-    """Every DICOM series in ``folder`` (not its subfolders): candidates for the scan first,
+    """Every DICOM series in ``folder`` (not its subfolders) or named by a DICOMDIR file:
+    candidates for the scan first,
     largest first; each with its slice geometry or the reason it cannot be the scan."""
     out = []
     for uid, heads in folder_headers(folder).items():

@@ -25,6 +25,7 @@ from atlasseg.core.volumes.dicom import (  # noqa: F401 - the package's names, i
     SeriesInfo,
     SliceGeometry,
     choose_series,
+    is_dicomdir,
     list_dicom_series,
 )
 from atlasseg.core.volumes.dicom_grid import DicomGeometryWarning, read_dicom_series  # noqa: F401
@@ -56,7 +57,8 @@ def is_volume_path(path: str | os.PathLike) -> bool:
     """True for a folder (a DICOM series) or a file with a volume extension."""
     p = Path(path)
     name = p.name.lower()
-    return p.is_dir() or any(name.endswith(ext) for ext in VOLUME_FORMATS) or name.endswith(".dcm")
+    return (p.is_dir() or any(name.endswith(ext) for ext in VOLUME_FORMATS) or name.endswith(".dcm")
+            or is_dicomdir(p))
 
 
 def volume_stem(path: str | os.PathLike) -> str:
@@ -103,8 +105,8 @@ def read_volume(path: str | os.PathLike, *, series: str | None = None, downsampl
 
     Parameters
     ----------
-    path : a folder of DICOM files, or a ``.nii``/``.nii.gz``/``.nrrd``/``.nhdr``/``.mha``/``.mhd``
-        file (a single ``.dcm`` file reads the series it belongs to).
+    path : a folder of DICOM files, a DICOMDIR file, or a ``.nii``/``.nii.gz``/``.nrrd``/``.nhdr``/
+        ``.mha``/``.mhd`` file (a single ``.dcm`` file reads the series it belongs to).
     series : DICOM series UID to read when the folder holds several (default: the largest
         that can be a scan; localizers, secondary captures, dose reports, RGB images and
         series of fewer than :data:`atlasseg.core.volumes.dicom.MIN_SLICES` slices never are).
@@ -134,7 +136,7 @@ def read_volume(path: str | os.PathLike, *, series: str | None = None, downsampl
     if path.is_file() and path.name.lower().endswith(".dcm"):
         path, one_file = path.parent, path.resolve()
     geometry, notes, modality, uid = None, (), "", ""
-    if path.is_dir():
+    if path.is_dir() or is_dicomdir(path):
         info = _choose(path, series, one_file)
         uid, modality, geometry = info.uid, info.modality, info.geometry
         check_memory(path, geometry.grid_size, 4 if geometry.resampled else 2, downsample, memory_limit)

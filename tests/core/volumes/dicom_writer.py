@@ -62,6 +62,7 @@ def write_slice(path, pixels: np.ndarray, *, position, iop, series_uid: str, num
     ds.PatientName, ds.PatientID = "Phantom^Ball", "P1"
     ds.StudyInstanceUID, ds.SeriesInstanceUID = series_uid + ".0", series_uid
     ds.FrameOfReferenceUID = series_uid + ".9"
+    ds.StudyDate, ds.StudyTime, ds.StudyID, ds.SeriesNumber = "20260101", "120000", "1", 1
     ds.InstanceNumber = number
     ds.ImagePositionPatient = [f"{v:.6f}" for v in position]
     ds.ImageOrientationPatient = [f"{v:.8f}" for v in iop]

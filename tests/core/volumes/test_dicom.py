@@ -336,3 +336,25 @@ def test_resampling_is_the_same_on_one_thread_and_several():
         two = resample_slices(stack, plan)
     assert np.array_equal(one, two)
     assert np.array_equal(one[0, :rows], stack[0])  # the first slice is on the grid as it was
+
+
+def test_a_dicomdir_reads_the_series_it_names(tmp_path):
+    from pydicom.fileset import FileSet
+
+    pos, iop = tilted_positions([2.0] * 11, 18.0)
+    files = write_series(tmp_path / "raw", pos, iop, rows=32, cols=32, tilt_deg=18.0, series_uid="1.2.3.60")
+    fs = FileSet()
+    for f in files:
+        fs.add(f)
+    fs.write(tmp_path / "media")
+    fs._stage["t"].cleanup()  # pydicom's FileSet leaves its staging folder to the GC otherwise
+    dicomdir = tmp_path / "media" / "DICOMDIR"
+    assert dicomdir.is_file() and not any((tmp_path / "media").glob("*.dcm"))  # files in subfolders
+    (info,) = list_dicom_series(dicomdir)
+    assert info.uid == "1.2.3.60" and info.geometry.tilt_deg == pytest.approx(18.0, abs=0.01)
+    raw, _ = _read(tmp_path / "raw")
+    media, _ = _read(dicomdir)
+    assert np.array_equal(raw.array, media.array) and np.allclose(raw.ijk_to_lps, media.ijk_to_lps)
+    proc = run("info", dicomdir)
+    assert proc.returncode == 0, proc.stderr
+    assert "gantry tilt 18.00 deg" in proc.stdout
