@@ -123,7 +123,7 @@ def leave_one_out(data, params=None, workers: int = 1, refine: bool = True):
         seconds = time.perf_counter() - t0
         ev = evaluate_landmarks(result.landmarks.landmarks, truth)
         rows.append((target, ev.mean, ev.median, ev.max, float(result.landmarks.spread.mean()), seconds,
-                     ",".join(result.dropped) or "-"))
+                     ",".join(result.fusion.dropped) or "-"))
     return rows
 
 

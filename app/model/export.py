@@ -9,7 +9,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import re
 from pathlib import Path
 from typing import Any
 
@@ -17,9 +16,10 @@ import numpy as np
 
 from atlasseg.app.model.review import label_rows
 from atlasseg.core.errors import MeshWriteError
-from atlasseg.core.io import check_writable, write_mesh, write_text_atomic
-from atlasseg.core.mesh import LabelledMesh, LabelTable
+from atlasseg.core.io import write_mesh, write_text_atomic
+from atlasseg.core.mesh import LabelledMesh
 from atlasseg.core.runs.evaluate import Evaluation
+from atlasseg.core.runs.outputs import face_labels, label_part, safe_name, write_label_parts  # noqa: F401
 
 
 def save_result(mesh: LabelledMesh, path: str | Path) -> list[Path]:
@@ -34,57 +34,13 @@ def save_result(mesh: LabelledMesh, path: str | Path) -> list[Path]:
     return out
 
 
-def face_labels(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    """(m,) label of each face: the majority of its corners (the first corner on a 3-way tie).
-
-    Every face belongs to exactly one label, so the per-label parts tile the surface.
-    """
-    lab = np.asarray(labels)[np.asarray(faces)]
-    out = lab[:, 0].copy()
-    take1 = (lab[:, 1] == lab[:, 2]) & (lab[:, 0] != lab[:, 1])
-    out[take1] = lab[take1, 1]
-    return out
-
-
-def label_part(mesh: LabelledMesh, label_id: int, flabels: np.ndarray | None = None) -> LabelledMesh | None:
-    """The faces of ``label_id`` as a compact mesh (None if the label owns no face)."""
-    if flabels is None:
-        flabels = face_labels(mesh.faces, mesh.labels)
-    faces = mesh.faces[flabels == label_id]
-    if not len(faces):
-        return None
-    used, inverse = np.unique(faces.ravel(), return_inverse=True)
-    lab = mesh.table.get(label_id)
-    table = LabelTable((lab,)) if lab is not None else LabelTable()
-    return LabelledMesh(mesh.points[used], inverse.reshape(-1, 3),
-                        np.full(len(used), label_id, dtype=np.int32), table)
-
-
-def safe_name(text: str) -> str:
-    """A file-name-safe version of a label name (keeps letters of any script)."""
-    s = re.sub(r"[^\w\-]+", "_", text.strip(), flags=re.UNICODE).strip("_")
-    return s[:60] or "label"
-
-
 def export_label_stls(mesh: LabelledMesh, directory: str | Path, *, prefix: str = "") -> dict[int, Path]:
-    """One binary STL per label owning faces, named ``<prefix><id>_<name>.stl``.
-
-    Returns {label id: path}. Unlabelled faces (label 0) are not exported.
-    """
-    directory = Path(directory)
-    if not directory.is_dir():
+    """One binary STL per label owning faces, named ``<prefix><id>_<name>.stl``
+    into an existing ``directory`` (:func:`atlasseg.core.runs.outputs.write_label_parts`).
+    Returns {label id: path}."""
+    if not Path(directory).is_dir():
         raise MeshWriteError(f"cannot export to {directory}: not a directory")
-    flabels = face_labels(mesh.faces, mesh.labels)
-    out: dict[int, Path] = {}
-    ids = [int(i) for i in np.unique(flabels) if i != 0]
-    paths = {lid: directory / f"{prefix}{lid:02d}_{safe_name(mesh.table.name_of(lid))}.stl" for lid in ids}
-    for p in paths.values():  # fail before writing anything
-        check_writable(p)
-    for lid in ids:
-        part = label_part(mesh, lid, flabels)
-        if part is not None:
-            out[lid] = write_mesh(part, paths[lid])
-    return out
+    return write_label_parts(mesh, directory, prefix=prefix)
 
 
 def report_dict(mesh: LabelledMesh, base_report: dict[str, Any] | None = None,

@@ -76,43 +76,6 @@ class Run:
         return self.result.stages
 
 
-class _Rigid:
-    """The best atlas's rigid record of a fused run, as the views read a RigidResult."""
-
-    def __init__(self, d: dict) -> None:
-        self._d = dict(d)
-        self.rms = float(d.get("rms", float("nan")))
-        self.scale = float(d.get("scale", float("nan")))
-
-    def to_dict(self) -> dict:
-        return dict(self._d)
-
-
-class _NoTransfer:
-    def to_dict(self) -> dict:
-        return {}
-
-
-class FusedResult:
-    """A :class:`core.fusion.MultiAtlasResult` seen through the ``SegmentResult`` attributes
-    the views use (``mesh``, ``rigid``, ``timings``, ``stages``, ``report()``); ``multi`` is
-    the fused result itself."""
-
-    elastic = None
-
-    def __init__(self, multi) -> None:
-        self.multi = multi
-        self.mesh = multi.mesh
-        self.rigid = _Rigid(multi.best.rigid)
-        self.transfer = _NoTransfer()
-        self.timings = dict(multi.timings)
-        self.stages: dict = {}
-        self.warnings = tuple(multi.warnings)
-
-    def report(self) -> dict:
-        return self.multi.report()
-
-
 def _read_atlas(src):
     return src if isinstance(src, LabelledMesh) else read_mesh(src, require_labels=True)
 
@@ -145,7 +108,8 @@ def _run_generator(atlas_source, patient_source, params: SegmentParams, landmark
 
 def _run_multi_generator(atlas_sources, patient_source, params: SegmentParams, fusion=None):
     """Several atlases (paths): each registered on its own, labels voted and landmarks fused
-    (``core.fusion``); returns (first atlas, patient, FusedResult, fused landmarks or None)."""
+    (``core.runs.fusion``); returns (first atlas, patient, the fused SegmentResult, fused
+    landmarks or None)."""
     from atlasseg.core.runs.fusion import iter_segment_multi
 
     yield Progress("input", 0.0, f"reading {len(atlas_sources)} atlases")
@@ -159,8 +123,8 @@ def _run_multi_generator(atlas_sources, patient_source, params: SegmentParams, f
     if not all(a[2] is not None for a in atlases):  # fused landmarks need every atlas's
         atlases = [(n, m, None) for n, m, _ in atlases]
     patient = patient_source if isinstance(patient_source, LabelledMesh) else read_mesh(patient_source)
-    multi = yield from iter_segment_multi(atlases, patient, params, fusion)
-    return atlases[0][1], patient, FusedResult(multi), multi.landmarks
+    result = yield from iter_segment_multi(atlases, patient, params, fusion)
+    return atlases[0][1], patient, result, result.landmarks
 
 
 class SegmentController(QtCore.QObject):

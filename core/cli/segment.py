@@ -1,4 +1,4 @@
-"""``atlasseg segment``: one patient, one atlas."""
+"""``atlasseg segment``: one patient, one atlas or several (fused by a vote)."""
 
 from __future__ import annotations
 
@@ -38,6 +38,8 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--save-config", metavar="P.json", help="write the effective parameters as JSON")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.add_argument("--per-label-stl", metavar="DIR", help="also write one STL per label present on the result "
+                   "(<id>_<name>.stl; the folder is made if needed)")
     p.add_argument("--labelmap", metavar="MAP", help="scan as PATIENT: write its bone voxels' labels on the "
                    "scan's grid (.seg.nrrd for Slicer, .nii.gz or .nrrd with a .ctbl)")
     add_scan_options(p)
@@ -91,16 +93,8 @@ def _read_with_geometry(path):
 def _cmd_segment(args) -> int:
     atlas_paths, atlas_read, patient_read = _start_reading(args)
     from atlasseg.core.io import check_writable
-    from atlasseg.core.io.markups import write_landmarks
-    from atlasseg.core.landmarks import atlas_anchors, landmarks_output_path
-    from atlasseg.core.runs.outputs import (
-        build_report,
-        scan_report,
-        write_outputs,
-        write_scan_labelmap,
-    )
-    from atlasseg.core.runs.pipeline import segment
-    from atlasseg.core.runs.render import write_stage_files
+    from atlasseg.core.landmarks import landmarks_output_path
+    from atlasseg.core.runs.outputs import build_report, write_outputs
 
     params = params_from_args(args)
     check_labelled_output(args.output)
@@ -108,11 +102,10 @@ def _cmd_segment(args) -> int:
         check_writable(args.report)
     check_scan_args(args)
     atlas_paths = atlas_paths or expand_atlases(args.atlas)
-    if len(atlas_paths) > 1:
-        return _segment_multi(args, params, atlas_paths)
-    args.atlas = str(atlas_paths[0])
-    atlas = atlas_read.result()
-    anchors = atlas_anchors(atlas, args.atlas, args.landmarks)
+    if args.per_label_stl:
+        check_parts_folder(args.per_label_stl)
+    atlases, notes = _read_atlases(args, atlas_paths, atlas_read)
+    anchors = atlases[0][2]
     landmarks_out = args.landmarks_out or (landmarks_output_path(args.output) if anchors else None)
     if landmarks_out:
         check_landmarks_out(landmarks_out, anchors)
@@ -121,38 +114,112 @@ def _cmd_segment(args) -> int:
         (patient, geometry), scan = patient_read.result(), None
     else:
         (patient, scan), geometry = read_patient(args, on_event=printer), None
-    result = segment(atlas, patient, params, on_event=printer, patient_geometry=geometry, landmarks=anchors)
-    lm = result.landmarks  # transferred alongside the labels
-
-    def stage_files():
-        if args.stages_dir:
-            write_stage_files(args.stages_dir, atlas, patient, result.stages, result.mesh)
-        if scan is not None and args.labelmap:
-            write_scan_labelmap(scan, result.mesh, args.labelmap)
-        if lm is not None:
-            write_landmarks(lm.landmarks, landmarks_out)
-
-    report = build_report(result, atlas_path=args.atlas, patient_path=args.patient, output=args.output)
-    if lm is not None:
-        report["landmarks"] = {"file": str(landmarks_out), **anchors.to_dict(), **lm.to_dict()}
-        report["warnings"] = list(report.get("warnings", [])) + list(anchors.warnings)
-    if scan is not None:
-        report["scan"] = scan_report(*scan, labelmap_path=args.labelmap)
-    write_outputs(result, args.output, report, args.report, before_report=stage_files)
+    result = _run(args, atlases, patient, params, printer, geometry)
+    report = build_report(result, atlas_path=atlas_paths[0] if len(atlas_paths) == 1 else atlas_paths,
+                          patient_path=args.patient, output=args.output)
+    _report_extras(report, result, atlases, notes, landmarks_out, scan, args.labelmap)
+    write_outputs(result, args.output, report, args.report,
+                  before_report=lambda: _extra_files(args, atlases[0][1], patient, result, scan, landmarks_out))
     if args.save_config:
         params.to_json(args.save_config)
-    for note in result.warnings + (anchors.warnings if anchors else ()):
+    for note in report["warnings"]:
         print(f"atlasseg: warning: {note}", file=sys.stderr)
-    if lm is not None:
+    _print_summary(result, args.output, landmarks_out, len(atlases))
+    return 0
+
+
+def _read_atlases(args, atlas_paths, atlas_read):
+    """([(name, atlas mesh, anchors or None)], notes): the atlases with their landmarks
+    (``--landmarks`` or each atlas's sidecar); several atlases carry landmarks only if
+    every one has them. The options only one atlas takes are refused first."""
+    from atlasseg.core.errors import AtlassegError
+    from atlasseg.core.io import read_mesh
+    from atlasseg.core.landmarks import atlas_anchors
+
+    if len(atlas_paths) == 1:
+        args.atlas = str(atlas_paths[0])
+        atlas = atlas_read.result()
+        return [(atlas_names(atlas_paths)[0], atlas, atlas_anchors(atlas, args.atlas, args.landmarks))], []
+    if args.landmarks:
+        raise AtlassegError("--landmarks overrides the landmarks of a single atlas; with several atlases put "
+                            "<atlas stem>.mrk.json beside each")
+    if args.stages_dir:
+        raise AtlassegError("--stages-dir works with one atlas only")
+    if args.workers is not None and args.workers < 1:
+        raise AtlassegError("--workers must be at least 1")
+    atlases, notes = [], []
+    for name, path in zip(atlas_names(atlas_paths), atlas_paths):
+        mesh = read_mesh(path, require_labels=True)
+        atlases.append((name, mesh, atlas_anchors(mesh, path, name=f"atlas {path}")))
+    have = [a[2] is not None for a in atlases]
+    if any(have) and not all(have):
+        notes.append(f"only {sum(have)} of {len(have)} atlases have landmarks; no landmarks are transferred")
+        atlases = [(n, m, None) for n, m, _ in atlases]
+    return atlases, notes
+
+
+def _run(args, atlases, patient, params, printer, geometry):
+    """The SegmentResult: the pipeline with one atlas, the fusion with several."""
+    if len(atlases) == 1:
+        from atlasseg.core.runs.pipeline import segment
+
+        return segment(atlases[0][1], patient, params, on_event=printer, patient_geometry=geometry,
+                       landmarks=atlases[0][2])
+    from atlasseg.core.runs.fusion import FusionParams, segment_multi
+
+    return segment_multi(atlases, patient, params, FusionParams(workers=args.workers), on_event=printer)
+
+
+def _report_extras(report, result, atlases, notes, landmarks_out, scan, labelmap) -> None:
+    """The landmark file (and, for one atlas, its anchoring), the notes and the atlases'
+    landmark warnings, and the scan, added to ``report``."""
+    from atlasseg.core.runs.outputs import scan_report
+
+    lm = result.landmarks
+    if lm is not None and result.fused:
+        report["landmarks"]["file"] = str(landmarks_out)
+    elif lm is not None:
+        report["landmarks"] = {"file": str(landmarks_out), **atlases[0][2].to_dict(), **lm.to_dict()}
+    report["warnings"] = report["warnings"] + notes + [w for a in atlases if a[2] for w in a[2].warnings]
+    if scan is not None:
+        report["scan"] = scan_report(*scan, labelmap_path=labelmap)
+
+
+def _extra_files(args, atlas, patient, result, scan, landmarks_out) -> None:
+    """The files written between the labelled mesh and the report: stage files (one
+    atlas), the scan's label map, the per-label STLs, the landmarks."""
+    from atlasseg.core.io.markups import write_landmarks
+    from atlasseg.core.runs.outputs import write_label_parts, write_scan_labelmap
+
+    if args.stages_dir:
+        from atlasseg.core.runs.render import write_stage_files
+
+        write_stage_files(args.stages_dir, atlas, patient, result.stages, result.mesh)
+    if scan is not None and args.labelmap:
+        write_scan_labelmap(scan, result.mesh, args.labelmap)
+    if args.per_label_stl:
+        write_label_parts(result.mesh, args.per_label_stl)
+    if result.landmarks is not None:
+        write_landmarks(result.landmarks.landmarks, landmarks_out)
+
+
+def _print_summary(result, output, landmarks_out, n_atlases: int) -> None:
+    lm = result.landmarks
+    if lm is not None and result.fused:
+        print(f"wrote {landmarks_out}: {len(lm.landmarks)} landmarks fused, mean spread "
+              f"{float(lm.spread.mean()):.4g}")
+    elif lm is not None:
         print(f"wrote {landmarks_out}: {len(lm.landmarks)} landmarks, mean projection distance "
               f"{lm.projection_distance.mean():.4g}")
-    t = result.timings
-    print(
-        f"wrote {args.output}: {result.mesh.n_points} vertices, "
-        f"{len(set(result.mesh.label_counts()) - {0})} labels; ICP rms {result.rigid.rms:.4g} "
-        f"scale {result.rigid.scale:.4f}; total {t.get('total', 0):.2f} s"
-    )
-    return 0
+    head = f"wrote {output}: {result.mesh.n_points} vertices, {len(set(result.mesh.label_counts()) - {0})} labels; "
+    if result.fused:
+        f = result.fusion
+        dropped = f" (dropped: {', '.join(f.dropped)})" if f.dropped else ""
+        print(f"{head}{len(f.used)} of {n_atlases} atlases voted{dropped}, mean agreement "
+              f"{float(result.mesh.point_data['confidence'].mean()):.3f}; total {result.timings['total']:.2f} s")
+    else:
+        print(f"{head}ICP rms {result.rigid.rms:.4g} scale {result.rigid.scale:.4f}; "
+              f"total {result.timings.get('total', 0):.2f} s")
 
 
 def check_landmarks_out(path, anchors) -> None:
@@ -168,62 +235,17 @@ def check_landmarks_out(path, anchors) -> None:
     check_writable(path)
 
 
-def _segment_multi(args, params, atlas_paths) -> int:
-    """Several atlases: each registered on its own, labels voted, landmarks fused."""
+def check_parts_folder(path) -> None:
+    """Refuse, before any work, a ``--per-label-stl`` folder that cannot be made or written."""
+    from pathlib import Path
+
     from atlasseg.core.errors import AtlassegError
-    from atlasseg.core.io import read_mesh
-    from atlasseg.core.io.markups import write_landmarks
-    from atlasseg.core.landmarks import atlas_anchors, landmarks_output_path
-    from atlasseg.core.runs import outputs
-    from atlasseg.core.runs.fusion import FusionParams, segment_multi
+    from atlasseg.core.io import check_writable
 
-    if args.landmarks:
-        raise AtlassegError("--landmarks overrides the landmarks of a single atlas; with several atlases put "
-                            "<atlas stem>.mrk.json beside each")
-    if args.stages_dir:
-        raise AtlassegError("--stages-dir works with one atlas only")
-    if args.workers is not None and args.workers < 1:
-        raise AtlassegError("--workers must be at least 1")
-    names = atlas_names(atlas_paths)
-    atlases, notes = [], []
-    for name, path in zip(names, atlas_paths):
-        mesh = read_mesh(path, require_labels=True)
-        atlases.append((name, mesh, atlas_anchors(mesh, path, name=f"atlas {path}")))
-    have = [a[2] is not None for a in atlases]
-    if any(have) and not all(have):
-        notes.append(f"only {sum(have)} of {len(have)} atlases have landmarks; no landmarks are transferred")
-        atlases = [(n, m, None) for n, m, _ in atlases]
-    landmarks_out = args.landmarks_out or (landmarks_output_path(args.output) if all(have) else None)
-    if landmarks_out:
-        check_landmarks_out(landmarks_out, atlases[0][2])
-    printer = ProgressPrinter(enabled=not args.quiet)
-    patient, scan = read_patient(args, on_event=printer)
-    result = segment_multi(atlases, patient, params, FusionParams(workers=args.workers), on_event=printer)
-
-    def extra_files():
-        if scan is not None and args.labelmap:
-            outputs.write_scan_labelmap(scan, result.mesh, args.labelmap)
-        if result.landmarks is not None:
-            write_landmarks(result.landmarks.landmarks, landmarks_out)
-
-    report = result.report()
-    report.update(atlas=[str(p) for p in atlas_paths], patient_file=str(args.patient), output=str(args.output))
-    if result.landmarks is not None:
-        report["landmarks"]["file"] = str(landmarks_out)
-    report["warnings"] = report["warnings"] + notes + [w for a in atlases if a[2] for w in a[2].warnings]
-    if scan is not None:
-        report["scan"] = outputs.scan_report(*scan, labelmap_path=args.labelmap)
-    outputs.write_outputs(result, args.output, report, args.report, before_report=extra_files)
-    if args.save_config:
-        params.to_json(args.save_config)
-    for note in report["warnings"]:
-        print(f"atlasseg: warning: {note}", file=sys.stderr)
-    if result.landmarks is not None:
-        print(f"wrote {landmarks_out}: {len(result.landmarks.landmarks)} landmarks fused, mean spread "
-              f"{float(result.landmarks.spread.mean()):.4g}")
-    dropped = f" (dropped: {', '.join(result.dropped)})" if result.dropped else ""
-    print(f"wrote {args.output}: {result.mesh.n_points} vertices, "
-          f"{len(set(result.mesh.label_counts()) - {0})} labels; {len(result.used)} of {len(atlases)} "
-          f"atlases voted{dropped}, mean agreement {float(result.mesh.point_data['confidence'].mean()):.3f}; "
-          f"total {result.timings['total']:.2f} s")
-    return 0
+    folder = Path(path)
+    if folder.is_dir():
+        check_writable(folder / "part.stl")
+    elif folder.exists():
+        raise AtlassegError(f"--per-label-stl {folder}: not a folder")
+    else:
+        check_writable(folder)  # its parent, where it will be made

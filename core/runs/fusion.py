@@ -1,6 +1,6 @@
 """Several atlases on one patient: register each, vote the labels locally, fuse landmarks.
 
-:func:`iter_segment_multi` runs the whole pipeline (:func:`~atlasseg.core.runs.pipeline.iter_segment`)
+:func:`iter_segment_multi` runs the whole pipeline (:func:`atlasseg.core.runs.pipeline.iter_segment`)
 once per atlas, in worker processes when there are cores to spare (each worker's BLAS/OpenMP
 threads are capped at ``cores // workers``), and then:
 
@@ -47,6 +47,7 @@ from scipy.spatial import cKDTree
 from atlasseg.core.errors import AtlassegError
 from atlasseg.core.geometry import median_edge_length, robust_cutoff, smooth_normals, vertex_normals
 from atlasseg.core.io.markups import LandmarkSet
+from atlasseg.core.labels.transfer import TransferResult
 from atlasseg.core.landmarks import (
     LandmarkTransfer,
     SurfaceAnchors,
@@ -55,7 +56,9 @@ from atlasseg.core.landmarks import (
 )
 from atlasseg.core.mesh import Label, LabelledMesh, LabelTable
 from atlasseg.core.progress import Progress, run_to_end
+from atlasseg.core.registration.rigid import RigidResult
 from atlasseg.core.runs.params import SegmentParams
+from atlasseg.core.runs.pipeline import SegmentResult
 
 
 @dataclass(frozen=True)
@@ -104,7 +107,7 @@ class AtlasRun:
     distance : (n_patient,) distance to the nearest warped atlas vertex
     normal_agreement : (n_patient,) dot product of patient and warped-atlas normals there
     residual : float  median of ``distance``
-    rigid : dict  the rigid record (``RigidResult.to_dict()``)
+    rigid : RigidResult  the atlas's rigid fit
     rigid_failed : bool
     landmarks_warped : (k, 3) or None  the atlas landmarks on the warped atlas (locally refined)
     landmark_labels : tuple of str
@@ -117,7 +120,7 @@ class AtlasRun:
     distance: np.ndarray
     normal_agreement: np.ndarray
     residual: float
-    rigid: dict
+    rigid: RigidResult
     rigid_failed: bool
     table: LabelTable
     landmarks_warped: np.ndarray | None
@@ -152,7 +155,7 @@ def iter_run_atlas(name: str, atlas: LabelledMesh, patient: LabelledMesh, params
     return AtlasRun(
         name=name, labels=result.mesh.labels.astype(np.int32), confidence=result.transfer.confidence.astype(np.float32),
         distance=dist.astype(np.float32), normal_agreement=dots.astype(np.float32), residual=float(np.median(dist)),
-        rigid=result.rigid.to_dict(), rigid_failed=bool(result.rigid.failed), table=atlas.table,
+        rigid=result.rigid, rigid_failed=bool(result.rigid.failed), table=atlas.table,
         landmarks_warped=lm, landmark_labels=anchors.landmarks.labels if anchors is not None else (),
         timings=dict(result.timings), warnings=tuple(result.warnings),
         warped_points=warped if keep_warped else None,
@@ -172,30 +175,24 @@ def _cores() -> int:
 
 
 @dataclass(frozen=True, eq=False)
-class MultiAtlasResult:
-    """The fused segmentation of one patient by several atlases.
+class FusedAtlases:
+    """The per-atlas side of a fused :class:`~atlasseg.core.runs.pipeline.SegmentResult`
+    (its ``fusion``).
 
     Attributes
     ----------
-    mesh : LabelledMesh  the patient with fused ``label``, ``confidence`` (agreement) and
-        ``distance`` (to the nearest warped vertex of the winning atlases)
     runs : tuple of AtlasRun  every atlas, in the order given
     used : tuple of str  names of the atlases that voted
     dropped : dict  name -> reason
     weights : dict  name -> share of the total vote weight
-    landmarks : LandmarkTransfer or None
+    params : FusionParams
     """
 
-    mesh: LabelledMesh
     runs: tuple[AtlasRun, ...]
     used: tuple[str, ...]
     dropped: dict
     weights: dict
-    landmarks: LandmarkTransfer | None
-    timings: dict
-    params: SegmentParams
-    fusion: FusionParams
-    warnings: tuple[str, ...] = ()
+    params: FusionParams
 
     @property
     def best(self) -> AtlasRun:
@@ -203,32 +200,33 @@ class MultiAtlasResult:
         used = [r for r in self.runs if r.name in self.used]
         return min(used, key=lambda r: r.residual)
 
-    def report(self) -> dict[str, Any]:
-        counts = self.mesh.label_counts()
+    def report(self, result: SegmentResult) -> dict[str, Any]:
+        """The JSON report of the fused ``result`` (whose ``fusion`` this is)."""
+        counts = result.mesh.label_counts()
         return {
             "atlasseg_report": 1,
             "multi_atlas": True,
-            "params": self.params.to_dict(),
-            "config_hash": self.params.config_hash(),
-            "fusion": {"drop_factor": self.fusion.drop_factor, "smooth_passes": self.fusion.smooth_passes,
-                       "landmark_method": self.fusion.landmark_method},
-            "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+            "params": result.params.to_dict(),
+            "config_hash": result.params.config_hash(),
+            "fusion": {"drop_factor": self.params.drop_factor, "smooth_passes": self.params.smooth_passes,
+                       "landmark_method": self.params.landmark_method},
+            "timings_s": {k: round(v, 4) for k, v in result.timings.items()},
             "atlases": [
-                {"name": r.name, "rigid_rms": r.rigid.get("rms"), "rigid_scale": r.rigid.get("scale"),
+                {"name": r.name, "rigid_rms": float(r.rigid.rms), "rigid_scale": float(r.rigid.scale),
                  "rigid_failed": r.rigid_failed, "residual": r.residual, "weight": self.weights.get(r.name, 0.0),
                  "used": r.name in self.used, "dropped": self.dropped.get(r.name),
                  "timings_s": {k: round(v, 4) for k, v in r.timings.items()}}
                 for r in self.runs
             ],
             "dropped": dict(self.dropped),
-            "rigid": self.best.rigid,
-            "patient": {"points": self.mesh.n_points, "faces": self.mesh.n_faces},
-            "labels": [{"id": lid, "name": self.mesh.table.name_of(lid), "vertices": int(n)}
+            "rigid": self.best.rigid.to_dict(),
+            "patient": {"points": result.mesh.n_points, "faces": result.mesh.n_faces},
+            "labels": [{"id": lid, "name": result.mesh.table.name_of(lid), "vertices": int(n)}
                        for lid, n in sorted(counts.items())],
-            "mean_confidence": float(np.mean(self.mesh.point_data["confidence"])),
+            "mean_confidence": float(np.mean(result.mesh.point_data["confidence"])),
             "unlabelled_vertices": int(counts.get(0, 0)),
-            "landmarks": self.landmarks.to_dict() if self.landmarks is not None else None,
-            "warnings": list(self.warnings),
+            "landmarks": result.landmarks.to_dict() if result.landmarks is not None else None,
+            "warnings": list(result.warnings),
         }
 
 
@@ -250,7 +248,7 @@ def choose_atlases(runs: Sequence[AtlasRun], drop_factor: float) -> tuple[list[A
     dropped: dict[str, str] = {}
     for r in runs:
         if r.rigid_failed:
-            dropped[r.name] = f"rigid fit failed ({r.rigid.get('message', '')})"
+            dropped[r.name] = f"rigid fit failed ({r.rigid.message})"
     ok = [r for r in runs if r.name not in dropped]
     if ok:
         ref = float(np.median([r.residual for r in ok]))
@@ -363,33 +361,9 @@ def fuse_landmarks(runs: Sequence[AtlasRun], weights: np.ndarray, patient: Label
     return project_landmarks(template, out, patient.points, patient.faces, spread=spread, extra=extra)
 
 
-def iter_segment_multi(
-    atlases: Sequence[tuple[str, LabelledMesh, SurfaceAnchors | None]], patient: LabelledMesh,
-    params: SegmentParams | None = None, fusion: FusionParams | None = None,
-) -> Generator[Progress, None, MultiAtlasResult]:
-    """Segment ``patient`` with every atlas and fuse (see the module docstring).
-
-    Parameters
-    ----------
-    atlases : sequence of (name, atlas mesh, anchors or None)
-        ``anchors`` are the atlas landmarks attached to that atlas
-        (:func:`~atlasseg.core.landmarks.attach_landmarks`).
-    patient : LabelledMesh (n vertices)
-
-    Yields
-    ------
-    Progress, one stage per atlas and a ``fusion`` stage.
-    """
-    params = params or SegmentParams()
-    fusion = fusion or FusionParams()
-    if not atlases:
-        raise AtlassegError("no atlas given")
-    names = [a[0] for a in atlases]
-    if len(set(names)) != len(names):
-        raise AtlassegError(f"atlas names must be unique: {names}")
-    t_all = time.perf_counter()
-    workers = fusion.workers or min(len(atlases), _cores())
-    workers = max(1, min(int(workers), len(atlases)))
+def _register_each(atlases, patient, params, workers: int):
+    """Generator: every atlas's :class:`AtlasRun` (``{name: run}``), in this process
+    (``workers == 1``) or in ``workers`` spawned processes with ``cores // workers`` threads each."""
     runs: dict[str, AtlasRun] = {}
     if workers == 1:
         for i, (name, atlas, anchors) in enumerate(atlases):
@@ -401,25 +375,26 @@ def iter_segment_multi(
                         yield Progress(ev.stage, ev.fraction, f"atlas {i + 1}/{len(atlases)} {name}: {ev.message}")
             except StopIteration as stop:
                 runs[name] = stop.value
-    else:
-        from atlasseg.core.runs.batch import limited_thread_env
+        return runs
+    from atlasseg.core.threads import limited_thread_env
 
-        yield Progress("atlases", 0.0, f"registering {len(atlases)} atlases in {workers} processes")
-        with limited_thread_env(max(1, _cores() // workers)):
-            pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
-        try:
-            futures = {pool.submit(_pool_run, name, atlas, patient, params, anchors): name
-                       for name, atlas, anchors in atlases}
-            for k, fut in enumerate(as_completed(futures), start=1):
-                runs[futures[fut]] = fut.result()
-                yield Progress("atlases", k / len(atlases), f"atlas {futures[fut]} registered")
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
-    ordered = tuple(runs[n] for n in names)
-    t_reg = time.perf_counter() - t_all
+    yield Progress("atlases", 0.0, f"registering {len(atlases)} atlases in {workers} processes")
+    with limited_thread_env(max(1, _cores() // workers)):
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    try:
+        futures = {pool.submit(_pool_run, name, atlas, patient, params, anchors): name
+                   for name, atlas, anchors in atlases}
+        for k, fut in enumerate(as_completed(futures), start=1):
+            runs[futures[fut]] = fut.result()
+            yield Progress("atlases", k / len(atlases), f"atlas {futures[fut]} registered")
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    return runs
 
-    yield Progress("fusion", 0.0, "voting labels")
-    t0 = time.perf_counter()
+
+def _fuse(ordered: tuple[AtlasRun, ...], atlases, patient, params: SegmentParams, fusion: FusionParams):
+    """The vote and the landmark fusion of the registered atlases:
+    (fused mesh, the vote as a TransferResult, FusedAtlases, LandmarkTransfer or None, notes)."""
     used, dropped = choose_atlases(ordered, fusion.drop_factor)
     notes = [f"atlas {n} dropped: {why}" for n, why in dropped.items()]
     weights = vote_weights(used, patient, fusion.smooth_passes)
@@ -430,8 +405,10 @@ def iter_segment_multi(
     share = weights.sum(axis=1) / weights.sum()
     dist = np.min(np.stack([r.distance for r in used]), axis=0)
     table = merged_table([r.table for r in ordered])
-    mesh = LabelledMesh(patient.points, patient.faces, labels, table,
-                        {"confidence": agreement, "distance": dist.astype(np.float32)})
+    dist = dist.astype(np.float32)
+    mesh = LabelledMesh(patient.points, patient.faces, labels, table, {"confidence": agreement, "distance": dist})
+    # the vote relabels no vertex afterwards: no uncertain, filled or island counts
+    vote = TransferResult(labels, agreement, dist, 0, 0, 0, n_unlabelled=int(np.count_nonzero(labels == 0)))
     lm = None
     template = next((a[2].landmarks for a in atlases if a[2] is not None), None)
     if template is not None:
@@ -439,13 +416,59 @@ def iter_segment_multi(
                             refined=params.landmarks.enabled)
     for r in used:
         notes.extend(f"atlas {r.name}: {w}" for w in r.warnings if "unlabelled" not in w)
+    detail = FusedAtlases(ordered, tuple(r.name for r in used), dropped,
+                          {r.name: float(s) for r, s in zip(used, share)}, fusion)
+    return mesh, vote, detail, lm, notes
+
+
+def iter_segment_multi(
+    atlases: Sequence[tuple[str, LabelledMesh, SurfaceAnchors | None]], patient: LabelledMesh,
+    params: SegmentParams | None = None, fusion: FusionParams | None = None,
+) -> Generator[Progress, None, SegmentResult]:
+    """Segment ``patient`` with every atlas and fuse (see the module docstring).
+
+    Parameters
+    ----------
+    atlases : sequence of (name, atlas mesh, anchors or None)
+        ``anchors`` are the atlas landmarks attached to that atlas
+        (:func:`atlasseg.core.landmarks.attach_landmarks`).
+    patient : LabelledMesh (n vertices)
+
+    Yields
+    ------
+    Progress, one stage per atlas and a ``fusion`` stage.
+
+    Returns
+    -------
+    SegmentResult of the fused run: ``mesh`` has the voted ``label``, ``confidence`` (the
+    atlases' agreement) and ``distance`` (to the nearest warped vertex of the voting
+    atlases); ``rigid`` is the best atlas's fit, ``transfer`` the vote (its confidence the
+    agreement, no cleanup counts), ``elastic`` None, ``stages`` empty, ``landmarks`` the
+    fused LandmarkTransfer (or None) and ``fusion`` the :class:`FusedAtlases` (every
+    atlas's run, the voters, the dropped, the weights).
+    """
+    params = params or SegmentParams()
+    fusion = fusion or FusionParams()
+    if not atlases:
+        raise AtlassegError("no atlas given")
+    names = [a[0] for a in atlases]
+    if len(set(names)) != len(names):
+        raise AtlassegError(f"atlas names must be unique: {names}")
+    t_all = time.perf_counter()
+    workers = fusion.workers or min(len(atlases), _cores())
+    runs = yield from _register_each(atlases, patient, params, max(1, min(int(workers), len(atlases))))
+    ordered = tuple(runs[n] for n in names)
+    t_reg = time.perf_counter() - t_all
+
+    yield Progress("fusion", 0.0, "voting labels")
+    t0 = time.perf_counter()
+    mesh, vote, detail, lm, notes = _fuse(ordered, atlases, patient, params, fusion)
     timings = {"registration": t_reg, "fusion": time.perf_counter() - t0, "total": time.perf_counter() - t_all}
-    yield Progress("fusion", 1.0, f"{len(used)} of {len(ordered)} atlases voted in {timings['total']:.2f} s")
-    return MultiAtlasResult(mesh, ordered, tuple(r.name for r in used), dropped,
-                            {r.name: float(s) for r, s in zip(used, share)}, lm, timings, params, fusion,
-                            tuple(notes))
+    yield Progress("fusion", 1.0, f"{len(detail.used)} of {len(ordered)} atlases voted in {timings['total']:.2f} s")
+    return SegmentResult(mesh, detail.best.rigid, None, vote, {}, timings, params, tuple(notes),
+                         landmarks=lm, fusion=detail)
 
 
-def segment_multi(atlases, patient, params=None, fusion=None, on_event=None) -> MultiAtlasResult:
+def segment_multi(atlases, patient, params=None, fusion=None, on_event=None) -> SegmentResult:
     """Blocking :func:`iter_segment_multi`."""
     return run_to_end(iter_segment_multi(atlases, patient, params, fusion), on_event)

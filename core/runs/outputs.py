@@ -1,4 +1,5 @@
-"""Writing a run's outputs in one order: labelled mesh, stage files, then the report.
+"""Writing a run's outputs in one order: labelled mesh, stage files, then the report; and
+the per-label parts of a labelled mesh (one STL per label).
 
 A report on disk therefore means everything before it is complete (batch resume relies on
 this). Every file is written atomically.
@@ -7,13 +8,21 @@ this). Every file is written atomically.
 from __future__ import annotations
 
 import json
-from typing import Any, Callable
+import re
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable
+
+if TYPE_CHECKING:  # numpy and the mesh load when used: ``atlasseg batch --help`` stays light
+    import numpy as np
+
+    from atlasseg.core.mesh import LabelledMesh
 
 
 def build_report(result, *, atlas_path, patient_path, output) -> dict[str, Any]:
-    """The ``segment`` report of ``result`` plus the file names (the CLI's contract)."""
+    """The ``segment`` report of ``result`` plus the file names (the CLI's contract);
+    ``atlas_path`` is one path, or a list of them for a fused result."""
     report = result.report()
-    report["atlas"] = str(atlas_path)
+    report["atlas"] = [str(p) for p in atlas_path] if isinstance(atlas_path, (list, tuple)) else str(atlas_path)
     report["patient_file"] = str(patient_path)
     report["output"] = str(output)
     return report
@@ -35,8 +44,6 @@ def write_outputs(result, output, report: dict | None = None, report_path=None,
 def scan_report(volume, surface, labelmap_path=None) -> dict[str, Any]:
     """The ``scan`` entry of a report when the patient was a scan: its grid, the threshold,
     the bone voxels and the label map written (if any)."""
-    import numpy as np
-
     out = {
         "size": list(volume.size),
         "spacing": [float(v) for v in volume.spacing],
@@ -64,3 +71,72 @@ def write_scan_labelmap(scan, mesh, path) -> None:
 
     volume, surface = scan
     write_labelmap(labelmap_from_surface(volume, surface.mask, mesh), mesh.table, path)
+
+
+def face_labels(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(m,) label of each of the (m, 3) ``faces``: the majority of its corners' (n,)
+    ``labels`` (the first corner on a 3-way tie).
+
+    Every face belongs to exactly one label, so the per-label parts tile the surface.
+    """
+    import numpy as np
+
+    lab = np.asarray(labels)[np.asarray(faces)]
+    out = lab[:, 0].copy()
+    take1 = (lab[:, 1] == lab[:, 2]) & (lab[:, 0] != lab[:, 1])
+    out[take1] = lab[take1, 1]
+    return out
+
+
+def label_part(mesh: LabelledMesh, label_id: int, flabels: np.ndarray | None = None) -> LabelledMesh | None:
+    """The faces of ``label_id`` (by :func:`face_labels`, or the given (m,) ``flabels``) as a
+    compact mesh with only the vertices they use; None if the label owns no face."""
+    import numpy as np
+
+    from atlasseg.core.mesh import LabelledMesh, LabelTable
+
+    if flabels is None:
+        flabels = face_labels(mesh.faces, mesh.labels)
+    faces = mesh.faces[flabels == label_id]
+    if not len(faces):
+        return None
+    used, inverse = np.unique(faces.ravel(), return_inverse=True)
+    lab = mesh.table.get(label_id)
+    table = LabelTable((lab,)) if lab is not None else LabelTable()
+    return LabelledMesh(mesh.points[used], inverse.reshape(-1, 3),
+                        np.full(len(used), label_id, dtype=np.int32), table)
+
+
+def safe_name(text: str) -> str:
+    """A file-name-safe version of a label name (keeps letters of any script)."""
+    s = re.sub(r"[^\w\-]+", "_", text.strip(), flags=re.UNICODE).strip("_")
+    return s[:60] or "label"
+
+
+def write_label_parts(mesh: LabelledMesh, folder, *, prefix: str = "") -> dict[int, Path]:
+    """One binary STL per label owning faces of ``mesh``, ``<prefix><id>_<name>.stl`` in
+    ``folder`` (made if missing, not its parents), each written atomically.
+
+    Every path is checked before any file is written. Unlabelled faces (label 0) are not
+    exported. Returns {label id: path}, by id.
+    """
+    import numpy as np
+
+    from atlasseg.core.errors import MeshWriteError
+    from atlasseg.core.io import check_writable, write_mesh
+
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise MeshWriteError(f"cannot export to {folder}: not a directory")
+    flabels = face_labels(mesh.faces, mesh.labels)
+    ids = [int(i) for i in np.unique(flabels) if i != 0]
+    paths = {lid: folder / f"{prefix}{lid:02d}_{safe_name(mesh.table.name_of(lid))}.stl" for lid in ids}
+    if not folder.exists():
+        check_writable(folder)
+        try:
+            folder.mkdir()
+        except OSError as exc:
+            raise MeshWriteError(f"cannot make {folder}: {exc.strerror or exc}") from None
+    for p in paths.values():  # fail before writing anything
+        check_writable(p)
+    return {lid: write_mesh(label_part(mesh, lid, flabels), paths[lid]) for lid in ids}

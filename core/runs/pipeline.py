@@ -96,7 +96,15 @@ def with_stage_labels(gen: Generator) -> Generator:
 
 @dataclass(frozen=True, eq=False)
 class SegmentResult:
-    """Everything a run produced: the labelled patient and each stage's record."""
+    """Everything a run produced, with one atlas or several: the labelled patient and each
+    stage's record.
+
+    ``mesh`` is the patient (input vertex order) with ``label``, ``confidence`` and
+    ``distance``. A fused run (:func:`atlasseg.core.runs.fusion.iter_segment_multi`) has
+    the best atlas's ``rigid``, the vote as ``transfer``, no ``elastic`` or ``stages``, and
+    its per-atlas details in ``fusion`` (a :class:`atlasseg.core.runs.fusion.FusedAtlases`);
+    ``fusion`` is None for one atlas.
+    """
 
     mesh: LabelledMesh
     rigid: RigidResult
@@ -114,9 +122,19 @@ class SegmentResult:
     patient_normals: np.ndarray | None = None
     #: the atlas landmarks carried onto the patient (``landmarks=`` of :func:`iter_segment`)
     landmarks: Any = None
+    #: the per-atlas side of a fused run (FusedAtlases), None for one atlas
+    fusion: Any = None
+
+    @property
+    def fused(self) -> bool:
+        """Several atlases voted for the labels."""
+        return self.fusion is not None
 
     def report(self) -> dict[str, Any]:
-        """The JSON report: parameters, stage times, ICP/TPS figures, label counts."""
+        """The JSON report: parameters, stage times, ICP/TPS figures, label counts (a fused
+        run's: :meth:`atlasseg.core.runs.fusion.FusedAtlases.report`)."""
+        if self.fusion is not None:
+            return self.fusion.report(self)
         counts = self.mesh.label_counts()
         return {
             "atlasseg_report": 1,

@@ -347,27 +347,28 @@ def score_case_multi(atlas: LabelledMesh, atlases: Sequence[LabelledMesh], case:
     members = [(f"perturbed{i}", m, anchors) for i, m in enumerate(atlases)]
     t0 = time.perf_counter()
     result = yield from iter_segment_multi(members, case.patient, params, fusion)
+    runs, dropped = result.fusion.runs, result.fusion.dropped
     seconds = time.perf_counter() - t0
     pts, faces = case.patient.points, case.patient.faces
     truth = landmark_truth(case, anchors, atlas) if anchors is not None and case.true_map else None
     final = evaluate_labels(pts, faces, result.mesh.labels, case.truth, table=atlas.table)
     ideal = float(np.mean(case.ideal == case.truth))
-    fused_extra = {"boundary_error": final.boundary_error, "dropped": sorted(result.dropped)}
+    fused_extra = {"boundary_error": final.boundary_error, "dropped": sorted(dropped)}
     if truth is not None and result.landmarks is not None:
         fused_extra["landmark_error"] = float(np.linalg.norm(result.landmarks.landmarks.points - truth, axis=1).mean())
-    singles = [evaluate_labels(pts, faces, r.labels, case.truth, table=atlas.table) for r in result.runs]
+    singles = [evaluate_labels(pts, faces, r.labels, case.truth, table=atlas.table) for r in runs]
     single_extra = {"boundary_error": float(np.mean([e.boundary_error for e in singles]))}
     if truth is not None:
         single_extra["landmark_error"] = float(np.mean([_landmark_error(r.landmarks_warped, case, truth)
-                                                        for r in result.runs]))
+                                                        for r in runs]))
     common = dict(case=case.describe(), rigid_accuracy=float("nan"), no_cleanup_accuracy=float("nan"),
                   ideal_accuracy=ideal, scale_error=float("nan"))
     return [
         CaseScore(params_name=f"{name}: {len(atlases)} fused", accuracy=final.accuracy, mean_dice=final.mean_dice,
-                  seconds=seconds, rigid_failed=bool(result.dropped), extra=fused_extra, **common),
+                  seconds=seconds, rigid_failed=bool(dropped), extra=fused_extra, **common),
         CaseScore(params_name=f"{name}: single perturbed", accuracy=float(np.mean([e.accuracy for e in singles])),
                   mean_dice=float(np.mean([e.mean_dice for e in singles])), seconds=seconds / len(atlases),
-                  rigid_failed=any(r.rigid_failed for r in result.runs), extra=single_extra, **common),
+                  rigid_failed=any(r.rigid_failed for r in runs), extra=single_extra, **common),
     ]
 
 

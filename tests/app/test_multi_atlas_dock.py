@@ -71,10 +71,10 @@ def test_several_atlases_reach_fusion(seg, qtbot, case_files, tmp_path, monkeypa
                     "patient_points": read_mesh(case_files["patient"]).n_points, "seed": 5}
     run = ctl.run
     assert run.atlas_names == ("atlas0.vtp", "atlas1.vtp")
-    multi = run.result.multi
-    assert set(multi.used) <= {"atlas0", "atlas1"} and multi.used
+    fused = run.result.fusion
+    assert set(fused.used) <= {"atlas0", "atlas1"} and fused.used
     doc = win.documents["result"]
-    assert np.array_equal(doc.labels, multi.mesh.labels)
+    assert np.array_equal(doc.labels, run.result.mesh.labels)
     truth = read_mesh(case_files["truth"], require_labels=True)
     assert np.mean(doc.labels == truth.labels) > 0.8
     # the fused landmarks, drawn on the result with their labels

@@ -32,13 +32,20 @@ def _grid(n=20):
     return LabelledMesh(pts, faces, None, has_labels=False)
 
 
+def _rigid(failed: bool):
+    from atlasseg.core.registration.rigid import RigidResult
+
+    return RigidResult(np.eye(4), np.eye(3), np.array([1.0, 0, 0, 0]), np.zeros(3), 1.0, 1.0, 1.0, 1, True,
+                       failed, "poor" if failed else "")
+
+
 def _run(name, labels, distance, *, failed=False, residual=None, agree=1.0):
     n = len(labels)
     from atlasseg.core.mesh import LabelTable
 
     return AtlasRun(name, np.asarray(labels, np.int32), np.ones(n, np.float32), np.asarray(distance, np.float32),
                     np.full(n, agree, np.float32), float(np.median(distance) if residual is None else residual),
-                    {"rms": 1.0, "scale": 1.0, "message": "poor" if failed else ""}, failed,
+                    _rigid(failed), failed,
                     LabelTable.from_arrays([1, 2], ["a", "b"], [(255, 0, 0), (0, 255, 0)])
                     if hasattr(LabelTable, "from_arrays") else LabelTable(), None, (), {}, ())
 
@@ -131,14 +138,18 @@ def test_three_perturbed_atlases_and_a_wrong_one(small_atlas):
     wrong = LabelledMesh(base.points[used_v], remap[base.faces[keep]], base.labels[used_v], base.table)
     atlases.append(("wrong", wrong, None))
     result = segment_multi(atlases, case.patient, fusion=FusionParams(workers=1))
-    assert "wrong" in result.dropped and set(result.used) == {"perturbed0", "perturbed1", "perturbed2"}
+    fused = result.fusion
+    assert result.fused and "wrong" in fused.dropped and set(fused.used) == {"perturbed0", "perturbed1", "perturbed2"}
+    assert result.rigid is fused.best.rigid and result.elastic is None and not result.stages
+    np.testing.assert_array_equal(result.transfer.labels, result.mesh.labels)
+    np.testing.assert_array_equal(result.transfer.confidence, result.mesh.point_data["confidence"])
     assert any("wrong" in w for w in result.warnings)
     fused_acc = float(np.mean(result.mesh.labels == case.truth))
-    single = [float(np.mean(r.labels == case.truth)) for r in result.runs if r.name != "wrong"]
+    single = [float(np.mean(r.labels == case.truth)) for r in fused.runs if r.name != "wrong"]
     assert fused_acc >= np.mean(single) - 0.002, (fused_acc, single)
     conf = result.mesh.point_data["confidence"]
     assert 0 <= conf.min() and conf.max() <= 1 and conf.mean() > 0.8
-    assert sum(result.weights.values()) == pytest.approx(1.0)
+    assert sum(fused.weights.values()) == pytest.approx(1.0)
     ev = evaluate_landmarks(result.landmarks.landmarks, lm.with_points(truth_lm))
     assert ev.matched_by == "label" and len(ev.errors) == len(lm)
     spacing = attach_landmarks(base.points, base.faces, lm).spacing * case.scale
@@ -241,4 +252,4 @@ def test_worker_processes_give_the_same_result(small_atlas):
     one = segment_multi(atlases, case.patient, fusion=FusionParams(workers=1))
     two = segment_multi(atlases, case.patient, fusion=FusionParams(workers=2))
     np.testing.assert_array_equal(one.mesh.labels, two.mesh.labels)
-    assert one.weights == pytest.approx(two.weights)
+    assert one.fusion.weights == pytest.approx(two.fusion.weights)
