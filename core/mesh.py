@@ -75,8 +75,8 @@ class Label:
     color: tuple[int, int, int]
 
     def __post_init__(self) -> None:
-        if int(self.id) <= 0:
-            raise MeshValidationError(f"label id must be a positive integer, got {self.id}")
+        if int(self.id) <= 0 or int(self.id) > np.iinfo(np.int32).max:
+            raise MeshValidationError(f"label id must be a positive integer below 2^31, got {self.id}")
         color = tuple(int(c) for c in self.color)
         if len(color) != 3 or any(c < 0 or c > 255 for c in color):
             raise MeshValidationError(f"label {self.id}: colour must be 3 values in 0-255")

@@ -9,12 +9,17 @@ Formats
 -------
 * ``.mrk.json`` (Slicer markups schema v1.x): the first markup with ``controlPoints``;
   ``coordinateSystem`` ``LPS`` or ``RAS`` (missing: LPS, the schema default). Written with
-  ``coordinateSystem`` stated (LPS by default, as Slicer does). Control points whose
-  ``positionStatus`` is not ``defined`` are skipped.
+  ``coordinateSystem`` stated (LPS by default, as Slicer does). Each point's
+  ``positionStatus`` (:attr:`LandmarkSet.status`) is written and read: ``defined``, or
+  ``missing``, Slicer 5's status of a point that was skipped (its position is kept in the
+  file as a guess; Slicer does not place or show it). Points of any other status, or
+  ``missing`` without a usable position (as Slicer writes them), are skipped on reading.
 * ``.fcsv`` (Slicer fiducial CSV, versions 4.x): ``# CoordinateSystem = RAS|LPS|0|1``
   (``0`` is RAS, ``1`` LPS; missing: RAS, as in files before 4.11), columns
   ``id,x,y,z,ow,ox,oy,oz,vis,sel,lock,label,desc,associatedNodeID``.
 * ``.csv``: ``label,x,y,z`` with an optional header row, in the mesh frame.
+
+``.fcsv`` and ``.csv`` have no position status: ``missing`` points are left out of them.
 
 Ids, labels, order and descriptions survive every round trip (CSV keeps labels and order).
 Bad files raise :class:`LandmarkError` with one line naming the file; writes are atomic.
@@ -43,6 +48,8 @@ MRK_SCHEMA = ("https://raw.githubusercontent.com/slicer/slicer/master/Modules/Lo
 FCSV_COLUMNS = ("id", "x", "y", "z", "ow", "ox", "oy", "oz", "vis", "sel", "lock", "label", "desc",
                 "associatedNodeID")
 _FLIP = np.array([-1.0, -1.0, 1.0])
+#: Slicer 5's control-point position statuses (vtkMRMLMarkupsNode::GetPositionStatusAsString).
+POSITION_STATUSES = ("undefined", "preview", "defined", "missing")
 
 
 class LandmarkError(AtlassegError, ValueError):
@@ -63,6 +70,9 @@ class LandmarkSet:
     descriptions : tuple of k str
     coordinate_system : "LPS" or "RAS"
         The system of the file it came from; writers use it.
+    status : tuple of k str
+        Slicer's ``positionStatus`` of each point (:data:`POSITION_STATUSES`; default all
+        ``defined``). A ``missing`` point's position is a guess, not a landmark.
     """
 
     points: np.ndarray
@@ -70,6 +80,7 @@ class LandmarkSet:
     ids: tuple[str, ...] = ()
     descriptions: tuple[str, ...] = ()
     coordinate_system: str = "LPS"
+    status: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points, dtype=np.float64).reshape(-1, 3) if np.size(self.points) else \
@@ -84,7 +95,11 @@ class LandmarkSet:
         if cs not in COORDINATE_SYSTEMS:
             raise LandmarkError(f"unknown coordinate system {self.coordinate_system!r}; use LPS or RAS")
         object.__setattr__(self, "coordinate_system", cs)
-        for name in ("labels", "ids", "descriptions"):
+        object.__setattr__(self, "status", tuple(str(s) for s in self.status) if self.status else ("defined",) * k)
+        bad = [s for s in self.status if s not in POSITION_STATUSES]
+        if bad:
+            raise LandmarkError(f"unknown positionStatus {bad[0]!r}; use one of {', '.join(POSITION_STATUSES)}")
+        for name in ("labels", "ids", "descriptions", "status"):
             if len(getattr(self, name)) != k:
                 raise LandmarkError(f"landmark {name}: {len(getattr(self, name))} values for {k} points")
         if not np.isfinite(pts).all():
@@ -98,8 +113,23 @@ class LandmarkSet:
         return f"LandmarkSet({len(self)} points, {self.coordinate_system}, labels={list(self.labels[:5])}...)"
 
     def with_points(self, points: np.ndarray) -> "LandmarkSet":
-        """The same names in the same order at new positions (k, 3)."""
-        return LandmarkSet(points, self.labels, self.ids, self.descriptions, self.coordinate_system)
+        """The same names (and statuses) in the same order at new positions (k, 3)."""
+        return LandmarkSet(points, self.labels, self.ids, self.descriptions, self.coordinate_system, self.status)
+
+    def with_status(self, status) -> "LandmarkSet":
+        """The same points with new position statuses (k str)."""
+        return LandmarkSet(self.points, self.labels, self.ids, self.descriptions, self.coordinate_system, status)
+
+    @property
+    def defined(self) -> np.ndarray:
+        """(k,) bool: the points whose status is ``defined``."""
+        return np.array([s == "defined" for s in self.status], dtype=bool)
+
+    def only_defined(self) -> "LandmarkSet":
+        """The ``defined`` points only, in order."""
+        keep = np.flatnonzero(self.defined)
+        return LandmarkSet(self.points[keep], tuple(self.labels[i] for i in keep), tuple(self.ids[i] for i in keep),
+                           tuple(self.descriptions[i] for i in keep), self.coordinate_system)
 
     def in_system(self, system: str) -> np.ndarray:
         """(k, 3) positions expressed in ``system`` ("LPS" or "RAS")."""
@@ -156,14 +186,14 @@ def _check_names(landmarks_labels, ids, where: str) -> None:
         check_name(cp_id, f"{where}: landmark {i + 1} id", error=LandmarkError)
 
 
-def _finish(path: Path, pts, labels, ids, descs, system: str) -> LandmarkSet:
+def _finish(path: Path, pts, labels, ids, descs, system: str, status=()) -> LandmarkSet:
     if not pts:
         raise LandmarkError(f"{path}: no landmarks in the file")
     _check_names(labels, ids, str(path))
     arr = np.asarray(pts, dtype=np.float64)
     if system == "RAS":
         arr = arr * _FLIP
-    return LandmarkSet(arr, tuple(labels), tuple(ids), tuple(descs), system)
+    return LandmarkSet(arr, tuple(labels), tuple(ids), tuple(descs), system, tuple(status))
 
 
 def _read_mrk_json(path: Path) -> LandmarkSet:
@@ -172,6 +202,8 @@ def _read_mrk_json(path: Path) -> LandmarkSet:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise LandmarkError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    except RecursionError:
+        raise LandmarkError(f"{path}: not a markups file (JSON nested too deeply)") from None
     schema = data.get("@schema", "") if isinstance(data, dict) else ""
     if not isinstance(data, dict) or "markups-schema" not in str(schema) or not isinstance(
             data.get("markups"), list):
@@ -188,11 +220,12 @@ def _read_mrk_json(path: Path) -> LandmarkSet:
     units = markup.get("coordinateUnits", "mm")
     if units not in ("mm", None):
         raise LandmarkError(f"{path}: coordinateUnits {units!r} is not supported (mm only)")
-    pts, labels, ids, descs = [], [], [], []
+    pts, labels, ids, descs, status = [], [], [], [], []
     for i, cp in enumerate(markup["controlPoints"]):
         if not isinstance(cp, dict):
             raise LandmarkError(f"{path}: control point {i} is not an object")
-        if cp.get("positionStatus", "defined") != "defined":
+        state = cp.get("positionStatus", "defined")
+        if state != "defined" and not (state == "missing" and _has_xyz(cp.get("position"))):
             continue
         if "position" not in cp:
             raise LandmarkError(f"{path}: control point {i} has no position")
@@ -201,7 +234,14 @@ def _read_mrk_json(path: Path) -> LandmarkSet:
         labels.append(label)
         ids.append(str(cp.get("id", "")))
         descs.append(str(cp.get("description", "")))
-    return _finish(path, pts, labels, ids, descs, system)
+        status.append(state)
+    return _finish(path, pts, labels, ids, descs, system, status)
+
+
+def _has_xyz(value) -> bool:
+    """A 3-vector of finite numbers (Slicer writes ``""`` for a point without a position)."""
+    return (isinstance(value, list) and len(value) == 3
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value))
 
 
 def _fcsv_system(value: str, path: Path) -> str:
@@ -306,7 +346,7 @@ def mrk_json_text(landmarks: LandmarkSet, system: str | None = None) -> str:
             "associatedNodeID": "",
             "position": [_num(v) for v in pts[i]],
             "orientation": [-1.0, -0.0, -0.0, -0.0, -1.0, -0.0, 0.0, 0.0, 1.0],
-            "selected": True, "locked": False, "visibility": True, "positionStatus": "defined",
+            "selected": True, "locked": False, "visibility": True, "positionStatus": landmarks.status[i],
         })
     doc = {"@schema": MRK_SCHEMA, "markups": [{
         "type": "Fiducial", "coordinateSystem": system, "coordinateUnits": "mm", "locked": False,
@@ -359,6 +399,10 @@ def write_landmarks(landmarks: LandmarkSet, path: str | os.PathLike, *, system: 
     if system is not None and system.upper() not in COORDINATE_SYSTEMS:
         raise LandmarkError(f"unknown coordinate system {system!r}; use LPS or RAS")
     _check_names(landmarks.labels, landmarks.ids, f"cannot write {path}")
+    if fmt != ".mrk.json":
+        landmarks = landmarks.only_defined()  # no position status in these formats
+        if len(landmarks) == 0:
+            raise LandmarkError(f"cannot write {path}: no defined landmarks ({fmt} has no 'missing' status)")
     text = {".mrk.json": lambda: mrk_json_text(landmarks, system), ".fcsv": lambda: fcsv_text(landmarks, system),
             ".csv": lambda: csv_text(landmarks)}[fmt]()
     write_text_atomic(path, text, check=lambda tmp: _check_written(tmp, landmarks))
@@ -373,5 +417,5 @@ def _check_written(tmp: Path, landmarks: LandmarkSet) -> None:
         back = read_landmarks(tmp)
     except LandmarkError:
         raise MeshWriteError("the written landmark file does not read back") from None
-    if back.labels != landmarks.labels:
-        raise MeshWriteError("the written landmark file lost landmarks")
+    if back.labels != landmarks.labels or back.status != landmarks.status:
+        raise MeshWriteError("the written landmark file lost landmarks or their position status")

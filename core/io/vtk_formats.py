@@ -14,6 +14,7 @@ import numpy as np
 
 from atlasseg.core.errors import MeshReadError, MeshValidationError, MeshWriteError
 from atlasseg.core.io.atomic import atomic_write
+from atlasseg.core.io.vtk_legacy_checks import check_legacy_structure
 from atlasseg.core.io.vtp_strings import check_vtp_strings
 from atlasseg.core.mesh import LabelledMesh, LabelTable, check_name
 
@@ -114,6 +115,30 @@ def _legacy_reader(path: Path, head: bytes):
     raise MeshValidationError(f"{path}: holds {what}, not a triangle surface (POLYDATA)")
 
 
+#: counts a VTP header declares (Piece sizes, array tuples and components)
+_VTP_COUNT = re.compile(rb'\bNumberOf\w+="(\d+)"')
+#: a VTP's compressed blocks may hold far more than their bytes (zlib up to ~1000:1)
+_VTP_RATIO = 1000
+#: the counts of a legacy file's keyword lines (POINTS n type, POLYGONS m k, CELLS m k, ...)
+_LEGACY_COUNT = re.compile(rb"^(?:POINTS|VERTICES|LINES|POLYGONS|TRIANGLE_STRIPS|CELLS|CELL_TYPES|"
+                           rb"POINT_DATA|CELL_DATA|OFFSETS|CONNECTIVITY)[ \t]+(\d+)(?:[ \t]+(\d+))?",
+                           re.M)
+
+
+def _check_declared_counts(path: Path, text: bytes, size: int, pattern: re.Pattern, ratio: int) -> None:
+    """Refuse a header count that the file's ``size`` bytes cannot hold (VTK would try to
+    allocate it first: ``std::bad_alloc`` aborts the process). Every declared value needs
+    at least a byte, or 1/``ratio`` of one when compressed."""
+    limit = ratio * size + 1000
+    for m in pattern.finditer(text):
+        for value in m.groups():
+            if value is not None and int(value) > limit:
+                raise MeshReadError(
+                    f"{path}: corrupt {path.suffix[1:].upper()} file: the header declares "
+                    f"{int(value)} values in a file of {size} bytes"
+                )
+
+
 def _vtp_counts(head: bytes) -> tuple[int, int] | None:
     """(points, polys + strips) the first ``<Piece>`` of a VTP header declares, or None."""
     m = re.search(rb"<Piece\b[^>]*>", head)
@@ -137,7 +162,10 @@ def _read_dataset(path: Path, *, warn: bool = True):
     if suffix == ".vtp":
         if b"<VTKFile" not in head[:256] and b"<?xml" not in head[:256]:
             raise MeshReadError(f"{path}: not a VTP (XML) file")
-        check_vtp_strings(path, path.read_bytes())  # before VTK trusts their counts
+        data = path.read_bytes()
+        cut = data.find(b"<AppendedData")
+        _check_declared_counts(path, data if cut < 0 else data[:cut], len(data), _VTP_COUNT, _VTP_RATIO)
+        check_vtp_strings(path, data)  # before VTK trusts their counts
         from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
 
         reader = vtkXMLPolyDataReader()
@@ -145,6 +173,9 @@ def _read_dataset(path: Path, *, warn: bool = True):
         if not head.startswith(b"# vtk DataFile"):
             raise MeshReadError(f"{path}: not a legacy VTK file (no '# vtk DataFile' header)")
         reader = _legacy_reader(path, head[:1024])
+        data = path.read_bytes()
+        check_legacy_structure(path, data)
+        _check_declared_counts(path, data, len(data), _LEGACY_COUNT, 1)
     with vtk_messages() as found:
         found.observe(reader)
         reader.SetFileName(str(path))

@@ -183,7 +183,7 @@ def test_truncated_vtk_files_are_refused(mesh, tmp_path, ext, frac, capfd):
     data = (tmp_path / f"a{ext}").read_bytes()
     bad = tmp_path / f"half{ext}"
     bad.write_bytes(data[: int(len(data) * frac)])
-    with pytest.raises(MeshReadError, match=f"{bad}: corrupt or truncated"):
+    with pytest.raises(MeshReadError, match=f"{bad}: corrupt"):
         read_mesh(bad)
     _, err = capfd.readouterr()
     assert err == ""  # captured, not printed
