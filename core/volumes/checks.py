@@ -8,8 +8,8 @@ reads as a volume whose last half is 0), so the files are checked before ITK rea
 * NIfTI-1 and NIfTI-2: the payload must be at least ``vox_offset + voxels * bitpix / 8``
   bytes (after decompression);
 * ``.mhd`` / ``.nhdr``: the data file named in the header must lie in the header's folder
-  (``ElementDataFile = ../../etc/passwd`` is refused), and uncompressed raw data must be as
-  long as the header's size and type say.
+  (``ElementDataFile = ../../etc/passwd`` is refused); uncompressed MetaImage data (``.mhd``
+  or ``.mha``) must be as long as the header's size and type say.
 
 :func:`itk_messages` collects the warnings ITK emits during one call (a Python
 ``SimpleITK.LoggerBase`` is installed for the call and the previous logger restored), so each
@@ -32,8 +32,8 @@ from atlasseg.core.volumes.volume import VolumeReadError
 _CHUNK = 1 << 22
 _NIFTI_EXT = (".nii", ".nii.gz")
 #: ITK warning texts that mean voxels were not read (the rest become notes)
-LOST_DATA_WORDS = ("truncat", "short", "premature", "unexpected end", "end of file", "eof",
-                   "could not read", "cannot read", "failed to read", "only read", "missing")
+LOST_DATA_WORDS = ("truncat", "premature", "unexpected end", "end of file", "could not read",
+                   "cannot read", "failed to read", "only read", "not read completely")
 _LOG_LOCK = threading.RLock()
 
 
@@ -125,7 +125,7 @@ def check_volume_file(path: str | os.PathLike) -> None:
         size = path.stat().st_size
     if name.endswith(_NIFTI_EXT):
         _check_nifti(path, size)
-    elif name.endswith((".mhd", ".nhdr")):
+    elif name.endswith((".mhd", ".nhdr", ".mha")):
         _check_detached(path)
 
 
@@ -195,13 +195,18 @@ def _detached_fields(path: Path) -> dict[str, str]:
                 key, value = line.split(sep, 1)
                 out.setdefault(key.strip().lower().replace(" ", ""), value.strip())
                 break
+        if "elementdatafile" in out:
+            break  # a MetaImage header ends here (a .mha's voxels follow)
     return out
 
 
 def _check_detached(path: Path) -> None:
     fields = _detached_fields(path)
     data = fields.get("elementdatafile") or fields.get("datafile") or ""
-    if not data or data.upper() in {"LOCAL", "LIST"} or "%" in data.split()[0]:
+    if data.upper() == "LOCAL":
+        _check_raw_length(path, fields, path, _local_offset(path))
+        return
+    if not data or data.upper() == "LIST" or "%" in data.split()[0]:
         return
     folder = path.parent.resolve()
     target = (path.parent / data).resolve()
@@ -210,7 +215,16 @@ def _check_detached(path: Path) -> None:
                               "refused (move the data beside the header)")
     if not target.is_file():
         raise VolumeReadError(f"{path}: its data file {data!r} does not exist")
-    _check_raw_length(path, fields, target)
+    _check_raw_length(path, fields, target, 0)
+
+
+def _local_offset(path: Path) -> int:
+    """Where the voxels of a ``.mha`` start: after its ``ElementDataFile = LOCAL`` line."""
+    with open(path, "rb") as fh:
+        head = fh.read(65536)
+    at = head.find(b"ElementDataFile")
+    end = head.find(b"\n", at)
+    return end + 1 if at >= 0 and end >= 0 else len(head)
 
 
 _MET_BYTES = {"MET_UCHAR": 1, "MET_CHAR": 1, "MET_USHORT": 2, "MET_SHORT": 2, "MET_UINT": 4,
@@ -218,9 +232,17 @@ _MET_BYTES = {"MET_UCHAR": 1, "MET_CHAR": 1, "MET_USHORT": 2, "MET_SHORT": 2, "M
               "MET_ULONG_LONG": 8, "MET_LONG_LONG": 8}
 
 
-def _check_raw_length(path: Path, fields: dict[str, str], target: Path) -> None:
-    """An uncompressed .mhd data file must hold DimSize x channels x the element's bytes."""
-    if fields.get("compresseddata", "false").lower() == "true" or "dimsize" not in fields:
+def _check_raw_length(path: Path, fields: dict[str, str], target: Path, start: int) -> None:
+    """Uncompressed MetaImage data (from byte ``start`` of ``target``) must hold DimSize x
+    channels x the element's bytes."""
+    if "dimsize" not in fields or path.name.lower().endswith(".nhdr"):
+        return
+    have = target.stat().st_size - start
+    if fields.get("compresseddata", "false").lower() == "true":
+        packed = fields.get("compresseddatasize", "")
+        if packed.isdigit() and have < int(packed):
+            raise VolumeReadError(f"{path}: truncated: its compressed data holds {have} bytes, the header "
+                                  f"says {packed}")
         return
     per = _MET_BYTES.get(fields.get("elementtype", "").upper())
     try:
@@ -235,7 +257,6 @@ def _check_raw_length(path: Path, fields: dict[str, str], target: Path) -> None:
     for d in dims:
         voxels *= d
     need = skip + voxels * channels * per
-    have = target.stat().st_size
     if have < need:
         raise VolumeReadError(f"{path}: truncated: its data file {target.name} holds {have} bytes, "
                               f"the header's {' x '.join(map(str, dims))} voxels need {need}")

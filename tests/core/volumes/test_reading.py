@@ -359,6 +359,20 @@ def test_mhd_data_file_outside_its_folder_is_refused(ramp_volume, tmp_path):
         read_volume(good)
 
 
+@pytest.mark.parametrize("ext, compress", [(".mha", False), (".mha", True), (".nrrd", False), (".nrrd", True)])
+def test_truncated_mha_and_nrrd_are_refused(ramp_volume, tmp_path, ext, compress):
+    good = tmp_path / f"ct{ext}"
+    sitk.WriteImage(ramp_volume.to_sitk(), str(good), compress)
+    assert np.array_equal(read_volume(good).array, ramp_volume.array)
+    data = good.read_bytes()
+    cut = tmp_path / f"cut{ext}"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    with pytest.raises(VolumeReadError) as exc:
+        read_volume(cut)
+    msg = _one_line(exc.value)
+    assert msg.startswith(f"{cut}: truncated") or "expected" in msg or "fread got only" in msg, msg
+
+
 def test_itk_messages_are_captured_per_call_not_muted(tmp_path):
     from atlasseg.core.volumes.checks import itk_messages
     from tests.core.volumes.dicom_writer import tilted_positions, write_series
