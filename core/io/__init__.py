@@ -21,13 +21,23 @@ corners per triangle: loading an STL merges exactly coincident corners into shar
 numbered in order of first appearance. Every writer keeps the vertex order of the mesh.
 
 All writes are atomic: the data goes to a temporary file in the target directory which is
-renamed over the target only when complete.
+synced and checked (its size, and a read-back of its header or content) and renamed over
+the target only when complete; a failed write leaves the earlier file untouched. The
+temporary files of killed runs are removed at the next write into their folder.
+
+Corrupt files are refused with one line naming the file: truncated or inconsistent files,
+cell indices outside the points, NaN or coordinates beyond 1e15, label and landmark names
+with control characters or over 256 characters (:func:`atlasseg.core.mesh.check_name`;
+no writer emits them). VTK's errors and warnings are captured per call, never muted
+globally.
 
 Modules
 -------
-* ``atomic``: file checks (readable / writable) and atomic writes.
+* ``atomic``: file checks (readable / writable), atomic writes, stale temporaries.
 * ``meshes``: ``read_mesh`` / ``write_mesh``, dispatching on the extension; the format lists.
 * ``stl``, ``ply``, ``off_obj``, ``vtk_formats``: one reader (and writer) per format family.
+* ``vtk_legacy_checks``, ``vtp_strings``: the structure of VTK files walked before VTK's
+  readers see them (they crash on what these refuse).
 * ``polygons``: fan triangulation shared by the readers.
 * ``color_tables``: Slicer colour tables.
 
@@ -41,6 +51,7 @@ from atlasseg.core.io.atomic import (
     atomic_write,
     check_readable,
     check_writable,
+    remove_stale_temporaries,
     write_bytes_atomic,
     write_text_atomic,
 )
@@ -77,6 +88,7 @@ __all__ = [
     "ply_bytes",
     "read_color_table",
     "read_mesh",
+    "remove_stale_temporaries",
     "stl_bytes",
     "write_bytes_atomic",
     "write_color_table",

@@ -17,8 +17,7 @@ from tests.robustness.corpus import build_corpus
 
 TIMEOUT_S = 60
 #: the cases of the fast part
-FAST = {"stl-cut50", "ply-names", "obj-huge", "off-nan", "vtk-cut97", "vtp-names", "vtp-huge",
-        "ctbl-nul", "mrk-deep", "fcsv-nul", "csv-nan"}
+FAST = {"stl-cut50", "ply-names", "off-nan", "vtk-cut97", "vtp-names", "ctbl-nul", "mrk-deep", "fcsv-nul"}
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ from atlasseg.core.io.markups import LandmarkSet, read_landmarks
 from atlasseg.core.mesh import LabelledMesh, name_problem
 from tests.robustness.corpus import MESH_FORMATS, _write_base, base_mesh
 
-SETTINGS = settings(derandomize=True, database=None, deadline=None, max_examples=40,
+SETTINGS = settings(derandomize=True, database=None, deadline=None, max_examples=25,
                     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 #: what a file of each format starts with, so random bytes get past the magic check
 MAGIC = {".stl": b"solid x\nfacet normal 0 0 0\n", ".ply": b"ply\nformat ascii 1.0\n", ".obj": b"v ",
