@@ -43,7 +43,10 @@ def write_outputs(result, output, report: dict | None = None, report_path=None,
 
 def scan_report(volume, surface, labelmap_path=None) -> dict[str, Any]:
     """The ``scan`` entry of a report when the patient was a scan: its grid, the threshold,
-    the bone voxels and the label map written (if any)."""
+    the bone voxels, the label map written (if any) and, for a DICOM series, its slice
+    geometry (tilt, distances, gaps, the grid it was resampled onto) and the reading's notes."""
+    import numpy as np
+
     out = {
         "size": list(volume.size),
         "spacing": [float(v) for v in volume.spacing],
@@ -58,6 +61,10 @@ def scan_report(volume, surface, labelmap_path=None) -> dict[str, Any]:
     }
     if volume.series_uid:
         out["series_uid"] = volume.series_uid
+    if getattr(volume, "geometry", None) is not None:
+        out["dicom_geometry"] = volume.geometry.as_dict()
+    if getattr(volume, "notes", ()):
+        out["reading_notes"] = list(volume.notes)
     if labelmap_path is not None:
         out["labelmap"] = str(labelmap_path)
     return out

@@ -358,3 +358,21 @@ def test_a_dicomdir_reads_the_series_it_names(tmp_path):
     proc = run("info", dicomdir)
     assert proc.returncode == 0, proc.stderr
     assert "gantry tilt 18.00 deg" in proc.stdout
+
+
+def test_bone_surface_of_a_tilted_variable_series_is_the_true_ball_and_the_report_says_how(tmp_path):
+    from atlasseg.core.runs.outputs import scan_report
+    from atlasseg.core.volumes.surface import bone_surface
+
+    pos, iop = tilted_positions(MIXED, 18.0, origin=(-29.5, 2.0, 8.0))
+    files = write_series(tmp_path / "s", pos, iop, tilt_deg=18.0, seed=14)
+    vol, lines = _read(tmp_path / "s")
+    surf = bone_surface(vol, threshold=300.0, target_points=0)  # 300 HU: 3 mm inside the ball
+    err = np.abs(np.linalg.norm(surf.mesh.points - CENTRE, axis=1) - (16.0 - 3.0))
+    assert np.median(err) <= 0.5, np.median(err)
+    naive = bone_surface(_naive(files), threshold=300.0, target_points=0)
+    assert np.median(np.abs(np.linalg.norm(naive.mesh.points - CENTRE, axis=1) - 13.0)) > 2.0
+    report = scan_report(vol, surf)
+    assert report["dicom_geometry"]["tilt_deg"] == pytest.approx(18.0, abs=0.01)
+    assert report["dicom_geometry"]["resampled"] and report["dicom_geometry"]["gaps"] == []
+    assert report["reading_notes"] == lines
