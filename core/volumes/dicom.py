@@ -283,9 +283,13 @@ def syntax_name(uid: str) -> str:
     return TRANSFER_SYNTAXES.get(uid, uid)
 
 
+def _is_localizer(head: SliceHeader) -> bool:
+    return "LOCALIZER" in head.image_type or "SCOUT" in head.image_type
+
+
 def not_the_volume(first: SliceHeader, n_files: int) -> str:
     """Why a series is never chosen as the scan ('' for a candidate)."""
-    if "LOCALIZER" in first.image_type or "SCOUT" in first.image_type:
+    if _is_localizer(first):
         return "localizer"
     if first.sop_class in _NOT_IMAGE_SOP:
         return _NOT_IMAGE_SOP[first.sop_class]
@@ -470,10 +474,16 @@ def folder_headers(folder: str | os.PathLike) -> dict[str, list[SliceHeader]]:
 
 def list_dicom_series(folder: str | os.PathLike) -> list[SeriesInfo]:
     """Every DICOM series in ``folder`` (not its subfolders) or named by a DICOMDIR file:
-    candidates for the scan first,
-    largest first; each with its slice geometry or the reason it cannot be the scan."""
-    out = []
+    candidates for the scan first, largest first; each with its slice geometry or the reason
+    it cannot be the scan. Localizer images stored in the same series as the axial slices
+    are listed apart (same UID, excluded)."""
+    groups = []
     for uid, heads in folder_headers(folder).items():
+        scouts = [h for h in heads if _is_localizer(h)]
+        rest = [h for h in heads if not _is_localizer(h)]
+        groups += [(uid, part) for part in (rest, scouts) if part]
+    out = []
+    for uid, heads in groups:
         first = heads[0]
         excluded = not_the_volume(first, len(heads))
         geometry, problem = None, ""

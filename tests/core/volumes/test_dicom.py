@@ -189,6 +189,20 @@ def test_localizers_captures_rgb_and_short_series_are_never_chosen(tmp_path):
     assert "gantry tilt 18.00 deg" in text and "not the scan: localizer" in text
 
 
+def test_localizer_images_inside_the_scan_series_are_set_apart(tmp_path):
+    folder, _, _ = _scan_folder(tmp_path)
+    for n in range(2):  # same series UID, another orientation: would be "several orientations"
+        write_slice(folder / f"LOC{n}.dcm", np.zeros((64, 64), np.int16), position=(n, 0, 0),
+                    iop=(0, 1, 0, 0, 0, -1), series_uid="1.2.3.10", number=90 + n,
+                    image_type=("ORIGINAL", "PRIMARY", "LOCALIZER"))
+    scan, scouts = list_dicom_series(folder)
+    assert scan.uid == scouts.uid == "1.2.3.10" and scouts.excluded == "localizer"
+    assert scan.size[2] == 40 and not scan.problem and scouts.size[2] == 2
+    with pytest.warns(DicomGeometryWarning):
+        vol = read_volume(folder, series="1.2.3.10")
+    assert np.median(surface_error(vol)) <= 0.5
+
+
 def test_rgb_series_is_never_chosen(tmp_path):
     for n in range(6):
         write_slice(tmp_path / f"C{n}.dcm", np.zeros((16, 16, 3), np.uint8), position=(0, 0, n),
