@@ -1,10 +1,10 @@
-"""The slice geometry of a DICOM series and its resampling onto a regular grid.
+"""Reading a checked DICOM series, resampled onto a regular grid when its slices are not one.
 
 :func:`atlasseg.core.volumes.dicom.plan_grid` works out, from the slice headers only, the
 order of the slices, the gantry tilt, the slice distances, the gaps and the grid the series is
-read onto. :func:`read_dicom_series` reads the pixels
-with SimpleITK (which decodes the compressed transfer syntaxes through GDCM) and, when the
-slices are not a regular grid, resamples them (:func:`resample_slices`).
+read onto. :func:`read_dicom_series` reads the pixels with SimpleITK (which decodes the
+compressed transfer syntaxes through GDCM) and, when the slices are not a regular grid,
+resamples them (:func:`resample_slices`).
 """
 
 from __future__ import annotations
