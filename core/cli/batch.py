@@ -113,6 +113,8 @@ def add_parser(sub) -> None:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     p.add_argument("--labelmap-format", choices=(".seg.nrrd", ".nii.gz", ".nrrd"),
                    help="for each scan, also write OUTDIR/<name><ext>: its label map on the scan's grid")
+    p.add_argument("--per-label-stl", action="store_true",
+                   help="also write OUTDIR/<name>.parts/: one STL per label present on the case")
     from atlasseg.core.cli.volume import add_scan_options
 
     add_scan_options(p)
@@ -149,7 +151,8 @@ def cmd_batch(args) -> int:
         result = run_batch(args.atlas, patients, args.outdir, params, workers=args.workers,
                            scheduler=args.scheduler, resume=args.resume, fail_fast=args.fail_fast,
                            montage=not args.no_montage, on_outcome=on_outcome, on_start=on_start,
-                           labelmap_ext=args.labelmap_format, scan_options=scan_options_from_args(args))
+                           labelmap_ext=args.labelmap_format, scan_options=scan_options_from_args(args),
+                           label_parts=args.per_label_stl)
     except KeyboardInterrupt:
         if progress is not None:
             progress.close()

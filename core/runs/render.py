@@ -1,13 +1,16 @@
-"""Offscreen PNG rendering of labelled meshes and of a stage montage (pyvista, no Qt).
+"""Offscreen PNG rendering of labelled meshes and of montages (pyvista, no Qt): the stages
+of one run (:func:`render_stages`) and the cases of a batch, both by :func:`render_montage`.
 
 Without a display the render window falls back to EGL/OSMesa, so this works headless.
 """
 
 from __future__ import annotations
 
+import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -86,9 +89,10 @@ def anatomical_rotation(mesh: LabelledMesh) -> np.ndarray | None:
     return np.stack([x, y, z], axis=1) @ tilt.T
 
 
-def _set_camera(plotter, points: np.ndarray, anatomical: bool, rotation: np.ndarray | None = None) -> None:
-    """Frame ``points``: the atlas frame's view (rotated by ``rotation`` into the patient
-    frame when given), or a principal-axis view."""
+def _set_camera(plotter, points: np.ndarray, anatomical: bool, rotation: np.ndarray | None = None,
+                zoom: float = 1.25) -> None:
+    """Frame (n, 3) ``points``: the atlas frame's view (rotated by the (3, 3) ``rotation``
+    into the patient frame when given), or a principal-axis view."""
     if anatomical or rotation is not None:
         view, up = ATLAS_VIEW
         if rotation is not None:
@@ -98,7 +102,7 @@ def _set_camera(plotter, points: np.ndarray, anatomical: bool, rotation: np.ndar
         c, view, up = view_axes(points)
         plotter.view_vector(view, viewup=up)
     plotter.reset_camera()
-    plotter.camera.zoom(1.25)
+    plotter.camera.zoom(zoom)
 
 
 def _add(plotter, mesh: LabelledMesh, *, opacity: float = 1.0, color=None):
@@ -142,11 +146,94 @@ def render_mesh(mesh: LabelledMesh, path: str | os.PathLike, *, size=(1000, 800)
     return path
 
 
-def render_stages(stages_dir: str | os.PathLike, path: str | os.PathLike, *, panel=(520, 440)) -> Path:
-    """A montage PNG of the stage files in ``stages_dir`` (see ``STAGE_FILES``)."""
+@dataclass(frozen=True, eq=False)
+class Panel:
+    """One panel of :func:`render_montage`.
+
+    Attributes
+    ----------
+    title : str
+    mesh : LabelledMesh, a mesh file or None
+        A file is read when its panel is drawn (a montage of many cases holds one mesh at a
+        time). Without a mesh, or when the file cannot be read, the panel shows its title
+        (in red with ``note`` below it when there is a note).
+    note : str
+    backdrop : LabelledMesh or None
+        Drawn light grey and translucent behind ``mesh``.
+    anatomical : bool
+        The atlas frame's lateral view, else principal axes (``rotation`` implies the
+        former, rotated into the patient's frame: see :func:`_set_camera`).
+    rotation : (3, 3) float or None
+    frame : (k, 3) float or None
+        The points the camera frames (default: the mesh's).
+    """
+
+    title: str
+    mesh: Any = None
+    note: str = ""
+    backdrop: LabelledMesh | None = None
+    anatomical: bool = False
+    rotation: np.ndarray | None = None
+    frame: np.ndarray | None = None
+
+
+def _draw_panel(plotter, p: Panel, *, title_size: int, note_size: int, zoom: float) -> None:
+    mesh = p.mesh
+    if mesh is not None and not isinstance(mesh, LabelledMesh):
+        try:
+            mesh = read_mesh(mesh)
+        except (AtlassegError, OSError):
+            mesh = None
+    if mesh is None:
+        text, color = (f"{p.title}\n{p.note}", "red") if p.note else (p.title, "black")
+        plotter.add_text(text, font_size=note_size, color=color, position="upper_left")
+        return
+    if p.backdrop is not None:
+        _add(plotter, p.backdrop, color=(0.8, 0.8, 0.8), opacity=0.35)
+    _add(plotter, mesh)
+    plotter.add_text(p.title, font_size=title_size, color="black", position="upper_left")
+    frame = np.asarray(mesh.points) if p.frame is None else p.frame
+    _set_camera(plotter, frame, p.anatomical, p.rotation, zoom=zoom)
+
+
+def render_montage(panels: Sequence[Panel], path: str | os.PathLike, *, panel=(520, 440),
+                   cols: int | None = None, title_size: int = 10, note_size: int = 9,
+                   zoom: float = 1.25, white_blanks: bool = True) -> Path:
+    """A grid of panels (:class:`Panel`) on white, written to the PNG ``path`` atomically.
+
+    ``panel`` is one panel's (width, height) in pixels; ``cols`` the columns (default
+    ``ceil(sqrt(n))``, at most 6); ``zoom`` the camera zoom after framing;
+    ``white_blanks`` paints the grid's unused cells white too (else the theme's background).
+    """
     _headless_setup()
     import pyvista as pv
 
+    if not panels:
+        raise AtlassegError("nothing to show in the montage")
+    n = len(panels)
+    cols = cols or min(6, max(1, math.ceil(math.sqrt(n))))
+    rows = math.ceil(n / cols)
+    plotter = pv.Plotter(off_screen=True, shape=(rows, cols), window_size=[panel[0] * cols, panel[1] * rows],
+                         border=False)
+    try:
+        for i in range(rows * cols):
+            if i >= n and not white_blanks:
+                break
+            plotter.subplot(i // cols, i % cols)
+            plotter.set_background("white")
+            if i < n:
+                _draw_panel(plotter, panels[i], title_size=title_size, note_size=note_size, zoom=zoom)
+        path = Path(path)
+        with atomic_write(path) as tmp:
+            plotter.screenshot(str(tmp))
+    finally:
+        plotter.close()
+    return path
+
+
+def render_stages(stages_dir: str | os.PathLike, path: str | os.PathLike, *, panel=(520, 440)) -> Path:
+    """A montage PNG of the stage files in ``stages_dir`` (see ``STAGE_FILES``): the atlas
+    as loaded in its own frame, every later stage over the patient in its frame."""
     stages_dir = Path(stages_dir)
     present = [(stages_dir / f, t) for f, t in STAGE_FILES if (stages_dir / f).exists()]
     if not present:
@@ -161,28 +248,14 @@ def render_stages(stages_dir: str | os.PathLike, path: str | os.PathLike, *, pan
         # the rigid stage's rotation, recovered from the paired atlas vertices
         rotation, _, _ = similarity_from_correspondences(
             by_name["atlas_input.vtp"].points, by_name["atlas_rigid.vtp"].points, with_scale=True)
-    cols = 4
-    rows = int(np.ceil(len(meshes) / cols))
-    plotter = pv.Plotter(off_screen=True, shape=(rows, cols), window_size=[panel[0] * cols, panel[1] * rows],
-                         border=False)
-    try:
-        for i, (mesh, title, name) in enumerate(meshes):
-            plotter.subplot(i // cols, i % cols)
-            plotter.set_background("white")
-            if name.startswith("atlas") and name != "atlas_input.vtp" and patient is not None:
-                _add(plotter, patient, color=(0.8, 0.8, 0.8), opacity=0.35)
-            _add(plotter, mesh)
-            plotter.add_text(title, font_size=10, color="black")
-            if name == "atlas_input.vtp" or patient is None:
-                _set_camera(plotter, mesh.points, anatomical=True)
-            else:
-                _set_camera(plotter, patient.points, anatomical=False, rotation=rotation)
-        path = Path(path)
-        with atomic_write(path) as tmp:
-            plotter.screenshot(str(tmp))
-    finally:
-        plotter.close()
-    return path
+    panels = []
+    for mesh, title, name in meshes:
+        if name == "atlas_input.vtp" or patient is None:
+            panels.append(Panel(title, mesh, anatomical=True))
+            continue
+        backdrop = patient if name.startswith("atlas") else None
+        panels.append(Panel(title, mesh, backdrop=backdrop, rotation=rotation, frame=patient.points))
+    return render_montage(panels, path, panel=panel, cols=4, white_blanks=False)
 
 
 def render_any(source: str | os.PathLike, path: str | os.PathLike) -> Path:

@@ -411,3 +411,32 @@ def test_a_broken_worker_pool_fails_its_cases_not_the_batch(cohort, tmp_path, mo
     assert ok and all(o.report["worker"]["pid"] == os.getpid() for o in res.outcomes if o.status == "ok")
     assert_valid_outputs(tmp_path, ok, len(read_mesh(cohort["atlas"]).table))
     assert read_summary(tmp_path).keys() == statuses.keys()
+
+
+def test_per_label_stl_per_case_and_resume(cohort, tmp_path, capsys):
+    """``--per-label-stl``: OUTDIR/<name>.parts/ holds one STL per label owning faces of the
+    case's result (written before its report); a case whose folder is gone is run again."""
+    from atlasseg.core.runs.outputs import face_labels, safe_name
+
+    argv = ["batch", str(cohort["atlas"]), *map(str, cohort["patients"][:2]), "-o", str(tmp_path),
+            "--config", str(cohort["config"]), "--workers", "1", "--no-montage", "-q", "--per-label-stl"]
+    assert main(argv) == 0
+    for patient in cohort["patients"][:2]:
+        mesh = read_mesh(tmp_path / f"{patient.stem}.vtp")
+        flabels = face_labels(mesh.faces, mesh.labels)
+        present = [int(i) for i in np.unique(flabels) if i != 0]
+        parts = tmp_path / f"{patient.stem}.parts"
+        assert sorted(p.name for p in parts.iterdir()) == sorted(
+            f"{lid:02d}_{safe_name(mesh.table.name_of(lid))}.stl" for lid in present)
+        for lid in present:
+            part = read_mesh(parts / f"{lid:02d}_{safe_name(mesh.table.name_of(lid))}.stl")
+            assert part.n_faces == int(np.sum(flabels == lid))
+            assert part.n_points == len(np.unique(mesh.faces[flabels == lid]))
+        assert json.loads((tmp_path / f"{patient.stem}.report.json").read_text())["label_parts"] == str(parts)
+    gone = tmp_path / f"{cohort['patients'][0].stem}.parts"
+    for p in gone.iterdir():
+        p.unlink()
+    gone.rmdir()
+    capsys.readouterr()
+    assert main(argv + ["--resume"]) == 0
+    assert "1 ok, 0 failed, 1 skipped" in capsys.readouterr().out and gone.is_dir()
