@@ -7,6 +7,10 @@
   cannot be told apart reliably by registration. The hyoid is left out: it is not attached
   to the skull, is absent from dry-skull scans such as the sample patient, and would only
   disturb the rigid fit.
+* resources/skull_atlas.groups.json: the atlas's structure groups
+  (:mod:`atlasseg.core.labels.groups`): the teeth go with their jaw, so a cranium without
+  its mandible has no lower teeth, and one without both maxillae no upper teeth.
+  ``--groups-only`` rewrites just this file from the atlas already in ``--out``.
 * resources/sample_patient.vtp: the YahooJAPAN skull (a different person), unlabelled,
   in its own arbitrary units and pose.
 """
@@ -17,7 +21,8 @@ import argparse
 import csv
 from pathlib import Path
 
-from atlasseg.core.io import read_mesh, write_color_table, write_mesh
+from atlasseg.core.io import read_mesh, write_color_table, write_mesh, write_text_atomic
+from atlasseg.core.labels.groups import groups_document, read_groups
 from atlasseg.core.labels.parts import Part, atlas_from_parts
 
 ROOT = Path(__file__).resolve().parents[1]  # the checkout: resources/ and ../shared/data
@@ -51,6 +56,22 @@ BONE_COLORS = {
 }
 
 
+# Structure groups: (name, labels, the labels whose absence takes the whole group with them).
+GROUPS = (
+    ("lower jaw", ("mandible", "lower teeth"), ("mandible",)),
+    ("upper jaw", ("right maxilla", "left maxilla", "upper teeth"), ("right maxilla", "left maxilla")),
+)
+
+
+def write_groups(atlas, out: Path) -> Path:
+    """``skull_atlas.groups.json`` in ``out`` from :data:`GROUPS`, read back against the
+    atlas's table (every name must be one of its labels)."""
+    path = out / "skull_atlas.groups.json"
+    text = groups_document(GROUPS, "Teeth go with their jaw: written by scripts/build_resources.py")
+    write_text_atomic(path, text, check=lambda tmp: read_groups(tmp, atlas.table))
+    return path
+
+
 def atlas_parts(data: Path) -> list[Part]:
     parts = []
     with open(data / "parts.csv", newline="", encoding="utf-8") as fh:
@@ -69,8 +90,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shared", type=Path, default=ROOT.parent / "shared" / "data")
     ap.add_argument("--out", type=Path, default=ROOT / "resources")
     ap.add_argument("--target-points", type=int, default=60000)
+    ap.add_argument("--groups-only", action="store_true", help="only rewrite skull_atlas.groups.json")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.groups_only:
+        print(f"{write_groups(read_mesh(args.out / 'skull_atlas.vtp'), args.out)}")
+        return 0
 
     parts = atlas_parts(args.shared / "bodyparts3d-skull")
     # keep the bone order of BONE_COLORS so label ids are stable and readable
@@ -80,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     write_mesh(atlas, args.out / "skull_atlas.vtp")
     write_color_table(atlas.table, args.out / "skull_atlas.ctbl")
     print(f"skull_atlas.vtp: {atlas}")
+    print(f"{write_groups(atlas, args.out)}")
 
     patient = read_mesh(args.shared / "yahoo-skull" / "skull.obj")
     write_mesh(patient, args.out / "sample_patient.vtp")

@@ -161,10 +161,11 @@ def _read_atlases(args, atlas_paths, atlas_read):
 def _run(args, atlases, patient, params, printer, geometry):
     """The SegmentResult: the pipeline with one atlas, the fusion with several."""
     if len(atlases) == 1:
+        from atlasseg.core.labels.groups import atlas_groups
         from atlasseg.core.runs.pipeline import segment
 
         return segment(atlases[0][1], patient, params, on_event=printer, patient_geometry=geometry,
-                       landmarks=atlases[0][2])
+                       landmarks=atlases[0][2], groups=atlas_groups(atlases[0][1], args.atlas))
     from atlasseg.core.runs.fusion import FusionParams, segment_multi
 
     return segment_multi(atlases, patient, params, FusionParams(workers=args.workers), on_event=printer)

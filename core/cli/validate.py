@@ -86,7 +86,10 @@ def _cmd_validate(args) -> int:
                        Path(args.save_cases) / f"case{spec.seed}_truth.vtp")
     scores = []
     printer = ProgressPrinter()
-    for item in iter_validate(atlas, specs, grid, anchors=anchors, atlases=others):
+    from atlasseg.core.labels.groups import atlas_groups
+
+    for item in iter_validate(atlas, specs, grid, anchors=anchors, atlases=others,
+                              groups=atlas_groups(atlas, args.atlas)):
         if isinstance(item, CaseScore):
             scores.append(item)
             lm = item.extra.get("landmark_error")

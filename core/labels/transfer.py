@@ -287,14 +287,18 @@ def label_coverage(
             for i in np.unique(lab[donors])}
 
 
-def absent_labels(coverage: dict[int, float], params: AbsentParams = AbsentParams()) -> tuple[int, ...]:
+def absent_labels(coverage: dict[int, float], params: AbsentParams = AbsentParams(),
+                  groups=()) -> tuple[int, ...]:
     """The labels whose coverage (:func:`label_coverage`) is below ``params.min_coverage``,
-    in id order; none when ``params.enabled`` is false. A label never goes absent when
-    all would."""
+    closed under the atlas's structure ``groups`` (:func:`atlasseg.core.labels.groups.close_absent`:
+    no mandible, no lower teeth), in id order; none when ``params.enabled`` is false. A
+    label never goes absent when all would."""
+    from atlasseg.core.labels.groups import close_absent
+
     if not params.enabled:
         return ()
-    gone = tuple(sorted(i for i, c in coverage.items() if c < params.min_coverage))
-    return gone if len(gone) < len(coverage) else ()
+    gone = close_absent((i for i, c in coverage.items() if c < params.min_coverage), groups)
+    return gone if len(set(coverage) - set(gone)) else ()
 
 
 def _check_transfer_inputs(source_points, source_labels, target_points, target_faces):

@@ -8,6 +8,12 @@ not on this surface at all: wrong file or wrong frame). The anchors
 (:class:`SurfaceAnchors`) give the landmarks' positions and normals on any mesh with the
 same faces, such as the warped atlas.
 
+With the atlas's labels, each landmark also gets its *anchoring bones*: the labels of the
+atlas vertices within ``BONE_SPACINGS`` median edge lengths of its anchor point (and of its
+anchor triangle's corners). A landmark whose anchoring bone is absent on a patient is not
+placed there (:meth:`atlasseg.core.landmarks.transfer.LandmarkTransfer.without_bones`).
+Only ``defined`` landmarks are anchored (a ``missing`` one has no position to anchor).
+
 Shapes: points (n, 3) float64, faces (m, 3) int64.
 """
 
@@ -16,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from atlasseg.core.geometry import check_points, median_edge_length, vertex_normals
 from atlasseg.core.io.markups import LandmarkError, LandmarkSet
@@ -24,6 +31,8 @@ from atlasseg.core.io.markups import LandmarkError, LandmarkSet
 WARN_SPACINGS = 3.0
 #: Attachment distance (in median edge lengths) that is an error: not on this surface.
 MAX_SPACINGS = 25.0
+#: Radius (in median edge lengths of the atlas) around an anchor whose labels are its bones.
+BONE_SPACINGS = 2.0
 
 
 def closest_on_surface(points: np.ndarray, faces: np.ndarray, queries: np.ndarray
@@ -113,6 +122,8 @@ class SurfaceAnchors:
     spacing : float
         Median edge length of the surface.
     warnings : tuple of str
+    bones : tuple of k tuples of int
+        The anchoring bones (label ids) of each landmark; empty without the atlas's labels.
     """
 
     landmarks: LandmarkSet
@@ -121,6 +132,7 @@ class SurfaceAnchors:
     distance: np.ndarray
     spacing: float
     warnings: tuple[str, ...] = ()
+    bones: tuple[tuple[int, ...], ...] = ()
 
     def __len__(self) -> int:
         return len(self.triangle)
@@ -144,10 +156,33 @@ class SurfaceAnchors:
                 "warnings": list(self.warnings)}
 
 
+def anchoring_bones(points: np.ndarray, faces: np.ndarray, labels: np.ndarray, triangle: np.ndarray,
+                    anchor: np.ndarray, radius: float) -> tuple[tuple[int, ...], ...]:
+    """The labels (> 0) of the vertices within ``radius`` of each ``anchor`` (k, 3) and of
+    the corners of its ``triangle`` (k,): one sorted tuple of label ids per anchor.
+
+    Parameters
+    ----------
+    points : (n, 3) float, faces : (m, 3) int, labels : (n,) int
+    """
+    lab = np.asarray(labels)
+    corners = np.asarray(faces, dtype=np.int64)[triangle]
+    near = cKDTree(points).query_ball_point(anchor, r=radius)
+    out = []
+    for i, idx in enumerate(near):
+        ids = np.unique(lab[np.concatenate([np.asarray(idx, dtype=np.int64), corners[i]])])
+        out.append(tuple(int(v) for v in ids if v > 0))
+    return tuple(out)
+
+
 def attach_landmarks(points: np.ndarray, faces: np.ndarray, landmarks: LandmarkSet, *,
                      warn_spacings: float = WARN_SPACINGS, max_spacings: float = MAX_SPACINGS,
-                     name: str = "atlas") -> SurfaceAnchors:
+                     name: str = "atlas", labels: np.ndarray | None = None) -> SurfaceAnchors:
     """Anchor ``landmarks`` to the surface (``points`` (n, 3), ``faces`` (m, 3)).
+
+    ``labels`` (n,) int, keyword-only: the surface's labels, for each landmark's anchoring
+    bones (:func:`anchoring_bones` within ``BONE_SPACINGS`` edge lengths). Landmarks that
+    are not ``defined`` are left out, with a warning.
 
     Raises
     ------
@@ -155,6 +190,14 @@ def attach_landmarks(points: np.ndarray, faces: np.ndarray, landmarks: LandmarkS
         No landmarks, or a landmark more than ``max_spacings`` edge lengths from the surface.
     """
     pts = check_points(points, f"{name} points", error=LandmarkError)
+    if labels is not None and np.shape(labels) != (len(pts),):
+        raise LandmarkError(f"{name}: {np.size(labels)} labels for {len(pts)} points")
+    notes = []
+    if len(landmarks) and not landmarks.defined.all():
+        skipped = [lab for lab, ok in zip(landmarks.labels, landmarks.defined) if not ok]
+        notes.append(f"{len(skipped)} landmark(s) of the {name} are not defined and are left out: "
+                     + ", ".join(repr(lab) for lab in skipped[:5]))
+        landmarks = landmarks.only_defined()
     if len(landmarks) == 0:
         raise LandmarkError(f"no landmarks to attach to the {name}")
     spacing = median_edge_length(pts, faces) or 1.0
@@ -166,14 +209,14 @@ def attach_landmarks(points: np.ndarray, faces: np.ndarray, landmarks: LandmarkS
             f"landmark {landmarks.labels[i]!r} is {dist[i]:.4g} from the {name} surface "
             f"({dist[i] / spacing:.0f} vertex spacings): not a landmark of this mesh (wrong file or "
             f"coordinate system?)")
-    notes = []
     warn = np.flatnonzero(dist > warn_spacings * spacing)
     if len(warn):
         names = ", ".join(f"{landmarks.labels[i]!r} ({dist[i]:.3g})" for i in warn[:5])
         notes.append(f"{len(warn)} landmark(s) more than {warn_spacings:g} vertex spacings from the {name} "
                      f"surface: {names}")
     bary = barycentric(pts, faces, tri, closest)
-    return SurfaceAnchors(landmarks, tri, bary, dist, float(spacing), tuple(notes))
+    bones = () if labels is None else anchoring_bones(pts, faces, labels, tri, closest, BONE_SPACINGS * spacing)
+    return SurfaceAnchors(landmarks, tri, bary, dist, float(spacing), tuple(notes), bones)
 
 
 def atlas_anchors(atlas, atlas_path=None, landmarks_path=None, *, name: str | None = None
@@ -194,4 +237,5 @@ def atlas_anchors(atlas, atlas_path=None, landmarks_path=None, *, name: str | No
     if path is None:
         return None
     return attach_landmarks(atlas.points, atlas.faces, read_landmarks(path),
-                            name=name or (f"atlas {atlas_path}" if atlas_path else "atlas"))
+                            name=name or (f"atlas {atlas_path}" if atlas_path else "atlas"),
+                            labels=atlas.labels if atlas.has_labels else None)

@@ -209,8 +209,9 @@ def _rigid_stage(atlas, patient, params, notes, patient_normals=None):
 
 
 def _labels_stage(atlas, patient, warped, params, notes, geometry: SurfaceGeometry | None = None,
-                  graph=None):
-    """Absent labels, then the transfer: (TransferResult, absent, excluded, coverage)."""
+                  graph=None, groups=()):
+    """Absent labels (closed under the atlas's structure ``groups``), then the transfer:
+    (TransferResult, absent, excluded, coverage)."""
     p = params.transfer
     geometry = geometry or SurfaceGeometry.of(patient.points, patient.faces)
     excluded = resolve_labels(atlas.table, p.exclude_labels)
@@ -226,7 +227,7 @@ def _labels_stage(atlas, patient, warped, params, notes, geometry: SurfaceGeomet
                                                   geometry.volume),
                                   params=p.absent, atlas_faces=atlas.faces, nearest=nearest,
                                   patient_areas=geometry.areas)
-        absent = tuple(i for i in absent_labels(coverage, p.absent) if i not in excluded)
+        absent = tuple(i for i in absent_labels(coverage, p.absent, groups) if i not in excluded)
     if absent:
         names = ", ".join(atlas.table.name_of(i) for i in absent)
         notes.append(f"atlas labels without a patient counterpart left out: {names}")
@@ -321,7 +322,7 @@ def _labelled_patient(atlas, patient, transfer: TransferResult, notes: list[str]
 
 def iter_segment(
     atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None = None, *,
-    patient_geometry: SurfaceGeometry | None = None, landmarks=None,
+    patient_geometry: SurfaceGeometry | None = None, landmarks=None, groups=(),
 ) -> Generator[Progress | StageResult, None, SegmentResult]:
     """Segment ``patient`` with ``atlas``: ICP, then TPS, then label transfer.
 
@@ -335,7 +336,12 @@ def iter_segment(
     landmarks : SurfaceAnchors on the atlas, optional, keyword-only
         Carried onto the patient (:func:`~atlasseg.core.landmarks.transfer_landmarks` with
         ``params.landmarks``) on a thread while the labels are transferred; the result's
-        ``landmarks`` is the LandmarkTransfer and ``timings["landmarks"]`` its time.
+        ``landmarks`` is the LandmarkTransfer and ``timings["landmarks"]`` its time; a
+        landmark whose anchoring bone is absent is ``missing``
+        (:meth:`atlasseg.core.landmarks.LandmarkTransfer.without_bones`).
+    groups : sequence of StructureGroup, keyword-only
+        The atlas's structure groups (:func:`atlasseg.core.labels.groups.atlas_groups`):
+        labels absent together (no mandible, no lower teeth).
 
     Yields
     ------
@@ -394,7 +400,7 @@ def iter_segment(
         tree = target.tree if target is not None and len(target.points) == patient.n_points else None
         with _landmarks_alongside(landmarks, warped, atlas, patient, params, geometry, timings, tree) as lm:
             transfer, absent, excluded, coverage = _labels_stage(atlas, patient, warped, params, notes,
-                                                                 geometry, pose_free().graph)
+                                                                 geometry, pose_free().graph, groups)
         timings["labels"] = time.perf_counter() - t0
     if elastic is not None:
         # the transfer's first step is the plain nearest-neighbour vote from the warped atlas
@@ -405,19 +411,21 @@ def iter_segment(
     timings["total"] = time.perf_counter() - t_all
     yield stage(StageResult("labels", warped, transfer.labels, transfer.to_dict()))
     yield Progress("labels", 1.0, f"done in {timings['total']:.2f} s")
+    placed = lm.result().without_bones(absent, atlas.table) if lm is not None else None
+    if placed is not None and placed.missing:
+        notes.append(placed.note())
     return SegmentResult(result_mesh, rigid, elastic, transfer, stages, timings, params,
-                         tuple(notes), absent, excluded, coverage, geometry.normals,
-                         lm.result() if lm is not None else None)
+                         tuple(notes), absent, excluded, coverage, geometry.normals, placed)
 
 
 def segment(
     atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None = None,
     on_event: Callable[[Any], None] | None = None, *, patient_geometry: SurfaceGeometry | None = None,
-    landmarks=None,
+    landmarks=None, groups=(),
 ) -> SegmentResult:
     """Blocking :func:`iter_segment`; ``on_event`` sees every Progress and StageResult.
 
     The returned result's ``stages`` maps stage name to its StageResult.
     """
     return run_to_end(iter_segment(atlas, patient, params, patient_geometry=patient_geometry,
-                                   landmarks=landmarks), on_event)
+                                   landmarks=landmarks, groups=groups), on_event)

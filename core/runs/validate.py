@@ -279,17 +279,18 @@ def _landmark_error(positions: np.ndarray, case: SyntheticCase, truth: np.ndarra
     return float(np.linalg.norm(on_surface - truth, axis=1).mean())
 
 
-def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, name: str, anchors=None):
+def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, name: str, anchors=None,
+               groups=()):
     """Generator: run the pipeline on ``case``; yields Progress; returns CaseScore.
 
     With ``anchors`` (the atlas landmarks attached to ``atlas``), ``extra`` gets the mean
     landmark error through the true deformation (``landmark_error``, patient units, of the
     landmarks as ``segment`` writes them, locally refined; ``landmark_error_rigid`` after the
-    rigid stage only, unrefined)."""
+    rigid stage only, unrefined). ``groups``: the atlas's structure groups."""
     from atlasseg.core.runs.pipeline import iter_segment
 
     t0 = time.perf_counter()
-    result = yield from iter_segment(atlas, case.patient, params)
+    result = yield from iter_segment(atlas, case.patient, params, groups=groups)
     seconds = time.perf_counter() - t0
     pts, faces = case.patient.points, case.patient.faces
 
@@ -394,20 +395,21 @@ def load_param_grid(path: str | os.PathLike | None) -> dict[str, SegmentParams]:
 
 def iter_validate(
     atlas: LabelledMesh, specs: Sequence[CaseSpec], grid: dict[str, SegmentParams], *,
-    anchors=None, atlases: Sequence[LabelledMesh] = (), fusion=None,
+    anchors=None, atlases: Sequence[LabelledMesh] = (), fusion=None, groups=(),
 ) -> Iterator[Progress | CaseScore]:
     """Generator over every (case, parameter set): yields Progress and CaseScore.
 
     ``anchors``: the atlas landmarks attached to ``atlas`` (landmark errors are reported);
     ``atlases``: perturbed atlases (:func:`perturbed_atlases`) fused on every case as well,
-    beside the same atlases one by one (:func:`score_case_multi`)."""
+    beside the same atlases one by one (:func:`score_case_multi`); ``groups``: the atlas's
+    structure groups (:func:`atlasseg.core.labels.groups.atlas_groups`)."""
     total = len(specs) * len(grid) * (2 if len(atlases) else 1)
     done = 0
     for spec in specs:
         yield Progress("validate", done / max(total, 1), f"making case seed {spec.seed}")
         case = make_case(atlas, spec)
         for name, params in grid.items():
-            score = yield from score_case(atlas, case, params, name, anchors)
+            score = yield from score_case(atlas, case, params, name, anchors, groups)
             done += 1
             yield score
             if len(atlases):
