@@ -27,7 +27,7 @@ from atlasseg.core.errors import MeshReadError, MeshWriteError
 PROCESS_START = time.time()
 #: our temporary names: ``.<target>.<pid>-<random>.tmp<suffix>`` (and the older
 #: ``.<target>.<random>.tmp<suffix>``), and the write probe ``.<target>.<random>.probe``
-_TEMP_NAME = re.compile(r"^\..+\.(?:(?P<pid>\d+)-)?[A-Za-z0-9_]{6,}\.(?:tmp(?:\.[^.]+)?|probe)$")
+_TEMP_NAME = re.compile(r"^\..+\.(?:(?P<pid>\d+)-)?[a-z0-9_]{8}\.(?:tmp(?:\.[^.]+)?|probe)$")
 _cleaned: set[str] = set()
 _cleaned_lock = threading.Lock()
 

@@ -174,8 +174,8 @@ def _read_dataset(path: Path, *, warn: bool = True):
             raise MeshReadError(f"{path}: not a legacy VTK file (no '# vtk DataFile' header)")
         reader = _legacy_reader(path, head[:1024])
         data = path.read_bytes()
-        check_legacy_structure(path, data)
-        _check_declared_counts(path, data, len(data), _LEGACY_COUNT, 1)
+        keyword_lines = check_legacy_structure(path, data)
+        _check_declared_counts(path, keyword_lines, len(data), _LEGACY_COUNT, 1)
     with vtk_messages() as found:
         found.observe(reader)
         reader.SetFileName(str(path))
@@ -262,7 +262,11 @@ def _surface_of_grid(grid, path: Path):
     extract = vtkDataSetSurfaceFilter()
     extract.SetInputData(grid)
     extract.PassThroughPointIdsOn()
-    extract.Update()
+    with vtk_messages() as found:
+        found.observe(extract)
+        extract.Update()
+    if found.errors:
+        raise MeshReadError(f"{path}: cannot extract the surface of the grid ({found.first()})")
     surf = extract.GetOutput()
     orig = vtk_to_numpy(surf.GetPointData().GetArray(extract.GetOriginalPointIdsName())).astype(np.int64)
     out = triangles_polydata(polydata_points(grid), orig[polydata_triangles(surf)])

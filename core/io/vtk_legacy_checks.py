@@ -15,13 +15,21 @@ import numpy as np
 from atlasseg.core.errors import MeshReadError
 
 
-def check_legacy_structure(path: Path, data: bytes) -> None:
+def check_legacy_structure(path: Path, data: bytes) -> bytes:
     """:class:`MeshReadError` unless the version line, the cell blocks and the field
-    arrays of the legacy file ``data`` are consistent (see the module docstring)."""
-    _check_legacy_layout(path, data)
-    _check_keyword_lines(path, data)
-    _check_legacy_cells(path, data)
-    _check_field_blocks(path, data)
+    arrays of the legacy file ``data`` are consistent (see the module docstring).
+
+    Returns
+    -------
+    bytes
+        The file's keyword lines, one per line (``POINTS 162 float``, ...).
+    """
+    starts = line_starts(data)
+    _check_legacy_layout(path, data, starts)
+    _check_keyword_lines(path, data, starts)
+    _check_legacy_cells(path, data, starts)
+    _check_field_blocks(path, data, starts)
+    return b"\n".join(data[pos:pos + 256].split(b"\n", 1)[0] for pos, _ in starts)
 
 
 #: the keyword lines of a legacy file and the whole line each must be
@@ -30,23 +38,42 @@ _KEYWORD_LINES = {
     b"FIELD": rb"FIELD[ \t]+\S+[ \t]+\d+[ \t\r]*\n",
     b"POINT_DATA": rb"POINT_DATA[ \t]+\d+[ \t\r]*\n",
     b"CELL_DATA": rb"CELL_DATA[ \t]+\d+[ \t\r]*\n",
+    b"CELL_TYPES": rb"CELL_TYPES[ \t]+\d+[ \t\r]*\n",
     **{k: k + rb"[ \t]+\d+[ \t]+\d+[ \t\r]*\n"
        for k in (b"VERTICES", b"LINES", b"POLYGONS", b"TRIANGLE_STRIPS", b"CELLS")},
 }
 
 
-def _check_keyword_lines(path: Path, data: bytes) -> None:
+def line_starts(data: bytes, keywords=tuple(_KEYWORD_LINES)) -> list[tuple[int, bytes]]:
+    """(position, keyword) of every line of ``data`` that starts with one of ``keywords``
+    (followed by a blank or the end), in file order. One numpy pass over the newlines, not a
+    multi-line regex or a find per keyword: binary blocks hold many newlines, and this runs
+    on every read."""
+    arr = np.frombuffer(data, dtype=np.uint8)
+    after = np.flatnonzero(arr[:-1] == 10) + 1
+    initials = np.frombuffer(bytes({kw[0] for kw in keywords}), dtype=np.uint8)
+    found = []
+    for pos in after[np.isin(arr[after], initials)].tolist():
+        for kw in keywords:
+            end = pos + len(kw)
+            if data.startswith(kw, pos) and (end == len(data) or data[end] in b" \t\r\n"):
+                found.append((pos, kw))
+                break
+    return found
+
+
+def _check_keyword_lines(path: Path, data: bytes, starts) -> None:
     """Every keyword line is complete (a file cut inside one crashes VTK), and a POINTS
     line exists."""
-    for m in re.finditer(rb"^(" + b"|".join(_KEYWORD_LINES) + rb")(?=[ \t\r\n]|$)", data, re.M):
-        if re.match(_KEYWORD_LINES[m.group(1)], data[m.start():m.start() + 256]) is None:
+    for pos, kw in starts:
+        if re.match(_KEYWORD_LINES[kw], data[pos:pos + 256]) is None:
             raise MeshReadError(f"{path}: corrupt or truncated VTK file: an incomplete "
-                                f"{m.group(1).decode()} line")
-    if re.search(rb"^POINTS[ \t]", data, re.M) is None:
+                                f"{kw.decode()} line")
+    if not any(kw == b"POINTS" for _, kw in starts):
         raise MeshReadError(f"{path}: corrupt or truncated VTK file: no POINTS")
 
 
-def _check_legacy_layout(path: Path, data: bytes) -> None:
+def _check_legacy_layout(path: Path, data: bytes, starts) -> None:
     """Refuse a legacy file whose version line does not parse or does not match its cell
     layout (5.x: OFFSETS and CONNECTIVITY blocks; before: counted cells). VTK's reader picks
     the layout from the version alone and crashes on the other one."""
@@ -54,9 +81,9 @@ def _check_legacy_layout(path: Path, data: bytes) -> None:
     if m is None:
         raise MeshReadError(f"{path}: corrupt VTK file: the first line is not '# vtk DataFile Version X.Y'")
     new_layout = int(m.group(1)) >= 5
-    cells = re.search(rb"^(?:VERTICES|LINES|POLYGONS|TRIANGLE_STRIPS|CELLS)[ \t]", data, re.M)
-    if cells is not None:
-        offsets = re.match(rb"[^\n]*\n[ \t]*OFFSETS[ \t]", data[cells.start():]) is not None
+    cells = [(pos, kw) for pos, kw in starts if kw in _CELL_KEYWORDS]
+    if cells:
+        offsets = re.match(rb"[^\n]*\n[ \t]*OFFSETS[ \t]", data[cells[0][0]:cells[0][0] + 512]) is not None
         if offsets != new_layout:
             raise MeshReadError(
                 f"{path}: corrupt VTK file: a version {m.group(1).decode()}.{m.group(2).decode()} "
@@ -64,7 +91,8 @@ def _check_legacy_layout(path: Path, data: bytes) -> None:
             )
 
 
-_CELL_BLOCK = re.compile(rb"^(VERTICES|LINES|POLYGONS|TRIANGLE_STRIPS|CELLS)[ \t]+(\d+)[ \t]+(\d+)[ \t\r]*\n", re.M)
+_CELL_KEYWORDS = (b"VERTICES", b"LINES", b"POLYGONS", b"TRIANGLE_STRIPS", b"CELLS")
+_CELL_BLOCK = re.compile(rb"(VERTICES|LINES|POLYGONS|TRIANGLE_STRIPS|CELLS)[ \t]+(\d+)[ \t]+(\d+)[ \t\r]*\n")
 #: the legacy writer stores vtkIdType blocks as 32-bit integers
 _INT_TYPES = {b"vtktypeint64": ">i8", b"vtkidtype": ">i4", b"long": ">i8", b"vtktypeint32": ">i4",
               b"int": ">i4"}
@@ -84,12 +112,17 @@ def _legacy_ints(data: bytes, pos: int, count: int, dtype: str, binary: bool) ->
     return values, len(data) - len(tokens[count]) if len(tokens) > count else len(data)
 
 
-def _check_legacy_cells(path: Path, data: bytes) -> None:
+def _check_legacy_cells(path: Path, data: bytes, starts) -> None:
     """Walk the cell blocks of a legacy file before VTK does: 5.x offsets must start at 0,
     never decrease and end at the connectivity size; pre-5.0 counts must add up to the
     block size. VTK's reader trusts them and crashes on a corrupt one."""
     binary = re.match(rb"[^\n]*\n[^\n]*\n[ \t]*BINARY", data) is not None
-    for m in _CELL_BLOCK.finditer(data):
+    for pos, kw in starts:
+        if kw not in _CELL_KEYWORDS:
+            continue
+        m = _CELL_BLOCK.match(data, pos)
+        if m is None:
+            continue  # an incomplete line: _check_keyword_lines refused it
         first, second = int(m.group(2)), int(m.group(3))
         try:
             off = re.match(rb"[ \t]*OFFSETS[ \t]+(\w+)[ \t\r]*\n", data[m.end():m.end() + 64])
@@ -124,7 +157,7 @@ _TYPE_SIZES = {"bit": 1, "unsigned_char": 1, "char": 1, "signed_char": 1, "short
                "vtkidtype": 4, "vtktypeint64": 8, "vtktypeuint64": 8, "vtktypeint32": 4,
                "vtktypeuint32": 4, "vtktypeint8": 1, "vtktypeuint8": 1, "vtktypeint16": 2,
                "vtktypeuint16": 2, "vtktypefloat32": 4, "vtktypefloat64": 8}
-_FIELD = re.compile(rb"^FIELD[ \t]+\S+[ \t]+(\d+)[ \t\r]*\n", re.M)
+_FIELD = re.compile(rb"FIELD[ \t]+\S+[ \t]+(\d+)[ \t\r]*\n")
 _ARRAY_HEAD = re.compile(rb"[ \t\r\n]*(\S+)[ \t]+(\d+)[ \t]+(\d+)[ \t]+(\w+)[ \t\r]*\n")
 
 
@@ -158,11 +191,16 @@ def _skip_metadata(data: bytes, pos: int) -> int:
     return len(data) if end < 0 else end + 2
 
 
-def _check_field_blocks(path: Path, data: bytes) -> None:
+def _check_field_blocks(path: Path, data: bytes, starts) -> None:
     """Each array of each ``FIELD`` block: a ``name components tuples type`` line of a
     known type and as many values as it declares, before the next array's line."""
     binary = re.match(rb"[^\n]*\n[^\n]*\n[ \t]*BINARY", data) is not None
-    for block in _FIELD.finditer(data):
+    for start, kw in starts:
+        if kw != b"FIELD":
+            continue
+        block = _FIELD.match(data, start)
+        if block is None:
+            continue
         pos = block.end()
         for i in range(int(block.group(1))):
             if data[pos:pos + 64].lstrip().startswith(b"NULL_ARRAY"):

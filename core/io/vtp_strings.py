@@ -45,10 +45,10 @@ class _Layout:
     def uncompress(self, blocks: list[bytes], sizes: list[int]) -> bytes:
         out = []
         for block, size in zip(blocks, sizes):
-            if "ZLib" in self.compressor:
-                data = zlib.decompress(block)
+            if "ZLib" in self.compressor:  # at most size + 1 bytes: no bomb gets expanded
+                data = zlib.decompressobj().decompress(block, size + 1)
             elif "LZMA" in self.compressor:
-                data = lzma.decompress(block)
+                data = lzma.LZMADecompressor().decompress(block, max_length=size + 1)
             elif "LZ4" in self.compressor:
                 data = _lz4_uncompress(block, size)
             else:
@@ -63,6 +63,8 @@ def _lz4_uncompress(block: bytes, size: int) -> bytes:
     from vtkmodules.util.numpy_support import vtk_to_numpy
     from vtkmodules.vtkIOCore import vtkLZ4DataCompressor
 
+    if size > 255 * len(block) + 64:  # beyond LZ4's ratio: a corrupt size VTK would allocate
+        raise ValueError("an LZ4 block declares more than it can hold")
     arr = vtkLZ4DataCompressor().Uncompress(block, len(block), size)
     if arr is None or arr.GetNumberOfTuples() != size:
         raise ValueError("an LZ4 block does not decompress")
@@ -84,28 +86,29 @@ def _compressed_sizes(layout: _Layout, head: bytes) -> tuple[int, list[int], lis
 
 def _raw_block(layout: _Layout, data: bytes, pos: int) -> bytes:
     """The payload of the raw (unencoded) block at ``data[pos:]``."""
+    data = memoryview(data)  # slices below copy nothing
     if not layout.compressor:
-        (n,) = layout.words(data[pos:], 1)
-        payload = data[pos + layout.size : pos + layout.size + n]
+        (n,) = layout.words(data[pos : pos + 8], 1)
+        payload = bytes(data[pos + layout.size : pos + layout.size + n])
         if len(payload) != n:
             raise ValueError("block ends early")
         return payload
-    hsize, sizes, csizes = _compressed_sizes(layout, data[pos : pos + 8 * layout.size + (1 << 23)])
+    hsize, sizes, csizes = _compressed_sizes(layout, data[pos : pos + (3 + (1 << 20)) * layout.size])
     pos += hsize
     blocks = []
     for c in csizes:
-        blocks.append(data[pos : pos + c])
+        blocks.append(bytes(data[pos : pos + c]))
         pos += c
     return layout.uncompress(blocks, sizes)
 
 
-def _b64(text: bytes) -> bytes:
-    return base64.b64decode(text, validate=True)
+def _b64(text) -> bytes:
+    return base64.b64decode(bytes(text), validate=True)
 
 
 def _b64_block(layout: _Layout, text: bytes, pos: int) -> bytes:
     """The payload of the base64 block starting at ``text[pos:]`` (inline or appended)."""
-    text = re.sub(rb"\s+", b"", text[pos : pos + (1 << 26)])
+    text = memoryview(text)[pos:]  # appended base64 is contiguous: no copy of the rest
     first = _b64(text[: 8 if layout.size == 4 else 12])  # the first header word, whole
     if not layout.compressor:
         (n,) = layout.words(first, 1)
@@ -144,7 +147,7 @@ def _string_payload(layout: _Layout, data: bytes, tag: re.Match, appended: tuple
         raise ValueError("no </Array>")
     content = data[tag.end() : end]
     if fmt == b"binary":
-        return _b64_block(layout, content, 0)
+        return _b64_block(layout, re.sub(rb"\s+", b"", content), 0)
     codes = [int(t) for t in content.split()]
     if any(c < 0 or c > 255 for c in codes):
         raise ValueError("character codes outside 0..255")
