@@ -1,7 +1,7 @@
 """The segmentation workflow's logic: inputs, parameters, the run, the result, the truth.
 
 :class:`SegmentController` has no widgets. It reads the inputs and runs
-``core.pipeline.iter_segment`` on a worker thread (:mod:`app.segment.worker`), keeps the
+``core.runs.pipeline.iter_segment`` on a worker thread (:mod:`app.segment.worker`), keeps the
 last *successful* result (a failed or cancelled run leaves it untouched), turns it into an
 editable :class:`app.model.document.Document` and compares it with a ground truth. The panels
 and the window wiring only call it and listen to its signals.
