@@ -410,32 +410,55 @@ def without_unused(mesh: LabelledMesh) -> tuple[LabelledMesh, np.ndarray]:
     return compact, kept
 
 
-def labels_for_all(labels: np.ndarray, kept: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(n,) int32 labels in the input's vertex order from the labels of the used vertices.
+def values_for_all(values: np.ndarray, kept: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(n, ...) per-vertex values in the input's vertex order from those of the used vertices.
 
     Parameters
     ----------
-    labels : (k,) int
-        Labels of the compacted mesh (see :func:`without_unused`).
+    values : (k, ...) array
+        Values of the compacted mesh's vertices (see :func:`without_unused`).
     kept : (k,) int64
         Their indices into ``points``.
     points : (n, 3) float
-        Every vertex of the input mesh; an unused vertex takes the label of the nearest used
-        vertex (an exact duplicate: the label of its twin).
+        Every vertex of the input mesh; an unused vertex takes the value of the nearest used
+        vertex (an exact duplicate: the value of its twin).
     """
-    labels = np.asarray(labels, dtype=np.int32)
+    values = np.asarray(values)
     kept = np.asarray(kept, dtype=np.int64)
     points = np.asarray(points, dtype=np.float64)
-    if labels.shape != kept.shape:
-        raise MeshValidationError(f"{len(labels)} labels for {len(kept)} kept vertices")
+    if values.shape[:1] != kept.shape:
+        raise MeshValidationError(f"{len(values)} values for {len(kept)} kept vertices")
     if len(kept) == len(points):
-        return labels.copy()
+        return values.copy()
     from scipy.spatial import cKDTree
 
-    out = np.empty(len(points), dtype=np.int32)
-    out[kept] = labels
+    out = np.empty((len(points),) + values.shape[1:], dtype=values.dtype)
+    out[kept] = values
     unused = np.ones(len(points), dtype=bool)
     unused[kept] = False
     _, nearest = cKDTree(points[kept]).query(points[unused])
-    out[unused] = labels[nearest]
+    out[unused] = values[nearest]
     return out
+
+
+def labels_for_all(labels: np.ndarray, kept: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(n,) int32 labels in the input's vertex order from the labels of the used vertices
+    (:func:`values_for_all`: an unused vertex takes the label of the nearest used one)."""
+    labels = np.asarray(labels, dtype=np.int32)
+    if labels.shape != np.shape(kept):
+        raise MeshValidationError(f"{len(labels)} labels for {len(kept)} kept vertices")
+    return values_for_all(labels, kept, points)
+
+
+def restore_unused(original: LabelledMesh, compact: LabelledMesh, kept: np.ndarray) -> LabelledMesh:
+    """``compact``'s labels, table and point arrays on ``original``'s vertices and faces.
+
+    The inverse of :func:`without_unused` for results: ``original`` is the input mesh,
+    ``compact`` a result on its used vertices (``kept``), and every unused vertex takes the
+    label and values of the nearest used vertex. ``compact`` itself when nothing was dropped.
+    """
+    if len(kept) == original.n_points:
+        return compact
+    pdata = {key: values_for_all(arr, kept, original.points) for key, arr in compact.point_data.items()}
+    return LabelledMesh(original.points, original.faces, labels_for_all(compact.labels, kept, original.points),
+                        compact.table, pdata, has_labels=compact.has_labels)

@@ -354,3 +354,23 @@ def test_every_vertex_with_an_unused_duplicate_keeps_its_bones(rng):
     np.testing.assert_array_equal(back[order[40:]], clean.labels)  # the twins
     with pytest.raises(MeshValidationError, match="labels for"):
         labels_for_all(compact.labels[:-1], kept, doubled.points)
+
+
+def test_restore_unused_puts_a_result_back_on_the_input_vertices(rng):
+    from atlasseg.core.mesh import restore_unused, without_unused
+
+    pts = rng.normal(size=(30, 3))
+    faces = np.array([[i, (i + 1) % 30, (i + 5) % 30] for i in range(30)])
+    labels = (np.arange(30) % 4 + 1).astype(np.int32)
+    clean = LabelledMesh(pts, faces, labels, LabelTable.default_for(labels))
+    doubled, order = _doubled(clean, rng)
+    compact, kept = without_unused(doubled)
+    result = compact.with_labels(compact.labels, confidence=np.linspace(0, 1, compact.n_points))
+    back = restore_unused(doubled, result, kept)
+    assert back.n_points == doubled.n_points and back.n_faces == doubled.n_faces
+    np.testing.assert_array_equal(back.points, doubled.points)
+    np.testing.assert_array_equal(back.labels[order[30:]], back.labels[order[:30]])
+    np.testing.assert_array_equal(back.point_data["confidence"][order[30:]],
+                                  back.point_data["confidence"][order[:30]])
+    np.testing.assert_array_equal(back.point_data["confidence"][kept], result.point_data["confidence"])
+    assert restore_unused(clean, clean, np.arange(30)) is clean
