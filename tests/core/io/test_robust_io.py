@@ -247,6 +247,16 @@ def _mesh_file(tmp_path: Path, ext: str, points: np.ndarray, faces) -> Path:
                         + f"POLYGONS {len(faces)} {4 * len(faces)}\n"
                         + "".join(f"3 {a} {b} {c}\n" for a, b, c in faces))
         return path
+    if ext == ".vtp":
+        from vtkmodules.vtkIOXML import vtkXMLPolyDataWriter
+
+        from atlasseg.core.polydata import triangles_polydata
+
+        writer = vtkXMLPolyDataWriter()
+        writer.SetFileName(str(path))
+        writer.SetInputData(triangles_polydata(np.array(points), np.array(faces)))
+        writer.Write()
+        return path
     if ext == ".obj":
         path.write_text("".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in points)
                         + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in faces))
@@ -272,7 +282,7 @@ TRI = [[0, 1, 2], [0, 2, 3]]
 QUAD = np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
 
 
-@pytest.mark.parametrize("ext", [".stl", ".ply", ".obj", ".off", ".vtk"])
+@pytest.mark.parametrize("ext", [".stl", ".ply", ".obj", ".off", ".vtk", ".vtp"])
 @pytest.mark.parametrize("value", [np.nan, 2e15, -1e20])
 def test_nan_and_huge_coordinates_are_refused_by_every_reader(tmp_path, ext, value):
     pts = QUAD.copy()
@@ -285,7 +295,7 @@ def test_nan_and_huge_coordinates_are_refused_by_every_reader(tmp_path, ext, val
     assert str(path) in str(info.value)
 
 
-@pytest.mark.parametrize("ext", [".ply", ".obj", ".off", ".vtk"])
+@pytest.mark.parametrize("ext", [".ply", ".obj", ".off", ".vtk", ".vtp"])
 @pytest.mark.parametrize("index", [4, 140737488355328, -7])
 def test_face_indices_outside_the_vertices_are_refused_by_every_reader(tmp_path, ext, index):
     path = _mesh_file(tmp_path, ext, QUAD, [[0, 1, 2], [0, 2, index]])
