@@ -23,9 +23,20 @@ Steps of :func:`transfer_labels`
    largest patch of each label, which is always kept so a label never disappears.
    ``0`` = automatic: ``max(10, n // 2000)`` vertices (0.05 % of the patient); ``-1`` = off.
 5. **Confidence** in [0, 1]: ``(1 - d / cutoff)`` clipped to [0, 1] (0 for uncertain and
-   filled vertices) times the neighbourhood agreement: the vote share of the winning label
-   among the ``k`` donors (1 when ``k=1``) times the fraction of the vertex's mesh
-   neighbours that carry the same final label.
+   filled vertices) times the neighbourhood agreement (the vote share of the winning label
+   among the ``k`` donors, 1 when ``k=1``, times the fraction of the vertex's mesh
+   neighbours that carry the same final label) times the **label margin**: how much
+   farther the nearest donor of another label is than the nearest donor of the vertex's
+   own label, over ``confidence.margin_factor`` x the median donor distance (the typical
+   registration residual), clipped to [0, 1]. A vertex whose label a residual's shift of
+   the warp would change is not confident. Confidence below ``confidence.flag_below``
+   (0.3) is the *uncertain* flag, "likely wrong": calibrated on the validation cases
+   (:mod:`atlasseg.core.runs.validate`, seeds 0-5) it marks 6.0 % of the surface and holds
+   71 % of the wrong labels (the distance and agreement terms alone: 1.9 % and 30 %).
+6. **Not skull** (``not_skull``): patient surface with no counterpart on the warped atlas
+   (:func:`atlasseg.core.labels.not_skull.not_skull_mask`: holders, the table, a cradle,
+   vertebrae, stray pieces) gets label 0, "other" (``other`` in the result), takes no part
+   in the cutoff, the fill and the islands, and has confidence 1.
 
 Atlas labels listed in ``exclude`` (ids) are no donors: :func:`absent_labels` finds the
 labels without a patient counterpart (a mandible missing from a cranium) from the
@@ -50,10 +61,13 @@ from scipy.spatial import cKDTree
 from atlasseg.core.errors import MeshValidationError
 from atlasseg.core.geometry import check_faces, median_edge_length, robust_cutoff
 from atlasseg.core.graph import adjacency, vertex_areas
+from atlasseg.core.labels.not_skull import OTHER, OTHER_NAME, not_skull_mask  # noqa: F401 (re-exported)
 from atlasseg.core.labels.transfer_params import (  # noqa: F401  (re-exported)
     AbsentParams,
+    ConfidenceParams,
     CutoffParams,
     InnerParams,
+    NotSkullParams,
     TransferParams,
 )
 from atlasseg.core.threads import kdtree_workers
@@ -84,6 +98,9 @@ class TransferResult:
         Vertices beyond the cutoff but behind their donor's surface (inner surfaces).
     nearest : (n,) int32
         The plain nearest-donor labels (step 1, before any cleanup).
+    other : (n,) bool
+        Vertices of the *not skull* class (label :data:`~atlasseg.core.labels.not_skull.OTHER`,
+        0, "other"): surface with no counterpart on the warped atlas.
     """
 
     labels: np.ndarray
@@ -96,12 +113,19 @@ class TransferResult:
     n_unlabelled: int = 0
     n_inner: int = 0
     nearest: np.ndarray | None = None
+    other: np.ndarray | None = None
+
+    @property
+    def n_other(self) -> int:
+        """Vertices labelled 0 as not skull ("other")."""
+        return int(np.count_nonzero(self.other)) if self.other is not None else 0
 
     def __repr__(self) -> str:
         return (
             f"TransferResult(n={len(self.labels)}, uncertain={self.n_uncertain}, "
             f"inner={self.n_inner}, filled={self.n_filled}, "
-            f"islands_removed={self.n_islands_removed}, unlabelled={self.n_unlabelled})"
+            f"islands_removed={self.n_islands_removed}, unlabelled={self.n_unlabelled}, "
+            f"other={self.n_other})"
         )
 
     def to_dict(self) -> dict:
@@ -114,6 +138,8 @@ class TransferResult:
             "n_filled": int(self.n_filled),
             "n_islands_removed": int(self.n_islands_removed),
             "n_unlabelled": int(self.n_unlabelled),
+            "n_other": self.n_other,
+            "other_share": round(self.n_other / max(len(self.labels), 1), 6),
             "cutoff": float(self.cutoff),
             "mean_confidence": float(self.confidence.mean()) if len(self.confidence) else 0.0,
             "label_counts": {int(i): int(c) for i, c in zip(ids, counts)},
@@ -463,17 +489,16 @@ def transfer_labels(
     donors = np.flatnonzero((lab > 0) & ~np.isin(lab, np.asarray(list(exclude), dtype=np.int64)))
     if len(donors) == 0 or n == 0:
         return _empty_result(n)
-    k = min(int(p.k), len(donors))
-    if nearest is not None and k == 1 and len(donors) == np.count_nonzero(lab > 0):
-        d_n, j_n = nearest  # the same search: donors are all labelled vertices
-        idx = np.searchsorted(donors, j_n)[:, None]
-        labels, share, dist = lab[j_n].astype(np.int32), np.ones(n), np.asarray(d_n)[:, None]
-    else:
-        labels, share, dist, idx = _vote(cKDTree(src[donors]), lab[donors].astype(np.int32), tgt, k)
-    nearest = labels.astype(np.int32)
+    graph = _checked_graph(graph, faces, n)
+    labels, share, dist, idx = _first_vote(src, lab, tgt, donors, min(int(p.k), len(donors)), nearest)
+    nearest_labels_ = labels.astype(np.int32)
     d0 = dist[:, 0]
-    cutoff = _auto_cutoff(d0, tgt, faces, p)
-    uncertain = d0 > cutoff
+    if nearest is None and len(donors) < np.count_nonzero(lab > 0):
+        nearest = donor_query(src, lab, tgt)  # not skull: far from every labelled vertex
+    other = not_skull_mask(d0 if nearest is None else np.asarray(nearest[0]), tgt, faces,
+                           params=p.not_skull, graph=graph).mask
+    cutoff = _auto_cutoff(d0[~other] if other.any() else d0, tgt, faces, p)
+    uncertain = (d0 > cutoff) & ~other
     dist_score = np.clip(1.0 - d0 / cutoff, 0.0, 1.0)
     n_inner = 0
     if source_normals is not None and p.inner.enabled and uncertain.any():
@@ -483,20 +508,58 @@ def transfer_labels(
         uncertain &= ~inner
         dist_score[inner] = np.clip(1.0 - tangential[inner] / cutoff, 0.0, 1.0)
     n_uncertain = int(uncertain.sum())
-    if graph is None:
-        graph = patient_graph(faces, n)
-    elif graph.shape != (n, n):
-        raise MeshValidationError(f"the given vertex graph is {graph.shape[0]}x{graph.shape[1]}, "
-                                  f"the patient has {n} vertices")
+    if other.any():
+        labels = np.where(other, OTHER, labels)
     n_filled = n_islands = 0
     if p.cleanup:
         labels, dist_score, n_filled, n_islands = _cleanup(
             graph, tgt, faces, labels, uncertain, dist_score, p)
-    confidence = np.clip(dist_score * share * _agreement(graph, labels), 0.0, 1.0)
+    confidence = dist_score * share * _agreement(graph, labels) * _margin_score(
+        src[donors], lab[donors], tgt, labels, float(np.median(d0[~other] if other.any() else d0)),
+        p.confidence)
+    confidence = np.where(other, 1.0, np.clip(confidence, 0.0, 1.0))  # other: far from all the atlas
     labels = labels.astype(np.int32)
     return TransferResult(
         labels=labels, confidence=confidence.astype(np.float32), distance=d0.astype(np.float32),
         n_uncertain=n_uncertain, n_filled=n_filled, n_islands_removed=n_islands,
-        cutoff=float(cutoff), n_unlabelled=int(np.count_nonzero(labels == 0)), n_inner=n_inner,
-        nearest=nearest,
+        cutoff=float(cutoff), n_unlabelled=int(np.count_nonzero((labels == 0) & ~other)),
+        n_inner=n_inner, nearest=nearest_labels_, other=other,
     )
+
+
+def _margin_score(donor_points, donor_labels, tgt, labels, residual: float,
+                  p: ConfidenceParams) -> np.ndarray:
+    """(n,) in [0, 1]: how much farther the nearest donor of another label is than the
+    nearest donor of the vertex's own label, in ``p.margin_factor`` x ``residual`` (the
+    median donor distance). 0 when the own label is not among the ``p.neighbours`` nearest
+    donors, 1 when no other label is."""
+    if p.margin_factor == 0:
+        return np.ones(len(tgt))
+    k = min(int(p.neighbours), len(donor_points))
+    dist, idx = cKDTree(donor_points).query(tgt, k=k, workers=kdtree_workers(len(tgt)))
+    dist, idx = dist.reshape(len(tgt), k), idx.reshape(len(tgt), k)
+    same = donor_labels[idx] == labels[:, None]
+    gap = np.where(~same, dist, np.inf).min(axis=1) - np.where(same, dist, np.inf).min(axis=1)
+    gap = np.where(np.isnan(gap), -np.inf, gap)  # inf - inf: neither side found
+    return np.clip(gap / max(p.margin_factor * residual, 1e-12), 0.0, 1.0)
+
+
+def _checked_graph(graph, faces: np.ndarray, n: int) -> sp.csr_matrix:
+    """The patient's vertex graph: ``graph`` checked against ``n``, or made from ``faces``."""
+    if graph is None:
+        return patient_graph(faces, n)
+    if graph.shape != (n, n):
+        raise MeshValidationError(f"the given vertex graph is {graph.shape[0]}x{graph.shape[1]}, "
+                                  f"the patient has {n} vertices")
+    return graph
+
+
+def _first_vote(src, lab, tgt, donors, k: int, nearest):
+    """Step 1 on the ``donors`` (indices into ``src``): (labels (n,), vote share (n,), donor
+    distances (n, k), donor ranks (n, k)); reuses ``nearest`` (:func:`donor_query`) when it
+    is the same search (``k=1``, every labelled vertex a donor)."""
+    if nearest is not None and k == 1 and len(donors) == np.count_nonzero(lab > 0):
+        d_n, j_n = nearest
+        idx = np.searchsorted(donors, j_n)[:, None]
+        return lab[j_n].astype(np.int32), np.ones(len(tgt)), np.asarray(d_n)[:, None], idx
+    return _vote(cKDTree(src[donors]), lab[donors].astype(np.int32), tgt, k)

@@ -66,10 +66,53 @@ class AbsentParams:
 
 
 @dataclass(frozen=True)
+class ConfidenceParams:
+    """The per-vertex confidence and its *uncertain* flag (``transfer.confidence``; step 5
+    of :func:`atlasseg.core.labels.transfer.transfer_labels`). Calibrated on the validation
+    cases (:mod:`atlasseg.core.runs.validate`, seeds 0-5): confidence below ``flag_below``
+    marks 6.0 % of the surface and 71 % of the wrong labels."""
+
+    margin_factor: float = _p(1.0, "a vertex is fully confident when the nearest atlas vertex of "
+                              "another label is this many typical registration residuals "
+                              "farther than that of its own", "residuals", range=(0.0, 100.0))
+    flag_below: float = _p(0.3, "vertices whose confidence is below this are flagged uncertain "
+                           "(likely wrong)", "confidence", range=(0.0, 1.0))
+    neighbours: int = _p(8, "atlas vertices searched for the nearest one of another label",
+                         "vertices", range=(2, 64))
+
+    def __post_init__(self) -> None:
+        check_fields(self, "transfer confidence.")
+
+
+@dataclass(frozen=True)
+class NotSkullParams:
+    """Patient surface with no counterpart on the registered atlas gets label 0, "other"
+    (``transfer.not_skull``; :mod:`atlasseg.core.labels.not_skull`)."""
+
+    enabled: bool = _p(True, "label surface far from the registered atlas (holders, table, "
+                       "cradle, vertebrae, stray pieces) 0, other, and keep it out of the matching")
+    edge_factor: float = _p(4.0, "a vertex is far beyond at least this many median patient edge "
+                            "lengths from the atlas", "edges", range=(0.0, 100.0))
+    mad_factor: float = _p(5.0, "... and beyond median + this x 1.4826 x MAD of the distances",
+                           "robust sigmas", range=(1.0, 100.0))
+    component_share: float = _p(0.5, "a connected piece of the patient is other when at least "
+                                "this share of its area is far", "fraction", range=(0.01, 1.0))
+    region_min_share: float = _p(0.005, "a far region of a piece that is mostly skull is other "
+                                 "when its far area is at least this share of the patient's",
+                                 "fraction", range=(0.0, 1.0))
+    grow_factor: float = _p(0.5, "such a region extends through the vertices beyond this x the "
+                            "far distance", "x far distance", range=(0.1, 1.0))
+
+    def __post_init__(self) -> None:
+        check_fields(self, "transfer not_skull.")
+
+
+@dataclass(frozen=True)
 class TransferParams:
     """Options of the label transfer (the ``transfer`` section;
     :func:`atlasseg.core.labels.transfer.transfer_labels`), with the automatic cutoff, the
-    inner surfaces and the absent labels as sub-sections."""
+    inner surfaces, the absent labels, the confidence and the not-skull class as
+    sub-sections."""
 
     k: int = _p(1, "1 = the paper's nearest neighbour (FNN); more = a distance-weighted vote "
                 "of the k nearest atlas vertices", "vertices", range=(1, 100))
@@ -91,6 +134,12 @@ class TransferParams:
     absent: AbsentParams = field(default_factory=AbsentParams,
                                  metadata={"help": "atlas labels without a patient counterpart",
                                            "unit": ""})
+    confidence: ConfidenceParams = field(default_factory=ConfidenceParams,
+                                         metadata={"help": "the confidence and its uncertain flag",
+                                                   "unit": ""})
+    not_skull: NotSkullParams = field(default_factory=NotSkullParams,
+                                      metadata={"help": "surface that is not skull (label 0, other)",
+                                                "unit": ""})
 
     def __post_init__(self) -> None:
         check_fields(self, "transfer ")

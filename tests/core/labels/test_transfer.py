@@ -8,7 +8,12 @@ import pytest
 
 from atlasseg.core.errors import ConfigError, MeshValidationError
 from atlasseg.core.graph import adjacency
-from atlasseg.core.labels.transfer import TransferParams, TransferResult, transfer_labels
+from atlasseg.core.labels.transfer import (
+    NotSkullParams,
+    TransferParams,
+    TransferResult,
+    transfer_labels,
+)
 
 
 @pytest.fixture(scope="module")
@@ -78,21 +83,34 @@ def test_fill_uncertain_region_over_graph(atlas_and_patient):
     sp, sl, tp, tf, truth = atlas_and_patient
     # the atlas lacks the front half of the mandible (label 2): those patient vertices are
     # far from every donor, so they are uncertain and filled from the rest of the mandible
+    # (with the not-skull class off: with it, a region that large is "other", see below)
     mand = sl == 2
     y_cut = np.median(sp[mand, 1])
     drop = mand & (sp[:, 1] < y_cut)
-    result = transfer_labels(sp[~drop], sl[~drop], tp, tf)
+    off = NotSkullParams(enabled=False)
+    result = transfer_labels(sp[~drop], sl[~drop], tp, tf, params=TransferParams(not_skull=off))
     hole = (truth == 2) & (tp[:, 1] < y_cut - 5.0)
     assert result.n_uncertain > 0 and result.n_filled >= result.n_uncertain
-    assert np.all(result.labels > 0)
+    assert np.all(result.labels > 0) and result.n_other == 0
     assert np.mean(result.labels[hole] == 2) > 0.95
     assert np.all(result.confidence[result.distance > result.cutoff] == 0)
     # without fill the uncertain vertices are reported as 0, never silently labelled
-    nofill = transfer_labels(sp[~drop], sl[~drop], tp, tf, params=TransferParams(fill=False))
+    nofill = transfer_labels(sp[~drop], sl[~drop], tp, tf,
+                             params=TransferParams(fill=False, not_skull=off))
     assert np.count_nonzero(nofill.labels == 0) == nofill.n_uncertain == nofill.n_unlabelled
     # plain FNN labels them anyway but still counts them
-    plain = transfer_labels(sp[~drop], sl[~drop], tp, tf, params=TransferParams(cleanup=False))
+    plain = transfer_labels(sp[~drop], sl[~drop], tp, tf,
+                            params=TransferParams(cleanup=False, not_skull=off))
     assert plain.n_uncertain == result.n_uncertain and np.all(plain.labels > 0)
+    # with the not-skull class on, the far part of the hole has no atlas counterpart:
+    # "other" (0), not counted as unlabelled, confidence 1; the rest keeps its labels
+    other = transfer_labels(sp[~drop], sl[~drop], tp, tf)
+    assert other.n_other > 0 and other.n_unlabelled == 0
+    assert np.all(other.labels[other.other] == 0) and np.all(other.labels[~other.other] > 0)
+    assert np.all(other.confidence[other.other] == 1.0)
+    assert np.all(other.distance[other.other] > other.cutoff / 2)
+    assert np.mean(other.other[hole & (result.distance > 2 * result.cutoff)]) > 0.95
+    assert other.to_dict()["n_other"] == other.n_other
 
 
 def test_islands_removed(atlas_and_patient):
