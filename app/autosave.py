@@ -1,7 +1,7 @@
 """Crash recovery: an autosave of every modified document, offered back at the next start.
 
 A recovery file is a small uncompressed ``.npz`` (points, faces, labels, label table,
-original path) written atomically with :func:`core.io.atomic_write`, so a crash while
+the landmarks with their file, original path) written atomically with :func:`core.io.atomic_write`, so a crash while
 writing never leaves a broken file. A clean exit (or saving the document) removes it.
 """
 
@@ -17,8 +17,10 @@ import numpy as np
 from PySide6 import QtCore
 
 from atlasseg.app.model.document import Document
+from atlasseg.app.model.landmarks import LandmarkLayer
 from atlasseg.core.errors import AtlassegError, MeshReadError
 from atlasseg.core.io import atomic_write
+from atlasseg.core.io.markups import LandmarkSet
 from atlasseg.core.mesh import LabelledMesh, LabelTable
 
 AUTOSAVE_INTERVAL_MS = 60_000
@@ -54,17 +56,22 @@ class Recovery:
         self.directory.mkdir(parents=True, exist_ok=True)
         target = self.path_for(key)
         table = doc.table
+        lm = doc.landmarks
         meta = {
             "key": key, "name": doc.name, "source": str(doc.path) if doc.path else None,
             "saved_at": time.time(), "n_steps": len(doc.history), "pid": os.getpid(),
             "hidden": sorted(doc.view.hidden), "locked": sorted(doc.view.locked),
+            "units": doc.units,
+            "landmarks": {"path": str(lm.path) if lm.path else None, "system": lm.coordinate_system,
+                          "labels": list(lm.labels), "ids": list(lm.ids), "descriptions": list(lm.descriptions),
+                          "dirty": lm.dirty},
         }
         with atomic_write(target) as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(
                     fh, points=doc.points, faces=doc.faces, labels=doc.labels,
                     ids=table.ids, names=np.array(table.names, dtype=str),
-                    colors=table.colors, meta=np.array(json.dumps(meta)),
+                    colors=table.colors, landmark_points=lm.points, meta=np.array(json.dumps(meta)),
                 )
         return target
 
@@ -88,13 +95,17 @@ class Recovery:
                 meta = json.loads(str(z["meta"]))
                 table = LabelTable.from_arrays(z["ids"], [str(s) for s in z["names"]], z["colors"])
                 mesh = LabelledMesh(z["points"], z["faces"], z["labels"], table)
-        except (OSError, ValueError, KeyError) as exc:
+                layer = _landmark_layer(meta.get("landmarks"), z["landmark_points"] if "landmark_points" in z
+                                        else np.zeros((0, 3)))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
             raise MeshReadError(f"{info.path}: unreadable recovery file ({exc})") from None
         except AtlassegError as exc:
             raise MeshReadError(f"{info.path}: {exc}") from None
         doc = Document(mesh, meta.get("source"), name=meta.get("name", ""))
         doc.view.hidden.update(meta.get("hidden", []))
         doc.view.locked.update(meta.get("locked", []))
+        doc.units = str(meta.get("units", doc.units))
+        doc.attach_landmarks(layer)
         doc.history.mark_modified()  # recovered work is unsaved work
         return doc
 
@@ -105,6 +116,18 @@ class Recovery:
                 p.unlink()
             except FileNotFoundError:
                 pass
+
+
+def _landmark_layer(meta: dict | None, points: np.ndarray) -> LandmarkLayer:
+    """The recovered landmarks (an empty layer for a file written without them)."""
+    if not meta:
+        return LandmarkLayer()
+    lms = LandmarkSet(np.asarray(points, dtype=np.float64).reshape(-1, 3), tuple(meta["labels"]),
+                      tuple(meta["ids"]), tuple(meta["descriptions"]), meta.get("system", "LPS"))
+    layer = LandmarkLayer(lms, meta.get("path"))
+    if meta.get("dirty", True):
+        layer.mark_modified()
+    return layer
 
 
 class Autosaver(QtCore.QObject):

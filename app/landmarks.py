@@ -18,9 +18,9 @@ from typing import Callable
 import numpy as np
 from PySide6 import QtCore, QtWidgets
 
-from atlasseg.app.model.landmarks import LandmarkLayer, sidecar_path
+from atlasseg.app.model.landmarks import LandmarkLayer
 from atlasseg.core.errors import AtlassegError
-from atlasseg.core.io.markups import LandmarkSet, landmark_sidecar
+from atlasseg.core.io.markups import LandmarkSet
 
 #: a press within this many logical pixels of a landmark's projection grabs it
 GRAB_PX = 10.0
@@ -150,7 +150,8 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.delete_button.setToolTip("Delete the selected landmark (undoable)")
         self.delete_button.clicked.connect(self._delete)
         self.save_button = QtWidgets.QPushButton("Save")
-        self.save_button.setToolTip("Save the atlas landmarks beside the atlas (<atlas stem>.mrk.json)")
+        self.save_button.setToolTip("Save the atlas with its landmarks (<atlas stem>.mrk.json beside it; "
+                                    "as File ▸ Save)")
         self.save_button.clicked.connect(self.save_requested)
         self.truth_button = QtWidgets.QPushButton("Load truth…")
         self.truth_button.setToolTip("The patient's true landmarks: error vectors and the error column")
@@ -218,7 +219,7 @@ class Landmarks(QtCore.QObject):
     def __init__(self, window) -> None:
         super().__init__(window)
         self.window = window
-        self.atlas: LandmarkLayer = LandmarkLayer()
+        self._none = LandmarkLayer()  # no atlas open: an empty, detached layer
         self._atlas_doc = None
         self._results = None
         self.panel = LandmarksPanel()
@@ -227,28 +228,24 @@ class Landmarks(QtCore.QObject):
         self.tool = LandmarkTool(window, self.layer_for)
         self.tool.status.connect(lambda m: window.statusBar().showMessage(m, 4000))
         self.panel.rename_requested.connect(lambda i, t: self.atlas.rename(i, t) or self.refresh())
-        self.panel.delete_requested.connect(lambda i: self.atlas.delete(i))  # the current layer
+        self.panel.delete_requested.connect(lambda i: self.atlas.delete(i))
         self.panel.save_requested.connect(self.save)
         self.panel.load_truth_requested.connect(self.choose_truth)
         window.document_changed.connect(self._on_document_changed)
 
     # -- the layers -------------------------------------------------------------------------
+    @property
+    def atlas(self) -> LandmarkLayer:
+        """The atlas document's landmarks (part of the document: its history, its dirty mark)."""
+        doc = self.window.documents.get("atlas")
+        return doc.landmarks if doc is not None else self._none
+
     def layer_for(self, key: str) -> LandmarkLayer | None:
         return self.atlas if key == "atlas" and "atlas" in self.window.documents else None
-
-    def set_atlas_layer(self, layer: LandmarkLayer) -> None:
-        layer.listeners[:] = [self._on_layer]
-        self.atlas = layer
-        self._on_layer("loaded")
 
     def atlas_landmarks(self) -> LandmarkSet | None:
         """The editor's atlas landmarks (for a run with the editor's atlas), or None."""
         return self.atlas.to_set() if len(self.atlas) else None
-
-    @property
-    def handles_undo(self) -> bool:
-        """Undo / redo go to the landmark history while the Landmark tool edits the atlas."""
-        return self.window.tools.tool == "landmark" and self.window.workspace.active_key == "atlas"
 
     def _on_layer(self, what: str) -> None:
         self.draw_atlas(render=True)
@@ -268,21 +265,14 @@ class Landmarks(QtCore.QObject):
             doc = self.window.documents.get("atlas")
             if doc is not self._atlas_doc:
                 self._atlas_doc = doc
-                self._load_sidecar(doc)
+                doc.landmarks.listeners[:] = [self._on_layer]
+                self._on_layer("loaded")
+                if doc.landmark_error:
+                    self.window.show_error(doc.landmark_error, title="Cannot read the atlas landmarks")
         if key == "result" and what == "loaded":
             self.draw_result()
         if what in ("loaded", "saved"):
             self.refresh()
-
-    def _load_sidecar(self, doc) -> None:
-        side = landmark_sidecar(doc.path) if doc is not None and doc.path is not None else None
-        layer = LandmarkLayer(path=sidecar_path(doc.path) if doc is not None and doc.path else None)
-        if side is not None:
-            try:
-                layer = LandmarkLayer.load(side)
-            except AtlassegError as exc:
-                self.window.show_error(str(exc), title="Cannot read the atlas landmarks")
-        self.set_atlas_layer(layer)
 
     # -- the result -------------------------------------------------------------------------
     def follow_results(self, controller) -> None:
@@ -355,23 +345,14 @@ class Landmarks(QtCore.QObject):
                              self.atlas.points, None, editable="atlas" in self.window.documents)
 
     def save(self) -> bool:
-        """Save the atlas landmarks beside the atlas (atomic); errors in a dialog."""
-        doc = self.window.documents.get("atlas")
-        target = self.atlas.path
-        if target is None and doc is not None and doc.path is not None:
-            target = sidecar_path(doc.path)
-        if target is None:
-            path, _ = QtWidgets.QFileDialog.getSaveFileName(self.window, "Save the atlas landmarks",
-                                                            "atlas.mrk.json", LANDMARK_FILTER)
-            if not path:
-                return False
-            target = Path(path)
-        try:
-            out = self.atlas.save(target)
-        except AtlassegError as exc:
-            self.window.show_error(str(exc), title="Cannot save the landmarks")
+        """Save the atlas with its landmarks (they are part of the document: File ▸ Save)."""
+        if "atlas" not in self.window.documents:
             return False
-        self.window.statusBar().showMessage(f"saved {len(self.atlas)} landmarks to {out}", 5000)
+        self.window.set_active("atlas")
+        if not self.window.save():
+            return False
+        self.window.statusBar().showMessage(f"saved the atlas with {len(self.atlas)} landmarks "
+                                            f"({self.atlas.path.name if self.atlas.path else ''})", 5000)
         return True
 
 

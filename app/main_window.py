@@ -683,26 +683,12 @@ class MainWindow(QtWidgets.QMainWindow):
             self.open_file(scans[0], "patient")
 
     # ------------------------------------------------------------------ edits
-    def _landmark_history(self):
-        """The landmark layer while the Landmark tool edits the atlas (its own undo steps)."""
-        lm = getattr(self, "landmarks", None)
-        return lm.atlas if lm is not None and lm.handles_undo else None
-
     def undo(self) -> None:
-        layer = self._landmark_history()
-        if layer is not None:
-            if layer.undo() is None:
-                self.statusBar().showMessage("nothing to undo", 2000)
-            return
+        """Undo the active document's last step (a label, table or landmark edit, any tool)."""
         if self.doc is not None and self.doc.undo() is None:
             self.statusBar().showMessage("nothing to undo", 2000)
 
     def redo(self) -> None:
-        layer = self._landmark_history()
-        if layer is not None:
-            if layer.redo() is None:
-                self.statusBar().showMessage("nothing to redo", 2000)
-            return
         if self.doc is not None and self.doc.redo() is None:
             self.statusBar().showMessage("nothing to redo", 2000)
 
@@ -830,7 +816,7 @@ class MainWindow(QtWidgets.QMainWindow):
         if act is not None and not act.isChecked():
             act.setChecked(True)
         self.options_panel.refresh()
-        self._update_title()  # undo follows the landmark history with the Landmark tool
+        self._update_title()
 
     def _on_hover(self, pick) -> None:
         if pick is None:
@@ -863,9 +849,6 @@ class MainWindow(QtWidgets.QMainWindow):
         self.setWindowTitle(f"{name}[*] — atlasseg")
         if hasattr(self, "undo_action"):
             h = doc.history if doc is not None else None  # (a History with no steps is falsy)
-            layer = self._landmark_history()
-            if layer is not None:
-                h = layer
             self.undo_action.setEnabled(h is not None and h.can_undo)
             self.redo_action.setEnabled(h is not None and h.can_redo)
             self.undo_action.setText(f"&Undo {h.undo_name}" if h is not None and h.undo_name else "&Undo")

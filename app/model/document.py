@@ -3,6 +3,11 @@
 Qt-free on purpose (tests drive it directly). Every computation is delegated to ``core``:
 the document only holds state and turns tool results into undoable steps.
 
+A document also owns the landmarks of its mesh (:attr:`Document.landmarks`, a
+:class:`~atlasseg.app.model.landmarks.LandmarkLayer` read from and saved to
+``<stem>.mrk.json`` beside the mesh): their edits are steps of the same history as the label
+edits, so they mark the document unsaved, are autosaved and are undone in order with them.
+
 A :class:`Workspace` holds several documents under string keys (``"atlas"``, ``"patient"``,
 ``"result"`` for a segmentation result); one of them is *active* and receives the edits.
 """
@@ -16,9 +21,12 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from atlasseg.app.model.landmarks import LandmarkLayer, LandmarkState, sidecar_path
 from atlasseg.app.model.units import ARBITRARY, file_units
 from atlasseg.core import graph
+from atlasseg.core.errors import AtlassegError
 from atlasseg.core.io import read_color_table, read_mesh, write_color_table, write_mesh
+from atlasseg.core.io.markups import landmark_sidecar
 from atlasseg.core.labels import paint
 from atlasseg.core.labels.history import History, LabelEdit, Step, make_edit
 from atlasseg.core.mesh import UNLABELLED, Label, LabelledMesh, LabelTable, palette_color
@@ -86,10 +94,11 @@ class Merge:
 
 @dataclass(frozen=True)
 class TableState:
-    """The small, immutable part of a document that undo snapshots."""
+    """The small, immutable part of a document that undo snapshots (the landmarks too)."""
 
     table: LabelTable
     merges: tuple[Merge, ...] = ()
+    landmarks: LandmarkState | None = None
 
 
 @dataclass
@@ -113,6 +122,11 @@ class Document:
     state : TableState
         Label table and merge records.
     history : core.labels.history.History
+        Label, table and landmark edits, in the order they were made.
+    landmarks : LandmarkLayer
+        The mesh's landmarks, attached to :attr:`history`.
+    landmark_error : str or None
+        Why the landmark file beside the mesh could not be read (then there are none).
     path : Path or None
     """
 
@@ -134,6 +148,8 @@ class Document:
         #: (Volume, BoneSurface) when the mesh is the bone surface of a scan (label maps)
         self.scan = None
         self.modified_at = time.time()
+        self.landmark_error: str | None = None
+        self.attach_landmarks(LandmarkLayer())
 
     # -- loading / saving ---------------------------------------------------------------
     @classmethod
@@ -149,9 +165,31 @@ class Document:
             mesh, merges = _restore_merges(mesh)
         doc = cls(mesh, path)
         if merges:
-            doc.state = TableState(doc.state.table, merges)
+            doc.state = replace(doc.state, merges=merges)
         doc.units = file_units(path)
+        doc._read_landmarks()
         return doc
+
+    def _read_landmarks(self) -> None:
+        """Attach the landmarks of ``<stem>.mrk.json`` beside the mesh (none if absent; an
+        unreadable file leaves none and its reason in :attr:`landmark_error`)."""
+        side = landmark_sidecar(self.path)
+        layer = LandmarkLayer(path=sidecar_path(self.path))
+        if side is not None:
+            try:
+                layer = LandmarkLayer.load(side)
+            except AtlassegError as exc:
+                self.landmark_error = str(exc)
+        self.attach_landmarks(layer)
+
+    def attach_landmarks(self, layer: LandmarkLayer) -> None:
+        """Make ``layer`` this document's landmarks (not an undoable step: a load)."""
+        self.landmarks = layer
+        self.state = replace(self.state, landmarks=layer.attach(self))
+
+    def _landmark_step(self, name: str, after: LandmarkState) -> Step | None:
+        """Record a landmark edit the layer has made (called by the attached layer)."""
+        return self._push(Step(name, (), self.state, replace(self.state, landmarks=after)))
 
     def to_mesh(self) -> LabelledMesh:
         """The current state as a LabelledMesh (table completed for used ids)."""
@@ -185,11 +223,26 @@ class Document:
             raise ValueError("no file name given")
         mesh = self.to_saved_mesh()
         write_mesh(mesh, target, color_table=True)
+        self._save_landmarks(target)
         self.path = target
         self.name = target.name
         self.history.mark_clean()
         self._notify("saved", None)
         return target
+
+    def _save_landmarks(self, mesh_path: Path) -> None:
+        """Write the landmarks to ``<stem>.mrk.json`` beside ``mesh_path``; with none left,
+        remove that file if it is the one they were read from (else reopening brings them back)."""
+        layer, side = self.landmarks, sidecar_path(mesh_path)
+        if len(layer):
+            layer.save(side)
+            return
+        if layer.path is not None and side.is_file() and layer.path.resolve() == side.resolve():
+            try:
+                side.unlink()
+            except OSError as exc:
+                raise AtlassegError(f"cannot remove {side} (no landmarks left): {exc}") from None
+        layer.mark_saved(side)
 
     # -- derived data (cached per mesh) -------------------------------------------------
     @property
@@ -268,34 +321,38 @@ class Document:
         for fn in list(self.listeners):
             fn(what, indices)
 
+    def _enter(self, step: Step, state: TableState, restore: str | None) -> None:
+        """Take ``state`` after ``step`` was applied or reverted and tell the listeners:
+        "landmarks" for a landmark edit (the layer shows ``state``'s landmarks when
+        ``restore`` names why), "table" for a table edit, "labels" for a label edit."""
+        if not step.changes_table:
+            self._notify("labels", step.indices)
+            return
+        old, self.state = self.state, state
+        if state.landmarks is not old.landmarks and restore is not None:
+            self.landmarks.restore(state.landmarks, restore)
+        if state.table is old.table and state.merges is old.merges and not step.edits:
+            self._notify("landmarks", None)
+        else:
+            self._notify("table", None)
+
     def _push(self, step: Step) -> Step | None:
         """Apply a new step and record it."""
-        table_after = step.apply(self.labels)
-        if step.changes_table:
-            self.state = table_after
+        state = step.apply(self.labels)
         pushed = self.history.push(step)
-        self._notify("table" if step.changes_table else "labels",
-                     None if step.changes_table else step.indices)
+        self._enter(step, state, None)
         return pushed
 
     def undo(self) -> Step | None:
         step = self.history.undo()
         if step is not None:
-            before = step.revert(self.labels)
-            if step.changes_table:
-                self.state = before
-            self._notify("table" if step.changes_table else "labels",
-                         None if step.changes_table else step.indices)
+            self._enter(step, step.revert(self.labels), "undo")
         return step
 
     def redo(self) -> Step | None:
         step = self.history.redo()
         if step is not None:
-            after = step.apply(self.labels)
-            if step.changes_table:
-                self.state = after
-            self._notify("table" if step.changes_table else "labels",
-                         None if step.changes_table else step.indices)
+            self._enter(step, step.apply(self.labels), "redo")
         return step
 
     # -- painting -------------------------------------------------------------------------
@@ -409,7 +466,7 @@ class Document:
         table = table.with_label(group)
         edit = make_edit("merge", self.labels, idx, gid)
         self._table_step(f"Merge {len(ids)} labels into '{group.name}'",
-                         TableState(table, self.state.merges + (record,)), [edit])
+                         replace(self.state, table=table, merges=self.state.merges + (record,)), [edit])
         return group
 
     def apply_paper_groups(self) -> int:
@@ -454,7 +511,7 @@ class Document:
         merges = tuple(m for m in self.state.merges if m is not rec)
         group = self.table.get(rec.group_id)
         self._table_step(f"Split '{group.name if group else rec.group_id}'",
-                         TableState(table, merges), [edit])
+                         replace(self.state, table=table, merges=merges), [edit])
         return True
 
 

@@ -2,6 +2,9 @@
 
 :class:`LandmarkLayer` holds the landmarks as arrays, a history of named steps (a drag is
 one step), the file they came from and a dirty flag; its listeners hear of every change.
+A layer attached to a :class:`~atlasseg.app.model.document.Document` (:meth:`LandmarkLayer.attach`)
+keeps no history of its own: each edit becomes a step of the document's one history (with the
+label edits), so the document is dirty, autosaved and undone with its landmarks.
 :mod:`app.landmarks` turns mouse events and the dock's buttons into calls on a layer.
 Files go through ``core.io.markups`` (``.mrk.json``, ``.fcsv``, ``.csv``; atomic writes);
 the atlas landmarks live in ``<atlas stem>.mrk.json`` beside the atlas (:func:`sidecar_path`).
@@ -25,12 +28,25 @@ def sidecar_path(mesh_path: str | Path) -> Path:
     return p.with_name((p.name[: -len(p.suffix)] if p.suffix else p.name) + ".mrk.json")
 
 
-@dataclass(frozen=True)
-class _State:
-    points: np.ndarray  # (k, 3)
+@dataclass(frozen=True, eq=False)
+class LandmarkState:
+    """An immutable snapshot of a layer (what an undo step restores).
+
+    Attributes
+    ----------
+    points : (k, 3) float64, never written to
+    labels, ids, descriptions : tuples of k str
+    """
+
+    points: np.ndarray
     labels: tuple[str, ...]
     ids: tuple[str, ...]
     descriptions: tuple[str, ...]
+
+    def same_as(self, other: "LandmarkState | None") -> bool:
+        """True when ``other`` holds the same points, labels and descriptions."""
+        return other is not None and np.array_equal(self.points, other.points) \
+            and self.labels == other.labels and self.descriptions == other.descriptions
 
 
 @dataclass(frozen=True)
@@ -38,8 +54,8 @@ class LandmarkStep:
     """One undoable landmark edit: the layer before and after."""
 
     name: str
-    before: _State
-    after: _State
+    before: LandmarkState
+    after: LandmarkState
 
 
 class LandmarkLayer:
@@ -50,7 +66,7 @@ class LandmarkLayer:
     points : (k, 3) float64, labels / ids / descriptions : lists of k str
     coordinate_system : "LPS" or "RAS" (the file's; saving keeps it)
     path : Path or None, the file they were read from / saved to
-    listeners : callables ``f(what)`` after every change ("edit", "undo", "redo", "loaded", "saved")
+    listeners : callables ``f(what)`` after every change ("edit", "moving", "undo", "redo", "saved")
     """
 
     def __init__(self, landmarks: LandmarkSet | None = None, path: str | Path | None = None) -> None:
@@ -58,20 +74,53 @@ class LandmarkLayer:
         self.path = Path(path) if path is not None else None
         self._undo: list[LandmarkStep] = []
         self._redo: list[LandmarkStep] = []
-        self._clean: _State | None = None
-        self._drag: tuple[int, _State] | None = None
+        self._clean: LandmarkState | None = None
+        self._drag: tuple[int, LandmarkState] | None = None
+        self._owner = None  # the Document whose history records the edits (attach)
         self.coordinate_system = "LPS"
-        self._set(_State(np.zeros((0, 3)), (), (), ()))
+        self._set(LandmarkState(np.zeros((0, 3)), (), (), ()))
         if landmarks is not None:
             self.coordinate_system = landmarks.coordinate_system
-            self._set(_State(landmarks.points.copy(), landmarks.labels, landmarks.ids, landmarks.descriptions))
+            self._set(LandmarkState(landmarks.points.copy(), landmarks.labels, landmarks.ids, landmarks.descriptions))
         self._clean = self._state()
 
     # -- state ----------------------------------------------------------------------------
-    def _state(self) -> _State:
-        return _State(self.points.copy(), tuple(self.labels), tuple(self.ids), tuple(self.descriptions))
+    def _state(self) -> LandmarkState:
+        pts = self.points.copy()
+        pts.setflags(write=False)
+        return LandmarkState(pts, tuple(self.labels), tuple(self.ids), tuple(self.descriptions))
 
-    def _set(self, st: _State) -> None:
+    def snapshot(self) -> LandmarkState:
+        """The current landmarks as an immutable :class:`LandmarkState`."""
+        return self._state()
+
+    def attach(self, owner) -> LandmarkState:
+        """Record the edits in ``owner``'s history from now on (a Document: its
+        ``_landmark_step(name, after)`` records a step, its ``undo`` / ``redo`` and ``history``
+        serve :meth:`undo`, :meth:`redo` and the names); returns the current snapshot."""
+        self._owner = owner
+        self._undo.clear()
+        self._redo.clear()
+        return self._state()
+
+    def restore(self, state: LandmarkState, what: str) -> None:
+        """Show ``state`` (the owner's undo or redo); listeners hear ``what``."""
+        self._drag = None
+        self._set(state)
+        self._notify(what)
+
+    def mark_modified(self) -> None:
+        """Forget the saved state (recovered landmarks are unsaved work)."""
+        self._clean = None
+
+    def mark_saved(self, path: str | Path | None = None) -> None:
+        """The current landmarks are on disk (at ``path``, if given)."""
+        if path is not None:
+            self.path = Path(path)
+        self._clean = self._state()
+        self._notify("saved")
+
+    def _set(self, st: LandmarkState) -> None:
         self.points = np.array(st.points, dtype=np.float64).reshape(-1, 3)
         self.labels, self.ids, self.descriptions = list(st.labels), list(st.ids), list(st.descriptions)
 
@@ -80,9 +129,8 @@ class LandmarkLayer:
 
     @property
     def dirty(self) -> bool:
-        c = self._clean
-        return c is None or not (np.array_equal(c.points, self.points) and list(c.labels) == self.labels
-                                 and list(c.descriptions) == self.descriptions)
+        """True when the landmarks differ from the file they were read from or saved to."""
+        return not self._state().same_as(self._clean)
 
     def to_set(self) -> LandmarkSet:
         return LandmarkSet(self.points.copy(), tuple(self.labels), tuple(self.ids), tuple(self.descriptions),
@@ -92,10 +140,13 @@ class LandmarkLayer:
         for f in list(self.listeners):
             f(what)
 
-    def _record(self, name: str, before: _State) -> LandmarkStep:
+    def _record(self, name: str, before: LandmarkState) -> LandmarkStep:
         step = LandmarkStep(name, before, self._state())
-        self._undo.append(step)
-        self._redo.clear()
+        if self._owner is not None:
+            self._owner._landmark_step(name, step.after)
+        else:
+            self._undo.append(step)
+            self._redo.clear()
         self._notify("edit")
         return step
 
@@ -152,24 +203,32 @@ class LandmarkLayer:
             return None
         return self._record(f"Move landmark '{self.labels[i]}'", before)
 
-    # -- history --------------------------------------------------------------------------
+    # -- history (the owner's one history once attached) ---------------------------------
     @property
     def can_undo(self) -> bool:
-        return bool(self._undo)
+        return self._owner.history.can_undo if self._owner is not None else bool(self._undo)
 
     @property
     def can_redo(self) -> bool:
-        return bool(self._redo)
+        return self._owner.history.can_redo if self._owner is not None else bool(self._redo)
 
     @property
     def undo_name(self) -> str:
+        if self._owner is not None:
+            return self._owner.history.undo_name or ""
         return self._undo[-1].name if self._undo else ""
 
     @property
     def redo_name(self) -> str:
+        if self._owner is not None:
+            return self._owner.history.redo_name or ""
         return self._redo[-1].name if self._redo else ""
 
     def undo(self) -> str | None:
+        """Undo the last step (attached: the owner's last step, landmark or label edit)."""
+        if self._owner is not None:
+            step = self._owner.undo()
+            return step.name if step is not None else None
         if not self._undo:
             return None
         step = self._undo.pop()
@@ -179,6 +238,9 @@ class LandmarkLayer:
         return step.name
 
     def redo(self) -> str | None:
+        if self._owner is not None:
+            step = self._owner.redo()
+            return step.name if step is not None else None
         if not self._redo:
             return None
         step = self._redo.pop()
@@ -200,7 +262,5 @@ class LandmarkLayer:
         if target is None:
             raise AtlassegError("no landmark file name given")
         write_landmarks(self.to_set(), target, system=self.coordinate_system)
-        self.path = target
-        self._clean = self._state()
-        self._notify("saved")
+        self.mark_saved(target)
         return target

@@ -85,7 +85,7 @@ def test_place_drag_undo_rename_delete_save_reopen(window, qtbot, atlas_copy):
     assert len(layer) == 0
     win.redo_action.trigger()
     assert len(layer) == 1 and np.allclose(layer.points[0], first)
-    assert not doc.history.can_undo  # the landmark edits are not label edits
+    assert doc.history.undo_name == "Place landmark 'L1'"  # one history: the document's
 
     # rename in the table, delete, undo the delete
     panel = win.landmarks.panel
