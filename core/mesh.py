@@ -1,6 +1,9 @@
 """The labelled triangle surface: points, triangles, per-vertex labels and a label table.
 
-Label 0 always means *unlabelled*; it is never stored in a :class:`LabelTable`.
+Label 0 is the *not skull* class, named "other" (:data:`OTHER_NAME`): patient surface with
+no counterpart on the atlas (:mod:`atlasseg.core.labels.not_skull`), or not labelled (an
+erased vertex, an atlas vertex that is no donor). It is never stored in a
+:class:`LabelTable` (its ids are > 0), which names it through :meth:`LabelTable.name_of`.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ from atlasseg.core.errors import MeshValidationError
 from atlasseg.core.geometry import check_points
 
 UNLABELLED = 0
+#: the name of label 0, the not-skull class (reports, label tables' :meth:`LabelTable.name_of`)
+OTHER_NAME = "other"
 #: the longest label or landmark name a file may carry (characters)
 MAX_NAME_LENGTH = 256
 #: the largest coordinate magnitude a mesh file may hold (beyond it, float arithmetic on
@@ -154,7 +159,7 @@ class LabelTable:
 
     def name_of(self, label_id: int) -> str:
         if int(label_id) == UNLABELLED:
-            return "unlabelled"
+            return OTHER_NAME
         lab = self.get(label_id)
         return lab.name if lab is not None else f"label {int(label_id)}"
 

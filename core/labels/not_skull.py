@@ -39,12 +39,14 @@ from scipy.spatial import cKDTree
 from atlasseg.core.geometry import median_edge_length, robust_cutoff
 from atlasseg.core.graph import adjacency, vertex_areas
 from atlasseg.core.labels.transfer_params import NotSkullParams
+from atlasseg.core.mesh import OTHER_NAME, UNLABELLED
 from atlasseg.core.threads import kdtree_workers
 
-#: the label of patient surface that is not skull (kept in meshes, label maps, reports)
-OTHER = 0
-#: its name in label tables, colour tables and reports
-OTHER_NAME = "other"
+#: the label of patient surface that is not skull (kept in meshes, label maps, reports);
+#: its name is :data:`atlasseg.core.mesh.OTHER_NAME`
+OTHER = UNLABELLED
+__all__ = ["OTHER", "OTHER_NAME", "NotSkull", "far_cutoff", "far_components", "far_regions",
+           "not_skull_mask", "matching_mask"]
 
 
 @dataclass(frozen=True, eq=False)

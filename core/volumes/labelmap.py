@@ -28,7 +28,8 @@ def labelmap_from_surface(volume: Volume, mask: np.ndarray, mesh: LabelledMesh) 
     ----------
     volume : the scan (its grid is used; the values are not).
     mask : (nk, nj, ni) bool, the bone voxels.
-    mesh : labelled surface in the scan's LPS millimetres (unlabelled vertices are ignored).
+    mesh : labelled surface in the scan's LPS millimetres. A voxel nearest a vertex of
+        label 0 (the not-skull class "other": a holder, the table, a vertebra) stays 0.
 
     Returns
     -------
@@ -48,9 +49,9 @@ def labelmap_from_surface(volume: Volume, mask: np.ndarray, mesh: LabelledMesh) 
     # nearest neighbours in index space are nearest in mm only for isotropic voxels: query
     # in millimetres (the vertices go to the scan's axes once, the voxels need no rotation)
     m = volume.ijk_to_lps
-    local = (mesh.points[labelled] - m[:3, 3]) @ volume.direction  # mm along i, j, k
+    local = (mesh.points - m[:3, 3]) @ volume.direction  # mm along i, j, k
     tree = cKDTree(local)
-    labs = mesh.labels[labelled]
+    labs = mesh.labels
     flat = np.flatnonzero(mask.ravel())
     ni, nj, _ = volume.size
     res = out.reshape(-1)

@@ -40,7 +40,7 @@ def test_table_queries():
     assert table.colors.dtype == np.uint8 and table.colors.shape == (2, 3)
     assert 4 in table and 2 not in table and np.int32(1) in table
     assert table.get(4).name == "mandible" and table.get(2) is None
-    assert table.name_of(UNLABELLED) == "unlabelled"
+    assert table.name_of(UNLABELLED) == "other"  # the not-skull class
     assert table.name_of(9) == "label 9"
     assert table.next_id() == 5
     assert LabelTable().next_id() == 1

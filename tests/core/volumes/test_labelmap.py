@@ -46,15 +46,20 @@ def test_labelmap_takes_the_nearest_labelled_vertex_on_the_same_grid():
     surf = bone_surface(vol, threshold=0.0)
     lab = np.where(np.linalg.norm(surf.mesh.points - a, axis=1)
                    < np.linalg.norm(surf.mesh.points - b, axis=1), 1, 2)
-    lab[:5] = 0  # unlabelled vertices are never used
+    lab[:5] = 0  # "other" (not skull): the voxels nearest these vertices stay 0
     mesh = surf.mesh.with_labels(lab, LabelTable.default_for([1, 2]))
     lm = labelmap_from_surface(vol, surf.mask, mesh)
     assert lm.same_grid(vol) and lm.array.dtype == np.uint8
-    assert np.array_equal(lm.array > 0, surf.mask)
+    assert not (lm.array[~surf.mask]).any()
     nk, nj, ni = vol.array.shape
     k, j, i = np.nonzero(surf.mask)
     world = vol.world(np.stack([i, j, k], axis=1))
     expect = np.where(np.linalg.norm(world - a, axis=1) < np.linalg.norm(world - b, axis=1), 1, 2)
+    from scipy.spatial import cKDTree
+
+    other = cKDTree(mesh.points).query(world)[1] < 5
+    assert other.any() and not other.all()
+    expect[other] = 0
     assert np.array_equal(lm.array[surf.mask], expect)
     with pytest.raises(VolumeError, match="no labelled vertex"):
         labelmap_from_surface(vol, surf.mask, surf.mesh)
