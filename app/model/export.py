@@ -19,14 +19,24 @@ from atlasseg.core.errors import MeshWriteError
 from atlasseg.core.io import write_mesh, write_text_atomic
 from atlasseg.core.mesh import LabelledMesh
 from atlasseg.core.runs.evaluate import Evaluation
-from atlasseg.core.runs.outputs import face_labels, label_part, safe_name, write_label_parts  # noqa: F401
+from atlasseg.core.runs.output_guard import check_outputs, inputs_of
+from atlasseg.core.runs.outputs import (  # noqa: F401
+    face_labels,
+    label_part,
+    part_file_names,
+    safe_name,
+    write_label_parts,
+)
 
 
-def save_result(mesh: LabelledMesh, path: str | Path) -> list[Path]:
-    """Write the labelled patient (VTP/PLY/VTK) and its Slicer colour table beside it."""
+def save_result(mesh: LabelledMesh, path: str | Path, *, inputs=()) -> list[Path]:
+    """Write the labelled patient (VTP/PLY/VTK) and its Slicer colour table beside it;
+    refused (OutputCollision) when either lands on one of the run's ``inputs`` (paths, with
+    the files read beside them)."""
     path = Path(path)
     if path.suffix.lower() not in (".vtp", ".ply", ".vtk"):
         raise MeshWriteError(f"cannot write {path}: save a result as .vtp, .ply or .vtk")
+    check_outputs(inputs_of(*inputs), [("result", path), ("colour table", path.with_suffix(".ctbl"))])
     write_mesh(mesh, path, color_table=True)
     out = [path]
     if len(mesh.table):
@@ -34,12 +44,14 @@ def save_result(mesh: LabelledMesh, path: str | Path) -> list[Path]:
     return out
 
 
-def export_label_stls(mesh: LabelledMesh, directory: str | Path, *, prefix: str = "") -> dict[int, Path]:
+def export_label_stls(mesh: LabelledMesh, directory: str | Path, *, prefix: str = "",
+                      inputs=()) -> dict[int, Path]:
     """One binary STL per label owning faces, named ``<prefix><id>_<name>.stl``
     into an existing ``directory`` (:func:`atlasseg.core.runs.outputs.write_label_parts`).
     Returns {label id: path}."""
     if not Path(directory).is_dir():
         raise MeshWriteError(f"cannot export to {directory}: not a directory")
+    check_outputs(inputs_of(*inputs), [("STL", Path(directory) / n) for n in part_file_names([mesh], prefix)])
     return write_label_parts(mesh, directory, prefix=prefix)
 
 
@@ -78,9 +90,10 @@ def report_csv(mesh: LabelledMesh, evaluation: Evaluation | None = None) -> str:
 
 
 def write_report(path: str | Path, mesh: LabelledMesh, base_report: dict[str, Any] | None = None,
-                 evaluation: Evaluation | None = None, **extra: Any) -> Path:
+                 evaluation: Evaluation | None = None, *, inputs=(), **extra: Any) -> Path:
     """Write the report as JSON (``.json``) or the per-label table as CSV (``.csv``)."""
     path = Path(path)
+    check_outputs(inputs_of(*inputs), [("report", path)])
     suffix = path.suffix.lower()
     if suffix == ".json":
         text = json.dumps(report_dict(mesh, base_report, evaluation, **extra), indent=2, ensure_ascii=False) + "\n"

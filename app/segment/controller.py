@@ -358,7 +358,7 @@ class SegmentController(QtCore.QObject):
         return mesh
 
     def save_result(self, path: str | Path) -> list[Path]:
-        paths = export.save_result(self._need_result(), path)
+        paths = export.save_result(self._need_result(), path, inputs=self.input_files())
         if self.document is not None:
             self.document.path = Path(path)
             self.document.name = Path(path).name
@@ -366,7 +366,7 @@ class SegmentController(QtCore.QObject):
         return paths
 
     def export_stls(self, directory: str | Path, prefix: str = "") -> dict[int, Path]:
-        return export.export_label_stls(self._need_result(), directory, prefix=prefix)
+        return export.export_label_stls(self._need_result(), directory, prefix=prefix, inputs=self.input_files())
 
     def write_report(self, path: str | Path) -> Path:
         mesh = self._need_result()
@@ -375,7 +375,12 @@ class SegmentController(QtCore.QObject):
         if self.run is not None:
             extra = {"atlas": self.run.atlas_name, "patient_file": self.run.patient_name,
                      "corrected_vertices": int(np.count_nonzero(mesh.labels != self.run.result.mesh.labels))}
-        return export.write_report(path, mesh, base, self.evaluation, **extra)
+        return export.write_report(path, mesh, base, self.evaluation, inputs=self.input_files(), **extra)
+
+    def input_files(self) -> list[Path]:
+        """The files the run reads (atlases, patient, ground truth): no export may land on them."""
+        return [Path(p) for p in (self.atlas_path, *self.extra_atlases, self.patient_path, self.truth_path)
+                if p is not None]
 
     def write_labelmap(self, path: str | Path) -> Path:
         """The (corrected) labels on the scan's voxel grid (``.seg.nrrd``, ``.nii.gz``, ``.nrrd``;
@@ -388,6 +393,12 @@ class SegmentController(QtCore.QObject):
             raise AtlassegError("the patient of this result is not a scan: a label map needs a scan "
                                 "(File ▸ Open a .nii/.nrrd/.mha or a DICOM folder as the patient)")
         check_labelmap_output(path)
+        from atlasseg.core.runs.output_guard import check_outputs, inputs_of
+        from atlasseg.core.volumes.labelmap_files import labelmap_sidecar
+
+        side = labelmap_sidecar(path)
+        check_outputs(inputs_of(*self.input_files()),
+                      [("label map", path)] + ([("label map colour table", side)] if side else []))
         write_scan_labelmap(self.run.scan, mesh, path)
         return Path(path)
 

@@ -104,11 +104,14 @@ def _cmd_segment(args) -> int:
     atlas_paths = atlas_paths or expand_atlases(args.atlas)
     if args.per_label_stl:
         check_parts_folder(args.per_label_stl)
+    if args.stages_dir:
+        check_folder(args.stages_dir, "--stages-dir")
     atlases, notes = _read_atlases(args, atlas_paths, atlas_read)
     anchors = atlases[0][2]
     landmarks_out = args.landmarks_out or (landmarks_output_path(args.output) if anchors else None)
     if landmarks_out:
         check_landmarks_out(landmarks_out, anchors)
+    check_paths(args, atlas_paths, [a[1] for a in atlases], landmarks_out)
     printer = ProgressPrinter(enabled=not args.quiet)
     if patient_read:
         (patient, geometry), scan = patient_read.result(), None
@@ -221,6 +224,46 @@ def _print_summary(result, output, landmarks_out, n_atlases: int) -> None:
     else:
         print(f"{head}ICP rms {result.rigid.rms:.4g} scale {result.rigid.scale:.4f}; "
               f"total {result.timings.get('total', 0):.2f} s")
+
+
+def check_paths(args, atlas_paths, atlases, landmarks_out) -> None:
+    """Refuse, before any work, an output that lands on an input of the run (every atlas and
+    its sidecars, the patient and its sidecars or DICOM files, ``--landmarks``, ``--config``)
+    or on another output (:func:`atlasseg.core.runs.output_guard.check_outputs`)."""
+    from pathlib import Path
+
+    from atlasseg.core.runs.output_guard import check_outputs, inputs_of
+    from atlasseg.core.runs.outputs import part_file_names
+    from atlasseg.core.runs.render import STAGE_FILES
+    from atlasseg.core.volumes.labelmap_files import labelmap_sidecar
+
+    inputs = inputs_of(*atlas_paths, args.patient, args.landmarks, args.config)
+    out = Path(args.output)
+    outputs = [("mesh", out), ("colour table", out.with_suffix(".ctbl")), ("report", args.report),
+               ("landmarks", landmarks_out), ("--save-config", args.save_config)]
+    if args.labelmap:
+        outputs += [("label map", args.labelmap), ("label map colour table", labelmap_sidecar(args.labelmap))]
+    if args.stages_dir:
+        outputs += [("stage", Path(args.stages_dir) / name) for name, _ in STAGE_FILES]
+    if args.per_label_stl:
+        outputs += [("per-label STL", Path(args.per_label_stl) / name) for name in part_file_names(atlases)]
+    check_outputs(inputs, [(what, p) for what, p in outputs if p is not None])
+
+
+def check_folder(path, option: str) -> None:
+    """Refuse, before any work, an output folder (made with its parents if needed) that
+    cannot be made or written: the mesh is not written first only to fail there."""
+    from pathlib import Path
+
+    from atlasseg.core.errors import AtlassegError
+    from atlasseg.core.io import check_writable
+
+    folder = Path(path)
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise AtlassegError(f"{option} {path}: {folder} is not a folder")
+    check_writable(folder / "patient_final.vtp")
 
 
 def check_landmarks_out(path, anchors) -> None:

@@ -69,21 +69,22 @@ def _cmd_validate(args) -> int:
         raise AtlassegError("--atlases must be 0 (off) or at least 2")
     if not args.atlas_deform >= 0:
         raise AtlassegError("--atlas-deform must be >= 0")
+    specs = default_specs(args.cases, deform=args.deform, noise=args.noise, scale_range=(lo, hi),
+                          missing=missing, patient_points=args.patient_points, seed=args.seed)
+    _check_paths(args, specs)
     atlas = read_mesh(args.atlas, require_labels=True)
     from atlasseg.core.landmarks import atlas_anchors
     from atlasseg.core.runs.validate import perturbed_atlases
 
     anchors = atlas_anchors(atlas, args.atlas, args.landmarks)
     others = perturbed_atlases(atlas, args.atlases, args.atlas_deform, seed=args.seed + 1000)
-    specs = default_specs(args.cases, deform=args.deform, noise=args.noise, scale_range=(lo, hi),
-                          missing=missing, patient_points=args.patient_points, seed=args.seed)
     if args.save_cases:
         Path(args.save_cases).mkdir(parents=True, exist_ok=True)
         for spec in specs:
             case = make_case(atlas, spec)
-            write_mesh(case.patient, Path(args.save_cases) / f"case{spec.seed}.vtp")
-            write_mesh(case.patient.with_labels(case.truth, atlas.table),
-                       Path(args.save_cases) / f"case{spec.seed}_truth.vtp")
+            patient_path, truth_path = _case_files(args.save_cases, spec)
+            write_mesh(case.patient, patient_path)
+            write_mesh(case.patient.with_labels(case.truth, atlas.table), truth_path)
     scores = []
     printer = ProgressPrinter()
     from atlasseg.core.labels.groups import atlas_groups
@@ -103,3 +104,21 @@ def _cmd_validate(args) -> int:
     if args.json:
         write_text_atomic(args.json, json.dumps(scores_to_json(scores), indent=2) + "\n")
     return 0
+
+
+def _case_files(folder, spec) -> tuple[Path, Path]:
+    """The ``--save-cases`` files of one case: its patient and its truth."""
+    return Path(folder) / f"case{spec.seed}.vtp", Path(folder) / f"case{spec.seed}_truth.vtp"
+
+
+def _check_paths(args, specs) -> None:
+    """Refuse, before any work, an output (``--json``, the ``--save-cases`` files) that lands
+    on an input (the atlas and its sidecars, ``--landmarks``, ``--params``) or on another."""
+    from atlasseg.core.runs.output_guard import check_outputs, inputs_of
+
+    outputs = [("--json", args.json)] if args.json else []
+    if args.save_cases:
+        for spec in specs:
+            patient_path, truth_path = _case_files(args.save_cases, spec)
+            outputs += [("saved case", patient_path), ("saved truth", truth_path)]
+    check_outputs(inputs_of(args.atlas, args.landmarks, args.params), outputs)

@@ -48,6 +48,7 @@ from atlasseg.core.runs.batch_cases import (  # noqa: F401  (Case, largest_first
     BatchResult,
     Case,
     CaseOutcome,
+    check_case_paths,
     done_report,
     fingerprint,
     largest_first,
@@ -177,11 +178,14 @@ def _prepare(atlas_path, patients, outdir, params, workers, plan: dict | None = 
     label_names = [(lab.id, lab.name) for lab in atlas.table]
     if outdir.exists() and not outdir.is_dir():
         raise AtlassegError(f"cannot write to {outdir}: it is not a directory")
+    cases = plan_cases(patients, outdir, **(plan or {}))
+    from atlasseg.core.runs.outputs import part_file_names
+
+    check_case_paths(atlas_path, cases, outdir, part_file_names([atlas]))  # inputs are sacred
     try:
         outdir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise AtlassegError(f"cannot create {outdir}: {exc.strerror or exc}") from None
-    cases = plan_cases(patients, outdir, **(plan or {}))
     check_writable(outdir / SUMMARY_NAME)
     return _Run(atlas, atlas_path, atlas_fp, label_names, outdir, cases, params,
                 params.config_hash())

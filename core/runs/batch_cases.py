@@ -138,6 +138,41 @@ def plan_cases(patients: Sequence[str | os.PathLike], outdir: str | os.PathLike,
     return list(seen.values())
 
 
+def case_outputs(case: Case, part_names: Sequence[str] = ()) -> list[tuple[str, Path]]:
+    """(what, path) of every file a case writes or, when it fails, removes: its mesh and
+    colour table, report, landmarks, label map (and its colour table) and per-label STLs
+    (``part_names`` in its parts folder)."""
+    from atlasseg.core.landmarks import landmarks_output_path
+
+    name = case.name
+    out = [(f"{name} mesh", case.output), (f"{name} colour table", case.output.with_suffix(".ctbl")),
+           (f"{name} report", case.report)]
+    if case.labelmap is not None:
+        from atlasseg.core.volumes.labelmap_files import labelmap_sidecar
+
+        out.append((f"{name} label map", case.labelmap))
+        side = labelmap_sidecar(case.labelmap)
+        if side is not None:
+            out.append((f"{name} label map colour table", side))
+    out.append((f"{name} landmarks", landmarks_output_path(case.output)))
+    if case.parts is not None:
+        out.append((f"{name} per-label STL folder", case.parts))
+        out += [(f"{name} per-label STL", case.parts / n) for n in part_names]
+    return out
+
+
+def check_case_paths(atlas_path, cases: Sequence[Case], outdir: Path, part_names: Sequence[str] = ()) -> None:
+    """Refuse, before any case runs, an output of any case (or the summary, the montage)
+    that lands on the atlas, on any case's input (with the files read beside them) or on
+    another output (:func:`atlasseg.core.runs.output_guard.check_outputs`)."""
+    from atlasseg.core.runs.output_guard import check_outputs, inputs_of
+
+    inputs = inputs_of(atlas_path, *(c.patient for c in cases))
+    outputs = [item for c in cases for item in case_outputs(c, part_names)]
+    outputs += [("summary", outdir / SUMMARY_NAME), ("montage", outdir / MONTAGE_NAME)]
+    check_outputs(inputs, outputs)
+
+
 def read_report(path: str | os.PathLike) -> dict | None:
     """The JSON report at ``path``, or None if it is missing or unreadable."""
     try:

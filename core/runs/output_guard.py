@@ -7,7 +7,8 @@ links (same device and inode) and, on a case-insensitive file system, a differen
 
 What a run reads is more than the files named on the command line: :func:`read_with` adds
 the files read beside them (a mesh's ``.ctbl`` colour table, the atlas's ``.mrk.json``
-landmarks, a label map's ``.ctbl``, every file of a DICOM folder, a MetaImage's data file).
+landmarks and ``.groups.json`` structure groups, a label map's ``.ctbl``, every file of a
+DICOM folder, a MetaImage's data file).
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ from pathlib import Path
 
 from atlasseg.core.errors import AtlassegError
 
-#: sidecar suffixes read beside a mesh or a label map
-_SIDECARS = (".ctbl", ".txt", ".mrk.json")
+#: sidecar suffixes read beside a mesh or a label map (colour tables, landmarks, an atlas's
+#: structure groups)
+_SIDECARS = (".ctbl", ".txt", ".mrk.json", ".groups.json")
 #: the most files of one input folder (a DICOM series) checked one by one
 _MAX_FOLDER_FILES = 200_000
 
@@ -30,7 +32,7 @@ class OutputCollision(AtlassegError, ValueError):
 
 def _stem(path: Path) -> str:
     name = path.name
-    for ext in (".seg.nrrd", ".nii.gz", ".mrk.json"):
+    for ext in (".seg.nrrd", ".nii.gz", ".mrk.json", ".groups.json"):
         if name.lower().endswith(ext):
             return name[: -len(ext)]
     return path.stem
@@ -48,8 +50,8 @@ def read_with(path: str | os.PathLike) -> list[Path]:
     -------
     list of Path
         The path itself, the sidecars beside it that exist (``<stem>.ctbl``, ``.txt``,
-        ``.mrk.json``, the ``.raw``/``.zraw`` of a ``.mhd``) and, for a folder, every file in
-        it (a DICOM series).
+        ``.mrk.json``, ``.groups.json``, the ``.raw``/``.zraw`` of a ``.mhd``) and, for a
+        folder, every file in it (a DICOM series).
     """
     p = Path(path)
     out = [p]
@@ -66,6 +68,15 @@ def read_with(path: str | os.PathLike) -> list[Path]:
             out.append(cand)
     if p.suffix.lower() == ".mhd":
         out.extend(_metaimage_data(p))
+    return out
+
+
+def inputs_of(*paths: str | os.PathLike | None) -> list[Path]:
+    """Every file read with each of ``paths`` (:func:`read_with`); None entries are skipped."""
+    out: list[Path] = []
+    for p in paths:
+        if p is not None:
+            out.extend(read_with(p))
     return out
 
 
@@ -132,6 +143,9 @@ def check_outputs(inputs: Iterable[str | os.PathLike], outputs: Sequence[tuple[s
     ------
     OutputCollision
         One line naming the output and the input (or the other output) it would replace.
+
+    The outputs are noted as planned (:func:`atlasseg.core.io.written.note_planned`), so the
+    message of a run that fails later names those it did not write.
     """
     ins = [Path(p) for p in inputs]
     in_keys: dict[str, Path] = {}
@@ -152,3 +166,6 @@ def check_outputs(inputs: Iterable[str | os.PathLike], outputs: Sequence[tuple[s
             raise OutputCollision(f"the {what} output {out} and the {other_what} output {other} "
                                   "are the same file; give them different names")
         seen[k] = (what, out)
+    from atlasseg.core.io.written import note_planned
+
+    note_planned([out for _, out in seen.values()])  # a failed run's message names what was not written

@@ -120,6 +120,17 @@ def safe_name(text: str) -> str:
     return s[:60] or "label"
 
 
+def part_file_name(label_id: int, name: str, prefix: str = "") -> str:
+    """The file name of one label's STL: ``<prefix><id>_<name>.stl`` (the id on 2 digits)."""
+    return f"{prefix}{label_id:02d}_{safe_name(name)}.stl"
+
+
+def part_file_names(meshes, prefix: str = "") -> list[str]:
+    """Every per-label STL name the labels of the ``meshes``' tables can give (a superset of
+    what :func:`write_label_parts` writes for a result labelled from them)."""
+    return sorted({part_file_name(lab.id, lab.name, prefix) for m in meshes for lab in m.table if lab.id != 0})
+
+
 def write_label_parts(mesh: LabelledMesh, folder, *, prefix: str = "") -> dict[int, Path]:
     """One binary STL per label owning faces of ``mesh``, ``<prefix><id>_<name>.stl`` in
     ``folder`` (made if missing, not its parents), each written atomically.
@@ -137,7 +148,7 @@ def write_label_parts(mesh: LabelledMesh, folder, *, prefix: str = "") -> dict[i
         raise MeshWriteError(f"cannot export to {folder}: not a directory")
     flabels = face_labels(mesh.faces, mesh.labels)
     ids = [int(i) for i in np.unique(flabels) if i != 0]
-    paths = {lid: folder / f"{prefix}{lid:02d}_{safe_name(mesh.table.name_of(lid))}.stl" for lid in ids}
+    paths = {lid: folder / part_file_name(lid, mesh.table.name_of(lid), prefix) for lid in ids}
     if not folder.exists():
         check_writable(folder)
         try:
