@@ -30,6 +30,25 @@ def error_line(exc: BaseException) -> tuple[str, int]:
     return text, EXIT_INTERRUPTED if isinstance(exc, KeyboardInterrupt) else EXIT_ERROR
 
 
+def failure_line(exc: BaseException, written) -> tuple[str, int]:
+    """:func:`error_line` of a failed run, with what it wrote and did not write.
+
+    Parameters
+    ----------
+    exc : the exception that ended the run
+    written : atlasseg.core.io.written.Written
+        The run's planned outputs and the files it renamed into place: the line says
+        "wrote ...; not written: ..." when some were renamed, "nothing was written" when the
+        run was interrupted or failed after its outputs were checked, and nothing more for a
+        refusal before any work.
+    """
+    text, code = error_line(exc)
+    if isinstance(exc, KeyboardInterrupt):
+        text = "interrupted"
+    done = written.describe(started=isinstance(exc, KeyboardInterrupt))
+    return (f"{text}; {done}" if done else text), code
+
+
 # ---------------------------------------------------------------------------------------
 # progress on stderr
 # ---------------------------------------------------------------------------------------

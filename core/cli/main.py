@@ -20,7 +20,7 @@ from atlasseg.core.cli import (
     validate,
     volume,
 )
-from atlasseg.core.cli.common import error_line
+from atlasseg.core.cli.common import failure_line
 from atlasseg.core.errors import AtlassegError
 
 COMMANDS = [info.add_parser, parts.add_parser, segment.add_parser, evaluate.add_parser, landmarks.add_parser,
@@ -57,11 +57,14 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np  # here, not at the top: building the parser (--help) needs no numerics
 
     np.seterr(all="ignore")
-    try:
-        return int(args.func(args) or 0)
-    except (AtlassegError, KeyboardInterrupt, MemoryError, OSError) as exc:
-        line, code = error_line(exc)
-        prefix = "atlasseg: " if isinstance(exc, KeyboardInterrupt) else "atlasseg: error: "
-        print(prefix + line, file=sys.stderr)
-        return code
+    from atlasseg.core.io.written import recording
+
+    with recording() as written:
+        try:
+            return int(args.func(args) or 0)
+        except (AtlassegError, KeyboardInterrupt, MemoryError, OSError) as exc:
+            line, code = failure_line(exc, written)
+            prefix = "atlasseg: " if isinstance(exc, KeyboardInterrupt) else "atlasseg: error: "
+            print(prefix + line, file=sys.stderr)
+            return code
 

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 from atlasseg.core.errors import MeshReadError, MeshWriteError
+from atlasseg.core.io.written import note_renamed
 
 #: when this process started writing (the import of this module precedes its first write):
 #: a temporary file older than this is not one of ours
@@ -177,6 +178,7 @@ def atomic_write(path: str | os.PathLike, *, check: Callable[[Path], None] | Non
         except OSError:
             pass
         os.replace(tmp_path, path)
+        note_renamed(path)  # what a failed run's message names as written
     except BaseException:
         with contextlib.suppress(OSError):
             tmp_path.unlink()
