@@ -87,7 +87,10 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict,
                 worker["atlas_loads"] = _ATLAS_LOADS
             patient, scan = _read_patient(case)
             anchors, lm_path = _case_anchors(atlas, atlas_path, case)
-            result = segment(atlas, patient, params, on_event=_cancel_check(cancel), landmarks=anchors)
+            from atlasseg.core.labels.groups import atlas_groups
+
+            result = segment(atlas, patient, params, on_event=_cancel_check(cancel), landmarks=anchors,
+                             groups=atlas_groups(atlas, atlas_path))
             lm = (anchors, result.landmarks) if anchors is not None else None
         report = _ok_report(result, atlas_path, case, scan, lm, lm_path, caught)
         report["inputs"] = {"atlas": atlas_fp, "patient": patient_fp}
