@@ -4,8 +4,11 @@ undoable and saved beside the atlas; the transferred landmarks on a result, with
 The edits themselves are :class:`app.model.landmarks.LandmarkLayer` calls (Qt-free).
 :class:`LandmarkTool` turns mouse events on the 3-D view into layer edits while the
 *Landmark* tool is chosen: a click on the surface places a landmark at the picked surface
-point; a press near a landmark (on screen) drags it along the surface, one undo step per
-drag. :class:`LandmarksPanel` is the dock: the table (label, position and, with a truth
+point; a press near a landmark (on screen) that is visible there drags it along the surface,
+one undo step per drag. Whether a landmark is visible is a ray cast (:class:`Occlusion`): from
+the eye to the landmark, through the drawn faces of its mesh. Hidden landmarks are drawn faded
+and without their names; the toolbar's *Landmarks* toggle shows or hides them all.
+:class:`LandmarksPanel` is the dock: the table (label, position and, with a truth
 file, the error), Rename by editing the label cell, Delete, Save, Load truth.
 :func:`install` wires them into the main window.
 """
@@ -19,6 +22,7 @@ import numpy as np
 from PySide6 import QtCore, QtWidgets
 
 from atlasseg.app.model.landmarks import LandmarkLayer
+from atlasseg.app.model.units import diagonal
 from atlasseg.core.errors import AtlassegError
 from atlasseg.core.io.markups import LandmarkSet
 
@@ -27,7 +31,81 @@ GRAB_PX = 10.0
 CLICK_SLOP = 4
 ATLAS_MARKERS = "landmarks:atlas"
 RESULT_MARKERS = "landmarks:result"
+HIDDEN_SUFFIX = ":hidden"  # the markers of the landmarks behind the surface (faded, no names)
+HIDDEN_COLOR = (0.55, 0.52, 0.42)
+#: a surface closer than this fraction of the mesh diagonal to a landmark does not hide it
+#: (the landmark's own neighbourhood, a landmark slightly under a decimated surface)
+OCCLUSION_MARGIN = 0.01
+VISIBILITY_DELAY_MS = 60  # after the camera moved: which landmarks are hidden, once
 LANDMARK_FILTER = "3D Slicer markups (*.mrk.json);;Slicer fiducials (*.fcsv);;CSV (*.csv)"
+
+
+class Occlusion:
+    """Ray casts against the drawn faces of a document's mesh (a VTK cell locator, rebuilt
+    only when the mesh or its hidden labels change)."""
+
+    def __init__(self) -> None:
+        self._key = None
+        self._locator = None
+        self.diagonal = 1.0
+
+    def _locator_for(self, doc):
+        from vtkmodules.util.numpy_support import numpy_to_vtk
+        from vtkmodules.vtkCommonCore import vtkIdTypeArray, vtkPoints
+        from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData, vtkStaticCellLocator
+
+        faces = doc.faces
+        key = (id(doc), len(faces), None)
+        if doc.view.hidden:
+            keep = ~np.isin(doc.labels, list(doc.view.hidden))[faces].any(axis=1)
+            faces = faces[keep]
+            key = (id(doc), len(faces), hash(np.packbits(keep).tobytes()))
+        if key != self._key:
+            pts = vtkPoints()
+            pts.SetData(numpy_to_vtk(np.ascontiguousarray(doc.points, dtype=np.float64), deep=True))
+            id_type = vtkIdTypeArray().GetDataType()
+            cells = vtkCellArray()
+            cells.SetData(numpy_to_vtk(np.arange(0, 3 * len(faces) + 1, 3, dtype=np.int64), deep=True,
+                                       array_type=id_type),
+                          numpy_to_vtk(np.ascontiguousarray(faces, dtype=np.int64).ravel(), deep=True,
+                                       array_type=id_type))
+            poly = vtkPolyData()
+            poly.SetPoints(pts)
+            poly.SetPolys(cells)
+            loc = vtkStaticCellLocator()
+            loc.SetDataSet(poly)
+            loc.BuildLocator()
+            self._key, self._locator, self._poly = key, loc, poly
+            self.diagonal = diagonal(doc.points)
+        return self._locator
+
+    def visible(self, doc, points: np.ndarray, eye: np.ndarray | None, direction: np.ndarray) -> np.ndarray:
+        """(k,) bool: no drawn face of ``doc``'s mesh lies between each of ``points`` (k, 3)
+        and the eye, short of :data:`OCCLUSION_MARGIN` of the diagonal before the point.
+
+        ``eye`` (3,) is the camera position (perspective) or None for a parallel projection
+        along the unit ``direction`` (3,), all in the mesh's frame.
+        """
+        from vtkmodules.vtkCommonCore import mutable
+
+        pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        out = np.ones(len(pts), dtype=bool)
+        if not len(pts) or not len(doc.faces):
+            return out
+        loc = self._locator_for(doc)
+        diag = self.diagonal
+        margin = OCCLUSION_MARGIN * diag
+        for i, p in enumerate(pts):
+            a = eye if eye is not None else p - direction * 2.0 * diag
+            ray = p - a
+            length = float(np.linalg.norm(ray))
+            if length <= margin:
+                continue
+            b = p - ray / length * margin
+            t, sub, cell = mutable(0.0), mutable(0), mutable(0)
+            x, pc = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+            out[i] = not loc.IntersectWithLine(a, b, 0.0, t, x, pc, sub, cell)
+        return out
 
 
 class LandmarkTool(QtCore.QObject):
@@ -41,10 +119,13 @@ class LandmarkTool(QtCore.QObject):
     placed = QtCore.Signal(int)
     status = QtCore.Signal(str)
 
-    def __init__(self, window, layer_for: Callable[[str], LandmarkLayer | None]) -> None:
+    def __init__(self, window, layer_for: Callable[[str], LandmarkLayer | None],
+                 visible: Callable[[str, np.ndarray], np.ndarray], shown: Callable[[], bool]) -> None:
         super().__init__(window)
         self.window = window
         self.layer_for = layer_for
+        self.visible = visible
+        self.shown = shown
         self._press: QtCore.QPointF | None = None
         self._drag: tuple[str, int] | None = None
         window.viewport.widget.installEventFilter(self)
@@ -59,24 +140,36 @@ class LandmarkTool(QtCore.QObject):
         return key, layer
 
     def grab(self, x: float, y: float) -> int | None:
-        """The landmark of the active layer projecting within :data:`GRAB_PX` of (x, y)."""
+        """The nearest landmark of the active layer that projects within :data:`GRAB_PX` of
+        (x, y) and is visible there (none behind the surface); None if there is none."""
         key, layer = self._layer()
         vp = self.window.viewport
-        if layer is None or not len(layer) or not vp.has(key):
+        if layer is None or not len(layer) or not vp.has(key) or not self.shown():
             return None
         d = vp.world_to_display(key, layer.points)
         ratio = vp.plotter.devicePixelRatioF()
         h = vp.plotter.render_window.GetSize()[1]
         xy = np.c_[d[:, 0] / ratio, (h - 1 - d[:, 1]) / ratio]
         dist = np.hypot(xy[:, 0] - x, xy[:, 1] - y)
-        i = int(np.argmin(dist))
-        return i if dist[i] <= GRAB_PX else None
+        near = np.flatnonzero((dist <= GRAB_PX) & (d[:, 2] > 0) & (d[:, 2] < 1))
+        if not len(near):
+            return None
+        near = near[np.argsort(dist[near], kind="stable")]
+        seen = near[self.visible(key, layer.points[near])]
+        if not len(seen):
+            self.status.emit(f"'{layer.labels[near[0]]}' is behind the surface here: turn the view to move it")
+            return None
+        return int(seen[0])
 
     def place(self, x: float, y: float) -> int | None:
-        """Place a landmark at the surface point under (x, y) on the active layer's mesh."""
+        """Place a landmark at the surface point under (x, y) on the active layer's mesh;
+        when nothing is placed, the status bar says why."""
         key, layer = self._layer()
         if layer is None:
             self.status.emit("landmarks go on the atlas: make the atlas the edited mesh")
+            return None
+        if not self.shown():
+            self.status.emit("landmarks are hidden: show them (toolbar ▸ Landmarks) to place one")
             return None
         pick = self.window.viewport.pick(x, y)
         if pick is None or pick.key != key:
@@ -225,7 +318,20 @@ class Landmarks(QtCore.QObject):
         self.panel = LandmarksPanel()
         window.add_dock("landmarks", "Landmarks", self.panel, QtCore.Qt.DockWidgetArea.RightDockWidgetArea,
                         has_content=window.has_document)
-        self.tool = LandmarkTool(window, self.layer_for)
+        self.occlusion = Occlusion()
+        self.shown = True
+        self._hidden_now: dict[str, np.ndarray] = {}  # marker set -> the hidden mask drawn
+        self.tool = LandmarkTool(window, self.layer_for, self.visible, lambda: self.shown)
+        self.toggle_action = window.add_action(
+            window.menu("&View"), "Landmarks", self.set_shown, toolbar=True, checkable=True,
+            tip="Show or hide the landmarks and their names")
+        self.toggle_action.setChecked(True)
+        self._vis_timer = QtCore.QTimer(self)
+        self._vis_timer.setSingleShot(True)
+        self._vis_timer.setInterval(VISIBILITY_DELAY_MS)
+        self._vis_timer.timeout.connect(self.update_visibility)
+        self._camera_mtime = -1
+        window.viewport.plotter.renderer.AddObserver("EndEvent", self._after_render)
         self.tool.status.connect(lambda m: window.statusBar().showMessage(m, 4000))
         self.panel.rename_requested.connect(lambda i, t: self.atlas.rename(i, t) or self.refresh())
         self.panel.delete_requested.connect(lambda i: self.atlas.delete(i))
@@ -253,12 +359,79 @@ class Landmarks(QtCore.QObject):
             self.refresh()
             self.window._update_title()
 
-    def draw_atlas(self, *, render: bool = True) -> None:
+    # -- visibility -------------------------------------------------------------------------
+    def visible(self, key: str, points: np.ndarray) -> np.ndarray:
+        """(k,) bool: which of ``points`` (k, 3, mesh ``key``'s frame) the eye sees (no drawn
+        face of that mesh in front; :class:`Occlusion`)."""
         vp = self.window.viewport
-        if "atlas" not in self.window.documents or not vp.has("atlas"):
-            vp.remove_markers(ATLAS_MARKERS, render=render)
+        doc = self.window.documents.get(key)
+        if doc is None or not vp.has(key):
+            return np.ones(len(points), dtype=bool)
+        eye = None if vp.is_parallel() else vp.camera_position(key)
+        return self.occlusion.visible(doc, points, eye, vp.view_direction())
+
+    def set_shown(self, shown: bool) -> None:
+        """Show or hide every landmark and its name (the toolbar's *Landmarks* toggle)."""
+        self.shown = bool(shown)
+        if self.toggle_action.isChecked() != self.shown:
+            self.toggle_action.setChecked(self.shown)
+        self.draw_atlas(render=False)
+        self.draw_result(render=False)
+        self.window.viewport.render()
+
+    def _after_render(self, *_args) -> None:
+        """After a render: if the camera moved, find the hidden landmarks again (soon, once)."""
+        vp = self.window.viewport
+        if vp._closed or not self._hidden_now:
             return
-        vp.show_markers(ATLAS_MARKERS, "atlas", self.atlas.points, self.atlas.labels, render=render)
+        mtime = vp.camera.GetMTime()
+        if mtime != self._camera_mtime:
+            self._camera_mtime = mtime
+            self._vis_timer.start()
+
+    def update_visibility(self) -> None:
+        """Redraw the markers whose hidden set changed since they were drawn (one render)."""
+        if self.window.viewport._closed:
+            return
+        changed = False
+        if ATLAS_MARKERS in self._hidden_now and len(self.atlas):
+            if not np.array_equal(self._hidden_now[ATLAS_MARKERS], ~self.visible("atlas", self.atlas.points)):
+                self.draw_atlas(render=False)
+                changed = True
+        lm = self.result_landmarks()
+        if RESULT_MARKERS in self._hidden_now and lm is not None:
+            if not np.array_equal(self._hidden_now[RESULT_MARKERS], ~self.visible("result", lm.landmarks.points)):
+                self.draw_result(render=False)
+                changed = True
+        if changed:
+            self.window.viewport.render()
+
+    def _draw(self, name: str, key: str, points, labels, *, render: bool, **style) -> None:
+        """The visible landmarks with their names, the hidden ones faded without names."""
+        vp = self.window.viewport
+        if not self.shown or not vp.has(key):
+            self._hidden_now.pop(name, None)
+            vp.remove_markers(name + HIDDEN_SUFFIX, render=False)
+            vp.remove_markers(name, render=render)
+            return
+        pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        hidden = ~self.visible(key, pts)
+        self._hidden_now[name] = hidden
+        vp.show_markers(name, key, pts[~hidden], [lab for lab, h in zip(labels, hidden) if not h],
+                        render=False, **style)
+        if hidden.any():
+            vp.show_markers(name + HIDDEN_SUFFIX, key, pts[hidden], None, color=HIDDEN_COLOR, size=7.0,
+                            render=False)
+        else:
+            vp.remove_markers(name + HIDDEN_SUFFIX, render=False)
+        if render:
+            vp.render()
+
+    def draw_atlas(self, *, render: bool = True) -> None:
+        if "atlas" not in self.window.documents:
+            self._draw(ATLAS_MARKERS, "", (), (), render=render)
+            return
+        self._draw(ATLAS_MARKERS, "atlas", self.atlas.points, self.atlas.labels, render=render)
 
     def _on_document_changed(self, key: str, what: str) -> None:
         if key == "atlas" and what == "loaded":
@@ -291,7 +464,7 @@ class Landmarks(QtCore.QObject):
         vp = self.window.viewport
         lm = self.result_landmarks()
         if lm is None or not vp.has("result"):
-            vp.remove_markers(RESULT_MARKERS, render=render)
+            self._draw(RESULT_MARKERS, "", (), (), render=render)
             return
         errs = self._controller().landmark_errors
         lines = None
@@ -303,8 +476,8 @@ class Landmarks(QtCore.QObject):
             else:
                 starts = truth.points
             lines = np.stack([starts, starts + errs.vectors], axis=1)
-        vp.show_markers(RESULT_MARKERS, "result", lm.landmarks.points, lm.landmarks.labels,
-                        color=(0.2, 1.0, 0.5), lines=lines, render=render)
+        self._draw(RESULT_MARKERS, "result", lm.landmarks.points, lm.landmarks.labels,
+                   color=(0.2, 1.0, 0.5), lines=lines, render=render)
 
     def choose_truth(self) -> None:
         start = str(self.window.settings.value("last_dir", "", type=str) or Path.cwd())
