@@ -80,6 +80,8 @@ class LandmarkLayer:
         self.coordinate_system = "LPS"
         self._set(LandmarkState(np.zeros((0, 3)), (), (), ()))
         if landmarks is not None:
+            # the layer edits placed points: 'missing' ones have no position to show or save
+            landmarks = landmarks.only_defined()
             self.coordinate_system = landmarks.coordinate_system
             self._set(LandmarkState(landmarks.points.copy(), landmarks.labels, landmarks.ids, landmarks.descriptions))
         self._clean = self._state()
