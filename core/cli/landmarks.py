@@ -40,6 +40,8 @@ def format_landmark_errors(ev) -> str:
     if ev.unmatched_pred or ev.unmatched_truth:
         lines.append(f"unmatched: {len(ev.unmatched_pred)} predicted ({', '.join(ev.unmatched_pred[:8])}), "
                      f"{len(ev.unmatched_truth)} true ({', '.join(ev.unmatched_truth[:8])})")
+    if getattr(ev, "missing", ()):
+        lines.append(f"skipped: {len(ev.missing)} missing (not placed) ({', '.join(ev.missing[:8])})")
     return "\n".join(lines)
 
 

@@ -203,5 +203,8 @@ def test_evaluation_skips_missing_landmarks_and_counts_them():
                                   LandmarkSet(truth.points, ("",) * 5))
     assert by_order.matched_by == "order" and by_order.missing == ("2", "4")
     np.testing.assert_allclose(by_order.errors, ev.errors)
+    from atlasseg.core.cli.landmarks import format_landmark_errors
+
+    assert "skipped: 2 missing (not placed) (b, d)" in format_landmark_errors(ev)
     with pytest.raises(LandmarkError, match="all 5 matched landmark"):
         evaluate_landmarks(pred.with_status(("missing",) * 5), truth)
