@@ -13,8 +13,7 @@ Steps of :func:`transfer_labels`
    registration residual. **Inner surfaces** (``inner.enabled``, when the donors' normals
    are given): a vertex *behind* its donor's surface (inside the warped atlas's bone, as a
    CT surface's inner cortex is, or an ossicle) at most ``inner.max_depth`` deep is not
-   uncertain: it takes its donor's label, and its distance score uses only its offset
-   along that surface.
+   uncertain: it takes its donor's label.
 3. **Fill** (``fill=True``). Uncertain vertices take the label of the geodesically closest
    confident vertex: a multi-source Dijkstra over the patient's edge graph. A connected
    component with no confident vertex keeps its nearest-donor label, so no vertex is left 0.
@@ -22,17 +21,18 @@ Steps of :func:`transfer_labels`
    threshold are relabelled from their surroundings (the same geodesic fill), except the
    largest patch of each label, which is always kept so a label never disappears.
    ``0`` = automatic: ``max(10, n // 2000)`` vertices (0.05 % of the patient); ``-1`` = off.
-5. **Confidence** in [0, 1]: ``(1 - d / cutoff)`` clipped to [0, 1] (0 for uncertain and
-   filled vertices) times the neighbourhood agreement (the vote share of the winning label
-   among the ``k`` donors, 1 when ``k=1``, times the fraction of the vertex's mesh
-   neighbours that carry the same final label) times the **label margin**: how much
-   farther the nearest donor of another label is than the nearest donor of the vertex's
-   own label, over ``confidence.margin_factor`` x the median donor distance (the typical
-   registration residual), clipped to [0, 1]. A vertex whose label a residual's shift of
-   the warp would change is not confident. Confidence below ``confidence.flag_below``
-   (0.3) is the *uncertain* flag, "likely wrong": calibrated on the validation cases
-   (:mod:`atlasseg.core.runs.validate`, seeds 0-5) it marks 6.0 % of the surface and holds
-   71 % of the wrong labels (the distance and agreement terms alone: 1.9 % and 30 %).
+5. **Confidence** in [0, 1]: 0 for uncertain and filled vertices; else the neighbourhood
+   agreement (the vote share of the winning label among the ``k`` donors, 1 when ``k=1``,
+   times the fraction of the vertex's mesh neighbours that carry the same final label)
+   times the **label margin**: how much farther the nearest donor of another label is
+   than the nearest donor of the vertex's own label, over ``confidence.margin_factor`` x
+   the median donor distance (the typical registration residual), clipped to [0, 1]. A
+   vertex whose label a residual's shift of the warp would change is not confident.
+   Confidence below ``confidence.flag_below`` (0.3) is the *uncertain* flag, "likely
+   wrong". Calibrated on the validation cases (:mod:`atlasseg.core.runs.validate`,
+   seeds 0-5) it marks 5.0-6.7 % of each surface and holds 64-74 % of its wrong labels; the
+   former ``(1 - d / cutoff) x agreement`` marked 1.9 % and held 30 %, and its distance
+   term flagged right labels where real anatomy differs from the atlas.
 6. **Not skull** (``not_skull``): patient surface with no counterpart on the warped atlas
    (:func:`atlasseg.core.labels.not_skull.not_skull_mask`: holders, the table, a cradle,
    vertebrae, stray pieces) gets label 0, "other" (``other`` in the result), takes no part
@@ -372,8 +372,8 @@ def _auto_cutoff(d0: np.ndarray, tgt: np.ndarray, faces: np.ndarray, p: Transfer
 
 
 def _inner(offset: np.ndarray, donor_normals: np.ndarray, beyond: np.ndarray, tgt: np.ndarray,
-           p: InnerParams) -> tuple[np.ndarray, np.ndarray]:
-    """(mask of inner-surface vertices among ``beyond``, their along-surface offsets).
+           p: InnerParams) -> np.ndarray:
+    """(n,) mask of the inner-surface vertices among ``beyond``.
 
     ``offset`` (n, 3) is patient vertex minus its donor; a vertex is inner when it lies
     behind the donor's surface (negative offset along the donor's outward normal), at
@@ -381,9 +381,7 @@ def _inner(offset: np.ndarray, donor_normals: np.ndarray, beyond: np.ndarray, tg
     along = np.einsum("ij,ij->i", offset, donor_normals)
     centred = tgt - tgt.mean(axis=0)
     depth = p.max_depth * float(np.sqrt(np.mean(np.einsum("ij,ij->i", centred, centred))))
-    inner = beyond & (along < 0) & (-along <= depth)
-    tangential = np.linalg.norm(offset - along[:, None] * donor_normals, axis=1)
-    return inner, tangential
+    return beyond & (along < 0) & (-along <= depth)
 
 
 def _cleanup(graph, tgt, faces, labels, uncertain, dist_score, p: TransferParams):
@@ -499,14 +497,14 @@ def transfer_labels(
                            params=p.not_skull, graph=graph).mask
     cutoff = _auto_cutoff(d0[~other] if other.any() else d0, tgt, faces, p)
     uncertain = (d0 > cutoff) & ~other
-    dist_score = np.clip(1.0 - d0 / cutoff, 0.0, 1.0)
+    dist_score = np.ones(n)  # 1 = placed by its donors, 0 = uncertain or filled
     n_inner = 0
     if source_normals is not None and p.inner.enabled and uncertain.any():
         nrm = np.asarray(source_normals, dtype=np.float64)[donors[idx[:, 0]]]
-        inner, tangential = _inner(tgt - src[donors[idx[:, 0]]], nrm, uncertain, tgt, p.inner)
+        inner = _inner(tgt - src[donors[idx[:, 0]]], nrm, uncertain, tgt, p.inner)
         n_inner = int(inner.sum())
         uncertain &= ~inner
-        dist_score[inner] = np.clip(1.0 - tangential[inner] / cutoff, 0.0, 1.0)
+    dist_score[uncertain] = 0.0
     n_uncertain = int(uncertain.sum())
     if other.any():
         labels = np.where(other, OTHER, labels)

@@ -70,7 +70,7 @@ class ConfidenceParams:
     """The per-vertex confidence and its *uncertain* flag (``transfer.confidence``; step 5
     of :func:`atlasseg.core.labels.transfer.transfer_labels`). Calibrated on the validation
     cases (:mod:`atlasseg.core.runs.validate`, seeds 0-5): confidence below ``flag_below``
-    marks 6.0 % of the surface and 71 % of the wrong labels."""
+    marks 5.0-6.7 % of each case's surface and 64-74 % of its wrong labels."""
 
     margin_factor: float = _p(1.0, "a vertex is fully confident when the nearest atlas vertex of "
                               "another label is this many typical registration residuals "

@@ -156,3 +156,85 @@ def test_params_checked(key, bad):
         SegmentParams.from_dict({"transfer": {"not_skull": {key: bad}}})
     ok = SegmentParams.from_dict({"transfer": {"not_skull": {key: hi}}})
     assert getattr(ok.transfer.not_skull, key) == hi
+
+
+# -- CT level: synthetic head CTs with known truth (slow) --------------------------------------
+
+SPACING = 2.5  # mm; 2-3 mm keeps a run under half a minute
+
+
+def _segment_ct(ct):
+    """(vertex truth (n,) int, vertex is clutter (n,) bool, SegmentResult, label map array)
+    of the bundled atlas on ``ct``'s bone surface; a vertex is clutter when the nearest
+    object voxel (skull or clutter) is clutter."""
+    from atlasseg.core.bundled import default_atlas
+    from atlasseg.core.io import read_mesh
+    from atlasseg.core.runs.pipeline import segment
+    from atlasseg.core.volumes.labelmap import labelmap_from_surface
+    from atlasseg.core.volumes.surface import bone_surface
+
+    surf = bone_surface(ct.volume)
+    result = segment(read_mesh(default_atlas()), surf.mesh)
+    truth = ct.truth.array
+    clutter = ct.clutter if ct.clutter is not None else np.zeros(truth.shape, dtype=bool)
+    idx = np.argwhere((truth > 0) | clutter)  # k, j, i
+    _, nn = cKDTree(ct.volume.world(idx[:, ::-1])).query(result.mesh.points)
+    near = tuple(idx[nn].T)
+    labelmap = labelmap_from_surface(ct.volume, surf.mask, result.mesh).array
+    return truth[near].astype(np.int32), clutter[near], result, labelmap, surf.mask
+
+
+@pytest.fixture(scope="module")
+def clean_ct():
+    from tests.synthetic_ct import make_synthetic_ct
+
+    ct = make_synthetic_ct(spacing=SPACING)
+    truth, _, result, _, _ = _segment_ct(ct)
+    return ct, float(np.mean(result.mesh.labels == truth)), result
+
+
+@pytest.mark.slow
+def test_clean_ct_has_no_other(clean_ct):
+    _, accuracy, result = clean_ct
+    assert result.transfer.n_other == 0 and accuracy > 0.95
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kinds", [("holder",), ("table",), ("cradle",), ("vertebrae",),
+                                   ("holder", "table", "cradle", "vertebrae")], ids="+".join)
+def test_clutter_ct_objects_are_other(clean_ct, kinds):
+    """Issue 21.2's targets: >= 95 % of the non-skull surface 0, <= 0.5 % of the skull 0,
+    skull accuracy no worse than without the objects; the label map keeps them 0."""
+    from tests.synthetic_ct import add_clutter
+
+    ct0, clean_accuracy, _ = clean_ct
+    ct = add_clutter(ct0, kinds)
+    truth, clutter, result, labelmap, mask = _segment_ct(ct)
+    labels = result.mesh.labels
+    assert clutter.mean() > 0.02  # the objects are in the surface
+    assert np.mean(labels[clutter] == 0) >= 0.95
+    assert np.mean(labels[~clutter] == 0) <= 0.005
+    assert np.mean(labels[~clutter] == truth[~clutter]) >= clean_accuracy - 0.002
+    # the label map leaves the objects' voxels 0
+    assert np.mean(labelmap[ct.clutter & mask] == 0) >= 0.95
+    # the report counts the class by name
+    report = result.report()
+    other = [e for e in report["labels"] if e["id"] == 0]
+    assert other and other[0]["name"] == "other" and other[0]["vertices"] == result.transfer.n_other
+    assert report["transfer"]["other_share"] == pytest.approx(result.transfer.n_other / len(labels), abs=1e-6)
+
+
+@pytest.mark.slow
+def test_cropped_skull_edge_is_not_other():
+    """validate's "missing top" case: the cut skull's edge has atlas counterparts, so at
+    most 0.5 % of the (all true skull) surface is labelled 0."""
+    from atlasseg.core.bundled import default_atlas
+    from atlasseg.core.io import read_mesh
+    from atlasseg.core.runs.pipeline import segment
+    from atlasseg.core.runs.validate import CaseSpec, make_case
+
+    atlas = read_mesh(default_atlas())
+    case = make_case(atlas, CaseSpec(seed=2, missing="top"))
+    result = segment(atlas, case.patient)
+    assert np.mean(result.mesh.labels == 0) <= 0.005
+    assert np.mean(result.mesh.labels == case.truth) > 0.95
