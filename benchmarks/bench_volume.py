@@ -165,8 +165,97 @@ def picture(path: str) -> dict:
     return score
 
 
+def thick_slice_ct(slice_mm: float = 5.0, pixel_mm: float = 0.8, seed: int = 3):
+    """(volume, skull): the synthetic head CT scanned with thick slices, each the average of
+    the 1 mm slices it covers (the partial volume of a real thick slice), noise added after;
+    ``skull`` is the true surface (LPS mm)."""
+    import numpy as np
+
+    from atlasseg.core.volumes.volume import Volume
+    from tests.synthetic_ct import make_synthetic_ct
+
+    n = int(round(slice_mm))
+    fine = make_synthetic_ct(spacing=(pixel_mm, pixel_mm, slice_mm / n), seed=seed, noise=0.0)
+    arr = fine.volume.array.astype(np.float32)
+    nk = arr.shape[0] // n
+    thick = arr[: nk * n].reshape(nk, n, *arr.shape[1:]).mean(axis=1)
+    thick += np.random.default_rng(seed).normal(0.0, 20.0, thick.shape).astype(np.float32)
+    v = fine.volume
+    origin = v.world(np.array([[0.0, 0.0, (n - 1) / 2]]))[0]
+    vol = Volume(np.round(thick).astype(np.int16), np.array([pixel_mm, pixel_mm, slice_mm]), origin,
+                  v.direction, units="HU", source=f"synthetic CT, {slice_mm:g} mm slices", modality="CT")
+    return vol, fine.skull
+
+
+def terracing(mesh, skull, slice_axis) -> dict:
+    """How far ``mesh`` is from the true surface ``skull``: distances (mm) of its vertices to
+    it, and the angle (degrees) between each vertex normal and the nearest true vertex's,
+    over all vertices and on sloped bone (true normal 15-60 degrees from the slice axis, where
+    terraces show)."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    sk = skull.to_pyvista().compute_normals(point_normals=True, cell_normals=False, auto_orient_normals=True)
+    pv = mesh.to_pyvista().compute_normals(point_normals=True, cell_normals=False, auto_orient_normals=True)
+    dist = np.abs(np.asarray(pv.compute_implicit_distance(sk)["implicit_distance"]))
+    _, nn = cKDTree(sk.points).query(pv.points)
+    true_n = np.asarray(sk.point_data["Normals"])[nn]
+    cos = np.abs((np.asarray(pv.point_data["Normals"]) * true_n).sum(axis=1))
+    ang = np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
+    slope = np.degrees(np.arccos(np.clip(np.abs(true_n @ slice_axis), 0.0, 1.0)))
+    sloped = (slope > 15) & (slope < 60) & (dist < 2.0)
+    return {"distance median": float(np.median(dist)), "distance p90": float(np.percentile(dist, 90)),
+            "normal median": float(np.median(ang)), "sloped normal median": float(np.median(ang[sloped]))}
+
+
+def thick_picture(path: str) -> dict:
+    """docs/thick_slices.png: the bone surface of a 0.8 mm x 5 mm-slice synthetic head CT
+    before (flying edges only) and after the thick-slice default, beside the true skull."""
+    import pyvista as pv
+
+    from atlasseg.core.volumes.surface import SurfaceParams, bone_surface
+
+    vol, skull = thick_slice_ct()
+    axis = vol.direction[:, 2]
+    p = SurfaceParams()
+    runs = {}
+    for name, kw in (("before", dict(thick_slice_iterations=0)), ("after", {})):
+        s = time.perf_counter()
+        mesh = bone_surface(vol, **kw).mesh
+        runs[name] = (mesh, terracing(mesh, skull, axis), time.perf_counter() - s)
+    ratio = vol.spacing[2] / vol.spacing[0]
+    titles = {"before": "before: flying edges only",
+              "after": (f"after (default): {p.thick_slice_iterations} windowed-sinc iterations\n"
+                        f"at passband (0.8 / 5)^2 = {(vol.spacing[0] / vol.spacing[2]) ** 2:.3g}")}
+    pl = pv.Plotter(shape=(1, 3), window_size=(1800, 640), off_screen=True, border=False)
+    for col, name in enumerate(("before", "after", "truth")):
+        pl.subplot(0, col)
+        mesh = skull if name == "truth" else runs[name][0]
+        pl.add_mesh(mesh.to_pyvista().compute_normals(auto_orient_normals=True), color="ivory",
+                    smooth_shading=True, specular=0.3)
+        if name == "truth":
+            text = "true skull surface"
+        else:
+            m = runs[name][1]
+            text = (f"{titles[name]}\nnormals off the truth on sloped bone: {m['sloped normal median']:.1f} deg"
+                    f"\ndistance to the truth: median {m['distance median']:.2f}, 90% {m['distance p90']:.2f} mm")
+        pl.add_text(text, font_size=10, position="upper_left")
+        pl.set_background("white")
+        pl.view_vector((1.0, -0.35, 0.25), viewup=(0, 0, 1))
+        pl.camera.zoom(1.35)
+    pl.link_views()
+    pl.screenshot(path)
+    pl.close()
+    ni, nj, nk = vol.size
+    out = {name: dict(r[1], seconds=round(r[2], 1)) for name, r in runs.items()}
+    out["scan"] = f"{ni}x{nj}x{nk} at 0.8 x 0.8 x 5 mm ({ratio:.2f} x)"
+    return out
+
+
 if __name__ == "__main__":
-    if "--picture" in sys.argv:
+    if "--thick-picture" in sys.argv:
+        print(thick_picture(sys.argv[sys.argv.index("--thick-picture") + 1]))
+    elif "--picture" in sys.argv:
         print(picture(sys.argv[sys.argv.index("--picture") + 1]))
     else:
         print(run(quick="--quick" in sys.argv))

@@ -74,14 +74,14 @@ def voxelise(mesh: LabelledMesh, volume_like: Volume) -> np.ndarray:
     return arr.reshape(nk, nj, ni).astype(bool)
 
 
-def make_synthetic_ct(*, spacing: float = 2.0, size: tuple[int, int, int] | None = None,
+def make_synthetic_ct(*, spacing: float | tuple[float, float, float] = 2.0, size: tuple[int, int, int] | None = None,
                       angles=(12.0, -8.0, 20.0), direction_angles=(-10.0, 15.0, 5.0),
                       blur: float = 0.6, noise: float = 20.0, seed: int = 0) -> SyntheticCT:
     """Build the synthetic CT.
 
     Parameters
     ----------
-    spacing : isotropic voxel size in mm.
+    spacing : voxel size in mm, isotropic or (3,) along i, j, k (e.g. (0.8, 0.8, 5.0): thick slices).
     size : (ni, nj, nk) voxels; default: the field of view 300 x 300 x 250 mm.
     angles : rotation (degrees, see :func:`rotation`) of the atlas skull in the world.
     direction_angles : rotation giving the grid's oblique direction cosines.
@@ -95,20 +95,20 @@ def make_synthetic_ct(*, spacing: float = 2.0, size: tuple[int, int, int] | None
 
     atlas = read_mesh(default_atlas(), require_labels=True)
     if size is None:
-        size = tuple(int(round(v / spacing)) for v in (300.0, 300.0, 250.0))
+        size = tuple(int(round(v / s)) for v, s in zip((300.0, 300.0, 250.0), np.broadcast_to(spacing, 3)))
     ni, nj, nk = size
     rot = rotation(angles)
     centre = atlas.points.mean(axis=0)
     skull = atlas.with_points((atlas.points - centre) @ rot.T + centre)
     direction = rotation(direction_angles)
-    half = (np.array(size, dtype=np.float64) - 1) / 2 * spacing
+    half = (np.array(size, dtype=np.float64) - 1) / 2 * np.asarray(spacing)
     origin = centre - direction @ half  # the grid's centre is the skull's centre
-    grid = Volume(np.zeros((nk, nj, ni), dtype=np.int16), np.full(3, spacing), origin, direction,
+    grid = Volume(np.zeros((nk, nj, ni), dtype=np.int16), np.broadcast_to(spacing, 3), origin, direction,
                   units="HU", source="synthetic CT", modality="CT")
     bone = voxelise(skull, grid)
     # soft tissue: the head, an ellipsoid around the skull (in the atlas frame), plus a few mm
     # around the bone
-    tissue = ndimage.binary_dilation(bone, iterations=max(1, int(round(5.0 / spacing))))
+    tissue = ndimage.binary_dilation(bone, iterations=max(1, int(round(5.0 / np.max(spacing)))))
     lo, hi = atlas.points.min(axis=0), atlas.points.max(axis=0)
     mid, semi = (lo + hi) / 2, (hi - lo) / 2
     plane = np.stack(np.meshgrid(np.arange(ni), np.arange(nj), indexing="xy"), axis=-1).reshape(-1, 2)

@@ -125,3 +125,82 @@ def test_mouse_micro_ct_keeps_cranium_and_both_hemimandibles():
     sizes = np.sort(np.bincount(comp))[::-1]
     assert surf.components[0] >= 3 and n_comp >= 3
     assert sizes[2] > 0.03 * sizes[0]  # the smaller hemimandible is a real piece
+
+
+# ---------------------------------------------------------------------------------------
+# thick slices (issue 21, item 6)
+# ---------------------------------------------------------------------------------------
+BALL_R = 30.0
+
+
+def thick_ball(spacing=(0.8, 0.8, 5.0), sub: int = 10, seed: int = 0):
+    """A ball of radius :data:`BALL_R` mm at the LPS origin, scanned with slices that average
+    their whole slice distance (a box profile, ``sub`` samples), on an oblique grid."""
+    from atlasseg.core.volumes.volume import Volume
+    from tests.synthetic_ct import rotation
+
+    sp = np.asarray(spacing, dtype=np.float64)
+    n = np.ceil(2 * (BALL_R + 8) / sp).astype(int)
+    d = rotation((20.0, -10.0, 30.0))
+    grid = Volume(np.zeros(n[::-1], np.int16), sp, -d @ ((n - 1) / 2 * sp), d)
+    k, j, i = np.meshgrid(*[np.arange(m) for m in n[::-1]], indexing="ij")
+    frac = np.zeros(k.shape)
+    for t in (np.arange(sub) + 0.5) / sub - 0.5:
+        w = grid.world(np.stack([i.ravel(), j.ravel(), k.ravel() + t], axis=1))
+        frac += np.clip(BALL_R + 0.5 - np.linalg.norm(w, axis=1), 0, 1).reshape(k.shape) / sub
+    hu = -1000 + 2200 * frac + np.random.default_rng(seed).normal(0, 20, frac.shape)
+    return grid.with_array(np.round(hu).astype(np.int16), units="HU")
+
+
+def ball_errors(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """((n,) distance to the true sphere in mm, (n,) angle in degrees between each vertex
+    normal and the sphere's)."""
+    pv = mesh.to_pyvista().compute_normals(auto_orient_normals=True, cell_normals=False)
+    p = np.asarray(pv.points)
+    r = np.linalg.norm(p, axis=1)
+    cos = np.abs((np.asarray(pv.point_data["Normals"]) * (p / r[:, None])).sum(axis=1))
+    return np.abs(r - BALL_R), np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
+
+
+def test_thick_slices_are_smoothed_so_the_terraces_go():
+    vol = thick_ball()
+    events = []
+    before = bone_surface(vol, threshold=100.0, thick_slice_iterations=0)
+    after = bone_surface(vol, threshold=100.0, on_event=events.append)
+    d0, a0 = ball_errors(before.mesh)
+    d1, a1 = ball_errors(after.mesh)
+    # 5 mm slices over 0.8 mm pixels: the terraces tilt the normals by 6 degrees (median);
+    # smoothed at the slice distance they are within 4, and the surface is no farther off
+    assert np.median(a0) > 5.0 and np.median(a1) < 4.0 and np.percentile(a1, 90) < 0.7 * np.percentile(a0, 90)
+    assert np.median(d1) <= np.median(d0) + 0.01 and np.percentile(d1, 90) < 0.35
+    assert np.array_equal(after.mask, before.mask)  # the label map's voxels do not move
+    said = [e.message for e in events if "thick slices" in e.message]
+    assert said == ["thick slices (5 mm apart, 6.2 x the in-plane 0.8 mm): windowed-sinc smoothing, "
+                    "40 iterations at passband 0.0256"]
+
+
+def test_slices_up_to_twice_the_pixel_are_left_alone():
+    from atlasseg.core.volumes.surface import smoothing, thick_slices
+
+    vol = thick_ball(spacing=(0.8, 0.8, 1.6), sub=4)
+    assert thick_slices(vol, 2.0) is None
+    plain = bone_surface(vol, threshold=100.0, thick_slice_iterations=0)
+    default = bone_surface(vol, threshold=100.0)
+    assert np.array_equal(plain.mesh.points, default.mesh.points)
+    # the user's stronger smoothing wins over the thick-slice default
+    thick = thick_ball(spacing=(0.5, 0.6, 3.0), sub=2)
+    assert thick_slices(thick, 2.0) == (3.0, 0.6)
+    assert smoothing(thick, SurfaceParams())[:2] == (40, pytest.approx(0.04))
+    assert smoothing(thick, SurfaceParams(smooth_iterations=80, smooth_passband=0.01))[:2] == (80, 0.01)
+    assert smoothing(thick, SurfaceParams(thick_slice_iterations=0)) == (0, 0.1, "")
+
+
+@pytest.mark.parametrize("key, value, rule", [
+    ("thick_slice_ratio", 0.5, ">= 1.0"), ("thick_slice_iterations", 2.5, "a whole number >= 0 and <= 1000"),
+    ("smooth_passband", 0.0, ">= 0.001 and <= 2.0"), ("min_component_fraction", 1.5, ">= 0.0 and <= 1.0"),
+    ("target_points", -1, "a whole number >= 0")])
+def test_surface_params_are_checked_from_their_fields(key, value, rule):
+    from atlasseg.core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=rf"^surface\.{key} must be {rule}, got {value}$"):
+        SurfaceParams(**{key: value})
