@@ -135,10 +135,10 @@ def read_volume(path: str | os.PathLike, *, series: str | None = None, downsampl
     one_file = None
     if path.is_file() and path.name.lower().endswith(".dcm"):
         path, one_file = path.parent, path.resolve()
-    geometry, notes, modality, uid = None, (), "", ""
+    geometry, notes, modality, uid, files = None, (), "", "", ()
     if path.is_dir() or is_dicomdir(path):
         info = _choose(path, series, one_file)
-        uid, modality, geometry = info.uid, info.modality, info.geometry
+        uid, modality, geometry, files = info.uid, info.modality, info.geometry, info.files
         check_memory(path, geometry.grid_size, 4 if geometry.resampled else 2, downsample, memory_limit)
         img, notes = read_dicom_series(path, info, allow_gaps=allow_gaps)
     else:
@@ -149,7 +149,7 @@ def read_volume(path: str | os.PathLike, *, series: str | None = None, downsampl
         img = sitk.BinShrink(img, [downsample] * 3)
     vol = from_sitk(img, source=str(path), series_uid=uid, modality=modality, geometry=geometry,
                     notes=notes)
-    return vol.with_array(vol.array, units=guess_units(vol.array, modality))
+    return vol.with_array(vol.array, units=guess_units(vol.array, modality), dicom_files=files)
 
 
 def _choose(folder: Path, series: str | None, one_file: Path | None) -> SeriesInfo:

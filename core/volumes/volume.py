@@ -62,6 +62,10 @@ class Volume:
     notes : tuple of str
         What the reading reports besides the voxels (resampling done, ITK warnings), one
         sentence each, for the run report and stderr.
+    dicom_files : tuple of str
+        For a DICOM series, its slice files in slice order (the source a DICOM
+        Segmentation references: :func:`atlasseg.core.volumes.dicom_seg.write_dicom_seg`);
+        empty for a volume file.
     """
 
     array: np.ndarray
@@ -74,6 +78,7 @@ class Volume:
     modality: str = ""
     geometry: Any = None
     notes: tuple[str, ...] = ()
+    dicom_files: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         arr = np.asarray(self.array)
@@ -87,6 +92,7 @@ class Volume:
         object.__setattr__(self, "origin", np.asarray(self.origin, dtype=np.float64).reshape(3))
         object.__setattr__(self, "direction", np.asarray(self.direction, dtype=np.float64).reshape(3, 3))
         object.__setattr__(self, "notes", tuple(str(n) for n in self.notes))
+        object.__setattr__(self, "dicom_files", tuple(str(f) for f in self.dicom_files))
 
     def __repr__(self) -> str:
         ni, nj, nk = self.size
@@ -126,7 +132,7 @@ class Volume:
             raise VolumeError(f"array shape {array.shape} is not the volume's {self.array.shape}")
         kw = dict(spacing=self.spacing, origin=self.origin, direction=self.direction, units=self.units,
                   source=self.source, series_uid=self.series_uid, modality=self.modality,
-                  geometry=self.geometry, notes=self.notes)
+                  geometry=self.geometry, notes=self.notes, dicom_files=self.dicom_files)
         kw.update(changes)
         return Volume(array, **kw)
 

@@ -1,0 +1,119 @@
+"""DICOM in, DICOM out (core.volumes.dicom_seg): a label map of a DICOM series written as a
+DICOM Segmentation and read back with pydicom and highdicom."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from atlasseg.core.mesh import LabelTable
+from atlasseg.core.volumes.dicom_seg import DicomSegError, write_dicom_seg
+from atlasseg.core.volumes.reading import DicomGeometryWarning, read_volume
+from tests.core.volumes.dicom_writer import CENTRE, tilted_positions, write_series
+
+pydicom = pytest.importorskip("pydicom")
+hd = pytest.importorskip("highdicom")
+
+TABLE = LabelTable.from_arrays([3, 7, 9], ["frontal", "parietal left", "not present"],
+                               [(230, 200, 160), (40, 120, 220), (10, 200, 10)])
+
+
+def _labelled(vol):
+    """The ball split in two: label 3 where x < the centre's, 7 elsewhere; 0 outside."""
+    nk, nj, ni = vol.array.shape
+    k, j, i = np.meshgrid(np.arange(nk), np.arange(nj), np.arange(ni), indexing="ij")
+    x = vol.world(np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1))[:, 0].reshape(vol.array.shape)
+    lab = np.where(x < CENTRE[0], 3, 7).astype(np.uint8)
+    return vol.with_array(np.where(vol.array > 0, lab, 0).astype(np.uint8), units="label")
+
+
+def _series(folder, steps, tilt: float):
+    pos, iop = tilted_positions(steps, tilt)
+    files = write_series(folder, pos, iop, rows=48, cols=64, tilt_deg=tilt)
+    return files
+
+
+@pytest.mark.parametrize("steps, tilt", [([2.0] * 29, 0.0), ([1.0] * 6 + [2.0] * 6 + [4.0] * 5 + [7.0] * 4, 18.0)],
+                         ids=["regular", "tilted-variable"])
+def test_seg_references_the_series_and_holds_the_label_map(tmp_path, steps, tilt):
+    files = _series(tmp_path / "ct", steps, tilt)
+    with pytest.warns(DicomGeometryWarning) if tilt else _no_warning():
+        vol = read_volume(tmp_path / "ct")
+    assert len(vol.dicom_files) == len(files)
+    labelmap = _labelled(vol)
+    out = write_dicom_seg(labelmap, TABLE, tmp_path / "bones.seg.dcm")
+    ds = pydicom.dcmread(out)
+    src = [pydicom.dcmread(f, stop_before_pixels=True) for f in files]
+    assert ds.Modality == "SEG" and ds.SOPClassUID == "1.2.840.10008.5.1.4.1.1.66.4"
+    assert ds.SegmentationType == "BINARY"
+    assert ds.FrameOfReferenceUID == src[0].FrameOfReferenceUID
+    assert ds.StudyInstanceUID == src[0].StudyInstanceUID and ds.PatientID == src[0].PatientID
+    # the source series and every one of its slices are referenced
+    (ref,) = ds.ReferencedSeriesSequence
+    assert ref.SeriesInstanceUID == src[0].SeriesInstanceUID
+    assert {r.ReferencedSOPInstanceUID for r in ref.ReferencedInstanceSequence} == {s.SOPInstanceUID for s in src}
+    # one segment per label present, in label order, with its name and colour
+    assert [s.SegmentLabel for s in ds.SegmentSequence] == ["frontal", "parietal left"]
+    assert [int(s.SegmentNumber) for s in ds.SegmentSequence] == [1, 2]
+    for s, rgb in zip(ds.SegmentSequence, [(230, 200, 160), (40, 120, 220)]):
+        lab = hd.color.CIELabColor.from_dicom_value(tuple(s.RecommendedDisplayCIELabValue))
+        assert np.allclose(lab.to_rgb(), rgb, atol=1)
+        assert s.SegmentedPropertyTypeCodeSequence[0].CodeMeaning == "Bone"
+    # the frames: read back as a volume on the label map's grid, voxel for voxel
+    seg = hd.seg.segread(out)
+    back = seg.get_volume(combine_segments=True, relabel=False)
+    nk, nj, ni = labelmap.array.shape
+    ours = labelmap.ijk_to_lps
+    assert np.allclose(back.affine[:3, 1:3], ours[:3, [1, 0]], atol=1e-4)  # rows, columns
+    assert np.allclose(np.abs(back.affine[:3, 0]), np.abs(ours[:3, 2]), atol=1e-4)  # the slice step
+    full = np.zeros((nk, nj, ni), dtype=np.uint8)
+    for s, plane in enumerate(np.asarray(back.array)):  # each frame onto the grid's plane
+        ijk = labelmap.index((back.affine @ [s, 0, 0, 1])[:3][None])[0]
+        k = int(round(ijk[2]))
+        assert np.allclose(ijk, [0, 0, k], atol=1e-3)
+        full[k] = plane
+    expect = np.select([labelmap.array == 3, labelmap.array == 7], [1, 2], 0)
+    assert np.array_equal(full, expect)
+    # every frame with a voxel of a segment is stored (empty ones are left out)
+    per_seg = [(expect == n).reshape(nk, -1).any(axis=1).sum() for n in (1, 2)]
+    assert int(ds.NumberOfFrames) == sum(per_seg)
+
+
+class _no_warning:
+    def __enter__(self):
+        import warnings
+
+        self._ctx = warnings.catch_warnings()
+        self._ctx.__enter__()
+        warnings.simplefilter("error", DicomGeometryWarning)
+
+    def __exit__(self, *exc):
+        return self._ctx.__exit__(*exc)
+
+
+def test_a_scan_not_from_dicom_and_an_empty_map_are_refused(tmp_path):
+    from tests.synthetic_ct import balls, centre_of_grid
+
+    g = balls([[0, 0, 0]], [1])
+    vol = balls([centre_of_grid(g)], [8.0])
+    lab = vol.with_array((vol.array > 0).astype(np.uint8), units="label")
+    with pytest.raises(DicomSegError, match="needs a scan read from a DICOM series; this one is not"):
+        write_dicom_seg(lab, TABLE, tmp_path / "x.dcm")
+    files = _series(tmp_path / "ct", [2.0] * 29, 0.0)
+    dvol = read_volume(tmp_path / "ct")
+    with pytest.raises(DicomSegError, match="no labelled voxel"):
+        write_dicom_seg(dvol.with_array(np.zeros(dvol.array.shape, np.uint8)), TABLE, tmp_path / "x.dcm")
+    assert not (tmp_path / "x.dcm").exists() and len(files) == 30
+
+
+def test_missing_highdicom_is_one_line(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "highdicom", None)
+    _series(tmp_path / "ct", [2.0] * 29, 0.0)
+    vol = read_volume(tmp_path / "ct")
+    with pytest.raises(DicomSegError) as info:
+        write_dicom_seg(_labelled(vol), TABLE, tmp_path / "x.dcm")
+    msg = str(info.value)
+    assert "\n" not in msg and "pip install 'atlasseg[dicom]'" in msg
+    assert not (tmp_path / "x.dcm").exists()
