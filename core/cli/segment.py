@@ -117,7 +117,7 @@ def _cmd_segment(args) -> int:
         (patient, geometry), scan = patient_read.result(), None
     else:
         (patient, scan), geometry = read_patient(args, on_event=printer), None
-    result = _run(args, atlases, patient, params, printer, geometry)
+    result = _run(args, atlases, patient, params, printer, geometry, atlas_paths)
     report = build_report(result, atlas_path=atlas_paths[0] if len(atlas_paths) == 1 else atlas_paths,
                           patient_path=args.patient, output=args.output)
     _report_extras(report, result, atlases, notes, landmarks_out, scan, args.labelmap)
@@ -161,17 +161,21 @@ def _read_atlases(args, atlas_paths, atlas_read):
     return atlases, notes
 
 
-def _run(args, atlases, patient, params, printer, geometry):
-    """The SegmentResult: the pipeline with one atlas, the fusion with several."""
+def _run(args, atlases, patient, params, printer, geometry, atlas_paths):
+    """The SegmentResult: the pipeline with one atlas, the fusion with several (each atlas
+    with the structure groups beside it)."""
+    from atlasseg.core.labels.groups import atlas_groups
+
     if len(atlases) == 1:
-        from atlasseg.core.labels.groups import atlas_groups
         from atlasseg.core.runs.pipeline import segment
 
         return segment(atlases[0][1], patient, params, on_event=printer, patient_geometry=geometry,
                        landmarks=atlases[0][2], groups=atlas_groups(atlases[0][1], args.atlas))
     from atlasseg.core.runs.fusion import FusionParams, segment_multi
 
-    return segment_multi(atlases, patient, params, FusionParams(workers=args.workers), on_event=printer)
+    groups = {name: atlas_groups(mesh, path) for (name, mesh, _), path in zip(atlases, atlas_paths)}
+    return segment_multi(atlases, patient, params, FusionParams(workers=args.workers), on_event=printer,
+                         groups=groups)
 
 
 def _report_extras(report, result, atlases, notes, landmarks_out, scan, labelmap) -> None:

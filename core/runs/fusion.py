@@ -132,12 +132,13 @@ class AtlasRun:
 
 
 def iter_run_atlas(name: str, atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None,
-                   anchors: SurfaceAnchors | None = None, keep_warped: bool = False):
-    """Generator: the pipeline with one atlas, reduced to an :class:`AtlasRun`; its landmarks
-    are refined locally on the patient as ``params.landmarks`` says."""
+                   anchors: SurfaceAnchors | None = None, keep_warped: bool = False, groups=()):
+    """Generator: the pipeline with one atlas (and its structure ``groups``), reduced to an
+    :class:`AtlasRun`; its landmarks are refined locally on the patient as
+    ``params.landmarks`` says."""
     from atlasseg.core.runs.pipeline import iter_segment
 
-    result = yield from iter_segment(atlas, patient, params)
+    result = yield from iter_segment(atlas, patient, params, groups=groups)
     warped = result.stages["labels"].atlas_points
     tree = cKDTree(warped)
     dist, idx = tree.query(patient.points, workers=-1)
@@ -163,8 +164,8 @@ def iter_run_atlas(name: str, atlas: LabelledMesh, patient: LabelledMesh, params
     )
 
 
-def _pool_run(name, atlas, patient, params, anchors):
-    return run_to_end(iter_run_atlas(name, atlas, patient, params, anchors))
+def _pool_run(name, atlas, patient, params, anchors, groups=()):
+    return run_to_end(iter_run_atlas(name, atlas, patient, params, anchors, groups=groups))
 
 
 def _cores() -> int:
@@ -333,10 +334,11 @@ def fuse_points(preds: np.ndarray, weights: np.ndarray, floor: float, method: st
 
 
 def fuse_landmarks(runs: Sequence[AtlasRun], weights: np.ndarray, patient: LabelledMesh,
-                   template: LandmarkSet, method: str = "mean", *, refined: bool = False
+                   template: LandmarkSet, method: str = "mean", *, refined: bool = False, bones: tuple = ()
                    ) -> LandmarkTransfer | None:
     """Fuse the per-atlas landmark predictions (module docstring, step 3); ``refined`` says
-    (in the report) whether they were refined locally per atlas."""
+    (in the report) whether they were refined locally per atlas; ``bones``: the template's
+    anchoring bones (:attr:`atlasseg.core.landmarks.SurfaceAnchors.bones`)."""
     have = [(i, r) for i, r in enumerate(runs) if r.landmarks_warped is not None]
     if not have:
         return None
@@ -358,16 +360,16 @@ def fuse_landmarks(runs: Sequence[AtlasRun], weights: np.ndarray, patient: Label
         n_kept[j] = int(keep.sum())
     extra = {"atlases_with_landmarks": [r.name for _, r in have], "predictions_kept": n_kept.tolist(),
              "refinement": {"applied": bool(refined), "per_atlas": True}}
-    return project_landmarks(template, out, patient.points, patient.faces, spread=spread, extra=extra)
+    return project_landmarks(template, out, patient.points, patient.faces, spread=spread, extra=extra, bones=bones)
 
 
-def _register_each(atlases, patient, params, workers: int):
+def _register_each(atlases, patient, params, workers: int, groups=None):
     """Generator: every atlas's :class:`AtlasRun` (``{name: run}``), in this process
     (``workers == 1``) or in ``workers`` spawned processes with ``cores // workers`` threads each."""
     runs: dict[str, AtlasRun] = {}
     if workers == 1:
         for i, (name, atlas, anchors) in enumerate(atlases):
-            gen = iter_run_atlas(name, atlas, patient, params, anchors)
+            gen = iter_run_atlas(name, atlas, patient, params, anchors, groups=(groups or {}).get(name, ()))
             try:
                 while True:
                     ev = next(gen)
@@ -382,7 +384,7 @@ def _register_each(atlases, patient, params, workers: int):
     with limited_thread_env(max(1, _cores() // workers)):
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
     try:
-        futures = {pool.submit(_pool_run, name, atlas, patient, params, anchors): name
+        futures = {pool.submit(_pool_run, name, atlas, patient, params, anchors, (groups or {}).get(name, ())): name
                    for name, atlas, anchors in atlases}
         for k, fut in enumerate(as_completed(futures), start=1):
             runs[futures[fut]] = fut.result()
@@ -410,10 +412,16 @@ def _fuse(ordered: tuple[AtlasRun, ...], atlases, patient, params: SegmentParams
     # the vote relabels no vertex afterwards: no uncertain, filled or island counts
     vote = TransferResult(labels, agreement, dist, 0, 0, 0, n_unlabelled=int(np.count_nonzero(labels == 0)))
     lm = None
-    template = next((a[2].landmarks for a in atlases if a[2] is not None), None)
+    template = next((a[2] for a in atlases if a[2] is not None), None)
     if template is not None:
-        lm = fuse_landmarks(used, weights, patient, template, fusion.landmark_method,
-                            refined=params.landmarks.enabled)
+        lm = fuse_landmarks(used, weights, patient, template.landmarks, fusion.landmark_method,
+                            refined=params.landmarks.enabled, bones=template.bones)
+        # a landmark on a bone that no vertex got in the vote is not placed
+        present = set(np.unique(labels).tolist())
+        lm = lm.without_bones([lab.id for lab in table if lab.id > 0 and lab.id not in present],
+                              table) if lm is not None else None
+        if lm is not None and lm.missing:
+            notes.append(lm.note())
     for r in used:
         notes.extend(f"atlas {r.name}: {w}" for w in r.warnings if "unlabelled" not in w)
     detail = FusedAtlases(ordered, tuple(r.name for r in used), dropped,
@@ -423,7 +431,7 @@ def _fuse(ordered: tuple[AtlasRun, ...], atlases, patient, params: SegmentParams
 
 def iter_segment_multi(
     atlases: Sequence[tuple[str, LabelledMesh, SurfaceAnchors | None]], patient: LabelledMesh,
-    params: SegmentParams | None = None, fusion: FusionParams | None = None,
+    params: SegmentParams | None = None, fusion: FusionParams | None = None, *, groups=None,
 ) -> Generator[Progress, None, SegmentResult]:
     """Segment ``patient`` with every atlas and fuse (see the module docstring).
 
@@ -433,6 +441,8 @@ def iter_segment_multi(
         ``anchors`` are the atlas landmarks attached to that atlas
         (:func:`atlasseg.core.landmarks.attach_landmarks`).
     patient : LabelledMesh (n vertices)
+    groups : {atlas name: structure groups}, optional, keyword-only
+        Each atlas's structure groups (:func:`atlasseg.core.labels.groups.atlas_groups`).
 
     Yields
     ------
@@ -456,7 +466,7 @@ def iter_segment_multi(
         raise AtlassegError(f"atlas names must be unique: {names}")
     t_all = time.perf_counter()
     workers = fusion.workers or min(len(atlases), _cores())
-    runs = yield from _register_each(atlases, patient, params, max(1, min(int(workers), len(atlases))))
+    runs = yield from _register_each(atlases, patient, params, max(1, min(int(workers), len(atlases))), groups)
     ordered = tuple(runs[n] for n in names)
     t_reg = time.perf_counter() - t_all
 
@@ -469,6 +479,6 @@ def iter_segment_multi(
                          landmarks=lm, fusion=detail)
 
 
-def segment_multi(atlases, patient, params=None, fusion=None, on_event=None) -> SegmentResult:
+def segment_multi(atlases, patient, params=None, fusion=None, on_event=None, *, groups=None) -> SegmentResult:
     """Blocking :func:`iter_segment_multi`."""
-    return run_to_end(iter_segment_multi(atlases, patient, params, fusion), on_event)
+    return run_to_end(iter_segment_multi(atlases, patient, params, fusion, groups=groups), on_event)

@@ -188,3 +188,19 @@ def test_groups_remove_lower_teeth_the_coverage_keeps(mandible_case):
     assert np.count_nonzero(without.mesh.labels == lower) > 100
     assert np.count_nonzero(with_groups.mesh.labels == lower) == 0
     assert np.mean(with_groups.mesh.labels == case.truth) > np.mean(without.mesh.labels == case.truth)
+
+
+def test_fused_atlases_use_each_atlas_groups(mandible_case):
+    from atlasseg.core.runs.fusion import FusionParams, segment_multi
+    from atlasseg.core.runs.validate import perturbed_atlases
+
+    atlas, case, groups = mandible_case
+    lower = next(lab.id for lab in atlas.table if lab.name == "lower teeth")
+    p = SegmentParams()
+    p = dataclasses.replace(p, transfer=dataclasses.replace(p.transfer, absent=AbsentParams(min_coverage=0.005)))
+    members = [(f"p{i}", m, None) for i, m in enumerate(perturbed_atlases(atlas, 2, seed=5))]
+    fusion = FusionParams(workers=1)
+    without = segment_multi(members, case.patient, p, fusion)
+    fused = segment_multi(members, case.patient, p, fusion, groups={"p0": groups, "p1": groups})
+    assert np.count_nonzero(without.mesh.labels == lower) > 0
+    assert np.count_nonzero(fused.mesh.labels == lower) == 0

@@ -208,3 +208,19 @@ def test_evaluation_skips_missing_landmarks_and_counts_them():
     assert "skipped: 2 missing (not placed) (b, d)" in format_landmark_errors(ev)
     with pytest.raises(LandmarkError, match="all 5 matched landmark"):
         evaluate_landmarks(pred.with_status(("missing",) * 5), truth)
+
+
+def test_fused_landmarks_on_absent_bones_are_missing(no_jaws_run):
+    from atlasseg.core.runs.fusion import FusionParams, segment_multi
+    from atlasseg.core.runs.validate import perturbed_atlases
+
+    atlas, anchors, patient, _, gone = no_jaws_run
+    other = perturbed_atlases(atlas, 1, amplitude=0.02, seed=9)[0]
+    members = [("a", atlas, anchors),
+               ("b", other, attach_landmarks(other.points, other.faces, anchors.landmarks, labels=other.labels))]
+    fused = segment_multi(members, patient, fusion=FusionParams(workers=1)).landmarks
+    assert {"prosthion", "infradentale"} <= set(fused.missing)
+    assert "anchoring bone absent" in fused.reasons[fused.landmarks.labels.index("prosthion")]
+    ok = fused.landmarks.defined
+    _, _, dist = closest_on_surface(patient.points, patient.faces, fused.landmarks.points[ok])
+    assert ok.sum() >= 13 and dist.max() < 1e-6
