@@ -27,6 +27,19 @@ MAX_NAME_LENGTH = 256
 #: the largest coordinate magnitude a mesh file may hold (beyond it, float arithmetic on
 #: distances overflows or loses every digit of a millimetre)
 MAX_COORDINATE = 1e15
+#: the longest length-unit name kept from a file (a longer one is not a unit: dropped)
+MAX_UNITS_LENGTH = 32
+_MM_NAMES = ("mm", "millimeter", "millimetre", "millimeters", "millimetres")
+
+
+def normalize_units(value) -> str:
+    """A file's length unit as stored on a :class:`LabelledMesh`: ``"mm"`` for any spelling
+    of millimetres, else the stripped lower-case name; ``""`` (unknown) for None, a blank, a
+    name longer than :data:`MAX_UNITS_LENGTH` or one with control characters."""
+    text = "" if value is None else str(value).strip().lower()
+    if len(text) > MAX_UNITS_LENGTH or any(unicodedata.category(c).startswith("C") for c in text):
+        return ""
+    return "mm" if text in _MM_NAMES else text
 
 
 def name_problem(name: str) -> str | None:
@@ -253,6 +266,9 @@ class LabelledMesh:
         Extra per-vertex arrays carried through I/O (``confidence``, ``distance``, ...).
     has_labels : bool
         False when the source file had no ``label`` array (labels are then all 0).
+    units : str
+        Length unit of ``points`` (``"mm"``), ``""`` when unknown; normalised by
+        :func:`normalize_units`. VTP, VTK and PLY files keep it.
 
     Treat instances as immutable: derive new meshes with :meth:`with_labels`.
     """
@@ -263,6 +279,7 @@ class LabelledMesh:
     table: LabelTable = field(default_factory=LabelTable)
     point_data: Mapping[str, np.ndarray] = field(default_factory=dict)
     has_labels: bool = True
+    units: str = ""
 
     def __post_init__(self) -> None:
         pts = np.ascontiguousarray(check_points(self.points, error=MeshValidationError))
@@ -310,6 +327,7 @@ class LabelledMesh:
         object.__setattr__(self, "labels", labels)
         object.__setattr__(self, "table", table)
         object.__setattr__(self, "point_data", pdata)
+        object.__setattr__(self, "units", normalize_units(self.units))
 
     def __repr__(self) -> str:
         return (
@@ -341,13 +359,15 @@ class LabelledMesh:
         pdata = dict(self.point_data)
         pdata.update(point_data)
         return LabelledMesh(
-            self.points, self.faces, labels, table if table is not None else self.table, pdata
+            self.points, self.faces, labels, table if table is not None else self.table, pdata,
+            units=self.units,
         )
 
     def with_points(self, points: np.ndarray) -> "LabelledMesh":
         """A copy with moved vertices (same faces, labels and table)."""
         return LabelledMesh(
-            points, self.faces, self.labels, self.table, dict(self.point_data), has_labels=self.has_labels
+            points, self.faces, self.labels, self.table, dict(self.point_data), has_labels=self.has_labels,
+            units=self.units,
         )
 
     def vertex_colors(self, unlabelled: tuple[int, int, int] = (200, 200, 200)) -> np.ndarray:
@@ -411,7 +431,7 @@ def without_unused(mesh: LabelledMesh) -> tuple[LabelledMesh, np.ndarray]:
     new_index[kept] = np.arange(len(kept))
     pdata = {key: arr[kept] for key, arr in mesh.point_data.items()}
     compact = LabelledMesh(mesh.points[kept], new_index[mesh.faces], mesh.labels[kept], mesh.table,
-                           pdata, has_labels=mesh.has_labels)
+                           pdata, has_labels=mesh.has_labels, units=mesh.units)
     return compact, kept
 
 
@@ -466,4 +486,4 @@ def restore_unused(original: LabelledMesh, compact: LabelledMesh, kept: np.ndarr
         return compact
     pdata = {key: values_for_all(arr, kept, original.points) for key, arr in compact.point_data.items()}
     return LabelledMesh(original.points, original.faces, labels_for_all(compact.labels, kept, original.points),
-                        compact.table, pdata, has_labels=compact.has_labels)
+                        compact.table, pdata, has_labels=compact.has_labels, units=compact.units)

@@ -22,7 +22,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from atlasseg.app.model.landmarks import LandmarkLayer, LandmarkState, sidecar_path
-from atlasseg.app.model.units import ARBITRARY, file_units
+from atlasseg.app.model.units import ARBITRARY, file_units, saved_units
 from atlasseg.core import graph
 from atlasseg.core.errors import AtlassegError
 from atlasseg.core.io import read_color_table, read_mesh, write_color_table, write_mesh
@@ -166,7 +166,7 @@ class Document:
         doc = cls(mesh, path)
         if merges:
             doc.state = replace(doc.state, merges=merges)
-        doc.units = file_units(path)
+        doc.units = file_units(path, mesh.units)
         doc._read_landmarks()
         return doc
 
@@ -197,8 +197,11 @@ class Document:
 
     def to_saved_mesh(self) -> LabelledMesh:
         """:meth:`to_mesh` plus the merge records: a ``merged_from`` point array and the
-        members' labels kept in the table (unused by any vertex) so reopening can split."""
+        members' labels kept in the table (unused by any vertex) so reopening can split; and
+        the document's length unit (:attr:`units`, unless arbitrary)."""
         mesh = self.to_mesh()
+        if mesh.units != saved_units(self.units):
+            mesh = replace(mesh, units=saved_units(self.units))
         pdata = {k: v for k, v in mesh.point_data.items() if k != MERGE_ARRAY}
         if not self.state.merges:
             return replace(mesh, point_data=pdata) if MERGE_ARRAY in mesh.point_data else mesh
@@ -211,7 +214,7 @@ class Document:
                 if m.id not in table:
                     table = table.with_label(m)
         pdata[MERGE_ARRAY] = merged_from
-        return LabelledMesh(mesh.points, mesh.faces, mesh.labels, table, pdata, mesh.has_labels)
+        return LabelledMesh(mesh.points, mesh.faces, mesh.labels, table, pdata, mesh.has_labels, mesh.units)
 
     def save(self, path: str | Path | None = None) -> Path:
         """Write the mesh (VTP/PLY/VTK) and a Slicer colour table beside it.
@@ -535,7 +538,7 @@ def _restore_merges(mesh: LabelledMesh) -> tuple[LabelledMesh, tuple[Merge, ...]
         for i in member_ids:
             if i in table and not np.any(mesh.labels == i):
                 table = table.without(i)
-    return (LabelledMesh(mesh.points, mesh.faces, mesh.labels, table, pdata, mesh.has_labels),
+    return (LabelledMesh(mesh.points, mesh.faces, mesh.labels, table, pdata, mesh.has_labels, mesh.units),
             tuple(records))
 
 

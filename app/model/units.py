@@ -1,8 +1,9 @@
 """Length units and default tool sizes of an open mesh (Qt-free).
 
 A mesh file rarely says its unit. atlasseg treats a mesh as millimetres only when it knows:
-the bundled atlas (BodyParts3D, mm), or a VTK/VTP file whose field data has a string array
-``units`` (or ``length_unit``) saying ``mm``. Anything else is in its own, arbitrary units
+the bundled atlas (BodyParts3D, mm), or a file whose reader found the unit
+(:attr:`atlasseg.core.mesh.LabelledMesh.units`: VTK/VTP field data ``units``, a PLY
+``comment units mm``; every writer stores it again). Anything else is in its own, arbitrary units
 (the bundled sample patient is ~14 units across) and sizes are shown as "units".
 Tool sizes default to :data:`SIZE_FRACTION` of the mesh's bounding-box diagonal, so a mesh
 in any unit is painted the same way.
@@ -31,44 +32,27 @@ def default_size(points: np.ndarray) -> float:
     return float(f"{d:.2g}")
 
 
-def _field_units(path: Path) -> str | None:
-    try:
-        if path.suffix.lower() == ".vtp":
-            from vtkmodules.vtkIOXML import vtkXMLPolyDataReader as Reader
-        elif path.suffix.lower() == ".vtk":
-            from vtkmodules.vtkIOLegacy import vtkPolyDataReader as Reader
-        else:
-            return None
-        r = Reader()
-        r.SetFileName(str(path))
-        r.Update()
-        fd = r.GetOutput().GetFieldData()
-        for name in ("units", "length_unit"):
-            arr = fd.GetAbstractArray(name)
-            if arr is not None and arr.GetNumberOfValues():
-                return str(arr.GetVariantValue(0).ToString()).strip().lower()
-    except Exception:  # noqa: BLE001 - a unit hint is optional; the mesh itself was read fine
-        return None
-    return None
-
-
-def file_units(path: str | Path | None) -> str:
-    """``"mm"`` if the file is known to be in millimetres, else ``"units"``."""
+def file_units(path: str | Path | None, mesh_units: str = "") -> str:
+    """The unit of a mesh read from ``path``: ``mesh_units`` as its reader found it in the
+    file (:attr:`atlasseg.core.mesh.LabelledMesh.units`; VTP/VTK field data, a PLY header
+    comment), ``"mm"`` for the bundled atlas, else ``"units"``."""
+    if mesh_units:
+        return mesh_units
     if path is None:
         return ARBITRARY
-    path = Path(path)
     try:
         from atlasseg.core.bundled import default_atlas
 
-        if path.resolve() == Path(default_atlas()).resolve():
+        if Path(path).resolve() == Path(default_atlas()).resolve():
             return MM
     except Exception:  # noqa: BLE001 - no bundled data: nothing is known
         pass
-    if path.suffix.lower() in (".vtp", ".vtk") and path.stat().st_size < 200_000_000:
-        u = _field_units(path)
-        if u in ("mm", "millimeter", "millimetre", "millimeters", "millimetres"):
-            return MM
     return ARBITRARY
+
+
+def saved_units(units: str) -> str:
+    """What a writer stores for a document in ``units``: "" (unknown) for :data:`ARBITRARY`."""
+    return "" if units == ARBITRARY else units
 
 
 def area_unit(units: str) -> str:

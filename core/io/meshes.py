@@ -68,7 +68,7 @@ def read_mesh(path: str | os.PathLike, *, require_labels: bool = False) -> Label
         ".vtp": read_vtk_file,
     }[suffix]
     try:
-        points, faces, labels, table, pdata = reader(path)
+        points, faces, labels, table, pdata, *units = reader(path)  # units: VTP, VTK, PLY
     except MeshReadError:
         raise
     except MeshValidationError as exc:
@@ -97,7 +97,8 @@ def read_mesh(path: str | os.PathLike, *, require_labels: bool = False) -> Label
             "in atlasseg-gui or build one with 'atlasseg atlas-from-parts'"
         )
     try:
-        mesh = LabelledMesh(points, faces, labels, table, pdata, has_labels=has_labels)
+        mesh = LabelledMesh(points, faces, labels, table, pdata, has_labels=has_labels,
+                            units=units[0] if units else "")
     except MeshValidationError as exc:
         raise MeshValidationError(f"{path}: {exc}") from None
     return mesh

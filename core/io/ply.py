@@ -1,7 +1,8 @@
 """PLY (ASCII and binary) reader in named steps, and the binary PLY writer.
 
 The label contract: an integer vertex property ``label``, ``red green blue`` colours from the
-table, and the table in header comments ``comment label <id> <r> <g> <b> <name>``.
+table, and the table in header comments ``comment label <id> <r> <g> <b> <name>``; the
+length unit, when known, in ``comment units <name>``.
 """
 
 from __future__ import annotations
@@ -15,7 +16,14 @@ import numpy as np
 
 from atlasseg.core.errors import MeshReadError, MeshValidationError, MeshWriteError
 from atlasseg.core.io.polygons import triangulate_polys
-from atlasseg.core.mesh import Label, LabelledMesh, LabelTable, check_name, check_table_names
+from atlasseg.core.mesh import (
+    Label,
+    LabelledMesh,
+    LabelTable,
+    check_name,
+    check_table_names,
+    normalize_units,
+)
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -48,7 +56,8 @@ class _Header:
 
 
 def read_ply(path: Path):
-    """Read an ASCII or binary PLY: ``(points, faces, labels, table, point_data)``."""
+    """Read an ASCII or binary PLY: ``(points, faces, labels, table, point_data, units)``
+    (``units`` from a ``comment units <name>`` header line, else "")."""
     header = _parse_header(path, path.read_bytes())
     if header.fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise MeshReadError(f"{path}: unsupported PLY format {header.fmt!r}")
@@ -218,7 +227,16 @@ def _mesh_arrays(path: Path, values: dict[str, dict], comments: list[str]):
     # no cast here: LabelledMesh rejects non-integral values (an ASCII "1.5")
     labels = np.asarray(vert["label"]) if "label" in vert else None
     pdata = {k: np.asarray(vert[k], dtype=np.float32) for k in ("confidence", "distance") if k in vert}
-    return points, faces, labels, _table_from_comments(comments, path), pdata
+    return points, faces, labels, _table_from_comments(comments, path), pdata, _units_from_comments(comments)
+
+
+def _units_from_comments(comments: list[str]) -> str:
+    """The length unit of the first ``comment units <name>`` header line ("" if none)."""
+    for c in comments:
+        tok = c.split()
+        if len(tok) == 2 and tok[0] == "units":
+            return normalize_units(tok[1])
+    return ""
 
 
 _LABEL_COMMENT = re.compile(r"label[ \t]+(-?\d+)[ \t]+(\d+)[ \t]+(\d+)[ \t]+(\d+)[ \t]+(.*)$", re.S)
@@ -252,6 +270,8 @@ def ply_bytes(mesh: LabelledMesh) -> bytes:
     extra = [k for k in ("confidence", "distance") if k in mesh.point_data]
     with_labels = mesh.has_labels
     header = ["ply", "format binary_little_endian 1.0", "comment written by atlasseg"]
+    if mesh.units and len(mesh.units.split()) == 1:
+        header.append(f"comment units {mesh.units}")
     for lab in mesh.table:
         r, g, b = lab.color
         name = " ".join(lab.name.split()) or f"label {lab.id}"  # one header line per label

@@ -16,7 +16,7 @@ from atlasseg.core.errors import MeshReadError, MeshValidationError, MeshWriteEr
 from atlasseg.core.io.atomic import atomic_write
 from atlasseg.core.io.vtk_legacy_checks import check_legacy_structure
 from atlasseg.core.io.vtp_strings import check_vtp_strings
-from atlasseg.core.mesh import LabelledMesh, LabelTable, check_name
+from atlasseg.core.mesh import LabelledMesh, LabelTable, check_name, normalize_units
 
 _CAPTURE_LOCK = threading.RLock()
 _VTK_STRING = 13  # vtkmodules.util.vtkConstants.VTK_STRING
@@ -200,7 +200,7 @@ def _read_dataset(path: Path, *, warn: bool = True):
 
 
 def read_vtk_file(path: Path):
-    """Read a legacy VTK or XML VTP file: ``(points, faces, labels, table, point_data)``.
+    """Read a legacy VTK or XML VTP file: ``(points, faces, labels, table, point_data, units)``.
 
     Any error VTK reports, on the reader or an inner object, refuses the file; so do a VTP
     whose data does not hold what its header declares, and cell indices outside the points.
@@ -276,8 +276,9 @@ def _surface_of_grid(grid, path: Path):
 
 
 def _from_polydata(poly, path: Path):
-    """(points, faces, labels, table, point_data) of a ``vtkPolyData``: its polygons and
-    strips as triangles; vertices and lines are ignored (the point set and order unchanged)."""
+    """(points, faces, labels, table, point_data, units) of a ``vtkPolyData``: its polygons
+    and strips as triangles; vertices and lines are ignored (the point set and order
+    unchanged). ``units`` is the field string array ``units`` (or ``length_unit``), else ""."""
     from atlasseg.core.polydata import data_arrays, polydata_points, polydata_triangles
 
     if poly.GetNumberOfPolys() + poly.GetNumberOfStrips() == 0:
@@ -308,12 +309,15 @@ def _from_polydata(poly, path: Path):
         colors = fd.get("label_colors")
         colors = np.asarray(colors).reshape(-1, 3) if colors is not None else None
         table = LabelTable.from_arrays(ids, names, colors)
-    return points, faces, labels, table, pdata
+    units = next((fd[k] for k in ("units", "length_unit") if k in fd), None)
+    units = normalize_units(np.asarray(units).ravel()[0]) if units is not None and np.size(units) else ""
+    return points, faces, labels, table, pdata, units
 
 
 def _labelled_polydata(mesh: LabelledMesh):
     """The ``vtkPolyData`` of ``mesh``: point arrays ``label`` (when it has labels) and its
-    point data; field arrays ``label_ids``, ``label_names`` (UTF-8) and ``label_colors``."""
+    point data; field arrays ``label_ids``, ``label_names`` (UTF-8), ``label_colors`` and,
+    when known, ``units`` (one string)."""
     from atlasseg.core.polydata import add_field_array, add_point_array, triangles_polydata
 
     poly = triangles_polydata(mesh.points, mesh.faces)
@@ -326,6 +330,8 @@ def _labelled_polydata(mesh: LabelledMesh):
         add_field_array(poly, "label_ids", table.ids.astype(np.int32))
         add_field_array(poly, "label_names", list(table.names))
         add_field_array(poly, "label_colors", table.colors.astype(np.uint8))
+    if mesh.units:
+        add_field_array(poly, "units", [mesh.units])
     return poly
 
 
