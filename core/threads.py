@@ -44,14 +44,22 @@ def available_cores() -> int:
     return max(1, os.cpu_count() or 1)
 
 
+#: the most threads per core a thread setting may ask for (more only thrashes: 10,000
+#: threads ran for minutes)
+MAX_THREADS_PER_CORE = 4
+
+
 def parse_threads(value, what: str = ENV) -> int:
-    """``value`` as a thread count >= 1, or a ConfigError naming ``what``."""
+    """``value`` as a thread count from 1 to :data:`MAX_THREADS_PER_CORE` x the cores, or a
+    ConfigError naming ``what``."""
+    most = MAX_THREADS_PER_CORE * available_cores()
+    rule = f"a whole number of threads >= 1 and <= {most} ({MAX_THREADS_PER_CORE} x {available_cores()} cores)"
     try:
         n = int(str(value).strip())
     except ValueError:
-        raise ConfigError(f"{what} must be a whole number of threads >= 1, got {value!r}") from None
-    if n < 1:
-        raise ConfigError(f"{what} must be a whole number of threads >= 1, got {value!r}")
+        raise ConfigError(f"{what} must be {rule}, got {value!r}") from None
+    if not 1 <= n <= most:
+        raise ConfigError(f"{what} must be {rule}, got {value!r}")
     return n
 
 

@@ -126,8 +126,9 @@ def scan_options_from_args(args) -> dict:
     """The scan options of ``batch`` as plain values (they travel to the workers)."""
     from dataclasses import asdict
 
-    from atlasseg.core.cli.volume import surface_params_from_args
+    from atlasseg.core.cli.volume import check_scan_options, surface_params_from_args
 
+    check_scan_options(args)
     opts = asdict(surface_params_from_args(args))
     opts.update(series=args.series, downsample=int(args.downsample or 1))
     return opts

@@ -57,6 +57,10 @@ def _cmd_validate(args) -> int:
 
     if args.cases < 1:
         raise AtlassegError("--cases must be at least 1")
+    from atlasseg.core.fields import check_number
+    from atlasseg.core.runs.params import MAX_SEED
+
+    check_number(args.seed, "--seed", 0, MAX_SEED - 2000, integer=True)  # case and atlas seeds follow it
     missing = [m.strip() for m in args.missing.split(",") if m.strip()]
     bad = [m for m in missing if m not in MISSING_MODES]
     if bad or not missing:

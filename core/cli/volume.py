@@ -27,6 +27,29 @@ def add_scan_options(p) -> None:
                    help="decimate the bone surface to about N vertices (default 150000; 0 = never)")
 
 
+#: the bounds of the scan options, checked before any work: (low, high), inclusive
+SCAN_OPTION_RANGES = {"--downsample": (1, 32), "--smooth": (0, 1000), "--surface-points": (0, 20_000_000)}
+#: the fewest vertices a decimated bone surface may be asked for (0 = never decimate)
+MIN_SURFACE_POINTS = 1000
+
+
+def check_scan_options(args) -> None:
+    """Refuse, before any work, a scan option out of its range (:data:`SCAN_OPTION_RANGES`):
+    one line naming the option."""
+    from atlasseg.core.fields import check_number
+
+    values = {"--downsample": getattr(args, "downsample", 1), "--smooth": getattr(args, "smooth", 0),
+              "--surface-points": getattr(args, "surface_points", None)}
+    for option, value in values.items():
+        if value is not None:
+            check_number(value, option, *SCAN_OPTION_RANGES[option], integer=True)
+    points = values["--surface-points"]
+    if points is not None and 0 < points < MIN_SURFACE_POINTS:
+        from atlasseg.core.errors import ConfigError
+
+        raise ConfigError(f"--surface-points must be 0 (never decimate) or >= {MIN_SURFACE_POINTS}, got {points}")
+
+
 def surface_params_from_args(args):
     from atlasseg.core.volumes.surface import TARGET_POINTS, SurfaceParams
 
@@ -159,10 +182,14 @@ def add_parser(sub) -> None:
 
 def _cmd_atlas_from_labelmap(args) -> int:
     from atlasseg.core.cli.common import check_labelled_output
+    from atlasseg.core.fields import check_number
     from atlasseg.core.io import write_mesh
     from atlasseg.core.volumes.labelmap import atlas_from_labelmap
     from atlasseg.core.volumes.reading import read_labelmap
 
+    check_number(args.smooth, "--smooth", *SCAN_OPTION_RANGES["--smooth"], integer=True)
+    check_number(args.target_points, "--target-points", MIN_SURFACE_POINTS, SCAN_OPTION_RANGES["--surface-points"][1],
+                 integer=True)
     check_labelled_output(args.output)
     vol, table = read_labelmap(args.labelmap, names=args.names)
     printer = ProgressPrinter(enabled=not args.quiet)
@@ -182,6 +209,7 @@ def check_scan_args(args) -> None:
     from atlasseg.core.errors import AtlassegError
     from atlasseg.core.volumes.reading import check_labelmap_output, is_volume_path
 
+    check_scan_options(args)
     if not is_volume_path(args.patient):
         given = [opt for opt, value in (("--threshold", getattr(args, "threshold", None)),
                                         ("--series", getattr(args, "series", None)),

@@ -63,6 +63,7 @@ from atlasseg.core.runs.batch_pool import (
     _serial,
     _start_pool,
     _stop_pool,
+    check_scheduler,
     default_workers,
 )
 from atlasseg.core.runs.batch_worker import _now, _one_line, load_atlas_cached
@@ -115,6 +116,8 @@ def run_batch(
     """
     t_start = time.perf_counter()
     started = _now()
+    if scheduler is not None:
+        check_scheduler(scheduler)  # before any work: Dask itself waits past its timeout
     lanes = workers or default_workers()
     early = None
     if scheduler is None and lanes > 1 and len(patients) > 1:

@@ -21,6 +21,11 @@ from atlasseg.core.runs.batch_worker import _one_line, load_atlas_cached, run_ca
 from atlasseg.core.threads import limited_thread_env
 
 _WORKER: dict[str, Any] = {}
+#: seconds to connect to a Dask scheduler and hear its handshake
+SCHEDULER_TIMEOUT_S = 10.0
+_NO_DASK = "--scheduler needs Dask distributed, which is not installed: pip install 'atlasseg[cluster]'"
+#: the address schemes of Dask's communication backends
+SCHEDULER_SCHEMES = ("tcp", "tls", "inproc", "ws", "wss", "ucx")
 
 
 def _die_with_parent(parent: int) -> None:
@@ -178,17 +183,64 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
             p.join(5)
 
 
+def check_scheduler(address: str, timeout: float | None = None) -> None:
+    """Refuse, before any work, a Dask scheduler address that cannot be one: an unknown
+    scheme, or (for ``tcp://``) a host that refuses the connection or does not send the
+    handshake a Dask server sends first within ``timeout`` seconds (default
+    :data:`SCHEDULER_TIMEOUT_S`). One line each; Dask itself would wait past its timeout."""
+    import importlib.util
+    import socket
+
+    if sys.modules.get("distributed", True) is None or importlib.util.find_spec("distributed") is None:
+        raise AtlassegError(_NO_DASK)
+    timeout = SCHEDULER_TIMEOUT_S if timeout is None else timeout
+    scheme, sep, loc = address.rpartition("://")
+    scheme = scheme if sep else "tcp"
+    if scheme not in SCHEDULER_SCHEMES:
+        raise AtlassegError(f"--scheduler {address}: unknown address scheme {scheme!r}; use "
+                            f"{', '.join(s + '://HOST:PORT' for s in SCHEDULER_SCHEMES)}")
+    if scheme != "tcp":
+        return
+    host, colon, port = loc.rpartition(":")
+    if not colon or not port.isdigit() or not 0 < int(port) < 65536:
+        host, port = loc, "8786"
+    host = host.strip("[]")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout) as sock:
+            sock.settimeout(timeout)
+            first = sock.recv(1)
+    except TimeoutError:
+        raise AtlassegError(f"--scheduler {address}: no answer within {timeout:g} s (is a Dask scheduler "
+                            "listening there?)") from None
+    except OSError as exc:
+        raise AtlassegError(f"cannot connect to the Dask scheduler at {address}: {exc.strerror or exc}") from None
+    if not first:
+        raise AtlassegError(f"--scheduler {address}: the connection was closed without a Dask handshake")
+
+
+def _discard(client) -> None:
+    """Close a Client whose start failed, and keep its ``__del__`` from closing it again
+    (which waits 20 s and prints a traceback at exit)."""
+    with contextlib.suppress(BaseException):
+        client.close(timeout=2)
+    with contextlib.suppress(AttributeError):
+        client._Client__loop = None  # Client.__del__ closes only a client with a loop
+
+
 def _dask(address, atlas_path, cases, params, atlas_fp, info: dict) -> Iterator[CaseOutcome]:
     try:
         from distributed import Client, as_completed
     except ImportError:
-        raise AtlassegError(
-            "--scheduler needs Dask distributed, which is not installed: pip install 'atlasseg[cluster]'"
-        ) from None
+        raise AtlassegError(_NO_DASK) from None
+    client = Client.__new__(Client)
     try:
-        client = Client(address, timeout="10s", set_as_default=False)
+        client.__init__(address, timeout=f"{SCHEDULER_TIMEOUT_S:g}s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
+        _discard(client)
         raise AtlassegError(f"cannot connect to the Dask scheduler at {address}: {_one_line(exc)}") from None
+    except BaseException:
+        _discard(client)
+        raise
     futures = {}
     try:
         with contextlib.suppress(Exception):

@@ -23,11 +23,17 @@ from pathlib import Path
 from typing import Any
 
 from atlasseg.core.errors import AtlassegError, ConfigError
+from atlasseg.core.fields import check_fields, param_field
 from atlasseg.core.labels.transfer import TransferParams
 from atlasseg.core.landmarks import LandmarkRefineParams
 from atlasseg.core.presets import DEFAULT_PRESET, PRESET_NAMES
 from atlasseg.core.registration.elastic import ElasticParams
 from atlasseg.core.registration.rigid import RigidParams
+
+#: the largest seed (numpy's generators take 0 .. 2**63 - 1 here)
+MAX_SEED = 2**63 - 1
+#: the deepest nesting of objects and arrays a JSON parameter file may have
+MAX_JSON_DEPTH = 32
 
 SECTIONS = {"rigid": RigidParams, "elastic": ElasticParams, "transfer": TransferParams,
             "landmarks": LandmarkRefineParams}
@@ -63,11 +69,14 @@ class SegmentParams:
         "help": "landmark transfer: the local refinement of each landmark after the warp", "unit": ""})
     elastic_enabled: bool = field(default=True, metadata={
         "help": "false skips the thin-plate spline (rigid + transfer only)", "unit": ""})
-    seed: int = field(default=0, metadata={
-        "help": "seeds every random choice (overrides the stage seeds)", "unit": ""})
+    seed: int = param_field(0, "seeds every random choice (overrides the stage seeds)", "",
+                            range=(0, MAX_SEED))
     preset: str = field(default=DEFAULT_PRESET, metadata={
         "help": "the preset these parameters started from", "unit": "",
         "choices": PRESET_NAMES})
+
+    def __post_init__(self) -> None:
+        check_fields(self, "")
 
     def seeded(self) -> "SegmentParams":
         """Copy whose stage seeds equal ``seed``."""
@@ -120,9 +129,46 @@ def read_json_file(path: str | os.PathLike, what: str) -> Any:
     if not path.exists():
         raise ConfigError(f"{path}: no such {what}")
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
         raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+    depth = json_depth(text)
+    if depth > MAX_JSON_DEPTH:
+        raise ConfigError(f"{path}: objects and arrays nested {depth} deep; a {what} nests at most "
+                          f"{MAX_JSON_DEPTH} deep")
+    try:
+        return json.loads(text, parse_constant=_no_constant)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+    except ValueError as exc:  # NaN, Infinity
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not a number a parameter can take (JSON has no NaN or Infinity)")
+
+
+def json_depth(text: str) -> int:
+    """The deepest nesting of ``[`` and ``{`` in the JSON ``text`` (brackets inside strings
+    do not count), found without parsing, so a file nested 100,000 deep costs no recursion."""
+    depth = most = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            most = max(most, depth)
+        elif ch in "]}":
+            depth -= 1
+    return most
 
 
 def _to_jsonable(obj):
