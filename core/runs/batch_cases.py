@@ -13,6 +13,7 @@ import csv
 import io
 import json
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
@@ -259,14 +260,30 @@ def _fmt(v) -> str:
     return str(v)
 
 
+#: what a spreadsheet takes as the start of a formula (or of a cell it splits)
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+_PLAIN_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+
+
+def csv_safe(cell: str) -> str:
+    """``cell`` as a CSV cell no spreadsheet runs as a formula: text starting with ``= + -
+    @``, a tab or a carriage return gets a leading ``'`` (plain numbers, such as ``-0.5``,
+    are left alone)."""
+    text = str(cell)
+    if not text.startswith(_FORMULA_START) or _PLAIN_NUMBER.fullmatch(text):
+        return text
+    return "'" + text
+
+
 def write_summary(path, outcomes, cases, label_names) -> Path:
+    """Write the summary CSV (:func:`summary_rows`), every cell :func:`csv_safe`."""
     from atlasseg.core.io import write_text_atomic
 
     header, rows = summary_rows(outcomes, cases, label_names)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    w.writerows(rows)
+    w.writerow([csv_safe(c) for c in header])
+    w.writerows([csv_safe(c) for c in row] for row in rows)
     write_text_atomic(path, buf.getvalue())
     return Path(path)
 
