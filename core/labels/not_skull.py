@@ -46,7 +46,7 @@ from atlasseg.core.threads import kdtree_workers
 #: its name is :data:`atlasseg.core.mesh.OTHER_NAME`
 OTHER = UNLABELLED
 __all__ = ["OTHER", "OTHER_NAME", "NotSkull", "far_cutoff", "far_components", "far_regions",
-           "not_skull_mask", "matching_mask"]
+           "not_skull_mask", "matching_mask", "kept_part"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -244,3 +244,25 @@ def matching_mask(atlas_points: np.ndarray, patient_points: np.ndarray, patient_
     areas = vertex_areas(tgt, faces) if areas is None else areas
     whole, _ = far_components(far, graph, areas, params.component_share)
     return ~whole if not whole.all() else np.ones(n, dtype=bool)
+
+
+def kept_part(points: np.ndarray, faces: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ``keep`` vertices of a mesh and the faces among them, renumbered.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    faces : (m, 3) int
+    keep : (n,) bool
+        E.g. :func:`matching_mask`.
+
+    Returns
+    -------
+    points : (k, 3) float64, the kept vertices in their order
+    faces : (f, 3) int64, the faces whose three vertices are kept, in the kept numbering
+    """
+    keep = np.asarray(keep, dtype=bool)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    index = np.cumsum(keep) - 1
+    return (np.asarray(points, dtype=np.float64)[keep],
+            index[faces[keep[faces].all(axis=1)]].astype(np.int64))

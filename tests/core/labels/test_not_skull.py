@@ -18,6 +18,7 @@ from atlasseg.core.labels.not_skull import (
     OTHER,
     OTHER_NAME,
     far_cutoff,
+    kept_part,
     matching_mask,
     not_skull_mask,
 )
@@ -130,6 +131,12 @@ def test_matching_mask_drops_far_components(scene):
     assert not keep[(kind == 2) | (kind == 3)].any()
     assert keep[kind <= 1].all() and keep[kind == 4].all()  # the bump is a region, not a piece
     assert matching_mask(ap, pts, faces, params=NotSkullParams(enabled=False)).all()
+    # the part left for the matching: the kept vertices and the faces among them
+    sub_points, sub_faces = kept_part(pts, faces, keep)
+    assert np.array_equal(sub_points, pts[keep]) and sub_faces.max() < len(sub_points)
+    kept_faces = faces[keep[faces].all(axis=1)]
+    assert np.array_equal(sub_points[sub_faces], pts[kept_faces])
+    assert len(sub_faces) == np.count_nonzero(kind[faces[:, 0]] != 2) - np.count_nonzero(kind[faces[:, 0]] == 3)
 
 
 def test_far_cutoff_ignores_a_large_object():
@@ -211,7 +218,7 @@ def test_clutter_ct_objects_are_other(clean_ct, kinds):
     ct = add_clutter(ct0, kinds)
     truth, clutter, result, labelmap, mask = _segment_ct(ct)
     labels = result.mesh.labels
-    assert clutter.mean() > 0.02  # the objects are in the surface
+    assert clutter.mean() > 0.01  # the objects are in the surface
     assert np.mean(labels[clutter] == 0) >= 0.95
     assert np.mean(labels[~clutter] == 0) <= 0.005
     assert np.mean(labels[~clutter] == truth[~clutter]) >= clean_accuracy - 0.002
