@@ -31,8 +31,10 @@ Architecture (app/)
     a scan (volume file or DICOM folder) → threshold dialog → its bone surface as the patient
     document (``doc.scan`` keeps the Volume and BoneSurface for the label map).
 ``landmarks.py``
-    the landmarks layer: the Landmark tool (place / drag on the surface), the Landmarks dock
-    (rename, delete, save ``<atlas stem>.mrk.json``, truth errors), its own undo history.
+    the landmarks layer: the Landmark tool (place / drag a visible landmark on the surface),
+    the Landmarks dock (rename, delete, save, truth errors), the show / hide toggle. The
+    landmarks are part of the atlas document (``doc.landmarks``): its history, its unsaved
+    mark, its autosave, and ``<atlas stem>.mrk.json`` written with it.
 
 Extension points (used by the segmentation workflow)
 ----------------------------------------------------
