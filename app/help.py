@@ -54,12 +54,14 @@ surface) takes the current label. A drag that starts on the background rotates t
 <tr><td><b>E</b></td><td>Eraser: like the brush, but makes vertices unlabelled.</td></tr>
 <tr><td><b>G</b></td><td>Fill: click an unlabelled patch to label all of it, up to the labelled border.</td></tr>
 <tr><td><b>I</b></td><td>Eyedropper: click a vertex to make its label the current one.</td></tr>
-<tr><td><b>K</b></td><td>Landmark: click the atlas surface to place a landmark; drag one to move it
-along the surface; rename (double-click its label) or delete it in the <i>Landmarks</i> panel.
-With this tool Ctrl+Z / Ctrl+Shift+Z undo and redo the landmark edits. <i>Save</i> writes
-<tt>&lt;atlas stem&gt;.mrk.json</tt> beside the atlas (3D Slicer markups), read again when the atlas
-is opened and carried onto every patient by a run; the result shows them with their labels, and
-<i>Load truth…</i> adds the error vectors and a per-landmark error table.</td></tr>
+<tr><td><b>K</b></td><td>Landmark: click the atlas surface to place a landmark; drag a visible one
+to move it along the surface (one behind the bone is drawn faded, without its name, and is not
+grabbed); rename (double-click its label) or delete it in the <i>Landmarks</i> panel. The
+<i>Landmarks</i> toolbar button shows or hides them all. Landmark edits are atlas edits: Ctrl+Z /
+Ctrl+Shift+Z undo and redo them with any tool, they mark the atlas unsaved, and saving the atlas
+(or <i>Save</i> in the panel) writes <tt>&lt;atlas stem&gt;.mrk.json</tt> beside it (3D Slicer
+markups), read again when the atlas is opened and carried onto every patient by a run; the result
+shows them with their labels, and <i>Load truth…</i> adds the error vectors and a per-landmark error table.</td></tr>
 </table>
 <p>With the click tools (flood, fill, eyedropper) a drag always rotates the camera: only a click
 (press and release without moving) paints. Painting only reaches vertices that face you and are
