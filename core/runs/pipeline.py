@@ -31,7 +31,7 @@ from atlasseg.core.labels.transfer import (  # noqa: F401  (nearest_labels: re-e
     patient_graph,
     transfer_labels,
 )
-from atlasseg.core.mesh import LabelledMesh, LabelTable
+from atlasseg.core.mesh import LabelledMesh, LabelTable, without_unused
 from atlasseg.core.progress import Progress, run_to_end
 from atlasseg.core.registration.elastic import (
     ElasticResult,
@@ -42,6 +42,7 @@ from atlasseg.core.registration.elastic import (
 )
 from atlasseg.core.registration.rigid import RigidResult, iter_register_rigid
 from atlasseg.core.runs.params import SegmentParams
+from atlasseg.core.runs.unused import on_input_vertices
 
 STAGES = ("input", "rigid", "elastic", "labels")
 
@@ -350,12 +351,17 @@ def iter_segment(
     Returns
     -------
     SegmentResult whose ``mesh`` is the patient (input vertex order) with ``label``,
-    ``confidence`` and ``distance`` and the atlas's label table. Atlas labels the patient
+    ``confidence`` and ``distance`` and the atlas's label table. Patient vertices no face
+    uses are left out of the matching (:mod:`atlasseg.core.runs.unused`). Atlas labels the patient
     does not cover (``transfer.absent``) or excluded (``transfer.exclude_labels``) are
     given to no vertex and listed in the result.
     """
     params = (params or SegmentParams()).seeded()
     check_inputs(atlas, patient)
+    compact, kept = without_unused(patient)
+    if compact is not patient:  # unused vertices carry no surface: matched on the used ones only
+        inner = iter_segment(atlas, compact, params, landmarks=landmarks, groups=groups)
+        return (yield from on_input_vertices(inner, patient, kept, StageResult))
     timings: dict[str, float] = {}
     notes: list[str] = []
     stages: dict[str, StageResult] = {}
