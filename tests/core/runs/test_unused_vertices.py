@@ -30,6 +30,9 @@ def test_every_vertex_with_an_unused_duplicate_agrees_with_the_clean_mesh(runs):
     used = dup.mesh.labels[1::2]
     agreement = float(np.mean(used == clean.mesh.labels))
     assert agreement >= 0.97, agreement
+    # the used vertices are the clean mesh, in its order: the same run, the same labels (with
+    # the unused twins matched, 0.9987 of them agreed here and the probe lost 6 bones)
+    np.testing.assert_array_equal(used, clean.mesh.labels)
     np.testing.assert_array_equal(dup.mesh.labels[0::2], used)  # a twin takes its used vertex's label
     assert set(np.unique(used)) == set(np.unique(clean.mesh.labels))  # no bone lost
     for key in ("confidence", "distance"):
