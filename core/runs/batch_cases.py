@@ -175,10 +175,11 @@ def check_case_paths(atlas_path, cases: Sequence[Case], outdir: Path, part_names
 
 
 def read_report(path: str | os.PathLike) -> dict | None:
-    """The JSON report at ``path``, or None if it is missing or unreadable."""
+    """The JSON report at ``path``, or None if it is missing or unreadable (malformed, nested
+    past the recursion limit): the case is then run again."""
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return None
     return data if isinstance(data, dict) else None
 

@@ -37,3 +37,11 @@ def test_a_patient_named_like_a_formula_lands_escaped(tmp_path):
     assert first["warnings"] == "'-x warned" and first["n_bone"] == "10" and first["icp_rms"] == "0.25"
     assert second["name"] == "'@b" and second["error"] == "'=HYPERLINK(\"x\")"
     assert not any(cell.startswith(("=", "+", "-", "@", "\t", "\r")) for row in rows for cell in row)
+
+
+def test_a_deeply_nested_report_is_run_again(tmp_path):
+    from atlasseg.core.runs.batch_cases import read_report
+
+    deep = tmp_path / "r.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    assert read_report(deep) is None
