@@ -54,9 +54,15 @@ each is a documented field of :class:`atlasseg.core.registration.rigid.RigidSear
   ``trim.min_overlap`` of the source is matched), the source points next to the part's rim
   still pull the source into it; a last one-way refinement from the target removes that
   bias of the scale.
-* **Failure.** A final pose that fails the pose check, a scale on its bound, an RMS over
-  ``check.fail_rms_fraction`` of the target radius or too few correspondences is reported
-  as ``failed``.
+* **Verdict.** The search's pose check only ranks poses; the final pose is judged where the
+  two surfaces come close to each other, so that parts missing from the scan and objects
+  in it that are not skull do not count (:mod:`atlasseg.core.registration.rigid.verdict`):
+  it is ``failed`` when, in either direction and in some octant, under
+  ``check.min_agreement`` of the points near the other surface lie on it, when under
+  ``check.min_coverage`` of both clouds is matched, when the matched normals point
+  opposite ways (a mirrored atlas; ``check.min_orientation``), when the scale is on its
+  bound, the RMS over ``check.fail_rms_fraction`` of the target radius or too few
+  correspondences are kept.
 * **Acceleration.** Point-to-point ICP creeps along sliding directions; while successive
   steps point the same way they are stretched (Besl & McKay's idea), falling back to the
   plain step when that raises the RMS.

@@ -87,6 +87,8 @@ class Problem:
         }
         #: level -> per cloud, the octant of each sampled point (see the pose check)
         self.octant_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        #: what the verdict computes once per problem (the target's orientation)
+        self.verdict_cache: dict[str, float] = {}
         k = int(params.check.normal_neighbours)
         self.normals = (Normals(src, full_s if full_s is not None else surface_tree(src),
                                 normals[0], k),

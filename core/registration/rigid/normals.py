@@ -20,11 +20,14 @@ def pca_normals(points: np.ndarray, tree: cKDTree, idx: np.ndarray, k: int) -> n
 
 class Normals:
     """Unit normals of a cloud: its vertex normals (given faces), or principal-component
-    normals of the nearest neighbours, computed when first needed. Orientation is ignored."""
+    normals of the nearest neighbours, computed when first needed. Only mesh normals
+    (``oriented``) have a meaningful orientation."""
 
     def __init__(self, points: np.ndarray, tree: cKDTree, normals: np.ndarray | None, k: int):
         self.points, self.tree, self.k = points, tree, k
         self.values = normals if normals is not None else np.full(points.shape, np.nan)
+        #: the normals come from the mesh (their orientation means something)
+        self.oriented = normals is not None
 
     def at(self, idx: np.ndarray) -> np.ndarray:
         """(len(idx), 3) unit normals at the vertex indices ``idx`` (k,)."""

@@ -114,6 +114,25 @@ class RigidCheck:
                             range=(0, 1000))
     normal_neighbours: int = _p(10, "neighbours of the principal-component normals of a "
                                 "cloud given without faces", "points", range=(3, 1000))
+    verdict_radius: float = _p(1.5, "the verdict's inliers lie within this many inlier radii "
+                               "of the other surface (different people's skulls differ by "
+                               "more than the search's radius)", "x inlier radius",
+                               range=(0.1, 100.0))
+    verdict_near: float = _p(3.0, "... and it judges the sampled points within this many of "
+                             "its radii of the other surface (where the two come close)",
+                             "x verdict radius", range=(1.0, 100.0))
+    min_agreement: float = _p(0.27, "a fit is failed when, in one direction, under this "
+                              "fraction of the points where the surfaces come close are "
+                              "inliers in some octant of the cloud's own principal frame "
+                              "(octants with under 3% of its points, or under 2% close to the "
+                              "other surface, left out)", "fraction", range=(0.0, 1.0))
+    min_coverage: float = _p(0.3, "... or when under this fraction of the points of either "
+                             "cloud are inliers", "fraction", range=(0.0, 1.0))
+    min_orientation: float = _p(0.35, "... or, both clouds being meshes, when under this "
+                                "share of the inliers have normals that point the same way "
+                                "(the target's normals taken outward by its own signed sum, "
+                                "the source's as given: a mirrored atlas has them opposite)",
+                                "fraction", range=(0.0, 1.0))
     fail_rms_fraction: float = _p(0.1, "a fit whose trimmed RMS exceeds this fraction of the "
                                   "target's RMS radius is failed", "fraction",
                                   range=(1e-9, 100.0))

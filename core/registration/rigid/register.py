@@ -69,6 +69,8 @@ def iter_register_rigid(
                        ranking_margin=round(margin, 3) if math.isfinite(margin) else None,
                        pose_inliers=[round(f, 4) for f in fractions[0]],
                        octant_rates=[round(f, 4) for f in fractions[1]],
+                       coverage=[round(c, 4) for c, _ in fractions[2]],
+                       agreement=[round(a, 4) for _, a in fractions[2]],
                        matched_points=kept)
 
 

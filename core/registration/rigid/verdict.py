@@ -1,11 +1,32 @@
-"""The pose check and the verdict of the rigid stage.
+"""The pose check of the search and the verdict of the rigid stage.
 
-A pose is right when, in at least one direction, enough of the sampled points lie near the
-other surface with agreeing normals, all over the cloud (each octant of its own principal
-frame); structures found in one mesh only lower one direction only, while a wrong pose
-matches a small part of the surfaces in both. The final verdict adds the failure rules of
-:class:`atlasseg.core.registration.rigid.RigidCheck` (scale on its bound, RMS, too few
-correspondences).
+The verdict, in one sentence: *a rigid fit is called failed when, somewhere on the scan or on
+the atlas, the surfaces that come close to each other do not lie on each other (under 30% of
+the nearby points match), when under 30% of both the scan and the atlas is matched, or when
+the matched surfaces face opposite ways (a mirrored atlas); parts missing from the scan and
+objects in it that are not skull (a head holder, a table) do not count against a fit.*
+
+In detail (:func:`atlasseg.core.registration.rigid.verdict.agreement`): a sampled point is an
+inlier when it lies within the inlier radius of the other surface with normals agreeing to
+``check.normal_cos`` (either orientation). In each direction (atlas -> scan, scan -> atlas)
+and in every octant of the cloud's own principal frame but its poorest, at least
+``check.min_agreement`` of the points within ``check.verdict_near`` inlier radii of the
+other surface must be inliers: a right fit's surfaces coincide wherever they meet, a wrong
+one's cross each other. A point far from the other surface (a part the scan lacks, a head
+holder) is not judged. At least ``check.min_coverage`` of one cloud's points must be
+inliers, and, both clouds being meshes, at least ``check.min_orientation`` of the inliers
+must have normals pointing the same way (the scan's normals taken outward, the atlas's as
+given). Measured on the set of ``tests/verdict_cases.py`` (``python -m
+benchmarks.bench_verdict``): right fits have an agreement of 0.40 or more, wrong ones 0.24 or
+less; a mirrored atlas has 0.23 or less of its inliers oriented alike, right fits 0.68 or
+more. The verdict adds the failure rules of
+:class:`atlasseg.core.registration.rigid.RigidCheck` on the fit itself (scale on its bound,
+RMS, too few correspondences).
+
+The search's pose check (:func:`atlasseg.core.registration.rigid.verdict.loose`) is
+simpler: a pose passes when, in at least one direction, enough of the sampled points are
+inliers all over the cloud (each octant of its own principal frame); it only ranks the
+search's poses.
 """
 
 from __future__ import annotations
@@ -78,15 +99,93 @@ def loose(prob: Problem, st: State, level: str = "medium") -> str:
             f"{chk.min_octant_rate:.0%}, in one direction")
 
 
+def target_orientation(prob: Problem) -> float:
+    """+1 when the target's vertex normals point outward (their mean dot product with the
+    offset from the centroid is positive, over the full-level samples), -1 when inward,
+    0 when unknown (normals estimated from a cloud without faces)."""
+    if "orientation" not in prob.verdict_cache:
+        nrm = prob.normals[1]
+        idx = prob.levels["full"][1]
+        pts = prob.tgt[idx]
+        side = float(np.einsum("ij,ij->i", nrm.at(idx), pts - pts.mean(axis=0)).mean())
+        prob.verdict_cache["orientation"] = float(np.sign(side)) if nrm.oriented else 0.0
+    return prob.verdict_cache["orientation"]
+
+
+def agreement(prob: Problem, st: State) -> list[tuple[float, float, float, float]]:
+    """Per direction (source->target, target->source) at the full level: (coverage,
+    agreement, aligned inliers, inliers).
+
+    Coverage is the fraction of the sampled points that are inliers: within
+    ``check.verdict_radius`` times the inlier radius of
+    :func:`atlasseg.core.registration.rigid.verdict.inlier_fractions` of the other surface,
+    normals agreeing in either orientation. Agreement is the inlier share of the points
+    within ``check.verdict_near`` times that radius of the other surface, the lowest over
+    the octants of the cloud's own principal frame that hold at least 3% of its points and
+    2% of them near the other surface (1.0 when no octant does). Aligned inliers are those
+    whose normals also point the same way (the target's taken outward, see
+    :func:`atlasseg.core.registration.rigid.verdict.target_orientation`)."""
+    if "verdict" in st.checked:
+        return st.checked["verdict"]
+    chk = prob.params.check
+    keys = octants(prob, "full")
+    sign = target_orientation(prob)
+    out = []
+    for p in prob.match(st, "full"):
+        tau = chk.verdict_radius * max(chk.inlier_radius * prob.r_t, chk.inlier_spacings * p.gap)
+        near = np.flatnonzero(p.d <= chk.verdict_near * tau)
+        n_src = prob.normals[0].at(p.i_src[near]) @ st.R.T
+        cos = np.einsum("ij,ij->i", n_src, prob.normals[1].at(p.i_dst[near]))
+        hit = (p.d[near] <= tau) & (np.abs(cos) >= chk.normal_cos)
+        inlier = np.zeros(len(p.d))
+        inlier[near[hit]] = 1.0
+        key = keys[0] if p.i_src is prob.levels["full"][0] else keys[1]
+        count = np.bincount(key, minlength=8)
+        close = np.bincount(key[near], minlength=8)
+        rate = np.bincount(key, weights=inlier, minlength=8) / np.maximum(close, 1)
+        rates = rate[(count >= 0.03 * len(key)) & (close >= 0.02 * len(key))]
+        share = float(rates.min()) if len(rates) else 1.0
+        aligned = float((sign * cos[hit] >= chk.normal_cos).sum())
+        out.append((float(inlier.mean()), share, aligned, float(hit.sum())))
+    st.checked["verdict"] = out
+    return out
+
+
+def pose_reasons(prob: Problem, st: State) -> list[str]:
+    """Why the pose ``st`` looks wrong by the rules of
+    :func:`atlasseg.core.registration.rigid.verdict.agreement` (none: it passes)."""
+    chk = prob.params.check
+    stats = agreement(prob, st)
+    names = ("atlas", "scan") if len(stats) == 2 else ("atlas",)
+    why = []
+    poor = [f"{share:.0%} on the {name}" for (_, share, _, _), name in zip(stats, names)
+            if share < chk.min_agreement]
+    if poor:
+        why.append(f"where the surfaces come close they do not lie on each other: only "
+                   f"{' and '.join(poor)} of the points near the other surface lie near it "
+                   f"with agreeing normals in every region (a right fit has "
+                   f"{chk.min_agreement:.0%})")
+    if max(cov for cov, _, _, _ in stats) < chk.min_coverage:
+        cover = " and ".join(f"{cov:.0%} of the {name}" for (cov, _, _, _), name in zip(stats, names))
+        why.append(f"too little of the surfaces lie near the other surface: {cover} "
+                   f"(a right fit has {chk.min_coverage:.0%} of one)")
+    hits = sum(h for _, _, _, h in stats)
+    if prob.normals[0].oriented and target_orientation(prob) != 0.0 and hits:
+        same = sum(a for _, _, a, _ in stats) / hits
+        if same < chk.min_orientation:
+            why.append(f"the matched surfaces face opposite ways ({same:.0%} of the matches "
+                       f"alike): a mirrored or inside-out atlas")
+    return why
+
+
 def final_verdict(prob: Problem, st: State, notes: list[str]):
-    """(failed, message, (inlier fractions, octant rates) of the pose check per direction)."""
+    """(failed, message, (inlier fractions, octant rates) of the search's pose check per
+    direction, the verdict's (coverage, agreement) per direction)."""
     params, chk = prob.params, prob.params.check
     stats = inlier_fractions(prob, st, "full")
     fractions = [f for f, _ in stats]
-    why = []
-    suspicious = loose(prob, st, "full") if params.symmetric else ""
-    if suspicious:
-        why.append(suspicious)
+    rates = [r for _, r in stats]
+    why = pose_reasons(prob, st)
     if st.at_bound:
         lo, hi = prob.bounds
         why.append(f"scale hit its bound ({st.s:.4g}; allowed {lo:.4g}..{hi:.4g})")
@@ -95,20 +194,20 @@ def final_verdict(prob: Problem, st: State, notes: list[str]):
                    f"radius {prob.r_t:.4g}")
     if st.inlier_fraction < chk.fail_inlier_fraction:
         why.append(f"only {st.inlier_fraction:.1%} of the sampled points have a correspondence")
-    rates = [r for _, r in stats]
+    verdict = [(cov, share) for cov, share, _, _ in agreement(prob, st)]
     if why:
-        return True, f"failed: {'; '.join(why)}", (fractions, rates)
+        return True, f"failed: {'; '.join(why)}", (fractions, rates, verdict)
     status = "converged" if st.converged else f"stopped at kmax={params.max_iterations}"
     tail = "".join(f"; {n}" for n in notes)
     return False, (f"{status} after {st.iterations} iterations, rms {st.rms:.4g}, "
-                   f"{max(fractions):.0%} inliers{tail}"), (fractions, rates)
+                   f"{max(fractions):.0%} inliers{tail}"), (fractions, rates, verdict)
 
 
 def assess_pose(source, target, matrix, *, params: RigidParams = RigidParams(),
                 source_faces=None, target_faces=None) -> str | list[str]:
     """Why the pose ``matrix`` (4, 4), source -> target, looks wrong, or "" if it passes
-    the pose check of :func:`atlasseg.core.registration.rigid.iter_register_rigid` (see
-    :class:`atlasseg.core.registration.rigid.RigidCheck`).
+    the verdict's pose rules (:func:`atlasseg.core.registration.rigid.verdict.pose_reasons`;
+    see :class:`atlasseg.core.registration.rigid.RigidCheck`).
 
     The linear part may be any similarity, reflections included (a mirrored pose). Given
     a stack of poses (k, 4, 4), returns one reason per pose (the clouds are prepared once)."""
@@ -123,5 +222,5 @@ def assess_pose(source, target, matrix, *, params: RigidParams = RigidParams(),
         if abs(det) <= 1e-300:
             raise RegistrationError("pose matrix is singular")
         s = abs(det) ** (1.0 / 3.0)
-        reasons.append(loose(prob, State(R=A / s, t=one[:3, 3].copy(), s=s), "full"))
+        reasons.append("; ".join(pose_reasons(prob, State(R=A / s, t=one[:3, 3].copy(), s=s))))
     return reasons[0] if M.ndim == 2 else reasons
