@@ -86,10 +86,17 @@ def _anchors(atlas: LabelledMesh, src, landmarks, name: str):
     from atlasseg.core.landmarks import atlas_anchors, attach_landmarks
 
     if landmarks is not None and len(landmarks):
-        return attach_landmarks(atlas.points, atlas.faces, landmarks, name=name)
+        return attach_landmarks(atlas.points, atlas.faces, landmarks, name=name, labels=atlas.labels)
     if isinstance(src, LabelledMesh):
         return None
     return atlas_anchors(atlas, src, name=name)
+
+
+def _groups(atlas: LabelledMesh, src):
+    """The structure groups beside a file atlas (``<atlas stem>.groups.json``), else none."""
+    from atlasseg.core.labels.groups import atlas_groups
+
+    return () if isinstance(src, LabelledMesh) else atlas_groups(atlas, src)
 
 
 def _run_generator(atlas_source, patient_source, params: SegmentParams, landmarks=None):
@@ -102,7 +109,8 @@ def _run_generator(atlas_source, patient_source, params: SegmentParams, landmark
     patient = patient_source if isinstance(patient_source, LabelledMesh) else read_mesh(patient_source)
     # the stage views' labels are built here, on the worker, not when first drawn; the
     # landmarks are carried over alongside the labels
-    result = yield from with_stage_labels(iter_segment(atlas, patient, params, landmarks=anchors))
+    result = yield from with_stage_labels(iter_segment(atlas, patient, params, landmarks=anchors,
+                                                       groups=_groups(atlas, atlas_source)))
     return atlas, patient, result, result.landmarks
 
 
@@ -113,17 +121,18 @@ def _run_multi_generator(atlas_sources, patient_source, params: SegmentParams, f
     from atlasseg.core.runs.fusion import iter_segment_multi
 
     yield Progress("input", 0.0, f"reading {len(atlas_sources)} atlases")
-    atlases = []
+    atlases, groups = [], {}
     for i, src in enumerate(atlas_sources):
         mesh = _read_atlas(src)
         name = Path(src).stem if not isinstance(src, LabelledMesh) else f"atlas{i + 1}"
         if any(a[0] == name for a in atlases):
             name = f"{name}_{i + 1}"
         atlases.append((name, mesh, _anchors(mesh, src, None, f"atlas {src}")))
+        groups[name] = _groups(mesh, src)
     if not all(a[2] is not None for a in atlases):  # fused landmarks need every atlas's
         atlases = [(n, m, None) for n, m, _ in atlases]
     patient = patient_source if isinstance(patient_source, LabelledMesh) else read_mesh(patient_source)
-    result = yield from iter_segment_multi(atlases, patient, params, fusion)
+    result = yield from iter_segment_multi(atlases, patient, params, fusion, groups=groups)
     return atlases[0][1], patient, result, result.landmarks
 
 

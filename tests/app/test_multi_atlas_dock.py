@@ -44,12 +44,12 @@ def test_several_atlases_reach_fusion(seg, qtbot, case_files, tmp_path, monkeypa
     seen = {}
     real = fusion.iter_segment_multi
 
-    def spy(atlases, patient, params=None, fus=None):
+    def spy(atlases, patient, params=None, fus=None, **kw):
         seen["names"] = [a[0] for a in atlases]
         seen["anchors"] = [a[2] is not None for a in atlases]
         seen["patient_points"] = patient.n_points
         seen["seed"] = params.seed
-        return (yield from real(atlases, patient, params, fusion.FusionParams(workers=1)))
+        return (yield from real(atlases, patient, params, fusion.FusionParams(workers=1), **kw))
 
     monkeypatch.setattr(fusion, "iter_segment_multi", spy)
     ctl = wf.controller
