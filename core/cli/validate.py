@@ -55,24 +55,11 @@ def _cmd_validate(args) -> int:
         summarise,
     )
 
-    if args.cases < 1:
-        raise AtlassegError("--cases must be at least 1")
-    from atlasseg.core.fields import check_number
-    from atlasseg.core.runs.params import MAX_SEED
-
-    check_number(args.seed, "--seed", 0, MAX_SEED - 2000, integer=True)  # case and atlas seeds follow it
-    missing = [m.strip() for m in args.missing.split(",") if m.strip()]
-    bad = [m for m in missing if m not in MISSING_MODES]
-    if bad or not missing:
-        raise AtlassegError(f"--missing: unknown mode(s) {bad}; use {', '.join(MISSING_MODES)}")
+    missing = _check_args(args, MISSING_MODES)
     lo, hi = args.scale_range
-    if not 0 < lo <= hi:
-        raise AtlassegError("--scale-range needs 0 < LO <= HI")
     grid = load_param_grid(args.params)
     if args.atlases < 0 or args.atlases == 1:
         raise AtlassegError("--atlases must be 0 (off) or at least 2")
-    if not args.atlas_deform >= 0:
-        raise AtlassegError("--atlas-deform must be >= 0")
     specs = default_specs(args.cases, deform=args.deform, noise=args.noise, scale_range=(lo, hi),
                           missing=missing, patient_points=args.patient_points, seed=args.seed)
     _check_paths(args, specs)
@@ -108,6 +95,26 @@ def _cmd_validate(args) -> int:
     if args.json:
         write_text_atomic(args.json, json.dumps(scores_to_json(scores), indent=2) + "\n")
     return 0
+
+
+def _check_args(args, modes) -> list[str]:
+    """Refuse, before any work, the options out of range; the --missing modes."""
+    from atlasseg.core.fields import check_number
+    from atlasseg.core.runs.params import MAX_SEED
+
+    if args.cases < 1:
+        raise AtlassegError("--cases must be at least 1")
+    check_number(args.seed, "--seed", 0, MAX_SEED - 2000, integer=True)  # case and atlas seeds follow it
+    missing = [m.strip() for m in args.missing.split(",") if m.strip()]
+    bad = [m for m in missing if m not in modes]
+    if bad or not missing:
+        raise AtlassegError(f"--missing: unknown mode(s) {bad}; use {', '.join(modes)}")
+    lo, hi = args.scale_range
+    if not 0 < lo <= hi:
+        raise AtlassegError("--scale-range needs 0 < LO <= HI")
+    if not args.atlas_deform >= 0:
+        raise AtlassegError("--atlas-deform must be >= 0")
+    return missing
 
 
 def _case_files(folder, spec) -> tuple[Path, Path]:
