@@ -184,8 +184,9 @@ def test_segment_config_switches_the_refinement(cli_case):
     from atlasseg.core.cli.main import main
 
     d, atlas, case, anchors = cli_case
-    (d / "off.json").write_text(json.dumps({"landmarks": {"enabled": False}}))
-    for name, extra in (("on", []), ("off", ["--config", str(d / "off.json")])):
+    # the config is not named like the report: an output may never overwrite an input
+    (d / "refine_off.json").write_text(json.dumps({"landmarks": {"enabled": False}}))
+    for name, extra in (("on", []), ("off", ["--config", str(d / "refine_off.json")])):
         assert main(["segment", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(d / f"{name}.vtp"), "-q",
                      "--report", str(d / f"{name}.json"), *extra]) == 0
     on, off = (json.loads((d / f"{n}.json").read_text())["landmarks"]["refinement"] for n in ("on", "off"))
