@@ -8,6 +8,16 @@ label map's bone-voxel accuracy is scored against the synthetic CT's voxel groun
 (voxels bone in both; ``overlap`` is the Dice of the two bone masks). Targets (issue "CT in,
 label map out"): 300x300x250 at 1 mm, accuracy >= 0.95, <= 15 s, <= 2 GB; 512x512x400,
 <= 40 s, <= 3 GB, on 2 cores.
+
+The DICOM table (``--dicom`` alone): a head CT written as a DICOM series with an 18 degree
+gantry tilt and slices 1 mm, then 1.5 mm apart (table steps), beside the same anatomy written
+as a regular series of the grid the tilted one is read onto (target: at most 1.3x its time);
+the scan with a head holder's bars, a curved table and C1-C3 (``add_clutter``), whose
+``non-skull labelled 0`` is the share of the clutter's surface vertices labelled 0 ("other")
+and ``skull labelled 0`` that of the true skull's; and a 512 x 512 x 300 DICOM series, DICOM
+to label map (target <= 15 s, <= 2 GB on 2 cores). ``DICOM SEG s`` is the time of writing the
+label map as a DICOM Segmentation too (not in the total). ``--thick-picture PNG`` draws
+``docs/thick_slices.png`` and prints its figures.
 """
 
 from __future__ import annotations
@@ -41,11 +51,16 @@ write_mesh(res.mesh, sys.argv[2] + ".vtp", color_table=True)
 write_labelmap(lm, res.mesh.table, sys.argv[2] + ".seg.nrrd")
 t["write"] = time.perf_counter() - s
 t["total"] = time.perf_counter() - t0
+if vol.dicom_files:  # DICOM out too (not in the total: scan to label map)
+    from atlasseg.core.volumes.dicom_seg import write_dicom_seg
+    s = time.perf_counter(); write_dicom_seg(lm, res.mesh.table, sys.argv[2] + ".seg.dcm")
+    t["dicom_seg"] = time.perf_counter() - s
 hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")) / 1024
 import resource
 ru = resource.getrusage(resource.RUSAGE_SELF)
 t["cpu"] = ru.ru_utime + ru.ru_stime
-print(json.dumps({"t": t, "rss_mb": hwm, "points": surf.mesh.n_points, "bone": int(surf.mask.sum())}))
+print(json.dumps({"t": t, "rss_mb": hwm, "points": surf.mesh.n_points, "bone": int(surf.mask.sum()),
+                  "size": list(vol.size)}))
 """
 
 
@@ -69,6 +84,159 @@ def _ct_row(label, ct, tmp: Path) -> list:
             f"{score['accuracy']:.4f}", f"{score['overlap']:.3f}", f"{t['read']:.1f}", f"{t['surface']:.1f}",
             f"{t['segment']:.1f}", f"{t['labelmap']:.1f}", f"{t['write']:.1f}", f"{t['total']:.1f}", f"{t['cpu']:.1f}",
             f"{r['rss_mb']:.0f}"]
+
+
+# ---------------------------------------------------------------------------------------
+# DICOM in: a tilted, variably spaced series, the same anatomy on a regular grid, clutter
+# ---------------------------------------------------------------------------------------
+TILT_DEG = 18.0
+#: table steps (mm) of the tilted series: 1 mm over the face, then 1.5 mm over the vault
+TILT_STEPS = [1.0] * 130 + [1.5] * 80
+
+
+def tilted_series(ct, folder: Path, *, tilt: float = TILT_DEG, steps=TILT_STEPS, rows: int = 240,
+                  cols: int = 300) -> list[Path]:
+    """Write ``ct``'s scan as an axial DICOM series with a gantry tilt and variable slice
+    distances: slice ``n`` is the plane through (centre x, centre y, z_n) with rows along
+    (0, cos t, sin t), sampled trilinearly from the scan (1 mm pixels), z stepping by
+    ``steps``."""
+    import numpy as np
+    from scipy import ndimage
+
+    from tests.core.volumes.dicom_writer import slice_points, write_slice
+
+    vol = ct.volume
+    t = np.radians(tilt)
+    iop = np.array([1.0, 0.0, 0.0, 0.0, np.cos(t), np.sin(t)])
+    row, col = iop[:3], iop[3:]
+    z = np.concatenate([[0.0], np.cumsum(steps)])
+    z += ct.centre[2] - z[-1] / 2
+    arr = vol.array.astype(np.float32)
+    files = []
+    for n, zn in enumerate(z):
+        corner = np.array([ct.centre[0], ct.centre[1], zn]) - (cols - 1) / 2 * row - (rows - 1) / 2 * col
+        ijk = vol.index(slice_points(corner, iop, rows, cols))
+        hu = ndimage.map_coordinates(arr, [ijk[:, 2], ijk[:, 1], ijk[:, 0]], order=1, mode="constant",
+                                     cval=-1000.0)
+        files.append(write_slice(folder / f"IM{n:04d}.dcm", np.rint(hu).astype(np.int16).reshape(rows, cols),
+                                 position=corner, iop=iop, series_uid="1.2.826.0.1.3680043.9.7.21",
+                                 number=n + 1, tilt_deg=tilt, description="tilted head CT"))
+    return files
+
+
+def truth_on(ct, shape, ijk_to_lps):
+    """(nk, nj, ni) the synthetic CT's true labels sampled (nearest voxel) on another grid."""
+    import numpy as np
+
+    nk, nj, ni = shape
+    out = np.zeros(shape, dtype=np.uint8)
+    jj, ii = np.meshgrid(np.arange(nj), np.arange(ni), indexing="ij")
+    plane = np.stack([ii.ravel(), jj.ravel()], axis=1).astype(np.float64)
+    truth = ct.truth
+    size = np.array(truth.size)
+    for k in range(nk):
+        lps = plane @ ijk_to_lps[:3, :2].T + k * ijk_to_lps[:3, 2] + ijk_to_lps[:3, 3]
+        idx = np.rint(truth.index(lps)).astype(np.int64)
+        ok = np.all((idx >= 0) & (idx < size), axis=1)
+        vals = np.zeros(len(idx), dtype=np.uint8)
+        vals[ok] = truth.array[idx[ok, 2], idx[ok, 1], idx[ok, 0]]
+        out[k] = vals.reshape(nj, ni)
+    return out
+
+
+def zero_shares(ct, mesh_path: Path) -> tuple[float, float]:
+    """(share of the non-skull (clutter) surface labelled 0, share of the skull surface
+    labelled 0) of the segmented surface: a vertex is clutter when its voxel is within 1 voxel
+    of ``ct.clutter`` and 2 of no bone, skull when within 1 voxel of the true bone."""
+    import numpy as np
+    from scipy import ndimage
+
+    from atlasseg.core.io import read_mesh
+
+    mesh = read_mesh(mesh_path)
+    vol = ct.volume
+    idx = np.clip(np.rint(vol.index(mesh.points)).astype(np.int64), 0, np.array(vol.size) - 1)
+    at = (idx[:, 2], idx[:, 1], idx[:, 0])
+    bone = ct.truth.array > 0
+    skull = ndimage.binary_dilation(bone, iterations=1)[at]
+    zero = mesh.labels == 0
+    if ct.clutter is None:
+        return float("nan"), float(zero[skull].mean())
+    near_bone = ndimage.binary_dilation(bone, iterations=2)[at]
+    clutter = ndimage.binary_dilation(ct.clutter, iterations=1)[at] & ~near_bone
+    other = float(zero[clutter].mean()) if clutter.any() else float("nan")
+    return other, float(zero[skull & ~clutter].mean())
+
+
+def _dicom_row(label, ct, scan: Path, tmp: Path) -> list:
+    """One row of the DICOM table: the child's run of ``scan`` (a folder or a file)."""
+    import numpy as np
+    import slicerio
+
+    from atlasseg.core.volumes.labelmap import labelmap_accuracy
+
+    stem = tmp / (Path(scan).name.split(".")[0] + "_out")
+    out = subprocess.run([sys.executable, "-c", CHILD, str(scan), str(stem)], capture_output=True, text=True,
+                         cwd=ROOT)
+    if out.returncode:
+        raise RuntimeError(f"{label}: {out.stderr.strip().splitlines()[-1:]}")
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    seg = slicerio.read_segmentation(str(stem) + ".seg.nrrd")
+    pred = np.asarray(seg["voxels"]).transpose(2, 1, 0)
+    m = np.asarray(seg["ijkToLPS"], dtype=np.float64)
+    truth = ct.truth.array if pred.shape == ct.truth.array.shape and np.allclose(
+        m, ct.truth.ijk_to_lps, atol=1e-4) else truth_on(ct, pred.shape, m)
+    score = labelmap_accuracy(pred, truth)
+    other, skull0 = zero_shares(ct, Path(str(stem) + ".vtp"))
+    t = r["t"]
+    return [label, " x ".join(map(str, r["size"])), f"{t['read']:.1f}", f"{t['surface']:.1f}", f"{t['segment']:.1f}",
+            f"{t['labelmap']:.1f}", f"{t['total']:.1f}", f"{t['cpu']:.1f}", f"{r['rss_mb']:.0f}",
+            f"{score['accuracy']:.4f}", f"{score['overlap']:.3f}",
+            "-" if np.isnan(other) else f"{other:.1%}", f"{skull0:.2%}",
+            f"{t['dicom_seg']:.1f}" if "dicom_seg" in t else "-"]
+
+
+DICOM_HEADERS = ["scan", "grid read", "read s", "surface s", "segment s", "label map s", "total s", "CPU s",
+                 "peak MB", "accuracy", "overlap", "non-skull labelled 0", "skull labelled 0", "DICOM SEG s"]
+
+
+def dicom_rows(tmp: Path, quick: bool = False) -> list:
+    """The tilted, variably spaced series and the same anatomy as a regular DICOM series of
+    the grid it is read onto; the scan with a head holder, a table and C1-C3 (a NIfTI file);
+    a 512 x 512 x 300 DICOM series."""
+    import SimpleITK as sitk
+
+    from atlasseg.core.volumes.dicom import list_dicom_series
+    from tests.synthetic_ct import add_clutter, make_synthetic_ct, write_dicom_series
+
+    rows = []
+    ct = make_synthetic_ct(spacing=1.0, seed=7, direction_angles=(0.0, 0.0, 0.0))
+    tilted_series(ct, tmp / "tilted")
+    grid = list_dicom_series(tmp / "tilted")[0].geometry
+    regular = make_synthetic_ct(spacing=1.0, size=grid.grid_size, seed=7, direction_angles=(0.0, 0.0, 0.0))
+    write_dicom_series(regular.volume, tmp / "regular")
+    rows.append(_dicom_row("regular grid (DICOM)", regular, tmp / "regular", tmp))
+    del regular
+    rows.append(_dicom_row(f"tilted {TILT_DEG:g} deg, 1/1.5 mm (DICOM)", ct, tmp / "tilted", tmp))
+    busy = add_clutter(ct, ("holder", "table", "vertebrae"))
+    del ct
+    sitk.WriteImage(busy.volume.to_sitk(), str(tmp / "clutter.nii.gz"))
+    rows.append(_dicom_row("holder + table + C1-C3", busy, tmp / "clutter.nii.gz", tmp))
+    del busy
+    if not quick:
+        big = make_synthetic_ct(spacing=0.6, size=(512, 512, 300), seed=7)
+        write_dicom_series(big.volume, tmp / "big")
+        rows.append(_dicom_row("512 x 512 x 300 (DICOM)", big, tmp / "big", tmp))
+    return rows
+
+
+def dicom_table(big: bool = True) -> str:
+    """The DICOM rows (:func:`dicom_rows`) as a table, with the load average before them."""
+    load = " ".join(open("/proc/loadavg").read().split()[:3])
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = dicom_rows(Path(tmp), quick=not big)
+    return (f"DICOM in: a tilted, variably spaced series vs the same anatomy on the regular grid it is "
+            f"read onto, and clutter (load average before: {load})\n\n" + table(DICOM_HEADERS, rows))
 
 
 def _mouse_rows() -> list:
@@ -109,6 +277,8 @@ def run(quick: bool = False) -> str:
             del ct
     out = table(["synthetic CT", "bone voxels", "surface vertices", "accuracy", "overlap", "read s",
                  "surface s", "segment s", "label map s", "write s", "total s", "CPU s", "peak MB"], rows)
+    if not quick:
+        out += "\n\n" + dicom_table()
     if (SHARED / "mouse-ct").exists() and not quick:
         out += "\n\nMouse micro-CT (uint8), flying edges before decimation: auto (Otsu) and 40\n\n"
         out += table(["strain", "size", "auto thr", "vertices", "voxel comps kept", "largest surface comps",
@@ -253,7 +423,9 @@ def thick_picture(path: str) -> dict:
 
 
 if __name__ == "__main__":
-    if "--thick-picture" in sys.argv:
+    if "--dicom" in sys.argv:
+        print(dicom_table(big="--no-big" not in sys.argv))
+    elif "--thick-picture" in sys.argv:
         print(thick_picture(sys.argv[sys.argv.index("--thick-picture") + 1]))
     elif "--picture" in sys.argv:
         print(picture(sys.argv[sys.argv.index("--picture") + 1]))
