@@ -163,7 +163,8 @@ class MainWindow(QtWidgets.QMainWindow):
                       has_content=self.has_document)
         self.add_dock("history", "History", self.history_panel, right, has_content=self.has_document)
         self.add_dock("reference_images", "Reference images", self.images_panel, right,
-                      has_content=lambda: bool(self.images_panel.paths) or self.images_panel.has_reference_atlas())
+                      has_content=lambda: bool(self.images_panel.paths)
+                      or (self.has_document() and self.images_panel.has_reference_atlas()))
         self.tabifyDockWidget(self._docks["tool_options"], self._docks["history"])
         self.tabifyDockWidget(self._docks["tool_options"], self._docks["reference_images"])
         self._docks["tool_options"].raise_()
@@ -323,7 +324,7 @@ class MainWindow(QtWidgets.QMainWindow):
             offset = (0.0, 0.0, 0.0)
         shown = key == self.workspace.active_key
         self.viewport.show_mesh(key, doc.points, doc.faces, doc.colors(), opacity, offset=offset,
-                                reset_camera=False, render=False)
+                                reset_camera=False, render=False, normals=doc.normals)
         # one mesh per view, framed in its own units: never another mesh at a foreign scale
         self.viewport.set_mesh_visible(key, shown, render=False)
         if shown:
@@ -482,6 +483,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.start_panel.paint_new.connect(self.choose_paint_new)
         self.start_panel.segment_sample.connect(self.segment_sample)
         self.start_panel.open_recent.connect(lambda p: self.open_file(p))
+        self.start_panel.open_scan.connect(lambda: self.choose_open("patient"))
+        self.start_panel.open_dicom.connect(self.choose_dicom)
         self.tools.hovered.connect(self._on_hover)
         self.tools.label_picked.connect(self._on_label_picked)
         self.tools.tool_changed.connect(self._on_tool_changed)
@@ -533,17 +536,21 @@ class MainWindow(QtWidgets.QMainWindow):
         """Open a mesh; on failure show the one-line reason and keep the current work."""
         path = Path(path)
         old = self.workspace.get(key)
-        if old is not None and old.dirty:
-            self.autosave_now()  # before a risky operation
-            if not self._confirm_discard([old], f"Open {path.name}"):
-                return False
         try:
-            if is_volume_path(path):
+            # a file that cannot be read is said so before any question about unsaved work
+            doc = None if is_volume_path(path) else Document.open(path)
+            if doc is None and not path.exists():
+                raise AtlassegError(f"{path}: no such file or folder")
+            if doc is None and path.is_file() and (path.stat().st_size == 0 or not os.access(path, os.R_OK)):
+                raise AtlassegError(f"{path}: empty or not readable")
+            if old is not None and old.dirty:
+                self.autosave_now()  # before a risky operation
+                if not self._confirm_discard([old], f"Open {path.name}"):
+                    return False
+            if doc is None:
                 doc = self._open_scan(path)
                 if doc is None:
                     return False
-            else:
-                doc = Document.open(path)
         except AtlassegError as exc:
             self.show_error(str(exc), title="Cannot open file")
             return False
@@ -665,8 +672,12 @@ class MainWindow(QtWidgets.QMainWindow):
                                       or is_volume_path(url.toLocalFile()))
 
     def open_dropped(self, paths) -> None:
-        """Meshes open (the first as the atlas), pictures become reference images."""
+        """Meshes open (the first as the atlas), a scan (file or DICOM folder) as the patient,
+        pictures become reference images."""
         meshes = [p for p in paths if Path(p).suffix.lower() in READ_FORMATS]
+        scans = [p for p in paths if is_volume_path(p)]
+        if scans and not meshes:
+            self.open_file(scans[0], "patient")
         for p in paths:
             suf = Path(p).suffix.lower()
             if suf in IMAGE_SUFFIXES:

@@ -1,7 +1,9 @@
 """The first screen: what to do when no mesh is open.
 
-Open an atlas, paint a new one (open a bare mesh: the default skull labels are added),
-segment the bundled sample, reopen a recent file, or drop a file on the window.
+Open an atlas, paint a new one (open a bare mesh: the default skull labels are added), open a
+CT scan (a volume file or a DICOM folder: the Segment workspace with the scan as the patient
+and the default atlas), segment the bundled sample, reopen a recent file, or drop a mesh, a
+scan or a DICOM folder on the window.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ class StartPanel(QtWidgets.QWidget):
     open_atlas = QtCore.Signal()
     paint_new = QtCore.Signal()
     segment_sample = QtCore.Signal()
+    open_scan = QtCore.Signal()
+    open_dicom = QtCore.Signal()
     open_recent = QtCore.Signal(str)
 
     def __init__(self, parent=None) -> None:
@@ -37,6 +41,13 @@ class StartPanel(QtWidgets.QWidget):
         self.open_button = big("Open an atlas…", "Open a labelled mesh to edit (Ctrl+O)", self.open_atlas)
         self.paint_button = big("Paint a new atlas…", "Open a bare skull mesh; the nine default bone "
                                 "labels are added, ready to paint", self.paint_new)
+        self.scan_button = big("Open a CT scan…", "Segment a patient's CT: a .nii, .nii.gz, .nrrd or .mha "
+                               "file (Segment workspace, the scan as the patient, the default atlas)",
+                               self.open_scan)
+        self.dicom_button = QtWidgets.QPushButton("…or a DICOM folder")
+        self.dicom_button.setFlat(True)
+        self.dicom_button.setToolTip("Choose the folder of a DICOM CT series")
+        self.dicom_button.clicked.connect(self.open_dicom)
         self.sample_button = big("Segment the sample", "Segment the bundled sample patient with the "
                                  "bundled atlas (Segment workspace, F5 runs)", self.segment_sample)
         self.recent = QtWidgets.QListWidget()
@@ -44,7 +55,9 @@ class StartPanel(QtWidgets.QWidget):
         self.recent.setMaximumHeight(150)
         self.recent.itemActivated.connect(lambda it: self.open_recent.emit(it.data(QtCore.Qt.ItemDataRole.UserRole)))
         self.recent_title = QtWidgets.QLabel("<b>Recent files</b>")
-        drop = QtWidgets.QLabel("…or drop a mesh (STL, PLY, OBJ, VTK, VTP, OFF) or a picture here")
+        drop = QtWidgets.QLabel("…or drop a mesh (STL, PLY, OBJ, VTK, VTP, OFF), a CT scan (NIfTI, NRRD, "
+                                "MHA), a DICOM folder or a picture here")
+        drop.setWordWrap(True)
         drop.setObjectName("drop_hint")
         drop.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
         drop.setMinimumHeight(80)
@@ -54,7 +67,7 @@ class StartPanel(QtWidgets.QWidget):
         box.setMaximumWidth(520)
         lay = QtWidgets.QVBoxLayout(box)
         lay.addWidget(title)
-        for b in (self.open_button, self.paint_button, self.sample_button):
+        for b in (self.open_button, self.paint_button, self.scan_button, self.dicom_button, self.sample_button):
             lay.addWidget(b)
         lay.addSpacing(12)
         lay.addWidget(self.recent_title)

@@ -5,7 +5,9 @@
 camera never paints: click tools (flood, fill, eyedropper) let every event through to the
 camera and act only on a click; drag tools (brush, eraser) take over the left button only
 when the press lands on the mesh, and group the whole drag into one undo step. Mouse moves
-are coalesced (at most one dab or hover update per :data:`MOVE_INTERVAL_MS`).
+are coalesced (at most one dab or hover update per :data:`MOVE_INTERVAL_MS`). Each click, dab
+and stroke end renders once: the camera control's release render is skipped
+(:meth:`app.viewport.Viewport.skip_camera_render`).
 
 Every computation is a ``core.labels.paint`` function; the result goes to
 :meth:`app.model.document.Document.paint`, which records the undoable diff.
@@ -274,7 +276,10 @@ class PaintTools(QtCore.QObject):
             self.viewport.begin_interaction()
         elif et == E.MouseButtonRelease and ev.button() == self._camera_button:
             self._camera_button = None
-            self.viewport.end_interaction()
+            self.viewport.end_interaction()  # renders the full meshes if a proxy was drawn
+            # the last move, the click or end_interaction has drawn the frame: the camera
+            # control's own release render would only draw it again
+            self.viewport.skip_camera_render()
         return consumed
 
     _camera_button = None

@@ -6,15 +6,23 @@ array, then ``Modified()``), followed by a single render: no actor rebuild on th
 Picking uses a :class:`vtkCellPicker` with a static cell locator per mesh (built once), and
 takes the nearest corner of the picked triangle.
 
-**Fluid without a GPU.** A mesh of more than :data:`LOD_MIN_FACES` triangles gets a decimated
-proxy (about :data:`LOD_FACES` triangles, built on first use, each proxy vertex coloured like
-its nearest mesh vertex). While the camera moves or a stroke is in progress
-(:meth:`Viewport.interaction`), the proxy is drawn instead of the mesh; the full mesh comes
-back when the interaction ends. Software GL spends most of a frame on per-fragment lighting,
-so meanwhile only the first light of the light kit is on. When proxy frames overran
-:data:`FRAME_BUDGET_MS` (a slow, shared CPU), the next proxy is built smaller, down to
-:data:`LOD_MIN_PROXY` triangles. Picks during that time cast the ray against the full mesh's
+**Fluid without a GPU.** The level of detail follows the measured frame time: when a full
+frame of the meshes took more than :data:`LOD_FRAME_MS` (software GL, a shared CPU), a mesh of
+more than :data:`LOD_MIN_FACES` triangles gets a decimated proxy (about :data:`LOD_FACES`
+triangles, built on first use, each proxy vertex coloured like its nearest mesh vertex). While
+the camera moves or a stroke is in progress (:meth:`Viewport.interaction`), the proxy is drawn
+instead of the mesh; the full mesh comes back when the interaction ends. Software GL spends
+most of a frame on per-fragment lighting, so meanwhile only the first light of the light kit
+is on. When proxy frames overran :data:`FRAME_BUDGET_MS`, the next proxy is built smaller, down
+to :data:`LOD_MIN_PROXY` triangles. Picks during that time cast the ray against the full mesh's
 locator, so they stay exact.
+
+**One render per action.** Every method that changes what is drawn takes ``render=``; a
+caller that changes several things renders once (or uses :meth:`Viewport.hold`). A click that
+the camera control also sees is drawn by the click; the camera control's release render is
+skipped (:meth:`Viewport.skip_camera_render`). Cell locators for picking are built on the first
+pick, not when a mesh is shown (views that are never picked never pay for one), and
+``show_mesh`` takes precomputed vertex normals (prepared off the GUI thread).
 """
 
 from __future__ import annotations
@@ -33,10 +41,11 @@ from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkStaticCellLocator
 from vtkmodules.vtkRenderingCore import vtkActor, vtkCellPicker, vtkPolyDataMapper
 
 BACKGROUND = (0.16, 0.17, 0.20)
-LOD_MIN_FACES = 200_000  # meshes above this get a proxy for interaction
+LOD_FRAME_MS = 40.0  # a full frame slower than this: the proxies are drawn while interacting
+LOD_MIN_FACES = 80_000  # meshes above this may get a proxy (smaller ones render fast enough)
 LOD_FACES = 50_000  # target size of the proxy
-LOD_MIN_PROXY = 20_000  # the adaptive proxy never gets smaller than this
-FRAME_BUDGET_MS = 100.0  # 10 frames/s while interacting
+LOD_MIN_PROXY = 15_000  # the adaptive proxy never gets smaller than this
+FRAME_BUDGET_MS = 50.0  # 20 frames/s while interacting
 
 
 @dataclass
@@ -95,7 +104,7 @@ class _Shown:
     rgba: np.ndarray  # (n, 4) uint8 view onto the VTK scalars
     faces: np.ndarray  # (m, 3) all faces
     visible_faces: np.ndarray  # (k,) indices of the faces currently drawn
-    locator: vtkStaticCellLocator | None
+    locator: vtkStaticCellLocator | None  # built on the first pick (:meth:`Viewport._locator`)
     offset: np.ndarray  # (3,) display translation of the actor
     visible: bool = True  # shown (and pickable), whether the mesh or its proxy is drawn
     proxy: _Proxy | None = None
@@ -111,11 +120,12 @@ def _cells(faces: np.ndarray) -> vtkCellArray:
     return ca
 
 
-def _rgba_actor(points: np.ndarray, faces: np.ndarray, rgba: np.ndarray):
+def _rgba_actor(points: np.ndarray, faces: np.ndarray, rgba: np.ndarray, normals: np.ndarray | None = None):
     """(PolyData, actor) of a triangle mesh coloured by per-vertex ``rgba`` (n, 4) uint8.
 
     The PolyData has triangles only and an "rgba" scalar array that a numpy view may update in
-    place; the actor's mapper draws those colours directly.
+    place; the actor's mapper draws those colours directly. ``normals`` (n, 3) are used as the
+    vertex normals when given (else VTK computes them here).
     """
     # no vertex cells: ``pv.PolyData(points)`` adds one per point, and the picker's cell
     # ids would then count them before the triangles (every pick off by n_points)
@@ -125,8 +135,13 @@ def _rgba_actor(points: np.ndarray, faces: np.ndarray, rgba: np.ndarray):
     arr = numpy_to_vtk(np.ascontiguousarray(rgba, dtype=np.uint8), deep=True)
     arr.SetName("rgba")
     poly.GetPointData().SetScalars(arr)
-    poly.compute_normals(inplace=True, cell_normals=False, split_vertices=False,
-                         auto_orient_normals=False, consistent_normals=False)
+    if normals is not None:
+        nrm = numpy_to_vtk(np.ascontiguousarray(normals, dtype=np.float32), deep=True)
+        nrm.SetName("Normals")
+        poly.GetPointData().SetNormals(nrm)
+    else:
+        poly.compute_normals(inplace=True, cell_normals=False, split_vertices=False,
+                             auto_orient_normals=False, consistent_normals=False)
     poly.GetPointData().SetActiveScalars("rgba")
     # a plain vtkPolyDataMapper: no per-update geometry filter copy (vtkDataSetMapper has one)
     mapper = vtkPolyDataMapper()
@@ -151,6 +166,8 @@ class Viewport(QtCore.QObject):
         self.plotter = QtInteractor(parent, auto_update=False, multi_samples=0, off_screen=offscreen)
         self.plotter.set_background(BACKGROUND)
         self.plotter.setAcceptDrops(False)  # drops go to the main window
+        self.plotter.installEventFilter(self)  # Show: the render kept while hidden
+        self._stale = False  # a render was asked for while the view was not on screen
         self.widget: QtWidgets.QWidget = self.plotter
         self._meshes: dict[str, _Shown] = {}
         self._picker = vtkCellPicker()
@@ -169,6 +186,8 @@ class Viewport(QtCore.QObject):
         self.lod_faces = LOD_FACES
         self._lights_off: list = []  # lights switched off while interacting
         self._lod_frame_ms: list[float] = []
+        #: wall time of the last full (not proxy) frame, ms: decides the level of detail
+        self.frame_ms = 0.0
 
     # -- meshes ---------------------------------------------------------------------------
     def show_mesh(
@@ -182,8 +201,10 @@ class Viewport(QtCore.QObject):
         offset=(0.0, 0.0, 0.0),
         reset_camera: bool = True,
         render: bool = True,
+        normals: np.ndarray | None = None,
     ) -> None:
-        """Show (or replace) mesh ``key`` with per-vertex ``colors`` (n, 3|4) uint8."""
+        """Show (or replace) mesh ``key`` with per-vertex ``colors`` (n, 3|4) uint8 and
+        optional precomputed vertex ``normals`` (n, 3)."""
         self.remove(key, render=False)
         n = len(points)
         faces = np.asarray(faces, dtype=np.int64)
@@ -193,7 +214,7 @@ class Viewport(QtCore.QObject):
             rgba[:, : c.shape[1]] = c
         else:
             rgba[:, :3] = 200
-        poly, actor = _rgba_actor(points, faces, rgba)
+        poly, actor = _rgba_actor(points, faces, rgba, normals)
         prop = actor.GetProperty()
         prop.SetInterpolationToPhong()
         prop.SetSpecular(0.15)
@@ -202,10 +223,7 @@ class Viewport(QtCore.QObject):
         self.plotter.renderer.AddActor(actor)
         view = vtk_to_numpy(poly.GetPointData().GetArray("rgba"))  # shares memory with VTK
         actor.SetPosition(*[float(v) for v in offset])
-        locator = vtkStaticCellLocator()
-        locator.SetDataSet(poly)
-        locator.BuildLocator()
-        self._meshes[key] = _Shown(poly, actor, view, faces, np.arange(len(faces)), locator,
+        self._meshes[key] = _Shown(poly, actor, view, faces, np.arange(len(faces)), None,
                                    np.asarray(offset, dtype=float))
         self._update_pick_list()
         if reset_camera:
@@ -261,9 +279,7 @@ class Viewport(QtCore.QObject):
         self._drop_proxy(shown)  # rebuilt from the faces now drawn on next use
         shown.poly.SetPolys(_cells(shown.faces[idx]))
         shown.poly.Modified()
-        shown.locator = vtkStaticCellLocator()
-        shown.locator.SetDataSet(shown.poly)
-        shown.locator.BuildLocator()
+        shown.locator = None  # rebuilt on the next pick
         self._update_pick_list()
         if render:
             self.render()
@@ -294,9 +310,24 @@ class Viewport(QtCore.QObject):
             if shown.actor.GetVisibility():
                 self._picker.AddPickList(shown.actor)
 
+    @staticmethod
+    def _locator(shown: _Shown) -> vtkStaticCellLocator:
+        """The mesh's cell locator, built on first use."""
+        if shown.locator is None:
+            shown.locator = vtkStaticCellLocator()
+            shown.locator.SetDataSet(shown.poly)
+            shown.locator.BuildLocator()
+        return shown.locator
+
     # -- level of detail while interacting ------------------------------------------------
+    def wants_proxy(self) -> bool:
+        """True when the next interaction draws proxies: the last full frame was slower than
+        :data:`LOD_FRAME_MS` and some mesh is big enough to have one."""
+        return (self.lod_enabled and self.frame_ms > LOD_FRAME_MS
+                and any(len(m.visible_faces) > LOD_MIN_FACES for m in self._meshes.values()))
+
     def _proxy(self, shown: _Shown) -> _Proxy | None:
-        if shown.proxy is None and len(shown.faces) > LOD_MIN_FACES:
+        if shown.proxy is None and len(shown.visible_faces) > LOD_MIN_FACES:
             pts, tri, src = decimate(np.asarray(shown.poly.points), shown.faces[shown.visible_faces],
                                      self.lod_faces)
             poly, actor = _rgba_actor(pts, tri, shown.rgba[src])
@@ -320,7 +351,7 @@ class Viewport(QtCore.QObject):
     def begin_interaction(self) -> None:
         """Draw the proxies from now on (camera moving, stroke in progress); nests."""
         self._lod += 1
-        if self._lod == 1 and self.lod_enabled and any(len(m.faces) > LOD_MIN_FACES for m in self._meshes.values()):
+        if self._lod == 1 and self.wants_proxy():
             # software GL is bound by per-fragment lighting: one light instead of the light kit's five
             lights = self.plotter.renderer.GetLights()
             lights.InitTraversal()
@@ -380,19 +411,49 @@ class Viewport(QtCore.QObject):
 
     # -- rendering and camera -----------------------------------------------------------
     def render(self) -> None:
-        """Render now, or once at the end of an enclosing :meth:`hold`."""
+        """Render now, or once at the end of an enclosing :meth:`hold`, or (the view is not
+        on screen: another workspace or tab) when it is shown."""
         if self._closed:
             return
         if self._hold:
             self._pending = True
             return
+        if not self.plotter.isVisible():
+            self._stale = True
+            return
+        self._stale = False
+        self._render_now()
+
+    def eventFilter(self, obj, ev) -> bool:  # noqa: N802 - Qt API
+        if ev.type() == QtCore.QEvent.Type.Show and self._stale:
+            QtCore.QTimer.singleShot(0, self.render)
+        return False
+
+    def _render_now(self) -> None:
         if self._lod and any(m.proxy is not None and m.proxy.actor.GetVisibility() for m in self._meshes.values()):
             self._lod_drawn = True
             t0 = time.perf_counter()
             self.plotter._render_now()
             self._lod_frame_ms.append((time.perf_counter() - t0) * 1000)
             return
+        t0 = time.perf_counter()
         self.plotter._render_now()
+        self.frame_ms = (time.perf_counter() - t0) * 1000
+
+    def skip_camera_render(self) -> None:
+        """The camera control's next render (the one its button release always makes) is
+        skipped: the action of that release has drawn the frame already. Renders again
+        from the next turn of the event loop."""
+        iren = self.plotter.render_window.GetInteractor()
+        if iren is None or self._closed or not iren.GetEnableRender():
+            return
+        iren.EnableRenderOff()
+
+        def restore() -> None:
+            if not self._closed:
+                iren.EnableRenderOn()
+
+        QtCore.QTimer.singleShot(0, restore)
 
     @contextlib.contextmanager
     def hold(self):
@@ -415,6 +476,18 @@ class Viewport(QtCore.QObject):
     def reset_camera(self) -> None:
         self._reset_camera()
         self.render()
+
+    def set_view(self, direction, up, *, reset: bool = True) -> None:
+        """Look along ``-direction`` (pyvista's view vector: from the focus to the camera)
+        with ``up``, the meshes framed when ``reset``; no render."""
+        cam = self.camera
+        focal = np.array(cam.GetFocalPoint(), dtype=float)
+        dist = float(np.linalg.norm(np.array(cam.GetPosition(), dtype=float) - focal)) or 1.0
+        d = np.asarray(direction, dtype=float)
+        cam.SetPosition(*(focal + d / (np.linalg.norm(d) or 1.0) * dist))
+        cam.SetViewUp(*[float(x) for x in up])
+        if reset:
+            self._reset_camera()
 
     def view_preset(self, name: str, *, render: bool = True) -> None:
         """'front', 'back', 'left', 'right', 'top', 'bottom' or 'iso' (skull frame: -y anterior)."""
@@ -471,8 +544,8 @@ class Viewport(QtCore.QObject):
         # use the locators built once per mesh
         self._picker.RemoveAllLocators()
         for shown in self._meshes.values():
-            if shown.locator is not None:
-                self._picker.AddLocator(shown.locator)
+            if shown.actor.GetVisibility():
+                self._picker.AddLocator(self._locator(shown))
         if not self._picker.Pick(dx, dy, 0, renderer):
             return None
         actor = self._picker.GetActor()
@@ -499,12 +572,12 @@ class Viewport(QtCore.QObject):
             ends.append(w[:3] / (w[3] or 1.0))
         best = None
         for key, shown in self._meshes.items():
-            if not shown.visible or shown.locator is None:
+            if not shown.visible:
                 continue
             a, b = ends[0] - shown.offset, ends[1] - shown.offset
             t, sub, cell = mutable(0.0), mutable(0), mutable(0)
             x, pc = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
-            hit = shown.locator.IntersectWithLine(a, b, 0.0, t, x, pc, sub, cell)
+            hit = self._locator(shown).IntersectWithLine(a, b, 0.0, t, x, pc, sub, cell)
             if hit and 0 <= int(cell) < len(shown.visible_faces):
                 if best is None or float(t) < best[0]:
                     best = (float(t), key, int(cell), np.array(x, dtype=float))
@@ -643,8 +716,9 @@ class Viewport(QtCore.QObject):
 
     # -- images and teardown ------------------------------------------------------------
     def screenshot(self) -> np.ndarray:
-        """(h, w, 3) uint8 image of the current view."""
-        self.render()
+        """(h, w, 3) uint8 image of the current view (rendered now, even when not on screen)."""
+        if not self._closed:
+            self._render_now()
         return np.asarray(self.plotter.screenshot(return_img=True))
 
     def close(self) -> None:

@@ -5,6 +5,8 @@ per workspace in the window's QSettings).
 A dock with nothing to show (no mesh open, no result yet) is hidden and shown again when it
 gets something; a dock the user closed stays closed. The right column takes
 :data:`COLUMN_FRACTION` of the window width so the 3-D view keeps well over 60 % of it.
+The tabs of docks in one group are never cut: when they do not fit, the tab bar scrolls,
+and each tab's tooltip is its dock's full title.
 """
 
 from __future__ import annotations
@@ -187,3 +189,16 @@ class WorkspaceManager(QtCore.QObject):
                 w._docks[entry[0]].raise_()
         for i, name in enumerate(ORDER):
             self.bar.setTabEnabled(i, self.available(name) and (name != "review" or w.has_result()))
+        self.uncut_dock_tabs()
+
+    def uncut_dock_tabs(self) -> None:
+        """The window's dock tab bars: full titles (scroll buttons instead of "Tool optio…")
+        with the title as each tab's tooltip."""
+        for bar in self.window.findChildren(QtWidgets.QTabBar):
+            if bar is self.bar or not isinstance(bar.parent(), QtWidgets.QMainWindow):
+                continue
+            bar.setElideMode(QtCore.Qt.TextElideMode.ElideNone)
+            bar.setUsesScrollButtons(True)
+            bar.setExpanding(False)
+            for i in range(bar.count()):
+                bar.setTabToolTip(i, bar.tabText(i))

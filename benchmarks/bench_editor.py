@@ -1,5 +1,9 @@
 """Atlas-editor timings on a ~300k-vertex mesh (targets: step and undo <= 30 ms, open <= 3 s;
-with software GL, issue 13: one brush dab with its render <= 150 ms, rotation >= 10 frames/s).
+with software GL, issue 13: one brush dab with its render <= 150 ms, rotation >= 10 frames/s),
+then on the bundled atlas (issue 22, item 4: rotation >= 20 frames/s, a flood click sent as
+real mouse events <= 120 ms with one render, a brush dab <= 80 ms), then a Segment run of the
+sample patient under a 20 ms heartbeat (issue 22, item 3: longest GUI stall <= 250 ms, all
+stalls <= 10 % of the run; app.segment.heartbeat).
 
 While a stroke is in progress or the camera moves, the viewport draws a ~50k-triangle proxy
 (``app.viewport``, level of detail); the rows say which render they include.
@@ -261,6 +265,8 @@ def run(quick: bool = False) -> str:
                                                                     render=False), trials)
         rows.append(("  of which: in-place scalar update (2000 vertices)", f"{med:.2f}", f"{worst:.2f}", "-"))
         rows += _core_rows(doc, trials, rng)
+        rows += _bundled_rows(app, win, trials)
+        rows += _run_rows(app, win)
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
         info = (f"mesh: {doc.n_points} vertices, {doc.mesh.n_faces} faces; GL: "
                 f"{_gl_renderer(win)}; window 1400x900; {os.cpu_count()} CPUs, load average "
@@ -270,6 +276,136 @@ def run(quick: bool = False) -> str:
         win.close()
         app.processEvents()
     return info + table(header, rows)
+
+
+def _count_renders(vp):
+    """A callable returning the renders of ``vp``'s window since the last call."""
+    from vtkmodules.vtkCommonCore import vtkCommand
+
+    seen = [0]
+    vp.plotter.render_window.AddObserver(vtkCommand.RenderEvent, lambda *_a: seen.__setitem__(0, seen[0] + 1))
+
+    def take() -> int:
+        n, seen[0] = seen[0], 0
+        return n
+
+    return take
+
+
+def _bundled_rows(app, win, trials: int) -> list:
+    """The bundled atlas in the editor: rotation, a flood click by real events, a brush dab."""
+    from PySide6 import QtCore, QtGui, QtWidgets
+
+    from atlasseg.app.viewport import LOD_FRAME_MS
+    from atlasseg.core.bundled import default_atlas
+
+    win.interactive = False
+    assert win.open_file(default_atlas())
+    vp, tools = win.viewport, win.tools
+    vp.view_preset("left")
+    app.processEvents()
+    vp.render()
+    vp.render()  # the second is a plain frame: its time decides the level of detail
+    rows = [(f"bundled atlas: full frame (decides the level of detail: proxy above {LOD_FRAME_MS:.0f} ms)",
+             f"{vp.frame_ms:.1f}", "-", "-")]
+    cam = vp.camera
+
+    def turn():
+        cam.Azimuth(5.0)
+        vp.render()
+
+    vp.begin_interaction()
+    _median_ms(turn, 5)  # the first drag sizes the proxy
+    vp.end_interaction()
+    vp.begin_interaction()
+    med, worst = _median_ms(turn, 2 * trials)
+    proxy = next((m.proxy.poly.n_cells for m in vp._meshes.values() if m.proxy is not None), 0)
+    vp.end_interaction()
+    rows.append((f"bundled atlas: rotation frame ({f'{proxy // 1000}k-triangle proxy' if proxy else 'full mesh'})",
+                 f"{med:.1f} ({1000 / med:.0f} frames/s)", f"{worst:.1f}", "50 (= 20 frames/s)"))
+    vp.view_preset("left")
+    tools.invalidate()
+    w, h = vp.widget.width(), vp.widget.height()
+    spots = [QtCore.QPointF(w / 2 + dx, h / 2 + dy) for dx in range(-120, 121, 40) for dy in range(-80, 81, 40)]
+    spots = [p for p in spots if vp.pick(p.x(), p.y()) is not None]
+    lid = win.labels_panel.add_label("bench")
+    win.labels_panel.set_current_label(lid)
+    tools.set_tool("flood")
+    tools.settings.n_neighbours = 1000
+    take = _count_renders(vp)
+    it = iter(spots * 4)
+    renders = []
+
+    def click():
+        pos = next(it)
+        for kind in (QtCore.QEvent.Type.MouseButtonPress, QtCore.QEvent.Type.MouseButtonRelease):
+            held = QtCore.Qt.MouseButton.LeftButton if kind == QtCore.QEvent.Type.MouseButtonPress \
+                else QtCore.Qt.MouseButton.NoButton
+            ev = QtGui.QMouseEvent(kind, pos, vp.widget.mapToGlobal(pos), QtCore.Qt.MouseButton.LeftButton, held,
+                                   QtCore.Qt.KeyboardModifier.NoModifier)
+            QtWidgets.QApplication.sendEvent(vp.widget, ev)
+
+    take()
+    times = []
+    for _ in range(min(trials, len(spots))):
+        t0 = time.perf_counter()
+        click()
+        times.append((time.perf_counter() - t0) * 1000)
+        app.processEvents()
+        renders.append(take())
+    rows.append(("bundled atlas: flood click N=1000 by real events (grow, record, recolour, render)",
+                 f"{statistics.median(times):.1f}", f"{max(times):.1f}", "120"))
+    rows.append(("  renders per click", f"{statistics.median(renders):.0f}", f"{max(renders)}", "1"))
+    tools.set_tool("brush")
+    tools.settings.brush_radius_mm = 3.0
+    tools.begin_drag(vp.pick(spots[0].x(), spots[0].y()))
+    lid2 = win.labels_panel.add_label("bench 2")
+    flip = iter(range(10**6))
+    it2 = iter(spots * 4)
+
+    def dab():  # one coalesced mouse move of a stroke: picks, dabs, ring, one render
+        win.labels_panel.set_current_label(lid if next(flip) % 2 else lid2)
+        p = next(it2)
+        tools._pending_move = (p.x(), p.y(), True)
+        tools._flush_move()
+
+    take()
+    med, worst = _median_ms(dab, min(trials, len(spots)))
+    n_dab = take()
+    tools.end_drag()
+    rows.append(("bundled atlas: brush dab 3 mm (pick, paint, recolour, ring, render)", f"{med:.1f}",
+                 f"{worst:.1f}", "80"))
+    rows.append(("  renders per dab", f"{n_dab / max(1, min(trials, len(spots))):.0f}", "-", "1"))
+    return rows
+
+
+def _run_rows(app, win) -> list:
+    """A Segment run of the sample patient ("fast" preset) under the 20 ms heartbeat."""
+    from PySide6 import QtCore
+
+    from atlasseg.app.segment import install
+    from atlasseg.app.segment.heartbeat import Heartbeat
+    from atlasseg.core.runs.params import preset_params
+
+    wf = install(win)
+    win.segment_sample()
+    wf.run_panel.params_panel.set_params(preset_params("fast"))
+    for _ in range(20):
+        app.processEvents()
+    ctl = wf.controller
+    loop = QtCore.QEventLoop()
+    ctl.run_finished.connect(lambda: QtCore.QTimer.singleShot(200, loop.quit))
+    ctl.run_failed.connect(lambda _m: loop.quit())
+    beat = Heartbeat()
+    beat.start()
+    wf.run_panel.run_button.click()
+    loop.exec()
+    st = beat.stop()
+    return [("Segment run of the sample (fast): wall time", f"{1000 * st.duration_s:.0f}", "-", "-"),
+            ("  longest GUI stall (wall)", f"{st.longest_ms:.0f}", "-", "250"),
+            ("  all stalls, share of the run (wall)", f"{st.share:.0%}", "-", "10%"),
+            ("  GUI thread's own CPU: longest / share of the run", f"{st.longest_busy_ms:.0f} / {st.busy_share:.0%}",
+             "-", "250 / 10%")]
 
 
 def _gl_renderer(win) -> str:

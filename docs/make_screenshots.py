@@ -3,8 +3,10 @@
     xvfb-run -a -s "-screen 0 1600x1000x24" .venv/bin/python docs/make_screenshots.py [OUT_DIR]
 
 gui_start.png (no file), gui_edit.png (Edit atlas), gui_segment.png (Segment, after a fast
-run, elastic stage), gui_review.png (Review: the result, coloured by confidence) and
-gui_stroke.png (a brush stroke sent as real mouse events, the cursor path drawn over it).
+run, elastic stage), gui_review.png (Review: the result, coloured by confidence),
+gui_stroke.png (a brush stroke sent as real mouse events, the cursor path drawn over it) and
+gui_ct.png (the CT path: a synthetic CT of the bundled skull opened as the patient, which
+lands in Segment with the default atlas; after a fast run, the Labels stage with a CT slice).
 """
 
 from __future__ import annotations
@@ -109,6 +111,39 @@ def main(out: Path) -> None:
     wf.show_stage("elastic")
     _settle(app, 200)
     win.save_screenshot(out / "gui_segment.png")
+    win.close()
+    app.processEvents()
+    _ct_path(app, out, tmp)
+
+
+def _ct_path(app, out: Path, tmp) -> None:
+    """gui_ct.png: a CT opened as the patient, segmented, the Labels stage with a slice."""
+    import SimpleITK as sitk
+
+    from atlasseg.core.runs.params import preset_params
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from tests.synthetic_ct import make_synthetic_ct
+
+    ct = make_synthetic_ct(spacing=2.5, seed=3)
+    path = Path(tmp) / "synthetic_head.nii.gz"
+    sitk.WriteImage(ct.volume.to_sitk(), str(path))
+    (Path(tmp) / "ct").mkdir(exist_ok=True)
+    win, wf = _window(app, Path(tmp) / "ct")
+    assert win.open_file(path, "patient")  # (non-interactive: the suggested bone threshold)
+    _settle(app, 200)
+    assert win.workspaces.current == "segment", win.workspaces.current
+    wf.run_panel.params_panel.set_params(preset_params("fast"))
+    loop = QtCore.QEventLoop()
+    wf.controller.running_changed.connect(lambda running: None if running else loop.quit())
+    wf.run_panel.run_button.click()
+    loop.exec()
+    _settle(app, 200)
+    sv = wf.stage_viewer
+    wf.show_stage("labels")
+    sv.slice_box.setChecked(True)
+    _settle(app, 300)
+    win.save_screenshot(out / "gui_ct.png")
     win.close()
     app.processEvents()
 

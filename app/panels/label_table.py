@@ -2,10 +2,16 @@
 
 Thin: every edit is a :class:`app.model.document.Document` method (undoable); the widget only
 mirrors the document, with signals blocked while it refreshes (no feedback loops).
+
+Names are never cut: the name column is as wide as its longest name (the table scrolls
+sideways when the dock is narrow), names are shown short (:func:`short_label_name`: "R temporal"
+for "right temporal bone"), and each name's tooltip is the full name. Editing a name edits the
+full name.
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from PySide6 import QtCore, QtGui, QtWidgets
@@ -14,6 +20,29 @@ from atlasseg.core.errors import AtlassegError
 
 COL_COLOR, COL_NAME, COL_ID, COL_SHOW, COL_LOCK, COL_OPACITY, COL_COUNT, COL_AREA = range(8)
 HEADERS = ["", "Name", "Id", "Show", "Lock", "Opacity", "Vertices", "Area mm²"]
+
+
+_SIDE = re.compile(r"\b(left|right)\s+", re.IGNORECASE)
+
+
+def short_label_name(name: str) -> str:
+    """The name as the tables show it: the side as L / R in front, without a trailing "bone"
+    ("right temporal bone" -> "R temporal"; "frontal bone" -> "frontal"; others unchanged)."""
+    side = ""
+    m = _SIDE.search(name)
+    if m:
+        side = "L " if m.group(1).lower() == "left" else "R "
+        name = name[: m.start()] + name[m.end():]
+    if name.lower().endswith(" bone") and len(name) > 5:
+        name = name[:-5]
+    return (side + name.strip()) or name
+
+
+class ShortNameDelegate(QtWidgets.QStyledItemDelegate):
+    """Shows a label name short (:func:`short_label_name`); the editor gets the full name."""
+
+    def displayText(self, value, locale) -> str:  # noqa: N802 - Qt API
+        return short_label_name(str(value))
 
 
 def swatch(color, size: int = 14) -> QtGui.QIcon:
@@ -42,10 +71,12 @@ class LabelTablePanel(QtWidgets.QWidget):
         self.table.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.DoubleClicked
                                    | QtWidgets.QAbstractItemView.EditTrigger.EditKeyPressed)
         hdr = self.table.horizontalHeader()
-        hdr.setSectionResizeMode(COL_NAME, QtWidgets.QHeaderView.ResizeMode.Stretch)
-        for c in (COL_COLOR, COL_ID, COL_SHOW, COL_LOCK, COL_OPACITY, COL_COUNT, COL_AREA):
+        # every column as wide as its content (names never cut); the last one takes what is left
+        for c in range(len(HEADERS)):
             hdr.setSectionResizeMode(c, QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
-        self.table.setColumnWidth(COL_NAME, 180)
+        hdr.setStretchLastSection(True)
+        self.table.setItemDelegateForColumn(COL_NAME, ShortNameDelegate(self.table))
+        self.table.setHorizontalScrollMode(QtWidgets.QAbstractItemView.ScrollMode.ScrollPerPixel)
         for col, tip in ((COL_COLOR, "Label colour (double-click to change)"), (COL_NAME, "Double-click to rename"),
                          (COL_ID, "Label id, as saved in the mesh's label array"),
                          (COL_SHOW, "Show or hide the label's vertices"),
@@ -160,6 +191,7 @@ class LabelTablePanel(QtWidgets.QWidget):
             it.setToolTip("double-click to change the colour")
             self.table.setItem(r, COL_COLOR, it)
             it = QtWidgets.QTableWidgetItem(lab.name)
+            it.setToolTip(f"{lab.name} (double-click to rename)")
             self.table.setItem(r, COL_NAME, it)
             it = QtWidgets.QTableWidgetItem(str(lab.id))
             it.setFlags(QtCore.Qt.ItemFlag.ItemIsEnabled | QtCore.Qt.ItemFlag.ItemIsSelectable)

@@ -20,6 +20,7 @@ from PySide6 import QtCore
 
 from atlasseg.app.model import export, review
 from atlasseg.app.model.document import Document
+from atlasseg.app.segment.frames import StageFrames, with_frames
 from atlasseg.app.segment.worker import GeneratorWorker, ThreadRunner
 from atlasseg.core.bundled import default_atlas, sample_patient
 from atlasseg.core.errors import AtlassegError
@@ -107,11 +108,22 @@ def _run_generator(atlas_source, patient_source, params: SegmentParams, landmark
     anchors = _anchors(atlas, atlas_source, landmarks, "atlas")
     yield Progress("input", 0.0, "reading the patient")
     patient = patient_source if isinstance(patient_source, LabelledMesh) else read_mesh(patient_source)
-    # the stage views' labels are built here, on the worker, not when first drawn; the
-    # landmarks are carried over alongside the labels
-    result = yield from with_stage_labels(iter_segment(atlas, patient, params, landmarks=anchors,
-                                                       groups=_groups(atlas, atlas_source)))
+    # the stage views' labels, colours and normals are built here, on the worker, not when
+    # first drawn; the landmarks are carried over alongside the labels
+    result = yield from with_frames(with_stage_labels(iter_segment(atlas, patient, params, landmarks=anchors,
+                                                                    groups=_groups(atlas, atlas_source))),
+                                    atlas, patient)
     return atlas, patient, result, result.landmarks
+
+
+def _with_document(gen, name: str):
+    """``gen``'s (atlas, patient, result, landmarks) and the result's editable Document,
+    made here on the worker with its normals and adjacency (the Review view and the paint
+    tools read them at once: the GUI thread does not compute them)."""
+    atlas, patient, result, landmarks = yield from gen
+    doc = Document(result.mesh, name=name)
+    _ = doc.normals, doc.adjacency
+    return atlas, patient, result, landmarks, doc
 
 
 def _run_multi_generator(atlas_sources, patient_source, params: SegmentParams, fusion=None):
@@ -132,7 +144,8 @@ def _run_multi_generator(atlas_sources, patient_source, params: SegmentParams, f
     if not all(a[2] is not None for a in atlases):  # fused landmarks need every atlas's
         atlases = [(n, m, None) for n, m, _ in atlases]
     patient = patient_source if isinstance(patient_source, LabelledMesh) else read_mesh(patient_source)
-    result = yield from iter_segment_multi(atlases, patient, params, fusion, groups=groups)
+    result = yield from with_frames(iter_segment_multi(atlases, patient, params, fusion, groups=groups),
+                                    atlases[0][1], patient)
     return atlases[0][1], patient, result, result.landmarks
 
 
@@ -145,6 +158,9 @@ class SegmentController(QtCore.QObject):
     progress(float overall, str stage, str message)
     stage_reached(str)          a stage of the current run has finished
     stage_result(StageResult)   the same, with the stage's record (drawn at once)
+    stage_frames(StageFrames)   what the stage views draw, prepared on the worker: the
+                                inputs' (stage "inputs", before the first stage), then each
+                                stage's, emitted just before its ``stage_result``
     run_finished()              a run succeeded: ``run`` and ``document`` are new
     run_failed(str)             one-line reason; the previous result is kept
     run_cancelled()             the previous result is kept
@@ -155,6 +171,7 @@ class SegmentController(QtCore.QObject):
     progress = QtCore.Signal(float, str, str)
     stage_reached = QtCore.Signal(str)
     stage_result = QtCore.Signal(object)  # the StageResult itself (progressive stage views)
+    stage_frames = QtCore.Signal(object)  # app.segment.frames.StageFrames
     run_finished = QtCore.Signal()
     run_failed = QtCore.Signal(str)
     run_cancelled = QtCore.Signal()
@@ -247,15 +264,17 @@ class SegmentController(QtCore.QObject):
         self._pending_stages = []
         patient_in = self.patient_mesh if self.patient_mesh is not None else patient_src
         self._scan = self.patient_scan
+        doc_name = f"{patient_src.stem} (segmented)"
         if len(sources) > 1:
             self._names = (f"{len(sources)} atlases (fused)", patient_src.name)
             self._atlas_names = tuple(Path(s).name if not isinstance(s, LabelledMesh) else atlas_name
                                       for s in sources)
-            make = lambda: _run_multi_generator(sources, patient_in, params)  # noqa: E731
+            make = lambda: _with_document(_run_multi_generator(sources, patient_in, params), doc_name)  # noqa: E731
         else:
             self._names = (atlas_name, patient_src.name)
             self._atlas_names = (atlas_name,)
-            make = lambda: _run_generator(atlas_src, patient_in, params, landmarks)  # noqa: E731
+            make = lambda: _with_document(_run_generator(atlas_src, patient_in, params, landmarks),  # noqa: E731
+                                          doc_name)
 
         def connect(worker: GeneratorWorker) -> None:
             worker.progress.connect(self._on_progress)
@@ -282,7 +301,12 @@ class SegmentController(QtCore.QObject):
         self.progress.emit(overall_fraction(p.stage, p.fraction), p.stage, p.message)
 
     @QtCore.Slot(object)
-    def _on_stage(self, s: StageResult) -> None:
+    def _on_stage(self, s) -> None:
+        if isinstance(s, StageFrames):
+            self.stage_frames.emit(s)
+            if s.result is None:  # the inputs, read on the worker
+                return
+            s = s.result
         self._pending_stages.append(s.stage)
         self.stage_result.emit(s)
         self.progress.emit(overall_fraction(s.stage, 1.0), s.stage, f"{s.stage} done")
@@ -290,11 +314,11 @@ class SegmentController(QtCore.QObject):
 
     @QtCore.Slot(object)
     def _on_finished(self, value: Any) -> None:
-        atlas, patient, result, landmarks = value
+        atlas, patient, result, landmarks, *made = value
         self.run = Run(atlas, patient, result, *self._names, stages_seen=list(self._pending_stages),
                        scan=self._scan, landmarks=landmarks, atlas_names=self._atlas_names)
         self._reevaluate_landmarks()
-        self.document = Document(result.mesh, name=f"{Path(self._names[1]).stem} (segmented)")
+        self.document = made[0] if made else Document(result.mesh, name=f"{Path(self._names[1]).stem} (segmented)")
         self.last_error = None
         self._reevaluate()
         self.run_finished.emit()

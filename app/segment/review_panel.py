@@ -9,6 +9,7 @@ from __future__ import annotations
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from atlasseg.app.model import review
+from atlasseg.app.panels.label_table import ShortNameDelegate
 
 COLUMNS = ["", "Id", "Name", "Vertices", "Area", "Dice"]
 COLUMN_TIPS = ["Colour", "Label id", "Label name (click: focus on it)", "Vertices with this label",
@@ -67,9 +68,13 @@ class ReviewPanel(QtWidgets.QWidget):
             self.table.horizontalHeaderItem(c).setToolTip(tip)
         self.table.setToolTip("Click a label to focus on it")
         hdr = self.table.horizontalHeader()
-        hdr.setSectionResizeMode(2, QtWidgets.QHeaderView.ResizeMode.Stretch)
-        for c in (0, 1, 3, 4, 5):
+        # names never cut: each column fits its content (short names, "R temporal"; the full
+        # name in the tooltip), the table scrolls sideways in a narrow dock
+        for c in range(len(COLUMNS)):
             hdr.setSectionResizeMode(c, QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
+        hdr.setStretchLastSection(True)
+        self.table.setItemDelegateForColumn(2, ShortNameDelegate(self.table))
+        self.table.setHorizontalScrollMode(QtWidgets.QAbstractItemView.ScrollMode.ScrollPerPixel)
         self.table.cellClicked.connect(self._clicked)
         self.clear_focus = QtWidgets.QPushButton("Show all")
         self.clear_focus.setToolTip("Clear the label focus")
@@ -146,6 +151,7 @@ class ReviewPanel(QtWidgets.QWidget):
                          _num(r.id), QtWidgets.QTableWidgetItem(r.name), _num(r.vertices),
                          _num(round(r.area, 4)),
                          _num(round(r.dice, 4)) if r.dice is not None else QtWidgets.QTableWidgetItem("")]
+                items[2].setToolTip(f"{r.name} (click: focus on it)")
                 for c, it in enumerate(items):
                     it.setData(QtCore.Qt.ItemDataRole.UserRole, r.id)
                     self.table.setItem(i, c, it)

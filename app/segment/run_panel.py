@@ -6,12 +6,14 @@ from pathlib import Path
 
 from PySide6 import QtCore, QtWidgets
 
+from atlasseg.app.segment.figures import plain_progress
 from atlasseg.app.segment.params_panel import ParamsPanel
 from atlasseg.core.errors import AtlassegError
 from atlasseg.core.io import READ_FORMATS
 from atlasseg.core.volumes.reading import VOLUME_FORMATS, is_volume_path
 
 MESH_FILTER = "Meshes ({})".format(" ".join(f"*{s}" for s in READ_FORMATS))
+PROGRESS_MS = 200  # the progress bar and status line change at most this often
 SCAN_FILTER = "Meshes and scans ({})".format(" ".join(f"*{s}" for s in READ_FORMATS + VOLUME_FORMATS))
 
 
@@ -100,6 +102,13 @@ class RunPanel(QtWidgets.QWidget):
         self.cancel_button.clicked.connect(controller.cancel)
         self.progress = QtWidgets.QProgressBar()
         self.progress.setRange(0, 1000)
+        # a progress bar repaints at once on every new value (with GL views in the window
+        # that recomposes it all): the latest value is applied at most every PROGRESS_MS
+        self._progress_latest: tuple | None = None
+        self._progress_timer = QtCore.QTimer(self)
+        self._progress_timer.setSingleShot(True)
+        self._progress_timer.setInterval(PROGRESS_MS)
+        self._progress_timer.timeout.connect(self._apply_progress)
         self.progress.setValue(0)
         self.progress.setTextVisible(True)
         self.progress.setFormat("idle")
@@ -150,7 +159,7 @@ class RunPanel(QtWidgets.QWidget):
 
     def add_info(self, widget: QtWidgets.QWidget) -> None:
         """The run's figures (ICP, TPS, uncertain vertices, times), under the progress bar."""
-        widget.setToolTip("The last run's figures; uncertain = label confidence below Review's threshold")
+        widget.setToolTip("The last run's figures: hover over a figure's name for what it means")
         widget.setMinimumHeight(120)
         self.layout().insertWidget(self.layout().indexOf(self.advanced), widget, 2)
         self.info_widget = widget
@@ -255,12 +264,28 @@ class RunPanel(QtWidgets.QWidget):
             self.status.setText("running…")
 
     def _progress(self, fraction: float, stage: str, message: str) -> None:
-        self.progress.setValue(round(1000 * fraction))
+        self._progress_latest = (fraction, stage, message)
+        if not self._progress_timer.isActive():  # at once, then at most every PROGRESS_MS
+            self._apply_progress()
+            self._progress_timer.start()
+
+    def _apply_progress(self) -> None:
+        if self._progress_latest is None:
+            return
+        fraction, stage, message = self._progress_latest
+        self._progress_latest = None
         self.progress.setFormat(f"{stage}: %p%")
+        self.progress.setValue(round(1000 * fraction))
         if message:
-            self.status.setText(f"{stage}: {message}")
+            self.status.setText(f"{stage}: {plain_progress(message)}")
+
+    def flush_progress(self) -> None:
+        """Apply the latest progress now (the run ended)."""
+        self._progress_timer.stop()
+        self._apply_progress()
 
     def _finished(self) -> None:
+        self.flush_progress()
         run = self.controller.run
         self.progress.setValue(1000)
         self.progress.setFormat("done")
@@ -268,12 +293,14 @@ class RunPanel(QtWidgets.QWidget):
         self.status.setText(f"segmented {run.patient_name} with {run.atlas_name} in {t:.1f} s" if run else "")
 
     def _failed(self, message: str) -> None:
+        self.flush_progress()
         self.progress.setValue(0)
         self.progress.setFormat("failed")
         self.status.setText(f"<span style='color:#d04040'>failed: {message}</span>"
                             + (" — the previous result is kept" if self.controller.run else ""))
 
     def _cancelled(self) -> None:
+        self.flush_progress()
         self.progress.setValue(0)
         self.progress.setFormat("cancelled")
         self.status.setText("cancelled" + (" — the previous result is kept" if self.controller.run else ""))

@@ -19,20 +19,25 @@ atlas and the patient side by side with linked cameras. The widget only displays
 the controller's run and document and the review state it is given.
 
 **Progressive:** while a run is going, each stage is drawn as soon as it finishes
-(:meth:`StageViewer.on_stage`, fed by ``SegmentController.stage_result``) from the inputs
-read at the start (:meth:`StageViewer.set_inputs`) and the stage's own record.
+(:meth:`StageViewer.on_frames`, fed by ``SegmentController.stage_frames``) from the meshes,
+colours and normals the worker prepared (:mod:`app.segment.frames`): the GUI thread only hands
+them to VTK. Each update renders each view on screen once; views not on screen render when
+shown (:class:`app.segment.views.SegmentViewport`), and the compare view renders on the next
+turn of the event loop, so the window never waits for two renders in a row.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from PySide6 import QtCore, QtWidgets
+from PySide6 import QtCore, QtGui, QtWidgets
 
 from atlasseg.app.model import review
+from atlasseg.app.segment.figures import DEFINITIONS, format_info
+from atlasseg.app.segment.frames import PATIENT_GREY, MeshFrame, grey, mesh_frame
 from atlasseg.app.segment.views import CameraLink, SegmentViewport
 from atlasseg.core.runs.pipeline import STAGES
 
-PATIENT_GREY = (205, 200, 190)
+__all__ = ["PATIENT_GREY", "StageViewer", "format_info", "grey"]
 #: the atlas frame's view: left-lateral-anterior, +z up (as core.render's anatomical view)
 ATLAS_VIEW = (1.0, -0.8, 0.35)
 ATLAS_UP = (0.0, 0.0, 1.0)
@@ -47,47 +52,9 @@ STAGE_CAPTIONS = {
 }
 
 
-def grey(n: int, color=PATIENT_GREY) -> np.ndarray:
-    out = np.full((n, 4), 255, dtype=np.uint8)
-    out[:, :3] = color
-    return out
-
-
-def format_info(run, threshold: float = 0.3) -> str:
-    """HTML of the ICP / TPS / transfer figures and stage times of ``run`` (uncertain: label
-    confidence below ``threshold``, as in Review)."""
-    if run is None:
-        return "<i>No run yet. Choose the atlas and the patient and press Run.</i>"
-    res = run.result
-    r = res.rigid.to_dict()
-    t = res.timings
-    rows = [("atlas / patient",
-             f"{run.atlas_name} ({run.atlas.n_points} v) / {run.patient_name} ({run.patient.n_points} v)"),
-            ("ICP RMS", f"{r.get('rms', float('nan')):.4g}"),
-            ("ICP scale", f"{r.get('scale', float('nan')):.5g}"),
-            ("ICP iterations",
-             f"{r.get('iterations', '?')}" + ("" if r.get("converged", True) else " (not converged)")),
-            ("ICP inliers", f"{r.get('inlier_fraction', float('nan')):.1%}")]
-    if r.get("failed"):
-        rows.append(("ICP", f"<span style='color:#e06060'>{r.get('message', 'failed')}</span>"))
-    if res.elastic is not None:
-        e = res.elastic.to_dict()
-        rows += [("TPS RMS", f"{e.get('rms_before', float('nan')):.4g} → {e.get('rms_after', float('nan')):.4g}"),
-                 ("TPS control points", f"{e.get('n_control', '?')}"),
-                 ("TPS kernel / rounds", f"{e.get('kernel', '?')} / {e.get('rounds', '?')}")]
-    else:
-        rows.append(("TPS", "skipped"))
-    tr = res.transfer.to_dict()
-    conf = res.mesh.point_data.get("confidence")
-    if conf is not None:
-        rows.append(("uncertain", review.uncertain_text(conf, threshold)))
-    rows += [("far from the atlas / refilled", f"{tr.get('n_uncertain', 0)} / {tr.get('n_filled', 0)} vertices"),
-             ("mean confidence", f"{tr.get('mean_confidence', float('nan')):.3f}")]
-    times = " · ".join(f"{s} {t[s]:.2f} s" for s in STAGES if s in t)
-    rows.append(("stage times", times + (f" · total {t['total']:.2f} s" if "total" in t else "")))
-    body = "".join(f"<tr><td><b>{k}</b></td><td>{v}</td></tr>" for k, v in rows)
-    warn = "".join(f"<li>{w}</li>" for w in res.warnings)
-    return f"<table cellspacing=2>{body}</table>" + (f"<ul style='color:#c08020'>{warn}</ul>" if warn else "")
+def _same(a, b) -> bool:
+    """Two (atlas, patient) pairs of the very same mesh objects."""
+    return a is not None and b is not None and a[0] is b[0] and a[1] is b[1]
 
 
 class StageViewer(QtWidgets.QWidget):
@@ -139,7 +106,9 @@ class StageViewer(QtWidgets.QWidget):
         self.info.setWordWrap(True)
         self.info.setTextFormat(QtCore.Qt.TextFormat.RichText)
         self.info.setAlignment(QtCore.Qt.AlignmentFlag.AlignTop)
-        self.info.setTextInteractionFlags(QtCore.Qt.TextInteractionFlag.TextSelectableByMouse)
+        self.info.setTextInteractionFlags(QtCore.Qt.TextInteractionFlag.TextSelectableByMouse
+                                          | QtCore.Qt.TextInteractionFlag.LinksAccessibleByMouse)
+        self.info.linkHovered.connect(self._figure_hovered)
         info_scroll = QtWidgets.QScrollArea()
         info_scroll.setWidgetResizable(True)
         info_scroll.setWidget(self.info)
@@ -181,6 +150,12 @@ class StageViewer(QtWidgets.QWidget):
         lay.addWidget(self.pages)
         self._inputs = None  # (atlas, patient) shown before any run
         self.partial: dict = {}  # stage -> StageResult of the run in progress
+        #: name -> MeshFrame (app.segment.frames) of the meshes drawn, prepared on the worker
+        #: during a run or here the first time they are drawn; for ``_frames_of``
+        self._frames: dict[str, MeshFrame] = {}
+        self._frames_of = None  # the (atlas, patient) the frames were made for
+        self._pair_dirty = True
+        self._compare_pending = False
 
     def showEvent(self, ev) -> None:  # noqa: N802
         """Shown (the Segment workspace): frame the stage again at the views' real size."""
@@ -224,6 +199,41 @@ class StageViewer(QtWidgets.QWidget):
     def begin_run(self) -> None:
         """A run starts: forget the partial stages of any earlier one."""
         self.partial = {}
+
+    def on_frames(self, frames) -> None:
+        """The worker's prepared meshes (``app.segment.frames.StageFrames``): the inputs'
+        (kept for the stages to come) or a finished stage's (drawn now)."""
+        if frames.result is None:
+            self._inputs = (frames.atlas, frames.patient)
+            self._frames, self._frames_of = dict(frames.meshes), self._inputs
+            return
+        if _same(self._frames_of, self._inputs):
+            self._frames.update(frames.meshes)
+        self.on_stage(frames.result)
+
+    def _frame(self, name: str, make) -> MeshFrame:
+        """The frame ``name`` of the meshes now shown: prepared, or made by ``make()`` (and kept)."""
+        meshes = self._meshes()
+        if not _same(self._frames_of, meshes):
+            self._frames, self._frames_of = {}, meshes
+        if name not in self._frames:
+            self._frames[name] = make()
+        return self._frames[name]
+
+    def _show(self, v: SegmentViewport, key: str, frame: MeshFrame, opacity: float = 1.0, *,
+              points=None, rgba=None, offset=(0.0, 0.0, 0.0)) -> None:
+        """Hand ``frame`` to VTK in view ``v`` (no render)."""
+        v.show_mesh(key, frame.points if points is None else points, frame.faces,
+                    frame.rgba if rgba is None else rgba, opacity, offset=offset,
+                    reset_camera=False, render=False, normals=frame.normals)
+
+    def _atlas_frame(self) -> MeshFrame:
+        atlas = self._meshes()[0]
+        return self._frame("atlas", lambda: mesh_frame(atlas.points, atlas.faces, review.label_rgba(atlas)))
+
+    def _patient_frame(self) -> MeshFrame:
+        patient = self._meshes()[1]
+        return self._frame("patient", lambda: mesh_frame(patient.points, patient.faces, grey(patient.n_points)))
 
     def on_stage(self, stage_result) -> None:
         """A stage of the running pipeline finished: show it now."""
@@ -271,9 +281,35 @@ class StageViewer(QtWidgets.QWidget):
             self._shown_run = run
             self._shown_stage = None
             self._sync_slice_controls(run)
-            self.info.setText(format_info(run, self.controller.uncertain_threshold))
+            self.show_info()
+            self._pair_dirty = True
+        if self._pair_dirty and self.pages.currentIndex() == 1:
             self._draw_pair()
         self.refresh_stage(force=new_run or force)
+
+    def info_units(self) -> str:
+        """The unit of the run's patient coordinates ("mm"), "" when the file does not say."""
+        from atlasseg.app.model.units import ARBITRARY, file_units
+
+        run = self.controller.run
+        if run is None:
+            return ""
+        if run.scan is not None:
+            return "mm"
+        unit = file_units(self.controller.patient_path, getattr(run.patient, "units", "") or "")
+        return "" if unit == ARBITRARY else unit
+
+    def show_info(self) -> None:
+        """The run's figures in the info box (names as links: hover for the definition)."""
+        self.info.setText(format_info(self.controller.run, self.controller.uncertain_threshold, self.info_units()))
+
+    def _figure_hovered(self, link: str) -> None:
+        key = link[4:] if link.startswith("tip:") else ""
+        if key in DEFINITIONS:
+            name, text = DEFINITIONS[key]
+            QtWidgets.QToolTip.showText(QtGui.QCursor.pos(), f"<b>{name}</b>: {text}", self.info)
+        else:
+            QtWidgets.QToolTip.hideText()
 
     def _meshes(self):
         run = self.controller.run
@@ -282,6 +318,8 @@ class StageViewer(QtWidgets.QWidget):
         return self._inputs or (None, None)
 
     def refresh_stage(self, *, force: bool = False) -> None:
+        """Draw the current stage in the stage view (one render) and, beside it, the compare
+        view (one render, on the next turn of the event loop)."""
         if self._shown_stage == self.stage and not force:
             return
         atlas, patient = self._meshes()
@@ -295,36 +333,57 @@ class StageViewer(QtWidgets.QWidget):
             v.set_title("no atlas / patient", render=True)
             return
         stage = self.stage
-        if stage != "input":
-            self._draw_compare()
+        self._schedule_compare()
+        p = self._patient_frame()
         if stage not in stages and stage != "input":
             what = "running…" if self.controller.running else "run the segmentation first"
             v.set_title(f"{STAGE_CAPTIONS[stage]} — {what}")
-            v.show_mesh("patient", patient.points, patient.faces, grey(patient.n_points), reset_camera=False)
+            self._show(v, "patient", p)
             self._patient_camera(v, patient)
             return
         v.set_title(STAGE_CAPTIONS[stage])
         if stage == "input":
             # side by side, each framed in its own view (never one at the other's scale)
-            v.show_mesh("atlas", atlas.points, atlas.faces, review.label_rgba(atlas), 1.0, reset_camera=False)
-            v.plotter.view_vector(ATLAS_VIEW, ATLAS_UP)
-            v.reset_camera()
-            self._draw_input_patient(patient)
+            self._show(v, "atlas", self._atlas_frame())
+            v.set_view(ATLAS_VIEW, ATLAS_UP)
+            v.render()
         elif stage in ("rigid", "elastic"):
+            a = self._atlas_frame()
             pts = stages[stage].atlas_points
-            v.show_mesh("patient", patient.points, patient.faces, grey(patient.n_points), 1.0, reset_camera=False)
-            v.show_mesh("atlas", pts, atlas.faces, review.label_rgba(atlas), self.opacity, reset_camera=False)
+            moved = self._frame(f"atlas@{stage}", lambda: mesh_frame(pts, a.faces, a.rgba))
+            self._show(v, "patient", p)
+            self._show(v, "atlas", moved, self.opacity)
             self._patient_camera(v, patient)
         else:
-            v.show_mesh("patient", patient.points, patient.faces, None, 1.0, reset_camera=False)
-            self._patient_camera(v, patient)
             if self.partial:
-                v.update_colors("patient", review.label_rgba(atlas, stages["labels"].patient_labels), None,
-                                render=False)
+                labels = stages["labels"].patient_labels
+                lf = self._frame("labels@labels", lambda: MeshFrame(p.points, p.faces,
+                                                                    review.label_rgba(atlas, labels), p.normals))
+                self._show(v, "patient", lf)
+            else:
+                self._show(v, "patient", p)  # coloured in place by the review mode just below
             self.update_label_colors(render=False)
             if self.slice_box.isChecked():
                 self.draw_slice(render=False)
-            v.render()
+            self._patient_camera(v, patient)
+
+    def _schedule_compare(self) -> None:
+        """The compare view follows on the next turn of the event loop (its own render)."""
+        if not self._compare_pending:
+            self._compare_pending = True
+            QtCore.QTimer.singleShot(1, self._draw_compare_now)  # a real timer (0 is a posted event): input first
+
+    def _draw_compare_now(self) -> None:
+        self._compare_pending = False
+        if self.compare_view._closed:
+            return
+        atlas, patient = self._meshes()
+        if atlas is None or patient is None:
+            return
+        if self.stage == "input":
+            self._draw_input_patient(patient)
+        else:
+            self._draw_compare()
 
     # -- the CT slice (a scan patient) -------------------------------------------------------
     def _sync_slice_controls(self, run) -> None:
@@ -376,14 +435,14 @@ class StageViewer(QtWidgets.QWidget):
             v.render()
 
     def _draw_input_patient(self, patient) -> None:
-        """The input stage's second view: the patient alone, framed, in grey."""
+        """The input stage's second view: the patient alone, framed, in grey (one render)."""
         v = self.compare_view
         for key in list(v.keys()):
             v.remove(key, render=False)
         v.set_title("patient, as loaded (its own units)")
-        v.show_mesh("patient", patient.points, patient.faces, grey(patient.n_points), reset_camera=False)
-        v.plotter.view_vector(ATLAS_VIEW, ATLAS_UP)
-        v.reset_camera()
+        self._show(v, "patient", self._patient_frame())
+        v.set_view(ATLAS_VIEW, ATLAS_UP)
+        v.render()
 
     def patient_view_vectors(self) -> tuple[np.ndarray, np.ndarray]:
         """(view direction, up) in the patient frame: the atlas view turned by the ICP rotation,
@@ -394,7 +453,7 @@ class StageViewer(QtWidgets.QWidget):
 
     def _patient_camera(self, v: SegmentViewport, patient) -> None:
         d, up = self.patient_view_vectors()
-        v.plotter.view_vector(d, up)
+        v.set_view(d, up, reset=False)
         lo, hi = patient.bounds()
         v.focus_bounds((lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]), render=False)
         v.plotter.renderer.GetActiveCamera().Zoom(1.15)
@@ -477,7 +536,7 @@ class StageViewer(QtWidgets.QWidget):
         if p is None or "rigid" not in stages or "input" not in stages:
             v.render()
             return
-        mesh = atlas
+        pf = self._patient_frame()
         d, up = self.patient_view_vectors()
         side = np.cross(up, d)  # screen-right (pyvista view vectors point at the camera)
         side /= np.linalg.norm(side) or 1.0
@@ -485,28 +544,30 @@ class StageViewer(QtWidgets.QWidget):
         dx = 2.3 * float(ext.max())
         for i, stage in enumerate(("input", "rigid")):
             labels = stages[stage].patient_labels
-            v.show_mesh(f"patient_{stage}", p.points, p.faces, review.label_rgba(mesh, labels), 1.0,
-                        offset=tuple(i * dx * side), reset_camera=False)
-        v.plotter.view_vector(d, up)
-        v.reset_camera()
+            f = self._frame(f"labels@{stage}", lambda labels=labels: MeshFrame(
+                pf.points, pf.faces, review.label_rgba(atlas, labels), pf.normals))
+            self._show(v, f"patient_{stage}", f, offset=tuple(i * dx * side))
+        v.set_view(d, up)
+        v.render()
 
     def _draw_pair(self) -> None:
+        """The linked atlas and patient views (drawn when their tab is shown)."""
         atlas, patient = self._meshes()
         if atlas is None or patient is None:
             return
-        self.atlas_view.show_mesh("atlas", atlas.points, atlas.faces, review.label_rgba(atlas), reset_camera=False)
+        self._pair_dirty = False
+        self._show(self.atlas_view, "atlas", self._atlas_frame())
         run = self.controller.run
+        colors = None
         if run is not None and self.controller.document is not None:
             doc = self.controller.document
             colors = review.label_rgba(run.result.mesh.with_labels(doc.labels, doc.table))
-        else:
-            colors = grey(patient.n_points)
-        self.patient_view.show_mesh("patient", patient.points, patient.faces, colors, reset_camera=False)
+        self._show(self.patient_view, "patient", self._patient_frame(), rgba=colors)
         self.link.set_frame(0, atlas.points)
         self.link.set_frame(1, patient.points)
         self.link.rotation = self._rotation()
-        self.atlas_view.plotter.view_vector(ATLAS_VIEW, ATLAS_UP)
-        self.atlas_view.reset_camera()
+        self.atlas_view.set_view(ATLAS_VIEW, ATLAS_UP)
+        self.atlas_view.render()
         self.link.sync(0)
 
     def _rotation(self) -> np.ndarray:

@@ -1,6 +1,10 @@
 """Viewports of the segmentation workflow: the editor's :class:`~app.viewport.Viewport` plus a
 scalar bar, a title, camera focus and camera linking. Like ``app.viewport`` this is the only
 segmentation code that creates or changes VTK actors; it runs on the GUI thread only.
+
+Like every :class:`~app.viewport.Viewport`, a stage view that is not on screen (another
+workspace, the other tab) renders when it is shown. Setting the title or the view direction
+never renders.
 """
 
 from __future__ import annotations
@@ -21,18 +25,29 @@ class SegmentViewport(Viewport):
         self._bar: vtkScalarBarActor | None = None
         self._title = None
         self.plotter.setMinimumSize(120, 100)
+        # software GL is bound by per-fragment lighting: the stage views keep the light kit's
+        # key light only (as every view does while the camera moves), so a stage update
+        # costs the window a fraction of the render time
+        lights = self.plotter.renderer.GetLights()
+        lights.InitTraversal()
+        for lt in [lights.GetNextItem() for _ in range(lights.GetNumberOfItems())][1:]:
+            lt.SwitchOff()
         if title:
             self.set_title(title)
 
     def set_title(self, text: str, *, render: bool = False) -> None:
-        if self._title is not None:
-            self.plotter.remove_actor(self._title, render=False)
-            self._title = None
-        if text:
+        """The corner title (one text actor, its text replaced)."""
+        if self._title is None and text:
             self._title = self.plotter.add_text(text, position="upper_left", font_size=9,
                                                 color="white", name="__title")
+        elif self._title is not None:
+            self._title.SetText(2, text)  # vtkCornerAnnotation's upper-left corner
         if render:
             self.render()
+
+    @property
+    def title(self) -> str:
+        return self._title.GetText(2) if self._title is not None else ""
 
     # -- scalar bar -----------------------------------------------------------------------
     def show_scalar_bar(self, title: str, colors: np.ndarray, vmin: float, vmax: float,

@@ -20,7 +20,7 @@ from atlasseg.app.model.units import file_units as units_of
 from atlasseg.app.segment.controller import SegmentController
 from atlasseg.app.segment.review_panel import ReviewPanel
 from atlasseg.app.segment.run_panel import MESH_FILTER, RunPanel
-from atlasseg.app.segment.stage_viewer import StageViewer, format_info
+from atlasseg.app.segment.stage_viewer import StageViewer
 from atlasseg.core.errors import AtlassegError
 
 RESULT_KEY = "result"
@@ -60,7 +60,7 @@ class SegmentWorkflow(QtCore.QObject):
         c.run_failed.connect(self._on_failed)
         c.run_cancelled.connect(lambda: window.statusBar().showMessage("segmentation cancelled; nothing changed", 5000))
         c.running_changed.connect(self._on_running)
-        c.stage_result.connect(self.stage_viewer.on_stage)
+        c.stage_frames.connect(self.stage_viewer.on_frames)
         c.evaluation_changed.connect(self._on_evaluation)
         self.review_panel.mode_changed.connect(self._on_mode)
         self.review_panel.focus_requested.connect(self.focus_label)
@@ -149,6 +149,22 @@ class SegmentWorkflow(QtCore.QObject):
         self.window.switch_workspace("segment")
         self.window.statusBar().showMessage("press Run (F5) to segment the sample patient", 8000)
 
+    def scan_opened(self) -> None:
+        """A CT was opened as the patient: the Segment workspace, the scan's bone surface as
+        the patient and the default atlas (unless another atlas file or the editor's is in
+        use), both shown in the input stage, Run one key away."""
+        from atlasseg.core.bundled import default_atlas
+
+        c = self.controller
+        if not c.use_editor_atlas and not Path(c.atlas_path).is_file():
+            c.set_atlas_path(default_atlas())
+            self.run_panel.sync_from_controller()
+        self.window.switch_workspace("segment")
+        if self.show_input_preview():
+            self.window.statusBar().showMessage(
+                f"{Path(c.patient_path).name}: its bone surface is the patient, {Path(c.atlas_path).name} the "
+                "atlas; press Run (F5) to segment", 8000)
+
     def show_input_preview(self) -> bool:
         """Read the chosen atlas and patient and show them in the input stage."""
         try:
@@ -158,13 +174,6 @@ class SegmentWorkflow(QtCore.QObject):
             return False
         self.stage_viewer.set_inputs(atlas, patient)
         return True
-
-    def _preview_inputs(self) -> None:
-        """Read the inputs for the progressive stage views; a failure is the run's to report."""
-        try:
-            self.stage_viewer._inputs = self._read_inputs()
-        except (AtlassegError, OSError):
-            self.stage_viewer._inputs = None
 
     def layout_for_screenshot(self) -> None:
         """Show the stage viewer (the Segment workspace's central page), rendered."""
@@ -327,13 +336,12 @@ class SegmentWorkflow(QtCore.QObject):
         self.run_action.setEnabled(not running)
         self.cancel_action.setEnabled(running)
         if running:
-            self.stage_viewer.begin_run()
-            self._preview_inputs()  # the inputs the stages are drawn on, as they finish
+            self.stage_viewer.begin_run()  # the worker sends the inputs it reads (stage_frames)
         elif self.stage_viewer.partial:
             self.stage_viewer.end_run()
 
     def _on_threshold(self, _value: float) -> None:
-        self.stage_viewer.info.setText(format_info(self.controller.run, self.controller.uncertain_threshold))
+        self.stage_viewer.show_info()
         self.stage_viewer.update_label_colors()
         self._color_result_view()
 
@@ -352,10 +360,21 @@ class SegmentWorkflow(QtCore.QObject):
         self.stage_viewer.partial = {}
         self.stage_viewer.refresh()
         self.review_panel.refresh()
-        w.switch_workspace("review")  # the result, framed alone in the 3-D view, takes paint
+        # the switch to Review on the next turn of the event loop: the window answers in between
+        self.finishing = True
+        QtCore.QTimer.singleShot(1, self._show_result)  # a real timer (0 is a posted event)
+
+    #: True from a run's end until its result is shown in the Review workspace
+    finishing = False
+
+    def _show_result(self) -> None:
+        self.finishing = False
+        w, run = self.window, self.controller.run
+        if self._closed or run is None or w.documents.get(RESULT_KEY) is not self.controller.document:
+            return
         w.set_active(RESULT_KEY)
-        self._frame_result()
-        run = self.controller.run
+        self._frame_result()  # framed before it is shown: one render, when shown
+        w.switch_workspace("review")  # the result, framed alone in the 3-D view, takes paint
         w.statusBar().showMessage(
             f"segmented {run.patient_name}: ICP rms {run.result.rigid.rms:.4g}, scale {run.result.rigid.scale:.4g}, "
             f"{run.result.timings.get('total', 0):.1f} s", 8000)
@@ -366,7 +385,7 @@ class SegmentWorkflow(QtCore.QObject):
         if not vp.has(RESULT_KEY):
             return
         d, up = self.stage_viewer.patient_view_vectors()
-        vp.plotter.view_vector(tuple(float(x) for x in d), tuple(float(x) for x in up))
+        vp.set_view(d, up, reset=False)
         ren = vp.plotter.renderer
         ren.ResetCamera(vp._meshes[RESULT_KEY].actor.GetBounds())
         ren.GetActiveCamera().Zoom(1.2)
@@ -434,6 +453,8 @@ class SegmentWorkflow(QtCore.QObject):
                 else:
                     self.controller.set_patient_path(path)
                 self.run_panel.sync_from_controller()
+                if key == "patient" and doc.scan is not None:
+                    QtCore.QTimer.singleShot(0, self.scan_opened)  # after the window's open_file
         if key != RESULT_KEY or self.window.documents.get(key) is not self.controller.document:
             return
         if what in ("labels", "table", "committed"):

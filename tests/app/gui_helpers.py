@@ -113,6 +113,6 @@ def run_and_wait(qtbot, wf, params=None):
                            check_params_cbs=[lambda running: running, None]):
         wf.run_panel.run_button.click()
     assert stages == ["input", "rigid", "elastic", "labels"]
-    qtbot.waitUntil(lambda: not ctl.running, timeout=10_000)
+    qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)
     assert ctl.last_error is None
     return ctl.run

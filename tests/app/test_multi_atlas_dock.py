@@ -66,7 +66,7 @@ def test_several_atlases_reach_fusion(seg, qtbot, case_files, tmp_path, monkeypa
     rp.params_panel.set_params(small_params(seed=5))
     with qtbot.waitSignal(ctl.run_finished, timeout=180_000):
         rp.run_button.click()
-    qtbot.waitUntil(lambda: not ctl.running, timeout=10_000)
+    qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)
     assert seen == {"names": ["atlas0", "atlas1"], "anchors": [True, True],
                     "patient_points": read_mesh(case_files["patient"]).n_points, "seed": 5}
     run = ctl.run

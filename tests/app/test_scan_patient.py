@@ -72,7 +72,7 @@ def test_open_scan_segment_and_export_labelmap(seg, qtbot, scan_files, tmp_path,
     wf.run_panel.params_panel.set_params(small_params())
     with qtbot.waitSignal(ctl.run_finished, timeout=120_000):
         wf.run_panel.run_button.click()
-    qtbot.waitUntil(lambda: not ctl.running, timeout=10_000)
+    qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)
     assert ctl.run.scan is doc.scan and wf.labelmap_action.isEnabled()
     # the atlas sidecar's landmarks came through the run onto the patient (here the same surface)
     lm = ctl.run.landmarks

@@ -107,7 +107,8 @@ def test_small_run_views_and_stages(done, qtbot):
     run = wf.controller.run
     atlas = run.atlas
     text = sv.info.text()
-    for word in ("ICP RMS", "ICP scale", "ICP iterations", "TPS RMS", "stage times"):
+    for word in ("surface gap after alignment", "size ratio", "alignment steps", "surface gap after warping",
+                 "time per stage"):
         assert word in text
     sv.set_opacity(1.0)
     for stage in ("input", "rigid", "elastic", "labels"):
@@ -319,7 +320,7 @@ def test_cancel_keeps_previous_state(done, qtbot, monkeypatch):
     ctl.stage_reached.connect(lambda s: ctl.cancel() if s == "rigid" else None)
     with qtbot.waitSignals([ctl.running_changed, ctl.run_cancelled], order="strict", timeout=RUN_TIMEOUT):
         assert ctl.start()
-    qtbot.waitUntil(lambda: not ctl.running, timeout=10_000)
+    qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)
     assert closed == [True]  # the generator was closed
     assert ctl.run is run0 and ctl.document is doc0 and win.documents["result"] is doc0
     np.testing.assert_array_equal(doc0.labels, labels0)
@@ -344,7 +345,7 @@ def test_failed_run_shows_reason_keeps_result(done, qtbot, tmp_path):
     ctl.run_failed.connect(messages.append)
     with qtbot.waitSignals([ctl.running_changed, ctl.run_failed], order="strict", timeout=RUN_TIMEOUT):
         assert ctl.start()
-    qtbot.waitUntil(lambda: not ctl.running, timeout=10_000)
+    qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)
     message, = messages
     assert "cloud.ply" in message and "\n" not in message
     assert len(win.errors) == n_err + 1 and win.errors[-1] == message
@@ -406,5 +407,5 @@ def test_rerun_asks_before_dropping_corrections(done, dialogs, qtbot):
     dialogs["answer"] = QtWidgets.QMessageBox.StandardButton.Yes
     with qtbot.waitSignal(ctl.run_finished, timeout=RUN_TIMEOUT):
         wf.run_panel.run_button.click()
-    qtbot.waitUntil(lambda: not ctl.running, timeout=10_000)
+    qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)
     assert ctl.document is not doc and win.documents["result"] is ctl.document and not ctl.document.dirty

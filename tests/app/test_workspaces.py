@@ -344,6 +344,7 @@ def test_proxy_while_interacting_picks_stay_exact(window, qtbot, small_mesh_path
     import atlasseg.app.viewport as viewport
 
     monkeypatch.setattr(viewport, "LOD_MIN_FACES", 1000)  # the 2-bone mesh counts as big
+    monkeypatch.setattr(viewport, "LOD_FRAME_MS", -1.0)  # and every frame as slow
     win = window
     assert win.open_file(small_mesh_path)
     win.resize(1400, 900)
