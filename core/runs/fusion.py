@@ -221,7 +221,8 @@ class FusedAtlases:
             ],
             "dropped": dict(self.dropped),
             "rigid": self.best.rigid.to_dict(),
-            "patient": {"points": result.mesh.n_points, "faces": result.mesh.n_faces},
+            "patient": {"points": result.mesh.n_points, "faces": result.mesh.n_faces,
+                        "units": result.mesh.units or None},
             "labels": [{"id": lid, "name": result.mesh.table.name_of(lid), "vertices": int(n)}
                        for lid, n in sorted(counts.items())],
             "mean_confidence": float(np.mean(result.mesh.point_data["confidence"])),
@@ -408,7 +409,8 @@ def _fuse(ordered: tuple[AtlasRun, ...], atlases, patient, params: SegmentParams
     dist = np.min(np.stack([r.distance for r in used]), axis=0)
     table = merged_table([r.table for r in ordered])
     dist = dist.astype(np.float32)
-    mesh = LabelledMesh(patient.points, patient.faces, labels, table, {"confidence": agreement, "distance": dist})
+    mesh = LabelledMesh(patient.points, patient.faces, labels, table, {"confidence": agreement, "distance": dist},
+                        units=patient.units)
     # the vote relabels no vertex afterwards: no uncertain, filled or island counts
     vote = TransferResult(labels, agreement, dist, 0, 0, 0, n_unlabelled=int(np.count_nonzero(labels == 0)))
     lm = None

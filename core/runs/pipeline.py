@@ -145,7 +145,7 @@ class SegmentResult:
             "rigid": self.rigid.to_dict(),
             "elastic": self.elastic.to_dict() if self.elastic is not None else None,
             "transfer": self.transfer.to_dict(),
-            "patient": {"points": self.mesh.n_points, "faces": self.mesh.n_faces},
+            "patient": {"points": self.mesh.n_points, "faces": self.mesh.n_faces, "units": self.mesh.units or None},
             "labels": [
                 {"id": lid, "name": self.mesh.table.name_of(lid), "vertices": int(n)}
                 for lid, n in sorted(counts.items())
@@ -317,7 +317,7 @@ def _labelled_patient(atlas, patient, transfer: TransferResult, notes: list[str]
     return LabelledMesh(
         patient.points, patient.faces, transfer.labels, atlas.table,
         {"confidence": transfer.confidence.astype(np.float32),
-         "distance": transfer.distance.astype(np.float32)},
+         "distance": transfer.distance.astype(np.float32)}, units=patient.units,
     )
 
 
