@@ -139,7 +139,7 @@ class Document:
         self.name = name or (self.path.name if self.path else "untitled")
         self.view = LabelView()
         #: length unit of the coordinates ("mm" only when the file is known to be in mm)
-        self.units = ARBITRARY
+        self.units = mesh.units or ARBITRARY
         self.listeners: list[Callable[[str, np.ndarray | None], None]] = []
         self._adj = None
         self._normals = None

@@ -30,6 +30,13 @@ def test_a_mesh_in_arbitrary_units_stays_so(grid_mesh, tmp_path):
     assert read_mesh(out).units == "" and Document.open(out).units == ARBITRARY
 
 
+def test_a_document_takes_the_unit_of_its_mesh(grid_mesh):
+    from dataclasses import replace
+
+    assert Document(replace(grid_mesh, units="mm")).units == MM  # e.g. a run's result
+    assert Document(replace(grid_mesh, units="cm")).units == "cm"
+
+
 def test_file_units():
     assert file_units(None) == ARBITRARY and file_units("x.vtp", "cm") == "cm"
     assert file_units(RESOURCES / "skull_atlas.vtp") == MM
