@@ -15,6 +15,7 @@ file, the error), Rename by editing the label cell, Delete, Save, Load truth.
 
 from __future__ import annotations
 
+import weakref
 from pathlib import Path
 from typing import Callable
 
@@ -37,47 +38,57 @@ HIDDEN_COLOR = (0.55, 0.52, 0.42)
 #: (the landmark's own neighbourhood, a landmark slightly under a decimated surface)
 OCCLUSION_MARGIN = 0.01
 VISIBILITY_DELAY_MS = 60  # after the camera moved: which landmarks are hidden, once
+LOCATORS_KEPT = 3  # the atlas, the patient, the result
 LANDMARK_FILTER = "3D Slicer markups (*.mrk.json);;Slicer fiducials (*.fcsv);;CSV (*.csv)"
 
 
 class Occlusion:
-    """Ray casts against the drawn faces of a document's mesh (a VTK cell locator, rebuilt
-    only when the mesh or its hidden labels change)."""
+    """Ray casts against the drawn faces of a document's mesh (a VTK cell locator per mesh,
+    kept for the last :data:`LOCATORS_KEPT` documents and rebuilt only when the document's
+    hidden labels change which faces are drawn)."""
 
     def __init__(self) -> None:
-        self._key = None
-        self._locator = None
-        self.diagonal = 1.0
+        # [(weak ref to the document, face key, locator, its polydata, the mesh diagonal)]
+        self._cache: list[tuple] = []
 
-    def _locator_for(self, doc):
+    @staticmethod
+    def _build(points: np.ndarray, faces: np.ndarray):
         from vtkmodules.util.numpy_support import numpy_to_vtk
         from vtkmodules.vtkCommonCore import vtkIdTypeArray, vtkPoints
         from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData, vtkStaticCellLocator
 
-        faces = doc.faces
-        key = (id(doc), len(faces), None)
+        pts = vtkPoints()
+        pts.SetData(numpy_to_vtk(np.ascontiguousarray(points, dtype=np.float64), deep=True))
+        id_type = vtkIdTypeArray().GetDataType()
+        cells = vtkCellArray()
+        cells.SetData(numpy_to_vtk(np.arange(0, 3 * len(faces) + 1, 3, dtype=np.int64), deep=True,
+                                   array_type=id_type),
+                      numpy_to_vtk(np.ascontiguousarray(faces, dtype=np.int64).ravel(), deep=True,
+                                   array_type=id_type))
+        poly = vtkPolyData()
+        poly.SetPoints(pts)
+        poly.SetPolys(cells)
+        loc = vtkStaticCellLocator()
+        loc.SetDataSet(poly)
+        loc.BuildLocator()
+        return loc, poly
+
+    def _locator_for(self, doc):
+        """(locator, diagonal) of ``doc``'s drawn faces."""
+        faces, key = doc.faces, None
         if doc.view.hidden:
             keep = ~np.isin(doc.labels, list(doc.view.hidden))[faces].any(axis=1)
-            faces = faces[keep]
-            key = (id(doc), len(faces), hash(np.packbits(keep).tobytes()))
-        if key != self._key:
-            pts = vtkPoints()
-            pts.SetData(numpy_to_vtk(np.ascontiguousarray(doc.points, dtype=np.float64), deep=True))
-            id_type = vtkIdTypeArray().GetDataType()
-            cells = vtkCellArray()
-            cells.SetData(numpy_to_vtk(np.arange(0, 3 * len(faces) + 1, 3, dtype=np.int64), deep=True,
-                                       array_type=id_type),
-                          numpy_to_vtk(np.ascontiguousarray(faces, dtype=np.int64).ravel(), deep=True,
-                                       array_type=id_type))
-            poly = vtkPolyData()
-            poly.SetPoints(pts)
-            poly.SetPolys(cells)
-            loc = vtkStaticCellLocator()
-            loc.SetDataSet(poly)
-            loc.BuildLocator()
-            self._key, self._locator, self._poly = key, loc, poly
-            self.diagonal = diagonal(doc.points)
-        return self._locator
+            faces, key = faces[keep], hash(np.packbits(keep).tobytes())
+        self._cache = [e for e in self._cache if e[0]() is not None]
+        for i, (ref, k, loc, _poly, diag) in enumerate(self._cache):
+            if ref() is doc:
+                if k == key:
+                    return loc, diag
+                del self._cache[i]
+                break
+        loc, poly = self._build(doc.points, faces)
+        self._cache = [(weakref.ref(doc), key, loc, poly, diagonal(doc.points))] + self._cache[: LOCATORS_KEPT - 1]
+        return loc, self._cache[0][4]
 
     def visible(self, doc, points: np.ndarray, eye: np.ndarray | None, direction: np.ndarray) -> np.ndarray:
         """(k,) bool: no drawn face of ``doc``'s mesh lies between each of ``points`` (k, 3)
@@ -92,8 +103,7 @@ class Occlusion:
         out = np.ones(len(pts), dtype=bool)
         if not len(pts) or not len(doc.faces):
             return out
-        loc = self._locator_for(doc)
-        diag = self.diagonal
+        loc, diag = self._locator_for(doc)
         margin = OCCLUSION_MARGIN * diag
         for i, p in enumerate(pts):
             a = eye if eye is not None else p - direction * 2.0 * diag
