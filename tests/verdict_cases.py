@@ -299,7 +299,9 @@ BASE_SPECS = (CaseSpec(seed=0, patient_points=30000),
               CaseSpec(seed=3, missing="mandible", patient_points=30000))
 #: more patients of make_case, whole and at both poses (balance the objects' wrong fits)
 EXTRA_SPECS = (CaseSpec(seed=2, missing="top", patient_points=30000),
-               CaseSpec(seed=5, missing="mandible", patient_points=30000))
+               CaseSpec(seed=5, missing="mandible", patient_points=30000),
+               CaseSpec(seed=1, patient_points=30000),
+               CaseSpec(seed=4, missing="top", patient_points=30000))
 
 
 #: synthetic CTs: (name, clutter kinds, drop the jaw, slice step)

@@ -1,25 +1,28 @@
 """The pose check of the search and the verdict of the rigid stage.
 
-The verdict, in one sentence: *a rigid fit is called failed when, somewhere on the scan or on
-the atlas, the surfaces that come close to each other do not lie on each other (under 30% of
-the nearby points match), when under 30% of both the scan and the atlas is matched, or when
-the matched surfaces face opposite ways (a mirrored atlas); parts missing from the scan and
+The verdict, in one sentence: *a rigid fit is called failed when, in some region of the scan
+or of the atlas, the two surfaces come close without lying on each other (under 27% of the
+nearby points match), when under 30% of both the scan and the atlas is matched, or when the
+matched surfaces face opposite ways (a mirrored atlas); parts missing from the scan and
 objects in it that are not skull (a head holder, a table) do not count against a fit.*
 
 In detail (:func:`atlasseg.core.registration.rigid.verdict.agreement`): a sampled point is an
-inlier when it lies within the inlier radius of the other surface with normals agreeing to
-``check.normal_cos`` (either orientation). In each direction (atlas -> scan, scan -> atlas)
-and in every octant of the cloud's own principal frame but its poorest, at least
-``check.min_agreement`` of the points within ``check.verdict_near`` inlier radii of the
+inlier when it lies within ``check.verdict_radius`` inlier radii of the other surface with
+normals agreeing to ``check.normal_cos`` (either orientation). In each direction (atlas ->
+scan, scan -> atlas) and in every octant of the cloud's own principal frame, at least
+``check.min_agreement`` of the points within ``check.verdict_near`` of those radii of the
 other surface must be inliers: a right fit's surfaces coincide wherever they meet, a wrong
 one's cross each other. A point far from the other surface (a part the scan lacks, a head
 holder) is not judged. At least ``check.min_coverage`` of one cloud's points must be
 inliers, and, both clouds being meshes, at least ``check.min_orientation`` of the inliers
 must have normals pointing the same way (the scan's normals taken outward, the atlas's as
-given). Measured on the set of ``tests/verdict_cases.py`` (``python -m
-benchmarks.bench_verdict``): right fits have an agreement of 0.40 or more, wrong ones 0.24 or
-less; a mirrored atlas has 0.23 or less of its inliers oriented alike, right fits 0.68 or
-more. The verdict adds the failure rules of
+given). Measured on the fits of ``tests/verdict_cases.py`` (``python -m
+benchmarks.bench_verdict``: 0 false alarms, 0 misses): right fits have an agreement of 0.40
+or more on synthetic patients and CTs, 0.35 on another person's skull (0.30 as point clouds
+with estimated normals), wrong ones 0.24 or less; a mirrored atlas has under 0.25 of its
+inliers oriented alike, right fits 0.5 or more. A mirrored atlas cannot be told on a scan
+whose normals are not consistently oriented (then right fits are only half alike too).
+The verdict adds the failure rules of
 :class:`atlasseg.core.registration.rigid.RigidCheck` on the fit itself (scale on its bound,
 RMS, too few correspondences).
 
