@@ -252,11 +252,11 @@ def mouse_table(progress=None, *, quick: bool = False) -> list[str]:
         la, lb = mouse_landmarks(a), mouse_landmarks(b)
         R, t = quaternion_to_matrix(rng.normal(size=4)), rng.normal(0.0, 20.0, 3)
         for pose, tgt, truth in (("scanner", pt, lb), ("moved", pt @ R.T + t, lb @ R.T + t)):
-            methods = [("atlasseg (ours)", lambda: register_rigid(ps, tgt, source_faces=fs,
-                                                                    target_faces=ft)),
-                       ("VTK ICP", lambda: vtk_icp(ps, tgt))]
+            methods = [("atlasseg (ours)", lambda ps=ps, tgt=tgt, fs=fs, ft=ft: register_rigid(
+                            ps, tgt, source_faces=fs, target_faces=ft)),
+                       ("VTK ICP", lambda ps=ps, tgt=tgt: vtk_icp(ps, tgt))]
             if open3d_status() is None:
-                methods.append(("Open3D ICP", lambda: open3d_icp(ps, tgt)))
+                methods.append(("Open3D ICP", lambda ps=ps, tgt=tgt: open3d_icp(ps, tgt)))
             for name, call in methods:
                 t0 = time.perf_counter()
                 out = call()

@@ -34,7 +34,7 @@ class RegistrationError(AtlassegError):
     """Registration could not produce a usable result (degenerate input, memory guard)."""
 
 
-class Cancelled(AtlassegError):
+class Cancelled(AtlassegError):  # noqa: N818 - a state, not a fault: `except Cancelled` reads right
     """A long computation was cancelled by the user."""
 
 

@@ -244,13 +244,13 @@ class SurfaceGeometry:
     volume: float
 
     @classmethod
-    def of(cls, points: np.ndarray, faces: np.ndarray) -> "SurfaceGeometry":
+    def of(cls, points: np.ndarray, faces: np.ndarray) -> SurfaceGeometry:
         fn = face_normals(points, faces)
         inc = incidence(faces, len(points))
         return cls(vertex_normals(points, faces, fn, inc), vertex_areas(points, faces, fn, inc),
                    signed_volume(points, faces, face_normals_=fn))
 
-    def check(self, n: int) -> "SurfaceGeometry":
+    def check(self, n: int) -> SurfaceGeometry:
         """Itself if it describes ``n`` vertices, else an AtlassegError."""
         if self.normals.shape != (n, 3) or self.areas.shape != (n,):
             raise AtlassegError(f"the given surface geometry is for {len(self.normals)} vertices, "

@@ -11,8 +11,8 @@ from __future__ import annotations
 import colorsys
 import unicodedata
 import warnings
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Iterable, Mapping
 
 import numpy as np
 
@@ -69,7 +69,7 @@ def check_name(name: str, where: str, *, error: type[Exception] = MeshValidation
     return str(name)
 
 
-def check_table_names(table: "LabelTable", where: str, *, error: type[Exception] = MeshValidationError) -> None:
+def check_table_names(table: LabelTable, where: str, *, error: type[Exception] = MeshValidationError) -> None:
     """:func:`check_name` on every label of ``table`` (the entry named as ``label <id>``)."""
     for lab in table:
         check_name(lab.name, f"{where}: label {lab.id}", error=error)
@@ -120,7 +120,7 @@ class LabelTable:
     @classmethod
     def from_arrays(
         cls, ids: Iterable[int], names: Iterable[str], colors: Iterable[Iterable[int]] | None = None
-    ) -> "LabelTable":
+    ) -> LabelTable:
         """Build from parallel sequences; ``colors`` may be None (a palette is used)."""
         ids = [int(i) for i in ids]
         names = [str(n) for n in names]
@@ -135,7 +135,7 @@ class LabelTable:
         return cls(tuple(Label(i, n, c) for i, n, c in zip(ids, names, cols)))
 
     @classmethod
-    def default_for(cls, ids: Iterable[int]) -> "LabelTable":
+    def default_for(cls, ids: Iterable[int]) -> LabelTable:
         """A table naming each id ``label <id>`` with palette colours."""
         ids = sorted({int(i) for i in ids if int(i) != UNLABELLED})
         return cls(tuple(Label(i, f"label {i}", palette_color(i)) for i in ids))
@@ -200,7 +200,7 @@ class LabelTable:
         return out
 
     # -- edits (each returns a new table) -----------------------------------------------
-    def with_label(self, label: Label) -> "LabelTable":
+    def with_label(self, label: Label) -> LabelTable:
         """Add ``label``, or replace the label with the same id in place."""
         labels = list(self.labels)
         for i, lab in enumerate(labels):
@@ -209,10 +209,10 @@ class LabelTable:
                 return LabelTable(tuple(labels))
         return LabelTable(tuple(labels) + (label,))
 
-    def without(self, label_id: int) -> "LabelTable":
+    def without(self, label_id: int) -> LabelTable:
         return LabelTable(tuple(lab for lab in self.labels if lab.id != int(label_id)))
 
-    def completed_for(self, label_ids: Iterable[int], *, warn: bool = True) -> "LabelTable":
+    def completed_for(self, label_ids: Iterable[int], *, warn: bool = True) -> LabelTable:
         """Add a default entry for each id in ``label_ids`` that the table lacks."""
         present = {lab.id for lab in self.labels}
         missing = sorted({int(i) for i in label_ids} - present - {UNLABELLED})
@@ -354,7 +354,7 @@ class LabelledMesh:
 
     def with_labels(
         self, labels: np.ndarray, table: LabelTable | None = None, **point_data: np.ndarray
-    ) -> "LabelledMesh":
+    ) -> LabelledMesh:
         """A copy sharing geometry, with new labels (and optionally table / extra arrays)."""
         pdata = dict(self.point_data)
         pdata.update(point_data)
@@ -363,7 +363,7 @@ class LabelledMesh:
             units=self.units,
         )
 
-    def with_points(self, points: np.ndarray) -> "LabelledMesh":
+    def with_points(self, points: np.ndarray) -> LabelledMesh:
         """A copy with moved vertices (same faces, labels and table)."""
         return LabelledMesh(
             points, self.faces, self.labels, self.table, dict(self.point_data), has_labels=self.has_labels,

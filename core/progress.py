@@ -8,8 +8,9 @@ simply not resuming it (``gen.close()``), so cancellation happens between steps.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
-from typing import Any, Callable, Generator
+from typing import Any
 
 
 @dataclass(frozen=True)

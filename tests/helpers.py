@@ -213,7 +213,7 @@ def make_bad_input(kind: str, tmp_path: Path, bones_dir: Path) -> Path:
         "truncated_ply": ("trunc.ply", None),
         "not_ply": ("fake.ply", b"hello world, not a mesh\n"),
         "nan_ply": ("nan.ply", ascii_ply(np.array([[0, 0, 0], [1, np.nan, 0], [0, 1, 0]]), [[0, 1, 2]]).encode()),
-        "inf_off": ("inf.off", "OFF\n3 1 0\n0 0 0\n1 inf 0\n0 1 0\n3 0 1 2\n".encode()),
+        "inf_off": ("inf.off", b"OFF\n3 1 0\n0 0 0\n1 inf 0\n0 1 0\n3 0 1 2\n"),
         "nan_obj": ("nan.obj", b"v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n"),
         "cloud_ply": ("cloud.ply", ascii_ply(np.eye(3), []).encode()),
         "cloud_off": ("cloud.off", ("OFF\n3 0 0\n" + tri).encode()),
@@ -234,7 +234,7 @@ def make_bad_input(kind: str, tmp_path: Path, bones_dir: Path) -> Path:
         "corrupt_vtp": ("corrupt.vtp", None),
         "not_vtk": ("notvtk.vtk", b"hello\n"),
         "bad_index_off": ("idx.off", ("OFF\n3 1 0\n" + tri + "3 0 1 7\n").encode()),
-        "truncated_off": ("trunc.off", ("OFF\n3 1 0\n0 0 0\n1 0\n").encode()),
+        "truncated_off": ("trunc.off", (b"OFF\n3 1 0\n0 0 0\n1 0\n")),
         "binary_junk_off": ("junk.off", b"\xff\xfe\x00OFF"),
     }
     name, content = makers[kind]

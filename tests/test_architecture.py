@@ -56,50 +56,73 @@ def module_file(dotted: str) -> Path | None:
     return None
 
 
+def _targets(node):
+    """Names bound by an assignment target."""
+    if isinstance(node, ast.Name):
+        yield node.id
+    elif isinstance(node, (ast.Tuple, ast.List)):
+        for elt in node.elts:
+            yield from _targets(elt)
+
+
+def _self_attributes(func: ast.FunctionDef):
+    """``x`` of every ``self.x = ...`` in a method."""
+    for sub in ast.walk(func):
+        if (isinstance(sub, ast.Attribute) and isinstance(sub.ctx, ast.Store)
+                and isinstance(sub.value, ast.Name) and sub.value.id == "self"):
+            yield sub.attr
+
+
+def _bound(node, prefix: str) -> list[str]:
+    """Names one statement of a module or class body binds (``Class.x`` inside a class)."""
+    if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+        out = [prefix + node.name]
+        if prefix and node.name == "__init__":
+            out += [prefix + a for a in _self_attributes(node)]
+        return out
+    if isinstance(node, ast.Assign):
+        return [prefix + n for t in node.targets for n in _targets(t)]
+    if isinstance(node, ast.AnnAssign):
+        return [prefix + n for n in _targets(node.target)]
+    if isinstance(node, (ast.Import, ast.ImportFrom)) and not prefix:
+        return [(a.asname or a.name).split(".")[0] for a in node.names]
+    return []
+
+
+def _visit(body, prefix: str, names: set[str]) -> None:
+    for node in body:
+        names.update(_bound(node, prefix))
+        if isinstance(node, ast.ClassDef):
+            _visit(node.body, prefix + node.name + ".", names)
+        elif isinstance(node, (ast.If, ast.Try)) and not prefix:
+            _visit(node.body, prefix, names)
+            for h in getattr(node, "handlers", []):
+                _visit(h.body, prefix, names)
+            _visit(getattr(node, "orelse", []), prefix, names)
+
+
 @cache
 def defined_names(path: Path) -> frozenset[str]:
     """Names a module defines or imports at top level, plus ``Class.attr`` for class bodies."""
-    tree = ast.parse(path.read_text(encoding="utf-8"))
     names: set[str] = set()
-
-    def targets(node):
-        if isinstance(node, ast.Name):
-            yield node.id
-        elif isinstance(node, (ast.Tuple, ast.List)):
-            for elt in node.elts:
-                yield from targets(elt)
-
-    def visit(body, prefix=""):
-        for node in body:
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
-                names.add(prefix + node.name)
-                if isinstance(node, ast.ClassDef):
-                    visit(node.body, prefix + node.name + ".")
-                elif prefix and node.name == "__init__":
-                    for sub in ast.walk(node):  # self.x = ... in __init__
-                        if (isinstance(sub, ast.Attribute) and isinstance(sub.ctx, ast.Store)
-                                and isinstance(sub.value, ast.Name) and sub.value.id == "self"):
-                            names.add(prefix + sub.attr)
-            elif isinstance(node, ast.Assign):
-                for t in node.targets:
-                    names.update(prefix + n for n in targets(t))
-            elif isinstance(node, ast.AnnAssign):
-                names.update(prefix + n for n in targets(node.target))
-            elif isinstance(node, (ast.Import, ast.ImportFrom)) and not prefix:
-                for a in node.names:
-                    names.add((a.asname or a.name).split(".")[0])
-            elif isinstance(node, (ast.If, ast.Try)) and not prefix:
-                visit(node.body)
-                for h in getattr(node, "handlers", []):
-                    visit(h.body)
-                visit(getattr(node, "orelse", []))
-
-    visit(tree.body)
+    _visit(ast.parse(path.read_text(encoding="utf-8")).body, "", names)
     return frozenset(names)
 
 
+@cache
+def imported_from(path: Path) -> dict[str, str]:
+    """Name -> the module it is imported from, for a module's top-level ``from x import y``."""
+    out = {}
+    for node in ast.parse(path.read_text(encoding="utf-8")).body:
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            for a in node.names:
+                out[a.asname or a.name] = f"{node.module}.{a.name}"
+    return out
+
+
 def resolves(ref: str) -> bool:
-    """True when ``ref`` (atlasseg.pkg.module[.attr[.attr]]) names something that exists."""
+    """True when ``ref`` (atlasseg.pkg.module[.attr[.attr]]) names something that exists;
+    a name a module imports (a package's re-export) is followed to where it is defined."""
     parts = ref.split(".")
     for cut in range(len(parts), 0, -1):
         path = module_file(".".join(parts[:cut]))
@@ -108,9 +131,12 @@ def resolves(ref: str) -> bool:
         rest = parts[cut:]
         if not rest:
             return True
-        if ".".join(rest[:2]) in defined_names(path) or rest[0] in defined_names(path) and len(rest) == 1:
+        names = defined_names(path)
+        if (len(rest) == 1 and rest[0] in names) or ".".join(rest[:2]) in names:
             return True
-        # a submodule of a package that is not imported in its __init__
+        source = imported_from(path).get(rest[0])
+        if source and source.startswith("atlasseg.") and source != ref:
+            return resolves(".".join([source, *rest[1:]]))
         return False
     return False
 

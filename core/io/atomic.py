@@ -17,8 +17,8 @@ import re
 import tempfile
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Callable, Iterator
 
 from atlasseg.core.errors import MeshReadError, MeshWriteError
 from atlasseg.core.io.written import note_renamed

@@ -112,11 +112,11 @@ class LandmarkSet:
     def __repr__(self) -> str:
         return f"LandmarkSet({len(self)} points, {self.coordinate_system}, labels={list(self.labels[:5])}...)"
 
-    def with_points(self, points: np.ndarray) -> "LandmarkSet":
+    def with_points(self, points: np.ndarray) -> LandmarkSet:
         """The same names (and statuses) in the same order at new positions (k, 3)."""
         return LandmarkSet(points, self.labels, self.ids, self.descriptions, self.coordinate_system, self.status)
 
-    def with_status(self, status) -> "LandmarkSet":
+    def with_status(self, status) -> LandmarkSet:
         """The same points with new position statuses (k str)."""
         return LandmarkSet(self.points, self.labels, self.ids, self.descriptions, self.coordinate_system, status)
 
@@ -125,7 +125,7 @@ class LandmarkSet:
         """(k,) bool: the points whose status is ``defined``."""
         return np.array([s == "defined" for s in self.status], dtype=bool)
 
-    def only_defined(self) -> "LandmarkSet":
+    def only_defined(self) -> LandmarkSet:
         """The ``defined`` points only, in order."""
         keep = np.flatnonzero(self.defined)
         return LandmarkSet(self.points[keep], tuple(self.labels[i] for i in keep), tuple(self.ids[i] for i in keep),

@@ -7,8 +7,8 @@ import contextlib
 import re
 import threading
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 

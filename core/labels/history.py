@@ -15,12 +15,13 @@ The history never touches the label array itself: :meth:`History.undo` and
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
-__all__ = ["LabelEdit", "Step", "History", "make_edit"]
+__all__ = ["History", "LabelEdit", "Step", "make_edit"]
 
 
 @dataclass(frozen=True, eq=False)

@@ -3,7 +3,7 @@
 Every function takes arrays (the CSR adjacency from :func:`core.graph.adjacency`, the
 per-vertex ``labels``, points, normals) and returns the **indices of the vertices to change**
 as a sorted or BFS-ordered ``(k,) int64`` array. Nothing here mutates its inputs: the caller
-turns the indices into an undoable :class:`core.history.LabelEdit`.
+turns the indices into an undoable :class:`atlasseg.core.labels.history.LabelEdit`.
 
 Stop rules shared by the growing functions
 ------------------------------------------
@@ -28,7 +28,7 @@ when the stop rules leave fewer reachable vertices).
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 import scipy.sparse as sp
@@ -38,15 +38,15 @@ from scipy.sparse.csgraph import breadth_first_order, dijkstra
 from atlasseg.core.geometry import face_normals, vertex_normals
 
 __all__ = [
-    "grow_region",
-    "brush",
-    "fill_connected",
     "bfs_order",
-    "enterable_mask",
-    "vertex_normals",
-    "front_facing_mask",
+    "brush",
     "crease_mask",
     "dihedral_angles",
+    "enterable_mask",
+    "fill_connected",
+    "front_facing_mask",
+    "grow_region",
+    "vertex_normals",
 ]
 
 

@@ -16,9 +16,9 @@ from __future__ import annotations
 import csv
 import os
 import warnings
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree

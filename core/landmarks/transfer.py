@@ -84,7 +84,7 @@ class LandmarkTransfer:
         """The labels of the ``missing`` landmarks, in order."""
         return tuple(lab for lab, ok in zip(self.landmarks.labels, self.landmarks.defined) if not ok)
 
-    def without_bones(self, absent, names=None) -> "LandmarkTransfer":
+    def without_bones(self, absent, names=None) -> LandmarkTransfer:
         """The landmarks with an anchoring bone among ``absent`` (label ids) made ``missing``.
 
         ``names``: a LabelTable (or anything with ``name_of(id)``) to name the bones in the

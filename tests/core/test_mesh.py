@@ -295,7 +295,7 @@ def test_check_name_refuses_control_characters_and_long_names(name):
     from atlasseg.core.mesh import check_name, name_problem
 
     assert name_problem(name) is not None
-    with pytest.raises(MeshValidationError, match="^t.ctbl:3: "):
+    with pytest.raises(MeshValidationError, match=r"^t.ctbl:3: "):
         check_name(name, "t.ctbl:3")
 
 

@@ -126,7 +126,7 @@ def _mesh_cases(folder: Path, mesh: LabelledMesh) -> list[Case]:
         data = base.read_bytes()
         stem = ext[1:]
 
-        def add(name: str, content: bytes | None, strict: bool) -> None:
+        def add(name: str, content: bytes | None, strict: bool, stem=stem, ext=ext) -> None:
             path = folder / f"{stem}-{name}{ext}"
             if content is not None:
                 path.write_bytes(content)

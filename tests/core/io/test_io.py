@@ -429,7 +429,7 @@ def test_color_table_sidecar_names_stl_labels(labelled, tmp_path):
 def test_bad_color_tables(tmp_path, text):
     path = tmp_path / "bad.ctbl"
     path.write_text(text)
-    with pytest.raises(MeshReadError, match="bad.ctbl"):
+    with pytest.raises(MeshReadError, match=r"bad.ctbl"):
         read_color_table(path)
 
 
@@ -441,7 +441,7 @@ def test_color_table_text_escapes_whitespace():
 def test_color_table_text_refuses_control_characters():
     """A tab or NUL is a control character: names are data, no writer emits them."""
     for name in ("left\tbone", "nul\x00here"):
-        with pytest.raises(MeshWriteError, match="label 4: name .* control character"):
+        with pytest.raises(MeshWriteError, match=r"label 4: name .* control character"):
             color_table_text(LabelTable((Label(4, name, (1, 2, 3)),)))
 
 
@@ -506,7 +506,7 @@ def test_vtk_writer_interrupted_keeps_old_file(labelled, tmp_path, monkeypatch, 
     real = xml.vtkXMLPolyDataWriter if ext == ".vtp" else legacy.vtkPolyDataWriter
 
     class Interrupted(real):
-        def Write(self):  # noqa: N802 - VTK naming
+        def Write(self):  # noqa: N802 - overrides VTK's method  # noqa: N802 - VTK naming
             super().Write()  # the temporary file is complete, then the user hits Ctrl-C
             raise KeyboardInterrupt
 
@@ -612,7 +612,7 @@ def test_unrelated_txt_beside_a_mesh_does_not_break_reading(bones_dir, tmp_path)
 def test_broken_ctbl_sidecar_is_an_error(bones_dir, tmp_path):
     (tmp_path / "skull.stl").write_bytes((bones_dir / "FMA53647.stl").read_bytes())
     (tmp_path / "skull.ctbl").write_text("1 bone red green blue\n")
-    with pytest.raises(MeshReadError, match="skull.ctbl"):
+    with pytest.raises(MeshReadError, match=r"skull.ctbl"):
         read_mesh(tmp_path / "skull.stl")
 
 
@@ -722,7 +722,7 @@ def test_ascii_ply_with_fractional_labels_is_rejected(tmp_path):
     assert "1.5" in text
     path = tmp_path / "frac.ply"
     path.write_text(text)
-    with pytest.raises(MeshValidationError, match="frac.ply: labels must be integers"):
+    with pytest.raises(MeshValidationError, match=r"frac.ply: labels must be integers"):
         read_mesh(path)
 
 
@@ -744,8 +744,8 @@ def test_vtk_writer_error_is_one_quiet_line(labelled, tmp_path, monkeypatch, cap
 
     monkeypatch.setattr(vtk_formats, "atomic_write", to_dev_full)
     (tmp_path / "out.vtp").write_bytes(b"old")
-    with pytest.raises(MeshWriteError, match="out.vtp: VTK writer failed"):
+    with pytest.raises(MeshWriteError, match=r"out.vtp: VTK writer failed"):
         write_mesh(labelled, tmp_path / "out.vtp")
     assert (tmp_path / "out.vtp").read_bytes() == b"old"
-    out, err = capfd.readouterr()
+    _out, err = capfd.readouterr()
     assert "ERROR" not in err and "vtk" not in err.lower()

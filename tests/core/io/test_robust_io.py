@@ -99,7 +99,7 @@ def test_vtk_writer_writing_half_a_file_keeps_old_file(mesh, tmp_path, monkeypat
     real = getattr(module, name)
 
     class HalfWriter(real):
-        def Write(self):
+        def Write(self):  # noqa: N802 - overrides VTK's method
             ok = super().Write()
             path = Path(self.GetFileName())
             path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
@@ -222,7 +222,7 @@ def test_bit_flipped_face_index_in_ascii_vtk_is_refused(mesh, tmp_path):
     assert "CONNECTIVITY vtktypeint64\n" in text
     text = re.sub(r"(CONNECTIVITY vtktypeint64\n)\d+", r"\g<1>140737488355328", text, count=1)
     path.write_text(text)
-    with pytest.raises(MeshReadError, match="refers to point 140737488355328, outside 0..529"):
+    with pytest.raises(MeshReadError, match=r"refers to point 140737488355328, outside 0..529"):
         read_mesh(path)
 
 
@@ -343,7 +343,7 @@ def test_vtp_label_names_with_a_bad_name_are_refused(mesh, tmp_path, name):
     writer.SetInputData(poly)
     writer.Write()
     # a NUL is caught by the string count (VTK would crash), the others by the name check
-    with pytest.raises(MeshReadError, match="label_names entry of label 1: name|'label_names' holds 3"):
+    with pytest.raises(MeshReadError, match=r"label_names entry of label 1: name|'label_names' holds 3"):
         read_mesh(path)
 
 

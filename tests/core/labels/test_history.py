@@ -39,7 +39,7 @@ def test_random_edits_undo_redo_round_trip(rng):
         idx = rng.integers(0, 1000, size=int(rng.integers(1, 200)))
         apply_new(hist, labels, f"edit {i}", idx, int(rng.integers(0, 6)))
         states.append(labels.copy())
-    for k in range(len(states) - 1, 0, -1):
+    for _ in range(len(states) - 1, 0, -1):
         step = hist.undo()
         if step is None:  # an edit that changed nothing was never recorded
             continue

@@ -54,7 +54,7 @@ def bone(bundled_atlas):
 
 @pytest.mark.parametrize("n", [0, 1, 7, 100, 2500])
 def test_flood_n_neighbours_is_exact_bfs_prefix(bone, rng, n):
-    pts, faces, adj = bone
+    pts, _faces, adj = bone
     seed = int(rng.integers(len(pts)))
     idx = paint.grow_region(adj, seed, n_neighbours=n)
     assert len(idx) == n + 1
@@ -65,7 +65,7 @@ def test_flood_n_neighbours_is_exact_bfs_prefix(bone, rng, n):
 
 
 def test_flood_takes_the_closest_vertices_in_graph_order(bone):
-    pts, faces, adj = bone
+    _pts, _faces, adj = bone
     idx = paint.grow_region(adj, 10, n_neighbours=300)
     hops = shortest_path(adj, unweighted=True, indices=10)
     inside = hops[idx].max()
@@ -83,7 +83,7 @@ def test_rings_match_hop_distance():
 
 
 def test_radius_matches_dijkstra(bone, rng):
-    pts, faces, adj = bone
+    pts, _faces, adj = bone
     for seed in rng.integers(len(pts), size=3):
         d = dijkstra(adj, indices=int(seed))
         idx = paint.grow_region(adj, int(seed), radius=6.0, points=pts)
@@ -182,7 +182,7 @@ def test_fill_connected_stops_at_labelled_border():
 
 
 def test_bad_arguments_raise_value_error(bone):
-    pts, faces, adj = bone
+    _pts, _faces, adj = bone
     with pytest.raises(ValueError):
         paint.grow_region(adj, -1, n_neighbours=3)
     with pytest.raises(ValueError):

@@ -68,7 +68,7 @@ def no_jaws_run():
 
 
 def test_landmarks_on_absent_bones_are_missing(no_jaws_run):
-    atlas, anchors, patient, result, gone = no_jaws_run
+    _atlas, anchors, _patient, result, gone = no_jaws_run
     assert set(gone) <= set(result.absent_labels)
     lm = result.landmarks
     on_gone = {lab for lab, bones in zip(anchors.landmarks.labels, anchors.bones) if set(bones) & set(gone)}
@@ -214,7 +214,7 @@ def test_fused_landmarks_on_absent_bones_are_missing(no_jaws_run):
     from atlasseg.core.runs.fusion import FusionParams, segment_multi
     from atlasseg.core.runs.validate import perturbed_atlases
 
-    atlas, anchors, patient, _, gone = no_jaws_run
+    atlas, anchors, patient, _, _gone = no_jaws_run
     other = perturbed_atlases(atlas, 1, amplitude=0.02, seed=9)[0]
     members = [("a", atlas, anchors),
                ("b", other, attach_landmarks(other.points, other.faces, anchors.landmarks, labels=other.labels))]

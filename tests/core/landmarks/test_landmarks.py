@@ -105,7 +105,7 @@ def test_far_landmark_is_an_error_and_near_one_a_warning(small_atlas):
     near = attach_landmarks(small_atlas.points, small_atlas.faces,
                             LandmarkSet((top + [0, 0, 5 * h])[None], ("up",)))
     assert near.warnings and "vertex spacings" in near.warnings[0]
-    with pytest.raises(LandmarkError, match="'far' is .* from the atlas surface") as info:
+    with pytest.raises(LandmarkError, match=r"'far' is .* from the atlas surface") as info:
         attach_landmarks(small_atlas.points, small_atlas.faces,
                          LandmarkSet(np.array([top, c + [0, 0, 1e4]]), ("ok", "far")))
     assert "\n" not in str(info.value)
@@ -155,7 +155,7 @@ def test_segment_writes_landmarks_beside_out(cli_case, capsys):
 
     from atlasseg.core.cli.main import main
 
-    d, atlas, case, anchors = cli_case
+    d, _atlas, case, anchors = cli_case
     assert main(["segment", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(d / "out.vtp"), "-q",
                  "--report", str(d / "r.json")]) == 0
     out = read_landmarks(d / "out.mrk.json")
@@ -183,7 +183,7 @@ def test_segment_config_switches_the_refinement(cli_case):
 
     from atlasseg.core.cli.main import main
 
-    d, atlas, case, anchors = cli_case
+    d, _atlas, _case, _anchors = cli_case
     # the config is not named like the report: an output may never overwrite an input
     (d / "refine_off.json").write_text(json.dumps({"landmarks": {"enabled": False}}))
     for name, extra in (("on", []), ("off", ["--config", str(d / "refine_off.json")])):
@@ -197,7 +197,7 @@ def test_segment_config_switches_the_refinement(cli_case):
 def test_landmark_cli_errors_are_one_line(cli_case, capsys, tmp_path):
     from atlasseg.core.cli.main import main
 
-    d, atlas, case, anchors = cli_case
+    d, _atlas, _case, _anchors = cli_case
     far = tmp_path / "far.csv"
     far.write_text("label,x,y,z\nbregma,0,0,1e6\n")
     out = tmp_path / "o.vtp"
@@ -221,7 +221,7 @@ def test_batch_writes_landmarks_per_case(cli_case, tmp_path, capsys):
 
     from atlasseg.core.cli.main import main
 
-    d, atlas, case, anchors = cli_case
+    d, _atlas, case, anchors = cli_case
     out = tmp_path / "out"
     assert main(["batch", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(out), "--workers", "1"]) == 0
     lm = read_landmarks(out / "patient.mrk.json")
