@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= demo-out
 
-.PHONY: run test test-model test-fast lint install pyc demo bench resources clean
+.PHONY: run test test-model test-fast lint mypy install pyc demo bench resources clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -55,10 +55,25 @@ test-model: pyc
 test-fast: pyc
 	$(XVFB) $(BIN)/python -m pytest -q -m "not slow"
 
-# ruff (config in pyproject.toml) and the import contracts ([tool.importlinter]).
+# ruff (config in pyproject.toml), the format check, the import contracts ([tool.importlinter])
+# and mypy on core.
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/lint-imports --no-cache
+	$(MAKE) --no-print-directory mypy
+
+# mypy on atlasseg.core (the package is the repo root, so it is checked through a link named
+# atlasseg). MYPY_BASELINE is the count of errors when the check was added: the count may only
+# go down, and the baseline with it; a change that adds an error fails `make lint`.
+MYPY_BASELINE := 105
+mypy: $(STAMP)
+	@mkdir -p build/mypy && ln -sfn "$(CURDIR)" build/mypy/atlasseg
+	@cd build/mypy && ../../$(BIN)/mypy -p atlasseg.core > ../mypy.txt 2>&1; \
+	n=$$(grep -c ': error:' ../mypy.txt); \
+	echo "mypy: $$n errors in atlasseg.core (baseline $(MYPY_BASELINE))"; \
+	if [ $$n -gt $(MYPY_BASELINE) ]; then grep ': error:' ../mypy.txt | tail -20; \
+		echo "mypy: more errors than the baseline"; exit 1; fi
 
 bench: pyc
 	$(BIN)/python -m benchmarks
