@@ -162,7 +162,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.add_dock("tool_options", "Tool options", self.options_panel, right, scroll=True,
                       has_content=self.has_document)
         self.add_dock("history", "History", self.history_panel, right, has_content=self.has_document)
-        self.add_dock("reference_images", "Reference images", self.images_panel, right,
+        self.add_dock("reference_images", "Images", self.images_panel, right,
                       has_content=lambda: bool(self.images_panel.paths)
                       or (self.has_document() and self.images_panel.has_reference_atlas()))
         self.tabifyDockWidget(self._docks["tool_options"], self._docks["history"])

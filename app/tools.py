@@ -270,16 +270,23 @@ class PaintTools(QtCore.QObject):
     def eventFilter(self, obj, ev) -> bool:  # noqa: N802 - Qt API
         et = ev.type()
         E = QtCore.QEvent.Type
+        vp = self.viewport
+        if et == E.MouseButtonRelease and ev.button() == self._camera_button:
+            # the full meshes back first, so that a click acts on them and renders once
+            self._camera_button = None
+            n0 = vp.render_count
+            owed = vp.end_interaction(render=False)
+            consumed = self._filter(ev, et, E)
+            if owed and vp.render_count == n0:
+                vp.render()  # a drag drew the proxy: the full meshes, once
+            # the last move, the click or the line above has drawn the frame: the camera
+            # control's own release render would only draw it again
+            vp.skip_camera_render()
+            return consumed
         consumed = self._filter(ev, et, E)
         if et == E.MouseButtonPress and not consumed and self._camera_button is None:
             self._camera_button = ev.button()  # the camera moves: draw the light proxy meanwhile
-            self.viewport.begin_interaction()
-        elif et == E.MouseButtonRelease and ev.button() == self._camera_button:
-            self._camera_button = None
-            self.viewport.end_interaction()  # renders the full meshes if a proxy was drawn
-            # the last move, the click or end_interaction has drawn the frame: the camera
-            # control's own release render would only draw it again
-            self.viewport.skip_camera_render()
+            vp.begin_interaction()
         return consumed
 
     _camera_button = None

@@ -188,6 +188,7 @@ class Viewport(QtCore.QObject):
         self._lod_frame_ms: list[float] = []
         #: wall time of the last full (not proxy) frame, ms: decides the level of detail
         self.frame_ms = 0.0
+        self.render_count = 0  # full-mesh renders so far
 
     # -- meshes ---------------------------------------------------------------------------
     def show_mesh(
@@ -289,6 +290,13 @@ class Viewport(QtCore.QObject):
         if render:
             self.render()
 
+    def set_lit(self, key: str, lit: bool, *, render: bool = True) -> None:
+        """Shade mesh ``key`` by the lights (True) or show its colours as they are (False:
+        a CT slice, whose grey levels are data)."""
+        self._meshes[key].actor.GetProperty().SetLighting(bool(lit))
+        if render:
+            self.render()
+
     def set_mesh_visible(self, key: str, visible: bool, *, render: bool = True) -> None:
         shown = self._meshes[key]
         shown.visible = bool(visible)
@@ -368,10 +376,12 @@ class Viewport(QtCore.QObject):
                     proxy.actor.SetVisibility(shown.visible)
                     shown.actor.SetVisibility(False)
 
-    def end_interaction(self, *, render: bool = True) -> None:
-        """Back to the full meshes (rendered once) when the last interaction ends."""
+    def end_interaction(self, *, render: bool = True) -> bool:
+        """Back to the full meshes (rendered once) when the last interaction ends. Returns
+        True when a proxy had been drawn and ``render`` was False: the caller owes a render."""
         if self._lod == 0:
-            return
+            return False
+        owed = False
         self._lod -= 1
         if self._lod == 0:
             changed = bool(self._lights_off)
@@ -383,10 +393,14 @@ class Viewport(QtCore.QObject):
                     shown.proxy.actor.SetVisibility(False)
                     shown.actor.SetVisibility(shown.visible)
                     changed = True
-            if changed and render and self._lod_drawn:
-                self.render()
+            if changed and self._lod_drawn:
+                if render:
+                    self.render()
+                else:
+                    owed = True
             self._lod_drawn = False
             self._adapt_proxy()
+        return owed
 
     def _adapt_proxy(self) -> None:
         """Slow machine (software GL, shared CPU): a smaller proxy for the next interaction,
@@ -439,6 +453,7 @@ class Viewport(QtCore.QObject):
         t0 = time.perf_counter()
         self.plotter._render_now()
         self.frame_ms = (time.perf_counter() - t0) * 1000
+        self.render_count += 1
 
     def skip_camera_render(self) -> None:
         """The camera control's next render (the one its button release always makes) is

@@ -358,8 +358,8 @@ def _bundled_rows(app, win, trials: int) -> list:
     rows.append(("  renders per click", f"{statistics.median(renders):.0f}", f"{max(renders)}", "1"))
     tools.set_tool("brush")
     tools.settings.brush_radius_mm = 3.0
-    tools.begin_drag(vp.pick(spots[0].x(), spots[0].y()))
     lid2 = win.labels_panel.add_label("bench 2")
+    tools.begin_drag(vp.pick(spots[0].x(), spots[0].y()))
     flip = iter(range(10**6))
     it2 = iter(spots * 4)
 

@@ -6,7 +6,8 @@ gui_start.png (no file), gui_edit.png (Edit atlas), gui_segment.png (Segment, af
 run, elastic stage), gui_review.png (Review: the result, coloured by confidence),
 gui_stroke.png (a brush stroke sent as real mouse events, the cursor path drawn over it) and
 gui_ct.png (the CT path: a synthetic CT of the bundled skull opened as the patient, which
-lands in Segment with the default atlas; after a fast run, the Labels stage with a CT slice).
+lands in Segment with the default atlas; after a fast run, the Labels stage: its bone surface
+coloured by the transferred labels).
 """
 
 from __future__ import annotations
@@ -117,7 +118,7 @@ def main(out: Path) -> None:
 
 
 def _ct_path(app, out: Path, tmp) -> None:
-    """gui_ct.png: a CT opened as the patient, segmented, the Labels stage with a slice."""
+    """gui_ct.png: a CT opened as the patient, segmented, the Labels stage."""
     import SimpleITK as sitk
 
     from atlasseg.core.runs.params import preset_params
@@ -139,9 +140,7 @@ def _ct_path(app, out: Path, tmp) -> None:
     wf.run_panel.run_button.click()
     loop.exec()
     _settle(app, 200)
-    sv = wf.stage_viewer
-    wf.show_stage("labels")
-    sv.slice_box.setChecked(True)
+    wf.show_stage("labels")  # the CT's bone surface coloured by the transferred labels
     _settle(app, 300)
     win.save_screenshot(out / "gui_ct.png")
     win.close()

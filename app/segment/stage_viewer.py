@@ -431,6 +431,7 @@ class StageViewer(QtWidgets.QWidget):
         table = doc.table if doc is not None else run.result.mesh.table
         pts, faces, rgba = slice_mesh(run.scan[0], labels, self.slice_slider.value(), table)
         v.show_mesh("ct_slice", pts, faces, rgba, 1.0, reset_camera=False, render=False)
+        v.set_lit("ct_slice", False, render=False)  # the CT's grey levels as they are
         if render:
             v.render()
 

@@ -10,6 +10,7 @@ never renders.
 from __future__ import annotations
 
 import numpy as np
+import pyvista as pv
 from PySide6 import QtWidgets
 from vtkmodules.vtkCommonCore import vtkCommand, vtkLookupTable
 from vtkmodules.vtkRenderingAnnotation import vtkScalarBarActor
@@ -25,13 +26,10 @@ class SegmentViewport(Viewport):
         self._bar: vtkScalarBarActor | None = None
         self._title = None
         self.plotter.setMinimumSize(120, 100)
-        # software GL is bound by per-fragment lighting: the stage views keep the light kit's
-        # key light only (as every view does while the camera moves), so a stage update
-        # costs the window a fraction of the render time
-        lights = self.plotter.renderer.GetLights()
-        lights.InitTraversal()
-        for lt in [lights.GetNextItem() for _ in range(lights.GetNumberOfItems())][1:]:
-            lt.SwitchOff()
+        # software GL is bound by per-fragment lighting: the stage views have one headlight
+        # instead of the light kit's five, so a stage update costs a fraction of the render
+        self.plotter.remove_all_lights()
+        self.plotter.add_light(pv.Light(light_type="headlight", intensity=1.0))
         if title:
             self.set_title(title)
 

@@ -376,7 +376,8 @@ class SegmentWorkflow(QtCore.QObject):
         self._frame_result()  # framed before it is shown: one render, when shown
         w.switch_workspace("review")  # the result, framed alone in the 3-D view, takes paint
         w.statusBar().showMessage(
-            f"segmented {run.patient_name}: ICP rms {run.result.rigid.rms:.4g}, scale {run.result.rigid.scale:.4g}, "
+            f"segmented {run.patient_name}: surface gap after alignment {run.result.rigid.rms:.3g}, "
+            f"size ratio {run.result.rigid.scale:.3f}, "
             f"{run.result.timings.get('total', 0):.1f} s", 8000)
 
     def _frame_result(self) -> None:

@@ -110,7 +110,10 @@ def _cut_tabs(win) -> list[str]:
         fm = bar.fontMetrics()
         for i in range(bar.count()):
             text = bar.tabText(i)
-            if "…" in text or fm.horizontalAdvance(text) > bar.tabRect(i).width() - 8:
+            rect = bar.tabRect(i)
+            # elided, or (scroll buttons) not wholly inside the bar
+            if "…" in text or fm.horizontalAdvance(text) > rect.width() - 8 or rect.right() > bar.width() \
+                    or rect.left() < 0:
                 out.append(text)
             if docks:
                 assert bar.tabToolTip(i) == text

@@ -53,9 +53,17 @@ def _spots(win, count: int, seed: int) -> list[QtCore.QPointF]:
     return [QtCore.QPointF(*xy) for xy in screen_xy(win, "atlas", doc.points[verts])]
 
 
-def test_flood_click_renders_once(editor, qtbot):
+@pytest.mark.parametrize("slow", [False, True])
+def test_flood_click_renders_once(editor, qtbot, monkeypatch, slow):
+    """Also when frames are slow: the press shows the proxy, the click renders the full mesh once."""
+    import atlasseg.app.viewport as viewport
+
     win, counter = editor
     doc = win.doc
+    if slow:
+        monkeypatch.setattr(viewport, "LOD_MIN_FACES", 1000)
+        monkeypatch.setattr(viewport, "LOD_FRAME_MS", -1.0)
+        win.viewport.lod_faces = 4000
     lid = win.labels_panel.add_label()
     win.tools.set_tool("flood")
     win.tools.settings.n_neighbours = 40
@@ -69,6 +77,7 @@ def test_flood_click_renders_once(editor, qtbot):
         settle(qtbot, 60)  # the camera control's deferred work and any timers
         assert np.count_nonzero(doc.labels == lid) > before, f"click {k} painted nothing"
         assert counter.take() == 1, f"click {k}"
+        assert win.viewport._meshes["atlas"].actor.GetVisibility()  # the full mesh, not the proxy
     # a click on the background paints nothing and draws nothing new
     corner = QtCore.QPointF(3, 3)
     send(win.viewport.widget, "press", corner)
