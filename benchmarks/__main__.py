@@ -7,8 +7,16 @@ import importlib
 import sys
 import time
 
-BENCHES = ("bench_icp", "bench_tps", "bench_pipeline", "bench_scaling", "bench_editor", "bench_batch",
-           "bench_landmarks", "bench_volume")
+BENCHES = (
+    "bench_icp",
+    "bench_tps",
+    "bench_pipeline",
+    "bench_scaling",
+    "bench_editor",
+    "bench_batch",
+    "bench_landmarks",
+    "bench_volume",
+)
 
 
 def main(argv=None) -> int:

@@ -29,8 +29,11 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 
 from benchmarks.common import ROOT, atlas, table
 
-FAST = {"preset": "fast", "elastic": {"n_control": 300, "rounds": 1},
-        "rigid": {"n_samples": 1000, "n_candidates": 4}}
+FAST = {
+    "preset": "fast",
+    "elastic": {"n_control": 300, "rounds": 1},
+    "rigid": {"n_samples": 1000, "n_candidates": 4},
+}
 
 SEGMENT_LOOP = r"""
 import json, sys, time
@@ -68,8 +71,10 @@ def _make_cohort(d: Path, quick: bool) -> tuple[Path, Path, list[Path], str]:
         patients.append(path)
     cfg = d / "params.json"
     cfg.write_text(json.dumps(FAST if quick else {}))
-    desc = (f"{n_cases} synthetic cases, atlas {atl.n_points} vertices, patients ~{n_patient} vertices, "
-            f"{'fast test config' if quick else 'default parameters'}")
+    desc = (
+        f"{n_cases} synthetic cases, atlas {atl.n_points} vertices, patients ~{n_patient} vertices, "
+        f"{'fast test config' if quick else 'default parameters'}"
+    )
     return d / "atlas.vtp", cfg, patients, desc
 
 
@@ -83,8 +88,10 @@ def _mouse_cohort(d: Path) -> tuple[Path, list[Path], str] | None:
         return None
     made = mouse_surfaces(d, ("A_J", "C57BL6_J", "DBA_2J", "CAST_EIJ", "FVB_NJ"))
     sizes = [n for _, n in made]
-    desc = (f"mouse set: A_J ({sizes[0]:,} vertices, octant labels) -> 4 strains "
-            f"({min(sizes[1:]):,}-{max(sizes[1:]):,} vertices), default parameters")
+    desc = (
+        f"mouse set: A_J ({sizes[0]:,} vertices, octant labels) -> 4 strains "
+        f"({min(sizes[1:]):,}-{max(sizes[1:]):,} vertices), default parameters"
+    )
     return made[0][0], [path for path, _ in made[1:]], desc
 
 
@@ -98,26 +105,64 @@ def _mouse_rows(d: Path, cli: list[str], env: dict) -> list[str]:
     rows, walls = [], {}
     for key, workers, extra in (("w1", 1, []), ("w1t1", 1, ["--threads", "1"]), ("w2", 2, [])):
         out = d / f"mouse_{key}"
-        wall, cpu, _ = _timed(cli + ["batch", str(atlas_path), *map(str, patients), "-o", str(out),
-                                     "--workers", str(workers), "-q", "--no-montage", *extra], env)
+        wall, cpu, _ = _timed(
+            cli
+            + [
+                "batch",
+                str(atlas_path),
+                *map(str, patients),
+                "-o",
+                str(out),
+                "--workers",
+                str(workers),
+                "-q",
+                "--no-montage",
+                *extra,
+            ],
+            env,
+        )
         walls[key] = wall
-        rows.append([f"mouse batch --workers {workers} {' '.join(extra)}".strip(), workers, f"{wall:.1f}",
-                     f"{cpu:.1f}", f"{len(patients) / wall * 60:.1f}", f"{wall / len(patients):.2f}"])
+        rows.append(
+            [
+                f"mouse batch --workers {workers} {' '.join(extra)}".strip(),
+                workers,
+                f"{wall:.1f}",
+                f"{cpu:.1f}",
+                f"{len(patients) / wall * 60:.1f}",
+                f"{wall / len(patients):.2f}",
+            ]
+        )
     load = os.getloadavg()[0]
-    return [f"{desc}; load average {load:.1f} after", "",
-            table(["run", "workers", "wall s", "CPU s", "cases/min", "wall s/case"], rows), "",
-            table(["figure", "measured", "target"],
-                  [["mouse set: 2 workers vs 1 (1 worker with the default 2 threads)",
-                    f"{walls['w1'] / walls['w2']:.2f}x", ">= 1.8x"],
-                   ["mouse set: 2 workers vs 1 worker on 1 thread (the per-worker cap)",
-                    f"{walls['w1t1'] / walls['w2']:.2f}x", "-"]])]
+    return [
+        f"{desc}; load average {load:.1f} after",
+        "",
+        table(["run", "workers", "wall s", "CPU s", "cases/min", "wall s/case"], rows),
+        "",
+        table(
+            ["figure", "measured", "target"],
+            [
+                [
+                    "mouse set: 2 workers vs 1 (1 worker with the default 2 threads)",
+                    f"{walls['w1'] / walls['w2']:.2f}x",
+                    ">= 1.8x",
+                ],
+                [
+                    "mouse set: 2 workers vs 1 worker on 1 thread (the per-worker cap)",
+                    f"{walls['w1t1'] / walls['w2']:.2f}x",
+                    "-",
+                ],
+            ],
+        ),
+    ]
 
 
 def _timed(cmd: list[str], env: dict) -> tuple[float, float, str]:
     """(wall s, CPU s of the process tree, stdout)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, check=False, cwd=ROOT, env=env, capture_output=True, text=True, timeout=3600)
+    proc = subprocess.run(
+        cmd, check=False, cwd=ROOT, env=env, capture_output=True, text=True, timeout=3600
+    )
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode not in (0, 1):
@@ -133,7 +178,9 @@ def _cases_in_flight(outdir: Path) -> float:
     spans = []
     for rep in outdir.glob("*.report.json"):
         r = json.loads(rep.read_text())
-        spans.append((datetime.fromisoformat(r["started_utc"]), datetime.fromisoformat(r["finished_utc"])))
+        spans.append(
+            (datetime.fromisoformat(r["started_utc"]), datetime.fromisoformat(r["finished_utc"]))
+        )
     busy = sum((b - a).total_seconds() for a, b in spans)
     return busy / (max(b for _, b in spans) - min(a for a, _ in spans)).total_seconds()
 
@@ -154,23 +201,50 @@ def run(quick: bool = False) -> str:
 
         def batch(label, workers, env, key, montage=False):
             out = d / key
-            cmd = cli + ["batch", str(atlas_path), *map(str, patients), "-o", str(out), "--config", str(cfg),
-                         "--workers", str(workers), "-q"] + ([] if montage else ["--no-montage"])
+            cmd = (
+                cli
+                + [
+                    "batch",
+                    str(atlas_path),
+                    *map(str, patients),
+                    "-o",
+                    str(out),
+                    "--config",
+                    str(cfg),
+                    "--workers",
+                    str(workers),
+                    "-q",
+                ]
+                + ([] if montage else ["--no-montage"])
+            )
             wall, cpu, _ = _timed(cmd, env)
             walls[key] = wall
             cpus[key] = cpu
-            rows.append([label, workers, f"{wall:.1f}", f"{cpu:.1f}", f"{n / wall * 60:.1f}", f"{wall / n:.2f}"])
+            rows.append(
+                [
+                    label,
+                    workers,
+                    f"{wall:.1f}",
+                    f"{cpu:.1f}",
+                    f"{n / wall * 60:.1f}",
+                    f"{wall / n:.2f}",
+                ]
+            )
             return out
 
         def loop(label, env, key):
             out = d / key
             out.mkdir()
-            wall, cpu, stdout = _timed([py, "-c", SEGMENT_LOOP, str(atlas_path), str(cfg), str(out),
-                                        *map(str, patients)], env)
+            wall, cpu, stdout = _timed(
+                [py, "-c", SEGMENT_LOOP, str(atlas_path), str(cfg), str(out), *map(str, patients)],
+                env,
+            )
             walls[key] = wall
             cpus[key] = cpu
             walls[key + "_inner"] = json.loads(stdout.strip().splitlines()[-1])["loop_s"]
-            rows.append([label, 1, f"{wall:.1f}", f"{cpu:.1f}", f"{n / wall * 60:.1f}", f"{wall / n:.2f}"])
+            rows.append(
+                [label, 1, f"{wall:.1f}", f"{cpu:.1f}", f"{n / wall * 60:.1f}", f"{wall / n:.2f}"]
+            )
 
         loop("segment loop (default threads)", base_env, "seg")
         batch("batch --workers 1 (default threads)", 1, base_env, "b1")
@@ -180,21 +254,52 @@ def run(quick: bool = False) -> str:
         in_flight = _cases_in_flight(out2)
         # montage (and the resume scan) on the finished cohort
         t0 = time.perf_counter()
-        _timed(cli + ["batch", str(atlas_path), *map(str, patients), "-o", str(out2), "--config", str(cfg),
-                      "--resume", "-q"], base_env)
+        _timed(
+            cli
+            + [
+                "batch",
+                str(atlas_path),
+                *map(str, patients),
+                "-o",
+                str(out2),
+                "--config",
+                str(cfg),
+                "--resume",
+                "-q",
+            ],
+            base_env,
+        )
         montage_s = time.perf_counter() - t0
         # one `atlasseg segment` process per case, for reference (interpreter + atlas each time)
         seg_cli = 0.0
         for p in patients[:2]:
-            wall, _, _ = _timed(cli + ["segment", str(atlas_path), str(p), "-o", str(d / "one.vtp"), "--report",
-                                       str(d / "one.json"), "--config", str(cfg), "-q"], base_env)
+            wall, _, _ = _timed(
+                cli
+                + [
+                    "segment",
+                    str(atlas_path),
+                    str(p),
+                    "-o",
+                    str(d / "one.vtp"),
+                    "--report",
+                    str(d / "one.json"),
+                    "--config",
+                    str(cfg),
+                    "-q",
+                ],
+                base_env,
+            )
             seg_cli += wall
         seg_cli_per_case = seg_cli / 2
         mouse_lines = [] if quick else _mouse_rows(d, cli, base_env)
     load1 = os.getloadavg()[0]
     headers = ["run", "workers", "wall s", "CPU s", "cases/min", "wall s/case"]
-    lines = [f"{desc}; {default_workers()} cores; load average {load0:.1f} -> {load1:.1f}", "",
-             table(headers, rows), ""]
+    lines = [
+        f"{desc}; {default_workers()} cores; load average {load0:.1f} -> {load1:.1f}",
+        "",
+        table(headers, rows),
+        "",
+    ]
     sp_default = walls["b1"] / walls["b2"]
     sp_fair = min(walls["b1"], walls["b1_blas1"]) / walls["b2"]
     over_default = walls["b1"] / walls["seg"] - 1
@@ -204,12 +309,26 @@ def run(quick: bool = False) -> str:
         ["2 vs 1 worker (best 1-worker run)", f"{sp_fair:.2f}x", ">= 1.7x"],
         ["batch overhead vs segment loop (default threads)", f"{over_default:+.1%}", "<= 10%"],
         ["batch overhead vs segment loop (BLAS 1 thread)", f"{over_blas1:+.1%}", "<= 10%"],
-        ["batch CPU overhead vs segment loop (default threads)", f"{cpus['b1'] / cpus['seg'] - 1:+.1%}", "<= 10%"],
-        ["batch CPU overhead vs segment loop (BLAS 1 thread)", f"{cpus['b1_blas1'] / cpus['seg_blas1'] - 1:+.1%}",
-         "<= 10%"],
-        ["CPU of 2 workers / best 1 worker (1.00 = no parallel overhead)",
-         f"{cpus['b2'] / min(cpus['b1'], cpus['b1_blas1']):.2f}", "-"],
-        ["cases in flight with 2 workers (from the reports' start/finish times)", f"{in_flight:.2f}", "2.00"],
+        [
+            "batch CPU overhead vs segment loop (default threads)",
+            f"{cpus['b1'] / cpus['seg'] - 1:+.1%}",
+            "<= 10%",
+        ],
+        [
+            "batch CPU overhead vs segment loop (BLAS 1 thread)",
+            f"{cpus['b1_blas1'] / cpus['seg_blas1'] - 1:+.1%}",
+            "<= 10%",
+        ],
+        [
+            "CPU of 2 workers / best 1 worker (1.00 = no parallel overhead)",
+            f"{cpus['b2'] / min(cpus['b1'], cpus['b1_blas1']):.2f}",
+            "-",
+        ],
+        [
+            "cases in flight with 2 workers (from the reports' start/finish times)",
+            f"{in_flight:.2f}",
+            "2.00",
+        ],
         ["montage + resume scan of the cohort", f"{montage_s:.1f} s", "-"],
         ["`atlasseg segment` process per case (reference)", f"{seg_cli_per_case:.2f} s/case", "-"],
     ]

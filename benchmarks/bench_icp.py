@@ -72,8 +72,15 @@ class Trial:
     s: float
 
 
-def make_trials(points: np.ndarray, n: int, seed: int, *, target_points: np.ndarray | None = None,
-                n_source: int = N_SOURCE, n_target: int = N_TARGET) -> list[Trial]:
+def make_trials(
+    points: np.ndarray,
+    n: int,
+    seed: int,
+    *,
+    target_points: np.ndarray | None = None,
+    n_source: int = N_SOURCE,
+    n_target: int = N_TARGET,
+) -> list[Trial]:
     """Random similarity trials; ``target_points`` (default: ``points``) is what is moved."""
     rng = np.random.default_rng(seed)
     tp = points if target_points is None else target_points
@@ -168,7 +175,10 @@ def open3d_icp(source, target) -> np.ndarray:
     init[:3, 3] = target.mean(axis=0) - source.mean(axis=0)
     diag = float(np.linalg.norm(np.ptp(target, axis=0)))
     res = o3d.pipelines.registration.registration_icp(
-        src, tgt, 0.05 * diag, init,
+        src,
+        tgt,
+        0.05 * diag,
+        init,
         o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=True),
         o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=50),
     )
@@ -252,9 +262,15 @@ def mouse_table(progress=None, *, quick: bool = False) -> list[str]:
         la, lb = mouse_landmarks(a), mouse_landmarks(b)
         R, t = quaternion_to_matrix(rng.normal(size=4)), rng.normal(0.0, 20.0, 3)
         for pose, tgt, truth in (("scanner", pt, lb), ("moved", pt @ R.T + t, lb @ R.T + t)):
-            methods = [("atlasseg (ours)", lambda ps=ps, tgt=tgt, fs=fs, ft=ft: register_rigid(
-                            ps, tgt, source_faces=fs, target_faces=ft)),
-                       ("VTK ICP", lambda ps=ps, tgt=tgt: vtk_icp(ps, tgt))]
+            methods = [
+                (
+                    "atlasseg (ours)",
+                    lambda ps=ps, tgt=tgt, fs=fs, ft=ft: register_rigid(
+                        ps, tgt, source_faces=fs, target_faces=ft
+                    ),
+                ),
+                ("VTK ICP", lambda ps=ps, tgt=tgt: vtk_icp(ps, tgt)),
+            ]
             if open3d_status() is None:
                 methods.append(("Open3D ICP", lambda ps=ps, tgt=tgt: open3d_icp(ps, tgt)))
             for name, call in methods:
@@ -304,43 +320,96 @@ def run(quick: bool = False, *, progress=None) -> str:
             progress(row)
 
     peer_trials = make_trials(points, n_peer, seed=1)
-    add(_row("atlasseg (ours)", "full skull", measure(ours, peer_trials),
-                      "same trials as the peers"))
-    add(_row("VTK vtkIterativeClosestPointTransform", "full skull",
-                      measure(vtk_icp, peer_trials), "similarity, centroid start, 1000 landmarks"))
+    add(
+        _row(
+            "atlasseg (ours)", "full skull", measure(ours, peer_trials), "same trials as the peers"
+        )
+    )
+    add(
+        _row(
+            "VTK vtkIterativeClosestPointTransform",
+            "full skull",
+            measure(vtk_icp, peer_trials),
+            "similarity, centroid start, 1000 landmarks",
+        )
+    )
     status = open3d_status()
     if status is None:
-        add(_row("Open3D registration_icp", "full skull",
-                          measure(open3d_icp, peer_trials), "point-to-point with scaling"))
+        add(
+            _row(
+                "Open3D registration_icp",
+                "full skull",
+                measure(open3d_icp, peer_trials),
+                "point-to-point with scaling",
+            )
+        )
     else:
         add(_row("Open3D registration_icp", "full skull", None, status))
     if not quick:
-        add(_row("atlasseg (ours)", "full skull", measure(ours, make_trials(
-            points, n_ours, seed=2)), "robustness run (target >= 99%)"))
+        add(
+            _row(
+                "atlasseg (ours)",
+                "full skull",
+                measure(ours, make_trials(points, n_ours, seed=2)),
+                "robustness run (target >= 99%)",
+            )
+        )
         if YAHOO.exists():
             from atlasseg.core.io import read_mesh
 
             y = read_mesh(YAHOO).points
-            add(_row("atlasseg (ours)", "yahoo skull (50k)", measure(
-                ours, make_trials(y, n_ours, seed=3, n_source=len(y), n_target=len(y))),
-                "second skull, all vertices"))
+            add(
+                _row(
+                    "atlasseg (ours)",
+                    "yahoo skull (50k)",
+                    measure(ours, make_trials(y, n_ours, seed=3, n_source=len(y), n_target=len(y))),
+                    "second skull, all vertices",
+                )
+            )
         cranium = points[part != -1]
-        add(_row("atlasseg (ours)", "target without mandible", measure(
-            ours, make_trials(points, 20, seed=4, target_points=cranium)), "partial overlap"))
-        add(_row("atlasseg (ours)", "source without mandible", measure(
-            ours, make_trials(cranium, 20, seed=5, target_points=points)), "partial overlap"))
+        add(
+            _row(
+                "atlasseg (ours)",
+                "target without mandible",
+                measure(ours, make_trials(points, 20, seed=4, target_points=cranium)),
+                "partial overlap",
+            )
+        )
+        add(
+            _row(
+                "atlasseg (ours)",
+                "source without mandible",
+                measure(ours, make_trials(cranium, 20, seed=5, target_points=points)),
+                "partial overlap",
+            )
+        )
         z = points[:, 2]
         top_cut = points[z < np.quantile(z, 0.8)]
-        add(_row("atlasseg (ours)", "target top 20% cropped", measure(
-            ours, make_trials(points, 20, seed=6, target_points=top_cut)), "partial overlap"))
+        add(
+            _row(
+                "atlasseg (ours)",
+                "target top 20% cropped",
+                measure(ours, make_trials(points, 20, seed=6, target_points=top_cut)),
+                "partial overlap",
+            )
+        )
         deep_cut = points[z < np.quantile(z, 0.6)]
-        add(_row("atlasseg (ours)", "target top 40% cropped", measure(
-            ours, make_trials(points, 10, seed=7, target_points=deep_cut)),
-            "deep crop: the part-to-whole fallback search"))
+        add(
+            _row(
+                "atlasseg (ours)",
+                "target top 40% cropped",
+                measure(ours, make_trials(points, 10, seed=7, target_points=deep_cut)),
+                "deep crop: the part-to-whole fallback search",
+            )
+        )
     lines += mouse_table(progress, quick=quick)
     return "\n".join(lines)
 
 
 if __name__ == "__main__":
-    print(run(quick="--quick" in sys.argv, progress=lambda row: print(row, file=sys.stderr,
-                                                                       flush=True)))
+    print(
+        run(
+            quick="--quick" in sys.argv,
+            progress=lambda row: print(row, file=sys.stderr, flush=True),
+        )
+    )

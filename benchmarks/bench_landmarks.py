@@ -61,12 +61,17 @@ def load_strain(name: str, n_points: int = N_POINTS):
     from atlasseg.core.mesh import Label, LabelledMesh, LabelTable
     from atlasseg.core.volumes.surface import SurfaceParams, read_scan_surface
 
-    _, surf = read_scan_surface(MOUSE / f"{name}.nii.gz", params=SurfaceParams(
-        threshold=THRESHOLD, min_component_fraction=0.3, target_points=n_points))
+    _, surf = read_scan_surface(
+        MOUSE / f"{name}.nii.gz",
+        params=SurfaceParams(
+            threshold=THRESHOLD, min_component_fraction=0.3, target_points=n_points
+        ),
+    )
     m = surf.mesh
     table_ = LabelTable((Label(1, "cranium", (220, 210, 190)),))
-    return LabelledMesh(m.points, m.faces, np.ones(m.n_points, np.int32), table_), \
-        read_landmarks(MOUSE / f"{name}.mrk.json")
+    return LabelledMesh(m.points, m.faces, np.ones(m.n_points, np.int32), table_), read_landmarks(
+        MOUSE / f"{name}.mrk.json"
+    )
 
 
 def single_template(data, params=None):
@@ -90,15 +95,35 @@ def single_template(data, params=None):
         t0 = time.perf_counter()
         result = segment(atlas, patient, params)
         t1 = time.perf_counter()
-        out = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces,
-                                 patient.points, patient.faces)
+        out = transfer_landmarks(
+            anchors,
+            result.stages["labels"].atlas_points,
+            atlas.faces,
+            patient.points,
+            patient.faces,
+        )
         seconds = time.perf_counter() - t0
         t_refine = time.perf_counter() - t1
-        plain = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces,
-                                   patient.points, patient.faces, refine=NO_REFINE)
+        plain = transfer_landmarks(
+            anchors,
+            result.stages["labels"].atlas_points,
+            atlas.faces,
+            patient.points,
+            patient.faces,
+            refine=NO_REFINE,
+        )
         ev = evaluate_landmarks(out.landmarks, truth)
-        rows.append((name, ev.mean, ev.median, ev.max, seconds,
-                     evaluate_landmarks(plain.landmarks, truth).mean, t_refine))
+        rows.append(
+            (
+                name,
+                ev.mean,
+                ev.median,
+                ev.max,
+                seconds,
+                evaluate_landmarks(plain.landmarks, truth).mean,
+                t_refine,
+            )
+        )
     return rows
 
 
@@ -113,8 +138,11 @@ def leave_one_out(data, params=None, workers: int = 1, refine: bool = True):
     rows = []
     for target in STRAINS:
         patient, truth = data[target]
-        atlases = [(n, data[n][0], attach_landmarks(data[n][0].points, data[n][0].faces, data[n][1]))
-                   for n in STRAINS if n != target]
+        atlases = [
+            (n, data[n][0], attach_landmarks(data[n][0].points, data[n][0].faces, data[n][1]))
+            for n in STRAINS
+            if n != target
+        ]
         t0 = time.perf_counter()
         run_params = params or SegmentParams()
         if not refine:
@@ -122,17 +150,39 @@ def leave_one_out(data, params=None, workers: int = 1, refine: bool = True):
         result = segment_multi(atlases, patient, run_params, FusionParams(workers=workers))
         seconds = time.perf_counter() - t0
         ev = evaluate_landmarks(result.landmarks.landmarks, truth)
-        rows.append((target, ev.mean, ev.median, ev.max, float(result.landmarks.spread.mean()), seconds,
-                     ",".join(result.fusion.dropped) or "-"))
+        rows.append(
+            (
+                target,
+                ev.mean,
+                ev.median,
+                ev.max,
+                float(result.landmarks.spread.mean()),
+                seconds,
+                ",".join(result.fusion.dropped) or "-",
+            )
+        )
     return rows
 
 
 def _loo_table(loo) -> str:
-    rows = [(n, f"{m:.3f}", f"{md:.3f}", f"{mx:.2f}", f"{sp:.3f}", f"{s:.1f}", d)
-            for n, m, md, mx, sp, s, d in loo]
-    rows.append(("mean of 5", f"{np.mean([r[1] for r in loo]):.3f}", "", "", "",
-                 f"{np.mean([r[5] for r in loo]):.1f}", ""))
-    return table(["target", "fused mean", "median", "max", "mean spread", "s (4 atlases)", "dropped"], rows)
+    rows = [
+        (n, f"{m:.3f}", f"{md:.3f}", f"{mx:.2f}", f"{sp:.3f}", f"{s:.1f}", d)
+        for n, m, md, mx, sp, s, d in loo
+    ]
+    rows.append(
+        (
+            "mean of 5",
+            f"{np.mean([r[1] for r in loo]):.3f}",
+            "",
+            "",
+            "",
+            f"{np.mean([r[5] for r in loo]):.1f}",
+            "",
+        )
+    )
+    return table(
+        ["target", "fused mean", "median", "max", "mean spread", "s (4 atlases)", "dropped"], rows
+    )
 
 
 def run(quick: bool = False, no_refine: bool = False) -> str:
@@ -141,19 +191,57 @@ def run(quick: bool = False, no_refine: bool = False) -> str:
     t0 = time.perf_counter()
     data = {name: load_strain(name) for name in STRAINS}
     t_load = time.perf_counter() - t0
-    out = [f"surfaces: {N_POINTS} vertices each at threshold {THRESHOLD:g}, extracted in {t_load:.1f} s "
-           f"for 5 scans; os.getloadavg() = {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", ""]
+    out = [
+        f"surfaces: {N_POINTS} vertices each at threshold {THRESHOLD:g}, extracted in {t_load:.1f} s "
+        f"for 5 scans; os.getloadavg() = {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores",
+        "",
+    ]
     single = single_template(data)
-    rows = [(n + (" (held out)" if n in HELD_OUT else ""), f"{m:.3f}", f"{md:.3f}", f"{mx:.2f}", f"{s:.1f}",
-             f"{u:.3f}", f"{tr:.2f}", f"{ALPACA[n]:.2f}", f"~{ALPACA_SECONDS:.0f}")
-            for n, m, md, mx, s, u, tr in single]
+    rows = [
+        (
+            n + (" (held out)" if n in HELD_OUT else ""),
+            f"{m:.3f}",
+            f"{md:.3f}",
+            f"{mx:.2f}",
+            f"{s:.1f}",
+            f"{u:.3f}",
+            f"{tr:.2f}",
+            f"{ALPACA[n]:.2f}",
+            f"~{ALPACA_SECONDS:.0f}",
+        )
+        for n, m, md, mx, s, u, tr in single
+    ]
     mean = float(np.mean([r[1] for r in single]))
-    rows.append(("mean of 4", f"{mean:.3f}", "", "", f"{np.mean([r[4] for r in single]):.1f}",
-                 f"{np.mean([r[5] for r in single]):.3f}", f"{np.mean([r[6] for r in single]):.2f}",
-                 f"{np.mean(list(ALPACA.values())):.3f}", f"~{ALPACA_SECONDS:.0f}"))
+    rows.append(
+        (
+            "mean of 4",
+            f"{mean:.3f}",
+            "",
+            "",
+            f"{np.mean([r[4] for r in single]):.1f}",
+            f"{np.mean([r[5] for r in single]):.3f}",
+            f"{np.mean([r[6] for r in single]):.2f}",
+            f"{np.mean(list(ALPACA.values())):.3f}",
+            f"~{ALPACA_SECONDS:.0f}",
+        )
+    )
     out.append("single template A_J -> strain (45 landmarks, mm)")
-    out.append(table(["strain", "ours mean", "median", "max", "ours s/pair", "unrefined mean", "refine s",
-                      "ALPACA mean", "ALPACA s/pair"], rows))
+    out.append(
+        table(
+            [
+                "strain",
+                "ours mean",
+                "median",
+                "max",
+                "ours s/pair",
+                "unrefined mean",
+                "refine s",
+                "ALPACA mean",
+                "ALPACA s/pair",
+            ],
+            rows,
+        )
+    )
     if not quick:
         out.append("")
         out.append("leave-one-out multi-atlas: the other 4 strains fused onto each (mm)")

@@ -41,7 +41,8 @@ def _cloud(o3d, points, voxel):
     pc = pc.voxel_down_sample(voxel)
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
     fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-        pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+        pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)
+    )
     return pc, fpfh
 
 
@@ -51,8 +52,8 @@ def _cpd_warp(cpd, y: np.ndarray, chunk: int = 4000) -> np.ndarray:
     out = np.empty_like(y)
     two_b2 = 2.0 * cpd.beta**2
     for i in range(0, len(y), chunk):
-        d2 = ((y[i:i + chunk, None, :] - cpd.Y[None, :, :]) ** 2).sum(-1)
-        out[i:i + chunk] = y[i:i + chunk] + np.exp(-d2 / two_b2) @ cpd.W
+        d2 = ((y[i : i + chunk, None, :] - cpd.Y[None, :, :]) ** 2).sum(-1)
+        out[i : i + chunk] = y[i : i + chunk] + np.exp(-d2 / two_b2) @ cpd.W
     return out
 
 
@@ -73,13 +74,28 @@ def alpaca_recipe(atl, patient_points, *, seed=0, cpd_points=CPD_POINTS):
     t_pc, t_f = _cloud(o3d, tgt, voxel)
     dist = 1.5 * voxel
     ransac = reg.registration_ransac_based_on_feature_matching(
-        s_pc, t_pc, s_f, t_f, True, dist,
-        reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
-        reg.RANSACConvergenceCriteria(100000, 0.999))
-    icp = reg.registration_icp(s_pc, t_pc, 2.0 * voxel, ransac.transformation,
-                               reg.TransformationEstimationPointToPoint(with_scaling=True),
-                               reg.ICPConvergenceCriteria(max_iteration=100))
+        s_pc,
+        t_pc,
+        s_f,
+        t_f,
+        True,
+        dist,
+        reg.TransformationEstimationPointToPoint(False),
+        3,
+        [
+            reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+            reg.CorrespondenceCheckerBasedOnDistance(dist),
+        ],
+        reg.RANSACConvergenceCriteria(100000, 0.999),
+    )
+    icp = reg.registration_icp(
+        s_pc,
+        t_pc,
+        2.0 * voxel,
+        ransac.transformation,
+        reg.TransformationEstimationPointToPoint(with_scaling=True),
+        reg.ICPConvergenceCriteria(max_iteration=100),
+    )
     m = np.asarray(icp.transformation)
     rigid_all = src_s @ m[:3, :3].T + m[:3, 3]
     rng = np.random.default_rng(seed)
@@ -89,8 +105,14 @@ def alpaca_recipe(atl, patient_points, *, seed=0, cpd_points=CPD_POINTS):
     t_pts = t_pts[rng.choice(len(t_pts), min(cpd_points, len(t_pts)), replace=False)]
     # CPD on unit-size clouds (as ALPACA normalises), then back
     c, r = t_pts.mean(0), t_rad
-    cpd = DeformableRegistration(X=(t_pts - c) / r, Y=(s_pts - c) / r, alpha=2.0, beta=2.0,
-                                 max_iterations=100, tolerance=1e-5)
+    cpd = DeformableRegistration(
+        X=(t_pts - c) / r,
+        Y=(s_pts - c) / r,
+        alpha=2.0,
+        beta=2.0,
+        max_iterations=100,
+        tolerance=1e-5,
+    )
     cpd.register()
     warped = _cpd_warp(cpd, (rigid_all - c) / r) * r + c
     i_r = cKDTree(rigid_all).query(tgt, workers=-1)[1]
@@ -118,32 +140,63 @@ def run(quick: bool = False) -> str:
             t.append(time.perf_counter() - t0)
             acc.append(np.mean(res.mesh.labels == case.truth))
         ours_t = ours_t or float(np.mean(t))
-        rows.append([name, f"{np.mean(t):.2f}", f"{np.mean(acc):.4f}", f"{np.min(acc):.4f}",
-                     f"{np.mean(t) / ours_t:.2f}x"])
+        rows.append(
+            [
+                name,
+                f"{np.mean(t):.2f}",
+                f"{np.mean(acc):.4f}",
+                f"{np.min(acc):.4f}",
+                f"{np.mean(t) / ours_t:.2f}x",
+            ]
+        )
     try:
         _o3d()
         import pycpd  # noqa: F401
     except (ImportError, OSError) as exc:
-        rows.append(["ALPACA recipe", f"not installed ({type(exc).__name__}); pip install "
-                     "'atlasseg[bench]'", "", "", ""])
+        rows.append(
+            [
+                "ALPACA recipe",
+                f"not installed ({type(exc).__name__}); pip install 'atlasseg[bench]'",
+                "",
+                "",
+                "",
+            ]
+        )
     else:
         acc_r, acc_w, t = [], [], []
         for i, case in enumerate(cases):
             t0 = time.perf_counter()
-            lab_r, lab_w = alpaca_recipe(atl, case.patient.points, seed=i,
-                                         cpd_points=1000 if quick else CPD_POINTS)
+            lab_r, lab_w = alpaca_recipe(
+                atl, case.patient.points, seed=i, cpd_points=1000 if quick else CPD_POINTS
+            )
             t.append(time.perf_counter() - t0)
             acc_r.append(np.mean(lab_r == case.truth))
             acc_w.append(np.mean(lab_w == case.truth))
-        rows.append(["ALPACA recipe: FPFH+RANSAC, ICP with scale", "-", f"{np.mean(acc_r):.4f}",
-                     f"{np.min(acc_r):.4f}", "-"])
-        rows.append(["ALPACA recipe: ... + CPD deformable", f"{np.mean(t):.2f}", f"{np.mean(acc_w):.4f}",
-                     f"{np.min(acc_w):.4f}", f"{np.mean(t) / ours_t:.2f}x"])
+        rows.append(
+            [
+                "ALPACA recipe: FPFH+RANSAC, ICP with scale",
+                "-",
+                f"{np.mean(acc_r):.4f}",
+                f"{np.min(acc_r):.4f}",
+                "-",
+            ]
+        )
+        rows.append(
+            [
+                "ALPACA recipe: ... + CPD deformable",
+                f"{np.mean(t):.2f}",
+                f"{np.mean(acc_w):.4f}",
+                f"{np.min(acc_w):.4f}",
+                f"{np.mean(t) / ours_t:.2f}x",
+            ]
+        )
     ideal = np.mean([np.mean(c.ideal == c.truth) for c in cases])
     rows.append(["ideal registration (ceiling)", "-", f"{ideal:.4f}", "-", "-"])
-    head = (f"{n_cases} synthetic cases from the bundled atlas ({atl.n_points} vertices), patients "
-            f"~{cases[0].patient.n_points} vertices, deformation 0.10 of RMS radius, any rotation, "
-            f"scale 0.7-1.4x; both methods in the same run\n\n")
+    head = (
+        f"{n_cases} synthetic cases from the bundled atlas ({atl.n_points} vertices), patients "
+        f"~{cases[0].patient.n_points} vertices, deformation 0.10 of RMS radius, any rotation, "
+        f"scale 0.7-1.4x; both methods in the same run\n\n"
+    )
     return head + table(["method", "time s", "accuracy", "min accuracy", "time vs ours"], rows)
 
 

@@ -58,8 +58,13 @@ def _run(atlas_path: Path, patient_path: Path, tmp: Path) -> dict:
     out, rep = tmp / "out.vtp", tmp / "out.report.json"
     load = _load()
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", CHILD, str(atlas_path), str(patient_path), str(out), str(rep)],
-                          capture_output=True, text=True, cwd=ROOT, check=True)
+    proc = subprocess.run(
+        [sys.executable, "-c", CHILD, str(atlas_path), str(patient_path), str(out), str(rep)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        check=True,
+    )
     r = json.loads(proc.stdout.strip().splitlines()[-1])
     r["process"] = time.perf_counter() - t0  # including the interpreter's start
     r["load"] = load
@@ -69,10 +74,19 @@ def _run(atlas_path: Path, patient_path: Path, tmp: Path) -> dict:
 
 def _row(name: str, r: dict) -> list:
     t, rep = r["report"]["timings_s"], r["report"]
-    return [name, f"{r['process']:.2f}", f"{t.get('input', 0):.2f}", f"{t.get('rigid', 0):.2f}",
-            f"{t.get('elastic', 0):.2f}", f"{t.get('labels', 0):.2f}",
-            f"{r['process'] - t.get('total', 0):.2f}", f"{r['rss_mb']:.0f}",
-            "yes" if rep["rigid"].get("failed") else "no", rep["transfer"]["n_uncertain"], r["load"]]
+    return [
+        name,
+        f"{r['process']:.2f}",
+        f"{t.get('input', 0):.2f}",
+        f"{t.get('rigid', 0):.2f}",
+        f"{t.get('elastic', 0):.2f}",
+        f"{t.get('labels', 0):.2f}",
+        f"{r['process'] - t.get('total', 0):.2f}",
+        f"{r['rss_mb']:.0f}",
+        "yes" if rep["rigid"].get("failed") else "no",
+        rep["transfer"]["n_uncertain"],
+        r["load"],
+    ]
 
 
 def _mouse_surfaces(tmp: Path):
@@ -110,8 +124,22 @@ def run(quick: bool = False) -> str:
             rows.append(_row(f"mouse A_J {na:,} -> DBA_2J {nb:,}", _run(a_path, b_path, tmp)))
         else:
             rows.append([f"mouse pair: skipped ({MOUSE} not found)"] + [""] * 10)
-    return table(["case", "CLI s", "geometry s", "rigid s", "elastic s", "labels s", "start+I/O s", "peak MB",
-                  "flagged failed", "uncertain", "load"], rows)
+    return table(
+        [
+            "case",
+            "CLI s",
+            "geometry s",
+            "rigid s",
+            "elastic s",
+            "labels s",
+            "start+I/O s",
+            "peak MB",
+            "flagged failed",
+            "uncertain",
+            "load",
+        ],
+        rows,
+    )
 
 
 if __name__ == "__main__":

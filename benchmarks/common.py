@@ -22,8 +22,10 @@ def table(headers, rows) -> str:
     """A markdown table."""
     cells = [[str(h) for h in headers]] + [[str(c) for c in r] for r in rows]
     widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
-    out = ["| " + " | ".join(c.ljust(w) for c, w in zip(cells[0], widths)) + " |",
-           "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
+    out = [
+        "| " + " | ".join(c.ljust(w) for c, w in zip(cells[0], widths)) + " |",
+        "|" + "|".join("-" * (w + 2) for w in widths) + "|",
+    ]
     out += ["| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |" for r in cells[1:]]
     return "\n".join(out)
 
@@ -43,7 +45,9 @@ def subdivide(points, faces):
     a, b = np.divmod(uk, len(p))
     m = len(p) + inv.reshape(3, -1).T  # midpoints of the edges 01, 12, 20 of each face
     v0, v1, v2, m01, m12, m20 = f[:, 0], f[:, 1], f[:, 2], m[:, 0], m[:, 1], m[:, 2]
-    new = np.vstack([np.c_[v0, m01, m20], np.c_[v1, m12, m01], np.c_[v2, m20, m12], np.c_[m01, m12, m20]])
+    new = np.vstack(
+        [np.c_[v0, m01, m20], np.c_[v1, m12, m01], np.c_[v2, m20, m12], np.c_[m01, m12, m20]]
+    )
     return np.vstack([p, 0.5 * (p[a] + p[b])]), new
 
 

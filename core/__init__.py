@@ -3,8 +3,12 @@
 __all__ = ["AtlassegError", "Label", "LabelTable", "LabelledMesh"]
 __version__ = "0.1.0"
 
-_LAZY = {"AtlassegError": "atlasseg.core.errors", "Label": "atlasseg.core.mesh",
-         "LabelTable": "atlasseg.core.mesh", "LabelledMesh": "atlasseg.core.mesh"}
+_LAZY = {
+    "AtlassegError": "atlasseg.core.errors",
+    "Label": "atlasseg.core.mesh",
+    "LabelTable": "atlasseg.core.mesh",
+    "LabelledMesh": "atlasseg.core.mesh",
+}
 
 
 def __getattr__(name: str):

@@ -38,7 +38,6 @@ class Cancelled(AtlassegError):  # noqa: N818 - a state, not a fault: `except Ca
     """A long computation was cancelled by the user."""
 
 
-
 def user_message(exc: BaseException) -> str | None:
     """The one readable line for an exception a user can cause, or None for a bug.
 

@@ -17,7 +17,9 @@ from atlasseg.core.errors import AtlassegError
 MAD_TO_SIGMA = 1.4826
 
 
-def check_points(points, name: str = "points", *, error: type[Exception] = AtlassegError) -> np.ndarray:
+def check_points(
+    points, name: str = "points", *, error: type[Exception] = AtlassegError
+) -> np.ndarray:
     """``points`` as a finite (n, 3) float64 array, or ``error`` naming ``name``.
 
     Parameters
@@ -35,13 +37,16 @@ def check_points(points, name: str = "points", *, error: type[Exception] = Atlas
         raise error(f"{name} must be an (n, 3) array, got shape {pts.shape}")
     finite = np.isfinite(pts).all(axis=1)
     if not finite.all():
-        raise error(f"{name}: {int((~finite).sum())} vertices have NaN or infinite coordinates "
-                    f"(first at index {int(np.flatnonzero(~finite)[0])})")
+        raise error(
+            f"{name}: {int((~finite).sum())} vertices have NaN or infinite coordinates "
+            f"(first at index {int(np.flatnonzero(~finite)[0])})"
+        )
     return pts
 
 
-def check_normals(normals, points: np.ndarray, name: str, per: str, *,
-                  error: type[Exception] = AtlassegError) -> np.ndarray:
+def check_normals(
+    normals, points: np.ndarray, name: str, per: str, *, error: type[Exception] = AtlassegError
+) -> np.ndarray:
     """``normals`` as finite (n, 3) float64, one per row of ``points`` (n, 3), or ``error``
     ("<name> must be one (3,) vector per <per>")."""
     out = check_points(normals, name, error=error)
@@ -50,8 +55,14 @@ def check_normals(normals, points: np.ndarray, name: str, per: str, *,
     return out
 
 
-def check_faces(faces, n_points: int, name: str = "faces", *, allow_empty: bool = True,
-                error: type[Exception] = AtlassegError) -> np.ndarray:
+def check_faces(
+    faces,
+    n_points: int,
+    name: str = "faces",
+    *,
+    allow_empty: bool = True,
+    error: type[Exception] = AtlassegError,
+) -> np.ndarray:
     """``faces`` as an (m, 3) int64 array of indices into ``n_points`` vertices, or ``error``.
 
     The one face check of every algorithm (rigid, elastic, transfer). An empty array, or one
@@ -76,14 +87,21 @@ def check_faces(faces, n_points: int, name: str = "faces", *, allow_empty: bool 
         return np.empty((0, 3), dtype=np.int64)
     if f.ndim != 2 or f.shape[1] != 3:
         raise error(f"{name} must be an (m, 3) array, got shape {f.shape}")
-    if not (np.issubdtype(f.dtype, np.integer)
-            or (np.issubdtype(f.dtype, np.floating) and np.isfinite(f).all()
-                and np.array_equal(f, np.round(f)))):
+    if not (
+        np.issubdtype(f.dtype, np.integer)
+        or (
+            np.issubdtype(f.dtype, np.floating)
+            and np.isfinite(f).all()
+            and np.array_equal(f, np.round(f))
+        )
+    ):
         raise error(f"{name} are not integer indices (dtype {f.dtype})")
     f = f.astype(np.int64, copy=False)
     lo, hi = int(f.min()), int(f.max())
     if lo < 0 or hi >= n_points:
-        raise error(f"{name} index vertices outside 0..{n_points - 1} (found {lo if lo < 0 else hi})")
+        raise error(
+            f"{name} index vertices outside 0..{n_points - 1} (found {lo if lo < 0 else hi})"
+        )
     return f
 
 
@@ -116,8 +134,10 @@ def incidence(faces: np.ndarray, n: int):
 
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     itype = np.int32 if max(int(n), f.size) < 2**31 - 1 else np.int64
-    return sp.csr_matrix((np.ones(f.size), f.ravel().astype(itype), np.arange(0, f.size + 1, 3, dtype=itype)),
-                         shape=(len(f), int(n)))
+    return sp.csr_matrix(
+        (np.ones(f.size), f.ravel().astype(itype), np.arange(0, f.size + 1, 3, dtype=itype)),
+        shape=(len(f), int(n)),
+    )
 
 
 def corner_sum(faces: np.ndarray, per_face: np.ndarray, n: int, inc=None) -> np.ndarray:
@@ -132,8 +152,9 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return np.divide(v, norm, out=np.zeros_like(v), where=norm > 0)
 
 
-def vertex_normals(points: np.ndarray, faces: np.ndarray, face_normals_: np.ndarray | None = None,
-                   inc=None) -> np.ndarray:
+def vertex_normals(
+    points: np.ndarray, faces: np.ndarray, face_normals_: np.ndarray | None = None, inc=None
+) -> np.ndarray:
     """(n, 3) unit vertex normals: the area-weighted mean of the faces around each vertex.
 
     A vertex on no face gets (0, 0, 0).
@@ -193,8 +214,9 @@ def robust_cutoff(values: np.ndarray, k: float) -> float:
     return med + float(k) * MAD_TO_SIGMA * mad
 
 
-def vertex_areas(points: np.ndarray, faces: np.ndarray, face_normals_: np.ndarray | None = None,
-                 inc=None) -> np.ndarray:
+def vertex_areas(
+    points: np.ndarray, faces: np.ndarray, face_normals_: np.ndarray | None = None, inc=None
+) -> np.ndarray:
     """(n,) float64 one third of the area of the faces around each vertex
     (``face_normals_`` (m, 3): the mesh's :func:`face_normals`, ``inc`` its
     :func:`incidence`, if already computed)."""
@@ -204,8 +226,12 @@ def vertex_areas(points: np.ndarray, faces: np.ndarray, face_normals_: np.ndarra
     return corner_sum(f, a, len(points), inc)
 
 
-def signed_volume(points: np.ndarray, faces: np.ndarray, chunk: int = 500_000,
-                  face_normals_: np.ndarray | None = None) -> float:
+def signed_volume(
+    points: np.ndarray,
+    faces: np.ndarray,
+    chunk: int = 500_000,
+    face_normals_: np.ndarray | None = None,
+) -> float:
     """Six times the signed volume of the mesh, ``sum (p0 - m) . ((p1 - m) x (p2 - m))``
     over the faces (``m`` the mean first corner; positive for outward-facing triangles).
 
@@ -227,9 +253,13 @@ def signed_volume(points: np.ndarray, faces: np.ndarray, chunk: int = 500_000,
             total += float(np.einsum("ij,ij->", a, face_normals_[start : start + chunk]))
             continue
         b, c = (pts[f[start : start + chunk, j]] - m for j in (1, 2))
-        total += float(np.sum(a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1])
-                              + a[:, 1] * (b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2])
-                              + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0])))
+        total += float(
+            np.sum(
+                a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1])
+                + a[:, 1] * (b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2])
+                + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0])
+            )
+        )
     return total
 
 
@@ -247,12 +277,16 @@ class SurfaceGeometry:
     def of(cls, points: np.ndarray, faces: np.ndarray) -> SurfaceGeometry:
         fn = face_normals(points, faces)
         inc = incidence(faces, len(points))
-        return cls(vertex_normals(points, faces, fn, inc), vertex_areas(points, faces, fn, inc),
-                   signed_volume(points, faces, face_normals_=fn))
+        return cls(
+            vertex_normals(points, faces, fn, inc),
+            vertex_areas(points, faces, fn, inc),
+            signed_volume(points, faces, face_normals_=fn),
+        )
 
     def check(self, n: int) -> SurfaceGeometry:
         """Itself if it describes ``n`` vertices, else an AtlassegError."""
         if self.normals.shape != (n, 3) or self.areas.shape != (n,):
-            raise AtlassegError(f"the given surface geometry is for {len(self.normals)} vertices, "
-                                f"the mesh has {n}")
+            raise AtlassegError(
+                f"the given surface geometry is for {len(self.normals)} vertices, the mesh has {n}"
+            )
         return self

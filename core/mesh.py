@@ -69,7 +69,9 @@ def check_name(name: str, where: str, *, error: type[Exception] = MeshValidation
     return str(name)
 
 
-def check_table_names(table: LabelTable, where: str, *, error: type[Exception] = MeshValidationError) -> None:
+def check_table_names(
+    table: LabelTable, where: str, *, error: type[Exception] = MeshValidationError
+) -> None:
     """:func:`check_name` on every label of ``table`` (the entry named as ``label <id>``)."""
     for lab in table:
         check_name(lab.name, f"{where}: label {lab.id}", error=error)
@@ -94,7 +96,9 @@ class Label:
 
     def __post_init__(self) -> None:
         if int(self.id) <= 0 or int(self.id) > np.iinfo(np.int32).max:
-            raise MeshValidationError(f"label id must be a positive integer below 2^31, got {self.id}")
+            raise MeshValidationError(
+                f"label id must be a positive integer below 2^31, got {self.id}"
+            )
         color = tuple(int(c) for c in self.color)
         if len(color) != 3 or any(c < 0 or c > 255 for c in color):
             raise MeshValidationError(f"label {self.id}: colour must be 3 values in 0-255")
@@ -188,7 +192,9 @@ class LabelTable:
             lut[lab.id] = lab.color
         return lut
 
-    def colors_of(self, labels: np.ndarray, unlabelled: tuple[int, int, int] = (200, 200, 200)) -> np.ndarray:
+    def colors_of(
+        self, labels: np.ndarray, unlabelled: tuple[int, int, int] = (200, 200, 200)
+    ) -> np.ndarray:
         """(n, 3) uint8 colours of a label array ((n,) int); 0 and ids not in the table get
         ``unlabelled``. The one per-vertex colouring (renders, PLY colours)."""
         lut = self.color_lut(unlabelled)
@@ -288,7 +294,9 @@ class LabelledMesh:
         n = pts.shape[0]
         faces = _as_faces(self.faces, n)
         degenerate = (
-            (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
+            (faces[:, 0] == faces[:, 1])
+            | (faces[:, 1] == faces[:, 2])
+            | (faces[:, 0] == faces[:, 2])
         )
         if degenerate.all():
             raise MeshValidationError("every face is degenerate (repeats a vertex)")
@@ -359,14 +367,23 @@ class LabelledMesh:
         pdata = dict(self.point_data)
         pdata.update(point_data)
         return LabelledMesh(
-            self.points, self.faces, labels, table if table is not None else self.table, pdata,
+            self.points,
+            self.faces,
+            labels,
+            table if table is not None else self.table,
+            pdata,
             units=self.units,
         )
 
     def with_points(self, points: np.ndarray) -> LabelledMesh:
         """A copy with moved vertices (same faces, labels and table)."""
         return LabelledMesh(
-            points, self.faces, self.labels, self.table, dict(self.point_data), has_labels=self.has_labels,
+            points,
+            self.faces,
+            self.labels,
+            self.table,
+            dict(self.point_data),
+            has_labels=self.has_labels,
             units=self.units,
         )
 
@@ -430,8 +447,15 @@ def without_unused(mesh: LabelledMesh) -> tuple[LabelledMesh, np.ndarray]:
     new_index = np.full(mesh.n_points, -1, dtype=np.int64)
     new_index[kept] = np.arange(len(kept))
     pdata = {key: arr[kept] for key, arr in mesh.point_data.items()}
-    compact = LabelledMesh(mesh.points[kept], new_index[mesh.faces], mesh.labels[kept], mesh.table,
-                           pdata, has_labels=mesh.has_labels, units=mesh.units)
+    compact = LabelledMesh(
+        mesh.points[kept],
+        new_index[mesh.faces],
+        mesh.labels[kept],
+        mesh.table,
+        pdata,
+        has_labels=mesh.has_labels,
+        units=mesh.units,
+    )
     return compact, kept
 
 
@@ -484,6 +508,15 @@ def restore_unused(original: LabelledMesh, compact: LabelledMesh, kept: np.ndarr
     """
     if len(kept) == original.n_points:
         return compact
-    pdata = {key: values_for_all(arr, kept, original.points) for key, arr in compact.point_data.items()}
-    return LabelledMesh(original.points, original.faces, labels_for_all(compact.labels, kept, original.points),
-                        compact.table, pdata, has_labels=compact.has_labels, units=compact.units)
+    pdata = {
+        key: values_for_all(arr, kept, original.points) for key, arr in compact.point_data.items()
+    }
+    return LabelledMesh(
+        original.points,
+        original.faces,
+        labels_for_all(compact.labels, kept, original.points),
+        compact.table,
+        pdata,
+        has_labels=compact.has_labels,
+        units=compact.units,
+    )

@@ -31,8 +31,10 @@ def triangles_polydata(points: np.ndarray, faces: np.ndarray):
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     offsets = np.arange(0, 3 * len(f) + 1, 3, dtype=np.int64)
     cells = vtkCellArray()
-    cells.SetData(numpy_to_vtkIdTypeArray(offsets, deep=True),
-                  numpy_to_vtkIdTypeArray(np.ascontiguousarray(f).ravel(), deep=True))
+    cells.SetData(
+        numpy_to_vtkIdTypeArray(offsets, deep=True),
+        numpy_to_vtkIdTypeArray(np.ascontiguousarray(f).ravel(), deep=True),
+    )
     poly = vtkPolyData()
     poly.SetPoints(vpts)
     poly.SetPolys(cells)

@@ -25,8 +25,15 @@ from atlasseg.core.errors import ConfigError
 
 ENV = "ATLASSEG_THREADS"
 #: the variables a worker process's thread pools read at start-up (BLAS/OpenMP and ours)
-THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
-              "NUMEXPR_NUM_THREADS", "BLIS_NUM_THREADS", ENV)
+THREAD_ENV = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+    "BLIS_NUM_THREADS",
+    ENV,
+)
 #: KD-tree queries with fewer points than this run on the calling thread: starting worker
 #: threads costs more than the search (near-surface queries on a 137k-vertex tree, 2 cores:
 #: 2,000 points take 2.7 ms on 1 thread and 2.6 on 2; 4,000 take 5.2 and 3.2; 8,000 8.0 and 5.2)

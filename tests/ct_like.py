@@ -63,8 +63,9 @@ def _sphere(center, radii, n_lat: int = 6, n_lon: int = 8) -> Mesh:
     for i in range(1, n_lat):
         th = math.pi * i / n_lat
         ph = 2 * math.pi * np.arange(n_lon) / n_lon
-        rings.append(np.c_[np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph),
-                           np.full(n_lon, math.cos(th))])
+        rings.append(
+            np.c_[np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.full(n_lon, math.cos(th))]
+        )
     unit = np.concatenate([[[0.0, 0.0, 1.0]], *rings, [[0.0, 0.0, -1.0]]])
     faces = []
     last = len(unit) - 1
@@ -86,8 +87,12 @@ def specks(points: np.ndarray, rng: np.random.Generator, count: int = 300) -> Me
     lo, hi = points.min(axis=0), points.max(axis=0)
     pad = 0.1 * (hi - lo)
     size = _size(points)
-    parts = [_sphere(rng.uniform(lo - pad, hi + pad), rng.uniform(0.001, 0.003, 3) * size,
-                     n_lat=4, n_lon=6) for _ in range(count)]
+    parts = [
+        _sphere(
+            rng.uniform(lo - pad, hi + pad), rng.uniform(0.001, 0.003, 3) * size, n_lat=4, n_lon=6
+        )
+        for _ in range(count)
+    ]
     return combine(*parts)
 
 
@@ -96,8 +101,12 @@ def ossicles(points: np.ndarray, rng: np.random.Generator, count: int = 4) -> Me
     c = points.mean(axis=0)
     half = 0.25 * np.ptp(points, axis=0)
     size = _size(points)
-    parts = [_sphere(c + rng.uniform(-half, half), rng.uniform(0.006, 0.012, 3) * size,
-                     n_lat=8, n_lon=12) for _ in range(count)]
+    parts = [
+        _sphere(
+            c + rng.uniform(-half, half), rng.uniform(0.006, 0.012, 3) * size, n_lat=8, n_lon=12
+        )
+        for _ in range(count)
+    ]
     return combine(*parts)
 
 
@@ -110,25 +119,39 @@ def vertebra(points: np.ndarray, n_ring: int = 48, n_tube: int = 12) -> Mesh:
     u = 2 * np.pi * np.arange(n_ring) / n_ring
     v = 2 * np.pi * np.arange(n_tube) / n_tube
     U, V = np.meshgrid(u, v, indexing="ij")
-    pts = np.stack([(big + small * np.cos(V)) * np.cos(U), (big + small * np.cos(V)) * np.sin(U),
-                    small * np.sin(V)], axis=-1).reshape(-1, 3) + center
+    pts = (
+        np.stack(
+            [
+                (big + small * np.cos(V)) * np.cos(U),
+                (big + small * np.cos(V)) * np.sin(U),
+                small * np.sin(V),
+            ],
+            axis=-1,
+        ).reshape(-1, 3)
+        + center
+    )
     idx = np.arange(n_ring * n_tube).reshape(n_ring, n_tube)
     a, b = idx, np.roll(idx, -1, axis=0)
     c, d = np.roll(b, -1, axis=1), np.roll(a, -1, axis=1)
-    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
-                            np.stack([a, c, d], -1).reshape(-1, 3)])
+    faces = np.concatenate(
+        [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
+    )
     return pts, faces
 
 
 def _grid(origin, du, dv, nu: int, nv: int) -> Mesh:
     """A triangulated planar grid of nu x nv vertices."""
     i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
-    pts = (np.asarray(origin) + i.reshape(-1, 1) * np.asarray(du) / (nu - 1)
-           + j.reshape(-1, 1) * np.asarray(dv) / (nv - 1))
+    pts = (
+        np.asarray(origin)
+        + i.reshape(-1, 1) * np.asarray(du) / (nu - 1)
+        + j.reshape(-1, 1) * np.asarray(dv) / (nv - 1)
+    )
     idx = np.arange(nu * nv).reshape(nu, nv)
     a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
-    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
-                            np.stack([a, c, d], -1).reshape(-1, 3)])
+    faces = np.concatenate(
+        [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
+    )
     return pts, faces
 
 
@@ -166,8 +189,13 @@ def streaks(points: np.ndarray, rng: np.random.Generator, count: int = 6) -> Mes
 EXTRAS = ("shell", "specks", "ossicles", "vertebra", "slab", "streaks")
 
 
-def ct_like(points: np.ndarray, faces: np.ndarray, rng: np.random.Generator,
-            extras=EXTRAS, shell_depth: float = 0.012) -> Mesh:
+def ct_like(
+    points: np.ndarray,
+    faces: np.ndarray,
+    rng: np.random.Generator,
+    extras=EXTRAS,
+    shell_depth: float = 0.012,
+) -> Mesh:
     """The mesh with the chosen CT extras added (its own vertices first).
 
     ``shell_depth`` is the cortex thickness as a fraction of the skull's diagonal (0.012 is
@@ -207,7 +235,9 @@ def mouse_surface(name: str, threshold: float = 40.0) -> Mesh:
 
     volume = pv.read(mouse_dir() / f"{name}.nii.gz")
     surf = volume.contour([threshold]).triangulate().clean()
-    return np.asarray(surf.points, dtype=np.float64), surf.faces.reshape(-1, 4)[:, 1:].astype(np.int64)
+    return np.asarray(surf.points, dtype=np.float64), surf.faces.reshape(-1, 4)[:, 1:].astype(
+        np.int64
+    )
 
 
 def mouse_landmarks(name: str) -> np.ndarray:

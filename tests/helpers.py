@@ -34,7 +34,9 @@ def decimated_atlas(atlas: LabelledMesh, target_points: int) -> LabelledMesh:
     import pyvista as pv
     from scipy.spatial import cKDTree
 
-    poly = pv.PolyData(atlas.points, np.hstack([np.full((atlas.n_faces, 1), 3), atlas.faces]).ravel())
+    poly = pv.PolyData(
+        atlas.points, np.hstack([np.full((atlas.n_faces, 1), 3), atlas.faces]).ravel()
+    )
     reduction = max(0.0, 1.0 - target_points / atlas.n_points)
     small = poly.decimate(reduction) if reduction > 0 else poly
     pts = np.asarray(small.points, dtype=np.float64)
@@ -54,8 +56,14 @@ def submesh(mesh: LabelledMesh, keep: np.ndarray) -> LabelledMesh:
     used[faces.ravel()] = True
     new_id = np.cumsum(used) - 1
     pdata = {k: np.asarray(v)[used] for k, v in mesh.point_data.items()}
-    return LabelledMesh(mesh.points[used], new_id[faces], mesh.labels[used], mesh.table, pdata,
-                        has_labels=mesh.has_labels)
+    return LabelledMesh(
+        mesh.points[used],
+        new_id[faces],
+        mesh.labels[used],
+        mesh.table,
+        pdata,
+        has_labels=mesh.has_labels,
+    )
 
 
 def bundled_atlas() -> LabelledMesh:
@@ -100,14 +108,23 @@ def two_bone_atlas(atlas: LabelledMesh | None = None) -> LabelledMesh:
 
 #: cranium bones of the bundled atlas; the mandible is kept apart
 CRANIUM_BONES = [
-    "frontal bone", "occipital bone", "sphenoid bone", "right temporal bone",
-    "left temporal bone", "right parietal bone", "left parietal bone", "right zygomatic bone",
-    "left zygomatic bone", "right maxilla", "left maxilla",
+    "frontal bone",
+    "occipital bone",
+    "sphenoid bone",
+    "right temporal bone",
+    "left temporal bone",
+    "right parietal bone",
+    "left parietal bone",
+    "right zygomatic bone",
+    "left zygomatic bone",
+    "right maxilla",
+    "left maxilla",
 ]
 
 
-def skull_points(atlas: LabelledMesh | None = None, fraction: float = 0.25,
-                 seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
+def skull_points(
+    atlas: LabelledMesh | None = None, fraction: float = 0.25, seed: int = 7
+) -> tuple[np.ndarray, np.ndarray]:
     """``(points (n,3), is_mandible (n,) bool)``: a random ``fraction`` of the vertices of the
     bundled atlas's cranium bones and mandible (mm), the repo's stand-in for test_rigid's
     BodyParts3D skull."""
@@ -125,11 +142,18 @@ def skull_points(atlas: LabelledMesh | None = None, fraction: float = 0.25,
 #: the others. The atlas has no hyoid (the vomer takes its place), and at its resolution the
 #: zygomatic arches lie within the transfer cutoff of the mandible's coronoid processes, so
 #: the occipital bone and a nasal concha replace them.
-TRANSFER_BONES = ("frontal bone", "mandible", "vomer", "occipital bone", "right inferior nasal concha")
+TRANSFER_BONES = (
+    "frontal bone",
+    "mandible",
+    "vomer",
+    "occipital bone",
+    "right inferior nasal concha",
+)
 
 
-def parts_atlas_and_patient(parts: list[LabelledMesh], *, reduction: float = 0.5,
-                            jitter: float = 0.05, seed: int = 7):
+def parts_atlas_and_patient(
+    parts: list[LabelledMesh], *, reduction: float = 0.5, jitter: float = 0.05, seed: int = 7
+):
     """A labelled atlas and a patient with known labels from separate parts (meshes).
 
     The atlas is each part decimated on its own by ``reduction`` (so its labels are exact);
@@ -149,7 +173,9 @@ def parts_atlas_and_patient(parts: list[LabelledMesh], *, reduction: float = 0.5
     sp, sl, tp, tf, tl = [], [], [], [], []
     offset = 0
     for label, mesh in enumerate(parts, start=1):
-        poly = pv.PolyData(mesh.points, np.hstack([np.full((mesh.n_faces, 1), 3), mesh.faces]).ravel())
+        poly = pv.PolyData(
+            mesh.points, np.hstack([np.full((mesh.n_faces, 1), 3), mesh.faces]).ravel()
+        )
         pts = np.asarray(poly.decimate(reduction).points, dtype=np.float64)
         sp.append(pts)
         sl.append(np.full(len(pts), label, dtype=np.int32))
@@ -158,7 +184,13 @@ def parts_atlas_and_patient(parts: list[LabelledMesh], *, reduction: float = 0.5
         tl.append(np.full(mesh.n_points, label, dtype=np.int32))
         offset += mesh.n_points
     patient = np.vstack(tp) + np.random.default_rng(seed).normal(scale=jitter, size=(offset, 3))
-    return np.vstack(sp), np.concatenate(sl), patient, np.vstack(tf).astype(np.int64), np.concatenate(tl)
+    return (
+        np.vstack(sp),
+        np.concatenate(sl),
+        patient,
+        np.vstack(tf).astype(np.int64),
+        np.concatenate(tl),
+    )
 
 
 def transfer_bones(atlas: LabelledMesh | None = None):
@@ -173,7 +205,12 @@ def transfer_bones(atlas: LabelledMesh | None = None):
 # ---------------------------------------------------------------------------------------
 def ascii_ply(points, faces, labels=None, comments=(), extra=None) -> str:
     lines = ["ply", "format ascii 1.0", *[f"comment {c}" for c in comments]]
-    lines += [f"element vertex {len(points)}", "property float x", "property float y", "property float z"]
+    lines += [
+        f"element vertex {len(points)}",
+        "property float x",
+        "property float y",
+        "property float z",
+    ]
     if labels is not None:
         lines.append("property int label")
     for key in extra or {}:
@@ -209,10 +246,16 @@ def make_bad_input(kind: str, tmp_path: Path, bones_dir: Path) -> Path:
         "unknown_ext": ("mesh.xyz", b"1 2 3\n"),
         "truncated_stl": ("trunc.stl", stl[: len(stl) - 77]),
         "short_stl": ("short.stl", stl[:40]),
-        "garbage_ply": ("garbage.ply", b"ply\nformat ascii 1.0\nelement vertex 3\nproperty flot x\nend_header\n"),
+        "garbage_ply": (
+            "garbage.ply",
+            b"ply\nformat ascii 1.0\nelement vertex 3\nproperty flot x\nend_header\n",
+        ),
         "truncated_ply": ("trunc.ply", None),
         "not_ply": ("fake.ply", b"hello world, not a mesh\n"),
-        "nan_ply": ("nan.ply", ascii_ply(np.array([[0, 0, 0], [1, np.nan, 0], [0, 1, 0]]), [[0, 1, 2]]).encode()),
+        "nan_ply": (
+            "nan.ply",
+            ascii_ply(np.array([[0, 0, 0], [1, np.nan, 0], [0, 1, 0]]), [[0, 1, 2]]).encode(),
+        ),
         "inf_off": ("inf.off", b"OFF\n3 1 0\n0 0 0\n1 inf 0\n0 1 0\n3 0 1 2\n"),
         "nan_obj": ("nan.obj", b"v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n"),
         "cloud_ply": ("cloud.ply", ascii_ply(np.eye(3), []).encode()),
@@ -221,7 +264,8 @@ def make_bad_input(kind: str, tmp_path: Path, bones_dir: Path) -> Path:
             "cloudb.ply",
             b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
             b"property float y\nproperty float z\nelement face 0\n"
-            b"property list uchar int vertex_indices\nend_header\n" + np.eye(3, dtype="<f4").tobytes(),
+            b"property list uchar int vertex_indices\nend_header\n"
+            + np.eye(3, dtype="<f4").tobytes(),
         ),
         "nan_stl_ascii": (
             "nan.stl",
@@ -321,8 +365,14 @@ def distinctive(table, labels, n=6):
 def run_cli(*args, cwd=None, timeout: int = 240) -> subprocess.CompletedProcess:
     """``python -m atlasseg ARGS`` in a subprocess (off-screen rendering), output captured."""
     env = dict(os.environ, PYVISTA_OFF_SCREEN="true")
-    return subprocess.run([sys.executable, "-m", "atlasseg", *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd or ROOT, env=env, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "atlasseg", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd or ROOT,
+        env=env,
+        timeout=timeout,
+    )
 
 
 def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> str:

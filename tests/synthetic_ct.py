@@ -74,9 +74,16 @@ def voxelise(mesh: LabelledMesh, volume_like: Volume) -> np.ndarray:
     return arr.reshape(nk, nj, ni).astype(bool)
 
 
-def make_synthetic_ct(*, spacing: float | tuple[float, float, float] = 2.0, size: tuple[int, int, int] | None = None,
-                      angles=(12.0, -8.0, 20.0), direction_angles=(-10.0, 15.0, 5.0),
-                      blur: float = 0.6, noise: float = 20.0, seed: int = 0) -> SyntheticCT:
+def make_synthetic_ct(
+    *,
+    spacing: float | tuple[float, float, float] = 2.0,
+    size: tuple[int, int, int] | None = None,
+    angles=(12.0, -8.0, 20.0),
+    direction_angles=(-10.0, 15.0, 5.0),
+    blur: float = 0.6,
+    noise: float = 20.0,
+    seed: int = 0,
+) -> SyntheticCT:
     """Build the synthetic CT.
 
     Parameters
@@ -95,7 +102,9 @@ def make_synthetic_ct(*, spacing: float | tuple[float, float, float] = 2.0, size
 
     atlas = read_mesh(default_atlas(), require_labels=True)
     if size is None:
-        size = tuple(int(round(v / s)) for v, s in zip((300.0, 300.0, 250.0), np.broadcast_to(spacing, 3)))
+        size = tuple(
+            int(round(v / s)) for v, s in zip((300.0, 300.0, 250.0), np.broadcast_to(spacing, 3))
+        )
     ni, nj, nk = size
     rot = rotation(angles)
     centre = atlas.points.mean(axis=0)
@@ -103,15 +112,24 @@ def make_synthetic_ct(*, spacing: float | tuple[float, float, float] = 2.0, size
     direction = rotation(direction_angles)
     half = (np.array(size, dtype=np.float64) - 1) / 2 * np.asarray(spacing)
     origin = centre - direction @ half  # the grid's centre is the skull's centre
-    grid = Volume(np.zeros((nk, nj, ni), dtype=np.int16), np.broadcast_to(spacing, 3), origin, direction,
-                  units="HU", source="synthetic CT", modality="CT")
+    grid = Volume(
+        np.zeros((nk, nj, ni), dtype=np.int16),
+        np.broadcast_to(spacing, 3),
+        origin,
+        direction,
+        units="HU",
+        source="synthetic CT",
+        modality="CT",
+    )
     bone = voxelise(skull, grid)
     # soft tissue: the head, an ellipsoid around the skull (in the atlas frame), plus a few mm
     # around the bone
     tissue = ndimage.binary_dilation(bone, iterations=max(1, int(round(5.0 / np.max(spacing)))))
     lo, hi = atlas.points.min(axis=0), atlas.points.max(axis=0)
     mid, semi = (lo + hi) / 2, (hi - lo) / 2
-    plane = np.stack(np.meshgrid(np.arange(ni), np.arange(nj), indexing="xy"), axis=-1).reshape(-1, 2)
+    plane = np.stack(np.meshgrid(np.arange(ni), np.arange(nj), indexing="xy"), axis=-1).reshape(
+        -1, 2
+    )
     for kk in range(nk):  # slab by slab: no (n, 3) array of every voxel centre
         w = grid.world(np.column_stack([plane, np.full(len(plane), kk)]))
         a = (w - centre) @ rot + centre  # back to the atlas frame
@@ -134,7 +152,9 @@ def make_synthetic_ct(*, spacing: float | tuple[float, float, float] = 2.0, size
     _, nn = cKDTree(skull.points).query(grid.world(np.stack([i, j, k], axis=1)), workers=-1)
     truth = np.zeros(bone.shape, dtype=np.uint8)
     truth.reshape(-1)[flat] = skull.labels[nn]
-    return SyntheticCT(volume, grid.with_array(truth, units="label"), atlas.table, skull, rot, centre)
+    return SyntheticCT(
+        volume, grid.with_array(truth, units="label"), atlas.table, skull, rot, centre
+    )
 
 
 #: the non-skull objects :func:`add_clutter` can put into a synthetic CT
@@ -169,8 +189,9 @@ def _clutter_masks(a: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
-def add_clutter(ct: SyntheticCT, kinds=CLUTTER_KINDS, *, gap_mm: float = 3.0,
-                seed: int = 0) -> SyntheticCT:
+def add_clutter(
+    ct: SyntheticCT, kinds=CLUTTER_KINDS, *, gap_mm: float = 3.0, seed: int = 0
+) -> SyntheticCT:
     """``ct`` with bone-HU objects that are not skull: a head holder's bars, a curved table,
     a cradle and the C1-C3 vertebrae (any subset of :data:`CLUTTER_KINDS`).
 
@@ -184,7 +205,9 @@ def add_clutter(ct: SyntheticCT, kinds=CLUTTER_KINDS, *, gap_mm: float = 3.0,
         raise ValueError(f"unknown clutter kinds {sorted(unknown)}")
     vol = ct.volume
     ni, nj, nk = vol.size
-    plane = np.stack(np.meshgrid(np.arange(ni), np.arange(nj), indexing="xy"), axis=-1).reshape(-1, 2)
+    plane = np.stack(np.meshgrid(np.arange(ni), np.arange(nj), indexing="xy"), axis=-1).reshape(
+        -1, 2
+    )
     mask = np.zeros((nk, nj, ni), dtype=bool)
     for kk in range(nk):
         w = vol.world(np.column_stack([plane, np.full(len(plane), kk)]))
@@ -205,8 +228,14 @@ def add_clutter(ct: SyntheticCT, kinds=CLUTTER_KINDS, *, gap_mm: float = 3.0,
     return replace(ct, volume=vol.with_array(np.round(arr).astype(np.int16)), clutter=mask)
 
 
-def write_dicom_series(volume: Volume, folder: str | os.PathLike, *, series_uid: str | None = None,
-                       description: str = "synthetic CT", seed: int = 0) -> list[Path]:
+def write_dicom_series(
+    volume: Volume,
+    folder: str | os.PathLike,
+    *,
+    series_uid: str | None = None,
+    description: str = "synthetic CT",
+    seed: int = 0,
+) -> list[Path]:
     """Write ``volume`` (int16 HU) as a DICOM CT series, one file per slice with shuffled
     file names (so the reader must sort by position). Returns the files."""
     import time
@@ -219,10 +248,19 @@ def write_dicom_series(volume: Volume, folder: str | os.PathLike, *, series_uid:
     uid = series_uid or "1.2.826.0.1.3680043.2.1125." + str(abs(hash((description, seed))) % 10**12)
     now_d, now_t = time.strftime("%Y%m%d"), time.strftime("%H%M%S")
     iop = "\\".join(f"{v:.10f}" for v in (*d[:, 0], *d[:, 1]))
-    common = [("0008|0031", now_t), ("0008|0021", now_d), ("0008|0060", "CT"),
-              ("0020|000e", uid), ("0020|000d", uid + ".1"), ("0020|0052", uid + ".2"),
-              ("0008|103e", description), ("0020|0037", iop),
-              ("0018|0050", f"{volume.spacing[2]:.6f}"), ("0028|1052", "0"), ("0028|1053", "1")]
+    common = [
+        ("0008|0031", now_t),
+        ("0008|0021", now_d),
+        ("0008|0060", "CT"),
+        ("0020|000e", uid),
+        ("0020|000d", uid + ".1"),
+        ("0020|0052", uid + ".2"),
+        ("0008|103e", description),
+        ("0020|0037", iop),
+        ("0018|0050", f"{volume.spacing[2]:.6f}"),
+        ("0028|1052", "0"),
+        ("0028|1053", "1"),
+    ]
     writer = sitk.ImageFileWriter()
     writer.KeepOriginalImageUIDOn()
     order = np.random.default_rng(seed).permutation(volume.size[2])
@@ -255,8 +293,17 @@ BALL_DIRECTION = rotation((25.0, 10.0, -40.0))
 BALL_ORIGIN = np.array([-30.0, 12.0, 100.0])
 
 
-def balls(centres_mm, radii_mm, *, shape=(40, 50, 60), inside=1000.0, outside=-1000.0, noise=0.0,
-          dtype=np.int16, seed=0) -> Volume:
+def balls(
+    centres_mm,
+    radii_mm,
+    *,
+    shape=(40, 50, 60),
+    inside=1000.0,
+    outside=-1000.0,
+    noise=0.0,
+    dtype=np.int16,
+    seed=0,
+) -> Volume:
     """Smooth balls (a 1-mm linear ramp at the rim) on an oblique, anisotropic grid; centres
     and radii in LPS mm."""
     grid = Volume(np.zeros(shape, dtype=dtype), BALL_SPACING, BALL_ORIGIN, BALL_DIRECTION)
@@ -269,7 +316,9 @@ def balls(centres_mm, radii_mm, *, shape=(40, 50, 60), inside=1000.0, outside=-1
         frac = np.maximum(frac, np.clip(r + 0.5 - d, 0.0, 1.0))  # 0.5 at the radius
     vals = outside + (inside - outside) * frac
     vals += np.random.default_rng(seed).normal(0.0, noise, vals.shape) if noise else 0.0
-    return grid.with_array(vals.reshape(shape).astype(dtype), units="HU" if outside < -500 else "raw")
+    return grid.with_array(
+        vals.reshape(shape).astype(dtype), units="HU" if outside < -500 else "raw"
+    )
 
 
 def centre_of_grid(vol: Volume) -> np.ndarray:

@@ -25,7 +25,9 @@ DOCS = ("README.md", "DEVELOPERS.md", "docs/ARCHITECTURE.md")
 
 #: a dotted reference: atlasseg.core.x.y, or core.x.y / app.x.y inside :role:`...` or ``...``
 FULL_REF = re.compile(r"\batlasseg(?:\.[A-Za-z_][A-Za-z0-9_]*)+")
-ROLE_REF = re.compile(r":(?:mod|func|class|meth|attr|data|obj):`~?((?:core|app)(?:\.[A-Za-z_]\w*)+)`")
+ROLE_REF = re.compile(
+    r":(?:mod|func|class|meth|attr|data|obj):`~?((?:core|app)(?:\.[A-Za-z_]\w*)+)`"
+)
 LITERAL_REF = re.compile(r"``((?:core|app)\.[a-z_]\w*(?:\.[A-Za-z_]\w*)*)``")
 
 #: largest module and function sizes in core/ (lines of code, docstrings and comments excluded)
@@ -68,8 +70,12 @@ def _targets(node):
 def _self_attributes(func: ast.FunctionDef):
     """``x`` of every ``self.x = ...`` in a method."""
     for sub in ast.walk(func):
-        if (isinstance(sub, ast.Attribute) and isinstance(sub.ctx, ast.Store)
-                and isinstance(sub.value, ast.Name) and sub.value.id == "self"):
+        if (
+            isinstance(sub, ast.Attribute)
+            and isinstance(sub.ctx, ast.Store)
+            and isinstance(sub.value, ast.Name)
+            and sub.value.id == "self"
+        ):
             yield sub.attr
 
 
@@ -163,8 +169,12 @@ def docstrings_and_comments(path: Path) -> str:
 
 def test_every_cross_reference_names_a_module_that_exists():
     bad = []
-    files = [p for top in SCANNED for p in sorted((ROOT / top).rglob("*.py"))
-             if p != Path(__file__).resolve()]
+    files = [
+        p
+        for top in SCANNED
+        for p in sorted((ROOT / top).rglob("*.py"))
+        if p != Path(__file__).resolve()
+    ]
     for path in files:
         for ref in sorted(references(docstrings_and_comments(path))):
             if not resolves(ref):
@@ -178,11 +188,16 @@ def test_every_cross_reference_names_a_module_that_exists():
 
 def test_the_reference_check_catches_a_stale_path():
     """The check above can fail: old flat paths and a missing attribute are reported."""
-    text = ("See :func:`core.pipeline.iter_segment`, ``core.rigid.register_rigid`` and "
-            "atlasseg.core.labels.transfer.no_such_function.")
+    text = (
+        "See :func:`core.pipeline.iter_segment`, ``core.rigid.register_rigid`` and "
+        "atlasseg.core.labels.transfer.no_such_function."
+    )
     refs = references(text)
-    assert refs == {"atlasseg.core.pipeline.iter_segment", "atlasseg.core.rigid.register_rigid",
-                    "atlasseg.core.labels.transfer.no_such_function"}
+    assert refs == {
+        "atlasseg.core.pipeline.iter_segment",
+        "atlasseg.core.rigid.register_rigid",
+        "atlasseg.core.labels.transfer.no_such_function",
+    }
     assert not any(resolves(r) for r in refs)
     assert resolves("atlasseg.core.runs.pipeline.iter_segment")
     assert resolves("atlasseg.core.labels.transfer")
@@ -193,8 +208,12 @@ def test_architecture_page_lists_every_package():
     page = (ROOT / "docs" / "ARCHITECTURE.md").read_text(encoding="utf-8")
     listed = set(re.findall(r"`((?:core|app)(?:/[a-z_]+)*)/`", page))
     actual = {"/".join(p.split(".")[1:]) for p in package_dirs()}
-    assert actual - listed == set(), f"packages missing from docs/ARCHITECTURE.md: {sorted(actual - listed)}"
-    assert listed - actual == set(), f"docs/ARCHITECTURE.md lists packages that do not exist: {sorted(listed - actual)}"
+    assert actual - listed == set(), (
+        f"packages missing from docs/ARCHITECTURE.md: {sorted(actual - listed)}"
+    )
+    assert listed - actual == set(), (
+        f"docs/ARCHITECTURE.md lists packages that do not exist: {sorted(listed - actual)}"
+    )
 
 
 def test_every_package_is_installed():
@@ -207,19 +226,29 @@ def test_every_package_is_installed():
 def code_lines(node: ast.AST, lines: list[str]) -> int:
     """Lines of code of a function: its body without the docstring, blank and comment lines."""
     body = node.body
-    if body and isinstance(body[0], ast.Expr) and isinstance(getattr(body[0], "value", None), ast.Constant) \
-            and isinstance(body[0].value.value, str):
+    if (
+        body
+        and isinstance(body[0], ast.Expr)
+        and isinstance(getattr(body[0], "value", None), ast.Constant)
+        and isinstance(body[0].value.value, str)
+    ):
         body = body[1:]
     if not body:
         return 0
     start, end = body[0].lineno, max(getattr(n, "end_lineno", n.lineno) for n in body)
     doc_lines = set()
     for sub in ast.walk(node):
-        if isinstance(sub, ast.Expr) and isinstance(getattr(sub, "value", None), ast.Constant) \
-                and isinstance(sub.value.value, str):
+        if (
+            isinstance(sub, ast.Expr)
+            and isinstance(getattr(sub, "value", None), ast.Constant)
+            and isinstance(sub.value.value, str)
+        ):
             doc_lines.update(range(sub.lineno, sub.end_lineno + 1))
-    return sum(1 for i in range(start, end + 1)
-               if i not in doc_lines and lines[i - 1].strip() and not lines[i - 1].strip().startswith("#"))
+    return sum(
+        1
+        for i in range(start, end + 1)
+        if i not in doc_lines and lines[i - 1].strip() and not lines[i - 1].strip().startswith("#")
+    )
 
 
 def core_files() -> list[Path]:

@@ -73,15 +73,28 @@ def _env(pythonpath: Path | None) -> dict[str, str]:
 
 def lint_imports(pythonpath: Path | None = None) -> subprocess.CompletedProcess:
     """Run lint-imports with the repo's contracts; ``pythonpath`` holds a copy of atlasseg."""
-    return subprocess.run([str(LINT), "--no-cache", str(PYPROJECT)], capture_output=True,
-                          encoding="utf-8", errors="replace", cwd=pythonpath or ROOT,
-                          env=_env(pythonpath), timeout=120)
+    return subprocess.run(
+        [str(LINT), "--no-cache", str(PYPROJECT)],
+        capture_output=True,
+        encoding="utf-8",
+        errors="replace",
+        cwd=pythonpath or ROOT,
+        env=_env(pythonpath),
+        timeout=120,
+    )
 
 
 def import_cycles(pythonpath: Path | None = None) -> dict:
-    out = subprocess.run([sys.executable, "-c", CYCLES], capture_output=True, encoding="utf-8",
-                         errors="replace", cwd=pythonpath or ROOT, env=_env(pythonpath),
-                         timeout=120, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", CYCLES],
+        capture_output=True,
+        encoding="utf-8",
+        errors="replace",
+        cwd=pythonpath or ROOT,
+        env=_env(pythonpath),
+        timeout=120,
+        check=True,
+    )
     return json.loads(out.stdout)
 
 
@@ -130,26 +143,54 @@ def test_unchanged_copy_keeps_every_contract(package_copy):
     ("plants", "contract"),
     [
         ([("core.mesh", "import PySide6.QtCore")], "atlasseg.core never imports Qt"),
-        ([("core.runs.evaluate", "import atlasseg.app.viewport")], "atlasseg.core never imports Qt"),
+        (
+            [("core.runs.evaluate", "import atlasseg.app.viewport")],
+            "atlasseg.core never imports Qt",
+        ),
         ([("core.graph", "import atlasseg.core.io")], "core layers"),
         ([("core.io.ply", "from atlasseg.core.runs import pipeline")], "core layers"),
         ([("core.io.ply", "import atlasseg.core.volumes.reading")], "core layers"),
-        ([("core.registration.rigid.icp", "from atlasseg.core.cli import main")],
-         "the algorithms import no front end"),
-        ([("core.labels.paint", "import atlasseg.core.runs.render")], "the algorithms import no front end"),
-        ([("core.volumes.surface", "import atlasseg.core.runs.render")],
-         "the algorithms import no front end"),
+        (
+            [("core.registration.rigid.icp", "from atlasseg.core.cli import main")],
+            "the algorithms import no front end",
+        ),
+        (
+            [("core.labels.paint", "import atlasseg.core.runs.render")],
+            "the algorithms import no front end",
+        ),
+        (
+            [("core.volumes.surface", "import atlasseg.core.runs.render")],
+            "the algorithms import no front end",
+        ),
         ([("core.landmarks.transfer", "import atlasseg.core.registration.elastic")], "core layers"),
         ([("core.runs.pipeline", "import atlasseg.core.cli.main")], "core layers"),
         ([("app.model.review", "from PySide6 import QtCore")], "the GUI's model"),
         ([("app.model.document", "import pyvistaqt")], "the GUI's model"),
         ([("app.model.export", "import atlasseg.app.viewport")], "the GUI's model"),
-        ([("core.labels.paint", "import atlasseg.core.labels.history"),
-          ("core.labels.history", "import atlasseg.core.labels.paint")], "no import cycle"),
+        (
+            [
+                ("core.labels.paint", "import atlasseg.core.labels.history"),
+                ("core.labels.history", "import atlasseg.core.labels.paint"),
+            ],
+            "no import cycle",
+        ),
     ],
-    ids=["core-qt", "core-app", "foundation-io", "io-runs", "io-volumes", "algorithm-cli",
-         "algorithm-render", "volumes-runs", "landmarks-registration", "runs-cli", "review-qt",
-         "document-pyvistaqt", "model-viewport", "sibling-cycle"],
+    ids=[
+        "core-qt",
+        "core-app",
+        "foundation-io",
+        "io-runs",
+        "io-volumes",
+        "algorithm-cli",
+        "algorithm-render",
+        "volumes-runs",
+        "landmarks-registration",
+        "runs-cli",
+        "review-qt",
+        "document-pyvistaqt",
+        "model-viewport",
+        "sibling-cycle",
+    ],
 )
 def test_planted_violation_is_caught(package_copy, plants, contract):
     for module, line in plants:
@@ -182,12 +223,22 @@ def test_cycle_check_finds_a_planted_cycle(package_copy):
 
 def test_gui_model_imports_without_qt_at_run_time():
     """The static contract, checked by importing: the package ``__init__`` files run too."""
-    code = ("import sys, pkgutil, importlib, atlasseg.app.model as m; "
-            "[importlib.import_module(i.name) for i in pkgutil.iter_modules(m.__path__, m.__name__ + '.')]; "
-            "print(sorted(m for m in sys.modules if m.split('.')[0] in "
-            "('PySide6', 'pyvistaqt', 'shiboken6', 'vtk', 'pyvista')))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, encoding="utf-8",
-                         errors="replace", cwd=ROOT, env=_env(None), timeout=120, check=True)
+    code = (
+        "import sys, pkgutil, importlib, atlasseg.app.model as m; "
+        "[importlib.import_module(i.name) for i in pkgutil.iter_modules(m.__path__, m.__name__ + '.')]; "
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in "
+        "('PySide6', 'pyvistaqt', 'shiboken6', 'vtk', 'pyvista')))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        encoding="utf-8",
+        errors="replace",
+        cwd=ROOT,
+        env=_env(None),
+        timeout=120,
+        check=True,
+    )
     assert out.stdout.strip() == "[]"
 
 
@@ -199,8 +250,13 @@ def test_tests_import_no_other_test_module():
     bad = []
     for path in sorted((ROOT / "tests").rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-            names = ([node.module or ""] if isinstance(node, ast.ImportFrom)
-                     else [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            names = (
+                [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else []
+            )
             for name in names:
                 last = name.rsplit(".", 1)[-1]
                 if name.startswith("tests.") and (last.startswith("test_") or last == "conftest"):

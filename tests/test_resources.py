@@ -18,8 +18,17 @@ def atlas(default_atlas_path):
 def test_atlas_has_the_24_named_bones(atlas):
     names = atlas.table.names
     assert len(names) == 24 and len(set(names)) == 24
-    for bone in ("mandible", "upper teeth", "lower teeth", "frontal bone", "vomer",
-                 "left maxilla", "right maxilla", "sphenoid bone", "occipital bone"):
+    for bone in (
+        "mandible",
+        "upper teeth",
+        "lower teeth",
+        "frontal bone",
+        "vomer",
+        "left maxilla",
+        "right maxilla",
+        "sphenoid bone",
+        "occipital bone",
+    ):
         assert bone in names
     assert "hyoid bone" not in names  # left out on purpose (see scripts/build_resources.py)
     assert list(atlas.table.ids) == list(range(1, 25))

@@ -21,7 +21,9 @@ import pytest
 from tests.helpers import ROOT
 
 pytestmark = pytest.mark.slow
-pytest.importorskip("build", reason="the 'build' package is not installed (pip install -e '.[test]')")
+pytest.importorskip(
+    "build", reason="the 'build' package is not installed (pip install -e '.[test]')"
+)
 
 SOURCES = ("core", "app", "resources", "__main__.py", "pyproject.toml", "README.md")
 
@@ -38,19 +40,33 @@ def wheel_venv(tmp_path_factory):
         else:
             shutil.copy2(ROOT / name, src / name)
     dist = tmp / "dist"
-    subprocess.run([sys.executable, "-m", "build", "--wheel", "--outdir", str(dist), str(src)],
-                   check=True, capture_output=True, text=True, timeout=300)
+    subprocess.run(
+        [sys.executable, "-m", "build", "--wheel", "--outdir", str(dist), str(src)],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     wheels = sorted(dist.glob("atlasseg-*.whl"))
     assert len(wheels) == 1
     venv = tmp / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     py = venv / "bin" / "python"
-    venv_site = subprocess.run([str(py), "-c", "import site; print(site.getsitepackages()[0])"],
-                               check=True, capture_output=True, text=True).stdout.strip()
+    venv_site = subprocess.run(
+        [str(py), "-c", "import site; print(site.getsitepackages()[0])"],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
     deps = [p for p in site.getsitepackages() if Path(p).is_dir()]
     Path(venv_site, "_atlasseg_test_deps.pth").write_text("\n".join(deps) + "\n")
-    subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-index", str(wheels[0])],
-                   check=True, capture_output=True, text=True, timeout=300)
+    subprocess.run(
+        [str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-index", str(wheels[0])],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     run_dir = tmp / "run"
     run_dir.mkdir()
     return venv / "bin", run_dir
@@ -58,14 +74,22 @@ def wheel_venv(tmp_path_factory):
 
 def run(cmd, cwd: Path, timeout: int = 300) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
-    return subprocess.run([str(c) for c in cmd], cwd=cwd, env=env, capture_output=True, text=True,
-                          timeout=timeout)
+    return subprocess.run(
+        [str(c) for c in cmd], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
+    )
 
 
 def test_wheel_imports_atlasseg_and_not_core(wheel_venv):
     bin_dir, cwd = wheel_venv
-    ok = run([bin_dir / "python", "-c", "import atlasseg.core, atlasseg.app, atlasseg.core.bundled as b; "
-              "print(atlasseg.core.__file__); print(b.default_atlas()); print(b.sample_patient())"], cwd)
+    ok = run(
+        [
+            bin_dir / "python",
+            "-c",
+            "import atlasseg.core, atlasseg.app, atlasseg.core.bundled as b; "
+            "print(atlasseg.core.__file__); print(b.default_atlas()); print(b.sample_patient())",
+        ],
+        cwd,
+    )
     assert ok.returncode == 0, ok.stderr
     files = ok.stdout.split()
     assert all(str(bin_dir.parent) in f for f in files), files  # from the venv, not the checkout
@@ -77,14 +101,25 @@ def test_wheel_imports_atlasseg_and_not_core(wheel_venv):
 
 def test_wheel_segments_the_sample_with_the_packaged_atlas(wheel_venv):
     bin_dir, cwd = wheel_venv
-    sample = run([bin_dir / "python", "-c", "import atlasseg.core.bundled as b; print(b.sample_patient())"],
-                 cwd).stdout.strip()
-    proc = run([bin_dir / "atlasseg", "segment", "default", sample, "-o", "x.vtp", "--preset", "fast"], cwd)
+    sample = run(
+        [bin_dir / "python", "-c", "import atlasseg.core.bundled as b; print(b.sample_patient())"],
+        cwd,
+    ).stdout.strip()
+    proc = run(
+        [bin_dir / "atlasseg", "segment", "default", sample, "-o", "x.vtp", "--preset", "fast"], cwd
+    )
     assert proc.returncode == 0, proc.stderr
     assert "wrote x.vtp: 49999 vertices" in proc.stdout
-    check = run([bin_dir / "python", "-c", "from atlasseg.core.io import read_mesh; "
-                 "m = read_mesh('x.vtp', require_labels=True); "
-                 "print(m.n_points, m.labelled_fraction, len(m.label_counts()))"], cwd)
+    check = run(
+        [
+            bin_dir / "python",
+            "-c",
+            "from atlasseg.core.io import read_mesh; "
+            "m = read_mesh('x.vtp', require_labels=True); "
+            "print(m.n_points, m.labelled_fraction, len(m.label_counts()))",
+        ],
+        cwd,
+    )
     n, fraction, n_labels = check.stdout.split()
     # the bundled atlas has 24 bones; a few small ones may be reported absent and left out
     assert int(n) == 49999 and float(fraction) > 0.9 and int(n_labels) >= 15
@@ -98,7 +133,17 @@ def test_wheel_gui_screenshot(wheel_venv):
         pytest.skip("needs a display (run under xvfb-run, as make test does)")
     bin_dir, cwd = wheel_venv
     shot = cwd / "s.png"
-    proc = run([bin_dir / "atlasseg-gui", "--atlas", "default", "--patient", "sample", "--screenshot", shot],
-               cwd)
+    proc = run(
+        [
+            bin_dir / "atlasseg-gui",
+            "--atlas",
+            "default",
+            "--patient",
+            "sample",
+            "--screenshot",
+            shot,
+        ],
+        cwd,
+    )
     assert proc.returncode == 0, proc.stderr
     assert shot.stat().st_size > 10_000

@@ -150,7 +150,9 @@ def _fsync_path(path: Path, *, directory: bool = False) -> None:
 
 
 @contextlib.contextmanager
-def atomic_write(path: str | os.PathLike, *, check: Callable[[Path], None] | None = None) -> Iterator[Path]:
+def atomic_write(
+    path: str | os.PathLike, *, check: Callable[[Path], None] | None = None
+) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it over ``path`` on success.
 
     The temporary name keeps the suffix, so extension-driven writers work. Before the rename
@@ -161,8 +163,9 @@ def atomic_write(path: str | os.PathLike, *, check: Callable[[Path], None] | Non
     """
     path = check_writable(path)
     _clean_once(path.parent)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}-", suffix=f".tmp{path.suffix}",
-                               dir=path.parent)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{path.name}.{os.getpid()}-", suffix=f".tmp{path.suffix}", dir=path.parent
+    )
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -200,7 +203,7 @@ def _write_all(tmp: Path, data: bytes) -> None:
     try:
         done = 0
         while done < len(view):
-            n = os.write(fd, view[done:done + (1 << 24)])
+            n = os.write(fd, view[done : done + (1 << 24)])
             if n <= 0:
                 raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
             done += n
@@ -212,8 +215,9 @@ def _write_all(tmp: Path, data: bytes) -> None:
         raise MeshWriteError(f"wrote only {size} of {len(data)} bytes")
 
 
-def write_bytes_atomic(path: str | os.PathLike, data: bytes, *,
-                       check: Callable[[Path], None] | None = None) -> None:
+def write_bytes_atomic(
+    path: str | os.PathLike, data: bytes, *, check: Callable[[Path], None] | None = None
+) -> None:
     """Write ``data`` to ``path`` atomically: every byte, synced, its size checked, then
     ``check(tmp)`` (see :func:`atomic_write`) before the rename."""
     try:
@@ -226,7 +230,8 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes, *,
         raise MeshWriteError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
-def write_text_atomic(path: str | os.PathLike, text: str, *,
-                      check: Callable[[Path], None] | None = None) -> None:
+def write_text_atomic(
+    path: str | os.PathLike, text: str, *, check: Callable[[Path], None] | None = None
+) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically, as :func:`write_bytes_atomic`."""
     write_bytes_atomic(path, text.encode("utf-8"), check=check)

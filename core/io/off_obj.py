@@ -37,7 +37,9 @@ def read_off(path: Path):
             raise MeshReadError(f"{path}: truncated OFF file")
         polys.append([int(t) for t in ln[1 : k + 1]])
     if nf == 0:
-        raise MeshValidationError(f"{path}: OFF has no faces (a point cloud?); a triangle surface is needed")
+        raise MeshValidationError(
+            f"{path}: OFF has no faces (a point cloud?); a triangle surface is needed"
+        )
     return points, triangulate_polys(polys), None, None, {}
 
 
@@ -90,5 +92,6 @@ def check_off_written(tmp: Path, mesh: LabelledMesh) -> None:
         tail = fh.read()
     a, b, c = mesh.faces[-1]
     if head[:2] != [b"OFF", f"{mesh.n_points} {mesh.n_faces} 0".encode()] or not tail.endswith(
-            f"\n3 {a} {b} {c}\n".encode()):
+        f"\n3 {a} {b} {c}\n".encode()
+    ):
         raise MeshWriteError("the written OFF file is incomplete")

@@ -26,10 +26,22 @@ from atlasseg.core.mesh import (
 )
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 
 
@@ -90,8 +102,10 @@ def _parse_header(path: Path, data: bytes) -> _Header:
         elif tok[0] == "element":
             count = int(tok[2])
             if count < 0 or count > len(data):  # every vertex and face takes a byte at least
-                raise MeshReadError(f"{path}: PLY header declares {count} {tok[1]} elements "
-                                    f"in a file of {len(data)} bytes")
+                raise MeshReadError(
+                    f"{path}: PLY header declares {count} {tok[1]} elements "
+                    f"in a file of {len(data)} bytes"
+                )
             elements.append((tok[1], count, []))
         elif tok[0] == "property":
             if not elements:
@@ -133,8 +147,9 @@ def _read_ascii_body(path: Path, header: _Header) -> dict[str, dict]:
                 else:
                     cols[name].append(float(tokens[pos]))
                     pos += 1
-        values[el.name] = {k: (v if isinstance(v[0] if v else 0, list) else np.array(v))
-                           for k, v in cols.items()}
+        values[el.name] = {
+            k: (v if isinstance(v[0] if v else 0, list) else np.array(v)) for k, v in cols.items()
+        }
     return values
 
 
@@ -226,8 +241,17 @@ def _mesh_arrays(path: Path, values: dict[str, dict], comments: list[str]):
     faces = triangulate_polys(polys)
     # no cast here: LabelledMesh rejects non-integral values (an ASCII "1.5")
     labels = np.asarray(vert["label"]) if "label" in vert else None
-    pdata = {k: np.asarray(vert[k], dtype=np.float32) for k in ("confidence", "distance") if k in vert}
-    return points, faces, labels, _table_from_comments(comments, path), pdata, _units_from_comments(comments)
+    pdata = {
+        k: np.asarray(vert[k], dtype=np.float32) for k in ("confidence", "distance") if k in vert
+    }
+    return (
+        points,
+        faces,
+        labels,
+        _table_from_comments(comments, path),
+        pdata,
+        _units_from_comments(comments),
+    )
 
 
 def _units_from_comments(comments: list[str]) -> str:
@@ -251,9 +275,13 @@ def _table_from_comments(comments: list[str], path: Path) -> LabelTable | None:
         if m is None:
             continue
         label_id = int(m.group(1))
-        name = check_name(m.group(5), f"{path}: header comment of label {label_id}", error=MeshReadError)
+        name = check_name(
+            m.group(5), f"{path}: header comment of label {label_id}", error=MeshReadError
+        )
         try:
-            labels.append(Label(label_id, " ".join(name.split()), tuple(int(m.group(k)) for k in (2, 3, 4))))
+            labels.append(
+                Label(label_id, " ".join(name.split()), tuple(int(m.group(k)) for k in (2, 3, 4)))
+            )
         except MeshValidationError:
             continue
     try:
@@ -276,13 +304,28 @@ def ply_bytes(mesh: LabelledMesh) -> bytes:
         r, g, b = lab.color
         name = " ".join(lab.name.split()) or f"label {lab.id}"  # one header line per label
         header.append(f"comment label {lab.id} {r} {g} {b} {name}")
-    header += [f"element vertex {n}", "property double x", "property double y", "property double z",
-               *(["property int label"] if with_labels else []),
-               "property uchar red", "property uchar green", "property uchar blue"]
+    header += [
+        f"element vertex {n}",
+        "property double x",
+        "property double y",
+        "property double z",
+        *(["property int label"] if with_labels else []),
+        "property uchar red",
+        "property uchar green",
+        "property uchar blue",
+    ]
     header += [f"property float {k}" for k in extra]
-    header += [f"element face {mesh.n_faces}", "property list uchar int vertex_indices", "end_header"]
-    vdt = np.dtype([("p", "<f8", 3)] + ([("label", "<i4")] if with_labels else [])
-                   + [("rgb", "u1", 3)] + [(k, "<f4") for k in extra])
+    header += [
+        f"element face {mesh.n_faces}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
+    vdt = np.dtype(
+        [("p", "<f8", 3)]
+        + ([("label", "<i4")] if with_labels else [])
+        + [("rgb", "u1", 3)]
+        + [(k, "<f4") for k in extra]
+    )
     vert = np.empty(n, dtype=vdt)
     vert["p"] = mesh.points
     if with_labels:
@@ -308,8 +351,10 @@ def check_ply_written(tmp: Path, mesh: LabelledMesh) -> None:
     text = head[:end].decode("utf-8", errors="replace")
     counts = {k: int(v) for k, v in re.findall(r"^element (\w+) (\d+)$", text, re.M)}
     if counts.get("vertex") != mesh.n_points or counts.get("face") != mesh.n_faces:
-        raise MeshWriteError(f"the written PLY declares {counts} instead of {mesh.n_points} "
-                             f"vertices and {mesh.n_faces} faces")
+        raise MeshWriteError(
+            f"the written PLY declares {counts} instead of {mesh.n_points} "
+            f"vertices and {mesh.n_faces} faces"
+        )
     vertex_props = re.findall(r"^property (\w+) \w+$", text.split("element face")[0], re.M)
     record = sum(np.dtype(_PLY_TYPES[t]).itemsize for t in vertex_props)
     need = end + len(b"end_header\n") + record * mesh.n_points + 13 * mesh.n_faces

@@ -66,7 +66,9 @@ def merge_corners(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     corners = np.ascontiguousarray(corners, dtype=np.float64) + 0.0  # -0.0 == 0.0
     bits = corners.view(np.uint64)
     with np.errstate(over="ignore"):
-        h = (bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F))
+        h = (bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (
+            bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)
+        )
         h ^= bits[:, 2] * np.uint64(0x165667B19E3779F9)
         h ^= h >> np.uint64(29)
     order = np.argsort(h, kind="stable")  # stable: equal rows keep their file order
@@ -112,5 +114,7 @@ def check_stl_written(tmp: Path, mesh: LabelledMesh) -> None:
     count = int.from_bytes(head[80:84], "little") if len(head) == 84 else -1
     size = os.path.getsize(tmp)
     if count != mesh.n_faces or size != 84 + 50 * mesh.n_faces:
-        raise MeshWriteError(f"the written STL declares {count} triangles in {size} bytes instead "
-                             f"of {mesh.n_faces} in {84 + 50 * mesh.n_faces}")
+        raise MeshWriteError(
+            f"the written STL declares {count} triangles in {size} bytes instead "
+            f"of {mesh.n_faces} in {84 + 50 * mesh.n_faces}"
+        )

@@ -24,8 +24,11 @@ _VTK_STRING = 13  # vtkmodules.util.vtkConstants.VTK_STRING
 
 def _message_text(obj, message) -> str:
     """``"<class>: <text>"`` of an observed VTK message (its ``In file, line`` part dropped)."""
-    text = " ".join(ln.strip() for ln in str(message or "").splitlines()
-                    if ln.strip() and not ln.strip().startswith(("ERROR: In", "Warning: In")))
+    text = " ".join(
+        ln.strip()
+        for ln in str(message or "").splitlines()
+        if ln.strip() and not ln.strip().startswith(("ERROR: In", "Warning: In"))
+    )
     text = re.sub(r"^(vtk\w+) \(0x[0-9a-f]+\): ", "", text)
     return f"{obj.GetClassName()}: {text or 'failed'}"
 
@@ -70,7 +73,9 @@ class VTKMessages:
             head = lines[0]
             body = " ".join(ln for ln in lines[1:] if not ln.startswith("In ")) or head
             body = re.sub(r"^(vtk\w+) \(0x[0-9a-f]+\): ", r"\1: ", body)
-            if head.upper().startswith("ERROR") or re.search(r"error|premature|truncat|unexpected", body, re.I):
+            if head.upper().startswith("ERROR") or re.search(
+                r"error|premature|truncat|unexpected", body, re.I
+            ):
                 self.errors.append(body)
             else:
                 self.warnings.append(body)
@@ -120,12 +125,16 @@ _VTP_COUNT = re.compile(rb'\bNumberOf\w+="(\d+)"')
 #: a VTP's compressed blocks may hold far more than their bytes (zlib up to ~1000:1)
 _VTP_RATIO = 1000
 #: the counts of a legacy file's keyword lines (POINTS n type, POLYGONS m k, CELLS m k, ...)
-_LEGACY_COUNT = re.compile(rb"^(?:POINTS|VERTICES|LINES|POLYGONS|TRIANGLE_STRIPS|CELLS|CELL_TYPES|"
-                           rb"POINT_DATA|CELL_DATA|OFFSETS|CONNECTIVITY)[ \t]+(\d+)(?:[ \t]+(\d+))?",
-                           re.M)
+_LEGACY_COUNT = re.compile(
+    rb"^(?:POINTS|VERTICES|LINES|POLYGONS|TRIANGLE_STRIPS|CELLS|CELL_TYPES|"
+    rb"POINT_DATA|CELL_DATA|OFFSETS|CONNECTIVITY)[ \t]+(\d+)(?:[ \t]+(\d+))?",
+    re.M,
+)
 
 
-def _check_declared_counts(path: Path, text: bytes, size: int, pattern: re.Pattern, ratio: int) -> None:
+def _check_declared_counts(
+    path: Path, text: bytes, size: int, pattern: re.Pattern, ratio: int
+) -> None:
     """Refuse a header count that the file's ``size`` bytes cannot hold (VTK would try to
     allocate it first: ``std::bad_alloc`` aborts the process). Every declared value needs
     at least a byte, or 1/``ratio`` of one when compressed."""
@@ -146,8 +155,10 @@ def _vtp_counts(head: bytes) -> tuple[int, int] | None:
         return None
     attrs = dict(re.findall(rb'(\w+)="([^"]*)"', m.group(0)))
     try:
-        return (int(attrs.get(b"NumberOfPoints", b"0")),
-                int(attrs.get(b"NumberOfPolys", b"0")) + int(attrs.get(b"NumberOfStrips", b"0")))
+        return (
+            int(attrs.get(b"NumberOfPoints", b"0")),
+            int(attrs.get(b"NumberOfPolys", b"0")) + int(attrs.get(b"NumberOfStrips", b"0")),
+        )
     except ValueError:
         return None
 
@@ -164,7 +175,9 @@ def _read_dataset(path: Path, *, warn: bool = True):
             raise MeshReadError(f"{path}: not a VTP (XML) file")
         data = path.read_bytes()
         cut = data.find(b"<AppendedData")
-        _check_declared_counts(path, data if cut < 0 else data[:cut], len(data), _VTP_COUNT, _VTP_RATIO)
+        _check_declared_counts(
+            path, data if cut < 0 else data[:cut], len(data), _VTP_COUNT, _VTP_RATIO
+        )
         check_vtp_strings(path, data)  # before VTK trusts their counts
         from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
 
@@ -189,8 +202,10 @@ def _read_dataset(path: Path, *, warn: bool = True):
     if output is None:
         raise MeshReadError(f"{path}: corrupt or unreadable {kind} file")
     declared = _vtp_counts(head) if suffix == ".vtp" else None
-    if declared is not None and declared != (output.GetNumberOfPoints(),
-                                             output.GetNumberOfPolys() + output.GetNumberOfStrips()):
+    if declared is not None and declared != (
+        output.GetNumberOfPoints(),
+        output.GetNumberOfPolys() + output.GetNumberOfStrips(),
+    ):
         raise MeshReadError(
             f"{path}: inconsistent VTP file: the header declares {declared[0]} points and "
             f"{declared[1]} polygons, the data holds {output.GetNumberOfPoints()} and "
@@ -209,9 +224,14 @@ def read_vtk_file(path: Path):
 
     output = _read_dataset(path)
     suffix = path.suffix.lower()
-    if not isinstance(output, (vtkPolyData, vtkUnstructuredGrid)) or output.GetNumberOfPoints() == 0:
+    if (
+        not isinstance(output, (vtkPolyData, vtkUnstructuredGrid))
+        or output.GetNumberOfPoints() == 0
+    ):
         if getattr(output, "GetNumberOfPoints", lambda: 0)() == 0:
-            raise MeshReadError(f"{path}: file holds no points (corrupt or empty {suffix[1:].upper()})")
+            raise MeshReadError(
+                f"{path}: file holds no points (corrupt or empty {suffix[1:].upper()})"
+            )
         raise MeshValidationError(
             f"{path}: holds a {output.GetClassName()}, not a triangle surface (PolyData)"
         )
@@ -227,8 +247,11 @@ def _check_cell_ids(data, path: Path) -> None:
     from vtkmodules.util.numpy_support import vtk_to_numpy
 
     n = data.GetNumberOfPoints()
-    cells = [data.GetCells()] if hasattr(data, "GetCells") and not hasattr(data, "GetPolys") else [
-        data.GetVerts(), data.GetLines(), data.GetPolys(), data.GetStrips()]
+    cells = (
+        [data.GetCells()]
+        if hasattr(data, "GetCells") and not hasattr(data, "GetPolys")
+        else [data.GetVerts(), data.GetLines(), data.GetPolys(), data.GetStrips()]
+    )
     for arr in cells:
         if arr is None or arr.GetNumberOfCells() == 0:
             continue
@@ -268,7 +291,9 @@ def _surface_of_grid(grid, path: Path):
     if found.errors:
         raise MeshReadError(f"{path}: cannot extract the surface of the grid ({found.first()})")
     surf = extract.GetOutput()
-    orig = vtk_to_numpy(surf.GetPointData().GetArray(extract.GetOriginalPointIdsName())).astype(np.int64)
+    orig = vtk_to_numpy(surf.GetPointData().GetArray(extract.GetOriginalPointIdsName())).astype(
+        np.int64
+    )
     out = triangles_polydata(polydata_points(grid), orig[polydata_triangles(surf)])
     out.GetPointData().ShallowCopy(grid.GetPointData())
     out.GetFieldData().ShallowCopy(grid.GetFieldData())
@@ -293,24 +318,36 @@ def _from_polydata(poly, path: Path):
         labels = arrays["label"]
         if isinstance(labels, list) or labels.ndim != 1:
             raise MeshValidationError(f"{path}: 'label' array must have one component")
-    pdata = {key: arr for key, arr in arrays.items()
-             if key != "label" and not key.startswith("vtk") and key != "Normals"
-             and isinstance(arr, np.ndarray) and arr.dtype.kind in "fiub"}
+    pdata = {
+        key: arr
+        for key, arr in arrays.items()
+        if key != "label"
+        and not key.startswith("vtk")
+        and key != "Normals"
+        and isinstance(arr, np.ndarray)
+        and arr.dtype.kind in "fiub"
+    }
     table = None
     fd = data_arrays(poly.GetFieldData())
     if "label_ids" in fd and isinstance(fd["label_ids"], np.ndarray):
         ids = fd["label_ids"].astype(np.int64).ravel()
         names = fd.get("label_names")
-        names = [str(s) for s in np.asarray(names).ravel()] if names is not None else [
-            f"label {i}" for i in ids
-        ]
+        names = (
+            [str(s) for s in np.asarray(names).ravel()]
+            if names is not None
+            else [f"label {i}" for i in ids]
+        )
         for i, name in zip(ids, names):
             check_name(name, f"{path}: label_names entry of label {i}", error=MeshReadError)
         colors = fd.get("label_colors")
         colors = np.asarray(colors).reshape(-1, 3) if colors is not None else None
         table = LabelTable.from_arrays(ids, names, colors)
     units = next((fd[k] for k in ("units", "length_unit") if k in fd), None)
-    units = normalize_units(np.asarray(units).ravel()[0]) if units is not None and np.size(units) else ""
+    units = (
+        normalize_units(np.asarray(units).ravel()[0])
+        if units is not None and np.size(units)
+        else ""
+    )
     return points, faces, labels, table, pdata, units
 
 
@@ -372,9 +409,12 @@ def _check_written(tmp: Path, path: Path, mesh: LabelledMesh) -> None:
     try:
         out = _read_dataset(tmp, warn=False)
     except (MeshReadError, MeshValidationError):
-        raise MeshWriteError(f"cannot write {path}: the written file does not read back "
-                             "(short write: disk full?)") from None
+        raise MeshWriteError(
+            f"cannot write {path}: the written file does not read back (short write: disk full?)"
+        ) from None
     got = (out.GetNumberOfPoints(), out.GetNumberOfPolys())
     if got != (mesh.n_points, mesh.n_faces):
-        raise MeshWriteError(f"cannot write {path}: the written file holds {got[0]} points and "
-                             f"{got[1]} triangles instead of {mesh.n_points} and {mesh.n_faces}")
+        raise MeshWriteError(
+            f"cannot write {path}: the written file holds {got[0]} points and "
+            f"{got[1]} triangles instead of {mesh.n_points} and {mesh.n_faces}"
+        )

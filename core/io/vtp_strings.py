@@ -93,7 +93,9 @@ def _raw_block(layout: _Layout, data: bytes, pos: int) -> bytes:
         if len(payload) != n:
             raise ValueError("block ends early")
         return payload
-    hsize, sizes, csizes = _compressed_sizes(layout, data[pos : pos + (3 + (1 << 20)) * layout.size])
+    hsize, sizes, csizes = _compressed_sizes(
+        layout, data[pos : pos + (3 + (1 << 20)) * layout.size]
+    )
     pos += hsize
     blocks = []
     for c in csizes:
@@ -129,7 +131,9 @@ def _b64_block(layout: _Layout, text: bytes, pos: int) -> bytes:
     return layout.uncompress(blocks, sizes)
 
 
-def _string_payload(layout: _Layout, data: bytes, tag: re.Match, appended: tuple[int, bytes] | None) -> bytes:
+def _string_payload(
+    layout: _Layout, data: bytes, tag: re.Match, appended: tuple[int, bytes] | None
+) -> bytes:
     attrs = _attrs(tag.group(0))
     fmt = attrs.get(b"format", b"ascii")
     if fmt == b"appended":
@@ -174,17 +178,21 @@ def check_vtp_strings(path: Path, data: bytes) -> None:
     layout = _Layout(_attrs(root.group(0)) if root else {})
     appended = None
     if cut >= 0:
-        m = re.match(rb'<AppendedData\b[^>]*>\s*_', data[cut:])
+        m = re.match(rb"<AppendedData\b[^>]*>\s*_", data[cut:])
         if m is not None:
             appended = (cut + m.end(), _attrs(m.group(0)).get(b"encoding", b"raw"))
     for tag in tags:
         attrs = _attrs(tag.group(0))
         name = attrs.get(b"Name", b"?").decode("utf-8", "replace")
         try:
-            want = int(attrs.get(b"NumberOfTuples", b"0")) * int(attrs.get(b"NumberOfComponents", b"1"))
+            want = int(attrs.get(b"NumberOfTuples", b"0")) * int(
+                attrs.get(b"NumberOfComponents", b"1")
+            )
             payload = _string_payload(layout, data, tag, appended)
         except (ValueError, struct.error, zlib.error, lzma.LZMAError, binascii.Error):
-            raise MeshReadError(f"{path}: corrupt VTP file: string array {name!r} cannot be decoded") from None
+            raise MeshReadError(
+                f"{path}: corrupt VTP file: string array {name!r} cannot be decoded"
+            ) from None
         got = payload.count(b"\0")
         if got != want or (payload and not payload.endswith(b"\0")):
             raise MeshReadError(

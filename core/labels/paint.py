@@ -255,8 +255,13 @@ def _geodesic_within(
     """Vertices whose graph (edge-length) distance from ``seed`` is <= ``radius``."""
     # a path of length <= r never leaves the Euclidean ball of radius r: search only there
     cand, _ = bfs_order(
-        adj, seed, enterable=enterable, crease_mask=crease_mask,
-        points=points, center=points[seed], ball_radius=radius,
+        adj,
+        seed,
+        enterable=enterable,
+        crease_mask=crease_mask,
+        points=points,
+        center=points[seed],
+        ball_radius=radius,
     )
     if cand.size <= 1:
         return cand
@@ -341,14 +346,22 @@ def grow_region(
         if crease_mask.shape != (adj.nnz,):
             raise ValueError(f"crease_mask must have one entry per CSR entry ({adj.nnz})")
     enterable = enterable_mask(
-        n, labels=labels, seed=seed, value=value, stop_at_labels=stop_at_labels,
-        locked=locked, allowed_mask=allowed_mask,
+        n,
+        labels=labels,
+        seed=seed,
+        value=value,
+        stop_at_labels=stop_at_labels,
+        locked=locked,
+        allowed_mask=allowed_mask,
     )
     if n_neighbours is not None:
         if int(n_neighbours) < 0:
             raise ValueError(f"n_neighbours must be >= 0, got {n_neighbours}")
         order, _ = bfs_order(
-            adj, seed, max_count=int(n_neighbours) + 1, enterable=enterable,
+            adj,
+            seed,
+            max_count=int(n_neighbours) + 1,
+            enterable=enterable,
             crease_mask=crease_mask,
         )
         return order
@@ -417,8 +430,14 @@ def brush(
     """
     pts = np.asarray(points, dtype=np.float64)
     idx = grow_region(
-        adj, center_vertex, radius=BRUSH_PATH_SLACK * float(radius_mm), points=pts,
-        labels=labels, locked=locked, crease_mask=crease_mask, allowed_mask=allowed_mask,
+        adj,
+        center_vertex,
+        radius=BRUSH_PATH_SLACK * float(radius_mm),
+        points=pts,
+        labels=labels,
+        locked=locked,
+        crease_mask=crease_mask,
+        allowed_mask=allowed_mask,
     )
     centre = pts[int(center_vertex)] if center_point is None else np.asarray(center_point, float)
     if centre.shape != (3,) or not np.isfinite(centre).all():

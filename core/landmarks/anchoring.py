@@ -35,8 +35,9 @@ MAX_SPACINGS = 25.0
 BONE_SPACINGS = 2.0
 
 
-def closest_on_surface(points: np.ndarray, faces: np.ndarray, queries: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def closest_on_surface(
+    points: np.ndarray, faces: np.ndarray, queries: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closest surface point of each query (exact, VTK's static cell locator).
 
     Parameters
@@ -83,7 +84,9 @@ def closest_on_surface(points: np.ndarray, faces: np.ndarray, queries: np.ndarra
     return tri, closest, dist
 
 
-def barycentric(points: np.ndarray, faces: np.ndarray, triangle: np.ndarray, x: np.ndarray) -> np.ndarray:
+def barycentric(
+    points: np.ndarray, faces: np.ndarray, triangle: np.ndarray, x: np.ndarray
+) -> np.ndarray:
     """(k, 3) barycentric coordinates of points ``x`` (k, 3) in triangles ``faces[triangle]``.
 
     The points are projected onto each triangle's plane; coordinates are clipped to the
@@ -151,13 +154,22 @@ class SurfaceAnchors:
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
     def to_dict(self) -> dict:
-        return {"landmarks": len(self), "spacing": float(self.spacing),
-                "max_attach_distance": float(self.distance.max()) if len(self) else 0.0,
-                "warnings": list(self.warnings)}
+        return {
+            "landmarks": len(self),
+            "spacing": float(self.spacing),
+            "max_attach_distance": float(self.distance.max()) if len(self) else 0.0,
+            "warnings": list(self.warnings),
+        }
 
 
-def anchoring_bones(points: np.ndarray, faces: np.ndarray, labels: np.ndarray, triangle: np.ndarray,
-                    anchor: np.ndarray, radius: float) -> tuple[tuple[int, ...], ...]:
+def anchoring_bones(
+    points: np.ndarray,
+    faces: np.ndarray,
+    labels: np.ndarray,
+    triangle: np.ndarray,
+    anchor: np.ndarray,
+    radius: float,
+) -> tuple[tuple[int, ...], ...]:
     """The labels (> 0) of the vertices within ``radius`` of each ``anchor`` (k, 3) and of
     the corners of its ``triangle`` (k,): one sorted tuple of label ids per anchor.
 
@@ -175,9 +187,16 @@ def anchoring_bones(points: np.ndarray, faces: np.ndarray, labels: np.ndarray, t
     return tuple(out)
 
 
-def attach_landmarks(points: np.ndarray, faces: np.ndarray, landmarks: LandmarkSet, *,
-                     warn_spacings: float = WARN_SPACINGS, max_spacings: float = MAX_SPACINGS,
-                     name: str = "atlas", labels: np.ndarray | None = None) -> SurfaceAnchors:
+def attach_landmarks(
+    points: np.ndarray,
+    faces: np.ndarray,
+    landmarks: LandmarkSet,
+    *,
+    warn_spacings: float = WARN_SPACINGS,
+    max_spacings: float = MAX_SPACINGS,
+    name: str = "atlas",
+    labels: np.ndarray | None = None,
+) -> SurfaceAnchors:
     """Anchor ``landmarks`` to the surface (``points`` (n, 3), ``faces`` (m, 3)).
 
     ``labels`` (n,) int, keyword-only: the surface's labels, for each landmark's anchoring
@@ -195,8 +214,10 @@ def attach_landmarks(points: np.ndarray, faces: np.ndarray, landmarks: LandmarkS
     notes = []
     if len(landmarks) and not landmarks.defined.all():
         skipped = [lab for lab, ok in zip(landmarks.labels, landmarks.defined) if not ok]
-        notes.append(f"{len(skipped)} landmark(s) of the {name} are not defined and are left out: "
-                     + ", ".join(repr(lab) for lab in skipped[:5]))
+        notes.append(
+            f"{len(skipped)} landmark(s) of the {name} are not defined and are left out: "
+            + ", ".join(repr(lab) for lab in skipped[:5])
+        )
         landmarks = landmarks.only_defined()
     if len(landmarks) == 0:
         raise LandmarkError(f"no landmarks to attach to the {name}")
@@ -208,19 +229,27 @@ def attach_landmarks(points: np.ndarray, faces: np.ndarray, landmarks: LandmarkS
         raise LandmarkError(
             f"landmark {landmarks.labels[i]!r} is {dist[i]:.4g} from the {name} surface "
             f"({dist[i] / spacing:.0f} vertex spacings): not a landmark of this mesh (wrong file or "
-            f"coordinate system?)")
+            f"coordinate system?)"
+        )
     warn = np.flatnonzero(dist > warn_spacings * spacing)
     if len(warn):
         names = ", ".join(f"{landmarks.labels[i]!r} ({dist[i]:.3g})" for i in warn[:5])
-        notes.append(f"{len(warn)} landmark(s) more than {warn_spacings:g} vertex spacings from the {name} "
-                     f"surface: {names}")
+        notes.append(
+            f"{len(warn)} landmark(s) more than {warn_spacings:g} vertex spacings from the {name} "
+            f"surface: {names}"
+        )
     bary = barycentric(pts, faces, tri, closest)
-    bones = () if labels is None else anchoring_bones(pts, faces, labels, tri, closest, BONE_SPACINGS * spacing)
+    bones = (
+        ()
+        if labels is None
+        else anchoring_bones(pts, faces, labels, tri, closest, BONE_SPACINGS * spacing)
+    )
     return SurfaceAnchors(landmarks, tri, bary, dist, float(spacing), tuple(notes), bones)
 
 
-def atlas_anchors(atlas, atlas_path=None, landmarks_path=None, *, name: str | None = None
-                  ) -> SurfaceAnchors | None:
+def atlas_anchors(
+    atlas, atlas_path=None, landmarks_path=None, *, name: str | None = None
+) -> SurfaceAnchors | None:
     """The landmarks of an atlas, anchored to it: ``landmarks_path`` if given, else the
     ``<atlas stem>.mrk.json`` beside ``atlas_path`` if there is one, else None.
 
@@ -236,6 +265,10 @@ def atlas_anchors(atlas, atlas_path=None, landmarks_path=None, *, name: str | No
         path = landmark_sidecar(atlas_path)
     if path is None:
         return None
-    return attach_landmarks(atlas.points, atlas.faces, read_landmarks(path),
-                            name=name or (f"atlas {atlas_path}" if atlas_path else "atlas"),
-                            labels=atlas.labels if atlas.has_labels else None)
+    return attach_landmarks(
+        atlas.points,
+        atlas.faces,
+        read_landmarks(path),
+        name=name or (f"atlas {atlas_path}" if atlas_path else "atlas"),
+        labels=atlas.labels if atlas.has_labels else None,
+    )

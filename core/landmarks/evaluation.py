@@ -57,10 +57,18 @@ class LandmarkErrors:
         return float(self.errors.max())
 
     def summary(self) -> dict:
-        return {"n": len(self.errors), "matched_by": self.matched_by, "mean": self.mean, "median": self.median,
-                "p90": self.p90, "max": self.max, "unmatched_pred": list(self.unmatched_pred),
-                "unmatched_truth": list(self.unmatched_truth), "missing_skipped": len(self.missing),
-                "missing": list(self.missing)}
+        return {
+            "n": len(self.errors),
+            "matched_by": self.matched_by,
+            "mean": self.mean,
+            "median": self.median,
+            "p90": self.p90,
+            "max": self.max,
+            "unmatched_pred": list(self.unmatched_pred),
+            "unmatched_truth": list(self.unmatched_truth),
+            "missing_skipped": len(self.missing),
+            "missing": list(self.missing),
+        }
 
 
 def _usable_labels(s: LandmarkSet) -> bool:
@@ -86,18 +94,28 @@ def evaluate_landmarks(pred: LandmarkSet, truth: LandmarkSet) -> LandmarkErrors:
         p_idx = {lab: i for i, lab in enumerate(pred.labels)}
         t_idx = {lab: i for i, lab in enumerate(truth.labels)}
         shared = [lab for lab in truth.labels if lab in p_idx]
-        missing = tuple(n for n in shared if not (pred.defined[p_idx[n]] and truth.defined[t_idx[n]]))
+        missing = tuple(
+            n for n in shared if not (pred.defined[p_idx[n]] and truth.defined[t_idx[n]])
+        )
         names = tuple(n for n in shared if n not in missing)
         _check_left(names, missing)
         ti = np.array([t_idx[n] for n in names])
         pi = np.array([p_idx[n] for n in names])
         vec = pred.points[pi] - truth.points[ti]
-        return LandmarkErrors(names, np.linalg.norm(vec, axis=1), "label",
-                              tuple(lab for lab in pred.labels if lab not in t_idx),
-                              tuple(lab for lab in truth.labels if lab not in p_idx), vec, missing)
+        return LandmarkErrors(
+            names,
+            np.linalg.norm(vec, axis=1),
+            "label",
+            tuple(lab for lab in pred.labels if lab not in t_idx),
+            tuple(lab for lab in truth.labels if lab not in p_idx),
+            vec,
+            missing,
+        )
     if len(pred) != len(truth):
-        raise LandmarkError(f"cannot match landmarks: no shared labels and {len(pred)} predicted vs "
-                            f"{len(truth)} true points")
+        raise LandmarkError(
+            f"cannot match landmarks: no shared labels and {len(pred)} predicted vs "
+            f"{len(truth)} true points"
+        )
     labels = tuple(lab or str(i + 1) for i, lab in enumerate(truth.labels))
     keep = pred.defined & truth.defined
     missing = tuple(lab for lab, ok in zip(labels, keep) if not ok)
@@ -109,4 +127,6 @@ def evaluate_landmarks(pred: LandmarkSet, truth: LandmarkSet) -> LandmarkErrors:
 
 def _check_left(names, missing) -> None:
     if not names:
-        raise LandmarkError(f"no landmarks to evaluate: all {len(missing)} matched landmark(s) are missing")
+        raise LandmarkError(
+            f"no landmarks to evaluate: all {len(missing)} matched landmark(s) are missing"
+        )

@@ -50,34 +50,68 @@ class LandmarkRefineParams:
     :class:`~atlasseg.core.errors.ConfigError` naming the key.
     """
 
-    enabled: bool = param_field(True, "refine each transferred landmark by a local fit of the warped "
-                                "atlas patch around it to the patient")
-    radius: float = param_field(0.15, "patch radius around each landmark", "RMS radius of the atlas",
-                                range=(1e-4, 1.0))
-    min_radius_edges: float = param_field(5.0, "the patch radius is at least this many atlas edge lengths "
-                                          "(enough vertices to carry a shape on a coarse atlas)", "edges",
-                                          range=(0.0, 1000.0))
+    enabled: bool = param_field(
+        True,
+        "refine each transferred landmark by a local fit of the warped "
+        "atlas patch around it to the patient",
+    )
+    radius: float = param_field(
+        0.15, "patch radius around each landmark", "RMS radius of the atlas", range=(1e-4, 1.0)
+    )
+    min_radius_edges: float = param_field(
+        5.0,
+        "the patch radius is at least this many atlas edge lengths "
+        "(enough vertices to carry a shape on a coarse atlas)",
+        "edges",
+        range=(0.0, 1000.0),
+    )
     iterations: int = param_field(10, "ICP iterations of each local fit", range=(1, 100))
-    symmetric: float = param_field(1.0, "weight of the patient -> atlas residuals beside the atlas -> "
-                                   "patient ones (0 = one-sided)", range=(0.0, 100.0))
-    point_weight: float = param_field(0.0, "weight of a point-to-point term (closest vertex) beside "
-                                      "point-to-plane; it holds a patch in place, against the slide "
-                                      "the fit is there to find", range=(0.0, 100.0))
-    huber: float = param_field(1.0, "Huber threshold of the residuals", "patient edge lengths",
-                               range=(1e-3, 1e3))
-    min_normal_dot: float = param_field(0.3, "a pair counts only if its normals agree at least this much",
-                                        "cosine", range=(-1.0, 1.0))
-    max_patch_points: int = param_field(400, "patch points per landmark and side at most (evenly "
-                                        "subsampled)", "points", range=(10, 100_000))
-    min_overlap: float = param_field(0.5, "keep the unrefined position when a smaller share of the patch "
-                                     "has a counterpart on the patient (region missing)", "fraction",
-                                     range=(0.0, 1.0))
-    max_shift: float = param_field(1.5, "keep the unrefined position when the fit moves the landmark "
-                                   "farther than this", "patch radii", range=(0.0, 10.0))
+    symmetric: float = param_field(
+        1.0,
+        "weight of the patient -> atlas residuals beside the atlas -> patient ones (0 = one-sided)",
+        range=(0.0, 100.0),
+    )
+    point_weight: float = param_field(
+        0.0,
+        "weight of a point-to-point term (closest vertex) beside "
+        "point-to-plane; it holds a patch in place, against the slide "
+        "the fit is there to find",
+        range=(0.0, 100.0),
+    )
+    huber: float = param_field(
+        1.0, "Huber threshold of the residuals", "patient edge lengths", range=(1e-3, 1e3)
+    )
+    min_normal_dot: float = param_field(
+        0.3,
+        "a pair counts only if its normals agree at least this much",
+        "cosine",
+        range=(-1.0, 1.0),
+    )
+    max_patch_points: int = param_field(
+        400,
+        "patch points per landmark and side at most (evenly subsampled)",
+        "points",
+        range=(10, 100_000),
+    )
+    min_overlap: float = param_field(
+        0.5,
+        "keep the unrefined position when a smaller share of the patch "
+        "has a counterpart on the patient (region missing)",
+        "fraction",
+        range=(0.0, 1.0),
+    )
+    max_shift: float = param_field(
+        1.5,
+        "keep the unrefined position when the fit moves the landmark farther than this",
+        "patch radii",
+        range=(0.0, 10.0),
+    )
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
-            raise ConfigError(f"landmark refine enabled must be true or false, got {self.enabled!r}")
+            raise ConfigError(
+                f"landmark refine enabled must be true or false, got {self.enabled!r}"
+            )
         check_fields(self, "landmark refine ")
 
 
@@ -111,9 +145,14 @@ class LandmarkRefinement:
 
     def to_dict(self) -> dict:
         k = len(self.shift)
-        return {"applied": True, "refined": int(self.refined.sum()), "of": k, "radius": float(self.radius),
-                "mean_shift": float(self.shift.mean()) if k else 0.0,
-                "max_shift": float(self.shift.max()) if k else 0.0}
+        return {
+            "applied": True,
+            "refined": int(self.refined.sum()),
+            "of": k,
+            "radius": float(self.radius),
+            "mean_shift": float(self.shift.mean()) if k else 0.0,
+            "max_shift": float(self.shift.max()) if k else 0.0,
+        }
 
 
 def _group_sum(values: np.ndarray, owner: np.ndarray, k: int) -> np.ndarray:
@@ -125,8 +164,9 @@ def _group_sum(values: np.ndarray, owner: np.ndarray, k: int) -> np.ndarray:
     return np.asarray(g @ values.reshape(m, -1)).reshape((k,) + values.shape[1:])
 
 
-def _ball(tree: cKDTree, centers: np.ndarray, r: float, normals: np.ndarray, facing: np.ndarray,
-          cap: int) -> tuple[np.ndarray, np.ndarray]:
+def _ball(
+    tree: cKDTree, centers: np.ndarray, r: float, normals: np.ndarray, facing: np.ndarray, cap: int
+) -> tuple[np.ndarray, np.ndarray]:
     """(owner, index) of the tree points within ``r`` of each centre whose normal faces as
     ``facing`` (k, 3), at most ``cap`` per centre (evenly strided, deterministic)."""
     owners, idxs = [], []
@@ -170,12 +210,18 @@ def _huber(res: np.ndarray, s: float) -> np.ndarray:
     return np.where(a <= s, 1.0, s / np.maximum(a, 1e-300))
 
 
-def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atlas_faces: np.ndarray,
-                     patient_points: np.ndarray, patient_faces: np.ndarray,
-                     params: LandmarkRefineParams = LandmarkRefineParams(), *,
-                     normals: np.ndarray | None = None,
-                     patient_normals: np.ndarray | None = None,
-                     patient_tree=None) -> LandmarkRefinement:
+def refine_landmarks(
+    positions: np.ndarray,
+    warped_atlas_points: np.ndarray,
+    atlas_faces: np.ndarray,
+    patient_points: np.ndarray,
+    patient_faces: np.ndarray,
+    params: LandmarkRefineParams = LandmarkRefineParams(),
+    *,
+    normals: np.ndarray | None = None,
+    patient_normals: np.ndarray | None = None,
+    patient_tree=None,
+) -> LandmarkRefinement:
     """Refine landmarks on the warped atlas by a local fit of the atlas around each one.
 
     See the module docstring. Per landmark ``L``, the warped atlas vertices within
@@ -218,8 +264,18 @@ def refine_landmarks(positions: np.ndarray, warped_atlas_points: np.ndarray, atl
     unrefined = LandmarkRefinement(pos.copy(), np.zeros(k), np.zeros(k, dtype=bool), np.zeros(k), r)
     if not params.enabled or k == 0 or r <= 0 or len(P) < 3:
         return unrefined
-    fit = _local_problem(pos, W, atlas_faces, P, patient_faces, params, r, normals=normals,
-                         patient_normals=patient_normals, patient_tree=patient_tree)
+    fit = _local_problem(
+        pos,
+        W,
+        atlas_faces,
+        P,
+        patient_faces,
+        params,
+        r,
+        normals=normals,
+        patient_normals=patient_normals,
+        patient_tree=patient_tree,
+    )
     if fit is None:
         return unrefined
     R, t = _fit_motions(fit)
@@ -269,16 +325,28 @@ def _patch_radius(W: np.ndarray, atlas_faces: np.ndarray, params: LandmarkRefine
     return max(params.radius * rms, params.min_radius_edges * median_edge_length(W, atlas_faces))
 
 
-def _surface_normals(W: np.ndarray, atlas_faces: np.ndarray, P: np.ndarray, patient_faces: np.ndarray,
-                     patient_normals, patient_tree):
+def _surface_normals(
+    W: np.ndarray,
+    atlas_faces: np.ndarray,
+    P: np.ndarray,
+    patient_faces: np.ndarray,
+    patient_normals,
+    patient_tree,
+):
     """(atlas vertex normals (n_atlas, 3), patient vertex normals (n_patient, 3) wound as the
     atlas's, KD-tree of ``P``, KD-tree of ``W``); a given tree is checked by its size."""
     na = vertex_normals(W, atlas_faces)
-    npn = (vertex_normals(P, patient_faces) if patient_normals is None
-           else check_normals(patient_normals, P, "patient normals", "patient point", error=LandmarkError))
+    npn = (
+        vertex_normals(P, patient_faces)
+        if patient_normals is None
+        else check_normals(
+            patient_normals, P, "patient normals", "patient point", error=LandmarkError
+        )
+    )
     if patient_tree is not None and patient_tree.n != len(P):
-        raise LandmarkError(f"the given patient KD-tree holds {patient_tree.n} points, the "
-                            f"patient {len(P)}")
+        raise LandmarkError(
+            f"the given patient KD-tree holds {patient_tree.n} points, the patient {len(P)}"
+        )
     ptree, atree = patient_tree or surface_tree(P), surface_tree(W)
     sample = np.arange(0, len(W), max(1, len(W) // 2000))
     if np.median((na[sample] * npn[ptree.query(W[sample])[1]]).sum(axis=1)) < 0:
@@ -295,13 +363,24 @@ def _landmark_normals(pos: np.ndarray, normals, na: np.ndarray, atree: cKDTree) 
     return nl / np.maximum(np.linalg.norm(nl, axis=1, keepdims=True), 1e-300)
 
 
-def _local_problem(pos: np.ndarray, W: np.ndarray, atlas_faces: np.ndarray, P: np.ndarray,
-                   patient_faces: np.ndarray, params: LandmarkRefineParams, r: float, *, normals,
-                   patient_normals, patient_tree) -> _LocalFit | None:
+def _local_problem(
+    pos: np.ndarray,
+    W: np.ndarray,
+    atlas_faces: np.ndarray,
+    P: np.ndarray,
+    patient_faces: np.ndarray,
+    params: LandmarkRefineParams,
+    r: float,
+    *,
+    normals,
+    patient_normals,
+    patient_tree,
+) -> _LocalFit | None:
     """The atlas patch of every landmark and what the fits need; None when no patch has a
     point."""
-    na, npn, ptree, atree = _surface_normals(W, atlas_faces, P, patient_faces, patient_normals,
-                                             patient_tree)
+    na, npn, ptree, atree = _surface_normals(
+        W, atlas_faces, P, patient_faces, patient_normals, patient_tree
+    )
     spacing = median_edge_length(P, patient_faces) or r / 10.0
     nl = _landmark_normals(pos, normals, na, atree)
     owner, idx = _ball(atree, pos, r, na, nl, params.max_patch_points)
@@ -309,8 +388,9 @@ def _local_problem(pos: np.ndarray, W: np.ndarray, atlas_faces: np.ndarray, P: n
         return None
     X0 = W[idx] - pos[owner]
     wg = np.exp(-0.5 * (np.linalg.norm(X0, axis=1) / (0.5 * r)) ** 2)
-    return _LocalFit(pos, nl, P, npn, ptree, owner, X0, na[idx], wg, r, params.huber * spacing,
-                     spacing, params)
+    return _LocalFit(
+        pos, nl, P, npn, ptree, owner, X0, na[idx], wg, r, params.huber * spacing, spacing, params
+    )
 
 
 def _atlas_side(fit: _LocalFit, Xc: np.ndarray, N: np.ndarray, t: np.ndarray):
@@ -327,15 +407,24 @@ def _atlas_side(fit: _LocalFit, Xc: np.ndarray, N: np.ndarray, t: np.ndarray):
     g = -J * (w * res)[:, None]
     if fit.params.point_weight > 0:
         eye = np.eye(3)
-        Jp = np.concatenate([-_skew(Xc), np.broadcast_to(eye, (len(Xc), 3, 3))], axis=2)  # (m, 3, 6)
+        Jp = np.concatenate(
+            [-_skew(Xc), np.broadcast_to(eye, (len(Xc), 3, 3))], axis=2
+        )  # (m, 3, 6)
         wp = fit.params.point_weight * w
         H = H + np.einsum("mri,mrj,m->mij", Jp, Jp, wp)
         g = g - np.einsum("mri,mr,m->mi", Jp, Xc - q, wp)
     return _group_sum(H, owner, k), _group_sum(g, owner, k), w
 
 
-def _patient_side(fit: _LocalFit, R: np.ndarray, t: np.ndarray, Xc: np.ndarray, N: np.ndarray,
-                  HH: np.ndarray, gg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _patient_side(
+    fit: _LocalFit,
+    R: np.ndarray,
+    t: np.ndarray,
+    Xc: np.ndarray,
+    N: np.ndarray,
+    HH: np.ndarray,
+    gg: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """``HH`` (k, 6, 6) and ``gg`` (k, 6) plus the patient patch -> atlas patch terms (weight
     ``params.symmetric``) under the motions ``R`` (k, 3, 3), ``t`` (k, 3), given the rotated
     lever arms ``Xc`` (m, 3) and normals ``N`` (m, 3) of the atlas patch."""
@@ -357,8 +446,13 @@ def _patient_side(fit: _LocalFit, R: np.ndarray, t: np.ndarray, Xc: np.ndarray, 
     Xm, nm = Xc[jj], N[jj]
     res2 = ((Xm - Y) * nm).sum(axis=1)
     wy = np.exp(-0.5 * (np.linalg.norm(Y, axis=1) / (0.5 * r)) ** 2)
-    w2 = (fit.params.symmetric * _huber(res2, fit.huber)
-          * ((nm * npn[pidx]).sum(axis=1) > fit.params.min_normal_dot) * wy * same)
+    w2 = (
+        fit.params.symmetric
+        * _huber(res2, fit.huber)
+        * ((nm * npn[pidx]).sum(axis=1) > fit.params.min_normal_dot)
+        * wy
+        * same
+    )
     J2 = np.concatenate([np.cross(Xm, nm), nm], axis=1)
     HH += _group_sum(J2[:, :, None] * J2[:, None, :] * w2[:, None, None], po, k)
     gg += _group_sum(-J2 * (w2 * res2)[:, None], po, k)
@@ -398,14 +492,20 @@ def _accept(fit: _LocalFit, R: np.ndarray, t: np.ndarray) -> LandmarkRefinement:
     Xc = np.einsum("mij,mj->mi", R[owner], fit.lever)
     N = np.einsum("mij,mj->mi", R[owner], fit.normals)
     d, j = fit.patient_tree.query(Xc + t[owner] + fit.pos[owner])
-    hit = ((d <= 3.0 * fit.huber + 2.0 * fit.spacing)
-           & ((N * fit.patient_normals[j]).sum(axis=1) > fit.params.min_normal_dot))
+    hit = (d <= 3.0 * fit.huber + 2.0 * fit.spacing) & (
+        (N * fit.patient_normals[j]).sum(axis=1) > fit.params.min_normal_dot
+    )
     overlap = np.bincount(owner, weights=wg * hit, minlength=k) / np.maximum(
-        np.bincount(owner, weights=wg, minlength=k), 1e-300)
+        np.bincount(owner, weights=wg, minlength=k), 1e-300
+    )
     count = np.bincount(owner, minlength=k)
     move = np.linalg.norm(t, axis=1)
-    ok = ((count >= 6) & (overlap >= fit.params.min_overlap) & (move <= fit.params.max_shift * fit.r)
-          & np.isfinite(move))
+    ok = (
+        (count >= 6)
+        & (overlap >= fit.params.min_overlap)
+        & (move <= fit.params.max_shift * fit.r)
+        & np.isfinite(move)
+    )
     out = fit.pos.copy()
     out[ok] += t[ok]
     return LandmarkRefinement(out, np.where(ok, move, 0.0), ok, overlap, fit.r)

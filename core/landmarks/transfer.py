@@ -82,7 +82,9 @@ class LandmarkTransfer:
     @property
     def missing(self) -> tuple[str, ...]:
         """The labels of the ``missing`` landmarks, in order."""
-        return tuple(lab for lab, ok in zip(self.landmarks.labels, self.landmarks.defined) if not ok)
+        return tuple(
+            lab for lab, ok in zip(self.landmarks.labels, self.landmarks.defined) if not ok
+        )
 
     def without_bones(self, absent, names=None) -> LandmarkTransfer:
         """The landmarks with an anchoring bone among ``absent`` (label ids) made ``missing``.
@@ -101,21 +103,28 @@ class LandmarkTransfer:
                 why = f"anchoring bone absent on the patient: {named}"
                 status[i] = "missing"
                 reasons[i] = f"{reasons[i]}; {why}" if reasons[i] else why
-        return replace(self, landmarks=self.landmarks.with_status(tuple(status)), reasons=tuple(reasons))
+        return replace(
+            self, landmarks=self.landmarks.with_status(tuple(status)), reasons=tuple(reasons)
+        )
 
     def note(self) -> str:
         """One line naming the ``missing`` landmarks and why ("" when none is)."""
         gone = np.flatnonzero(~self.landmarks.defined)
         if not len(gone):
             return ""
-        items = "; ".join(f"{self.landmarks.labels[i]} ({self.reasons[i] or 'not defined'})" for i in gone)
+        items = "; ".join(
+            f"{self.landmarks.labels[i]} ({self.reasons[i] or 'not defined'})" for i in gone
+        )
         return f"{len(gone)} of {len(self.landmarks)} landmarks not placed (written as 'missing'): {items}"
 
     def rows(self) -> list[dict]:
         out = []
         for i, label in enumerate(self.landmarks.labels):
-            row = {"label": label, "position": [float(v) for v in self.landmarks.points[i]],
-                   "projection_distance": float(self.projection_distance[i])}
+            row = {
+                "label": label,
+                "position": [float(v) for v in self.landmarks.points[i]],
+                "projection_distance": float(self.projection_distance[i]),
+            }
             if self.spread is not None:
                 row["spread"] = float(self.spread[i])
             if self.refine_shift is not None:
@@ -127,23 +136,36 @@ class LandmarkTransfer:
         return out
 
     def to_dict(self) -> dict:
-        d = {"landmarks": len(self.landmarks), "coordinate_system": self.landmarks.coordinate_system,
-             "mean_projection_distance": float(self.projection_distance.mean()),
-             "max_projection_distance": float(self.projection_distance.max()),
-             "defined": int(self.landmarks.defined.sum()),
-             "missing": [{"label": self.landmarks.labels[i], "reason": self.reasons[i]}
-                         for i in np.flatnonzero(~self.landmarks.defined)],
-             "per_landmark": self.rows()}
+        d = {
+            "landmarks": len(self.landmarks),
+            "coordinate_system": self.landmarks.coordinate_system,
+            "mean_projection_distance": float(self.projection_distance.mean()),
+            "max_projection_distance": float(self.projection_distance.max()),
+            "defined": int(self.landmarks.defined.sum()),
+            "missing": [
+                {"label": self.landmarks.labels[i], "reason": self.reasons[i]}
+                for i in np.flatnonzero(~self.landmarks.defined)
+            ],
+            "per_landmark": self.rows(),
+        }
         if self.spread is not None:
             d["mean_spread"] = float(self.spread.mean())
         d.update(self.extra)
         return d
 
 
-def project_landmarks(landmarks: LandmarkSet, positions: np.ndarray, patient_points: np.ndarray,
-                      patient_faces: np.ndarray, *, spread: np.ndarray | None = None,
-                      extra: dict | None = None, refine_shift: np.ndarray | None = None,
-                      bones: tuple = (), max_spacings: float = OFF_SURFACE_SPACINGS) -> LandmarkTransfer:
+def project_landmarks(
+    landmarks: LandmarkSet,
+    positions: np.ndarray,
+    patient_points: np.ndarray,
+    patient_faces: np.ndarray,
+    *,
+    spread: np.ndarray | None = None,
+    extra: dict | None = None,
+    refine_shift: np.ndarray | None = None,
+    bones: tuple = (),
+    max_spacings: float = OFF_SURFACE_SPACINGS,
+) -> LandmarkTransfer:
     """Put ``positions`` (k, 3) onto the patient surface (``patient_points`` (n, 3),
     ``patient_faces`` (m, 3)) by closest point.
 
@@ -156,17 +178,36 @@ def project_landmarks(landmarks: LandmarkSet, positions: np.ndarray, patient_poi
     spacing = median_edge_length(patient_points, patient_faces) or 1.0
     far = dist > max_spacings * spacing
     status = tuple("missing" if f else s for f, s in zip(far, landmarks.status))
-    reasons = tuple(f"{d:.3g} from the patient surface ({d / spacing:.1f} vertex spacings, more than "
-                    f"{max_spacings:g}): no surface of it there" if f else "" for f, d in zip(far, dist))
-    return LandmarkTransfer(landmarks.with_points(closest).with_status(status), positions, dist, spread,
-                            dict(extra or {}), refine_shift, reasons, tuple(bones))
+    reasons = tuple(
+        f"{d:.3g} from the patient surface ({d / spacing:.1f} vertex spacings, more than "
+        f"{max_spacings:g}): no surface of it there"
+        if f
+        else ""
+        for f, d in zip(far, dist)
+    )
+    return LandmarkTransfer(
+        landmarks.with_points(closest).with_status(status),
+        positions,
+        dist,
+        spread,
+        dict(extra or {}),
+        refine_shift,
+        reasons,
+        tuple(bones),
+    )
 
 
-def transfer_landmarks(anchors: SurfaceAnchors, warped_atlas_points: np.ndarray, atlas_faces: np.ndarray,
-                       patient_points: np.ndarray, patient_faces: np.ndarray, *,
-                       refine: LandmarkRefineParams | None = LandmarkRefineParams(),
-                       patient_normals: np.ndarray | None = None,
-                       patient_tree=None) -> LandmarkTransfer:
+def transfer_landmarks(
+    anchors: SurfaceAnchors,
+    warped_atlas_points: np.ndarray,
+    atlas_faces: np.ndarray,
+    patient_points: np.ndarray,
+    patient_faces: np.ndarray,
+    *,
+    refine: LandmarkRefineParams | None = LandmarkRefineParams(),
+    patient_normals: np.ndarray | None = None,
+    patient_tree=None,
+) -> LandmarkTransfer:
     """Carry anchored atlas landmarks through the warp onto the patient.
 
     Parameters
@@ -189,13 +230,34 @@ def transfer_landmarks(anchors: SurfaceAnchors, warped_atlas_points: np.ndarray,
     """
     warped = anchors.positions(warped_atlas_points, atlas_faces)
     if refine is None or not refine.enabled:
-        return project_landmarks(anchors.landmarks, warped, patient_points, patient_faces,
-                                 extra={"refinement": {"applied": False}}, bones=anchors.bones)
-    ref = refine_landmarks(warped, warped_atlas_points, atlas_faces, patient_points, patient_faces, refine,
-                           normals=anchors.normals(warped_atlas_points, atlas_faces),
-                           patient_normals=patient_normals, patient_tree=patient_tree)
-    return project_landmarks(anchors.landmarks, ref.positions, patient_points, patient_faces,
-                             extra={"refinement": ref.to_dict()}, refine_shift=ref.shift, bones=anchors.bones)
+        return project_landmarks(
+            anchors.landmarks,
+            warped,
+            patient_points,
+            patient_faces,
+            extra={"refinement": {"applied": False}},
+            bones=anchors.bones,
+        )
+    ref = refine_landmarks(
+        warped,
+        warped_atlas_points,
+        atlas_faces,
+        patient_points,
+        patient_faces,
+        refine,
+        normals=anchors.normals(warped_atlas_points, atlas_faces),
+        patient_normals=patient_normals,
+        patient_tree=patient_tree,
+    )
+    return project_landmarks(
+        anchors.landmarks,
+        ref.positions,
+        patient_points,
+        patient_faces,
+        extra={"refinement": ref.to_dict()},
+        refine_shift=ref.shift,
+        bones=anchors.bones,
+    )
 
 
 def landmarks_output_path(output):

@@ -45,15 +45,19 @@ def base_mesh() -> LabelledMesh:
     s = pv.Icosphere(nsub=2, radius=10.0)
     pts = np.asarray(s.points, dtype=np.float64)
     labels = (pts[:, 2] > 0).astype(np.int32) + 1
-    table = LabelTable((Label(1, "lower bone", (200, 10, 10)), Label(2, "upper bone", (10, 200, 10))))
+    table = LabelTable(
+        (Label(1, "lower bone", (200, 10, 10)), Label(2, "upper bone", (10, 200, 10)))
+    )
     return LabelledMesh(pts, s.faces.reshape(-1, 4)[:, 1:], labels, table)
 
 
 def _write_base(mesh: LabelledMesh, path: Path) -> None:
     """Write ``mesh`` in the format of ``path``: our writers, text formats by hand (OBJ)."""
     if path.suffix == ".obj":
-        path.write_text("".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in mesh.points.tolist())
-                        + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in mesh.faces.tolist()))
+        path.write_text(
+            "".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in mesh.points.tolist())
+            + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in mesh.faces.tolist())
+        )
     else:
         write_mesh(mesh, path, color_table=False)
 
@@ -134,7 +138,9 @@ def _mesh_cases(folder: Path, mesh: LabelledMesh) -> list[Case]:
 
         add("valid", data, False)
         for cut in CUTS:
-            add(f"cut{int(cut * 100):02d}", data[: int(len(data) * cut)], ext != ".obj" or cut < 0.1)
+            add(
+                f"cut{int(cut * 100):02d}", data[: int(len(data) * cut)], ext != ".obj" or cut < 0.1
+            )
         for seed in FLIP_SEEDS:
             add(f"flip{seed}", _flip(data, seed), False)
         add("huge", _huge(ext, data), True)
@@ -196,8 +202,14 @@ def _markup_cases(folder: Path, mesh: LabelledMesh) -> list[Case]:
             "cut50": (data[: len(data) // 2], ext == ".mrk.json"),
             "flip0": (_flip(data, 0), False),
             "flip1": (_flip(data, 1), False),
-            "nul": (data.replace(b"point 2", b"poi\\u0000nt" if ext == ".mrk.json" else b"poi\x00nt"), True),
-            "tab": (data.replace(b"point 3", b"poi\\tnt" if ext == ".mrk.json" else b"poi\tnt"), True),
+            "nul": (
+                data.replace(b"point 2", b"poi\\u0000nt" if ext == ".mrk.json" else b"poi\x00nt"),
+                True,
+            ),
+            "tab": (
+                data.replace(b"point 3", b"poi\\tnt" if ext == ".mrk.json" else b"poi\tnt"),
+                True,
+            ),
             "nan": (_nan_landmark(ext, data), True),
         }
         if ext == ".mrk.json":
@@ -208,7 +220,9 @@ def _markup_cases(folder: Path, mesh: LabelledMesh) -> list[Case]:
         for name, (content, strict) in variants.items():
             path = folder / f"{stem}-{name}{ext}"
             path.write_bytes(content)
-            cases.append(Case(f"{stem}-{name}", path, ("evaluate-landmarks", str(path), str(path)), strict))
+            cases.append(
+                Case(f"{stem}-{name}", path, ("evaluate-landmarks", str(path), str(path)), strict)
+            )
     return cases
 
 

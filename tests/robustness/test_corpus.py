@@ -17,7 +17,16 @@ from tests.robustness.corpus import build_corpus
 
 TIMEOUT_S = 60
 #: the cases of the fast part
-FAST = {"stl-cut50", "ply-names", "off-nan", "vtk-cut97", "vtp-names", "ctbl-nul", "mrk-deep", "fcsv-nul"}
+FAST = {
+    "stl-cut50",
+    "ply-names",
+    "off-nan",
+    "vtk-cut97",
+    "vtp-names",
+    "ctbl-nul",
+    "mrk-deep",
+    "fcsv-nul",
+}
 
 
 @pytest.fixture(scope="module")
@@ -39,12 +48,20 @@ ALL = _names()
 def run_case(case) -> None:
     env = dict(os.environ, PYTHONFAULTHANDLER="1")
     try:
-        proc = subprocess.run([sys.executable, "-m", "atlasseg.core.cli", *case.args], capture_output=True,
-                              text=True, errors="replace", timeout=TIMEOUT_S, env=env)
+        proc = subprocess.run(
+            [sys.executable, "-m", "atlasseg.core.cli", *case.args],
+            capture_output=True,
+            text=True,
+            errors="replace",
+            timeout=TIMEOUT_S,
+            env=env,
+        )
     except subprocess.TimeoutExpired:
         pytest.fail(f"{case.name}: hung (no exit within {TIMEOUT_S} s)")
     err = proc.stderr.strip().splitlines()
-    assert proc.returncode >= 0, f"{case.name}: killed by signal {-proc.returncode}: {proc.stderr[-2000:]}"
+    assert proc.returncode >= 0, (
+        f"{case.name}: killed by signal {-proc.returncode}: {proc.stderr[-2000:]}"
+    )
     assert "Traceback" not in proc.stderr, f"{case.name}: traceback:\n{proc.stderr[-3000:]}"
     assert proc.returncode in (0, 2), f"{case.name}: exit {proc.returncode}: {proc.stderr[-2000:]}"
     if proc.returncode == 2:

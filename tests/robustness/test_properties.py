@@ -23,12 +23,22 @@ from atlasseg.core.io.markups import LandmarkSet, read_landmarks
 from atlasseg.core.mesh import LabelledMesh, name_problem
 from tests.robustness.corpus import MESH_FORMATS, _write_base, base_mesh
 
-SETTINGS = settings(derandomize=True, database=None, deadline=None, max_examples=25,
-                    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+SETTINGS = settings(
+    derandomize=True,
+    database=None,
+    deadline=None,
+    max_examples=25,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 #: what a file of each format starts with, so random bytes get past the magic check
-MAGIC = {".stl": b"solid x\nfacet normal 0 0 0\n", ".ply": b"ply\nformat ascii 1.0\n", ".obj": b"v ",
-         ".off": b"OFF\n", ".vtk": b"# vtk DataFile Version 5.1\nx\nASCII\nDATASET POLYDATA\n",
-         ".vtp": b'<?xml version="1.0"?>\n<VTKFile type="PolyData">'}
+MAGIC = {
+    ".stl": b"solid x\nfacet normal 0 0 0\n",
+    ".ply": b"ply\nformat ascii 1.0\n",
+    ".obj": b"v ",
+    ".off": b"OFF\n",
+    ".vtk": b"# vtk DataFile Version 5.1\nx\nASCII\nDATASET POLYDATA\n",
+    ".vtp": b'<?xml version="1.0"?>\n<VTKFile type="PolyData">',
+}
 _BASES: dict[str, bytes] = {}
 
 
@@ -141,16 +151,26 @@ class _Section:
     note: str = param_field("", "free text")
 
 
-_ANY = st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**6),
-                 st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=6),
-                 st.lists(st.one_of(st.integers(-20, 20), st.floats(-2, 2), st.booleans()), max_size=4))
+_ANY = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(10**6), 10**6),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=6),
+    st.lists(st.one_of(st.integers(-20, 20), st.floats(-2, 2), st.booleans()), max_size=4),
+)
 
 
 def _valid(name: str, value) -> bool:
     def number(v, lo, hi, integer):
-        return (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                and (not integer or float(v).is_integer()) and (lo is None or v >= lo)
-                and (hi is None or v <= hi))
+        return (
+            isinstance(v, (int, float))
+            and not isinstance(v, bool)
+            and math.isfinite(v)
+            and (not integer or float(v).is_integer())
+            and (lo is None or v >= lo)
+            and (hi is None or v <= hi)
+        )
 
     if name == "count":
         return number(value, 1, 100, True)
@@ -158,8 +178,11 @@ def _valid(name: str, value) -> bool:
         return number(value, 0.0, None, False)
     if name in ("ratios", "levels"):
         lo, hi, integer = (0.0, 1.0, False) if name == "ratios" else (1, 8, True)
-        return (isinstance(value, (list, tuple)) and len(value) > 0
-                and all(number(v, lo, hi, integer) for v in value))
+        return (
+            isinstance(value, (list, tuple))
+            and len(value) > 0
+            and all(number(v, lo, hi, integer) for v in value)
+        )
     if name == "mode":
         return value in ("fast", "exact")
     if name == "limit":
@@ -168,7 +191,10 @@ def _valid(name: str, value) -> bool:
 
 
 @SETTINGS
-@given(name=st.sampled_from(["count", "scale", "ratios", "levels", "mode", "limit", "note"]), value=_ANY)
+@given(
+    name=st.sampled_from(["count", "scale", "ratios", "levels", "mode", "limit", "note"]),
+    value=_ANY,
+)
 def test_check_fields_accepts_exactly_the_values_in_the_metadata(name, value):
     obj = _Section()
     setattr(obj, name, value)

@@ -125,8 +125,13 @@ class ElasticTarget:
     message: str = ""
 
 
-def prepare_target(target_points, target_faces=None, target_normals=None, *,
-                   params: ElasticParams = ElasticParams()) -> ElasticTarget:
+def prepare_target(
+    target_points,
+    target_faces=None,
+    target_normals=None,
+    *,
+    params: ElasticParams = ElasticParams(),
+) -> ElasticTarget:
     """The patient's normals (smoothed over ``matching.normal_passes`` one-rings for the
     point-to-plane fit), subset and KD-tree, for :func:`iter_register_elastic`'s ``target``.
 
@@ -144,17 +149,22 @@ def prepare_target(target_points, target_faces=None, target_normals=None, *,
     tf = checked_faces(target_faces, n_input, "target faces")
     tgt_n = None
     if tf is not None:
-        tgt_n = (vertex_normals(tgt, tf) if target_normals is None
-                 else check_normals(target_normals, tgt, "target normals", "target point",
-                                    error=RegistrationError))
+        tgt_n = (
+            vertex_normals(tgt, tf)
+            if target_normals is None
+            else check_normals(
+                target_normals, tgt, "target normals", "target point", error=RegistrationError
+            )
+        )
     if tgt_n is not None and int(p.solver_iterations) > 0:
         # the patient is noisy: one-ring vertex normals tilt by its noise, and the
         # point-to-plane metric trusts them, so average them over their neighbourhood
         tgt_n = smooth_normals(tgt_n, tf, p.matching.normal_passes)
     message = ""
     if n_input > int(p.matching.max_target_points):
-        keep = subsample(n_input, int(p.matching.max_target_points),
-                          np.random.default_rng(p.seed + 1))
+        keep = subsample(
+            n_input, int(p.matching.max_target_points), np.random.default_rng(p.seed + 1)
+        )
         message = f"matched on {len(keep)} of the patient's {n_input} vertices"
         tgt = tgt[keep]
         tgt_n = tgt_n[keep] if tgt_n is not None else None
@@ -173,7 +183,9 @@ def control_points(source_points, params: ElasticParams = ElasticParams()) -> np
     a batch, the validation cases and the GUI's re-runs pick them once per atlas (0.12 s
     for 2000 of 60k vertices). The returned array is read-only."""
     src = _check_points(source_points, "source points")
-    k, _, _ = guard_control(min(int(params.n_control), len(src)), params.chunk_size, params.memory_limit_mb)
+    k, _, _ = guard_control(
+        min(int(params.n_control), len(src)), params.chunk_size, params.memory_limit_mb
+    )
     key = (hashlib.blake2b(src.tobytes(), digest_size=16).digest(), src.shape, k, int(params.seed))
     with _CONTROL_LOCK:
         idx = _CONTROL_CACHE.get(key)
@@ -191,9 +203,15 @@ def checked_control(ctrl_idx, n: int, k: int) -> np.ndarray:
     """``ctrl_idx`` as (k',) int64, or :class:`atlasseg.core.errors.RegistrationError` unless
     it holds 1..k distinct integer indices into ``n`` source points."""
     idx = np.asarray(ctrl_idx)
-    if (idx.ndim != 1 or idx.dtype.kind not in "iu" or not 0 < len(idx) <= k
-            or int(idx.min()) < 0 or int(idx.max()) >= n or len(np.unique(idx)) != len(idx)):
-        raise RegistrationError(f"control point indices must be up to {k} distinct indices into "
-                                f"the {n} source points")
+    if (
+        idx.ndim != 1
+        or idx.dtype.kind not in "iu"
+        or not 0 < len(idx) <= k
+        or int(idx.min()) < 0
+        or int(idx.max()) >= n
+        or len(np.unique(idx)) != len(idx)
+    ):
+        raise RegistrationError(
+            f"control point indices must be up to {k} distinct indices into the {n} source points"
+        )
     return idx.astype(np.int64)
-

@@ -39,8 +39,9 @@ def kernel_inplace(r2: np.ndarray, kernel: str) -> np.ndarray:
     return r2
 
 
-def sq_dists(x: np.ndarray, c_t: np.ndarray, out: np.ndarray | None = None,
-             tmp: np.ndarray | None = None) -> np.ndarray:
+def sq_dists(
+    x: np.ndarray, c_t: np.ndarray, out: np.ndarray | None = None, tmp: np.ndarray | None = None
+) -> np.ndarray:
     """(len(x), k) squared distances from differences (no GEMM: exact near 0, and skinny
     GEMMs thread badly in OpenBLAS); ``c_t`` is the (3, k) transposed control set.
     ``out``/``tmp`` are optional (n, k) buffers, reused to avoid page-faulting new memory."""
@@ -77,8 +78,9 @@ def scratch_buffer(size: int, dtype=np.float64, key: str | None = None) -> np.nd
     return buf
 
 
-def kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, consume,
-                   single: bool = False) -> None:
+def kernel_blocks(
+    x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, consume, single: bool = False
+) -> None:
     """Call ``consume(start, U)`` for row blocks of the (n, k) matrix ``U(|x - c_j|)``.
 
     Squared distances come from one small GEMM per block,
@@ -128,7 +130,11 @@ def kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, co
 
 
 def kernel_sum(
-    x: np.ndarray, c: np.ndarray, weights: np.ndarray, kernel: str, chunk_size: int,
+    x: np.ndarray,
+    c: np.ndarray,
+    weights: np.ndarray,
+    kernel: str,
+    chunk_size: int,
     single: bool = False,
 ) -> np.ndarray:
     """``sum_i weights[i] U(|x - c_i|)`` for every row of ``x`` (both centred), in blocks
@@ -174,8 +180,9 @@ class FixedPointWarp:
         def consume(start: int, u: np.ndarray) -> None:
             self.u[start : start + len(u)] = u
 
-        kernel_blocks(points - self.centre, control - self.centre, kernel, chunk_size, consume,
-                       single=True)
+        kernel_blocks(
+            points - self.centre, control - self.centre, kernel, chunk_size, consume, single=True
+        )
 
     def __call__(self, spline) -> np.ndarray:
         """(n, 3) ``spline`` (a :class:`atlasseg.core.registration.elastic.tps.ThinPlateSpline`
@@ -194,8 +201,11 @@ class FixedPointWarp:
             if workers == 1 or self.u.size < 4_000_000:
                 np.matmul(self.u, w, out=part)
             else:
-                list(pool().map(lambda st: np.matmul(self.u[st : st + rows], w, out=part[st : st + rows]),
-                                range(0, len(self.u), rows)))
+                list(
+                    pool().map(
+                        lambda st: np.matmul(self.u[st : st + rows], w, out=part[st : st + rows]),
+                        range(0, len(self.u), rows),
+                    )
+                )
         out += part
         return out
-

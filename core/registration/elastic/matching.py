@@ -143,8 +143,9 @@ class Matches:
     rms: float
 
 
-def match(prob: Problem, cur_s: np.ndarray, kr: int, owner: np.ndarray,
-          p: ElasticParams) -> Matches:
+def match(
+    prob: Problem, cur_s: np.ndarray, kr: int, owner: np.ndarray, p: ElasticParams
+) -> Matches:
     """Symmetric, trimmed, normal-checked correspondences at the warped samples ``cur_s``.
 
     Forward: each warped control point -> its closest patient vertex. Reverse: each
@@ -154,7 +155,9 @@ def match(prob: Problem, cur_s: np.ndarray, kr: int, owner: np.ndarray,
     d_f, j_f = nearest(prob.t_tree, cur_c)
     ok_f = np.ones(kr, dtype=bool)
     if prob.use_normals:
-        ok_f = prob.flip * np.einsum("ij,ij->i", prob.src_n[prob.ctrl_idx[:kr]], prob.tgt_n[j_f]) > 0
+        ok_f = (
+            prob.flip * np.einsum("ij,ij->i", prob.src_n[prob.ctrl_idx[:kr]], prob.tgt_n[j_f]) > 0
+        )
     d_r, j_r = np.zeros(0), np.zeros(0, dtype=np.int64)
     ok_r = np.zeros(0, dtype=bool)
     if p.symmetric:
@@ -162,8 +165,11 @@ def match(prob: Problem, cur_s: np.ndarray, kr: int, owner: np.ndarray,
         d_r, j_r = nearest(cKDTree(cur_s), t_pts)
         ok_r = np.ones(len(t_pts), dtype=bool)
         if prob.use_normals:
-            ok_r = prob.flip * np.einsum("ij,ij->i", prob.src_n[prob.s_idx[j_r]],
-                                         prob.tgt_n[prob.t_idx]) > 0.0
+            ok_r = (
+                prob.flip
+                * np.einsum("ij,ij->i", prob.src_n[prob.s_idx[j_r]], prob.tgt_n[prob.t_idx])
+                > 0.0
+            )
     cut = trim_cutoff(np.concatenate([d_f[ok_f], d_r[ok_r]]), p)
     ok_f &= d_f <= cut
     ok_r &= d_r <= cut
@@ -207,9 +213,17 @@ def plane_terms(k: int, eps: float, hold_at: np.ndarray, terms) -> tuple[np.ndar
     return am / cnt[:, None, None], ay / cnt[:, None]
 
 
-def pcg_point_to_plane(system: TPSSystem, am: np.ndarray, b: np.ndarray, x: np.ndarray,
-                       xq: np.ndarray, wcol: np.ndarray, maxit: int, tol: float = 3e-3,
-                       cx: np.ndarray | None = None):
+def pcg_point_to_plane(
+    system: TPSSystem,
+    am: np.ndarray,
+    b: np.ndarray,
+    x: np.ndarray,
+    xq: np.ndarray,
+    wcol: np.ndarray,
+    maxit: int,
+    tol: float = 3e-3,
+    cx: np.ndarray | None = None,
+):
     """The point-to-plane spline fit: preconditioned CG on ``(lam K + A) x = b``.
 
     ``K`` is the spline's bending matrix on the k control points, ``A`` the per-point 3x3
@@ -245,6 +259,7 @@ def pcg_point_to_plane(system: TPSSystem, am: np.ndarray, b: np.ndarray, x: np.n
         The solution, its ``M x`` and (None unless ``cx`` was given and the control points
         do not all coincide) its system solution.
     """
+
     def amul(v):
         return np.einsum("kij,kj->ki", am, v)
 

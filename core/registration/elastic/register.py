@@ -127,16 +127,20 @@ class ElasticResult:
         }
 
 
-def _prepare(src, p: ElasticParams, source_faces, target: ElasticTarget, messages: list[str],
-             ctrl_idx=None) -> Problem:
+def _prepare(
+    src, p: ElasticParams, source_faces, target: ElasticTarget, messages: list[str], ctrl_idx=None
+) -> Problem:
     """Control points (memory-guarded), samples and normals of the atlas, with the
     patient's side ``target``."""
     rng = np.random.default_rng(p.seed)
     k, chunk, msg = guard_control(min(int(p.n_control), len(src)), p.chunk_size, p.memory_limit_mb)
     if msg:
         messages.append(msg)
-    ctrl_idx = (farthest_point_sampling(src, k, seed=p.seed) if ctrl_idx is None
-                else checked_control(ctrl_idx, len(src), k))
+    ctrl_idx = (
+        farthest_point_sampling(src, k, seed=p.seed)
+        if ctrl_idx is None
+        else checked_control(ctrl_idx, len(src), k)
+    )
     sf = checked_faces(source_faces, len(src), "source faces")
     src_n = vertex_normals(src, sf) if sf is not None else None
     if target.message:
@@ -144,8 +148,18 @@ def _prepare(src, p: ElasticParams, source_faces, target: ElasticTarget, message
     tgt = target.points
     s_idx = np.union1d(subsample(len(src), p.matching.samples, rng), ctrl_idx)
     t_idx = subsample(len(tgt), p.matching.samples, rng)
-    return Problem(src, tgt, ctrl_idx, chunk, src_n, target.normals, target.tree, s_idx,
-                   np.searchsorted(s_idx, ctrl_idx), t_idx)
+    return Problem(
+        src,
+        tgt,
+        ctrl_idx,
+        chunk,
+        src_n,
+        target.normals,
+        target.tree,
+        s_idx,
+        np.searchsorted(s_idx, ctrl_idx),
+        t_idx,
+    )
 
 
 def _schedule(p: ElasticParams, k: int) -> tuple[tuple[float, ...], list[int], list[int]]:
@@ -153,8 +167,9 @@ def _schedule(p: ElasticParams, k: int) -> tuple[tuple[float, ...], list[int], l
     a half, ... then all: FPS prefixes) and correspondence iterations (more while coarse)."""
     rounds = int(p.rounds)
     lambdas = tuple(float(p.smoothing) * 10.0 ** (rounds - 1 - r) for r in range(rounds))
-    sizes = [max(MIN_CONTROL, min(k, int(math.ceil(k / 2 ** (rounds - 1 - r)))))
-             for r in range(rounds)]
+    sizes = [
+        max(MIN_CONTROL, min(k, int(math.ceil(k / 2 ** (rounds - 1 - r))))) for r in range(rounds)
+    ]
     extra = int(p.matching.extra_coarse_iterations)
     iters = [max(1, int(p.iterations)) + (rounds - 1 - r) * extra for r in range(rounds)]
     return lambdas, sizes, iters
@@ -168,8 +183,9 @@ class _RoundFit:
     iterations only re-solve (O(k^2)); a kept point that loses its match holds its place.
     """
 
-    def __init__(self, prob: Problem, kr: int, m: Matches, smoothing: float, p: ElasticParams,
-                 round_no: int) -> None:
+    def __init__(
+        self, prob: Problem, kr: int, m: Matches, smoothing: float, p: ElasticParams, round_no: int
+    ) -> None:
         self.keep = m.w > 0
         self.n_used = int(self.keep.sum())
         if self.n_used < MIN_CONTROL:
@@ -179,9 +195,13 @@ class _RoundFit:
             )
         self.prob, self.kr, self.p = prob, kr, p
         self.c0 = prob.ctrl[:kr][self.keep]
-        self.system = TPSSystem(self.c0, kernel=p.kernel, smoothing=smoothing,
-                                memory_limit_mb=p.memory_limit_mb,
-                                weights=m.w[self.keep] / 2.0 if p.symmetric else None)
+        self.system = TPSSystem(
+            self.c0,
+            kernel=p.kernel,
+            smoothing=smoothing,
+            memory_limit_mb=p.memory_limit_mb,
+            weights=m.w[self.keep] / 2.0 if p.symmetric else None,
+        )
         self.x = self.xq = self.cx = None
         self._samples: FixedPointWarp | None = None
         eps = float(p.tangential_weight)
@@ -208,8 +228,16 @@ class _RoundFit:
             self.xq = wcol * (cur_c[keep] - self.c0)
             self.x, self.cx = system.fitted_displacement(self.xq / wcol, with_coef=True)
         self.x, self.xq, self.cx = pcg_point_to_plane(
-            system, am, b, self.x, self.xq, wcol, int(p.solver_iterations),
-            p.matching.cg_tolerance, self.cx)
+            system,
+            am,
+            b,
+            self.x,
+            self.xq,
+            wcol,
+            int(p.solver_iterations),
+            p.matching.cg_tolerance,
+            self.cx,
+        )
         if self.cx is not None:  # the solution for xq / W, tracked through the CG steps
             return system.spline(self.cx)
         return system.fit(self.c0 + self.xq / wcol)
@@ -283,32 +311,48 @@ def iter_register_elastic(
     spline, fit = yield from _iterate(prob, p, lambdas, sizes, iters, owner_all)
     warped = spline(src, chunk_size=prob.chunk, single=True)
     rms_after, kept_after, cut_after = matched_rms(prob, warped, p)
-    messages.append(f"{len(sizes)} rounds, {fit.n_used}/{k} control points used, "
-                    f"matched RMS {rms_before:.4g} -> {rms_after:.4g}")
+    messages.append(
+        f"{len(sizes)} rounds, {fit.n_used}/{k} control points used, "
+        f"matched RMS {rms_before:.4g} -> {rms_after:.4g}"
+    )
     yield Progress("elastic", 1.0, messages[-1])
     return ElasticResult(
-        warp=Warp((spline,)), warped_points=warped, n_control=k, lambdas=lambdas,
-        rms_before=rms_before, rms_after=rms_after, rounds=len(sizes),
-        message="; ".join(messages), cutoff=cut_after,
-        matched_fraction_before=kept_before, matched_fraction_after=kept_after,
+        warp=Warp((spline,)),
+        warped_points=warped,
+        n_control=k,
+        lambdas=lambdas,
+        rms_before=rms_before,
+        rms_after=rms_after,
+        rounds=len(sizes),
+        message="; ".join(messages),
+        cutoff=cut_after,
+        matched_fraction_before=kept_before,
+        matched_fraction_after=kept_after,
     )
 
 
-def _checked_target(tgt: np.ndarray, target: ElasticTarget | None, target_faces,
-                    target_normals, p: ElasticParams) -> ElasticTarget:
+def _checked_target(
+    tgt: np.ndarray, target: ElasticTarget | None, target_faces, target_normals, p: ElasticParams
+) -> ElasticTarget:
     """The patient's side: ``target`` if given (checked against ``tgt`` (p, 3)), else
     :func:`atlasseg.core.registration.elastic.control.prepare_target` of it."""
     if target is None:
         return prepare_target(tgt, target_faces, target_normals, params=p)
     if target.n_input != len(tgt):
-        raise RegistrationError(f"the prepared target has {target.n_input} points, the target "
-                                f"{len(tgt)}")
+        raise RegistrationError(
+            f"the prepared target has {target.n_input} points, the target {len(tgt)}"
+        )
     return target
 
 
-def _iterate(prob: Problem, p: ElasticParams, lambdas: tuple[float, ...], sizes: list[int],
-             iters: list[int], owner_all: np.ndarray,
-             ) -> Generator[Progress, None, tuple[ThinPlateSpline, _RoundFit]]:
+def _iterate(
+    prob: Problem,
+    p: ElasticParams,
+    lambdas: tuple[float, ...],
+    sizes: list[int],
+    iters: list[int],
+    owner_all: np.ndarray,
+) -> Generator[Progress, None, tuple[ThinPlateSpline, _RoundFit]]:
     """The coarse-to-fine rounds of :func:`_schedule`: match, fit, warp the samples.
 
     ``owner_all`` (s,) is :func:`atlasseg.core.registration.elastic.matching.owners` for
@@ -330,11 +374,13 @@ def _iterate(prob: Problem, p: ElasticParams, lambdas: tuple[float, ...], sizes:
             if done < total:
                 cur_s = fit.warp_samples(spline)
             yield Progress(
-                "elastic", 0.05 + 0.85 * done / total,
+                "elastic",
+                0.05 + 0.85 * done / total,
                 f"round {r + 1}/{len(sizes)}, iteration {it + 1}/{iters[r]}: {fit.n_used}/{kr} "
                 f"control points, smoothing {smoothing:.3g}, cutoff {m.cut:.3g}",
             )
     return spline, fit
+
 
 def register_elastic(
     source_points,
@@ -347,7 +393,10 @@ def register_elastic(
     """Blocking :func:`iter_register_elastic`."""
     return run_to_end(
         iter_register_elastic(
-            source_points, target_points, params=params,
-            source_faces=source_faces, target_faces=target_faces,
+            source_points,
+            target_points,
+            params=params,
+            source_faces=source_faces,
+            target_faces=target_faces,
         )
     )

@@ -248,14 +248,18 @@ def fit_tps(
     still singular is solved with a tiny extra smoothing, then by least squares.
     """
     system = TPSSystem(
-        src_ctrl, kernel=kernel, smoothing=smoothing, memory_limit_mb=memory_limit_mb,
+        src_ctrl,
+        kernel=kernel,
+        smoothing=smoothing,
+        memory_limit_mb=memory_limit_mb,
         weights=weights,
     )
     return system.fit(dst_ctrl)
 
 
-def _checked_system_inputs(src_ctrl, kernel: str, smoothing: float, memory_limit_mb: float,
-                           weights) -> tuple[np.ndarray, np.ndarray]:
+def _checked_system_inputs(
+    src_ctrl, kernel: str, smoothing: float, memory_limit_mb: float, weights
+) -> tuple[np.ndarray, np.ndarray]:
     """``(src (k, 3) float64, weights (k,) float64)`` of a :class:`TPSSystem`, or
     :class:`atlasseg.core.errors.RegistrationError` for a bad kernel, smoothing, weight or
     a system over ``memory_limit_mb``."""
@@ -271,9 +275,7 @@ def _checked_system_inputs(src_ctrl, kernel: str, smoothing: float, memory_limit
     else:
         wts = np.asarray(weights, dtype=np.float64).ravel()
     if wts.shape != (len(src),) or not np.all(np.isfinite(wts)) or np.any(wts <= 0):
-        raise RegistrationError(
-            "TPS weights must be one positive finite value per control point"
-        )
+        raise RegistrationError("TPS weights must be one positive finite value per control point")
     if system_bytes(len(src)) > memory_limit_mb * 2**20:
         raise RegistrationError(
             f"a TPS on {len(src)} control points needs about "
@@ -495,8 +497,9 @@ class TPSSystem:
         if not self.scale > 0:
             shift = np.average(dst - self.src, axis=0, weights=self.weights)
             affine = np.vstack([np.eye(3), shift])
-            return ThinPlateSpline(self.src[:1], np.zeros((1, 3)), affine, self.kernel,
-                                   self.smoothing, 0.0)
+            return ThinPlateSpline(
+                self.src[:1], np.zeros((1, 3)), affine, self.kernel, self.smoothing, 0.0
+            )
         # displacements: undetermined directions stay identity
         return self.spline(self._solve(self._rhs(dst - self.src)))
 
@@ -524,4 +527,3 @@ class TPSSystem:
             c_orig = xn * scale
             affine[3] -= math.log(scale) / scale * (w_n.T @ np.einsum("ij,ij->i", c_orig, c_orig))
         return ThinPlateSpline(xn * scale + centre, w, affine, kernel, self.smoothing, self.lam)
-

@@ -21,9 +21,13 @@ MOUSE = MOUSE_DIR
 
 def _set(system="LPS", n=6, seed=0):
     rng = np.random.default_rng(seed)
-    return LandmarkSet(rng.normal(size=(n, 3)) * 20, tuple(f"L{i}, a \"b\"" if i == 2 else f"L{i}" for i in range(n)),
-                       tuple(f"id-{i}" for i in range(n)), tuple(f"desc {i}" if i % 2 else "" for i in range(n)),
-                       system)
+    return LandmarkSet(
+        rng.normal(size=(n, 3)) * 20,
+        tuple(f'L{i}, a "b"' if i == 2 else f"L{i}" for i in range(n)),
+        tuple(f"id-{i}" for i in range(n)),
+        tuple(f"desc {i}" if i % 2 else "" for i in range(n)),
+        system,
+    )
 
 
 def _same(a: LandmarkSet, b: LandmarkSet, names=True):
@@ -65,11 +69,13 @@ def test_ras_file_is_flipped_into_the_mesh_frame(tmp_path):
 @pytest.mark.parametrize("code,flip", [("0", True), ("1", False), ("RAS", True), ("LPS", False)])
 def test_fcsv_coordinate_system_codes(tmp_path, code, flip):
     p = tmp_path / "old.fcsv"
-    p.write_text("# Markups fiducial file version = 4.6\n"
-                 f"# CoordinateSystem = {code}\n"
-                 "# columns = id,x,y,z,ow,ox,oy,oz,vis,sel,lock,label,desc,associatedNodeID\n"
-                 "vtkMRMLMarkupsFiducialNode_0,1,2,3,0,0,0,1,1,1,0,nasion,tip of the nose,\n"
-                 "vtkMRMLMarkupsFiducialNode_1,4,5,6,0,0,0,1,1,1,0,bregma,,\n")
+    p.write_text(
+        "# Markups fiducial file version = 4.6\n"
+        f"# CoordinateSystem = {code}\n"
+        "# columns = id,x,y,z,ow,ox,oy,oz,vis,sel,lock,label,desc,associatedNodeID\n"
+        "vtkMRMLMarkupsFiducialNode_0,1,2,3,0,0,0,1,1,1,0,nasion,tip of the nose,\n"
+        "vtkMRMLMarkupsFiducialNode_1,4,5,6,0,0,0,1,1,1,0,bregma,,\n"
+    )
     s = read_landmarks(p)
     expect = np.array([[1, 2, 3], [4, 5, 6.0]]) * ([-1, -1, 1] if flip else 1)
     np.testing.assert_allclose(s.points, expect)
@@ -92,25 +98,71 @@ def test_sidecar(tmp_path):
     assert landmark_sidecar(mesh) == tmp_path / "atlas.mrk.json"
 
 
-@pytest.mark.parametrize("name,text,match", [
-    ("a.mrk.json", '{"@schema": "https://example.org/other.json", "markups": []}', "unknown schema"),
-    ("a.mrk.json", '{"markups": "x"}', "unknown schema"),
-    ("a.mrk.json", "{not json", "not valid JSON"),
-    ("a.mrk.json", json.dumps({"@schema": "markups-schema-v1.0.3.json#", "markups": [
-        {"type": "Fiducial", "controlPoints": []}]}), "no landmarks"),
-    ("a.mrk.json", json.dumps({"@schema": "markups-schema-v1.0.3.json#", "markups": [
-        {"type": "Fiducial", "coordinateSystem": "IJK", "controlPoints": []}]}), "coordinateSystem"),
-    ("a.mrk.json", json.dumps({"@schema": "markups-schema-v1.0.3.json#", "markups": [
-        {"type": "Fiducial", "controlPoints": [{"label": "x", "position": [1, "nan", 2]}]}]}), "NaN"),
-    ("a.fcsv", "# columns = id,x,y,z\n1,1,2,3\n", "unknown schema"),
-    ("a.fcsv", "# Markups fiducial file version = 4.11\n# CoordinateSystem = 2\n", "CoordinateSystem"),
-    ("a.fcsv", "# Markups fiducial file version = 4.11\n# CoordinateSystem = LPS\n", "no landmarks"),
-    ("a.csv", "label,x,y,z\na,1,nan,3\n", "NaN"),
-    ("a.csv", "label,x,y,z\n", "no landmarks"),
-    ("a.csv", "a,1,2\n", "4 columns"),
-    ("a.csv", "", "empty"),
-    ("a.txt", "a,1,2,3\n", "unknown landmark format"),
-])
+@pytest.mark.parametrize(
+    "name,text,match",
+    [
+        (
+            "a.mrk.json",
+            '{"@schema": "https://example.org/other.json", "markups": []}',
+            "unknown schema",
+        ),
+        ("a.mrk.json", '{"markups": "x"}', "unknown schema"),
+        ("a.mrk.json", "{not json", "not valid JSON"),
+        (
+            "a.mrk.json",
+            json.dumps(
+                {
+                    "@schema": "markups-schema-v1.0.3.json#",
+                    "markups": [{"type": "Fiducial", "controlPoints": []}],
+                }
+            ),
+            "no landmarks",
+        ),
+        (
+            "a.mrk.json",
+            json.dumps(
+                {
+                    "@schema": "markups-schema-v1.0.3.json#",
+                    "markups": [
+                        {"type": "Fiducial", "coordinateSystem": "IJK", "controlPoints": []}
+                    ],
+                }
+            ),
+            "coordinateSystem",
+        ),
+        (
+            "a.mrk.json",
+            json.dumps(
+                {
+                    "@schema": "markups-schema-v1.0.3.json#",
+                    "markups": [
+                        {
+                            "type": "Fiducial",
+                            "controlPoints": [{"label": "x", "position": [1, "nan", 2]}],
+                        }
+                    ],
+                }
+            ),
+            "NaN",
+        ),
+        ("a.fcsv", "# columns = id,x,y,z\n1,1,2,3\n", "unknown schema"),
+        (
+            "a.fcsv",
+            "# Markups fiducial file version = 4.11\n# CoordinateSystem = 2\n",
+            "CoordinateSystem",
+        ),
+        (
+            "a.fcsv",
+            "# Markups fiducial file version = 4.11\n# CoordinateSystem = LPS\n",
+            "no landmarks",
+        ),
+        ("a.csv", "label,x,y,z\na,1,nan,3\n", "NaN"),
+        ("a.csv", "label,x,y,z\n", "no landmarks"),
+        ("a.csv", "a,1,2\n", "4 columns"),
+        ("a.csv", "", "empty"),
+        ("a.txt", "a,1,2,3\n", "unknown landmark format"),
+    ],
+)
 def test_bad_files_are_one_line_errors(tmp_path, name, text, match):
     p = tmp_path / name
     p.write_text(text)

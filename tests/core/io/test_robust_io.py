@@ -114,7 +114,9 @@ def test_vtk_writer_writing_half_a_file_keeps_old_file(mesh, tmp_path, monkeypat
 
 
 @pytest.mark.parametrize("ext", [".ply", ".stl", ".off"])
-def test_python_writer_producing_a_short_file_is_caught_by_its_read_back(mesh, tmp_path, monkeypatch, ext):
+def test_python_writer_producing_a_short_file_is_caught_by_its_read_back(
+    mesh, tmp_path, monkeypatch, ext
+):
     """The format's own check refuses a file whose header does not match the mesh."""
     import atlasseg.core.io.meshes as meshes
 
@@ -142,15 +144,26 @@ def test_every_writer_round_trips_and_leaves_no_temporary(mesh, tmp_path, ext):
 # stale temporaries
 # ---------------------------------------------------------------------------------------
 def _dead_pid() -> int:
-    pid = 2 ** 22 - 1  # above the usual pid_max of 2^22: never a live process
+    pid = 2**22 - 1  # above the usual pid_max of 2^22: never a live process
     return pid
 
 
 def test_stale_temporaries_of_killed_runs_are_removed_and_nothing_else(tmp_path):
     old = PROCESS_START - 3600
-    stale = [f".out.vtp.{_dead_pid()}-abc12345.tmp.vtp", ".out.ply.k2j3h4g5.tmp.ply", ".x.vtp.a1b2c3d4.probe"]
+    stale = [
+        f".out.vtp.{_dead_pid()}-abc12345.tmp.vtp",
+        ".out.ply.k2j3h4g5.tmp.ply",
+        ".x.vtp.a1b2c3d4.probe",
+    ]
     alive = f".out.vtp.{os.getpid()}-zzz12345.tmp.vtp"  # this process: never stale
-    keep = [".hidden.vtp", "out.vtp", ".out.vtp.tmp", "notes.tmp.txt", ".out.vtp.abc.tmp.vtp", alive]
+    keep = [
+        ".hidden.vtp",
+        "out.vtp",
+        ".out.vtp.tmp",
+        "notes.tmp.txt",
+        ".out.vtp.abc.tmp.vtp",
+        alive,
+    ]
     for name in stale + keep:
         (tmp_path / name).write_bytes(b"x")
         os.utime(tmp_path / name, (old, old))
@@ -192,19 +205,31 @@ def test_truncated_vtk_files_are_refused(mesh, tmp_path, ext, frac, capfd):
 def test_vtk_messages_are_captured_per_call_not_muted(mesh, tmp_path):
     from vtkmodules.vtkCommonCore import vtkLogger, vtkObject, vtkOutputWindow
 
-    before = (vtkObject.GetGlobalWarningDisplay(), vtkOutputWindow.GetInstance(),
-              vtkLogger.GetCurrentVerbosityCutoff())
+    before = (
+        vtkObject.GetGlobalWarningDisplay(),
+        vtkOutputWindow.GetInstance(),
+        vtkLogger.GetCurrentVerbosityCutoff(),
+    )
     write_mesh(mesh, tmp_path / "a.vtk")
     (tmp_path / "b.vtk").write_bytes((tmp_path / "a.vtk").read_bytes()[:-100])
     with pytest.raises(MeshReadError):
         read_mesh(tmp_path / "b.vtk")
-    after = (vtkObject.GetGlobalWarningDisplay(), vtkOutputWindow.GetInstance(),
-             vtkLogger.GetCurrentVerbosityCutoff())
+    after = (
+        vtkObject.GetGlobalWarningDisplay(),
+        vtkOutputWindow.GetInstance(),
+        vtkLogger.GetCurrentVerbosityCutoff(),
+    )
     assert after == before
 
 
 def _ascii_vtk(mesh: LabelledMesh) -> str:
-    lines = ["# vtk DataFile Version 3.0", "t", "ASCII", "DATASET POLYDATA", f"POINTS {mesh.n_points} double"]
+    lines = [
+        "# vtk DataFile Version 3.0",
+        "t",
+        "ASCII",
+        "DATASET POLYDATA",
+        f"POINTS {mesh.n_points} double",
+    ]
     lines += [" ".join(repr(float(c)) for c in p) for p in mesh.points]
     lines.append(f"POLYGONS {mesh.n_faces} {4 * mesh.n_faces}")
     lines += [f"3 {a} {b} {c}" for a, b, c in mesh.faces]
@@ -217,7 +242,8 @@ def test_bit_flipped_face_index_in_ascii_vtk_is_refused(mesh, tmp_path):
 
     path = tmp_path / "flip.vtk"
     pv.PolyData(mesh.points, np.hstack([np.full((mesh.n_faces, 1), 3), mesh.faces]).ravel()).save(
-        path, binary=False)
+        path, binary=False
+    )
     text = path.read_text()
     assert "CONNECTIVITY vtktypeint64\n" in text
     text = re.sub(r"(CONNECTIVITY vtktypeint64\n)\d+", r"\g<1>140737488355328", text, count=1)
@@ -242,10 +268,12 @@ def _mesh_file(tmp_path: Path, ext: str, points: np.ndarray, faces) -> Path:
     path = tmp_path / f"m{ext}"
     points = [[float(c) for c in p] for p in points]
     if ext == ".vtk":
-        path.write_text(f"# vtk DataFile Version 3.0\nt\nASCII\nDATASET POLYDATA\nPOINTS {len(points)} double\n"
-                        + "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in points)
-                        + f"POLYGONS {len(faces)} {4 * len(faces)}\n"
-                        + "".join(f"3 {a} {b} {c}\n" for a, b, c in faces))
+        path.write_text(
+            f"# vtk DataFile Version 3.0\nt\nASCII\nDATASET POLYDATA\nPOINTS {len(points)} double\n"
+            + "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in points)
+            + f"POLYGONS {len(faces)} {4 * len(faces)}\n"
+            + "".join(f"3 {a} {b} {c}\n" for a, b, c in faces)
+        )
         return path
     if ext == ".vtp":
         from vtkmodules.vtkIOXML import vtkXMLPolyDataWriter
@@ -258,11 +286,16 @@ def _mesh_file(tmp_path: Path, ext: str, points: np.ndarray, faces) -> Path:
         writer.Write()
         return path
     if ext == ".obj":
-        path.write_text("".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in points)
-                        + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in faces))
+        path.write_text(
+            "".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in points)
+            + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in faces)
+        )
     elif ext == ".off":
-        path.write_text(f"OFF\n{len(points)} {len(faces)} 0\n" + "".join(
-            f"{x!r} {y!r} {z!r}\n" for x, y, z in points) + "".join(f"3 {a} {b} {c}\n" for a, b, c in faces))
+        path.write_text(
+            f"OFF\n{len(points)} {len(faces)} 0\n"
+            + "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in points)
+            + "".join(f"3 {a} {b} {c}\n" for a, b, c in faces)
+        )
     elif ext == ".stl":
         from atlasseg.core.io.stl import _RECORD
 
@@ -270,11 +303,16 @@ def _mesh_file(tmp_path: Path, ext: str, points: np.ndarray, faces) -> Path:
         rec["v"] = np.asarray(points)[np.asarray(faces)]
         path.write_bytes(b" " * 80 + np.uint32(len(faces)).tobytes() + rec.tobytes())
     elif ext == ".ply":
-        head = (f"ply\nformat ascii 1.0\nelement vertex {len(points)}\nproperty double x\n"
-                f"property double y\nproperty double z\nelement face {len(faces)}\n"
-                "property list uchar int vertex_indices\nend_header\n")
-        path.write_text(head + "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in points)
-                        + "".join(f"3 {a} {b} {c}\n" for a, b, c in faces))
+        head = (
+            f"ply\nformat ascii 1.0\nelement vertex {len(points)}\nproperty double x\n"
+            f"property double y\nproperty double z\nelement face {len(faces)}\n"
+            "property list uchar int vertex_indices\nend_header\n"
+        )
+        path.write_text(
+            head
+            + "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in points)
+            + "".join(f"3 {a} {b} {c}\n" for a, b, c in faces)
+        )
     return path
 
 
@@ -306,8 +344,10 @@ def test_face_indices_outside_the_vertices_are_refused_by_every_reader(tmp_path,
 
 def test_huge_ply_counts_are_refused_before_allocating(tmp_path):
     path = tmp_path / "huge.ply"
-    path.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 999999999999\n"
-                     b"property float x\nproperty float y\nproperty float z\nend_header\n" + b"\0" * 64)
+    path.write_bytes(
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 999999999999\n"
+        b"property float x\nproperty float y\nproperty float z\nend_header\n" + b"\0" * 64
+    )
     with pytest.raises(MeshReadError, match="declares 999999999999 vertex elements"):
         read_mesh(path)
 
@@ -333,8 +373,9 @@ def test_vtp_label_names_with_a_bad_name_are_refused(mesh, tmp_path, name):
 
     from atlasseg.core.io.vtk_formats import _labelled_polydata
 
-    good = mesh.with_labels(mesh.labels, LabelTable((Label(1, "placeholder", (1, 2, 3)),
-                                                     Label(2, "right", (4, 5, 6)))))
+    good = mesh.with_labels(
+        mesh.labels, LabelTable((Label(1, "placeholder", (1, 2, 3)), Label(2, "right", (4, 5, 6))))
+    )
     poly = _labelled_polydata(good)
     poly.GetFieldData().GetAbstractArray("label_names").SetValue(0, name)
     path = tmp_path / "bad.vtp"
@@ -343,15 +384,18 @@ def test_vtp_label_names_with_a_bad_name_are_refused(mesh, tmp_path, name):
     writer.SetInputData(poly)
     writer.Write()
     # a NUL is caught by the string count (VTK would crash), the others by the name check
-    with pytest.raises(MeshReadError, match=r"label_names entry of label 1: name|'label_names' holds 3"):
+    with pytest.raises(
+        MeshReadError, match=r"label_names entry of label 1: name|'label_names' holds 3"
+    ):
         read_mesh(path)
 
 
 @pytest.mark.parametrize("name", BAD_NAMES)
 def test_ply_header_comment_with_a_bad_name_is_refused(tmp_path, name):
     path = _mesh_file(tmp_path, ".ply", QUAD, TRI)
-    data = path.read_bytes().replace(b"format ascii 1.0\n",
-                                     b"format ascii 1.0\ncomment label 3 1 2 3 " + name.encode() + b"\n")
+    data = path.read_bytes().replace(
+        b"format ascii 1.0\n", b"format ascii 1.0\ncomment label 3 1 2 3 " + name.encode() + b"\n"
+    )
     path.write_bytes(data)
     with pytest.raises(MeshReadError, match="header comment of label 3: name"):
         read_mesh(path)
@@ -360,7 +404,9 @@ def test_ply_header_comment_with_a_bad_name_is_refused(tmp_path, name):
 @pytest.mark.parametrize("ext", [".vtp", ".vtk", ".ply", ".ctbl"])
 @pytest.mark.parametrize("name", BAD_NAMES + ["tab\tname", "line\nbreak"])
 def test_no_writer_emits_a_bad_label_name(mesh, tmp_path, ext, name):
-    bad = mesh.with_labels(mesh.labels, LabelTable((Label(1, name, (1, 2, 3)), Label(2, "b", (4, 5, 6)))))
+    bad = mesh.with_labels(
+        mesh.labels, LabelTable((Label(1, name, (1, 2, 3)), Label(2, "b", (4, 5, 6))))
+    )
     target = tmp_path / f"out{ext}"
     with pytest.raises(MeshWriteError, match="label 1: name"):
         _write(bad, target)
@@ -370,14 +416,25 @@ def test_no_writer_emits_a_bad_label_name(mesh, tmp_path, ext, name):
 def _markup_file(tmp_path: Path, ext: str, label: str) -> Path:
     path = tmp_path / f"lm{ext}"
     if ext == ".mrk.json":
-        doc = {"@schema": "markups-schema-v1.0.3.json#", "markups": [{"controlPoints": [
-            {"label": "ok", "position": [1, 2, 3]}, {"label": label, "position": [4, 5, 6]}]}]}
+        doc = {
+            "@schema": "markups-schema-v1.0.3.json#",
+            "markups": [
+                {
+                    "controlPoints": [
+                        {"label": "ok", "position": [1, 2, 3]},
+                        {"label": label, "position": [4, 5, 6]},
+                    ]
+                }
+            ],
+        }
         path.write_text(json.dumps(doc))
     elif ext == ".fcsv":
-        path.write_text("# Markups fiducial file version = 4.11\n# CoordinateSystem = LPS\n"
-                        f"1,1,2,3,0,0,0,1,1,1,0,ok,,\n2,4,5,6,0,0,0,1,1,1,0,\"{label}\",,\n")
+        path.write_text(
+            "# Markups fiducial file version = 4.11\n# CoordinateSystem = LPS\n"
+            f'1,1,2,3,0,0,0,1,1,1,0,ok,,\n2,4,5,6,0,0,0,1,1,1,0,"{label}",,\n'
+        )
     else:
-        path.write_text(f"ok,1,2,3\n\"{label}\",4,5,6\n")
+        path.write_text(f'ok,1,2,3\n"{label}",4,5,6\n')
     return path
 
 
@@ -404,8 +461,12 @@ def test_vtp_string_arrays_are_checked_in_every_encoding(tmp_path, mode, compres
 
     from atlasseg.core.io.vtk_formats import _labelled_polydata
 
-    good = LabelledMesh(np.eye(3), [[0, 1, 2]], [1, 2, 1],
-                        LabelTable((Label(1, "ab", (1, 2, 3)), Label(2, "xyz", (4, 5, 6)))))
+    good = LabelledMesh(
+        np.eye(3),
+        [[0, 1, 2]],
+        [1, 2, 1],
+        LabelTable((Label(1, "ab", (1, 2, 3)), Label(2, "xyz", (4, 5, 6)))),
+    )
     for name, bad in (("ok.vtp", None), ("nul.vtp", "a\x00b")):
         poly = _labelled_polydata(good)
         if bad is not None:

@@ -60,9 +60,11 @@ def test_unknown_units_write_nothing_and_read_as_unknown(tmp_path):
 def test_other_spellings_and_units_from_other_writers(tmp_path):
     """A PLY from elsewhere saying 'millimetres', a VTP whose field array is 'length_unit'."""
     mesh = LabelledMesh(np.eye(3), [[0, 1, 2]])
-    text = ("ply\nformat ascii 1.0\ncomment units Millimetres\nelement vertex 3\nproperty float x\n"
-            "property float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\n"
-            "end_header\n1 0 0\n0 1 0\n0 0 1\n3 0 1 2\n")
+    text = (
+        "ply\nformat ascii 1.0\ncomment units Millimetres\nelement vertex 3\nproperty float x\n"
+        "property float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+        "end_header\n1 0 0\n0 1 0\n0 0 1\n3 0 1 2\n"
+    )
     (tmp_path / "other.ply").write_text(text)
     assert read_mesh(tmp_path / "other.ply").units == "mm"
     from vtkmodules.vtkIOXML import vtkXMLPolyDataWriter
@@ -86,4 +88,7 @@ def test_normalize_units():
     assert [normalize_units(v) for v in (None, "", "   ", "m\x00m", "x" * 33)] == [""] * 5
     mesh = LabelledMesh(np.eye(3), [[0, 1, 2]], units="Millimeters")
     assert mesh.units == "mm"
-    assert mesh.with_labels(np.array([0, 0, 0])).units == "mm" and mesh.with_points(np.eye(3) * 2).units == "mm"
+    assert (
+        mesh.with_labels(np.array([0, 0, 0])).units == "mm"
+        and mesh.with_points(np.eye(3) * 2).units == "mm"
+    )

@@ -24,8 +24,9 @@ def _lower_jaw(table) -> set[int]:
 @pytest.fixture(scope="module")
 def cranium(small_atlas):
     """A synthetic cranium: the atlas re-meshed, deformed, posed, without its mandible."""
-    return make_case(small_atlas, CaseSpec(seed=3, deform=0.08, missing="mandible",
-                                           patient_points=8000))
+    return make_case(
+        small_atlas, CaseSpec(seed=3, deform=0.08, missing="mandible", patient_points=8000)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -54,8 +55,9 @@ def test_cranium_gets_no_mandible_or_lower_teeth(small_atlas, cranium):
     off = SegmentParams()
     off = replace(off, transfer=replace(off.transfer, absent=AbsentParams(enabled=False)))
     plain = segment(small_atlas, cranium.patient, off)
-    np.testing.assert_array_equal(plain.stages["labels"].atlas_points,
-                                  result.stages["labels"].atlas_points)
+    np.testing.assert_array_equal(
+        plain.stages["labels"].atlas_points, result.stages["labels"].atlas_points
+    )
     assert plain.absent_labels == () and plain.coverage == {}
     assert plain.report()["absent_labels"] == []
     assert np.isin(plain.mesh.labels, list(jaw)).sum() > 0
@@ -78,14 +80,20 @@ def test_exclude_labels_by_name_or_id(small_atlas, whole, whole_result):
     with pytest.raises(ConfigError, match="no label 'tail'"):
         resolve_labels(small_atlas.table, ["tail"])
     params = SegmentParams()
-    params = replace(params, transfer=replace(params.transfer, exclude_labels=("mandible", "lower teeth")))
+    params = replace(
+        params, transfer=replace(params.transfer, exclude_labels=("mandible", "lower teeth"))
+    )
     result = segment(small_atlas, whole.patient, params)
-    np.testing.assert_array_equal(result.stages["labels"].atlas_points,
-                                  whole_result.stages["labels"].atlas_points)  # the same warp
+    np.testing.assert_array_equal(
+        result.stages["labels"].atlas_points, whole_result.stages["labels"].atlas_points
+    )  # the same warp
     assert np.isin(whole_result.mesh.labels, list(jaw)).sum() > 0
     assert not np.isin(result.mesh.labels, list(jaw)).any()
     assert set(result.excluded_labels) == jaw and result.absent_labels == ()
-    assert {e["name"].lower() for e in result.report()["excluded_labels"]} == {"mandible", "lower teeth"}
+    assert {e["name"].lower() for e in result.report()["excluded_labels"]} == {
+        "mandible",
+        "lower teeth",
+    }
     assert result.mesh.labels.min() > 0  # their vertices went to the neighbouring labels
 
 
@@ -97,14 +105,45 @@ def test_exclude_labels_flag(small_atlas, whole, tmp_path):
     write_mesh(small_atlas, atlas_path)
     write_mesh(whole.patient, patient_path)
     out, rep = tmp_path / "out.vtp", tmp_path / "r.json"
-    assert main(["segment", str(atlas_path), str(patient_path), "-o", str(out), "--report", str(rep),
-                 "--exclude-labels", "mandible,lower teeth", "--threads", "1", "-q",
-                 "--preset", "fast"]) == 0
+    assert (
+        main(
+            [
+                "segment",
+                str(atlas_path),
+                str(patient_path),
+                "-o",
+                str(out),
+                "--report",
+                str(rep),
+                "--exclude-labels",
+                "mandible,lower teeth",
+                "--threads",
+                "1",
+                "-q",
+                "--preset",
+                "fast",
+            ]
+        )
+        == 0
+    )
     report = json.loads(rep.read_text())
     assert {e["name"].lower() for e in report["excluded_labels"]} == {"mandible", "lower teeth"}
     assert all(lab["name"].lower() not in ("mandible", "lower teeth") for lab in report["labels"])
-    assert main(["segment", str(atlas_path), str(patient_path), "-o", str(out),
-                 "--exclude-labels", "tail", "-q"]) == 2
+    assert (
+        main(
+            [
+                "segment",
+                str(atlas_path),
+                str(patient_path),
+                "-o",
+                str(out),
+                "--exclude-labels",
+                "tail",
+                "-q",
+            ]
+        )
+        == 2
+    )
 
 
 def test_absent_labels_rule():

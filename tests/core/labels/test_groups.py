@@ -28,8 +28,9 @@ from atlasseg.core.runs.params import SegmentParams
 from atlasseg.core.runs.pipeline import segment
 from atlasseg.core.runs.validate import default_specs, make_case
 
-TABLE = LabelTable.from_arrays([1, 2, 3, 4, 5], ["mandible", "lower teeth", "left maxilla", "right maxilla",
-                                                 "upper teeth"])
+TABLE = LabelTable.from_arrays(
+    [1, 2, 3, 4, 5], ["mandible", "lower teeth", "left maxilla", "right maxilla", "upper teeth"]
+)
 LOWER = StructureGroup("lower jaw", (1, 2), (1,))
 UPPER = StructureGroup("upper jaw", (3, 4, 5), (3, 4))
 
@@ -67,41 +68,50 @@ def test_parse_groups_resolves_names():
     assert groups == (LOWER,)
 
 
-@pytest.mark.parametrize("doc, match", [
-    ({"version": 1, "groups": [], "extra": 1}, "unknown key 'extra'"),
-    ({"groups": []}, "no 'version'"),
-    ({"version": 1}, "no 'groups'"),
-    ({"version": 2, "groups": [{}]}, "version must be 1"),
-    ({"version": True, "groups": [{}]}, "version must be 1"),
-    ({"version": 1, "groups": []}, "non-empty list"),
-    ({"version": 1, "groups": {"a": 1}}, "non-empty list"),
-    ([1, 2], "must be a JSON object"),
-    (_doc(colour="red"), r"groups\[0\]: unknown key 'colour'"),
-    ({"version": 1, "groups": [{"name": "x", "labels": ["mandible"]}]}, "no 'absent_with'"),
-    (_doc(labels=["mandible", "lower_teeth"]), "the atlas has no label 'lower_teeth'"),
-    (_doc(labels=["Mandible", "lower teeth"]), "no label 'Mandible'"),
-    (_doc(absent_with=["upper teeth"]), "absent_with must be labels of the group"),
-    (_doc(absent_with=[]), "non-empty list of label names"),
-    (_doc(labels="mandible"), "non-empty list of label names"),
-    (_doc(labels=["mandible", 2]), "non-empty list of label names"),
-    (_doc(labels=["mandible", "mandible"]), "twice"),
-    (_doc(name=""), "name must be non-empty text"),
-    (_doc(name=3), "name must be non-empty text"),
-    (_doc(description=["x"]), "description must be text"),
-    ({"version": 1, "groups": [_doc()["groups"][0], _doc()["groups"][0]]}, "two groups are named 'lower jaw'"),
-])
+@pytest.mark.parametrize(
+    "doc, match",
+    [
+        ({"version": 1, "groups": [], "extra": 1}, "unknown key 'extra'"),
+        ({"groups": []}, "no 'version'"),
+        ({"version": 1}, "no 'groups'"),
+        ({"version": 2, "groups": [{}]}, "version must be 1"),
+        ({"version": True, "groups": [{}]}, "version must be 1"),
+        ({"version": 1, "groups": []}, "non-empty list"),
+        ({"version": 1, "groups": {"a": 1}}, "non-empty list"),
+        ([1, 2], "must be a JSON object"),
+        (_doc(colour="red"), r"groups\[0\]: unknown key 'colour'"),
+        ({"version": 1, "groups": [{"name": "x", "labels": ["mandible"]}]}, "no 'absent_with'"),
+        (_doc(labels=["mandible", "lower_teeth"]), "the atlas has no label 'lower_teeth'"),
+        (_doc(labels=["Mandible", "lower teeth"]), "no label 'Mandible'"),
+        (_doc(absent_with=["upper teeth"]), "absent_with must be labels of the group"),
+        (_doc(absent_with=[]), "non-empty list of label names"),
+        (_doc(labels="mandible"), "non-empty list of label names"),
+        (_doc(labels=["mandible", 2]), "non-empty list of label names"),
+        (_doc(labels=["mandible", "mandible"]), "twice"),
+        (_doc(name=""), "name must be non-empty text"),
+        (_doc(name=3), "name must be non-empty text"),
+        (_doc(description=["x"]), "description must be text"),
+        (
+            {"version": 1, "groups": [_doc()["groups"][0], _doc()["groups"][0]]},
+            "two groups are named 'lower jaw'",
+        ),
+    ],
+)
 def test_parse_groups_is_strict(doc, match):
     with pytest.raises(ConfigError, match=match):
         parse_groups(doc, TABLE)
 
 
-@pytest.mark.parametrize("text, match", [
-    ("{not json", "not valid JSON"),
-    ('{"version": 1, "version": 1, "groups": []}', "key 'version' appears twice"),
-    ('{"version": NaN, "groups": []}', "NaN is not a JSON number"),
-    ("[" * 100_000 + "]" * 100_000, "nested too deeply"),
-    ("\udcff", "cannot read"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("{not json", "not valid JSON"),
+        ('{"version": 1, "version": 1, "groups": []}', "key 'version' appears twice"),
+        ('{"version": NaN, "groups": []}', "NaN is not a JSON number"),
+        ("[" * 100_000 + "]" * 100_000, "nested too deeply"),
+        ("\udcff", "cannot read"),
+    ],
+)
 def test_read_groups_refuses_bad_files(tmp_path, text, match):
     path = tmp_path / "a.groups.json"
     path.write_bytes(text.encode("utf-8", "surrogateescape"))
@@ -142,13 +152,19 @@ def test_the_bundled_atlas_has_its_groups():
     groups = atlas_groups(atlas, default_atlas())
     ids = {lab.name: lab.id for lab in atlas.table}
     by_name = {g.name: g for g in groups}
-    assert by_name["lower jaw"] == StructureGroup("lower jaw", (ids["mandible"], ids["lower teeth"]),
-                                                  (ids["mandible"],))
-    assert set(by_name["upper jaw"].labels) == {ids["left maxilla"], ids["right maxilla"], ids["upper teeth"]}
+    assert by_name["lower jaw"] == StructureGroup(
+        "lower jaw", (ids["mandible"], ids["lower teeth"]), (ids["mandible"],)
+    )
+    assert set(by_name["upper jaw"].labels) == {
+        ids["left maxilla"],
+        ids["right maxilla"],
+        ids["upper teeth"],
+    }
     assert set(by_name["upper jaw"].absent_with) == {ids["left maxilla"], ids["right maxilla"]}
     # the file is the build script's output, word for word
-    spec = importlib.util.spec_from_file_location("build_resources", resource_path("").parent / "scripts"
-                                                  / "build_resources.py")
+    spec = importlib.util.spec_from_file_location(
+        "build_resources", resource_path("").parent / "scripts" / "build_resources.py"
+    )
     if spec is None or not (resource_path("").parent / "scripts" / "build_resources.py").exists():
         pytest.skip("scripts/ is not installed with the package")
     mod = importlib.util.module_from_spec(spec)
@@ -157,7 +173,9 @@ def test_the_bundled_atlas_has_its_groups():
         spec.loader.exec_module(mod)
     finally:
         sys.modules.pop("build_resources", None)
-    text = groups_document(mod.GROUPS, "Teeth go with their jaw: written by scripts/build_resources.py")
+    text = groups_document(
+        mod.GROUPS, "Teeth go with their jaw: written by scripts/build_resources.py"
+    )
     assert resource_path("skull_atlas.groups.json").read_text() == text
 
 
@@ -182,12 +200,16 @@ def test_groups_remove_lower_teeth_the_coverage_keeps(mandible_case):
     atlas, case, groups = mandible_case
     lower = next(lab.id for lab in atlas.table if lab.name == "lower teeth")
     p = SegmentParams()
-    p = dataclasses.replace(p, transfer=dataclasses.replace(p.transfer, absent=AbsentParams(min_coverage=0.005)))
+    p = dataclasses.replace(
+        p, transfer=dataclasses.replace(p.transfer, absent=AbsentParams(min_coverage=0.005))
+    )
     without = segment(atlas, case.patient, p)
     with_groups = segment(atlas, case.patient, p, groups=groups)
     assert np.count_nonzero(without.mesh.labels == lower) > 100
     assert np.count_nonzero(with_groups.mesh.labels == lower) == 0
-    assert np.mean(with_groups.mesh.labels == case.truth) > np.mean(without.mesh.labels == case.truth)
+    assert np.mean(with_groups.mesh.labels == case.truth) > np.mean(
+        without.mesh.labels == case.truth
+    )
 
 
 def test_fused_atlases_use_each_atlas_groups(mandible_case):
@@ -197,7 +219,9 @@ def test_fused_atlases_use_each_atlas_groups(mandible_case):
     atlas, case, groups = mandible_case
     lower = next(lab.id for lab in atlas.table if lab.name == "lower teeth")
     p = SegmentParams()
-    p = dataclasses.replace(p, transfer=dataclasses.replace(p.transfer, absent=AbsentParams(min_coverage=0.005)))
+    p = dataclasses.replace(
+        p, transfer=dataclasses.replace(p.transfer, absent=AbsentParams(min_coverage=0.005))
+    )
     members = [(f"p{i}", m, None) for i, m in enumerate(perturbed_atlases(atlas, 2, seed=5))]
     fusion = FusionParams(workers=1)
     without = segment_multi(members, case.patient, p, fusion)

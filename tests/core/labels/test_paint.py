@@ -18,7 +18,12 @@ def grid(nx=30, ny=20, spacing=1.0, z=0.0):
     xs, ys = np.meshgrid(np.arange(nx) * spacing, np.arange(ny) * spacing, indexing="ij")
     pts = np.c_[xs.ravel(), ys.ravel(), np.full(nx * ny, z)]
     idx = np.arange(nx * ny).reshape(nx, ny)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    a, b, c, d = (
+        idx[:-1, :-1].ravel(),
+        idx[1:, :-1].ravel(),
+        idx[1:, 1:].ravel(),
+        idx[:-1, 1:].ravel(),
+    )
     faces = np.r_[np.c_[a, b, c], np.c_[a, c, d]]
     return pts, faces
 
@@ -28,7 +33,7 @@ def reference_bfs(adj, seed, count, enterable=None):
     order, seen, q = [seed], {seed}, deque([seed])
     while q and len(order) < count:
         v = q.popleft()
-        for u in adj.indices[adj.indptr[v]:adj.indptr[v + 1]]:
+        for u in adj.indices[adj.indptr[v] : adj.indptr[v + 1]]:
             u = int(u)
             if u in seen or (enterable is not None and not enterable[u]):
                 continue
@@ -97,13 +102,17 @@ def test_stop_at_labels_and_locked():
     wall = np.arange(len(pts)).reshape(30, 20)[15]
     labels[wall] = 3
     seed = int(np.arange(len(pts)).reshape(30, 20)[5, 10])
-    idx = paint.grow_region(adj, seed, n_neighbours=500, labels=labels, value=1, stop_at_labels=True)
+    idx = paint.grow_region(
+        adj, seed, n_neighbours=500, labels=labels, value=1, stop_at_labels=True
+    )
     assert not np.isin(idx, wall).any()
     assert len(idx) == 15 * 20  # the whole side, and no more
     idx = paint.grow_region(adj, seed, n_neighbours=500, labels=labels, locked=[3])
     assert not np.isin(idx, wall).any()
     # painting the wall's own label may grow through it
-    idx = paint.grow_region(adj, seed, n_neighbours=500, labels=labels, value=3, stop_at_labels=True)
+    idx = paint.grow_region(
+        adj, seed, n_neighbours=500, labels=labels, value=3, stop_at_labels=True
+    )
     assert np.isin(idx, wall).any()
     assert paint.grow_region(adj, int(wall[0]), n_neighbours=5, labels=labels, locked=[3]).size == 0
 
@@ -205,8 +214,10 @@ def test_adjacency_equals_a_coo_build_from_the_edges(bone):
     pts, faces, adj = bone
     e = edges(faces)
     w = np.maximum(np.linalg.norm(pts[e[:, 0]] - pts[e[:, 1]], axis=1), 1e-12)
-    ref = sp.csr_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
-                        shape=(len(pts), len(pts)))
+    ref = sp.csr_matrix(
+        (np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+        shape=(len(pts), len(pts)),
+    )
     ref.sort_indices()
     np.testing.assert_array_equal(adj.indptr, ref.indptr)
     np.testing.assert_array_equal(adj.indices, ref.indices)

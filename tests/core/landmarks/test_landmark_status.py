@@ -33,7 +33,12 @@ def _grid(n=21, h=1.0):
     x, y = np.meshgrid(np.arange(n) * h, np.arange(n) * h, indexing="ij")
     pts = np.column_stack([x.ravel(), y.ravel(), np.zeros(n * n)])
     idx = np.arange(n * n).reshape(n, n)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel()
+    a, b, c, d = (
+        idx[:-1, :-1].ravel(),
+        idx[1:, :-1].ravel(),
+        idx[:-1, 1:].ravel(),
+        idx[1:, 1:].ravel(),
+    )
     return pts, np.vstack([np.column_stack([a, b, c]), np.column_stack([b, d, c])])
 
 
@@ -55,8 +60,11 @@ def no_jaws_run():
     without mandible and teeth, rotated 25 deg, scaled 1.1 and moved."""
     atlas = read_mesh(RESOURCES / "skull_atlas.vtp")
     lms = read_landmarks(RESOURCES / "skull_atlas.mrk.json")
-    lms = LandmarkSet(np.vstack([lms.points, _infradentale(atlas)]), lms.labels + ("infradentale",),
-                      coordinate_system=lms.coordinate_system)
+    lms = LandmarkSet(
+        np.vstack([lms.points, _infradentale(atlas)]),
+        lms.labels + ("infradentale",),
+        coordinate_system=lms.coordinate_system,
+    )
     anchors = attach_landmarks(atlas.points, atlas.faces, lms, labels=atlas.labels)
     gone = [lab.id for lab in atlas.table if lab.name in NO_JAWS]
     used, faces = _remove_vertices(atlas.points, atlas.faces, ~np.isin(atlas.labels, gone))
@@ -71,7 +79,9 @@ def test_landmarks_on_absent_bones_are_missing(no_jaws_run):
     _atlas, anchors, _patient, result, gone = no_jaws_run
     assert set(gone) <= set(result.absent_labels)
     lm = result.landmarks
-    on_gone = {lab for lab, bones in zip(anchors.landmarks.labels, anchors.bones) if set(bones) & set(gone)}
+    on_gone = {
+        lab for lab, bones in zip(anchors.landmarks.labels, anchors.bones) if set(bones) & set(gone)
+    }
     assert {"prosthion", "infradentale"} <= on_gone
     assert set(lm.missing) == on_gone
     for i, label in enumerate(lm.landmarks.labels):
@@ -102,8 +112,9 @@ def test_landmark_pushed_off_the_surface_is_missing_with_the_reason():
     pts, faces = _grid(h=2.0)
     h = median_edge_length(pts, faces)
     lms = LandmarkSet(np.zeros((4, 3)), ("on", "near", "just within", "off"))
-    positions = np.array([[10.0, 10.0, 0.0], [12.0, 14.0, 1.0 * h], [20.0, 20.0, -1.99 * h],
-                          [8.0, 16.0, 5.0 * h]])
+    positions = np.array(
+        [[10.0, 10.0, 0.0], [12.0, 14.0, 1.0 * h], [20.0, 20.0, -1.99 * h], [8.0, 16.0, 5.0 * h]]
+    )
     out = project_landmarks(lms, positions, pts, faces)
     assert out.landmarks.status == ("defined", "defined", "defined", "missing")
     assert out.missing == ("off",)
@@ -119,15 +130,20 @@ def test_landmark_pushed_off_the_surface_is_missing_with_the_reason():
 def test_without_bones_marks_and_names():
     pts, faces = _grid()
     lms = LandmarkSet(np.zeros((3, 3)), ("a", "b", "c"))
-    out = project_landmarks(lms, np.array([[1.0, 1, 0], [2, 2, 0], [3, 3, 9]]), pts, faces,
-                            bones=((1,), (2, 3), (4,)))
+    out = project_landmarks(
+        lms, np.array([[1.0, 1, 0], [2, 2, 0], [3, 3, 9]]), pts, faces, bones=((1,), (2, 3), (4,))
+    )
     table = LabelTable.default_for(range(1, 5))
     marked = out.without_bones([3, 4], table)
     assert marked.landmarks.status == ("defined", "missing", "missing")
     assert marked.reasons[1] == "anchoring bone absent on the patient: label 3"
-    assert marked.reasons[2].startswith("9 from the patient surface") and marked.reasons[2].endswith("label 4")
+    assert marked.reasons[2].startswith("9 from the patient surface") and marked.reasons[
+        2
+    ].endswith("label 4")
     assert out.without_bones([]) is out
-    assert "2 of 3 landmarks not placed" in marked.note() and out.without_bones([1]).note().startswith("2 of 3")
+    assert "2 of 3 landmarks not placed" in marked.note() and out.without_bones(
+        [1]
+    ).note().startswith("2 of 3")
     assert project_landmarks(lms, np.array([[1.0, 1, 0]] * 3), pts, faces).note() == ""
 
 
@@ -170,13 +186,22 @@ def test_mrk_json_round_trip_keeps_the_status(tmp_path, no_jaws_run):
 
 
 def test_slicer_missing_point_without_position_is_skipped(tmp_path):
-    doc = {"@schema": "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/"
-                      "Resources/Schema/markups-schema-v1.0.3.json#",
-           "markups": [{"type": "Fiducial", "coordinateSystem": "LPS", "controlPoints": [
-               {"label": "a", "position": [1, 2, 3], "positionStatus": "defined"},
-               {"label": "b", "position": "", "positionStatus": "missing"},
-               {"label": "c", "position": [4, 5, 6], "positionStatus": "missing"},
-               {"label": "d", "position": [7, 8, 9], "positionStatus": "preview"}]}]}
+    doc = {
+        "@schema": "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/"
+        "Resources/Schema/markups-schema-v1.0.3.json#",
+        "markups": [
+            {
+                "type": "Fiducial",
+                "coordinateSystem": "LPS",
+                "controlPoints": [
+                    {"label": "a", "position": [1, 2, 3], "positionStatus": "defined"},
+                    {"label": "b", "position": "", "positionStatus": "missing"},
+                    {"label": "c", "position": [4, 5, 6], "positionStatus": "missing"},
+                    {"label": "d", "position": [7, 8, 9], "positionStatus": "preview"},
+                ],
+            }
+        ],
+    }
     path = tmp_path / "s.mrk.json"
     path.write_text(json.dumps(doc))
     back = read_landmarks(path)
@@ -190,8 +215,11 @@ def test_evaluation_skips_missing_landmarks_and_counts_them():
     truth = LandmarkSet(rng.normal(size=(5, 3)) * 10, ("a", "b", "c", "d", "e"))
     shift = rng.normal(size=(5, 3))
     shift[1] = shift[3] = 100.0  # the missing ones are far off: they must not count
-    pred = LandmarkSet(truth.points + shift, truth.labels,
-                       status=("defined", "missing", "defined", "missing", "defined"))
+    pred = LandmarkSet(
+        truth.points + shift,
+        truth.labels,
+        status=("defined", "missing", "defined", "missing", "defined"),
+    )
     ev = evaluate_landmarks(pred, truth)
     assert ev.labels == ("a", "c", "e") and ev.missing == ("b", "d")
     np.testing.assert_allclose(ev.errors, np.linalg.norm(shift[[0, 2, 4]], axis=1))
@@ -199,8 +227,10 @@ def test_evaluation_skips_missing_landmarks_and_counts_them():
     assert s["missing_skipped"] == 2 and s["missing"] == ["b", "d"] and s["n"] == 3
     assert s["unmatched_pred"] == [] and s["unmatched_truth"] == []
     # matched by order (no labels) the same pairs are skipped
-    by_order = evaluate_landmarks(LandmarkSet(pred.points, ("",) * 5, status=pred.status),
-                                  LandmarkSet(truth.points, ("",) * 5))
+    by_order = evaluate_landmarks(
+        LandmarkSet(pred.points, ("",) * 5, status=pred.status),
+        LandmarkSet(truth.points, ("",) * 5),
+    )
     assert by_order.matched_by == "order" and by_order.missing == ("2", "4")
     np.testing.assert_allclose(by_order.errors, ev.errors)
     from atlasseg.core.cli.landmarks import format_landmark_errors
@@ -216,8 +246,14 @@ def test_fused_landmarks_on_absent_bones_are_missing(no_jaws_run):
 
     atlas, anchors, patient, _, _gone = no_jaws_run
     other = perturbed_atlases(atlas, 1, amplitude=0.02, seed=9)[0]
-    members = [("a", atlas, anchors),
-               ("b", other, attach_landmarks(other.points, other.faces, anchors.landmarks, labels=other.labels))]
+    members = [
+        ("a", atlas, anchors),
+        (
+            "b",
+            other,
+            attach_landmarks(other.points, other.faces, anchors.landmarks, labels=other.labels),
+        ),
+    ]
     fused = segment_multi(members, patient, fusion=FusionParams(workers=1)).landmarks
     assert {"prosthion", "infradentale"} <= set(fused.missing)
     assert "anchoring bone absent" in fused.reasons[fused.landmarks.labels.index("prosthion")]

@@ -43,8 +43,13 @@ def test_closest_point_and_barycentric_on_a_plane():
 
 
 def test_default_atlas_landmarks_sit_on_the_atlas(small_atlas, atlas_landmarks):
-    assert len(atlas_landmarks) >= 12 and {"bregma", "lambda", "nasion", "pterion_L", "asterion_R"} <= set(
-        atlas_landmarks.labels)
+    assert len(atlas_landmarks) >= 12 and {
+        "bregma",
+        "lambda",
+        "nasion",
+        "pterion_L",
+        "asterion_R",
+    } <= set(atlas_landmarks.labels)
     anchors = attach_landmarks(small_atlas.points, small_atlas.faces, atlas_landmarks)
     assert anchors.distance.max() < 1.0 * anchors.spacing  # decimated atlas: within an edge
     np.testing.assert_allclose(anchors.bary.sum(1), 1.0)
@@ -59,8 +64,10 @@ def test_known_warp_moves_each_landmark_where_expected(small_atlas, kind):
     assert anchors.distance.max() < 1e-9 * anchors.spacing
     if kind == "similarity":
         rot = Rotation.from_euler("xyz", [30, -50, 110], degrees=True).as_matrix()
+
         def warp(x):
             return 1.7 * x @ rot.T + np.array([5.0, -300.0, 20.0])
+
         scale = 1.7
     else:
         warp = smooth_deformation(small_atlas.points, 0.08, seed=11)
@@ -82,16 +89,27 @@ def test_transfer_through_the_pipeline(small_atlas, atlas_landmarks):
     anchors = attach_landmarks(small_atlas.points, small_atlas.faces, atlas_landmarks)
     truth = case.true_map(anchors.positions(small_atlas.points, small_atlas.faces))
     result = segment(small_atlas, case.patient, landmarks=anchors)
-    out = transfer_landmarks(anchors, result.stages["labels"].atlas_points, small_atlas.faces,
-                             case.patient.points, case.patient.faces)
+    out = transfer_landmarks(
+        anchors,
+        result.stages["labels"].atlas_points,
+        small_atlas.faces,
+        case.patient.points,
+        case.patient.faces,
+    )
     # the pipeline's transfer (on a thread, alongside the labels) is the same transfer
     np.testing.assert_array_equal(result.landmarks.landmarks.points, out.landmarks.points)
     assert result.landmarks.extra == out.extra and result.timings["landmarks"] > 0
     assert segment(small_atlas, case.patient).landmarks is None
     ev = evaluate_landmarks(out.landmarks, atlas_landmarks.with_points(truth))
     spacing = anchors.spacing * case.scale
-    rigid_only = transfer_landmarks(anchors, result.stages["rigid"].atlas_points, small_atlas.faces,
-                                    case.patient.points, case.patient.faces, refine=None)
+    rigid_only = transfer_landmarks(
+        anchors,
+        result.stages["rigid"].atlas_points,
+        small_atlas.faces,
+        case.patient.points,
+        case.patient.faces,
+        refine=None,
+    )
     ev_rigid = evaluate_landmarks(rigid_only.landmarks, atlas_landmarks.with_points(truth))
     assert ev.mean < 0.5 * spacing, (ev.mean, spacing)
     assert ev.mean < 0.6 * ev_rigid.mean  # the elastic stage carries the landmarks too
@@ -100,20 +118,29 @@ def test_transfer_through_the_pipeline(small_atlas, atlas_landmarks):
 def test_far_landmark_is_an_error_and_near_one_a_warning(small_atlas):
     c = small_atlas.points.mean(0)
     top = small_atlas.points[np.argmax(small_atlas.points[:, 2])]
-    h = attach_landmarks(small_atlas.points, small_atlas.faces,
-                         LandmarkSet(top[None], ("x",))).spacing
-    near = attach_landmarks(small_atlas.points, small_atlas.faces,
-                            LandmarkSet((top + [0, 0, 5 * h])[None], ("up",)))
+    h = attach_landmarks(
+        small_atlas.points, small_atlas.faces, LandmarkSet(top[None], ("x",))
+    ).spacing
+    near = attach_landmarks(
+        small_atlas.points, small_atlas.faces, LandmarkSet((top + [0, 0, 5 * h])[None], ("up",))
+    )
     assert near.warnings and "vertex spacings" in near.warnings[0]
     with pytest.raises(LandmarkError, match=r"'far' is .* from the atlas surface") as info:
-        attach_landmarks(small_atlas.points, small_atlas.faces,
-                         LandmarkSet(np.array([top, c + [0, 0, 1e4]]), ("ok", "far")))
+        attach_landmarks(
+            small_atlas.points,
+            small_atlas.faces,
+            LandmarkSet(np.array([top, c + [0, 0, 1e4]]), ("ok", "far")),
+        )
     assert "\n" not in str(info.value)
 
 
 def test_evaluate_by_label_and_by_order():
-    truth = LandmarkSet(np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0], [5, 5, 5.0]]), ("a", "b", "c", "d"))
-    pred = LandmarkSet(np.array([[0, 3, 0], [1, 0, 1], [0, 0, 0.5], [9, 9, 9.0]]), ("c", "b", "a", "zz"))
+    truth = LandmarkSet(
+        np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0], [5, 5, 5.0]]), ("a", "b", "c", "d")
+    )
+    pred = LandmarkSet(
+        np.array([[0, 3, 0], [1, 0, 1], [0, 0, 0.5], [9, 9, 9.0]]), ("c", "b", "a", "zz")
+    )
     ev = evaluate_landmarks(pred, truth)
     assert ev.matched_by == "label" and ev.labels == ("a", "b", "c")
     np.testing.assert_allclose(ev.errors, [0.5, 1.0, 1.0])
@@ -145,8 +172,10 @@ def cli_case(tmp_path_factory, small_atlas, atlas_landmarks):
     case = make_case(atlas, CaseSpec(seed=2, deform=0.05, patient_points=4000))
     write_mesh(case.patient, d / "patient.vtp")
     anchors = attach_landmarks(atlas.points, atlas.faces, atlas_landmarks)
-    write_landmarks(atlas_landmarks.with_points(case.true_map(anchors.positions(atlas.points, atlas.faces))),
-                    d / "truth.fcsv")
+    write_landmarks(
+        atlas_landmarks.with_points(case.true_map(anchors.positions(atlas.points, atlas.faces))),
+        d / "truth.fcsv",
+    )
     return d, atlas, case, anchors
 
 
@@ -156,18 +185,43 @@ def test_segment_writes_landmarks_beside_out(cli_case, capsys):
     from atlasseg.core.cli.main import main
 
     d, _atlas, case, anchors = cli_case
-    assert main(["segment", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(d / "out.vtp"), "-q",
-                 "--report", str(d / "r.json")]) == 0
+    assert (
+        main(
+            [
+                "segment",
+                str(d / "atlas.vtp"),
+                str(d / "patient.vtp"),
+                "-o",
+                str(d / "out.vtp"),
+                "-q",
+                "--report",
+                str(d / "r.json"),
+            ]
+        )
+        == 0
+    )
     out = read_landmarks(d / "out.mrk.json")
-    assert out.coordinate_system == "RAS" and len(out) == len(anchors)  # the atlas landmarks' system
+    assert out.coordinate_system == "RAS" and len(out) == len(
+        anchors
+    )  # the atlas landmarks' system
     assert json.loads((d / "out.mrk.json").read_text())["markups"][0]["coordinateSystem"] == "RAS"
     rep = json.loads((d / "r.json").read_text())
     assert rep["landmarks"]["file"] == str(d / "out.mrk.json")
     assert len(rep["landmarks"]["per_landmark"]) == len(anchors)
     assert all(r["projection_distance"] >= 0 for r in rep["landmarks"]["per_landmark"])
     capsys.readouterr()
-    assert main(["evaluate-landmarks", str(d / "out.mrk.json"), str(d / "truth.fcsv"), "--csv",
-                 str(d / "e.csv")]) == 0
+    assert (
+        main(
+            [
+                "evaluate-landmarks",
+                str(d / "out.mrk.json"),
+                str(d / "truth.fcsv"),
+                "--csv",
+                str(d / "e.csv"),
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "matched by label" in text and "p90" in text
     rows = (d / "e.csv").read_text().splitlines()
@@ -187,11 +241,29 @@ def test_segment_config_switches_the_refinement(cli_case):
     # the config is not named like the report: an output may never overwrite an input
     (d / "refine_off.json").write_text(json.dumps({"landmarks": {"enabled": False}}))
     for name, extra in (("on", []), ("off", ["--config", str(d / "refine_off.json")])):
-        assert main(["segment", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(d / f"{name}.vtp"), "-q",
-                     "--report", str(d / f"{name}.json"), *extra]) == 0
-    on, off = (json.loads((d / f"{n}.json").read_text())["landmarks"]["refinement"] for n in ("on", "off"))
+        assert (
+            main(
+                [
+                    "segment",
+                    str(d / "atlas.vtp"),
+                    str(d / "patient.vtp"),
+                    "-o",
+                    str(d / f"{name}.vtp"),
+                    "-q",
+                    "--report",
+                    str(d / f"{name}.json"),
+                    *extra,
+                ]
+            )
+            == 0
+        )
+    on, off = (
+        json.loads((d / f"{n}.json").read_text())["landmarks"]["refinement"] for n in ("on", "off")
+    )
     assert on["applied"] is True and off == {"applied": False}
-    assert not np.allclose(read_landmarks(d / "on.mrk.json").points, read_landmarks(d / "off.mrk.json").points)
+    assert not np.allclose(
+        read_landmarks(d / "on.mrk.json").points, read_landmarks(d / "off.mrk.json").points
+    )
 
 
 def test_landmark_cli_errors_are_one_line(cli_case, capsys, tmp_path):
@@ -201,13 +273,39 @@ def test_landmark_cli_errors_are_one_line(cli_case, capsys, tmp_path):
     far = tmp_path / "far.csv"
     far.write_text("label,x,y,z\nbregma,0,0,1e6\n")
     out = tmp_path / "o.vtp"
-    assert main(["segment", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(out), "-q",
-                 "--landmarks", str(far)]) == 2
+    assert (
+        main(
+            [
+                "segment",
+                str(d / "atlas.vtp"),
+                str(d / "patient.vtp"),
+                "-o",
+                str(out),
+                "-q",
+                "--landmarks",
+                str(far),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip()
     assert err.startswith("atlasseg: error:") and "from the atlas" in err and "\n" not in err
     assert not out.exists() and list(tmp_path.iterdir()) == [far]  # nothing written
-    assert main(["segment", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(out), "-q",
-                 "--landmarks-out", str(tmp_path / "x.txt")]) == 2
+    assert (
+        main(
+            [
+                "segment",
+                str(d / "atlas.vtp"),
+                str(d / "patient.vtp"),
+                "-o",
+                str(out),
+                "-q",
+                "--landmarks-out",
+                str(tmp_path / "x.txt"),
+            ]
+        )
+        == 2
+    )
     assert "unknown landmark format" in capsys.readouterr().err
     bad = tmp_path / "bad.mrk.json"
     bad.write_text('{"@schema": "x", "markups": []}')
@@ -223,7 +321,20 @@ def test_batch_writes_landmarks_per_case(cli_case, tmp_path, capsys):
 
     d, _atlas, case, anchors = cli_case
     out = tmp_path / "out"
-    assert main(["batch", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(out), "--workers", "1"]) == 0
+    assert (
+        main(
+            [
+                "batch",
+                str(d / "atlas.vtp"),
+                str(d / "patient.vtp"),
+                "-o",
+                str(out),
+                "--workers",
+                "1",
+            ]
+        )
+        == 0
+    )
     lm = read_landmarks(out / "patient.mrk.json")
     assert len(lm) == len(anchors) and lm.coordinate_system == "RAS"
     rep = json.loads((out / "patient.report.json").read_text())
@@ -240,12 +351,16 @@ def _mouse(name, n_points=20000):
     from atlasseg.core.volumes.surface import SurfaceParams, read_scan_surface
     from tests.helpers import MOUSE_DIR
 
-    _, surf = read_scan_surface(MOUSE_DIR / f"{name}.nii.gz", params=SurfaceParams(
-        threshold=40, min_component_fraction=0.3, target_points=n_points))
+    _, surf = read_scan_surface(
+        MOUSE_DIR / f"{name}.nii.gz",
+        params=SurfaceParams(threshold=40, min_component_fraction=0.3, target_points=n_points),
+    )
     m = surf.mesh
     table = LabelTable((Label(1, "cranium", (220, 210, 190)),))
-    return (LabelledMesh(m.points, m.faces, np.ones(m.n_points, np.int32), table),
-            read_landmarks(MOUSE_DIR / f"{name}.mrk.json"))
+    return (
+        LabelledMesh(m.points, m.faces, np.ones(m.n_points, np.int32), table),
+        read_landmarks(MOUSE_DIR / f"{name}.mrk.json"),
+    )
 
 
 @pytest.mark.shared_data("mouse-ct")
@@ -268,19 +383,35 @@ def test_mouse_template_to_another_strain():
     patient, truth = _mouse("FVB_NJ", 30000)
     anchors = attach_landmarks(atlas.points, atlas.faces, lm)
     result = segment(atlas, patient)
-    out = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces, patient.points,
-                             patient.faces)
+    out = transfer_landmarks(
+        anchors, result.stages["labels"].atlas_points, atlas.faces, patient.points, patient.faces
+    )
     ev = evaluate_landmarks(out.landmarks, truth)
-    rigid = transfer_landmarks(anchors, result.stages["rigid"].atlas_points, atlas.faces, patient.points,
-                               patient.faces, refine=None)
-    plain = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces, patient.points,
-                               patient.faces, refine=None)
+    rigid = transfer_landmarks(
+        anchors,
+        result.stages["rigid"].atlas_points,
+        atlas.faces,
+        patient.points,
+        patient.faces,
+        refine=None,
+    )
+    plain = transfer_landmarks(
+        anchors,
+        result.stages["labels"].atlas_points,
+        atlas.faces,
+        patient.points,
+        patient.faces,
+        refine=None,
+    )
     assert ev.matched_by == "label" and len(ev.errors) == 45
     # ALPACA: 0.32 mm on this strain; we measured 0.22 at 30k vertices (0.25 unrefined); FVB_NJ
     # was held out when the refinement's parameters were chosen
     assert ev.mean < 0.25
     assert ev.mean < evaluate_landmarks(plain.landmarks, truth).mean - 0.01
-    assert evaluate_landmarks(plain.landmarks, truth).mean < evaluate_landmarks(rigid.landmarks, truth).mean
+    assert (
+        evaluate_landmarks(plain.landmarks, truth).mean
+        < evaluate_landmarks(rigid.landmarks, truth).mean
+    )
 
 
 def test_given_patient_normals_give_the_same_refinement(small_atlas, rng):
@@ -294,7 +425,9 @@ def test_given_patient_normals_give_the_same_refinement(small_atlas, rng):
     moved = pts + rng.normal(scale=0.2, size=pts.shape)
     picks = pts[rng.choice(len(pts), 8, replace=False)]
     own = refine_landmarks(picks, pts, faces, moved, faces)
-    given = refine_landmarks(picks, pts, faces, moved, faces, patient_normals=vertex_normals(moved, faces))
+    given = refine_landmarks(
+        picks, pts, faces, moved, faces, patient_normals=vertex_normals(moved, faces)
+    )
     np.testing.assert_array_equal(own.positions, given.positions)
     with pytest.raises(LandmarkError, match="one \\(3,\\) vector per patient point"):
         refine_landmarks(picks, pts, faces, moved, faces, patient_normals=np.ones((5, 3)))
