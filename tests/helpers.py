@@ -386,3 +386,17 @@ def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> s
     for needle in needles:
         assert needle in lines[0], (needle, lines[0])
     return lines[0]
+
+
+def labelled_ball(n_theta: int = 8, n_phi: int = 12, scale: float = 10.0) -> LabelledMesh:
+    """A small closed UV sphere, its upper half label 1 and its lower half label 2."""
+    import pyvista as pv
+
+    from atlasseg.core.mesh import Label, LabelledMesh, LabelTable
+
+    poly = pv.Sphere(radius=scale, theta_resolution=n_phi, phi_resolution=n_theta).triangulate()
+    pts = np.asarray(poly.points, dtype=np.float64)
+    faces = np.asarray(poly.faces).reshape(-1, 4)[:, 1:].astype(np.int64)
+    labels = np.where(pts[:, 2] >= 0, 1, 2).astype(np.int32)
+    table = LabelTable([Label(1, "top", (200, 0, 0)), Label(2, "bottom", (0, 200, 0))])
+    return LabelledMesh(pts, faces, labels, table)

@@ -16,7 +16,7 @@ from atlasseg.core.errors import MeshWriteError
 from atlasseg.core.io import write_mesh
 from atlasseg.core.io.markups import LandmarkSet, write_landmarks
 from atlasseg.core.io.written import Written, note_planned, note_renamed, recording
-from tests.core.cli.test_inputs_sacred import _ball
+from tests.helpers import labelled_ball as _ball
 
 
 @pytest.fixture()

@@ -19,7 +19,7 @@ from atlasseg.core.io import write_mesh
 from atlasseg.core.runs import batch_pool
 from atlasseg.core.runs.params import MAX_JSON_DEPTH, SegmentParams, json_depth
 from atlasseg.core.threads import available_cores
-from tests.core.cli.test_inputs_sacred import _ball
+from tests.helpers import labelled_ball as _ball
 
 
 @pytest.fixture()
