@@ -12,6 +12,21 @@ millimetres with its exact affine (oblique directions included), as Slicer write
 Optional windowed-sinc smoothing (volume preserving) and decimation to a target vertex
 count follow (quadric clustering first for meshes far above the target, then quadric
 decimation). The result is the same :class:`LabelledMesh` the mesh path uses.
+
+Thick slices
+------------
+When the slice distance (the largest spacing) is more than ``thick_slice_ratio`` (default 2)
+times the in-plane spacing (the larger of the other two), the iso-surface shows terraces, one
+step per slice. By default such a surface is smoothed with the windowed-sinc filter,
+``thick_slice_iterations`` (40) iterations at the passband ``(in-plane / slice distance)^2``
+(0.0256 for 0.8 mm pixels and 5 mm slices): the lower the passband, the longer the
+wavelength removed, so the terraces' wavelength, the slice distance, goes and the shape
+stays. On a 5 mm-slice synthetic head CT (0.8 mm pixels) this takes the median deviation of
+the surface normals from the true skull's on sloped bone from 12.2 to 8.9 degrees and the 90th
+percentile distance to the true surface from 1.96 to 1.73 mm (``docs/thick_slices.png``,
+``python -m benchmarks.bench_volume --thick-picture``).
+Larger ``smooth_iterations`` or a lower ``smooth_passband`` given by the user win;
+``thick_slice_iterations = 0`` turns it off.
 """
 
 from __future__ import annotations
@@ -21,6 +36,7 @@ from typing import Generator
 
 import numpy as np
 
+from atlasseg.core.fields import check_fields, param_field
 from atlasseg.core.mesh import LabelledMesh
 from atlasseg.core.progress import Progress
 from atlasseg.core.threads import vtk_smp
@@ -34,20 +50,31 @@ TARGET_POINTS = 150_000
 
 @dataclass(frozen=True)
 class SurfaceParams:
-    """Options of :func:`iter_bone_surface`.
+    """Options of :func:`iter_bone_surface` (the thick-slice rule: the module docstring)."""
 
-    threshold : value (scan units) a bone voxel reaches; None = CT default or Otsu.
-    min_component_fraction : components with fewer voxels than this fraction of all bone
-        voxels are dropped.
-    smooth_iterations : windowed-sinc iterations (0 = no smoothing).
-    target_points : decimate to about this many vertices (0 = no decimation).
-    """
+    threshold: float | None = param_field(
+        None, "value a bone voxel reaches; empty = 300 HU for CT, Otsu's threshold otherwise",
+        "scan units", range=(None, None))
+    min_component_fraction: float = param_field(
+        0.01, "bone components with fewer voxels than this fraction of all bone voxels are dropped",
+        "fraction", range=(0.0, 1.0))
+    smooth_iterations: int = param_field(
+        0, "windowed-sinc smoothing iterations of the bone surface (0 = none)", "iterations",
+        range=(0, 1000))
+    smooth_passband: float = param_field(
+        0.1, "windowed-sinc passband: lower removes longer wavelengths", "", range=(0.001, 2.0))
+    target_points: int = param_field(
+        TARGET_POINTS, "decimate the bone surface to about this many vertices (0 = never)", "points",
+        range=(0, None))
+    thick_slice_ratio: float = param_field(
+        2.0, "slices farther apart than this many in-plane spacings are thick: their surface is "
+        "smoothed at the slice distance", "x in-plane spacing", range=(1.0, None))
+    thick_slice_iterations: int = param_field(
+        40, "windowed-sinc iterations for thick slices, at the passband (in-plane / slice "
+        "distance)^2 (0 = off)", "iterations", range=(0, 1000))
 
-    threshold: float | None = None
-    min_component_fraction: float = 0.01
-    smooth_iterations: int = 0
-    smooth_passband: float = 0.1
-    target_points: int = TARGET_POINTS
+    def __post_init__(self) -> None:
+        check_fields(self, "surface.")
 
 
 @dataclass(frozen=True, eq=False)
@@ -151,14 +178,41 @@ def iter_bone_surface(volume: Volume, params: SurfaceParams | None = None, **ove
     yield Progress("surface", 0.3, f"{int(mask.sum())} bone voxels in {comps[0]} of {comps[1]} components")
     poly = _flying_edges(volume, mask, threshold)
     yield Progress("surface", 0.6, f"flying edges: {poly.GetNumberOfPoints()} vertices")
-    if params.smooth_iterations > 0:
-        poly = _smooth(poly, params.smooth_iterations, params.smooth_passband)
+    iterations, passband, why = smoothing(volume, params)
+    if iterations > 0:
+        if why:
+            yield Progress("surface", 0.7, why)
+        poly = _smooth(poly, iterations, passband)
     if params.target_points and poly.GetNumberOfPoints() > params.target_points:
         poly = _decimate(poly, params.target_points)
         yield Progress("surface", 0.9, f"decimated to {poly.GetNumberOfPoints()} vertices")
     mesh = _to_mesh(poly, volume)
     yield Progress("surface", 1.0, f"bone surface: {mesh.n_points} vertices")
     return BoneSurface(mesh, mask, threshold, method, comps)
+
+
+def thick_slices(volume: Volume, ratio: float) -> tuple[float, float] | None:
+    """(slice distance, in-plane spacing) in mm when the largest spacing is more than
+    ``ratio`` times the larger of the other two; None otherwise."""
+    sp = np.sort(np.asarray(volume.spacing, dtype=np.float64))
+    return (float(sp[2]), float(sp[1])) if sp[2] > ratio * sp[1] else None
+
+
+def smoothing(volume: Volume, params: SurfaceParams) -> tuple[int, float, str]:
+    """(iterations, passband, why) of the windowed-sinc smoothing :func:`iter_bone_surface`
+    applies: the user's, or for thick slices (:func:`thick_slices`) at least
+    ``thick_slice_iterations`` at a passband of at most (in-plane / slice distance)^2;
+    ``why`` says so ('' when the user's smoothing is used as given)."""
+    iterations, passband = int(params.smooth_iterations), float(params.smooth_passband)
+    thick = thick_slices(volume, params.thick_slice_ratio) if params.thick_slice_iterations > 0 else None
+    if thick is None:
+        return iterations, passband, ""
+    dz, dxy = thick
+    iterations = max(iterations, int(params.thick_slice_iterations))
+    passband = min(passband, max((dxy / dz) ** 2, 0.001))
+    why = (f"thick slices ({dz:g} mm apart, {dz / dxy:.1f} x the in-plane {dxy:g} mm): windowed-sinc "
+           f"smoothing, {iterations} iterations at passband {passband:.3g}")
+    return iterations, passband, why
 
 
 def bone_surface(volume: Volume, params: SurfaceParams | None = None, on_event=None, **overrides
