@@ -130,7 +130,7 @@ def scan_options_from_args(args) -> dict:
 
     check_scan_options(args)
     opts = asdict(surface_params_from_args(args))
-    opts.update(series=args.series, downsample=int(args.downsample or 1))
+    opts.update(series=args.series, downsample=int(args.downsample or 1), allow_gaps=bool(args.allow_gaps))
     return opts
 
 

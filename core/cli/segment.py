@@ -42,6 +42,9 @@ def add_parser(sub) -> None:
                    "(<id>_<name>.stl; the folder is made if needed)")
     p.add_argument("--labelmap", metavar="MAP", help="scan as PATIENT: write its bone voxels' labels on the "
                    "scan's grid (.seg.nrrd for Slicer, .nii.gz or .nrrd with a .ctbl)")
+    p.add_argument("--dicom-seg", metavar="OUT.dcm", help="DICOM series as PATIENT: also write the label map "
+                   "as a DICOM Segmentation over the series (one segment per bone; needs highdicom: "
+                   "pip install 'atlasseg[dicom]')")
     add_scan_options(p)
     p.add_argument("--landmarks", metavar="FILE", help="atlas landmarks (.mrk.json/.fcsv/.csv; one atlas only); "
                    "default: <atlas stem>.mrk.json beside each atlas")
@@ -101,6 +104,10 @@ def _cmd_segment(args) -> int:
     if args.report:
         check_writable(args.report)
     check_scan_args(args)
+    if args.dicom_seg:
+        from atlasseg.core.volumes.dicom_seg import check_dicom_seg_output
+
+        check_dicom_seg_output(args.patient, args.dicom_seg)
     atlas_paths = atlas_paths or expand_atlases(args.atlas)
     if args.per_label_stl:
         check_parts_folder(args.per_label_stl)
@@ -120,7 +127,7 @@ def _cmd_segment(args) -> int:
     result = _run(args, atlases, patient, params, printer, geometry, atlas_paths)
     report = build_report(result, atlas_path=atlas_paths[0] if len(atlas_paths) == 1 else atlas_paths,
                           patient_path=args.patient, output=args.output)
-    _report_extras(report, result, atlases, notes, landmarks_out, scan, args.labelmap)
+    _report_extras(report, result, atlases, notes, landmarks_out, scan, args.labelmap, args.dicom_seg)
     write_outputs(result, args.output, report, args.report,
                   before_report=lambda: _extra_files(args, atlases[0][1], patient, result, scan, landmarks_out))
     if args.save_config:
@@ -178,7 +185,7 @@ def _run(args, atlases, patient, params, printer, geometry, atlas_paths):
                          groups=groups)
 
 
-def _report_extras(report, result, atlases, notes, landmarks_out, scan, labelmap) -> None:
+def _report_extras(report, result, atlases, notes, landmarks_out, scan, labelmap, dicom_seg=None) -> None:
     """The landmark file (and, for one atlas, its anchoring), the notes and the atlases'
     landmark warnings, and the scan, added to ``report``."""
     from atlasseg.core.runs.outputs import scan_report
@@ -191,6 +198,8 @@ def _report_extras(report, result, atlases, notes, landmarks_out, scan, labelmap
     report["warnings"] = report["warnings"] + notes + [w for a in atlases if a[2] for w in a[2].warnings]
     if scan is not None:
         report["scan"] = scan_report(*scan, labelmap_path=labelmap)
+        if dicom_seg:
+            report["scan"]["dicom_seg"] = str(dicom_seg)
 
 
 def _extra_files(args, atlas, patient, result, scan, landmarks_out) -> None:
@@ -203,8 +212,8 @@ def _extra_files(args, atlas, patient, result, scan, landmarks_out) -> None:
         from atlasseg.core.runs.render import write_stage_files
 
         write_stage_files(args.stages_dir, atlas, patient, result.stages, result.mesh)
-    if scan is not None and args.labelmap:
-        write_scan_labelmap(scan, result.mesh, args.labelmap)
+    if scan is not None and (args.labelmap or args.dicom_seg):
+        write_scan_labelmap(scan, result.mesh, args.labelmap, dicom_seg=args.dicom_seg)
     if args.per_label_stl:
         write_label_parts(result.mesh, args.per_label_stl)
     if result.landmarks is not None:
@@ -247,6 +256,8 @@ def check_paths(args, atlas_paths, atlases, landmarks_out) -> None:
                ("landmarks", landmarks_out), ("--save-config", args.save_config)]
     if args.labelmap:
         outputs += [("label map", args.labelmap), ("label map colour table", labelmap_sidecar(args.labelmap))]
+    if args.dicom_seg:
+        outputs += [("DICOM SEG", Path(args.dicom_seg))]
     if args.stages_dir:
         outputs += [("stage", Path(args.stages_dir) / name) for name, _ in STAGE_FILES]
     if args.per_label_stl:

@@ -166,7 +166,8 @@ def _read_patient(case: Case):
 
     opts = dict(case.scan)
     scan = read_scan_surface(case.patient, series=opts.pop("series", None),
-                             downsample=opts.pop("downsample", 1), params=SurfaceParams(**opts))
+                             downsample=opts.pop("downsample", 1), allow_gaps=opts.pop("allow_gaps", False),
+                             params=SurfaceParams(**opts))
     return scan[1].mesh, scan
 
 

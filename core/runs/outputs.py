@@ -70,14 +70,22 @@ def scan_report(volume, surface, labelmap_path=None) -> dict[str, Any]:
     return out
 
 
-def write_scan_labelmap(scan, mesh, path) -> None:
+def write_scan_labelmap(scan, mesh, path, *, dicom_seg=None) -> None:
     """Label the bone voxels of ``scan`` = (Volume, BoneSurface) by the segmented surface
-    ``mesh`` and write the label map to ``path`` (atomically)."""
+    ``mesh`` and write the label map to ``path`` (if not None) and as a DICOM Segmentation
+    to ``dicom_seg`` (if not None; :func:`atlasseg.core.volumes.dicom_seg.write_dicom_seg`),
+    atomically."""
     from atlasseg.core.volumes.labelmap import labelmap_from_surface
     from atlasseg.core.volumes.reading import write_labelmap
 
     volume, surface = scan
-    write_labelmap(labelmap_from_surface(volume, surface.mask, mesh), mesh.table, path)
+    labelmap = labelmap_from_surface(volume, surface.mask, mesh)
+    if path is not None:
+        write_labelmap(labelmap, mesh.table, path)
+    if dicom_seg is not None:
+        from atlasseg.core.volumes.dicom_seg import write_dicom_seg
+
+        write_dicom_seg(labelmap, mesh.table, dicom_seg)
 
 
 def face_labels(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:

@@ -52,6 +52,21 @@ _COPIED = ("PatientName", "PatientID", "PatientBirthDate", "PatientSex", "StudyD
            "StudyID", "AccessionNumber", "ReferringPhysicianName")
 
 
+def check_dicom_seg_output(patient, path) -> None:
+    """Refuse, before any work, ``--dicom-seg path`` when ``patient`` is not a DICOM series
+    (a folder, a DICOMDIR or a ``.dcm`` file), highdicom is missing or ``path`` cannot be
+    written."""
+    from atlasseg.core.io import check_writable
+    from atlasseg.core.volumes.dicom import is_dicomdir
+
+    p = Path(patient)
+    if not (p.is_dir() or is_dicomdir(p) or p.name.lower().endswith(".dcm")):
+        raise DicomSegError(f"--dicom-seg needs a scan read from a DICOM series as PATIENT (a DICOM folder, "
+                            f"DICOMDIR or .dcm file), not {patient}")
+    require_highdicom()
+    check_writable(path)
+
+
 def source_datasets(files, slice_thickness: float) -> list:
     """The source slices' headers (pydicom datasets, pixels not read), in ``files``' order;
     patient and study attributes a scanner left out are added empty (the SEG must carry

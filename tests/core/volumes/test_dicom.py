@@ -390,3 +390,30 @@ def test_bone_surface_of_a_tilted_variable_series_is_the_true_ball_and_the_repor
     assert report["dicom_geometry"]["tilt_deg"] == pytest.approx(18.0, abs=0.01)
     assert report["dicom_geometry"]["resampled"] and report["dicom_geometry"]["gaps"] == []
     assert report["reading_notes"] == lines
+
+
+def test_batch_allow_gaps_reaches_the_scan_reader(tmp_path):
+    """``batch --allow-gaps``: the option travels with the scan options to the worker, which
+    reads a series with three missing slices instead of failing the case."""
+    import argparse
+
+    from atlasseg.core.cli.batch import scan_options_from_args
+    from atlasseg.core.runs.batch_cases import Case
+    from atlasseg.core.runs.batch_worker import _read_patient
+
+    pos, iop = tilted_positions([2.0] * 39, 0.0)
+    write_series(tmp_path / "s", pos[[k for k in range(40) if not 17 <= k < 20]], iop, seed=8)
+
+    def case(allow: bool) -> Case:
+        args = argparse.Namespace(threshold=0.0, series=None, downsample=1, smooth=0, surface_points=None,
+                                  allow_gaps=allow)
+        opts = scan_options_from_args(args)
+        assert opts["allow_gaps"] is allow
+        return Case("s", tmp_path / "s", tmp_path / "s.vtp", tmp_path / "s.json", scan=tuple(opts.items()))
+
+    with pytest.raises(VolumeReadError, match="3 slices missing between"):
+        _read_patient(case(False))
+    with pytest.warns(DicomGeometryWarning, match="3 missing slices after slice 17"):
+        mesh, (vol, surf) = _read_patient(case(True))
+    assert vol.geometry.gaps[0].missing == 3 and vol.size[2] == 40
+    assert mesh.n_points > 1000 and surf.threshold == 0.0

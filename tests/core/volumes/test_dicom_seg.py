@@ -62,23 +62,28 @@ def test_seg_references_the_series_and_holds_the_label_map(tmp_path, steps, tilt
         assert np.allclose(lab.to_rgb(), rgb, atol=1)
         assert s.SegmentedPropertyTypeCodeSequence[0].CodeMeaning == "Bone"
     # the frames: read back as a volume on the label map's grid, voxel for voxel
-    seg = hd.seg.segread(out)
-    back = seg.get_volume(combine_segments=True, relabel=False)
-    nk, nj, ni = labelmap.array.shape
+    expect = np.select([labelmap.array == 3, labelmap.array == 7], [1, 2], 0)
+    assert np.array_equal(frames_on_grid(out, labelmap), expect)
+    nk = labelmap.array.shape[0]
+    # every frame with a voxel of a segment is stored (empty ones are left out)
+    per_seg = [(expect == n).reshape(nk, -1).any(axis=1).sum() for n in (1, 2)]
+    assert int(ds.NumberOfFrames) == sum(per_seg)
+
+
+def frames_on_grid(path, labelmap) -> np.ndarray:
+    """(nk, nj, ni) segment numbers of the SEG at ``path`` put back on ``labelmap``'s grid
+    through the frames' own positions (which must lie on its planes)."""
+    back = hd.seg.segread(path).get_volume(combine_segments=True, relabel=False)
     ours = labelmap.ijk_to_lps
     assert np.allclose(back.affine[:3, 1:3], ours[:3, [1, 0]], atol=1e-4)  # rows, columns
     assert np.allclose(np.abs(back.affine[:3, 0]), np.abs(ours[:3, 2]), atol=1e-4)  # the slice step
-    full = np.zeros((nk, nj, ni), dtype=np.uint8)
-    for s, plane in enumerate(np.asarray(back.array)):  # each frame onto the grid's plane
+    full = np.zeros(labelmap.array.shape, dtype=np.uint16)
+    for s, plane in enumerate(np.asarray(back.array)):
         ijk = labelmap.index((back.affine @ [s, 0, 0, 1])[:3][None])[0]
         k = int(round(ijk[2]))
         assert np.allclose(ijk, [0, 0, k], atol=1e-3)
         full[k] = plane
-    expect = np.select([labelmap.array == 3, labelmap.array == 7], [1, 2], 0)
-    assert np.array_equal(full, expect)
-    # every frame with a voxel of a segment is stored (empty ones are left out)
-    per_seg = [(expect == n).reshape(nk, -1).any(axis=1).sum() for n in (1, 2)]
-    assert int(ds.NumberOfFrames) == sum(per_seg)
+    return full
 
 
 class _no_warning:
@@ -117,3 +122,49 @@ def test_missing_highdicom_is_one_line(tmp_path, monkeypatch):
     msg = str(info.value)
     assert "\n" not in msg and "pip install 'atlasseg[dicom]'" in msg
     assert not (tmp_path / "x.dcm").exists()
+
+
+@pytest.mark.slow
+def test_segment_dicom_seg_over_the_ct(tmp_path):
+    """``atlasseg segment default DICOM_FOLDER --dicom-seg OUT.dcm``: the bones of the label
+    map, named as in its colour table, over the source series."""
+    import json
+
+    from atlasseg.core.volumes.reading import read_labelmap
+    from tests.helpers import run_cli
+    from tests.synthetic_ct import make_synthetic_ct, write_dicom_series
+
+    ct = make_synthetic_ct(spacing=2.5, seed=1)
+    files = write_dicom_series(ct.volume, tmp_path / "ct")
+    out = tmp_path / "bones.seg.dcm"
+    proc = run_cli("segment", "default", tmp_path / "ct", "-o", tmp_path / "p.vtp", "--labelmap",
+                   tmp_path / "map.nii.gz", "--dicom-seg", out, "--report", tmp_path / "r.json", "-q")
+    assert proc.returncode in (0, 3), proc.stderr  # 3: the verdict failed, every output written
+    labelmap, table = read_labelmap(tmp_path / "map.nii.gz")
+    present = sorted(int(v) for v in np.unique(labelmap.array) if v > 0)
+    ds = pydicom.dcmread(out)
+    assert [s.SegmentLabel for s in ds.SegmentSequence] == [table.name_of(i) for i in present]
+    assert len(present) > 10
+    refs = {r.ReferencedSOPInstanceUID for r in ds.ReferencedSeriesSequence[0].ReferencedInstanceSequence}
+    assert refs == {pydicom.dcmread(f, stop_before_pixels=True).SOPInstanceUID for f in files}
+    lut = np.zeros(max(present) + 1, dtype=np.uint16)
+    lut[present] = np.arange(1, len(present) + 1)
+    assert np.array_equal(frames_on_grid(out, labelmap), lut[labelmap.array])
+    assert json.loads((tmp_path / "r.json").read_text())["scan"]["dicom_seg"] == str(out)
+
+
+def test_segment_dicom_seg_is_refused_before_any_work_without_a_dicom_scan(tmp_path):
+    import SimpleITK as sitk
+
+    from tests.helpers import ROOT, assert_one_line_error, run_cli
+    from tests.synthetic_ct import balls, centre_of_grid
+
+    g = balls([[0, 0, 0]], [1])
+    sitk.WriteImage(balls([centre_of_grid(g)], [8.0]).to_sitk(), str(tmp_path / "ball.nii.gz"))
+    proc = run_cli("segment", "default", tmp_path / "ball.nii.gz", "-o", tmp_path / "p.vtp", "--dicom-seg",
+                   tmp_path / "s.dcm")
+    assert_one_line_error(proc, "--dicom-seg needs a scan read from a DICOM series", "ball.nii.gz")
+    mesh = ROOT / "resources" / "sample_patient.vtp"
+    proc = run_cli("segment", "default", mesh, "-o", tmp_path / "p.vtp", "--dicom-seg", tmp_path / "s.dcm")
+    assert_one_line_error(proc, "--dicom-seg needs a scan read from a DICOM series")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ball.nii.gz"]
