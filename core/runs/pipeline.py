@@ -22,6 +22,7 @@ import numpy as np
 
 from atlasseg.core.errors import AtlassegError, ConfigError, MissingLabelsError
 from atlasseg.core.geometry import SurfaceGeometry, signed_volume, vertex_normals  # noqa: F401 (signed_volume: re-exported)
+from atlasseg.core.labels.not_skull import kept_part, matching_mask
 from atlasseg.core.labels.transfer import (  # noqa: F401  (nearest_labels: re-exported)
     TransferResult,
     absent_labels,
@@ -151,6 +152,8 @@ class SegmentResult:
                 for lid, n in sorted(counts.items())
             ],
             "unlabelled_vertices": int(counts.get(0, 0)),
+            "other": {"id": 0, "name": self.mesh.table.name_of(0), "vertices": self.transfer.n_other,
+                      "share": round(self.transfer.n_other / max(self.mesh.n_points, 1), 6)},
             "absent_labels": [{"id": lid, "name": self.mesh.table.name_of(lid),
                                "coverage": round(float(self.coverage.get(lid, 0.0)), 4)}
                               for lid in self.absent_labels],
@@ -197,16 +200,54 @@ def outward_normals(points: np.ndarray, faces: np.ndarray, normals=None, volume=
     return -n if v < 0 else n
 
 
-def _rigid_stage(atlas, patient, params, notes, patient_normals=None):
-    """Rigid ICP: yields its progress, returns (result, aligned points, StageResult)."""
+def _rigid_stage(atlas, patient, params, notes, patient_normals=None, graph=None):
+    """Rigid ICP: yields its progress, returns (result, aligned points, StageResult, keep);
+    ``graph`` is the patient's vertex graph or a callable giving it when first needed.
+
+    ``keep`` (n,) bool, or None when all is kept: the patient vertices left for the
+    matching. Pieces far from the aligned atlas (not skull: a holder, the table, vertebrae;
+    :func:`atlasseg.core.labels.not_skull.matching_mask`) are dropped, and the rigid fit is
+    run again without them (kept if it lies closer to the rest)."""
     rigid = yield from iter_register_rigid(atlas.points, patient.points, params=params.rigid,
                                            source_faces=atlas.faces, target_faces=patient.faces,
                                            target_normals=patient_normals)
     aligned = rigid.apply(atlas.points)
+    keep = None
+    if params.transfer.not_skull.enabled:
+        keep = matching_mask(aligned[atlas.labels > 0], patient.points, patient.faces,
+                             params=params.transfer.not_skull, graph=graph() if callable(graph) else graph)
+        keep = None if keep.all() or keep.mean() < 0.5 else keep
+    if keep is not None:
+        points, faces = kept_part(patient.points, patient.faces, keep)
+        again = yield from iter_register_rigid(
+            atlas.points, points, params=params.rigid, source_faces=atlas.faces, target_faces=faces,
+            target_normals=None if patient_normals is None else patient_normals[keep])
+        notes.append(f"{int((~keep).sum())} patient vertices in pieces far from the atlas (not skull) "
+                     "were kept out of the matching")
+        labelled = atlas.labels > 0
+        if _median_gap(again.apply(atlas.points)[labelled], points) <= _median_gap(aligned[labelled], points):
+            rigid, aligned = again, again.apply(atlas.points)
     if rigid.failed:
         notes.append(f"rigid registration looks poor: {rigid.message}")
     return rigid, aligned, StageResult(
-        "rigid", aligned, lambda: nearest_labels(aligned, atlas.labels, patient.points), rigid.to_dict())
+        "rigid", aligned, lambda: nearest_labels(aligned, atlas.labels, patient.points), rigid.to_dict()), keep
+
+
+def _matching_target(patient, keep, geometry: SurfaceGeometry, params: SegmentParams, target):
+    """(points, ElasticTarget) the elastic stage matches: the patient's ``target`` made while
+    the rigid stage ran, or, when pieces were kept out of the matching (``keep`` (n,) bool,
+    :func:`_rigid_stage`), the kept part alone."""
+    if keep is None:
+        return patient.points, target
+    points, faces = kept_part(patient.points, patient.faces, keep)
+    return points, prepare_target(points, faces, geometry.normals[keep], params=params.elastic)
+
+
+def _median_gap(atlas_points: np.ndarray, points: np.ndarray) -> float:
+    """Median distance from ``points`` (k, 3) to the nearest of ``atlas_points`` (s, 3)."""
+    from scipy.spatial import cKDTree
+
+    return float(np.median(cKDTree(atlas_points).query(points)[0]))
 
 
 def _labels_stage(atlas, patient, warped, params, notes, geometry: SurfaceGeometry | None = None,
@@ -309,7 +350,10 @@ def _landmarks_alongside(anchors, warped, atlas, patient, params, geometry, timi
 
 def _labelled_patient(atlas, patient, transfer: TransferResult, notes: list[str]) -> LabelledMesh:
     """The patient with the transferred labels, confidence and distance (and the notes)."""
-    n_zero = int(np.count_nonzero(transfer.labels == 0))
+    n_zero = int(np.count_nonzero(transfer.labels == 0)) - transfer.n_other
+    if transfer.n_other:
+        notes.append(f"{transfer.n_other} patient vertices ({transfer.n_other / len(transfer.labels):.1%}) "
+                     "have no counterpart on the atlas: label 0, other (not skull)")
     if n_zero:
         notes.append(f"{n_zero} patient vertices are unlabelled (label 0)")
     if transfer.n_uncertain:
@@ -383,18 +427,19 @@ def iter_segment(
     timings["input"] = time.perf_counter() - t0
     with _during_rigid(atlas, patient, params, geometry) as pose_free:
         t0 = time.perf_counter()
-        rigid, aligned, rigid_stage = yield from _rigid_stage(atlas, patient, params, notes, geometry.normals)
+        rigid, aligned, rigid_stage, keep = yield from _rigid_stage(
+            atlas, patient, params, notes, geometry.normals, lambda: pose_free().graph)
         timings["rigid"] = time.perf_counter() - t0
         yield stage(rigid_stage)
 
-        elastic = None
-        warped = aligned
+        elastic, warped = None, aligned
         if params.elastic_enabled:
             t0 = time.perf_counter()
             ahead = pose_free()
+            target_points, target = _matching_target(patient, keep, geometry, params, ahead.target)
             elastic = yield from iter_register_elastic(
-                aligned, patient.points, params=params.elastic, source_faces=atlas.faces,
-                target=ahead.target, control_idx=ahead.control,
+                aligned, target_points, params=params.elastic, source_faces=atlas.faces,
+                target=target, control_idx=ahead.control,
             )
             warped = elastic.warped_points
             timings["elastic"] = time.perf_counter() - t0

@@ -265,6 +265,17 @@ class CaseScore:
     extra: dict = field(default_factory=dict)
 
 
+def flag_capture(result, truth: np.ndarray) -> dict[str, float]:
+    """The uncertain flag (confidence below ``transfer.confidence.flag_below``) against the
+    truth: ``flagged``, its share of the surface, and ``capture``, the share of the wrong
+    labels it holds (1 when none is wrong)."""
+    flag_below = result.params.transfer.confidence.flag_below
+    flagged = np.asarray(result.mesh.point_data["confidence"]) < flag_below
+    wrong = np.asarray(result.mesh.labels) != np.asarray(truth)
+    return {"flagged": float(flagged.mean()),
+            "capture": float((flagged & wrong).sum() / wrong.sum()) if wrong.any() else 1.0}
+
+
 def landmark_truth(case: SyntheticCase, anchors, atlas: LabelledMesh) -> np.ndarray:
     """(k, 3) true patient positions of the atlas landmarks: their anchor points on the atlas
     through the case's true deformation and pose."""
@@ -299,7 +310,7 @@ def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, 
 
     final = evaluate_labels(pts, faces, result.mesh.labels, case.truth, table=atlas.table)
     no_cleanup = result.stages["elastic"].patient_labels
-    extra = {"boundary_error": final.boundary_error}
+    extra = {"boundary_error": final.boundary_error, **flag_capture(result, case.truth)}
     if anchors is not None and case.true_map is not None:
         from atlasseg.core.landmarks import transfer_landmarks
 
@@ -441,7 +452,8 @@ def summarise(scores: Sequence[CaseScore]) -> str:
     with_lm = any("landmark_error" in s.extra for s in scores)
     if with_lm:
         lines[0] += f" {'lm err':>8}"
-        lines[1] = "-" * len(lines[0])
+    lines[0] += f" {'flagged':>7} {'capture':>7}"
+    lines[1] = "-" * len(lines[0])
     for name in names:
         rows = [s for s in scores if s.params_name == name]
         acc = np.array([s.accuracy for s in rows])
@@ -456,9 +468,14 @@ def summarise(scores: Sequence[CaseScore]) -> str:
         if with_lm:
             lm = [s.extra["landmark_error"] for s in rows if "landmark_error" in s.extra]
             lines[-1] += f" {np.mean(lm):8.4g}" if lm else f" {'':>8}"
+        flags = [(s.extra["flagged"], s.extra["capture"]) for s in rows if "flagged" in s.extra]
+        lines[-1] += (f" {np.mean([f for f, _ in flags]):7.2%} {np.mean([c for _, c in flags]):7.1%}"
+                      if flags else f" {'':>7} {'':>7}")
     lines.append("")
     lines.append("accuracy: final labels; ideal: FNN through the true deformation (ceiling); gap: ideal - "
                  "accuracy in points; rigid: FNN after ICP only; no-clean: FNN after TPS, before cleanup")
+    lines.append("flagged: share of the surface flagged uncertain (confidence below transfer.confidence."
+                 "flag_below); capture: share of the wrong labels that are flagged")
     if with_lm:
         lines.append("lm err: mean landmark error through the true deformation (patient units); 'N fused': "
                      "N perturbed atlases fused; 'single perturbed': the same atlases one by one (mean)")

@@ -229,6 +229,11 @@ def test_clutter_ct_objects_are_other(clean_ct, kinds):
     other = [e for e in report["labels"] if e["id"] == 0]
     assert other and other[0]["name"] == "other" and other[0]["vertices"] == result.transfer.n_other
     assert report["transfer"]["other_share"] == pytest.approx(result.transfer.n_other / len(labels), abs=1e-6)
+    assert report["other"] == {"id": 0, "name": "other", "vertices": result.transfer.n_other,
+                               "share": pytest.approx(result.transfer.n_other / len(labels), abs=1e-6)}
+    # the objects were kept out of the matching, and the report says so
+    assert any("kept out of the matching" in w for w in result.warnings)
+    assert not result.rigid.failed
 
 
 @pytest.mark.slow
