@@ -9,6 +9,7 @@ process had the CPU). Used by the GUI tests and ``benchmarks/bench_editor``.
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass
 
@@ -75,7 +76,7 @@ class Heartbeat(QtCore.QObject):
         self._tick()
         self._timer.stop()
         t = self._ticks
-        gaps = [(b[0] - a[0], b[1] - a[1]) for a, b in zip(t, t[1:])]
+        gaps = [(b[0] - a[0], b[1] - a[1]) for a, b in itertools.pairwise(t)]
         excess = [max(0.0, g - self.interval) for g, _ in gaps]
         busy = [c for g, c in gaps if g > 2 * self.interval]
         return Stalls(duration_s=t[-1][0] - t[0][0], longest_ms=1000 * max(excess, default=0.0),

@@ -156,6 +156,7 @@ class StageViewer(QtWidgets.QWidget):
         self._frames_of = None  # the (atlas, patient) the frames were made for
         self._pair_dirty = True
         self._compare_pending = False
+        self._drawn: dict = {}  # (view id, key) -> (points, faces) shown there (see _show)
 
     def showEvent(self, ev) -> None:  # noqa: N802
         """Shown (the Segment workspace): frame the stage again at the views' real size."""
@@ -222,10 +223,33 @@ class StageViewer(QtWidgets.QWidget):
 
     def _show(self, v: SegmentViewport, key: str, frame: MeshFrame, opacity: float = 1.0, *,
               points=None, rgba=None, offset=(0.0, 0.0, 0.0)) -> None:
-        """Hand ``frame`` to VTK in view ``v`` (no render)."""
-        v.show_mesh(key, frame.points if points is None else points, frame.faces,
-                    frame.rgba if rgba is None else rgba, opacity, offset=offset,
+        """Hand ``frame`` to VTK in view ``v`` (no render). The same mesh shown under the same
+        key again (the patient from stage to stage) keeps its actor: only its colours and
+        opacity are written, the geometry is not handed over again."""
+        pts = frame.points if points is None else points
+        colors = frame.rgba if rgba is None else rgba
+        same = self._drawn.get((id(v), key))
+        if v.has(key) and same is not None and same[0] is pts and same[1] is frame.faces \
+                and np.array_equal(v.offset(key), offset):
+            v.update_colors(key, colors, None, render=False)
+            v.set_opacity(key, opacity, render=False)
+            v.set_mesh_visible(key, True, render=False)
+            return
+        v.show_mesh(key, pts, frame.faces, colors, opacity, offset=offset,
                     reset_camera=False, render=False, normals=frame.normals)
+        self._drawn[(id(v), key)] = (pts, frame.faces)
+
+    @staticmethod
+    def _hide_all(v: SegmentViewport) -> None:
+        """Before a redraw: every mesh hidden (:meth:`_show` shows what it reuses)."""
+        for key in v.keys():
+            v.set_mesh_visible(key, False, render=False)
+
+    @staticmethod
+    def _drop_hidden(v: SegmentViewport) -> None:
+        """After a redraw: the meshes it did not show again go (hidden: the image is the same)."""
+        for key in [k for k in v.keys() if not v._meshes[k].visible]:
+            v.remove(key, render=False)
 
     def _atlas_frame(self) -> MeshFrame:
         atlas = self._meshes()[0]
@@ -322,10 +346,15 @@ class StageViewer(QtWidgets.QWidget):
         view (one render, on the next turn of the event loop)."""
         if self._shown_stage == self.stage and not force:
             return
+        try:
+            self._hide_all(self.view)
+            self._refresh_stage()
+        finally:
+            self._drop_hidden(self.view)
+
+    def _refresh_stage(self) -> None:
         atlas, patient = self._meshes()
         v = self.view
-        for key in list(v.keys()):
-            v.remove(key, render=False)
         v.hide_scalar_bar(render=False)
         self._shown_stage = self.stage
         stages = self._stages()
@@ -438,11 +467,11 @@ class StageViewer(QtWidgets.QWidget):
     def _draw_input_patient(self, patient) -> None:
         """The input stage's second view: the patient alone, framed, in grey (one render)."""
         v = self.compare_view
-        for key in list(v.keys()):
-            v.remove(key, render=False)
+        self._hide_all(v)
         v.set_title("patient, as loaded (its own units)")
         self._show(v, "patient", self._patient_frame())
         v.set_view(ATLAS_VIEW, ATLAS_UP)
+        self._drop_hidden(v)
         v.render()
 
     def patient_view_vectors(self) -> tuple[np.ndarray, np.ndarray]:
@@ -529,12 +558,12 @@ class StageViewer(QtWidgets.QWidget):
 
     def _draw_compare(self) -> None:
         v = self.compare_view
-        for key in list(v.keys()):
-            v.remove(key, render=False)
+        self._hide_all(v)
         v.set_title("left: no registration · right: rigid only")
         stages = self._stages()
         atlas, p = self._meshes()
         if p is None or "rigid" not in stages or "input" not in stages:
+            self._drop_hidden(v)
             v.render()
             return
         pf = self._patient_frame()
@@ -548,6 +577,7 @@ class StageViewer(QtWidgets.QWidget):
             f = self._frame(f"labels@{stage}", lambda labels=labels: MeshFrame(
                 pf.points, pf.faces, review.label_rgba(atlas, labels), pf.normals))
             self._show(v, f"patient_{stage}", f, offset=tuple(i * dx * side))
+        self._drop_hidden(v)
         v.set_view(d, up)
         v.render()
 

@@ -155,7 +155,7 @@ def test_label_names_and_dock_tabs_are_not_cut(app_window, atlas_path):
 def test_run_figures_are_named_and_inliers_is_one_number(app_window, qtbot, case_files):
     from atlasseg.app.segment.figures import DEFINITIONS, run_figures
 
-    win, wf = app_window
+    _win, wf = app_window
     ctl = wf.controller
     ctl.set_atlas_path(case_files["atlas"])
     ctl.set_patient_path(case_files["patient"])
