@@ -10,6 +10,7 @@ from atlasseg.core.cli.common import (
     EXIT_FAILED_CASES,
     EXIT_INTERRUPTED,
     EXIT_OK,
+    EXIT_VERDICT_FAILED,
     add_threads_option,
     expand_patterns,
     params_from_args,
@@ -57,7 +58,7 @@ class BatchProgress:
             self._write(f"batch: {self.to_run} case{'s' if self.to_run != 1 else ''} to run{extra}")
 
     def __call__(self, outcome: CaseOutcome) -> None:
-        if outcome.status == "ok":
+        if outcome.status in ("ok", "flagged"):
             self.ok += 1
         elif outcome.status == "failed":
             self.failed += 1
@@ -92,7 +93,8 @@ def add_parser(sub) -> None:
         help="segment a cohort: many patients, local processes or a Dask cluster, resumable",
         description="Segment every PATIENT with ATLAS. Each gives OUTDIR/<name>.vtp and "
         "OUTDIR/<name>.report.json (as 'atlasseg segment'); OUTDIR/summary.csv has a row per case and "
-        "OUTDIR/montage.png shows them all. Exit status 1 if any case failed.",
+        "OUTDIR/montage.png shows them all. Exit status 1 if any case failed, else 3 if any was "
+        "flagged (its rigid fit failed: outputs written, labels likely wrong).",
     )
     p.add_argument("atlas", metavar="ATLAS", help="labelled atlas mesh (label array required)")
     p.add_argument("patients", nargs="+", metavar="PATIENT",
@@ -163,11 +165,17 @@ def cmd_batch(args) -> int:
         return EXIT_INTERRUPTED
     if progress is not None:
         progress.close()
-    parts = [f"{result.count('ok')} ok", f"{result.count('failed')} failed", f"{result.count('skipped')} skipped"]
+    parts = [f"{result.count(s)} {s}" for s in ("ok", "failed", "skipped")]
+    if result.count("flagged"):
+        parts.insert(1, f"{result.count('flagged')} flagged")
     wrote = [str(result.summary)] + ([str(result.montage)] if result.montage else [])
     print(f"batch: {', '.join(parts)} in {result.seconds:.1f} s ({result.engine}, {result.workers} "
           f"worker{'s' if result.workers != 1 else ''}); wrote {', '.join(wrote)}")
     for o in result.outcomes:
         if o.status == "failed":
             print(f"atlasseg: error: {o.name}: {o.error}", file=sys.stderr)
-    return EXIT_OK if result.all_ok else EXIT_FAILED_CASES
+        elif o.status == "flagged":
+            print(f"atlasseg: warning: {o.name}: flagged: {o.error}", file=sys.stderr)
+    if not result.all_ok:
+        return EXIT_FAILED_CASES
+    return EXIT_VERDICT_FAILED if result.count("flagged") else EXIT_OK

@@ -17,6 +17,8 @@ from atlasseg.core.errors import AtlassegError, user_message
 EXIT_OK = 0
 EXIT_FAILED_CASES = 1
 EXIT_ERROR = 2
+#: segment: the rigid verdict is failed (all outputs written); batch: a case was flagged so
+EXIT_VERDICT_FAILED = 3
 EXIT_INTERRUPTED = 130
 
 

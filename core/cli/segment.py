@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 
 from atlasseg.core.cli.common import (
+    EXIT_VERDICT_FAILED,
     ProgressPrinter,
     add_threads_option,
     check_labelled_output,
@@ -135,6 +136,11 @@ def _cmd_segment(args) -> int:
     for note in report["warnings"]:
         print(f"atlasseg: warning: {note}", file=sys.stderr)
     _print_summary(result, args.output, landmarks_out, len(atlases))
+    if result.rigid.failed:
+        print(f"atlasseg: the rigid fit failed (see the warning above and the report's rigid "
+              f"message): the labels are likely wrong; all outputs were written; exit status "
+              f"{EXIT_VERDICT_FAILED}", file=sys.stderr)
+        return EXIT_VERDICT_FAILED
     return 0
 
 

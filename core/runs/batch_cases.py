@@ -20,7 +20,7 @@ from typing import Any, Iterable, Iterator, Sequence
 
 from atlasseg.core.errors import AtlassegError
 
-STATUSES = ("ok", "failed", "skipped")
+STATUSES = ("ok", "flagged", "failed", "skipped")
 SUMMARY_NAME = "summary.csv"
 MONTAGE_NAME = "montage.png"
 LOCK_NAME = ".atlasseg-batch.lock"
@@ -50,9 +50,11 @@ class CaseOutcome:
     Attributes
     ----------
     name : str
-    status : "ok", "failed" or "skipped"
+    status : "ok", "flagged", "failed" or "skipped"
+        "flagged": finished, all outputs written, but the rigid verdict is failed.
     error : str
-        One-line reason ("" when ok); for a skipped case, why it was not run again.
+        One-line reason ("" when ok); for a flagged case, the rigid verdict's; for a skipped
+        case, why it was not run again.
     report : dict or None
         The case's report (also for a case skipped because it was already done).
     seconds : float

@@ -99,6 +99,9 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict,
         report["finished_utc"] = _now()
         write_outputs(result, case.output, report, case.report,
                       before_report=_extra_files(case, scan, result, lm, lm_path))
+        if result.rigid.failed:  # finished (its report says ok), but not to be trusted
+            return CaseOutcome(case.name, "flagged", f"rigid fit failed: {result.rigid.message}",
+                               report, time.perf_counter() - t0)
         return CaseOutcome(case.name, "ok", "", report, time.perf_counter() - t0)
     except Cancelled:
         raise

@@ -34,6 +34,7 @@ def test_fixed_poses_are_judged_right(atlas):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)  # about 16 min on 2 cores: 98 fits, 60 of them registered
 def test_whole_case_set_has_no_false_alarm_and_no_miss(atlas):
     cases = list(iter_cases(atlas))
     counts = confusion(cases)
