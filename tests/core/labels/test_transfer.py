@@ -163,7 +163,7 @@ def test_input_validation():
     pts = np.zeros((3, 3))
     with pytest.raises(MeshValidationError):
         transfer_labels(pts, np.ones(2), pts, np.array([[0, 1, 2]]))
-    with pytest.raises(MeshValidationError, match="target faces index vertices outside 0..2"):
+    with pytest.raises(MeshValidationError, match=r"target faces index vertices outside 0\.\.2"):
         transfer_labels(pts, np.ones(3), pts, np.array([[0, 1, 5]]))
     with pytest.raises(MeshValidationError, match=r"target faces must be an \(m, 3\) array"):
         transfer_labels(pts, np.ones(3), pts, np.array([[0, 1, 2, 0]]))
@@ -262,3 +262,45 @@ def test_a_given_graph_is_used_and_a_wrong_one_refused(small_atlas):
     np.testing.assert_array_equal(plain.confidence, given.confidence)
     with pytest.raises(MeshValidationError, match="vertex graph is 3x3"):
         transfer_labels(a.points, a.labels, a.points, a.faces, graph=sp.csr_matrix((3, 3)))
+
+
+def test_confidence_margin_flags_the_boundary():
+    """A vertex whose nearest donor of another label is barely farther than its own is
+    flagged (confidence below confidence.flag_below); one deep inside its label is not."""
+    from atlasseg.core.labels.transfer import ConfidenceParams
+
+    rng = np.random.default_rng(5)
+    grid = np.stack(np.meshgrid(np.arange(40.0), np.arange(40.0), indexing="ij"), -1).reshape(-1, 2)
+    src = np.column_stack([grid, np.zeros(len(grid))])
+    lab = np.where(src[:, 0] < 19.5, 1, 2).astype(np.int32)
+    tgt = src + np.column_stack([rng.uniform(-0.49, 0.49, (len(src), 2)), np.full(len(src), 0.25)])
+    n = 40
+    idx = np.arange(n * n).reshape(n, n)
+    faces = np.concatenate([np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[:-1, 1:].ravel()], 1),
+                            np.stack([idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], 1)])
+    r = transfer_labels(src, lab, tgt, faces)
+    flag = r.confidence < ConfidenceParams().flag_below
+    gap = np.abs(tgt[:, 0] - 19.5)
+    edge = gap < 0.1
+    assert edge.sum() >= 3 and flag[edge].all()  # on the boundary: a residual's shift changes the label
+    assert not flag[(gap > 3) & (tgt[:, 0] > 1) & (tgt[:, 0] < 38) & (tgt[:, 1] > 1) & (tgt[:, 1] < 38)].any()
+    # without the margin term the boundary is confident wherever the neighbours agree
+    plain = transfer_labels(src, lab, tgt, faces, params=TransferParams(
+        confidence=ConfidenceParams(margin_factor=0.0)))
+    assert np.all(plain.confidence >= r.confidence - 1e-6)
+    assert (plain.confidence[edge] >= ConfidenceParams().flag_below).any()
+
+
+@pytest.mark.slow
+def test_uncertain_flag_is_calibrated_on_a_validation_case():
+    """issue 21.3: the flagged vertices are <= 8 % of the surface and hold >= 60 % of the
+    wrong labels (validate seed 0: 5.5 % and 64 %)."""
+    from atlasseg.core.bundled import default_atlas
+    from atlasseg.core.io import read_mesh
+    from atlasseg.core.runs.pipeline import segment
+    from atlasseg.core.runs.validate import CaseSpec, flag_capture, make_case
+
+    atlas = read_mesh(default_atlas())
+    case = make_case(atlas, CaseSpec(seed=0))
+    figures = flag_capture(segment(atlas, case.patient), case.truth)
+    assert figures["flagged"] <= 0.08 and figures["capture"] >= 0.60
