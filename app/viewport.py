@@ -36,8 +36,9 @@ import pyvista as pv
 from PySide6 import QtCore, QtWidgets
 from pyvistaqt import QtInteractor
 from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
-from vtkmodules.vtkCommonCore import mutable, vtkIdTypeArray
+from vtkmodules.vtkCommonCore import mutable, vtkIdTypeArray, vtkLookupTable
 from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkStaticCellLocator
+from vtkmodules.vtkRenderingAnnotation import vtkScalarBarActor
 from vtkmodules.vtkRenderingCore import vtkActor, vtkCellPicker, vtkPolyDataMapper
 
 BACKGROUND = (0.16, 0.17, 0.20)
@@ -174,6 +175,7 @@ class Viewport(QtCore.QObject):
         self._picker.SetTolerance(1e-5)
         self._picker.PickFromListOn()
         self._ring = None
+        self._bar = None  # vtkScalarBarActor, made on first use
         #: point / label / line overlays: name -> (mesh key, [actors])
         self._overlays: dict[str, tuple[str, list[str]]] = {}
         self._closed = False
@@ -701,6 +703,49 @@ class Viewport(QtCore.QObject):
                 for a in actors:
                     a.SetVisibility(visible)
 
+    # -- scalar bar (a colour legend) -----------------------------------------------------------------------
+    def show_scalar_bar(self, title: str, colors: np.ndarray, vmin: float, vmax: float,
+                        *, render: bool = True) -> None:
+        """A vertical scalar bar of ``colors`` ((k, 3) uint8) from ``vmin`` to ``vmax``."""
+        lut = vtkLookupTable()
+        lut.SetNumberOfTableValues(len(colors))
+        for i, c in enumerate(np.asarray(colors, dtype=float) / 255.0):
+            lut.SetTableValue(i, float(c[0]), float(c[1]), float(c[2]), 1.0)
+        lut.SetRange(float(vmin), float(vmax) if vmax > vmin else float(vmin) + 1e-9)
+        lut.Build()
+        if self._bar is None:
+            bar = vtkScalarBarActor()
+            bar.SetOrientationToVertical()
+            bar.SetPosition(0.9, 0.12)
+            bar.SetPosition2(0.08, 0.76)
+            bar.SetBarRatio(0.35)
+            bar.SetNumberOfLabels(5)
+            bar.SetLabelFormat("%.3g")
+            bar.SetUnconstrainedFontSize(True)
+            for prop in (bar.GetTitleTextProperty(), bar.GetLabelTextProperty()):
+                prop.SetFontSize(12)
+                prop.SetColor(1, 1, 1)
+                prop.ShadowOff()
+                prop.ItalicOff()
+                prop.BoldOff()
+            self.plotter.renderer.AddViewProp(bar)
+            self._bar = bar
+        self._bar.SetLookupTable(lut)
+        self._bar.SetTitle(title)
+        self._bar.SetVisibility(True)
+        if render:
+            self.render()
+
+    def hide_scalar_bar(self, *, render: bool = True) -> None:
+        if self._bar is not None and self._bar.GetVisibility():
+            self._bar.SetVisibility(False)
+            if render:
+                self.render()
+
+    @property
+    def scalar_bar_visible(self) -> bool:
+        return bool(self._bar is not None and self._bar.GetVisibility())
+
     # -- brush preview ring ---------------------------------------------------------------
     def show_ring(self, key: str, center: np.ndarray, normal: np.ndarray, radius: float,
                   color=(1.0, 1.0, 1.0), *, render: bool = True) -> None:
@@ -743,4 +788,5 @@ class Viewport(QtCore.QObject):
         self._lod = 0
         self._meshes.clear()
         self._ring = None
+        self._bar = None
         self.plotter.close()

@@ -12,18 +12,16 @@ from __future__ import annotations
 import numpy as np
 import pyvista as pv
 from PySide6 import QtWidgets
-from vtkmodules.vtkCommonCore import vtkCommand, vtkLookupTable
-from vtkmodules.vtkRenderingAnnotation import vtkScalarBarActor
+from vtkmodules.vtkCommonCore import vtkCommand
 
 from atlasseg.app.viewport import Viewport
 
 
 class SegmentViewport(Viewport):
-    """A :class:`Viewport` with a scalar bar, a corner title and focus-on-points."""
+    """A :class:`Viewport` with a corner title, one headlight and focus-on-points."""
 
     def __init__(self, parent: QtWidgets.QWidget | None = None, *, title: str = "") -> None:
         super().__init__(parent)
-        self._bar: vtkScalarBarActor | None = None
         self._title = None
         self.plotter.setMinimumSize(120, 100)
         # software GL is bound by per-fragment lighting: the stage views have one headlight
@@ -46,49 +44,6 @@ class SegmentViewport(Viewport):
     @property
     def title(self) -> str:
         return self._title.GetText(2) if self._title is not None else ""
-
-    # -- scalar bar -----------------------------------------------------------------------
-    def show_scalar_bar(self, title: str, colors: np.ndarray, vmin: float, vmax: float,
-                        *, render: bool = True) -> None:
-        """A vertical scalar bar of ``colors`` ((k, 3) uint8) from ``vmin`` to ``vmax``."""
-        lut = vtkLookupTable()
-        lut.SetNumberOfTableValues(len(colors))
-        for i, c in enumerate(np.asarray(colors, dtype=float) / 255.0):
-            lut.SetTableValue(i, float(c[0]), float(c[1]), float(c[2]), 1.0)
-        lut.SetRange(float(vmin), float(vmax) if vmax > vmin else float(vmin) + 1e-9)
-        lut.Build()
-        if self._bar is None:
-            bar = vtkScalarBarActor()
-            bar.SetOrientationToVertical()
-            bar.SetPosition(0.9, 0.12)
-            bar.SetPosition2(0.08, 0.76)
-            bar.SetBarRatio(0.35)
-            bar.SetNumberOfLabels(5)
-            bar.SetLabelFormat("%.3g")
-            bar.SetUnconstrainedFontSize(True)
-            for prop in (bar.GetTitleTextProperty(), bar.GetLabelTextProperty()):
-                prop.SetFontSize(12)
-                prop.SetColor(1, 1, 1)
-                prop.ShadowOff()
-                prop.ItalicOff()
-                prop.BoldOff()
-            self.plotter.renderer.AddViewProp(bar)
-            self._bar = bar
-        self._bar.SetLookupTable(lut)
-        self._bar.SetTitle(title)
-        self._bar.SetVisibility(True)
-        if render:
-            self.render()
-
-    def hide_scalar_bar(self, *, render: bool = True) -> None:
-        if self._bar is not None and self._bar.GetVisibility():
-            self._bar.SetVisibility(False)
-            if render:
-                self.render()
-
-    @property
-    def scalar_bar_visible(self) -> bool:
-        return bool(self._bar is not None and self._bar.GetVisibility())
 
     # -- camera -----------------------------------------------------------------------------
     def focus_bounds(self, bounds, *, render: bool = True) -> None:

@@ -426,14 +426,19 @@ class SegmentWorkflow(QtCore.QObject):
         if doc is None or w.documents.get(RESULT_KEY) is not doc or not w.viewport.has(RESULT_KEY):
             return
         sv = self.stage_viewer
+        bar = None
         if sv.color_mode == "labels" or self.controller.run is None:
             rgba = doc.colors()
         else:
             focus, sv.focus_label = sv.focus_label, None
             try:
-                rgba, _bar = sv.label_colors()
+                rgba, bar = sv.label_colors()
             finally:
                 sv.focus_label = focus
+        if bar is None:  # the colour legend of a confidence or distance map
+            w.viewport.hide_scalar_bar(render=False)
+        else:
+            w.viewport.show_scalar_bar(*bar, render=False)
         w.viewport.update_colors(RESULT_KEY, rgba, None)
 
     def _on_document_changed(self, key: str, what: str) -> None:

@@ -158,8 +158,9 @@ def test_review_modes_focus_and_truth(done, qtbot, case_files):
     for mode in ("confidence", "distance"):
         rp.set_mode(mode)
         assert sv.stage == "labels" and sv.color_mode == mode and sv.view.scalar_bar_visible
+        assert _win.viewport.scalar_bar_visible  # the Review 3-D view has the legend too
     rp.set_mode("labels")
-    assert not sv.view.scalar_bar_visible
+    assert not sv.view.scalar_bar_visible and not _win.viewport.scalar_bar_visible
     # uncertain vertices highlighted in magenta
     rp.threshold.setValue(0.6)
     rp.set_mode("uncertain")
