@@ -253,7 +253,7 @@ def _mouse_rows() -> list:
             s = time.perf_counter()
             raw = bone_surface(vol, threshold=thr, target_points=0)
             sec = time.perf_counter() - s
-            n_comp, comp = components(raw.mesh.faces, raw.mesh.n_points)
+            _, comp = components(raw.mesh.faces, raw.mesh.n_points)
             big = sorted(__import__("numpy").bincount(comp).tolist(), reverse=True)[:3]
             cells += [f"{thr:g}", f"{raw.mesh.n_points:,}", f"{raw.components[0]}/{raw.components[1]}",
                       "/".join(f"{b // 1000}k" for b in big), f"{sec:.1f}"]

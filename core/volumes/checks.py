@@ -24,8 +24,8 @@ import os
 import struct
 import threading
 import zlib
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from atlasseg.core.volumes.volume import VolumeReadError
 

@@ -229,7 +229,7 @@ def read_header(path: str | os.PathLike) -> SliceHeader | None:
         if _looks_like_dicom(path):
             raise VolumeReadError(f"{path}: unreadable DICOM slice (not a valid DICOM file)") from None
         return None
-    except Exception as exc:  # pydicom raises many types on damaged files
+    except Exception as exc:  # noqa: BLE001 - pydicom raises many types on damaged files
         if not _looks_like_dicom(path):
             return None
         raise VolumeReadError(f"{path}: unreadable DICOM slice ({type(exc).__name__}: {exc})") from None
@@ -436,7 +436,7 @@ def dicomdir_files(path: str | os.PathLike) -> list[Path]:
     path = Path(path)
     try:
         records = list(pydicom.dcmread(path).DirectoryRecordSequence)
-    except Exception as exc:  # pydicom raises many types on damaged indexes
+    except Exception as exc:  # noqa: BLE001 - pydicom raises many types on damaged indexes
         raise VolumeReadError(f"{path}: unreadable DICOMDIR ({type(exc).__name__}: {exc})") from None
     root = path.parent.resolve()
     out = []

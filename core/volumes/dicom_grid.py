@@ -64,7 +64,7 @@ def _sample(slice_: np.ndarray, offset: np.ndarray, shape: tuple[int, int], fill
 
 def _fill_planes(stack: np.ndarray, plan: GridPlan, out: np.ndarray, planes: range) -> None:
     """Compute output planes ``planes`` of :func:`resample_slices` into ``out``."""
-    nk, nj, ni = out.shape
+    _, nj, ni = out.shape
     step = plan.geometry.median_distance
     fill = float(stack.min())
     limits = np.iinfo(stack.dtype) if stack.dtype.kind in "iu" else None
@@ -104,6 +104,7 @@ def resample_slices(stack: np.ndarray, plan: GridPlan) -> np.ndarray:
     Large grids are filled in blocks of planes on :func:`atlasseg.core.threads.n_threads`
     threads (a private pool: the caller may itself run on the shared one)."""
     from concurrent.futures import ThreadPoolExecutor
+    from itertools import pairwise
 
     from atlasseg.core.threads import n_threads
 
@@ -115,7 +116,7 @@ def resample_slices(stack: np.ndarray, plan: GridPlan) -> np.ndarray:
         return out
     edges = np.linspace(0, nk, workers + 1).astype(int)
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="atlasseg-dicom") as ex:
-        jobs = [ex.submit(_fill_planes, stack, plan, out, range(lo, hi)) for lo, hi in zip(edges[:-1], edges[1:])]
+        jobs = [ex.submit(_fill_planes, stack, plan, out, range(lo, hi)) for lo, hi in pairwise(edges)]
         for job in jobs:
             job.result()
     return out

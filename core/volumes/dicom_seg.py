@@ -77,7 +77,7 @@ def source_datasets(files, slice_thickness: float) -> list:
     for f in files:
         try:
             ds = pydicom.dcmread(f, stop_before_pixels=True)
-        except Exception as exc:  # pydicom raises many types on damaged files
+        except Exception as exc:  # noqa: BLE001 - pydicom raises many types on damaged files
             raise DicomSegError(f"{f}: cannot read the source slice for --dicom-seg "
                                 f"({type(exc).__name__}: {exc})") from None
         for key in _COPIED:

@@ -10,7 +10,7 @@ segmented scan.
 
 from __future__ import annotations
 
-from typing import Generator
+from collections.abc import Generator
 
 import numpy as np
 

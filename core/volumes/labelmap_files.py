@@ -13,8 +13,8 @@ import contextlib
 import os
 import shutil
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -174,7 +174,7 @@ def read_seg_nrrd(path: Path) -> tuple[Volume, LabelTable]:
 
     try:
         seg = slicerio.read_segmentation(str(path))
-    except Exception as exc:  # slicerio/pynrrd raise many types on corrupt files
+    except Exception as exc:  # noqa: BLE001 - slicerio/pynrrd raise many types on corrupt files
         raise VolumeReadError(f"{path}: cannot read the segmentation: {exc}") from None
     vox = np.asarray(seg["voxels"])
     m = np.asarray(seg["ijkToLPS"], dtype=np.float64)

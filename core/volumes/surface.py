@@ -31,8 +31,8 @@ Larger ``smooth_iterations`` or a lower ``smooth_passband`` given by the user wi
 
 from __future__ import annotations
 
+from collections.abc import Generator
 from dataclasses import dataclass
-from typing import Generator
 
 import numpy as np
 

@@ -125,7 +125,7 @@ class Volume:
         m = self.ijk_to_lps
         return np.linalg.solve(m[:3, :3], (lps - m[:3, 3]).T).T
 
-    def with_array(self, array: np.ndarray, **changes) -> "Volume":
+    def with_array(self, array: np.ndarray, **changes) -> Volume:
         """The same grid with other voxel values (e.g. a label map)."""
         array = np.asarray(array)
         if array.shape != self.array.shape:
@@ -136,7 +136,7 @@ class Volume:
         kw.update(changes)
         return Volume(array, **kw)
 
-    def same_grid(self, other: "Volume") -> bool:
+    def same_grid(self, other: Volume) -> bool:
         """True when ``other`` has exactly this size, spacing, origin and direction."""
         return (self.array.shape == other.array.shape and np.array_equal(self.spacing, other.spacing)
                 and np.array_equal(self.origin, other.origin)

@@ -138,7 +138,7 @@ def test_three_missing_slices_are_refused_unless_allowed(tmp_path):
     msg = _one_line(exc.value)
     assert "3 slices missing between" in msg and files[16].name in msg and files[17].name in msg
     assert "--allow-gaps" in msg
-    vol, lines = _read(tmp_path / "s", allow_gaps=True)
+    vol, _ = _read(tmp_path / "s", allow_gaps=True)
     assert vol.geometry.gaps[0].missing == 3 and vol.size[2] == 40
     assert np.median(surface_error(vol)) <= 0.5
     # the CLI: info refuses with status 2 and one line, --allow-gaps reads it
@@ -178,7 +178,7 @@ def test_localizers_captures_rgb_and_short_series_are_never_chosen(tmp_path):
     assert list_dicom_series(folder)[0].uid == "1.2.3.10"  # the candidate first
     with pytest.warns(DicomGeometryWarning):
         assert read_volume(folder).series_uid == "1.2.3.10"
-    with pytest.raises(VolumeReadError, match="not a scan volume .localizer"):
+    with pytest.raises(VolumeReadError, match=r"not a scan volume \(localizer"):
         read_volume(folder, series="1.2.3.20")
     proc = run("info", folder, "--json")
     assert proc.returncode == 0, proc.stderr

@@ -39,7 +39,7 @@ def _series(folder, steps, tilt: float):
                          ids=["regular", "tilted-variable"])
 def test_seg_references_the_series_and_holds_the_label_map(tmp_path, steps, tilt):
     files = _series(tmp_path / "ct", steps, tilt)
-    with pytest.warns(DicomGeometryWarning) if tilt else _no_warning():
+    with pytest.warns(DicomGeometryWarning) if tilt else _NoWarning():
         vol = read_volume(tmp_path / "ct")
     assert len(vol.dicom_files) == len(files)
     labelmap = _labelled(vol)
@@ -86,7 +86,7 @@ def frames_on_grid(path, labelmap) -> np.ndarray:
     return full
 
 
-class _no_warning:
+class _NoWarning:
     def __enter__(self):
         import warnings
 

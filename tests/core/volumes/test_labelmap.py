@@ -51,7 +51,6 @@ def test_labelmap_takes_the_nearest_labelled_vertex_on_the_same_grid():
     lm = labelmap_from_surface(vol, surf.mask, mesh)
     assert lm.same_grid(vol) and lm.array.dtype == np.uint8
     assert not (lm.array[~surf.mask]).any()
-    nk, nj, ni = vol.array.shape
     k, j, i = np.nonzero(surf.mask)
     world = vol.world(np.stack([i, j, k], axis=1))
     expect = np.where(np.linalg.norm(world - a, axis=1) < np.linalg.norm(world - b, axis=1), 1, 2)

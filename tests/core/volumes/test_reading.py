@@ -112,7 +112,7 @@ def test_several_series_largest_or_by_uid_or_ambiguous(small_volume, tmp_path):
         read_volume(mixed)
     assert np.array_equal(read_volume(mixed, series="1.2.3.2").array, ct.array + 1)
     assert read_volume(sorted(mixed.glob("b_*"))[0]).series_uid == "1.2.3.2"  # the file's own series
-    with pytest.raises(VolumeReadError, match="no DICOM series 9.9"):
+    with pytest.raises(VolumeReadError, match=r"no DICOM series 9\.9"):
         read_volume(mixed, series="9.9")
     proc = run("info", mixed)  # lists both and says how to choose
     assert proc.returncode == 0, proc.stderr
@@ -320,7 +320,7 @@ def test_corrupt_gzip_data_is_refused(ramp_volume, tmp_path):
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0xFF
     path.write_bytes(bytes(data))
-    with pytest.raises(VolumeReadError, match="corrupt gzip data|truncated"):
+    with pytest.raises(VolumeReadError, match=r"corrupt gzip data|truncated"):
         read_volume(path)
 
 

@@ -45,7 +45,7 @@ def test_small_components_are_dropped_separate_large_ones_stay():
     vol = balls([left, right, speck], [7.0, 6.0, 1.2])
     surf = bone_surface(vol, threshold=0.0, min_component_fraction=0.05)
     assert surf.components == (2, 3)
-    n_comp, comp = components(surf.mesh.faces, surf.mesh.n_points)
+    n_comp, _ = components(surf.mesh.faces, surf.mesh.n_points)
     assert n_comp == 2
     dist_speck = np.linalg.norm(surf.mesh.points - speck, axis=1)
     assert dist_speck.min() > 5.0
@@ -108,7 +108,7 @@ def test_nothing_above_or_everything_above_the_threshold():
     with pytest.raises(VolumeError, match=r"no voxel reaches the threshold 5000 HU \(values -1000 to 1000\); "
                                           r"try --threshold 300"):
         bone_surface(vol, threshold=5000)
-    with pytest.raises(VolumeError, match="takes 100.0% of the volume"):
+    with pytest.raises(VolumeError, match=r"takes 100\.0% of the volume"):
         bone_surface(vol, threshold=-2000)
 
 
