@@ -10,8 +10,8 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from atlasseg.core.startup import configure as _configure
 
@@ -24,10 +24,21 @@ STARTUP_HOOKS: list[Callable] = []
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="atlasseg-gui", description="atlasseg atlas editor")
-    p.add_argument("--atlas", metavar="A", help="atlas or mesh to open for editing (default: the bundled atlas)")
-    p.add_argument("--patient", metavar="P", help="patient mesh to segment (sample: the bundled sample patient)")
-    p.add_argument("--screenshot", metavar="PNG",
-                   help="open the files, render, save a PNG of the whole window and exit")
+    p.add_argument(
+        "--atlas",
+        metavar="A",
+        help="atlas or mesh to open for editing (default: the bundled atlas)",
+    )
+    p.add_argument(
+        "--patient",
+        metavar="P",
+        help="patient mesh to segment (sample: the bundled sample patient)",
+    )
+    p.add_argument(
+        "--screenshot",
+        metavar="PNG",
+        help="open the files, render, save a PNG of the whole window and exit",
+    )
     p.add_argument("--size", default="1400x900", help="window size WxH (default 1400x900)")
     p.add_argument("--no-recovery", action="store_true", help="do not offer to recover unsaved work")
     from atlasseg.app.segment.cli import add_arguments as add_segment_arguments  # --run, --stage
@@ -57,15 +68,17 @@ def _install_excepthook(win) -> None:
             from PySide6 import QtWidgets
 
             QtWidgets.QMessageBox.critical(
-                win, "atlasseg: unexpected error",
-                f"{etype.__name__}: {value}\n\nYour work was autosaved; please report this.")
+                win,
+                "atlasseg: unexpected error",
+                f"{etype.__name__}: {value}\n\nYour work was autosaved; please report this.",
+            )
         except Exception:  # noqa: BLE001 - never raise from the hook itself
             previous(etype, value, tb)
 
     sys.excepthook = hook
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None) -> int:  # noqa: C901 - one branch per command-line option, read top to bottom
     args = build_parser().parse_args(argv)
     size = _size(args.size)
     from atlasseg.core.bundled import resolve_atlas, sample_patient
@@ -79,11 +92,16 @@ def main(argv: list[str] | None = None) -> int:
         if val and not Path(val).exists():
             print(f"atlasseg-gui: error: {val}: no such file", file=sys.stderr)
             return 2
-    if (not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-            and sys.platform.startswith("linux") and os.environ.get("QT_QPA_PLATFORM") != "offscreen"):
+    if (
+        not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+        and sys.platform.startswith("linux")
+        and os.environ.get("QT_QPA_PLATFORM") != "offscreen"
+    ):
         # the 3-D view needs an X/Wayland display even for --screenshot
-        print("atlasseg-gui: error: no display (set DISPLAY, or run under "
-              "xvfb-run -a -s '-screen 0 1600x1000x24')", file=sys.stderr)
+        print(
+            "atlasseg-gui: error: no display (set DISPLAY, or run under xvfb-run -a -s '-screen 0 1600x1000x24')",
+            file=sys.stderr,
+        )
         return 2
 
     from PySide6 import QtCore, QtWidgets

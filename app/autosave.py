@@ -58,20 +58,36 @@ class Recovery:
         table = doc.table
         lm = doc.landmarks
         meta = {
-            "key": key, "name": doc.name, "source": str(doc.path) if doc.path else None,
-            "saved_at": time.time(), "n_steps": len(doc.history), "pid": os.getpid(),
-            "hidden": sorted(doc.view.hidden), "locked": sorted(doc.view.locked),
+            "key": key,
+            "name": doc.name,
+            "source": str(doc.path) if doc.path else None,
+            "saved_at": time.time(),
+            "n_steps": len(doc.history),
+            "pid": os.getpid(),
+            "hidden": sorted(doc.view.hidden),
+            "locked": sorted(doc.view.locked),
             "units": doc.units,
-            "landmarks": {"path": str(lm.path) if lm.path else None, "system": lm.coordinate_system,
-                          "labels": list(lm.labels), "ids": list(lm.ids), "descriptions": list(lm.descriptions),
-                          "dirty": lm.dirty},
+            "landmarks": {
+                "path": str(lm.path) if lm.path else None,
+                "system": lm.coordinate_system,
+                "labels": list(lm.labels),
+                "ids": list(lm.ids),
+                "descriptions": list(lm.descriptions),
+                "dirty": lm.dirty,
+            },
         }
         with atomic_write(target) as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(
-                    fh, points=doc.points, faces=doc.faces, labels=doc.labels,
-                    ids=table.ids, names=np.array(table.names, dtype=str),
-                    colors=table.colors, landmark_points=lm.points, meta=np.array(json.dumps(meta)),
+                    fh,
+                    points=doc.points,
+                    faces=doc.faces,
+                    labels=doc.labels,
+                    ids=table.ids,
+                    names=np.array(table.names, dtype=str),
+                    colors=table.colors,
+                    landmark_points=lm.points,
+                    meta=np.array(json.dumps(meta)),
                 )
         return target
 
@@ -83,8 +99,16 @@ class Recovery:
             try:
                 with np.load(p, allow_pickle=False) as z:
                     meta = json.loads(str(z["meta"]))
-                out.append(RecoveryInfo(p, meta["key"], meta["name"], meta.get("source"),
-                                        float(meta["saved_at"]), int(meta.get("n_steps", 0))))
+                out.append(
+                    RecoveryInfo(
+                        p,
+                        meta["key"],
+                        meta["name"],
+                        meta.get("source"),
+                        float(meta["saved_at"]),
+                        int(meta.get("n_steps", 0)),
+                    )
+                )
             except (OSError, ValueError, KeyError):
                 continue  # unreadable leftovers are ignored (and cleaned by discard)
         return out
@@ -95,8 +119,10 @@ class Recovery:
                 meta = json.loads(str(z["meta"]))
                 table = LabelTable.from_arrays(z["ids"], [str(s) for s in z["names"]], z["colors"])
                 mesh = LabelledMesh(z["points"], z["faces"], z["labels"], table)
-                layer = _landmark_layer(meta.get("landmarks"), z["landmark_points"] if "landmark_points" in z
-                                        else np.zeros((0, 3)))
+                layer = _landmark_layer(
+                    meta.get("landmarks"),
+                    z["landmark_points"] if "landmark_points" in z else np.zeros((0, 3)),
+                )
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise MeshReadError(f"{info.path}: unreadable recovery file ({exc})") from None
         except AtlassegError as exc:
@@ -122,8 +148,13 @@ def _landmark_layer(meta: dict | None, points: np.ndarray) -> LandmarkLayer:
     """The recovered landmarks (an empty layer for a file written without them)."""
     if not meta:
         return LandmarkLayer()
-    lms = LandmarkSet(np.asarray(points, dtype=np.float64).reshape(-1, 3), tuple(meta["labels"]),
-                      tuple(meta["ids"]), tuple(meta["descriptions"]), meta.get("system", "LPS"))
+    lms = LandmarkSet(
+        np.asarray(points, dtype=np.float64).reshape(-1, 3),
+        tuple(meta["labels"]),
+        tuple(meta["ids"]),
+        tuple(meta["descriptions"]),
+        meta.get("system", "LPS"),
+    )
     layer = LandmarkLayer(lms, meta.get("path"))
     if meta.get("dirty", True):
         layer.mark_modified()
@@ -136,8 +167,7 @@ class Autosaver(QtCore.QObject):
     saved = QtCore.Signal(str)
     failed = QtCore.Signal(str)
 
-    def __init__(self, recovery: Recovery, documents, parent=None,
-                 interval_ms: int = AUTOSAVE_INTERVAL_MS) -> None:
+    def __init__(self, recovery: Recovery, documents, parent=None, interval_ms: int = AUTOSAVE_INTERVAL_MS) -> None:
         super().__init__(parent)
         self.recovery = recovery
         self.documents = documents  # callable -> dict[key, Document]

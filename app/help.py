@@ -15,31 +15,46 @@ import numpy as np
 
 #: (file name, title, text) of the five workflow steps
 STEPS: tuple[tuple[str, str, str], ...] = (
-    ("step1_paint.png", "1. Paint the atlas",
-     "<b>Edit atlas</b> workspace (Ctrl+1). Open a skull mesh (or <i>Paint a new atlas</i> on the start "
-     "screen: the nine default bones are added). Pick a bone in the label table (1-9), then flood "
-     "(F: click) or brush (B: drag) it on the mesh. The reference panel shows the bone on the bundled "
-     "atlas, seen from your camera. Brush and radius are in the mesh's own units, about 2 % of its size "
-     "by default; [ and ] change them."),
-    ("step2_coverage.png", "2. Check the coverage",
-     "Every vertex should carry a bone. The label table shows the labelled share and each bone's area; "
-     "hide the labelled bones (Show column) or use <i>Fill</i> (G) to close unlabelled gaps (magenta "
-     "here). Save (Ctrl+S): the atlas file keeps the labels, their table and any merged groups "
-     "(Edit ▸ Group into the paper's 6 groups; Split undoes a group, also after reopening)."),
-    ("step3_segment.png", "3. Segment a patient",
-     "<b>Segment</b> workspace (Ctrl+2). Choose the atlas and the patient (each is shown framed in its "
-     "own view), a preset, and Run (F5). The stages appear as they finish: rigid (ICP), elastic (thin-"
-     "plate spline), labels. <i>Advanced parameters</i> opens every setting; Cancel (Shift+F5) keeps the "
-     "previous result."),
-    ("step4_review.png", "4. Review the result",
-     "<b>Review</b> workspace (Ctrl+3) opens by itself when the run ends: the labelled patient fills the "
-     "3-D view. Colour it by confidence (here), distance, <i>uncertain</i> vertices (label confidence "
-     "below the threshold; the run info counts the same ones) or, with a ground truth loaded, the wrong "
-     "vertices. Click a label in the table to focus on it."),
-    ("step5_correct.png", "5. Correct and export",
-     "Paint corrections straight onto the result with the same tools (sizes follow the patient's "
-     "units); every edit can be undone. Then save the result, export one STL per bone, write a report, "
-     "or use the corrected result as a new atlas."),
+    (
+        "step1_paint.png",
+        "1. Paint the atlas",
+        "<b>Edit atlas</b> workspace (Ctrl+1). Open a skull mesh (or <i>Paint a new atlas</i> on the start "
+        "screen: the nine default bones are added). Pick a bone in the label table (1-9), then flood "
+        "(F: click) or brush (B: drag) it on the mesh. The reference panel shows the bone on the bundled "
+        "atlas, seen from your camera. Brush and radius are in the mesh's own units, about 2 % of its size "
+        "by default; [ and ] change them.",
+    ),
+    (
+        "step2_coverage.png",
+        "2. Check the coverage",
+        "Every vertex should carry a bone. The label table shows the labelled share and each bone's area; "
+        "hide the labelled bones (Show column) or use <i>Fill</i> (G) to close unlabelled gaps (magenta "
+        "here). Save (Ctrl+S): the atlas file keeps the labels, their table and any merged groups "
+        "(Edit ▸ Group into the paper's 6 groups; Split undoes a group, also after reopening).",
+    ),
+    (
+        "step3_segment.png",
+        "3. Segment a patient",
+        "<b>Segment</b> workspace (Ctrl+2). Choose the atlas and the patient (each is shown framed in its "
+        "own view), a preset, and Run (F5). The stages appear as they finish: rigid (ICP), elastic (thin-"
+        "plate spline), labels. <i>Advanced parameters</i> opens every setting; Cancel (Shift+F5) keeps the "
+        "previous result.",
+    ),
+    (
+        "step4_review.png",
+        "4. Review the result",
+        "<b>Review</b> workspace (Ctrl+3) opens by itself when the run ends: the labelled patient fills the "
+        "3-D view. Colour it by confidence (here), distance, <i>uncertain</i> vertices (label confidence "
+        "below the threshold; the run info counts the same ones) or, with a ground truth loaded, the wrong "
+        "vertices. Click a label in the table to focus on it.",
+    ),
+    (
+        "step5_correct.png",
+        "5. Correct and export",
+        "Paint corrections straight onto the result with the same tools (sizes follow the patient's "
+        "units); every edit can be undone. Then save the result, export one STL per bone, write a report, "
+        "or use the corrected result as a new atlas.",
+    ),
 )
 
 EDITOR_HTML = """<h2>The editor</h2>
@@ -103,10 +118,13 @@ def help_html() -> str:
     steps = "".join(
         f"<h3>{title}</h3><table><tr><td valign=top><img src='{name}' width=300></td>"
         f"<td valign=top style='padding-left:10px'>{text}</td></tr></table>"
-        for name, title, text in STEPS)
-    return ("<h2>atlasseg: atlas-based skull segmentation in five steps</h2>"
-            "<p>The paper's workflow: paint an atlas once, then segment each patient with it, review and "
-            "correct.</p>" + steps + "<hr>" + EDITOR_HTML)
+        for name, title, text in STEPS
+    )
+    return (
+        "<h2>atlasseg: atlas-based skull segmentation in five steps</h2>"
+        "<p>The paper's workflow: paint an atlas once, then segment each patient with it, review and "
+        "correct.</p>" + steps + "<hr>" + EDITOR_HTML
+    )
 
 
 # ---------------------------------------------------------------------------------- pictures
@@ -116,8 +134,12 @@ def _coverage_mesh(atlas):
 
     unl = np.isin(atlas.labels, [int(atlas.table.ids[0]), int(atlas.table.ids[4])])
     labels = np.where(unl, 2, 1).astype(np.int32)
-    return LabelledMesh(atlas.points, atlas.faces, labels,
-                        LabelTable.from_arrays([1, 2], ["labelled", "unlabelled"], [(190, 190, 185), (255, 40, 200)]))
+    return LabelledMesh(
+        atlas.points,
+        atlas.faces,
+        labels,
+        LabelTable.from_arrays([1, 2], ["labelled", "unlabelled"], [(190, 190, 185), (255, 40, 200)]),
+    )
 
 
 def _binned(mesh, values, lo, hi, n=8):
@@ -126,8 +148,12 @@ def _binned(mesh, values, lo, hi, n=8):
 
     b = np.clip(((np.asarray(values, float) - lo) / max(hi - lo, 1e-12) * n).astype(int), 0, n - 1) + 1
     cols = [tuple(int(c) for c in rgb) for rgb in ramp("viridis", n)]
-    return LabelledMesh(mesh.points, mesh.faces, b.astype(np.int32),
-                        LabelTable.from_arrays(range(1, n + 1), [f"bin {i}" for i in range(1, n + 1)], cols))
+    return LabelledMesh(
+        mesh.points,
+        mesh.faces,
+        b.astype(np.int32),
+        LabelTable.from_arrays(range(1, n + 1), [f"bin {i}" for i in range(1, n + 1)], cols),
+    )
 
 
 def render_pictures(out: str | Path | None = None, size=(480, 380)) -> list[Path]:
@@ -144,9 +170,15 @@ def render_pictures(out: str | Path | None = None, size=(480, 380)) -> list[Path
     atlas = read_mesh(default_atlas())
     patient = read_mesh(sample_patient())
     painted = np.isin(atlas.labels, atlas.table.ids[:8])  # halfway through painting
-    paths = [render_mesh(atlas.with_labels(np.where(painted, atlas.labels, 0)), out / STEPS[0][0],
-                         size=size, anatomical=True),
-             render_mesh(_coverage_mesh(atlas), out / STEPS[1][0], size=size, anatomical=True)]
+    paths = [
+        render_mesh(
+            atlas.with_labels(np.where(painted, atlas.labels, 0)),
+            out / STEPS[0][0],
+            size=size,
+            anatomical=True,
+        ),
+        render_mesh(_coverage_mesh(atlas), out / STEPS[1][0], size=size, anatomical=True),
+    ]
     from atlasseg.core.mesh import LabelledMesh
     from atlasseg.core.runs.render import anatomical_rotation
 
@@ -169,8 +201,14 @@ def render_pictures(out: str | Path | None = None, size=(480, 380)) -> list[Path
 
         table = table.with_label(Label(gid, "corrected", (255, 40, 200)))
         labels[low] = gid
-    paths.append(render_mesh(LabelledMesh(mesh.points, mesh.faces, labels, table), out / STEPS[4][0],
-                             size=size, anatomical=True))
+    paths.append(
+        render_mesh(
+            LabelledMesh(mesh.points, mesh.faces, labels, table),
+            out / STEPS[4][0],
+            size=size,
+            anatomical=True,
+        )
+    )
     return paths
 
 

@@ -16,8 +16,8 @@ file, the error), Rename by editing the label cell, Delete, Save, Load truth.
 from __future__ import annotations
 
 import weakref
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from PySide6 import QtCore, QtWidgets
@@ -61,10 +61,10 @@ class Occlusion:
         pts.SetData(numpy_to_vtk(np.ascontiguousarray(points, dtype=np.float64), deep=True))
         id_type = vtkIdTypeArray().GetDataType()
         cells = vtkCellArray()
-        cells.SetData(numpy_to_vtk(np.arange(0, 3 * len(faces) + 1, 3, dtype=np.int64), deep=True,
-                                   array_type=id_type),
-                      numpy_to_vtk(np.ascontiguousarray(faces, dtype=np.int64).ravel(), deep=True,
-                                   array_type=id_type))
+        cells.SetData(
+            numpy_to_vtk(np.arange(0, 3 * len(faces) + 1, 3, dtype=np.int64), deep=True, array_type=id_type),
+            numpy_to_vtk(np.ascontiguousarray(faces, dtype=np.int64).ravel(), deep=True, array_type=id_type),
+        )
         poly = vtkPolyData()
         poly.SetPoints(pts)
         poly.SetPolys(cells)
@@ -129,8 +129,13 @@ class LandmarkTool(QtCore.QObject):
     placed = QtCore.Signal(int)
     status = QtCore.Signal(str)
 
-    def __init__(self, window, layer_for: Callable[[str], LandmarkLayer | None],
-                 visible: Callable[[str, np.ndarray], np.ndarray], shown: Callable[[], bool]) -> None:
+    def __init__(
+        self,
+        window,
+        layer_for: Callable[[str], LandmarkLayer | None],
+        visible: Callable[[str, np.ndarray], np.ndarray],
+        shown: Callable[[], bool],
+    ) -> None:
         super().__init__(window)
         self.window = window
         self.layer_for = layer_for
@@ -247,14 +252,17 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.table.horizontalHeader().setStretchLastSection(True)
         self.table.setSelectionBehavior(QtWidgets.QAbstractItemView.SelectionBehavior.SelectRows)
         self.table.itemChanged.connect(self._item_changed)
-        self.table.setToolTip("The landmarks: double-click a label to rename it (undoable); with a truth "
-                              "file, the error of each transferred landmark")
+        self.table.setToolTip(
+            "The landmarks: double-click a label to rename it (undoable); with a truth "
+            "file, the error of each transferred landmark"
+        )
         self.delete_button = QtWidgets.QPushButton("Delete")
         self.delete_button.setToolTip("Delete the selected landmark (undoable)")
         self.delete_button.clicked.connect(self._delete)
         self.save_button = QtWidgets.QPushButton("Save")
-        self.save_button.setToolTip("Save the atlas with its landmarks (<atlas stem>.mrk.json beside it; "
-                                    "as File ▸ Save)")
+        self.save_button.setToolTip(
+            "Save the atlas with its landmarks (<atlas stem>.mrk.json beside it; as File ▸ Save)"
+        )
         self.save_button.clicked.connect(self.save_requested)
         self.truth_button = QtWidgets.QPushButton("Load truth…")
         self.truth_button.setToolTip("The patient's true landmarks: error vectors and the error column")
@@ -296,8 +304,7 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.truth_button.setEnabled(not editable)
         if errors:
             e = np.array(list(err.values()))
-            self.summary.setText(f"{len(e)} matched: mean {e.mean():.3f}, median {np.median(e):.3f}, "
-                                 f"max {e.max():.3f}")
+            self.summary.setText(f"{len(e)} matched: mean {e.mean():.3f}, median {np.median(e):.3f}, max {e.max():.3f}")
         else:
             self.summary.setText("")
 
@@ -326,15 +333,25 @@ class Landmarks(QtCore.QObject):
         self._atlas_doc = None
         self._results = None
         self.panel = LandmarksPanel()
-        window.add_dock("landmarks", "Landmarks", self.panel, QtCore.Qt.DockWidgetArea.RightDockWidgetArea,
-                        has_content=window.has_document)
+        window.add_dock(
+            "landmarks",
+            "Landmarks",
+            self.panel,
+            QtCore.Qt.DockWidgetArea.RightDockWidgetArea,
+            has_content=window.has_document,
+        )
         self.occlusion = Occlusion()
         self.shown = True
         self._hidden_now: dict[str, np.ndarray] = {}  # marker set -> the hidden mask drawn
         self.tool = LandmarkTool(window, self.layer_for, self.visible, lambda: self.shown)
         self.toggle_action = window.add_action(
-            window.menu("&View"), "Landmarks", self.set_shown, toolbar=True, checkable=True,
-            tip="Show or hide the landmarks and their names")
+            window.menu("&View"),
+            "Landmarks",
+            self.set_shown,
+            toolbar=True,
+            checkable=True,
+            tip="Show or hide the landmarks and their names",
+        )
         self.toggle_action.setChecked(True)
         self._vis_timer = QtCore.QTimer(self)
         self._vis_timer.setSingleShot(True)
@@ -427,11 +444,24 @@ class Landmarks(QtCore.QObject):
         pts = np.asarray(points, dtype=float).reshape(-1, 3)
         hidden = ~self.visible(key, pts)
         self._hidden_now[name] = hidden
-        vp.show_markers(name, key, pts[~hidden], [lab for lab, h in zip(labels, hidden) if not h],
-                        render=False, **style)
+        vp.show_markers(
+            name,
+            key,
+            pts[~hidden],
+            [lab for lab, h in zip(labels, hidden) if not h],
+            render=False,
+            **style,
+        )
         if hidden.any():
-            vp.show_markers(name + HIDDEN_SUFFIX, key, pts[hidden], None, color=HIDDEN_COLOR, size=7.0,
-                            render=False)
+            vp.show_markers(
+                name + HIDDEN_SUFFIX,
+                key,
+                pts[hidden],
+                None,
+                color=HIDDEN_COLOR,
+                size=7.0,
+                render=False,
+            )
         else:
             vp.remove_markers(name + HIDDEN_SUFFIX, render=False)
         if render:
@@ -486,21 +516,31 @@ class Landmarks(QtCore.QObject):
             else:
                 starts = truth.points
             lines = np.stack([starts, starts + errs.vectors], axis=1)
-        self._draw(RESULT_MARKERS, "result", lm.landmarks.points, lm.landmarks.labels,
-                   color=(0.2, 1.0, 0.5), lines=lines, render=render)
+        self._draw(
+            RESULT_MARKERS,
+            "result",
+            lm.landmarks.points,
+            lm.landmarks.labels,
+            color=(0.2, 1.0, 0.5),
+            lines=lines,
+            render=render,
+        )
 
     def choose_truth(self) -> None:
         start = str(self.window.settings.value("last_dir", "", type=str) or Path.cwd())
-        path, _ = QtWidgets.QFileDialog.getOpenFileName(self.window, "Load true landmarks", start,
-                                                        f"{LANDMARK_FILTER};;All files (*)")
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(
+            self.window, "Load true landmarks", start, f"{LANDMARK_FILTER};;All files (*)"
+        )
         if path:
             self.load_truth(path)
 
     def load_truth(self, path) -> bool:
         c = self._controller()
         if c is None or self.result_landmarks() is None:
-            self.window.show_error("no transferred landmarks yet: run a segmentation with an atlas that has "
-                                   "landmarks", title="Cannot load the true landmarks")
+            self.window.show_error(
+                "no transferred landmarks yet: run a segmentation with an atlas that has landmarks",
+                title="Cannot load the true landmarks",
+            )
             return False
         try:
             c.load_landmark_truth(path)
@@ -518,14 +558,24 @@ class Landmarks(QtCore.QObject):
             lm = self.result_landmarks().landmarks
             errs = self._controller().landmark_errors
             errors = dict(zip(errs.labels, errs.errors.tolist())) if errs is not None else None
-            self.panel.show_rows(f"{len(lm)} landmarks transferred onto the patient", lm.labels, lm.points,
-                                 errors, editable=False)
+            self.panel.show_rows(
+                f"{len(lm)} landmarks transferred onto the patient",
+                lm.labels,
+                lm.points,
+                errors,
+                editable=False,
+            )
             return
         name = self.atlas.path.name if self.atlas.path else "not saved yet"
         dirty = " (unsaved)" if self.atlas.dirty and len(self.atlas) else ""
-        self.panel.show_rows(f"atlas landmarks: {len(self.atlas)} · {name}{dirty} — Landmark tool (K): "
-                             "click the surface to place, drag one to move", self.atlas.labels,
-                             self.atlas.points, None, editable="atlas" in self.window.documents)
+        self.panel.show_rows(
+            f"atlas landmarks: {len(self.atlas)} · {name}{dirty} — Landmark tool (K): "
+            "click the surface to place, drag one to move",
+            self.atlas.labels,
+            self.atlas.points,
+            None,
+            editable="atlas" in self.window.documents,
+        )
 
     def save(self) -> bool:
         """Save the atlas with its landmarks (they are part of the document: File ▸ Save)."""
@@ -534,8 +584,10 @@ class Landmarks(QtCore.QObject):
         self.window.set_active("atlas")
         if not self.window.save():
             return False
-        self.window.statusBar().showMessage(f"saved the atlas with {len(self.atlas)} landmarks "
-                                            f"({self.atlas.path.name if self.atlas.path else ''})", 5000)
+        self.window.statusBar().showMessage(
+            f"saved the atlas with {len(self.atlas)} landmarks ({self.atlas.path.name if self.atlas.path else ''})",
+            5000,
+        )
         return True
 
 

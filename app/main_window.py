@@ -63,8 +63,8 @@ Extension points (used by the segmentation workflow)
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
@@ -94,7 +94,6 @@ OPEN_FILTER = "Meshes and scans ({})".format(" ".join(f"*{s}" for s in READ_FORM
 SAVE_FILTER = "VTK PolyData (*.vtp);;PLY (*.ply);;Legacy VTK (*.vtk)"
 
 
-
 def icon(name: str) -> QtGui.QIcon:
     path = ICONS / f"{name}.svg"
     return QtGui.QIcon(str(path)) if path.exists() else QtGui.QIcon()
@@ -116,8 +115,14 @@ class MainWindow(QtWidgets.QMainWindow):
     document_changed = QtCore.Signal(str, str)  # key, what
     sample_inputs_chosen = QtCore.Signal(object, object)  # atlas path, patient path
 
-    def __init__(self, settings: QtCore.QSettings | None = None, recovery_dir=None,
-                 *, interactive: bool = True, autosave_ms: int | None = None) -> None:
+    def __init__(
+        self,
+        settings: QtCore.QSettings | None = None,
+        recovery_dir=None,
+        *,
+        interactive: bool = True,
+        autosave_ms: int | None = None,
+    ) -> None:
         super().__init__()
         self.settings = settings or QtCore.QSettings("atlasseg", "atlasseg-gui")
         self.interactive = interactive
@@ -159,12 +164,24 @@ class MainWindow(QtWidgets.QMainWindow):
         self.images_panel = ReferenceImagesPanel()
         right = QtCore.Qt.DockWidgetArea.RightDockWidgetArea
         self.add_dock("labels", "Labels", self.labels_panel, right, has_content=self.has_document)
-        self.add_dock("tool_options", "Tool options", self.options_panel, right, scroll=True,
-                      has_content=self.has_document)
+        self.add_dock(
+            "tool_options",
+            "Tool options",
+            self.options_panel,
+            right,
+            scroll=True,
+            has_content=self.has_document,
+        )
         self.add_dock("history", "History", self.history_panel, right, has_content=self.has_document)
-        self.add_dock("reference_images", "Images", self.images_panel, right,
-                      has_content=lambda: bool(self.images_panel.paths)
-                      or (self.has_document() and self.images_panel.has_reference_atlas()))
+        self.add_dock(
+            "reference_images",
+            "Images",
+            self.images_panel,
+            right,
+            has_content=lambda: (
+                bool(self.images_panel.paths) or (self.has_document() and self.images_panel.has_reference_atlas())
+            ),
+        )
         self.tabifyDockWidget(self._docks["tool_options"], self._docks["history"])
         self.tabifyDockWidget(self._docks["tool_options"], self._docks["reference_images"])
         self._docks["tool_options"].raise_()
@@ -183,8 +200,12 @@ class MainWindow(QtWidgets.QMainWindow):
         landmarks.install(self)  # the Landmarks dock and the Landmark tool's mouse handling
 
         self.recovery = Recovery(Path(recovery_dir) if recovery_dir else _default_recovery_dir())
-        self.autosaver = Autosaver(self.recovery, lambda: self.workspace.docs, self,
-                                   **({"interval_ms": autosave_ms} if autosave_ms else {}))
+        self.autosaver = Autosaver(
+            self.recovery,
+            lambda: self.workspace.docs,
+            self,
+            **({"interval_ms": autosave_ms} if autosave_ms else {}),
+        )
         self.autosaver.failed.connect(lambda m: self.statusBar().showMessage(m, 5000))
         self._restore_layout()
         self._update_title()
@@ -192,10 +213,16 @@ class MainWindow(QtWidgets.QMainWindow):
         self._update_swatch()
 
     # ------------------------------------------------------------------ extension points
-    def add_dock(self, name: str, title: str, widget: QtWidgets.QWidget,
-                 area=QtCore.Qt.DockWidgetArea.RightDockWidgetArea, *,
-                 scroll: bool = False, has_content: Callable[[], bool] | None = None,
-                 ) -> QtWidgets.QDockWidget:
+    def add_dock(
+        self,
+        name: str,
+        title: str,
+        widget: QtWidgets.QWidget,
+        area=QtCore.Qt.DockWidgetArea.RightDockWidgetArea,
+        *,
+        scroll: bool = False,
+        has_content: Callable[[], bool] | None = None,
+    ) -> QtWidgets.QDockWidget:
         """Add a dock panel; its toggle appears in View ▸ Panels.
 
         ``scroll=True`` wraps a tall widget in a scroll area so the dock may shrink.
@@ -286,9 +313,18 @@ class MainWindow(QtWidgets.QMainWindow):
         self._menus[key] = m
         return m
 
-    def add_action(self, menu: QtWidgets.QMenu | None, text: str, slot, *, shortcut=None,
-                   icon_name: str | None = None, toolbar: bool = False, checkable: bool = False,
-                   tip: str = "") -> QtGui.QAction:
+    def add_action(
+        self,
+        menu: QtWidgets.QMenu | None,
+        text: str,
+        slot,
+        *,
+        shortcut=None,
+        icon_name: str | None = None,
+        toolbar: bool = False,
+        checkable: bool = False,
+        tip: str = "",
+    ) -> QtGui.QAction:
         act = QtGui.QAction(text, self)
         if icon_name:
             act.setIcon(icon(icon_name))
@@ -323,8 +359,17 @@ class MainWindow(QtWidgets.QMainWindow):
         if offset is None:
             offset = (0.0, 0.0, 0.0)
         shown = key == self.workspace.active_key
-        self.viewport.show_mesh(key, doc.points, doc.faces, doc.colors(), opacity, offset=offset,
-                                reset_camera=False, render=False, normals=doc.normals)
+        self.viewport.show_mesh(
+            key,
+            doc.points,
+            doc.faces,
+            doc.colors(),
+            opacity,
+            offset=offset,
+            reset_camera=False,
+            render=False,
+            normals=doc.normals,
+        )
         # one mesh per view, framed in its own units: never another mesh at a foreign scale
         self.viewport.set_mesh_visible(key, shown, render=False)
         if shown:
@@ -345,8 +390,11 @@ class MainWindow(QtWidgets.QMainWindow):
         """Edit (and show, framed in the 3-D view) document ``key``; the others are hidden."""
         if key not in self.workspace.docs:
             return
-        changed = key != self.workspace.active_key or not self.viewport.has(key) \
+        changed = (
+            key != self.workspace.active_key
+            or not self.viewport.has(key)
             or not self.viewport._meshes[key].actor.GetVisibility()
+        )
         self.workspace.active_key = key
         if changed and self.viewport.has(key):
             for k in self.viewport.keys():
@@ -391,15 +439,36 @@ class MainWindow(QtWidgets.QMainWindow):
         self._menus["help"] = m_help
 
         f = self._menus["file"]
-        self.open_action = self.add_action(f, "&Open…", self.choose_open, shortcut=QtGui.QKeySequence.StandardKey.Open,
-                                           icon_name="open", toolbar=True, tip="Open a mesh or an atlas")
-        self.add_action(f, "Open &patient…", lambda: self.choose_open("patient"),
-                        tip="Open a patient mesh or scan beside the atlas")
-        self.add_action(f, "Open &DICOM folder…", self.choose_dicom,
-                        tip="Open a CT/CBCT DICOM series as the patient (a threshold dialog builds its bone surface)")
+        self.open_action = self.add_action(
+            f,
+            "&Open…",
+            self.choose_open,
+            shortcut=QtGui.QKeySequence.StandardKey.Open,
+            icon_name="open",
+            toolbar=True,
+            tip="Open a mesh or an atlas",
+        )
+        self.add_action(
+            f,
+            "Open &patient…",
+            lambda: self.choose_open("patient"),
+            tip="Open a patient mesh or scan beside the atlas",
+        )
+        self.add_action(
+            f,
+            "Open &DICOM folder…",
+            self.choose_dicom,
+            tip="Open a CT/CBCT DICOM series as the patient (a threshold dialog builds its bone surface)",
+        )
         self.recent_menu = f.addMenu("Open &recent")
-        self.save_action = self.add_action(f, "&Save", self.save, shortcut=QtGui.QKeySequence.StandardKey.Save,
-                                           icon_name="save", toolbar=True)
+        self.save_action = self.add_action(
+            f,
+            "&Save",
+            self.save,
+            shortcut=QtGui.QKeySequence.StandardKey.Save,
+            icon_name="save",
+            toolbar=True,
+        )
         self.add_action(f, "Save &as…", self.save_as, shortcut="Ctrl+Shift+S")
         f.addSeparator()
         self.add_action(f, "&Import colour table…", lambda: self.labels_panel.import_table())
@@ -411,13 +480,23 @@ class MainWindow(QtWidgets.QMainWindow):
         e = self._menus["edit"]
         self.toolbar.addSeparator()
         self.undo_action = self.add_action(e, "&Undo", self.undo, shortcut="Ctrl+Z", icon_name="undo", toolbar=True)
-        self.redo_action = self.add_action(e, "&Redo", self.redo, shortcut=["Ctrl+Shift+Z", "Ctrl+Y"],
-                                           icon_name="redo", toolbar=True)
+        self.redo_action = self.add_action(
+            e,
+            "&Redo",
+            self.redo,
+            shortcut=["Ctrl+Shift+Z", "Ctrl+Y"],
+            icon_name="redo",
+            toolbar=True,
+        )
         e.addSeparator()
         self.add_action(e, "Add &label", lambda: self.labels_panel.add_label(), shortcut="Ctrl+L")
         self.add_action(e, "Add default &skull labels", lambda: self.labels_panel.add_defaults())
-        self.add_action(e, "Group into the paper's &6 groups", self.apply_paper_groups,
-                        tip="Merge the bones into the paper's 6 groups (each group can be split again)")
+        self.add_action(
+            e,
+            "Group into the paper's &6 groups",
+            self.apply_paper_groups,
+            tip="Merge the bones into the paper's 6 groups (each group can be split again)",
+        )
 
         t = self._menus["tools"]
         self.toolbar.addSeparator()
@@ -425,9 +504,16 @@ class MainWindow(QtWidgets.QMainWindow):
         self.tool_actions: dict[str, QtGui.QAction] = {}
         keys = tool_shortcuts()
         for name in TOOLS:
-            act = self.add_action(t, TOOL_TITLES[name], lambda _=False, n=name: self.tools.set_tool(n),
-                                  shortcut=keys[name], icon_name=name, toolbar=True, checkable=True,
-                                  tip=f"{TOOL_TITLES[name]} ({keys[name].toString()})")
+            act = self.add_action(
+                t,
+                TOOL_TITLES[name],
+                lambda _=False, n=name: self.tools.set_tool(n),
+                shortcut=keys[name],
+                icon_name=name,
+                toolbar=True,
+                checkable=True,
+                tip=f"{TOOL_TITLES[name]} ({keys[name].toString()})",
+            )
             act.setToolTip(f"<b>{TOOL_TITLES[name]}</b> ({keys[name].toString()})<br>{TOOL_HELP[name]}")
             self.tool_group.addAction(act)
             self.tool_actions[name] = act
@@ -445,8 +531,12 @@ class MainWindow(QtWidgets.QMainWindow):
         self.add_action(t, "Larger brush", lambda: self._resize_brush(1.25), shortcut="]")
         t.addSeparator()
         for i in range(9):
-            self.add_action(None, f"Label {i + 1}", lambda _=False, i=i: self.labels_panel.select_index(i),
-                            shortcut=str(i + 1))
+            self.add_action(
+                None,
+                f"Label {i + 1}",
+                lambda _=False, i=i: self.labels_panel.select_index(i),
+                shortcut=str(i + 1),
+            )
 
         v = self._menus["view"]
         self.add_action(v, "&Reset camera", self.viewport.reset_camera, shortcut="R")
@@ -457,11 +547,20 @@ class MainWindow(QtWidgets.QMainWindow):
         v.addSeparator()
         ws = v.addMenu("&Workspace")
         for name in ORDER:
-            self.add_action(ws, WORKSPACES[name].title, lambda _=False, n=name: self.switch_workspace(n),
-                            shortcut=WORKSPACES[name].shortcut, tip=WORKSPACES[name].tip)
+            self.add_action(
+                ws,
+                WORKSPACES[name].title,
+                lambda _=False, n=name: self.switch_workspace(n),
+                shortcut=WORKSPACES[name].shortcut,
+                tip=WORKSPACES[name].tip,
+            )
         ws.addSeparator()
-        self.add_action(ws, "Reset this layout", lambda: self.workspaces.reset(),
-                        tip="Forget this workspace's saved dock sizes")
+        self.add_action(
+            ws,
+            "Reset this layout",
+            lambda: self.workspaces.reset(),
+            tip="Forget this workspace's saved dock sizes",
+        )
         self._menus["panels"] = v.addMenu("&Panels")
         for dock in self._docks.values():
             self._menus["panels"].addAction(dock.toggleViewAction())
@@ -495,8 +594,11 @@ class MainWindow(QtWidgets.QMainWindow):
         key = key if isinstance(key, str) else "atlas"
         start = self.settings.value("last_dir", "", type=str)
         path, _ = QtWidgets.QFileDialog.getOpenFileName(
-            self, "Open patient" if key == "patient" else "Open mesh, atlas or scan", start,
-            f"{OPEN_FILTER};;{MESH_FILTER};;{SCAN_FILTER};;All files (*)")
+            self,
+            "Open patient" if key == "patient" else "Open mesh, atlas or scan",
+            start,
+            f"{OPEN_FILTER};;{MESH_FILTER};;{SCAN_FILTER};;All files (*)",
+        )
         if path:
             # a scan's bone surface is unlabelled: it is a patient (Paint new atlas can still take one)
             self.open_file(path, "patient" if is_volume_path(path) else key)
@@ -570,8 +672,9 @@ class MainWindow(QtWidgets.QMainWindow):
     def choose_paint_new(self) -> None:
         """Open a bare mesh to paint a new atlas (the default skull labels are added)."""
         start = self.settings.value("last_dir", "", type=str)
-        path, _ = QtWidgets.QFileDialog.getOpenFileName(self, "Paint a new atlas on a mesh", start,
-                                                        f"{MESH_FILTER};;All files (*)")
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(
+            self, "Paint a new atlas on a mesh", start, f"{MESH_FILTER};;All files (*)"
+        )
         if path:
             self.paint_new(path)
 
@@ -626,8 +729,10 @@ class MainWindow(QtWidgets.QMainWindow):
         try:
             doc.save(path)
         except AtlassegError as exc:
-            self.show_error(f"{exc}\nNothing was lost: your work is still open; "
-                            "choose File ▸ Save as… to save it elsewhere.", title="Cannot save")
+            self.show_error(
+                f"{exc}\nNothing was lost: your work is still open; choose File ▸ Save as… to save it elsewhere.",
+                title="Cannot save",
+            )
             return False
         key = next((k for k, d in self.workspace.docs.items() if d is doc), None)
         if key:
@@ -668,8 +773,9 @@ class MainWindow(QtWidgets.QMainWindow):
     @staticmethod
     def _droppable(url: QtCore.QUrl) -> bool:
         suf = Path(url.toLocalFile()).suffix.lower()
-        return url.isLocalFile() and (suf in READ_FORMATS + IMAGE_SUFFIXES + COLOR_TABLE_FORMATS
-                                      or is_volume_path(url.toLocalFile()))
+        return url.isLocalFile() and (
+            suf in READ_FORMATS + IMAGE_SUFFIXES + COLOR_TABLE_FORMATS or is_volume_path(url.toLocalFile())
+        )
 
     def open_dropped(self, paths) -> None:
         """Meshes open (the first as the atlas), a scan (file or DICOM folder) as the patient,
@@ -840,8 +946,10 @@ class MainWindow(QtWidgets.QMainWindow):
             return
         lid = int(doc.labels[pick.vertex])
         x, y, z = doc.points[pick.vertex]
-        self.hover_label.setText(f"{pick.key}: vertex {pick.vertex} ({x:.4g}, {y:.4g}, {z:.4g} {doc.units}) · "
-                                 f"label {lid} {doc.table.name_of(lid)}")
+        self.hover_label.setText(
+            f"{pick.key}: vertex {pick.vertex} ({x:.4g}, {y:.4g}, {z:.4g} {doc.units}) · "
+            f"label {lid} {doc.table.name_of(lid)}"
+        )
 
     def _update_counts(self) -> None:
         doc = self.doc
@@ -851,8 +959,10 @@ class MainWindow(QtWidgets.QMainWindow):
         n = doc.n_points
         lab = int(np.count_nonzero(doc.labels))
         key = self.workspace.active_key
-        self.counts_label.setText(f"{key}: {n} vertices · {doc.mesh.n_faces} faces · {len(doc.table)} labels · "
-                                  f"{lab / max(n, 1):.1%} labelled · {doc.units}")
+        self.counts_label.setText(
+            f"{key}: {n} vertices · {doc.mesh.n_faces} faces · {len(doc.table)} labels · "
+            f"{lab / max(n, 1):.1%} labelled · {doc.units}"
+        )
 
     def _update_title(self) -> None:
         doc = self.doc
@@ -896,10 +1006,12 @@ class MainWindow(QtWidgets.QMainWindow):
         import atlasseg.core
 
         QtWidgets.QMessageBox.about(
-            self, "About atlasseg",
+            self,
+            "About atlasseg",
             f"atlasseg {atlasseg.core.__version__}: atlas editor and atlas-based segmenter for triangle "
             "meshes. Sample skull data: BodyParts3D, (c) The Database Center for Life Science, "
-            "CC BY-SA 2.1 JP.")
+            "CC BY-SA 2.1 JP.",
+        )
 
     def choose_screenshot(self) -> None:
         path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Save screenshot", "atlasseg.png", "PNG (*.png)")
@@ -923,8 +1035,7 @@ class MainWindow(QtWidgets.QMainWindow):
                 continue
             img = vp.screenshot()
             h, w = img.shape[:2]
-            qimg = QtGui.QImage(np.ascontiguousarray(img).data, w, h, 3 * w,
-                                QtGui.QImage.Format.Format_RGB888).copy()
+            qimg = QtGui.QImage(np.ascontiguousarray(img).data, w, h, 3 * w, QtGui.QImage.Format.Format_RGB888).copy()
             top_left = widget.mapTo(self, QtCore.QPoint(0, 0))
             target = QtCore.QRectF(top_left.x(), top_left.y(), widget.width(), widget.height())
             painter.drawImage(target, qimg, QtCore.QRectF(0, 0, w, h))
@@ -945,9 +1056,11 @@ class MainWindow(QtWidgets.QMainWindow):
         box.setWindowTitle(action)
         box.setText(f"{names} has unsaved changes.")
         box.setInformativeText("Save them first?")
-        box.setStandardButtons(QtWidgets.QMessageBox.StandardButton.Save
-                               | QtWidgets.QMessageBox.StandardButton.Discard
-                               | QtWidgets.QMessageBox.StandardButton.Cancel)
+        box.setStandardButtons(
+            QtWidgets.QMessageBox.StandardButton.Save
+            | QtWidgets.QMessageBox.StandardButton.Discard
+            | QtWidgets.QMessageBox.StandardButton.Cancel
+        )
         box.setDefaultButton(QtWidgets.QMessageBox.StandardButton.Save)
         answer = box.exec()
         if answer == QtWidgets.QMessageBox.StandardButton.Cancel:
@@ -972,10 +1085,12 @@ class MainWindow(QtWidgets.QMainWindow):
             return []
         text = "\n".join(f"• {p.describe()}" for p in pending)
         answer = QtWidgets.QMessageBox.question(
-            self, "Recover unsaved work?",
+            self,
+            "Recover unsaved work?",
             f"atlasseg did not shut down cleanly. Recover this unsaved work?\n\n{text}",
             QtWidgets.QMessageBox.StandardButton.Yes | QtWidgets.QMessageBox.StandardButton.No,
-            QtWidgets.QMessageBox.StandardButton.Yes)
+            QtWidgets.QMessageBox.StandardButton.Yes,
+        )
         if answer != QtWidgets.QMessageBox.StandardButton.Yes:
             self.recovery.discard()
             return []

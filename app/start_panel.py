@@ -27,8 +27,9 @@ class StartPanel(QtWidgets.QWidget):
         super().__init__(parent)
         self.setObjectName("start_panel")
         self.setAcceptDrops(False)  # drops go to the main window
-        title = QtWidgets.QLabel("<h1>atlasseg</h1><p>Paint an atlas of the skull's bones, then "
-                                 "segment patients with it.</p>")
+        title = QtWidgets.QLabel(
+            "<h1>atlasseg</h1><p>Paint an atlas of the skull's bones, then segment patients with it.</p>"
+        )
         title.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
 
         def big(text: str, tip: str, signal) -> QtWidgets.QPushButton:
@@ -39,24 +40,35 @@ class StartPanel(QtWidgets.QWidget):
             return b
 
         self.open_button = big("Open an atlas…", "Open a labelled mesh to edit (Ctrl+O)", self.open_atlas)
-        self.paint_button = big("Paint a new atlas…", "Open a bare skull mesh; the nine default bone "
-                                "labels are added, ready to paint", self.paint_new)
-        self.scan_button = big("Open a CT scan…", "Segment a patient's CT: a .nii, .nii.gz, .nrrd or .mha "
-                               "file (Segment workspace, the scan as the patient, the default atlas)",
-                               self.open_scan)
+        self.paint_button = big(
+            "Paint a new atlas…",
+            "Open a bare skull mesh; the nine default bone labels are added, ready to paint",
+            self.paint_new,
+        )
+        self.scan_button = big(
+            "Open a CT scan…",
+            "Segment a patient's CT: a .nii, .nii.gz, .nrrd or .mha "
+            "file (Segment workspace, the scan as the patient, the default atlas)",
+            self.open_scan,
+        )
         self.dicom_button = QtWidgets.QPushButton("…or a DICOM folder")
         self.dicom_button.setFlat(True)
         self.dicom_button.setToolTip("Choose the folder of a DICOM CT series")
         self.dicom_button.clicked.connect(self.open_dicom)
-        self.sample_button = big("Segment the sample", "Segment the bundled sample patient with the "
-                                 "bundled atlas (Segment workspace, F5 runs)", self.segment_sample)
+        self.sample_button = big(
+            "Segment the sample",
+            "Segment the bundled sample patient with the bundled atlas (Segment workspace, F5 runs)",
+            self.segment_sample,
+        )
         self.recent = QtWidgets.QListWidget()
         self.recent.setToolTip("Double-click to open again")
         self.recent.setMaximumHeight(150)
         self.recent.itemActivated.connect(lambda it: self.open_recent.emit(it.data(QtCore.Qt.ItemDataRole.UserRole)))
         self.recent_title = QtWidgets.QLabel("<b>Recent files</b>")
-        drop = QtWidgets.QLabel("…or drop a mesh (STL, PLY, OBJ, VTK, VTP, OFF), a CT scan (NIfTI, NRRD, "
-                                "MHA), a DICOM folder or a picture here")
+        drop = QtWidgets.QLabel(
+            "…or drop a mesh (STL, PLY, OBJ, VTK, VTP, OFF), a CT scan (NIfTI, NRRD, "
+            "MHA), a DICOM folder or a picture here"
+        )
         drop.setWordWrap(True)
         drop.setObjectName("drop_hint")
         drop.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
@@ -67,7 +79,13 @@ class StartPanel(QtWidgets.QWidget):
         box.setMaximumWidth(520)
         lay = QtWidgets.QVBoxLayout(box)
         lay.addWidget(title)
-        for b in (self.open_button, self.paint_button, self.scan_button, self.dicom_button, self.sample_button):
+        for b in (
+            self.open_button,
+            self.paint_button,
+            self.scan_button,
+            self.dicom_button,
+            self.sample_button,
+        ):
             lay.addWidget(b)
         lay.addSpacing(12)
         lay.addWidget(self.recent_title)

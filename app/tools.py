@@ -15,8 +15,8 @@ Every computation is a ``core.labels.paint`` function; the result goes to
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from PySide6 import QtCore, QtGui
@@ -29,21 +29,26 @@ MOVE_INTERVAL_MS = 15
 
 TOOLS = ("navigate", "flood", "brush", "erase", "fill", "eyedropper", "landmark")
 TOOL_TITLES = {
-    "navigate": "Navigate", "flood": "Flood (region grow)", "brush": "Brush",
-    "erase": "Eraser", "fill": "Fill unlabelled region", "eyedropper": "Eyedropper", "landmark": "Landmark",
+    "navigate": "Navigate",
+    "flood": "Flood (region grow)",
+    "brush": "Brush",
+    "erase": "Eraser",
+    "fill": "Fill unlabelled region",
+    "eyedropper": "Eyedropper",
+    "landmark": "Landmark",
 }
 DRAG_TOOLS = ("brush", "erase")
 TOOL_HELP = {
     "navigate": "Drag to rotate, right-drag or wheel to zoom, middle-drag to pan.",
     "flood": "Click a vertex: it and its N nearest neighbours over the surface take the current label "
-             "(the paper's tool). [ / ] change N.",
+    "(the paper's tool). [ / ] change N.",
     "brush": "Drag over the mesh: every vertex within the brush radius takes the current label. "
-             "[ / ] change the radius; a drag from the background rotates.",
+    "[ / ] change the radius; a drag from the background rotates.",
     "erase": "Drag over the mesh to make vertices unlabelled.",
     "fill": "Click an unlabelled patch to label all of it, up to the labelled border.",
     "eyedropper": "Click a vertex to make its label the current one.",
     "landmark": "Click the atlas surface to place a landmark; drag a landmark to move it along the "
-                "surface; rename or delete it in the Landmarks panel (all undoable).",
+    "surface; rename or delete it in the Landmarks panel (all undoable).",
 }
 #: shown when a click or a stroke starts on the background
 MISSED = "nothing under the cursor: click on the mesh (a drag on the background rotates the camera)"
@@ -126,10 +131,24 @@ class PaintTools(QtCore.QObject):
         hidden = tuple(sorted(doc.view.hidden))
         size = tuple(self.viewport.plotter.render_window.GetSize())
         # the camera pose, not its MTime: every render resets the clipping range (a Modified())
-        pose = (cam.GetPosition(), cam.GetFocalPoint(), cam.GetViewUp(), cam.GetViewAngle(),
-                cam.GetParallelProjection(), cam.GetParallelScale())
-        cache_key = (key, id(doc), pose, size, hidden, s.front_only, s.visible_only,
-                     tuple(self.viewport.offset(key)) if self.viewport.has(key) else None)
+        pose = (
+            cam.GetPosition(),
+            cam.GetFocalPoint(),
+            cam.GetViewUp(),
+            cam.GetViewAngle(),
+            cam.GetParallelProjection(),
+            cam.GetParallelScale(),
+        )
+        cache_key = (
+            key,
+            id(doc),
+            pose,
+            size,
+            hidden,
+            s.front_only,
+            s.visible_only,
+            tuple(self.viewport.offset(key)) if self.viewport.has(key) else None,
+        )
         if self._mask_cache is not None and self._mask_cache[0] == cache_key:
             return self._mask_cache[1]
         mask = None
@@ -139,8 +158,11 @@ class PaintTools(QtCore.QObject):
             if self.viewport.is_parallel():
                 ff = paint.front_facing_mask(doc.normals, self.viewport.view_direction())
             else:
-                ff = paint.front_facing_mask(doc.normals, points=doc.points,
-                                             camera_position=self.viewport.camera_position(key))
+                ff = paint.front_facing_mask(
+                    doc.normals,
+                    points=doc.points,
+                    camera_position=self.viewport.camera_position(key),
+                )
             mask = ff if mask is None else mask & ff
         if s.visible_only and self.viewport.has(key):
             idx = np.arange(doc.n_points) if mask is None else np.flatnonzero(mask)
@@ -193,8 +215,12 @@ class PaintTools(QtCore.QObject):
                 self.status.emit("choose a label first")
                 return None
             idx = paint.fill_connected(
-                doc.adjacency, doc.labels, v, allowed_mask=self._allowed_with_seed(key, doc, v),
-                crease_mask=self._crease(doc))
+                doc.adjacency,
+                doc.labels,
+                v,
+                allowed_mask=self._allowed_with_seed(key, doc, v),
+                crease_mask=self._crease(doc),
+            )
             name = f"Fill '{doc.table.name_of(value)}'"
         else:
             return None
@@ -205,13 +231,21 @@ class PaintTools(QtCore.QObject):
 
     def flood_indices(self, key, doc, seed: int, value: int) -> np.ndarray:
         s = self.settings
-        extent = {"neighbours": {"n_neighbours": s.n_neighbours},
-                  "rings": {"rings": s.rings},
-                  "radius": {"radius": s.radius_mm}}[s.grow_mode]
+        extent = {
+            "neighbours": {"n_neighbours": s.n_neighbours},
+            "rings": {"rings": s.rings},
+            "radius": {"radius": s.radius_mm},
+        }[s.grow_mode]
         return paint.grow_region(
-            doc.adjacency, seed, points=doc.points, labels=doc.labels, value=value,
-            stop_at_labels=s.stop_at_labels, locked=doc.view.locked,
-            crease_mask=self._crease(doc), allowed_mask=self._allowed_with_seed(key, doc, seed),
+            doc.adjacency,
+            seed,
+            points=doc.points,
+            labels=doc.labels,
+            value=value,
+            stop_at_labels=s.stop_at_labels,
+            locked=doc.view.locked,
+            crease_mask=self._crease(doc),
+            allowed_mask=self._allowed_with_seed(key, doc, seed),
             **extent,
         )
 
@@ -227,7 +261,7 @@ class PaintTools(QtCore.QObject):
         if self.settings.tool == "brush" and value <= 0:
             self.status.emit("choose a label first")
             return False
-        name = ("Erase" if value == 0 else f"Brush '{doc.table.name_of(value)}'")
+        name = "Erase" if value == 0 else f"Brush '{doc.table.name_of(value)}'"
         doc.begin_stroke(name)
         self._stroke_key = key
         self._dragging = True
@@ -242,9 +276,14 @@ class PaintTools(QtCore.QObject):
             return
         value = 0 if self.settings.tool == "erase" else self.current_label()
         idx = paint.brush(
-            doc.points, doc.adjacency, pick.vertex, self.settings.brush_radius_mm,
-            self._allowed_with_seed(key, doc, pick.vertex), labels=doc.labels,
-            locked=doc.view.locked, crease_mask=self._crease(doc),
+            doc.points,
+            doc.adjacency,
+            pick.vertex,
+            self.settings.brush_radius_mm,
+            self._allowed_with_seed(key, doc, pick.vertex),
+            labels=doc.labels,
+            locked=doc.view.locked,
+            crease_mask=self._crease(doc),
             center_point=pick.position if pick.cell >= 0 else None,
         )
         doc.paint("dab", idx, value)
@@ -256,7 +295,7 @@ class PaintTools(QtCore.QObject):
         self._dragging = False
         self._last_dab = None
         self.viewport.end_interaction()
-        key, doc = self.active()
+        _key, doc = self.active()
         if doc is None:
             return None
         step = doc.end_stroke()
@@ -304,7 +343,11 @@ class PaintTools(QtCore.QObject):
         if et == E.MouseMove:
             pos = ev.position()
             buttons = ev.buttons()
-            self._pending_move = (pos.x(), pos.y(), bool(buttons & QtCore.Qt.MouseButton.LeftButton))
+            self._pending_move = (
+                pos.x(),
+                pos.y(),
+                bool(buttons & QtCore.Qt.MouseButton.LeftButton),
+            )
             if not self._move_timer.isActive():
                 self._move_timer.start()
             return self._dragging
@@ -340,8 +383,7 @@ class PaintTools(QtCore.QObject):
                 if self._last_dab is not None:
                     lx, ly = self._last_dab
                     steps = int(min(np.hypot(x - lx, y - ly) // 6, 20))
-                    points = [(lx + (x - lx) * t, ly + (y - ly) * t)
-                              for t in np.linspace(0, 1, steps + 2)[1:]]
+                    points = [(lx + (x - lx) * t, ly + (y - ly) * t) for t in np.linspace(0, 1, steps + 2)[1:]]
                 pick = None
                 for px, py in points:
                     pick = self.viewport.pick(px, py)
@@ -353,15 +395,19 @@ class PaintTools(QtCore.QObject):
 
     def _show_hover(self, pick: Pick | None, *, render: bool) -> None:
         self.hovered.emit(pick)
-        key, doc = self.active()
+        _key, doc = self.active()
         if pick is None or doc is None or self.settings.tool not in DRAG_TOOLS:
             self.viewport.hide_ring(render=render)
             return
         centre = pick.position if pick.cell >= 0 else doc.points[pick.vertex]
-        self.viewport.show_ring(pick.key, centre, doc.normals[pick.vertex],
-                                self.settings.brush_radius_mm,
-                                color=(1.0, 0.4, 0.4) if self.settings.tool == "erase" else (1, 1, 1),
-                                render=render)
+        self.viewport.show_ring(
+            pick.key,
+            centre,
+            doc.normals[pick.vertex],
+            self.settings.brush_radius_mm,
+            color=(1.0, 0.4, 0.4) if self.settings.tool == "erase" else (1, 1, 1),
+            render=render,
+        )
 
 
 def tool_shortcuts() -> dict[str, QtGui.QKeySequence]:

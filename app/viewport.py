@@ -141,8 +141,13 @@ def _rgba_actor(points: np.ndarray, faces: np.ndarray, rgba: np.ndarray, normals
         nrm.SetName("Normals")
         poly.GetPointData().SetNormals(nrm)
     else:
-        poly.compute_normals(inplace=True, cell_normals=False, split_vertices=False,
-                             auto_orient_normals=False, consistent_normals=False)
+        poly.compute_normals(
+            inplace=True,
+            cell_normals=False,
+            split_vertices=False,
+            auto_orient_normals=False,
+            consistent_normals=False,
+        )
     poly.GetPointData().SetActiveScalars("rgba")
     # a plain vtkPolyDataMapper: no per-update geometry filter copy (vtkDataSetMapper has one)
     mapper = vtkPolyDataMapper()
@@ -226,8 +231,9 @@ class Viewport(QtCore.QObject):
         self.plotter.renderer.AddActor(actor)
         view = vtk_to_numpy(poly.GetPointData().GetArray("rgba"))  # shares memory with VTK
         actor.SetPosition(*[float(v) for v in offset])
-        self._meshes[key] = _Shown(poly, actor, view, faces, np.arange(len(faces)), None,
-                                   np.asarray(offset, dtype=float))
+        self._meshes[key] = _Shown(
+            poly, actor, view, faces, np.arange(len(faces)), None, np.asarray(offset, dtype=float)
+        )
         self._update_pick_list()
         if reset_camera:
             self._reset_camera()
@@ -253,8 +259,14 @@ class Viewport(QtCore.QObject):
         """(n, 4) uint8 RGBA array shared with VTK (write, then :meth:`mark_modified`)."""
         return self._meshes[key].rgba
 
-    def update_colors(self, key: str, colors: np.ndarray, indices: np.ndarray | None = None,
-                      *, render: bool = True) -> None:
+    def update_colors(
+        self,
+        key: str,
+        colors: np.ndarray,
+        indices: np.ndarray | None = None,
+        *,
+        render: bool = True,
+    ) -> None:
         """Write RGBA ``colors`` (k, 4) at ``indices`` (or all) in place, then render once."""
         shown = self._meshes[key]
         if indices is None:
@@ -333,13 +345,15 @@ class Viewport(QtCore.QObject):
     def wants_proxy(self) -> bool:
         """True when the next interaction draws proxies: the last full frame was slower than
         :data:`LOD_FRAME_MS` and some mesh is big enough to have one."""
-        return (self.lod_enabled and self.frame_ms > LOD_FRAME_MS
-                and any(len(m.visible_faces) > LOD_MIN_FACES for m in self._meshes.values()))
+        return (
+            self.lod_enabled
+            and self.frame_ms > LOD_FRAME_MS
+            and any(len(m.visible_faces) > LOD_MIN_FACES for m in self._meshes.values())
+        )
 
     def _proxy(self, shown: _Shown) -> _Proxy | None:
         if shown.proxy is None and len(shown.visible_faces) > LOD_MIN_FACES:
-            pts, tri, src = decimate(np.asarray(shown.poly.points), shown.faces[shown.visible_faces],
-                                     self.lod_faces)
+            pts, tri, src = decimate(np.asarray(shown.poly.points), shown.faces[shown.visible_faces], self.lod_faces)
             poly, actor = _rgba_actor(pts, tri, shown.rgba[src])
             actor.SetProperty(shown.actor.GetProperty())
             actor.SetPosition(*shown.actor.GetPosition())
@@ -509,10 +523,15 @@ class Viewport(QtCore.QObject):
     def view_preset(self, name: str, *, render: bool = True) -> None:
         """'front', 'back', 'left', 'right', 'top', 'bottom' or 'iso' (skull frame: -y anterior)."""
         p = self.plotter
-        vector, up = {"front": ((0, -1, 0), (0, 0, 1)), "back": ((0, 1, 0), (0, 0, 1)),
-                      "left": ((1, 0, 0), (0, 0, 1)), "right": ((-1, 0, 0), (0, 0, 1)),
-                      "top": ((0, 0, 1), (0, 1, 0)), "bottom": ((0, 0, -1), (0, -1, 0)),
-                      "iso": ((1, -1, 0.6), (0, 0, 1))}[name]
+        vector, up = {
+            "front": ((0, -1, 0), (0, 0, 1)),
+            "back": ((0, 1, 0), (0, 0, 1)),
+            "left": ((1, 0, 0), (0, 0, 1)),
+            "right": ((-1, 0, 0), (0, 0, 1)),
+            "top": ((0, 0, 1), (0, 1, 0)),
+            "bottom": ((0, 0, -1), (0, -1, 0)),
+            "iso": ((1, -1, 0.6), (0, 0, 1)),
+        }[name]
         cam = p.renderer.GetActiveCamera()
         focal = np.array(cam.GetFocalPoint(), dtype=float)
         dist = float(np.linalg.norm(np.array(cam.GetPosition()) - focal)) or 1.0
@@ -611,8 +630,7 @@ class Viewport(QtCore.QObject):
         """(k, 3) mesh-frame points to (k, 3) VTK display x, y and z-buffer depth."""
         renderer = self.plotter.renderer
         pts = np.asarray(points, dtype=float) + self._meshes[key].offset
-        m = renderer.GetActiveCamera().GetCompositeProjectionTransformMatrix(
-            renderer.GetTiledAspectRatio(), -1, 1)
+        m = renderer.GetActiveCamera().GetCompositeProjectionTransformMatrix(renderer.GetTiledAspectRatio(), -1, 1)
         mat = np.array([[m.GetElement(i, j) for j in range(4)] for i in range(4)])
         h = np.c_[pts, np.ones(len(pts))] @ mat.T
         ndc = h[:, :3] / h[:, 3:4]
@@ -623,8 +641,7 @@ class Viewport(QtCore.QObject):
         z = (ndc[:, 2] + 1) / 2
         return np.c_[x, y, z]
 
-    def depth_visible(self, key: str, indices: np.ndarray, points: np.ndarray,
-                      tolerance: float = 2e-3) -> np.ndarray:
+    def depth_visible(self, key: str, indices: np.ndarray, points: np.ndarray, tolerance: float = 2e-3) -> np.ndarray:
         """(k,) bool: which of the vertices pass the z-buffer test (nothing in front)."""
         if len(indices) == 0:
             return np.zeros(0, dtype=bool)
@@ -648,9 +665,19 @@ class Viewport(QtCore.QObject):
         return inside & (disp[:, 2] <= zz + tolerance)
 
     # -- overlays (landmarks, error vectors) --------------------------------------------
-    def show_markers(self, name: str, key: str, points: np.ndarray, labels=None, *,
-                     color=(1.0, 0.85, 0.1), size: float = 12.0, lines: np.ndarray | None = None,
-                     line_color=(1.0, 0.3, 0.3), render: bool = True) -> None:
+    def show_markers(
+        self,
+        name: str,
+        key: str,
+        points: np.ndarray,
+        labels=None,
+        *,
+        color=(1.0, 0.85, 0.1),
+        size: float = 12.0,
+        lines: np.ndarray | None = None,
+        line_color=(1.0, 0.3, 0.3),
+        render: bool = True,
+    ) -> None:
         """Points (k, 3) in mesh ``key``'s frame drawn as spheres, with text ``labels`` (k) and
         optional ``lines`` (s, 2, 3) segments; not pickable; shown while the mesh is."""
         self.remove_markers(name, render=False)
@@ -660,22 +687,49 @@ class Viewport(QtCore.QObject):
         pts = np.asarray(points, dtype=float).reshape(-1, 3) + off
         actors: list = []
         if len(pts):
-            a = self.plotter.add_mesh(pv.PolyData(pts), color=color, point_size=size,
-                                      render_points_as_spheres=True, name=f"{name}:pts", pickable=False,
-                                      reset_camera=False, render=False, lighting=False)
+            a = self.plotter.add_mesh(
+                pv.PolyData(pts),
+                color=color,
+                point_size=size,
+                render_points_as_spheres=True,
+                name=f"{name}:pts",
+                pickable=False,
+                reset_camera=False,
+                render=False,
+                lighting=False,
+            )
             a.SetPickable(False)
             actors.append(a)
             if labels is not None and len(labels):
-                actors.append(self.plotter.add_point_labels(
-                    pts, [str(t) for t in labels], show_points=False, name=f"{name}:labels", font_size=12,
-                    shape_opacity=0.45, always_visible=True, reset_camera=False, render=False, pickable=False))
+                actors.append(
+                    self.plotter.add_point_labels(
+                        pts,
+                        [str(t) for t in labels],
+                        show_points=False,
+                        name=f"{name}:labels",
+                        font_size=12,
+                        shape_opacity=0.45,
+                        always_visible=True,
+                        reset_camera=False,
+                        render=False,
+                        pickable=False,
+                    )
+                )
         if lines is not None and len(lines):
             seg = np.asarray(lines, dtype=float).reshape(-1, 2, 3) + off
             poly = pv.PolyData(seg.reshape(-1, 3))
             n = len(seg)
             poly.lines = np.c_[np.full(n, 2), np.arange(0, 2 * n, 2), np.arange(1, 2 * n, 2)].ravel()
-            a = self.plotter.add_mesh(poly, color=line_color, line_width=3, name=f"{name}:lines",
-                                      pickable=False, reset_camera=False, render=False, lighting=False)
+            a = self.plotter.add_mesh(
+                poly,
+                color=line_color,
+                line_width=3,
+                name=f"{name}:lines",
+                pickable=False,
+                reset_camera=False,
+                render=False,
+                lighting=False,
+            )
             a.SetPickable(False)
             actors.append(a)
         self._overlays[name] = (key, actors)
@@ -704,8 +758,7 @@ class Viewport(QtCore.QObject):
                     a.SetVisibility(visible)
 
     # -- scalar bar (a colour legend) -----------------------------------------------------------------------
-    def show_scalar_bar(self, title: str, colors: np.ndarray, vmin: float, vmax: float,
-                        *, render: bool = True) -> None:
+    def show_scalar_bar(self, title: str, colors: np.ndarray, vmin: float, vmax: float, *, render: bool = True) -> None:
         """A vertical scalar bar of ``colors`` ((k, 3) uint8) from ``vmin`` to ``vmax``."""
         lut = vtkLookupTable()
         lut.SetNumberOfTableValues(len(colors))
@@ -747,8 +800,16 @@ class Viewport(QtCore.QObject):
         return bool(self._bar is not None and self._bar.GetVisibility())
 
     # -- brush preview ring ---------------------------------------------------------------
-    def show_ring(self, key: str, center: np.ndarray, normal: np.ndarray, radius: float,
-                  color=(1.0, 1.0, 1.0), *, render: bool = True) -> None:
+    def show_ring(
+        self,
+        key: str,
+        center: np.ndarray,
+        normal: np.ndarray,
+        radius: float,
+        color=(1.0, 1.0, 1.0),
+        *,
+        render: bool = True,
+    ) -> None:
         """A circle of ``radius`` mm on the surface tangent plane at ``center``."""
         off = self._meshes[key].offset if key in self._meshes else 0.0
         n = np.asarray(normal, dtype=float)
@@ -758,9 +819,16 @@ class Viewport(QtCore.QObject):
         disc = pv.Polygon(center=c, radius=max(float(radius), 1e-3), normal=n, n_sides=48)
         if self._ring is None:
             self._ring_poly = disc.extract_all_edges()
-            self._ring = self.plotter.add_mesh(self._ring_poly, color=color, line_width=2,
-                                               name="__brush_ring", pickable=False,
-                                               reset_camera=False, lighting=False, render=False)
+            self._ring = self.plotter.add_mesh(
+                self._ring_poly,
+                color=color,
+                line_width=2,
+                name="__brush_ring",
+                pickable=False,
+                reset_camera=False,
+                lighting=False,
+                render=False,
+            )
             self._ring.SetPickable(False)
         else:
             self._ring_poly.copy_from(disc.extract_all_edges())

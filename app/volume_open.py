@@ -45,8 +45,16 @@ def block_mean(volume: Volume, factor: int) -> Volume:
     a = arr[: nk * factor, : nj * factor, : ni * factor].astype(np.float32)
     a = a.reshape(nk, factor, nj, factor, ni, factor).mean(axis=(1, 3, 5))
     origin = volume.world(np.full((1, 3), (factor - 1) / 2.0))[0]
-    return Volume(a, volume.spacing * factor, origin, volume.direction, units=volume.units,
-                  source=volume.source, series_uid=volume.series_uid, modality=volume.modality)
+    return Volume(
+        a,
+        volume.spacing * factor,
+        origin,
+        volume.direction,
+        units=volume.units,
+        source=volume.source,
+        series_uid=volume.series_uid,
+        modality=volume.modality,
+    )
 
 
 class VolumePreview:
@@ -65,8 +73,10 @@ class VolumePreview:
             surf = bone_surface(self.small, threshold=float(threshold), target_points=PREVIEW_POINTS)
         except AtlassegError as exc:
             return None, str(exc)
-        return surf.mesh, (f"preview ({self.factor}x coarser): {surf.mesh.n_points} vertices, "
-                           f"{surf.components[0]} of {surf.components[1]} components kept")
+        return surf.mesh, (
+            f"preview ({self.factor}x coarser): {surf.mesh.n_points} vertices, "
+            f"{surf.components[0]} of {surf.components[1]} components kept"
+        )
 
     def full(self, threshold: float, params: SurfaceParams | None = None) -> BoneSurface:
         """The full-resolution surface at ``threshold``."""
@@ -78,8 +88,13 @@ class VolumePreview:
 class VolumeOpenDialog(QtWidgets.QDialog):
     """Threshold slider + live preview; ``surface`` is the full BoneSurface once accepted."""
 
-    def __init__(self, volume: Volume, parent: QtWidgets.QWidget | None = None, *,
-                 params: SurfaceParams | None = None) -> None:
+    def __init__(
+        self,
+        volume: Volume,
+        parent: QtWidgets.QWidget | None = None,
+        *,
+        params: SurfaceParams | None = None,
+    ) -> None:
         super().__init__(parent)
         from atlasseg.app.viewport import Viewport
 
@@ -95,7 +110,8 @@ class VolumeOpenDialog(QtWidgets.QDialog):
         info = QtWidgets.QLabel(
             f"{ni} x {nj} x {nk} voxels, {' x '.join(f'{s:.3g}' for s in volume.spacing)} mm; values "
             f"{lo:g} to {hi:g}{unit} ({'Hounsfield units' if volume.units == 'HU' else 'not HU'}); "
-            f"suggested bone threshold {self.model.suggested:g}{unit} ({self.model.method})")
+            f"suggested bone threshold {self.model.suggested:g}{unit} ({self.model.method})"
+        )
         info.setWordWrap(True)
         self.slider = QtWidgets.QSlider(QtCore.Qt.Orientation.Horizontal)
         self.slider.setRange(0, _SLIDER_STEPS)
@@ -108,7 +124,8 @@ class VolumeOpenDialog(QtWidgets.QDialog):
         self.viewport = Viewport(self)
         self.viewport.widget.setMinimumSize(420, 320)
         self.buttons = QtWidgets.QDialogButtonBox(
-            QtWidgets.QDialogButtonBox.StandardButton.Ok | QtWidgets.QDialogButtonBox.StandardButton.Cancel)
+            QtWidgets.QDialogButtonBox.StandardButton.Ok | QtWidgets.QDialogButtonBox.StandardButton.Cancel
+        )
         self.buttons.button(QtWidgets.QDialogButtonBox.StandardButton.Ok).setText("Build surface")
         self.buttons.accepted.connect(self.accept)
         self.buttons.rejected.connect(self.reject)

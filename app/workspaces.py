@@ -31,13 +31,27 @@ class Layout:
 
 
 WORKSPACES: dict[str, Layout] = {
-    "edit": Layout("Edit atlas", "view", ("labels", ("tool_options", "history", "reference_images", "landmarks")),
-                   "Paint the atlas: 3-D view, label table, tool options (Ctrl+1)", "Ctrl+1"),
-    "segment": Layout("Segment", "stages", ("segment",),
-                      "Segment a patient: inputs, parameters, Run / Cancel, the stages as they "
-                      "finish (Ctrl+2)", "Ctrl+2"),
-    "review": Layout("Review", "view", ("review", ("tool_options", "history", "landmarks")),
-                     "Review and correct the result: maps, ground truth, paint, export (Ctrl+3)", "Ctrl+3"),
+    "edit": Layout(
+        "Edit atlas",
+        "view",
+        ("labels", ("tool_options", "history", "reference_images", "landmarks")),
+        "Paint the atlas: 3-D view, label table, tool options (Ctrl+1)",
+        "Ctrl+1",
+    ),
+    "segment": Layout(
+        "Segment",
+        "stages",
+        ("segment",),
+        "Segment a patient: inputs, parameters, Run / Cancel, the stages as they finish (Ctrl+2)",
+        "Ctrl+2",
+    ),
+    "review": Layout(
+        "Review",
+        "view",
+        ("review", ("tool_options", "history", "landmarks")),
+        "Review and correct the result: maps, ground truth, paint, export (Ctrl+3)",
+        "Ctrl+3",
+    ),
 }
 ORDER = ("edit", "segment", "review")
 
@@ -151,8 +165,11 @@ class WorkspaceManager(QtCore.QObject):
             w.resizeDocks([firsts[0]], [width], QtCore.Qt.Orientation.Horizontal)
             if len(firsts) > 1:
                 h = max(w.height() - 120, 200)
-                w.resizeDocks(firsts, [int(h * 0.55), int(h * 0.45)][: len(firsts)] + [100] * (len(firsts) - 2),
-                              QtCore.Qt.Orientation.Vertical)
+                w.resizeDocks(
+                    firsts,
+                    [int(h * 0.55), int(h * 0.45)][: len(firsts)] + [100] * (len(firsts) - 2),
+                    QtCore.Qt.Orientation.Vertical,
+                )
 
     def save(self) -> None:
         if self.current is not None:
@@ -184,8 +201,12 @@ class WorkspaceManager(QtCore.QObject):
                     dock.show()
                     reshown.add(key)
         for entry in WORKSPACES[self.current].docks:  # a group's first dock on top again
-            if isinstance(entry, tuple) and reshown & set(entry) and entry[0] in w._docks \
-                    and not w._docks[entry[0]].isHidden():
+            if (
+                isinstance(entry, tuple)
+                and reshown & set(entry)
+                and entry[0] in w._docks
+                and not w._docks[entry[0]].isHidden()
+            ):
                 w._docks[entry[0]].raise_()
         for i, name in enumerate(ORDER):
             self.bar.setTabEnabled(i, self.available(name) and (name != "review" or w.has_result()))

@@ -160,9 +160,7 @@ def _timed(cmd: list[str], env: dict) -> tuple[float, float, str]:
     """(wall s, CPU s of the process tree, stdout)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    proc = subprocess.run(
-        cmd, check=False, cwd=ROOT, env=env, capture_output=True, text=True, timeout=3600
-    )
+    proc = subprocess.run(cmd, check=False, cwd=ROOT, env=env, capture_output=True, text=True, timeout=3600)
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode not in (0, 1):
@@ -178,9 +176,7 @@ def _cases_in_flight(outdir: Path) -> float:
     spans = []
     for rep in outdir.glob("*.report.json"):
         r = json.loads(rep.read_text())
-        spans.append(
-            (datetime.fromisoformat(r["started_utc"]), datetime.fromisoformat(r["finished_utc"]))
-        )
+        spans.append((datetime.fromisoformat(r["started_utc"]), datetime.fromisoformat(r["finished_utc"])))
     busy = sum((b - a).total_seconds() for a, b in spans)
     return busy / (max(b for _, b in spans) - min(a for a, _ in spans)).total_seconds()
 
@@ -242,9 +238,7 @@ def run(quick: bool = False) -> str:
             walls[key] = wall
             cpus[key] = cpu
             walls[key + "_inner"] = json.loads(stdout.strip().splitlines()[-1])["loop_s"]
-            rows.append(
-                [label, 1, f"{wall:.1f}", f"{cpu:.1f}", f"{n / wall * 60:.1f}", f"{wall / n:.2f}"]
-            )
+            rows.append([label, 1, f"{wall:.1f}", f"{cpu:.1f}", f"{n / wall * 60:.1f}", f"{wall / n:.2f}"])
 
         loop("segment loop (default threads)", base_env, "seg")
         batch("batch --workers 1 (default threads)", 1, base_env, "b1")

@@ -30,7 +30,7 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import SHARED, table  # noqa: E402
+from benchmarks.common import SHARED, table
 
 TARGET_VERTICES = 300_000
 
@@ -48,7 +48,7 @@ def build_mesh(target: int = TARGET_VERTICES):
     parts_dir = SHARED / "bodyparts3d-skull"
     rows = [ln.split(",") for ln in (parts_dir / "parts.csv").read_text().splitlines()[1:]]
     pts, faces, labels, names, off = [], [], [], [], 0
-    for i, (fname, _fma, name, group) in enumerate((r for r in rows if r[3] == "bone"), 1):
+    for i, (fname, _fma, name, _group) in enumerate((r for r in rows if r[3] == "bone"), 1):
         m = read_mesh(parts_dir / fname)
         pts.append(m.points)
         faces.append(m.faces + off)
@@ -57,8 +57,12 @@ def build_mesh(target: int = TARGET_VERTICES):
         off += m.n_points
         if off * 4 >= target:
             break
-    base = LabelledMesh(np.vstack(pts), np.vstack(faces), np.concatenate(labels),
-                        LabelTable.from_arrays(range(1, len(names) + 1), names))
+    base = LabelledMesh(
+        np.vstack(pts),
+        np.vstack(faces),
+        np.concatenate(labels),
+        LabelTable.from_arrays(range(1, len(names) + 1), names),
+    )
     poly = pv.PolyData(base.points, np.hstack([np.full((base.n_faces, 1), 3), base.faces]).ravel())
     fine = poly.subdivide(1, "linear")
     fpts = np.asarray(fine.points, dtype=np.float64)
@@ -89,9 +93,15 @@ def _core_rows(doc, trials: int, rng) -> list:
     it = iter(np.r_[seeds, seeds])
     rows = []
     for name, fn in (
-        ("core: flood N=1000 (BFS)", lambda: paint.grow_region(adj, int(next(it)), n_neighbours=1000)),
-        ("core: flood 5 mm geodesic", lambda: paint.grow_region(adj, int(next(it)), radius=5.0, points=pts)),
-        ("core: brush dab 3 mm", lambda: paint.brush(pts, adj, int(next(it)), 3.0)),
+        (
+            "core: flood N=1000 (BFS)",
+            lambda it=it: paint.grow_region(adj, int(next(it)), n_neighbours=1000),
+        ),
+        (
+            "core: flood 5 mm geodesic",
+            lambda it=it: paint.grow_region(adj, int(next(it)), radius=5.0, points=pts),
+        ),
+        ("core: brush dab 3 mm", lambda it=it: paint.brush(pts, adj, int(next(it)), 3.0)),
     ):
         it = iter(np.r_[seeds, seeds])
         med, worst = _median_ms(fn, trials)
@@ -120,10 +130,18 @@ def run(quick: bool = False) -> str:
         t0 = time.perf_counter()
         doc = Document.open(path)
         _ = doc.adjacency
-        rows.append(("open (read + adjacency, no GUI)", f"{(time.perf_counter() - t0) * 1000:.0f}", "-", "3000"))
+        rows.append(
+            (
+                "open (read + adjacency, no GUI)",
+                f"{(time.perf_counter() - t0) * 1000:.0f}",
+                "-",
+                "3000",
+            )
+        )
         rows += _core_rows(doc, trials, rng)
-        return (f"mesh: {doc.n_points} vertices, {doc.mesh.n_faces} faces (no display: GUI rows skipped)\n\n"
-                + table(header, rows))
+        return f"mesh: {doc.n_points} vertices, {doc.mesh.n_faces} faces (no display: GUI rows skipped)\n\n" + table(
+            header, rows
+        )
 
     import vtk  # noqa: F401
     from PySide6 import QtCore, QtWidgets
@@ -165,8 +183,14 @@ def run(quick: bool = False) -> str:
         t0 = time.perf_counter()
         tools.invalidate()
         tools.allowed_mask("atlas", doc)
-        rows.append(("visibility mask (front-facing + depth; once per camera move)",
-                     f"{(time.perf_counter() - t0) * 1000:.1f}", "-", "-"))
+        rows.append(
+            (
+                "visibility mask (front-facing + depth; once per camera move)",
+                f"{(time.perf_counter() - t0) * 1000:.1f}",
+                "-",
+                "-",
+            )
+        )
         it = iter(picks * (2 * trials))
 
         tools.set_tool("flood")
@@ -203,8 +227,15 @@ def run(quick: bool = False) -> str:
         t0 = time.perf_counter()
         tools.end_drag()  # back to the full mesh: one full render with the new colours
         t_end = (time.perf_counter() - t0) * 1000
-        rows.append((f"brush dab 3 mm: dab + record + recolour + render (stroke draws the "
-                     f"{n_proxy // 1000}k-triangle proxy)", f"{med:.1f}", f"{worst:.1f}", "150"))
+        rows.append(
+            (
+                f"brush dab 3 mm: dab + record + recolour + render (stroke draws the "
+                f"{n_proxy // 1000}k-triangle proxy)",
+                f"{med:.1f}",
+                f"{worst:.1f}",
+                "150",
+            )
+        )
         rows.append(("  end of the stroke: full-mesh render", f"{t_end:.0f}", "-", "-"))
         # (without the proxy a dab costs the same plus a full-mesh render: "render only" above)
 
@@ -225,22 +256,47 @@ def run(quick: bool = False) -> str:
         cpu_rot = (time.process_time() - c0) * 1000 / frames  # all threads (llvmpipe's too)
         n_rot_proxy = next((m.proxy.poly.n_cells for m in vp._meshes.values() if m.proxy is not None), 0)
         vp.end_interaction()
-        rows.append((f"rotation frame ({n_rot_proxy // 1000}k-triangle proxy drawn while the camera moves)",
-                     f"{med_rot:.1f}", f"{worst_rot:.1f}", f"{1000 / 10:.0f} (= 10 frames/s)"))
+        rows.append(
+            (
+                f"rotation frame ({n_rot_proxy // 1000}k-triangle proxy drawn while the camera moves)",
+                f"{med_rot:.1f}",
+                f"{worst_rot:.1f}",
+                f"{1000 / 10:.0f} (= 10 frames/s)",
+            )
+        )
         vp.lod_enabled = False
         med_rf, worst_rf = _median_ms(turn, max(3, trials // 3))
         vp.lod_enabled = True
-        rows.append(("  CPU time per proxy frame, all threads (load-independent)", f"{cpu_rot:.1f}", "-", "-"))
+        rows.append(
+            (
+                "  CPU time per proxy frame, all threads (load-independent)",
+                f"{cpu_rot:.1f}",
+                "-",
+                "-",
+            )
+        )
         rows.append(("  same, full mesh", f"{med_rf:.1f}", f"{worst_rf:.1f}", "-"))
-        rows.append(("  rotation frames/s: proxy / full mesh",
-                     f"{1000 / med_rot:.1f} / {1000 / med_rf:.1f}", "-", ">= 10"))
+        rows.append(
+            (
+                "  rotation frames/s: proxy / full mesh",
+                f"{1000 / med_rot:.1f} / {1000 / med_rf:.1f}",
+                "-",
+                ">= 10",
+            )
+        )
         tools.begin_drag(picks[0])  # a stroke now draws the proxy sized by the rotation
         c0 = time.process_time()
         med, worst = _median_ms(dab, trials)
         cpu_dab = (time.process_time() - c0) * 1000 / trials
         tools.end_drag()
-        rows.append((f"brush dab after that ({n_rot_proxy // 1000}k-triangle proxy)", f"{med:.1f}",
-                     f"{worst:.1f}", "150"))
+        rows.append(
+            (
+                f"brush dab after that ({n_rot_proxy // 1000}k-triangle proxy)",
+                f"{med:.1f}",
+                f"{worst:.1f}",
+                "150",
+            )
+        )
         rows.append(("  CPU time per dab, all threads (load-independent)", f"{cpu_dab:.1f}", "-", "-"))
 
         # where the time goes: the same steps with the (GL-bound) render switched off
@@ -261,16 +317,27 @@ def run(quick: bool = False) -> str:
         # recolour in place without the render
         idx = np.flatnonzero(doc.labels == lid)[:2000]
         lut = doc.rgba_lut()
-        med, worst = _median_ms(lambda: win.viewport.update_colors("atlas", lut[doc.labels[idx]], idx,
-                                                                    render=False), trials)
-        rows.append(("  of which: in-place scalar update (2000 vertices)", f"{med:.2f}", f"{worst:.2f}", "-"))
+        med, worst = _median_ms(
+            lambda: win.viewport.update_colors("atlas", lut[doc.labels[idx]], idx, render=False),
+            trials,
+        )
+        rows.append(
+            (
+                "  of which: in-place scalar update (2000 vertices)",
+                f"{med:.2f}",
+                f"{worst:.2f}",
+                "-",
+            )
+        )
         rows += _core_rows(doc, trials, rng)
         rows += _bundled_rows(app, win, trials)
         rows += _run_rows(app, win)
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-        info = (f"mesh: {doc.n_points} vertices, {doc.mesh.n_faces} faces; GL: "
-                f"{_gl_renderer(win)}; window 1400x900; {os.cpu_count()} CPUs, load average "
-                f"{load:.1f} at the end (wall times grow with the load; CPU times much less)\n\n")
+        info = (
+            f"mesh: {doc.n_points} vertices, {doc.mesh.n_faces} faces; GL: "
+            f"{_gl_renderer(win)}; window 1400x900; {os.cpu_count()} CPUs, load average "
+            f"{load:.1f} at the end (wall times grow with the load; CPU times much less)\n\n"
+        )
     finally:
         win.interactive = False
         win.close()
@@ -306,8 +373,14 @@ def _bundled_rows(app, win, trials: int) -> list:
     app.processEvents()
     vp.render()
     vp.render()  # the second is a plain frame: its time decides the level of detail
-    rows = [(f"bundled atlas: full frame (decides the level of detail: proxy above {LOD_FRAME_MS:.0f} ms)",
-             f"{vp.frame_ms:.1f}", "-", "-")]
+    rows = [
+        (
+            f"bundled atlas: full frame (decides the level of detail: proxy above {LOD_FRAME_MS:.0f} ms)",
+            f"{vp.frame_ms:.1f}",
+            "-",
+            "-",
+        )
+    ]
     cam = vp.camera
 
     def turn():
@@ -321,8 +394,14 @@ def _bundled_rows(app, win, trials: int) -> list:
     med, worst = _median_ms(turn, 2 * trials)
     proxy = next((m.proxy.poly.n_cells for m in vp._meshes.values() if m.proxy is not None), 0)
     vp.end_interaction()
-    rows.append((f"bundled atlas: rotation frame ({f'{proxy // 1000}k-triangle proxy' if proxy else 'full mesh'})",
-                 f"{med:.1f} ({1000 / med:.0f} frames/s)", f"{worst:.1f}", "50 (= 20 frames/s)"))
+    rows.append(
+        (
+            f"bundled atlas: rotation frame ({f'{proxy // 1000}k-triangle proxy' if proxy else 'full mesh'})",
+            f"{med:.1f} ({1000 / med:.0f} frames/s)",
+            f"{worst:.1f}",
+            "50 (= 20 frames/s)",
+        )
+    )
     vp.view_preset("left")
     tools.invalidate()
     w, h = vp.widget.width(), vp.widget.height()
@@ -339,10 +418,19 @@ def _bundled_rows(app, win, trials: int) -> list:
     def click():
         pos = next(it)
         for kind in (QtCore.QEvent.Type.MouseButtonPress, QtCore.QEvent.Type.MouseButtonRelease):
-            held = QtCore.Qt.MouseButton.LeftButton if kind == QtCore.QEvent.Type.MouseButtonPress \
+            held = (
+                QtCore.Qt.MouseButton.LeftButton
+                if kind == QtCore.QEvent.Type.MouseButtonPress
                 else QtCore.Qt.MouseButton.NoButton
-            ev = QtGui.QMouseEvent(kind, pos, vp.widget.mapToGlobal(pos), QtCore.Qt.MouseButton.LeftButton, held,
-                                   QtCore.Qt.KeyboardModifier.NoModifier)
+            )
+            ev = QtGui.QMouseEvent(
+                kind,
+                pos,
+                vp.widget.mapToGlobal(pos),
+                QtCore.Qt.MouseButton.LeftButton,
+                held,
+                QtCore.Qt.KeyboardModifier.NoModifier,
+            )
             QtWidgets.QApplication.sendEvent(vp.widget, ev)
 
     take()
@@ -353,8 +441,14 @@ def _bundled_rows(app, win, trials: int) -> list:
         times.append((time.perf_counter() - t0) * 1000)
         app.processEvents()
         renders.append(take())
-    rows.append(("bundled atlas: flood click N=1000 by real events (grow, record, recolour, render)",
-                 f"{statistics.median(times):.1f}", f"{max(times):.1f}", "120"))
+    rows.append(
+        (
+            "bundled atlas: flood click N=1000 by real events (grow, record, recolour, render)",
+            f"{statistics.median(times):.1f}",
+            f"{max(times):.1f}",
+            "120",
+        )
+    )
     rows.append(("  renders per click", f"{statistics.median(renders):.0f}", f"{max(renders)}", "1"))
     tools.set_tool("brush")
     tools.settings.brush_radius_mm = 3.0
@@ -373,8 +467,14 @@ def _bundled_rows(app, win, trials: int) -> list:
     med, worst = _median_ms(dab, min(trials, len(spots)))
     n_dab = take()
     tools.end_drag()
-    rows.append(("bundled atlas: brush dab 3 mm (pick, paint, recolour, ring, render)", f"{med:.1f}",
-                 f"{worst:.1f}", "80"))
+    rows.append(
+        (
+            "bundled atlas: brush dab 3 mm (pick, paint, recolour, ring, render)",
+            f"{med:.1f}",
+            f"{worst:.1f}",
+            "80",
+        )
+    )
     rows.append(("  renders per dab", f"{n_dab / max(1, min(trials, len(spots))):.0f}", "-", "1"))
     return rows
 
@@ -401,11 +501,17 @@ def _run_rows(app, win) -> list:
     wf.run_panel.run_button.click()
     loop.exec()
     st = beat.stop()
-    return [("Segment run of the sample (fast): wall time", f"{1000 * st.duration_s:.0f}", "-", "-"),
-            ("  longest GUI stall (wall)", f"{st.longest_ms:.0f}", "-", "250"),
-            ("  all stalls, share of the run (wall)", f"{st.share:.0%}", "-", "10%"),
-            ("  GUI thread's own CPU: longest / share of the run", f"{st.longest_busy_ms:.0f} / {st.busy_share:.0%}",
-             "-", "250 / 10%")]
+    return [
+        ("Segment run of the sample (fast): wall time", f"{1000 * st.duration_s:.0f}", "-", "-"),
+        ("  longest GUI stall (wall)", f"{st.longest_ms:.0f}", "-", "250"),
+        ("  all stalls, share of the run (wall)", f"{st.share:.0%}", "-", "10%"),
+        (
+            "  GUI thread's own CPU: longest / share of the run",
+            f"{st.longest_busy_ms:.0f} / {st.busy_share:.0%}",
+            "-",
+            "250 / 10%",
+        ),
+    ]
 
 
 def _gl_renderer(win) -> str:

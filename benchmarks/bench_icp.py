@@ -265,9 +265,7 @@ def mouse_table(progress=None, *, quick: bool = False) -> list[str]:
             methods = [
                 (
                     "atlasseg (ours)",
-                    lambda ps=ps, tgt=tgt, fs=fs, ft=ft: register_rigid(
-                        ps, tgt, source_faces=fs, target_faces=ft
-                    ),
+                    lambda ps=ps, tgt=tgt, fs=fs, ft=ft: register_rigid(ps, tgt, source_faces=fs, target_faces=ft),
                 ),
                 ("VTK ICP", lambda ps=ps, tgt=tgt: vtk_icp(ps, tgt)),
             ]
@@ -296,10 +294,7 @@ def run(quick: bool = False, *, progress=None) -> str:
     n_ours = 4 if quick else 100
     points, part = load_skull()
     lines = [
-        (
-            "## Rigid stage (similarity ICP), bodyparts3d skull: 60k-point source vs "
-            "120k-point target"
-        ),
+        ("## Rigid stage (similarity ICP), bodyparts3d skull: 60k-point source vs 120k-point target"),
         "",
         (
             "Random pose per trial: any rotation, scale 0.5-2x, 0.2% noise. Success: rotation "
@@ -307,10 +302,7 @@ def run(quick: bool = False, *, progress=None) -> str:
             f"on {os.cpu_count()} cores. Errors are medians over all trials."
         ),
         "",
-        (
-            "| method | data | time s | success | rot err deg | transl err % diag | "
-            "scale err % | trials | note |"
-        ),
+        ("| method | data | time s | success | rot err deg | transl err % diag | scale err % | trials | note |"),
         "|---|---|---|---|---|---|---|---|---|",
     ]
 
@@ -320,11 +312,7 @@ def run(quick: bool = False, *, progress=None) -> str:
             progress(row)
 
     peer_trials = make_trials(points, n_peer, seed=1)
-    add(
-        _row(
-            "atlasseg (ours)", "full skull", measure(ours, peer_trials), "same trials as the peers"
-        )
-    )
+    add(_row("atlasseg (ours)", "full skull", measure(ours, peer_trials), "same trials as the peers"))
     add(
         _row(
             "VTK vtkIterativeClosestPointTransform",

@@ -63,9 +63,7 @@ def load_strain(name: str, n_points: int = N_POINTS):
 
     _, surf = read_scan_surface(
         MOUSE / f"{name}.nii.gz",
-        params=SurfaceParams(
-            threshold=THRESHOLD, min_component_fraction=0.3, target_points=n_points
-        ),
+        params=SurfaceParams(threshold=THRESHOLD, min_component_fraction=0.3, target_points=n_points),
     )
     m = surf.mesh
     table_ = LabelTable((Label(1, "cranium", (220, 210, 190)),))
@@ -165,10 +163,7 @@ def leave_one_out(data, params=None, workers: int = 1, refine: bool = True):
 
 
 def _loo_table(loo) -> str:
-    rows = [
-        (n, f"{m:.3f}", f"{md:.3f}", f"{mx:.2f}", f"{sp:.3f}", f"{s:.1f}", d)
-        for n, m, md, mx, sp, s, d in loo
-    ]
+    rows = [(n, f"{m:.3f}", f"{md:.3f}", f"{mx:.2f}", f"{sp:.3f}", f"{s:.1f}", d) for n, m, md, mx, sp, s, d in loo]
     rows.append(
         (
             "mean of 5",
@@ -180,9 +175,7 @@ def _loo_table(loo) -> str:
             "",
         )
     )
-    return table(
-        ["target", "fused mean", "median", "max", "mean spread", "s (4 atlases)", "dropped"], rows
-    )
+    return table(["target", "fused mean", "median", "max", "mean spread", "s (4 atlases)", "dropped"], rows)
 
 
 def run(quick: bool = False, no_refine: bool = False) -> str:

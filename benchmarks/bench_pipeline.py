@@ -166,9 +166,7 @@ def run(quick: bool = False) -> str:
         acc_r, acc_w, t = [], [], []
         for i, case in enumerate(cases):
             t0 = time.perf_counter()
-            lab_r, lab_w = alpaca_recipe(
-                atl, case.patient.points, seed=i, cpd_points=1000 if quick else CPD_POINTS
-            )
+            lab_r, lab_w = alpaca_recipe(atl, case.patient.points, seed=i, cpd_points=1000 if quick else CPD_POINTS)
             t.append(time.perf_counter() - t0)
             acc_r.append(np.mean(lab_r == case.truth))
             acc_w.append(np.mean(lab_w == case.truth))

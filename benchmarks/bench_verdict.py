@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from benchmarks.common import atlas, table  # noqa: E402
+from benchmarks.common import atlas, table
 
 
 def run(quick: bool = False) -> str:
@@ -31,29 +31,54 @@ def run(quick: bool = False) -> str:
 
     t0 = time.perf_counter()
     if quick:
-        kw = dict(base_specs=BASE_SPECS[:1], extra_specs=(), ct_specs=(), sample=False,
-                  parts=("whole", "cranium only, holder bars", "top cropped"),
-                  objects=("sphere", "torus"))
+        kw = dict(
+            base_specs=BASE_SPECS[:1],
+            extra_specs=(),
+            ct_specs=(),
+            sample=False,
+            parts=("whole", "cranium only, holder bars", "top cropped"),
+            objects=("sphere", "torus"),
+        )
     else:
         kw = {}
     cases = list(iter_cases(atlas(), **kw))
     counts = confusion(cases)
-    rows = [["right fit", counts[(True, False)], counts[(True, True)]],
-            ["wrong fit", counts[(False, False)], counts[(False, True)]]]
+    rows = [
+        ["right fit", counts[(True, False)], counts[(True, True)]],
+        ["wrong fit", counts[(False, False)], counts[(False, True)]],
+    ]
     out = [table(["", "ok", "failed"], rows), ""]
     unclear = [c for c in cases if c.right is None]
-    out.append(f"{len(cases)} cases ({len(unclear)} unclear, left out), "
-               f"{counts[(True, True)]} false alarms, {counts[(False, False)]} misses, "
-               f"{time.perf_counter() - t0:.0f} s")
+    out.append(
+        f"{len(cases)} cases ({len(unclear)} unclear, left out), "
+        f"{counts[(True, True)]} false alarms, {counts[(False, False)]} misses, "
+        f"{time.perf_counter() - t0:.0f} s"
+    )
     wrong = [c for c in cases if c.right is not None and c.right == c.failed]
     if wrong:
-        out += ["", table(["case", "right", "failed", "message"],
-                          [[c.name, c.right, c.failed, c.message[:120]] for c in wrong])]
+        out += [
+            "",
+            table(
+                ["case", "right", "failed", "message"],
+                [[c.name, c.right, c.failed, c.message[:120]] for c in wrong],
+            ),
+        ]
     kinds = sorted({c.kind for c in cases})
-    out += ["", table(["how the fit was made", "right", "wrong", "failed"],
-                      [[k, sum(c.right is True for c in cases if c.kind == k),
-                        sum(c.right is False for c in cases if c.kind == k),
-                        sum(c.failed for c in cases if c.kind == k)] for k in kinds])]
+    out += [
+        "",
+        table(
+            ["how the fit was made", "right", "wrong", "failed"],
+            [
+                [
+                    k,
+                    sum(c.right is True for c in cases if c.kind == k),
+                    sum(c.right is False for c in cases if c.kind == k),
+                    sum(c.failed for c in cases if c.kind == k),
+                ]
+                for k in kinds
+            ],
+        ),
+    ]
     return "\n".join(out)
 
 

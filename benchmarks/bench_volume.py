@@ -73,17 +73,33 @@ def _ct_row(label, ct, tmp: Path) -> list:
 
     path = tmp / f"{label}.nii.gz"
     sitk.WriteImage(ct.volume.to_sitk(), str(path))
-    out = subprocess.run([sys.executable, "-c", CHILD, str(path), str(tmp / f"{label}_out")],
-                         capture_output=True, text=True, cwd=ROOT, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD, str(path), str(tmp / f"{label}_out")],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        check=True,
+    )
     r = json.loads(out.stdout.strip().splitlines()[-1])
     seg = slicerio.read_segmentation(str(tmp / f"{label}_out.seg.nrrd"))
     score = labelmap_accuracy(np.asarray(seg["voxels"]).transpose(2, 1, 0), ct.truth.array)
     t = r["t"]
     ni, nj, nk = ct.volume.size
-    return [f"{ni}x{nj}x{nk} @ {ct.volume.spacing[0]:g} mm", f"{r['bone']:,}", f"{r['points']:,}",
-            f"{score['accuracy']:.4f}", f"{score['overlap']:.3f}", f"{t['read']:.1f}", f"{t['surface']:.1f}",
-            f"{t['segment']:.1f}", f"{t['labelmap']:.1f}", f"{t['write']:.1f}", f"{t['total']:.1f}", f"{t['cpu']:.1f}",
-            f"{r['rss_mb']:.0f}"]
+    return [
+        f"{ni}x{nj}x{nk} @ {ct.volume.spacing[0]:g} mm",
+        f"{r['bone']:,}",
+        f"{r['points']:,}",
+        f"{score['accuracy']:.4f}",
+        f"{score['overlap']:.3f}",
+        f"{t['read']:.1f}",
+        f"{t['surface']:.1f}",
+        f"{t['segment']:.1f}",
+        f"{t['labelmap']:.1f}",
+        f"{t['write']:.1f}",
+        f"{t['total']:.1f}",
+        f"{t['cpu']:.1f}",
+        f"{r['rss_mb']:.0f}",
+    ]
 
 
 # ---------------------------------------------------------------------------------------
@@ -94,8 +110,9 @@ TILT_DEG = 18.0
 TILT_STEPS = [1.0] * 130 + [1.5] * 80
 
 
-def tilted_series(ct, folder: Path, *, tilt: float = TILT_DEG, steps=TILT_STEPS, rows: int = 240,
-                  cols: int = 300) -> list[Path]:
+def tilted_series(
+    ct, folder: Path, *, tilt: float = TILT_DEG, steps=TILT_STEPS, rows: int = 240, cols: int = 300
+) -> list[Path]:
     """Write ``ct``'s scan as an axial DICOM series with a gantry tilt and variable slice
     distances: slice ``n`` is the plane through (centre x, centre y, z_n) with rows along
     (0, cos t, sin t), sampled trilinearly from the scan (1 mm pixels), z stepping by
@@ -116,11 +133,19 @@ def tilted_series(ct, folder: Path, *, tilt: float = TILT_DEG, steps=TILT_STEPS,
     for n, zn in enumerate(z):
         corner = np.array([ct.centre[0], ct.centre[1], zn]) - (cols - 1) / 2 * row - (rows - 1) / 2 * col
         ijk = vol.index(slice_points(corner, iop, rows, cols))
-        hu = ndimage.map_coordinates(arr, [ijk[:, 2], ijk[:, 1], ijk[:, 0]], order=1, mode="constant",
-                                     cval=-1000.0)
-        files.append(write_slice(folder / f"IM{n:04d}.dcm", np.rint(hu).astype(np.int16).reshape(rows, cols),
-                                 position=corner, iop=iop, series_uid="1.2.826.0.1.3680043.9.7.21",
-                                 number=n + 1, tilt_deg=tilt, description="tilted head CT"))
+        hu = ndimage.map_coordinates(arr, [ijk[:, 2], ijk[:, 1], ijk[:, 0]], order=1, mode="constant", cval=-1000.0)
+        files.append(
+            write_slice(
+                folder / f"IM{n:04d}.dcm",
+                np.rint(hu).astype(np.int16).reshape(rows, cols),
+                position=corner,
+                iop=iop,
+                series_uid="1.2.826.0.1.3680043.9.7.21",
+                number=n + 1,
+                tilt_deg=tilt,
+                description="tilted head CT",
+            )
+        )
     return files
 
 
@@ -176,28 +201,60 @@ def _dicom_row(label, ct, scan: Path, tmp: Path) -> list:
     from atlasseg.core.volumes.labelmap import labelmap_accuracy
 
     stem = tmp / (Path(scan).name.split(".")[0] + "_out")
-    out = subprocess.run([sys.executable, "-c", CHILD, str(scan), str(stem)], capture_output=True, text=True,
-                         cwd=ROOT)
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD, str(scan), str(stem)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     if out.returncode:
         raise RuntimeError(f"{label}: {out.stderr.strip().splitlines()[-1:]}")
     r = json.loads(out.stdout.strip().splitlines()[-1])
     seg = slicerio.read_segmentation(str(stem) + ".seg.nrrd")
     pred = np.asarray(seg["voxels"]).transpose(2, 1, 0)
     m = np.asarray(seg["ijkToLPS"], dtype=np.float64)
-    truth = ct.truth.array if pred.shape == ct.truth.array.shape and np.allclose(
-        m, ct.truth.ijk_to_lps, atol=1e-4) else truth_on(ct, pred.shape, m)
+    truth = (
+        ct.truth.array
+        if pred.shape == ct.truth.array.shape and np.allclose(m, ct.truth.ijk_to_lps, atol=1e-4)
+        else truth_on(ct, pred.shape, m)
+    )
     score = labelmap_accuracy(pred, truth)
     other, skull0 = zero_shares(ct, Path(str(stem) + ".vtp"))
     t = r["t"]
-    return [label, " x ".join(map(str, r["size"])), f"{t['read']:.1f}", f"{t['surface']:.1f}", f"{t['segment']:.1f}",
-            f"{t['labelmap']:.1f}", f"{t['total']:.1f}", f"{t['cpu']:.1f}", f"{r['rss_mb']:.0f}",
-            f"{score['accuracy']:.4f}", f"{score['overlap']:.3f}",
-            "-" if np.isnan(other) else f"{other:.1%}", f"{skull0:.2%}",
-            f"{t['dicom_seg']:.1f}" if "dicom_seg" in t else "-"]
+    return [
+        label,
+        " x ".join(map(str, r["size"])),
+        f"{t['read']:.1f}",
+        f"{t['surface']:.1f}",
+        f"{t['segment']:.1f}",
+        f"{t['labelmap']:.1f}",
+        f"{t['total']:.1f}",
+        f"{t['cpu']:.1f}",
+        f"{r['rss_mb']:.0f}",
+        f"{score['accuracy']:.4f}",
+        f"{score['overlap']:.3f}",
+        "-" if np.isnan(other) else f"{other:.1%}",
+        f"{skull0:.2%}",
+        f"{t['dicom_seg']:.1f}" if "dicom_seg" in t else "-",
+    ]
 
 
-DICOM_HEADERS = ["scan", "grid read", "read s", "surface s", "segment s", "label map s", "total s", "CPU s",
-                 "peak MB", "accuracy", "overlap", "non-skull labelled 0", "skull labelled 0", "DICOM SEG s"]
+DICOM_HEADERS = [
+    "scan",
+    "grid read",
+    "read s",
+    "surface s",
+    "segment s",
+    "label map s",
+    "total s",
+    "CPU s",
+    "peak MB",
+    "accuracy",
+    "overlap",
+    "non-skull labelled 0",
+    "skull labelled 0",
+    "DICOM SEG s",
+]
 
 
 def dicom_rows(tmp: Path, quick: bool = False) -> list:
@@ -235,8 +292,10 @@ def dicom_table(big: bool = True) -> str:
     load = " ".join(open("/proc/loadavg").read().split()[:3])
     with tempfile.TemporaryDirectory() as tmp:
         rows = dicom_rows(Path(tmp), quick=not big)
-    return (f"DICOM in: a tilted, variably spaced series vs the same anatomy on the regular grid it is "
-            f"read onto, and clutter (load average before: {load})\n\n" + table(DICOM_HEADERS, rows))
+    return (
+        f"DICOM in: a tilted, variably spaced series vs the same anatomy on the regular grid it is "
+        f"read onto, and clutter (load average before: {load})\n\n" + table(DICOM_HEADERS, rows)
+    )
 
 
 def _mouse_rows() -> list:
@@ -255,8 +314,13 @@ def _mouse_rows() -> list:
             sec = time.perf_counter() - s
             _, comp = components(raw.mesh.faces, raw.mesh.n_points)
             big = sorted(__import__("numpy").bincount(comp).tolist(), reverse=True)[:3]
-            cells += [f"{thr:g}", f"{raw.mesh.n_points:,}", f"{raw.components[0]}/{raw.components[1]}",
-                      "/".join(f"{b // 1000}k" for b in big), f"{sec:.1f}"]
+            cells += [
+                f"{thr:g}",
+                f"{raw.mesh.n_points:,}",
+                f"{raw.components[0]}/{raw.components[1]}",
+                "/".join(f"{b // 1000}k" for b in big),
+                f"{sec:.1f}",
+            ]
         rows.append(cells)
     return rows
 
@@ -267,23 +331,57 @@ def run(quick: bool = False) -> str:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        cases = [("ct2mm", dict(spacing=2.0))] if quick else [
-            ("ct1mm", dict(spacing=1.0)),  # 300 x 300 x 250
-            ("ct512", dict(spacing=0.6, size=(512, 512, 400))),
-        ]
+        cases = (
+            [("ct2mm", dict(spacing=2.0))]
+            if quick
+            else [
+                ("ct1mm", dict(spacing=1.0)),  # 300 x 300 x 250
+                ("ct512", dict(spacing=0.6, size=(512, 512, 400))),
+            ]
+        )
         for label, kw in cases:
             ct = make_synthetic_ct(seed=7, **kw)
             rows.append(_ct_row(label, ct, tmp))
             del ct
-    out = table(["synthetic CT", "bone voxels", "surface vertices", "accuracy", "overlap", "read s",
-                 "surface s", "segment s", "label map s", "write s", "total s", "CPU s", "peak MB"], rows)
+    out = table(
+        [
+            "synthetic CT",
+            "bone voxels",
+            "surface vertices",
+            "accuracy",
+            "overlap",
+            "read s",
+            "surface s",
+            "segment s",
+            "label map s",
+            "write s",
+            "total s",
+            "CPU s",
+            "peak MB",
+        ],
+        rows,
+    )
     if not quick:
         out += "\n\n" + dicom_table()
     if (SHARED / "mouse-ct").exists() and not quick:
         out += "\n\nMouse micro-CT (uint8), flying edges before decimation: auto (Otsu) and 40\n\n"
-        out += table(["strain", "size", "auto thr", "vertices", "voxel comps kept", "largest surface comps",
-                      "s", "thr", "vertices", "voxel comps kept", "largest surface comps", "s"],
-                     _mouse_rows())
+        out += table(
+            [
+                "strain",
+                "size",
+                "auto thr",
+                "vertices",
+                "voxel comps kept",
+                "largest surface comps",
+                "s",
+                "thr",
+                "vertices",
+                "voxel comps kept",
+                "largest surface comps",
+                "s",
+            ],
+            _mouse_rows(),
+        )
     return out
 
 
@@ -305,9 +403,23 @@ def picture(path: str) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         sitk.WriteImage(ct.volume.to_sitk(), str(tmp / "ct.nii.gz"))
-        subprocess.run([sys.executable, "-m", "atlasseg", "segment", "default", str(tmp / "ct.nii.gz"),
-                        "-o", str(tmp / "ct.vtp"), "--labelmap", str(tmp / "ct.seg.nrrd"), "-q"],
-                       check=True, cwd=ROOT)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "atlasseg",
+                "segment",
+                "default",
+                str(tmp / "ct.nii.gz"),
+                "-o",
+                str(tmp / "ct.vtp"),
+                "--labelmap",
+                str(tmp / "ct.seg.nrrd"),
+                "-q",
+            ],
+            check=True,
+            cwd=ROOT,
+        )
         seg = slicerio.read_segmentation(str(tmp / "ct.seg.nrrd"))
     lab = np.asarray(seg["voxels"]).transpose(2, 1, 0)
     score = labelmap_accuracy(lab, ct.truth.array)
@@ -315,9 +427,11 @@ def picture(path: str) -> dict:
     for s in seg["segments"]:
         lut[s["labelValue"]] = s["color"]
     ni, nj, nk = ct.volume.size
-    views = [("axial slice k=%d", lambda a, n: a[n], nk // 2 + 10),
-             ("coronal slice j=%d", lambda a, n: a[:, n, :], nj // 2),
-             ("sagittal slice i=%d", lambda a, n: a[:, :, n], ni // 2 + 25)]
+    views = [
+        ("axial slice k=%d", lambda a, n: a[n], nk // 2 + 10),
+        ("coronal slice j=%d", lambda a, n: a[:, n, :], nj // 2),
+        ("sagittal slice i=%d", lambda a, n: a[:, :, n], ni // 2 + 25),
+    ]
     fig, axes = plt.subplots(1, 3, figsize=(15, 5.6))
     for ax, (title, take, n) in zip(axes, views):
         grey = np.clip((take(ct.volume.array, n).astype(float) + 200) / 1600, 0, 1)
@@ -328,8 +442,11 @@ def picture(path: str) -> dict:
         ax.imshow(rgb, origin="lower", interpolation="nearest")
         ax.set_title(title % n + " (scan grid, oblique)")
         ax.axis("off")
-    fig.suptitle(f"synthetic CT {ni}x{nj}x{nk} @ 1 mm, label map from `atlasseg segment default ct.nii.gz "
-                 f"--labelmap ct.seg.nrrd`: bone-voxel accuracy {score['accuracy']:.3f}", fontsize=10)
+    fig.suptitle(
+        f"synthetic CT {ni}x{nj}x{nk} @ 1 mm, label map from `atlasseg segment default ct.nii.gz "
+        f"--labelmap ct.seg.nrrd`: bone-voxel accuracy {score['accuracy']:.3f}",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     return score
@@ -352,8 +469,15 @@ def thick_slice_ct(slice_mm: float = 5.0, pixel_mm: float = 0.8, seed: int = 3):
     thick += np.random.default_rng(seed).normal(0.0, 20.0, thick.shape).astype(np.float32)
     v = fine.volume
     origin = v.world(np.array([[0.0, 0.0, (n - 1) / 2]]))[0]
-    vol = Volume(np.round(thick).astype(np.int16), np.array([pixel_mm, pixel_mm, slice_mm]), origin,
-                  v.direction, units="HU", source=f"synthetic CT, {slice_mm:g} mm slices", modality="CT")
+    vol = Volume(
+        np.round(thick).astype(np.int16),
+        np.array([pixel_mm, pixel_mm, slice_mm]),
+        origin,
+        v.direction,
+        units="HU",
+        source=f"synthetic CT, {slice_mm:g} mm slices",
+        modality="CT",
+    )
     return vol, fine.skull
 
 
@@ -374,8 +498,12 @@ def terracing(mesh, skull, slice_axis) -> dict:
     ang = np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
     slope = np.degrees(np.arccos(np.clip(np.abs(true_n @ slice_axis), 0.0, 1.0)))
     sloped = (slope > 15) & (slope < 60) & (dist < 2.0)
-    return {"distance median": float(np.median(dist)), "distance p90": float(np.percentile(dist, 90)),
-            "normal median": float(np.median(ang)), "sloped normal median": float(np.median(ang[sloped]))}
+    return {
+        "distance median": float(np.median(dist)),
+        "distance p90": float(np.percentile(dist, 90)),
+        "normal median": float(np.median(ang)),
+        "sloped normal median": float(np.median(ang[sloped])),
+    }
 
 
 def thick_picture(path: str) -> dict:
@@ -394,21 +522,31 @@ def thick_picture(path: str) -> dict:
         mesh = bone_surface(vol, **kw).mesh
         runs[name] = (mesh, terracing(mesh, skull, axis), time.perf_counter() - s)
     ratio = vol.spacing[2] / vol.spacing[0]
-    titles = {"before": "before: flying edges only",
-              "after": (f"after (default): {p.thick_slice_iterations} windowed-sinc iterations\n"
-                        f"at passband (0.8 / 5)^2 = {(vol.spacing[0] / vol.spacing[2]) ** 2:.3g}")}
+    titles = {
+        "before": "before: flying edges only",
+        "after": (
+            f"after (default): {p.thick_slice_iterations} windowed-sinc iterations\n"
+            f"at passband (0.8 / 5)^2 = {(vol.spacing[0] / vol.spacing[2]) ** 2:.3g}"
+        ),
+    }
     pl = pv.Plotter(shape=(1, 3), window_size=(1800, 640), off_screen=True, border=False)
     for col, name in enumerate(("before", "after", "truth")):
         pl.subplot(0, col)
         mesh = skull if name == "truth" else runs[name][0]
-        pl.add_mesh(mesh.to_pyvista().compute_normals(auto_orient_normals=True), color="ivory",
-                    smooth_shading=True, specular=0.3)
+        pl.add_mesh(
+            mesh.to_pyvista().compute_normals(auto_orient_normals=True),
+            color="ivory",
+            smooth_shading=True,
+            specular=0.3,
+        )
         if name == "truth":
             text = "true skull surface"
         else:
             m = runs[name][1]
-            text = (f"{titles[name]}\nnormals off the truth on sloped bone: {m['sloped normal median']:.1f} deg"
-                    f"\ndistance to the truth: median {m['distance median']:.2f}, 90% {m['distance p90']:.2f} mm")
+            text = (
+                f"{titles[name]}\nnormals off the truth on sloped bone: {m['sloped normal median']:.1f} deg"
+                f"\ndistance to the truth: median {m['distance median']:.2f}, 90% {m['distance p90']:.2f} mm"
+            )
         pl.add_text(text, font_size=10, position="upper_left")
         pl.set_background("white")
         pl.view_vector((1.0, -0.35, 0.25), viewup=(0, 0, 1))

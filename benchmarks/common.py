@@ -45,9 +45,7 @@ def subdivide(points, faces):
     a, b = np.divmod(uk, len(p))
     m = len(p) + inv.reshape(3, -1).T  # midpoints of the edges 01, 12, 20 of each face
     v0, v1, v2, m01, m12, m20 = f[:, 0], f[:, 1], f[:, 2], m[:, 0], m[:, 1], m[:, 2]
-    new = np.vstack(
-        [np.c_[v0, m01, m20], np.c_[v1, m12, m01], np.c_[v2, m20, m12], np.c_[m01, m12, m20]]
-    )
+    new = np.vstack([np.c_[v0, m01, m20], np.c_[v1, m12, m01], np.c_[v2, m20, m12], np.c_[m01, m12, m20]])
     return np.vstack([p, 0.5 * (p[a] + p[b])]), new
 
 

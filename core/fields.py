@@ -52,9 +52,7 @@ def _is_number(value) -> bool:
 
 
 def _rule_text(lo, hi, integer: bool) -> str:
-    rule = " and ".join(
-        ([f">= {lo}"] if lo is not None else []) + ([f"<= {hi}"] if hi is not None else [])
-    )
+    rule = " and ".join(([f">= {lo}"] if lo is not None else []) + ([f"<= {hi}"] if hi is not None else []))
     return f"{'a whole number ' if integer else ''}{rule}".strip()
 
 
@@ -65,9 +63,7 @@ def check_number(value, name: str, lo=None, hi=None, integer: bool = False) -> N
     ok = ok and (not integer or float(value).is_integer())
     ok = ok and (lo is None or value >= lo) and (hi is None or value <= hi)
     if not ok:
-        raise ConfigError(
-            f"{name} must be {_rule_text(lo, hi, integer) or 'a finite number'}, got {value!r}"
-        )
+        raise ConfigError(f"{name} must be {_rule_text(lo, hi, integer) or 'a finite number'}, got {value!r}")
 
 
 def _annotation(f) -> str:
@@ -92,9 +88,7 @@ def check_fields(obj, section: str) -> None:
             continue  # an optional field left empty (``float | None``)
         if choices is not None:
             if value not in choices:
-                raise ConfigError(
-                    f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}"
-                )
+                raise ConfigError(f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}")
             continue
         if lo_hi is None:
             continue
@@ -109,8 +103,7 @@ def check_fields(obj, section: str) -> None:
                     check_number(v, name, *lo_hi, integer=integer)
                 except ConfigError:
                     raise ConfigError(
-                        f"{name} must be a non-empty list of numbers, each "
-                        f"{_rule_text(*lo_hi, integer)}, got {value!r}"
+                        f"{name} must be a non-empty list of numbers, each {_rule_text(*lo_hi, integer)}, got {value!r}"
                     ) from None
             cast = int if integer else float
             object.__setattr__(obj, f.name, tuple(cast(v) for v in vals))

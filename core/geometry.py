@@ -17,9 +17,7 @@ from atlasseg.core.errors import AtlassegError
 MAD_TO_SIGMA = 1.4826
 
 
-def check_points(
-    points, name: str = "points", *, error: type[Exception] = AtlassegError
-) -> np.ndarray:
+def check_points(points, name: str = "points", *, error: type[Exception] = AtlassegError) -> np.ndarray:
     """``points`` as a finite (n, 3) float64 array, or ``error`` naming ``name``.
 
     Parameters
@@ -89,19 +87,13 @@ def check_faces(
         raise error(f"{name} must be an (m, 3) array, got shape {f.shape}")
     if not (
         np.issubdtype(f.dtype, np.integer)
-        or (
-            np.issubdtype(f.dtype, np.floating)
-            and np.isfinite(f).all()
-            and np.array_equal(f, np.round(f))
-        )
+        or (np.issubdtype(f.dtype, np.floating) and np.isfinite(f).all() and np.array_equal(f, np.round(f)))
     ):
         raise error(f"{name} are not integer indices (dtype {f.dtype})")
     f = f.astype(np.int64, copy=False)
     lo, hi = int(f.min()), int(f.max())
     if lo < 0 or hi >= n_points:
-        raise error(
-            f"{name} index vertices outside 0..{n_points - 1} (found {lo if lo < 0 else hi})"
-        )
+        raise error(f"{name} index vertices outside 0..{n_points - 1} (found {lo if lo < 0 else hi})")
     return f
 
 
@@ -286,7 +278,5 @@ class SurfaceGeometry:
     def check(self, n: int) -> SurfaceGeometry:
         """Itself if it describes ``n`` vertices, else an AtlassegError."""
         if self.normals.shape != (n, 3) or self.areas.shape != (n,):
-            raise AtlassegError(
-                f"the given surface geometry is for {len(self.normals)} vertices, the mesh has {n}"
-            )
+            raise AtlassegError(f"the given surface geometry is for {len(self.normals)} vertices, the mesh has {n}")
         return self

@@ -71,9 +71,7 @@ def adjacency(faces: np.ndarray, n_points: int, points: np.ndarray | None = None
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     n = int(n_points)
     a, b, c = f[:, 0], f[:, 1], f[:, 2]
-    key = unique_ints(
-        np.concatenate([a * n + b, b * n + c, c * n + a, b * n + a, c * n + b, a * n + c])
-    )
+    key = unique_ints(np.concatenate([a * n + b, b * n + c, c * n + a, b * n + a, c * n + b, a * n + c]))
     rows, cols = np.divmod(key, n)
     indptr = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])

@@ -69,9 +69,7 @@ def check_name(name: str, where: str, *, error: type[Exception] = MeshValidation
     return str(name)
 
 
-def check_table_names(
-    table: LabelTable, where: str, *, error: type[Exception] = MeshValidationError
-) -> None:
+def check_table_names(table: LabelTable, where: str, *, error: type[Exception] = MeshValidationError) -> None:
     """:func:`check_name` on every label of ``table`` (the entry named as ``label <id>``)."""
     for lab in table:
         check_name(lab.name, f"{where}: label {lab.id}", error=error)
@@ -96,9 +94,7 @@ class Label:
 
     def __post_init__(self) -> None:
         if int(self.id) <= 0 or int(self.id) > np.iinfo(np.int32).max:
-            raise MeshValidationError(
-                f"label id must be a positive integer below 2^31, got {self.id}"
-            )
+            raise MeshValidationError(f"label id must be a positive integer below 2^31, got {self.id}")
         color = tuple(int(c) for c in self.color)
         if len(color) != 3 or any(c < 0 or c > 255 for c in color):
             raise MeshValidationError(f"label {self.id}: colour must be 3 values in 0-255")
@@ -192,9 +188,7 @@ class LabelTable:
             lut[lab.id] = lab.color
         return lut
 
-    def colors_of(
-        self, labels: np.ndarray, unlabelled: tuple[int, int, int] = (200, 200, 200)
-    ) -> np.ndarray:
+    def colors_of(self, labels: np.ndarray, unlabelled: tuple[int, int, int] = (200, 200, 200)) -> np.ndarray:
         """(n, 3) uint8 colours of a label array ((n,) int); 0 and ids not in the table get
         ``unlabelled``. The one per-vertex colouring (renders, PLY colours)."""
         lut = self.color_lut(unlabelled)
@@ -226,8 +220,7 @@ class LabelTable:
             return self
         if warn:
             warnings.warn(
-                f"label ids {missing} are not in the label table; added them with default "
-                "names and colours",
+                f"label ids {missing} are not in the label table; added them with default names and colours",
                 UserWarning,
                 stacklevel=3,
             )
@@ -238,18 +231,14 @@ class LabelTable:
 def _as_faces(faces: np.ndarray, n_points: int) -> np.ndarray:
     faces = np.asarray(faces)
     if faces.size == 0:
-        raise MeshValidationError(
-            "mesh has no faces (a point cloud?); atlasseg needs a triangle surface"
-        )
+        raise MeshValidationError("mesh has no faces (a point cloud?); atlasseg needs a triangle surface")
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise MeshValidationError(f"faces must be (m, 3) triangles, got shape {faces.shape}")
     if not np.issubdtype(faces.dtype, np.integer):
         raise MeshValidationError("face indices must be integers")
     faces = faces.astype(np.int64, copy=False)
     if faces.min() < 0 or faces.max() >= n_points:
-        raise MeshValidationError(
-            f"face indices out of range 0..{n_points - 1} (min {faces.min()}, max {faces.max()})"
-        )
+        raise MeshValidationError(f"face indices out of range 0..{n_points - 1} (min {faces.min()}, max {faces.max()})")
     return faces
 
 
@@ -293,11 +282,7 @@ class LabelledMesh:
             raise MeshValidationError("mesh has no points")
         n = pts.shape[0]
         faces = _as_faces(self.faces, n)
-        degenerate = (
-            (faces[:, 0] == faces[:, 1])
-            | (faces[:, 1] == faces[:, 2])
-            | (faces[:, 0] == faces[:, 2])
-        )
+        degenerate = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
         if degenerate.all():
             raise MeshValidationError("every face is degenerate (repeats a vertex)")
         if degenerate.any():
@@ -310,9 +295,7 @@ class LabelledMesh:
         else:
             labels = np.asarray(self.labels)
             if labels.shape != (n,):
-                raise MeshValidationError(
-                    f"labels must have one value per vertex ({n}), got shape {labels.shape}"
-                )
+                raise MeshValidationError(f"labels must have one value per vertex ({n}), got shape {labels.shape}")
             if labels.size and not np.issubdtype(labels.dtype, np.integer):
                 if not np.all(np.isfinite(labels)) or not np.all(labels == np.round(labels)):
                     raise MeshValidationError("labels must be integers")
@@ -508,9 +491,7 @@ def restore_unused(original: LabelledMesh, compact: LabelledMesh, kept: np.ndarr
     """
     if len(kept) == original.n_points:
         return compact
-    pdata = {
-        key: values_for_all(arr, kept, original.points) for key, arr in compact.point_data.items()
-    }
+    pdata = {key: values_for_all(arr, kept, original.points) for key, arr in compact.point_data.items()}
     return LabelledMesh(
         original.points,
         original.faces,

@@ -22,9 +22,7 @@ class Progress:
     message: str = ""
 
 
-def run_to_end(
-    gen: Generator[Any, None, Any], on_event: Callable[[Any], None] | None = None
-) -> Any:
+def run_to_end(gen: Generator[Any, None, Any], on_event: Callable[[Any], None] | None = None) -> Any:
     """Exhaust ``gen``, passing every yielded item to ``on_event``; return its return value."""
     while True:
         try:

@@ -42,12 +42,21 @@ def _settle(app, ms=60):
 
 
 def _send(widget, kind, pos, held=QtCore.Qt.MouseButton.LeftButton):
-    types = {"press": QtCore.QEvent.Type.MouseButtonPress, "move": QtCore.QEvent.Type.MouseMove,
-             "release": QtCore.QEvent.Type.MouseButtonRelease}
+    types = {
+        "press": QtCore.QEvent.Type.MouseButtonPress,
+        "move": QtCore.QEvent.Type.MouseMove,
+        "release": QtCore.QEvent.Type.MouseButtonRelease,
+    }
     nob = QtCore.Qt.MouseButton.NoButton
     button = nob if kind == "move" else QtCore.Qt.MouseButton.LeftButton
-    ev = QtGui.QMouseEvent(types[kind], pos, widget.mapToGlobal(pos), button,
-                           nob if kind == "release" else held, QtCore.Qt.KeyboardModifier.NoModifier)
+    ev = QtGui.QMouseEvent(
+        types[kind],
+        pos,
+        widget.mapToGlobal(pos),
+        button,
+        nob if kind == "release" else held,
+        QtCore.Qt.KeyboardModifier.NoModifier,
+    )
     QtWidgets.QApplication.sendEvent(widget, ev)
 
 

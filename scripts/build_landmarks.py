@@ -149,9 +149,7 @@ def rule_text(bones, direction) -> str:
     return f"closest to all of {{{', '.join(bones)}}}; outermost {axis}"
 
 
-def derive(
-    points: np.ndarray, faces: np.ndarray, labels: np.ndarray, table
-) -> list[tuple[str, np.ndarray, str]]:
+def derive(points: np.ndarray, faces: np.ndarray, labels: np.ndarray, table) -> list[tuple[str, np.ndarray, str]]:
     """Each landmark of :data:`LANDMARKS` on the mesh: ``[(label, (3,) point, description)]``."""
     from atlasseg.core.geometry import median_edge_length
     from atlasseg.core.landmarks import closest_on_surface
@@ -163,9 +161,7 @@ def derive(
     for name, bones, direction, anatomy in LANDMARKS:
         missing = [b for b in bones if b not in ids or not np.any(labels == ids[b])]
         if missing:
-            raise SystemExit(
-                f"build_landmarks: the atlas has no {', '.join(missing)} (needed by {name})"
-            )
+            raise SystemExit(f"build_landmarks: the atlas has no {', '.join(missing)} (needed by {name})")
         for b in bones:
             if b not in trees:
                 trees[b] = cKDTree(points[labels == ids[b]])

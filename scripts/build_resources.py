@@ -90,15 +90,11 @@ def atlas_parts(data: Path) -> list[Part]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--shared", type=Path, default=ROOT.parent / "shared" / "data")
     ap.add_argument("--out", type=Path, default=ROOT / "resources")
     ap.add_argument("--target-points", type=int, default=60000)
-    ap.add_argument(
-        "--groups-only", action="store_true", help="only rewrite skull_atlas.groups.json"
-    )
+    ap.add_argument("--groups-only", action="store_true", help="only rewrite skull_atlas.groups.json")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.groups_only:

@@ -36,9 +36,7 @@ def pytest_configure(config):
 @pytest.hookimpl(tryfirst=True)  # before -m selects on the markers added here
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        needs = [
-            SHARED_FIXTURES[f] for f in getattr(item, "fixturenames", ()) if f in SHARED_FIXTURES
-        ]
+        needs = [SHARED_FIXTURES[f] for f in getattr(item, "fixturenames", ()) if f in SHARED_FIXTURES]
         if needs and item.get_closest_marker("shared_data") is None:
             item.add_marker(pytest.mark.shared_data)
         marker = item.get_closest_marker("shared_data")
@@ -47,11 +45,7 @@ def pytest_collection_modifyitems(config, items):
         wanted = needs + [SHARED / str(a) for a in marker.args] or [SHARED]
         missing = [p for p in wanted if not p.exists()]
         if missing:
-            item.add_marker(
-                pytest.mark.skip(
-                    reason=f"shared_data: {missing[0]} not found (set ATLASSEG_SHARED)"
-                )
-            )
+            item.add_marker(pytest.mark.skip(reason=f"shared_data: {missing[0]} not found (set ATLASSEG_SHARED)"))
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
@@ -62,9 +56,7 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
     reasons = Counter()
     for rep in skipped:
         longrepr = rep.longrepr
-        reason = (
-            longrepr[2] if isinstance(longrepr, tuple) and len(longrepr) == 3 else str(longrepr)
-        )
+        reason = longrepr[2] if isinstance(longrepr, tuple) and len(longrepr) == 3 else str(longrepr)
         reasons[reason.removeprefix("Skipped: ")] += 1
     terminalreporter.section(f"{len(skipped)} skipped, by reason")
     for reason, count in reasons.most_common():

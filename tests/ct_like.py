@@ -63,9 +63,7 @@ def _sphere(center, radii, n_lat: int = 6, n_lon: int = 8) -> Mesh:
     for i in range(1, n_lat):
         th = math.pi * i / n_lat
         ph = 2 * math.pi * np.arange(n_lon) / n_lon
-        rings.append(
-            np.c_[np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.full(n_lon, math.cos(th))]
-        )
+        rings.append(np.c_[np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.full(n_lon, math.cos(th))])
     unit = np.concatenate([[[0.0, 0.0, 1.0]], *rings, [[0.0, 0.0, -1.0]]])
     faces = []
     last = len(unit) - 1
@@ -88,9 +86,7 @@ def specks(points: np.ndarray, rng: np.random.Generator, count: int = 300) -> Me
     pad = 0.1 * (hi - lo)
     size = _size(points)
     parts = [
-        _sphere(
-            rng.uniform(lo - pad, hi + pad), rng.uniform(0.001, 0.003, 3) * size, n_lat=4, n_lon=6
-        )
+        _sphere(rng.uniform(lo - pad, hi + pad), rng.uniform(0.001, 0.003, 3) * size, n_lat=4, n_lon=6)
         for _ in range(count)
     ]
     return combine(*parts)
@@ -102,9 +98,7 @@ def ossicles(points: np.ndarray, rng: np.random.Generator, count: int = 4) -> Me
     half = 0.25 * np.ptp(points, axis=0)
     size = _size(points)
     parts = [
-        _sphere(
-            c + rng.uniform(-half, half), rng.uniform(0.006, 0.012, 3) * size, n_lat=8, n_lon=12
-        )
+        _sphere(c + rng.uniform(-half, half), rng.uniform(0.006, 0.012, 3) * size, n_lat=8, n_lon=12)
         for _ in range(count)
     ]
     return combine(*parts)
@@ -133,9 +127,7 @@ def vertebra(points: np.ndarray, n_ring: int = 48, n_tube: int = 12) -> Mesh:
     idx = np.arange(n_ring * n_tube).reshape(n_ring, n_tube)
     a, b = idx, np.roll(idx, -1, axis=0)
     c, d = np.roll(b, -1, axis=1), np.roll(a, -1, axis=1)
-    faces = np.concatenate(
-        [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
-    )
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
     return pts, faces
 
 
@@ -143,15 +135,11 @@ def _grid(origin, du, dv, nu: int, nv: int) -> Mesh:
     """A triangulated planar grid of nu x nv vertices."""
     i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
     pts = (
-        np.asarray(origin)
-        + i.reshape(-1, 1) * np.asarray(du) / (nu - 1)
-        + j.reshape(-1, 1) * np.asarray(dv) / (nv - 1)
+        np.asarray(origin) + i.reshape(-1, 1) * np.asarray(du) / (nu - 1) + j.reshape(-1, 1) * np.asarray(dv) / (nv - 1)
     )
     idx = np.arange(nu * nv).reshape(nu, nv)
     a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
-    faces = np.concatenate(
-        [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
-    )
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
     return pts, faces
 
 
@@ -235,9 +223,7 @@ def mouse_surface(name: str, threshold: float = 40.0) -> Mesh:
 
     volume = pv.read(mouse_dir() / f"{name}.nii.gz")
     surf = volume.contour([threshold]).triangulate().clean()
-    return np.asarray(surf.points, dtype=np.float64), surf.faces.reshape(-1, 4)[:, 1:].astype(
-        np.int64
-    )
+    return np.asarray(surf.points, dtype=np.float64), surf.faces.reshape(-1, 4)[:, 1:].astype(np.int64)
 
 
 def mouse_landmarks(name: str) -> np.ndarray:

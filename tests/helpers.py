@@ -34,9 +34,7 @@ def decimated_atlas(atlas: LabelledMesh, target_points: int) -> LabelledMesh:
     import pyvista as pv
     from scipy.spatial import cKDTree
 
-    poly = pv.PolyData(
-        atlas.points, np.hstack([np.full((atlas.n_faces, 1), 3), atlas.faces]).ravel()
-    )
+    poly = pv.PolyData(atlas.points, np.hstack([np.full((atlas.n_faces, 1), 3), atlas.faces]).ravel())
     reduction = max(0.0, 1.0 - target_points / atlas.n_points)
     small = poly.decimate(reduction) if reduction > 0 else poly
     pts = np.asarray(small.points, dtype=np.float64)
@@ -151,9 +149,7 @@ TRANSFER_BONES = (
 )
 
 
-def parts_atlas_and_patient(
-    parts: list[LabelledMesh], *, reduction: float = 0.5, jitter: float = 0.05, seed: int = 7
-):
+def parts_atlas_and_patient(parts: list[LabelledMesh], *, reduction: float = 0.5, jitter: float = 0.05, seed: int = 7):
     """A labelled atlas and a patient with known labels from separate parts (meshes).
 
     The atlas is each part decimated on its own by ``reduction`` (so its labels are exact);
@@ -173,9 +169,7 @@ def parts_atlas_and_patient(
     sp, sl, tp, tf, tl = [], [], [], [], []
     offset = 0
     for label, mesh in enumerate(parts, start=1):
-        poly = pv.PolyData(
-            mesh.points, np.hstack([np.full((mesh.n_faces, 1), 3), mesh.faces]).ravel()
-        )
+        poly = pv.PolyData(mesh.points, np.hstack([np.full((mesh.n_faces, 1), 3), mesh.faces]).ravel())
         pts = np.asarray(poly.decimate(reduction).points, dtype=np.float64)
         sp.append(pts)
         sl.append(np.full(len(pts), label, dtype=np.int32))
@@ -264,8 +258,7 @@ def make_bad_input(kind: str, tmp_path: Path, bones_dir: Path) -> Path:
             "cloudb.ply",
             b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
             b"property float y\nproperty float z\nelement face 0\n"
-            b"property list uchar int vertex_indices\nend_header\n"
-            + np.eye(3, dtype="<f4").tobytes(),
+            b"property list uchar int vertex_indices\nend_header\n" + np.eye(3, dtype="<f4").tobytes(),
         ),
         "nan_stl_ascii": (
             "nan.stl",

@@ -102,9 +102,7 @@ def make_synthetic_ct(
 
     atlas = read_mesh(default_atlas(), require_labels=True)
     if size is None:
-        size = tuple(
-            int(round(v / s)) for v, s in zip((300.0, 300.0, 250.0), np.broadcast_to(spacing, 3))
-        )
+        size = tuple(int(round(v / s)) for v, s in zip((300.0, 300.0, 250.0), np.broadcast_to(spacing, 3)))
     ni, nj, nk = size
     rot = rotation(angles)
     centre = atlas.points.mean(axis=0)
@@ -127,9 +125,7 @@ def make_synthetic_ct(
     tissue = ndimage.binary_dilation(bone, iterations=max(1, int(round(5.0 / np.max(spacing)))))
     lo, hi = atlas.points.min(axis=0), atlas.points.max(axis=0)
     mid, semi = (lo + hi) / 2, (hi - lo) / 2
-    plane = np.stack(np.meshgrid(np.arange(ni), np.arange(nj), indexing="xy"), axis=-1).reshape(
-        -1, 2
-    )
+    plane = np.stack(np.meshgrid(np.arange(ni), np.arange(nj), indexing="xy"), axis=-1).reshape(-1, 2)
     for kk in range(nk):  # slab by slab: no (n, 3) array of every voxel centre
         w = grid.world(np.column_stack([plane, np.full(len(plane), kk)]))
         a = (w - centre) @ rot + centre  # back to the atlas frame
@@ -152,9 +148,7 @@ def make_synthetic_ct(
     _, nn = cKDTree(skull.points).query(grid.world(np.stack([i, j, k], axis=1)), workers=-1)
     truth = np.zeros(bone.shape, dtype=np.uint8)
     truth.reshape(-1)[flat] = skull.labels[nn]
-    return SyntheticCT(
-        volume, grid.with_array(truth, units="label"), atlas.table, skull, rot, centre
-    )
+    return SyntheticCT(volume, grid.with_array(truth, units="label"), atlas.table, skull, rot, centre)
 
 
 #: the non-skull objects :func:`add_clutter` can put into a synthetic CT
@@ -189,9 +183,7 @@ def _clutter_masks(a: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
-def add_clutter(
-    ct: SyntheticCT, kinds=CLUTTER_KINDS, *, gap_mm: float = 3.0, seed: int = 0
-) -> SyntheticCT:
+def add_clutter(ct: SyntheticCT, kinds=CLUTTER_KINDS, *, gap_mm: float = 3.0, seed: int = 0) -> SyntheticCT:
     """``ct`` with bone-HU objects that are not skull: a head holder's bars, a curved table,
     a cradle and the C1-C3 vertebrae (any subset of :data:`CLUTTER_KINDS`).
 
@@ -205,9 +197,7 @@ def add_clutter(
         raise ValueError(f"unknown clutter kinds {sorted(unknown)}")
     vol = ct.volume
     ni, nj, nk = vol.size
-    plane = np.stack(np.meshgrid(np.arange(ni), np.arange(nj), indexing="xy"), axis=-1).reshape(
-        -1, 2
-    )
+    plane = np.stack(np.meshgrid(np.arange(ni), np.arange(nj), indexing="xy"), axis=-1).reshape(-1, 2)
     mask = np.zeros((nk, nj, ni), dtype=bool)
     for kk in range(nk):
         w = vol.world(np.column_stack([plane, np.full(len(plane), kk)]))
@@ -316,9 +306,7 @@ def balls(
         frac = np.maximum(frac, np.clip(r + 0.5 - d, 0.0, 1.0))  # 0.5 at the radius
     vals = outside + (inside - outside) * frac
     vals += np.random.default_rng(seed).normal(0.0, noise, vals.shape) if noise else 0.0
-    return grid.with_array(
-        vals.reshape(shape).astype(dtype), units="HU" if outside < -500 else "raw"
-    )
+    return grid.with_array(vals.reshape(shape).astype(dtype), units="HU" if outside < -500 else "raw")
 
 
 def centre_of_grid(vol: Volume) -> np.ndarray:

@@ -25,9 +25,7 @@ DOCS = ("README.md", "DEVELOPERS.md", "docs/ARCHITECTURE.md")
 
 #: a dotted reference: atlasseg.core.x.y, or core.x.y / app.x.y inside :role:`...` or ``...``
 FULL_REF = re.compile(r"\batlasseg(?:\.[A-Za-z_][A-Za-z0-9_]*)+")
-ROLE_REF = re.compile(
-    r":(?:mod|func|class|meth|attr|data|obj):`~?((?:core|app)(?:\.[A-Za-z_]\w*)+)`"
-)
+ROLE_REF = re.compile(r":(?:mod|func|class|meth|attr|data|obj):`~?((?:core|app)(?:\.[A-Za-z_]\w*)+)`")
 LITERAL_REF = re.compile(r"``((?:core|app)\.[a-z_]\w*(?:\.[A-Za-z_]\w*)*)``")
 
 #: largest module and function sizes in core/ (lines of code, docstrings and comments excluded)
@@ -169,12 +167,7 @@ def docstrings_and_comments(path: Path) -> str:
 
 def test_every_cross_reference_names_a_module_that_exists():
     bad = []
-    files = [
-        p
-        for top in SCANNED
-        for p in sorted((ROOT / top).rglob("*.py"))
-        if p != Path(__file__).resolve()
-    ]
+    files = [p for top in SCANNED for p in sorted((ROOT / top).rglob("*.py")) if p != Path(__file__).resolve()]
     for path in files:
         for ref in sorted(references(docstrings_and_comments(path))):
             if not resolves(ref):
@@ -208,12 +201,8 @@ def test_architecture_page_lists_every_package():
     page = (ROOT / "docs" / "ARCHITECTURE.md").read_text(encoding="utf-8")
     listed = set(re.findall(r"`((?:core|app)(?:/[a-z_]+)*)/`", page))
     actual = {"/".join(p.split(".")[1:]) for p in package_dirs()}
-    assert actual - listed == set(), (
-        f"packages missing from docs/ARCHITECTURE.md: {sorted(actual - listed)}"
-    )
-    assert listed - actual == set(), (
-        f"docs/ARCHITECTURE.md lists packages that do not exist: {sorted(listed - actual)}"
-    )
+    assert actual - listed == set(), f"packages missing from docs/ARCHITECTURE.md: {sorted(actual - listed)}"
+    assert listed - actual == set(), f"docs/ARCHITECTURE.md lists packages that do not exist: {sorted(listed - actual)}"
 
 
 def test_every_package_is_installed():

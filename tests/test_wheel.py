@@ -21,9 +21,7 @@ import pytest
 from tests.helpers import ROOT
 
 pytestmark = pytest.mark.slow
-pytest.importorskip(
-    "build", reason="the 'build' package is not installed (pip install -e '.[test]')"
-)
+pytest.importorskip("build", reason="the 'build' package is not installed (pip install -e '.[test]')")
 
 SOURCES = ("core", "app", "resources", "__main__.py", "pyproject.toml", "README.md")
 
@@ -74,9 +72,7 @@ def wheel_venv(tmp_path_factory):
 
 def run(cmd, cwd: Path, timeout: int = 300) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
-    return subprocess.run(
-        [str(c) for c in cmd], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
-    )
+    return subprocess.run([str(c) for c in cmd], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
 
 
 def test_wheel_imports_atlasseg_and_not_core(wheel_venv):
@@ -105,9 +101,7 @@ def test_wheel_segments_the_sample_with_the_packaged_atlas(wheel_venv):
         [bin_dir / "python", "-c", "import atlasseg.core.bundled as b; print(b.sample_patient())"],
         cwd,
     ).stdout.strip()
-    proc = run(
-        [bin_dir / "atlasseg", "segment", "default", sample, "-o", "x.vtp", "--preset", "fast"], cwd
-    )
+    proc = run([bin_dir / "atlasseg", "segment", "default", sample, "-o", "x.vtp", "--preset", "fast"], cwd)
     assert proc.returncode == 0, proc.stderr
     assert "wrote x.vtp: 49999 vertices" in proc.stdout
     check = run(

@@ -21,9 +21,9 @@ mirrored atlas or another object is always wrong. Fits in between are reported a
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from typing import Iterator
 
 import numpy as np
 
@@ -38,11 +38,25 @@ RIGHT_ERROR = 0.1
 WRONG_ERROR = 0.3
 
 #: facial skeleton of the bundled atlas (the "face only" part)
-FACE_BONES = ("right zygomatic bone", "left zygomatic bone", "right lacrimal bone",
-              "left lacrimal bone", "right nasal bone", "left nasal bone", "right maxilla",
-              "left maxilla", "right palatine bone", "left palatine bone",
-              "right inferior nasal concha", "left inferior nasal concha", "vomer", "mandible",
-              "upper teeth", "lower teeth", "ethmoid")
+FACE_BONES = (
+    "right zygomatic bone",
+    "left zygomatic bone",
+    "right lacrimal bone",
+    "left lacrimal bone",
+    "right nasal bone",
+    "left nasal bone",
+    "right maxilla",
+    "left maxilla",
+    "right palatine bone",
+    "left palatine bone",
+    "right inferior nasal concha",
+    "left inferior nasal concha",
+    "vomer",
+    "mandible",
+    "upper teeth",
+    "lower teeth",
+    "ethmoid",
+)
 JAW = ("mandible", "upper teeth", "lower teeth")
 
 
@@ -58,22 +72,32 @@ class Patient:
     atlas_frame: np.ndarray
     pose: np.ndarray
 
-    def part(self, name: str, keep: np.ndarray) -> "Patient":
+    def part(self, name: str, keep: np.ndarray) -> Patient:
         """The faces whose corners all pass ``keep`` (n,) bool, compacted."""
         faces = self.faces[keep[self.faces].all(axis=1)]
         used = np.zeros(len(self.points), dtype=bool)
         used[faces.ravel()] = True
         new = np.cumsum(used) - 1
-        return Patient(f"{self.name} {name}", self.points[used], new[faces], self.labels[used],
-                       self.atlas_frame[used], self.pose)
+        return Patient(
+            f"{self.name} {name}",
+            self.points[used],
+            new[faces],
+            self.labels[used],
+            self.atlas_frame[used],
+            self.pose,
+        )
 
-    def with_mesh(self, name: str, points: np.ndarray, faces: np.ndarray) -> "Patient":
+    def with_mesh(self, name: str, points: np.ndarray, faces: np.ndarray) -> Patient:
         """Extra surface (atlas frame, not skull: label -1) added to the patient."""
         moved = points @ self.pose[:3, :3].T + self.pose[:3, 3]
-        return Patient(f"{self.name} {name}", np.r_[self.points, moved],
-                       np.r_[self.faces, faces + len(self.points)],
-                       np.r_[self.labels, np.full(len(points), -1)],
-                       np.r_[self.atlas_frame, points], self.pose)
+        return Patient(
+            f"{self.name} {name}",
+            np.r_[self.points, moved],
+            np.r_[self.faces, faces + len(self.points)],
+            np.r_[self.labels, np.full(len(points), -1)],
+            np.r_[self.atlas_frame, points],
+            self.pose,
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,8 +121,7 @@ def ids(atlas: LabelledMesh, names) -> list[int]:
 
 def true_pose(atlas: LabelledMesh, case) -> np.ndarray:
     """(4, 4) the similarity closest (least squares) to ``case.true_map`` on the atlas."""
-    R, t, s = similarity_from_correspondences(atlas.points, case.true_map(atlas.points),
-                                              with_scale=True)
+    R, t, s = similarity_from_correspondences(atlas.points, case.true_map(atlas.points), with_scale=True)
     M = np.eye(4)
     M[:3, :3], M[:3, 3] = s * R, t
     return M
@@ -110,12 +133,24 @@ def patient(atlas: LabelledMesh, spec: CaseSpec) -> Patient:
     case = make_case(atlas, spec)
     M = true_pose(atlas, case)
     frame = (case.patient.points - M[:3, 3]) @ np.linalg.inv(M[:3, :3]).T
-    return Patient(f"seed {spec.seed} missing {spec.missing}", case.patient.points,
-                   case.patient.faces, case.truth, frame, M)
+    return Patient(
+        f"seed {spec.seed} missing {spec.missing}",
+        case.patient.points,
+        case.patient.faces,
+        case.truth,
+        frame,
+        M,
+    )
 
 
-def ct_patient(atlas: LabelledMesh, name: str, clutter_kinds=(), drop_jaw: bool = False,
-               slice_step: int = 1, seed: int = 0) -> Patient:
+def ct_patient(
+    atlas: LabelledMesh,
+    name: str,
+    clutter_kinds=(),
+    drop_jaw: bool = False,
+    slice_step: int = 1,
+    seed: int = 0,
+) -> Patient:
     """The bone surface of ``tests.synthetic_ct.make_synthetic_ct`` (2 mm voxels), without the
     jaw (mandible and teeth set to soft tissue) when ``drop_jaw``, with the clutter of
     ``tests.synthetic_ct.add_clutter`` (``clutter_kinds``), keeping every ``slice_step``-th
@@ -129,15 +164,24 @@ def ct_patient(atlas: LabelledMesh, name: str, clutter_kinds=(), drop_jaw: bool 
     ct = make_synthetic_ct(spacing=2.0, seed=seed)
     if drop_jaw:
         jaw = np.isin(ct.truth.array, ids(atlas, JAW))
-        ct = replace(ct, volume=ct.volume.with_array(np.where(jaw, np.int16(TISSUE_HU),
-                                                              ct.volume.array)),
-                     truth=ct.truth.with_array(np.where(jaw, 0, ct.truth.array).astype(np.uint8)))
+        ct = replace(
+            ct,
+            volume=ct.volume.with_array(np.where(jaw, np.int16(TISSUE_HU), ct.volume.array)),
+            truth=ct.truth.with_array(np.where(jaw, 0, ct.truth.array).astype(np.uint8)),
+        )
     if clutter_kinds:
         ct = add_clutter(ct, clutter_kinds, seed=seed)
     vol = ct.volume
     if slice_step > 1:
-        vol = Volume(vol.array[::slice_step].copy(), vol.spacing * np.array([1, 1, slice_step]),
-                     vol.origin, vol.direction, units="HU", source="synthetic CT", modality="CT")
+        vol = Volume(
+            vol.array[::slice_step].copy(),
+            vol.spacing * np.array([1, 1, slice_step]),
+            vol.origin,
+            vol.direction,
+            units="HU",
+            source="synthetic CT",
+            modality="CT",
+        )
     mesh = bone_surface(vol).mesh
     M = np.eye(4)
     M[:3, :3], M[:3, 3] = ct.rotation, ct.centre - ct.rotation @ ct.centre
@@ -168,22 +212,46 @@ def clutter(kind: str) -> tuple[np.ndarray, np.ndarray]:
     import pyvista as pv
 
     if kind == "bars":
-        return _join(_tri(pv.Cylinder(center=(side * 86.0, -57.5, 1545.0), direction=(0, 1, 0),
-                                      radius=4.0, height=145.0, resolution=24, capping=True)
-                          .triangulate().subdivide(3, "linear"))
-                     for side in (-1.0, 1.0))
+        return _join(
+            _tri(
+                pv.Cylinder(
+                    center=(side * 86.0, -57.5, 1545.0),
+                    direction=(0, 1, 0),
+                    radius=4.0,
+                    height=145.0,
+                    resolution=24,
+                    capping=True,
+                )
+                .triangulate()
+                .subdivide(3, "linear")
+            )
+            for side in (-1.0, 1.0)
+        )
     if kind == "plate":
         sheets = []
         for off in (0.0, 6.0):
-            pts, faces = _tri(pv.Plane(center=(0, 0, 1540.0), direction=(0, 1, 0), i_size=200,
-                                       j_size=280, i_resolution=70, j_resolution=100))
+            pts, faces = _tri(
+                pv.Plane(
+                    center=(0, 0, 1540.0),
+                    direction=(0, 1, 0),
+                    i_size=200,
+                    j_size=280,
+                    i_resolution=70,
+                    j_resolution=100,
+                )
+            )
             pts[:, 1] = 32.0 + off + pts[:, 0] ** 2 / 600.0
             sheets.append((pts, faces if off else faces[:, ::-1]))
         return _join(sheets)
     if kind == "rings":
-        return _join(_tri(pv.ParametricTorus(ringradius=15.5, crosssectionradius=2.5, u_res=60,
-                                             v_res=16).translate((0, -40.0, zc)))
-                     for zc in (1474.0, 1454.0, 1434.0))
+        return _join(
+            _tri(
+                pv.ParametricTorus(ringradius=15.5, crosssectionradius=2.5, u_res=60, v_res=16).translate(
+                    (0, -40.0, zc)
+                )
+            )
+            for zc in (1474.0, 1454.0, 1434.0)
+        )
     raise ValueError(f"unknown clutter {kind!r}")
 
 
@@ -193,8 +261,12 @@ def variants(atlas: LabelledMesh, base: Patient, parts=None) -> list[Patient]:
     z = base.atlas_frame[:, 2]
     zs = atlas.points[:, 2]
     jaw = np.isin(base.labels, ids(atlas, JAW))
-    maxilla_top = float(np.quantile(atlas.points[np.isin(atlas.labels, ids(atlas, ("right maxilla",
-                                                                                 "left maxilla"))), 2], 0.5))
+    maxilla_top = float(
+        np.quantile(
+            atlas.points[np.isin(atlas.labels, ids(atlas, ("right maxilla", "left maxilla"))), 2],
+            0.5,
+        )
+    )
     out = {
         "whole": base,
         "cranium only": base.part("cranium only", ~jaw),
@@ -205,8 +277,7 @@ def variants(atlas: LabelledMesh, base: Patient, parts=None) -> list[Patient]:
     bars, plate, rings = clutter("bars"), clutter("plate"), clutter("rings")
     out["cranium only, holder bars"] = out["cranium only"].with_mesh("holder bars", *bars)
     out["whole, plate and rings"] = _cluttered(base, "plate and rings", (plate, rings))
-    out["cut at the maxilla, bars and plate"] = _cluttered(out["cut at the maxilla"],
-                                                           "bars and plate", (bars, plate))
+    out["cut at the maxilla, bars and plate"] = _cluttered(out["cut at the maxilla"], "bars and plate", (bars, plate))
     return [out[k] for k in (parts or out)]
 
 
@@ -240,15 +311,20 @@ WRONG_STARTS = {"reversed": ("z", 180.0), "upside down": ("y", 180.0), "turned 9
 
 
 def at_pose(atlas, p: Patient, M, kind: str, params: RigidParams) -> Case:
-    why = assess_pose(atlas.points, p.points, M, params=params, source_faces=atlas.faces,
-                      target_faces=p.faces)
+    why = assess_pose(atlas.points, p.points, M, params=params, source_faces=atlas.faces, target_faces=p.faces)
     err = pose_error(atlas, p, M)
-    return Case(f"{p.name}: {kind}", kind, label(err), bool(why), why or "ok", err,
-                fit=(atlas.points, atlas.faces, p.points, p.faces, M))
+    return Case(
+        f"{p.name}: {kind}",
+        kind,
+        label(err),
+        bool(why),
+        why or "ok",
+        err,
+        fit=(atlas.points, atlas.faces, p.points, p.faces, M),
+    )
 
 
-def registered(atlas, p: Patient, kind: str, params: RigidParams, start=None,
-               source=None) -> Case:
+def registered(atlas, p: Patient, kind: str, params: RigidParams, start=None, source=None) -> Case:
     """Register (the atlas, or ``source`` (points, faces) standing in for it) onto ``p``;
     from ``start`` (4, 4; ICP only, no global search) when given."""
     src, faces = source if source is not None else (atlas.points, atlas.faces)
@@ -260,8 +336,16 @@ def registered(atlas, p: Patient, kind: str, params: RigidParams, start=None,
     M = r.matrix @ start if start is not None else r.matrix
     err = pose_error(atlas, p, M)
     right = label(err) if source is None else False
-    return Case(f"{p.name}: {kind}", kind, right, r.failed, r.message, err, r.extra,
-                (src, faces, p.points, p.faces, M))
+    return Case(
+        f"{p.name}: {kind}",
+        kind,
+        right,
+        r.failed,
+        r.message,
+        err,
+        r.extra,
+        (src, faces, p.points, p.faces, M),
+    )
 
 
 def other_object(kind: str, p: Patient, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -273,8 +357,7 @@ def other_object(kind: str, p: Patient, seed: int) -> tuple[np.ndarray, np.ndarr
     elif kind == "box":
         pts, faces = _tri(pv.Box(bounds=(-1.2, 1.2, -0.9, 0.9, -0.7, 0.7), level=40))
     elif kind == "torus":
-        pts, faces = _tri(pv.ParametricTorus(ringradius=1.0, crosssectionradius=0.4,
-                                             u_res=150, v_res=60))
+        pts, faces = _tri(pv.ParametricTorus(ringradius=1.0, crosssectionradius=0.4, u_res=150, v_res=60))
     elif kind == "blob":
         pts, faces = _tri(pv.Sphere(radius=1.0, theta_resolution=120, phi_resolution=120))
         rng = np.random.default_rng(seed)
@@ -295,20 +378,26 @@ def other_object(kind: str, p: Patient, seed: int) -> tuple[np.ndarray, np.ndarr
 OBJECTS = ("sphere", "box", "torus", "blob")
 
 #: the base patients (seeds and missing modes of make_case) of the whole set
-BASE_SPECS = (CaseSpec(seed=0, patient_points=30000),
-              CaseSpec(seed=3, missing="mandible", patient_points=30000))
+BASE_SPECS = (
+    CaseSpec(seed=0, patient_points=30000),
+    CaseSpec(seed=3, missing="mandible", patient_points=30000),
+)
 #: more patients of make_case, whole and at both poses (balance the objects' wrong fits)
-EXTRA_SPECS = (CaseSpec(seed=2, missing="top", patient_points=30000),
-               CaseSpec(seed=5, missing="mandible", patient_points=30000),
-               CaseSpec(seed=1, patient_points=30000),
-               CaseSpec(seed=4, missing="top", patient_points=30000))
+EXTRA_SPECS = (
+    CaseSpec(seed=2, missing="top", patient_points=30000),
+    CaseSpec(seed=5, missing="mandible", patient_points=30000),
+    CaseSpec(seed=1, patient_points=30000),
+    CaseSpec(seed=4, missing="top", patient_points=30000),
+)
 
 
 #: synthetic CTs: (name, clutter kinds, drop the jaw, slice step)
-CT_SPECS = (("cranium only, holder", ("holder",), True, 1),
-            ("whole, cradle", ("cradle",), False, 1),
-            ("cranium only, holder, 6 mm slices", ("holder",), True, 3),
-            ("whole, table and vertebrae, 6 mm slices", ("table", "vertebrae"), False, 3))
+CT_SPECS = (
+    ("cranium only, holder", ("holder",), True, 1),
+    ("whole, cradle", ("cradle",), False, 1),
+    ("cranium only, holder, 6 mm slices", ("holder",), True, 3),
+    ("whole, table and vertebrae, 6 mm slices", ("table", "vertebrae"), False, 3),
+)
 
 
 @lru_cache(maxsize=16)
@@ -334,9 +423,17 @@ def mirrored(atlas: LabelledMesh) -> tuple[np.ndarray, np.ndarray]:
     return pts, atlas.faces
 
 
-def iter_cases(atlas: LabelledMesh, *, params: RigidParams = RigidParams(),
-               base_specs=BASE_SPECS, extra_specs=EXTRA_SPECS, parts=None,
-               objects=OBJECTS, ct_specs=CT_SPECS, sample: bool = True) -> Iterator[Case]:
+def iter_cases(
+    atlas: LabelledMesh,
+    *,
+    params: RigidParams = RigidParams(),
+    base_specs=BASE_SPECS,
+    extra_specs=EXTRA_SPECS,
+    parts=None,
+    objects=OBJECTS,
+    ct_specs=CT_SPECS,
+    sample: bool = True,
+) -> Iterator[Case]:
     """Every case of the set, judged with ``params``: per base patient and part, the right
     fits (true pose, found pose) and two wrong ones (cycling through reversed, upside down,
     turned 90 deg and the mirrored atlas), the same for each synthetic CT of ``ct_specs``;
@@ -367,15 +464,25 @@ def iter_cases(atlas: LabelledMesh, *, params: RigidParams = RigidParams(),
         base = _patient(atlas, base_specs[0])
         for j, kind in enumerate(objects):
             obj = other_object(kind, base, j)
-            r = register_rigid(atlas.points, obj[0], params=params, source_faces=atlas.faces,
-                               target_faces=obj[1])
-            yield Case(f"{kind}: registered", "other object", False, r.failed, r.message,
-                       extra=r.extra, fit=(atlas.points, atlas.faces, *obj, r.matrix))
+            r = register_rigid(atlas.points, obj[0], params=params, source_faces=atlas.faces, target_faces=obj[1])
+            yield Case(
+                f"{kind}: registered",
+                "other object",
+                False,
+                r.failed,
+                r.message,
+                extra=r.extra,
+                fit=(atlas.points, atlas.faces, *obj, r.matrix),
+            )
 
 
-def fixed_cases(atlas: LabelledMesh, spec: CaseSpec = BASE_SPECS[0], *,
-                params: RigidParams = RigidParams(),
-                parts=("whole", "cranium only, holder bars", "top cropped")) -> Iterator[Case]:
+def fixed_cases(
+    atlas: LabelledMesh,
+    spec: CaseSpec = BASE_SPECS[0],
+    *,
+    params: RigidParams = RigidParams(),
+    parts=("whole", "cranium only, holder bars", "top cropped"),
+) -> Iterator[Case]:
     """The quick set, no registration: per part of the patient of ``spec``, the true pose
     (right) and, at fixed poses, reversed, upside down, turned 90 deg and the mirrored atlas
     laid exactly over the true place (only its inward normals tell; all wrong)."""
@@ -387,10 +494,15 @@ def fixed_cases(atlas: LabelledMesh, spec: CaseSpec = BASE_SPECS[0], *,
         yield at_pose(atlas, p, p.pose, "true pose", params)
         for kind, (axis, deg) in WRONG_STARTS.items():
             yield at_pose(atlas, p, p.pose @ turn(axis, deg, c), kind, params)
-        why = assess_pose(src, p.points, p.pose @ F, params=params, source_faces=faces,
-                          target_faces=p.faces)
-        yield Case(f"{p.name}: mirrored atlas in place", "mirrored atlas", False, bool(why),
-                   why or "ok", fit=(src, faces, p.points, p.faces, p.pose @ F))
+        why = assess_pose(src, p.points, p.pose @ F, params=params, source_faces=faces, target_faces=p.faces)
+        yield Case(
+            f"{p.name}: mirrored atlas in place",
+            "mirrored atlas",
+            False,
+            bool(why),
+            why or "ok",
+            fit=(src, faces, p.points, p.faces, p.pose @ F),
+        )
 
 
 def sample_cases(atlas: LabelledMesh, params: RigidParams = RigidParams()) -> Iterator[Case]:
@@ -403,27 +515,59 @@ def sample_cases(atlas: LabelledMesh, params: RigidParams = RigidParams()) -> It
     from tests.helpers import RESOURCES, skull_points
 
     sample = read_mesh(RESOURCES / "sample_patient.vtp")
-    r = register_rigid(atlas.points, sample.points, params=params, source_faces=atlas.faces,
-                       target_faces=sample.faces)
-    p = Patient("sample patient", sample.points, sample.faces,
-                np.zeros(sample.n_points, dtype=np.int64), sample.points, r.matrix)
-    yield Case("sample patient: found pose", "found pose", True, r.failed, r.message, 0.0,
-               r.extra, (atlas.points, atlas.faces, p.points, p.faces, r.matrix))
+    r = register_rigid(
+        atlas.points,
+        sample.points,
+        params=params,
+        source_faces=atlas.faces,
+        target_faces=sample.faces,
+    )
+    p = Patient(
+        "sample patient",
+        sample.points,
+        sample.faces,
+        np.zeros(sample.n_points, dtype=np.int64),
+        sample.points,
+        r.matrix,
+    )
+    yield Case(
+        "sample patient: found pose",
+        "found pose",
+        True,
+        r.failed,
+        r.message,
+        0.0,
+        r.extra,
+        (atlas.points, atlas.faces, p.points, p.faces, r.matrix),
+    )
     for kind, (axis, deg) in WRONG_STARTS.items():
-        yield registered(atlas, p, kind, params, start=p.pose @ turn(axis, deg,
-                                                                        atlas.points.mean(0)))
+        yield registered(atlas, p, kind, params, start=p.pose @ turn(axis, deg, atlas.points.mean(0)))
     # no mirrored atlas here: the sample's normals agree in orientation with the atlas's for
     # only about half of the matches even at the right pose (the same as mirrored), and a
     # skull is too nearly symmetric for the geometry to tell
     pts, _ = skull_points(atlas, fraction=0.2)
     cloud = sample.points[np.random.default_rng(3).choice(sample.n_points, 8000, replace=False)]
     r = register_rigid(pts, cloud, params=params)
-    yield Case("sample patient, point clouds: found pose", "found pose", True, r.failed,
-               r.message, 0.0, r.extra, (pts, None, cloud, None, r.matrix))
+    yield Case(
+        "sample patient, point clouds: found pose",
+        "found pose",
+        True,
+        r.failed,
+        r.message,
+        0.0,
+        r.extra,
+        (pts, None, cloud, None, r.matrix),
+    )
     M = r.matrix @ turn("z", 180.0, pts.mean(0))
     why = assess_pose(pts, cloud, M, params=params)
-    yield Case("sample patient, point clouds: reversed", "reversed", False, bool(why),
-               why or "ok", fit=(pts, None, cloud, None, M))
+    yield Case(
+        "sample patient, point clouds: reversed",
+        "reversed",
+        False,
+        bool(why),
+        why or "ok",
+        fit=(pts, None, cloud, None, M),
+    )
 
 
 def confusion(cases) -> dict[tuple[bool, bool], int]:

@@ -15,9 +15,9 @@ A :class:`Workspace` holds several documents under string keys (``"atlas"``, ``"
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Iterable
 
 import numpy as np
 
@@ -43,8 +43,22 @@ PAPER_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("parietal bones", ("parietal",)),
     ("occipital bone", ("occipital",)),
     ("temporal bones", ("temporal",)),
-    ("sphenoid and facial bones", ("sphenoid", "ethmoid", "facial", "zygomatic", "lacrimal", "nasal",
-                                   "maxilla", "palatine", "concha", "vomer", "upper teeth")),
+    (
+        "sphenoid and facial bones",
+        (
+            "sphenoid",
+            "ethmoid",
+            "facial",
+            "zygomatic",
+            "lacrimal",
+            "nasal",
+            "maxilla",
+            "palatine",
+            "concha",
+            "vomer",
+            "upper teeth",
+        ),
+    ),
     ("mandible", ("mandible", "lower teeth")),
 )
 
@@ -54,12 +68,12 @@ def paper_groups(table: LabelTable) -> list[tuple[str, list[int]]]:
     taken: set[int] = set()
     out = []
     for name, keys in PAPER_GROUPS:
-        ids = [int(lab.id) for lab in table if int(lab.id) not in taken
-               and any(k in lab.name.lower() for k in keys)]
+        ids = [int(lab.id) for lab in table if int(lab.id) not in taken and any(k in lab.name.lower() for k in keys)]
         taken.update(ids)
         if ids:
             out.append((name, ids))
     return out
+
 
 #: A starting point for a skull atlas: the nine bones of the paper's first segmentation.
 DEFAULT_SKULL_LABELS: tuple[tuple[str, tuple[int, int, int]], ...] = (
@@ -77,9 +91,7 @@ DEFAULT_SKULL_LABELS: tuple[tuple[str, tuple[int, int, int]], ...] = (
 
 def default_skull_table(start_id: int = 1) -> LabelTable:
     """A :class:`LabelTable` of :data:`DEFAULT_SKULL_LABELS` with ids from ``start_id``."""
-    return LabelTable(
-        tuple(Label(start_id + i, name, col) for i, (name, col) in enumerate(DEFAULT_SKULL_LABELS))
-    )
+    return LabelTable(tuple(Label(start_id + i, name, col) for i, (name, col) in enumerate(DEFAULT_SKULL_LABELS)))
 
 
 @dataclass(frozen=True)
@@ -153,7 +165,7 @@ class Document:
 
     # -- loading / saving ---------------------------------------------------------------
     @classmethod
-    def open(cls, path: str | Path) -> "Document":
+    def open(cls, path: str | Path) -> Document:
         """Read any supported mesh format (raises core.errors.AtlassegError).
 
         Merge groups saved with :meth:`save` (a ``merged_from`` point array) are restored, so
@@ -299,8 +311,13 @@ class Document:
         counts = np.bincount(self.labels, minlength=int(self.table.next_id()))
         areas = np.bincount(self.labels, weights=self.vertex_areas, minlength=len(counts))
         ids = [UNLABELLED] + [int(i) for i in self.table.ids]
-        return {i: (int(counts[i]) if i < len(counts) else 0,
-                    float(areas[i]) if i < len(areas) else 0.0) for i in ids}
+        return {
+            i: (
+                int(counts[i]) if i < len(counts) else 0,
+                float(areas[i]) if i < len(areas) else 0.0,
+            )
+            for i in ids
+        }
 
     def colors(self, unlabelled=(200, 200, 200)) -> np.ndarray:
         """(n, 4) uint8 RGBA per vertex from the table and per-label opacity."""
@@ -419,16 +436,20 @@ class Document:
         lab = self.table.get(label_id)
         if lab is None or lab.name == name or not name.strip():
             return
-        self._table_step(f"Rename '{lab.name}' to '{name}'",
-                         replace(self.state, table=self.table.with_label(replace(lab, name=name.strip()))))
+        self._table_step(
+            f"Rename '{lab.name}' to '{name}'",
+            replace(self.state, table=self.table.with_label(replace(lab, name=name.strip()))),
+        )
 
     def recolor_label(self, label_id: int, color) -> None:
         lab = self.table.get(label_id)
         color = tuple(int(c) for c in color)
         if lab is None or lab.color == color:
             return
-        self._table_step(f"Recolour '{lab.name}'",
-                         replace(self.state, table=self.table.with_label(replace(lab, color=color))))
+        self._table_step(
+            f"Recolour '{lab.name}'",
+            replace(self.state, table=self.table.with_label(replace(lab, color=color))),
+        )
 
     def delete_label(self, label_id: int) -> None:
         """Remove a label from the table; its vertices become unlabelled."""
@@ -437,8 +458,11 @@ class Document:
             return
         idx = np.flatnonzero(self.labels == lab.id)
         edit = make_edit(f"Delete '{lab.name}'", self.labels, idx, UNLABELLED)
-        self._table_step(f"Delete label '{lab.name}'",
-                         replace(self.state, table=self.table.without(lab.id)), [edit])
+        self._table_step(
+            f"Delete label '{lab.name}'",
+            replace(self.state, table=self.table.without(lab.id)),
+            [edit],
+        )
         self.view.hidden.discard(lab.id)
         self.view.locked.discard(lab.id)
 
@@ -468,8 +492,11 @@ class Document:
             table = table.without(i)
         table = table.with_label(group)
         edit = make_edit("merge", self.labels, idx, gid)
-        self._table_step(f"Merge {len(ids)} labels into '{group.name}'",
-                         replace(self.state, table=table, merges=self.state.merges + (record,)), [edit])
+        self._table_step(
+            f"Merge {len(ids)} labels into '{group.name}'",
+            replace(self.state, table=table, merges=self.state.merges + (record,)),
+            [edit],
+        )
         return group
 
     def apply_paper_groups(self) -> int:
@@ -513,8 +540,11 @@ class Document:
         edit = LabelEdit("split", current, self.labels[current], new_vals)
         merges = tuple(m for m in self.state.merges if m is not rec)
         group = self.table.get(rec.group_id)
-        self._table_step(f"Split '{group.name if group else rec.group_id}'",
-                         replace(self.state, table=table, merges=merges), [edit])
+        self._table_step(
+            f"Split '{group.name if group else rec.group_id}'",
+            replace(self.state, table=table, merges=merges),
+            [edit],
+        )
         return True
 
 
@@ -538,8 +568,10 @@ def _restore_merges(mesh: LabelledMesh) -> tuple[LabelledMesh, tuple[Merge, ...]
         for i in member_ids:
             if i in table and not np.any(mesh.labels == i):
                 table = table.without(i)
-    return (LabelledMesh(mesh.points, mesh.faces, mesh.labels, table, pdata, mesh.has_labels, mesh.units),
-            tuple(records))
+    return (
+        LabelledMesh(mesh.points, mesh.faces, mesh.labels, table, pdata, mesh.has_labels, mesh.units),
+        tuple(records),
+    )
 
 
 class Workspace:

@@ -44,8 +44,7 @@ def save_result(mesh: LabelledMesh, path: str | Path, *, inputs=()) -> list[Path
     return out
 
 
-def export_label_stls(mesh: LabelledMesh, directory: str | Path, *, prefix: str = "",
-                      inputs=()) -> dict[int, Path]:
+def export_label_stls(mesh: LabelledMesh, directory: str | Path, *, prefix: str = "", inputs=()) -> dict[int, Path]:
     """One binary STL per label owning faces, named ``<prefix><id>_<name>.stl``
     into an existing ``directory`` (:func:`atlasseg.core.runs.outputs.write_label_parts`).
     Returns {label id: path}."""
@@ -55,8 +54,12 @@ def export_label_stls(mesh: LabelledMesh, directory: str | Path, *, prefix: str 
     return write_label_parts(mesh, directory, prefix=prefix)
 
 
-def report_dict(mesh: LabelledMesh, base_report: dict[str, Any] | None = None,
-                evaluation: Evaluation | None = None, **extra: Any) -> dict[str, Any]:
+def report_dict(
+    mesh: LabelledMesh,
+    base_report: dict[str, Any] | None = None,
+    evaluation: Evaluation | None = None,
+    **extra: Any,
+) -> dict[str, Any]:
     """The run's JSON report (``SegmentResult.report()``) updated for the current labels.
 
     ``labels`` lists vertex counts and areas of the (possibly corrected) labels;
@@ -64,9 +67,17 @@ def report_dict(mesh: LabelledMesh, base_report: dict[str, Any] | None = None,
     """
     rep = dict(base_report or {"atlasseg_report": 1})
     rows = label_rows(mesh, mesh.labels, evaluation)
-    rep["labels"] = [{"id": r.id, "name": r.name, "vertices": r.vertices, "area": round(r.area, 6),
-                      **({"dice": round(r.dice, 6)} if r.dice is not None else {})}
-                     for r in rows if r.id != 0]
+    rep["labels"] = [
+        {
+            "id": r.id,
+            "name": r.name,
+            "vertices": r.vertices,
+            "area": round(r.area, 6),
+            **({"dice": round(r.dice, 6)} if r.dice is not None else {}),
+        }
+        for r in rows
+        if r.id != 0
+    ]
     rep["unlabelled_vertices"] = int(np.count_nonzero(mesh.labels == 0))
     rep["patient"] = {"points": mesh.n_points, "faces": mesh.n_faces}
     if evaluation is not None:
@@ -89,8 +100,15 @@ def report_csv(mesh: LabelledMesh, evaluation: Evaluation | None = None) -> str:
     return buf.getvalue()
 
 
-def write_report(path: str | Path, mesh: LabelledMesh, base_report: dict[str, Any] | None = None,
-                 evaluation: Evaluation | None = None, *, inputs=(), **extra: Any) -> Path:
+def write_report(
+    path: str | Path,
+    mesh: LabelledMesh,
+    base_report: dict[str, Any] | None = None,
+    evaluation: Evaluation | None = None,
+    *,
+    inputs=(),
+    **extra: Any,
+) -> Path:
     """Write the report as JSON (``.json``) or the per-label table as CSV (``.csv``)."""
     path = Path(path)
     check_outputs(inputs_of(*inputs), [("report", path)])

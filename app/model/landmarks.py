@@ -12,9 +12,9 @@ the atlas landmarks live in ``<atlas stem>.mrk.json`` beside the atlas (:func:`s
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -43,10 +43,14 @@ class LandmarkState:
     ids: tuple[str, ...]
     descriptions: tuple[str, ...]
 
-    def same_as(self, other: "LandmarkState | None") -> bool:
+    def same_as(self, other: LandmarkState | None) -> bool:
         """True when ``other`` holds the same points, labels and descriptions."""
-        return other is not None and np.array_equal(self.points, other.points) \
-            and self.labels == other.labels and self.descriptions == other.descriptions
+        return (
+            other is not None
+            and np.array_equal(self.points, other.points)
+            and self.labels == other.labels
+            and self.descriptions == other.descriptions
+        )
 
 
 @dataclass(frozen=True)
@@ -124,7 +128,11 @@ class LandmarkLayer:
 
     def _set(self, st: LandmarkState) -> None:
         self.points = np.array(st.points, dtype=np.float64).reshape(-1, 3)
-        self.labels, self.ids, self.descriptions = list(st.labels), list(st.ids), list(st.descriptions)
+        self.labels, self.ids, self.descriptions = (
+            list(st.labels),
+            list(st.ids),
+            list(st.descriptions),
+        )
 
     def __len__(self) -> int:
         return len(self.points)
@@ -135,8 +143,13 @@ class LandmarkLayer:
         return not self._state().same_as(self._clean)
 
     def to_set(self) -> LandmarkSet:
-        return LandmarkSet(self.points.copy(), tuple(self.labels), tuple(self.ids), tuple(self.descriptions),
-                           self.coordinate_system)
+        return LandmarkSet(
+            self.points.copy(),
+            tuple(self.labels),
+            tuple(self.ids),
+            tuple(self.descriptions),
+            self.coordinate_system,
+        )
 
     def _notify(self, what: str) -> None:
         for f in list(self.listeners):
@@ -253,7 +266,7 @@ class LandmarkLayer:
 
     # -- files ----------------------------------------------------------------------------
     @classmethod
-    def load(cls, path: str | Path) -> "LandmarkLayer":
+    def load(cls, path: str | Path) -> LandmarkLayer:
         """Read a landmark file (raises LandmarkError)."""
         return cls(read_landmarks(path), path)
 

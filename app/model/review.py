@@ -15,20 +15,46 @@ from atlasseg.core.mesh import LabelledMesh
 from atlasseg.core.runs.evaluate import Evaluation, evaluate_meshes
 
 #: viridis at 9 stops (perceptually uniform, colour-blind safe)
-VIRIDIS = np.array([
-    [68, 1, 84], [71, 44, 122], [59, 81, 139], [44, 113, 142], [33, 144, 141],
-    [39, 173, 129], [92, 200, 99], [170, 220, 50], [253, 231, 37]], dtype=float)
+VIRIDIS = np.array(
+    [
+        [68, 1, 84],
+        [71, 44, 122],
+        [59, 81, 139],
+        [44, 113, 142],
+        [33, 144, 141],
+        [39, 173, 129],
+        [92, 200, 99],
+        [170, 220, 50],
+        [253, 231, 37],
+    ],
+    dtype=float,
+)
 #: magma-like ramp for distances (dark = near, bright = far)
-INFERNO = np.array([
-    [0, 0, 4], [40, 11, 84], [101, 21, 110], [159, 42, 99], [212, 72, 66],
-    [245, 125, 21], [250, 193, 39], [252, 255, 164]], dtype=float)
+INFERNO = np.array(
+    [
+        [0, 0, 4],
+        [40, 11, 84],
+        [101, 21, 110],
+        [159, 42, 99],
+        [212, 72, 66],
+        [245, 125, 21],
+        [250, 193, 39],
+        [252, 255, 164],
+    ],
+    dtype=float,
+)
 CMAPS = {"viridis": VIRIDIS, "inferno": INFERNO}
 HIGHLIGHT = (255, 40, 200)  # magenta: uncertain / wrong / focused
 DIM = (90, 90, 95)
 
 COLOR_MODES = ("labels", "confidence", "distance", "uncertain", "wrong")
-MODE_TITLES = {"labels": "Labels", "confidence": "Confidence", "distance": "Distance to warped atlas",
-               "uncertain": "Uncertain vertices", "wrong": "Wrong vertices (vs. truth)"}
+MODE_TITLES = {
+    "labels": "Labels",
+    "confidence": "Confidence",
+    "distance": "Distance to warped atlas",
+    "uncertain": "Uncertain vertices",
+    "wrong": "Wrong vertices (vs. truth)",
+}
 
 
 def ramp(name: str, n: int = 256) -> np.ndarray:
@@ -97,8 +123,12 @@ class LabelRow:
     dice: float | None = None
 
 
-def label_rows(mesh: LabelledMesh, labels: np.ndarray, evaluation: Evaluation | None = None,
-               areas: np.ndarray | None = None) -> list[LabelRow]:
+def label_rows(
+    mesh: LabelledMesh,
+    labels: np.ndarray,
+    evaluation: Evaluation | None = None,
+    areas: np.ndarray | None = None,
+) -> list[LabelRow]:
     """One row per label present in ``labels`` or in the table (unlabelled 0 first if any)."""
     labels = np.asarray(labels)
     if areas is None:
@@ -111,9 +141,16 @@ def label_rows(mesh: LabelledMesh, labels: np.ndarray, evaluation: Evaluation | 
     for lid in ids:
         lab = mesh.table.get(lid)
         dice = evaluation.dice.get(lid) if evaluation is not None and lid else None
-        rows.append(LabelRow(lid, lab.name if lab else ("unlabelled" if lid == 0 else f"label {lid}"),
-                             tuple(lab.color) if lab else (200, 200, 200),
-                             int(counts[lid]), float(area[lid]), dice))
+        rows.append(
+            LabelRow(
+                lid,
+                lab.name if lab else ("unlabelled" if lid == 0 else f"label {lid}"),
+                tuple(lab.color) if lab else (200, 200, 200),
+                int(counts[lid]),
+                float(area[lid]),
+                dice,
+            )
+        )
     return rows
 
 

@@ -32,7 +32,7 @@ def short_label_name(name: str) -> str:
     m = _SIDE.search(name)
     if m:
         side = "L " if m.group(1).lower() == "left" else "R "
-        name = name[: m.start()] + name[m.end():]
+        name = name[: m.start()] + name[m.end() :]
     if name.lower().endswith(" bone") and len(name) > 5:
         name = name[:-5]
     return (side + name.strip()) or name
@@ -68,8 +68,10 @@ class LabelTablePanel(QtWidgets.QWidget):
         self.table.verticalHeader().setVisible(False)
         self.table.setSelectionBehavior(QtWidgets.QAbstractItemView.SelectionBehavior.SelectRows)
         self.table.setSelectionMode(QtWidgets.QAbstractItemView.SelectionMode.ExtendedSelection)
-        self.table.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.DoubleClicked
-                                   | QtWidgets.QAbstractItemView.EditTrigger.EditKeyPressed)
+        self.table.setEditTriggers(
+            QtWidgets.QAbstractItemView.EditTrigger.DoubleClicked
+            | QtWidgets.QAbstractItemView.EditTrigger.EditKeyPressed
+        )
         hdr = self.table.horizontalHeader()
         # every column as wide as its content (names never cut); the last one takes what is left
         for c in range(len(HEADERS)):
@@ -77,11 +79,15 @@ class LabelTablePanel(QtWidgets.QWidget):
         hdr.setStretchLastSection(True)
         self.table.setItemDelegateForColumn(COL_NAME, ShortNameDelegate(self.table))
         self.table.setHorizontalScrollMode(QtWidgets.QAbstractItemView.ScrollMode.ScrollPerPixel)
-        for col, tip in ((COL_COLOR, "Label colour (double-click to change)"), (COL_NAME, "Double-click to rename"),
-                         (COL_ID, "Label id, as saved in the mesh's label array"),
-                         (COL_SHOW, "Show or hide the label's vertices"),
-                         (COL_LOCK, "Locked labels are never painted over"),
-                         (COL_OPACITY, "Opacity of the label's vertices"), (COL_COUNT, "Vertices with this label")):
+        for col, tip in (
+            (COL_COLOR, "Label colour (double-click to change)"),
+            (COL_NAME, "Double-click to rename"),
+            (COL_ID, "Label id, as saved in the mesh's label array"),
+            (COL_SHOW, "Show or hide the label's vertices"),
+            (COL_LOCK, "Locked labels are never painted over"),
+            (COL_OPACITY, "Opacity of the label's vertices"),
+            (COL_COUNT, "Vertices with this label"),
+        ):
             self.table.horizontalHeaderItem(col).setToolTip(tip)
         self.table.setToolTip("The selected row is the label you paint with (1-9 pick the first nine)")
         self.table.itemChanged.connect(self._item_changed)
@@ -103,9 +109,18 @@ class LabelTablePanel(QtWidgets.QWidget):
         self.import_button = button("Import…", self.import_table, "Import a Slicer colour table")
         self.export_button = button("Export…", self.export_table, "Export a Slicer colour table")
         grid = QtWidgets.QGridLayout()
-        for i, b in enumerate([self.add_button, self.delete_button, self.color_button,
-                               self.merge_button, self.split_button, self.defaults_button,
-                               self.import_button, self.export_button]):
+        for i, b in enumerate(
+            [
+                self.add_button,
+                self.delete_button,
+                self.color_button,
+                self.merge_button,
+                self.split_button,
+                self.defaults_button,
+                self.import_button,
+                self.export_button,
+            ]
+        ):
             grid.addWidget(b, i // 4, i % 4)
         self.summary = QtWidgets.QLabel("")
         lay = QtWidgets.QVBoxLayout(self)
@@ -196,10 +211,16 @@ class LabelTablePanel(QtWidgets.QWidget):
             it = QtWidgets.QTableWidgetItem(str(lab.id))
             it.setFlags(QtCore.Qt.ItemFlag.ItemIsEnabled | QtCore.Qt.ItemFlag.ItemIsSelectable)
             self.table.setItem(r, COL_ID, it)
-            for col, on in ((COL_SHOW, lab.id not in doc.view.hidden), (COL_LOCK, lab.id in doc.view.locked)):
+            for col, on in (
+                (COL_SHOW, lab.id not in doc.view.hidden),
+                (COL_LOCK, lab.id in doc.view.locked),
+            ):
                 it = QtWidgets.QTableWidgetItem()
-                it.setFlags(QtCore.Qt.ItemFlag.ItemIsEnabled | QtCore.Qt.ItemFlag.ItemIsUserCheckable
-                            | QtCore.Qt.ItemFlag.ItemIsSelectable)
+                it.setFlags(
+                    QtCore.Qt.ItemFlag.ItemIsEnabled
+                    | QtCore.Qt.ItemFlag.ItemIsUserCheckable
+                    | QtCore.Qt.ItemFlag.ItemIsSelectable
+                )
                 it.setCheckState(QtCore.Qt.CheckState.Checked if on else QtCore.Qt.CheckState.Unchecked)
                 self.table.setItem(r, col, it)
             spin = QtWidgets.QDoubleSpinBox()
@@ -253,8 +274,9 @@ class LabelTablePanel(QtWidgets.QWidget):
             return
         n = self.doc.n_points
         un = stats.get(0, (0, 0.0))[0]
-        self.summary.setText(f"{len(self.doc.table)} labels · {n - un}/{n} vertices labelled "
-                             f"({(n - un) / max(n, 1):.1%})")
+        self.summary.setText(
+            f"{len(self.doc.table)} labels · {n - un}/{n} vertices labelled ({(n - un) / max(n, 1):.1%})"
+        )
 
     def _refresh_buttons(self) -> None:
         has = self.doc is not None
@@ -300,13 +322,15 @@ class LabelTablePanel(QtWidgets.QWidget):
         row = self._row_of(label_id)
         if row is not None:
             self.table.item(row, COL_SHOW).setCheckState(
-                QtCore.Qt.CheckState.Unchecked if hidden else QtCore.Qt.CheckState.Checked)
+                QtCore.Qt.CheckState.Unchecked if hidden else QtCore.Qt.CheckState.Checked
+            )
 
     def set_locked(self, label_id: int, locked: bool) -> None:
         row = self._row_of(label_id)
         if row is not None:
             self.table.item(row, COL_LOCK).setCheckState(
-                QtCore.Qt.CheckState.Checked if locked else QtCore.Qt.CheckState.Unchecked)
+                QtCore.Qt.CheckState.Checked if locked else QtCore.Qt.CheckState.Unchecked
+            )
 
     def set_opacity(self, label_id: int, value: float) -> None:
         if self.doc is None:
@@ -363,7 +387,8 @@ class LabelTablePanel(QtWidgets.QWidget):
         if self.doc is None:
             return
         path, _ = QtWidgets.QFileDialog.getOpenFileName(
-            self, "Import colour table", "", "Slicer colour table (*.ctbl *.txt)")
+            self, "Import colour table", "", "Slicer colour table (*.ctbl *.txt)"
+        )
         if path:
             try:
                 self.doc.import_table(path)
@@ -375,7 +400,8 @@ class LabelTablePanel(QtWidgets.QWidget):
             return
         start = str(self.doc.path.with_suffix(".ctbl")) if self.doc.path else "labels.ctbl"
         path, _ = QtWidgets.QFileDialog.getSaveFileName(
-            self, "Export colour table", start, "Slicer colour table (*.ctbl *.txt)")
+            self, "Export colour table", start, "Slicer colour table (*.ctbl *.txt)"
+        )
         if path:
             if not Path(path).suffix:
                 path += ".ctbl"

@@ -34,8 +34,7 @@ def match_labels(name: str, table) -> list[int]:
             if ids:
                 return ids
     words = {w for w in re.findall(r"[a-z]+", n) if w not in _GENERIC and len(w) > 3}
-    return [int(lab.id) for lab in table
-            if words & {w for w in re.findall(r"[a-z]+", lab.name.lower())}]
+    return [int(lab.id) for lab in table if words & {w for w in re.findall(r"[a-z]+", lab.name.lower())}]
 
 
 class ReferenceAtlas:

@@ -55,10 +55,10 @@ class ReferenceImagesPanel(QtWidgets.QWidget):
         self.atlas_picture.setObjectName("reference_atlas")
         self.atlas_picture.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
         self.atlas_picture.setMinimumHeight(120)
-        self.atlas_picture.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored,
-                                         QtWidgets.QSizePolicy.Policy.Preferred)
-        self.atlas_picture.setToolTip("The bundled atlas with the label being painted highlighted, "
-                                      "from the 3-D view's direction")
+        self.atlas_picture.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored, QtWidgets.QSizePolicy.Policy.Preferred)
+        self.atlas_picture.setToolTip(
+            "The bundled atlas with the label being painted highlighted, from the 3-D view's direction"
+        )
         self.atlas_caption = QtWidgets.QLabel("")
         self.atlas_caption.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
         self._timer = QtCore.QTimer(self)
@@ -104,7 +104,11 @@ class ReferenceImagesPanel(QtWidgets.QWidget):
 
     def show_label(self, label_id: int, name: str, direction, up) -> None:
         """Highlight ``name`` on the bundled atlas, seen along ``direction`` (when visible)."""
-        self._want = (name, tuple(np.round(np.asarray(direction, float), 2)), tuple(np.round(np.asarray(up, float), 2)))
+        self._want = (
+            name,
+            tuple(np.round(np.asarray(direction, float), 2)),
+            tuple(np.round(np.asarray(up, float), 2)),
+        )
         if self.isVisible() and self._want != self._shown:
             self._timer.start()
 
@@ -126,8 +130,9 @@ class ReferenceImagesPanel(QtWidgets.QWidget):
         qimg = QtGui.QImage(img.data, w, h, 3 * w, QtGui.QImage.Format.Format_RGB888).copy()
         pix = QtGui.QPixmap.fromImage(qimg)
         width = max(self.atlas_picture.width(), 120)
-        self.atlas_picture.setPixmap(pix.scaledToWidth(min(width, w * 2),
-                                                       QtCore.Qt.TransformationMode.SmoothTransformation))
+        self.atlas_picture.setPixmap(
+            pix.scaledToWidth(min(width, w * 2), QtCore.Qt.TransformationMode.SmoothTransformation)
+        )
         self.atlas_caption.setText(f"bundled atlas: <b>{name}</b>" if name else "bundled atlas")
         self._shown = self._want
 

@@ -46,7 +46,7 @@ class ToolOptionsPanel(QtWidgets.QWidget):
         tips = {
             self.mode: "How far a flood grows from the clicked vertex (F: flood tool)",
             self.n: "Flood: the clicked vertex and this many nearest neighbours over the surface "
-                    "([ / ] smaller / larger)",
+            "([ / ] smaller / larger)",
             self.rings: "Flood: this many rings of mesh neighbours around the clicked vertex",
             self.radius: "Flood: every vertex within this distance along the surface (geodesic)",
             self.brush: "Brush and eraser radius along the surface (B, E; [ / ] smaller / larger)",
@@ -95,8 +95,18 @@ class ToolOptionsPanel(QtWidgets.QWidget):
     def refresh(self) -> None:
         """Mirror the settings into the widgets without feeding back."""
         s = self.settings
-        widgets = (self.mode, self.n, self.rings, self.radius, self.brush, self.crease,
-                   self.stop_labels, self.stop_creases, self.front, self.visible)
+        widgets = (
+            self.mode,
+            self.n,
+            self.rings,
+            self.radius,
+            self.brush,
+            self.crease,
+            self.stop_labels,
+            self.stop_creases,
+            self.front,
+            self.visible,
+        )
         for w in widgets:
             w.blockSignals(True)
         self.tool_label.setText(f"<b>{TOOL_TITLES.get(s.tool, s.tool)}</b>")

@@ -15,12 +15,17 @@ def add_arguments(parser) -> None:
     from atlasseg.core.runs.params import PRESETS
 
     g = parser.add_argument_group("segmentation")
-    g.add_argument("--run", action="store_true",
-                   help="segment the patient with the atlas at start-up (defaults: the bundled ones)")
-    g.add_argument("--stage", choices=STAGE_CHOICES,
-                   help="show this stage of the segmentation (input, rigid, elastic, labels)")
-    g.add_argument("--preset", dest="seg_preset", choices=tuple(PRESETS),
-                   help="segmentation parameters preset")
+    g.add_argument(
+        "--run",
+        action="store_true",
+        help="segment the patient with the atlas at start-up (defaults: the bundled ones)",
+    )
+    g.add_argument(
+        "--stage",
+        choices=STAGE_CHOICES,
+        help="show this stage of the segmentation (input, rigid, elastic, labels)",
+    )
+    g.add_argument("--preset", dest="seg_preset", choices=tuple(PRESETS), help="segmentation parameters preset")
     g.add_argument("--config", dest="seg_config", metavar="P.json", help="segmentation parameters as JSON")
     g.add_argument("--seed", dest="seg_seed", type=int, help="segmentation random seed")
 

@@ -110,9 +110,11 @@ def _run_generator(atlas_source, patient_source, params: SegmentParams, landmark
     patient = patient_source if isinstance(patient_source, LabelledMesh) else read_mesh(patient_source)
     # the stage views' labels, colours and normals are built here, on the worker, not when
     # first drawn; the landmarks are carried over alongside the labels
-    result = yield from with_frames(with_stage_labels(iter_segment(atlas, patient, params, landmarks=anchors,
-                                                                    groups=_groups(atlas, atlas_source))),
-                                    atlas, patient)
+    result = yield from with_frames(
+        with_stage_labels(iter_segment(atlas, patient, params, landmarks=anchors, groups=_groups(atlas, atlas_source))),
+        atlas,
+        patient,
+    )
     return atlas, patient, result, result.landmarks
 
 
@@ -144,8 +146,9 @@ def _run_multi_generator(atlas_sources, patient_source, params: SegmentParams, f
     if not all(a[2] is not None for a in atlases):  # fused landmarks need every atlas's
         atlases = [(n, m, None) for n, m, _ in atlases]
     patient = patient_source if isinstance(patient_source, LabelledMesh) else read_mesh(patient_source)
-    result = yield from with_frames(iter_segment_multi(atlases, patient, params, fusion, groups=groups),
-                                    atlases[0][1], patient)
+    result = yield from with_frames(
+        iter_segment_multi(atlases, patient, params, fusion, groups=groups), atlases[0][1], patient
+    )
     return atlases[0][1], patient, result, result.landmarks
 
 
@@ -267,14 +270,16 @@ class SegmentController(QtCore.QObject):
         doc_name = f"{patient_src.stem} (segmented)"
         if len(sources) > 1:
             self._names = (f"{len(sources)} atlases (fused)", patient_src.name)
-            self._atlas_names = tuple(Path(s).name if not isinstance(s, LabelledMesh) else atlas_name
-                                      for s in sources)
-            make = lambda: _with_document(_run_multi_generator(sources, patient_in, params), doc_name)  # noqa: E731
+            self._atlas_names = tuple(Path(s).name if not isinstance(s, LabelledMesh) else atlas_name for s in sources)
+
+            def make():
+                return _with_document(_run_multi_generator(sources, patient_in, params), doc_name)
         else:
             self._names = (atlas_name, patient_src.name)
             self._atlas_names = (atlas_name,)
-            make = lambda: _with_document(_run_generator(atlas_src, patient_in, params, landmarks),  # noqa: E731
-                                          doc_name)
+
+            def make():
+                return _with_document(_run_generator(atlas_src, patient_in, params, landmarks), doc_name)
 
         def connect(worker: GeneratorWorker) -> None:
             worker.progress.connect(self._on_progress)
@@ -315,8 +320,16 @@ class SegmentController(QtCore.QObject):
     @QtCore.Slot(object)
     def _on_finished(self, value: Any) -> None:
         atlas, patient, result, landmarks, *made = value
-        self.run = Run(atlas, patient, result, *self._names, stages_seen=list(self._pending_stages),
-                       scan=self._scan, landmarks=landmarks, atlas_names=self._atlas_names)
+        self.run = Run(
+            atlas,
+            patient,
+            result,
+            *self._names,
+            stages_seen=list(self._pending_stages),
+            scan=self._scan,
+            landmarks=landmarks,
+            atlas_names=self._atlas_names,
+        )
         self._reevaluate_landmarks()
         self.document = made[0] if made else Document(result.mesh, name=f"{Path(self._names[1]).stem} (segmented)")
         self.last_error = None
@@ -406,14 +419,18 @@ class SegmentController(QtCore.QObject):
         base = self.run.result.report() if self.run is not None else None
         extra = {}
         if self.run is not None:
-            extra = {"atlas": self.run.atlas_name, "patient_file": self.run.patient_name,
-                     "corrected_vertices": int(np.count_nonzero(mesh.labels != self.run.result.mesh.labels))}
+            extra = {
+                "atlas": self.run.atlas_name,
+                "patient_file": self.run.patient_name,
+                "corrected_vertices": int(np.count_nonzero(mesh.labels != self.run.result.mesh.labels)),
+            }
         return export.write_report(path, mesh, base, self.evaluation, inputs=self.input_files(), **extra)
 
     def input_files(self) -> list[Path]:
         """The files the run reads (atlases, patient, ground truth): no export may land on them."""
-        return [Path(p) for p in (self.atlas_path, *self.extra_atlases, self.patient_path, self.truth_path)
-                if p is not None]
+        return [
+            Path(p) for p in (self.atlas_path, *self.extra_atlases, self.patient_path, self.truth_path) if p is not None
+        ]
 
     def write_labelmap(self, path: str | Path) -> Path:
         """The (corrected) labels on the scan's voxel grid (``.seg.nrrd``, ``.nii.gz``, ``.nrrd``;
@@ -423,15 +440,19 @@ class SegmentController(QtCore.QObject):
 
         mesh = self._need_result()
         if self.run is None or self.run.scan is None:
-            raise AtlassegError("the patient of this result is not a scan: a label map needs a scan "
-                                "(File ▸ Open a .nii/.nrrd/.mha or a DICOM folder as the patient)")
+            raise AtlassegError(
+                "the patient of this result is not a scan: a label map needs a scan "
+                "(File ▸ Open a .nii/.nrrd/.mha or a DICOM folder as the patient)"
+            )
         check_labelmap_output(path)
         from atlasseg.core.runs.output_guard import check_outputs, inputs_of
         from atlasseg.core.volumes.labelmap_files import labelmap_sidecar
 
         side = labelmap_sidecar(path)
-        check_outputs(inputs_of(*self.input_files()),
-                      [("label map", path)] + ([("label map colour table", side)] if side else []))
+        check_outputs(
+            inputs_of(*self.input_files()),
+            [("label map", path)] + ([("label map colour table", side)] if side else []),
+        )
         write_scan_labelmap(self.run.scan, mesh, path)
         return Path(path)
 

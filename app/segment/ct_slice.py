@@ -33,8 +33,15 @@ def ct_window(volume) -> tuple[float, float]:
     return float(lo), float(hi if hi > lo else lo + 1)
 
 
-def slice_mesh(volume, labels: np.ndarray | None, k: int, table: LabelTable | None = None, *,
-               max_dim: int = MAX_DIM, alpha: float = OVERLAY_ALPHA):
+def slice_mesh(
+    volume,
+    labels: np.ndarray | None,
+    k: int,
+    table: LabelTable | None = None,
+    *,
+    max_dim: int = MAX_DIM,
+    alpha: float = OVERLAY_ALPHA,
+):
     """Slice ``k`` (along the scan's third axis) as (points (p, 3), faces (f, 3), rgba (p, 4)).
 
     Parameters

@@ -59,15 +59,18 @@ class MeshFrame:
     normals: np.ndarray
 
 
-def mesh_frame(points: np.ndarray, faces: np.ndarray, rgba: np.ndarray,
-               normals: np.ndarray | None = None) -> MeshFrame:
+def mesh_frame(points: np.ndarray, faces: np.ndarray, rgba: np.ndarray, normals: np.ndarray | None = None) -> MeshFrame:
     """A :class:`MeshFrame`; ``normals`` (n, 3) are computed (area-weighted) when not given."""
     points = np.asarray(points, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     if normals is None:
         normals = vertex_normals(points, faces)
-    return MeshFrame(points, faces, np.ascontiguousarray(rgba, dtype=np.uint8),
-                     np.asarray(normals, dtype=np.float32))
+    return MeshFrame(
+        points,
+        faces,
+        np.ascontiguousarray(rgba, dtype=np.uint8),
+        np.asarray(normals, dtype=np.float32),
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,10 +90,16 @@ class StageFrames:
 
 def input_frames(atlas: LabelledMesh, patient: LabelledMesh) -> StageFrames:
     """The inputs' frames: ``atlas`` in label colours and ``patient`` in grey."""
-    return StageFrames("inputs", None, {
-        "atlas": mesh_frame(atlas.points, atlas.faces, review.label_rgba(atlas)),
-        "patient": mesh_frame(patient.points, patient.faces, grey(patient.n_points)),
-    }, atlas, patient)
+    return StageFrames(
+        "inputs",
+        None,
+        {
+            "atlas": mesh_frame(atlas.points, atlas.faces, review.label_rgba(atlas)),
+            "patient": mesh_frame(patient.points, patient.faces, grey(patient.n_points)),
+        },
+        atlas,
+        patient,
+    )
 
 
 def stage_frames(result: StageResult, inputs: StageFrames) -> StageFrames:

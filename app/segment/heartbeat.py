@@ -47,9 +47,11 @@ class Stalls:
         return self.busy_s / self.duration_s if self.duration_s > 0 else 0.0
 
     def __str__(self) -> str:
-        return (f"longest stall {self.longest_ms:.0f} ms, stalled {self.total_s:.2f} s of {self.duration_s:.2f} s "
-                f"({self.share:.0%}); GUI thread busy: longest {self.longest_busy_ms:.0f} ms, "
-                f"{self.busy_s:.2f} s ({self.busy_share:.0%})")
+        return (
+            f"longest stall {self.longest_ms:.0f} ms, stalled {self.total_s:.2f} s of {self.duration_s:.2f} s "
+            f"({self.share:.0%}); GUI thread busy: longest {self.longest_busy_ms:.0f} ms, "
+            f"{self.busy_s:.2f} s ({self.busy_share:.0%})"
+        )
 
 
 class Heartbeat(QtCore.QObject):
@@ -79,5 +81,10 @@ class Heartbeat(QtCore.QObject):
         gaps = [(b[0] - a[0], b[1] - a[1]) for a, b in itertools.pairwise(t)]
         excess = [max(0.0, g - self.interval) for g, _ in gaps]
         busy = [c for g, c in gaps if g > 2 * self.interval]
-        return Stalls(duration_s=t[-1][0] - t[0][0], longest_ms=1000 * max(excess, default=0.0),
-                      total_s=sum(excess), longest_busy_ms=1000 * max(busy, default=0.0), busy_s=sum(busy))
+        return Stalls(
+            duration_s=t[-1][0] - t[0][0],
+            longest_ms=1000 * max(excess, default=0.0),
+            total_s=sum(excess),
+            longest_busy_ms=1000 * max(busy, default=0.0),
+            busy_s=sum(busy),
+        )

@@ -25,9 +25,13 @@ from atlasseg.core.errors import AtlassegError, ConfigError
 from atlasseg.core.fields import field_meta
 from atlasseg.core.runs.params import SECTIONS, SegmentParams, preset_params
 
-SECTION_TITLES = {"": "General", "rigid": "Rigid registration (ICP)",
-                  "elastic": "Elastic registration (thin-plate spline)", "transfer": "Label transfer",
-                  "landmarks": "Landmarks (local refinement)"}
+SECTION_TITLES = {
+    "": "General",
+    "rigid": "Rigid registration (ICP)",
+    "elastic": "Elastic registration (thin-plate spline)",
+    "transfer": "Label transfer",
+    "landmarks": "Landmarks (local refinement)",
+}
 #: a QSpinBox holds a C int
 INT_LIMIT = 2**31 - 1
 
@@ -66,7 +70,10 @@ def field_label(name: str, meta: dict[str, Any]) -> str:
 
 def field_tooltip(key: str, tp: Any, meta: dict[str, Any]) -> str:
     """Rich-text tooltip: the dotted key, its type, the help sentence, unit and range."""
-    lines = [f"<b>{html.escape(key)}</b> ({html.escape(type_text(tp))})", html.escape(meta.get("help") or "")]
+    lines = [
+        f"<b>{html.escape(key)}</b> ({html.escape(type_text(tp))})",
+        html.escape(meta.get("help") or ""),
+    ]
     facts = []
     if meta.get("unit"):
         facts.append(f"unit: {html.escape(meta['unit'])}")
@@ -120,7 +127,7 @@ class FloatEdit(QtWidgets.QLineEdit):
         except ValueError:
             raise ConfigError(f"{self.objectName() or 'value'}: {self.text()!r} is not a number") from None
 
-    def setValue(self, v: float) -> None:
+    def setValue(self, v: float) -> None:  # noqa: N802 - overrides Qt's method
         self.setText(repr(float(v)) if abs(float(v)) < 1e16 else f"{float(v):g}")
 
 
@@ -129,8 +136,14 @@ class FieldEditor(QtWidgets.QWidget):
 
     changed = QtCore.Signal()
 
-    def __init__(self, name: str, tp: Any, default: Any, meta: dict[str, Any] | None = None,
-                 parent=None) -> None:
+    def __init__(  # noqa: C901 - one widget kind per field type, from its metadata
+        self,
+        name: str,
+        tp: Any,
+        default: Any,
+        meta: dict[str, Any] | None = None,
+        parent=None,
+    ) -> None:
         super().__init__(parent)
         meta = meta or {}
         choices = list(meta.get("choices") or ())
@@ -203,14 +216,17 @@ class FieldEditor(QtWidgets.QWidget):
             lay.addWidget(w, 1)
         self.set_value(default)
 
-    def set_value(self, v: Any) -> None:
+    def set_value(self, v: Any) -> None:  # noqa: C901 - one widget kind per field type
         blockers = [QtCore.QSignalBlocker(x) for x in self.findChildren(QtWidgets.QWidget)]
         blockers.append(QtCore.QSignalBlocker(self))
         k = self.kind
         if k == "bool":
             self.w.setChecked(bool(v))
         elif k == "bool_or_str":
-            idx = next((i for i, it in enumerate(self._items) if it is v or (not isinstance(it, bool) and it == v)), -1)
+            idx = next(
+                (i for i, it in enumerate(self._items) if it is v or (not isinstance(it, bool) and it == v)),
+                -1,
+            )
             if idx < 0:
                 self._items.append(v)
                 self.w.addItem(str(v))
@@ -422,8 +438,9 @@ class ParamsPanel(QtWidgets.QWidget):
                 self.error.emit(str(exc))
 
     def choose_save(self) -> None:
-        path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Save parameters",
-                                                        str(Path(self.last_dir) / "params.json"), "JSON (*.json)")
+        path, _ = QtWidgets.QFileDialog.getSaveFileName(
+            self, "Save parameters", str(Path(self.last_dir) / "params.json"), "JSON (*.json)"
+        )
         if path:
             try:
                 self.save(path)

@@ -12,8 +12,14 @@ from atlasseg.app.model import review
 from atlasseg.app.panels.label_table import ShortNameDelegate
 
 COLUMNS = ["", "Id", "Name", "Vertices", "Area", "Dice"]
-COLUMN_TIPS = ["Colour", "Label id", "Label name (click: focus on it)", "Vertices with this label",
-               "Surface area, in the mesh's units squared", "Dice overlap with the ground truth"]
+COLUMN_TIPS = [
+    "Colour",
+    "Label id",
+    "Label name (click: focus on it)",
+    "Vertices with this label",
+    "Surface area, in the mesh's units squared",
+    "Dice overlap with the ground truth",
+]
 
 
 def swatch(color, size: int = 12) -> QtGui.QIcon:
@@ -98,8 +104,9 @@ class ReviewPanel(QtWidgets.QWidget):
         focus_row = QtWidgets.QHBoxLayout()
         focus_row.addWidget(self.clear_focus)
         focus_row.addWidget(self.stages_button)
-        self.hint = QtWidgets.QLabel("Correct the result in the 3-D view with the paint tools (B, F, E); "
-                                     "every edit can be undone (Ctrl+Z).")
+        self.hint = QtWidgets.QLabel(
+            "Correct the result in the 3-D view with the paint tools (B, F, E); every edit can be undone (Ctrl+Z)."
+        )
         self.hint.setWordWrap(True)
         self.export_row = QtWidgets.QGridLayout()
 
@@ -141,16 +148,21 @@ class ReviewPanel(QtWidgets.QWidget):
         self.table.horizontalHeaderItem(4).setText(f"Area {units}²")
         mesh = run.result.mesh.with_labels(doc.labels, doc.table)
         self.rows = review.label_rows(mesh, doc.labels, ev, areas=doc.vertex_areas)
-        self.uncertain_label.setText(review.uncertain_text(run.result.mesh.point_data["confidence"],
-                                                           ctl.uncertain_threshold))
+        self.uncertain_label.setText(
+            review.uncertain_text(run.result.mesh.point_data["confidence"], ctl.uncertain_threshold)
+        )
         self.uncertain_label.setToolTip("Uncertain: " + review.UNCERTAIN_DEFINITION + "; the run info counts the same")
         with QtCore.QSignalBlocker(self.table):
             self.table.setRowCount(len(self.rows))
             for i, r in enumerate(self.rows):
-                items = [QtWidgets.QTableWidgetItem(swatch(r.color), ""),
-                         _num(r.id), QtWidgets.QTableWidgetItem(r.name), _num(r.vertices),
-                         _num(round(r.area, 4)),
-                         _num(round(r.dice, 4)) if r.dice is not None else QtWidgets.QTableWidgetItem("")]
+                items = [
+                    QtWidgets.QTableWidgetItem(swatch(r.color), ""),
+                    _num(r.id),
+                    QtWidgets.QTableWidgetItem(r.name),
+                    _num(r.vertices),
+                    _num(round(r.area, 4)),
+                    _num(round(r.dice, 4)) if r.dice is not None else QtWidgets.QTableWidgetItem(""),
+                ]
                 items[2].setToolTip(f"{r.name} (click: focus on it)")
                 for c, it in enumerate(items):
                     it.setData(QtCore.Qt.ItemDataRole.UserRole, r.id)
@@ -160,8 +172,10 @@ class ReviewPanel(QtWidgets.QWidget):
             self.truth_label.setText("no ground truth" if ctl.truth is None else "ground truth does not match")
         else:
             name = ctl.truth_path.name if ctl.truth_path else "ground truth"
-            self.truth_label.setText(f"vs. {name}: accuracy <b>{ev.accuracy:.2%}</b>, mean Dice "
-                                     f"<b>{ev.mean_dice:.3f}</b>, {ev.n_wrong} wrong vertices")
+            self.truth_label.setText(
+                f"vs. {name}: accuracy <b>{ev.accuracy:.2%}</b>, mean Dice "
+                f"<b>{ev.mean_dice:.3f}</b>, {ev.n_wrong} wrong vertices"
+            )
 
     def set_mode(self, mode: str) -> None:
         i = self.mode.findData(mode)

@@ -43,8 +43,9 @@ class PathRow(QtWidgets.QWidget):
 
     def browse(self) -> None:
         start = str(Path(self.edit.text()).parent)
-        path, _ = QtWidgets.QFileDialog.getOpenFileName(self, f"Choose the {self.title}", start,
-                                                        f"{self.file_filter};;All files (*)")
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(
+            self, f"Choose the {self.title}", start, f"{self.file_filter};;All files (*)"
+        )
         if path:
             self.set_path(path)
             self.path_chosen.emit(path)
@@ -64,8 +65,10 @@ class RunPanel(QtWidgets.QWidget):
         self.editor_atlas.toggled.connect(self._editor_atlas_toggled)
         self.more_atlases = QtWidgets.QListWidget()
         self.more_atlases.setObjectName("more_atlases")
-        self.more_atlases.setToolTip("More atlases: with several, each is registered on its own and the "
-                                     "labels are voted per vertex, the landmarks fused (multi-atlas)")
+        self.more_atlases.setToolTip(
+            "More atlases: with several, each is registered on its own and the "
+            "labels are voted per vertex, the landmarks fused (multi-atlas)"
+        )
         self.more_atlases.setMaximumHeight(80)
         self.add_atlas_button = QtWidgets.QPushButton("Add atlas…")
         self.add_atlas_button.setToolTip("Add an atlas: several atlases are fused")
@@ -85,8 +88,10 @@ class RunPanel(QtWidgets.QWidget):
         self.fusion_note.setWordWrap(True)
         more_lay.addWidget(self.fusion_note)
         self.patient_row = PathRow(controller.patient_path, "patient", file_filter=SCAN_FILTER)
-        self.patient_row.setToolTip("The patient surface mesh, or a scan (.nii/.nrrd/.mha or a DICOM folder: "
-                                    "its bone surface) (default: the bundled sample patient)")
+        self.patient_row.setToolTip(
+            "The patient surface mesh, or a scan (.nii/.nrrd/.mha or a DICOM folder: "
+            "its bone surface) (default: the bundled sample patient)"
+        )
         self.patient_row.path_chosen.connect(self._patient_chosen)
 
         self.params_panel = ParamsPanel(controller.params)
@@ -210,8 +215,7 @@ class RunPanel(QtWidgets.QWidget):
 
     def choose_more_atlases(self) -> None:
         start = str(Path(self.atlas_row.edit.text()).parent)
-        paths, _ = QtWidgets.QFileDialog.getOpenFileNames(self, "Add atlases", start,
-                                                          f"{MESH_FILTER};;All files (*)")
+        paths, _ = QtWidgets.QFileDialog.getOpenFileNames(self, "Add atlases", start, f"{MESH_FILTER};;All files (*)")
         if paths:
             self.set_more_atlases(self.controller.extra_atlases + [Path(p) for p in paths])
 
@@ -296,8 +300,10 @@ class RunPanel(QtWidgets.QWidget):
         self.flush_progress()
         self.progress.setValue(0)
         self.progress.setFormat("failed")
-        self.status.setText(f"<span style='color:#d04040'>failed: {message}</span>"
-                            + (" — the previous result is kept" if self.controller.run else ""))
+        self.status.setText(
+            f"<span style='color:#d04040'>failed: {message}</span>"
+            + (" — the previous result is kept" if self.controller.run else "")
+        )
 
     def _cancelled(self) -> None:
         self.flush_progress()

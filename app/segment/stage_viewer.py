@@ -88,8 +88,9 @@ class StageViewer(QtWidgets.QWidget):
         top.addWidget(self.opacity_slider)
         # a scan patient: one CT slice with the label map over it (Labels stage)
         self.slice_box = QtWidgets.QCheckBox("CT slice")
-        self.slice_box.setToolTip("Labels stage of a scan patient: one slice of the CT with the label map "
-                                  "overlaid, in place in the 3-D view")
+        self.slice_box.setToolTip(
+            "Labels stage of a scan patient: one slice of the CT with the label map overlaid, in place in the 3-D view"
+        )
         self.slice_box.toggled.connect(lambda _on: self._slice_changed())
         self.slice_slider = QtWidgets.QSlider(QtCore.Qt.Orientation.Horizontal)
         self.slice_slider.setToolTip("Which slice of the scan (along its third axis)")
@@ -106,8 +107,9 @@ class StageViewer(QtWidgets.QWidget):
         self.info.setWordWrap(True)
         self.info.setTextFormat(QtCore.Qt.TextFormat.RichText)
         self.info.setAlignment(QtCore.Qt.AlignmentFlag.AlignTop)
-        self.info.setTextInteractionFlags(QtCore.Qt.TextInteractionFlag.TextSelectableByMouse
-                                          | QtCore.Qt.TextInteractionFlag.LinksAccessibleByMouse)
+        self.info.setTextInteractionFlags(
+            QtCore.Qt.TextInteractionFlag.TextSelectableByMouse | QtCore.Qt.TextInteractionFlag.LinksAccessibleByMouse
+        )
         self.info.linkHovered.connect(self._figure_hovered)
         info_scroll = QtWidgets.QScrollArea()
         info_scroll.setWidgetResizable(True)
@@ -221,22 +223,45 @@ class StageViewer(QtWidgets.QWidget):
             self._frames[name] = make()
         return self._frames[name]
 
-    def _show(self, v: SegmentViewport, key: str, frame: MeshFrame, opacity: float = 1.0, *,
-              points=None, rgba=None, offset=(0.0, 0.0, 0.0)) -> None:
+    def _show(
+        self,
+        v: SegmentViewport,
+        key: str,
+        frame: MeshFrame,
+        opacity: float = 1.0,
+        *,
+        points=None,
+        rgba=None,
+        offset=(0.0, 0.0, 0.0),
+    ) -> None:
         """Hand ``frame`` to VTK in view ``v`` (no render). The same mesh shown under the same
         key again (the patient from stage to stage) keeps its actor: only its colours and
         opacity are written, the geometry is not handed over again."""
         pts = frame.points if points is None else points
         colors = frame.rgba if rgba is None else rgba
         same = self._drawn.get((id(v), key))
-        if v.has(key) and same is not None and same[0] is pts and same[1] is frame.faces \
-                and np.array_equal(v.offset(key), offset):
+        if (
+            v.has(key)
+            and same is not None
+            and same[0] is pts
+            and same[1] is frame.faces
+            and np.array_equal(v.offset(key), offset)
+        ):
             v.update_colors(key, colors, None, render=False)
             v.set_opacity(key, opacity, render=False)
             v.set_mesh_visible(key, True, render=False)
             return
-        v.show_mesh(key, pts, frame.faces, colors, opacity, offset=offset,
-                    reset_camera=False, render=False, normals=frame.normals)
+        v.show_mesh(
+            key,
+            pts,
+            frame.faces,
+            colors,
+            opacity,
+            offset=offset,
+            reset_camera=False,
+            render=False,
+            normals=frame.normals,
+        )
         self._drawn[(id(v), key)] = (pts, frame.faces)
 
     @staticmethod
@@ -386,8 +411,10 @@ class StageViewer(QtWidgets.QWidget):
         else:
             if self.partial:
                 labels = stages["labels"].patient_labels
-                lf = self._frame("labels@labels", lambda: MeshFrame(p.points, p.faces,
-                                                                    review.label_rgba(atlas, labels), p.normals))
+                lf = self._frame(
+                    "labels@labels",
+                    lambda: MeshFrame(p.points, p.faces, review.label_rgba(atlas, labels), p.normals),
+                )
                 self._show(v, "patient", lf)
             else:
                 self._show(v, "patient", p)  # coloured in place by the review mode just below
@@ -509,8 +536,9 @@ class StageViewer(QtWidgets.QWidget):
             rgba = review.scalar_rgba(dist, 0.0, vmax, "inferno")
             bar = ("distance", review.ramp("inferno", 64), 0.0, vmax)
         elif mode == "uncertain":
-            rgba = review.highlight_rgba(base, review.uncertain_mask(mesh.point_data["confidence"],
-                                                                     ctl.uncertain_threshold))
+            rgba = review.highlight_rgba(
+                base, review.uncertain_mask(mesh.point_data["confidence"], ctl.uncertain_threshold)
+            )
         elif mode == "wrong" and ctl.evaluation is not None:
             rgba = review.highlight_rgba(base, ctl.evaluation.wrong)
         else:
@@ -529,8 +557,11 @@ class StageViewer(QtWidgets.QWidget):
         if self.stage != "labels" or self.controller.run is None or not self.view.has("patient") or self.partial:
             return
         rgba, bar = self.label_colors()
-        title = STAGE_CAPTIONS["labels"] if self.color_mode == "labels" else \
-            f"labels stage: {review.MODE_TITLES[self.color_mode].lower()}"
+        title = (
+            STAGE_CAPTIONS["labels"]
+            if self.color_mode == "labels"
+            else f"labels stage: {review.MODE_TITLES[self.color_mode].lower()}"
+        )
         if self.focus_label is not None and self.controller.document is not None:
             title += f" · focus: {self.controller.document.table.name_of(self.focus_label)}"
         self.view.set_title(title)
@@ -574,8 +605,10 @@ class StageViewer(QtWidgets.QWidget):
         dx = 2.3 * float(ext.max())
         for i, stage in enumerate(("input", "rigid")):
             labels = stages[stage].patient_labels
-            f = self._frame(f"labels@{stage}", lambda labels=labels: MeshFrame(
-                pf.points, pf.faces, review.label_rgba(atlas, labels), pf.normals))
+            f = self._frame(
+                f"labels@{stage}",
+                lambda labels=labels: MeshFrame(pf.points, pf.faces, review.label_rgba(atlas, labels), pf.normals),
+            )
             self._show(v, f"patient_{stage}", f, offset=tuple(i * dx * side))
         self._drop_hidden(v)
         v.set_view(d, up)

@@ -34,8 +34,7 @@ class SegmentViewport(Viewport):
     def set_title(self, text: str, *, render: bool = False) -> None:
         """The corner title (one text actor, its text replaced)."""
         if self._title is None and text:
-            self._title = self.plotter.add_text(text, position="upper_left", font_size=9,
-                                                color="white", name="__title")
+            self._title = self.plotter.add_text(text, position="upper_left", font_size=9, color="white", name="__title")
         elif self._title is not None:
             self._title.SetText(2, text)  # vtkCornerAnnotation's upper-left corner
         if render:
@@ -78,8 +77,7 @@ class CameraLink:
         self._tags = []
         for i, v in enumerate(self.views):
             cam = v.plotter.renderer.GetActiveCamera()
-            self._tags.append((cam, cam.AddObserver(vtkCommand.ModifiedEvent,
-                                                    lambda *_a, i=i: self._moved(i))))
+            self._tags.append((cam, cam.AddObserver(vtkCommand.ModifiedEvent, lambda *_a, i=i: self._moved(i))))
 
     def set_frame(self, index: int, points: np.ndarray) -> None:
         lo, hi = points.min(axis=0), points.max(axis=0)

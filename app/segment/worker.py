@@ -103,8 +103,11 @@ class ThreadRunner(QtCore.QObject):
     def running(self) -> bool:
         return self.worker is not None
 
-    def start(self, make_generator: Callable[[], Generator[Any, None, Any]],
-              connect: Callable[[GeneratorWorker], None] | None = None) -> GeneratorWorker:
+    def start(
+        self,
+        make_generator: Callable[[], Generator[Any, None, Any]],
+        connect: Callable[[GeneratorWorker], None] | None = None,
+    ) -> GeneratorWorker:
         if self.running:
             raise RuntimeError("a run is already in progress")
         thread = QtCore.QThread()

@@ -40,8 +40,7 @@ class SegmentWorkflow(QtCore.QObject):
         self.review_panel = ReviewPanel(self.controller)
         right = QtCore.Qt.DockWidgetArea.RightDockWidgetArea
         self.segment_dock = window.add_dock("segment", "Segment", self.run_panel, right)
-        self.review_dock = window.add_dock("review", "Review", self.review_panel, right,
-                                           has_content=window.has_result)
+        self.review_dock = window.add_dock("review", "Review", self.review_panel, right, has_content=window.has_result)
         window.add_central_page("stages", self.stage_viewer)
         window.add_viewports(self.stage_viewer.viewports)
         window.landmarks.follow_results(self.controller)
@@ -74,38 +73,71 @@ class SegmentWorkflow(QtCore.QObject):
         self.review_panel.stages_requested.connect(lambda: self.show_stage(self.stage_viewer.stage))
         window.restore_workspace()  # the workspaces now have all their docks and pages
 
-
     # -- menu -------------------------------------------------------------------------------
     def _build_menu(self) -> None:
         w = self.window
         m = w.menu("&Segment")
-        self.run_action = w.add_action(m, "&Run segmentation", self.run_panel.run, shortcut="F5",
-                                       tip="Segment the patient with the atlas (ICP, TPS, label transfer)")
-        self.cancel_action = w.add_action(m, "&Cancel", self.controller.cancel, shortcut="Shift+F5",
-                                          tip="Stop the run; the previous result stays (Shift+F5)")
+        self.run_action = w.add_action(
+            m,
+            "&Run segmentation",
+            self.run_panel.run,
+            shortcut="F5",
+            tip="Segment the patient with the atlas (ICP, TPS, label transfer)",
+        )
+        self.cancel_action = w.add_action(
+            m,
+            "&Cancel",
+            self.controller.cancel,
+            shortcut="Shift+F5",
+            tip="Stop the run; the previous result stays (Shift+F5)",
+        )
         self.cancel_action.setEnabled(False)
         m.addSeparator()
         stages = m.addMenu("Show &stage")
         for i, s in enumerate(("input", "rigid", "elastic", "labels")):
-            w.add_action(stages, s.capitalize(), lambda _=False, s=s: self.show_stage(s), shortcut=f"Alt+{i + 1}")
+            w.add_action(
+                stages,
+                s.capitalize(),
+                lambda _=False, s=s: self.show_stage(s),
+                shortcut=f"Alt+{i + 1}",
+            )
         m.addSeparator()
         w.add_action(m, "Load &ground truth…", self.choose_truth)
         self.result_actions = [
-            w.add_action(m, "Save &result…", self.choose_save_result,
-                         tip="Write the corrected result (.vtp, .ply or .vtk) with its colour table (.ctbl)"),
-            w.add_action(m, "Export &STL per label…", self.choose_export_stls,
-                         tip="One STL file per label into a folder (for printing or other tools)"),
-            w.add_action(m, "Write re&port…", self.choose_report,
-                         tip="The run's report as JSON, or the per-label table (vertices, area, Dice) as CSV"),
-            w.add_action(m, "&Use result as atlas", self.use_as_atlas,
-                         tip="Open the corrected result as the atlas in the editor"),
+            w.add_action(
+                m,
+                "Save &result…",
+                self.choose_save_result,
+                tip="Write the corrected result (.vtp, .ply or .vtk) with its colour table (.ctbl)",
+            ),
+            w.add_action(
+                m,
+                "Export &STL per label…",
+                self.choose_export_stls,
+                tip="One STL file per label into a folder (for printing or other tools)",
+            ),
+            w.add_action(
+                m,
+                "Write re&port…",
+                self.choose_report,
+                tip="The run's report as JSON, or the per-label table (vertices, area, Dice) as CSV",
+            ),
+            w.add_action(
+                m,
+                "&Use result as atlas",
+                self.use_as_atlas,
+                tip="Open the corrected result as the atlas in the editor",
+            ),
         ]
         for a in self.result_actions:
             a.setEnabled(False)
         x = w.menu("E&xport")
         self.labelmap_action = w.add_action(
-            x, "&Label map…", self.choose_labelmap,
-            tip="The labels on the scan's voxel grid: .seg.nrrd for 3D Slicer, .nii.gz or .nrrd with a .ctbl")
+            x,
+            "&Label map…",
+            self.choose_labelmap,
+            tip="The labels on the scan's voxel grid: .seg.nrrd for 3D Slicer, .nii.gz or .nrrd with a .ctbl",
+        )
         self.labelmap_action.setEnabled(False)
         x.addAction(self.result_actions[0])
         x.addAction(self.result_actions[1])
@@ -126,8 +158,10 @@ class SegmentWorkflow(QtCore.QObject):
         if doc is None or not doc.dirty or not self.window.interactive:
             return True
         answer = QtWidgets.QMessageBox.question(
-            self.window, "Run the segmentation again?",
-            f"{doc.name} has corrections that are not saved. A new run replaces the result. Go on?")
+            self.window,
+            "Run the segmentation again?",
+            f"{doc.name} has corrections that are not saved. A new run replaces the result. Go on?",
+        )
         return answer == QtWidgets.QMessageBox.StandardButton.Yes
 
     def _read_inputs(self):
@@ -163,7 +197,9 @@ class SegmentWorkflow(QtCore.QObject):
         if self.show_input_preview():
             self.window.statusBar().showMessage(
                 f"{Path(c.patient_path).name}: its bone surface is the patient, {Path(c.atlas_path).name} the "
-                "atlas; press Run (F5) to segment", 8000)
+                "atlas; press Run (F5) to segment",
+                8000,
+            )
 
     def show_input_preview(self) -> bool:
         """Read the chosen atlas and patient and show them in the input stage."""
@@ -222,9 +258,11 @@ class SegmentWorkflow(QtCore.QObject):
 
     def choose_save_result(self) -> None:
         name = self.controller.run.patient_name if self.controller.run else "result"
-        path = self._ask_path("Save segmentation result",
-                              str(Path(self._start_dir()) / f"{Path(name).stem}_labels.vtp"),
-                              "VTK PolyData (*.vtp);;PLY (*.ply);;Legacy VTK (*.vtk)")
+        path = self._ask_path(
+            "Save segmentation result",
+            str(Path(self._start_dir()) / f"{Path(name).stem}_labels.vtp"),
+            "VTK PolyData (*.vtp);;PLY (*.ply);;Legacy VTK (*.vtk)",
+        )
         if path:
             self.save_result(path)
 
@@ -248,8 +286,11 @@ class SegmentWorkflow(QtCore.QObject):
                 name = name[: -len(ext)]
                 break
         path, flt = QtWidgets.QFileDialog.getSaveFileName(
-            self.window, "Export label map", str(Path(self._start_dir()) / f"{name}_labels.seg.nrrd"),
-            self.LABELMAP_FILTER)
+            self.window,
+            "Export label map",
+            str(Path(self._start_dir()) / f"{name}_labels.seg.nrrd"),
+            self.LABELMAP_FILTER,
+        )
         if path:
             low = path.lower()
             if not low.endswith((".seg.nrrd", ".nii.gz", ".nrrd")):
@@ -280,8 +321,11 @@ class SegmentWorkflow(QtCore.QObject):
             self.window.statusBar().showMessage(f"wrote {len(out)} STL files to {d}", 5000)
 
     def choose_report(self) -> None:
-        path = self._ask_path("Write report", str(Path(self._start_dir()) / "report.json"),
-                              "JSON report (*.json);;CSV per label (*.csv)")
+        path = self._ask_path(
+            "Write report",
+            str(Path(self._start_dir()) / "report.json"),
+            "JSON report (*.json);;CSV per label (*.csv)",
+        )
         if path:
             try:
                 self.controller.write_report(path)
@@ -300,8 +344,10 @@ class SegmentWorkflow(QtCore.QObject):
         old = self.window.documents.get("atlas")
         if old is not None and old.dirty and self.window.interactive:
             answer = QtWidgets.QMessageBox.question(
-                self.window, "Use result as atlas",
-                f"The open atlas {old.name} has unsaved changes. Replace it anyway?")
+                self.window,
+                "Use result as atlas",
+                f"The open atlas {old.name} has unsaved changes. Replace it anyway?",
+            )
             if answer != QtWidgets.QMessageBox.StandardButton.Yes:
                 return
         self.window.set_document("atlas", doc)
@@ -378,7 +424,9 @@ class SegmentWorkflow(QtCore.QObject):
         w.statusBar().showMessage(
             f"segmented {run.patient_name}: surface gap after alignment {run.result.rigid.rms:.3g}, "
             f"size ratio {run.result.rigid.scale:.3f}, "
-            f"{run.result.timings.get('total', 0):.1f} s", 8000)
+            f"{run.result.timings.get('total', 0):.1f} s",
+            8000,
+        )
 
     def _frame_result(self) -> None:
         """The result seen from the atlas's side (the ICP rotation), filling the 3-D view."""
@@ -483,7 +531,7 @@ class SegmentWorkflow(QtCore.QObject):
             self._refresh_timer.stop()
             self._refresh_after_edit()
 
-    def eventFilter(self, obj, ev) -> bool:
+    def eventFilter(self, obj, ev) -> bool:  # noqa: N802 - overrides Qt's method
         """On the window's close: let it decide, then stop the run and close our viewports."""
         if obj is self.window and ev.type() == QtCore.QEvent.Type.Close and not self._closed:
             self.window.closeEvent(ev)

@@ -45,11 +45,14 @@ class BatchProgress:
     def line(self, last: CaseOutcome | None = None) -> str:
         eta = self.eta()
         eta_s = "--" if eta is None else _hms(eta)
-        text = (f"batch: {self.ok + self.skipped}/{self.total} done, {self.failed} failed, "
-                f"{self.remaining} remaining, ETA {eta_s}")
+        text = (
+            f"batch: {self.ok + self.skipped}/{self.total} done, {self.failed} failed, "
+            f"{self.remaining} remaining, ETA {eta_s}"
+        )
         if last is not None:
-            text += f" | {last.name}: {last.status}" + (f" ({last.error})" if last.error else
-                                                        f" in {last.seconds:.1f} s")
+            text += f" | {last.name}: {last.status}" + (
+                f" ({last.error})" if last.error else f" in {last.seconds:.1f} s"
+            )
         return text
 
     def start(self) -> None:
@@ -97,26 +100,52 @@ def add_parser(sub) -> None:
         "flagged (its rigid fit failed: outputs written, labels likely wrong).",
     )
     p.add_argument("atlas", metavar="ATLAS", help="labelled atlas mesh (label array required)")
-    p.add_argument("patients", nargs="+", metavar="PATIENT",
-                   help="patient meshes, scans (DICOM folders, volume files) or glob patterns")
-    p.add_argument("-o", "--outdir", required=True, metavar="OUTDIR", help="output directory (created if needed)")
+    p.add_argument(
+        "patients",
+        nargs="+",
+        metavar="PATIENT",
+        help="patient meshes, scans (DICOM folders, volume files) or glob patterns",
+    )
+    p.add_argument(
+        "-o",
+        "--outdir",
+        required=True,
+        metavar="OUTDIR",
+        help="output directory (created if needed)",
+    )
     p.add_argument("--config", metavar="P.json", help="parameters as JSON (unknown keys are errors)")
     p.add_argument("--preset", choices=PRESET_NAMES, help="start from a preset")
     p.add_argument("--no-elastic", action="store_true", help="skip the thin-plate spline")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
-    p.add_argument("--workers", type=int, metavar="N",
-                   help="cases at once (default: number of cores): one in this process, N-1 worker processes")
-    p.add_argument("--scheduler", metavar="ADDRESS",
-                   help="run on a Dask distributed cluster, e.g. tcp://host:8786 (needs atlasseg[cluster])")
-    p.add_argument("--resume", action="store_true",
-                   help="skip cases whose outputs exist with the same config and unchanged inputs")
+    p.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="cases at once (default: number of cores): one in this process, N-1 worker processes",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run on a Dask distributed cluster, e.g. tcp://host:8786 (needs atlasseg[cluster])",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="skip cases whose outputs exist with the same config and unchanged inputs",
+    )
     p.add_argument("--fail-fast", action="store_true", help="stop at the first failed case")
     p.add_argument("--no-montage", action="store_true", help="do not render montage.png")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
-    p.add_argument("--labelmap-format", choices=(".seg.nrrd", ".nii.gz", ".nrrd"),
-                   help="for each scan, also write OUTDIR/<name><ext>: its label map on the scan's grid")
-    p.add_argument("--per-label-stl", action="store_true",
-                   help="also write OUTDIR/<name>.parts/: one STL per label present on the case")
+    p.add_argument(
+        "--labelmap-format",
+        choices=(".seg.nrrd", ".nii.gz", ".nrrd"),
+        help="for each scan, also write OUTDIR/<name><ext>: its label map on the scan's grid",
+    )
+    p.add_argument(
+        "--per-label-stl",
+        action="store_true",
+        help="also write OUTDIR/<name>.parts/: one STL per label present on the case",
+    )
     from atlasseg.core.cli.volume import add_scan_options
 
     add_scan_options(p)
@@ -151,17 +180,31 @@ def cmd_batch(args) -> int:
             progress(outcome)
 
     try:
-        result = run_batch(args.atlas, patients, args.outdir, params, workers=args.workers,
-                           scheduler=args.scheduler, resume=args.resume, fail_fast=args.fail_fast,
-                           montage=not args.no_montage, on_outcome=on_outcome, on_start=on_start,
-                           labelmap_ext=args.labelmap_format, scan_options=scan_options_from_args(args),
-                           label_parts=args.per_label_stl)
+        result = run_batch(
+            args.atlas,
+            patients,
+            args.outdir,
+            params,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            resume=args.resume,
+            fail_fast=args.fail_fast,
+            montage=not args.no_montage,
+            on_outcome=on_outcome,
+            on_start=on_start,
+            labelmap_ext=args.labelmap_format,
+            scan_options=scan_options_from_args(args),
+            label_parts=args.per_label_stl,
+        )
     except KeyboardInterrupt:
         if progress is not None:
             progress.close()
         summary = Path(args.outdir) / SUMMARY_NAME
-        print(f"atlasseg: interrupted; finished cases are kept ({summary if summary.exists() else args.outdir}); "
-              "run the same command with --resume to finish", file=sys.stderr)
+        print(
+            f"atlasseg: interrupted; finished cases are kept ({summary if summary.exists() else args.outdir}); "
+            "run the same command with --resume to finish",
+            file=sys.stderr,
+        )
         return EXIT_INTERRUPTED
     if progress is not None:
         progress.close()
@@ -169,8 +212,10 @@ def cmd_batch(args) -> int:
     if result.count("flagged"):
         parts.insert(1, f"{result.count('flagged')} flagged")
     wrote = [str(result.summary)] + ([str(result.montage)] if result.montage else [])
-    print(f"batch: {', '.join(parts)} in {result.seconds:.1f} s ({result.engine}, {result.workers} "
-          f"worker{'s' if result.workers != 1 else ''}); wrote {', '.join(wrote)}")
+    print(
+        f"batch: {', '.join(parts)} in {result.seconds:.1f} s ({result.engine}, {result.workers} "
+        f"worker{'s' if result.workers != 1 else ''}); wrote {', '.join(wrote)}"
+    )
     for o in result.outcomes:
         if o.status == "failed":
             print(f"atlasseg: error: {o.name}: {o.error}", file=sys.stderr)

@@ -112,12 +112,15 @@ def expand_patterns(patterns: list[str]) -> list[str]:
     return out
 
 
-
 def add_threads_option(p) -> None:
     """``--threads N``: the one thread setting (atlasseg.core.threads) for this command."""
-    p.add_argument("--threads", type=int, metavar="N",
-                   help="threads for BLAS, KD-tree searches and the spline pool (default: "
-                   "$ATLASSEG_THREADS or the cores; batch: per worker, default cores // workers)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        metavar="N",
+        help="threads for BLAS, KD-tree searches and the spline pool (default: "
+        "$ATLASSEG_THREADS or the cores; batch: per worker, default cores // workers)",
+    )
 
 
 def with_threads(func):
@@ -159,6 +162,8 @@ def params_from_args(args):
         params = replace(params, seed=int(args.seed))
     if getattr(args, "exclude_labels", None):
         extra = tuple(x.strip() for x in args.exclude_labels.split(",") if x.strip())
-        params = replace(params, transfer=replace(
-            params.transfer, exclude_labels=tuple(params.transfer.exclude_labels) + extra))
+        params = replace(
+            params,
+            transfer=replace(params.transfer, exclude_labels=tuple(params.transfer.exclude_labels) + extra),
+        )
     return params

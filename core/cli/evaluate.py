@@ -21,8 +21,10 @@ def _cmd_evaluate(args) -> int:
     pred = read_mesh(args.predicted, require_labels=True)
     truth = read_mesh(args.truth, require_labels=True)
     if pred.n_points != truth.n_points:
-        print(f"atlasseg: warning: {pred.n_points} vs {truth.n_points} vertices; comparing with the "
-              "nearest truth vertex", file=sys.stderr)
+        print(
+            f"atlasseg: warning: {pred.n_points} vs {truth.n_points} vertices; comparing with the nearest truth vertex",
+            file=sys.stderr,
+        )
     ev = evaluate_meshes(pred, truth)
     print(format_evaluation(ev))
     if args.json:

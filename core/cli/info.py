@@ -9,12 +9,18 @@ from atlasseg.core.cli.common import AtlassegError  # noqa: F401
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("info", help="describe a mesh (points, faces, labels) or a scan (grid, values, bone threshold)")
+    p = sub.add_parser(
+        "info",
+        help="describe a mesh (points, faces, labels) or a scan (grid, values, bone threshold)",
+    )
     p.add_argument("file")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.add_argument("--series", metavar="UID", help="DICOM folder: describe this series")
-    p.add_argument("--allow-gaps", action="store_true",
-                   help="DICOM folder: interpolate across more than two missing slices in a row")
+    p.add_argument(
+        "--allow-gaps",
+        action="store_true",
+        help="DICOM folder: interpolate across more than two missing slices in a row",
+    )
     p.set_defaults(func=_cmd_info)
 
 
@@ -81,6 +87,6 @@ def _cmd_info(args) -> int:
     print(f"  labels      {len(mesh.table)} in table, {info['labelled_fraction']:.1%} of vertices labelled")
     print(f"  {'id':>4}  {'name':<36} {'colour':<13} {'vertices':>9} {'area':>12}")
     for lab in info["labels"]:
-        col = "#%02x%02x%02x" % tuple(lab["color"]) if lab["color"] else "-"
+        col = "#{:02x}{:02x}{:02x}".format(*lab["color"]) if lab["color"] else "-"
         print(f"  {lab['id']:>4}  {lab['name']:<36} {col:<13} {lab['vertices']:>9} {lab['area']:>12.1f}")
     return 0

@@ -27,19 +27,25 @@ def add_parser(sub) -> None:
 
 def error_table(ev) -> list[dict]:
     """Per-landmark rows: label, error, dx, dy, dz (prediction minus truth)."""
-    return [{"label": lab, "error": float(e), "dx": float(v[0]), "dy": float(v[1]), "dz": float(v[2])}
-            for lab, e, v in zip(ev.labels, ev.errors, ev.vectors)]
+    return [
+        {"label": lab, "error": float(e), "dx": float(v[0]), "dy": float(v[1]), "dz": float(v[2])}
+        for lab, e, v in zip(ev.labels, ev.errors, ev.vectors)
+    ]
 
 
 def format_landmark_errors(ev) -> str:
     lines = [f"{'landmark':<24} {'error':>9}"]
     lines += [f"{lab:<24} {e:9.4f}" for lab, e in zip(ev.labels, ev.errors)]
     lines.append("")
-    lines.append(f"{len(ev.errors)} landmarks matched by {ev.matched_by}: mean {ev.mean:.4f}, median "
-                 f"{ev.median:.4f}, p90 {ev.p90:.4f}, max {ev.max:.4f}")
+    lines.append(
+        f"{len(ev.errors)} landmarks matched by {ev.matched_by}: mean {ev.mean:.4f}, median "
+        f"{ev.median:.4f}, p90 {ev.p90:.4f}, max {ev.max:.4f}"
+    )
     if ev.unmatched_pred or ev.unmatched_truth:
-        lines.append(f"unmatched: {len(ev.unmatched_pred)} predicted ({', '.join(ev.unmatched_pred[:8])}), "
-                     f"{len(ev.unmatched_truth)} true ({', '.join(ev.unmatched_truth[:8])})")
+        lines.append(
+            f"unmatched: {len(ev.unmatched_pred)} predicted ({', '.join(ev.unmatched_pred[:8])}), "
+            f"{len(ev.unmatched_truth)} true ({', '.join(ev.unmatched_truth[:8])})"
+        )
     if getattr(ev, "missing", ()):
         lines.append(f"skipped: {len(ev.missing)} missing (not placed) ({', '.join(ev.missing[:8])})")
     return "\n".join(lines)
@@ -81,8 +87,11 @@ def expand_atlases(items: list[str]) -> list[Path]:
     for item in items:
         p = resolve_atlas(item)
         if p.is_dir():
-            found = sorted(q for q in p.iterdir() if q.suffix.lower() in READ_FORMATS
-                           and not q.name.startswith(".") and q.is_file())
+            found = sorted(
+                q
+                for q in p.iterdir()
+                if q.suffix.lower() in READ_FORMATS and not q.name.startswith(".") and q.is_file()
+            )
             if not found:
                 raise AtlassegError(f"{p}: the atlas folder holds no mesh file ({', '.join(READ_FORMATS)})")
             out.extend(found)

@@ -23,8 +23,17 @@ from atlasseg.core.cli import (
 from atlasseg.core.cli.common import failure_line
 from atlasseg.core.errors import AtlassegError
 
-COMMANDS = [info.add_parser, parts.add_parser, segment.add_parser, evaluate.add_parser, landmarks.add_parser,
-            render.add_parser, validate.add_parser, batch.add_parser, volume.add_parser]
+COMMANDS = [
+    info.add_parser,
+    parts.add_parser,
+    segment.add_parser,
+    evaluate.add_parser,
+    landmarks.add_parser,
+    render.add_parser,
+    validate.add_parser,
+    batch.add_parser,
+    volume.add_parser,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,4 +76,3 @@ def main(argv: list[str] | None = None) -> int:
             prefix = "atlasseg: " if isinstance(exc, KeyboardInterrupt) else "atlasseg: error: "
             print(prefix + line, file=sys.stderr)
             return code
-

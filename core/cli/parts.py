@@ -20,8 +20,12 @@ def add_parser(sub) -> None:
     p.add_argument("parts", nargs="+", metavar="PART", help="part meshes (globs allowed)")
     p.add_argument("-o", "--output", required=True, metavar="ATLAS", help="output atlas (.vtp/.vtk/.ply)")
     p.add_argument("--names", metavar="CSV", help="CSV of file,name[,colour] (a header row is optional)")
-    p.add_argument("--surface", choices=("concat", "union"), default="concat",
-                   help="concat: parts side by side; union: one isosurface-like surface (default: concat)")
+    p.add_argument(
+        "--surface",
+        choices=("concat", "union"),
+        default="concat",
+        help="concat: parts side by side; union: one isosurface-like surface (default: concat)",
+    )
     p.add_argument("--target-points", type=int, metavar="N", help="approximate vertex count of the atlas")
     p.add_argument("--voxel-size", type=float, metavar="MM", help="grid spacing for --surface union")
     p.set_defaults(func=_cmd_atlas_from_parts)
@@ -39,8 +43,12 @@ def _cmd_atlas_from_parts(args) -> int:
     parts = load_parts(expand_patterns(args.parts), names)
     printer = ProgressPrinter()
     atlas = run_to_end(
-        iter_atlas_from_parts(parts, surface=args.surface, target_points=args.target_points,
-                              voxel_size=args.voxel_size),
+        iter_atlas_from_parts(
+            parts,
+            surface=args.surface,
+            target_points=args.target_points,
+            voxel_size=args.voxel_size,
+        ),
         printer,
     )
     write_mesh(atlas, args.output, color_table=True)

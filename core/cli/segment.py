@@ -25,11 +25,19 @@ def add_parser(sub) -> None:
         description="Register ATLAS onto PATIENT (rigid ICP with scale, then a thin-plate spline) and "
         "give every patient vertex the label of its nearest warped-atlas vertex.",
     )
-    p.add_argument("atlas", metavar="ATLAS", nargs="+",
-                   help="labelled atlas mesh (label array required); several atlases, a folder of them or "
-                   "a list file (one path per line) are fused by a locally weighted vote")
-    p.add_argument("patient", metavar="PATIENT", help="patient surface mesh, or a scan: a DICOM folder or "
-                   "a volume file (its bone surface, in the scan's LPS mm)")
+    p.add_argument(
+        "atlas",
+        metavar="ATLAS",
+        nargs="+",
+        help="labelled atlas mesh (label array required); several atlases, a folder of them or "
+        "a list file (one path per line) are fused by a locally weighted vote",
+    )
+    p.add_argument(
+        "patient",
+        metavar="PATIENT",
+        help="patient surface mesh, or a scan: a DICOM folder or "
+        "a volume file (its bone surface, in the scan's LPS mm)",
+    )
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="labelled patient (.vtp/.vtk/.ply)")
     p.add_argument("--config", metavar="P.json", help="parameters as JSON (unknown keys are errors)")
     p.add_argument("--preset", choices=PRESET_NAMES, help="start from a preset")
@@ -39,25 +47,54 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--save-config", metavar="P.json", help="write the effective parameters as JSON")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
-    p.add_argument("--per-label-stl", metavar="DIR", help="also write one STL per label present on the result "
-                   "(<id>_<name>.stl; the folder is made if needed)")
-    p.add_argument("--labelmap", metavar="MAP", help="scan as PATIENT: write its bone voxels' labels on the "
-                   "scan's grid (.seg.nrrd for Slicer, .nii.gz or .nrrd with a .ctbl)")
-    p.add_argument("--dicom-seg", metavar="OUT.dcm", help="DICOM series as PATIENT: also write the label map "
-                   "as a DICOM Segmentation over the series (one segment per bone; needs highdicom: "
-                   "pip install 'atlasseg[dicom]')")
+    _add_output_options(p)
     add_scan_options(p)
-    p.add_argument("--landmarks", metavar="FILE", help="atlas landmarks (.mrk.json/.fcsv/.csv; one atlas only); "
-                   "default: <atlas stem>.mrk.json beside each atlas")
-    p.add_argument("--landmarks-out", metavar="PATH", help="transferred landmarks (default <OUT stem>.mrk.json, "
-                   "written whenever the atlas, or every atlas, has landmarks)")
-    p.add_argument("--workers", type=int, help="processes for several atlases (default: one per atlas, at "
-                   "most the cores)")
-    p.add_argument("--exclude-labels", metavar="LABELS",
-                   help="comma list of atlas label ids or names the patient never gets, e.g. "
-                   "'mandible,lower teeth' (absent labels are also found automatically)")
+    p.add_argument(
+        "--landmarks",
+        metavar="FILE",
+        help="atlas landmarks (.mrk.json/.fcsv/.csv; one atlas only); default: <atlas stem>.mrk.json beside each atlas",
+    )
+    p.add_argument(
+        "--landmarks-out",
+        metavar="PATH",
+        help="transferred landmarks (default <OUT stem>.mrk.json, "
+        "written whenever the atlas, or every atlas, has landmarks)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        help="processes for several atlases (default: one per atlas, at most the cores)",
+    )
+    p.add_argument(
+        "--exclude-labels",
+        metavar="LABELS",
+        help="comma list of atlas label ids or names the patient never gets, e.g. "
+        "'mandible,lower teeth' (absent labels are also found automatically)",
+    )
     add_threads_option(p)
     p.set_defaults(func=with_threads(_cmd_segment))
+
+
+def _add_output_options(p) -> None:
+    """The optional outputs of ``segment``: per-label STL, label map, DICOM SEG."""
+    p.add_argument(
+        "--per-label-stl",
+        metavar="DIR",
+        help="also write one STL per label present on the result (<id>_<name>.stl; the folder is made if needed)",
+    )
+    p.add_argument(
+        "--labelmap",
+        metavar="MAP",
+        help="scan as PATIENT: write its bone voxels' labels on the "
+        "scan's grid (.seg.nrrd for Slicer, .nii.gz or .nrrd with a .ctbl)",
+    )
+    p.add_argument(
+        "--dicom-seg",
+        metavar="OUT.dcm",
+        help="DICOM series as PATIENT: also write the label map "
+        "as a DICOM Segmentation over the series (one segment per bone; needs highdicom: "
+        "pip install 'atlasseg[dicom]')",
+    )
 
 
 def _start_reading(args):
@@ -72,7 +109,7 @@ def _start_reading(args):
 
     try:
         atlas_paths = expand_atlases(args.atlas)
-    except Exception:  # reported by the checks below, in their order
+    except Exception:  # noqa: BLE001 - reported by the checks below, in their order
         return None, None, None
     pool = ThreadPoolExecutor(2, thread_name_prefix="atlasseg-read")
     atlas = pool.submit(read_mesh, atlas_paths[0], require_labels=True) if len(atlas_paths) == 1 else None
@@ -90,7 +127,7 @@ def _read_with_geometry(path):
     mesh = read_mesh(path)
     try:
         return mesh, SurfaceGeometry.of(mesh.points, mesh.faces)
-    except Exception:  # a bad mesh: the pipeline's input checks report it, in their order
+    except Exception:  # noqa: BLE001 - a bad mesh: the pipeline's input checks report it, in their order
         return mesh, None
 
 
@@ -126,20 +163,32 @@ def _cmd_segment(args) -> int:
     else:
         (patient, scan), geometry = read_patient(args, on_event=printer), None
     result = _run(args, atlases, patient, params, printer, geometry, atlas_paths)
-    report = build_report(result, atlas_path=atlas_paths[0] if len(atlas_paths) == 1 else atlas_paths,
-                          patient_path=args.patient, output=args.output)
+    report = build_report(
+        result,
+        atlas_path=atlas_paths[0] if len(atlas_paths) == 1 else atlas_paths,
+        patient_path=args.patient,
+        output=args.output,
+    )
     _report_extras(report, result, atlases, notes, landmarks_out, scan, args.labelmap, args.dicom_seg)
-    write_outputs(result, args.output, report, args.report,
-                  before_report=lambda: _extra_files(args, atlases[0][1], patient, result, scan, landmarks_out))
+    write_outputs(
+        result,
+        args.output,
+        report,
+        args.report,
+        before_report=lambda: _extra_files(args, atlases[0][1], patient, result, scan, landmarks_out),
+    )
     if args.save_config:
         params.to_json(args.save_config)
     for note in report["warnings"]:
         print(f"atlasseg: warning: {note}", file=sys.stderr)
     _print_summary(result, args.output, landmarks_out, len(atlases))
     if result.rigid.failed:
-        print(f"atlasseg: the rigid fit failed (see the warning above and the report's rigid "
-              f"message): the labels are likely wrong; all outputs were written; exit status "
-              f"{EXIT_VERDICT_FAILED}", file=sys.stderr)
+        print(
+            f"atlasseg: the rigid fit failed (see the warning above and the report's rigid "
+            f"message): the labels are likely wrong; all outputs were written; exit status "
+            f"{EXIT_VERDICT_FAILED}",
+            file=sys.stderr,
+        )
         return EXIT_VERDICT_FAILED
     return 0
 
@@ -157,8 +206,10 @@ def _read_atlases(args, atlas_paths, atlas_read):
         atlas = atlas_read.result()
         return [(atlas_names(atlas_paths)[0], atlas, atlas_anchors(atlas, args.atlas, args.landmarks))], []
     if args.landmarks:
-        raise AtlassegError("--landmarks overrides the landmarks of a single atlas; with several atlases put "
-                            "<atlas stem>.mrk.json beside each")
+        raise AtlassegError(
+            "--landmarks overrides the landmarks of a single atlas; with several atlases put "
+            "<atlas stem>.mrk.json beside each"
+        )
     if args.stages_dir:
         raise AtlassegError("--stages-dir works with one atlas only")
     if args.workers is not None and args.workers < 1:
@@ -182,13 +233,26 @@ def _run(args, atlases, patient, params, printer, geometry, atlas_paths):
     if len(atlases) == 1:
         from atlasseg.core.runs.pipeline import segment
 
-        return segment(atlases[0][1], patient, params, on_event=printer, patient_geometry=geometry,
-                       landmarks=atlases[0][2], groups=atlas_groups(atlases[0][1], args.atlas))
+        return segment(
+            atlases[0][1],
+            patient,
+            params,
+            on_event=printer,
+            patient_geometry=geometry,
+            landmarks=atlases[0][2],
+            groups=atlas_groups(atlases[0][1], args.atlas),
+        )
     from atlasseg.core.runs.fusion import FusionParams, segment_multi
 
     groups = {name: atlas_groups(mesh, path) for (name, mesh, _), path in zip(atlases, atlas_paths)}
-    return segment_multi(atlases, patient, params, FusionParams(workers=args.workers), on_event=printer,
-                         groups=groups)
+    return segment_multi(
+        atlases,
+        patient,
+        params,
+        FusionParams(workers=args.workers),
+        on_event=printer,
+        groups=groups,
+    )
 
 
 def _report_extras(report, result, atlases, notes, landmarks_out, scan, labelmap, dicom_seg=None) -> None:
@@ -200,7 +264,11 @@ def _report_extras(report, result, atlases, notes, landmarks_out, scan, labelmap
     if lm is not None and result.fused:
         report["landmarks"]["file"] = str(landmarks_out)
     elif lm is not None:
-        report["landmarks"] = {"file": str(landmarks_out), **atlases[0][2].to_dict(), **lm.to_dict()}
+        report["landmarks"] = {
+            "file": str(landmarks_out),
+            **atlases[0][2].to_dict(),
+            **lm.to_dict(),
+        }
     report["warnings"] = report["warnings"] + notes + [w for a in atlases if a[2] for w in a[2].warnings]
     if scan is not None:
         report["scan"] = scan_report(*scan, labelmap_path=labelmap)
@@ -229,20 +297,25 @@ def _extra_files(args, atlas, patient, result, scan, landmarks_out) -> None:
 def _print_summary(result, output, landmarks_out, n_atlases: int) -> None:
     lm = result.landmarks
     if lm is not None and result.fused:
-        print(f"wrote {landmarks_out}: {len(lm.landmarks)} landmarks fused, mean spread "
-              f"{float(lm.spread.mean()):.4g}")
+        print(f"wrote {landmarks_out}: {len(lm.landmarks)} landmarks fused, mean spread {float(lm.spread.mean()):.4g}")
     elif lm is not None:
-        print(f"wrote {landmarks_out}: {len(lm.landmarks)} landmarks, mean projection distance "
-              f"{lm.projection_distance.mean():.4g}")
+        print(
+            f"wrote {landmarks_out}: {len(lm.landmarks)} landmarks, mean projection distance "
+            f"{lm.projection_distance.mean():.4g}"
+        )
     head = f"wrote {output}: {result.mesh.n_points} vertices, {len(set(result.mesh.label_counts()) - {0})} labels; "
     if result.fused:
         f = result.fusion
         dropped = f" (dropped: {', '.join(f.dropped)})" if f.dropped else ""
-        print(f"{head}{len(f.used)} of {n_atlases} atlases voted{dropped}, mean agreement "
-              f"{float(result.mesh.point_data['confidence'].mean()):.3f}; total {result.timings['total']:.2f} s")
+        print(
+            f"{head}{len(f.used)} of {n_atlases} atlases voted{dropped}, mean agreement "
+            f"{float(result.mesh.point_data['confidence'].mean()):.3f}; total {result.timings['total']:.2f} s"
+        )
     else:
-        print(f"{head}ICP rms {result.rigid.rms:.4g} scale {result.rigid.scale:.4f}; "
-              f"total {result.timings.get('total', 0):.2f} s")
+        print(
+            f"{head}ICP rms {result.rigid.rms:.4g} scale {result.rigid.scale:.4f}; "
+            f"total {result.timings.get('total', 0):.2f} s"
+        )
 
 
 def check_paths(args, atlas_paths, atlases, landmarks_out) -> None:
@@ -258,10 +331,18 @@ def check_paths(args, atlas_paths, atlases, landmarks_out) -> None:
 
     inputs = inputs_of(*atlas_paths, args.patient, args.landmarks, args.config)
     out = Path(args.output)
-    outputs = [("mesh", out), ("colour table", out.with_suffix(".ctbl")), ("report", args.report),
-               ("landmarks", landmarks_out), ("--save-config", args.save_config)]
+    outputs = [
+        ("mesh", out),
+        ("colour table", out.with_suffix(".ctbl")),
+        ("report", args.report),
+        ("landmarks", landmarks_out),
+        ("--save-config", args.save_config),
+    ]
     if args.labelmap:
-        outputs += [("label map", args.labelmap), ("label map colour table", labelmap_sidecar(args.labelmap))]
+        outputs += [
+            ("label map", args.labelmap),
+            ("label map colour table", labelmap_sidecar(args.labelmap)),
+        ]
     if args.dicom_seg:
         outputs += [("DICOM SEG", Path(args.dicom_seg))]
     if args.stages_dir:
@@ -294,8 +375,9 @@ def check_landmarks_out(path, anchors) -> None:
     from atlasseg.core.io.markups import landmark_format
 
     if anchors is None:
-        raise AtlassegError("--landmarks-out: the atlas has no landmarks (give --landmarks FILE or put "
-                            "<atlas stem>.mrk.json beside it)")
+        raise AtlassegError(
+            "--landmarks-out: the atlas has no landmarks (give --landmarks FILE or put <atlas stem>.mrk.json beside it)"
+        )
     landmark_format(path)
     check_writable(path)
 

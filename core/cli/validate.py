@@ -20,24 +20,44 @@ def add_parser(sub) -> None:
     )
     p.add_argument("atlas", metavar="ATLAS")
     p.add_argument("--cases", type=int, default=6, help="number of synthetic patients (default 6)")
-    p.add_argument("--deform", type=float, default=0.08,
-                   help="deformation amplitude, fraction of the RMS radius (default 0.08)")
+    p.add_argument(
+        "--deform",
+        type=float,
+        default=0.08,
+        help="deformation amplitude, fraction of the RMS radius (default 0.08)",
+    )
     p.add_argument("--noise", type=float, default=0.002, help="noise sigma, fraction of the diagonal")
     p.add_argument("--scale-range", type=float, nargs=2, default=(0.7, 1.4), metavar=("LO", "HI"))
-    p.add_argument("--missing", default="none,mandible,top",
-                   help="comma list of missing-part modes to cycle through: none, mandible, top")
+    p.add_argument(
+        "--missing",
+        default="none,mandible,top",
+        help="comma list of missing-part modes to cycle through: none, mandible, top",
+    )
     p.add_argument("--patient-points", type=int, help="vertices per synthetic patient (default 1.3x atlas)")
     p.add_argument("--params", metavar="grid.json", help="parameter sets: {name: config} or [config, ...]")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", metavar="OUT", help="write every case score as JSON")
     p.add_argument("--save-cases", metavar="DIR", help="write each synthetic patient and its truth")
-    p.add_argument("--atlases", type=int, default=0, metavar="N",
-                   help="also fuse N perturbed copies of ATLAS (other 'individuals') on every case, beside "
-                   "the same copies one by one")
-    p.add_argument("--atlas-deform", type=float, default=0.04, metavar="A",
-                   help="deformation of the perturbed atlases, fraction of the RMS radius (default 0.04)")
-    p.add_argument("--landmarks", metavar="FILE", help="atlas landmarks for the landmark error (default: "
-                   "<atlas stem>.mrk.json beside ATLAS, if any)")
+    p.add_argument(
+        "--atlases",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also fuse N perturbed copies of ATLAS (other 'individuals') on every case, beside "
+        "the same copies one by one",
+    )
+    p.add_argument(
+        "--atlas-deform",
+        type=float,
+        default=0.04,
+        metavar="A",
+        help="deformation of the perturbed atlases, fraction of the RMS radius (default 0.04)",
+    )
+    p.add_argument(
+        "--landmarks",
+        metavar="FILE",
+        help="atlas landmarks for the landmark error (default: <atlas stem>.mrk.json beside ATLAS, if any)",
+    )
     add_threads_option(p)
     p.set_defaults(func=with_threads(_cmd_validate))
 
@@ -60,8 +80,15 @@ def _cmd_validate(args) -> int:
     grid = load_param_grid(args.params)
     if args.atlases < 0 or args.atlases == 1:
         raise AtlassegError("--atlases must be 0 (off) or at least 2")
-    specs = default_specs(args.cases, deform=args.deform, noise=args.noise, scale_range=(lo, hi),
-                          missing=missing, patient_points=args.patient_points, seed=args.seed)
+    specs = default_specs(
+        args.cases,
+        deform=args.deform,
+        noise=args.noise,
+        scale_range=(lo, hi),
+        missing=missing,
+        patient_points=args.patient_points,
+        seed=args.seed,
+    )
     _check_paths(args, specs)
     atlas = read_mesh(args.atlas, require_labels=True)
     from atlasseg.core.landmarks import atlas_anchors
@@ -80,15 +107,18 @@ def _cmd_validate(args) -> int:
     printer = ProgressPrinter()
     from atlasseg.core.labels.groups import atlas_groups
 
-    for item in iter_validate(atlas, specs, grid, anchors=anchors, atlases=others,
-                              groups=atlas_groups(atlas, args.atlas)):
+    for item in iter_validate(
+        atlas, specs, grid, anchors=anchors, atlases=others, groups=atlas_groups(atlas, args.atlas)
+    ):
         if isinstance(item, CaseScore):
             scores.append(item)
             lm = item.extra.get("landmark_error")
-            print(f"  {item.params_name}: {item.case}: accuracy {item.accuracy:.4f} "
-                  f"(ideal {item.ideal_accuracy:.4f}, rigid {item.rigid_accuracy:.4f}) {item.seconds:.1f} s"
-                  + (f", landmark error {lm:.4g}" if lm is not None else ""),
-                  file=sys.stderr)
+            print(
+                f"  {item.params_name}: {item.case}: accuracy {item.accuracy:.4f} "
+                f"(ideal {item.ideal_accuracy:.4f}, rigid {item.rigid_accuracy:.4f}) {item.seconds:.1f} s"
+                + (f", landmark error {lm:.4g}" if lm is not None else ""),
+                file=sys.stderr,
+            )
         else:
             printer(item)
     print(summarise(scores))

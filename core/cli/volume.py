@@ -14,21 +14,46 @@ from atlasseg.core.cli.common import ProgressPrinter
 def add_scan_options(p) -> None:
     """--threshold, --series, --downsample, --smooth, --surface-points (a scan as patient)."""
     g = p.add_argument_group("scans (PATIENT is a DICOM folder or a .nii/.nii.gz/.nrrd/.nhdr/.mha/.mhd file)")
-    g.add_argument("--threshold", type=float, metavar="T",
-                   help="bone threshold in the scan's units (default: 300 for CT in HU, Otsu otherwise)")
+    g.add_argument(
+        "--threshold",
+        type=float,
+        metavar="T",
+        help="bone threshold in the scan's units (default: 300 for CT in HU, Otsu otherwise)",
+    )
     g.add_argument("--series", metavar="UID", help="DICOM series to read when a folder holds several")
-    g.add_argument("--allow-gaps", action="store_true",
-                   help="DICOM: interpolate across more than two missing slices in a row (refused otherwise)")
-    g.add_argument("--downsample", type=int, default=1, metavar="F",
-                   help="average F x F x F voxel blocks after reading (large scans)")
-    g.add_argument("--smooth", type=int, default=0, metavar="N",
-                   help="windowed-sinc smoothing iterations of the bone surface (default 0)")
-    g.add_argument("--surface-points", type=int, metavar="N",
-                   help="decimate the bone surface to about N vertices (default 150000; 0 = never)")
+    g.add_argument(
+        "--allow-gaps",
+        action="store_true",
+        help="DICOM: interpolate across more than two missing slices in a row (refused otherwise)",
+    )
+    g.add_argument(
+        "--downsample",
+        type=int,
+        default=1,
+        metavar="F",
+        help="average F x F x F voxel blocks after reading (large scans)",
+    )
+    g.add_argument(
+        "--smooth",
+        type=int,
+        default=0,
+        metavar="N",
+        help="windowed-sinc smoothing iterations of the bone surface (default 0)",
+    )
+    g.add_argument(
+        "--surface-points",
+        type=int,
+        metavar="N",
+        help="decimate the bone surface to about N vertices (default 150000; 0 = never)",
+    )
 
 
 #: the bounds of the scan options, checked before any work: (low, high), inclusive
-SCAN_OPTION_RANGES = {"--downsample": (1, 32), "--smooth": (0, 1000), "--surface-points": (0, 20_000_000)}
+SCAN_OPTION_RANGES = {
+    "--downsample": (1, 32),
+    "--smooth": (0, 1000),
+    "--surface-points": (0, 20_000_000),
+}
 #: the fewest vertices a decimated bone surface may be asked for (0 = never decimate)
 MIN_SURFACE_POINTS = 1000
 
@@ -38,8 +63,11 @@ def check_scan_options(args) -> None:
     one line naming the option."""
     from atlasseg.core.fields import check_number
 
-    values = {"--downsample": getattr(args, "downsample", 1), "--smooth": getattr(args, "smooth", 0),
-              "--surface-points": getattr(args, "surface_points", None)}
+    values = {
+        "--downsample": getattr(args, "downsample", 1),
+        "--smooth": getattr(args, "smooth", 0),
+        "--surface-points": getattr(args, "surface_points", None),
+    }
     for option, value in values.items():
         if value is not None:
             check_number(value, option, *SCAN_OPTION_RANGES[option], integer=True)
@@ -54,9 +82,11 @@ def surface_params_from_args(args):
     from atlasseg.core.volumes.surface import TARGET_POINTS, SurfaceParams
 
     points = getattr(args, "surface_points", None)
-    return SurfaceParams(threshold=getattr(args, "threshold", None),
-                         smooth_iterations=int(getattr(args, "smooth", 0) or 0),
-                         target_points=TARGET_POINTS if points is None else int(points))
+    return SurfaceParams(
+        threshold=getattr(args, "threshold", None),
+        smooth_iterations=int(getattr(args, "smooth", 0) or 0),
+        target_points=TARGET_POINTS if points is None else int(points),
+    )
 
 
 # ---------------------------------------------------------------------------------------
@@ -106,7 +136,7 @@ def cmd_volume_info(args) -> int:
         if len(found) > 1 and series is None:
             try:
                 choose_series(found, path)
-            except Exception:  # several of the same size: list them and stop
+            except Exception:  # noqa: BLE001 - several of the same size: list them and stop
                 return _print_series(args, listing, "several series of the same size: choose one with --series UID")
     vol = read_volume(path, series=series, allow_gaps=bool(getattr(args, "allow_gaps", False)))
     info = volume_summary(vol)
@@ -122,11 +152,16 @@ def cmd_volume_info(args) -> int:
     print("  size        " + " x ".join(str(v) for v in info["size"]) + f" voxels ({info['dtype']})")
     print("  spacing     " + " x ".join(f"{v:.6g}" for v in info["spacing"]) + " mm")
     print("  origin      (" + ", ".join(f"{v:.6g}" for v in info["origin"]) + ") mm, LPS")
-    print("  direction   " + "  ".join("(" + ", ".join(f"{v:.6g}" for v in col) + ")"
-                                       for col in vol.direction.T) + "  (i, j, k axes)")
+    print(
+        "  direction   "
+        + "  ".join("(" + ", ".join(f"{v:.6g}" for v in col) + ")" for col in vol.direction.T)
+        + "  (i, j, k axes)"
+    )
     print(f"  values      {info['value_range'][0]:g} to {info['value_range'][1]:g}")
-    print(f"  units       {'HU (Hounsfield)' if vol.units == 'HU' else 'raw (not HU)'}"
-          + (f", modality {vol.modality}" if vol.modality else ""))
+    print(
+        f"  units       {'HU (Hounsfield)' if vol.units == 'HU' else 'raw (not HU)'}"
+        + (f", modality {vol.modality}" if vol.modality else "")
+    )
     print(f"  threshold   {info['suggested_threshold']:g}{unit} suggested for bone ({info['threshold_method']})")
     if vol.geometry is not None:
         print(f"  slices      {vol.geometry.describe()}")
@@ -134,8 +169,14 @@ def cmd_volume_info(args) -> int:
 
 
 def _series_entry(s) -> dict:
-    entry = {"uid": s.uid, "size": list(s.size), "modality": s.modality, "description": s.description,
-             "excluded": s.excluded, "problem": s.problem}
+    entry = {
+        "uid": s.uid,
+        "size": list(s.size),
+        "modality": s.modality,
+        "description": s.description,
+        "excluded": s.excluded,
+        "problem": s.problem,
+    }
     if s.geometry is not None:
         entry["geometry"] = s.geometry.as_dict()
         entry["geometry_text"] = s.geometry.describe()
@@ -149,8 +190,7 @@ def _print_series(args, listing, note) -> int:
     print(f"{args.file}: {len(listing)} DICOM series")
     for s in listing:
         print(f"  {s['uid']}  {' x '.join(map(str, s['size']))}  {s['modality'] or '-'}  {s['description']}")
-        why = (f"not the scan: {s['excluded']}" if s.get("excluded") else s.get("problem")
-               or s.get("geometry_text"))
+        why = f"not the scan: {s['excluded']}" if s.get("excluded") else s.get("problem") or s.get("geometry_text")
         if why:
             print(f"      {why}")
     if note:
@@ -173,8 +213,13 @@ def add_parser(sub) -> None:
     p.add_argument("labelmap", metavar="MAP", help=".seg.nrrd, or a label volume (.nii.gz, .nrrd, ...)")
     p.add_argument("--names", metavar="CTBL", help="Slicer colour table naming the label ids")
     p.add_argument("-o", "--output", required=True, metavar="ATLAS", help="atlas mesh (.vtp/.vtk/.ply)")
-    p.add_argument("--target-points", type=int, default=60_000, metavar="N",
-                   help="decimate to about N vertices (default 60000)")
+    p.add_argument(
+        "--target-points",
+        type=int,
+        default=60_000,
+        metavar="N",
+        help="decimate to about N vertices (default 60000)",
+    )
     p.add_argument("--smooth", type=int, default=20, metavar="N", help="smoothing iterations (default 20)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=_cmd_atlas_from_labelmap)
@@ -188,13 +233,23 @@ def _cmd_atlas_from_labelmap(args) -> int:
     from atlasseg.core.volumes.reading import read_labelmap
 
     check_number(args.smooth, "--smooth", *SCAN_OPTION_RANGES["--smooth"], integer=True)
-    check_number(args.target_points, "--target-points", MIN_SURFACE_POINTS, SCAN_OPTION_RANGES["--surface-points"][1],
-                 integer=True)
+    check_number(
+        args.target_points,
+        "--target-points",
+        MIN_SURFACE_POINTS,
+        SCAN_OPTION_RANGES["--surface-points"][1],
+        integer=True,
+    )
     check_labelled_output(args.output)
     vol, table = read_labelmap(args.labelmap, names=args.names)
     printer = ProgressPrinter(enabled=not args.quiet)
-    mesh = atlas_from_labelmap(vol, table, on_event=printer, target_points=args.target_points,
-                               smooth_iterations=args.smooth)
+    mesh = atlas_from_labelmap(
+        vol,
+        table,
+        on_event=printer,
+        target_points=args.target_points,
+        smooth_iterations=args.smooth,
+    )
     printer.close()
     write_mesh(mesh, args.output, color_table=True)
     print(f"wrote {args.output}: {mesh.n_points} vertices, {len(mesh.table)} labels (LPS mm)")
@@ -211,21 +266,29 @@ def check_scan_args(args) -> None:
 
     check_scan_options(args)
     if not is_volume_path(args.patient):
-        given = [opt for opt, value in (("--threshold", getattr(args, "threshold", None)),
-                                        ("--series", getattr(args, "series", None)),
-                                        ("--allow-gaps", getattr(args, "allow_gaps", None) or None),
-                                        ("--surface-points", getattr(args, "surface_points", None)))
-                 if value is not None]
+        given = [
+            opt
+            for opt, value in (
+                ("--threshold", getattr(args, "threshold", None)),
+                ("--series", getattr(args, "series", None)),
+                ("--allow-gaps", getattr(args, "allow_gaps", None) or None),
+                ("--surface-points", getattr(args, "surface_points", None)),
+            )
+            if value is not None
+        ]
         given += ["--downsample"] if (getattr(args, "downsample", 1) or 1) != 1 else []
         given += ["--smooth"] if getattr(args, "smooth", 0) else []
         if given:
-            raise AtlassegError(f"{', '.join(given)}: for a scan as PATIENT (a DICOM folder or a volume "
-                                f"file), not the mesh {args.patient}")
+            raise AtlassegError(
+                f"{', '.join(given)}: for a scan as PATIENT (a DICOM folder or a volume "
+                f"file), not the mesh {args.patient}"
+            )
     labelmap = getattr(args, "labelmap", None)
     if labelmap is not None:
         if not is_volume_path(args.patient):
-            raise AtlassegError(f"--labelmap needs a scan as PATIENT (a DICOM folder or a volume file), "
-                                f"not {args.patient}")
+            raise AtlassegError(
+                f"--labelmap needs a scan as PATIENT (a DICOM folder or a volume file), not {args.patient}"
+            )
         check_labelmap_output(labelmap)
 
 
@@ -237,8 +300,12 @@ def read_patient(args, on_event=None):
 
     if not is_volume_path(args.patient):
         return read_mesh(args.patient), None
-    volume, surface = read_scan_surface(args.patient, series=getattr(args, "series", None),
-                                        downsample=getattr(args, "downsample", 1) or 1,
-                                        allow_gaps=bool(getattr(args, "allow_gaps", False)),
-                                        params=surface_params_from_args(args), on_event=on_event)
+    volume, surface = read_scan_surface(
+        args.patient,
+        series=getattr(args, "series", None),
+        downsample=getattr(args, "downsample", 1) or 1,
+        allow_gaps=bool(getattr(args, "allow_gaps", False)),
+        params=surface_params_from_args(args),
+        on_event=on_event,
+    )
     return surface.mesh, (volume, surface)

@@ -62,9 +62,7 @@ def check_writable(path: str | os.PathLike) -> Path:
     try:
         fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=parent)
     except OSError as exc:
-        raise MeshWriteError(
-            f"cannot write {path}: cannot create files in {parent} ({exc.strerror or exc})"
-        ) from None
+        raise MeshWriteError(f"cannot write {path}: cannot create files in {parent} ({exc.strerror or exc})") from None
     os.close(fd)
     with contextlib.suppress(OSError):
         os.unlink(probe)
@@ -150,9 +148,7 @@ def _fsync_path(path: Path, *, directory: bool = False) -> None:
 
 
 @contextlib.contextmanager
-def atomic_write(
-    path: str | os.PathLike, *, check: Callable[[Path], None] | None = None
-) -> Iterator[Path]:
+def atomic_write(path: str | os.PathLike, *, check: Callable[[Path], None] | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it over ``path`` on success.
 
     The temporary name keeps the suffix, so extension-driven writers work. Before the rename
@@ -163,9 +159,7 @@ def atomic_write(
     """
     path = check_writable(path)
     _clean_once(path.parent)
-    fd, tmp = tempfile.mkstemp(
-        prefix=f".{path.name}.{os.getpid()}-", suffix=f".tmp{path.suffix}", dir=path.parent
-    )
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}-", suffix=f".tmp{path.suffix}", dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -215,9 +209,7 @@ def _write_all(tmp: Path, data: bytes) -> None:
         raise MeshWriteError(f"wrote only {size} of {len(data)} bytes")
 
 
-def write_bytes_atomic(
-    path: str | os.PathLike, data: bytes, *, check: Callable[[Path], None] | None = None
-) -> None:
+def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, check: Callable[[Path], None] | None = None) -> None:
     """Write ``data`` to ``path`` atomically: every byte, synced, its size checked, then
     ``check(tmp)`` (see :func:`atomic_write`) before the rename."""
     try:
@@ -230,8 +222,6 @@ def write_bytes_atomic(
         raise MeshWriteError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
-def write_text_atomic(
-    path: str | os.PathLike, text: str, *, check: Callable[[Path], None] | None = None
-) -> None:
+def write_text_atomic(path: str | os.PathLike, text: str, *, check: Callable[[Path], None] | None = None) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically, as :func:`write_bytes_atomic`."""
     write_bytes_atomic(path, text.encode("utf-8"), check=check)

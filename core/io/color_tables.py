@@ -51,9 +51,7 @@ def read_color_table(path: str | os.PathLike) -> LabelTable:
                 rgb = tuple(int(t) for t in tok[-3:])
                 name = " ".join(tok[1:-3])
         except ValueError:
-            raise MeshReadError(
-                f"{path}:{lineno}: expected 'id name R G B A', got {line[:80]!r}"
-            ) from None
+            raise MeshReadError(f"{path}:{lineno}: expected 'id name R G B A', got {line[:80]!r}") from None
         if label_id == 0:
             continue
         check_name(name, f"{path}:{lineno}: label {label_id}", error=MeshReadError)

@@ -99,11 +99,7 @@ class LandmarkSet:
     status: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        pts = (
-            np.asarray(self.points, dtype=np.float64).reshape(-1, 3)
-            if np.size(self.points)
-            else np.zeros((0, 3))
-        )
+        pts = np.asarray(self.points, dtype=np.float64).reshape(-1, 3) if np.size(self.points) else np.zeros((0, 3))
         k = len(pts)
         object.__setattr__(self, "points", pts)
         object.__setattr__(self, "labels", tuple(str(s) for s in self.labels))
@@ -115,28 +111,18 @@ class LandmarkSet:
         )
         cs = str(self.coordinate_system).upper()
         if cs not in COORDINATE_SYSTEMS:
-            raise LandmarkError(
-                f"unknown coordinate system {self.coordinate_system!r}; use LPS or RAS"
-            )
+            raise LandmarkError(f"unknown coordinate system {self.coordinate_system!r}; use LPS or RAS")
         object.__setattr__(self, "coordinate_system", cs)
-        object.__setattr__(
-            self, "status", tuple(str(s) for s in self.status) if self.status else ("defined",) * k
-        )
+        object.__setattr__(self, "status", tuple(str(s) for s in self.status) if self.status else ("defined",) * k)
         bad = [s for s in self.status if s not in POSITION_STATUSES]
         if bad:
-            raise LandmarkError(
-                f"unknown positionStatus {bad[0]!r}; use one of {', '.join(POSITION_STATUSES)}"
-            )
+            raise LandmarkError(f"unknown positionStatus {bad[0]!r}; use one of {', '.join(POSITION_STATUSES)}")
         for name in ("labels", "ids", "descriptions", "status"):
             if len(getattr(self, name)) != k:
-                raise LandmarkError(
-                    f"landmark {name}: {len(getattr(self, name))} values for {k} points"
-                )
+                raise LandmarkError(f"landmark {name}: {len(getattr(self, name))} values for {k} points")
         if not np.isfinite(pts).all():
             bad = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
-            raise LandmarkError(
-                f"landmark {self.labels[bad]!r} (index {bad}) has NaN or infinite coordinates"
-            )
+            raise LandmarkError(f"landmark {self.labels[bad]!r} (index {bad}) has NaN or infinite coordinates")
 
     def __len__(self) -> int:
         return len(self.points)
@@ -146,15 +132,11 @@ class LandmarkSet:
 
     def with_points(self, points: np.ndarray) -> LandmarkSet:
         """The same names (and statuses) in the same order at new positions (k, 3)."""
-        return LandmarkSet(
-            points, self.labels, self.ids, self.descriptions, self.coordinate_system, self.status
-        )
+        return LandmarkSet(points, self.labels, self.ids, self.descriptions, self.coordinate_system, self.status)
 
     def with_status(self, status) -> LandmarkSet:
         """The same points with new position statuses (k str)."""
-        return LandmarkSet(
-            self.points, self.labels, self.ids, self.descriptions, self.coordinate_system, status
-        )
+        return LandmarkSet(self.points, self.labels, self.ids, self.descriptions, self.coordinate_system, status)
 
     @property
     def defined(self) -> np.ndarray:
@@ -246,28 +228,17 @@ def _read_mrk_json(path: Path) -> LandmarkSet:
     except RecursionError:
         raise LandmarkError(f"{path}: not a markups file (JSON nested too deeply)") from None
     schema = data.get("@schema", "") if isinstance(data, dict) else ""
-    if (
-        not isinstance(data, dict)
-        or "markups-schema" not in str(schema)
-        or not isinstance(data.get("markups"), list)
-    ):
+    if not isinstance(data, dict) or "markups-schema" not in str(schema) or not isinstance(data.get("markups"), list):
         raise LandmarkError(
-            f"{path}: unknown schema; expected a Slicer markups file "
-            "(@schema markups-schema-v1, a 'markups' list)"
+            f"{path}: unknown schema; expected a Slicer markups file (@schema markups-schema-v1, a 'markups' list)"
         )
-    found = [
-        m
-        for m in data["markups"]
-        if isinstance(m, dict) and isinstance(m.get("controlPoints"), list)
-    ]
+    found = [m for m in data["markups"] if isinstance(m, dict) and isinstance(m.get("controlPoints"), list)]
     if not found:
         raise LandmarkError(f"{path}: no landmarks in the file (no markup with controlPoints)")
     markup = found[0]
     system = str(markup.get("coordinateSystem", "LPS")).upper()
     if system not in COORDINATE_SYSTEMS:
-        raise LandmarkError(
-            f"{path}: unknown coordinateSystem {markup.get('coordinateSystem')!r}; use LPS or RAS"
-        )
+        raise LandmarkError(f"{path}: unknown coordinateSystem {markup.get('coordinateSystem')!r}; use LPS or RAS")
     units = markup.get("coordinateUnits", "mm")
     if units not in ("mm", None):
         raise LandmarkError(f"{path}: coordinateUnits {units!r} is not supported (mm only)")
@@ -294,10 +265,7 @@ def _has_xyz(value) -> bool:
     return (
         isinstance(value, list)
         and len(value) == 3
-        and all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-            for v in value
-        )
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
     )
 
 
@@ -331,9 +299,7 @@ def _read_fcsv(path: Path) -> LandmarkSet:
         if line.strip():
             body.append(line)
     if version is None or not version.startswith("4."):
-        raise LandmarkError(
-            f"{path}: unknown schema; expected '# Markups fiducial file version = 4.x'"
-        )
+        raise LandmarkError(f"{path}: unknown schema; expected '# Markups fiducial file version = 4.x'")
     missing = [c for c in ("x", "y", "z") if c not in columns]
     if missing:
         raise LandmarkError(f"{path}: the columns line lacks {', '.join(missing)}")
@@ -343,9 +309,7 @@ def _read_fcsv(path: Path) -> LandmarkSet:
         if len(row) < len(columns):
             row = row + [""] * (len(columns) - len(row))
         label = row[col["label"]] if "label" in col else str(lineno)
-        pts.append(
-            _finite_xyz([row[col["x"]], row[col["y"]], row[col["z"]]], path, f"landmark {label!r}")
-        )
+        pts.append(_finite_xyz([row[col["x"]], row[col["y"]], row[col["z"]]], path, f"landmark {label!r}"))
         labels.append(label)
         ids.append(row[col["id"]] if "id" in col else "")
         descs.append(row[col["desc"]] if "desc" in col else "")
@@ -364,9 +328,7 @@ def _read_csv(path: Path) -> LandmarkSet:
     pts, labels = [], []
     for i, row in enumerate(rows, start=1):
         if len(row) != 4:
-            raise LandmarkError(
-                f"{path}: row {i}: expected label,x,y,z (4 columns), got {len(row)}"
-            )
+            raise LandmarkError(f"{path}: row {i}: expected label,x,y,z (4 columns), got {len(row)}")
         pts.append(_finite_xyz(row[1:], path, f"row {i} ({row[0].strip()!r})"))
         labels.append(row[0].strip())
     return _finish(path, pts, labels, (), (), "LPS")
@@ -388,11 +350,7 @@ def read_landmarks(path: str | os.PathLike) -> LandmarkSet:
 def landmark_sidecar(mesh_path: str | os.PathLike) -> Path | None:
     """``<mesh stem>.mrk.json`` beside a mesh file, if it exists."""
     p = Path(mesh_path)
-    side = (
-        p.with_name(p.name[: -len(p.suffix)] + ".mrk.json")
-        if p.suffix
-        else p.with_name(p.name + ".mrk.json")
-    )
+    side = p.with_name(p.name[: -len(p.suffix)] + ".mrk.json") if p.suffix else p.with_name(p.name + ".mrk.json")
     return side if side.is_file() else None
 
 
@@ -483,9 +441,7 @@ def csv_text(landmarks: LandmarkSet) -> str:
     return out.getvalue()
 
 
-def write_landmarks(
-    landmarks: LandmarkSet, path: str | os.PathLike, *, system: str | None = None
-) -> Path:
+def write_landmarks(landmarks: LandmarkSet, path: str | os.PathLike, *, system: str | None = None) -> Path:
     """Write ``landmarks`` atomically in the format named by ``path``'s extension.
 
     Parameters
@@ -505,9 +461,7 @@ def write_landmarks(
     if fmt != ".mrk.json":
         landmarks = landmarks.only_defined()  # no position status in these formats
         if len(landmarks) == 0:
-            raise LandmarkError(
-                f"cannot write {path}: no defined landmarks ({fmt} has no 'missing' status)"
-            )
+            raise LandmarkError(f"cannot write {path}: no defined landmarks ({fmt} has no 'missing' status)")
     text = {
         ".mrk.json": lambda: mrk_json_text(landmarks, system),
         ".fcsv": lambda: fcsv_text(landmarks, system),

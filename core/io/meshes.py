@@ -55,8 +55,7 @@ def read_mesh(path: str | os.PathLike, *, require_labels: bool = False) -> Label
     suffix = path.suffix.lower()
     if suffix not in READ_FORMATS:
         raise MeshReadError(
-            f"{path}: unknown mesh format {suffix or '(no extension)'!r}; "
-            f"supported: {', '.join(READ_FORMATS)}"
+            f"{path}: unknown mesh format {suffix or '(no extension)'!r}; supported: {', '.join(READ_FORMATS)}"
         )
     check_readable(path)
     reader = {
@@ -78,9 +77,7 @@ def read_mesh(path: str | os.PathLike, *, require_labels: bool = False) -> Label
     except OSError as exc:
         raise MeshReadError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except (ValueError, LookupError, TypeError, OverflowError, UnicodeDecodeError, EOFError) as exc:
-        raise MeshReadError(
-            f"{path}: corrupt or unreadable {suffix[1:].upper()} file ({exc})"
-        ) from None
+        raise MeshReadError(f"{path}: corrupt or unreadable {suffix[1:].upper()} file ({exc})") from None
     _check_coordinates(points, path)
     if table is None:
         sidecar = color_table_sidecar(path)
@@ -90,9 +87,7 @@ def read_mesh(path: str | os.PathLike, *, require_labels: bool = False) -> Label
             if sidecar is None or sidecar.suffix.lower() == ".ctbl":
                 raise
             # a .txt beside the mesh may be any note (README, licence): not a colour table
-            warnings.warn(
-                f"ignored {sidecar}: not a colour table ({exc})", UserWarning, stacklevel=2
-            )
+            warnings.warn(f"ignored {sidecar}: not a colour table ({exc})", UserWarning, stacklevel=2)
             table = LabelTable()
     has_labels = labels is not None
     if require_labels and not has_labels:
@@ -134,9 +129,7 @@ def _check_coordinates(points, path: Path) -> None:
         )
 
 
-def write_mesh(
-    mesh: LabelledMesh, path: str | os.PathLike, *, color_table: bool | None = None
-) -> Path:
+def write_mesh(mesh: LabelledMesh, path: str | os.PathLike, *, color_table: bool | None = None) -> Path:
     """Write ``mesh`` atomically; the format comes from the extension.
 
     Parameters
@@ -167,13 +160,9 @@ def write_mesh(
         if suffix in (".vtp", ".vtk"):
             write_vtk(mesh, path)
         elif suffix == ".ply":
-            write_bytes_atomic(
-                path, ply_bytes(mesh), check=lambda tmp: check_ply_written(tmp, mesh)
-            )
+            write_bytes_atomic(path, ply_bytes(mesh), check=lambda tmp: check_ply_written(tmp, mesh))
         elif suffix == ".stl":
-            write_bytes_atomic(
-                path, stl_bytes(mesh), check=lambda tmp: check_stl_written(tmp, mesh)
-            )
+            write_bytes_atomic(path, stl_bytes(mesh), check=lambda tmp: check_stl_written(tmp, mesh))
         else:
             write_text_atomic(path, off_text(mesh), check=lambda tmp: check_off_written(tmp, mesh))
     except OSError as exc:

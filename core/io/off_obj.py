@@ -37,9 +37,7 @@ def read_off(path: Path):
             raise MeshReadError(f"{path}: truncated OFF file")
         polys.append([int(t) for t in ln[1 : k + 1]])
     if nf == 0:
-        raise MeshValidationError(
-            f"{path}: OFF has no faces (a point cloud?); a triangle surface is needed"
-        )
+        raise MeshValidationError(f"{path}: OFF has no faces (a point cloud?); a triangle surface is needed")
     return points, triangulate_polys(polys), None, None, {}
 
 
@@ -70,9 +68,7 @@ def read_obj(path: Path):
         raise MeshReadError(f"{path}: OBJ has no vertices (corrupt or not an OBJ file)")
     points = np.array(verts, dtype=np.float64)
     if not polys:
-        raise MeshValidationError(
-            f"{path}: OBJ has no faces (a point cloud?); a triangle surface is needed"
-        )
+        raise MeshValidationError(f"{path}: OBJ has no faces (a point cloud?); a triangle surface is needed")
     return points, triangulate_polys(polys), None, None, {}
 
 

@@ -103,8 +103,7 @@ def _parse_header(path: Path, data: bytes) -> _Header:
             count = int(tok[2])
             if count < 0 or count > len(data):  # every vertex and face takes a byte at least
                 raise MeshReadError(
-                    f"{path}: PLY header declares {count} {tok[1]} elements "
-                    f"in a file of {len(data)} bytes"
+                    f"{path}: PLY header declares {count} {tok[1]} elements in a file of {len(data)} bytes"
                 )
             elements.append((tok[1], count, []))
         elif tok[0] == "property":
@@ -147,9 +146,7 @@ def _read_ascii_body(path: Path, header: _Header) -> dict[str, dict]:
                 else:
                     cols[name].append(float(tokens[pos]))
                     pos += 1
-        values[el.name] = {
-            k: (v if isinstance(v[0] if v else 0, list) else np.array(v)) for k, v in cols.items()
-        }
+        values[el.name] = {k: (v if isinstance(v[0] if v else 0, list) else np.array(v)) for k, v in cols.items()}
     return values
 
 
@@ -235,15 +232,11 @@ def _mesh_arrays(path: Path, values: dict[str, dict], comments: list[str]):
         if key in face_el:
             polys = face_el[key]
     if polys is None:
-        raise MeshValidationError(
-            f"{path}: PLY has no faces (a point cloud?); a triangle surface is needed"
-        )
+        raise MeshValidationError(f"{path}: PLY has no faces (a point cloud?); a triangle surface is needed")
     faces = triangulate_polys(polys)
     # no cast here: LabelledMesh rejects non-integral values (an ASCII "1.5")
     labels = np.asarray(vert["label"]) if "label" in vert else None
-    pdata = {
-        k: np.asarray(vert[k], dtype=np.float32) for k in ("confidence", "distance") if k in vert
-    }
+    pdata = {k: np.asarray(vert[k], dtype=np.float32) for k in ("confidence", "distance") if k in vert}
     return (
         points,
         faces,
@@ -275,13 +268,9 @@ def _table_from_comments(comments: list[str], path: Path) -> LabelTable | None:
         if m is None:
             continue
         label_id = int(m.group(1))
-        name = check_name(
-            m.group(5), f"{path}: header comment of label {label_id}", error=MeshReadError
-        )
+        name = check_name(m.group(5), f"{path}: header comment of label {label_id}", error=MeshReadError)
         try:
-            labels.append(
-                Label(label_id, " ".join(name.split()), tuple(int(m.group(k)) for k in (2, 3, 4)))
-            )
+            labels.append(Label(label_id, " ".join(name.split()), tuple(int(m.group(k)) for k in (2, 3, 4))))
         except MeshValidationError:
             continue
     try:
@@ -352,8 +341,7 @@ def check_ply_written(tmp: Path, mesh: LabelledMesh) -> None:
     counts = {k: int(v) for k, v in re.findall(r"^element (\w+) (\d+)$", text, re.M)}
     if counts.get("vertex") != mesh.n_points or counts.get("face") != mesh.n_faces:
         raise MeshWriteError(
-            f"the written PLY declares {counts} instead of {mesh.n_points} "
-            f"vertices and {mesh.n_faces} faces"
+            f"the written PLY declares {counts} instead of {mesh.n_points} vertices and {mesh.n_faces} faces"
         )
     vertex_props = re.findall(r"^property (\w+) \w+$", text.split("element face")[0], re.M)
     record = sum(np.dtype(_PLY_TYPES[t]).itemsize for t in vertex_props)

@@ -23,7 +23,6 @@ def triangulate_polys(polys) -> np.ndarray:
             tris.append((poly[0], poly[i], poly[i + 1]))
     if not tris:
         raise MeshValidationError(
-            "mesh has no faces with three or more corners (a point cloud?); a triangle "
-            "surface is needed"
+            "mesh has no faces with three or more corners (a point cloud?); a triangle surface is needed"
         )
     return np.array(tris, dtype=np.int64)

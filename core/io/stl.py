@@ -66,9 +66,7 @@ def merge_corners(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     corners = np.ascontiguousarray(corners, dtype=np.float64) + 0.0  # -0.0 == 0.0
     bits = corners.view(np.uint64)
     with np.errstate(over="ignore"):
-        h = (bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (
-            bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)
-        )
+        h = (bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F))
         h ^= bits[:, 2] * np.uint64(0x165667B19E3779F9)
         h ^= h >> np.uint64(29)
     order = np.argsort(h, kind="stable")  # stable: equal rows keep their file order

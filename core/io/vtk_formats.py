@@ -73,9 +73,7 @@ class VTKMessages:
             head = lines[0]
             body = " ".join(ln for ln in lines[1:] if not ln.startswith("In ")) or head
             body = re.sub(r"^(vtk\w+) \(0x[0-9a-f]+\): ", r"\1: ", body)
-            if head.upper().startswith("ERROR") or re.search(
-                r"error|premature|truncat|unexpected", body, re.I
-            ):
+            if head.upper().startswith("ERROR") or re.search(r"error|premature|truncat|unexpected", body, re.I):
                 self.errors.append(body)
             else:
                 self.warnings.append(body)
@@ -132,9 +130,7 @@ _LEGACY_COUNT = re.compile(
 )
 
 
-def _check_declared_counts(
-    path: Path, text: bytes, size: int, pattern: re.Pattern, ratio: int
-) -> None:
+def _check_declared_counts(path: Path, text: bytes, size: int, pattern: re.Pattern, ratio: int) -> None:
     """Refuse a header count that the file's ``size`` bytes cannot hold (VTK would try to
     allocate it first: ``std::bad_alloc`` aborts the process). Every declared value needs
     at least a byte, or 1/``ratio`` of one when compressed."""
@@ -175,9 +171,7 @@ def _read_dataset(path: Path, *, warn: bool = True):
             raise MeshReadError(f"{path}: not a VTP (XML) file")
         data = path.read_bytes()
         cut = data.find(b"<AppendedData")
-        _check_declared_counts(
-            path, data if cut < 0 else data[:cut], len(data), _VTP_COUNT, _VTP_RATIO
-        )
+        _check_declared_counts(path, data if cut < 0 else data[:cut], len(data), _VTP_COUNT, _VTP_RATIO)
         check_vtp_strings(path, data)  # before VTK trusts their counts
         from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
 
@@ -224,17 +218,10 @@ def read_vtk_file(path: Path):
 
     output = _read_dataset(path)
     suffix = path.suffix.lower()
-    if (
-        not isinstance(output, (vtkPolyData, vtkUnstructuredGrid))
-        or output.GetNumberOfPoints() == 0
-    ):
+    if not isinstance(output, (vtkPolyData, vtkUnstructuredGrid)) or output.GetNumberOfPoints() == 0:
         if getattr(output, "GetNumberOfPoints", lambda: 0)() == 0:
-            raise MeshReadError(
-                f"{path}: file holds no points (corrupt or empty {suffix[1:].upper()})"
-            )
-        raise MeshValidationError(
-            f"{path}: holds a {output.GetClassName()}, not a triangle surface (PolyData)"
-        )
+            raise MeshReadError(f"{path}: file holds no points (corrupt or empty {suffix[1:].upper()})")
+        raise MeshValidationError(f"{path}: holds a {output.GetClassName()}, not a triangle surface (PolyData)")
     _check_cell_ids(output, path)
     if isinstance(output, vtkUnstructuredGrid):
         output = _surface_of_grid(output, path)
@@ -258,9 +245,7 @@ def _check_cell_ids(data, path: Path) -> None:
         ids = vtk_to_numpy(arr.GetConnectivityArray())
         if ids.size and (int(ids.min()) < 0 or int(ids.max()) >= n):
             bad = int(ids.max()) if int(ids.max()) >= n else int(ids.min())
-            raise MeshReadError(
-                f"{path}: corrupt file: a cell refers to point {bad}, outside 0..{n - 1}"
-            )
+            raise MeshReadError(f"{path}: corrupt file: a cell refers to point {bad}, outside 0..{n - 1}")
 
 
 def _surface_of_grid(grid, path: Path):
@@ -277,8 +262,7 @@ def _surface_of_grid(grid, path: Path):
     dims = {utils.GetDimension(int(t)) for t in np.unique(vtk_to_numpy(types))} if types else set()
     if 3 in dims:
         raise MeshValidationError(
-            f"{path}: holds a volume mesh (3-D cells), not a surface; extract its "
-            "boundary surface first"
+            f"{path}: holds a volume mesh (3-D cells), not a surface; extract its boundary surface first"
         )
     # the surface filter renumbers the points: map its triangles back onto the file's
     # points so the vertex order (and every point array) stays as in the file
@@ -291,9 +275,7 @@ def _surface_of_grid(grid, path: Path):
     if found.errors:
         raise MeshReadError(f"{path}: cannot extract the surface of the grid ({found.first()})")
     surf = extract.GetOutput()
-    orig = vtk_to_numpy(surf.GetPointData().GetArray(extract.GetOriginalPointIdsName())).astype(
-        np.int64
-    )
+    orig = vtk_to_numpy(surf.GetPointData().GetArray(extract.GetOriginalPointIdsName())).astype(np.int64)
     out = triangles_polydata(polydata_points(grid), orig[polydata_triangles(surf)])
     out.GetPointData().ShallowCopy(grid.GetPointData())
     out.GetFieldData().ShallowCopy(grid.GetFieldData())
@@ -307,9 +289,7 @@ def _from_polydata(poly, path: Path):
     from atlasseg.core.polydata import data_arrays, polydata_points, polydata_triangles
 
     if poly.GetNumberOfPolys() + poly.GetNumberOfStrips() == 0:
-        raise MeshValidationError(
-            f"{path}: mesh has no faces (a point cloud or lines?); a triangle surface is needed"
-        )
+        raise MeshValidationError(f"{path}: mesh has no faces (a point cloud or lines?); a triangle surface is needed")
     faces = polydata_triangles(poly)
     points = polydata_points(poly)
     arrays = data_arrays(poly.GetPointData())
@@ -332,22 +312,14 @@ def _from_polydata(poly, path: Path):
     if "label_ids" in fd and isinstance(fd["label_ids"], np.ndarray):
         ids = fd["label_ids"].astype(np.int64).ravel()
         names = fd.get("label_names")
-        names = (
-            [str(s) for s in np.asarray(names).ravel()]
-            if names is not None
-            else [f"label {i}" for i in ids]
-        )
+        names = [str(s) for s in np.asarray(names).ravel()] if names is not None else [f"label {i}" for i in ids]
         for i, name in zip(ids, names):
             check_name(name, f"{path}: label_names entry of label {i}", error=MeshReadError)
         colors = fd.get("label_colors")
         colors = np.asarray(colors).reshape(-1, 3) if colors is not None else None
         table = LabelTable.from_arrays(ids, names, colors)
     units = next((fd[k] for k in ("units", "length_unit") if k in fd), None)
-    units = (
-        normalize_units(np.asarray(units).ravel()[0])
-        if units is not None and np.size(units)
-        else ""
-    )
+    units = normalize_units(np.asarray(units).ravel()[0]) if units is not None and np.size(units) else ""
     return points, faces, labels, table, pdata, units
 
 

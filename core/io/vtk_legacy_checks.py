@@ -69,9 +69,7 @@ def _check_keyword_lines(path: Path, data: bytes, starts) -> None:
     line exists."""
     for pos, kw in starts:
         if re.match(_KEYWORD_LINES[kw], data[pos : pos + 256]) is None:
-            raise MeshReadError(
-                f"{path}: corrupt or truncated VTK file: an incomplete {kw.decode()} line"
-            )
+            raise MeshReadError(f"{path}: corrupt or truncated VTK file: an incomplete {kw.decode()} line")
     if not any(kw == b"POINTS" for _, kw in starts):
         raise MeshReadError(f"{path}: corrupt or truncated VTK file: no POINTS")
 
@@ -82,16 +80,11 @@ def _check_legacy_layout(path: Path, data: bytes, starts) -> None:
     the layout from the version alone and crashes on the other one."""
     m = re.match(rb"# vtk DataFile Version (\d+)\.(\d+)[ \t\r]*\n", data)
     if m is None:
-        raise MeshReadError(
-            f"{path}: corrupt VTK file: the first line is not '# vtk DataFile Version X.Y'"
-        )
+        raise MeshReadError(f"{path}: corrupt VTK file: the first line is not '# vtk DataFile Version X.Y'")
     new_layout = int(m.group(1)) >= 5
     cells = [(pos, kw) for pos, kw in starts if kw in _CELL_KEYWORDS]
     if cells:
-        offsets = (
-            re.match(rb"[^\n]*\n[ \t]*OFFSETS[ \t]", data[cells[0][0] : cells[0][0] + 512])
-            is not None
-        )
+        offsets = re.match(rb"[^\n]*\n[ \t]*OFFSETS[ \t]", data[cells[0][0] : cells[0][0] + 512]) is not None
         if offsets != new_layout:
             raise MeshReadError(
                 f"{path}: corrupt VTK file: a version {m.group(1).decode()}.{m.group(2).decode()} "
@@ -100,9 +93,7 @@ def _check_legacy_layout(path: Path, data: bytes, starts) -> None:
 
 
 _CELL_KEYWORDS = (b"VERTICES", b"LINES", b"POLYGONS", b"TRIANGLE_STRIPS", b"CELLS")
-_CELL_BLOCK = re.compile(
-    rb"(VERTICES|LINES|POLYGONS|TRIANGLE_STRIPS|CELLS)[ \t]+(\d+)[ \t]+(\d+)[ \t\r]*\n"
-)
+_CELL_BLOCK = re.compile(rb"(VERTICES|LINES|POLYGONS|TRIANGLE_STRIPS|CELLS)[ \t]+(\d+)[ \t]+(\d+)[ \t\r]*\n")
 #: the legacy writer stores vtkIdType blocks as 32-bit integers
 _INT_TYPES = {
     b"vtktypeint64": ">i8",
@@ -113,9 +104,7 @@ _INT_TYPES = {
 }
 
 
-def _legacy_ints(
-    data: bytes, pos: int, count: int, dtype: str, binary: bool
-) -> tuple[np.ndarray, int]:
+def _legacy_ints(data: bytes, pos: int, count: int, dtype: str, binary: bool) -> tuple[np.ndarray, int]:
     """``count`` integers of a legacy block starting at ``data[pos:]``, and the end position."""
     if binary:
         need = count * np.dtype(dtype).itemsize
@@ -149,11 +138,7 @@ def _check_legacy_cells(path: Path, data: bytes, starts) -> None:
                     raise ValueError(f"offset type {off.group(1).decode(errors='replace')!r}")
                 offsets, _ = _legacy_ints(data, m.end() + off.end(), first, dtype, binary)
                 offsets = offsets.astype(np.int64)  # np.diff of int32 wraps around
-                ok = first == 0 or (
-                    offsets[0] == 0
-                    and offsets[-1] == second
-                    and bool(np.all(np.diff(offsets) >= 0))
-                )
+                ok = first == 0 or (offsets[0] == 0 and offsets[-1] == second and bool(np.all(np.diff(offsets) >= 0)))
             else:
                 values, _ = _legacy_ints(data, m.end(), second, ">i4", binary)
                 at = 0
@@ -165,14 +150,9 @@ def _check_legacy_cells(path: Path, data: bytes, starts) -> None:
                     at = at if at == second else -1
                 ok = at == second
         except ValueError as exc:
-            raise MeshReadError(
-                f"{path}: corrupt VTK file: {m.group(1).decode()} block: {exc}"
-            ) from None
+            raise MeshReadError(f"{path}: corrupt VTK file: {m.group(1).decode()} block: {exc}") from None
         if not ok:
-            raise MeshReadError(
-                f"{path}: corrupt VTK file: the {m.group(1).decode()} block's cell "
-                "sizes do not add up"
-            )
+            raise MeshReadError(f"{path}: corrupt VTK file: the {m.group(1).decode()} block's cell sizes do not add up")
 
 
 #: bytes per value of the legacy data types
@@ -269,9 +249,7 @@ def _check_field_blocks(path: Path, data: bytes, starts) -> None:
                     _, pos = _legacy_ints_or_floats(data, m.end(), count)
             except ValueError as exc:
                 name = m.group(1).decode("utf-8", "replace")
-                raise MeshReadError(
-                    f"{path}: corrupt VTK file: field array {name!r}: {exc}"
-                ) from None
+                raise MeshReadError(f"{path}: corrupt VTK file: field array {name!r}: {exc}") from None
             pos = _skip_metadata(data, pos)
 
 

@@ -93,9 +93,7 @@ def _raw_block(layout: _Layout, data: bytes, pos: int) -> bytes:
         if len(payload) != n:
             raise ValueError("block ends early")
         return payload
-    hsize, sizes, csizes = _compressed_sizes(
-        layout, data[pos : pos + (3 + (1 << 20)) * layout.size]
-    )
+    hsize, sizes, csizes = _compressed_sizes(layout, data[pos : pos + (3 + (1 << 20)) * layout.size])
     pos += hsize
     blocks = []
     for c in csizes:
@@ -131,9 +129,7 @@ def _b64_block(layout: _Layout, text: bytes, pos: int) -> bytes:
     return layout.uncompress(blocks, sizes)
 
 
-def _string_payload(
-    layout: _Layout, data: bytes, tag: re.Match, appended: tuple[int, bytes] | None
-) -> bytes:
+def _string_payload(layout: _Layout, data: bytes, tag: re.Match, appended: tuple[int, bytes] | None) -> bytes:
     attrs = _attrs(tag.group(0))
     fmt = attrs.get(b"format", b"ascii")
     if fmt == b"appended":
@@ -185,14 +181,10 @@ def check_vtp_strings(path: Path, data: bytes) -> None:
         attrs = _attrs(tag.group(0))
         name = attrs.get(b"Name", b"?").decode("utf-8", "replace")
         try:
-            want = int(attrs.get(b"NumberOfTuples", b"0")) * int(
-                attrs.get(b"NumberOfComponents", b"1")
-            )
+            want = int(attrs.get(b"NumberOfTuples", b"0")) * int(attrs.get(b"NumberOfComponents", b"1"))
             payload = _string_payload(layout, data, tag, appended)
         except (ValueError, struct.error, zlib.error, lzma.LZMAError, binascii.Error):
-            raise MeshReadError(
-                f"{path}: corrupt VTP file: string array {name!r} cannot be decoded"
-            ) from None
+            raise MeshReadError(f"{path}: corrupt VTP file: string array {name!r} cannot be decoded") from None
         got = payload.count(b"\0")
         if got != want or (payload and not payload.endswith(b"\0")):
             raise MeshReadError(

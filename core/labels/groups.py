@@ -211,14 +211,10 @@ def atlas_groups(atlas, atlas_path=None, groups_path=None) -> tuple[StructureGro
     return () if path is None else read_groups(path, atlas.table)
 
 
-def groups_document(
-    groups: Sequence[tuple[str, Sequence[str], Sequence[str]]], description: str = ""
-) -> str:
+def groups_document(groups: Sequence[tuple[str, Sequence[str], Sequence[str]]], description: str = "") -> str:
     """The JSON text of a groups file: ``groups`` as (name, label names, absent_with names)."""
     doc: dict[str, Any] = {"version": GROUPS_VERSION}
     if description:
         doc["description"] = description
-    doc["groups"] = [
-        {"name": n, "labels": list(labels), "absent_with": list(key)} for n, labels, key in groups
-    ]
+    doc["groups"] = [{"name": n, "labels": list(labels), "absent_with": list(key)} for n, labels, key in groups]
     return json.dumps(doc, indent=2) + "\n"

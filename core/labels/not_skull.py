@@ -45,8 +45,17 @@ from atlasseg.core.threads import kdtree_workers
 #: the label of patient surface that is not skull (kept in meshes, label maps, reports);
 #: its name is :data:`atlasseg.core.mesh.OTHER_NAME`
 OTHER = UNLABELLED
-__all__ = ["OTHER", "OTHER_NAME", "NotSkull", "far_cutoff", "far_components", "far_regions",
-           "not_skull_mask", "matching_mask", "kept_part"]
+__all__ = [
+    "OTHER",
+    "OTHER_NAME",
+    "NotSkull",
+    "far_components",
+    "far_cutoff",
+    "far_regions",
+    "kept_part",
+    "matching_mask",
+    "not_skull_mask",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,12 +80,18 @@ class NotSkull:
     n_regions: int = 0
 
     def __repr__(self) -> str:
-        return (f"NotSkull(n={int(self.mask.sum())} of {len(self.mask)}, cutoff={self.cutoff:.4g}, "
-                f"components={self.n_components}, regions={self.n_regions})")
+        return (
+            f"NotSkull(n={int(self.mask.sum())} of {len(self.mask)}, cutoff={self.cutoff:.4g}, "
+            f"components={self.n_components}, regions={self.n_regions})"
+        )
 
 
-def far_cutoff(distance: np.ndarray, points: np.ndarray, faces: np.ndarray,
-               params: NotSkullParams = NotSkullParams()) -> float:
+def far_cutoff(
+    distance: np.ndarray,
+    points: np.ndarray,
+    faces: np.ndarray,
+    params: NotSkullParams = NotSkullParams(),
+) -> float:
     """The distance beyond which a patient vertex is far from the atlas (step 1).
 
     Parameters
@@ -110,8 +125,9 @@ def _components(graph: sp.csr_matrix, keep: np.ndarray | None = None) -> tuple[i
     return connected_components(graph, directed=False)
 
 
-def far_components(far: np.ndarray, graph: sp.csr_matrix, areas: np.ndarray,
-                   min_share: float) -> tuple[np.ndarray, int]:
+def far_components(
+    far: np.ndarray, graph: sp.csr_matrix, areas: np.ndarray, min_share: float
+) -> tuple[np.ndarray, int]:
     """Components of the patient mostly far from the atlas (step 2).
 
     Parameters
@@ -139,8 +155,13 @@ def far_components(far: np.ndarray, graph: sp.csr_matrix, areas: np.ndarray,
     return bad[comp], int(bad.sum())
 
 
-def far_regions(distance: np.ndarray, cutoff: float, graph: sp.csr_matrix, areas: np.ndarray,
-                params: NotSkullParams) -> tuple[np.ndarray, int]:
+def far_regions(
+    distance: np.ndarray,
+    cutoff: float,
+    graph: sp.csr_matrix,
+    areas: np.ndarray,
+    params: NotSkullParams,
+) -> tuple[np.ndarray, int]:
     """Large far regions inside components that are mostly skull (step 3, a hysteresis).
 
     Parameters
@@ -171,9 +192,15 @@ def far_regions(distance: np.ndarray, cutoff: float, graph: sp.csr_matrix, areas
     return mask, int(np.count_nonzero(bad))
 
 
-def not_skull_mask(distance: np.ndarray, points: np.ndarray, faces: np.ndarray, *,
-                   params: NotSkullParams = NotSkullParams(), graph: sp.csr_matrix | None = None,
-                   areas: np.ndarray | None = None) -> NotSkull:
+def not_skull_mask(
+    distance: np.ndarray,
+    points: np.ndarray,
+    faces: np.ndarray,
+    *,
+    params: NotSkullParams = NotSkullParams(),
+    graph: sp.csr_matrix | None = None,
+    areas: np.ndarray | None = None,
+) -> NotSkull:
     """Patient vertices without a counterpart on the registered atlas (module docstring).
 
     Parameters
@@ -212,9 +239,15 @@ def not_skull_mask(distance: np.ndarray, points: np.ndarray, faces: np.ndarray, 
     return NotSkull(mask, cutoff, n_comp, n_reg)
 
 
-def matching_mask(atlas_points: np.ndarray, patient_points: np.ndarray, patient_faces: np.ndarray, *,
-                  params: NotSkullParams = NotSkullParams(), graph: sp.csr_matrix | None = None,
-                  areas: np.ndarray | None = None) -> np.ndarray:
+def matching_mask(
+    atlas_points: np.ndarray,
+    patient_points: np.ndarray,
+    patient_faces: np.ndarray,
+    *,
+    params: NotSkullParams = NotSkullParams(),
+    graph: sp.csr_matrix | None = None,
+    areas: np.ndarray | None = None,
+) -> np.ndarray:
     """(n,) bool: the patient vertices kept for matching after the rigid stage: all but the
     connected components mostly far from the rigidly aligned atlas (step 2 alone).
 
@@ -264,5 +297,7 @@ def kept_part(points: np.ndarray, faces: np.ndarray, keep: np.ndarray) -> tuple[
     keep = np.asarray(keep, dtype=bool)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     index = np.cumsum(keep) - 1
-    return (np.asarray(points, dtype=np.float64)[keep],
-            index[faces[keep[faces].all(axis=1)]].astype(np.int64))
+    return (
+        np.asarray(points, dtype=np.float64)[keep],
+        index[faces[keep[faces].all(axis=1)]].astype(np.int64),
+    )

@@ -249,9 +249,7 @@ def _crease_vertices(crease_mask: np.ndarray, adj) -> np.ndarray:
     return out
 
 
-def _geodesic_within(
-    adj, seed: int, radius: float, points: np.ndarray, enterable, crease_mask
-) -> np.ndarray:
+def _geodesic_within(adj, seed: int, radius: float, points: np.ndarray, enterable, crease_mask) -> np.ndarray:
     """Vertices whose graph (edge-length) distance from ``seed`` is <= ``radius``."""
     # a path of length <= r never leaves the Euclidean ball of radius r: search only there
     cand, _ = bfs_order(
@@ -278,9 +276,7 @@ def _geodesic_within(
         stop_at = _crease_vertices(crease_mask, adj)
         stop_at[seed] = False
         keep &= ~stop_at[cand][rows]
-    sub = sp.csr_matrix(
-        (adj.data[ent][keep], (rows[keep], cols[keep])), shape=(cand.size, cand.size)
-    )
+    sub = sp.csr_matrix((adj.data[ent][keep], (rows[keep], cols[keep])), shape=(cand.size, cand.size))
     dist = dijkstra(sub, directed=True, indices=0, limit=float(radius) * (1 + 1e-12))
     return cand[np.isfinite(dist) & (dist <= radius)]
 
@@ -368,9 +364,7 @@ def grow_region(
     if rings is not None:
         if int(rings) < 0:
             raise ValueError(f"rings must be >= 0, got {rings}")
-        order, _ = bfs_order(
-            adj, seed, max_levels=int(rings), enterable=enterable, crease_mask=crease_mask
-        )
+        order, _ = bfs_order(adj, seed, max_levels=int(rings), enterable=enterable, crease_mask=crease_mask)
         return order
     return _grow_by_radius(adj, seed, radius, points, enterable, crease_mask)
 
@@ -491,9 +485,7 @@ def fill_connected(
         keep &= ~crease_mask & ~stop_at[rows]
     new_indptr = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(np.bincount(rows[keep], minlength=n), out=new_indptr[1:])
-    sub = sp.csr_matrix(
-        (np.ones(int(keep.sum()), dtype=np.int8), adj.indices[keep], new_indptr), shape=(n, n)
-    )
+    sub = sp.csr_matrix((np.ones(int(keep.sum()), dtype=np.int8), adj.indices[keep], new_indptr), shape=(n, n))
     order = breadth_first_order(sub, seed, directed=True, return_predecessors=False)
     return np.sort(order.astype(np.int64))
 

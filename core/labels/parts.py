@@ -141,9 +141,7 @@ def iter_atlas_from_parts(
     table, part_ids = _label_table(parts)
     if surface == "concat":
         return (yield from _concat(parts, part_ids, table, target_points))
-    return (
-        yield from _union(parts, part_ids, table, target_points, voxel_size, smoothing_iterations)
-    )
+    return (yield from _union(parts, part_ids, table, target_points, voxel_size, smoothing_iterations))
 
 
 def atlas_from_parts(parts: Sequence[Part], **kwargs) -> LabelledMesh:
@@ -184,9 +182,7 @@ def _concat(parts, part_ids, table, target_points):
 _MAX_VOXELS = 400e6
 
 
-def _union_grid(
-    all_pts: np.ndarray, voxel_size: float | None
-) -> tuple[np.ndarray, np.ndarray, float]:
+def _union_grid(all_pts: np.ndarray, voxel_size: float | None) -> tuple[np.ndarray, np.ndarray, float]:
     """The voxel grid around ``all_pts`` (p, 3): (origin (3,), dims (3,) int, voxel size).
 
     Refuses a grid too large for memory with the smallest voxel size that fits."""
@@ -211,9 +207,7 @@ def _union_grid(
 def _union(parts, part_ids, table, target_points, voxel_size, smoothing_iterations):
     from vtkmodules.vtkImagingStencil import vtkPolyDataToImageStencil
 
-    origin, dims, voxel_size = _union_grid(
-        np.concatenate([p.mesh.points for p in parts]), voxel_size
-    )
+    origin, dims, voxel_size = _union_grid(np.concatenate([p.mesh.points for p in parts]), voxel_size)
     mask = np.zeros(dims[::-1], dtype=np.uint8)  # (z, y, x) as VTK's x-fastest order
     for i, part in enumerate(parts):
         yield Progress("voxelise", i / len(parts), f"voxelising {part.name}")
@@ -231,9 +225,7 @@ def _union(parts, part_ids, table, target_points, voxel_size, smoothing_iteratio
     if not mask.any():
         raise AtlassegError("the parts enclose no volume at this voxel size (are they closed?)")
     yield Progress("surface", 0.0, "extracting the union surface")
-    surf = yield from _mask_surface(
-        mask, dims, origin, voxel_size, smoothing_iterations, target_points
-    )
+    surf = yield from _mask_surface(mask, dims, origin, voxel_size, smoothing_iterations, target_points)
     pts = np.asarray(surf.points, dtype=np.float64)
     faces = _faces_of(surf)
     yield Progress("surface", 0.8, "labelling vertices by nearest part")
@@ -251,9 +243,7 @@ def _mask_surface(mask, dims, origin, voxel_size, smoothing_iterations, target_p
 
     # a light blur gives a sub-voxel isosurface instead of staircase steps
     field = gaussian_filter(mask.astype(np.float32), sigma=0.7)
-    image = pv.ImageData(
-        dimensions=tuple(int(d) for d in dims), spacing=(voxel_size,) * 3, origin=origin
-    )
+    image = pv.ImageData(dimensions=tuple(int(d) for d in dims), spacing=(voxel_size,) * 3, origin=origin)
     image.point_data["v"] = field.ravel()  # C order of (z, y, x) == VTK x-fastest
     vtk_smp()
     mc = vtkFlyingEdges3D()
@@ -318,14 +308,10 @@ def nearest_part(points: np.ndarray, meshes: Sequence[LabelledMesh]) -> np.ndarr
                 continue
             lo, hi = verts.min(axis=0), verts.max(axis=0)
             pad = d0 + r
-            near = np.flatnonzero(
-                ((points >= lo - pad[:, None]) & (points <= hi + pad[:, None])).all(axis=1)
-            )
+            near = np.flatnonzero(((points >= lo - pad[:, None]) & (points <= hi + pad[:, None])).all(axis=1))
             if near.size == 0:
                 continue
-            dj, _ = cKDTree(verts).query(
-                points[near], distance_upper_bound=float(pad[near].max()) + 1e-9, workers=-1
-            )
+            dj, _ = cKDTree(verts).query(points[near], distance_upper_bound=float(pad[near].max()) + 1e-9, workers=-1)
             hit[near[dj <= pad[near] + 1e-9]] = True
         rows = np.flatnonzero(hit)
         cands.append(rows)

@@ -169,9 +169,7 @@ def _geodesic_fill(
     seeds = sub_nodes[~todo[sub_nodes] & (labels[sub_nodes] > 0)]
     if len(seeds) == 0:
         return labels, todo.copy()
-    _, _, src = dijkstra(
-        sub, directed=False, indices=local[seeds], min_only=True, return_predecessors=True
-    )
+    _, _, src = dijkstra(sub, directed=False, indices=local[seeds], min_only=True, return_predecessors=True)
     reached = src >= 0
     nodes = sub_nodes[reached]
     fill_nodes = todo[nodes]
@@ -181,9 +179,7 @@ def _geodesic_fill(
     return labels, unreached
 
 
-def _islands(
-    graph: sp.csr_matrix, rows: np.ndarray, labels: np.ndarray, min_size: int
-) -> tuple[np.ndarray, int]:
+def _islands(graph: sp.csr_matrix, rows: np.ndarray, labels: np.ndarray, min_size: int) -> tuple[np.ndarray, int]:
     """Mask of vertices in small same-label islands (not the largest of their label)."""
     g = graph.copy()
     g.data = (labels[rows] == labels[graph.indices]).astype(np.float64)
@@ -205,8 +201,14 @@ def _islands(
     return small[comp], int(small.sum())
 
 
-def nearest_labels(source_points: np.ndarray, source_labels: np.ndarray, target_points: np.ndarray,
-                   tree: cKDTree | None = None, *, eps: float = 0.0) -> np.ndarray:
+def nearest_labels(
+    source_points: np.ndarray,
+    source_labels: np.ndarray,
+    target_points: np.ndarray,
+    tree: cKDTree | None = None,
+    *,
+    eps: float = 0.0,
+) -> np.ndarray:
     """Plain FNN: each target point takes the label of its nearest labelled source point.
 
     Parameters
@@ -248,14 +250,22 @@ def donor_query(source_points, source_labels, target_points) -> tuple[np.ndarray
     tgt = np.asarray(target_points, dtype=np.float64)
     if not len(donors) or not len(tgt):
         return np.full(len(tgt), np.inf), np.zeros(len(tgt), dtype=np.int64)
-    d, j = cKDTree(np.asarray(source_points, dtype=np.float64)[donors]).query(
-        tgt, workers=kdtree_workers(len(tgt)))
+    d, j = cKDTree(np.asarray(source_points, dtype=np.float64)[donors]).query(tgt, workers=kdtree_workers(len(tgt)))
     return d, donors[j]
 
 
 def label_coverage(
-    atlas_points, atlas_labels, atlas_normals, patient_points, patient_faces, patient_normals,
-    *, params: AbsentParams = AbsentParams(), atlas_faces=None, nearest=None, patient_areas=None,
+    atlas_points,
+    atlas_labels,
+    atlas_normals,
+    patient_points,
+    patient_faces,
+    patient_normals,
+    *,
+    params: AbsentParams = AbsentParams(),
+    atlas_faces=None,
+    nearest=None,
+    patient_areas=None,
 ) -> dict[int, float]:
     """Per atlas label, how much of it the patient has: claimed patient area / label area.
 
@@ -304,17 +314,14 @@ def label_coverage(
     cut = robust_cutoff(d[ok], params.mad_factor) if ok.any() else 0.0
     claim = ok & (d <= cut)
     p_area = vertex_areas(tgt, patient_faces) if patient_areas is None else np.asarray(patient_areas)
-    a_area = (vertex_areas(pts, atlas_faces) if atlas_faces is not None
-              else np.full(len(pts), p_area.mean()))
+    a_area = vertex_areas(pts, atlas_faces) if atlas_faces is not None else np.full(len(pts), p_area.mean())
     size = int(lab.max()) + 1
     claimed = np.bincount(lab[donors[j[claim]]], weights=p_area[claim], minlength=size)
     total = np.bincount(lab[donors], weights=a_area[donors], minlength=size)
-    return {int(i): float(claimed[i] / total[i]) if total[i] > 0 else 0.0
-            for i in np.unique(lab[donors])}
+    return {int(i): float(claimed[i] / total[i]) if total[i] > 0 else 0.0 for i in np.unique(lab[donors])}
 
 
-def absent_labels(coverage: dict[int, float], params: AbsentParams = AbsentParams(),
-                  groups=()) -> tuple[int, ...]:
+def absent_labels(coverage: dict[int, float], params: AbsentParams = AbsentParams(), groups=()) -> tuple[int, ...]:
     """The labels whose coverage (:func:`label_coverage`) is below ``params.min_coverage``,
     closed under the atlas's structure ``groups`` (:func:`atlasseg.core.labels.groups.close_absent`:
     no mandible, no lower teeth), in id order; none when ``params.enabled`` is false. A
@@ -334,9 +341,7 @@ def _check_transfer_inputs(source_points, source_labels, target_points, target_f
     if src.ndim != 2 or src.shape[1] != 3:
         raise MeshValidationError(f"source points must be (s, 3), got {src.shape}")
     if lab.shape != (len(src),):
-        raise MeshValidationError(
-            f"source labels must have one value per source point ({len(src)}), got {lab.shape}"
-        )
+        raise MeshValidationError(f"source labels must have one value per source point ({len(src)}), got {lab.shape}")
     if tgt.ndim != 2 or tgt.shape[1] != 3:
         raise MeshValidationError(f"target points must be (n, 3), got {tgt.shape}")
     faces = check_faces(target_faces, len(tgt), "target faces", error=MeshValidationError)
@@ -371,8 +376,13 @@ def _auto_cutoff(d0: np.ndarray, tgt: np.ndarray, faces: np.ndarray, p: Transfer
     return max(edge, robust_cutoff(d0, p.cutoff.mad_factor), 1e-12)
 
 
-def _inner(offset: np.ndarray, donor_normals: np.ndarray, beyond: np.ndarray, tgt: np.ndarray,
-           p: InnerParams) -> np.ndarray:
+def _inner(
+    offset: np.ndarray,
+    donor_normals: np.ndarray,
+    beyond: np.ndarray,
+    tgt: np.ndarray,
+    p: InnerParams,
+) -> np.ndarray:
     """(n,) mask of the inner-surface vertices among ``beyond``.
 
     ``offset`` (n, 3) is patient vertex minus its donor; a vertex is inner when it lies
@@ -427,9 +437,15 @@ def _agreement(graph, labels: np.ndarray) -> np.ndarray:
 
 def _empty_result(n: int) -> TransferResult:
     return TransferResult(
-        labels=np.zeros(n, dtype=np.int32), confidence=np.zeros(n, dtype=np.float32),
-        distance=np.full(n, np.inf, dtype=np.float32), n_uncertain=n, n_filled=0,
-        n_islands_removed=0, cutoff=0.0, n_unlabelled=n, nearest=np.zeros(n, dtype=np.int32),
+        labels=np.zeros(n, dtype=np.int32),
+        confidence=np.zeros(n, dtype=np.float32),
+        distance=np.full(n, np.inf, dtype=np.float32),
+        n_uncertain=n,
+        n_filled=0,
+        n_islands_removed=0,
+        cutoff=0.0,
+        n_unlabelled=n,
+        nearest=np.zeros(n, dtype=np.int32),
     )
 
 
@@ -480,8 +496,7 @@ def transfer_labels(
     -------
     TransferResult
     """
-    src, lab, tgt, faces = _check_transfer_inputs(
-        source_points, source_labels, target_points, target_faces)
+    src, lab, tgt, faces = _check_transfer_inputs(source_points, source_labels, target_points, target_faces)
     p = params
     n = len(tgt)
     donors = np.flatnonzero((lab > 0) & ~np.isin(lab, np.asarray(list(exclude), dtype=np.int64)))
@@ -493,8 +508,13 @@ def transfer_labels(
     d0 = dist[:, 0]
     if nearest is None and len(donors) < np.count_nonzero(lab > 0):
         nearest = donor_query(src, lab, tgt)  # not skull: far from every labelled vertex
-    other = not_skull_mask(d0 if nearest is None else np.asarray(nearest[0]), tgt, faces,
-                           params=p.not_skull, graph=graph).mask
+    other = not_skull_mask(
+        d0 if nearest is None else np.asarray(nearest[0]),
+        tgt,
+        faces,
+        params=p.not_skull,
+        graph=graph,
+    ).mask
     cutoff = _auto_cutoff(d0[~other] if other.any() else d0, tgt, faces, p)
     uncertain = (d0 > cutoff) & ~other
     dist_score = np.ones(n)  # 1 = placed by its donors, 0 = uncertain or filled
@@ -510,23 +530,35 @@ def transfer_labels(
         labels = np.where(other, OTHER, labels)
     n_filled = n_islands = 0
     if p.cleanup:
-        labels, dist_score, n_filled, n_islands = _cleanup(
-            graph, tgt, faces, labels, uncertain, dist_score, p)
-    confidence = dist_score * share * _agreement(graph, labels) * _margin_score(
-        src[donors], lab[donors], tgt, labels, float(np.median(d0[~other] if other.any() else d0)),
-        p.confidence)
-    confidence = np.where(other, 1.0, np.clip(confidence, 0.0, 1.0))  # other: far from all the atlas
+        labels, dist_score, n_filled, n_islands = _cleanup(graph, tgt, faces, labels, uncertain, dist_score, p)
+    confidence = _confidence(graph, src[donors], lab[donors], tgt, labels, dist_score * share, d0, other, p)
     labels = labels.astype(np.int32)
     return TransferResult(
-        labels=labels, confidence=confidence.astype(np.float32), distance=d0.astype(np.float32),
-        n_uncertain=n_uncertain, n_filled=n_filled, n_islands_removed=n_islands,
-        cutoff=float(cutoff), n_unlabelled=int(np.count_nonzero((labels == 0) & ~other)),
-        n_inner=n_inner, nearest=nearest_labels_, other=other,
+        labels=labels,
+        confidence=confidence.astype(np.float32),
+        distance=d0.astype(np.float32),
+        n_uncertain=n_uncertain,
+        n_filled=n_filled,
+        n_islands_removed=n_islands,
+        cutoff=float(cutoff),
+        n_unlabelled=int(np.count_nonzero((labels == 0) & ~other)),
+        n_inner=n_inner,
+        nearest=nearest_labels_,
+        other=other,
     )
 
 
-def _margin_score(donor_points, donor_labels, tgt, labels, residual: float,
-                  p: ConfidenceParams) -> np.ndarray:
+def _confidence(graph, donor_points, donor_labels, tgt, labels, placed, d0, other, p) -> np.ndarray:
+    """(n,) confidence in [0, 1]: ``placed`` (the donors' share, 0 where uncertain or filled)
+    times the neighbours' agreement times the label margin; 1 on the not-skull class (far from
+    all of the atlas: certain)."""
+    residual = float(np.median(d0[~other] if other.any() else d0))
+    margin = _margin_score(donor_points, donor_labels, tgt, labels, residual, p.confidence)
+    confidence = placed * _agreement(graph, labels) * margin
+    return np.where(other, 1.0, np.clip(confidence, 0.0, 1.0))
+
+
+def _margin_score(donor_points, donor_labels, tgt, labels, residual: float, p: ConfidenceParams) -> np.ndarray:
     """(n,) in [0, 1]: how much farther the nearest donor of another label is than the
     nearest donor of the vertex's own label, in ``p.margin_factor`` x ``residual`` (the
     median donor distance). 0 when the own label is not among the ``p.neighbours`` nearest
@@ -547,8 +579,9 @@ def _checked_graph(graph, faces: np.ndarray, n: int) -> sp.csr_matrix:
     if graph is None:
         return patient_graph(faces, n)
     if graph.shape != (n, n):
-        raise MeshValidationError(f"the given vertex graph is {graph.shape[0]}x{graph.shape[1]}, "
-                                  f"the patient has {n} vertices")
+        raise MeshValidationError(
+            f"the given vertex graph is {graph.shape[0]}x{graph.shape[1]}, the patient has {n} vertices"
+        )
     return graph
 
 

@@ -84,9 +84,7 @@ def closest_on_surface(
     return tri, closest, dist
 
 
-def barycentric(
-    points: np.ndarray, faces: np.ndarray, triangle: np.ndarray, x: np.ndarray
-) -> np.ndarray:
+def barycentric(points: np.ndarray, faces: np.ndarray, triangle: np.ndarray, x: np.ndarray) -> np.ndarray:
     """(k, 3) barycentric coordinates of points ``x`` (k, 3) in triangles ``faces[triangle]``.
 
     The points are projected onto each triangle's plane; coordinates are clipped to the
@@ -235,21 +233,14 @@ def attach_landmarks(
     if len(warn):
         names = ", ".join(f"{landmarks.labels[i]!r} ({dist[i]:.3g})" for i in warn[:5])
         notes.append(
-            f"{len(warn)} landmark(s) more than {warn_spacings:g} vertex spacings from the {name} "
-            f"surface: {names}"
+            f"{len(warn)} landmark(s) more than {warn_spacings:g} vertex spacings from the {name} surface: {names}"
         )
     bary = barycentric(pts, faces, tri, closest)
-    bones = (
-        ()
-        if labels is None
-        else anchoring_bones(pts, faces, labels, tri, closest, BONE_SPACINGS * spacing)
-    )
+    bones = () if labels is None else anchoring_bones(pts, faces, labels, tri, closest, BONE_SPACINGS * spacing)
     return SurfaceAnchors(landmarks, tri, bary, dist, float(spacing), tuple(notes), bones)
 
 
-def atlas_anchors(
-    atlas, atlas_path=None, landmarks_path=None, *, name: str | None = None
-) -> SurfaceAnchors | None:
+def atlas_anchors(atlas, atlas_path=None, landmarks_path=None, *, name: str | None = None) -> SurfaceAnchors | None:
     """The landmarks of an atlas, anchored to it: ``landmarks_path`` if given, else the
     ``<atlas stem>.mrk.json`` beside ``atlas_path`` if there is one, else None.
 

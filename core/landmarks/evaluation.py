@@ -94,9 +94,7 @@ def evaluate_landmarks(pred: LandmarkSet, truth: LandmarkSet) -> LandmarkErrors:
         p_idx = {lab: i for i, lab in enumerate(pred.labels)}
         t_idx = {lab: i for i, lab in enumerate(truth.labels)}
         shared = [lab for lab in truth.labels if lab in p_idx]
-        missing = tuple(
-            n for n in shared if not (pred.defined[p_idx[n]] and truth.defined[t_idx[n]])
-        )
+        missing = tuple(n for n in shared if not (pred.defined[p_idx[n]] and truth.defined[t_idx[n]]))
         names = tuple(n for n in shared if n not in missing)
         _check_left(names, missing)
         ti = np.array([t_idx[n] for n in names])
@@ -113,8 +111,7 @@ def evaluate_landmarks(pred: LandmarkSet, truth: LandmarkSet) -> LandmarkErrors:
         )
     if len(pred) != len(truth):
         raise LandmarkError(
-            f"cannot match landmarks: no shared labels and {len(pred)} predicted vs "
-            f"{len(truth)} true points"
+            f"cannot match landmarks: no shared labels and {len(pred)} predicted vs {len(truth)} true points"
         )
     labels = tuple(lab or str(i + 1) for i, lab in enumerate(truth.labels))
     keep = pred.defined & truth.defined
@@ -127,6 +124,4 @@ def evaluate_landmarks(pred: LandmarkSet, truth: LandmarkSet) -> LandmarkErrors:
 
 def _check_left(names, missing) -> None:
     if not names:
-        raise LandmarkError(
-            f"no landmarks to evaluate: all {len(missing)} matched landmark(s) are missing"
-        )
+        raise LandmarkError(f"no landmarks to evaluate: all {len(missing)} matched landmark(s) are missing")

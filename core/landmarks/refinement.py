@@ -52,12 +52,9 @@ class LandmarkRefineParams:
 
     enabled: bool = param_field(
         True,
-        "refine each transferred landmark by a local fit of the warped "
-        "atlas patch around it to the patient",
+        "refine each transferred landmark by a local fit of the warped atlas patch around it to the patient",
     )
-    radius: float = param_field(
-        0.15, "patch radius around each landmark", "RMS radius of the atlas", range=(1e-4, 1.0)
-    )
+    radius: float = param_field(0.15, "patch radius around each landmark", "RMS radius of the atlas", range=(1e-4, 1.0))
     min_radius_edges: float = param_field(
         5.0,
         "the patch radius is at least this many atlas edge lengths "
@@ -78,9 +75,7 @@ class LandmarkRefineParams:
         "the fit is there to find",
         range=(0.0, 100.0),
     )
-    huber: float = param_field(
-        1.0, "Huber threshold of the residuals", "patient edge lengths", range=(1e-3, 1e3)
-    )
+    huber: float = param_field(1.0, "Huber threshold of the residuals", "patient edge lengths", range=(1e-3, 1e3))
     min_normal_dot: float = param_field(
         0.3,
         "a pair counts only if its normals agree at least this much",
@@ -109,9 +104,7 @@ class LandmarkRefineParams:
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
-            raise ConfigError(
-                f"landmark refine enabled must be true or false, got {self.enabled!r}"
-            )
+            raise ConfigError(f"landmark refine enabled must be true or false, got {self.enabled!r}")
         check_fields(self, "landmark refine ")
 
 
@@ -339,14 +332,10 @@ def _surface_normals(
     npn = (
         vertex_normals(P, patient_faces)
         if patient_normals is None
-        else check_normals(
-            patient_normals, P, "patient normals", "patient point", error=LandmarkError
-        )
+        else check_normals(patient_normals, P, "patient normals", "patient point", error=LandmarkError)
     )
     if patient_tree is not None and patient_tree.n != len(P):
-        raise LandmarkError(
-            f"the given patient KD-tree holds {patient_tree.n} points, the patient {len(P)}"
-        )
+        raise LandmarkError(f"the given patient KD-tree holds {patient_tree.n} points, the patient {len(P)}")
     ptree, atree = patient_tree or surface_tree(P), surface_tree(W)
     sample = np.arange(0, len(W), max(1, len(W) // 2000))
     if np.median((na[sample] * npn[ptree.query(W[sample])[1]]).sum(axis=1)) < 0:
@@ -378,9 +367,7 @@ def _local_problem(
 ) -> _LocalFit | None:
     """The atlas patch of every landmark and what the fits need; None when no patch has a
     point."""
-    na, npn, ptree, atree = _surface_normals(
-        W, atlas_faces, P, patient_faces, patient_normals, patient_tree
-    )
+    na, npn, ptree, atree = _surface_normals(W, atlas_faces, P, patient_faces, patient_normals, patient_tree)
     spacing = median_edge_length(P, patient_faces) or r / 10.0
     nl = _landmark_normals(pos, normals, na, atree)
     owner, idx = _ball(atree, pos, r, na, nl, params.max_patch_points)
@@ -388,9 +375,7 @@ def _local_problem(
         return None
     X0 = W[idx] - pos[owner]
     wg = np.exp(-0.5 * (np.linalg.norm(X0, axis=1) / (0.5 * r)) ** 2)
-    return _LocalFit(
-        pos, nl, P, npn, ptree, owner, X0, na[idx], wg, r, params.huber * spacing, spacing, params
-    )
+    return _LocalFit(pos, nl, P, npn, ptree, owner, X0, na[idx], wg, r, params.huber * spacing, spacing, params)
 
 
 def _atlas_side(fit: _LocalFit, Xc: np.ndarray, N: np.ndarray, t: np.ndarray):
@@ -407,9 +392,7 @@ def _atlas_side(fit: _LocalFit, Xc: np.ndarray, N: np.ndarray, t: np.ndarray):
     g = -J * (w * res)[:, None]
     if fit.params.point_weight > 0:
         eye = np.eye(3)
-        Jp = np.concatenate(
-            [-_skew(Xc), np.broadcast_to(eye, (len(Xc), 3, 3))], axis=2
-        )  # (m, 3, 6)
+        Jp = np.concatenate([-_skew(Xc), np.broadcast_to(eye, (len(Xc), 3, 3))], axis=2)  # (m, 3, 6)
         wp = fit.params.point_weight * w
         H = H + np.einsum("mri,mrj,m->mij", Jp, Jp, wp)
         g = g - np.einsum("mri,mr,m->mi", Jp, Xc - q, wp)
@@ -500,12 +483,7 @@ def _accept(fit: _LocalFit, R: np.ndarray, t: np.ndarray) -> LandmarkRefinement:
     )
     count = np.bincount(owner, minlength=k)
     move = np.linalg.norm(t, axis=1)
-    ok = (
-        (count >= 6)
-        & (overlap >= fit.params.min_overlap)
-        & (move <= fit.params.max_shift * fit.r)
-        & np.isfinite(move)
-    )
+    ok = (count >= 6) & (overlap >= fit.params.min_overlap) & (move <= fit.params.max_shift * fit.r) & np.isfinite(move)
     out = fit.pos.copy()
     out[ok] += t[ok]
     return LandmarkRefinement(out, np.where(ok, move, 0.0), ok, overlap, fit.r)

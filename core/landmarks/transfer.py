@@ -82,9 +82,7 @@ class LandmarkTransfer:
     @property
     def missing(self) -> tuple[str, ...]:
         """The labels of the ``missing`` landmarks, in order."""
-        return tuple(
-            lab for lab, ok in zip(self.landmarks.labels, self.landmarks.defined) if not ok
-        )
+        return tuple(lab for lab, ok in zip(self.landmarks.labels, self.landmarks.defined) if not ok)
 
     def without_bones(self, absent, names=None) -> LandmarkTransfer:
         """The landmarks with an anchoring bone among ``absent`` (label ids) made ``missing``.
@@ -103,18 +101,14 @@ class LandmarkTransfer:
                 why = f"anchoring bone absent on the patient: {named}"
                 status[i] = "missing"
                 reasons[i] = f"{reasons[i]}; {why}" if reasons[i] else why
-        return replace(
-            self, landmarks=self.landmarks.with_status(tuple(status)), reasons=tuple(reasons)
-        )
+        return replace(self, landmarks=self.landmarks.with_status(tuple(status)), reasons=tuple(reasons))
 
     def note(self) -> str:
         """One line naming the ``missing`` landmarks and why ("" when none is)."""
         gone = np.flatnonzero(~self.landmarks.defined)
         if not len(gone):
             return ""
-        items = "; ".join(
-            f"{self.landmarks.labels[i]} ({self.reasons[i] or 'not defined'})" for i in gone
-        )
+        items = "; ".join(f"{self.landmarks.labels[i]} ({self.reasons[i] or 'not defined'})" for i in gone)
         return f"{len(gone)} of {len(self.landmarks)} landmarks not placed (written as 'missing'): {items}"
 
     def rows(self) -> list[dict]:

@@ -36,10 +36,11 @@ import contextlib
 import os
 import time
 import warnings
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 from atlasseg.core.errors import AtlassegError
 from atlasseg.core.runs.batch_cases import (  # noqa: F401  (Case, largest_first: re-exported)
@@ -123,8 +124,14 @@ def run_batch(
     if scheduler is None and lanes > 1 and len(patients) > 1:
         early = _start_pool(atlas_path, lanes)  # starts while the inputs are checked, for `lanes`
     try:
-        run = _prepare(atlas_path, patients, outdir, params, workers,
-                       dict(labelmap_ext=labelmap_ext, scan_options=scan_options, label_parts=label_parts))
+        run = _prepare(
+            atlas_path,
+            patients,
+            outdir,
+            params,
+            workers,
+            dict(labelmap_ext=labelmap_ext, scan_options=scan_options, label_parts=label_parts),
+        )
     except BaseException:
         if early is not None:
             _stop_pool(early)
@@ -148,8 +155,14 @@ def run_batch(
         remove_stale_temporaries(run.outdir, run.cases)
         montage_path = _write_montage(run, ordered) if montage else None
     n_used = info.get("workers", 0) if scheduler else (1 if engine == "serial" else n_workers)
-    return BatchResult(tuple(ordered), run.outdir / SUMMARY_NAME, montage_path,
-                       time.perf_counter() - t_start, n_used, engine)
+    return BatchResult(
+        tuple(ordered),
+        run.outdir / SUMMARY_NAME,
+        montage_path,
+        time.perf_counter() - t_start,
+        n_used,
+        engine,
+    )
 
 
 @dataclass(frozen=True)
@@ -190,8 +203,7 @@ def _prepare(atlas_path, patients, outdir, params, workers, plan: dict | None = 
     except OSError as exc:
         raise AtlassegError(f"cannot create {outdir}: {exc.strerror or exc}") from None
     check_writable(outdir / SUMMARY_NAME)
-    return _Run(atlas, atlas_path, atlas_fp, label_names, outdir, cases, params,
-                params.config_hash())
+    return _Run(atlas, atlas_path, atlas_fp, label_names, outdir, cases, params, params.config_hash())
 
 
 def _already_done(run: _Run, resume: bool) -> tuple[dict[str, CaseOutcome], list[Case]]:
@@ -212,6 +224,7 @@ def _unused_pool_stopped(pool: ProcessPoolExecutor | None, started_for: int):
     """Yields ``take(lanes)``: the early-started pool (started for ``started_for`` lanes) if
     the run has that many lanes, else None. On exit the pool is stopped whatever happened
     (a no-op once the engine has shut it down)."""
+
     def take(lanes: int) -> ProcessPoolExecutor | None:
         return pool if lanes == started_for else None
 
@@ -229,16 +242,39 @@ def _engine(run: _Run, todo: list[Case], workers, scheduler, take_pool=lambda la
     info: dict[str, Any] = {}
     if scheduler:
         # the workers may run elsewhere (shared file system): give them absolute paths
-        remote = [replace(c, patient=c.patient.resolve(), output=c.output.resolve(), report=c.report.resolve(),
-                          labelmap=c.labelmap.resolve() if c.labelmap else None,
-                          parts=c.parts.resolve() if c.parts else None) for c in todo]
-        stream = (_dask(scheduler, run.atlas_path.resolve(), remote, run.params, run.atlas_fp, info)
-                  if todo else _serial(run.atlas, run.atlas_path, [], run.params, run.atlas_fp))
+        remote = [
+            replace(
+                c,
+                patient=c.patient.resolve(),
+                output=c.output.resolve(),
+                report=c.report.resolve(),
+                labelmap=c.labelmap.resolve() if c.labelmap else None,
+                parts=c.parts.resolve() if c.parts else None,
+            )
+            for c in todo
+        ]
+        stream = (
+            _dask(scheduler, run.atlas_path.resolve(), remote, run.params, run.atlas_fp, info)
+            if todo
+            else _serial(run.atlas, run.atlas_path, [], run.params, run.atlas_fp)
+        )
         return f"dask {scheduler}", n_workers, stream, info
     if n_workers == 1:
         return "serial", 1, _serial(run.atlas, run.atlas_path, todo, run.params, run.atlas_fp), info
-    return "processes", n_workers, _local_pool(run.atlas, run.atlas_path, todo, run.params, run.atlas_fp,
-                                               n_workers, take_pool(n_workers)), info
+    return (
+        "processes",
+        n_workers,
+        _local_pool(
+            run.atlas,
+            run.atlas_path,
+            todo,
+            run.params,
+            run.atlas_fp,
+            n_workers,
+            take_pool(n_workers),
+        ),
+        info,
+    )
 
 
 def _collect(stream, outcomes: dict[str, CaseOutcome], on_outcome, fail_fast: bool) -> str:
@@ -256,20 +292,24 @@ def _write_montage(run: _Run, ordered: list[CaseOutcome], max_panels: int = 120)
     """``montage.png``: every case's labels (the first ``max_panels``), or why it has none."""
     from atlasseg.core.runs.render import Panel, render_montage
 
-    panels = [Panel(o.name, c.output if o.status != "failed" and o.report is not None else None,
-                    o.status if not o.error else f"{o.status}: {o.error[:60]}")
-              for o, c in zip(ordered, run.cases)]
+    panels = [
+        Panel(
+            o.name,
+            c.output if o.status != "failed" and o.report is not None else None,
+            o.status if not o.error else f"{o.status}: {o.error[:60]}",
+        )
+        for o, c in zip(ordered, run.cases)
+    ]
     if len(panels) > max_panels:
         panels = panels[:max_panels] + [Panel(f"+{len(panels) - max_panels} more cases\n(see {SUMMARY_NAME})")]
     try:
         return render_montage(panels, run.outdir / MONTAGE_NAME, panel=(260, 220), title_size=8, zoom=1.2)
-    except Exception as exc:  # a missing OpenGL must not fail a finished cohort
+    except Exception as exc:  # noqa: BLE001 - a missing OpenGL must not fail a finished cohort
         warnings.warn(f"montage not written: {_one_line(exc)}", RuntimeWarning, stacklevel=3)
         return None
 
 
-def _finish(run: _Run, outcomes: dict[str, CaseOutcome], not_run_reason: str,
-            started_utc: str) -> list[CaseOutcome]:
+def _finish(run: _Run, outcomes: dict[str, CaseOutcome], not_run_reason: str, started_utc: str) -> list[CaseOutcome]:
     """Write the summary. A case without an outcome (interrupted, --fail-fast) whose
     outputs are complete anyway is "ok" if a worker of this run finished it, else
     "skipped" (done before)."""

@@ -14,9 +14,10 @@ import io
 import json
 import os
 import re
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Any
 
 from atlasseg.core.errors import AtlassegError
 
@@ -97,14 +98,22 @@ def fingerprint(path: str | os.PathLike) -> dict[str, Any]:
     st = path.stat()
     if path.is_dir():  # a DICOM folder: its files' total size and latest change
         files = [f.stat() for f in path.iterdir() if f.is_file()]
-        return {"path": str(path.resolve()), "size": sum(int(f.st_size) for f in files),
-                "mtime_ns": max([int(f.st_mtime_ns) for f in files] + [int(st.st_mtime_ns)])}
+        return {
+            "path": str(path.resolve()),
+            "size": sum(int(f.st_size) for f in files),
+            "mtime_ns": max([int(f.st_mtime_ns) for f in files] + [int(st.st_mtime_ns)]),
+        }
     return {"path": str(path.resolve()), "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
 
 
-def plan_cases(patients: Sequence[str | os.PathLike], outdir: str | os.PathLike, *,
-               labelmap_ext: str | None = None, scan_options: dict | None = None,
-               label_parts: bool = False) -> list[Case]:
+def plan_cases(
+    patients: Sequence[str | os.PathLike],
+    outdir: str | os.PathLike,
+    *,
+    labelmap_ext: str | None = None,
+    scan_options: dict | None = None,
+    label_parts: bool = False,
+) -> list[Case]:
     """One :class:`Case` per patient file (duplicates of the same file dropped); with
     ``label_parts`` each case also writes ``OUTDIR/<name>.parts/``, one STL per label.
 
@@ -128,10 +137,15 @@ def plan_cases(patients: Sequence[str | os.PathLike], outdir: str | os.PathLike,
                 f"two patients would write the same outputs {outdir / name}.vtp: {by_name[name]} and {path}; "
                 "rename one of them"
             )
-        case = Case(name, path, outdir / f"{name}.vtp", outdir / f"{name}.report.json",
-                    outdir / f"{name}{labelmap_ext}" if scan and labelmap_ext else None,
-                    tuple(sorted((scan_options or {}).items())) if scan else (),
-                    outdir / f"{name}.parts" if label_parts else None)
+        case = Case(
+            name,
+            path,
+            outdir / f"{name}.vtp",
+            outdir / f"{name}.report.json",
+            outdir / f"{name}{labelmap_ext}" if scan and labelmap_ext else None,
+            tuple(sorted((scan_options or {}).items())) if scan else (),
+            outdir / f"{name}.parts" if label_parts else None,
+        )
         if key in (case.output.resolve(), case.report.resolve()):
             raise AtlassegError(f"{path}: is an output of this batch (OUTDIR {outdir}); choose another OUTDIR")
         by_name[name] = path
@@ -148,8 +162,11 @@ def case_outputs(case: Case, part_names: Sequence[str] = ()) -> list[tuple[str, 
     from atlasseg.core.landmarks import landmarks_output_path
 
     name = case.name
-    out = [(f"{name} mesh", case.output), (f"{name} colour table", case.output.with_suffix(".ctbl")),
-           (f"{name} report", case.report)]
+    out = [
+        (f"{name} mesh", case.output),
+        (f"{name} colour table", case.output.with_suffix(".ctbl")),
+        (f"{name} report", case.report),
+    ]
     if case.labelmap is not None:
         from atlasseg.core.volumes.labelmap_files import labelmap_sidecar
 
@@ -218,11 +235,13 @@ def largest_first(cases: list[Case]) -> list[Case]:
     """The cases by input size, largest first (stable): with several workers the longest
     cases start first, so the last to finish are short ones (no worker idles while one
     large case runs alone). A case whose input cannot be read keeps its place at the end."""
+
     def size(case: Case) -> int:
         try:
             return int(fingerprint(case.patient)["size"])
         except (OSError, ValueError):
             return -1
+
     return sorted(cases, key=size, reverse=True)
 
 
@@ -231,10 +250,13 @@ def largest_first(cases: list[Case]) -> list[Case]:
 # ---------------------------------------------------------------------------------------
 def summary_rows(outcomes: Iterable[CaseOutcome], cases: Sequence[Case], label_names: Sequence[tuple[int, str]]):
     """(header, rows) of the cohort summary."""
-    header = (["name", "status", "error", "patient", "seconds"]
-              + [f"time_{s}_s" for s in TIMING_STAGES]
-              + ["icp_rms", "icp_scale", "icp_failed", "unlabelled"]
-              + [f"n_{name}" for _, name in label_names] + ["warnings"])
+    header = (
+        ["name", "status", "error", "patient", "seconds"]
+        + [f"time_{s}_s" for s in TIMING_STAGES]
+        + ["icp_rms", "icp_scale", "icp_failed", "unlabelled"]
+        + [f"n_{name}" for _, name in label_names]
+        + ["warnings"]
+    )
     by_name = {o.name: o for o in outcomes}
     rows = []
     for case in cases:
@@ -244,11 +266,20 @@ def summary_rows(outcomes: Iterable[CaseOutcome], cases: Sequence[Case], label_n
         timings = rep.get("timings_s") or {}
         rigid = rep.get("rigid") or {}
         counts = {int(d["id"]): int(d["vertices"]) for d in rep.get("labels") or [] if "id" in d}
-        row = [o.name, o.status, o.error, str(case.patient), f"{o.seconds:.3f}" if o.seconds else ""]
+        row = [
+            o.name,
+            o.status,
+            o.error,
+            str(case.patient),
+            f"{o.seconds:.3f}" if o.seconds else "",
+        ]
         row += [_fmt(timings.get(s)) for s in TIMING_STAGES]
-        row += [_fmt(rigid.get("rms")), _fmt(rigid.get("scale")),
-                "" if "failed" not in rigid else str(bool(rigid["failed"])).lower(),
-                "" if not rep else str(rep.get("unlabelled_vertices", ""))]
+        row += [
+            _fmt(rigid.get("rms")),
+            _fmt(rigid.get("scale")),
+            "" if "failed" not in rigid else str(bool(rigid["failed"])).lower(),
+            "" if not rep else str(rep.get("unlabelled_vertices", "")),
+        ]
         row += ["" if not rep else str(counts.get(lid, 0)) for lid, _ in label_names]
         row += ["; ".join(rep.get("warnings") or [])]
         rows.append(row)

@@ -12,8 +12,9 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from typing import Any, Iterator
+from typing import Any
 
 from atlasseg.core.errors import AtlassegError
 from atlasseg.core.runs.batch_cases import Case, CaseOutcome, largest_first
@@ -59,7 +60,7 @@ def _init_worker(atlas_path: str, parent: int) -> None:
     _die_with_parent(parent)
     with contextlib.suppress(Exception):
         _WORKER["atlas"] = load_atlas_cached(atlas_path)
-    import atlasseg.core.landmarks  # noqa: F401  (scipy, the locator: the first case's imports)
+    import atlasseg.core.landmarks
     import atlasseg.core.runs.pipeline  # noqa: F401
 
 
@@ -74,8 +75,12 @@ def _start_pool(atlas_path, workers: int) -> ProcessPoolExecutor:
 
     # spawn, not fork: this process's BLAS has its thread pool already (and it may have
     # other threads); not forkserver: its workers would outlive a SIGKILLed batch
-    pool = ProcessPoolExecutor(max_workers=workers - 1, mp_context=mp.get_context("spawn"),
-                               initializer=_init_worker, initargs=(str(atlas_path), os.getpid()))
+    pool = ProcessPoolExecutor(
+        max_workers=workers - 1,
+        mp_context=mp.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(str(atlas_path), os.getpid()),
+    )
     with limited_thread_env(max(1, default_workers() // workers)):
         pool.submit(_warm_up)
     return pool
@@ -105,8 +110,9 @@ def _serial(atlas, atlas_path, cases, params, atlas_fp) -> Iterator[CaseOutcome]
         yield run_case(atlas, atlas_path, case, params, atlas_fp)
 
 
-def _local_pool(atlas, atlas_path, cases, params, atlas_fp, workers,
-                pool: ProcessPoolExecutor | None = None) -> Iterator[CaseOutcome]:
+def _local_pool(
+    atlas, atlas_path, cases, params, atlas_fp, workers, pool: ProcessPoolExecutor | None = None
+) -> Iterator[CaseOutcome]:
     """``workers`` cases at once: one on a thread of this process (atlas loaded, imports
     done: it starts at once) and ``workers - 1`` in spawned processes.
 
@@ -138,10 +144,12 @@ def _local_pool(atlas, atlas_path, cases, params, atlas_fp, workers,
             while todo and sum(ex is executor for ex, _ in pending.values()) < capacity:
                 case = todo.popleft()
                 try:
-                    fut = (here.submit(run_case, atlas, atlas_path, case, params, atlas_fp, cancel=cancel)
-                           if executor is here else
-                           pool.submit(_pool_task, str(atlas_path), case, params, atlas_fp))
-                except Exception as exc:  # the pool broke (a worker died): this case fails
+                    fut = (
+                        here.submit(run_case, atlas, atlas_path, case, params, atlas_fp, cancel=cancel)
+                        if executor is here
+                        else pool.submit(_pool_task, str(atlas_path), case, params, atlas_fp)
+                    )
+                except Exception as exc:  # noqa: BLE001 - the pool broke (a worker died): this case fails
                     fut = Future()
                     fut.set_exception(exc)
                 pending[fut] = (executor, case)
@@ -157,7 +165,7 @@ def _local_pool(atlas, atlas_path, cases, params, atlas_fp, workers,
                     _, case = pending.pop(fut)
                     try:
                         outcome = fut.result()
-                    except Exception as exc:  # a worker died (BrokenProcessPool) or similar
+                    except Exception as exc:  # noqa: BLE001 - a worker died (BrokenProcessPool) or similar
                         outcome = CaseOutcome(case.name, "failed", f"worker failed: {_one_line(exc)}")
                     fill()  # keep the lanes busy while the outcome is handled
                     yield outcome
@@ -197,8 +205,10 @@ def check_scheduler(address: str, timeout: float | None = None) -> None:
     scheme, sep, loc = address.rpartition("://")
     scheme = scheme if sep else "tcp"
     if scheme not in SCHEDULER_SCHEMES:
-        raise AtlassegError(f"--scheduler {address}: unknown address scheme {scheme!r}; use "
-                            f"{', '.join(s + '://HOST:PORT' for s in SCHEDULER_SCHEMES)}")
+        raise AtlassegError(
+            f"--scheduler {address}: unknown address scheme {scheme!r}; use "
+            f"{', '.join(s + '://HOST:PORT' for s in SCHEDULER_SCHEMES)}"
+        )
     if scheme != "tcp":
         return
     host, colon, port = loc.rpartition(":")
@@ -210,8 +220,9 @@ def check_scheduler(address: str, timeout: float | None = None) -> None:
             sock.settimeout(timeout)
             first = sock.recv(1)
     except TimeoutError:
-        raise AtlassegError(f"--scheduler {address}: no answer within {timeout:g} s (is a Dask scheduler "
-                            "listening there?)") from None
+        raise AtlassegError(
+            f"--scheduler {address}: no answer within {timeout:g} s (is a Dask scheduler listening there?)"
+        ) from None
     except OSError as exc:
         raise AtlassegError(f"cannot connect to the Dask scheduler at {address}: {exc.strerror or exc}") from None
     if not first:
@@ -247,14 +258,21 @@ def _dask(address, atlas_path, cases, params, atlas_fp, info: dict) -> Iterator[
             info["workers"] = len(client.scheduler_info().get("workers", {}))
         stamp = f"{os.getpid()}-{time.time_ns()}"
         for case in cases:
-            fut = client.submit(dask_task, str(atlas_path), case, params, atlas_fp,
-                                key=f"atlasseg-{case.name}-{stamp}", pure=False)
+            fut = client.submit(
+                dask_task,
+                str(atlas_path),
+                case,
+                params,
+                atlas_fp,
+                key=f"atlasseg-{case.name}-{stamp}",
+                pure=False,
+            )
             futures[fut] = case
         for fut in as_completed(list(futures), loop=client.loop):
             case = futures.pop(fut)
             try:
                 outcome = fut.result()
-            except Exception as exc:  # KilledWorker, lost connection
+            except Exception as exc:  # noqa: BLE001 - KilledWorker, lost connection
                 outcome = CaseOutcome(case.name, "failed", f"dask task failed: {_one_line(exc)}")
             yield outcome
     finally:

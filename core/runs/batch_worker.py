@@ -12,8 +12,9 @@ import socket
 import threading
 import time
 import warnings
-from datetime import datetime, timezone
-from typing import Any, Callable
+from collections.abc import Callable
+from datetime import UTC, datetime
+from typing import Any
 
 from atlasseg.core.errors import Cancelled, user_message
 from atlasseg.core.runs.batch_cases import Case, CaseOutcome, fingerprint
@@ -56,11 +57,12 @@ def _threads() -> int:
 
 
 def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
 
 
-def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict,
-             cancel: threading.Event | None = None) -> CaseOutcome:
+def run_case(
+    atlas, atlas_path, case: Case, params, atlas_fp: dict, cancel: threading.Event | None = None
+) -> CaseOutcome:
     """Segment one patient and write its outputs; every failure becomes a failed outcome.
 
     The mesh is written before the report. A failed case gets a report with
@@ -73,8 +75,13 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict,
 
     t0 = time.perf_counter()
     started = _now()
-    worker = {"host": socket.gethostname(), "pid": os.getpid(), "atlas_loads": _ATLAS_LOADS,
-              "omp_threads": os.environ.get("OMP_NUM_THREADS"), "threads": _threads()}
+    worker = {
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "atlas_loads": _ATLAS_LOADS,
+        "omp_threads": os.environ.get("OMP_NUM_THREADS"),
+        "threads": _threads(),
+    }
     try:
         patient_fp = fingerprint(case.patient)
     except OSError:
@@ -89,40 +96,61 @@ def run_case(atlas, atlas_path, case: Case, params, atlas_fp: dict,
             anchors, lm_path = _case_anchors(atlas, atlas_path, case)
             from atlasseg.core.labels.groups import atlas_groups
 
-            result = segment(atlas, patient, params, on_event=_cancel_check(cancel), landmarks=anchors,
-                             groups=atlas_groups(atlas, atlas_path))
+            result = segment(
+                atlas,
+                patient,
+                params,
+                on_event=_cancel_check(cancel),
+                landmarks=anchors,
+                groups=atlas_groups(atlas, atlas_path),
+            )
             lm = (anchors, result.landmarks) if anchors is not None else None
         report = _ok_report(result, atlas_path, case, scan, lm, lm_path, caught)
-        report["inputs"] = {"atlas": atlas_fp, "patient": patient_fp}
-        report["worker"] = worker
-        report["started_utc"] = started
+        report.update(inputs={"atlas": atlas_fp, "patient": patient_fp}, worker=worker, started_utc=started)
         report["finished_utc"] = _now()
-        write_outputs(result, case.output, report, case.report,
-                      before_report=_extra_files(case, scan, result, lm, lm_path))
+        write_outputs(
+            result,
+            case.output,
+            report,
+            case.report,
+            before_report=_extra_files(case, scan, result, lm, lm_path),
+        )
         if result.rigid.failed:  # finished (its report says ok), but not to be trusted
-            return CaseOutcome(case.name, "flagged", f"rigid fit failed: {result.rigid.message}",
-                               report, time.perf_counter() - t0)
+            return CaseOutcome(
+                case.name,
+                "flagged",
+                f"rigid fit failed: {result.rigid.message}",
+                report,
+                time.perf_counter() - t0,
+            )
         return CaseOutcome(case.name, "ok", "", report, time.perf_counter() - t0)
     except Cancelled:
         raise
-    except Exception as exc:  # one bad case must not stop the cohort
+    except Exception as exc:  # noqa: BLE001 - one bad case must not stop the cohort
         reason = _one_line(exc)
-        report = {
-            "atlasseg_report": 1,
-            "status": "failed",
-            "error": reason,
-            "params": params.to_dict(),
-            "config_hash": params.config_hash(),
-            "atlas": str(atlas_path),
-            "patient_file": str(case.patient),
-            "output": None,
-            "inputs": {"atlas": atlas_fp, "patient": patient_fp},
-            "worker": worker,
-            "started_utc": started,
-            "finished_utc": _now(),
-        }
+        report = _failed_report(
+            reason, params, atlas_path, case, {"atlas": atlas_fp, "patient": patient_fp}, worker, started
+        )
         _write_failed(case, report)
         return CaseOutcome(case.name, "failed", reason, report, time.perf_counter() - t0)
+
+
+def _failed_report(reason: str, params, atlas_path, case: Case, inputs: dict, worker: dict, started: str) -> dict:
+    """The report of a case that failed: its one-line ``error`` and what it ran with."""
+    return {
+        "atlasseg_report": 1,
+        "status": "failed",
+        "error": reason,
+        "params": params.to_dict(),
+        "config_hash": params.config_hash(),
+        "atlas": str(atlas_path),
+        "patient_file": str(case.patient),
+        "output": None,
+        "inputs": inputs,
+        "worker": worker,
+        "started_utc": started,
+        "finished_utc": _now(),
+    }
 
 
 def _ok_report(result, atlas_path, case: Case, scan, lm, lm_path, caught) -> dict:
@@ -131,9 +159,7 @@ def _ok_report(result, atlas_path, case: Case, scan, lm, lm_path, caught) -> dic
     report = build_report(result, atlas_path=atlas_path, patient_path=case.patient, output=case.output)
     if lm is not None:
         report["landmarks"] = {"file": str(lm_path), **lm[0].to_dict(), **lm[1].to_dict()}
-    report["warnings"] = list(report.get("warnings", [])) + [
-        " ".join(str(w.message).split()) for w in caught
-    ]
+    report["warnings"] = list(report.get("warnings", [])) + [" ".join(str(w.message).split()) for w in caught]
     report["status"] = "ok"
     if case.parts is not None:
         report["label_parts"] = str(case.parts)
@@ -168,9 +194,13 @@ def _read_patient(case: Case):
     from atlasseg.core.volumes.surface import SurfaceParams, read_scan_surface
 
     opts = dict(case.scan)
-    scan = read_scan_surface(case.patient, series=opts.pop("series", None),
-                             downsample=opts.pop("downsample", 1), allow_gaps=opts.pop("allow_gaps", False),
-                             params=SurfaceParams(**opts))
+    scan = read_scan_surface(
+        case.patient,
+        series=opts.pop("series", None),
+        downsample=opts.pop("downsample", 1),
+        allow_gaps=opts.pop("allow_gaps", False),
+        params=SurfaceParams(**opts),
+    )
     return scan[1].mesh, scan
 
 

@@ -68,8 +68,13 @@ def boundary_points(points: np.ndarray, faces: np.ndarray, labels: np.ndarray) -
 
 
 def evaluate_labels(
-    points: np.ndarray, faces: np.ndarray, predicted: np.ndarray, truth: np.ndarray,
-    *, table: LabelTable | None = None, area_weighted: bool = False,
+    points: np.ndarray,
+    faces: np.ndarray,
+    predicted: np.ndarray,
+    truth: np.ndarray,
+    *,
+    table: LabelTable | None = None,
+    area_weighted: bool = False,
 ) -> Evaluation:
     """Compare two labellings of the same mesh.
 
@@ -123,8 +128,13 @@ def evaluate_meshes(predicted: LabelledMesh, truth: LabelledMesh) -> Evaluation:
     else:
         _, idx = cKDTree(truth.points).query(predicted.points, workers=-1)
         truth_labels = truth.labels[idx]
-    return evaluate_labels(predicted.points, predicted.faces, predicted.labels, truth_labels,
-                           table=truth.table if len(truth.table) else predicted.table)
+    return evaluate_labels(
+        predicted.points,
+        predicted.faces,
+        predicted.labels,
+        truth_labels,
+        table=truth.table if len(truth.table) else predicted.table,
+    )
 
 
 def format_evaluation(ev: Evaluation) -> str:

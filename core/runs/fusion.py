@@ -37,9 +37,10 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import time
+from collections.abc import Generator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
-from typing import Any, Generator, Sequence
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -131,8 +132,15 @@ class AtlasRun:
     raw_labels: np.ndarray | None = None
 
 
-def iter_run_atlas(name: str, atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None,
-                   anchors: SurfaceAnchors | None = None, keep_warped: bool = False, groups=()):
+def iter_run_atlas(
+    name: str,
+    atlas: LabelledMesh,
+    patient: LabelledMesh,
+    params: SegmentParams | None,
+    anchors: SurfaceAnchors | None = None,
+    keep_warped: bool = False,
+    groups=(),
+):
     """Generator: the pipeline with one atlas (and its structure ``groups``), reduced to an
     :class:`AtlasRun`; its landmarks are refined locally on the patient as
     ``params.landmarks`` says."""
@@ -150,15 +158,30 @@ def iter_run_atlas(name: str, atlas: LabelledMesh, patient: LabelledMesh, params
     lm = anchors.positions(warped, atlas.faces) if anchors is not None else None
     refine = result.params.landmarks
     if lm is not None and refine.enabled:
-        lm = refine_landmarks(lm, warped, atlas.faces, patient.points, patient.faces, refine,
-                              normals=anchors.normals(warped, atlas.faces),
-                              patient_normals=result.patient_normals).positions
+        lm = refine_landmarks(
+            lm,
+            warped,
+            atlas.faces,
+            patient.points,
+            patient.faces,
+            refine,
+            normals=anchors.normals(warped, atlas.faces),
+            patient_normals=result.patient_normals,
+        ).positions
     return AtlasRun(
-        name=name, labels=result.mesh.labels.astype(np.int32), confidence=result.transfer.confidence.astype(np.float32),
-        distance=dist.astype(np.float32), normal_agreement=dots.astype(np.float32), residual=float(np.median(dist)),
-        rigid=result.rigid, rigid_failed=bool(result.rigid.failed), table=atlas.table,
-        landmarks_warped=lm, landmark_labels=anchors.landmarks.labels if anchors is not None else (),
-        timings=dict(result.timings), warnings=tuple(result.warnings),
+        name=name,
+        labels=result.mesh.labels.astype(np.int32),
+        confidence=result.transfer.confidence.astype(np.float32),
+        distance=dist.astype(np.float32),
+        normal_agreement=dots.astype(np.float32),
+        residual=float(np.median(dist)),
+        rigid=result.rigid,
+        rigid_failed=bool(result.rigid.failed),
+        table=atlas.table,
+        landmarks_warped=lm,
+        landmark_labels=anchors.landmarks.labels if anchors is not None else (),
+        timings=dict(result.timings),
+        warnings=tuple(result.warnings),
         warped_points=warped if keep_warped else None,
         raw_labels=result.stages["elastic"].patient_labels.astype(np.int32),
     )
@@ -209,22 +232,37 @@ class FusedAtlases:
             "multi_atlas": True,
             "params": result.params.to_dict(),
             "config_hash": result.params.config_hash(),
-            "fusion": {"drop_factor": self.params.drop_factor, "smooth_passes": self.params.smooth_passes,
-                       "landmark_method": self.params.landmark_method},
+            "fusion": {
+                "drop_factor": self.params.drop_factor,
+                "smooth_passes": self.params.smooth_passes,
+                "landmark_method": self.params.landmark_method,
+            },
             "timings_s": {k: round(v, 4) for k, v in result.timings.items()},
             "atlases": [
-                {"name": r.name, "rigid_rms": float(r.rigid.rms), "rigid_scale": float(r.rigid.scale),
-                 "rigid_failed": r.rigid_failed, "residual": r.residual, "weight": self.weights.get(r.name, 0.0),
-                 "used": r.name in self.used, "dropped": self.dropped.get(r.name),
-                 "timings_s": {k: round(v, 4) for k, v in r.timings.items()}}
+                {
+                    "name": r.name,
+                    "rigid_rms": float(r.rigid.rms),
+                    "rigid_scale": float(r.rigid.scale),
+                    "rigid_failed": r.rigid_failed,
+                    "residual": r.residual,
+                    "weight": self.weights.get(r.name, 0.0),
+                    "used": r.name in self.used,
+                    "dropped": self.dropped.get(r.name),
+                    "timings_s": {k: round(v, 4) for k, v in r.timings.items()},
+                }
                 for r in self.runs
             ],
             "dropped": dict(self.dropped),
             "rigid": self.best.rigid.to_dict(),
-            "patient": {"points": result.mesh.n_points, "faces": result.mesh.n_faces,
-                        "units": result.mesh.units or None},
-            "labels": [{"id": lid, "name": result.mesh.table.name_of(lid), "vertices": int(n)}
-                       for lid, n in sorted(counts.items())],
+            "patient": {
+                "points": result.mesh.n_points,
+                "faces": result.mesh.n_faces,
+                "units": result.mesh.units or None,
+            },
+            "labels": [
+                {"id": lid, "name": result.mesh.table.name_of(lid), "vertices": int(n)}
+                for lid, n in sorted(counts.items())
+            ],
             "mean_confidence": float(np.mean(result.mesh.point_data["confidence"])),
             "unlabelled_vertices": int(counts.get(0, 0)),
             "landmarks": result.landmarks.to_dict() if result.landmarks is not None else None,
@@ -312,8 +350,9 @@ def geometric_median(points: np.ndarray, iterations: int = 50) -> np.ndarray:
     return m
 
 
-def fuse_points(preds: np.ndarray, weights: np.ndarray, floor: float, method: str = "mean"
-                ) -> tuple[np.ndarray, np.ndarray, float]:
+def fuse_points(
+    preds: np.ndarray, weights: np.ndarray, floor: float, method: str = "mean"
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Robust fusion of one landmark's (a, 3) predictions.
 
     Returns the fused (3,) point, the (a,) bool mask of the kept predictions, and their RMS
@@ -334,9 +373,16 @@ def fuse_points(preds: np.ndarray, weights: np.ndarray, floor: float, method: st
     return fused, keep, spread
 
 
-def fuse_landmarks(runs: Sequence[AtlasRun], weights: np.ndarray, patient: LabelledMesh,
-                   template: LandmarkSet, method: str = "mean", *, refined: bool = False, bones: tuple = ()
-                   ) -> LandmarkTransfer | None:
+def fuse_landmarks(
+    runs: Sequence[AtlasRun],
+    weights: np.ndarray,
+    patient: LabelledMesh,
+    template: LandmarkSet,
+    method: str = "mean",
+    *,
+    refined: bool = False,
+    bones: tuple = (),
+) -> LandmarkTransfer | None:
     """Fuse the per-atlas landmark predictions (module docstring, step 3); ``refined`` says
     (in the report) whether they were refined locally per atlas; ``bones``: the template's
     anchoring bones (:attr:`atlasseg.core.landmarks.SurfaceAnchors.bones`)."""
@@ -359,8 +405,11 @@ def fuse_landmarks(runs: Sequence[AtlasRun], weights: np.ndarray, patient: Label
         fused, keep, spread[j] = fuse_points(preds_a, np.asarray(ws), 2.0 * spacing, method)
         out[j] = fused
         n_kept[j] = int(keep.sum())
-    extra = {"atlases_with_landmarks": [r.name for _, r in have], "predictions_kept": n_kept.tolist(),
-             "refinement": {"applied": bool(refined), "per_atlas": True}}
+    extra = {
+        "atlases_with_landmarks": [r.name for _, r in have],
+        "predictions_kept": n_kept.tolist(),
+        "refinement": {"applied": bool(refined), "per_atlas": True},
+    }
     return project_landmarks(template, out, patient.points, patient.faces, spread=spread, extra=extra, bones=bones)
 
 
@@ -375,7 +424,11 @@ def _register_each(atlases, patient, params, workers: int, groups=None):
                 while True:
                     ev = next(gen)
                     if isinstance(ev, Progress):
-                        yield Progress(ev.stage, ev.fraction, f"atlas {i + 1}/{len(atlases)} {name}: {ev.message}")
+                        yield Progress(
+                            ev.stage,
+                            ev.fraction,
+                            f"atlas {i + 1}/{len(atlases)} {name}: {ev.message}",
+                        )
             except StopIteration as stop:
                 runs[name] = stop.value
         return runs
@@ -385,8 +438,10 @@ def _register_each(atlases, patient, params, workers: int, groups=None):
     with limited_thread_env(max(1, _cores() // workers)):
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
     try:
-        futures = {pool.submit(_pool_run, name, atlas, patient, params, anchors, (groups or {}).get(name, ())): name
-                   for name, atlas, anchors in atlases}
+        futures = {
+            pool.submit(_pool_run, name, atlas, patient, params, anchors, (groups or {}).get(name, ())): name
+            for name, atlas, anchors in atlases
+        }
         for k, fut in enumerate(as_completed(futures), start=1):
             runs[futures[fut]] = fut.result()
             yield Progress("atlases", k / len(atlases), f"atlas {futures[fut]} registered")
@@ -409,31 +464,56 @@ def _fuse(ordered: tuple[AtlasRun, ...], atlases, patient, params: SegmentParams
     dist = np.min(np.stack([r.distance for r in used]), axis=0)
     table = merged_table([r.table for r in ordered])
     dist = dist.astype(np.float32)
-    mesh = LabelledMesh(patient.points, patient.faces, labels, table, {"confidence": agreement, "distance": dist},
-                        units=patient.units)
+    mesh = LabelledMesh(
+        patient.points,
+        patient.faces,
+        labels,
+        table,
+        {"confidence": agreement, "distance": dist},
+        units=patient.units,
+    )
     # the vote relabels no vertex afterwards: no uncertain, filled or island counts
     vote = TransferResult(labels, agreement, dist, 0, 0, 0, n_unlabelled=int(np.count_nonzero(labels == 0)))
     lm = None
     template = next((a[2] for a in atlases if a[2] is not None), None)
     if template is not None:
-        lm = fuse_landmarks(used, weights, patient, template.landmarks, fusion.landmark_method,
-                            refined=params.landmarks.enabled, bones=template.bones)
+        lm = fuse_landmarks(
+            used,
+            weights,
+            patient,
+            template.landmarks,
+            fusion.landmark_method,
+            refined=params.landmarks.enabled,
+            bones=template.bones,
+        )
         # a landmark on a bone that no vertex got in the vote is not placed
         present = set(np.unique(labels).tolist())
-        lm = lm.without_bones([lab.id for lab in table if lab.id > 0 and lab.id not in present],
-                              table) if lm is not None else None
+        lm = (
+            lm.without_bones([lab.id for lab in table if lab.id > 0 and lab.id not in present], table)
+            if lm is not None
+            else None
+        )
         if lm is not None and lm.missing:
             notes.append(lm.note())
     for r in used:
         notes.extend(f"atlas {r.name}: {w}" for w in r.warnings if "unlabelled" not in w)
-    detail = FusedAtlases(ordered, tuple(r.name for r in used), dropped,
-                          {r.name: float(s) for r, s in zip(used, share)}, fusion)
+    detail = FusedAtlases(
+        ordered,
+        tuple(r.name for r in used),
+        dropped,
+        {r.name: float(s) for r, s in zip(used, share)},
+        fusion,
+    )
     return mesh, vote, detail, lm, notes
 
 
 def iter_segment_multi(
-    atlases: Sequence[tuple[str, LabelledMesh, SurfaceAnchors | None]], patient: LabelledMesh,
-    params: SegmentParams | None = None, fusion: FusionParams | None = None, *, groups=None,
+    atlases: Sequence[tuple[str, LabelledMesh, SurfaceAnchors | None]],
+    patient: LabelledMesh,
+    params: SegmentParams | None = None,
+    fusion: FusionParams | None = None,
+    *,
+    groups=None,
 ) -> Generator[Progress, None, SegmentResult]:
     """Segment ``patient`` with every atlas and fuse (see the module docstring).
 
@@ -475,10 +555,28 @@ def iter_segment_multi(
     yield Progress("fusion", 0.0, "voting labels")
     t0 = time.perf_counter()
     mesh, vote, detail, lm, notes = _fuse(ordered, atlases, patient, params, fusion)
-    timings = {"registration": t_reg, "fusion": time.perf_counter() - t0, "total": time.perf_counter() - t_all}
-    yield Progress("fusion", 1.0, f"{len(detail.used)} of {len(ordered)} atlases voted in {timings['total']:.2f} s")
-    return SegmentResult(mesh, detail.best.rigid, None, vote, {}, timings, params, tuple(notes),
-                         landmarks=lm, fusion=detail)
+    timings = {
+        "registration": t_reg,
+        "fusion": time.perf_counter() - t0,
+        "total": time.perf_counter() - t_all,
+    }
+    yield Progress(
+        "fusion",
+        1.0,
+        f"{len(detail.used)} of {len(ordered)} atlases voted in {timings['total']:.2f} s",
+    )
+    return SegmentResult(
+        mesh,
+        detail.best.rigid,
+        None,
+        vote,
+        {},
+        timings,
+        params,
+        tuple(notes),
+        landmarks=lm,
+        fusion=detail,
+    )
 
 
 def segment_multi(atlases, patient, params=None, fusion=None, on_event=None, *, groups=None) -> SegmentResult:

@@ -26,7 +26,7 @@ _SIDECARS = (".ctbl", ".txt", ".mrk.json", ".groups.json")
 _MAX_FOLDER_FILES = 200_000
 
 
-class OutputCollision(AtlassegError, ValueError):
+class OutputCollision(AtlassegError, ValueError):  # noqa: N818 - names the event, as Cancelled does
     """An output path resolves to an input of the run, or to another output."""
 
 
@@ -127,8 +127,7 @@ def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
     return _key(pa) == _key(pb)
 
 
-def check_outputs(inputs: Iterable[str | os.PathLike], outputs: Sequence[tuple[str, str | os.PathLike]]
-                  ) -> None:
+def check_outputs(inputs: Iterable[str | os.PathLike], outputs: Sequence[tuple[str, str | os.PathLike]]) -> None:
     """Refuse, before any work, an output that lands on an input or on another output.
 
     Parameters
@@ -159,12 +158,15 @@ def check_outputs(inputs: Iterable[str | os.PathLike], outputs: Sequence[tuple[s
         if hit is None and out.exists():
             hit = next((p for p in ins if p.exists() and same_file(p, out)), None)
         if hit is not None:
-            raise OutputCollision(f"the {what} output {out} would overwrite the input {hit}; "
-                                  "choose another output name or folder")
+            raise OutputCollision(
+                f"the {what} output {out} would overwrite the input {hit}; choose another output name or folder"
+            )
         if k in seen:
             other_what, other = seen[k]
-            raise OutputCollision(f"the {what} output {out} and the {other_what} output {other} "
-                                  "are the same file; give them different names")
+            raise OutputCollision(
+                f"the {what} output {out} and the {other_what} output {other} "
+                "are the same file; give them different names"
+            )
         seen[k] = (what, out)
     from atlasseg.core.io.written import note_planned
 

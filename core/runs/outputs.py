@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # numpy and the mesh load when used: ``atlasseg batch --help`` stays light
     import numpy as np
@@ -28,8 +29,13 @@ def build_report(result, *, atlas_path, patient_path, output) -> dict[str, Any]:
     return report
 
 
-def write_outputs(result, output, report: dict | None = None, report_path=None,
-                  before_report: Callable[[], Any] | None = None) -> None:
+def write_outputs(
+    result,
+    output,
+    report: dict | None = None,
+    report_path=None,
+    before_report: Callable[[], Any] | None = None,
+) -> None:
     """Write the labelled mesh (with its ``.ctbl``), then ``before_report()``, then the
     report, each atomically: a report on disk means everything before it is complete."""
     from atlasseg.core.io import write_mesh, write_text_atomic
@@ -118,8 +124,12 @@ def label_part(mesh: LabelledMesh, label_id: int, flabels: np.ndarray | None = N
     used, inverse = np.unique(faces.ravel(), return_inverse=True)
     lab = mesh.table.get(label_id)
     table = LabelTable((lab,)) if lab is not None else LabelTable()
-    return LabelledMesh(mesh.points[used], inverse.reshape(-1, 3),
-                        np.full(len(used), label_id, dtype=np.int32), table)
+    return LabelledMesh(
+        mesh.points[used],
+        inverse.reshape(-1, 3),
+        np.full(len(used), label_id, dtype=np.int32),
+        table,
+    )
 
 
 def safe_name(text: str) -> str:

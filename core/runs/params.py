@@ -35,8 +35,12 @@ MAX_SEED = 2**63 - 1
 #: the deepest nesting of objects and arrays a JSON parameter file may have
 MAX_JSON_DEPTH = 32
 
-SECTIONS = {"rigid": RigidParams, "elastic": ElasticParams, "transfer": TransferParams,
-            "landmarks": LandmarkRefineParams}
+SECTIONS = {
+    "rigid": RigidParams,
+    "elastic": ElasticParams,
+    "transfer": TransferParams,
+    "landmarks": LandmarkRefineParams,
+}
 
 
 @dataclass(frozen=True)
@@ -58,27 +62,37 @@ class SegmentParams:
         :data:`~atlasseg.core.presets.PRESET_NAMES`); informative.
     """
 
-    rigid: RigidParams = field(default_factory=RigidParams,
-                               metadata={"help": "rigid registration (ICP)", "unit": ""})
-    elastic: ElasticParams = field(default_factory=ElasticParams,
-                                   metadata={"help": "elastic registration (thin-plate spline)",
-                                             "unit": ""})
-    transfer: TransferParams = field(default_factory=TransferParams,
-                                     metadata={"help": "label transfer", "unit": ""})
-    landmarks: LandmarkRefineParams = field(default_factory=LandmarkRefineParams, metadata={
-        "help": "landmark transfer: the local refinement of each landmark after the warp", "unit": ""})
-    elastic_enabled: bool = field(default=True, metadata={
-        "help": "false skips the thin-plate spline (rigid + transfer only)", "unit": ""})
-    seed: int = param_field(0, "seeds every random choice (overrides the stage seeds)", "",
-                            range=(0, MAX_SEED))
-    preset: str = field(default=DEFAULT_PRESET, metadata={
-        "help": "the preset these parameters started from", "unit": "",
-        "choices": PRESET_NAMES})
+    rigid: RigidParams = field(default_factory=RigidParams, metadata={"help": "rigid registration (ICP)", "unit": ""})
+    elastic: ElasticParams = field(
+        default_factory=ElasticParams,
+        metadata={"help": "elastic registration (thin-plate spline)", "unit": ""},
+    )
+    transfer: TransferParams = field(default_factory=TransferParams, metadata={"help": "label transfer", "unit": ""})
+    landmarks: LandmarkRefineParams = field(
+        default_factory=LandmarkRefineParams,
+        metadata={
+            "help": "landmark transfer: the local refinement of each landmark after the warp",
+            "unit": "",
+        },
+    )
+    elastic_enabled: bool = field(
+        default=True,
+        metadata={"help": "false skips the thin-plate spline (rigid + transfer only)", "unit": ""},
+    )
+    seed: int = param_field(0, "seeds every random choice (overrides the stage seeds)", "", range=(0, MAX_SEED))
+    preset: str = field(
+        default=DEFAULT_PRESET,
+        metadata={
+            "help": "the preset these parameters started from",
+            "unit": "",
+            "choices": PRESET_NAMES,
+        },
+    )
 
     def __post_init__(self) -> None:
         check_fields(self, "")
 
-    def seeded(self) -> "SegmentParams":
+    def seeded(self) -> SegmentParams:
         """Copy whose stage seeds equal ``seed``."""
         rigid = replace(self.rigid, seed=self.seed) if hasattr(self.rigid, "seed") else self.rigid
         elastic = replace(self.elastic, seed=self.seed) if hasattr(self.elastic, "seed") else self.elastic
@@ -97,7 +111,7 @@ class SegmentParams:
         return text
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any], *, base: "SegmentParams | None" = None) -> "SegmentParams":
+    def from_dict(cls, data: dict[str, Any], *, base: SegmentParams | None = None) -> SegmentParams:
         """Strictly parse ``data`` on top of ``base`` (or its ``preset``, or the defaults)."""
         if not isinstance(data, dict):
             raise ConfigError("config must be a JSON object")
@@ -107,7 +121,7 @@ class SegmentParams:
         return _merge(base, data, "")
 
     @classmethod
-    def from_json(cls, path: str | os.PathLike, *, base: "SegmentParams | None" = None) -> "SegmentParams":
+    def from_json(cls, path: str | os.PathLike, *, base: SegmentParams | None = None) -> SegmentParams:
         path = Path(path)
         data = read_json_file(path, "config file")
         try:
@@ -134,8 +148,9 @@ def read_json_file(path: str | os.PathLike, what: str) -> Any:
         raise ConfigError(f"{path}: not valid JSON ({exc})") from None
     depth = json_depth(text)
     if depth > MAX_JSON_DEPTH:
-        raise ConfigError(f"{path}: objects and arrays nested {depth} deep; a {what} nests at most "
-                          f"{MAX_JSON_DEPTH} deep")
+        raise ConfigError(
+            f"{path}: objects and arrays nested {depth} deep; a {what} nests at most {MAX_JSON_DEPTH} deep"
+        )
     try:
         return json.loads(text, parse_constant=_no_constant)
     except json.JSONDecodeError as exc:
@@ -181,7 +196,7 @@ def _to_jsonable(obj):
     return obj
 
 
-def _type_ok(value: Any, tp: Any) -> tuple[bool, Any]:
+def _type_ok(value: Any, tp: Any) -> tuple[bool, Any]:  # noqa: C901 - one case per annotation form a config value can take
     """Check ``value`` against the annotation ``tp``; returns (ok, coerced value)."""
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
@@ -230,8 +245,7 @@ def _merge(obj, data: dict[str, Any], prefix: str):
     A dataclass-valued field takes a JSON object and is merged the same way; every other
     value is type-checked against the annotation. Errors name the dotted key."""
     if not isinstance(data, dict):
-        raise ConfigError(f"parameter {prefix.rstrip('.')!r} must be an object of "
-                          f"{type(obj).__name__} fields")
+        raise ConfigError(f"parameter {prefix.rstrip('.')!r} must be an object of {type(obj).__name__} fields")
     hints = typing.get_type_hints(type(obj))
     names = {f.name for f in fields(obj)}
     changes = {}
@@ -272,8 +286,13 @@ def field_help(cls: type, prefix: str = "") -> dict[str, dict[str, Any]]:
             out.update(field_help(tp, f"{key}."))
             continue
         meta = dict(f.metadata)
-        out[key] = {"help": meta.get("help", ""), "unit": meta.get("unit", ""), "type": tp,
-                    "choices": tuple(meta.get("choices") or ()), "default": getattr(defaults, f.name)}
+        out[key] = {
+            "help": meta.get("help", ""),
+            "unit": meta.get("unit", ""),
+            "type": tp,
+            "choices": tuple(meta.get("choices") or ()),
+            "default": getattr(defaults, f.name),
+        }
     return out
 
 

@@ -15,15 +15,16 @@ from __future__ import annotations
 import contextlib
 import functools
 import time
+from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
-from typing import Any, Callable, Generator
+from typing import Any
 
 import numpy as np
 
 from atlasseg.core.errors import AtlassegError, ConfigError, MissingLabelsError
-from atlasseg.core.geometry import SurfaceGeometry, signed_volume, vertex_normals  # noqa: F401 (signed_volume: re-exported)
+from atlasseg.core.geometry import SurfaceGeometry, signed_volume, vertex_normals
 from atlasseg.core.labels.not_skull import kept_part, matching_mask
-from atlasseg.core.labels.transfer import (  # noqa: F401  (nearest_labels: re-exported)
+from atlasseg.core.labels.transfer import (
     TransferResult,
     absent_labels,
     donor_query,
@@ -146,19 +147,31 @@ class SegmentResult:
             "rigid": self.rigid.to_dict(),
             "elastic": self.elastic.to_dict() if self.elastic is not None else None,
             "transfer": self.transfer.to_dict(),
-            "patient": {"points": self.mesh.n_points, "faces": self.mesh.n_faces, "units": self.mesh.units or None},
+            "patient": {
+                "points": self.mesh.n_points,
+                "faces": self.mesh.n_faces,
+                "units": self.mesh.units or None,
+            },
             "labels": [
                 {"id": lid, "name": self.mesh.table.name_of(lid), "vertices": int(n)}
                 for lid, n in sorted(counts.items())
             ],
             "unlabelled_vertices": int(counts.get(0, 0)),
-            "other": {"id": 0, "name": self.mesh.table.name_of(0), "vertices": self.transfer.n_other,
-                      "share": round(self.transfer.n_other / max(self.mesh.n_points, 1), 6)},
-            "absent_labels": [{"id": lid, "name": self.mesh.table.name_of(lid),
-                               "coverage": round(float(self.coverage.get(lid, 0.0)), 4)}
-                              for lid in self.absent_labels],
-            "excluded_labels": [{"id": lid, "name": self.mesh.table.name_of(lid)}
-                                for lid in self.excluded_labels],
+            "other": {
+                "id": 0,
+                "name": self.mesh.table.name_of(0),
+                "vertices": self.transfer.n_other,
+                "share": round(self.transfer.n_other / max(self.mesh.n_points, 1), 6),
+            },
+            "absent_labels": [
+                {
+                    "id": lid,
+                    "name": self.mesh.table.name_of(lid),
+                    "coverage": round(float(self.coverage.get(lid, 0.0)), 4),
+                }
+                for lid in self.absent_labels
+            ],
+            "excluded_labels": [{"id": lid, "name": self.mesh.table.name_of(lid)} for lid in self.excluded_labels],
             "warnings": list(self.warnings),
         }
 
@@ -208,29 +221,55 @@ def _rigid_stage(atlas, patient, params, notes, patient_normals=None, graph=None
     matching. Pieces far from the aligned atlas (not skull: a holder, the table, vertebrae;
     :func:`atlasseg.core.labels.not_skull.matching_mask`) are dropped, and the rigid fit is
     run again without them (kept if it lies closer to the rest)."""
-    rigid = yield from iter_register_rigid(atlas.points, patient.points, params=params.rigid,
-                                           source_faces=atlas.faces, target_faces=patient.faces,
-                                           target_normals=patient_normals)
+    rigid = yield from iter_register_rigid(
+        atlas.points,
+        patient.points,
+        params=params.rigid,
+        source_faces=atlas.faces,
+        target_faces=patient.faces,
+        target_normals=patient_normals,
+    )
     aligned = rigid.apply(atlas.points)
     keep = None
     if params.transfer.not_skull.enabled:
-        keep = matching_mask(aligned[atlas.labels > 0], patient.points, patient.faces,
-                             params=params.transfer.not_skull, graph=graph() if callable(graph) else graph)
+        keep = matching_mask(
+            aligned[atlas.labels > 0],
+            patient.points,
+            patient.faces,
+            params=params.transfer.not_skull,
+            graph=graph() if callable(graph) else graph,
+        )
         keep = None if keep.all() or keep.mean() < 0.5 else keep
     if keep is not None:
         points, faces = kept_part(patient.points, patient.faces, keep)
         again = yield from iter_register_rigid(
-            atlas.points, points, params=params.rigid, source_faces=atlas.faces, target_faces=faces,
-            target_normals=None if patient_normals is None else patient_normals[keep])
-        notes.append(f"{int((~keep).sum())} patient vertices in pieces far from the atlas (not skull) "
-                     "were kept out of the matching")
+            atlas.points,
+            points,
+            params=params.rigid,
+            source_faces=atlas.faces,
+            target_faces=faces,
+            target_normals=None if patient_normals is None else patient_normals[keep],
+        )
+        notes.append(
+            f"{int((~keep).sum())} patient vertices in pieces far from the atlas (not skull) "
+            "were kept out of the matching"
+        )
         labelled = atlas.labels > 0
         if _median_gap(again.apply(atlas.points)[labelled], points) <= _median_gap(aligned[labelled], points):
             rigid, aligned = again, again.apply(atlas.points)
     if rigid.failed:
         notes.append(f"rigid registration looks poor: {rigid.message}")
-    return rigid, aligned, StageResult(
-        "rigid", aligned, lambda: nearest_labels(aligned, atlas.labels, patient.points), rigid.to_dict()), keep
+    return (
+        rigid,
+        aligned,
+        StageResult(
+            "rigid",
+            aligned,
+            lambda: nearest_labels(aligned, atlas.labels, patient.points),
+            rigid.to_dict(),
+        ),
+        keep,
+    )
 
 
 def _matching_target(patient, keep, geometry: SurfaceGeometry, params: SegmentParams, target):
@@ -250,8 +289,16 @@ def _median_gap(atlas_points: np.ndarray, points: np.ndarray) -> float:
     return float(np.median(cKDTree(atlas_points).query(points)[0]))
 
 
-def _labels_stage(atlas, patient, warped, params, notes, geometry: SurfaceGeometry | None = None,
-                  graph=None, groups=()):
+def _labels_stage(
+    atlas,
+    patient,
+    warped,
+    params,
+    notes,
+    geometry: SurfaceGeometry | None = None,
+    graph=None,
+    groups=(),
+):
     """Absent labels (closed under the atlas's structure ``groups``), then the transfer:
     (TransferResult, absent, excluded, coverage)."""
     p = params.transfer
@@ -263,19 +310,33 @@ def _labels_stage(atlas, patient, warped, params, notes, geometry: SurfaceGeomet
     # one nearest-donor search from every patient vertex, shared by the coverage and the vote
     nearest = donor_query(warped, atlas.labels, patient.points)
     if p.absent.enabled:
-        coverage = label_coverage(warped, atlas.labels, atlas_normals, patient.points,
-                                  patient.faces,
-                                  outward_normals(patient.points, patient.faces, geometry.normals,
-                                                  geometry.volume),
-                                  params=p.absent, atlas_faces=atlas.faces, nearest=nearest,
-                                  patient_areas=geometry.areas)
+        coverage = label_coverage(
+            warped,
+            atlas.labels,
+            atlas_normals,
+            patient.points,
+            patient.faces,
+            outward_normals(patient.points, patient.faces, geometry.normals, geometry.volume),
+            params=p.absent,
+            atlas_faces=atlas.faces,
+            nearest=nearest,
+            patient_areas=geometry.areas,
+        )
         absent = tuple(i for i in absent_labels(coverage, p.absent, groups) if i not in excluded)
     if absent:
         names = ", ".join(atlas.table.name_of(i) for i in absent)
         notes.append(f"atlas labels without a patient counterpart left out: {names}")
-    transfer = transfer_labels(warped, atlas.labels, patient.points, patient.faces, params=p,
-                               source_normals=atlas_normals, exclude=excluded + absent,
-                               nearest=nearest, graph=graph)
+    transfer = transfer_labels(
+        warped,
+        atlas.labels,
+        patient.points,
+        patient.faces,
+        params=p,
+        source_normals=atlas_normals,
+        exclude=excluded + absent,
+        nearest=nearest,
+        graph=graph,
+    )
     return transfer, absent, excluded, coverage
 
 
@@ -338,9 +399,16 @@ def _landmarks_alongside(anchors, warped, atlas, patient, params, geometry, timi
 
     def run():
         t0 = time.perf_counter()
-        out = transfer_landmarks(anchors, warped, atlas.faces, patient.points, patient.faces,
-                                 refine=params.landmarks, patient_normals=geometry.normals,
-                                 patient_tree=patient_tree)
+        out = transfer_landmarks(
+            anchors,
+            warped,
+            atlas.faces,
+            patient.points,
+            patient.faces,
+            refine=params.landmarks,
+            patient_normals=geometry.normals,
+            patient_tree=patient_tree,
+        )
         timings["landmarks"] = time.perf_counter() - t0
         return out
 
@@ -352,22 +420,88 @@ def _labelled_patient(atlas, patient, transfer: TransferResult, notes: list[str]
     """The patient with the transferred labels, confidence and distance (and the notes)."""
     n_zero = int(np.count_nonzero(transfer.labels == 0)) - transfer.n_other
     if transfer.n_other:
-        notes.append(f"{transfer.n_other} patient vertices ({transfer.n_other / len(transfer.labels):.1%}) "
-                     "have no counterpart on the atlas: label 0, other (not skull)")
+        notes.append(
+            f"{transfer.n_other} patient vertices ({transfer.n_other / len(transfer.labels):.1%}) "
+            "have no counterpart on the atlas: label 0, other (not skull)"
+        )
     if n_zero:
         notes.append(f"{n_zero} patient vertices are unlabelled (label 0)")
     if transfer.n_uncertain:
         notes.append(f"{transfer.n_uncertain} vertices were uncertain (far from the warped atlas)")
     return LabelledMesh(
-        patient.points, patient.faces, transfer.labels, atlas.table,
-        {"confidence": transfer.confidence.astype(np.float32),
-         "distance": transfer.distance.astype(np.float32)}, units=patient.units,
+        patient.points,
+        patient.faces,
+        transfer.labels,
+        atlas.table,
+        {
+            "confidence": transfer.confidence.astype(np.float32),
+            "distance": transfer.distance.astype(np.float32),
+        },
+        units=patient.units,
     )
 
 
+def _input_stage(atlas, patient, patient_geometry, stage, timings):
+    """Generator: the input stage's events; returns the patient's SurfaceGeometry (shared by
+    the three stages), computed here unless ``patient_geometry`` is given."""
+    yield Progress("input", 0.0, f"atlas {atlas.n_points} vertices, patient {patient.n_points} vertices")
+    yield stage(
+        StageResult(
+            "input",
+            atlas.points,
+            lambda: nearest_labels(atlas.points, atlas.labels, patient.points, eps=0.5),
+            {"atlas_points": atlas.n_points, "patient_points": patient.n_points},
+        )
+    )
+    yield Progress("input", 1.0, "inputs checked")
+    t0 = time.perf_counter()
+    geometry = (
+        patient_geometry.check(patient.n_points)
+        if patient_geometry is not None
+        else SurfaceGeometry.of(patient.points, patient.faces)
+    )
+    timings["input"] = time.perf_counter() - t0
+    return geometry
+
+
+def _elastic_stage(atlas, patient, aligned, keep, geometry, params, pose_free, timings):
+    """Generator: the thin-plate spline from the rigidly aligned atlas onto the patient's
+    matching part (the not-skull pieces left out); returns the ElasticResult, or None when the
+    elastic stage is off."""
+    if not params.elastic_enabled:
+        return None
+    t0 = time.perf_counter()
+    ahead = pose_free()
+    target_points, target = _matching_target(patient, keep, geometry, params, ahead.target)
+    elastic = yield from iter_register_elastic(
+        aligned,
+        target_points,
+        params=params.elastic,
+        source_faces=atlas.faces,
+        target=target,
+        control_idx=ahead.control,
+    )
+    timings["elastic"] = time.perf_counter() - t0
+    return elastic
+
+
+def _placed_landmarks(lm, absent, atlas, notes):
+    """The transferred landmarks with those on absent bones marked missing (a note says
+    which), or None without landmarks."""
+    placed = lm.result().without_bones(absent, atlas.table) if lm is not None else None
+    if placed is not None and placed.missing:
+        notes.append(placed.note())
+    return placed
+
+
 def iter_segment(
-    atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None = None, *,
-    patient_geometry: SurfaceGeometry | None = None, landmarks=None, groups=(),
+    atlas: LabelledMesh,
+    patient: LabelledMesh,
+    params: SegmentParams | None = None,
+    *,
+    patient_geometry: SurfaceGeometry | None = None,
+    landmarks=None,
+    groups=(),
 ) -> Generator[Progress | StageResult, None, SegmentResult]:
     """Segment ``patient`` with ``atlas``: ICP, then TPS, then label transfer.
 
@@ -415,43 +549,31 @@ def iter_segment(
         stages[result.stage] = result
         return result
 
-    yield Progress("input", 0.0, f"atlas {atlas.n_points} vertices, patient {patient.n_points} vertices")
-    yield stage(StageResult("input", atlas.points,
-                            lambda: nearest_labels(atlas.points, atlas.labels, patient.points, eps=0.5),
-                            {"atlas_points": atlas.n_points, "patient_points": patient.n_points}))
-    yield Progress("input", 1.0, "inputs checked")
-
-    t0 = time.perf_counter()
-    geometry = (patient_geometry.check(patient.n_points) if patient_geometry is not None
-                else SurfaceGeometry.of(patient.points, patient.faces))  # shared by the three stages
-    timings["input"] = time.perf_counter() - t0
+    geometry = yield from _input_stage(atlas, patient, patient_geometry, stage, timings)
     with _during_rigid(atlas, patient, params, geometry) as pose_free:
         t0 = time.perf_counter()
         rigid, aligned, rigid_stage, keep = yield from _rigid_stage(
-            atlas, patient, params, notes, geometry.normals, lambda: pose_free().graph)
+            atlas, patient, params, notes, geometry.normals, lambda: pose_free().graph
+        )
         timings["rigid"] = time.perf_counter() - t0
         yield stage(rigid_stage)
 
-        elastic, warped = None, aligned
-        if params.elastic_enabled:
-            t0 = time.perf_counter()
-            ahead = pose_free()
-            target_points, target = _matching_target(patient, keep, geometry, params, ahead.target)
-            elastic = yield from iter_register_elastic(
-                aligned, target_points, params=params.elastic, source_faces=atlas.faces,
-                target=target, control_idx=ahead.control,
-            )
-            warped = elastic.warped_points
-            timings["elastic"] = time.perf_counter() - t0
+        elastic = yield from _elastic_stage(atlas, patient, aligned, keep, geometry, params, pose_free, timings)
+        warped = elastic.warped_points if elastic is not None else aligned
 
-        yield Progress("labels", 0.0, "transferring labels" + (" and landmarks" if landmarks is not None else ""))
+        yield Progress(
+            "labels",
+            0.0,
+            "transferring labels" + (" and landmarks" if landmarks is not None else ""),
+        )
         t0 = time.perf_counter()
         target = pose_free().target
         # the elastic stage's KD-tree of the patient, unless it was built on a subset
         tree = target.tree if target is not None and len(target.points) == patient.n_points else None
         with _landmarks_alongside(landmarks, warped, atlas, patient, params, geometry, timings, tree) as lm:
-            transfer, absent, excluded, coverage = _labels_stage(atlas, patient, warped, params, notes,
-                                                                 geometry, pose_free().graph, groups)
+            transfer, absent, excluded, coverage = _labels_stage(
+                atlas, patient, warped, params, notes, geometry, pose_free().graph, groups
+            )
         timings["labels"] = time.perf_counter() - t0
     if elastic is not None:
         # the transfer's first step is the plain nearest-neighbour vote from the warped atlas
@@ -462,21 +584,46 @@ def iter_segment(
     timings["total"] = time.perf_counter() - t_all
     yield stage(StageResult("labels", warped, transfer.labels, transfer.to_dict()))
     yield Progress("labels", 1.0, f"done in {timings['total']:.2f} s")
-    placed = lm.result().without_bones(absent, atlas.table) if lm is not None else None
-    if placed is not None and placed.missing:
-        notes.append(placed.note())
-    return SegmentResult(result_mesh, rigid, elastic, transfer, stages, timings, params,
-                         tuple(notes), absent, excluded, coverage, geometry.normals, placed)
+    placed = _placed_landmarks(lm, absent, atlas, notes)
+    return SegmentResult(
+        result_mesh,
+        rigid,
+        elastic,
+        transfer,
+        stages,
+        timings,
+        params,
+        tuple(notes),
+        absent,
+        excluded,
+        coverage,
+        geometry.normals,
+        placed,
+    )
 
 
 def segment(
-    atlas: LabelledMesh, patient: LabelledMesh, params: SegmentParams | None = None,
-    on_event: Callable[[Any], None] | None = None, *, patient_geometry: SurfaceGeometry | None = None,
-    landmarks=None, groups=(),
+    atlas: LabelledMesh,
+    patient: LabelledMesh,
+    params: SegmentParams | None = None,
+    on_event: Callable[[Any], None] | None = None,
+    *,
+    patient_geometry: SurfaceGeometry | None = None,
+    landmarks=None,
+    groups=(),
 ) -> SegmentResult:
     """Blocking :func:`iter_segment`; ``on_event`` sees every Progress and StageResult.
 
     The returned result's ``stages`` maps stage name to its StageResult.
     """
-    return run_to_end(iter_segment(atlas, patient, params, patient_geometry=patient_geometry,
-                                   landmarks=landmarks, groups=groups), on_event)
+    return run_to_end(
+        iter_segment(
+            atlas,
+            patient,
+            params,
+            patient_geometry=patient_geometry,
+            landmarks=landmarks,
+            groups=groups,
+        ),
+        on_event,
+    )

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -89,8 +90,13 @@ def anatomical_rotation(mesh: LabelledMesh) -> np.ndarray | None:
     return np.stack([x, y, z], axis=1) @ tilt.T
 
 
-def _set_camera(plotter, points: np.ndarray, anatomical: bool, rotation: np.ndarray | None = None,
-                zoom: float = 1.25) -> None:
+def _set_camera(
+    plotter,
+    points: np.ndarray,
+    anatomical: bool,
+    rotation: np.ndarray | None = None,
+    zoom: float = 1.25,
+) -> None:
     """Frame (n, 3) ``points``: the atlas frame's view (rotated by the (3, 3) ``rotation``
     into the patient frame when given), or a principal-axis view."""
     if anatomical or rotation is not None:
@@ -99,7 +105,7 @@ def _set_camera(plotter, points: np.ndarray, anatomical: bool, rotation: np.ndar
             view, up = rotation @ view, rotation @ up
         plotter.view_vector(tuple(view), viewup=tuple(up))
     else:
-        c, view, up = view_axes(points)
+        _c, view, up = view_axes(points)
         plotter.view_vector(view, viewup=up)
     plotter.reset_camera()
     plotter.camera.zoom(zoom)
@@ -114,8 +120,14 @@ def _add(plotter, mesh: LabelledMesh, *, opacity: float = 1.0, color=None):
         plotter.add_mesh(poly, color=color or (0.85, 0.83, 0.78), smooth_shading=True, opacity=opacity)
 
 
-def render_mesh(mesh: LabelledMesh, path: str | os.PathLike, *, size=(1000, 800),
-                title: str | None = None, anatomical: bool | None = None) -> Path:
+def render_mesh(
+    mesh: LabelledMesh,
+    path: str | os.PathLike,
+    *,
+    size=(1000, 800),
+    title: str | None = None,
+    anatomical: bool | None = None,
+) -> Path:
     """Render ``mesh`` coloured by its labels to a PNG, atomically.
 
     ``anatomical``: True uses the atlas frame's left-lateral view (+x left, +z up) as is;
@@ -196,9 +208,17 @@ def _draw_panel(plotter, p: Panel, *, title_size: int, note_size: int, zoom: flo
     _set_camera(plotter, frame, p.anatomical, p.rotation, zoom=zoom)
 
 
-def render_montage(panels: Sequence[Panel], path: str | os.PathLike, *, panel=(520, 440),
-                   cols: int | None = None, title_size: int = 10, note_size: int = 9,
-                   zoom: float = 1.25, white_blanks: bool = True) -> Path:
+def render_montage(
+    panels: Sequence[Panel],
+    path: str | os.PathLike,
+    *,
+    panel=(520, 440),
+    cols: int | None = None,
+    title_size: int = 10,
+    note_size: int = 9,
+    zoom: float = 1.25,
+    white_blanks: bool = True,
+) -> Path:
     """A grid of panels (:class:`Panel`) on white, written to the PNG ``path`` atomically.
 
     ``panel`` is one panel's (width, height) in pixels; ``cols`` the columns (default
@@ -213,8 +233,12 @@ def render_montage(panels: Sequence[Panel], path: str | os.PathLike, *, panel=(5
     n = len(panels)
     cols = cols or min(6, max(1, math.ceil(math.sqrt(n))))
     rows = math.ceil(n / cols)
-    plotter = pv.Plotter(off_screen=True, shape=(rows, cols), window_size=[panel[0] * cols, panel[1] * rows],
-                         border=False)
+    plotter = pv.Plotter(
+        off_screen=True,
+        shape=(rows, cols),
+        window_size=[panel[0] * cols, panel[1] * rows],
+        border=False,
+    )
     try:
         for i in range(rows * cols):
             if i >= n and not white_blanks:
@@ -247,7 +271,8 @@ def render_stages(stages_dir: str | os.PathLike, path: str | os.PathLike, *, pan
 
         # the rigid stage's rotation, recovered from the paired atlas vertices
         rotation, _, _ = similarity_from_correspondences(
-            by_name["atlas_input.vtp"].points, by_name["atlas_rigid.vtp"].points, with_scale=True)
+            by_name["atlas_input.vtp"].points, by_name["atlas_rigid.vtp"].points, with_scale=True
+        )
     panels = []
     for mesh, title, name in meshes:
         if name == "atlas_input.vtp" or patient is None:
@@ -266,8 +291,13 @@ def render_any(source: str | os.PathLike, path: str | os.PathLike) -> Path:
     return render_mesh(read_mesh(source), path)
 
 
-def write_stage_files(stages_dir: str | os.PathLike, atlas: LabelledMesh, patient: LabelledMesh,
-                      stages: dict, final: LabelledMesh) -> list[Path]:
+def write_stage_files(
+    stages_dir: str | os.PathLike,
+    atlas: LabelledMesh,
+    patient: LabelledMesh,
+    stages: dict,
+    final: LabelledMesh,
+) -> list[Path]:
     """Write the stage meshes of a run into ``stages_dir`` (created if needed)."""
     stages_dir = Path(stages_dir)
     from atlasseg.core.io import write_mesh
@@ -277,15 +307,27 @@ def write_stage_files(stages_dir: str | os.PathLike, atlas: LabelledMesh, patien
     except OSError as exc:
         raise AtlassegError(f"cannot create {stages_dir}: {exc.strerror}") from None
     out = []
-    atlas_points = {"input": "atlas_input.vtp", "rigid": "atlas_rigid.vtp", "elastic": "atlas_elastic.vtp"}
-    patient_labels = {"input": "patient_none.vtp", "rigid": "patient_rigid.vtp", "elastic": "patient_elastic.vtp"}
+    atlas_points = {
+        "input": "atlas_input.vtp",
+        "rigid": "atlas_rigid.vtp",
+        "elastic": "atlas_elastic.vtp",
+    }
+    patient_labels = {
+        "input": "patient_none.vtp",
+        "rigid": "patient_rigid.vtp",
+        "elastic": "patient_elastic.vtp",
+    }
     for stage, fname in atlas_points.items():
         if stage in stages:
             out.append(write_mesh(atlas.with_points(stages[stage].atlas_points), stages_dir / fname))
     for stage, fname in patient_labels.items():
         if stage in stages:
-            out.append(write_mesh(patient.with_labels(stages[stage].patient_labels, atlas.table),
-                                  stages_dir / fname))
+            out.append(
+                write_mesh(
+                    patient.with_labels(stages[stage].patient_labels, atlas.table),
+                    stages_dir / fname,
+                )
+            )
     out.append(write_mesh(final, stages_dir / "patient_final.vtp"))
     return out
 

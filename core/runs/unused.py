@@ -13,7 +13,7 @@ lost 6 bones. :func:`atlasseg.core.runs.pipeline.iter_segment` therefore runs on
 from __future__ import annotations
 
 import dataclasses
-from typing import Generator
+from collections.abc import Generator
 
 import numpy as np
 
@@ -22,16 +22,22 @@ from atlasseg.core.mesh import LabelledMesh, restore_unused, values_for_all
 
 def _per_vertex(record, kept: np.ndarray, points: np.ndarray):
     """``record`` (a frozen dataclass) with every (k, ...) array field on the n input vertices."""
-    changes = {f.name: values_for_all(v, kept, points) for f in dataclasses.fields(record)
-               if isinstance(v := getattr(record, f.name), np.ndarray) and v.shape[:1] == kept.shape}
+    changes = {
+        f.name: values_for_all(v, kept, points)
+        for f in dataclasses.fields(record)
+        if isinstance(v := getattr(record, f.name), np.ndarray) and v.shape[:1] == kept.shape
+    }
     return dataclasses.replace(record, **changes) if changes else record
 
 
 def _stage(stage, kept: np.ndarray, points: np.ndarray):
     """A StageResult whose patient labels are on the input's vertices (built when read)."""
     labels = stage.labels
-    mapped = (lambda: values_for_all(np.asarray(labels()), kept, points)) if callable(labels) else \
-        values_for_all(labels, kept, points)
+    mapped = (
+        (lambda: values_for_all(np.asarray(labels()), kept, points))
+        if callable(labels)
+        else values_for_all(labels, kept, points)
+    )
     return dataclasses.replace(stage, labels=mapped)
 
 
@@ -57,10 +63,16 @@ def on_input_vertices(gen: Generator, patient: LabelledMesh, kept: np.ndarray, s
             gen.close()
             raise
     n_unused = patient.n_points - len(kept)
-    note = (f"{n_unused} patient vertices are used by no face: left out of the matching, they take "
-            "the label of their nearest used vertex")
+    note = (
+        f"{n_unused} patient vertices are used by no face: left out of the matching, they take "
+        "the label of their nearest used vertex"
+    )
     normals = result.patient_normals
     return dataclasses.replace(
-        result, mesh=restore_unused(patient, result.mesh, kept), stages=stages,
-        transfer=_per_vertex(result.transfer, kept, points), warnings=(note,) + tuple(result.warnings),
-        patient_normals=None if normals is None else values_for_all(normals, kept, points))
+        result,
+        mesh=restore_unused(patient, result.mesh, kept),
+        stages=stages,
+        transfer=_per_vertex(result.transfer, kept, points),
+        warnings=(note,) + tuple(result.warnings),
+        patient_normals=None if normals is None else values_for_all(normals, kept, points),
+    )

@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -90,8 +91,10 @@ class SyntheticCase:
 
     def describe(self) -> str:
         angle = np.degrees(Rotation.from_matrix(self.rotation).magnitude())
-        return (f"seed {self.spec.seed}: {self.patient.n_points} vertices, rotation {angle:.0f} deg, "
-                f"scale {self.scale:.2f}, deform {self.spec.deform:.2f}, missing {self.spec.missing}")
+        return (
+            f"seed {self.spec.seed}: {self.patient.n_points} vertices, rotation {angle:.0f} deg, "
+            f"scale {self.scale:.2f}, deform {self.spec.deform:.2f}, missing {self.spec.missing}"
+        )
 
 
 def smooth_deformation(points: np.ndarray, amplitude: float, seed: int, n_bumps: int = 10):
@@ -154,9 +157,14 @@ def subdivide_midpoint(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarra
     a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
     ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
     new_points = np.concatenate([points, 0.5 * (points[e[:, 0]] + points[e[:, 1]])])
-    new_faces = np.concatenate([
-        np.stack([a, ab, ca], 1), np.stack([ab, b, bc], 1), np.stack([ca, bc, c], 1), np.stack([ab, bc, ca], 1)
-    ])
+    new_faces = np.concatenate(
+        [
+            np.stack([a, ab, ca], 1),
+            np.stack([ab, b, bc], 1),
+            np.stack([ca, bc, c], 1),
+            np.stack([ab, bc, ca], 1),
+        ]
+    )
     return new_points, new_faces
 
 
@@ -272,8 +280,10 @@ def flag_capture(result, truth: np.ndarray) -> dict[str, float]:
     flag_below = result.params.transfer.confidence.flag_below
     flagged = np.asarray(result.mesh.point_data["confidence"]) < flag_below
     wrong = np.asarray(result.mesh.labels) != np.asarray(truth)
-    return {"flagged": float(flagged.mean()),
-            "capture": float((flagged & wrong).sum() / wrong.sum()) if wrong.any() else 1.0}
+    return {
+        "flagged": float(flagged.mean()),
+        "capture": float((flagged & wrong).sum() / wrong.sum()) if wrong.any() else 1.0,
+    }
 
 
 def landmark_truth(case: SyntheticCase, anchors, atlas: LabelledMesh) -> np.ndarray:
@@ -290,8 +300,14 @@ def _landmark_error(positions: np.ndarray, case: SyntheticCase, truth: np.ndarra
     return float(np.linalg.norm(on_surface - truth, axis=1).mean())
 
 
-def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, name: str, anchors=None,
-               groups=()):
+def score_case(
+    atlas: LabelledMesh,
+    case: SyntheticCase,
+    params: SegmentParams,
+    name: str,
+    anchors=None,
+    groups=(),
+):
     """Generator: run the pipeline on ``case``; yields Progress; returns CaseScore.
 
     With ``anchors`` (the atlas landmarks attached to ``atlas``), ``extra`` gets the mean
@@ -316,12 +332,19 @@ def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, 
 
         truth = landmark_truth(case, anchors, atlas)
         # the final landmarks as `segment` writes them (warp, local refinement, surface)
-        final_lm = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces, pts, faces,
-                                      refine=result.params.landmarks,
-                                      patient_normals=result.patient_normals).landmarks.points
+        final_lm = transfer_landmarks(
+            anchors,
+            result.stages["labels"].atlas_points,
+            atlas.faces,
+            pts,
+            faces,
+            refine=result.params.landmarks,
+            patient_normals=result.patient_normals,
+        ).landmarks.points
         extra["landmark_error"] = float(np.linalg.norm(final_lm - truth, axis=1).mean())
         extra["landmark_error_rigid"] = _landmark_error(
-            anchors.positions(result.stages["rigid"].atlas_points, atlas.faces), case, truth)
+            anchors.positions(result.stages["rigid"].atlas_points, atlas.faces), case, truth
+        )
     return CaseScore(
         params_name=name,
         case=case.describe(),
@@ -337,8 +360,7 @@ def score_case(atlas: LabelledMesh, case: SyntheticCase, params: SegmentParams, 
     )
 
 
-def perturbed_atlases(atlas: LabelledMesh, n: int, amplitude: float = 0.04, seed: int = 1000
-                      ) -> list[LabelledMesh]:
+def perturbed_atlases(atlas: LabelledMesh, n: int, amplitude: float = 0.04, seed: int = 1000) -> list[LabelledMesh]:
     """``n`` other "individuals": the atlas under smooth random deformations of ``amplitude``
     (fraction of the RMS radius), same faces and labels (so the same landmark anchors)."""
     out = []
@@ -348,8 +370,15 @@ def perturbed_atlases(atlas: LabelledMesh, n: int, amplitude: float = 0.04, seed
     return out
 
 
-def score_case_multi(atlas: LabelledMesh, atlases: Sequence[LabelledMesh], case: SyntheticCase,
-                     params: SegmentParams, name: str, anchors=None, fusion=None):
+def score_case_multi(
+    atlas: LabelledMesh,
+    atlases: Sequence[LabelledMesh],
+    case: SyntheticCase,
+    params: SegmentParams,
+    name: str,
+    anchors=None,
+    fusion=None,
+):
     """Generator: the perturbed ``atlases`` fused on ``case``; returns two CaseScores: the
     fused result (``"<name>: N fused"``) and the mean of the same atlases used one by one
     (``"<name>: single perturbed"``). Landmark errors as in :func:`score_case`."""
@@ -371,16 +400,35 @@ def score_case_multi(atlas: LabelledMesh, atlases: Sequence[LabelledMesh], case:
     singles = [evaluate_labels(pts, faces, r.labels, case.truth, table=atlas.table) for r in runs]
     single_extra = {"boundary_error": float(np.mean([e.boundary_error for e in singles]))}
     if truth is not None:
-        single_extra["landmark_error"] = float(np.mean([_landmark_error(r.landmarks_warped, case, truth)
-                                                        for r in runs]))
-    common = dict(case=case.describe(), rigid_accuracy=float("nan"), no_cleanup_accuracy=float("nan"),
-                  ideal_accuracy=ideal, scale_error=float("nan"))
+        single_extra["landmark_error"] = float(
+            np.mean([_landmark_error(r.landmarks_warped, case, truth) for r in runs])
+        )
+    common = dict(
+        case=case.describe(),
+        rigid_accuracy=float("nan"),
+        no_cleanup_accuracy=float("nan"),
+        ideal_accuracy=ideal,
+        scale_error=float("nan"),
+    )
     return [
-        CaseScore(params_name=f"{name}: {len(atlases)} fused", accuracy=final.accuracy, mean_dice=final.mean_dice,
-                  seconds=seconds, rigid_failed=bool(dropped), extra=fused_extra, **common),
-        CaseScore(params_name=f"{name}: single perturbed", accuracy=float(np.mean([e.accuracy for e in singles])),
-                  mean_dice=float(np.mean([e.mean_dice for e in singles])), seconds=seconds / len(atlases),
-                  rigid_failed=any(r.rigid_failed for r in runs), extra=single_extra, **common),
+        CaseScore(
+            params_name=f"{name}: {len(atlases)} fused",
+            accuracy=final.accuracy,
+            mean_dice=final.mean_dice,
+            seconds=seconds,
+            rigid_failed=bool(dropped),
+            extra=fused_extra,
+            **common,
+        ),
+        CaseScore(
+            params_name=f"{name}: single perturbed",
+            accuracy=float(np.mean([e.accuracy for e in singles])),
+            mean_dice=float(np.mean([e.mean_dice for e in singles])),
+            seconds=seconds / len(atlases),
+            rigid_failed=any(r.rigid_failed for r in runs),
+            extra=single_extra,
+            **common,
+        ),
     ]
 
 
@@ -405,8 +453,14 @@ def load_param_grid(path: str | os.PathLike | None) -> dict[str, SegmentParams]:
 
 
 def iter_validate(
-    atlas: LabelledMesh, specs: Sequence[CaseSpec], grid: dict[str, SegmentParams], *,
-    anchors=None, atlases: Sequence[LabelledMesh] = (), fusion=None, groups=(),
+    atlas: LabelledMesh,
+    specs: Sequence[CaseSpec],
+    grid: dict[str, SegmentParams],
+    *,
+    anchors=None,
+    atlases: Sequence[LabelledMesh] = (),
+    fusion=None,
+    groups=(),
 ) -> Iterator[Progress | CaseScore]:
     """Generator over every (case, parameter set): yields Progress and CaseScore.
 
@@ -430,13 +484,26 @@ def iter_validate(
     yield Progress("validate", 1.0, "done")
 
 
-def default_specs(n_cases: int, *, deform: float = 0.08, noise: float = 0.002,
-                  scale_range=(0.7, 1.4), missing: Sequence[str] = MISSING_MODES,
-                  patient_points: int | None = None, seed: int = 0) -> list[CaseSpec]:
+def default_specs(
+    n_cases: int,
+    *,
+    deform: float = 0.08,
+    noise: float = 0.002,
+    scale_range=(0.7, 1.4),
+    missing: Sequence[str] = MISSING_MODES,
+    patient_points: int | None = None,
+    seed: int = 0,
+) -> list[CaseSpec]:
     """``n_cases`` specs cycling through the ``missing`` modes, with seeds seed, seed+1, ..."""
     return [
-        CaseSpec(seed=seed + i, deform=deform, noise=noise, scale_range=tuple(scale_range),
-                 missing=missing[i % len(missing)], patient_points=patient_points)
+        CaseSpec(
+            seed=seed + i,
+            deform=deform,
+            noise=noise,
+            scale_range=tuple(scale_range),
+            missing=missing[i % len(missing)],
+            patient_points=patient_points,
+        )
         for i in range(n_cases)
     ]
 
@@ -444,8 +511,10 @@ def default_specs(n_cases: int, *, deform: float = 0.08, noise: float = 0.002,
 def summarise(scores: Sequence[CaseScore]) -> str:
     """The validation table: per parameter set, mean/min accuracy beside the references."""
     lines = []
-    header = (f"{'parameters':<16} {'cases':>5} {'accuracy':>9} {'min acc':>8} {'Dice':>7} "
-              f"{'ideal':>7} {'gap':>6} {'rigid':>7} {'no-clean':>8} {'fails':>5} {'time s':>7}")
+    header = (
+        f"{'parameters':<16} {'cases':>5} {'accuracy':>9} {'min acc':>8} {'Dice':>7} "
+        f"{'ideal':>7} {'gap':>6} {'rigid':>7} {'no-clean':>8} {'fails':>5} {'time s':>7}"
+    )
     lines.append(header)
     lines.append("-" * len(header))
     names = list(dict.fromkeys(s.params_name for s in scores))
@@ -469,16 +538,25 @@ def summarise(scores: Sequence[CaseScore]) -> str:
             lm = [s.extra["landmark_error"] for s in rows if "landmark_error" in s.extra]
             lines[-1] += f" {np.mean(lm):8.4g}" if lm else f" {'':>8}"
         flags = [(s.extra["flagged"], s.extra["capture"]) for s in rows if "flagged" in s.extra]
-        lines[-1] += (f" {np.mean([f for f, _ in flags]):7.2%} {np.mean([c for _, c in flags]):7.1%}"
-                      if flags else f" {'':>7} {'':>7}")
+        lines[-1] += (
+            f" {np.mean([f for f, _ in flags]):7.2%} {np.mean([c for _, c in flags]):7.1%}"
+            if flags
+            else f" {'':>7} {'':>7}"
+        )
     lines.append("")
-    lines.append("accuracy: final labels; ideal: FNN through the true deformation (ceiling); gap: ideal - "
-                 "accuracy in points; rigid: FNN after ICP only; no-clean: FNN after TPS, before cleanup")
-    lines.append("flagged: share of the surface flagged uncertain (confidence below transfer.confidence."
-                 "flag_below); capture: share of the wrong labels that are flagged")
+    lines.append(
+        "accuracy: final labels; ideal: FNN through the true deformation (ceiling); gap: ideal - "
+        "accuracy in points; rigid: FNN after ICP only; no-clean: FNN after TPS, before cleanup"
+    )
+    lines.append(
+        "flagged: share of the surface flagged uncertain (confidence below transfer.confidence."
+        "flag_below); capture: share of the wrong labels that are flagged"
+    )
     if with_lm:
-        lines.append("lm err: mean landmark error through the true deformation (patient units); 'N fused': "
-                     "N perturbed atlases fused; 'single perturbed': the same atlases one by one (mean)")
+        lines.append(
+            "lm err: mean landmark error through the true deformation (patient units); 'N fused': "
+            "N perturbed atlases fused; 'single perturbed': the same atlases one by one (mean)"
+        )
     return "\n".join(lines)
 
 

@@ -32,8 +32,17 @@ from atlasseg.core.volumes.volume import VolumeReadError
 _CHUNK = 1 << 22
 _NIFTI_EXT = (".nii", ".nii.gz")
 #: ITK warning texts that mean voxels were not read (the rest become notes)
-LOST_DATA_WORDS = ("truncat", "premature", "unexpected end", "end of file", "could not read",
-                   "cannot read", "failed to read", "only read", "not read completely")
+LOST_DATA_WORDS = (
+    "truncat",
+    "premature",
+    "unexpected end",
+    "end of file",
+    "could not read",
+    "cannot read",
+    "failed to read",
+    "only read",
+    "not read completely",
+)
 _LOG_LOCK = threading.RLock()
 
 
@@ -137,8 +146,10 @@ def _gzip_length(path: Path) -> int:
             while chunk := fh.read(_CHUNK):
                 n += len(chunk)
     except EOFError:
-        raise VolumeReadError(f"{path}: truncated: the gzip stream ends after {n} bytes, before its "
-                              "end marker (a partly copied or written file)") from None
+        raise VolumeReadError(
+            f"{path}: truncated: the gzip stream ends after {n} bytes, before its "
+            "end marker (a partly copied or written file)"
+        ) from None
     except (gzip.BadGzipFile, zlib.error) as exc:
         with open(path, "rb") as fh:
             if fh.read(2) != b"\x1f\x8b":
@@ -169,16 +180,17 @@ def _check_nifti(path: Path, size: int) -> None:
     else:
         raise VolumeReadError(f"{path}: not a NIfTI file (no NIfTI-1 or NIfTI-2 header)")
     ndim = int(dims[0])
-    if not 1 <= ndim <= 7 or any(int(d) < 1 for d in dims[1:ndim + 1]) or bitpix <= 0:
+    if not 1 <= ndim <= 7 or any(int(d) < 1 for d in dims[1 : ndim + 1]) or bitpix <= 0:
         raise VolumeReadError(f"{path}: corrupt NIfTI header (dim {list(dims)}, bitpix {bitpix})")
     voxels = 1
-    for d in dims[1:ndim + 1]:
+    for d in dims[1 : ndim + 1]:
         voxels *= int(d)
     need = max(offset, 348) + voxels * bitpix // 8
     if size < need:
         raise VolumeReadError(
             f"{path}: truncated: the header promises {voxels} voxels ({need} bytes with the header) "
-            f"but the file holds {size} bytes")
+            f"but the file holds {size} bytes"
+        )
 
 
 def _detached_fields(path: Path) -> dict[str, str]:
@@ -211,8 +223,10 @@ def _check_detached(path: Path) -> None:
     folder = path.parent.resolve()
     target = (path.parent / data).resolve()
     if folder != target.parent and folder not in target.parents:
-        raise VolumeReadError(f"{path}: its data file {data!r} lies outside the header's folder; "
-                              "refused (move the data beside the header)")
+        raise VolumeReadError(
+            f"{path}: its data file {data!r} lies outside the header's folder; "
+            "refused (move the data beside the header)"
+        )
     if not target.is_file():
         raise VolumeReadError(f"{path}: its data file {data!r} does not exist")
     _check_raw_length(path, fields, target, 0)
@@ -227,9 +241,20 @@ def _local_offset(path: Path) -> int:
     return end + 1 if at >= 0 and end >= 0 else len(head)
 
 
-_MET_BYTES = {"MET_UCHAR": 1, "MET_CHAR": 1, "MET_USHORT": 2, "MET_SHORT": 2, "MET_UINT": 4,
-              "MET_INT": 4, "MET_FLOAT": 4, "MET_DOUBLE": 8, "MET_ULONG": 8, "MET_LONG": 8,
-              "MET_ULONG_LONG": 8, "MET_LONG_LONG": 8}
+_MET_BYTES = {
+    "MET_UCHAR": 1,
+    "MET_CHAR": 1,
+    "MET_USHORT": 2,
+    "MET_SHORT": 2,
+    "MET_UINT": 4,
+    "MET_INT": 4,
+    "MET_FLOAT": 4,
+    "MET_DOUBLE": 8,
+    "MET_ULONG": 8,
+    "MET_LONG": 8,
+    "MET_ULONG_LONG": 8,
+    "MET_LONG_LONG": 8,
+}
 
 
 def _check_raw_length(path: Path, fields: dict[str, str], target: Path, start: int) -> None:
@@ -241,8 +266,9 @@ def _check_raw_length(path: Path, fields: dict[str, str], target: Path, start: i
     if fields.get("compresseddata", "false").lower() == "true":
         packed = fields.get("compresseddatasize", "")
         if packed.isdigit() and have < int(packed):
-            raise VolumeReadError(f"{path}: truncated: its compressed data holds {have} bytes, the header "
-                                  f"says {packed}")
+            raise VolumeReadError(
+                f"{path}: truncated: its compressed data holds {have} bytes, the header says {packed}"
+            )
         return
     per = _MET_BYTES.get(fields.get("elementtype", "").upper())
     try:
@@ -258,5 +284,7 @@ def _check_raw_length(path: Path, fields: dict[str, str], target: Path, start: i
         voxels *= d
     need = skip + voxels * channels * per
     if have < need:
-        raise VolumeReadError(f"{path}: truncated: its data file {target.name} holds {have} bytes, "
-                              f"the header's {' x '.join(map(str, dims))} voxels need {need}")
+        raise VolumeReadError(
+            f"{path}: truncated: its data file {target.name} holds {have} bytes, "
+            f"the header's {' x '.join(map(str, dims))} voxels need {need}"
+        )

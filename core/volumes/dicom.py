@@ -77,9 +77,16 @@ _NOT_IMAGE_SOP = {
     "1.2.840.10008.5.1.4.1.1.104.1": "encapsulated PDF",
     "1.2.840.10008.5.1.4.1.1.66.4": "segmentation",
 }
-_NOT_IMAGE_MODALITY = {"SR": "structured report", "RTDOSE": "RT dose", "RTSTRUCT": "RT structure set",
-                       "PR": "presentation state", "KO": "key object", "SEG": "segmentation",
-                       "REG": "registration", "DOC": "document"}
+_NOT_IMAGE_MODALITY = {
+    "SR": "structured report",
+    "RTDOSE": "RT dose",
+    "RTSTRUCT": "RT structure set",
+    "PR": "presentation state",
+    "KO": "key object",
+    "SEG": "segmentation",
+    "REG": "registration",
+    "DOC": "document",
+}
 
 
 # ---------------------------------------------------------------------------------------
@@ -156,24 +163,39 @@ class SliceGeometry:
     def describe(self) -> str:
         """One line: the tilt, the slice distances, the gaps and the grid used."""
         dist = ", ".join(f"{d:g} mm" + (f" x{n}" if n > 1 else "") for d, n in self.distinct_distances)
-        parts = [f"{self.n_slices} slices", f"gantry tilt {self.tilt_deg:.2f} deg",
-                 f"slice distances {dist}"]
+        parts = [
+            f"{self.n_slices} slices",
+            f"gantry tilt {self.tilt_deg:.2f} deg",
+            f"slice distances {dist}",
+        ]
         for g in self.gaps:
-            parts.append(f"{g.missing} missing slice{'s' if g.missing > 1 else ''} after slice {g.after + 1} "
-                         f"({g.distance:.3g} mm where {g.expected:.3g} mm was expected)")
-        grid = (" x ".join(map(str, self.grid_size)) + " at "
-                + " x ".join(f"{s:.4g}" for s in self.grid_spacing) + " mm")
+            parts.append(
+                f"{g.missing} missing slice{'s' if g.missing > 1 else ''} after slice {g.after + 1} "
+                f"({g.distance:.3g} mm where {g.expected:.3g} mm was expected)"
+            )
+        grid = " x ".join(map(str, self.grid_size)) + " at " + " x ".join(f"{s:.4g}" for s in self.grid_spacing) + " mm"
         parts.append(("resampled onto a regular " + grid) if self.resampled else "regular grid " + grid)
         return "; ".join(parts)
 
     def as_dict(self) -> dict:
-        return {"slices": self.n_slices, "tilt_deg": round(self.tilt_deg, 4),
-                "slice_distances_mm": [d for d, _ in self.distinct_distances],
-                "median_distance_mm": round(self.median_distance, 4),
-                "gaps": [{"after_slice": g.after + 1, "missing": g.missing, "distance_mm": round(g.distance, 4),
-                          "files": list(g.files)} for g in self.gaps],
-                "resampled": self.resampled, "grid_size": list(self.grid_size),
-                "grid_spacing_mm": [round(s, 6) for s in self.grid_spacing]}
+        return {
+            "slices": self.n_slices,
+            "tilt_deg": round(self.tilt_deg, 4),
+            "slice_distances_mm": [d for d, _ in self.distinct_distances],
+            "median_distance_mm": round(self.median_distance, 4),
+            "gaps": [
+                {
+                    "after_slice": g.after + 1,
+                    "missing": g.missing,
+                    "distance_mm": round(g.distance, 4),
+                    "files": list(g.files),
+                }
+                for g in self.gaps
+            ],
+            "resampled": self.resampled,
+            "grid_size": list(self.grid_size),
+            "grid_spacing_mm": [round(s, 6) for s in self.grid_spacing],
+        }
 
 
 @dataclass(frozen=True)
@@ -265,17 +287,26 @@ def _header_of(path: Path, ds) -> SliceHeader:
             length = len(raw.value or b"")
         tell = getattr(raw, "value_tell", None)
         if length < need or (tell is not None and tell + min(length, need) > path.stat().st_size):
-            raise VolumeReadError(f"{path}: unreadable DICOM slice (its pixel data is cut short: "
-                                  f"{rows} x {cols} pixels need {need} bytes)")
+            raise VolumeReadError(
+                f"{path}: unreadable DICOM slice (its pixel data is cut short: "
+                f"{rows} x {cols} pixels need {need} bytes)"
+            )
     return SliceHeader(
-        file=str(path), series_uid=str(ds.get("SeriesInstanceUID") or ""),
+        file=str(path),
+        series_uid=str(ds.get("SeriesInstanceUID") or ""),
         position=_floats(ds.get("ImagePositionPatient"), 3),
         orientation=_floats(ds.get("ImageOrientationPatient"), 6),
-        rows=rows, columns=cols, pixel_spacing=(float(spacing[0]), float(spacing[1])),
-        samples=samples, frames=frames, image_type=image_type,
-        sop_class=str(ds.get("SOPClassUID") or ""), transfer_syntax=syntax,
+        rows=rows,
+        columns=cols,
+        pixel_spacing=(float(spacing[0]), float(spacing[1])),
+        samples=samples,
+        frames=frames,
+        image_type=image_type,
+        sop_class=str(ds.get("SOPClassUID") or ""),
+        transfer_syntax=syntax,
         modality=str(ds.get("Modality") or "").strip(),
-        description=str(ds.get("SeriesDescription") or "").strip())
+        description=str(ds.get("SeriesDescription") or "").strip(),
+    )
 
 
 def syntax_name(uid: str) -> str:
@@ -343,27 +374,31 @@ def _check_alike(heads: list[SliceHeader]) -> None:
 
     for h in heads:
         if h.position is None or h.orientation is None:
-            raise VolumeReadError(f"{h.file}: no ImagePositionPatient/ImageOrientationPatient; "
-                                  "the slice cannot be placed")
+            raise VolumeReadError(
+                f"{h.file}: no ImagePositionPatient/ImageOrientationPatient; the slice cannot be placed"
+            )
     size = Counter((h.columns, h.rows) for h in heads).most_common(1)[0][0]
     iop = Counter(tuple(np.round(h.orientation, 3)) for h in heads).most_common(1)[0][0]
     pixel = Counter(tuple(np.round(h.pixel_spacing, 4)) for h in heads).most_common(1)[0][0]
     for h in heads:
         if (h.columns, h.rows) != size:
-            raise VolumeReadError(f"{h.file}: slices of different sizes in one series ({h.columns} x "
-                                  f"{h.rows}; the others are {size[0]} x {size[1]})")
+            raise VolumeReadError(
+                f"{h.file}: slices of different sizes in one series ({h.columns} x "
+                f"{h.rows}; the others are {size[0]} x {size[1]})"
+            )
         if not np.allclose(h.orientation, iop, atol=2e-3):
-            raise VolumeReadError(f"{h.file}: several orientations in one series (this slice's "
-                                  "ImageOrientationPatient differs from the others')")
+            raise VolumeReadError(
+                f"{h.file}: several orientations in one series (this slice's "
+                "ImageOrientationPatient differs from the others')"
+            )
         if not np.allclose(h.pixel_spacing, pixel, rtol=1e-3):
-            raise VolumeReadError(f"{h.file}: pixel spacing {h.pixel_spacing} differs from the "
-                                  f"others' {pixel}")
+            raise VolumeReadError(f"{h.file}: pixel spacing {h.pixel_spacing} differs from the others' {pixel}")
 
 
 def _gaps(d: np.ndarray, files: list[str]) -> tuple[Gap, ...]:
     out = []
     for k in range(len(d)):
-        near = np.concatenate([d[max(k - _NEIGHBOURS, 0):k], d[k + 1:k + 1 + _NEIGHBOURS]])
+        near = np.concatenate([d[max(k - _NEIGHBOURS, 0) : k], d[k + 1 : k + 1 + _NEIGHBOURS]])
         expected = float(np.median(near)) if near.size else float(d[k])
         if d[k] > GAP_FACTOR * expected:
             missing = max(int(round(d[k] / expected)) - 1, 1)
@@ -389,8 +424,9 @@ def plan_grid(heads: list[SliceHeader]) -> GridPlan:
     s, u, v = rel @ normal, rel @ row, rel @ col
     d = np.diff(s)
     for k in np.flatnonzero(d < _DUPLICATE_MM):
-        raise VolumeReadError(f"{files[k + 1]}: two slices at the same position in one series "
-                              f"(this one and {Path(files[k]).name})")
+        raise VolumeReadError(
+            f"{files[k + 1]}: two slices at the same position in one series (this one and {Path(files[k]).name})"
+        )
     median = float(np.median(d))
     t2 = float(s @ s)
     tilt = float(np.degrees(np.arctan(np.hypot(u @ s, v @ s) / t2))) if t2 > 0 else 0.0
@@ -407,11 +443,29 @@ def plan_grid(heads: list[SliceHeader]) -> GridPlan:
         nk = int(round(float(s[-1]) / median)) + 1
     else:
         lo, (ni, nj, nk) = np.zeros(2), (cols, rows, len(heads))
-    geometry = SliceGeometry(len(heads), tilt, tuple(float(x) for x in d), median, gaps, resample,
-                             (int(ni), int(nj), int(nk)), (float(pixel[0]), float(pixel[1]), median))
+    geometry = SliceGeometry(
+        len(heads),
+        tilt,
+        tuple(float(x) for x in d),
+        median,
+        gaps,
+        resample,
+        (int(ni), int(nj), int(nk)),
+        (float(pixel[0]), float(pixel[1]), median),
+    )
     origin = pos[0] + lo[0] * row + lo[1] * col
-    return GridPlan(order, geometry, s, u, v, np.stack([row, col, normal], axis=1), origin, lo, pixel,
-                    tuple(files))
+    return GridPlan(
+        order,
+        geometry,
+        s,
+        u,
+        v,
+        np.stack([row, col, normal], axis=1),
+        origin,
+        lo,
+        pixel,
+        tuple(files),
+    )
 
 
 def slice_geometry(heads: list[SliceHeader]) -> tuple[np.ndarray, SliceGeometry]:
@@ -460,8 +514,11 @@ def folder_headers(folder: str | os.PathLike) -> dict[str, list[SliceHeader]]:
     if is_dicomdir(folder):
         files = dicomdir_files(folder)
     elif folder.is_dir():
-        files = [Path(e.path) for e in sorted(os.scandir(folder), key=lambda e: e.name)
-                 if e.is_file() and not e.name.startswith(".") and e.name.upper() != "DICOMDIR"]
+        files = [
+            Path(e.path)
+            for e in sorted(os.scandir(folder), key=lambda e: e.name)
+            if e.is_file() and not e.name.startswith(".") and e.name.upper() != "DICOMDIR"
+        ]
     else:
         raise VolumeReadError(f"{folder}: no such folder")
     out: dict[str, list[SliceHeader]] = {}
@@ -493,9 +550,20 @@ def list_dicom_series(folder: str | os.PathLike) -> list[SeriesInfo]:
                 heads = [heads[i] for i in order]
             except VolumeReadError as exc:
                 problem = str(exc)
-        out.append(SeriesInfo(uid, tuple(h.file for h in heads), (first.columns, first.rows, len(heads)),
-                              first.modality, first.description, excluded, problem, geometry,
-                              first.transfer_syntax, tuple(heads)))
+        out.append(
+            SeriesInfo(
+                uid,
+                tuple(h.file for h in heads),
+                (first.columns, first.rows, len(heads)),
+                first.modality,
+                first.description,
+                excluded,
+                problem,
+                geometry,
+                first.transfer_syntax,
+                tuple(heads),
+            )
+        )
     out.sort(key=lambda s: (bool(s.excluded), -s.n_voxels, s.uid))
     return out
 
@@ -508,8 +576,7 @@ def choose_series(series: list[SeriesInfo], folder, uid: str | None = None) -> S
     if uid is not None:
         chosen = next((s for s in series if s.uid == uid), None)
         if chosen is None:
-            raise VolumeReadError(f"{folder}: no DICOM series {uid}; it has "
-                                  + ", ".join(s.uid for s in series))
+            raise VolumeReadError(f"{folder}: no DICOM series {uid}; it has " + ", ".join(s.uid for s in series))
         if chosen.excluded:
             raise VolumeReadError(f"{folder}: DICOM series {uid} is not a scan volume ({chosen.excluded})")
     else:
@@ -521,7 +588,8 @@ def choose_series(series: list[SeriesInfo], folder, uid: str | None = None) -> S
         if len(ties) > 1:
             raise VolumeReadError(
                 f"{folder}: {len(ties)} DICOM series of the same size ({' x '.join(map(str, ties[0].size))}); "
-                f"choose one with --series UID: {', '.join(s.uid for s in ties)}")
+                f"choose one with --series UID: {', '.join(s.uid for s in ties)}"
+            )
         chosen = candidates[0]
     if chosen.problem:
         raise VolumeReadError(chosen.problem)

@@ -74,8 +74,12 @@ def _fill_planes(stack: np.ndarray, plan: GridPlan, out: np.ndarray, planes: ran
         if m not in cache:
             if len(cache) > 2:
                 cache.pop(min(cache))
-            offset = np.array([(plan.corner[1] - plan.v[m]) / plan.pixel[1],
-                               (plan.corner[0] - plan.u[m]) / plan.pixel[0]])
+            offset = np.array(
+                [
+                    (plan.corner[1] - plan.v[m]) / plan.pixel[1],
+                    (plan.corner[0] - plan.u[m]) / plan.pixel[0],
+                ]
+            )
             cache[m] = _sample(stack[m], offset, (nj, ni), fill)
         return cache[m]
 
@@ -132,7 +136,8 @@ def refuse_large_gaps(folder, info: SeriesInfo) -> None:
             raise VolumeReadError(
                 f"{folder}: DICOM series {info.uid}: {g.missing} slices missing between "
                 f"{Path(g.files[0]).name} and {Path(g.files[1]).name} ({g.distance:.3g} mm apart where "
-                f"{g.expected:.3g} mm was expected); --allow-gaps interpolates across it")
+                f"{g.expected:.3g} mm was expected); --allow-gaps interpolates across it"
+            )
 
 
 def _read_pixels(folder, info: SeriesInfo, files: tuple[str, ...]):
@@ -175,8 +180,10 @@ def read_dicom_series(folder: str | os.PathLike, info: SeriesInfo, *, allow_gaps
     plan = plan_grid(heads)
     img, notes = _read_pixels(folder, info, plan.files)
     if tuple(img.GetSize()) != (heads[0].columns, heads[0].rows, len(heads)):
-        raise VolumeReadError(f"{folder}: DICOM series {info.uid}: read {img.GetSize()} voxels, "
-                              f"its headers say {heads[0].columns} x {heads[0].rows} x {len(heads)}")
+        raise VolumeReadError(
+            f"{folder}: DICOM series {info.uid}: read {img.GetSize()} voxels, "
+            f"its headers say {heads[0].columns} x {heads[0].rows} x {len(heads)}"
+        )
     if not plan.geometry.resampled:
         return img, notes
     stack = sitk.GetArrayFromImage(img)

@@ -42,14 +42,25 @@ def require_highdicom():
     try:
         import highdicom
     except ImportError:
-        raise DicomSegError("--dicom-seg needs highdicom, which is not installed: "
-                            "pip install 'atlasseg[dicom]' (or pip install highdicom)") from None
+        raise DicomSegError(
+            "--dicom-seg needs highdicom, which is not installed: "
+            "pip install 'atlasseg[dicom]' (or pip install highdicom)"
+        ) from None
     return highdicom
 
 
 #: patient and study attributes a SEG copies from its source (type 2: present, may be empty)
-_COPIED = ("PatientName", "PatientID", "PatientBirthDate", "PatientSex", "StudyDate", "StudyTime",
-           "StudyID", "AccessionNumber", "ReferringPhysicianName")
+_COPIED = (
+    "PatientName",
+    "PatientID",
+    "PatientBirthDate",
+    "PatientSex",
+    "StudyDate",
+    "StudyTime",
+    "StudyID",
+    "AccessionNumber",
+    "ReferringPhysicianName",
+)
 
 
 def check_dicom_seg_output(patient, path) -> None:
@@ -61,8 +72,10 @@ def check_dicom_seg_output(patient, path) -> None:
 
     p = Path(patient)
     if not (p.is_dir() or is_dicomdir(p) or p.name.lower().endswith(".dcm")):
-        raise DicomSegError(f"--dicom-seg needs a scan read from a DICOM series as PATIENT (a DICOM folder, "
-                            f"DICOMDIR or .dcm file), not {patient}")
+        raise DicomSegError(
+            f"--dicom-seg needs a scan read from a DICOM series as PATIENT (a DICOM folder, "
+            f"DICOMDIR or .dcm file), not {patient}"
+        )
     require_highdicom()
     check_writable(path)
 
@@ -78,16 +91,18 @@ def source_datasets(files, slice_thickness: float) -> list:
         try:
             ds = pydicom.dcmread(f, stop_before_pixels=True)
         except Exception as exc:  # noqa: BLE001 - pydicom raises many types on damaged files
-            raise DicomSegError(f"{f}: cannot read the source slice for --dicom-seg "
-                                f"({type(exc).__name__}: {exc})") from None
+            raise DicomSegError(
+                f"{f}: cannot read the source slice for --dicom-seg ({type(exc).__name__}: {exc})"
+            ) from None
         for key in _COPIED:
             if key not in ds:
                 setattr(ds, key, "")
         if ds.get("SliceThickness") in (None, ""):
             ds.SliceThickness = f"{slice_thickness:.6g}"
         if not ds.get("FrameOfReferenceUID") or not ds.get("StudyInstanceUID"):
-            raise DicomSegError(f"{f}: no FrameOfReferenceUID or StudyInstanceUID; a DICOM "
-                                "Segmentation cannot reference it")
+            raise DicomSegError(
+                f"{f}: no FrameOfReferenceUID or StudyInstanceUID; a DICOM Segmentation cannot reference it"
+            )
         out.append(ds)
     return out
 
@@ -114,22 +129,35 @@ def segment_descriptions(ids, table: LabelTable) -> list:
     from atlasseg.core import __version__
 
     algorithm = hd.AlgorithmIdentificationSequence(
-        name="atlasseg", version=str(__version__), family=codes.cid7162.DeformableModels)
+        name="atlasseg", version=str(__version__), family=codes.cid7162.DeformableModels
+    )
     out = []
     for number, label_id in enumerate(ids, start=1):
         lab = table.get(int(label_id))
         name = lab.name if lab is not None else f"label {int(label_id)}"
         rgb = lab.color if lab is not None else (200, 200, 200)
-        out.append(hd.seg.SegmentDescription(
-            segment_number=number, segment_label=name[:64], segmented_property_category=Code(*CATEGORY),
-            segmented_property_type=Code(*PROPERTY), algorithm_type=hd.seg.SegmentAlgorithmTypeValues.AUTOMATIC,
-            algorithm_identification=algorithm,
-            display_color=hd.color.CIELabColor.from_rgb(*(int(c) for c in rgb))))
+        out.append(
+            hd.seg.SegmentDescription(
+                segment_number=number,
+                segment_label=name[:64],
+                segmented_property_category=Code(*CATEGORY),
+                segmented_property_type=Code(*PROPERTY),
+                algorithm_type=hd.seg.SegmentAlgorithmTypeValues.AUTOMATIC,
+                algorithm_identification=algorithm,
+                display_color=hd.color.CIELabColor.from_rgb(*(int(c) for c in rgb)),
+            )
+        )
     return out
 
 
-def write_dicom_seg(labelmap: Volume, table: LabelTable, path: str | os.PathLike, *,
-                    source_files=None, series_description: str = SERIES_DESCRIPTION) -> Path:
+def write_dicom_seg(
+    labelmap: Volume,
+    table: LabelTable,
+    path: str | os.PathLike,
+    *,
+    source_files=None,
+    series_description: str = SERIES_DESCRIPTION,
+) -> Path:
     """Write ``labelmap`` as a DICOM Segmentation referencing its source series.
 
     Parameters
@@ -153,8 +181,9 @@ def write_dicom_seg(labelmap: Volume, table: LabelTable, path: str | os.PathLike
 
     files = tuple(source_files if source_files is not None else labelmap.dicom_files)
     if not files:
-        raise DicomSegError(f"{labelmap.source or 'the scan'}: --dicom-seg needs a scan read from a "
-                            "DICOM series; this one is not")
+        raise DicomSegError(
+            f"{labelmap.source or 'the scan'}: --dicom-seg needs a scan read from a DICOM series; this one is not"
+        )
     arr = np.asarray(labelmap.array)
     ids = np.array(sorted(int(v) for v in np.unique(arr) if v > 0), dtype=np.int64)
     if not ids.size:
@@ -167,13 +196,23 @@ def write_dicom_seg(labelmap: Volume, table: LabelTable, path: str | os.PathLike
     volume = hd_volume(labelmap, str(first.FrameOfReferenceUID), numbers)
     series_number = int(first.get("SeriesNumber") or 0) + 1000
     seg = hd.seg.Segmentation(
-        source_images=sources, pixel_array=volume, segmentation_type=hd.seg.SegmentationTypeValues.BINARY,
-        segment_descriptions=segment_descriptions(ids, table), series_instance_uid=hd.UID(),
-        series_number=series_number, sop_instance_uid=hd.UID(), instance_number=1,
-        manufacturer="atlasseg", manufacturer_model_name="atlasseg", software_versions=str(__version__),
-        device_serial_number="0", series_description=series_description[:64],
-        content_label="BONES", content_description="bone labels by atlas registration",
-        omit_empty_frames=True)
+        source_images=sources,
+        pixel_array=volume,
+        segmentation_type=hd.seg.SegmentationTypeValues.BINARY,
+        segment_descriptions=segment_descriptions(ids, table),
+        series_instance_uid=hd.UID(),
+        series_number=series_number,
+        sop_instance_uid=hd.UID(),
+        instance_number=1,
+        manufacturer="atlasseg",
+        manufacturer_model_name="atlasseg",
+        software_versions=str(__version__),
+        device_serial_number="0",
+        series_description=series_description[:64],
+        content_label="BONES",
+        content_description="bone labels by atlas registration",
+        omit_empty_frames=True,
+    )
     path = Path(path)
     with atomic_write(path) as tmp:
         seg.save_as(tmp)

@@ -56,7 +56,7 @@ def labelmap_from_surface(volume: Volume, mask: np.ndarray, mesh: LabelledMesh) 
     ni, nj, _ = volume.size
     res = out.reshape(-1)
     for start in range(0, len(flat), _CHUNK):
-        idx = flat[start:start + _CHUNK]
+        idx = flat[start : start + _CHUNK]
         k, rem = np.divmod(idx, ni * nj)
         j, i = np.divmod(rem, ni)
         q = np.stack([i, j, k], axis=1) * volume.spacing
@@ -78,8 +78,9 @@ def labelmap_accuracy(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     return {"accuracy": acc, "overlap": 2.0 * n / max(a + b, 1), "voxels": float(n)}
 
 
-def iter_atlas_from_labelmap(labelmap: Volume, table: LabelTable, *, target_points: int = 60_000,
-                             smooth_iterations: int = 20) -> Generator[Progress, None, LabelledMesh]:
+def iter_atlas_from_labelmap(
+    labelmap: Volume, table: LabelTable, *, target_points: int = 60_000, smooth_iterations: int = 20
+) -> Generator[Progress, None, LabelledMesh]:
     """A labelled atlas surface from a label map: the surface of all labelled voxels
     (flying edges on the blurred union, smoothed, decimated), each vertex labelled by the
     nearest labelled voxel. Yields Progress; returns the LabelledMesh in LPS mm."""
@@ -95,8 +96,13 @@ def iter_atlas_from_labelmap(labelmap: Volume, table: LabelTable, *, target_poin
     union = ndimage.gaussian_filter((labels > 0).astype(np.float32), 0.7)
     surf = yield from iter_bone_surface(
         labelmap.with_array(union, units="raw"),
-        SurfaceParams(threshold=0.5, min_component_fraction=0.0, smooth_iterations=smooth_iterations,
-                      target_points=target_points))
+        SurfaceParams(
+            threshold=0.5,
+            min_component_fraction=0.0,
+            smooth_iterations=smooth_iterations,
+            target_points=target_points,
+        ),
+    )
     del union
     yield Progress("atlas", 0.7, "labelling the vertices by the nearest labelled voxel")
     inner = ndimage.binary_erosion(labels > 0)

@@ -57,8 +57,7 @@ def is_volume_path(path: str | os.PathLike) -> bool:
     """True for a folder (a DICOM series) or a file with a volume extension."""
     p = Path(path)
     name = p.name.lower()
-    return (p.is_dir() or any(name.endswith(ext) for ext in VOLUME_FORMATS) or name.endswith(".dcm")
-            or is_dicomdir(p))
+    return p.is_dir() or any(name.endswith(ext) for ext in VOLUME_FORMATS) or name.endswith(".dcm") or is_dicomdir(p)
 
 
 def volume_stem(path: str | os.PathLike) -> str:
@@ -68,6 +67,7 @@ def volume_stem(path: str | os.PathLike) -> str:
         if name.lower().endswith(ext):
             return name[: -len(ext)]
     return name
+
 
 def available_memory() -> int:
     """Bytes of memory available to a new allocation (MemAvailable), or a large number."""
@@ -81,8 +81,7 @@ def available_memory() -> int:
     return 1 << 40
 
 
-def check_memory(source, size, bytes_per_voxel: int, downsample: int = 1,
-                 limit: int | None = None) -> None:
+def check_memory(source, size, bytes_per_voxel: int, downsample: int = 1, limit: int | None = None) -> None:
     """Raise :class:`VolumeReadError` before any allocation if the run would not fit."""
     n = int(np.prod([int(v) for v in size]))
     need = n * bytes_per_voxel + n * WORKING_BYTES_PER_VOXEL // max(int(downsample), 1) ** 3
@@ -90,17 +89,25 @@ def check_memory(source, size, bytes_per_voxel: int, downsample: int = 1,
     if need > limit:
         dims = " x ".join(str(int(v)) for v in size)
         hint = int(np.ceil(((n * WORKING_BYTES_PER_VOXEL) / max(limit - n * bytes_per_voxel, 1)) ** (1 / 3)))
-        tip = (f"; try --downsample {max(hint, 2)}" if n * bytes_per_voxel < limit
-               else "; even its raw voxels do not fit, crop the scan first")
+        tip = (
+            f"; try --downsample {max(hint, 2)}"
+            if n * bytes_per_voxel < limit
+            else "; even its raw voxels do not fit, crop the scan first"
+        )
         raise VolumeReadError(
             f"{source}: a {dims} volume needs about {need / 2**30:.1f} GB but only "
-            f"{limit / 2**30:.1f} GB of memory is available{tip}")
+            f"{limit / 2**30:.1f} GB of memory is available{tip}"
+        )
 
 
-
-
-def read_volume(path: str | os.PathLike, *, series: str | None = None, downsample: int = 1,
-                memory_limit: int | None = None, allow_gaps: bool = False) -> Volume:
+def read_volume(
+    path: str | os.PathLike,
+    *,
+    series: str | None = None,
+    downsample: int = 1,
+    memory_limit: int | None = None,
+    allow_gaps: bool = False,
+) -> Volume:
     """Read a scan: a DICOM series folder or a NIfTI, NRRD or MetaImage file.
 
     Parameters
@@ -147,8 +154,7 @@ def read_volume(path: str | os.PathLike, *, series: str | None = None, downsampl
         raise VolumeReadError(f"{path}: a {img.GetDimension()}-D image, not a 3-D volume")
     if downsample > 1:
         img = sitk.BinShrink(img, [downsample] * 3)
-    vol = from_sitk(img, source=str(path), series_uid=uid, modality=modality, geometry=geometry,
-                    notes=notes)
+    vol = from_sitk(img, source=str(path), series_uid=uid, modality=modality, geometry=geometry, notes=notes)
     return vol.with_array(vol.array, units=guess_units(vol.array, modality), dicom_files=files)
 
 
@@ -170,8 +176,7 @@ def _read_file(path: Path, downsample: int, memory_limit: int | None):
         raise VolumeReadError(f"{path}: file is empty")
     name = path.name.lower()
     if not any(name.endswith(ext) for ext in VOLUME_FORMATS):
-        raise VolumeReadError(f"{path}: unknown volume format; use a DICOM folder or "
-                              + ", ".join(VOLUME_FORMATS))
+        raise VolumeReadError(f"{path}: unknown volume format; use a DICOM folder or " + ", ".join(VOLUME_FORMATS))
     check_volume_file(path)
     reader = sitk.ImageFileReader()
     reader.SetFileName(str(path))
@@ -186,8 +191,9 @@ def _read_file(path: Path, downsample: int, memory_limit: int | None):
     if reader.GetDimension() > 3:
         raise VolumeReadError(f"{path}: a {reader.GetDimension()}-D image; atlasseg reads 3-D scans")
     if reader.GetNumberOfComponents() != 1:
-        raise VolumeReadError(f"{path}: {reader.GetNumberOfComponents()} values per voxel (colour "
-                              "or vector image); a scan has one")
+        raise VolumeReadError(
+            f"{path}: {reader.GetNumberOfComponents()} values per voxel (colour or vector image); a scan has one"
+        )
     check_memory(path, size, _pixel_bytes(reader), downsample, memory_limit)
     with itk_messages() as more:
         try:
@@ -237,8 +243,16 @@ def read_labelmap(path: str | os.PathLike, *, names: str | os.PathLike | None = 
 def _pixel_bytes(reader) -> int:
     import SimpleITK as sitk
 
-    bytes_of = {sitk.sitkUInt8: 1, sitk.sitkInt8: 1, sitk.sitkUInt16: 2, sitk.sitkInt16: 2,
-                sitk.sitkUInt32: 4, sitk.sitkInt32: 4, sitk.sitkFloat32: 4, sitk.sitkFloat64: 8,
-                sitk.sitkUInt64: 8, sitk.sitkInt64: 8}
+    bytes_of = {
+        sitk.sitkUInt8: 1,
+        sitk.sitkInt8: 1,
+        sitk.sitkUInt16: 2,
+        sitk.sitkInt16: 2,
+        sitk.sitkUInt32: 4,
+        sitk.sitkInt32: 4,
+        sitk.sitkFloat32: 4,
+        sitk.sitkFloat64: 8,
+        sitk.sitkUInt64: 8,
+        sitk.sitkInt64: 8,
+    }
     return bytes_of.get(reader.GetPixelID(), 8) * max(reader.GetNumberOfComponents(), 1)
-

@@ -53,25 +53,45 @@ class SurfaceParams:
     """Options of :func:`iter_bone_surface` (the thick-slice rule: the module docstring)."""
 
     threshold: float | None = param_field(
-        None, "value a bone voxel reaches; empty = 300 HU for CT, Otsu's threshold otherwise",
-        "scan units", range=(None, None))
+        None,
+        "value a bone voxel reaches; empty = 300 HU for CT, Otsu's threshold otherwise",
+        "scan units",
+        range=(None, None),
+    )
     min_component_fraction: float = param_field(
-        0.01, "bone components with fewer voxels than this fraction of all bone voxels are dropped",
-        "fraction", range=(0.0, 1.0))
+        0.01,
+        "bone components with fewer voxels than this fraction of all bone voxels are dropped",
+        "fraction",
+        range=(0.0, 1.0),
+    )
     smooth_iterations: int = param_field(
-        0, "windowed-sinc smoothing iterations of the bone surface (0 = none)", "iterations",
-        range=(0, 1000))
+        0,
+        "windowed-sinc smoothing iterations of the bone surface (0 = none)",
+        "iterations",
+        range=(0, 1000),
+    )
     smooth_passband: float = param_field(
-        0.1, "windowed-sinc passband: lower removes longer wavelengths", "", range=(0.001, 2.0))
+        0.1, "windowed-sinc passband: lower removes longer wavelengths", "", range=(0.001, 2.0)
+    )
     target_points: int = param_field(
-        TARGET_POINTS, "decimate the bone surface to about this many vertices (0 = never)", "points",
-        range=(0, None))
+        TARGET_POINTS,
+        "decimate the bone surface to about this many vertices (0 = never)",
+        "points",
+        range=(0, None),
+    )
     thick_slice_ratio: float = param_field(
-        2.0, "slices farther apart than this many in-plane spacings are thick: their surface is "
-        "smoothed at the slice distance", "x in-plane spacing", range=(1.0, None))
+        2.0,
+        "slices farther apart than this many in-plane spacings are thick: their surface is "
+        "smoothed at the slice distance",
+        "x in-plane spacing",
+        range=(1.0, None),
+    )
     thick_slice_iterations: int = param_field(
-        40, "windowed-sinc iterations for thick slices, at the passband (in-plane / slice "
-        "distance)^2 (0 = off)", "iterations", range=(0, 1000))
+        40,
+        "windowed-sinc iterations for thick slices, at the passband (in-plane / slice distance)^2 (0 = off)",
+        "iterations",
+        range=(0, 1000),
+    )
 
     def __post_init__(self) -> None:
         check_fields(self, "surface.")
@@ -94,8 +114,10 @@ class BoneSurface:
     components: tuple[int, int]
 
     def __repr__(self) -> str:
-        return (f"BoneSurface(points={self.mesh.n_points}, threshold={self.threshold:g} ({self.method}), "
-                f"bone voxels={int(self.mask.sum())}, components={self.components[0]}/{self.components[1]})")
+        return (
+            f"BoneSurface(points={self.mesh.n_points}, threshold={self.threshold:g} ({self.method}), "
+            f"bone voxels={int(self.mask.sum())}, components={self.components[0]}/{self.components[1]})"
+        )
 
 
 def otsu_threshold(values: np.ndarray, bins: int = 256) -> float:
@@ -129,8 +151,9 @@ def suggest_threshold(volume: Volume) -> tuple[float, str]:
     return otsu_threshold(volume.array), "Otsu"
 
 
-def bone_mask(volume: Volume, threshold: float, min_component_fraction: float = 0.01
-              ) -> tuple[np.ndarray, tuple[int, int]]:
+def bone_mask(
+    volume: Volume, threshold: float, min_component_fraction: float = 0.01
+) -> tuple[np.ndarray, tuple[int, int]]:
     """(mask, (kept, total)): voxels >= threshold in 26-connected components of at least
     ``min_component_fraction`` of all such voxels. Raises :class:`VolumeError` when nothing
     or everything is above the threshold."""
@@ -143,15 +166,22 @@ def bone_mask(volume: Volume, threshold: float, min_component_fraction: float = 
     sug, how = suggest_threshold(volume)
     unit = " HU" if volume.units == "HU" else ""
     name = volume.source or "the scan"
-    tip = (f"the scan holds no surface at any threshold: every voxel is {lo:g}{unit}" if lo == hi else
-           f"try a --threshold between {lo:g} and {hi:g}" if sug == threshold else
-           f"try --threshold {sug:g} ({how})")  # never the threshold that just failed
+    tip = (
+        f"the scan holds no surface at any threshold: every voxel is {lo:g}{unit}"
+        if lo == hi
+        else f"try a --threshold between {lo:g} and {hi:g}"
+        if sug == threshold
+        else f"try --threshold {sug:g} ({how})"
+    )  # never the threshold that just failed
     if n_above == 0:
-        raise VolumeError(f"{name}: no voxel reaches the threshold {threshold:g}{unit} (values "
-                          f"{lo:g} to {hi:g}); {tip}")
+        raise VolumeError(
+            f"{name}: no voxel reaches the threshold {threshold:g}{unit} (values {lo:g} to {hi:g}); {tip}"
+        )
     if n_above >= 0.99 * arr.size:
-        raise VolumeError(f"{name}: the threshold {threshold:g}{unit} takes {n_above / arr.size:.1%} of "
-                          f"the volume (values {lo:g} to {hi:g}), no bone surface; {tip}")
+        raise VolumeError(
+            f"{name}: the threshold {threshold:g}{unit} takes {n_above / arr.size:.1%} of "
+            f"the volume (values {lo:g} to {hi:g}), no bone surface; {tip}"
+        )
     comp, n = ndimage.label(above, structure=np.ones((3, 3, 3), dtype=bool))
     del above
     sizes = np.bincount(comp.ravel(), minlength=n + 1)
@@ -162,8 +192,9 @@ def bone_mask(volume: Volume, threshold: float, min_component_fraction: float = 
     return mask, (int(keep.sum()), int(n))
 
 
-def iter_bone_surface(volume: Volume, params: SurfaceParams | None = None, **overrides
-                      ) -> Generator[Progress, None, BoneSurface]:
+def iter_bone_surface(
+    volume: Volume, params: SurfaceParams | None = None, **overrides
+) -> Generator[Progress, None, BoneSurface]:
     """Yield :class:`Progress` while extracting the bone surface of ``volume``; return a
     :class:`BoneSurface`. Keyword overrides replace fields of ``params``."""
     from dataclasses import replace
@@ -210,13 +241,14 @@ def smoothing(volume: Volume, params: SurfaceParams) -> tuple[int, float, str]:
     dz, dxy = thick
     iterations = max(iterations, int(params.thick_slice_iterations))
     passband = min(passband, max((dxy / dz) ** 2, 0.001))
-    why = (f"thick slices ({dz:g} mm apart, {dz / dxy:.1f} x the in-plane {dxy:g} mm): windowed-sinc "
-           f"smoothing, {iterations} iterations at passband {passband:.3g}")
+    why = (
+        f"thick slices ({dz:g} mm apart, {dz / dxy:.1f} x the in-plane {dxy:g} mm): windowed-sinc "
+        f"smoothing, {iterations} iterations at passband {passband:.3g}"
+    )
     return iterations, passband, why
 
 
-def bone_surface(volume: Volume, params: SurfaceParams | None = None, on_event=None, **overrides
-                 ) -> BoneSurface:
+def bone_surface(volume: Volume, params: SurfaceParams | None = None, on_event=None, **overrides) -> BoneSurface:
     """Blocking :func:`iter_bone_surface`."""
     from atlasseg.core.progress import run_to_end
 
@@ -331,8 +363,15 @@ def _to_mesh(poly, volume: Volume) -> LabelledMesh:
     return LabelledMesh(volume.world(ijk), faces)
 
 
-def read_scan_surface(path, *, series: str | None = None, downsample: int = 1,
-                      params: SurfaceParams | None = None, on_event=None, allow_gaps: bool = False):
+def read_scan_surface(
+    path,
+    *,
+    series: str | None = None,
+    downsample: int = 1,
+    params: SurfaceParams | None = None,
+    on_event=None,
+    allow_gaps: bool = False,
+):
     """Read a scan (DICOM folder or volume file) and extract its bone surface.
 
     Returns ``(volume, BoneSurface)``; ``surface.mesh`` is the patient for the pipeline."""

@@ -96,8 +96,10 @@ class Volume:
 
     def __repr__(self) -> str:
         ni, nj, nk = self.size
-        return (f"Volume(size={ni}x{nj}x{nk}, spacing={tuple(np.round(self.spacing, 4))}, "
-                f"dtype={self.array.dtype}, units={self.units})")
+        return (
+            f"Volume(size={ni}x{nj}x{nk}, spacing={tuple(np.round(self.spacing, 4))}, "
+            f"dtype={self.array.dtype}, units={self.units})"
+        )
 
     @property
     def size(self) -> tuple[int, int, int]:
@@ -130,17 +132,29 @@ class Volume:
         array = np.asarray(array)
         if array.shape != self.array.shape:
             raise VolumeError(f"array shape {array.shape} is not the volume's {self.array.shape}")
-        kw = dict(spacing=self.spacing, origin=self.origin, direction=self.direction, units=self.units,
-                  source=self.source, series_uid=self.series_uid, modality=self.modality,
-                  geometry=self.geometry, notes=self.notes, dicom_files=self.dicom_files)
+        kw = dict(
+            spacing=self.spacing,
+            origin=self.origin,
+            direction=self.direction,
+            units=self.units,
+            source=self.source,
+            series_uid=self.series_uid,
+            modality=self.modality,
+            geometry=self.geometry,
+            notes=self.notes,
+            dicom_files=self.dicom_files,
+        )
         kw.update(changes)
         return Volume(array, **kw)
 
     def same_grid(self, other: Volume) -> bool:
         """True when ``other`` has exactly this size, spacing, origin and direction."""
-        return (self.array.shape == other.array.shape and np.array_equal(self.spacing, other.spacing)
-                and np.array_equal(self.origin, other.origin)
-                and np.array_equal(self.direction, other.direction))
+        return (
+            self.array.shape == other.array.shape
+            and np.array_equal(self.spacing, other.spacing)
+            and np.array_equal(self.origin, other.origin)
+            and np.array_equal(self.direction, other.direction)
+        )
 
     def value_range(self) -> tuple[float, float]:
         return float(self.array.min()), float(self.array.max())
@@ -156,20 +170,38 @@ class Volume:
         return img
 
 
-def from_sitk(img, *, units: str | None = None, source: str = "", series_uid: str = "",
-              modality: str = "", geometry=None, notes=()) -> Volume:
+def from_sitk(
+    img,
+    *,
+    units: str | None = None,
+    source: str = "",
+    series_uid: str = "",
+    modality: str = "",
+    geometry=None,
+    notes=(),
+) -> Volume:
     """A :class:`Volume` from a 3-D scalar SimpleITK image (units guessed if not given)."""
     import SimpleITK as sitk
 
     if img.GetDimension() != 3:
         raise VolumeReadError(f"{source or 'image'}: a {img.GetDimension()}-D image, not a 3-D volume")
     if img.GetNumberOfComponentsPerPixel() != 1:
-        raise VolumeReadError(f"{source or 'image'}: {img.GetNumberOfComponentsPerPixel()} values per "
-                              "voxel (colour or vector image); a scan has one")
+        raise VolumeReadError(
+            f"{source or 'image'}: {img.GetNumberOfComponentsPerPixel()} values per "
+            "voxel (colour or vector image); a scan has one"
+        )
     arr = sitk.GetArrayFromImage(img)
-    vol = Volume(arr, np.array(img.GetSpacing()), np.array(img.GetOrigin()),
-                 np.array(img.GetDirection()).reshape(3, 3), source=source, series_uid=series_uid,
-                 modality=modality, geometry=geometry, notes=notes)
+    vol = Volume(
+        arr,
+        np.array(img.GetSpacing()),
+        np.array(img.GetOrigin()),
+        np.array(img.GetDirection()).reshape(3, 3),
+        source=source,
+        series_uid=series_uid,
+        modality=modality,
+        geometry=geometry,
+        notes=notes,
+    )
     return vol if units is None else vol.with_array(vol.array, units=units)
 
 
@@ -183,4 +215,3 @@ def guess_units(array: np.ndarray, modality: str = "") -> str:
         if lo <= -500 and hi >= 200:
             return "HU"
     return "raw"
-

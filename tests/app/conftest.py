@@ -11,7 +11,7 @@ from tests.helpers import RESOURCES, two_bone_atlas
 pytest.importorskip("PySide6")
 pytest.importorskip("pyvistaqt")
 
-from tests.app.gui_helpers import case_files  # noqa: E402,F401 - a fixture for every GUI test
+from tests.app.gui_helpers import case_files  # noqa: F401 - a fixture for every GUI test
 
 
 @pytest.fixture(scope="session")
@@ -52,8 +52,7 @@ def dialogs(monkeypatch):
     monkeypatch.setattr(QtWidgets.QMessageBox, "critical", staticmethod(warning))
     monkeypatch.setattr(QtWidgets.QMessageBox, "question", staticmethod(question))
     # a "save changes?" box would block a test run: answer Discard
-    monkeypatch.setattr(QtWidgets.QMessageBox, "exec",
-                        lambda self: QtWidgets.QMessageBox.StandardButton.Discard)
+    monkeypatch.setattr(QtWidgets.QMessageBox, "exec", lambda self: QtWidgets.QMessageBox.StandardButton.Discard)
     return log
 
 

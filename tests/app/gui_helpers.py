@@ -22,12 +22,21 @@ RUN_TIMEOUT = 120_000  # ms for one segmentation run in the GUI
 
 def send(widget, kind: str, pos: QtCore.QPointF, held=LEFT) -> None:
     """One real QMouseEvent through the widget's event filters, then let timers run."""
-    types = {"press": QtCore.QEvent.Type.MouseButtonPress, "move": QtCore.QEvent.Type.MouseMove,
-             "release": QtCore.QEvent.Type.MouseButtonRelease}
+    types = {
+        "press": QtCore.QEvent.Type.MouseButtonPress,
+        "move": QtCore.QEvent.Type.MouseMove,
+        "release": QtCore.QEvent.Type.MouseButtonRelease,
+    }
     button = NOBUTTON if kind == "move" else LEFT
     buttons = NOBUTTON if kind == "release" else held
-    ev = QtGui.QMouseEvent(types[kind], pos, widget.mapToGlobal(pos), button, buttons,
-                           QtCore.Qt.KeyboardModifier.NoModifier)
+    ev = QtGui.QMouseEvent(
+        types[kind],
+        pos,
+        widget.mapToGlobal(pos),
+        button,
+        buttons,
+        QtCore.Qt.KeyboardModifier.NoModifier,
+    )
     QtWidgets.QApplication.sendEvent(widget, ev)
 
 
@@ -89,7 +98,10 @@ def case_files(tmp_path_factory):
     paths = {"atlas": d / "atlas.vtp", "patient": d / "patient.vtp", "truth": d / "truth.vtp"}
     write_mesh(atlas, paths["atlas"])
     write_mesh(case.patient, paths["patient"])
-    write_mesh(LabelledMesh(case.patient.points, case.patient.faces, case.truth, atlas.table), paths["truth"])
+    write_mesh(
+        LabelledMesh(case.patient.points, case.patient.faces, case.truth, atlas.table),
+        paths["truth"],
+    )
     return paths
 
 
@@ -109,8 +121,12 @@ def run_and_wait(qtbot, wf, params=None):
     stages = []
     ctl.stage_reached.connect(stages.append)
     # each listed signal fires once per run, in this order (stage_reached fires per stage)
-    with qtbot.waitSignals([ctl.running_changed, ctl.run_finished], order="strict", timeout=RUN_TIMEOUT,
-                           check_params_cbs=[lambda running: running, None]):
+    with qtbot.waitSignals(
+        [ctl.running_changed, ctl.run_finished],
+        order="strict",
+        timeout=RUN_TIMEOUT,
+        check_params_cbs=[lambda running: running, None],
+    ):
         wf.run_panel.run_button.click()
     assert stages == ["input", "rigid", "elastic", "labels"]
     qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)

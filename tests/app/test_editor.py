@@ -12,11 +12,11 @@ from scipy.sparse.csgraph import connected_components
 
 pytestmark = pytest.mark.gui
 
-from PySide6 import QtCore, QtGui, QtWidgets  # noqa: E402
-from PySide6.QtTest import QTest  # noqa: E402
+from PySide6 import QtCore, QtGui, QtWidgets
+from PySide6.QtTest import QTest
 
-from atlasseg.app.viewport import Pick  # noqa: E402
-from tests.helpers import ROOT  # noqa: E402
+from atlasseg.app.viewport import Pick
+from tests.helpers import ROOT
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -31,7 +31,17 @@ def screen_pick(win, prefer_label=None):
     cx, cy = w.width() // 2, w.height() // 2
     doc = win.doc
     for r in range(0, min(cx, cy), 12):
-        for dx, dy in ((0, 0), (r, 0), (-r, 0), (0, r), (0, -r), (r, r), (-r, -r), (r, -r), (-r, r)):
+        for dx, dy in (
+            (0, 0),
+            (r, 0),
+            (-r, 0),
+            (0, r),
+            (0, -r),
+            (r, r),
+            (-r, -r),
+            (r, -r),
+            (-r, r),
+        ):
             pick = win.viewport.pick(cx + dx, cy + dy)
             if pick is None:
                 continue
@@ -53,13 +63,22 @@ def open_small(win, path):
 
 def mouse(widget, kind, pos, buttons=QtCore.Qt.MouseButton.LeftButton):
     """Send a real QMouseEvent (press/move/release) to the interactor widget."""
-    types = {"press": QtCore.QEvent.Type.MouseButtonPress, "move": QtCore.QEvent.Type.MouseMove,
-             "release": QtCore.QEvent.Type.MouseButtonRelease}
+    types = {
+        "press": QtCore.QEvent.Type.MouseButtonPress,
+        "move": QtCore.QEvent.Type.MouseMove,
+        "release": QtCore.QEvent.Type.MouseButtonRelease,
+    }
     button = QtCore.Qt.MouseButton.NoButton if kind == "move" else QtCore.Qt.MouseButton.LeftButton
     held = buttons if kind != "release" else QtCore.Qt.MouseButton.NoButton
     local = QtCore.QPointF(pos)
-    ev = QtGui.QMouseEvent(types[kind], local, widget.mapToGlobal(local), button, held,
-                           QtCore.Qt.KeyboardModifier.NoModifier)
+    ev = QtGui.QMouseEvent(
+        types[kind],
+        local,
+        widget.mapToGlobal(local),
+        button,
+        held,
+        QtCore.Qt.KeyboardModifier.NoModifier,
+    )
     QtWidgets.QApplication.sendEvent(widget, ev)
 
 
@@ -142,8 +161,7 @@ def test_brush_stroke_by_mouse_is_one_step_then_erase_undo_redo(window, small_me
     assert np.allclose(cam_before, win.viewport.camera.GetPosition())  # no rotation
     assert len(doc.history) == 2 and doc.history.undo_name.startswith("Brush")
     # brushed vertices stay within the radius of the stroke's path on the surface
-    assert np.linalg.norm(doc.points[brushed] - doc.points[pick.vertex], axis=1).min() < 1e-9 or \
-        pick.vertex in brushed
+    assert np.linalg.norm(doc.points[brushed] - doc.points[pick.vertex], axis=1).min() < 1e-9 or pick.vertex in brushed
 
     win.tools.set_tool("erase")
     centre = int(brushed[len(brushed) // 2])
@@ -182,8 +200,11 @@ def test_save_reopen_compare_and_bad_targets(window, small_mesh_path, tmp_path, 
     win.tools.click(pick_of(win, int(np.flatnonzero(doc.labels == 0)[10])))
     assert doc.dirty
     target = tmp_path / "edited atlas.vtp"
-    monkeypatch.setattr(QtWidgets.QFileDialog, "getSaveFileName",
-                        staticmethod(lambda *a, **k: (str(target), "VTK PolyData (*.vtp)")))
+    monkeypatch.setattr(
+        QtWidgets.QFileDialog,
+        "getSaveFileName",
+        staticmethod(lambda *a, **k: (str(target), "VTK PolyData (*.vtp)")),
+    )
     assert win.save_as()
     assert not doc.dirty and target.exists() and target.with_suffix(".ctbl").exists()
     saved_labels, saved_table = doc.labels.copy(), doc.table
@@ -194,8 +215,11 @@ def test_save_reopen_compare_and_bad_targets(window, small_mesh_path, tmp_path, 
     blocker = tmp_path / "not_a_dir"
     blocker.write_text("x")
     for bad in (tmp_path / "missing" / "a.vtp", blocker / "a.vtp"):
-        monkeypatch.setattr(QtWidgets.QFileDialog, "getSaveFileName",
-                            staticmethod(lambda *a, b=bad, **k: (str(b), "")))
+        monkeypatch.setattr(
+            QtWidgets.QFileDialog,
+            "getSaveFileName",
+            staticmethod(lambda *a, b=bad, **k: (str(b), "")),
+        )
         n = len(dialogs["warning"])
         assert not win.save_as()
         assert len(dialogs["warning"]) == n + 1 and str(bad.parent) in dialogs["warning"][-1]
@@ -205,16 +229,16 @@ def test_save_reopen_compare_and_bad_targets(window, small_mesh_path, tmp_path, 
         ro = tmp_path / "ro.vtp"
         ro.write_bytes(target.read_bytes())
         ro.chmod(0o444)
-        monkeypatch.setattr(QtWidgets.QFileDialog, "getSaveFileName",
-                            staticmethod(lambda *a, **k: (str(ro), "")))
+        monkeypatch.setattr(QtWidgets.QFileDialog, "getSaveFileName", staticmethod(lambda *a, **k: (str(ro), "")))
         assert not win.save_as()
         assert "read-only" in dialogs["warning"][-1]
 
     win.interactive = False  # discard the unsaved second flood without asking
     assert win.open_file(target)
     np.testing.assert_array_equal(win.doc.labels, saved_labels)
-    assert [(lab.id, lab.name, lab.color) for lab in win.doc.table] == \
-        [(lab.id, lab.name, lab.color) for lab in saved_table]
+    assert [(lab.id, lab.name, lab.color) for lab in win.doc.table] == [
+        (lab.id, lab.name, lab.color) for lab in saved_table
+    ]
     recent = [a.text() for a in win.recent_menu.actions()]
     assert str(target.resolve()) in recent
 
@@ -286,7 +310,8 @@ def test_label_table_edits_are_undoable(window, small_mesh_path, tmp_path, monke
     for lid in (1, 2):
         panel.table.selectionModel().select(
             panel.table.model().index(panel._row_of(lid), 0),
-            QtCore.QItemSelectionModel.SelectionFlag.Select | QtCore.QItemSelectionModel.SelectionFlag.Rows)
+            QtCore.QItemSelectionModel.SelectionFlag.Select | QtCore.QItemSelectionModel.SelectionFlag.Rows,
+        )
     assert panel.merge_button.isEnabled()
     panel.merge_button.click()
     gid = panel.current_label
@@ -394,7 +419,7 @@ def test_hover_status_bar_and_brush_ring(window, small_mesh_path, qtbot):
     win = window
     open_small(win, small_mesh_path)
     win.tools.set_tool("brush")
-    pos, pick = screen_pick(win)
+    pos, _pick = screen_pick(win)
     mouse(win.viewport.widget, "move", pos, buttons=QtCore.Qt.MouseButton.NoButton)
     qtbot.waitUntil(lambda: "vertex" in win.hover_label.text(), timeout=2000)
     assert "label" in win.hover_label.text()
@@ -424,8 +449,13 @@ def test_layout_recent_files_and_reference_images_are_remembered(make_window, sm
     # a real drop event opens a mesh
     mime = QtCore.QMimeData()
     mime.setUrls([QtCore.QUrl.fromLocalFile(str(small_mesh_path))])
-    ev = QtGui.QDropEvent(QtCore.QPointF(10, 10), QtCore.Qt.DropAction.CopyAction, mime,
-                          QtCore.Qt.MouseButton.NoButton, QtCore.Qt.KeyboardModifier.NoModifier)
+    ev = QtGui.QDropEvent(
+        QtCore.QPointF(10, 10),
+        QtCore.Qt.DropAction.CopyAction,
+        mime,
+        QtCore.Qt.MouseButton.NoButton,
+        QtCore.Qt.KeyboardModifier.NoModifier,
+    )
     win2.dropEvent(ev)
     assert win2.doc is not None and win2.doc.path == small_mesh_path
 
@@ -476,8 +506,24 @@ def test_window_screenshot_shows_label_colours(window, small_mesh_path, tmp_path
 def test_cli_screenshot_subprocess(atlas_path, tmp_path):
     out = tmp_path / "cli.png"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    res = subprocess.run([sys.executable, "-m", "atlasseg.app", "--atlas", str(atlas_path), "--screenshot", str(out),
-                          "--size", "1000x700"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "atlasseg.app",
+            "--atlas",
+            str(atlas_path),
+            "--screenshot",
+            str(out),
+            "--size",
+            "1000x700",
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr
     img = QtGui.QImage(str(out))
     # docks added by other panels may make the window taller than asked, never narrower
@@ -485,10 +531,15 @@ def test_cli_screenshot_subprocess(atlas_path, tmp_path):
     # a broken input: exit 2 with one line, no traceback
     bad = tmp_path / "bad.ply"
     bad.write_text("not a ply")
-    res = subprocess.run([sys.executable, "-m", "atlasseg.app", "--atlas", str(bad), "--screenshot", str(out)],
-                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-m", "atlasseg.app", "--atlas", str(bad), "--screenshot", str(out)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 2 and "Traceback" not in res.stderr and "bad.ply" in res.stderr
-
 
 
 CRASHER = r"""
@@ -520,9 +571,22 @@ def test_recover_after_a_real_process_crash(make_window, small_mesh_path, tmp_pa
     rec = tmp_path / "recovery"  # the make_window fixture uses this directory too
     labels_file = tmp_path / "labels_at_crash.npy"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    res = subprocess.run([sys.executable, "-c", CRASHER, str(tmp_path / "settings.ini"), str(rec),
-                          str(small_mesh_path), str(labels_file)], cwd=ROOT, env=env,
-                         capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            CRASHER,
+            str(tmp_path / "settings.ini"),
+            str(rec),
+            str(small_mesh_path),
+            str(labels_file),
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 3, res.stderr
     win = make_window()
     assert win.offer_recovery() == ["atlas"]
@@ -559,7 +623,11 @@ def test_label_panel_mirrors_the_document_both_ways(window, small_mesh_path):
     doc.recolor_label(1, (1, 2, 3))
     row = panel._row_of(1)
     assert panel.table.item(row, 1).text() == "parietal (L)"
-    assert panel.table.item(row, 0).icon().pixmap(8, 8).toImage().pixelColor(4, 4).getRgb()[:3] == (1, 2, 3)
+    assert panel.table.item(row, 0).icon().pixmap(8, 8).toImage().pixelColor(4, 4).getRgb()[:3] == (
+        1,
+        2,
+        3,
+    )
     lid = doc.add_label("added in the model").id
     assert panel._row_of(lid) is not None
     win.undo()

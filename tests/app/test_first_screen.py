@@ -13,11 +13,11 @@ import pytest
 
 pytestmark = pytest.mark.gui
 
-from PySide6 import QtCore, QtWidgets  # noqa: E402
-from PySide6.QtTest import QTest  # noqa: E402
+from PySide6 import QtCore, QtWidgets
+from PySide6.QtTest import QTest
 
-from tests.app.gui_helpers import run_and_wait, small_params  # noqa: E402
-from tests.synthetic_ct import balls, centre_of_grid, write_dicom_series  # noqa: E402
+from tests.app.gui_helpers import run_and_wait, small_params
+from tests.synthetic_ct import balls, centre_of_grid, write_dicom_series
 
 LEFT = QtCore.Qt.MouseButton.LeftButton
 
@@ -81,8 +81,11 @@ def test_start_panel_opens_a_ct_into_segment(app_window, qtbot, scans, monkeypat
     win, wf = app_window
     panel = win.start_panel
     assert panel.scan_button.isVisible() and "CT" in panel.scan_button.text()
-    monkeypatch.setattr(QtWidgets.QFileDialog, "getOpenFileName",
-                        staticmethod(lambda *a, **k: (str(scans["nii"]), "")))
+    monkeypatch.setattr(
+        QtWidgets.QFileDialog,
+        "getOpenFileName",
+        staticmethod(lambda *a, **k: (str(scans["nii"]), "")),
+    )
     QTest.mouseClick(panel.scan_button, LEFT)
     _assert_scan_in_segment(win, wf, qtbot, scans["nii"])
 
@@ -112,8 +115,12 @@ def _cut_tabs(win) -> list[str]:
             text = bar.tabText(i)
             rect = bar.tabRect(i)
             # elided, or (scroll buttons) not wholly inside the bar
-            if "…" in text or fm.horizontalAdvance(text) > rect.width() - 8 or rect.right() > bar.width() \
-                    or rect.left() < 0:
+            if (
+                "…" in text
+                or fm.horizontalAdvance(text) > rect.width() - 8
+                or rect.right() > bar.width()
+                or rect.left() < 0
+            ):
                 out.append(text)
             if docks:
                 assert bar.tabToolTip(i) == text
@@ -189,8 +196,9 @@ def test_run_figures_are_named_and_inliers_is_one_number(app_window, qtbot, case
     assert QtWidgets.QToolTip.isVisible() and "counterpart" in QtWidgets.QToolTip.text()
 
 
-def test_unreadable_file_refused_before_the_unsaved_question(app_window, small_mesh_path, tmp_path, monkeypatch,
-                                                             dialogs):
+def test_unreadable_file_refused_before_the_unsaved_question(
+    app_window, small_mesh_path, tmp_path, monkeypatch, dialogs
+):
     win, _wf = app_window
     assert win.open_file(small_mesh_path)
     doc = win.doc
@@ -207,7 +215,10 @@ def test_unreadable_file_refused_before_the_unsaved_question(app_window, small_m
         assert asked == [], f"asked about unsaved changes before refusing {path.name}"
     assert win.doc is doc and doc.dirty
     said = win.errors[n_errors:]
-    assert [n for n, m in zip(("broken.vtp", "missing.stl", "missing.nii.gz"), said) if n in m] == \
-        ["broken.vtp", "missing.stl", "missing.nii.gz"], said
+    assert [n for n, m in zip(("broken.vtp", "missing.stl", "missing.nii.gz"), said) if n in m] == [
+        "broken.vtp",
+        "missing.stl",
+        "missing.nii.gz",
+    ], said
     assert win.open_file(small_mesh_path)  # a readable file: now the question comes
     assert asked == [f"Open {small_mesh_path.name}"]

@@ -16,9 +16,9 @@ import pytest
 
 pytestmark = pytest.mark.gui
 
-from PySide6 import QtCore, QtWidgets  # noqa: E402
+from PySide6 import QtCore, QtWidgets
 
-from tests.app.gui_helpers import screen_xy, send, settle  # noqa: E402
+from tests.app.gui_helpers import screen_xy, send, settle
 
 VIEWS = ("front", "back", "left", "right", "top", "bottom")
 DRAG_PX = 30.0

@@ -12,9 +12,9 @@ import pytest
 
 pytestmark = pytest.mark.gui
 
-from PySide6 import QtCore, QtWidgets  # noqa: E402
+from PySide6 import QtCore, QtWidgets
 
-from tests.app.gui_helpers import screen_xy, send, settle, visible_vertices  # noqa: E402
+from tests.app.gui_helpers import screen_xy, send, settle, visible_vertices
 
 
 @pytest.fixture

@@ -12,9 +12,9 @@ import pytest
 
 pytestmark = pytest.mark.gui
 
-from PySide6 import QtCore, QtWidgets  # noqa: E402
+from PySide6 import QtCore, QtWidgets
 
-from tests.app.gui_helpers import screen_xy, send, settle, visible_vertices  # noqa: E402
+from tests.app.gui_helpers import screen_xy, send, settle, visible_vertices
 
 PIXEL_TOL = 2.0
 
@@ -61,7 +61,8 @@ def test_place_drag_undo_rename_delete_save_reopen(window, qtbot, atlas_copy):
     got = screen_xy(win, "atlas", layer.points)[0]
     assert np.hypot(*(got - xy_a)) <= PIXEL_TOL
     assert np.linalg.norm(layer.points[0] - doc.points[a]) < 3 * np.median(
-        np.linalg.norm(doc.points[doc.faces[:, 0]] - doc.points[doc.faces[:, 1]], axis=1))
+        np.linalg.norm(doc.points[doc.faces[:, 0]] - doc.points[doc.faces[:, 1]], axis=1)
+    )
     assert win.viewport.has_markers("landmarks:atlas")
     first = layer.points[0].copy()
 

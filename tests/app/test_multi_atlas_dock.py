@@ -10,7 +10,7 @@ import pytest
 
 pytestmark = pytest.mark.gui
 
-from tests.app.gui_helpers import small_params  # noqa: E402
+from tests.app.gui_helpers import small_params
 
 
 @pytest.fixture
@@ -67,8 +67,12 @@ def test_several_atlases_reach_fusion(seg, qtbot, case_files, tmp_path, monkeypa
     with qtbot.waitSignal(ctl.run_finished, timeout=180_000):
         rp.run_button.click()
     qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)
-    assert seen == {"names": ["atlas0", "atlas1"], "anchors": [True, True],
-                    "patient_points": read_mesh(case_files["patient"]).n_points, "seed": 5}
+    assert seen == {
+        "names": ["atlas0", "atlas1"],
+        "anchors": [True, True],
+        "patient_points": read_mesh(case_files["patient"]).n_points,
+        "seed": 5,
+    }
     run = ctl.run
     assert run.atlas_names == ("atlas0.vtp", "atlas1.vtp")
     fused = run.result.fusion

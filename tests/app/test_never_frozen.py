@@ -19,10 +19,10 @@ import pytest
 
 pytestmark = [pytest.mark.gui, pytest.mark.slow]
 
-from PySide6 import QtCore, QtWidgets  # noqa: E402
-from PySide6.QtTest import QTest  # noqa: E402
+from PySide6 import QtCore, QtWidgets
+from PySide6.QtTest import QTest
 
-from tests.app.gui_helpers import RUN_TIMEOUT  # noqa: E402
+from tests.app.gui_helpers import RUN_TIMEOUT
 
 LONGEST_MS = 250.0
 SHARE = 0.10

@@ -20,10 +20,10 @@ import pytest
 
 pytestmark = pytest.mark.gui
 
-from PySide6 import QtCore, QtWidgets  # noqa: E402
+from PySide6 import QtCore, QtWidgets
 
-from tests.app.gui_helpers import NOBUTTON, screen_xy, send, settle, visible_vertices  # noqa: E402
-from tests.helpers import ROOT  # noqa: E402
+from tests.app.gui_helpers import NOBUTTON, screen_xy, send, settle, visible_vertices
+from tests.helpers import ROOT
 
 PIXEL_TOL = 2.0  # logical px
 
@@ -183,17 +183,30 @@ def test_device_pixel_ratio_2(tmp_path):
     """The atlas test again in a fresh process with QT_SCALE_FACTOR=2."""
     env = dict(os.environ, QT_SCALE_FACTOR="2", ATLASSEG_PICK_DPR2="1")
     proc = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-         f"{__file__}::test_atlas_at_ratio_2_in_subprocess"],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=280)
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            f"{__file__}::test_atlas_at_ratio_2_in_subprocess",
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=280,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
     assert "1 passed" in proc.stdout
 
 
-@pytest.mark.skipif(os.environ.get("ATLASSEG_PICK_DPR2") != "1",
-                    reason="runs only inside test_device_pixel_ratio_2's subprocess")
+@pytest.mark.skipif(
+    os.environ.get("ATLASSEG_PICK_DPR2") != "1",
+    reason="runs only inside test_device_pixel_ratio_2's subprocess",
+)
 def test_atlas_at_ratio_2_in_subprocess(window, qtbot, default_atlas_path):
     assert window.viewport.plotter.devicePixelRatioF() == 2.0
     open_at_default_size(window, default_atlas_path)
     check_every_tool(window, qtbot, "atlas", seed=3)
-

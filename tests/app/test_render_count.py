@@ -9,10 +9,10 @@ import pytest
 
 pytestmark = pytest.mark.gui
 
-from PySide6 import QtCore  # noqa: E402
-from vtkmodules.vtkCommonCore import vtkCommand  # noqa: E402
+from PySide6 import QtCore
+from vtkmodules.vtkCommonCore import vtkCommand
 
-from tests.app.gui_helpers import screen_xy, send, settle, visible_vertices  # noqa: E402
+from tests.app.gui_helpers import screen_xy, send, settle, visible_vertices
 
 
 class RenderCounter:

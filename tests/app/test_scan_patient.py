@@ -9,14 +9,18 @@ import pytest
 
 pytestmark = pytest.mark.gui
 
-from tests.app.gui_helpers import small_params  # noqa: E402
-from tests.synthetic_ct import balls, centre_of_grid  # noqa: E402
+from tests.app.gui_helpers import small_params
+from tests.synthetic_ct import balls, centre_of_grid
 
 
 def same_grid(a, b) -> bool:
     """The same voxel grid to float precision (the files store 6-9 digits)."""
-    return (a.size == b.size and np.allclose(a.spacing, b.spacing, atol=1e-6)
-            and np.allclose(a.origin, b.origin, atol=1e-5) and np.allclose(a.direction, b.direction, atol=1e-6))
+    return (
+        a.size == b.size
+        and np.allclose(a.spacing, b.spacing, atol=1e-6)
+        and np.allclose(a.origin, b.origin, atol=1e-5)
+        and np.allclose(a.direction, b.direction, atol=1e-6)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -81,8 +85,13 @@ def test_open_scan_segment_and_export_labelmap(seg, qtbot, scan_files, tmp_path,
     from atlasseg.core.landmarks import attach_landmarks, transfer_landmarks
 
     atlas = read_mesh(scan_files["atlas"], require_labels=True)
-    want = transfer_landmarks(attach_landmarks(atlas.points, atlas.faces, scan_files["landmarks"]),
-                              ctl.run.result.stages["labels"].atlas_points, atlas.faces, doc.points, doc.faces)
+    want = transfer_landmarks(
+        attach_landmarks(atlas.points, atlas.faces, scan_files["landmarks"]),
+        ctl.run.result.stages["labels"].atlas_points,
+        atlas.faces,
+        doc.points,
+        doc.faces,
+    )
     assert np.allclose(lm.landmarks.points, want.landmarks.points)  # the core transfer, on this run
     # the balls are nearly round: the fast test registration may slide a little along them
     assert np.linalg.norm(lm.landmarks.points - scan_files["landmarks"].points, axis=1).max() < 3.0
@@ -122,8 +131,9 @@ def test_open_scan_segment_and_export_labelmap(seg, qtbot, scan_files, tmp_path,
         assert sel.any()
         # blended towards the label's colour: nearer it than to the other label's
         other = right if lid == 1 else left
-        assert np.mean(np.linalg.norm(rgba[sel, :3] - col, axis=1)
-                       < np.linalg.norm(rgba[sel, :3] - other, axis=1)) > 0.99
+        assert (
+            np.mean(np.linalg.norm(rgba[sel, :3] - col, axis=1) < np.linalg.norm(rgba[sel, :3] - other, axis=1)) > 0.99
+        )
     assert (rgba[labels == 0, 0] == rgba[labels == 0, 1]).all()  # unlabelled: grey
     sv.slice_box.setChecked(False)
     assert not sv.view.has("ct_slice")

@@ -214,8 +214,11 @@ def test_worker_signals_in_order(qtbot):
     runner, relay = ThreadRunner(), Relay()
     values = []
     relay.finished.connect(values.append)
-    with qtbot.waitSignals([relay.started, relay.progress, relay.stage, relay.finished, relay.done],
-                           order="strict", timeout=10_000):
+    with qtbot.waitSignals(
+        [relay.started, relay.progress, relay.stage, relay.finished, relay.done],
+        order="strict",
+        timeout=10_000,
+    ):
         runner.start(lambda: gen_ok(1), connect=relay.attach)
     assert values == [42]
     qtbot.waitUntil(lambda: not runner.running)
@@ -282,8 +285,25 @@ def test_cli_run_stage_screenshot(qtbot, tmp_path):
     write_mesh(atlas, a)
     write_mesh(case.patient, p)
     out = tmp_path / "labels.png"
-    code = main(["--atlas", str(a), "--patient", str(p), "--run", "--stage", "labels", "--preset", "fast",
-                 "--seed", "3", "--screenshot", str(out), "--size", "1400x900"])
+    code = main(
+        [
+            "--atlas",
+            str(a),
+            "--patient",
+            str(p),
+            "--run",
+            "--stage",
+            "labels",
+            "--preset",
+            "fast",
+            "--seed",
+            "3",
+            "--screenshot",
+            str(out),
+            "--size",
+            "1400x900",
+        ]
+    )
     assert code == 0 and out.exists()
     from PySide6 import QtGui
 

@@ -60,8 +60,9 @@ def probe_labels(view, table, labels, need: int = 3, min_px: int = 80):
         from PySide6 import QtGui
 
         h, w = img.shape[:2]
-        QtGui.QImage(np.ascontiguousarray(img[..., :3]).data, w, h, 3 * w,
-                     QtGui.QImage.Format.Format_RGB888).save("/tmp/probe_failed.png")
+        QtGui.QImage(np.ascontiguousarray(img[..., :3]).data, w, h, 3 * w, QtGui.QImage.Format.Format_RGB888).save(
+            "/tmp/probe_failed.png"
+        )
     assert len(seen) >= need, f"label colours on screen: {found} of {ids}"
     return img
 
@@ -93,9 +94,27 @@ def test_bundled_run_matches_cli(seg, qtbot, tmp_path):
 
     out = tmp_path / "cli.vtp"
     proc = subprocess.run(
-        [sys.executable, "-m", "atlasseg", "segment", str(RESOURCES / "skull_atlas.vtp"),
-         str(RESOURCES / "sample_patient.vtp"), "-o", str(out), "--config", str(cfg), "--seed", str(seed), "-q"],
-        cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
+        [
+            sys.executable,
+            "-m",
+            "atlasseg",
+            "segment",
+            str(RESOURCES / "skull_atlas.vtp"),
+            str(RESOURCES / "sample_patient.vtp"),
+            "-o",
+            str(out),
+            "--config",
+            str(cfg),
+            "--seed",
+            str(seed),
+            "-q",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert proc.returncode == 0, proc.stderr
     cli = read_mesh(out)
     np.testing.assert_array_equal(cli.labels, doc.labels)
@@ -108,8 +127,13 @@ def test_small_run_views_and_stages(done, qtbot):
     run = wf.controller.run
     atlas = run.atlas
     text = sv.info.text()
-    for word in ("surface gap after alignment", "size ratio", "alignment steps", "surface gap after warping",
-                 "time per stage"):
+    for word in (
+        "surface gap after alignment",
+        "size ratio",
+        "alignment steps",
+        "surface gap after warping",
+        "time per stage",
+    ):
         assert word in text
     sv.set_opacity(1.0)
     for stage in ("input", "rigid", "elastic", "labels"):
@@ -338,9 +362,11 @@ def test_failed_run_shows_reason_keeps_result(done, qtbot, tmp_path):
     run0, doc0 = ctl.run, ctl.document
     bad = tmp_path / "cloud.ply"
     pts = np.random.default_rng(0).normal(size=(50, 3))
-    bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 50\nproperty float x\nproperty float y\n"
-                    b"property float z\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n"
-                    + "".join(f"{x} {y} {z}\n" for x, y, z in pts).encode())
+    bad.write_bytes(
+        b"ply\nformat ascii 1.0\nelement vertex 50\nproperty float x\nproperty float y\n"
+        b"property float z\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n"
+        + "".join(f"{x} {y} {z}\n" for x, y, z in pts).encode()
+    )
     ctl.set_patient_path(bad)
     n_err = len(win.errors)
     messages = []
@@ -348,7 +374,7 @@ def test_failed_run_shows_reason_keeps_result(done, qtbot, tmp_path):
     with qtbot.waitSignals([ctl.running_changed, ctl.run_failed], order="strict", timeout=RUN_TIMEOUT):
         assert ctl.start()
     qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)
-    message, = messages
+    (message,) = messages
     assert "cloud.ply" in message and "\n" not in message
     assert len(win.errors) == n_err + 1 and win.errors[-1] == message
     assert ctl.run is run0 and ctl.document is doc0 and win.documents["result"] is doc0

@@ -12,9 +12,9 @@ import pytest
 
 pytestmark = pytest.mark.gui
 
-from PySide6 import QtCore, QtGui, QtWidgets  # noqa: E402
+from PySide6 import QtCore, QtGui, QtWidgets
 
-from tests.app.gui_helpers import (  # noqa: E402 - case_files comes from tests/app/conftest.py
+from tests.app.gui_helpers import (
     run_and_wait,
     screen_xy,
     send,
@@ -22,7 +22,7 @@ from tests.app.gui_helpers import (  # noqa: E402 - case_files comes from tests/
     small_params,
     visible_vertices,
 )
-from tests.helpers import RESOURCES  # noqa: E402
+from tests.helpers import RESOURCES
 
 ATLAS = RESOURCES / "skull_atlas.vtp"
 PATIENT = RESOURCES / "sample_patient.vtp"
@@ -48,8 +48,9 @@ def view_share(win) -> float:
     """Share of the window's area taken by the visible 3-D views of the central page."""
     QtWidgets.QApplication.processEvents()
     views = [win.viewport] + list(win.extra_viewports())
-    area = sum(v.widget.width() * v.widget.height() for v in views
-               if v.widget.isVisible() and win.pages.isAncestorOf(v.widget))
+    area = sum(
+        v.widget.width() * v.widget.height() for v in views if v.widget.isVisible() and win.pages.isAncestorOf(v.widget)
+    )
     return area / (win.width() * win.height())
 
 
@@ -63,7 +64,11 @@ def test_start_panel_then_each_workspace_gives_the_view_60_percent(gui, qtbot, t
     win, wf = gui()
     # the first screen: what to do, no dead dark view, empty docks hidden
     assert win.page == "start" and win.start_panel.isVisible()
-    for b in (win.start_panel.open_button, win.start_panel.paint_button, win.start_panel.sample_button):
+    for b in (
+        win.start_panel.open_button,
+        win.start_panel.paint_button,
+        win.start_panel.sample_button,
+    ):
         assert b.isVisible() and b.toolTip()
     assert not ({"labels", "tool_options", "history", "review"} & visible_docks(win))
     assert not win.workspaces.bar.isTabEnabled(2)  # Review: nothing to review yet
@@ -74,8 +79,10 @@ def test_start_panel_then_each_workspace_gives_the_view_60_percent(gui, qtbot, t
     qtbot.wait(100)  # the stage views are framed again at their shown size
     assert win.page == "stages" and sv.stage == "input"
     assert sv.view.keys() == ["atlas"] and sv.compare_view.keys() == ["patient"]
-    for view, key, mesh in ((sv.view, "atlas", win.documents["atlas"]), (sv.compare_view, "patient",
-                                                                          win.documents["patient"])):
+    for view, key, mesh in (
+        (sv.view, "atlas", win.documents["atlas"]),
+        (sv.compare_view, "patient", win.documents["patient"]),
+    ):
         view.render()
         d = view.world_to_display(key, mesh.points[::50])
         w, h = view.plotter.render_window.GetSize()
@@ -95,7 +102,7 @@ def test_start_panel_then_each_workspace_gives_the_view_60_percent(gui, qtbot, t
     assert shares["edit"] >= 0.60 and shares["segment"] >= 0.60, shares  # (Review: next test)
 
 
-def test_review_workspace_result_fills_its_view_and_takes_paint(gui, qtbot, case_files):  # noqa: F811
+def test_review_workspace_result_fills_its_view_and_takes_paint(gui, qtbot, case_files):
     """After a run the result is alone and framed in the 3-D view of Review; a brush stroke
     (real mouse events) corrects it there, in its own units, and undo takes it back."""
     win, wf = gui()
@@ -144,9 +151,9 @@ def test_review_workspace_result_fills_its_view_and_takes_paint(gui, qtbot, case
     np.testing.assert_array_equal(doc.labels, before)
 
 
-def test_progressive_stage_views(gui, qtbot, case_files):  # noqa: F811
+def test_progressive_stage_views(gui, qtbot, case_files):
     """Each stage is drawn in the stage viewer as soon as it finishes, before the run ends."""
-    win, wf = gui()
+    _win, wf = gui()
     ctl, sv = wf.controller, wf.stage_viewer
     ctl.set_atlas_path(case_files["atlas"])
     ctl.set_patient_path(case_files["patient"])
@@ -154,21 +161,27 @@ def test_progressive_stage_views(gui, qtbot, case_files):  # noqa: F811
     seen = []
 
     def record(s):  # connected after the viewer: what the user sees at that moment
-        seen.append((s.stage, sv.stage, sorted(sv.view.keys()), ctl.run is None,
-                     sv.view.plotter.renderer.GetActors().GetNumberOfItems() > 0))
+        seen.append(
+            (
+                s.stage,
+                sv.stage,
+                sorted(sv.view.keys()),
+                ctl.run is None,
+                sv.view.plotter.renderer.GetActors().GetNumberOfItems() > 0,
+            )
+        )
 
     ctl.stage_result.connect(record)
     run_and_wait(qtbot, wf, small_params())
     assert [s[0] for s in seen] == ["input", "rigid", "elastic", "labels"]
     for stage, shown, keys, no_run_yet, drawn in seen:
         assert shown == stage and no_run_yet and drawn
-        assert keys == (["atlas"] if stage == "input" else ["atlas", "patient"] if stage != "labels"
-                        else ["patient"])
+        assert keys == (["atlas"] if stage == "input" else ["atlas", "patient"] if stage != "labels" else ["patient"])
     assert not sv.partial  # the finished run replaced the partial views
 
 
 def test_layouts_remembered_per_workspace(gui, qtbot, small_mesh_path):
-    win, wf = gui()
+    win, _wf = gui()
     assert win.open_file(small_mesh_path)
     labels = win.dock("labels")
     win.resizeDocks([labels], [520], QtCore.Qt.Orientation.Horizontal)
@@ -217,11 +230,19 @@ def test_click_on_nothing_says_so_and_swatch_shows_the_label(window, qtbot, smal
 
 
 def _all_fields(root: QtWidgets.QWidget):
-    kinds = (QtWidgets.QAbstractButton, QtWidgets.QAbstractSpinBox, QtWidgets.QComboBox,
-             QtWidgets.QLineEdit, QtWidgets.QSlider)
+    kinds = (
+        QtWidgets.QAbstractButton,
+        QtWidgets.QAbstractSpinBox,
+        QtWidgets.QComboBox,
+        QtWidgets.QLineEdit,
+        QtWidgets.QSlider,
+    )
     for w in root.findChildren(QtWidgets.QWidget):
-        if isinstance(w, kinds) and w.isVisibleTo(root) and not isinstance(w.parent(), (QtWidgets.QAbstractSpinBox,
-                                                                                         QtWidgets.QComboBox)):
+        if (
+            isinstance(w, kinds)
+            and w.isVisibleTo(root)
+            and not isinstance(w.parent(), (QtWidgets.QAbstractSpinBox, QtWidgets.QComboBox))
+        ):
             if type(w).__name__ in ("QDockWidgetTitleButton", "QToolBarExtension"):
                 continue
             yield w
@@ -280,7 +301,13 @@ def test_units_help_and_reference_atlas(window, qtbot):
     win.show_help()
     browser = win.help_dialog.findChild(QtWidgets.QTextBrowser)
     text = browser.toPlainText()
-    for step in ("1. Paint", "2. Check the coverage", "3. Segment", "4. Review", "5. Correct and export"):
+    for step in (
+        "1. Paint",
+        "2. Check the coverage",
+        "3. Segment",
+        "4. Review",
+        "5. Correct and export",
+    ):
         assert step in text
     from atlasseg.app.help import STEPS, help_dir
 
@@ -305,8 +332,12 @@ def test_units_help_and_reference_atlas(window, qtbot):
     dock.show()
     dock.raise_()
     win.labels_panel.set_current_label(int(doc.table.ids[0]))
-    qtbot.waitUntil(lambda: win.images_panel.atlas_picture.pixmap() is not None
-                    and not win.images_panel.atlas_picture.pixmap().isNull(), timeout=5000)
+    qtbot.waitUntil(
+        lambda: (
+            win.images_panel.atlas_picture.pixmap() is not None and not win.images_panel.atlas_picture.pixmap().isNull()
+        ),
+        timeout=5000,
+    )
     assert doc.table.name_of(int(doc.table.ids[0])) in win.images_panel.atlas_caption.text()
 
 

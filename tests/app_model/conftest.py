@@ -26,8 +26,10 @@ _QT_WANTED = qt_loaded() or "pytestqt.plugin" in sys.modules
 if not _QT_WANTED:
     sys.meta_path.insert(0, BLOCKER)
 elif os.environ.get("ATLASSEG_REQUIRE_NO_QT"):
-    raise RuntimeError("Qt (or the pytest-qt plugin) was loaded before tests/app_model could block it: "
-                       "run them with -p no:pytest-qt, in a process of their own")
+    raise RuntimeError(
+        "Qt (or the pytest-qt plugin) was loaded before tests/app_model could block it: "
+        "run them with -p no:pytest-qt, in a process of their own"
+    )
 
 
 @pytest.fixture

@@ -102,8 +102,7 @@ def test_save_and_open_round_trip(grid_mesh, tmp_path):
     np.testing.assert_array_equal(back.labels, doc.labels)
     np.testing.assert_allclose(back.points, grid_mesh.points)
     np.testing.assert_array_equal(back.faces, grid_mesh.faces)
-    assert [(lab.id, lab.name, lab.color) for lab in back.table] == [
-        (lab.id, lab.name, lab.color) for lab in doc.table]
+    assert [(lab.id, lab.name, lab.color) for lab in back.table] == [(lab.id, lab.name, lab.color) for lab in doc.table]
     assert back.units == ARBITRARY and not back.dirty
 
 

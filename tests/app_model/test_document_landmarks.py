@@ -28,8 +28,12 @@ def test_landmark_edits_are_document_steps_in_order(grid_mesh):
     layer.rename(0, "bregma")
     doc.rename_label(1, "links")
     assert [s.name for s in doc.history.undo_steps] == [
-        "Place landmark 'nasion'", "brush", "Move landmark 'nasion'", "Rename landmark 'nasion' to 'bregma'",
-        "Rename 'left' to 'links'"]
+        "Place landmark 'nasion'",
+        "brush",
+        "Move landmark 'nasion'",
+        "Rename landmark 'nasion' to 'bregma'",
+        "Rename 'left' to 'links'",
+    ]
 
     doc.undo()  # the label rename: the landmarks stay
     assert doc.table.name_of(1) == "left" and layer.labels == ["bregma"]

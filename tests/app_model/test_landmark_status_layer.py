@@ -19,5 +19,8 @@ def test_missing_landmarks_stay_out_of_the_editor(tmp_path):
     np.testing.assert_array_equal(layer.points, pts[[0, 2]])
     saved = layer.save(tmp_path / "edited.mrk.json")
     cps = json.loads(saved.read_text())["markups"][0]["controlPoints"]
-    assert [(cp["label"], cp["positionStatus"]) for cp in cps] == [("nasion", "defined"), ("bregma", "defined")]
+    assert [(cp["label"], cp["positionStatus"]) for cp in cps] == [
+        ("nasion", "defined"),
+        ("bregma", "defined"),
+    ]
     assert read_landmarks(saved).labels == ("nasion", "bregma")

@@ -32,8 +32,13 @@ def test_every_model_module_imports_without_qt():
     import atlasseg.app.model as model
 
     names = [m.name for m in pkgutil.iter_modules(model.__path__, model.__name__ + ".")]
-    assert {"atlasseg.app.model.document", "atlasseg.app.model.landmarks", "atlasseg.app.model.review",
-            "atlasseg.app.model.export", "atlasseg.app.model.units"} <= set(names)
+    assert {
+        "atlasseg.app.model.document",
+        "atlasseg.app.model.landmarks",
+        "atlasseg.app.model.review",
+        "atlasseg.app.model.export",
+        "atlasseg.app.model.units",
+    } <= set(names)
     for name in names:
         importlib.import_module(name)
     assert qt_loaded() == []

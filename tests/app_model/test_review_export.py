@@ -44,13 +44,17 @@ def test_label_rows_count_vertices_and_area(grid_mesh):
     labels = grid_mesh.labels.copy()
     labels[:3] = 0
     rows = review.label_rows(grid_mesh, labels)
-    assert [(r.id, r.name, r.vertices) for r in rows] == [(0, "unlabelled", 3), (1, "left", 33), (2, "right", 45)]
+    assert [(r.id, r.name, r.vertices) for r in rows] == [
+        (0, "unlabelled", 3),
+        (1, "left", 33),
+        (2, "right", 45),
+    ]
     assert sum(r.area for r in rows) == pytest.approx(64.0)
 
 
 def test_focus_bounds_pads_the_masked_points(grid_mesh):
     mask = grid_mesh.labels == 1
-    lo_x, hi_x, lo_y, hi_y, lo_z, hi_z = review.focus_bounds(grid_mesh.points, mask, pad=0.0)
+    lo_x, hi_x, lo_y, hi_y, _lo_z, _hi_z = review.focus_bounds(grid_mesh.points, mask, pad=0.0)
     assert (lo_x, hi_x) == pytest.approx((0.0, 3.0), abs=1e-5) and (lo_y, hi_y) == pytest.approx((0.0, 8.0), abs=1e-5)
     assert review.focus_bounds(grid_mesh.points, np.zeros(grid_mesh.n_points, bool)) is None
 
@@ -92,14 +96,20 @@ def test_reports_in_json_and_csv(grid_mesh, tmp_path):
     truth = grid_mesh
     result = grid_mesh.with_labels(np.where(np.arange(grid_mesh.n_points) < 9, 2, grid_mesh.labels))
     ev = review.compare(result, truth)
-    rep = json.loads(export.write_report(tmp_path / "r.json", result, {"atlasseg_report": 1, "x": 1},
-                                         ev, note="n").read_text(encoding="utf-8"))
+    rep = json.loads(
+        export.write_report(tmp_path / "r.json", result, {"atlasseg_report": 1, "x": 1}, ev, note="n").read_text(
+            encoding="utf-8"
+        )
+    )
     assert rep["x"] == 1 and rep["note"] == "n" and rep["unlabelled_vertices"] == 0
     assert [(d["id"], d["vertices"]) for d in rep["labels"]] == [(1, 27), (2, 54)]
     assert rep["evaluation"]["n_wrong"] == 9
-    rows = list(csv.reader(io.StringIO(export.write_report(tmp_path / "r.csv", result, evaluation=ev)
-                                       .read_text(encoding="utf-8"))))
+    rows = list(
+        csv.reader(
+            io.StringIO(export.write_report(tmp_path / "r.csv", result, evaluation=ev).read_text(encoding="utf-8"))
+        )
+    )
     assert rows[0] == ["id", "name", "vertices", "area", "dice"]
     assert rows[1][:3] == ["1", "left", "27"] and float(rows[1][4]) == pytest.approx(ev.dice[1], abs=1e-6)
-    with pytest.raises(MeshWriteError, match="json or .csv"):
+    with pytest.raises(MeshWriteError, match=r"json or .csv"):
         export.write_report(tmp_path / "r.txt", result)

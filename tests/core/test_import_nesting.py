@@ -44,9 +44,7 @@ def test_every_core_module_imports_without_qt():
 
 
 def test_top_level_core_and_app_are_not_importable():
-    code = (
-        "import importlib.util as u; print(u.find_spec('core') is None, u.find_spec('app') is None)"
-    )
+    code = "import importlib.util as u; print(u.find_spec('core') is None, u.find_spec('app') is None)"
     out = subprocess.run(
         [sys.executable, "-c", code],
         capture_output=True,
@@ -63,14 +61,10 @@ def test_every_subpackage_is_listed_for_the_wheel():
     wheel (an editable install would still find it)."""
     import tomllib
 
-    listed = set(
-        tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
-    )
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
     found = {"atlasseg"} | {
         "atlasseg." + ".".join(p.parent.relative_to(ROOT).parts)
         for top in ("core", "app", "resources")
         for p in (ROOT / top).rglob("__init__.py")
     }
-    assert found == listed, (
-        f"missing from pyproject: {sorted(found - listed)}; stale: {sorted(listed - found)}"
-    )
+    assert found == listed, f"missing from pyproject: {sorted(found - listed)}; stale: {sorted(listed - found)}"

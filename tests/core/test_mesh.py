@@ -10,9 +10,7 @@ from atlasseg.core.graph import adjacency, components, edges, label_areas, verte
 from atlasseg.core.mesh import UNLABELLED, Label, LabelledMesh, LabelTable, palette_color
 
 # two triangles sharing an edge (a unit square in z=0) plus a separate triangle
-PTS = np.array(
-    [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [5, 5, 5], [6, 5, 5], [5, 6, 5]], dtype=float
-)
+PTS = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [5, 5, 5], [6, 5, 5], [5, 6, 5]], dtype=float)
 FACES = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6]])
 
 
@@ -113,9 +111,7 @@ def test_mesh_labels_and_counts():
     assert mesh.label_counts() == {0: 2, 1: 3, 4: 2}
     assert mesh.labelled_fraction == pytest.approx(5 / 7)
     # integral float labels (ASCII PLY) are accepted
-    assert (
-        LabelledMesh(PTS, FACES, labels.astype(float), _table()).labels.tolist() == labels.tolist()
-    )
+    assert LabelledMesh(PTS, FACES, labels.astype(float), _table()).labels.tolist() == labels.tolist()
 
 
 def test_mesh_adds_unknown_label_ids_with_a_warning():
@@ -197,9 +193,7 @@ def test_bounds_and_diagonal():
 
 def test_to_pyvista_keeps_arrays_and_precision(rng):
     pts = PTS + rng.normal(scale=1e-9, size=PTS.shape)  # not representable in float32
-    mesh = LabelledMesh(
-        pts, FACES, np.array([1, 1, 1, 4, 0, 0, 4]), _table(), {"distance": np.arange(7.0)}
-    )
+    mesh = LabelledMesh(pts, FACES, np.array([1, 1, 1, 4, 0, 0, 4]), _table(), {"distance": np.arange(7.0)})
     poly = mesh.to_pyvista()
     np.testing.assert_array_equal(np.asarray(poly.points), pts)
     np.testing.assert_array_equal(poly.point_data["label"], mesh.labels)
@@ -286,9 +280,7 @@ def test_components_equal_those_of_the_full_adjacency(bundled_atlas, rng):
 
     from atlasseg.core.graph import component_sizes
 
-    faces = bundled_atlas.faces[
-        rng.permutation(bundled_atlas.n_faces)[: bundled_atlas.n_faces // 3]
-    ]
+    faces = bundled_atlas.faces[rng.permutation(bundled_atlas.n_faces)[: bundled_atlas.n_faces // 3]]
     n = bundled_atlas.n_points
     count, comp = components(faces, n)
     ref_count, ref = connected_components(adjacency(faces, n), directed=False)
@@ -301,9 +293,7 @@ def test_components_equal_those_of_the_full_adjacency(bundled_atlas, rng):
 # ---------------------------------------------------------------------------------------
 # names are data; unused vertices
 # ---------------------------------------------------------------------------------------
-@pytest.mark.parametrize(
-    "name", ["a\x00b", "bell\x07", "tab\tname", "line\nbreak", "\x85next", "x" * 257]
-)
+@pytest.mark.parametrize("name", ["a\x00b", "bell\x07", "tab\tname", "line\nbreak", "\x85next", "x" * 257])
 def test_check_name_refuses_control_characters_and_long_names(name):
     from atlasseg.core.mesh import check_name, name_problem
 
@@ -312,9 +302,7 @@ def test_check_name_refuses_control_characters_and_long_names(name):
         check_name(name, "t.ctbl:3")
 
 
-@pytest.mark.parametrize(
-    "name", ["os zygomaticum (Jochbein)", "Unterkiefer – Kieferköpfchen", "x" * 256, ""]
-)
+@pytest.mark.parametrize("name", ["os zygomaticum (Jochbein)", "Unterkiefer – Kieferköpfchen", "x" * 256, ""])
 def test_check_name_accepts_ordinary_names(name):
     from atlasseg.core.mesh import check_name
 
@@ -390,10 +378,6 @@ def test_restore_unused_puts_a_result_back_on_the_input_vertices(rng):
     assert back.n_points == doubled.n_points and back.n_faces == doubled.n_faces
     np.testing.assert_array_equal(back.points, doubled.points)
     np.testing.assert_array_equal(back.labels[order[30:]], back.labels[order[:30]])
-    np.testing.assert_array_equal(
-        back.point_data["confidence"][order[30:]], back.point_data["confidence"][order[:30]]
-    )
-    np.testing.assert_array_equal(
-        back.point_data["confidence"][kept], result.point_data["confidence"]
-    )
+    np.testing.assert_array_equal(back.point_data["confidence"][order[30:]], back.point_data["confidence"][order[:30]])
+    np.testing.assert_array_equal(back.point_data["confidence"][kept], result.point_data["confidence"])
     assert restore_unused(clean, clean, np.arange(30)) is clean

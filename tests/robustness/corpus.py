@@ -45,9 +45,7 @@ def base_mesh() -> LabelledMesh:
     s = pv.Icosphere(nsub=2, radius=10.0)
     pts = np.asarray(s.points, dtype=np.float64)
     labels = (pts[:, 2] > 0).astype(np.int32) + 1
-    table = LabelTable(
-        (Label(1, "lower bone", (200, 10, 10)), Label(2, "upper bone", (10, 200, 10)))
-    )
+    table = LabelTable((Label(1, "lower bone", (200, 10, 10)), Label(2, "upper bone", (10, 200, 10))))
     return LabelledMesh(pts, s.faces.reshape(-1, 4)[:, 1:], labels, table)
 
 
@@ -138,9 +136,7 @@ def _mesh_cases(folder: Path, mesh: LabelledMesh) -> list[Case]:
 
         add("valid", data, False)
         for cut in CUTS:
-            add(
-                f"cut{int(cut * 100):02d}", data[: int(len(data) * cut)], ext != ".obj" or cut < 0.1
-            )
+            add(f"cut{int(cut * 100):02d}", data[: int(len(data) * cut)], ext != ".obj" or cut < 0.1)
         for seed in FLIP_SEEDS:
             add(f"flip{seed}", _flip(data, seed), False)
         add("huge", _huge(ext, data), True)
@@ -220,9 +216,7 @@ def _markup_cases(folder: Path, mesh: LabelledMesh) -> list[Case]:
         for name, (content, strict) in variants.items():
             path = folder / f"{stem}-{name}{ext}"
             path.write_bytes(content)
-            cases.append(
-                Case(f"{stem}-{name}", path, ("evaluate-landmarks", str(path), str(path)), strict)
-            )
+            cases.append(Case(f"{stem}-{name}", path, ("evaluate-landmarks", str(path), str(path)), strict))
     return cases
 
 

@@ -59,9 +59,7 @@ def run_case(case) -> None:
     except subprocess.TimeoutExpired:
         pytest.fail(f"{case.name}: hung (no exit within {TIMEOUT_S} s)")
     err = proc.stderr.strip().splitlines()
-    assert proc.returncode >= 0, (
-        f"{case.name}: killed by signal {-proc.returncode}: {proc.stderr[-2000:]}"
-    )
+    assert proc.returncode >= 0, f"{case.name}: killed by signal {-proc.returncode}: {proc.stderr[-2000:]}"
     assert "Traceback" not in proc.stderr, f"{case.name}: traceback:\n{proc.stderr[-3000:]}"
     assert proc.returncode in (0, 2), f"{case.name}: exit {proc.returncode}: {proc.stderr[-2000:]}"
     if proc.returncode == 2:

@@ -178,11 +178,7 @@ def _valid(name: str, value) -> bool:
         return number(value, 0.0, None, False)
     if name in ("ratios", "levels"):
         lo, hi, integer = (0.0, 1.0, False) if name == "ratios" else (1, 8, True)
-        return (
-            isinstance(value, (list, tuple))
-            and len(value) > 0
-            and all(number(v, lo, hi, integer) for v in value)
-        )
+        return isinstance(value, (list, tuple)) and len(value) > 0 and all(number(v, lo, hi, integer) for v in value)
     if name == "mode":
         return value in ("fast", "exact")
     if name == "limit":

@@ -152,9 +152,7 @@ def prepare_target(
         tgt_n = (
             vertex_normals(tgt, tf)
             if target_normals is None
-            else check_normals(
-                target_normals, tgt, "target normals", "target point", error=RegistrationError
-            )
+            else check_normals(target_normals, tgt, "target normals", "target point", error=RegistrationError)
         )
     if tgt_n is not None and int(p.solver_iterations) > 0:
         # the patient is noisy: one-ring vertex normals tilt by its noise, and the
@@ -162,9 +160,7 @@ def prepare_target(
         tgt_n = smooth_normals(tgt_n, tf, p.matching.normal_passes)
     message = ""
     if n_input > int(p.matching.max_target_points):
-        keep = subsample(
-            n_input, int(p.matching.max_target_points), np.random.default_rng(p.seed + 1)
-        )
+        keep = subsample(n_input, int(p.matching.max_target_points), np.random.default_rng(p.seed + 1))
         message = f"matched on {len(keep)} of the patient's {n_input} vertices"
         tgt = tgt[keep]
         tgt_n = tgt_n[keep] if tgt_n is not None else None
@@ -183,9 +179,7 @@ def control_points(source_points, params: ElasticParams = ElasticParams()) -> np
     a batch, the validation cases and the GUI's re-runs pick them once per atlas (0.12 s
     for 2000 of 60k vertices). The returned array is read-only."""
     src = _check_points(source_points, "source points")
-    k, _, _ = guard_control(
-        min(int(params.n_control), len(src)), params.chunk_size, params.memory_limit_mb
-    )
+    k, _, _ = guard_control(min(int(params.n_control), len(src)), params.chunk_size, params.memory_limit_mb)
     key = (hashlib.blake2b(src.tobytes(), digest_size=16).digest(), src.shape, k, int(params.seed))
     with _CONTROL_LOCK:
         idx = _CONTROL_CACHE.get(key)
@@ -211,7 +205,5 @@ def checked_control(ctrl_idx, n: int, k: int) -> np.ndarray:
         or int(idx.max()) >= n
         or len(np.unique(idx)) != len(idx)
     ):
-        raise RegistrationError(
-            f"control point indices must be up to {k} distinct indices into the {n} source points"
-        )
+        raise RegistrationError(f"control point indices must be up to {k} distinct indices into the {n} source points")
     return idx.astype(np.int64)

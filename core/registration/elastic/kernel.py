@@ -78,9 +78,7 @@ def scratch_buffer(size: int, dtype=np.float64, key: str | None = None) -> np.nd
     return buf
 
 
-def kernel_blocks(
-    x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, consume, single: bool = False
-) -> None:
+def kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, consume, single: bool = False) -> None:
     """Call ``consume(start, U)`` for row blocks of the (n, k) matrix ``U(|x - c_j|)``.
 
     Squared distances come from one small GEMM per block,
@@ -180,9 +178,7 @@ class FixedPointWarp:
         def consume(start: int, u: np.ndarray) -> None:
             self.u[start : start + len(u)] = u
 
-        kernel_blocks(
-            points - self.centre, control - self.centre, kernel, chunk_size, consume, single=True
-        )
+        kernel_blocks(points - self.centre, control - self.centre, kernel, chunk_size, consume, single=True)
 
     def __call__(self, spline) -> np.ndarray:
         """(n, 3) ``spline`` (a :class:`atlasseg.core.registration.elastic.tps.ThinPlateSpline`

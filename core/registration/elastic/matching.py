@@ -143,9 +143,7 @@ class Matches:
     rms: float
 
 
-def match(
-    prob: Problem, cur_s: np.ndarray, kr: int, owner: np.ndarray, p: ElasticParams
-) -> Matches:
+def match(prob: Problem, cur_s: np.ndarray, kr: int, owner: np.ndarray, p: ElasticParams) -> Matches:
     """Symmetric, trimmed, normal-checked correspondences at the warped samples ``cur_s``.
 
     Forward: each warped control point -> its closest patient vertex. Reverse: each
@@ -155,9 +153,7 @@ def match(
     d_f, j_f = nearest(prob.t_tree, cur_c)
     ok_f = np.ones(kr, dtype=bool)
     if prob.use_normals:
-        ok_f = (
-            prob.flip * np.einsum("ij,ij->i", prob.src_n[prob.ctrl_idx[:kr]], prob.tgt_n[j_f]) > 0
-        )
+        ok_f = prob.flip * np.einsum("ij,ij->i", prob.src_n[prob.ctrl_idx[:kr]], prob.tgt_n[j_f]) > 0
     d_r, j_r = np.zeros(0), np.zeros(0, dtype=np.int64)
     ok_r = np.zeros(0, dtype=bool)
     if p.symmetric:
@@ -165,11 +161,7 @@ def match(
         d_r, j_r = nearest(cKDTree(cur_s), t_pts)
         ok_r = np.ones(len(t_pts), dtype=bool)
         if prob.use_normals:
-            ok_r = (
-                prob.flip
-                * np.einsum("ij,ij->i", prob.src_n[prob.s_idx[j_r]], prob.tgt_n[prob.t_idx])
-                > 0.0
-            )
+            ok_r = prob.flip * np.einsum("ij,ij->i", prob.src_n[prob.s_idx[j_r]], prob.tgt_n[prob.t_idx]) > 0.0
     cut = trim_cutoff(np.concatenate([d_f[ok_f], d_r[ok_r]]), p)
     ok_f &= d_f <= cut
     ok_r &= d_r <= cut

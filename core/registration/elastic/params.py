@@ -44,8 +44,7 @@ class ElasticMatching:
     )
     normal_passes: int = _p(
         2,
-        "one-ring smoothing passes over the patient's vertex normals "
-        "before point-to-plane matching",
+        "one-ring smoothing passes over the patient's vertex normals before point-to-plane matching",
         "passes",
         range=(0, 50),
     )
@@ -105,8 +104,7 @@ class ElasticParams:
     )
     n_control: int = _p(
         2000,
-        "control points, by farthest-point sampling on the aligned atlas "
-        "(reduced to fit memory_limit_mb)",
+        "control points, by farthest-point sampling on the aligned atlas (reduced to fit memory_limit_mb)",
         "points",
         range=(MIN_CONTROL, 10**9),
     )
@@ -122,9 +120,7 @@ class ElasticParams:
         "rounds",
         range=(1, 10),
     )
-    iterations: int = _p(
-        4, "correspondence updates in the last round", "iterations", range=(1, 100)
-    )
+    iterations: int = _p(4, "correspondence updates in the last round", "iterations", range=(1, 100))
     symmetric: bool = _p(True, "use patient -> atlas correspondences as well as atlas -> patient")
     trim_fraction: float = _p(
         0.9,
@@ -153,8 +149,7 @@ class ElasticParams:
     seed: int = _p(0, "seeds the sampling (overridden by the general seed)", range=(0, 2**63 - 1))
     tangential_weight: float = _p(
         0.01,
-        "weight of the along-surface offset of a match against "
-        "its offset along the normal (1 = point-to-point)",
+        "weight of the along-surface offset of a match against its offset along the normal (1 = point-to-point)",
         "fraction",
         range=(0.0, 1.0),
     )

@@ -127,9 +127,7 @@ class ElasticResult:
         }
 
 
-def _prepare(
-    src, p: ElasticParams, source_faces, target: ElasticTarget, messages: list[str], ctrl_idx=None
-) -> Problem:
+def _prepare(src, p: ElasticParams, source_faces, target: ElasticTarget, messages: list[str], ctrl_idx=None) -> Problem:
     """Control points (memory-guarded), samples and normals of the atlas, with the
     patient's side ``target``."""
     rng = np.random.default_rng(p.seed)
@@ -137,9 +135,7 @@ def _prepare(
     if msg:
         messages.append(msg)
     ctrl_idx = (
-        farthest_point_sampling(src, k, seed=p.seed)
-        if ctrl_idx is None
-        else checked_control(ctrl_idx, len(src), k)
+        farthest_point_sampling(src, k, seed=p.seed) if ctrl_idx is None else checked_control(ctrl_idx, len(src), k)
     )
     sf = checked_faces(source_faces, len(src), "source faces")
     src_n = vertex_normals(src, sf) if sf is not None else None
@@ -167,9 +163,7 @@ def _schedule(p: ElasticParams, k: int) -> tuple[tuple[float, ...], list[int], l
     a half, ... then all: FPS prefixes) and correspondence iterations (more while coarse)."""
     rounds = int(p.rounds)
     lambdas = tuple(float(p.smoothing) * 10.0 ** (rounds - 1 - r) for r in range(rounds))
-    sizes = [
-        max(MIN_CONTROL, min(k, int(math.ceil(k / 2 ** (rounds - 1 - r))))) for r in range(rounds)
-    ]
+    sizes = [max(MIN_CONTROL, min(k, int(math.ceil(k / 2 ** (rounds - 1 - r))))) for r in range(rounds)]
     extra = int(p.matching.extra_coarse_iterations)
     iters = [max(1, int(p.iterations)) + (rounds - 1 - r) * extra for r in range(rounds)]
     return lambdas, sizes, iters
@@ -183,9 +177,7 @@ class _RoundFit:
     iterations only re-solve (O(k^2)); a kept point that loses its match holds its place.
     """
 
-    def __init__(
-        self, prob: Problem, kr: int, m: Matches, smoothing: float, p: ElasticParams, round_no: int
-    ) -> None:
+    def __init__(self, prob: Problem, kr: int, m: Matches, smoothing: float, p: ElasticParams, round_no: int) -> None:
         self.keep = m.w > 0
         self.n_used = int(self.keep.sum())
         if self.n_used < MIN_CONTROL:
@@ -312,8 +304,7 @@ def iter_register_elastic(
     warped = spline(src, chunk_size=prob.chunk, single=True)
     rms_after, kept_after, cut_after = matched_rms(prob, warped, p)
     messages.append(
-        f"{len(sizes)} rounds, {fit.n_used}/{k} control points used, "
-        f"matched RMS {rms_before:.4g} -> {rms_after:.4g}"
+        f"{len(sizes)} rounds, {fit.n_used}/{k} control points used, matched RMS {rms_before:.4g} -> {rms_after:.4g}"
     )
     yield Progress("elastic", 1.0, messages[-1])
     return ElasticResult(
@@ -339,9 +330,7 @@ def _checked_target(
     if target is None:
         return prepare_target(tgt, target_faces, target_normals, params=p)
     if target.n_input != len(tgt):
-        raise RegistrationError(
-            f"the prepared target has {target.n_input} points, the target {len(tgt)}"
-        )
+        raise RegistrationError(f"the prepared target has {target.n_input} points, the target {len(tgt)}")
     return target
 
 

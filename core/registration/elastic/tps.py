@@ -491,15 +491,12 @@ class TPSSystem:
         dst = _check_points(dst_ctrl, "destination control points")
         if dst.shape != self.src.shape:
             raise RegistrationError(
-                "source and destination control points differ in shape: "
-                f"{self.src.shape} vs {dst.shape}"
+                f"source and destination control points differ in shape: {self.src.shape} vs {dst.shape}"
             )
         if not self.scale > 0:
             shift = np.average(dst - self.src, axis=0, weights=self.weights)
             affine = np.vstack([np.eye(3), shift])
-            return ThinPlateSpline(
-                self.src[:1], np.zeros((1, 3)), affine, self.kernel, self.smoothing, 0.0
-            )
+            return ThinPlateSpline(self.src[:1], np.zeros((1, 3)), affine, self.kernel, self.smoothing, 0.0)
         # displacements: undetermined directions stay identity
         return self.spline(self._solve(self._rhs(dst - self.src)))
 
@@ -509,9 +506,7 @@ class TPSSystem:
         kernel, scale, centre = self.kernel, self.scale, self.centre
         k = self.k
         if not np.all(np.isfinite(coef)):  # pragma: no cover - guarded by _factorise
-            raise RegistrationError(
-                "thin-plate spline system is singular (degenerate control points)"
-            )
+            raise RegistrationError("thin-plate spline system is singular (degenerate control points)")
         w_n, a_n = coef[:k] / self.alpha, coef[k:]
         xn = self.xn
         # back to input units: U scales as s (r) or s^2 (r^2 log r; the log s part is affine)

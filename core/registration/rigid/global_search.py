@@ -69,8 +69,16 @@ def rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return math.degrees(math.acos(min(1.0, max(-1.0, c))))
 
 
-def search_poses(prob: Problem, poses, f0: float, f1: float, label: str, *,
-                 only: str | None = None, keep: int | None = None):
+def search_poses(
+    prob: Problem,
+    poses,
+    f0: float,
+    f1: float,
+    label: str,
+    *,
+    only: str | None = None,
+    keep: int | None = None,
+):
     """Short ICP from every (rotation, scale factor) together, then longer runs from the
     best few until one is clearly right; returns (best state, ranking margin: the best
     short-run score in another basin, over 20 degrees away, over the best short-run score).
@@ -81,20 +89,20 @@ def search_poses(prob: Problem, poses, f0: float, f1: float, label: str, *,
     search = prob.params.search
     keep = int(search.medium_keep) if keep is None else keep
     f_mid = f0 + 0.75 * (f1 - f0)
-    coarse = prob.coarse_batch([prob.start(R, f) for R, f in poses],
-                               int(search.coarse_iterations), only)
+    coarse = prob.coarse_batch([prob.start(R, f) for R, f in poses], int(search.coarse_iterations), only)
     order = sorted(range(len(coarse)), key=lambda j: coarse[j].score)[:keep]
-    yield Progress(STAGE, f_mid, f"{label}: {len(coarse)} short runs, best rms "
-                                 f"{coarse[order[0]].rms:.4g}")
+    yield Progress(STAGE, f_mid, f"{label}: {len(coarse)} short runs, best rms {coarse[order[0]].rms:.4g}")
     medium = []
     for rank, j in enumerate(order):
-        st = yield from drain(prob.icp(coarse[j].copy(), int(search.medium_iterations),
-                                       level="medium", only=only))
+        st = yield from drain(prob.icp(coarse[j].copy(), int(search.medium_iterations), level="medium", only=only))
         if only is not None:
             _, st.rms, st.inlier_fraction, st.score = prob.evaluate(prob.match(st, "medium"))
         medium.append(st)
-        yield Progress(STAGE, f_mid + (f1 - f_mid) * (rank + 1) / len(order),
-                       f"{label}: refining the best {rank + 1}/{len(order)}")
+        yield Progress(
+            STAGE,
+            f_mid + (f1 - f_mid) * (rank + 1) / len(order),
+            f"{label}: refining the best {rank + 1}/{len(order)}",
+        )
         if clearly_right(prob, st):  # early exit: this start is clearly the one
             break
     best = min(medium, key=lambda st: st.score)
@@ -128,8 +136,7 @@ def global_search(prob: Problem):
     rotations = principal_rotations(prob)
     if len(rotations) == 1:
         return prob.start(rotations[0]), 1, math.inf, False
-    best, margin = yield from search_poses(prob, [(R, 1.0) for R in rotations], 0.0, 0.45,
-                                           "principal-axis pose")
+    best, margin = yield from search_poses(prob, [(R, 1.0) for R in rotations], 0.0, 0.45, "principal-axis pose")
     # The principal axes of a partial cloud (a cropped skull) can be far from those of
     # the whole, so that no principal-axis pose is within ICP's reach (~30 degrees).
     # When the best pose still fails the check, try evenly spread rotations.
@@ -141,13 +148,19 @@ def global_search(prob: Problem):
         # whole atlas): matching only from the target, the unmatched rest of the source
         # cannot pull the scale down while the pose is still far off
         poses = [(R0, f) for f in search.part_scales for R0 in rots]
-        other, _ = yield from search_poses(prob, poses, 0.45, 0.6, "spread pose (part)",
-                                           only="target", keep=int(search.spread_keep))
+        other, _ = yield from search_poses(
+            prob,
+            poses,
+            0.45,
+            0.6,
+            "spread pose (part)",
+            only="target",
+            keep=int(search.spread_keep),
+        )
         best = better(prob, best, other)
     if not params.symmetric or loose(prob, best):
         factors = search.spread_scales if prob.with_scale else (1.0,)
-        other, _ = yield from search_poses(prob, [(R0, f) for f in factors for R0 in rots],
-                                           0.6, 0.7, "spread pose")
+        other, _ = yield from search_poses(prob, [(R0, f) for f in factors for R0 in rots], 0.6, 0.7, "spread pose")
         best = better(prob, best, other)
     return best, len(rotations), margin, True
 
@@ -170,14 +183,15 @@ def refine(prob: Problem, best: State):
     the scale set to 1 under ``scale="auto"``; returns (state, notes for the message)."""
     params, notes = prob.params, []
     kmax = int(params.max_iterations)
-    st = yield from drain(prob.icp(best.copy(), kmax, level="full"), lambda k: Progress(
-        STAGE, 0.7 + 0.28 * min(1.0, (k + 1) / kmax), f"refining: step {k + 1}"))
+    st = yield from drain(
+        prob.icp(best.copy(), kmax, level="full"),
+        lambda k: Progress(STAGE, 0.7 + 0.28 * min(1.0, (k + 1) / kmax), f"refining: step {k + 1}"),
+    )
     if params.symmetric and target_is_part(prob, st):
         # The target is a part of the source (a cropped patient): the source->target pairs
         # near the rim of the part pull the source into it (the scale shrinks). Matching
         # only from the part to the whole has no such bias; polish the pose that way.
-        polished = yield from drain(prob.icp(st.copy(st.iterations), kmax, level="full",
-                                             only="target"))
+        polished = yield from drain(prob.icp(st.copy(st.iterations), kmax, level="full", only="target"))
         if not loose(prob, polished, "full"):
             st = polished
             notes.append("target is a part of the source, polished one-way")

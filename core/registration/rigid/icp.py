@@ -47,7 +47,7 @@ class State:
     at_bound: bool = False
     checked: dict = field(default_factory=dict, repr=False)  # level -> pose-check stats
 
-    def copy(self, iterations: int = 0) -> "State":
+    def copy(self, iterations: int = 0) -> State:
         """The same pose, with fresh statistics."""
         return State(R=self.R, t=self.t, s=self.s, iterations=iterations)
 
@@ -67,8 +67,14 @@ class Problem:
         Vertex normals of the two clouds where known (else estimated where needed).
     """
 
-    def __init__(self, src, tgt, params: RigidParams, rng: np.random.Generator,
-                 normals: tuple[np.ndarray | None, np.ndarray | None] = (None, None)):
+    def __init__(
+        self,
+        src,
+        tgt,
+        params: RigidParams,
+        rng: np.random.Generator,
+        normals: tuple[np.ndarray | None, np.ndarray | None] = (None, None),
+    ):
         self.src, self.tgt, self.params, self.rng = src, tgt, params, rng
         self.s_idx = subsample(src, int(params.n_samples), rng)
         self.t_idx = subsample(tgt, int(params.n_samples), rng)
@@ -90,9 +96,10 @@ class Problem:
         #: what the verdict computes once per problem (the target's orientation)
         self.verdict_cache: dict[str, float] = {}
         k = int(params.check.normal_neighbours)
-        self.normals = (Normals(src, full_s if full_s is not None else surface_tree(src),
-                                normals[0], k),
-                        Normals(tgt, self.trees["full"][0], normals[1], k))
+        self.normals = (
+            Normals(src, full_s if full_s is not None else surface_tree(src), normals[0], k),
+            Normals(tgt, self.trees["full"][0], normals[1], k),
+        )
         self.levels = self._build_levels()
 
     def _build_trees(self):
@@ -177,8 +184,7 @@ class Problem:
         masks, sq, cnt, total = [], 0.0, 0, 0
         for p in pairs:
             cutoff = np.array([trim.median_cutoff * max(ref, p.gap)])
-            m = keep_batch(p.d[None], float(self.params.trim_fraction), cutoff,
-                           self.params.max_distance)[0]
+            m = keep_batch(p.d[None], float(self.params.trim_fraction), cutoff, self.params.max_distance)[0]
             masks.append(m)
             sq += float((p.d[m] ** 2).sum())
             cnt += int(m.sum())
@@ -221,19 +227,30 @@ class Problem:
         for k in range(n_iter + 1):
             src, dst, dist, gaps = self._match_batch(R, t, s, only)
             masks, r_k, f_k, sc_k = self._evaluate_batch(dist, gaps)
-            rms, frac, score = (np.where(active, new, old) for new, old in
-                                ((r_k, rms), (f_k, frac), (sc_k, score)))
-            done = active & ((r_k <= 1e-12 * self.r_t)
-                             | (np.isfinite(prev) & (np.abs(prev - r_k) <= tol * np.maximum(prev, 1e-300))))
+            rms, frac, score = (np.where(active, new, old) for new, old in ((r_k, rms), (f_k, frac), (sc_k, score)))
+            done = active & (
+                (r_k <= 1e-12 * self.r_t) | (np.isfinite(prev) & (np.abs(prev - r_k) <= tol * np.maximum(prev, 1e-300)))
+            )
             converged |= done
             active &= ~done
             if k == n_iter or not active.any():
                 break
             prev = np.where(active, r_k, prev)
             R, t, s, bound, iters = self._update_batch(src, dst, masks, (R, t, s, bound, iters), active)
-        return [State(R=R[j], t=t[j], s=float(s[j]), rms=float(rms[j]), score=float(score[j]),
-                       inlier_fraction=float(frac[j]), iterations=int(iters[j]),
-                       converged=bool(converged[j]), at_bound=bool(bound[j])) for j in range(K)]
+        return [
+            State(
+                R=R[j],
+                t=t[j],
+                s=float(s[j]),
+                rms=float(rms[j]),
+                score=float(score[j]),
+                inlier_fraction=float(frac[j]),
+                iterations=int(iters[j]),
+                converged=bool(converged[j]),
+                at_bound=bool(bound[j]),
+            )
+            for j in range(K)
+        ]
 
     def _match_batch(self, R: np.ndarray, t: np.ndarray, s: np.ndarray, only: str | None):
         """:meth:`atlasseg.core.registration.rigid.icp.Problem.match` on the coarse samples
@@ -272,8 +289,12 @@ class Problem:
         ref = np.min(np.stack([np.median(d, axis=1) for d in dist]), axis=0)
         masks, sq, cnt, total = [], 0.0, 0, 0
         for d, gap in zip(dist, gaps):
-            m = keep_batch(d, float(self.params.trim_fraction),
-                           trim.median_cutoff * np.maximum(ref, gap), self.params.max_distance)
+            m = keep_batch(
+                d,
+                float(self.params.trim_fraction),
+                trim.median_cutoff * np.maximum(ref, gap),
+                self.params.max_distance,
+            )
             masks.append(m)
             sq = sq + (d**2 * m).sum(axis=1)
             cnt = cnt + m.sum(axis=1)
@@ -290,9 +311,9 @@ class Problem:
         ok = active & (sum(counts) >= 3)
         if not ok.any():
             return R, t, s, bound, iters
-        R_n, mu_s, mu_d, s_n = similarity_batch(np.concatenate(src, axis=1)[ok],
-                                                 np.concatenate(dst, axis=1)[ok], w[ok],
-                                                 self.with_scale)
+        R_n, mu_s, mu_d, s_n = similarity_batch(
+            np.concatenate(src, axis=1)[ok], np.concatenate(dst, axis=1)[ok], w[ok], self.with_scale
+        )
         if self.with_scale:
             lo, hi = self.bounds
             bound[ok] = (s_n < lo) | (s_n > hi)
@@ -323,8 +344,11 @@ class Problem:
         v0 = self._vec(st, None)
         delta = self._vec(new, v0) - v0
         norm = float(np.linalg.norm(delta))
-        if (prev_delta is not None and norm > 0
-                and delta @ prev_delta > search.accel_cos * norm * float(np.linalg.norm(prev_delta))):
+        if (
+            prev_delta is not None
+            and norm > 0
+            and delta @ prev_delta > search.accel_cos * norm * float(np.linalg.norm(prev_delta))
+        ):
             alpha = min(2.0 * alpha, search.accel_max)
         else:
             alpha = 1.0
@@ -336,8 +360,15 @@ class Problem:
                 return trial, new, delta, alpha
         return new, None, delta, alpha
 
-    def icp(self, st: State, n_iter: int, *, level: str, with_scale: bool | None = None,
-            only: str | None = None):
+    def icp(
+        self,
+        st: State,
+        n_iter: int,
+        *,
+        level: str,
+        with_scale: bool | None = None,
+        only: str | None = None,
+    ):
         """Run up to ``n_iter`` updates from ``st``; a generator yielding after each, returns
         the final state (whose rms/score describe its own transform).
 
@@ -372,8 +403,9 @@ class Problem:
             yield k
 
 
-def prepare(source, target, params: RigidParams, source_faces=None, target_faces=None,
-            target_normals=None) -> tuple[Problem, list[int]]:
+def prepare(
+    source, target, params: RigidParams, source_faces=None, target_faces=None, target_normals=None
+) -> tuple[Problem, list[int]]:
     """The checked clouds without their specks as a
     :class:`atlasseg.core.registration.rigid.icp.Problem`, and how many vertices of each
     (source, target) the matching keeps.
@@ -392,17 +424,17 @@ def prepare(source, target, params: RigidParams, source_faces=None, target_faces
     """
     src = validate_cloud(source, "source")
     tgt = validate_cloud(target, "target")
-    faces = tuple(None if f is None else check_faces(f, len(pts), f"{name} faces",
-                                                     error=RegistrationError)
-                  for f, pts, name in ((source_faces, src, "source"),
-                                       (target_faces, tgt, "target")))
+    faces = tuple(
+        None if f is None else check_faces(f, len(pts), f"{name} faces", error=RegistrationError)
+        for f, pts, name in ((source_faces, src, "source"), (target_faces, tgt, "target"))
+    )
     if target_normals is not None:
-        target_normals = check_normals(target_normals, tgt, "target normals", "target point",
-                                       error=RegistrationError)
+        target_normals = check_normals(target_normals, tgt, "target normals", "target point", error=RegistrationError)
     trim, chk = params.trim, params.check
     (s_cloud, s_normals, s_kept), (t_cloud, t_normals, t_kept) = (
         matching_cloud(pts, f, given, trim.speck_fraction, chk.normal_passes)
-        for pts, f, given in zip((src, tgt), faces, (None, target_normals)))
+        for pts, f, given in zip((src, tgt), faces, (None, target_normals))
+    )
     rng = np.random.default_rng(int(params.seed))
     return Problem(s_cloud, t_cloud, params, rng, (s_normals, t_normals)), [s_kept, t_kept]
 

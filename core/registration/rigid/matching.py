@@ -33,8 +33,13 @@ def matching_vertices(points: np.ndarray, faces: np.ndarray | None, fraction: fl
     return keep if keep.sum() >= 0.5 * n else np.ones(n, dtype=bool)
 
 
-def matching_cloud(points: np.ndarray, faces: np.ndarray | None, normals: np.ndarray | None,
-                   speck_fraction: float, normal_passes: int):
+def matching_cloud(
+    points: np.ndarray,
+    faces: np.ndarray | None,
+    normals: np.ndarray | None,
+    speck_fraction: float,
+    normal_passes: int,
+):
     """One mesh as the matching sees it: its vertices without the specks, their normals
     and how many were kept.
 
@@ -79,8 +84,7 @@ class Pairs:
     i_dst: np.ndarray
 
 
-def keep_batch(d: np.ndarray, fraction: float, cutoff: np.ndarray,
-               max_distance: float | None) -> np.ndarray:
+def keep_batch(d: np.ndarray, fraction: float, cutoff: np.ndarray, max_distance: float | None) -> np.ndarray:
     """(K, n) bool: per row, the ``fraction`` closest distances that are within ``cutoff``
     (K,) and ``max_distance``."""
     n = d.shape[1]

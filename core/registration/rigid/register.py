@@ -20,8 +20,12 @@ from atlasseg.core.registration.rigid.verdict import final_verdict
 
 
 def iter_register_rigid(
-    source: np.ndarray, target: np.ndarray, *, params: RigidParams = RigidParams(),
-    source_faces: np.ndarray | None = None, target_faces: np.ndarray | None = None,
+    source: np.ndarray,
+    target: np.ndarray,
+    *,
+    params: RigidParams = RigidParams(),
+    source_faces: np.ndarray | None = None,
+    target_faces: np.ndarray | None = None,
     target_normals: np.ndarray | None = None,
 ) -> Generator[Progress, None, RigidResult]:
     """Fit ``target ~ s R source + t`` by robust ICP.
@@ -64,14 +68,20 @@ def iter_register_rigid(
     st, notes = yield from refine(prob, best)
     failed, message, fractions = final_verdict(prob, st, notes)
     yield Progress(STAGE, 1.0, message)
-    return make_result(st, failed, message, n_candidates=n_starts, initial_scale=prob.s0,
-                       explored=explored,
-                       ranking_margin=round(margin, 3) if math.isfinite(margin) else None,
-                       pose_inliers=[round(f, 4) for f in fractions[0]],
-                       octant_rates=[round(f, 4) for f in fractions[1]],
-                       coverage=[round(c, 4) for c, _ in fractions[2]],
-                       agreement=[round(a, 4) for _, a in fractions[2]],
-                       matched_points=kept)
+    return make_result(
+        st,
+        failed,
+        message,
+        n_candidates=n_starts,
+        initial_scale=prob.s0,
+        explored=explored,
+        ranking_margin=round(margin, 3) if math.isfinite(margin) else None,
+        pose_inliers=[round(f, 4) for f in fractions[0]],
+        octant_rates=[round(f, 4) for f in fractions[1]],
+        coverage=[round(c, 4) for c, _ in fractions[2]],
+        agreement=[round(a, 4) for _, a in fractions[2]],
+        matched_points=kept,
+    )
 
 
 def make_result(st: State, failed: bool, message: str, **extra) -> RigidResult:
@@ -101,9 +111,14 @@ def make_result(st: State, failed: bool, message: str, **extra) -> RigidResult:
 
 
 def register_rigid(
-    source: np.ndarray, target: np.ndarray, *, params: RigidParams = RigidParams(),
-    source_faces: np.ndarray | None = None, target_faces: np.ndarray | None = None,
+    source: np.ndarray,
+    target: np.ndarray,
+    *,
+    params: RigidParams = RigidParams(),
+    source_faces: np.ndarray | None = None,
+    target_faces: np.ndarray | None = None,
 ) -> RigidResult:
     """Blocking :func:`atlasseg.core.registration.rigid.iter_register_rigid`: the same fit without progress events."""
-    return run_to_end(iter_register_rigid(source, target, params=params,
-                                          source_faces=source_faces, target_faces=target_faces))
+    return run_to_end(
+        iter_register_rigid(source, target, params=params, source_faces=source_faces, target_faces=target_faces)
+    )

@@ -50,14 +50,17 @@ def matrix_to_quaternion(R) -> np.ndarray:
     if np.linalg.det(R) <= 0:
         raise RegistrationError("matrix is not a proper rotation (det <= 0: a reflection)")
     (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = R
-    K = np.array(
-        [
-            [xx + yy + zz, zy - yz, xz - zx, yx - xy],
-            [zy - yz, xx - yy - zz, xy + yx, xz + zx],
-            [xz - zx, xy + yx, yy - xx - zz, yz + zy],
-            [yx - xy, xz + zx, yz + zy, zz - xx - yy],
-        ]
-    ) / 3.0
+    K = (
+        np.array(
+            [
+                [xx + yy + zz, zy - yz, xz - zx, yx - xy],
+                [zy - yz, xx - yy - zz, xy + yx, xz + zx],
+                [xz - zx, xy + yx, yy - xx - zz, yz + zy],
+                [yx - xy, xz + zx, yz + zy, zz - xx - yy],
+            ]
+        )
+        / 3.0
+    )
     _, vecs = np.linalg.eigh(K)
     q = vecs[:, -1]
     q = q / np.linalg.norm(q)
@@ -107,9 +110,7 @@ def similarity_from_correspondences(
     src = check_points(src, "src", error=RegistrationError)
     dst = check_points(dst, "dst", error=RegistrationError)
     if dst.shape != src.shape:
-        raise RegistrationError(
-            f"src and dst must both be (n, 3) with the same n, got {src.shape} and {dst.shape}"
-        )
+        raise RegistrationError(f"src and dst must both be (n, 3) with the same n, got {src.shape} and {dst.shape}")
     if len(src) < 3:
         raise RegistrationError(f"need at least 3 correspondences, got {len(src)}")
     if weights is None:
@@ -139,15 +140,17 @@ def similarity_from_correspondences(
     return R, t, float(s)
 
 
-
 def quaternions_to_matrices(q: np.ndarray) -> np.ndarray:
     """(K, 3, 3) rotations of (K, 4) quaternions (scalar first, normalised here)."""
     w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
-    return np.stack([
-        np.stack([w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z], -1),
-    ], axis=1)
+    return np.stack(
+        [
+            np.stack([w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z], -1),
+        ],
+        axis=1,
+    )
 
 
 def similarity_batch(src: np.ndarray, dst: np.ndarray, w: np.ndarray, with_scale: bool):
@@ -164,12 +167,15 @@ def similarity_batch(src: np.ndarray, dst: np.ndarray, w: np.ndarray, with_scale
     sxx, sxy, sxz = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
     syx, syy, syz = S[:, 1, 0], S[:, 1, 1], S[:, 1, 2]
     szx, szy, szz = S[:, 2, 0], S[:, 2, 1], S[:, 2, 2]
-    N = np.stack([
-        np.stack([sxx + syy + szz, syz - szy, szx - sxz, sxy - syx], -1),
-        np.stack([syz - szy, sxx - syy - szz, sxy + syx, szx + sxz], -1),
-        np.stack([szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy], -1),
-        np.stack([sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz], -1),
-    ], axis=1)
+    N = np.stack(
+        [
+            np.stack([sxx + syy + szz, syz - szy, szx - sxz, sxy - syx], -1),
+            np.stack([syz - szy, sxx - syy - szz, sxy + syx, szx + sxz], -1),
+            np.stack([szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy], -1),
+            np.stack([sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz], -1),
+        ],
+        axis=1,
+    )
     vals, vecs = np.linalg.eigh(N)
     R = quaternions_to_matrices(vecs[:, :, -1])
     s = np.ones(len(w))
@@ -178,7 +184,6 @@ def similarity_batch(src: np.ndarray, dst: np.ndarray, w: np.ndarray, with_scale
         s = np.where(var > 0, vals[:, -1] / np.maximum(var, 1e-300), 1.0)
         s = np.where(s > 0, s, 1.0)
     return R, mu_s, mu_d, s
-
 
 
 def principal_frame(points: np.ndarray) -> np.ndarray:

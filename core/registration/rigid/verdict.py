@@ -95,11 +95,14 @@ def loose(prob: Problem, st: State, level: str = "medium") -> str:
     stats = inlier_fractions(prob, st, level)
     if any(f >= chk.min_inlier_fraction and r >= chk.min_octant_rate for f, r in stats):
         return ""
-    names = " and ".join(f"{f:.0%}, octants down to {r:.0%} ({name})"
-                         for (f, r), name in zip(stats, ("source", "target")))
-    return (f"too few sampled points lie near the other surface with agreeing normals: "
-            f"{names}; a right pose has {chk.min_inlier_fraction:.0%}, octants down to "
-            f"{chk.min_octant_rate:.0%}, in one direction")
+    names = " and ".join(
+        f"{f:.0%}, octants down to {r:.0%} ({name})" for (f, r), name in zip(stats, ("source", "target"))
+    )
+    return (
+        f"too few sampled points lie near the other surface with agreeing normals: "
+        f"{names}; a right pose has {chk.min_inlier_fraction:.0%}, octants down to "
+        f"{chk.min_octant_rate:.0%}, in one direction"
+    )
 
 
 def target_orientation(prob: Problem) -> float:
@@ -161,23 +164,28 @@ def pose_reasons(prob: Problem, st: State) -> list[str]:
     stats = agreement(prob, st)
     names = ("atlas", "scan") if len(stats) == 2 else ("atlas",)
     why = []
-    poor = [f"{share:.0%} on the {name}" for (_, share, _, _), name in zip(stats, names)
-            if share < chk.min_agreement]
+    poor = [f"{share:.0%} on the {name}" for (_, share, _, _), name in zip(stats, names) if share < chk.min_agreement]
     if poor:
-        why.append(f"where the surfaces come close they do not lie on each other: only "
-                   f"{' and '.join(poor)} of the points near the other surface lie near it "
-                   f"with agreeing normals in every region (a right fit has "
-                   f"{chk.min_agreement:.0%})")
+        why.append(
+            f"where the surfaces come close they do not lie on each other: only "
+            f"{' and '.join(poor)} of the points near the other surface lie near it "
+            f"with agreeing normals in every region (a right fit has "
+            f"{chk.min_agreement:.0%})"
+        )
     if max(cov for cov, _, _, _ in stats) < chk.min_coverage:
         cover = " and ".join(f"{cov:.0%} of the {name}" for (cov, _, _, _), name in zip(stats, names))
-        why.append(f"too little of the surfaces lie near the other surface: {cover} "
-                   f"(a right fit has {chk.min_coverage:.0%} of one)")
+        why.append(
+            f"too little of the surfaces lie near the other surface: {cover} "
+            f"(a right fit has {chk.min_coverage:.0%} of one)"
+        )
     hits = sum(h for _, _, _, h in stats)
     if prob.normals[0].oriented and target_orientation(prob) != 0.0 and hits:
         same = sum(a for _, _, a, _ in stats) / hits
         if same < chk.min_orientation:
-            why.append(f"the matched surfaces face opposite ways ({same:.0%} of the matches "
-                       f"alike): a mirrored or inside-out atlas")
+            why.append(
+                f"the matched surfaces face opposite ways ({same:.0%} of the matches "
+                f"alike): a mirrored or inside-out atlas"
+            )
     return why
 
 
@@ -193,8 +201,7 @@ def final_verdict(prob: Problem, st: State, notes: list[str]):
         lo, hi = prob.bounds
         why.append(f"scale hit its bound ({st.s:.4g}; allowed {lo:.4g}..{hi:.4g})")
     if not math.isfinite(st.rms) or st.rms > chk.fail_rms_fraction * prob.r_t:
-        why.append(f"rms {st.rms:.4g} exceeds {chk.fail_rms_fraction:.0%} of the target "
-                   f"radius {prob.r_t:.4g}")
+        why.append(f"rms {st.rms:.4g} exceeds {chk.fail_rms_fraction:.0%} of the target radius {prob.r_t:.4g}")
     if st.inlier_fraction < chk.fail_inlier_fraction:
         why.append(f"only {st.inlier_fraction:.1%} of the sampled points have a correspondence")
     verdict = [(cov, share) for cov, share, _, _ in agreement(prob, st)]
@@ -202,12 +209,22 @@ def final_verdict(prob: Problem, st: State, notes: list[str]):
         return True, f"failed: {'; '.join(why)}", (fractions, rates, verdict)
     status = "converged" if st.converged else f"stopped at kmax={params.max_iterations}"
     tail = "".join(f"; {n}" for n in notes)
-    return False, (f"{status} after {st.iterations} iterations, rms {st.rms:.4g}, "
-                   f"{max(fractions):.0%} inliers{tail}"), (fractions, rates, verdict)
+    return (
+        False,
+        (f"{status} after {st.iterations} iterations, rms {st.rms:.4g}, {max(fractions):.0%} inliers{tail}"),
+        (fractions, rates, verdict),
+    )
 
 
-def assess_pose(source, target, matrix, *, params: RigidParams = RigidParams(),
-                source_faces=None, target_faces=None) -> str | list[str]:
+def assess_pose(
+    source,
+    target,
+    matrix,
+    *,
+    params: RigidParams = RigidParams(),
+    source_faces=None,
+    target_faces=None,
+) -> str | list[str]:
     """Why the pose ``matrix`` (4, 4), source -> target, looks wrong, or "" if it passes
     the verdict's pose rules (:func:`atlasseg.core.registration.rigid.verdict.pose_reasons`;
     see :class:`atlasseg.core.registration.rigid.RigidCheck`).

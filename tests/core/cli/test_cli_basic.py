@@ -128,8 +128,16 @@ def test_atlas_from_parts_union_with_glob_and_headerless_csv(bones_dir, tmp_path
     names.write_text("FMA53647.stl,nasal bones,#ff0000\nFMA53648.stl,nasal bones,#00ff00\n")
     out = tmp_path / "nose.ply"
     proc = run(
-        "atlas-from-parts", bones_dir / "FMA5364[78].stl", "--names", names,
-        "--surface", "union", "--voxel-size", "1.0", "-o", out,
+        "atlas-from-parts",
+        bones_dir / "FMA5364[78].stl",
+        "--names",
+        names,
+        "--surface",
+        "union",
+        "--voxel-size",
+        "1.0",
+        "-o",
+        out,
     )
     assert proc.returncode == 0, proc.stderr
     atlas = read_mesh(out, require_labels=True)
@@ -142,8 +150,18 @@ def test_atlas_from_parts_union_with_glob_and_headerless_csv(bones_dir, tmp_path
 
 @pytest.mark.parametrize(
     "case",
-    ["missing_dir", "parent_is_file", "proc", "missing_part", "no_glob_match", "bad_part", "missing_csv",
-     "bad_csv", "target_points", "voxel_size"],
+    [
+        "missing_dir",
+        "parent_is_file",
+        "proc",
+        "missing_part",
+        "no_glob_match",
+        "bad_part",
+        "missing_csv",
+        "bad_csv",
+        "target_points",
+        "voxel_size",
+    ],
 )
 def test_atlas_from_parts_bad_input(case, bones_dir, tmp_path):
     part = bones_dir / "FMA53647.stl"
@@ -197,8 +215,14 @@ def test_atlas_from_all_bodyparts3d_parts(parts_dir, tmp_path):
 
     out = tmp_path / "skull.vtp"
     proc = run(
-        "atlas-from-parts", parts_dir / "*.stl", "--names", parts_dir / "parts.csv",
-        "--surface", "union", "-o", out,
+        "atlas-from-parts",
+        parts_dir / "*.stl",
+        "--names",
+        parts_dir / "parts.csv",
+        "--surface",
+        "union",
+        "-o",
+        out,
     )
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr

@@ -28,8 +28,13 @@ def _strip():
         a, b, c, d = i, i + 1, i + 5, i + 6
         faces += [[a, b, c], [b, d, c]]
     labels = np.array([1, 1, 1, 2, 0, 1, 1, 2, 0, 0], dtype=np.int32)
-    table = LabelTable([Label(1, "left parietal", (200, 0, 0)), Label(2, "os / frontale", (0, 200, 0)),
-                        Label(3, "mandible", (0, 0, 200))])
+    table = LabelTable(
+        [
+            Label(1, "left parietal", (200, 0, 0)),
+            Label(2, "os / frontale", (0, 200, 0)),
+            Label(3, "mandible", (0, 0, 200)),
+        ]
+    )
     return LabelledMesh(pts, np.array(faces, dtype=np.int64), labels, table)
 
 
@@ -40,12 +45,18 @@ def test_write_label_parts_writes_one_stl_per_label_owning_faces(tmp_path):
     folder = tmp_path / "parts"  # made by the call
     paths = write_label_parts(mesh, folder, prefix="p_")
     assert list(paths) == [1, 2]
-    assert sorted(p.name for p in folder.iterdir()) == ["p_01_left_parietal.stl", "p_02_os_frontale.stl"]
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "p_01_left_parietal.stl",
+        "p_02_os_frontale.stl",
+    ]
     for lid, path in paths.items():
         part = label_part(mesh, lid, flabels)
         back = read_mesh(path)
-        assert (back.n_points, back.n_faces) == (part.n_points, part.n_faces) == (
-            len(np.unique(mesh.faces[flabels == lid])), int(np.sum(flabels == lid)))
+        assert (
+            (back.n_points, back.n_faces)
+            == (part.n_points, part.n_faces)
+            == (len(np.unique(mesh.faces[flabels == lid])), int(np.sum(flabels == lid)))
+        )
         np.testing.assert_allclose(np.sort(back.points, axis=0), np.sort(part.points, axis=0), atol=1e-6)
     assert safe_name("  os / frontale ") == "os_frontale" and safe_name("///") == "label"
 
@@ -83,18 +94,42 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 
 def test_segment_per_label_stl_and_save_config(small_case, tmp_path, capsys):
-    out, parts, cfg, rep = tmp_path / "out.vtp", tmp_path / "parts", tmp_path / "p.json", tmp_path / "r.json"
-    assert main(["segment", str(small_case / "atlas.vtp"), str(small_case / "patient.vtp"), "-o", str(out),
-                 "-q", "--preset", "fast", "--seed", "3", "--per-label-stl", str(parts),
-                 "--save-config", str(cfg), "--report", str(rep)]) == 0
+    out, parts, cfg, rep = (
+        tmp_path / "out.vtp",
+        tmp_path / "parts",
+        tmp_path / "p.json",
+        tmp_path / "r.json",
+    )
+    assert (
+        main(
+            [
+                "segment",
+                str(small_case / "atlas.vtp"),
+                str(small_case / "patient.vtp"),
+                "-o",
+                str(out),
+                "-q",
+                "--preset",
+                "fast",
+                "--seed",
+                "3",
+                "--per-label-stl",
+                str(parts),
+                "--save-config",
+                str(cfg),
+                "--report",
+                str(rep),
+            ]
+        )
+        == 0
+    )
     assert "ICP rms" in capsys.readouterr().out
     result = read_mesh(out)
     flabels = face_labels(result.faces, result.labels)
     present = sorted(int(i) for i in np.unique(flabels) if i != 0)
     files = sorted(parts.iterdir())
     assert len(files) == len(present) > 3
-    assert [f.name for f in files] == sorted(f"{lid:02d}_{safe_name(result.table.name_of(lid))}.stl"
-                                             for lid in present)
+    assert [f.name for f in files] == sorted(f"{lid:02d}_{safe_name(result.table.name_of(lid))}.stl" for lid in present)
     for f in files:
         lid = int(f.name.split("_")[0])
         back = read_mesh(f)
@@ -115,6 +150,19 @@ def test_segment_per_label_stl_is_checked_before_the_run(small_case, tmp_path, c
     blocker = tmp_path / "parts"
     blocker.write_text("a file")
     out = tmp_path / "out.vtp"
-    assert main(["segment", str(small_case / "atlas.vtp"), str(small_case / "patient.vtp"), "-o", str(out),
-                 "-q", "--per-label-stl", str(blocker)]) == 2
+    assert (
+        main(
+            [
+                "segment",
+                str(small_case / "atlas.vtp"),
+                str(small_case / "patient.vtp"),
+                "-o",
+                str(out),
+                "-q",
+                "--per-label-stl",
+                str(blocker),
+            ]
+        )
+        == 2
+    )
     assert "not a folder" in capsys.readouterr().err and not out.exists()

@@ -24,13 +24,20 @@ with contextlib.redirect_stdout(out):
         code = exc.code
 heavy = sorted({m.split(".")[0] for m in sys.modules} & set(%r))
 print(code, "usage:" in out.getvalue(), " ".join(heavy))
-""" % (HEAVY,)
+""" % (HEAVY,)  # noqa: UP031 - the template holds literal braces of code
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["segment", "--help"], ["batch", "--help"]])
 def test_help_imports_nothing_heavy(argv):
-    proc = subprocess.run([sys.executable, "-c", CODE, *argv], capture_output=True, text=True, encoding="utf-8",
-                          cwd=ROOT, timeout=120, check=True)
+    proc = subprocess.run(
+        [sys.executable, "-c", CODE, *argv],
+        capture_output=True,
+        text=True,
+        encoding="utf-8",
+        cwd=ROOT,
+        timeout=120,
+        check=True,
+    )
     code, usage, heavy = (proc.stdout.strip().split(" ", 2) + [""])[:3]
     assert (code, usage) == ("0", "True"), proc.stdout + proc.stderr
     assert heavy == "", f"'atlasseg {' '.join(argv)}' imported {heavy}"
@@ -38,10 +45,19 @@ def test_help_imports_nothing_heavy(argv):
 
 def test_the_check_can_fail():
     """The same check sees scipy when a command does import it."""
-    code = CODE.replace('runpy.run_module("atlasseg", run_name="__main__")',
-                        'import scipy.spatial; runpy.run_module("atlasseg", run_name="__main__")')
-    proc = subprocess.run([sys.executable, "-c", code, "--help"], capture_output=True, text=True, encoding="utf-8",
-                          cwd=ROOT, timeout=120, check=True)
+    code = CODE.replace(
+        'runpy.run_module("atlasseg", run_name="__main__")',
+        'import scipy.spatial; runpy.run_module("atlasseg", run_name="__main__")',
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code, "--help"],
+        capture_output=True,
+        text=True,
+        encoding="utf-8",
+        cwd=ROOT,
+        timeout=120,
+        check=True,
+    )
     assert proc.stdout.split()[2:] == ["numpy", "scipy"]  # scipy brings numpy
 
 
@@ -52,9 +68,27 @@ def test_segment_runs_without_pyvista(tmp_path):
     from atlasseg.core.bundled import default_atlas, sample_patient
 
     code = CODE.replace("print(code", "print(code, 'wrote' in out.getvalue()) or print(code")
-    proc = subprocess.run([sys.executable, "-c", code, "segment", str(default_atlas()), str(sample_patient()),
-                           "-o", str(tmp_path / "out.vtp"), "-q", "--preset", "fast"],
-                          capture_output=True, text=True, encoding="utf-8", cwd=ROOT, timeout=300, check=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            code,
+            "segment",
+            str(default_atlas()),
+            str(sample_patient()),
+            "-o",
+            str(tmp_path / "out.vtp"),
+            "-q",
+            "--preset",
+            "fast",
+        ],
+        capture_output=True,
+        text=True,
+        encoding="utf-8",
+        cwd=ROOT,
+        timeout=300,
+        check=True,
+    )
     first, second = proc.stdout.strip().splitlines()[-2:]
     assert first == "0 True", proc.stdout + proc.stderr
     heavy = (second.split(" ", 2) + [""])[2].split()
@@ -80,6 +114,13 @@ def test_cli_turns_off_numpy_hugepage_advice_unless_the_user_chose(env, expected
     e = {k: v for k, v in os.environ.items() if k != "NUMPY_MADVISE_HUGEPAGE"}
     if env is not None:
         e["NUMPY_MADVISE_HUGEPAGE"] = env
-    out = subprocess.run([sys.executable, "-c", HUGEPAGES], cwd=ROOT, env=e, capture_output=True,
-                         text=True, timeout=120, check=True).stdout.split()
+    out = subprocess.run(
+        [sys.executable, "-c", HUGEPAGES],
+        cwd=ROOT,
+        env=e,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    ).stdout.split()
     assert out == [expected]

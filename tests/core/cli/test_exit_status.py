@@ -27,8 +27,12 @@ def sphere_patient(tmp_path_factory):
     c = atlas.points.mean(axis=0)
     r = float(np.sqrt(((atlas.points - c) ** 2).sum(axis=1).mean()))
     poly = pv.Sphere(radius=r, center=c, theta_resolution=90, phi_resolution=90).triangulate().clean()
-    mesh = LabelledMesh(np.asarray(poly.points, dtype=np.float64),
-                        poly.faces.reshape(-1, 4)[:, 1:], None, has_labels=False)
+    mesh = LabelledMesh(
+        np.asarray(poly.points, dtype=np.float64),
+        poly.faces.reshape(-1, 4)[:, 1:],
+        None,
+        has_labels=False,
+    )
     path = tmp_path_factory.mktemp("sphere") / "sphere.vtp"
     write_mesh(mesh, path)
     return path
@@ -38,8 +42,18 @@ def sphere_patient(tmp_path_factory):
 @pytest.mark.timeout(900)
 def test_segment_exits_3_when_the_verdict_is_failed(sphere_patient, tmp_path, capsys):
     out, report = tmp_path / "out.vtp", tmp_path / "out.report.json"
-    status = main(["segment", str(RESOURCES / "skull_atlas.vtp"), str(sphere_patient), "-o", str(out),
-                   "--report", str(report), "-q"])
+    status = main(
+        [
+            "segment",
+            str(RESOURCES / "skull_atlas.vtp"),
+            str(sphere_patient),
+            "-o",
+            str(out),
+            "--report",
+            str(report),
+            "-q",
+        ]
+    )
     err = capsys.readouterr().err
     assert status == 3
     assert out.exists() and report.exists()
@@ -54,8 +68,19 @@ def test_segment_exits_3_when_the_verdict_is_failed(sphere_patient, tmp_path, ca
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_batch_flags_a_failed_verdict(sphere_patient, tmp_path, capsys):
-    status = main(["batch", str(RESOURCES / "skull_atlas.vtp"), str(sphere_patient), "-o",
-                   str(tmp_path / "out"), "--workers", "1", "--no-montage", "-q"])
+    status = main(
+        [
+            "batch",
+            str(RESOURCES / "skull_atlas.vtp"),
+            str(sphere_patient),
+            "-o",
+            str(tmp_path / "out"),
+            "--workers",
+            "1",
+            "--no-montage",
+            "-q",
+        ]
+    )
     captured = capsys.readouterr()
     assert status == 3
     with open(tmp_path / "out" / "summary.csv", newline="") as fh:

@@ -31,8 +31,16 @@ def case(tmp_path):
 
 
 def _argv(d, out):
-    return ["segment", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(out / "o.vtp"),
-            "--report", str(out / "o.json"), "-q"]
+    return [
+        "segment",
+        str(d / "atlas.vtp"),
+        str(d / "patient.vtp"),
+        "-o",
+        str(out / "o.vtp"),
+        "--report",
+        str(out / "o.json"),
+        "-q",
+    ]
 
 
 def test_an_interrupted_run_names_what_it_wrote_and_what_it_did_not(case, capsys, monkeypatch):
@@ -80,8 +88,20 @@ def test_a_failed_write_names_nothing_as_written(case, capsys, monkeypatch):
 
 
 def test_a_refusal_before_work_is_unchanged(case, capsys):
-    d, out = case
-    assert main(["segment", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(d / "atlas.vtp"), "-q"]) == 2
+    d, _out = case
+    assert (
+        main(
+            [
+                "segment",
+                str(d / "atlas.vtp"),
+                str(d / "patient.vtp"),
+                "-o",
+                str(d / "atlas.vtp"),
+                "-q",
+            ]
+        )
+        == 2
+    )
     line = capsys.readouterr().err.strip()
     assert line.endswith("choose another output name or folder")
 
@@ -92,8 +112,9 @@ def test_written_describes_from_the_two_lists(tmp_path):
         assert rec.describe(started=False) == "nothing was written"
         note_renamed(tmp_path / "a")
     assert rec.planned == [tmp_path / "a", tmp_path / "b"]
-    assert rec.describe(started=False) == (f"wrote {tmp_path / 'a'}; not written: {tmp_path / 'b'} "
-                                           "(any earlier file under those names is untouched)")
+    assert rec.describe(started=False) == (
+        f"wrote {tmp_path / 'a'}; not written: {tmp_path / 'b'} (any earlier file under those names is untouched)"
+    )
     note_renamed(tmp_path / "c")  # outside the block: not recorded
     assert rec.renamed == [tmp_path / "a"]
     assert Written().describe(started=False) == ""

@@ -22,8 +22,11 @@ from tests.helpers import labelled_ball as _ball
 
 def _digest(folder: Path) -> dict[str, str]:
     """Every file under ``folder`` with the sha256 of its bytes."""
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture()
@@ -59,16 +62,35 @@ def _refused(capsys, argv, *needles) -> str:
 
 def test_batch_into_the_data_folder_with_nifti_label_maps_keeps_the_scan_and_its_landmarks(data, capsys):
     before = _digest(data)
-    line = _refused(capsys, ["batch", data / "atlas.vtp", str(data / "*.nii.gz"), "-o", data,
-                             "--labelmap-format", ".nii.gz", "--workers", "1", "-q"], "A_J.nii.gz", "overwrite")
+    line = _refused(
+        capsys,
+        [
+            "batch",
+            data / "atlas.vtp",
+            str(data / "*.nii.gz"),
+            "-o",
+            data,
+            "--labelmap-format",
+            ".nii.gz",
+            "--workers",
+            "1",
+            "-q",
+        ],
+        "A_J.nii.gz",
+        "overwrite",
+    )
     assert "label map" in line
     assert _digest(data) == before  # no byte changed, nothing written (no summary, no lock)
 
 
 def test_batch_into_the_data_folder_refuses_the_landmarks_without_a_label_map(data, capsys):
     before = _digest(data)
-    _refused(capsys, ["batch", data / "atlas.vtp", data / "A_J.nii.gz", "-o", data, "--workers", "1", "-q"],
-             "landmarks", "A_J.mrk.json")
+    _refused(
+        capsys,
+        ["batch", data / "atlas.vtp", data / "A_J.nii.gz", "-o", data, "--workers", "1", "-q"],
+        "landmarks",
+        "A_J.mrk.json",
+    )
     assert _digest(data) == before
 
 
@@ -76,8 +98,13 @@ def test_batch_checks_every_case_output_against_every_input(data, capsys):
     """A scan named like the atlas: its case's mesh would replace the atlas."""
     (data / "atlas.nii.gz").write_bytes((data / "A_J.nii.gz").read_bytes())
     before = _digest(data)
-    _refused(capsys, ["batch", data / "atlas.vtp", data / "atlas.nii.gz", "-o", data,
-                      "--workers", "1", "-q"], "atlas mesh output", "would overwrite the input", "atlas.vtp")
+    _refused(
+        capsys,
+        ["batch", data / "atlas.vtp", data / "atlas.nii.gz", "-o", data, "--workers", "1", "-q"],
+        "atlas mesh output",
+        "would overwrite the input",
+        "atlas.vtp",
+    )
     assert _digest(data) == before
 
 
@@ -101,28 +128,64 @@ def test_segment_refuses_an_output_on_an_input_or_on_another_output(data, tmp_pa
 def test_segment_refuses_a_symlink_or_hard_link_to_the_atlas(data, tmp_path, capsys):
     before = _digest(data)
     (tmp_path / "soft.vtp").symlink_to(data / "atlas.vtp")
-    _refused(capsys, ["segment", data / "atlas.vtp", data / "patient.vtp", "-o", tmp_path / "soft.vtp", "-q"],
-             "atlas.vtp")
+    _refused(
+        capsys,
+        ["segment", data / "atlas.vtp", data / "patient.vtp", "-o", tmp_path / "soft.vtp", "-q"],
+        "atlas.vtp",
+    )
     os.link(data / "atlas.ctbl", tmp_path / "hard.ctbl")
-    _refused(capsys, ["segment", data / "atlas.vtp", data / "patient.vtp", "-o", tmp_path / "hard.vtp", "-q"],
-             "colour table", "atlas.ctbl")
+    _refused(
+        capsys,
+        ["segment", data / "atlas.vtp", data / "patient.vtp", "-o", tmp_path / "hard.vtp", "-q"],
+        "colour table",
+        "atlas.ctbl",
+    )
     assert _digest(data) == before
 
 
 def test_segment_refuses_the_atlas_landmarks_as_the_transferred_landmarks(data, tmp_path, capsys):
     before = _digest(data)
-    _refused(capsys, ["segment", data / "atlas.vtp", data / "patient.vtp", "-o", tmp_path / "o.vtp",
-                      "--landmarks-out", data / "atlas.mrk.json", "-q"], "landmarks", "atlas.mrk.json")
+    _refused(
+        capsys,
+        [
+            "segment",
+            data / "atlas.vtp",
+            data / "patient.vtp",
+            "-o",
+            tmp_path / "o.vtp",
+            "--landmarks-out",
+            data / "atlas.mrk.json",
+            "-q",
+        ],
+        "landmarks",
+        "atlas.mrk.json",
+    )
     # the default <OUT stem>.mrk.json beside the patient is the patient's own landmarks
-    _refused(capsys, ["segment", data / "atlas.vtp", data / "patient.vtp", "-o", data / "patient.ply", "-q"],
-             "patient.mrk.json")
+    _refused(
+        capsys,
+        ["segment", data / "atlas.vtp", data / "patient.vtp", "-o", data / "patient.ply", "-q"],
+        "patient.mrk.json",
+    )
     assert _digest(data) == before
 
 
 def test_segment_refuses_the_label_map_on_the_input_scan(data, tmp_path, capsys):
     before = _digest(data)
-    _refused(capsys, ["segment", data / "atlas.vtp", data / "A_J.nii.gz", "-o", tmp_path / "o.vtp",
-                      "--labelmap", data / "A_J.nii.gz", "-q"], "label map", "A_J.nii.gz")
+    _refused(
+        capsys,
+        [
+            "segment",
+            data / "atlas.vtp",
+            data / "A_J.nii.gz",
+            "-o",
+            tmp_path / "o.vtp",
+            "--labelmap",
+            data / "A_J.nii.gz",
+            "-q",
+        ],
+        "label map",
+        "A_J.nii.gz",
+    )
     assert _digest(data) == before
     assert not (tmp_path / "o.vtp").exists()
 
@@ -134,12 +197,24 @@ def test_segment_refuses_config_stage_and_part_files_on_inputs(data, tmp_path, c
     write_mesh(_ball(), data / "01_top.stl")
     before = _digest(data)
     base = ["segment", data / "atlas.vtp", "-o", tmp_path / "o.vtp", "-q"]
-    _refused(capsys, base[:2] + [data / "patient.vtp"] + base[2:] + ["--config", cfg, "--save-config", cfg],
-             "--save-config", "p.json")
-    _refused(capsys, base[:2] + [data / "patient_final.vtp"] + base[2:] + ["--stages-dir", data],
-             "stage output", "patient_final.vtp")
-    _refused(capsys, base[:2] + [data / "01_top.stl"] + base[2:] + ["--per-label-stl", data],
-             "per-label STL output", "01_top.stl")
+    _refused(
+        capsys,
+        base[:2] + [data / "patient.vtp"] + base[2:] + ["--config", cfg, "--save-config", cfg],
+        "--save-config",
+        "p.json",
+    )
+    _refused(
+        capsys,
+        base[:2] + [data / "patient_final.vtp"] + base[2:] + ["--stages-dir", data],
+        "stage output",
+        "patient_final.vtp",
+    )
+    _refused(
+        capsys,
+        base[:2] + [data / "01_top.stl"] + base[2:] + ["--per-label-stl", data],
+        "per-label STL output",
+        "01_top.stl",
+    )
     assert _digest(data) == before
     assert not (tmp_path / "o.vtp").exists()
 
@@ -147,19 +222,49 @@ def test_segment_refuses_config_stage_and_part_files_on_inputs(data, tmp_path, c
 def test_segment_refuses_an_unwritable_stages_dir_before_the_mesh(data, tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    _refused(capsys, ["segment", data / "atlas.vtp", data / "patient.vtp", "-o", tmp_path / "o.vtp",
-                      "--stages-dir", blocker / "stages", "-q"], "--stages-dir", "not a folder")
+    _refused(
+        capsys,
+        [
+            "segment",
+            data / "atlas.vtp",
+            data / "patient.vtp",
+            "-o",
+            tmp_path / "o.vtp",
+            "--stages-dir",
+            blocker / "stages",
+            "-q",
+        ],
+        "--stages-dir",
+        "not a folder",
+    )
     assert not (tmp_path / "o.vtp").exists()
 
 
 def test_validate_refuses_its_json_on_the_atlas(data, capsys):
     before = _digest(data)
-    _refused(capsys, ["validate", data / "atlas.vtp", "--cases", "1", "--json", data / "atlas.mrk.json"],
-             "--json", "atlas.mrk.json")
+    _refused(
+        capsys,
+        ["validate", data / "atlas.vtp", "--cases", "1", "--json", data / "atlas.mrk.json"],
+        "--json",
+        "atlas.mrk.json",
+    )
     (data / "case0.vtp").write_bytes((data / "atlas.vtp").read_bytes())
     before = _digest(data)
-    _refused(capsys, ["validate", data / "case0.vtp", "--cases", "1", "--save-cases", data,
-                      "--landmarks", data / "atlas.mrk.json"], "saved case", "case0.vtp")
+    _refused(
+        capsys,
+        [
+            "validate",
+            data / "case0.vtp",
+            "--cases",
+            "1",
+            "--save-cases",
+            data,
+            "--landmarks",
+            data / "atlas.mrk.json",
+        ],
+        "saved case",
+        "case0.vtp",
+    )
     assert _digest(data) == before
 
 
@@ -171,7 +276,7 @@ def test_gui_export_refuses_the_inputs(data, tmp_path):
     inputs = [data / "atlas.vtp", data / "patient.vtp"]
     with pytest.raises(OutputCollision, match="would overwrite the input"):
         export.save_result(mesh, data / "patient.vtp", inputs=inputs)
-    with pytest.raises(OutputCollision, match="atlas.ctbl"):
+    with pytest.raises(OutputCollision, match=r"atlas.ctbl"):
         export.save_result(mesh, data / "atlas.ply", inputs=inputs)
     with pytest.raises(OutputCollision, match="report"):
         export.write_report(data / "patient.mrk.json", mesh, inputs=inputs)

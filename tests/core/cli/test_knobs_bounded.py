@@ -49,34 +49,55 @@ def _segment(d, *extra, patient="patient.vtp"):
 
 @pytest.mark.parametrize("threads", ["10000", "0", str(4 * available_cores() + 1)])
 def test_threads_at_most_four_per_core(files, capsys, threads):
-    _one_line(capsys, _segment(files, "--threads", threads), "--threads must be", f"<= {4 * available_cores()}")
+    _one_line(
+        capsys,
+        _segment(files, "--threads", threads),
+        "--threads must be",
+        f"<= {4 * available_cores()}",
+    )
     assert not (files / "out.vtp").exists()
 
 
 @pytest.mark.parametrize("seed", [-1, 2**63])
 def test_seed_in_range(files, capsys, seed):
-    _one_line(capsys, _segment(files, "--seed", seed), "seed must be a whole number >= 0 and <= 9223372036854775807")
+    _one_line(
+        capsys,
+        _segment(files, "--seed", seed),
+        "seed must be a whole number >= 0 and <= 9223372036854775807",
+    )
     _one_line(capsys, ["validate", files / "atlas.vtp", "--cases", 1, "--seed", seed], "--seed must be")
 
 
-@pytest.mark.parametrize("option, value, needle", [
-    ("--smooth", 100000, "--smooth must be a whole number >= 0 and <= 1000"),
-    ("--downsample", 1000, "--downsample must be a whole number >= 1 and <= 32"),
-    ("--downsample", 0, "--downsample must be"),
-    ("--surface-points", -5, "--surface-points must be"),
-    ("--surface-points", 5, "--surface-points must be 0 (never decimate) or >= 1000"),
-])
+@pytest.mark.parametrize(
+    "option, value, needle",
+    [
+        ("--smooth", 100000, "--smooth must be a whole number >= 0 and <= 1000"),
+        ("--downsample", 1000, "--downsample must be a whole number >= 1 and <= 32"),
+        ("--downsample", 0, "--downsample must be"),
+        ("--surface-points", -5, "--surface-points must be"),
+        ("--surface-points", 5, "--surface-points must be 0 (never decimate) or >= 1000"),
+    ],
+)
 def test_scan_options_in_range(files, capsys, option, value, needle):
     _one_line(capsys, _segment(files, option, value, patient="ct.nii.gz"), needle)
-    _one_line(capsys, ["batch", files / "atlas.vtp", files / "ct.nii.gz", "-o", files / "b", option, value, "-q"],
-              needle)
+    _one_line(
+        capsys,
+        ["batch", files / "atlas.vtp", files / "ct.nii.gz", "-o", files / "b", option, value, "-q"],
+        needle,
+    )
     assert not (files / "b").exists() and not (files / "out.vtp").exists()
 
 
 def test_config_nesting_capped(files, capsys):
     deep = files / "deep.json"
     deep.write_text('{"rigid": ' + "[" * 100_000 + "]" * 100_000 + "}")
-    _one_line(capsys, _segment(files, "--config", deep), "deep.json", "nested 100001 deep", f"at most {MAX_JSON_DEPTH}")
+    _one_line(
+        capsys,
+        _segment(files, "--config", deep),
+        "deep.json",
+        "nested 100001 deep",
+        f"at most {MAX_JSON_DEPTH}",
+    )
     assert json_depth('{"a": "[[[{{", "b": [[1], {"c": "\\"]"}]}') == 3
     ok = files / "ok.json"
     ok.write_text(json.dumps({"rigid": {"tolerance": 1e-4}}))
@@ -86,7 +107,7 @@ def test_config_nesting_capped(files, capsys):
 @pytest.mark.parametrize("constant", ["Infinity", "-Infinity", "NaN"])
 def test_config_refuses_nan_and_infinity(files, capsys, constant):
     cfg = files / "inf.json"
-    cfg.write_text('{"rigid": {"tolerance": %s}}' % constant)
+    cfg.write_text('{"rigid": {"tolerance": ' + constant + "}}")
     _one_line(capsys, _segment(files, "--config", cfg), "inf.json", constant, "no NaN or Infinity")
 
 
@@ -94,12 +115,28 @@ def test_huge_coordinates_are_one_line(files, capsys):
     huge = _ball()
     write_mesh(huge.with_points(huge.points * 1e20), files / "huge.vtp")
     _one_line(capsys, _segment(files, patient="huge.vtp"), "huge.vtp")
-    _one_line(capsys, ["segment", files / "huge.vtp", files / "patient.vtp", "-o", files / "o.vtp"], "huge.vtp")
+    _one_line(
+        capsys,
+        ["segment", files / "huge.vtp", files / "patient.vtp", "-o", files / "o.vtp"],
+        "huge.vtp",
+    )
 
 
 def test_scheduler_with_an_unknown_scheme(files, capsys):
-    _one_line(capsys, ["batch", files / "atlas.vtp", files / "patient.vtp", "-o", files / "b", "-q",
-                       "--scheduler", "garbage://"], "unknown address scheme 'garbage'")
+    _one_line(
+        capsys,
+        [
+            "batch",
+            files / "atlas.vtp",
+            files / "patient.vtp",
+            "-o",
+            files / "b",
+            "-q",
+            "--scheduler",
+            "garbage://",
+        ],
+        "unknown address scheme 'garbage'",
+    )
     assert not (files / "b").exists()
 
 
@@ -123,8 +160,20 @@ def test_scheduler_that_never_answers_times_out(files, capsys, monkeypatch):
     t.start()
     try:
         t0 = time.perf_counter()
-        _one_line(capsys, ["batch", files / "atlas.vtp", files / "patient.vtp", "-o", files / "b", "-q",
-                           "--scheduler", f"tcp://127.0.0.1:{server.getsockname()[1]}"], "no answer within 1 s")
+        _one_line(
+            capsys,
+            [
+                "batch",
+                files / "atlas.vtp",
+                files / "patient.vtp",
+                "-o",
+                files / "b",
+                "-q",
+                "--scheduler",
+                f"tcp://127.0.0.1:{server.getsockname()[1]}",
+            ],
+            "no answer within 1 s",
+        )
         assert time.perf_counter() - t0 < 5
     finally:
         stop.set()

@@ -70,9 +70,7 @@ def _assert_same_table(a: LabelTable, b: LabelTable) -> None:
     np.testing.assert_array_equal(a.colors, b.colors)
 
 
-def _assert_same_mesh(
-    a: LabelledMesh, b: LabelledMesh, *, exact: bool = True, extra=("confidence", "distance")
-):
+def _assert_same_mesh(a: LabelledMesh, b: LabelledMesh, *, exact: bool = True, extra=("confidence", "distance")):
     assert b.n_points == a.n_points
     if exact:
         np.testing.assert_array_equal(b.points, a.points)
@@ -174,9 +172,7 @@ def test_vtk_label_contract(labelled, tmp_path, ext):
     assert label.GetDataType() == VTK_INT and label.GetNumberOfComponents() == 1
     np.testing.assert_array_equal(vtk_to_numpy(label), labelled.labels)
     for key in ("confidence", "distance"):
-        np.testing.assert_allclose(
-            vtk_to_numpy(poly.GetPointData().GetArray(key)), labelled.point_data[key]
-        )
+        np.testing.assert_allclose(vtk_to_numpy(poly.GetPointData().GetArray(key)), labelled.point_data[key])
     fd = poly.GetFieldData()
     ids = fd.GetAbstractArray("label_ids")
     assert ids.GetDataType() == VTK_INT
@@ -220,13 +216,8 @@ def test_ply_label_contract(labelled, tmp_path):
 # reading files written by other tools
 # ---------------------------------------------------------------------------------------
 def test_read_ascii_ply_with_labels_names_and_extra_arrays(labelled, tmp_path):
-    comments = [
-        f"label {lab.id} {lab.color[0]} {lab.color[1]} {lab.color[2]} {lab.name}"
-        for lab in labelled.table
-    ]
-    text = ascii_ply(
-        labelled.points, labelled.faces, labelled.labels, comments, labelled.point_data
-    )
+    comments = [f"label {lab.id} {lab.color[0]} {lab.color[1]} {lab.color[2]} {lab.name}" for lab in labelled.table]
+    text = ascii_ply(labelled.points, labelled.faces, labelled.labels, comments, labelled.point_data)
     path = tmp_path / "ascii.ply"
     path.write_text(text)
     back = read_mesh(path, require_labels=True)
@@ -296,9 +287,7 @@ def test_stl_binary_merges_corners_like_vtk(bones_dir, tmp_path):
         # and every triangle of the file is there, with its corners
         data = (bones_dir / name).read_bytes()
         n = int.from_bytes(data[80:84], "little")
-        tris = np.frombuffer(
-            data, dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")], count=n, offset=84
-        )["v"]
+        tris = np.frombuffer(data, dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")], count=n, offset=84)["v"]
         np.testing.assert_array_equal(ours.points[ours.faces], tris.astype(np.float64))
 
 
@@ -328,9 +317,7 @@ def test_binary_stl_whose_header_starts_with_solid(bones_dir, tmp_path):
 
 
 def test_merge_corners_order_of_first_appearance():
-    corners = np.array(
-        [[2, 0, 0], [0, 0, 0], [1, 0, 0], [0, 0, 0], [3, 0, 0], [2, 0, 0]], dtype=float
-    )
+    corners = np.array([[2, 0, 0], [0, 0, 0], [1, 0, 0], [0, 0, 0], [3, 0, 0], [2, 0, 0]], dtype=float)
     points, faces = merge_corners(corners)
     np.testing.assert_array_equal(points[:, 0], [2, 0, 1, 3])
     np.testing.assert_array_equal(faces, [[0, 1, 2], [1, 3, 0]])
@@ -361,10 +348,7 @@ def test_obj_with_normal_and_texture_indices_keeps_shared_vertices(sample_patien
     lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in mesh.points.tolist()]
     lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in normals.tolist()]
     lines += ["vt 0 0", "vt 1 0", "vt 0 1"]
-    lines += [
-        f"f {a + 1}/1/{a + 1} {b + 1}/2/{b + 1} {c + 1}/3/{c + 1}"
-        for a, b, c in mesh.faces.tolist()
-    ]
+    lines += [f"f {a + 1}/1/{a + 1} {b + 1}/2/{b + 1} {c + 1}/3/{c + 1}" for a, b, c in mesh.faces.tolist()]
     path = tmp_path / "skull.obj"
     path.write_text("# sample patient\n" + "\n".join(lines) + "\n")
     back = read_mesh(path)
@@ -432,9 +416,7 @@ def test_color_table_sidecar_names_stl_labels(labelled, tmp_path):
     # a VTP without field data plus a .ctbl beside it: the names come from the sidecar
     import pyvista as pv
 
-    poly = pv.PolyData(
-        labelled.points, np.hstack([np.full((labelled.n_faces, 1), 3), labelled.faces]).ravel()
-    )
+    poly = pv.PolyData(labelled.points, np.hstack([np.full((labelled.n_faces, 1), 3), labelled.faces]).ravel())
     poly.point_data["label"] = labelled.labels
     poly.save(tmp_path / "bare.vtp")
     write_color_table(labelled.table, tmp_path / "bare.ctbl")
@@ -749,9 +731,7 @@ def test_unstructured_grid_of_vertices_is_a_point_cloud(tmp_path):
 
 def test_ascii_ply_with_fractional_labels_is_rejected(tmp_path):
     pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], dtype=float)
-    text = ascii_ply(pts, [[0, 1, 2]], labels=[1, 1, 1]).replace(
-        "\n0.0 1.0 0.0 1\n", "\n0.0 1.0 0.0 1.5\n"
-    )
+    text = ascii_ply(pts, [[0, 1, 2]], labels=[1, 1, 1]).replace("\n0.0 1.0 0.0 1\n", "\n0.0 1.0 0.0 1.5\n")
     assert "1.5" in text
     path = tmp_path / "frac.ply"
     path.write_text(text)

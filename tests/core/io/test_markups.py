@@ -123,9 +123,7 @@ def test_sidecar(tmp_path):
             json.dumps(
                 {
                     "@schema": "markups-schema-v1.0.3.json#",
-                    "markups": [
-                        {"type": "Fiducial", "coordinateSystem": "IJK", "controlPoints": []}
-                    ],
+                    "markups": [{"type": "Fiducial", "coordinateSystem": "IJK", "controlPoints": []}],
                 }
             ),
             "coordinateSystem",

@@ -114,9 +114,7 @@ def test_vtk_writer_writing_half_a_file_keeps_old_file(mesh, tmp_path, monkeypat
 
 
 @pytest.mark.parametrize("ext", [".ply", ".stl", ".off"])
-def test_python_writer_producing_a_short_file_is_caught_by_its_read_back(
-    mesh, tmp_path, monkeypatch, ext
-):
+def test_python_writer_producing_a_short_file_is_caught_by_its_read_back(mesh, tmp_path, monkeypatch, ext):
     """The format's own check refuses a file whose header does not match the mesh."""
     import atlasseg.core.io.meshes as meshes
 
@@ -241,9 +239,7 @@ def test_bit_flipped_face_index_in_ascii_vtk_is_refused(mesh, tmp_path):
     import pyvista as pv
 
     path = tmp_path / "flip.vtk"
-    pv.PolyData(mesh.points, np.hstack([np.full((mesh.n_faces, 1), 3), mesh.faces]).ravel()).save(
-        path, binary=False
-    )
+    pv.PolyData(mesh.points, np.hstack([np.full((mesh.n_faces, 1), 3), mesh.faces]).ravel()).save(path, binary=False)
     text = path.read_text()
     assert "CONNECTIVITY vtktypeint64\n" in text
     text = re.sub(r"(CONNECTIVITY vtktypeint64\n)\d+", r"\g<1>140737488355328", text, count=1)
@@ -373,9 +369,7 @@ def test_vtp_label_names_with_a_bad_name_are_refused(mesh, tmp_path, name):
 
     from atlasseg.core.io.vtk_formats import _labelled_polydata
 
-    good = mesh.with_labels(
-        mesh.labels, LabelTable((Label(1, "placeholder", (1, 2, 3)), Label(2, "right", (4, 5, 6))))
-    )
+    good = mesh.with_labels(mesh.labels, LabelTable((Label(1, "placeholder", (1, 2, 3)), Label(2, "right", (4, 5, 6)))))
     poly = _labelled_polydata(good)
     poly.GetFieldData().GetAbstractArray("label_names").SetValue(0, name)
     path = tmp_path / "bad.vtp"
@@ -384,9 +378,7 @@ def test_vtp_label_names_with_a_bad_name_are_refused(mesh, tmp_path, name):
     writer.SetInputData(poly)
     writer.Write()
     # a NUL is caught by the string count (VTK would crash), the others by the name check
-    with pytest.raises(
-        MeshReadError, match=r"label_names entry of label 1: name|'label_names' holds 3"
-    ):
+    with pytest.raises(MeshReadError, match=r"label_names entry of label 1: name|'label_names' holds 3"):
         read_mesh(path)
 
 
@@ -404,9 +396,7 @@ def test_ply_header_comment_with_a_bad_name_is_refused(tmp_path, name):
 @pytest.mark.parametrize("ext", [".vtp", ".vtk", ".ply", ".ctbl"])
 @pytest.mark.parametrize("name", BAD_NAMES + ["tab\tname", "line\nbreak"])
 def test_no_writer_emits_a_bad_label_name(mesh, tmp_path, ext, name):
-    bad = mesh.with_labels(
-        mesh.labels, LabelTable((Label(1, name, (1, 2, 3)), Label(2, "b", (4, 5, 6))))
-    )
+    bad = mesh.with_labels(mesh.labels, LabelTable((Label(1, name, (1, 2, 3)), Label(2, "b", (4, 5, 6)))))
     target = tmp_path / f"out{ext}"
     with pytest.raises(MeshWriteError, match="label 1: name"):
         _write(bad, target)

@@ -88,7 +88,4 @@ def test_normalize_units():
     assert [normalize_units(v) for v in (None, "", "   ", "m\x00m", "x" * 33)] == [""] * 5
     mesh = LabelledMesh(np.eye(3), [[0, 1, 2]], units="Millimeters")
     assert mesh.units == "mm"
-    assert (
-        mesh.with_labels(np.array([0, 0, 0])).units == "mm"
-        and mesh.with_points(np.eye(3) * 2).units == "mm"
-    )
+    assert mesh.with_labels(np.array([0, 0, 0])).units == "mm" and mesh.with_points(np.eye(3) * 2).units == "mm"

@@ -24,9 +24,7 @@ def _lower_jaw(table) -> set[int]:
 @pytest.fixture(scope="module")
 def cranium(small_atlas):
     """A synthetic cranium: the atlas re-meshed, deformed, posed, without its mandible."""
-    return make_case(
-        small_atlas, CaseSpec(seed=3, deform=0.08, missing="mandible", patient_points=8000)
-    )
+    return make_case(small_atlas, CaseSpec(seed=3, deform=0.08, missing="mandible", patient_points=8000))
 
 
 @pytest.fixture(scope="module")
@@ -55,9 +53,7 @@ def test_cranium_gets_no_mandible_or_lower_teeth(small_atlas, cranium):
     off = SegmentParams()
     off = replace(off, transfer=replace(off.transfer, absent=AbsentParams(enabled=False)))
     plain = segment(small_atlas, cranium.patient, off)
-    np.testing.assert_array_equal(
-        plain.stages["labels"].atlas_points, result.stages["labels"].atlas_points
-    )
+    np.testing.assert_array_equal(plain.stages["labels"].atlas_points, result.stages["labels"].atlas_points)
     assert plain.absent_labels == () and plain.coverage == {}
     assert plain.report()["absent_labels"] == []
     assert np.isin(plain.mesh.labels, list(jaw)).sum() > 0
@@ -80,9 +76,7 @@ def test_exclude_labels_by_name_or_id(small_atlas, whole, whole_result):
     with pytest.raises(ConfigError, match="no label 'tail'"):
         resolve_labels(small_atlas.table, ["tail"])
     params = SegmentParams()
-    params = replace(
-        params, transfer=replace(params.transfer, exclude_labels=("mandible", "lower teeth"))
-    )
+    params = replace(params, transfer=replace(params.transfer, exclude_labels=("mandible", "lower teeth")))
     result = segment(small_atlas, whole.patient, params)
     np.testing.assert_array_equal(
         result.stages["labels"].atlas_points, whole_result.stages["labels"].atlas_points

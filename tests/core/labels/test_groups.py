@@ -173,9 +173,7 @@ def test_the_bundled_atlas_has_its_groups():
         spec.loader.exec_module(mod)
     finally:
         sys.modules.pop("build_resources", None)
-    text = groups_document(
-        mod.GROUPS, "Teeth go with their jaw: written by scripts/build_resources.py"
-    )
+    text = groups_document(mod.GROUPS, "Teeth go with their jaw: written by scripts/build_resources.py")
     assert resource_path("skull_atlas.groups.json").read_text() == text
 
 
@@ -200,16 +198,12 @@ def test_groups_remove_lower_teeth_the_coverage_keeps(mandible_case):
     atlas, case, groups = mandible_case
     lower = next(lab.id for lab in atlas.table if lab.name == "lower teeth")
     p = SegmentParams()
-    p = dataclasses.replace(
-        p, transfer=dataclasses.replace(p.transfer, absent=AbsentParams(min_coverage=0.005))
-    )
+    p = dataclasses.replace(p, transfer=dataclasses.replace(p.transfer, absent=AbsentParams(min_coverage=0.005)))
     without = segment(atlas, case.patient, p)
     with_groups = segment(atlas, case.patient, p, groups=groups)
     assert np.count_nonzero(without.mesh.labels == lower) > 100
     assert np.count_nonzero(with_groups.mesh.labels == lower) == 0
-    assert np.mean(with_groups.mesh.labels == case.truth) > np.mean(
-        without.mesh.labels == case.truth
-    )
+    assert np.mean(with_groups.mesh.labels == case.truth) > np.mean(without.mesh.labels == case.truth)
 
 
 def test_fused_atlases_use_each_atlas_groups(mandible_case):
@@ -219,9 +213,7 @@ def test_fused_atlases_use_each_atlas_groups(mandible_case):
     atlas, case, groups = mandible_case
     lower = next(lab.id for lab in atlas.table if lab.name == "lower teeth")
     p = SegmentParams()
-    p = dataclasses.replace(
-        p, transfer=dataclasses.replace(p.transfer, absent=AbsentParams(min_coverage=0.005))
-    )
+    p = dataclasses.replace(p, transfer=dataclasses.replace(p.transfer, absent=AbsentParams(min_coverage=0.005)))
     members = [(f"p{i}", m, None) for i, m in enumerate(perturbed_atlases(atlas, 2, seed=5))]
     fusion = FusionParams(workers=1)
     without = segment_multi(members, case.patient, p, fusion)

@@ -58,14 +58,14 @@ def scene():
     n_s, n_p, n_f = len(sp), len(plate[0]), len(far_speck[0])
     kind = np.zeros(len(pts), dtype=np.int64)  # 0 skull, 1 bump, 2 plate, 3 far speck, 4 near speck
     kind[:n_s][cap] = 1
-    kind[n_s:n_s + n_p] = 2
-    kind[n_s + n_p:n_s + n_p + n_f] = 3
-    kind[n_s + n_p + n_f:] = 4
+    kind[n_s : n_s + n_p] = 2
+    kind[n_s + n_p : n_s + n_p + n_f] = 3
+    kind[n_s + n_p + n_f :] = 4
     return ap, af, al, pts, faces, kind
 
 
 def test_not_skull_mask_components_regions_and_specks(scene):
-    ap, _, al, pts, faces, kind = scene
+    ap, _, _al, pts, faces, kind = scene
     d, _ = cKDTree(ap).query(pts)
     result = not_skull_mask(d, pts, faces)
     m = result.mask
@@ -94,7 +94,7 @@ def test_not_skull_mask_components_regions_and_specks(scene):
 def test_cropped_skull_keeps_its_edge(scene):
     """The bottom third of the atlas is cut off the patient: the cut edge lies on the atlas,
     so none of it is other."""
-    ap, af, al, _, _, _ = scene
+    ap, _af, al, _, _, _ = scene
     pp, pf = _mesh(pv.Sphere(radius=50.0, theta_resolution=83, phi_resolution=77).clip("z", origin=(0, 0, -20)))
     d, _ = cKDTree(ap).query(pp)
     assert not not_skull_mask(d, pp, pf).mask.any()
@@ -103,7 +103,7 @@ def test_cropped_skull_keeps_its_edge(scene):
 
 
 def test_transfer_labels_other_class(scene):
-    ap, af, al, pts, faces, kind = scene
+    ap, _af, al, pts, faces, kind = scene
     r = transfer_labels(ap, al, pts, faces)
     assert OTHER == 0 and OTHER_NAME == "other"
     assert np.all(r.labels[r.other] == OTHER)
@@ -115,7 +115,7 @@ def test_transfer_labels_other_class(scene):
     assert info["n_other"] == r.n_other and info["other_share"] == pytest.approx(r.n_other / len(pts), abs=1e-6)
     assert info["label_counts"][0] == r.n_other
     # the skull keeps its octant labels where it is not the bump
-    truth = (1 + (pts[:, 0] > 0) + 2 * (pts[:, 1] > 0) + 4 * (pts[:, 2] > 0))
+    truth = 1 + (pts[:, 0] > 0) + 2 * (pts[:, 1] > 0) + 4 * (pts[:, 2] > 0)
     skull = kind == 0
     assert np.mean(r.labels[skull] == truth[skull]) > 0.95
     # without the class, the plate and the speck get bone labels (the issue's fault)
@@ -126,7 +126,7 @@ def test_transfer_labels_other_class(scene):
 
 
 def test_matching_mask_drops_far_components(scene):
-    ap, _, al, pts, faces, kind = scene
+    ap, _, _al, pts, faces, kind = scene
     keep = matching_mask(ap, pts, faces)
     assert not keep[(kind == 2) | (kind == 3)].any()
     assert keep[kind <= 1].all() and keep[kind == 4].all()  # the bump is a region, not a piece
@@ -148,9 +148,17 @@ def test_far_cutoff_ignores_a_large_object():
     assert 2.0 < c < 8.0
 
 
-@pytest.mark.parametrize("key, bad", [("edge_factor", -1.0), ("mad_factor", 0.5), ("component_share", 0.0),
-                                      ("region_min_share", 1.5), ("grow_factor", float("nan")),
-                                      ("grow_factor", 1.01)])
+@pytest.mark.parametrize(
+    "key, bad",
+    [
+        ("edge_factor", -1.0),
+        ("mad_factor", 0.5),
+        ("component_share", 0.0),
+        ("region_min_share", 1.5),
+        ("grow_factor", float("nan")),
+        ("grow_factor", 1.01),
+    ],
+)
 def test_params_checked(key, bad):
     with pytest.raises(ConfigError, match=rf"transfer not_skull\.{key} must be"):
         NotSkullParams(**{key: bad})
@@ -207,8 +215,17 @@ def test_clean_ct_has_no_other(clean_ct):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kinds", [("holder",), ("table",), ("cradle",), ("vertebrae",),
-                                   ("holder", "table", "cradle", "vertebrae")], ids="+".join)
+@pytest.mark.parametrize(
+    "kinds",
+    [
+        ("holder",),
+        ("table",),
+        ("cradle",),
+        ("vertebrae",),
+        ("holder", "table", "cradle", "vertebrae"),
+    ],
+    ids="+".join,
+)
 def test_clutter_ct_objects_are_other(clean_ct, kinds):
     """Issue 21.2's targets: >= 95 % of the non-skull surface 0, <= 0.5 % of the skull 0,
     skull accuracy no worse than without the objects; the label map keeps them 0."""
@@ -229,8 +246,12 @@ def test_clutter_ct_objects_are_other(clean_ct, kinds):
     other = [e for e in report["labels"] if e["id"] == 0]
     assert other and other[0]["name"] == "other" and other[0]["vertices"] == result.transfer.n_other
     assert report["transfer"]["other_share"] == pytest.approx(result.transfer.n_other / len(labels), abs=1e-6)
-    assert report["other"] == {"id": 0, "name": "other", "vertices": result.transfer.n_other,
-                               "share": pytest.approx(result.transfer.n_other / len(labels), abs=1e-6)}
+    assert report["other"] == {
+        "id": 0,
+        "name": "other",
+        "vertices": result.transfer.n_other,
+        "share": pytest.approx(result.transfer.n_other / len(labels), abs=1e-6),
+    }
     # the objects were kept out of the matching, and the report says so
     assert any("kept out of the matching" in w for w in result.warnings)
     assert not result.rigid.failed

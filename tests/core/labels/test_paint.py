@@ -102,17 +102,13 @@ def test_stop_at_labels_and_locked():
     wall = np.arange(len(pts)).reshape(30, 20)[15]
     labels[wall] = 3
     seed = int(np.arange(len(pts)).reshape(30, 20)[5, 10])
-    idx = paint.grow_region(
-        adj, seed, n_neighbours=500, labels=labels, value=1, stop_at_labels=True
-    )
+    idx = paint.grow_region(adj, seed, n_neighbours=500, labels=labels, value=1, stop_at_labels=True)
     assert not np.isin(idx, wall).any()
     assert len(idx) == 15 * 20  # the whole side, and no more
     idx = paint.grow_region(adj, seed, n_neighbours=500, labels=labels, locked=[3])
     assert not np.isin(idx, wall).any()
     # painting the wall's own label may grow through it
-    idx = paint.grow_region(
-        adj, seed, n_neighbours=500, labels=labels, value=3, stop_at_labels=True
-    )
+    idx = paint.grow_region(adj, seed, n_neighbours=500, labels=labels, value=3, stop_at_labels=True)
     assert np.isin(idx, wall).any()
     assert paint.grow_region(adj, int(wall[0]), n_neighbours=5, labels=labels, locked=[3]).size == 0
 

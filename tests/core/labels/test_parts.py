@@ -164,9 +164,7 @@ def test_concat_each_point_labelled_by_the_part_it_lies_on(small_parts):
 
 def test_same_name_same_label(bones_dir, tmp_path):
     csv_path = tmp_path / "names.csv"
-    csv_path.write_text(
-        "FMA53647.stl,nasal bones,#102030\nFMA53648.stl,nasal bones,#405060\nFMA53645.stl,lacrimal\n"
-    )
+    csv_path.write_text("FMA53647.stl,nasal bones,#102030\nFMA53648.stl,nasal bones,#405060\nFMA53645.stl,lacrimal\n")
     parts = load_parts([bones_dir / f for f in SMALL[:3]], read_names_csv(csv_path))
     atlas = atlas_from_parts(parts, surface="concat")
     assert atlas.table.names == ["nasal bones", "lacrimal"]

@@ -95,12 +95,10 @@ def test_fill_uncertain_region_over_graph(atlas_and_patient):
     assert np.mean(result.labels[hole] == 2) > 0.95
     assert np.all(result.confidence[result.distance > result.cutoff] == 0)
     # without fill the uncertain vertices are reported as 0, never silently labelled
-    nofill = transfer_labels(sp[~drop], sl[~drop], tp, tf,
-                             params=TransferParams(fill=False, not_skull=off))
+    nofill = transfer_labels(sp[~drop], sl[~drop], tp, tf, params=TransferParams(fill=False, not_skull=off))
     assert np.count_nonzero(nofill.labels == 0) == nofill.n_uncertain == nofill.n_unlabelled
     # plain FNN labels them anyway but still counts them
-    plain = transfer_labels(sp[~drop], sl[~drop], tp, tf,
-                            params=TransferParams(cleanup=False, not_skull=off))
+    plain = transfer_labels(sp[~drop], sl[~drop], tp, tf, params=TransferParams(cleanup=False, not_skull=off))
     assert plain.n_uncertain == result.n_uncertain and np.all(plain.labels > 0)
     # with the not-skull class on, the far part of the hole has no atlas counterpart:
     # "other" (0), not counted as unlabelled, confidence 1; the rest keeps its labels
@@ -176,8 +174,12 @@ def test_input_validation():
 def _sections():
     from atlasseg.core.labels.transfer import AbsentParams, CutoffParams, InnerParams
 
-    return [(TransferParams, "transfer "), (CutoffParams, "transfer cutoff."),
-            (InnerParams, "transfer inner."), (AbsentParams, "transfer absent.")]
+    return [
+        (TransferParams, "transfer "),
+        (CutoffParams, "transfer cutoff."),
+        (InnerParams, "transfer inner."),
+        (AbsentParams, "transfer absent."),
+    ]
 
 
 @pytest.mark.parametrize("cls, prefix", _sections(), ids=lambda v: getattr(v, "__name__", v))
@@ -256,8 +258,7 @@ def test_a_given_graph_is_used_and_a_wrong_one_refused(small_atlas):
 
     a = small_atlas
     plain = transfer_labels(a.points, a.labels, a.points + 0.1, a.faces)
-    given = transfer_labels(a.points, a.labels, a.points + 0.1, a.faces,
-                            graph=patient_graph(a.faces, a.n_points))
+    given = transfer_labels(a.points, a.labels, a.points + 0.1, a.faces, graph=patient_graph(a.faces, a.n_points))
     np.testing.assert_array_equal(plain.labels, given.labels)
     np.testing.assert_array_equal(plain.confidence, given.confidence)
     with pytest.raises(MeshValidationError, match="vertex graph is 3x3"):
@@ -276,8 +277,12 @@ def test_confidence_margin_flags_the_boundary():
     tgt = src + np.column_stack([rng.uniform(-0.49, 0.49, (len(src), 2)), np.full(len(src), 0.25)])
     n = 40
     idx = np.arange(n * n).reshape(n, n)
-    faces = np.concatenate([np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[:-1, 1:].ravel()], 1),
-                            np.stack([idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], 1)])
+    faces = np.concatenate(
+        [
+            np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[:-1, 1:].ravel()], 1),
+            np.stack([idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], 1),
+        ]
+    )
     r = transfer_labels(src, lab, tgt, faces)
     flag = r.confidence < ConfidenceParams().flag_below
     gap = np.abs(tgt[:, 0] - 19.5)
@@ -285,8 +290,7 @@ def test_confidence_margin_flags_the_boundary():
     assert edge.sum() >= 3 and flag[edge].all()  # on the boundary: a residual's shift changes the label
     assert not flag[(gap > 3) & (tgt[:, 0] > 1) & (tgt[:, 0] < 38) & (tgt[:, 1] > 1) & (tgt[:, 1] < 38)].any()
     # without the margin term the boundary is confident wherever the neighbours agree
-    plain = transfer_labels(src, lab, tgt, faces, params=TransferParams(
-        confidence=ConfidenceParams(margin_factor=0.0)))
+    plain = transfer_labels(src, lab, tgt, faces, params=TransferParams(confidence=ConfidenceParams(margin_factor=0.0)))
     assert np.all(plain.confidence >= r.confidence - 1e-6)
     assert (plain.confidence[edge] >= ConfidenceParams().flag_below).any()
 

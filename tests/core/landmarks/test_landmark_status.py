@@ -79,9 +79,7 @@ def test_landmarks_on_absent_bones_are_missing(no_jaws_run):
     _atlas, anchors, _patient, result, gone = no_jaws_run
     assert set(gone) <= set(result.absent_labels)
     lm = result.landmarks
-    on_gone = {
-        lab for lab, bones in zip(anchors.landmarks.labels, anchors.bones) if set(bones) & set(gone)
-    }
+    on_gone = {lab for lab, bones in zip(anchors.landmarks.labels, anchors.bones) if set(bones) & set(gone)}
     assert {"prosthion", "infradentale"} <= on_gone
     assert set(lm.missing) == on_gone
     for i, label in enumerate(lm.landmarks.labels):
@@ -112,9 +110,7 @@ def test_landmark_pushed_off_the_surface_is_missing_with_the_reason():
     pts, faces = _grid(h=2.0)
     h = median_edge_length(pts, faces)
     lms = LandmarkSet(np.zeros((4, 3)), ("on", "near", "just within", "off"))
-    positions = np.array(
-        [[10.0, 10.0, 0.0], [12.0, 14.0, 1.0 * h], [20.0, 20.0, -1.99 * h], [8.0, 16.0, 5.0 * h]]
-    )
+    positions = np.array([[10.0, 10.0, 0.0], [12.0, 14.0, 1.0 * h], [20.0, 20.0, -1.99 * h], [8.0, 16.0, 5.0 * h]])
     out = project_landmarks(lms, positions, pts, faces)
     assert out.landmarks.status == ("defined", "defined", "defined", "missing")
     assert out.missing == ("off",)
@@ -130,20 +126,14 @@ def test_landmark_pushed_off_the_surface_is_missing_with_the_reason():
 def test_without_bones_marks_and_names():
     pts, faces = _grid()
     lms = LandmarkSet(np.zeros((3, 3)), ("a", "b", "c"))
-    out = project_landmarks(
-        lms, np.array([[1.0, 1, 0], [2, 2, 0], [3, 3, 9]]), pts, faces, bones=((1,), (2, 3), (4,))
-    )
+    out = project_landmarks(lms, np.array([[1.0, 1, 0], [2, 2, 0], [3, 3, 9]]), pts, faces, bones=((1,), (2, 3), (4,)))
     table = LabelTable.default_for(range(1, 5))
     marked = out.without_bones([3, 4], table)
     assert marked.landmarks.status == ("defined", "missing", "missing")
     assert marked.reasons[1] == "anchoring bone absent on the patient: label 3"
-    assert marked.reasons[2].startswith("9 from the patient surface") and marked.reasons[
-        2
-    ].endswith("label 4")
+    assert marked.reasons[2].startswith("9 from the patient surface") and marked.reasons[2].endswith("label 4")
     assert out.without_bones([]) is out
-    assert "2 of 3 landmarks not placed" in marked.note() and out.without_bones(
-        [1]
-    ).note().startswith("2 of 3")
+    assert "2 of 3 landmarks not placed" in marked.note() and out.without_bones([1]).note().startswith("2 of 3")
     assert project_landmarks(lms, np.array([[1.0, 1, 0]] * 3), pts, faces).note() == ""
 
 

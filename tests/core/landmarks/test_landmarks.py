@@ -118,12 +118,8 @@ def test_transfer_through_the_pipeline(small_atlas, atlas_landmarks):
 def test_far_landmark_is_an_error_and_near_one_a_warning(small_atlas):
     c = small_atlas.points.mean(0)
     top = small_atlas.points[np.argmax(small_atlas.points[:, 2])]
-    h = attach_landmarks(
-        small_atlas.points, small_atlas.faces, LandmarkSet(top[None], ("x",))
-    ).spacing
-    near = attach_landmarks(
-        small_atlas.points, small_atlas.faces, LandmarkSet((top + [0, 0, 5 * h])[None], ("up",))
-    )
+    h = attach_landmarks(small_atlas.points, small_atlas.faces, LandmarkSet(top[None], ("x",))).spacing
+    near = attach_landmarks(small_atlas.points, small_atlas.faces, LandmarkSet((top + [0, 0, 5 * h])[None], ("up",)))
     assert near.warnings and "vertex spacings" in near.warnings[0]
     with pytest.raises(LandmarkError, match=r"'far' is .* from the atlas surface") as info:
         attach_landmarks(
@@ -135,12 +131,8 @@ def test_far_landmark_is_an_error_and_near_one_a_warning(small_atlas):
 
 
 def test_evaluate_by_label_and_by_order():
-    truth = LandmarkSet(
-        np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0], [5, 5, 5.0]]), ("a", "b", "c", "d")
-    )
-    pred = LandmarkSet(
-        np.array([[0, 3, 0], [1, 0, 1], [0, 0, 0.5], [9, 9, 9.0]]), ("c", "b", "a", "zz")
-    )
+    truth = LandmarkSet(np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0], [5, 5, 5.0]]), ("a", "b", "c", "d"))
+    pred = LandmarkSet(np.array([[0, 3, 0], [1, 0, 1], [0, 0, 0.5], [9, 9, 9.0]]), ("c", "b", "a", "zz"))
     ev = evaluate_landmarks(pred, truth)
     assert ev.matched_by == "label" and ev.labels == ("a", "b", "c")
     np.testing.assert_allclose(ev.errors, [0.5, 1.0, 1.0])
@@ -201,9 +193,7 @@ def test_segment_writes_landmarks_beside_out(cli_case, capsys):
         == 0
     )
     out = read_landmarks(d / "out.mrk.json")
-    assert out.coordinate_system == "RAS" and len(out) == len(
-        anchors
-    )  # the atlas landmarks' system
+    assert out.coordinate_system == "RAS" and len(out) == len(anchors)  # the atlas landmarks' system
     assert json.loads((d / "out.mrk.json").read_text())["markups"][0]["coordinateSystem"] == "RAS"
     rep = json.loads((d / "r.json").read_text())
     assert rep["landmarks"]["file"] == str(d / "out.mrk.json")
@@ -257,13 +247,9 @@ def test_segment_config_switches_the_refinement(cli_case):
             )
             == 0
         )
-    on, off = (
-        json.loads((d / f"{n}.json").read_text())["landmarks"]["refinement"] for n in ("on", "off")
-    )
+    on, off = (json.loads((d / f"{n}.json").read_text())["landmarks"]["refinement"] for n in ("on", "off"))
     assert on["applied"] is True and off == {"applied": False}
-    assert not np.allclose(
-        read_landmarks(d / "on.mrk.json").points, read_landmarks(d / "off.mrk.json").points
-    )
+    assert not np.allclose(read_landmarks(d / "on.mrk.json").points, read_landmarks(d / "off.mrk.json").points)
 
 
 def test_landmark_cli_errors_are_one_line(cli_case, capsys, tmp_path):
@@ -383,9 +369,7 @@ def test_mouse_template_to_another_strain():
     patient, truth = _mouse("FVB_NJ", 30000)
     anchors = attach_landmarks(atlas.points, atlas.faces, lm)
     result = segment(atlas, patient)
-    out = transfer_landmarks(
-        anchors, result.stages["labels"].atlas_points, atlas.faces, patient.points, patient.faces
-    )
+    out = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces, patient.points, patient.faces)
     ev = evaluate_landmarks(out.landmarks, truth)
     rigid = transfer_landmarks(
         anchors,
@@ -408,10 +392,7 @@ def test_mouse_template_to_another_strain():
     # was held out when the refinement's parameters were chosen
     assert ev.mean < 0.25
     assert ev.mean < evaluate_landmarks(plain.landmarks, truth).mean - 0.01
-    assert (
-        evaluate_landmarks(plain.landmarks, truth).mean
-        < evaluate_landmarks(rigid.landmarks, truth).mean
-    )
+    assert evaluate_landmarks(plain.landmarks, truth).mean < evaluate_landmarks(rigid.landmarks, truth).mean
 
 
 def test_given_patient_normals_give_the_same_refinement(small_atlas, rng):
@@ -425,9 +406,7 @@ def test_given_patient_normals_give_the_same_refinement(small_atlas, rng):
     moved = pts + rng.normal(scale=0.2, size=pts.shape)
     picks = pts[rng.choice(len(pts), 8, replace=False)]
     own = refine_landmarks(picks, pts, faces, moved, faces)
-    given = refine_landmarks(
-        picks, pts, faces, moved, faces, patient_normals=vertex_normals(moved, faces)
-    )
+    given = refine_landmarks(picks, pts, faces, moved, faces, patient_normals=vertex_normals(moved, faces))
     np.testing.assert_array_equal(own.positions, given.positions)
     with pytest.raises(LandmarkError, match="one \\(3,\\) vector per patient point"):
         refine_landmarks(picks, pts, faces, moved, faces, patient_normals=np.ones((5, 3)))

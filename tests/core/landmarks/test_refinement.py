@@ -39,18 +39,14 @@ def _sphere(rotation: np.ndarray):
     import pyvista as pv
 
     s = pv.Icosphere(radius=RADIUS, nsub=5)  # 10k vertices, edges of 0.38
-    return np.asarray(s.points) @ rotation.T, np.asarray(s.faces).reshape(-1, 4)[:, 1:].astype(
-        np.int64
-    )
+    return np.asarray(s.points) @ rotation.T, np.asarray(s.faces).reshape(-1, 4)[:, 1:].astype(np.int64)
 
 
 def _bumped(points: np.ndarray, centres: np.ndarray) -> np.ndarray:
     u = points / np.linalg.norm(points, axis=1, keepdims=True)
     r = np.full(len(u), RADIUS)
     for c in centres:
-        r += BUMP_HEIGHT * np.exp(
-            -0.5 * (np.linalg.norm(RADIUS * (u - c), axis=1) / BUMP_SIGMA) ** 2
-        )
+        r += BUMP_HEIGHT * np.exp(-0.5 * (np.linalg.norm(RADIUS * (u - c), axis=1) / BUMP_SIGMA) ** 2)
     return u * r[:, None]
 
 
@@ -85,9 +81,7 @@ def test_a_slid_feature_is_recovered(slid_bumps, winding):
     slide = np.linalg.norm(truth - lm, axis=1)
     assert np.all(slide > 1.3 * spacing)  # the slide is well above the tessellation
     _, plain, _ = closest_on_surface(patient, p_faces, lm)
-    assert np.all(
-        np.linalg.norm(plain - truth, axis=1) > 0.9 * slide
-    )  # closest point does not find it
+    assert np.all(np.linalg.norm(plain - truth, axis=1) > 0.9 * slide)  # closest point does not find it
     ref = refine_landmarks(lm, atlas, a_faces, patient, p_faces)
     assert ref.refined.all()
     _, on_surface, _ = closest_on_surface(patient, p_faces, ref.positions)
@@ -108,12 +102,8 @@ def test_identity_on_the_skull_and_on_a_new_tessellation(small_atlas):
     lms = read_landmarks(RESOURCES / "skull_atlas.mrk.json")
     anchors = attach_landmarks(small_atlas.points, small_atlas.faces, lms)
     on_atlas = anchors.positions(small_atlas.points, small_atlas.faces)
-    same = transfer_landmarks(
-        anchors, small_atlas.points, small_atlas.faces, small_atlas.points, small_atlas.faces
-    )
-    assert (
-        same.extra["refinement"]["applied"] and same.extra["refinement"]["refined"] >= len(lms) - 2
-    )
+    same = transfer_landmarks(anchors, small_atlas.points, small_atlas.faces, small_atlas.points, small_atlas.faces)
+    assert same.extra["refinement"]["applied"] and same.extra["refinement"]["refined"] >= len(lms) - 2
     np.testing.assert_allclose(same.landmarks.points, on_atlas, atol=1e-9 * anchors.spacing)
     # the same surface, re-triangulated: the refinement must not wander off (measured: 0.3 edges at most)
     pts, faces = retessellate(small_atlas, 8000, seed=5)
@@ -134,9 +124,7 @@ def test_a_region_missing_on_the_patient_keeps_the_unrefined_position(slid_bumps
 
 def test_transfer_reports_whether_it_refined(slid_bumps):
     atlas, faces, patient, p_faces, lm, truth = slid_bumps
-    anchors = attach_landmarks(
-        atlas, faces, LandmarkSet(lm, tuple(f"b{i}" for i in range(len(lm))))
-    )
+    anchors = attach_landmarks(atlas, faces, LandmarkSet(lm, tuple(f"b{i}" for i in range(len(lm)))))
     on = transfer_landmarks(anchors, atlas, faces, patient, p_faces)
     off = transfer_landmarks(anchors, atlas, faces, patient, p_faces, refine=NO_REFINE)
     none = transfer_landmarks(anchors, atlas, faces, patient, p_faces, refine=None)
@@ -235,11 +223,7 @@ def test_a_given_patient_tree_gives_the_same_refinement(slid_bumps):
 
     atlas, a_faces, patient, p_faces, lm, _ = slid_bumps
     plain = refine_landmarks(lm, atlas, a_faces, patient, p_faces)
-    given = refine_landmarks(
-        lm, atlas, a_faces, patient, p_faces, patient_tree=surface_tree(patient)
-    )
+    given = refine_landmarks(lm, atlas, a_faces, patient, p_faces, patient_tree=surface_tree(patient))
     np.testing.assert_array_equal(plain.positions, given.positions)
     with pytest.raises(LandmarkError, match="KD-tree holds"):
-        refine_landmarks(
-            lm, atlas, a_faces, patient, p_faces, patient_tree=surface_tree(atlas[:-5])
-        )
+        refine_landmarks(lm, atlas, a_faces, patient, p_faces, patient_tree=surface_tree(atlas[:-5]))

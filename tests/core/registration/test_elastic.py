@@ -27,9 +27,7 @@ CENTRE = np.array([0.0, -100.0, 1500.0])  # far from the origin, like the BodyPa
 def smooth_warp(x: np.ndarray, amp: float = 5.0) -> np.ndarray:
     """A known smooth non-affine warp (mm) plus an anisotropic scaling."""
     y = x - CENTRE
-    d = np.stack(
-        [np.sin(y[:, 1] / 40.0), np.cos(y[:, 2] / 30.0), np.sin(y[:, 0] / 50.0 + 0.3)], axis=1
-    )
+    d = np.stack([np.sin(y[:, 1] / 40.0), np.cos(y[:, 2] / 30.0), np.sin(y[:, 0] / 50.0 + 0.3)], axis=1)
     return CENTRE + y @ np.diag([1.03, 0.98, 1.01]) + amp * d
 
 
@@ -174,8 +172,11 @@ def test_params_validation():
         ElasticParams(solver_iterations=-1)
     with pytest.raises(ConfigError, match=r"^elastic n_control must be a whole number >= 8 "):
         ElasticParams(n_control=7.5)
-    with pytest.raises(ConfigError, match=r"^elastic matching\.flip_vote must be >= 0.0 and "
-                                          r"<= 1.0, got 1.5$"):
+    with pytest.raises(
+        ConfigError,
+        match=r"^elastic matching\.flip_vote must be >= 0.0 and "
+        r"<= 1.0, got 1.5$",
+    ):
         ElasticMatching(flip_vote=1.5)
     with pytest.raises(ConfigError, match="max_distance"):
         ElasticParams(max_distance=0.0)
@@ -213,9 +214,7 @@ def test_fitted_displacement_equals_evaluating_the_fit(cloud, rng, kernel, smoot
     weights = rng.uniform(0.5, 1.5, len(cloud))
     system = TPSSystem(cloud, kernel=kernel, smoothing=smoothing, weights=weights)
     spline = system.fit(cloud + disp)
-    np.testing.assert_allclose(
-        system.fitted_displacement(disp), spline(cloud) - cloud, atol=1e-5
-    )
+    np.testing.assert_allclose(system.fitted_displacement(disp), spline(cloud) - cloud, atol=1e-5)
 
 
 def test_point_to_plane_solver_reaches_the_fixed_point(cloud, rng):
@@ -232,8 +231,7 @@ def test_point_to_plane_solver_reaches_the_fixed_point(cloud, rng):
     wcol = system.weights[:, None]
     b = ay - np.einsum("kij,kj->ki", am, cloud)
     x0 = np.zeros((k, 3))
-    x, xq, cx = pcg_point_to_plane(system, am, b, x0, np.zeros((k, 3)), wcol, 400, tol=1e-10,
-                                   cx=np.zeros((k + 4, 3)))
+    x, xq, cx = pcg_point_to_plane(system, am, b, x0, np.zeros((k, 3)), wcol, 400, tol=1e-10, cx=np.zeros((k + 4, 3)))
     # optimality of (data metric + bending): one more smoother step changes nothing
     step = system.fitted_displacement(x + (b - np.einsum("kij,kj->ki", am, x)) / wcol)
     np.testing.assert_allclose(step, x, atol=1e-6 * np.abs(x).max())
@@ -267,9 +265,7 @@ def skull_warp(points: np.ndarray, ref: np.ndarray, amp: float = 0.04) -> np.nda
     c = ref.mean(axis=0)
     s = np.sqrt(((ref - c) ** 2).sum(axis=1).mean())
     y = (points - c) / s
-    d = np.stack(
-        [np.sin(2 * y[:, 1] + 0.3), 0.8 * np.cos(2 * y[:, 2]), np.sin(1.5 * y[:, 0] + y[:, 1])], 1
-    )
+    d = np.stack([np.sin(2 * y[:, 1] + 0.3), 0.8 * np.cos(2 * y[:, 2]), np.sin(1.5 * y[:, 0] + y[:, 1])], 1)
     return c + s * (y @ np.diag([1.03, 0.98, 1.02]) + amp * d)
 
 
@@ -278,9 +274,7 @@ def test_register_skull_recovers_known_warp(yahoo_pair):
     target = skull_warp(high.points, high.points)
     truth = skull_warp(low.points, high.points)
     params = ElasticParams(n_control=400, seed=1)
-    gen = iter_register_elastic(
-        low.points, target, params=params, source_faces=low.faces, target_faces=high.faces
-    )
+    gen = iter_register_elastic(low.points, target, params=params, source_faces=low.faces, target_faces=high.faces)
     events = []
     while True:
         try:
@@ -308,15 +302,16 @@ def test_register_skull_recovers_known_warp(yahoo_pair):
     assert info["lambdas"][-1] == pytest.approx(params.smoothing)
     # point-to-plane matching (the default) beats plain closest-point matching
     plain = register_elastic(
-        low.points, target, params=ElasticParams(n_control=400, seed=1, solver_iterations=0),
-        source_faces=low.faces, target_faces=high.faces,
+        low.points,
+        target,
+        params=ElasticParams(n_control=400, seed=1, solver_iterations=0),
+        source_faces=low.faces,
+        target_faces=high.faces,
     )
     plain_err = np.linalg.norm(plain.warped_points - truth, axis=1)
     assert np.mean(after) < np.mean(plain_err)
     # deterministic for a seed
-    again = register_elastic(
-        low.points, target, params=params, source_faces=low.faces, target_faces=high.faces
-    )
+    again = register_elastic(low.points, target, params=params, source_faces=low.faces, target_faces=high.faces)
     np.testing.assert_array_equal(again.warped_points, result.warped_points)
 
 
@@ -419,8 +414,7 @@ def _textbook_tps(src, dst, kernel, smoothing, weights):
 
     xn, dn = (src - centre) / scale, (dst - centre) / scale
     basis = np.hstack([np.ones((k, 1)), xn])
-    full = np.block([[phi(xn, xn) + np.diag(smoothing * k / weights), basis],
-                     [basis.T, np.zeros((4, 4))]])
+    full = np.block([[phi(xn, xn) + np.diag(smoothing * k / weights), basis], [basis.T, np.zeros((4, 4))]])
     coef = solve(full, np.vstack([dn, np.zeros((4, 3))]))
 
     def spline(points):
@@ -470,8 +464,7 @@ def test_singular_null_space_block_falls_back_to_least_squares(rng, monkeypatch)
     probe = rng.normal(size=(50, 3))
     assert np.all(np.isfinite(fallback(probe)))
     assert np.allclose(fallback(probe), good(probe), atol=1e-4)
-    np.testing.assert_allclose(system.fitted_displacement(dst - src), fallback(src) - src,
-                               atol=1e-8)
+    np.testing.assert_allclose(system.fitted_displacement(dst - src), fallback(src) - src, atol=1e-8)
 
 
 def _random_rotation(rng) -> np.ndarray:
@@ -504,15 +497,22 @@ def test_a_prepared_target_and_control_points_give_the_same_registration(small_a
     kw = dict(params=params, source_faces=small_atlas.faces)
     plain = register_elastic(src, p.points, target_faces=p.faces, **kw)
     target = prepare_target(p.points, p.faces, params=params)
-    given = run_to_end(iter_register_elastic(src, p.points, target=target,
-                                             control_idx=control_points(src, params), **kw))
+    given = run_to_end(
+        iter_register_elastic(src, p.points, target=target, control_idx=control_points(src, params), **kw)
+    )
     np.testing.assert_array_equal(plain.warped_points, given.warped_points)
     assert plain.message == given.message
     other = prepare_target(src, small_atlas.faces, params=params)
     with pytest.raises(RegistrationError, match="prepared target has"):
         run_to_end(iter_register_elastic(src, p.points, target=other, **kw))
-    for bad in (np.array([0, 0, 1]), np.array([-1, 2]), np.array([len(src)]), np.zeros(0, int),
-                np.arange(201), np.array([0.5, 1.0])):
+    for bad in (
+        np.array([0, 0, 1]),
+        np.array([-1, 2]),
+        np.array([len(src)]),
+        np.zeros(0, int),
+        np.arange(201),
+        np.array([0.5, 1.0]),
+    ):
         with pytest.raises(RegistrationError, match="control point indices"):
             run_to_end(iter_register_elastic(src, p.points, target=target, control_idx=bad, **kw))
 

@@ -144,9 +144,7 @@ def test_similarity_bad_input():
     with pytest.raises(RegistrationError):
         similarity_from_correspondences(np.zeros((5, 3)), np.zeros((5, 3)), with_scale=True)
     with pytest.raises(RegistrationError):
-        similarity_from_correspondences(
-            np.eye(3), np.eye(3), weights=[-1.0, 1.0, 1.0], with_scale=False
-        )
+        similarity_from_correspondences(np.eye(3), np.eye(3), weights=[-1.0, 1.0, 1.0], with_scale=False)
 
 
 # ---------------------------------------------------------------------------------------
@@ -267,7 +265,7 @@ def test_deep_crop_of_the_top(atlas_points, seed):
     check_pose(res, R, t, s, source, rot_deg=0.5, scale_rel=0.005)
     # a smooth deformation (as in core.validate): within reach of the best similarity
     bend = smooth_deformation(atlas_points, 0.06, seed)
-    R_d, t_d, s_d = similarity_from_correspondences(part, bend(part), with_scale=True)
+    R_d, _t_d, s_d = similarity_from_correspondences(part, bend(part), with_scale=True)
     target = s * bend(part) @ R.T + t
     target = target + rng.normal(0.0, 0.002 * diagonal(target), target.shape)
     res = register_rigid(source, target, params=RigidParams(scale=True))
@@ -390,12 +388,18 @@ def test_bad_params_raise(kwargs):
 
 
 def _numeric_fields(cls):
-    return [f for f in dataclasses.fields(cls)
-            if any(t in str(f.type) for t in ("int", "float")) and f.name != "scale"]
+    return [f for f in dataclasses.fields(cls) if any(t in str(f.type) for t in ("int", "float")) and f.name != "scale"]
 
 
-@pytest.mark.parametrize(("cls", "section"), [(RigidParams, "rigid "), (RigidSearch, "rigid search."),
-                                              (RigidTrim, "rigid trim."), (RigidCheck, "rigid check.")])
+@pytest.mark.parametrize(
+    ("cls", "section"),
+    [
+        (RigidParams, "rigid "),
+        (RigidSearch, "rigid search."),
+        (RigidTrim, "rigid trim."),
+        (RigidCheck, "rigid check."),
+    ],
+)
 def test_every_numeric_field_has_a_finite_range_that_is_checked(cls, section):
     # issue 20: every knob is bounded, and the bound in its metadata is the one enforced
     numeric = _numeric_fields(cls)
@@ -414,7 +418,7 @@ def test_range_is_inclusive_and_whole_numbers_are_required():
 
     assert RigidParams(max_iterations=MAX_ITERATIONS).max_iterations == MAX_ITERATIONS
     assert RigidParams(max_distance=None).max_distance is None  # optional: no limit
-    with pytest.raises(ConfigError, match="rigid search.coarse_iterations must be a whole number"):
+    with pytest.raises(ConfigError, match=r"rigid search.coarse_iterations must be a whole number"):
         RigidSearch(coarse_iterations=2.5)
     assert RigidSearch(part_scales=[1, 2]).part_scales == (1.0, 2.0)  # normalised to floats
     with pytest.raises(ConfigError, match="rigid scale_bounds"):

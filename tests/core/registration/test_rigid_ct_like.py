@@ -87,12 +87,15 @@ def about_centroid(G: np.ndarray, points: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 # the right pose is found and never flagged
 # ---------------------------------------------------------------------------------------
-@pytest.mark.parametrize("seed, extras", [
-    (0, ct_like.EXTRAS),
-    (1, ct_like.EXTRAS),
-    (2, ("shell", "specks", "slab")),
-    (3, ("specks", "ossicles", "vertebra", "streaks")),
-])
+@pytest.mark.parametrize(
+    "seed, extras",
+    [
+        (0, ct_like.EXTRAS),
+        (1, ct_like.EXTRAS),
+        (2, ("shell", "specks", "slab")),
+        (3, ("specks", "ossicles", "vertebra", "streaks")),
+    ],
+)
 def test_right_pose_is_not_flagged(atlas, seed, extras):
     points, faces = atlas
     target, target_faces, R, t, s = ct_case(atlas, seed, extras)
@@ -102,8 +105,7 @@ def test_right_pose_is_not_flagged(atlas, seed, extras):
     assert abs(res.scale / s - 1.0) < 0.03
     assert not res.extra["explored"], "the principal-axis start should have been accepted"
     # the check itself agrees, on the true pose too
-    assert assess_pose(points, target, pose_matrix(R, t, s), source_faces=faces,
-                       target_faces=target_faces) == ""
+    assert assess_pose(points, target, pose_matrix(R, t, s), source_faces=faces, target_faces=target_faces) == ""
 
 
 @pytest.mark.slow
@@ -112,7 +114,7 @@ def test_right_pose_with_an_inner_cortex_in_both(atlas):
     points, faces = atlas
     rng = np.random.default_rng(5)
     src, src_faces = ct_like.ct_like(points, faces, rng, ("shell", "specks"))
-    target, target_faces, R, t, s = ct_case(atlas, 4, ("shell", "specks", "slab"))
+    target, target_faces, R, _t, s = ct_case(atlas, 4, ("shell", "specks", "slab"))
     res = register_rigid(src, target, source_faces=src_faces, target_faces=target_faces)
     assert not res.failed, res.message
     assert rotation_error_deg(res.rotation, R) < 2.0
@@ -144,8 +146,13 @@ def test_wrong_local_minimum_is_flagged(atlas, name):
     target, target_faces, R, t, s = ct_case(atlas, 1)
     W = pose_matrix(R, t, s) @ about_centroid(WRONG[name], points)
     start = points @ W[:3, :3].T + W[:3, 3]
-    res = register_rigid(start, target, params=RigidParams(global_init=False),
-                         source_faces=faces, target_faces=target_faces)
+    res = register_rigid(
+        start,
+        target,
+        params=RigidParams(global_init=False),
+        source_faces=faces,
+        target_faces=target_faces,
+    )
     total = res.rotation @ W[:3, :3] / np.cbrt(np.linalg.det(W[:3, :3]))
     if rotation_error_deg(total, R) > 10.0:
         assert res.failed, f"{name}: a wrong pose passed: {res.message}"
@@ -190,12 +197,17 @@ def test_specks_are_left_out_of_the_matching(atlas):
     n_specks = 300 * 20  # ct_like.specks: 300 blobs of 20 vertices
     n_ring = 48 * 12
     assert keep[: len(points)].mean() > 0.999  # the skull (its 5 loose vertices aside)
-    assert not keep[len(points): len(points) + n_specks].any()
-    assert keep[len(points) + n_specks:].sum() == n_ring  # the vertebra is big enough
+    assert not keep[len(points) : len(points) + n_specks].any()
+    assert keep[len(points) + n_specks :].sum() == n_ring  # the vertebra is big enough
     assert matching_vertices(body, None, 0.002).all()  # without faces: everything
     assert matching_vertices(body, body_faces, 0.0).all()
-    res = register_rigid(points, body, source_faces=faces, target_faces=body_faces,
-                         params=RigidParams(n_candidates=4))
+    res = register_rigid(
+        points,
+        body,
+        source_faces=faces,
+        target_faces=body_faces,
+        params=RigidParams(n_candidates=4),
+    )
     kept_atlas = int(matching_vertices(points, faces, 0.002).sum())
     assert res.extra["matched_points"] == [kept_atlas, int(keep.sum())]
     assert not res.failed, res.message
@@ -215,8 +227,7 @@ def test_mouse_pair_is_not_flagged():
     res = register_rigid(src, tgt, source_faces=src_faces, target_faces=tgt_faces)
     assert not res.failed, res.message
     assert not res.extra["explored"]
-    err = np.linalg.norm(res.apply(ct_like.mouse_landmarks("A_J"))
-                         - ct_like.mouse_landmarks("DBA_2J"), axis=1)
+    err = np.linalg.norm(res.apply(ct_like.mouse_landmarks("A_J")) - ct_like.mouse_landmarks("DBA_2J"), axis=1)
     assert err.mean() < 0.6  # mm; 0.41 measured (rigid only; ALPACA's full run: 0.41)
     # turned around, the same surfaces are flagged
     wrong = res.matrix @ about_centroid(np.diag([-1.0, -1.0, 1.0]), src)

@@ -16,8 +16,11 @@ def atlas():
 
 
 def _errors(cases):
-    return [f"{c.name}: right={c.right} failed={c.failed} ({c.message[:160]})"
-            for c in cases if c.right is not None and c.right == c.failed]
+    return [
+        f"{c.name}: right={c.right} failed={c.failed} ({c.message[:160]})"
+        for c in cases
+        if c.right is not None and c.right == c.failed
+    ]
 
 
 def test_fixed_poses_are_judged_right(atlas):

@@ -35,8 +35,11 @@ from atlasseg.core.runs.params import SegmentParams
 from atlasseg.core.runs.validate import CaseSpec, make_case
 from tests.helpers import ROOT
 
-FAST = {"preset": "fast", "elastic": {"n_control": 300, "rounds": 1},
-        "rigid": {"n_samples": 1000, "n_candidates": 4}}
+FAST = {
+    "preset": "fast",
+    "elastic": {"n_control": 300, "rounds": 1},
+    "rigid": {"n_samples": 1000, "n_candidates": 4},
+}
 N_CASES = 4
 
 
@@ -55,8 +58,14 @@ def cohort(small_atlas, tmp_path_factory):
     bad.write_bytes(b"solid broken\n  facet normal 0 0 1\n    outer loop\n")
     cfg = d / "fast.json"
     cfg.write_text(json.dumps(FAST))
-    return {"dir": d, "atlas": d / "atlas.vtp", "patients": patients, "bad": bad, "config": cfg,
-            "params": SegmentParams.from_json(cfg)}
+    return {
+        "dir": d,
+        "atlas": d / "atlas.vtp",
+        "patients": patients,
+        "bad": bad,
+        "config": cfg,
+        "params": SegmentParams.from_json(cfg),
+    }
 
 
 def read_summary(outdir: Path) -> dict[str, dict]:
@@ -110,8 +119,20 @@ def test_parallel_identical_to_serial(cohort, serial_run, tmp_path):
 def test_same_contract_as_segment(cohort, serial_run, tmp_path):
     out, _ = serial_run
     patient = cohort["patients"][0]
-    rc = main(["segment", str(cohort["atlas"]), str(patient), "-o", str(tmp_path / "seg.vtp"),
-               "--report", str(tmp_path / "seg.json"), "--config", str(cohort["config"]), "-q"])
+    rc = main(
+        [
+            "segment",
+            str(cohort["atlas"]),
+            str(patient),
+            "-o",
+            str(tmp_path / "seg.vtp"),
+            "--report",
+            str(tmp_path / "seg.json"),
+            "--config",
+            str(cohort["config"]),
+            "-q",
+        ]
+    )
     assert rc == 0
     seg = read_mesh(tmp_path / "seg.vtp")
     bat = read_mesh(out / f"{patient.stem}.vtp")
@@ -156,15 +177,27 @@ def test_montage_pixels(serial_run):
     assert (w, h) == (2 * 260, 2 * 220)
     for r in range(2):
         for c in range(2):
-            tile = rgb[r * 220:(r + 1) * 220, c * 260:(c + 1) * 260].astype(int)
+            tile = rgb[r * 220 : (r + 1) * 220, c * 260 : (c + 1) * 260].astype(int)
             colourful = (tile.max(axis=2) - tile.min(axis=2)) > 40
             assert colourful.mean() > 0.02, (r, c)
 
 
 def test_bad_file_recorded_and_others_finish(cohort, tmp_path, capsys):
     patients = [str(p) for p in cohort["patients"][:2]] + [str(cohort["bad"])]
-    rc = main(["batch", str(cohort["atlas"]), *patients, "-o", str(tmp_path), "--config", str(cohort["config"]),
-               "--workers", "1", "--no-montage"])
+    rc = main(
+        [
+            "batch",
+            str(cohort["atlas"]),
+            *patients,
+            "-o",
+            str(tmp_path),
+            "--config",
+            str(cohort["config"]),
+            "--workers",
+            "1",
+            "--no-montage",
+        ]
+    )
     assert rc == 1
     rows = read_summary(tmp_path)
     assert rows["bad"]["status"] == "failed"
@@ -180,8 +213,22 @@ def test_bad_file_recorded_and_others_finish(cohort, tmp_path, capsys):
 
 def test_fail_fast_stops_early(cohort, tmp_path):
     patients = [str(cohort["bad"])] + [str(p) for p in cohort["patients"][:2]]
-    rc = main(["batch", str(cohort["atlas"]), *patients, "-o", str(tmp_path), "--config", str(cohort["config"]),
-               "--workers", "1", "--fail-fast", "--no-montage", "-q"])
+    rc = main(
+        [
+            "batch",
+            str(cohort["atlas"]),
+            *patients,
+            "-o",
+            str(tmp_path),
+            "--config",
+            str(cohort["config"]),
+            "--workers",
+            "1",
+            "--fail-fast",
+            "--no-montage",
+            "-q",
+        ]
+    )
     assert rc == 1
     rows = read_summary(tmp_path)
     assert rows["bad"]["status"] == "failed"
@@ -209,8 +256,18 @@ def _start_and_wait_for_first_report(args, out: Path) -> subprocess.Popen:
 @pytest.mark.slow
 def test_ctrl_c_keeps_finished_cases(cohort, tmp_path):
     out = tmp_path / "out"
-    args = ["batch", cohort["atlas"], *cohort["patients"], "-o", out, "--config", cohort["config"],
-            "--workers", "2", "--no-montage"]
+    args = [
+        "batch",
+        cohort["atlas"],
+        *cohort["patients"],
+        "-o",
+        out,
+        "--config",
+        cohort["config"],
+        "--workers",
+        "2",
+        "--no-montage",
+    ]
     proc = _start_and_wait_for_first_report(args, out)
     proc.send_signal(signal.SIGINT)
     try:
@@ -233,8 +290,18 @@ def test_ctrl_c_keeps_finished_cases(cohort, tmp_path):
 @pytest.mark.slow
 def test_resume_after_sigkill(cohort, tmp_path):
     out = tmp_path / "out"
-    args = ["batch", cohort["atlas"], *cohort["patients"], "-o", out, "--config", cohort["config"],
-            "--workers", "2", "--no-montage"]
+    args = [
+        "batch",
+        cohort["atlas"],
+        *cohort["patients"],
+        "-o",
+        out,
+        "--config",
+        cohort["config"],
+        "--workers",
+        "2",
+        "--no-montage",
+    ]
     proc = _start_and_wait_for_first_report(args, out)
     proc.send_signal(signal.SIGKILL)
     proc.communicate()
@@ -246,8 +313,15 @@ def test_resume_after_sigkill(cohort, tmp_path):
     assert not (out / "summary.csv").exists()
 
     env = dict(os.environ, PYVISTA_OFF_SCREEN="true")
-    res = subprocess.run(_cli(*args, "--resume", "--workers", "1"), check=False, cwd=ROOT, env=env, capture_output=True,
-                         text=True, timeout=240)
+    res = subprocess.run(
+        _cli(*args, "--resume", "--workers", "1"),
+        check=False,
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert res.returncode == 0, res.stderr
     rows = read_summary(out)
     for name, mtime in finished.items():
@@ -293,19 +367,39 @@ def test_dask_scheduler(cohort, serial_run, tmp_path):
     from distributed import LocalCluster
 
     out1, _ = serial_run
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, host="127.0.0.1", protocol="tcp",
-                      dashboard_address=None) as cluster:
+    with LocalCluster(
+        n_workers=1,
+        threads_per_worker=1,
+        processes=False,
+        host="127.0.0.1",
+        protocol="tcp",
+        dashboard_address=None,
+    ) as cluster:
         patients = [str(p) for p in cohort["patients"][:2]] + [str(cohort["bad"])]
-        rc = main(["batch", str(cohort["atlas"]), *patients, "-o", str(tmp_path), "--config",
-                   str(cohort["config"]), "--scheduler", cluster.scheduler_address, "--no-montage", "-q"])
+        rc = main(
+            [
+                "batch",
+                str(cohort["atlas"]),
+                *patients,
+                "-o",
+                str(tmp_path),
+                "--config",
+                str(cohort["config"]),
+                "--scheduler",
+                cluster.scheduler_address,
+                "--no-montage",
+                "-q",
+            ]
+        )
     assert rc == 1
     rows = read_summary(tmp_path)
     assert [rows[p.stem]["status"] for p in cohort["patients"][:2]] == ["ok", "ok"]
     assert rows["bad"]["status"] == "failed" and "bad.stl" in rows["bad"]["error"]
     loads = []
     for p in cohort["patients"][:2]:
-        np.testing.assert_array_equal(read_mesh(tmp_path / f"{p.stem}.vtp").labels,
-                                      read_mesh(out1 / f"{p.stem}.vtp").labels)
+        np.testing.assert_array_equal(
+            read_mesh(tmp_path / f"{p.stem}.vtp").labels, read_mesh(out1 / f"{p.stem}.vtp").labels
+        )
         loads.append(json.loads((tmp_path / f"{p.stem}.report.json").read_text())["worker"]["atlas_loads"])
     # the in-process worker read the atlas once for both cases (the counter is the
     # process's: earlier tests in this process may have loaded other atlases)
@@ -314,8 +408,18 @@ def test_dask_scheduler(cohort, serial_run, tmp_path):
 
 def test_dask_missing_is_one_line_error(cohort, tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "distributed", None)
-    rc = main(["batch", str(cohort["atlas"]), str(cohort["patients"][0]), "-o", str(tmp_path),
-               "--scheduler", "tcp://127.0.0.1:1", "-q"])
+    rc = main(
+        [
+            "batch",
+            str(cohort["atlas"]),
+            str(cohort["patients"][0]),
+            "-o",
+            str(tmp_path),
+            "--scheduler",
+            "tcp://127.0.0.1:1",
+            "-q",
+        ]
+    )
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("atlasseg: error: ") and "atlasseg[cluster]" in err[0]
@@ -418,8 +522,20 @@ def test_per_label_stl_per_case_and_resume(cohort, tmp_path, capsys):
     case's result (written before its report); a case whose folder is gone is run again."""
     from atlasseg.core.runs.outputs import face_labels, safe_name
 
-    argv = ["batch", str(cohort["atlas"]), *map(str, cohort["patients"][:2]), "-o", str(tmp_path),
-            "--config", str(cohort["config"]), "--workers", "1", "--no-montage", "-q", "--per-label-stl"]
+    argv = [
+        "batch",
+        str(cohort["atlas"]),
+        *map(str, cohort["patients"][:2]),
+        "-o",
+        str(tmp_path),
+        "--config",
+        str(cohort["config"]),
+        "--workers",
+        "1",
+        "--no-montage",
+        "-q",
+        "--per-label-stl",
+    ]
     assert main(argv) == 0
     for patient in cohort["patients"][:2]:
         mesh = read_mesh(tmp_path / f"{patient.stem}.vtp")
@@ -427,7 +543,8 @@ def test_per_label_stl_per_case_and_resume(cohort, tmp_path, capsys):
         present = [int(i) for i in np.unique(flabels) if i != 0]
         parts = tmp_path / f"{patient.stem}.parts"
         assert sorted(p.name for p in parts.iterdir()) == sorted(
-            f"{lid:02d}_{safe_name(mesh.table.name_of(lid))}.stl" for lid in present)
+            f"{lid:02d}_{safe_name(mesh.table.name_of(lid))}.stl" for lid in present
+        )
         for lid in present:
             part = read_mesh(parts / f"{lid:02d}_{safe_name(mesh.table.name_of(lid))}.stl")
             assert part.n_faces == int(np.sum(flabels == lid))

@@ -27,7 +27,12 @@ def _grid(n=20):
     x, y = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
     pts = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1)
     idx = np.arange(n * n).reshape(n, n)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    a, b, c, d = (
+        idx[:-1, :-1].ravel(),
+        idx[:-1, 1:].ravel(),
+        idx[1:, :-1].ravel(),
+        idx[1:, 1:].ravel(),
+    )
     faces = np.concatenate([np.stack([a, b, c], 1), np.stack([b, d, c], 1)])
     return LabelledMesh(pts, faces, None, has_labels=False)
 
@@ -35,19 +40,42 @@ def _grid(n=20):
 def _rigid(failed: bool):
     from atlasseg.core.registration.rigid import RigidResult
 
-    return RigidResult(np.eye(4), np.eye(3), np.array([1.0, 0, 0, 0]), np.zeros(3), 1.0, 1.0, 1.0, 1, True,
-                       failed, "poor" if failed else "")
+    return RigidResult(
+        np.eye(4),
+        np.eye(3),
+        np.array([1.0, 0, 0, 0]),
+        np.zeros(3),
+        1.0,
+        1.0,
+        1.0,
+        1,
+        True,
+        failed,
+        "poor" if failed else "",
+    )
 
 
 def _run(name, labels, distance, *, failed=False, residual=None, agree=1.0):
     n = len(labels)
     from atlasseg.core.mesh import LabelTable
 
-    return AtlasRun(name, np.asarray(labels, np.int32), np.ones(n, np.float32), np.asarray(distance, np.float32),
-                    np.full(n, agree, np.float32), float(np.median(distance) if residual is None else residual),
-                    _rigid(failed), failed,
-                    LabelTable.from_arrays([1, 2], ["a", "b"], [(255, 0, 0), (0, 255, 0)])
-                    if hasattr(LabelTable, "from_arrays") else LabelTable(), None, (), {}, ())
+    return AtlasRun(
+        name,
+        np.asarray(labels, np.int32),
+        np.ones(n, np.float32),
+        np.asarray(distance, np.float32),
+        np.full(n, agree, np.float32),
+        float(np.median(distance) if residual is None else residual),
+        _rigid(failed),
+        failed,
+        LabelTable.from_arrays([1, 2], ["a", "b"], [(255, 0, 0), (0, 255, 0)])
+        if hasattr(LabelTable, "from_arrays")
+        else LabelTable(),
+        None,
+        (),
+        {},
+        (),
+    )
 
 
 def test_vote_follows_the_locally_better_atlas():
@@ -81,13 +109,19 @@ def test_normal_disagreement_lowers_the_weight():
 
 def test_failed_and_far_atlases_are_dropped_but_never_all():
     n = 10
-    runs = [_run("a", np.ones(n), np.full(n, 1.0)), _run("b", np.ones(n), np.full(n, 1.2)),
-            _run("c", np.ones(n), np.full(n, 9.0)), _run("d", np.ones(n), np.full(n, 0.9), failed=True)]
+    runs = [
+        _run("a", np.ones(n), np.full(n, 1.0)),
+        _run("b", np.ones(n), np.full(n, 1.2)),
+        _run("c", np.ones(n), np.full(n, 9.0)),
+        _run("d", np.ones(n), np.full(n, 0.9), failed=True),
+    ]
     used, dropped = choose_atlases(runs, 2.5)
     assert [r.name for r in used] == ["a", "b"]
     assert set(dropped) == {"c", "d"} and "residual" in dropped["c"] and "rigid" in dropped["d"]
-    only_bad = [_run("x", np.ones(n), np.full(n, 2.0), failed=True), _run("y", np.ones(n), np.full(n, 1.0),
-                                                                             failed=True)]
+    only_bad = [
+        _run("x", np.ones(n), np.full(n, 2.0), failed=True),
+        _run("y", np.ones(n), np.full(n, 1.0), failed=True),
+    ]
     used, dropped = choose_atlases(only_bad, 2.5)
     assert [r.name for r in used] == ["y"] and list(dropped) == ["x"]
 
@@ -103,8 +137,11 @@ def test_fuse_points_rejects_an_outlier():
         assert np.linalg.norm(fused - truth) < 0.15
         assert spread < 0.3
     # at (0.5, 0.5) the four unit vectors to the points cancel: that is the geometric median
-    np.testing.assert_allclose(geometric_median(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [50, 50, 0.0]])),
-                               [0.5, 0.5, 0], atol=1e-6)
+    np.testing.assert_allclose(
+        geometric_median(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [50, 50, 0.0]])),
+        [0.5, 0.5, 0],
+        atol=1e-6,
+    )
 
 
 def test_bad_options():
@@ -156,7 +193,12 @@ def test_three_perturbed_atlases_and_a_wrong_one(small_atlas):
     assert ev.mean < 0.6 * spacing, (ev.mean, spacing)
     assert result.landmarks.spread is not None and np.all(np.isfinite(result.landmarks.spread))
     rep = result.report()
-    assert [a["name"] for a in rep["atlases"]] == ["perturbed0", "perturbed1", "perturbed2", "wrong"]
+    assert [a["name"] for a in rep["atlases"]] == [
+        "perturbed0",
+        "perturbed1",
+        "perturbed2",
+        "wrong",
+    ]
     assert rep["dropped"]["wrong"] and rep["landmarks"]["landmarks"] == len(lm)
 
 
@@ -176,13 +218,34 @@ def test_segment_cli_with_a_folder_and_a_list_of_atlases(tmp_path, small_atlas, 
     folder.mkdir()
     for s in range(2):
         warp = smooth_deformation(base.points, 0.03, 400 + s)
-        write_mesh(LabelledMesh(warp(base.points), base.faces, base.labels, base.table), folder / f"a{s}.vtp")
-        write_landmarks(lm.with_points(warp(anchors.positions(base.points, base.faces))), folder / f"a{s}.mrk.json")
+        write_mesh(
+            LabelledMesh(warp(base.points), base.faces, base.labels, base.table),
+            folder / f"a{s}.vtp",
+        )
+        write_landmarks(
+            lm.with_points(warp(anchors.positions(base.points, base.faces))),
+            folder / f"a{s}.mrk.json",
+        )
     case = make_case(base, CaseSpec(seed=8, deform=0.05, patient_points=3000))
     write_mesh(case.patient, tmp_path / "p.vtp")
     out = tmp_path / "out.vtp"
-    assert main(["segment", str(folder), str(tmp_path / "p.vtp"), "-o", str(out), "-q", "--workers", "1",
-                 "--report", str(tmp_path / "r.json")]) == 0
+    assert (
+        main(
+            [
+                "segment",
+                str(folder),
+                str(tmp_path / "p.vtp"),
+                "-o",
+                str(out),
+                "-q",
+                "--workers",
+                "1",
+                "--report",
+                str(tmp_path / "r.json"),
+            ]
+        )
+        == 0
+    )
     assert "2 of 2 atlases voted" in capsys.readouterr().out
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["multi_atlas"] and [a["name"] for a in rep["atlases"]] == ["a0", "a1"]
@@ -193,12 +256,40 @@ def test_segment_cli_with_a_folder_and_a_list_of_atlases(tmp_path, small_atlas, 
     assert len(read_landmarks(tmp_path / "out.mrk.json")) == len(lm)
     listing = tmp_path / "atlases.lst"
     listing.write_text("# two atlases\natlases/a0.vtp\natlases/a1.vtp\n")
-    assert main(["segment", str(listing), str(tmp_path / "p.vtp"), "-o", str(tmp_path / "o2.vtp"), "-q",
-                 "--workers", "1", "--landmarks-out", str(tmp_path / "o2.fcsv")]) == 0
+    assert (
+        main(
+            [
+                "segment",
+                str(listing),
+                str(tmp_path / "p.vtp"),
+                "-o",
+                str(tmp_path / "o2.vtp"),
+                "-q",
+                "--workers",
+                "1",
+                "--landmarks-out",
+                str(tmp_path / "o2.fcsv"),
+            ]
+        )
+        == 0
+    )
     assert len(read_landmarks(tmp_path / "o2.fcsv")) == len(lm)
     capsys.readouterr()
-    assert main(["segment", str(folder), str(tmp_path / "p.vtp"), "-o", str(tmp_path / "o3.vtp"), "-q",
-                 "--landmarks", str(folder / "a0.mrk.json")]) == 2
+    assert (
+        main(
+            [
+                "segment",
+                str(folder),
+                str(tmp_path / "p.vtp"),
+                "-o",
+                str(tmp_path / "o3.vtp"),
+                "-q",
+                "--landmarks",
+                str(folder / "a0.mrk.json"),
+            ]
+        )
+        == 2
+    )
     assert "single atlas" in capsys.readouterr().err
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -226,9 +317,17 @@ def test_validate_rows_for_perturbed_atlases_and_landmarks(small_atlas):
     assert not np.allclose(others[0].points, others[1].points)
     from atlasseg.core.runs.params import SegmentParams
 
-    scores = [s for s in iter_validate(small_atlas, [CaseSpec(seed=3, deform=0.08, patient_points=8000)],
-                                       {"default": SegmentParams()}, anchors=anchors, atlases=others)
-              if isinstance(s, CaseScore)]
+    scores = [
+        s
+        for s in iter_validate(
+            small_atlas,
+            [CaseSpec(seed=3, deform=0.08, patient_points=8000)],
+            {"default": SegmentParams()},
+            anchors=anchors,
+            atlases=others,
+        )
+        if isinstance(s, CaseScore)
+    ]
     by = {s.params_name: s for s in scores}
     assert set(by) == {"default", "default: 3 fused", "default: single perturbed"}
     assert by["default: 3 fused"].accuracy >= by["default: single perturbed"].accuracy

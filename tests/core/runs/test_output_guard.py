@@ -32,7 +32,12 @@ def test_read_with_a_folder_lists_its_files(tmp_path):
     (series / "sub").mkdir(parents=True)
     for name in ("a.dcm", "b.dcm", "sub/c.dcm"):
         (series / name).write_bytes(b"x")
-    assert set(read_with(series)) == {series, series / "a.dcm", series / "b.dcm", series / "sub" / "c.dcm"}
+    assert set(read_with(series)) == {
+        series,
+        series / "a.dcm",
+        series / "b.dcm",
+        series / "sub" / "c.dcm",
+    }
 
 
 def test_read_with_a_metaimage_adds_its_data_file(tmp_path):
@@ -71,9 +76,14 @@ def test_two_outputs_on_one_file_are_refused(inputs):
 
 
 def test_distinct_outputs_pass(inputs):
-    check_outputs(read_with(inputs / "atlas.vtp"),
-                  [("mesh", inputs / "o.vtp"), ("report", inputs / "o.json"),
-                   ("landmarks", inputs / "o.mrk.json")])
+    check_outputs(
+        read_with(inputs / "atlas.vtp"),
+        [
+            ("mesh", inputs / "o.vtp"),
+            ("report", inputs / "o.json"),
+            ("landmarks", inputs / "o.mrk.json"),
+        ],
+    )
 
 
 def test_case_is_ignored_on_a_case_insensitive_file_system(inputs, monkeypatch):

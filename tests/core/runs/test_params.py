@@ -94,9 +94,14 @@ def test_every_bad_value_is_a_config_error_naming_key_and_file(tmp_path, config,
 
 def test_nested_sections_round_trip(tmp_path):
     path = tmp_path / "p.json"
-    path.write_text(json.dumps({"elastic": {"matching": {"samples": 5000, "mad_factor": 3}},
-                                "transfer": {"exclude_labels": ["mandible", 24],
-                                             "inner": {"enabled": False}}}))
+    path.write_text(
+        json.dumps(
+            {
+                "elastic": {"matching": {"samples": 5000, "mad_factor": 3}},
+                "transfer": {"exclude_labels": ["mandible", 24], "inner": {"enabled": False}},
+            }
+        )
+    )
     params = SegmentParams.from_json(path)
     assert params.elastic.matching.samples == 5000
     assert params.elastic.matching.mad_factor == 3.0  # an int is a valid float
@@ -135,7 +140,7 @@ def test_landmark_refinement_is_a_strict_config_section(tmp_path):
     p = SegmentParams.from_dict({"landmarks": {"radius": 0.2, "enabled": False}})
     assert p.landmarks.radius == 0.2 and not p.landmarks.enabled
     assert SegmentParams.from_dict(json.loads(p.to_json())).landmarks == p.landmarks
-    with pytest.raises(ConfigError, match="landmarks.nope"):
+    with pytest.raises(ConfigError, match=r"landmarks.nope"):
         SegmentParams.from_dict({"landmarks": {"nope": 1}})
     with pytest.raises(ConfigError, match="radius"):
         SegmentParams.from_dict({"landmarks": {"radius": -1.0}})

@@ -56,7 +56,12 @@ def test_given_patient_geometry_gives_the_same_result(small_atlas, case):
 
     p = case.patient
     a = segment(small_atlas, p, SegmentParams(seed=5))
-    b = segment(small_atlas, p, SegmentParams(seed=5), patient_geometry=SurfaceGeometry.of(p.points, p.faces))
+    b = segment(
+        small_atlas,
+        p,
+        SegmentParams(seed=5),
+        patient_geometry=SurfaceGeometry.of(p.points, p.faces),
+    )
     np.testing.assert_array_equal(a.mesh.labels, b.mesh.labels)
     np.testing.assert_array_equal(a.patient_normals, b.patient_normals)
     other = SurfaceGeometry.of(small_atlas.points, small_atlas.faces)
@@ -84,8 +89,12 @@ def test_atlas_without_labels(small_atlas, case):
 
 
 def _cli(*args, check=True):
-    out = subprocess.run([sys.executable, "-m", "atlasseg", *map(str, args)], capture_output=True,
-                         text=True, cwd=ROOT)
+    out = subprocess.run(
+        [sys.executable, "-m", "atlasseg", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     if check and out.returncode != 0:
         raise AssertionError(out.stderr)
     return out
@@ -99,8 +108,20 @@ def test_segment_cli_contract(tmp_path, small_atlas, case):
     out = tmp_path / "out.vtp"
     report = tmp_path / "r.json"
     stages = tmp_path / "stages"
-    _cli("segment", atlas_path, patient_path, "-o", out, "--report", report, "--stages-dir", stages,
-         "--seed", 1, "-q")
+    _cli(
+        "segment",
+        atlas_path,
+        patient_path,
+        "-o",
+        out,
+        "--report",
+        report,
+        "--stages-dir",
+        stages,
+        "--seed",
+        1,
+        "-q",
+    )
     result = read_mesh(out)
     patient = read_mesh(patient_path)
     np.testing.assert_array_equal(result.points, patient.points)  # input vertex order kept
@@ -115,8 +136,14 @@ def test_segment_cli_contract(tmp_path, small_atlas, case):
     assert rep["params"]["seed"] == 1
     assert rep["elastic"]["n_control"] > 0
     assert sum(lab["vertices"] for lab in rep["labels"]) == patient.n_points
-    for name in ("atlas_rigid.vtp", "atlas_elastic.vtp", "patient_none.vtp", "patient_rigid.vtp",
-                 "patient_elastic.vtp", "patient_final.vtp"):
+    for name in (
+        "atlas_rigid.vtp",
+        "atlas_elastic.vtp",
+        "patient_none.vtp",
+        "patient_rigid.vtp",
+        "patient_elastic.vtp",
+        "patient_final.vtp",
+    ):
         assert (stages / name).exists(), name
     aligned = read_mesh(stages / "atlas_rigid.vtp")
     assert aligned.n_points == small_atlas.n_points
@@ -176,8 +203,13 @@ def _ct_like(case, small_atlas, depth: float = 0.03, n_specks: int = 30):
     specks = [pat.points.mean(axis=0) + rng.normal(size=3) * 0.3 * radius + tet for _ in range(n_specks)]
     points = np.vstack([pat.points, pat.points[shell] - depth * radius * normals[shell], *specks])
     faces = np.vstack([pat.faces, inner_faces] + [tet_faces + base + 4 * i for i in range(n_specks)])
-    return (LabelledMesh(points, faces), case.truth, slice(pat.n_points, base),
-            slice(base, len(points)), case.truth[shell])
+    return (
+        LabelledMesh(points, faces),
+        case.truth,
+        slice(pat.n_points, base),
+        slice(base, len(points)),
+        case.truth[shell],
+    )
 
 
 @pytest.mark.slow
@@ -204,20 +236,37 @@ def test_inner_shell_is_labelled_with_confidence_specks_stay_uncertain(small_atl
     from atlasseg.core.mesh import LabelledMesh
     from atlasseg.core.runs.pipeline import outward_normals
 
-    atlas_case = type("C", (), {"patient": LabelledMesh(small_atlas.points, small_atlas.faces),
-                                "truth": small_atlas.labels})
-    mesh, truth, inner, specks, inner_truth = _ct_like(atlas_case, small_atlas, depth=0.02)
+    atlas_case = type(
+        "C",
+        (),
+        {
+            "patient": LabelledMesh(small_atlas.points, small_atlas.faces),
+            "truth": small_atlas.labels,
+        },
+    )
+    mesh, _truth, inner, specks, inner_truth = _ct_like(atlas_case, small_atlas, depth=0.02)
     rng = np.random.default_rng(1)
     pts = mesh.points + rng.normal(scale=0.02, size=mesh.points.shape)
     # a CT surface is much finer than its cortex is thick; the 6k test atlas is not, so the
     # cutoff here rests on the residuals only
     params = TransferParams(cutoff=replace(TransferParams().cutoff, edge_factor=0.0))
     normals = outward_normals(small_atlas.points, small_atlas.faces)
-    on = transfer_labels(small_atlas.points, small_atlas.labels, pts, mesh.faces, params=params,
-                         source_normals=normals)
-    off = transfer_labels(small_atlas.points, small_atlas.labels, pts, mesh.faces,
-                          params=replace(params, inner=replace(params.inner, enabled=False)),
-                          source_normals=normals)
+    on = transfer_labels(
+        small_atlas.points,
+        small_atlas.labels,
+        pts,
+        mesh.faces,
+        params=params,
+        source_normals=normals,
+    )
+    off = transfer_labels(
+        small_atlas.points,
+        small_atlas.labels,
+        pts,
+        mesh.faces,
+        params=replace(params, inner=replace(params.inner, enabled=False)),
+        source_normals=normals,
+    )
     n_inner = inner.stop - inner.start
     n_specks = specks.stop - specks.start
     assert off.n_uncertain > 0.9 * n_inner  # the shell is beyond the cutoff ...
@@ -246,7 +295,8 @@ def test_signed_volume_of_a_tetrahedron_in_chunks():
     for f in (faces, faces[:, ::-1]):
         for chunk in (1, 3, 500_000):
             assert signed_volume(pts, f, chunk=chunk, face_normals_=face_normals(pts, f)) == pytest.approx(
-                signed_volume(pts, f), rel=1e-12)
+                signed_volume(pts, f), rel=1e-12
+            )
 
 
 def test_patient_geometry_equals_the_separate_computations(small_atlas):

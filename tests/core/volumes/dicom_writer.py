@@ -39,13 +39,24 @@ def slice_points(position, iop, rows: int, cols: int, pixel=(1.0, 1.0)) -> np.nd
     """(rows * cols, 3) LPS points of a slice's pixels, row-major (j, then i)."""
     row, col = np.asarray(iop[:3]), np.asarray(iop[3:])
     j, i = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
-    return (np.asarray(position)[None, :] + (i.ravel() * pixel[1])[:, None] * row
-            + (j.ravel() * pixel[0])[:, None] * col)
+    return np.asarray(position)[None, :] + (i.ravel() * pixel[1])[:, None] * row + (j.ravel() * pixel[0])[:, None] * col
 
 
-def write_slice(path, pixels: np.ndarray, *, position, iop, series_uid: str, number: int,
-                pixel=(1.0, 1.0), image_type=("ORIGINAL", "PRIMARY", "AXIAL"), sop_class=CT_IMAGE,
-                modality="CT", description="phantom", tilt_deg: float = 0.0) -> Path:
+def write_slice(
+    path,
+    pixels: np.ndarray,
+    *,
+    position,
+    iop,
+    series_uid: str,
+    number: int,
+    pixel=(1.0, 1.0),
+    image_type=("ORIGINAL", "PRIMARY", "AXIAL"),
+    sop_class=CT_IMAGE,
+    modality="CT",
+    description="phantom",
+    tilt_deg: float = 0.0,
+) -> Path:
     """Write one slice (``pixels`` (rows, cols) int16, or (rows, cols, 3) uint8 for RGB)."""
     from pydicom.dataset import Dataset, FileMetaDataset
     from pydicom.uid import ExplicitVRLittleEndian
@@ -84,17 +95,38 @@ def write_slice(path, pixels: np.ndarray, *, position, iop, series_uid: str, num
     return path
 
 
-def write_series(folder, positions, iop, *, rows: int = 64, cols: int = 64, pixel=(1.0, 1.0),
-                 series_uid: str = "1.2.826.0.1.3680043.9.7.1", tilt_deg: float = 0.0, seed: int = 0,
-                 **kw) -> list[Path]:
+def write_series(
+    folder,
+    positions,
+    iop,
+    *,
+    rows: int = 64,
+    cols: int = 64,
+    pixel=(1.0, 1.0),
+    series_uid: str = "1.2.826.0.1.3680043.9.7.1",
+    tilt_deg: float = 0.0,
+    seed: int = 0,
+    **kw,
+) -> list[Path]:
     """Write the ball sampled on each slice; files in shuffled order. Returns them in slice order."""
     folder = Path(folder)
     names = np.random.default_rng(seed).permutation(len(positions))
     files = []
     for k, pos in enumerate(positions):
         pix = ball_hu(slice_points(pos, iop, rows, cols, pixel)).reshape(rows, cols)
-        files.append(write_slice(folder / f"IM{names[k]:04d}.dcm", pix, position=pos, iop=iop,
-                                 series_uid=series_uid, number=k + 1, pixel=pixel, tilt_deg=tilt_deg, **kw))
+        files.append(
+            write_slice(
+                folder / f"IM{names[k]:04d}.dcm",
+                pix,
+                position=pos,
+                iop=iop,
+                series_uid=series_uid,
+                number=k + 1,
+                pixel=pixel,
+                tilt_deg=tilt_deg,
+                **kw,
+            )
+        )
     return files
 
 

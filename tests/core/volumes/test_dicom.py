@@ -161,15 +161,36 @@ def test_localizers_captures_rgb_and_short_series_are_never_chosen(tmp_path):
     big = np.zeros((256, 256), dtype=np.int16)
     side = [0.0, 1.0, 0.0, 0.0, 0.0, -1.0]  # a sagittal scout, far larger than the scan
     for n in range(3):
-        write_slice(folder / f"LOC{n}.dcm", big, position=(n, 0, 0), iop=side, series_uid="1.2.3.20",
-                    number=n + 1, image_type=("ORIGINAL", "PRIMARY", "LOCALIZER"))
+        write_slice(
+            folder / f"LOC{n}.dcm",
+            big,
+            position=(n, 0, 0),
+            iop=side,
+            series_uid="1.2.3.20",
+            number=n + 1,
+            image_type=("ORIGINAL", "PRIMARY", "LOCALIZER"),
+        )
     for n in range(8):
-        write_slice(folder / f"SC{n}.dcm", np.zeros((300, 300, 3), np.uint8), position=(0, 0, n),
-                    iop=(1, 0, 0, 0, 1, 0), series_uid="1.2.3.30", number=n + 1, sop_class=SECONDARY_CAPTURE,
-                    modality="OT", description="Dose Report")
+        write_slice(
+            folder / f"SC{n}.dcm",
+            np.zeros((300, 300, 3), np.uint8),
+            position=(0, 0, n),
+            iop=(1, 0, 0, 0, 1, 0),
+            series_uid="1.2.3.30",
+            number=n + 1,
+            sop_class=SECONDARY_CAPTURE,
+            modality="OT",
+            description="Dose Report",
+        )
     for n in range(3):
-        write_slice(folder / f"TH{n}.dcm", big, position=(0, 0, 10 * n), iop=(1, 0, 0, 0, 1, 0),
-                    series_uid="1.2.3.40", number=n + 1)
+        write_slice(
+            folder / f"TH{n}.dcm",
+            big,
+            position=(0, 0, 10 * n),
+            iop=(1, 0, 0, 0, 1, 0),
+            series_uid="1.2.3.40",
+            number=n + 1,
+        )
     series = {s.uid: s for s in list_dicom_series(folder)}
     assert series["1.2.3.20"].excluded == "localizer"
     assert series["1.2.3.30"].excluded == "secondary capture"
@@ -192,9 +213,15 @@ def test_localizers_captures_rgb_and_short_series_are_never_chosen(tmp_path):
 def test_localizer_images_inside_the_scan_series_are_set_apart(tmp_path):
     folder, _, _ = _scan_folder(tmp_path)
     for n in range(2):  # same series UID, another orientation: would be "several orientations"
-        write_slice(folder / f"LOC{n}.dcm", np.zeros((64, 64), np.int16), position=(n, 0, 0),
-                    iop=(0, 1, 0, 0, 0, -1), series_uid="1.2.3.10", number=90 + n,
-                    image_type=("ORIGINAL", "PRIMARY", "LOCALIZER"))
+        write_slice(
+            folder / f"LOC{n}.dcm",
+            np.zeros((64, 64), np.int16),
+            position=(n, 0, 0),
+            iop=(0, 1, 0, 0, 0, -1),
+            series_uid="1.2.3.10",
+            number=90 + n,
+            image_type=("ORIGINAL", "PRIMARY", "LOCALIZER"),
+        )
     scan, scouts = list_dicom_series(folder)
     assert scan.uid == scouts.uid == "1.2.3.10" and scouts.excluded == "localizer"
     assert scan.size[2] == 40 and not scan.problem and scouts.size[2] == 2
@@ -205,8 +232,14 @@ def test_localizer_images_inside_the_scan_series_are_set_apart(tmp_path):
 
 def test_rgb_series_is_never_chosen(tmp_path):
     for n in range(6):
-        write_slice(tmp_path / f"C{n}.dcm", np.zeros((16, 16, 3), np.uint8), position=(0, 0, n),
-                    iop=(1, 0, 0, 0, 1, 0), series_uid="1.2.3.50", number=n + 1)
+        write_slice(
+            tmp_path / f"C{n}.dcm",
+            np.zeros((16, 16, 3), np.uint8),
+            position=(0, 0, n),
+            iop=(1, 0, 0, 0, 1, 0),
+            series_uid="1.2.3.50",
+            number=n + 1,
+        )
     (only,) = list_dicom_series(tmp_path)
     assert only.excluded.startswith("colour image (3 samples")
     with pytest.raises(VolumeReadError, match="no DICOM series is a scan volume"):
@@ -227,12 +260,24 @@ def test_several_orientations_or_sizes_in_one_series_are_refused(tmp_path):
     folder, pos, iop = _scan_folder(tmp_path)
     odd = tmp_path / "odd"
     shutil.copytree(folder, odd)
-    write_slice(odd / "ROT.dcm", np.zeros((64, 64), np.int16), position=pos[5] + 0.5, iop=(0, 1, 0, 0, 0, -1),
-                series_uid="1.2.3.10", number=98)
+    write_slice(
+        odd / "ROT.dcm",
+        np.zeros((64, 64), np.int16),
+        position=pos[5] + 0.5,
+        iop=(0, 1, 0, 0, 0, -1),
+        series_uid="1.2.3.10",
+        number=98,
+    )
     with pytest.raises(VolumeReadError, match=r"ROT\.dcm: several orientations in one series"):
         read_volume(odd)
-    write_slice(folder / "BIG.dcm", np.zeros((80, 64), np.int16), position=pos[5] + 0.5 * np.cross(iop[:3], iop[3:]),
-                iop=iop, series_uid="1.2.3.10", number=97)
+    write_slice(
+        folder / "BIG.dcm",
+        np.zeros((80, 64), np.int16),
+        position=pos[5] + 0.5 * np.cross(iop[:3], iop[3:]),
+        iop=iop,
+        series_uid="1.2.3.10",
+        number=97,
+    )
     with pytest.raises(VolumeReadError, match=r"BIG\.dcm: slices of different sizes in one series \(64 x 80"):
         read_volume(folder)
 
@@ -276,8 +321,14 @@ def _compressed_copy(files, folder, how: str):
     return sorted(folder.iterdir())
 
 
-@pytest.mark.parametrize("how, syntax", [("RLE", "1.2.840.10008.1.2.5"), ("JPEG", "1.2.840.10008.1.2.4.70"),
-                                         ("JPEG2000", "1.2.840.10008.1.2.4.90")])
+@pytest.mark.parametrize(
+    "how, syntax",
+    [
+        ("RLE", "1.2.840.10008.1.2.5"),
+        ("JPEG", "1.2.840.10008.1.2.4.70"),
+        ("JPEG2000", "1.2.840.10008.1.2.4.90"),
+    ],
+)
 def test_compressed_copies_read_like_the_original(tmp_path, how, syntax):
     pos, iop = tilted_positions([2.0] * 11, 30.0)
     files = write_series(tmp_path / "raw", pos, iop, rows=32, cols=32, tilt_deg=30.0, seed=11)
@@ -312,15 +363,29 @@ def test_shear_correction_agrees_with_dcm2niix(tmp_path):
     pos, iop = tilted_positions([2.0] * 39, 18.0)
     write_series(tmp_path / "s", pos, iop, tilt_deg=-18.0, seed=12)
     (tmp_path / "out").mkdir()
-    proc = subprocess.run([str(dcm2niix.bin), "-z", "y", "-f", "ball", "-o", str(tmp_path / "out"),
-                           str(tmp_path / "s")], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [
+            str(dcm2niix.bin),
+            "-z",
+            "y",
+            "-f",
+            "ball",
+            "-o",
+            str(tmp_path / "out"),
+            str(tmp_path / "s"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "gantry tilt of -18 degrees" in proc.stdout
     ref = read_volume(tmp_path / "out" / "ball_Tilt_1.nii.gz")
     ours, _ = _read(tmp_path / "s")
     assert ref.size == ours.size and np.allclose(ref.spacing, ours.spacing, atol=1e-3)
-    flip = [slice(None, None, -1) if ref.direction[a, a] * ours.direction[a, a] < 0 else slice(None)
-            for a in (2, 1, 0)]  # array axes k, j, i
+    flip = [
+        slice(None, None, -1) if ref.direction[a, a] * ours.direction[a, a] < 0 else slice(None) for a in (2, 1, 0)
+    ]  # array axes k, j, i
     theirs = ref.array[tuple(flip)].astype(np.float64)
     assert np.mean(np.abs(theirs - ours.array)) < 15.0  # HU, on a +-1000 HU ramp of 100 HU/mm
     ball = ours.array > 0
@@ -341,8 +406,18 @@ def test_resampling_is_the_same_on_one_thread_and_several():
     step = float(np.median(np.diff(s)))
     nk = int(round(s[-1] / step)) + 1
     geo = SliceGeometry(n, 18.5, tuple(np.diff(s)), step, (), True, (cols, nj, nk), (0.7, 0.7, step))
-    plan = GridPlan(np.arange(n), geo, s, np.zeros(n), v, np.eye(3), np.zeros(3), np.zeros(2),
-                    np.array([0.7, 0.7]), ())
+    plan = GridPlan(
+        np.arange(n),
+        geo,
+        s,
+        np.zeros(n),
+        v,
+        np.eye(3),
+        np.zeros(3),
+        np.zeros(2),
+        np.array([0.7, 0.7]),
+        (),
+    )
     assert cols * nj * nk > 4_000_000  # large enough to be split
     with limit_threads(1):
         one = resample_slices(stack, plan)
@@ -374,7 +449,9 @@ def test_a_dicomdir_reads_the_series_it_names(tmp_path):
     assert "gantry tilt 18.00 deg" in proc.stdout
 
 
-def test_bone_surface_of_a_tilted_variable_series_is_the_true_ball_and_the_report_says_how(tmp_path):
+def test_bone_surface_of_a_tilted_variable_series_is_the_true_ball_and_the_report_says_how(
+    tmp_path,
+):
     from atlasseg.core.runs.outputs import scan_report
     from atlasseg.core.volumes.surface import bone_surface
 
@@ -405,8 +482,14 @@ def test_batch_allow_gaps_reaches_the_scan_reader(tmp_path):
     write_series(tmp_path / "s", pos[[k for k in range(40) if not 17 <= k < 20]], iop, seed=8)
 
     def case(allow: bool) -> Case:
-        args = argparse.Namespace(threshold=0.0, series=None, downsample=1, smooth=0, surface_points=None,
-                                  allow_gaps=allow)
+        args = argparse.Namespace(
+            threshold=0.0,
+            series=None,
+            downsample=1,
+            smooth=0,
+            surface_points=None,
+            allow_gaps=allow,
+        )
         opts = scan_options_from_args(args)
         assert opts["allow_gaps"] is allow
         return Case("s", tmp_path / "s", tmp_path / "s.vtp", tmp_path / "s.json", scan=tuple(opts.items()))

@@ -16,8 +16,11 @@ from tests.core.volumes.dicom_writer import CENTRE, tilted_positions, write_seri
 pydicom = pytest.importorskip("pydicom")
 hd = pytest.importorskip("highdicom")
 
-TABLE = LabelTable.from_arrays([3, 7, 9], ["frontal", "parietal left", "not present"],
-                               [(230, 200, 160), (40, 120, 220), (10, 200, 10)])
+TABLE = LabelTable.from_arrays(
+    [3, 7, 9],
+    ["frontal", "parietal left", "not present"],
+    [(230, 200, 160), (40, 120, 220), (10, 200, 10)],
+)
 
 
 def _labelled(vol):
@@ -35,8 +38,11 @@ def _series(folder, steps, tilt: float):
     return files
 
 
-@pytest.mark.parametrize("steps, tilt", [([2.0] * 29, 0.0), ([1.0] * 6 + [2.0] * 6 + [4.0] * 5 + [7.0] * 4, 18.0)],
-                         ids=["regular", "tilted-variable"])
+@pytest.mark.parametrize(
+    "steps, tilt",
+    [([2.0] * 29, 0.0), ([1.0] * 6 + [2.0] * 6 + [4.0] * 5 + [7.0] * 4, 18.0)],
+    ids=["regular", "tilted-variable"],
+)
 def test_seg_references_the_series_and_holds_the_label_map(tmp_path, steps, tilt):
     files = _series(tmp_path / "ct", steps, tilt)
     with pytest.warns(DicomGeometryWarning) if tilt else _NoWarning():
@@ -137,8 +143,20 @@ def test_segment_dicom_seg_over_the_ct(tmp_path):
     ct = make_synthetic_ct(spacing=2.5, seed=1)
     files = write_dicom_series(ct.volume, tmp_path / "ct")
     out = tmp_path / "bones.seg.dcm"
-    proc = run_cli("segment", "default", tmp_path / "ct", "-o", tmp_path / "p.vtp", "--labelmap",
-                   tmp_path / "map.nii.gz", "--dicom-seg", out, "--report", tmp_path / "r.json", "-q")
+    proc = run_cli(
+        "segment",
+        "default",
+        tmp_path / "ct",
+        "-o",
+        tmp_path / "p.vtp",
+        "--labelmap",
+        tmp_path / "map.nii.gz",
+        "--dicom-seg",
+        out,
+        "--report",
+        tmp_path / "r.json",
+        "-q",
+    )
     assert proc.returncode in (0, 3), proc.stderr  # 3: the verdict failed, every output written
     labelmap, table = read_labelmap(tmp_path / "map.nii.gz")
     present = sorted(int(v) for v in np.unique(labelmap.array) if v > 0)
@@ -161,8 +179,15 @@ def test_segment_dicom_seg_is_refused_before_any_work_without_a_dicom_scan(tmp_p
 
     g = balls([[0, 0, 0]], [1])
     sitk.WriteImage(balls([centre_of_grid(g)], [8.0]).to_sitk(), str(tmp_path / "ball.nii.gz"))
-    proc = run_cli("segment", "default", tmp_path / "ball.nii.gz", "-o", tmp_path / "p.vtp", "--dicom-seg",
-                   tmp_path / "s.dcm")
+    proc = run_cli(
+        "segment",
+        "default",
+        tmp_path / "ball.nii.gz",
+        "-o",
+        tmp_path / "p.vtp",
+        "--dicom-seg",
+        tmp_path / "s.dcm",
+    )
     assert_one_line_error(proc, "--dicom-seg needs a scan read from a DICOM series", "ball.nii.gz")
     mesh = ROOT / "resources" / "sample_patient.vtp"
     proc = run_cli("segment", "default", mesh, "-o", tmp_path / "p.vtp", "--dicom-seg", tmp_path / "s.dcm")

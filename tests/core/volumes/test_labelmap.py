@@ -44,8 +44,11 @@ def test_labelmap_takes_the_nearest_labelled_vertex_on_the_same_grid():
     a, b = c - 10 * g.direction[:, 0], c + 10 * g.direction[:, 0]
     vol = balls([a, b], [6.0, 6.0])
     surf = bone_surface(vol, threshold=0.0)
-    lab = np.where(np.linalg.norm(surf.mesh.points - a, axis=1)
-                   < np.linalg.norm(surf.mesh.points - b, axis=1), 1, 2)
+    lab = np.where(
+        np.linalg.norm(surf.mesh.points - a, axis=1) < np.linalg.norm(surf.mesh.points - b, axis=1),
+        1,
+        2,
+    )
     lab[:5] = 0  # "other" (not skull): the voxels nearest these vertices stay 0
     mesh = surf.mesh.with_labels(lab, LabelTable.default_for([1, 2]))
     lm = labelmap_from_surface(vol, surf.mask, mesh)
@@ -154,8 +157,20 @@ def test_batch_of_a_volume_file_and_a_dicom_folder_writes_labelmaps_and_resumes(
     sitk.WriteImage(ct.volume.to_sitk(), str(scans / "nifti_case.nii.gz"))
     write_dicom_series(ct.volume, scans / "dicom_case")
     out = tmp_path / "out"
-    args = ("batch", "default", scans / "*", "-o", out, "--workers", "1", "--no-montage", "--no-elastic",
-            "--labelmap-format", ".seg.nrrd", "-q")
+    args = (
+        "batch",
+        "default",
+        scans / "*",
+        "-o",
+        out,
+        "--workers",
+        "1",
+        "--no-montage",
+        "--no-elastic",
+        "--labelmap-format",
+        ".seg.nrrd",
+        "-q",
+    )
     proc = run(*args)
     assert proc.returncode == 0, proc.stderr
     maps = {}

@@ -166,8 +166,10 @@ def test_folder_without_dicom(tmp_path):
     with pytest.raises(VolumeReadError, match="no DICOM series"):
         read_volume(folder)
     out = tmp_path / "out.vtp"
-    assert_one_line_error(run("segment", "default", folder, "-o", out, "--labelmap", tmp_path / "m.nii.gz"),
-                          "no DICOM series")
+    assert_one_line_error(
+        run("segment", "default", folder, "-o", out, "--labelmap", tmp_path / "m.nii.gz"),
+        "no DICOM series",
+    )
     assert_one_line_error(run("info", folder), "no DICOM series")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notdicom"]
 
@@ -186,10 +188,12 @@ def test_two_d_image(tmp_path):
 
 def test_volume_too_large_is_refused_before_reading(tmp_path):
     (tmp_path / "huge.raw").write_bytes(b"\0" * 16)
-    header = ("NRRD0004\ntype: short\ndimension: 3\nspace: left-posterior-superior\n"
-              "sizes: 20000 20000 20000\nspace directions: (1,0,0) (0,1,0) (0,0,1)\n"
-              "kinds: domain domain domain\nendian: little\nencoding: raw\n"
-              "space origin: (0,0,0)\ndata file: huge.raw\n")
+    header = (
+        "NRRD0004\ntype: short\ndimension: 3\nspace: left-posterior-superior\n"
+        "sizes: 20000 20000 20000\nspace directions: (1,0,0) (0,1,0) (0,0,1)\n"
+        "kinds: domain domain domain\nendian: little\nencoding: raw\n"
+        "space origin: (0,0,0)\ndata file: huge.raw\n"
+    )
     path = tmp_path / "huge.nhdr"
     path.write_text(header)
     proc = run("segment", "default", path, "-o", tmp_path / "o.vtp", "--labelmap", tmp_path / "o.seg.nrrd")
@@ -215,8 +219,13 @@ def test_missing_and_unknown_files(tmp_path):
 # ---------------------------------------------------------------------------------------
 # label maps
 # ---------------------------------------------------------------------------------------
-TABLE = LabelTable((Label(1, "frontal bone", (70, 110, 200)), Label(2, "mandible", (200, 60, 60)),
-                    Label(7, "nasal bone", (20, 200, 20))))
+TABLE = LabelTable(
+    (
+        Label(1, "frontal bone", (70, 110, 200)),
+        Label(2, "mandible", (200, 60, 60)),
+        Label(7, "nasal bone", (20, 200, 20)),
+    )
+)
 
 
 @pytest.fixture
@@ -236,8 +245,11 @@ def test_seg_nrrd_is_a_slicer_segmentation(labelmap, tmp_path):
     assert np.allclose(seg["ijkToLPS"], labelmap.ijk_to_lps)
     assert np.array_equal(seg["voxels"], labelmap.array.transpose(2, 1, 0))
     got = {s["labelValue"]: (s["name"], tuple(round(255 * c) for c in s["color"])) for s in seg["segments"]}
-    assert got == {1: ("frontal bone", (70, 110, 200)), 2: ("mandible", (200, 60, 60)),
-                   7: ("nasal bone", (20, 200, 20))}
+    assert got == {
+        1: ("frontal bone", (70, 110, 200)),
+        2: ("mandible", (200, 60, 60)),
+        7: ("nasal bone", (20, 200, 20)),
+    }
     ext = {s["labelValue"]: s["extent"] for s in seg["segments"]}
     assert ext[1] == [3, 8, 2, 4, 1, 2] and ext[7] == [10, 10, 8, 8, 6, 6]  # i, j, k ranges
     vol, table = read_labelmap(path)  # and back

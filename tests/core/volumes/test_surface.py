@@ -105,8 +105,11 @@ def test_generator_yields_progress_and_returns_the_surface():
 def test_nothing_above_or_everything_above_the_threshold():
     g = balls([[0, 0, 0]], [1])
     vol = balls([centre_of_grid(g)], [8.0])
-    with pytest.raises(VolumeError, match=r"no voxel reaches the threshold 5000 HU \(values -1000 to 1000\); "
-                                          r"try --threshold 300"):
+    with pytest.raises(
+        VolumeError,
+        match=r"no voxel reaches the threshold 5000 HU \(values -1000 to 1000\); "
+        r"try --threshold 300",
+    ):
         bone_surface(vol, threshold=5000)
     with pytest.raises(VolumeError, match=r"takes 100\.0% of the volume"):
         bone_surface(vol, threshold=-2000)
@@ -175,8 +178,10 @@ def test_thick_slices_are_smoothed_so_the_terraces_go():
     assert np.median(d1) <= np.median(d0) + 0.01 and np.percentile(d1, 90) < 0.35
     assert np.array_equal(after.mask, before.mask)  # the label map's voxels do not move
     said = [e.message for e in events if "thick slices" in e.message]
-    assert said == ["thick slices (5 mm apart, 6.2 x the in-plane 0.8 mm): windowed-sinc smoothing, "
-                    "40 iterations at passband 0.0256"]
+    assert said == [
+        "thick slices (5 mm apart, 6.2 x the in-plane 0.8 mm): windowed-sinc smoothing, "
+        "40 iterations at passband 0.0256"
+    ]
 
 
 def test_slices_up_to_twice_the_pixel_are_left_alone():
@@ -191,14 +196,23 @@ def test_slices_up_to_twice_the_pixel_are_left_alone():
     thick = thick_ball(spacing=(0.5, 0.6, 3.0), sub=2)
     assert thick_slices(thick, 2.0) == (3.0, 0.6)
     assert smoothing(thick, SurfaceParams())[:2] == (40, pytest.approx(0.04))
-    assert smoothing(thick, SurfaceParams(smooth_iterations=80, smooth_passband=0.01))[:2] == (80, 0.01)
+    assert smoothing(thick, SurfaceParams(smooth_iterations=80, smooth_passband=0.01))[:2] == (
+        80,
+        0.01,
+    )
     assert smoothing(thick, SurfaceParams(thick_slice_iterations=0)) == (0, 0.1, "")
 
 
-@pytest.mark.parametrize("key, value, rule", [
-    ("thick_slice_ratio", 0.5, ">= 1.0"), ("thick_slice_iterations", 2.5, "a whole number >= 0 and <= 1000"),
-    ("smooth_passband", 0.0, ">= 0.001 and <= 2.0"), ("min_component_fraction", 1.5, ">= 0.0 and <= 1.0"),
-    ("target_points", -1, "a whole number >= 0")])
+@pytest.mark.parametrize(
+    "key, value, rule",
+    [
+        ("thick_slice_ratio", 0.5, ">= 1.0"),
+        ("thick_slice_iterations", 2.5, "a whole number >= 0 and <= 1000"),
+        ("smooth_passband", 0.0, ">= 0.001 and <= 2.0"),
+        ("min_component_fraction", 1.5, ">= 0.0 and <= 1.0"),
+        ("target_points", -1, "a whole number >= 0"),
+    ],
+)
 def test_surface_params_are_checked_from_their_fields(key, value, rule):
     from atlasseg.core.errors import ConfigError
 
