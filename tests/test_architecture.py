@@ -165,6 +165,7 @@ def docstrings_and_comments(path: Path) -> str:
     return "\n".join(out)
 
 
+@pytest.mark.slow
 def test_every_cross_reference_names_a_module_that_exists():
     bad = []
     files = [p for top in SCANNED for p in sorted((ROOT / top).rglob("*.py")) if p != Path(__file__).resolve()]

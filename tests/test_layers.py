@@ -125,6 +125,7 @@ def contract_lines(result: subprocess.CompletedProcess) -> dict[str, str]:
     return status
 
 
+@pytest.mark.slow
 def test_contracts_hold_on_the_package():
     result = lint_imports()
     assert result.returncode == 0, result.stdout + result.stderr
@@ -208,6 +209,7 @@ def test_new_core_module_must_be_placed_in_a_layer(package_copy):
     assert "unplaced" in result.stdout
 
 
+@pytest.mark.slow
 def test_no_import_cycle_in_the_package():
     found = import_cycles()
     assert found["modules"] > 40

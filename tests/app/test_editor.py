@@ -83,6 +83,7 @@ def mouse(widget, kind, pos, buttons=QtCore.Qt.MouseButton.LeftButton):
 
 
 # ----------------------------------------------------------------------------- the user path
+@pytest.mark.slow
 def test_open_add_label_colour_and_flood_n_neighbours(window, small_mesh_path, monkeypatch):
     win = window
     doc = open_small(win, small_mesh_path)
@@ -112,6 +113,7 @@ def test_open_add_label_colour_and_flood_n_neighbours(window, small_mesh_path, m
     assert not (rgba[np.flatnonzero(doc.labels == 0)[:100], :3] == (250, 20, 30)).all(axis=1).any()
 
 
+@pytest.mark.slow
 def test_real_mouse_click_floods_and_drag_rotates_without_painting(window, small_mesh_path):
     win = window
     doc = open_small(win, small_mesh_path)
@@ -140,6 +142,7 @@ def test_real_mouse_click_floods_and_drag_rotates_without_painting(window, small
     assert not np.allclose(cam_before, win.viewport.camera.GetPosition())
 
 
+@pytest.mark.slow
 def test_brush_stroke_by_mouse_is_one_step_then_erase_undo_redo(window, small_mesh_path, qtbot):
     win = window
     doc = open_small(win, small_mesh_path)
@@ -189,6 +192,7 @@ def test_brush_stroke_by_mouse_is_one_step_then_erase_undo_redo(window, small_me
     np.testing.assert_array_equal(win.viewport.colors_view("atlas"), lut[doc.labels])
 
 
+@pytest.mark.slow
 def test_save_reopen_compare_and_bad_targets(window, small_mesh_path, tmp_path, dialogs, monkeypatch):
     win = window
     doc = open_small(win, small_mesh_path)
@@ -243,6 +247,7 @@ def test_save_reopen_compare_and_bad_targets(window, small_mesh_path, tmp_path, 
     assert str(target.resolve()) in recent
 
 
+@pytest.mark.slow
 def test_bad_file_shows_one_line_reason_and_keeps_work(window, small_mesh_path, tmp_path, dialogs):
     win = window
     doc = open_small(win, small_mesh_path)
@@ -257,6 +262,7 @@ def test_bad_file_shows_one_line_reason_and_keeps_work(window, small_mesh_path, 
     assert "no such file" in dialogs["warning"][-1]
 
 
+@pytest.mark.slow
 def test_recover_after_simulated_crash(make_window, small_mesh_path, dialogs):
     win = make_window()
     doc = open_small(win, small_mesh_path)
@@ -286,6 +292,7 @@ def test_recover_after_simulated_crash(make_window, small_mesh_path, dialogs):
     assert not win2.recovery.pending()
 
 
+@pytest.mark.slow
 def test_label_table_edits_are_undoable(window, small_mesh_path, tmp_path, monkeypatch):
     win = window
     doc = open_small(win, small_mesh_path)
@@ -348,6 +355,7 @@ def test_label_table_edits_are_undoable(window, small_mesh_path, tmp_path, monke
     assert doc.table.get(1).name == "left parietal bone"
 
 
+@pytest.mark.slow
 def test_hide_and_lock_protect_labels(window, small_mesh_path):
     win = window
     doc = open_small(win, small_mesh_path)
@@ -382,6 +390,7 @@ def test_hide_and_lock_protect_labels(window, small_mesh_path):
     assert (win.viewport.colors_view("atlas")[doc.labels == lid, 3] == 128).all()
 
 
+@pytest.mark.slow
 def test_fill_eyedropper_rings_radius_and_crease_options(window, small_mesh_path):
     win = window
     doc = open_small(win, small_mesh_path)
@@ -415,6 +424,7 @@ def test_fill_eyedropper_rings_radius_and_crease_options(window, small_mesh_path
     assert win.tools.tool == "fill"
 
 
+@pytest.mark.slow
 def test_hover_status_bar_and_brush_ring(window, small_mesh_path, qtbot):
     win = window
     open_small(win, small_mesh_path)
@@ -427,6 +437,7 @@ def test_hover_status_bar_and_brush_ring(window, small_mesh_path, qtbot):
     assert "vertices" in win.counts_label.text()
 
 
+@pytest.mark.slow
 def test_layout_recent_files_and_reference_images_are_remembered(make_window, small_mesh_path, tmp_path):
     win = make_window()
     open_small(win, small_mesh_path)
@@ -460,6 +471,7 @@ def test_layout_recent_files_and_reference_images_are_remembered(make_window, sm
     assert win2.doc is not None and win2.doc.path == small_mesh_path
 
 
+@pytest.mark.slow
 def test_help_page_and_patient_in_its_own_frame(window, atlas_path):
     win = window
     assert win.open_file(atlas_path)
@@ -480,6 +492,7 @@ def test_help_page_and_patient_in_its_own_frame(window, atlas_path):
     win.help_dialog.close()
 
 
+@pytest.mark.slow
 def test_window_screenshot_shows_label_colours(window, small_mesh_path, tmp_path):
     win = window
     doc = open_small(win, small_mesh_path)
@@ -503,6 +516,7 @@ def test_window_screenshot_shows_label_colours(window, small_mesh_path, tmp_path
     assert np.allclose(corner, [41, 43, 51], atol=6)
 
 
+@pytest.mark.slow
 def test_cli_screenshot_subprocess(atlas_path, tmp_path):
     out = tmp_path / "cli.png"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -567,6 +581,7 @@ app.exec()
 """
 
 
+@pytest.mark.slow
 def test_recover_after_a_real_process_crash(make_window, small_mesh_path, tmp_path, dialogs):
     rec = tmp_path / "recovery"  # the make_window fixture uses this directory too
     labels_file = tmp_path / "labels_at_crash.npy"
@@ -614,6 +629,7 @@ def test_close_with_unsaved_changes_asks_first(window, small_mesh_path, monkeypa
     assert win.recovery.pending()  # autosaved before asking
 
 
+@pytest.mark.slow
 def test_label_panel_mirrors_the_document_both_ways(window, small_mesh_path):
     win = window
     doc = open_small(win, small_mesh_path)

@@ -77,6 +77,7 @@ def _assert_scan_in_segment(win, wf, qtbot, path) -> None:
     assert wf.stage_viewer.view.has("atlas")
 
 
+@pytest.mark.slow
 def test_start_panel_opens_a_ct_into_segment(app_window, qtbot, scans, monkeypatch):
     win, wf = app_window
     panel = win.start_panel
@@ -90,6 +91,7 @@ def test_start_panel_opens_a_ct_into_segment(app_window, qtbot, scans, monkeypat
     _assert_scan_in_segment(win, wf, qtbot, scans["nii"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("what", ["nii", "dicom"])
 def test_drop_a_scan_or_dicom_folder_on_the_start_panel(app_window, qtbot, scans, what):
     win, wf = app_window
@@ -127,6 +129,7 @@ def _cut_tabs(win) -> list[str]:
     return out
 
 
+@pytest.mark.slow
 def test_label_names_and_dock_tabs_are_not_cut(app_window, atlas_path):
     """At 1400x900 every label name fits its column (short names, full tooltip) and every dock
     tab shows its full title."""
@@ -159,6 +162,7 @@ def test_label_names_and_dock_tabs_are_not_cut(app_window, atlas_path):
         assert _cut_tabs(win) == [], name
 
 
+@pytest.mark.slow
 def test_run_figures_are_named_and_inliers_is_one_number(app_window, qtbot, case_files):
     from atlasseg.app.segment.figures import DEFINITIONS, run_figures
 
@@ -196,6 +200,7 @@ def test_run_figures_are_named_and_inliers_is_one_number(app_window, qtbot, case
     assert QtWidgets.QToolTip.isVisible() and "counterpart" in QtWidgets.QToolTip.text()
 
 
+@pytest.mark.slow
 def test_unreadable_file_refused_before_the_unsaved_question(
     app_window, small_mesh_path, tmp_path, monkeypatch, dialogs
 ):

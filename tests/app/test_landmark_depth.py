@@ -90,6 +90,7 @@ def drag(win, qtbot, start, end, steps=3):
     settle(qtbot)
 
 
+@pytest.mark.slow
 def test_a_grab_takes_only_a_visible_landmark_in_six_views(window, qtbot):
     from atlasseg.app.landmarks import GRAB_PX
 
@@ -141,6 +142,7 @@ def test_a_grab_takes_only_a_visible_landmark_in_six_views(window, qtbot):
     assert not doc.dirty
 
 
+@pytest.mark.slow
 def test_a_press_over_a_hidden_landmark_says_why(window, qtbot):
     win = window
     open_bundled(win)
@@ -156,6 +158,7 @@ def test_a_press_over_a_hidden_landmark_says_why(window, qtbot):
     assert "'lambda' is behind the surface" in win.statusBar().currentMessage()
 
 
+@pytest.mark.slow
 def test_toggle_and_clicks_that_place_nothing(window, qtbot, case_files):
     win = window
     open_bundled(win)

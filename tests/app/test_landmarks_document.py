@@ -83,6 +83,7 @@ def click(win, qtbot, xy):
     settle(qtbot)
 
 
+@pytest.mark.slow
 def test_each_landmark_edit_marks_unsaved_and_ctrl_q_asks(window, qtbot, atlas_copy, asked):
     win = window
     win.interactive = True
@@ -129,6 +130,7 @@ def test_each_landmark_edit_marks_unsaved_and_ctrl_q_asks(window, qtbot, atlas_c
     assert win.isVisible()
 
 
+@pytest.mark.slow
 def test_a_crash_keeps_the_landmark_edits(make_window, qtbot, atlas_copy, dialogs):
     win = make_window()
     doc = open_atlas(win, atlas_copy)

@@ -46,6 +46,7 @@ def click(win, qtbot, xy):
     settle(qtbot)
 
 
+@pytest.mark.slow
 def test_place_drag_undo_rename_delete_save_reopen(window, qtbot, atlas_copy):
     win = window
     doc = open_atlas(win, atlas_copy)
@@ -111,6 +112,7 @@ def test_place_drag_undo_rename_delete_save_reopen(window, qtbot, atlas_copy):
     assert panel.table.item(0, 0).text() == "nasion"
 
 
+@pytest.mark.slow
 def test_click_off_the_surface_places_nothing(window, qtbot, atlas_copy):
     win = window
     open_atlas(win, atlas_copy)
@@ -118,6 +120,7 @@ def test_click_off_the_surface_places_nothing(window, qtbot, atlas_copy):
     assert len(win.landmarks.atlas) == 0
 
 
+@pytest.mark.slow
 def test_bundled_atlas_landmarks_are_shown(window):
     from atlasseg.core.bundled import default_atlas
     from atlasseg.core.io.markups import landmark_sidecar, read_landmarks

@@ -23,6 +23,7 @@ def seg(make_window):
     win.close()
 
 
+@pytest.mark.slow
 def test_several_atlases_reach_fusion(seg, qtbot, case_files, tmp_path, monkeypatch):
     import atlasseg.core.runs.fusion as fusion
     from atlasseg.core.io import read_mesh, write_mesh

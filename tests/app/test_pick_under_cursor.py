@@ -165,6 +165,7 @@ def check_every_tool(win, qtbot, key: str, seed: int) -> dict:
     return report
 
 
+@pytest.mark.slow
 def test_atlas_every_tool_acts_under_the_cursor(window, qtbot, default_atlas_path):
     open_at_default_size(window, default_atlas_path)
     check_every_tool(window, qtbot, "atlas", seed=1)

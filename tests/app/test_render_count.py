@@ -53,6 +53,7 @@ def _spots(win, count: int, seed: int) -> list[QtCore.QPointF]:
     return [QtCore.QPointF(*xy) for xy in screen_xy(win, "atlas", doc.points[verts])]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("slow", [False, True])
 def test_flood_click_renders_once(editor, qtbot, monkeypatch, slow):
     """Also when frames are slow: the press shows the proxy, the click renders the full mesh once."""
@@ -86,6 +87,7 @@ def test_flood_click_renders_once(editor, qtbot, monkeypatch, slow):
     assert counter.take() <= 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("slow", [False, True])
 def test_brush_dab_and_stroke_end_render_once(editor, qtbot, monkeypatch, slow):
     """Each dab renders once; the stroke's end renders once when the stroke drew the proxy
@@ -121,6 +123,7 @@ def test_brush_dab_and_stroke_end_render_once(editor, qtbot, monkeypatch, slow):
     assert len(doc.history) >= 2 and doc.history.undo_name.startswith("Brush")
 
 
+@pytest.mark.slow
 def test_level_of_detail_follows_frame_time(editor, qtbot, monkeypatch):
     """A fast frame: the full mesh is drawn while the camera moves; a slow one: the proxy."""
     import atlasseg.app.viewport as viewport

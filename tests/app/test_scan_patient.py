@@ -58,6 +58,7 @@ def seg(make_window):
     win.close()
 
 
+@pytest.mark.slow
 def test_open_scan_segment_and_export_labelmap(seg, qtbot, scan_files, tmp_path, dialogs):
     from atlasseg.core.volumes.reading import read_labelmap, read_volume
 

@@ -272,6 +272,7 @@ def test_overall_progress_is_monotonic():
 
 
 # ----------------------------------------------------------------------------- the command line
+@pytest.mark.slow
 def test_cli_run_stage_screenshot(qtbot, tmp_path):
     """``atlasseg-gui --atlas A --patient P --run --stage labels --screenshot out.png``."""
     from atlasseg.app.__main__ import STARTUP_HOOKS, main

@@ -120,6 +120,7 @@ def test_bundled_run_matches_cli(seg, qtbot, tmp_path):
     np.testing.assert_array_equal(cli.labels, doc.labels)
 
 
+@pytest.mark.slow
 def test_small_run_views_and_stages(done, qtbot):
     """Every stage view renders with the label colours; the info shows the ICP/TPS figures."""
     _win, wf = done
@@ -168,6 +169,7 @@ def test_small_run_views_and_stages(done, qtbot):
     assert cos > 0.999  # the patient camera followed
 
 
+@pytest.mark.slow
 def test_review_modes_focus_and_truth(done, qtbot, case_files):
     _win, wf = done
     ctl, sv, rp = wf.controller, wf.stage_viewer, wf.review_panel
@@ -217,6 +219,7 @@ def test_review_modes_focus_and_truth(done, qtbot, case_files):
     assert {r.id for r in rp.rows if r.dice is not None} >= {int(i) for i in np.unique(truth.labels) if i}
 
 
+@pytest.mark.slow
 def test_correct_and_undo(done, qtbot, case_files):
     """The editor's tools paint the result; undo restores it; the views follow."""
     from atlasseg.app.viewport import Pick
@@ -261,6 +264,7 @@ def test_correct_and_undo(done, qtbot, case_files):
     assert np.all(doc.labels[changed] == other)
 
 
+@pytest.mark.slow
 def test_export_and_read_back(done, tmp_path):
     _win, wf = done
     ctl = wf.controller
@@ -304,6 +308,7 @@ def test_export_and_read_back(done, tmp_path):
     assert not list(tmp_path.glob(".*tmp*"))
 
 
+@pytest.mark.slow
 def test_use_as_atlas(done):
     win, wf = done
     doc = wf.controller.document
@@ -316,6 +321,7 @@ def test_use_as_atlas(done):
     assert wf.controller.atlas_source()[1] == "editor atlas"
 
 
+@pytest.mark.slow
 def test_cancel_keeps_previous_state(done, qtbot, monkeypatch):
     """Cancel mid-run (between the rigid and the elastic stage): nothing changes."""
     import atlasseg.app.segment.controller as controller_mod
@@ -355,6 +361,7 @@ def test_cancel_keeps_previous_state(done, qtbot, monkeypatch):
     assert "cancelled" in wf.run_panel.progress.format()
 
 
+@pytest.mark.slow
 def test_failed_run_shows_reason_keeps_result(done, qtbot, tmp_path):
     """A patient that is not a surface: the reason is shown, the previous result is kept."""
     win, wf = done
@@ -384,6 +391,7 @@ def test_failed_run_shows_reason_keeps_result(done, qtbot, tmp_path):
     assert not ctl.start() and "no such" in win.errors[-1]
 
 
+@pytest.mark.slow
 def test_editor_files_become_the_inputs(seg, case_files, qtbot):
     """File ▸ Open in the editor picks the segmentation inputs; Stage ▸ Input previews them."""
     win, wf = seg
@@ -424,6 +432,7 @@ def test_closing_the_window_mid_run_stops_the_worker(seg, qtbot, case_files, mon
     assert wf._closed and all(t.isFinished() for t in threads)
 
 
+@pytest.mark.slow
 def test_rerun_asks_before_dropping_corrections(done, dialogs, qtbot):
     win, wf = done
     ctl = wf.controller

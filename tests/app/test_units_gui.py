@@ -9,6 +9,7 @@ import pytest
 pytestmark = pytest.mark.gui
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("suffix", [".vtp", ".vtk", ".ply"])
 def test_brush_reads_mm_after_save_and_reopen(window, tmp_path, suffix):
     from atlasseg.core.bundled import default_atlas
@@ -24,6 +25,7 @@ def test_brush_reads_mm_after_save_and_reopen(window, tmp_path, suffix):
     assert win.counts_label.text().endswith("· mm")
 
 
+@pytest.mark.slow
 def test_recovery_keeps_the_unit(make_window, tmp_path):
     from atlasseg.core.bundled import default_atlas
 

@@ -59,6 +59,7 @@ def visible_docks(win) -> set[str]:
 
 
 # ----------------------------------------------------------------------------- workspaces
+@pytest.mark.slow
 @needs_bundled
 def test_start_panel_then_each_workspace_gives_the_view_60_percent(gui, qtbot, tmp_path):
     win, wf = gui()
@@ -102,6 +103,7 @@ def test_start_panel_then_each_workspace_gives_the_view_60_percent(gui, qtbot, t
     assert shares["edit"] >= 0.60 and shares["segment"] >= 0.60, shares  # (Review: next test)
 
 
+@pytest.mark.slow
 def test_review_workspace_result_fills_its_view_and_takes_paint(gui, qtbot, case_files):
     """After a run the result is alone and framed in the 3-D view of Review; a brush stroke
     (real mouse events) corrects it there, in its own units, and undo takes it back."""
@@ -151,6 +153,7 @@ def test_review_workspace_result_fills_its_view_and_takes_paint(gui, qtbot, case
     np.testing.assert_array_equal(doc.labels, before)
 
 
+@pytest.mark.slow
 def test_progressive_stage_views(gui, qtbot, case_files):
     """Each stage is drawn in the stage viewer as soon as it finishes, before the run ends."""
     _win, wf = gui()
@@ -180,6 +183,7 @@ def test_progressive_stage_views(gui, qtbot, case_files):
     assert not sv.partial  # the finished run replaced the partial views
 
 
+@pytest.mark.slow
 def test_layouts_remembered_per_workspace(gui, qtbot, small_mesh_path):
     win, _wf = gui()
     assert win.open_file(small_mesh_path)
@@ -288,6 +292,7 @@ def test_tooltips_on_every_tool_and_field(gui, small_mesh_path):
     assert "Shift+F5" in wf.run_panel.cancel_button.toolTip()
 
 
+@pytest.mark.slow
 @needs_bundled
 def test_units_help_and_reference_atlas(window, qtbot):
     win = window
@@ -342,6 +347,7 @@ def test_units_help_and_reference_atlas(window, qtbot):
 
 
 # ----------------------------------------------------------------------------- merge groups
+@pytest.mark.slow
 @needs_bundled
 def test_paper_groups_survive_save_and_reopen(make_window, tmp_path):
     win = make_window()
@@ -369,6 +375,7 @@ def test_paper_groups_survive_save_and_reopen(make_window, tmp_path):
 
 
 # ----------------------------------------------------------------------------- level of detail
+@pytest.mark.slow
 def test_proxy_while_interacting_picks_stay_exact(window, qtbot, small_mesh_path, monkeypatch):
     """While the camera moves or a stroke runs, a decimated proxy is drawn; picks still hit the
     full mesh exactly, and the full mesh is back when the interaction ends."""

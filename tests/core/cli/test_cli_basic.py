@@ -123,6 +123,7 @@ def test_atlas_from_parts_concat(bones_dir, tmp_path):
         start = stop
 
 
+@pytest.mark.slow
 def test_atlas_from_parts_union_with_glob_and_headerless_csv(bones_dir, tmp_path):
     names = tmp_path / "names.csv"
     names.write_text("FMA53647.stl,nasal bones,#ff0000\nFMA53648.stl,nasal bones,#00ff00\n")

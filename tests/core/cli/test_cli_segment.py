@@ -93,6 +93,7 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+@pytest.mark.slow
 def test_segment_per_label_stl_and_save_config(small_case, tmp_path, capsys):
     out, parts, cfg, rep = (
         tmp_path / "out.vtp",

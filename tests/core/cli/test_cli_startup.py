@@ -61,6 +61,7 @@ def test_the_check_can_fail():
     assert proc.stdout.split()[2:] == ["numpy", "scipy"]  # scipy brings numpy
 
 
+@pytest.mark.slow
 def test_segment_runs_without_pyvista(tmp_path):
     """A whole headless ``segment`` (mesh in, labelled VTP + landmarks out) reads, writes
     and locates through VTK's own modules: pyvista (about 0.1 s of start-up) is never

@@ -337,6 +337,7 @@ def test_read_obj_keeps_vertex_order_with_normals_and_negative_indices(tmp_path)
     np.testing.assert_array_equal(back.faces, [[0, 1, 2], [0, 2, 3], [0, 1, 4], [1, 2, 4]])
 
 
+@pytest.mark.slow
 def test_obj_with_normal_and_texture_indices_keeps_shared_vertices(sample_patient_path, tmp_path):
     """The sample patient written as OBJ with ``f v/t/n`` records reads back as one surface
     with the file's vertices (VTK's OBJ reader would split them into a triangle soup)."""

@@ -30,6 +30,7 @@ def test_the_bundled_atlas_keeps_mm_through_each_format(atlas_mm, tmp_path, suff
     assert again.units == "mm"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("suffix", [".stl", ".off"])
 def test_geometry_only_formats_have_no_unit(atlas_mm, tmp_path, suffix):
     assert read_mesh(write_mesh(atlas_mm, tmp_path / f"g{suffix}")).units == ""

@@ -184,6 +184,7 @@ def mandible_case():
     return atlas, make_case(atlas, spec), atlas_groups(atlas, default_atlas())
 
 
+@pytest.mark.slow
 def test_no_lower_teeth_on_validates_missing_mandible_case(mandible_case):
     atlas, case, groups = mandible_case
     lower = next(lab.id for lab in atlas.table if lab.name == "lower teeth")
@@ -192,6 +193,7 @@ def test_no_lower_teeth_on_validates_missing_mandible_case(mandible_case):
     assert lower in result.absent_labels
 
 
+@pytest.mark.slow
 def test_groups_remove_lower_teeth_the_coverage_keeps(mandible_case):
     """With a coverage threshold low enough that the upper teeth's claims keep the lower
     teeth, only the group takes them away."""
@@ -206,6 +208,7 @@ def test_groups_remove_lower_teeth_the_coverage_keeps(mandible_case):
     assert np.mean(with_groups.mesh.labels == case.truth) > np.mean(without.mesh.labels == case.truth)
 
 
+@pytest.mark.slow
 def test_fused_atlases_use_each_atlas_groups(mandible_case):
     from atlasseg.core.runs.fusion import FusionParams, segment_multi
     from atlasseg.core.runs.validate import perturbed_atlases

@@ -215,6 +215,7 @@ def test_transfer_options_keep_their_import_path_and_one_home():
     assert TransferParams(max_distance=None).max_distance is None
 
 
+@pytest.mark.slow
 def test_one_shared_donor_search_gives_the_same_transfer_and_coverage():
     from atlasseg.core.bundled import default_atlas
     from atlasseg.core.geometry import vertex_normals

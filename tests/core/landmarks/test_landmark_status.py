@@ -75,6 +75,7 @@ def no_jaws_run():
     return atlas, anchors, patient, result, gone
 
 
+@pytest.mark.slow
 def test_landmarks_on_absent_bones_are_missing(no_jaws_run):
     _atlas, anchors, _patient, result, gone = no_jaws_run
     assert set(gone) <= set(result.absent_labels)
@@ -230,6 +231,7 @@ def test_evaluation_skips_missing_landmarks_and_counts_them():
         evaluate_landmarks(pred.with_status(("missing",) * 5), truth)
 
 
+@pytest.mark.slow
 def test_fused_landmarks_on_absent_bones_are_missing(no_jaws_run):
     from atlasseg.core.runs.fusion import FusionParams, segment_multi
     from atlasseg.core.runs.validate import perturbed_atlases

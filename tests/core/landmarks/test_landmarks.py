@@ -80,6 +80,7 @@ def test_known_warp_moves_each_landmark_where_expected(small_atlas, kind):
     assert out.landmarks.labels == lms.labels
 
 
+@pytest.mark.slow
 def test_transfer_through_the_pipeline(small_atlas, atlas_landmarks):
     """Synthetic patient with landmark truth through the true deformation."""
     from atlasseg.core.runs.pipeline import segment
@@ -171,6 +172,7 @@ def cli_case(tmp_path_factory, small_atlas, atlas_landmarks):
     return d, atlas, case, anchors
 
 
+@pytest.mark.slow
 def test_segment_writes_landmarks_beside_out(cli_case, capsys):
     import json
 
@@ -220,6 +222,7 @@ def test_segment_writes_landmarks_beside_out(cli_case, capsys):
     assert ev.mean < 0.5 * anchors.spacing * case.scale
 
 
+@pytest.mark.slow
 def test_segment_config_switches_the_refinement(cli_case):
     # the config's `landmarks` section reaches the CLI's transfer: off, the report says so
     # and the landmarks are the plain warped-atlas ones on the surface
@@ -300,6 +303,7 @@ def test_landmark_cli_errors_are_one_line(cli_case, capsys, tmp_path):
     assert "unknown schema" in err and err.count("\n") == 0
 
 
+@pytest.mark.slow
 def test_batch_writes_landmarks_per_case(cli_case, tmp_path, capsys):
     import json
 

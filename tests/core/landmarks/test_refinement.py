@@ -178,6 +178,7 @@ def test_every_numeric_parameter_has_a_finite_range_in_its_metadata():
         LandmarkRefineParams(enabled=1)
 
 
+@pytest.mark.slow
 def test_each_atlas_of_a_fusion_is_refined_before_fusing(small_atlas):
     """iter_run_atlas refines its landmarks on the patient (the fusion's input); on a synthetic
     patient with truth through the true deformation the refinement does not lose accuracy."""

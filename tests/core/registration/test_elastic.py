@@ -269,6 +269,7 @@ def skull_warp(points: np.ndarray, ref: np.ndarray, amp: float = 0.04) -> np.nda
     return c + s * (y @ np.diag([1.03, 0.98, 1.02]) + amp * d)
 
 
+@pytest.mark.slow
 def test_register_skull_recovers_known_warp(yahoo_pair):
     low, high = yahoo_pair  # two different meshings of the same skull
     target = skull_warp(high.points, high.points)

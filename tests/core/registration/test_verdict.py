@@ -23,6 +23,7 @@ def _errors(cases):
     ]
 
 
+@pytest.mark.slow
 def test_fixed_poses_are_judged_right(atlas):
     """Whole, cranium only with a holder's bars, top cropped: the true pose passes; reversed,
     upside down, turned 90 deg and the mirrored atlas laid over the true place fail."""

@@ -116,6 +116,7 @@ def test_parallel_identical_to_serial(cohort, serial_run, tmp_path):
     assert_valid_outputs(tmp_path, [o.name for o in res2.outcomes], len(read_mesh(cohort["atlas"]).table))
 
 
+@pytest.mark.slow
 def test_same_contract_as_segment(cohort, serial_run, tmp_path):
     out, _ = serial_run
     patient = cohort["patients"][0]
@@ -306,10 +307,22 @@ def test_resume_after_sigkill(cohort, tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.communicate()
     assert proc.returncode == -signal.SIGKILL
-    time.sleep(1.0)  # the workers die with their parent: nothing more gets written
-    finished = {p.name: p.stat().st_mtime_ns for p in out.glob("*.report.json")}
+
+    # the workers die with their parent: once they are gone nothing more gets written (a loaded
+    # machine may take a while to reap them, so wait until the folder stops changing)
+    def reports():
+        return {p.name: p.stat().st_mtime_ns for p in out.glob("*.report.json")}
+
+    finished = reports()
+    for _ in range(30):
+        time.sleep(1.0)
+        now = reports()
+        if now == finished:
+            break
+        finished = now
     assert finished and len(finished) < N_CASES
-    assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.report.json")} == finished
+    time.sleep(1.0)
+    assert reports() == finished
     assert not (out / "summary.csv").exists()
 
     env = dict(os.environ, PYVISTA_OFF_SCREEN="true")

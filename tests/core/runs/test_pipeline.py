@@ -23,6 +23,7 @@ def case(small_atlas):
     return make_case(small_atlas, CaseSpec(seed=3, deform=0.08, patient_points=8000))
 
 
+@pytest.mark.slow
 def test_stages_in_order_and_labels_everywhere(small_atlas, case):
     events = list(iter_segment(small_atlas, case.patient, SegmentParams()))
     stages = [e.stage for e in events if isinstance(e, StageResult)]
@@ -41,6 +42,7 @@ def test_stages_in_order_and_labels_everywhere(small_atlas, case):
     assert conf.dtype == np.float32 and 0 <= conf.min() and conf.max() <= 1
 
 
+@pytest.mark.slow
 def test_deterministic(small_atlas, case):
     a = segment(small_atlas, case.patient, SegmentParams(seed=5))
     b = segment(small_atlas, case.patient, SegmentParams(seed=5))
@@ -48,6 +50,7 @@ def test_deterministic(small_atlas, case):
     np.testing.assert_allclose(a.rigid.matrix, b.rigid.matrix)
 
 
+@pytest.mark.slow
 def test_given_patient_geometry_gives_the_same_result(small_atlas, case):
     """The CLI computes the patient's geometry while it imports; passing it is the same as
     the pipeline computing it, and one of another mesh is refused."""
@@ -100,6 +103,7 @@ def _cli(*args, check=True):
     return out
 
 
+@pytest.mark.slow
 def test_segment_cli_contract(tmp_path, small_atlas, case):
     atlas_path = tmp_path / "atlas.vtp"
     patient_path = tmp_path / "patient.ply"
@@ -149,6 +153,7 @@ def test_segment_cli_contract(tmp_path, small_atlas, case):
     assert aligned.n_points == small_atlas.n_points
 
 
+@pytest.mark.slow
 def test_segment_cli_bad_inputs(tmp_path, small_atlas, case):
     atlas_path = tmp_path / "atlas.vtp"
     write_mesh(small_atlas, atlas_path)
@@ -170,6 +175,7 @@ def test_segment_cli_bad_inputs(tmp_path, small_atlas, case):
     assert not (tmp_path / "o.vtp").exists()
 
 
+@pytest.mark.slow
 def test_evaluate_and_render_cli(tmp_path, small_atlas, case):
     truth = tmp_path / "truth.vtp"
     write_mesh(case.patient.with_labels(case.truth, small_atlas.table), truth)
@@ -311,6 +317,7 @@ def test_patient_geometry_equals_the_separate_computations(small_atlas):
     assert g.volume > 0
 
 
+@pytest.mark.slow
 def test_pose_free_work_on_a_thread_gives_the_same_result(small_atlas, case):
     """With two threads the control points, the patient's elastic side and its graph are
     made on a thread while the rigid stage runs; with one, in line. Same segmentation."""

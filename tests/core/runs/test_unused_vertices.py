@@ -22,6 +22,7 @@ def runs(small_atlas):
     return patient, clean, doubled, segment(small_atlas, doubled)
 
 
+@pytest.mark.slow
 def test_every_vertex_with_an_unused_duplicate_agrees_with_the_clean_mesh(runs):
     patient, clean, doubled, dup = runs
     assert dup.mesh.n_points == doubled.n_points

@@ -130,6 +130,7 @@ def test_atlas_from_labelmap_cli(ct_files, tmp_path):
     assert {lab.name for lab in mesh.table} <= {lab.name for lab in ct.table}
 
 
+@pytest.mark.slow
 def test_scan_bad_input_one_line_and_nothing_written(ct_files, tmp_path):
     _, path = ct_files
     out, lm = tmp_path / "o.vtp", tmp_path / "o.seg.nrrd"

@@ -159,6 +159,7 @@ def test_downsample_averages_blocks_and_keeps_the_frame(small_volume, tmp_path):
 # ---------------------------------------------------------------------------------------
 # bad input: one line, exit 2, nothing written
 # ---------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_folder_without_dicom(tmp_path):
     folder = tmp_path / "notdicom"
     folder.mkdir()
