@@ -20,7 +20,7 @@ the controller's run and document and the review state it is given.
 
 **Progressive:** while a run is going, each stage is drawn as soon as it finishes
 (:meth:`StageViewer.on_frames`, fed by ``SegmentController.stage_frames``) from the meshes,
-colours and normals the worker prepared (:mod:`app.segment.frames`): the GUI thread only hands
+colours and normals the worker prepared (:mod:`app.model.frames`): the GUI thread only hands
 them to VTK. Each update renders each view on screen once; views not on screen render when
 shown (:class:`app.segment.views.SegmentViewport`), and the compare view renders on the next
 turn of the event loop, so the window never waits for two renders in a row.
@@ -32,8 +32,8 @@ import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from atlasseg.app.model import review
+from atlasseg.app.model.frames import PATIENT_GREY, MeshFrame, grey, mesh_frame
 from atlasseg.app.segment.figures import DEFINITIONS, format_info
-from atlasseg.app.segment.frames import PATIENT_GREY, MeshFrame, grey, mesh_frame
 from atlasseg.app.segment.views import CameraLink, SegmentViewport
 from atlasseg.core.runs.pipeline import STAGES
 
@@ -152,7 +152,7 @@ class StageViewer(QtWidgets.QWidget):
         lay.addWidget(self.pages)
         self._inputs = None  # (atlas, patient) shown before any run
         self.partial: dict = {}  # stage -> StageResult of the run in progress
-        #: name -> MeshFrame (app.segment.frames) of the meshes drawn, prepared on the worker
+        #: name -> MeshFrame (app.model.frames) of the meshes drawn, prepared on the worker
         #: during a run or here the first time they are drawn; for ``_frames_of``
         self._frames: dict[str, MeshFrame] = {}
         self._frames_of = None  # the (atlas, patient) the frames were made for
@@ -204,7 +204,7 @@ class StageViewer(QtWidgets.QWidget):
         self.partial = {}
 
     def on_frames(self, frames) -> None:
-        """The worker's prepared meshes (``app.segment.frames.StageFrames``): the inputs'
+        """The worker's prepared meshes (``app.model.frames.StageFrames``): the inputs'
         (kept for the stages to come) or a finished stage's (drawn now)."""
         if frames.result is None:
             self._inputs = (frames.atlas, frames.patient)
