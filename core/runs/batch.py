@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from atlasseg.core.errors import AtlassegError
+from atlasseg.core.fields import check_number
 from atlasseg.core.runs.batch_cases import (  # noqa: F401  (Case, largest_first: re-exported)
     MONTAGE_NAME,
     SUMMARY_NAME,
@@ -68,7 +69,12 @@ from atlasseg.core.runs.batch_pool import (
     default_workers,
 )
 from atlasseg.core.runs.batch_worker import _now, _one_line, load_atlas_cached
-from atlasseg.core.threads import THREAD_ENV, limited_thread_env  # noqa: F401  (their old home)
+from atlasseg.core.threads import (  # noqa: F401  (THREAD_ENV, limited_thread_env: their old home)
+    MAX_THREADS_PER_CORE,
+    THREAD_ENV,
+    available_cores,
+    limited_thread_env,
+)
 
 
 def run_batch(
@@ -119,6 +125,8 @@ def run_batch(
     started = _now()
     if scheduler is not None:
         check_scheduler(scheduler)  # before any work: Dask itself waits past its timeout
+    if workers is not None:  # processes, each with its own copy of the atlas: bounded like threads
+        check_number(workers, "--workers", 1, MAX_THREADS_PER_CORE * available_cores(), integer=True)
     lanes = workers or default_workers()
     early = None
     if scheduler is None and lanes > 1 and len(patients) > 1:

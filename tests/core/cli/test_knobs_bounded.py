@@ -196,3 +196,30 @@ def test_a_constant_volume_is_not_told_the_threshold_that_failed(files):
             bone_mask(vol, threshold)
         assert "try --threshold" not in str(info.value)
         assert "no surface at any threshold: every voxel is 0" in str(info.value)
+
+
+def test_batch_workers_are_bounded(tmp_path, capsys):
+    from atlasseg.core.cli.main import main
+    from atlasseg.core.threads import MAX_THREADS_PER_CORE, available_cores
+    from tests.helpers import RESOURCES
+
+    too_many = MAX_THREADS_PER_CORE * available_cores() + 1
+    out = tmp_path / "out"
+    assert (
+        main(
+            [
+                "batch",
+                "default",
+                str(RESOURCES / "sample_patient.vtp"),
+                "-o",
+                str(out),
+                "--workers",
+                str(too_many),
+                "-q",
+            ]
+        )
+        == 2
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--workers must be a whole number" in err[0], err
+    assert not out.exists()
