@@ -193,6 +193,7 @@ def cmd_batch(args) -> int:
             on_outcome=on_outcome,
             on_start=on_start,
             labelmap_ext=args.labelmap_format,
+            read_too=[args.config] if args.config else [],
             scan_options=scan_options_from_args(args),
             label_parts=args.per_label_stl,
         )

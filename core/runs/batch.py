@@ -93,6 +93,7 @@ def run_batch(
     labelmap_ext: str | None = None,
     label_parts: bool = False,
     scan_options: dict | None = None,
+    read_too: Sequence[str | os.PathLike] = (),
 ) -> BatchResult:
     """Segment every patient with the atlas; write per-case outputs, summary and montage.
 
@@ -105,6 +106,7 @@ def run_batch(
     workers : cases run at once (default: cores): one in this process, the others in
         ``workers - 1`` spawned worker processes (started before the inputs are checked)
     scheduler : Dask scheduler address; overrides ``workers``
+    read_too : other files the run reads (the ``--config``): no case output may land on them
     resume : skip cases already finished with the same configuration and inputs
     fail_fast : stop at the first failed case (the cases not run are "skipped")
     montage : write ``montage.png``
@@ -139,6 +141,7 @@ def run_batch(
             params,
             workers,
             dict(labelmap_ext=labelmap_ext, scan_options=scan_options, label_parts=label_parts),
+            read_too,
         )
     except BaseException:
         if early is not None:
@@ -187,7 +190,7 @@ class _Run:
     config_hash: str
 
 
-def _prepare(atlas_path, patients, outdir, params, workers, plan: dict | None = None) -> _Run:
+def _prepare(atlas_path, patients, outdir, params, workers, plan: dict | None = None, read_too=()) -> _Run:
     """Check everything that can fail before a case runs: atlas, OUTDIR, the summary path."""
     from atlasseg.core.io import check_writable
     from atlasseg.core.runs.params import SegmentParams
@@ -205,7 +208,7 @@ def _prepare(atlas_path, patients, outdir, params, workers, plan: dict | None = 
     cases = plan_cases(patients, outdir, **(plan or {}))
     from atlasseg.core.runs.outputs import part_file_names
 
-    check_case_paths(atlas_path, cases, outdir, part_file_names([atlas]))  # inputs are sacred
+    check_case_paths(atlas_path, cases, outdir, part_file_names([atlas]), read_too)  # inputs are sacred
     try:
         outdir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -181,13 +181,16 @@ def case_outputs(case: Case, part_names: Sequence[str] = ()) -> list[tuple[str, 
     return out
 
 
-def check_case_paths(atlas_path, cases: Sequence[Case], outdir: Path, part_names: Sequence[str] = ()) -> None:
+def check_case_paths(
+    atlas_path, cases: Sequence[Case], outdir: Path, part_names: Sequence[str] = (), read_too: Sequence = ()
+) -> None:
     """Refuse, before any case runs, an output of any case (or the summary, the montage)
     that lands on the atlas, on any case's input (with the files read beside them) or on
-    another output (:func:`atlasseg.core.runs.output_guard.check_outputs`)."""
+    another output (:func:`atlasseg.core.runs.output_guard.check_outputs`); ``read_too``: other
+    files the run reads (the ``--config``)."""
     from atlasseg.core.runs.output_guard import check_outputs, inputs_of
 
-    inputs = inputs_of(atlas_path, *(c.patient for c in cases))
+    inputs = inputs_of(atlas_path, *(c.patient for c in cases), *read_too)
     outputs = [item for c in cases for item in case_outputs(c, part_names)]
     outputs += [("summary", outdir / SUMMARY_NAME), ("montage", outdir / MONTAGE_NAME)]
     check_outputs(inputs, outputs)

@@ -108,6 +108,21 @@ def test_batch_checks_every_case_output_against_every_input(data, capsys):
     assert _digest(data) == before
 
 
+def test_batch_refuses_a_case_output_on_its_config(data, tmp_path, capsys):
+    """--config named like a case's report: the report would replace the config."""
+    out = tmp_path / "out"
+    out.mkdir()
+    cfg = out / "patient.report.json"
+    cfg.write_text('{"seed": 1}')
+    _refused(
+        capsys,
+        ["batch", data / "atlas.vtp", data / "patient.vtp", "-o", out, "--config", cfg, "--workers", "1", "-q"],
+        "would overwrite the input",
+        "patient.report.json",
+    )
+    assert cfg.read_text() == '{"seed": 1}'
+
+
 @pytest.mark.parametrize("case", ["o_atlas", "o_patient", "report_patient", "report_output", "o_atlas_alias"])
 def test_segment_refuses_an_output_on_an_input_or_on_another_output(data, tmp_path, capsys, case):
     before = _digest(data)
