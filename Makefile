@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= demo-out
 
-.PHONY: run test test-model test-fast lint mypy install pyc demo bench resources clean
+.PHONY: run test test-full test-model test-fast lint mypy install pyc demo bench resources clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -50,6 +50,11 @@ test: pyc
 # blocked by tests/app_model/conftest.py (an error if Qt got loaded first).
 test-model: pyc
 	PYTHONUTF8=1 ATLASSEG_REQUIRE_NO_QT=1 $(BIN)/python -m pytest -q tests/app_model -p no:pytest-qt
+
+# Everything, the minutes-long case sets marked full included (the verdict's 98 fits).
+test-full: pyc
+	$(XVFB) $(BIN)/python -m pytest -q -m ""
+	$(MAKE) --no-print-directory test-model
 
 # The same without the tests marked slow.
 test-fast: pyc

@@ -38,7 +38,8 @@ def test_fixed_poses_are_judged_right(atlas):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(3600)  # about 16 min on 2 cores: 98 fits, 60 of them registered
+@pytest.mark.full
+@pytest.mark.timeout(3600)  # 5 min on a quiet 2-core host, 16 under load: 98 fits, 60 registered
 def test_whole_case_set_has_no_false_alarm_and_no_miss(atlas):
     cases = list(iter_cases(atlas))
     counts = confusion(cases)
