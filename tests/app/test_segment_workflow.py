@@ -324,13 +324,13 @@ def test_use_as_atlas(done):
 @pytest.mark.slow
 def test_cancel_keeps_previous_state(done, qtbot, monkeypatch):
     """Cancel mid-run (between the rigid and the elastic stage): nothing changes."""
-    import atlasseg.app.segment.controller as controller_mod
+    import atlasseg.app.model.run_state as run_state_mod  # the worker's generators live there
 
     win, wf = done
     ctl = wf.controller
     run0, doc0, labels0 = ctl.run, ctl.document, ctl.document.labels.copy()
     closed = []
-    real = controller_mod.iter_segment
+    real = run_state_mod.iter_segment
 
     def slow(atlas, patient, params, **kwargs):
         gen = real(atlas, patient, params, **kwargs)
@@ -348,7 +348,7 @@ def test_cancel_keeps_previous_state(done, qtbot, monkeypatch):
             raise
         raise AssertionError("not cancelled")
 
-    monkeypatch.setattr(controller_mod, "iter_segment", slow)
+    monkeypatch.setattr(run_state_mod, "iter_segment", slow)
     ctl.stage_reached.connect(lambda s: ctl.cancel() if s == "rigid" else None)
     with qtbot.waitSignals([ctl.running_changed, ctl.run_cancelled], order="strict", timeout=RUN_TIMEOUT):
         assert ctl.start()
@@ -410,7 +410,7 @@ def test_editor_files_become_the_inputs(seg, case_files, qtbot):
 
 
 def test_closing_the_window_mid_run_stops_the_worker(seg, qtbot, case_files, monkeypatch):
-    import atlasseg.app.segment.controller as controller_mod
+    import atlasseg.app.model.run_state as run_state_mod  # the worker's generators live there
 
     win, wf = seg
     ctl = wf.controller
@@ -423,7 +423,7 @@ def test_closing_the_window_mid_run_stops_the_worker(seg, qtbot, case_files, mon
             yield Progress("rigid", 0.1, "busy")
             time.sleep(0.005)
 
-    monkeypatch.setattr(controller_mod, "iter_segment", endless)
+    monkeypatch.setattr(run_state_mod, "iter_segment", endless)
     with qtbot.waitSignal(ctl.progress, timeout=10_000):
         assert ctl.start()
     threads = list(ctl.runner._alive)
