@@ -11,7 +11,7 @@ from tests.helpers import RESOURCES, two_bone_atlas
 pytest.importorskip("PySide6")
 pytest.importorskip("pyvistaqt")
 
-from tests.app.gui_helpers import case_files  # noqa: F401 - a fixture for every GUI test
+from tests.app.gui_helpers import atlas_copy, case_files  # noqa: F401 - fixtures for every GUI test
 
 
 @pytest.fixture(scope="session")

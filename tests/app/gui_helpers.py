@@ -132,3 +132,26 @@ def run_and_wait(qtbot, wf, params=None):
     qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)
     assert ctl.last_error is None
     return ctl.run
+
+
+@pytest.fixture
+def atlas_copy(case_files, tmp_path):
+    """The small test atlas in a folder of its own (its landmarks get saved beside it)."""
+    import shutil
+
+    p = tmp_path / "small_atlas.vtp"
+    shutil.copy(case_files["atlas"], p)
+    return p
+
+
+def open_atlas(win, path):
+    """Open ``path`` as the atlas at 1400x900, seen from the left, with the Landmark tool on;
+    returns the atlas workspace."""
+    win.resize(1400, 900)
+    QtWidgets.QApplication.processEvents()
+    assert win.open_file(path, "atlas")
+    win.viewport.view_preset("left")
+    win.viewport.reset_camera()
+    win.tools.invalidate()
+    win.tools.set_tool("landmark")
+    return win.workspace.get("atlas")

@@ -5,8 +5,6 @@ a crash (autosave written, the window gone without saving) the recovery file bri
 
 from __future__ import annotations
 
-import shutil
-
 import numpy as np
 import pytest
 
@@ -14,14 +12,7 @@ pytestmark = pytest.mark.gui
 
 from PySide6 import QtCore, QtWidgets
 
-from tests.app.gui_helpers import screen_xy, send, settle, visible_vertices
-
-
-@pytest.fixture
-def atlas_copy(case_files, tmp_path):
-    p = tmp_path / "small_atlas.vtp"
-    shutil.copy(case_files["atlas"], p)
-    return p
+from tests.app.gui_helpers import open_atlas, screen_xy, send, settle, visible_vertices
 
 
 @pytest.fixture
@@ -35,17 +26,6 @@ def asked(monkeypatch):
 
     monkeypatch.setattr(QtWidgets.QMessageBox, "exec", ask)
     return texts
-
-
-def open_atlas(win, path):
-    win.resize(1400, 900)
-    QtWidgets.QApplication.processEvents()
-    assert win.open_file(path, "atlas")
-    win.viewport.view_preset("left")
-    win.viewport.reset_camera()
-    win.tools.invalidate()
-    win.tools.set_tool("landmark")
-    return win.workspace.get("atlas")
 
 
 def drag(win, qtbot, a, b, steps=5):

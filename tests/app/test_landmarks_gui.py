@@ -5,37 +5,16 @@ the named landmark edits, rename and delete in the panel are undoable, Save writ
 
 from __future__ import annotations
 
-import shutil
-
 import numpy as np
 import pytest
 
 pytestmark = pytest.mark.gui
 
-from PySide6 import QtCore, QtWidgets
+from PySide6 import QtCore
 
-from tests.app.gui_helpers import screen_xy, send, settle, visible_vertices
+from tests.app.gui_helpers import open_atlas, screen_xy, send, settle, visible_vertices
 
 PIXEL_TOL = 2.0
-
-
-@pytest.fixture
-def atlas_copy(case_files, tmp_path):
-    """The small test atlas in a folder of its own (its landmarks get saved beside it)."""
-    p = tmp_path / "small_atlas.vtp"
-    shutil.copy(case_files["atlas"], p)
-    return p
-
-
-def open_atlas(win, path):
-    win.resize(1400, 900)
-    QtWidgets.QApplication.processEvents()
-    assert win.open_file(path, "atlas")
-    win.viewport.view_preset("left")
-    win.viewport.reset_camera()
-    win.tools.invalidate()
-    win.tools.set_tool("landmark")
-    return win.workspace.get("atlas")
 
 
 def click(win, qtbot, xy):
