@@ -112,19 +112,6 @@ def check_fields(obj, section: str) -> None:
             check_number(value, name, *lo_hi, integer=integer)
 
 
-def check_ranges(obj, section: str, rules: dict) -> None:
-    """Raise ``ConfigError("<section><key> must be ..., got ...")`` for the first field of
-    ``obj`` outside its rule. ``rules``: field name -> (low, high, integer); None bounds are
-    open; booleans and non-finite values never pass.
-
-    For checks that are not a field's own range (a value computed from several fields);
-    a field's range belongs in its :func:`param_field` metadata, checked by
-    :func:`check_fields`.
-    """
-    for key, (lo, hi, integer) in rules.items():
-        check_number(getattr(obj, key), f"{section}{key}", lo, hi, integer)
-
-
 def field_meta(cls_or_obj) -> dict[str, dict[str, Any]]:
     """Field name -> its metadata (help, unit, range, choices) of a parameter dataclass."""
     if not is_dataclass(cls_or_obj):
