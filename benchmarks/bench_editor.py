@@ -90,24 +90,18 @@ def _core_rows(doc, trials: int, rng) -> list:
 
     adj, pts = doc.adjacency, doc.points
     seeds = rng.integers(doc.n_points, size=trials)
-    it = iter(np.r_[seeds, seeds])
     rows = []
-    for name, fn in (
-        (
-            "core: flood N=1000 (BFS)",
-            lambda it=it: paint.grow_region(adj, int(next(it)), n_neighbours=1000),
-        ),
-        (
-            "core: flood 5 mm geodesic",
-            lambda it=it: paint.grow_region(adj, int(next(it)), radius=5.0, points=pts),
-        ),
-        ("core: brush dab 3 mm", lambda it=it: paint.brush(pts, adj, int(next(it)), 3.0)),
+    for name, step in (
+        ("core: flood N=1000 (BFS)", lambda seed: paint.grow_region(adj, seed, n_neighbours=1000)),
+        ("core: flood 5 mm geodesic", lambda seed: paint.grow_region(adj, seed, radius=5.0, points=pts)),
+        ("core: brush dab 3 mm", lambda seed: paint.brush(pts, adj, seed, 3.0)),
     ):
-        it = iter(np.r_[seeds, seeds])
-        med, worst = _median_ms(fn, trials)
+        # Each row draws its own seeds (one iterator per row, so the rows do not share one).
+        it = iter(seeds)
+        med, worst = _median_ms(lambda step=step, it=it: step(int(next(it))), trials)
         rows.append((name, f"{med:.1f}", f"{worst:.1f}", "-"))
     lab = doc.labels
-    it = iter(np.r_[seeds, seeds])
+    it = iter(seeds)
     med, worst = _median_ms(lambda: paint.fill_connected(adj, lab, int(next(it))), max(3, trials // 3))
     rows.append(("core: fill a whole bone", f"{med:.1f}", f"{worst:.1f}", "-"))
     t0 = time.perf_counter()
