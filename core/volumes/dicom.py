@@ -22,14 +22,17 @@ slice is applied there) and blended linearly by its distance to them. What was f
 is a :class:`SliceGeometry`, kept on the :class:`~atlasseg.core.volumes.volume.Volume`.
 
 Series that are not the scan (localizers/scouts, secondary captures, dose reports and other
-non-image objects, RGB images, multi-frame objects and series of fewer than
-:data:`MIN_SLICES` slices) are listed but never chosen.
+non-image objects, RGB images, multi-frame objects without per-frame geometry and series of
+fewer than :data:`MIN_SLICES` slices) are listed but never chosen. An enhanced (multi-frame)
+CT file is read frame by frame (:mod:`atlasseg.core.volumes.dicom_enhanced`): each frame is a
+slice record like a single-frame file's, and each multi-frame instance of a series is listed
+as a series of its own (same UID), the largest chosen.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -110,11 +113,20 @@ class SliceHeader:
     transfer_syntax: str = ""
     modality: str = ""
     description: str = ""
+    frame: int = 0  # 1-based frame number of a multi-frame file's frame; 0 for a single-frame file
+    instance: str = ""  # a multi-frame frame's instance: its ConcatenationUID, or its file
+    rescale: tuple[float, float] | None = None  # (slope, intercept) a frame applies itself
+
+    @property
+    def where(self) -> str:
+        """The file, and the frame number for a frame of a multi-frame file."""
+        return f"{self.file} (frame {self.frame})" if self.frame else self.file
 
 
 @dataclass(frozen=True)
 class Gap:
-    """Missing slices between sorted slices ``after`` and ``after + 1``."""
+    """Missing slices between sorted slices ``after`` and ``after + 1`` (``files``: theirs,
+    with the frame numbers in a multi-frame file)."""
 
     after: int
     missing: int
@@ -202,11 +214,12 @@ class SliceGeometry:
 class SeriesInfo:
     """One DICOM series of a folder.
 
-    ``files`` are sorted along the slice normal when the geometry could be worked out;
-    ``size`` is (columns, rows, slices); ``excluded`` says why the series is never chosen
+    ``files`` are sorted along the slice normal when the geometry could be worked out (a
+    multi-frame instance's file, or its concatenation's files, once each); ``size`` is
+    (columns, rows, slices); ``excluded`` says why the series is never chosen
     as the scan (empty for a candidate); ``problem`` why it cannot be read as a volume;
     ``geometry`` the slice geometry (None when ``problem`` is set or it is excluded);
-    ``headers`` the slices' headers in ``files``' order.
+    ``headers`` the slices' (or frames') headers, sorted like ``files``.
     """
 
     uid: str
@@ -237,10 +250,19 @@ def _floats(value, n: int) -> tuple[float, ...] | None:
 
 
 def read_header(path: str | os.PathLike) -> SliceHeader | None:
-    """The header of one DICOM file (pixels not read), or None for a file that is not DICOM.
+    """The header of one DICOM file (pixels not read; its first frame's for a multi-frame file),
+    or None for a file that is not DICOM.
 
     A file that starts like DICOM (or ends in ``.dcm``) but cannot be parsed, or whose pixel
     data is shorter than its header says, raises :class:`VolumeReadError` naming it."""
+    heads = read_headers(path)
+    return heads[0] if heads else None
+
+
+def read_headers(path: str | os.PathLike) -> list[SliceHeader] | None:
+    """The slice records of one DICOM file: one for a single-frame file, one per frame for an
+    enhanced multi-frame file (:func:`atlasseg.core.volumes.dicom_enhanced.frame_headers`);
+    None for a file that is not DICOM. Damaged files raise as :func:`read_header` says."""
     import pydicom
     from pydicom.errors import InvalidDicomError
 
@@ -255,8 +277,11 @@ def read_header(path: str | os.PathLike) -> SliceHeader | None:
         if not _looks_like_dicom(path):
             return None
         raise VolumeReadError(f"{path}: unreadable DICOM slice ({type(exc).__name__}: {exc})") from None
+    from atlasseg.core.volumes.dicom_enhanced import frame_headers, has_frame_geometry
+
     try:
-        return _header_of(path, ds)
+        head = _header_of(path, ds)
+        return frame_headers(ds, head) if has_frame_geometry(ds) else [head]
     except (AttributeError, TypeError, ValueError, KeyError) as exc:
         raise VolumeReadError(f"{path}: unreadable DICOM slice ({exc})") from None
 
@@ -334,8 +359,8 @@ def not_the_volume(first: SliceHeader, n_files: int) -> str:
         return "no image"
     if first.samples != 1:
         return f"colour image ({first.samples} samples per pixel)"
-    if first.frames > 1:
-        return f"multi-frame object ({first.frames} frames; enhanced CT is not read)"
+    if first.frames > 1 and not first.frame:
+        return f"multi-frame object ({first.frames} frames without per-frame positions)"
     if n_files < MIN_SLICES:
         return f"{n_files} slice{'s' if n_files > 1 else ''} only"
     return ""
@@ -374,25 +399,24 @@ def _check_alike(heads: list[SliceHeader]) -> None:
 
     for h in heads:
         if h.position is None or h.orientation is None:
-            raise VolumeReadError(
-                f"{h.file}: no ImagePositionPatient/ImageOrientationPatient; the slice cannot be placed"
-            )
+            what = "PlanePositionSequence/PlaneOrientationSequence" if h.frame else "ImagePositionPatient/Orientation"
+            raise VolumeReadError(f"{h.where}: no {what}; the slice cannot be placed")
     size = Counter((h.columns, h.rows) for h in heads).most_common(1)[0][0]
     iop = Counter(tuple(np.round(h.orientation, 3)) for h in heads).most_common(1)[0][0]
     pixel = Counter(tuple(np.round(h.pixel_spacing, 4)) for h in heads).most_common(1)[0][0]
     for h in heads:
         if (h.columns, h.rows) != size:
             raise VolumeReadError(
-                f"{h.file}: slices of different sizes in one series ({h.columns} x "
+                f"{h.where}: slices of different sizes in one series ({h.columns} x "
                 f"{h.rows}; the others are {size[0]} x {size[1]})"
             )
         if not np.allclose(h.orientation, iop, atol=2e-3):
             raise VolumeReadError(
-                f"{h.file}: several orientations in one series (this slice's "
+                f"{h.where}: several orientations in one series (this slice's "
                 "ImageOrientationPatient differs from the others')"
             )
         if not np.allclose(h.pixel_spacing, pixel, rtol=1e-3):
-            raise VolumeReadError(f"{h.file}: pixel spacing {h.pixel_spacing} differs from the others' {pixel}")
+            raise VolumeReadError(f"{h.where}: pixel spacing {h.pixel_spacing} differs from the others' {pixel}")
 
 
 def _gaps(d: np.ndarray, files: list[str]) -> tuple[Gap, ...]:
@@ -420,17 +444,18 @@ def plan_grid(heads: list[SliceHeader]) -> GridPlan:
     order = np.argsort(pos @ normal, kind="stable")
     pos = pos[order]
     files = [heads[i].file for i in order]
+    names = [heads[i].where for i in order]
     rel = pos - pos[0]
     s, u, v = rel @ normal, rel @ row, rel @ col
     d = np.diff(s)
     for k in np.flatnonzero(d < _DUPLICATE_MM):
         raise VolumeReadError(
-            f"{files[k + 1]}: two slices at the same position in one series (this one and {Path(files[k]).name})"
+            f"{names[k + 1]}: two slices at the same position in one series (this one and {Path(names[k]).name})"
         )
     median = float(np.median(d))
     t2 = float(s @ s)
     tilt = float(np.degrees(np.arctan(np.hypot(u @ s, v @ s) / t2))) if t2 > 0 else 0.0
-    gaps = _gaps(d, files)
+    gaps = _gaps(d, names)
     shifted = float(np.max(np.hypot(u, v))) > SHIFT_TOL_MM
     variable = float(d.max() - d.min()) > max(SHIFT_TOL_MM, DISTANCE_TOL * median)
     pixel = np.array([heads[0].pixel_spacing[1], heads[0].pixel_spacing[0]])  # along i (row dir), j
@@ -443,29 +468,11 @@ def plan_grid(heads: list[SliceHeader]) -> GridPlan:
         nk = int(round(float(s[-1]) / median)) + 1
     else:
         lo, (ni, nj, nk) = np.zeros(2), (cols, rows, len(heads))
-    geometry = SliceGeometry(
-        len(heads),
-        tilt,
-        tuple(float(x) for x in d),
-        median,
-        gaps,
-        resample,
-        (int(ni), int(nj), int(nk)),
-        (float(pixel[0]), float(pixel[1]), median),
-    )
+    size, step = (int(ni), int(nj), int(nk)), (float(pixel[0]), float(pixel[1]), median)
+    geometry = SliceGeometry(len(heads), tilt, tuple(float(x) for x in d), median, gaps, resample, size, step)
     origin = pos[0] + lo[0] * row + lo[1] * col
-    return GridPlan(
-        order,
-        geometry,
-        s,
-        u,
-        v,
-        np.stack([row, col, normal], axis=1),
-        origin,
-        lo,
-        pixel,
-        tuple(files),
-    )
+    axes = np.stack([row, col, normal], axis=1)
+    return GridPlan(order, geometry, s, u, v, axes, origin, lo, pixel, tuple(files))
 
 
 def slice_geometry(heads: list[SliceHeader]) -> tuple[np.ndarray, SliceGeometry]:
@@ -523,9 +530,9 @@ def folder_headers(folder: str | os.PathLike) -> dict[str, list[SliceHeader]]:
         raise VolumeReadError(f"{folder}: no such folder")
     out: dict[str, list[SliceHeader]] = {}
     for file in files:
-        head = read_header(file)
-        if head is not None:
-            out.setdefault(head.series_uid, []).append(head)
+        heads = read_headers(file)
+        if heads:
+            out.setdefault(heads[0].series_uid, []).extend(heads)
     return out
 
 
@@ -533,63 +540,79 @@ def list_dicom_series(folder: str | os.PathLike) -> list[SeriesInfo]:
     """Every DICOM series in ``folder`` (not its subfolders) or named by a DICOMDIR file:
     candidates for the scan first, largest first; each with its slice geometry or the reason
     it cannot be the scan. Localizer images stored in the same series as the axial slices
-    are listed apart (same UID, excluded)."""
+    are listed apart (same UID, excluded), and so is each multi-frame instance (a file, or
+    the files of a concatenation)."""
     groups = []
     for uid, heads in folder_headers(folder).items():
         scouts = [h for h in heads if _is_localizer(h)]
-        rest = [h for h in heads if not _is_localizer(h)]
-        groups += [(uid, part) for part in (rest, scouts) if part]
+        rest = [h for h in heads if not _is_localizer(h) and not h.frame]
+        frames: dict[str, list[SliceHeader]] = {}
+        for h in heads:
+            if h.frame and not _is_localizer(h):
+                frames.setdefault(h.instance, []).append(h)
+        groups += [(uid, part) for part in (rest, scouts, *frames.values()) if part]
     out = []
     for uid, heads in groups:
         first = heads[0]
         excluded = not_the_volume(first, len(heads))
         geometry, problem = None, ""
+        if first.frame:
+            from atlasseg.core.volumes.dicom_enhanced import describe_instance
+
+            first = replace(first, description=f"{first.description} ({describe_instance(heads)})".lstrip())
         if not excluded:
             try:
                 order, geometry = slice_geometry(heads)
                 heads = [heads[i] for i in order]
             except VolumeReadError as exc:
                 problem = str(exc)
-        out.append(
-            SeriesInfo(
-                uid,
-                tuple(h.file for h in heads),
-                (first.columns, first.rows, len(heads)),
-                first.modality,
-                first.description,
-                excluded,
-                problem,
-                geometry,
-                first.transfer_syntax,
-                tuple(heads),
-            )
-        )
+        files, size = tuple(dict.fromkeys(h.file for h in heads)), (first.columns, first.rows, len(heads))
+        what = (first.modality, first.description, excluded, problem, geometry, first.transfer_syntax)
+        out.append(SeriesInfo(uid, files, size, *what, tuple(heads)))
     out.sort(key=lambda s: (bool(s.excluded), -s.n_voxels, s.uid))
     return out
 
 
-def choose_series(series: list[SeriesInfo], folder, uid: str | None = None) -> SeriesInfo:
+def _refuse_ties(folder, ties: list[SeriesInfo]) -> None:
+    if len(ties) < 2:
+        return
+    size = " x ".join(map(str, ties[0].size))
+    if len({s.uid for s in ties}) == 1:  # several multi-frame instances of one series
+        raise VolumeReadError(
+            f"{folder}: DICOM series {ties[0].uid} holds {len(ties)} multi-frame images of the same size ({size}): "
+            f"give the one to read as PATIENT: {', '.join(Path(s.files[0]).name for s in ties)}"
+        )
+    raise VolumeReadError(
+        f"{folder}: {len(ties)} DICOM series of the same size ({size}); "
+        f"choose one with --series UID: {', '.join(s.uid for s in ties)}"
+    )
+
+
+def choose_series(series: list[SeriesInfo], folder, uid: str | None = None, *, file=None) -> SeriesInfo:
     """The series named by ``uid``, or the largest one that can be the scan; several of the
-    largest size need a UID. A series whose slices do not make a volume is refused."""
+    largest size need a UID. ``file`` (one of its files) names a multi-frame instance, which a
+    series holding several of the same size needs. A series whose slices do not make a volume
+    is refused."""
     if not series:
         raise VolumeReadError(f"{folder}: no DICOM series found in this folder (not a DICOM folder?)")
+    if file is not None:
+        hit = [s for s in series if Path(file).resolve() in {Path(f).resolve() for f in s.files}]
+        if hit and hit[0].headers and hit[0].headers[0].frame and uid in (None, hit[0].uid):
+            series, uid = hit[:1], hit[0].uid
     if uid is not None:
-        chosen = next((s for s in series if s.uid == uid), None)
-        if chosen is None:
+        pool = [s for s in series if s.uid == uid]
+        if not pool:
             raise VolumeReadError(f"{folder}: no DICOM series {uid}; it has " + ", ".join(s.uid for s in series))
+        chosen = pool[0]
         if chosen.excluded:
             raise VolumeReadError(f"{folder}: DICOM series {uid} is not a scan volume ({chosen.excluded})")
+        _refuse_ties(folder, [s for s in pool if not s.excluded and s.n_voxels == chosen.n_voxels])
     else:
         candidates = [s for s in series if not s.excluded]
         if not candidates:
             why = "; ".join(f"{s.uid}: {s.excluded}" for s in series)
             raise VolumeReadError(f"{folder}: no DICOM series is a scan volume ({why})")
-        ties = [s for s in candidates if s.n_voxels == candidates[0].n_voxels]
-        if len(ties) > 1:
-            raise VolumeReadError(
-                f"{folder}: {len(ties)} DICOM series of the same size ({' x '.join(map(str, ties[0].size))}); "
-                f"choose one with --series UID: {', '.join(s.uid for s in ties)}"
-            )
+        _refuse_ties(folder, [s for s in candidates if s.n_voxels == candidates[0].n_voxels])
         chosen = candidates[0]
     if chosen.problem:
         raise VolumeReadError(chosen.problem)

@@ -4,7 +4,9 @@
 order of the slices, the gantry tilt, the slice distances, the gaps and the grid the series is
 read onto. :func:`read_dicom_series` reads the pixels with SimpleITK (which decodes the
 compressed transfer syntaxes through GDCM) and, when the slices are not a regular grid,
-resamples them (:func:`resample_slices`).
+resamples them (:func:`resample_slices`). The frames of an enhanced (multi-frame) CT file
+are read by :func:`atlasseg.core.volumes.dicom_enhanced.read_frames`, sorted as the plan says,
+and go through the same resampling.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from atlasseg.core.volumes.dicom import (
     GridPlan,
     SeriesInfo,
     plan_grid,
-    read_header,
+    read_headers,
     syntax_name,
 )
 from atlasseg.core.volumes.volume import VolumeReadError
@@ -167,8 +169,9 @@ def _read_pixels(folder, info: SeriesInfo, files: tuple[str, ...]):
 def read_dicom_series(folder: str | os.PathLike, info: SeriesInfo, *, allow_gaps: bool = False):
     """Read one checked series (from :func:`atlasseg.core.volumes.dicom.choose_series`).
 
-    Returns ``(image, notes)``: a 3-D SimpleITK image on a regular grid (the slices as
-    stored when they are one; resampled by :func:`resample_slices` otherwise) and the
+    Returns ``(image, notes)``: a 3-D SimpleITK image on a regular grid (the slices, or an
+    enhanced instance's frames, as stored when they are one; resampled by
+    :func:`resample_slices` otherwise) and the
     sentences to report (the resampling, ITK's warnings). Resampling and interpolated gaps
     are also warned (:class:`DicomGeometryWarning`). A gap of more than
     :data:`MAX_INTERPOLATED_GAP` slices is refused unless ``allow_gaps``."""
@@ -176,8 +179,10 @@ def read_dicom_series(folder: str | os.PathLike, info: SeriesInfo, *, allow_gaps
 
     if not allow_gaps:
         refuse_large_gaps(folder, info)
-    heads = list(info.headers) or [read_header(f) for f in info.files]
+    heads = list(info.headers) or [h for f in info.files for h in read_headers(f) or ()]
     plan = plan_grid(heads)
+    if heads[0].frame:
+        return _read_frames(folder, info, [heads[i] for i in plan.order], plan)
     img, notes = _read_pixels(folder, info, plan.files)
     if tuple(img.GetSize()) != (heads[0].columns, heads[0].rows, len(heads)):
         raise VolumeReadError(
@@ -186,11 +191,33 @@ def read_dicom_series(folder: str | os.PathLike, info: SeriesInfo, *, allow_gaps
         )
     if not plan.geometry.resampled:
         return img, notes
-    stack = sitk.GetArrayFromImage(img)
-    out = sitk.GetImageFromArray(resample_slices(stack, plan))
+    return _on_grid(folder, info, sitk.GetArrayFromImage(img), plan, notes)
+
+
+def _on_grid(folder, info: SeriesInfo, stack: np.ndarray, plan: GridPlan, notes: tuple[str, ...]):
+    """(image, notes) of sorted slices ``stack`` (n, rows, cols) on ``plan``'s grid: as they
+    are on a regular one, resampled (and said in a warning) otherwise."""
+    import SimpleITK as sitk
+
+    out = sitk.GetImageFromArray(resample_slices(stack, plan) if plan.geometry.resampled else stack)
     out.SetSpacing([float(x) for x in plan.geometry.grid_spacing])
     out.SetOrigin([float(x) for x in plan.origin])
     out.SetDirection([float(x) for x in plan.axes.ravel()])
+    if not plan.geometry.resampled:
+        return out, notes
     line = f"{folder}: DICOM series {info.uid}: {plan.geometry.describe()}"
-    warnings.warn(line, DicomGeometryWarning, stacklevel=3)
+    warnings.warn(line, DicomGeometryWarning, stacklevel=4)
     return out, (line,) + notes
+
+
+def _read_frames(folder, info: SeriesInfo, heads: list, plan: GridPlan):
+    """(image, notes) of an enhanced multi-frame instance: ``heads`` its frames, sorted."""
+    from atlasseg.core.volumes.dicom_enhanced import read_frames
+
+    try:
+        stack = read_frames(heads, syntax_name(info.transfer_syntax))
+    except VolumeReadError as exc:
+        raise VolumeReadError(f"{folder}: DICOM series {info.uid}: {exc}") from None
+    kind = "multi-frame" if len(info.files) == 1 else f"multi-frame in {len(info.files)} files"
+    note = f"{folder}: DICOM series {info.uid}: {len(heads)} frames of one {kind} image, sorted along the slice normal"
+    return _on_grid(folder, info, stack, plan, (note,))

@@ -189,6 +189,9 @@ def write_dicom_seg(
     if not ids.size:
         raise DicomSegError("the label map has no labelled voxel; no DICOM Segmentation to write")
     sources = source_datasets(files, float(labelmap.spacing[2]))
+    # one enhanced (multi-frame) source: highdicom references its frames (ReferencedFrameNumber)
+    if len(sources) > 1 and any(int(ds.get("NumberOfFrames") or 1) > 1 for ds in sources):
+        raise DicomSegError(f"{files[0]}: --dicom-seg cannot reference a multi-frame image in {len(files)} files")
     first = sources[0]
     lut = np.zeros(int(ids.max()) + 1, dtype=np.uint8 if ids.size < 256 else np.uint16)
     lut[ids] = np.arange(1, ids.size + 1)

@@ -162,7 +162,7 @@ def _choose(folder: Path, series: str | None, one_file: Path | None) -> SeriesIn
     found = list_dicom_series(folder)
     if one_file is not None and series is None:  # the series this file belongs to
         series = next((s.uid for s in found if one_file in {Path(f).resolve() for f in s.files}), None)
-    info = choose_series(found, folder, series)
+    info = choose_series(found, folder, series, file=one_file)
     if info.size[2] < 2:
         raise VolumeReadError(f"{folder}: DICOM series {info.uid} has a single slice: a 2-D image, not a volume")
     return info
