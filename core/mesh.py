@@ -2,8 +2,21 @@
 
 Label 0 is the *not skull* class, named "other" (:data:`OTHER_NAME`): patient surface with
 no counterpart on the atlas (:mod:`atlasseg.core.labels.not_skull`), or not labelled (an
-erased vertex, an atlas vertex that is no donor). It is never stored in a
-:class:`LabelTable` (its ids are > 0), which names it through :meth:`LabelTable.name_of`.
+erased vertex, an atlas vertex that is no donor).
+
+The rule for label 0 in a :class:`LabelTable`:
+
+* A **segmentation result's** table holds label 0 as a real entry, ``Label(0, "other",
+  OTHER_COLOR)`` (:meth:`LabelTable.with_other`), kept apart from the bones in
+  :attr:`LabelTable.other`: ``table.get(0)``, ``0 in table``, :meth:`LabelTable.name_of` and
+  :attr:`LabelTable.entries` (``other`` first, then the bones) see it, so every writer of a
+  result (VTP/VTK field data, PLY comments, the ``.ctbl``, the label map's sidecars) writes
+  ``0 other`` and every reader gets it back.
+* Iterating a table, ``len``, :attr:`LabelTable.ids`, ``names`` and ``colors`` are the
+  **bones only** (ids > 0): entry 0 is never a bone, a donor, a part or a DICOM segment.
+* An **atlas's** table has no entry 0: its vertices of label 0 are unpainted (the editor's
+  eraser makes them so). A result opened as an atlas keeps its entry 0, which changes
+  nothing but the name shown for those vertices.
 """
 
 from __future__ import annotations
@@ -22,6 +35,8 @@ from atlasseg.core.geometry import check_points
 UNLABELLED = 0
 #: the name of label 0, the not-skull class (reports, label tables' :meth:`LabelTable.name_of`)
 OTHER_NAME = "other"
+#: the colour of label 0 (the grey every view has always given unlabelled vertices)
+OTHER_COLOR = (200, 200, 200)
 #: the longest label or landmark name a file may carry (characters)
 MAX_NAME_LENGTH = 256
 #: the largest coordinate magnitude a mesh file may hold (beyond it, float arithmetic on
@@ -70,8 +85,8 @@ def check_name(name: str, where: str, *, error: type[Exception] = MeshValidation
 
 
 def check_table_names(table: LabelTable, where: str, *, error: type[Exception] = MeshValidationError) -> None:
-    """:func:`check_name` on every label of ``table`` (the entry named as ``label <id>``)."""
-    for lab in table:
+    """:func:`check_name` on every entry of ``table`` (entry 0 included; named as ``label <id>``)."""
+    for lab in table.entries:
         check_name(lab.name, f"{where}: label {lab.id}", error=error)
 
 
@@ -86,15 +101,19 @@ def palette_color(label_id: int) -> tuple[int, int, int]:
 
 @dataclass(frozen=True)
 class Label:
-    """One region: a positive integer id, a readable name and an RGB colour (0-255)."""
+    """One region: an integer id, a readable name and an RGB colour (0-255).
+
+    Bones have ids > 0; id 0 is the not-skull entry ("other"), which a :class:`LabelTable`
+    keeps as :attr:`LabelTable.other`.
+    """
 
     id: int
     name: str
     color: tuple[int, int, int]
 
     def __post_init__(self) -> None:
-        if int(self.id) <= 0 or int(self.id) > np.iinfo(np.int32).max:
-            raise MeshValidationError(f"label id must be a positive integer below 2^31, got {self.id}")
+        if int(self.id) < 0 or int(self.id) > np.iinfo(np.int32).max:
+            raise MeshValidationError(f"label id must be an integer from 0 to 2^31 - 1, got {self.id}")
         color = tuple(int(c) for c in self.color)
         if len(color) != 3 or any(c < 0 or c > 255 for c in color):
             raise MeshValidationError(f"label {self.id}: colour must be 3 values in 0-255")
@@ -105,16 +124,36 @@ class Label:
 
 @dataclass(frozen=True)
 class LabelTable:
-    """An ordered, immutable set of :class:`Label` with unique ids."""
+    """An ordered, immutable set of :class:`Label` with unique ids.
+
+    Attributes
+    ----------
+    labels : tuple of Label
+        The bones (ids > 0), in table order. A label of id 0 given here becomes ``other``.
+    other : Label or None
+        The not-skull entry (id 0, normally named :data:`OTHER_NAME`) of a segmentation
+        result's table; None for an atlas (its label 0 is unpainted). See the module notes.
+    """
 
     labels: tuple[Label, ...] = ()
+    other: Label | None = None
 
     def __post_init__(self) -> None:
         labels = tuple(self.labels)
+        other = self.other
+        zero = [lab for lab in labels if lab.id == UNLABELLED]
+        if zero:
+            if len(zero) > 1 or other is not None:
+                raise MeshValidationError("label table has duplicate ids")
+            other = zero[0]
+            labels = tuple(lab for lab in labels if lab.id != UNLABELLED)
+        if other is not None and other.id != UNLABELLED:
+            raise MeshValidationError(f"the not-skull entry must have id 0, got {other.id}")
         ids = [lab.id for lab in labels]
         if len(set(ids)) != len(ids):
             raise MeshValidationError("label table has duplicate ids")
         object.__setattr__(self, "labels", labels)
+        object.__setattr__(self, "other", other)
 
     # -- construction -------------------------------------------------------------------
     @classmethod
@@ -134,6 +173,11 @@ class LabelTable:
                 raise MeshValidationError("label_ids and label_colors have different lengths")
         return cls(tuple(Label(i, n, c) for i, n, c in zip(ids, names, cols)))
 
+    @staticmethod
+    def other_label(name: str = OTHER_NAME, color: Iterable[int] = OTHER_COLOR) -> Label:
+        """The not-skull entry: ``Label(0, name, color)``."""
+        return Label(UNLABELLED, name, tuple(color))
+
     @classmethod
     def default_for(cls, ids: Iterable[int]) -> LabelTable:
         """A table naming each id ``label <id>`` with palette colours."""
@@ -142,8 +186,13 @@ class LabelTable:
 
     # -- queries ------------------------------------------------------------------------
     @property
+    def entries(self) -> tuple[Label, ...]:
+        """Every entry a file writes: :attr:`other` (if set) first, then the bones."""
+        return ((self.other,) if self.other is not None else ()) + self.labels
+
+    @property
     def ids(self) -> np.ndarray:
-        """(k,) int32 label ids in table order."""
+        """(k,) int32 bone ids (> 0) in table order (entry 0 is not a bone: :attr:`entries`)."""
         return np.array([lab.id for lab in self.labels], dtype=np.int32)
 
     @property
@@ -162,35 +211,39 @@ class LabelTable:
         return iter(self.labels)
 
     def __contains__(self, label_id: object) -> bool:
-        return any(lab.id == label_id for lab in self.labels)
+        return any(lab.id == label_id for lab in self.entries)
 
     def get(self, label_id: int) -> Label | None:
-        for lab in self.labels:
+        """The entry of ``label_id`` (0: :attr:`other`), None if the table has none."""
+        for lab in self.entries:
             if lab.id == int(label_id):
                 return lab
         return None
 
     def name_of(self, label_id: int) -> str:
-        if int(label_id) == UNLABELLED:
-            return OTHER_NAME
+        """The name of ``label_id``: 0 is :attr:`other`'s name, else :data:`OTHER_NAME`."""
         lab = self.get(label_id)
-        return lab.name if lab is not None else f"label {int(label_id)}"
+        if lab is not None:
+            return lab.name
+        return OTHER_NAME if int(label_id) == UNLABELLED else f"label {int(label_id)}"
 
     def next_id(self) -> int:
         return int(max((lab.id for lab in self.labels), default=0)) + 1
 
     def color_lut(self, unlabelled: tuple[int, int, int] = (200, 200, 200)) -> np.ndarray:
-        """(max_id + 1, 3) uint8 lookup: ``lut[labels]`` colours a label array."""
+        """(max_id + 1, 3) uint8 lookup: ``lut[labels]`` colours a label array (0: the colour
+        of :attr:`other` when set, else ``unlabelled``)."""
         size = max((lab.id for lab in self.labels), default=0) + 1
         lut = np.empty((size, 3), dtype=np.uint8)
         lut[:] = unlabelled
-        for lab in self.labels:
+        for lab in self.entries:
             lut[lab.id] = lab.color
         return lut
 
     def colors_of(self, labels: np.ndarray, unlabelled: tuple[int, int, int] = (200, 200, 200)) -> np.ndarray:
-        """(n, 3) uint8 colours of a label array ((n,) int); 0 and ids not in the table get
-        ``unlabelled``. The one per-vertex colouring (renders, PLY colours)."""
+        """(n, 3) uint8 colours of a label array ((n,) int); ids not in the table (and 0
+        without an :attr:`other` entry) get ``unlabelled``. The one per-vertex colouring
+        (renders, PLY colours)."""
         lut = self.color_lut(unlabelled)
         labels = np.asarray(labels)
         out = np.empty((len(labels), 3), dtype=np.uint8)
@@ -201,16 +254,32 @@ class LabelTable:
 
     # -- edits (each returns a new table) -----------------------------------------------
     def with_label(self, label: Label) -> LabelTable:
-        """Add ``label``, or replace the label with the same id in place."""
+        """Add ``label``, or replace the label with the same id in place (id 0: :attr:`other`)."""
+        if label.id == UNLABELLED:
+            return LabelTable(self.labels, label)
         labels = list(self.labels)
         for i, lab in enumerate(labels):
             if lab.id == label.id:
                 labels[i] = label
-                return LabelTable(tuple(labels))
-        return LabelTable(tuple(labels) + (label,))
+                return LabelTable(tuple(labels), self.other)
+        return LabelTable(tuple(labels) + (label,), self.other)
 
     def without(self, label_id: int) -> LabelTable:
-        return LabelTable(tuple(lab for lab in self.labels if lab.id != int(label_id)))
+        """The table without ``label_id`` (0: without :attr:`other`)."""
+        if int(label_id) == UNLABELLED:
+            return LabelTable(self.labels)
+        return LabelTable(tuple(lab for lab in self.labels if lab.id != int(label_id)), self.other)
+
+    def with_other(self, label: Label | None = None) -> LabelTable:
+        """The table with its not-skull entry: ``label`` (id 0), else the present one, else
+        :meth:`other_label` (the table of a segmentation result)."""
+        if label is None:
+            label = self.other if self.other is not None else self.other_label()
+        return self.with_label(label)
+
+    def without_other(self) -> LabelTable:
+        """The bones only (``self`` when it has no entry 0)."""
+        return self if self.other is None else LabelTable(self.labels)
 
     def completed_for(self, label_ids: Iterable[int], *, warn: bool = True) -> LabelTable:
         """Add a default entry for each id in ``label_ids`` that the table lacks."""
@@ -225,7 +294,7 @@ class LabelTable:
                 stacklevel=3,
             )
         extra = tuple(Label(i, f"label {i}", palette_color(i)) for i in missing)
-        return LabelTable(self.labels + extra)
+        return LabelTable(self.labels + extra, self.other)
 
 
 def _as_faces(faces: np.ndarray, n_points: int) -> np.ndarray:
@@ -253,10 +322,11 @@ class LabelledMesh:
     faces : (m, 3) int64
         Triangle vertex indices into ``points``; m >= 1. Faces that repeat a vertex are dropped.
     labels : (n,) int32
-        Per-vertex label id; 0 means unlabelled.
+        Per-vertex label id; 0 is the not-skull class "other" (unpainted on an atlas).
     table : LabelTable
-        Names and colours of the label ids. Ids used in ``labels`` but absent from the table
-        are added with a warning.
+        Names and colours of the label ids (a result's table also has entry 0, "other":
+        see the module notes). Ids used in ``labels`` but absent from the table are added
+        with a warning.
     point_data : mapping of str to (n, ...) arrays
         Extra per-vertex arrays carried through I/O (``confidence``, ``distance``, ...).
     has_labels : bool

@@ -289,7 +289,7 @@ def ply_bytes(mesh: LabelledMesh) -> bytes:
     header = ["ply", "format binary_little_endian 1.0", "comment written by atlasseg"]
     if mesh.units and len(mesh.units.split()) == 1:
         header.append(f"comment units {mesh.units}")
-    for lab in mesh.table:
+    for lab in mesh.table.entries:  # entry 0 ("other") of a result first
         r, g, b = lab.color
         name = " ".join(lab.name.split()) or f"label {lab.id}"  # one header line per label
         header.append(f"comment label {lab.id} {r} {g} {b} {name}")

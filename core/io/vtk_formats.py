@@ -334,11 +334,11 @@ def _labelled_polydata(mesh: LabelledMesh):
         add_point_array(poly, "label", mesh.labels)
     for key, arr in mesh.point_data.items():
         add_point_array(poly, key, arr)
-    table = mesh.table
-    if len(table):
-        add_field_array(poly, "label_ids", table.ids.astype(np.int32))
-        add_field_array(poly, "label_names", list(table.names))
-        add_field_array(poly, "label_colors", table.colors.astype(np.uint8))
+    entries = mesh.table.entries  # entry 0 ("other") of a result first
+    if entries:
+        add_field_array(poly, "label_ids", np.array([lab.id for lab in entries], dtype=np.int32))
+        add_field_array(poly, "label_names", [lab.name for lab in entries])
+        add_field_array(poly, "label_colors", np.array([lab.color for lab in entries], dtype=np.uint8))
     if mesh.units:
         add_field_array(poly, "units", [mesh.units])
     return poly

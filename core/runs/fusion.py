@@ -265,6 +265,12 @@ class FusedAtlases:
             ],
             "mean_confidence": float(np.mean(result.mesh.point_data["confidence"])),
             "unlabelled_vertices": int(counts.get(0, 0)),
+            "other": {  # label 0 after the vote: not skull for the atlases that vote
+                "id": 0,
+                "name": result.mesh.table.name_of(0),
+                "vertices": int(counts.get(0, 0)),
+                "share": round(counts.get(0, 0) / max(result.mesh.n_points, 1), 6),
+            },
             "landmarks": result.landmarks.to_dict() if result.landmarks is not None else None,
             "warnings": list(result.warnings),
         }
@@ -280,7 +286,7 @@ def merged_table(tables: Sequence[LabelTable]) -> LabelTable:
             if lab.id not in have:
                 extra.append(lab)
                 have.add(lab.id)
-    return LabelTable(list(first) + extra) if extra else first
+    return LabelTable(tuple(first) + tuple(extra), first.other) if extra else first
 
 
 def choose_atlases(runs: Sequence[AtlasRun], drop_factor: float) -> tuple[list[AtlasRun], dict[str, str]]:
@@ -462,7 +468,7 @@ def _fuse(ordered: tuple[AtlasRun, ...], atlases, patient, params: SegmentParams
     labels, agreement = vote_labels(voters, weights)
     share = weights.sum(axis=1) / weights.sum()
     dist = np.min(np.stack([r.distance for r in used]), axis=0)
-    table = merged_table([r.table for r in ordered])
+    table = merged_table([r.table for r in ordered]).with_other()  # a result's table: entry 0 'other'
     dist = dist.astype(np.float32)
     mesh = LabelledMesh(
         patient.points,

@@ -1,6 +1,13 @@
 """Writing a run's outputs in one order: labelled mesh, stage files, then the report; and
 the per-label parts of a labelled mesh (one STL per label).
 
+Label 0, "other" (not skull): the labelled mesh and its ``.ctbl`` keep it as the table's
+entry 0; the label map leaves its voxels 0 and names 0 "other" (with the count of bone
+voxels labelled other: :func:`write_scan_labelmap`); a DICOM Segmentation leaves them 0 too
+(background: DICOM SEG segments are numbered from 1); the per-label STLs hold a part
+``00_other.stl`` when the mesh's table has entry 0 (a result) and some faces are other, so
+that what was left out of the bones can be checked; an atlas's unpainted faces are no part.
+
 A report on disk therefore means everything before it is complete (batch resume relies on
 this). Every file is written atomically.
 """
@@ -76,22 +83,31 @@ def scan_report(volume, surface, labelmap_path=None) -> dict[str, Any]:
     return out
 
 
-def write_scan_labelmap(scan, mesh, path, *, dicom_seg=None) -> None:
+def write_scan_labelmap(scan, mesh, path, *, dicom_seg=None) -> int:
     """Label the bone voxels of ``scan`` = (Volume, BoneSurface) by the segmented surface
     ``mesh`` and write the label map to ``path`` (if not None) and as a DICOM Segmentation
     to ``dicom_seg`` (if not None; :func:`atlasseg.core.volumes.dicom_seg.write_dicom_seg`),
-    atomically."""
+    atomically.
+
+    Returns the bone voxels labelled 0, "other" (nearest a not-skull vertex); a
+    ``.seg.nrrd`` keeps that count in its header
+    (:func:`atlasseg.core.volumes.labelmap_files.seg_nrrd_other_voxels`).
+    """
+    import numpy as np
+
     from atlasseg.core.volumes.labelmap import labelmap_from_surface
     from atlasseg.core.volumes.reading import write_labelmap
 
     volume, surface = scan
     labelmap = labelmap_from_surface(volume, surface.mask, mesh)
+    other_voxels = int(np.count_nonzero(np.asarray(surface.mask, dtype=bool) & (labelmap.array == 0)))
     if path is not None:
-        write_labelmap(labelmap, mesh.table, path)
+        write_labelmap(labelmap, mesh.table, path, other_voxels=other_voxels)
     if dicom_seg is not None:
         from atlasseg.core.volumes.dicom_seg import write_dicom_seg
 
         write_dicom_seg(labelmap, mesh.table, dicom_seg)
+    return other_voxels
 
 
 def face_labels(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
@@ -145,16 +161,22 @@ def part_file_name(label_id: int, name: str, prefix: str = "") -> str:
 
 def part_file_names(meshes, prefix: str = "") -> list[str]:
     """Every per-label STL name the labels of the ``meshes``' tables can give (a superset of
-    what :func:`write_label_parts` writes for a result labelled from them)."""
-    return sorted({part_file_name(lab.id, lab.name, prefix) for m in meshes for lab in m.table if lab.id != 0})
+    what :func:`write_label_parts` writes for a result labelled from them: its bones and
+    ``00_other.stl``)."""
+    from atlasseg.core.mesh import OTHER_NAME, UNLABELLED
+
+    names = {part_file_name(lab.id, lab.name, prefix) for m in meshes for lab in m.table.entries}
+    return sorted(names | {part_file_name(UNLABELLED, OTHER_NAME, prefix)})
 
 
 def write_label_parts(mesh: LabelledMesh, folder, *, prefix: str = "") -> dict[int, Path]:
     """One binary STL per label owning faces of ``mesh``, ``<prefix><id>_<name>.stl`` in
     ``folder`` (made if missing, not its parents), each written atomically.
 
-    Every path is checked before any file is written. Unlabelled faces (label 0) are not
-    exported. Returns {label id: path}, by id.
+    Every path is checked before any file is written. Faces of label 0 are the part
+    ``<prefix>00_other.stl`` when ``mesh.table`` has entry 0 (a segmentation result: the
+    not-skull surface, kept so it can be checked) and are not exported otherwise (an
+    atlas's unpainted faces). Returns {label id: path}, by id.
     """
     import numpy as np
 
@@ -165,7 +187,7 @@ def write_label_parts(mesh: LabelledMesh, folder, *, prefix: str = "") -> dict[i
     if folder.exists() and not folder.is_dir():
         raise MeshWriteError(f"cannot export to {folder}: not a directory")
     flabels = face_labels(mesh.faces, mesh.labels)
-    ids = [int(i) for i in np.unique(flabels) if i != 0]
+    ids = [int(i) for i in np.unique(flabels) if i != 0 or mesh.table.other is not None]
     paths = {lid: folder / part_file_name(lid, mesh.table.name_of(lid), prefix) for lid in ids}
     if not folder.exists():
         check_writable(folder)

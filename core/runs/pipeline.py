@@ -432,7 +432,7 @@ def _labelled_patient(atlas, patient, transfer: TransferResult, notes: list[str]
         patient.points,
         patient.faces,
         transfer.labels,
-        atlas.table,
+        atlas.table.with_other(),  # a result's table: entry 0 "other" (atlasseg.core.mesh)
         {
             "confidence": transfer.confidence.astype(np.float32),
             "distance": transfer.distance.astype(np.float32),

@@ -4,13 +4,18 @@ When the scan came from a DICOM series, :func:`write_dicom_seg` writes the label
 scan's grid as a binary DICOM Segmentation (SEG) instance that references the source series:
 its patient, study and frame of reference, and every source slice's SOP instance in the
 Referenced Series Sequence. It carries one segment per bone present in the label map (labels
-> 0; the "other" class 0 is background), numbered 1, 2, ... in label-id order, each with the
+> 0), numbered 1, 2, ... in label-id order, each with the
 bone's name as Segment Label, the colour of the label table as its Recommended Display
 CIELab Value, and the SNOMED CT concepts Anatomical Structure / Bone. The frames are the
 label map's planes (its own grid: a tilted or variably spaced series read onto a regular
 grid gives the geometry of that grid, in the source's frame of reference), so Slicer's DICOM
 module and PACS viewers show it over the CT. Frames without any voxel of a segment are
 omitted, as the standard allows.
+
+Label 0, the not-skull class "other" (the table's entry 0 of a segmentation result,
+:attr:`atlasseg.core.mesh.LabelTable.other`), is no segment: DICOM SEG numbers its segments
+from 1 and a pixel of no segment is background, so those voxels stay 0 there, as in the
+label map. A viewer shows them as the CT underneath.
 
 highdicom is an optional dependency (``pip install 'atlasseg[dicom]'``);
 :func:`require_highdicom` refuses in one line without it.
@@ -164,7 +169,7 @@ def write_dicom_seg(
     ----------
     labelmap : Volume of (nk, nj, ni) integer label ids on the scan's grid (0 = background),
         e.g. from :func:`atlasseg.core.volumes.labelmap.labelmap_from_surface`.
-    table : names and colours of the label ids.
+    table : names and colours of the label ids (its entry 0, "other", gives no segment).
     path : the ``.dcm`` file to write (written atomically).
     source_files : the source series' files (default: ``labelmap.dicom_files``, which
         :func:`atlasseg.core.volumes.reading.read_volume` keeps for a DICOM series).

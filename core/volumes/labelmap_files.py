@@ -5,6 +5,14 @@
 keys, written with ``slicerio``); ``.nii.gz`` / ``.nii`` plus a ``.ctbl`` colour table beside
 it; ``.nrrd`` (a plain label volume, also with a ``.ctbl``). Every write is atomic: the file is
 written in a temporary folder beside the target and renamed over it when complete.
+
+Label 0, the not-skull class "other": its voxels stay 0 (bone voxels nearest the not-skull
+surface, like everything outside the bone). When the table has its entry 0
+(:attr:`atlasseg.core.mesh.LabelTable.other`, a segmentation result), the ``.ctbl`` sidecar
+names it ``0 other`` (alpha 0: it is the background too), and a ``.seg.nrrd`` keeps it in
+its header as ``atlasseg_other_name``, ``atlasseg_other_color`` and, when known,
+``atlasseg_other_voxels`` (the bone voxels labelled other) rather than as a segment: a
+Slicer segment of label value 0 would be the whole background.
 """
 
 from __future__ import annotations
@@ -19,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from atlasseg.core.errors import MeshWriteError
-from atlasseg.core.mesh import LabelTable
+from atlasseg.core.mesh import UNLABELLED, Label, LabelTable
 from atlasseg.core.volumes.checks import first_line as _first_line
 from atlasseg.core.volumes.volume import Volume, VolumeReadError
 
@@ -89,13 +97,17 @@ def _label_dtype(labels: np.ndarray) -> np.dtype:
     return np.dtype(np.uint8) if top < 256 else np.dtype(np.uint16) if top < 65536 else np.dtype(np.int32)
 
 
-def write_labelmap(labelmap: Volume, table: LabelTable, path: str | os.PathLike) -> Path:
-    """Write a label map (a :class:`Volume` of integer labels, 0 = background) atomically.
+def write_labelmap(
+    labelmap: Volume, table: LabelTable, path: str | os.PathLike, *, other_voxels: int | None = None
+) -> Path:
+    """Write a label map (a :class:`Volume` of integer labels, 0 = other / background) atomically.
 
-    ``.seg.nrrd`` is a Slicer segmentation: one segment per label of ``table`` present in the
+    ``.seg.nrrd`` is a Slicer segmentation: one segment per bone of ``table`` present in the
     map (``Segment<N>_Name``, ``_Color`` (0-1 floats), ``_LabelValue`` = the label id,
     ``_Layer`` 0, ``_Extent``). ``.nii.gz``/``.nii``/``.nrrd`` hold the label ids with a
     Slicer ``.ctbl`` beside them. The grid (size, spacing, origin, direction) is kept exactly.
+    ``table``'s entry 0 ("other"), if any, and ``other_voxels`` (the bone voxels labelled
+    other) are kept as the module notes say; 0 voxels are never a segment.
     """
     import SimpleITK as sitk
 
@@ -113,12 +125,13 @@ def write_labelmap(labelmap: Volume, table: LabelTable, path: str | os.PathLike)
     table = table.completed_for(present, warn=False)
     try:
         if ext == ".seg.nrrd":
-            _write_seg_nrrd(labelmap.with_array(labels), table, present, path)
+            _write_seg_nrrd(labelmap.with_array(labels), table, present, path, other_voxels)
         else:
             with _atomic_named(path) as tmp:
                 img = labelmap.with_array(labels).to_sitk()
                 sitk.WriteImage(img, str(tmp), True)
-            write_color_table(LabelTable(tuple(lab for lab in table if lab.id in present)), labelmap_sidecar(path))
+            kept = LabelTable(tuple(lab for lab in table if lab.id in present), table.other)
+            write_color_table(kept, labelmap_sidecar(path), other_alpha=0)
     except RuntimeError as exc:
         raise MeshWriteError(f"cannot write {path}: {_first_line(exc)}") from None
     except OSError as exc:
@@ -126,7 +139,9 @@ def write_labelmap(labelmap: Volume, table: LabelTable, path: str | os.PathLike)
     return path
 
 
-def _write_seg_nrrd(labelmap: Volume, table: LabelTable, present: set[int], path: Path) -> None:
+def _write_seg_nrrd(
+    labelmap: Volume, table: LabelTable, present: set[int], path: Path, other_voxels: int | None
+) -> None:
     import slicerio
     from scipy import ndimage
 
@@ -156,9 +171,50 @@ def _write_seg_nrrd(labelmap: Volume, table: LabelTable, present: set[int], path
         "segments": segments,
         "containedRepresentationNames": ["Binary labelmap"],
         "masterRepresentation": "Binary labelmap",
+        **_other_fields(table, other_voxels),
     }
     with _atomic_named(path) as tmp:
         slicerio.write_segmentation(str(tmp), seg, compression_level=1)
+
+
+def _other_fields(table: LabelTable, other_voxels: int | None) -> dict[str, str]:
+    """The ``.seg.nrrd`` header fields of ``table``'s entry 0 (none without one)."""
+    if table.other is None:
+        return {}
+    out = {
+        "atlasseg_other_name": table.other.name,
+        "atlasseg_other_color": " ".join(f"{c / 255.0:.6g}" for c in table.other.color),
+    }
+    if other_voxels is not None:
+        out["atlasseg_other_voxels"] = str(int(other_voxels))
+    return out
+
+
+def _other_from_fields(seg: dict) -> tuple[Label | None, int | None]:
+    """The entry 0 and its voxel count from a read ``.seg.nrrd``'s fields (see
+    :func:`_other_fields`); (None, None) when it has none or they do not parse."""
+    name = seg.get("atlasseg_other_name")
+    if not isinstance(name, str) or not name.strip():
+        return None, None
+    try:
+        rgb = [float(c) for c in str(seg.get("atlasseg_other_color", "")).split()]
+        color = tuple(int(round(255 * min(max(c, 0.0), 1.0))) for c in rgb) if len(rgb) == 3 else None
+        voxels = seg.get("atlasseg_other_voxels")
+        count = int(voxels) if voxels is not None else None
+    except ValueError:
+        return None, None
+    return LabelTable.other_label(name.strip(), color or LabelTable.other_label().color), count
+
+
+def seg_nrrd_other_voxels(path: str | os.PathLike) -> int | None:
+    """The bone voxels a ``.seg.nrrd`` says are label 0, "other" (None if it does not say)."""
+    import slicerio
+
+    try:
+        seg = slicerio.read_segmentation(str(path), skip_voxels=True)
+    except Exception as exc:  # noqa: BLE001 - slicerio/pynrrd raise many types on corrupt files
+        raise VolumeReadError(f"{path}: cannot read the segmentation: {exc}") from None
+    return _other_from_fields(seg)[1]
 
 
 def has_segments(path: Path) -> bool:
@@ -188,10 +244,12 @@ def read_seg_nrrd(path: Path) -> tuple[Volume, LabelTable]:
     multi = layers.shape[0] > 1
     for n, s in enumerate(segments):
         value = int(s.get("labelValue", n + 1))
+        if value == UNLABELLED:
+            continue  # a segment of label value 0 is the background, never a bone
         layer = int(s.get("layer", 0))
         lid = n + 1 if multi else value
         out[layers[layer] == value] = lid
         color = tuple(int(round(255 * float(c))) for c in s.get("color", (0.5, 0.5, 0.5))[:3])
         labels.append(Label(lid, s.get("name") or f"segment {lid}", color))
     vol = Volume(out.transpose(2, 1, 0), spacing, m[:3, 3], cols / spacing[None, :], source=str(path))
-    return vol, LabelTable(tuple(labels))
+    return vol, LabelTable(tuple(labels), _other_from_fields(seg)[0])

@@ -24,7 +24,7 @@ def _table() -> LabelTable:
 def test_label_validates_and_normalises():
     lab = Label(np.int64(3), "vomer", (np.uint8(1), 2.0, 3))
     assert lab.id == 3 and type(lab.id) is int and lab.color == (1, 2, 3)
-    for bad in (dict(id=0), dict(id=-1), dict(color=(1, 2)), dict(color=(0, 0, 256))):
+    for bad in (dict(id=-1), dict(id=2**31), dict(color=(1, 2)), dict(color=(0, 0, 256))):
         kwargs = dict(id=1, name="x", color=(0, 0, 0)) | bad
         with pytest.raises(MeshValidationError):
             Label(**kwargs)
