@@ -136,8 +136,8 @@ def cmd_volume_info(args) -> int:
         if len(found) > 1 and series is None:
             try:
                 choose_series(found, path)
-            except Exception:  # noqa: BLE001 - several of the same size: list them and stop
-                return _print_series(args, listing, "several series of the same size: choose one with --series UID")
+            except Exception as exc:  # noqa: BLE001 - several of the same size: list them and stop
+                return _print_series(args, listing, str(exc).removeprefix(f"{path}: "))
     vol = read_volume(path, series=series, allow_gaps=bool(getattr(args, "allow_gaps", False)))
     info = volume_summary(vol)
     if listing:

@@ -580,7 +580,7 @@ def _refuse_ties(folder, ties: list[SeriesInfo]) -> None:
     if len({s.uid for s in ties}) == 1:  # several multi-frame instances of one series
         raise VolumeReadError(
             f"{folder}: DICOM series {ties[0].uid} holds {len(ties)} multi-frame images of the same size ({size}): "
-            f"give the one to read as PATIENT: {', '.join(Path(s.files[0]).name for s in ties)}"
+            f"name the file to read instead of the folder: {', '.join(Path(s.files[0]).name for s in ties)}"
         )
     raise VolumeReadError(
         f"{folder}: {len(ties)} DICOM series of the same size ({size}); "

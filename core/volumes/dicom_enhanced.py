@@ -111,10 +111,10 @@ def frame_headers(ds, base) -> list:
 
 
 def describe_instance(heads) -> str:
-    """'Enhanced CT, 1 file' (or 'multi-frame, 2 files of a concatenation') for a listing."""
+    """'Enhanced CT, CT0001.dcm' (or 'Enhanced CT, 2 files of a concatenation') for a listing."""
     files = sorted({h.file for h in heads})
     kind = ENHANCED_SOP.get(heads[0].sop_class, "multi-frame")
-    return f"{kind}, {len(files)} file" + ("s of a concatenation" if len(files) > 1 else "")
+    return f"{kind}, " + (Path(files[0]).name if len(files) == 1 else f"{len(files)} files of a concatenation")
 
 
 # ---------------------------------------------------------------------------------------
@@ -206,19 +206,26 @@ def read_frames(heads, syntax_name: str) -> np.ndarray:
     wanted), each rescaled by its own slope and intercept.
 
     The result is int16 (or int32) when every slope is 1 and every intercept an integer and
-    the values fit, float32 otherwise."""
+    the values fit, float32 otherwise. It is filled frame by frame, so the decoded files and
+    the result are the only full-size arrays."""
     stored: dict[str, np.ndarray] = {}
     for h in heads:
         if h.file not in stored:
             stored[h.file] = _stored_frames(h.file, syntax_name)
-    stack = np.stack([stored[h.file][h.frame - 1] for h in heads])
     slope = np.array([h.rescale[0] for h in heads])
     intercept = np.array([h.rescale[1] for h in heads])
+    dtype = np.dtype(np.float32)
     if np.all(slope == 1.0) and np.all(intercept == np.round(intercept)):
-        out = stack.astype(np.int32) + intercept.astype(np.int32)[:, None, None]
-        lo, hi = (int(out.min()), int(out.max())) if out.size else (0, 0)
-        info = np.iinfo(np.int16)
-        return out.astype(np.int16) if info.min <= lo and hi <= info.max else out
-    return (stack.astype(np.float32) * slope[:, None, None].astype(np.float32)) + intercept[:, None, None].astype(
-        np.float32
-    )
+        lo = min(int(a.min()) for a in stored.values()) + int(intercept.min())
+        hi = max(int(a.max()) for a in stored.values()) + int(intercept.max())
+        small = np.iinfo(np.int16).min <= lo and hi <= np.iinfo(np.int16).max
+        dtype = np.dtype(np.int16 if small else np.int32)
+    first = stored[heads[0].file]
+    out = np.empty((len(heads), *first.shape[1:]), dtype=dtype)
+    for n, h in enumerate(heads):
+        frame = stored[h.file][h.frame - 1]
+        if dtype.kind == "f":
+            out[n] = frame.astype(np.float32) * np.float32(slope[n]) + np.float32(intercept[n])
+        else:
+            out[n] = frame.astype(np.int32) + int(intercept[n])
+    return out

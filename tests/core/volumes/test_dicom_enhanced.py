@@ -241,12 +241,13 @@ def test_info_lists_the_enhanced_series_with_its_tilt_and_distances(tmp_path):
     proc = run("info", tmp_path / "enh")
     assert proc.returncode == 0, proc.stderr
     assert "gantry tilt 18.00 deg" in proc.stdout and "slice distances 0.95 mm x6, 1.9 mm x6" in proc.stdout
-    assert "Enhanced CT, 1 file" in proc.stdout and "22 slices" in proc.stdout
+    assert "(Enhanced CT, CT.dcm)" in proc.stdout and "22 slices" in proc.stdout
     proc = run("info", tmp_path / "enh", "--json")
     (entry,) = json.loads(proc.stdout)["series"]
     assert entry["geometry"]["tilt_deg"] == pytest.approx(18.0, abs=0.01) and entry["size"] == [48, 48, 22]
 
 
+@pytest.mark.slow
 def test_several_multi_frame_files_in_one_series(tmp_path):
     """The volume among smaller stacks is chosen; two of the same size are refused until
     one file is given as PATIENT."""
@@ -263,7 +264,13 @@ def test_several_multi_frame_files_in_one_series(tmp_path):
         read_volume(folder)
     msg = str(exc.value)
     assert "holds 2 multi-frame images of the same size (48 x 48 x 30)" in msg
-    assert "TWIN.dcm" in msg and "VOL.dcm" in msg and "\n" not in msg
+    assert "name the file to read instead of the folder: TWIN.dcm, VOL.dcm" in msg and "\n" not in msg
+    text = run("info", folder).stdout  # lists the three and says why it stops
+    assert (
+        "Enhanced CT, TWIN.dcm" in text
+        and "Enhanced CT, PART.dcm" in text
+        and "holds 2 multi-frame images of the same size" in text
+    )
     twin = read_volume(folder / "TWIN.dcm")
     assert twin.dicom_files == (str(folder / "TWIN.dcm"),)
     assert np.allclose(twin.origin, vol.origin + [0, 0, 0.5])
