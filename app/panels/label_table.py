@@ -3,10 +3,19 @@
 Thin: every edit is a :class:`app.model.document.Document` method (undoable); the widget only
 mirrors the document, with signals blocked while it refreshes (no feedback loops).
 
-Names are never cut: the name column is as wide as its longest name (the table scrolls
-sideways when the dock is narrow), names are shown short (:func:`short_label_name`: "R temporal"
-for "right temporal bone"), and each name's tooltip is the full name. Editing a name edits the
+Every column is in view in the default dock column (27 % of a 1400 px window): the name
+column stretches to take what the other columns leave and elides a name that is still too
+long ("L inferior nasal co…"), whose tooltip is always the full name; the other columns are
+as wide as their contents (compact headers, an opacity box without arrows, areas of 100 and
+more without decimals), so nothing scrolls sideways. Names are shown short
+(:func:`short_label_name`: "R temporal" for "right temporal bone"). Editing a name edits the
 full name.
+
+Label 0: a segmentation result's table has the entry 0 "other" (not skull;
+:attr:`atlasseg.core.mesh.LabelTable.other`). It is the first row, "other (not skull)", with
+its counts, and can be shown, hidden, locked and faded like a bone, but it is no paint label
+(it cannot be selected, renamed or deleted). An atlas's table has no such row: its label 0
+is unpainted, counted in the summary line.
 """
 
 from __future__ import annotations
@@ -19,7 +28,22 @@ from PySide6 import QtCore, QtGui, QtWidgets
 from atlasseg.core.errors import AtlassegError
 
 COL_COLOR, COL_NAME, COL_ID, COL_SHOW, COL_LOCK, COL_OPACITY, COL_COUNT, COL_AREA = range(8)
-HEADERS = ["", "Name", "Id", "Show", "Lock", "Opacity", "Vertices", "Area mm²"]
+HEADERS = ["", "Name", "Id", "Show", "Lock", "Opacity", "Verts", "Area\nmm²"]  # "Verts": as Blender says
+#: the columns whose header is an icon (the header's tooltip names it): checkboxes and a box
+ICON_HEADERS = {COL_SHOW: "eye", COL_LOCK: "lock", COL_OPACITY: "opacity"}
+#: the narrowest the stretching name column gets (px): a short name's first letters
+MIN_NAME_WIDTH = 48
+#: how the first row names label 0 of a result's table, and what its tooltip says
+OTHER_SUFFIX = " (not skull)"
+OTHER_TIP = (
+    "Label 0, other: surface with no counterpart on the atlas (a head holder, the table, "
+    "vertebrae, stray pieces). It is never a bone; its voxels stay 0 in the label map."
+)
+
+
+def area_text(area: float) -> str:
+    """An area as the table shows it: one decimal below 100, none from 100 on."""
+    return f"{area:.1f}" if area < 100 else f"{area:.0f}"
 
 
 _SIDE = re.compile(r"\b(left|right)\s+", re.IGNORECASE)
@@ -45,6 +69,36 @@ class ShortNameDelegate(QtWidgets.QStyledItemDelegate):
         return short_label_name(str(value))
 
 
+def header_icon(kind: str, color: QtGui.QColor, size: int = 14) -> QtGui.QIcon:
+    """A small line icon for a column header: ``"eye"`` (show), ``"lock"`` or ``"opacity"``."""
+    pix = QtGui.QPixmap(size, size)
+    pix.fill(QtCore.Qt.GlobalColor.transparent)
+    p = QtGui.QPainter(pix)
+    p.setRenderHint(QtGui.QPainter.RenderHint.Antialiasing)
+    p.setPen(QtGui.QPen(color, 1.4))
+    s = float(size)
+    if kind == "eye":
+        path = QtGui.QPainterPath()
+        path.moveTo(1, s / 2)
+        path.quadTo(s / 2, s * 0.05, s - 1, s / 2)
+        path.quadTo(s / 2, s * 0.95, 1, s / 2)
+        p.drawPath(path)
+        p.setBrush(color)
+        p.drawEllipse(QtCore.QPointF(s / 2, s / 2), s * 0.17, s * 0.17)
+    elif kind == "lock":
+        p.drawArc(QtCore.QRectF(s * 0.28, s * 0.08, s * 0.44, s * 0.6), 0, 180 * 16)
+        p.drawLine(QtCore.QPointF(s * 0.28, s * 0.38), QtCore.QPointF(s * 0.28, s * 0.5))
+        p.drawLine(QtCore.QPointF(s * 0.72, s * 0.38), QtCore.QPointF(s * 0.72, s * 0.5))
+        p.setBrush(color)
+        p.drawRect(QtCore.QRectF(s * 0.18, s * 0.5, s * 0.64, s * 0.44))
+    else:  # opacity: a square, its left half filled
+        p.drawRect(QtCore.QRectF(1.5, 1.5, s - 3, s - 3))
+        p.setBrush(color)
+        p.drawRect(QtCore.QRectF(1.5, 1.5, (s - 3) / 2, s - 3))
+    p.end()
+    return QtGui.QIcon(pix)
+
+
 def swatch(color, size: int = 14) -> QtGui.QIcon:
     pix = QtGui.QPixmap(size, size)
     pix.fill(QtGui.QColor(*color))
@@ -65,6 +119,11 @@ class LabelTablePanel(QtWidgets.QWidget):
         self._current = 0
         self.table = QtWidgets.QTableWidget(0, len(HEADERS))
         self.table.setHorizontalHeaderLabels(HEADERS)
+        ink = self.palette().color(QtGui.QPalette.ColorRole.WindowText)
+        for col, kind in ICON_HEADERS.items():  # icons, not words: the dock column is narrow
+            item = self.table.horizontalHeaderItem(col)
+            item.setText("")
+            item.setIcon(header_icon(kind, ink))
         self.table.verticalHeader().setVisible(False)
         self.table.setSelectionBehavior(QtWidgets.QAbstractItemView.SelectionBehavior.SelectRows)
         self.table.setSelectionMode(QtWidgets.QAbstractItemView.SelectionMode.ExtendedSelection)
@@ -73,20 +132,25 @@ class LabelTablePanel(QtWidgets.QWidget):
             | QtWidgets.QAbstractItemView.EditTrigger.EditKeyPressed
         )
         hdr = self.table.horizontalHeader()
-        # every column as wide as its content (names never cut); the last one takes what is left
+        # the name stretches (elided, full name in the tooltip); the rest as wide as their contents
         for c in range(len(HEADERS)):
-            hdr.setSectionResizeMode(c, QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
-        hdr.setStretchLastSection(True)
+            mode = QtWidgets.QHeaderView.ResizeMode
+            hdr.setSectionResizeMode(c, mode.Stretch if c == COL_NAME else mode.ResizeToContents)
+        hdr.setStretchLastSection(False)
+        hdr.setMinimumSectionSize(16)
+        self.table.setTextElideMode(QtCore.Qt.TextElideMode.ElideRight)
+        self.table.setWordWrap(False)
         self.table.setItemDelegateForColumn(COL_NAME, ShortNameDelegate(self.table))
         self.table.setHorizontalScrollMode(QtWidgets.QAbstractItemView.ScrollMode.ScrollPerPixel)
+        self.table.setHorizontalScrollBarPolicy(QtCore.Qt.ScrollBarPolicy.ScrollBarAsNeeded)
         for col, tip in (
             (COL_COLOR, "Label colour (double-click to change)"),
             (COL_NAME, "Double-click to rename"),
             (COL_ID, "Label id, as saved in the mesh's label array"),
-            (COL_SHOW, "Show or hide the label's vertices"),
-            (COL_LOCK, "Locked labels are never painted over"),
-            (COL_OPACITY, "Opacity of the label's vertices"),
-            (COL_COUNT, "Vertices with this label"),
+            (COL_SHOW, "Show: show or hide the label's vertices"),
+            (COL_LOCK, "Lock: locked labels are never painted over"),
+            (COL_OPACITY, "Opacity of the label's vertices (0-1)"),
+            (COL_COUNT, "Verts: the vertices with this label"),
         ):
             self.table.horizontalHeaderItem(col).setToolTip(tip)
         self.table.setToolTip("The selected row is the label you paint with (1-9 pick the first nine)")
@@ -139,7 +203,7 @@ class LabelTablePanel(QtWidgets.QWidget):
         self.doc = doc
         self._current = 0
         units = getattr(doc, "units", "mm") if doc is not None else "mm"
-        self.table.horizontalHeaderItem(COL_AREA).setText(f"Area {units}²")
+        self.table.horizontalHeaderItem(COL_AREA).setText(f"Area\n{units}²")  # two lines: narrower
         self.table.horizontalHeaderItem(COL_AREA).setToolTip(f"Surface area of each label, in {units}²")
         self.refresh()
         if doc is not None and len(doc.table):
@@ -157,7 +221,7 @@ class LabelTablePanel(QtWidgets.QWidget):
         return self._current
 
     def set_current_label(self, label_id: int) -> None:
-        if self.doc is None:
+        if not self._is_bone(label_id):  # label 0 ("other" of a result) is no paint label
             return
         row = self._row_of(label_id)
         if row is None:
@@ -176,6 +240,10 @@ class LabelTablePanel(QtWidgets.QWidget):
             self.current_label_changed.emit(label_id)
         self._refresh_buttons()
 
+    def _is_bone(self, label_id: int) -> bool:
+        """Whether ``label_id`` is a paint label of the document (a bone: id > 0 in its table)."""
+        return self.doc is not None and int(label_id) > 0 and int(label_id) in self.doc.table
+
     def _row_of(self, label_id: int):
         for r in range(self.table.rowCount()):
             it = self.table.item(r, COL_ID)
@@ -184,8 +252,10 @@ class LabelTablePanel(QtWidgets.QWidget):
         return None
 
     def selected_ids(self) -> list[int]:
+        """The selected bones' ids (never 0: the "other" row of a result is no paint label)."""
         rows = sorted({i.row() for i in self.table.selectedIndexes()})
-        return [int(self.table.item(r, COL_ID).text()) for r in rows if self.table.item(r, COL_ID)]
+        ids = [int(self.table.item(r, COL_ID).text()) for r in rows if self.table.item(r, COL_ID)]
+        return [i for i in ids if i != 0]
 
     # -- refresh ----------------------------------------------------------------------------
     def refresh(self) -> None:
@@ -198,50 +268,16 @@ class LabelTablePanel(QtWidgets.QWidget):
             self._refresh_buttons()
             return
         stats = doc.label_stats()
-        self.table.setRowCount(len(doc.table))
-        for r, lab in enumerate(doc.table):
-            it = QtWidgets.QTableWidgetItem()
-            it.setIcon(swatch(lab.color))
-            it.setFlags(QtCore.Qt.ItemFlag.ItemIsEnabled | QtCore.Qt.ItemFlag.ItemIsSelectable)
-            it.setToolTip("double-click to change the colour")
-            self.table.setItem(r, COL_COLOR, it)
-            it = QtWidgets.QTableWidgetItem(lab.name)
-            it.setToolTip(f"{lab.name} (double-click to rename)")
-            self.table.setItem(r, COL_NAME, it)
-            it = QtWidgets.QTableWidgetItem(str(lab.id))
-            it.setFlags(QtCore.Qt.ItemFlag.ItemIsEnabled | QtCore.Qt.ItemFlag.ItemIsSelectable)
-            self.table.setItem(r, COL_ID, it)
-            for col, on in (
-                (COL_SHOW, lab.id not in doc.view.hidden),
-                (COL_LOCK, lab.id in doc.view.locked),
-            ):
-                it = QtWidgets.QTableWidgetItem()
-                it.setFlags(
-                    QtCore.Qt.ItemFlag.ItemIsEnabled
-                    | QtCore.Qt.ItemFlag.ItemIsUserCheckable
-                    | QtCore.Qt.ItemFlag.ItemIsSelectable
-                )
-                it.setCheckState(QtCore.Qt.CheckState.Checked if on else QtCore.Qt.CheckState.Unchecked)
-                self.table.setItem(r, col, it)
-            spin = QtWidgets.QDoubleSpinBox()
-            spin.setRange(0.0, 1.0)
-            spin.setSingleStep(0.1)
-            spin.setDecimals(2)
-            spin.setValue(doc.view.opacity.get(lab.id, 1.0))
-            spin.valueChanged.connect(lambda v, lid=lab.id: self.set_opacity(lid, v))
-            self.table.setCellWidget(r, COL_OPACITY, spin)
-            count, area = stats.get(lab.id, (0, 0.0))
-            for col, text in ((COL_COUNT, f"{count}"), (COL_AREA, f"{area:.1f}")):
-                it = QtWidgets.QTableWidgetItem(text)
-                it.setFlags(QtCore.Qt.ItemFlag.ItemIsEnabled | QtCore.Qt.ItemFlag.ItemIsSelectable)
-                it.setTextAlignment(QtCore.Qt.AlignmentFlag.AlignRight | QtCore.Qt.AlignmentFlag.AlignVCenter)
-                self.table.setItem(r, col, it)
+        rows = doc.table.entries  # a result's "other" (label 0) first, then the bones
+        self.table.setRowCount(len(rows))
+        for r, lab in enumerate(rows):
+            self._fill_row(r, lab, stats.get(lab.id, (0, 0.0)))
         for lid in selected:
             row = self._row_of(lid)
             if row is not None:
                 self.table.selectRow(row)
         self.table.blockSignals(False)
-        if self._current not in doc.table:
+        if not self._is_bone(self._current):
             self._current = 0
             if len(doc.table):
                 self.set_current_label(int(doc.table.ids[0]))
@@ -255,6 +291,51 @@ class LabelTablePanel(QtWidgets.QWidget):
         self._refresh_summary(stats)
         self._refresh_buttons()
 
+    def _fill_row(self, r: int, lab, stat: tuple[int, float]) -> None:
+        """Row ``r`` for ``lab``: the "other" entry (id 0) is not selectable nor editable."""
+        doc = self.doc
+        flags = QtCore.Qt.ItemFlag
+        other = lab.id == 0
+        enabled = flags.ItemIsEnabled if other else flags.ItemIsEnabled | flags.ItemIsSelectable
+        it = QtWidgets.QTableWidgetItem()
+        it.setIcon(swatch(lab.color))
+        it.setFlags(enabled)
+        it.setToolTip(OTHER_TIP if other else "double-click to change the colour")
+        self.table.setItem(r, COL_COLOR, it)
+        it = QtWidgets.QTableWidgetItem(lab.name + OTHER_SUFFIX if other else lab.name)
+        if other:
+            it.setFlags(enabled)
+            it.setToolTip(f"{lab.name}{OTHER_SUFFIX}\n{OTHER_TIP}")
+        else:
+            it.setToolTip(f"{lab.name} (double-click to rename)")
+        self.table.setItem(r, COL_NAME, it)
+        it = QtWidgets.QTableWidgetItem(str(lab.id))
+        it.setFlags(enabled)
+        self.table.setItem(r, COL_ID, it)
+        for col, on in ((COL_SHOW, lab.id not in doc.view.hidden), (COL_LOCK, lab.id in doc.view.locked)):
+            it = QtWidgets.QTableWidgetItem()
+            it.setFlags(enabled | flags.ItemIsUserCheckable)
+            it.setCheckState(QtCore.Qt.CheckState.Checked if on else QtCore.Qt.CheckState.Unchecked)
+            self.table.setItem(r, col, it)
+        spin = QtWidgets.QDoubleSpinBox()
+        spin.setRange(0.0, 1.0)
+        spin.setSingleStep(0.1)
+        spin.setDecimals(2)
+        spin.setButtonSymbols(QtWidgets.QAbstractSpinBox.ButtonSymbols.NoButtons)  # arrow keys and wheel step it
+        spin.setFrame(False)
+        spin.setFixedWidth(spin.fontMetrics().horizontalAdvance("0.00") + 8)
+        spin.setAlignment(QtCore.Qt.AlignmentFlag.AlignRight | QtCore.Qt.AlignmentFlag.AlignVCenter)
+        spin.setToolTip("Opacity of the label's vertices (0-1; arrow keys or the wheel step it)")
+        spin.setValue(doc.view.opacity.get(lab.id, 1.0))
+        spin.valueChanged.connect(lambda v, lid=lab.id: self.set_opacity(lid, v))
+        self.table.setCellWidget(r, COL_OPACITY, spin)
+        count, area = stat
+        for col, text in ((COL_COUNT, f"{count}"), (COL_AREA, area_text(area))):
+            it = QtWidgets.QTableWidgetItem(text)
+            it.setFlags(enabled)
+            it.setTextAlignment(QtCore.Qt.AlignmentFlag.AlignRight | QtCore.Qt.AlignmentFlag.AlignVCenter)
+            self.table.setItem(r, col, it)
+
     def refresh_stats(self) -> None:
         doc = self.doc
         if doc is None:
@@ -265,7 +346,7 @@ class LabelTablePanel(QtWidgets.QWidget):
                 lid = int(self.table.item(r, COL_ID).text())
                 count, area = stats.get(lid, (0, 0.0))
                 self.table.item(r, COL_COUNT).setText(f"{count}")
-                self.table.item(r, COL_AREA).setText(f"{area:.1f}")
+                self.table.item(r, COL_AREA).setText(area_text(area))
         self._refresh_summary(stats)
 
     def _refresh_summary(self, stats) -> None:
@@ -274,13 +355,14 @@ class LabelTablePanel(QtWidgets.QWidget):
             return
         n = self.doc.n_points
         un = stats.get(0, (0, 0.0))[0]
-        self.summary.setText(
-            f"{len(self.doc.table)} labels · {n - un}/{n} vertices labelled ({(n - un) / max(n, 1):.1%})"
-        )
+        text = f"{len(self.doc.table)} labels · {n - un}/{n} vertices labelled ({(n - un) / max(n, 1):.1%})"
+        if self.doc.table.other is not None:  # a result: label 0 is the not-skull class
+            text = f"{len(self.doc.table)} bones · {n - un}/{n} vertices a bone, {un} other ({un / max(n, 1):.1%})"
+        self.summary.setText(text)
 
     def _refresh_buttons(self) -> None:
         has = self.doc is not None
-        cur = has and self._current in self.doc.table
+        cur = has and self._is_bone(self._current)
         for b in (self.add_button, self.defaults_button, self.import_button, self.export_button):
             b.setEnabled(has)
         self.delete_button.setEnabled(cur)
@@ -362,7 +444,7 @@ class LabelTablePanel(QtWidgets.QWidget):
         self.view_changed.emit()
 
     def choose_color(self) -> None:
-        if self.doc is None or self._current not in self.doc.table:
+        if not self._is_bone(self._current):
             return
         lab = self.doc.table.get(self._current)
         col = QtWidgets.QColorDialog.getColor(QtGui.QColor(*lab.color), self, f"Colour of {lab.name}")
