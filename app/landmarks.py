@@ -416,10 +416,12 @@ class Landmarks(QtCore.QObject):
             self._camera_mtime = mtime
             self._vis_timer.start()
 
-    def update_visibility(self) -> None:
-        """Redraw the markers whose hidden set changed since they were drawn (one render)."""
+    def update_visibility(self, *, render: bool = True) -> None:
+        """Redraw the markers whose hidden set changed since they were drawn (one render, or
+        none when ``render`` is False: after code set the camera, before that render)."""
         if self.window.viewport._closed:
             return
+        self._camera_mtime = self.window.viewport.camera.GetMTime()
         changed = False
         if ATLAS_MARKERS in self._hidden_now and len(self.atlas):
             if not np.array_equal(self._hidden_now[ATLAS_MARKERS], ~self.visible("atlas", self.atlas.points)):
@@ -430,7 +432,7 @@ class Landmarks(QtCore.QObject):
             if not np.array_equal(self._hidden_now[RESULT_MARKERS], ~self.visible("result", lm.landmarks.points)):
                 self.draw_result(render=False)
                 changed = True
-        if changed:
+        if changed and render:
             self.window.viewport.render()
 
     def _draw(self, name: str, key: str, points, labels, *, render: bool, **style) -> None:

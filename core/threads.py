@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import threading
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -40,6 +41,31 @@ THREAD_ENV = (
 MIN_PARALLEL_QUERIES = 3_000
 
 _LOCK = threading.Lock()
+
+#: the niceness of a background computation's thread (the GUI's worker, see
+#: :func:`lower_thread_priority`): the window's own threads come first when they need a core
+BACKGROUND_NICE = 10
+
+
+def lower_thread_priority(nice: int = BACKGROUND_NICE) -> bool:
+    """Lower the CPU priority of the calling thread only (and of the threads it starts from
+    now on) to niceness ``nice``; True when done.
+
+    On Linux a thread has its own niceness (``setpriority`` on its thread id). A GUI that runs
+    a long computation on a worker thread calls this there: the event loop and the
+    software-GL render threads then get a core when they need one, and the computation gets
+    the rest. Elsewhere (no per-thread niceness) nothing changes and False is returned.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, max(os.getpriority(os.PRIO_PROCESS, tid), int(nice)))
+    except OSError:
+        return False
+    return True
+
+
 _STACK: list[int] = []
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 

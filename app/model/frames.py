@@ -17,12 +17,19 @@ Mesh names in :attr:`StageFrames.meshes`:
 ``labels@input``     the patient coloured by plain nearest-neighbour labels, no registration
 ``labels@rigid``     the same after the rigid stage only
 ``labels@labels``    the patient coloured by the transferred labels (labels)
+
+**Previews.** A mesh of more than :data:`PREVIEW_MIN_FACES` triangles also gets a coarse copy
+(:attr:`MeshFrame.preview`, about :data:`PREVIEW_FACES` triangles by vertex clustering,
+:mod:`atlasseg.core.vertex_clustering`), made here on the worker. The stage views draw the
+previews while the run goes on, so each update's render on the GUI thread is a fraction of a
+full one; the full meshes are drawn once the run has ended. A moved atlas and a recoloured
+patient reuse their input's clustering (a copy of the same coarse geometry).
 """
 
 from __future__ import annotations
 
 from collections.abc import Generator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -30,8 +37,13 @@ from atlasseg.app.model import review
 from atlasseg.core.geometry import vertex_normals
 from atlasseg.core.mesh import LabelledMesh
 from atlasseg.core.runs.pipeline import StageResult
+from atlasseg.core.vertex_clustering import Clustering, cluster_vertices
 
 PATIENT_GREY = (205, 200, 190)
+#: meshes above this many triangles get a preview
+PREVIEW_MIN_FACES = 40_000
+#: triangles in a preview
+PREVIEW_FACES = 20_000
 
 
 def grey(n: int, color=PATIENT_GREY) -> np.ndarray:
@@ -51,12 +63,32 @@ class MeshFrame:
     faces : (m, 3) int64
     rgba : (n, 4) uint8
     normals : (n, 3) float32 unit vertex normals
+    preview : the coarse copy drawn during a run (a MeshFrame without a preview), or None
+    clustering : how the preview was made from this mesh (None without a preview)
     """
 
     points: np.ndarray
     faces: np.ndarray
     rgba: np.ndarray
     normals: np.ndarray
+    preview: MeshFrame | None = None
+    clustering: Clustering | None = None
+
+    def recoloured(self, rgba: np.ndarray) -> MeshFrame:
+        """The same geometry (the very arrays, preview's too) in other colours ``rgba`` (n, 4)."""
+        rgba = np.ascontiguousarray(rgba, dtype=np.uint8)
+        prev = self.preview
+        if prev is not None and self.clustering is not None:
+            prev = replace(prev, rgba=np.ascontiguousarray(rgba[self.clustering.source]))
+        return replace(self, rgba=rgba, preview=prev)
+
+    def moved(self, points: np.ndarray) -> MeshFrame:
+        """The same triangles and colours on other vertex positions ``points`` (n, 3), the
+        normals and the preview (same clustering) made for them."""
+        out = mesh_frame(points, self.faces, self.rgba)
+        if self.clustering is None:
+            return out
+        return with_preview(out, self.clustering)
 
 
 def mesh_frame(points: np.ndarray, faces: np.ndarray, rgba: np.ndarray, normals: np.ndarray | None = None) -> MeshFrame:
@@ -88,14 +120,25 @@ class StageFrames:
     patient: LabelledMesh | None = None
 
 
+def with_preview(frame: MeshFrame, clustering: Clustering | None = None) -> MeshFrame:
+    """``frame`` with its :attr:`MeshFrame.preview` when it has more than
+    :data:`PREVIEW_MIN_FACES` triangles (``clustering`` reused when given, else made)."""
+    if len(frame.faces) <= PREVIEW_MIN_FACES:
+        return frame
+    c = clustering if clustering is not None else cluster_vertices(frame.points, frame.faces, PREVIEW_FACES)
+    pts = c.positions(frame.points)
+    return replace(frame, preview=mesh_frame(pts, c.faces, frame.rgba[c.source]), clustering=c)
+
+
 def input_frames(atlas: LabelledMesh, patient: LabelledMesh) -> StageFrames:
-    """The inputs' frames: ``atlas`` in label colours and ``patient`` in grey."""
+    """The inputs' frames: ``atlas`` in label colours and ``patient`` in grey, each with its
+    preview when large."""
     return StageFrames(
         "inputs",
         None,
         {
-            "atlas": mesh_frame(atlas.points, atlas.faces, review.label_rgba(atlas)),
-            "patient": mesh_frame(patient.points, patient.faces, grey(patient.n_points)),
+            "atlas": with_preview(mesh_frame(atlas.points, atlas.faces, review.label_rgba(atlas))),
+            "patient": with_preview(mesh_frame(patient.points, patient.faces, grey(patient.n_points))),
         },
         atlas,
         patient,
@@ -109,10 +152,9 @@ def stage_frames(result: StageResult, inputs: StageFrames) -> StageFrames:
     meshes: dict[str, MeshFrame] = {}
     if result.stage in ("rigid", "elastic"):
         a = inputs.meshes["atlas"]
-        meshes[f"atlas@{result.stage}"] = mesh_frame(result.atlas_points, a.faces, a.rgba)
+        meshes[f"atlas@{result.stage}"] = a.moved(result.atlas_points)
     if result.stage in ("input", "rigid", "labels"):
-        rgba = review.label_rgba(atlas, result.patient_labels)
-        meshes[f"labels@{result.stage}"] = MeshFrame(p.points, p.faces, rgba, p.normals)
+        meshes[f"labels@{result.stage}"] = p.recoloured(review.label_rgba(atlas, result.patient_labels))
     return StageFrames(result.stage, result, meshes)
 
 

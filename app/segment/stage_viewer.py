@@ -21,9 +21,11 @@ the controller's run and document and the review state it is given.
 **Progressive:** while a run is going, each stage is drawn as soon as it finishes
 (:meth:`StageViewer.on_frames`, fed by ``SegmentController.stage_frames``) from the meshes,
 colours and normals the worker prepared (:mod:`app.model.frames`): the GUI thread only hands
-them to VTK. Each update renders each view on screen once; views not on screen render when
-shown (:class:`app.segment.views.SegmentViewport`), and the compare view renders on the next
-turn of the event loop, so the window never waits for two renders in a row.
+them to VTK. While the run goes on the views draw the meshes' coarse previews (about 20k
+triangles, made on the worker), so a render costs a fraction of a full one; the full meshes
+replace them when the run has ended. Each update renders each view on screen once; views not
+on screen render when shown (:class:`app.segment.views.SegmentViewport`), and the compare view
+renders on the next turn of the event loop, so the window never waits for two renders in a row.
 """
 
 from __future__ import annotations
@@ -159,6 +161,8 @@ class StageViewer(QtWidgets.QWidget):
         self._pair_dirty = True
         self._compare_pending = False
         self._drawn: dict = {}  # (view id, key) -> (points, faces) shown there (see _show)
+        #: a run is going: the views draw the frames' previews (app.model.frames)
+        self.previewing = False
 
     def showEvent(self, ev) -> None:  # noqa: N802
         """Shown (the Segment workspace): frame the stage again at the views' real size."""
@@ -200,8 +204,9 @@ class StageViewer(QtWidgets.QWidget):
             self.refresh(force=True)
 
     def begin_run(self) -> None:
-        """A run starts: forget the partial stages of any earlier one."""
+        """A run starts: forget the partial stages of any earlier one; draw previews."""
         self.partial = {}
+        self.previewing = True
 
     def on_frames(self, frames) -> None:
         """The worker's prepared meshes (``app.model.frames.StageFrames``): the inputs'
@@ -234,9 +239,11 @@ class StageViewer(QtWidgets.QWidget):
         rgba=None,
         offset=(0.0, 0.0, 0.0),
     ) -> None:
-        """Hand ``frame`` to VTK in view ``v`` (no render). The same mesh shown under the same
-        key again (the patient from stage to stage) keeps its actor: only its colours and
-        opacity are written, the geometry is not handed over again."""
+        """Hand ``frame`` (its preview during a run) to VTK in view ``v`` (no render). The same
+        mesh shown under the same key again (the patient from stage to stage) keeps its actor:
+        only its colours and opacity are written, the geometry is not handed over again."""
+        if self.previewing and frame.preview is not None and points is None and rgba is None:
+            frame = frame.preview
         pts = frame.points if points is None else points
         colors = frame.rgba if rgba is None else rgba
         same = self._drawn.get((id(v), key))
@@ -297,10 +304,14 @@ class StageViewer(QtWidgets.QWidget):
         self.refresh_stage(force=True)
         self.stage_changed.emit(self.stage)
 
-    def end_run(self) -> None:
-        """The run ended (finished, failed or cancelled): back to the last finished run."""
+    def end_run(self, *, draw: bool = True) -> None:
+        """The run ended (finished, failed or cancelled): back to the last finished run, in
+        full meshes (drawn now, or by the next :meth:`refresh` when ``draw`` is False)."""
         self.partial = {}
-        self.refresh(force=True)
+        self.previewing = False
+        self._deferred = not draw
+        if draw:
+            self.refresh(force=True)
 
     def _stages(self) -> dict:
         if self.partial:
@@ -322,8 +333,12 @@ class StageViewer(QtWidgets.QWidget):
             self.link.sync(0)
 
     # -- drawing -------------------------------------------------------------------------
+    #: the run ended and its full meshes wait for the next :meth:`refresh` (nothing is drawn)
+    _deferred = False
+
     def refresh(self, *, force: bool = False) -> None:
         """Redraw everything for the controller's current run."""
+        self._deferred = False
         run = self.controller.run
         new_run = run is not self._shown_run
         if new_run or force:
@@ -431,7 +446,7 @@ class StageViewer(QtWidgets.QWidget):
 
     def _draw_compare_now(self) -> None:
         self._compare_pending = False
-        if self.compare_view._closed:
+        if self.compare_view._closed or self._deferred:
             return
         atlas, patient = self._meshes()
         if atlas is None or patient is None:

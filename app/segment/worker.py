@@ -4,7 +4,8 @@
 a plain generator (``core.runs.pipeline.iter_segment``, say), emitting every yielded item. Before
 each step it checks a cancel flag; when set it closes the generator (so ``finally`` blocks in
 core run) and emits ``cancelled``. Nothing here touches VTK: the items are numpy records and
-the GUI thread applies them.
+the GUI thread applies them. The worker thread runs at a lower CPU priority
+(:func:`atlasseg.core.threads.lower_thread_priority`), so the window stays the first to get a core.
 
 Signal order for one run: ``started``, then any number of ``progress`` / ``stage``, then
 exactly one of ``finished`` (the generator's return value), ``failed`` (a one-line message)
@@ -22,6 +23,7 @@ from PySide6 import QtCore
 
 from atlasseg.core.errors import AtlassegError
 from atlasseg.core.progress import Progress
+from atlasseg.core.threads import lower_thread_priority
 
 
 class GeneratorWorker(QtCore.QObject):
@@ -50,6 +52,8 @@ class GeneratorWorker(QtCore.QObject):
 
     @QtCore.Slot()
     def run(self) -> None:
+        # the window's event loop and render threads come first when they need a core
+        lower_thread_priority()
         self.started.emit()
         gen = None
         try:

@@ -394,17 +394,16 @@ class SegmentWorkflow(QtCore.QObject):
     def _on_finished(self) -> None:
         doc = self.controller.document
         w = self.window
-        vp = w.viewport
-        offset = vp.offset("patient") if vp.has("patient") else None
-        del offset
         run = self.controller.run
         doc.units = "mm" if run.scan is not None else units_of(self.controller.patient_path)
         w.set_document(RESULT_KEY, doc)
         for a in self.result_actions:
             a.setEnabled(True)
         self.labelmap_action.setEnabled(run.scan is not None)
-        self.stage_viewer.partial = {}
-        self.stage_viewer.refresh()
+        # the stage views get the full meshes after the switch to Review (they are hidden
+        # then, and render when shown again): no full-mesh renders while the run ends
+        self.stage_viewer.end_run(draw=False)
+        self.stage_viewer.show_info()
         self.review_panel.refresh()
         # the switch to Review on the next turn of the event loop: the window answers in between
         self.finishing = True
@@ -416,11 +415,15 @@ class SegmentWorkflow(QtCore.QObject):
     def _show_result(self) -> None:
         self.finishing = False
         w, run = self.window, self.controller.run
-        if self._closed or run is None or w.documents.get(RESULT_KEY) is not self.controller.document:
+        if self._closed:
+            return
+        if run is None or w.documents.get(RESULT_KEY) is not self.controller.document:
+            self.stage_viewer.refresh()
             return
         w.set_active(RESULT_KEY)
         self._frame_result()  # framed before it is shown: one render, when shown
         w.switch_workspace("review")  # the result, framed alone in the 3-D view, takes paint
+        self.stage_viewer.refresh()  # the full meshes, drawn when the stage views are shown
         w.statusBar().showMessage(
             f"segmented {run.patient_name}: surface gap after alignment {run.result.rigid.rms:.3g}, "
             f"size ratio {run.result.rigid.scale:.3f}, "
@@ -441,6 +444,9 @@ class SegmentWorkflow(QtCore.QObject):
         ren.ResetCameraClippingRange()
         ren.camera.is_set = True
         self.window.tools.invalidate()
+        lm = getattr(self.window, "landmarks", None)
+        if lm is not None:  # the hidden landmarks for this camera, in the same render
+            lm.update_visibility(render=False)
         vp.render()
 
     def _on_failed(self, message: str) -> None:

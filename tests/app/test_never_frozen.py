@@ -22,7 +22,19 @@ pytestmark = [pytest.mark.gui, pytest.mark.slow]
 from PySide6 import QtCore, QtWidgets
 from PySide6.QtTest import QTest
 
+from atlasseg.app.model.frames import PREVIEW_FACES, PREVIEW_MIN_FACES
 from tests.app.gui_helpers import RUN_TIMEOUT
+
+
+def _triangles(view) -> list[int]:
+    """Triangles of each visible mesh actor in ``view`` (what the user sees drawn)."""
+    out = []
+    for key in view.keys():
+        actor = view._meshes[key].actor
+        if actor.GetVisibility():
+            out.append(int(actor.GetMapper().GetInput().GetNumberOfCells()))
+    return out
+
 
 #: the GUI thread's own work: the longest gap and its share of the run (regression guards)
 LONGEST_BUSY_MS = 600.0
@@ -41,9 +53,11 @@ def test_run_of_the_sample_keeps_the_window_responsive(make_window, qtbot):
     wf.run_panel.params_panel.set_params(preset_params("fast"))
     qtbot.waitUntil(lambda: win.workspaces.current == "segment", timeout=10_000)
     qtbot.wait(300)
-    ctl = wf.controller
-    stages = []
+    ctl, sv = wf.controller, wf.stage_viewer
+    stages, drawn = [], []
     ctl.stage_reached.connect(stages.append)
+    # connected after the viewer: the triangles of every mesh the stage view shows at that moment
+    ctl.stage_result.connect(lambda s: drawn.append((s.stage, _triangles(sv.view))))
     beat = Heartbeat()
     beat.start()
     with qtbot.waitSignal(ctl.run_finished, timeout=RUN_TIMEOUT):
@@ -58,5 +72,16 @@ def test_run_of_the_sample_keeps_the_window_responsive(make_window, qtbot):
     assert stalls.duration_s > 1.0
     assert stalls.busy_share <= BUSY_SHARE, stalls
     assert stalls.longest_busy_ms <= LONGEST_BUSY_MS, stalls
+    # during the run the stage views drew the coarse previews made on the worker ...
+    patient_faces = len(ctl.run.patient.faces)
+    assert patient_faces > PREVIEW_MIN_FACES
+    assert [d[0] for d in drawn] == stages
+    for stage, tris in drawn:
+        assert tris and max(tris) <= 1.33 * PREVIEW_FACES, (stage, tris)
+    # ... and, once the run has ended, the full meshes when the stages are looked at again
+    wf.show_stage("labels")
+    qtbot.waitUntil(lambda: win.workspaces.current == "segment", timeout=10_000)
+    qtbot.wait(200)
+    assert _triangles(sv.view) == [patient_faces]
     win.interactive = False
     win.close()

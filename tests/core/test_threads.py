@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -128,3 +129,24 @@ def test_vtk_smp_follows_the_thread_setting():
         t.start()
         t.join()
     assert vtkSMPTools.GetEstimatedNumberOfThreads() == 2
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is Linux's")
+def test_lower_thread_priority_lowers_only_the_calling_thread():
+    import threading
+
+    from atlasseg.core.threads import BACKGROUND_NICE, lower_thread_priority
+
+    main_nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    seen = {}
+
+    def work():
+        tid = threading.get_native_id()
+        seen["ok"] = lower_thread_priority()
+        seen["nice"] = os.getpriority(os.PRIO_PROCESS, tid)
+
+    t = threading.Thread(target=work)
+    t.start()
+    t.join()
+    assert seen["ok"] and seen["nice"] == max(main_nice, BACKGROUND_NICE)
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main_nice  # this thread unchanged
