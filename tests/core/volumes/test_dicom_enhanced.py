@@ -341,3 +341,31 @@ def test_a_multi_frame_object_without_frame_geometry_is_never_chosen(tmp_path):
     assert info.excluded == "multi-frame object (10 frames without per-frame positions)"
     with pytest.raises(VolumeReadError, match="no DICOM series is a scan volume"):
         read_volume(tmp_path / "mf")
+
+
+def test_legacy_converted_enhanced_ct_is_read_too(tmp_path):
+    pos, iop = tilted_positions([2.0] * 19, 18.0)
+    ds = enhanced_dataset(pos, iop)
+    ds.SOPClassUID = ds.file_meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.2.2"
+    (tmp_path / "legacy").mkdir()
+    ds.save_as(tmp_path / "legacy" / "L.dcm", enforce_file_format=True)
+    write_enhanced(tmp_path / "enh" / "CT.dcm", pos, iop)
+    (info,) = list_dicom_series(tmp_path / "legacy")
+    assert info.description.endswith("(Legacy Converted Enhanced CT, L.dcm)") and not info.excluded
+    a, b = _read(tmp_path / "legacy", True), _read(tmp_path / "enh", True)
+    assert np.array_equal(a.array, b.array) and np.allclose(a.ijk_to_lps, b.ijk_to_lps)
+
+
+def test_missing_frames_are_gaps_named_by_frame(tmp_path):
+    """Three slices missing from the frames: refused naming the frames around the gap,
+    interpolated with --allow-gaps like a single-frame series."""
+    pos, iop = tilted_positions([2.0] * 39, 0.0)
+    keep = np.array([k for k in range(40) if not 17 <= k < 20])
+    write_enhanced(tmp_path / "enh" / "CT.dcm", pos[keep], iop, frames=np.arange(37))
+    with pytest.raises(VolumeReadError) as exc:
+        read_volume(tmp_path / "enh")
+    msg = str(exc.value)
+    assert "3 slices missing between CT.dcm (frame 17) and CT.dcm (frame 18)" in msg and "--allow-gaps" in msg
+    vol = _read(tmp_path / "enh", True, allow_gaps=True)
+    assert vol.geometry.gaps[0].missing == 3 and vol.size[2] == 40
+    assert np.median(surface_error(vol)) <= 0.5
