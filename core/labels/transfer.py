@@ -21,18 +21,11 @@ Steps of :func:`transfer_labels`
    threshold are relabelled from their surroundings (the same geodesic fill), except the
    largest patch of each label, which is always kept so a label never disappears.
    ``0`` = automatic: ``max(10, n // 2000)`` vertices (0.05 % of the patient); ``-1`` = off.
-5. **Confidence** in [0, 1]: 0 for uncertain and filled vertices; else the neighbourhood
-   agreement (the vote share of the winning label among the ``k`` donors, 1 when ``k=1``,
-   times the fraction of the vertex's mesh neighbours that carry the same final label)
-   times the **label margin**: how much farther the nearest donor of another label is
-   than the nearest donor of the vertex's own label, over ``confidence.margin_factor`` x
-   the median donor distance (the typical registration residual), clipped to [0, 1]. A
-   vertex whose label a residual's shift of the warp would change is not confident.
-   Confidence below ``confidence.flag_below`` (0.3) is the *uncertain* flag, "likely
-   wrong". Calibrated on the validation cases (:mod:`atlasseg.core.runs.validate`,
-   seeds 0-5) it marks 5.0-6.7 % of each surface and holds 64-74 % of its wrong labels; the
-   former ``(1 - d / cutoff) x agreement`` marked 1.9 % and held 30 %, and its distance
-   term flagged right labels where real anatomy differs from the atlas.
+5. **Confidence** in [0, 1] and its *uncertain* flag, "likely wrong"
+   (:func:`atlasseg.core.labels.confidence.label_confidence`): the donors' vote share times
+   the neighbours' agreement times the label margin along the surface, in a scale made from
+   the fit itself (the atlas's vertex spacing and the fit's noise). The distance from the
+   atlas is no term of it: real anatomy unlike the atlas is not flagged.
 6. **Not skull** (``not_skull``): patient surface with no counterpart on the warped atlas
    (:func:`atlasseg.core.labels.not_skull.not_skull_mask`: holders, the table, a cradle,
    vertebrae, stray pieces) gets label 0, "other" (``other`` in the result), takes no part
@@ -61,6 +54,7 @@ from scipy.spatial import cKDTree
 from atlasseg.core.errors import MeshValidationError
 from atlasseg.core.geometry import check_faces, median_edge_length, robust_cutoff
 from atlasseg.core.graph import adjacency, vertex_areas
+from atlasseg.core.labels.confidence import fit_residual, label_confidence
 from atlasseg.core.labels.not_skull import OTHER, OTHER_NAME, not_skull_mask  # noqa: F401 (re-exported)
 from atlasseg.core.labels.transfer_params import (  # noqa: F401  (re-exported)
     AbsentParams,
@@ -394,10 +388,10 @@ def _inner(
     return beyond & (along < 0) & (-along <= depth)
 
 
-def _cleanup(graph, tgt, faces, labels, uncertain, dist_score, p: TransferParams):
+def _cleanup(graph, tgt, faces, labels, uncertain, p: TransferParams):
     """Steps 3-4: fill uncertain vertices and relabel small islands (geodesically).
 
-    Returns (labels, dist_score, n_filled, n_islands)."""
+    Returns (labels, n_filled, n_islands)."""
     n = len(labels)
     rows = np.repeat(np.arange(n, dtype=np.int32), np.diff(graph.indptr))
     edges = (rows, graph.indices)
@@ -417,22 +411,7 @@ def _cleanup(graph, tgt, faces, labels, uncertain, dist_score, p: TransferParams
         if n_islands:
             labels, unreached = _geodesic_fill(edges, tgt, labels, small)
             n_filled += int((small & ~unreached).sum())
-            dist_score[small & ~unreached] = 0.0
-    dist_score[uncertain] = 0.0
-    return labels, dist_score, n_filled, n_islands
-
-
-def _agreement(graph, labels: np.ndarray) -> np.ndarray:
-    """(n,) fraction of each vertex's mesh neighbours with its label (1 if it has none)."""
-    n = len(labels)
-    if not graph.nnz:
-        return np.ones(n)
-    rows = np.repeat(np.arange(n, dtype=np.int32), np.diff(graph.indptr))
-    same = (labels[rows] == labels[graph.indices]).astype(np.float64)
-    deg = np.diff(graph.indptr).astype(np.float64)
-    agree = np.bincount(rows, weights=same, minlength=n) / np.maximum(deg, 1.0)
-    agree[deg == 0] = 1.0
-    return agree
+    return labels, n_filled, n_islands
 
 
 def _empty_result(n: int) -> TransferResult:
@@ -517,21 +496,22 @@ def transfer_labels(
     ).mask
     cutoff = _auto_cutoff(d0[~other] if other.any() else d0, tgt, faces, p)
     uncertain = (d0 > cutoff) & ~other
-    dist_score = np.ones(n)  # 1 = placed by its donors, 0 = uncertain or filled
     n_inner = 0
     if source_normals is not None and p.inner.enabled and uncertain.any():
         nrm = np.asarray(source_normals, dtype=np.float64)[donors[idx[:, 0]]]
         inner = _inner(tgt - src[donors[idx[:, 0]]], nrm, uncertain, tgt, p.inner)
         n_inner = int(inner.sum())
         uncertain &= ~inner
-    dist_score[uncertain] = 0.0
     n_uncertain = int(uncertain.sum())
     if other.any():
         labels = np.where(other, OTHER, labels)
     n_filled = n_islands = 0
     if p.cleanup:
-        labels, dist_score, n_filled, n_islands = _cleanup(graph, tgt, faces, labels, uncertain, dist_score, p)
-    confidence = _confidence(graph, src[donors], lab[donors], tgt, labels, dist_score * share, d0, other, p)
+        labels, n_filled, n_islands = _cleanup(graph, tgt, faces, labels, uncertain, p)
+    residual = fit_residual(tgt, src, donors[idx[:, 0]], source_normals, d0)
+    confidence = label_confidence(
+        graph, src[donors], lab[donors], tgt, labels, share, residual, other, params=p.confidence
+    )
     labels = labels.astype(np.int32)
     return TransferResult(
         labels=labels,
@@ -546,32 +526,6 @@ def transfer_labels(
         nearest=nearest_labels_,
         other=other,
     )
-
-
-def _confidence(graph, donor_points, donor_labels, tgt, labels, placed, d0, other, p) -> np.ndarray:
-    """(n,) confidence in [0, 1]: ``placed`` (the donors' share, 0 where uncertain or filled)
-    times the neighbours' agreement times the label margin; 1 on the not-skull class (far from
-    all of the atlas: certain)."""
-    residual = float(np.median(d0[~other] if other.any() else d0))
-    margin = _margin_score(donor_points, donor_labels, tgt, labels, residual, p.confidence)
-    confidence = placed * _agreement(graph, labels) * margin
-    return np.where(other, 1.0, np.clip(confidence, 0.0, 1.0))
-
-
-def _margin_score(donor_points, donor_labels, tgt, labels, residual: float, p: ConfidenceParams) -> np.ndarray:
-    """(n,) in [0, 1]: how much farther the nearest donor of another label is than the
-    nearest donor of the vertex's own label, in ``p.margin_factor`` x ``residual`` (the
-    median donor distance). 0 when the own label is not among the ``p.neighbours`` nearest
-    donors, 1 when no other label is."""
-    if p.margin_factor == 0:
-        return np.ones(len(tgt))
-    k = min(int(p.neighbours), len(donor_points))
-    dist, idx = cKDTree(donor_points).query(tgt, k=k, workers=kdtree_workers(len(tgt)))
-    dist, idx = dist.reshape(len(tgt), k), idx.reshape(len(tgt), k)
-    same = donor_labels[idx] == labels[:, None]
-    gap = np.where(~same, dist, np.inf).min(axis=1) - np.where(same, dist, np.inf).min(axis=1)
-    gap = np.where(np.isnan(gap), -np.inf, gap)  # inf - inf: neither side found
-    return np.clip(gap / max(p.margin_factor * residual, 1e-12), 0.0, 1.0)
 
 
 def _checked_graph(graph, faces: np.ndarray, n: int) -> sp.csr_matrix:

@@ -90,17 +90,28 @@ class AbsentParams:
 
 @dataclass(frozen=True)
 class ConfidenceParams:
-    """The per-vertex confidence and its *uncertain* flag (``transfer.confidence``; step 5
-    of :func:`atlasseg.core.labels.transfer.transfer_labels`). Calibrated on the validation
-    cases (:mod:`atlasseg.core.runs.validate`, seeds 0-5): confidence below ``flag_below``
-    marks 5.0-6.7 % of each case's surface and 64-74 % of its wrong labels."""
+    """The per-vertex confidence and its *uncertain* flag, "likely wrong"
+    (``transfer.confidence``; step 5 of :func:`atlasseg.core.labels.transfer.transfer_labels`).
+    The label margin is measured along the surface, in a scale made from the fit itself: the
+    atlas's vertex spacing on the patient plus the fit's noise
+    (:mod:`atlasseg.core.labels.confidence`). Calibrated on the validation cases
+    (:mod:`atlasseg.core.runs.validate`, seeds 0-5): confidence below ``flag_below`` marks
+    4.7-6.5 % of each case's surface (5.4 % on average) and holds 62-76 % of its wrong labels
+    (68.7 %); on the bundled sample patient, a right fit of a real skull, it marks 2.0 % (the
+    former margin over the median residual: 5.7 %, 68.8 % and 8.9 %)."""
 
     margin_factor: float = _p(
-        1.0,
-        "a vertex is fully confident when the nearest atlas vertex of "
-        "another label is this many typical registration residuals "
-        "farther than that of its own",
-        "residuals",
+        0.8,
+        "a vertex is fully confident when the nearest atlas vertex of another label is, along the "
+        "surface, this many atlas vertex spacings (plus the noise term) past the nearest of its own; 0 = no margin",
+        "atlas spacings",
+        range=(0.0, 100.0),
+    )
+    noise_factor: float = _p(
+        2.0,
+        "... plus this many times the fit's noise (the median difference between a vertex's "
+        "distance to the warped atlas and its mesh neighbours' mean)",
+        "noise",
         range=(0.0, 100.0),
     )
     flag_below: float = _p(

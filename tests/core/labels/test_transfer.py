@@ -9,6 +9,7 @@ import pytest
 from atlasseg.core.errors import ConfigError, MeshValidationError
 from atlasseg.core.graph import adjacency
 from atlasseg.core.labels.transfer import (
+    ConfidenceParams,
     NotSkullParams,
     TransferParams,
     TransferResult,
@@ -93,7 +94,8 @@ def test_fill_uncertain_region_over_graph(atlas_and_patient):
     assert result.n_uncertain > 0 and result.n_filled >= result.n_uncertain
     assert np.all(result.labels > 0) and result.n_other == 0
     assert np.mean(result.labels[hole] == 2) > 0.95
-    assert np.all(result.confidence[result.distance > result.cutoff] == 0)
+    # far from the atlas is not likely wrong: the filled hole, right, is not flagged uncertain
+    assert np.mean(result.confidence[hole] >= ConfidenceParams().flag_below) > 0.9
     # without fill the uncertain vertices are reported as 0, never silently labelled
     nofill = transfer_labels(sp[~drop], sl[~drop], tp, tf, params=TransferParams(fill=False, not_skull=off))
     assert np.count_nonzero(nofill.labels == 0) == nofill.n_uncertain == nofill.n_unlabelled
@@ -139,7 +141,8 @@ def test_component_without_confident_vertex_takes_nearest_donor():
     params = TransferParams(max_distance=2.0)
     result = transfer_labels(donors, np.array([3, 5]), pts, faces, params=params)
     np.testing.assert_array_equal(result.labels, [3, 3, 3, 5, 5, 5])
-    assert result.n_uncertain == 3 and np.all(result.confidence[3:] == 0)
+    # far from every donor but with one label around it: uncertain (filled), not flagged
+    assert result.n_uncertain == 3 and np.all(result.confidence[3:] >= ConfidenceParams().flag_below)
 
 
 def test_confidence_drops_at_label_boundaries(atlas_and_patient):
@@ -269,8 +272,6 @@ def test_a_given_graph_is_used_and_a_wrong_one_refused(small_atlas):
 def test_confidence_margin_flags_the_boundary():
     """A vertex whose nearest donor of another label is barely farther than its own is
     flagged (confidence below confidence.flag_below); one deep inside its label is not."""
-    from atlasseg.core.labels.transfer import ConfidenceParams
-
     rng = np.random.default_rng(5)
     grid = np.stack(np.meshgrid(np.arange(40.0), np.arange(40.0), indexing="ij"), -1).reshape(-1, 2)
     src = np.column_stack([grid, np.zeros(len(grid))])
@@ -299,7 +300,7 @@ def test_confidence_margin_flags_the_boundary():
 @pytest.mark.slow
 def test_uncertain_flag_is_calibrated_on_a_validation_case():
     """issue 21.3: the flagged vertices are <= 8 % of the surface and hold >= 60 % of the
-    wrong labels (validate seed 0: 5.5 % and 64 %)."""
+    wrong labels (validate seed 0: 5.1 % and 62 %)."""
     from atlasseg.core.bundled import default_atlas
     from atlasseg.core.io import read_mesh
     from atlasseg.core.runs.pipeline import segment
@@ -309,3 +310,63 @@ def test_uncertain_flag_is_calibrated_on_a_validation_case():
     case = make_case(atlas, CaseSpec(seed=0))
     figures = flag_capture(segment(atlas, case.patient), case.truth)
     assert figures["flagged"] <= 0.08 and figures["capture"] >= 0.60
+
+
+def _two_label_sheet(n: int = 40):
+    """An ``n`` x ``n`` grid sheet in z = 0 labelled 1 left of x = 19.5 and 2 right of it, and
+    its triangles: (points (n*n, 3), labels (n*n,), faces (m, 3))."""
+    grid = np.stack(np.meshgrid(np.arange(float(n)), np.arange(float(n)), indexing="ij"), -1).reshape(-1, 2)
+    src = np.column_stack([grid, np.zeros(len(grid))])
+    lab = np.where(src[:, 0] < 19.5, 1, 2).astype(np.int32)
+    idx = np.arange(n * n).reshape(n, n)
+    faces = np.concatenate(
+        [
+            np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[:-1, 1:].ravel()], 1),
+            np.stack([idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], 1),
+        ]
+    )
+    return src, lab, faces
+
+
+def test_shape_difference_is_not_flagged_noise_widens_the_band():
+    """issue 21.3: the flag means "likely wrong". A patient that lies a smooth 3 atlas
+    spacings off the atlas (real anatomy unlike it) has right labels and keeps the band of a
+    close fit, in any units; scatter about the atlas (noise, which moves labels along the
+    surface) widens the band."""
+    rng = np.random.default_rng(7)
+    src, lab, faces = _two_label_sheet()
+    normals = np.tile([0.0, 0.0, 1.0], (len(src), 1))
+    jitter = np.column_stack([rng.uniform(-0.3, 0.3, (len(src), 2)), np.zeros(len(src))])
+    close = src + jitter + [0.0, 0.0, 0.1]
+    bump = 3.0 * np.exp(-(((src[:, 1] - 20.0) / 12.0) ** 2))  # smooth, up to 3 spacings off
+    shaped = close + np.column_stack([np.zeros((len(src), 2)), bump])
+    flag = ConfidenceParams().flag_below
+    gap = np.abs(close[:, 0] - 19.5)
+    inside = (gap > 2) & (close[:, 1] > 1) & (close[:, 1] < 38) & (close[:, 0] > 1) & (close[:, 0] < 38)
+
+    def flagged(points, scale=1.0):
+        r = transfer_labels(src * scale, lab, points * scale, faces, source_normals=normals)
+        return r.confidence < flag
+
+    near, far = flagged(close), flagged(shaped)
+    assert near[gap < 0.2].all() and far[gap < 0.2].all()  # the boundary itself, both
+    assert not near[inside].any() and not far[inside].any()
+    assert far.sum() <= near.sum() + 5  # the bump adds (almost) no flags
+    np.testing.assert_array_equal(flagged(shaped, scale=25.4), far)  # units do not matter
+    noisy = shaped + np.column_stack([np.zeros((len(src), 2)), rng.normal(0.0, 0.5, len(src))])
+    assert flagged(noisy).sum() > 1.5 * far.sum()
+
+
+@pytest.mark.slow
+def test_uncertain_flag_is_rare_on_a_right_fit_of_a_real_skull():
+    """issue 21.3: on the bundled sample patient (a real skull of another person, in its own
+    units and pose; a right fit) at most 3 % of the surface is flagged uncertain (2.0 %; the
+    margin over the residual flagged 8.9 %, mostly where the skull differs from the atlas)."""
+    from atlasseg.core.bundled import default_atlas, sample_patient
+    from atlasseg.core.io import read_mesh
+    from atlasseg.core.runs.pipeline import segment
+
+    result = segment(read_mesh(default_atlas()), read_mesh(sample_patient()))
+    assert not result.rigid.failed
+    flagged = result.mesh.point_data["confidence"] < result.params.transfer.confidence.flag_below
+    assert flagged.mean() <= 0.03, flagged.mean()

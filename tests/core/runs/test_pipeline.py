@@ -281,7 +281,10 @@ def test_inner_shell_is_labelled_with_confidence_specks_stay_uncertain(small_atl
     assert np.all(on.distance[specks] > on.cutoff)
     assert np.mean(on.labels[inner] == inner_truth) > 0.9
     assert np.median(on.confidence[inner]) > 0.5
-    assert np.median(off.confidence[inner]) == 0.0
+    # without the rule the shell is uncertain and filled; its filled labels are right, and the
+    # uncertain flag (likely wrong) is about the labels, not the distance: it stays off
+    assert np.mean(off.labels[inner] == inner_truth) > 0.9
+    assert np.mean(off.confidence[inner] < params.confidence.flag_below) < 0.05
 
 
 def test_signed_volume_of_a_tetrahedron_in_chunks():
