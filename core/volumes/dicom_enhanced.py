@@ -8,7 +8,8 @@ per-frame value wins):
 
 * PlanePositionSequence > ImagePositionPatient, PlaneOrientationSequence >
   ImageOrientationPatient: where the frame lies;
-* PixelMeasuresSequence > PixelSpacing (and SliceThickness);
+* PixelMeasuresSequence > PixelSpacing (its SliceThickness is not needed: the slice
+  distances come from the positions, as for single-frame slices);
 * PixelValueTransformationSequence > RescaleSlope, RescaleIntercept: stored value -> HU.
 
 :func:`frame_headers` turns each frame into the same
@@ -60,7 +61,7 @@ def _value(groups, sequence: str, keyword: str):
     return None
 
 
-def _floats(value, n: int) -> tuple[float, ...] | None:
+def _floats(value, n: int) -> tuple[float, ...] | None:  # as dicom's (which imports this module)
     try:
         out = tuple(float(v) for v in value)
     except (TypeError, ValueError):
@@ -72,9 +73,10 @@ def frame_headers(ds, base) -> list:
     """One :class:`~atlasseg.core.volumes.dicom.SliceHeader` per frame of enhanced dataset ``ds``.
 
     ``base`` is the header of the file (its size, syntax, SOP class...). Each frame's record
-    has ``frame`` (1-based frame number), its position and orientation (None when neither its
-    functional groups nor the dataset give one), its pixel spacing and its ``rescale``
-    (slope, intercept). Returns a list of ``NumberOfFrames`` records, in frame order."""
+    has ``frame`` (1-based frame number), its position (None when its functional groups give
+    none) and orientation (theirs, or the dataset's ImageOrientationPatient), its pixel
+    spacing and its ``rescale`` (slope, intercept; the dataset's, or 1 and 0, when its groups
+    give none). Returns a list of ``NumberOfFrames`` records, in frame order."""
     n = int(ds.get("NumberOfFrames") or 1)
     shared = _item(ds, "SharedFunctionalGroupsSequence")
     per = list(ds.get("PerFrameFunctionalGroupsSequence") or [])
@@ -140,14 +142,15 @@ def _decode_gdcm(path: Path, ds):
 
     import SimpleITK as sitk
     from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.uid import UID
 
     from atlasseg.core.volumes.checks import first_line, itk_messages, lost_data
 
     plain = Dataset()
     plain.file_meta = FileMetaDataset()
     plain.file_meta.TransferSyntaxUID = ds.file_meta.TransferSyntaxUID
-    plain.file_meta.MediaStorageSOPClassUID = _PLAIN_MULTIFRAME_SOP
-    plain.file_meta.MediaStorageSOPInstanceUID = str(ds.SOPInstanceUID)
+    plain.file_meta.MediaStorageSOPClassUID = UID(_PLAIN_MULTIFRAME_SOP)
+    plain.file_meta.MediaStorageSOPInstanceUID = UID(str(ds.SOPInstanceUID))
     plain.SOPClassUID, plain.SOPInstanceUID = _PLAIN_MULTIFRAME_SOP, str(ds.SOPInstanceUID)
     for key in (
         "Rows",
@@ -214,7 +217,7 @@ def read_frames(heads, syntax_name: str) -> np.ndarray:
             stored[h.file] = _stored_frames(h.file, syntax_name)
     slope = np.array([h.rescale[0] for h in heads])
     intercept = np.array([h.rescale[1] for h in heads])
-    dtype = np.dtype(np.float32)
+    dtype: np.dtype = np.dtype(np.float32)
     if np.all(slope == 1.0) and np.all(intercept == np.round(intercept)):
         lo = min(int(a.min()) for a in stored.values()) + int(intercept.min())
         hi = max(int(a.max()) for a in stored.values()) + int(intercept.max())
