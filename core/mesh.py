@@ -174,9 +174,9 @@ class LabelTable:
         return cls(tuple(Label(i, n, c) for i, n, c in zip(ids, names, cols)))
 
     @staticmethod
-    def other_label(name: str = OTHER_NAME, color: Iterable[int] = OTHER_COLOR) -> Label:
+    def other_label(name: str = OTHER_NAME, color: tuple[int, int, int] = OTHER_COLOR) -> Label:
         """The not-skull entry: ``Label(0, name, color)``."""
-        return Label(UNLABELLED, name, tuple(color))
+        return Label(UNLABELLED, name, color)
 
     @classmethod
     def default_for(cls, ids: Iterable[int]) -> LabelTable:

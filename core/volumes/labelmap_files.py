@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from atlasseg.core.errors import MeshWriteError
-from atlasseg.core.mesh import UNLABELLED, Label, LabelTable
+from atlasseg.core.mesh import OTHER_COLOR, UNLABELLED, Label, LabelTable
 from atlasseg.core.volumes.checks import first_line as _first_line
 from atlasseg.core.volumes.volume import Volume, VolumeReadError
 
@@ -197,13 +197,13 @@ def _other_from_fields(seg: dict) -> tuple[Label | None, int | None]:
     if not isinstance(name, str) or not name.strip():
         return None, None
     try:
-        rgb = [float(c) for c in str(seg.get("atlasseg_other_color", "")).split()]
-        color = tuple(int(round(255 * min(max(c, 0.0), 1.0))) for c in rgb) if len(rgb) == 3 else None
+        rgb = [int(round(255 * min(max(float(c), 0.0), 1.0))) for c in str(seg.get("atlasseg_other_color", "")).split()]
         voxels = seg.get("atlasseg_other_voxels")
         count = int(voxels) if voxels is not None else None
     except ValueError:
         return None, None
-    return LabelTable.other_label(name.strip(), color or LabelTable.other_label().color), count
+    color = (rgb[0], rgb[1], rgb[2]) if len(rgb) == 3 else OTHER_COLOR
+    return LabelTable.other_label(name.strip(), color), count
 
 
 def seg_nrrd_other_voxels(path: str | os.PathLike) -> int | None:
