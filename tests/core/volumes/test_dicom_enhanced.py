@@ -304,7 +304,8 @@ def test_dicom_seg_of_an_enhanced_ct_references_its_frames(tmp_path):
     in the same plane (ReferencedFrameNumber); a concatenation is refused in one line."""
     hd = pytest.importorskip("highdicom")
     from atlasseg.core.volumes.dicom_seg import DicomSegError, write_dicom_seg
-    from tests.core.volumes.test_dicom_seg import TABLE, _labelled, frames_on_grid
+    from tests.core.volumes.seg_checks import TABLE, frames_on_grid
+    from tests.core.volumes.seg_checks import labelled as _labelled
 
     pos, iop = tilted_positions([2.0] * 29, 0.0)
     src = write_enhanced(tmp_path / "enh" / "CT.dcm", pos, iop)

@@ -8,28 +8,14 @@ import sys
 import numpy as np
 import pytest
 
-from atlasseg.core.mesh import LabelTable
 from atlasseg.core.volumes.dicom_seg import DicomSegError, write_dicom_seg
 from atlasseg.core.volumes.reading import DicomGeometryWarning, read_volume
-from tests.core.volumes.dicom_writer import CENTRE, tilted_positions, write_series
+from tests.core.volumes.dicom_writer import tilted_positions, write_series
+from tests.core.volumes.seg_checks import TABLE, frames_on_grid
+from tests.core.volumes.seg_checks import labelled as _labelled
 
 pydicom = pytest.importorskip("pydicom")
 hd = pytest.importorskip("highdicom")
-
-TABLE = LabelTable.from_arrays(
-    [3, 7, 9],
-    ["frontal", "parietal left", "not present"],
-    [(230, 200, 160), (40, 120, 220), (10, 200, 10)],
-)
-
-
-def _labelled(vol):
-    """The ball split in two: label 3 where x < the centre's, 7 elsewhere; 0 outside."""
-    nk, nj, ni = vol.array.shape
-    k, j, i = np.meshgrid(np.arange(nk), np.arange(nj), np.arange(ni), indexing="ij")
-    x = vol.world(np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1))[:, 0].reshape(vol.array.shape)
-    lab = np.where(x < CENTRE[0], 3, 7).astype(np.uint8)
-    return vol.with_array(np.where(vol.array > 0, lab, 0).astype(np.uint8), units="label")
 
 
 def _series(folder, steps, tilt: float):
@@ -74,22 +60,6 @@ def test_seg_references_the_series_and_holds_the_label_map(tmp_path, steps, tilt
     # every frame with a voxel of a segment is stored (empty ones are left out)
     per_seg = [(expect == n).reshape(nk, -1).any(axis=1).sum() for n in (1, 2)]
     assert int(ds.NumberOfFrames) == sum(per_seg)
-
-
-def frames_on_grid(path, labelmap) -> np.ndarray:
-    """(nk, nj, ni) segment numbers of the SEG at ``path`` put back on ``labelmap``'s grid
-    through the frames' own positions (which must lie on its planes)."""
-    back = hd.seg.segread(path).get_volume(combine_segments=True, relabel=False)
-    ours = labelmap.ijk_to_lps
-    assert np.allclose(back.affine[:3, 1:3], ours[:3, [1, 0]], atol=1e-4)  # rows, columns
-    assert np.allclose(np.abs(back.affine[:3, 0]), np.abs(ours[:3, 2]), atol=1e-4)  # the slice step
-    full = np.zeros(labelmap.array.shape, dtype=np.uint16)
-    for s, plane in enumerate(np.asarray(back.array)):
-        ijk = labelmap.index((back.affine @ [s, 0, 0, 1])[:3][None])[0]
-        k = int(round(ijk[2]))
-        assert np.allclose(ijk, [0, 0, k], atol=1e-3)
-        full[k] = plane
-    return full
 
 
 class _NoWarning:
