@@ -113,13 +113,13 @@ def cluster_vertices(points: np.ndarray, faces: np.ndarray, target_faces: int) -
     extent = float(np.ptp(pts, axis=0).max()) or 1.0
     # a clustered surface has about two triangles per occupied cube of side `size`
     size = float(np.sqrt(2.0 * area / target)) if area > 0 else extent / np.sqrt(target)
-    best = None
-    for _ in range(_TRIES):
-        c = _cluster_once(pts, tri, max(size, 1e-12 * extent))
-        if best is None or abs(len(c.faces) - target) < abs(len(best.faces) - target):
-            best = c
-        ratio = len(c.faces) / target
-        if 0.75 <= ratio <= 1.33 or len(c.faces) == 0:
+    best = last = _cluster_once(pts, tri, max(size, 1e-12 * extent))
+    for _ in range(_TRIES - 1):
+        ratio = len(last.faces) / target
+        if 0.75 <= ratio <= 1.33 or len(last.faces) == 0:
             break
-        size *= float(np.sqrt(ratio))
+        size *= float(np.sqrt(ratio))  # the size the last try's count asks for
+        last = _cluster_once(pts, tri, max(size, 1e-12 * extent))
+        if abs(len(last.faces) - target) < abs(len(best.faces) - target):
+            best = last
     return best
