@@ -151,17 +151,54 @@ def suggest_threshold(volume: Volume) -> tuple[float, str]:
     return otsu_threshold(volume.array), "Otsu"
 
 
+def bone_box(mask: np.ndarray, margin: int = 0) -> tuple[slice, slice, slice]:
+    """The (k, j, i) slices of the bounding box of ``mask``'s (nk, nj, ni) True voxels, grown
+    by ``margin`` voxels on each side and clipped to the array (the whole array when none)."""
+    mask = np.asarray(mask)
+    if not mask.any():
+        return (slice(None),) * 3
+    plane = mask.any(axis=0)  # (nj, ni): one pass over the volume, then small arrays
+    hits = (np.flatnonzero(mask.any(axis=(1, 2))), np.flatnonzero(plane.any(axis=1)), np.flatnonzero(plane.any(axis=0)))
+    return tuple(slice(max(int(h[0]) - margin, 0), min(int(h[-1]) + 1 + margin, n)) for h, n in zip(hits, mask.shape))  # type: ignore[return-value]
+
+
 def bone_mask(
     volume: Volume, threshold: float, min_component_fraction: float = 0.01
 ) -> tuple[np.ndarray, tuple[int, int]]:
     """(mask, (kept, total)): voxels >= threshold in 26-connected components of at least
     ``min_component_fraction`` of all such voxels. Raises :class:`VolumeError` when nothing
     or everything is above the threshold."""
+    mask, comps, _ = _bone_mask(volume, threshold, min_component_fraction)
+    return mask, comps
+
+
+def _bone_mask(volume: Volume, threshold: float, min_component_fraction: float):
+    """:func:`bone_mask` and the bounding box (:func:`bone_box`) of the voxels above the
+    threshold: the components are labelled inside that box only (a head fills about a
+    third of a clinical field of view), with the same result as on the whole volume."""
     from scipy import ndimage
 
     arr = volume.array
     above = arr >= threshold
     n_above = int(np.count_nonzero(above))
+    if n_above == 0 or n_above >= 0.99 * arr.size:
+        raise _threshold_error(volume, threshold, n_above)
+    box = bone_box(above)
+    sub = above[box]
+    del above
+    comp, n = ndimage.label(sub, structure=np.ones((3, 3, 3), dtype=bool))
+    sizes = np.bincount(comp.ravel(), minlength=n + 1) if n > 1 else np.array([0, n_above])
+    sizes[0] = 0
+    keep = sizes >= max(min_component_fraction * n_above, 1)
+    kept = int(keep.sum())
+    mask = np.zeros(arr.shape, dtype=bool)
+    mask[box] = sub if kept == n else keep[comp]
+    del comp, sub
+    return mask, (kept, int(n)), box
+
+
+def _threshold_error(volume: Volume, threshold: float, n_above: int) -> VolumeError:
+    """The one-line error for a threshold that no voxel, or nearly every voxel, reaches."""
     lo, hi = volume.value_range()
     sug, how = suggest_threshold(volume)
     unit = " HU" if volume.units == "HU" else ""
@@ -174,22 +211,13 @@ def bone_mask(
         else f"try --threshold {sug:g} ({how})"
     )  # never the threshold that just failed
     if n_above == 0:
-        raise VolumeError(
+        return VolumeError(
             f"{name}: no voxel reaches the threshold {threshold:g}{unit} (values {lo:g} to {hi:g}); {tip}"
         )
-    if n_above >= 0.99 * arr.size:
-        raise VolumeError(
-            f"{name}: the threshold {threshold:g}{unit} takes {n_above / arr.size:.1%} of "
-            f"the volume (values {lo:g} to {hi:g}), no bone surface; {tip}"
-        )
-    comp, n = ndimage.label(above, structure=np.ones((3, 3, 3), dtype=bool))
-    del above
-    sizes = np.bincount(comp.ravel(), minlength=n + 1)
-    sizes[0] = 0
-    keep = sizes >= max(min_component_fraction * n_above, 1)
-    mask = keep[comp]
-    del comp
-    return mask, (int(keep.sum()), int(n))
+    return VolumeError(
+        f"{name}: the threshold {threshold:g}{unit} takes {n_above / volume.array.size:.1%} of "
+        f"the volume (values {lo:g} to {hi:g}), no bone surface; {tip}"
+    )
 
 
 def iter_bone_surface(
@@ -205,9 +233,9 @@ def iter_bone_surface(
     else:
         threshold, method = float(params.threshold), "given"
     yield Progress("surface", 0.0, f"threshold {threshold:g} ({method})")
-    mask, comps = bone_mask(volume, threshold, params.min_component_fraction)
-    yield Progress("surface", 0.3, f"{int(mask.sum())} bone voxels in {comps[0]} of {comps[1]} components")
-    poly = _flying_edges(volume, mask, threshold)
+    mask, comps, box = _bone_mask(volume, threshold, params.min_component_fraction)
+    yield Progress("surface", 0.3, f"{int(mask[box].sum())} bone voxels in {comps[0]} of {comps[1]} components")
+    poly = _flying_edges(volume, mask, threshold, box)
     yield Progress("surface", 0.6, f"flying edges: {poly.GetNumberOfPoints()} vertices")
     iterations, passband, why = smoothing(volume, params)
     if iterations > 0:
@@ -255,28 +283,41 @@ def bone_surface(volume: Volume, params: SurfaceParams | None = None, on_event=N
     return run_to_end(iter_bone_surface(volume, params, **overrides), on_event)
 
 
-def _flying_edges(volume: Volume, mask: np.ndarray, threshold: float):
-    """Flying edges at ``threshold`` on the index grid, only around the kept components."""
+def _flying_edges(volume: Volume, mask: np.ndarray, threshold: float, box=None):
+    """Flying edges at ``threshold`` on the index grid, only around the kept components.
+
+    Only the kept components' bounding box (``box``, :func:`bone_box` of ``mask``) grown by
+    one voxel is copied and contoured: every cell with a corner at or above the threshold
+    lies in it once the dropped components are below it. Its VTK extent is its place in the
+    whole grid, so the vertices are the same as on the whole volume, in the same order."""
     import vtk
     from vtk.util.numpy_support import numpy_to_vtk
 
     arr = volume.array
     below = arr.min()  # some voxel is below the threshold (bone_mask checked)
+    box = box or (slice(None),) * 3  # the kept components lie inside it
+    if not mask[box].any():
+        raise VolumeError(f"{volume.source or 'the scan'}: no bone surface at the threshold {threshold:g}")
+    grown = tuple(  # their own box (in box's frame), grown by one voxel in the whole grid's
+        slice(max((b.start or 0) + g.start - 1, 0), min((b.start or 0) + g.stop + 1, n))
+        for b, g, n in zip(box, bone_box(mask[box]), arr.shape)
+    )
+    sub = arr[grown]
     # the voxels of dropped components go below the threshold: they vanish, and the kept
     # components keep their sub-voxel interpolation (their neighbours are untouched)
-    scal = arr.astype(np.float32) if arr.dtype.kind == "f" and arr.dtype != np.float32 else arr.copy()
-    drop = arr >= threshold
-    drop &= ~mask
+    scal = sub.astype(np.float32) if sub.dtype.kind == "f" and sub.dtype != np.float32 else sub.copy()
+    drop = sub >= threshold
+    drop &= ~mask[grown]
     scal[drop] = below
     del drop
     # close the volume's border, so a skull cut by the field of view stays a closed surface
-    for axis in range(3):
+    for axis, (cut, n) in enumerate(zip(grown, arr.shape)):
         face = [slice(None)] * 3
-        face[axis] = [0, -1]
+        face[axis] = [i for i, edge in ((0, cut.start == 0), (-1, cut.stop == n)) if edge]
         scal[tuple(face)] = below
     img = vtk.vtkImageData()
-    ni, nj, nk = volume.size
-    img.SetDimensions(ni, nj, nk)
+    (k0, k1), (j0, j1), (i0, i1) = ((c.start, c.stop - 1) for c in grown)
+    img.SetExtent(i0, i1, j0, j1, k0, k1)
     img.SetSpacing(1.0, 1.0, 1.0)
     img.SetOrigin(0.0, 0.0, 0.0)
     vals = numpy_to_vtk(np.ascontiguousarray(scal).ravel(), deep=False)

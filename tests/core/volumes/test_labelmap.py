@@ -67,6 +67,63 @@ def test_labelmap_takes_the_nearest_labelled_vertex_on_the_same_grid():
         labelmap_from_surface(vol, surf.mask, surf.mesh)
 
 
+@pytest.mark.parametrize("seeds", [2, 5, 12])
+def test_labelmap_by_blocks_is_the_per_voxel_nearest_vertex(seeds):
+    """A thick shell whose surface is cut into ``seeds`` labels (and some label 0): the label
+    map, mostly filled by whole blocks, equals a nearest-vertex query for every voxel."""
+    from scipy.spatial import cKDTree
+
+    from atlasseg.core.volumes import labelmap as lm_module
+
+    g = balls([[0, 0, 0]], [1])
+    c = centre_of_grid(g)
+    outer, inner = balls([c], [17.0]), balls([c], [10.0])
+    vol = outer.with_array(np.minimum(outer.array, -inner.array))  # a shell 7 mm thick
+    surf = bone_surface(vol, threshold=0.0)
+    rng = np.random.default_rng(seeds)
+    centres = surf.mesh.points[rng.choice(surf.mesh.n_points, seeds, replace=False)]
+    lab = cKDTree(centres).query(surf.mesh.points)[1] + 1
+    lab[lab == 2] = 0  # one region is "other"
+    mesh = surf.mesh.with_labels(lab, LabelTable.default_for(sorted(set(lab.tolist()) - {0})))
+    got = labelmap_from_surface(vol, surf.mask, mesh).array
+    k, j, i = np.nonzero(surf.mask)
+    local = (mesh.points - vol.origin) @ vol.direction
+    nearest = cKDTree(local).query(np.stack([i, j, k], axis=1) * vol.spacing)[1]
+    expect = np.zeros_like(got)
+    expect[k, j, i] = lab[nearest]
+    assert np.array_equal(got, expect)
+    # the blocks did label most of it (the rest went voxel by voxel)
+    labs = np.asarray(mesh.labels)
+    trees = (cKDTree(local), {int(v): cKDTree(local[labs == v]) for v in np.unique(labs)})
+    by_block = lm_module._uniform_blocks(surf.mask, 4, np.zeros(3, dtype=int), vol.spacing, trees, labs)
+    share = float((by_block[surf.mask] >= 0).mean())
+    assert share > (0.4 if seeds == 2 else 0.02), share
+
+
+def test_a_block_with_a_corner_nearer_another_label_is_not_one_label():
+    """The block test's reach is the centre's distance plus twice the half-diagonal: vertex
+    B is nearest to the block's corner voxel, yet farther from the centre than the centre's
+    nearest vertex A plus one half-diagonal."""
+    from scipy.spatial import cKDTree
+
+    from atlasseg.core.mesh import LabelledMesh
+    from atlasseg.core.volumes import labelmap as lm_module
+    from atlasseg.core.volumes.volume import Volume
+
+    centre, half = np.full(3, 1.5), 1.5 * np.sqrt(3.0)  # a block of 4 x 4 x 4 voxels at 1 mm
+    a = centre + [0.0, 0.0, 3.0]
+    b = -4.9 * np.ones(3) / np.sqrt(3.0)  # 4.9 mm from voxel (0, 0, 0); A is 4.97 mm from it
+    assert np.linalg.norm(a) > 4.9 and 3.0 + half < np.linalg.norm(b - centre) < 3.0 + 2 * half
+    points = np.array([a, b, [60.0, 60.0, 60.0]])
+    mesh = LabelledMesh(points, np.array([[0, 1, 2]]), np.array([1, 2, 1]), LabelTable.default_for([1, 2]))
+    trees = (cKDTree(points), {1: cKDTree(points[[0, 2]]), 2: cKDTree(points[[1]])})
+    block = lm_module._uniform_blocks(np.ones((4, 4, 4), bool), 4, np.zeros(3, int), np.ones(3), trees, mesh.labels)
+    assert block[0, 0, 0] == -1  # not all A: voxel (0, 0, 0) is B's
+    vol = Volume(np.zeros((4, 4, 4), np.int16), np.ones(3), np.zeros(3))
+    lm = labelmap_from_surface(vol, np.ones((4, 4, 4), bool), mesh).array
+    assert lm[0, 0, 0] == 2 and lm[3, 3, 3] == 1
+
+
 def test_accuracy_measure():
     truth = np.array([0, 1, 1, 2, 2, 0])
     pred = np.array([1, 1, 2, 2, 0, 0])

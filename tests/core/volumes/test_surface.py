@@ -218,3 +218,57 @@ def test_surface_params_are_checked_from_their_fields(key, value, rule):
 
     with pytest.raises(ConfigError, match=rf"^surface\.{key} must be {rule}, got {value}$"):
         SurfaceParams(**{key: value})
+
+
+def _whole_volume_contour(vol, mask, threshold):
+    """Flying edges on a copy of the whole volume (the dropped components and the border
+    below the threshold): what the cropped contour must reproduce."""
+    import vtk
+    from vtk.util.numpy_support import numpy_to_vtk, vtk_to_numpy
+
+    scal = vol.array.copy()
+    scal[(vol.array >= threshold) & ~mask] = vol.array.min()
+    for axis in range(3):
+        face = [slice(None)] * 3
+        face[axis] = [0, -1]
+        scal[tuple(face)] = vol.array.min()
+    img = vtk.vtkImageData()
+    img.SetDimensions(*vol.size)
+    img.GetPointData().SetScalars(numpy_to_vtk(scal.ravel(), deep=True))
+    fe = vtk.vtkFlyingEdges3D()
+    fe.SetInputData(img)
+    fe.SetValue(0, float(np.ceil(threshold)) - 0.5)
+    fe.ComputeNormalsOff()
+    fe.Update()
+    out = fe.GetOutput()
+    return vtk_to_numpy(out.GetPoints().GetData()), vtk_to_numpy(out.GetPolys().GetConnectivityArray())
+
+
+@pytest.mark.parametrize("cut", ["inside", "cut by the field of view"])
+def test_the_contour_of_the_bone_box_is_the_whole_volumes(cut):
+    """Components are labelled, and the surface contoured, in the bone's bounding box only:
+    the same mask, the same vertices in the same order as on the whole volume, with a
+    dropped speck outside the kept bone's box and bone cut by the volume's border."""
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    from atlasseg.core.volumes.surface import _bone_mask, _flying_edges, bone_box, bone_mask
+
+    g = balls([[0, 0, 0]], [1])
+    c = centre_of_grid(g)
+    big = c + (0.0 if cut == "inside" else 22.0) * DIRECTION[:, 2]  # the grid is 56 mm along k
+    speck = c - 18 * DIRECTION[:, 2] - 8 * DIRECTION[:, 0]
+    vol = balls([big, speck], [9.0, 1.5], noise=40.0)
+    mask, comps, box = _bone_mask(vol, 0.0, 0.05)
+    assert comps == (1, 2) and bone_mask(vol, 0.0, 0.05)[1] == comps
+    kept = bone_box(mask)
+    assert (kept[0].stop == vol.array.shape[0]) == (cut != "inside")
+    from scipy import ndimage
+
+    lab, _ = ndimage.label(vol.array >= 0, structure=np.ones((3, 3, 3), dtype=bool))
+    ref_mask = lab == np.bincount(lab.ravel())[1:].argmax() + 1  # the big ball's component
+    assert np.array_equal(mask, ref_mask)
+    poly = _flying_edges(vol, mask, 0.0, box)
+    points, conn = _whole_volume_contour(vol, mask, 0.0)
+    assert np.array_equal(vtk_to_numpy(poly.GetPoints().GetData()), points)
+    assert np.array_equal(vtk_to_numpy(poly.GetPolys().GetConnectivityArray()), conn)
+    assert bone_box(np.zeros((2, 3, 4), dtype=bool)) == (slice(None),) * 3
