@@ -427,7 +427,8 @@ def _labelled_patient(atlas, patient, transfer: TransferResult, notes: list[str]
     if n_zero:
         notes.append(f"{n_zero} patient vertices are unlabelled (label 0)")
     if transfer.n_uncertain:
-        notes.append(f"{transfer.n_uncertain} vertices were uncertain (far from the warped atlas)")
+        # "far", as the GUI says: the uncertain flag is the confidence's (likely wrong), not this
+        notes.append(f"{transfer.n_uncertain} vertices were far from the warped atlas")
     return LabelledMesh(
         patient.points,
         patient.faces,
