@@ -51,6 +51,43 @@ class PathRow(QtWidgets.QWidget):
             self.path_chosen.emit(path)
 
 
+class LazyProgressBar(QtWidgets.QProgressBar):
+    """A progress bar whose new value is painted with the next repaint of the window.
+
+    ``QProgressBar.setValue`` repaints at once; with GL views in the window that recomposes
+    the whole window on the GUI thread (tens of ms with software GL) for every new value.
+    Here the value is kept and the bar only asks for an update, so it is painted together
+    with whatever else changed in that turn of the event loop.
+    """
+
+    def __init__(self, parent: QtWidgets.QWidget | None = None) -> None:
+        super().__init__(parent)
+        self._value = 0
+
+    def setValue(self, value: int) -> None:  # noqa: N802 - Qt API
+        value = min(max(int(value), self.minimum()), self.maximum())
+        if value != self._value:
+            self._value = value
+            self.update()
+
+    def value(self) -> int:
+        return self._value
+
+    def text(self) -> str:
+        span = self.maximum() - self.minimum()
+        pct = round(100 * (self._value - self.minimum()) / span) if span > 0 else 0
+        return self.format().replace("%p", str(pct)).replace("%v", str(self._value)).replace("%m", str(span))
+
+    def paintEvent(self, _event) -> None:  # noqa: N802 - Qt API
+        opt = QtWidgets.QStyleOptionProgressBar()
+        self.initStyleOption(opt)
+        opt.progress = self._value
+        opt.text = self.text()
+        painter = QtWidgets.QStylePainter(self)
+        painter.drawControl(QtWidgets.QStyle.ControlElement.CE_ProgressBar, opt)
+        painter.end()
+
+
 class RunPanel(QtWidgets.QWidget):
     """Inputs, parameters and the run controls of a :class:`SegmentController`."""
 
@@ -105,10 +142,10 @@ class RunPanel(QtWidgets.QWidget):
         self.cancel_button.setToolTip("Stop the run at its next step; the previous result stays (Shift+F5)")
         self.cancel_button.setEnabled(False)
         self.cancel_button.clicked.connect(controller.cancel)
-        self.progress = QtWidgets.QProgressBar()
+        self.progress = LazyProgressBar()
         self.progress.setRange(0, 1000)
-        # a progress bar repaints at once on every new value (with GL views in the window
-        # that recomposes it all): the latest value is applied at most every PROGRESS_MS
+        # every repaint recomposes the window with its GL views: the bar repaints lazily
+        # (LazyProgressBar), and the latest value is applied at most every PROGRESS_MS
         self._progress_latest: tuple | None = None
         self._progress_timer = QtCore.QTimer(self)
         self._progress_timer.setSingleShot(True)
