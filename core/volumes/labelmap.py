@@ -17,6 +17,7 @@ import numpy as np
 from atlasseg.core.mesh import LabelledMesh, LabelTable
 from atlasseg.core.progress import Progress
 from atlasseg.core.volumes.reading import Volume, VolumeError
+from atlasseg.core.volumes.volume import bone_box
 
 #: slices of the scan labelled at a time (bounds the memory of the voxel lists)
 _SLAB = 64
@@ -51,8 +52,6 @@ def labelmap_from_surface(volume: Volume, mask: np.ndarray, mesh: LabelledMesh) 
     from 3.2 to about 2 CPU seconds.
     """
     from scipy.spatial import cKDTree
-
-    from atlasseg.core.volumes.surface import bone_box
 
     mask = np.asarray(mask, dtype=bool)
     if mask.shape != volume.array.shape:

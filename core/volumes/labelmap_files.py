@@ -29,7 +29,7 @@ import numpy as np
 from atlasseg.core.errors import MeshWriteError
 from atlasseg.core.mesh import OTHER_COLOR, UNLABELLED, Label, LabelTable
 from atlasseg.core.volumes.checks import first_line as _first_line
-from atlasseg.core.volumes.volume import Volume, VolumeReadError
+from atlasseg.core.volumes.volume import Volume, VolumeReadError, bone_box
 
 LABELMAP_FORMATS = (".seg.nrrd", ".nii.gz", ".nii", ".nrrd")
 
@@ -121,11 +121,12 @@ def write_labelmap(
     if labels.size and labels.min() < 0:
         raise MeshWriteError(f"cannot write {path}: label ids must be >= 0")
     labels = labels.astype(_label_dtype(labels), copy=False)
-    present = set(int(v) for v in np.unique(labels)) - {0}
+    box = bone_box(labels > 0)  # bone is a third of a clinical scan: look for labels there only
+    present = set(int(v) for v in np.unique(labels[box])) - {0}
     table = table.completed_for(present, warn=False)
     try:
         if ext == ".seg.nrrd":
-            _write_seg_nrrd(labelmap.with_array(labels), table, present, path, other_voxels)
+            _write_seg_nrrd(labelmap.with_array(labels), table, present, path, other_voxels, box)
         else:
             with _atomic_named(path) as tmp:
                 img = labelmap.with_array(labels).to_sitk()
@@ -140,13 +141,17 @@ def write_labelmap(
 
 
 def _write_seg_nrrd(
-    labelmap: Volume, table: LabelTable, present: set[int], path: Path, other_voxels: int | None
+    labelmap: Volume, table: LabelTable, present: set[int], path: Path, other_voxels: int | None, box
 ) -> None:
     import slicerio
     from scipy import ndimage
 
     labels = labelmap.array
-    boxes = ndimage.find_objects(labels)
+    corner = [b.start or 0 for b in box]  # the labels' bounding box, where they are looked for
+    boxes = [
+        None if b is None else tuple(slice(s.start + c, s.stop + c) for s, c in zip(b, corner))
+        for b in ndimage.find_objects(labels[box])
+    ]
     segments = []
     for lab in table:
         if lab.id not in present:

@@ -41,6 +41,7 @@ from atlasseg.core.mesh import LabelledMesh
 from atlasseg.core.progress import Progress
 from atlasseg.core.threads import vtk_smp
 from atlasseg.core.volumes.reading import Volume, VolumeError
+from atlasseg.core.volumes.volume import bone_box
 
 #: Default bone threshold for CT in Hounsfield units.
 CT_BONE_HU = 300.0
@@ -151,17 +152,6 @@ def suggest_threshold(volume: Volume) -> tuple[float, str]:
     return otsu_threshold(volume.array), "Otsu"
 
 
-def bone_box(mask: np.ndarray, margin: int = 0) -> tuple[slice, slice, slice]:
-    """The (k, j, i) slices of the bounding box of ``mask``'s (nk, nj, ni) True voxels, grown
-    by ``margin`` voxels on each side and clipped to the array (the whole array when none)."""
-    mask = np.asarray(mask)
-    if not mask.any():
-        return (slice(None),) * 3
-    plane = mask.any(axis=0)  # (nj, ni): one pass over the volume, then small arrays
-    hits = (np.flatnonzero(mask.any(axis=(1, 2))), np.flatnonzero(plane.any(axis=1)), np.flatnonzero(plane.any(axis=0)))
-    return tuple(slice(max(int(h[0]) - margin, 0), min(int(h[-1]) + 1 + margin, n)) for h, n in zip(hits, mask.shape))  # type: ignore[return-value]
-
-
 def bone_mask(
     volume: Volume, threshold: float, min_component_fraction: float = 0.01
 ) -> tuple[np.ndarray, tuple[int, int]]:
@@ -173,9 +163,10 @@ def bone_mask(
 
 
 def _bone_mask(volume: Volume, threshold: float, min_component_fraction: float):
-    """:func:`bone_mask` and the bounding box (:func:`bone_box`) of the voxels above the
-    threshold: the components are labelled inside that box only (a head fills about a
-    third of a clinical field of view), with the same result as on the whole volume."""
+    """:func:`bone_mask` and the bounding box of the voxels above the threshold
+    (:func:`atlasseg.core.volumes.volume.bone_box`): the components are labelled inside that
+    box only (a head fills about a third of a clinical field of view), with the same result
+    as on the whole volume."""
     from scipy import ndimage
 
     arr = volume.array
@@ -286,9 +277,10 @@ def bone_surface(volume: Volume, params: SurfaceParams | None = None, on_event=N
 def _flying_edges(volume: Volume, mask: np.ndarray, threshold: float, box=None):
     """Flying edges at ``threshold`` on the index grid, only around the kept components.
 
-    Only the kept components' bounding box (``box``, :func:`bone_box` of ``mask``) grown by
-    one voxel is copied and contoured: every cell with a corner at or above the threshold
-    lies in it once the dropped components are below it. Its VTK extent is its place in the
+    Only the kept components' bounding box grown by one voxel is copied and contoured
+    (``box`` holds them: :func:`atlasseg.core.volumes.volume.bone_box` of the voxels above the
+    threshold): every cell with a corner at or above the threshold lies in it once the
+    dropped components are below it. Its VTK extent is its place in the
     whole grid, so the vertices are the same as on the whole volume, in the same order."""
     import vtk
     from vtk.util.numpy_support import numpy_to_vtk

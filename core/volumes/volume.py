@@ -170,6 +170,17 @@ class Volume:
         return img
 
 
+def bone_box(mask: np.ndarray, margin: int = 0) -> tuple[slice, slice, slice]:
+    """The (k, j, i) slices of the bounding box of ``mask``'s (nk, nj, ni) True voxels, grown
+    by ``margin`` voxels on each side and clipped to the array (the whole array when none)."""
+    mask = np.asarray(mask)
+    if not mask.any():
+        return (slice(None),) * 3
+    plane = mask.any(axis=0)  # (nj, ni): one pass over the volume, then small arrays
+    hits = (np.flatnonzero(mask.any(axis=(1, 2))), np.flatnonzero(plane.any(axis=1)), np.flatnonzero(plane.any(axis=0)))
+    return tuple(slice(max(int(h[0]) - margin, 0), min(int(h[-1]) + 1 + margin, n)) for h, n in zip(hits, mask.shape))  # type: ignore[return-value]
+
+
 def from_sitk(
     img,
     *,
