@@ -133,7 +133,9 @@ def test_segment_cli_contract(tmp_path, small_atlas, case):
     assert result.labels.dtype == np.int32 and result.labels.min() > 0
     assert result.point_data["confidence"].dtype == np.float32
     assert result.point_data["distance"].dtype == np.float32
-    assert result.table == small_atlas.table
+    # the atlas's bones, and the result's label 0 "other" (core.mesh.LabelTable.other)
+    assert result.table == small_atlas.table.with_other()
+    assert result.table.other is not None and result.table.other.name == "other"
     rep = json.loads(report.read_text())
     for key in ("params", "timings_s", "rigid", "elastic", "labels"):
         assert key in rep
