@@ -21,7 +21,7 @@ from atlasseg.app.model.landmarks import LandmarkLayer
 from atlasseg.core.errors import AtlassegError, MeshReadError
 from atlasseg.core.io import atomic_write
 from atlasseg.core.io.markups import LandmarkSet
-from atlasseg.core.mesh import LabelledMesh, LabelTable
+from atlasseg.core.mesh import Label, LabelledMesh, LabelTable
 
 AUTOSAVE_INTERVAL_MS = 60_000
 
@@ -67,6 +67,8 @@ class Recovery:
             "hidden": sorted(doc.view.hidden),
             "locked": sorted(doc.view.locked),
             "units": doc.units,
+            # a result's label 0 "other" (LabelTable.other): name and colour
+            "other": None if table.other is None else {"name": table.other.name, "color": list(table.other.color)},
             "landmarks": {
                 "path": str(lm.path) if lm.path else None,
                 "system": lm.coordinate_system,
@@ -118,6 +120,9 @@ class Recovery:
             with np.load(info.path, allow_pickle=False) as z:
                 meta = json.loads(str(z["meta"]))
                 table = LabelTable.from_arrays(z["ids"], [str(s) for s in z["names"]], z["colors"])
+                other = meta.get("other")
+                if other is not None:
+                    table = table.with_other(Label(0, str(other["name"]), tuple(int(c) for c in other["color"])))
                 mesh = LabelledMesh(z["points"], z["faces"], z["labels"], table)
                 layer = _landmark_layer(
                     meta.get("landmarks"),

@@ -37,3 +37,27 @@ def test_recovery_keeps_the_unit(make_window, tmp_path):
     again = make_window()
     assert "atlas" in again.offer_recovery()
     assert again.doc.units == "mm" and again.options_panel.brush.suffix() == " mm"
+
+
+def test_recovery_keeps_a_results_other_entry(tmp_path):
+    """A segmentation result's label 0 "other" comes back from its recovery file, with its
+    name and colour (the bones as before)."""
+    from atlasseg.app.autosave import Recovery
+    from atlasseg.app.model.document import Document
+    from tests.helpers import labelled_ball
+
+    ball = labelled_ball()
+    labels = ball.labels.copy()
+    labels[:5] = 0
+    result = ball.with_labels(labels, ball.table.with_other())
+    rec = Recovery(tmp_path)
+    rec.save("result", Document(result, name="patient (segmented)"))
+    (info,) = rec.pending()
+    back = rec.load(info)
+    assert back.table == result.table and back.table.other is not None and back.table.other.name == "other"
+    assert back.table.name_of(0) == "other" and list(back.table.ids) == list(ball.table.ids)
+    assert (back.labels == 0).sum() == 5
+    # an atlas's table (no entry 0) stays without one
+    rec.save("atlas", Document(ball, name="atlas"))
+    atlas = rec.load(next(i for i in rec.pending() if i.key == "atlas"))
+    assert atlas.table.other is None and atlas.table == ball.table
