@@ -92,6 +92,7 @@ def check_fields(obj, section: str) -> None:
             continue
         if lo_hi is None:
             continue
+        lo, hi = lo_hi
         ann = _annotation(f)
         if ann.startswith("tuple"):
             integer = "int" in ann and "float" not in ann
@@ -100,16 +101,16 @@ def check_fields(obj, section: str) -> None:
                 raise ConfigError(f"{name} must be a non-empty list of numbers, got {value!r}")
             for v in vals:
                 try:
-                    check_number(v, name, *lo_hi, integer=integer)
+                    check_number(v, name, lo, hi, integer=integer)
                 except ConfigError:
                     raise ConfigError(
-                        f"{name} must be a non-empty list of numbers, each {_rule_text(*lo_hi, integer)}, got {value!r}"
+                        f"{name} must be a non-empty list of numbers, each {_rule_text(lo, hi, integer)}, got {value!r}"
                     ) from None
             cast = int if integer else float
             object.__setattr__(obj, f.name, tuple(cast(v) for v in vals))
         else:
             integer = ann == "int"
-            check_number(value, name, *lo_hi, integer=integer)
+            check_number(value, name, lo, hi, integer=integer)
 
 
 def field_meta(cls_or_obj) -> dict[str, dict[str, Any]]:
