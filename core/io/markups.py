@@ -114,9 +114,9 @@ class LandmarkSet:
             raise LandmarkError(f"unknown coordinate system {self.coordinate_system!r}; use LPS or RAS")
         object.__setattr__(self, "coordinate_system", cs)
         object.__setattr__(self, "status", tuple(str(s) for s in self.status) if self.status else ("defined",) * k)
-        bad = [s for s in self.status if s not in POSITION_STATUSES]
-        if bad:
-            raise LandmarkError(f"unknown positionStatus {bad[0]!r}; use one of {', '.join(POSITION_STATUSES)}")
+        unknown = [s for s in self.status if s not in POSITION_STATUSES]
+        if unknown:
+            raise LandmarkError(f"unknown positionStatus {unknown[0]!r}; use one of {', '.join(POSITION_STATUSES)}")
         for name in ("labels", "ids", "descriptions", "status"):
             if len(getattr(self, name)) != k:
                 raise LandmarkError(f"landmark {name}: {len(getattr(self, name))} values for {k} points")

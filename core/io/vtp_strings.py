@@ -36,7 +36,7 @@ class _Layout:
         self.size = struct.calcsize(self.word)
         self.compressor = root.get(b"compressor", b"").decode("ascii", "replace")
 
-    def words(self, raw: bytes, count: int) -> tuple[int, ...]:
+    def words(self, raw: bytes | memoryview, count: int) -> tuple[int, ...]:
         need = count * self.size
         if len(raw) < need:
             raise ValueError("block header ends early")
@@ -71,7 +71,7 @@ def _lz4_uncompress(block: bytes, size: int) -> bytes:
     return vtk_to_numpy(arr).tobytes()
 
 
-def _compressed_sizes(layout: _Layout, head: bytes) -> tuple[int, list[int], list[int]]:
+def _compressed_sizes(layout: _Layout, head: bytes | memoryview) -> tuple[int, list[int], list[int]]:
     """(header bytes, uncompressed sizes, compressed sizes) of a compressed block header."""
     (n_blocks,) = layout.words(head, 1)
     if n_blocks > 1 << 20:
@@ -86,18 +86,18 @@ def _compressed_sizes(layout: _Layout, head: bytes) -> tuple[int, list[int], lis
 
 def _raw_block(layout: _Layout, data: bytes, pos: int) -> bytes:
     """The payload of the raw (unencoded) block at ``data[pos:]``."""
-    data = memoryview(data)  # slices below copy nothing
+    view = memoryview(data)  # slices below copy nothing
     if not layout.compressor:
-        (n,) = layout.words(data[pos : pos + 8], 1)
-        payload = bytes(data[pos + layout.size : pos + layout.size + n])
+        (n,) = layout.words(view[pos : pos + 8], 1)
+        payload = bytes(view[pos + layout.size : pos + layout.size + n])
         if len(payload) != n:
             raise ValueError("block ends early")
         return payload
-    hsize, sizes, csizes = _compressed_sizes(layout, data[pos : pos + (3 + (1 << 20)) * layout.size])
+    hsize, sizes, csizes = _compressed_sizes(layout, view[pos : pos + (3 + (1 << 20)) * layout.size])
     pos += hsize
     blocks = []
     for c in csizes:
-        blocks.append(bytes(data[pos : pos + c]))
+        blocks.append(bytes(view[pos : pos + c]))
         pos += c
     return layout.uncompress(blocks, sizes)
 
@@ -108,20 +108,20 @@ def _b64(text) -> bytes:
 
 def _b64_block(layout: _Layout, text: bytes, pos: int) -> bytes:
     """The payload of the base64 block starting at ``text[pos:]`` (inline or appended)."""
-    text = memoryview(text)[pos:]  # appended base64 is contiguous: no copy of the rest
-    first = _b64(text[: 8 if layout.size == 4 else 12])  # the first header word, whole
+    view = memoryview(text)[pos:]  # appended base64 is contiguous: no copy of the rest
+    first = _b64(view[: 8 if layout.size == 4 else 12])  # the first header word, whole
     if not layout.compressor:
         (n,) = layout.words(first, 1)
         chars = 4 * -(-(layout.size + n) // 3)
-        raw = _b64(text[:chars])
+        raw = _b64(view[:chars])
         payload = raw[layout.size : layout.size + n]
         if len(payload) != n:
             raise ValueError("block ends early")
         return payload
     (n_blocks,) = layout.words(first, 1)
     head_chars = 4 * -(-((3 + n_blocks) * layout.size) // 3)
-    _, sizes, csizes = _compressed_sizes(layout, _b64(text[:head_chars]))
-    raw = _b64(text[head_chars : head_chars + 4 * -(-sum(csizes) // 3)])
+    _, sizes, csizes = _compressed_sizes(layout, _b64(view[:head_chars]))
+    raw = _b64(view[head_chars : head_chars + 4 * -(-sum(csizes) // 3)])
     blocks, at = [], 0
     for c in csizes:
         blocks.append(raw[at : at + c])
