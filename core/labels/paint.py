@@ -111,12 +111,13 @@ def enterable_mask(
     """
     mask = _check_mask(allowed_mask, n, "allowed_mask")
     locked = [int(x) for x in locked]
-    if (locked or stop_at_labels) and labels is None:
-        raise ValueError("labels are needed for locked labels or stop_at_labels")
-    if labels is not None:
-        labels = np.asarray(labels)
-        if labels.shape != (n,):
-            raise ValueError(f"labels must have shape ({n},), got {labels.shape}")
+    if labels is None:
+        if locked or stop_at_labels:
+            raise ValueError("labels are needed for locked labels or stop_at_labels")
+        return mask
+    labels = np.asarray(labels)
+    if labels.shape != (n,):
+        raise ValueError(f"labels must have shape ({n},), got {labels.shape}")
     if locked:
         ok = ~np.isin(labels, locked)
         mask = ok if mask is None else (mask & ok)
@@ -200,9 +201,9 @@ def bfs_order(
     frontier = parts[0]
     level = 0
     stop_at = _crease_vertices(crease_mask, adj) if crease_mask is not None else None
-    use_ball = points is not None and center is not None and ball_radius is not None
-    r2 = float(ball_radius) ** 2 if use_ball else 0.0
-    ball = (points, center, r2) if use_ball else None
+    ball = None
+    if points is not None and center is not None and ball_radius is not None:
+        ball = (points, center, float(ball_radius) ** 2)
     while frontier.size and (max_count is None or count < max_count):
         if max_levels is not None and level >= max_levels:
             break
