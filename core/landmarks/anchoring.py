@@ -77,10 +77,11 @@ def closest_on_surface(
     cid, sub, d2 = reference(0), reference(0), reference(0.0)
     out = [0.0, 0.0, 0.0]
     for i, x in enumerate(q):
-        loc.FindClosestPoint(x.tolist(), out, cell, cid, sub, d2)
+        # the stubs type VTK's by-reference outputs as plain int/float, not vtk reference
+        loc.FindClosestPoint(x.tolist(), out, cell, cid, sub, d2)  # type: ignore[call-overload]
         tri[i] = int(cid)
         closest[i] = out
-        dist[i] = np.sqrt(float(d2))
+        dist[i] = np.sqrt(float(d2))  # type: ignore[arg-type]  # reference has __float__; its stub omits it
     return tri, closest, dist
 
 
