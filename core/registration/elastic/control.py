@@ -81,7 +81,9 @@ def farthest_point_sampling(points, k: int, *, seed: int = 0) -> np.ndarray:
     # one contiguous array per axis: three subtract-square-adds per step are ~3x faster
     # than an (m, 3) difference and einsum (same arithmetic, so the same order)
     axes = [np.ascontiguousarray(cp[:, a]) for a in range(3)]
-    mind = sum((x - x[first]) ** 2 for x in axes)
+    mind = np.zeros(m)
+    for x in axes:
+        mind += (x - x[first]) ** 2
     d = np.empty(m)
     t = np.empty(m)
     count = 1
@@ -154,10 +156,10 @@ def prepare_target(
             if target_normals is None
             else check_normals(target_normals, tgt, "target normals", "target point", error=RegistrationError)
         )
-    if tgt_n is not None and int(p.solver_iterations) > 0:
-        # the patient is noisy: one-ring vertex normals tilt by its noise, and the
-        # point-to-plane metric trusts them, so average them over their neighbourhood
-        tgt_n = smooth_normals(tgt_n, tf, p.matching.normal_passes)
+        if int(p.solver_iterations) > 0:
+            # the patient is noisy: one-ring vertex normals tilt by its noise, and the
+            # point-to-plane metric trusts them, so average them over their neighbourhood
+            tgt_n = smooth_normals(tgt_n, tf, p.matching.normal_passes)
     message = ""
     if n_input > int(p.matching.max_target_points):
         keep = subsample(n_input, int(p.matching.max_target_points), np.random.default_rng(p.seed + 1))

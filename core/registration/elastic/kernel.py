@@ -115,16 +115,19 @@ def kernel_blocks(x: np.ndarray, c: np.ndarray, kernel: str, chunk_size: int, co
             d = d32
         consume(start, kernel_inplace(d, kernel))
 
+    def run(group: range) -> None:
+        for st in group:
+            block(st)
+
     starts = range(0, n, rows)
     workers = n_threads()
     with serial_blas():  # process-wide: the pool's threads run their GEMMs single-threaded too
         if n <= 8 * rows or workers == 1:
-            for st in starts:
-                block(st)
+            run(starts)
         else:
             per = max(1, len(starts) // (8 * workers))
             groups = [starts[i : i + per] for i in range(0, len(starts), per)]
-            list(pool().map(lambda g: [block(st) for st in g], groups))
+            list(pool().map(run, groups))  # list(): a block's error is raised here
 
 
 def kernel_sum(

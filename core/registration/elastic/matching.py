@@ -86,6 +86,13 @@ class Problem:
     def use_normals(self) -> bool:
         return self.src_n is not None and self.tgt_n is not None
 
+    def facing(self, src_rows: np.ndarray, tgt_rows: np.ndarray) -> np.ndarray:
+        """(m,) bool: atlas vertex ``src_rows[i]`` and patient vertex ``tgt_rows[i]`` have
+        normals less than 90 deg apart (after ``flip``); all True without normals."""
+        if self.src_n is None or self.tgt_n is None:
+            return np.ones(len(src_rows), dtype=bool)
+        return self.flip * np.einsum("ij,ij->i", self.src_n[src_rows], self.tgt_n[tgt_rows]) > 0
+
 
 def trim_cutoff(dists: np.ndarray, p: ElasticParams) -> float:
     """Trim distance: the robust cutoff, capped by the trim quantile and ``max_distance``."""
@@ -114,7 +121,7 @@ def owners(prob: Problem, kr: int) -> np.ndarray:
 def with_flip(prob: Problem, kr: int, p: ElasticParams, messages: list[str]) -> Problem:
     """``prob`` with ``flip=-1`` when the patient's normals all point inward (the first
     ``kr`` control points' matches mostly disagree), with a line in ``messages``."""
-    if not prob.use_normals:
+    if prob.src_n is None or prob.tgt_n is None:
         return prob
     j_f = nearest(prob.t_tree, prob.ctrl[:kr])[1]
     dots = np.einsum("ij,ij->i", prob.src_n[prob.ctrl_idx[:kr]], prob.tgt_n[j_f])
@@ -151,17 +158,12 @@ def match(prob: Problem, cur_s: np.ndarray, kr: int, owner: np.ndarray, p: Elast
     point, averaged per control point."""
     cur_c = cur_s[prob.ctrl_in_s[:kr]]
     d_f, j_f = nearest(prob.t_tree, cur_c)
-    ok_f = np.ones(kr, dtype=bool)
-    if prob.use_normals:
-        ok_f = prob.flip * np.einsum("ij,ij->i", prob.src_n[prob.ctrl_idx[:kr]], prob.tgt_n[j_f]) > 0
+    ok_f = prob.facing(prob.ctrl_idx[:kr], j_f)
     d_r, j_r = np.zeros(0), np.zeros(0, dtype=np.int64)
     ok_r = np.zeros(0, dtype=bool)
     if p.symmetric:
-        t_pts = prob.t_pts
-        d_r, j_r = nearest(cKDTree(cur_s), t_pts)
-        ok_r = np.ones(len(t_pts), dtype=bool)
-        if prob.use_normals:
-            ok_r = prob.flip * np.einsum("ij,ij->i", prob.src_n[prob.s_idx[j_r]], prob.tgt_n[prob.t_idx]) > 0.0
+        d_r, j_r = nearest(cKDTree(cur_s), prob.t_pts)
+        ok_r = prob.facing(prob.s_idx[j_r], prob.t_idx)
     cut = trim_cutoff(np.concatenate([d_f[ok_f], d_r[ok_r]]), p)
     ok_f &= d_f <= cut
     ok_r &= d_r <= cut
@@ -170,7 +172,8 @@ def match(prob: Problem, cur_s: np.ndarray, kr: int, owner: np.ndarray, p: Elast
     own = owner[j_r[ok_r]]
     cnt = np.bincount(own, minlength=kr).astype(float)
     disp_r = prob.t_pts[ok_r] - cur_s[j_r[ok_r]] if p.symmetric else np.zeros((0, 3))
-    mean_r = np.stack([np.bincount(own, weights=disp_r[:, a], minlength=kr) for a in range(3)], 1)
+    # float64: bincount with weights (numpy's stub says intp whatever the weights)
+    mean_r: np.ndarray = np.stack([np.bincount(own, weights=disp_r[:, a], minlength=kr) for a in range(3)], 1)
     has = cnt > 0
     mean_r[has] /= cnt[has, None]
     acc[has] += mean_r[has]
@@ -255,13 +258,13 @@ def pcg_point_to_plane(
     def amul(v):
         return np.einsum("kij,kj->ki", am, v)
 
-    track = cx is not None
     r = b - (xq - wcol * x + amul(x))
     bn = float(np.sqrt(np.sum(b * b))) or 1.0
     z, cr = system.fitted_displacement(r / wcol, with_coef=True)
-    track = track and cr is not None
+    if cr is None:  # the control points all coincide: no system solution to track
+        cx = None
     pv, pq = z.copy(), r.copy()
-    cp = cr if track else None
+    cp = cr
     rz = float(np.sum(r * z))
     for _ in range(maxit):
         hp = pq - wcol * pv + amul(pv)
@@ -271,7 +274,7 @@ def pcg_point_to_plane(
         alpha = rz / php
         x = x + alpha * pv
         xq = xq + alpha * pq
-        if track:
+        if cx is not None:
             cx = cx + alpha * cp
         r = r - alpha * hp
         if float(np.sqrt(np.sum(r * r))) < tol * bn:
@@ -282,9 +285,9 @@ def pcg_point_to_plane(
         rz = rz_new
         pv = z + beta * pv
         pq = r + beta * pq
-        if track:
+        if cx is not None:
             cp = cr + beta * cp
-    return x, xq, (cx if track else None)
+    return x, xq, cx
 
 
 def matched_rms(prob: Problem, cur_src: np.ndarray, p: ElasticParams) -> tuple[float, float, float]:
@@ -295,12 +298,7 @@ def matched_rms(prob: Problem, cur_src: np.ndarray, p: ElasticParams) -> tuple[f
     the patient samples to every atlas vertex, so the sampling does not inflate it."""
     d_f, j_f = nearest(prob.t_tree, cur_src[prob.s_idx])
     d_r, j_r = nearest(surface_tree(cur_src), prob.t_pts)
-    if prob.use_normals:
-        ok_f = prob.flip * np.einsum("ij,ij->i", prob.src_n[prob.s_idx], prob.tgt_n[j_f]) > 0
-        ok_r = prob.flip * np.einsum("ij,ij->i", prob.src_n[j_r], prob.tgt_n[prob.t_idx]) > 0
-        d = np.concatenate([d_f[ok_f], d_r[ok_r]])
-    else:
-        d = np.concatenate([d_f, d_r])
+    d = np.concatenate([d_f[prob.facing(prob.s_idx, j_f)], d_r[prob.facing(j_r, prob.t_idx)]])
     cut = trim_cutoff(d, p)
     kept = d[d <= cut]
     rms = float(np.sqrt(np.mean(kept**2))) if len(kept) else float("nan")

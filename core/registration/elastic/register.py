@@ -194,45 +194,45 @@ class _RoundFit:
             memory_limit_mb=p.memory_limit_mb,
             weights=m.w[self.keep] / 2.0 if p.symmetric else None,
         )
-        self.x = self.xq = self.cx = None
+        # the point-to-plane solve's (x, xq, cx), carried from one iteration to the next
+        self._cg: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
         self._samples: FixedPointWarp | None = None
-        eps = float(p.tangential_weight)
-        self.point_to_plane = prob.use_normals and int(p.solver_iterations) > 0 and eps < 1.0
+        # (atlas, patient) vertex normals when the fit is point-to-plane, None: isotropic
+        self._normals: tuple[np.ndarray, np.ndarray] | None = None
+        if prob.src_n is not None and prob.tgt_n is not None:
+            if int(p.solver_iterations) > 0 and float(p.tangential_weight) < 1.0:
+                self._normals = (prob.src_n, prob.tgt_n)
 
     def step(self, cur_c: np.ndarray, m: Matches) -> ThinPlateSpline:
         """The spline after one correspondence update (``cur_c`` the warped controls)."""
         keep, system = self.keep, self.system
-        if not self.point_to_plane:
+        if self._normals is None:
             step = np.where(m.w[:, None] > 0, m.acc / np.maximum(m.w, 1.0)[:, None], 0.0)
             return system.fit(cur_c[keep] + step[keep])
         # point-to-plane: a 3x3 data metric per kept control point (mostly along the
         # matched surface normal); the minimiser of data term + bending by PCG
         prob, p = self.prob, self.p
-        terms = [(m.ok_f, prob.tgt_n[m.j_f[m.ok_f]], prob.tgt[m.j_f[m.ok_f]])]
+        src_n, tgt_n = self._normals
+        terms = [(m.ok_f, tgt_n[m.j_f[m.ok_f]], prob.tgt[m.j_f[m.ok_f]])]
         if p.symmetric:
-            src_n = prob.src_n[prob.ctrl_idx[: self.kr]]
-            terms.append((m.has, src_n[m.has], cur_c[m.has] + m.mean_r[m.has]))
+            ctrl_n = src_n[prob.ctrl_idx[: self.kr]]
+            terms.append((m.has, ctrl_n[m.has], cur_c[m.has] + m.mean_r[m.has]))
         am, b = plane_terms(self.kr, float(p.tangential_weight), cur_c, terms)
         wcol = system.weights[:, None]
         am = am[keep] * wcol[:, :, None]
         b = wcol * b[keep] - np.einsum("kij,kj->ki", am, self.c0)
-        if self.x is None:
-            self.xq = wcol * (cur_c[keep] - self.c0)
-            self.x, self.cx = system.fitted_displacement(self.xq / wcol, with_coef=True)
-        self.x, self.xq, self.cx = pcg_point_to_plane(
-            system,
-            am,
-            b,
-            self.x,
-            self.xq,
-            wcol,
-            int(p.solver_iterations),
-            p.matching.cg_tolerance,
-            self.cx,
+        if self._cg is None:
+            xq = wcol * (cur_c[keep] - self.c0)
+            x, cx = system.fitted_displacement(xq / wcol, with_coef=True)
+        else:
+            x, xq, cx = self._cg
+        x, xq, cx = pcg_point_to_plane(
+            system, am, b, x, xq, wcol, int(p.solver_iterations), p.matching.cg_tolerance, cx
         )
-        if self.cx is not None:  # the solution for xq / W, tracked through the CG steps
-            return system.spline(self.cx)
-        return system.fit(self.c0 + self.xq / wcol)
+        self._cg = (x, xq, cx)
+        if cx is not None:  # the solution for xq / W, tracked through the CG steps
+            return system.spline(cx)
+        return system.fit(self.c0 + xq / wcol)
 
     def warp_samples(self, spline: ThinPlateSpline) -> np.ndarray:
         """(s, 3) the atlas samples warped by ``spline`` (one of this round's fits): one
@@ -354,10 +354,11 @@ def _iterate(
     cur_s = prob.s_pts  # the atlas samples as the latest spline puts them
     for r, (kr, smoothing) in enumerate(zip(sizes, lambdas)):
         owner = owner_all if kr == k else owners(prob, kr)
+        m = match(prob, cur_s, kr, owner, p)
+        fit = _RoundFit(prob, kr, m, smoothing, p, r + 1)
         for it in range(iters[r]):
-            m = match(prob, cur_s, kr, owner, p)
-            if it == 0:
-                fit = _RoundFit(prob, kr, m, smoothing, p, r + 1)
+            if it:
+                m = match(prob, cur_s, kr, owner, p)
             spline = fit.step(cur_s[prob.ctrl_in_s[:kr]], m)
             done += 1
             if done < total:
@@ -368,6 +369,8 @@ def _iterate(
                 f"round {r + 1}/{len(sizes)}, iteration {it + 1}/{iters[r]}: {fit.n_used}/{kr} "
                 f"control points, smoothing {smoothing:.3g}, cutoff {m.cut:.3g}",
             )
+    if spline is None or fit is None:  # ElasticParams checks rounds >= 1, _schedule iterations >= 1
+        raise RegistrationError("the elastic schedule has no rounds")
     return spline, fit
 
 

@@ -95,7 +95,7 @@ class ThinPlateSpline:
     kernel: str = "r"
     smoothing: float = 0.0
     lam: float = 0.0
-    _centre: np.ndarray = field(default=None, repr=False, compare=False)  # type: ignore[assignment]
+    _centre: np.ndarray = field(init=False, repr=False, compare=False)  # set by __post_init__
 
     def __post_init__(self) -> None:
         ctrl = np.ascontiguousarray(self.control, dtype=np.float64).reshape(-1, 3)
@@ -458,7 +458,8 @@ class TPSSystem:
         duplicates: weighted mean target (least squares)."""
         wd = self.weights[:, None] * (disp / self.scale)
         inv, m = self.inverse, self.n_unique
-        dn = np.stack([np.bincount(inv, weights=wd[:, j], minlength=m) for j in range(3)], axis=1)
+        # float64: bincount with weights (numpy's stub says intp whatever the weights)
+        dn: np.ndarray = np.stack([np.bincount(inv, weights=wd[:, j], minlength=m) for j in range(3)], axis=1)
         dn /= self.wsum[:, None]
         rhs = np.zeros((self.k + self.q, 3))
         rhs[: self.k] = dn
