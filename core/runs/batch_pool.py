@@ -245,7 +245,7 @@ def _dask(address, atlas_path, cases, params, atlas_fp, info: dict) -> Iterator[
         raise AtlassegError(_NO_DASK) from None
     client = Client.__new__(Client)
     try:
-        client.__init__(address, timeout=f"{SCHEDULER_TIMEOUT_S:g}s", set_as_default=False)
+        Client.__init__(client, address, timeout=f"{SCHEDULER_TIMEOUT_S:g}s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
         _discard(client)
         raise AtlassegError(f"cannot connect to the Dask scheduler at {address}: {_one_line(exc)}") from None

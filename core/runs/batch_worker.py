@@ -166,7 +166,8 @@ def _ok_report(result, atlas_path, case: Case, scan, lm, lm_path, caught) -> dic
     if scan is not None:
         from atlasseg.core.runs.outputs import scan_report
 
-        report["scan"] = scan_report(*scan, labelmap_path=case.labelmap)
+        volume, surface = scan
+        report["scan"] = scan_report(volume, surface, labelmap_path=case.labelmap)
         report["scan_options"] = dict(case.scan)
     return report
 

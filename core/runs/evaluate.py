@@ -123,15 +123,15 @@ def evaluate_meshes(predicted: LabelledMesh, truth: LabelledMesh) -> Evaluation:
     predicted vertex is compared with the label of the nearest truth vertex."""
     if not truth.has_labels:
         raise AtlassegError("the truth mesh has no 'label' array")
-    if predicted.n_points == truth.n_points:
-        truth_labels = truth.labels
-    else:
+    pred_labels, truth_labels = predicted.labels, truth.labels
+    assert pred_labels is not None and truth_labels is not None  # a LabelledMesh always holds labels
+    if predicted.n_points != truth.n_points:
         _, idx = cKDTree(truth.points).query(predicted.points, workers=-1)
-        truth_labels = truth.labels[idx]
+        truth_labels = truth_labels[idx]
     return evaluate_labels(
         predicted.points,
         predicted.faces,
-        predicted.labels,
+        pred_labels,
         truth_labels,
         table=truth.table if len(truth.table) else predicted.table,
     )

@@ -58,6 +58,7 @@ def anatomical_rotation(mesh: LabelledMesh) -> np.ndarray | None:
     if not mesh.has_labels or not len(mesh.table):
         return None
     pts, labels = mesh.points, mesh.labels
+    assert labels is not None  # a LabelledMesh always holds labels
     left, right, cap = [], [], []
     for lab in mesh.table:
         name = lab.name.lower()

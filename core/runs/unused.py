@@ -14,10 +14,19 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Generator
+from typing import Protocol
 
 import numpy as np
 
 from atlasseg.core.mesh import LabelledMesh, restore_unused, values_for_all
+
+
+class _Staged(Protocol):
+    """What is read here of a :class:`atlasseg.core.runs.pipeline.StageResult` (the pipeline
+    imports this module, not the reverse)."""
+
+    @property
+    def stage(self) -> str: ...
 
 
 def _per_vertex(record, kept: np.ndarray, points: np.ndarray):
@@ -41,7 +50,7 @@ def _stage(stage, kept: np.ndarray, points: np.ndarray):
     return dataclasses.replace(stage, labels=mapped)
 
 
-def on_input_vertices(gen: Generator, patient: LabelledMesh, kept: np.ndarray, stage_type: type) -> Generator:
+def on_input_vertices(gen: Generator, patient: LabelledMesh, kept: np.ndarray, stage_type: type[_Staged]) -> Generator:
     """``gen``, an :func:`~atlasseg.core.runs.pipeline.iter_segment` on the used vertices
     ``kept`` (k,) of ``patient`` (n vertices), with every ``stage_type`` item (a
     :class:`~atlasseg.core.runs.pipeline.StageResult`) and the returned SegmentResult (mesh,
