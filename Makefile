@@ -71,7 +71,7 @@ lint: $(STAMP)
 # mypy on atlasseg.core (the package is the repo root, so it is checked through a link named
 # atlasseg). MYPY_BASELINE is the count of errors when the check was added: the count may only
 # go down, and the baseline with it; a change that adds an error fails `make lint`.
-MYPY_BASELINE := 104
+MYPY_BASELINE := 56
 mypy: $(STAMP)
 	@mkdir -p build/mypy && ln -sfn "$(CURDIR)" build/mypy/atlasseg
 	@cd build/mypy && ../../$(BIN)/mypy -p atlasseg.core > ../mypy.txt 2>&1; \
