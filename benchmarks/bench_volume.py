@@ -29,6 +29,9 @@ import tempfile
 import time
 from pathlib import Path
 
+if __package__ in (None, ""):  # python benchmarks/bench_volume.py
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 from benchmarks.common import ROOT, SHARED, table
 
 CHILD = r"""
@@ -51,14 +54,18 @@ write_mesh(res.mesh, sys.argv[2] + ".vtp", color_table=True)
 write_labelmap(lm, res.mesh.table, sys.argv[2] + ".seg.nrrd")
 t["write"] = time.perf_counter() - s
 t["total"] = time.perf_counter() - t0
+import resource
+ru = resource.getrusage(resource.RUSAGE_SELF)
+t["cpu"] = ru.ru_utime + ru.ru_stime  # scan to label map, as the total (not the DICOM SEG below)
+def peak():
+    return next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")) / 1024
+hwm = peak()
 if vol.dicom_files:  # DICOM out too (not in the total: scan to label map)
     from atlasseg.core.volumes.dicom_seg import write_dicom_seg
     s = time.perf_counter(); write_dicom_seg(lm, res.mesh.table, sys.argv[2] + ".seg.dcm")
     t["dicom_seg"] = time.perf_counter() - s
-hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")) / 1024
-import resource
-ru = resource.getrusage(resource.RUSAGE_SELF)
-t["cpu"] = ru.ru_utime + ru.ru_stime
+    t["dicom_seg_mb"] = peak()
+t["load"] = float(open("/proc/loadavg").read().split()[0])  # 1-minute load average at the end
 print(json.dumps({"t": t, "rss_mb": hwm, "points": surf.mesh.n_points, "bone": int(surf.mask.sum()),
                   "size": list(vol.size)}))
 """
@@ -230,12 +237,13 @@ def _dicom_row(label, ct, scan: Path, tmp: Path) -> list:
         f"{t['labelmap']:.1f}",
         f"{t['total']:.1f}",
         f"{t['cpu']:.1f}",
+        f"{t['load']:.1f}",
         f"{r['rss_mb']:.0f}",
         f"{score['accuracy']:.4f}",
         f"{score['overlap']:.3f}",
         "-" if np.isnan(other) else f"{other:.1%}",
         f"{skull0:.2%}",
-        f"{t['dicom_seg']:.1f}" if "dicom_seg" in t else "-",
+        f"{t['dicom_seg']:.1f} s, {t['dicom_seg_mb']:.0f} MB" if "dicom_seg" in t else "-",
     ]
 
 
@@ -248,12 +256,13 @@ DICOM_HEADERS = [
     "label map s",
     "total s",
     "CPU s",
+    "load",
     "peak MB",
     "accuracy",
     "overlap",
     "non-skull labelled 0",
     "skull labelled 0",
-    "DICOM SEG s",
+    "DICOM SEG (time, peak)",
 ]
 
 
