@@ -162,6 +162,10 @@ def _cmd_segment(args) -> int:
         (patient, geometry), scan = patient_read.result(), None
     else:
         (patient, scan), geometry = read_patient(args, on_event=printer), None
+        if args.dicom_seg and scan is not None:  # refused before the run, nothing written
+            from atlasseg.core.volumes.dicom_seg import check_dicom_seg_source
+
+            check_dicom_seg_source(scan[0])
     result = _run(args, atlases, patient, params, printer, geometry, atlas_paths)
     report = build_report(
         result,

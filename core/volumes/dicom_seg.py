@@ -85,6 +85,26 @@ def check_dicom_seg_output(patient, path) -> None:
     check_writable(path)
 
 
+def check_dicom_seg_source(volume: Volume) -> None:
+    """Refuse, before the run, a scan whose series a DICOM Segmentation cannot reference: not
+    read from DICOM, or a multi-frame image in several files (a concatenation). One header is
+    read."""
+    import pydicom
+
+    files = tuple(volume.dicom_files)
+    if not files:
+        raise DicomSegError(
+            f"{volume.source or 'the scan'}: --dicom-seg needs a scan read from a DICOM series; this one is not"
+        )
+    if len(files) > 1:
+        try:
+            first = pydicom.dcmread(files[0], stop_before_pixels=True)
+        except Exception as exc:  # noqa: BLE001 - pydicom raises many types on damaged files
+            raise DicomSegError(f"{files[0]}: cannot read the source slice for --dicom-seg ({exc})") from None
+        if int(first.get("NumberOfFrames") or 1) > 1:
+            raise DicomSegError(f"{files[0]}: --dicom-seg cannot reference a multi-frame image in {len(files)} files")
+
+
 def source_datasets(files, slice_thickness: float) -> list:
     """The source slices' headers (pydicom datasets, pixels not read), in ``files``' order;
     patient and study attributes a scanner left out are added empty (the SEG must carry

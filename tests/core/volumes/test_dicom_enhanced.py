@@ -370,3 +370,18 @@ def test_missing_frames_are_gaps_named_by_frame(tmp_path):
     vol = _read(tmp_path / "enh", True, allow_gaps=True)
     assert vol.geometry.gaps[0].missing == 3 and vol.size[2] == 40
     assert np.median(surface_error(vol)) <= 0.5
+
+
+@pytest.mark.slow
+def test_segment_refuses_dicom_seg_of_a_concatenation_before_the_run(tmp_path):
+    """``segment --dicom-seg`` on a multi-frame image in two files: one line, status 2, before
+    the run, and nothing written."""
+    from tests.helpers import assert_one_line_error, run_cli
+
+    _concatenation(tmp_path / "cat", *tilted_positions([2.0] * 29, 0.0))
+    out = tmp_path / "out"
+    out.mkdir()
+    proc = run_cli("segment", "default", tmp_path / "cat", "-o", out / "r.vtp", "--dicom-seg", out / "r.seg.dcm", "-q")
+    assert proc.returncode == 2, proc.stderr
+    assert_one_line_error(proc, "multi-frame image in 2 files")
+    assert "rigid" not in proc.stderr and not any(out.iterdir())
