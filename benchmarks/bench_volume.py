@@ -15,9 +15,31 @@ as a regular series of the grid the tilted one is read onto (target: at most 1.3
 the scan with a head holder's bars, a curved table and C1-C3 (``add_clutter``), whose
 ``non-skull labelled 0`` is the share of the clutter's surface vertices labelled 0 ("other")
 and ``skull labelled 0`` that of the true skull's; and a 512 x 512 x 300 DICOM series, DICOM
-to label map (target <= 15 s, <= 2 GB on 2 cores). ``DICOM SEG s`` is the time of writing the
-label map as a DICOM Segmentation too (not in the total). ``--thick-picture PNG`` draws
-``docs/thick_slices.png`` and prints its figures.
+to label map (target <= 15 s, <= 2 GB on 2 cores). ``DICOM SEG`` is the time of writing the
+label map as a DICOM Segmentation too, and the peak memory after it (not in the total, the CPU
+time or the peak of the row). ``load`` is the 1-minute load average at the row's end: on a
+shared machine the wall time grows with it, the CPU time much less; with nothing else running
+the wall time is about the CPU time or less (flying edges, the KD-tree queries and the
+thin-plate splines use both cores). ``--thick-picture PNG`` draws ``docs/thick_slices.png`` and
+prints its figures.
+
+Last ``--dicom`` run (2 cores shared with other work, load average 3.4 to 4.1):
+
+=============================== =============== ======= ===== ==== ======= ======== =========== =========
+scan                            grid read       total s CPU s load peak MB accuracy non-skull 0 skull 0
+=============================== =============== ======= ===== ==== ======= ======== =========== =========
+regular grid (DICOM)            300 x 318 x 251 11.0    9.1   4.0  788     0.9770   -           0.00 %
+tilted 18 deg, 1/1.5 mm (DICOM) 300 x 318 x 251 9.9     8.3   4.1  795     0.9752   -           0.00 %
+holder + table + C1-C3          300 x 300 x 250 14.2    14.0  3.4  855     0.9755   100.0 %     0.00 %
+512 x 512 x 300 (DICOM)         512 x 512 x 300 14.3    12.9  3.7  957     0.9759   -           0.00 %
+=============================== =============== ======= ===== ==== ======= ======== =========== =========
+
+The tilted row takes 0.90x the regular one's time (CPU 0.91x). The 512 x 512 x 300 run took
+17.1 CPU s and 1289 MB before the bone surface, the label map and its file worked inside the
+bone's bounding box (and the label map by blocks), 12.9 to 14.0 CPU s and 957 MB after (CPU s
+per stage, before -> after, over runs under load: read 1.1-1.3, surface 6.8 -> 3.8-4.8,
+segment 3.9-4.2 (not changed), label map 3.4 -> 2.0-2.2, label map file 0.9 -> 0.6). Its DICOM
+SEG takes 5.0 s more and peaks at 1116 MB.
 """
 
 from __future__ import annotations
