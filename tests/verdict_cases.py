@@ -391,6 +391,10 @@ EXTRA_SPECS = (
 )
 
 
+#: the first extra patients that also get one wrong fit each: with them, the whole set has
+#: as many right fits as wrong ones when every found pose lands right (50 and 50)
+EXTRA_WRONG = 2
+
 #: synthetic CTs: (name, clutter kinds, drop the jaw, slice step)
 CT_SPECS = (
     ("cranium only, holder", ("holder",), True, 1),
@@ -437,7 +441,8 @@ def iter_cases(
     """Every case of the set, judged with ``params``: per base patient and part, the right
     fits (true pose, found pose) and two wrong ones (cycling through reversed, upside down,
     turned 90 deg and the mirrored atlas), the same for each synthetic CT of ``ct_specs``;
-    per extra patient the two right fits; another person's skull
+    per extra patient the two right fits (and one wrong fit for the first
+    :data:`EXTRA_WRONG`); another person's skull
     (:func:`tests.verdict_cases.sample_cases`) when ``sample``; per object one wrong fit
     (registered onto the first base patient)."""
     wrong_kinds = (*WRONG_STARTS, "mirrored atlas")
@@ -447,17 +452,14 @@ def iter_cases(
         yield at_pose(atlas, p, p.pose, "true pose", params)
         yield registered(atlas, p, "found pose", params)
         for kind in (wrong_kinds[i % 4], wrong_kinds[(i + 1) % 4]):
-            if kind == "mirrored atlas":
-                yield registered(atlas, p, kind, params, source=mirrored(atlas))
-            else:
-                axis, deg = WRONG_STARTS[kind]
-                start = p.pose @ turn(axis, deg, atlas.points.mean(0))
-                yield registered(atlas, p, kind, params, start=start)
+            yield _wrong(atlas, p, kind, params)
         i += 1
-    for spec in extra_specs:
+    for j, spec in enumerate(extra_specs):
         p = _patient(atlas, spec)
         yield at_pose(atlas, p, p.pose, "true pose", params)
         yield registered(atlas, p, "found pose", params)
+        if j < EXTRA_WRONG:
+            yield _wrong(atlas, p, wrong_kinds[(i + j) % 4], params)
     if sample:
         yield from sample_cases(atlas, params)
     if objects:
@@ -474,6 +476,15 @@ def iter_cases(
                 extra=r.extra,
                 fit=(atlas.points, atlas.faces, *obj, r.matrix),
             )
+
+
+def _wrong(atlas: LabelledMesh, p: Patient, kind: str, params: RigidParams) -> Case:
+    """The wrong fit ``kind`` onto ``p``: the mirrored atlas registered, or ICP from a start
+    of :data:`WRONG_STARTS`."""
+    if kind == "mirrored atlas":
+        return registered(atlas, p, kind, params, source=mirrored(atlas))
+    axis, deg = WRONG_STARTS[kind]
+    return registered(atlas, p, kind, params, start=p.pose @ turn(axis, deg, atlas.points.mean(0)))
 
 
 def fixed_cases(

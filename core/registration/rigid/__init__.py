@@ -41,19 +41,29 @@ each is a documented field of :class:`atlasseg.core.registration.rigid.RigidSear
   only, while a wrong pose (flipped, mirrored front to back, 90 degrees off) matches a
   small part of the surfaces in both (measured: right poses 0.45-0.74 in the better
   direction, on the mouse CT pairs and the validation cases; wrong ones at most 0.30).
+* **Largest piece.** Objects in a scan that are not skull (a head holder's bars, a plate, a
+  table) move its centroid, RMS radius and principal axes. When the best principal-axis
+  pose fails the pose check and the target's largest connected piece holds under
+  ``search.piece_fraction`` of its vertices, the search goes on with that piece as the
+  target; its pose is refined on the whole target and on the piece, the better on the
+  piece kept, and judged on the whole.
 * **Fallback search.** The principal axes of a partial cloud can be far from those of the
   whole. When the best principal-axis pose fails the pose check, ``search.spread_rotations``
   rotations spread evenly over SO(3) are tried the same way, first as if the target were a
   part of the source: matching from the target only (so that the unmatched rest of the
   source cannot shrink the source into the part while the pose is far off), at
   ``search.part_scales`` times the pre-estimated scale (a part's RMS radius is the
-  smaller), ranked by the score of both directions. Only if that pose still fails the
-  check are the same rotations tried with both directions at ``search.spread_scales``.
+  smaller) and with the target's centroid on the source's centroid and on
+  ``search.part_anchors`` points around it (a face's centroid is not the skull's), ranked
+  by the score of both directions. Only if that pose still fails the check are the same
+  rotations tried with both directions at ``search.spread_scales``. Between two poses that
+  both fail the check, the lower score of the target->source matches alone wins (a
+  partial target is not punished for the parts of the source it lacks).
 * **Part polish.** When the final pose says that the target is a part of the source (the
   source->target median distance is over ``trim.part_ratio`` times the other, and at least
   ``trim.min_overlap`` of the source is matched), the source points next to the part's rim
   still pull the source into it; a last one-way refinement from the target removes that
-  bias of the scale.
+  bias of the scale (kept unless the verdict's pose rules fail it and not the two-way pose).
 * **Verdict.** The search's pose check only ranks poses; the final pose is judged where the
   two surfaces come close to each other, so that parts missing from the scan and objects
   in it that are not skull do not count (:mod:`atlasseg.core.registration.rigid.verdict`):

@@ -3,8 +3,10 @@
 The scale is pre-estimated from the RMS radii. Up to 24 initial poses are built in the
 principal-axis frames of the two clouds (the proper rotations of the octahedral group, never
 a reflection); all get a short ICP together, the best few a longer one, ending early when
-one is clearly right. When the best still fails the pose check, rotations spread evenly over
-SO(3) are tried, first as if the target were a part of the source. The best pose is refined
+one is clearly right. When the best still fails the pose check, the search goes on on the
+target's largest piece when the rest is large (objects that are not skull), and rotations
+spread evenly over SO(3) are tried, first as if the target were a part of the source (its
+centroid at several points of the source, several scales). The best pose is refined
 fully, polished one-way when the target is a part of the source, and its scale set to 1
 under ``scale="auto"`` when it is that close.
 """
@@ -20,7 +22,7 @@ from atlasseg.core.progress import Progress
 from atlasseg.core.registration.rigid.icp import Problem, State, drain
 from atlasseg.core.registration.rigid.params import STAGE
 from atlasseg.core.registration.rigid.transforms import principal_frame, quaternion_to_matrix
-from atlasseg.core.registration.rigid.verdict import inlier_fractions, loose
+from atlasseg.core.registration.rigid.verdict import inlier_fractions, loose, pose_reasons
 
 
 def octahedral_rotations() -> list[np.ndarray]:
@@ -79,7 +81,8 @@ def search_poses(
     only: str | None = None,
     keep: int | None = None,
 ):
-    """Short ICP from every (rotation, scale factor) together, then longer runs from the
+    """Short ICP from every start (a State, or a (rotation, scale factor) pair for
+    :meth:`atlasseg.core.registration.rigid.icp.Problem.start`) together, then longer runs from the
     best few until one is clearly right; returns (best state, ranking margin: the best
     short-run score in another basin, over 20 degrees away, over the best short-run score).
 
@@ -89,7 +92,8 @@ def search_poses(
     search = prob.params.search
     keep = int(search.medium_keep) if keep is None else keep
     f_mid = f0 + 0.75 * (f1 - f0)
-    coarse = prob.coarse_batch([prob.start(R, f) for R, f in poses], int(search.coarse_iterations), only)
+    starts = [p if isinstance(p, State) else prob.start(*p) for p in poses]
+    coarse = prob.coarse_batch(starts, int(search.coarse_iterations), only)
     order = sorted(range(len(coarse)), key=lambda j: coarse[j].score)[:keep]
     yield Progress(STAGE, f_mid, f"{label}: {len(coarse)} short runs, best rms {coarse[order[0]].rms:.4g}")
     medium = []
@@ -121,48 +125,104 @@ def clearly_right(prob: Problem, st: State) -> bool:
 
 
 def better(prob: Problem, a: State, b: State) -> State:
-    """The pose that passes the check if only one does, else the lower score."""
+    """The pose that passes the check if only one does, the lower score if both do, and
+    if neither does the lower score of the target->source matches alone
+    (:func:`atlasseg.core.registration.rigid.global_search.part_score`: the score of both
+    directions punishes a partial target for the parts of the source it lacks)."""
     la, lb = bool(loose(prob, a)), bool(loose(prob, b))
     if la != lb:
         return b if la else a
+    if la and prob.params.symmetric:
+        return b if part_score(prob, b) < part_score(prob, a) else a
     return b if b.score < a.score else a
 
 
-def global_search(prob: Problem):
-    """The best initial pose: principal-axis starts, then spread rotations if none passes
-    the pose check. Returns (state, starts tried, ranking margin of the principal-axis
-    starts (see :func:`atlasseg.core.registration.rigid.global_search.search_poses`), explored)."""
-    params, search = prob.params, prob.params.search
+def part_score(prob: Problem, st: State) -> float:
+    """The ranking score of the pose ``st`` from its target->source matches alone (medium
+    level): the target taken as a part of the source."""
+    return prob.evaluate(prob.match(st, "medium", only="target"))[3]
+
+
+def part_anchors(prob: Problem, k: int) -> np.ndarray:
+    """(k + 1, 3) source points where the part search puts the target's centroid: the
+    source's centroid and ``k`` farthest-point samples of its coarse sample, each halfway to
+    the centroid (a part's centroid lies between the whole's surface and its centre)."""
+    pts = prob.src[prob.levels["coarse"][0]]
+    c = prob.c_s
+    picked = [int(np.argmax(((pts - c) ** 2).sum(axis=1)))]
+    d = ((pts - pts[picked[0]]) ** 2).sum(axis=1)
+    for _ in range(k - 1):
+        picked.append(int(np.argmax(d)))
+        d = np.minimum(d, ((pts - pts[picked[-1]]) ** 2).sum(axis=1))
+    return np.vstack([c, c + 0.5 * (pts[picked[:k]] - c)])
+
+
+def at_anchor(prob: Problem, R: np.ndarray, factor: float, anchor: np.ndarray) -> State:
+    """The pose with rotation ``R`` and ``factor`` times the scale pre-estimate that maps
+    the source point ``anchor`` (3,) onto the target's centroid."""
+    st = prob.start(R, factor)
+    st.t = prob.c_t - st.s * (R @ anchor)
+    return st
+
+
+def rescored(prob: Problem, st: State) -> State:
+    """The pose ``st`` with the medium-level rms and score of ``prob`` (another problem's
+    pose: the same source and target frames)."""
+    out = st.copy(st.iterations)
+    _, out.rms, out.inlier_fraction, out.score = prob.evaluate(prob.match(out, "medium"))
+    return out
+
+
+def global_search(prob: Problem, piece=None):
+    """The best initial pose: principal-axis starts; if none passes the pose check, the
+    same on the target's largest piece (``piece()``: its problem, or None) and spread
+    rotations. Returns (state, starts tried, ranking margin of the principal-axis starts
+    (see :func:`atlasseg.core.registration.rigid.global_search.search_poses`), explored,
+    the problem the pose was found on: ``prob`` or the piece's)."""
     rotations = principal_rotations(prob)
     if len(rotations) == 1:
-        return prob.start(rotations[0]), 1, math.inf, False
+        return prob.start(rotations[0]), 1, math.inf, False, prob
     best, margin = yield from search_poses(prob, [(R, 1.0) for R in rotations], 0.0, 0.45, "principal-axis pose")
+    if not loose(prob, best):
+        return best, len(rotations), margin, False, prob
+    # Objects that are not the skull (a head holder, a table) move the centroid, the radius
+    # and the principal axes: when the target falls into pieces, search on the largest.
+    sub = piece() if piece is not None else None
+    if sub is not None:
+        found, _ = yield from search_poses(
+            sub, [(R, 1.0) for R in principal_rotations(sub)], 0.45, 0.5, "principal-axis pose (largest piece)"
+        )
+        best = better(sub, rescored(sub, best), found)
+        if not loose(sub, best):
+            return best, len(rotations), margin, True, sub
+    on = sub if sub is not None else prob
+    best = yield from spread_search(on, best)
+    return best, len(rotations), margin, True, on
+
+
+def spread_search(prob: Problem, best: State):
+    """Rotations spread evenly over SO(3), first as if the target were a part of the source
+    (at several scales, its centroid at several points of the source), then (if still
+    failing the pose check) both ways; returns the better of these and ``best``."""
+    params, search = prob.params, prob.params.search
     # The principal axes of a partial cloud (a cropped skull) can be far from those of
     # the whole, so that no principal-axis pose is within ICP's reach (~30 degrees).
-    # When the best pose still fails the check, try evenly spread rotations.
-    if not loose(prob, best):
-        return best, len(rotations), margin, False
     rots = [quaternion_to_matrix(q) for q in spread_quaternions(int(search.spread_rotations))]
     if params.symmetric:
         # first as if the target were a part of the source (a cropped patient against a
         # whole atlas): matching only from the target, the unmatched rest of the source
         # cannot pull the scale down while the pose is still far off
-        poses = [(R0, f) for f in search.part_scales for R0 in rots]
+        anchors = part_anchors(prob, int(search.part_anchors))
+        starts = [at_anchor(prob, R0, f, a) for a in anchors for f in search.part_scales for R0 in rots]
         other, _ = yield from search_poses(
-            prob,
-            poses,
-            0.45,
-            0.6,
-            "spread pose (part)",
-            only="target",
-            keep=int(search.spread_keep),
+            prob, starts, 0.5, 0.6, "spread pose (part)", only="target", keep=int(search.spread_keep)
         )
-        best = better(prob, best, other)
+        best = better(prob, rescored(prob, best), other)
     if not params.symmetric or loose(prob, best):
         factors = search.spread_scales if prob.with_scale else (1.0,)
         other, _ = yield from search_poses(prob, [(R0, f) for f in factors for R0 in rots], 0.6, 0.7, "spread pose")
         best = better(prob, best, other)
-    return best, len(rotations), margin, True
+    return best
 
 
 def target_is_part(prob: Problem, st: State, level: str = "full") -> bool:
@@ -179,7 +239,8 @@ def target_is_part(prob: Problem, st: State, level: str = "full") -> bool:
 
 
 def refine(prob: Problem, best: State):
-    """Full refinement, the one-way polish of a target that is a part of the source, and
+    """Full refinement, the one-way polish of a target that is a part of the source (kept
+    unless the verdict fails it and not the two-way pose), and
     the scale set to 1 under ``scale="auto"``; returns (state, notes for the message)."""
     params, notes = prob.params, []
     kmax = int(params.max_iterations)
@@ -191,8 +252,9 @@ def refine(prob: Problem, best: State):
         # The target is a part of the source (a cropped patient): the source->target pairs
         # near the rim of the part pull the source into it (the scale shrinks). Matching
         # only from the part to the whole has no such bias; polish the pose that way.
+        # It is kept unless the verdict's pose rules fail it and not the two-way pose.
         polished = yield from drain(prob.icp(st.copy(st.iterations), kmax, level="full", only="target"))
-        if not loose(prob, polished, "full"):
+        if not loose(prob, polished, "full") and (not pose_reasons(prob, polished) or pose_reasons(prob, st)):
             st = polished
             notes.append("target is a part of the source, polished one-way")
     if params.scale == "auto" and abs(st.s - 1.0) <= params.check.auto_scale_tolerance:
@@ -202,3 +264,21 @@ def refine(prob: Problem, best: State):
         notes.append(f"scale {st.s:.4f} ~ 1, fixed to 1")
         st = fixed
     return st, notes
+
+
+def refine_found(prob: Problem, on: Problem, best: State):
+    """:func:`atlasseg.core.registration.rigid.global_search.refine` of the pose ``best``
+    found on ``on`` (``prob`` or the problem of the target's largest piece). A pose found on
+    the piece is refined on the piece too (the rest of the target left out), and the better
+    refinement on the piece wins; its statistics are those of the whole target. Returns
+    (state, notes)."""
+    st, notes = yield from refine(prob, best)
+    if on is prob:
+        return st, notes
+    alt, alt_notes = yield from refine(on, best)
+    two_way, on_piece = rescored(on, st), rescored(on, alt)
+    if better(on, two_way, on_piece) is not on_piece:
+        return st, notes
+    st = State(R=alt.R, t=alt.t, s=alt.s, iterations=alt.iterations, converged=alt.converged)
+    _, st.rms, st.inlier_fraction, st.score = prob.evaluate(prob.match(st, "full"))
+    return st, [*alt_notes, "fitted to the target's largest piece (the rest left out)"]

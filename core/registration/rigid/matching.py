@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from atlasseg.core.geometry import smooth_normals, vertex_normals
-from atlasseg.core.graph import component_sizes
+from atlasseg.core.graph import component_sizes, components
 
 
 def matching_vertices(points: np.ndarray, faces: np.ndarray | None, fraction: float) -> np.ndarray:
@@ -95,3 +95,26 @@ def keep_batch(d: np.ndarray, fraction: float, cutoff: np.ndarray, max_distance:
     if max_distance is not None:
         keep &= d <= float(max_distance)
     return keep
+
+
+def largest_piece(points: np.ndarray, faces: np.ndarray | None, fraction: float):
+    """The largest connected piece of a mesh as (points (k, 3), faces (f, 3)) when it holds
+    under ``fraction`` of the ``n`` vertices (the rest: objects that are not the main one,
+    such as a head holder or a table), else None (also without faces or with ``fraction`` 0).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    faces : (m, 3) int or None
+    fraction : float in [0, 1]
+    """
+    if faces is None or fraction <= 0 or not len(faces):
+        return None
+    _, comp = components(faces, len(points))
+    sizes = np.bincount(comp)
+    big = int(np.argmax(sizes))
+    if sizes[big] >= fraction * len(points) or sizes[big] < 4:
+        return None
+    keep = comp == big
+    new = np.cumsum(keep) - 1
+    return np.ascontiguousarray(points[keep]), new[faces[keep[faces].all(axis=1)]]

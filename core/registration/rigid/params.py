@@ -79,7 +79,7 @@ class RigidSearch:
         range=(1, MAX_POSES),
     )
     part_scales: tuple[float, ...] = _p(
-        (1.0, 1.2, 1.45),
+        (1.0, 1.45, 2.1),
         "multiples of the scale "
         "pre-estimate tried first, matching from the target "
         "only (the target taken as a part of the source)",
@@ -93,6 +93,22 @@ class RigidSearch:
         range=(0.01, 100.0),
     )
     spread_keep: int = _p(6, "best spread poses (part search) that get the longer run", "poses", range=(1, MAX_POSES))
+    part_anchors: int = _p(
+        6,
+        "the part search also places the target's centroid at this many points of the source "
+        "(its farthest-point samples, halfway to its centroid: a part's centroid is not the "
+        "whole's) besides the source's centroid; 0 = the centroid only",
+        "points",
+        range=(0, 100),
+    )
+    piece_fraction: float = _p(
+        0.9,
+        "when no pose passes the pose check and the target's largest connected piece holds "
+        "under this fraction of its vertices (the rest: a head holder, a table), the search "
+        "is also run on that piece alone; 0 = never",
+        "fraction",
+        range=(0.0, 1.0),
+    )
     accel_cos: float = _p(
         0.9,
         "successive ICP steps whose directions have a cosine above this are stretched (extrapolated)",

@@ -12,8 +12,9 @@ import numpy as np
 
 from atlasseg.core.errors import ConfigError
 from atlasseg.core.progress import Progress, run_to_end
-from atlasseg.core.registration.rigid.global_search import global_search, refine
+from atlasseg.core.registration.rigid.global_search import global_search, refine_found
 from atlasseg.core.registration.rigid.icp import State, prepare
+from atlasseg.core.registration.rigid.matching import largest_piece
 from atlasseg.core.registration.rigid.params import STAGE, RigidParams, RigidResult
 from atlasseg.core.registration.rigid.transforms import matrix_to_quaternion, quaternion_to_matrix
 from atlasseg.core.registration.rigid.verdict import final_verdict
@@ -63,9 +64,16 @@ def iter_register_rigid(
         raise ConfigError(f"params must be a RigidParams, got {type(params).__name__}")
     prob, kept = prepare(source, target, params, source_faces, target_faces, target_normals)
     yield Progress(STAGE, 0.0, "search trees and samples built")
-    best, n_starts, margin, explored = yield from global_search(prob)
+
+    def piece():
+        # the faces were checked by prepare; the piece's specks are left out there again
+        faces = None if target_faces is None else np.asarray(target_faces, dtype=np.int64)
+        part = largest_piece(np.asarray(target, dtype=np.float64), faces, params.search.piece_fraction)
+        return None if part is None else prepare(source, part[0], params, source_faces, part[1])[0]
+
+    best, n_starts, margin, explored, on = yield from global_search(prob, piece)
     yield Progress(STAGE, 0.7, f"best initial pose: rms {best.rms:.4g}")
-    st, notes = yield from refine(prob, best)
+    st, notes = yield from refine_found(prob, on, best)
     failed, message, fractions = final_verdict(prob, st, notes)
     yield Progress(STAGE, 1.0, message)
     return make_result(
