@@ -312,6 +312,9 @@ class StageViewer(QtWidgets.QWidget):
         self._deferred = not draw
         if draw:
             self.refresh(force=True)
+        else:  # the run's figures and the CT-slice controls now; the meshes at the next refresh
+            self._sync_slice_controls(self.controller.run)
+            self.show_info()
 
     def _stages(self) -> dict:
         if self.partial:

@@ -403,7 +403,6 @@ class SegmentWorkflow(QtCore.QObject):
         # the stage views get the full meshes after the switch to Review (they are hidden
         # then, and render when shown again): no full-mesh renders while the run ends
         self.stage_viewer.end_run(draw=False)
-        self.stage_viewer.show_info()
         self.review_panel.refresh()
         # the switch to Review on the next turn of the event loop: the window answers in between
         self.finishing = True

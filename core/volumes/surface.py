@@ -393,7 +393,7 @@ def _to_mesh(poly, volume: Volume) -> LabelledMesh:
     if not used.all():  # decimation can leave unused points
         remap = np.cumsum(used) - 1
         ijk, faces = ijk[used], remap[faces]
-    return LabelledMesh(volume.world(ijk), faces)
+    return LabelledMesh(volume.world(ijk), faces, units="mm")  # the scan grid is in LPS mm
 
 
 def read_scan_surface(

@@ -272,3 +272,18 @@ def test_the_contour_of_the_bone_box_is_the_whole_volumes(cut):
     assert np.array_equal(vtk_to_numpy(poly.GetPoints().GetData()), points)
     assert np.array_equal(vtk_to_numpy(poly.GetPolys().GetConnectivityArray()), conn)
     assert bone_box(np.zeros((2, 3, 4), dtype=bool)) == (slice(None),) * 3
+
+
+def test_the_bone_surface_is_in_millimetres():
+    """A scan's grid is in LPS mm, so its bone surface says so (a result written from it keeps
+    "mm", and the GUI shows mm areas)."""
+    import numpy as np
+
+    from atlasseg.core.volumes.surface import bone_surface
+    from atlasseg.core.volumes.volume import Volume
+
+    k, j, i = np.mgrid[:24, :24, :24]
+    ball = np.where((i - 12) ** 2 + (j - 12) ** 2 + (k - 12) ** 2 < 64, 1200, -1000).astype(np.int16)
+    vol = Volume(ball, np.full(3, 0.5), np.zeros(3), units="HU")
+    surf = bone_surface(vol)
+    assert surf.mesh.units == "mm" and surf.mesh.n_points > 100
