@@ -51,7 +51,7 @@ test: pyc
 test-model: pyc
 	PYTHONUTF8=1 ATLASSEG_REQUIRE_NO_QT=1 $(BIN)/python -m pytest -q tests/app_model -p no:pytest-qt
 
-# Everything, the minutes-long case sets marked full included (the verdict's 98 fits).
+# Everything, the minutes-long case sets marked full included (the verdict's 100 fits).
 test-full: pyc
 	$(XVFB) $(BIN)/python -m pytest -q -m ""
 	$(MAKE) --no-print-directory test-model

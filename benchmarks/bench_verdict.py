@@ -9,7 +9,7 @@ the atlas mirrored, and other objects registered as the patient (wrong fits). A 
 or wrong by where the atlas lands (see ``tests.verdict_cases``), not by how it was made.
 
 Prints the confusion table (right/wrong x ok/failed) and every case that the verdict gets
-wrong. Run ``python -m benchmarks.bench_verdict`` (about 15 min on 2 cores) or call
+wrong. Run ``python -m benchmarks.bench_verdict`` (about 9 min at load 4 on 2 cores) or call
 ``run(quick=True)`` (one patient, a few parts, ~3 min).
 """
 

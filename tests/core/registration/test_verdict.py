@@ -39,12 +39,16 @@ def test_fixed_poses_are_judged_right(atlas):
 
 @pytest.mark.slow
 @pytest.mark.full
-@pytest.mark.timeout(3600)  # 5 min on a quiet 2-core host, 16 under load: 98 fits, 60 registered
+@pytest.mark.timeout(3600)  # 9 min at load 4 on 2 cores: 100 fits, 62 registered
 def test_whole_case_set_has_no_false_alarm_and_no_miss(atlas):
     cases = list(iter_cases(atlas))
+    # built half right (the true and the found poses), half wrong; each is then labelled
+    # by where its atlas lands (a found pose that lands wrong is a wrong fit)
+    built_right = sum(c.kind in ("true pose", "found pose") for c in cases)
+    assert built_right == len(cases) - built_right == 50
     counts = confusion(cases)
     n_right = counts[(True, False)] + counts[(True, True)]
     n_wrong = counts[(False, False)] + counts[(False, True)]
-    assert n_right >= 20 and n_wrong >= 20, counts
+    assert n_right >= 45 and n_wrong >= 45, counts
     assert sum(c.right is None for c in cases) <= 2
     assert counts[(True, True)] == 0 and counts[(False, False)] == 0, "\n".join(_errors(cases))
