@@ -8,7 +8,7 @@ import pytest
 
 pytestmark = pytest.mark.gui
 
-from PySide6 import QtGui, QtWidgets
+from PySide6 import QtGui
 
 
 def _filled_share(bar) -> float:
@@ -24,19 +24,24 @@ def _filled_share(bar) -> float:
 def test_a_new_value_is_painted_lazily_and_shown(qtbot):
     from atlasseg.app.segment.run_panel import LazyProgressBar
 
-    bar = LazyProgressBar()
+    class Counting(LazyProgressBar):
+        paints = 0
+
+        def paintEvent(self, event) -> None:  # noqa: N802 - Qt API
+            self.paints += 1
+            super().paintEvent(event)
+
+    bar = Counting()
     bar.setRange(0, 1000)
     bar.setFormat("rigid: %p%")
     bar.resize(400, 24)
     bar.show()
     qtbot.waitExposed(bar)
-    paints = []
-    orig = bar.paintEvent
-    bar.paintEvent = lambda ev: (paints.append(1), orig(ev))
+    qtbot.waitUntil(lambda: bar.paints > 0, timeout=5000)  # the first paint on show
+    before = bar.paints
     bar.setValue(420)
-    assert paints == []  # not repainted inside setValue
-    QtWidgets.QApplication.processEvents()
-    assert len(paints) >= 1
+    assert bar.paints == before  # not repainted inside setValue
+    qtbot.waitUntil(lambda: bar.paints > before, timeout=5000)  # with the next repaint
     assert bar.value() == 420 and bar.text() == "rigid: 42%"
     assert 0.30 <= _filled_share(bar) <= 0.50
     bar.setValue(2000)  # clipped to the range

@@ -299,7 +299,7 @@ def test_units_help_and_reference_atlas(window, qtbot):
     assert win.open_file(ATLAS)
     doc = win.doc
     assert doc.units == "mm" and win.options_panel.brush.suffix() == " mm"
-    assert win.labels_panel.table.horizontalHeaderItem(7).text() == "Area mm²"
+    assert win.labels_panel.table.horizontalHeaderItem(7).text().split() == ["Area", "mm²"]  # on two lines
     diag = float(np.linalg.norm(np.ptp(doc.points, axis=0)))
     assert win.tools.settings.brush_radius_mm == pytest.approx(0.02 * diag, rel=0.06)
     # F1: the workflow in five steps, a picture each
