@@ -13,7 +13,8 @@ from atlasseg.core.io import READ_FORMATS
 from atlasseg.core.volumes.reading import VOLUME_FORMATS, is_volume_path
 
 MESH_FILTER = "Meshes ({})".format(" ".join(f"*{s}" for s in READ_FORMATS))
-PROGRESS_MS = 200  # the progress bar and status line change at most this often
+PROGRESS_MS = 500  # the progress bar and status line change at most this often (each repaint of the
+# window recomposes it with its GL views: ~20 ms with software GL, waiting on the X server)
 SCAN_FILTER = "Meshes and scans ({})".format(" ".join(f"*{s}" for s in READ_FORMATS + VOLUME_FORMATS))
 
 

@@ -338,6 +338,8 @@ class StageViewer(QtWidgets.QWidget):
     # -- drawing -------------------------------------------------------------------------
     #: the run ended and its full meshes wait for the next :meth:`refresh` (nothing is drawn)
     _deferred = False
+    #: what the compare view shows (see :meth:`_draw_compare`)
+    _compare_key = None
 
     def refresh(self, *, force: bool = False) -> None:
         """Redraw everything for the controller's current run."""
@@ -512,6 +514,7 @@ class StageViewer(QtWidgets.QWidget):
     def _draw_input_patient(self, patient) -> None:
         """The input stage's second view: the patient alone, framed, in grey (one render)."""
         v = self.compare_view
+        self._compare_key = None
         self._hide_all(v)
         v.set_title("patient, as loaded (its own units)")
         self._show(v, "patient", self._patient_frame())
@@ -607,10 +610,16 @@ class StageViewer(QtWidgets.QWidget):
 
     def _draw_compare(self) -> None:
         v = self.compare_view
-        self._hide_all(v)
-        v.set_title("left: no registration · right: rigid only")
         stages = self._stages()
         atlas, p = self._meshes()
+        # it shows the input and rigid stages only: a later stage of the same run leaves it as
+        # it is (no render), and so does a second call for the same meshes
+        key = (id(stages.get("input")), id(stages.get("rigid")), id(atlas), id(p), self.previewing)
+        if key == self._compare_key and "rigid" in stages and v.keys():
+            return
+        self._compare_key = key
+        self._hide_all(v)
+        v.set_title("left: no registration · right: rigid only")
         if p is None or "rigid" not in stages or "input" not in stages:
             self._drop_hidden(v)
             v.render()

@@ -411,16 +411,32 @@ class SegmentWorkflow(QtCore.QObject):
     #: True from a run's end until its result is shown in the Review workspace
     finishing = False
 
-    def _show_result(self) -> None:
-        self.finishing = False
-        w, run = self.window, self.controller.run
+    def _result_still_current(self) -> bool:
+        """The run's result is still the window's result document (nothing replaced it)."""
         if self._closed:
-            return
-        if run is None or w.documents.get(RESULT_KEY) is not self.controller.document:
+            return False
+        run = self.controller.run
+        if run is None or self.window.documents.get(RESULT_KEY) is not self.controller.document:
+            self.finishing = False
             self.stage_viewer.refresh()
+            return False
+        return True
+
+    def _show_result(self) -> None:
+        """The result becomes the active document, framed (its render waits for the switch)."""
+        if not self._result_still_current():
+            self.finishing = False
             return
-        w.set_active(RESULT_KEY)
+        self.window.set_active(RESULT_KEY)
         self._frame_result()  # framed before it is shown: one render, when shown
+        # the switch to Review on the next turn: the window answers in between
+        QtCore.QTimer.singleShot(1, self._switch_to_review)
+
+    def _switch_to_review(self) -> None:
+        self.finishing = False
+        if not self._result_still_current():
+            return
+        w, run = self.window, self.controller.run
         w.switch_workspace("review")  # the result, framed alone in the 3-D view, takes paint
         # the stage views' full meshes on the next turn (drawn when the stage views are shown)
         QtCore.QTimer.singleShot(1, self._refresh_stages)

@@ -2,12 +2,14 @@
 in the Segment workspace, leaves the GUI thread free. A 20 ms heartbeat timer records every
 gap (app.segment.heartbeat).
 
-The issue's targets (longest stall <= 250 ms, all stalls <= 10 % of the run, wall clock) are
-not met on a 2-CPU host with software GL: most of the wall-clock stall is the GL threads and
-the X server waiting for a CPU, and it varies with the load. So this test holds what does not
-depend on the host's load, the GUI thread's own work within the gaps (its CPU time): at most
-a quarter of the run and no single gap over 600 ms. A run on the GUI thread (the old
-behaviour: 7.3 s frozen in a 10 s run) fails both. The wall-clock figures are printed, and
+The issue's targets are wall clock: longest stall <= 250 ms, all stalls <= 10 % of the run. On a
+quiet 2-CPU host with software GL the longest is now 140-210 ms but the total 21-24 %: every
+repaint recomposes the window with its GL views (~20 ms waiting on the X server), and the wall
+figures grow with the host's load. So this test holds what depends little on the load, the GUI
+thread's own work within the gaps (its CPU time): at most a fifth of the run and no gap over
+300 ms (quiet: 10 %, 77-158 ms). A run on the GUI thread (the old behaviour: 7.3 s frozen in a
+10 s run) fails both. It also checks that the stage views draw the worker's coarse previews
+during the run and the full mesh after it. The wall-clock figures are printed, and
 ``python -m benchmarks.bench_editor`` reports them against the targets.
 """
 
@@ -37,8 +39,8 @@ def _triangles(view) -> list[int]:
 
 
 #: the GUI thread's own work: the longest gap and its share of the run (regression guards)
-LONGEST_BUSY_MS = 600.0
-BUSY_SHARE = 0.25
+LONGEST_BUSY_MS = 300.0
+BUSY_SHARE = 0.20
 
 
 def test_run_of_the_sample_keeps_the_window_responsive(make_window, qtbot):
