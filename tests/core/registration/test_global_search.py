@@ -49,10 +49,12 @@ def atlas():
     [
         # the pose closest on the whole skull is the truth; a face alone (deformed) is best
         # fitted a little off it, far from the wrong fits
-        ("face only", 0, WRONG_ERROR),
+        # one seed of each in make test; the other (15-25 s each) in make test-full, and in
+        # the verdict's case set (tests/verdict_cases.py) with both seeds
+        pytest.param("face only", 0, WRONG_ERROR, marks=pytest.mark.full),
         ("face only", 1, WRONG_ERROR),
         ("cut at the maxilla, bars and plate", 0, RIGHT_ERROR),
-        ("cut at the maxilla, bars and plate", 1, RIGHT_ERROR),
+        pytest.param("cut at the maxilla, bars and plate", 1, RIGHT_ERROR, marks=pytest.mark.full),
     ],
 )
 def test_partial_scans_land_right(atlas, part, seed, limit):
