@@ -614,10 +614,18 @@ class StageViewer(QtWidgets.QWidget):
         atlas, p = self._meshes()
         # it shows the input and rigid stages only: a later stage of the same run leaves it as
         # it is (no render), and so does a second call for the same meshes
-        key = (id(stages.get("input")), id(stages.get("rigid")), id(atlas), id(p), self.previewing)
-        if key == self._compare_key and "rigid" in stages and v.keys():
+        # the objects themselves, compared by identity (an id() of a freed object can recur)
+        key = (stages.get("input"), stages.get("rigid"), atlas, p)
+        last = self._compare_key
+        if (
+            last is not None
+            and last[4] == self.previewing
+            and all(a is b for a, b in zip(key, last[:4]))
+            and "rigid" in stages
+            and v.keys()
+        ):
             return
-        self._compare_key = key
+        self._compare_key = (*key, self.previewing)
         self._hide_all(v)
         v.set_title("left: no registration · right: rigid only")
         if p is None or "rigid" not in stages or "input" not in stages:

@@ -417,7 +417,6 @@ class SegmentWorkflow(QtCore.QObject):
             return False
         run = self.controller.run
         if run is None or self.window.documents.get(RESULT_KEY) is not self.controller.document:
-            self.finishing = False
             self.stage_viewer.refresh()
             return False
         return True
