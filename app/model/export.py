@@ -39,7 +39,7 @@ def save_result(mesh: LabelledMesh, path: str | Path, *, inputs=()) -> list[Path
     check_outputs(inputs_of(*inputs), [("result", path), ("colour table", path.with_suffix(".ctbl"))])
     write_mesh(mesh, path, color_table=True)
     out = [path]
-    if len(mesh.table):
+    if mesh.table.entries:  # write_mesh writes it for "other" alone too
         out.append(path.with_suffix(".ctbl"))
     return out
 

@@ -138,7 +138,10 @@ def write_mesh(mesh: LabelledMesh, path: str | os.PathLike, *, color_table: bool
     path : target path ending in .vtp, .vtk, .ply, .stl or .off
     color_table : bool, optional
         Also write a Slicer ``.ctbl`` sidecar. Default: True for PLY (whose label names
-        would otherwise live only in header comments), False otherwise.
+        would otherwise live only in header comments), False otherwise. It is written when
+        the table has any entry, so a result whose only entry is label 0 "other"
+        (:attr:`atlasseg.core.mesh.LabelTable.other`) still gets ``0 other R G B 255``; a
+        table with no entry at all gets none.
 
     Returns
     -------
@@ -167,6 +170,6 @@ def write_mesh(mesh: LabelledMesh, path: str | os.PathLike, *, color_table: bool
             write_text_atomic(path, off_text(mesh), check=lambda tmp: check_off_written(tmp, mesh))
     except OSError as exc:
         raise MeshWriteError(f"cannot write {path}: {exc.strerror or exc}") from None
-    if color_table and len(mesh.table):
+    if color_table and mesh.table.entries:  # entries, not len(): "other" alone is written too
         write_color_table(mesh.table, path.with_suffix(".ctbl"))
     return path

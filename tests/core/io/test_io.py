@@ -113,6 +113,28 @@ def test_vtp_has_no_sidecar_by_default_but_can_have_one(labelled, tmp_path):
     _assert_same_table(labelled.table, read_color_table(tmp_path / "b.ctbl"))
 
 
+@pytest.mark.parametrize("ext", [".vtp", ".vtk", ".ply"])
+def test_a_table_of_only_other_still_gets_its_colour_table(labelled, tmp_path, ext):
+    """A result whose only entry is label 0 "other" (nothing matched a bone) gets the
+    ``0 other 200 200 200 255`` line Slicer reads, as its mesh file keeps the entry; a table
+    with no entry at all gets no sidecar."""
+    only_other = LabelledMesh(
+        labelled.points, labelled.faces, np.zeros(labelled.n_points, np.int32), LabelTable().with_other()
+    )
+    path = write_mesh(only_other, tmp_path / f"nothing{ext}", color_table=True)
+    sidecar = path.with_suffix(".ctbl")
+    rows = [line for line in sidecar.read_text(encoding="utf-8").splitlines() if not line.startswith("#")]
+    assert rows == ["0 other 200 200 200 255"]
+    assert read_color_table(sidecar) == only_other.table
+    back = read_mesh(path, require_labels=True)
+    assert back.table == only_other.table and not back.labels.any()
+    sidecar.unlink()
+    assert read_mesh(path).table == only_other.table  # the mesh file keeps the entry itself
+    empty = LabelledMesh(labelled.points, labelled.faces, np.zeros(labelled.n_points, np.int32), LabelTable())
+    write_mesh(empty, tmp_path / f"empty{ext}", color_table=True)
+    assert not (tmp_path / "empty.ctbl").exists()
+
+
 @pytest.mark.parametrize("ext", [".stl", ".off"])
 def test_geometry_only_formats_keep_the_surface(labelled, tmp_path, ext):
     path = write_mesh(labelled, tmp_path / f"shape{ext}")
