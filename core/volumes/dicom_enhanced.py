@@ -18,13 +18,16 @@ per-frame value wins):
 frame number) and checks tilt, slice distances, gaps and orientations as for any series.
 :func:`read_frames` decodes the frames (pydicom; GDCM through SimpleITK for the compressed
 syntaxes pydicom has no decoder for here, e.g. JPEG lossless and JPEG 2000) and applies each
-frame's rescale.
+frame's rescale. :func:`frames_nbytes` counts, before any pixel is read, the bytes of the
+arrays that reading holds: the memory guard of
+:func:`atlasseg.core.volumes.reading.read_volume` uses it.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -204,25 +207,37 @@ def _stored_frames(path: str | os.PathLike, syntax_name: str) -> np.ndarray:
     return arr.reshape(n, rows, cols)
 
 
+def _frames_dtype(heads, stored_range: Callable[[], tuple[int, int]]) -> np.dtype:
+    """The dtype of :func:`read_frames`' result for the frames ``heads`` (their rescale) whose
+    stored values lie in ``stored_range()`` (lo, hi; asked only for integer rescales): int16
+    (or int32) when every slope is 1, every intercept an integer and the rescaled values fit,
+    float32 otherwise."""
+    slope = np.array([h.rescale[0] for h in heads])
+    intercept = np.array([h.rescale[1] for h in heads])
+    if not (np.all(slope == 1.0) and np.all(intercept == np.round(intercept))):
+        return np.dtype(np.float32)
+    lo, hi = stored_range()
+    lo, hi = lo + int(intercept.min()), hi + int(intercept.max())
+    small = np.iinfo(np.int16).min <= lo and hi <= np.iinfo(np.int16).max
+    return np.dtype(np.int16 if small else np.int32)
+
+
 def read_frames(heads, syntax_name: str) -> np.ndarray:
     """(n, rows, cols) frames of ``heads`` (records of :func:`frame_headers`, in the order
     wanted), each rescaled by its own slope and intercept.
 
     The result is int16 (or int32) when every slope is 1 and every intercept an integer and
     the values fit, float32 otherwise. It is filled frame by frame, so the decoded files and
-    the result are the only full-size arrays."""
+    the result are the only full-size arrays (:func:`frames_nbytes` counts them)."""
     stored: dict[str, np.ndarray] = {}
     for h in heads:
         if h.file not in stored:
             stored[h.file] = _stored_frames(h.file, syntax_name)
     slope = np.array([h.rescale[0] for h in heads])
     intercept = np.array([h.rescale[1] for h in heads])
-    dtype: np.dtype = np.dtype(np.float32)
-    if np.all(slope == 1.0) and np.all(intercept == np.round(intercept)):
-        lo = min(int(a.min()) for a in stored.values()) + int(intercept.min())
-        hi = max(int(a.max()) for a in stored.values()) + int(intercept.max())
-        small = np.iinfo(np.int16).min <= lo and hi <= np.iinfo(np.int16).max
-        dtype = np.dtype(np.int16 if small else np.int32)
+    dtype = _frames_dtype(
+        heads, lambda: (min(int(a.min()) for a in stored.values()), max(int(a.max()) for a in stored.values()))
+    )
     first = stored[heads[0].file]
     out = np.empty((len(heads), *first.shape[1:]), dtype=dtype)
     for n, h in enumerate(heads):
@@ -232,3 +247,40 @@ def read_frames(heads, syntax_name: str) -> np.ndarray:
         else:
             out[n] = frame.astype(np.int32) + int(intercept[n])
     return out
+
+
+def _pixel_format(file: str) -> tuple[int, int, int]:
+    """(BitsAllocated, BitsStored, PixelRepresentation) of a multi-frame file's header."""
+    import pydicom
+    from pydicom.errors import InvalidDicomError
+
+    tags = ["BitsAllocated", "BitsStored", "PixelRepresentation"]
+    try:
+        ds = pydicom.dcmread(file, stop_before_pixels=True, specific_tags=tags)
+    except (OSError, ValueError, InvalidDicomError) as exc:
+        raise VolumeReadError(f"{file}: cannot read its header again ({exc})") from None
+    allocated = int(ds.get("BitsAllocated") or 16)
+    return allocated, int(ds.get("BitsStored") or allocated), int(ds.get("PixelRepresentation") or 0)
+
+
+def frames_nbytes(heads, grid_size=None) -> int:
+    """Bytes of the full-size arrays that reading the frames ``heads`` holds (the records of
+    :func:`frame_headers`, with their ``rescale``), counted from the headers alone.
+
+    These are the decoded frames of every file (BitsAllocated / 8 bytes a pixel, all of a
+    file's frames), the rescaled frames of :func:`read_frames` (float32, 4 bytes a voxel,
+    when a slope is not 1 or an intercept not an integer; else int16, or int32 when the
+    stored bit depth and the intercepts could overflow int16: the data may still fit, so
+    this is at most what is allocated) and, with ``grid_size`` (ni, nj, nk) of a resampled
+    grid, that grid in the same dtype
+    (:func:`atlasseg.core.volumes.dicom_grid.resample_slices`)."""
+    files = {h.file: h for h in heads}
+    formats = {f: _pixel_format(f) for f in files}
+    stored = sum(h.frames * h.rows * h.columns * max(formats[f][0] // 8, 1) for f, h in files.items())
+    lo = min(-(2 ** (bits - 1)) if signed else 0 for _, bits, signed in formats.values())
+    hi = max(2 ** (bits - 1) - 1 if signed else 2**bits - 1 for _, bits, signed in formats.values())
+    itemsize = _frames_dtype(heads, lambda: (lo, hi)).itemsize
+    voxels = len(heads) * heads[0].rows * heads[0].columns
+    if grid_size is not None:
+        voxels += int(np.prod([int(v) for v in grid_size]))
+    return int(stored + voxels * itemsize)

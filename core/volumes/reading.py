@@ -28,6 +28,7 @@ from atlasseg.core.volumes.dicom import (  # noqa: F401 - the package's names, i
     is_dicomdir,
     list_dicom_series,
 )
+from atlasseg.core.volumes.dicom_enhanced import frames_nbytes
 from atlasseg.core.volumes.dicom_grid import DicomGeometryWarning, read_dicom_series  # noqa: F401
 from atlasseg.core.volumes.labelmap_files import (  # noqa: F401
     LABELMAP_FORMATS,
@@ -81,17 +82,30 @@ def available_memory() -> int:
     return 1 << 40
 
 
-def check_memory(source, size, bytes_per_voxel: int, downsample: int = 1, limit: int | None = None) -> None:
-    """Raise :class:`VolumeReadError` before any allocation if the run would not fit."""
+def check_memory(
+    source,
+    size,
+    bytes_per_voxel: int,
+    downsample: int = 1,
+    limit: int | None = None,
+    *,
+    raw_bytes: int | None = None,
+) -> None:
+    """Raise :class:`VolumeReadError` before any allocation if the run would not fit.
+
+    ``size`` is the volume's (ni, nj, nk); the read holds ``raw_bytes`` (default: ``size``'s
+    voxels times ``bytes_per_voxel``), the run :data:`WORKING_BYTES_PER_VOXEL` a voxel after
+    ``downsample``."""
     n = int(np.prod([int(v) for v in size]))
-    need = n * bytes_per_voxel + n * WORKING_BYTES_PER_VOXEL // max(int(downsample), 1) ** 3
+    raw = n * bytes_per_voxel if raw_bytes is None else int(raw_bytes)
+    need = raw + n * WORKING_BYTES_PER_VOXEL // max(int(downsample), 1) ** 3
     limit = available_memory() if limit is None else int(limit)
     if need > limit:
         dims = " x ".join(str(int(v)) for v in size)
-        hint = int(np.ceil(((n * WORKING_BYTES_PER_VOXEL) / max(limit - n * bytes_per_voxel, 1)) ** (1 / 3)))
+        hint = int(np.ceil(((n * WORKING_BYTES_PER_VOXEL) / max(limit - raw, 1)) ** (1 / 3)))
         tip = (
             f"; try --downsample {max(hint, 2)}"
-            if n * bytes_per_voxel < limit
+            if raw < limit
             else "; even its raw voxels do not fit, crop the scan first"
         )
         raise VolumeReadError(
@@ -146,7 +160,8 @@ def read_volume(
     if path.is_dir() or is_dicomdir(path):
         info = _choose(path, series, one_file)
         uid, modality, geometry, files = info.uid, info.modality, info.geometry, info.files
-        check_memory(path, geometry.grid_size, 4 if geometry.resampled else 2, downsample, memory_limit)
+        raw = _frames_nbytes(info)
+        check_memory(path, geometry.grid_size, 4 if geometry.resampled else 2, downsample, memory_limit, raw_bytes=raw)
         img, notes = read_dicom_series(path, info, allow_gaps=allow_gaps)
     else:
         img, notes = _read_file(path, downsample, memory_limit)
@@ -156,6 +171,16 @@ def read_volume(
         img = sitk.BinShrink(img, [downsample] * 3)
     vol = from_sitk(img, source=str(path), series_uid=uid, modality=modality, geometry=geometry, notes=notes)
     return vol.with_array(vol.array, units=guess_units(vol.array, modality), dicom_files=files)
+
+
+def _frames_nbytes(info: SeriesInfo) -> int | None:
+    """Bytes the read of a multi-frame series holds (its decoded frames, their rescaled
+    dtype, the resampled grid: :func:`atlasseg.core.volumes.dicom_enhanced.frames_nbytes`);
+    None for single-frame slices."""
+    heads = info.headers
+    if not heads or not heads[0].frame or info.geometry is None:
+        return None
+    return frames_nbytes(heads, info.geometry.grid_size if info.geometry.resampled else None)
 
 
 def _choose(folder: Path, series: str | None, one_file: Path | None) -> SeriesInfo:

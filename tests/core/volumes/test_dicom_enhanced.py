@@ -385,3 +385,57 @@ def test_segment_refuses_dicom_seg_of_a_concatenation_before_the_run(tmp_path):
     assert proc.returncode == 2, proc.stderr
     assert_one_line_error(proc, "multi-frame image in 2 files")
     assert "rigid" not in proc.stderr and not any(out.iterdir())
+
+
+@pytest.mark.parametrize(
+    "tilt, kw, dtype",
+    [
+        (0.0, {"per_frame_rescale": True}, np.float32),
+        (18.0, {"per_frame_rescale": True}, np.float32),  # resampled: the grid counts too
+        (0.0, {"bits_stored": 12}, np.int16),
+    ],
+    ids=["float32", "float32-resampled", "int16"],
+)
+def test_memory_estimate_is_the_bytes_of_the_arrays_the_read_holds(tmp_path, tilt, kw, dtype):
+    """The guard before reading counts the decoded frames, the rescaled frames in their real
+    dtype (float32 for per-frame slopes: 4 bytes a voxel, not 2) and the resampled grid; a
+    limit one byte short of it refuses the file before any pixel is read, the limit itself reads."""
+    from atlasseg.core.volumes.dicom import syntax_name
+    from atlasseg.core.volumes.dicom_enhanced import _stored_frames, frames_nbytes, read_frames
+    from atlasseg.core.volumes.reading import WORKING_BYTES_PER_VOXEL, _frames_nbytes
+
+    pos, iop = tilted_positions([2.0] * 11, tilt)
+    ds = enhanced_dataset(pos, iop, per_frame_rescale=kw.get("per_frame_rescale", False), seed=5)
+    if "bits_stored" in kw:
+        ds.BitsStored, ds.HighBit = kw["bits_stored"], kw["bits_stored"] - 1
+    (tmp_path / "enh").mkdir()
+    ds.save_as(tmp_path / "enh" / "CT.dcm", enforce_file_format=True)
+    (info,) = list_dicom_series(tmp_path / "enh")
+    stored = _stored_frames(info.files[0], syntax_name(info.transfer_syntax))
+    frames = read_frames(list(info.headers), syntax_name(info.transfer_syntax))
+    vol = _read(tmp_path / "enh", tilt != 0.0)
+    assert frames.dtype == dtype and vol.array.dtype == dtype and info.geometry.resampled == (tilt != 0.0)
+    real = stored.nbytes + frames.nbytes + (vol.array.nbytes if tilt else 0)
+    assert _frames_nbytes(info) == real
+    assert frames_nbytes(info.headers) == stored.nbytes + frames.nbytes
+    if dtype == np.float32:
+        assert real == (2 + 4) * frames.size + (4 * vol.array.size if tilt else 0)
+    need = real + int(np.prod(info.geometry.grid_size)) * WORKING_BYTES_PER_VOXEL
+    with pytest.raises(VolumeReadError, match="needs about"):
+        read_volume(tmp_path / "enh", memory_limit=need - 1)
+    assert np.array_equal(_read(tmp_path / "enh", tilt != 0.0, memory_limit=need).array, vol.array)
+
+
+def test_memory_estimate_of_integer_frames_is_bounded_by_their_bit_depth(tmp_path):
+    """16 stored bits and an intercept of -1024 could overflow int16: the estimate counts
+    int32 frames, at most what is allocated (this ball's values fit int16)."""
+    from atlasseg.core.volumes.dicom import syntax_name
+    from atlasseg.core.volumes.dicom_enhanced import _stored_frames, frames_nbytes, read_frames
+
+    pos, iop = tilted_positions([2.0] * 11, 0.0)
+    write_enhanced(tmp_path / "enh" / "CT.dcm", pos, iop, seed=5)
+    (info,) = list_dicom_series(tmp_path / "enh")
+    stored = _stored_frames(info.files[0], syntax_name(info.transfer_syntax))
+    frames = read_frames(list(info.headers), syntax_name(info.transfer_syntax))
+    assert frames.dtype == np.int16
+    assert frames_nbytes(info.headers) == stored.nbytes + 2 * frames.nbytes
