@@ -68,6 +68,21 @@ def cohort(small_atlas, tmp_path_factory):
     }
 
 
+def batch_args(cohort, patients, out, *extra) -> list[str]:
+    """``atlasseg batch`` of the cohort's atlas and ``patients`` into ``out`` with the fast
+    config, then ``extra``."""
+    return [
+        "batch",
+        str(cohort["atlas"]),
+        *map(str, patients),
+        "-o",
+        str(out),
+        "--config",
+        str(cohort["config"]),
+        *extra,
+    ]
+
+
 def read_summary(outdir: Path) -> dict[str, dict]:
     with open(outdir / "summary.csv", newline="", encoding="utf-8") as fh:
         return {row["name"]: row for row in csv.DictReader(fh)}
@@ -184,21 +199,8 @@ def test_montage_pixels(serial_run):
 
 
 def test_bad_file_recorded_and_others_finish(cohort, tmp_path, capsys):
-    patients = [str(p) for p in cohort["patients"][:2]] + [str(cohort["bad"])]
-    rc = main(
-        [
-            "batch",
-            str(cohort["atlas"]),
-            *patients,
-            "-o",
-            str(tmp_path),
-            "--config",
-            str(cohort["config"]),
-            "--workers",
-            "1",
-            "--no-montage",
-        ]
-    )
+    patients = [*cohort["patients"][:2], cohort["bad"]]
+    rc = main(batch_args(cohort, patients, tmp_path, "--workers", "1", "--no-montage"))
     assert rc == 1
     rows = read_summary(tmp_path)
     assert rows["bad"]["status"] == "failed"
@@ -213,23 +215,8 @@ def test_bad_file_recorded_and_others_finish(cohort, tmp_path, capsys):
 
 
 def test_fail_fast_stops_early(cohort, tmp_path):
-    patients = [str(cohort["bad"])] + [str(p) for p in cohort["patients"][:2]]
-    rc = main(
-        [
-            "batch",
-            str(cohort["atlas"]),
-            *patients,
-            "-o",
-            str(tmp_path),
-            "--config",
-            str(cohort["config"]),
-            "--workers",
-            "1",
-            "--fail-fast",
-            "--no-montage",
-            "-q",
-        ]
-    )
+    patients = [cohort["bad"], *cohort["patients"][:2]]
+    rc = main(batch_args(cohort, patients, tmp_path, "--workers", "1", "--fail-fast", "--no-montage", "-q"))
     assert rc == 1
     rows = read_summary(tmp_path)
     assert rows["bad"]["status"] == "failed"
@@ -257,18 +244,7 @@ def _start_and_wait_for_first_report(args, out: Path) -> subprocess.Popen:
 @pytest.mark.slow
 def test_ctrl_c_keeps_finished_cases(cohort, tmp_path):
     out = tmp_path / "out"
-    args = [
-        "batch",
-        cohort["atlas"],
-        *cohort["patients"],
-        "-o",
-        out,
-        "--config",
-        cohort["config"],
-        "--workers",
-        "2",
-        "--no-montage",
-    ]
+    args = batch_args(cohort, cohort["patients"], out, "--workers", "2", "--no-montage")
     proc = _start_and_wait_for_first_report(args, out)
     proc.send_signal(signal.SIGINT)
     try:
@@ -291,18 +267,7 @@ def test_ctrl_c_keeps_finished_cases(cohort, tmp_path):
 @pytest.mark.slow
 def test_resume_after_sigkill(cohort, tmp_path):
     out = tmp_path / "out"
-    args = [
-        "batch",
-        cohort["atlas"],
-        *cohort["patients"],
-        "-o",
-        out,
-        "--config",
-        cohort["config"],
-        "--workers",
-        "2",
-        "--no-montage",
-    ]
+    args = batch_args(cohort, cohort["patients"], out, "--workers", "2", "--no-montage")
     proc = _start_and_wait_for_first_report(args, out)
     proc.send_signal(signal.SIGKILL)
     proc.communicate()
@@ -388,21 +353,9 @@ def test_dask_scheduler(cohort, serial_run, tmp_path):
         protocol="tcp",
         dashboard_address=None,
     ) as cluster:
-        patients = [str(p) for p in cohort["patients"][:2]] + [str(cohort["bad"])]
+        patients = [*cohort["patients"][:2], cohort["bad"]]
         rc = main(
-            [
-                "batch",
-                str(cohort["atlas"]),
-                *patients,
-                "-o",
-                str(tmp_path),
-                "--config",
-                str(cohort["config"]),
-                "--scheduler",
-                cluster.scheduler_address,
-                "--no-montage",
-                "-q",
-            ]
+            batch_args(cohort, patients, tmp_path, "--scheduler", cluster.scheduler_address, "--no-montage", "-q")
         )
     assert rc == 1
     rows = read_summary(tmp_path)
@@ -535,20 +488,9 @@ def test_per_label_stl_per_case_and_resume(cohort, tmp_path, capsys):
     case's result (written before its report); a case whose folder is gone is run again."""
     from atlasseg.core.runs.outputs import face_labels, safe_name
 
-    argv = [
-        "batch",
-        str(cohort["atlas"]),
-        *map(str, cohort["patients"][:2]),
-        "-o",
-        str(tmp_path),
-        "--config",
-        str(cohort["config"]),
-        "--workers",
-        "1",
-        "--no-montage",
-        "-q",
-        "--per-label-stl",
-    ]
+    argv = batch_args(
+        cohort, cohort["patients"][:2], tmp_path, "--workers", "1", "--no-montage", "-q", "--per-label-stl"
+    )
     assert main(argv) == 0
     for patient in cohort["patients"][:2]:
         mesh = read_mesh(tmp_path / f"{patient.stem}.vtp")
