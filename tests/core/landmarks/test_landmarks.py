@@ -81,6 +81,13 @@ def test_known_warp_moves_each_landmark_where_expected(small_atlas, kind):
 
 
 @pytest.mark.slow
+def _from_stage(result, stage: str, anchors, atlas, patient, **kw):
+    """:func:`transfer_landmarks` of ``anchors`` onto ``patient`` by the atlas as ``stage``
+    of the pipeline's ``result`` left it (``kw``: the transfer's options)."""
+    points = result.stages[stage].atlas_points
+    return transfer_landmarks(anchors, points, atlas.faces, patient.points, patient.faces, **kw)
+
+
 def test_transfer_through_the_pipeline(small_atlas, atlas_landmarks):
     """Synthetic patient with landmark truth through the true deformation."""
     from atlasseg.core.runs.pipeline import segment
@@ -90,27 +97,14 @@ def test_transfer_through_the_pipeline(small_atlas, atlas_landmarks):
     anchors = attach_landmarks(small_atlas.points, small_atlas.faces, atlas_landmarks)
     truth = case.true_map(anchors.positions(small_atlas.points, small_atlas.faces))
     result = segment(small_atlas, case.patient, landmarks=anchors)
-    out = transfer_landmarks(
-        anchors,
-        result.stages["labels"].atlas_points,
-        small_atlas.faces,
-        case.patient.points,
-        case.patient.faces,
-    )
+    out = _from_stage(result, "labels", anchors, small_atlas, case.patient)
     # the pipeline's transfer (on a thread, alongside the labels) is the same transfer
     np.testing.assert_array_equal(result.landmarks.landmarks.points, out.landmarks.points)
     assert result.landmarks.extra == out.extra and result.timings["landmarks"] > 0
     assert segment(small_atlas, case.patient).landmarks is None
     ev = evaluate_landmarks(out.landmarks, atlas_landmarks.with_points(truth))
     spacing = anchors.spacing * case.scale
-    rigid_only = transfer_landmarks(
-        anchors,
-        result.stages["rigid"].atlas_points,
-        small_atlas.faces,
-        case.patient.points,
-        case.patient.faces,
-        refine=None,
-    )
+    rigid_only = _from_stage(result, "rigid", anchors, small_atlas, case.patient, refine=None)
     ev_rigid = evaluate_landmarks(rigid_only.landmarks, atlas_landmarks.with_points(truth))
     assert ev.mean < 0.5 * spacing, (ev.mean, spacing)
     assert ev.mean < 0.6 * ev_rigid.mean  # the elastic stage carries the landmarks too
@@ -172,6 +166,14 @@ def cli_case(tmp_path_factory, small_atlas, atlas_landmarks):
     return d, atlas, case, anchors
 
 
+def _segment(d, out, *extra) -> int:
+    """The exit status of ``atlasseg segment`` of :func:`cli_case`'s atlas and patient (in
+    ``d``) into ``out``, quiet, then ``extra``."""
+    from atlasseg.core.cli.main import main
+
+    return main(["segment", str(d / "atlas.vtp"), str(d / "patient.vtp"), "-o", str(out), "-q", *map(str, extra)])
+
+
 @pytest.mark.slow
 def test_segment_writes_landmarks_beside_out(cli_case, capsys):
     import json
@@ -179,21 +181,7 @@ def test_segment_writes_landmarks_beside_out(cli_case, capsys):
     from atlasseg.core.cli.main import main
 
     d, _atlas, case, anchors = cli_case
-    assert (
-        main(
-            [
-                "segment",
-                str(d / "atlas.vtp"),
-                str(d / "patient.vtp"),
-                "-o",
-                str(d / "out.vtp"),
-                "-q",
-                "--report",
-                str(d / "r.json"),
-            ]
-        )
-        == 0
-    )
+    assert _segment(d, d / "out.vtp", "--report", d / "r.json") == 0
     out = read_landmarks(d / "out.mrk.json")
     assert out.coordinate_system == "RAS" and len(out) == len(anchors)  # the atlas landmarks' system
     assert json.loads((d / "out.mrk.json").read_text())["markups"][0]["coordinateSystem"] == "RAS"
@@ -228,28 +216,11 @@ def test_segment_config_switches_the_refinement(cli_case):
     # and the landmarks are the plain warped-atlas ones on the surface
     import json
 
-    from atlasseg.core.cli.main import main
-
     d, _atlas, _case, _anchors = cli_case
     # the config is not named like the report: an output may never overwrite an input
     (d / "refine_off.json").write_text(json.dumps({"landmarks": {"enabled": False}}))
     for name, extra in (("on", []), ("off", ["--config", str(d / "refine_off.json")])):
-        assert (
-            main(
-                [
-                    "segment",
-                    str(d / "atlas.vtp"),
-                    str(d / "patient.vtp"),
-                    "-o",
-                    str(d / f"{name}.vtp"),
-                    "-q",
-                    "--report",
-                    str(d / f"{name}.json"),
-                    *extra,
-                ]
-            )
-            == 0
-        )
+        assert _segment(d, d / f"{name}.vtp", "--report", d / f"{name}.json", *extra) == 0
     on, off = (json.loads((d / f"{n}.json").read_text())["landmarks"]["refinement"] for n in ("on", "off"))
     assert on["applied"] is True and off == {"applied": False}
     assert not np.allclose(read_landmarks(d / "on.mrk.json").points, read_landmarks(d / "off.mrk.json").points)
@@ -262,39 +233,11 @@ def test_landmark_cli_errors_are_one_line(cli_case, capsys, tmp_path):
     far = tmp_path / "far.csv"
     far.write_text("label,x,y,z\nbregma,0,0,1e6\n")
     out = tmp_path / "o.vtp"
-    assert (
-        main(
-            [
-                "segment",
-                str(d / "atlas.vtp"),
-                str(d / "patient.vtp"),
-                "-o",
-                str(out),
-                "-q",
-                "--landmarks",
-                str(far),
-            ]
-        )
-        == 2
-    )
+    assert _segment(d, out, "--landmarks", far) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("atlasseg: error:") and "from the atlas" in err and "\n" not in err
     assert not out.exists() and list(tmp_path.iterdir()) == [far]  # nothing written
-    assert (
-        main(
-            [
-                "segment",
-                str(d / "atlas.vtp"),
-                str(d / "patient.vtp"),
-                "-o",
-                str(out),
-                "-q",
-                "--landmarks-out",
-                str(tmp_path / "x.txt"),
-            ]
-        )
-        == 2
-    )
+    assert _segment(d, out, "--landmarks-out", tmp_path / "x.txt") == 2
     assert "unknown landmark format" in capsys.readouterr().err
     bad = tmp_path / "bad.mrk.json"
     bad.write_text('{"@schema": "x", "markups": []}')
@@ -373,24 +316,10 @@ def test_mouse_template_to_another_strain():
     patient, truth = _mouse("FVB_NJ", 30000)
     anchors = attach_landmarks(atlas.points, atlas.faces, lm)
     result = segment(atlas, patient)
-    out = transfer_landmarks(anchors, result.stages["labels"].atlas_points, atlas.faces, patient.points, patient.faces)
+    out = _from_stage(result, "labels", anchors, atlas, patient)
     ev = evaluate_landmarks(out.landmarks, truth)
-    rigid = transfer_landmarks(
-        anchors,
-        result.stages["rigid"].atlas_points,
-        atlas.faces,
-        patient.points,
-        patient.faces,
-        refine=None,
-    )
-    plain = transfer_landmarks(
-        anchors,
-        result.stages["labels"].atlas_points,
-        atlas.faces,
-        patient.points,
-        patient.faces,
-        refine=None,
-    )
+    rigid = _from_stage(result, "rigid", anchors, atlas, patient, refine=None)
+    plain = _from_stage(result, "labels", anchors, atlas, patient, refine=None)
     assert ev.matched_by == "label" and len(ev.errors) == 45
     # ALPACA: 0.32 mm on this strain; we measured 0.22 at 30k vertices (0.25 unrefined); FVB_NJ
     # was held out when the refinement's parameters were chosen
