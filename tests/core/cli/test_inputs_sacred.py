@@ -60,24 +60,21 @@ def _refused(capsys, argv, *needles) -> str:
     return lines[0]
 
 
+def _segment(data, patient, *options) -> list:
+    """``atlasseg segment`` of the data folder's atlas and ``patient``, quiet, with ``options``."""
+    return ["segment", data / "atlas.vtp", patient, *options, "-q"]
+
+
+def _batch(data, patients, out, *options) -> list:
+    """``atlasseg batch`` of the data folder's atlas and ``patients`` (a path or a pattern)
+    into ``out`` on one worker, quiet, with ``options``."""
+    return ["batch", data / "atlas.vtp", patients, "-o", out, *options, "--workers", "1", "-q"]
+
+
 def test_batch_into_the_data_folder_with_nifti_label_maps_keeps_the_scan_and_its_landmarks(data, capsys):
     before = _digest(data)
     line = _refused(
-        capsys,
-        [
-            "batch",
-            data / "atlas.vtp",
-            str(data / "*.nii.gz"),
-            "-o",
-            data,
-            "--labelmap-format",
-            ".nii.gz",
-            "--workers",
-            "1",
-            "-q",
-        ],
-        "A_J.nii.gz",
-        "overwrite",
+        capsys, _batch(data, data / "*.nii.gz", data, "--labelmap-format", ".nii.gz"), "A_J.nii.gz", "overwrite"
     )
     assert "label map" in line
     assert _digest(data) == before  # no byte changed, nothing written (no summary, no lock)
@@ -85,12 +82,7 @@ def test_batch_into_the_data_folder_with_nifti_label_maps_keeps_the_scan_and_its
 
 def test_batch_into_the_data_folder_refuses_the_landmarks_without_a_label_map(data, capsys):
     before = _digest(data)
-    _refused(
-        capsys,
-        ["batch", data / "atlas.vtp", data / "A_J.nii.gz", "-o", data, "--workers", "1", "-q"],
-        "landmarks",
-        "A_J.mrk.json",
-    )
+    _refused(capsys, _batch(data, data / "A_J.nii.gz", data), "landmarks", "A_J.mrk.json")
     assert _digest(data) == before
 
 
@@ -100,7 +92,7 @@ def test_batch_checks_every_case_output_against_every_input(data, capsys):
     before = _digest(data)
     _refused(
         capsys,
-        ["batch", data / "atlas.vtp", data / "atlas.nii.gz", "-o", data, "--workers", "1", "-q"],
+        _batch(data, data / "atlas.nii.gz", data),
         "atlas mesh output",
         "would overwrite the input",
         "atlas.vtp",
@@ -116,7 +108,7 @@ def test_batch_refuses_a_case_output_on_its_config(data, tmp_path, capsys):
     cfg.write_text('{"seed": 1}')
     _refused(
         capsys,
-        ["batch", data / "atlas.vtp", data / "patient.vtp", "-o", out, "--config", cfg, "--workers", "1", "-q"],
+        _batch(data, data / "patient.vtp", out, "--config", cfg),
         "would overwrite the input",
         "patient.report.json",
     )
@@ -135,7 +127,7 @@ def test_segment_refuses_an_output_on_an_input_or_on_another_output(data, tmp_pa
         "o_atlas_alias": ["-o", data / ".." / "m" / "atlas.vtp"],
     }[case]
     needle = {"report_output": "are the same file"}.get(case, "would overwrite the input")
-    _refused(capsys, ["segment", data / "atlas.vtp", data / "patient.vtp", *argv, "-q"], needle)
+    _refused(capsys, _segment(data, data / "patient.vtp", *argv), needle)
     assert _digest(data) == before
     assert not out.exists()
 
@@ -143,15 +135,11 @@ def test_segment_refuses_an_output_on_an_input_or_on_another_output(data, tmp_pa
 def test_segment_refuses_a_symlink_or_hard_link_to_the_atlas(data, tmp_path, capsys):
     before = _digest(data)
     (tmp_path / "soft.vtp").symlink_to(data / "atlas.vtp")
-    _refused(
-        capsys,
-        ["segment", data / "atlas.vtp", data / "patient.vtp", "-o", tmp_path / "soft.vtp", "-q"],
-        "atlas.vtp",
-    )
+    _refused(capsys, _segment(data, data / "patient.vtp", "-o", tmp_path / "soft.vtp"), "atlas.vtp")
     os.link(data / "atlas.ctbl", tmp_path / "hard.ctbl")
     _refused(
         capsys,
-        ["segment", data / "atlas.vtp", data / "patient.vtp", "-o", tmp_path / "hard.vtp", "-q"],
+        _segment(data, data / "patient.vtp", "-o", tmp_path / "hard.vtp"),
         "colour table",
         "atlas.ctbl",
     )
@@ -162,25 +150,12 @@ def test_segment_refuses_the_atlas_landmarks_as_the_transferred_landmarks(data, 
     before = _digest(data)
     _refused(
         capsys,
-        [
-            "segment",
-            data / "atlas.vtp",
-            data / "patient.vtp",
-            "-o",
-            tmp_path / "o.vtp",
-            "--landmarks-out",
-            data / "atlas.mrk.json",
-            "-q",
-        ],
+        _segment(data, data / "patient.vtp", "-o", tmp_path / "o.vtp", "--landmarks-out", data / "atlas.mrk.json"),
         "landmarks",
         "atlas.mrk.json",
     )
     # the default <OUT stem>.mrk.json beside the patient is the patient's own landmarks
-    _refused(
-        capsys,
-        ["segment", data / "atlas.vtp", data / "patient.vtp", "-o", data / "patient.ply", "-q"],
-        "patient.mrk.json",
-    )
+    _refused(capsys, _segment(data, data / "patient.vtp", "-o", data / "patient.ply"), "patient.mrk.json")
     assert _digest(data) == before
 
 
@@ -188,16 +163,7 @@ def test_segment_refuses_the_label_map_on_the_input_scan(data, tmp_path, capsys)
     before = _digest(data)
     _refused(
         capsys,
-        [
-            "segment",
-            data / "atlas.vtp",
-            data / "A_J.nii.gz",
-            "-o",
-            tmp_path / "o.vtp",
-            "--labelmap",
-            data / "A_J.nii.gz",
-            "-q",
-        ],
+        _segment(data, data / "A_J.nii.gz", "-o", tmp_path / "o.vtp", "--labelmap", data / "A_J.nii.gz"),
         "label map",
         "A_J.nii.gz",
     )
@@ -211,22 +177,22 @@ def test_segment_refuses_config_stage_and_part_files_on_inputs(data, tmp_path, c
     write_mesh(_ball(), data / "patient_final.vtp")
     write_mesh(_ball(), data / "01_top.stl")
     before = _digest(data)
-    base = ["segment", data / "atlas.vtp", "-o", tmp_path / "o.vtp", "-q"]
+    out = ["-o", tmp_path / "o.vtp"]
     _refused(
         capsys,
-        base[:2] + [data / "patient.vtp"] + base[2:] + ["--config", cfg, "--save-config", cfg],
+        _segment(data, data / "patient.vtp", *out, "--config", cfg, "--save-config", cfg),
         "--save-config",
         "p.json",
     )
     _refused(
         capsys,
-        base[:2] + [data / "patient_final.vtp"] + base[2:] + ["--stages-dir", data],
+        _segment(data, data / "patient_final.vtp", *out, "--stages-dir", data),
         "stage output",
         "patient_final.vtp",
     )
     _refused(
         capsys,
-        base[:2] + [data / "01_top.stl"] + base[2:] + ["--per-label-stl", data],
+        _segment(data, data / "01_top.stl", *out, "--per-label-stl", data),
         "per-label STL output",
         "01_top.stl",
     )
@@ -239,16 +205,7 @@ def test_segment_refuses_an_unwritable_stages_dir_before_the_mesh(data, tmp_path
     blocker.write_text("x")
     _refused(
         capsys,
-        [
-            "segment",
-            data / "atlas.vtp",
-            data / "patient.vtp",
-            "-o",
-            tmp_path / "o.vtp",
-            "--stages-dir",
-            blocker / "stages",
-            "-q",
-        ],
+        _segment(data, data / "patient.vtp", "-o", tmp_path / "o.vtp", "--stages-dir", blocker / "stages"),
         "--stages-dir",
         "not a folder",
     )
