@@ -47,6 +47,11 @@ def _segment(d, *extra, patient="patient.vtp"):
     return ["segment", d / "atlas.vtp", d / patient, "-o", d / "out.vtp", "-q", *extra]
 
 
+def _batch(d, *extra, patient="patient.vtp"):
+    """``atlasseg batch`` of ``d``'s atlas and ``patient`` into ``d / "b"``, quiet, with ``extra``."""
+    return ["batch", d / "atlas.vtp", d / patient, "-o", d / "b", "-q", *extra]
+
+
 @pytest.mark.parametrize("threads", ["10000", "0", str(4 * available_cores() + 1)])
 def test_threads_at_most_four_per_core(files, capsys, threads):
     _one_line(
@@ -80,11 +85,7 @@ def test_seed_in_range(files, capsys, seed):
 )
 def test_scan_options_in_range(files, capsys, option, value, needle):
     _one_line(capsys, _segment(files, option, value, patient="ct.nii.gz"), needle)
-    _one_line(
-        capsys,
-        ["batch", files / "atlas.vtp", files / "ct.nii.gz", "-o", files / "b", option, value, "-q"],
-        needle,
-    )
+    _one_line(capsys, _batch(files, option, value, patient="ct.nii.gz"), needle)
     assert not (files / "b").exists() and not (files / "out.vtp").exists()
 
 
@@ -123,20 +124,7 @@ def test_huge_coordinates_are_one_line(files, capsys):
 
 
 def test_scheduler_with_an_unknown_scheme(files, capsys):
-    _one_line(
-        capsys,
-        [
-            "batch",
-            files / "atlas.vtp",
-            files / "patient.vtp",
-            "-o",
-            files / "b",
-            "-q",
-            "--scheduler",
-            "garbage://",
-        ],
-        "unknown address scheme 'garbage'",
-    )
+    _one_line(capsys, _batch(files, "--scheduler", "garbage://"), "unknown address scheme 'garbage'")
     assert not (files / "b").exists()
 
 
@@ -160,20 +148,8 @@ def test_scheduler_that_never_answers_times_out(files, capsys, monkeypatch):
     t.start()
     try:
         t0 = time.perf_counter()
-        _one_line(
-            capsys,
-            [
-                "batch",
-                files / "atlas.vtp",
-                files / "patient.vtp",
-                "-o",
-                files / "b",
-                "-q",
-                "--scheduler",
-                f"tcp://127.0.0.1:{server.getsockname()[1]}",
-            ],
-            "no answer within 1 s",
-        )
+        address = f"tcp://127.0.0.1:{server.getsockname()[1]}"
+        _one_line(capsys, _batch(files, "--scheduler", address), "no answer within 1 s")
         assert time.perf_counter() - t0 < 20  # a hang guard, not a speed test: Dask itself waited past 10 s
     finally:
         stop.set()
