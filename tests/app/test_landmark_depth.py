@@ -28,9 +28,12 @@ HIDDEN_MM, VISIBLE_MM = 5.0, 1.5
 def open_bundled(win):
     from atlasseg.core.bundled import default_atlas
 
-    win.dock("reference_images").hide()  # no reference render at each camera change
-    QtWidgets.QApplication.processEvents()
     assert win.open_file(default_atlas(), "atlas")
+    # no reference render at each camera change (~1 s each with software GL); hidden after
+    # the open, which shows the dock again now that it has something to show
+    win.dock("reference_images").hide()
+    QtWidgets.QApplication.processEvents()
+    assert not win.images_panel.isVisible()
     win.tools.set_tool("landmark")
     return win.workspace.get("atlas")
 
@@ -38,8 +41,14 @@ def open_bundled(win):
 def set_view(win, qtbot, name):
     win.viewport.view_preset(name)
     win.tools.invalidate()
-    qtbot.wait(120)  # the markers follow the camera after VISIBILITY_DELAY_MS
+    # the markers follow the camera VISIBILITY_DELAY_MS after the render that moved it
+    qtbot.waitUntil(lambda: not win.landmarks._vis_timer.isActive(), timeout=5000)
     QtWidgets.QApplication.processEvents()
+
+
+def camera_state(vp):
+    cam = vp.camera
+    return (cam.GetPosition(), cam.GetFocalPoint(), cam.GetViewUp(), cam.GetViewAngle(), cam.GetParallelScale())
 
 
 def surface_depths(win, points):
@@ -104,6 +113,7 @@ def test_a_grab_takes_only_a_visible_landmark_in_six_views(window, qtbot):
     tried = {"hidden": 0, "visible": 0}
     for view in VIEWS:
         set_view(win, qtbot, view)
+        seen_from = camera_state(vp)
         lead_min, lead_mid = surface_depths(win, layer.points)
         xy = screen_xy(win, "atlas", layer.points)
         inside = (xy[:, 0] > 40) & (xy[:, 0] < w - 40) & (xy[:, 1] > 40) & (xy[:, 1] < h - 40)
@@ -136,7 +146,8 @@ def test_a_grab_takes_only_a_visible_landmark_in_six_views(window, qtbot):
                 assert doc.history.undo_name == f"Move landmark '{layer.labels[i]}'"
                 win.undo()
                 assert np.array_equal(layer.points, before)
-                set_view(win, qtbot, view)
+                if camera_state(vp) != seen_from:  # (a landmark's drag leaves the camera alone)
+                    set_view(win, qtbot, view)
     # every view sees some landmarks and hides others: both kinds were tried many times
     assert tried["hidden"] >= 20 and tried["visible"] >= 15, tried
     assert not doc.dirty
