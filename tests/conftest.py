@@ -156,6 +156,16 @@ def transfer_bones(bundled_atlas):
 
 
 @pytest.fixture(scope="session")
+def sample_segmented(bundled_atlas, sample_patient_path):
+    """The SegmentResult of the bundled atlas on the sample patient with the default
+    parameters (a real run, once per session; tests only read it)."""
+    from atlasseg.core.io import read_mesh
+    from atlasseg.core.runs.pipeline import segment
+
+    return segment(bundled_atlas, read_mesh(sample_patient_path))
+
+
+@pytest.fixture(scope="session")
 def sample_pair(sample_patient_path):
     """``(low, high)``: two meshings of the same skull, the in-repo stand-in for the Yahoo
     skull's low- and full-resolution OBJs. ``high`` is the sample patient (bit-identical to

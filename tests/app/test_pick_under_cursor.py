@@ -44,6 +44,10 @@ def open_at_default_size(win, path, key="atlas"):
     win.resize(1400, 900)
     QtWidgets.QApplication.processEvents()
     assert win.open_file(path, key)
+    # no render of the reference atlas at each new label (~1 s each with software GL)
+    win.dock("reference_images").hide()
+    QtWidgets.QApplication.processEvents()
+    assert not win.images_panel.isVisible()
     win.viewport.view_preset("left")
     win.viewport.reset_camera()
     win.tools.invalidate()
@@ -51,17 +55,12 @@ def open_at_default_size(win, path, key="atlas"):
 
 
 @pytest.fixture
-def segmented_result(tmp_path, default_atlas_path, sample_patient_path):
+def segmented_result(tmp_path, sample_segmented):
     """The sample patient in its own units, labelled by the bundled atlas (a real run)."""
-    from atlasseg.core.io import read_mesh, write_mesh
-    from atlasseg.core.runs.params import SegmentParams
-    from atlasseg.core.runs.pipeline import segment
+    from atlasseg.core.io import write_mesh
 
-    atlas = read_mesh(default_atlas_path, require_labels=True)
-    patient = read_mesh(sample_patient_path)
-    result = segment(atlas, patient, SegmentParams())
     path = tmp_path / "segmented.vtp"
-    write_mesh(result.mesh, path)
+    write_mesh(sample_segmented.mesh, path)
     return path
 
 

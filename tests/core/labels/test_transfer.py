@@ -358,15 +358,11 @@ def test_shape_difference_is_not_flagged_noise_widens_the_band():
 
 
 @pytest.mark.slow
-def test_uncertain_flag_is_rare_on_a_right_fit_of_a_real_skull():
+def test_uncertain_flag_is_rare_on_a_right_fit_of_a_real_skull(sample_segmented):
     """issue 21.3: on the bundled sample patient (a real skull of another person, in its own
     units and pose; a right fit) at most 3 % of the surface is flagged uncertain (2.0 %; the
     margin over the residual flagged 8.9 %, mostly where the skull differs from the atlas)."""
-    from atlasseg.core.bundled import default_atlas, sample_patient
-    from atlasseg.core.io import read_mesh
-    from atlasseg.core.runs.pipeline import segment
-
-    result = segment(read_mesh(default_atlas()), read_mesh(sample_patient()))
+    result = sample_segmented
     assert not result.rigid.failed
     flagged = result.mesh.point_data["confidence"] < result.params.transfer.confidence.flag_below
     assert flagged.mean() <= 0.03, flagged.mean()
