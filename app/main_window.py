@@ -146,6 +146,12 @@ class MainWindow(QtWidgets.QMainWindow):
         self.add_central_page("start", self.start_panel)
         self.add_central_page("view", self.viewport.widget)
         self.setCentralWidget(self.pages)
+        # The 3-D views (QOpenGLWidgets) are all in the central pages, which get a native
+        # window of their own: Qt then recomposes the GL views only when something in there
+        # changes, and a repaint of a panel, the progress bar or the status line flushes just
+        # its own pixels (with software GL a recomposition of the whole window costs 15-25 ms).
+        self.pages.setAttribute(QtCore.Qt.WidgetAttribute.WA_DontCreateNativeAncestors)
+        self.pages.setAttribute(QtCore.Qt.WidgetAttribute.WA_NativeWindow)
         self.tools = PaintTools(self.viewport, self._active_pair, self._current_label)
         self._ref_timer = QtCore.QTimer(self)
         self._ref_timer.setSingleShot(True)

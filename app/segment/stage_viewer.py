@@ -23,9 +23,11 @@ the controller's run and document and the review state it is given.
 colours and normals the worker prepared (:mod:`app.model.frames`): the GUI thread only hands
 them to VTK. While the run goes on the views draw the meshes' coarse previews (about 20k
 triangles, made on the worker), so a render costs a fraction of a full one; the full meshes
-replace them when the run has ended. Each update renders each view on screen once; views not
-on screen render when shown (:class:`app.segment.views.SegmentViewport`), and the compare view
-renders on the next turn of the event loop, so the window never waits for two renders in a row.
+replace them when the run has ended. The last stage waits LAST_STAGE_DELAY_MS and is not drawn
+if the run has ended by then (the window switches to Review at once). Each update renders each
+view on screen once; views not on screen render when shown
+(:class:`app.segment.views.SegmentViewport`), and the compare view renders on the next turn of
+the event loop, so the window never waits for two renders in a row.
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ ATLAS_UP = (0.0, 0.0, 1.0)
 FOCUS_ALPHA = 60  # alpha of the vertices outside a focused label
 ATLAS_TINT = (200, 200, 200)
 STAGE_TITLES = {"input": "Input", "rigid": "Rigid", "elastic": "Elastic", "labels": "Labels"}
+#: how long the last stage of a run waits before it is drawn (see :meth:`StageViewer.on_stage`)
+LAST_STAGE_DELAY_MS = 300
 STAGE_CAPTIONS = {
     "input": "input: the atlas (labels), each mesh framed in its own view",
     "rigid": "rigid: atlas aligned onto the patient (ICP)",
@@ -292,12 +296,25 @@ class StageViewer(QtWidgets.QWidget):
         return self._frame("patient", lambda: mesh_frame(patient.points, patient.faces, grey(patient.n_points)))
 
     def on_stage(self, stage_result) -> None:
-        """A stage of the running pipeline finished: show it now."""
+        """A stage of the running pipeline finished: show it now. The last stage of a run is
+        shown after :data:`LAST_STAGE_DELAY_MS`, and only if the run is still going then: a
+        run that has ended by then switches the window to Review at once, which would hide a
+        preview drawn just before (a scan's label map, still to come, takes longer)."""
         if self._inputs is None:
             return
         self.partial[stage_result.stage] = stage_result
+        if self.previewing and stage_result.stage == STAGES[-1]:
+            QtCore.QTimer.singleShot(LAST_STAGE_DELAY_MS, self, lambda: self._show_if_running(stage_result))
+            return
+        self._show_stage_now(stage_result.stage)
+
+    def _show_if_running(self, stage_result) -> None:
+        if self.previewing and self.partial.get(stage_result.stage) is stage_result:
+            self._show_stage_now(stage_result.stage)
+
+    def _show_stage_now(self, stage: str) -> None:
         self._shown_stage = None
-        self.stage = stage_result.stage
+        self.stage = stage
         with QtCore.QSignalBlocker(self.stage_tabs):
             self.stage_tabs.setCurrentIndex(STAGES.index(self.stage))
         self.pages.setCurrentIndex(0)

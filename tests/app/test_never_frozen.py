@@ -16,6 +16,7 @@ during the run and the full mesh after it. The wall-clock figures are printed, a
 from __future__ import annotations
 
 import os
+import time
 
 import pytest
 
@@ -46,6 +47,7 @@ BUSY_SHARE = 0.20
 def test_run_of_the_sample_keeps_the_window_responsive(make_window, qtbot):
     from atlasseg.app.segment import install
     from atlasseg.app.segment.heartbeat import Heartbeat
+    from atlasseg.app.segment.stage_viewer import LAST_STAGE_DELAY_MS
     from atlasseg.core.runs.params import preset_params
 
     win = make_window(interactive=False)
@@ -60,6 +62,9 @@ def test_run_of_the_sample_keeps_the_window_responsive(make_window, qtbot):
     ctl.stage_reached.connect(stages.append)
     # connected after the viewer: the triangles of every mesh the stage view shows at that moment
     ctl.stage_result.connect(lambda s: drawn.append((s.stage, _triangles(sv.view))))
+    renders = {}  # the stage view's renders (and the time) when the last stage came and the run ended
+    ctl.stage_result.connect(lambda s: renders.setdefault(s.stage, (sv.view.render_count, time.perf_counter())))
+    ctl.run_finished.connect(lambda: renders.setdefault("finished", (sv.view.render_count, time.perf_counter())))
     beat = Heartbeat()
     beat.start()
     with qtbot.waitSignal(ctl.run_finished, timeout=RUN_TIMEOUT):
@@ -80,10 +85,58 @@ def test_run_of_the_sample_keeps_the_window_responsive(make_window, qtbot):
     assert [d[0] for d in drawn] == stages
     for stage, tris in drawn:
         assert tris and max(tris) <= 1.33 * PREVIEW_FACES, (stage, tris)
+    # a run that ended within LAST_STAGE_DELAY_MS of its last stage (on a loaded host it may
+    # not) drew no preview of it just before the switch to Review hid the stage views
+    if renders["finished"][1] - renders["labels"][1] < 0.8 * LAST_STAGE_DELAY_MS / 1000:
+        assert renders["finished"][0] == renders["labels"][0], renders
     # ... and, once the run has ended, the full meshes when the stages are looked at again
     wf.show_stage("labels")
     qtbot.waitUntil(lambda: win.workspaces.current == "segment", timeout=10_000)
     qtbot.wait(200)
     assert _triangles(sv.view) == [patient_faces]
     win.interactive = False
+    win.close()
+
+
+@pytest.mark.slow
+def test_last_stage_is_drawn_when_the_run_goes_on(make_window, qtbot, monkeypatch):
+    """When the run does not end soon after its last stage (a scan's label map is still being
+    made on the worker), the stage view draws that stage's preview after LAST_STAGE_DELAY_MS."""
+    from atlasseg.app.segment import controller, install
+    from atlasseg.app.segment.stage_viewer import LAST_STAGE_DELAY_MS
+    from atlasseg.core.runs.params import preset_params
+
+    with_document = controller._with_document
+
+    def slow_after_labels(gen, name):  # the worker goes on 8 x the delay after the labels stage
+        inner = with_document(gen, name)
+        try:
+            item = next(inner)
+            while True:
+                yield item
+                if getattr(getattr(item, "result", None), "stage", None) == "labels":
+                    time.sleep(8 * LAST_STAGE_DELAY_MS / 1000)
+                item = next(inner)
+        except StopIteration as stop:
+            return stop.value
+
+    monkeypatch.setattr(controller, "_with_document", slow_after_labels)
+    win = make_window(interactive=False)
+    wf = install(win)
+    win.segment_sample()
+    wf.run_panel.params_panel.set_params(preset_params("fast"))
+    qtbot.waitUntil(lambda: win.workspaces.current == "segment", timeout=10_000)
+    ctl, sv = wf.controller, wf.stage_viewer
+    came = []
+    ctl.stage_result.connect(lambda s: came.append((s.stage, sv.view.render_count)))
+    QTest.mouseClick(wf.run_panel.run_button, QtCore.Qt.MouseButton.LeftButton)
+    qtbot.waitUntil(lambda: bool(came) and came[-1][0] == "labels", timeout=RUN_TIMEOUT)
+    assert sv.stage_tabs.tabText(sv.stage_tabs.currentIndex()) == "Elastic"  # not yet
+    qtbot.waitUntil(lambda: sv.stage == "labels" and sv.view.render_count > came[-1][1], timeout=10_000)
+    assert ctl.running and win.workspaces.current == "segment"
+    assert sv.stage_tabs.tabText(sv.stage_tabs.currentIndex()) == "Labels"
+    tris = _triangles(sv.view)
+    assert len(tris) == 1 and tris[0] <= 1.33 * PREVIEW_FACES, tris  # the labelled patient's preview
+    qtbot.waitUntil(lambda: win.workspaces.current == "review" and not wf.finishing, timeout=RUN_TIMEOUT)
+    assert win.documents["result"] is ctl.document
     win.close()

@@ -155,7 +155,9 @@ def test_review_workspace_result_fills_its_view_and_takes_paint(gui, qtbot, case
 
 @pytest.mark.slow
 def test_progressive_stage_views(gui, qtbot, case_files):
-    """Each stage is drawn in the stage viewer as soon as it finishes, before the run ends."""
+    """Each stage is drawn in the stage viewer as soon as it finishes, before the run ends;
+    the last waits (stage_viewer.LAST_STAGE_DELAY_MS): this run ends first, and the window
+    goes to Review (tests/app/test_never_frozen.py draws it when the run goes on)."""
     _win, wf = gui()
     ctl, sv = wf.controller, wf.stage_viewer
     ctl.set_atlas_path(case_files["atlas"])
@@ -177,9 +179,10 @@ def test_progressive_stage_views(gui, qtbot, case_files):
     ctl.stage_result.connect(record)
     run_and_wait(qtbot, wf, small_params())
     assert [s[0] for s in seen] == ["input", "rigid", "elastic", "labels"]
-    for stage, shown, keys, no_run_yet, drawn in seen:
+    for stage, shown, keys, no_run_yet, drawn in seen[:-1]:
         assert shown == stage and no_run_yet and drawn
-        assert keys == (["atlas"] if stage == "input" else ["atlas", "patient"] if stage != "labels" else ["patient"])
+        assert keys == (["atlas"] if stage == "input" else ["atlas", "patient"])
+    assert seen[-1][1:3] == ("elastic", ["atlas", "patient"])  # the last stage: not yet drawn
     assert not sv.partial  # the finished run replaced the partial views
 
 
