@@ -14,6 +14,35 @@ pytest.importorskip("pyvistaqt")
 from tests.app.gui_helpers import atlas_copy, case_files  # noqa: F401 - fixtures for every GUI test
 
 
+@pytest.fixture(scope="session", autouse=True)
+def shared_reference_atlas():
+    """One off-screen renderer of the reference panel's picture for every window of the
+    session. Each window made its own on its first reference picture (the bundled atlas
+    read, drawn off-screen, its shaders compiled: 2-5 s with software GL, in most editor
+    tests). The pictures are the same: each ``image()`` sets the colours and the camera
+    afresh. A window's close leaves it open; the session closes it at the end. A
+    ReferenceAtlas a test makes itself is its own."""
+    from atlasseg.app.panels import reference_images
+    from atlasseg.app.panels.reference_atlas import ReferenceAtlas
+
+    class SessionReferenceAtlas(ReferenceAtlas):
+        def close(self) -> None:  # a window closing: kept for the next window
+            pass
+
+    shared = SessionReferenceAtlas()
+    panel_init = reference_images.ReferenceImagesPanel.__init__
+
+    def init(self, *args, **kwargs):
+        panel_init(self, *args, **kwargs)
+        self._ref = shared
+
+    patch = pytest.MonkeyPatch()
+    patch.setattr(reference_images.ReferenceImagesPanel, "__init__", init)
+    yield shared
+    patch.undo()
+    ReferenceAtlas.close(shared)
+
+
 @pytest.fixture(scope="session")
 def atlas_path():
     """The bundled atlas."""
