@@ -81,19 +81,9 @@ def test_bundled_run_matches_cli(seg, qtbot, tmp_path):
     wf.run_panel.params_panel.editors["seed"].w.setValue(seed)  # through the form
     assert wf.run_panel.params_panel.params().seed == seed
     cfg = wf.run_panel.params_panel.save(tmp_path / "params.json")
-    events = []
-    ctl.progress.connect(lambda f, s, m: events.append(f))
-    run = run_and_wait(qtbot, wf)
-    assert events and min(events) >= 0.0 and max(events) == pytest.approx(1.0)
-    assert wf.run_panel.progress.value() == wf.run_panel.progress.maximum()
-    doc = win.documents["result"]
-    assert doc is ctl.document and win.workspace.active_key == "result"
-    # every vertex labelled, but for the "not skull" class (0: surface with no atlas counterpart)
-    assert doc.n_points == run.patient.n_points and np.mean(doc.labels > 0) > 0.9
-    assert run.stages_seen == ["input", "rigid", "elastic", "labels"]
-
+    # the headless CLI on the same inputs, parameters and seed, run meanwhile on another core
     out = tmp_path / "cli.vtp"
-    proc = subprocess.run(
+    cli = subprocess.Popen(
         [
             sys.executable,
             "-m",
@@ -110,14 +100,28 @@ def test_bundled_run_matches_cli(seg, qtbot, tmp_path):
             "-q",
         ],
         cwd=ROOT,
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
-        timeout=300,
-        check=False,
     )
-    assert proc.returncode == 0, proc.stderr
-    cli = read_mesh(out)
-    np.testing.assert_array_equal(cli.labels, doc.labels)
+    try:
+        events = []
+        ctl.progress.connect(lambda f, s, m: events.append(f))
+        run = run_and_wait(qtbot, wf)
+        assert events and min(events) >= 0.0 and max(events) == pytest.approx(1.0)
+        assert wf.run_panel.progress.value() == wf.run_panel.progress.maximum()
+        doc = win.documents["result"]
+        assert doc is ctl.document and win.workspace.active_key == "result"
+        # every vertex labelled, but for the "not skull" class (0: surface with no atlas counterpart)
+        assert doc.n_points == run.patient.n_points and np.mean(doc.labels > 0) > 0.9
+        assert run.stages_seen == ["input", "rigid", "elastic", "labels"]
+        _stdout, stderr = cli.communicate(timeout=300)
+    finally:
+        if cli.poll() is None:
+            cli.kill()
+            cli.communicate()
+    assert cli.returncode == 0, stderr
+    np.testing.assert_array_equal(read_mesh(out).labels, doc.labels)
 
 
 @pytest.mark.slow
