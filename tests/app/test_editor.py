@@ -519,41 +519,39 @@ def test_window_screenshot_shows_label_colours(window, small_mesh_path, tmp_path
 @pytest.mark.slow
 def test_cli_screenshot_subprocess(atlas_path, tmp_path):
     out = tmp_path / "cli.png"
+    bad = tmp_path / "bad.ply"
+    bad.write_text("not a ply")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    res = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "atlasseg.app",
-            "--atlas",
-            str(atlas_path),
-            "--screenshot",
-            str(out),
-            "--size",
-            "1000x700",
-        ],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert res.returncode == 0, res.stderr
+    # the two runs side by side (each is mostly one core: the start of Qt and VTK)
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "atlasseg.app", "--atlas", str(atlas), "--screenshot", str(png), *size],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for atlas, png, size in (
+            (atlas_path, out, ["--size", "1000x700"]),
+            (bad, tmp_path / "bad.png", []),  # a broken input
+        )
+    ]
+    try:
+        (_, err), (_, bad_err) = (p.communicate(timeout=120) for p in procs)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    good, broken = procs
+    assert good.returncode == 0, err
     img = QtGui.QImage(str(out))
     # docks added by other panels may make the window taller than asked, never narrower
     assert img.width() == 1000 and img.height() >= 700
-    # a broken input: exit 2 with one line, no traceback
-    bad = tmp_path / "bad.ply"
-    bad.write_text("not a ply")
-    res = subprocess.run(
-        [sys.executable, "-m", "atlasseg.app", "--atlas", str(bad), "--screenshot", str(out)],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert res.returncode == 2 and "Traceback" not in res.stderr and "bad.ply" in res.stderr
+    # a broken input: exit 2 with one line, no traceback, no picture
+    assert broken.returncode == 2 and "Traceback" not in bad_err and "bad.ply" in bad_err
+    assert not (tmp_path / "bad.png").exists()
 
 
 CRASHER = r"""
