@@ -65,10 +65,25 @@ def test_info_of_an_unlabelled_part(bones_dir):
 # ---------------------------------------------------------------------------------------
 # bad input: exactly one line on stderr, exit 2, no traceback
 # ---------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def info_of_bad_inputs(request, tmp_path_factory, bones_dir):
+    """``kind -> (path, CompletedProcess)``: ``atlasseg info`` on each bad input the selected
+    ``test_info_bad_input`` cases name, two runs at a time (a run is mostly the one-core start
+    of Python, numpy and VTK)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    prefix = f"{request.node.nodeid}::test_info_bad_input["
+    kinds = sorted({item.callspec.params["kind"] for item in request.session.items if item.nodeid.startswith(prefix)})
+    paths = {kind: make_bad_input(kind, tmp_path_factory.mktemp(kind), bones_dir) for kind in kinds}
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        procs = dict(zip(kinds, pool.map(lambda kind: run("info", paths[kind]), kinds)))
+    return {kind: (paths[kind], procs[kind]) for kind in kinds}
+
+
 @pytest.mark.parametrize("kind", sorted(BAD_INPUTS))
-def test_info_bad_input(kind, tmp_path, bones_dir):
-    path = make_bad_input(kind, tmp_path, bones_dir)
-    assert_one_line_error(run("info", path), path.name, BAD_INPUTS[kind][1])
+def test_info_bad_input(kind, info_of_bad_inputs):
+    path, proc = info_of_bad_inputs[kind]
+    assert_one_line_error(proc, path.name, BAD_INPUTS[kind][1])
 
 
 def test_info_quads_are_triangulated(tmp_path):
