@@ -164,22 +164,23 @@ def test_atlas_from_parts_union_with_glob_and_headerless_csv(bones_dir, tmp_path
     assert parse_info_labels(info.stdout) == {"nasal bones": atlas.n_points}
 
 
-@pytest.mark.parametrize(
-    "case",
-    [
-        "missing_dir",
-        "parent_is_file",
-        "proc",
-        "missing_part",
-        "no_glob_match",
-        "bad_part",
-        "missing_csv",
-        "bad_csv",
-        "target_points",
-        "voxel_size",
-    ],
-)
-def test_atlas_from_parts_bad_input(case, bones_dir, tmp_path):
+BAD_PARTS_CASES = [
+    "missing_dir",
+    "parent_is_file",
+    "proc",
+    "missing_part",
+    "no_glob_match",
+    "bad_part",
+    "missing_csv",
+    "bad_csv",
+    "target_points",
+    "voxel_size",
+]
+
+
+def bad_parts_case(case: str, tmp_path: Path, bones_dir: Path) -> tuple[list, Path, str]:
+    """``(atlas-from-parts arguments, output path, needle of the error)`` of a bad-input case,
+    its files written in ``tmp_path``."""
     part = bones_dir / "FMA53647.stl"
     out = tmp_path / "atlas.vtp"
     args = ["atlas-from-parts", part]
@@ -214,7 +215,28 @@ def test_atlas_from_parts_bad_input(case, bones_dir, tmp_path):
     elif case == "voxel_size":
         args += ["--surface", "union", "--voxel-size", "-1"]
         needle = "voxel size must be a positive number"
-    assert_one_line_error(run(*args, "-o", out), needle)
+    return [*args, "-o", out], out, needle
+
+
+@pytest.fixture(scope="module")
+def bad_parts_runs(request, tmp_path_factory, bones_dir):
+    """``case -> (folder, output path, needle, CompletedProcess)`` for the selected
+    ``test_atlas_from_parts_bad_input`` cases, two runs at a time (as ``info_of_bad_inputs``)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    prefix = f"{request.node.nodeid}::test_atlas_from_parts_bad_input["
+    cases = sorted({item.callspec.params["case"] for item in request.session.items if item.nodeid.startswith(prefix)})
+    dirs = {case: tmp_path_factory.mktemp(case) for case in cases}
+    made = {case: bad_parts_case(case, dirs[case], bones_dir) for case in cases}
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        procs = dict(zip(cases, pool.map(lambda case: run(*made[case][0]), cases)))
+    return {case: (dirs[case], *made[case][1:], procs[case]) for case in cases}
+
+
+@pytest.mark.parametrize("case", BAD_PARTS_CASES)
+def test_atlas_from_parts_bad_input(case, bad_parts_runs):
+    tmp_path, out, needle, proc = bad_parts_runs[case]
+    assert_one_line_error(proc, needle)
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) in ([], ["file"], ["bad.stl"], ["names.csv"])
 
