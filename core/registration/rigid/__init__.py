@@ -55,7 +55,12 @@ each is a documented field of :class:`atlasseg.core.registration.rigid.RigidSear
   ``search.part_scales`` times the pre-estimated scale (a part's RMS radius is the
   smaller) and with the target's centroid on the source's centroid and on
   ``search.part_anchors`` points around it (a face's centroid is not the skull's), ranked
-  by the score of both directions. Only if that pose still fails the check are the same
+  by the score of both directions. That part search is skipped for a target that looks
+  whole: its shape (the quantiles of the distance from its centroid and its principal
+  extents, in units of its RMS radius) within ``search.whole_shape`` of the source's, and
+  ``search.whole_coverage`` of its points already inliers of the best principal-axis pose
+  (so its centroid and RMS radius do not mislead as a part's do). Only if the pose still
+  fails the check are the same
   rotations tried with both directions at ``search.spread_scales``. Between two poses that
   both fail the check, the lower score of the target->source matches alone wins (a
   partial target is not punished for the parts of the source it lacks).

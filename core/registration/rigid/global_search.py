@@ -6,7 +6,8 @@ a reflection); all get a short ICP together, the best few a longer one, ending e
 one is clearly right. When the best still fails the pose check, the search goes on on the
 target's largest piece when the rest is large (objects that are not skull), and rotations
 spread evenly over SO(3) are tried, first as if the target were a part of the source (its
-centroid at several points of the source, several scales). The best pose is refined
+centroid at several points of the source, several scales) unless it looks whole (its shape
+that of the source, and the best principal-axis pose covering much of it). The best pose is refined
 fully, polished one-way when the target is a part of the source, and its scale set to 1
 under ``scale="auto"`` when it is that close.
 """
@@ -200,15 +201,53 @@ def global_search(prob: Problem, piece=None):
     return best, len(rotations), margin, True, on
 
 
+def shape_gap(prob: Problem) -> float:
+    """How far the target's shape is from the source's, whatever their poses and units: the
+    largest difference between the two clouds' samples, each in units of its own RMS radius,
+    in the 5%, 10%, ..., 95% quantiles of the distance from the centroid and in the principal
+    extents (square roots of the eigenvalues of the covariance, sorted).
+
+    Measured against the bundled atlas: whole skulls (deformed, without the mandible, cut
+    at the maxilla, synthetic CTs) 0.01-0.15; a face alone 0.23-0.33, half or a third of a
+    skull 0.23-0.31 (or principal extents 0.25-0.7 off)."""
+    signatures = []
+    for pts, c, r in ((prob.src[prob.s_idx], prob.c_s, prob.r_s), (prob.tgt[prob.t_idx], prob.c_t, prob.r_t)):
+        y = (pts - c) / max(r, 1e-300)
+        radial = np.quantile(np.sqrt((y**2).sum(axis=1)), np.linspace(0.05, 0.95, 19))
+        extents = np.sqrt(np.clip(np.linalg.eigvalsh(y.T @ y / len(y)), 0.0, None))
+        signatures.append(np.r_[radial, extents])
+    return float(np.abs(signatures[0] - signatures[1]).max())
+
+
+def looks_whole(prob: Problem, best: State) -> bool:
+    """The target is taken as the whole of the source, not a part of it whose centroid and
+    RMS radius mislead the pre-estimates (so the part search is not needed): its shape is
+    within ``search.whole_shape`` of the source's
+    (:func:`atlasseg.core.registration.rigid.global_search.shape_gap`) *and* the best
+    principal-axis pose ``best`` (the centroids together, the pre-estimated scale) already
+    has at least ``search.whole_coverage`` of the target's sampled points (medium level) as
+    inliers of the pose check. Measured: whole skulls whose principal-axis poses all
+    fail the check 0.37-0.47; a face alone, the bottom, back half or back third of a
+    skull 0.07-0.18."""
+    search = prob.params.search
+    if shape_gap(prob) > search.whole_shape:
+        return False
+    return inlier_fractions(prob, best, "medium")[-1][0] >= search.whole_coverage
+
+
 def spread_search(prob: Problem, best: State):
-    """Rotations spread evenly over SO(3), first as if the target were a part of the source
-    (at several scales, its centroid at several points of the source), then (if still
-    failing the pose check) both ways; returns the better of these and ``best``."""
+    """Rotations spread evenly over SO(3), first (unless the target looks whole, see
+    :func:`atlasseg.core.registration.rigid.global_search.looks_whole`) as if the target
+    were a part of the source (at several scales, its centroid at several points of the
+    source), then (if still failing the pose check) both ways; returns the better of these
+    and ``best``."""
     params, search = prob.params, prob.params.search
     # The principal axes of a partial cloud (a cropped skull) can be far from those of
     # the whole, so that no principal-axis pose is within ICP's reach (~30 degrees).
     rots = [quaternion_to_matrix(q) for q in spread_quaternions(int(search.spread_rotations))]
-    if params.symmetric:
+    if params.symmetric and looks_whole(prob, best):
+        yield Progress(STAGE, 0.5, "the target looks whole (its shape, and the principal-axis pose covers it)")
+    elif params.symmetric:
         # first as if the target were a part of the source (a cropped patient against a
         # whole atlas): matching only from the target, the unmatched rest of the source
         # cannot pull the scale down while the pose is still far off

@@ -101,6 +101,21 @@ class RigidSearch:
         "points",
         range=(0, 100),
     )
+    whole_shape: float = _p(
+        0.2,
+        "the part search is skipped for a target that looks whole: its shape (the quantiles "
+        "of the distance from its centroid and its principal extents, in units of its RMS "
+        "radius) within this of the source's ...; 0 = never skipped",
+        "x RMS radius",
+        range=(0.0, 10.0),
+    )
+    whole_coverage: float = _p(
+        0.25,
+        "... and at least this fraction of its sampled points inliers of the best "
+        "principal-axis pose (the centroids together at the pre-estimated scale)",
+        "fraction",
+        range=(0.0, 1.0),
+    )
     piece_fraction: float = _p(
         0.9,
         "when no pose passes the pose check and the target's largest connected piece holds "

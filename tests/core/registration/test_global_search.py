@@ -1,15 +1,31 @@
 """The global search on partial scans (issue 21): the largest piece of a cluttered target,
-and the part search that puts the target's centroid at several points of the source."""
+the part search that puts the target's centroid at several points of the source, and the
+up-front decision that skips it for a target that looks whole."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
+from atlasseg.core.progress import run_to_end
 from atlasseg.core.registration.rigid import RigidParams
+from atlasseg.core.registration.rigid.global_search import looks_whole, principal_rotations, search_poses, shape_gap
+from atlasseg.core.registration.rigid.icp import prepare
 from atlasseg.core.registration.rigid.matching import largest_piece
-from tests.helpers import bundled_atlas
-from tests.verdict_cases import BASE_SPECS, RIGHT_ERROR, WRONG_ERROR, _patient, registered, variants
+from atlasseg.core.registration.rigid.verdict import inlier_fractions
+from atlasseg.core.runs.validate import smooth_deformation
+from tests.helpers import bundled_atlas, decimated_atlas, submesh
+from tests.verdict_cases import (
+    BASE_SPECS,
+    FACE_BONES,
+    RIGHT_ERROR,
+    WRONG_ERROR,
+    _patient,
+    ids,
+    registered,
+    variants,
+)
 
 
 def _two_pieces(n_a: int, n_b: int):
@@ -63,3 +79,54 @@ def test_partial_scans_land_right(atlas, part, seed, limit):
     p = variants(atlas, _patient(atlas, BASE_SPECS[seed]), [part])[0]
     case = registered(atlas, p, "found pose", RigidParams())
     assert case.error < limit and not case.failed, (case.error, case.message)
+
+
+@pytest.fixture(scope="module")
+def small_atlas(atlas):
+    return decimated_atlas(atlas, 15000)
+
+
+def _posed(atlas, points: np.ndarray, pose: str) -> np.ndarray:
+    """``points`` (of the atlas) deformed (8% of the atlas's RMS radius) and moved: in mm at
+    one pose, or in metres at another."""
+    rot, scale, shift = {
+        "mm": (Rotation.from_euler("xyz", [150.0, -40.0, 70.0], degrees=True), 1.0, [30.0, -20.0, 400.0]),
+        "metres": (Rotation.from_euler("zyx", [-100.0, 65.0, 20.0], degrees=True), 1e-3, [0.1, 0.2, -0.05]),
+    }[pose]
+    moved = smooth_deformation(atlas.points, 0.08, seed=11)(points)
+    return scale * rot.apply(moved) + np.asarray(shift)
+
+
+def _principal_best(atlas, points: np.ndarray, faces: np.ndarray):
+    """The problem of the atlas against ``points`` and the best of its principal-axis poses."""
+    prob = prepare(atlas.points, points, RigidParams(), atlas.faces, faces)[0]
+    starts = [(R, 1.0) for R in principal_rotations(prob)]
+    best, _ = run_to_end(search_poses(prob, starts, 0.0, 0.45, "principal-axis pose"))
+    return prob, best
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("pose", ["mm", "metres"])
+def test_a_whole_skull_looks_whole_and_a_cut_one_does_not(small_atlas, pose):
+    """The up-front decision that skips the part search: the whole skull looks whole; the
+    face alone and the lower half do not (their shape, and the principal-axis poses, which
+    put the centroids together at the RMS-radius scale, cover little of them)."""
+    search = RigidParams().search
+    z = small_atlas.points[:, 2]
+    cut = {
+        "face only": np.isin(small_atlas.labels, ids(small_atlas, FACE_BONES)),
+        "lower half": z <= np.median(z),
+    }
+    whole = _principal_best(small_atlas, _posed(small_atlas, small_atlas.points, pose), small_atlas.faces)
+    assert shape_gap(whole[0]) < search.whole_shape and looks_whole(*whole)
+    for name, keep in cut.items():
+        part = submesh(small_atlas, keep)
+        prob, best = _principal_best(small_atlas, _posed(small_atlas, part.points, pose), part.faces)
+        # both signals tell, each on its own: the shape, and the coverage of the target
+        coverage = inlier_fractions(prob, best, "medium")[1][0]
+        assert shape_gap(prob) > search.whole_shape and coverage < search.whole_coverage, (
+            name,
+            shape_gap(prob),
+            coverage,
+        )
+        assert not looks_whole(prob, best)
