@@ -13,8 +13,12 @@ pytest.importorskip("pyvistaqt")
 
 from tests.app.gui_helpers import atlas_copy, case_files  # noqa: F401 - fixtures for every GUI test
 
+#: modules whose windows make their own reference renderer: the never-frozen test times the
+#: GUI thread's stalls, the first picture's setup included
+OWN_REFERENCE_ATLAS = ("tests/app/test_never_frozen.py",)
 
-@pytest.fixture(scope="session", autouse=True)
+
+@pytest.fixture(scope="session")
 def shared_reference_atlas():
     """One off-screen renderer of the reference panel's picture for every window of the
     session. Each window made its own on its first reference picture (the bundled atlas
@@ -30,17 +34,28 @@ def shared_reference_atlas():
             pass
 
     shared = SessionReferenceAtlas()
+    state = {"on": True}
     panel_init = reference_images.ReferenceImagesPanel.__init__
 
     def init(self, *args, **kwargs):
         panel_init(self, *args, **kwargs)
-        self._ref = shared
+        if state["on"]:
+            self._ref = shared
 
     patch = pytest.MonkeyPatch()
     patch.setattr(reference_images.ReferenceImagesPanel, "__init__", init)
-    yield shared
+    yield state
     patch.undo()
     ReferenceAtlas.close(shared)
+
+
+@pytest.fixture(autouse=True)
+def _reference_atlas_of_the_session(request, shared_reference_atlas):
+    """The shared reference renderer for this test's windows, but in OWN_REFERENCE_ATLAS."""
+    own = request.node.nodeid.startswith(OWN_REFERENCE_ATLAS)
+    shared_reference_atlas["on"] = not own
+    yield
+    shared_reference_atlas["on"] = True
 
 
 @pytest.fixture(scope="session")
