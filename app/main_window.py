@@ -145,6 +145,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self._pages: dict[str, QtWidgets.QWidget] = {}
         self.add_central_page("start", self.start_panel)
         self.add_central_page("view", self.viewport.widget)
+        self.add_central_page("blank", QtWidgets.QWidget())  # shown while workspaces switch
         self.setCentralWidget(self.pages)
         # The 3-D views (QOpenGLWidgets) are all in the central pages, which get a native
         # window of their own: Qt then recomposes the GL views only when something in there

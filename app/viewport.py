@@ -456,7 +456,10 @@ class Viewport(QtCore.QObject):
 
     def eventFilter(self, obj, ev) -> bool:  # noqa: N802 - Qt API
         if ev.type() == QtCore.QEvent.Type.Show and self._stale:
-            QtCore.QTimer.singleShot(0, self.render)
+            if QtWidgets.QApplication.platformName() == "offscreen":
+                QtCore.QTimer.singleShot(0, self.render)
+            else:  # the paint that shows the widget renders the scene (pyvistaqt's paintGL
+                self._stale = False  # renders on every paint a render did not ask for)
         return False
 
     def _render_now(self) -> None:

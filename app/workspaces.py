@@ -117,6 +117,9 @@ class WorkspaceManager(QtCore.QObject):
             for key, dock in w._docks.items():
                 if key not in mine:
                     dock.hide()
+            # no 3-D view on screen while the docks move: each resize of a visible GL view
+            # renders it at once (QOpenGLWidget), and the page shown last is resized once
+            w.show_page("blank")
             state = w.settings.value(self._state_key(name))
             restored = state is not None and w.restoreState(state)
             if not restored:

@@ -105,11 +105,12 @@ def _run_generator(atlas_source, patient_source, params: SegmentParams, landmark
 
 def _with_document(gen, name: str):
     """``gen``'s (atlas, patient, result, landmarks) and the result's editable Document,
-    made here on the worker with its normals and adjacency (the Review view and the paint
-    tools read them at once: the GUI thread does not compute them)."""
+    made here on the worker with its normals, adjacency and vertex areas (the Review view,
+    its label table and the paint tools read them at once: the GUI thread does not compute
+    them)."""
     atlas, patient, result, landmarks = yield from gen
     doc = Document(result.mesh, name=name)
-    _ = doc.normals, doc.adjacency
+    _ = doc.normals, doc.adjacency, doc.vertex_areas
     return atlas, patient, result, landmarks, doc
 
 

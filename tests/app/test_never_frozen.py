@@ -65,6 +65,19 @@ def test_run_of_the_sample_keeps_the_window_responsive(make_window, qtbot):
     renders = {}  # the stage view's renders (and the time) when the last stage came and the run ended
     ctl.stage_result.connect(lambda s: renders.setdefault(s.stage, (sv.view.render_count, time.perf_counter())))
     ctl.run_finished.connect(lambda: renders.setdefault("finished", (sv.view.render_count, time.perf_counter())))
+    # every render of every view from the run's end on, counted by the render windows' own
+    # events (those a resize or a paint makes included)
+    views = {
+        "main": win.viewport,
+        **{n: getattr(sv, n) for n in ("view", "compare_view", "atlas_view", "patient_view")},
+    }
+    after_end = {n: 0 for n in views}
+    ended = []
+    for name, v in views.items():
+        v.plotter.render_window.AddObserver(
+            "EndEvent", lambda *_a, n=name: after_end.__setitem__(n, after_end[n] + 1) if ended else None
+        )
+    ctl.run_finished.connect(lambda: ended.append(True))
     beat = Heartbeat()
     beat.start()
     with qtbot.waitSignal(ctl.run_finished, timeout=RUN_TIMEOUT):
@@ -72,6 +85,9 @@ def test_run_of_the_sample_keeps_the_window_responsive(make_window, qtbot):
     qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)
     QtWidgets.QApplication.processEvents()
     stalls = beat.stop()
+    qtbot.wait(300)
+    # the switch to Review: the result drawn once, no stage view (hidden behind Review) drawn
+    assert after_end == {"main": 1, "view": 0, "compare_view": 0, "atlas_view": 0, "patient_view": 0}, after_end
     load = os.getloadavg()[0]
     print(f"\n{stalls} (load average {load:.1f}, {os.cpu_count()} CPUs)")
     assert stages == ["input", "rigid", "elastic", "labels"] and ctl.last_error is None
