@@ -61,7 +61,11 @@ class ReferenceAtlas:
         from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper
 
         mesh = self.mesh
+        # no multisampling (with software GL it multiplies the cost of the render several
+        # times, on the GUI thread after each camera move): FXAA smooths the edges instead
         p = pv.Plotter(off_screen=True, window_size=list(self.size))
+        p.render_window.SetMultiSamples(0)
+        p.enable_anti_aliasing("fxaa")
         p.set_background((0.16, 0.17, 0.20))
         poly = mesh.to_pyvista()
         poly.compute_normals(inplace=True, cell_normals=False, split_vertices=False)
@@ -112,6 +116,7 @@ class ReferenceAtlas:
         grab.SetInput(p.render_window)
         grab.SetInputBufferTypeToRGB()
         grab.ReadFrontBufferOff()
+        grab.ShouldRerenderOff()  # the frame just rendered, not a second render
         grab.Update()
         img = grab.GetOutput()
         w, h, _ = img.GetDimensions()
