@@ -439,6 +439,11 @@ class Viewport(QtCore.QObject):
         finally:
             self.end_interaction()
 
+    def set_backface_culling(self, key: str, on: bool) -> None:
+        """Draw only the front faces of mesh ``key`` (no render)."""
+        if key in self._meshes:
+            self._meshes[key].actor.GetProperty().SetBackfaceCulling(bool(on))
+
     # -- rendering and camera -----------------------------------------------------------
     def render(self) -> None:
         """Render now, or once at the end of an enclosing :meth:`hold`, or (the view is not

@@ -255,6 +255,35 @@ def signed_volume(
     return total
 
 
+def outward_oriented(
+    points: np.ndarray,
+    faces: np.ndarray,
+    face_normals_: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+    tol: float = 0.005,
+) -> bool:
+    """Whether every triangle faces outward: at most a share ``tol`` of the triangles face
+    against the vertex normals at their corners (as one wound the other way from its
+    neighbours does), and the signed volume (:func:`signed_volume`) is positive. Then no
+    back face is in view from outside a closed surface, and none needs drawing.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    faces : (m, 3) int
+    face_normals_ : (m, 3) the mesh's :func:`face_normals`, if already computed
+    normals : (n, 3) its :func:`vertex_normals`, if already computed
+    tol : the share of triangles allowed to disagree (knife-edge creases)
+    """
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if not len(f):
+        return False
+    fn = face_normals(points, f) if face_normals_ is None else face_normals_
+    vn = vertex_normals(points, f, fn) if normals is None else normals
+    against = np.einsum("ij,ij->i", fn, vn[f[:, 0]] + vn[f[:, 1]] + vn[f[:, 2]]) < 0.0
+    return bool(np.count_nonzero(against) <= tol * len(f)) and signed_volume(points, f, face_normals_=fn) > 0.0
+
+
 @dataclass(frozen=True, eq=False)
 class SurfaceGeometry:
     """A surface's per-vertex geometry, computed once from its face normals and shared by

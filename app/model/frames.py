@@ -34,7 +34,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from atlasseg.app.model import review
-from atlasseg.core.geometry import vertex_normals
+from atlasseg.core.geometry import face_normals, outward_oriented, vertex_normals
 from atlasseg.core.mesh import LabelledMesh
 from atlasseg.core.runs.pipeline import StageResult
 from atlasseg.core.vertex_clustering import Clustering, cluster_vertices
@@ -65,6 +65,8 @@ class MeshFrame:
     normals : (n, 3) float32 unit vertex normals
     preview : the coarse copy drawn during a run (a MeshFrame without a preview), or None
     clustering : how the preview was made from this mesh (None without a preview)
+    outward : every triangle faces outward (:func:`atlasseg.core.geometry.outward_oriented`,
+        for a frame whose normals were computed here; a preview takes its mesh's)
     """
 
     points: np.ndarray
@@ -73,6 +75,7 @@ class MeshFrame:
     normals: np.ndarray
     preview: MeshFrame | None = None
     clustering: Clustering | None = None
+    outward: bool = False
 
     def recoloured(self, rgba: np.ndarray) -> MeshFrame:
         """The same geometry (the very arrays, preview's too) in other colours ``rgba`` (n, 4)."""
@@ -95,13 +98,17 @@ def mesh_frame(points: np.ndarray, faces: np.ndarray, rgba: np.ndarray, normals:
     """A :class:`MeshFrame`; ``normals`` (n, 3) are computed (area-weighted) when not given."""
     points = np.asarray(points, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
+    outward = False
     if normals is None:
-        normals = vertex_normals(points, faces)
+        fn = face_normals(points, faces)
+        normals = vertex_normals(points, faces, fn)
+        outward = outward_oriented(points, faces, fn, normals)
     return MeshFrame(
         points,
         faces,
         np.ascontiguousarray(rgba, dtype=np.uint8),
         np.asarray(normals, dtype=np.float32),
+        outward=outward,
     )
 
 
@@ -127,7 +134,10 @@ def with_preview(frame: MeshFrame, clustering: Clustering | None = None) -> Mesh
         return frame
     c = clustering if clustering is not None else cluster_vertices(frame.points, frame.faces, PREVIEW_FACES)
     pts = c.positions(frame.points)
-    return replace(frame, preview=mesh_frame(pts, c.faces, frame.rgba[c.source]), clustering=c)
+    # the preview's back faces are left undrawn when its mesh faces outward: the clustering
+    # keeps the winding (the few sheets it folds are seen from one side during a run)
+    preview = replace(mesh_frame(pts, c.faces, frame.rgba[c.source]), outward=frame.outward)
+    return replace(frame, preview=preview, clustering=c)
 
 
 def input_frames(atlas: LabelledMesh, patient: LabelledMesh) -> StageFrames:

@@ -261,19 +261,22 @@ class StageViewer(QtWidgets.QWidget):
             v.update_colors(key, colors, None, render=False)
             v.set_opacity(key, opacity, render=False)
             v.set_mesh_visible(key, True, render=False)
-            return
-        v.show_mesh(
-            key,
-            pts,
-            frame.faces,
-            colors,
-            opacity,
-            offset=offset,
-            reset_camera=False,
-            render=False,
-            normals=frame.normals,
-        )
-        self._drawn[(id(v), key)] = (pts, frame.faces)
+        else:
+            v.show_mesh(
+                key,
+                pts,
+                frame.faces,
+                colors,
+                opacity,
+                offset=offset,
+                reset_camera=False,
+                render=False,
+                normals=frame.normals,
+            )
+            self._drawn[(id(v), key)] = (pts, frame.faces)
+        # a preview of a mesh whose triangles all face outward: its back faces are not drawn,
+        # which about halves the render with software GL (the full meshes draw both sides)
+        v.set_backface_culling(key, frame.outward and frame.preview is None and pts is frame.points and self.previewing)
 
     @staticmethod
     def _hide_all(v: SegmentViewport) -> None:

@@ -39,6 +39,11 @@ def _triangles(view) -> list[int]:
     return out
 
 
+def _culled(view) -> list[bool]:
+    """Whether each visible mesh actor in ``view`` leaves its back faces undrawn."""
+    return [bool(m.actor.GetProperty().GetBackfaceCulling()) for m in view._meshes.values() if m.actor.GetVisibility()]
+
+
 #: the GUI thread's own work: the longest gap and its share of the run (regression guards)
 LONGEST_BUSY_MS = 300.0
 BUSY_SHARE = 0.20
@@ -61,7 +66,7 @@ def test_run_of_the_sample_keeps_the_window_responsive(make_window, qtbot):
     stages, drawn = [], []
     ctl.stage_reached.connect(stages.append)
     # connected after the viewer: the triangles of every mesh the stage view shows at that moment
-    ctl.stage_result.connect(lambda s: drawn.append((s.stage, _triangles(sv.view))))
+    ctl.stage_result.connect(lambda s: drawn.append((s.stage, _triangles(sv.view), _culled(sv.view))))
     renders = {}  # the stage view's renders (and the time) when the last stage came and the run ended
     ctl.stage_result.connect(lambda s: renders.setdefault(s.stage, (sv.view.render_count, time.perf_counter())))
     ctl.run_finished.connect(lambda: renders.setdefault("finished", (sv.view.render_count, time.perf_counter())))
@@ -99,8 +104,9 @@ def test_run_of_the_sample_keeps_the_window_responsive(make_window, qtbot):
     patient_faces = len(ctl.run.patient.faces)
     assert patient_faces > PREVIEW_MIN_FACES
     assert [d[0] for d in drawn] == stages
-    for stage, tris in drawn:
+    for stage, tris, culled in drawn:
         assert tris and max(tris) <= 1.33 * PREVIEW_FACES, (stage, tris)
+        assert all(culled), (stage, culled)  # the sample and atlas face outward: front faces only
     # a run that ended within LAST_STAGE_DELAY_MS of its last stage (on a loaded host it may
     # not) drew no preview of it just before the switch to Review hid the stage views
     if renders["finished"][1] - renders["labels"][1] < 0.8 * LAST_STAGE_DELAY_MS / 1000:
@@ -109,7 +115,7 @@ def test_run_of_the_sample_keeps_the_window_responsive(make_window, qtbot):
     wf.show_stage("labels")
     qtbot.waitUntil(lambda: win.workspaces.current == "segment", timeout=10_000)
     qtbot.wait(200)
-    assert _triangles(sv.view) == [patient_faces]
+    assert _triangles(sv.view) == [patient_faces] and _culled(sv.view) == [False]  # both sides
     win.interactive = False
     win.close()
 

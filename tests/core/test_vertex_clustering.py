@@ -51,3 +51,23 @@ def test_a_moved_copy_uses_the_same_clustering(ball):
 def test_empty_surface_refused():
     with pytest.raises(ValueError, match="empty"):
         cluster_vertices(np.zeros((0, 3)), np.zeros((0, 3), int), 100)
+
+
+def test_outward_oriented_tells_when_back_faces_can_be_skipped(ball):
+    from atlasseg.core.geometry import outward_oriented
+
+    f = ball.faces
+    assert outward_oriented(ball.points, f)
+    c = cluster_vertices(ball.points, f, 5_000)  # the preview of a closed outward surface
+    assert outward_oriented(c.positions(ball.points), c.faces)
+    assert not outward_oriented(ball.points, f[:, ::-1])  # all inward
+    rng = np.random.default_rng(5)
+    mixed = f.copy()
+    flip = rng.random(len(f)) < 0.02  # 2 % of the triangles wound the other way
+    mixed[flip] = mixed[flip][:, ::-1]
+    assert not outward_oriented(ball.points, mixed)
+    # an open cap (the upper half: a skull cut below) outward, and in any units and place
+    top = f[np.all(ball.points[f][:, :, 2] > 0.0, axis=1)]
+    assert outward_oriented(ball.points * 1e-3 + 500.0, top)
+    assert not outward_oriented(ball.points, top[:, ::-1])
+    assert not outward_oriented(ball.points, np.zeros((0, 3), dtype=np.int64))
