@@ -13,8 +13,8 @@ from atlasseg.core.io import READ_FORMATS
 from atlasseg.core.volumes.reading import VOLUME_FORMATS, is_volume_path
 
 MESH_FILTER = "Meshes ({})".format(" ".join(f"*{s}" for s in READ_FORMATS))
-PROGRESS_MS = 500  # the progress bar and status line change at most this often (each repaint of the
-# window recomposes it with its GL views: ~20 ms with software GL, waiting on the X server)
+PROGRESS_MS = 500  # the progress bar and status line change at most this often (a repaint outside
+# the 3-D views' native window costs a few ms; inside one window with them it recomposed them all)
 SCAN_FILTER = "Meshes and scans ({})".format(" ".join(f"*{s}" for s in READ_FORMATS + VOLUME_FORMATS))
 
 
@@ -55,8 +55,9 @@ class PathRow(QtWidgets.QWidget):
 class LazyProgressBar(QtWidgets.QProgressBar):
     """A progress bar whose new value is painted with the next repaint of the window.
 
-    ``QProgressBar.setValue`` repaints at once; with GL views in the window that recomposes
-    the whole window on the GUI thread (tens of ms with software GL) for every new value.
+    ``QProgressBar.setValue`` repaints at once; had the GL views no native window of their
+    own (``app.main_window``), that would recompose them on the GUI thread (tens of ms with
+    software GL) for every new value.
     Here the value is kept and the bar only asks for an update, so it is painted together
     with whatever else changed in that turn of the event loop.
     """
@@ -145,7 +146,7 @@ class RunPanel(QtWidgets.QWidget):
         self.cancel_button.clicked.connect(controller.cancel)
         self.progress = LazyProgressBar()
         self.progress.setRange(0, 1000)
-        # every repaint recomposes the window with its GL views: the bar repaints lazily
+        # the bar repaints lazily, with whatever else changes in that turn of the event loop
         # (LazyProgressBar), and the latest value is applied at most every PROGRESS_MS
         self._progress_latest: tuple | None = None
         self._progress_timer = QtCore.QTimer(self)

@@ -2,15 +2,17 @@
 in the Segment workspace, leaves the GUI thread free. A 20 ms heartbeat timer records every
 gap (app.segment.heartbeat).
 
-The issue's targets are wall clock: longest stall <= 250 ms, all stalls <= 10 % of the run. On a
-quiet 2-CPU host with software GL the longest is now 140-210 ms but the total 21-24 %: every
-repaint recomposes the window with its GL views (~20 ms waiting on the X server), and the wall
-figures grow with the host's load. So this test holds what depends little on the load, the GUI
-thread's own work within the gaps (its CPU time): at most a fifth of the run and no gap over
-300 ms (quiet: 10 %, 77-158 ms). A run on the GUI thread (the old behaviour: 7.3 s frozen in a
-10 s run) fails both. It also checks that the stage views draw the worker's coarse previews
-during the run and the full mesh after it. The wall-clock figures are printed, and
-``python -m benchmarks.bench_editor`` reports them against the targets.
+The issue's targets are wall clock: longest stall <= 250 ms, all stalls <= 10 % of the run. On
+this 2-CPU VM with software GL the total is 19-25 % (29-41 % before the 3-D views got their
+own native window, in the same minutes): what is left is the stage renders and the result's
+first render in Review, fragment bound, and the wall figures grow with the host's load. So
+this test holds what depends little on the load, the GUI thread's own work within the gaps
+(its CPU time): at most a fifth of the run and no gap over 300 ms (quiet: 8-9 %, 133-150 ms).
+A run on the GUI thread (the old behaviour: 7.3 s frozen in a 10 s run) fails both. It also
+checks what the views draw: the worker's coarse previews (front faces only) during the run,
+the full mesh after it, no preview of the last stage when the run ends at once, and at the
+switch to Review one render of the result and none of the hidden stage views. The wall-clock
+figures are printed, and ``python -m benchmarks.bench_editor`` reports them against the targets.
 """
 
 from __future__ import annotations
