@@ -152,6 +152,7 @@ def test_labelmap_needs_a_scan_patient(seg, tmp_path):
     assert "run the segmentation first" in win.errors[-1]
 
 
+@pytest.mark.slow
 def test_open_dicom_folder_as_the_patient(make_window, tmp_path):
     """File > Open DICOM folder… (here open_file on the folder): the same surface in the same
     LPS mm as the NIfTI path."""

@@ -413,6 +413,7 @@ def test_editor_files_become_the_inputs(seg, case_files, qtbot):
     assert wf.stage_viewer.view.keys() == ["patient"]
 
 
+@pytest.mark.slow
 def test_closing_the_window_mid_run_stops_the_worker(seg, qtbot, case_files, monkeypatch):
     import atlasseg.app.model.run_state as run_state_mod  # the worker's generators live there
 

@@ -30,6 +30,7 @@ def test_block_mean_keeps_the_frame(scan):
     assert np.allclose(small.world([[2, 1, 0]]), vol.world([[7, 4, 1]]))
 
 
+@pytest.mark.slow
 def test_dialog_slider_preview_and_full_surface(qtbot, scan):
     from PySide6 import QtWidgets
 

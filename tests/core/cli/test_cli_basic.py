@@ -80,6 +80,7 @@ def info_of_bad_inputs(request, tmp_path_factory, bones_dir):
     return {kind: (paths[kind], procs[kind]) for kind in kinds}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", sorted(BAD_INPUTS))
 def test_info_bad_input(kind, info_of_bad_inputs):
     path, proc = info_of_bad_inputs[kind]
@@ -233,6 +234,7 @@ def bad_parts_runs(request, tmp_path_factory, bones_dir):
     return {case: (dirs[case], *made[case][1:], procs[case]) for case in cases}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", BAD_PARTS_CASES)
 def test_atlas_from_parts_bad_input(case, bad_parts_runs):
     tmp_path, out, needle, proc = bad_parts_runs[case]

@@ -147,6 +147,7 @@ def test_segment_per_label_stl_and_save_config(small_case, tmp_path, capsys):
     assert params.seeded().config_hash() == json.loads(rep.read_text())["config_hash"]
 
 
+@pytest.mark.slow
 def test_segment_per_label_stl_is_checked_before_the_run(small_case, tmp_path, capsys):
     blocker = tmp_path / "parts"
     blocker.write_text("a file")

@@ -254,6 +254,7 @@ def test_one_shared_donor_search_gives_the_same_transfer_and_coverage():
     assert min(cov.values()) > 0.5
 
 
+@pytest.mark.slow
 def test_a_given_graph_is_used_and_a_wrong_one_refused(small_atlas):
     import scipy.sparse as sp
 

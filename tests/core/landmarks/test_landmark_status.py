@@ -96,6 +96,7 @@ def test_landmarks_on_absent_bones_are_missing(no_jaws_run):
     assert any("prosthion" in w and "missing" in w for w in result.warnings)
 
 
+@pytest.mark.slow
 def test_every_defined_landmark_is_on_the_surface(no_jaws_run):
     _, _, patient, result, _ = no_jaws_run
     lm = result.landmarks
@@ -162,6 +163,7 @@ def test_missing_atlas_landmarks_are_not_anchored():
     assert any("not defined" in w and "'b'" in w for w in anchors.warnings)
 
 
+@pytest.mark.slow
 def test_mrk_json_round_trip_keeps_the_status(tmp_path, no_jaws_run):
     lm = no_jaws_run[3].landmarks
     path = write_landmarks(lm.landmarks, tmp_path / "out.mrk.json")

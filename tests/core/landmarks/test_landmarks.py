@@ -42,6 +42,7 @@ def test_closest_point_and_barycentric_on_a_plane():
     assert tri[0] == 0 and tri[1] == 1
 
 
+@pytest.mark.slow
 def test_default_atlas_landmarks_sit_on_the_atlas(small_atlas, atlas_landmarks):
     assert len(atlas_landmarks) >= 12 and {
         "bregma",
@@ -88,6 +89,7 @@ def _from_stage(result, stage: str, anchors, atlas, patient, **kw):
     return transfer_landmarks(anchors, points, atlas.faces, patient.points, patient.faces, **kw)
 
 
+@pytest.mark.slow
 def test_transfer_through_the_pipeline(small_atlas, atlas_landmarks):
     """Synthetic patient with landmark truth through the true deformation."""
     from atlasseg.core.runs.pipeline import segment

@@ -316,6 +316,7 @@ def test_register_skull_recovers_known_warp(yahoo_pair):
     np.testing.assert_array_equal(again.warped_points, result.warped_points)
 
 
+@pytest.mark.slow
 def test_register_partial_overlap_does_not_drag_missing_part(yahoo_pair):
     low, high = yahoo_pair
     target_full = skull_warp(high.points, high.points)
@@ -486,6 +487,7 @@ def test_control_points_do_not_depend_on_the_pose(small_atlas, rng):
     assert len(own) == 300 and len(np.unique(own)) == 300
 
 
+@pytest.mark.slow
 def test_a_prepared_target_and_control_points_give_the_same_registration(small_atlas):
     """Passing the pipeline's prepared patient side and control points is the same as the
     stage making them; ones of another mesh are refused with a clear error."""

@@ -189,6 +189,7 @@ def test_scale_false_keeps_scale_one(skull):
     assert rotation_error_deg(res.rotation, R) < 0.5
 
 
+@pytest.mark.slow
 def test_scale_auto_falls_back_to_one(skull):
     points, _ = skull
     rng = np.random.default_rng(6)
@@ -201,6 +202,7 @@ def test_scale_auto_falls_back_to_one(skull):
     assert res2.scale == pytest.approx(1.5, rel=0.005)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("direction", ["full_to_partial", "partial_to_full"])
 @pytest.mark.parametrize("seed", range(2))
 def test_partial_overlap_without_mandible(skull, direction, seed):
@@ -434,6 +436,7 @@ def test_faces_out_of_range_are_a_registration_error(skull):
         register_rigid(points, points, target_faces=np.zeros((4, 2), dtype=int))
 
 
+@pytest.mark.slow
 def test_sphere_against_rod_fails():
     rng = np.random.default_rng(0)
     sphere = rng.normal(size=(500, 3))
@@ -456,6 +459,7 @@ def test_tiny_max_distance_fails(skull):
     assert "correspondence" in res.message
 
 
+@pytest.mark.slow
 def test_cross_subject_fit_is_pose_independent(skull, yahoo_skull):
     """Atlas (bodyparts3d, mm) onto another person's skull (other units, other pose): there
     is no ground truth, but moving the target must move the fitted pose with it."""

@@ -96,6 +96,7 @@ def about_centroid(G: np.ndarray, points: np.ndarray) -> np.ndarray:
         (3, ("specks", "ossicles", "vertebra", "streaks")),
     ],
 )
+@pytest.mark.slow
 def test_right_pose_is_not_flagged(atlas, seed, extras):
     points, faces = atlas
     target, target_faces, R, t, s = ct_case(atlas, seed, extras)
@@ -160,6 +161,7 @@ def test_wrong_local_minimum_is_flagged(atlas, name):
         assert not res.failed, res.message
 
 
+@pytest.mark.slow
 def test_point_clouds_without_faces(atlas):
     """Without faces the check uses principal-component normals: the same verdicts."""
     points, _ = atlas
@@ -175,6 +177,7 @@ def test_point_clouds_without_faces(atlas):
         assert assess_pose(src, target, right @ about_centroid(WRONG[name], src)), name
 
 
+@pytest.mark.slow
 def test_sphere_against_rod_is_flagged():
     """Shapes that no pose can match fail the check (no faces: principal-component normals)."""
     rng = np.random.default_rng(0)

@@ -164,6 +164,7 @@ def test_same_contract_as_segment(cohort, serial_run, tmp_path):
         assert seg_report[key] == bat_report[key], key
 
 
+@pytest.mark.slow
 def test_summary_and_montage(cohort, serial_run):
     out, res = serial_run
     rows = read_summary(out)
@@ -180,6 +181,7 @@ def test_summary_and_montage(cohort, serial_run):
         assert sum(counts.values()) + int(row["unlabelled"]) == outcome.report["patient"]["points"]
 
 
+@pytest.mark.slow
 def test_montage_pixels(serial_run):
     import vtk
     from vtk.util.numpy_support import vtk_to_numpy
@@ -198,6 +200,7 @@ def test_montage_pixels(serial_run):
             assert colourful.mean() > 0.02, (r, c)
 
 
+@pytest.mark.slow
 def test_bad_file_recorded_and_others_finish(cohort, tmp_path, capsys):
     patients = [*cohort["patients"][:2], cohort["bad"]]
     rc = main(batch_args(cohort, patients, tmp_path, "--workers", "1", "--no-montage"))
@@ -214,6 +217,7 @@ def test_bad_file_recorded_and_others_finish(cohort, tmp_path, capsys):
     assert f"atlasseg: error: bad: {rows['bad']['error']}" in err
 
 
+@pytest.mark.slow
 def test_fail_fast_stops_early(cohort, tmp_path):
     patients = [cohort["bad"], *cohort["patients"][:2]]
     rc = main(batch_args(cohort, patients, tmp_path, "--workers", "1", "--fail-fast", "--no-montage", "-q"))
@@ -314,6 +318,7 @@ def test_resume_after_sigkill(cohort, tmp_path):
     assert hashes == {cohort["params"].config_hash()}
 
 
+@pytest.mark.slow
 def test_resume_reruns_changed_inputs_or_config(cohort, serial_run, tmp_path):
     out, _ = serial_run
     params = cohort["params"]
@@ -483,6 +488,7 @@ def test_a_broken_worker_pool_fails_its_cases_not_the_batch(cohort, tmp_path, mo
     assert read_summary(tmp_path).keys() == statuses.keys()
 
 
+@pytest.mark.slow
 def test_per_label_stl_per_case_and_resume(cohort, tmp_path, capsys):
     """``--per-label-stl``: OUTDIR/<name>.parts/ holds one STL per label owning faces of the
     case's result (written before its report); a case whose folder is gone is run again."""

@@ -72,6 +72,7 @@ def test_given_patient_geometry_gives_the_same_result(small_atlas, case):
         segment(small_atlas, p, patient_geometry=other)
 
 
+@pytest.mark.slow
 def test_cancel_between_steps(small_atlas, case):
     gen = iter_segment(small_atlas, case.patient)
     seen = []

@@ -21,6 +21,7 @@ def case(small_atlas):
     return make_case(small_atlas, CaseSpec(seed=3, deform=0.04, patient_points=3000))
 
 
+@pytest.mark.slow
 def test_the_result_and_its_report_keep_mm(small_atlas, case, tmp_path):
     patient = replace(case.patient, units="mm")
     result = segment(small_atlas, patient, SegmentParams(seed=2))
@@ -33,6 +34,7 @@ def test_the_result_and_its_report_keep_mm(small_atlas, case, tmp_path):
     assert json.loads(rep.read_text())["patient"]["units"] == "mm"
 
 
+@pytest.mark.slow
 def test_a_patient_of_unknown_unit_says_so(small_atlas, case):
     assert case.patient.units == ""
     result = segment(small_atlas, case.patient, SegmentParams(seed=2))

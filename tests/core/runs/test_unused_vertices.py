@@ -42,6 +42,7 @@ def test_every_vertex_with_an_unused_duplicate_agrees_with_the_clean_mesh(runs):
     assert not any("used by no face" in w for w in clean.warnings)
 
 
+@pytest.mark.slow
 def test_stages_transfer_and_normals_are_on_the_input_vertices(runs):
     _, clean, doubled, dup = runs
     assert list(dup.stages) == list(clean.stages)

@@ -129,6 +129,7 @@ def test_one_or_two_missing_slices_are_interpolated_with_a_warning(tmp_path, mis
     assert np.median(surface_error(vol)) <= 0.5
 
 
+@pytest.mark.slow
 def test_three_missing_slices_are_refused_unless_allowed(tmp_path):
     pos, iop = tilted_positions([2.0] * 39, 0.0)
     keep = [k for k in range(40) if not 17 <= k < 20]
@@ -156,6 +157,7 @@ def _scan_folder(tmp_path):
     return tmp_path / "f", pos, iop
 
 
+@pytest.mark.slow
 def test_localizers_captures_rgb_and_short_series_are_never_chosen(tmp_path):
     folder, _, _ = _scan_folder(tmp_path)
     big = np.zeros((256, 256), dtype=np.int16)
@@ -427,6 +429,7 @@ def test_resampling_is_the_same_on_one_thread_and_several():
     assert np.array_equal(one[0, :rows], stack[0])  # the first slice is on the grid as it was
 
 
+@pytest.mark.slow
 def test_a_dicomdir_reads_the_series_it_names(tmp_path):
     from pydicom.fileset import FileSet
 

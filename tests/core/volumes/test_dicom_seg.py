@@ -29,6 +29,7 @@ def _series(folder, steps, tilt: float):
     [([2.0] * 29, 0.0), ([1.0] * 6 + [2.0] * 6 + [4.0] * 5 + [7.0] * 4, 18.0)],
     ids=["regular", "tilted-variable"],
 )
+@pytest.mark.slow
 def test_seg_references_the_series_and_holds_the_label_map(tmp_path, steps, tilt):
     files = _series(tmp_path / "ct", steps, tilt)
     with pytest.warns(DicomGeometryWarning) if tilt else _NoWarning():
@@ -141,6 +142,7 @@ def test_segment_dicom_seg_over_the_ct(tmp_path):
     assert json.loads((tmp_path / "r.json").read_text())["scan"]["dicom_seg"] == str(out)
 
 
+@pytest.mark.slow
 def test_segment_dicom_seg_is_refused_before_any_work_without_a_dicom_scan(tmp_path):
     import SimpleITK as sitk
 

@@ -96,6 +96,7 @@ def test_dicom_series_in_shuffled_files_reads_like_the_nifti(small_volume, tmp_p
     assert np.array_equal(read_volume(files[0]).array, dcm.array)
 
 
+@pytest.mark.slow
 def test_several_series_largest_or_by_uid_or_ambiguous(small_volume, tmp_path):
     ct = small_volume.with_array(small_volume.array, units="HU")
     folder = tmp_path / "study"
@@ -126,6 +127,7 @@ def test_several_series_largest_or_by_uid_or_ambiguous(small_volume, tmp_path):
     assert read_volume(mixed).series_uid == "1.2.3.3"
 
 
+@pytest.mark.slow
 def test_info_prints_grid_values_units_and_threshold(small_volume, tmp_path):
     ct = small_volume.with_array((small_volume.array * 4).astype(np.int16))  # -1200 .. 1568
     path = tmp_path / "ct.nrrd"
@@ -175,6 +177,7 @@ def test_folder_without_dicom(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notdicom"]
 
 
+@pytest.mark.slow
 def test_two_d_image(tmp_path):
     path = tmp_path / "slice.nrrd"
     sitk.WriteImage(sitk.GetImageFromArray(np.zeros((20, 30), dtype=np.int16)), str(path))
@@ -187,6 +190,7 @@ def test_two_d_image(tmp_path):
     assert not (tmp_path / "o.vtp").exists()
 
 
+@pytest.mark.slow
 def test_volume_too_large_is_refused_before_reading(tmp_path):
     (tmp_path / "huge.raw").write_bytes(b"\0" * 16)
     header = (
