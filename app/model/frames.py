@@ -34,7 +34,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from atlasseg.app.model import review
-from atlasseg.core.geometry import face_normals, outward_oriented, vertex_normals
+from atlasseg.core.geometry import outward_oriented, vertex_normals
 from atlasseg.core.mesh import LabelledMesh
 from atlasseg.core.runs.pipeline import StageResult
 from atlasseg.core.vertex_clustering import Clustering, cluster_vertices
@@ -65,8 +65,9 @@ class MeshFrame:
     normals : (n, 3) float32 unit vertex normals
     preview : the coarse copy drawn during a run (a MeshFrame without a preview), or None
     clustering : how the preview was made from this mesh (None without a preview)
-    outward : every triangle faces outward (:func:`atlasseg.core.geometry.outward_oriented`,
-        for a frame whose normals were computed here; a preview takes its mesh's)
+    outward : a preview's mesh has every triangle facing outward
+        (:func:`atlasseg.core.geometry.outward_oriented`), so its back faces need not be
+        drawn; found by :func:`with_preview` on the worker (False on other frames)
     """
 
     points: np.ndarray
@@ -98,17 +99,13 @@ def mesh_frame(points: np.ndarray, faces: np.ndarray, rgba: np.ndarray, normals:
     """A :class:`MeshFrame`; ``normals`` (n, 3) are computed (area-weighted) when not given."""
     points = np.asarray(points, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
-    outward = False
     if normals is None:
-        fn = face_normals(points, faces)
-        normals = vertex_normals(points, faces, fn)
-        outward = outward_oriented(points, faces, fn, normals)
+        normals = vertex_normals(points, faces)
     return MeshFrame(
         points,
         faces,
         np.ascontiguousarray(rgba, dtype=np.uint8),
         np.asarray(normals, dtype=np.float32),
-        outward=outward,
     )
 
 
@@ -136,7 +133,8 @@ def with_preview(frame: MeshFrame, clustering: Clustering | None = None) -> Mesh
     pts = c.positions(frame.points)
     # the preview's back faces are left undrawn when its mesh faces outward: the clustering
     # keeps the winding (the few sheets it folds are seen from one side during a run)
-    preview = replace(mesh_frame(pts, c.faces, frame.rgba[c.source]), outward=frame.outward)
+    outward = outward_oriented(frame.points, frame.faces, normals=frame.normals)
+    preview = replace(mesh_frame(pts, c.faces, frame.rgba[c.source]), outward=outward)
     return replace(frame, preview=preview, clustering=c)
 
 

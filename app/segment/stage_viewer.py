@@ -246,7 +246,8 @@ class StageViewer(QtWidgets.QWidget):
         """Hand ``frame`` (its preview during a run) to VTK in view ``v`` (no render). The same
         mesh shown under the same key again (the patient from stage to stage) keeps its actor:
         only its colours and opacity are written, the geometry is not handed over again."""
-        if self.previewing and frame.preview is not None and points is None and rgba is None:
+        preview = self.previewing and frame.preview is not None and points is None and rgba is None
+        if preview:
             frame = frame.preview
         pts = frame.points if points is None else points
         colors = frame.rgba if rgba is None else rgba
@@ -276,7 +277,7 @@ class StageViewer(QtWidgets.QWidget):
             self._drawn[(id(v), key)] = (pts, frame.faces)
         # a preview of a mesh whose triangles all face outward: its back faces are not drawn,
         # which about halves the render with software GL (the full meshes draw both sides)
-        v.set_backface_culling(key, frame.outward and frame.preview is None and pts is frame.points and self.previewing)
+        v.set_backface_culling(key, preview and frame.outward)
 
     @staticmethod
     def _hide_all(v: SegmentViewport) -> None:
