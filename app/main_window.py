@@ -63,6 +63,7 @@ Extension points (used by the segmentation workflow)
 from __future__ import annotations
 
 import os
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 
@@ -162,6 +163,8 @@ class MainWindow(QtWidgets.QMainWindow):
 
         self.viewport.camera.AddObserver(vtkCommand.ModifiedEvent, lambda *_a: self._ref_timer.start())
         self._sizes: dict[int, tuple[float, float]] = {}  # id(doc) -> (brush, flood radius)
+        #: id(doc) -> (the document, its current label when another one was bound)
+        self._chosen_labels: dict[int, tuple[weakref.ref, int]] = {}
         self._sized_doc: Document | None = None
 
         # panels
@@ -387,6 +390,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self._listeners[key] = listener
         if key == self.workspace.active_key:
             self._bind_panels()
+        else:  # a document opened beside the active one is listed in Edit ▸ Edit mesh too
+            self._fill_active_menu()
         self.tools.invalidate()
         self.viewport.render()
         self._update_title()
@@ -842,8 +847,23 @@ class MainWindow(QtWidgets.QMainWindow):
     def _bind_panels(self) -> None:
         doc = self.doc
         self._bind_sizes(doc)
-        self.labels_panel.set_document(doc)
-        self.history_panel.set_document(doc)
+        # the document already bound stays bound: its listeners keep both panels current, and
+        # binding it again would redraw the table and pick its first bone as the current label
+        if self.labels_panel.doc is not doc:
+            prev = self.labels_panel.doc
+            if prev is not None:  # each document keeps the bone chosen on it
+                self._chosen_labels[id(prev)] = (weakref.ref(prev), self.labels_panel.current_label)
+            self.labels_panel.set_document(doc)
+            kept = self._chosen_labels.get(id(doc)) if doc is not None else None
+            if kept is not None and kept[0]() is doc:
+                self.labels_panel.set_current_label(kept[1])  # nothing when no longer a bone
+        if self.history_panel.doc is not doc:
+            self.history_panel.set_document(doc)
+        self._fill_active_menu()
+        self._update_swatch()
+
+    def _fill_active_menu(self) -> None:
+        """Edit ▸ Edit mesh: one checkable entry per open document, the active one checked."""
         self.active_menu.clear()
         group = QtGui.QActionGroup(self.active_menu)
         for key in self.workspace.docs:
@@ -852,7 +872,6 @@ class MainWindow(QtWidgets.QMainWindow):
             act.setChecked(key == self.workspace.active_key)
             act.triggered.connect(lambda _=False, k=key: self.set_active(k))
             group.addAction(act)
-        self._update_swatch()
 
     def _bind_sizes(self, doc: Document | None) -> None:
         """Brush and flood radius per document, in its units (default ~2 % of its diagonal)."""

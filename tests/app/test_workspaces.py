@@ -214,6 +214,44 @@ def test_layouts_remembered_per_workspace(gui, qtbot, small_mesh_path):
     assert abs(win2.dock("segment").width() - seg_width) <= 8
 
 
+@needs_bundled
+def test_each_document_keeps_its_chosen_bone(gui, qtbot):
+    """A bone chosen by a click in the label table stays the current label (selected in the
+    table, named on the swatch) while the user visits the Segment workspace, makes the
+    patient the active document from the Active menu and comes back to the atlas."""
+    from atlasseg.app.model.document import Document
+    from atlasseg.app.panels.label_table import COL_ID, COL_NAME
+    from atlasseg.core.io import read_mesh
+
+    win, _wf = gui()
+    assert win.open_file(ATLAS)
+    win.switch_workspace("edit")
+    settle(qtbot)
+    table = win.labels_panel.table
+    rect = table.visualRect(table.model().index(3, COL_NAME))
+    qtbot.mouseClick(table.viewport(), QtCore.Qt.MouseButton.LeftButton, pos=rect.center())
+    chosen = win.labels_panel.current_label
+    assert chosen == int(table.item(3, COL_ID).text()) and chosen != int(win.doc.table.ids[0])
+    win.set_document("patient", Document(read_mesh(PATIENT), name="patient"))
+
+    def choose(text: str) -> None:
+        act = next(a for a in win.active_menu.actions() if a.text() == text)
+        act.trigger()
+        settle(qtbot)
+
+    choose("Patient")
+    assert win.workspace.active_key == "patient"
+    for ws in ("segment", "edit"):  # the Edit workspace brings the atlas back
+        win.switch_workspace(ws)
+        settle(qtbot)
+    assert win.workspace.active_key == "atlas"
+    choose("Patient")
+    choose("Atlas")
+    assert win.labels_panel.current_label == chosen
+    assert win.labels_panel.selected_ids() == [chosen]
+    assert win.doc.table.name_of(chosen) in win.swatch.text()
+
+
 # ----------------------------------------------------------------------------- feedback
 def test_click_on_nothing_says_so_and_swatch_shows_the_label(window, qtbot, small_mesh_path):
     win = window
