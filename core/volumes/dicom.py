@@ -116,6 +116,8 @@ class SliceHeader:
     frame: int = 0  # 1-based frame number of a multi-frame file's frame; 0 for a single-frame file
     instance: str = ""  # a multi-frame frame's instance: its ConcatenationUID, or its file
     rescale: tuple[float, float] | None = None  # (slope, intercept) a frame applies itself
+    #: (BitsAllocated, BitsStored, PixelRepresentation) as the file's header gives them
+    pixel_format: tuple[int, int, int] | None = None
 
     @property
     def where(self) -> str:
@@ -331,7 +333,15 @@ def _header_of(path: Path, ds) -> SliceHeader:
         transfer_syntax=syntax,
         modality=str(ds.get("Modality") or "").strip(),
         description=str(ds.get("SeriesDescription") or "").strip(),
+        pixel_format=_pixel_format(ds),
     )
+
+
+def _pixel_format(ds) -> tuple[int, int, int]:
+    """(BitsAllocated, BitsStored, PixelRepresentation) of dataset ``ds`` (16, as allocated,
+    unsigned when it says nothing)."""
+    allocated = int(ds.get("BitsAllocated") or 16)
+    return allocated, int(ds.get("BitsStored") or allocated), int(ds.get("PixelRepresentation") or 0)
 
 
 def syntax_name(uid: str) -> str:

@@ -249,16 +249,19 @@ def read_frames(heads, syntax_name: str) -> np.ndarray:
     return out
 
 
-def _pixel_format(file: str) -> tuple[int, int, int]:
-    """(BitsAllocated, BitsStored, PixelRepresentation) of a multi-frame file's header."""
+def _pixel_format(head) -> tuple[int, int, int]:
+    """(BitsAllocated, BitsStored, PixelRepresentation) of a frame's file: from its record
+    (:func:`atlasseg.core.volumes.dicom.read_headers` keeps them), else from the file's header."""
+    if head.pixel_format is not None:
+        return head.pixel_format
     import pydicom
     from pydicom.errors import InvalidDicomError
 
     tags = ["BitsAllocated", "BitsStored", "PixelRepresentation"]
     try:
-        ds = pydicom.dcmread(file, stop_before_pixels=True, specific_tags=tags)
+        ds = pydicom.dcmread(head.file, stop_before_pixels=True, specific_tags=tags)
     except (OSError, ValueError, InvalidDicomError) as exc:
-        raise VolumeReadError(f"{file}: cannot read its header again ({exc})") from None
+        raise VolumeReadError(f"{head.file}: cannot read its header again ({exc})") from None
     allocated = int(ds.get("BitsAllocated") or 16)
     return allocated, int(ds.get("BitsStored") or allocated), int(ds.get("PixelRepresentation") or 0)
 
@@ -275,7 +278,7 @@ def frames_nbytes(heads, grid_size=None) -> int:
     grid, that grid in the same dtype
     (:func:`atlasseg.core.volumes.dicom_grid.resample_slices`)."""
     files = {h.file: h for h in heads}
-    formats = {f: _pixel_format(f) for f in files}
+    formats = {f: _pixel_format(h) for f, h in files.items()}
     stored = sum(h.frames * h.rows * h.columns * max(formats[f][0] // 8, 1) for f, h in files.items())
     lo = min(-(2 ** (bits - 1)) if signed else 0 for _, bits, signed in formats.values())
     hi = max(2 ** (bits - 1) - 1 if signed else 2**bits - 1 for _, bits, signed in formats.values())

@@ -4,6 +4,7 @@ read like the same ball written as a classic single-frame series."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -439,3 +440,10 @@ def test_memory_estimate_of_integer_frames_is_bounded_by_their_bit_depth(tmp_pat
     frames = read_frames(list(info.headers), syntax_name(info.transfer_syntax))
     assert frames.dtype == np.int16
     assert frames_nbytes(info.headers) == stored.nbytes + 2 * frames.nbytes
+    # the estimate comes from the records: the header is not read again (a file moved away
+    # since the listing changes nothing), and a record without its pixel format reads it
+    assert {h.pixel_format for h in info.headers} == {(16, 16, 0)}  # unsigned 16-bit
+    (tmp_path / "enh" / "CT.dcm").rename(tmp_path / "moved.dcm")
+    assert frames_nbytes(info.headers) == stored.nbytes + 2 * frames.nbytes
+    bare = [dataclasses.replace(h, file=str(tmp_path / "moved.dcm"), pixel_format=None) for h in info.headers]
+    assert frames_nbytes(bare) == stored.nbytes + 2 * frames.nbytes
