@@ -36,7 +36,7 @@ import pyvista as pv
 from PySide6 import QtCore, QtWidgets
 from pyvistaqt import QtInteractor
 from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
-from vtkmodules.vtkCommonCore import mutable, vtkIdTypeArray, vtkLookupTable
+from vtkmodules.vtkCommonCore import mutable, vtkCommand, vtkIdTypeArray, vtkLookupTable
 from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkStaticCellLocator
 from vtkmodules.vtkRenderingAnnotation import vtkScalarBarActor
 from vtkmodules.vtkRenderingCore import vtkActor, vtkCellPicker, vtkPolyDataMapper
@@ -196,6 +196,9 @@ class Viewport(QtCore.QObject):
         #: wall time of the last full (not proxy) frame, ms: decides the level of detail
         self.frame_ms = 0.0
         self.render_count = 0  # full-mesh renders so far
+        # any render draws the proxy while interacting, also one this class did not ask for (the
+        # paint that comes with the focus on a press): the interaction's end then owes a full frame
+        self.plotter.render_window.AddObserver(vtkCommand.StartEvent, self._on_window_render)
 
     # -- meshes ---------------------------------------------------------------------------
     def show_mesh(
@@ -478,6 +481,10 @@ class Viewport(QtCore.QObject):
         self.plotter._render_now()
         self.frame_ms = (time.perf_counter() - t0) * 1000
         self.render_count += 1
+
+    def _on_window_render(self, *_args) -> None:
+        if self._lod and any(m.proxy is not None and m.proxy.actor.GetVisibility() for m in self._meshes.values()):
+            self._lod_drawn = True
 
     def skip_camera_render(self) -> None:
         """The camera control's next render (the one its button release always makes) is

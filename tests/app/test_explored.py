@@ -1,0 +1,93 @@
+"""Bugs found by exploratory XTest sessions on the running GUI, each checked where the user
+sees it. The sessions' steps are in each test's docstring."""
+
+from __future__ import annotations
+
+import pytest
+
+pytestmark = pytest.mark.gui
+
+from PySide6 import QtCore
+from vtkmodules.vtkCommonCore import vtkCommand
+
+from tests.app.gui_helpers import send, settle
+
+
+@pytest.fixture
+def editor(window, small_mesh_path, qtbot):
+    win = window
+    assert win.open_file(small_mesh_path)
+    win.viewport.view_preset("left")
+    settle(qtbot, 100)
+    return win
+
+
+@pytest.mark.slow
+def test_click_after_a_repaint_leaves_the_full_mesh_on_screen(editor, qtbot, monkeypatch):
+    """Steps (XTest, bundled atlas, software GL so frames are slow): click a row of the label
+    table, then click the 3-D view's background. The press gives the view the focus and Qt
+    repaints it while the press already shows the light proxy; the click paints nothing, so
+    nothing rendered again: the skull stayed dark (one light) and full of decimation holes
+    until the camera moved. The frame left on screen must be the full mesh."""
+    import atlasseg.app.viewport as viewport
+
+    win = editor
+    vp = win.viewport
+    monkeypatch.setattr(viewport, "LOD_MIN_FACES", 1000)  # the two bones get a proxy
+    monkeypatch.setattr(viewport, "LOD_FRAME_MS", -1.0)  # every frame counts as slow
+    vp.lod_faces = 4000
+    win.tools.set_tool("flood")
+    shown = vp._meshes["atlas"]
+    frames: list[bool] = []  # per render of the window: was the full mesh drawn (not the proxy)?
+    tag = vp.plotter.render_window.AddObserver(
+        vtkCommand.StartEvent, lambda *_: frames.append(bool(shown.actor.GetVisibility()))
+    )
+    try:
+        corner = QtCore.QPointF(3, 3)  # the background: the click paints nothing
+        send(vp.widget, "press", corner)
+        vp.plotter.repaint()  # the paint that comes with the focus (pyvistaqt renders in paintEvent)
+        assert frames and not frames[-1]  # the proxy is on screen now
+        send(vp.widget, "release", corner, held=QtCore.Qt.MouseButton.NoButton)
+        settle(qtbot, 60)
+    finally:
+        vp.plotter.render_window.RemoveObserver(tag)
+    assert shown.actor.GetVisibility() and not shown.proxy.actor.GetVisibility()
+    assert frames[-1], "the proxy frame (dark, holed) was left on screen"
+
+
+def test_workspace_tabs_pick_the_document_like_the_menu(make_window, qtbot, small_mesh_path):
+    """Steps (XTest): run the sample (the window goes to Review), click the Segment tab, then
+    the "Edit atlas" tab. The title still read "sample_patient (segmented)", the label table
+    and the paint tools were the result's, and Undo was greyed out with the atlas's edits
+    pending: the tab bar switched the layout only, while View > Workspace also picks the
+    workspace's document (the atlas in Edit atlas, the result in Review)."""
+    from PySide6 import QtWidgets
+
+    from atlasseg.app.model.document import Document
+    from atlasseg.app.segment import install
+    from atlasseg.core.io import read_mesh
+
+    win = make_window()
+    install(win)
+    win.resize(1400, 900)
+    QtWidgets.QApplication.processEvents()
+    assert win.open_file(small_mesh_path)
+    atlas_name = win.doc.name
+    win.set_document("result", Document(read_mesh(small_mesh_path), name="patient (segmented)"))
+    win.workspaces.update_visibility()
+    bar = win.workspaces.bar
+
+    def click_tab(title: str) -> None:
+        i = next(i for i in range(bar.count()) if bar.tabText(i) == title)
+        assert bar.isTabEnabled(i), title
+        qtbot.mouseClick(bar, QtCore.Qt.MouseButton.LeftButton, pos=bar.tabRect(i).center())
+        settle(qtbot)
+
+    click_tab("Review")
+    assert win.workspaces.current == "review"
+    assert win.windowTitle().startswith("patient (segmented)")
+    click_tab("Segment")
+    click_tab("Edit atlas")
+    assert win.workspaces.current == "edit"
+    assert win.windowTitle().startswith(atlas_name), win.windowTitle()
+    assert win.workspace.active_key == "atlas"
