@@ -79,7 +79,7 @@ class WorkspaceManager(QtCore.QObject):
         for name in ORDER:
             i = self.bar.addTab(WORKSPACES[name].title)
             self.bar.setTabToolTip(i, WORKSPACES[name].tip)
-        self.bar.currentChanged.connect(lambda i: self.switch(ORDER[i]))
+        self.bar.currentChanged.connect(self._tab_clicked)
         self._user_hidden: set[str] = set()
         self._auto_hidden: set[str] = set()
         self._applying = False
@@ -99,6 +99,16 @@ class WorkspaceManager(QtCore.QObject):
         return f"workspace/{name}/state"
 
     # -- switching ------------------------------------------------------------------------
+    def _tab_clicked(self, index: int) -> None:
+        """A tab of the bar: as View > Workspace, the window's switch (which also makes the
+        workspace's document active: the atlas in Edit atlas, the result in Review)."""
+        name = ORDER[index]
+        switch = getattr(self.window, "switch_workspace", None)
+        if switch is not None:
+            switch(name)
+        else:
+            self.switch(name)
+
     def switch(self, name: str, *, save: bool = True) -> None:
         if name not in WORKSPACES:
             raise ValueError(f"workspace must be one of {', '.join(ORDER)}, got {name!r}")
