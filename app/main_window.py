@@ -755,8 +755,9 @@ class MainWindow(QtWidgets.QMainWindow):
         return True
 
     def _add_recent(self, path: Path) -> None:
-        recent = [p for p in self._recent() if p != str(path)]
-        recent.insert(0, str(Path(path).resolve()))
+        resolved = str(Path(path).resolve())  # entries are stored resolved, so compared resolved
+        recent = [p for p in self._recent() if p != resolved]
+        recent.insert(0, resolved)
         self.settings.setValue("recent_files", recent[:MAX_RECENT])
         self._refresh_recent()
 

@@ -91,3 +91,20 @@ def test_workspace_tabs_pick_the_document_like_the_menu(make_window, qtbot, smal
     assert win.workspaces.current == "edit"
     assert win.windowTitle().startswith(atlas_name), win.windowTitle()
     assert win.workspace.active_key == "atlas"
+
+
+def test_recent_files_list_a_file_once(make_window, small_mesh_path, monkeypatch):
+    """Steps: open the same atlas as ``atlasseg-gui --atlas resources/x.vtp`` (a relative path,
+    as from a shell) on several days. The start screen's recent list and File > Open recent
+    showed it once per opening (the old entry, stored resolved, was compared with the path as
+    typed), pushing the other recent files out."""
+    win = make_window()
+    monkeypatch.chdir(small_mesh_path.parent.parent)
+    relative = small_mesh_path.relative_to(small_mesh_path.parent.parent)
+    for path in (small_mesh_path, relative, relative):
+        assert win.open_file(path)
+    texts = [a.text() for a in win.recent_menu.actions()]
+    assert texts.count(str(small_mesh_path.resolve())) == 1, texts
+    win.show_page("start")
+    items = [win.start_panel.recent.item(i).text() for i in range(win.start_panel.recent.count())]
+    assert sum(small_mesh_path.name in t for t in items) == 1, items
