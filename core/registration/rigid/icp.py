@@ -215,28 +215,30 @@ class Problem:
     # -- every start at once ------------------------------------------------------------
     def coarse_batch(self, starts: list[State], n_iter: int, only: str | None = None):
         """Plain ICP from every start together on the coarse samples: one KD-tree query per
-        direction and iteration for all starts, the closed form as a batch. Returns the
-        states, each with the rms/score of its own final transform."""
+        direction and iteration for all starts still moving (a converged start is not
+        matched again), the closed form as a batch. Returns the states, each with the
+        rms/score of its own final transform."""
         R = np.stack([st.R for st in starts])
         t = np.stack([st.t for st in starts])
         s = np.array([st.s for st in starts], dtype=np.float64)
         K, tol = len(starts), float(self.params.tolerance)
         active, converged, bound = np.ones(K, bool), np.zeros(K, bool), np.zeros(K, bool)
         prev, iters = np.full(K, np.inf), np.zeros(K, dtype=np.int64)
-        rms = frac = score = np.full(K, np.inf)
+        rms, frac, score = np.full(K, np.inf), np.full(K, np.inf), np.full(K, np.inf)
         for k in range(n_iter + 1):
-            src, dst, dist, gaps = self._match_batch(R, t, s, only)
+            idx = np.flatnonzero(active)  # every row below is one of these starts
+            src, dst, dist, gaps = self._match_batch(R[idx], t[idx], s[idx], only)
             masks, r_k, f_k, sc_k = self._evaluate_batch(dist, gaps)
-            rms, frac, score = (np.where(active, new, old) for new, old in ((r_k, rms), (f_k, frac), (sc_k, score)))
-            done = active & (
-                (r_k <= 1e-12 * self.r_t) | (np.isfinite(prev) & (np.abs(prev - r_k) <= tol * np.maximum(prev, 1e-300)))
-            )
-            converged |= done
-            active &= ~done
+            rms[idx], frac[idx], score[idx] = r_k, f_k, sc_k
+            p_k = prev[idx]
+            done = (r_k <= 1e-12 * self.r_t) | (np.isfinite(p_k) & (np.abs(p_k - r_k) <= tol * np.maximum(p_k, 1e-300)))
+            converged[idx[done]] = True
+            active[idx[done]] = False
             if k == n_iter or not active.any():
                 break
-            prev = np.where(active, r_k, prev)
-            R, t, s, bound, iters = self._update_batch(src, dst, masks, (R, t, s, bound, iters), active)
+            prev[idx[~done]] = r_k[~done]
+            state = (R[idx], t[idx], s[idx], bound[idx], iters[idx])
+            R[idx], t[idx], s[idx], bound[idx], iters[idx] = self._update_batch(src, dst, masks, state, ~done)
         return [
             State(
                 R=R[j],
@@ -267,14 +269,14 @@ class Problem:
         K, eps = len(R), float(self.params.search.coarse_eps)
         src, dst, dist, gaps = [], [], [], []
         if only != "target":
-            X = np.einsum("kij,nj->kni", s[:, None, None] * R, S) + t[:, None]
+            X = np.matmul(S, (s[:, None, None] * R).transpose(0, 2, 1)) + t[:, None]  # BLAS: 3x einsum's speed
             d1, i1 = tree_t.query(X.reshape(-1, 3), eps=eps, workers=kdtree_workers(X.size // 3))
             src.append(np.broadcast_to(S, X.shape))
             dst.append(self.tgt[map_t[i1]].reshape(X.shape))
             dist.append(d1.reshape(K, -1))
             gaps.append(np.full(K, gap_t))
         if only != "source" and tree_s is not None:
-            Y = np.einsum("kmj,kji->kmi", T[None] - t[:, None], R) / s[:, None, None]
+            Y = np.matmul(T[None] - t[:, None], R) / s[:, None, None]
             d2, i2 = tree_s.query(Y.reshape(-1, 3), eps=eps, workers=kdtree_workers(Y.size // 3))
             src.append(self.src[map_s[i2]].reshape(Y.shape))
             dst.append(np.broadcast_to(T, Y.shape))

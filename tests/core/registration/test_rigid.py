@@ -276,6 +276,34 @@ def test_deep_crop_of_the_top(atlas_points, seed):
     assert abs(res.scale / (s * s_d) - 1.0) < 0.02
 
 
+def test_coarse_batch_matches_only_the_starts_still_moving(skull, monkeypatch):
+    """The short runs from many starts at once: a start that has converged is not matched
+    again, and each start ends where its own run alone ends (the batch is only bookkeeping)."""
+    from atlasseg.core.registration.rigid.icp import Problem, prepare
+
+    points, _ = skull
+    rng = np.random.default_rng(21)
+    R, t, s = random_similarity(rng, points)
+    prob, _ = prepare(points, s * points @ R.T + t, RigidParams(scale=True))
+    # the true pose converges at once; turned starts take longer
+    starts = [prob.start(random_rotation(rng), f) for f in (1.0, 1.2) for _ in range(3)]
+    true = prob.start(R, 1.0)
+    true.t, true.s = t, s
+    starts.insert(0, true)
+    sizes = []
+    match = Problem._match_batch
+    monkeypatch.setattr(Problem, "_match_batch", lambda self, R_, *a: (sizes.append(len(R_)), match(self, R_, *a))[1])
+    batch = prob.coarse_batch(starts, 10)
+    assert sizes[0] == len(starts) and sizes[-1] < sizes[0], sizes
+    assert batch[0].converged and batch[0].iterations < 10
+    assert rotation_error_deg(batch[0].R, R) < 0.5
+    for st, alone in zip(batch, (prob.coarse_batch([start], 10)[0] for start in starts)):
+        np.testing.assert_allclose(st.R, alone.R, atol=1e-9)
+        np.testing.assert_allclose(st.t, alone.t, atol=1e-9 * np.abs(t).max())
+        assert st.iterations == alone.iterations and st.converged == alone.converged
+        assert st.score == pytest.approx(alone.score, rel=1e-9)
+
+
 # ---------------------------------------------------------------------------------------
 # generator, record, determinism
 # ---------------------------------------------------------------------------------------
