@@ -214,6 +214,7 @@ def test_layouts_remembered_per_workspace(gui, qtbot, small_mesh_path):
     assert abs(win2.dock("segment").width() - seg_width) <= 8
 
 
+@pytest.mark.slow
 @needs_bundled
 def test_each_document_keeps_its_chosen_bone(gui, qtbot):
     """A bone chosen by a click in the label table stays the current label (selected in the

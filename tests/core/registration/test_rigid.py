@@ -276,6 +276,7 @@ def test_deep_crop_of_the_top(atlas_points, seed):
     assert abs(res.scale / (s * s_d) - 1.0) < 0.02
 
 
+@pytest.mark.slow
 def test_coarse_batch_matches_only_the_starts_still_moving(skull, monkeypatch):
     """The short runs from many starts at once: a start that has converged is not matched
     again, and each start ends where its own run alone ends (the batch is only bookkeeping)."""
