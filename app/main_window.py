@@ -852,8 +852,10 @@ class MainWindow(QtWidgets.QMainWindow):
         # binding it again would redraw the table and pick its first bone as the current label
         if self.labels_panel.doc is not doc:
             prev = self.labels_panel.doc
-            if prev is not None:  # each document keeps the bone chosen on it
-                self._chosen_labels[id(prev)] = (weakref.ref(prev), self.labels_panel.current_label)
+            if prev is not None:  # each document keeps the bone chosen on it (closed ones go)
+                kept_live = {k: v for k, v in self._chosen_labels.items() if v[0]() is not None}
+                kept_live[id(prev)] = (weakref.ref(prev), self.labels_panel.current_label)
+                self._chosen_labels = kept_live
             self.labels_panel.set_document(doc)
             kept = self._chosen_labels.get(id(doc)) if doc is not None else None
             if kept is not None and kept[0]() is doc:
@@ -1130,6 +1132,8 @@ class MainWindow(QtWidgets.QMainWindow):
                 continue
             self.set_document(info.key, doc)
             keys.append(info.key)
+        if keys:  # shown in its 3-D view, as an opened file is (not left behind the start screen)
+            self.set_active("atlas" if "atlas" in keys else keys[0])
         self._update_title()
         return keys
 
