@@ -108,3 +108,30 @@ def test_recent_files_list_a_file_once(make_window, small_mesh_path, monkeypatch
     win.show_page("start")
     items = [win.start_panel.recent.item(i).text() for i in range(win.start_panel.recent.count())]
     assert sum(small_mesh_path.name in t for t in items) == 1, items
+
+
+@pytest.mark.slow
+def test_recovered_atlas_is_shown_not_the_start_screen(make_window, small_mesh_path, dialogs):
+    """Steps (XTest): edit an atlas, the app dies, start ``atlasseg-gui`` again, answer Yes to
+    "Recover this unsaved work?". The title read "my_atlas.vtp*" and the status bar counted its
+    vertices, but the window stayed on the start screen, with no 3-D view and no label table,
+    until some file was opened. The recovered atlas must be on screen, in its 3-D view."""
+    from PySide6 import QtWidgets
+
+    win = make_window()
+    assert win.open_file(small_mesh_path)
+    win.labels_panel.add_label("after the crash")
+    assert win.doc.dirty and win.autosaver.save_now()
+    win.autosaver.stop()  # the crash: no closeEvent
+    win.viewport.close()
+    win.hide()
+
+    again = make_window()
+    assert again.page == "start"
+    dialogs["answer"] = QtWidgets.QMessageBox.StandardButton.Yes
+    assert again.offer_recovery() == ["atlas"]
+    assert again.windowTitle().startswith(small_mesh_path.name)
+    assert again.page == "view", again.page
+    assert again.viewport._meshes["atlas"].actor.GetVisibility()
+    assert again.dock("labels").isVisible()
+    assert "after the crash" in again.doc.table.names
