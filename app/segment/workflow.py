@@ -53,6 +53,9 @@ class SegmentWorkflow(QtCore.QObject):
         self._refresh_timer.setInterval(120)
         self._refresh_timer.timeout.connect(self._refresh_after_edit)
         self._reeval_pending = False
+        atlas = window.documents.get("atlas")
+        #: the editor's atlas file, when last opened or saved: a Save as moves the run's atlas along
+        self._editor_atlas_file = getattr(atlas, "path", None)
 
         c = self.controller
         c.run_finished.connect(self._on_finished)
@@ -373,6 +376,19 @@ class SegmentWorkflow(QtCore.QObject):
         same = c.use_editor_atlas or (doc.path is not None and Path(doc.path).resolve() == Path(c.atlas_path).resolve())
         return lm.atlas_landmarks() if same else None
 
+    def _follow_saved_atlas(self) -> None:
+        """The editor's atlas was saved, maybe under a new name (Save as): when the run's atlas
+        was its file, the run's atlas is the file just written (a path chosen by hand stays)."""
+        doc = self.window.documents.get("atlas")
+        old, new = self._editor_atlas_file, getattr(doc, "path", None)
+        self._editor_atlas_file = new
+        c = self.controller
+        if old is None or new is None or c.use_editor_atlas or not c.atlas_path:
+            return
+        if Path(c.atlas_path).resolve() == Path(old).resolve() != Path(new).resolve():
+            c.set_atlas_path(new)
+            self.run_panel.sync_from_controller()
+
     def _editor_atlas(self):
         doc = self.window.documents.get("atlas")
         return doc.to_mesh() if doc is not None else None
@@ -517,9 +533,13 @@ class SegmentWorkflow(QtCore.QObject):
     def _on_document_changed(self, key: str, what: str) -> None:
         if key == "atlas":
             self.run_panel.set_editor_atlas_available(True)
+        if key == "atlas" and what == "saved":
+            self._follow_saved_atlas()
         if key in ("atlas", "patient") and what == "loaded":
             doc = self.window.documents.get(key)
             path = getattr(doc, "path", None)
+            if key == "atlas":
+                self._editor_atlas_file = path
             if path is not None and Path(path).exists():  # File ▸ Open also picks the input
                 if key == "atlas":
                     if doc.mesh.has_labels:

@@ -3,6 +3,8 @@ sees it. The sessions' steps are in each test's docstring."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 pytestmark = pytest.mark.gui
@@ -135,3 +137,38 @@ def test_recovered_atlas_is_shown_not_the_start_screen(make_window, small_mesh_p
     assert again.viewport._meshes["atlas"].actor.GetVisibility()
     assert again.dock("labels").isVisible()
     assert "after the crash" in again.doc.table.names
+
+
+def test_segment_atlas_follows_save_as_of_the_editors_atlas(make_window, small_mesh_path, tmp_path, monkeypatch):
+    """Steps (XTest, ``atlasseg-gui --atlas default``): paint the atlas, File > Save as
+    /tmp/xt/my_atlas.vtp (the title now names it), then Segment > Run. The Segment dock's
+    atlas field still named the file the editor had opened before, so the run segmented with
+    it and without the edits just saved. After a Save as of that atlas the field names the new
+    file; an atlas chosen in the field by hand is left alone."""
+    import shutil
+
+    from PySide6 import QtWidgets
+
+    from atlasseg.app.segment import install
+
+    src = tmp_path / "opened.vtp"
+    shutil.copy(small_mesh_path, src)
+    win = make_window()
+    wf = install(win)
+    assert win.open_file(src)
+    row = wf.run_panel.atlas_row.edit
+    assert row.text() == str(src)
+    win.labels_panel.add_label("painted today")
+    mine = tmp_path / "mine.vtp"
+    monkeypatch.setattr(QtWidgets.QFileDialog, "getSaveFileName", lambda *a, **k: (str(mine), ""))
+    assert win.save_as()
+    assert win.windowTitle().startswith("mine.vtp")
+    assert row.text() == str(mine)
+    assert Path(wf.controller.atlas_path) == mine
+    # an atlas chosen by hand in the Segment dock stays chosen when the editor's is saved elsewhere
+    row.setText(str(src))  # typed in the field
+    row.editingFinished.emit()
+    assert Path(wf.controller.atlas_path) == src
+    monkeypatch.setattr(QtWidgets.QFileDialog, "getSaveFileName", lambda *a, **k: (str(tmp_path / "third.vtp"), ""))
+    assert win.save_as()
+    assert row.text() == str(src)
