@@ -227,6 +227,7 @@ class PaintTools(QtCore.QObject):
         step = doc.paint(f"{name} ({len(idx)} vertices)", idx, value)
         if step is not None:
             self.edited.emit()
+            self.hovered.emit(pick)  # the status line names the label now under the cursor
         return step
 
     def flood_indices(self, key, doc, seed: int, value: int) -> np.ndarray:

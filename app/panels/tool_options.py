@@ -1,7 +1,8 @@
 """Tool options: region-growing extent, brush radius, stop rules, visibility rules.
 
 Lengths are in the open mesh's own units (``mm`` only when the file says so); the ranges and
-steps follow the mesh's size (:meth:`ToolOptionsPanel.set_units`).
+steps follow the mesh's size (:meth:`ToolOptionsPanel.set_units`). Only the rows the current
+tool uses are shown (:data:`TOOL_ROWS`); a tool without options says so.
 """
 
 from __future__ import annotations
@@ -10,6 +11,15 @@ import numpy as np
 from PySide6 import QtCore, QtWidgets
 
 from atlasseg.app.tools import TOOL_TITLES, ToolSettings
+
+#: the option rows each tool reads (app.tools.PaintTools): the others are hidden
+_MASKS = ("creases", "front", "visible")  # the crease stop and the visibility rules
+TOOL_ROWS: dict[str, tuple[str, ...]] = {
+    "flood": ("mode", "n", "rings", "radius", "stop_labels", *_MASKS),
+    "brush": ("brush", *_MASKS),
+    "erase": ("brush", *_MASKS),
+    "fill": _MASKS,
+}
 
 
 class ToolOptionsPanel(QtWidgets.QWidget):
@@ -58,8 +68,11 @@ class ToolOptionsPanel(QtWidgets.QWidget):
         }
         for w, tip in tips.items():
             w.setToolTip(tip)
-        form = QtWidgets.QFormLayout(self)
+        self.no_options = QtWidgets.QLabel("This tool has no options.")
+        self.no_options.setWordWrap(True)
+        self.form = form = QtWidgets.QFormLayout(self)
         form.addRow(self.tool_label)
+        form.addRow(self.no_options)
         form.addRow("Flood extent", self.mode)
         form.addRow("Neighbours N", self.n)
         form.addRow("Rings", self.rings)
@@ -72,6 +85,18 @@ class ToolOptionsPanel(QtWidgets.QWidget):
         form.addRow(crease_row)
         form.addRow(self.front)
         form.addRow(self.visible)
+        #: row name -> the widget or layout of that form row
+        self._rows = {
+            "mode": self.mode,
+            "n": self.n,
+            "rings": self.rings,
+            "radius": self.radius,
+            "brush": self.brush,
+            "stop_labels": self.stop_labels,
+            "creases": crease_row,
+            "front": self.front,
+            "visible": self.visible,
+        }
         self.refresh()
         self.mode.currentIndexChanged.connect(self._edited)
         for w in (self.n, self.rings, self.radius, self.brush, self.crease):
@@ -123,6 +148,10 @@ class ToolOptionsPanel(QtWidgets.QWidget):
         for w in widgets:
             w.blockSignals(False)
         self._enable()
+        shown = TOOL_ROWS.get(s.tool, ())
+        for name, row in self._rows.items():
+            self.form.setRowVisible(row, name in shown)
+        self.form.setRowVisible(self.no_options, not shown)
 
     def _enable(self) -> None:
         m = self.settings.grow_mode

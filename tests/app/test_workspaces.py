@@ -275,6 +275,60 @@ def test_click_on_nothing_says_so_and_swatch_shows_the_label(window, qtbot, smal
         np.testing.assert_array_equal(win.doc.labels, before)
 
 
+@pytest.mark.slow
+def test_tool_options_show_what_the_tool_uses(window, qtbot, small_mesh_path):
+    """Each tool key shows in Tool options only the fields that tool reads: the flood its
+    extent and stop rules, the brush its radius, the landmark tool none (it says so)."""
+    from PySide6.QtTest import QTest
+
+    win = window
+    assert win.open_file(small_mesh_path)
+    win.resize(1400, 900)
+    win.dock("tool_options").show()
+    win.dock("tool_options").raise_()
+    settle(qtbot)
+    p = win.options_panel
+    fields = {"N": p.n, "brush radius": p.brush, "stop at labels": p.stop_labels, "front only": p.front}
+    expect = {
+        QtCore.Qt.Key.Key_F: ({"N", "stop at labels", "front only"}, "Flood"),
+        QtCore.Qt.Key.Key_B: ({"brush radius", "front only"}, "Brush"),
+        QtCore.Qt.Key.Key_E: ({"brush radius", "front only"}, "Eraser"),
+        QtCore.Qt.Key.Key_K: (set(), "Landmark"),
+        QtCore.Qt.Key.Key_I: (set(), "Eyedropper"),
+    }
+    for key, (shown, title) in expect.items():
+        QTest.keyClick(win, key)
+        settle(qtbot)
+        assert title in p.tool_label.text()
+        assert {name for name, w in fields.items() if w.isVisible()} == shown, title
+        assert p.no_options.isVisible() == (not shown), title
+
+
+@pytest.mark.slow
+def test_status_line_names_the_label_a_flood_just_painted(window, qtbot, small_mesh_path):
+    """The cursor rests on a vertex (the status line names its label); a flood click there
+    with another label: the status line names the new one, without moving the mouse."""
+    win = window
+    assert win.open_file(small_mesh_path)
+    win.resize(1400, 900)
+    settle(qtbot)
+    doc, key = win.doc, win.workspace.active_key
+    v = int(visible_vertices(win, key, np.random.default_rng(3), 1)[0])
+    pos = QtCore.QPointF(*screen_xy(win, key, doc.points[[v]])[0])
+    send(win.viewport.widget, "move", pos)
+    settle(qtbot)
+    before = int(doc.labels[v])
+    assert f"label {before} {doc.table.name_of(before)}" in win.hover_label.text()
+    other = next(int(i) for i in doc.table.ids if int(i) != before)
+    win.labels_panel.set_current_label(other)
+    win.tools.set_tool("flood")
+    send(win.viewport.widget, "press", pos)
+    send(win.viewport.widget, "release", pos)
+    settle(qtbot)
+    assert int(doc.labels[v]) == other
+    assert f"label {other} {doc.table.name_of(other)}" in win.hover_label.text()
+
+
 def _all_fields(root: QtWidgets.QWidget):
     kinds = (
         QtWidgets.QAbstractButton,
