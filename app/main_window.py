@@ -87,6 +87,8 @@ from atlasseg.core.io import COLOR_TABLE_FORMATS, READ_FORMATS
 from atlasseg.core.volumes.reading import VOLUME_FORMATS, is_volume_path
 
 ICONS = resource_path("icons")
+#: the installed package's own data: a save dialog never proposes a folder in it
+RESOURCES_DIR = resource_path("")
 MAX_RECENT = 10
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 MESH_FILTER = "Meshes ({})".format(" ".join(f"*{s}" for s in READ_FORMATS))
@@ -138,6 +140,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self._dock_content: dict[str, Callable[[], bool]] = {}
         self._viewport_sources: list[Callable[[], list]] = []
         self._listeners: dict[str, Callable] = {}
+        #: {document key: saver(ask) -> bool} for documents saved their own way (the result)
+        self._savers: dict[str, Callable[[bool], bool]] = {}
 
         self.viewport = Viewport(self)
         self.start_panel = StartPanel()
@@ -169,6 +173,7 @@ class MainWindow(QtWidgets.QMainWindow):
 
         # panels
         self.labels_panel = LabelTablePanel()
+        self.labels_panel.propose_path = self.save_start
         self.history_panel = HistoryPanel()
         self.options_panel = ToolOptionsPanel(self.tools.settings)
         self.images_panel = ReferenceImagesPanel()
@@ -468,6 +473,13 @@ class MainWindow(QtWidgets.QMainWindow):
         )
         self.add_action(
             f,
+            "Open a &CT scan…",
+            self.choose_scan,
+            shortcut="Ctrl+Shift+O",
+            tip="Segment a patient's CT: a .nii, .nii.gz, .nrrd or .mha file opens as the patient",
+        )
+        self.add_action(
+            f,
             "Open &DICOM folder…",
             self.choose_dicom,
             tip="Open a CT/CBCT DICOM series as the patient (a threshold dialog builds its bone surface)",
@@ -594,7 +606,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.start_panel.paint_new.connect(self.choose_paint_new)
         self.start_panel.segment_sample.connect(self.segment_sample)
         self.start_panel.open_recent.connect(lambda p: self.open_file(p))
-        self.start_panel.open_scan.connect(lambda: self.choose_open("patient"))
+        self.start_panel.open_scan.connect(self.choose_scan)
         self.start_panel.open_dicom.connect(self.choose_dicom)
         self.tools.hovered.connect(self._on_hover)
         self.tools.label_picked.connect(self._on_label_picked)
@@ -614,6 +626,52 @@ class MainWindow(QtWidgets.QMainWindow):
         if path:
             # a scan's bone surface is unlabelled: it is a patient (Paint new atlas can still take one)
             self.open_file(path, "patient" if is_volume_path(path) else key)
+
+    def choose_scan(self) -> None:
+        """Open a CT scan (or a mesh) as the patient: File ▸ Open a CT scan and the start screen."""
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(
+            self, "Open a CT scan", self.start_dir(), f"{SCAN_FILTER};;{OPEN_FILTER};;All files (*)"
+        )
+        if path:
+            self.open_file(path, "patient")
+
+    def start_dir(self, near: str | os.PathLike | None = None) -> str:
+        """The folder a file dialog starts in: ``near``'s folder, else the last folder opened
+        from or saved to, else the working directory, else the home directory; never a folder
+        of the installed package's resources (the bundled atlas and sample are opened from
+        there: Enter in a save dialog would write into the install), nor the working directory
+        when it is inside the package."""
+        last = self.settings.value("last_dir", "", type=str)
+        for folder in (Path(near).parent if near else None, Path(last) if last else None):
+            if folder is not None and folder.is_dir() and not in_resources(folder):
+                return str(folder)
+        cwd = Path.cwd()
+        return str(Path.home() if _inside(cwd, RESOURCES_DIR.parent) else cwd)
+
+    def save_start(self, name: str, near: str | os.PathLike | None = None) -> str:
+        """The path a save dialog proposes: ``name`` in :meth:`start_dir`."""
+        return str(Path(self.start_dir(near)) / name)
+
+    def remember_dir(self, path: str | os.PathLike) -> None:
+        """``path``'s folder is where the next dialog starts (not when it is in the resources)."""
+        if not in_resources(path):
+            self.settings.setValue("last_dir", str(Path(path).parent))
+
+    def set_saver(self, key: str, saver: Callable[[bool], bool]) -> None:
+        """Save the document ``key`` with ``saver(ask)`` instead of as an atlas (File ▸ Save,
+        Save as and the question on close): ``ask`` True for Save as. The saver reports a
+        successful save with :meth:`document_saved`."""
+        self._savers[key] = saver
+
+    def document_saved(self, key: str, path: Path, message: str) -> None:
+        """The document ``key`` was written to ``path`` (it is clean): the title, the recent
+        files, the next dialog's folder and the autosave follow."""
+        self.autosaver.forget(key)
+        self._add_recent(path)
+        self.remember_dir(path)
+        self.statusBar().showMessage(message, 5000)
+        self._update_title()
+        self.document_changed.emit(key, "saved")
 
     def choose_dicom(self) -> None:
         """Open a DICOM series folder as the patient."""
@@ -677,7 +735,7 @@ class MainWindow(QtWidgets.QMainWindow):
             self.set_active(key)
         _ = doc.adjacency, doc.normals  # once per mesh, so the first click is as fast as the rest
         self._add_recent(path)
-        self.settings.setValue("last_dir", str(path.parent))
+        self.remember_dir(path)
         self.statusBar().showMessage(f"opened {path} ({doc.n_points} vertices, {len(doc.table)} labels)", 5000)
         return True
 
@@ -720,15 +778,22 @@ class MainWindow(QtWidgets.QMainWindow):
         doc = self.doc
         if doc is None:
             return False
-        if doc.path is None or doc.path.suffix.lower() not in (".vtp", ".ply", ".vtk"):
-            return self.save_as()
+        saver = self._savers.get(self.workspace.active_key)
+        if saver is not None:
+            return saver(False)
+        if doc.path is None or doc.path.suffix.lower() not in (".vtp", ".ply", ".vtk") or in_resources(doc.path):
+            return self.save_as()  # a bundled file is never overwritten without asking
         return self._save_to(doc, doc.path)
 
     def save_as(self) -> bool:
         doc = self.doc
         if doc is None:
             return False
-        start = str(doc.path.with_suffix(".vtp")) if doc.path else "atlas.vtp"
+        saver = self._savers.get(self.workspace.active_key)
+        if saver is not None:
+            return saver(True)
+        name = doc.path.with_suffix(".vtp").name if doc.path else "atlas.vtp"
+        start = self.save_start(name, near=doc.path)
         path, flt = QtWidgets.QFileDialog.getSaveFileName(self, "Save atlas as", start, SAVE_FILTER)
         if not path:
             return False
@@ -739,6 +804,7 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def _save_to(self, doc: Document, path: Path) -> bool:
         try:
+            self._check_not_an_input(doc, path)
             doc.save(path)
         except AtlassegError as exc:
             self.show_error(
@@ -747,12 +813,29 @@ class MainWindow(QtWidgets.QMainWindow):
             )
             return False
         key = next((k for k, d in self.workspace.docs.items() if d is doc), None)
+        message = f"saved {path} (+ {path.with_suffix('.ctbl').name})"
         if key:
-            self.autosaver.forget(key)
-        self._add_recent(path)
-        self.statusBar().showMessage(f"saved {path} (+ {path.with_suffix('.ctbl').name})", 5000)
-        self._update_title()
+            self.document_saved(key, path, message)
+        else:
+            self._add_recent(path)
+            self.statusBar().showMessage(message, 5000)
+            self._update_title()
         return True
+
+    def _check_not_an_input(self, doc: Document, path: Path) -> None:
+        """Refuse (OutputCollision) a save of ``doc`` whose mesh, colour table or landmarks
+        would land on the file of another open document or a file read beside it."""
+        from atlasseg.app.model.landmarks import sidecar_path
+        from atlasseg.core.runs.output_guard import check_outputs, inputs_of, same_file
+
+        own = doc.path if doc.path is not None and Path(doc.path).exists() else None
+        others = [
+            d.path
+            for d in self.workspace.docs.values()
+            if d is not doc and d.path is not None and not (own is not None and same_file(d.path, own))
+        ]
+        outputs = [("mesh", path), ("colour table", path.with_suffix(".ctbl")), ("landmarks", sidecar_path(path))]
+        check_outputs(inputs_of(*others), outputs)
 
     def _add_recent(self, path: Path) -> None:
         resolved = str(Path(path).resolve())  # entries are stored resolved, so compared resolved
@@ -1043,7 +1126,9 @@ class MainWindow(QtWidgets.QMainWindow):
         )
 
     def choose_screenshot(self) -> None:
-        path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Save screenshot", "atlasseg.png", "PNG (*.png)")
+        path, _ = QtWidgets.QFileDialog.getSaveFileName(
+            self, "Save screenshot", self.save_start("atlasseg.png"), "PNG (*.png)"
+        )
         if path:
             self.save_screenshot(path)
 
@@ -1175,6 +1260,15 @@ class MainWindow(QtWidgets.QMainWindow):
         self.images_panel.close_reference()
         self.viewport.close()
         ev.accept()
+
+
+def _inside(path: str | os.PathLike, folder: Path) -> bool:
+    return Path(path).resolve().is_relative_to(folder.resolve())
+
+
+def in_resources(path: str | os.PathLike) -> bool:
+    """``path`` is in the installed package's resources (the bundled atlas, sample, icons)."""
+    return _inside(path, RESOURCES_DIR)
 
 
 def _default_recovery_dir() -> Path:

@@ -112,6 +112,8 @@ class LabelTablePanel(QtWidgets.QWidget):
     view_changed = QtCore.Signal()  # hidden / locked / opacity changed
     about_to_change_many = QtCore.Signal(str)  # before a merge, split or delete (autosave)
     error = QtCore.Signal(str)
+    #: ``propose(name, near) -> path`` a save dialog starts at (the window's, away from the resources)
+    propose_path = None
 
     def __init__(self, parent=None) -> None:
         super().__init__(parent)
@@ -481,6 +483,8 @@ class LabelTablePanel(QtWidgets.QWidget):
         if self.doc is None:
             return
         start = str(self.doc.path.with_suffix(".ctbl")) if self.doc.path else "labels.ctbl"
+        if self.propose_path is not None:
+            start = self.propose_path(Path(start).name, self.doc.path)
         path, _ = QtWidgets.QFileDialog.getSaveFileName(
             self, "Export colour table", start, "Slicer colour table (*.ctbl *.txt)"
         )

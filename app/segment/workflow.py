@@ -45,6 +45,7 @@ class SegmentWorkflow(QtCore.QObject):
         window.add_viewports(self.stage_viewer.viewports)
         window.landmarks.follow_results(self.controller)
         window.sample_inputs_chosen.connect(self.use_inputs)
+        window.set_saver(RESULT_KEY, self.save_document)
         self.run_panel.add_info(self.stage_viewer.info_box)
         self._build_menu()
         self.review_panel.add_result_buttons(self.result_actions)
@@ -249,7 +250,7 @@ class SegmentWorkflow(QtCore.QObject):
         return path
 
     def _start_dir(self) -> str:
-        return str(self.window.settings.value("last_dir", "", type=str) or Path.cwd())
+        return self.window.start_dir()
 
     def choose_truth(self) -> None:
         path = self._ask_path("Load ground truth", self._start_dir(), f"{MESH_FILTER};;All files (*)", save=False)
@@ -259,24 +260,57 @@ class SegmentWorkflow(QtCore.QObject):
             except AtlassegError as exc:
                 self._error(str(exc), "Cannot load the ground truth")
 
-    def choose_save_result(self) -> None:
-        name = self.controller.run.patient_name if self.controller.run else "result"
+    def choose_save_result(self) -> bool:
+        """Ask where to save the result (its file's name once saved, else ``<patient>_labels.vtp``)."""
+        doc = self.controller.document
+        if doc is not None and doc.path is not None:
+            name, near = Path(doc.path).name, doc.path
+        else:
+            patient = self.controller.run.patient_name if self.controller.run else "result"
+            name, near = f"{Path(patient).stem}_labels.vtp", None
         path = self._ask_path(
             "Save segmentation result",
-            str(Path(self._start_dir()) / f"{Path(name).stem}_labels.vtp"),
+            self.window.save_start(name, near=near),
             "VTK PolyData (*.vtp);;PLY (*.ply);;Legacy VTK (*.vtk)",
         )
-        if path:
-            self.save_result(path)
+        return bool(path) and self.save_result(path)
+
+    def save_document(self, ask: bool) -> bool:
+        """File ▸ Save (``ask`` False: again to the result's file, once it has one) and Save as
+        of the result, and Save in the question on close: the result's own save."""
+        from atlasseg.app.main_window import in_resources
+
+        doc = self.controller.document
+        path = doc.path if doc is not None else None
+        if ask or path is None or Path(path).suffix.lower() not in (".vtp", ".ply", ".vtk") or in_resources(path):
+            return self.choose_save_result()
+        return self.save_result(path)
 
     def save_result(self, path) -> bool:
+        """Write the result and its colour table to ``path``, and the run's transferred
+        landmarks to ``<stem>.mrk.json`` beside it (as ``atlasseg segment`` does); the document
+        takes that path and is clean (errors in a dialog; nothing written on an output that
+        would land on an input)."""
+        from atlasseg.core.io.markups import write_landmarks
+        from atlasseg.core.landmarks import landmarks_output_path
+        from atlasseg.core.runs.output_guard import check_outputs, inputs_of
+
+        c = self.controller
+        moved = c.run.landmarks if c.run is not None else None
         try:
-            paths = self.controller.save_result(path)
+            if moved is not None:
+                side = landmarks_output_path(path)
+                check_outputs(inputs_of(*c.input_files()), [("result", Path(path)), ("landmarks", side)])
+            paths = c.save_result(path)
+            if moved is not None:
+                paths.append(write_landmarks(moved.landmarks, side))
         except AtlassegError as exc:
             self._error(str(exc), "Cannot save the result")
             return False
-        self.window.statusBar().showMessage("saved " + ", ".join(str(p) for p in paths), 5000)
-        self.window.document_changed.emit(RESULT_KEY, "saved")
+        if self.window.documents.get(RESULT_KEY) is self.controller.document:
+            self.window.document_saved(RESULT_KEY, Path(path), "saved " + ", ".join(str(p) for p in paths))
+        else:
+            self.window.statusBar().showMessage("saved " + ", ".join(str(p) for p in paths), 5000)
         return True
 
     LABELMAP_FILTER = "3D Slicer segmentation (*.seg.nrrd);;NIfTI label map (*.nii.gz);;NRRD label map (*.nrrd)"
