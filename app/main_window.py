@@ -55,6 +55,10 @@ Extension points (used by the segmentation workflow)
   ``MainWindow.set_active(key)`` picks which one the tools edit.
 * ``MainWindow.document_changed`` (signal: key, what) fires after every edit, undo, redo,
   table change or load, so a stage viewer can follow.
+* ``MainWindow.set_saver(key, saver)``: File ▸ Save, Save as and Save in the question on
+  close call ``saver(ask)`` for that document (the result is saved its own way), which
+  reports a save with ``document_saved(key, path, message)``. File dialogs start at
+  ``start_dir()`` / ``save_start(name)``: never in the installed resources folder.
 * ``app.__main__.build_parser()`` returns the argparse parser; new options (``--run``,
   ``--stage``) can be added there and handled after the window is built in ``main``
   through ``STARTUP_HOOKS`` (callables ``hook(window, args)``).
