@@ -105,6 +105,10 @@ def swatch(color, size: int = 14) -> QtGui.QIcon:
     return QtGui.QIcon(pix)
 
 
+#: the label table never shows fewer rows than this
+MIN_ROWS = 5
+
+
 class LabelTablePanel(QtWidgets.QWidget):
     """Shows the active document's label table; the selected row is the paint label."""
 
@@ -140,6 +144,10 @@ class LabelTablePanel(QtWidgets.QWidget):
             hdr.setSectionResizeMode(c, mode.Stretch if c == COL_NAME else mode.ResizeToContents)
         hdr.setStretchLastSection(False)
         hdr.setMinimumSectionSize(16)
+        # at least MIN_ROWS rows in view however short the window (a 900 x 600 window gave
+        # the docks below the space and left one row): the tool options scroll instead
+        rows = MIN_ROWS * self.table.verticalHeader().defaultSectionSize()
+        self.table.setMinimumHeight(hdr.sizeHint().height() + rows + 2 * self.table.frameWidth())
         self.table.setTextElideMode(QtCore.Qt.TextElideMode.ElideRight)
         self.table.setWordWrap(False)
         self.table.setItemDelegateForColumn(COL_NAME, ShortNameDelegate(self.table))

@@ -54,7 +54,7 @@ class ReferenceImagesPanel(QtWidgets.QWidget):
         self.atlas_picture = QtWidgets.QLabel("")
         self.atlas_picture.setObjectName("reference_atlas")
         self.atlas_picture.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
-        self.atlas_picture.setMinimumHeight(120)
+        self.atlas_picture.setMinimumHeight(60)  # small windows: the Labels dock keeps its rows
         self.atlas_picture.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored, QtWidgets.QSizePolicy.Policy.Preferred)
         self.atlas_picture.setToolTip(
             "The bundled atlas with the label being painted highlighted, from the 3-D view's direction"
@@ -72,7 +72,9 @@ class ReferenceImagesPanel(QtWidgets.QWidget):
         self.scroll = QtWidgets.QScrollArea()
         self.scroll.setWidgetResizable(True)
         self.scroll.setWidget(inner)
+        self.scroll.setMinimumHeight(24)
         self.list = QtWidgets.QListWidget()
+        self.list.setMinimumHeight(40)
         self.list.setMaximumHeight(70)
         self.list.setToolTip("Your reference pictures")
         add = QtWidgets.QPushButton("Add…")

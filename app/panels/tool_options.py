@@ -70,7 +70,17 @@ class ToolOptionsPanel(QtWidgets.QWidget):
             w.setToolTip(tip)
         self.no_options = QtWidgets.QLabel("This tool has no options.")
         self.no_options.setWordWrap(True)
-        self.form = form = QtWidgets.QFormLayout(self)
+        # the fields scroll when the dock is short (a small window): the Labels dock above
+        # keeps its rows
+        inner = QtWidgets.QWidget()
+        scroll = QtWidgets.QScrollArea()
+        scroll.setWidgetResizable(True)
+        scroll.setFrameShape(QtWidgets.QFrame.Shape.NoFrame)
+        scroll.setWidget(inner)
+        outer = QtWidgets.QVBoxLayout(self)
+        outer.setContentsMargins(0, 0, 0, 0)
+        outer.addWidget(scroll)
+        self.form = form = QtWidgets.QFormLayout(inner)
         form.addRow(self.tool_label)
         form.addRow(self.no_options)
         form.addRow("Flood extent", self.mode)

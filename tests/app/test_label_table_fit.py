@@ -128,3 +128,25 @@ def test_result_shows_other_first_and_paints_bones_only(wide_window, small_mesh_
 
 def test_area_text_is_short():
     assert area_text(12.345) == "12.3" and area_text(34878.4) == "34878" and area_text(99.96) == "100.0"
+
+
+@pytest.mark.slow
+def test_a_small_window_keeps_five_rows_of_labels(make_window, atlas_path):
+    """At 900x600 the Labels dock keeps five whole rows in view; the tool options below
+    scroll instead, and the window is not forced taller than asked."""
+    from atlasseg.app.panels.label_table import MIN_ROWS
+
+    win = make_window(interactive=False)
+    win.resize(900, 600)
+    _open(win, atlas_path)
+    win.resize(900, 600)
+    for _ in range(10):
+        QtWidgets.QApplication.processEvents()
+    table = win.labels_panel.table
+    assert win.dock("labels").isVisible() and table.isVisible()
+    assert table.viewport().height() >= MIN_ROWS * table.rowHeight(0)
+    assert win.height() <= 640
+    # the Tool options tab, in front below: its fields do not fit, and scroll
+    assert win.options_panel.isVisible()
+    scroll = win.options_panel.findChild(QtWidgets.QScrollArea)
+    assert scroll.verticalScrollBar().maximum() > 0
