@@ -38,6 +38,7 @@ TOOL_TITLES = {
     "landmark": "Landmark",
 }
 DRAG_TOOLS = ("brush", "erase")
+MASKED_CLICK_TOOLS = ("flood", "fill")  # click tools that paint only visible vertices
 TOOL_HELP = {
     "navigate": "Drag to rotate, right-drag or wheel to zoom, middle-drag to pan.",
     "flood": "Click a vertex: it and its N nearest neighbours over the surface take the current label "
@@ -331,16 +332,31 @@ class PaintTools(QtCore.QObject):
 
     _camera_button = None
 
+    def _mask_from_this_frame(self) -> None:
+        """The click's visibility mask from the frame on screen at the press, the full
+        mesh's: the press may draw the light proxy before the release (the focus repaint),
+        and the proxy's depth buffer is not the mesh's (~2 % of the visible vertices judged
+        wrong, and a flood grown around them)."""
+        key, doc = self.active()
+        if doc is not None and self.viewport.has(key):
+            self.allowed_mask(key, doc)
+
+    def _on_left_press(self, pos) -> bool:
+        """A left press: a brush or eraser stroke starts (True: the camera does not see it),
+        or a click tool's visibility mask is taken from the frame on screen."""
+        self._press_pos = pos
+        if self.settings.tool in DRAG_TOOLS:
+            pick = self.viewport.pick(pos.x(), pos.y())
+            if pick is not None and self.begin_drag(pick):
+                self._last_dab = (pos.x(), pos.y())
+                return True
+        elif self.settings.tool in MASKED_CLICK_TOOLS:
+            self._mask_from_this_frame()
+        return False
+
     def _filter(self, ev, et, E) -> bool:
         if et == E.MouseButtonPress and ev.button() == QtCore.Qt.MouseButton.LeftButton:
-            pos = ev.position()
-            self._press_pos = pos
-            if self.settings.tool in DRAG_TOOLS:
-                pick = self.viewport.pick(pos.x(), pos.y())
-                if pick is not None and self.begin_drag(pick):
-                    self._last_dab = (pos.x(), pos.y())
-                    return True  # the camera does not see this drag
-            return False
+            return self._on_left_press(ev.position())
         if et == E.MouseMove:
             pos = ev.position()
             buttons = ev.buttons()

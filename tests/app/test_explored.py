@@ -57,6 +57,47 @@ def test_click_after_a_repaint_leaves_the_full_mesh_on_screen(editor, qtbot, mon
     assert frames[-1], "the proxy frame (dark, holed) was left on screen"
 
 
+@pytest.mark.slow
+def test_flood_after_a_proxy_frame_uses_the_full_meshs_depth(window, qtbot, monkeypatch):
+    """Steps (XTest, bundled atlas, software GL): click a label row, then flood-click the
+    skull. The press's focus repaint draws the light proxy before the release, and the
+    flood took its visibility (depth test) from that frame: about 2 % of the visible
+    vertices judged wrong. The flood must be the one the full mesh's frame gives."""
+    import numpy as np
+
+    import atlasseg.app.viewport as viewport
+    from atlasseg.core.bundled import default_atlas
+    from tests.app.gui_helpers import screen_xy, visible_vertices
+
+    win = window
+    assert win.open_file(default_atlas(), "atlas")
+    win.resize(1400, 900)
+    vp, tools = win.viewport, win.tools
+    monkeypatch.setattr(viewport, "LOD_FRAME_MS", -1.0)  # every frame counts as slow
+    vp.view_preset("left")
+    settle(qtbot, 100)
+    tools.set_tool("flood")
+    tools.settings.n_neighbours = 3000
+    key, doc = tools.active()
+    v = int(visible_vertices(win, key, np.random.default_rng(5), 1)[0])
+    label = next(int(i) for i in doc.table.ids if int(i) != int(doc.labels[v]))
+    win.labels_panel.set_current_label(label)
+    tools.invalidate()
+    expected = np.sort(tools.flood_indices(key, doc, v, label))  # from the full mesh's frame
+    tools.invalidate()  # as after any camera or view change: nothing cached
+    shown = vp._meshes[key]
+    pos = QtCore.QPointF(*screen_xy(win, key, doc.points[[v]])[0])
+    before = doc.labels.copy()
+    send(vp.widget, "press", pos)
+    vp.plotter.repaint()  # the focus repaint: the proxy is drawn now
+    assert shown.proxy is not None and shown.proxy.actor.GetVisibility()
+    send(vp.widget, "release", pos, held=QtCore.Qt.MouseButton.NoButton)
+    settle(qtbot, 60)
+    painted = np.flatnonzero(doc.labels != before)
+    assert doc.labels[v] == label and len(painted) > 1000
+    np.testing.assert_array_equal(painted, expected[before[expected] != label])
+
+
 def test_workspace_tabs_pick_the_document_like_the_menu(make_window, qtbot, small_mesh_path):
     """Steps (XTest): run the sample (the window goes to Review), click the Segment tab, then
     the "Edit atlas" tab. The title still read "sample_patient (segmented)", the label table
