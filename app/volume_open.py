@@ -113,6 +113,14 @@ class VolumeOpenDialog(QtWidgets.QDialog):
             f"suggested bone threshold {self.model.suggested:g}{unit} ({self.model.method})"
         )
         info.setWordWrap(True)
+        # how the scan was read (a gantry tilt or uneven slices resampled onto a regular grid):
+        # said here, not only in the terminal's warning
+        prefix = f"{volume.source}: "
+        notes = [n[len(prefix) :] if n.startswith(prefix) else n for n in volume.notes]
+        self.notes = QtWidgets.QLabel("\n".join(notes))
+        self.notes.setWordWrap(True)
+        self.notes.setVisible(bool(notes))
+        self.notes.setStyleSheet("color: #a05a00")
         self.slider = QtWidgets.QSlider(QtCore.Qt.Orientation.Horizontal)
         self.slider.setRange(0, _SLIDER_STEPS)
         self.spin = QtWidgets.QDoubleSpinBox()
@@ -135,6 +143,7 @@ class VolumeOpenDialog(QtWidgets.QDialog):
         row.addWidget(self.spin)
         lay = QtWidgets.QVBoxLayout(self)
         lay.addWidget(info)
+        lay.addWidget(self.notes)
         lay.addLayout(row)
         lay.addWidget(self.viewport.widget, 1)
         lay.addWidget(self.status)

@@ -288,6 +288,9 @@ class ParamsPanel(QtWidgets.QWidget):
 
     params_changed = QtCore.Signal(object)
     error = QtCore.Signal(str)
+    #: ``propose(name, near) -> path`` the save dialog starts at (the window's, away from the
+    #: installed resources and the package); None: ``name`` in :attr:`last_dir`
+    propose_path = None
 
     def __init__(self, params: SegmentParams | None = None, parent=None) -> None:
         super().__init__(parent)
@@ -429,7 +432,9 @@ class ParamsPanel(QtWidgets.QWidget):
         return Path(path)
 
     def choose_load(self) -> None:
-        path, _ = QtWidgets.QFileDialog.getOpenFileName(self, "Load parameters", self.last_dir, "JSON (*.json)")
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(
+            self, "Load parameters", str(Path(self._proposed("params.json")).parent), "JSON (*.json)"
+        )
         if path:
             self.last_dir = str(Path(path).parent)
             try:
@@ -437,11 +442,21 @@ class ParamsPanel(QtWidgets.QWidget):
             except AtlassegError as exc:
                 self.error.emit(str(exc))
 
+    def _proposed(self, name: str) -> str:
+        """Where a parameters dialog starts: the folder of the last parameters file when the
+        window's :attr:`propose_path` accepts it, never a bare name (the working directory,
+        possibly inside the package)."""
+        near = Path(self.last_dir) / name if self.last_dir else None
+        if self.propose_path is not None:
+            return self.propose_path(name, near)
+        return str(near) if near is not None else str(Path.home() / name)
+
     def choose_save(self) -> None:
         path, _ = QtWidgets.QFileDialog.getSaveFileName(
-            self, "Save parameters", str(Path(self.last_dir) / "params.json"), "JSON (*.json)"
+            self, "Save parameters", self._proposed("params.json"), "JSON (*.json)"
         )
         if path:
+            self.last_dir = str(Path(path).parent)
             try:
                 self.save(path)
             except AtlassegError as exc:

@@ -36,6 +36,7 @@ class SegmentWorkflow(QtCore.QObject):
         self.controller.atlas_provider = self._editor_atlas
         self.controller.landmarks_provider = self._editor_landmarks
         self.run_panel = RunPanel(self.controller)
+        self.run_panel.params_panel.propose_path = window.save_start
         self.stage_viewer = StageViewer(self.controller)
         self.review_panel = ReviewPanel(self.controller)
         right = QtCore.Qt.DockWidgetArea.RightDockWidgetArea

@@ -1,0 +1,101 @@
+"""Bugs found by the second XTest session (real X input on the running GUI): the CT path, the
+Segment parameters panel, bad input. Each test checks what the user sees."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.gui
+
+from PySide6 import QtWidgets
+
+from tests.helpers import ROOT
+
+
+@pytest.fixture
+def away(monkeypatch, tmp_path):
+    """The home directory in tmp_path, the working directory the repository (inside the package)."""
+    home = tmp_path / "home"
+    home.mkdir()
+    monkeypatch.setenv("HOME", str(home))
+    monkeypatch.chdir(ROOT)
+    return home
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    try:
+        path.resolve().relative_to(folder.resolve())
+    except ValueError:
+        return False
+    return True
+
+
+def test_save_parameters_never_proposes_the_package(make_window, monkeypatch, away, tmp_path):
+    """Advanced parameters > Save... proposed a bare 'params.json': Enter wrote it into the working
+    directory, here the package. It now starts where the window's other save dialogs do (home
+    here), and next time in the folder the parameters were saved to."""
+    from atlasseg.app.segment import install
+
+    win = make_window()
+    wf = install(win)
+    panel = wf.run_panel.params_panel
+    asked = []
+    answers = [tmp_path / "mine" / "p.json", ""]
+    (tmp_path / "mine").mkdir()
+
+    def ask(parent, title, start, *a, **k):
+        asked.append((title, start))
+        return (str(answers.pop(0)), "")
+
+    monkeypatch.setattr(QtWidgets.QFileDialog, "getSaveFileName", staticmethod(ask))
+    panel.save_button.click()
+    title, start = asked[0]
+    assert title == "Save parameters"
+    assert Path(start).is_absolute() and not _inside(Path(start), ROOT)
+    assert Path(start) == away / "params.json"
+    assert (tmp_path / "mine" / "p.json").is_file()
+    panel.save_button.click()  # the next one starts beside the file just written
+    assert Path(asked[1][1]) == tmp_path / "mine" / "params.json"
+
+
+def test_a_tilted_series_says_it_was_resampled_in_the_dialog(qtbot, monkeypatch, tmp_path):
+    """A 15-degree gantry-tilted DICOM series is resampled onto a regular grid when read: the
+    threshold dialog said only the new grid, the tilt and the resampling were in a warning on
+    the terminal. The dialog now shows them."""
+    from atlasseg.app import volume_open
+    from tests.core.volumes.dicom_writer import tilted_positions, write_series
+
+    pos, iop = tilted_positions([2.0] * 12, 15.0)
+    write_series(tmp_path / "tilted", pos, iop, rows=32, cols=32, tilt_deg=15.0)
+    seen = {}
+
+    def exec_(dialog):
+        seen["notes"] = dialog.notes.text() if dialog.notes.isVisibleTo(dialog) else ""
+        return QtWidgets.QDialog.DialogCode.Rejected
+
+    monkeypatch.setattr(volume_open.VolumeOpenDialog, "exec", exec_)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert volume_open.open_volume_dialog(None, tmp_path / "tilted") is None
+    assert "gantry tilt 15.00 deg" in seen["notes"] and "resampled" in seen["notes"]
+    assert str(tmp_path) not in seen["notes"]  # the folder is in the title already
+
+
+def test_a_regular_series_has_no_note(qtbot, monkeypatch, tmp_path):
+    from atlasseg.app import volume_open
+    from tests.core.volumes.dicom_writer import tilted_positions, write_series
+
+    pos, iop = tilted_positions([2.0] * 6, 0.0)
+    write_series(tmp_path / "axial", pos, iop, rows=24, cols=24)
+    seen = {}
+
+    def exec_(dialog):
+        seen["visible"] = dialog.notes.isVisibleTo(dialog)
+        return QtWidgets.QDialog.DialogCode.Rejected
+
+    monkeypatch.setattr(volume_open.VolumeOpenDialog, "exec", exec_)
+    volume_open.open_volume_dialog(None, tmp_path / "axial")
+    assert seen == {"visible": False}
