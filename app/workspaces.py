@@ -176,13 +176,19 @@ class WorkspaceManager(QtCore.QObject):
         if firsts:
             width = max(int(w.width() * COLUMN_FRACTION), 300)
             w.resizeDocks([firsts[0]], [width], QtCore.Qt.Orientation.Horizontal)
-            if len(firsts) > 1:
-                h = max(w.height() - 120, 200)
-                w.resizeDocks(
-                    firsts,
-                    [int(h * 0.55), int(h * 0.45)][: len(firsts)] + [100] * (len(firsts) - 2),
-                    QtCore.Qt.Orientation.Vertical,
-                )
+            self._split_column(firsts)
+
+    def _split_column(self, firsts: list) -> None:
+        """The default heights of the dock column (``firsts``: the first dock of each entry):
+        55 % for the first, 45 % for the second, within their minimum heights."""
+        if len(firsts) > 1:
+            w = self.window
+            h = max(w.height() - 120, 200)
+            w.resizeDocks(
+                firsts,
+                [int(h * 0.55), int(h * 0.45)][: len(firsts)] + [100] * (len(firsts) - 2),
+                QtCore.Qt.Orientation.Vertical,
+            )
 
     def save(self) -> None:
         if self.current is not None:
@@ -213,6 +219,7 @@ class WorkspaceManager(QtCore.QObject):
                 if key not in self._user_hidden:
                     dock.show()
                     reshown.add(key)
+        heads = []  # the first shown dock of each entry of the column
         for entry in WORKSPACES[self.current].docks:  # a group's first dock on top again
             if (
                 isinstance(entry, tuple)
@@ -221,6 +228,14 @@ class WorkspaceManager(QtCore.QObject):
                 and not w._docks[entry[0]].isHidden()
             ):
                 w._docks[entry[0]].raise_()
+            group = entry if isinstance(entry, tuple) else (entry,)
+            head = next((w._docks[k] for k in group if k in w._docks and not w._docks[k].isHidden()), None)
+            if head is not None:
+                heads.append((head, bool(reshown & set(group))))
+        # the whole column came back at once (a first document after the start screen): Qt
+        # shares its height anew by the docks' hints, which left the tool options a third
+        if len(heads) > 1 and all(back for _, back in heads):
+            self._split_column([h for h, _ in heads])
         for i, name in enumerate(ORDER):
             self.bar.setTabEnabled(i, self.available(name) and (name != "review" or w.has_result()))
         self.uncut_dock_tabs()

@@ -22,6 +22,19 @@ TOOL_ROWS: dict[str, tuple[str, ...]] = {
 }
 
 
+class _FieldsScroll(QtWidgets.QScrollArea):
+    """Scrolls the fields when the dock is short, and asks for the height of all of them
+    (a plain scroll area asks for less: the dock layout then gave the space to the label
+    table above and cut the last fields at 1400 x 900)."""
+
+    def sizeHint(self) -> QtCore.QSize:  # noqa: N802 - Qt API
+        inner = self.widget()
+        if inner is None:
+            return super().sizeHint()
+        frame = 2 * self.frameWidth()
+        return QtCore.QSize(inner.sizeHint().width() + frame, inner.sizeHint().height() + frame)
+
+
 class ToolOptionsPanel(QtWidgets.QWidget):
     """Edits a :class:`ToolSettings` in place; emits ``changed`` after every edit."""
 
@@ -73,10 +86,12 @@ class ToolOptionsPanel(QtWidgets.QWidget):
         # the fields scroll when the dock is short (a small window): the Labels dock above
         # keeps its rows
         inner = QtWidgets.QWidget()
-        scroll = QtWidgets.QScrollArea()
+        scroll = _FieldsScroll()
         scroll.setWidgetResizable(True)
         scroll.setFrameShape(QtWidgets.QFrame.Shape.NoFrame)
         scroll.setWidget(inner)
+        # not expanding: a taller window gives its height to the label table above
+        scroll.setSizePolicy(QtWidgets.QSizePolicy.Policy.Preferred, QtWidgets.QSizePolicy.Policy.Preferred)
         outer = QtWidgets.QVBoxLayout(self)
         outer.setContentsMargins(0, 0, 0, 0)
         outer.addWidget(scroll)

@@ -150,3 +150,33 @@ def test_a_small_window_keeps_five_rows_of_labels(make_window, atlas_path):
     assert win.options_panel.isVisible()
     scroll = win.options_panel.findChild(QtWidgets.QScrollArea)
     assert scroll.verticalScrollBar().maximum() > 0
+
+
+@pytest.mark.slow
+def test_at_1400x900_the_tool_options_fit_below_the_labels(qtbot, tmp_path, atlas_path):
+    """As atlasseg-gui starts: a 1400x900 window on the start screen (the dock column
+    hidden), then a first atlas shows every dock of the column at once. The tool options
+    below the labels show all their fields, none scrolled away (Qt shared the height anew
+    by the docks' hints and left them a third of it)."""
+    from PySide6 import QtCore
+
+    from atlasseg.app.main_window import MainWindow
+    from atlasseg.app.segment import install
+
+    settings = QtCore.QSettings(str(tmp_path / "s.ini"), QtCore.QSettings.Format.IniFormat)
+    win = MainWindow(settings, recovery_dir=tmp_path / "rec", interactive=False)
+    try:
+        install(win)
+        win.resize(1400, 900)
+        win.show()
+        qtbot.waitExposed(win)
+        assert win.open_file(atlas_path)
+        for _ in range(10):
+            QtWidgets.QApplication.processEvents()
+        scroll = win.options_panel.findChild(QtWidgets.QScrollArea)
+        assert win.options_panel.isVisible() and win.options_panel.visible.isVisible()
+        assert scroll.verticalScrollBar().maximum() == 0
+        table = win.labels_panel.table
+        assert table.viewport().height() >= 8 * table.rowHeight(0)
+    finally:
+        win.close()
