@@ -96,8 +96,9 @@ RESOURCES_DIR = resource_path("")
 MAX_RECENT = 10
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 MESH_FILTER = "Meshes ({})".format(" ".join(f"*{s}" for s in READ_FORMATS))
-SCAN_FILTER = "Scans ({})".format(" ".join(f"*{s}" for s in VOLUME_FORMATS))
-OPEN_FILTER = "Meshes and scans ({})".format(" ".join(f"*{s}" for s in READ_FORMATS + VOLUME_FORMATS))
+#: a DICOM series opens from any of its .dcm files (or its DICOMDIR): they are listed too
+SCAN_FILTER = "Scans ({} *.dcm DICOMDIR)".format(" ".join(f"*{s}" for s in VOLUME_FORMATS))
+OPEN_FILTER = "Meshes and scans ({} *.dcm DICOMDIR)".format(" ".join(f"*{s}" for s in READ_FORMATS + VOLUME_FORMATS))
 SAVE_FILTER = "VTK PolyData (*.vtp);;PLY (*.ply);;Legacy VTK (*.vtk)"
 
 

@@ -253,6 +253,30 @@ class SegmentWorkflow(QtCore.QObject):
     def _start_dir(self) -> str:
         return self.window.start_dir()
 
+    def _series_folder(self) -> Path | None:
+        """The folder of the DICOM series the run's scan was read from, or None."""
+        run = self.controller.run
+        files = run.scan[0].dicom_files if run is not None and run.scan is not None else ()
+        return Path(files[0]).parent if files else None
+
+    def _output_start(self, suffix: str) -> str:
+        """Where an export of the run starts: ``<patient><suffix>`` in :meth:`_start_dir`; for
+        a scan read from a DICOM series, named after its folder (not after one slice file,
+        ``IM0001.dcm_labels``) and beside that folder rather than in it (the series folder is
+        an input, often an exported CD or PACS folder: nothing is added to it)."""
+        run = self.controller.run
+        start = Path(self._start_dir())
+        series = self._series_folder()
+        if series is not None:
+            name = series.name
+            if start.resolve() == series.resolve() or series.resolve() in start.resolve().parents:
+                start = series.parent
+        else:
+            name = Path(run.patient_name).name if run else "result"
+            double = next((e for e in (".nii.gz", ".seg.nrrd") if name.lower().endswith(e)), "")
+            name = name[: -len(double)] if double else Path(name).stem
+        return str(start / f"{name}{suffix}")
+
     def choose_truth(self) -> None:
         path = self._ask_path("Load ground truth", self._start_dir(), f"{MESH_FILTER};;All files (*)", save=False)
         if path:
@@ -265,14 +289,11 @@ class SegmentWorkflow(QtCore.QObject):
         """Ask where to save the result (its file's name once saved, else ``<patient>_labels.vtp``)."""
         doc = self.controller.document
         if doc is not None and doc.path is not None:
-            name, near = Path(doc.path).name, doc.path
+            start = self.window.save_start(Path(doc.path).name, near=doc.path)
         else:
-            patient = self.controller.run.patient_name if self.controller.run else "result"
-            name, near = f"{Path(patient).stem}_labels.vtp", None
+            start = self._output_start("_labels.vtp")
         path = self._ask_path(
-            "Save segmentation result",
-            self.window.save_start(name, near=near),
-            "VTK PolyData (*.vtp);;PLY (*.ply);;Legacy VTK (*.vtk)",
+            "Save segmentation result", start, "VTK PolyData (*.vtp);;PLY (*.ply);;Legacy VTK (*.vtk)"
         )
         return bool(path) and self.save_result(path)
 
@@ -317,16 +338,10 @@ class SegmentWorkflow(QtCore.QObject):
     LABELMAP_FILTER = "3D Slicer segmentation (*.seg.nrrd);;NIfTI label map (*.nii.gz);;NRRD label map (*.nrrd)"
 
     def choose_labelmap(self) -> None:
-        run = self.controller.run
-        name = Path(run.patient_name).name if run else "labels"
-        for ext in (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd"):
-            if name.lower().endswith(ext):
-                name = name[: -len(ext)]
-                break
         path, flt = QtWidgets.QFileDialog.getSaveFileName(
             self.window,
             "Export label map",
-            str(Path(self._start_dir()) / f"{name}_labels.seg.nrrd"),
+            self._output_start("_labels.seg.nrrd"),
             self.LABELMAP_FILTER,
         )
         if path:
@@ -349,7 +364,9 @@ class SegmentWorkflow(QtCore.QObject):
         return True
 
     def choose_export_stls(self) -> None:
-        d = QtWidgets.QFileDialog.getExistingDirectory(self.window, "Export one STL per label", self._start_dir())
+        d = QtWidgets.QFileDialog.getExistingDirectory(
+            self.window, "Export one STL per label", str(Path(self._output_start("")).parent)
+        )
         if d:
             try:
                 out = self.controller.export_stls(d)
@@ -361,7 +378,7 @@ class SegmentWorkflow(QtCore.QObject):
     def choose_report(self) -> None:
         path = self._ask_path(
             "Write report",
-            str(Path(self._start_dir()) / "report.json"),
+            str(Path(self._output_start("")).parent / "report.json"),
             "JSON report (*.json);;CSV per label (*.csv)",
         )
         if path:

@@ -99,3 +99,69 @@ def test_a_regular_series_has_no_note(qtbot, monkeypatch, tmp_path):
     monkeypatch.setattr(volume_open.VolumeOpenDialog, "exec", exec_)
     volume_open.open_volume_dialog(None, tmp_path / "axial")
     assert seen == {"visible": False}
+
+
+@pytest.mark.slow
+def test_a_dicom_series_patient_exports_beside_its_folder(make_window, qtbot, monkeypatch, tmp_path):
+    """File > Open a CT scan listed no .dcm file (the Scans filter had none), and after a run on
+    a series opened from one of its files Export > Label map proposed
+    <series>/IM00000.dcm_labels.seg.nrrd: Enter wrote into the DICOM folder, named after one
+    slice. The filter lists .dcm files; the exports are named after the series' folder and
+    start beside it, and the folder is left as it was."""
+    import numpy as np
+
+    from atlasseg.app.segment import install
+    from atlasseg.core.io import write_mesh
+    from atlasseg.core.mesh import Label, LabelTable
+    from atlasseg.core.volumes.surface import bone_surface
+    from tests.app.gui_helpers import small_params
+    from tests.synthetic_ct import balls, centre_of_grid, write_dicom_series
+
+    c = centre_of_grid(balls([[0, 0, 0]], [1], shape=(20, 28, 28)))
+    vol = balls([c + [-4, 0, 0], c + [5, 0, 0]], [7.0, 5.0], shape=(20, 28, 28))
+    series = tmp_path / "cd" / "head"
+    write_dicom_series(vol, series)
+    listed = sorted(p.name for p in series.iterdir())
+    m = bone_surface(vol).mesh
+    lab = np.where(m.points[:, 0] > c[0], 2, 1).astype(np.int32)
+    table = LabelTable((Label(1, "left", (230, 60, 60)), Label(2, "right", (60, 60, 230))))
+    atlas = tmp_path / "atlas" / "balls.vtp"
+    atlas.parent.mkdir()
+    write_mesh(m.with_labels(lab, table), atlas, color_table=True)
+
+    win = make_window(interactive=False)
+    wf = install(win)
+    filters = []
+
+    def ask_open(parent, title, start, flt, *a, **k):
+        filters.append(flt)
+        return str(series / listed[0]), ""
+
+    monkeypatch.setattr(QtWidgets.QFileDialog, "getOpenFileName", staticmethod(ask_open))
+    menu = win.menuBar().actions()[0].menu()
+    next(a for a in menu.actions() if a.text().replace("&", "") == "Open a CT scan…").trigger()
+    assert "*.dcm" in filters[0].split(";;")[0]  # the scans filter lists the series' files
+    assert win.documents["patient"].scan is not None
+    ctl = wf.controller
+    ctl.set_atlas_path(atlas)
+    wf.run_panel.params_panel.set_params(small_params())
+    with qtbot.waitSignal(ctl.run_finished, timeout=120_000):
+        wf.run_panel.run_button.click()
+    qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)
+
+    asked = []
+
+    def ask_save(parent, title, start, *a, **k):
+        asked.append((title, start))
+        return (start if title == "Export label map" else "", "")
+
+    monkeypatch.setattr(QtWidgets.QFileDialog, "getSaveFileName", staticmethod(ask_save))
+    wf.labelmap_action.trigger()
+    wf.choose_save_result()
+    wf.choose_report()
+    proposed = dict(asked)
+    assert Path(proposed["Export label map"]) == tmp_path / "cd" / "head_labels.seg.nrrd"
+    assert Path(proposed["Save segmentation result"]) == tmp_path / "cd" / "head_labels.vtp"
+    assert Path(proposed["Write report"]).parent == tmp_path / "cd"
+    assert (tmp_path / "cd" / "head_labels.seg.nrrd").is_file()  # Enter in the dialog wrote it there
+    assert sorted(p.name for p in series.iterdir()) == listed  # nothing added to the series
