@@ -37,6 +37,8 @@ class SegmentWorkflow(QtCore.QObject):
         self.controller.landmarks_provider = self._editor_landmarks
         self.run_panel = RunPanel(self.controller)
         self.run_panel.params_panel.propose_path = window.save_start
+        # a parameters file refused (unknown key, not JSON, unwritable) is said in a dialog
+        self.run_panel.params_panel.error.connect(lambda message: self._error(message, "Parameters"))
         self.stage_viewer = StageViewer(self.controller)
         self.review_panel = ReviewPanel(self.controller)
         right = QtCore.Qt.DockWidgetArea.RightDockWidgetArea

@@ -61,6 +61,28 @@ def test_save_parameters_never_proposes_the_package(make_window, monkeypatch, aw
     assert Path(asked[1][1]) == tmp_path / "mine" / "params.json"
 
 
+@pytest.mark.parametrize(
+    ("text", "said"),
+    [('{"seed": 3, "bogus": 1}', "unknown parameter 'bogus'"), ('{"seed": ', "not valid JSON")],
+)
+def test_a_refused_parameters_file_is_said(make_window, dialogs, monkeypatch, tmp_path, text, said):
+    """Advanced parameters > Load... of a file with an unknown key (or not JSON) did nothing at all:
+    the panel's error signal was connected to nothing. The one-line reason is now in a dialog and
+    the status bar, and the parameters stay as they were."""
+    from atlasseg.app.segment import install
+
+    win = make_window()
+    wf = install(win)
+    panel = wf.run_panel.params_panel
+    path = tmp_path / "p.json"
+    path.write_text(text)
+    monkeypatch.setattr(QtWidgets.QFileDialog, "getOpenFileName", staticmethod(lambda *a, **k: (str(path), "")))
+    panel.load_button.click()
+    assert len(dialogs["warning"]) == 1 and said in dialogs["warning"][0] and str(path) in dialogs["warning"][0]
+    assert said in win.statusBar().currentMessage()
+    assert panel.editors["seed"].value() == 0 and wf.controller.params.seed == 0
+
+
 def test_a_tilted_series_says_it_was_resampled_in_the_dialog(qtbot, monkeypatch, tmp_path):
     """A 15-degree gantry-tilted DICOM series is resampled onto a regular grid when read: the
     threshold dialog said only the new grid, the tilt and the resampling were in a warning on
