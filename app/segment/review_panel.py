@@ -168,6 +168,7 @@ class ReviewPanel(QtWidgets.QWidget):
                     it.setData(QtCore.Qt.ItemDataRole.UserRole, r.id)
                     self.table.setItem(i, c, it)
         self.table.setColumnHidden(5, ev is None)
+        self._offer_wrong(ev is not None)
         if ev is None:
             self.truth_label.setText("no ground truth" if ctl.truth is None else "ground truth does not match")
         else:
@@ -176,6 +177,18 @@ class ReviewPanel(QtWidgets.QWidget):
                 f"vs. {name}: accuracy <b>{ev.accuracy:.2%}</b>, mean Dice "
                 f"<b>{ev.mean_dice:.3f}</b>, {ev.n_wrong} wrong vertices"
             )
+
+    def _offer_wrong(self, has_truth: bool) -> None:
+        """'Wrong vertices' needs a ground truth: without one it is greyed (it showed the labels
+        under its name), and chosen before the truth was cleared it goes back to the labels."""
+        i = self.mode.findData("wrong")
+        if i < 0:
+            return
+        self.mode.model().item(i).setEnabled(has_truth)
+        tip = "" if has_truth else "needs a ground truth: Load ground truth…"
+        self.mode.setItemData(i, tip, QtCore.Qt.ItemDataRole.ToolTipRole)
+        if not has_truth and self.mode.currentIndex() == i:
+            self.set_mode("labels")
 
     def set_mode(self, mode: str) -> None:
         i = self.mode.findData(mode)

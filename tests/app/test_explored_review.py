@@ -187,3 +187,31 @@ def test_a_dicom_series_patient_exports_beside_its_folder(make_window, qtbot, mo
     assert Path(proposed["Write report"]).parent == tmp_path / "cd"
     assert (tmp_path / "cd" / "head_labels.seg.nrrd").is_file()  # Enter in the dialog wrote it there
     assert sorted(p.name for p in series.iterdir()) == listed  # nothing added to the series
+
+
+@pytest.mark.slow
+def test_wrong_vertices_needs_a_ground_truth(make_window, qtbot, case_files):
+    """Review > colour by offered 'Wrong vertices (vs. truth)' without a ground truth: chosen, the
+    combo named it while the view kept the label colours. It is greyed (with a tooltip saying
+    why) until a truth is loaded, and clearing the truth while it is shown goes back to Labels."""
+    from PySide6 import QtCore
+
+    from atlasseg.app.segment import install
+    from tests.app.gui_helpers import run_and_wait, small_params
+
+    win = make_window()
+    wf = install(win)
+    wf.controller.set_atlas_path(case_files["atlas"])
+    wf.controller.set_patient_path(case_files["patient"])
+    wf.run_panel.sync_from_controller()
+    run_and_wait(qtbot, wf, small_params())
+    combo = wf.review_panel.mode
+    i = combo.findData("wrong")
+    assert combo.isEnabled() and not combo.model().item(i).isEnabled()
+    assert "ground truth" in combo.itemData(i, QtCore.Qt.ItemDataRole.ToolTipRole)
+    wf.controller.load_truth(case_files["truth"])
+    assert combo.model().item(i).isEnabled() and combo.currentData() == "wrong"
+    assert wf.stage_viewer.color_mode == "wrong"
+    wf.review_panel.clear_truth.click()
+    assert not combo.model().item(i).isEnabled()
+    assert combo.currentData() == "labels" and wf.stage_viewer.color_mode == "labels"
