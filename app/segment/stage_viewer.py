@@ -117,6 +117,8 @@ class StageViewer(QtWidgets.QWidget):
             QtCore.Qt.TextInteractionFlag.TextSelectableByMouse | QtCore.Qt.TextInteractionFlag.LinksAccessibleByMouse
         )
         self.info.linkHovered.connect(self._figure_hovered)
+        self._hovered_figure = ""
+        self.info.installEventFilter(self)  # the figure's definition stays (not the box's tooltip)
         info_scroll = QtWidgets.QScrollArea()
         info_scroll.setWidgetResizable(True)
         info_scroll.setWidget(self.info)
@@ -395,11 +397,27 @@ class StageViewer(QtWidgets.QWidget):
 
     def _figure_hovered(self, link: str) -> None:
         key = link[4:] if link.startswith("tip:") else ""
-        if key in DEFINITIONS:
-            name, text = DEFINITIONS[key]
-            QtWidgets.QToolTip.showText(QtGui.QCursor.pos(), f"<b>{name}</b>: {text}", self.info)
+        self._hovered_figure = key if key in DEFINITIONS else ""
+        if self._hovered_figure:
+            QtWidgets.QToolTip.showText(QtGui.QCursor.pos(), self.figure_tip(), self.info)
         else:
             QtWidgets.QToolTip.hideText()
+
+    def figure_tip(self) -> str:
+        """The definition of the figure under the cursor ("" when none)."""
+        if not self._hovered_figure:
+            return ""
+        name, text = DEFINITIONS[self._hovered_figure]
+        return f"<b>{name}</b>: {text}"
+
+    def eventFilter(self, obj, event) -> bool:  # noqa: N802 - Qt's name
+        # the tooltip event of a hovered figure's name: its definition. Left to the parents, it
+        # reached the info box's own tooltip ("hover over a figure's name..."), which replaced
+        # the definition ~0.7 s after it appeared
+        if obj is self.info and event.type() == QtCore.QEvent.Type.ToolTip and self._hovered_figure:
+            QtWidgets.QToolTip.showText(event.globalPos(), self.figure_tip(), self.info)
+            return True
+        return super().eventFilter(obj, event)
 
     def _meshes(self):
         run = self.controller.run

@@ -215,3 +215,29 @@ def test_wrong_vertices_needs_a_ground_truth(make_window, qtbot, case_files):
     wf.review_panel.clear_truth.click()
     assert not combo.model().item(i).isEnabled()
     assert combo.currentData() == "labels" and wf.stage_viewer.color_mode == "labels"
+
+
+def test_a_figures_definition_stays_under_the_cursor(make_window, qtbot):
+    """Hovering a run figure's name (Segment panel) showed its definition, then ~0.7 s later the
+    tooltip event reached the figures box, whose own tooltip ('The last run's figures: hover over
+    a figure's name...') replaced it. The definition is now what the tooltip event shows."""
+    from PySide6 import QtCore, QtGui
+
+    from atlasseg.app.segment import install
+    from atlasseg.app.segment.figures import DEFINITIONS
+
+    win = make_window()
+    wf = install(win)
+    win.show()
+    info = wf.stage_viewer.info
+    qtbot.waitExposed(win)
+    key = next(iter(DEFINITIONS))
+    name, text = DEFINITIONS[key]
+    info.linkHovered.emit(f"tip:{key}")
+    pos = QtCore.QPoint(5, 5)
+    event = QtGui.QHelpEvent(QtCore.QEvent.Type.ToolTip, pos, info.mapToGlobal(pos))
+    QtWidgets.QApplication.sendEvent(info, event)
+    assert name in QtWidgets.QToolTip.text() and text in QtWidgets.QToolTip.text()
+    info.linkHovered.emit("")  # off the names: the box's own tooltip again
+    QtWidgets.QApplication.sendEvent(info, QtGui.QHelpEvent(QtCore.QEvent.Type.ToolTip, pos, info.mapToGlobal(pos)))
+    assert "The last run's figures" in QtWidgets.QToolTip.text()
