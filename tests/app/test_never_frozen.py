@@ -3,9 +3,10 @@ in the Segment workspace, leaves the GUI thread free. A 20 ms heartbeat timer re
 gap (app.segment.heartbeat).
 
 The issue's targets are wall clock: longest stall <= 250 ms, all stalls <= 10 % of the run. On
-this 2-CPU VM with software GL the total is 19-25 % (29-41 % before the 3-D views got their
-own native window, in the same minutes): what is left is the stage renders and the result's
-first render in Review, fragment bound, and the wall figures grow with the host's load. So
+this 2-CPU VM with software GL the total is 13-18 % on a quiet host and 19-25 % at load
+1.2-1.6 (29-41 % before the 3-D views got their own native window, in the same minutes): what
+is left is the stage and result renders, Qt's recomposition of the views' window after each,
+and the run's end, and the wall figures grow with the host's load. So
 this test holds what depends little on the load, the GUI thread's own work within the gaps
 (its CPU time): at most a fifth of the run and no gap over 300 ms (quiet: 8-9 %, 133-150 ms).
 A run on the GUI thread (the old behaviour: 7.3 s frozen in a 10 s run) fails both. It also
