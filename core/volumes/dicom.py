@@ -297,6 +297,8 @@ def _looks_like_dicom(path: Path) -> bool:
 
 
 def _header_of(path: Path, ds) -> SliceHeader:
+    from atlasseg.core.volumes.dicom_enhanced import pixel_format
+
     meta = getattr(ds, "file_meta", None)
     syntax = str(getattr(meta, "TransferSyntaxUID", "") or "1.2.840.10008.1.2")
     spacing = _floats(ds.get("PixelSpacing"), 2) or (1.0, 1.0)
@@ -333,15 +335,8 @@ def _header_of(path: Path, ds) -> SliceHeader:
         transfer_syntax=syntax,
         modality=str(ds.get("Modality") or "").strip(),
         description=str(ds.get("SeriesDescription") or "").strip(),
-        pixel_format=_pixel_format(ds),
+        pixel_format=pixel_format(ds),
     )
-
-
-def _pixel_format(ds) -> tuple[int, int, int]:
-    """(BitsAllocated, BitsStored, PixelRepresentation) of dataset ``ds`` (16, as allocated,
-    unsigned when it says nothing)."""
-    allocated = int(ds.get("BitsAllocated") or 16)
-    return allocated, int(ds.get("BitsStored") or allocated), int(ds.get("PixelRepresentation") or 0)
 
 
 def syntax_name(uid: str) -> str:

@@ -249,6 +249,13 @@ def read_frames(heads, syntax_name: str) -> np.ndarray:
     return out
 
 
+def pixel_format(ds) -> tuple[int, int, int]:
+    """(BitsAllocated, BitsStored, PixelRepresentation) of dataset ``ds`` (16, as allocated,
+    unsigned when it says nothing)."""
+    allocated = int(ds.get("BitsAllocated") or 16)
+    return allocated, int(ds.get("BitsStored") or allocated), int(ds.get("PixelRepresentation") or 0)
+
+
 def _pixel_format(head) -> tuple[int, int, int]:
     """(BitsAllocated, BitsStored, PixelRepresentation) of a frame's file: from its record
     (:func:`atlasseg.core.volumes.dicom.read_headers` keeps them), else from the file's header."""
@@ -262,8 +269,7 @@ def _pixel_format(head) -> tuple[int, int, int]:
         ds = pydicom.dcmread(head.file, stop_before_pixels=True, specific_tags=tags)
     except (OSError, ValueError, InvalidDicomError) as exc:
         raise VolumeReadError(f"{head.file}: cannot read its header again ({exc})") from None
-    allocated = int(ds.get("BitsAllocated") or 16)
-    return allocated, int(ds.get("BitsStored") or allocated), int(ds.get("PixelRepresentation") or 0)
+    return pixel_format(ds)
 
 
 def frames_nbytes(heads, grid_size=None) -> int:
