@@ -470,8 +470,13 @@ class Viewport(QtCore.QObject):
                 self._stale = False  # renders on every paint a render did not ask for)
         return False
 
+    def _proxy_shown(self) -> bool:
+        """An interaction is on and a proxy is drawn in place of its mesh."""
+        shown = (m.proxy is not None and m.proxy.actor.GetVisibility() for m in self._meshes.values())
+        return bool(self._lod) and any(shown)
+
     def _render_now(self) -> None:
-        if self._lod and any(m.proxy is not None and m.proxy.actor.GetVisibility() for m in self._meshes.values()):
+        if self._proxy_shown():
             self._lod_drawn = True
             t0 = time.perf_counter()
             self.plotter._render_now()
@@ -483,7 +488,7 @@ class Viewport(QtCore.QObject):
         self.render_count += 1
 
     def _on_window_render(self, *_args) -> None:
-        if self._lod and any(m.proxy is not None and m.proxy.actor.GetVisibility() for m in self._meshes.values()):
+        if self._proxy_shown():
             self._lod_drawn = True
 
     def skip_camera_render(self) -> None:
