@@ -171,9 +171,10 @@ class MainWindow(QtWidgets.QMainWindow):
         from vtkmodules.vtkCommonCore import vtkCommand
 
         self.viewport.camera.AddObserver(vtkCommand.ModifiedEvent, lambda *_a: self._ref_timer.start())
-        self._sizes: dict[int, tuple[float, float]] = {}  # id(doc) -> (brush, flood radius)
-        #: id(doc) -> (the document, its current label when another one was bound)
-        self._chosen_labels: dict[int, tuple[weakref.ref, int]] = {}
+        # per open document (gone with it): brush and flood radius; its current label when
+        # another document was bound
+        self._sizes: weakref.WeakKeyDictionary[Document, tuple[float, float]] = weakref.WeakKeyDictionary()
+        self._chosen_labels: weakref.WeakKeyDictionary[Document, int] = weakref.WeakKeyDictionary()
         self._sized_doc: Document | None = None
 
         # panels
@@ -940,14 +941,11 @@ class MainWindow(QtWidgets.QMainWindow):
         # binding it again would redraw the table and pick its first bone as the current label
         if self.labels_panel.doc is not doc:
             prev = self.labels_panel.doc
-            if prev is not None:  # each document keeps the bone chosen on it (closed ones go)
-                kept_live = {k: v for k, v in self._chosen_labels.items() if v[0]() is not None}
-                kept_live[id(prev)] = (weakref.ref(prev), self.labels_panel.current_label)
-                self._chosen_labels = kept_live
+            if prev is not None:  # each document keeps the bone chosen on it
+                self._chosen_labels[prev] = self.labels_panel.current_label
             self.labels_panel.set_document(doc)
-            kept = self._chosen_labels.get(id(doc)) if doc is not None else None
-            if kept is not None and kept[0]() is doc:
-                self.labels_panel.set_current_label(kept[1])  # nothing when no longer a bone
+            if doc is not None and doc in self._chosen_labels:
+                self.labels_panel.set_current_label(self._chosen_labels[doc])  # nothing when no longer a bone
         if self.history_panel.doc is not doc:
             self.history_panel.set_document(doc)
         self._fill_active_menu()
@@ -971,12 +969,12 @@ class MainWindow(QtWidgets.QMainWindow):
         if prev is doc:
             return
         if prev is not None:
-            self._sizes[id(prev)] = (s.brush_radius_mm, s.radius_mm)
+            self._sizes[prev] = (s.brush_radius_mm, s.radius_mm)
         self._sized_doc = doc
         if doc is None:
             return
         size = default_size(doc.points)
-        s.brush_radius_mm, s.radius_mm = self._sizes.get(id(doc), (size, size))
+        s.brush_radius_mm, s.radius_mm = self._sizes.get(doc, (size, size))
         self.options_panel.set_units(doc.units, diagonal(doc.points))
 
     def _on_doc_changed(self, key: str, what: str, indices) -> None:
