@@ -56,7 +56,8 @@ Extension points (used by the segmentation workflow)
 * ``MainWindow.document_changed`` (signal: key, what) fires after every edit, undo, redo,
   table change or load, so a stage viewer can follow.
 * ``MainWindow.set_saver(key, saver)``: File ▸ Save, Save as and Save in the question on
-  close call ``saver(ask)`` for that document (the result is saved its own way), which
+  close call ``saver(ask)`` for that document (the result is saved its own way; ``ask``: a
+  path must be chosen, for Save as and a document with no writable file of its own), which
   reports a save with ``document_saved(key, path, message)``. File dialogs start at
   ``start_dir()`` / ``save_start(name)``: never in the installed resources folder.
 * ``app.__main__.build_parser()`` returns the argparse parser; new options (``--run``,
@@ -665,8 +666,9 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def set_saver(self, key: str, saver: Callable[[bool], bool]) -> None:
         """Save the document ``key`` with ``saver(ask)`` instead of as an atlas (File ▸ Save,
-        Save as and the question on close): ``ask`` True for Save as. The saver reports a
-        successful save with :meth:`document_saved`."""
+        Save as and the question on close): ``ask`` True when a path must be chosen (Save as,
+        or a document without a writable file of its own, see :meth:`save`). The saver reports
+        a successful save with :meth:`document_saved`."""
         self._savers[key] = saver
 
     def document_saved(self, key: str, path: Path, message: str) -> None:
@@ -784,11 +786,14 @@ class MainWindow(QtWidgets.QMainWindow):
         doc = self.doc
         if doc is None:
             return False
+        # a new name is asked for a document never saved, not in a mesh format we write, or
+        # bundled (a bundled file is never overwritten without asking)
+        ask = doc.path is None or doc.path.suffix.lower() not in (".vtp", ".ply", ".vtk") or in_resources(doc.path)
         saver = self._savers.get(self.workspace.active_key)
         if saver is not None:
-            return saver(False)
-        if doc.path is None or doc.path.suffix.lower() not in (".vtp", ".ply", ".vtk") or in_resources(doc.path):
-            return self.save_as()  # a bundled file is never overwritten without asking
+            return saver(ask)
+        if ask:
+            return self.save_as()
         return self._save_to(doc, doc.path)
 
     def save_as(self) -> bool:

@@ -300,15 +300,12 @@ class SegmentWorkflow(QtCore.QObject):
         return bool(path) and self.save_result(path)
 
     def save_document(self, ask: bool) -> bool:
-        """File ▸ Save (``ask`` False: again to the result's file, once it has one) and Save as
-        of the result, and Save in the question on close: the result's own save."""
-        from atlasseg.app.main_window import in_resources
-
+        """File ▸ Save (``ask`` False: again to the result's file, which the window found
+        writable), Save as and Save in the question on close: the result's own save."""
         doc = self.controller.document
-        path = doc.path if doc is not None else None
-        if ask or path is None or Path(path).suffix.lower() not in (".vtp", ".ply", ".vtk") or in_resources(path):
+        if ask or doc is None or doc.path is None:
             return self.choose_save_result()
-        return self.save_result(path)
+        return self.save_result(doc.path)
 
     def save_result(self, path) -> bool:
         """Write the result and its colour table to ``path``, and the run's transferred
