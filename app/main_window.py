@@ -58,8 +58,9 @@ Extension points (used by the segmentation workflow)
 * ``MainWindow.set_saver(key, saver)``: File ▸ Save, Save as and Save in the question on
   close call ``saver(ask)`` for that document (the result is saved its own way; ``ask``: a
   path must be chosen, for Save as and a document with no writable file of its own), which
-  reports a save with ``document_saved(key, path, message)``. File dialogs start at
-  ``start_dir()`` / ``save_start(name)``: never in the installed resources folder.
+  reports a save with ``document_saved(key, path, message)``. Save dialogs start at
+  ``save_start(name)`` (in ``start_dir()``): never in the installed resources folder. Open
+  dialogs start in the last folder used (``remember_dir``), which is never that folder either.
 * ``app.__main__.build_parser()`` returns the argparse parser; new options (``--run``,
   ``--stage``) can be added there and handled after the window is built in ``main``
   through ``STARTUP_HOOKS`` (callables ``hook(window, args)``).
