@@ -6,7 +6,7 @@ import gc
 
 import pytest
 
-from tests.helpers import RESOURCES, two_bone_atlas
+from tests.helpers import RESOURCES, ROOT, two_bone_atlas
 
 pytest.importorskip("PySide6")
 pytest.importorskip("pyvistaqt")
@@ -139,3 +139,13 @@ def make_window(qtbot, tmp_path, dialogs):
 @pytest.fixture
 def window(make_window):
     return make_window()
+
+
+@pytest.fixture
+def away(monkeypatch, tmp_path):
+    """The home directory in tmp_path, the working directory the repository (inside the package)."""
+    home = tmp_path / "home"
+    home.mkdir()
+    monkeypatch.setenv("HOME", str(home))
+    monkeypatch.chdir(ROOT)
+    return home

@@ -15,24 +15,6 @@ from PySide6 import QtWidgets
 from tests.helpers import ROOT
 
 
-@pytest.fixture
-def away(monkeypatch, tmp_path):
-    """The home directory in tmp_path, the working directory the repository (inside the package)."""
-    home = tmp_path / "home"
-    home.mkdir()
-    monkeypatch.setenv("HOME", str(home))
-    monkeypatch.chdir(ROOT)
-    return home
-
-
-def _inside(path: Path, folder: Path) -> bool:
-    try:
-        path.resolve().relative_to(folder.resolve())
-    except ValueError:
-        return False
-    return True
-
-
 def test_save_parameters_never_proposes_the_package(make_window, monkeypatch, away, tmp_path):
     """Advanced parameters > Save... proposed a bare 'params.json': Enter wrote it into the working
     directory, here the package. It now starts where the window's other save dialogs do (home
@@ -54,7 +36,7 @@ def test_save_parameters_never_proposes_the_package(make_window, monkeypatch, aw
     panel.save_button.click()
     title, start = asked[0]
     assert title == "Save parameters"
-    assert Path(start).is_absolute() and not _inside(Path(start), ROOT)
+    assert Path(start).is_absolute() and not Path(start).resolve().is_relative_to(ROOT.resolve())
     assert Path(start) == away / "params.json"
     assert (tmp_path / "mine" / "p.json").is_file()
     panel.save_button.click()  # the next one starts beside the file just written

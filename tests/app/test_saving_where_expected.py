@@ -18,7 +18,7 @@ from PySide6 import QtWidgets
 from atlasseg.core.io import read_color_table, read_mesh
 from atlasseg.core.io.markups import read_landmarks
 from tests.app.gui_helpers import run_and_wait, small_params
-from tests.helpers import RESOURCES, ROOT
+from tests.helpers import RESOURCES
 
 SAVE = QtWidgets.QMessageBox.StandardButton.Save
 
@@ -39,16 +39,6 @@ class SaveDialogs:
 @pytest.fixture
 def save_dialogs(monkeypatch):
     return SaveDialogs(monkeypatch)
-
-
-@pytest.fixture
-def away(monkeypatch, tmp_path):
-    """The home directory in tmp_path, the working directory the repository (inside the package)."""
-    home = tmp_path / "home"
-    home.mkdir()
-    monkeypatch.setenv("HOME", str(home))
-    monkeypatch.chdir(ROOT)
-    return home
 
 
 @pytest.fixture
