@@ -271,7 +271,7 @@ class SegmentWorkflow(QtCore.QObject):
         series = self._series_folder()
         if series is not None:
             name = series.name
-            if start.resolve() == series.resolve() or series.resolve() in start.resolve().parents:
+            if start.resolve().is_relative_to(series.resolve()):
                 start = series.parent
         else:
             name = Path(run.patient_name).name if run else "result"
