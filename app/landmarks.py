@@ -73,7 +73,7 @@ class Occlusion:
         loc.BuildLocator()
         return loc, poly
 
-    def _locator_for(self, doc):
+    def locator_for(self, doc):
         """(locator, diagonal) of ``doc``'s drawn faces."""
         faces, key = doc.faces, None
         if doc.view.hidden:
@@ -103,7 +103,7 @@ class Occlusion:
         out = np.ones(len(pts), dtype=bool)
         if not len(pts) or not len(doc.faces):
             return out
-        loc, diag = self._locator_for(doc)
+        loc, diag = self.locator_for(doc)
         margin = OCCLUSION_MARGIN * diag
         for i, p in enumerate(pts):
             a = eye if eye is not None else p - direction * 2.0 * diag
@@ -332,6 +332,7 @@ class Landmarks(QtCore.QObject):
         self._none = LandmarkLayer()  # no atlas open: an empty, detached layer
         self._atlas_doc = None
         self._results = None
+        self._held: Callable[[], bool] = lambda: False  # see follow_results
         self.panel = LandmarksPanel()
         window.add_dock(
             "landmarks",
@@ -484,16 +485,29 @@ class Landmarks(QtCore.QObject):
                 self._on_layer("loaded")
                 if doc.landmark_error:
                     self.window.show_error(doc.landmark_error, title="Cannot read the atlas landmarks")
-        if key == "result" and what == "loaded":
+        if key == "result" and what == "loaded" and not self._held():
             self.draw_result()
         if what in ("loaded", "saved"):
             self.refresh()
 
     # -- the result -------------------------------------------------------------------------
-    def follow_results(self, controller) -> None:
+    def follow_results(self, controller, *, held: Callable[[], bool] = lambda: False) -> None:
         """Show the transferred landmarks of ``controller``'s runs (the segment workflow's
-        :class:`~app.segment.controller.SegmentController`) on the result."""
+        :class:`~app.segment.controller.SegmentController`) on the result.
+
+        While ``held()`` is true, a result that is loaded is not drawn at once: its owner frames
+        it and then calls :meth:`draw_result`, so which landmarks are hidden is found once, for
+        the camera they are seen from.
+        """
         self._results = controller
+        self._held = held
+
+    def prepare(self, key: str) -> None:
+        """Build the ray-cast structure of document ``key``'s drawn faces now (:class:`Occlusion`),
+        so that the next draw of its landmarks only casts the rays."""
+        doc = self.window.documents.get(key)
+        if doc is not None and len(doc.faces):
+            self.occlusion.locator_for(doc)
 
     def _controller(self):
         return self._results

@@ -47,6 +47,10 @@ LOD_MIN_FACES = 80_000  # meshes above this may get a proxy (smaller ones render
 LOD_FACES = 50_000  # target size of the proxy
 LOD_MIN_PROXY = 15_000  # the adaptive proxy never gets smaller than this
 FRAME_BUDGET_MS = 50.0  # 20 frames/s while interacting
+#: A render deferred "to the next turn" waits this long: longer than one 20 ms heartbeat, so
+#: the input, repaints and timers that came due during the render before it are served first
+#: (a 1 ms timer that comes due during that render is served first, and chains the two).
+NEXT_TURN_MS = 25
 
 
 @dataclass

@@ -39,6 +39,7 @@ from atlasseg.app.model import review
 from atlasseg.app.model.frames import PATIENT_GREY, MeshFrame, grey, mesh_frame
 from atlasseg.app.segment.figures import DEFINITIONS, format_info
 from atlasseg.app.segment.views import CameraLink, SegmentViewport
+from atlasseg.app.viewport import NEXT_TURN_MS
 from atlasseg.core.runs.pipeline import STAGES
 
 __all__ = ["PATIENT_GREY", "StageViewer", "format_info", "grey"]
@@ -213,6 +214,8 @@ class StageViewer(QtWidgets.QWidget):
         """A run starts: forget the partial stages of any earlier one; draw previews."""
         self.partial = {}
         self.previewing = True
+        for v in self.viewports():  # the previews' translucent atlas is culled to one layer
+            v.set_order_independent(False)
 
     def on_frames(self, frames) -> None:
         """The worker's prepared meshes (``app.model.frames.StageFrames``): the inputs'
@@ -302,21 +305,43 @@ class StageViewer(QtWidgets.QWidget):
         return self._frame("patient", lambda: mesh_frame(patient.points, patient.faces, grey(patient.n_points)))
 
     def on_stage(self, stage_result) -> None:
-        """A stage of the running pipeline finished: show it now. The last stage of a run is
-        shown after :data:`LAST_STAGE_DELAY_MS`, and only if the run is still going then: a
-        run that has ended by then switches the window to Review at once, which would hide a
+        """A stage of the running pipeline finished: show it. During a run a stage is drawn
+        after :data:`~app.viewport.NEXT_TURN_MS`, and only if no later stage came meanwhile
+        (a stage that ended right after it, such as a fast label transfer after the spline,
+        supersedes it: one render instead of two). The last stage waits
+        :data:`LAST_STAGE_DELAY_MS`, and is drawn only if the run is still going then: a run
+        that has ended by then switches the window to Review at once, which would hide a
         preview drawn just before (a scan's label map, still to come, takes longer)."""
         if self._inputs is None:
             return
         self.partial[stage_result.stage] = stage_result
-        if self.previewing and stage_result.stage == STAGES[-1]:
-            QtCore.QTimer.singleShot(LAST_STAGE_DELAY_MS, self, lambda: self._show_if_running(stage_result))
+        if self.previewing:
+            delay = LAST_STAGE_DELAY_MS if stage_result.stage == STAGES[-1] else NEXT_TURN_MS
+            QtCore.QTimer.singleShot(delay, self, lambda: self._show_if_running(stage_result))
             return
         self._show_stage_now(stage_result.stage)
 
     def _show_if_running(self, stage_result) -> None:
-        if self.previewing and self.partial.get(stage_result.stage) is stage_result:
+        """Draw ``stage_result`` if the run still goes on and it is the newest stage."""
+        newest = max(self.partial, key=STAGES.index, default=None)
+        if not self.previewing or self.partial.get(stage_result.stage) is not stage_result:
+            return
+        if newest == stage_result.stage and not (newest == "input" and self._inputs_on_screen()):
             self._show_stage_now(stage_result.stage)
+
+    def _inputs_on_screen(self) -> bool:
+        """The views show the input stage of the run's inputs already, in full (drawn before
+        the run: drawing them again as previews would only coarsen them, at a render each)."""
+        if self._shown_stage != "input" or self.stage != "input":
+            return False
+        atlas, patient = self._meshes()
+        for v, key, mesh in ((self.view, "atlas", atlas), (self.compare_view, "patient", patient)):
+            drawn = self._drawn.get((id(v), key))
+            if mesh is None or drawn is None or not v.has(key) or not v._meshes[key].visible:
+                return False
+            if not (np.array_equal(drawn[0], mesh.points) and np.array_equal(drawn[1], mesh.faces)):
+                return False
+        return True
 
     def _show_stage_now(self, stage: str) -> None:
         self._shown_stage = None
@@ -332,6 +357,8 @@ class StageViewer(QtWidgets.QWidget):
         full meshes (drawn now, or by the next :meth:`refresh` when ``draw`` is False)."""
         self.partial = {}
         self.previewing = False
+        for v in self.viewports():  # the full meshes overlap themselves
+            v.set_order_independent(True)
         self._deferred = not draw
         if draw:
             self.refresh(force=True)
@@ -483,10 +510,10 @@ class StageViewer(QtWidgets.QWidget):
             self._patient_camera(v, patient)
 
     def _schedule_compare(self) -> None:
-        """The compare view follows on the next turn of the event loop (its own render)."""
+        """The compare view follows after :data:`~app.viewport.NEXT_TURN_MS` (its own render)."""
         if not self._compare_pending:
             self._compare_pending = True
-            QtCore.QTimer.singleShot(1, self._draw_compare_now)  # a real timer (0 is a posted event): input first
+            QtCore.QTimer.singleShot(NEXT_TURN_MS, self._draw_compare_now)  # the window answers first
 
     def _draw_compare_now(self) -> None:
         self._compare_pending = False

@@ -31,6 +31,15 @@ class SegmentViewport(Viewport):
         if title:
             self.set_title(title)
 
+    def set_order_independent(self, on: bool) -> None:
+        """Translucent meshes blended order-independently (VTK's OIT pass), or in drawing order.
+
+        Drawing order is right for a translucent mesh that does not overlap itself, such as a
+        run's outward-facing preview with its back faces culled, and saves the OIT pass's
+        extra full-view passes: 10-15 ms of a stage render with software GL.
+        """
+        self.plotter.renderer.SetUseOIT(bool(on))
+
     def set_title(self, text: str, *, render: bool = False) -> None:
         """The corner title (one text actor, its text replaced)."""
         if self._title is None and text:

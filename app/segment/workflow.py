@@ -21,6 +21,7 @@ from atlasseg.app.segment.controller import SegmentController
 from atlasseg.app.segment.review_panel import ReviewPanel
 from atlasseg.app.segment.run_panel import MESH_FILTER, RunPanel
 from atlasseg.app.segment.stage_viewer import StageViewer
+from atlasseg.app.viewport import NEXT_TURN_MS
 from atlasseg.core.errors import AtlassegError
 
 RESULT_KEY = "result"
@@ -46,7 +47,7 @@ class SegmentWorkflow(QtCore.QObject):
         self.review_dock = window.add_dock("review", "Review", self.review_panel, right, has_content=window.has_result)
         window.add_central_page("stages", self.stage_viewer)
         window.add_viewports(self.stage_viewer.viewports)
-        window.landmarks.follow_results(self.controller)
+        window.landmarks.follow_results(self.controller, held=lambda: self.finishing)
         window.sample_inputs_chosen.connect(self.use_inputs)
         window.set_saver(RESULT_KEY, self.save_document)
         self.run_panel.add_info(self.stage_viewer.info_box)
@@ -463,6 +464,8 @@ class SegmentWorkflow(QtCore.QObject):
         w = self.window
         run = self.controller.run
         doc.units = "mm" if run.scan is not None else units_of(self.controller.patient_path)
+        # finishing: the result's landmarks are drawn once it is framed (_frame_result)
+        self.finishing = True
         w.set_document(RESULT_KEY, doc)
         for a in self.result_actions:
             a.setEnabled(True)
@@ -471,9 +474,9 @@ class SegmentWorkflow(QtCore.QObject):
         # then, and render when shown again): no full-mesh renders while the run ends
         self.stage_viewer.end_run(draw=False)
         self.review_panel.refresh()
-        # the switch to Review on the next turn of the event loop: the window answers in between
-        self.finishing = True
-        QtCore.QTimer.singleShot(1, self._show_result)  # a real timer (0 is a posted event)
+        # then, a step per turn of the event loop (the window answers in between): the
+        # landmarks' ray-cast structure, the result framed, the switch to Review
+        QtCore.QTimer.singleShot(NEXT_TURN_MS, self._prepare_result)
 
     #: True from a run's end until its result is shown in the Review workspace
     finishing = False
@@ -488,6 +491,16 @@ class SegmentWorkflow(QtCore.QObject):
             return False
         return True
 
+    def _prepare_result(self) -> None:
+        """The result's landmarks get their ray-cast structure (one step of the run's end)."""
+        if not self._result_still_current():
+            self.finishing = False
+            return
+        lm = getattr(self.window, "landmarks", None)
+        if lm is not None and self.controller.run.landmarks is not None:
+            lm.prepare(RESULT_KEY)
+        QtCore.QTimer.singleShot(NEXT_TURN_MS, self._show_result)
+
     def _show_result(self) -> None:
         """The result becomes the active document, framed (its render waits for the switch)."""
         if not self._result_still_current():
@@ -496,7 +509,7 @@ class SegmentWorkflow(QtCore.QObject):
         self.window.set_active(RESULT_KEY)
         self._frame_result()  # framed before it is shown: one render, when shown
         # the switch to Review on the next turn: the window answers in between
-        QtCore.QTimer.singleShot(1, self._switch_to_review)
+        QtCore.QTimer.singleShot(NEXT_TURN_MS, self._switch_to_review)
 
     def _switch_to_review(self) -> None:
         self.finishing = False
@@ -505,7 +518,7 @@ class SegmentWorkflow(QtCore.QObject):
         w, run = self.window, self.controller.run
         w.switch_workspace("review")  # the result, framed alone in the 3-D view, takes paint
         # the stage views' full meshes on the next turn (drawn when the stage views are shown)
-        QtCore.QTimer.singleShot(1, self._refresh_stages)
+        QtCore.QTimer.singleShot(NEXT_TURN_MS, self._refresh_stages)
         w.statusBar().showMessage(
             f"segmented {run.patient_name}: surface gap after alignment {run.result.rigid.rms:.3g}, "
             f"size ratio {run.result.rigid.scale:.3f}, "
@@ -531,8 +544,10 @@ class SegmentWorkflow(QtCore.QObject):
         ren.camera.is_set = True
         self.window.tools.invalidate()
         lm = getattr(self.window, "landmarks", None)
-        if lm is not None:  # the hidden landmarks for this camera, in the same render
-            lm.update_visibility(render=False)
+        if lm is not None:  # the landmarks (which are hidden, for this camera) in the same render
+            if self.finishing:  # not drawn yet (follow_results' held)
+                lm.draw_result(render=False)
+            lm.update_visibility(render=False)  # and the camera they were found for
         vp.render()
 
     def _on_failed(self, message: str) -> None:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 import time
 
+import numpy as np
 import pytest
 
 pytestmark = [pytest.mark.gui, pytest.mark.slow]
@@ -68,8 +69,16 @@ def test_run_of_the_sample_keeps_the_window_responsive(make_window, qtbot):
     ctl, sv = wf.controller, wf.stage_viewer
     stages, drawn = [], []
     ctl.stage_reached.connect(stages.append)
-    # connected after the viewer: the triangles of every mesh the stage view shows at that moment
-    ctl.stage_result.connect(lambda s: drawn.append((s.stage, _triangles(sv.view), _culled(sv.view))))
+    # every render of the stage view during the run: its stage and the triangles it drew
+    sv.view.plotter.render_window.AddObserver(
+        "EndEvent",
+        lambda *_a: (
+            drawn.append((sv.stage, _triangles(sv.view), _culled(sv.view), sv.view.plotter.renderer.GetUseOIT()))
+            if ctl.running
+            else None
+        ),
+    )
+    shown_before = (sv.stage, _triangles(sv.view))
     renders = {}  # the stage view's renders (and the time) when the last stage came and the run ended
     ctl.stage_result.connect(lambda s: renders.setdefault(s.stage, (sv.view.render_count, time.perf_counter())))
     ctl.run_finished.connect(lambda: renders.setdefault("finished", (sv.view.render_count, time.perf_counter())))
@@ -103,13 +112,17 @@ def test_run_of_the_sample_keeps_the_window_responsive(make_window, qtbot):
     assert stalls.duration_s > 1.0
     assert stalls.busy_share <= BUSY_SHARE, stalls
     assert stalls.longest_busy_ms <= LONGEST_BUSY_MS, stalls
-    # during the run the stage views drew the coarse previews made on the worker ...
+    # during the run the stage views drew the coarse previews made on the worker, once per
+    # stage drawn; not the input stage, on screen in full before the run ...
     patient_faces = len(ctl.run.patient.faces)
     assert patient_faces > PREVIEW_MIN_FACES
-    assert [d[0] for d in drawn] == stages
-    for stage, tris, culled in drawn:
+    assert shown_before == ("input", [len(ctl.run.atlas.faces)])
+    seen = [d[0] for d in drawn]
+    assert "input" not in seen and seen[0] == "rigid" and len(seen) == len(set(seen)), seen
+    for stage, tris, culled, oit in drawn:
         assert tris and max(tris) <= 1.33 * PREVIEW_FACES, (stage, tris)
         assert all(culled), (stage, culled)  # the sample and atlas face outward: front faces only
+        assert not oit, stage  # one translucent layer: blended in drawing order, no OIT pass
     # a run that ended within LAST_STAGE_DELAY_MS of its last stage (on a loaded host it may
     # not) drew no preview of it just before the switch to Review hid the stage views
     if renders["finished"][1] - renders["labels"][1] < 0.8 * LAST_STAGE_DELAY_MS / 1000:
@@ -119,6 +132,7 @@ def test_run_of_the_sample_keeps_the_window_responsive(make_window, qtbot):
     qtbot.waitUntil(lambda: win.workspaces.current == "segment", timeout=10_000)
     qtbot.wait(200)
     assert _triangles(sv.view) == [patient_faces] and _culled(sv.view) == [False]  # both sides
+    assert sv.view.plotter.renderer.GetUseOIT()  # the full meshes overlap themselves
     win.interactive = False
     win.close()
 
@@ -156,7 +170,8 @@ def test_last_stage_is_drawn_when_the_run_goes_on(make_window, qtbot, monkeypatc
     ctl.stage_result.connect(lambda s: came.append((s.stage, sv.view.render_count)))
     QTest.mouseClick(wf.run_panel.run_button, QtCore.Qt.MouseButton.LeftButton)
     qtbot.waitUntil(lambda: bool(came) and came[-1][0] == "labels", timeout=RUN_TIMEOUT)
-    assert sv.stage_tabs.tabText(sv.stage_tabs.currentIndex()) == "Elastic"  # not yet
+    # not yet (the elastic stage, if the labels came within NEXT_TURN_MS of it, is never drawn)
+    assert sv.stage_tabs.tabText(sv.stage_tabs.currentIndex()) in ("Rigid", "Elastic")
     qtbot.waitUntil(lambda: sv.stage == "labels" and sv.view.render_count > came[-1][1], timeout=10_000)
     assert ctl.running and win.workspaces.current == "segment"
     assert sv.stage_tabs.tabText(sv.stage_tabs.currentIndex()) == "Labels"
@@ -164,4 +179,39 @@ def test_last_stage_is_drawn_when_the_run_goes_on(make_window, qtbot, monkeypatc
     assert len(tris) == 1 and tris[0] <= 1.33 * PREVIEW_FACES, tris  # the labelled patient's preview
     qtbot.waitUntil(lambda: win.workspaces.current == "review" and not wf.finishing, timeout=RUN_TIMEOUT)
     assert win.documents["result"] is ctl.document
+    win.close()
+
+
+def test_a_stage_superseded_at_once_is_not_drawn(make_window, qtbot):
+    """During a run a stage is drawn after NEXT_TURN_MS; stages that come together (a fast
+    label transfer right after the spline) give one render, of the newest."""
+    from atlasseg.app.segment import install
+    from atlasseg.app.viewport import NEXT_TURN_MS
+    from atlasseg.core.runs.pipeline import StageResult
+
+    win = make_window(interactive=False)
+    wf = install(win)
+    win.segment_sample()
+    qtbot.waitUntil(lambda: win.workspaces.current == "segment", timeout=10_000)
+    sv = wf.stage_viewer
+    atlas, patient = sv._meshes()
+    qtbot.wait(200)
+    sv.begin_run()
+    renders = []
+    sv.view.plotter.render_window.AddObserver("EndEvent", lambda *_a: renders.append(sv.stage))
+
+    def stage(name):
+        labels = np.zeros(len(patient.points), dtype=np.int32)
+        return StageResult(stage=name, atlas_points=atlas.points + 1.0, labels=labels)
+
+    sv.on_stage(stage("rigid"))
+    assert renders == []  # not at once: the window answers first
+    qtbot.waitUntil(lambda: renders == ["rigid"], timeout=5_000)
+    assert sv.stage_tabs.tabText(sv.stage_tabs.currentIndex()) == "Rigid"
+    sv.on_stage(stage("rigid"))  # two stages in one turn: only the newer is drawn
+    sv.on_stage(stage("elastic"))
+    qtbot.wait(4 * NEXT_TURN_MS + 200)
+    assert renders == ["rigid", "elastic"], renders
+    assert sv.stage_tabs.tabText(sv.stage_tabs.currentIndex()) == "Elastic"
+    sv.end_run()
     win.close()

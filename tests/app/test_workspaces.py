@@ -5,7 +5,9 @@ default 1400x900 window, checked where the user sees it."""
 
 from __future__ import annotations
 
+import itertools
 import re
+import time
 
 import numpy as np
 import pytest
@@ -155,34 +157,39 @@ def test_review_workspace_result_fills_its_view_and_takes_paint(gui, qtbot, case
 
 @pytest.mark.slow
 def test_progressive_stage_views(gui, qtbot, case_files):
-    """Each stage is drawn in the stage viewer as soon as it finishes, before the run ends;
-    the last waits (stage_viewer.LAST_STAGE_DELAY_MS): this run ends first, and the window
-    goes to Review (tests/app/test_never_frozen.py draws it when the run goes on)."""
+    """Each stage is drawn in the stage viewer before the run ends, NEXT_TURN_MS after it came,
+    unless the next stage came first (then only the newer is drawn); the last waits
+    (stage_viewer.LAST_STAGE_DELAY_MS): this run ends first, and the window goes to Review
+    (tests/app/test_never_frozen.py draws it when the run goes on)."""
+    from atlasseg.core.runs.pipeline import STAGES
+
     _win, wf = gui()
     ctl, sv = wf.controller, wf.stage_viewer
     ctl.set_atlas_path(case_files["atlas"])
     ctl.set_patient_path(case_files["patient"])
     wf.show_stage("input")
-    seen = []
+    came, drawn = [], []
+    ctl.stage_result.connect(lambda s: came.append((s.stage, time.perf_counter(), ctl.run is None)))
 
-    def record(s):  # connected after the viewer: what the user sees at that moment
-        seen.append(
-            (
-                s.stage,
-                sv.stage,
-                sorted(sv.view.keys()),
-                ctl.run is None,
-                sv.view.plotter.renderer.GetActors().GetNumberOfItems() > 0,
-            )
-        )
+    def record(*_a):  # each render of the stage view during the run: what the user sees
+        if ctl.running:
+            shown = sorted(k for k in sv.view.keys() if sv.view._meshes[k].visible)
+            if shown:  # (not the title "no atlas / patient" of the views shown first)
+                drawn.append((sv.stage, shown, time.perf_counter()))
 
-    ctl.stage_result.connect(record)
+    sv.view.plotter.render_window.AddObserver("EndEvent", record)
     run_and_wait(qtbot, wf, small_params())
-    assert [s[0] for s in seen] == ["input", "rigid", "elastic", "labels"]
-    for stage, shown, keys, no_run_yet, drawn in seen[:-1]:
-        assert shown == stage and no_run_yet and drawn
-        assert keys == (["atlas"] if stage == "input" else ["atlas", "patient"])
-    assert seen[-1][1:3] == ("elastic", ["atlas", "patient"])  # the last stage: not yet drawn
+    assert [c[0] for c in came] == list(STAGES) and all(c[2] for c in came)  # before the run's end
+    stages = [d[0] for d in drawn]
+    assert stages == sorted(set(stages), key=STAGES.index), stages  # in order, each once
+    assert "labels" not in stages
+    for stage, keys, _t in drawn:
+        assert keys == (["atlas"] if stage == "input" else ["atlas", "patient"]), (stage, keys)
+    for (stage, t, _), (_nxt, t_next, _) in itertools.pairwise(came):
+        if stage not in stages:  # superseded: the next stage came about as soon as it did
+            assert t_next - t < 1.0, (stage, t_next - t)
+        else:  # drawn after it came, not before
+            assert next(d[2] for d in drawn if d[0] == stage) > t
     assert not sv.partial  # the finished run replaced the partial views
 
 
