@@ -488,7 +488,14 @@ def _run_rows(app, win) -> list:
         app.processEvents()
     ctl = wf.controller
     loop = QtCore.QEventLoop()
-    ctl.run_finished.connect(lambda: QtCore.QTimer.singleShot(200, loop.quit))
+
+    def shown():  # measured until the result is shown in Review (wf.finishing), and 200 ms more
+        if wf.finishing:
+            QtCore.QTimer.singleShot(10, shown)
+        else:
+            QtCore.QTimer.singleShot(200, loop.quit)
+
+    ctl.run_finished.connect(shown)
     ctl.run_failed.connect(lambda _m: loop.quit())
     beat = Heartbeat()
     beat.start()
@@ -496,7 +503,12 @@ def _run_rows(app, win) -> list:
     loop.exec()
     st = beat.stop()
     return [
-        ("Segment run of the sample (fast): wall time", f"{1000 * st.duration_s:.0f}", "-", "-"),
+        (
+            "Segment run of the sample (fast): click to the result in Review, wall",
+            f"{1000 * st.duration_s:.0f}",
+            "-",
+            "-",
+        ),
         ("  longest GUI stall (wall)", f"{st.longest_ms:.0f}", "-", "250"),
         ("  all stalls, share of the run (wall)", f"{st.share:.0%}", "-", "10%"),
         (

@@ -451,8 +451,8 @@ class SegmentWorkflow(QtCore.QObject):
         self.cancel_action.setEnabled(running)
         if running:
             self.stage_viewer.begin_run()  # the worker sends the inputs it reads (stage_frames)
-        elif self.stage_viewer.partial:
-            self.stage_viewer.end_run()
+        elif self.stage_viewer.partial and not self.finishing:  # failed or cancelled
+            self.stage_viewer.end_run()  # (a finished run's views end in _end_run_views)
 
     def _on_threshold(self, _value: float) -> None:
         self.stage_viewer.show_info()
@@ -470,12 +470,20 @@ class SegmentWorkflow(QtCore.QObject):
         for a in self.result_actions:
             a.setEnabled(True)
         self.labelmap_action.setEnabled(run.scan is not None)
-        # the stage views get the full meshes after the switch to Review (they are hidden
-        # then, and render when shown again): no full-mesh renders while the run ends
+        # then, a step per turn of the event loop (the window answers in between): the run's
+        # figures, the landmarks' ray-cast structure, the result framed, the switch to Review
+        QtCore.QTimer.singleShot(NEXT_TURN_MS, self._end_run_views)
+
+    def _end_run_views(self) -> None:
+        """The stage views leave the run and the panels show its figures (a step of its end).
+
+        The stage views get the full meshes after the switch to Review (they are hidden then,
+        and render when shown again): no full-mesh renders while the run ends.
+        """
+        if self._closed:
+            return
         self.stage_viewer.end_run(draw=False)
         self.review_panel.refresh()
-        # then, a step per turn of the event loop (the window answers in between): the
-        # landmarks' ray-cast structure, the result framed, the switch to Review
         QtCore.QTimer.singleShot(NEXT_TURN_MS, self._prepare_result)
 
     #: True from a run's end until its result is shown in the Review workspace
@@ -502,12 +510,19 @@ class SegmentWorkflow(QtCore.QObject):
         QtCore.QTimer.singleShot(NEXT_TURN_MS, self._show_result)
 
     def _show_result(self) -> None:
-        """The result becomes the active document, framed (its render waits for the switch)."""
+        """The result becomes the active document (its render waits for the switch)."""
         if not self._result_still_current():
             self.finishing = False
             return
         self.window.set_active(RESULT_KEY)
-        self._frame_result()  # framed before it is shown: one render, when shown
+        QtCore.QTimer.singleShot(NEXT_TURN_MS, self._frame_for_review)
+
+    def _frame_for_review(self) -> None:
+        """The result framed, with its landmarks, before it is shown: one render, when shown."""
+        if not self._result_still_current():
+            self.finishing = False
+            return
+        self._frame_result()
         # the switch to Review on the next turn: the window answers in between
         QtCore.QTimer.singleShot(NEXT_TURN_MS, self._switch_to_review)
 
