@@ -172,13 +172,17 @@ class StageViewer(QtWidgets.QWidget):
         self.previewing = False
 
     def showEvent(self, ev) -> None:  # noqa: N802
-        """Shown (the Segment workspace): frame the stage again at the views' real size."""
+        """Shown (the Segment workspace): frame the stage again at the views' real size, with
+        the full meshes of a run that ended while the views were hidden (:meth:`end_run`)."""
         super().showEvent(ev)
         QtCore.QTimer.singleShot(0, self._reframe)
 
     def _reframe(self) -> None:
         if self.isVisible() and not self.view._closed:
-            self.refresh_stage(force=True)
+            if self._deferred:
+                self.refresh(force=True)
+            else:
+                self.refresh_stage(force=True)
 
     # -- state ---------------------------------------------------------------------------
     def viewports(self) -> list[SegmentViewport]:
@@ -354,7 +358,8 @@ class StageViewer(QtWidgets.QWidget):
 
     def end_run(self, *, draw: bool = True) -> None:
         """The run ended (finished, failed or cancelled): back to the last finished run, in
-        full meshes (drawn now, or by the next :meth:`refresh` when ``draw`` is False)."""
+        full meshes (drawn now, or when ``draw`` is False by the next :meth:`refresh`: at the
+        latest when the views are shown again)."""
         self.partial = {}
         self.previewing = False
         for v in self.viewports():  # the full meshes overlap themselves

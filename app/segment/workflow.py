@@ -532,18 +532,13 @@ class SegmentWorkflow(QtCore.QObject):
             return
         w, run = self.window, self.controller.run
         w.switch_workspace("review")  # the result, framed alone in the 3-D view, takes paint
-        # the stage views' full meshes on the next turn (drawn when the stage views are shown)
-        QtCore.QTimer.singleShot(NEXT_TURN_MS, self._refresh_stages)
+        # (the stage views, hidden now, get the full meshes when they are shown again)
         w.statusBar().showMessage(
             f"segmented {run.patient_name}: surface gap after alignment {run.result.rigid.rms:.3g}, "
             f"size ratio {run.result.rigid.scale:.3f}, "
             f"{run.result.timings.get('total', 0):.1f} s",
             8000,
         )
-
-    def _refresh_stages(self) -> None:
-        if not self._closed:
-            self.stage_viewer.refresh()
 
     def _frame_result(self) -> None:
         """The result seen from the atlas's side (the ICP rotation), filling the 3-D view."""
