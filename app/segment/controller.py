@@ -344,6 +344,31 @@ class SegmentController(QtCore.QObject):
         write_scan_labelmap(self.run.scan, mesh, path)
         return Path(path)
 
+    def write_dicom_seg(self, path: str | Path) -> Path:
+        """The (corrected) labels as a DICOM Segmentation that references the scan's source
+        series (atomic; :func:`atlasseg.core.volumes.dicom_seg.write_dicom_seg`). Raises
+        AtlassegError when the patient is not a scan read from DICOM, highdicom is missing,
+        or ``path`` is an input or lies in the series' own folder."""
+        from atlasseg.core.io import check_writable
+        from atlasseg.core.runs.output_guard import check_outputs, inputs_of
+        from atlasseg.core.runs.outputs import write_scan_labelmap
+        from atlasseg.core.volumes.dicom_seg import check_dicom_seg_source, check_outside_series, require_highdicom
+
+        mesh = self._need_result()
+        scan = self.run.scan if self.run is not None else None
+        if scan is None or not scan[0].dicom_files:
+            raise AtlassegError(
+                "a DICOM Segmentation needs a scan read from a DICOM series as the patient "
+                "(File ▸ Open a CT scan…: a DICOM folder, DICOMDIR or .dcm file)"
+            )
+        check_dicom_seg_source(scan[0])
+        require_highdicom()
+        check_writable(path)
+        check_outside_series(path, Path(scan[0].dicom_files[0]).parent)
+        check_outputs(inputs_of(*self.input_files()), [("DICOM Segmentation", path)])
+        write_scan_labelmap(scan, mesh, None, dicom_seg=path)
+        return Path(path)
+
     # -- landmarks ----------------------------------------------------------------------------
     def load_landmark_truth(self, path: str | Path):
         """Read the patient's true landmarks and compare (raises AtlassegError)."""

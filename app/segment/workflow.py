@@ -147,6 +147,13 @@ class SegmentWorkflow(QtCore.QObject):
             tip="The labels on the scan's voxel grid: .seg.nrrd for 3D Slicer, .nii.gz or .nrrd with a .ctbl",
         )
         self.labelmap_action.setEnabled(False)
+        self.dicom_seg_action = w.add_action(
+            x,
+            "&DICOM Segmentation…",
+            self.choose_dicom_seg,
+            tip="The labels as a DICOM SEG object over the scan's DICOM series (PACS viewers, Slicer's DICOM module)",
+        )
+        self.dicom_seg_action.setEnabled(False)
         x.addAction(self.result_actions[0])
         x.addAction(self.result_actions[1])
 
@@ -363,6 +370,30 @@ class SegmentWorkflow(QtCore.QObject):
         self.window.statusBar().showMessage(f"wrote {out}", 5000)
         return True
 
+    def choose_dicom_seg(self) -> None:
+        path, _flt = QtWidgets.QFileDialog.getSaveFileName(
+            self.window, "Export DICOM Segmentation", self._output_start("_seg.dcm"), "DICOM Segmentation (*.dcm)"
+        )
+        if path:
+            self.write_dicom_seg(path if path.lower().endswith(".dcm") else path + ".dcm")
+
+    def write_dicom_seg(self, path) -> bool:
+        """Write the result's labels as a DICOM Segmentation over the scan's series; errors in
+        a dialog."""
+        QtWidgets.QApplication.setOverrideCursor(QtCore.Qt.CursorShape.WaitCursor)
+        try:
+            out = self.controller.write_dicom_seg(path)
+        except AtlassegError as exc:
+            self._error(str(exc), "Cannot write the DICOM Segmentation")
+            return False
+        except MemoryError:
+            self._error(f"{path}: not enough memory for the DICOM Segmentation", "Cannot write the DICOM Segmentation")
+            return False
+        finally:
+            QtWidgets.QApplication.restoreOverrideCursor()
+        self.window.statusBar().showMessage(f"wrote {out}", 5000)
+        return True
+
     def choose_export_stls(self) -> None:
         d = QtWidgets.QFileDialog.getExistingDirectory(
             self.window, "Export one STL per label", str(Path(self._output_start("")).parent)
@@ -470,6 +501,7 @@ class SegmentWorkflow(QtCore.QObject):
         for a in self.result_actions:
             a.setEnabled(True)
         self.labelmap_action.setEnabled(run.scan is not None)
+        self.dicom_seg_action.setEnabled(run.scan is not None and bool(run.scan[0].dicom_files))
         # then, a step per turn of the event loop (the window answers in between): the run's
         # figures, the landmarks' ray-cast structure, the result framed, the switch to Review
         QtCore.QTimer.singleShot(NEXT_TURN_MS, self._end_run_views)

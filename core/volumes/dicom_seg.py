@@ -70,8 +70,8 @@ _COPIED = (
 
 def check_dicom_seg_output(patient, path) -> None:
     """Refuse, before any work, ``--dicom-seg path`` when ``patient`` is not a DICOM series
-    (a folder, a DICOMDIR or a ``.dcm`` file), highdicom is missing or ``path`` cannot be
-    written."""
+    (a folder, a DICOMDIR or a ``.dcm`` file), highdicom is missing, ``path`` cannot be
+    written or lies in the series' own folder (:func:`check_outside_series`)."""
     from atlasseg.core.io import check_writable
     from atlasseg.core.volumes.dicom import is_dicomdir
 
@@ -83,6 +83,20 @@ def check_dicom_seg_output(patient, path) -> None:
         )
     require_highdicom()
     check_writable(path)
+    if not is_dicomdir(p):  # a DICOMDIR lists its files: other files beside it are not read
+        check_outside_series(path, p if p.is_dir() else p.parent)
+
+
+def check_outside_series(path: str | os.PathLike, series_folder: str | os.PathLike) -> None:
+    """Refuse a DICOM Segmentation ``path`` in ``series_folder``, the folder of its source
+    series: a DICOM reader that takes a folder as one series, and the next ``atlasseg`` run on
+    that folder, would find the SEG among the slices."""
+    folder = Path(series_folder).resolve()
+    if Path(path).resolve().parent == folder:
+        raise DicomSegError(
+            f"{path}: inside the folder of its own source series ({folder}); "
+            "a DICOM reader would take it for part of the series: choose another folder"
+        )
 
 
 def check_dicom_seg_source(volume: Volume) -> None:

@@ -79,6 +79,7 @@ def test_open_scan_segment_and_export_labelmap(seg, qtbot, scan_files, tmp_path,
         wf.run_panel.run_button.click()
     qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)
     assert ctl.run.scan is doc.scan and wf.labelmap_action.isEnabled()
+    assert not wf.dicom_seg_action.isEnabled()  # a NIfTI scan: no DICOM series to reference
     # the atlas sidecar's landmarks came through the run onto the patient (here the same surface)
     lm = ctl.run.landmarks
     assert lm is not None and lm.landmarks.labels == ("p", "q")
@@ -145,11 +146,57 @@ def test_open_scan_segment_and_export_labelmap(seg, qtbot, scan_files, tmp_path,
     assert not (tmp_path / "labels.txt").exists()
 
 
+@pytest.mark.slow
+def test_dicom_series_patient_exports_a_dicom_seg(seg, qtbot, scan_files, tmp_path, dialogs):
+    """Export ▸ DICOM Segmentation… after a run on a DICOM series: a SEG that references every
+    slice of the series and holds the label map's voxels; never written into the series folder."""
+    import highdicom as hd
+    import pydicom
+
+    from atlasseg.core.volumes.reading import read_labelmap, read_volume
+    from tests.synthetic_ct import write_dicom_series
+
+    win, wf = seg
+    files = write_dicom_series(read_volume(scan_files["scan"]), tmp_path / "series")
+    wf.run_panel.patient_row.path_chosen.emit(str(tmp_path / "series"))
+    ctl = wf.controller
+    assert ctl.patient_scan is not None and len(ctl.patient_scan[0].dicom_files) == len(files)
+    ctl.set_atlas_path(scan_files["atlas"])
+    wf.run_panel.params_panel.set_params(small_params())
+    with qtbot.waitSignal(ctl.run_finished, timeout=120_000):
+        wf.run_panel.run_button.click()
+    qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)
+    assert wf.dicom_seg_action.isEnabled()
+    # the dialog proposes a name after the series, beside its folder (not in it)
+    assert wf._output_start("_seg.dcm") == str(tmp_path / "series_seg.dcm")
+    before = sorted(p.name for p in (tmp_path / "series").iterdir())
+    assert not wf.write_dicom_seg(tmp_path / "series" / "seg.dcm")  # among the slices: refused
+    assert "inside the folder of its own source series" in win.errors[-1]
+    assert sorted(p.name for p in (tmp_path / "series").iterdir()) == before
+    out = tmp_path / "series_seg.dcm"
+    assert wf.write_dicom_seg(out), win.errors
+    assert wf.write_labelmap(tmp_path / "map.nii.gz")
+    labelmap, _table = read_labelmap(tmp_path / "map.nii.gz")
+    ds = pydicom.dcmread(out)
+    src = [pydicom.dcmread(f, stop_before_pixels=True) for f in files]
+    assert ds.Modality == "SEG" and ds.StudyInstanceUID == src[0].StudyInstanceUID
+    refs = {r.ReferencedSOPInstanceUID for r in ds.ReferencedSeriesSequence[0].ReferencedInstanceSequence}
+    assert refs == {s.SOPInstanceUID for s in src}
+    assert [s.SegmentLabel for s in ds.SegmentSequence] == ["left ball", "right ball"]
+    # the segments' voxels are the label map's (segment n = the n-th label present)
+    back = hd.seg.segread(out).get_volume(combine_segments=True, relabel=False)
+    assert int(np.count_nonzero(np.asarray(back.array))) == int(np.count_nonzero(labelmap.array))
+    for n, lid in enumerate((1, 2), start=1):
+        assert int(np.count_nonzero(np.asarray(back.array) == n)) == int(np.count_nonzero(labelmap.array == lid))
+
+
 def test_labelmap_needs_a_scan_patient(seg, tmp_path):
     win, wf = seg
-    assert not wf.labelmap_action.isEnabled()
+    assert not wf.labelmap_action.isEnabled() and not wf.dicom_seg_action.isEnabled()
     assert not wf.write_labelmap(tmp_path / "x.seg.nrrd")
     assert "run the segmentation first" in win.errors[-1]
+    assert not wf.write_dicom_seg(tmp_path / "x.dcm")
+    assert "run the segmentation first" in win.errors[-1] and not (tmp_path / "x.dcm").exists()
 
 
 @pytest.mark.slow

@@ -165,3 +165,21 @@ def test_segment_dicom_seg_is_refused_before_any_work_without_a_dicom_scan(tmp_p
     proc = run_cli("segment", "default", mesh, "-o", tmp_path / "p.vtp", "--dicom-seg", tmp_path / "s.dcm")
     assert_one_line_error(proc, "--dicom-seg needs a scan read from a DICOM series")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ball.nii.gz"]
+
+
+def test_segment_dicom_seg_into_the_series_folder_is_refused(tmp_path):
+    """A SEG written among the slices it references would be read as part of the series by
+    the next reader of that folder: refused in one line before any work, nothing written."""
+    from tests.helpers import assert_one_line_error, run_cli
+    from tests.synthetic_ct import balls, centre_of_grid, write_dicom_series
+
+    g = balls([[0, 0, 0]], [1], shape=(8, 16, 16))
+    files = write_dicom_series(balls([centre_of_grid(g)], [5.0], shape=(8, 16, 16)), tmp_path / "ct")
+    before = sorted(p.name for p in (tmp_path / "ct").iterdir())
+    for patient in (tmp_path / "ct", files[0]):  # the folder, or one of its slices
+        proc = run_cli(
+            "segment", "default", patient, "-o", tmp_path / "p.vtp", "--dicom-seg", tmp_path / "ct" / "seg.dcm"
+        )
+        assert_one_line_error(proc, "inside the folder of its own source series", "seg.dcm")
+    assert sorted(p.name for p in (tmp_path / "ct").iterdir()) == before
+    assert not (tmp_path / "p.vtp").exists()
