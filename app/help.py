@@ -101,7 +101,8 @@ and a Slicer colour table (<tt>.ctbl</tt>) beside it. Scans (NIfTI, NRRD, MetaIm
 folder with <i>File ▸ Open DICOM folder…</i>) open as the patient: a threshold slider previews the
 bone surface, <i>Build surface</i> makes it the patient; after a run, <i>Export ▸ Label map…</i>
 writes the labels on the scan's own voxel grid (<tt>.seg.nrrd</tt> for 3D Slicer, <tt>.nii.gz</tt> or
-<tt>.nrrd</tt> with a <tt>.ctbl</tt>), and the Labels stage can show one CT slice with the label map.
+<tt>.nrrd</tt> with a <tt>.ctbl</tt>), <i>Export ▸ DICOM Segmentation…</i> (a DICOM series) a DICOM SEG
+over the series for PACS viewers, and the Labels stage can show one CT slice with the label map.
 Add more atlases in the Segment panel to fuse them (labels voted per vertex, landmarks fused).
 Work is autosaved every minute; after a crash
 you are offered the recovered work at the next start.</p>"""
