@@ -98,7 +98,7 @@ labels are never painted over; hidden labels can't be painted.</p>
 <p>Open STL, PLY, OBJ, VTK, VTP or OFF (also by dropping files on the window; dropped PNG/JPG
 pictures become reference images). Save writes VTP or PLY with a per-vertex <tt>label</tt> array
 and a Slicer colour table (<tt>.ctbl</tt>) beside it. Scans (NIfTI, NRRD, MetaImage, or a DICOM
-folder with <i>File ▸ Open DICOM folder…</i>) open as the patient: a threshold slider previews the
+folder; <i>File ▸ Open a CT scan…</i> or <i>Open DICOM folder…</i>) open as the patient: a threshold slider previews the
 bone surface, <i>Build surface</i> makes it the patient; after a run, <i>Export ▸ Label map…</i>
 writes the labels on the scan's own voxel grid (<tt>.seg.nrrd</tt> for 3D Slicer, <tt>.nii.gz</tt> or
 <tt>.nrrd</tt> with a <tt>.ctbl</tt>), <i>Export ▸ DICOM Segmentation…</i> (a DICOM series) a DICOM SEG
