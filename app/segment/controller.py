@@ -115,6 +115,15 @@ class SegmentController(QtCore.QObject):
         """The patient surface (read from ``patient_path`` unless it is a scan's surface)."""
         return self.patient_mesh if self.patient_mesh is not None else read_mesh(self.patient_path)
 
+    def patient_display_name(self) -> str:
+        """The patient as a run names it: its file's name; for a scan read from a DICOM series
+        of several files, the series folder's name (not the one slice or DICOMDIR opened)."""
+        path = Path(self.patient_path)
+        files = self.patient_scan[0].dicom_files if self.patient_scan is not None else ()
+        if len(files) > 1 and not path.is_dir():
+            return Path(files[0]).parent.name if path.name.lower() != "dicomdir" else path.parent.name
+        return path.name
+
     def atlas_paths(self) -> list:
         """Every atlas of the run: the main one, then :attr:`extra_atlases`."""
         return [self.atlas_source()[0]] + [Path(p) for p in self.extra_atlases]
@@ -155,15 +164,16 @@ class SegmentController(QtCore.QObject):
         self._pending_stages = []
         patient_in = self.patient_mesh if self.patient_mesh is not None else patient_src
         self._scan = self.patient_scan
-        doc_name = f"{patient_src.stem} (segmented)"
+        patient_name = self.patient_display_name()
+        doc_name = f"{Path(patient_name).stem if patient_name == patient_src.name else patient_name} (segmented)"
         if len(sources) > 1:
-            self._names = (f"{len(sources)} atlases (fused)", patient_src.name)
+            self._names = (f"{len(sources)} atlases (fused)", patient_name)
             self._atlas_names = tuple(Path(s).name if not isinstance(s, LabelledMesh) else atlas_name for s in sources)
 
             def make():
                 return _with_document(_run_multi_generator(sources, patient_in, params), doc_name)
         else:
-            self._names = (atlas_name, patient_src.name)
+            self._names = (atlas_name, patient_name)
             self._atlas_names = (atlas_name,)
 
             def make():

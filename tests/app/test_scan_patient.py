@@ -148,8 +148,9 @@ def test_open_scan_segment_and_export_labelmap(seg, qtbot, scan_files, tmp_path,
 
 @pytest.mark.slow
 def test_dicom_series_patient_exports_a_dicom_seg(seg, qtbot, scan_files, tmp_path, dialogs):
-    """Export ▸ DICOM Segmentation… after a run on a DICOM series: a SEG that references every
-    slice of the series and holds the label map's voxels; never written into the series folder."""
+    """Export ▸ DICOM Segmentation… after a run on a DICOM series (opened from one of its
+    slices): a SEG that references every slice of the series and holds the label map's voxels;
+    never written into the series folder. The run is named after the series."""
     import highdicom as hd
     import pydicom
 
@@ -158,7 +159,7 @@ def test_dicom_series_patient_exports_a_dicom_seg(seg, qtbot, scan_files, tmp_pa
 
     win, wf = seg
     files = write_dicom_series(read_volume(scan_files["scan"]), tmp_path / "series")
-    wf.run_panel.patient_row.path_chosen.emit(str(tmp_path / "series"))
+    wf.run_panel.patient_row.path_chosen.emit(str(files[0]))  # one slice: its whole series
     ctl = wf.controller
     assert ctl.patient_scan is not None and len(ctl.patient_scan[0].dicom_files) == len(files)
     ctl.set_atlas_path(scan_files["atlas"])
@@ -167,6 +168,8 @@ def test_dicom_series_patient_exports_a_dicom_seg(seg, qtbot, scan_files, tmp_pa
         wf.run_panel.run_button.click()
     qtbot.waitUntil(lambda: not ctl.running and not wf.finishing, timeout=10_000)
     assert wf.dicom_seg_action.isEnabled()
+    # the run is named after the series, not after the slice opened
+    assert ctl.run.patient_name == "series" and win.documents["result"].name == "series (segmented)"
     # the dialog proposes a name after the series, beside its folder (not in it)
     assert wf._output_start("_seg.dcm") == str(tmp_path / "series_seg.dcm")
     before = sorted(p.name for p in (tmp_path / "series").iterdir())
