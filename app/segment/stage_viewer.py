@@ -423,6 +423,16 @@ class StageViewer(QtWidgets.QWidget):
         unit = file_units(self.controller.patient_path, getattr(run.patient, "units", "") or "")
         return "" if unit == ARBITRARY else unit
 
+    def _input_units(self, patient) -> str:
+        """The unit of the input ``patient`` (LabelledMesh): "mm" for a scan's surface or a file
+        that says so, "" when nothing says."""
+        from atlasseg.app.model.units import ARBITRARY, file_units
+
+        if self.controller.patient_scan is not None:  # the patient shown is that scan's surface
+            return "mm"
+        unit = file_units(self.controller.patient_path, getattr(patient, "units", "") or "")
+        return "" if unit == ARBITRARY else unit
+
     def show_info(self) -> None:
         """The run's figures in the info box (names as links: hover for the definition)."""
         self.info.setText(format_info(self.controller.run, self.controller.uncertain_threshold, self.info_units()))
@@ -587,7 +597,8 @@ class StageViewer(QtWidgets.QWidget):
         v = self.compare_view
         self._compare_key = None
         self._hide_all(v)
-        v.set_title("patient, as loaded (its own units)")
+        unit = self._input_units(patient)
+        v.set_title(f"patient, as loaded ({unit or 'its own units'})")
         self._show(v, "patient", self._patient_frame())
         v.set_view(ATLAS_VIEW, ATLAS_UP)
         self._drop_hidden(v)

@@ -74,6 +74,8 @@ def test_open_scan_segment_and_export_labelmap(seg, qtbot, scan_files, tmp_path,
     ctl = wf.controller
     assert ctl.patient_scan is doc.scan and ctl.patient_mesh is doc.mesh  # the Segment dock took it
     ctl.set_atlas_path(scan_files["atlas"])
+    wf.show_stage("input")  # the input stage names the scan's unit: LPS millimetres
+    qtbot.waitUntil(lambda: wf.stage_viewer.compare_view.title == "patient, as loaded (mm)", timeout=10_000)
     wf.run_panel.params_panel.set_params(small_params())
     with qtbot.waitSignal(ctl.run_finished, timeout=120_000):
         wf.run_panel.run_button.click()
