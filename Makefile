@@ -42,8 +42,12 @@ demo: pyc
 # skipped tests counted by reason (tests that need ../shared/data are marked shared_data).
 # PYTHONUTF8: text I/O is UTF-8 whatever the locale (CI may run with LANG unset).
 XVFB := PYTHONUTF8=1 xvfb-run -a -s "-screen 0 1600x1000x24"
+# Two pytest workers (pytest-xdist) on a 2-core machine, more on more cores; each starts its
+# own X server (pytest-xvfb: windows of one never take the focus of the other's). The tests of
+# one file stay on one worker (their module fixtures are built once).
+PARALLEL := -n auto --dist loadfile
 test: pyc
-	$(XVFB) $(BIN)/python -m pytest -q
+	$(XVFB) $(BIN)/python -m pytest -q $(PARALLEL)
 	$(MAKE) --no-print-directory test-model
 
 # The GUI's model (app/model) in a process without Qt: pytest-qt off, PySide6 and pyvistaqt
@@ -53,12 +57,12 @@ test-model: pyc
 
 # Everything, the minutes-long case sets marked full included (the verdict's 100 fits).
 test-full: pyc
-	$(XVFB) $(BIN)/python -m pytest -q -m ""
+	$(XVFB) $(BIN)/python -m pytest -q $(PARALLEL) -m ""
 	$(MAKE) --no-print-directory test-model
 
 # The same without the tests marked slow.
 test-fast: pyc
-	$(XVFB) $(BIN)/python -m pytest -q -m "not slow"
+	$(XVFB) $(BIN)/python -m pytest -q $(PARALLEL) -m "not slow"
 
 # ruff (config in pyproject.toml), the format check, the import contracts ([tool.importlinter])
 # and mypy on core.
