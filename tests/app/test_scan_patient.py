@@ -149,7 +149,7 @@ def test_open_scan_segment_and_export_labelmap(seg, qtbot, scan_files, tmp_path,
 
 
 @pytest.mark.slow
-def test_dicom_series_patient_exports_a_dicom_seg(seg, qtbot, scan_files, tmp_path, dialogs):
+def test_dicom_series_patient_exports_a_dicom_seg(seg, qtbot, scan_files, tmp_path, dialogs, monkeypatch):
     """Export ▸ DICOM Segmentation… after a run on a DICOM series (opened from one of its
     slices): a SEG that references every slice of the series and holds the label map's voxels;
     never written into the series folder. The run is named after the series."""
@@ -178,8 +178,19 @@ def test_dicom_series_patient_exports_a_dicom_seg(seg, qtbot, scan_files, tmp_pa
     assert not wf.write_dicom_seg(tmp_path / "series" / "seg.dcm")  # among the slices: refused
     assert "inside the folder of its own source series" in win.errors[-1]
     assert sorted(p.name for p in (tmp_path / "series").iterdir()) == before
+    # the menu's dialog: it proposes <series>_seg.dcm beside the series; ".dcm" is added
+    from PySide6 import QtWidgets
+
+    asked = []
+
+    def save_dialog(_parent, _title, start, _filter):
+        asked.append(start)
+        return str(tmp_path / "series_seg"), _filter
+
+    monkeypatch.setattr(QtWidgets.QFileDialog, "getSaveFileName", staticmethod(save_dialog))
+    wf.dicom_seg_action.trigger()
     out = tmp_path / "series_seg.dcm"
-    assert wf.write_dicom_seg(out), win.errors
+    assert asked == [str(out)] and out.is_file(), win.errors
     assert wf.write_labelmap(tmp_path / "map.nii.gz")
     labelmap, _table = read_labelmap(tmp_path / "map.nii.gz")
     ds = pydicom.dcmread(out)
