@@ -330,35 +330,46 @@ class SegmentController(QtCore.QObject):
             Path(p) for p in (self.atlas_path, *self.extra_atlases, self.patient_path, self.truth_path) if p is not None
         ]
 
-    def write_labelmap(self, path: str | Path) -> Path:
-        """The (corrected) labels on the scan's voxel grid (``.seg.nrrd``, ``.nii.gz``, ``.nrrd``;
-        atomic); raises AtlassegError without a scan patient."""
+    def labelmap_job(self, path: str | Path) -> Callable[[], Path]:
+        """Check a label map export to ``path`` now (``.seg.nrrd``, ``.nii.gz``, ``.nrrd``; raises
+        AtlassegError without a scan patient, on a bad name or on an input); the function
+        returned labels the scan's voxels by the (corrected) result as it is now and writes the
+        file atomically: numpy and file I/O only, for a worker thread."""
+        from atlasseg.core.runs.output_guard import check_outputs, inputs_of
         from atlasseg.core.runs.outputs import write_scan_labelmap
+        from atlasseg.core.volumes.labelmap_files import labelmap_sidecar
         from atlasseg.core.volumes.reading import check_labelmap_output
 
-        mesh = self._need_result()
+        mesh = self._need_result()  # a copy of the labels: edits meanwhile do not reach it
         if self.run is None or self.run.scan is None:
             raise AtlassegError(
                 "the patient of this result is not a scan: a label map needs a scan "
                 "(File ▸ Open a .nii/.nrrd/.mha or a DICOM folder as the patient)"
             )
         check_labelmap_output(path)
-        from atlasseg.core.runs.output_guard import check_outputs, inputs_of
-        from atlasseg.core.volumes.labelmap_files import labelmap_sidecar
-
         side = labelmap_sidecar(path)
         check_outputs(
             inputs_of(*self.input_files()),
             [("label map", path)] + ([("label map colour table", side)] if side else []),
         )
-        write_scan_labelmap(self.run.scan, mesh, path)
-        return Path(path)
+        scan = self.run.scan
 
-    def write_dicom_seg(self, path: str | Path) -> Path:
-        """The (corrected) labels as a DICOM Segmentation that references the scan's source
-        series (atomic; :func:`atlasseg.core.volumes.dicom_seg.write_dicom_seg`). Raises
-        AtlassegError when the patient is not a scan read from DICOM, highdicom is missing,
-        or ``path`` is an input or lies in the series' own folder."""
+        def write() -> Path:
+            write_scan_labelmap(scan, mesh, path)
+            return Path(path)
+
+        return write
+
+    def write_labelmap(self, path: str | Path) -> Path:
+        """:meth:`labelmap_job` done here and now."""
+        return self.labelmap_job(path)()
+
+    def dicom_seg_job(self, path: str | Path) -> Callable[[], Path]:
+        """Check a DICOM Segmentation export to ``path`` now (raises AtlassegError when the
+        patient is not a scan read from DICOM, highdicom is missing, or ``path`` is an input or
+        lies in the series' own folder); the function returned writes the labels of the result
+        as it is now as a SEG that references the scan's source series
+        (:func:`atlasseg.core.volumes.dicom_seg.write_dicom_seg`, atomic): for a worker thread."""
         from atlasseg.core.io import check_writable
         from atlasseg.core.runs.output_guard import check_outputs, inputs_of
         from atlasseg.core.runs.outputs import write_scan_labelmap
@@ -376,8 +387,16 @@ class SegmentController(QtCore.QObject):
         check_writable(path)
         check_outside_series(path, Path(scan[0].dicom_files[0]).parent)
         check_outputs(inputs_of(*self.input_files()), [("DICOM Segmentation", path)])
-        write_scan_labelmap(scan, mesh, None, dicom_seg=path)
-        return Path(path)
+
+        def write() -> Path:
+            write_scan_labelmap(scan, mesh, None, dicom_seg=path)
+            return Path(path)
+
+        return write
+
+    def write_dicom_seg(self, path: str | Path) -> Path:
+        """:meth:`dicom_seg_job` done here and now."""
+        return self.dicom_seg_job(path)()
 
     # -- landmarks ----------------------------------------------------------------------------
     def load_landmark_truth(self, path: str | Path):

@@ -21,6 +21,7 @@ from atlasseg.app.segment.controller import SegmentController
 from atlasseg.app.segment.review_panel import ReviewPanel
 from atlasseg.app.segment.run_panel import MESH_FILTER, RunPanel
 from atlasseg.app.segment.stage_viewer import StageViewer
+from atlasseg.app.segment.worker import ThreadRunner
 from atlasseg.app.viewport import NEXT_TURN_MS
 from atlasseg.core.errors import AtlassegError
 
@@ -34,6 +35,8 @@ class SegmentWorkflow(QtCore.QObject):
         super().__init__(window)
         self.window = window
         self.controller = SegmentController(self)
+        #: the label map and DICOM SEG exports, written on a worker thread (one at a time)
+        self.exports = ThreadRunner(self)
         self.controller.atlas_provider = self._editor_atlas
         self.controller.landmarks_provider = self._editor_landmarks
         self.run_panel = RunPanel(self.controller)
@@ -355,7 +358,45 @@ class SegmentWorkflow(QtCore.QObject):
             low = path.lower()
             if not low.endswith((".seg.nrrd", ".nii.gz", ".nrrd")):
                 path += ".nii.gz" if "NIfTI" in flt else ".nrrd" if "NRRD label" in flt else ".seg.nrrd"
-            self.write_labelmap(path)
+            self._export_in_background("label map", self.controller.labelmap_job, path)
+
+    # -- exports on a worker thread ---------------------------------------------------------
+    def _export_in_background(self, what: str, job, path) -> bool:
+        """Check an export to ``path`` now (``job(path)``, errors in a dialog), then write it on
+        a worker thread: labelling a CT's voxels takes seconds, and the window answers
+        meanwhile. The status bar says when it is written; a failure gets a dialog."""
+        if self.exports.running:
+            self._error(f"{self._export_what} is still being written: wait for it", f"Cannot write the {what}")
+            return False
+        try:
+            write = job(path)
+        except AtlassegError as exc:
+            self._error(str(exc), f"Cannot write the {what}")
+            return False
+
+        def make():
+            yield from ()  # a generator: what the worker drives
+            return write()
+
+        self._export_what = what
+        self.exports.start(make, self._connect_export)
+        self.window.statusBar().showMessage(f"writing the {what} to {path}…")
+        return True
+
+    _export_what = ""
+
+    def _connect_export(self, worker) -> None:
+        worker.finished.connect(self._export_written)
+        worker.failed.connect(self._export_failed)
+
+    @QtCore.Slot(object)
+    def _export_written(self, path) -> None:
+        self.window.statusBar().showMessage(f"wrote {path}", 5000)
+
+    @QtCore.Slot(str)
+    def _export_failed(self, message: str) -> None:
+        self.window.statusBar().clearMessage()
+        self._error(message, f"Cannot write the {self._export_what}")
 
     def write_labelmap(self, path) -> bool:
         """Write the result's label map on the scan's grid; errors in a dialog."""
@@ -375,7 +416,8 @@ class SegmentWorkflow(QtCore.QObject):
             self.window, "Export DICOM Segmentation", self._output_start("_seg.dcm"), "DICOM Segmentation (*.dcm)"
         )
         if path:
-            self.write_dicom_seg(path if path.lower().endswith(".dcm") else path + ".dcm")
+            path = path if path.lower().endswith(".dcm") else path + ".dcm"
+            self._export_in_background("DICOM Segmentation", self.controller.dicom_seg_job, path)
 
     def write_dicom_seg(self, path) -> bool:
         """Write the result's labels as a DICOM Segmentation over the scan's series; errors in
@@ -701,6 +743,7 @@ class SegmentWorkflow(QtCore.QObject):
         self._closed = True
         self.controller.cancel()
         self.controller.wait(30000)
+        self.exports.wait(60000)  # an export being written is finished, not cut off
         self.stage_viewer.close_views()
 
 

@@ -167,6 +167,7 @@ def test_a_dicom_series_patient_exports_beside_its_folder(make_window, qtbot, mo
     assert Path(proposed["Export label map"]) == tmp_path / "cd" / "head_labels.seg.nrrd"
     assert Path(proposed["Save segmentation result"]) == tmp_path / "cd" / "head_labels.vtp"
     assert Path(proposed["Write report"]).parent == tmp_path / "cd"
+    qtbot.waitUntil(lambda: not wf.exports.running, timeout=60_000)  # written on a worker
     assert (tmp_path / "cd" / "head_labels.seg.nrrd").is_file()  # Enter in the dialog wrote it there
     assert sorted(p.name for p in series.iterdir()) == listed  # nothing added to the series
 

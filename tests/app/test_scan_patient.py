@@ -13,6 +13,10 @@ from tests.app.gui_helpers import small_params
 from tests.synthetic_ct import balls, centre_of_grid
 
 
+def status(win) -> str:
+    return win.statusBar().currentMessage()
+
+
 def same_grid(a, b) -> bool:
     """The same voxel grid to float precision (the files store 6-9 digits)."""
     return (
@@ -190,7 +194,15 @@ def test_dicom_series_patient_exports_a_dicom_seg(seg, qtbot, scan_files, tmp_pa
     monkeypatch.setattr(QtWidgets.QFileDialog, "getSaveFileName", staticmethod(save_dialog))
     wf.dicom_seg_action.trigger()
     out = tmp_path / "series_seg.dcm"
-    assert asked == [str(out)] and out.is_file(), win.errors
+    # written on a worker: the menu returns at once, the window answers meanwhile
+    assert asked == [str(out)] and wf.exports.running and "writing the DICOM Segmentation" in status(win)
+    qtbot.waitUntil(lambda: not wf.exports.running, timeout=60_000)
+    assert out.is_file() and status(win) == f"wrote {out}", win.errors
+    # a second export while one is written is refused in one line
+    wf.dicom_seg_action.trigger()
+    wf.dicom_seg_action.trigger()
+    assert "still being written" in win.errors[-1]
+    qtbot.waitUntil(lambda: not wf.exports.running, timeout=60_000)
     assert wf.write_labelmap(tmp_path / "map.nii.gz")
     labelmap, _table = read_labelmap(tmp_path / "map.nii.gz")
     ds = pydicom.dcmread(out)
