@@ -330,6 +330,11 @@ class SegmentController(QtCore.QObject):
             Path(p) for p in (self.atlas_path, *self.extra_atlases, self.patient_path, self.truth_path) if p is not None
         ]
 
+    def series_folder(self) -> Path | None:
+        """The folder of the DICOM series the last run's scan was read from, or None."""
+        scan = self.run.scan if self.run is not None else None
+        return Path(scan[0].dicom_files[0]).parent if scan is not None and scan[0].dicom_files else None
+
     def labelmap_job(self, path: str | Path) -> Callable[[], Path]:
         """Check a label map export to ``path`` now (``.seg.nrrd``, ``.nii.gz``, ``.nrrd``; raises
         AtlassegError without a scan patient, on a bad name or on an input); the function
@@ -360,10 +365,6 @@ class SegmentController(QtCore.QObject):
 
         return write
 
-    def write_labelmap(self, path: str | Path) -> Path:
-        """:meth:`labelmap_job` done here and now."""
-        return self.labelmap_job(path)()
-
     def dicom_seg_job(self, path: str | Path) -> Callable[[], Path]:
         """Check a DICOM Segmentation export to ``path`` now (raises AtlassegError when the
         patient is not a scan read from DICOM, highdicom is missing, or ``path`` is an input or
@@ -376,16 +377,17 @@ class SegmentController(QtCore.QObject):
         from atlasseg.core.volumes.dicom_seg import check_dicom_seg_source, check_outside_series, require_highdicom
 
         mesh = self._need_result()
-        scan = self.run.scan if self.run is not None else None
-        if scan is None or not scan[0].dicom_files:
+        series = self.series_folder()
+        if series is None:
             raise AtlassegError(
                 "a DICOM Segmentation needs a scan read from a DICOM series as the patient "
                 "(File ▸ Open a CT scan…: a DICOM folder, DICOMDIR or .dcm file)"
             )
+        scan = self.run.scan
         check_dicom_seg_source(scan[0])
         require_highdicom()
         check_writable(path)
-        check_outside_series(path, Path(scan[0].dicom_files[0]).parent)
+        check_outside_series(path, series)
         check_outputs(inputs_of(*self.input_files()), [("DICOM Segmentation", path)])
 
         def write() -> Path:
@@ -393,10 +395,6 @@ class SegmentController(QtCore.QObject):
             return Path(path)
 
         return write
-
-    def write_dicom_seg(self, path: str | Path) -> Path:
-        """:meth:`dicom_seg_job` done here and now."""
-        return self.dicom_seg_job(path)()
 
     # -- landmarks ----------------------------------------------------------------------------
     def load_landmark_truth(self, path: str | Path):

@@ -12,6 +12,7 @@ there, and the stage viewer and the review table follow its edits.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 from PySide6 import QtCore, QtWidgets
@@ -266,12 +267,6 @@ class SegmentWorkflow(QtCore.QObject):
     def _start_dir(self) -> str:
         return self.window.start_dir()
 
-    def _series_folder(self) -> Path | None:
-        """The folder of the DICOM series the run's scan was read from, or None."""
-        run = self.controller.run
-        files = run.scan[0].dicom_files if run is not None and run.scan is not None else ()
-        return Path(files[0]).parent if files else None
-
     def _output_start(self, suffix: str) -> str:
         """Where an export of the run starts: ``<patient><suffix>`` in :meth:`_start_dir`; for
         a scan read from a DICOM series, named after its folder (not after one slice file,
@@ -279,7 +274,7 @@ class SegmentWorkflow(QtCore.QObject):
         an input, often an exported CD or PACS folder: nothing is added to it)."""
         run = self.controller.run
         start = Path(self._start_dir())
-        series = self._series_folder()
+        series = self.controller.series_folder()
         if series is not None:
             name = series.name
             if start.resolve().is_relative_to(series.resolve()):
@@ -374,6 +369,8 @@ class SegmentWorkflow(QtCore.QObject):
             self._error(str(exc), f"Cannot write the {what}")
             return False
 
+        write = _within_memory(write, what, path)
+
         def make():
             yield from ()  # a generator: what the worker drives
             return write()
@@ -399,15 +396,20 @@ class SegmentWorkflow(QtCore.QObject):
         self._error(message, f"Cannot write the {self._export_what}")
 
     def write_labelmap(self, path) -> bool:
-        """Write the result's label map on the scan's grid; errors in a dialog."""
+        """Write the result's label map on the scan's grid, here and now; errors in a dialog."""
+        return self._write_now("label map", self.controller.labelmap_job, path)
+
+    def _write_now(self, what: str, job, path) -> bool:
+        """Check and write an export to ``path`` (``job(path)()``) on this thread, with a wait
+        cursor; errors in a dialog."""
+        QtWidgets.QApplication.setOverrideCursor(QtCore.Qt.CursorShape.WaitCursor)
         try:
-            out = self.controller.write_labelmap(path)
+            out = _within_memory(job(path), what, path)()
         except AtlassegError as exc:
-            self._error(str(exc), "Cannot write the label map")
+            self._error(str(exc), f"Cannot write the {what}")
             return False
-        except MemoryError:
-            self._error(f"{path}: not enough memory to write the label map", "Cannot write the label map")
-            return False
+        finally:
+            QtWidgets.QApplication.restoreOverrideCursor()
         self.window.statusBar().showMessage(f"wrote {out}", 5000)
         return True
 
@@ -420,21 +422,9 @@ class SegmentWorkflow(QtCore.QObject):
             self._export_in_background("DICOM Segmentation", self.controller.dicom_seg_job, path)
 
     def write_dicom_seg(self, path) -> bool:
-        """Write the result's labels as a DICOM Segmentation over the scan's series; errors in
-        a dialog."""
-        QtWidgets.QApplication.setOverrideCursor(QtCore.Qt.CursorShape.WaitCursor)
-        try:
-            out = self.controller.write_dicom_seg(path)
-        except AtlassegError as exc:
-            self._error(str(exc), "Cannot write the DICOM Segmentation")
-            return False
-        except MemoryError:
-            self._error(f"{path}: not enough memory for the DICOM Segmentation", "Cannot write the DICOM Segmentation")
-            return False
-        finally:
-            QtWidgets.QApplication.restoreOverrideCursor()
-        self.window.statusBar().showMessage(f"wrote {out}", 5000)
-        return True
+        """Write the result's labels as a DICOM Segmentation over the scan's series, here and
+        now; errors in a dialog."""
+        return self._write_now("DICOM Segmentation", self.controller.dicom_seg_job, path)
 
     def choose_export_stls(self) -> None:
         d = QtWidgets.QFileDialog.getExistingDirectory(
@@ -543,7 +533,7 @@ class SegmentWorkflow(QtCore.QObject):
         for a in self.result_actions:
             a.setEnabled(True)
         self.labelmap_action.setEnabled(run.scan is not None)
-        self.dicom_seg_action.setEnabled(run.scan is not None and bool(run.scan[0].dicom_files))
+        self.dicom_seg_action.setEnabled(self.controller.series_folder() is not None)
         # then, a step per turn of the event loop (the window answers in between): the run's
         # figures, the landmarks' ray-cast structure, the result framed, the switch to Review
         QtCore.QTimer.singleShot(NEXT_TURN_MS, self._end_run_views)
@@ -558,7 +548,9 @@ class SegmentWorkflow(QtCore.QObject):
             return
         self.stage_viewer.end_run(draw=False)
         self.review_panel.refresh()
-        QtCore.QTimer.singleShot(NEXT_TURN_MS, self._prepare_result)
+        # the result framed (with its landmarks) before it is shown: one render, when shown
+        steps = (self._prepare_result, self._show_result, self._frame_result, self._switch_to_review)
+        QtCore.QTimer.singleShot(NEXT_TURN_MS, functools.partial(self._end_steps, steps))
 
     #: True from a run's end until its result is shown in the Review workspace
     finishing = False
@@ -573,37 +565,31 @@ class SegmentWorkflow(QtCore.QObject):
             return False
         return True
 
-    def _prepare_result(self) -> None:
-        """The result's landmarks get their ray-cast structure (one step of the run's end)."""
+    def _end_steps(self, steps) -> None:
+        """The run's end, the rest of it: ``steps[0]`` now, the others one per
+        :data:`~app.viewport.NEXT_TURN_MS` (the window answers in between), each only while the
+        run's result is still the window's result document; :attr:`finishing` ends with them."""
         if not self._result_still_current():
             self.finishing = False
             return
+        step, rest = steps[0], steps[1:]
+        if not rest:
+            self.finishing = False
+        step()
+        if rest:
+            QtCore.QTimer.singleShot(NEXT_TURN_MS, functools.partial(self._end_steps, rest))
+
+    def _prepare_result(self) -> None:
+        """The result's landmarks get their ray-cast structure."""
         lm = getattr(self.window, "landmarks", None)
         if lm is not None and self.controller.run.landmarks is not None:
             lm.prepare(RESULT_KEY)
-        QtCore.QTimer.singleShot(NEXT_TURN_MS, self._show_result)
 
     def _show_result(self) -> None:
         """The result becomes the active document (its render waits for the switch)."""
-        if not self._result_still_current():
-            self.finishing = False
-            return
         self.window.set_active(RESULT_KEY)
-        QtCore.QTimer.singleShot(NEXT_TURN_MS, self._frame_for_review)
-
-    def _frame_for_review(self) -> None:
-        """The result framed, with its landmarks, before it is shown: one render, when shown."""
-        if not self._result_still_current():
-            self.finishing = False
-            return
-        self._frame_result()
-        # the switch to Review on the next turn: the window answers in between
-        QtCore.QTimer.singleShot(NEXT_TURN_MS, self._switch_to_review)
 
     def _switch_to_review(self) -> None:
-        self.finishing = False
-        if not self._result_still_current():
-            return
         w, run = self.window, self.controller.run
         w.switch_workspace("review")  # the result, framed alone in the 3-D view, takes paint
         # (the stage views, hidden now, get the full meshes when they are shown again)
@@ -745,6 +731,18 @@ class SegmentWorkflow(QtCore.QObject):
         self.controller.wait(30000)
         self.exports.wait(60000)  # an export being written is finished, not cut off
         self.stage_viewer.close_views()
+
+
+def _within_memory(write, what: str, path):
+    """``write`` with a MemoryError said as an AtlassegError about the export of ``what``."""
+
+    def guarded():
+        try:
+            return write()
+        except MemoryError:
+            raise AtlassegError(f"{path}: not enough memory to write the {what}") from None
+
+    return guarded
 
 
 def install(window) -> SegmentWorkflow:
